@@ -1,0 +1,151 @@
+"""One pydantic config per pipeline stage, composed into the mission config.
+
+Starting values are those of the design brief (section 2). No published defaults exist for
+this method; values are tuned on the simulator and the docs say which were changed.
+
+Configs load from YAML (`load_config`), take per-field overrides written as dotted paths
+(`track.rho=0.2`, from the CLI's `--set`), and are written next to every output
+(`dump_config`) so a run can be reproduced from its own folder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class StageConfig(BaseModel):
+    """Base of every stage config: unknown keys are an error, so a typo in YAML is caught."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class SeeConfig(StageConfig):
+    """See: zero-shot segmentation (paper III-A, eq. 2)."""
+
+    segmenter: Literal["oracle", "clipseg"] = Field(
+        "oracle", description="oracle = simulator ground truth degraded like a real model; clipseg = ONNX model bundle"
+    )
+    model_dir: Path | None = Field(None, description="CLIPSeg model bundle folder (image/text encoder, decoder, tokenizer)")
+    prompts: list[str] = Field(default_factory=lambda: ["white mineral", "iron vein"], description="free-text prompts, one class each")
+    tau: float = Field(0.35, ge=0.0, le=1.0, description="confidence threshold = constant background channel of the argmax")
+    a_min_px: int = Field(200, ge=0, description="contours with fewer pixels are dropped")
+    intra_op_threads: int = Field(2, ge=1, description="onnxruntime intra-op threads")
+    providers: list[str] = Field(
+        default_factory=lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"],
+        description="onnxruntime execution providers in preference order; unavailable ones are skipped",
+    )
+    prompt_classes: dict[str, str] = Field(
+        default_factory=lambda: {"white mineral": "magnesite", "magnesite": "magnesite", "iron vein": "iron", "iron": "iron"},
+        description="oracle only: prompt -> simulated mineral class",
+    )
+
+
+class LocateConfig(StageConfig):
+    """Locate: LiDAR-camera pairing and projection (paper III-B)."""
+
+    sync_slop_s: float = Field(0.05, gt=0.0, description="max |t_image - t_cloud| for a pair, seconds")
+    min_depth_m: float = Field(0.3, gt=0.0, description="points closer than this in front of the camera are dropped")
+    max_depth_m: float = Field(40.0, gt=0.0, description="points farther than this are dropped")
+    depth_test: bool = Field(True, description="reject points hidden behind a nearer surface in the same pixel")
+    depth_margin_m: float = Field(0.15, ge=0.0, description="tolerance of the depth test, metres")
+    depth_test_kernel_px: int = Field(5, ge=1, description="neighbourhood of the per-pixel nearest depth, pixels (odd)")
+
+
+class TrackConfig(StageConfig):
+    """Track: per-instance outlier rejection and cross-view association (paper III-C)."""
+
+    dbscan_eps_m: float = Field(0.10, gt=0.0)
+    dbscan_min_points: int = Field(10, ge=1)
+    rho: float = Field(0.10, ge=0.0, le=1.0, description="merge if intersection-over-minimum-volume > rho")
+    voxel_m: float = Field(0.02, gt=0.0, description="per-box voxel downsampling")
+    min_instance_points: int = Field(10, ge=1, description="instances with fewer projected points are ignored")
+    checkpoint_every_frames: int = Field(20, ge=1, description="mapper checkpoint interval")
+
+
+class ModelConfig(StageConfig):
+    """Model: RANSAC plane and minimum-area rectangle (paper III-D)."""
+
+    ransac_delta_m: float = Field(0.03, gt=0.0)
+    ransac_iterations: int = Field(1000, ge=1)
+    min_points: int = Field(30, ge=3, description="boxes with fewer points get no polygon")
+    split_inlier_ratio: float = Field(0.6, ge=0.0, le=1.0, description="below this a large deposit is split")
+    split_min_area_m2: float = Field(1.0, ge=0.0, description="only deposits larger than this are split")
+    max_planes: int = Field(4, ge=1, description="sequential RANSAC planes per deposit")
+
+
+class PlanConfig(StageConfig):
+    """Plan: three-level scene graph and inspector assignment (paper III-E)."""
+
+    area_linkage_m: float = Field(5.0, gt=0.0, description="single-linkage distance between deposit centroids")
+    n_inspectors: int = Field(1, ge=1)
+
+
+class HandoverConfig(StageConfig):
+    """Handover: tiled compressed map, content-addressed chunks, versioned bundles."""
+
+    tile_size_m: float = Field(10.0, gt=0.0)
+    map_max_error_m: float = Field(0.01, gt=0.0, description="max per-coordinate quantisation error of the map codec")
+    chunk_store: Path = Field(Path("chunks"), description="on-disk content-addressed chunk store")
+
+
+class InspectorConfig(StageConfig):
+    """Inspector: stand-off and coverage poses."""
+
+    eta_m: float = Field(1.0, gt=0.0, description="payload stand-off distance along the polygon normal")
+    footprint_m: float = Field(0.5, gt=0.0, description="payload footprint side at the stand-off; viewpoint spacing")
+
+
+class MissionConfig(StageConfig):
+    """Everything a run needs, one section per stage."""
+
+    mission_id: str = "sim-mission"
+    robot_id: str = "explorer-1"
+    see: SeeConfig = Field(default_factory=SeeConfig)
+    locate: LocateConfig = Field(default_factory=LocateConfig)
+    track: TrackConfig = Field(default_factory=TrackConfig)
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    plan: PlanConfig = Field(default_factory=PlanConfig)
+    handover: HandoverConfig = Field(default_factory=HandoverConfig)
+    inspector: InspectorConfig = Field(default_factory=InspectorConfig)
+
+
+def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    node = tree
+    for key in keys[:-1]:
+        child = node.setdefault(key, {})
+        if not isinstance(child, dict):
+            raise ValueError(f"override {dotted!r}: {key!r} is not a section")
+        node = child
+    node[keys[-1]] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Split `section.field=value`; the value is parsed as YAML so numbers and lists work."""
+    if "=" not in text:
+        raise ValueError(f"override {text!r} must look like section.field=value")
+    key, raw = text.split("=", 1)
+    return key.strip(), yaml.safe_load(raw)
+
+
+def load_config(path: Path | None = None, overrides: list[str] | None = None) -> MissionConfig:
+    """Defaults, then the YAML file (if any), then each `a.b=value` override, validated once."""
+    tree: dict[str, Any] = {}
+    if path is not None:
+        loaded = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(loaded, dict):
+            raise ValueError(f"{path}: top level must be a mapping, got {type(loaded).__name__}")
+        tree = loaded
+    for text in overrides or []:
+        key, value = parse_override(text)
+        _set_dotted(tree, key, value)
+    return MissionConfig.model_validate(tree)
+
+
+def dump_config(config: StageConfig, path: Path) -> None:
+    """Write the config as used, as YAML, so the run can be repeated from its own output folder."""
+    Path(path).write_text(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False))
