@@ -1,0 +1,158 @@
+"""The one module that touches msgpack: envelope + payload <-> bytes.
+
+Wire format (docs/schema.md): a msgpack map with the envelope fields, `payload` being the
+message's fields as a map; every ndarray is a map {dtype, shape, data=bin}. Decoding is strict
+and bounded: the input size is capped before parsing, msgpack (unpackb) bounds every container by
+it, ext types are refused, the identifier and the major version are checked before the payload
+is looked at, and every failure is one of the typed errors of `schema.errors`.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import msgpack
+import numpy as np
+from pydantic import ValidationError
+
+from schema.arrays import MAX_ARRAY_ELEMENTS, to_wire
+from schema.errors import (
+    MalformedMessageError,
+    OversizedMessageError,
+    UnknownKindError,
+    UnsupportedVersionError,
+    WrongIdentifierError,
+)
+from schema.messages import IDENTIFIER, MESSAGE_TYPES, SCHEMA_VERSION, Envelope, Message
+
+MAX_MESSAGE_BYTES = 256 * 1024 * 1024
+_VERSION = re.compile(r"^(\d+)\.(\d+)\.(\d+)$")
+SUPPORTED_MAJOR = int(SCHEMA_VERSION.split(".")[0])
+
+M = TypeVar("M", bound=Message)
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """A decoded message with its envelope header (payload already validated into `message`)."""
+
+    envelope: Envelope
+    message: Message
+
+
+def _to_wire_tree(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return to_wire(value)
+    if isinstance(value, dict):
+        return {k: _to_wire_tree(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_to_wire_tree(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def encode(message: Message, *, mission_id: str, sender: str, seq: int, stamp_ns: int) -> bytes:
+    """Message -> bytes, wrapped in an envelope of this schema version. Deterministic: the same
+    message and header always give the same bytes."""
+    if not message.KIND:
+        raise TypeError(f"{type(message).__name__} is not a registered message kind")
+    envelope = Envelope(kind=message.KIND, mission_id=mission_id, sender=sender, seq=seq, stamp_ns=stamp_ns, payload={})
+    tree = envelope.model_dump(mode="python")
+    tree["payload"] = _to_wire_tree(message.model_dump(mode="python"))
+    return msgpack.packb(tree, use_bin_type=True)
+
+
+def _refuse_ext(code: int, data: bytes) -> Any:
+    raise MalformedMessageError(f"msgpack ext type {code} is not part of the schema")
+
+
+def parse_version(text: Any) -> tuple[int, int, int]:
+    match = _VERSION.match(text) if isinstance(text, str) else None
+    if match is None:
+        raise MalformedMessageError(f"schema_version {text!r} is not MAJOR.MINOR.PATCH")
+    major, minor, patch = (int(g) for g in match.groups())
+    return major, minor, patch
+
+
+def decode(data: bytes, *, expected_kind: str | type[Message] | None = None, max_bytes: int = MAX_MESSAGE_BYTES) -> Decoded:
+    """bytes -> (envelope, message). Raises a `schema.errors.SchemaError` subclass on any fault."""
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise MalformedMessageError(f"expected bytes, got {type(data).__name__}")
+    if len(data) > max_bytes:
+        raise OversizedMessageError(f"message of {len(data)} bytes exceeds the bound of {max_bytes}")
+    try:
+        tree = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, ext_hook=_refuse_ext)
+    except MalformedMessageError:
+        raise
+    except msgpack.ExtraData as exc:
+        raise MalformedMessageError(f"trailing bytes after the message: {exc}") from None
+    except Exception as exc:  # msgpack raises ValueError, FormatError, StackError, UnicodeDecodeError...
+        raise MalformedMessageError(f"not a complete msgpack message ({type(exc).__name__}: {exc})") from None
+    if not isinstance(tree, dict):
+        raise MalformedMessageError(f"top level must be a map, got {type(tree).__name__}")
+    if tree.get("identifier") != IDENTIFIER:
+        raise WrongIdentifierError(f"identifier {tree.get('identifier')!r} is not {IDENTIFIER!r}")
+    major, _, _ = parse_version(tree.get("schema_version"))
+    if major != SUPPORTED_MAJOR:
+        raise UnsupportedVersionError(
+            f"schema_version {tree['schema_version']} has major {major}; this decoder implements {SUPPORTED_MAJOR}.x (its own is {SCHEMA_VERSION})"
+        )
+    _check_array_bounds(tree)
+    try:
+        envelope = Envelope.model_validate(tree)
+    except ValidationError as exc:
+        raise MalformedMessageError(f"bad envelope: {_summary(exc)}") from None
+    model = MESSAGE_TYPES.get(envelope.kind)
+    if model is None:
+        raise UnknownKindError(f"unknown message kind {envelope.kind!r}; known: {sorted(MESSAGE_TYPES)}")
+    if expected_kind is not None:
+        want = expected_kind if isinstance(expected_kind, str) else expected_kind.KIND
+        if envelope.kind != want:
+            raise UnknownKindError(f"expected a {want!r} message, got {envelope.kind!r}")
+    try:
+        message = model.model_validate(envelope.payload)
+    except ValidationError as exc:
+        raise MalformedMessageError(f"bad {envelope.kind} payload: {_summary(exc)}") from None
+    return Decoded(envelope=envelope.model_copy(update={"payload": {}}), message=message)
+
+
+def _check_array_bounds(tree: Any) -> None:
+    """Reject any array map whose declared shape needs more elements than the bound or more
+    bytes than it carries, before anything is built from it."""
+    stack = [tree]
+    while stack:
+        node = stack.pop()
+        if isinstance(node, list):
+            stack.extend(node)
+            continue
+        if not isinstance(node, dict):
+            continue
+        shape, data = node.get("shape"), node.get("data")
+        if set(node) == {"dtype", "shape", "data"} and isinstance(shape, list) and isinstance(data, bytes):
+            n_elements = 1
+            for d in shape:
+                if not isinstance(d, int) or d < 0:
+                    break  # malformed, not oversized: the model validator reports it
+                n_elements *= d
+                if n_elements > MAX_ARRAY_ELEMENTS:
+                    raise OversizedMessageError(f"array declares shape {shape}, over the bound of {MAX_ARRAY_ELEMENTS} elements")
+            else:
+                if n_elements > len(data):
+                    # Every wire dtype is at least one byte per element.
+                    raise OversizedMessageError(f"array declares {n_elements} elements of shape {shape} but carries {len(data)} bytes")
+            continue
+        stack.extend(node.values())
+
+
+def decode_as(data: bytes, model: type[M], **kwargs: Any) -> M:
+    """decode() and check the kind; returns just the message."""
+    return decode(data, expected_kind=model, **kwargs).message  # type: ignore[return-value]
+
+
+def _summary(exc: ValidationError, limit: int = 3) -> str:
+    parts = [f"{'.'.join(map(str, e['loc'])) or '<root>'}: {e['msg']}" for e in exc.errors()[:limit]]
+    more = exc.error_count() - limit
+    return "; ".join(parts) + (f" (+{more} more)" if more > 0 else "")

@@ -1,0 +1,290 @@
+"""Every message the Explorer and the Inspector send or store, as pydantic v2 models.
+
+Frames and units: positions in metres in the mission's world frame (`map`, z up) unless a
+message names its own frame; stamps are int64 nanoseconds since the Unix epoch; quaternions are
+(x, y, z, w), unit. Models ignore unknown fields so a newer minor version of the schema can add
+fields without breaking this decoder (see docs/schema.md, versioning policy).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Annotated, Any, ClassVar
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from schema.arrays import Array
+
+IDENTIFIER = "persephone.handover"
+SCHEMA_VERSION = "1.0.0"
+
+Vec3 = Annotated[np.ndarray, Array("<f8", (3,))]
+Quat = Annotated[np.ndarray, Array("<f8", (4,))]
+Int64 = Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
+UInt64 = Annotated[int, Field(ge=0, le=2**64 - 1)]
+Sha256Hex = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+
+
+class Message(BaseModel):
+    """Base of every payload. `KIND` names it in the envelope."""
+
+    KIND: ClassVar[str] = ""
+    # bytes fields are base64 in the JSON rendering (bin in msgpack).
+    model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True, ser_json_bytes="base64", val_json_bytes="base64")
+
+
+def _unit(v: np.ndarray, name: str, tol: float = 1e-3) -> None:
+    n = float(np.linalg.norm(v))
+    if not np.isfinite(n) or abs(n - 1.0) > tol:
+        raise ValueError(f"{name} must be a unit vector (norm {n:.6g})")
+
+
+def _finite(name: str, *arrays: np.ndarray) -> None:
+    for a in arrays:
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} holds NaN or inf")
+
+
+class AugmentedCloud(Message):
+    """One LiDAR scan after Locate: every point that projected into the image, with the
+    confidence c of its pixel's class, label L (0 = background, p = prompt index), instance S
+    (0 = none) and the pixel colour packed 0x00RRGGBB. Points in `frame_id`."""
+
+    KIND: ClassVar[str] = "augmented_cloud"
+    stamp_ns: Int64
+    frame_id: str = "lidar"
+    prompts: list[str] = Field(default_factory=list, description="label p means prompts[p-1]")
+    xyz: Annotated[np.ndarray, Array("<f4", (None, 3))]
+    confidence: Annotated[np.ndarray, Array("<f4", (None,))]
+    label: Annotated[np.ndarray, Array("<i4", (None,))]
+    instance: Annotated[np.ndarray, Array("<i4", (None,))]
+    rgb: Annotated[np.ndarray, Array("<u4", (None,))]
+
+    @model_validator(mode="after")
+    def _same_length(self) -> AugmentedCloud:
+        n = self.xyz.shape[0]
+        for name in ("confidence", "label", "instance", "rgb"):
+            if getattr(self, name).shape[0] != n:
+                raise ValueError(f"{name} has {getattr(self, name).shape[0]} entries for {n} points")
+        return self
+
+
+class Odometry(Message):
+    """Pose of `child_frame_id` in `frame_id` at `stamp_ns` (T_frame_child)."""
+
+    KIND: ClassVar[str] = "odometry"
+    stamp_ns: Int64
+    frame_id: str = "map"
+    child_frame_id: str = "base_link"
+    position: Vec3
+    orientation_xyzw: Quat
+
+    @model_validator(mode="after")
+    def _valid(self) -> Odometry:
+        _finite("odometry", self.position, self.orientation_xyzw)
+        _unit(self.orientation_xyzw, "orientation_xyzw")
+        return self
+
+
+class InspectionPolygon(Message):
+    """An oriented inspection rectangle on a deposit's fitted plane (paper eq. 5-8).
+
+    corners: (4, 3) ordered around the rectangle; normal: unit, pointing into the free space the
+    deposit was seen from; centroid: projection centroid of the mineral points on the plane.
+    A large non-planar deposit may carry several polygons, told apart by `part`."""
+
+    KIND: ClassVar[str] = "inspection_polygon"
+    deposit_id: int = Field(ge=0)
+    part: int = Field(0, ge=0)
+    mineral: str
+    corners: Annotated[np.ndarray, Array("<f8", (4, 3))]
+    normal: Vec3
+    centroid: Vec3
+    area_m2: float = Field(ge=0)
+    n_points: int = Field(ge=0)
+    inlier_ratio: float = Field(ge=0, le=1)
+    bbox_min: Vec3
+    bbox_max: Vec3
+    area_id: int = Field(-1, ge=-1, description="mineral area in the scene graph, -1 = not yet assigned")
+
+    @model_validator(mode="after")
+    def _valid(self) -> InspectionPolygon:
+        _finite("polygon", self.corners, self.normal, self.centroid, self.bbox_min, self.bbox_max)
+        _unit(self.normal, "normal")
+        if np.any(self.bbox_min > self.bbox_max):
+            raise ValueError("bbox_min exceeds bbox_max")
+        return self
+
+
+class DepositBox(BaseModel):
+    """The persistent labelled box a deposit's polygons were fitted in (axis-aligned, world)."""
+
+    model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
+    bbox_min: Vec3
+    bbox_max: Vec3
+    n_points: int = Field(ge=0)
+    n_observations: int = Field(ge=0, description="frames that contributed points")
+
+
+class DepositNode(BaseModel):
+    model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
+    deposit_id: int = Field(ge=0)
+    mineral: str
+    area_id: int = Field(ge=-1)
+    box: DepositBox
+    polygons: list[InspectionPolygon] = Field(default_factory=list)
+
+
+class AreaNode(BaseModel):
+    """A spatially coherent group of deposits; `priority_rank` 0 is inspected first."""
+
+    model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
+    area_id: int = Field(ge=0)
+    deposit_ids: list[int]
+    centroid: Vec3
+    extent: Annotated[np.ndarray, Array("<f8", (3,))] = Field(description="axis-aligned size, metres")
+    density: float = Field(ge=0, description="deposits per metre of area extent (docs/geometry.md)")
+    priority_rank: int = Field(ge=0)
+    assigned_inspector: int = Field(ge=0)
+
+
+class MineNode(BaseModel):
+    model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
+    mine_id: str
+    bbox_min: Vec3
+    bbox_max: Vec3
+
+
+class SceneGraph(Message):
+    """Three levels: the mine (root) -> mineral areas -> deposits (polygons + parent box)."""
+
+    KIND: ClassVar[str] = "scene_graph"
+    mine: MineNode
+    areas: list[AreaNode] = Field(default_factory=list)
+    deposits: list[DepositNode] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> SceneGraph:
+        deposit_ids = {d.deposit_id for d in self.deposits}
+        if len(deposit_ids) != len(self.deposits):
+            raise ValueError("deposit ids repeat in the scene graph")
+        area_ids = {a.area_id for a in self.areas}
+        for area in self.areas:
+            missing = set(area.deposit_ids) - deposit_ids
+            if missing:
+                raise ValueError(f"area {area.area_id} names unknown deposits {sorted(missing)}")
+        for d in self.deposits:
+            if d.area_id >= 0 and d.area_id not in area_ids:
+                raise ValueError(f"deposit {d.deposit_id} names unknown area {d.area_id}")
+        return self
+
+
+class MapTileRef(Message):
+    """One map tile: an immutable content-addressed chunk fetched by its sha256 hash."""
+
+    KIND: ClassVar[str] = "map_tile_ref"
+    tile_key: str = Field(pattern=r"^-?\d+_-?\d+_-?\d+$", description="grid index i_j_k of the tile")
+    content_hash: Sha256Hex
+    codec: str
+    n_points: int = Field(ge=0)
+    n_bytes: int = Field(ge=0)
+    max_error_m: float = Field(gt=0)
+
+
+class CodecParams(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    name: str
+    version: int = Field(ge=0)
+    max_error_m: float = Field(gt=0)
+    tile_size_m: float = Field(gt=0)
+
+
+class HandoverBundle(Message):
+    """What the Inspector needs: the scene graph, its polygons, the map as tile references."""
+
+    KIND: ClassVar[str] = "handover_bundle"
+    bundle_version: int = Field(ge=1)
+    mission_id: str
+    created_ns: Int64
+    explorer_id: str
+    scene_graph: SceneGraph
+    polygons: list[InspectionPolygon] = Field(default_factory=list)
+    tiles: list[MapTileRef] = Field(default_factory=list)
+    codec: CodecParams
+
+
+class MapChunk(Message):
+    """A chunk's bytes as served by hash (the tile codec's output, opaque here)."""
+
+    KIND: ClassVar[str] = "map_chunk"
+    content_hash: Sha256Hex
+    data: bytes
+
+    @model_validator(mode="after")
+    def _hash_matches(self) -> MapChunk:
+        actual = hashlib.sha256(self.data).hexdigest()
+        if actual != self.content_hash:
+            raise ValueError(f"chunk content hash mismatch: declared {self.content_hash[:12]}..., data hashes to {actual[:12]}...")
+        return self
+
+
+class Ack(Message):
+    """The Inspector holds (and has verified) these tiles of a bundle version."""
+
+    KIND: ClassVar[str] = "ack"
+    inspector_id: str
+    mission_id: str
+    bundle_version: int = Field(ge=1)
+    tiles_held: list[Sha256Hex] = Field(default_factory=list)
+    complete: bool = False
+
+
+class Viewpoint(BaseModel):
+    model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
+    position: Vec3
+    orientation_xyzw: Quat
+
+
+class StandoffTarget(BaseModel):
+    """Nominal pose v = centroid + eta * n looking along -n, then coverage viewpoints."""
+
+    model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
+    deposit_id: int = Field(ge=0)
+    part: int = Field(0, ge=0)
+    area_id: int = Field(ge=-1)
+    order: int = Field(ge=0, description="visit order across the whole plan")
+    position: Vec3
+    orientation_xyzw: Quat
+    heading: Vec3 = Field(description="unit viewing direction, = -normal")
+    standoff_m: float = Field(gt=0)
+    viewpoints: list[Viewpoint] = Field(default_factory=list)
+
+
+class StandoffPlan(Message):
+    KIND: ClassVar[str] = "standoff_plan"
+    mission_id: str
+    inspector_id: str
+    bundle_version: int = Field(ge=1)
+    targets: list[StandoffTarget] = Field(default_factory=list)
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    m.KIND: m
+    for m in (AugmentedCloud, Odometry, InspectionPolygon, SceneGraph, MapTileRef, HandoverBundle, MapChunk, Ack, StandoffPlan)
+}
+
+
+class Envelope(BaseModel):
+    """The header on every serialised message. `identifier` never changes; `schema_version`
+    is semantic (a decoder accepts its own major version, any minor)."""
+
+    model_config = ConfigDict(extra="ignore")
+    identifier: str = IDENTIFIER
+    schema_version: str = SCHEMA_VERSION
+    kind: str
+    mission_id: str
+    sender: str
+    seq: UInt64
+    stamp_ns: Int64
+    payload: dict[str, Any]

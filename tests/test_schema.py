@@ -1,0 +1,321 @@
+"""The wire contract: round trips, golden vectors, typed rejections, committed JSON Schemas."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import jsonschema
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+from pydantic import BaseModel
+
+from schema import codec, generate
+from schema.errors import (
+    MalformedMessageError,
+    OversizedMessageError,
+    SchemaError,
+    UnknownKindError,
+    UnsupportedVersionError,
+    WrongIdentifierError,
+)
+from schema.messages import (
+    Ack,
+    AreaNode,
+    AugmentedCloud,
+    CodecParams,
+    DepositBox,
+    DepositNode,
+    HandoverBundle,
+    InspectionPolygon,
+    MapChunk,
+    MapTileRef,
+    MineNode,
+    Odometry,
+    SceneGraph,
+    StandoffPlan,
+    StandoffTarget,
+    Viewpoint,
+)
+
+VECTORS = Path(generate.VECTOR_DIR)
+SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+finite = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False)
+text = st.text(min_size=0, max_size=12)
+ints64 = st.integers(-(2**63), 2**63 - 1)
+
+
+def vec(n: int):
+    return hnp.arrays(np.float64, (n,), elements=finite)
+
+
+def unit3():
+    return vec(3).filter(lambda v: np.linalg.norm(v) > 1e-3).map(lambda v: v / np.linalg.norm(v))
+
+
+def quat():
+    return vec(4).filter(lambda v: np.linalg.norm(v) > 1e-3).map(lambda v: v / np.linalg.norm(v))
+
+
+@st.composite
+def clouds(draw):
+    n = draw(st.integers(0, 50))
+    return AugmentedCloud(
+        stamp_ns=draw(ints64), frame_id=draw(text), prompts=draw(st.lists(text, max_size=3)),
+        xyz=draw(hnp.arrays(np.float32, (n, 3), elements=st.floats(-1e3, 1e3, width=32))),
+        confidence=draw(hnp.arrays(np.float32, (n,), elements=st.floats(0, 1, width=32))),
+        label=draw(hnp.arrays(np.int32, (n,))), instance=draw(hnp.arrays(np.int32, (n,))),
+        rgb=draw(hnp.arrays(np.uint32, (n,))),
+    )
+
+
+@st.composite
+def polygons(draw, deposit_id=None, area_id=None):
+    lo = draw(vec(3))
+    return InspectionPolygon(
+        deposit_id=deposit_id if deposit_id is not None else draw(st.integers(0, 10**6)), part=draw(st.integers(0, 4)),
+        mineral=draw(text), corners=draw(hnp.arrays(np.float64, (4, 3), elements=finite)), normal=draw(unit3()),
+        centroid=draw(vec(3)), area_m2=draw(st.floats(0, 1e3)), n_points=draw(st.integers(0, 10**7)),
+        inlier_ratio=draw(st.floats(0, 1)), bbox_min=lo, bbox_max=lo + draw(hnp.arrays(np.float64, (3,), elements=st.floats(0, 10))),
+        area_id=area_id if area_id is not None else draw(st.integers(-1, 100)),
+    )
+
+
+@st.composite
+def graphs(draw):
+    n = draw(st.integers(0, 4))
+    deposits = []
+    for i in range(n):
+        p = draw(polygons(deposit_id=i, area_id=0))
+        deposits.append(DepositNode(deposit_id=i, mineral=p.mineral, area_id=0, box=DepositBox(bbox_min=p.bbox_min, bbox_max=p.bbox_max, n_points=3, n_observations=2), polygons=[p]))
+    areas = [AreaNode(area_id=0, deposit_ids=list(range(n)), centroid=draw(vec(3)), extent=[1.0, 2.0, 3.0], density=1.5, priority_rank=0, assigned_inspector=0)]
+    return SceneGraph(mine=MineNode(mine_id=draw(text), bbox_min=[0, 0, 0], bbox_max=[1, 1, 1]), areas=areas, deposits=deposits)
+
+
+hashes = st.binary(max_size=16).map(lambda b: hashlib.sha256(b).hexdigest())
+tiles = st.builds(MapTileRef, tile_key=st.tuples(st.integers(-99, 99), st.integers(-99, 99), st.integers(-9, 9)).map(lambda t: "_".join(map(str, t))),
+                  content_hash=hashes, codec=text, n_points=st.integers(0, 10**9), n_bytes=st.integers(0, 10**9), max_error_m=st.floats(1e-4, 1.0))
+
+
+@st.composite
+def bundles(draw):
+    graph = draw(graphs())
+    return HandoverBundle(
+        bundle_version=draw(st.integers(1, 10**6)), mission_id=draw(text), created_ns=draw(ints64), explorer_id=draw(text), scene_graph=graph,
+        polygons=[p for d in graph.deposits for p in d.polygons], tiles=draw(st.lists(tiles, max_size=4)),
+        codec=CodecParams(name="pmc1", version=1, max_error_m=0.01, tile_size_m=10.0),
+    )
+
+
+@st.composite
+def chunks(draw):
+    data = draw(st.binary(max_size=256))
+    return MapChunk(content_hash=hashlib.sha256(data).hexdigest(), data=data)
+
+
+@st.composite
+def plans(draw):
+    targets = [
+        StandoffTarget(deposit_id=i, area_id=0, order=i, position=draw(vec(3)), orientation_xyzw=draw(quat()), heading=draw(unit3()), standoff_m=1.0,
+                       viewpoints=[Viewpoint(position=draw(vec(3)), orientation_xyzw=draw(quat())) for _ in range(draw(st.integers(0, 3)))])
+        for i in range(draw(st.integers(0, 3)))
+    ]
+    return StandoffPlan(mission_id=draw(text), inspector_id=draw(text), bundle_version=draw(st.integers(1, 99)), targets=targets)
+
+
+MESSAGES = {
+    "augmented_cloud": clouds(),
+    "odometry": st.builds(Odometry, stamp_ns=ints64, position=vec(3), orientation_xyzw=quat()),
+    "inspection_polygon": polygons(),
+    "scene_graph": graphs(),
+    "map_tile_ref": tiles,
+    "handover_bundle": bundles(),
+    "map_chunk": chunks(),
+    "ack": st.builds(Ack, inspector_id=text, mission_id=text, bundle_version=st.integers(1, 99), tiles_held=st.lists(hashes, max_size=3), complete=st.booleans()),
+    "standoff_plan": plans(),
+}
+
+
+def _assert_same(a, b):
+    """Deep equality of two messages, arrays compared exactly with their dtype."""
+    assert type(a) is type(b)
+    for name in type(a).model_fields:
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), name
+        elif isinstance(x, list):
+            assert len(x) == len(y), name
+            for u, v in zip(x, y, strict=True):
+                if isinstance(u, BaseModel):
+                    _assert_same(u, v)
+                else:
+                    assert u == v, name
+        elif isinstance(x, BaseModel):
+            _assert_same(x, y)
+        else:
+            assert x == y, name
+
+
+def test_every_message_kind_has_a_strategy():
+    from schema.messages import MESSAGE_TYPES
+
+    assert set(MESSAGES) == set(MESSAGE_TYPES)
+
+
+@pytest.mark.parametrize("kind", sorted(MESSAGES))
+def test_round_trip(kind):
+    @SETTINGS
+    @given(MESSAGES[kind], st.integers(0, 2**64 - 1), ints64)
+    def check(message, seq, stamp):
+        blob = codec.encode(message, mission_id="m", sender="s", seq=seq, stamp_ns=stamp)
+        decoded = codec.decode(blob)
+        assert decoded.envelope.kind == kind and decoded.envelope.seq == seq and decoded.envelope.stamp_ns == stamp
+        _assert_same(message, decoded.message)
+        # Deterministic: the decoded message encodes to the same bytes.
+        assert codec.encode(decoded.message, mission_id="m", sender="s", seq=seq, stamp_ns=stamp) == blob
+
+    check()
+
+
+def test_arrays_travel_as_raw_bytes_not_lists():
+    cloud = AugmentedCloud(stamp_ns=0, xyz=np.ones((1000, 3), np.float32), confidence=np.zeros(1000, np.float32),
+                           label=np.zeros(1000, np.int32), instance=np.zeros(1000, np.int32), rgb=np.zeros(1000, np.uint32))
+    blob = codec.encode(cloud, mission_id="m", sender="s", seq=0, stamp_ns=0)
+    tree = msgpack.unpackb(blob, raw=False)
+    assert tree["payload"]["xyz"] == {"dtype": "<f4", "shape": [1000, 3], "data": np.ones((1000, 3), "<f4").tobytes()}
+    assert len(blob) < 1000 * (12 + 4 * 4) + 400
+
+
+def _vector_cases():
+    return sorted(p.stem for p in VECTORS.glob("*.msgpack"))
+
+
+@pytest.mark.parametrize("name", _vector_cases())
+def test_golden_vector(name):
+    blob = (VECTORS / f"{name}.msgpack").read_bytes()
+    doc = json.loads((VECTORS / f"{name}.json").read_text())
+    if not doc["valid"]:
+        with pytest.raises(SchemaError) as info:
+            codec.decode(blob)
+        assert type(info.value).__name__ == doc["error"]
+        return
+    decoded = codec.decode(blob)
+    assert decoded.envelope.model_dump(mode="json", exclude={"payload"}) == doc["envelope"]
+    assert decoded.message.model_dump(mode="json") == doc["payload"]
+
+
+def test_golden_values_spelled_out():
+    """A few values typed by hand, so the vectors cannot drift with the generator unnoticed."""
+    odom = codec.decode_as((VECTORS / "odometry.msgpack").read_bytes(), Odometry)
+    assert odom.stamp_ns == 1_765_000_000_123_456_789
+    assert odom.position.tolist() == [12.5, -3.25, 0.75] and odom.orientation_xyzw.tolist() == [0.0, 0.0, 0.6, 0.8]
+    bundle = codec.decode_as((VECTORS / "handover_bundle.msgpack").read_bytes(), HandoverBundle)
+    assert bundle.bundle_version == 3 and [p.deposit_id for p in bundle.polygons] == [1, 2, 5]
+    assert bundle.polygons[0].corners.tolist()[2] == [1.5, 2.0, 1.25]
+    assert [a.priority_rank for a in bundle.scene_graph.areas] == [0, 1]
+
+
+def test_committed_schema_files_are_fresh():
+    stale = generate.stale_files()
+    assert not stale, f"run `python -m schema.generate`: stale {[str(p) for p in stale]}"
+
+
+@pytest.mark.parametrize("name", [p.stem for p in VECTORS.glob("*.json") if json.loads(p.read_text())["valid"]])
+def test_vectors_validate_against_json_schema(name):
+    """The JSON rendering validates against the committed schemas (the Node test does the msgpack one)."""
+    doc = json.loads((VECTORS / f"{name}.json").read_text())
+    schemas = {p.name: json.loads(p.read_text()) for p in generate.JSON_DIR.glob("*.json")}
+    jsonschema.validate({**doc["envelope"], "payload": doc["payload"]}, schemas["envelope.json"])
+    jsonschema.validate(doc["payload"], schemas[f"{doc['envelope']['kind']}.json"])
+
+
+ODOM = codec.encode(Odometry(stamp_ns=1, position=[1, 2, 3], orientation_xyzw=[0, 0, 0, 1]), mission_id="m", sender="s", seq=0, stamp_ns=1)
+
+
+def _patched(payload=None, **header):
+    tree = msgpack.unpackb(ODOM, raw=False)
+    tree.update(header)
+    tree["payload"].update(payload or {})
+    return msgpack.packb(tree, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    "blob, error",
+    [
+        (_patched(identifier="other.robot"), WrongIdentifierError),
+        (_patched(identifier=None), WrongIdentifierError),
+        (_patched(schema_version="2.0.0"), UnsupportedVersionError),
+        (_patched(schema_version="0.9.0"), UnsupportedVersionError),
+        (_patched(schema_version="one"), MalformedMessageError),
+        (_patched(kind="teleport"), UnknownKindError),
+        (_patched({"position": {"dtype": "<f8", "shape": [2**40], "data": b"\0" * 24}}), OversizedMessageError),
+        (_patched({"position": {"dtype": "<f8", "shape": [1000], "data": b"\0" * 24}}), OversizedMessageError),
+        (_patched({"position": {"dtype": "<f8", "shape": [2], "data": b"\0" * 24}}), MalformedMessageError),
+        (_patched({"position": {"dtype": ">f8", "shape": [3], "data": b"\0" * 24}}), MalformedMessageError),
+        (_patched({"position": {"dtype": "<f4", "shape": [3], "data": b"\0" * 12}}), MalformedMessageError),
+        (_patched({"position": [1.0, float("nan"), 0.0]}), MalformedMessageError),
+        (_patched({"orientation_xyzw": [0.0, 0.0, 0.0, 2.0]}), MalformedMessageError),
+        (_patched({"stamp_ns": "yesterday"}), MalformedMessageError),
+        (_patched(seq=-1), MalformedMessageError),
+        (ODOM + b"\x00", MalformedMessageError),
+        (msgpack.packb([1, 2, 3]), MalformedMessageError),
+        (msgpack.packb({"identifier": "persephone.handover", "t": msgpack.ExtType(1, b"x")}), MalformedMessageError),
+        (b"", MalformedMessageError),
+    ],
+)
+def test_rejections_are_typed(blob, error):
+    with pytest.raises(error):
+        codec.decode(blob)
+
+
+def test_every_truncation_is_rejected():
+    for cut in range(len(ODOM)):
+        with pytest.raises(SchemaError):
+            codec.decode(ODOM[:cut])
+
+
+def test_oversized_message_refused_before_parsing():
+    with pytest.raises(OversizedMessageError):
+        codec.decode(ODOM, max_bytes=10)
+
+
+def test_expected_kind_mismatch():
+    with pytest.raises(UnknownKindError, match="expected a 'ack'"):
+        codec.decode_as(ODOM, Ack)
+
+
+def test_newer_minor_unknown_fields_are_ignored():
+    decoded = codec.decode(_patched({"new_thing": 5}, schema_version="1.9.2", relay="r2"))
+    assert decoded.message.position.tolist() == [1.0, 2.0, 3.0]
+
+
+def test_chunk_hash_is_checked():
+    with pytest.raises(MalformedMessageError, match="hash mismatch"):
+        blob = codec.encode(MapChunk.model_construct(content_hash="0" * 64, data=b"abc"), mission_id="m", sender="s", seq=0, stamp_ns=0)
+        codec.decode(blob)
+
+
+@SETTINGS
+@given(st.binary(max_size=400))
+def test_random_bytes_never_escape_as_untyped(blob):
+    try:
+        codec.decode(blob)
+    except SchemaError:
+        pass
+
+
+@SETTINGS
+@given(st.integers(0, len(ODOM) - 1), st.integers(0, 7))
+def test_bit_flips_are_typed_or_decode(index, bit):
+    flipped = bytearray(ODOM)
+    flipped[index] ^= 1 << bit
+    try:
+        codec.decode(bytes(flipped))
+    except SchemaError:
+        pass
