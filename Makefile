@@ -1,0 +1,49 @@
+# Two commands from a fresh clone (as root on Debian, Python 3.11):
+#   make run    set everything up, then run the main job
+#   make test   set everything up, then run every test suite (what CI runs)
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+# Debian packages: Open3D's runtime libraries.
+APT_PACKAGES := libusb-1.0-0 libgl1 libegl1 libgomp1
+
+.PHONY: setup system-deps run test test-fast schema lint clean
+
+setup: system-deps $(VENV)/.installed tests/node/node_modules/.installed
+
+system-deps:
+	@dpkg -s $(APT_PACKAGES) >/dev/null 2>&1 || { \
+	  echo "installing Debian packages: $(APT_PACKAGES)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(APT_PACKAGES); }
+	@command -v node >/dev/null 2>&1 || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nodejs npm; }
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e ".[dev]"
+	touch $@
+
+tests/node/node_modules/.installed: tests/node/package.json tests/node/package-lock.json
+	cd tests/node && npm ci --no-audit --no-fund --loglevel=error
+	touch $@
+
+# The main job. Until the pipeline lands this shows the command surface.
+run: setup
+	$(BIN)/explorer --help
+
+# Every suite, slow ones included (pytest exits non-zero, 5, if it collects no test).
+test: setup
+	$(BIN)/python -m pytest
+
+# The quick loop for development: everything not marked slow.
+test-fast: setup
+	$(BIN)/python -m pytest -m "not slow" -x -q
+
+schema: setup
+	$(BIN)/python -m schema.generate
+
+lint: setup
+	$(BIN)/ruff check explorer inspector_stub schema tests bench
+
+clean:
+	rm -rf $(VENV) tests/node/node_modules .pytest_cache
