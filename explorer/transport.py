@@ -43,6 +43,8 @@ def zenoh_config(
     conf.insert_json5("listen/endpoints", json.dumps(listen or []))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(shared_memory))
+    # Advanced publishers' caches (late-joining Inspectors get the latest bundle) need timestamps.
+    conf.insert_json5("timestamping/enabled", json.dumps(True))
     for key, value in (extra_json5 or {}).items():
         conf.insert_json5(key, json.dumps(value))
     return conf

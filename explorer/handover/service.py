@@ -1,0 +1,109 @@
+"""The Explorer's side of the handover protocol, on one Zenoh session.
+
+* Bundles go out on an advanced publisher with a cache of the latest sample, heartbeat-based
+  sample-miss detection and publisher detection, so an Inspector that joins late or comes back
+  after an outage gets the newest version without the Explorer re-publishing.
+* Chunks are served by content hash from a queryable declared *complete* on
+  `.../handover/chunk/*`: the reply is a `MapChunk` (its hash re-checked by every decoder).
+* Acks from Inspectors are collected; presence is a liveliness token; stats are queryable.
+
+The map tiling and the chunk store live beside this module; this one only moves bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from typing import Protocol
+
+from explorer.transport import Keys, NodeStats, decode_counted
+from schema import codec
+from schema.messages import Ack, HandoverBundle, MapChunk
+
+log = logging.getLogger(__name__)
+
+
+class ChunkSource(Protocol):
+    def has(self, content_hash: str) -> bool: ...
+
+    def get(self, content_hash: str) -> bytes: ...
+
+
+class HandoverService:
+    """Publishes bundles and serves their chunks. Use as a context manager around a session."""
+
+    def __init__(self, session, keys: Keys, store: ChunkSource, explorer_id: str, heartbeat_s: float = 1.0):
+        import zenoh.ext as ze
+
+        self.session, self.keys, self.store, self.explorer_id = session, keys, store, explorer_id
+        self.stats = NodeStats("handover")
+        self.acks: dict[str, Ack] = {}
+        self.latest: HandoverBundle | None = None
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._publisher = ze.declare_advanced_publisher(
+            session, keys.bundle(), cache=ze.CacheConfig(max_samples=1),
+            sample_miss_detection=ze.MissDetectionConfig(heartbeat=heartbeat_s), publisher_detection=True,
+        )
+        self._chunks = session.declare_queryable(keys.chunks(), self._serve_chunk, complete=True)
+        self._ack_sub = session.declare_subscriber(keys.acks(), self._on_ack)
+        self._stats_q = session.declare_queryable(keys.stats(explorer_id, "handover"), self._serve_stats)
+        self._token = session.liveliness().declare_token(keys.alive(explorer_id, "handover"))
+
+    def __enter__(self) -> HandoverService:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for declaration in (self._token, self._stats_q, self._ack_sub, self._chunks, self._publisher):
+            declaration.undeclare()
+
+    def _next_seq(self) -> int:
+        with self._lock:
+            self._seq += 1
+            return self._seq
+
+    def publish(self, bundle: HandoverBundle) -> int:
+        """Put one bundle version; every tile it names must already be in the store."""
+        missing = [t.content_hash for t in bundle.tiles if not self.store.has(t.content_hash)]
+        if missing:
+            raise ValueError(f"bundle v{bundle.bundle_version} names {len(missing)} chunks the store lacks, e.g. {missing[0][:12]}")
+        blob = codec.encode(bundle, mission_id=self.keys.mission, sender=self.explorer_id, seq=self._next_seq(), stamp_ns=time.time_ns())
+        self._publisher.put(blob)
+        self.latest = bundle
+        self.stats.count_out(len(blob))
+        log.info("published bundle v%d: %d polygons, %d tiles, %d bytes", bundle.bundle_version, len(bundle.polygons), len(bundle.tiles), len(blob))
+        return len(blob)
+
+    def _serve_chunk(self, query) -> None:
+        content_hash = str(query.key_expr).rsplit("/", 1)[-1]
+        try:
+            if not self.store.has(content_hash):
+                self.stats.count_error("unknown_chunk")
+                query.reply_err(f"no chunk {content_hash}".encode())
+                return
+            data = self.store.get(content_hash)
+            blob = codec.encode(MapChunk(content_hash=content_hash, data=data), mission_id=self.keys.mission, sender=self.explorer_id, seq=self._next_seq(), stamp_ns=time.time_ns())
+        except Exception as exc:  # a bad request or a corrupt file must not stop the service
+            self.stats.count_error(type(exc).__name__)
+            log.warning("chunk %s not served: %s", content_hash[:12], exc)
+            query.reply_err(str(exc).encode())
+            return
+        query.reply(self.keys.chunk(content_hash), blob)
+        self.stats.count_out(len(blob))
+
+    def _on_ack(self, sample) -> None:
+        decoded = decode_counted(sample.payload.to_bytes(), Ack, self.stats)
+        if decoded is not None:
+            ack: Ack = decoded.message  # type: ignore[assignment]
+            self.acks[ack.inspector_id] = ack
+            log.info("ack from %s: v%d, %d tiles, complete=%s", ack.inspector_id, ack.bundle_version, len(ack.tiles_held), ack.complete)
+
+    def _serve_stats(self, query) -> None:
+        body = {**self.stats.as_dict(), "latest_version": self.latest.bundle_version if self.latest else None,
+                "acks": {k: {"bundle_version": a.bundle_version, "complete": a.complete} for k, a in self.acks.items()}}
+        query.reply(self.keys.stats(self.explorer_id, "handover"), json.dumps(body))

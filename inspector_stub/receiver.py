@@ -1,0 +1,156 @@
+"""The Inspector's side of the handover protocol, on one Zenoh session.
+
+An advanced subscriber with history (a late joiner gets the cached latest bundle) and
+heartbeat recovery delivers bundle versions; the newest one wins. For it, every tile chunk the
+local store lacks is fetched by hash, highest-priority areas first, each reply's hash verified
+(by the `MapChunk` decoder and again against the requested hash) and persisted before the next
+fetch, so a killed Inspector restarts without refetching what it holds. When every chunk of a
+version is held, `on_complete(bundle)` runs and an `Ack` is put.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from explorer.transport import Keys, NodeStats, decode_counted
+from schema import codec
+from schema.messages import Ack, HandoverBundle, MapChunk, MapTileRef
+
+log = logging.getLogger(__name__)
+
+
+class ChunkStore(Protocol):
+    def has(self, content_hash: str) -> bool: ...
+
+    def put(self, data: bytes) -> str: ...
+
+
+def tile_bounds(tile_key: str, tile_size_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Tile key `i_j_k` -> (min corner, max corner), metres, world frame."""
+    index = np.array([int(v) for v in tile_key.split("_")], dtype=np.float64)
+    return index * tile_size_m, (index + 1) * tile_size_m
+
+
+def fetch_order(bundle: HandoverBundle) -> list[MapTileRef]:
+    """Tiles sorted for fetching: first those overlapping the highest-priority area (rank 0),
+    then the next area's, ...; ties and tiles near no area by distance to the nearest area
+    centroid. Deterministic for a given bundle."""
+    areas = bundle.scene_graph.areas
+    size = bundle.codec.tile_size_m
+
+    def key(tile: MapTileRef) -> tuple[float, float, str]:
+        lo, hi = tile_bounds(tile.tile_key, size)
+        best_rank, best_dist = float("inf"), float("inf")
+        for area in areas:
+            a_lo, a_hi = area.centroid - area.extent / 2, area.centroid + area.extent / 2
+            if np.all(a_lo <= hi) and np.all(lo <= a_hi):
+                best_rank = min(best_rank, area.priority_rank)
+            best_dist = min(best_dist, float(np.linalg.norm(np.clip(area.centroid, lo, hi) - area.centroid)))
+        return best_rank, best_dist, tile.tile_key
+
+    return sorted(bundle.tiles, key=key)
+
+
+class InspectorReceiver:
+    """Receives bundles and fetches their chunks. `run()` blocks until `stop` is set."""
+
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        store: ChunkStore,
+        inspector_id: str,
+        on_complete: Callable[[HandoverBundle], None],
+        fetch_timeout_s: float = 5.0,
+        ack_interval_s: float = 3.0,
+    ):
+        import zenoh.ext as ze
+
+        self.session, self.keys, self.store, self.inspector_id = session, keys, store, inspector_id
+        self.on_complete = on_complete
+        self.fetch_timeout_s = fetch_timeout_s
+        self.ack_interval_s = ack_interval_s
+        self._last_ack: tuple[float, HandoverBundle] | None = None
+        self.stats = NodeStats("inspector")
+        self.fetched = 0  # chunks that crossed the link for this process
+        self.completed_version = 0
+        self._newest: HandoverBundle | None = None
+        self._arrived = threading.Condition()
+        self._subscriber = ze.declare_advanced_subscriber(
+            session, keys.bundle(), self._on_bundle,
+            history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1),
+            recovery=ze.RecoveryConfig(heartbeat=True),
+        )
+        self._ack_pub = session.declare_publisher(keys.ack(inspector_id))
+        self._token = session.liveliness().declare_token(keys.alive(inspector_id, "inspector"))
+
+    def close(self) -> None:
+        for declaration in (self._token, self._ack_pub, self._subscriber):
+            declaration.undeclare()
+
+    def _on_bundle(self, sample) -> None:
+        decoded = decode_counted(sample.payload.to_bytes(), HandoverBundle, self.stats)
+        if decoded is None:
+            return
+        bundle: HandoverBundle = decoded.message  # type: ignore[assignment]
+        if bundle.mission_id != self.keys.mission:
+            self.stats.count_error("wrong_mission")
+            return
+        with self._arrived:
+            if self._newest is None or bundle.bundle_version > self._newest.bundle_version:
+                self._newest = bundle
+                self._arrived.notify_all()
+
+    def _fetch(self, tile: MapTileRef) -> bool:
+        """One chunk by hash; True when it is verified and persisted."""
+        for reply in self.session.get(self.keys.chunk(tile.content_hash), timeout=self.fetch_timeout_s):
+            if reply.ok is None:
+                self.stats.count_error("chunk_reply_error")
+                continue
+            decoded = decode_counted(reply.ok.payload.to_bytes(), MapChunk, self.stats)
+            if decoded is None:
+                continue  # a corrupt chunk: counted, fetched again on the next pass
+            chunk: MapChunk = decoded.message  # type: ignore[assignment]
+            if chunk.content_hash != tile.content_hash:
+                self.stats.count_error("chunk_hash_mismatch")
+                continue
+            self.store.put(chunk.data)
+            self.fetched += 1
+            return True
+        return False
+
+    def run(self, stop: threading.Event, retry_s: float = 0.5) -> None:
+        while not stop.is_set():
+            with self._arrived:
+                if self._newest is None or self._newest.bundle_version <= self.completed_version:
+                    self._arrived.wait(timeout=0.5)
+                    # Re-ack now and then: an ack put while the link was down is lost.
+                    if self._last_ack and time.monotonic() - self._last_ack[0] > self.ack_interval_s:
+                        self._ack(self._last_ack[1])
+                    continue
+                bundle = self._newest
+            missing = [t for t in fetch_order(bundle) if not self.store.has(t.content_hash)]
+            for tile in missing:
+                if stop.is_set() or (self._newest is not bundle):
+                    break  # a newer version arrived: its tile list decides what to fetch
+                if not self._fetch(tile):
+                    time.sleep(retry_s)  # link down or Explorer away: try again later
+            if all(self.store.has(t.content_hash) for t in bundle.tiles):
+                self.on_complete(bundle)
+                self.completed_version = bundle.bundle_version
+                self._ack(bundle)
+
+    def _ack(self, bundle: HandoverBundle) -> None:
+        ack = Ack(inspector_id=self.inspector_id, mission_id=bundle.mission_id, bundle_version=bundle.bundle_version,
+                  tiles_held=[t.content_hash for t in bundle.tiles], complete=True)
+        blob = codec.encode(ack, mission_id=self.keys.mission, sender=self.inspector_id, seq=bundle.bundle_version, stamp_ns=time.time_ns())
+        self._ack_pub.put(blob)
+        self._last_ack = (time.monotonic(), bundle)
+        self.stats.count_out(len(blob))
+        log.info("holds bundle v%d (%d tiles, %d fetched by this process); acked", bundle.bundle_version, len(bundle.tiles), self.fetched)

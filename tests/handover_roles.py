@@ -1,0 +1,87 @@
+"""Processes for tests/test_handover_protocol.py: an Explorer serving a bundle and its chunks,
+and an Inspector fetching them, each in its own OS process and Zenoh session."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from explorer.transport import Keys, open_session
+from schema.generate import golden_messages
+from schema.messages import HandoverBundle, MapTileRef
+
+MISSION = "golden-mission"
+
+
+class DirStore:
+    """Test-only content-addressed store: one file per chunk named by its sha256."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        root.mkdir(parents=True, exist_ok=True)
+
+    def has(self, h: str) -> bool:
+        return (self.root / h).exists()
+
+    def get(self, h: str) -> bytes:
+        return (self.root / h).read_bytes()
+
+    def put(self, data: bytes) -> str:
+        h = hashlib.sha256(data).hexdigest()
+        (self.root / h).write_bytes(data)
+        return h
+
+
+def make_bundle(store: DirStore, version: int, n_tiles: int, seed: int) -> HandoverBundle:
+    rng = np.random.default_rng(seed)
+    tiles = []
+    for i in range(n_tiles):
+        data = rng.bytes(20_000 + 997 * i)
+        tiles.append(MapTileRef(tile_key=f"{i}_0_0", content_hash=store.put(data), codec="test", n_points=1, n_bytes=len(data), max_error_m=0.01))
+    bundle = golden_messages()["handover_bundle"]
+    return bundle.model_copy(update={"bundle_version": version, "tiles": tiles})
+
+
+def explorer(endpoint: str, workdir: Path) -> None:
+    from explorer.handover.service import HandoverService
+
+    store = DirStore(workdir / "explorer_store")
+    with open_session(listen=[endpoint]) as session, HandoverService(session, Keys(MISSION), store, "explorer-1") as service:
+        service.publish(make_bundle(store, 1, 6, seed=1))
+        print("published v1", flush=True)
+        deadline = time.time() + 60
+        while time.time() < deadline and not service.acks.get("inspector-1", None):
+            time.sleep(0.1)
+        print(json.dumps({"acks": {k: a.bundle_version for k, a in service.acks.items()}, **service.stats.as_dict()}), flush=True)
+
+
+def inspector(endpoint: str, workdir: Path) -> None:
+    from inspector_stub.receiver import InspectorReceiver
+
+    store = DirStore(workdir / "inspector_store")
+    stop = threading.Event()
+    completed: list[int] = []
+
+    def on_complete(bundle: HandoverBundle) -> None:
+        completed.append(bundle.bundle_version)
+        stop.set()
+
+    with open_session(connect=[endpoint]) as session:
+        receiver = InspectorReceiver(session, Keys(MISSION), store, "inspector-1", on_complete)
+        thread = threading.Thread(target=receiver.run, args=(stop,))
+        thread.start()
+        thread.join(timeout=60)
+        stop.set()
+        time.sleep(1.0)  # let the ack leave before the session closes
+        receiver.close()
+        print(json.dumps({"completed": completed, "fetched": receiver.fetched, **receiver.stats.as_dict()}), flush=True)
+
+
+if __name__ == "__main__":
+    {"explorer": explorer, "inspector": inspector}[sys.argv[1]](sys.argv[2], Path(sys.argv[3]))

@@ -1,0 +1,55 @@
+"""The handover protocol between two OS processes over loopback TCP: a late Inspector gets the
+cached bundle, fetches every chunk by hash, verifies it, and acknowledges; restarted, it
+fetches nothing it already holds."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROLES = Path(__file__).with_name("handover_roles.py")
+ROOT = Path(__file__).parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(role: str, endpoint: str, workdir: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(ROLES), role, endpoint, str(workdir)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _last_json(proc: subprocess.Popen, timeout: float) -> dict:
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, err
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_late_inspector_fetches_verifies_acks_and_resumes(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    explorer = _start("explorer", endpoint, tmp_path)
+    try:
+        assert explorer.stdout.readline().strip() == "published v1"
+        time.sleep(1.0)  # the Inspector joins after the bundle was put: it needs the cache
+        inspector = _last_json(_start("inspector", endpoint, tmp_path), 90)
+        assert inspector["completed"] == [1] and inspector["fetched"] == 6 and inspector["errors"] == {}
+        served = _last_json(explorer, 90)
+        assert served["acks"] == {"inspector-1": 1}
+        explorer_files = sorted(p.name for p in (tmp_path / "explorer_store").iterdir())
+        assert sorted(p.name for p in (tmp_path / "inspector_store").iterdir()) == explorer_files
+    finally:
+        explorer.kill()
+    # A restarted Inspector against a restarted Explorer: everything is held, nothing crosses.
+    explorer = _start("explorer", endpoint, tmp_path)
+    try:
+        explorer.stdout.readline()
+        again = _last_json(_start("inspector", endpoint, tmp_path), 90)
+        assert again["completed"] == [1] and again["fetched"] == 0
+    finally:
+        explorer.kill()
