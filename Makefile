@@ -4,8 +4,8 @@
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-# Debian packages: Open3D's runtime libraries.
-APT_PACKAGES := libusb-1.0-0 libgl1 libegl1 libgomp1
+# Debian packages: Open3D's runtime libraries; iproute2, nftables and ethtool for the link-fault harness.
+APT_PACKAGES := libusb-1.0-0 libgl1 libegl1 libgomp1 iproute2 nftables ethtool
 
 .PHONY: setup system-deps run test test-fast schema lint clean
 

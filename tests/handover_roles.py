@@ -48,20 +48,20 @@ def make_bundle(store: DirStore, version: int, n_tiles: int, seed: int) -> Hando
     return bundle.model_copy(update={"bundle_version": version, "tiles": tiles})
 
 
-def explorer(endpoint: str, workdir: Path) -> None:
+def explorer(endpoint: str, workdir: Path, n_tiles: int = 6, timeout_s: float = 60) -> None:
     from explorer.handover.service import HandoverService
 
     store = DirStore(workdir / "explorer_store")
     with open_session(listen=[endpoint]) as session, HandoverService(session, Keys(MISSION), store, "explorer-1") as service:
-        service.publish(make_bundle(store, 1, 6, seed=1))
+        service.publish(make_bundle(store, 1, n_tiles, seed=1))
         print("published v1", flush=True)
-        deadline = time.time() + 60
+        deadline = time.time() + timeout_s
         while time.time() < deadline and not service.acks.get("inspector-1", None):
             time.sleep(0.1)
         print(json.dumps({"acks": {k: a.bundle_version for k, a in service.acks.items()}, **service.stats.as_dict()}), flush=True)
 
 
-def inspector(endpoint: str, workdir: Path) -> None:
+def inspector(endpoint: str, workdir: Path, n_tiles: int = 0, timeout_s: float = 60) -> None:
     from inspector_stub.receiver import InspectorReceiver
 
     store = DirStore(workdir / "inspector_store")
@@ -72,16 +72,19 @@ def inspector(endpoint: str, workdir: Path) -> None:
         completed.append(bundle.bundle_version)
         stop.set()
 
+    started = time.monotonic()
     with open_session(connect=[endpoint]) as session:
         receiver = InspectorReceiver(session, Keys(MISSION), store, "inspector-1", on_complete)
         thread = threading.Thread(target=receiver.run, args=(stop,))
         thread.start()
-        thread.join(timeout=60)
+        thread.join(timeout=timeout_s)
         stop.set()
         time.sleep(1.0)  # let the ack leave before the session closes
         receiver.close()
-        print(json.dumps({"completed": completed, "fetched": receiver.fetched, **receiver.stats.as_dict()}), flush=True)
+        print(json.dumps({"completed": completed, "fetched": receiver.fetched, "seconds": time.monotonic() - started, **receiver.stats.as_dict()}), flush=True)
 
 
 if __name__ == "__main__":
-    {"explorer": explorer, "inspector": inspector}[sys.argv[1]](sys.argv[2], Path(sys.argv[3]))
+    role, endpoint, workdir = sys.argv[1], sys.argv[2], Path(sys.argv[3])
+    n_tiles, timeout_s = (int(sys.argv[4]), float(sys.argv[5])) if len(sys.argv) > 5 else (6, 60.0)
+    {"explorer": explorer, "inspector": inspector}[role](endpoint, workdir, n_tiles, timeout_s)
