@@ -64,6 +64,11 @@ class TrackConfig(StageConfig):
     voxel_m: float = Field(0.02, gt=0.0, description="per-box voxel downsampling")
     min_instance_points: int = Field(10, ge=1, description="instances with fewer projected points are ignored")
     checkpoint_every_frames: int = Field(20, ge=1, description="mapper checkpoint interval")
+    min_box_extent_m: float = Field(
+        0.05, gt=0.0, description="AABB sides shorter than this are padded to it before the overlap test (wall patches are nearly flat)"
+    )
+    index_cell_m: float = Field(2.0, gt=0.0, description="cell side of the spatial hash grid over box AABBs")
+    max_sensor_positions: int = Field(64, ge=1, description="sensor positions kept per box (their exact mean is kept apart)")
 
 
 class ModelConfig(StageConfig):
