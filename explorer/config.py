@@ -80,6 +80,9 @@ class ModelConfig(StageConfig):
     split_inlier_ratio: float = Field(0.6, ge=0.0, le=1.0, description="below this a large deposit is split")
     split_min_area_m2: float = Field(1.0, ge=0.0, description="only deposits larger than this are split")
     max_planes: int = Field(4, ge=1, description="sequential RANSAC planes per deposit")
+    ransac_backend: Literal["open3d", "numpy"] = Field(
+        "open3d", description="open3d = segment_plane (multithreaded, not bit-reproducible); numpy = seeded, bit-reproducible"
+    )
 
 
 class PlanConfig(StageConfig):

@@ -1,0 +1,204 @@
+"""Inspection polygons from deposit points (paper III-D).
+
+For one deposit (world-frame points + the mean position it was seen from):
+1. plane by RANSAC + least-squares refit (`explorer.model.plane`), normal oriented towards the
+   viewpoint (free space);
+2. inliers projected onto the plane; basis (e1, e2) by Gram-Schmidt of the world axis least
+   aligned with the normal, e2 = n x e1, so (e1, e2, n) is right-handed;
+3. 2D coordinates about the projected centroid; minimum-area rectangle by OpenCV
+   (`cv2.minAreaRect`, float32); its orientation is kept but its extents are recomputed in
+   float64 from the points, so the rectangle covers every inlier exactly;
+4. corners lifted to 3D, ordered counter-clockwise seen from the normal side, starting at
+   the (min u, min v) corner, with corners[1] - corners[0] along the longer side.
+
+Split rule: if the first plane explains less than `split_inlier_ratio` of the points and the
+whole deposit, projected on that plane, covers more than `split_min_area_m2`, the deposit is
+not one plane (a wall corner, a curved face): planes are taken off one after another by
+sequential RANSAC on the remaining points, up to `max_planes`, each kept while it has at least
+`min_points` inliers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from explorer.config import ModelConfig
+from explorer.model.plane import PlaneFitError, fit_plane, orient_normal
+
+
+@dataclass
+class Polygon:
+    """One inspection polygon, world frame, metres.
+
+    corners: (4, 3) float64, counter-clockwise seen from the normal side. normal: (3,) unit,
+    towards free space. centroid: (3,) mean of the inliers (lies on the plane). area: m^2 of
+    the rectangle; length >= width its sides. e1, e2: (3,) in-plane basis. n_points: inlier
+    points (voxel centroids); n_raw_points: raw LiDAR points they average; inlier_ratio:
+    inliers / all points of the deposit. bbox_min / bbox_max: (3,) AABB of the inliers.
+    deposit_id: the Track box it came from; plane_index: 0 for the first plane of the box.
+    """
+
+    corners: np.ndarray
+    normal: np.ndarray
+    centroid: np.ndarray
+    area: float
+    length: float
+    width: float
+    e1: np.ndarray
+    e2: np.ndarray
+    n_points: int
+    n_raw_points: float
+    inlier_ratio: float
+    bbox_min: np.ndarray
+    bbox_max: np.ndarray
+    label: int = 0
+    deposit_id: int = 0
+    plane_index: int = 0
+    mean_confidence: float = 0.0
+    plane_d: float = 0.0
+
+
+def plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normal (3,) -> in-plane orthonormal (e1, e2) with e1 x e2 = n.
+
+    e1 is the world axis least aligned with n, made orthogonal to n (Gram-Schmidt): for a wall
+    (horizontal normal) that is z or the horizontal axis along the wall, so e1, e2 follow the
+    drift's natural directions.
+    """
+    n = np.asarray(normal, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    axis = np.eye(3)[int(np.argmin(np.abs(n)))]
+    e1 = axis - (axis @ n) * n
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(n, e1)
+
+
+def min_area_rectangle(xy: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """(N >= 1, 2) points -> (corners (4, 2) float64 counter-clockwise, length, width).
+
+    Orientation from `cv2.minAreaRect`; extents recomputed in float64 so every point lies in
+    the rectangle (up to rounding of the final multiply-adds); corners[1] - corners[0] is along
+    the longer side; start corner = (min u, min v) of the rectangle's own axes.
+    """
+    p = np.asarray(xy, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] == 0:
+        raise ValueError(f"xy must be (N >= 1, 2), got {p.shape}")
+    origin = p.mean(axis=0)
+    q = p - origin
+    box = cv2.boxPoints(cv2.minAreaRect(q.astype(np.float32))).astype(np.float64)
+    edges = [box[1] - box[0], box[2] - box[1]]
+    u = max(edges, key=lambda e: float(np.hypot(*e)))
+    if np.hypot(*u) < 1e-12:
+        u = np.array([1.0, 0.0])
+    u = u / np.hypot(*u)
+    if np.ptp(q @ np.array([-u[1], u[0]])) > np.ptp(q @ u):
+        # cv2 and the float64 extents can disagree on which side is longer for near-squares.
+        u = np.array([-u[1], u[0]])
+    if u[0] < 0 or (u[0] == 0 and u[1] < 0):
+        u = -u
+    v = np.array([-u[1], u[0]])
+    a, b = q @ u, q @ v
+    lo_u, hi_u, lo_v, hi_v = a.min(), a.max(), b.min(), b.max()
+    uv = np.array([[lo_u, lo_v], [hi_u, lo_v], [hi_u, hi_v], [lo_u, hi_v]])
+    corners = origin + uv[:, :1] * u + uv[:, 1:] * v
+    return corners, float(hi_u - lo_u), float(hi_v - lo_v)
+
+
+def _polygon(points: np.ndarray, inliers: np.ndarray, normal: np.ndarray, d: float, n_total: int,
+             weights: np.ndarray | None, confidence: np.ndarray | None) -> Polygon:
+    inl = points[inliers]
+    centroid = inl.mean(axis=0)
+    e1, e2 = plane_basis(normal)
+    rel = inl - centroid
+    xy = np.stack([rel @ e1, rel @ e2], axis=1)
+    c2, length, width = min_area_rectangle(xy)
+    # The 2D frame sits on the plane through the centroid, so lifting needs no offset along n.
+    corners = centroid + c2[:, :1] * e1 + c2[:, 1:] * e2
+    return Polygon(
+        corners=corners,
+        normal=normal,
+        centroid=centroid,
+        area=length * width,
+        length=length,
+        width=width,
+        e1=e1,
+        e2=e2,
+        n_points=int(inliers.size),
+        n_raw_points=float(weights[inliers].sum()) if weights is not None else float(inliers.size),
+        inlier_ratio=inliers.size / n_total,
+        bbox_min=inl.min(axis=0),
+        bbox_max=inl.max(axis=0),
+        mean_confidence=float(np.average(confidence[inliers], weights=None if weights is None else weights[inliers])) if confidence is not None else 0.0,
+        plane_d=float(d),
+    )
+
+
+def fit_polygons(
+    points: np.ndarray,
+    viewpoint: np.ndarray,
+    config: ModelConfig,
+    weights: np.ndarray | None = None,
+    confidence: np.ndarray | None = None,
+    seed: int = 0,
+) -> list[Polygon]:
+    """Polygons of one deposit.
+
+    points: (N, 3) world frame, metres; viewpoint: (3,) where it was seen from (mean sensor
+    position); weights / confidence: optional (N,) per point (raw-point counts, mean c).
+    Returns [] below `min_points`, one polygon normally, several after a split.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3), got {p.shape}")
+    n_total = p.shape[0]
+    if n_total < config.min_points:
+        return []
+    fit = lambda q, k: fit_plane(q, config.ransac_delta_m, config.ransac_iterations, config.ransac_backend, seed + k)  # noqa: E731
+    try:
+        plane = fit(p, 0)
+    except PlaneFitError:
+        return []
+    normal, d = orient_normal(plane.normal, plane.d, viewpoint)
+    first = _polygon(p, plane.inliers, normal, d, n_total, weights, confidence)
+    if first.inlier_ratio >= config.split_inlier_ratio or config.max_planes == 1:
+        return [first]
+    e1, e2 = first.e1, first.e2
+    rel = p - first.centroid
+    _, length, width = min_area_rectangle(np.stack([rel @ e1, rel @ e2], 1))
+    if length * width <= config.split_min_area_m2:
+        return [first]
+    out = [first]
+    remaining = np.setdiff1d(np.arange(n_total), plane.inliers)
+    for k in range(1, config.max_planes):
+        if remaining.size < config.min_points:
+            break
+        try:
+            plane = fit(p[remaining], k)
+        except PlaneFitError:
+            break
+        if plane.inliers.size < config.min_points:
+            break
+        idx = remaining[plane.inliers]
+        normal, d = orient_normal(plane.normal, plane.d, viewpoint)
+        poly = _polygon(p, idx, normal, d, n_total, weights, confidence)
+        poly.plane_index = k
+        out.append(poly)
+        remaining = np.setdiff1d(remaining, idx)
+    return out
+
+
+def model_boxes(boxes: Iterable, config: ModelConfig, seed: int = 0) -> list[Polygon]:
+    """Polygons of Track's `LabelledBox`es (anything with box_id, label, points, weights,
+    confidence, viewpoint), in the order given; seed is offset by the box id so a box's
+    polygons do not depend on which other boxes exist."""
+    out: list[Polygon] = []
+    for box in boxes:
+        for poly in fit_polygons(box.points, box.viewpoint, config, box.weights, box.confidence, seed + 7919 * box.box_id):
+            poly.label = int(box.label)
+            poly.deposit_id = int(box.box_id)
+            out.append(poly)
+    return out

@@ -1,0 +1,154 @@
+"""Model: PCL's published plane test, plane recovery under noise, normal orientation, the
+minimum-area rectangle covering every point, corner order, splitting of non-planar deposits."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from explorer.config import ModelConfig
+from explorer.model import (
+    PlaneFitError,
+    fit_plane,
+    fit_polygons,
+    min_area_rectangle,
+    orient_normal,
+    plane_basis,
+)
+
+REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
+
+
+def _read_ascii_pcd_xyz(path: Path) -> np.ndarray:
+    lines = path.read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("DATA")) + 1
+    return np.array([[float(v) for v in line.split()[:3]] for line in lines[start:] if line.strip()])
+
+
+@pytest.mark.skipif(not (REAL / "pcl").is_dir(), reason="../shared/data/real is absent")
+@pytest.mark.parametrize("backend", ["open3d", "numpy"])
+def test_pcl_sac_plane_test_published_answer(backend):
+    pts = _read_ascii_pcd_xyz(REAL / "pcl" / "sac_plane_test.pcd")
+    assert pts.shape == (3283, 3)
+    plane = fit_plane(pts, delta=0.03, iterations=1000, backend=backend, seed=0)
+    assert plane.inliers.size > 2000
+    # PCL's test/sample_consensus/test_sample_consensus_plane_models.cpp: coefficients / d.
+    np.testing.assert_allclose(plane.normal / plane.d, [-0.8964, -0.5868, -1.208], atol=0.1)
+
+
+def _noisy_plane(normal, n=600, noise=0.005, outliers=60, seed=0, offset=2.0):
+    rng = np.random.default_rng(seed)
+    normal = np.asarray(normal, float) / np.linalg.norm(normal)
+    e1, e2 = plane_basis(normal)
+    uv = rng.uniform(-1, 1, (n, 2))
+    pts = offset * normal + uv[:, :1] * e1 + uv[:, 1:] * e2 + rng.normal(0, noise, (n, 1)) * normal
+    junk = offset * normal + rng.uniform(-1, 1, (outliers, 3))
+    return np.r_[pts, junk], normal
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda v: np.linalg.norm(v) > 0.2), st.integers(0, 10_000))
+def test_plane_fit_recovers_the_normal_of_a_noisy_plane(normal, seed):
+    pts, n_true = _noisy_plane(normal, seed=seed)
+    plane = fit_plane(pts, delta=0.02, iterations=200, backend="numpy", seed=seed)
+    angle = np.degrees(np.arccos(min(1.0, abs(plane.normal @ n_true))))
+    assert angle < 1.0
+    assert plane.inliers.size >= 590  # nearly every plane point, few of the 60 outliers
+
+
+def test_numpy_backend_is_bit_reproducible_and_bad_input_raises():
+    pts, _ = _noisy_plane([0.3, 1, 0.2], seed=5)
+    a = fit_plane(pts, 0.02, 300, "numpy", seed=3)
+    b = fit_plane(pts, 0.02, 300, "numpy", seed=3)
+    assert np.array_equal(a.normal, b.normal) and np.array_equal(a.inliers, b.inliers)
+    with pytest.raises(PlaneFitError, match="at least 3 points"):
+        fit_plane(pts[:2], 0.02)
+    with pytest.raises(PlaneFitError, match="unknown RANSAC backend"):
+        fit_plane(pts, 0.02, backend="pcl")
+    with pytest.raises(PlaneFitError, match="collinear"):
+        fit_plane(np.c_[np.arange(10.0), np.zeros(10), np.zeros(10)], 0.02, backend="numpy")
+
+
+def test_orient_normal_points_to_the_viewpoint():
+    n, d = orient_normal(np.array([0, 0, 1.0]), -1.0, viewpoint=np.array([0, 0, -5.0]))
+    np.testing.assert_allclose(n, [0, 0, -1])
+    assert d == 1.0
+    n, d = orient_normal(np.array([0, 0, 1.0]), -1.0, viewpoint=np.array([0, 0, 5.0]))
+    np.testing.assert_allclose(n, [0, 0, 1])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 300), st.integers(0, 10_000), st.floats(0.01, 100.0), st.floats(0.0, 3.2))
+def test_min_area_rectangle_covers_every_point_and_is_minimal(n, seed, scale, angle):
+    rng = np.random.default_rng(seed)
+    xy = rng.normal(size=(n, 2)) * [scale, scale * 0.3]
+    c, s = np.cos(angle), np.sin(angle)
+    xy = xy @ np.array([[c, -s], [s, c]]).T + rng.uniform(-1000, 1000, 2)
+    corners, length, width = min_area_rectangle(xy)
+    assert length >= width >= 0
+    u = (corners[1] - corners[0]) / max(np.linalg.norm(corners[1] - corners[0]), 1e-300)
+    v = np.array([-u[1], u[0]])
+    a, b = (xy - corners[0]) @ u, (xy - corners[0]) @ v
+    tol = 1e-9 * (1000 + scale)
+    assert (a >= -tol).all() and (a <= length + tol).all()
+    assert (b >= -tol).all() and (b <= width + tol).all()  # counter-clockwise: inside is +v
+    # No rotation of a bounding box does better (brute force over 0.5 degree steps).
+    th = np.radians(np.arange(0, 90, 0.5))
+    best = min(np.ptp(xy @ [np.cos(t), np.sin(t)]) * np.ptp(xy @ [-np.sin(t), np.cos(t)]) for t in th)
+    assert length * width <= best * (1 + 1e-6) + 1e-12
+
+
+def test_min_area_rectangle_of_a_rotated_rectangle():
+    rng = np.random.default_rng(0)
+    uv = np.r_[rng.uniform([0, 0], [2, 1], (400, 2)), [[0, 0], [2, 0], [2, 1], [0, 1]]]
+    t = np.radians(30)
+    R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    xy = uv @ R.T + [5, -3]
+    corners, length, width = min_area_rectangle(xy)
+    assert length == pytest.approx(2, abs=1e-6) and width == pytest.approx(1, abs=1e-6)
+    expected = np.array([[0, 0], [2, 0], [2, 1], [0, 1]]) @ R.T + [5, -3]
+    # Same corner set (the start corner is the rectangle's own (min u, min v)).
+    d = np.linalg.norm(corners[:, None] - expected[None], axis=2)
+    assert d.min(axis=1).max() < 1e-6
+
+
+def test_polygon_of_a_wall_patch():
+    pts, n_true = _noisy_plane([1.0, 0.2, 0.0], n=2000, outliers=0, seed=1, offset=3.0)
+    viewpoint = np.zeros(3)  # the sensor is at the origin, the wall at +3 m along n_true
+    cfg = ModelConfig(ransac_backend="numpy")
+    polys = fit_polygons(pts, viewpoint, cfg, confidence=np.full(len(pts), 0.6))
+    assert len(polys) == 1
+    p = polys[0]
+    assert np.degrees(np.arccos(p.normal @ -n_true)) < 1.0  # towards the sensor
+    assert p.area == pytest.approx(4.0, rel=0.03)
+    assert p.inlier_ratio > 0.99 and p.n_points == pytest.approx(2000, abs=20)
+    assert p.mean_confidence == pytest.approx(0.6)
+    np.testing.assert_allclose(p.centroid, 3.0 * n_true, atol=0.05)
+    # Corners on the plane, counter-clockwise seen from the normal side, long side first.
+    assert np.abs((p.corners - p.centroid) @ p.normal).max() < 1e-9
+    turn = np.cross(p.corners[1] - p.corners[0], p.corners[2] - p.corners[1])
+    assert turn @ p.normal > 0
+    assert np.linalg.norm(p.corners[1] - p.corners[0]) == pytest.approx(p.length)
+    assert np.allclose(np.cross(p.e1, p.e2), p.normal)
+    assert fit_polygons(pts[:10], viewpoint, cfg) == []
+
+
+def test_non_planar_deposit_is_split_into_one_polygon_per_face():
+    rng = np.random.default_rng(2)
+    # A deposit wrapping a drift corner: 2 m x 2 m on the wall x = 0 and 2 m x 2 m on y = 0.
+    a = np.c_[np.zeros(1500), rng.uniform(0, 2, 1500), rng.uniform(0, 2, 1500)]
+    b = np.c_[rng.uniform(0, 2, 1500), np.zeros(1500), rng.uniform(0, 2, 1500)]
+    pts = np.r_[a, b] + rng.normal(0, 0.004, (3000, 3))
+    viewpoint = np.array([3.0, 3.0, 1.0])
+    cfg = ModelConfig(ransac_backend="numpy", split_inlier_ratio=0.6, split_min_area_m2=1.0)
+    polys = fit_polygons(pts, viewpoint, cfg)
+    assert len(polys) == 2
+    normals = sorted((np.round(p.normal, 2).tolist() for p in polys))
+    np.testing.assert_allclose(normals, [[0, 1, 0], [1, 0, 0]], atol=0.02)
+    assert all(p.area == pytest.approx(4.0, rel=0.05) for p in polys)
+    assert [p.plane_index for p in polys] == [0, 1]
+    # Without the split rule the same deposit is one (poor) polygon.
+    single = fit_polygons(pts, viewpoint, cfg.model_copy(update={"max_planes": 1}))
+    assert len(single) == 1 and single[0].inlier_ratio < 0.6
