@@ -90,6 +90,9 @@ class PlanConfig(StageConfig):
 
     area_linkage_m: float = Field(5.0, gt=0.0, description="single-linkage distance between deposit centroids")
     n_inspectors: int = Field(1, ge=1)
+    density_min_side_m: float = Field(
+        1.0, gt=0.0, description="sides of an area's horizontal footprint are clamped to at least this when computing its density"
+    )
 
 
 class HandoverConfig(StageConfig):

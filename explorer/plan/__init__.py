@@ -1,1 +1,23 @@
-"""plan stage."""
+"""Plan stage: the mine -> areas -> deposits scene graph and the inspector assignment."""
+
+from explorer.plan.graph import (
+    AreaNode,
+    DepositNode,
+    MineNode,
+    SceneGraph,
+    balanced_contiguous_partition,
+    build_scene_graph,
+    group_areas,
+    principal_order,
+)
+
+__all__ = [
+    "AreaNode",
+    "DepositNode",
+    "MineNode",
+    "SceneGraph",
+    "balanced_contiguous_partition",
+    "build_scene_graph",
+    "group_areas",
+    "principal_order",
+]
