@@ -1,0 +1,1 @@
+"""Test and benchmark support: analytic scenes with exact ground truth."""
