@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -14,8 +14,8 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help="Explorer rob
 config_app = typer.Typer(no_args_is_help=True, help="Inspect the effective configuration.")
 app.add_typer(config_app, name="config")
 
-ConfigOption = Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML mission config", exists=True, dir_okay=False)]
-SetOption = Annotated[Optional[list[str]], typer.Option("--set", help="override one field: section.field=value (repeatable)")]
+ConfigOption = Annotated[Path | None, typer.Option("--config", "-c", help="YAML mission config", exists=True, dir_okay=False)]
+SetOption = Annotated[list[str] | None, typer.Option("--set", help="override one field: section.field=value (repeatable)")]
 
 
 def _version(value: bool) -> None:

@@ -109,8 +109,8 @@ def test_ground_truth_from_dict_and_errors():
 
 def test_fig5_data_and_plots(tmp_path):
     pytest.importorskip("matplotlib")
-    from explorer.model import fit_polygons
     from explorer.config import ModelConfig
+    from explorer.model import fit_polygons
     from explorer.plots import plot_fig5
 
     rng = np.random.default_rng(0)

@@ -10,7 +10,15 @@ from explorer.evaluate import Deposit, evaluate
 from explorer.locate import LidarProjector
 from explorer.model import model_boxes
 from explorer.plan import build_scene_graph
-from explorer.testing.drift import T_CAMERA_LIDAR, DriftScene, camera, lidar_directions, pose, scan, segment
+from explorer.testing.drift import (
+    T_CAMERA_LIDAR,
+    DriftScene,
+    camera,
+    lidar_directions,
+    pose,
+    scan,
+    segment,
+)
 from explorer.track import DepositMap, PoseBuffer, load_checkpoint, save_checkpoint
 
 MINERALS = {1: "iron", 2: "magnesite"}

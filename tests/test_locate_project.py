@@ -202,9 +202,9 @@ def _kitti_calib(path):
     return P2, R0, Tr
 
 
-def _box_corners_rect(h, w, l, x, y, z, ry):
+def _box_corners_rect(h, w, length, x, y, z, ry):
     """KITTI 3D box -> (8, 3) corners in the rectified camera-0 frame (y down, bottom centre)."""
-    xs = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * l / 2
+    xs = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * length / 2
     ys = np.array([0, 0, 0, 0, -1, -1, -1, -1]) * h
     zs = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * w / 2
     R = np.array([[np.cos(ry), 0, np.sin(ry)], [0, 1, 0], [-np.sin(ry), 0, np.cos(ry)]])
@@ -230,8 +230,8 @@ def test_kitti_label_boxes_project_onto_their_2d_boxes(frame):
         if f[0] != "Car" or float(f[1]) != 0.0 or int(f[2]) != 0:
             continue
         box2d = np.array(f[4:8], float)
-        h, w, l, x, y, z, ry = map(float, f[8:15])
-        corners_rect = _box_corners_rect(h, w, l, x, y, z, ry)
+        h, w, length, x, y, z, ry = map(float, f[8:15])
+        corners_rect = _box_corners_rect(h, w, length, x, y, z, ry)
         corners_velo = (np.linalg.inv(R0 @ Tr) @ np.c_[corners_rect, np.ones(8)].T).T[:, :3]
         p_cam = corners_velo @ T_cam2_velo[:3, :3].T + T_cam2_velo[:3, 3]
         uv, in_front = cam.project(p_cam)

@@ -145,7 +145,7 @@ def test_non_planar_deposit_is_split_into_one_polygon_per_face():
     cfg = ModelConfig(ransac_backend="numpy", split_inlier_ratio=0.6, split_min_area_m2=1.0)
     polys = fit_polygons(pts, viewpoint, cfg)
     assert len(polys) == 2
-    normals = sorted((np.round(p.normal, 2).tolist() for p in polys))
+    normals = sorted(np.round(p.normal, 2).tolist() for p in polys)
     np.testing.assert_allclose(normals, [[0, 1, 0], [1, 0, 0]], atol=0.02)
     assert all(p.area == pytest.approx(4.0, rel=0.05) for p in polys)
     assert [p.plane_index for p in polys] == [0, 1]

@@ -9,7 +9,12 @@ from hypothesis import strategies as st
 
 from explorer.config import PlanConfig
 from explorer.model import Polygon
-from explorer.plan import balanced_contiguous_partition, build_scene_graph, group_areas, principal_order
+from explorer.plan import (
+    balanced_contiguous_partition,
+    build_scene_graph,
+    group_areas,
+    principal_order,
+)
 
 
 def _poly(centre, length=1.0, width=1.0, deposit_id=0, label=1):
@@ -82,10 +87,10 @@ def test_partition_known_answers():
 def test_partition_is_optimal_against_brute_force(loads, k):
     runs = balanced_contiguous_partition(loads, k)
     assert runs == sorted(runs) and len(runs) == len(loads)
-    got = max(sum(x for x, r in zip(loads, runs) if r == j) for j in set(runs))
+    got = max(sum(x for x, r in zip(loads, runs, strict=False) if r == j) for j in set(runs))
     n, kk = len(loads), min(k, len(loads))
     best = min(
-        max(sum(loads[a:b]) for a, b in zip((0, *cuts), (*cuts, n)))
+        max(sum(loads[a:b]) for a, b in zip((0, *cuts), (*cuts, n), strict=False))
         for cuts in itertools.combinations(range(1, n), kk - 1)
     )
     assert got == pytest.approx(best, abs=1e-9)

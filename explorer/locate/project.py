@@ -70,8 +70,13 @@ def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
     T = np.asarray(T_a_b, dtype=np.float64)
     if T.shape != (4, 4):
         raise LocateError(f"transform must be (4, 4), got {T.shape}")
-    p = np.asarray(points_b, dtype=np.float64)
-    return p @ T[:3, :3].T + T[:3, 3]
+    p = np.asarray(points_b)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise LocateError(f"points must be (N, 3), got {p.shape}")
+    x, y, z = (p[:, i].astype(np.float64) for i in range(3))
+    # Written out rather than `p @ R.T`: a (N, 3) x (3, 3) product gains nothing from BLAS, and
+    # a multithreaded BLAS on a loaded CPU made it 10x slower than this (measured, 65k points).
+    return np.stack([T[i, 0] * x + T[i, 1] * y + T[i, 2] * z + T[i, 3] for i in range(3)], axis=1)
 
 
 def _max_image_radius(camera: CameraModel) -> float:
@@ -191,8 +196,10 @@ class LidarProjector:
         u, v = pix[:, 0], pix[:, 1]
         lab = labels[v, u].astype(np.int32)
         inst = np.asarray(instances)[v, u].astype(np.int32)
-        per_class = conf[:, v, u]  # (P, M)
-        c = np.where(lab > 0, per_class[np.maximum(lab - 1, 0), np.arange(lab.size)], per_class.max(axis=0, initial=0.0))
+        c = conf[np.maximum(lab - 1, 0), v, u].astype(np.float32)
+        bg = lab == 0
+        if bg.any():
+            c[bg] = conf[:, v[bg], u[bg]].max(axis=0)
         if self.config.depth_test and index.size:
             hidden = ~self.visible(pix, depth)
             lab[hidden] = 0

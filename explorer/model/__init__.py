@@ -1,7 +1,13 @@
 """Model stage: RANSAC plane and minimum-area rectangle per deposit."""
 
 from explorer.model.plane import Plane, PlaneFitError, fit_plane, orient_normal, refit_svd
-from explorer.model.polygon import Polygon, fit_polygons, min_area_rectangle, model_boxes, plane_basis
+from explorer.model.polygon import (
+    Polygon,
+    fit_polygons,
+    min_area_rectangle,
+    model_boxes,
+    plane_basis,
+)
 
 __all__ = [
     "Plane",

@@ -8,7 +8,14 @@ from explorer.track.cluster import (
     largest_cluster_mask,
     observations_from_cloud,
 )
-from explorer.track.mapper import AabbGrid, DepositMap, IntegrateResult, LabelledBox, iomv, voxel_merge
+from explorer.track.mapper import (
+    AabbGrid,
+    DepositMap,
+    IntegrateResult,
+    LabelledBox,
+    iomv,
+    voxel_merge,
+)
 from explorer.track.pose import PoseBuffer, PoseError, interpolate_pose
 
 __all__ = [
