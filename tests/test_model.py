@@ -152,3 +152,26 @@ def test_non_planar_deposit_is_split_into_one_polygon_per_face():
     # Without the split rule the same deposit is one (poor) polygon.
     single = fit_polygons(pts, viewpoint, cfg.model_copy(update={"max_planes": 1}))
     assert len(single) == 1 and single[0].inlier_ratio < 0.6
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda v: np.linalg.norm(v) > 0.2),
+       st.floats(0.2, 4.0), st.floats(0.2, 4.0), st.integers(0, 10_000))
+def test_polygon_covers_every_inlier_in_3d(normal, sx, sy, seed):
+    rng = np.random.default_rng(seed)
+    n = np.asarray(normal) / np.linalg.norm(normal)
+    e1, e2 = plane_basis(n)
+    uv = rng.uniform(-1, 1, (300, 2)) * [sx, sy]
+    pts = 5 * n + uv[:, :1] * e1 + uv[:, 1:] * e2 + rng.normal(0, 0.004, (300, 1)) * n
+    polys = fit_polygons(pts, np.zeros(3), ModelConfig(ransac_backend="numpy", ransac_iterations=100), seed=seed)
+    assert len(polys) == 1
+    p = polys[0]
+    assert np.degrees(np.arccos(np.clip(p.normal @ -n, -1, 1))) < 2.0
+    c = p.corners
+    u = (c[1] - c[0]) / np.linalg.norm(c[1] - c[0])
+    v = (c[3] - c[0]) / np.linalg.norm(c[3] - c[0])
+    assert abs(u @ v) < 1e-9 and abs(u @ p.normal) < 1e-9
+    rel = pts - c[0]
+    tol = 1e-9
+    assert ((rel @ u >= -tol) & (rel @ u <= p.length + tol) & (rel @ v >= -tol) & (rel @ v <= p.width + tol)).all()
+    assert p.area <= 4 * sx * sy * (1 + 1e-9)
