@@ -10,6 +10,7 @@ Scans come from the analytic drift (`explorer.testing.drift`): exact ray casting
 from __future__ import annotations
 
 import argparse
+import gc
 import time
 
 import numpy as np
@@ -55,7 +56,18 @@ def stage_times(rings: int, frames: int, backend: str) -> dict[str, float]:
         t_loc.append(t1 - t0)
         t_trk.append(t2 - t1)
         t_mod.append(t3 - t2)
-    return {"points": n_pts, "locate": float(np.median(t_loc)), "track": float(np.median(t_trk)), "model": float(np.median(t_mod))}
+    boxes = list(dm.iter_boxes())
+    t0 = time.perf_counter()
+    model_boxes(boxes, model_cfg)
+    per_box = (time.perf_counter() - t0) / max(len(boxes), 1)
+    return {
+        "points": n_pts,
+        "locate": float(np.median(t_loc)),
+        "track": float(np.median(t_trk)),
+        "model": float(np.median(t_mod)),
+        "model_per_box": per_box,
+        "box_points": float(np.mean([b.n_points for b in boxes])) if boxes else 0.0,
+    }
 
 
 class LinearScanMap(DepositMap):
@@ -91,40 +103,50 @@ def _frame(rng: np.random.Generator) -> list[Observation]:
     return obs
 
 
-def association_cost(n_boxes: int, cls: type[DepositMap], reps: int) -> float:
-    rng = np.random.default_rng(1)
-    snapshot = _filled_map(n_boxes, rng).to_arrays()
+def association_costs(cls: type[DepositMap], reps: int, sizes: tuple[int, ...] = (100, 10_000)) -> list[float]:
+    """Median time of integrating the same frame into maps of each size. Sizes are timed in
+    turn within every repetition, so load changes on a shared machine hit all of them alike."""
+    snapshots = [_filled_map(n, np.random.default_rng(1)).to_arrays() for n in sizes]
     frame = _frame(np.random.default_rng(2))
-    times = []
+    times: list[list[float]] = [[] for _ in sizes]
     for _ in range(reps):
-        m = cls.from_arrays(snapshot)
-        t0 = time.perf_counter()
-        m.integrate(frame)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+        for k, snap in enumerate(snapshots):
+            m = cls.from_arrays(snap)
+            # Building a 10k-box map leaves garbage; a collection inside the timed call would be
+            # charged to whichever size happens to come next.
+            gc.collect()
+            gc.disable()
+            t0 = time.perf_counter()
+            m.integrate(frame)
+            times[k].append(time.perf_counter() - t0)
+            gc.enable()
+    return [float(np.median(t)) for t in times]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=8)
-    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--backend", default="open3d", choices=["open3d", "numpy"], help="RANSAC back end for Model")
     args = ap.parse_args()
     import open3d  # noqa: F401  -- imported lazily by the stages; keep its import out of the timings
 
     print(f"per-stage time per frame, median of {args.frames} frames (Model: boxes changed that frame, RANSAC {args.backend})")
-    print(f"{'scan':>10} {'locate ms':>10} {'track ms':>10} {'model ms':>10} {'total ms':>10}")
+    print(f"{'scan':>10} {'locate ms':>10} {'track ms':>10} {'model ms':>10} {'total ms':>10} {'refit ms/box':>13} {'pts/box':>8}")
     for rings in (64, 128):
         r = stage_times(rings, args.frames, args.backend)
         total = r["locate"] + r["track"] + r["model"]
-        print(f"{r['points']:>10} {1e3 * r['locate']:>10.1f} {1e3 * r['track']:>10.1f} {1e3 * r['model']:>10.1f} {1e3 * total:>10.1f}")
+        print(
+            f"{r['points']:>10} {1e3 * r['locate']:>10.1f} {1e3 * r['track']:>10.1f} {1e3 * r['model']:>10.1f} {1e3 * total:>10.1f}"
+            f" {1e3 * r['model_per_box']:>13.1f} {r['box_points']:>8.0f}"
+        )
 
-    print(f"\nassociation: one frame of 10 observations integrated into a map of N boxes (median of {args.reps})")
-    print(f"{'index':>12} {'N=100 ms':>10} {'N=10000 ms':>11} {'ratio':>7}")
+    print("\nassociation: one frame of 10 observations integrated into a map of N boxes (median of reps)")
+    print(f"{'index':>12} {'reps':>5} {'N=100 ms':>10} {'N=10000 ms':>11} {'ratio':>7}")
     for name, cls in (("hash grid", DepositMap), ("linear scan", LinearScanMap)):
-        small = association_cost(100, cls, args.reps)
-        large = association_cost(10_000, cls, args.reps)
-        print(f"{name:>12} {1e3 * small:>10.2f} {1e3 * large:>11.2f} {large / small:>7.2f}")
+        reps = args.reps if cls is DepositMap else max(1, args.reps // 3)
+        small, large = association_costs(cls, reps)
+        print(f"{name:>12} {reps:>5} {1e3 * small:>10.2f} {1e3 * large:>11.2f} {large / small:>7.2f}")
     print("bar: hash-grid ratio below 1.5")
 
 
