@@ -20,7 +20,11 @@ from explorer.locate import (
 )
 
 REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
-needs_shared = pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data/real is absent")
+_absent = pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data/real is absent")
+
+
+def needs_shared(fn):
+    return pytest.mark.needs_shared(_absent(fn))
 
 K = np.array([[400.0, 0.0, 159.5], [0.0, 400.0, 119.5], [0.0, 0.0, 1.0]])
 # Lidar x forward, y left, z up -> camera optical x right, y down, z forward.

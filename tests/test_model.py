@@ -27,6 +27,7 @@ def _read_ascii_pcd_xyz(path: Path) -> np.ndarray:
     return np.array([[float(v) for v in line.split()[:3]] for line in lines[start:] if line.strip()])
 
 
+@pytest.mark.needs_shared
 @pytest.mark.skipif(not (REAL / "pcl").is_dir(), reason="../shared/data/real is absent")
 @pytest.mark.parametrize("backend", ["open3d", "numpy"])
 def test_pcl_sac_plane_test_published_answer(backend):
