@@ -64,6 +64,11 @@ class TrackConfig(StageConfig):
     voxel_m: float = Field(0.02, gt=0.0, description="per-box voxel downsampling")
     min_instance_points: int = Field(10, ge=1, description="instances with fewer projected points are ignored")
     checkpoint_every_frames: int = Field(20, ge=1, description="mapper checkpoint interval")
+    min_box_extent_m: float = Field(
+        0.05, gt=0.0, description="AABB sides shorter than this are padded to it before the overlap test (wall patches are nearly flat)"
+    )
+    index_cell_m: float = Field(2.0, gt=0.0, description="cell side of the spatial hash grid over box AABBs")
+    max_sensor_positions: int = Field(64, ge=1, description="sensor positions kept per box (their exact mean is kept apart)")
 
 
 class ModelConfig(StageConfig):
@@ -75,6 +80,9 @@ class ModelConfig(StageConfig):
     split_inlier_ratio: float = Field(0.6, ge=0.0, le=1.0, description="below this a large deposit is split")
     split_min_area_m2: float = Field(1.0, ge=0.0, description="only deposits larger than this are split")
     max_planes: int = Field(4, ge=1, description="sequential RANSAC planes per deposit")
+    ransac_backend: Literal["open3d", "numpy"] = Field(
+        "open3d", description="open3d = segment_plane (multithreaded, not bit-reproducible); numpy = seeded, bit-reproducible"
+    )
 
 
 class PlanConfig(StageConfig):
@@ -82,6 +90,9 @@ class PlanConfig(StageConfig):
 
     area_linkage_m: float = Field(5.0, gt=0.0, description="single-linkage distance between deposit centroids")
     n_inspectors: int = Field(1, ge=1)
+    density_min_side_m: float = Field(
+        1.0, gt=0.0, description="sides of an area's horizontal footprint are clamped to at least this when computing its density"
+    )
 
 
 class HandoverConfig(StageConfig):
