@@ -23,6 +23,33 @@ class StageConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
+class OracleConfig(StageConfig):
+    """Oracle segmenter: ground-truth masks degraded the way CLIPSeg degrades (simulation only).
+
+    Levels follow the paper's Fig. 5a (deposits about 0.6, rock about 0.02). Pixel scales are at the
+    image's own resolution. Everything is drawn from `seed`, the frame index and the deposit id, so
+    a recording replays identically.
+    """
+
+    seed: int = Field(0, description="base seed; frame index and deposit id are mixed in")
+    mineral_conf: float = Field(0.6, ge=0.0, le=1.0, description="mean confidence on a detected deposit")
+    deposit_conf_std: float = Field(0.05, ge=0.0, description="per-deposit spread of that level (stable over frames)")
+    rock_conf: float = Field(0.02, ge=0.0, le=1.0, description="confidence on rock")
+    pixel_noise_rel_std: float = Field(0.08, ge=0.0, description="multiplicative spatially-correlated pixel noise, relative std")
+    noise_scale_px: float = Field(6.0, gt=0.0, description="correlation length of the pixel noise")
+    blur_sigma_px: float = Field(3.0, ge=0.0, description="Gaussian blur of the map: soft edges")
+    erode_px: int = Field(2, ge=0, description="deposit masks shrink by this much before blurring")
+    miss_fraction: float = Field(0.08, ge=0.0, le=1.0, description="fraction of deposit area lost as low-frequency holes")
+    miss_scale_px: float = Field(30.0, gt=0.0, description="size of those holes")
+    miss_deposit_prob: float = Field(0.03, ge=0.0, le=1.0, description="per frame, chance that a whole deposit is missed")
+    bright_threshold: float = Field(0.7, ge=0.0, le=1.0, description="rock with luma (0..1) above this can give false blobs")
+    false_blob_fraction: float = Field(0.3, ge=0.0, le=1.0, description="fraction of bright rock that turns into false blobs")
+    false_blob_scale_px: float = Field(12.0, gt=0.0, description="size of the false blobs")
+    false_blob_conf: float = Field(0.45, ge=0.0, le=1.0, description="confidence of a false blob")
+    false_blob_classes: list[str] = Field(default_factory=lambda: ["magnesite"], description="classes whose prompts fire on bright rock")
+    flicker_std: float = Field(0.05, ge=0.0, description="per-frame, per-prompt multiplicative gain spread")
+
+
 class SeeConfig(StageConfig):
     """See: zero-shot segmentation (paper III-A, eq. 2)."""
 
@@ -42,6 +69,7 @@ class SeeConfig(StageConfig):
         default_factory=lambda: {"white mineral": "magnesite", "magnesite": "magnesite", "iron vein": "iron", "iron": "iron"},
         description="oracle only: prompt -> simulated mineral class",
     )
+    oracle: OracleConfig = Field(default_factory=OracleConfig, description="oracle segmenter imperfections")
 
 
 class LocateConfig(StageConfig):
