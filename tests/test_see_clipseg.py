@@ -1,0 +1,215 @@
+"""CLIPSeg ONNX bundle: parity with transformers on the same random weights, runtime behaviour, misuse.
+
+The tiny bundle is built once per session from a tiny random-weight CLIPSeg (offline); the
+full-size reference configuration is checked in the slow suite.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="export tests need the [export] extra (torch)")
+pytest.importorskip("transformers", reason="export tests need the [export] extra (transformers)")
+
+from explorer.config import SeeConfig  # noqa: E402
+from explorer.see.bundle import BundleError, BundleInfo  # noqa: E402
+from explorer.see.clipseg import ClipSegOnnx, ClipSegOnnxSingle, logits_to_confidence, preprocess  # noqa: E402
+from explorer.see.export import REFERENCE_PREPROCESSOR, export_model, load_source  # noqa: E402
+from explorer.see.segmenter import Segmenter, SegmenterInputError  # noqa: E402
+
+PROMPTS4 = ["white mineral", "iron vein", "magnesite", "a photo of rock"]
+
+
+def _image(h: int, w: int, seed: int = 0) -> np.ndarray:
+    """A smooth synthetic RGB frame (gradients + blobs), uint8 (h, w, 3)."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    img = np.stack([xx / w * 200, yy / h * 180, (xx + yy) / (h + w) * 150], axis=-1)
+    img += rng.normal(0, 20, (h, w, 3))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+class Reference:
+    """transformers' own pipeline on the same weights: CLIPTokenizer + the PIL ViT processor + model."""
+
+    def __init__(self, model, vocab, merges, folder: Path):
+        from transformers import CLIPTokenizer
+        from transformers.models.vit.image_processing_pil_vit import ViTImageProcessorPil
+
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "vocab.json").write_text(json.dumps(vocab))
+        (folder / "merges.txt").write_text("#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n")
+        self.tokenizer = CLIPTokenizer.from_pretrained(str(folder))
+        self.processor = ViTImageProcessorPil(**REFERENCE_PREPROCESSOR)
+        self.model = model
+
+    def logits(self, image: np.ndarray, prompts: list[str]) -> np.ndarray:
+        text = self.tokenizer(prompts, padding="max_length", max_length=77, return_tensors="pt")
+        pixel = self.processor([image] * len(prompts), return_tensors="pt")["pixel_values"]
+        with torch.no_grad():
+            out = self.model(input_ids=text["input_ids"], attention_mask=text["attention_mask"], pixel_values=pixel)
+        return out.logits.reshape(len(prompts), *out.logits.shape[-2:]).numpy()
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory):
+    model, processor, vocab, merges, info = load_source(tiny=True, seed=0)
+    out = tmp_path_factory.mktemp("tiny_bundle")
+    export_model(model, processor, vocab, merges, info, out, single=True)
+    ref = Reference(model, vocab, merges, tmp_path_factory.mktemp("tiny_vocab"))
+    return {"dir": out, "model": model, "processor": processor, "vocab": vocab, "merges": merges, "ref": ref}
+
+
+def _close(a: np.ndarray, b: np.ndarray, tol: float = 1e-3) -> float:
+    assert a.shape == b.shape, (a.shape, b.shape)
+    err = float(np.abs(a - b).max())
+    assert err <= tol, f"max |onnx - torch| = {err:.2e} > {tol:.0e} (max |ref| = {np.abs(b).max():.3g})"
+    return err
+
+
+def test_model_json_records_processor_values(tiny):
+    info = BundleInfo.model_validate_json((tiny["dir"] / "model.json").read_text())
+    assert info.input_size == (352, 352)
+    assert info.image_mean == pytest.approx(tuple(tiny["processor"].image_mean))
+    assert info.image_std == pytest.approx(tuple(tiny["processor"].image_std))
+    assert info.extract_layers == [1, 2, 3]
+    assert info.precision == "fp32" and info.weights == "random" and info.has_single_graph
+
+
+def test_preprocess_matches_reference_processor(tiny):
+    seg = ClipSegOnnx(tiny["dir"])
+    for h, w in [(480, 640), (200, 150)]:
+        img = _image(h, w, seed=h)
+        ref = tiny["processor"](img, return_tensors="np")["pixel_values"]
+        np.testing.assert_allclose(preprocess(img, seg.info), ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("prompts", [PROMPTS4[:1], PROMPTS4], ids=["P1", "P4"])
+def test_three_graph_parity_tiny(tiny, prompts):
+    seg = ClipSegOnnx(tiny["dir"])
+    img = _image(480, 640)
+    _close(seg.segment_logits(img, prompts), tiny["ref"].logits(img, prompts))
+
+
+@pytest.mark.parametrize("prompts", [PROMPTS4[:1], PROMPTS4], ids=["P1", "P4"])
+def test_single_graph_parity_tiny(tiny, prompts):
+    seg = ClipSegOnnxSingle(tiny["dir"])
+    img = _image(240, 320, seed=3)
+    _close(seg.segment_logits(img, prompts), tiny["ref"].logits(img, prompts))
+
+
+def test_segment_output_contract_and_cache(tiny):
+    seg = ClipSegOnnx(tiny["dir"], SeeConfig(intra_op_threads=1))
+    assert isinstance(seg, Segmenter) and seg.name == "clipseg-onnx"
+    img = _image(123, 257)
+    conf = seg.segment(img, PROMPTS4[:2])
+    assert conf.shape == (2, 123, 257) and conf.dtype == np.float32
+    assert conf.min() >= 0.0 and conf.max() <= 1.0
+    assert set(seg._embeddings) == set(PROMPTS4[:2])
+    # a prompt's embedding is the same alone or batched with others (cache is per prompt)
+    e_batched = seg.embed_prompts(PROMPTS4)
+    fresh = ClipSegOnnx(tiny["dir"])
+    np.testing.assert_allclose(e_batched[3], fresh.embed_prompts([PROMPTS4[3]])[0], atol=1e-5)
+    # order of prompts permutes the maps and nothing else
+    rev = seg.segment(img, PROMPTS4[:2][::-1])
+    np.testing.assert_allclose(rev[::-1], conf, atol=1e-6)
+
+
+def test_logits_to_confidence_is_sigmoid_of_resized_logits():
+    logits = np.array([[[-3.0, 0.0], [2.0, 50.0]]], dtype=np.float32)
+    same = logits_to_confidence(logits, 2, 2)
+    np.testing.assert_allclose(same, 1 / (1 + np.exp(-logits)), rtol=1e-6)
+    big = logits_to_confidence(np.full((2, 4, 4), -200.0, np.float32), 8, 6)
+    assert big.shape == (2, 8, 6) and np.all(big == 0.0)
+
+
+def test_int8_bundle_runs_and_tracks_fp32(tiny, tmp_path):
+    from explorer.see.export import quantize_graph
+
+    q = tmp_path / "int8"
+    q.mkdir()
+    for name in ["image_encoder.onnx", "text_encoder.onnx", "decoder.onnx", "tokenizer.json", "model.json"]:
+        src = tiny["dir"] / name
+        if name.endswith(".onnx"):
+            quantize_graph(src, q / name)
+        else:
+            (q / name).write_bytes(src.read_bytes())
+    img = _image(240, 320)
+    a = ClipSegOnnx(tiny["dir"]).segment_logits(img, PROMPTS4)
+    b = ClipSegOnnx(q).segment_logits(img, PROMPTS4)
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.95
+
+
+def test_misuse_raises_clear_errors(tiny):
+    seg = ClipSegOnnx(tiny["dir"])
+    img = _image(32, 32)
+    with pytest.raises(SegmenterInputError, match="at least one prompt"):
+        seg.segment(img, [])
+    with pytest.raises(SegmenterInputError, match="uint8"):
+        seg.segment(img.astype(np.float32), ["rock"])
+    with pytest.raises(SegmenterInputError, match=r"\(H, W, 3\)"):
+        seg.segment(img[..., 0], ["rock"])
+    with pytest.raises(SegmenterInputError, match="list of strings"):
+        seg.segment(img, "rock")
+    with pytest.raises(SegmenterInputError, match="non-empty"):
+        seg.segment(img, ["rock", " "])
+    with pytest.raises(BundleError, match="not a folder"):
+        ClipSegOnnx(tiny["dir"] / "nope")
+    with pytest.raises(BundleError, match="none of the providers"):
+        ClipSegOnnx(tiny["dir"], providers=["NoSuchExecutionProvider"])
+    # unavailable providers are skipped, not fatal
+    ok = ClipSegOnnx(tiny["dir"], providers=["NoSuchExecutionProvider", "CPUExecutionProvider"])
+    assert ok.execution_providers == ["CPUExecutionProvider"]
+
+
+def test_cli_export_from_local_save_pretrained_folder_is_the_same_path(tiny, tmp_path):
+    """`--source FOLDER` (the hub code path, offline) reproduces the tiny bundle exactly."""
+    from typer.testing import CliRunner
+    from transformers import CLIPTokenizer
+
+    from explorer.cli import app
+
+    src = tmp_path / "hf"
+    tiny["model"].save_pretrained(src)
+    tiny["processor"].save_pretrained(src)
+    CLIPTokenizer.from_pretrained(str(tiny["ref"].tokenizer.name_or_path)).save_pretrained(src)
+    out = tmp_path / "bundle"
+    result = CliRunner().invoke(app, ["model", "export", "--source", str(src), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    info = BundleInfo.model_validate_json((out / "model.json").read_text())
+    assert info.source == str(src) and info.weights == "pretrained"
+    img = _image(100, 140)
+    a = ClipSegOnnx(out).segment_logits(img, PROMPTS4)
+    b = ClipSegOnnx(tiny["dir"]).segment_logits(img, PROMPTS4)
+    np.testing.assert_allclose(a, b, atol=1e-4)
+    ids_a = ClipSegOnnx(out).tokenizer.encode(PROMPTS4)[0]
+    np.testing.assert_array_equal(ids_a, ClipSegOnnx(tiny["dir"]).tokenizer.encode(PROMPTS4)[0])
+
+
+def test_cli_rejects_conflicting_sources(tmp_path):
+    from typer.testing import CliRunner
+
+    from explorer.cli import app
+
+    result = CliRunner().invoke(app, ["model", "export", "--tiny", "--random-init", "--out", str(tmp_path / "x")])
+    assert result.exit_code != 0
+    assert "exactly one" in result.output
+
+
+@pytest.mark.slow
+def test_three_graph_parity_full_size(tmp_path_factory):
+    """The full-size reference configuration (CIDAS/clipseg-rd64-refined shapes), random weights."""
+    model, processor, vocab, merges, info = load_source(random_init=True, seed=1)
+    assert model.config.vision_config.patch_size == 16 and model.config.reduce_dim == 64
+    assert model.config.extract_layers == [3, 6, 9] and model.config.use_complex_transposed_convolution
+    out = tmp_path_factory.mktemp("full_bundle")
+    export_model(model, processor, vocab, merges, info, out)
+    ref = Reference(model, vocab, merges, tmp_path_factory.mktemp("full_vocab"))
+    seg = ClipSegOnnx(out)
+    img = _image(480, 640, seed=7)
+    for prompts in (PROMPTS4[:1], PROMPTS4):
+        _close(seg.segment_logits(img, prompts), ref.logits(img, prompts))
