@@ -114,3 +114,61 @@ def model_export(
     typer.echo(
         f"wrote {out}: {info.source} ({info.weights} weights), {info.precision}, input {info.input_size}, layers {info.extract_layers}"
     )
+
+
+def _mission_config(config: Path | None, overrides: list[str] | None, extra: list[str]):
+    from explorer.config import load_config
+
+    try:
+        return load_config(config, [*(overrides or []), *extra])
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+
+
+@app.command("run")
+def run(
+    input: Annotated[Path, typer.Option("--input", "-i", help="rosbag2 folder, or a simulator output folder (bag/ + ground_truth.json)", exists=True, file_okay=False)],
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder; a run killed part-way resumes from its checkpoint here")],
+    prompt: Annotated[list[str] | None, typer.Option("--prompt", "-p", help="free-text prompt, one class each (repeatable)")] = None,
+    segmenter: Annotated[str | None, typer.Option("--segmenter", help="oracle (simulation ground truth degraded like a model) or clipseg")] = None,
+    model: Annotated[Path | None, typer.Option("--model", help="CLIPSeg model bundle folder (with --segmenter clipseg)", exists=True, file_okay=False)] = None,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
+) -> None:
+    """Run the whole Explorer pipeline offline over a recording and write the handover bundle."""
+    import json
+
+    from explorer.run import RunError, run_offline
+
+    extra = []
+    if prompt:
+        extra.append("see.prompts=" + json.dumps(list(prompt)))
+    if segmenter:
+        extra.append(f"see.segmenter={segmenter}")
+    if model:
+        extra.append(f"see.model_dir={json.dumps(str(model))}")
+    cfg = _mission_config(config, set_, extra)
+    try:
+        stats = run_offline(input, out, cfg, progress=not quiet)
+    except RunError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    counts, size = stats["counts"], stats["bytes"]
+    typer.echo(
+        f"{stats['frames']} frames with the {stats['segmenter']} segmenter: {counts['boxes']} deposits, {counts['polygons']} polygons, "
+        f"{counts['areas']} areas; bundle {size['bundle_without_tiles']:,} B vs raw semantic cloud {size['raw_semantic_cloud']:,} B "
+        f"({size['raw_over_bundle']:.0f}x) -> {out}"
+    )
+
+
+@app.command("evaluate")
+def evaluate(
+    run_dir: Annotated[Path, typer.Option("--run", help="output folder of `explorer run`", exists=True, file_okay=False)],
+    truth: Annotated[Path, typer.Option("--truth", help="ground_truth.json of the recording", exists=True, dir_okay=False)],
+    gate_m: Annotated[float, typer.Option("--gate", help="matching gate, metres (at least half the deposit's diagonal)")] = 1.0,
+) -> None:
+    """Score a run against ground truth: writes RUN/metrics.json and RUN/plots/, prints a table."""
+    from explorer.report import evaluate_run
+
+    metrics, table = evaluate_run(run_dir, truth, gate_m)
+    typer.echo(table)

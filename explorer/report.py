@@ -1,0 +1,52 @@
+"""`explorer evaluate`: score a run's bundle against the recording's ground truth and draw the
+paper's Fig. 5 panels (files at the edge; the scoring itself is `explorer.evaluate`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from explorer.evaluate import (
+    CondensationTrace,
+    Deposit,
+    Fig5Data,
+    confidence_histogram,
+    evaluate,
+    format_table,
+)
+from schema import codec
+from schema.messages import HandoverBundle
+
+
+def truth_deposits(truth_path: Path) -> list[Deposit]:
+    from explorer.datasets.ground_truth import load_ground_truth
+
+    gt = load_ground_truth(truth_path)
+    return [Deposit(d.id, d.mineral, d.centroid, d.normal, d.rectangle, d.area_m2) for d in gt.deposits]
+
+
+def predicted_deposits(bundle: HandoverBundle) -> list[Deposit]:
+    return [Deposit(f"{p.deposit_id}.{p.part}", p.mineral, p.centroid, p.normal, p.corners, p.area_m2) for p in bundle.polygons]
+
+
+def fig5_data(run_dir: Path, tau: float) -> Fig5Data:
+    with np.load(run_dir / "fig5.npz") as f:
+        conf, trace = f["confidence"], CondensationTrace(*(f[f"trace_{k}"].tolist() for k in ("frame", "raw_mineral_points", "deposits", "polygons")))
+        area, points, inlier = f["polygon_area"], f["deposit_points"], f["inlier_ratio"]
+    return Fig5Data(confidence_histogram(conf[:, 0], conf[:, 1] > 0.5, tau), trace, area, points, inlier)
+
+
+def evaluate_run(run_dir: Path, truth_path: Path, gate_m: float = 1.0) -> tuple[dict[str, Any], str]:
+    """Writes RUN/metrics.json and RUN/plots/*.png; returns the metrics and the printed table."""
+    from explorer.config import load_config
+    from explorer.plots import plot_fig5
+
+    bundle = codec.decode_as((run_dir / "handover.msgpack").read_bytes(), HandoverBundle)
+    metrics = evaluate(predicted_deposits(bundle), truth_deposits(truth_path), gate_m)
+    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
+    tau = load_config(run_dir / "config.yaml").see.tau
+    plot_fig5(fig5_data(run_dir, tau), run_dir / "plots")
+    return metrics, format_table(metrics)

@@ -1,0 +1,171 @@
+"""`explorer run`: the whole Explorer pipeline offline, from a rosbag2 recording to the handover
+bundle, with a progress bar, checkpoints and resume.
+
+Outputs in OUT/: handover.msgpack (the HandoverBundle), handover.json (same, arrays as lists),
+map.pcd (accumulated map), semantic_map.pcd (mineral points of every deposit with confidence,
+label and deposit id), config.yaml (as used), fig5.npz (the data of the paper's Fig. 5 panels),
+stats.json (per-stage time per frame, counts,
+bytes of the raw semantic cloud vs the bundle), checkpoint.npz (removed when the run ends).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from explorer.config import MissionConfig, dump_config
+from explorer.pipeline import ExplorerPipeline, PipelineError, to_schema
+from explorer.track.checkpoint import write_atomic
+from schema import codec
+from schema.messages import CodecParams, HandoverBundle
+
+log = logging.getLogger(__name__)
+
+
+class RunError(ValueError):
+    """Inputs the run cannot start from (no bag, no ground truth for the oracle, ...)."""
+
+
+def resolve_input(path: Path) -> tuple[Path, Path | None]:
+    """A simulator output folder (bag/ + ground_truth.json) or a bare rosbag2 folder ->
+    (bag folder, ground-truth file or None)."""
+    path = Path(path)
+    if (path / "bag").is_dir():
+        truth = path / "ground_truth.json"
+        return path / "bag", truth if truth.exists() else None
+    if (path / "metadata.yaml").exists():
+        truth = path.parent / "ground_truth.json"
+        return path, truth if truth.exists() else None
+    raise RunError(f"{path} is neither a rosbag2 folder (metadata.yaml) nor a simulator output (bag/)")
+
+
+def make_segmenter(config: MissionConfig, truth: Path | None):
+    """The configured segmenter. The oracle needs the recording's ground truth (deposit classes)."""
+    see = config.see
+    if see.segmenter == "oracle":
+        from explorer.datasets.ground_truth import load_ground_truth
+        from explorer.see.oracle import OracleSegmenter
+
+        if truth is None:
+            raise RunError("the oracle segmenter needs ground_truth.json beside the bag; for a real bag use --segmenter clipseg --model DIR")
+        return OracleSegmenter(load_ground_truth(truth).classes, see)
+    from explorer.see.clipseg import ClipSegOnnx
+
+    if see.model_dir is None:
+        raise RunError("--segmenter clipseg needs --model DIR (a bundle written by `explorer model export`)")
+    return ClipSegOnnx(see.model_dir, see)
+
+
+def _config_digest(config: MissionConfig) -> str:
+    return hashlib.sha256(config.model_dump_json().encode()).hexdigest()[:16]
+
+
+def _save_checkpoint(path: Path, pipeline: ExplorerPipeline, digest: str, errors: dict[str, int]) -> None:
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, config_digest=np.array(digest), errors=np.array(json.dumps(errors)), **pipeline.state())
+    write_atomic(path, buf.getvalue())
+
+
+def _load_checkpoint(path: Path, pipeline: ExplorerPipeline, digest: str) -> dict[str, int] | None:
+    if not path.exists():
+        return None
+    with np.load(path, allow_pickle=False) as data:
+        state = {k: data[k] for k in data.files}
+    if str(state.pop("config_digest")) != digest:
+        raise RunError(f"{path} was written with another config; remove it or use another --out")
+    errors = json.loads(str(state.pop("errors")))
+    pipeline.restore(state)
+    return errors
+
+
+def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bool = True) -> dict[str, Any]:
+    """Run the pipeline over a recording, resuming from OUT/checkpoint.npz when present."""
+    from tqdm import tqdm
+
+    from explorer.datasets.rosbag import RosbagDataset
+
+    bag, truth = resolve_input(input_path)
+    out.mkdir(parents=True, exist_ok=True)
+    dump_config(config, out / "config.yaml")
+    segmenter = make_segmenter(config, truth)
+    pipeline = ExplorerPipeline(config, segmenter)
+    digest = _config_digest(config)
+    checkpoint = out / "checkpoint.npz"
+    errors = _load_checkpoint(checkpoint, pipeline, digest)
+    resumed_at = pipeline.frames_done if errors is not None else None
+    errors = errors or {}
+    every = config.track.checkpoint_every_frames
+    t_start = time.perf_counter()
+    with RosbagDataset(bag, slop_s=config.locate.sync_slop_s) as dataset:
+        frames = tqdm(dataset.frames(), desc=f"explorer run ({getattr(segmenter, 'name', type(segmenter).__name__)})", unit="frame", disable=not progress)
+        for index, frame in enumerate(frames):
+            if index < pipeline.frames_done:
+                continue  # done before the checkpoint
+            try:
+                pipeline.process(frame, index)
+            except (PipelineError, ValueError) as exc:
+                errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
+                pipeline.frames_done = index + 1
+                log.warning("frame %d skipped: %s", index, exc)
+            if pipeline.frames_done % every == 0:
+                _save_checkpoint(checkpoint, pipeline, digest, errors)
+        sync = dataset.sync_stats
+    polygons = pipeline.polygons()
+    graph = pipeline.scene_graph(polygons, mine_id=bag.parent.name if bag.name == "bag" else bag.name)
+    scene_graph, inspection_polygons = to_schema(graph, pipeline)
+    bundle = HandoverBundle(
+        bundle_version=1, mission_id=config.mission_id, created_ns=time.time_ns(), explorer_id=config.robot_id,
+        scene_graph=scene_graph, polygons=inspection_polygons, tiles=[],
+        codec=CodecParams(name="none", version=0, max_error_m=config.handover.map_max_error_m, tile_size_m=config.handover.tile_size_m),
+    )
+    stats = write_outputs(out, pipeline, bundle, polygons)
+    stats.update({
+        "segmenter": getattr(segmenter, "name", type(segmenter).__name__),
+        "input": str(bag), "frames": pipeline.frames_done, "resumed_at_frame": resumed_at, "frame_errors": errors,
+        "sync": vars(sync) if sync is not None else None, "wall_s": time.perf_counter() - t_start,
+    })
+    (out / "stats.json").write_text(json.dumps(stats, indent=1))
+    checkpoint.unlink(missing_ok=True)
+    return stats
+
+
+def write_outputs(out: Path, pipeline: ExplorerPipeline, bundle: HandoverBundle, polygons) -> dict[str, Any]:
+    from explorer.pcd import write_pcd
+
+    blob = codec.encode(bundle, mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=bundle.bundle_version, stamp_ns=bundle.created_ns)
+    (out / "handover.msgpack").write_bytes(blob)
+    (out / "handover.json").write_text(bundle.model_dump_json(indent=1))
+    world = pipeline.world_map.points()
+    map_bytes = write_pcd(out / "map.pcd", {"x": world[:, 0], "y": world[:, 1], "z": world[:, 2]})
+    boxes = list(pipeline.deposit_map.iter_boxes())
+    if boxes:
+        pts = np.concatenate([b.points for b in boxes])
+        conf = np.concatenate([b.confidence for b in boxes]).astype(np.float32)
+        label = np.concatenate([np.full(b.n_points, b.label, np.int32) for b in boxes])
+        deposit = np.concatenate([np.full(b.n_points, b.box_id, np.int32) for b in boxes])
+    else:
+        pts, conf, label, deposit = np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32)
+    write_pcd(out / "semantic_map.pcd", {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "confidence": conf, "label": label, "deposit": deposit})
+    np.savez(
+        out / "fig5.npz", confidence=pipeline.confidence_table(), polygon_area=np.array([p.area for p in polygons]),
+        deposit_points=np.array([p.n_points / max(p.inlier_ratio, 1e-12) for p in polygons]), inlier_ratio=np.array([p.inlier_ratio for p in polygons]),
+        **{f"trace_{k}": v for k, v in pipeline.trace.as_arrays().items()},
+    )
+    per_frame = {stage: {"mean_ms": 1e3 * float(np.mean(v)), "median_ms": 1e3 * float(np.median(v)), "n": len(v)} for stage, v in pipeline.stage_seconds.items()}
+    graph_bytes = len(codec.encode(bundle.model_copy(update={"tiles": []}), mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=0, stamp_ns=0))
+    return {
+        "stage_time": per_frame,
+        "counts": {"boxes": len(boxes), "polygons": len(polygons), "areas": len(bundle.scene_graph.areas), "map_points": len(world), "raw_mineral_points": pipeline.raw_mineral_points},
+        "bytes": {
+            "raw_semantic_cloud": pipeline.raw_semantic_bytes, "bundle": len(blob), "bundle_without_tiles": graph_bytes,
+            "raw_over_bundle": pipeline.raw_semantic_bytes / max(graph_bytes, 1), "map_pcd": map_bytes,
+        },
+    }
