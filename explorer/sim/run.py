@@ -1,0 +1,236 @@
+"""Simulation driver: world -> trajectory -> deposits -> rendered streams -> bag + ground truth.
+
+`simulate(config, out_dir)` writes out_dir/bag/ (rosbag2, MCAP), out_dir/ground_truth.json,
+out_dir/sim_config.yaml and out_dir/preview.png, with one progress bar over the sensor frames.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+from scipy.spatial.transform import Rotation
+
+from explorer.sim.config import SimConfig
+from explorer.sim.deposits import MINERALS
+from explorer.sim.trajectory import Route, Trajectory, mount_transform, odometry
+from explorer.sim.world import World, place_deposits
+
+GM_KUM_PATH = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "worlds" / "GM-KUM.stl"
+GT_FORMAT = "explorer-sim-ground-truth"
+GT_VERSION = 1
+
+
+def build_world(config: SimConfig) -> World:
+    """The mesh and route named by config.world (procedural | gm-kum | mesh path), no deposits yet."""
+    if config.world == "procedural":
+        from explorer.sim.layout import procedural_layout
+        from explorer.sim.mesh import build_drift_mesh
+
+        rng = np.random.default_rng([config.seed, 1])
+        drifts = procedural_layout(config, rng)
+        verts, tris = build_drift_mesh(config, drifts, config.seed)
+        main = np.column_stack([drifts[0], np.zeros(len(drifts[0]))])
+        world = World("procedural", verts, tris, Route.from_polyline(main), config.seed)
+        world.drifts = drifts
+        return world
+    from explorer.sim.meshworld import load_mesh_world
+
+    path = GM_KUM_PATH.resolve() if config.world == "gm-kum" else Path(config.world)
+    return load_mesh_world(path, config)
+
+
+def sensor_mounts(config: SimConfig) -> dict[str, np.ndarray]:
+    """T_base_lidar, T_base_camera (optical), T_camera_lidar, T_base_light, each (4, 4)."""
+    T_base_lidar = mount_transform(config.lidar_xyz, config.lidar_rpy_deg)
+    T_base_camera = mount_transform(config.camera_xyz, config.camera_rpy_deg, optical=True)
+    T_base_light = mount_transform(config.headlight_xyz, (0.0, config.headlight_pitch_deg, 0.0))
+    return {
+        "T_base_lidar": T_base_lidar,
+        "T_base_camera": T_base_camera,
+        "T_camera_lidar": np.linalg.inv(T_base_camera) @ T_base_lidar,
+        "T_base_light": T_base_light,
+    }
+
+
+def sensor_times(config: SimConfig) -> dict[str, np.ndarray]:
+    """Capture times (seconds from the start) per stream on their own, unsynchronised clocks."""
+    d = config.duration_s
+    cam_period = (1.0 / config.camera_rate_hz) * (1.0 + config.camera_clock_ppm * 1e-6)
+    cam = config.camera_phase_s + cam_period * np.arange(int(np.floor((d - config.camera_phase_s) / cam_period)) + 1)
+    lid = config.lidar_phase_s + np.arange(int(np.floor((d - config.lidar_phase_s) * config.lidar_rate_hz)) + 1) / config.lidar_rate_hz
+    odo = np.arange(int(np.floor(d * config.odom_rate_hz)) + 1) / config.odom_rate_hz
+    return {"camera": cam[cam <= d], "lidar": lid[lid <= d], "odom": odo}
+
+
+@dataclass
+class SimResult:
+    out_dir: Path
+    n_camera: int
+    n_lidar: int
+    n_odom: int
+    n_deposits: int
+    seconds: dict = field(default_factory=dict)
+
+
+def deposit_ground_truth(world: World, dep, seed: int) -> dict:
+    """Centroid, best-plane normal (into the drift), minimum-area rectangle (4 corners, 3D)
+    and area of one deposit, measured on dense samples of its surface."""
+    import cv2
+
+    pts, area = world.deposit_surface(dep, np.random.default_rng([seed, 31, dep.id]))
+    if pts.shape[0] < 10:
+        raise ValueError(f"deposit {dep.id} has only {pts.shape[0]} surface samples")
+    centroid = pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(pts - centroid, full_matrices=False)
+    normal = vt[2]
+    if normal @ dep.normal < 0:
+        normal = -normal
+    # In-plane basis by Gram-Schmidt from the deposit's long axis, as the Model stage does.
+    e1 = dep.t1 - (dep.t1 @ normal) * normal
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    uv = np.stack([(pts - centroid) @ e1, (pts - centroid) @ e2], axis=1)
+    rect = cv2.minAreaRect(uv.astype(np.float32))
+    box = cv2.boxPoints(rect).astype(np.float64)
+    corners = centroid + box[:, 0:1] * e1 + box[:, 1:2] * e2
+    plane_dist = (pts - centroid) @ normal
+    return {
+        "id": dep.id,
+        "mineral": dep.mineral,
+        "centroid": centroid.tolist(),
+        "normal": normal.tolist(),
+        "rectangle": corners.tolist(),
+        "rectangle_size_m": [float(max(rect[1])), float(min(rect[1]))],
+        "rectangle_area_m2": float(rect[1][0] * rect[1][1]),
+        "area_m2": area,
+        "plane_rms_m": float(np.sqrt(np.mean(plane_dist**2))),
+        "shape": dep.to_json(),
+    }
+
+
+def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResult:
+    """Run the whole simulation; see the module docstring for the outputs."""
+    from tqdm import tqdm
+
+    from explorer.sim.preview import ContactSheet, write_preview
+    from explorer.sim.recorder import FRAMES, BagRecorder
+    from explorer.sim.sensors import CameraRenderer, LidarScanner, camera_model
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    seconds: dict[str, float] = {}
+    t0 = time.perf_counter()
+    world = build_world(config)
+    seconds["world"] = time.perf_counter() - t0
+
+    cam = camera_model(config)
+    mounts = sensor_mounts(config)
+    traj = Trajectory(world.route, config, config.seed)
+    times = sensor_times(config)
+    T_wb_cam = traj.poses(times["camera"])
+    T_wc = T_wb_cam @ mounts["T_base_camera"]
+    t0 = time.perf_counter()
+    deposits = place_deposits(world, traj.driven_range(), T_wc, cam, config, np.random.default_rng([config.seed, 2]))
+    world.set_deposits(deposits)
+    seconds["deposits"] = time.perf_counter() - t0
+
+    renderer = CameraRenderer(world, cam, config)
+    scanner = LidarScanner(world, config)
+    T_wb_lid = traj.poses(times["lidar"])
+    T_wb_odo = traj.poses(times["odom"])
+    T_ob_odo = odometry(T_wb_odo, config, config.seed)
+    start = config.start_time_ns
+
+    def ns(t: float) -> int:
+        return start + int(round(t * 1e9))
+
+    events = [(ns(t), 0, k) for k, t in enumerate(times["odom"])]
+    events += [(ns(t), 1, k) for k, t in enumerate(times["lidar"])]
+    events += [(ns(t), 2, k) for k, t in enumerate(times["camera"])]
+    events.sort()
+    seen_frames = {d.id: 0 for d in deposits}
+    max_pixels = {d.id: 0 for d in deposits}
+    lidar_hits = {d.id: 0 for d in deposits}
+    sheet = ContactSheet(n_slots=6, n_frames=len(times["camera"]))
+    render_s = {"camera": 0.0, "lidar": 0.0}
+    bag_dir = out_dir / "bag"
+    with BagRecorder(bag_dir, compress=config.compress) as bag:
+        bag.tf_static(start, [
+            (FRAMES["base"], FRAMES["lidar"], mounts["T_base_lidar"]),
+            (FRAMES["base"], FRAMES["camera"], mounts["T_base_camera"]),
+        ])
+        bar = tqdm(total=len(times["camera"]) + len(times["lidar"]), desc="simulate", unit="frame", disable=not progress)
+        dt = 1.0 / config.odom_rate_hz
+        for stamp, kind, k in events:
+            if kind == 0:
+                kp, kn = max(k - 1, 0), min(k + 1, len(times["odom"]) - 1)
+                for key, T in (("odom", T_ob_odo), ("gt_odom", T_wb_odo)):
+                    step = np.linalg.inv(T[kp]) @ T[kn]
+                    span = max(kn - kp, 1) * dt
+                    bag.odometry(stamp, T[k], step[:3, 3] / span, Rotation.from_matrix(step[:3, :3]).as_rotvec() / span, key=key)
+            elif kind == 1:
+                tic = time.perf_counter()
+                rng = np.random.default_rng([config.seed, 3, k])
+                if config.lidar_rolling:
+                    col_t = times["lidar"][k] + np.arange(config.lidar_columns) / config.lidar_columns / config.lidar_rate_hz
+                    pose = traj.poses(col_t) @ mounts["T_base_lidar"]
+                else:
+                    pose = T_wb_lid[k] @ mounts["T_base_lidar"]
+                scan = scanner.scan(pose, rng)
+                render_s["lidar"] += time.perf_counter() - tic
+                bag.points(stamp, scan.points, scan.intensity)
+                bag.lidar_labels(stamp, scan.labels)
+                for i, c in zip(*np.unique(scan.labels[scan.labels > 0], return_counts=True), strict=True):
+                    lidar_hits[int(i)] += int(c)
+                bar.update()
+            else:
+                tic = time.perf_counter()
+                T = T_wc[k]
+                light = T_wb_cam[k] @ mounts["T_base_light"]
+                axis = light[:3, 0]
+                frame = renderer.render(T, light[:3, 3], axis, np.random.default_rng([config.seed, 4, k]))
+                render_s["camera"] += time.perf_counter() - tic
+                bag.image(stamp, frame.image)
+                bag.labels(stamp, frame.labels)
+                bag.camera_info(stamp, cam)
+                ids, counts = np.unique(frame.labels[frame.labels > 0], return_counts=True)
+                for i, c in zip(ids, counts, strict=True):
+                    seen_frames[int(i)] += 1
+                    max_pixels[int(i)] = max(max_pixels[int(i)], int(c))
+                sheet.offer(k, stamp, frame.image, frame.labels)
+                bar.update()
+        bar.close()
+    seconds.update({f"render_{k}": v for k, v in render_s.items()})
+
+    t0 = time.perf_counter()
+    gt_deposits = []
+    for dep in deposits:
+        entry = deposit_ground_truth(world, dep, config.seed)
+        entry.update({"camera_frames_seen": seen_frames[dep.id], "max_pixels": max_pixels[dep.id], "lidar_points": lidar_hits[dep.id]})
+        gt_deposits.append(entry)
+    s_lo, s_hi = traj.driven_range()
+    gt = {
+        "format": GT_FORMAT,
+        "version": GT_VERSION,
+        "world": world.name,
+        "seed": config.seed,
+        "frame_id": FRAMES["world"],
+        "classes": {str(d.id): d.mineral for d in deposits},
+        "minerals": list(MINERALS),
+        "deposits": gt_deposits,
+        "route": {"length_m": world.route.length, "driven_m": [s_lo, s_hi], "polyline": world.route.xyz[::20].round(3).tolist()},
+        "mounts": {k: v.tolist() for k, v in mounts.items()},
+        "camera": {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "distortion_model": cam.distortion_model, "distortion": cam.distortion.tolist()},
+        "streams": {k: int(v.size) for k, v in times.items()},
+        "mesh": {"vertices": int(world.vertices.shape[0]), "triangles": int(world.triangles.shape[0])},
+    }
+    (out_dir / "ground_truth.json").write_text(json.dumps(gt, indent=1))
+    (out_dir / "sim_config.yaml").write_text(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False))
+    write_preview(out_dir / "preview.png", sheet, world, traj, gt)
+    seconds["ground_truth"] = time.perf_counter() - t0
+    return SimResult(out_dir=out_dir, n_camera=int(times["camera"].size), n_lidar=int(times["lidar"].size), n_odom=int(times["odom"].size), n_deposits=len(deposits), seconds=seconds)

@@ -1,0 +1,295 @@
+"""A simulated mine: triangle mesh + raycasting scene + drivable route + wall deposits.
+
+`World` answers the questions the sensors ask: where does a ray hit (`cast`), is a segment
+blocked (`occluded`), which deposit owns a surface point (`deposit_ids`) and what is its albedo
+(`albedo`). Ground truth geometry of each deposit is measured on dense samples of the same
+surface with the same lookup (`deposit_surface`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from explorer.sim.deposits import Deposit, random_deposit
+from explorer.sim.noise import _hash01, fbm, value_noise
+from explorer.sim.trajectory import Route
+
+ROCK_RGB = np.array([0.36, 0.335, 0.30])
+IRON_RGB = np.array([0.30, 0.105, 0.06])
+MAGNESITE_RGB = np.array([0.90, 0.89, 0.85])
+
+
+class WorldError(ValueError):
+    """The mesh or its route cannot be used as a world."""
+
+
+@dataclass
+class Hits:
+    """Ray hits. t: (N,) metres (inf = miss); prim: (N,) int64 triangle index (-1 = miss);
+    normal: (N, 3) unit, facing the ray origin; points: (N, 3) world metres (NaN = miss)."""
+
+    t: np.ndarray
+    prim: np.ndarray
+    normal: np.ndarray
+    points: np.ndarray
+    uv: np.ndarray  # (N, 2) barycentric coordinates of the hit in its triangle
+
+    @property
+    def valid(self) -> np.ndarray:
+        return np.isfinite(self.t)
+
+
+class World:
+    def __init__(self, name: str, vertices: np.ndarray, triangles: np.ndarray, route: Route, seed: int):
+        self.name = name
+        self.seed = seed
+        self.vertices = np.asarray(vertices, dtype=np.float64)
+        self.triangles = np.asarray(triangles, dtype=np.int32)
+        if self.triangles.ndim != 2 or self.triangles.shape[1] != 3 or self.triangles.shape[0] == 0:
+            raise WorldError(f"world {name!r}: needs a non-empty (T, 3) triangle array, got {self.triangles.shape}")
+        self.route = route
+        legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(self.vertices), o3d.utility.Vector3iVector(self.triangles))
+        legacy.compute_vertex_normals()
+        self.vertex_normals = np.asarray(legacy.vertex_normals).copy()
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)), o3d.core.Tensor(self.triangles.astype(np.uint32)))
+        tri = self.vertices[self.triangles]
+        self.tri_centroids = tri.mean(axis=1)
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        self.tri_areas = 0.5 * np.linalg.norm(cross, axis=1)
+        self.tri_normals = cross / np.maximum(2 * self.tri_areas[:, None], 1e-12)
+        self._tri_tree = cKDTree(self.tri_centroids)
+        # Texture lives on the vertices (about 10 cm apart) and is interpolated at each hit;
+        # only the fine grain is evaluated per hit, so shading does not pay for fractal noise.
+        self.vertex_tone = fbm(self.vertices, 0.6, 3, seed + 401).astype(np.float32)
+        self.vertex_mottle = value_noise(self.vertices, 3.0, seed + 601).astype(np.float32)
+        self._max_tri_radius = float(np.linalg.norm(tri - self.tri_centroids[:, None, :], axis=2).max())
+        self.deposits: list[Deposit] = []
+        self._minerals = np.zeros(1, dtype=np.int8)
+        self.tri_deposit = np.full(self.triangles.shape[0], -1, dtype=np.int64)
+
+    # ---- geometry queries -------------------------------------------------------------
+    def cast(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
+        """Rays (N, 3) origins and unit directions in world -> first hits."""
+        o = np.broadcast_to(np.asarray(origins, dtype=np.float32), np.shape(directions))
+        rays = np.concatenate([o, np.asarray(directions, dtype=np.float32)], axis=1)
+        ans = self.scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))
+        t = ans["t_hit"].numpy().astype(np.float64)
+        prim = ans["primitive_ids"].numpy().astype(np.int64)
+        valid = np.isfinite(t)
+        prim[~valid] = -1
+        uv = ans["primitive_uvs"].numpy().astype(np.float64)
+        normal = np.zeros((t.size, 3))
+        tv = self.triangles[prim[valid]]
+        u, v = uv[valid, 0:1], uv[valid, 1:2]
+        n = (1 - u - v) * self.vertex_normals[tv[:, 0]] + u * self.vertex_normals[tv[:, 1]] + v * self.vertex_normals[tv[:, 2]]
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        d = np.asarray(directions, dtype=np.float64)
+        flip = np.sum(n * d[valid], axis=1) > 0
+        n[flip] *= -1
+        normal[valid] = n
+        pts = np.full((t.size, 3), np.nan)
+        pts[valid] = np.asarray(o, dtype=np.float64)[valid] + t[valid, None] * d[valid]
+        return Hits(t=t, prim=prim, normal=normal, points=pts, uv=uv)
+
+    def occluded(self, origins: np.ndarray, directions: np.ndarray, tfar: np.ndarray) -> np.ndarray:
+        """(N,) bool: something lies on origin + t * direction for 0 < t < tfar."""
+        rays = np.concatenate([np.asarray(origins, dtype=np.float32), np.asarray(directions, dtype=np.float32)], axis=1)
+        tfar_t = np.asarray(tfar, dtype=np.float32)
+        # Open3D takes a scalar tfar; rays are rescaled so that tfar = 1 for every ray.
+        rays[:, 3:] *= tfar_t[:, None]
+        occ = self.scene.test_occlusions(o3d.core.Tensor(np.ascontiguousarray(rays)), tnear=1e-4, tfar=1.0)
+        return occ.numpy().astype(bool)
+
+    # ---- deposits ---------------------------------------------------------------------
+    def set_deposits(self, deposits: list[Deposit]) -> None:
+        """Install deposits and index which triangles may carry each (ids must be 1..N)."""
+        self.deposits = list(deposits)
+        if sorted(d.id for d in self.deposits) != list(range(1, len(self.deposits) + 1)):
+            raise ValueError("deposit ids must be 1..N")
+        # id -> mineral code (0 rock, 1 iron, 2 magnesite) for vectorised shading.
+        self._minerals = np.zeros(len(self.deposits) + 1, dtype=np.int8)
+        for d in self.deposits:
+            self._minerals[d.id] = 1 if d.mineral == "iron" else 2
+        self.tri_deposit[:] = -1
+        for index, dep in enumerate(self.deposits):
+            cand = np.asarray(self._tri_tree.query_ball_point(dep.center, dep.bound_radius + self._max_tri_radius), dtype=np.int64)
+            if cand.size:
+                keep = np.abs((self.tri_centroids[cand] - dep.center) @ dep.normal) <= dep.depth_tol + self._max_tri_radius
+                self.tri_deposit[cand[keep]] = index
+
+    def deposit_ids(self, points: np.ndarray, prim: np.ndarray) -> np.ndarray:
+        """Surface points (N, 3) with their triangle indices (N,) -> deposit ids (N,) int32, 0 = rock."""
+        out = np.zeros(points.shape[0], dtype=np.int32)
+        ok = prim >= 0
+        cand = np.full(points.shape[0], -1, dtype=np.int64)
+        cand[ok] = self.tri_deposit[prim[ok]]
+        for index in np.unique(cand[cand >= 0]):
+            sel = np.flatnonzero(cand == index)
+            dep = self.deposits[index]
+            out[sel[dep.contains(points[sel])]] = dep.id
+        return out
+
+    def _interp(self, attr: np.ndarray, prim: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        tv = self.triangles[prim]
+        u, v = uv[:, 0], uv[:, 1]
+        return (1 - u - v) * attr[tv[:, 0]] + u * attr[tv[:, 1]] + v * attr[tv[:, 2]]
+
+    def albedo(self, points: np.ndarray, ids: np.ndarray, prim: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """Diffuse RGB albedo (N, 3) in [0, 1] of surface hits: points (N, 3) world metres,
+        deposit ids (N,), triangle indices (N,) and barycentric uv (N, 2) from `cast`."""
+        n = points.shape[0]
+        out = np.empty((n, 3))
+        if n == 0:
+            return out
+        tone = self._interp(self.vertex_tone, prim, uv)
+        mottle = self._interp(self.vertex_mottle, prim, uv)
+        # Grain: one hash per 1.5 cm cell, no interpolation (crystals are sharp-edged).
+        cell = np.floor(points / 0.015).astype(np.int64)
+        grain = _hash01(cell[:, 0], cell[:, 1], cell[:, 2], self.seed + 501) * 2.0 - 1.0
+        rock = ids == 0
+        if rock.any():
+            tr = tone[rock]
+            strata = np.sin(points[rock, 2] * 3.1 + 2.0 * tr)
+            f = 1.0 + 0.22 * tr + 0.08 * strata + 0.06 * mottle[rock] + 0.07 * grain[rock]
+            tint = np.stack([1.0 + 0.05 * tr, np.ones_like(tr), 1.0 - 0.06 * tr], axis=1)
+            out[rock] = ROCK_RGB[None, :] * f[:, None] * tint
+        if self.deposits and (~rock).any():
+            kind = self._minerals[ids]
+            iron = kind == 1
+            mag = kind == 2
+            if iron.any():
+                f = 1.0 + 0.18 * mottle[iron] + 0.08 * grain[iron]
+                out[iron] = IRON_RGB[None, :] * f[:, None]
+            if mag.any():
+                f = 1.0 - 0.06 * np.abs(mottle[mag]) + 0.03 * grain[mag]
+                out[mag] = MAGNESITE_RGB[None, :] * f[:, None]
+        return np.clip(out, 0.0, 1.0)
+
+    def specular(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-point Blinn-Phong (strength, exponent): damp rock is slightly glossy, magnesite more."""
+        ks = np.full(ids.shape[0], 0.06)
+        ex = np.full(ids.shape[0], 18.0)
+        if self.deposits:
+            kind = self._minerals[ids]
+            ks[kind == 2] = 0.18
+            ex[kind == 2] = 30.0
+            ks[kind == 1] = 0.12
+            ex[kind == 1] = 40.0
+        return ks, ex
+
+    def deposit_surface(self, dep: Deposit, rng: np.random.Generator, spacing: float = 0.015) -> tuple[np.ndarray, float]:
+        """Uniform samples of the deposit's surface: points (M, 3) world metres and its area m^2
+        (Monte Carlo over the candidate triangles, about one sample per spacing^2)."""
+        cand = np.asarray(self._tri_tree.query_ball_point(dep.center, dep.bound_radius + self._max_tri_radius), dtype=np.int64)
+        if cand.size == 0:
+            return np.zeros((0, 3)), 0.0
+        areas = self.tri_areas[cand]
+        counts = np.maximum(np.ceil(areas / spacing**2).astype(np.int64), 1)
+        tri_idx = np.repeat(cand, counts)
+        r1 = np.sqrt(rng.random(tri_idx.size))
+        r2 = rng.random(tri_idx.size)
+        tri = self.vertices[self.triangles[tri_idx]]
+        pts = (1 - r1)[:, None] * tri[:, 0] + (r1 * (1 - r2))[:, None] * tri[:, 1] + (r1 * r2)[:, None] * tri[:, 2]
+        inside = dep.contains(pts)
+        weight = np.repeat(areas / counts, counts)
+        return pts[inside], float(weight[inside].sum())
+
+
+def place_deposits(
+    world: World,
+    s_range: tuple[float, float],
+    camera_poses: np.ndarray,
+    camera,
+    config,
+    rng: np.random.Generator,
+    up: np.ndarray = np.array([0.0, 0.0, 1.0]),
+) -> list[Deposit]:
+    """Deposits on the walls beside the driven part of the route.
+
+    Candidates are spread along arc lengths s_range (+4 m ahead, which the camera sees at the
+    end); each is the wall hit of a sideways ray at a random height. A candidate is kept when it
+    overlaps no other, covers at least 40 % of its nominal area on the real wall (junction
+    openings and corners reject it), and some camera pose (T_world_camera, (F, 4, 4)) sees its
+    centre unoccluded within `deposit_max_view_m`. Ids are 1..N in route order.
+    """
+    route = world.route
+    s0 = max(s_range[0] + 1.0, 0.5)
+    s1 = min(s_range[1] + 4.0, route.length - 0.5)
+    if s1 <= s0:
+        return []
+    n_cand = max(int(np.ceil((s1 - s0) / 10.0 * config.deposits_per_10m)), 1)
+    base = np.linspace(s0, s1, n_cand + 2)[1:-1]
+    jitter = rng.uniform(-0.35, 0.35, size=n_cand) * (s1 - s0) / (n_cand + 1)
+    ranges = {"vein_length_m": config.vein_length_m, "vein_width_m": config.vein_width_m, "patch_size_m": config.patch_size_m}
+    cam_R = camera_poses[:, :3, :3]
+    cam_t = camera_poses[:, :3, 3]
+    accepted: list[Deposit] = []
+    for s in np.sort(base + jitter):
+        mineral = "iron" if rng.random() < config.iron_fraction else "magnesite"
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        if mineral == "iron":
+            height = rng.uniform(0.8, min(2.0, config.wall_height_m))
+        else:
+            height = rng.uniform(0.6, min(2.0, config.wall_height_m))
+        tang = route.tangent(np.array([s]))[0]
+        left = np.cross(up, tang)
+        left /= np.linalg.norm(left)
+        origin = route.at(np.array([s]))[0] + up * height
+        hit = world.cast(origin[None, :], (side * left)[None, :])
+        if not hit.valid[0] or not (0.6 <= hit.t[0] <= config.drift_width_m * 1.5):
+            continue
+        centre = hit.points[0]
+        near = world._tri_tree.query_ball_point(centre, 0.4)
+        n = world.tri_normals[near].mean(axis=0) if near else hit.normal[0]
+        n = n / max(np.linalg.norm(n), 1e-9)
+        if n @ (-side * left) < 0:
+            n = -n
+        if abs(n @ up) > 0.5:  # a floor or roof hit: not a wall
+            continue
+        ranges["max_dip"] = float(np.arcsin(np.clip((height - 0.35) / (config.vein_length_m[1] / 2), 0.0, 1.0)))
+        dep = random_deposit(rng, mineral, centre, n, up, tang, ranges)
+        if mineral == "iron":
+            # Keep the whole vein between floor and roof: shorten it if its dip would leave the wall.
+            vert = abs(dep.t1 @ up) * dep.length / 2
+            room = min(height - 0.3, config.wall_height_m + 0.6 - height)
+            if vert > room:
+                dep.length = max(config.vein_length_m[0], 2 * room / max(abs(dep.t1 @ up), 1e-6))
+                if abs(dep.t1 @ up) * dep.length / 2 > room:
+                    continue
+        else:
+            dep.radius = min(dep.radius, max((height - 0.3) / 1.5, 0.15))
+        if any(np.linalg.norm(dep.center - o.center) < dep.bound_radius + o.bound_radius + 0.15 for o in accepted):
+            continue
+        if not _seen(world, dep, cam_R, cam_t, camera, config.deposit_max_view_m):
+            continue
+        nominal = dep.length * dep.width if mineral == "iron" else np.pi * dep.radius**2 * dep.aspect
+        _, area = world.deposit_surface(dep, np.random.default_rng([world.seed, 99, len(accepted)]), spacing=0.03)
+        if area < 0.4 * nominal:
+            continue
+        accepted.append(dep)
+    for k, dep in enumerate(accepted, start=1):
+        dep.id = k
+    return accepted
+
+
+def _seen(world: World, dep: Deposit, cam_R: np.ndarray, cam_t: np.ndarray, camera, max_view: float) -> bool:
+    """Some camera pose sees the deposit centre: in front, inside the image, close, unoccluded."""
+    rel = dep.center[None, :] - cam_t
+    dist = np.linalg.norm(rel, axis=1)
+    pc = np.einsum("fji,fj->fi", cam_R, rel)  # R^T (c - t): centre in each camera frame
+    uv, front = camera.project(pc)
+    ok = front & (dist < max_view) & (dist > 0.5)
+    ok &= (uv[:, 0] > 8) & (uv[:, 0] < camera.width - 8) & (uv[:, 1] > 8) & (uv[:, 1] < camera.height - 8)
+    # The view must not be at grazing incidence: a wall seen edge-on shows no deposit.
+    ok &= (-(rel / np.maximum(dist[:, None], 1e-9)) @ dep.normal) > 0.25
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return False
+    d = rel[idx] / dist[idx, None]
+    blocked = world.occluded(cam_t[idx], d, dist[idx] - 0.05)
+    return bool((~blocked).any())
