@@ -207,7 +207,8 @@ def place_deposits(
     camera,
     config,
     rng: np.random.Generator,
-    up: np.ndarray = np.array([0.0, 0.0, 1.0]),
+    up: np.ndarray | None = None,
+    tries: int = 3,
 ) -> list[Deposit]:
     """Deposits on the walls beside the driven part of the route.
 
@@ -217,9 +218,12 @@ def place_deposits(
     openings and corners reject it), and some camera pose (T_world_camera, (F, 4, 4)) sees its
     centre unoccluded within `deposit_max_view_m`. Ids are 1..N in route order.
     """
+    up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, dtype=np.float64)
     route = world.route
-    s0 = max(s_range[0] + 1.0, 0.5)
-    s1 = min(s_range[1] + 4.0, route.length - 0.5)
+    # The camera looks ahead: a deposit beside the start is never in view, one up to ~6 m
+    # beyond the end of the drive is.
+    s0 = max(s_range[0] + 2.5, 0.5)
+    s1 = min(s_range[1] + 6.0, route.length - 0.5)
     if s1 <= s0:
         return []
     n_cand = max(int(np.ceil((s1 - s0) / 10.0 * config.deposits_per_10m)), 1)
@@ -230,51 +234,61 @@ def place_deposits(
     cam_t = camera_poses[:, :3, 3]
     accepted: list[Deposit] = []
     for s in np.sort(base + jitter):
-        mineral = "iron" if rng.random() < config.iron_fraction else "magnesite"
-        side = 1.0 if rng.random() < 0.5 else -1.0
-        if mineral == "iron":
-            height = rng.uniform(0.8, min(2.0, config.wall_height_m))
-        else:
-            height = rng.uniform(0.6, min(2.0, config.wall_height_m))
-        tang = route.tangent(np.array([s]))[0]
-        left = np.cross(up, tang)
-        left /= np.linalg.norm(left)
-        origin = route.at(np.array([s]))[0] + up * height
-        hit = world.cast(origin[None, :], (side * left)[None, :])
-        if not hit.valid[0] or not (0.6 <= hit.t[0] <= config.drift_width_m * 1.5):
-            continue
-        centre = hit.points[0]
-        near = world._tri_tree.query_ball_point(centre, 0.4)
-        n = world.tri_normals[near].mean(axis=0) if near else hit.normal[0]
-        n = n / max(np.linalg.norm(n), 1e-9)
-        if n @ (-side * left) < 0:
-            n = -n
-        if abs(n @ up) > 0.5:  # a floor or roof hit: not a wall
-            continue
-        ranges["max_dip"] = float(np.arcsin(np.clip((height - 0.35) / (config.vein_length_m[1] / 2), 0.0, 1.0)))
-        dep = random_deposit(rng, mineral, centre, n, up, tang, ranges)
-        if mineral == "iron":
-            # Keep the whole vein between floor and roof: shorten it if its dip would leave the wall.
-            vert = abs(dep.t1 @ up) * dep.length / 2
-            room = min(height - 0.3, config.wall_height_m + 0.6 - height)
-            if vert > room:
-                dep.length = max(config.vein_length_m[0], 2 * room / max(abs(dep.t1 @ up), 1e-6))
-                if abs(dep.t1 @ up) * dep.length / 2 > room:
-                    continue
-        else:
-            dep.radius = min(dep.radius, max((height - 0.3) / 1.5, 0.15))
-        if any(np.linalg.norm(dep.center - o.center) < dep.bound_radius + o.bound_radius + 0.15 for o in accepted):
-            continue
-        if not _seen(world, dep, cam_R, cam_t, camera, config.deposit_max_view_m):
-            continue
-        nominal = dep.length * dep.width if mineral == "iron" else np.pi * dep.radius**2 * dep.aspect
-        _, area = world.deposit_surface(dep, np.random.default_rng([world.seed, 99, len(accepted)]), spacing=0.03)
-        if area < 0.4 * nominal:
-            continue
-        accepted.append(dep)
+        for _ in range(tries):
+            dep = _candidate(world, s, accepted, cam_R, cam_t, camera, config, rng, up, ranges)
+            if dep is not None:
+                accepted.append(dep)
+                break
     for k, dep in enumerate(accepted, start=1):
         dep.id = k
     return accepted
+
+
+def _candidate(world, s, accepted, cam_R, cam_t, camera, config, rng, up, ranges):
+    """One random deposit at arc length s, or None when it fails a placement rule."""
+    route = world.route
+    mineral = "iron" if rng.random() < config.iron_fraction else "magnesite"
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    if mineral == "iron":
+        height = rng.uniform(0.8, min(2.0, config.wall_height_m))
+    else:
+        height = rng.uniform(0.6, min(2.0, config.wall_height_m))
+    tang = route.tangent(np.array([s]))[0]
+    left = np.cross(up, tang)
+    left /= np.linalg.norm(left)
+    origin = route.at(np.array([s]))[0] + up * height
+    hit = world.cast(origin[None, :], (side * left)[None, :])
+    if not hit.valid[0] or not (0.6 <= hit.t[0] <= config.drift_width_m * 1.5):
+        return None
+    centre = hit.points[0]
+    near = world._tri_tree.query_ball_point(centre, 0.4)
+    n = world.tri_normals[near].mean(axis=0) if near else hit.normal[0]
+    n = n / max(np.linalg.norm(n), 1e-9)
+    if n @ (-side * left) < 0:
+        n = -n
+    if abs(n @ up) > 0.5:  # a floor or roof hit: not a wall
+        return None
+    ranges["max_dip"] = float(np.arcsin(np.clip((height - 0.35) / (config.vein_length_m[1] / 2), 0.0, 1.0)))
+    dep = random_deposit(rng, mineral, centre, n, up, tang, ranges)
+    if mineral == "iron":
+        # Keep the whole vein between floor and roof: shorten it if its dip would leave the wall.
+        vert = abs(dep.t1 @ up) * dep.length / 2
+        room = min(height - 0.3, config.wall_height_m + 0.6 - height)
+        if vert > room:
+            dep.length = max(config.vein_length_m[0], 2 * room / max(abs(dep.t1 @ up), 1e-6))
+            if abs(dep.t1 @ up) * dep.length / 2 > room:
+                return None
+    else:
+        dep.radius = min(dep.radius, max((height - 0.3) / 1.5, 0.15))
+    if any(np.linalg.norm(dep.center - o.center) < dep.bound_radius + o.bound_radius + 0.15 for o in accepted):
+        return None
+    if not _seen(world, dep, cam_R, cam_t, camera, config.deposit_max_view_m):
+        return None
+    nominal = dep.length * dep.width if mineral == "iron" else np.pi * dep.radius**2 * dep.aspect
+    _, area = world.deposit_surface(dep, np.random.default_rng([world.seed, 99, len(accepted)]), spacing=0.03)
+    if area < 0.4 * nominal:
+        return None
+    return dep
 
 
 def _seen(world: World, dep: Deposit, cam_R: np.ndarray, cam_t: np.ndarray, camera, max_view: float) -> bool:

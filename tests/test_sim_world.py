@@ -1,0 +1,115 @@
+"""World, deposit and determinism tests of the simulator (small, fast configurations)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from sim_helpers import raw_messages, short_config
+
+from explorer.sim.config import SimConfig
+from explorer.sim.deposits import Deposit
+from explorer.sim.layout import LayoutError, procedural_layout
+from explorer.sim.run import build_world, simulate
+
+
+@pytest.fixture(scope="module")
+def world():
+    return build_world(short_config())
+
+
+def test_layout_has_junctions_and_length():
+    cfg = SimConfig()
+    drifts = procedural_layout(cfg, np.random.default_rng([0, 1]))
+    assert len(drifts) == cfg.n_junctions + 1
+    total = sum(np.linalg.norm(np.diff(d, axis=0), axis=1).sum() for d in drifts)
+    assert total == pytest.approx(cfg.total_length_m, rel=0.02)
+    for branch in drifts[1:]:
+        # A junction: the branch starts on the main drift.
+        assert np.linalg.norm(drifts[0] - branch[0], axis=1).min() < 1e-9
+
+
+def test_layout_rejects_impossible_junction():
+    with pytest.raises(LayoutError):
+        procedural_layout(SimConfig(total_length_m=20.0, first_junction_m=15.0), np.random.default_rng(0))
+
+
+def test_cross_section_and_rough_walls(world):
+    route = world.route
+    s = np.linspace(1.0, 5.0, 40)  # before the first junction at 6 m
+    pts = route.at(s)
+    tang = route.tangent(s)
+    left = np.stack([-tang[:, 1], tang[:, 0], np.zeros_like(s)], axis=1)
+    up = np.tile([0.0, 0.0, 1.0], (s.size, 1))
+    o = pts + up * 1.0
+    width = world.cast(o, left).t + world.cast(o, -left).t
+    height = world.cast(pts + up * 0.2, up).t + 0.2
+    assert np.median(width) == pytest.approx(4.0, abs=0.4)
+    assert np.median(height) == pytest.approx(3.5, abs=0.35)
+    # Not a smooth tube: the wall distance varies along the drift by centimetres to decimetres.
+    assert 0.02 < np.std(world.cast(o, left).t) < 0.4
+
+
+def test_mesh_is_closed_around_the_robot(world):
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(2000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = world.route.at(np.array([3.0]))[0] + [0, 0, 1.2]
+    hits = world.cast(np.broadcast_to(o, d.shape), d)
+    assert hits.valid.mean() > 0.98  # only rays along the drift axis may escape far
+
+
+def test_deposit_contains_vein_and_patch():
+    c = np.zeros(3)
+    vein = Deposit(id=1, mineral="iron", center=c, normal=np.array([0, -1.0, 0]), t1=np.array([1.0, 0, 0]), t2=np.array([0, 0, 1.0]), length=3.0, width=0.2)
+    pts = np.array([[0, 0, 0], [1.4, 0, 0.05], [1.6, 0, 0], [0, 0, 0.15], [0, 0.6, 0]])
+    np.testing.assert_array_equal(vein.contains(pts), [True, True, False, False, False])
+    patch = Deposit(id=2, mineral="magnesite", center=c, normal=np.array([0, -1.0, 0]), t1=np.array([1.0, 0, 0]), t2=np.array([0, 0, 1.0]), radius=0.5, harmonics=np.zeros((3, 2)))
+    np.testing.assert_array_equal(patch.contains(np.array([[0.4, 0, 0], [0.6, 0, 0], [0, 0.1, 0.3]])), [True, False, True])
+
+
+def test_label_lookup_agrees_with_shape(world):
+    from explorer.sim.run import sensor_mounts, sensor_times
+    from explorer.sim.sensors import camera_model
+    from explorer.sim.trajectory import Trajectory
+    from explorer.sim.world import place_deposits
+
+    cfg = short_config()
+    traj = Trajectory(world.route, cfg, cfg.seed)
+    T_wc = traj.poses(sensor_times(cfg)["camera"]) @ sensor_mounts(cfg)["T_base_camera"]
+    deps = place_deposits(world, traj.driven_range(), T_wc, camera_model(cfg), cfg, np.random.default_rng([cfg.seed, 2]))
+    world.set_deposits(deps)
+    assert len(deps) >= 2
+    for dep in deps:
+        pts, area = world.deposit_surface(dep, np.random.default_rng(1), spacing=0.02)
+        assert area > 0.02 and pts.shape[0] > 20
+        # Rays aimed at the deposit's surface samples from the drift get its id back.
+        sample = pts[np.random.default_rng(2).choice(pts.shape[0], size=min(300, pts.shape[0]), replace=False)]
+        origin = sample + dep.normal * 1.0
+        d = sample - origin
+        dist = np.linalg.norm(d, axis=1)
+        hits = world.cast(origin, d / dist[:, None])
+        ids = world.deposit_ids(hits.points, hits.prim)
+        close = np.abs(hits.t - dist) < 0.01
+        assert close.mean() > 0.8 and (ids[close] == dep.id).mean() > 0.97
+
+
+def _tiny(seed: int) -> SimConfig:
+    return short_config(seed=seed, duration_s=0.35, camera_width=96, camera_height=72, lidar_columns=256, lidar_beams=16, total_length_m=30.0)
+
+
+def test_same_seed_identical_and_different_seed_differs(tmp_path):
+    a = simulate(_tiny(5), tmp_path / "a", progress=False)
+    b = simulate(_tiny(5), tmp_path / "b", progress=False)
+    c = simulate(_tiny(6), tmp_path / "c", progress=False)
+    ma, mb, mc = (raw_messages(r.out_dir / "bag") for r in (a, b, c))
+    assert len(ma) == len(mb) > 10
+    assert ma == mb
+    assert (tmp_path / "a" / "ground_truth.json").read_bytes() == (tmp_path / "b" / "ground_truth.json").read_bytes()
+    gta = json.loads((tmp_path / "a" / "ground_truth.json").read_text())
+    gtc = json.loads((tmp_path / "c" / "ground_truth.json").read_text())
+    assert gta["route"]["polyline"] != gtc["route"]["polyline"]
+    images_a = [raw for topic, _, raw in ma if topic == "/camera/image_raw"]
+    images_c = [raw for topic, _, raw in mc if topic == "/camera/image_raw"]
+    assert images_a[0] != images_c[0]
