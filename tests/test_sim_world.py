@@ -113,3 +113,37 @@ def test_same_seed_identical_and_different_seed_differs(tmp_path):
     images_a = [raw for topic, _, raw in ma if topic == "/camera/image_raw"]
     images_c = [raw for topic, _, raw in mc if topic == "/camera/image_raw"]
     assert images_a[0] != images_c[0]
+
+
+def test_gm_kum_route_found_and_recorded(tmp_path):
+    from explorer.datasets import load_ground_truth
+    from explorer.sim.run import GM_KUM_PATH
+
+    if not GM_KUM_PATH.exists():
+        pytest.skip(f"{GM_KUM_PATH} not present (needs ../shared/data)")
+    cfg = short_config(world="gm-kum", duration_s=1.5, camera_width=160, camera_height=120, lidar_columns=512)
+    world = build_world(cfg)
+    assert world.route.length > 50.0
+    s = np.linspace(0, world.route.length, 60)
+    p = world.route.at(s)
+    up = np.tile([0.0, 0.0, 1.0], (s.size, 1))
+    # The route runs on the floor with headroom: a ray down from 1 m finds the floor about 1 m
+    # below, a ray up finds the roof more than 1 m above.
+    down = world.cast(p + up, -up).t
+    assert np.median(np.abs(down - 1.0)) < 0.2
+    assert np.median(world.cast(p + up, up).t) > 1.0
+    simulate(cfg, tmp_path / "gm", progress=False)
+    gt = load_ground_truth(tmp_path / "gm")
+    assert gt.world == "gm-kum" and len(gt.deposits) >= 1
+    assert all(d.extra["camera_frames_seen"] >= 1 for d in gt.deposits)
+
+
+def test_user_mesh_errors_are_clear(tmp_path):
+    from explorer.sim.meshworld import load_mesh_world
+    from explorer.sim.world import WorldError
+
+    with pytest.raises(WorldError, match="does not exist"):
+        load_mesh_world(tmp_path / "none.stl", SimConfig())
+    (tmp_path / "x.txt").write_text("x")
+    with pytest.raises(WorldError, match="unsupported"):
+        load_mesh_world(tmp_path / "x.txt", SimConfig())
