@@ -21,7 +21,7 @@ class SimConfig(BaseModel):
 
     seed: int = Field(0, ge=0, description="seeds every random choice (numpy default_rng)")
     world: str = Field("procedural", description="procedural | gm-kum | path to an STL/OBJ/PLY mesh (metres, z up)")
-    duration_s: float = Field(30.0, gt=0.0, description="recorded time, seconds")
+    duration_s: float = Field(20.0, gt=0.0, description="recorded time, seconds; 20 s renders in about 2 min on 2 cores")
 
     # Procedural mine.
     total_length_m: float = Field(150.0, gt=10.0, description="summed centreline length of all drifts")
@@ -35,7 +35,7 @@ class SimConfig(BaseModel):
     floor_roughness_m: float = Field(0.03, ge=0.0)
 
     # Deposits.
-    deposits_per_10m: float = Field(1.6, gt=0.0, description="deposit candidates per 10 m of driven path")
+    deposits_per_10m: float = Field(4.0, gt=0.0, description="deposit candidates per 10 m of driven path")
     iron_fraction: float = Field(0.5, ge=0.0, le=1.0)
     vein_length_m: tuple[float, float] = (2.0, 6.0)
     vein_width_m: tuple[float, float] = (0.05, 0.30)

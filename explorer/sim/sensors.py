@@ -40,54 +40,57 @@ class CameraRenderer:
         self.world = world
         self.camera = camera
         self.config = config
-        self.rays_cam = camera.pixel_rays().reshape(-1, 3)  # (H*W, 3), solved once
+        self.rays_cam = camera.pixel_rays().reshape(-1, 3).astype(np.float32)  # (H*W, 3), solved once
 
     def render(self, T_world_camera: np.ndarray, light_pos: np.ndarray, light_axis: np.ndarray, rng: np.random.Generator) -> CameraRender:
         """Render one frame. T_world_camera: (4, 4) optical-frame pose; light_pos (3,) and unit
         light_axis (3,) in world. rng drives the sensor noise."""
         c = self.config
         H, W = self.camera.height, self.camera.width
-        R, o = T_world_camera[:3, :3], T_world_camera[:3, 3]
+        R, o = T_world_camera[:3, :3].astype(np.float32), T_world_camera[:3, 3]
         dirs = self.rays_cam @ R.T
         hits = self.world.cast(o[None, :], dirs)
         valid = hits.valid
         ids = np.zeros(H * W, dtype=np.int32)
-        radiance = np.zeros((H * W, 3))
+        haze_rgb = np.array([0.95, 0.92, 0.86], dtype=np.float32)
+        glow = np.float32(0.05 * c.headlight_power / 6.0)
+        radiance = np.empty((H * W, 3), dtype=np.float32)
+        radiance[:] = glow * (1 - np.exp(-c.haze_per_m * 8.0)) * haze_rgb
         idx = np.flatnonzero(valid)
         if idx.size:
             p = hits.points[idx]
             n = hits.normal[idx]
             ids[idx] = self.world.deposit_ids(p, hits.prim[idx])
-            alb = self.world.albedo(p, ids[idx], hits.prim[idx], hits.uv[idx])
-            to_l = light_pos[None, :] - p
-            dist_l = np.linalg.norm(to_l, axis=1)
+            alb = self.world.albedo(p, ids[idx], hits.prim[idx], hits.uv[idx]).astype(np.float32)
+            to_l = (light_pos[None, :] - p).astype(np.float32)
+            dist_l = np.sqrt(np.einsum("ij,ij->i", to_l, to_l))
             ldir = to_l / dist_l[:, None]
-            cos_i = np.clip(np.sum(n * ldir, axis=1), 0.0, 1.0)
-            cone = np.clip(-(ldir @ light_axis), 0.0, 1.0) ** c.headlight_cone_exponent
-            lit = cos_i > 0
+            cos_i = np.clip(np.einsum("ij,ij->i", n, ldir), 0.0, 1.0)
+            cone = np.clip(-(ldir @ light_axis.astype(np.float32)), 0.0, 1.0) ** np.float32(c.headlight_cone_exponent)
+            lit = np.flatnonzero(cos_i > 0)
             # Shadow rays start off the surface so they do not hit their own triangle.
-            start = p[lit] + n[lit] * 0.01
             shadow = np.zeros(idx.size, dtype=bool)
-            shadow[lit] = self.world.occluded(start, ldir[lit], dist_l[lit] - 0.02)
-            irr = c.headlight_power * cone * cos_i / np.maximum(dist_l, 0.2) ** 2 * (~shadow)
-            view = -dirs[idx]
-            half = ldir + view
-            half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-9)
+            shadow[lit] = self.world.occluded(p[lit] + n[lit] * 0.01, ldir[lit], dist_l[lit] - 0.02)
+            irr = np.float32(c.headlight_power) * cone * cos_i / np.maximum(dist_l, 0.2) ** 2
+            irr[shadow] = 0.0
+            half = ldir - dirs[idx]
+            half /= np.maximum(np.sqrt(np.einsum("ij,ij->i", half, half)), 1e-9)[:, None]
             ks, ex = self.world.specular(ids[idx])
-            spec = ks * np.clip(np.sum(n * half, axis=1), 0.0, 1.0) ** ex * irr
+            nh = np.einsum("ij,ij->i", n, half)
+            spec = np.zeros(idx.size, dtype=np.float32)
+            # Highlights are negligible below n.h = 0.8 for these exponents: skip the pow there.
+            sel = np.flatnonzero(nh > 0.8)
+            spec[sel] = ks[sel] * nh[sel] ** ex[sel] * irr[sel]
             rad = alb * irr[:, None] + spec[:, None]
             # Dust: extinction along the view ray, and back-scattered headlight that grows
             # with path length but saturates (the beam is lost deep into the haze).
-            t_cam = hits.t[idx]
-            trans = np.exp(-c.haze_per_m * t_cam)
-            airlight = 0.05 * c.headlight_power / 6.0 * (1 - np.exp(-c.haze_per_m * np.minimum(t_cam, 8.0)))
-            radiance[idx] = rad * trans[:, None] + airlight[:, None] * np.array([0.95, 0.92, 0.86])
-        if (~valid).any():
-            radiance[~valid] = 0.05 * c.headlight_power / 6.0 * (1 - np.exp(-c.haze_per_m * 8.0)) * np.array([0.95, 0.92, 0.86])
-        x = radiance * c.exposure
-        tone = 1.0 - np.exp(-x)  # soft shoulder, then display gamma
-        tone = tone ** (1 / 2.2)
-        noise = rng.normal(0.0, 1.0, size=tone.shape) * (c.pixel_noise * (0.5 + np.sqrt(np.clip(tone, 0, 1))))
+            t_cam = hits.t[idx].astype(np.float32)
+            trans = np.exp(-np.float32(c.haze_per_m) * t_cam)
+            airlight = glow * (1 - np.exp(-np.float32(c.haze_per_m) * np.minimum(t_cam, 8.0)))
+            radiance[idx] = rad * trans[:, None] + airlight[:, None] * haze_rgb
+        x = radiance * np.float32(c.exposure)
+        tone = (1.0 - np.exp(-x)) ** np.float32(1 / 2.2)  # soft shoulder, then display gamma
+        noise = rng.standard_normal(size=tone.shape, dtype=np.float32) * (np.float32(c.pixel_noise) * (0.5 + np.sqrt(tone)))
         img = np.clip((tone + noise) * 255.0 + 0.5, 0, 255).astype(np.uint8)
         return CameraRender(image=img.reshape(H, W, 3), labels=ids.reshape(H, W))
 

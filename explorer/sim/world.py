@@ -54,7 +54,7 @@ class World:
         self.route = route
         legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(self.vertices), o3d.utility.Vector3iVector(self.triangles))
         legacy.compute_vertex_normals()
-        self.vertex_normals = np.asarray(legacy.vertex_normals).copy()
+        self.vertex_normals = np.asarray(legacy.vertex_normals).astype(np.float32)
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)), o3d.core.Tensor(self.triangles.astype(np.uint32)))
         tri = self.vertices[self.triangles]
@@ -75,25 +75,28 @@ class World:
     # ---- geometry queries -------------------------------------------------------------
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
         """Rays (N, 3) origins and unit directions in world -> first hits."""
-        o = np.broadcast_to(np.asarray(origins, dtype=np.float32), np.shape(directions))
-        rays = np.concatenate([o, np.asarray(directions, dtype=np.float32)], axis=1)
-        ans = self.scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))
-        t = ans["t_hit"].numpy().astype(np.float64)
+        d = np.asarray(directions, dtype=np.float32)
+        o = np.broadcast_to(np.asarray(origins, dtype=np.float32), d.shape)
+        ans = self.scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(np.concatenate([o, d], axis=1))))
+        t = ans["t_hit"].numpy()
         prim = ans["primitive_ids"].numpy().astype(np.int64)
         valid = np.isfinite(t)
         prim[~valid] = -1
-        uv = ans["primitive_uvs"].numpy().astype(np.float64)
-        normal = np.zeros((t.size, 3))
-        tv = self.triangles[prim[valid]]
-        u, v = uv[valid, 0:1], uv[valid, 1:2]
-        n = (1 - u - v) * self.vertex_normals[tv[:, 0]] + u * self.vertex_normals[tv[:, 1]] + v * self.vertex_normals[tv[:, 2]]
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        d = np.asarray(directions, dtype=np.float64)
-        flip = np.sum(n * d[valid], axis=1) > 0
+        uv = ans["primitive_uvs"].numpy()
+        normal = np.zeros((t.size, 3), dtype=np.float32)
+        vi = np.flatnonzero(valid)
+        tv = self.triangles[prim[vi]]
+        u, v = uv[vi, 0:1], uv[vi, 1:2]
+        vn = self.vertex_normals
+        n = (1 - u - v) * vn[tv[:, 0]] + u * vn[tv[:, 1]] + v * vn[tv[:, 2]]
+        n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
+        flip = np.einsum("ij,ij->i", n, d[vi]) > 0
         n[flip] *= -1
-        normal[valid] = n
+        normal[vi] = n
+        # Hit points in float64: world coordinates reach ~100 m, where float32 keeps ~10 um.
         pts = np.full((t.size, 3), np.nan)
-        pts[valid] = np.asarray(o, dtype=np.float64)[valid] + t[valid, None] * d[valid]
+        pts[vi] = o[vi].astype(np.float64) + t[vi, None].astype(np.float64) * d[vi]
+        t = t.astype(np.float64)
         return Hits(t=t, prim=prim, normal=normal, points=pts, uv=uv)
 
     def occluded(self, origins: np.ndarray, directions: np.ndarray, tfar: np.ndarray) -> np.ndarray:
