@@ -172,3 +172,50 @@ def evaluate(
 
     metrics, table = evaluate_run(run_dir, truth, gate_m)
     typer.echo(table)
+@app.command("sim")
+def sim(
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder: bag/, ground_truth.json, preview.png")],
+    world: Annotated[str, typer.Option("--world", help="procedural | gm-kum | path to an STL/OBJ/PLY mine mesh")] = "procedural",
+    seed: Annotated[int, typer.Option("--seed", help="random seed")] = 0,
+    duration: Annotated[float | None, typer.Option("--duration", help="recorded seconds (default: SimConfig.duration_s)")] = None,
+    sim_config: Annotated[Path | None, typer.Option("--sim-config", help="YAML file of SimConfig fields", exists=True, dir_okay=False)] = None,
+    set_: SetOption = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
+) -> None:
+    """Simulate a mine drive and record it as a rosbag2 (MCAP) with ground truth."""
+    import yaml
+
+    from explorer.config import parse_override
+    from explorer.sim.config import SimConfig
+    from explorer.sim.run import simulate
+
+    tree = yaml.safe_load(sim_config.read_text()) if sim_config else {}
+    tree = tree or {}
+    for text in set_ or []:
+        key, value = parse_override(text)
+        tree[key.removeprefix("sim.")] = value
+    tree.update({"world": world, "seed": seed})
+    if duration is not None:
+        tree["duration_s"] = duration
+    if (out / "bag").exists():
+        raise typer.BadParameter(f"{out / 'bag'} already exists; choose a new --out", param_hint="--out")
+    cfg = SimConfig.model_validate(tree)
+    result = simulate(cfg, out, progress=not quiet)
+    typer.echo(
+        f"wrote {out}/bag ({result.n_camera} images, {result.n_lidar} scans, {result.n_odom} odometry), "
+        f"{result.n_deposits} deposits in {out}/ground_truth.json, preview {out}/preview.png"
+    )
+    typer.echo("seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in result.seconds.items()))
+
+
+@app.command("bag-info")
+def bag_info(path: Annotated[Path, typer.Argument(help="bag folder, or a simulation output folder holding bag/", exists=True)]) -> None:
+    """List a bag's topics with message types, counts and rates."""
+    from explorer.datasets.rosbag import bag_summary
+
+    bag = path / "bag" if (path / "bag").is_dir() else path
+    rows = bag_summary(bag)
+    width = max((len(r["topic"]) for r in rows), default=5)
+    typer.echo(f"{'topic':<{width}}  {'type':<32} {'count':>7} {'rate_hz':>8}")
+    for r in rows:
+        typer.echo(f"{r['topic']:<{width}}  {r['type']:<32} {r['count']:>7} {r['rate_hz']:>8.2f}")
