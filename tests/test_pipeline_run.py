@@ -1,0 +1,111 @@
+"""`explorer run` end to end on a short simulated recording: outputs, evaluation, and a run
+killed with SIGKILL part-way that resumes from its checkpoint to the same result."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sim_helpers import short_config
+
+from explorer.config import load_config
+from explorer.report import evaluate_run
+from explorer.run import RunError, run_offline
+from explorer.sim.run import simulate
+from schema import codec
+from schema.messages import HandoverBundle
+
+ROOT = Path(__file__).parents[1]
+DETERMINISTIC = ["model.ransac_backend=numpy", "track.checkpoint_every_frames=4"]
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "mine"
+    simulate(short_config(duration_s=3.0, seed=11), out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def finished_run(recording, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    stats = run_offline(recording, out, load_config(None, DETERMINISTIC), progress=False)
+    return out, stats
+
+
+def _bundle(out: Path) -> HandoverBundle:
+    return codec.decode_as((out / "handover.msgpack").read_bytes(), HandoverBundle)
+
+
+def test_outputs_and_stats(finished_run):
+    out, stats = finished_run
+    for name in ("handover.msgpack", "handover.json", "map.pcd", "semantic_map.pcd", "config.yaml", "stats.json", "fig5.npz"):
+        assert (out / name).exists(), name
+    assert not (out / "checkpoint.npz").exists()
+    bundle = _bundle(out)
+    assert json.loads((out / "handover.json").read_text())["bundle_version"] == bundle.bundle_version
+    assert stats["segmenter"] == "oracle" and stats["frames"] >= 25 and stats["frame_errors"] == {}
+    assert stats["counts"]["polygons"] == len(bundle.polygons) >= 1
+    assert stats["counts"]["map_points"] > 10_000
+    assert set(stats["stage_time"]) >= {"see", "locate", "track", "model", "plan"}
+    assert stats["bytes"]["raw_semantic_cloud"] > stats["bytes"]["bundle_without_tiles"]
+    for p in bundle.polygons:
+        assert abs(np.linalg.norm(p.normal) - 1) < 1e-6 and p.area_m2 > 0
+
+
+def test_evaluate_writes_metrics_and_plots(finished_run, recording):
+    out, _ = finished_run
+    metrics, table = evaluate_run(out, recording / "ground_truth.json")
+    assert (out / "metrics.json").exists() and "overall" in table
+    assert metrics["overall"]["true_positives"] >= 1
+    assert sorted(p.name for p in (out / "plots").glob("*.png")) == [
+        "condensation.png", "confidence_histogram.png", "inlier_ratio_vs_size.png", "polygon_area.png"]
+
+
+def test_sigkill_part_way_then_resume_gives_the_same_bundle(finished_run, recording, tmp_path):
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-c", "from explorer.cli import app; app()", "run", "--input", str(recording), "--out", str(out), "--quiet"]
+    for item in DETERMINISTIC:
+        cmd += ["--set", item]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while not (out / "checkpoint.npz").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (out / "checkpoint.npz").exists() and not (out / "stats.json").exists(), "the run was not killed part-way"
+    resumed = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["resumed_at_frame"] and stats["resumed_at_frame"] % 4 == 0
+    a, b = _bundle(finished_run[0]), _bundle(out)
+    assert len(a.polygons) == len(b.polygons)
+    for p, q in zip(a.polygons, b.polygons, strict=True):
+        assert (p.deposit_id, p.part, p.mineral, p.n_points) == (q.deposit_id, q.part, q.mineral, q.n_points)
+        np.testing.assert_allclose(p.corners, q.corners, atol=1e-9)
+        np.testing.assert_allclose(p.normal, q.normal, atol=1e-12)
+
+
+def test_checkpoint_from_another_config_is_refused(recording, tmp_path):
+    cfg = load_config(None, DETERMINISTIC)
+    from explorer.pipeline import ExplorerPipeline
+    from explorer.run import _save_checkpoint
+
+    _save_checkpoint(tmp_path / "checkpoint.npz", ExplorerPipeline(cfg, segmenter=None), "0" * 16, {})
+    with pytest.raises(RunError, match="another config"):
+        run_offline(recording, tmp_path, cfg, progress=False)
+
+
+def test_oracle_without_ground_truth_is_a_clear_error(recording, tmp_path):
+    bag = tmp_path / "bare" / "bag"
+    shutil.copytree(recording / "bag", bag)  # a bag with no ground_truth.json beside it
+    with pytest.raises(RunError, match="ground_truth.json"):
+        run_offline(bag, tmp_path / "out", load_config(None, []), progress=False)
