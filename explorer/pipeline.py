@@ -1,9 +1,10 @@
-"""The Explorer pipeline as one in-process object: See + Locate + Track per frame, Model + Plan
-on demand, and the conversion of its results into schema messages.
+"""The Explorer pipeline in two halves: `Perception` (See + Locate per frame, the `perceive`
+node's work) and `Mapping` (Track per frame, Model + Plan on demand, the `map` node's work),
+and the conversion of their results into schema messages.
 
-`ExplorerPipeline` holds no files and no transport; `explorer/run.py` (offline) and the
-`map`/`perceive` nodes drive it. Its whole state round-trips through `state()` /
-`from_state()` so a killed run resumes from its last checkpoint with the same result.
+Neither holds files or transport; `explorer/run.py` (offline, both halves in one process) and
+the nodes drive them. Mapping's whole state round-trips through `state()` / `restore()` so a
+killed run resumes from its last checkpoint with the same result.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 from explorer.config import MissionConfig
 from explorer.evaluate import CondensationTrace
 from explorer.frames import SensorFrame
-from explorer.locate.project import LidarProjector, transform_points
+from explorer.locate.project import AUGMENTED_CLOUD_DTYPE, LidarProjector, transform_points
 from explorer.model.polygon import Polygon, model_boxes
 from explorer.plan.graph import SceneGraph as PlanGraph
 from explorer.plan.graph import build_scene_graph
@@ -69,39 +70,43 @@ class VoxelMap:
 
 
 @dataclass
-class FrameResult:
+class PerceivedScan:
+    """One scan after See + Locate. cloud: (N,) AUGMENTED_CLOUD_DTYPE, lidar frame, every finite
+    point of the scan; points outside the image keep L = S = 0, c = 0, rgb = 0.
+    confidence_samples: (n, 2) float64 (c, is_mineral) for the Fig. 5a histogram."""
+
     index: int
-    n_points: int
-    n_augmented: int
-    n_mineral: int
+    stamp_ns: int
+    T_world_lidar: np.ndarray
+    cloud: np.ndarray
+    n_projected: int
+    confidence_samples: np.ndarray
     seconds: dict[str, float]
 
 
-class ExplorerPipeline:
-    """See + Locate + Track over a stream of `SensorFrame`s.
+def full_scan_cloud(points: np.ndarray, projected: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """Locate's cloud of the projected points -> the whole scan with their semantics filled."""
+    full = np.zeros(len(points), dtype=AUGMENTED_CLOUD_DTYPE)
+    full["x"], full["y"], full["z"] = points[:, 0], points[:, 1], points[:, 2]
+    full[kept] = projected
+    return full
+
+
+class Perception:
+    """See + Locate for one camera-LiDAR rig (the `perceive` node's work).
 
     segmenter: anything with `segment(image, prompts) -> (P, H, W)`; the oracle (name
     "oracle") is also given the frame's ground-truth labels and its index, so a resumed run
-    draws the same imperfections.
-    """
+    draws the same imperfections."""
 
-    def __init__(self, config: MissionConfig, segmenter: Any, map_voxel_m: float = 0.05):
+    def __init__(self, config: MissionConfig, segmenter: Any):
         self.config = config
         self.segmenter = segmenter
         self.prompts = list(config.see.prompts)
         if not self.prompts:
             raise PipelineError("at least one prompt is needed")
-        self.deposit_map = DepositMap(config.track)
-        self.world_map = VoxelMap(map_voxel_m)
-        self.trace = CondensationTrace()
-        self.frames_done = 0
-        self.raw_mineral_points = 0
-        self.raw_semantic_bytes = 0
-        self.confidence_samples: list[np.ndarray] = []  # (n, 2): c, is_mineral
-        self.stage_seconds: dict[str, list[float]] = defaultdict(list)
         self._projectors: dict[tuple, LidarProjector] = {}
 
-    # -- per frame ------------------------------------------------------------------------------
     def _projector(self, frame: SensorFrame) -> LidarProjector:
         cam = frame.image.camera
         key = (cam.width, cam.height, cam.K.tobytes(), cam.distortion_model, cam.distortion.tobytes(), np.asarray(frame.T_camera_lidar).tobytes())
@@ -117,8 +122,8 @@ class ExplorerPipeline:
             return self.segmenter.segment(image, self.prompts, labels=frame.image.labels, frame_index=index)
         return self.segmenter.segment(image, self.prompts)
 
-    def process(self, frame: SensorFrame, index: int) -> FrameResult:
-        """One paired frame. Raises PipelineError for a frame it cannot use (nothing changes)."""
+    def perceive(self, frame: SensorFrame, index: int) -> PerceivedScan:
+        """One paired frame. Raises PipelineError for a frame it cannot use."""
         if frame.T_world_lidar is None:
             raise PipelineError(f"frame {index}: no odometry pose at the scan's stamp")
         cam = frame.image.camera
@@ -135,26 +140,16 @@ class ExplorerPipeline:
         t0 = time.perf_counter()
         projector = self._projector(frame)
         cloud, kept = projector.augment(points, confidence, labels, instances, frame.image.image, return_index=True)
+        full = full_scan_cloud(points, cloud, kept)
         t["locate"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        self.deposit_map.add_cloud(cloud, frame.T_world_lidar, frame.cloud.stamp_ns)
-        self.world_map.add(transform_points(frame.T_world_lidar, points))
-        t["track"] = time.perf_counter() - t0
-        n_mineral = int(np.count_nonzero(cloud["L"] > 0))
-        self.raw_mineral_points += n_mineral
-        self.raw_semantic_bytes += n_mineral * cloud.dtype.itemsize
-        self._sample_confidence(frame, projector, points, cloud, kept, index)
-        self.trace.append(index, self.raw_mineral_points, len(self.deposit_map), 0)
-        self.frames_done = index + 1
-        for stage, seconds in t.items():
-            self.stage_seconds[stage].append(seconds)
-        return FrameResult(index, len(points), len(cloud), n_mineral, t)
+        samples = self._sample_confidence(frame, projector, points, cloud, kept, index)
+        return PerceivedScan(index, frame.cloud.stamp_ns, np.asarray(frame.T_world_lidar, np.float64), full, len(cloud), samples, t)
 
-    def _sample_confidence(self, frame, projector, points, cloud, kept, index) -> None:
+    def _sample_confidence(self, frame, projector, points, cloud, kept, index) -> np.ndarray:
         """Fig. 5a data: c of a subsample of projected points and whether the point is truly
         mineral (ground-truth label image when the recording has one, else the label L)."""
         if len(cloud) == 0:
-            return
+            return np.zeros((0, 2))
         rng = np.random.default_rng([index, 5])
         pick = rng.choice(len(cloud), size=min(CONFIDENCE_SAMPLES_PER_FRAME, len(cloud)), replace=False)
         if frame.image.labels is not None:
@@ -162,9 +157,51 @@ class ExplorerPipeline:
             is_mineral = frame.image.labels[pix[:, 1], pix[:, 0]] > 0
         else:
             is_mineral = cloud["L"][pick] > 0
-        self.confidence_samples.append(np.stack([cloud["c"][pick].astype(np.float64), is_mineral.astype(np.float64)], axis=1))
+        return np.stack([cloud["c"][pick].astype(np.float64), is_mineral.astype(np.float64)], axis=1)
 
-    # -- model and plan ---------------------------------------------------------------------------
+
+class Mapping:
+    """Track + the accumulated map + Model + Plan (the `map` node's work). Its whole state
+    round-trips through `state()` / `restore()`."""
+
+    def __init__(self, config: MissionConfig, map_voxel_m: float = 0.05):
+        self.config = config
+        self.prompts = list(config.see.prompts)
+        self.deposit_map = DepositMap(config.track)
+        self.world_map = VoxelMap(map_voxel_m)
+        self.trace = CondensationTrace()
+        self.frames_done = 0
+        self.raw_mineral_points = 0
+        self.raw_semantic_points = 0
+        self.confidence_samples: list[np.ndarray] = []  # (n, 2): c, is_mineral
+        self.stage_seconds: dict[str, list[float]] = defaultdict(list)
+
+    @property
+    def raw_semantic_bytes(self) -> int:
+        """Bytes of Locate's semantic cloud over the mission (every projected point with c, L, S,
+        rgb, in the augmented-cloud layout): what would cross the link without the abstraction."""
+        return self.raw_semantic_points * AUGMENTED_CLOUD_DTYPE.itemsize
+
+    @property
+    def raw_mineral_bytes(self) -> int:
+        """The part of it labelled as mineral (the paper's Fig. 5b 'raw mineral points')."""
+        return self.raw_mineral_points * AUGMENTED_CLOUD_DTYPE.itemsize
+
+    def integrate(self, scan: PerceivedScan) -> None:
+        t0 = time.perf_counter()
+        self.deposit_map.add_cloud(scan.cloud, scan.T_world_lidar, scan.stamp_ns)
+        xyz = np.stack([scan.cloud["x"], scan.cloud["y"], scan.cloud["z"]], axis=1)
+        self.world_map.add(transform_points(scan.T_world_lidar, xyz))
+        self.stage_seconds["track"].append(time.perf_counter() - t0)
+        self.raw_mineral_points += int(np.count_nonzero(scan.cloud["L"] > 0))
+        self.raw_semantic_points += scan.n_projected
+        if len(scan.confidence_samples):
+            self.confidence_samples.append(scan.confidence_samples)
+        self.trace.append(scan.index, self.raw_mineral_points, len(self.deposit_map), 0)
+        self.frames_done = scan.index + 1
+        for stage, seconds in scan.seconds.items():
+            self.stage_seconds[stage].append(seconds)
+
     def polygons(self) -> list[Polygon]:
         t0 = time.perf_counter()
         polys = model_boxes(self.deposit_map.iter_boxes(min_points=self.config.model.min_points), self.config.model)
@@ -187,14 +224,13 @@ class ExplorerPipeline:
     def confidence_table(self) -> np.ndarray:
         return np.concatenate(self.confidence_samples) if self.confidence_samples else np.zeros((0, 2))
 
-    # -- checkpoint ---------------------------------------------------------------------------------
     def state(self) -> dict[str, np.ndarray]:
         """Everything needed to continue after frame `frames_done - 1`, as flat arrays."""
         self.world_map._compact()
         return {
             "deposit_map": np.frombuffer(self.deposit_map.to_bytes(), np.uint8),
             "world_keys": self.world_map.keys,
-            "counters": np.array([self.frames_done, self.raw_mineral_points, self.raw_semantic_bytes], np.int64),
+            "counters": np.array([self.frames_done, self.raw_mineral_points, self.raw_semantic_points], np.int64),
             "confidence": self.confidence_table(),
             **{f"trace_{k}": v for k, v in self.trace.as_arrays().items()},
         }
@@ -203,13 +239,13 @@ class ExplorerPipeline:
         self.deposit_map = DepositMap.from_bytes(state["deposit_map"].tobytes(), self.config.track)
         self.world_map.keys = state["world_keys"].astype(np.int64)
         self.world_map._pending = []
-        self.frames_done, self.raw_mineral_points, self.raw_semantic_bytes = (int(v) for v in state["counters"])
+        self.frames_done, self.raw_mineral_points, self.raw_semantic_points = (int(v) for v in state["counters"])
         self.confidence_samples = [state["confidence"]] if len(state["confidence"]) else []
         self.trace = CondensationTrace(*(state[f"trace_{k}"].tolist() for k in ("frame", "raw_mineral_points", "deposits", "polygons")))
 
 
 # -- conversion to the wire schema ---------------------------------------------------------------
-def to_schema(graph: PlanGraph, pipeline: ExplorerPipeline) -> tuple[msg.SceneGraph, list[msg.InspectionPolygon]]:
+def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list[msg.InspectionPolygon]]:
     """Plan's scene graph -> the schema's SceneGraph and its polygons (one per deposit node;
     `part` = plane index within a split Track box). Priority rank 0 = inspect first."""
     boxes = {b.box_id: b for b in pipeline.deposit_map.iter_boxes()}

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from explorer.config import MissionConfig, dump_config
-from explorer.pipeline import ExplorerPipeline, PipelineError, to_schema
+from explorer.pipeline import Mapping, Perception, PipelineError, to_schema
 from explorer.track.checkpoint import write_atomic
 from schema import codec
 from schema.messages import CodecParams, HandoverBundle
@@ -66,7 +66,7 @@ def _config_digest(config: MissionConfig) -> str:
     return hashlib.sha256(config.model_dump_json().encode()).hexdigest()[:16]
 
 
-def _save_checkpoint(path: Path, pipeline: ExplorerPipeline, digest: str, errors: dict[str, int]) -> None:
+def _save_checkpoint(path: Path, pipeline: Mapping, digest: str, errors: dict[str, int]) -> None:
     import io
 
     buf = io.BytesIO()
@@ -74,7 +74,7 @@ def _save_checkpoint(path: Path, pipeline: ExplorerPipeline, digest: str, errors
     write_atomic(path, buf.getvalue())
 
 
-def _load_checkpoint(path: Path, pipeline: ExplorerPipeline, digest: str) -> dict[str, int] | None:
+def _load_checkpoint(path: Path, pipeline: Mapping, digest: str) -> dict[str, int] | None:
     if not path.exists():
         return None
     with np.load(path, allow_pickle=False) as data:
@@ -96,7 +96,8 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     out.mkdir(parents=True, exist_ok=True)
     dump_config(config, out / "config.yaml")
     segmenter = make_segmenter(config, truth)
-    pipeline = ExplorerPipeline(config, segmenter)
+    perception = Perception(config, segmenter)
+    pipeline = Mapping(config)
     digest = _config_digest(config)
     checkpoint = out / "checkpoint.npz"
     errors = _load_checkpoint(checkpoint, pipeline, digest)
@@ -110,7 +111,7 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
             if index < pipeline.frames_done:
                 continue  # done before the checkpoint
             try:
-                pipeline.process(frame, index)
+                pipeline.integrate(perception.perceive(frame, index))
             except (PipelineError, ValueError) as exc:
                 errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
                 pipeline.frames_done = index + 1
@@ -137,7 +138,7 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     return stats
 
 
-def write_outputs(out: Path, pipeline: ExplorerPipeline, bundle: HandoverBundle, polygons) -> dict[str, Any]:
+def write_outputs(out: Path, pipeline: Mapping, bundle: HandoverBundle, polygons) -> dict[str, Any]:
     from explorer.pcd import write_pcd
 
     blob = codec.encode(bundle, mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=bundle.bundle_version, stamp_ns=bundle.created_ns)
@@ -165,7 +166,9 @@ def write_outputs(out: Path, pipeline: ExplorerPipeline, bundle: HandoverBundle,
         "stage_time": per_frame,
         "counts": {"boxes": len(boxes), "polygons": len(polygons), "areas": len(bundle.scene_graph.areas), "map_points": len(world), "raw_mineral_points": pipeline.raw_mineral_points},
         "bytes": {
-            "raw_semantic_cloud": pipeline.raw_semantic_bytes, "bundle": len(blob), "bundle_without_tiles": graph_bytes,
-            "raw_over_bundle": pipeline.raw_semantic_bytes / max(graph_bytes, 1), "map_pcd": map_bytes,
+            "raw_semantic_cloud": pipeline.raw_semantic_bytes, "raw_mineral_points": pipeline.raw_mineral_bytes,
+            "bundle": len(blob), "bundle_without_tiles": graph_bytes, "map_pcd": map_bytes,
+            "raw_over_bundle": pipeline.raw_semantic_bytes / max(graph_bytes, 1),
+            "mineral_over_bundle": pipeline.raw_mineral_bytes / max(graph_bytes, 1),
         },
     }
