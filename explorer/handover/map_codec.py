@@ -1,0 +1,445 @@
+"""Map tile codec: voxel quantisation + octree occupancy coding + LZMA2.
+
+A map tile is a *set of surface samples*, not an ordered list of measurements, so the codec keeps
+the set up to a bounded error and nothing else:
+
+1. every point is snapped to the centre of a cubic voxel of edge ``step`` on a grid anchored at
+   ``origin`` (the tile corner), ``step = 2 * (max_error - margin)`` where ``margin`` covers the
+   float32 rounding of the decoded coordinates, so each coordinate moves by at most ``max_error``;
+2. voxels are deduplicated: point order and the number of points inside one voxel are *not*
+   preserved (an optional uint8 attribute per voxel is kept, reduced by maximum);
+3. the occupied voxels are coded as an octree, breadth first: one occupancy byte per internal node
+   (bit ``c`` set when child ``c = x | y << 1 | z << 2`` is occupied), root first;
+4. the occupancy bytes (and the attribute bytes, in Morton order) are compressed with raw LZMA2.
+
+Guarantee (checked by property tests): every decoded point lies within ``max_error`` (L-inf) of some
+input point, and every input point has a decoded point within ``max_error``.
+
+Octree occupancy coding beats Draco's kd-tree coding at the same error on lidar and mine-surface
+clouds because LZMA's adaptive binary literal coder learns the skewed occupancy statistics of
+surfaces (a node on a 2-D surface usually has 4 of its 8 children) and deduplication drops the
+redundant samples that dense mapping produces. Figures: ``docs/handover.md``.
+
+The byte layout is specified in ``docs/handover.md`` so another language can decode it. The decoder
+is strict: any inconsistency raises :class:`MapCodecError`, and it never allocates more than a bound
+derived from the length of the input it was given and ``max_points``.
+"""
+
+from __future__ import annotations
+
+import lzma
+import struct
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+MAGIC = b"XMAP"
+VERSION_MAJOR = 1
+VERSION_MINOR = 0
+
+# <4s magic, B major, B minor, H flags, d max_error, d step, 3d origin, B depth, B method, H reserved,
+#  Q n_points, Q occ_len, Q occ_payload_len, Q attr_payload_len, I payload_crc32>, then I header_crc32.
+_HEADER = struct.Struct("<4sBBHdd3dBBHQQQQI")
+HEADER_SIZE = _HEADER.size + 4  # 92 bytes
+
+FLAG_ATTRIBUTE = 0x0001
+_KNOWN_FLAGS = FLAG_ATTRIBUTE
+
+METHOD_STORED = 0
+METHOD_LZMA2 = 1
+
+MAX_DEPTH = 21  # 3 * 21 = 63 bits of Morton code fit a uint64
+# LZMA2 cannot expand data by more than ~7000x (measured ~6841x on 100 MB of one repeated byte);
+# a declared decompressed size above this bound is a lie and is rejected before decompressing.
+_LZMA_MAX_RATIO = 8192
+_LZMA_SLACK = 4096
+_LZMA_FILTERS = [{"id": lzma.FILTER_LZMA2, "preset": 9 | lzma.PRESET_EXTREME, "dict_size": 1 << 24}]
+_LZMA_DECODE_FILTERS = [{"id": lzma.FILTER_LZMA2, "dict_size": 1 << 24}]
+
+DEFAULT_MAX_POINTS = 50_000_000
+
+
+class MapCodecError(ValueError):
+    """Bad input to the encoder, or a blob that is not a valid map tile."""
+
+
+@dataclass(frozen=True)
+class MapHeader:
+    """Decoded fixed header of a map blob (see ``docs/handover.md`` for the byte layout)."""
+
+    version: tuple[int, int]
+    max_error: float
+    step: float
+    origin: tuple[float, float, float]
+    depth: int
+    method: int
+    n_points: int
+    occ_len: int
+    occ_payload_len: int
+    attr_payload_len: int
+    has_attribute: bool
+
+
+# --- Morton codes -------------------------------------------------------------------------------
+
+_U = np.uint64
+
+
+def _spread3(v: np.ndarray) -> np.ndarray:
+    """Insert two zero bits between the low 21 bits of each value (uint64 in, uint64 out)."""
+    x = v.astype(np.uint64) & _U(0x1FFFFF)
+    x = (x | (x << _U(32))) & _U(0x1F00000000FFFF)
+    x = (x | (x << _U(16))) & _U(0x1F0000FF0000FF)
+    x = (x | (x << _U(8))) & _U(0x100F00F00F00F00F)
+    x = (x | (x << _U(4))) & _U(0x10C30C30C30C30C3)
+    x = (x | (x << _U(2))) & _U(0x1249249249249249)
+    return x
+
+
+def _compact3(x: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`_spread3` on bit positions 0, 3, 6, ..."""
+    x = x & _U(0x1249249249249249)
+    x = (x ^ (x >> _U(2))) & _U(0x10C30C30C30C30C3)
+    x = (x ^ (x >> _U(4))) & _U(0x100F00F00F00F00F)
+    x = (x ^ (x >> _U(8))) & _U(0x1F0000FF0000FF)
+    x = (x ^ (x >> _U(16))) & _U(0x1F00000000FFFF)
+    x = (x ^ (x >> _U(32))) & _U(0x1FFFFF)
+    return x
+
+
+def morton_encode(q: np.ndarray) -> np.ndarray:
+    """(N,3) non-negative integer voxel indices < 2**21 -> (N,) uint64 Z-order codes (x lowest)."""
+    return _spread3(q[:, 0]) | (_spread3(q[:, 1]) << _U(1)) | (_spread3(q[:, 2]) << _U(2))
+
+
+def morton_decode(codes: np.ndarray) -> np.ndarray:
+    """(N,) uint64 Z-order codes -> (N,3) int64 voxel indices."""
+    c = codes.astype(np.uint64)
+    return np.stack([_compact3(c >> _U(a)) for a in range(3)], axis=1).astype(np.int64)
+
+
+# --- grid ---------------------------------------------------------------------------------------
+
+
+def grid_step(max_error: float, max_abs_coordinate: float) -> float:
+    """Voxel edge (metres) for a per-coordinate error bound ``max_error`` (metres).
+
+    The decoded coordinates are float32, whose rounding near ``max_abs_coordinate`` costs up to one
+    float32 ulp; that ulp (plus float64 slack) is taken off the error budget so the bound holds on
+    the float32 output, not only in exact arithmetic.
+    """
+    if not np.isfinite(max_error) or max_error <= 0:
+        raise MapCodecError(f"max_error must be a positive finite number of metres, got {max_error!r}")
+    margin = float(np.spacing(np.float32(abs(max_abs_coordinate)) * np.float32(1.0001))) * 1.5 + 1e-12
+    if max_error <= 4 * margin:
+        raise MapCodecError(
+            f"max_error {max_error} m is too small for float32 coordinates of magnitude "
+            f"{max_abs_coordinate:.3g} m (float32 resolution there is {margin:.3g} m)"
+        )
+    return 2.0 * (max_error - margin)
+
+
+def _check_points(points: np.ndarray) -> np.ndarray:
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise MapCodecError(f"points must have shape (N, 3), got {pts.shape}")
+    if not np.issubdtype(pts.dtype, np.floating):
+        raise MapCodecError(f"points must be floating point metres, got dtype {pts.dtype}")
+    pts = pts.astype(np.float64)
+    if not np.all(np.isfinite(pts)):
+        bad = int(np.count_nonzero(~np.all(np.isfinite(pts), axis=1)))
+        raise MapCodecError(f"points contain {bad} rows with NaN or inf coordinates")
+    return pts
+
+
+def quantise(
+    points: np.ndarray,
+    max_error: float,
+    origin: np.ndarray | None = None,
+    extent_hint: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """Snap points to the voxel grid.
+
+    Args:
+        points: (N,3) float metres.
+        max_error: per-coordinate error bound (metres).
+        origin: (3,) grid anchor in the points' frame (default: per-axis minimum of the points).
+        extent_hint: extra magnitude to budget float32 rounding for (the far tile corner).
+
+    Returns:
+        (codes, inverse, step, origin): sorted unique (M,) uint64 Morton codes, (N,) int64 index of
+        each input point's voxel in ``codes``, the voxel edge and the float64 (3,) origin.
+    """
+    pts = _check_points(points)
+    if origin is None:
+        origin = pts.min(axis=0) if len(pts) else np.zeros(3)
+    origin = np.asarray(origin, dtype=np.float64).reshape(3)
+    if not np.all(np.isfinite(origin)):
+        raise MapCodecError(f"origin must be finite, got {origin}")
+    max_abs = float(max(np.abs(pts).max(initial=0.0), np.abs(origin).max() + extent_hint))
+    step = grid_step(max_error, max_abs)
+    q = np.floor((pts - origin) / step + 0.5)
+    if len(q) and (q.min() < 0 or q.max() >= 2**MAX_DEPTH):
+        raise MapCodecError(
+            f"points span {len(pts)} samples outside the codable grid: voxel index range "
+            f"[{q.min():.0f}, {q.max():.0f}] must be within [0, 2**{MAX_DEPTH}) "
+            f"(points below the origin, or an extent above {step * 2**MAX_DEPTH:.1f} m)"
+        )
+    codes, inverse = np.unique(morton_encode(q.astype(np.int64)), return_inverse=True)
+    return codes, inverse.reshape(-1), step, origin
+
+
+# --- octree -------------------------------------------------------------------------------------
+
+
+def _octree_occupancy(codes: np.ndarray, depth: int) -> np.ndarray:
+    """Sorted unique Morton codes of the leaves -> breadth-first occupancy bytes (uint8)."""
+    out = []
+    for level in range(depth):
+        nodes = np.unique(codes >> _U(3 * (depth - 1 - level)))
+        parent = nodes >> _U(3)
+        child = (nodes & _U(7)).astype(np.uint8)
+        starts = np.flatnonzero(np.r_[True, parent[1:] != parent[:-1]])
+        out.append(np.bitwise_or.reduceat(np.left_shift(np.uint8(1), child), starts))
+    return np.concatenate(out) if out else np.zeros(0, np.uint8)
+
+
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
+_CHILD_BITS = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1, bitorder="little")
+
+
+def _octree_leaves(occ: np.ndarray, depth: int, n_points: int) -> np.ndarray:
+    """Breadth-first occupancy bytes -> sorted (N,) uint64 leaf Morton codes; strict on counts."""
+    if depth == 0:
+        if len(occ) or n_points:
+            raise MapCodecError("an octree of depth 0 must be empty")
+        return np.zeros(0, dtype=np.uint64)
+    nodes = np.zeros(1, dtype=np.uint64)
+    pos = 0
+    for level in range(depth):
+        k = len(nodes)
+        if pos + k > len(occ):
+            raise MapCodecError(
+                f"occupancy stream too short: level {level} needs {k} bytes at offset {pos}, "
+                f"stream has {len(occ)}"
+            )
+        level_occ = occ[pos : pos + k]
+        pos += k
+        if np.any(level_occ == 0):
+            raise MapCodecError(f"occupancy byte 0 at level {level}: a node with no children")
+        n_children = int(_POPCOUNT[level_occ].sum())
+        if n_children > n_points:
+            raise MapCodecError(
+                f"octree level {level + 1} has {n_children} nodes, more than the {n_points} "
+                "points the header declares"
+            )
+        bits = _CHILD_BITS[level_occ].reshape(-1)  # (k*8,) in parent-major, child-minor order
+        sel = np.flatnonzero(bits)
+        nodes = (np.repeat(nodes, 8)[sel] << _U(3)) | (sel % 8).astype(np.uint64)
+    if pos != len(occ):
+        raise MapCodecError(f"occupancy stream has {len(occ) - pos} trailing bytes")
+    if len(nodes) != n_points:
+        raise MapCodecError(f"octree has {len(nodes)} leaves but the header declares {n_points} points")
+    return nodes
+
+
+# --- entropy stage ------------------------------------------------------------------------------
+
+
+def _compress(data: bytes) -> tuple[int, bytes]:
+    if not data:
+        return METHOD_STORED, b""
+    packed = lzma.compress(data, format=lzma.FORMAT_RAW, filters=_LZMA_FILTERS)
+    if len(packed) >= len(data):
+        return METHOD_STORED, data
+    return METHOD_LZMA2, packed
+
+
+def _decompress(method: int, payload: bytes, expected_len: int, what: str) -> bytes:
+    if method == METHOD_STORED:
+        if len(payload) != expected_len:
+            raise MapCodecError(f"{what}: stored payload is {len(payload)} bytes, header says {expected_len}")
+        return payload
+    if expected_len > _LZMA_MAX_RATIO * len(payload) + _LZMA_SLACK:
+        raise MapCodecError(
+            f"{what}: declared size {expected_len} is impossible for a {len(payload)}-byte LZMA2 payload"
+        )
+    dec = lzma.LZMADecompressor(format=lzma.FORMAT_RAW, filters=_LZMA_DECODE_FILTERS)
+    try:
+        out = dec.decompress(payload, max_length=expected_len)
+        # One more call with room for a byte tells a stream that goes on from one that ends here.
+        extra = b"" if dec.eof else dec.decompress(b"", max_length=1)
+    except lzma.LZMAError as exc:
+        raise MapCodecError(f"{what}: corrupt LZMA2 payload ({exc})") from exc
+    if len(out) != expected_len or extra:
+        raise MapCodecError(f"{what}: LZMA2 payload does not decode to the declared {expected_len} bytes")
+    if not dec.eof:
+        raise MapCodecError(f"{what}: LZMA2 payload is truncated (no end marker)")
+    if dec.unused_data:
+        raise MapCodecError(f"{what}: {len(dec.unused_data)} bytes after the LZMA2 end marker")
+    return out
+
+
+# --- public API ---------------------------------------------------------------------------------
+
+
+def encode(
+    points: np.ndarray,
+    max_error: float,
+    origin: np.ndarray | None = None,
+    attribute: np.ndarray | None = None,
+    extent_hint: float = 0.0,
+) -> bytes:
+    """Encode a point set into a self-describing map blob.
+
+    Args:
+        points: (N,3) float32/float64 metres, world frame (any frame; the blob does not record it).
+        max_error: per-coordinate (L-inf) error bound in metres, > 0.
+        origin: (3,) float grid anchor in metres (a tile corner); default the per-axis minimum.
+            Every point must satisfy ``point >= origin - max_error`` per axis.
+        attribute: optional (N,) uint8 per point (label, confidence); kept per voxel as the maximum
+            over the points that fall into it.
+        extent_hint: metres beyond ``origin`` the grid may reach (a tile edge); only widens the
+            float32 rounding budget so that tiles of one grid share one step.
+
+    Returns:
+        The blob. Deterministic: the same point *set* (any order, any duplicates within a voxel)
+        with the same arguments gives the same bytes.
+    """
+    codes, inverse, step, origin64 = quantise(points, max_error, origin, extent_hint)
+    n = len(codes)
+    flags = 0
+    attr_bytes = b""
+    if attribute is not None:
+        attr = np.asarray(attribute)
+        if attr.dtype != np.uint8 or attr.shape != (len(inverse),):
+            raise MapCodecError(
+                f"attribute must be uint8 of shape ({len(inverse)},), got {attr.dtype} {attr.shape}"
+            )
+        per_voxel = np.zeros(n, dtype=np.uint8)
+        np.maximum.at(per_voxel, inverse, attr)
+        attr_bytes = per_voxel.tobytes()
+        flags |= FLAG_ATTRIBUTE
+    if n == 0:
+        depth = 0
+        occ = np.zeros(0, np.uint8)
+    else:
+        max_index = int(morton_decode(codes).max())
+        depth = max(1, max_index.bit_length())
+        occ = _octree_occupancy(codes, depth)
+    occ_bytes = occ.tobytes()
+    method_occ, occ_payload = _compress(occ_bytes)
+    method_attr, attr_payload = _compress(attr_bytes)
+    # One method byte covers both streams; store both raw if they disagree (only tiny streams do).
+    if attr_bytes and method_occ != method_attr:
+        method = METHOD_STORED
+        occ_payload, attr_payload = occ_bytes, attr_bytes
+    else:
+        method = method_occ if occ_bytes else method_attr
+    payload = occ_payload + attr_payload
+    head = _HEADER.pack(
+        MAGIC, VERSION_MAJOR, VERSION_MINOR, flags, float(max_error), step,
+        *map(float, origin64), depth, method, 0,
+        n, len(occ_bytes), len(occ_payload), len(attr_payload), zlib.crc32(payload),
+    )
+    return head + struct.pack("<I", zlib.crc32(head)) + payload
+
+
+def read_header(blob: bytes) -> MapHeader:
+    """Parse and validate the fixed 92-byte header of a map blob (not the payload)."""
+    if not isinstance(blob, bytes | bytearray | memoryview):
+        raise MapCodecError(f"map blob must be bytes, got {type(blob).__name__}")
+    blob = bytes(blob)
+    if len(blob) < 4 and MAGIC.startswith(blob):
+        raise MapCodecError(f"map blob truncated: {len(blob)} bytes, header needs {HEADER_SIZE}")
+    if blob[:4] != MAGIC:
+        raise MapCodecError(f"not a map blob: magic {blob[:4]!r} is not {MAGIC!r}")
+    if len(blob) < 6:
+        raise MapCodecError(f"map blob truncated: {len(blob)} bytes, header needs {HEADER_SIZE}")
+    if blob[4] != VERSION_MAJOR:
+        raise MapCodecError(
+            f"map blob version {blob[4]}.{blob[5]} is not supported (this decoder reads {VERSION_MAJOR}.x)"
+        )
+    if len(blob) < HEADER_SIZE:
+        raise MapCodecError(f"map blob truncated: {len(blob)} bytes, header needs {HEADER_SIZE}")
+    (head_crc,) = struct.unpack_from("<I", blob, _HEADER.size)
+    if zlib.crc32(blob[: _HEADER.size]) != head_crc:
+        raise MapCodecError("map blob header checksum mismatch (corrupt header)")
+    (_, major, minor, flags, max_error, step, ox, oy, oz, depth, method, reserved,
+     n, occ_len, occ_plen, attr_plen, _) = _HEADER.unpack_from(blob, 0)
+    if flags & ~_KNOWN_FLAGS:
+        raise MapCodecError(f"map blob has unknown flags 0x{flags:04x}")
+    if reserved != 0:
+        raise MapCodecError("map blob reserved field is not zero")
+    if method not in (METHOD_STORED, METHOD_LZMA2):
+        raise MapCodecError(f"map blob uses unknown entropy method {method}")
+    if not (np.isfinite(max_error) and max_error > 0 and np.isfinite(step) and 0 < step <= 2 * max_error):
+        raise MapCodecError(f"map blob has an invalid grid: max_error={max_error}, step={step}")
+    if not all(np.isfinite(v) for v in (ox, oy, oz)):
+        raise MapCodecError("map blob origin is not finite")
+    if depth > MAX_DEPTH or (depth == 0) != (n == 0):
+        raise MapCodecError(f"map blob octree depth {depth} is inconsistent with {n} points")
+    return MapHeader(
+        version=(major, minor), max_error=max_error, step=step, origin=(ox, oy, oz), depth=depth,
+        method=method, n_points=n, occ_len=occ_len, occ_payload_len=occ_plen,
+        attr_payload_len=attr_plen, has_attribute=bool(flags & FLAG_ATTRIBUTE),
+    )
+
+
+def decode(
+    blob: bytes, max_points: int = DEFAULT_MAX_POINTS
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Decode a map blob.
+
+    Args:
+        blob: bytes from :func:`encode`.
+        max_points: refuse blobs that declare more points (bounds memory on hostile input).
+
+    Returns:
+        (points, attribute): (N,3) float32 metres at the voxel centres, in Morton order of the
+        voxels, in the frame the encoder was given; (N,) uint8 attribute or None.
+
+    Raises:
+        MapCodecError: wrong magic, unsupported version, truncation, checksum mismatch, counts
+            that contradict the payload or exceed ``max_points``.
+    """
+    h = read_header(blob)
+    blob = bytes(blob)
+    if h.n_points > max_points:
+        raise MapCodecError(f"map blob declares {h.n_points} points, above the limit of {max_points}")
+    # An octree has at most depth internal nodes per leaf and at least one per level.
+    if h.occ_len > h.n_points * h.depth or h.occ_len < h.depth:
+        raise MapCodecError(
+            f"map blob declares {h.occ_len} occupancy bytes, impossible for {h.n_points} points "
+            f"at depth {h.depth}"
+        )
+    payload = blob[HEADER_SIZE:]
+    want = h.occ_payload_len + h.attr_payload_len
+    if len(payload) != want:
+        raise MapCodecError(
+            f"map blob payload is {len(payload)} bytes, header declares {want} "
+            f"({'truncated' if len(payload) < want else 'trailing data'})"
+        )
+    (payload_crc,) = struct.unpack_from("<I", blob, _HEADER.size - 4)
+    if zlib.crc32(payload) != payload_crc:
+        raise MapCodecError("map blob payload checksum mismatch (corrupt payload)")
+    occ = np.frombuffer(
+        _decompress(h.method, payload[: h.occ_payload_len], h.occ_len, "occupancy"), dtype=np.uint8
+    )
+    codes = _octree_leaves(occ, h.depth, h.n_points)
+    attribute = None
+    if h.has_attribute:
+        attribute = np.frombuffer(
+            _decompress(h.method, payload[h.occ_payload_len :], h.n_points, "attribute"), dtype=np.uint8
+        ).copy()
+    elif h.attr_payload_len:
+        raise MapCodecError("map blob has an attribute payload but no attribute flag")
+    q = morton_decode(codes)
+    points = (np.asarray(h.origin) + q.astype(np.float64) * h.step).astype(np.float32)
+    return points, attribute
+
+
+def decode_points(blob: bytes, max_points: int = DEFAULT_MAX_POINTS) -> np.ndarray:
+    """:func:`decode` without the attribute: (N,3) float32 metres."""
+    return decode(blob, max_points)[0]
