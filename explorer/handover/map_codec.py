@@ -132,7 +132,7 @@ def grid_step(max_error: float, max_abs_coordinate: float) -> float:
     if not np.isfinite(max_error) or max_error <= 0:
         raise MapCodecError(f"max_error must be a positive finite number of metres, got {max_error!r}")
     margin = float(np.spacing(np.float32(abs(max_abs_coordinate)) * np.float32(1.0001))) * 1.5 + 1e-12
-    if max_error <= 4 * margin:
+    if max_error <= 2 * margin:
         raise MapCodecError(
             f"max_error {max_error} m is too small for float32 coordinates of magnitude "
             f"{max_abs_coordinate:.3g} m (float32 resolution there is {margin:.3g} m)"
@@ -181,10 +181,11 @@ def quantise(
     step = grid_step(max_error, max_abs)
     q = np.floor((pts - origin) / step + 0.5)
     if len(q) and (q.min() < 0 or q.max() >= 2**MAX_DEPTH):
+        n_out = int(np.count_nonzero(np.any((q < 0) | (q >= 2**MAX_DEPTH), axis=1)))
         raise MapCodecError(
-            f"points span {len(pts)} samples outside the codable grid: voxel index range "
-            f"[{q.min():.0f}, {q.max():.0f}] must be within [0, 2**{MAX_DEPTH}) "
-            f"(points below the origin, or an extent above {step * 2**MAX_DEPTH:.1f} m)"
+            f"{n_out} of {len(pts)} points fall outside the codable grid: voxel indices must be "
+            f"within [0, 2**{MAX_DEPTH}) (points below the origin, or an extent above "
+            f"{step * 2**MAX_DEPTH:.1f} m)"
         )
     codes, inverse = np.unique(morton_encode(q.astype(np.int64)), return_inverse=True)
     return codes, inverse.reshape(-1), step, origin
