@@ -27,11 +27,28 @@ def linf_gaps(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 
 def reheader(blob: bytes, **changes) -> bytes:
     """Rewrite header fields and fix both checksums, so only the field under test is wrong."""
-    names = ["magic", "major", "minor", "flags", "max_error", "step", "ox", "oy", "oz", "depth",
-             "method", "reserved", "n", "occ_len", "occ_plen", "attr_plen", "payload_crc"]
+    names = [
+        "magic",
+        "major",
+        "minor",
+        "flags",
+        "max_error",
+        "step",
+        "ox",
+        "oy",
+        "oz",
+        "depth",
+        "method",
+        "reserved",
+        "n",
+        "occ_len",
+        "occ_plen",
+        "attr_plen",
+        "payload_crc",
+    ]
     fields = dict(zip(names, mc._HEADER.unpack_from(blob, 0), strict=True))
     fields.update(changes)
-    payload = blob[mc.HEADER_SIZE:]
+    payload = blob[mc.HEADER_SIZE :]
     if "payload_crc" not in changes:
         fields["payload_crc"] = zlib.crc32(payload)
     head = mc._HEADER.pack(*[fields[k] for k in names])

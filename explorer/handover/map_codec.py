@@ -130,8 +130,12 @@ def grid_step(max_error: float, max_abs_coordinate: float) -> float:
     the float32 output, not only in exact arithmetic.
     """
     if not np.isfinite(max_error) or max_error <= 0:
-        raise MapCodecError(f"max_error must be a positive finite number of metres, got {max_error!r}")
-    margin = float(np.spacing(np.float32(abs(max_abs_coordinate)) * np.float32(1.0001))) * 1.5 + 1e-12
+        raise MapCodecError(
+            f"max_error must be a positive finite number of metres, got {max_error!r}"
+        )
+    margin = (
+        float(np.spacing(np.float32(abs(max_abs_coordinate)) * np.float32(1.0001))) * 1.5 + 1e-12
+    )
     if max_error <= 2 * margin:
         raise MapCodecError(
             f"max_error {max_error} m is too small for float32 coordinates of magnitude "
@@ -241,7 +245,9 @@ def _octree_leaves(occ: np.ndarray, depth: int, n_points: int) -> np.ndarray:
     if pos != len(occ):
         raise MapCodecError(f"occupancy stream has {len(occ) - pos} trailing bytes")
     if len(nodes) != n_points:
-        raise MapCodecError(f"octree has {len(nodes)} leaves but the header declares {n_points} points")
+        raise MapCodecError(
+            f"octree has {len(nodes)} leaves but the header declares {n_points} points"
+        )
     return nodes
 
 
@@ -260,7 +266,9 @@ def _compress(data: bytes) -> tuple[int, bytes]:
 def _decompress(method: int, payload: bytes, expected_len: int, what: str) -> bytes:
     if method == METHOD_STORED:
         if len(payload) != expected_len:
-            raise MapCodecError(f"{what}: stored payload is {len(payload)} bytes, header says {expected_len}")
+            raise MapCodecError(
+                f"{what}: stored payload is {len(payload)} bytes, header says {expected_len}"
+            )
         return payload
     if expected_len > _LZMA_MAX_RATIO * len(payload) + _LZMA_SLACK:
         raise MapCodecError(
@@ -274,7 +282,9 @@ def _decompress(method: int, payload: bytes, expected_len: int, what: str) -> by
     except lzma.LZMAError as exc:
         raise MapCodecError(f"{what}: corrupt LZMA2 payload ({exc})") from exc
     if len(out) != expected_len or extra:
-        raise MapCodecError(f"{what}: LZMA2 payload does not decode to the declared {expected_len} bytes")
+        raise MapCodecError(
+            f"{what}: LZMA2 payload does not decode to the declared {expected_len} bytes"
+        )
     if not dec.eof:
         raise MapCodecError(f"{what}: LZMA2 payload is truncated (no end marker)")
     if dec.unused_data:
@@ -340,9 +350,21 @@ def encode(
         method = method_occ if occ_bytes else method_attr
     payload = occ_payload + attr_payload
     head = _HEADER.pack(
-        MAGIC, VERSION_MAJOR, VERSION_MINOR, flags, float(max_error), step,
-        *map(float, origin64), depth, method, 0,
-        n, len(occ_bytes), len(occ_payload), len(attr_payload), zlib.crc32(payload),
+        MAGIC,
+        VERSION_MAJOR,
+        VERSION_MINOR,
+        flags,
+        float(max_error),
+        step,
+        *map(float, origin64),
+        depth,
+        method,
+        0,
+        n,
+        len(occ_bytes),
+        len(occ_payload),
+        len(attr_payload),
+        zlib.crc32(payload),
     )
     return head + struct.pack("<I", zlib.crc32(head)) + payload
 
@@ -367,24 +389,51 @@ def read_header(blob: bytes) -> MapHeader:
     (head_crc,) = struct.unpack_from("<I", blob, _HEADER.size)
     if zlib.crc32(blob[: _HEADER.size]) != head_crc:
         raise MapCodecError("map blob header checksum mismatch (corrupt header)")
-    (_, major, minor, flags, max_error, step, ox, oy, oz, depth, method, reserved,
-     n, occ_len, occ_plen, attr_plen, _) = _HEADER.unpack_from(blob, 0)
+    (
+        _,
+        major,
+        minor,
+        flags,
+        max_error,
+        step,
+        ox,
+        oy,
+        oz,
+        depth,
+        method,
+        reserved,
+        n,
+        occ_len,
+        occ_plen,
+        attr_plen,
+        _,
+    ) = _HEADER.unpack_from(blob, 0)
     if flags & ~_KNOWN_FLAGS:
         raise MapCodecError(f"map blob has unknown flags 0x{flags:04x}")
     if reserved != 0:
         raise MapCodecError("map blob reserved field is not zero")
     if method not in (METHOD_STORED, METHOD_LZMA2):
         raise MapCodecError(f"map blob uses unknown entropy method {method}")
-    if not (np.isfinite(max_error) and max_error > 0 and np.isfinite(step) and 0 < step <= 2 * max_error):
+    if not (
+        np.isfinite(max_error) and max_error > 0 and np.isfinite(step) and 0 < step <= 2 * max_error
+    ):
         raise MapCodecError(f"map blob has an invalid grid: max_error={max_error}, step={step}")
     if not all(np.isfinite(v) for v in (ox, oy, oz)):
         raise MapCodecError("map blob origin is not finite")
     if depth > MAX_DEPTH or (depth == 0) != (n == 0):
         raise MapCodecError(f"map blob octree depth {depth} is inconsistent with {n} points")
     return MapHeader(
-        version=(major, minor), max_error=max_error, step=step, origin=(ox, oy, oz), depth=depth,
-        method=method, n_points=n, occ_len=occ_len, occ_payload_len=occ_plen,
-        attr_payload_len=attr_plen, has_attribute=bool(flags & FLAG_ATTRIBUTE),
+        version=(major, minor),
+        max_error=max_error,
+        step=step,
+        origin=(ox, oy, oz),
+        depth=depth,
+        method=method,
+        n_points=n,
+        occ_len=occ_len,
+        occ_payload_len=occ_plen,
+        attr_payload_len=attr_plen,
+        has_attribute=bool(flags & FLAG_ATTRIBUTE),
     )
 
 
@@ -408,7 +457,9 @@ def decode(
     h = read_header(blob)
     blob = bytes(blob)
     if h.n_points > max_points:
-        raise MapCodecError(f"map blob declares {h.n_points} points, above the limit of {max_points}")
+        raise MapCodecError(
+            f"map blob declares {h.n_points} points, above the limit of {max_points}"
+        )
     # An octree has at most depth internal nodes per leaf and at least one per level.
     if h.occ_len > h.n_points * h.depth or h.occ_len < h.depth:
         raise MapCodecError(
@@ -432,7 +483,8 @@ def decode(
     attribute = None
     if h.has_attribute:
         attribute = np.frombuffer(
-            _decompress(h.method, payload[h.occ_payload_len :], h.n_points, "attribute"), dtype=np.uint8
+            _decompress(h.method, payload[h.occ_payload_len :], h.n_points, "attribute"),
+            dtype=np.uint8,
         ).copy()
     elif h.attr_payload_len:
         raise MapCodecError("map blob has an attribute payload but no attribute flag")
