@@ -54,8 +54,17 @@ MAX_DEPTH = 21  # 3 * 21 = 63 bits of Morton code fit a uint64
 # a declared decompressed size above this bound is a lie and is rejected before decompressing.
 _LZMA_MAX_RATIO = 8192
 _LZMA_SLACK = 4096
-_LZMA_FILTERS = [{"id": lzma.FILTER_LZMA2, "preset": 9 | lzma.PRESET_EXTREME, "dict_size": 1 << 24}]
-_LZMA_DECODE_FILTERS = [{"id": lzma.FILTER_LZMA2, "dict_size": 1 << 24}]
+_LZMA_PRESET = 9 | lzma.PRESET_EXTREME
+
+
+def _lzma_dict_size(n_bytes: int) -> int:
+    """Dictionary for an n-byte stream: no match reaches further back than the stream is long, so
+    a dictionary of the next power of two (4 KiB .. 16 MiB) loses nothing, and a small one keeps
+    the per-tile cost low (a 16 MiB match finder costs ~30 ms to set up, more than a tile's coding).
+    Encoder and decoder both derive it from the uncompressed length, so the header need not carry it.
+    """
+    return min(1 << 24, max(1 << 12, 1 << max(0, (n_bytes - 1).bit_length())))
+
 
 DEFAULT_MAX_POINTS = 50_000_000
 
@@ -257,7 +266,10 @@ def _octree_leaves(occ: np.ndarray, depth: int, n_points: int) -> np.ndarray:
 def _compress(data: bytes) -> tuple[int, bytes]:
     if not data:
         return METHOD_STORED, b""
-    packed = lzma.compress(data, format=lzma.FORMAT_RAW, filters=_LZMA_FILTERS)
+    filters = [
+        {"id": lzma.FILTER_LZMA2, "preset": _LZMA_PRESET, "dict_size": _lzma_dict_size(len(data))}
+    ]
+    packed = lzma.compress(data, format=lzma.FORMAT_RAW, filters=filters)
     if len(packed) >= len(data):
         return METHOD_STORED, data
     return METHOD_LZMA2, packed
@@ -274,7 +286,8 @@ def _decompress(method: int, payload: bytes, expected_len: int, what: str) -> by
         raise MapCodecError(
             f"{what}: declared size {expected_len} is impossible for a {len(payload)}-byte LZMA2 payload"
         )
-    dec = lzma.LZMADecompressor(format=lzma.FORMAT_RAW, filters=_LZMA_DECODE_FILTERS)
+    filters = [{"id": lzma.FILTER_LZMA2, "dict_size": _lzma_dict_size(expected_len)}]
+    dec = lzma.LZMADecompressor(format=lzma.FORMAT_RAW, filters=filters)
     try:
         out = dec.decompress(payload, max_length=expected_len)
         # One more call with room for a byte tells a stream that goes on from one that ends here.
