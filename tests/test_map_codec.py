@@ -26,26 +26,14 @@ def linf_gaps(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 
 
 def reheader(blob: bytes, **changes) -> bytes:
-    """Rewrite header fields and fix both checksums, so only the field under test is wrong."""
-    names = [
-        "magic",
-        "major",
-        "minor",
-        "flags",
-        "max_error",
-        "step",
-        "ox",
-        "oy",
-        "oz",
-        "depth",
-        "method",
-        "reserved",
-        "n",
-        "occ_len",
-        "occ_plen",
-        "attr_plen",
-        "payload_crc",
-    ]
+    """Rewrite header fields and fix both checksums, so only the field under test is wrong.
+
+    Fields: the 24 values of ``map_codec._HEADER`` by name; list-valued ones by index
+    (``raw1`` is the isolation stream's raw length, ``method0`` the occupancy method...).
+    """
+    names = ["magic", "major", "minor", "flags", "max_error", "step", "ox", "oy", "oz", "depth"]
+    names += [f"method{i}" for i in range(4)] + ["reserved", "n"]
+    names += [f"raw{i}" for i in range(4)] + [f"plen{i}" for i in range(4)] + ["payload_crc"]
     fields = dict(zip(names, mc._HEADER.unpack_from(blob, 0), strict=True))
     fields.update(changes)
     payload = blob[mc.HEADER_SIZE :]
@@ -168,7 +156,8 @@ def test_bad_error_origin_and_attribute_rejected():
 def small_blob(request) -> bytes:
     n = request.param
     blob = mc.encode(cloud(2, n), 0.01, attribute=(np.arange(n) % 7).astype(np.uint8))
-    assert mc.read_header(blob).method == (mc.METHOD_STORED if n == 40 else mc.METHOD_LZMA2)
+    want = mc.METHOD_STORED if n == 40 else mc.METHOD_LZMA2
+    assert mc.read_header(blob).methods[mc.STREAM_OCCUPANCY] == want
     return blob
 
 
@@ -203,22 +192,28 @@ def test_wrong_magic_and_future_version(small_blob):
 
 def test_lying_counts_rejected(small_blob):
     h = mc.read_header(small_blob)
+    occ, iso, suf, att = h.raw_lens
     cases = {
-        "huge n": dict(n=2**62),
+        "huge n": dict(n=2**32 - 1),
         "above max_points": dict(n=mc.DEFAULT_MAX_POINTS + 1),
         "n too small": dict(n=h.n_points - 1),
         "n too large": dict(n=h.n_points + 1),
-        "occ_len impossible": dict(occ_len=2**60),
-        "occ_len off by one": dict(occ_len=h.occ_len + 1),
-        "payload split": dict(occ_plen=h.occ_payload_len - 1, attr_plen=h.attr_payload_len + 1),
+        "occupancy length impossible": dict(raw0=2**32 - 1),
+        "occupancy length off by one": dict(raw0=occ + 1),
+        "isolation length": dict(raw1=iso + 1),
+        "suffix length": dict(raw2=suf + 1),
+        "attribute length": dict(raw3=att - 1),
+        "payload split": dict(plen0=h.payload_lens[0] - 1, plen1=h.payload_lens[1] + 1),
         "depth": dict(depth=mc.MAX_DEPTH + 1),
         "depth shallower": dict(depth=h.depth - 1),
+        "depth deeper": dict(depth=h.depth + 1),
         "flags": dict(flags=0x8000),
-        "method": dict(method=7),
+        "method": dict(method0=7),
+        "stored claimed for lzma": dict(method2=1 - h.methods[2]),
         "step": dict(step=3 * h.max_error),
         "error": dict(max_error=float("nan")),
         "origin": dict(ox=float("inf")),
-        "reserved": dict(reserved=1),
+        "reserved": dict(reserved=b"\0\0\1"),
         "payload crc": dict(payload_crc=0),
         "no attribute flag": dict(flags=0),
     }
@@ -232,8 +227,8 @@ def test_declared_size_bound_checked_before_decompressing():
     # A consistent header claiming more points than a payload of this length can ever hold.
     blob = mc.encode(cloud(3, 3000), 0.01)
     h = mc.read_header(blob)
-    assert h.method == mc.METHOD_LZMA2
-    big = reheader(blob, n=10_000_000, occ_len=h.occ_payload_len * 9000)
+    assert h.methods[mc.STREAM_OCCUPANCY] == mc.METHOD_LZMA2
+    big = reheader(blob, n=10_000_000, raw0=h.payload_lens[0] * 9000)
     with pytest.raises(mc.MapCodecError, match="impossible"):
         mc.decode(big)
 
@@ -264,3 +259,30 @@ def test_corrupt_lzma_payload_with_matching_crc_is_a_codec_error(data):
     except mc.MapCodecError:
         return
     assert out.shape == (mc.read_header(blob).n_points, 3) and attr.shape == (len(out),)
+
+
+def test_isolated_voxels_are_direct_coded_and_round_trip():
+    # Sparse points in a big volume: most voxels are alone in their subtree early on.
+    rng = np.random.default_rng(9)
+    pts = rng.uniform(0, 100, size=(3000, 3)).astype(np.float32)
+    blob = mc.encode(pts, 0.001)
+    h = mc.read_header(blob)
+    assert h.raw_lens[mc.STREAM_SUFFIX] > 0, "the encoder should have chosen direct coding here"
+    out, _ = mc.decode(blob)
+    assert len(out) == 3000 and max(linf_gaps(pts, out)) <= 0.001
+    plain = mc._octree_encode(mc.quantise(pts, 0.001)[0], h.depth, isolate=False)
+    assert len(plain[2]) == 0 and not plain[1].any()
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**16), n=st.integers(1, 300), spread=st.sampled_from([0.05, 1.0, 50.0]))
+def test_octree_streams_round_trip_with_and_without_isolation(seed, n, spread):
+    rng = np.random.default_rng(seed)
+    pts = (rng.normal(size=(n, 3)) * spread).astype(np.float32)
+    codes = mc.quantise(pts, 0.002)[0]
+    depth = max(1, int(mc.morton_decode(codes).max()).bit_length())
+    for isolate in (True, False):
+        occ, iso, suf = mc._octree_encode(codes, depth, isolate)
+        pad = lambda b: np.unpackbits(np.packbits(b, bitorder="little"), bitorder="little")  # noqa: E731
+        got = mc._octree_decode(occ, pad(iso), pad(suf), depth, len(codes))
+        assert np.array_equal(got, codes)

@@ -9,8 +9,12 @@ the set up to a bounded error and nothing else:
 2. voxels are deduplicated: point order and the number of points inside one voxel are *not*
    preserved (an optional uint8 attribute per voxel is kept, reduced by maximum);
 3. the occupied voxels are coded as an octree, breadth first: one occupancy byte per internal node
-   (bit ``c`` set when child ``c = x | y << 1 | z << 2`` is occupied), root first;
-4. the occupancy bytes (and the attribute bytes, in Morton order) are compressed with raw LZMA2.
+   (bit ``c`` set when child ``c = x | y << 1 | z << 2`` is occupied), root first; a node that is
+   the only child of its parent carries one *isolation* bit, and when its subtree holds a single
+   voxel the rest of that voxel's Morton code is written as raw bits instead of one mostly
+   incompressible single-child byte per level (direct coding of isolated points, as in MPEG G-PCC);
+4. the occupancy bytes, isolation bits and attribute bytes are compressed with raw LZMA2 (each
+   stream stored raw instead when that is smaller).
 
 Guarantee (checked by property tests): every decoded point lies within ``max_error`` (L-inf) of some
 input point, and every input point has a decoded point within ``max_error``.
@@ -38,16 +42,25 @@ MAGIC = b"XMAP"
 VERSION_MAJOR = 1
 VERSION_MINOR = 0
 
-# <4s magic, B major, B minor, H flags, d max_error, d step, 3d origin, B depth, B method, H reserved,
-#  Q n_points, Q occ_len, Q occ_payload_len, Q attr_payload_len, I payload_crc32>, then I header_crc32.
-_HEADER = struct.Struct("<4sBBHdd3dBBHQQQQI")
-HEADER_SIZE = _HEADER.size + 4  # 92 bytes
+# Fixed header, little-endian (byte offsets in docs/handover.md):
+# magic, major, minor, flags, max_error, step, origin xyz, depth, 4 stream methods, 3 reserved,
+# n_points, 4 raw stream lengths, 4 payload lengths, payload crc32; then the header crc32.
+_HEADER = struct.Struct("<4sBBHdd3dB4B3sI4I4II")
+HEADER_SIZE = _HEADER.size + 4  # 100 bytes
 
 FLAG_ATTRIBUTE = 0x0001
 _KNOWN_FLAGS = FLAG_ATTRIBUTE
 
 METHOD_STORED = 0
 METHOD_LZMA2 = 1
+
+# The payload is four streams, in this order.
+STREAM_OCCUPANCY = 0  # one byte per internal, non-isolated node, breadth first
+STREAM_ISOLATION = 1  # one bit per only-child node: 1 = its subtree is a single voxel
+STREAM_SUFFIX = 2  # the remaining Morton bits of each isolated voxel
+STREAM_ATTRIBUTE = 3  # one uint8 per voxel, Morton order
+STREAM_NAMES = ("occupancy", "isolation", "suffix", "attribute")
+_MAX_STREAM = 2**32 - 1
 
 MAX_DEPTH = 21  # 3 * 21 = 63 bits of Morton code fit a uint64
 # LZMA2 cannot expand data by more than ~7000x (measured ~6841x on 100 MB of one repeated byte);
@@ -82,11 +95,10 @@ class MapHeader:
     step: float
     origin: tuple[float, float, float]
     depth: int
-    method: int
+    methods: tuple[int, int, int, int]
     n_points: int
-    occ_len: int
-    occ_payload_len: int
-    attr_payload_len: int
+    raw_lens: tuple[int, int, int, int]
+    payload_lens: tuple[int, int, int, int]
     has_attribute: bool
 
 
@@ -207,30 +219,81 @@ def quantise(
 # --- octree -------------------------------------------------------------------------------------
 
 
-def _octree_occupancy(codes: np.ndarray, depth: int) -> np.ndarray:
-    """Sorted unique Morton codes of the leaves -> breadth-first occupancy bytes (uint8)."""
-    out = []
+def _pack_suffixes(values: np.ndarray, width: int) -> np.ndarray:
+    """(m,) uint64 values -> (m*width,) uint8 bits, value by value, least significant bit first."""
+    shifts = np.arange(width, dtype=np.uint64)
+    return ((values[:, None] >> shifts) & _U(1)).astype(np.uint8).reshape(-1)
+
+
+def _unpack_suffixes(bits: np.ndarray, width: int) -> np.ndarray:
+    """Inverse of :func:`_pack_suffixes`: (m*width,) bits -> (m,) uint64."""
+    b = bits.reshape(-1, width).astype(np.uint64) << np.arange(width, dtype=np.uint64)
+    return np.bitwise_or.reduce(b, axis=1) if width else np.zeros(len(b), np.uint64)
+
+
+def _octree_encode(
+    codes: np.ndarray, depth: int, isolate: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sorted unique leaf Morton codes -> (occupancy bytes, isolation bits, suffix bits).
+
+    Level by level, the internal nodes still in the tree (not isolated) emit their occupancy byte;
+    each of their children that is an only child and not yet a leaf emits an isolation bit, and an
+    isolated child's single voxel emits the low ``3 * (depth - level)`` bits of its code. With
+    ``isolate=False`` every isolation bit is 0 (a plain octree; the bits then cost almost nothing).
+    """
+    active = codes  # leaves under nodes still in the tree, sorted
+    occ_parts, iso_parts, suf_parts = [], [], []
     for level in range(depth):
-        nodes = np.unique(codes >> _U(3 * (depth - 1 - level)))
-        parent = nodes >> _U(3)
-        child = (nodes & _U(7)).astype(np.uint8)
-        starts = np.flatnonzero(np.r_[True, parent[1:] != parent[:-1]])
-        out.append(np.bitwise_or.reduceat(np.left_shift(np.uint8(1), child), starts))
-    return np.concatenate(out) if out else np.zeros(0, np.uint8)
+        if len(active) == 0:  # every remaining voxel was isolated
+            break
+        below = depth - level - 1  # levels under the children
+        prefix = active >> _U(3 * below)
+        first = np.flatnonzero(np.r_[True, prefix[1:] != prefix[:-1]])
+        children = prefix[first]
+        n_leaves = np.diff(np.r_[first, len(active)])
+        parent = children >> _U(3)
+        starts = parent[1:] != parent[:-1]
+        pstart = np.r_[True, starts]
+        occ_parts.append(
+            np.bitwise_or.reduceat(
+                np.left_shift(np.uint8(1), (children & _U(7)).astype(np.uint8)),
+                np.flatnonzero(pstart),
+            )
+        )
+        if below == 0:
+            break
+        only = pstart & np.r_[starts, True]
+        isolated = only & (n_leaves == 1) & isolate
+        iso_parts.append(isolated[only].astype(np.uint8))
+        leaf_idx = first[isolated]
+        suf_parts.append(_pack_suffixes(active[leaf_idx] & _U((1 << (3 * below)) - 1), 3 * below))
+        active = np.delete(active, leaf_idx)
+
+    def cat(parts: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate(parts) if parts else np.zeros(0, np.uint8)
+
+    return cat(occ_parts), cat(iso_parts), cat(suf_parts)
 
 
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
 _CHILD_BITS = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1, bitorder="little")
 
 
-def _octree_leaves(occ: np.ndarray, depth: int, n_points: int) -> np.ndarray:
-    """Breadth-first occupancy bytes -> sorted (N,) uint64 leaf Morton codes; strict on counts."""
+def _octree_decode(
+    occ: np.ndarray, iso_bits: np.ndarray, suf_bits: np.ndarray, depth: int, n_points: int
+) -> np.ndarray:
+    """Inverse of :func:`_octree_encode` -> sorted (N,) uint64 leaf codes; strict on every count.
+
+    ``iso_bits`` and ``suf_bits`` are unpacked bit arrays that may carry up to 7 padding bits.
+    """
     if depth == 0:
-        if len(occ) or n_points:
+        if len(occ) or len(iso_bits) or len(suf_bits) or n_points:
             raise MapCodecError("an octree of depth 0 must be empty")
         return np.zeros(0, dtype=np.uint64)
     nodes = np.zeros(1, dtype=np.uint64)
-    pos = 0
+    leaves: list[np.ndarray] = []
+    n_leaves = 0
+    pos = ipos = spos = 0
     for level in range(depth):
         k = len(nodes)
         if pos + k > len(occ):
@@ -242,22 +305,44 @@ def _octree_leaves(occ: np.ndarray, depth: int, n_points: int) -> np.ndarray:
         pos += k
         if np.any(level_occ == 0):
             raise MapCodecError(f"occupancy byte 0 at level {level}: a node with no children")
-        n_children = int(_POPCOUNT[level_occ].sum())
-        if n_children > n_points:
+        counts = _POPCOUNT[level_occ]
+        if n_leaves + int(counts.sum()) > n_points:
             raise MapCodecError(
-                f"octree level {level + 1} has {n_children} nodes, more than the {n_points} "
-                "points the header declares"
+                f"octree level {level + 1} has more nodes than the {n_points} points declared"
             )
-        bits = _CHILD_BITS[level_occ].reshape(-1)  # (k*8,) in parent-major, child-minor order
-        sel = np.flatnonzero(bits)
-        nodes = (np.repeat(nodes, 8)[sel] << _U(3)) | (sel % 8).astype(np.uint64)
+        sel = np.flatnonzero(_CHILD_BITS[level_occ].reshape(-1))
+        children = (np.repeat(nodes, 8)[sel] << _U(3)) | (sel % 8).astype(np.uint64)
+        below = depth - level - 1
+        if below == 0:
+            leaves.append(children)
+            n_leaves += len(children)
+            break
+        only = np.repeat(counts == 1, counts)
+        n_only = int(only.sum())
+        if ipos + n_only > len(iso_bits):
+            raise MapCodecError(f"isolation stream too short at level {level + 1}")
+        isolated = np.zeros(len(children), bool)
+        isolated[only] = iso_bits[ipos : ipos + n_only].astype(bool)
+        ipos += n_only
+        n_iso = int(isolated.sum())
+        width = 3 * below
+        if spos + n_iso * width > len(suf_bits):
+            raise MapCodecError(f"suffix stream too short at level {level + 1}")
+        suffix = _unpack_suffixes(suf_bits[spos : spos + n_iso * width], width)
+        spos += n_iso * width
+        leaves.append((children[isolated] << _U(width)) | suffix)
+        n_leaves += n_iso
+        nodes = children[~isolated]
     if pos != len(occ):
         raise MapCodecError(f"occupancy stream has {len(occ) - pos} trailing bytes")
-    if len(nodes) != n_points:
+    for name, used, bits in (("isolation", ipos, iso_bits), ("suffix", spos, suf_bits)):
+        if len(bits) - used >= 8 or np.any(bits[used:]):
+            raise MapCodecError(f"{name} stream has trailing data after bit {used}")
+    if n_leaves != n_points:
         raise MapCodecError(
-            f"octree has {len(nodes)} leaves but the header declares {n_points} points"
+            f"octree has {n_leaves} leaves but the header declares {n_points} points"
         )
-    return nodes
+    return np.sort(np.concatenate(leaves))
 
 
 # --- entropy stage ------------------------------------------------------------------------------
@@ -284,7 +369,8 @@ def _decompress(method: int, payload: bytes, expected_len: int, what: str) -> by
         return payload
     if expected_len > _LZMA_MAX_RATIO * len(payload) + _LZMA_SLACK:
         raise MapCodecError(
-            f"{what}: declared size {expected_len} is impossible for a {len(payload)}-byte LZMA2 payload"
+            f"{what}: declared size {expected_len} is impossible for a {len(payload)}-byte "
+            "LZMA2 payload"
         )
     filters = [{"id": lzma.FILTER_LZMA2, "dict_size": _lzma_dict_size(expected_len)}]
     dec = lzma.LZMADecompressor(format=lzma.FORMAT_RAW, filters=filters)
@@ -333,6 +419,8 @@ def encode(
     """
     codes, inverse, step, origin64 = quantise(points, max_error, origin, extent_hint)
     n = len(codes)
+    if n > _MAX_STREAM // (3 * MAX_DEPTH):
+        raise MapCodecError(f"{n} voxels is too many for one blob; cut the map into tiles")
     flags = 0
     attr_bytes = b""
     if attribute is not None:
@@ -345,23 +433,24 @@ def encode(
         np.maximum.at(per_voxel, inverse, attr)
         attr_bytes = per_voxel.tobytes()
         flags |= FLAG_ATTRIBUTE
-    if n == 0:
-        depth = 0
-        occ = np.zeros(0, np.uint8)
-    else:
-        max_index = int(morton_decode(codes).max())
-        depth = max(1, max_index.bit_length())
-        occ = _octree_occupancy(codes, depth)
-    occ_bytes = occ.tobytes()
-    method_occ, occ_payload = _compress(occ_bytes)
-    method_attr, attr_payload = _compress(attr_bytes)
-    # One method byte covers both streams; store both raw if they disagree (only tiny streams do).
-    if attr_bytes and method_occ != method_attr:
-        method = METHOD_STORED
-        occ_payload, attr_payload = occ_bytes, attr_bytes
-    else:
-        method = method_occ if occ_bytes else method_attr
-    payload = occ_payload + attr_payload
+    depth = max(1, int(morton_decode(codes).max()).bit_length()) if n else 0
+    # Direct coding of isolated voxels wins on sparse scans at fine errors and can lose a little
+    # on dense surfaces; the decoder does not care which was chosen, so keep the smaller.
+    best = None
+    for isolate in (True, False) if n else (True,):
+        occ, iso, suf = _octree_encode(codes, depth, isolate) if n else (np.zeros(0, np.uint8),) * 3
+        raw = [
+            occ.tobytes(),
+            np.packbits(iso, bitorder="little").tobytes(),
+            np.packbits(suf, bitorder="little").tobytes(),
+            attr_bytes,
+        ]
+        coded = [_compress(r) for r in raw[:3]]
+        if best is None or sum(len(c[1]) for c in coded) < sum(len(c[1]) for c in best[1]):
+            best = (raw, coded)
+    raw, coded = best
+    coded.append(_compress(attr_bytes))
+    payload = b"".join(c[1] for c in coded)
     head = _HEADER.pack(
         MAGIC,
         VERSION_MAJOR,
@@ -371,19 +460,18 @@ def encode(
         step,
         *map(float, origin64),
         depth,
-        method,
-        0,
+        *(c[0] for c in coded),
+        b"\0\0\0",
         n,
-        len(occ_bytes),
-        len(occ_payload),
-        len(attr_payload),
+        *(len(r) for r in raw),
+        *(len(c[1]) for c in coded),
         zlib.crc32(payload),
     )
     return head + struct.pack("<I", zlib.crc32(head)) + payload
 
 
 def read_header(blob: bytes) -> MapHeader:
-    """Parse and validate the fixed 92-byte header of a map blob (not the payload)."""
+    """Parse and validate the fixed 100-byte header of a map blob (not the payload)."""
     if not isinstance(blob, bytes | bytearray | memoryview):
         raise MapCodecError(f"map blob must be bytes, got {type(blob).__name__}")
     blob = bytes(blob)
@@ -395,43 +483,30 @@ def read_header(blob: bytes) -> MapHeader:
         raise MapCodecError(f"map blob truncated: {len(blob)} bytes, header needs {HEADER_SIZE}")
     if blob[4] != VERSION_MAJOR:
         raise MapCodecError(
-            f"map blob version {blob[4]}.{blob[5]} is not supported (this decoder reads {VERSION_MAJOR}.x)"
+            f"map blob version {blob[4]}.{blob[5]} is not supported "
+            f"(this decoder reads {VERSION_MAJOR}.x)"
         )
     if len(blob) < HEADER_SIZE:
         raise MapCodecError(f"map blob truncated: {len(blob)} bytes, header needs {HEADER_SIZE}")
     (head_crc,) = struct.unpack_from("<I", blob, _HEADER.size)
     if zlib.crc32(blob[: _HEADER.size]) != head_crc:
         raise MapCodecError("map blob header checksum mismatch (corrupt header)")
-    (
-        _,
-        major,
-        minor,
-        flags,
-        max_error,
-        step,
-        ox,
-        oy,
-        oz,
-        depth,
-        method,
-        reserved,
-        n,
-        occ_len,
-        occ_plen,
-        attr_plen,
-        _,
-    ) = _HEADER.unpack_from(blob, 0)
+    f = _HEADER.unpack_from(blob, 0)
+    major, minor, flags, max_error, step = f[1:6]
+    origin, depth, methods, reserved, n = f[6:9], f[9], f[10:14], f[14], f[15]
+    raw_lens, payload_lens = f[16:20], f[20:24]
     if flags & ~_KNOWN_FLAGS:
         raise MapCodecError(f"map blob has unknown flags 0x{flags:04x}")
-    if reserved != 0:
-        raise MapCodecError("map blob reserved field is not zero")
-    if method not in (METHOD_STORED, METHOD_LZMA2):
-        raise MapCodecError(f"map blob uses unknown entropy method {method}")
-    if not (
-        np.isfinite(max_error) and max_error > 0 and np.isfinite(step) and 0 < step <= 2 * max_error
-    ):
+    if reserved != b"\0\0\0":
+        raise MapCodecError("map blob reserved bytes are not zero")
+    for name, m in zip(STREAM_NAMES, methods, strict=True):
+        if m not in (METHOD_STORED, METHOD_LZMA2):
+            raise MapCodecError(f"map blob {name} stream uses unknown method {m}")
+    if not (np.isfinite(max_error) and max_error > 0 and np.isfinite(step)):
         raise MapCodecError(f"map blob has an invalid grid: max_error={max_error}, step={step}")
-    if not all(np.isfinite(v) for v in (ox, oy, oz)):
+    if not 0 < step <= 2 * max_error:
+        raise MapCodecError(f"map blob step {step} m cannot meet max_error {max_error} m")
+    if not all(np.isfinite(v) for v in origin):
         raise MapCodecError("map blob origin is not finite")
     if depth > MAX_DEPTH or (depth == 0) != (n == 0):
         raise MapCodecError(f"map blob octree depth {depth} is inconsistent with {n} points")
@@ -439,13 +514,12 @@ def read_header(blob: bytes) -> MapHeader:
         version=(major, minor),
         max_error=max_error,
         step=step,
-        origin=(ox, oy, oz),
+        origin=tuple(origin),
         depth=depth,
-        method=method,
+        methods=tuple(methods),
         n_points=n,
-        occ_len=occ_len,
-        occ_payload_len=occ_plen,
-        attr_payload_len=attr_plen,
+        raw_lens=tuple(raw_lens),
+        payload_lens=tuple(payload_lens),
         has_attribute=bool(flags & FLAG_ATTRIBUTE),
     )
 
@@ -469,18 +543,29 @@ def decode(
     """
     h = read_header(blob)
     blob = bytes(blob)
-    if h.n_points > max_points:
+    n, depth = h.n_points, h.depth
+    if n > max_points:
+        raise MapCodecError(f"map blob declares {n} points, above the limit of {max_points}")
+    # An octree has at most one internal node per leaf and level, one isolation bit per node and
+    # at most 3*depth suffix bits per leaf: anything above is a lie, refused before decompressing.
+    limits = (
+        n * depth,
+        (n * depth + 7) // 8,
+        (3 * n * depth + 7) // 8,
+        n if h.has_attribute else 0,
+    )
+    for name, got, lim in zip(STREAM_NAMES, h.raw_lens, limits, strict=True):
+        if got > lim:
+            raise MapCodecError(
+                f"map blob declares a {got}-byte {name} stream, impossible for {n} points "
+                f"at depth {depth}"
+            )
+    if h.has_attribute and h.raw_lens[STREAM_ATTRIBUTE] != n:
         raise MapCodecError(
-            f"map blob declares {h.n_points} points, above the limit of {max_points}"
-        )
-    # An octree has at most depth internal nodes per leaf and at least one per level.
-    if h.occ_len > h.n_points * h.depth or h.occ_len < h.depth:
-        raise MapCodecError(
-            f"map blob declares {h.occ_len} occupancy bytes, impossible for {h.n_points} points "
-            f"at depth {h.depth}"
+            f"attribute stream has {h.raw_lens[STREAM_ATTRIBUTE]} bytes for {n} points"
         )
     payload = blob[HEADER_SIZE:]
-    want = h.occ_payload_len + h.attr_payload_len
+    want = sum(h.payload_lens)
     if len(payload) != want:
         raise MapCodecError(
             f"map blob payload is {len(payload)} bytes, header declares {want} "
@@ -489,18 +574,20 @@ def decode(
     (payload_crc,) = struct.unpack_from("<I", blob, _HEADER.size - 4)
     if zlib.crc32(payload) != payload_crc:
         raise MapCodecError("map blob payload checksum mismatch (corrupt payload)")
-    occ = np.frombuffer(
-        _decompress(h.method, payload[: h.occ_payload_len], h.occ_len, "occupancy"), dtype=np.uint8
+    streams = []
+    offset = 0
+    for name, method, raw_len, plen in zip(
+        STREAM_NAMES, h.methods, h.raw_lens, h.payload_lens, strict=True
+    ):
+        streams.append(_decompress(method, payload[offset : offset + plen], raw_len, name))
+        offset += plen
+    occ = np.frombuffer(streams[STREAM_OCCUPANCY], dtype=np.uint8)
+    iso = np.unpackbits(np.frombuffer(streams[STREAM_ISOLATION], np.uint8), bitorder="little")
+    suf = np.unpackbits(np.frombuffer(streams[STREAM_SUFFIX], np.uint8), bitorder="little")
+    codes = _octree_decode(occ, iso, suf, depth, n)
+    attribute = (
+        np.frombuffer(streams[STREAM_ATTRIBUTE], np.uint8).copy() if h.has_attribute else None
     )
-    codes = _octree_leaves(occ, h.depth, h.n_points)
-    attribute = None
-    if h.has_attribute:
-        attribute = np.frombuffer(
-            _decompress(h.method, payload[h.occ_payload_len :], h.n_points, "attribute"),
-            dtype=np.uint8,
-        ).copy()
-    elif h.attr_payload_len:
-        raise MapCodecError("map blob has an attribute payload but no attribute flag")
     q = morton_decode(codes)
     points = (np.asarray(h.origin) + q.astype(np.float64) * h.step).astype(np.float32)
     return points, attribute
