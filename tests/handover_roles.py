@@ -3,7 +3,6 @@ and an Inspector fetching them, each in its own OS process and Zenoh session."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import sys
 import threading
@@ -12,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from explorer.handover.chunk_store import ChunkStore
 from explorer.transport import Keys, open_session
 from schema.generate import golden_messages
 from schema.messages import HandoverBundle, MapTileRef
@@ -19,26 +19,7 @@ from schema.messages import HandoverBundle, MapTileRef
 MISSION = "golden-mission"
 
 
-class DirStore:
-    """Test-only content-addressed store: one file per chunk named by its sha256."""
-
-    def __init__(self, root: Path):
-        self.root = root
-        root.mkdir(parents=True, exist_ok=True)
-
-    def has(self, h: str) -> bool:
-        return (self.root / h).exists()
-
-    def get(self, h: str) -> bytes:
-        return (self.root / h).read_bytes()
-
-    def put(self, data: bytes) -> str:
-        h = hashlib.sha256(data).hexdigest()
-        (self.root / h).write_bytes(data)
-        return h
-
-
-def make_bundle(store: DirStore, version: int, n_tiles: int, seed: int) -> HandoverBundle:
+def make_bundle(store: ChunkStore, version: int, n_tiles: int, seed: int) -> HandoverBundle:
     rng = np.random.default_rng(seed)
     tiles = []
     for i in range(n_tiles):
@@ -51,7 +32,7 @@ def make_bundle(store: DirStore, version: int, n_tiles: int, seed: int) -> Hando
 def explorer(endpoint: str, workdir: Path, n_tiles: int = 6, timeout_s: float = 60) -> None:
     from explorer.handover.service import HandoverService
 
-    store = DirStore(workdir / "explorer_store")
+    store = ChunkStore(workdir / "explorer_store")
     with open_session(listen=[endpoint]) as session, HandoverService(session, Keys(MISSION), store, "explorer-1") as service:
         service.publish(make_bundle(store, 1, n_tiles, seed=1))
         print("published v1", flush=True)
@@ -64,7 +45,7 @@ def explorer(endpoint: str, workdir: Path, n_tiles: int = 6, timeout_s: float = 
 def inspector(endpoint: str, workdir: Path, n_tiles: int = 0, timeout_s: float = 60) -> None:
     from inspector_stub.receiver import InspectorReceiver
 
-    store = DirStore(workdir / "inspector_store")
+    store = ChunkStore(workdir / "inspector_store")
     stop = threading.Event()
     completed: list[int] = []
 

@@ -11,6 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+from explorer.handover.chunk_store import ChunkStore
+
 ROLES = Path(__file__).with_name("handover_roles.py")
 ROOT = Path(__file__).parents[1]
 
@@ -41,8 +43,8 @@ def test_late_inspector_fetches_verifies_acks_and_resumes(tmp_path):
         assert inspector["completed"] == [1] and inspector["fetched"] == 6 and inspector["errors"] == {}
         served = _last_json(explorer, 90)
         assert served["acks"] == {"inspector-1": 1}
-        explorer_files = sorted(p.name for p in (tmp_path / "explorer_store").iterdir())
-        assert sorted(p.name for p in (tmp_path / "inspector_store").iterdir()) == explorer_files
+        explorer_files = ChunkStore(tmp_path / "explorer_store").list()
+        assert ChunkStore(tmp_path / "inspector_store").list() == explorer_files
     finally:
         explorer.kill()
     # A restarted Inspector against a restarted Explorer: everything is held, nothing crosses.

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from explorer.handover.chunk_store import ChunkStore
+
 ROOT = Path(__file__).parents[1]
 sys.path.insert(0, str(ROOT / "deploy" / "netns"))
 import linkctl  # noqa: E402
@@ -34,7 +36,7 @@ def test_handover_survives_loss_rate_cap_and_outages(tmp_path):
         link.set_rate("2mbit")
         explorer = _role(link, "explorer", endpoint, tmp_path, n_tiles, 400)
         assert explorer.stdout.readline().strip() == "published v1"
-        payload = sum(p.stat().st_size for p in (tmp_path / "explorer_store").iterdir())
+        payload = ChunkStore(tmp_path / "explorer_store").stats().bytes
         t0 = time.monotonic()
         inspector = _role(link, "inspector", endpoint, tmp_path, n_tiles, 400)
         outages = link.schedule_outages(start_s=3.0, every_s=22.0, duration_s=15.0, count=3)
@@ -49,8 +51,8 @@ def test_handover_survives_loss_rate_cap_and_outages(tmp_path):
     print(report)
     assert result["completed"] == [1], report
     assert len(outages) == 3 and outages[-1][1] - t0 < elapsed, "all three outages fell during the transfer"
-    held = sorted(p.name for p in (tmp_path / "inspector_store").iterdir())
-    assert held == sorted(p.name for p in (tmp_path / "explorer_store").iterdir())
+    held = ChunkStore(tmp_path / "inspector_store").list()
+    assert held == ChunkStore(tmp_path / "explorer_store").list()
     assert result["fetched"] == n_tiles, "a chunk was fetched twice"
     assert crossed <= 1.3 * payload, report
     assert json.loads(explorer_out.strip().splitlines()[-1])["acks"] == {"inspector-1": 1}
