@@ -34,9 +34,9 @@ def main() -> None:
     n = args.points
     cloud = AugmentedCloud(
         stamp_ns=time.time_ns(), xyz=rng.normal(0, 10, (n, 3)).astype(np.float32), confidence=rng.random(n, dtype=np.float32),
-        label=rng.integers(0, 3, n, dtype=np.int32), instance=rng.integers(0, 9, n, dtype=np.int32), rgb=rng.integers(0, 2**24, n, dtype=np.uint32),
+        label=rng.integers(0, 3, n, dtype=np.int32), instance=rng.integers(0, 9, n, dtype=np.int32), rgb=rng.integers(0, 2**24, n, dtype=np.uint32), in_image=rng.random(n) < 0.3,
     )
-    raw_bytes = sum(getattr(cloud, f).nbytes for f in ("xyz", "confidence", "label", "instance", "rgb"))
+    raw_bytes = sum(getattr(cloud, f).nbytes for f in ("xyz", "confidence", "label", "instance", "rgb", "in_image"))
     blob = codec.encode(cloud, mission_id="bench", sender="bench", seq=0, stamp_ns=0)
     text = cloud.model_dump_json()
     t_enc = best_of(args.repeats, lambda: codec.encode(cloud, mission_id="bench", sender="bench", seq=0, stamp_ns=0))

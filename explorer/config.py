@@ -131,6 +131,17 @@ class HandoverConfig(StageConfig):
     chunk_store: Path = Field(Path("chunks"), description="on-disk content-addressed chunk store")
 
 
+class NodesConfig(StageConfig):
+    """The Explorer's processes on Zenoh (explorer node ... / explorer serve)."""
+
+    endpoint: str = Field("tcp/127.0.0.1:7447", description="the handover node's router listens here; the other nodes and Inspectors connect")
+    state_dir: Path = Field(Path("explorer_state"), description="checkpoints, chunk store and bundle history of the nodes")
+    replay_rate: float = Field(1.0, ge=0.0, description="bag replay speed (1 = real time, 0 = as fast as possible)")
+    publish_every_frames: int = Field(50, ge=1, description="the map node publishes graph + map after this many new scans")
+    idle_flush_s: float = Field(2.0, gt=0.0, description="... or when no scan came for this long and something changed")
+    map_voxel_m: float = Field(0.05, gt=0.0, description="voxel of the accumulated map handed to the Inspector")
+
+
 class InspectorConfig(StageConfig):
     """Inspector: stand-off and coverage poses."""
 
@@ -149,6 +160,7 @@ class MissionConfig(StageConfig):
     model: ModelConfig = Field(default_factory=ModelConfig)
     plan: PlanConfig = Field(default_factory=PlanConfig)
     handover: HandoverConfig = Field(default_factory=HandoverConfig)
+    nodes: NodesConfig = Field(default_factory=NodesConfig)
     inspector: InspectorConfig = Field(default_factory=InspectorConfig)
 
 

@@ -79,7 +79,7 @@ class PerceivedScan:
     stamp_ns: int
     T_world_lidar: np.ndarray
     cloud: np.ndarray
-    n_projected: int
+    in_image: np.ndarray  # (N,) bool: the point projected into the image
     confidence_samples: np.ndarray
     seconds: dict[str, float]
 
@@ -141,9 +141,11 @@ class Perception:
         projector = self._projector(frame)
         cloud, kept = projector.augment(points, confidence, labels, instances, frame.image.image, return_index=True)
         full = full_scan_cloud(points, cloud, kept)
+        in_image = np.zeros(len(points), bool)
+        in_image[kept] = True
         t["locate"] = time.perf_counter() - t0
         samples = self._sample_confidence(frame, projector, points, cloud, kept, index)
-        return PerceivedScan(index, frame.cloud.stamp_ns, np.asarray(frame.T_world_lidar, np.float64), full, len(cloud), samples, t)
+        return PerceivedScan(index, frame.cloud.stamp_ns, np.asarray(frame.T_world_lidar, np.float64), full, in_image, samples, t)
 
     def _sample_confidence(self, frame, projector, points, cloud, kept, index) -> np.ndarray:
         """Fig. 5a data: c of a subsample of projected points and whether the point is truly
@@ -194,7 +196,7 @@ class Mapping:
         self.world_map.add(transform_points(scan.T_world_lidar, xyz))
         self.stage_seconds["track"].append(time.perf_counter() - t0)
         self.raw_mineral_points += int(np.count_nonzero(scan.cloud["L"] > 0))
-        self.raw_semantic_points += scan.n_projected
+        self.raw_semantic_points += int(np.count_nonzero(scan.in_image))
         if len(scan.confidence_samples):
             self.confidence_samples.append(scan.confidence_samples)
         self.trace.append(scan.index, self.raw_mineral_points, len(self.deposit_map), 0)

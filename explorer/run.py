@@ -2,7 +2,7 @@
 bundle, with a progress bar, checkpoints and resume.
 
 Outputs in OUT/: handover.msgpack (the HandoverBundle), handover.json (same, arrays as lists),
-map.pcd (accumulated map), semantic_map.pcd (mineral points of every deposit with confidence,
+map.pcd (accumulated map), chunks/ (its tiles, as the handover serves them), semantic_map.pcd (mineral points of every deposit with confidence,
 label and deposit id), config.yaml (as used), fig5.npz (the data of the paper's Fig. 5 panels),
 stats.json (per-stage time per frame, counts,
 bytes of the raw semantic cloud vs the bundle), checkpoint.npz (removed when the run ends).
@@ -20,10 +20,12 @@ from typing import Any
 import numpy as np
 
 from explorer.config import MissionConfig, dump_config
+from explorer.handover.bundle import make_bundle, store_map_tiles
+from explorer.handover.chunk_store import ChunkStore
 from explorer.pipeline import Mapping, Perception, PipelineError, to_schema
 from explorer.track.checkpoint import write_atomic
 from schema import codec
-from schema.messages import CodecParams, HandoverBundle
+from schema.messages import HandoverBundle
 
 log = logging.getLogger(__name__)
 
@@ -62,28 +64,30 @@ def make_segmenter(config: MissionConfig, truth: Path | None):
     return ClipSegOnnx(see.model_dir, see)
 
 
-def _config_digest(config: MissionConfig) -> str:
+def config_digest(config: MissionConfig) -> str:
     return hashlib.sha256(config.model_dump_json().encode()).hexdigest()[:16]
 
 
-def _save_checkpoint(path: Path, pipeline: Mapping, digest: str, errors: dict[str, int]) -> None:
+def save_checkpoint(path: Path, pipeline: Mapping, digest: str, meta: dict[str, Any]) -> None:
+    """Mapping's state + the config digest + `meta` (JSON: the driver's own counters), atomically."""
     import io
 
     buf = io.BytesIO()
-    np.savez(buf, config_digest=np.array(digest), errors=np.array(json.dumps(errors)), **pipeline.state())
+    np.savez(buf, config_digest=np.array(digest), meta=np.array(json.dumps(meta)), **pipeline.state())
     write_atomic(path, buf.getvalue())
 
 
-def _load_checkpoint(path: Path, pipeline: Mapping, digest: str) -> dict[str, int] | None:
+def load_checkpoint(path: Path, pipeline: Mapping, digest: str) -> dict[str, Any] | None:
+    """Restore `pipeline` from `path` if it exists; returns the saved `meta` (None: no checkpoint)."""
     if not path.exists():
         return None
     with np.load(path, allow_pickle=False) as data:
         state = {k: data[k] for k in data.files}
     if str(state.pop("config_digest")) != digest:
         raise RunError(f"{path} was written with another config; remove it or use another --out")
-    errors = json.loads(str(state.pop("errors")))
+    meta = json.loads(str(state.pop("meta")))
     pipeline.restore(state)
-    return errors
+    return meta
 
 
 def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bool = True) -> dict[str, Any]:
@@ -97,10 +101,10 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     dump_config(config, out / "config.yaml")
     segmenter = make_segmenter(config, truth)
     perception = Perception(config, segmenter)
-    pipeline = Mapping(config)
-    digest = _config_digest(config)
+    pipeline = Mapping(config, config.nodes.map_voxel_m)
+    digest = config_digest(config)
     checkpoint = out / "checkpoint.npz"
-    errors = _load_checkpoint(checkpoint, pipeline, digest)
+    errors = load_checkpoint(checkpoint, pipeline, digest)
     resumed_at = pipeline.frames_done if errors is not None else None
     errors = errors or {}
     every = config.track.checkpoint_every_frames
@@ -117,16 +121,13 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
                 pipeline.frames_done = index + 1
                 log.warning("frame %d skipped: %s", index, exc)
             if pipeline.frames_done % every == 0:
-                _save_checkpoint(checkpoint, pipeline, digest, errors)
+                save_checkpoint(checkpoint, pipeline, digest, errors)
         sync = dataset.sync_stats
     polygons = pipeline.polygons()
     graph = pipeline.scene_graph(polygons, mine_id=bag.parent.name if bag.name == "bag" else bag.name)
     scene_graph, inspection_polygons = to_schema(graph, pipeline)
-    bundle = HandoverBundle(
-        bundle_version=1, mission_id=config.mission_id, created_ns=time.time_ns(), explorer_id=config.robot_id,
-        scene_graph=scene_graph, polygons=inspection_polygons, tiles=[],
-        codec=CodecParams(name="none", version=0, max_error_m=config.handover.map_max_error_m, tile_size_m=config.handover.tile_size_m),
-    )
+    tiles = store_map_tiles(pipeline.world_map.points(), config.handover, ChunkStore(out / "chunks"))
+    bundle = make_bundle(1, config.mission_id, config.robot_id, time.time_ns(), scene_graph, inspection_polygons, tiles, config.handover)
     stats = write_outputs(out, pipeline, bundle, polygons)
     stats.update({
         "segmenter": getattr(segmenter, "name", type(segmenter).__name__),
@@ -164,10 +165,11 @@ def write_outputs(out: Path, pipeline: Mapping, bundle: HandoverBundle, polygons
     graph_bytes = len(codec.encode(bundle.model_copy(update={"tiles": []}), mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=0, stamp_ns=0))
     return {
         "stage_time": per_frame,
-        "counts": {"boxes": len(boxes), "polygons": len(polygons), "areas": len(bundle.scene_graph.areas), "map_points": len(world), "raw_mineral_points": pipeline.raw_mineral_points},
+        "counts": {"boxes": len(boxes), "polygons": len(polygons), "areas": len(bundle.scene_graph.areas), "map_points": len(world), "map_tiles": len(bundle.tiles), "raw_mineral_points": pipeline.raw_mineral_points},
         "bytes": {
             "raw_semantic_cloud": pipeline.raw_semantic_bytes, "raw_mineral_points": pipeline.raw_mineral_bytes,
             "bundle": len(blob), "bundle_without_tiles": graph_bytes, "map_pcd": map_bytes,
+            "map_tiles": sum(t.n_bytes for t in bundle.tiles), "map_raw_float32": 12 * len(world),
             "raw_over_bundle": pipeline.raw_semantic_bytes / max(graph_bytes, 1),
             "mineral_over_bundle": pipeline.raw_mineral_bytes / max(graph_bytes, 1),
         },

@@ -74,6 +74,9 @@ class Keys:
     def odometry(self, robot: str) -> str:
         return self._k(robot, "odom")
 
+    def map(self, robot: str) -> str:
+        return self._k(robot, "map")
+
     def scene_graph(self, robot: str) -> str:
         return self._k(robot, "scene_graph")
 

@@ -36,6 +36,7 @@ from schema.messages import (
     HandoverBundle,
     InspectionPolygon,
     MapChunk,
+    MapCloud,
     MapTileRef,
     Message,
     MineNode,
@@ -86,9 +87,10 @@ def golden_messages() -> dict[str, Message]:
     cloud = AugmentedCloud(
         stamp_ns=STAMP, frame_id="lidar", prompts=["white mineral", "iron vein"],
         xyz=(rng.integers(-64, 64, (n, 3)) / 8.0).astype(np.float32),
-        confidence=np.array([0.5, 0.625, 0.0625, 0.75, 0.015625], np.float32),
+        confidence=np.array([0.5, 0.625, 0.0625, 0.75, 0.0], np.float32),
         label=np.array([1, 1, 0, 2, 0], np.int32), instance=np.array([1, 1, 0, 2, 0], np.int32),
-        rgb=np.array([0xF0F0F0, 0xEEEEEE, 0x404040, 0x8B3A1A, 0x303030], np.uint32),
+        rgb=np.array([0xF0F0F0, 0xEEEEEE, 0x404040, 0x8B3A1A, 0], np.uint32),
+        in_image=np.array([True, True, True, True, False]),
     )
     odom = Odometry(stamp_ns=STAMP, position=[12.5, -3.25, 0.75], orientation_xyzw=[0.0, 0.0, 0.6, 0.8])
     p1, p2, p3 = _polygon(1, 0.0, 0), _polygon(2, 3.0, 0), _polygon(5, 40.0, 1)
@@ -120,6 +122,7 @@ def golden_messages() -> dict[str, Message]:
     return {
         "augmented_cloud": cloud,
         "odometry": odom,
+        "map_cloud": MapCloud(stamp_ns=STAMP, voxel_m=0.05, frames=12, xyz=np.array([[0.025, 0.025, 0.025], [1.025, -2.025, 0.475]], np.float32)),
         "inspection_polygon": p1,
         "scene_graph": graph,
         "map_tile_ref": tile,

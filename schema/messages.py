@@ -47,9 +47,10 @@ def _finite(name: str, *arrays: np.ndarray) -> None:
 
 
 class AugmentedCloud(Message):
-    """One LiDAR scan after Locate: every point that projected into the image, with the
-    confidence c of its pixel's class, label L (0 = background, p = prompt index), instance S
-    (0 = none) and the pixel colour packed 0x00RRGGBB. Points in `frame_id`."""
+    """One LiDAR scan after Locate: its points with the confidence c of their pixel's class,
+    label L (0 = background, p = prompt index), instance S (0 = none) and the pixel colour packed
+    0x00RRGGBB. `in_image` is False for points that did not project into the image (their c, L,
+    S, rgb are 0). Points in `frame_id`."""
 
     KIND: ClassVar[str] = "augmented_cloud"
     stamp_ns: Int64
@@ -60,11 +61,12 @@ class AugmentedCloud(Message):
     label: Annotated[np.ndarray, Array("<i4", (None,))]
     instance: Annotated[np.ndarray, Array("<i4", (None,))]
     rgb: Annotated[np.ndarray, Array("<u4", (None,))]
+    in_image: Annotated[np.ndarray, Array("|b1", (None,))]
 
     @model_validator(mode="after")
     def _same_length(self) -> AugmentedCloud:
         n = self.xyz.shape[0]
-        for name in ("confidence", "label", "instance", "rgb"):
+        for name in ("confidence", "label", "instance", "rgb", "in_image"):
             if getattr(self, name).shape[0] != n:
                 raise ValueError(f"{name} has {getattr(self, name).shape[0]} entries for {n} points")
         return self
@@ -85,6 +87,18 @@ class Odometry(Message):
         _finite("odometry", self.position, self.orientation_xyzw)
         _unit(self.orientation_xyzw, "orientation_xyzw")
         return self
+
+
+class MapCloud(Message):
+    """A snapshot of the Explorer's accumulated map: one point per occupied voxel (centres),
+    world frame. Passed from the map node to the handover node, which tiles it."""
+
+    KIND: ClassVar[str] = "map_cloud"
+    stamp_ns: Int64
+    frame_id: str = "map"
+    voxel_m: float = Field(gt=0)
+    frames: int = Field(ge=0, description="scans integrated into the map so far")
+    xyz: Annotated[np.ndarray, Array("<f4", (None, 3))]
 
 
 class InspectionPolygon(Message):
@@ -271,7 +285,7 @@ class StandoffPlan(Message):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     m.KIND: m
-    for m in (AugmentedCloud, Odometry, InspectionPolygon, SceneGraph, MapTileRef, HandoverBundle, MapChunk, Ack, StandoffPlan)
+    for m in (AugmentedCloud, Odometry, MapCloud, InspectionPolygon, SceneGraph, MapTileRef, HandoverBundle, MapChunk, Ack, StandoffPlan)
 }
 
 

@@ -97,9 +97,9 @@ def test_sigkill_part_way_then_resume_gives_the_same_bundle(finished_run, record
 def test_checkpoint_from_another_config_is_refused(recording, tmp_path):
     cfg = load_config(None, DETERMINISTIC)
     from explorer.pipeline import Mapping
-    from explorer.run import _save_checkpoint
+    from explorer.run import save_checkpoint
 
-    _save_checkpoint(tmp_path / "checkpoint.npz", Mapping(cfg), "0" * 16, {})
+    save_checkpoint(tmp_path / "checkpoint.npz", Mapping(cfg), "0" * 16, {})
     with pytest.raises(RunError, match="another config"):
         run_offline(recording, tmp_path, cfg, progress=False)
 

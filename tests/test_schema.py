@@ -34,6 +34,7 @@ from schema.messages import (
     HandoverBundle,
     InspectionPolygon,
     MapChunk,
+    MapCloud,
     MapTileRef,
     MineNode,
     Odometry,
@@ -71,7 +72,7 @@ def clouds(draw):
         xyz=draw(hnp.arrays(np.float32, (n, 3), elements=st.floats(-1e3, 1e3, width=32))),
         confidence=draw(hnp.arrays(np.float32, (n,), elements=st.floats(0, 1, width=32))),
         label=draw(hnp.arrays(np.int32, (n,))), instance=draw(hnp.arrays(np.int32, (n,))),
-        rgb=draw(hnp.arrays(np.uint32, (n,))),
+        rgb=draw(hnp.arrays(np.uint32, (n,))), in_image=draw(hnp.arrays(np.bool_, (n,))),
     )
 
 
@@ -131,6 +132,8 @@ def plans(draw):
 
 MESSAGES = {
     "augmented_cloud": clouds(),
+    "map_cloud": st.builds(MapCloud, stamp_ns=ints64, voxel_m=st.floats(0.001, 1.0), frames=st.integers(0, 10**6),
+                           xyz=hnp.arrays(np.float32, st.tuples(st.integers(0, 40), st.just(3)), elements=st.floats(-1e3, 1e3, width=32))),
     "odometry": st.builds(Odometry, stamp_ns=ints64, position=vec(3), orientation_xyzw=quat()),
     "inspection_polygon": polygons(),
     "scene_graph": graphs(),
@@ -185,11 +188,11 @@ def test_round_trip(kind):
 
 def test_arrays_travel_as_raw_bytes_not_lists():
     cloud = AugmentedCloud(stamp_ns=0, xyz=np.ones((1000, 3), np.float32), confidence=np.zeros(1000, np.float32),
-                           label=np.zeros(1000, np.int32), instance=np.zeros(1000, np.int32), rgb=np.zeros(1000, np.uint32))
+                           label=np.zeros(1000, np.int32), instance=np.zeros(1000, np.int32), rgb=np.zeros(1000, np.uint32), in_image=np.ones(1000, bool))
     blob = codec.encode(cloud, mission_id="m", sender="s", seq=0, stamp_ns=0)
     tree = msgpack.unpackb(blob, raw=False)
     assert tree["payload"]["xyz"] == {"dtype": "<f4", "shape": [1000, 3], "data": np.ones((1000, 3), "<f4").tobytes()}
-    assert len(blob) < 1000 * (12 + 4 * 4) + 400
+    assert len(blob) < 1000 * (12 + 4 * 4 + 1) + 400
 
 
 def _vector_cases():

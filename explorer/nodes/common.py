@@ -1,0 +1,60 @@
+"""What every Explorer process shares: its session, its presence token, its stats (logged
+periodically and served on `persephone/<mission>/<robot>/stats/<node>`), and a clean stop on
+SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable
+from contextlib import contextmanager
+from typing import Any
+
+from explorer.config import MissionConfig
+from explorer.transport import Keys, Mode, NodeStats, open_session
+
+log = logging.getLogger(__name__)
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (the main thread's handlers)."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+@contextmanager
+def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats, extra: Callable[[], dict[str, Any]] | None = None):
+    """Open the node's session (router: listens on the endpoint; client: connects to it),
+    declare presence and the stats queryable; yields (session, keys)."""
+    endpoint = config.nodes.endpoint
+    kwargs = {"listen": [endpoint]} if mode == "router" else {"connect": [endpoint]}
+    keys = Keys(config.mission_id)
+    robot = config.robot_id
+    with open_session(mode=mode, **kwargs) as session:
+        def serve_stats(query) -> None:
+            query.reply(keys.stats(robot, node), json.dumps({**stats.as_dict(), **(extra() if extra else {})}))
+
+        queryable = session.declare_queryable(keys.stats(robot, node), serve_stats)
+        token = session.liveliness().declare_token(keys.alive(robot, node))
+        log.info("%s up: %s %s, mission %s", node, mode, endpoint, config.mission_id)
+        try:
+            yield session, keys
+        finally:
+            token.undeclare()
+            queryable.undeclare()
+            log.info("%s down: %s", node, json.dumps(stats.as_dict()))
+
+
+def wait_for_node(session, keys: Keys, robot: str, node: str, timeout_s: float, stop: threading.Event) -> bool:
+    """Block until `node`'s liveliness token is visible (or timeout / stop)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not stop.is_set():
+        if list(session.liveliness().get(keys.alive(robot, node), timeout=1.0)):
+            return True
+        time.sleep(0.2)
+    return False
