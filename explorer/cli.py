@@ -219,3 +219,80 @@ def bag_info(path: Annotated[Path, typer.Argument(help="bag folder, or a simulat
     typer.echo(f"{'topic':<{width}}  {'type':<32} {'count':>7} {'rate_hz':>8}")
     for r in rows:
         typer.echo(f"{r['topic']:<{width}}  {r['type']:<32} {r['count']:>7} {r['rate_hz']:>8.2f}")
+
+
+node_app = typer.Typer(no_args_is_help=True, help="Run one Explorer process on Zenoh.")
+app.add_typer(node_app, name="node")
+EndpointOption = Annotated[str | None, typer.Option("--endpoint", help="Zenoh endpoint of the handover node's router (default nodes.endpoint)")]
+StateOption = Annotated[Path | None, typer.Option("--state", help="state folder: checkpoints, chunks, bundles (default nodes.state_dir)")]
+MissionOption = Annotated[str | None, typer.Option("--mission", help="mission id (default mission_id)")]
+
+
+def _node_config(config, set_, endpoint, state, mission, extra=()):
+    import json
+
+    more = list(extra)
+    if endpoint:
+        more.append(f"nodes.endpoint={json.dumps(endpoint)}")
+    if state:
+        more.append(f"nodes.state_dir={json.dumps(str(state))}")
+    if mission:
+        more.append(f"mission_id={json.dumps(mission)}")
+    return _mission_config(config, set_, more)
+
+
+def _logging() -> None:
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+@node_app.command("perceive")
+def node_perceive(
+    input: Annotated[Path, typer.Option("--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False)],
+    rate: Annotated[float | None, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as possible")] = None,
+    config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None,
+) -> None:
+    """See + Locate per frame; puts AugmentedCloud and Odometry messages."""
+    from explorer.nodes.common import stop_on_signals
+    from explorer.nodes.perceive import run_perceive
+
+    _logging()
+    cfg = _node_config(config, set_, endpoint, state, mission, [f"nodes.replay_rate={rate}"] if rate is not None else [])
+    run_perceive(cfg, input, stop_on_signals())
+
+
+@node_app.command("map")
+def node_map(config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None) -> None:
+    """Track + Model + Plan; owns the persistent map; publishes the graph and the map."""
+    from explorer.nodes.common import stop_on_signals
+    from explorer.nodes.mapper import MapNode
+
+    _logging()
+    MapNode(_node_config(config, set_, endpoint, state, mission)).run(stop_on_signals())
+
+
+@node_app.command("handover")
+def node_handover(config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None) -> None:
+    """The Zenoh router of the Explorer: versioned bundles, chunks by hash, acks."""
+    from explorer.nodes.common import stop_on_signals
+    from explorer.nodes.handover import HandoverNode
+
+    _logging()
+    HandoverNode(_node_config(config, set_, endpoint, state, mission)).run(stop_on_signals())
+
+
+@app.command("serve")
+def serve(
+    input: Annotated[Path, typer.Option("--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False)],
+    rate: Annotated[float, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as possible")] = 1.0,
+    exit_when_acked: Annotated[str | None, typer.Option("--exit-when-acked", help="stop once this Inspector id holds the last bundle")] = None,
+    config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None,
+) -> None:
+    """All three Explorer processes (handover, map, perceive), each its own OS process and Zenoh
+    session; stops them when the replay is over and the last bundle is out, or on Ctrl-C."""
+    from explorer.nodes.serve import serve_all
+
+    _logging()
+    cfg = _node_config(config, set_, endpoint, state, mission)
+    raise typer.Exit(serve_all(cfg, input, rate, config, set_ or [], exit_when_acked))

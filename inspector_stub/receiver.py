@@ -145,6 +145,7 @@ class InspectorReceiver:
                 self.on_complete(bundle)
                 self.completed_version = bundle.bundle_version
                 self._ack(bundle)
+                log.info("holds bundle v%d (%d tiles, %d fetched by this process); acked", bundle.bundle_version, len(bundle.tiles), self.fetched)
 
     def _ack(self, bundle: HandoverBundle) -> None:
         ack = Ack(inspector_id=self.inspector_id, mission_id=bundle.mission_id, bundle_version=bundle.bundle_version,
@@ -153,4 +154,3 @@ class InspectorReceiver:
         self._ack_pub.put(blob)
         self._last_ack = (time.monotonic(), bundle)
         self.stats.count_out(len(blob))
-        log.info("holds bundle v%d (%d tiles, %d fetched by this process); acked", bundle.bundle_version, len(bundle.tiles), self.fetched)

@@ -5,14 +5,13 @@
   after an outage gets the newest version without the Explorer re-publishing.
 * Chunks are served by content hash from a queryable declared *complete* on
   `.../handover/chunk/*`: the reply is a `MapChunk` (its hash re-checked by every decoder).
-* Acks from Inspectors are collected; presence is a liveliness token; stats are queryable.
+* Acks from Inspectors are collected; presence is a liveliness token.
 
 The map tiling and the chunk store live beside this module; this one only moves bytes.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -34,11 +33,11 @@ class ChunkSource(Protocol):
 class HandoverService:
     """Publishes bundles and serves their chunks. Use as a context manager around a session."""
 
-    def __init__(self, session, keys: Keys, store: ChunkSource, explorer_id: str, heartbeat_s: float = 1.0):
+    def __init__(self, session, keys: Keys, store: ChunkSource, explorer_id: str, heartbeat_s: float = 1.0, stats: NodeStats | None = None):
         import zenoh.ext as ze
 
         self.session, self.keys, self.store, self.explorer_id = session, keys, store, explorer_id
-        self.stats = NodeStats("handover")
+        self.stats = stats or NodeStats("handover")
         self.acks: dict[str, Ack] = {}
         self.latest: HandoverBundle | None = None
         self._seq = 0
@@ -49,7 +48,6 @@ class HandoverService:
         )
         self._chunks = session.declare_queryable(keys.chunks(), self._serve_chunk, complete=True)
         self._ack_sub = session.declare_subscriber(keys.acks(), self._on_ack)
-        self._stats_q = session.declare_queryable(keys.stats(explorer_id, "handover"), self._serve_stats)
         self._token = session.liveliness().declare_token(keys.alive(explorer_id, "handover"))
 
     def __enter__(self) -> HandoverService:
@@ -59,7 +57,7 @@ class HandoverService:
         self.close()
 
     def close(self) -> None:
-        for declaration in (self._token, self._stats_q, self._ack_sub, self._chunks, self._publisher):
+        for declaration in (self._token, self._ack_sub, self._chunks, self._publisher):
             declaration.undeclare()
 
     def _next_seq(self) -> int:
@@ -102,8 +100,3 @@ class HandoverService:
             ack: Ack = decoded.message  # type: ignore[assignment]
             self.acks[ack.inspector_id] = ack
             log.info("ack from %s: v%d, %d tiles, complete=%s", ack.inspector_id, ack.bundle_version, len(ack.tiles_held), ack.complete)
-
-    def _serve_stats(self, query) -> None:
-        body = {**self.stats.as_dict(), "latest_version": self.latest.bundle_version if self.latest else None,
-                "acks": {k: {"bundle_version": a.bundle_version, "complete": a.complete} for k, a in self.acks.items()}}
-        query.reply(self.keys.stats(self.explorer_id, "handover"), json.dumps(body))

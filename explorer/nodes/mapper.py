@@ -109,7 +109,8 @@ class MapNode:
 
         cfg = self.config.nodes
         every = self.config.track.checkpoint_every_frames
-        extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version}  # noqa: E731
+        extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version,  # noqa: E731
+                         "published_at_frame": self.published_at_frame}
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
             cache = ze.CacheConfig(max_samples=1)
@@ -123,7 +124,7 @@ class MapNode:
                 try:
                     message = self.inbox.get(timeout=0.2)
                 except queue.Empty:
-                    if self.mapping.frames_done > self.published_at_frame and time.monotonic() - last_scan > cfg.idle_flush_s:
+                    if self.mapping.frames_done > max(self.published_at_frame, 0) and time.monotonic() - last_scan > cfg.idle_flush_s:
                         self.publish(map_pub, graph_pub)
                     continue
                 scan = self._take(message)

@@ -1,0 +1,5 @@
+"""python -m explorer: the explorer command line."""
+
+from explorer.cli import app
+
+app()

@@ -1,0 +1,125 @@
+"""`explorer node handover`: the Explorer's link to Inspectors, and its Zenoh router.
+
+Takes the map node's latest `MapCloud` and `SceneGraph` (advanced subscribers with history, so
+a restarted handover node catches up), tiles the map into content-addressed chunks in
+`nodes.state_dir/handover/chunks`, and publishes a new `HandoverBundle` version whenever the
+content changed (`HandoverService`: cached bundle, chunk queryable, acks). Unchanged tiles keep
+their hash, so a new version costs an Inspector only the tiles that changed. The latest bundle
+is kept on disk and re-published on restart.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+
+from explorer.config import MissionConfig
+from explorer.handover.bundle import content_digest, make_bundle, store_map_tiles
+from explorer.handover.chunk_store import ChunkStore
+from explorer.handover.service import HandoverService
+from explorer.nodes.common import node_session
+from explorer.track.checkpoint import write_atomic
+from explorer.transport import NodeStats, decode_counted
+from schema import codec
+from schema.errors import SchemaError
+from schema.messages import HandoverBundle, MapCloud, SceneGraph
+
+log = logging.getLogger(__name__)
+
+
+class HandoverNode:
+    def __init__(self, config: MissionConfig):
+        self.config = config
+        self.stats = NodeStats("handover")
+        root = config.nodes.state_dir / "handover"
+        root.mkdir(parents=True, exist_ok=True)
+        self.store = ChunkStore(root / "chunks")
+        self.latest_path = root / "latest_bundle.msgpack"
+        self.latest: HandoverBundle | None = None
+        self.digest = ""
+        if self.latest_path.exists():
+            try:
+                self.latest = codec.decode_as(self.latest_path.read_bytes(), HandoverBundle)
+                self.digest = content_digest(self.latest.scene_graph, self.latest.polygons, self.latest.tiles)
+            except SchemaError as exc:  # a torn or foreign file: start a fresh history, say so
+                log.warning("ignoring %s: %s", self.latest_path, exc)
+        self._map: MapCloud | None = None
+        self._graph: SceneGraph | None = None
+        self._changed = threading.Event()
+        # The map node puts map and graph with the same seq; a bundle pairs only equal seqs
+        # (the large map may arrive after its graph).
+        self._map_seq = self._graph_seq = -1
+        self.service: HandoverService | None = None
+        self.graph_seq = 0  # envelope seq (= the map node's graph version) of the last graph used
+        self._lock = threading.Lock()
+
+    def on_map(self, sample) -> None:
+        decoded = decode_counted(sample.payload.to_bytes(), MapCloud, self.stats)
+        if decoded is not None:
+            with self._lock:
+                self._map = decoded.message  # type: ignore[assignment]
+                self._map_seq = decoded.envelope.seq
+            self._changed.set()
+
+    def on_graph(self, sample) -> None:
+        decoded = decode_counted(sample.payload.to_bytes(), SceneGraph, self.stats)
+        if decoded is not None:
+            with self._lock:
+                self._graph = decoded.message  # type: ignore[assignment]
+                self._graph_seq = decoded.envelope.seq
+            self._changed.set()
+
+    def make_version(self) -> tuple[HandoverBundle | None, int]:
+        """A new bundle from the latest graph and its map (None when nothing changed), and the
+        map node's graph version that was considered (-1: no matching graph and map yet)."""
+        with self._lock:
+            graph, map_msg, seq = self._graph, self._map, self._graph_seq
+            if graph is None or map_msg is None or self._map_seq != seq:
+                return None, -1
+        tiles = store_map_tiles(map_msg.xyz, self.config.handover, self.store)
+        polygons = [p for d in graph.deposits for p in d.polygons]
+        digest = content_digest(graph, polygons, tiles)
+        if digest == self.digest:
+            return None, seq
+        version = (self.latest.bundle_version if self.latest else 0) + 1
+        bundle = make_bundle(version, self.config.mission_id, self.config.robot_id, time.time_ns(), graph, polygons, tiles, self.config.handover)
+        write_atomic(self.latest_path, codec.encode(bundle, mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=version, stamp_ns=bundle.created_ns))
+        reused = sum(1 for t in tiles if self.latest and t.content_hash in {u.content_hash for u in self.latest.tiles})
+        log.info("bundle v%d: %d polygons, %d tiles (%d unchanged from v%d)", version, len(polygons), len(tiles), reused, version - 1)
+        self.latest, self.digest = bundle, digest
+        return bundle, seq
+
+    def run(self, stop: threading.Event) -> None:
+        import zenoh.ext as ze
+
+        robot = self.config.robot_id
+        extra = lambda: {"bundle_version": self.latest.bundle_version if self.latest else 0, "chunks": len(self.store),  # noqa: E731
+                         "graph_seq": self.graph_seq, "acked": {k: a.bundle_version for k, a in self.service.acks.items()} if self.service else {}}
+        with node_session(self.config, "handover", "router", self.stats, extra) as (session, keys):
+            history = ze.HistoryConfig(detect_late_publishers=True, max_samples=1)
+            subs = [
+                ze.declare_advanced_subscriber(session, keys.map(robot), self.on_map, history=history),
+                ze.declare_advanced_subscriber(session, keys.scene_graph(robot), self.on_graph, history=history),
+            ]
+            with HandoverService(session, keys, self.store, robot, stats=self.stats) as service:
+                self.service = service
+                if self.latest is not None:
+                    service.publish(self.latest)
+                while not stop.is_set():
+                    if not self._changed.wait(0.2):
+                        continue
+                    self._changed.clear()
+                    try:
+                        bundle, seq = self.make_version()
+                    except Exception as exc:  # a bad map or graph must not take the link down
+                        self.stats.count_error(type(exc).__name__)
+                        log.exception("no bundle from the latest graph: %s", exc)
+                        continue
+                    if bundle is not None:
+                        service.publish(bundle)
+                    self.graph_seq = max(self.graph_seq, seq)
+                log.info("acks at exit: %s", json.dumps({k: a.bundle_version for k, a in service.acks.items()}))
+            for sub in subs:
+                sub.undeclare()

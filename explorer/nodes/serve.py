@@ -1,0 +1,91 @@
+"""`explorer serve`: the Explorer's three processes on one machine, each its own OS process and
+Zenoh session, started in dependency order (the handover node is the router the others connect
+to), supervised, and stopped together."""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from explorer.config import MissionConfig
+from explorer.transport import Keys, open_session
+
+log = logging.getLogger(__name__)
+
+
+def _stats(session, keys: Keys, robot: str, node: str) -> dict | None:
+    replies = list(session.get(keys.stats(robot, node), timeout=2.0))
+    for reply in replies:
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+    return None
+
+
+def _node_cmd(node: str, config_file: Path | None, overrides: list[str], cfg: MissionConfig, *extra: str) -> list[str]:
+    cmd = [sys.executable, "-m", "explorer", "node", node, "--endpoint", cfg.nodes.endpoint, "--state", str(cfg.nodes.state_dir), "--mission", cfg.mission_id]
+    if config_file:
+        cmd += ["--config", str(config_file)]
+    for item in overrides:
+        cmd += ["--set", item]
+    return cmd + list(extra)
+
+
+def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | None, overrides: list[str],
+              exit_when_acked: str | None = None, timeout_s: float = 3600.0) -> int:
+    """Run handover, map and perceive; after the replay, wait until the last graph is in a
+    bundle, then until `exit_when_acked` acknowledged it (if given) or Ctrl-C. Returns an exit code."""
+    procs: dict[str, subprocess.Popen] = {}
+    stopping = {"now": False}
+    signal.signal(signal.SIGINT, lambda *_: stopping.update(now=True))
+    signal.signal(signal.SIGTERM, lambda *_: stopping.update(now=True))
+    keys, robot = Keys(cfg.mission_id), cfg.robot_id
+    code = 0
+    try:
+        procs["handover"] = subprocess.Popen(_node_cmd("handover", config_file, overrides, cfg))
+        with open_session(mode="client", connect=[cfg.nodes.endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+            procs["map"] = subprocess.Popen(_node_cmd("map", config_file, overrides, cfg))
+            procs["perceive"] = subprocess.Popen(_node_cmd("perceive", config_file, overrides, cfg, "--input", str(bag), "--rate", str(rate)))
+            deadline = time.monotonic() + timeout_s
+            done = False
+            while not stopping["now"] and time.monotonic() < deadline:
+                time.sleep(0.5)
+                dead = [n for n, p in procs.items() if p.poll() not in (None, 0) or (n != "perceive" and p.poll() is not None)]
+                if dead:
+                    log.error("node(s) %s exited unexpectedly", dead)
+                    code = 1
+                    break
+                if procs["perceive"].poll() is None:
+                    continue
+                if not done:
+                    mapper, handover = _stats(session, keys, robot, "map"), _stats(session, keys, robot, "handover")
+                    done = bool(mapper and handover and mapper["frames"] > 0 and mapper["published_at_frame"] == mapper["frames"]
+                                and handover["graph_seq"] == mapper["graph_version"] and handover["bundle_version"] > 0)
+                    if done:
+                        log.info("replay done: %d scans, bundle v%d out", mapper["frames"], handover["bundle_version"])
+                        if exit_when_acked is None:
+                            log.info("serving until Ctrl-C")
+                    continue
+                if exit_when_acked is not None:
+                    handover = _stats(session, keys, robot, "handover")
+                    if handover and handover["bundle_version"] > 0 and handover["acked"].get(exit_when_acked) == handover["bundle_version"]:
+                        log.info("%s holds bundle v%d: stopping", exit_when_acked, handover["bundle_version"])
+                        break
+            else:
+                if not stopping["now"]:
+                    log.error("timed out after %.0f s", timeout_s)
+                    code = 1
+    finally:
+        for name in ("perceive", "map", "handover"):
+            proc = procs.get(name)
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+    return code

@@ -1,0 +1,5 @@
+"""python -m inspector_stub: the inspector command line."""
+
+from inspector_stub.cli import app
+
+app()

@@ -1,0 +1,96 @@
+"""`inspector listen`: receive the handover, then plan.
+
+For every complete bundle version: the map is assembled from its verified tiles into
+OUT/map.pcd, each polygon gets its stand-off pose v = c + eta * n (heading -n) and coverage
+viewpoints, and the plan is written as OUT/plan.msgpack (`StandoffPlan`) and OUT/plan.json.
+Chunks persist in OUT/chunks, so a restarted Inspector fetches only what it lacks.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from explorer.config import InspectorConfig
+from explorer.handover.chunk_store import ChunkStore
+from explorer.handover.tiles import decode_tile, key_from_str
+from explorer.pcd import write_pcd
+from explorer.track.checkpoint import write_atomic
+from explorer.transport import Keys, open_session
+from inspector_stub.receiver import InspectorReceiver
+from inspector_stub.standoff import plan_targets
+from schema import codec
+from schema.messages import HandoverBundle, StandoffPlan, StandoffTarget, Viewpoint
+
+log = logging.getLogger(__name__)
+
+
+def plan_bundle(bundle: HandoverBundle, inspector_id: str, config: InspectorConfig, inspector_index: int | None = None) -> StandoffPlan:
+    """Stand-off plan for the bundle's polygons (all, or those of areas assigned to
+    `inspector_index`), in visit order: area priority, then a short tour."""
+    ranks = {a.area_id: a.priority_rank for a in bundle.scene_graph.areas}
+    owner = {a.area_id: a.assigned_inspector for a in bundle.scene_graph.areas}
+    polygons = [p for p in bundle.polygons if inspector_index is None or owner.get(p.area_id) == inspector_index]
+    if not polygons:
+        return StandoffPlan(mission_id=bundle.mission_id, inspector_id=inspector_id, bundle_version=bundle.bundle_version)
+    planned = plan_targets(
+        np.array([p.centroid for p in polygons]), np.array([p.normal for p in polygons]), np.array([p.corners for p in polygons]),
+        np.array([ranks.get(p.area_id, -1) for p in polygons]), config.eta_m, config.footprint_m,
+    )
+    targets = []
+    for t in planned:
+        p = polygons[t.index]
+        targets.append(StandoffTarget(
+            deposit_id=p.deposit_id, part=p.part, area_id=p.area_id, order=t.order, position=t.position,
+            orientation_xyzw=t.orientation_xyzw, heading=t.heading, standoff_m=config.eta_m,
+            viewpoints=[Viewpoint(position=v, orientation_xyzw=t.orientation_xyzw) for v in t.viewpoints],
+        ))
+    return StandoffPlan(mission_id=bundle.mission_id, inspector_id=inspector_id, bundle_version=bundle.bundle_version, targets=targets)
+
+
+def assemble_map(bundle: HandoverBundle, store: ChunkStore) -> np.ndarray:
+    """(N, 3) float32 world-frame map from the bundle's tiles (each hash re-checked on read)."""
+    parts = [decode_tile(key_from_str(t.tile_key), store.get(t.content_hash), bundle.codec.tile_size_m)[0] for t in bundle.tiles]
+    return np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
+
+
+def write_plan(out: Path, bundle: HandoverBundle, plan: StandoffPlan, points: np.ndarray) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    write_pcd(out / "map.pcd", {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]})
+    write_atomic(out / "plan.msgpack", codec.encode(plan, mission_id=plan.mission_id, sender=plan.inspector_id, seq=plan.bundle_version, stamp_ns=time.time_ns()))
+    write_atomic(out / "plan.json", plan.model_dump_json(indent=1).encode())
+    (out / "bundle.json").write_text(bundle.model_dump_json(indent=1))
+
+
+def listen(
+    endpoint: str, mission: str, out: Path, inspector_id: str, config: InspectorConfig, stop: threading.Event,
+    exit_after_version: int | None = None, inspector_index: int | None = None,
+) -> dict:
+    """Run until `stop`, or until a version >= exit_after_version has been planned. Returns stats."""
+    store = ChunkStore(out / "chunks")
+    planned: list[int] = []
+
+    def on_complete(bundle: HandoverBundle) -> None:
+        points = assemble_map(bundle, store)
+        plan = plan_bundle(bundle, inspector_id, config, inspector_index)
+        write_plan(out, bundle, plan, points)
+        planned.append(bundle.bundle_version)
+        log.info("bundle v%d planned: %d targets, map %d points -> %s", bundle.bundle_version, len(plan.targets), len(points), out)
+        if exit_after_version is not None and bundle.bundle_version >= exit_after_version:
+            stop.set()
+
+    with open_session(mode="peer", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": 0}) as session:
+        receiver = InspectorReceiver(session, Keys(mission), store, inspector_id, on_complete)
+        try:
+            receiver.run(stop)
+            time.sleep(0.5)  # the ack of the last version leaves before the session closes
+        finally:
+            receiver.close()
+    result = {"planned_versions": planned, "fetched": receiver.fetched, **receiver.stats.as_dict()}
+    (out / "inspector_stats.json").write_text(json.dumps(result, indent=1))
+    return result

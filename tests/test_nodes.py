@@ -1,0 +1,93 @@
+"""The Explorer's processes (handover router, map, perceive: `explorer serve`) and an Inspector
+(`inspector listen`), each a separate OS process with its own Zenoh session over loopback, on a
+short simulated recording: the Inspector's plan has v = c + eta * n for every polygon of the
+Explorer's last bundle; a restarted Inspector fetches nothing it holds."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sim_helpers import short_config
+
+from explorer.handover.chunk_store import ChunkStore
+from explorer.sim.run import simulate
+from schema import codec
+from schema.messages import HandoverBundle, StandoffPlan
+
+ROOT = Path(__file__).parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "mine"
+    simulate(short_config(duration_s=3.0, seed=5), out, progress=False)
+    return out
+
+
+def _start_listen(endpoint: str, out: Path) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", "m-test", "--out", str(out)]
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _serve(recording: Path, endpoint: str, state: Path) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", "0", "--endpoint", endpoint,
+           "--state", str(state), "--mission", "m-test", "--exit-when-acked", "inspector-1", "--set", "nodes.publish_every_frames=10"]
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+
+def _stop(proc: subprocess.Popen) -> str:
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=60)
+    return out
+
+
+def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    state, out = tmp_path / "state", tmp_path / "inspector"
+    listener = _start_listen(endpoint, out)
+    try:
+        served = _serve(recording, endpoint, state)
+    finally:
+        log = _stop(listener)
+    assert served.returncode == 0, served.stderr[-4000:]
+    assert listener.returncode == 0, log[-3000:]
+    last = codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
+    assert last.polygons and last.tiles
+    plan = codec.decode_as((out / "plan.msgpack").read_bytes(), StandoffPlan)
+    assert plan.bundle_version == last.bundle_version  # serve stopped only once the last one was acked
+    polygons = {(p.deposit_id, p.part): p for p in last.polygons}
+    assert len(plan.targets) == len(polygons)
+    for t in plan.targets:
+        p = polygons[(t.deposit_id, t.part)]
+        np.testing.assert_allclose(t.position, p.centroid + 1.0 * p.normal, atol=1e-9)
+        np.testing.assert_allclose(t.heading, -p.normal, atol=1e-12)
+        assert t.viewpoints
+    assert [t.order for t in plan.targets] == list(range(len(plan.targets)))
+    assert set(ChunkStore(out / "chunks").list()) >= {t.content_hash for t in last.tiles}
+    assert json.loads((out / "plan.json").read_text())["bundle_version"] == last.bundle_version
+    assert (out / "map.pcd").stat().st_size > 1000
+
+    # Restart everything on the same state: the mapper restores its checkpoint and skips the
+    # replayed scans, the handover node serves its stored bundle, the Inspector fetches nothing.
+    listener = _start_listen(endpoint, out)
+    try:
+        again = _serve(recording, endpoint, state)
+    finally:
+        _stop(listener)
+    assert again.returncode == 0, again.stderr[-4000:]
+    stats = json.loads((out / "inspector_stats.json").read_text())
+    assert stats["fetched"] == 0, stats
+    assert codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle).bundle_version == last.bundle_version
