@@ -25,7 +25,10 @@ class ContactSheet:
         self.best: dict[int, tuple[int, int, int, np.ndarray, np.ndarray]] = {}
 
     def offer(self, k: int, stamp_ns: int, image: np.ndarray, labels: np.ndarray) -> None:
-        slot = min(k * self.n_slots // self.n_frames, self.n_slots - 1)
+        pos = k * self.n_slots / self.n_frames
+        slot = min(int(pos), self.n_slots - 1)
+        if not 0.25 <= pos - slot <= 0.75:  # central half of each slot only: no neighbouring frames
+            return
         score = int((labels > 0).sum())
         if slot not in self.best or score > self.best[slot][0]:
             self.best[slot] = (score, k, stamp_ns, image.copy(), labels.copy())

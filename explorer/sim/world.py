@@ -67,6 +67,14 @@ class World:
         # only the fine grain is evaluated per hit, so shading does not pay for fractal noise.
         self.vertex_tone = fbm(self.vertices, 0.6, 3, seed + 401).astype(np.float32)
         self.vertex_mottle = value_noise(self.vertices, 3.0, seed + 601).astype(np.float32)
+        # Floors are dust- and mud-covered: darker than the walls.
+        self.vertex_shade = np.where(np.abs(self.vertex_normals[:, 2]) > 0.75, 0.72, 1.0).astype(np.float32)
+        # Blast-scarred rock: a bumpy shading normal at the vertex scale, on top of the
+        # geometric roughness, so that the headlight reveals texture.
+        bump = np.stack([value_noise(self.vertices, 4.0, seed + 801 + k) for k in range(3)], axis=1)
+        amp = np.where(self.vertex_shade < 1.0, 0.08, 0.3).astype(np.float32)[:, None]  # floors are smoother
+        vn = self.vertex_normals + amp * bump.astype(np.float32)
+        self.vertex_normals = (vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-9)).astype(np.float32)
         self._max_tri_radius = float(np.linalg.norm(tri - self.tri_centroids[:, None, :], axis=2).max())
         self.deposits: list[Deposit] = []
         self._minerals = np.zeros(1, dtype=np.int8)
@@ -150,6 +158,7 @@ class World:
         if n == 0:
             return out
         tone = self._interp(self.vertex_tone, prim, uv)
+        shade = self._interp(self.vertex_shade, prim, uv)
         mottle = self._interp(self.vertex_mottle, prim, uv)
         # Grain: one hash per 1.5 cm cell, no interpolation (crystals are sharp-edged).
         cell = np.floor(points / 0.015).astype(np.int64)
@@ -158,9 +167,9 @@ class World:
         if rock.any():
             tr = tone[rock]
             strata = np.sin(points[rock, 2] * 3.1 + 2.0 * tr)
-            f = 1.0 + 0.22 * tr + 0.08 * strata + 0.06 * mottle[rock] + 0.07 * grain[rock]
+            f = 1.0 + 0.32 * tr + 0.10 * strata + 0.12 * mottle[rock] + 0.12 * grain[rock]
             tint = np.stack([1.0 + 0.05 * tr, np.ones_like(tr), 1.0 - 0.06 * tr], axis=1)
-            out[rock] = ROCK_RGB[None, :] * f[:, None] * tint
+            out[rock] = ROCK_RGB[None, :] * (f * shade[rock])[:, None] * tint
         if self.deposits and (~rock).any():
             kind = self._minerals[ids]
             iron = kind == 1
