@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from scipy import ndimage
 from sim_helpers import nearest_pixel_labels, raw_messages, short_config, topic_messages
 
 from explorer.datasets import load_ground_truth
@@ -102,6 +103,12 @@ def test_camera_lidar_agreement(recording):
             on = (labels > 0) & front & inside
             total += int(on.sum())
             hit += int((got[on] == labels[on]).sum())
+            # Misses are rim effects only: each lies within 1.5 px of its deposit's region.
+            for i in np.flatnonzero(on & (got != labels)):
+                region = frame.image.labels == labels[i]
+                assert region.any()
+                far = ndimage.distance_transform_edt(~region)[int(round(uv[i, 1])), int(round(uv[i, 0]))]
+                assert far <= 1.5, f"return of deposit {labels[i]} lands {far:.1f} px from it"
         assert n_frames >= 20
     assert total > 1000
     assert hit / total >= 0.95, f"agreement {hit / total:.3f} over {total} deposit returns"
@@ -174,3 +181,24 @@ def test_ground_truth_geometry(recording):
             assert 1.0 <= long_side <= 6.6 and short_side <= 1.5
         else:
             assert 0.15 <= long_side <= 3.2
+
+
+def test_cli_sim_and_bag_info(tmp_path):
+    from typer.testing import CliRunner
+
+    from explorer.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "cli"
+    args = ["sim", "--world", "procedural", "--seed", "3", "--duration", "0.3", "--out", str(out), "--quiet",
+            "--set", "camera_width=64", "--set", "camera_height=48", "--set", "lidar_columns=128", "--set", "lidar_beams=8", "--set", "total_length_m=30", "--set", "n_junctions=1"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert (out / "bag").is_dir() and (out / "ground_truth.json").exists() and (out / "preview.png").exists()
+    info = runner.invoke(app, ["bag-info", str(out)])
+    assert info.exit_code == 0, info.output
+    assert "/camera/image_raw" in info.output and "/tf_static" in info.output
+    again = runner.invoke(app, args)
+    assert again.exit_code == 2 and "exists" in "".join(again.output.split())  # a usage error, the bag untouched
+    bad = runner.invoke(app, [*args[:-2], "--out", str(tmp_path / "bad"), "--set", "n_junctions=3"])
+    assert bad.exit_code != 0 and "too short" in str(bad.exception)

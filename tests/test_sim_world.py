@@ -147,3 +147,40 @@ def test_user_mesh_errors_are_clear(tmp_path):
     (tmp_path / "x.txt").write_text("x")
     with pytest.raises(WorldError, match="unsupported"):
         load_mesh_world(tmp_path / "x.txt", SimConfig())
+
+
+def test_odometry_drift_is_optional_and_grows():
+    from explorer.sim.trajectory import Trajectory, odometry
+
+    cfg = short_config(duration_s=20.0, odom_drift=True, odom_yaw_drift_deg_per_m=0.5)
+    from explorer.sim.trajectory import Route
+
+    route = Route.from_polyline(np.array([[0.0, 0, 0], [40.0, 0, 0]]))
+    traj = Trajectory(route, cfg, 0)
+    t = np.arange(0, 20.0, 0.02)
+    truth = traj.poses(t)
+    np.testing.assert_array_equal(odometry(truth, cfg.model_copy(update={"odom_drift": False}), 0), truth)
+    odo = odometry(truth, cfg, 0)
+    err = np.linalg.norm(odo[:, :3, 3] - truth[:, :3, 3], axis=1)
+    assert err[0] == 0 and err[-1] > 0.05 and err[-1] > err[len(err) // 4]
+    speed = np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1) / 0.02
+    assert speed.mean() == pytest.approx(cfg.speed_mps, rel=0.05) and 0.5 <= cfg.speed_mps <= 1.0
+
+
+def test_rolling_lidar_skews_a_moving_scan(world):
+    from explorer.sim.run import sensor_mounts
+    from explorer.sim.sensors import LidarScanner
+    from explorer.sim.trajectory import Trajectory
+
+    cfg = short_config(lidar_dropout=0.0, lidar_range_noise_m=0.0)
+    traj = Trajectory(world.route, cfg, 0)
+    T_bl = sensor_mounts(cfg)["T_base_lidar"]
+    still = LidarScanner(world, cfg).scan(traj.poses(np.array([1.0]))[0] @ T_bl, np.random.default_rng(0))
+    cols = 1.0 + np.arange(cfg.lidar_columns) / cfg.lidar_columns / cfg.lidar_rate_hz
+    rolled = LidarScanner(world, cfg.model_copy(update={"lidar_rolling": True})).scan(traj.poses(cols) @ T_bl, np.random.default_rng(0))
+    assert still.points.shape[0] > 30000
+    r_still = np.linalg.norm(still.points, axis=1)
+    assert 0.3 <= r_still.min() and r_still.max() <= cfg.lidar_max_range_m
+    # The last columns fire ~0.1 s later, about 7 cm further along: the scans differ.
+    assert abs(rolled.points.shape[0] - still.points.shape[0]) < 0.02 * still.points.shape[0]
+    assert not np.allclose(np.sort(np.linalg.norm(rolled.points, axis=1))[:1000], np.sort(r_still)[:1000], atol=1e-3)

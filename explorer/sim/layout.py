@@ -46,6 +46,8 @@ def procedural_layout(config: SimConfig, rng: np.random.Generator, attempts: int
         weights = rng.uniform(0.7, 1.3, size=nj)
         lengths = branch_total * weights / weights.sum()
         # Junction positions: the first near the start so that short recordings pass one.
+        if nj > 1 and main_len - 4.0 <= config.first_junction_m + 8.0:
+            raise LayoutError(f"total_length_m={total} is too short for {nj} junctions (main drift {main_len:.0f} m, first junction at {config.first_junction_m} m)")
         later = np.sort(rng.uniform(config.first_junction_m + 8.0, main_len - 4.0, size=nj - 1)) if nj > 1 else np.zeros(0)
         at = np.concatenate([[config.first_junction_m], later])
         s_main = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(main, axis=0), axis=1))])
