@@ -184,3 +184,24 @@ def test_rolling_lidar_skews_a_moving_scan(world):
     # The last columns fire ~0.1 s later, about 7 cm further along: the scans differ.
     assert abs(rolled.points.shape[0] - still.points.shape[0]) < 0.02 * still.points.shape[0]
     assert not np.allclose(np.sort(np.linalg.norm(rolled.points, axis=1))[:1000], np.sort(r_still)[:1000], atol=1e-3)
+
+
+def test_user_mesh_route_follows_the_drifts(tmp_path, world):
+    """A procedural mine saved as PLY and loaded as a user mesh: the route finder, knowing
+    nothing of the centrelines, drives along them."""
+    import open3d as o3d
+
+    from explorer.sim.meshworld import load_mesh_world
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(world.vertices), o3d.utility.Vector3iVector(world.triangles))
+    path = tmp_path / "mine.ply"
+    o3d.io.write_triangle_mesh(str(path), mesh)
+    found = load_mesh_world(path, short_config())
+    centre = np.vstack(world.drifts)
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(centre).query(found.route.xyz[:, :2])
+    main_len = np.linalg.norm(np.diff(world.drifts[0], axis=0), axis=1).sum()
+    assert found.route.length > 0.6 * main_len
+    assert np.percentile(dist, 95) < 0.8
+    assert np.abs(found.route.xyz[:, 2]).max() < 0.3  # on the floor
