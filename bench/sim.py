@@ -11,6 +11,7 @@ at a reduced one, and prints frames per second, the ratio to the sensors' real-t
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -31,17 +32,17 @@ def measure(config: SimConfig, world, frames: int) -> dict[str, float]:
     renderer = CameraRenderer(world, cam, config)
     setup = time.perf_counter() - tic
     renderer.render(T_wb[0] @ mounts["T_base_camera"], (T_wb[0] @ mounts["T_base_light"])[:3, 3], (T_wb[0] @ mounts["T_base_light"])[:3, 0], np.random.default_rng(0))  # warm-up: BVH build
-    tic = time.perf_counter()
+    tic, cpu = time.perf_counter(), time.process_time()
     for k in range(frames):
         light = T_wb[k] @ mounts["T_base_light"]
         renderer.render(T_wb[k] @ mounts["T_base_camera"], light[:3, 3], light[:3, 0], np.random.default_rng(k))
-    cam_s = (time.perf_counter() - tic) / frames
+    cam_s, cam_cpu = (time.perf_counter() - tic) / frames, (time.process_time() - cpu) / frames
     scanner = LidarScanner(world, config)
-    tic = time.perf_counter()
+    tic, cpu = time.perf_counter(), time.process_time()
     for k in range(frames):
         scanner.scan(T_wb[k] @ mounts["T_base_lidar"], np.random.default_rng(k))
-    lid_s = (time.perf_counter() - tic) / frames
-    return {"camera_fps": 1.0 / cam_s, "lidar_fps": 1.0 / lid_s, "ray_setup_s": setup}
+    lid_s, lid_cpu = (time.perf_counter() - tic) / frames, (time.process_time() - cpu) / frames
+    return {"camera_fps": 1.0 / cam_s, "lidar_fps": 1.0 / lid_s, "camera_cpu_s": cam_cpu, "lidar_cpu_s": lid_cpu, "ray_setup_s": setup}
 
 
 def main() -> None:
@@ -59,9 +60,10 @@ def main() -> None:
         m = measure(cfg, world, args.frames)
         rows.append((name, m))
     base = rows[0][1]
-    print(f"{'config':<26} {'camera fps':>10} {'x realtime':>10} {'lidar fps':>10} {'x realtime':>10} {'cam vs default':>14}")
+    print(f"{'config':<26} {'camera fps':>10} {'x realtime':>10} {'cpu s/img':>9} {'lidar fps':>10} {'x realtime':>10} {'cpu s/scan':>10} {'cam vs default':>14}")
     for name, m in rows:
-        print(f"{name:<26} {m['camera_fps']:>10.2f} {m['camera_fps'] / default.camera_rate_hz:>10.2f} {m['lidar_fps']:>10.2f} {m['lidar_fps'] / default.lidar_rate_hz:>10.2f} {m['camera_fps'] / base['camera_fps']:>14.2f}")
+        print(f"{name:<26} {m['camera_fps']:>10.2f} {m['camera_fps'] / default.camera_rate_hz:>10.2f} {m['camera_cpu_s']:>9.2f} {m['lidar_fps']:>10.2f} {m['lidar_fps'] / default.lidar_rate_hz:>10.2f} {m['lidar_cpu_s']:>10.3f} {m['camera_fps'] / base['camera_fps']:>14.2f}")
+    print(f"load average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (a shared machine runs slower than its CPU time says)")
     d = default.duration_s
     est = d * default.camera_rate_hz / base["camera_fps"] + d * default.lidar_rate_hz / base["lidar_fps"] + build_s
     print(f"estimated simulate() wall time for the default {d:.0f} s recording: {est:.0f} s (sensor rendering + world build; bag writing extra)")

@@ -49,9 +49,8 @@ def test_transform_tree_chains_and_inverts():
 
 
 def _write_bag(path, cam: CameraModel, n: int = 6, with_tf: bool = True):
-    """A bag shaped like a real robot's: custom topic names, bgr8-free rgb, no odometry."""
-    rec = BagRecorder(path, compress=False)
-    rec.TOPICS = None
+    """A bag shaped like another robot's: its own topic names, no odometry."""
+    rec = BagRecorder(path, compress=False, topics={"image": "/front/color", "camera_info": "/front/info", "points": "/os1/points", "labels": "/front/label_ids"})
     T_base_lidar = _T([0, 0, 0.02], [0.1, 0, 1.0])
     R_opt = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
     T_base_cam = np.eye(4)
@@ -79,6 +78,7 @@ def test_rosbag_adapter_reads_any_lens_and_pairs(tmp_path, model, coeffs):
     cam = CameraModel(width=64, height=48, K=np.array([[50.0, 0, 31.5], [0, 51.0, 23.5], [0, 0, 1]]), distortion_model=model, distortion=np.array(coeffs))
     T_cl = _write_bag(tmp_path / "bag", cam)
     with RosbagDataset(tmp_path / "bag", slop_s=0.02) as ds:
+        assert (ds.topics.image, ds.topics.cloud, ds.topics.labels) == ("/front/color", "/os1/points", "/front/label_ids")
         assert ds.camera.distortion_model == model
         np.testing.assert_allclose(ds.camera.distortion, coeffs)
         frames = list(ds.frames())
@@ -97,6 +97,8 @@ def test_rosbag_adapter_explains_missing_pieces(tmp_path):
     _write_bag(tmp_path / "bag", cam, n=2, with_tf=False)
     with pytest.raises(BagError, match="not in bag"):
         RosbagDataset(tmp_path / "bag", topics=BagTopics(image="/nope"))
+    with pytest.raises(BagError, match="has type"):
+        RosbagDataset(tmp_path / "bag", topics=BagTopics(image="/os1/points"))
     with RosbagDataset(tmp_path / "bag") as ds, pytest.raises(BagError, match="tf_static"):
         list(ds.frames())
     with pytest.raises(BagError, match="does not exist"):

@@ -104,7 +104,7 @@ class RosbagDataset:
             camera_info=self._pick(("sensor_msgs/msg/CameraInfo",), t.camera_info, "camera_info", gt=None, required=True),
             cloud=self._pick(("sensor_msgs/msg/PointCloud2",), t.cloud, "point cloud", gt=False, required=True),
             odom=self._pick(("nav_msgs/msg/Odometry",), t.odom, "odometry", gt=False, required=False),
-            labels=self._pick(("sensor_msgs/msg/Image",), t.labels, "labels", gt=True, required=False) if t.labels is None else t.labels,
+            labels=self._pick(("sensor_msgs/msg/Image",), t.labels, "labels", gt=True, required=False),
             tf_static=t.tf_static,
         )
 

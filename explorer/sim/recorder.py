@@ -40,8 +40,13 @@ TYPES = {
 class BagRecorder:
     """Context manager writing one rosbag2 folder at `path` (must not exist)."""
 
-    def __init__(self, path: Path, compress: bool = True):
+    def __init__(self, path: Path, compress: bool = True, topics: dict[str, str] | None = None):
+        """topics: override topic names by key of TOPICS (e.g. {"image": "/front/image"})."""
         self.path = Path(path)
+        unknown = set(topics or {}) - set(TOPICS)
+        if unknown:
+            raise ValueError(f"unknown topic keys {sorted(unknown)}; known: {sorted(TOPICS)}")
+        self.topics = {**TOPICS, **(topics or {})}
         if self.path.exists():
             raise FileExistsError(f"{self.path} exists; rosbag2 output must go to a new folder")
         self.ts = get_typestore(Stores.ROS2_HUMBLE)
@@ -56,7 +61,7 @@ class BagRecorder:
         if self.compress:
             self.writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self.writer.open()
-        for key, topic in TOPICS.items():
+        for key, topic in self.topics.items():
             self.conns[key] = self.writer.add_connection(topic, TYPES[key], typestore=self.ts)
         return self
 
