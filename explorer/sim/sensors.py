@@ -61,7 +61,7 @@ class CameraRenderer:
             p = hits.points[idx]
             n = hits.normal[idx]
             ids[idx] = self.world.deposit_ids(p, hits.prim[idx])
-            alb = self.world.albedo(p, ids[idx], hits.prim[idx], hits.uv[idx]).astype(np.float32)
+            alb = self.world.albedo(p, ids[idx], hits.attr[idx])
             to_l = (light_pos[None, :] - p).astype(np.float32)
             dist_l = np.sqrt(np.einsum("ij,ij->i", to_l, to_l))
             ldir = to_l / dist_l[:, None]
@@ -137,7 +137,7 @@ class LidarScanner:
         keep &= rng.random(t.size) < np.clip(cos_inc / 0.17, 0.0, 1.0)
         idx = np.flatnonzero(keep)
         labels = self.world.deposit_ids(hits.points[idx], hits.prim[idx])
-        alb = self.world.albedo(hits.points[idx], labels, hits.prim[idx], hits.uv[idx]).mean(axis=1)
+        alb = self.world.albedo(hits.points[idx], labels, hits.attr[idx]).mean(axis=1)
         rng_noisy = t[idx] + rng.normal(0.0, c.lidar_range_noise_m, size=idx.size)
         pts = self.dirs_lidar[idx] * rng_noisy[:, None]
         inten = np.clip(255.0 * alb * (0.35 + 0.65 * cos_inc[idx]) * np.exp(-0.01 * t[idx]) + rng.normal(0, 2.0, idx.size), 0, 255)

@@ -37,6 +37,7 @@ class Hits:
     normal: np.ndarray
     points: np.ndarray
     uv: np.ndarray  # (N, 2) barycentric coordinates of the hit in its triangle
+    attr: np.ndarray  # (N, 3) interpolated surface attributes (tone, mottle, shade), for `albedo`
 
     @property
     def valid(self) -> np.ndarray:
@@ -75,6 +76,7 @@ class World:
         amp = np.where(self.vertex_shade < 1.0, 0.08, 0.3).astype(np.float32)[:, None]  # floors are smoother
         vn = self.vertex_normals + amp * bump.astype(np.float32)
         self.vertex_normals = (vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-9)).astype(np.float32)
+        self.vertex_attr = np.stack([self.vertex_tone, self.vertex_mottle, self.vertex_shade], axis=1)
         self._max_tri_radius = float(np.linalg.norm(tri - self.tri_centroids[:, None, :], axis=2).max())
         self.deposits: list[Deposit] = []
         self._minerals = np.zeros(1, dtype=np.int8)
@@ -95,8 +97,12 @@ class World:
         vi = np.flatnonzero(valid)
         tv = self.triangles[prim[vi]]
         u, v = uv[vi, 0:1], uv[vi, 1:2]
+        w0 = 1 - u - v
         vn = self.vertex_normals
-        n = (1 - u - v) * vn[tv[:, 0]] + u * vn[tv[:, 1]] + v * vn[tv[:, 2]]
+        n = w0 * vn[tv[:, 0]] + u * vn[tv[:, 1]] + v * vn[tv[:, 2]]
+        va = self.vertex_attr
+        attr = np.zeros((t.size, 3), dtype=np.float32)
+        attr[vi] = w0 * va[tv[:, 0]] + u * va[tv[:, 1]] + v * va[tv[:, 2]]
         n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
         flip = np.einsum("ij,ij->i", n, d[vi]) > 0
         n[flip] *= -1
@@ -105,7 +111,7 @@ class World:
         pts = np.full((t.size, 3), np.nan)
         pts[vi] = o[vi].astype(np.float64) + t[vi, None].astype(np.float64) * d[vi]
         t = t.astype(np.float64)
-        return Hits(t=t, prim=prim, normal=normal, points=pts, uv=uv)
+        return Hits(t=t, prim=prim, normal=normal, points=pts, uv=uv, attr=attr)
 
     def occluded(self, origins: np.ndarray, directions: np.ndarray, tfar: np.ndarray) -> np.ndarray:
         """(N,) bool: something lies on origin + t * direction for 0 < t < tfar."""
@@ -145,21 +151,14 @@ class World:
             out[sel[dep.contains(points[sel])]] = dep.id
         return out
 
-    def _interp(self, attr: np.ndarray, prim: np.ndarray, uv: np.ndarray) -> np.ndarray:
-        tv = self.triangles[prim]
-        u, v = uv[:, 0], uv[:, 1]
-        return (1 - u - v) * attr[tv[:, 0]] + u * attr[tv[:, 1]] + v * attr[tv[:, 2]]
-
-    def albedo(self, points: np.ndarray, ids: np.ndarray, prim: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    def albedo(self, points: np.ndarray, ids: np.ndarray, attr: np.ndarray) -> np.ndarray:
         """Diffuse RGB albedo (N, 3) in [0, 1] of surface hits: points (N, 3) world metres,
-        deposit ids (N,), triangle indices (N,) and barycentric uv (N, 2) from `cast`."""
+        deposit ids (N,) and the hits' interpolated attributes (N, 3) from `cast`."""
         n = points.shape[0]
-        out = np.empty((n, 3))
+        out = np.empty((n, 3), dtype=np.float32)
         if n == 0:
             return out
-        tone = self._interp(self.vertex_tone, prim, uv)
-        shade = self._interp(self.vertex_shade, prim, uv)
-        mottle = self._interp(self.vertex_mottle, prim, uv)
+        tone, mottle, shade = attr[:, 0], attr[:, 1], attr[:, 2]
         # Grain: one hash per 1.5 cm cell, no interpolation (crystals are sharp-edged).
         cell = np.floor(points / 0.015).astype(np.int64)
         grain = _hash01(cell[:, 0], cell[:, 1], cell[:, 2], self.seed + 501) * 2.0 - 1.0
