@@ -136,6 +136,9 @@ def test_codec_errors_pass_through_and_bad_inputs():
         tiles.encode_tiles(scatter(6, 5), 0.0, 0.01)
     with pytest.raises(map_codec.MapCodecError, match="limit"):
         tiles.decode_tiles(blobs, 10.0, max_points=10)
+    for bad_key in [(1.5, 0, 0), (0, 0), (True, 0, 0), "x", (2**41, 0, 0), None]:
+        with pytest.raises(tiles.TileError, match="tile key"):
+            tiles.decode_tiles({bad_key: blobs[key]}, 10.0)
 
 
 def test_empty_map():

@@ -44,6 +44,19 @@ def key_from_str(text: str) -> TileKey:
     return key  # type: ignore[return-value]
 
 
+def _as_key(key: object) -> TileKey:
+    if isinstance(key, str):
+        return key_from_str(key)
+    if (
+        isinstance(key, tuple)
+        and len(key) == 3
+        and all(isinstance(v, int | np.integer) and not isinstance(v, bool) for v in key)
+        and max(abs(int(v)) for v in key) <= _MAX_KEY
+    ):
+        return tuple(int(v) for v in key)  # type: ignore[return-value]
+    raise TileError(f"tile key {key!r:.80} is not an (i, j, k) integer tuple or an 'i_j_k' string")
+
+
 def _check_tile_size(tile_size: float) -> float:
     if not (np.isfinite(tile_size) and tile_size > 0):
         raise TileError(f"tile_size must be a positive finite number of metres, got {tile_size!r}")
@@ -169,7 +182,7 @@ def decode_tiles(
         (points (N,3) float32 metres world frame in ascending tile-key order, attribute (N,) uint8
         when every tile has one, else None).
     """
-    parsed = {(key_from_str(k) if isinstance(k, str) else tuple(k)): b for k, b in tiles.items()}
+    parsed = {_as_key(k): b for k, b in tiles.items()}
     if len(parsed) != len(tiles):
         raise TileError("the same tile appears twice (as a string and as a tuple key)")
     parts, attrs = [], []
