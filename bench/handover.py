@@ -11,6 +11,8 @@ points), (b) the real KITTI velodyne scans and (c) the PJLab lidar scan, the las
   * ``bits``: Draco's default range (the cloud's extent) at the fewest quantization_bits whose
     measured error is <= ours;
   the smaller of the two is the one we compare against;
+  * ``grid-voxels``: Draco on the same grid fed our deduplicated voxel centres, which compares
+    the entropy coders alone (reported, not used for the ratio: it borrows our voxelisation);
 - zstd level 19 of the raw float32 xyz (lossless).
 
 Errors are measured, not assumed: the L-inf distance from every decoded point to its nearest input
@@ -180,7 +182,7 @@ def _draco_once(pts, bits, qrange=None, origin=None):
     return blob, np.asarray(dec.points, dtype=np.float32), t_enc, t_dec
 
 
-def bench_draco(name, pts, ref, tree, e, our_err) -> list[Row]:
+def bench_draco(name, pts, ref, tree, e, our_err, voxels=None) -> list[Row]:
     """Draco at the same grid step as ours, and at its fewest passing quantization bits."""
     n = len(pts)
     rows = []
@@ -196,6 +198,24 @@ def bench_draco(name, pts, ref, tree, e, our_err) -> list[Row]:
         if err > our_err:
             note += "; error above ours, not compared"
         rows.append(Row(name, n, e, "draco-grid", len(blob), err, n / te / 1e6, n / td / 1e6, note))
+    # Draco fed our deduplicated voxel centres on the same grid: isolates the entropy coders
+    # (Draco otherwise also pays for the duplicate samples our voxelisation drops).
+    if bits <= 30 and voxels is not None:
+        blob, dec, te, td = _draco_once(voxels, bits, qrange, lo)
+        err = two_way_linf(ref, tree, dec)
+        rows.append(
+            Row(
+                name,
+                n,
+                e,
+                "draco-grid-voxels",
+                len(blob),
+                err,
+                n / te / 1e6,
+                n / td / 1e6,
+                "Draco on our voxel centres; coder-only comparison",
+            )
+        )
     # Draco's own range: error halves per extra bit; start from the bits the extent implies.
     guess = max(1, int(np.floor(np.log2(extent / (2 * our_err) + 1))))
     for b in range(guess, 31):
@@ -283,12 +303,17 @@ def main() -> None:
             ours = bench_ours(name, pts, ref, tree, e)
             show(ours)
             assert ours.measured_error_m <= e, "codec broke its error bound"
-            dracos = bench_draco(name, pts, ref, tree, e, ours.measured_error_m)
+            voxels = map_codec.decode_points(map_codec.encode(pts, e))
+            dracos = bench_draco(name, pts, ref, tree, e, ours.measured_error_m, voxels)
             for r in dracos:
                 show(r)
             if name == "tunnel-sim":
                 show(bench_tiling(name, pts, e, args.tile_size))
-            fair = [r for r in dracos if r.measured_error_m <= ours.measured_error_m]
+            fair = [
+                r
+                for r in dracos
+                if r.measured_error_m <= ours.measured_error_m and r.codec != "draco-grid-voxels"
+            ]
             best = min(fair, key=lambda r: r.bytes)
             summary.append(
                 (
