@@ -286,3 +286,22 @@ def test_octree_streams_round_trip_with_and_without_isolation(seed, n, spread):
         pad = lambda b: np.unpackbits(np.packbits(b, bitorder="little"), bitorder="little")  # noqa: E731
         got = mc._octree_decode(occ, pad(iso), pad(suf), depth, len(codes))
         assert np.array_equal(got, codes)
+
+
+def test_fewer_bytes_than_draco_at_no_larger_error():
+    """The bar of BRIEF section 5 on a small rough surface; the full figures are bench/handover.py."""
+    draco = pytest.importorskip("DracoPy")
+    rng = np.random.default_rng(11)
+    s, t = np.meshgrid(np.arange(0, 3.0, 0.012), np.arange(0, np.pi, 0.012), indexing="ij")
+    r = 2.0 + 0.05 * np.sin(3 * s + 1) * np.cos(5 * t) + 0.01 * np.sin(17 * s) * np.sin(23 * t)
+    r = r + rng.normal(0, 0.002, r.shape)
+    pts = np.stack([r * np.cos(t), s, r * np.sin(t)], axis=-1).reshape(-1, 3).astype(np.float32)
+    blob = mc.encode(pts, 0.005)
+    ours_err = max(linf_gaps(pts, mc.decode_points(blob)))
+    assert ours_err <= 0.005
+    for bits in range(8, 25):
+        packed = draco.encode(pts, quantization_bits=bits, compression_level=10)
+        dec = np.asarray(draco.decode(packed).points, dtype=np.float32)
+        if max(linf_gaps(pts, dec)) <= ours_err:
+            break
+    assert len(blob) < len(packed), f"ours {len(blob)} B vs Draco {len(packed)} B at {bits} bits"
