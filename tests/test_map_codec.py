@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -305,3 +306,20 @@ def test_fewer_bytes_than_draco_at_no_larger_error():
         if max(linf_gaps(pts, dec)) <= ours_err:
             break
     assert len(blob) < len(packed), f"ours {len(blob)} B vs Draco {len(packed)} B at {bits} bits"
+
+
+GOLDEN = Path(__file__).parent / "data" / "handover"
+
+
+def test_golden_vector_decodes_to_the_committed_points():
+    """A committed v1 blob (all four streams, LZMA2 and stored) and its decoded points: the
+    format cannot drift silently, and another language's decoder has something to check against."""
+    blob = (GOLDEN / "golden_v1.xmap").read_bytes()
+    want = np.loadtxt(GOLDEN / "golden_v1_decoded.csv", delimiter=",", comments="#")
+    h = mc.read_header(blob)
+    assert h.version == (1, 0) and h.n_points == len(want) and h.has_attribute
+    assert set(h.methods) == {mc.METHOD_STORED, mc.METHOD_LZMA2}
+    assert h.raw_lens[mc.STREAM_SUFFIX] > 0
+    out, attr = mc.decode(blob)
+    assert np.array_equal(out, want[:, :3].astype(np.float32))
+    assert np.array_equal(attr, want[:, 3].astype(np.uint8))
