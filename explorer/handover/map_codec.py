@@ -19,10 +19,11 @@ the set up to a bounded error and nothing else:
 Guarantee (checked by property tests): every decoded point lies within ``max_error`` (L-inf) of some
 input point, and every input point has a decoded point within ``max_error``.
 
-Octree occupancy coding beats Draco's kd-tree coding at the same error on lidar and mine-surface
-clouds because LZMA's adaptive binary literal coder learns the skewed occupancy statistics of
-surfaces (a node on a 2-D surface usually has 4 of its 8 children) and deduplication drops the
-redundant samples that dense mapping produces. Figures: ``docs/handover.md``.
+Measured against Draco on the very same grid, this is 1-10% smaller on sparse lidar scans and
+7-105% smaller on a dense mine surface map; feeding Draco our deduplicated voxels barely changes
+that, so the gain is the coding: LZMA's adaptive literal coder learns the skewed occupancy
+statistics of surfaces, and isolated voxels cost exactly 3 bits per level (the suffix bits are
+incompressible, so that stream is normally stored). Figures: ``docs/handover.md``.
 
 The byte layout is specified in ``docs/handover.md`` so another language can decode it. The decoder
 is strict: any inconsistency raises :class:`MapCodecError`, and it never allocates more than a bound
