@@ -4,18 +4,30 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
 from explorer import __version__
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Explorer robot: mineral perception and handover.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Explorer robot: mineral perception and handover.",
+)
 config_app = typer.Typer(no_args_is_help=True, help="Inspect the effective configuration.")
 app.add_typer(config_app, name="config")
+model_app = typer.Typer(no_args_is_help=True, help="CLIPSeg model bundles: export to ONNX.")
+app.add_typer(model_app, name="model")
 
-ConfigOption = Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML mission config", exists=True, dir_okay=False)]
-SetOption = Annotated[Optional[list[str]], typer.Option("--set", help="override one field: section.field=value (repeatable)")]
+ConfigOption = Annotated[
+    Path | None,
+    typer.Option("--config", "-c", help="YAML mission config", exists=True, dir_okay=False),
+]
+SetOption = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="override one field: section.field=value (repeatable)"),
+]
 
 
 def _version(value: bool) -> None:
@@ -26,7 +38,12 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def main(
-    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="print the version and exit")] = False,
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="print the version and exit"
+        ),
+    ] = False,
 ) -> None:
     """Explorer robot: mineral perception and handover."""
 
@@ -40,3 +57,165 @@ def config_show(config: ConfigOption = None, set_: SetOption = None) -> None:
 
     cfg = load_config(config, set_)
     typer.echo(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), nl=False)
+
+
+@model_app.command("export")
+def model_export(
+    out: Annotated[Path, typer.Option("--out", help="bundle folder to write")],
+    source: Annotated[
+        str | None,
+        typer.Option(
+            "--source", help="hub id (CIDAS/clipseg-rd64-refined) or a save_pretrained folder"
+        ),
+    ] = None,
+    random_init: Annotated[
+        bool,
+        typer.Option(
+            "--random-init", help="full-size reference configuration, random weights (offline)"
+        ),
+    ] = False,
+    tiny: Annotated[
+        bool, typer.Option("--tiny", help="tiny configuration, random weights (offline, for tests)")
+    ] = False,
+    int8: Annotated[
+        bool, typer.Option("--int8", help="onnxruntime dynamic int8 quantisation of the graphs")
+    ] = False,
+    single: Annotated[
+        bool, typer.Option("--single", help="also write the single-graph reference clipseg.onnx")
+    ] = False,
+    bpe_vocab: Annotated[
+        Path | None,
+        typer.Option(
+            "--bpe-vocab",
+            help="random/tiny: vocab.json+merges.txt folder, bpe_simple_vocab_16e6.txt.gz or open_clip_torch wheel",
+            exists=True,
+        ),
+    ] = None,
+    seed: Annotated[int, typer.Option("--seed", help="random-weight seed")] = 0,
+    opset: Annotated[int, typer.Option("--opset", help="ONNX opset")] = 17,
+) -> None:
+    """Export CLIPSeg to the three-graph ONNX bundle (needs the "export" extra: torch, transformers, onnx)."""
+    from explorer.see.export import ExportError, export
+
+    try:
+        info = export(
+            out,
+            source,
+            random_init=random_init,
+            tiny=tiny,
+            int8=int8,
+            single=single,
+            bpe_vocab=bpe_vocab,
+            seed=seed,
+            opset=opset,
+        )
+    except ExportError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    typer.echo(
+        f"wrote {out}: {info.source} ({info.weights} weights), {info.precision}, input {info.input_size}, layers {info.extract_layers}"
+    )
+
+
+def _mission_config(config: Path | None, overrides: list[str] | None, extra: list[str]):
+    from explorer.config import load_config
+
+    try:
+        return load_config(config, [*(overrides or []), *extra])
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+
+
+@app.command("run")
+def run(
+    input: Annotated[Path, typer.Option("--input", "-i", help="rosbag2 folder, or a simulator output folder (bag/ + ground_truth.json)", exists=True, file_okay=False)],
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder; a run killed part-way resumes from its checkpoint here")],
+    prompt: Annotated[list[str] | None, typer.Option("--prompt", "-p", help="free-text prompt, one class each (repeatable)")] = None,
+    segmenter: Annotated[str | None, typer.Option("--segmenter", help="oracle (simulation ground truth degraded like a model) or clipseg")] = None,
+    model: Annotated[Path | None, typer.Option("--model", help="CLIPSeg model bundle folder (with --segmenter clipseg)", exists=True, file_okay=False)] = None,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
+) -> None:
+    """Run the whole Explorer pipeline offline over a recording and write the handover bundle."""
+    import json
+
+    from explorer.run import RunError, run_offline
+
+    extra = []
+    if prompt:
+        extra.append("see.prompts=" + json.dumps(list(prompt)))
+    if segmenter:
+        extra.append(f"see.segmenter={segmenter}")
+    if model:
+        extra.append(f"see.model_dir={json.dumps(str(model))}")
+    cfg = _mission_config(config, set_, extra)
+    try:
+        stats = run_offline(input, out, cfg, progress=not quiet)
+    except RunError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    counts, size = stats["counts"], stats["bytes"]
+    typer.echo(
+        f"{stats['frames']} frames with the {stats['segmenter']} segmenter: {counts['boxes']} deposits, {counts['polygons']} polygons, "
+        f"{counts['areas']} areas; bundle {size['bundle_without_tiles']:,} B vs raw semantic cloud {size['raw_semantic_cloud']:,} B "
+        f"({size['raw_over_bundle']:.0f}x) -> {out}"
+    )
+
+
+@app.command("evaluate")
+def evaluate(
+    run_dir: Annotated[Path, typer.Option("--run", help="output folder of `explorer run`", exists=True, file_okay=False)],
+    truth: Annotated[Path, typer.Option("--truth", help="ground_truth.json of the recording", exists=True, dir_okay=False)],
+    gate_m: Annotated[float, typer.Option("--gate", help="matching gate, metres (at least half the deposit's diagonal)")] = 1.0,
+) -> None:
+    """Score a run against ground truth: writes RUN/metrics.json and RUN/plots/, prints a table."""
+    from explorer.report import evaluate_run
+
+    metrics, table = evaluate_run(run_dir, truth, gate_m)
+    typer.echo(table)
+@app.command("sim")
+def sim(
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder: bag/, ground_truth.json, preview.png")],
+    world: Annotated[str, typer.Option("--world", help="procedural | gm-kum | path to an STL/OBJ/PLY mine mesh")] = "procedural",
+    seed: Annotated[int, typer.Option("--seed", help="random seed")] = 0,
+    duration: Annotated[float | None, typer.Option("--duration", help="recorded seconds (default: SimConfig.duration_s)")] = None,
+    sim_config: Annotated[Path | None, typer.Option("--sim-config", help="YAML file of SimConfig fields", exists=True, dir_okay=False)] = None,
+    set_: SetOption = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
+) -> None:
+    """Simulate a mine drive and record it as a rosbag2 (MCAP) with ground truth."""
+    import yaml
+
+    from explorer.config import parse_override
+    from explorer.sim.config import SimConfig
+    from explorer.sim.run import simulate
+
+    tree = yaml.safe_load(sim_config.read_text()) if sim_config else {}
+    tree = tree or {}
+    for text in set_ or []:
+        key, value = parse_override(text)
+        tree[key.removeprefix("sim.")] = value
+    tree.update({"world": world, "seed": seed})
+    if duration is not None:
+        tree["duration_s"] = duration
+    if (out / "bag").exists():
+        raise typer.BadParameter(f"{out / 'bag'} already exists; choose a new --out", param_hint="--out")
+    cfg = SimConfig.model_validate(tree)
+    result = simulate(cfg, out, progress=not quiet)
+    typer.echo(
+        f"wrote {out}/bag ({result.n_camera} images, {result.n_lidar} scans, {result.n_odom} odometry), "
+        f"{result.n_deposits} deposits in {out}/ground_truth.json, preview {out}/preview.png"
+    )
+    typer.echo("seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in result.seconds.items()))
+
+
+@app.command("bag-info")
+def bag_info(path: Annotated[Path, typer.Argument(help="bag folder, or a simulation output folder holding bag/", exists=True)]) -> None:
+    """List a bag's topics with message types, counts and rates."""
+    from explorer.datasets.rosbag import bag_summary
+
+    bag = path / "bag" if (path / "bag").is_dir() else path
+    rows = bag_summary(bag)
+    width = max((len(r["topic"]) for r in rows), default=5)
+    typer.echo(f"{'topic':<{width}}  {'type':<32} {'count':>7} {'rate_hz':>8}")
+    for r in rows:
+        typer.echo(f"{r['topic']:<{width}}  {r['type']:<32} {r['count']:>7} {r['rate_hz']:>8.2f}")

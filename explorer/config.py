@@ -23,6 +23,33 @@ class StageConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
+class OracleConfig(StageConfig):
+    """Oracle segmenter: ground-truth masks degraded the way CLIPSeg degrades (simulation only).
+
+    Levels follow the paper's Fig. 5a (deposits about 0.6, rock about 0.02). Pixel scales are at the
+    image's own resolution. Everything is drawn from `seed`, the frame index and the deposit id, so
+    a recording replays identically.
+    """
+
+    seed: int = Field(0, description="base seed; frame index and deposit id are mixed in")
+    mineral_conf: float = Field(0.6, ge=0.0, le=1.0, description="mean confidence on a detected deposit")
+    deposit_conf_std: float = Field(0.05, ge=0.0, description="per-deposit spread of that level (stable over frames)")
+    rock_conf: float = Field(0.02, ge=0.0, le=1.0, description="confidence on rock")
+    pixel_noise_rel_std: float = Field(0.08, ge=0.0, description="multiplicative spatially-correlated pixel noise, relative std")
+    noise_scale_px: float = Field(6.0, gt=0.0, description="correlation length of the pixel noise")
+    blur_sigma_px: float = Field(3.0, ge=0.0, description="Gaussian blur of the map: soft edges")
+    erode_px: int = Field(2, ge=0, description="deposit masks shrink by this much before blurring")
+    miss_fraction: float = Field(0.08, ge=0.0, le=1.0, description="fraction of deposit area lost as low-frequency holes")
+    miss_scale_px: float = Field(30.0, gt=0.0, description="size of those holes")
+    miss_deposit_prob: float = Field(0.03, ge=0.0, le=1.0, description="per frame, chance that a whole deposit is missed")
+    bright_threshold: float = Field(0.7, ge=0.0, le=1.0, description="rock with luma (0..1) above this can give false blobs")
+    false_blob_fraction: float = Field(0.3, ge=0.0, le=1.0, description="fraction of bright rock that turns into false blobs")
+    false_blob_scale_px: float = Field(12.0, gt=0.0, description="size of the false blobs")
+    false_blob_conf: float = Field(0.45, ge=0.0, le=1.0, description="confidence of a false blob")
+    false_blob_classes: list[str] = Field(default_factory=lambda: ["magnesite"], description="classes whose prompts fire on bright rock")
+    flicker_std: float = Field(0.05, ge=0.0, description="per-frame, per-prompt multiplicative gain spread")
+
+
 class SeeConfig(StageConfig):
     """See: zero-shot segmentation (paper III-A, eq. 2)."""
 
@@ -42,6 +69,7 @@ class SeeConfig(StageConfig):
         default_factory=lambda: {"white mineral": "magnesite", "magnesite": "magnesite", "iron vein": "iron", "iron": "iron"},
         description="oracle only: prompt -> simulated mineral class",
     )
+    oracle: OracleConfig = Field(default_factory=OracleConfig, description="oracle segmenter imperfections")
 
 
 class LocateConfig(StageConfig):
@@ -64,6 +92,11 @@ class TrackConfig(StageConfig):
     voxel_m: float = Field(0.02, gt=0.0, description="per-box voxel downsampling")
     min_instance_points: int = Field(10, ge=1, description="instances with fewer projected points are ignored")
     checkpoint_every_frames: int = Field(20, ge=1, description="mapper checkpoint interval")
+    min_box_extent_m: float = Field(
+        0.05, gt=0.0, description="AABB sides shorter than this are padded to it before the overlap test (wall patches are nearly flat)"
+    )
+    index_cell_m: float = Field(2.0, gt=0.0, description="cell side of the spatial hash grid over box AABBs")
+    max_sensor_positions: int = Field(64, ge=1, description="sensor positions kept per box (their exact mean is kept apart)")
 
 
 class ModelConfig(StageConfig):
@@ -75,6 +108,9 @@ class ModelConfig(StageConfig):
     split_inlier_ratio: float = Field(0.6, ge=0.0, le=1.0, description="below this a large deposit is split")
     split_min_area_m2: float = Field(1.0, ge=0.0, description="only deposits larger than this are split")
     max_planes: int = Field(4, ge=1, description="sequential RANSAC planes per deposit")
+    ransac_backend: Literal["open3d", "numpy"] = Field(
+        "open3d", description="open3d = segment_plane (multithreaded, not bit-reproducible); numpy = seeded, bit-reproducible"
+    )
 
 
 class PlanConfig(StageConfig):
@@ -82,6 +118,9 @@ class PlanConfig(StageConfig):
 
     area_linkage_m: float = Field(5.0, gt=0.0, description="single-linkage distance between deposit centroids")
     n_inspectors: int = Field(1, ge=1)
+    density_min_side_m: float = Field(
+        1.0, gt=0.0, description="sides of an area's horizontal footprint are clamped to at least this when computing its density"
+    )
 
 
 class HandoverConfig(StageConfig):
@@ -90,6 +129,17 @@ class HandoverConfig(StageConfig):
     tile_size_m: float = Field(10.0, gt=0.0)
     map_max_error_m: float = Field(0.01, gt=0.0, description="max per-coordinate quantisation error of the map codec")
     chunk_store: Path = Field(Path("chunks"), description="on-disk content-addressed chunk store")
+
+
+class NodesConfig(StageConfig):
+    """The Explorer's processes on Zenoh (explorer node ... / explorer serve)."""
+
+    endpoint: str = Field("tcp/127.0.0.1:7447", description="the handover node's router listens here; the other nodes and Inspectors connect")
+    state_dir: Path = Field(Path("explorer_state"), description="checkpoints, chunk store and bundle history of the nodes")
+    replay_rate: float = Field(1.0, ge=0.0, description="bag replay speed (1 = real time, 0 = as fast as possible)")
+    publish_every_frames: int = Field(50, ge=1, description="the map node publishes graph + map after this many new scans")
+    idle_flush_s: float = Field(2.0, gt=0.0, description="... or when no scan came for this long and something changed")
+    map_voxel_m: float = Field(0.05, gt=0.0, description="voxel of the accumulated map handed to the Inspector")
 
 
 class InspectorConfig(StageConfig):
@@ -110,6 +160,7 @@ class MissionConfig(StageConfig):
     model: ModelConfig = Field(default_factory=ModelConfig)
     plan: PlanConfig = Field(default_factory=PlanConfig)
     handover: HandoverConfig = Field(default_factory=HandoverConfig)
+    nodes: NodesConfig = Field(default_factory=NodesConfig)
     inspector: InspectorConfig = Field(default_factory=InspectorConfig)
 
 

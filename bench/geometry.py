@@ -1,0 +1,154 @@
+"""Geometry stages per frame: Locate, Track, Model on 65k- and 131k-point scans, and Track's
+association cost with 100 vs 10,000 boxes in the map (bar: ratio below 1.5).
+
+Scans come from the analytic drift (`explorer.testing.drift`): exact ray casting of a 64- or
+128-ring LiDAR and a perfect 640x480 segmentation, so the cost measured is the stages' own.
+
+    PYTHONPATH=. python bench/geometry.py [--frames 8] [--reps 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import time
+
+import numpy as np
+
+from explorer.config import LocateConfig, ModelConfig, TrackConfig
+from explorer.locate import LidarProjector
+from explorer.model import model_boxes
+from explorer.testing.drift import (
+    T_CAMERA_LIDAR,
+    DriftScene,
+    camera,
+    lidar_directions,
+    pose,
+    scan,
+    segment,
+)
+from explorer.track import DepositMap, Observation
+
+
+def stage_times(rings: int, frames: int, backend: str) -> dict[str, float]:
+    scene = DriftScene()
+    cam = camera(640, 480, 320.0)
+    projector = LidarProjector(cam, T_CAMERA_LIDAR, LocateConfig())
+    dirs = lidar_directions(rings, 1024)
+    rng = np.random.default_rng(0)
+    dm = DepositMap(TrackConfig())
+    model_cfg = ModelConfig(ransac_backend=backend)
+    t_loc, t_trk, t_mod, n_pts = [], [], [], 0
+    for k in range(frames):
+        T = pose(1.5 * k, 0.0, 1.2, 55.0 if k % 2 == 0 else -55.0)
+        points = scan(scene, T, dirs, rng=rng)
+        n_pts = points.shape[0]
+        conf, labels, inst, rgb = segment(scene, cam, T)
+        t0 = time.perf_counter()
+        cloud = projector.augment(points, conf, labels, inst, rgb)
+        t1 = time.perf_counter()
+        result = dm.add_cloud(cloud, T, k)
+        t2 = time.perf_counter()
+        # Model refits only the boxes this frame created or changed.
+        changed = [dm.boxes[i] for i in result.created + result.updated]
+        model_boxes(changed, model_cfg)
+        t3 = time.perf_counter()
+        t_loc.append(t1 - t0)
+        t_trk.append(t2 - t1)
+        t_mod.append(t3 - t2)
+    boxes = list(dm.iter_boxes())
+    t0 = time.perf_counter()
+    model_boxes(boxes, model_cfg)
+    per_box = (time.perf_counter() - t0) / max(len(boxes), 1)
+    return {
+        "points": n_pts,
+        "locate": float(np.median(t_loc)),
+        "track": float(np.median(t_trk)),
+        "model": float(np.median(t_mod)),
+        "model_per_box": per_box,
+        "box_points": float(np.mean([b.n_points for b in boxes])) if boxes else 0.0,
+    }
+
+
+class LinearScanMap(DepositMap):
+    """The same map without the spatial index: every same-class box is a candidate."""
+
+    def candidates(self, label, lo, hi):
+        return {i for i, b in self.boxes.items() if b.label == label}
+
+
+def _filled_map(n_boxes: int, rng: np.random.Generator) -> DepositMap:
+    """n_boxes patches of 0.3 m x 0.3 m, 2 classes, one every 0.5 m along both walls of a long
+    drift: the local density is the same whatever n_boxes, only the map's length changes."""
+    cfg = TrackConfig()
+    m = DepositMap(cfg)
+    obs = []
+    for i in range(n_boxes):
+        x, side = 0.5 * (i // 2), 1.0 if i % 2 == 0 else -1.0
+        pts = np.c_[rng.uniform(x, x + 0.3, 40), np.full(40, 2.0 * side) + rng.normal(0, 0.005, 40), rng.uniform(1, 1.3, 40)]
+        obs.append(Observation(1 + i % 2, i, pts.astype(np.float32), np.full(40, 0.6, np.float32), np.array([x, 0.0, 1.2])))
+    m.integrate(obs)
+    assert len(m) == n_boxes, "bench construction: the seeded boxes must not overlap"
+    return m
+
+
+def _frame(rng: np.random.Generator) -> list[Observation]:
+    """One frame's observations: 10 patches near the start of the drift, half re-observing a
+    seeded box (merge), half on empty wall (insert)."""
+    obs = []
+    for j in range(10):
+        x = 0.5 * j + (0.05 if j % 2 == 0 else 0.36)
+        pts = np.c_[rng.uniform(x, x + 0.12, 60), np.full(60, 2.0) + rng.normal(0, 0.005, 60), rng.uniform(1.05, 1.25, 60)]
+        obs.append(Observation(1, 1000 + j, pts.astype(np.float32), np.full(60, 0.6, np.float32), np.array([x, 0.0, 1.2])))
+    return obs
+
+
+def association_costs(cls: type[DepositMap], reps: int, sizes: tuple[int, ...] = (100, 10_000)) -> list[float]:
+    """Median time of integrating the same frame into maps of each size. Sizes are timed in
+    turn within every repetition, so load changes on a shared machine hit all of them alike."""
+    snapshots = [_filled_map(n, np.random.default_rng(1)).to_arrays() for n in sizes]
+    frame = _frame(np.random.default_rng(2))
+    times: list[list[float]] = [[] for _ in sizes]
+    for _ in range(reps):
+        for k, snap in enumerate(snapshots):
+            m = cls.from_arrays(snap)
+            # Building a 10k-box map leaves garbage; a collection inside the timed call would be
+            # charged to whichever size happens to come next.
+            gc.collect()
+            gc.disable()
+            t0 = time.perf_counter()
+            m.integrate(frame)
+            times[k].append(time.perf_counter() - t0)
+            gc.enable()
+    return [float(np.median(t)) for t in times]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=8)
+    ap.add_argument("--reps", type=int, default=15)
+    ap.add_argument("--backend", default="open3d", choices=["open3d", "numpy"], help="RANSAC back end for Model")
+    args = ap.parse_args()
+    import open3d  # noqa: F401  -- imported lazily by the stages; keep its import out of the timings
+
+    print(f"per-stage time per frame, median of {args.frames} frames (Model: boxes changed that frame, RANSAC {args.backend})")
+    print(f"{'scan':>10} {'locate ms':>10} {'track ms':>10} {'model ms':>10} {'total ms':>10} {'refit ms/box':>13} {'pts/box':>8}")
+    for rings in (64, 128):
+        r = stage_times(rings, args.frames, args.backend)
+        total = r["locate"] + r["track"] + r["model"]
+        print(
+            f"{r['points']:>10} {1e3 * r['locate']:>10.1f} {1e3 * r['track']:>10.1f} {1e3 * r['model']:>10.1f} {1e3 * total:>10.1f}"
+            f" {1e3 * r['model_per_box']:>13.1f} {r['box_points']:>8.0f}"
+        )
+
+    print("\nassociation: one frame of 10 observations integrated into a map of N boxes (median of reps)")
+    print(f"{'index':>12} {'reps':>5} {'N=100 ms':>10} {'N=10000 ms':>11} {'ratio':>7}")
+    for name, cls in (("hash grid", DepositMap), ("linear scan", LinearScanMap)):
+        reps = args.reps if cls is DepositMap else max(1, args.reps // 3)
+        small, large = association_costs(cls, reps)
+        print(f"{name:>12} {reps:>5} {1e3 * small:>10.2f} {1e3 * large:>11.2f} {large / small:>7.2f}")
+    print("bar: hash-grid ratio below 1.5")
+
+
+if __name__ == "__main__":
+    main()

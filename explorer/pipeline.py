@@ -1,0 +1,279 @@
+"""The Explorer pipeline in two halves: `Perception` (See + Locate per frame, the `perceive`
+node's work) and `Mapping` (Track per frame, Model + Plan on demand, the `map` node's work),
+and the conversion of their results into schema messages.
+
+Neither holds files or transport; `explorer/run.py` (offline, both halves in one process) and
+the nodes drive them. Mapping's whole state round-trips through `state()` / `restore()` so a
+killed run resumes from its last checkpoint with the same result.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from explorer.config import MissionConfig
+from explorer.evaluate import CondensationTrace
+from explorer.frames import SensorFrame
+from explorer.locate.project import AUGMENTED_CLOUD_DTYPE, LidarProjector, transform_points
+from explorer.model.polygon import Polygon, model_boxes
+from explorer.plan.graph import SceneGraph as PlanGraph
+from explorer.plan.graph import build_scene_graph
+from explorer.see.labels import instance_map, label_map
+from explorer.track.mapper import DepositMap
+from schema import messages as msg
+
+# Per-point confidence samples kept for the Fig. 5a histogram (a uniform subsample per frame).
+CONFIDENCE_SAMPLES_PER_FRAME = 2000
+
+
+class PipelineError(ValueError):
+    """A frame the pipeline cannot use (missing pose or extrinsic, wrong image size, ...)."""
+
+
+@dataclass
+class VoxelMap:
+    """The accumulated point-cloud map: one point per occupied world voxel (its first hit's
+    voxel centre), so memory follows the mine's surface, not the mission's length.
+
+    keys: (K,) int64 packed voxel indices (21 bits per axis, offset so negatives fit)."""
+
+    voxel_m: float
+    keys: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    _pending: list[np.ndarray] = field(default_factory=list)
+
+    OFFSET = 1 << 20
+
+    def add(self, points_world: np.ndarray) -> None:
+        idx = np.floor(points_world / self.voxel_m).astype(np.int64) + self.OFFSET
+        if idx.size and (idx.min() < 0 or idx.max() >= 2 * self.OFFSET):
+            raise PipelineError(f"map point beyond +-{self.OFFSET * self.voxel_m:.0f} m of the origin")
+        self._pending.append(np.unique((idx[:, 0] << 42) | (idx[:, 1] << 21) | idx[:, 2]))
+        if len(self._pending) >= 16:
+            self._compact()
+
+    def _compact(self) -> None:
+        if self._pending:
+            self.keys = np.unique(np.concatenate([self.keys, *self._pending]))
+            self._pending = []
+
+    def points(self) -> np.ndarray:
+        """(K, 3) float32 voxel centres, world frame, sorted by key."""
+        self._compact()
+        mask = (1 << 21) - 1
+        idx = np.stack([(self.keys >> 42) & mask, (self.keys >> 21) & mask, self.keys & mask], axis=1) - self.OFFSET
+        return ((idx + 0.5) * self.voxel_m).astype(np.float32)
+
+
+@dataclass
+class PerceivedScan:
+    """One scan after See + Locate. cloud: (N,) AUGMENTED_CLOUD_DTYPE, lidar frame, every finite
+    point of the scan; points outside the image keep L = S = 0, c = 0, rgb = 0.
+    confidence_samples: (n, 2) float64 (c, is_mineral) for the Fig. 5a histogram."""
+
+    index: int
+    stamp_ns: int
+    T_world_lidar: np.ndarray
+    cloud: np.ndarray
+    in_image: np.ndarray  # (N,) bool: the point projected into the image
+    confidence_samples: np.ndarray
+    seconds: dict[str, float]
+
+
+def full_scan_cloud(points: np.ndarray, projected: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """Locate's cloud of the projected points -> the whole scan with their semantics filled."""
+    full = np.zeros(len(points), dtype=AUGMENTED_CLOUD_DTYPE)
+    full["x"], full["y"], full["z"] = points[:, 0], points[:, 1], points[:, 2]
+    full[kept] = projected
+    return full
+
+
+class Perception:
+    """See + Locate for one camera-LiDAR rig (the `perceive` node's work).
+
+    segmenter: anything with `segment(image, prompts) -> (P, H, W)`; the oracle (name
+    "oracle") is also given the frame's ground-truth labels and its index, so a resumed run
+    draws the same imperfections."""
+
+    def __init__(self, config: MissionConfig, segmenter: Any):
+        self.config = config
+        self.segmenter = segmenter
+        self.prompts = list(config.see.prompts)
+        if not self.prompts:
+            raise PipelineError("at least one prompt is needed")
+        self._projectors: dict[tuple, LidarProjector] = {}
+
+    def _projector(self, frame: SensorFrame) -> LidarProjector:
+        cam = frame.image.camera
+        key = (cam.width, cam.height, cam.K.tobytes(), cam.distortion_model, cam.distortion.tobytes(), np.asarray(frame.T_camera_lidar).tobytes())
+        if key not in self._projectors:
+            self._projectors[key] = LidarProjector(cam, frame.T_camera_lidar, self.config.locate)
+        return self._projectors[key]
+
+    def segment(self, frame: SensorFrame, index: int) -> np.ndarray:
+        image = frame.image.image
+        if getattr(self.segmenter, "name", "") == "oracle":
+            if frame.image.labels is None:
+                raise PipelineError("the oracle segmenter needs ground-truth label images; this recording has none (use --segmenter clipseg)")
+            return self.segmenter.segment(image, self.prompts, labels=frame.image.labels, frame_index=index)
+        return self.segmenter.segment(image, self.prompts)
+
+    def perceive(self, frame: SensorFrame, index: int) -> PerceivedScan:
+        """One paired frame. Raises PipelineError for a frame it cannot use."""
+        if frame.T_world_lidar is None:
+            raise PipelineError(f"frame {index}: no odometry pose at the scan's stamp")
+        cam = frame.image.camera
+        if frame.image.image.shape != (cam.height, cam.width, 3) or frame.image.image.dtype != np.uint8:
+            raise PipelineError(f"frame {index}: image {frame.image.image.shape} {frame.image.image.dtype} contradicts the calibration {cam.height}x{cam.width}x3 uint8")
+        points = np.asarray(frame.cloud.points, dtype=np.float32)
+        points = points[np.all(np.isfinite(points), axis=1)]  # dropouts may come as NaN
+        t = {}
+        t0 = time.perf_counter()
+        confidence = self.segment(frame, index)
+        labels = label_map(confidence, self.config.see.tau)
+        instances = instance_map(labels, len(self.prompts), self.config.see.a_min_px)
+        t["see"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        projector = self._projector(frame)
+        cloud, kept = projector.augment(points, confidence, labels, instances, frame.image.image, return_index=True)
+        full = full_scan_cloud(points, cloud, kept)
+        in_image = np.zeros(len(points), bool)
+        in_image[kept] = True
+        t["locate"] = time.perf_counter() - t0
+        samples = self._sample_confidence(frame, projector, points, cloud, kept, index)
+        return PerceivedScan(index, frame.cloud.stamp_ns, np.asarray(frame.T_world_lidar, np.float64), full, in_image, samples, t)
+
+    def _sample_confidence(self, frame, projector, points, cloud, kept, index) -> np.ndarray:
+        """Fig. 5a data: c of a subsample of projected points and whether the point is truly
+        mineral (ground-truth label image when the recording has one, else the label L)."""
+        if len(cloud) == 0:
+            return np.zeros((0, 2))
+        rng = np.random.default_rng([index, 5])
+        pick = rng.choice(len(cloud), size=min(CONFIDENCE_SAMPLES_PER_FRAME, len(cloud)), replace=False)
+        if frame.image.labels is not None:
+            _, pix, _ = projector.project(points[kept[pick]])
+            is_mineral = frame.image.labels[pix[:, 1], pix[:, 0]] > 0
+        else:
+            is_mineral = cloud["L"][pick] > 0
+        return np.stack([cloud["c"][pick].astype(np.float64), is_mineral.astype(np.float64)], axis=1)
+
+
+class Mapping:
+    """Track + the accumulated map + Model + Plan (the `map` node's work). Its whole state
+    round-trips through `state()` / `restore()`."""
+
+    def __init__(self, config: MissionConfig, map_voxel_m: float = 0.05):
+        self.config = config
+        self.prompts = list(config.see.prompts)
+        self.deposit_map = DepositMap(config.track)
+        self.world_map = VoxelMap(map_voxel_m)
+        self.trace = CondensationTrace()
+        self.frames_done = 0
+        self.raw_mineral_points = 0
+        self.raw_semantic_points = 0
+        self.confidence_samples: list[np.ndarray] = []  # (n, 2): c, is_mineral
+        self.stage_seconds: dict[str, list[float]] = defaultdict(list)
+
+    @property
+    def raw_semantic_bytes(self) -> int:
+        """Bytes of Locate's semantic cloud over the mission (every projected point with c, L, S,
+        rgb, in the augmented-cloud layout): what would cross the link without the abstraction."""
+        return self.raw_semantic_points * AUGMENTED_CLOUD_DTYPE.itemsize
+
+    @property
+    def raw_mineral_bytes(self) -> int:
+        """The part of it labelled as mineral (the paper's Fig. 5b 'raw mineral points')."""
+        return self.raw_mineral_points * AUGMENTED_CLOUD_DTYPE.itemsize
+
+    def integrate(self, scan: PerceivedScan) -> None:
+        t0 = time.perf_counter()
+        self.deposit_map.add_cloud(scan.cloud, scan.T_world_lidar, scan.stamp_ns)
+        xyz = np.stack([scan.cloud["x"], scan.cloud["y"], scan.cloud["z"]], axis=1)
+        self.world_map.add(transform_points(scan.T_world_lidar, xyz))
+        self.stage_seconds["track"].append(time.perf_counter() - t0)
+        self.raw_mineral_points += int(np.count_nonzero(scan.cloud["L"] > 0))
+        self.raw_semantic_points += int(np.count_nonzero(scan.in_image))
+        if len(scan.confidence_samples):
+            self.confidence_samples.append(scan.confidence_samples)
+        self.trace.append(scan.index, self.raw_mineral_points, len(self.deposit_map), 0)
+        self.frames_done = scan.index + 1
+        for stage, seconds in scan.seconds.items():
+            self.stage_seconds[stage].append(seconds)
+
+    def polygons(self) -> list[Polygon]:
+        t0 = time.perf_counter()
+        polys = model_boxes(self.deposit_map.iter_boxes(min_points=self.config.model.min_points), self.config.model)
+        self.stage_seconds["model"].append(time.perf_counter() - t0)
+        if self.trace.polygons:
+            self.trace.polygons[-1] = len(polys)
+        return polys
+
+    def scene_graph(self, polygons: list[Polygon], mine_id: str) -> PlanGraph:
+        t0 = time.perf_counter()
+        graph = build_scene_graph(polygons, self.config.plan, mine_id)
+        self.stage_seconds["plan"].append(time.perf_counter() - t0)
+        return graph
+
+    def mineral_of(self, label: int) -> str:
+        """Class name of label p: the prompt's mineral class where the table knows it, else the prompt."""
+        prompt = self.prompts[label - 1]
+        return self.config.see.prompt_classes.get(prompt, prompt)
+
+    def confidence_table(self) -> np.ndarray:
+        return np.concatenate(self.confidence_samples) if self.confidence_samples else np.zeros((0, 2))
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Everything needed to continue after frame `frames_done - 1`, as flat arrays."""
+        self.world_map._compact()
+        return {
+            "deposit_map": np.frombuffer(self.deposit_map.to_bytes(), np.uint8),
+            "world_keys": self.world_map.keys,
+            "counters": np.array([self.frames_done, self.raw_mineral_points, self.raw_semantic_points], np.int64),
+            "confidence": self.confidence_table(),
+            **{f"trace_{k}": v for k, v in self.trace.as_arrays().items()},
+        }
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        self.deposit_map = DepositMap.from_bytes(state["deposit_map"].tobytes(), self.config.track)
+        self.world_map.keys = state["world_keys"].astype(np.int64)
+        self.world_map._pending = []
+        self.frames_done, self.raw_mineral_points, self.raw_semantic_points = (int(v) for v in state["counters"])
+        self.confidence_samples = [state["confidence"]] if len(state["confidence"]) else []
+        self.trace = CondensationTrace(*(state[f"trace_{k}"].tolist() for k in ("frame", "raw_mineral_points", "deposits", "polygons")))
+
+
+# -- conversion to the wire schema ---------------------------------------------------------------
+def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list[msg.InspectionPolygon]]:
+    """Plan's scene graph -> the schema's SceneGraph and its polygons (one per deposit node;
+    `part` = plane index within a split Track box). Priority rank 0 = inspect first."""
+    boxes = {b.box_id: b for b in pipeline.deposit_map.iter_boxes()}
+    polygons: list[msg.InspectionPolygon] = []
+    deposits: list[msg.DepositNode] = []
+    for node in graph.deposits:
+        p = node.polygon
+        mineral = pipeline.mineral_of(node.label)
+        poly = msg.InspectionPolygon(
+            deposit_id=node.deposit_id, part=p.plane_index, mineral=mineral, corners=p.corners, normal=p.normal / np.linalg.norm(p.normal),
+            centroid=p.centroid, area_m2=p.area, n_points=p.n_points, inlier_ratio=min(max(p.inlier_ratio, 0.0), 1.0),
+            bbox_min=p.bbox_min, bbox_max=p.bbox_max, area_id=node.area_id,
+        )
+        box = boxes.get(node.box_id)
+        box_msg = msg.DepositBox(
+            bbox_min=box.aabb_min if box is not None else p.bbox_min, bbox_max=box.aabb_max if box is not None else p.bbox_max,
+            n_points=box.n_points if box is not None else p.n_points, n_observations=box.n_observations if box is not None else 0,
+        )
+        polygons.append(poly)
+        deposits.append(msg.DepositNode(deposit_id=node.deposit_id, mineral=mineral, area_id=node.area_id, box=box_msg, polygons=[poly]))
+    areas = [
+        msg.AreaNode(
+            area_id=a.area_id, deposit_ids=list(a.deposit_ids), centroid=a.centroid, extent=np.asarray(a.extent_max) - np.asarray(a.extent_min),
+            density=a.density, priority_rank=a.priority - 1, assigned_inspector=a.inspector,
+        )
+        for a in graph.areas
+    ]
+    mine = msg.MineNode(mine_id=graph.mine.mine_id, bbox_min=graph.mine.extent_min, bbox_max=graph.mine.extent_max)
+    return msg.SceneGraph(mine=mine, areas=areas, deposits=deposits), polygons
