@@ -128,16 +128,11 @@ def test_logits_to_confidence_is_sigmoid_of_resized_logits():
 
 
 def test_int8_bundle_runs_and_tracks_fp32(tiny, tmp_path):
-    from explorer.see.export import quantize_graph
+    from explorer.see.export import quantize_bundle
 
     q = tmp_path / "int8"
-    q.mkdir()
-    for name in ["image_encoder.onnx", "text_encoder.onnx", "decoder.onnx", "tokenizer.json", "model.json"]:
-        src = tiny["dir"] / name
-        if name.endswith(".onnx"):
-            quantize_graph(src, q / name)
-        else:
-            (q / name).write_bytes(src.read_bytes())
+    assert quantize_bundle(tiny["dir"], q).precision == "int8"
+    assert ClipSegOnnxSingle(q).info.precision == "int8"
     img = _image(240, 320)
     a = ClipSegOnnx(tiny["dir"]).segment_logits(img, PROMPTS4)
     b = ClipSegOnnx(q).segment_logits(img, PROMPTS4)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import shutil
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -249,7 +250,10 @@ def export_model(
 
     work = Path(tempfile.mkdtemp(prefix="clipseg-export-")) if int8 else out
     try:
-        with torch.no_grad():
+        # the tracer warns about shape-dependent Python branches; every shape that varies at run
+        # time (the prompt axis) is declared dynamic and the parity tests cover P = 1 and 4
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
             torch.onnx.export(
                 image_enc, (pixel,), str(work / IMAGE_ENCODER), input_names=["pixel_values"], output_names=act_names,
                 dynamic_axes=None, opset_version=opset, dynamo=False,
@@ -309,6 +313,24 @@ def quantize_graph(src: Path, dst: Path, *, per_channel: bool = False) -> None:
     quantize_dynamic(
         str(src), str(dst), weight_type=QuantType.QInt8, per_channel=per_channel, op_types_to_quantize=["MatMul", "Gemm"],
     )
+
+
+def quantize_bundle(src: Path, dst: Path, *, per_channel: bool = False) -> BundleInfo:
+    """An int8 copy of the fp32 bundle `src` in `dst` (onnxruntime only; no torch needed)."""
+    from explorer.see.bundle import read_bundle
+
+    src, dst = Path(src), Path(dst)
+    info = read_bundle(src, (IMAGE_ENCODER, TEXT_ENCODER, DECODER, TOKENIZER))
+    if info.precision != "fp32":
+        raise ExportError(f"{src} is already {info.precision}")
+    dst.mkdir(parents=True, exist_ok=True)
+    graphs = [IMAGE_ENCODER, TEXT_ENCODER, DECODER] + ([SINGLE] if info.has_single_graph else [])
+    for name in graphs:
+        quantize_graph(src / name, dst / name, per_channel=per_channel)
+    shutil.copyfile(src / TOKENIZER, dst / TOKENIZER)
+    info = info.model_copy(update={"precision": "int8"})
+    (dst / MODEL_JSON).write_text(info.model_dump_json(indent=2))
+    return info
 
 
 def export(
