@@ -27,7 +27,16 @@ import psutil
 from explorer.see.bundle import SINGLE, read_bundle
 from explorer.see.clipseg import ClipSegOnnx, ClipSegOnnxSingle
 
-PROMPTS = ["white mineral", "iron vein", "magnesite", "iron ore", "quartz vein", "wet rock", "timber", "cable"]
+PROMPTS = [
+    "white mineral",
+    "iron vein",
+    "magnesite",
+    "iron ore",
+    "quartz vein",
+    "wet rock",
+    "timber",
+    "cable",
+]
 
 
 class PeakRss:
@@ -70,7 +79,9 @@ def timed(fn, repeats: int) -> tuple[float, float]:
 def image(width: int, height: int) -> np.ndarray:
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[0:height, 0:width]
-    img = np.stack([xx * 200 / width, yy * 180 / height, (xx + yy) * 120 / (width + height)], axis=-1)
+    img = np.stack(
+        [xx * 200 / width, yy * 180 / height, (xx + yy) * 120 / (width + height)], axis=-1
+    )
     return np.clip(img + rng.normal(0, 25, img.shape), 0, 255).astype(np.uint8)
 
 
@@ -78,7 +89,10 @@ def ensure_bundles(model: Path, int8_model: Path | None) -> tuple[Path, Path]:
     if not (model / "model.json").is_file():
         from explorer.see.export import export
 
-        print(f"exporting the full-size random-init CLIPSeg (+ single graph) to {model} ...", flush=True)
+        print(
+            f"exporting the full-size random-init CLIPSeg (+ single graph) to {model} ...",
+            flush=True,
+        )
         export(model, random_init=True, single=True)
     info = read_bundle(model, (SINGLE,))
     if info.precision != "fp32":
@@ -93,9 +107,21 @@ def ensure_bundles(model: Path, int8_model: Path | None) -> tuple[Path, Path]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", type=Path, default=Path("/tmp/clipseg-random"), help="fp32 bundle with the single graph")
-    ap.add_argument("--int8-model", type=Path, default=None, help="int8 bundle (default: MODEL-int8, quantised if absent)")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--model",
+        type=Path,
+        default=Path("/tmp/clipseg-random"),
+        help="fp32 bundle with the single graph",
+    )
+    ap.add_argument(
+        "--int8-model",
+        type=Path,
+        default=None,
+        help="int8 bundle (default: MODEL-int8, quantised if absent)",
+    )
     ap.add_argument("--sizes", default="640x480,1280x720")
     ap.add_argument("--prompts", default="1,2,4,8")
     ap.add_argument("--repeats", type=int, default=2)
@@ -110,17 +136,24 @@ def main() -> None:
     rss0 = psutil.Process().memory_info().rss
     results: dict[tuple[str, str, tuple[int, int], int], tuple[float, float]] = {}
     for precision, folder in (("fp32", fp32_dir), ("int8", int8_dir)):
-        three = ClipSegOnnx(folder, intra_op_threads=args.threads, providers=["CPUExecutionProvider"])
-        single = ClipSegOnnxSingle(folder, intra_op_threads=args.threads, providers=["CPUExecutionProvider"])
+        three = ClipSegOnnx(
+            folder, intra_op_threads=args.threads, providers=["CPUExecutionProvider"]
+        )
+        single = ClipSegOnnxSingle(
+            folder, intra_op_threads=args.threads, providers=["CPUExecutionProvider"]
+        )
         loaded = (psutil.Process().memory_info().rss - rss0) / 2**20
-        print(f"\n[{precision}] {folder}: sessions loaded, +{loaded:.0f} MiB RSS; threads={args.threads}", flush=True)
+        print(
+            f"\n[{precision}] {folder}: sessions loaded, +{loaded:.0f} MiB RSS; threads={args.threads}",
+            flush=True,
+        )
         three.embed_prompts(PROMPTS)  # the mission's prompts are embedded once, at start-up
         for w, h in sizes:
             img = image(w, h)
             for p in counts:
                 prompts = PROMPTS[:p]
-                t3, m3 = timed(lambda prompts=prompts: three.segment(img, prompts), args.repeats)
-                t1, m1 = timed(lambda prompts=prompts: single.segment(img, prompts), args.repeats)
+                t3, m3 = timed(lambda s=three, i=img, q=prompts: s.segment(i, q), args.repeats)
+                t1, m1 = timed(lambda s=single, i=img, q=prompts: s.segment(i, q), args.repeats)
                 results[(precision, "three", (w, h), p)] = (t3, m3)
                 results[(precision, "single", (w, h), p)] = (t1, m1)
                 bar = "" if p < 2 else (" ok" if t1 / t3 >= 0.7 * p else " BELOW BAR")
@@ -136,7 +169,10 @@ def main() -> None:
         for w, h in sizes:
             row = []
             for p in counts:
-                r = results[("fp32", backend, (w, h), p)][0] / results[("int8", backend, (w, h), p)][0]
+                r = (
+                    results[("fp32", backend, (w, h), p)][0]
+                    / results[("int8", backend, (w, h), p)][0]
+                )
                 row.append(f"P={p}: {r:4.2f}x")
             print(f"  {backend:6s} {w}x{h}  " + "  ".join(row))
 

@@ -42,7 +42,9 @@ class Reference:
 
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "vocab.json").write_text(json.dumps(vocab))
-        (folder / "merges.txt").write_text("#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n")
+        (folder / "merges.txt").write_text(
+            "#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n"
+        )
         self.tokenizer = CLIPTokenizer.from_pretrained(str(folder))
         self.processor = ViTImageProcessorPil(**REFERENCE_PREPROCESSOR)
         self.model = model
@@ -51,7 +53,11 @@ class Reference:
         text = self.tokenizer(prompts, padding="max_length", max_length=77, return_tensors="pt")
         pixel = self.processor([image] * len(prompts), return_tensors="pt")["pixel_values"]
         with torch.no_grad():
-            out = self.model(input_ids=text["input_ids"], attention_mask=text["attention_mask"], pixel_values=pixel)
+            out = self.model(
+                input_ids=text["input_ids"],
+                attention_mask=text["attention_mask"],
+                pixel_values=pixel,
+            )
         return out.logits.reshape(len(prompts), *out.logits.shape[-2:]).numpy()
 
 
@@ -61,13 +67,22 @@ def tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny_bundle")
     export_model(model, processor, vocab, merges, info, out, single=True)
     ref = Reference(model, vocab, merges, tmp_path_factory.mktemp("tiny_vocab"))
-    return {"dir": out, "model": model, "processor": processor, "vocab": vocab, "merges": merges, "ref": ref}
+    return {
+        "dir": out,
+        "model": model,
+        "processor": processor,
+        "vocab": vocab,
+        "merges": merges,
+        "ref": ref,
+    }
 
 
 def _close(a: np.ndarray, b: np.ndarray, tol: float = 1e-3) -> float:
     assert a.shape == b.shape, (a.shape, b.shape)
     err = float(np.abs(a - b).max())
-    assert err <= tol, f"max |onnx - torch| = {err:.2e} > {tol:.0e} (max |ref| = {np.abs(b).max():.3g})"
+    assert err <= tol, (
+        f"max |onnx - torch| = {err:.2e} > {tol:.0e} (max |ref| = {np.abs(b).max():.3g})"
+    )
     return err
 
 
@@ -163,8 +178,8 @@ def test_misuse_raises_clear_errors(tiny):
 
 def test_cli_export_from_local_save_pretrained_folder_is_the_same_path(tiny, tmp_path):
     """`--source FOLDER` (the hub code path, offline) reproduces the tiny bundle exactly."""
-    from typer.testing import CliRunner
     from transformers import CLIPTokenizer
+    from typer.testing import CliRunner
 
     from explorer.cli import app
 
@@ -190,7 +205,9 @@ def test_cli_rejects_conflicting_sources(tmp_path):
 
     from explorer.cli import app
 
-    result = CliRunner().invoke(app, ["model", "export", "--tiny", "--random-init", "--out", str(tmp_path / "x")])
+    result = CliRunner().invoke(
+        app, ["model", "export", "--tiny", "--random-init", "--out", str(tmp_path / "x")]
+    )
     assert result.exit_code != 0
     assert "exactly one" in result.output
 
@@ -200,7 +217,9 @@ def test_three_graph_parity_full_size(tmp_path_factory):
     """The full-size reference configuration (CIDAS/clipseg-rd64-refined shapes), random weights."""
     model, processor, vocab, merges, info = load_source(random_init=True, seed=1)
     assert model.config.vision_config.patch_size == 16 and model.config.reduce_dim == 64
-    assert model.config.extract_layers == [3, 6, 9] and model.config.use_complex_transposed_convolution
+    assert (
+        model.config.extract_layers == [3, 6, 9] and model.config.use_complex_transposed_convolution
+    )
     out = tmp_path_factory.mktemp("full_bundle")
     export_model(model, processor, vocab, merges, info, out)
     ref = Reference(model, vocab, merges, tmp_path_factory.mktemp("full_vocab"))

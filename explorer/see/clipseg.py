@@ -14,7 +14,16 @@ import cv2
 import numpy as np
 
 from explorer.config import SeeConfig
-from explorer.see.bundle import DECODER, IMAGE_ENCODER, SINGLE, TEXT_ENCODER, TOKENIZER, BundleError, BundleInfo, read_bundle
+from explorer.see.bundle import (
+    DECODER,
+    IMAGE_ENCODER,
+    SINGLE,
+    TEXT_ENCODER,
+    TOKENIZER,
+    BundleError,
+    BundleInfo,
+    read_bundle,
+)
 from explorer.see.segmenter import check_inputs
 from explorer.see.tokenizer import ClipTokenizer
 
@@ -61,7 +70,9 @@ def make_session(path: Path, intra_op_threads: int, providers: list[str]):
     available = set(ort.get_available_providers())
     chosen = [p for p in providers if p in available]
     if not chosen:
-        raise BundleError(f"none of the providers {providers} is available (have {sorted(available)})")
+        raise BundleError(
+            f"none of the providers {providers} is available (have {sorted(available)})"
+        )
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = intra_op_threads
     opts.inter_op_num_threads = 1
@@ -72,7 +83,14 @@ def make_session(path: Path, intra_op_threads: int, providers: list[str]):
 class _OnnxBackend:
     need: tuple[str, ...] = ()
 
-    def __init__(self, model_dir: Path, config: SeeConfig | None = None, *, intra_op_threads: int | None = None, providers: list[str] | None = None):
+    def __init__(
+        self,
+        model_dir: Path,
+        config: SeeConfig | None = None,
+        *,
+        intra_op_threads: int | None = None,
+        providers: list[str] | None = None,
+    ):
         config = config or SeeConfig()
         self.model_dir = Path(model_dir)
         self.info = read_bundle(self.model_dir, (*self.need, TOKENIZER))
@@ -94,7 +112,14 @@ class ClipSegOnnx(_OnnxBackend):
     name = "clipseg-onnx"
     need = (IMAGE_ENCODER, TEXT_ENCODER, DECODER)
 
-    def __init__(self, model_dir: Path, config: SeeConfig | None = None, *, intra_op_threads: int | None = None, providers: list[str] | None = None):
+    def __init__(
+        self,
+        model_dir: Path,
+        config: SeeConfig | None = None,
+        *,
+        intra_op_threads: int | None = None,
+        providers: list[str] | None = None,
+    ):
         super().__init__(model_dir, config, intra_op_threads=intra_op_threads, providers=providers)
         self._image = self._session(IMAGE_ENCODER)
         self._text = self._session(TEXT_ENCODER)
@@ -163,13 +188,17 @@ class ClipSegOnnxSingle(_OnnxBackend):
         self._session_single = self._session(graph)
         names = {i.name for i in self._session_single.get_inputs()}
         if not {"input_ids", "attention_mask", "pixel_values"} <= names:
-            raise BundleError(f"{graph}: inputs {sorted(names)}, expected input_ids, attention_mask, pixel_values")
+            raise BundleError(
+                f"{graph}: inputs {sorted(names)}, expected input_ids, attention_mask, pixel_values"
+            )
 
     def segment_logits(self, image: np.ndarray, prompts: list[str]) -> np.ndarray:
         prompts = check_inputs(image, prompts)
         ids, mask = self.tokenizer.encode(prompts)
         pixel = np.repeat(preprocess(image, self.info), len(prompts), axis=0)
-        logits = self._session_single.run(["logits"], {"input_ids": ids, "attention_mask": mask, "pixel_values": pixel})[0]
+        logits = self._session_single.run(
+            ["logits"], {"input_ids": ids, "attention_mask": mask, "pixel_values": pixel}
+        )[0]
         return logits.reshape(len(prompts), *logits.shape[-2:])
 
     def segment(self, image: np.ndarray, prompts: list[str]) -> np.ndarray:

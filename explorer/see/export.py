@@ -13,14 +13,29 @@ one image encoding plus one decode batched over P, instead of P full forward pas
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
 
-from explorer.see.bundle import DECODER, IMAGE_ENCODER, MODEL_JSON, SINGLE, TEXT_ENCODER, TOKENIZER, BundleInfo
-from explorer.see.tokenizer import find_openai_bpe, learn_bpe, load_bpe, vocab_from_merges, write_tokenizer_json
+from explorer.see.bundle import (
+    DECODER,
+    IMAGE_ENCODER,
+    MODEL_JSON,
+    SINGLE,
+    TEXT_ENCODER,
+    TOKENIZER,
+    BundleInfo,
+)
+from explorer.see.tokenizer import (
+    find_openai_bpe,
+    learn_bpe,
+    load_bpe,
+    vocab_from_merges,
+    write_tokenizer_json,
+)
 
 DEFAULT_OPSET = 17
 
@@ -48,12 +63,21 @@ REFERENCE_PREPROCESSOR: dict[str, Any] = {
 # Small but structurally identical: same 352 input, 3 extracted layers, complex head, eos pooling.
 TINY_CONFIG: dict[str, Any] = {
     "text_config": {
-        "hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
-        "bos_token_id": 0, "eos_token_id": 2, "pad_token_id": 1,
+        "hidden_size": 32,
+        "intermediate_size": 64,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 2,
+        "bos_token_id": 0,
+        "eos_token_id": 2,
+        "pad_token_id": 1,
     },
     "vision_config": {
-        "hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 4, "num_attention_heads": 2,
-        "patch_size": 16, "image_size": 224,
+        "hidden_size": 32,
+        "intermediate_size": 64,
+        "num_hidden_layers": 4,
+        "num_attention_heads": 2,
+        "patch_size": 16,
+        "image_size": 224,
     },
     "extract_layers": [1, 2, 3],
     "reduce_dim": 16,
@@ -64,9 +88,24 @@ TINY_CONFIG: dict[str, Any] = {
 }
 # The tiny model's vocabulary is learned here so tests never need a download.
 TINY_CORPUS = [
-    "white mineral", "iron vein", "magnesite", "iron ore", "rock wall", "a photo of a white mineral deposit",
-    "dark red brown iron vein in the rock", "broad irregular white patches of magnesite", "mine drift wall",
-    "the ore body", "quartz", "copper", "gold", "a cat", "a dog", "water", "mud", "timber support",
+    "white mineral",
+    "iron vein",
+    "magnesite",
+    "iron ore",
+    "rock wall",
+    "a photo of a white mineral deposit",
+    "dark red brown iron vein in the rock",
+    "broad irregular white patches of magnesite",
+    "mine drift wall",
+    "the ore body",
+    "quartz",
+    "copper",
+    "gold",
+    "a cat",
+    "a dog",
+    "water",
+    "mud",
+    "timber support",
 ]
 TINY_MERGES = 200
 
@@ -82,7 +121,9 @@ def _processor_values(processor) -> dict[str, Any]:
         if "height" in size and "width" in size:
             hw = (int(size["height"]), int(size["width"]))
         elif "shortest_edge" in size:
-            raise ExportError(f"processor resizes by shortest_edge={size['shortest_edge']}; CLIPSeg needs a fixed square size")
+            raise ExportError(
+                f"processor resizes by shortest_edge={size['shortest_edge']}; CLIPSeg needs a fixed square size"
+            )
         else:
             raise ExportError(f"processor size {size} not understood")
     else:
@@ -156,13 +197,19 @@ def load_source(
     else:
         merges = learn_bpe(TINY_CORPUS, TINY_MERGES)
         vocab = vocab_from_merges(merges)
-        tok_src = f"learned: {TINY_MERGES} merges on the built-in tiny corpus (not CLIP's vocabulary)"
+        tok_src = (
+            f"learned: {TINY_MERGES} merges on the built-in tiny corpus (not CLIP's vocabulary)"
+        )
     cfg = json.loads(json.dumps(TINY_CONFIG if tiny else REFERENCE_CONFIG))
     cfg["text_config"]["vocab_size"] = max(len(vocab), 49408 if random_init else 0)
     torch.manual_seed(seed)
     model = CLIPSegForImageSegmentation(CLIPSegConfig(**cfg, attn_implementation="eager"))
     processor = _pil_processor(REFERENCE_PREPROCESSOR)
-    info = {"source": "tiny-random-init" if tiny else "random-init", "weights": "random", "tokenizer_source": tok_src}
+    info = {
+        "source": "tiny-random-init" if tiny else "random-init",
+        "weights": "random",
+        "tokenizer_source": tok_src,
+    }
     return model.eval(), processor, vocab, merges, info
 
 
@@ -170,6 +217,8 @@ def _wrappers(model):
     from torch import nn
 
     layers = list(model.config.extract_layers)
+    if not 0 <= model.config.conditional_layer < len(layers):
+        raise ExportError(f"conditional_layer {model.config.conditional_layer} outside the {len(layers)} decoder layers")
     model.requires_grad_(False)
 
     # each wrapper holds `model` as a submodule so the tracer exports weights as initializers
@@ -194,20 +243,41 @@ def _wrappers(model):
 
     class TextEncoder(Wrapper):
         def forward(self, input_ids, attention_mask):
-            return self.model.clip.get_text_features(input_ids=input_ids, attention_mask=attention_mask).pooler_output
+            return self.model.clip.get_text_features(
+                input_ids=input_ids, attention_mask=attention_mask
+            ).pooler_output
 
     class Decoder(Wrapper):
-        """One image's activations broadcast over the P prompt embeddings."""
+        """One image's activations + P prompt embeddings -> P logit maps.
+
+        CLIPSegDecoder.forward, step for step, except that the `reduces` projections run once on
+        the single image's (1, N, D) activations and the prompt axis appears by broadcasting at
+        the FiLM step: reduce is per token, so this equals reducing P expanded copies, at 1/P of
+        the cost and without materialising P copies of (N, D). The parity tests hold it to the
+        reference model's logits.
+        """
 
         def forward(self, *args):
             *acts, cond = args
-            n = cond.shape[0]
-            acts = [a.expand(n, -1, -1) for a in acts]
-            return self.model.decoder(acts, cond).logits
+            dec = self.model.decoder
+            output = None
+            for i, (act, layer, reduce) in enumerate(zip(acts[::-1], dec.layers, dec.reduces, strict=True)):
+                reduced = reduce(act)
+                output = reduced if output is None else reduced + output
+                if i == dec.conditional_layer:
+                    output = dec.film_mul(cond) * output.permute(1, 0, 2) + dec.film_add(cond)
+                    output = output.permute(1, 0, 2)
+                output = layer(output, attention_mask=None)
+            output = output[:, 1:, :].transpose(1, 2)
+            side = int(math.sqrt(output.shape[2]))
+            output = output.reshape(cond.shape[0], output.shape[1], side, side)
+            return dec.transposed_convolution(output).squeeze(1)
 
     class Single(Wrapper):
         def forward(self, input_ids, attention_mask, pixel_values):
-            return self.model(input_ids=input_ids, pixel_values=pixel_values, attention_mask=attention_mask).logits
+            return self.model(
+                input_ids=input_ids, pixel_values=pixel_values, attention_mask=attention_mask
+            ).logits
 
     return ImageEncoder().eval(), TextEncoder().eval(), Decoder().eval(), Single().eval()
 
@@ -255,24 +325,52 @@ def export_model(
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             torch.onnx.export(
-                image_enc, (pixel,), str(work / IMAGE_ENCODER), input_names=["pixel_values"], output_names=act_names,
-                dynamic_axes=None, opset_version=opset, dynamo=False,
+                image_enc,
+                (pixel,),
+                str(work / IMAGE_ENCODER),
+                input_names=["pixel_values"],
+                output_names=act_names,
+                dynamic_axes=None,
+                opset_version=opset,
+                dynamo=False,
             )
             torch.onnx.export(
-                text_enc, (ids, mask), str(work / TEXT_ENCODER), input_names=["input_ids", "attention_mask"],
-                output_names=["cond"], dynamic_axes={"input_ids": {0: "prompts"}, "attention_mask": {0: "prompts"}, "cond": {0: "prompts"}},
-                opset_version=opset, dynamo=False,
+                text_enc,
+                (ids, mask),
+                str(work / TEXT_ENCODER),
+                input_names=["input_ids", "attention_mask"],
+                output_names=["cond"],
+                dynamic_axes={
+                    "input_ids": {0: "prompts"},
+                    "attention_mask": {0: "prompts"},
+                    "cond": {0: "prompts"},
+                },
+                opset_version=opset,
+                dynamo=False,
             )
             torch.onnx.export(
-                decoder, (*acts, cond), str(work / DECODER), input_names=[*act_names, "cond"], output_names=["logits"],
-                dynamic_axes={"cond": {0: "prompts"}, "logits": {0: "prompts"}}, opset_version=opset, dynamo=False,
+                decoder,
+                (*acts, cond),
+                str(work / DECODER),
+                input_names=[*act_names, "cond"],
+                output_names=["logits"],
+                dynamic_axes={"cond": {0: "prompts"}, "logits": {0: "prompts"}},
+                opset_version=opset,
+                dynamo=False,
             )
             if single:
                 torch.onnx.export(
-                    single_graph, (ids, mask, pixel.expand(2, -1, -1, -1).contiguous()), str(work / SINGLE),
-                    input_names=["input_ids", "attention_mask", "pixel_values"], output_names=["logits"],
-                    dynamic_axes={k: {0: "batch"} for k in ("input_ids", "attention_mask", "pixel_values", "logits")},
-                    opset_version=opset, dynamo=False,
+                    single_graph,
+                    (ids, mask, pixel.expand(2, -1, -1, -1).contiguous()),
+                    str(work / SINGLE),
+                    input_names=["input_ids", "attention_mask", "pixel_values"],
+                    output_names=["logits"],
+                    dynamic_axes={
+                        k: {0: "batch"}
+                        for k in ("input_ids", "attention_mask", "pixel_values", "logits")
+                    },
+                    opset_version=opset,
+                    dynamo=False,
                 )
         graphs = [IMAGE_ENCODER, TEXT_ENCODER, DECODER] + ([SINGLE] if single else [])
         for name in graphs:
@@ -295,7 +393,11 @@ def export_model(
         opset=opset,
         precision="int8" if int8 else "fp32",
         has_single_graph=single,
-        versions={"torch": torch.__version__, "transformers": transformers.__version__, "onnx": onnx.__version__},
+        versions={
+            "torch": torch.__version__,
+            "transformers": transformers.__version__,
+            "onnx": onnx.__version__,
+        },
         **pre,
     )
     (out / MODEL_JSON).write_text(bundle.model_dump_json(indent=2))
@@ -311,7 +413,11 @@ def quantize_graph(src: Path, dst: Path, *, per_channel: bool = False) -> None:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     quantize_dynamic(
-        str(src), str(dst), weight_type=QuantType.QInt8, per_channel=per_channel, op_types_to_quantize=["MatMul", "Gemm"],
+        str(src),
+        str(dst),
+        weight_type=QuantType.QInt8,
+        per_channel=per_channel,
+        op_types_to_quantize=["MatMul", "Gemm"],
     )
 
 
@@ -346,5 +452,9 @@ def export(
     opset: int = DEFAULT_OPSET,
 ) -> BundleInfo:
     """`explorer model export`: load the source, write the bundle to `out`."""
-    model, processor, vocab, merges, info = load_source(source, random_init=random_init, tiny=tiny, bpe_vocab=bpe_vocab, seed=seed)
-    return export_model(model, processor, vocab, merges, info, out, int8=int8, single=single, opset=opset)
+    model, processor, vocab, merges, info = load_source(
+        source, random_init=random_init, tiny=tiny, bpe_vocab=bpe_vocab, seed=seed
+    )
+    return export_model(
+        model, processor, vocab, merges, info, out, int8=int8, single=single, opset=opset
+    )

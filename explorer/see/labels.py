@@ -51,7 +51,13 @@ def instance_map(labels: np.ndarray, num_classes: int, a_min: int) -> np.ndarray
             continue
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         # findContours' order is an implementation detail; sort so ids are reproducible
-        contours = sorted(contours, key=lambda c: (int(c[:, 0, 1].min()), int(c[c[:, 0, 1] == c[:, 0, 1].min(), 0, 0].min())))
+        contours = sorted(
+            contours,
+            key=lambda c: (
+                int(c[:, 0, 1].min()),
+                int(c[c[:, 0, 1] == c[:, 0, 1].min(), 0, 0].min()),
+            ),
+        )
         for contour in contours:
             # work in the contour's bounding box: a frame can hold hundreds of small blobs
             x, y, w, h = cv2.boundingRect(contour)

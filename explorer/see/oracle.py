@@ -25,7 +25,9 @@ def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], scale_px: fl
     return cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
 
 
-def _quantile_field(rng: np.random.Generator, shape: tuple[int, int], scale_px: float, fraction: float) -> np.ndarray:
+def _quantile_field(
+    rng: np.random.Generator, shape: tuple[int, int], scale_px: float, fraction: float
+) -> np.ndarray:
     """Boolean (H, W), True on about `fraction` of the pixels, in blobs of about `scale_px`."""
     if fraction <= 0.0:
         return np.zeros(shape, dtype=bool)
@@ -45,7 +47,12 @@ class OracleSegmenter:
 
     name = "oracle"
 
-    def __init__(self, deposit_classes: dict[int, str], config: SeeConfig | None = None, oracle: OracleConfig | None = None):
+    def __init__(
+        self,
+        deposit_classes: dict[int, str],
+        config: SeeConfig | None = None,
+        oracle: OracleConfig | None = None,
+    ):
         self.see = config or SeeConfig()
         self.cfg = oracle or self.see.oracle
         self.deposit_classes = {int(k): str(v) for k, v in deposit_classes.items()}
@@ -66,9 +73,17 @@ class OracleSegmenter:
     def _deposit_level(self, deposit_id: int) -> float:
         # seeded by deposit id, not frame: a deposit keeps its "appearance" across frames
         rng = np.random.default_rng([self.cfg.seed, 1, deposit_id])
-        return float(np.clip(rng.normal(self.cfg.mineral_conf, self.cfg.deposit_conf_std), 0.0, 1.0))
+        return float(
+            np.clip(rng.normal(self.cfg.mineral_conf, self.cfg.deposit_conf_std), 0.0, 1.0)
+        )
 
-    def segment(self, image: np.ndarray, prompts: list[str], labels: np.ndarray | None = None, frame_index: int | None = None) -> np.ndarray:
+    def segment(
+        self,
+        image: np.ndarray,
+        prompts: list[str],
+        labels: np.ndarray | None = None,
+        frame_index: int | None = None,
+    ) -> np.ndarray:
         """uint8 (H, W, 3) RGB + P prompts (+ labels int (H, W)) -> float32 (P, H, W) in [0, 1].
 
         `frame_index` (default: an internal counter, +1 per call) seeds the frame's random draws.
@@ -77,13 +92,19 @@ class OracleSegmenter:
         if labels is None:
             labels, self._pending = self._pending, None
         if labels is None:
-            raise SegmenterInputError("the oracle needs the frame's ground-truth label image (labels= or set_ground_truth)")
+            raise SegmenterInputError(
+                "the oracle needs the frame's ground-truth label image (labels= or set_ground_truth)"
+            )
         labels = np.asarray(labels)
         if labels.shape != image.shape[:2] or not np.issubdtype(labels.dtype, np.integer):
-            raise SegmenterInputError(f"labels must be integer {image.shape[:2]}, got {labels.dtype} {labels.shape}")
+            raise SegmenterInputError(
+                f"labels must be integer {image.shape[:2]}, got {labels.dtype} {labels.shape}"
+            )
         unknown = [p for p in prompts if p not in self.see.prompt_classes]
         if unknown:
-            raise SegmenterInputError(f"prompts {unknown} have no class in SeeConfig.prompt_classes")
+            raise SegmenterInputError(
+                f"prompts {unknown} have no class in SeeConfig.prompt_classes"
+            )
         if frame_index is None:
             frame_index = self.frame_index
             self.frame_index += 1
@@ -93,7 +114,9 @@ class OracleSegmenter:
 
         # per-pixel detection level: the deposit's own level, 0 where not a deposit of any class
         ids, inverse = np.unique(labels, return_inverse=True)
-        levels = np.array([self._deposit_level(int(d)) if d > 0 else 0.0 for d in ids], dtype=np.float32)
+        levels = np.array(
+            [self._deposit_level(int(d)) if d > 0 else 0.0 for d in ids], dtype=np.float32
+        )
         dropped = [int(d) for d in ids if d > 0 and rng.random() < cfg.miss_deposit_prob]
         levels[np.isin(ids, dropped)] = 0.0
         level_img = levels[inverse.reshape(shape)]
@@ -103,7 +126,11 @@ class OracleSegmenter:
         luma = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
         luma = cv2.GaussianBlur(luma, (0, 0), 2.0)
         bright_rock = (luma > cfg.bright_threshold) & (labels == 0)
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.erode_px + 1,) * 2) if cfg.erode_px else None
+        kernel = (
+            cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.erode_px + 1,) * 2)
+            if cfg.erode_px
+            else None
+        )
 
         out = np.empty((len(prompts), *shape), dtype=np.float32)
         for p, prompt in enumerate(prompts):
@@ -112,16 +139,28 @@ class OracleSegmenter:
             mask = in_class.astype(np.uint8)
             if kernel is not None:
                 mask = cv2.erode(mask, kernel)
-            keep = (mask == 1) & ~_quantile_field(rng, shape, cfg.miss_scale_px, cfg.miss_fraction) & (level_img > 0)
+            keep = (
+                (mask == 1)
+                & ~_quantile_field(rng, shape, cfg.miss_scale_px, cfg.miss_fraction)
+                & (level_img > 0)
+            )
             conf = np.full(shape, cfg.rock_conf, dtype=np.float32)
             conf[keep] = level_img[keep]
             if cls in cfg.false_blob_classes and bright_rock.any():
-                blobs = bright_rock & _quantile_field(rng, shape, cfg.false_blob_scale_px, cfg.false_blob_fraction)
-                np.maximum(conf, np.where(blobs, np.float32(cfg.false_blob_conf), np.float32(0)), out=conf)
+                blobs = bright_rock & _quantile_field(
+                    rng, shape, cfg.false_blob_scale_px, cfg.false_blob_fraction
+                )
+                np.maximum(
+                    conf, np.where(blobs, np.float32(cfg.false_blob_conf), np.float32(0)), out=conf
+                )
             if cfg.blur_sigma_px > 0:
                 conf = cv2.GaussianBlur(conf, (0, 0), cfg.blur_sigma_px)
             gain = max(0.0, rng.normal(1.0, cfg.flicker_std))
-            conf *= np.float32(gain) * (1.0 + np.float32(cfg.pixel_noise_rel_std) * _smooth_noise(rng, shape, cfg.noise_scale_px))
+            conf *= np.float32(gain) * (
+                1.0
+                + np.float32(cfg.pixel_noise_rel_std)
+                * _smooth_noise(rng, shape, cfg.noise_scale_px)
+            )
             np.clip(conf, 0.0, 1.0, out=conf)
             out[p] = conf
         return out

@@ -42,7 +42,11 @@ class TokenizerError(ValueError):
 @lru_cache
 def bytes_to_unicode() -> dict[int, str]:
     """GPT-2/CLIP reversible byte -> printable unicode character table (256 entries, CLIP order)."""
-    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
+    bs = (
+        list(range(ord("!"), ord("~") + 1))
+        + list(range(ord("¡"), ord("¬") + 1))
+        + list(range(ord("®"), ord("ÿ") + 1))
+    )
     cs = bs[:]
     n = 0
     for b in range(256):
@@ -161,7 +165,9 @@ def learn_bpe(corpus: list[str], n_merges: int) -> list[tuple[str, str]]:
     return merges
 
 
-def build_tokenizer(vocab: dict[str, int], merges: list[tuple[str, str]], context_length: int = CONTEXT_LENGTH):
+def build_tokenizer(
+    vocab: dict[str, int], merges: list[tuple[str, str]], context_length: int = CONTEXT_LENGTH
+):
     """A `tokenizers.Tokenizer` equal to CLIP's: pads with EOS and truncates to `context_length`."""
     from tokenizers import Regex, Tokenizer, decoders, normalizers, pre_tokenizers, processors
     from tokenizers.models import BPE
@@ -170,9 +176,19 @@ def build_tokenizer(vocab: dict[str, int], merges: list[tuple[str, str]], contex
         if special not in vocab:
             raise TokenizerError(f"vocabulary lacks {special}")
     tok = Tokenizer(
-        BPE(vocab=vocab, merges=merges, dropout=None, continuing_subword_prefix="", end_of_word_suffix="</w>", fuse_unk=False, unk_token=EOS)
+        BPE(
+            vocab=vocab,
+            merges=merges,
+            dropout=None,
+            continuing_subword_prefix="",
+            end_of_word_suffix="</w>",
+            fuse_unk=False,
+            unk_token=EOS,
+        )
     )
-    tok.normalizer = normalizers.Sequence([normalizers.NFC(), normalizers.Replace(Regex(r"\s+"), " "), normalizers.Lowercase()])
+    tok.normalizer = normalizers.Sequence(
+        [normalizers.NFC(), normalizers.Replace(Regex(r"\s+"), " "), normalizers.Lowercase()]
+    )
     tok.pre_tokenizer = pre_tokenizers.Sequence(
         [
             pre_tokenizers.Split(Regex(CLIP_SPLIT_REGEX), behavior="removed", invert=True),
@@ -181,7 +197,9 @@ def build_tokenizer(vocab: dict[str, int], merges: list[tuple[str, str]], contex
     )
     tok.decoder = decoders.ByteLevel()
     # RobertaProcessing = "<s> A </s>" with ByteLevel-aware offsets; CLIP has exactly that shape.
-    tok.post_processor = processors.RobertaProcessing((EOS, vocab[EOS]), (BOS, vocab[BOS]), trim_offsets=False, add_prefix_space=False)
+    tok.post_processor = processors.RobertaProcessing(
+        (EOS, vocab[EOS]), (BOS, vocab[BOS]), trim_offsets=False, add_prefix_space=False
+    )
     tok.add_special_tokens([BOS, EOS])
     tok.enable_truncation(max_length=context_length)
     tok.enable_padding(length=context_length, pad_id=vocab[EOS], pad_token=EOS)
