@@ -8,14 +8,16 @@ encoding + one decode batched over P, prompt embeddings cached (prompts are fixe
     python bench/see.py --model DIR --sizes 640x480 --prompts 1,4 --repeats 2
 
 Latency = median of `--repeats` timed calls of `segment()` (preprocessing, inference, resize to the
-image size and sigmoid all included) after one warm-up call. Peak memory = the process RSS sampled
-every 2 ms during those calls, minus the RSS before them (working memory, sessions excluded), and
-the RSS with all sessions loaded.
+image size and sigmoid all included) after one warm-up call. Each backend runs in its own process;
+memory = that process's peak RSS (ru_maxrss: sessions + working memory), and per row the RSS
+growth sampled every 2 ms during the timed calls.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
+import resource
 import statistics
 import threading
 import time
@@ -64,18 +66,6 @@ class PeakRss:
         self.peak = max(self.peak, self.proc.memory_info().rss)
 
 
-def timed(fn, repeats: int) -> tuple[float, float]:
-    """(median seconds, peak extra RSS MiB) over `repeats` calls after one warm-up."""
-    fn()
-    times = []
-    with PeakRss() as mem:
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times), (mem.peak - mem.base) / 2**20
-
-
 def image(width: int, height: int) -> np.ndarray:
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[0:height, 0:width]
@@ -106,6 +96,33 @@ def ensure_bundles(model: Path, int8_model: Path | None) -> tuple[Path, Path]:
     return model, int8_model
 
 
+def run_backend(folder: str, backend: str, sizes, counts, repeats: int, threads: int) -> dict:
+    """In a fresh process: load one backend, time every (size, P); report its own memory.
+
+    One process per backend so that each peak RSS is that backend's alone (sessions + working
+    memory), not whatever an earlier backend left in the allocator.
+    """
+    cls = ClipSegOnnx if backend == "three" else ClipSegOnnxSingle
+    seg = cls(Path(folder), intra_op_threads=threads, providers=["CPUExecutionProvider"])
+    if backend == "three":
+        seg.embed_prompts(PROMPTS)  # the mission's prompts are embedded once, at start-up
+    out = {"times": {}, "extra_mib": {}}
+    for w, h in sizes:
+        img = image(w, h)
+        for p in counts:
+            seg.segment(img, PROMPTS[:p])  # warm-up: arena growth, lazy weight pages
+            times = []
+            with PeakRss() as mem:
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    seg.segment(img, PROMPTS[:p])
+                    times.append(time.perf_counter() - t0)
+            out["times"][(w, h, p)] = statistics.median(times)
+            out["extra_mib"][(w, h, p)] = (mem.peak - mem.base) / 2**20
+    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -132,49 +149,48 @@ def main() -> None:
     if max(counts) > len(PROMPTS):
         raise SystemExit(f"at most {len(PROMPTS)} prompts")
     fp32_dir, int8_dir = ensure_bundles(args.model, args.int8_model)
+    print(
+        f"CPU: {psutil.cpu_count()} logical cores, onnxruntime intra-op threads = {args.threads}, repeats = {args.repeats}"
+    )
+    print(
+        "latency = median per segment() call (preprocess + inference + resize + sigmoid)",
+        flush=True,
+    )
 
-    rss0 = psutil.Process().memory_info().rss
-    results: dict[tuple[str, str, tuple[int, int], int], tuple[float, float]] = {}
+    ctx = multiprocessing.get_context("spawn")
+    res = {}
     for precision, folder in (("fp32", fp32_dir), ("int8", int8_dir)):
-        three = ClipSegOnnx(
-            folder, intra_op_threads=args.threads, providers=["CPUExecutionProvider"]
-        )
-        single = ClipSegOnnxSingle(
-            folder, intra_op_threads=args.threads, providers=["CPUExecutionProvider"]
-        )
-        loaded = (psutil.Process().memory_info().rss - rss0) / 2**20
+        for backend in ("single", "three"):
+            with ctx.Pool(1) as pool:
+                res[(precision, backend)] = pool.apply(
+                    run_backend, (str(folder), backend, sizes, counts, args.repeats, args.threads)
+                )
+        ref, new = res[(precision, "single")], res[(precision, "three")]
         print(
-            f"\n[{precision}] {folder}: sessions loaded, +{loaded:.0f} MiB RSS; threads={args.threads}",
-            flush=True,
+            f"\n[{precision}] reference (single graph, image x P) vs three-graph; peak RSS {ref['peak_rss_mib']:.0f} vs {new['peak_rss_mib']:.0f} MiB"
         )
-        three.embed_prompts(PROMPTS)  # the mission's prompts are embedded once, at start-up
         for w, h in sizes:
-            img = image(w, h)
             for p in counts:
-                prompts = PROMPTS[:p]
-                t3, m3 = timed(lambda s=three, i=img, q=prompts: s.segment(i, q), args.repeats)
-                t1, m1 = timed(lambda s=single, i=img, q=prompts: s.segment(i, q), args.repeats)
-                results[(precision, "three", (w, h), p)] = (t3, m3)
-                results[(precision, "single", (w, h), p)] = (t1, m1)
-                bar = "" if p < 2 else (" ok" if t1 / t3 >= 0.7 * p else " BELOW BAR")
+                t1, t3 = ref["times"][(w, h, p)], new["times"][(w, h, p)]
+                m1, m3 = ref["extra_mib"][(w, h, p)], new["extra_mib"][(w, h, p)]
+                bar = "   -" if p < 2 else ("  ok" if t1 / t3 >= 0.7 * p else "  BELOW BAR")
                 print(
-                    f"  {w}x{h} P={p}: reference {t1 * 1e3:7.0f} ms (+{m1:5.0f} MiB)  three-graph {t3 * 1e3:6.0f} ms "
-                    f"(+{m3:4.0f} MiB)  speed-up {t1 / t3:5.2f}x  (bar {0.7 * p:.1f}x){bar}",
+                    f"  {w:4d}x{h:<4d} P={p}: reference {t1 * 1e3:6.0f} ms (+{m1:4.0f} MiB)  three-graph {t3 * 1e3:5.0f} ms "
+                    f"(+{m3:4.0f} MiB)  speed-up {t1 / t3:5.2f}x  bar {0.7 * p:3.1f}x{bar}",
                     flush=True,
                 )
-        del three, single
 
-    print("\nint8 vs fp32 (fp32 latency / int8 latency; bar 1.8x)")
+    print("\nint8 speed-up over fp32 (fp32 latency / int8 latency; bar 1.8x)")
     for backend in ("three", "single"):
         for w, h in sizes:
-            row = []
+            cells = []
             for p in counts:
                 r = (
-                    results[("fp32", backend, (w, h), p)][0]
-                    / results[("int8", backend, (w, h), p)][0]
+                    res[("fp32", backend)]["times"][(w, h, p)]
+                    / res[("int8", backend)]["times"][(w, h, p)]
                 )
-                row.append(f"P={p}: {r:4.2f}x")
-            print(f"  {backend:6s} {w}x{h}  " + "  ".join(row))
+                cells.append(f"P={p} {r:4.2f}x")
+            print(f"  {backend:6s} {w:4d}x{h:<4d} " + "  ".join(cells))
 
 
 if __name__ == "__main__":

@@ -198,7 +198,7 @@ def load_source(
         merges = learn_bpe(TINY_CORPUS, TINY_MERGES)
         vocab = vocab_from_merges(merges)
         tok_src = (
-            f"learned: {TINY_MERGES} merges on the built-in tiny corpus (not CLIP's vocabulary)"
+            f"learned: {len(merges)} merges on the built-in tiny corpus (not CLIP's vocabulary)"
         )
     cfg = json.loads(json.dumps(TINY_CONFIG if tiny else REFERENCE_CONFIG))
     cfg["text_config"]["vocab_size"] = max(len(vocab), 49408 if random_init else 0)
