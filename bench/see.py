@@ -7,17 +7,17 @@ encoding + one decode batched over P, prompt embeddings cached (prompts are fixe
     python bench/see.py --model /tmp/clipseg-random            # exports the full-size random model if absent
     python bench/see.py --model DIR --sizes 640x480 --prompts 1,4 --repeats 2
 
-Latency = median of `--repeats` timed calls of `segment()` (preprocessing, inference, resize to the
-image size and sigmoid all included) after one warm-up call. Each backend runs in its own process;
-memory = that process's peak RSS (ru_maxrss: sessions + working memory), and per row the RSS
-growth sampled every 2 ms during the timed calls.
+Latency of one `segment()` call (preprocessing, inference, resize to the image size and sigmoid all
+included) after one warm-up; both backends in one process with their calls interleaved, and the
+ratios taken on the minimum of `--repeats` (the least-disturbed run on a shared machine; medians
+printed beside). Memory: each backend alone in a fresh process at the largest case: RSS once
+loaded, peak RSS (VmHWM: sessions + working memory), and the growth during one call.
 """
 
 from __future__ import annotations
 
 import argparse
 import multiprocessing
-import resource
 import statistics
 import threading
 import time
@@ -96,31 +96,51 @@ def ensure_bundles(model: Path, int8_model: Path | None) -> tuple[Path, Path]:
     return model, int8_model
 
 
-def run_backend(folder: str, backend: str, sizes, counts, repeats: int, threads: int) -> dict:
-    """In a fresh process: load one backend, time every (size, P); report its own memory.
+def vm_hwm_mib() -> float:
+    """This process's peak resident set (VmHWM), MiB; reset by exec, unlike ru_maxrss."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
 
-    One process per backend so that each peak RSS is that backend's alone (sessions + working
-    memory), not whatever an earlier backend left in the allocator.
-    """
+
+def make(folder: str, backend: str, threads: int):
     cls = ClipSegOnnx if backend == "three" else ClipSegOnnxSingle
     seg = cls(Path(folder), intra_op_threads=threads, providers=["CPUExecutionProvider"])
     if backend == "three":
         seg.embed_prompts(PROMPTS)  # the mission's prompts are embedded once, at start-up
-    out = {"times": {}, "extra_mib": {}}
+    return seg
+
+
+def time_both(folder: str, sizes, counts, repeats: int, threads: int) -> dict:
+    """Both backends in one process, calls interleaved (ref, three, ref, three, ...) so that load
+    from other processes on a shared machine hits both alike. -> {(backend, w, h, P): [seconds]}."""
+    segs = {b: make(folder, b, threads) for b in ("single", "three")}
+    times: dict = {}
     for w, h in sizes:
         img = image(w, h)
         for p in counts:
-            seg.segment(img, PROMPTS[:p])  # warm-up: arena growth, lazy weight pages
-            times = []
-            with PeakRss() as mem:
-                for _ in range(repeats):
+            for seg in segs.values():
+                seg.segment(img, PROMPTS[:p])  # warm-up: arena growth, lazy weight pages
+            for _ in range(repeats):
+                for b, seg in segs.items():
                     t0 = time.perf_counter()
                     seg.segment(img, PROMPTS[:p])
-                    times.append(time.perf_counter() - t0)
-            out["times"][(w, h, p)] = statistics.median(times)
-            out["extra_mib"][(w, h, p)] = (mem.peak - mem.base) / 2**20
-    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return out
+                    times.setdefault((b, w, h, p), []).append(time.perf_counter() - t0)
+    return times
+
+
+def memory_of(folder: str, backend: str, size, p: int, threads: int) -> dict:
+    """A fresh process with one backend: RSS after loading, peak RSS over one warm call and one call
+    at the largest case (sessions + working memory), and the growth sampled during the second."""
+    seg = make(folder, backend, threads)
+    img = image(*size)
+    seg.segment(img, PROMPTS[:1])
+    loaded = psutil.Process().memory_info().rss / 2**20
+    seg.segment(img, PROMPTS[:p])
+    with PeakRss() as mem:
+        seg.segment(img, PROMPTS[:p])
+    return {"loaded": loaded, "peak": vm_hwm_mib(), "call": (mem.peak - mem.base) / 2**20}
 
 
 def main() -> None:
@@ -158,37 +178,47 @@ def main() -> None:
     )
 
     ctx = multiprocessing.get_context("spawn")
-    res = {}
+    times, mem = {}, {}
+    big = max(sizes, key=lambda wh: wh[0] * wh[1])
     for precision, folder in (("fp32", fp32_dir), ("int8", int8_dir)):
+        with ctx.Pool(1) as pool:
+            times[precision] = pool.apply(
+                time_both, (str(folder), sizes, counts, args.repeats, args.threads)
+            )
         for backend in ("single", "three"):
             with ctx.Pool(1) as pool:
-                res[(precision, backend)] = pool.apply(
-                    run_backend, (str(folder), backend, sizes, counts, args.repeats, args.threads)
+                mem[(precision, backend)] = pool.apply(
+                    memory_of, (str(folder), backend, big, max(counts), args.threads)
                 )
-        ref, new = res[(precision, "single")], res[(precision, "three")]
+        t = times[precision]
         print(
-            f"\n[{precision}] reference (single graph, image x P) vs three-graph; peak RSS {ref['peak_rss_mib']:.0f} vs {new['peak_rss_mib']:.0f} MiB"
+            f"\n[{precision}] reference (single graph, image repeated P times) vs three-graph; ms = min (median) of {args.repeats}"
         )
         for w, h in sizes:
             for p in counts:
-                t1, t3 = ref["times"][(w, h, p)], new["times"][(w, h, p)]
-                m1, m3 = ref["extra_mib"][(w, h, p)], new["extra_mib"][(w, h, p)]
-                bar = "   -" if p < 2 else ("  ok" if t1 / t3 >= 0.7 * p else "  BELOW BAR")
+                r, n = t[("single", w, h, p)], t[("three", w, h, p)]
+                ratio = min(r) / min(n)
+                bar = "   -" if p < 2 else ("  ok" if ratio >= 0.7 * p else "  BELOW BAR")
                 print(
-                    f"  {w:4d}x{h:<4d} P={p}: reference {t1 * 1e3:6.0f} ms (+{m1:4.0f} MiB)  three-graph {t3 * 1e3:5.0f} ms "
-                    f"(+{m3:4.0f} MiB)  speed-up {t1 / t3:5.2f}x  bar {0.7 * p:3.1f}x{bar}",
+                    f"  {w:4d}x{h:<4d} P={p}: reference {min(r) * 1e3:6.0f} ({statistics.median(r) * 1e3:6.0f}) ms"
+                    f"  three-graph {min(n) * 1e3:5.0f} ({statistics.median(n) * 1e3:5.0f}) ms"
+                    f"  speed-up {ratio:5.2f}x (median {statistics.median(r) / statistics.median(n):5.2f}x)  bar {0.7 * p:3.1f}x{bar}",
                     flush=True,
                 )
+        for backend in ("single", "three"):
+            m = mem[(precision, backend)]
+            print(
+                f"  memory {backend:6s} at {big[0]}x{big[1]} P={max(counts)}: RSS loaded {m['loaded']:5.0f} MiB, "
+                f"peak {m['peak']:5.0f} MiB, +{m['call']:4.0f} MiB during one call",
+                flush=True,
+            )
 
     print("\nint8 speed-up over fp32 (fp32 latency / int8 latency; bar 1.8x)")
     for backend in ("three", "single"):
         for w, h in sizes:
             cells = []
             for p in counts:
-                r = (
-                    res[("fp32", backend)]["times"][(w, h, p)]
-                    / res[("int8", backend)]["times"][(w, h, p)]
-                )
+                r = min(times["fp32"][(backend, w, h, p)]) / min(times["int8"][(backend, w, h, p)])
                 cells.append(f"P={p} {r:4.2f}x")
             print(f"  {backend:6s} {w:4d}x{h:<4d} " + "  ".join(cells))
 

@@ -77,6 +77,9 @@ def make_session(path: Path, intra_op_threads: int, providers: list[str]):
     opts.intra_op_num_threads = intra_op_threads
     opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # flush denormals to zero: softmax over widely spread attention scores (seen in the decoder)
+    # otherwise runs ~10x slower on denormal intermediates; values that small do not matter here
+    opts.add_session_config_entry("session.set_denormal_as_zero", "1")
     return ort.InferenceSession(str(path), sess_options=opts, providers=chosen)
 
 
