@@ -10,7 +10,8 @@ encoding + one decode batched over P, prompt embeddings cached (prompts are fixe
 Latency of one `segment()` call (preprocessing, inference, resize to the image size and sigmoid all
 included) after one warm-up; both backends in one process with their calls interleaved, and the
 ratios taken on the minimum of `--repeats` (the least-disturbed run on a shared machine; medians
-printed beside). Memory: each backend alone in a fresh process at the largest case: RSS once
+printed beside), and on the process CPU time of the calls (all threads, spinning off), which other
+processes' load does not inflate. Memory: each backend alone in a fresh process at the largest case: RSS once
 loaded, peak RSS (VmHWM: sessions + working memory), and the growth during one call.
 """
 
@@ -26,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import psutil
 
+from explorer.config import SeeConfig
 from explorer.see.bundle import SINGLE, read_bundle
 from explorer.see.clipseg import ClipSegOnnx, ClipSegOnnxSingle
 
@@ -106,7 +108,11 @@ def vm_hwm_mib() -> float:
 
 def make(folder: str, backend: str, threads: int):
     cls = ClipSegOnnx if backend == "three" else ClipSegOnnxSingle
-    seg = cls(Path(folder), intra_op_threads=threads, providers=["CPUExecutionProvider"])
+    # no spinning: idle worker threads would burn the shared cores and inflate the CPU times
+    cfg = SeeConfig(
+        intra_op_threads=threads, providers=["CPUExecutionProvider"], allow_spinning=False
+    )
+    seg = cls(Path(folder), cfg)
     if backend == "three":
         seg.embed_prompts(PROMPTS)  # the mission's prompts are embedded once, at start-up
     return seg
@@ -124,9 +130,10 @@ def time_both(folder: str, sizes, counts, repeats: int, threads: int) -> dict:
                 seg.segment(img, PROMPTS[:p])  # warm-up: arena growth, lazy weight pages
             for _ in range(repeats):
                 for b, seg in segs.items():
-                    t0 = time.perf_counter()
+                    c0, t0 = time.process_time(), time.perf_counter()
                     seg.segment(img, PROMPTS[:p])
                     times.setdefault((b, w, h, p), []).append(time.perf_counter() - t0)
+                    times.setdefault(("cpu", b, w, h, p), []).append(time.process_time() - c0)
     return times
 
 
@@ -173,7 +180,7 @@ def main() -> None:
         f"CPU: {psutil.cpu_count()} logical cores, onnxruntime intra-op threads = {args.threads}, repeats = {args.repeats}"
     )
     print(
-        "latency = median per segment() call (preprocess + inference + resize + sigmoid)",
+        "latency of one segment() call: preprocess + inference + resize + sigmoid",
         flush=True,
     )
 
@@ -197,12 +204,14 @@ def main() -> None:
         for w, h in sizes:
             for p in counts:
                 r, n = t[("single", w, h, p)], t[("three", w, h, p)]
+                cr, cn = min(t[("cpu", "single", w, h, p)]), min(t[("cpu", "three", w, h, p)])
                 ratio = min(r) / min(n)
                 bar = "   -" if p < 2 else ("  ok" if ratio >= 0.7 * p else "  BELOW BAR")
                 print(
                     f"  {w:4d}x{h:<4d} P={p}: reference {min(r) * 1e3:6.0f} ({statistics.median(r) * 1e3:6.0f}) ms"
                     f"  three-graph {min(n) * 1e3:5.0f} ({statistics.median(n) * 1e3:5.0f}) ms"
-                    f"  speed-up {ratio:5.2f}x (median {statistics.median(r) / statistics.median(n):5.2f}x)  bar {0.7 * p:3.1f}x{bar}",
+                    f"  speed-up {ratio:5.2f}x (median {statistics.median(r) / statistics.median(n):5.2f}x,"
+                    f" CPU time {cr:5.1f}/{cn:4.1f} s = {cr / cn:5.2f}x)  bar {0.7 * p:3.1f}x{bar}",
                     flush=True,
                 )
         for backend in ("single", "three"):
@@ -219,7 +228,10 @@ def main() -> None:
             cells = []
             for p in counts:
                 r = min(times["fp32"][(backend, w, h, p)]) / min(times["int8"][(backend, w, h, p)])
-                cells.append(f"P={p} {r:4.2f}x")
+                c = min(times["fp32"][("cpu", backend, w, h, p)]) / min(
+                    times["int8"][("cpu", backend, w, h, p)]
+                )
+                cells.append(f"P={p} {r:4.2f}x (CPU {c:4.2f}x)")
             print(f"  {backend:6s} {w:4d}x{h:<4d} " + "  ".join(cells))
 
 

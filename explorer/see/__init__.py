@@ -1,1 +1,21 @@
-"""see stage."""
+"""See: zero-shot segmentation (paper III-A).
+
+`Segmenter` backends: `ClipSegOnnx` (three ONNX graphs, the deployed one), `ClipSegOnnxSingle`
+(single-graph reference), `OracleSegmenter` (simulation only). `label_map` / `instance_map` turn
+confidences into L and S. Exporting needs the `[export]` extra; nothing here imports torch.
+"""
+
+from explorer.see.clipseg import ClipSegOnnx, ClipSegOnnxSingle
+from explorer.see.labels import instance_map, label_map
+from explorer.see.oracle import OracleSegmenter
+from explorer.see.segmenter import Segmenter, SegmenterInputError
+
+__all__ = [
+    "ClipSegOnnx",
+    "ClipSegOnnxSingle",
+    "OracleSegmenter",
+    "Segmenter",
+    "SegmenterInputError",
+    "instance_map",
+    "label_map",
+]

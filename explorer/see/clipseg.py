@@ -63,7 +63,9 @@ def logits_to_confidence(logits: np.ndarray, height: int, width: int) -> np.ndar
     return out
 
 
-def make_session(path: Path, intra_op_threads: int, providers: list[str]):
+def make_session(
+    path: Path, intra_op_threads: int, providers: list[str], allow_spinning: bool = True
+):
     """An onnxruntime session on the first available of `providers` (unavailable ones skipped)."""
     import onnxruntime as ort
 
@@ -80,6 +82,7 @@ def make_session(path: Path, intra_op_threads: int, providers: list[str]):
     # flush denormals to zero: softmax over widely spread attention scores (seen in the decoder)
     # otherwise runs ~10x slower on denormal intermediates; values that small do not matter here
     opts.add_session_config_entry("session.set_denormal_as_zero", "1")
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
     return ort.InferenceSession(str(path), sess_options=opts, providers=chosen)
 
 
@@ -99,10 +102,13 @@ class _OnnxBackend:
         self.info = read_bundle(self.model_dir, (*self.need, TOKENIZER))
         self.intra_op_threads = intra_op_threads or config.intra_op_threads
         self.providers = list(providers or config.providers)
+        self.allow_spinning = config.allow_spinning
         self.tokenizer = ClipTokenizer(self.model_dir / TOKENIZER)
 
     def _session(self, name: str):
-        return make_session(self.model_dir / name, self.intra_op_threads, self.providers)
+        return make_session(
+            self.model_dir / name, self.intra_op_threads, self.providers, self.allow_spinning
+        )
 
 
 class ClipSegOnnx(_OnnxBackend):

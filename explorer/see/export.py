@@ -218,7 +218,9 @@ def _wrappers(model):
 
     layers = list(model.config.extract_layers)
     if not 0 <= model.config.conditional_layer < len(layers):
-        raise ExportError(f"conditional_layer {model.config.conditional_layer} outside the {len(layers)} decoder layers")
+        raise ExportError(
+            f"conditional_layer {model.config.conditional_layer} outside the {len(layers)} decoder layers"
+        )
     model.requires_grad_(False)
 
     # each wrapper holds `model` as a submodule so the tracer exports weights as initializers
@@ -261,7 +263,9 @@ def _wrappers(model):
             *acts, cond = args
             dec = self.model.decoder
             output = None
-            for i, (act, layer, reduce) in enumerate(zip(acts[::-1], dec.layers, dec.reduces, strict=True)):
+            for i, (act, layer, reduce) in enumerate(
+                zip(acts[::-1], dec.layers, dec.reduces, strict=True)
+            ):
                 reduced = reduce(act)
                 output = reduced if output is None else reduced + output
                 if i == dec.conditional_layer:
