@@ -78,11 +78,14 @@ def tiny(tmp_path_factory):
 
 
 def _close(a: np.ndarray, b: np.ndarray, tol: float = 1e-3) -> float:
+    """ONNX logits `a` vs reference logits `b`: within `tol` absolute, and within 0.1 % of the
+    reference's spread, so the check stays discriminative whatever the random weights' scale."""
     assert a.shape == b.shape, (a.shape, b.shape)
     err = float(np.abs(a - b).max())
-    assert err <= tol, (
-        f"max |onnx - torch| = {err:.2e} > {tol:.0e} (max |ref| = {np.abs(b).max():.3g})"
-    )
+    spread = float(b.std())
+    assert spread > 0, "reference logits are constant: the check would be vacuous"
+    assert err <= tol, f"max |onnx - torch| = {err:.2e} > {tol:.0e} (max |ref| = {np.abs(b).max():.3g})"
+    assert err <= 1e-3 * spread, f"max |onnx - torch| = {err:.2e} > 0.1% of the logits' std {spread:.3g}"
     return err
 
 

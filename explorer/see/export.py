@@ -154,6 +154,22 @@ def _tokenizer_vocab(tokenizer) -> tuple[dict[str, int], list[tuple[str, str]]]:
     return dict(model["vocab"]), merges
 
 
+def _fan_in_reinit(model) -> None:
+    """Re-draw the decoder's reduce, FiLM and head layers with PyTorch's fan-in default init.
+
+    transformers leaves these at unit-variance normal weights (no 1/sqrt(fan_in)), so a
+    random-weight CLIPSeg produces logits in the thousands and attention scores so spread that
+    the softmax spends its time on denormals: numerically nothing like the trained model. The
+    shapes and the cost stay the same; only the scale becomes that of a trained network.
+    """
+    from torch import nn
+
+    dec = model.decoder
+    heads = [m for m in dec.transposed_convolution.modules() if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d))]
+    for module in [*dec.reduces, dec.film_mul, dec.film_add, *heads]:
+        module.reset_parameters()
+
+
 def load_source(
     source: str | None = None,
     *,
@@ -204,6 +220,7 @@ def load_source(
     cfg["text_config"]["vocab_size"] = max(len(vocab), 49408 if random_init else 0)
     torch.manual_seed(seed)
     model = CLIPSegForImageSegmentation(CLIPSegConfig(**cfg, attn_implementation="eager"))
+    _fan_in_reinit(model)
     processor = _pil_processor(REFERENCE_PREPROCESSOR)
     info = {
         "source": "tiny-random-init" if tiny else "random-init",
