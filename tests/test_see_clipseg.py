@@ -203,6 +203,20 @@ def test_cli_export_from_local_save_pretrained_folder_is_the_same_path(tiny, tmp
     np.testing.assert_array_equal(ids_a, ClipSegOnnx(tiny["dir"]).tokenizer.encode(PROMPTS4)[0])
 
 
+def test_cli_tiny_int8_export(tmp_path):
+    from typer.testing import CliRunner
+
+    from explorer.cli import app
+
+    out = tmp_path / "tiny-int8"
+    result = CliRunner().invoke(app, ["model", "export", "--tiny", "--int8", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    seg = ClipSegOnnx(out)
+    assert seg.info.precision == "int8" and seg.info.source == "tiny-random-init"
+    conf = seg.segment(_image(60, 80), PROMPTS4[:3])
+    assert conf.shape == (3, 60, 80) and np.isfinite(conf).all()
+
+
 def test_cli_rejects_conflicting_sources(tmp_path):
     from typer.testing import CliRunner
 
