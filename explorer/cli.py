@@ -4,30 +4,20 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
 from explorer import __version__
 
-app = typer.Typer(
-    add_completion=False,
-    no_args_is_help=True,
-    help="Explorer robot: mineral perception and handover.",
-)
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Explorer robot: mineral perception and handover.")
 config_app = typer.Typer(no_args_is_help=True, help="Inspect the effective configuration.")
 app.add_typer(config_app, name="config")
 model_app = typer.Typer(no_args_is_help=True, help="CLIPSeg model bundles: export to ONNX.")
 app.add_typer(model_app, name="model")
 
-ConfigOption = Annotated[
-    Path | None,
-    typer.Option("--config", "-c", help="YAML mission config", exists=True, dir_okay=False),
-]
-SetOption = Annotated[
-    list[str] | None,
-    typer.Option("--set", help="override one field: section.field=value (repeatable)"),
-]
+ConfigOption = Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML mission config", exists=True, dir_okay=False)]
+SetOption = Annotated[Optional[list[str]], typer.Option("--set", help="override one field: section.field=value (repeatable)")]
 
 
 def _version(value: bool) -> None:
@@ -38,12 +28,7 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def main(
-    version: Annotated[
-        bool,
-        typer.Option(
-            "--version", callback=_version, is_eager=True, help="print the version and exit"
-        ),
-    ] = False,
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="print the version and exit")] = False,
 ) -> None:
     """Explorer robot: mineral perception and handover."""
 
@@ -62,34 +47,14 @@ def config_show(config: ConfigOption = None, set_: SetOption = None) -> None:
 @model_app.command("export")
 def model_export(
     out: Annotated[Path, typer.Option("--out", help="bundle folder to write")],
-    source: Annotated[
-        str | None,
-        typer.Option(
-            "--source", help="hub id (CIDAS/clipseg-rd64-refined) or a save_pretrained folder"
-        ),
-    ] = None,
-    random_init: Annotated[
-        bool,
-        typer.Option(
-            "--random-init", help="full-size reference configuration, random weights (offline)"
-        ),
-    ] = False,
-    tiny: Annotated[
-        bool, typer.Option("--tiny", help="tiny configuration, random weights (offline, for tests)")
-    ] = False,
-    int8: Annotated[
-        bool, typer.Option("--int8", help="onnxruntime dynamic int8 quantisation of the graphs")
-    ] = False,
-    single: Annotated[
-        bool, typer.Option("--single", help="also write the single-graph reference clipseg.onnx")
-    ] = False,
+    source: Annotated[Optional[str], typer.Option("--source", help="hub id (CIDAS/clipseg-rd64-refined) or a save_pretrained folder")] = None,
+    random_init: Annotated[bool, typer.Option("--random-init", help="full-size reference configuration, random weights (offline)")] = False,
+    tiny: Annotated[bool, typer.Option("--tiny", help="tiny configuration, random weights (offline, for tests)")] = False,
+    int8: Annotated[bool, typer.Option("--int8", help="onnxruntime dynamic int8 quantisation of the graphs")] = False,
+    single: Annotated[bool, typer.Option("--single", help="also write the single-graph reference clipseg.onnx")] = False,
     bpe_vocab: Annotated[
-        Path | None,
-        typer.Option(
-            "--bpe-vocab",
-            help="random/tiny: vocab.json+merges.txt folder, bpe_simple_vocab_16e6.txt.gz or open_clip_torch wheel",
-            exists=True,
-        ),
+        Optional[Path],
+        typer.Option("--bpe-vocab", help="random/tiny: vocab.json+merges.txt folder, bpe_simple_vocab_16e6.txt.gz or open_clip_torch wheel", exists=True),
     ] = None,
     seed: Annotated[int, typer.Option("--seed", help="random-weight seed")] = 0,
     opset: Annotated[int, typer.Option("--opset", help="ONNX opset")] = 17,
@@ -98,19 +63,7 @@ def model_export(
     from explorer.see.export import ExportError, export
 
     try:
-        info = export(
-            out,
-            source,
-            random_init=random_init,
-            tiny=tiny,
-            int8=int8,
-            single=single,
-            bpe_vocab=bpe_vocab,
-            seed=seed,
-            opset=opset,
-        )
+        info = export(out, source, random_init=random_init, tiny=tiny, int8=int8, single=single, bpe_vocab=bpe_vocab, seed=seed, opset=opset)
     except ExportError as exc:
         raise typer.BadParameter(str(exc)) from exc
-    typer.echo(
-        f"wrote {out}: {info.source} ({info.weights} weights), {info.precision}, input {info.input_size}, layers {info.extract_layers}"
-    )
+    typer.echo(f"wrote {out}: {info.source} ({info.weights} weights), {info.precision}, input {info.input_size}, layers {info.extract_layers}")

@@ -32,104 +32,56 @@ class OracleConfig(StageConfig):
     """
 
     seed: int = Field(0, description="base seed; frame index and deposit id are mixed in")
-    mineral_conf: float = Field(
-        0.6, ge=0.0, le=1.0, description="mean confidence on a detected deposit"
-    )
-    deposit_conf_std: float = Field(
-        0.05, ge=0.0, description="per-deposit spread of that level (stable over frames)"
-    )
+    mineral_conf: float = Field(0.6, ge=0.0, le=1.0, description="mean confidence on a detected deposit")
+    deposit_conf_std: float = Field(0.05, ge=0.0, description="per-deposit spread of that level (stable over frames)")
     rock_conf: float = Field(0.02, ge=0.0, le=1.0, description="confidence on rock")
-    pixel_noise_rel_std: float = Field(
-        0.08, ge=0.0, description="multiplicative spatially-correlated pixel noise, relative std"
-    )
+    pixel_noise_rel_std: float = Field(0.08, ge=0.0, description="multiplicative spatially-correlated pixel noise, relative std")
     noise_scale_px: float = Field(6.0, gt=0.0, description="correlation length of the pixel noise")
     blur_sigma_px: float = Field(3.0, ge=0.0, description="Gaussian blur of the map: soft edges")
     erode_px: int = Field(2, ge=0, description="deposit masks shrink by this much before blurring")
-    miss_fraction: float = Field(
-        0.08, ge=0.0, le=1.0, description="fraction of deposit area lost as low-frequency holes"
-    )
+    miss_fraction: float = Field(0.08, ge=0.0, le=1.0, description="fraction of deposit area lost as low-frequency holes")
     miss_scale_px: float = Field(30.0, gt=0.0, description="size of those holes")
-    miss_deposit_prob: float = Field(
-        0.03, ge=0.0, le=1.0, description="per frame, chance that a whole deposit is missed"
-    )
-    bright_threshold: float = Field(
-        0.7, ge=0.0, le=1.0, description="rock with luma (0..1) above this can give false blobs"
-    )
-    false_blob_fraction: float = Field(
-        0.3, ge=0.0, le=1.0, description="fraction of bright rock that turns into false blobs"
-    )
+    miss_deposit_prob: float = Field(0.03, ge=0.0, le=1.0, description="per frame, chance that a whole deposit is missed")
+    bright_threshold: float = Field(0.7, ge=0.0, le=1.0, description="rock with luma (0..1) above this can give false blobs")
+    false_blob_fraction: float = Field(0.3, ge=0.0, le=1.0, description="fraction of bright rock that turns into false blobs")
     false_blob_scale_px: float = Field(12.0, gt=0.0, description="size of the false blobs")
     false_blob_conf: float = Field(0.45, ge=0.0, le=1.0, description="confidence of a false blob")
-    false_blob_classes: list[str] = Field(
-        default_factory=lambda: ["magnesite"],
-        description="classes whose prompts fire on bright rock",
-    )
-    flicker_std: float = Field(
-        0.05, ge=0.0, description="per-frame, per-prompt multiplicative gain spread"
-    )
+    false_blob_classes: list[str] = Field(default_factory=lambda: ["magnesite"], description="classes whose prompts fire on bright rock")
+    flicker_std: float = Field(0.05, ge=0.0, description="per-frame, per-prompt multiplicative gain spread")
 
 
 class SeeConfig(StageConfig):
     """See: zero-shot segmentation (paper III-A, eq. 2)."""
 
     segmenter: Literal["oracle", "clipseg"] = Field(
-        "oracle",
-        description="oracle = simulator ground truth degraded like a real model; clipseg = ONNX model bundle",
+        "oracle", description="oracle = simulator ground truth degraded like a real model; clipseg = ONNX model bundle"
     )
-    model_dir: Path | None = Field(
-        None, description="CLIPSeg model bundle folder (image/text encoder, decoder, tokenizer)"
-    )
-    prompts: list[str] = Field(
-        default_factory=lambda: ["white mineral", "iron vein"],
-        description="free-text prompts, one class each",
-    )
-    tau: float = Field(
-        0.35,
-        ge=0.0,
-        le=1.0,
-        description="confidence threshold = constant background channel of the argmax",
-    )
+    model_dir: Path | None = Field(None, description="CLIPSeg model bundle folder (image/text encoder, decoder, tokenizer)")
+    prompts: list[str] = Field(default_factory=lambda: ["white mineral", "iron vein"], description="free-text prompts, one class each")
+    tau: float = Field(0.35, ge=0.0, le=1.0, description="confidence threshold = constant background channel of the argmax")
     a_min_px: int = Field(200, ge=0, description="contours with fewer pixels are dropped")
     intra_op_threads: int = Field(2, ge=1, description="onnxruntime intra-op threads")
-    allow_spinning: bool = Field(
-        True,
-        description="onnxruntime worker threads spin while idle: lower latency on dedicated cores, wasted CPU on shared ones",
-    )
+    allow_spinning: bool = Field(True, description="onnxruntime idle threads spin: lower latency on dedicated cores, wasted CPU on shared ones")
     providers: list[str] = Field(
         default_factory=lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"],
         description="onnxruntime execution providers in preference order; unavailable ones are skipped",
     )
     prompt_classes: dict[str, str] = Field(
-        default_factory=lambda: {
-            "white mineral": "magnesite",
-            "magnesite": "magnesite",
-            "iron vein": "iron",
-            "iron": "iron",
-        },
+        default_factory=lambda: {"white mineral": "magnesite", "magnesite": "magnesite", "iron vein": "iron", "iron": "iron"},
         description="oracle only: prompt -> simulated mineral class",
     )
-    oracle: OracleConfig = Field(
-        default_factory=OracleConfig, description="oracle segmenter imperfections"
-    )
+    oracle: OracleConfig = Field(default_factory=OracleConfig, description="oracle segmenter imperfections")
 
 
 class LocateConfig(StageConfig):
     """Locate: LiDAR-camera pairing and projection (paper III-B)."""
 
-    sync_slop_s: float = Field(
-        0.05, gt=0.0, description="max |t_image - t_cloud| for a pair, seconds"
-    )
-    min_depth_m: float = Field(
-        0.3, gt=0.0, description="points closer than this in front of the camera are dropped"
-    )
+    sync_slop_s: float = Field(0.05, gt=0.0, description="max |t_image - t_cloud| for a pair, seconds")
+    min_depth_m: float = Field(0.3, gt=0.0, description="points closer than this in front of the camera are dropped")
     max_depth_m: float = Field(40.0, gt=0.0, description="points farther than this are dropped")
-    depth_test: bool = Field(
-        True, description="reject points hidden behind a nearer surface in the same pixel"
-    )
+    depth_test: bool = Field(True, description="reject points hidden behind a nearer surface in the same pixel")
     depth_margin_m: float = Field(0.15, ge=0.0, description="tolerance of the depth test, metres")
-    depth_test_kernel_px: int = Field(
-        5, ge=1, description="neighbourhood of the per-pixel nearest depth, pixels (odd)"
-    )
+    depth_test_kernel_px: int = Field(5, ge=1, description="neighbourhood of the per-pixel nearest depth, pixels (odd)")
 
 
 class TrackConfig(StageConfig):
@@ -137,13 +89,9 @@ class TrackConfig(StageConfig):
 
     dbscan_eps_m: float = Field(0.10, gt=0.0)
     dbscan_min_points: int = Field(10, ge=1)
-    rho: float = Field(
-        0.10, ge=0.0, le=1.0, description="merge if intersection-over-minimum-volume > rho"
-    )
+    rho: float = Field(0.10, ge=0.0, le=1.0, description="merge if intersection-over-minimum-volume > rho")
     voxel_m: float = Field(0.02, gt=0.0, description="per-box voxel downsampling")
-    min_instance_points: int = Field(
-        10, ge=1, description="instances with fewer projected points are ignored"
-    )
+    min_instance_points: int = Field(10, ge=1, description="instances with fewer projected points are ignored")
     checkpoint_every_frames: int = Field(20, ge=1, description="mapper checkpoint interval")
 
 
@@ -153,21 +101,15 @@ class ModelConfig(StageConfig):
     ransac_delta_m: float = Field(0.03, gt=0.0)
     ransac_iterations: int = Field(1000, ge=1)
     min_points: int = Field(30, ge=3, description="boxes with fewer points get no polygon")
-    split_inlier_ratio: float = Field(
-        0.6, ge=0.0, le=1.0, description="below this a large deposit is split"
-    )
-    split_min_area_m2: float = Field(
-        1.0, ge=0.0, description="only deposits larger than this are split"
-    )
+    split_inlier_ratio: float = Field(0.6, ge=0.0, le=1.0, description="below this a large deposit is split")
+    split_min_area_m2: float = Field(1.0, ge=0.0, description="only deposits larger than this are split")
     max_planes: int = Field(4, ge=1, description="sequential RANSAC planes per deposit")
 
 
 class PlanConfig(StageConfig):
     """Plan: three-level scene graph and inspector assignment (paper III-E)."""
 
-    area_linkage_m: float = Field(
-        5.0, gt=0.0, description="single-linkage distance between deposit centroids"
-    )
+    area_linkage_m: float = Field(5.0, gt=0.0, description="single-linkage distance between deposit centroids")
     n_inspectors: int = Field(1, ge=1)
 
 
@@ -175,21 +117,15 @@ class HandoverConfig(StageConfig):
     """Handover: tiled compressed map, content-addressed chunks, versioned bundles."""
 
     tile_size_m: float = Field(10.0, gt=0.0)
-    map_max_error_m: float = Field(
-        0.01, gt=0.0, description="max per-coordinate quantisation error of the map codec"
-    )
+    map_max_error_m: float = Field(0.01, gt=0.0, description="max per-coordinate quantisation error of the map codec")
     chunk_store: Path = Field(Path("chunks"), description="on-disk content-addressed chunk store")
 
 
 class InspectorConfig(StageConfig):
     """Inspector: stand-off and coverage poses."""
 
-    eta_m: float = Field(
-        1.0, gt=0.0, description="payload stand-off distance along the polygon normal"
-    )
-    footprint_m: float = Field(
-        0.5, gt=0.0, description="payload footprint side at the stand-off; viewpoint spacing"
-    )
+    eta_m: float = Field(1.0, gt=0.0, description="payload stand-off distance along the polygon normal")
+    footprint_m: float = Field(0.5, gt=0.0, description="payload footprint side at the stand-off; viewpoint spacing")
 
 
 class MissionConfig(StageConfig):

@@ -17,7 +17,7 @@ pytest.importorskip("transformers", reason="export tests need the [export] extra
 
 from explorer.config import SeeConfig  # noqa: E402
 from explorer.see.bundle import BundleError, BundleInfo  # noqa: E402
-from explorer.see.clipseg import ClipSegOnnx, ClipSegOnnxSingle, logits_to_confidence, preprocess  # noqa: E402
+from explorer.see.clipseg import ClipSegOnnx, ClipSegOnnxSingle, preprocess  # noqa: E402
 from explorer.see.export import REFERENCE_PREPROCESSOR, export_model, load_source  # noqa: E402
 from explorer.see.segmenter import Segmenter, SegmenterInputError  # noqa: E402
 
@@ -84,8 +84,12 @@ def _close(a: np.ndarray, b: np.ndarray, tol: float = 1e-3) -> float:
     err = float(np.abs(a - b).max())
     spread = float(b.std())
     assert spread > 0, "reference logits are constant: the check would be vacuous"
-    assert err <= tol, f"max |onnx - torch| = {err:.2e} > {tol:.0e} (max |ref| = {np.abs(b).max():.3g})"
-    assert err <= 1e-3 * spread, f"max |onnx - torch| = {err:.2e} > 0.1% of the logits' std {spread:.3g}"
+    assert err <= tol, (
+        f"max |onnx - torch| = {err:.2e} > {tol:.0e} (max |ref| = {np.abs(b).max():.3g})"
+    )
+    assert err <= 1e-3 * spread, (
+        f"max |onnx - torch| = {err:.2e} > 0.1% of the logits' std {spread:.3g}"
+    )
     return err
 
 
@@ -135,14 +139,6 @@ def test_segment_output_contract_and_cache(tiny):
     # order of prompts permutes the maps and nothing else
     rev = seg.segment(img, PROMPTS4[:2][::-1])
     np.testing.assert_allclose(rev[::-1], conf, atol=1e-6)
-
-
-def test_logits_to_confidence_is_sigmoid_of_resized_logits():
-    logits = np.array([[[-3.0, 0.0], [2.0, 50.0]]], dtype=np.float32)
-    same = logits_to_confidence(logits, 2, 2)
-    np.testing.assert_allclose(same, 1 / (1 + np.exp(-logits)), rtol=1e-6)
-    big = logits_to_confidence(np.full((2, 4, 4), -200.0, np.float32), 8, 6)
-    assert big.shape == (2, 8, 6) and np.all(big == 0.0)
 
 
 def test_int8_bundle_runs_and_tracks_fp32(tiny, tmp_path):

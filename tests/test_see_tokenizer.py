@@ -38,7 +38,9 @@ PROMPTS = [
 def _write_vocab_folder(vocab, merges, folder: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "vocab.json").write_text(json.dumps(vocab))
-    (folder / "merges.txt").write_text("#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n")
+    (folder / "merges.txt").write_text(
+        "#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n"
+    )
     return folder
 
 
@@ -49,7 +51,9 @@ def _real_bpe() -> Path | None:
 
 
 def _parity(vocab, merges, tmp_path):
-    transformers = pytest.importorskip("transformers", reason="parity needs transformers (the [export] extra)")
+    transformers = pytest.importorskip(
+        "transformers", reason="parity needs transformers (the [export] extra)"
+    )
     folder = _write_vocab_folder(vocab, merges, tmp_path / "vocab")
     write_tokenizer_json(vocab, merges, tmp_path / "tokenizer.json")
     ours = ClipTokenizer(tmp_path / "tokenizer.json")
@@ -73,11 +77,18 @@ def test_learned_vocab_matches_transformers(tmp_path):
 def test_real_clip_vocab_matches_transformers(tmp_path):
     bpe = _real_bpe()
     if bpe is None:
-        pytest.skip("no CLIP BPE file: set EXPLORER_CLIP_BPE to bpe_simple_vocab_16e6.txt.gz or an open_clip_torch wheel")
+        pytest.skip(
+            "no CLIP BPE file: set EXPLORER_CLIP_BPE to bpe_simple_vocab_16e6.txt.gz or an open_clip_torch wheel"
+        )
     vocab, merges = load_bpe(bpe)
     assert len(vocab) == 49408 and vocab[BOS] == 49406 and vocab[EOS] == 49407
     ids, _ = _parity(vocab, merges, tmp_path)
-    assert ids[0, :4].tolist() == [49406, 1579, 17692, 49407]  # "white mineral" in CLIP's vocabulary
+    assert ids[0, :4].tolist() == [
+        49406,
+        1579,
+        17692,
+        49407,
+    ]  # "white mineral" in CLIP's vocabulary
 
 
 def test_encoding_layout_without_transformers(tmp_path):
@@ -99,7 +110,9 @@ def test_vocab_folder_and_gz_give_the_same_vocabulary(tmp_path):
     merges = learn_bpe(TINY_CORPUS, 50)
     # an OpenAI-style gz: a header line, then merges
     gz = tmp_path / "bpe.txt.gz"
-    gz.write_bytes(gzip.compress(("#version\n" + "\n".join(" ".join(m) for m in merges) + "\n").encode()))
+    gz.write_bytes(
+        gzip.compress(("#version\n" + "\n".join(" ".join(m) for m in merges) + "\n").encode())
+    )
     v_gz, m_gz = load_bpe(gz)
     folder = _write_vocab_folder(vocab_from_merges(merges), merges, tmp_path / "f")
     v_dir, m_dir = load_bpe(folder)

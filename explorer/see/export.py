@@ -165,7 +165,11 @@ def _fan_in_reinit(model) -> None:
     from torch import nn
 
     dec = model.decoder
-    heads = [m for m in dec.transposed_convolution.modules() if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d))]
+    heads = [
+        m
+        for m in dec.transposed_convolution.modules()
+        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d))
+    ]
     for module in [*dec.reduces, dec.film_mul, dec.film_add, *heads]:
         module.reset_parameters()
 

@@ -1,0 +1,76 @@
+"""See run-time pieces that need no torch: input checks, bundle validation, logits -> confidences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from explorer.see.bundle import MODEL_JSON, BundleError, BundleInfo, read_bundle
+from explorer.see.clipseg import ClipSegOnnx, logits_to_confidence
+from explorer.see.segmenter import SegmenterInputError, check_inputs
+
+
+def test_logits_to_confidence_is_sigmoid_of_resized_logits():
+    logits = np.array([[[-3.0, 0.0], [2.0, 50.0]]], dtype=np.float32)
+    same = logits_to_confidence(logits, 2, 2)
+    np.testing.assert_allclose(same, 1 / (1 + np.exp(-logits)), rtol=1e-6)
+    big = logits_to_confidence(np.full((2, 4, 4), -200.0, np.float32), 8, 6)
+    assert big.shape == (2, 8, 6) and big.dtype == np.float32 and np.all(big == 0.0)
+    # a left-to-right ramp stays a ramp after upsampling, so the sigmoid is taken after resizing
+    ramp = np.tile(np.linspace(-4, 4, 8, dtype=np.float32), (8, 1))[None]
+    up = logits_to_confidence(ramp, 16, 32)
+    assert np.all(np.diff(up[0, 0]) >= 0) and up[0, 0, 0] < 0.05 and up[0, 0, -1] > 0.95
+    with pytest.raises(ValueError, match=r"\(P, h, w\)"):
+        logits_to_confidence(np.zeros((4, 4), np.float32), 4, 4)
+
+
+def test_check_inputs():
+    img = np.zeros((4, 5, 3), np.uint8)
+    assert check_inputs(img, ("a", "b")) == ["a", "b"]
+    for bad, match in [
+        (np.zeros((4, 5, 3), np.float32), "uint8"),
+        (np.zeros((4, 5), np.uint8), r"\(H, W, 3\)"),
+        (np.zeros((4, 5, 4), np.uint8), r"\(H, W, 3\)"),
+        (np.zeros((0, 5, 3), np.uint8), "empty"),
+        ([[0]], "numpy array"),
+    ]:
+        with pytest.raises(SegmenterInputError, match=match):
+            check_inputs(bad, ["rock"])
+    with pytest.raises(SegmenterInputError, match="at least one"):
+        check_inputs(img, [])
+    with pytest.raises(SegmenterInputError, match="non-empty string"):
+        check_inputs(img, ["ok", 3])
+    assert issubclass(SegmenterInputError, ValueError)
+
+
+def _info(**kw) -> BundleInfo:
+    base = dict(
+        source="x",
+        weights="random",
+        input_size=(352, 352),
+        image_mean=(0.5, 0.5, 0.5),
+        image_std=(0.5, 0.5, 0.5),
+        rescale_factor=1 / 255,
+        resample=2,
+        extract_layers=[3, 6, 9],
+        patch_size=16,
+        projection_dim=512,
+        opset=17,
+        precision="fp32",
+        tokenizer_source="t",
+    )
+    return BundleInfo(**{**base, **kw})
+
+
+def test_bundle_validation(tmp_path):
+    with pytest.raises(BundleError, match="not a folder"):
+        read_bundle(tmp_path / "absent", ())
+    with pytest.raises(BundleError, match="no model.json"):
+        read_bundle(tmp_path, ())
+    (tmp_path / MODEL_JSON).write_text(_info().model_dump_json())
+    assert read_bundle(tmp_path, ()).extract_layers == [3, 6, 9]
+    with pytest.raises(BundleError, match="missing image_encoder.onnx"):
+        ClipSegOnnx(tmp_path)
+    (tmp_path / MODEL_JSON).write_text(_info(format_version=99).model_dump_json())
+    with pytest.raises(BundleError, match="format 99"):
+        read_bundle(tmp_path, ())
