@@ -61,6 +61,7 @@ class SeeConfig(StageConfig):
     tau: float = Field(0.35, ge=0.0, le=1.0, description="confidence threshold = constant background channel of the argmax")
     a_min_px: int = Field(200, ge=0, description="contours with fewer pixels are dropped")
     intra_op_threads: int = Field(2, ge=1, description="onnxruntime intra-op threads")
+    allow_spinning: bool = Field(True, description="onnxruntime idle threads spin: lower latency on dedicated cores, wasted CPU on shared ones")
     providers: list[str] = Field(
         default_factory=lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"],
         description="onnxruntime execution providers in preference order; unavailable ones are skipped",

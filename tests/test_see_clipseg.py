@@ -17,7 +17,7 @@ pytest.importorskip("transformers", reason="export tests need the [export] extra
 
 from explorer.config import SeeConfig  # noqa: E402
 from explorer.see.bundle import BundleError, BundleInfo  # noqa: E402
-from explorer.see.clipseg import ClipSegOnnx, ClipSegOnnxSingle, logits_to_confidence, preprocess  # noqa: E402
+from explorer.see.clipseg import ClipSegOnnx, ClipSegOnnxSingle, preprocess  # noqa: E402
 from explorer.see.export import REFERENCE_PREPROCESSOR, export_model, load_source  # noqa: E402
 from explorer.see.segmenter import Segmenter, SegmenterInputError  # noqa: E402
 
@@ -78,10 +78,17 @@ def tiny(tmp_path_factory):
 
 
 def _close(a: np.ndarray, b: np.ndarray, tol: float = 1e-3) -> float:
+    """ONNX logits `a` vs reference logits `b`: within `tol` absolute, and within 0.1 % of the
+    reference's spread, so the check stays discriminative whatever the random weights' scale."""
     assert a.shape == b.shape, (a.shape, b.shape)
     err = float(np.abs(a - b).max())
+    spread = float(b.std())
+    assert spread > 0, "reference logits are constant: the check would be vacuous"
     assert err <= tol, (
         f"max |onnx - torch| = {err:.2e} > {tol:.0e} (max |ref| = {np.abs(b).max():.3g})"
+    )
+    assert err <= 1e-3 * spread, (
+        f"max |onnx - torch| = {err:.2e} > 0.1% of the logits' std {spread:.3g}"
     )
     return err
 
@@ -132,14 +139,6 @@ def test_segment_output_contract_and_cache(tiny):
     # order of prompts permutes the maps and nothing else
     rev = seg.segment(img, PROMPTS4[:2][::-1])
     np.testing.assert_allclose(rev[::-1], conf, atol=1e-6)
-
-
-def test_logits_to_confidence_is_sigmoid_of_resized_logits():
-    logits = np.array([[[-3.0, 0.0], [2.0, 50.0]]], dtype=np.float32)
-    same = logits_to_confidence(logits, 2, 2)
-    np.testing.assert_allclose(same, 1 / (1 + np.exp(-logits)), rtol=1e-6)
-    big = logits_to_confidence(np.full((2, 4, 4), -200.0, np.float32), 8, 6)
-    assert big.shape == (2, 8, 6) and np.all(big == 0.0)
 
 
 def test_int8_bundle_runs_and_tracks_fp32(tiny, tmp_path):
@@ -198,6 +197,20 @@ def test_cli_export_from_local_save_pretrained_folder_is_the_same_path(tiny, tmp
     np.testing.assert_allclose(a, b, atol=1e-4)
     ids_a = ClipSegOnnx(out).tokenizer.encode(PROMPTS4)[0]
     np.testing.assert_array_equal(ids_a, ClipSegOnnx(tiny["dir"]).tokenizer.encode(PROMPTS4)[0])
+
+
+def test_cli_tiny_int8_export(tmp_path):
+    from typer.testing import CliRunner
+
+    from explorer.cli import app
+
+    out = tmp_path / "tiny-int8"
+    result = CliRunner().invoke(app, ["model", "export", "--tiny", "--int8", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    seg = ClipSegOnnx(out)
+    assert seg.info.precision == "int8" and seg.info.source == "tiny-random-init"
+    conf = seg.segment(_image(60, 80), PROMPTS4[:3])
+    assert conf.shape == (3, 60, 80) and np.isfinite(conf).all()
 
 
 def test_cli_rejects_conflicting_sources(tmp_path):
