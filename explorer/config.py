@@ -61,6 +61,11 @@ class SeeConfig(StageConfig):
     tau: float = Field(0.35, ge=0.0, le=1.0, description="confidence threshold = constant background channel of the argmax")
     a_min_px: int = Field(200, ge=0, description="contours with fewer pixels are dropped")
     intra_op_threads: int = Field(2, ge=1, description="onnxruntime intra-op threads")
+    flush_denormals: bool = Field(
+        False,
+        description="onnxruntime flushes denormals to zero: faster softmax on extreme logits, but it sets the CPU's FTZ/DAZ "
+        "state for the whole process (seen only with unit-variance random weights, which the exporter no longer makes)",
+    )
     allow_spinning: bool = Field(True, description="onnxruntime idle threads spin: lower latency on dedicated cores, wasted CPU on shared ones")
     providers: list[str] = Field(
         default_factory=lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"],

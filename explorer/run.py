@@ -65,7 +65,10 @@ def make_segmenter(config: MissionConfig, truth: Path | None):
 
 
 def config_digest(config: MissionConfig) -> str:
-    return hashlib.sha256(config.model_dump_json().encode()).hexdigest()[:16]
+    """Digest of what shapes the persistent map (See, Locate, Track, the map voxel): a
+    checkpoint is only continued under the same; endpoints, Model and Plan may change."""
+    relevant = config.model_dump(mode="json", include={"see": True, "locate": True, "track": {"dbscan_eps_m", "dbscan_min_points", "rho", "voxel_m", "min_instance_points", "min_box_extent_m", "index_cell_m", "max_sensor_positions"}, "nodes": {"map_voxel_m"}})
+    return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def save_checkpoint(path: Path, pipeline: Mapping, digest: str, meta: dict[str, Any]) -> None:

@@ -84,7 +84,7 @@ def listen(
         if exit_after_version is not None and bundle.bundle_version >= exit_after_version:
             stop.set()
 
-    with open_session(mode="peer", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": 0}) as session:
+    with open_session(mode="peer", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
         receiver = InspectorReceiver(session, Keys(mission), store, inspector_id, on_complete)
         try:
             receiver.run(stop)

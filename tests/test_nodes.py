@@ -39,7 +39,9 @@ def recording(tmp_path_factory):
 
 def _start_listen(endpoint: str, out: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", "m-test", "--out", str(out)]
-    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    out.mkdir(parents=True, exist_ok=True)
+    # A file, not a pipe: nobody reads a pipe while it runs, and a full one would block its logging.
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=(out.parent / f"{out.name}.log").open("a"), stderr=subprocess.STDOUT, text=True)
 
 
 def _serve(recording: Path, endpoint: str, state: Path) -> subprocess.CompletedProcess:
@@ -48,10 +50,10 @@ def _serve(recording: Path, endpoint: str, state: Path) -> subprocess.CompletedP
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 
-def _stop(proc: subprocess.Popen) -> str:
+def _stop(proc: subprocess.Popen, out: Path) -> str:
     proc.send_signal(signal.SIGINT)
-    out, _ = proc.communicate(timeout=60)
-    return out
+    proc.wait(timeout=60)
+    return (out.parent / f"{out.name}.log").read_text()
 
 
 def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
@@ -61,7 +63,7 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     try:
         served = _serve(recording, endpoint, state)
     finally:
-        log = _stop(listener)
+        log = _stop(listener, out)
     assert served.returncode == 0, served.stderr[-4000:]
     assert listener.returncode == 0, log[-3000:]
     last = codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
@@ -86,7 +88,7 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     try:
         again = _serve(recording, endpoint, state)
     finally:
-        _stop(listener)
+        _stop(listener, out)
     assert again.returncode == 0, again.stderr[-4000:]
     stats = json.loads((out / "inspector_stats.json").read_text())
     assert stats["fetched"] == 0, stats

@@ -64,7 +64,7 @@ def logits_to_confidence(logits: np.ndarray, height: int, width: int) -> np.ndar
 
 
 def make_session(
-    path: Path, intra_op_threads: int, providers: list[str], allow_spinning: bool = True
+    path: Path, intra_op_threads: int, providers: list[str], allow_spinning: bool = True, flush_denormals: bool = False
 ):
     """An onnxruntime session on the first available of `providers` (unavailable ones skipped)."""
     import onnxruntime as ort
@@ -79,9 +79,10 @@ def make_session(
     opts.intra_op_num_threads = intra_op_threads
     opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    # flush denormals to zero: softmax over widely spread attention scores (seen in the decoder)
-    # otherwise runs ~10x slower on denormal intermediates; values that small do not matter here
-    opts.add_session_config_entry("session.set_denormal_as_zero", "1")
+    if flush_denormals:
+        # Softmax over widely spread attention scores runs ~10x slower on denormal intermediates;
+        # off by default because it changes the floating-point mode of the calling thread too.
+        opts.add_session_config_entry("session.set_denormal_as_zero", "1")
     opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
     return ort.InferenceSession(str(path), sess_options=opts, providers=chosen)
 
@@ -103,11 +104,12 @@ class _OnnxBackend:
         self.intra_op_threads = intra_op_threads or config.intra_op_threads
         self.providers = list(providers or config.providers)
         self.allow_spinning = config.allow_spinning
+        self.flush_denormals = config.flush_denormals
         self.tokenizer = ClipTokenizer(self.model_dir / TOKENIZER)
 
     def _session(self, name: str):
         return make_session(
-            self.model_dir / name, self.intra_op_threads, self.providers, self.allow_spinning
+            self.model_dir / name, self.intra_op_threads, self.providers, self.allow_spinning, self.flush_denormals
         )
 
 
