@@ -92,7 +92,7 @@ class LocateConfig(StageConfig):
 class TrackConfig(StageConfig):
     """Track: per-instance outlier rejection and cross-view association (paper III-C)."""
 
-    dbscan_eps_m: float = Field(0.10, gt=0.0)
+    dbscan_eps_m: float = Field(0.25, gt=0.0, description="tuned on the simulator (brief: 0.10): thin veins seen by 64 rings fall apart into ring fragments at 0.10")
     dbscan_min_points: int = Field(10, ge=1)
     rho: float = Field(0.10, ge=0.0, le=1.0, description="merge if intersection-over-minimum-volume > rho")
     voxel_m: float = Field(0.02, gt=0.0, description="per-box voxel downsampling")

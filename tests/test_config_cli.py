@@ -14,10 +14,11 @@ from explorer.config import MissionConfig, dump_config, load_config
 from inspector_stub.cli import app as inspector_app
 
 
-def test_defaults_are_the_briefs_starting_values():
+def test_defaults_are_the_briefs_starting_values_or_tuned():
     cfg = MissionConfig()
     assert (cfg.see.tau, cfg.see.a_min_px) == (0.35, 200)
-    assert (cfg.track.dbscan_eps_m, cfg.track.dbscan_min_points, cfg.track.rho, cfg.track.voxel_m) == (0.10, 10, 0.10, 0.02)
+    # DBSCAN eps was tuned on the simulator from the brief's 0.10 to 0.25 (docs/geometry.md).
+    assert (cfg.track.dbscan_eps_m, cfg.track.dbscan_min_points, cfg.track.rho, cfg.track.voxel_m) == (0.25, 10, 0.10, 0.02)
     assert (cfg.model.ransac_delta_m, cfg.model.ransac_iterations) == (0.03, 1000)
     assert (cfg.plan.area_linkage_m, cfg.inspector.eta_m) == (5.0, 1.0)
 
