@@ -29,29 +29,54 @@ def make_bundle(store: ChunkStore, version: int, n_tiles: int, seed: int) -> Han
     return bundle.model_copy(update={"bundle_version": version, "tiles": tiles})
 
 
-def explorer(endpoint: str, workdir: Path, n_tiles: int = 6, timeout_s: float = 60) -> None:
+def second_version(store: ChunkStore, first: HandoverBundle) -> HandoverBundle:
+    """v2 after more exploration: the last tile changed, a new one appeared, the rest untouched."""
+    tiles = list(first.tiles[:-1])
+    for key, seed in ((first.tiles[-1].tile_key, 100), (f"{len(first.tiles)}_0_0", 101)):
+        data = np.random.default_rng(seed).bytes(30_000)
+        tiles.append(MapTileRef(tile_key=key, content_hash=store.put(data), codec="test", n_points=1, n_bytes=len(data), max_error_m=0.01))
+    return first.model_copy(update={"bundle_version": 2, "tiles": tiles})
+
+
+def _wait_ack(service, version: int, deadline: float) -> None:
+    while time.time() < deadline:
+        ack = service.acks.get("inspector-1")
+        if ack is not None and ack.bundle_version >= version:
+            return
+        time.sleep(0.05)
+
+
+def explorer(endpoint: str, workdir: Path, n_tiles: int = 6, timeout_s: float = 60, versions: int = 1) -> None:
     from explorer.handover.service import HandoverService
 
     store = ChunkStore(workdir / "explorer_store")
     with open_session(listen=[endpoint]) as session, HandoverService(session, Keys(MISSION), store, "explorer-1") as service:
-        service.publish(make_bundle(store, 1, n_tiles, seed=1))
-        print("published v1", flush=True)
         deadline = time.time() + timeout_s
-        while time.time() < deadline and not service.acks.get("inspector-1", None):
-            time.sleep(0.1)
+        first = make_bundle(store, 1, n_tiles, seed=1)
+        service.publish(first)
+        print("published v1", flush=True)
+        _wait_ack(service, 1, deadline)
+        if versions >= 2:
+            service.publish(second_version(store, first))
+            print("published v2", flush=True)
+            _wait_ack(service, 2, deadline)
         print(json.dumps({"acks": {k: a.bundle_version for k, a in service.acks.items()}, **service.stats.as_dict()}), flush=True)
 
 
-def inspector(endpoint: str, workdir: Path, n_tiles: int = 0, timeout_s: float = 60) -> None:
+def inspector(endpoint: str, workdir: Path, n_tiles: int = 0, timeout_s: float = 60, versions: int = 1) -> None:
     from inspector_stub.receiver import InspectorReceiver
 
     store = ChunkStore(workdir / "inspector_store")
     stop = threading.Event()
     completed: list[int] = []
 
+    fetched_at: dict[int, int] = {}
+
     def on_complete(bundle: HandoverBundle) -> None:
         completed.append(bundle.bundle_version)
-        stop.set()
+        fetched_at[bundle.bundle_version] = receiver.fetched
+        if bundle.bundle_version >= versions:
+            stop.set()
 
     started = time.monotonic()
     with open_session(connect=[endpoint]) as session:
@@ -62,10 +87,12 @@ def inspector(endpoint: str, workdir: Path, n_tiles: int = 0, timeout_s: float =
         stop.set()
         time.sleep(1.0)  # let the ack leave before the session closes
         receiver.close()
-        print(json.dumps({"completed": completed, "fetched": receiver.fetched, "seconds": time.monotonic() - started, **receiver.stats.as_dict()}), flush=True)
+        print(json.dumps({"completed": completed, "fetched": receiver.fetched, "fetched_at": fetched_at, "seconds": time.monotonic() - started,
+                          **receiver.stats.as_dict()}), flush=True)
 
 
 if __name__ == "__main__":
     role, endpoint, workdir = sys.argv[1], sys.argv[2], Path(sys.argv[3])
     n_tiles, timeout_s = (int(sys.argv[4]), float(sys.argv[5])) if len(sys.argv) > 5 else (6, 60.0)
-    {"explorer": explorer, "inspector": inspector}[role](endpoint, workdir, n_tiles, timeout_s)
+    versions = int(sys.argv[6]) if len(sys.argv) > 6 else 1
+    {"explorer": explorer, "inspector": inspector}[role](endpoint, workdir, n_tiles, timeout_s, versions)
