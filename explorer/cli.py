@@ -249,7 +249,9 @@ def _logging() -> None:
 
 @node_app.command("perceive")
 def node_perceive(
-    input: Annotated[Path, typer.Option("--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False)],
+    input: Annotated[Path | None, typer.Option("--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False)] = None,
+    live: Annotated[bool, typer.Option("--live", help="consume live ROS 2 CDR messages from the Zenoh keys of nodes.ros_keys")] = False,
+    truth: Annotated[Path | None, typer.Option("--truth", help="ground_truth.json for the oracle segmenter on live simulated input", exists=True, dir_okay=False)] = None,
     rate: Annotated[float | None, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as possible")] = None,
     config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None,
 ) -> None:
@@ -258,8 +260,10 @@ def node_perceive(
     from explorer.nodes.perceive import run_perceive
 
     _logging()
+    if (input is None) == (not live):
+        raise typer.BadParameter("give exactly one of --input BAG and --live")
     cfg = _node_config(config, set_, endpoint, state, mission, [f"nodes.replay_rate={rate}"] if rate is not None else [])
-    run_perceive(cfg, input, stop_on_signals())
+    run_perceive(cfg, input, stop_on_signals(), truth=truth)
 
 
 @node_app.command("map")

@@ -146,6 +146,10 @@ class NodesConfig(StageConfig):
     publish_every_frames: int = Field(50, ge=1, description="the map node publishes graph + map after this many new scans")
     idle_flush_s: float = Field(2.0, gt=0.0, description="... or when no scan came for this long and something changed")
     map_voxel_m: float = Field(0.05, gt=0.0, description="voxel of the accumulated map handed to the Inspector")
+    ros_keys: dict[str, str] = Field(
+        default_factory=lambda: {"camera_info": "camera/camera_info", "tf_static": "tf_static", "odom": "odom", "image": "camera/image_raw", "cloud": "lidar/points"},
+        description="live input: role -> Zenoh key carrying that ROS 2 topic's CDR messages (zenoh-bridge-ros2dds names; add labels for simulated ground truth)",
+    )
 
 
 class InspectorConfig(StageConfig):

@@ -3,7 +3,8 @@ semantics where it projected) and one `Odometry` (the LiDAR's pose at the scan's
 paired frame on `persephone/<mission>/<robot>/{cloud,odom}`.
 
 Input: a rosbag2 replay, paced by the recording's stamps times `nodes.replay_rate` (0 = as fast
-as the pipeline goes). The node waits for the map node's presence before it starts, so no scan
+as the pipeline goes), or live ROS 2 messages (CDR) on the Zenoh keys of `nodes.ros_keys`, as
+zenoh-bridge-ros2dds or rmw_zenoh put them on a robot. The node waits for the map node's presence before it starts, so no scan
 goes out unheard.
 """
 
@@ -39,14 +40,70 @@ def scan_messages(scan: PerceivedScan, prompts: list[str]) -> tuple[AugmentedClo
     return cloud, odom
 
 
-def run_perceive(config: MissionConfig, bag_input: Path, stop: threading.Event, wait_s: float = 60.0) -> NodeStats:
+def _bag_frames(config: MissionConfig, bag: Path, stop: threading.Event):
+    """Frames of a rosbag2 replay, paced by their stamps times nodes.replay_rate (0: no pacing)."""
+    from explorer.datasets.rosbag import RosbagDataset
+
+    rate = config.nodes.replay_rate
+    t_wall0 = t_bag0 = None
+    with RosbagDataset(bag, slop_s=config.locate.sync_slop_s) as dataset:
+        for frame in dataset.frames():
+            if rate > 0:
+                t_wall0 = t_wall0 or time.monotonic()
+                t_bag0 = t_bag0 or frame.cloud.stamp_ns
+                delay = (frame.cloud.stamp_ns - t_bag0) * 1e-9 / rate - (time.monotonic() - t_wall0)
+                if delay > 0 and stop.wait(delay):
+                    return
+            yield frame
+
+
+def _live_frames(config: MissionConfig, session, stats: NodeStats, stop: threading.Event):
+    """Frames from live ROS 2 CDR messages on the Zenoh keys of `nodes.ros_keys`, until stop."""
+    import queue
+
+    from explorer.datasets.ros_live import LiveRosFrames
+
+    inbox: queue.Queue = queue.Queue(maxsize=1000)
+    live = LiveRosFrames(slop_ns=int(config.locate.sync_slop_s * 1e9))
+    subscribers = []
+    for role, key in config.nodes.ros_keys.items():
+        def on_sample(sample, role=role) -> None:
+            try:
+                inbox.put_nowait((role, sample.payload.to_bytes()))
+            except queue.Full:
+                stats.count_error("inbox_full")
+        subscribers.append(session.declare_subscriber(key, on_sample))
+    log.info("live ROS 2 input on %s", dict(config.nodes.ros_keys))
+    try:
+        while not stop.is_set():
+            try:
+                role, payload = inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            stats.count_in(len(payload))
+            try:
+                yield from live.push(role, payload)
+            except ValueError as exc:
+                stats.count_error(f"bad_{role}")
+                log.warning("%s", exc)
+    finally:
+        for sub in subscribers:
+            sub.undeclare()
+        for reason, n in live.dropped.items():
+            stats.errors[reason] = n
+
+
+def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.Event, wait_s: float = 60.0, truth: Path | None = None) -> NodeStats:
+    """Replay `bag_input`, or with None consume live ROS 2 messages from Zenoh until stopped."""
     import zenoh
 
-    from explorer.datasets.rosbag import RosbagDataset
     from explorer.run import make_segmenter, resolve_input
 
     stats = NodeStats("perceive")
-    bag, truth = resolve_input(bag_input)
+    bag = None
+    if bag_input is not None:
+        bag, found = resolve_input(bag_input)
+        truth = truth or found
     perception = Perception(config, make_segmenter(config, truth))
     robot = config.robot_id
     with node_session(config, "perceive", "client", stats) as (session, keys):
@@ -55,30 +112,22 @@ def run_perceive(config: MissionConfig, bag_input: Path, stop: threading.Event, 
         block = zenoh.CongestionControl.BLOCK  # on the robot itself a scan is never dropped for speed
         cloud_pub = session.declare_publisher(keys.cloud(robot), congestion_control=block)
         odom_pub = session.declare_publisher(keys.odometry(robot), congestion_control=block)
-        rate = config.nodes.replay_rate
-        t_wall0 = t_bag0 = None
-        with RosbagDataset(bag, slop_s=config.locate.sync_slop_s) as dataset:
-            for index, frame in enumerate(dataset.frames()):
-                if stop.is_set():
-                    break
-                if rate > 0:
-                    t_wall0 = t_wall0 or time.monotonic()
-                    t_bag0 = t_bag0 or frame.cloud.stamp_ns
-                    delay = (frame.cloud.stamp_ns - t_bag0) * 1e-9 / rate - (time.monotonic() - t_wall0)
-                    if delay > 0 and stop.wait(delay):
-                        break
-                try:
-                    scan = perception.perceive(frame, index)
-                except (PipelineError, ValueError) as exc:
-                    stats.count_error(type(exc).__name__)
-                    log.warning("frame %d skipped: %s", index, exc)
-                    continue
-                cloud, odom = scan_messages(scan, perception.prompts)
-                for pub, message in ((odom_pub, odom), (cloud_pub, cloud)):
-                    blob = codec.encode(message, mission_id=config.mission_id, sender=robot, seq=index, stamp_ns=time.time_ns())
-                    pub.put(blob)
-                    stats.count_out(len(blob))
-        log.info("replay of %s done: %d frames sent", bag, stats.sent // 2)
+        frames = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, stats, stop)
+        for index, frame in enumerate(frames):
+            if stop.is_set():
+                break
+            try:
+                scan = perception.perceive(frame, index)
+            except (PipelineError, ValueError) as exc:
+                stats.count_error(type(exc).__name__)
+                log.warning("frame %d skipped: %s", index, exc)
+                continue
+            cloud, odom = scan_messages(scan, perception.prompts)
+            for pub, message in ((odom_pub, odom), (cloud_pub, cloud)):
+                blob = codec.encode(message, mission_id=config.mission_id, sender=robot, seq=index, stamp_ns=time.time_ns())
+                pub.put(blob)
+                stats.count_out(len(blob))
+        log.info("input %s done: %d frames sent", bag or "live", stats.sent // 2)
         time.sleep(0.5)  # let the last samples leave before the session closes
         for pub in (cloud_pub, odom_pub):
             pub.undeclare()
