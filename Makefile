@@ -27,9 +27,9 @@ tests/node/node_modules/.installed: tests/node/package.json tests/node/package-l
 	cd tests/node && npm ci --no-audit --no-fund --loglevel=error
 	touch $@
 
-# The main job. Until the pipeline lands this shows the command surface.
+# The main job on the embedded default (procedural mine, oracle segmenter): scripts/main-job.sh.
 run: setup
-	$(BIN)/explorer --help
+	scripts/main-job.sh
 
 # Every suite, slow ones included (pytest exits non-zero, 5, if it collects no test).
 test: setup
