@@ -86,7 +86,8 @@ class HandoverNode:
         version = (self.latest.bundle_version if self.latest else 0) + 1
         bundle = make_bundle(version, self.config.mission_id, self.config.robot_id, time.time_ns(), graph, polygons, tiles, self.config.handover)
         write_atomic(self.latest_path, codec.encode(bundle, mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=version, stamp_ns=bundle.created_ns))
-        reused = sum(1 for t in tiles if self.latest and t.content_hash in {u.content_hash for u in self.latest.tiles})
+        previous = {t.content_hash for t in self.latest.tiles} if self.latest else set()
+        reused = sum(1 for t in tiles if t.content_hash in previous)
         log.info("bundle v%d: %d polygons, %d tiles (%d unchanged from v%d)", version, len(polygons), len(tiles), reused, version - 1)
         self.latest, self.digest = bundle, digest
         return bundle, seq
@@ -119,7 +120,8 @@ class HandoverNode:
                         continue
                     if bundle is not None:
                         service.publish(bundle)
-                    self.graph_seq = max(self.graph_seq, seq)
+                    if seq >= 0:  # a restarted map node counts its graphs from 1 again
+                        self.graph_seq = seq
                 log.info("acks at exit: %s", json.dumps({k: a.bundle_version for k, a in service.acks.items()}))
             for sub in subs:
                 sub.undeclare()
