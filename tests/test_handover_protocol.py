@@ -6,22 +6,18 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from ports import free_port
 
 from explorer.handover.chunk_store import ChunkStore
 
 ROLES = Path(__file__).with_name("handover_roles.py")
 ROOT = Path(__file__).parents[1]
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _start(role: str, endpoint: str, workdir: Path, n_tiles: int = 6, versions: int = 1) -> subprocess.Popen:
@@ -36,7 +32,7 @@ def _last_json(proc: subprocess.Popen, timeout: float) -> dict:
 
 
 def test_late_inspector_fetches_verifies_acks_and_resumes(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     explorer = _start("explorer", endpoint, tmp_path)
     try:
         assert explorer.stdout.readline().strip() == "published v1"
@@ -60,7 +56,7 @@ def test_late_inspector_fetches_verifies_acks_and_resumes(tmp_path):
 
 
 def test_second_version_sends_only_the_changed_tiles(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     explorer = _start("explorer", endpoint, tmp_path, n_tiles=8, versions=2)
     try:
         assert explorer.stdout.readline().strip() == "published v1"
@@ -74,7 +70,7 @@ def test_second_version_sends_only_the_changed_tiles(tmp_path):
 
 
 def test_inspector_killed_mid_transfer_fetches_only_what_it_lacks(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     n_tiles = 150
     explorer = _start("explorer", endpoint, tmp_path, n_tiles=n_tiles)
     try:

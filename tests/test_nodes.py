@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from ports import free_port
 from sim_helpers import short_config
 
 from explorer.handover.chunk_store import ChunkStore
@@ -23,11 +23,6 @@ from schema.messages import HandoverBundle, StandoffPlan
 
 ROOT = Path(__file__).parents[1]
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +52,7 @@ def _stop(proc: subprocess.Popen, out: Path) -> str:
 
 
 def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     state, out = tmp_path / "state", tmp_path / "inspector"
     listener = _start_listen(endpoint, out)
     try:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -14,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from ports import free_port
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from sim_helpers import short_config
@@ -68,14 +68,9 @@ def test_bad_cdr_is_a_clear_error():
         LiveRosFrames(slop_ns=1).push("sonar", b"")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def test_perceive_consumes_live_ros_messages_from_zenoh(recording, tmp_path):
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys_json = json.dumps({role: topic.lstrip("/") for topic, role in ROLE_OF_TOPIC.items()})
     common = ["--endpoint", endpoint, "--state", str(tmp_path / "state"), "--mission", "live", "--set", "nodes.publish_every_frames=5"]
     log = (tmp_path / "nodes.log").open("w")

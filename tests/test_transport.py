@@ -4,26 +4,21 @@ queryable, liveliness presence, and broken messages counted instead of crashing 
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from ports import free_port
 
 from explorer.transport import Keys
 
 ROLES = Path(__file__).with_name("zenoh_roles.py")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def test_two_processes_exchange_messages_and_count_errors():
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     root = str(Path(__file__).parents[1])
     env_cmd = [sys.executable, str(ROLES)]
     listener = subprocess.Popen(env_cmd + ["listener", endpoint, "20"], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
