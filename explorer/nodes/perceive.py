@@ -57,7 +57,7 @@ def _bag_frames(config: MissionConfig, bag: Path, stop: threading.Event):
             yield frame
 
 
-def _live_frames(config: MissionConfig, session, stats: NodeStats, stop: threading.Event):
+def _live_frames(config: MissionConfig, session, keys, stats: NodeStats, stop: threading.Event):
     """Frames from live ROS 2 CDR messages on the Zenoh keys of `nodes.ros_keys`, until stop."""
     import queue
 
@@ -73,6 +73,8 @@ def _live_frames(config: MissionConfig, session, stats: NodeStats, stop: threadi
             except queue.Full:
                 stats.count_error("inbox_full")
         subscribers.append(session.declare_subscriber(key, on_sample))
+    # Presence of the input itself: a bridge (or a test) can wait for it before it publishes.
+    token = session.liveliness().declare_token(keys.alive(config.robot_id, "perceive_input"))
     log.info("live ROS 2 input on %s", dict(config.nodes.ros_keys))
     try:
         while not stop.is_set():
@@ -87,6 +89,7 @@ def _live_frames(config: MissionConfig, session, stats: NodeStats, stop: threadi
                 stats.count_error(f"bad_{role}")
                 log.warning("%s", exc)
     finally:
+        token.undeclare()
         for sub in subscribers:
             sub.undeclare()
         for reason, n in live.dropped.items():
@@ -112,7 +115,7 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         block = zenoh.CongestionControl.BLOCK  # on the robot itself a scan is never dropped for speed
         cloud_pub = session.declare_publisher(keys.cloud(robot), congestion_control=block)
         odom_pub = session.declare_publisher(keys.odometry(robot), congestion_control=block)
-        frames = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, stats, stop)
+        frames = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
         for index, frame in enumerate(frames):
             if stop.is_set():
                 break
