@@ -71,17 +71,17 @@ def config_digest(config: MissionConfig) -> str:
     return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def save_checkpoint(path: Path, pipeline: Mapping, digest: str, meta: dict[str, Any]) -> None:
+def save_checkpoint(path: Path, mapping: Mapping, digest: str, meta: dict[str, Any]) -> None:
     """Mapping's state + the config digest + `meta` (JSON: the driver's own counters), atomically."""
     import io
 
     buf = io.BytesIO()
-    np.savez(buf, config_digest=np.array(digest), meta=np.array(json.dumps(meta)), **pipeline.state())
+    np.savez(buf, config_digest=np.array(digest), meta=np.array(json.dumps(meta)), **mapping.state())
     write_atomic(path, buf.getvalue())
 
 
-def load_checkpoint(path: Path, pipeline: Mapping, digest: str) -> dict[str, Any] | None:
-    """Restore `pipeline` from `path` if it exists; returns the saved `meta` (None: no checkpoint)."""
+def load_checkpoint(path: Path, mapping: Mapping, digest: str) -> dict[str, Any] | None:
+    """Restore `mapping` from `path` if it exists; returns the saved `meta` (None: no checkpoint)."""
     if not path.exists():
         return None
     with np.load(path, allow_pickle=False) as data:
@@ -89,7 +89,7 @@ def load_checkpoint(path: Path, pipeline: Mapping, digest: str) -> dict[str, Any
     if str(state.pop("config_digest")) != digest:
         raise RunError(f"{path} was written with another config; remove it or use another --out")
     meta = json.loads(str(state.pop("meta")))
-    pipeline.restore(state)
+    mapping.restore(state)
     return meta
 
 
@@ -104,37 +104,37 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     dump_config(config, out / "config.yaml")
     segmenter = make_segmenter(config, truth)
     perception = Perception(config, segmenter)
-    pipeline = Mapping(config, config.nodes.map_voxel_m)
+    mapping = Mapping(config, config.nodes.map_voxel_m)
     digest = config_digest(config)
     checkpoint = out / "checkpoint.npz"
-    errors = load_checkpoint(checkpoint, pipeline, digest)
-    resumed_at = pipeline.frames_done if errors is not None else None
+    errors = load_checkpoint(checkpoint, mapping, digest)
+    resumed_at = mapping.frames_done if errors is not None else None
     errors = errors or {}
     every = config.track.checkpoint_every_frames
     t_start = time.perf_counter()
     with RosbagDataset(bag, slop_s=config.locate.sync_slop_s) as dataset:
         frames = tqdm(dataset.frames(), desc=f"explorer run ({getattr(segmenter, 'name', type(segmenter).__name__)})", unit="frame", disable=not progress)
         for index, frame in enumerate(frames):
-            if index < pipeline.frames_done:
+            if index < mapping.frames_done:
                 continue  # done before the checkpoint
             try:
-                pipeline.integrate(perception.perceive(frame, index))
+                mapping.integrate(perception.perceive(frame, index))
             except (PipelineError, ValueError) as exc:
                 errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
-                pipeline.frames_done = index + 1
+                mapping.frames_done = index + 1
                 log.warning("frame %d skipped: %s", index, exc)
-            if pipeline.frames_done % every == 0:
-                save_checkpoint(checkpoint, pipeline, digest, errors)
+            if mapping.frames_done % every == 0:
+                save_checkpoint(checkpoint, mapping, digest, errors)
         sync = dataset.sync_stats
-    polygons = pipeline.polygons()
-    graph = pipeline.scene_graph(polygons, mine_id=bag.parent.name if bag.name == "bag" else bag.name)
-    scene_graph, inspection_polygons = to_schema(graph, pipeline)
-    tiles = store_map_tiles(pipeline.world_map.points(), config.handover, ChunkStore(out / "chunks"))
+    polygons = mapping.polygons()
+    graph = mapping.scene_graph(polygons, mine_id=bag.parent.name if bag.name == "bag" else bag.name)
+    scene_graph, inspection_polygons = to_schema(graph, mapping)
+    tiles = store_map_tiles(mapping.world_map.points(), config.handover, ChunkStore(out / "chunks"))
     bundle = make_bundle(1, config.mission_id, config.robot_id, time.time_ns(), scene_graph, inspection_polygons, tiles, config.handover)
-    stats = write_outputs(out, pipeline, bundle, polygons)
+    stats = write_outputs(out, mapping, bundle, polygons)
     stats.update({
         "segmenter": getattr(segmenter, "name", type(segmenter).__name__),
-        "input": str(bag), "frames": pipeline.frames_done, "resumed_at_frame": resumed_at, "frame_errors": errors,
+        "input": str(bag), "frames": mapping.frames_done, "resumed_at_frame": resumed_at, "frame_errors": errors,
         "sync": vars(sync) if sync is not None else None, "wall_s": time.perf_counter() - t_start,
     })
     (out / "stats.json").write_text(json.dumps(stats, indent=1))
@@ -142,15 +142,15 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     return stats
 
 
-def write_outputs(out: Path, pipeline: Mapping, bundle: HandoverBundle, polygons) -> dict[str, Any]:
+def write_outputs(out: Path, mapping: Mapping, bundle: HandoverBundle, polygons) -> dict[str, Any]:
     from explorer.pcd import write_pcd
 
     blob = codec.encode(bundle, mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=bundle.bundle_version, stamp_ns=bundle.created_ns)
     (out / "handover.msgpack").write_bytes(blob)
     (out / "handover.json").write_text(bundle.model_dump_json(indent=1))
-    world = pipeline.world_map.points()
+    world = mapping.world_map.points()
     map_bytes = write_pcd(out / "map.pcd", {"x": world[:, 0], "y": world[:, 1], "z": world[:, 2]})
-    boxes = list(pipeline.deposit_map.iter_boxes())
+    boxes = list(mapping.deposit_map.iter_boxes())
     if boxes:
         pts = np.concatenate([b.points for b in boxes])
         conf = np.concatenate([b.confidence for b in boxes]).astype(np.float32)
@@ -160,20 +160,20 @@ def write_outputs(out: Path, pipeline: Mapping, bundle: HandoverBundle, polygons
         pts, conf, label, deposit = np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32)
     write_pcd(out / "semantic_map.pcd", {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "confidence": conf, "label": label, "deposit": deposit})
     np.savez(
-        out / "fig5.npz", confidence=pipeline.confidence_table(), polygon_area=np.array([p.area for p in polygons]),
+        out / "fig5.npz", confidence=mapping.confidence_table(), polygon_area=np.array([p.area for p in polygons]),
         deposit_points=np.array([p.n_points / max(p.inlier_ratio, 1e-12) for p in polygons]), inlier_ratio=np.array([p.inlier_ratio for p in polygons]),
-        **{f"trace_{k}": v for k, v in pipeline.trace.as_arrays().items()},
+        **{f"trace_{k}": v for k, v in mapping.trace.as_arrays().items()},
     )
-    per_frame = {stage: {"mean_ms": 1e3 * float(np.mean(v)), "median_ms": 1e3 * float(np.median(v)), "n": len(v)} for stage, v in pipeline.stage_seconds.items()}
+    per_frame = {stage: {"mean_ms": 1e3 * float(np.mean(v)), "median_ms": 1e3 * float(np.median(v)), "n": len(v)} for stage, v in mapping.stage_seconds.items()}
     graph_bytes = len(codec.encode(bundle.model_copy(update={"tiles": []}), mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=0, stamp_ns=0))
     return {
         "stage_time": per_frame,
-        "counts": {"boxes": len(boxes), "polygons": len(polygons), "areas": len(bundle.scene_graph.areas), "map_points": len(world), "map_tiles": len(bundle.tiles), "raw_mineral_points": pipeline.raw_mineral_points},
+        "counts": {"boxes": len(boxes), "polygons": len(polygons), "areas": len(bundle.scene_graph.areas), "map_points": len(world), "map_tiles": len(bundle.tiles), "raw_mineral_points": mapping.raw_mineral_points},
         "bytes": {
-            "raw_semantic_cloud": pipeline.raw_semantic_bytes, "raw_mineral_points": pipeline.raw_mineral_bytes,
+            "raw_semantic_cloud": mapping.raw_semantic_bytes, "raw_mineral_points": mapping.raw_mineral_bytes,
             "bundle": len(blob), "bundle_without_tiles": graph_bytes, "map_pcd": map_bytes,
             "map_tiles": sum(t.n_bytes for t in bundle.tiles), "map_raw_float32": 12 * len(world),
-            "raw_over_bundle": pipeline.raw_semantic_bytes / max(graph_bytes, 1),
-            "mineral_over_bundle": pipeline.raw_mineral_bytes / max(graph_bytes, 1),
+            "raw_over_bundle": mapping.raw_semantic_bytes / max(graph_bytes, 1),
+            "mineral_over_bundle": mapping.raw_mineral_bytes / max(graph_bytes, 1),
         },
     }
