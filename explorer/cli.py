@@ -291,6 +291,7 @@ def serve(
     input: Annotated[Path, typer.Option("--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False)],
     rate: Annotated[float, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as possible")] = 1.0,
     exit_when_acked: Annotated[str | None, typer.Option("--exit-when-acked", help="stop once this Inspector id holds the last bundle")] = None,
+    timeout: Annotated[float, typer.Option("--timeout", help="give up (exit 1) after this many seconds")] = 3600.0,
     config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None,
 ) -> None:
     """All three Explorer processes (handover, map, perceive), each its own OS process and Zenoh
@@ -299,4 +300,4 @@ def serve(
 
     _logging()
     cfg = _node_config(config, set_, endpoint, state, mission)
-    raise typer.Exit(serve_all(cfg, input, rate, config, set_ or [], exit_when_acked))
+    raise typer.Exit(serve_all(cfg, input, rate, config, set_ or [], exit_when_acked, timeout))

@@ -41,7 +41,8 @@ def _start_listen(endpoint: str, out: Path) -> subprocess.Popen:
 
 def _serve(recording: Path, endpoint: str, state: Path) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", "0", "--endpoint", endpoint,
-           "--state", str(state), "--mission", "m-test", "--exit-when-acked", "inspector-1", "--set", "nodes.publish_every_frames=10"]
+           "--state", str(state), "--mission", "m-test", "--exit-when-acked", "inspector-1", "--set", "nodes.publish_every_frames=10",
+           "--timeout", "200"]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 

@@ -53,15 +53,17 @@ class MapNode:
         self.checkpoint = self.state_dir / "checkpoint.npz"
         self.digest = config_digest(config)
         self.last_stamp = -1
+        # Graph versions keep counting across restarts, so the handover node's view stays monotonic.
+        self.graph_version = 0
+        self.published_at_frame = -1
         restored = load_checkpoint(self.checkpoint, self.mapping, self.digest)
         if restored is not None:
             self.last_stamp = int(restored.get("last_stamp_ns", -1))
+            self.graph_version = int(restored.get("graph_version", 0))
             log.info("map restored from %s: %d scans, %d boxes", self.checkpoint, self.mapping.frames_done, len(self.mapping.deposit_map))
         self.inbox: queue.Queue = queue.Queue()
         self._clouds: dict[int, AugmentedCloud] = {}
         self._odoms: dict[int, Odometry] = {}
-        self.published_at_frame = -1
-        self.graph_version = 0
 
     def on_cloud(self, sample) -> None:
         decoded = decode_counted(sample.payload.to_bytes(), AugmentedCloud, self.stats)
@@ -134,9 +136,9 @@ class MapNode:
                 self.last_stamp = scan.stamp_ns
                 last_scan = time.monotonic()
                 if self.mapping.frames_done % every == 0:
-                    save_checkpoint(self.checkpoint, self.mapping, self.digest, {"last_stamp_ns": self.last_stamp})
+                    save_checkpoint(self.checkpoint, self.mapping, self.digest, {"last_stamp_ns": self.last_stamp, "graph_version": self.graph_version})
                 if self.mapping.frames_done - max(self.published_at_frame, 0) >= cfg.publish_every_frames:
                     self.publish(map_pub, graph_pub)
-            save_checkpoint(self.checkpoint, self.mapping, self.digest, {"last_stamp_ns": self.last_stamp})
+            save_checkpoint(self.checkpoint, self.mapping, self.digest, {"last_stamp_ns": self.last_stamp, "graph_version": self.graph_version})
             for declaration in (*subs, graph_pub, map_pub):
                 declaration.undeclare()

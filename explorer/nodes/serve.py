@@ -52,6 +52,7 @@ def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | No
             procs["perceive"] = subprocess.Popen(_node_cmd("perceive", config_file, overrides, cfg, "--input", str(bag), "--rate", str(rate)))
             deadline = time.monotonic() + timeout_s
             done = False
+            mapper = handover = None
             while not stopping["now"] and time.monotonic() < deadline:
                 time.sleep(0.5)
                 dead = [n for n, p in procs.items() if p.poll() not in (None, 0) or (n != "perceive" and p.poll() is not None)]
@@ -64,7 +65,7 @@ def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | No
                 if not done:
                     mapper, handover = _stats(session, keys, robot, "map"), _stats(session, keys, robot, "handover")
                     done = bool(mapper and handover and mapper["frames"] > 0 and mapper["published_at_frame"] == mapper["frames"]
-                                and handover["graph_seq"] == mapper["graph_version"] and handover["bundle_version"] > 0)
+                                and handover["graph_seq"] >= mapper["graph_version"] and handover["bundle_version"] > 0)
                     if done:
                         log.info("replay done: %d scans, bundle v%d out", mapper["frames"], handover["bundle_version"])
                         if exit_when_acked is None:
@@ -77,7 +78,8 @@ def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | No
                         break
             else:
                 if not stopping["now"]:
-                    log.error("timed out after %.0f s", timeout_s)
+                    alive = [n for n, p in procs.items() if p.poll() is None]
+                    log.error("timed out after %.0f s: done=%s, running %s, map %s, handover %s", timeout_s, done, alive, mapper, handover)
                     code = 1
     finally:
         for name in ("perceive", "map", "handover"):
