@@ -18,6 +18,19 @@ from explorer.transport import Keys, open_session
 log = logging.getLogger(__name__)
 
 
+def _die_with_parent() -> None:
+    """In the child before exec: get SIGTERM when serve dies, even by SIGKILL (Linux prctl), so
+    no node outlives its supervisor."""
+    import ctypes
+
+    PR_SET_PDEATHSIG = 1
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def _spawn(cmd: list[str]) -> subprocess.Popen:
+    return subprocess.Popen(cmd, preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+
+
 def _stats(session, keys: Keys, robot: str, node: str) -> dict | None:
     replies = list(session.get(keys.stats(robot, node), timeout=2.0))
     for reply in replies:
@@ -46,10 +59,10 @@ def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | No
     keys, robot = Keys(cfg.mission_id), cfg.robot_id
     code = 0
     try:
-        procs["handover"] = subprocess.Popen(_node_cmd("handover", config_file, overrides, cfg))
+        procs["handover"] = _spawn(_node_cmd("handover", config_file, overrides, cfg))
         with open_session(mode="client", connect=[cfg.nodes.endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
-            procs["map"] = subprocess.Popen(_node_cmd("map", config_file, overrides, cfg))
-            procs["perceive"] = subprocess.Popen(_node_cmd("perceive", config_file, overrides, cfg, "--input", str(bag), "--rate", str(rate)))
+            procs["map"] = _spawn(_node_cmd("map", config_file, overrides, cfg))
+            procs["perceive"] = _spawn(_node_cmd("perceive", config_file, overrides, cfg, "--input", str(bag), "--rate", str(rate)))
             deadline = time.monotonic() + timeout_s
             done = False
             mapper = handover = None
