@@ -124,19 +124,19 @@ def cloud_xyz(msg) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     return pts[keep], inten, keep
 
 
+def _rigid(q, t) -> np.ndarray:
+    """Quaternion message (x, y, z, w) + vector message (x, y, z) -> (4, 4) float64."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    T[:3, 3] = [t.x, t.y, t.z]
+    return T
+
+
 def transform_matrix(tf) -> np.ndarray:
     """geometry_msgs/Transform -> (4, 4) float64."""
-    T = np.eye(4)
-    q = tf.rotation
-    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
-    return T
+    return _rigid(tf.rotation, tf.translation)
 
 
 def pose_matrix(pose) -> np.ndarray:
     """geometry_msgs/Pose -> (4, 4) float64."""
-    T = np.eye(4)
-    q = pose.orientation
-    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    T[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
-    return T
+    return _rigid(pose.orientation, pose.position)
