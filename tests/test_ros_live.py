@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from ports import free_port
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
@@ -93,7 +94,9 @@ def test_perceive_consumes_live_ros_messages_from_zenoh(recording, tmp_path):
             publishers = {}
             for topic, raw in messages:
                 key = topic.lstrip("/")
-                publishers.setdefault(key, session.declare_publisher(key))
+                # A bridge forwards reliable ROS topics with blocking congestion control; the
+                # default (drop) lost ~8 of 183 samples when CI's two cores were busy.
+                publishers.setdefault(key, session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK))
                 publishers[key].put(raw)
                 time.sleep(0.003)
             n_scans = sum(1 for t, _ in messages if t == "/lidar/points")
