@@ -146,6 +146,11 @@ class NodesConfig(StageConfig):
     publish_every_frames: int = Field(50, ge=1, description="the map node publishes graph + map after this many new scans")
     idle_flush_s: float = Field(2.0, gt=0.0, description="... or when no scan came for this long and something changed")
     map_voxel_m: float = Field(0.05, gt=0.0, description="voxel of the accumulated map handed to the Inspector")
+    scan_cache_frames: int = Field(
+        60, ge=0, description="perceive keeps its last scans (cloud + odom) for a restarted map node to recover; "
+        "cover track.checkpoint_every_frames plus the scans of a restart (~2 MB per 65k-point scan; 0 = none)",
+    )
+    replay_linger_s: float = Field(120.0, ge=0.0, description="after a replay, perceive keeps its cache up until the map node saw the last scan, at most this long")
     ros_keys: dict[str, str] = Field(
         default_factory=lambda: {"camera_info": "camera/camera_info", "tf_static": "tf_static", "odom": "odom", "image": "camera/image_raw", "cloud": "lidar/points"},
         description="live input: role -> Zenoh key carrying that ROS 2 topic's CDR messages (zenoh-bridge-ros2dds names; add labels for simulated ground truth)",

@@ -35,6 +35,17 @@ class PipelineError(ValueError):
     """A frame the pipeline cannot use (missing pose or extrinsic, wrong image size, ...)."""
 
 
+def check_transform(T: np.ndarray, what: str, tol: float = 1e-6) -> None:
+    """Raise PipelineError unless T is a finite (4, 4) rigid transform (orthonormal rotation,
+    determinant +1, last row 0 0 0 1)."""
+    T = np.asarray(T)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise PipelineError(f"{what} must be a finite (4, 4) transform, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=tol) or not np.allclose(R.T @ R, np.eye(3), atol=tol) or np.linalg.det(R) < 0:
+        raise PipelineError(f"{what} is not a rigid transform")
+
+
 @dataclass
 class VoxelMap:
     """The accumulated point-cloud map: one point per occupied world voxel (its first hit's
@@ -48,11 +59,22 @@ class VoxelMap:
 
     OFFSET = 1 << 20
 
-    def add(self, points_world: np.ndarray) -> None:
-        idx = np.floor(points_world / self.voxel_m).astype(np.int64) + self.OFFSET
-        if idx.size and (idx.min() < 0 or idx.max() >= 2 * self.OFFSET):
+    def voxel_keys(self, points_world: np.ndarray) -> np.ndarray:
+        """(N, 3) finite world points -> their unique packed voxel keys; PipelineError (and no
+        change to the map) for a non-finite point or one outside the representable range."""
+        scaled = np.floor(np.asarray(points_world, np.float64) / self.voxel_m)
+        if not np.all(np.isfinite(scaled)):
+            raise PipelineError("map point is NaN or inf")
+        if scaled.size and (scaled.min() < -self.OFFSET or scaled.max() >= self.OFFSET):
             raise PipelineError(f"map point beyond +-{self.OFFSET * self.voxel_m:.0f} m of the origin")
-        self._pending.append(np.unique((idx[:, 0] << 42) | (idx[:, 1] << 21) | idx[:, 2]))
+        idx = scaled.astype(np.int64) + self.OFFSET
+        return np.unique((idx[:, 0] << 42) | (idx[:, 1] << 21) | idx[:, 2])
+
+    def add(self, points_world: np.ndarray) -> None:
+        self.add_keys(self.voxel_keys(points_world))
+
+    def add_keys(self, keys: np.ndarray) -> None:
+        self._pending.append(keys)
         if len(self._pending) >= 16:
             self._compact()
 
@@ -126,10 +148,16 @@ class Perception:
         """One paired frame. Raises PipelineError for a frame it cannot use."""
         if frame.T_world_lidar is None:
             raise PipelineError(f"frame {index}: no odometry pose at the scan's stamp")
+        check_transform(frame.T_world_lidar, f"frame {index}: T_world_lidar")
+        if frame.T_camera_lidar is None:
+            raise PipelineError(f"frame {index}: no camera-LiDAR extrinsic (T_camera_lidar)")
+        check_transform(frame.T_camera_lidar, f"frame {index}: T_camera_lidar")
         cam = frame.image.camera
         if frame.image.image.shape != (cam.height, cam.width, 3) or frame.image.image.dtype != np.uint8:
             raise PipelineError(f"frame {index}: image {frame.image.image.shape} {frame.image.image.dtype} contradicts the calibration {cam.height}x{cam.width}x3 uint8")
         points = np.asarray(frame.cloud.points, dtype=np.float32)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise PipelineError(f"frame {index}: LiDAR points must be (N, 3), got {points.shape}")
         points = points[np.all(np.isfinite(points), axis=1)]  # dropouts may come as NaN
         t = {}
         t0 = time.perf_counter()
@@ -189,11 +217,33 @@ class Mapping:
         """The part of it labelled as mineral (the paper's Fig. 5b 'raw mineral points')."""
         return self.raw_mineral_points * AUGMENTED_CLOUD_DTYPE.itemsize
 
+    def check_scan(self, scan: PerceivedScan) -> np.ndarray:
+        """Validate a scan before anything of it enters the persistent map; returns its world
+        voxel keys. Raises PipelineError naming the fault (the map is untouched)."""
+        cloud = scan.cloud
+        if not isinstance(cloud, np.ndarray) or cloud.dtype != AUGMENTED_CLOUD_DTYPE or cloud.ndim != 1:
+            raise PipelineError(f"scan {scan.index}: cloud must be a 1-D AUGMENTED_CLOUD_DTYPE array")
+        if np.shape(scan.in_image) != cloud.shape:
+            raise PipelineError(f"scan {scan.index}: in_image has {np.shape(scan.in_image)} entries for {cloud.shape} points")
+        check_transform(scan.T_world_lidar, f"scan {scan.index}: T_world_lidar")
+        xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1)
+        bad = int(np.count_nonzero(~np.all(np.isfinite(xyz), axis=1)))
+        if bad:
+            raise PipelineError(f"scan {scan.index}: {bad} of {len(cloud)} points are NaN or inf")
+        if not np.all(np.isfinite(cloud["c"])) or np.any(cloud["c"] < 0) or np.any(cloud["c"] > 1):
+            raise PipelineError(f"scan {scan.index}: confidence outside [0, 1]")
+        if len(cloud) and (cloud["L"].min() < 0 or cloud["L"].max() > len(self.prompts)):
+            raise PipelineError(f"scan {scan.index}: labels must be in 0..{len(self.prompts)} (one per prompt), got {cloud['L'].min()}..{cloud['L'].max()}")
+        if len(cloud) and cloud["S"].min() < 0:
+            raise PipelineError(f"scan {scan.index}: negative instance id")
+        return self.world_map.voxel_keys(transform_points(scan.T_world_lidar, xyz))
+
     def integrate(self, scan: PerceivedScan) -> None:
+        """Add one scan. Raises PipelineError (map unchanged) for a scan that fails check_scan."""
+        keys = self.check_scan(scan)
         t0 = time.perf_counter()
         self.deposit_map.add_cloud(scan.cloud, scan.T_world_lidar, scan.stamp_ns)
-        xyz = np.stack([scan.cloud["x"], scan.cloud["y"], scan.cloud["z"]], axis=1)
-        self.world_map.add(transform_points(scan.T_world_lidar, xyz))
+        self.world_map.add_keys(keys)
         self.stage_seconds["track"].append(time.perf_counter() - t0)
         self.raw_mineral_points += int(np.count_nonzero(scan.cloud["L"] > 0))
         self.raw_semantic_points += int(np.count_nonzero(scan.in_image))

@@ -84,12 +84,20 @@ def listen(
         if exit_after_version is not None and bundle.bundle_version >= exit_after_version:
             stop.set()
 
+    keys = Keys(mission)
     with open_session(mode="peer", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
-        receiver = InspectorReceiver(session, Keys(mission), store, inspector_id, on_complete)
+        receiver = InspectorReceiver(session, keys, store, inspector_id, on_complete)
+
+        def serve_stats(query) -> None:  # like every Explorer node: counters on <id>/stats/inspector
+            query.reply(keys.stats(inspector_id, "inspector"), json.dumps(
+                {**receiver.stats.as_dict(), "fetched": receiver.fetched, "completed_version": receiver.completed_version, "planned_versions": planned}))
+
+        stats_queryable = session.declare_queryable(keys.stats(inspector_id, "inspector"), serve_stats)
         try:
             receiver.run(stop)
             time.sleep(0.5)  # the ack of the last version leaves before the session closes
         finally:
+            stats_queryable.undeclare()
             receiver.close()
     result = {"planned_versions": planned, "fetched": receiver.fetched, **receiver.stats.as_dict()}
     (out / "inspector_stats.json").write_text(json.dumps(result, indent=1))

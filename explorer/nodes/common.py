@@ -32,7 +32,9 @@ def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats,
     """Open the node's session (router: listens on the endpoint; client: connects to it),
     declare presence and the stats queryable; yields (session, keys)."""
     endpoint = config.nodes.endpoint
-    kwargs = {"listen": [endpoint]} if mode == "router" else {"connect": [endpoint]}
+    # A client waits for its router (started later, or restarting after a crash) instead of
+    # failing: the nodes may come up in any order.
+    kwargs = {"listen": [endpoint]} if mode == "router" else {"connect": [endpoint], "extra_json5": {"connect/exit_on_failure": False, "connect/timeout_ms": -1}}
     keys = Keys(config.mission_id)
     robot = config.robot_id
     with open_session(mode=mode, **kwargs) as session:

@@ -3,7 +3,12 @@
 Subscribes to `.../cloud` and `.../odom`, pairs them by stamp, integrates each scan once (a
 scan no newer than the last one integrated is a repeat, counted and skipped), checkpoints the
 whole persistent map every `track.checkpoint_every_frames` scans to `nodes.state_dir/map/` and
-restores it on start. After `nodes.publish_every_frames` new scans, or `nodes.idle_flush_s`
+restores it on start. Clouds and odometry come through advanced subscribers with history and
+heartbeat recovery: perceive caches its last `nodes.scan_cache_frames` scans, so a restarted map
+node gets back the scans after its checkpoint and those put while it was down (the cache is the
+loss bound; anything older than the cache is lost, counted as `scans_lost` from the gap in seq).
+Every scan is validated before it touches the map (`Mapping.check_scan`): a broken one is
+counted under its error and skipped, the map unchanged. After `nodes.publish_every_frames` new scans, or `nodes.idle_flush_s`
 after the last one when something changed, it puts the map (`MapCloud`) and then the scene
 graph (`SceneGraph`, polygons inside) on advanced publishers with a cache of one, so a
 restarted handover node gets the latest of both.
@@ -22,8 +27,9 @@ from scipy.spatial.transform import Rotation
 from explorer.config import MissionConfig
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
 from explorer.nodes.common import node_session
-from explorer.pipeline import Mapping, PerceivedScan, to_schema
+from explorer.pipeline import Mapping, PerceivedScan, PipelineError, to_schema
 from explorer.run import config_digest, load_checkpoint, save_checkpoint
+from explorer.track.checkpoint import write_atomic
 from explorer.transport import NodeStats, decode_counted
 from schema import codec
 from schema.messages import AugmentedCloud, MapCloud, Odometry
@@ -56,11 +62,23 @@ class MapNode:
         # Graph versions keep counting across restarts, so the handover node's view stays monotonic.
         self.graph_version = 0
         self.published_at_frame = -1
+        self.last_seq = -1  # perceive's envelope seq (its frame index) of the last scan integrated
+        self.version_file = self.state_dir / "graph_version"
         restored = load_checkpoint(self.checkpoint, self.mapping, self.digest)
         if restored is not None:
             self.last_stamp = int(restored.get("last_stamp_ns", -1))
+            self.last_seq = int(restored.get("last_seq", -1))
             self.graph_version = int(restored.get("graph_version", 0))
             log.info("map restored from %s: %d scans, %d boxes", self.checkpoint, self.mapping.frames_done, len(self.mapping.deposit_map))
+        # Versions published after the last checkpoint must not be reused (the handover node pairs
+        # a graph with the map of the same version), so the counter has its own file.
+        if self.version_file.exists():
+            try:
+                self.graph_version = max(self.graph_version, int(self.version_file.read_text()))
+            except ValueError:
+                log.warning("ignoring unreadable %s", self.version_file)
+        self.scans_lost = 0
+        self.seen_seq = -1  # newest cloud seq received, integrated or not (perceive lingers on it)
         self.inbox: queue.Queue = queue.Queue()
         self._clouds: dict[int, AugmentedCloud] = {}
         self._odoms: dict[int, Odometry] = {}
@@ -68,36 +86,68 @@ class MapNode:
     def on_cloud(self, sample) -> None:
         decoded = decode_counted(sample.payload.to_bytes(), AugmentedCloud, self.stats)
         if decoded is not None:
-            self.inbox.put(decoded.message)
+            self.inbox.put((decoded.envelope.seq, decoded.message))
 
     def on_odom(self, sample) -> None:
         decoded = decode_counted(sample.payload.to_bytes(), Odometry, self.stats)
         if decoded is not None:
-            self.inbox.put(decoded.message)
+            self.inbox.put((decoded.envelope.seq, decoded.message))
 
-    def _take(self, message) -> PerceivedScan | None:
-        """Pair by stamp; returns a scan ready to integrate, if this message completes one."""
+    def _take(self, item) -> tuple[int, PerceivedScan] | None:
+        """Pair by stamp; returns (seq, scan) ready to integrate, if this message completes one.
+        Raises PipelineError for a pair that cannot be a scan."""
+        seq, message = item
+        if isinstance(message, AugmentedCloud):
+            self.seen_seq = max(self.seen_seq, seq)
+        if message.stamp_ns <= self.last_stamp:
+            # A scan the map already holds (replayed from perceive's cache after a restart) or a
+            # stamp going backwards: never integrated twice, never out of order.
+            if isinstance(message, AugmentedCloud):
+                self.stats.count_error("stale_scan")
+            return None
         table = self._clouds if isinstance(message, AugmentedCloud) else self._odoms
-        table[message.stamp_ns] = message
+        table[message.stamp_ns] = (seq, message)
         stamp = message.stamp_ns
         if stamp in self._clouds and stamp in self._odoms:
-            cloud, odom = self._clouds.pop(stamp), self._odoms.pop(stamp)
+            (seq, cloud), (_, odom) = self._clouds.pop(stamp), self._odoms.pop(stamp)
             # Halves whose partner will never come (older than this pair) are dropped, counted.
             for t in [t for t in (*self._clouds, *self._odoms) if t < stamp]:
                 self._clouds.pop(t, None), self._odoms.pop(t, None)
                 self.stats.count_error("unpaired")
-            if stamp <= self.last_stamp:
-                self.stats.count_error("repeated_scan")
-                return None
-            return scan_from_messages(cloud, odom, self.mapping.frames_done)
+            if cloud.prompts and cloud.prompts != self.mapping.prompts:
+                raise PipelineError(f"scan at {stamp}: prompts {cloud.prompts} are not the map's {self.mapping.prompts}; labels would mean other minerals")
+            return seq, scan_from_messages(cloud, odom, self.mapping.frames_done)
         return None
 
+    def _integrate(self, seq: int, scan: PerceivedScan) -> bool:
+        try:
+            self.mapping.integrate(scan)
+        except (PipelineError, ValueError) as exc:  # checked before any change: the map is intact
+            self.stats.count_error(type(exc).__name__)
+            log.warning("scan seq %d at %d skipped: %s", seq, scan.stamp_ns, exc)
+            return False
+        if self.last_seq >= 0 and seq > self.last_seq + 1:
+            self.scans_lost += seq - self.last_seq - 1  # perceive numbers its frames; a gap never arrived
+        self.last_stamp, self.last_seq = scan.stamp_ns, seq
+        return True
+
+    def save(self) -> None:
+        save_checkpoint(self.checkpoint, self.mapping, self.digest,
+                        {"last_stamp_ns": self.last_stamp, "last_seq": self.last_seq, "graph_version": self.graph_version})
+
     def publish(self, map_pub, graph_pub) -> None:
-        polygons = self.mapping.polygons()
-        graph = self.mapping.scene_graph(polygons, mine_id=self.config.mission_id)
-        scene_graph, _ = to_schema(graph, self.mapping)
+        try:
+            polygons = self.mapping.polygons()
+            graph = self.mapping.scene_graph(polygons, mine_id=self.config.mission_id)
+            scene_graph, _ = to_schema(graph, self.mapping)
+        except ValueError as exc:  # Model or Plan refusing this map: keep mapping, retry later
+            self.stats.count_error(f"publish_{type(exc).__name__}")
+            log.exception("no graph from %d scans: %s", self.mapping.frames_done, exc)
+            self.published_at_frame = self.mapping.frames_done
+            return
         map_msg = MapCloud(stamp_ns=time.time_ns(), voxel_m=self.config.nodes.map_voxel_m, frames=self.mapping.frames_done, xyz=self.mapping.world_map.points())
         self.graph_version += 1
+        write_atomic(self.version_file, str(self.graph_version).encode())
         for pub, message in ((map_pub, map_msg), (graph_pub, scene_graph)):
             blob = codec.encode(message, mission_id=self.config.mission_id, sender=self.config.robot_id, seq=self.graph_version, stamp_ns=time.time_ns())
             pub.put(blob)
@@ -112,13 +162,18 @@ class MapNode:
         cfg = self.config.nodes
         every = self.config.track.checkpoint_every_frames
         extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version,  # noqa: E731
-                         "published_at_frame": self.published_at_frame}
+                         "published_at_frame": self.published_at_frame, "last_seq": self.last_seq, "last_stamp_ns": self.last_stamp,
+                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "map_points": len(self.mapping.world_map.keys)}
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
             cache = ze.CacheConfig(max_samples=1)
             map_pub = ze.declare_advanced_publisher(session, keys.map(robot), cache=cache, publisher_detection=True)
             graph_pub = ze.declare_advanced_publisher(session, keys.scene_graph(robot), cache=cache, publisher_detection=True)
-            subs = [session.declare_subscriber(keys.cloud(robot), self.on_cloud), session.declare_subscriber(keys.odometry(robot), self.on_odom)]
+            n = max(1, cfg.scan_cache_frames)
+            history = ze.HistoryConfig(detect_late_publishers=True, max_samples=n)
+            recovery = ze.RecoveryConfig(heartbeat=True)
+            subs = [ze.declare_advanced_subscriber(session, key, callback, history=history, recovery=recovery)
+                    for key, callback in ((keys.cloud(robot), self.on_cloud), (keys.odometry(robot), self.on_odom))]
             last_scan = time.monotonic()
             if self.mapping.frames_done:
                 self.publish(map_pub, graph_pub)  # a restarted mapper re-announces what it holds
@@ -129,16 +184,19 @@ class MapNode:
                     if self.mapping.frames_done > max(self.published_at_frame, 0) and time.monotonic() - last_scan > cfg.idle_flush_s:
                         self.publish(map_pub, graph_pub)
                     continue
-                scan = self._take(message)
-                if scan is None:
+                try:
+                    taken = self._take(message)
+                except (PipelineError, ValueError) as exc:
+                    self.stats.count_error(type(exc).__name__)
+                    log.warning("%s", exc)
                     continue
-                self.mapping.integrate(scan)
-                self.last_stamp = scan.stamp_ns
+                if taken is None or not self._integrate(*taken):
+                    continue
                 last_scan = time.monotonic()
                 if self.mapping.frames_done % every == 0:
-                    save_checkpoint(self.checkpoint, self.mapping, self.digest, {"last_stamp_ns": self.last_stamp, "graph_version": self.graph_version})
+                    self.save()
                 if self.mapping.frames_done - max(self.published_at_frame, 0) >= cfg.publish_every_frames:
                     self.publish(map_pub, graph_pub)
-            save_checkpoint(self.checkpoint, self.mapping, self.digest, {"last_stamp_ns": self.last_stamp, "graph_version": self.graph_version})
+            self.save()
             for declaration in (*subs, graph_pub, map_pub):
                 declaration.undeclare()

@@ -96,6 +96,34 @@ def _live_frames(config: MissionConfig, session, keys, stats: NodeStats, stop: t
             stats.errors[reason] = n
 
 
+def _scan_publisher(session, key: str, cache_frames: int, congestion):
+    """A publisher of scans; with a cache, an advanced one: a map node that restarts (or
+    misses samples while its router is away) recovers the last `cache_frames` scans from it
+    (heartbeat miss detection, history), so a crash loses none that the cache still holds."""
+    if cache_frames <= 0:
+        return session.declare_publisher(key, congestion_control=congestion)
+    import zenoh.ext as ze
+
+    return ze.declare_advanced_publisher(
+        session, key, congestion_control=congestion, cache=ze.CacheConfig(max_samples=cache_frames),
+        sample_miss_detection=ze.MissDetectionConfig(heartbeat=0.5), publisher_detection=True,
+    )
+
+
+def _linger_until_mapped(session, keys, robot: str, last_seq: int, timeout_s: float, stop: threading.Event) -> None:
+    """After a replay, keep the scan cache alive until the map node has seen the last scan: a
+    map node restarting now still recovers the end of the recording from it."""
+    import json
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not stop.is_set():
+        for reply in session.get(keys.stats(robot, "map"), timeout=2.0):
+            if reply.ok is not None and json.loads(reply.ok.payload.to_bytes()).get("seen_seq", -1) >= last_seq:
+                return
+        stop.wait(0.5)
+    log.warning("the map node had not seen scan %d after %.0f s; its cache goes with this process", last_seq, timeout_s)
+
+
 def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.Event, wait_s: float = 60.0, truth: Path | None = None) -> NodeStats:
     """Replay `bag_input`, or with None consume live ROS 2 messages from Zenoh until stopped."""
     import zenoh
@@ -113,9 +141,9 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         if not wait_for_node(session, keys, robot, "map", wait_s, stop):
             raise RuntimeError(f"no map node for {robot} after {wait_s:.0f} s")
         block = zenoh.CongestionControl.BLOCK  # on the robot itself a scan is never dropped for speed
-        cloud_pub = session.declare_publisher(keys.cloud(robot), congestion_control=block)
-        odom_pub = session.declare_publisher(keys.odometry(robot), congestion_control=block)
+        cloud_pub, odom_pub = (_scan_publisher(session, key, config.nodes.scan_cache_frames, block) for key in (keys.cloud(robot), keys.odometry(robot)))
         frames = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
+        last_sent = -1
         for index, frame in enumerate(frames):
             if stop.is_set():
                 break
@@ -130,8 +158,11 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
                 blob = codec.encode(message, mission_id=config.mission_id, sender=robot, seq=index, stamp_ns=time.time_ns())
                 pub.put(blob)
                 stats.count_out(len(blob))
+            last_sent = index
         log.info("input %s done: %d frames sent", bag or "live", stats.sent // 2)
         time.sleep(0.5)  # let the last samples leave before the session closes
+        if last_sent >= 0 and config.nodes.scan_cache_frames > 0:
+            _linger_until_mapped(session, keys, robot, last_sent, config.nodes.replay_linger_s, stop)
         for pub in (cloud_pub, odom_pub):
             pub.undeclare()
     return stats

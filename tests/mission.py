@@ -1,0 +1,160 @@
+"""A real mission for the fault tests: the three Explorer nodes (handover router, map,
+perceive) and an Inspector, each its own OS process and Zenoh session, started one by one (not
+through `explorer serve`, which stops everything when a node dies) so a test can SIGKILL any of
+them and start it again on the same state. Counters come from the nodes' stats queryables."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from explorer.handover.bundle import content_digest
+from explorer.transport import Keys, open_session
+from schema import codec
+from schema.messages import HandoverBundle
+
+ROOT = Path(__file__).parents[1]
+MISSION = "m-test"
+ROBOT = "explorer-1"
+INSPECTOR = "inspector-1"
+# Deterministic Model (numpy RANSAC) so two missions over the same scans give the same bundle.
+OVERRIDES = ["model.ransac_backend=numpy", "track.checkpoint_every_frames=5", "nodes.publish_every_frames=10", "nodes.idle_flush_s=1.5"]
+
+
+@dataclass
+class Mission:
+    recording: Path
+    root: Path
+    endpoint: str
+    rate: float = 0.5
+    overrides: list[str] = field(default_factory=list)
+    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    events: list[dict] = field(default_factory=list)  # what the test did, when (logged in the report)
+
+    def __post_init__(self) -> None:
+        self.state, self.out = self.root / "state", self.root / "inspector"
+        self.keys = Keys(MISSION)
+        self.t0 = time.monotonic()
+        self._session = None
+
+    # -- processes ------------------------------------------------------------------------
+    def cmd(self, node: str) -> list[str]:
+        if node == "inspector":
+            return [sys.executable, "-m", "inspector_stub", "listen", "--connect", self.endpoint, "--mission", MISSION, "--out", str(self.out), "--id", INSPECTOR]
+        cmd = [sys.executable, "-m", "explorer", "node", node, "--endpoint", self.endpoint, "--state", str(self.state), "--mission", MISSION]
+        for item in OVERRIDES + self.overrides:
+            cmd += ["--set", item]
+        if node == "perceive":
+            cmd += ["--input", str(self.recording), "--rate", str(self.rate)]
+        return cmd
+
+    def start(self, node: str) -> None:
+        self.root.mkdir(parents=True, exist_ok=True)
+        log = (self.root / f"{node}.log").open("a")  # a file: a full pipe nobody reads would block the node
+        self.procs[node] = subprocess.Popen(self.cmd(node), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        self.event("start", node)
+
+    def kill(self, node: str) -> None:
+        proc = self.procs[node]
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        self.event("SIGKILL", node)
+
+    def event(self, what: str, node: str, **extra) -> None:
+        self.events.append({"t": round(time.monotonic() - self.t0, 2), "what": what, "node": node, **extra})
+
+    def log(self, node: str) -> str:
+        path = self.root / f"{node}.log"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def start_all(self) -> None:
+        """In dependency order: the router first, the Inspector before the map exists."""
+        self.start("handover")
+        self.start("inspector")
+        self.start("map")
+        self.start("perceive")
+
+    def stop_all(self) -> None:
+        for node in ("perceive", "map", "inspector", "handover"):
+            proc = self.procs.get(node)
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    # -- observation -------------------------------------------------------------------------
+    @property
+    def session(self):
+        if self._session is None:
+            self._session = open_session(mode="client", connect=[self.endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1})
+        return self._session
+
+    def stats(self, node: str) -> dict | None:
+        robot = INSPECTOR if node == "inspector" else ROBOT
+        try:
+            replies = list(self.session.get(self.keys.stats(robot, node), timeout=2.0))
+        except Exception:  # the router may be down right now
+            return None
+        for reply in replies:
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        return None
+
+    def wait_for(self, predicate, timeout: float, what: str, poll_s: float = 0.2):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            value = predicate()
+            if value:
+                return value
+            for name, proc in self.procs.items():
+                if proc.poll() not in (None, 0):
+                    raise AssertionError(f"{name} exited with {proc.returncode} while waiting for {what}:\n{self.log(name)[-3000:]}")
+            time.sleep(poll_s)
+        raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}; events {self.events}\n"
+                             + "\n".join(f"--- {n}\n{self.log(n)[-1500:]}" for n in self.procs))
+
+    def frames(self) -> int:
+        mapper = self.stats("map")
+        return mapper["frames"] if mapper else -1
+
+    def wait_done(self, timeout: float = 120.0) -> dict:
+        """Until perceive has replayed everything, the map node has published its last graph,
+        the handover node has cut a bundle from it and the Inspector has acknowledged that."""
+        def done():
+            if self.procs["perceive"].poll() is None:
+                return None
+            mapper, handover = self.stats("map"), self.stats("handover")
+            if not (mapper and handover and mapper["frames"] > 0 and mapper["published_at_frame"] == mapper["frames"]):
+                return None
+            if handover["graph_seq"] < mapper["graph_version"] or handover["bundle_version"] == 0:
+                return None
+            if handover["acked"].get(INSPECTOR) != handover["bundle_version"]:
+                return None
+            return {"map": mapper, "handover": handover, "inspector": self.stats("inspector"), "seconds": round(time.monotonic() - self.t0, 1)}
+
+        return self.wait_for(done, timeout, "the end of the mission", poll_s=0.5)
+
+    def bundle(self) -> HandoverBundle:
+        return codec.decode_as((self.state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
+
+    def inspector_view(self) -> dict:
+        """The version the Inspector last planned and the tiles it assembled it from."""
+        doc = json.loads((self.out / "bundle.json").read_text())
+        return {"bundle_version": doc["bundle_version"], "tiles": [(t["tile_key"], t["content_hash"]) for t in doc["tiles"]]}
+
+
+def digest(bundle: HandoverBundle) -> str:
+    return content_digest(bundle.scene_graph, bundle.polygons, bundle.tiles)

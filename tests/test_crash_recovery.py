@@ -1,0 +1,122 @@
+"""Crash recovery during a real mission over Zenoh (tests/mission.py: handover router, map,
+perceive and an Inspector, separate processes): one node is SIGKILLed at a seeded random moment
+while perceive is replaying, started again on the same state after a seeded random pause, and
+the mission must end with the same bundle (content digest: scene graph, polygons, tile hashes)
+as an undisturbed run, held and acknowledged by the Inspector.
+
+The map node checkpoints every 5 scans; perceive caches its last `nodes.scan_cache_frames`
+scans, so the restarted map node recovers those after its checkpoint and those put while it was
+down: nothing is lost. Without the cache (`scan_cache_frames=0`) the loss is explicit: the scans
+after the last checkpoint plus those put during the outage, counted by the map node from the gap
+in perceive's frame numbers.
+
+Figures (times, kill moments, scans lost) are printed and, with FAULT_FIGURES=path, appended
+there as JSON lines (docs/reliability.md)."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import time
+
+import pytest
+from mission import Mission, digest
+from ports import free_port
+from sim_helpers import short_config
+
+from explorer.handover.chunk_store import ChunkStore
+from explorer.sim.run import simulate
+
+pytestmark = pytest.mark.slow
+SEED = 20261213
+
+
+def report(name: str, figures: dict) -> None:
+    line = json.dumps({"test": name, **figures})
+    print(line)
+    if os.environ.get("FAULT_FIGURES"):
+        with open(os.environ["FAULT_FIGURES"], "a") as f:
+            f.write(line + "\n")
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "mine"
+    simulate(short_config(duration_s=3.0, seed=5), out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def undisturbed(recording, tmp_path_factory):
+    mission = Mission(recording, tmp_path_factory.mktemp("undisturbed"), f"tcp/127.0.0.1:{free_port()}")
+    try:
+        mission.start_all()
+        end = mission.wait_done()
+    finally:
+        mission.stop_all()
+    bundle = mission.bundle()
+    report("undisturbed", {"seconds": end["seconds"], "frames": end["map"]["frames"], "bundle_version": bundle.bundle_version,
+                           "tiles": len(bundle.tiles), "polygons": len(bundle.polygons)})
+    return {"digest": digest(bundle), "frames": end["map"]["frames"], "seconds": end["seconds"], "tiles": {t.content_hash for t in bundle.tiles}}
+
+
+def _kill_and_restart(mission: Mission, node: str, rng: random.Random) -> dict:
+    """SIGKILL `node` once the map holds a random number of scans, restart it after a random pause."""
+    at_frame, pause_s = rng.randint(6, 16), round(rng.uniform(1.0, 2.5), 2)
+    if node == "inspector":  # mid-transfer: once it holds some chunks of a first version
+        chunks = mission.out / "chunks"
+        mission.wait_for(lambda: mission.frames() >= at_frame and chunks.exists() and len(ChunkStore(chunks)) > 0, 60, "inspector chunks")
+    else:
+        mission.wait_for(lambda: mission.frames() >= at_frame, 60, f"{at_frame} scans in the map")
+    before = mission.stats("map") or {}
+    mission.kill(node)
+    killed_at = time.monotonic()
+    time.sleep(pause_s)
+    mission.start(node)
+    return {"node": node, "at_frame": at_frame, "map_frames_at_kill": before.get("frames"), "pause_s": pause_s, "killed_at": killed_at}
+
+
+@pytest.mark.parametrize("node", ["map", "handover", "inspector"])
+def test_sigkill_and_restart_mid_mission_ends_with_the_undisturbed_bundle(node, recording, undisturbed, tmp_path):
+    rng = random.Random(f"{SEED}-{node}")
+    mission = Mission(recording, tmp_path, f"tcp/127.0.0.1:{free_port()}")
+    try:
+        mission.start_all()
+        kill = _kill_and_restart(mission, node, rng)
+        end = mission.wait_done()
+        recovered_s = round(time.monotonic() - kill.pop("killed_at"), 1)
+    finally:
+        mission.stop_all()
+    bundle = mission.bundle()
+    figures = {**kill, "seed": f"{SEED}-{node}", "mission_s": end["seconds"], "undisturbed_s": undisturbed["seconds"], "kill_to_acked_s": recovered_s,
+               "frames": end["map"]["frames"], "scans_lost": end["map"]["scans_lost"], "map_errors": end["map"]["errors"],
+               "bundle_version": bundle.bundle_version, "inspector_fetched": end["inspector"]["fetched"], "events": mission.events}
+    report(f"sigkill_{node}", figures)
+    assert end["map"]["frames"] == undisturbed["frames"] and end["map"]["scans_lost"] == 0, figures
+    assert digest(bundle) == undisturbed["digest"], f"the bundle differs from the undisturbed run's: {figures}"
+    view = mission.inspector_view()
+    assert view["bundle_version"] == bundle.bundle_version
+    assert view["tiles"] == [(t.tile_key, t.content_hash) for t in bundle.tiles]
+    assert set(ChunkStore(mission.out / "chunks").list()) >= undisturbed["tiles"]
+
+
+def test_without_the_scan_cache_a_map_kill_loses_its_checkpoint_interval_and_the_outage(recording, undisturbed, tmp_path):
+    """The loss bound made explicit: scans after the last checkpoint and those put while the map
+    node was down are gone; the map node counts them, and keeps everything else."""
+    rng = random.Random(f"{SEED}-nocache")
+    mission = Mission(recording, tmp_path, f"tcp/127.0.0.1:{free_port()}", overrides=["nodes.scan_cache_frames=0"])
+    try:
+        mission.start_all()
+        kill = _kill_and_restart(mission, "map", rng)
+        end = mission.wait_done()
+    finally:
+        mission.stop_all()
+    kill.pop("killed_at")
+    frames, lost = end["map"]["frames"], end["map"]["scans_lost"]
+    # frames_done counts scans integrated; the lost ones never were.
+    checkpoint_every, scans_per_s = 5, 10 * mission.rate
+    bound = checkpoint_every + int(kill["pause_s"] * scans_per_s) + 8  # + the restart's start-up (imports, session)
+    report("sigkill_map_without_cache", {**kill, "frames": frames, "scans_lost": lost, "undisturbed_frames": undisturbed["frames"], "loss_bound": bound})
+    assert 0 < lost <= bound
+    assert frames + lost == undisturbed["frames"]
