@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import time
 
 import pytest
@@ -102,10 +103,11 @@ def test_sigkill_and_restart_mid_mission_ends_with_the_undisturbed_bundle(node, 
 
 
 def test_without_the_scan_cache_a_map_kill_loses_its_checkpoint_interval_and_the_outage(recording, undisturbed, tmp_path):
-    """The loss bound made explicit: scans after the last checkpoint and those put while the map
-    node was down are gone; the map node counts them, and keeps everything else."""
+    """The loss bound made explicit: the scans after the last checkpoint and those put while the
+    map node was down are gone, the rest is kept, and the map node counts the gap. A slower
+    replay, so the restarted node is back before the recording ends and sees the gap."""
     rng = random.Random(f"{SEED}-nocache")
-    mission = Mission(recording, tmp_path, f"tcp/127.0.0.1:{free_port()}", overrides=["nodes.scan_cache_frames=0"])
+    mission = Mission(recording, tmp_path, f"tcp/127.0.0.1:{free_port()}", rate=0.25, overrides=["nodes.scan_cache_frames=0"])
     try:
         mission.start_all()
         kill = _kill_and_restart(mission, "map", rng)
@@ -113,10 +115,13 @@ def test_without_the_scan_cache_a_map_kill_loses_its_checkpoint_interval_and_the
     finally:
         mission.stop_all()
     kill.pop("killed_at")
+    restored = int(re.search(r"map restored from .*: (\d+) scans", mission.log("map")).group(1))
     frames, lost = end["map"]["frames"], end["map"]["scans_lost"]
-    # frames_done counts scans integrated; the lost ones never were.
-    checkpoint_every, scans_per_s = 5, 10 * mission.rate
-    bound = checkpoint_every + int(kill["pause_s"] * scans_per_s) + 8  # + the restart's start-up (imports, session)
-    report("sigkill_map_without_cache", {**kill, "frames": frames, "scans_lost": lost, "undisturbed_frames": undisturbed["frames"], "loss_bound": bound})
-    assert 0 < lost <= bound
-    assert frames + lost == undisturbed["frames"]
+    figures = {**kill, "restored_frames": restored, "frames": frames, "scans_lost": lost, "undisturbed_frames": undisturbed["frames"]}
+    report("sigkill_map_without_cache", figures)
+    checkpoint_every = 5
+    # What the map held at the kill and lost: less than one checkpoint interval (+1: a scan
+    # may land between reading the stats and the kill).
+    assert restored % checkpoint_every == 0 and kill["map_frames_at_kill"] - restored <= checkpoint_every, figures
+    # Everything else arrived; what did not is counted.
+    assert lost > 0 and frames + lost == undisturbed["frames"], figures

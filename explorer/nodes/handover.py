@@ -100,9 +100,10 @@ class HandoverNode:
                          "graph_seq": self.graph_seq, "acked": {k: a.bundle_version for k, a in self.service.acks.items()} if self.service else {}}
         with node_session(self.config, "handover", "router", self.stats, extra) as (session, keys):
             history = ze.HistoryConfig(detect_late_publishers=True, max_samples=1)
+            recovery = ze.RecoveryConfig(heartbeat=True)  # a missed map or graph is fetched from the map node's cache
             subs = [
-                ze.declare_advanced_subscriber(session, keys.map(robot), self.on_map, history=history),
-                ze.declare_advanced_subscriber(session, keys.scene_graph(robot), self.on_graph, history=history),
+                ze.declare_advanced_subscriber(session, keys.map(robot), self.on_map, history=history, recovery=recovery),
+                ze.declare_advanced_subscriber(session, keys.scene_graph(robot), self.on_graph, history=history, recovery=recovery),
             ]
             with HandoverService(session, keys, self.store, robot, stats=self.stats) as service:
                 self.service = service

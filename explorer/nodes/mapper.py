@@ -157,6 +157,7 @@ class MapNode:
                  self.graph_version, len(scene_graph.deposits), len(scene_graph.areas), len(map_msg.xyz), self.mapping.frames_done)
 
     def run(self, stop: threading.Event) -> None:
+        import zenoh
         import zenoh.ext as ze
 
         cfg = self.config.nodes
@@ -166,9 +167,13 @@ class MapNode:
                          "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "map_points": len(self.mapping.world_map.keys)}
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
-            cache = ze.CacheConfig(max_samples=1)
-            map_pub = ze.declare_advanced_publisher(session, keys.map(robot), cache=cache, publisher_detection=True)
-            graph_pub = ze.declare_advanced_publisher(session, keys.scene_graph(robot), cache=cache, publisher_detection=True)
+            # BLOCK: a multi-megabyte map put with the default DROP is lost when the link's queue
+            # is full (perceive shares the router), and nothing would re-send it. Heartbeats let a
+            # handover node that still misses one recover it from the cache.
+            declare = lambda key: ze.declare_advanced_publisher(  # noqa: E731
+                session, key, cache=ze.CacheConfig(max_samples=1), publisher_detection=True,
+                congestion_control=zenoh.CongestionControl.BLOCK, sample_miss_detection=ze.MissDetectionConfig(heartbeat=1.0))
+            map_pub, graph_pub = declare(keys.map(robot)), declare(keys.scene_graph(robot))
             n = max(1, cfg.scan_cache_frames)
             history = ze.HistoryConfig(detect_late_publishers=True, max_samples=n)
             recovery = ze.RecoveryConfig(heartbeat=True)
