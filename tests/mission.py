@@ -34,6 +34,8 @@ class Mission:
     endpoint: str
     rate: float = 0.5
     overrides: list[str] = field(default_factory=list)
+    wrap: dict[str, list[str]] = field(default_factory=dict)  # node -> command prefix (e.g. ip netns exec NS)
+    observer: list[str] | None = None  # prefix to run the stats observer (tests/mission_observer.py) with
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     events: list[dict] = field(default_factory=list)  # what the test did, when (logged in the report)
 
@@ -42,6 +44,8 @@ class Mission:
         self.keys = Keys(MISSION)
         self.t0 = time.monotonic()
         self._session = None
+        self._observer: subprocess.Popen | None = None
+        self._observed: dict[str, dict | None] = {}
 
     # -- processes ------------------------------------------------------------------------
     def cmd(self, node: str) -> list[str]:
@@ -57,7 +61,7 @@ class Mission:
     def start(self, node: str) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
         log = (self.root / f"{node}.log").open("a")  # a file: a full pipe nobody reads would block the node
-        self.procs[node] = subprocess.Popen(self.cmd(node), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        self.procs[node] = subprocess.Popen(self.wrap.get(node, []) + self.cmd(node), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
         self.event("start", node)
 
     def kill(self, node: str) -> None:
@@ -94,6 +98,10 @@ class Mission:
         if self._session is not None:
             self._session.close()
             self._session = None
+        if self._observer is not None:
+            self._observer.kill()
+            self._observer.wait()
+            self._observer = None
 
     # -- observation -------------------------------------------------------------------------
     @property
@@ -102,7 +110,28 @@ class Mission:
             self._session = open_session(mode="client", connect=[self.endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1})
         return self._session
 
+    def _observe(self) -> None:
+        """Where the test's own session cannot reach the endpoint (another network namespace),
+        a small process there polls the stats and prints them, one JSON line per round."""
+        import threading
+
+        cmd = [*self.observer, sys.executable, str(Path(__file__).with_name("mission_observer.py")), self.endpoint]
+        self._observer = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+
+        def read(stream) -> None:
+            for line in stream:
+                self._observed = json.loads(line)
+
+        threading.Thread(target=read, args=(self._observer.stdout,), daemon=True).start()
+
     def stats(self, node: str) -> dict | None:
+        if self.observer is not None:
+            if self._observer is None:
+                self._observe()
+            return self._observed.get(node)
+        return self.query_stats(node)
+
+    def query_stats(self, node: str) -> dict | None:
         robot = INSPECTOR if node == "inspector" else ROBOT
         try:
             replies = list(self.session.get(self.keys.stats(robot, node), timeout=2.0))
@@ -134,18 +163,27 @@ class Mission:
         """Until perceive has replayed everything, the map node has published its last graph,
         the handover node has cut a bundle from it and the Inspector has acknowledged that."""
         def done():
-            if self.procs["perceive"].poll() is None:
+            explored = self.explorer_done()
+            if explored is None:
                 return None
-            mapper, handover = self.stats("map"), self.stats("handover")
-            if not (mapper and handover and mapper["frames"] > 0 and mapper["published_at_frame"] == mapper["frames"]):
-                return None
-            if handover["graph_seq"] < mapper["graph_version"] or handover["bundle_version"] == 0:
-                return None
+            mapper, handover = explored
             if handover["acked"].get(INSPECTOR) != handover["bundle_version"]:
                 return None
             return {"map": mapper, "handover": handover, "inspector": self.stats("inspector"), "seconds": round(time.monotonic() - self.t0, 1)}
 
         return self.wait_for(done, timeout, "the end of the mission", poll_s=0.5)
+
+    def explorer_done(self) -> tuple[dict, dict] | None:
+        """(map stats, handover stats) once the replay is over, the map node has published its
+        last graph and the handover node has cut a bundle from it; else None."""
+        if self.procs["perceive"].poll() is None:
+            return None
+        mapper, handover = self.stats("map"), self.stats("handover")
+        if not (mapper and handover and mapper["frames"] > 0 and mapper["published_at_frame"] == mapper["frames"]):
+            return None
+        if handover["graph_seq"] < mapper["graph_version"] or handover["bundle_version"] == 0:
+            return None
+        return mapper, handover
 
     def bundle(self) -> HandoverBundle:
         return codec.decode_as((self.state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
