@@ -15,6 +15,8 @@ import logging
 import threading
 import time
 
+import numpy as np
+
 from explorer.config import MissionConfig
 from explorer.handover.bundle import content_digest, make_bundle, store_map_tiles
 from explorer.handover.chunk_store import ChunkStore
@@ -57,6 +59,11 @@ class HandoverNode:
 
     def on_map(self, sample) -> None:
         decoded = decode_counted(sample.payload.to_bytes(), MapCloud, self.stats)
+        if decoded is not None and not np.all(np.isfinite(decoded.message.xyz)):
+            # The schema admits NaN in a map; a tile cannot hold one. Keep the last good map.
+            self.stats.count_error("non_finite_map")
+            log.warning("dropped map seq %d: NaN or inf points", decoded.envelope.seq)
+            return
         if decoded is not None:
             with self._lock:
                 self._map = decoded.message  # type: ignore[assignment]
