@@ -56,6 +56,7 @@ class HandoverNode:
         self.service: HandoverService | None = None
         self.graph_seq = 0  # envelope seq (= the map node's graph version) of the last graph used
         self._lock = threading.Lock()
+        self._reported_lost: set[str] = set()
 
     def on_map(self, sample) -> None:
         decoded = decode_counted(sample.payload.to_bytes(), MapCloud, self.stats)
@@ -99,6 +100,31 @@ class HandoverNode:
         self.latest, self.digest = bundle, digest
         return bundle, seq
 
+    def repair_chunks(self) -> int:
+        """Chunks of the latest bundle the store lost (a corrupt file is removed when it is read)
+        are re-encoded from the map they were cut from: tiles are a pure function of the map,
+        so the hashes come out the same. Returns how many came back; counts what stays lost."""
+        if self.latest is None:
+            return 0
+        missing = self.store.missing([t.content_hash for t in self.latest.tiles])
+        if not missing:
+            return 0
+        with self._lock:
+            map_msg = self._map if self._map_seq == self.graph_seq else None
+        if map_msg is not None:
+            store_map_tiles(map_msg.xyz, self.config.handover, self.store)
+        back = len(missing) - len(self.store.missing(missing))
+        for _ in range(back):
+            self.stats.count_error("chunk_repaired")
+        lost = set(self.store.missing(missing)) - self._reported_lost
+        if lost:
+            self._reported_lost |= lost
+            self.stats.count_error("chunk_lost")
+            log.error("bundle v%d: %d chunks lost from the store and not re-creatable", self.latest.bundle_version, len(missing) - back)
+        if back:
+            log.warning("bundle v%d: re-created %d lost chunks", self.latest.bundle_version, back)
+        return back
+
     def run(self, stop: threading.Event) -> None:
         import zenoh.ext as ze
 
@@ -116,7 +142,11 @@ class HandoverNode:
                 self.service = service
                 if self.latest is not None:
                     service.publish(self.latest)
+                next_repair = time.monotonic()
                 while not stop.is_set():
+                    if time.monotonic() >= next_repair:
+                        next_repair = time.monotonic() + 2.0
+                        self.repair_chunks()
                     if not self._changed.wait(0.2):
                         continue
                     self._changed.clear()
