@@ -39,6 +39,8 @@ class CameraModel:
 
     def __post_init__(self) -> None:
         K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
+        if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f"K must be finite with positive focal lengths, got {K.ravel().tolist()}")
         if self.distortion_model not in _N_COEFFS:
             raise ValueError(f"unsupported distortion model {self.distortion_model!r}; use one of {sorted(_N_COEFFS)}")
         d = np.asarray(self.distortion, dtype=np.float64).ravel()
