@@ -62,9 +62,9 @@ def undisturbed(recording, tmp_path_factory):
     return {"digest": digest(bundle), "frames": end["map"]["frames"], "seconds": end["seconds"], "tiles": {t.content_hash for t in bundle.tiles}}
 
 
-def _kill_and_restart(mission: Mission, node: str, rng: random.Random) -> dict:
+def _kill_and_restart(mission: Mission, node: str, rng: random.Random, frames: tuple[int, int] = (6, 16)) -> dict:
     """SIGKILL `node` once the map holds a random number of scans, restart it after a random pause."""
-    at_frame, pause_s = rng.randint(6, 16), round(rng.uniform(1.0, 2.5), 2)
+    at_frame, pause_s = rng.randint(*frames), round(rng.uniform(1.0, 2.5), 2)
     if node == "inspector":  # mid-transfer: once it holds some chunks of a first version
         chunks = mission.out / "chunks"
         mission.wait_for(lambda: mission.frames() >= at_frame and chunks.exists() and len(ChunkStore(chunks)) > 0, 60, "inspector chunks")
@@ -110,7 +110,7 @@ def test_without_the_scan_cache_a_map_kill_loses_its_checkpoint_interval_and_the
     mission = Mission(recording, tmp_path, f"tcp/127.0.0.1:{free_port()}", rate=0.25, overrides=["nodes.scan_cache_frames=0"])
     try:
         mission.start_all()
-        kill = _kill_and_restart(mission, "map", rng)
+        kill = _kill_and_restart(mission, "map", rng, frames=(6, 10))  # early: the restarted node must see scans after its gap
         end = mission.wait_done()
     finally:
         mission.stop_all()

@@ -182,8 +182,6 @@ def _feed(node: MapNode, *items) -> int:
 def test_map_node_counts_and_skips_hostile_scans(config, node):
     assert _feed(node, *_pair(config, 1_000, 0)) == 1
     before = snapshot(node.mapping)
-    points = wall(x=6.0)
-    points[0] = np.nan
     bad_xyz = _pair(config, 2_000, 1)[1][1].xyz.copy()
     bad_xyz[0] = np.nan
     # Timestamps going backwards, a repeat, NaN points, labels beyond the prompts, other prompts.
