@@ -179,7 +179,7 @@ class Mission:
         if self.procs["perceive"].poll() is None:
             return None
         mapper, handover = self.stats("map"), self.stats("handover")
-        if not (mapper and handover and mapper["frames"] > 0 and mapper["published_at_frame"] == mapper["frames"]):
+        if not (mapper and handover and mapper["frames"] > 0 and mapper["published_at_frame"] == mapper["frames"] and not mapper["pending"]):
             return None
         if handover["graph_seq"] < mapper["graph_version"] or handover["bundle_version"] == 0:
             return None

@@ -19,10 +19,13 @@ import json
 import os
 import random
 import re
+import signal
+import subprocess
+import sys
 import time
 
 import pytest
-from mission import Mission, digest
+from mission import INSPECTOR, MISSION, OVERRIDES, ROOT, Mission, digest
 from ports import free_port
 from sim_helpers import short_config
 
@@ -125,3 +128,33 @@ def test_without_the_scan_cache_a_map_kill_loses_its_checkpoint_interval_and_the
     assert restored % checkpoint_every == 0 and kill["map_frames_at_kill"] - restored <= checkpoint_every, figures
     # Everything else arrived; what did not is counted.
     assert lost > 0 and frames + lost == undisturbed["frames"], figures
+
+
+def test_serve_restarts_a_killed_node_and_the_mission_ends_with_the_undisturbed_bundle(recording, undisturbed, tmp_path):
+    """`explorer serve` supervises its nodes: the map node SIGKILLed under it is started again
+    on its state, and serve still exits 0 once the Inspector holds the last bundle."""
+    import psutil
+
+    rng = random.Random(f"{SEED}-serve")
+    mission = Mission(recording, tmp_path, f"tcp/127.0.0.1:{free_port()}")
+    cmd = [sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", str(mission.rate), "--endpoint", mission.endpoint,
+           "--state", str(mission.state), "--mission", MISSION, "--exit-when-acked", INSPECTOR, "--timeout", "200"]
+    for item in OVERRIDES:
+        cmd += ["--set", item]
+    try:
+        mission.start("inspector")
+        log = (tmp_path / "serve.log").open("w")
+        mission.procs["serve"] = serve = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        at_frame = rng.randint(6, 16)
+        mission.wait_for(lambda: mission.frames() >= at_frame, 90, f"{at_frame} scans in the map")
+        (child,) = [p for p in psutil.Process(serve.pid).children() if "map" in p.cmdline()[4:6]]
+        child.send_signal(signal.SIGKILL)
+        mission.event("SIGKILL", "map", at_frame=at_frame)
+        assert serve.wait(timeout=200) == 0, mission.log("serve")[-4000:]
+    finally:
+        mission.stop_all()
+    assert "map exited with -9: starting it again" in mission.log("serve")
+    bundle = mission.bundle()
+    report("serve_restarts_map", {"at_frame": at_frame, "bundle_version": bundle.bundle_version, "events": mission.events})
+    assert digest(bundle) == undisturbed["digest"]
+    assert mission.inspector_view()["tiles"] == [(t.tile_key, t.content_hash) for t in bundle.tiles]

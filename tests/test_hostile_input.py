@@ -166,17 +166,10 @@ def _pair(config, stamp_ns: int, seq: int, x: float = 5.0, **cloud_updates):
     return (seq, odom), (seq, cloud.model_copy(update=cloud_updates))
 
 
-def _feed(node: MapNode, *items) -> int:
-    integrated = 0
-    for item in items:
-        try:
-            taken = node._take(item)
-        except PipelineError as exc:
-            node.stats.count_error(type(exc).__name__)
-            continue
-        if taken is not None and node._integrate(*taken):
-            integrated += 1
-    return integrated
+def _feed(node: MapNode, *items, now: float = 0.0) -> int:
+    """Offer messages at one moment; then whatever waits on a gap goes in (its wait is over)."""
+    integrated = sum(node.offer(item, now=now) for item in items)
+    return integrated + node.drain(now=now + node.config.nodes.gap_wait_s + 1)
 
 
 def test_map_node_counts_and_skips_hostile_scans(config, node):
@@ -191,18 +184,32 @@ def test_map_node_counts_and_skips_hostile_scans(config, node):
     assert _feed(node, *_pair(config, 4_000, 5, prompts=["gold"])) == 0
     assert_unchanged(before, node.mapping)
     assert node.stats.errors == {"stale_scan": 2, "PipelineError": 3}
-    assert node.last_seq == 0 and node.scans_lost == 0
+    assert node.last_seq == 5, "refused scans are processed (counted as errors), not a gap to wait for"
     assert _feed(node, *_pair(config, 5_000, 6, x=7.0)) == 1
-    assert node.mapping.frames_done == 2
-    assert node.scans_lost == 5, "seqs 1..5 never made it into the map"
+    assert node.mapping.frames_done == 2 and node.scans_lost == 0
 
 
 def test_halves_that_never_pair_are_counted(config, node):
     odom, _ = _pair(config, 1_000, 0)
     _, cloud = _pair(config, 2_000, 1)
+    assert _feed(node, odom, cloud, now=0.0) == 0
     later_odom, later_cloud = _pair(config, 3_000, 2)
-    assert _feed(node, odom, cloud, later_odom, later_cloud) == 1
+    assert _feed(node, later_odom, later_cloud, now=node.unpaired_s + 1) == 1
     assert node.stats.errors == {"unpaired": 2}
+
+
+def test_scans_are_integrated_in_perceive_order_across_a_gap(config, node):
+    """After a restart, live scans can arrive before the recovered ones: they wait for the gap
+    to fill (up to nodes.gap_wait_s), so the map sees every scan, in order."""
+    first, second, third, fourth = (_pair(config, 1_000 * (i + 1), i, x=5.0 + i) for i in range(4))
+    assert _feed(node, *first) == 1
+    assert sum(node.offer(item, now=1.0) for item in (*fourth, *third)) == 0  # seq 3, then 2: 1 is missing
+    assert sum(node.offer(item, now=2.0) for item in second) == 3  # the gap fills: 1, 2, 3 in order
+    assert node.last_seq == 3 and node.scans_lost == 0 and node.stats.errors == {}
+    # A gap that never fills: after the wait the node goes on and counts the loss.
+    assert sum(node.offer(item, now=3.0) for item in _pair(config, 9_000, 8, x=9.0)) == 0
+    assert node.drain(now=3.0 + config.nodes.gap_wait_s + 0.1) == 1
+    assert node.scans_lost == 4 and node.mapping.frames_done == 5
 
 
 def test_checkpoint_records_where_the_map_stands(config, node, tmp_path):

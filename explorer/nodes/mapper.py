@@ -20,6 +20,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -80,8 +81,10 @@ class MapNode:
         self.scans_lost = 0
         self.seen_seq = -1  # newest cloud seq received, integrated or not (perceive lingers on it)
         self.inbox: queue.Queue = queue.Queue()
-        self._clouds: dict[int, AugmentedCloud] = {}
-        self._odoms: dict[int, Odometry] = {}
+        self._clouds: dict[int, tuple[float, int, AugmentedCloud]] = {}  # stamp -> (arrival, seq, message)
+        self._odoms: dict[int, tuple[float, int, Odometry]] = {}
+        self._ready: dict[int, tuple[float, AugmentedCloud, Odometry]] = {}  # seq -> paired scan
+        self.unpaired_s = max(5.0, 2 * config.nodes.gap_wait_s)
 
     def on_cloud(self, sample) -> None:
         decoded = decode_counted(sample.payload.to_bytes(), AugmentedCloud, self.stats)
@@ -93,42 +96,77 @@ class MapNode:
         if decoded is not None:
             self.inbox.put((decoded.envelope.seq, decoded.message))
 
-    def _take(self, item) -> tuple[int, PerceivedScan] | None:
-        """Pair by stamp; returns (seq, scan) ready to integrate, if this message completes one.
-        Raises PipelineError for a pair that cannot be a scan."""
+    def offer(self, item: tuple[int, AugmentedCloud | Odometry], now: float | None = None, after: Callable[[], None] | None = None) -> int:
+        """One decoded (seq, cloud or odometry) message in; integrates what is ready, in
+        perceive's order, calling `after()` after each scan. Returns how many were integrated."""
+        now = time.monotonic() if now is None else now
+        self._take(item, now)
+        return self.drain(now, after)
+
+    def _take(self, item, now: float) -> None:
+        """Pair clouds and odometry by stamp into the ready buffer (keyed by perceive's seq)."""
         seq, message = item
-        if isinstance(message, AugmentedCloud):
+        is_cloud = isinstance(message, AugmentedCloud)
+        if is_cloud:
             self.seen_seq = max(self.seen_seq, seq)
         if message.stamp_ns <= self.last_stamp:
             # A scan the map already holds (replayed from perceive's cache after a restart) or a
             # stamp going backwards: never integrated twice, never out of order.
-            if isinstance(message, AugmentedCloud):
+            if is_cloud:
                 self.stats.count_error("stale_scan")
-            return None
-        table = self._clouds if isinstance(message, AugmentedCloud) else self._odoms
-        table[message.stamp_ns] = (seq, message)
+                if seq > self.last_seq and self.last_seq >= 0:
+                    self.last_seq = seq  # seen and refused: not a gap to wait for
+            return
+        table = self._clouds if is_cloud else self._odoms
+        table[message.stamp_ns] = (now, seq, message)
         stamp = message.stamp_ns
         if stamp in self._clouds and stamp in self._odoms:
-            (seq, cloud), (_, odom) = self._clouds.pop(stamp), self._odoms.pop(stamp)
-            # Halves whose partner will never come (older than this pair) are dropped, counted.
-            for t in [t for t in (*self._clouds, *self._odoms) if t < stamp]:
-                self._clouds.pop(t, None), self._odoms.pop(t, None)
+            (arrived, seq, cloud), (_, _, odom) = self._clouds.pop(stamp), self._odoms.pop(stamp)
+            self._ready[seq] = (arrived, cloud, odom)
+        # Halves whose partner did not come in time are dropped, counted. Not "older than the
+        # last pair": after a restart, recovered scans arrive after newer live ones.
+        for table in (self._clouds, self._odoms):
+            for t in [t for t, (arrived, _, _) in table.items() if now - arrived > self.unpaired_s]:
+                del table[t]
                 self.stats.count_error("unpaired")
-            if cloud.prompts and cloud.prompts != self.mapping.prompts:
-                raise PipelineError(f"scan at {stamp}: prompts {cloud.prompts} are not the map's {self.mapping.prompts}; labels would mean other minerals")
-            return seq, scan_from_messages(cloud, odom, self.mapping.frames_done)
-        return None
 
-    def _integrate(self, seq: int, scan: PerceivedScan) -> bool:
+    def drain(self, now: float | None = None, after: Callable[[], None] | None = None) -> int:
+        """Integrate ready scans in seq order. A gap in perceive's numbering waits up to
+        `nodes.gap_wait_s` for the missing scans (recovered from perceive's cache after a
+        restart, or by heartbeat recovery), then goes on without them and counts them lost."""
+        now = time.monotonic() if now is None else now
+        integrated = 0
+        while self._ready:
+            seq = min(self._ready)
+            arrived, cloud, odom = self._ready[seq]
+            if self.last_seq >= 0 and seq > self.last_seq + 1 and now - arrived < self.config.nodes.gap_wait_s:
+                break
+            del self._ready[seq]
+            if self._integrate(seq, cloud, odom):
+                integrated += 1
+                if after is not None:
+                    after()
+        return integrated
+
+    def _integrate(self, seq: int, cloud: AugmentedCloud, odom: Odometry) -> bool:
+        if seq <= self.last_seq:
+            self.last_seq = seq - 1  # perceive restarted: it numbers from 0 again
+        gap = seq - self.last_seq - 1 if self.last_seq >= 0 else 0
+        self.last_seq = seq
+        if cloud.stamp_ns <= self.last_stamp:  # came after the gap wait let newer scans in
+            self.stats.count_error("stale_scan")
+            return False
         try:
+            if cloud.prompts and cloud.prompts != self.mapping.prompts:
+                raise PipelineError(f"scan at {cloud.stamp_ns}: prompts {cloud.prompts} are not the map's {self.mapping.prompts}; labels would mean other minerals")
+            scan = scan_from_messages(cloud, odom, self.mapping.frames_done)
             self.mapping.integrate(scan)
         except (PipelineError, ValueError) as exc:  # checked before any change: the map is intact
             self.stats.count_error(type(exc).__name__)
-            log.warning("scan seq %d at %d skipped: %s", seq, scan.stamp_ns, exc)
+            log.warning("scan seq %d at %d skipped: %s", seq, cloud.stamp_ns, exc)
             return False
-        if self.last_seq >= 0 and seq > self.last_seq + 1:
-            self.scans_lost += seq - self.last_seq - 1  # perceive numbers its frames; a gap never arrived
-        self.last_stamp, self.last_seq = scan.stamp_ns, seq
+        self.scans_lost += gap  # perceive numbers its frames; these never arrived
+        self.last_stamp = scan.stamp_ns
         return True
 
     def save(self) -> None:
@@ -164,7 +202,7 @@ class MapNode:
         every = self.config.track.checkpoint_every_frames
         extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version,  # noqa: E731
                          "published_at_frame": self.published_at_frame, "last_seq": self.last_seq, "last_stamp_ns": self.last_stamp,
-                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "map_points": len(self.mapping.world_map.keys)}
+                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map.keys)}
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
             # BLOCK: a multi-megabyte map put with the default DROP is lost when the link's queue
@@ -180,28 +218,26 @@ class MapNode:
             subs = [ze.declare_advanced_subscriber(session, key, callback, history=history, recovery=recovery)
                     for key, callback in ((keys.cloud(robot), self.on_cloud), (keys.odometry(robot), self.on_odom))]
             last_scan = time.monotonic()
+
+            def after_scan() -> None:
+                nonlocal last_scan
+                last_scan = time.monotonic()
+                if self.mapping.frames_done % every == 0:
+                    self.save()
+                if self.mapping.frames_done - max(self.published_at_frame, 0) >= cfg.publish_every_frames:
+                    self.publish(map_pub, graph_pub)
+
             if self.mapping.frames_done:
                 self.publish(map_pub, graph_pub)  # a restarted mapper re-announces what it holds
             while not stop.is_set():
                 try:
                     message = self.inbox.get(timeout=0.2)
                 except queue.Empty:
+                    self.drain(after=after_scan)  # a gap that waited long enough
                     if self.mapping.frames_done > max(self.published_at_frame, 0) and time.monotonic() - last_scan > cfg.idle_flush_s:
                         self.publish(map_pub, graph_pub)
                     continue
-                try:
-                    taken = self._take(message)
-                except (PipelineError, ValueError) as exc:
-                    self.stats.count_error(type(exc).__name__)
-                    log.warning("%s", exc)
-                    continue
-                if taken is None or not self._integrate(*taken):
-                    continue
-                last_scan = time.monotonic()
-                if self.mapping.frames_done % every == 0:
-                    self.save()
-                if self.mapping.frames_done - max(self.published_at_frame, 0) >= cfg.publish_every_frames:
-                    self.publish(map_pub, graph_pub)
+                self.offer(message, after=after_scan)
             self.save()
             for declaration in (*subs, graph_pub, map_pub):
                 declaration.undeclare()

@@ -110,15 +110,20 @@ def _scan_publisher(session, key: str, cache_frames: int, congestion):
     )
 
 
-def _linger_until_mapped(session, keys, robot: str, last_seq: int, timeout_s: float, stop: threading.Event) -> None:
-    """After a replay, keep the scan cache alive until the map node has seen the last scan: a
-    map node restarting now still recovers the end of the recording from it."""
+def _linger_until_mapped(session, keys, robot: str, last_seq: int, last_stamp_ns: int, timeout_s: float, stop: threading.Event) -> None:
+    """After a replay, keep the scan cache alive until the map node has dealt with the last
+    scan (integrated it, or refused it, with nothing waiting on a gap): a map node restarting
+    now still recovers the end of the recording from the cache. Seeing the last scan is not
+    enough: the recovered ones before it may still be on their way."""
     import json
 
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not stop.is_set():
         for reply in session.get(keys.stats(robot, "map"), timeout=2.0):
-            if reply.ok is not None and json.loads(reply.ok.payload.to_bytes()).get("seen_seq", -1) >= last_seq:
+            if reply.ok is None:
+                continue
+            s = json.loads(reply.ok.payload.to_bytes())
+            if s.get("last_stamp_ns", -1) >= last_stamp_ns or (s.get("last_seq") == last_seq and not s.get("pending")):
                 return
         stop.wait(0.5)
     log.warning("the map node had not seen scan %d after %.0f s; its cache goes with this process", last_seq, timeout_s)
@@ -143,7 +148,7 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         block = zenoh.CongestionControl.BLOCK  # on the robot itself a scan is never dropped for speed
         cloud_pub, odom_pub = (_scan_publisher(session, key, config.nodes.scan_cache_frames, block) for key in (keys.cloud(robot), keys.odometry(robot)))
         frames = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
-        last_sent = -1
+        last_sent, last_stamp = -1, -1
         for index, frame in enumerate(frames):
             if stop.is_set():
                 break
@@ -158,11 +163,11 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
                 blob = codec.encode(message, mission_id=config.mission_id, sender=robot, seq=index, stamp_ns=time.time_ns())
                 pub.put(blob)
                 stats.count_out(len(blob))
-            last_sent = index
+            last_sent, last_stamp = index, scan.stamp_ns
         log.info("input %s done: %d frames sent", bag or "live", stats.sent // 2)
         time.sleep(0.5)  # let the last samples leave before the session closes
         if last_sent >= 0 and config.nodes.scan_cache_frames > 0:
-            _linger_until_mapped(session, keys, robot, last_sent, config.nodes.replay_linger_s, stop)
+            _linger_until_mapped(session, keys, robot, last_sent, last_stamp, config.nodes.replay_linger_s, stop)
         for pub in (cloud_pub, odom_pub):
             pub.undeclare()
     return stats

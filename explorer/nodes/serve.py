@@ -32,7 +32,11 @@ def _spawn(cmd: list[str]) -> subprocess.Popen:
 
 
 def _stats(session, keys: Keys, robot: str, node: str) -> dict | None:
-    replies = list(session.get(keys.stats(robot, node), timeout=2.0))
+    try:
+        replies = list(session.get(keys.stats(robot, node), timeout=2.0))
+    except Exception as exc:  # the router is restarting
+        log.debug("no stats from %s: %s", node, exc)
+        return None
     for reply in replies:
         if reply.ok is not None:
             return json.loads(reply.ok.payload.to_bytes())
@@ -49,36 +53,49 @@ def _node_cmd(node: str, config_file: Path | None, overrides: list[str], cfg: Mi
 
 
 def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | None, overrides: list[str],
-              exit_when_acked: str | None = None, timeout_s: float = 3600.0) -> int:
+              exit_when_acked: str | None = None, timeout_s: float = 3600.0, max_restarts: int = 3) -> int:
     """Run handover, map and perceive; after the replay, wait until the last graph is in a
-    bundle, then until `exit_when_acked` acknowledged it (if given) or Ctrl-C. Returns an exit code."""
+    bundle, then until `exit_when_acked` acknowledged it (if given) or Ctrl-C. A node that dies
+    is started again on its state (up to `max_restarts` times each; docs/reliability.md: the map
+    node resumes from its checkpoint and perceive's scan cache, the handover node from its
+    store). Returns an exit code."""
     procs: dict[str, subprocess.Popen] = {}
+    cmds: dict[str, list[str]] = {}
+    restarts = dict.fromkeys(("handover", "map", "perceive"), 0)
     stopping = {"now": False}
     signal.signal(signal.SIGINT, lambda *_: stopping.update(now=True))
     signal.signal(signal.SIGTERM, lambda *_: stopping.update(now=True))
     keys, robot = Keys(cfg.mission_id), cfg.robot_id
     code = 0
     try:
-        procs["handover"] = _spawn(_node_cmd("handover", config_file, overrides, cfg))
+        cmds["handover"] = _node_cmd("handover", config_file, overrides, cfg)
+        cmds["map"] = _node_cmd("map", config_file, overrides, cfg)
+        cmds["perceive"] = _node_cmd("perceive", config_file, overrides, cfg, "--input", str(bag), "--rate", str(rate))
+        procs["handover"] = _spawn(cmds["handover"])
         with open_session(mode="client", connect=[cfg.nodes.endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
-            procs["map"] = _spawn(_node_cmd("map", config_file, overrides, cfg))
-            procs["perceive"] = _spawn(_node_cmd("perceive", config_file, overrides, cfg, "--input", str(bag), "--rate", str(rate)))
+            procs["map"] = _spawn(cmds["map"])
+            procs["perceive"] = _spawn(cmds["perceive"])
             deadline = time.monotonic() + timeout_s
             done = False
             mapper = handover = None
             while not stopping["now"] and time.monotonic() < deadline:
                 time.sleep(0.5)
                 dead = [n for n, p in procs.items() if p.poll() not in (None, 0) or (n != "perceive" and p.poll() is not None)]
-                if dead:
-                    log.error("node(s) %s exited unexpectedly", dead)
+                if any(restarts[n] >= max_restarts for n in dead):
+                    log.error("node(s) %s exited unexpectedly, restarted %s times already", dead, {n: restarts[n] for n in dead})
                     code = 1
                     break
+                for name in dead:
+                    restarts[name] += 1
+                    log.warning("%s exited with %s: starting it again on its state (restart %d of %d)", name, procs[name].returncode, restarts[name], max_restarts)
+                    procs[name] = _spawn(cmds[name])
+                    done = False  # whatever it adds must reach a bundle again
                 if procs["perceive"].poll() is None:
                     continue
                 if not done:
                     mapper, handover = _stats(session, keys, robot, "map"), _stats(session, keys, robot, "handover")
                     done = bool(mapper and handover and mapper["frames"] > 0 and mapper["published_at_frame"] == mapper["frames"]
-                                and handover["graph_seq"] >= mapper["graph_version"] and handover["bundle_version"] > 0)
+                                and not mapper.get("pending") and handover["graph_seq"] >= mapper["graph_version"] and handover["bundle_version"] > 0)
                     if done:
                         log.info("replay done: %d scans, bundle v%d out", mapper["frames"], handover["bundle_version"])
                         if exit_when_acked is None:
