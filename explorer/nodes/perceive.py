@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +111,18 @@ def _scan_publisher(session, key: str, cache_frames: int, congestion):
     )
 
 
+# Odometry is tiny (~330 B) and a scan cannot be mapped without it: every few scans the recent
+# ones are put again (plain puts, outside the cache), so odometry that a router restart lost and
+# heartbeat recovery did not bring back (seen once in the handover-kill test: 15 of 30) still
+# arrives. The map node ignores the ones it has used (stale by stamp).
+ODOM_REPEAT_EVERY = 5
+
+
+def _repeat_odometry(session, key: str, recent: deque[bytes]) -> None:
+    for blob in list(recent)[:-1]:
+        session.put(key, blob)
+
+
 def _linger_until_mapped(session, keys, robot: str, last_seq: int, last_stamp_ns: int, timeout_s: float, stop: threading.Event) -> None:
     """After a replay, keep the scan cache alive until the map node has dealt with the last
     scan (integrated it, or refused it, with nothing waiting on a gap): a map node restarting
@@ -149,6 +162,7 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         cloud_pub, odom_pub = (_scan_publisher(session, key, config.nodes.scan_cache_frames, block) for key in (keys.cloud(robot), keys.odometry(robot)))
         frames = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
         last_sent, last_stamp = -1, -1
+        recent_odom: deque[bytes] = deque(maxlen=min(config.nodes.scan_cache_frames, 60))
         for index, frame in enumerate(frames):
             if stop.is_set():
                 break
@@ -163,10 +177,15 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
                 blob = codec.encode(message, mission_id=config.mission_id, sender=robot, seq=index, stamp_ns=time.time_ns())
                 pub.put(blob)
                 stats.count_out(len(blob))
+                if message is odom:
+                    recent_odom.append(blob)
             last_sent, last_stamp = index, scan.stamp_ns
+            if index % ODOM_REPEAT_EVERY == 0:
+                _repeat_odometry(session, keys.odometry(robot), recent_odom)
         log.info("input %s done: %d frames sent", bag or "live", stats.sent // 2)
         time.sleep(0.5)  # let the last samples leave before the session closes
         if last_sent >= 0 and config.nodes.scan_cache_frames > 0:
+            _repeat_odometry(session, keys.odometry(robot), recent_odom)
             _linger_until_mapped(session, keys, robot, last_sent, last_stamp, config.nodes.replay_linger_s, stop)
         for pub in (cloud_pub, odom_pub):
             pub.undeclare()
