@@ -301,3 +301,46 @@ def serve(
     _logging()
     cfg = _node_config(config, set_, endpoint, state, mission)
     raise typer.Exit(serve_all(cfg, input, rate, config, set_ or [], exit_when_acked, timeout))
+
+
+@app.command("demo")
+def demo(
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="run folder (default runs/<UTC timestamp>)")] = None,
+    out_root: Annotated[Path, typer.Option("--out-root", help="parent of the timestamped run folder")] = Path("runs"),
+    cache: Annotated[Path, typer.Option("--cache", help="simulated recordings, keyed by a digest of the simulator config")] = Path("runs/cache"),
+    seed: Annotated[int, typer.Option("--seed", help="simulator seed")] = 0,
+    duration: Annotated[float, typer.Option("--duration", help="simulated seconds of driving")] = 40.0,
+    segmenter: Annotated[str | None, typer.Option("--segmenter", help="oracle (default) or clipseg")] = None,
+    model: Annotated[Path | None, typer.Option("--model", help="CLIPSeg bundle folder (with --segmenter clipseg; docs/models.md)", exists=True, file_okay=False)] = None,
+    rate: Annotated[float, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as the nodes go")] = 0.0,
+    timeout: Annotated[float, typer.Option("--timeout", help="give up on the mission after this many seconds")] = 480.0,
+    keyframes: Annotated[int, typer.Option("--keyframes", help="camera keyframes with confidence heat maps in the Rerun file")] = 4,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="no progress bars")] = False,
+) -> None:
+    """The main job: simulate the default mine (cached), run the Explorer's processes and an
+    Inspector as separate processes over loopback Zenoh, hand over, plan, then score the received
+    bundle against ground truth; summary, metrics, PNGs, HTML report and a Rerun file in one folder."""
+    import json
+
+    from explorer.mainjob import MainJobError, default_sim_config, run_main_job
+
+    extra = []
+    if segmenter:
+        extra.append(f"see.segmenter={segmenter}")
+    if model:
+        extra.append(f"see.model_dir={json.dumps(str(model.resolve()))}")
+    cfg = _mission_config(config, set_, extra)
+    if cfg.see.segmenter == "clipseg" and cfg.see.model_dir is None:
+        raise typer.BadParameter("--segmenter clipseg needs --model DIR (a bundle written by `explorer model export`, docs/models.md)")
+    try:
+        result = run_main_job(cfg, default_sim_config(seed, duration), out_root=out_root, cache_dir=cache, out=out, rate=rate,
+                              timeout_s=timeout, n_keyframes=keyframes, progress=not quiet)
+    except MainJobError as exc:
+        typer.echo(f"main job failed: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    typer.echo(result.table)
+    typer.echo("\nsteps: " + ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items()))
+    typer.echo(f"outputs in {result.out}: summary.txt, summary.json, metrics.json, report/report.html (+ PNGs), mission.rrd, "
+               "inspector/ (plan, map, received bundle), explorer_state/, logs/")

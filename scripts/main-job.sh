@@ -1,21 +1,10 @@
 #!/usr/bin/env bash
-# The main job on the embedded default: simulate the procedural mine (cached), run the Explorer
-# pipeline offline with the oracle segmenter, and score it against the simulator's ground truth.
-# Everything lands in runs/<timestamp>/.
+# The main job (`make run`): `explorer demo` (explorer/mainjob.py). It simulates the embedded
+# default mine (procedural, seed 0, 40 s; cached in runs/cache/), runs the Explorer's processes
+# (`explorer serve`: handover, map, perceive) and an Inspector (`inspector listen`) as separate
+# processes with their own Zenoh sessions on loopback, hands over and plans, then scores the
+# received bundle against the ground truth. Everything lands in runs/<timestamp>/.
+# Extra arguments go to `explorer demo` (e.g. --segmenter clipseg --model DIR; --help).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-BIN=.venv/bin
-MINE=runs/cache/procedural-seed0-40s
-OUT=runs/$(date +%Y%m%d-%H%M%S)
-if [ ! -f "$MINE/ground_truth.json" ]; then
-  echo "== simulating the procedural mine (seed 0, 40 s) into $MINE"
-  rm -rf "$MINE"
-  $BIN/explorer sim --world procedural --seed 0 --duration 40 --out "$MINE"
-else
-  echo "== reusing the simulated mine in $MINE"
-fi
-echo "== explorer run (oracle segmenter: the simulator's masks degraded like CLIPSeg; see docs/models.md for the real model)"
-$BIN/explorer run --input "$MINE" --out "$OUT"
-echo "== explorer evaluate"
-$BIN/explorer evaluate --run "$OUT" --truth "$MINE/ground_truth.json"
-echo "== outputs in $OUT: handover.msgpack/.json, map.pcd, semantic_map.pcd, stats.json, metrics.json, plots/"
+exec .venv/bin/explorer demo "$@"

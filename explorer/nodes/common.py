@@ -47,7 +47,20 @@ def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats,
         finally:
             token.undeclare()
             queryable.undeclare()
-            log.info("%s down: %s", node, json.dumps(stats.as_dict()))
+            final = {**stats.as_dict(), **(extra() if extra else {})}
+            log.info("%s down: %s", node, json.dumps(final))
+            _write_final_stats(config, node, final)
+
+
+def _write_final_stats(config: MissionConfig, node: str, final: dict[str, Any]) -> None:
+    """The last counters, kept at `<state>/stats/<node>.json`: the stats queryable dies with the
+    node, and a supervisor (the main job) reports them after the processes are gone."""
+    try:
+        folder = config.nodes.state_dir / "stats"
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / f"{node}.json").write_text(json.dumps(final, indent=1))
+    except OSError as exc:  # reporting must not turn a clean stop into a crash
+        log.warning("%s: could not write final stats: %s", node, exc)
 
 
 def wait_for_node(session, keys: Keys, robot: str, node: str, timeout_s: float, stop: threading.Event) -> bool:
