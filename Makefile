@@ -4,10 +4,11 @@
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-# Debian packages: Open3D's runtime libraries; iproute2, nftables and ethtool for the link-fault harness.
-APT_PACKAGES := libusb-1.0-0 libgl1 libegl1 libgomp1 iproute2 nftables ethtool
+# Debian packages: Open3D's runtime libraries; iproute2, nftables and ethtool for the link-fault harness;
+# chromium for the headless render test of the main job's HTML report (tests/test_main_job.py).
+APT_PACKAGES := libusb-1.0-0 libgl1 libegl1 libgomp1 iproute2 nftables ethtool chromium
 
-.PHONY: setup system-deps run test test-fast schema lint clean
+.PHONY: setup system-deps run test test-fast schema config-docs lint clean
 
 setup: system-deps $(VENV)/.installed tests/node/node_modules/.installed
 
@@ -27,9 +28,10 @@ tests/node/node_modules/.installed: tests/node/package.json tests/node/package-l
 	cd tests/node && npm ci --no-audit --no-fund --loglevel=error
 	touch $@
 
-# The main job on the embedded default (procedural mine, oracle segmenter): scripts/main-job.sh.
+# The main job on the embedded default (procedural mine, oracle segmenter): scripts/main-job.sh
+# -> `explorer demo` (explorer/mainjob.py); outputs in runs/<timestamp>/. Options: make run ARGS="--help".
 run: setup
-	scripts/main-job.sh
+	scripts/main-job.sh $(ARGS)
 
 # Every suite, slow ones included (pytest exits non-zero, 5, if it collects no test).
 test: setup
@@ -41,6 +43,10 @@ test-fast: setup
 
 schema: setup
 	$(BIN)/python -m schema.generate
+
+# Regenerate docs/config.md from the pydantic configs (tests/test_config_docs.py checks it).
+config-docs: setup
+	$(BIN)/python -m explorer.config_docs
 
 lint: setup
 	$(BIN)/ruff check explorer inspector_stub schema tests bench

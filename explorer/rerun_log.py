@@ -117,6 +117,7 @@ def write_rrd(path: Path, map_xyz: np.ndarray, map_conf: np.ndarray, bundle, pla
         for prompt, c in zip(prompts, np.asarray(frame["confidence"]), strict=False):
             rec.log(f"world/camera/confidence/{prompt.translate(ENTITY_SAFE)}", rr.Image(heat_overlay(image, c)).compress(jpeg_quality=70))
 
+    rec.reset_time()  # the poses live on their own timeline, not on the camera's
     targets = sorted(plan.targets, key=lambda t: t.order)
     if targets:
         rec.log("world/inspector_tour", rr.LineStrips3D([np.array([t.position for t in targets], np.float32)], colors=[(30, 90, 220)], radii=0.02), static=True)

@@ -1,0 +1,105 @@
+"""The main job (`explorer demo`, explorer/mainjob.py) end to end on a short simulated mission:
+the Explorer's processes and an Inspector as separate processes over loopback Zenoh, then the
+received bundle scored and drawn. Checks the outputs exist and agree with each other, that the
+HTML report renders in headless Chromium with every image loaded, and that the Rerun file reads
+back with the entities the docs promise."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+from sim_helpers import short_config
+
+from explorer.config import load_config
+from explorer.mainjob import recording_key, run_main_job
+
+pytestmark = pytest.mark.slow
+CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
+IMG_CHECK = """<script>window.addEventListener('load', function () {
+  var imgs = Array.from(document.images);
+  var bad = imgs.filter(function (i) { return !(i.complete && i.naturalWidth > 0); }).map(function (i) { return i.getAttribute('src'); });
+  var d = document.createElement('div'); d.id = 'imgcheck';
+  d.textContent = 'images=' + imgs.length + ' broken=' + bad.length + ' ' + bad.join(' ');
+  document.body.appendChild(d);
+});</script>"""
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mainjob")
+    cfg = load_config(None, ["nodes.publish_every_frames=10"])
+    return run_main_job(cfg, short_config(duration_s=3.0, seed=5), cache_dir=root / "cache", out=root / "run", timeout_s=200,
+                        n_keyframes=2, progress=False)
+
+
+def test_outputs_exist_and_agree(job):
+    out = job.out
+    for name in ("summary.txt", "summary.json", "metrics.json", "config.yaml", "mission.rrd", "link_timeline.json",
+                 "report/report.html", "report/top_view.png", "report/confidence_histogram.png", "report/condensation.png",
+                 "report/polygon_area.png", "report/inlier_ratio_vs_size.png", "inspector/plan.json", "inspector/bundle.json",
+                 "inspector/map.pcd", "inspector/inspector_stats.json", "explorer_state/handover/latest_bundle.msgpack"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["received_equals_sent"]
+    assert summary["segmenter"].startswith("oracle")
+    assert set(summary["link"]["nodes"]) == {"perceive", "map", "handover"}  # every node left its final stats
+    assert summary["counts"]["scans_integrated"] > 10 and summary["counts"]["polygons"] > 0
+    assert len(summary["inspector_poses"]) == summary["counts"]["polygons"]
+    assert summary["bytes"]["raw_over_bundle"] > 100
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["overall"]["n_truth"] > 0 and metrics["overall"]["true_positives"] > 0
+    text = (out / "summary.txt").read_text()
+    for needle in ("segmenter: oracle", "deposits found vs ground truth", "raw/bundle", "link", "stand-off poses"):
+        assert needle in text
+    # the recording was cached under its digest; a second job would reuse it
+    assert (out.parent / "cache" / recording_key(short_config(duration_s=3.0, seed=5)) / "ground_truth.json").exists()
+
+
+def _render(report: Path, tmp_path: Path) -> str:
+    check = report / "imgcheck.html"
+    check.write_text((report / "report.html").read_text().replace("</body>", IMG_CHECK + "</body>"))
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+           "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path / 'chromium'}", "--virtual-time-budget=10000",
+           "--dump-dom", check.as_uri()]
+    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=120).stdout
+    found = re.search(r'<div id="imgcheck">([^<]*)</div>', dom)
+    assert found, dom[-2000:]
+    return found.group(1)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (`make setup` installs it: apt-get install chromium)")
+def test_html_report_renders_with_every_image(job, tmp_path):
+    result = _render(job.out / "report", tmp_path)
+    n = int(re.search(r"images=(\d+)", result).group(1))
+    assert n >= 5 and "broken=0" in result, result
+    # the check itself sees a missing picture
+    broken = tmp_path / "broken"
+    shutil.copytree(job.out / "report", broken)
+    (broken / "top_view.png").unlink()
+    assert "broken=1 top_view.png" in _render(broken, tmp_path)
+
+
+def test_rerun_recording_reads_back(job):
+    from explorer.rerun_log import rrd_entities
+
+    entities = rrd_entities(job.out / "mission.rrd")
+    summary = json.loads((job.out / "summary.json").read_text())
+    paths = set(entities)
+    for required in ("/world/map", "/world/scene_graph/edges", "/world/scene_graph/nodes", "/scene_graph", "/world/camera",
+                     "/world/camera/image", "/world/inspector", "/world/inspector_heading", "/world/inspector_tour"):
+        assert required in paths, sorted(paths)
+    polygons = {p for p in paths if re.fullmatch(r"/world/deposits/\d+_\d+", p)}
+    assert len(polygons) == summary["counts"]["polygons"]
+    assert all(f"{p}/normal" in paths for p in polygons)
+    assert any(p.startswith("/world/camera/confidence/") for p in paths)
+    assert any("Points3D:positions" in c for c in entities["/world/map"])
+    assert any("LineStrips3D:strips" in c for c in entities[next(iter(polygons))])
+    assert any("Arrows3D:vectors" in c for c in entities[next(iter(polygons)) + "/normal"])
+    assert any("Transform3D:translation" in c for c in entities["/world/inspector"])
+    assert "visit" in entities["/world/inspector"] and "frame" in entities["/world/camera/image"]
+    assert any("GraphEdges:edges" in c for c in entities["/scene_graph"])
