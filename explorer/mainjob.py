@@ -125,6 +125,22 @@ def _stats(session, keys, robot: str, node: str) -> dict | None:
     return None
 
 
+def _wait_for_router(endpoint: str, serve: subprocess.Popen, log_path: Path, timeout_s: float) -> None:
+    """Until the handover node's router accepts TCP on `endpoint`: a client session that retries
+    forever would otherwise hang here if serve died before its router came up."""
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if serve.poll() is not None:
+            raise MainJobError(f"explorer serve exited with {serve.returncode} before its router came up:\n{_tail(log_path)}")
+        try:
+            with socket.create_connection((host, int(port)), timeout=1.0):
+                return
+        except OSError:
+            time.sleep(0.2)
+    raise MainJobError(f"no router on {endpoint} after {timeout_s:.0f} s:\n{_tail(log_path)}")
+
+
 def _stop(proc: subprocess.Popen | None, timeout_s: float = 30.0) -> None:
     if proc is None or proc.poll() is not None:
         return
@@ -173,6 +189,7 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
         # Files, not pipes: nobody reads a pipe while the mission runs, and a full one blocks logging.
         inspector = subprocess.Popen(listen_cmd, cwd=ROOT, stdout=(logs / "inspector.log").open("w"), stderr=subprocess.STDOUT)
         serve = subprocess.Popen(serve_cmd, cwd=ROOT, stdout=(logs / "explorer.log").open("w"), stderr=subprocess.STDOUT)
+        _wait_for_router(endpoint, serve, logs / "explorer.log", timeout_s=60.0)
         bar = tqdm(total=n_scans, desc="mission: replay -> map", unit="scan", disable=not progress)
         with open_session(mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
             while serve.poll() is None:
@@ -194,6 +211,9 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
                 if handover:
                     bar.set_postfix_str(f"bundle v{handover['bundle_version']}, acked {handover['acked'].get(INSPECTOR_ID, 0)}")
                 bar.refresh()
+            bar.n = timeline[-1]["map"]["frames"] if timeline and timeline[-1]["map"] else bar.n
+            bar.total = max(bar.n, 1)  # pairs, not scans: a scan without an image in slop is never a frame
+            bar.refresh()
         bar.close()
         t_done = time.monotonic() - t0
         if serve.returncode != 0:

@@ -83,59 +83,75 @@ MINERAL_COLOURS = {"iron": "tab:red", "magnesite": "tab:cyan"}
 
 def plot_top_view(map_xyz: np.ndarray, bundle, plan, truth=(), out_path: Path = Path("top_view.png"), dpi: int = 130,
                   max_points: int = 200_000) -> Path:
-    """Top view (x right, y up, world frame, metres) of the mine: map points from above
-    (grey, darker = higher), the bundle's polygons filled by mineral, the ground-truth
-    rectangles dashed (if given: objects with corners and mineral), each area's footprint box
-    with its priority rank, and the Inspector's stand-off poses as arrows along the heading,
-    numbered in visit order.
+    """Top view (x right, y up, world frame, metres) of the mine, whole and zoomed onto the
+    deposits: map points from above (grey, darker = higher), the bundle's polygons by mineral,
+    the ground-truth rectangles dashed (if given: objects with corners and mineral), each area's
+    footprint box with its priority rank, and the Inspector's stand-off poses as arrows along
+    the heading, numbered in visit order.
 
     map_xyz: (N, 3) float; bundle: schema HandoverBundle; plan: schema StandoffPlan."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Polygon as PolygonPatch
-    from matplotlib.patches import Rectangle
 
     pts = np.asarray(map_xyz, dtype=np.float64).reshape(-1, 3)
     if len(pts) > max_points:
         pts = pts[np.random.default_rng(0).choice(len(pts), max_points, replace=False)]
-    span = np.ptp(pts[:, :2], axis=0) if len(pts) else np.array([10.0, 10.0])
-    aspect = float(np.clip(span[1] / max(span[0], 1e-6), 0.3, 2.0))
-    fig, ax = plt.subplots(figsize=(11, max(4.0, 11 * aspect)))
-    if len(pts):
-        order = np.argsort(pts[:, 2])  # higher points drawn last: the roof hides the floor, as from above
-        ax.scatter(pts[order, 0], pts[order, 1], c=pts[order, 2], cmap="Greys", s=0.5, alpha=0.6, linewidths=0, rasterized=True)
-    for d in truth:
-        c = np.asarray(d.corners)[:, :2]
-        ax.add_patch(PolygonPatch(c, closed=True, fill=False, ls="--", lw=0.8, ec=MINERAL_COLOURS.get(d.mineral, "k")))
-    for p in bundle.polygons:
-        colour = MINERAL_COLOURS.get(p.mineral, "tab:purple")
-        ax.add_patch(PolygonPatch(np.asarray(p.corners)[:, :2], closed=True, fc=colour, ec=colour, lw=2.0, alpha=0.9))
-    for a in bundle.scene_graph.areas:
-        c, e = np.asarray(a.centroid), np.maximum(np.asarray(a.extent), 0.5) + 1.0
-        ax.add_patch(Rectangle((c[0] - e[0] / 2, c[1] - e[1] / 2), e[0], e[1], fill=False, ec="tab:green", lw=1.2))
-        ax.annotate(f"area {a.area_id}: priority {a.priority_rank + 1}\n{len(a.deposit_ids)} deposits", (c[0] - e[0] / 2, c[1] + e[1] / 2),
-                    fontsize=7, color="darkgreen", va="bottom")
+    pts = pts[np.argsort(pts[:, 2])]  # higher points drawn last: the roof hides the floor, as from above
     targets = sorted(plan.targets, key=lambda t: t.order)
-    if targets:
-        pos = np.array([t.position for t in targets])
-        head = np.array([t.heading for t in targets])
-        ax.plot(pos[:, 0], pos[:, 1], "-", color="tab:blue", lw=0.7, alpha=0.6, label="Inspector tour")
-        ax.quiver(pos[:, 0], pos[:, 1], head[:, 0], head[:, 1], color="tab:blue", angles="xy", scale_units="xy", scale=1.2, width=0.003,
-                  label="stand-off pose (heading)")
-        for t, p in zip(targets, pos, strict=True):
-            ax.annotate(str(t.order), p[:2], fontsize=6, color="navy", xytext=(2, 2), textcoords="offset points")
-    handles = [PolygonPatch(np.zeros((3, 2)), fc=c, ec="k", label=f"{m} polygon") for m, c in MINERAL_COLOURS.items()]
-    handles.append(PolygonPatch(np.zeros((3, 2)), fill=False, ls="--", ec="k", label="ground truth"))
-    ax.legend(handles=handles + ax.get_legend_handles_labels()[0], loc="best", fontsize=7)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(f"Top view: {len(bundle.polygons)} polygons, {len(bundle.scene_graph.areas)} areas, {len(targets)} stand-off poses (bundle v{bundle.bundle_version})")
+    focus = [np.asarray(p.corners)[:, :2] for p in bundle.polygons] + [np.asarray(d.corners)[:, :2] for d in truth]
+    focus += [np.asarray([t.position[:2] for t in targets])] if targets else []
+    fig, axes = plt.subplots(2, 1, figsize=(11, 9.5), gridspec_kw={"height_ratios": [1, 1.4]})
+    _top_view_axes(axes[0], pts, bundle, targets, truth, labels=False, point_size=0.3)
+    axes[0].set_title(f"Top view: {len(bundle.polygons)} polygons, {len(bundle.scene_graph.areas)} areas, "
+                      f"{len(targets)} stand-off poses (bundle v{bundle.bundle_version})")
+    _top_view_axes(axes[1], pts, bundle, targets, truth, labels=True, point_size=1.0)
+    if focus:
+        lo, hi = np.concatenate(focus).min(0) - 2.0, np.concatenate(focus).max(0) + 2.0
+        axes[1].set_xlim(lo[0], hi[0])
+        axes[1].set_ylim(lo[1], hi[1])
+        axes[0].add_patch(matplotlib.patches.Rectangle(lo, *(hi - lo), fill=False, ec="k", ls=":", lw=0.8))
+    axes[1].set_title("zoom on the deposits: areas (priority 1 = inspect first), poses in visit order")
     fig.tight_layout()
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_path, dpi=dpi)
     plt.close(fig)
     return out_path
+
+
+def _top_view_axes(ax, pts: np.ndarray, bundle, targets, truth, labels: bool, point_size: float) -> None:
+    from matplotlib.patches import Polygon as PolygonPatch
+    from matplotlib.patches import Rectangle
+
+    if len(pts):
+        ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, 2], cmap="Greys", vmin=pts[:, 2].min() - 2.0, s=point_size, alpha=0.35,
+                   linewidths=0, rasterized=True)
+    for d in truth:
+        ax.add_patch(PolygonPatch(np.asarray(d.corners)[:, :2], closed=True, fill=False, ls="--", lw=0.9, ec=MINERAL_COLOURS.get(d.mineral, "k")))
+    for p in bundle.polygons:
+        colour = MINERAL_COLOURS.get(p.mineral, "tab:purple")
+        ax.add_patch(PolygonPatch(np.asarray(p.corners)[:, :2], closed=True, fc=colour, ec=colour, lw=2.0, alpha=0.9))
+    for a in bundle.scene_graph.areas:
+        c, e = np.asarray(a.centroid), np.maximum(np.asarray(a.extent), 0.5) + 1.0
+        ax.add_patch(Rectangle((c[0] - e[0] / 2, c[1] - e[1] / 2), e[0], e[1], fill=False, ec="tab:green", lw=1.2))
+        if labels:
+            ax.annotate(f"area {a.area_id}: priority {a.priority_rank + 1}, {len(a.deposit_ids)} deposits", (c[0] - e[0] / 2, c[1] + e[1] / 2),
+                        fontsize=8, color="darkgreen", va="bottom", xytext=(0, 2), textcoords="offset points")
+    if targets:
+        pos = np.array([t.position for t in targets])
+        head = np.array([t.heading for t in targets])
+        ax.plot(pos[:, 0], pos[:, 1], "-", color="tab:blue", lw=0.8, alpha=0.7, label="Inspector tour")
+        ax.quiver(pos[:, 0], pos[:, 1], head[:, 0], head[:, 1], color="tab:blue", angles="xy", scale_units="xy", scale=1.2, width=0.003,
+                  label="stand-off pose (heading)")
+        if labels:
+            for t, p in zip(targets, pos, strict=True):
+                ax.annotate(str(t.order), p[:2], fontsize=7, color="navy", xytext=(3, 3), textcoords="offset points")
+    if labels:
+        handles = [PolygonPatch(np.zeros((3, 2)), fc=c, ec="k", label=f"{m} polygon") for m, c in MINERAL_COLOURS.items()]
+        handles.append(PolygonPatch(np.zeros((3, 2)), fill=False, ls="--", ec="k", label="ground truth"))
+        ax.legend(handles=handles + ax.get_legend_handles_labels()[0], loc="best", fontsize=7)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
