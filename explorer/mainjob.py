@@ -440,12 +440,20 @@ FIG5_CAPTIONS = (
 
 
 def fig5_from_mapping(mapping, bundle, tau: float):
-    from explorer.evaluate import Fig5Data, confidence_histogram
+    from explorer.evaluate import CondensationTrace, Fig5Data, confidence_histogram
 
     conf = mapping.confidence_table()
     polygons = bundle.polygons
+    # The map node runs Model only when it publishes, so the trace holds a polygon count at those
+    # scans and 0 between them: carry each count forward (polygons as of the latest Model run).
+    trace = mapping.trace
+    counts, last = [], 0
+    for n in trace.polygons:
+        last = n if n > 0 else last
+        counts.append(last)
+    trace = CondensationTrace(list(trace.frame), list(trace.raw_mineral_points), list(trace.deposits), counts)
     return Fig5Data(
-        confidence_histogram(conf[:, 0], conf[:, 1] > 0.5, tau), mapping.trace,
+        confidence_histogram(conf[:, 0], conf[:, 1] > 0.5, tau), trace,
         np.array([p.area_m2 for p in polygons], np.float64),
         np.array([p.n_points / max(p.inlier_ratio, 1e-12) for p in polygons], np.float64),
         np.array([p.inlier_ratio for p in polygons], np.float64),
