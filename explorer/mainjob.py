@@ -384,7 +384,7 @@ def run_main_job(config: MissionConfig, sim: SimConfig | None = None, out_root: 
     from explorer.html_report import write_html_report
     from explorer.plots import plot_fig5, plot_top_view
     from explorer.report import truth_deposits
-    from explorer.rerun_log import write_rrd
+    from explorer.rerun_log import keyframe_strip, write_rrd
 
     sim = sim or default_sim_config()
     out = Path(out) if out is not None else Path(out_root) / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
@@ -420,6 +420,9 @@ def run_main_job(config: MissionConfig, sim: SimConfig | None = None, out_root: 
     frames = keyframes(recording, config, n_keyframes)
     conf = map_confidence(map_xyz, mapping, radius_m=2 * config.nodes.map_voxel_m)
     rrd = write_rrd(out / "mission.rrd", map_xyz, conf, bundle, plan, frames, list(config.see.prompts))
+    if keyframe_strip(frames, list(config.see.prompts), report / "keyframes.png") is not None:
+        images.insert(1, ("keyframes.png", "Camera keyframes and the segmenter's confidence per prompt as heat maps "
+                          f"({summary['segmenter'].split(':')[0]} segmenter; the same frames are in mission.rrd)."))
     seconds["rerun"] = time.monotonic() - t
 
     summary["seconds"].update({f"step {k}": v for k, v in seconds.items()})

@@ -47,6 +47,35 @@ def heat_overlay(image: np.ndarray, conf: np.ndarray, alpha: float = 0.6) -> np.
     return (image * (1 - w) + heat * w).astype(np.uint8)
 
 
+def keyframe_strip(keyframes: list[dict[str, Any]], prompts: list[str], path: Path, tile_width: int = 320) -> Path | None:
+    """A PNG grid: one row per keyframe, the camera image then one heat map per prompt."""
+    from PIL import Image, ImageDraw
+
+    if not keyframes:
+        return None
+    rows = []
+    for frame in keyframes:
+        image = np.asarray(frame["image"])
+        tiles = [image] + [heat_overlay(image, c) for c in np.asarray(frame["confidence"])]
+        h = int(round(image.shape[0] * tile_width / image.shape[1]))
+        row = Image.new("RGB", (tile_width * len(tiles), h))
+        for i, tile in enumerate(tiles):
+            row.paste(Image.fromarray(tile).resize((tile_width, h)), (i * tile_width, 0))
+        draw = ImageDraw.Draw(row)
+        for i, text in enumerate([f"frame {frame['index']}", *prompts]):
+            draw.text((i * tile_width + 6, 4), text, fill=(255, 255, 255))
+        rows.append(row)
+    grid = Image.new("RGB", (max(r.width for r in rows), sum(r.height for r in rows)))
+    y = 0
+    for r in rows:
+        grid.paste(r, (0, y))
+        y += r.height
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    grid.save(path)
+    return path
+
+
 def write_rrd(path: Path, map_xyz: np.ndarray, map_conf: np.ndarray, bundle, plan, keyframes: list[dict[str, Any]],
               prompts: list[str], max_map_points: int = 150_000, application_id: str = "persephone_mission") -> Path:
     """Write the recording to `path` and return it.

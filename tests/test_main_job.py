@@ -40,7 +40,7 @@ def job(tmp_path_factory):
 def test_outputs_exist_and_agree(job):
     out = job.out
     for name in ("summary.txt", "summary.json", "metrics.json", "config.yaml", "mission.rrd", "link_timeline.json",
-                 "report/report.html", "report/top_view.png", "report/confidence_histogram.png", "report/condensation.png",
+                 "report/report.html", "report/top_view.png", "report/keyframes.png", "report/confidence_histogram.png", "report/condensation.png",
                  "report/polygon_area.png", "report/inlier_ratio_vs_size.png", "inspector/plan.json", "inspector/bundle.json",
                  "inspector/map.pcd", "inspector/inspector_stats.json", "explorer_state/handover/latest_bundle.msgpack"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
@@ -76,7 +76,7 @@ def _render(report: Path, tmp_path: Path) -> str:
 def test_html_report_renders_with_every_image(job, tmp_path):
     result = _render(job.out / "report", tmp_path)
     n = int(re.search(r"images=(\d+)", result).group(1))
-    assert n >= 5 and "broken=0" in result, result
+    assert n >= 6 and "broken=0" in result, result
     # the check itself sees a missing picture
     broken = tmp_path / "broken"
     shutil.copytree(job.out / "report", broken)
