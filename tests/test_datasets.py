@@ -12,9 +12,10 @@ from scipy.spatial.transform import Rotation
 from explorer.camera import CameraModel
 from explorer.datasets import load_ground_truth
 from explorer.datasets.ground_truth import GroundTruthError
-from explorer.datasets.poses import PoseInterpolator, TransformTree
+from explorer.datasets.poses import TransformTree
 from explorer.datasets.rosbag import BagError, BagTopics, RosbagDataset
 from explorer.sim.recorder import BagRecorder
+from explorer.track.pose import PoseBuffer, PoseError
 
 
 def _T(rotvec, t):
@@ -27,13 +28,17 @@ def _T(rotvec, t):
 def test_pose_interpolation_linear_and_slerp():
     a = _T([0, 0, 0], [0, 0, 0])
     b = _T([0, 0, np.pi / 2], [2, 4, 0])
-    interp = PoseInterpolator(np.array([0, 1_000_000_000]), np.stack([a, b]))
-    mid = interp(250_000_000)
+    odom = PoseBuffer()
+    odom.append(0, a)
+    odom.append(1_000_000_000, b)
+    mid = odom.at(250_000_000)
     np.testing.assert_allclose(mid[:3, 3], [0.5, 1.0, 0.0])
     np.testing.assert_allclose(Rotation.from_matrix(mid[:3, :3]).as_rotvec(), [0, 0, np.pi / 8], atol=1e-12)
-    assert interp(-1) is None and interp(1_000_000_001) is None
-    with pytest.raises(ValueError):
-        PoseInterpolator(np.array([5, 5]), np.stack([a, b]))
+    for outside in (-1, 1_000_000_001):
+        with pytest.raises(PoseError, match="outside the odometry span"):
+            odom.at(outside)
+    with pytest.raises(PoseError, match="does not increase"):
+        odom.append(1_000_000_000, b)
 
 
 def test_transform_tree_chains_and_inverts():

@@ -86,7 +86,7 @@ def test_camera_lidar_agreement(recording):
     out, _, _ = recording
     lidar_labels = {rm.stamp_ns(m.header): rm.cloud_fields(m)["deposit_id"].astype(np.int64) for m in topic_messages(out / "bag", "/ground_truth/lidar_labels")}
     with RosbagDataset(out / "bag") as ds:
-        interp = ds.pose_interpolator()
+        odom = ds.pose_buffer()
         T_base_camera = ds.tf.lookup("base_link", "camera_optical")
         hit = total = 0
         n_frames = 0
@@ -96,7 +96,7 @@ def test_camera_lidar_agreement(recording):
             labels = lidar_labels[frame.cloud.stamp_ns]
             assert labels.size == frame.cloud.points.shape[0]
             P = np.c_[frame.cloud.points.astype(np.float64), np.ones(labels.size)]
-            T_camera_world = np.linalg.inv(interp(frame.image.stamp_ns) @ T_base_camera)
+            T_camera_world = np.linalg.inv(odom.at(frame.image.stamp_ns) @ T_base_camera)
             pc = (T_camera_world @ frame.T_world_lidar @ P.T).T[:, :3]
             uv, front = frame.image.camera.project(pc)
             got, inside = nearest_pixel_labels(frame.image.labels, np.where(front[:, None], uv, -10.0))

@@ -21,9 +21,10 @@ from rosbags.typesys import Stores, get_typestore
 
 from explorer.camera import CameraModel
 from explorer.datasets import ros_messages as rm
-from explorer.datasets.poses import PoseInterpolator, TransformTree
+from explorer.datasets.poses import TransformTree
 from explorer.frames import CameraImage, LidarCloud, OdometrySample, SensorFrame
 from explorer.locate.sync import ApproximateTimeSync
+from explorer.track.pose import PoseBuffer, PoseError
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 
@@ -68,7 +69,7 @@ class RosbagDataset:
         self.tf = self._read_tf_static()
         self._camera_frame = camera_frame
         self._lidar_frame = lidar_frame
-        self._odom: PoseInterpolator | None = None
+        self._odom: PoseBuffer | None = None
         self._base_frame: str | None = None
         self.sync_stats = None
 
@@ -134,8 +135,8 @@ class RosbagDataset:
         for _, msg in self._messages(self.topics.odom):
             yield OdometrySample(stamp_ns=rm.stamp_ns(msg.header), T_world_base=rm.pose_matrix(msg.pose.pose), frame_id=msg.header.frame_id, child_frame_id=msg.child_frame_id)
 
-    def pose_interpolator(self) -> PoseInterpolator | None:
-        """T_odom_base(t) over the bag's odometry, or None without odometry."""
+    def pose_buffer(self) -> PoseBuffer | None:
+        """T_odom_base(t) over the bag's odometry (`.at(stamp_ns)`), or None without odometry."""
         if self._odom is None and self.topics.odom is not None:
             samples = list(self.odometry())
             if samples:
@@ -144,7 +145,9 @@ class RosbagDataset:
                 stamps = stamps[order]
                 keep = np.concatenate([[True], np.diff(stamps) > 0])
                 poses = np.stack([samples[i].T_world_base for i in order])[keep]
-                self._odom = PoseInterpolator(stamps[keep], poses)
+                self._odom = PoseBuffer(max_samples=len(poses))
+                for stamp, pose in zip(stamps[keep], poses, strict=True):
+                    self._odom.append(int(stamp), pose)
                 self._base_frame = samples[0].child_frame_id
         return self._odom
 
@@ -157,7 +160,7 @@ class RosbagDataset:
 
     def frames(self) -> Iterator[SensorFrame]:
         """Paired camera + LiDAR frames in time order."""
-        interp = self.pose_interpolator()
+        odom = self.pose_buffer()
         sync: ApproximateTimeSync = ApproximateTimeSync(slop_ns=self.slop_ns)
         self.sync_stats = sync.stats
         pending_labels: dict[int, np.ndarray] = {}
@@ -170,10 +173,11 @@ class RosbagDataset:
             if key not in T_cl_cache:
                 T_cl_cache[key] = self.T_camera_lidar(*key)
             T_wl = None
-            if interp is not None:
-                T_ob = interp(cloud.stamp_ns)
-                if T_ob is not None:
-                    T_wl = T_ob @ self.tf.lookup(self._base_frame, cloud.frame_id)
+            if odom is not None:
+                try:
+                    T_wl = odom.at(cloud.stamp_ns) @ self.tf.lookup(self._base_frame, cloud.frame_id)
+                except PoseError:
+                    pass  # a scan outside the odometry span has no world pose
             return SensorFrame(image=image, cloud=cloud, T_camera_lidar=T_cl_cache[key], T_world_lidar=T_wl)
 
         for topic, msg in self._messages(t.image, t.cloud, t.labels):
