@@ -24,3 +24,13 @@ class OversizedMessageError(SchemaError):
 
 class UnknownKindError(SchemaError):
     """The envelope names a payload `kind` this decoder does not know."""
+
+
+class SignatureError(SchemaError):
+    """A signed message failed its check: unsigned where a signature is required, signed by an
+    unknown key, or a signature that does not match the bytes. `reason` is a short stable name
+    (`unsigned_bundle`, `unknown_signing_key`, `bad_signature`, ...) for logs and counters."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason

@@ -42,6 +42,7 @@ from schema.messages import (
     MineNode,
     Odometry,
     SceneGraph,
+    SignedBundle,
     StandoffPlan,
     StandoffTarget,
     Viewpoint,
@@ -52,6 +53,22 @@ JSON_DIR = ROOT / "json"
 VECTOR_DIR = ROOT / "vectors"
 MISSION = "golden-mission"
 STAMP = 1_765_000_000_123_456_789  # > 2**53 on purpose: decoders must keep int64 exact
+# The golden vectors' Ed25519 key: public on purpose (the seed is right here), never a mission key.
+GOLDEN_SIGNING_SEED = hashlib.sha256(b"persephone golden signing key").digest()
+
+
+def golden_signing_key():
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    return Ed25519PrivateKey.from_private_bytes(GOLDEN_SIGNING_SEED)
+
+
+def golden_signed_bundle(bundle: HandoverBundle) -> SignedBundle:
+    """The golden bundle encoded as the Explorer sends it, signed with the golden key."""
+    from schema import signing
+
+    inner = codec.encode(bundle, mission_id=MISSION, sender=bundle.explorer_id, seq=bundle.bundle_version, stamp_ns=STAMP)
+    return signing.sign(inner, golden_signing_key())
 
 
 def json_schemas() -> dict[str, dict[str, Any]]:
@@ -127,6 +144,7 @@ def golden_messages() -> dict[str, Message]:
         "scene_graph": graph,
         "map_tile_ref": tile,
         "handover_bundle": bundle,
+        "signed_bundle": golden_signed_bundle(bundle),
         "map_chunk": MapChunk(content_hash=chunk_hash, data=chunk_data),
         "ack": Ack(inspector_id="inspector-1", mission_id=MISSION, bundle_version=3, tiles_held=[chunk_hash], complete=True),
         "standoff_plan": StandoffPlan(mission_id=MISSION, inspector_id="inspector-1", bundle_version=3, targets=[target]),
@@ -158,6 +176,22 @@ def golden_vectors() -> dict[str, bytes]:
         }
         files[f"{name}.msgpack"] = blob
         files[f"{name}.json"] = (json.dumps(doc, indent=1) + "\n").encode()
+    # What a verifier needs besides the message: the public key and the exact bytes signed.
+    from cryptography.hazmat.primitives import serialization
+
+    from schema.signing import SIGNING_DOMAIN
+
+    doc = json.loads(files["signed_bundle.json"])
+    public = golden_signing_key().public_key()
+    doc["verify"] = {
+        "algorithm": "ed25519",
+        "public_key_raw_hex": public.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw).hex(),
+        "public_key_pem": public.public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo).decode(),
+        "signed_bytes": "SIGNING_DOMAIN + payload.bundle",
+        "signing_domain_hex": SIGNING_DOMAIN.hex(),
+        "inner_kind": "handover_bundle",
+    }
+    files["signed_bundle.json"] = (json.dumps(doc, indent=1) + "\n").encode()
     odom = blobs["odometry"]
     lying_position = {"position": {"dtype": "<f8", "shape": [2**40], "data": bytes(24)}}
     invalid = {

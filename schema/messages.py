@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from schema.arrays import Array
 
 IDENTIFIER = "persephone.handover"
-SCHEMA_VERSION = "1.0.0"
+SCHEMA_VERSION = "1.1.0"
 
 Vec3 = Annotated[np.ndarray, Array("<f8", (3,))]
 Quat = Annotated[np.ndarray, Array("<f8", (4,))]
@@ -228,6 +228,29 @@ class HandoverBundle(Message):
     codec: CodecParams
 
 
+class SignedBundle(Message):
+    """A `HandoverBundle` as the Explorer signed it (schema 1.1): `bundle` holds the complete
+    encoded `handover_bundle` message (envelope and payload) byte for byte, `signature` is
+    Ed25519 over `SIGNING_DOMAIN + bundle` by the key named by `key_id`. Signing the bytes, not a
+    re-encoding, keeps verification independent of any encoder and of fields a newer minor adds.
+    `schema/signing.py` signs and verifies; a receiver decodes `bundle` only after the check."""
+
+    KIND: ClassVar[str] = "signed_bundle"
+    bundle: bytes
+    algorithm: str = "ed25519"
+    key_id: str = Field(pattern=r"^[0-9a-f]{16}$", description="first 16 hex digits of sha256 of the raw 32-byte public key")
+    signature: bytes = Field(description="64 bytes")
+
+    @model_validator(mode="after")
+    def _sizes(self) -> SignedBundle:
+        # Checked here, not as JSON Schema lengths: those would count base64 characters.
+        if not self.bundle:
+            raise ValueError("signed bundle is empty")
+        if len(self.signature) != 64:
+            raise ValueError(f"an Ed25519 signature is 64 bytes, got {len(self.signature)}")
+        return self
+
+
 class MapChunk(Message):
     """A chunk's bytes as served by hash (the tile codec's output, opaque here)."""
 
@@ -285,7 +308,7 @@ class StandoffPlan(Message):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     m.KIND: m
-    for m in (AugmentedCloud, Odometry, MapCloud, InspectionPolygon, SceneGraph, MapTileRef, HandoverBundle, MapChunk, Ack, StandoffPlan)
+    for m in (AugmentedCloud, Odometry, MapCloud, InspectionPolygon, SceneGraph, MapTileRef, HandoverBundle, SignedBundle, MapChunk, Ack, StandoffPlan)
 }
 
 

@@ -121,6 +121,16 @@ def chunks(draw):
 
 
 @st.composite
+def signed_bundles(draw):
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from schema import signing
+
+    inner = codec.encode(draw(bundles()), mission_id="m", sender="e", seq=draw(st.integers(0, 99)), stamp_ns=draw(ints64))
+    return signing.sign(inner, Ed25519PrivateKey.from_private_bytes(draw(st.binary(min_size=32, max_size=32))))
+
+
+@st.composite
 def plans(draw):
     targets = [
         StandoffTarget(deposit_id=i, area_id=0, order=i, position=draw(vec(3)), orientation_xyzw=draw(quat()), heading=draw(unit3()), standoff_m=1.0,
@@ -139,6 +149,7 @@ MESSAGES = {
     "scene_graph": graphs(),
     "map_tile_ref": tiles,
     "handover_bundle": bundles(),
+    "signed_bundle": signed_bundles(),
     "map_chunk": chunks(),
     "ack": st.builds(Ack, inspector_id=text, mission_id=text, bundle_version=st.integers(1, 99), tiles_held=st.lists(hashes, max_size=3), complete=st.booleans()),
     "standoff_plan": plans(),

@@ -3,6 +3,7 @@
 // major version, array bounds), validates envelope and payload against the committed JSON
 // Schemas with ajv, decodes the raw little-endian arrays and compares every value with the
 // documented one. Usage: node consumer.mjs <schema-dir>
+import { createPublicKey, verify } from "node:crypto";
 import { readFileSync, readdirSync } from "node:fs";
 import { join } from "node:path";
 import { decode } from "@msgpack/msgpack";
@@ -70,11 +71,12 @@ function wireArrayToLists(a) {
   return build(a.shape, 0)[0];
 }
 
-// The JSON rendering the schemas describe: bin -> base64; int64 -> Number (exactness is checked
+// The JSON rendering the schemas describe: bin -> base64 in the URL-safe alphabet with padding
+// (RFC 4648 section 5, what pydantic writes); int64 -> Number (exactness is checked
 // separately against the text of the documented file). `lists` also turns arrays into lists.
 function render(node, lists) {
   if (typeof node === "bigint") return Number(node);
-  if (node instanceof Uint8Array) return Buffer.from(node).toString("base64");
+  if (node instanceof Uint8Array) return Buffer.from(node).toString("base64").replace(/\+/g, "-").replace(/\//g, "_");
   if (Array.isArray(node)) return node.map((x) => render(x, lists));
   if (node !== null && typeof node === "object") {
     if (lists && isWireArray(node)) return wireArrayToLists(node);
@@ -156,6 +158,17 @@ for (const file of readdirSync(vectorDir).filter((f) => f.endsWith(".msgpack")).
     // int64 stamps must survive exactly: compare digits with the documented file's text.
     const documented = /"stamp_ns": (-?\d+)/.exec(docText)[1];
     if (tree.stamp_ns.toString() !== documented) throw new Error(`stamp_ns ${tree.stamp_ns} != ${documented}`);
+    // A signed message: Ed25519 over domain + the inner message's exact bytes, then the inner
+    // bytes are themselves a message of the documented kind.
+    if (doc.verify) {
+      const signed = Buffer.concat([Buffer.from(doc.verify.signing_domain_hex, "hex"), Buffer.from(tree.payload.bundle)]);
+      if (!verify(null, signed, createPublicKey(doc.verify.public_key_pem), Buffer.from(tree.payload.signature))) throw new Error("Ed25519 signature does not verify");
+      const tampered = Buffer.from(signed);
+      tampered[tampered.length - 1] ^= 1;
+      if (verify(null, tampered, createPublicKey(doc.verify.public_key_pem), Buffer.from(tree.payload.signature))) throw new Error("a tampered bundle verified");
+      const inner = decodeEnvelope(tree.payload.bundle);
+      if (inner.kind !== doc.verify.inner_kind || !validators[inner.kind](render(inner, false).payload)) throw new Error(`inner message is not a valid ${doc.verify.inner_kind}`);
+    }
     passed++;
     console.log(`ok   ${name}: ${kind} decoded and valid`);
   } catch (e) {
