@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class StageConfig(BaseModel):
@@ -150,6 +150,33 @@ class NodesConfig(StageConfig):
         default_factory=lambda: {"camera_info": "camera/camera_info", "tf_static": "tf_static", "odom": "odom", "image": "camera/image_raw", "cloud": "lidar/points"},
         description="live input: role -> Zenoh key carrying that ROS 2 topic's CDR messages (zenoh-bridge-ros2dds names; add labels for simulated ground truth)",
     )
+    # Security (docs/security.md). All three TLS files or none; the endpoint is then tls/HOST:PORT.
+    tls_root_ca: Path | None = Field(None, description="mission CA certificate (PEM) every peer's certificate must chain to; enables mutual TLS")
+    tls_certificate: Path | None = Field(None, description="this Explorer's certificate (PEM), common name = its identity")
+    tls_private_key: Path | None = Field(None, description="the certificate's private key (PEM)")
+    access_control: bool = Field(False, description="the handover router admits only the identities below (needs TLS)")
+    explorer_identities: list[str] = Field(default_factory=lambda: ["explorer-1"], description="certificate common names that may publish bundles, serve chunks and run Explorer nodes")
+    inspector_identities: list[str] = Field(default_factory=lambda: ["inspector-1"], description="certificate common names that may fetch the handover and put acks")
+    signing_key: Path | None = Field(None, description="Ed25519 private key (PEM) the handover node signs every bundle with; Inspectors hold its public key")
+
+    @model_validator(mode="after")
+    def _security_consistent(self) -> NodesConfig:
+        given = [f for f in ("tls_root_ca", "tls_certificate", "tls_private_key") if getattr(self, f) is not None]
+        if given and len(given) != 3:
+            raise ValueError(f"TLS needs tls_root_ca, tls_certificate and tls_private_key together; got only {given}")
+        if given and not self.endpoint.startswith("tls/"):
+            raise ValueError(f"with TLS files the endpoint must be tls/HOST:PORT, got {self.endpoint!r}")
+        if self.access_control and not given:
+            raise ValueError("access_control identifies peers by certificate: set the tls_* files too")
+        return self
+
+    def tls_files(self):
+        """The `explorer.transport.TlsFiles` of this config, or None without TLS."""
+        from explorer.transport import TlsFiles
+
+        if self.tls_root_ca is None:
+            return None
+        return TlsFiles(self.tls_root_ca, self.tls_certificate, self.tls_private_key)
 
 
 class InspectorConfig(StageConfig):

@@ -2,7 +2,9 @@
 
 Every process opens its own session with `open_session(...)`. Shared memory is off by default:
 between two machines it does nothing, and on one host it would hide what crosses the link.
-Keys live under `persephone/<mission>/...` (docs/architecture.md lists them).
+Keys live under `persephone/<mission>/...` (docs/architecture.md lists them). With `TlsFiles`
+every link is TLS with mutual authentication, and `handover_acl` is the router's access control
+that ties what a peer may do to its certificate's common name (docs/security.md).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 from schema import codec
@@ -23,6 +26,72 @@ log = logging.getLogger(__name__)
 Mode = Literal["peer", "client", "router"]
 
 
+@dataclass(frozen=True)
+class TlsFiles:
+    """One identity's PEM files, as deploy/tls/make-certs writes them: the mission CA that
+    every certificate must chain to, this process's certificate and its private key."""
+
+    root_ca: Path
+    certificate: Path
+    private_key: Path
+
+    def check(self) -> None:
+        for name in ("root_ca", "certificate", "private_key"):
+            path = Path(getattr(self, name))
+            if not path.is_file():
+                raise FileNotFoundError(f"TLS {name.replace('_', ' ')} {path} does not exist (make it with deploy/tls/make-certs)")
+
+
+def local_endpoint(endpoint: str) -> str:
+    """Where a process on the router's own machine connects: a listener on every interface
+    (0.0.0.0, [::]) is reached on loopback, which the Explorer's certificate names."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    if host in ("0.0.0.0", "[::]"):
+        return f"{proto}/{'127.0.0.1' if host == '0.0.0.0' else '[::1]'}:{port}"
+    return endpoint
+
+
+# ACL message types (Zenoh 1.x access_control).
+_ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
+
+
+def handover_acl(explorers: list[str], inspectors: list[str]) -> dict[str, Any]:
+    """The Explorer router's `access_control` section. Default deny. Certificate common names in
+    `explorers` may do anything under `persephone/` (the Explorer's own nodes connect with its
+    certificate). Each name in `inspectors` may read the handover (subscribe, query, receive)
+    and put only its own ack (`handover/ack/<name>`) and presence (`alive/<name>/...`): no
+    bundle, no chunk reply, no queryable, no ack in another Inspector's name. So an Inspector's
+    id must be its certificate's common name. Any other peer, even with a certificate of the
+    mission CA, gets nothing.
+
+    Rules are from the router's side: `ingress` is what a peer sends it, `egress` what it
+    forwards to a peer. Key chunks starting with `@` (the advanced publisher's cache and
+    heartbeats under `.../@adv/...`) are verbatim: `**` does not cover them, so they are named."""
+    if not explorers:
+        raise ValueError("access control needs at least one Explorer identity")
+    ours = ["persephone/**", "persephone/**/@adv/**"]
+    readable = ["persephone/*/handover/**", "persephone/*/handover/**/@adv/**", "persephone/*/alive/**", "persephone/*/*/stats/*"]
+    rules: list[dict[str, Any]] = [
+        {"id": "explorer", "permission": "allow", "flows": ["ingress", "egress"], "messages": _ALL_MESSAGES, "key_exprs": ours},
+        # What an Inspector may receive: the handover, presence, stats answers.
+        {"id": "inspector-receive", "permission": "allow", "flows": ["egress"], "messages": _ALL_MESSAGES, "key_exprs": readable},
+        # What it may ask for: declarations of interest and queries (answered only by the Explorer).
+        {"id": "inspector-ask", "permission": "allow", "flows": ["ingress"],
+         "messages": ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"], "key_exprs": readable},
+    ]
+    subjects: list[dict[str, Any]] = [{"id": "explorers", "cert_common_names": list(explorers)}]
+    policies: list[dict[str, Any]] = [{"id": "explorers", "rules": ["explorer"], "subjects": ["explorers"]}]
+    for name in inspectors:
+        Keys("m").ack(name)  # a common name must be a valid key chunk: it becomes one below
+        rules.append({"id": f"own-{name}", "permission": "allow", "flows": ["ingress"], "messages": ["put"], "key_exprs": [f"persephone/*/handover/ack/{name}"]})
+        rules.append({"id": f"presence-{name}", "permission": "allow", "flows": ["ingress"], "messages": ["liveliness_token"], "key_exprs": [f"persephone/*/alive/{name}/**"]})
+        subjects.append({"id": f"inspector {name}", "cert_common_names": [name]})
+        policies.append({"id": f"inspector {name}", "rules": ["inspector-receive", "inspector-ask", f"own-{name}", f"presence-{name}"], "subjects": [f"inspector {name}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
 def zenoh_config(
     mode: Mode = "peer",
     connect: list[str] | None = None,
@@ -30,12 +99,26 @@ def zenoh_config(
     shared_memory: bool = False,
     multicast_scouting: bool = False,
     extra_json5: dict[str, Any] | None = None,
+    tls: TlsFiles | None = None,
+    access_control: dict[str, Any] | None = None,
 ):
     """A `zenoh.Config` with the flags every Persephone process shares.
 
     Multicast scouting is off unless asked for: in a mine the endpoints are known and explicit
-    `connect`/`listen` keeps two robots from discovering unrelated sessions."""
+    `connect`/`listen` keeps two robots from discovering unrelated sessions. With `tls`, every
+    endpoint must be `tls/...`, only TLS links are admitted, both sides present a certificate
+    of the mission CA (mTLS) and a connecting side checks the name it dialled against the
+    listener's certificate. `access_control` is a Zenoh `access_control` section
+    (`handover_acl`); it needs `tls`, since it identifies peers by certificate."""
     import zenoh
+
+    if access_control is not None and access_control.get("enabled") and tls is None:
+        raise ValueError("access control identifies peers by TLS certificate: give tls too")
+    if tls is not None:
+        tls.check()
+        plain = [e for e in (connect or []) + (listen or []) if not e.startswith("tls/")]
+        if plain:
+            raise ValueError(f"with TLS every endpoint must be tls/HOST:PORT, got {plain}")
 
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
@@ -45,6 +128,18 @@ def zenoh_config(
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(shared_memory))
     # Advanced publishers' caches (late-joining Inspectors get the latest bundle) need timestamps.
     conf.insert_json5("timestamping/enabled", json.dumps(True))
+    if tls is not None:
+        files = {"root_ca_certificate": tls.root_ca}
+        for side in ("listen", "connect"):  # the same identity whether this side listens or dials
+            files[f"{side}_certificate"], files[f"{side}_private_key"] = tls.certificate, tls.private_key
+        for key, path in files.items():
+            conf.insert_json5(f"transport/link/tls/{key}", json.dumps(str(Path(path).resolve())))
+        conf.insert_json5("transport/link/tls/enable_mtls", "true")
+        conf.insert_json5("transport/link/tls/verify_name_on_connect", "true")
+        # No plain-TCP fallback: a misconfigured endpoint fails instead of going out in clear.
+        conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+    if access_control is not None:
+        conf.insert_json5("access_control", json.dumps(access_control))
     for key, value in (extra_json5 or {}).items():
         conf.insert_json5(key, json.dumps(value))
     return conf

@@ -34,15 +34,28 @@ def listen(
     index: Annotated[int | None, typer.Option("--index", help="plan only the areas assigned to this inspector index")] = None,
     exit_after: Annotated[int | None, typer.Option("--exit-after-version", help="stop once this bundle version is planned")] = None,
     eta: Annotated[float | None, typer.Option("--eta", help="stand-off distance, metres")] = None,
+    tls_ca: Annotated[Path | None, typer.Option("--tls-ca", help="mission CA certificate (PEM): with --tls-cert/--tls-key, mutual TLS to a tls/ endpoint", exists=True, dir_okay=False)] = None,
+    tls_cert: Annotated[Path | None, typer.Option("--tls-cert", help="this Inspector's certificate (PEM); its common name is its identity in the Explorer's access control", exists=True, dir_okay=False)] = None,
+    tls_key: Annotated[Path | None, typer.Option("--tls-key", help="the certificate's private key (PEM)", exists=True, dir_okay=False)] = None,
+    explorer_keys: Annotated[list[Path] | None, typer.Option("--explorer-key", help="Explorer's bundle-signing public key (PEM); only bundles it signed are accepted (repeat during a key rotation)", exists=True, dir_okay=False)] = None,
 ) -> None:
     """Receive the handover (resuming from OUT/chunks), verify it and plan stand-off poses."""
     import logging
 
     from explorer.config import InspectorConfig
     from explorer.nodes.common import stop_on_signals
+    from explorer.transport import TlsFiles
     from inspector_stub.node import listen as run_listen
+    from schema.signing import load_public_key
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    given = [tls_ca, tls_cert, tls_key]
+    if any(given) and not all(given):
+        raise typer.BadParameter("give --tls-ca, --tls-cert and --tls-key together", param_hint="--tls-*")
+    tls = TlsFiles(tls_ca, tls_cert, tls_key) if all(given) else None
+    if (tls is not None) != connect.startswith("tls/"):
+        raise typer.BadParameter("a tls/ endpoint needs --tls-ca/--tls-cert/--tls-key, and they need a tls/ endpoint", param_hint="--connect")
+    trusted = [load_public_key(p) for p in explorer_keys or []]
     cfg = InspectorConfig() if eta is None else InspectorConfig(eta_m=eta)
-    result = run_listen(connect, mission, out, inspector_id, cfg, stop_on_signals(), exit_after, index)
+    result = run_listen(connect, mission, out, inspector_id, cfg, stop_on_signals(), exit_after, index, tls=tls, trusted_keys=trusted)
     typer.echo(f"planned versions {result['planned_versions']}, fetched {result['fetched']} chunks -> {out}")

@@ -21,7 +21,7 @@ from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.tiles import decode_tile, key_from_str
 from explorer.pcd import write_pcd
 from explorer.track.checkpoint import write_atomic
-from explorer.transport import Keys, open_session
+from explorer.transport import Keys, TlsFiles, open_session
 from inspector_stub.receiver import InspectorReceiver
 from inspector_stub.standoff import plan_targets
 from schema import codec
@@ -70,8 +70,11 @@ def write_plan(out: Path, bundle: HandoverBundle, plan: StandoffPlan, points: np
 def listen(
     endpoint: str, mission: str, out: Path, inspector_id: str, config: InspectorConfig, stop: threading.Event,
     exit_after_version: int | None = None, inspector_index: int | None = None,
+    tls: TlsFiles | None = None, trusted_keys: list | None = None,
 ) -> dict:
-    """Run until `stop`, or until a version >= exit_after_version has been planned. Returns stats."""
+    """Run until `stop`, or until a version >= exit_after_version has been planned. Returns stats.
+    `tls`: this Inspector's identity for a `tls/` endpoint (mutual TLS); `trusted_keys`: the
+    Explorer's bundle-signing public keys (only bundles they signed are accepted)."""
     store = ChunkStore(out / "chunks")
     planned: list[int] = []
 
@@ -84,8 +87,8 @@ def listen(
         if exit_after_version is not None and bundle.bundle_version >= exit_after_version:
             stop.set()
 
-    with open_session(mode="peer", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
-        receiver = InspectorReceiver(session, Keys(mission), store, inspector_id, on_complete)
+    with open_session(mode="peer", connect=[endpoint], tls=tls, extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+        receiver = InspectorReceiver(session, Keys(mission), store, inspector_id, on_complete, trusted_keys=trusted_keys)
         try:
             receiver.run(stop)
             time.sleep(0.5)  # the ack of the last version leaves before the session closes

@@ -6,6 +6,11 @@ local store lacks is fetched by hash, highest-priority areas first, each reply's
 (by the `MapChunk` decoder and again against the requested hash) and persisted before the next
 fetch, so a killed Inspector restarts without refetching what it holds. When every chunk of a
 version is held, `on_complete(bundle)` runs and an `Ack` is put.
+
+Given the Explorer's public key(s), only bundles it signed are accepted: an unsigned, altered or
+foreign-signed bundle is logged with its reason and counted under that reason in the stats
+(`unsigned_bundle`, `bad_signature`, `unknown_signing_key`). The signed bundle pins every chunk
+by sha256, so verified bundle + checked hashes authenticate the whole map (docs/security.md).
 """
 
 from __future__ import annotations
@@ -19,8 +24,9 @@ from typing import Protocol
 import numpy as np
 
 from explorer.transport import Keys, NodeStats, decode_counted
-from schema import codec
-from schema.messages import Ack, HandoverBundle, MapChunk, MapTileRef
+from schema import codec, signing
+from schema.errors import SchemaError, SignatureError, UnknownKindError
+from schema.messages import Ack, HandoverBundle, MapChunk, MapTileRef, SignedBundle
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +75,10 @@ class InspectorReceiver:
         on_complete: Callable[[HandoverBundle], None],
         fetch_timeout_s: float = 5.0,
         ack_interval_s: float = 3.0,
+        trusted_keys: list | None = None,
     ):
+        """`trusted_keys`: the Explorer's Ed25519 public keys (`schema.signing.load_public_key`);
+        None or empty accepts unsigned bundles and does not check signatures (a warning says so)."""
         import zenoh.ext as ze
 
         self.session, self.keys, self.store, self.inspector_id = session, keys, store, inspector_id
@@ -78,6 +87,9 @@ class InspectorReceiver:
         self.ack_interval_s = ack_interval_s
         self._last_ack: tuple[float, HandoverBundle] | None = None
         self.stats = NodeStats("inspector")
+        self.trusted_keys = list(trusted_keys or [])
+        if not self.trusted_keys:
+            log.warning("no trusted Explorer key: bundle signatures are NOT checked")
         self.fetched = 0  # chunks that crossed the link for this process
         self.completed_version = 0
         self._newest: HandoverBundle | None = None
@@ -94,11 +106,33 @@ class InspectorReceiver:
         for declaration in (self._token, self._ack_pub, self._subscriber):
             declaration.undeclare()
 
+    def open_bundle(self, payload: bytes) -> HandoverBundle | None:
+        """A received bundle payload -> the bundle, or None (logged, counted by reason) when it
+        is malformed or fails the signature policy."""
+        try:
+            decoded = codec.decode(payload)
+            outer = decoded.message
+            if isinstance(outer, SignedBundle):
+                decoded = signing.verify(outer, self.trusted_keys) if self.trusted_keys else codec.decode(outer.bundle, expected_kind=HandoverBundle)
+            elif not isinstance(outer, HandoverBundle):
+                raise UnknownKindError(f"expected a handover bundle, got {decoded.envelope.kind!r}")
+            elif self.trusted_keys:
+                raise SignatureError("unsigned_bundle", f"v{outer.bundle_version} from {decoded.envelope.sender!r} carries no signature")
+        except SignatureError as exc:
+            self.stats.count_error(exc.reason)
+            log.warning("%s: rejected a bundle: %s", self.stats.node, exc)
+            return None
+        except SchemaError as exc:
+            self.stats.count_error(type(exc).__name__)
+            log.warning("%s: dropped a bundle: %s: %s", self.stats.node, type(exc).__name__, exc)
+            return None
+        self.stats.count_in(len(payload), lag_s=max(time.time() - decoded.envelope.stamp_ns * 1e-9, 0.0))
+        return decoded.message  # type: ignore[return-value]
+
     def _on_bundle(self, sample) -> None:
-        decoded = decode_counted(sample.payload.to_bytes(), HandoverBundle, self.stats)
-        if decoded is None:
+        bundle = self.open_bundle(sample.payload.to_bytes())
+        if bundle is None:
             return
-        bundle: HandoverBundle = decoded.message  # type: ignore[assignment]
         if bundle.mission_id != self.keys.mission:
             self.stats.count_error("wrong_mission")
             return

@@ -15,6 +15,7 @@ Keys are PEM files: the private key PKCS#8, the public key SubjectPublicKeyInfo,
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Iterable
 from pathlib import Path
 
 from cryptography.exceptions import InvalidSignature
@@ -58,16 +59,18 @@ def sign(bundle_blob: bytes, key: Ed25519PrivateKey) -> SignedBundle:
     return SignedBundle(bundle=bytes(bundle_blob), algorithm=ALGORITHM, key_id=key_id(key), signature=key.sign(SIGNING_DOMAIN + bytes(bundle_blob)))
 
 
-def verify(signed: SignedBundle, trusted: Ed25519PublicKey) -> codec.Decoded:
-    """Check the signature, then decode the inner bundle. Raises `SignatureError` (its `reason`
-    says which check failed) or, for signed bytes that are not a bundle, another `SchemaError`."""
+def verify(signed: SignedBundle, trusted: Ed25519PublicKey | Iterable[Ed25519PublicKey]) -> codec.Decoded:
+    """Check the signature against the trusted key(s) (several during a key rotation), then
+    decode the inner bundle. Raises `SignatureError` (its `reason` says which check failed) or,
+    for correctly signed bytes that are not a bundle, another `SchemaError`."""
+    keys = {key_id(k): k for k in ([trusted] if isinstance(trusted, Ed25519PublicKey) else trusted)}
     if signed.algorithm != ALGORITHM:
         raise SignatureError("unsupported_algorithm", f"{signed.algorithm!r}, expected {ALGORITHM!r}")
-    expected = key_id(trusted)
-    if signed.key_id != expected:
-        raise SignatureError("unknown_signing_key", f"signed by key {signed.key_id}, trusted key is {expected}")
+    key = keys.get(signed.key_id)
+    if key is None:
+        raise SignatureError("unknown_signing_key", f"signed by key {signed.key_id}, trusted: {sorted(keys) or 'none'}")
     try:
-        trusted.verify(signed.signature, SIGNING_DOMAIN + signed.bundle)
+        key.verify(signed.signature, SIGNING_DOMAIN + signed.bundle)
     except InvalidSignature:
-        raise SignatureError("bad_signature", f"signature does not match the {len(signed.bundle)} signed bytes (key {expected})") from None
+        raise SignatureError("bad_signature", f"signature does not match the {len(signed.bundle)} signed bytes (key {signed.key_id})") from None
     return codec.decode(signed.bundle, expected_kind=HandoverBundle)

@@ -6,6 +6,8 @@
 * Chunks are served by content hash from a queryable declared *complete* on
   `.../handover/chunk/*`: the reply is a `MapChunk` (its hash re-checked by every decoder).
 * Acks from Inspectors are collected; presence is a liveliness token.
+* With a signing key every bundle goes out as a `SignedBundle` (Ed25519 over the encoded
+  bundle, `schema/signing.py`), so an Inspector can refuse one that the Explorer did not make.
 
 The map tiling and the chunk store live beside this module; this one only moves bytes.
 """
@@ -18,7 +20,7 @@ import time
 from typing import Protocol
 
 from explorer.transport import Keys, NodeStats, decode_counted
-from schema import codec
+from schema import codec, signing
 from schema.messages import Ack, HandoverBundle, MapChunk
 
 log = logging.getLogger(__name__)
@@ -33,10 +35,14 @@ class ChunkSource(Protocol):
 class HandoverService:
     """Publishes bundles and serves their chunks. Use as a context manager around a session."""
 
-    def __init__(self, session, keys: Keys, store: ChunkSource, explorer_id: str, heartbeat_s: float = 1.0, stats: NodeStats | None = None):
+    def __init__(self, session, keys: Keys, store: ChunkSource, explorer_id: str, heartbeat_s: float = 1.0, stats: NodeStats | None = None,
+                 signing_key=None):
+        """`signing_key`: an Ed25519 private key (`schema.signing.load_private_key`), or None to
+        publish unsigned bundles (only Inspectors without a trusted key accept those)."""
         import zenoh.ext as ze
 
         self.session, self.keys, self.store, self.explorer_id = session, keys, store, explorer_id
+        self.signing_key = signing_key
         self.stats = stats or NodeStats("handover")
         self.acks: dict[str, Ack] = {}
         self.latest: HandoverBundle | None = None
@@ -70,11 +76,15 @@ class HandoverService:
         missing = [t.content_hash for t in bundle.tiles if not self.store.has(t.content_hash)]
         if missing:
             raise ValueError(f"bundle v{bundle.bundle_version} names {len(missing)} chunks the store lacks, e.g. {missing[0][:12]}")
-        blob = codec.encode(bundle, mission_id=self.keys.mission, sender=self.explorer_id, seq=self._next_seq(), stamp_ns=time.time_ns())
+        seq, stamp = self._next_seq(), time.time_ns()
+        blob = codec.encode(bundle, mission_id=self.keys.mission, sender=self.explorer_id, seq=seq, stamp_ns=stamp)
+        if self.signing_key is not None:
+            blob = codec.encode(signing.sign(blob, self.signing_key), mission_id=self.keys.mission, sender=self.explorer_id, seq=seq, stamp_ns=stamp)
         self._publisher.put(blob)
         self.latest = bundle
         self.stats.count_out(len(blob))
-        log.info("published bundle v%d: %d polygons, %d tiles, %d bytes", bundle.bundle_version, len(bundle.polygons), len(bundle.tiles), len(blob))
+        log.info("published bundle v%d: %d polygons, %d tiles, %d bytes%s", bundle.bundle_version, len(bundle.polygons), len(bundle.tiles), len(blob),
+                 f", signed by key {signing.key_id(self.signing_key)}" if self.signing_key is not None else ", unsigned")
         return len(blob)
 
     def _serve_chunk(self, query) -> None:

@@ -14,7 +14,7 @@ from contextlib import contextmanager
 from typing import Any
 
 from explorer.config import MissionConfig
-from explorer.transport import Keys, Mode, NodeStats, open_session
+from explorer.transport import Keys, Mode, NodeStats, handover_acl, local_endpoint, open_session
 
 log = logging.getLogger(__name__)
 
@@ -27,15 +27,26 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
+def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
+    """`open_session` arguments of an Explorer process: the router listens on `nodes.endpoint`
+    (with the access control, if on), the others connect to it on this machine; TLS from the
+    nodes section (docs/security.md)."""
+    nodes = config.nodes
+    tls = nodes.tls_files()
+    if mode == "router":
+        acl = handover_acl(nodes.explorer_identities, nodes.inspector_identities) if nodes.access_control else None
+        return {"listen": [nodes.endpoint], "tls": tls, "access_control": acl}
+    return {"connect": [local_endpoint(nodes.endpoint)], "tls": tls}
+
+
 @contextmanager
 def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats, extra: Callable[[], dict[str, Any]] | None = None):
     """Open the node's session (router: listens on the endpoint; client: connects to it),
     declare presence and the stats queryable; yields (session, keys)."""
     endpoint = config.nodes.endpoint
-    kwargs = {"listen": [endpoint]} if mode == "router" else {"connect": [endpoint]}
     keys = Keys(config.mission_id)
     robot = config.robot_id
-    with open_session(mode=mode, **kwargs) as session:
+    with open_session(mode=mode, **session_kwargs(config, mode)) as session:
         def serve_stats(query) -> None:
             query.reply(keys.stats(robot, node), json.dumps({**stats.as_dict(), **(extra() if extra else {})}))
 

@@ -25,6 +25,7 @@ from explorer.transport import NodeStats, decode_counted
 from schema import codec
 from schema.errors import SchemaError
 from schema.messages import HandoverBundle, MapCloud, SceneGraph
+from schema.signing import load_private_key
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +37,8 @@ class HandoverNode:
         root = config.nodes.state_dir / "handover"
         root.mkdir(parents=True, exist_ok=True)
         self.store = ChunkStore(root / "chunks")
+        # Loaded before any session opens: a missing or wrong key stops the node at once.
+        self.signing_key = load_private_key(config.nodes.signing_key) if config.nodes.signing_key else None
         self.latest_path = root / "latest_bundle.msgpack"
         self.latest: HandoverBundle | None = None
         self.digest = ""
@@ -104,7 +107,7 @@ class HandoverNode:
                 ze.declare_advanced_subscriber(session, keys.map(robot), self.on_map, history=history),
                 ze.declare_advanced_subscriber(session, keys.scene_graph(robot), self.on_graph, history=history),
             ]
-            with HandoverService(session, keys, self.store, robot, stats=self.stats) as service:
+            with HandoverService(session, keys, self.store, robot, stats=self.stats, signing_key=self.signing_key) as service:
                 self.service = service
                 if self.latest is not None:
                     service.publish(self.latest)

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from explorer.config import MissionConfig
+from explorer.nodes.common import session_kwargs
 from explorer.transport import Keys, open_session
 
 log = logging.getLogger(__name__)
@@ -60,7 +61,7 @@ def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | No
     code = 0
     try:
         procs["handover"] = _spawn(_node_cmd("handover", config_file, overrides, cfg))
-        with open_session(mode="client", connect=[cfg.nodes.endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+        with open_session(mode="client", **session_kwargs(cfg, "client"), extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
             procs["map"] = _spawn(_node_cmd("map", config_file, overrides, cfg))
             procs["perceive"] = _spawn(_node_cmd("perceive", config_file, overrides, cfg, "--input", str(bag), "--rate", str(rate)))
             deadline = time.monotonic() + timeout_s
