@@ -1,0 +1,217 @@
+"""Processes for tests/test_security.py, each its own OS process and Zenoh session on loopback.
+
+    explorer  ENDPOINT CERTS WORKDIR           TLS router + access control + signed bundle v1;
+                                               runs until WORKDIR/stop exists, prints acks + stats
+    intruder  KIND ENDPOINT CERTS OTHER SECONDS  tries to read the handover and to inject a
+                                               bundle, a chunk answer and an ack; prints what it got
+    relay     ENDPOINT CERTS WORKDIR           a compromised relay: plain TCP, puts forged,
+                                               altered and unsigned bundles; an Inspector behind it
+    inspector ENDPOINT CERTS WORKDIR SECONDS   an InspectorReceiver trusting the Explorer's key;
+                                               prints completed versions and its stats
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from explorer.config import HandoverConfig
+from explorer.handover.bundle import make_bundle, store_map_tiles
+from explorer.handover.chunk_store import ChunkStore
+from explorer.transport import Keys, TlsFiles, handover_acl, open_session
+from schema import codec, signing
+from schema.generate import golden_messages
+from schema.messages import Ack, HandoverBundle, MapChunk, SignedBundle
+
+MISSION = "sec-mission"
+KEYS = Keys(MISSION)
+EXPLORERS = ["explorer-1"]
+INSPECTORS = ["inspector-1", "inspector-2"]
+# Each intruder injects its own bundle version, so a leak names its route.
+INJECTED_VERSION = {"no_cert": 101, "other_ca": 102, "unknown_cn": 103, "inspector_2": 104, "plain_tcp": 105}
+
+
+def identity(certs: Path, name: str, ca: Path | None = None) -> TlsFiles:
+    return TlsFiles(ca or certs / "ca.crt", certs / f"{name}.crt", certs / f"{name}.key")
+
+
+def real_bundle(store: ChunkStore, version: int) -> HandoverBundle:
+    """A bundle with real map tiles (so `inspector listen` can assemble and plan it)."""
+    config = HandoverConfig()
+    points = np.random.default_rng(3).uniform([0, 0, 0], [24, 18, 4], size=(3000, 3))
+    tiles = store_map_tiles(points, config, store)
+    graph = golden_messages()["scene_graph"]
+    polygons = [p for d in graph.deposits for p in d.polygons]
+    return make_bundle(version, MISSION, "explorer-1", time.time_ns(), graph, polygons, tiles, config)
+
+
+def signed_blob(bundle: HandoverBundle, key, seq: int = 1) -> bytes:
+    inner = codec.encode(bundle, mission_id=MISSION, sender="explorer-1", seq=seq, stamp_ns=time.time_ns())
+    return codec.encode(signing.sign(inner, key), mission_id=MISSION, sender="explorer-1", seq=seq, stamp_ns=time.time_ns())
+
+
+def explorer(endpoint: str, certs: Path, workdir: Path) -> None:
+    from explorer.handover.service import HandoverService
+
+    store = ChunkStore(workdir / "explorer_store")
+    key = signing.load_private_key(certs / "bundle-signing.key")
+    acl = handover_acl(EXPLORERS, INSPECTORS)
+    with open_session(mode="router", listen=[endpoint], tls=identity(certs, "explorer-1"), access_control=acl) as session, \
+            HandoverService(session, KEYS, store, "explorer-1", signing_key=key) as service:
+        # The router's own view of the bundle key: an injected bundle would show up here too.
+        seen: list[str] = []
+        acks_seen: set[tuple[str, int]] = set()
+
+        def on_ack(sample) -> None:
+            ack = codec.decode_as(sample.payload.to_bytes(), Ack)
+            acks_seen.add((ack.inspector_id, ack.bundle_version))
+
+        watch = session.declare_subscriber(KEYS.bundle(), lambda s: seen.append(str(s.key_expr)))
+        watch_acks = session.declare_subscriber(KEYS.acks(), on_ack)
+        service.publish(real_bundle(store, 1))
+        print("published v1", flush=True)
+        deadline = time.time() + 120
+        while not (workdir / "stop").exists() and time.time() < deadline:
+            time.sleep(0.1)
+        watch.undeclare()
+        watch_acks.undeclare()
+        print(json.dumps({"acks": {k: a.bundle_version for k, a in service.acks.items()}, "bundles_seen": len(seen),
+                          "acks_seen": sorted(acks_seen), **service.stats.as_dict()}), flush=True)
+
+
+def intruder(kind: str, endpoint: str, certs: Path, other: Path, seconds: float) -> None:
+    """One hostile peer. Kinds: no_cert (trusts the CA, offers no certificate), other_ca (a
+    certificate from another CA), unknown_cn (a mission-CA certificate the ACL does not name),
+    inspector_2 (a real Inspector identity: may read, may not publish), plain_tcp (no TLS)."""
+    extra: dict = {"connect/timeout_ms": 3000, "connect/exit_on_failure": False}
+    tls = None
+    if kind == "no_cert":
+        # A plain TLS client that trusts the mission CA but has no certificate: the router must
+        # be the one that refuses it (with enable_mtls on its own side Zenoh would not even try).
+        extra.update({"transport/link/tls/root_ca_certificate": str(certs / "ca.crt")})
+    elif kind == "other_ca":
+        tls = identity(other, "inspector-1", ca=certs / "ca.crt")  # a name the ACL knows, a CA it does not
+    elif kind == "unknown_cn":
+        tls = identity(certs, "visitor-1")
+    elif kind == "inspector_2":
+        tls = identity(certs, "inspector-2")
+    if kind == "plain_tcp":
+        endpoint = "tcp/" + endpoint.split("/", 1)[1]
+    version = INJECTED_VERSION[kind]
+    got = {"bundles": 0, "chunks": 0, "anything": 0}
+    key = signing.load_private_key(certs / "bundle-signing.key")
+    store = ChunkStore(Path(str(certs) + f"-{kind}-store"))
+    bundle = real_bundle(store, version)
+    ack = Ack(inspector_id="inspector-1", mission_id=MISSION, bundle_version=version, tiles_held=[], complete=True)
+    injected = {KEYS.bundle(): signed_blob(bundle, key, seq=version),
+                KEYS.ack("inspector-1"): codec.encode(ack, mission_id=MISSION, sender="inspector-1", seq=version, stamp_ns=0)}
+    own = set(injected.values())
+    import zenoh.ext as ze
+
+    def counter(name: str):
+        def count(sample) -> None:
+            if sample.payload.to_bytes() not in own:  # its own puts come back to it locally
+                got[name] += 1
+        return count
+
+    with open_session(mode="peer", connect=[endpoint], tls=tls, extra_json5=extra) as session:
+        connected = bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
+        everything = session.declare_subscriber("persephone/**", counter("anything"))
+        bundles = ze.declare_advanced_subscriber(
+            session, KEYS.bundle(), counter("bundles"), history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1),
+        )
+        # A forged chunk server (any hash), a validly signed bundle (as if replayed with a new
+        # version number: the transport must stop it whatever its signature) and a spoofed ack.
+        fake_chunks = session.declare_queryable(KEYS.chunks(), lambda q: q.reply(q.key_expr, b"forged chunk"))
+        time.sleep(1.0)
+        for _ in range(3):
+            for key_expr, blob in injected.items():
+                session.put(key_expr, blob)
+            time.sleep(0.3)
+        replies = list(session.get(KEYS.chunk(bundle.tiles[0].content_hash), timeout=2.0))
+        got["chunks"] = sum(1 for r in replies if r.ok is not None and r.ok.payload.to_bytes() != b"forged chunk")
+        time.sleep(max(0.0, seconds - 2.0))
+        for declaration in (fake_chunks, bundles, everything):
+            declaration.undeclare()
+    print(json.dumps({"kind": kind, "connected": connected, **got}), flush=True)
+
+
+def relay(endpoint: str, certs: Path, workdir: Path) -> None:
+    """A compromised relay between the robots: it holds one genuine signed bundle (captured on
+    the way) and puts forged versions of it, each with a higher version so the Inspector would
+    take it were it not for the signature check."""
+    import zenoh.ext as ze
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    store = ChunkStore(workdir / "explorer_store")
+    genuine_key = signing.load_private_key(certs / "bundle-signing.key")
+    thief_key = Ed25519PrivateKey.generate()
+    bundle = real_bundle(store, 1)
+    forged = {}
+    # Unsigned.
+    forged["unsigned_bundle"] = codec.encode(bundle.model_copy(update={"bundle_version": 7}), mission_id=MISSION, sender="explorer-1", seq=7, stamp_ns=time.time_ns())
+    # Signed by another key.
+    forged["unknown_signing_key"] = signed_blob(bundle.model_copy(update={"bundle_version": 8}), thief_key, seq=8)
+    # Another key's signature under the genuine key's id.
+    inner9 = codec.encode(bundle.model_copy(update={"bundle_version": 9}), mission_id=MISSION, sender="explorer-1", seq=9, stamp_ns=time.time_ns())
+    wrong = signing.sign(inner9, thief_key).model_copy(update={"key_id": signing.key_id(genuine_key)})
+    forged["bad_signature_key"] = codec.encode(wrong, mission_id=MISSION, sender="explorer-1", seq=9, stamp_ns=time.time_ns())
+    # The genuine signature over bytes altered in transit: version 1 -> 10 inside the signed blob.
+    genuine = codec.decode_as(signed_blob(bundle, genuine_key), SignedBundle)
+    tampered = genuine.bundle.replace(b"\xaebundle_version\x01", b"\xaebundle_version\x0a", 1)
+    assert tampered != genuine.bundle
+    altered = genuine.model_copy(update={"bundle": tampered})
+    forged["bad_signature_tampered"] = codec.encode(altered, mission_id=MISSION, sender="explorer-1", seq=10, stamp_ns=time.time_ns())
+    with open_session(mode="router", listen=[endpoint]) as session:
+        publisher = ze.declare_advanced_publisher(session, KEYS.bundle(), cache=ze.CacheConfig(max_samples=1), publisher_detection=True)
+        chunks = session.declare_queryable(KEYS.chunks(), lambda q: q.reply(q.key_expr, codec.encode(
+            MapChunk(content_hash=(h := str(q.key_expr).rsplit("/", 1)[-1]), data=store.get(h)), mission_id=MISSION, sender="relay", seq=0, stamp_ns=0)))
+        print("relay up", flush=True)
+        while not (workdir / "go").exists():
+            time.sleep(0.05)
+        for name, blob in forged.items():
+            publisher.put(blob)
+            print(f"put {name}", flush=True)
+            time.sleep(0.5)
+        while not (workdir / "stop").exists():
+            time.sleep(0.1)
+        chunks.undeclare()
+        publisher.undeclare()
+
+
+def inspector(endpoint: str, certs: Path, workdir: Path, seconds: float) -> None:
+    from inspector_stub.receiver import InspectorReceiver
+
+    store = ChunkStore(workdir / "inspector_store")
+    completed: list[int] = []
+    stop = threading.Event()
+    trusted = [signing.load_public_key(certs / "bundle-signing.pub")]
+    with open_session(connect=[endpoint]) as session:
+        receiver = InspectorReceiver(session, KEYS, store, "inspector-1", lambda b: completed.append(b.bundle_version), trusted_keys=trusted)
+        (workdir / "go").touch()
+        thread = threading.Thread(target=receiver.run, args=(stop,))
+        thread.start()
+        time.sleep(seconds)
+        stop.set()
+        thread.join(timeout=10)
+        receiver.close()
+    print(json.dumps({"completed": completed, "fetched": receiver.fetched, **receiver.stats.as_dict()}), flush=True)
+
+
+if __name__ == "__main__":
+    role, args = sys.argv[1], sys.argv[2:]
+    if role == "explorer":
+        explorer(args[0], Path(args[1]), Path(args[2]))
+    elif role == "intruder":
+        intruder(args[0], args[1], Path(args[2]), Path(args[3]), float(args[4]))
+    elif role == "relay":
+        relay(args[0], Path(args[1]), Path(args[2]))
+    elif role == "inspector":
+        inspector(args[0], Path(args[1]), Path(args[2]), float(args[3]))
+    else:
+        raise SystemExit(f"unknown role {role}")

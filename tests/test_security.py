@@ -1,0 +1,172 @@
+"""Security of the handover (docs/security.md), with real Zenoh sessions in separate processes on
+loopback: mutual TLS with certificates from deploy/tls/make-certs, the router's access control by
+certificate common name, and Ed25519-signed bundles checked by the Inspector."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from ports import free_port
+
+from explorer.transport import TlsFiles, handover_acl, zenoh_config
+
+ROOT = Path(__file__).parents[1]
+ROLES = Path(__file__).with_name("security_roles.py")
+MAKE_CERTS = ROOT / "deploy" / "tls" / "make-certs"
+INTRUDERS = ["no_cert", "other_ca", "unknown_cn", "inspector_2", "plain_tcp"]
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> tuple[Path, Path]:
+    """The mission's identities, and a second CA's (an attacker's) with the same names."""
+    root = tmp_path_factory.mktemp("certs")
+    mission, other = root / "mission", root / "other"
+    for out, names in ((mission, ["inspector-1", "inspector-2", "visitor-1"]), (other, ["inspector-1"])):
+        args = [str(MAKE_CERTS), str(out)] + [a for n in names for a in ("--inspector", n)]
+        subprocess.run(args, check=True, capture_output=True, text=True, timeout=60)
+    return mission, other
+
+
+def _role(*args: str, log: Path | None = None) -> subprocess.Popen:
+    err = log.open("w") if log else subprocess.PIPE
+    return subprocess.Popen([sys.executable, str(ROLES), *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True)
+
+
+def _last_json(proc: subprocess.Popen, timeout: float) -> dict:
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, err
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _wait_for(path: Path, timeout: float) -> None:
+    deadline = time.time() + timeout
+    while not path.exists():
+        assert time.time() < deadline, f"{path} did not appear in {timeout} s"
+        time.sleep(0.1)
+
+
+def test_make_certs_makes_a_ca_named_identities_and_no_key_in_git(certs):
+    mission, _ = certs
+    for name in ("ca", "explorer-1", "inspector-1", "inspector-2"):
+        assert (mission / f"{name}.crt").is_file()
+    for name in ("explorer-1", "inspector-1"):
+        subject = subprocess.run(["openssl", "x509", "-in", str(mission / f"{name}.crt"), "-noout", "-subject"], capture_output=True, text=True, check=True).stdout
+        assert f"CN = {name}" in subject or f"CN={name}" in subject
+        verified = subprocess.run(["openssl", "verify", "-CAfile", str(mission / "ca.crt"), str(mission / f"{name}.crt")], capture_output=True, text=True)
+        assert verified.returncode == 0, verified.stdout + verified.stderr
+    assert all((p.stat().st_mode & 0o077) == 0 for p in mission.glob("*.key"))
+    tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    assert not [f for f in tracked if f.endswith((".key", ".pem")) and "tests/data" not in f]
+
+
+def test_tls_config_refuses_plain_endpoints_and_missing_files(certs, tmp_path):
+    mission, _ = certs
+    tls = TlsFiles(mission / "ca.crt", mission / "inspector-1.crt", mission / "inspector-1.key")
+    with pytest.raises(ValueError, match="tls/HOST:PORT"):
+        zenoh_config(connect=["tcp/127.0.0.1:7447"], tls=tls)
+    with pytest.raises(FileNotFoundError, match="make-certs"):
+        zenoh_config(connect=["tls/127.0.0.1:7447"], tls=TlsFiles(tmp_path / "ca.crt", tls.certificate, tls.private_key))
+    with pytest.raises(ValueError, match="certificate"):
+        zenoh_config(listen=["tcp/127.0.0.1:7447"], access_control=handover_acl(["explorer-1"], ["inspector-1"]))
+    conf = zenoh_config(connect=["tls/127.0.0.1:7447"], tls=tls, access_control=handover_acl(["explorer-1"], ["inspector-1"]))
+    assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    assert json.loads(conf.get_json("transport/link/protocols")) == ["tls"]
+
+
+@pytest.fixture(scope="module")
+def intrusion(certs, tmp_path_factory) -> dict:
+    """One TLS + ACL Explorer router with signed bundles, a real `inspector listen` over mutual
+    TLS, and every kind of intruder trying its luck while both run."""
+    mission, other = certs
+    work = tmp_path_factory.mktemp("intrusion")
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    explorer = _role("explorer", endpoint, str(mission), str(work), log=work / "explorer.log")
+    out = work / "inspector"
+    listen = subprocess.Popen(
+        [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", "sec-mission", "--out", str(out),
+         "--tls-ca", str(mission / "ca.crt"), "--tls-cert", str(mission / "inspector-1.crt"), "--tls-key", str(mission / "inspector-1.key"),
+         "--explorer-key", str(mission / "bundle-signing.pub")],
+        cwd=ROOT, stdout=(work / "inspector.log").open("w"), stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        assert explorer.stdout.readline().strip() == "published v1"
+        _wait_for(out / "plan.json", 60)
+        intruders = [_role("intruder", kind, endpoint, str(mission), str(other), "4", log=work / f"{kind}.log") for kind in INTRUDERS]
+        results = {}
+        for proc in intruders:
+            r = _last_json(proc, 90)
+            results[r["kind"]] = r
+        time.sleep(1.5)  # anything that leaked has reached the Inspector by now
+        listen.send_signal(signal.SIGINT)
+        listen.wait(timeout=30)
+        (work / "stop").touch()
+        served = _last_json(explorer, 30)
+    finally:
+        for proc in (listen, explorer):
+            if proc.poll() is None:
+                proc.kill()
+    return {"intruders": results, "explorer": served, "inspector": json.loads((out / "inspector_stats.json").read_text()),
+            "inspector_log": (work / "inspector.log").read_text(), "plan": json.loads((out / "plan.json").read_text())}
+
+
+def test_signed_mtls_handover_completes(intrusion):
+    inspector, explorer = intrusion["inspector"], intrusion["explorer"]
+    assert inspector["planned_versions"] == [1], intrusion["inspector_log"][-3000:]
+    assert inspector["errors"] == {} and inspector["fetched"] > 0
+    assert intrusion["plan"]["bundle_version"] == 1 and intrusion["plan"]["targets"]
+    assert explorer["acks"] == {"inspector-1": 1}
+    assert "signatures are NOT checked" not in intrusion["inspector_log"]
+
+
+@pytest.mark.parametrize("kind", ["no_cert", "other_ca", "plain_tcp"])
+def test_peer_without_a_valid_certificate_receives_nothing_and_injects_nothing(intrusion, kind):
+    got = intrusion["intruders"][kind]
+    assert got["connected"] is False, got
+    assert got["bundles"] == got["chunks"] == got["anything"] == 0, got
+
+
+def test_mission_certificate_unknown_to_the_acl_gets_nothing(intrusion):
+    got = intrusion["intruders"]["unknown_cn"]
+    assert got["bundles"] == got["chunks"] == got["anything"] == 0, got
+
+
+def test_inspector_identity_may_read_but_cannot_publish_a_bundle_or_ack_for_another(intrusion):
+    got = intrusion["intruders"]["inspector_2"]
+    assert got["connected"] and got["bundles"] >= 1 and got["chunks"] == 1, got  # reading is allowed
+    # ... but its (validly signed!) bundle v104, its chunk answers and its ack as inspector-1
+    # never got past the router: the ACL, not the signature, stopped them.
+    assert intrusion["explorer"]["bundles_seen"] == 1  # the router saw only its own v1
+    assert intrusion["explorer"]["acks_seen"] == [["inspector-1", 1]]  # and only the real Inspector's ack
+
+
+def test_nothing_injected_reached_the_inspector_or_the_explorer(intrusion):
+    assert intrusion["inspector"]["planned_versions"] == [1]
+    inspector = intrusion["inspector"]
+    # Received: the one genuine bundle and the chunks it fetched; no error: nothing else arrived.
+    assert inspector["received"] == 1 + inspector["fetched"] and inspector["errors"] == {}
+    assert intrusion["explorer"]["acks_seen"] == [["inspector-1", 1]]
+    assert intrusion["explorer"]["errors"] == {}
+
+
+def test_forged_altered_and_unsigned_bundles_through_a_relay_are_rejected_with_reasons(certs, tmp_path):
+    mission, _ = certs
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    relay = _role("relay", endpoint, str(mission), str(tmp_path), log=tmp_path / "relay.log")
+    try:
+        assert relay.stdout.readline().strip() == "relay up"
+        inspector = _role("inspector", endpoint, str(mission), str(tmp_path), "5", log=tmp_path / "inspector.log")
+        result = _last_json(inspector, 60)
+    finally:
+        (tmp_path / "stop").touch()
+        relay.wait(timeout=20)
+    log = (tmp_path / "inspector.log").read_text()
+    assert result["completed"] == [] and result["fetched"] == 0 and result["received"] == 0
+    assert result["errors"] == {"unsigned_bundle": 1, "unknown_signing_key": 1, "bad_signature": 2}, log
+    for reason in ("unsigned_bundle", "unknown_signing_key", "bad_signature"):
+        assert f"rejected a bundle: {reason}" in log
