@@ -4,8 +4,9 @@
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-# Debian packages: Open3D's runtime libraries; iproute2, nftables and ethtool for the link-fault harness.
-APT_PACKAGES := libusb-1.0-0 libgl1 libegl1 libgomp1 iproute2 nftables ethtool
+# Debian packages: Open3D's runtime libraries; iproute2, nftables and ethtool for the link-fault harness;
+# openssl for deploy/tls/make-certs.
+APT_PACKAGES := libusb-1.0-0 libgl1 libegl1 libgomp1 iproute2 nftables ethtool openssl
 
 .PHONY: setup system-deps run test test-fast schema lint clean
 

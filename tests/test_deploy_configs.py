@@ -20,3 +20,23 @@ def test_config_loads(path):
 
 def test_both_sides_present():
     assert {p.name for p in CONFIGS} >= {"explorer.json5", "inspector.json5"}
+
+
+@pytest.mark.parametrize("name", ["explorer-tls.json5", "inspector-tls.json5"])
+def test_tls_configs_are_mutual_tls_only(name):
+    conf = zenoh.Config.from_file(str(CONFIGS[0].parent / name))
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True and tls["verify_name_on_connect"] is True and tls["root_ca_certificate"]
+    assert json.loads(conf.get_json("transport/link/protocols")) == ["tls"]
+    endpoints = json.loads(conf.get_json("listen/endpoints")) + json.loads(conf.get_json("connect/endpoints"))
+    assert endpoints and all(e.startswith("tls/") for e in endpoints)
+
+
+def test_explorer_tls_acl_is_what_the_code_builds():
+    """The committed example and `nodes.access_control=true` must enforce the same rules."""
+    from explorer.transport import handover_acl
+
+    committed = zenoh.Config.from_file(str(CONFIGS[0].parent / "explorer-tls.json5"))
+    built = zenoh.Config()
+    built.insert_json5("access_control", json.dumps(handover_acl(["explorer-1"], ["inspector-1"])))
+    assert json.loads(committed.get_json("access_control")) == json.loads(built.get_json("access_control"))
