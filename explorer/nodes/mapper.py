@@ -107,6 +107,7 @@ class MapNode:
                  self.graph_version, len(scene_graph.deposits), len(scene_graph.areas), len(map_msg.xyz), self.mapping.frames_done)
 
     def run(self, stop: threading.Event) -> None:
+        import zenoh
         import zenoh.ext as ze
 
         cfg = self.config.nodes
@@ -116,8 +117,11 @@ class MapNode:
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
             cache = ze.CacheConfig(max_samples=1)
-            map_pub = ze.declare_advanced_publisher(session, keys.map(robot), cache=cache, publisher_detection=True)
-            graph_pub = ze.declare_advanced_publisher(session, keys.scene_graph(robot), cache=cache, publisher_detection=True)
+            # BLOCK: a multi-MB map is dozens of fragments; with DROP a busy link (TLS costs
+            # more per byte) silently loses the last map and the handover never sees it.
+            block = zenoh.CongestionControl.BLOCK
+            map_pub = ze.declare_advanced_publisher(session, keys.map(robot), cache=cache, publisher_detection=True, congestion_control=block)
+            graph_pub = ze.declare_advanced_publisher(session, keys.scene_graph(robot), cache=cache, publisher_detection=True, congestion_control=block)
             subs = [session.declare_subscriber(keys.cloud(robot), self.on_cloud), session.declare_subscriber(keys.odometry(robot), self.on_odom)]
             last_scan = time.monotonic()
             if self.mapping.frames_done:
