@@ -170,3 +170,48 @@ def test_forged_altered_and_unsigned_bundles_through_a_relay_are_rejected_with_r
     assert result["errors"] == {"unsigned_bundle": 1, "unknown_signing_key": 1, "bad_signature": 2}, log
     for reason in ("unsigned_bundle", "unknown_signing_key", "bad_signature"):
         assert f"rejected a bundle: {reason}" in log
+
+
+@pytest.mark.slow
+def test_secured_serve_and_inspector_end_to_end(certs, tmp_path):
+    """`explorer serve` (three processes: the router with TLS, ACL and a signing key, map and
+    perceive connecting to it over mTLS on loopback) hands over to `inspector listen`."""
+    from sim_helpers import short_config
+
+    from explorer.sim.run import simulate
+    from schema import codec
+    from schema.messages import HandoverBundle, StandoffPlan
+
+    mission, _ = certs
+    recording = tmp_path / "mine"
+    simulate(short_config(duration_s=3.0, seed=5), recording, progress=False)
+    port = free_port()
+    state, out = tmp_path / "state", tmp_path / "inspector"
+    out.mkdir()
+    listen = subprocess.Popen(
+        [sys.executable, "-m", "inspector_stub", "listen", "--connect", f"tls/127.0.0.1:{port}", "--mission", "m-sec", "--out", str(out),
+         "--tls-ca", str(mission / "ca.crt"), "--tls-cert", str(mission / "inspector-1.crt"), "--tls-key", str(mission / "inspector-1.key"),
+         "--explorer-key", str(mission / "bundle-signing.pub")],
+        cwd=ROOT, stdout=(tmp_path / "inspector.log").open("w"), stderr=subprocess.STDOUT, text=True,
+    )
+    security = [f"nodes.tls_root_ca={mission / 'ca.crt'}", f"nodes.tls_certificate={mission / 'explorer-1.crt'}",
+                f"nodes.tls_private_key={mission / 'explorer-1.key'}", "nodes.access_control=true", f"nodes.signing_key={mission / 'bundle-signing.key'}"]
+    cmd = [sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", "0", "--endpoint", f"tls/0.0.0.0:{port}",
+           "--state", str(state), "--mission", "m-sec", "--exit-when-acked", "inspector-1", "--timeout", "200",
+           "--set", "nodes.publish_every_frames=10", *[a for s in security for a in ("--set", s)]]
+    try:
+        served = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    finally:
+        listen.send_signal(signal.SIGINT)
+        listen.wait(timeout=60)
+    log = (tmp_path / "inspector.log").read_text()
+    assert served.returncode == 0, served.stderr[-4000:]
+    assert "signed by key" in served.stderr
+    last = codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
+    plan = codec.decode_as((out / "plan.msgpack").read_bytes(), StandoffPlan)
+    assert plan.bundle_version == last.bundle_version and plan.targets, log[-3000:]
+    stats = json.loads((out / "inspector_stats.json").read_text())
+    assert stats["errors"] == {} and stats["planned_versions"][-1] == last.bundle_version, stats
+    from explorer.handover.chunk_store import ChunkStore
+
+    assert set(ChunkStore(out / "chunks").list()) >= {t.content_hash for t in last.tiles}
