@@ -42,6 +42,8 @@ def listen(
     """Receive the handover (resuming from OUT/chunks), verify it and plan stand-off poses."""
     import logging
 
+    import zenoh
+
     from explorer.config import InspectorConfig
     from explorer.nodes.common import stop_on_signals
     from explorer.transport import TlsFiles
@@ -49,6 +51,7 @@ def listen(
     from schema.signing import load_public_key
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    zenoh.init_log_from_env_or("error")  # RUST_LOG=zenoh_link_tls=warn shows refused handshakes
     given = [tls_ca, tls_cert, tls_key]
     if any(given) and not all(given):
         raise typer.BadParameter("give --tls-ca, --tls-cert and --tls-key together", param_hint="--tls-*")
