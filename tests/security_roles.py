@@ -73,15 +73,24 @@ def explorer(endpoint: str, certs: Path, workdir: Path) -> None:
 
         watch = session.declare_subscriber(KEYS.bundle(), lambda s: seen.append(str(s.key_expr)))
         watch_acks = session.declare_subscriber(KEYS.acks(), on_ack)
-        service.publish(real_bundle(store, 1))
+        first = real_bundle(store, 1)
+        service.publish(first)
         print("published v1", flush=True)
+        # Ask every chunk queryable the router knows of (not only its own complete one): a
+        # forged chunk server that got its declaration through would answer here.
+        import zenoh
+
+        forged_replies = 0
         deadline = time.time() + 120
         while not (workdir / "stop").exists() and time.time() < deadline:
+            for reply in session.get(KEYS.chunk(first.tiles[0].content_hash), target=zenoh.QueryTarget.ALL, timeout=0.5):
+                forged_replies += reply.ok is not None and reply.ok.payload.to_bytes() == b"forged chunk"
             time.sleep(0.1)
         watch.undeclare()
         watch_acks.undeclare()
         print(json.dumps({"acks": {k: a.bundle_version for k, a in service.acks.items()}, "bundles_seen": len(seen),
-                          "acks_seen": sorted(acks_seen), **service.stats.as_dict()}), flush=True)
+                          "acks_seen": sorted(acks_seen), "forged_chunk_replies": forged_replies,
+                          **service.stats.as_dict()}), flush=True)
 
 
 def intruder(kind: str, endpoint: str, certs: Path, other: Path, seconds: float) -> None:

@@ -143,6 +143,7 @@ def test_inspector_identity_may_read_but_cannot_publish_a_bundle_or_ack_for_anot
     # never got past the router: the ACL, not the signature, stopped them.
     assert intrusion["explorer"]["bundles_seen"] == 1  # the router saw only its own v1
     assert intrusion["explorer"]["acks_seen"] == [["inspector-1", 1]]  # and only the real Inspector's ack
+    assert intrusion["explorer"]["forged_chunk_replies"] == 0  # its chunk queryable never got declared
 
 
 def test_nothing_injected_reached_the_inspector_or_the_explorer(intrusion):
