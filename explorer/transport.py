@@ -41,6 +41,16 @@ class TlsFiles:
             if not path.is_file():
                 raise FileNotFoundError(f"TLS {name.replace('_', ' ')} {path} does not exist (make it with deploy/tls/make-certs)")
 
+    def common_name(self) -> str:
+        """The certificate's subject common name: the identity the access control sees."""
+        from cryptography import x509
+
+        cert = x509.load_pem_x509_certificate(Path(self.certificate).read_bytes())
+        names = cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)
+        if not names:
+            raise ValueError(f"{self.certificate} has no common name: the access control could not identify it")
+        return str(names[0].value)
+
 
 def local_endpoint(endpoint: str) -> str:
     """Where a process on the router's own machine connects: a listener on every interface

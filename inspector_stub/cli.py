@@ -56,6 +56,9 @@ def listen(
     if any(given) and not all(given):
         raise typer.BadParameter("give --tls-ca, --tls-cert and --tls-key together", param_hint="--tls-*")
     tls = TlsFiles(tls_ca, tls_cert, tls_key) if all(given) else None
+    if tls is not None and tls.common_name() != inspector_id:
+        raise typer.BadParameter(f"--id {inspector_id!r} differs from the certificate's common name {tls.common_name()!r}: "
+                                 "the Explorer accepts acks only in the certificate's name", param_hint="--id")
     if (tls is not None) != connect.startswith("tls/"):
         raise typer.BadParameter("a tls/ endpoint needs --tls-ca/--tls-cert/--tls-key, and they need a tls/ endpoint", param_hint="--connect")
     trusted = [load_public_key(p) for p in explorer_keys or []]

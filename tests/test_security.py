@@ -216,3 +216,25 @@ def test_secured_serve_and_inspector_end_to_end(certs, tmp_path):
     from explorer.handover.chunk_store import ChunkStore
 
     assert set(ChunkStore(out / "chunks").list()) >= {t.content_hash for t in last.tiles}
+
+
+def test_identity_mismatches_are_refused_before_any_session(certs):
+    """An Inspector id that is not its certificate's name (its acks would be denied), and an
+    Explorer certificate its own ACL does not name (its own nodes would be denied)."""
+    from typer.testing import CliRunner
+
+    from explorer.config import load_config
+    from explorer.nodes.common import session_kwargs
+    from inspector_stub.cli import app
+
+    mission, _ = certs
+    result = CliRunner().invoke(app, ["listen", "--connect", "tls/127.0.0.1:1", "--mission", "m", "--out", str(mission / "unused"), "--id", "inspector-2",
+                                      "--tls-ca", str(mission / "ca.crt"), "--tls-cert", str(mission / "inspector-1.crt"), "--tls-key", str(mission / "inspector-1.key")])
+    assert result.exit_code == 2 and "common name" in result.output
+    cfg = load_config(overrides=["nodes.endpoint=tls/0.0.0.0:7447", f"nodes.tls_root_ca={mission / 'ca.crt'}", f"nodes.tls_certificate={mission / 'explorer-1.crt'}",
+                                 f"nodes.tls_private_key={mission / 'explorer-1.key'}", "nodes.access_control=true", "nodes.explorer_identities=[explorer-9]"])
+    with pytest.raises(ValueError, match="explorer_identities"):
+        session_kwargs(cfg, "router")
+    cfg.nodes.explorer_identities = ["explorer-1"]
+    assert session_kwargs(cfg, "client")["connect"] == ["tls/127.0.0.1:7447"]
+    assert session_kwargs(cfg, "router")["access_control"]["default_permission"] == "deny"

@@ -33,6 +33,9 @@ def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
     nodes section (docs/security.md)."""
     nodes = config.nodes
     tls = nodes.tls_files()
+    if nodes.access_control and tls.common_name() not in nodes.explorer_identities:
+        # Else the router's ACL would silently deny this Explorer's own nodes.
+        raise ValueError(f"{tls.certificate}: common name {tls.common_name()!r} is not in nodes.explorer_identities {nodes.explorer_identities}")
     if mode == "router":
         acl = handover_acl(nodes.explorer_identities, nodes.inspector_identities) if nodes.access_control else None
         return {"listen": [nodes.endpoint], "tls": tls, "access_control": acl}
