@@ -1,5 +1,7 @@
 """Processes for tests/test_handover_protocol.py: an Explorer serving a bundle and its chunks,
-and an Inspector fetching them, each in its own OS process and Zenoh session."""
+and an Inspector fetching them, each in its own OS process and Zenoh session. Given a folder of
+deploy/tls/make-certs output (7th argument), both run secured: mutual TLS, the router's access
+control, signed bundles checked by the Inspector (docs/security.md)."""
 
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from explorer.handover.chunk_store import ChunkStore
-from explorer.transport import Keys, open_session
+from explorer.transport import Keys, TlsFiles, handover_acl, open_session
 from schema.generate import golden_messages
 from schema.messages import HandoverBundle, MapTileRef
 
@@ -46,11 +48,18 @@ def _wait_ack(service, version: int, deadline: float) -> None:
         time.sleep(0.05)
 
 
-def explorer(endpoint: str, workdir: Path, n_tiles: int = 6, timeout_s: float = 60, versions: int = 1) -> None:
+def _identity(certs: Path, name: str) -> TlsFiles:
+    return TlsFiles(certs / "ca.crt", certs / f"{name}.crt", certs / f"{name}.key")
+
+
+def explorer(endpoint: str, workdir: Path, n_tiles: int = 6, timeout_s: float = 60, versions: int = 1, certs: Path | None = None) -> None:
     from explorer.handover.service import HandoverService
+    from schema.signing import load_private_key
 
     store = ChunkStore(workdir / "explorer_store")
-    with open_session(listen=[endpoint]) as session, HandoverService(session, Keys(MISSION), store, "explorer-1") as service:
+    secure = {"tls": _identity(certs, "explorer-1"), "access_control": handover_acl(["explorer-1"], ["inspector-1"])} if certs else {}
+    key = load_private_key(certs / "bundle-signing.key") if certs else None
+    with open_session(listen=[endpoint], **secure) as session, HandoverService(session, Keys(MISSION), store, "explorer-1", signing_key=key) as service:
         deadline = time.time() + timeout_s
         first = make_bundle(store, 1, n_tiles, seed=1)
         service.publish(first)
@@ -63,8 +72,9 @@ def explorer(endpoint: str, workdir: Path, n_tiles: int = 6, timeout_s: float = 
         print(json.dumps({"acks": {k: a.bundle_version for k, a in service.acks.items()}, **service.stats.as_dict()}), flush=True)
 
 
-def inspector(endpoint: str, workdir: Path, n_tiles: int = 0, timeout_s: float = 60, versions: int = 1) -> None:
+def inspector(endpoint: str, workdir: Path, n_tiles: int = 0, timeout_s: float = 60, versions: int = 1, certs: Path | None = None) -> None:
     from inspector_stub.receiver import InspectorReceiver
+    from schema.signing import load_public_key
 
     store = ChunkStore(workdir / "inspector_store")
     stop = threading.Event()
@@ -79,8 +89,9 @@ def inspector(endpoint: str, workdir: Path, n_tiles: int = 0, timeout_s: float =
             stop.set()
 
     started = time.monotonic()
-    with open_session(connect=[endpoint]) as session:
-        receiver = InspectorReceiver(session, Keys(MISSION), store, "inspector-1", on_complete)
+    trusted = [load_public_key(certs / "bundle-signing.pub")] if certs else None
+    with open_session(connect=[endpoint], tls=_identity(certs, "inspector-1") if certs else None) as session:
+        receiver = InspectorReceiver(session, Keys(MISSION), store, "inspector-1", on_complete, trusted_keys=trusted)
         thread = threading.Thread(target=receiver.run, args=(stop,))
         thread.start()
         thread.join(timeout=timeout_s)
@@ -95,4 +106,5 @@ if __name__ == "__main__":
     role, endpoint, workdir = sys.argv[1], sys.argv[2], Path(sys.argv[3])
     n_tiles, timeout_s = (int(sys.argv[4]), float(sys.argv[5])) if len(sys.argv) > 5 else (6, 60.0)
     versions = int(sys.argv[6]) if len(sys.argv) > 6 else 1
-    {"explorer": explorer, "inspector": inspector}[role](endpoint, workdir, n_tiles, timeout_s, versions)
+    certs = Path(sys.argv[7]) if len(sys.argv) > 7 else None
+    {"explorer": explorer, "inspector": inspector}[role](endpoint, workdir, n_tiles, timeout_s, versions, certs)
