@@ -77,19 +77,35 @@ class SimResult:
     seconds: dict = field(default_factory=dict)
 
 
+def surface_normal(world: World, triangles: np.ndarray, weights: np.ndarray, towards: np.ndarray) -> np.ndarray:
+    """Area-weighted mean of the mesh face normals under a deposit: triangles (M,) of its surface
+    samples, weights (M,) their areas, each face normal first turned to the side of `towards`
+    (3,) (mesh windings need not be consistent). Unit (3,)."""
+    n = world.tri_normals[triangles]
+    n = np.where((n @ towards)[:, None] < 0, -n, n)
+    mean = (weights[:, None] * n).sum(axis=0)
+    return mean / np.linalg.norm(mean)
+
+
 def deposit_ground_truth(world: World, dep, seed: int) -> dict:
-    """Centroid, best-plane normal (into the drift), minimum-area rectangle (4 corners, 3D)
-    and area of one deposit, measured on dense samples of its surface."""
+    """Centroid, normal (into the drift), minimum-area rectangle (4 corners, 3D) and area of one
+    deposit, measured on dense samples of its surface.
+
+    The normal is the area-weighted mean normal of the mesh surface the deposit covers, not a
+    plane fitted to its samples: a vein is a strip a few centimetres wide, and the plane
+    through a thin strip on a curved wall is nearly undetermined about the strip's axis (on
+    GM-KUM such fits came out 51-89 degrees from the wall). The deposit lies *on* the wall; the
+    wall's normal is the direction an Inspector must face and the one the simulator placed it
+    with. For a broad patch the two agree (`pca_normal_deg` records the difference)."""
     import cv2
 
-    pts, area = world.deposit_surface(dep, np.random.default_rng([seed, 31, dep.id]))
+    pts, area, tris, weights = world.deposit_surface(dep, np.random.default_rng([seed, 31, dep.id]), return_triangles=True)
     if pts.shape[0] < 10:
         raise ValueError(f"deposit {dep.id} has only {pts.shape[0]} surface samples")
     centroid = pts.mean(axis=0)
+    normal = surface_normal(world, tris, weights, dep.normal)
     _, _, vt = np.linalg.svd(pts - centroid, full_matrices=False)
-    normal = vt[2]
-    if normal @ dep.normal < 0:
-        normal = -normal
+    pca_deg = float(np.degrees(np.arccos(min(abs(float(vt[2] @ normal)), 1.0))))
     # In-plane basis by Gram-Schmidt from the deposit's long axis, as the Model stage does.
     e1 = dep.t1 - (dep.t1 @ normal) * normal
     e1 /= np.linalg.norm(e1)
@@ -109,6 +125,7 @@ def deposit_ground_truth(world: World, dep, seed: int) -> dict:
         "rectangle_area_m2": float(rect[1][0] * rect[1][1]),
         "area_m2": area,
         "plane_rms_m": float(np.sqrt(np.mean(plane_dist**2))),
+        "pca_normal_deg": pca_deg,
         "shape": dep.to_json(),
     }
 

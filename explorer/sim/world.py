@@ -193,12 +193,14 @@ class World:
             ex[kind == 1] = 40.0
         return ks, ex
 
-    def deposit_surface(self, dep: Deposit, rng: np.random.Generator, spacing: float = 0.015) -> tuple[np.ndarray, float]:
+    def deposit_surface(self, dep: Deposit, rng: np.random.Generator, spacing: float = 0.015, return_triangles: bool = False):
         """Uniform samples of the deposit's surface: points (M, 3) world metres and its area m^2
-        (Monte Carlo over the candidate triangles, about one sample per spacing^2)."""
+        (Monte Carlo over the candidate triangles, about one sample per spacing^2); with
+        `return_triangles` also the (M,) int64 mesh triangle of each sample and its (M,) area
+        weight, m^2 (they sum to the area)."""
         cand = np.asarray(self._tri_tree.query_ball_point(dep.center, dep.bound_radius + self._max_tri_radius), dtype=np.int64)
         if cand.size == 0:
-            return np.zeros((0, 3)), 0.0
+            return (np.zeros((0, 3)), 0.0, np.zeros(0, np.int64), np.zeros(0)) if return_triangles else (np.zeros((0, 3)), 0.0)
         areas = self.tri_areas[cand]
         counts = np.maximum(np.ceil(areas / spacing**2).astype(np.int64), 1)
         tri_idx = np.repeat(cand, counts)
@@ -208,6 +210,8 @@ class World:
         pts = (1 - r1)[:, None] * tri[:, 0] + (r1 * (1 - r2))[:, None] * tri[:, 1] + (r1 * r2)[:, None] * tri[:, 2]
         inside = dep.contains(pts)
         weight = np.repeat(areas / counts, counts)
+        if return_triangles:
+            return pts[inside], float(weight[inside].sum()), tri_idx[inside], weight[inside]
         return pts[inside], float(weight[inside].sum())
 
 
