@@ -117,6 +117,22 @@ class ModelConfig(StageConfig):
     ransac_backend: Literal["open3d", "numpy"] = Field(
         "open3d", description="open3d = segment_plane (multithreaded, not bit-reproducible); numpy = seeded, bit-reproducible"
     )
+    # A plane through a thin strip is undetermined about the strip's axis (docs/geometry.md,
+    # GM-KUM): strips take the normal of the map surface around them instead of their own RANSAC.
+    strip_max_elongation: float = Field(
+        0.25, ge=0.0, le=1.0,
+        description="sqrt(lambda2/lambda1) of a deposit's points below which it is a strip (veins 0.01-0.15, patches 0.6-1); 0 = never",
+    )
+    surface_radius_m: float = Field(0.3, gt=0.0, description="radius of the local map-surface plane fits that orient a strip")
+    surface_min_neighbours: int = Field(10, ge=3, description="map points a local surface fit needs")
+    strip_inlier_m: float = Field(
+        0.3, gt=0.0, description="a strip's points within this of its surface-oriented plane make its polygon (curved walls bend a long vein away from any one plane)"
+    )
+    # Track only merges overlapping boxes; a vein seen in pieces leaves collinear fragments with
+    # gaps between them, each of which would be a deposit (explorer/model/fragments.py).
+    merge_max_gap_m: float = Field(0.75, description="fragments joined to a strip when their gap along its axis is at most this; < 0 = never join")
+    merge_max_offset_m: float = Field(0.2, ge=0.0, description="... and the fragment's centroid is within this of the strip's axis line")
+    merge_max_angle_deg: float = Field(20.0, ge=0.0, le=90.0, description="... and, if the fragment is a strip too, the axes differ by at most this")
 
 
 class PlanConfig(StageConfig):

@@ -206,7 +206,17 @@ class Mapping:
 
     def polygons(self) -> list[Polygon]:
         t0 = time.perf_counter()
-        polys = model_boxes(self.deposit_map.iter_boxes(min_points=self.config.model.min_points), self.config.model)
+        world: list[np.ndarray] = []  # decoded once per call, and only if some box is a strip
+        pad = self.config.model.surface_radius_m + self.world_map.voxel_m
+
+        def surface_of(box) -> np.ndarray:
+            if not world:
+                world.append(self.world_map.points())
+            pts = world[0]
+            inside = np.all((pts >= box.aabb_min - pad) & (pts <= box.aabb_max + pad), axis=1)
+            return pts[inside]
+
+        polys = model_boxes(self.deposit_map.iter_boxes(min_points=self.config.model.min_points), self.config.model, surface_of=surface_of)
         self.stage_seconds["model"].append(time.perf_counter() - t0)
         if self.trace.polygons:
             self.trace.polygons[-1] = len(polys)

@@ -176,3 +176,73 @@ def test_polygon_covers_every_inlier_in_3d(normal, sx, sy, seed):
     tol = 1e-9
     assert ((rel @ u >= -tol) & (rel @ u <= p.length + tol) & (rel @ v >= -tol) & (rel @ v <= p.width + tol)).all()
     assert p.area <= 4 * sx * sy * (1 + 1e-9)
+
+
+def _cylinder_wall(radius, z_max, step, rng, noise=0.005):
+    """Points of the inside of a vertical cylinder x^2 + y^2 = radius^2 (a curved drift wall)."""
+    phi = np.arange(-np.pi / 2, np.pi / 2, step / radius)
+    z = np.arange(0.0, z_max, step)
+    P, Z = np.meshgrid(phi, z)
+    r = radius + rng.normal(0, noise, P.shape)
+    return np.c_[(r * np.cos(P)).ravel(), (r * np.sin(P)).ravel(), Z.ravel()]
+
+
+def test_thin_vein_on_a_curved_wall_takes_the_wall_normal():
+    # A horizontal vein 10 cm wide along a cylindrical wall (radius 2 m) over +-40 degrees of
+    # arc: its points lie near the horizontal plane z = 1.2, so RANSAC on the strip alone
+    # finds that plane (normal vertical, 90 degrees off). The wall under the vein is symmetric
+    # about the x axis: its mean normal, towards the sensor at the axis, is exactly -x.
+    rng = np.random.default_rng(4)
+    radius, half = 2.0, np.radians(40)
+    # Sampled evenly over its area, as Track's voxel centroids are.
+    phi, z = (g.ravel() for g in np.meshgrid(np.linspace(-half, half, 140), np.linspace(1.15, 1.25, 6)))
+    vein = np.c_[radius * np.cos(phi), radius * np.sin(phi), z] + rng.normal(0, 0.004, (phi.size, 3))
+    wall = _cylinder_wall(radius, 2.5, 0.05, rng)
+    viewpoint = np.array([0.0, 0.0, 1.0])
+    cfg = ModelConfig(ransac_backend="numpy")
+    alone = fit_polygons(vein, viewpoint, cfg)
+    assert np.degrees(np.arccos(abs(alone[0].normal @ [-1.0, 0, 0]))) > 45
+    (p,) = fit_polygons(vein, viewpoint, cfg, surface=wall)
+    assert np.degrees(np.arccos(p.normal @ [-1.0, 0, 0])) < 1.0
+    # The rectangle spans the chord 2 R sin(40 deg) = 2.571 m and is the vein's 10 cm tall
+    # once the arc's sagitta, R (1 - cos 40 deg) = 0.468 m, is projected out along x.
+    assert p.length == pytest.approx(2 * radius * np.sin(half), abs=0.03)
+    assert p.width == pytest.approx(0.1, abs=0.02)
+    # Only the arc's far ends bend more than strip_inlier_m (0.3 m) off the plane.
+    assert p.inlier_ratio > 0.97 and p.plane_index == 0
+
+
+def test_surface_normal_is_translation_invariant_and_needs_neighbours():
+    from explorer.model.surface import elongation, surface_normal
+
+    rng = np.random.default_rng(5)
+    wall = _cylinder_wall(2.0, 2.5, 0.05, rng)
+    query = wall[np.abs(wall[:, 2] - 1.2) < 0.05]
+    n0 = surface_normal(query, wall, 0.3, np.zeros(3))
+    shift = np.array([95.0, -80.0, 12.0])  # mine coordinates reach ~100 m
+    n1 = surface_normal(query + shift, wall + shift, 0.3, shift)
+    np.testing.assert_allclose(n0, n1, atol=1e-9)
+    assert surface_normal(query, wall[:5], 0.3, np.zeros(3)) is None
+    assert surface_normal(query, wall + [50.0, 0, 0], 0.3, np.zeros(3)) is None  # nothing within radius
+    ratio, axis = elongation(np.c_[rng.uniform(0, 4, 4000), rng.uniform(0, 0.2, 4000), np.zeros(4000)])
+    assert ratio == pytest.approx(0.05, rel=0.05) and abs(axis[0]) > 0.999
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-0.4, 0.4)).filter(lambda v: np.linalg.norm(v[:2]) > 0.3),
+       st.floats(0.0, np.pi), st.floats(1.0, 5.0), st.floats(0.03, 0.3), st.integers(0, 10_000))
+def test_strip_on_a_flat_wall_has_the_wall_normal(normal, angle, length, width, seed):
+    rng = np.random.default_rng(seed)
+    n = np.asarray(normal) / np.linalg.norm(normal)
+    e1, e2 = plane_basis(n)
+    axis = np.cos(angle) * e1 + np.sin(angle) * e2
+    across = np.cross(n, axis)
+    centre = 3.0 * n
+    s = rng.uniform(-0.5, 0.5, (800, 2)) * [length, width]
+    strip = centre + s[:, :1] * axis + s[:, 1:] * across + rng.normal(0, 0.005, (800, 1)) * n
+    g = np.arange(-1.0, 1.0, 0.05)
+    a, b = np.meshgrid(g * (length / 2 + 0.5), g)
+    wall = centre + a.reshape(-1, 1) * axis + b.reshape(-1, 1) * across + rng.normal(0, 0.005, (a.size, 1)) * n
+    (p,) = fit_polygons(strip, np.zeros(3), ModelConfig(ransac_backend="numpy", ransac_iterations=100), seed=seed, surface=wall)
+    assert np.degrees(np.arccos(np.clip(p.normal @ -n, -1, 1))) < 1.0  # towards the sensor at the origin
+    assert p.length == pytest.approx(length, rel=0.05) and p.width <= width * 1.05 + 0.02

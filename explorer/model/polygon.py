@@ -16,18 +16,28 @@ whole deposit, projected on that plane, covers more than `split_min_area_m2`, th
 not one plane (a wall corner, a curved face): planes are taken off one after another by
 sequential RANSAC on the remaining points, up to `max_planes`, each kept while it has at least
 `min_points` inliers.
+
+Surface-oriented deposits: a deposit whose points are elongated (sqrt(lambda2 / lambda1) below
+`strip_max_elongation`, a vein) is not given its own RANSAC plane, which is undetermined about
+the strip's axis; nor is a deposit whose first plane explains less than `split_inlier_ratio`
+but which is too small to split (a patch on a curved wall, of which the plane catches one
+facet). Given the map points around such a deposit, its normal is the mean local normal of
+that surface (`explorer.model.surface`), its polygon the rectangle of its points within
+`strip_inlier_m` of the plane with that normal through their centroid, and it is not split.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from explorer.config import ModelConfig
+from explorer.model.fragments import collinear_groups, merge_group
 from explorer.model.plane import PlaneFitError, fit_plane, orient_normal
+from explorer.model.surface import elongation, surface_normal
 
 
 @dataclass
@@ -137,6 +147,24 @@ def _polygon(points: np.ndarray, inliers: np.ndarray, normal: np.ndarray, d: flo
     )
 
 
+def is_strip(points: np.ndarray, config: ModelConfig, weights: np.ndarray | None = None) -> bool:
+    """The deposit's points (N, 3) are elongated enough to be oriented by their surface."""
+    p = np.asarray(points, dtype=np.float64)
+    return config.strip_max_elongation > 0 and p.shape[0] >= 3 and elongation(p, weights)[0] < config.strip_max_elongation
+
+
+def _surface_polygon(p: np.ndarray, viewpoint: np.ndarray, surface: np.ndarray, config: ModelConfig,
+                     weights: np.ndarray | None, confidence: np.ndarray | None) -> Polygon | None:
+    """The polygon in the plane through the points' centroid with the surface's mean normal."""
+    normal = surface_normal(p, surface, config.surface_radius_m, viewpoint, config.surface_min_neighbours)
+    if normal is None:
+        return None
+    inliers = np.flatnonzero(np.abs((p - p.mean(axis=0)) @ normal) <= config.strip_inlier_m)
+    if inliers.size < config.min_points:
+        return None
+    return _polygon(p, inliers, normal, float(-normal @ p[inliers].mean(axis=0)), p.shape[0], weights, confidence)
+
+
 def fit_polygons(
     points: np.ndarray,
     viewpoint: np.ndarray,
@@ -144,11 +172,16 @@ def fit_polygons(
     weights: np.ndarray | None = None,
     confidence: np.ndarray | None = None,
     seed: int = 0,
+    surface: np.ndarray | Callable[[], np.ndarray] | None = None,
 ) -> list[Polygon]:
     """Polygons of one deposit.
 
     points: (N, 3) world frame, metres; viewpoint: (3,) where it was seen from (mean sensor
-    position); weights / confidence: optional (N,) per point (raw-point counts, mean c).
+    position); weights / confidence: optional (N,) per point (raw-point counts, mean c);
+    surface: optional (M, 3) map points around the deposit (world, metres), or a function
+    returning them (called only when needed), which orient a strip-like deposit and a small
+    non-planar one (see the module docstring); without them, or where they are too sparse,
+    such a deposit gets its RANSAC plane like any other.
     Returns [] below `min_points`, one polygon normally, several after a split.
     """
     p = np.asarray(points, dtype=np.float64)
@@ -157,6 +190,12 @@ def fit_polygons(
     n_total = p.shape[0]
     if n_total < config.min_points:
         return []
+    viewpoint = np.asarray(viewpoint, dtype=np.float64)
+    around = (lambda: surface() if callable(surface) else surface) if surface is not None else None  # noqa: E731
+    if around is not None and is_strip(p, config, weights):
+        strip = _surface_polygon(p, viewpoint, around(), config, weights, confidence)
+        if strip is not None:
+            return [strip]
     fit = lambda q, k: fit_plane(q, config.ransac_delta_m, config.ransac_iterations, config.ransac_backend, seed + k)  # noqa: E731
     try:
         plane = fit(p, 0)
@@ -164,12 +203,20 @@ def fit_polygons(
         return []
     normal, d = orient_normal(plane.normal, plane.d, viewpoint)
     first = _polygon(p, plane.inliers, normal, d, n_total, weights, confidence)
-    if first.inlier_ratio >= config.split_inlier_ratio or config.max_planes == 1:
+    if first.inlier_ratio >= config.split_inlier_ratio:
         return [first]
     e1, e2 = first.e1, first.e2
     rel = p - first.centroid
     _, length, width = min_area_rectangle(np.stack([rel @ e1, rel @ e2], 1))
     if length * width <= config.split_min_area_m2:
+        # Not one plane, yet too small to be several faces: a patch on a curved or rough wall,
+        # of which the plane caught one facet. The surface under it orients it as a whole.
+        if around is not None:
+            curved = _surface_polygon(p, viewpoint, around(), config, weights, confidence)
+            if curved is not None:
+                return [curved]
+        return [first]
+    if config.max_planes == 1:
         return [first]
     out = [first]
     remaining = np.setdiff1d(np.arange(n_total), plane.inliers)
@@ -191,13 +238,17 @@ def fit_polygons(
     return out
 
 
-def model_boxes(boxes: Iterable, config: ModelConfig, seed: int = 0) -> list[Polygon]:
+def model_boxes(boxes: Iterable, config: ModelConfig, seed: int = 0, surface_of: Callable[[object], np.ndarray] | None = None) -> list[Polygon]:
     """Polygons of Track's `LabelledBox`es (anything with box_id, label, points, weights,
     confidence, viewpoint), in the order given; seed is offset by the box id so a box's
-    polygons do not depend on which other boxes exist."""
+    polygons do not depend on which other boxes exist. Collinear fragments of one vein are
+    fitted as one deposit (`explorer.model.fragments`), under the smallest member id.
+    surface_of(box) -> (M, 3) map points around the box (anything with aabb_min / aabb_max),
+    asked only for the boxes that need them (see `fit_polygons`)."""
     out: list[Polygon] = []
-    for box in boxes:
-        for poly in fit_polygons(box.points, box.viewpoint, config, box.weights, box.confidence, seed + 7919 * box.box_id):
+    for box in (merge_group(g) for g in collinear_groups(list(boxes), config)):
+        surface = (lambda b=box: surface_of(b)) if surface_of is not None else None
+        for poly in fit_polygons(box.points, box.viewpoint, config, box.weights, box.confidence, seed + 7919 * box.box_id, surface):
             poly.label = int(box.label)
             poly.deposit_id = int(box.box_id)
             out.append(poly)
