@@ -14,6 +14,7 @@ from explorer.model import (
     fit_plane,
     fit_polygons,
     min_area_rectangle,
+    model_boxes,
     orient_normal,
     plane_basis,
 )
@@ -246,3 +247,59 @@ def test_strip_on_a_flat_wall_has_the_wall_normal(normal, angle, length, width, 
     (p,) = fit_polygons(strip, np.zeros(3), ModelConfig(ransac_backend="numpy", ransac_iterations=100), seed=seed, surface=wall)
     assert np.degrees(np.arccos(np.clip(p.normal @ -n, -1, 1))) < 1.0  # towards the sensor at the origin
     assert p.length == pytest.approx(length, rel=0.05) and p.width <= width * 1.05 + 0.02
+
+
+def _box(box_id, points, label=2, viewpoint=(0.0, -3.0, 1.0), n_obs=10):
+    from types import SimpleNamespace
+
+    p = np.asarray(points, dtype=np.float32)
+    return SimpleNamespace(box_id=box_id, label=label, points=p, weights=np.ones(len(p), np.float32), confidence=np.full(len(p), 0.6, np.float32),
+                           viewpoint=np.asarray(viewpoint, float), n_observations=n_obs, aabb_min=p.min(0).astype(float), aabb_max=p.max(0).astype(float))
+
+
+def _strip(x0, x1, z=1.0, width=0.1, rng=None, y=0.0, step=0.02):
+    """Voxel-like points of a horizontal vein on the wall y = 0 from x0 to x1."""
+    nx, nz = round((x1 - x0) / step), round(width / step)  # counts, not arange: no float end-point ambiguity
+    x, zz = (g.ravel() for g in np.meshgrid(x0 + step * np.arange(nx), z - width / 2 + step * np.arange(nz)))
+    return np.c_[x, np.full(x.size, y), zz]
+
+
+def test_collinear_fragments_of_one_vein_make_one_polygon():
+    from explorer.model.fragments import collinear_groups
+
+    cfg = ModelConfig(ransac_backend="numpy")
+    wall = np.stack([g.ravel() for g in np.meshgrid(np.arange(-1, 6, 0.05), [0.0], np.arange(0, 2.5, 0.05))], axis=1)
+    a = _box(1, _strip(0.0, 2.0))  # a vein seen in two pieces with a 0.4 m gap ...
+    b = _box(4, _strip(2.4, 3.5, z=1.05))  # ... its far piece 5 cm higher (the vein bends)
+    c = _box(2, _strip(0.0, 2.0, z=1.6))  # a parallel vein 0.6 m above: not the same one
+    d = _box(3, _strip(2.4, 3.5), label=1)  # another class on the same line
+    e = _box(5, _strip(4.15, 4.25, z=1.0, width=0.1))  # a 10 cm blob 0.65 m past b's end, on its line
+    groups = collinear_groups([a, c, d, b, e], cfg)
+    assert [[x.box_id for x in g] for g in groups] == [[1, 4, 5], [2], [3]]
+    polys = model_boxes([a, c, d, b, e], cfg, surface_of=lambda box: wall)
+    assert [p.deposit_id for p in polys] == [1, 2, 3]
+    merged = polys[0]
+    # x from 0 (a) to 4.23 (e's last voxel), z from 0.95 (a's lowest row) to 1.08 (b's highest).
+    assert merged.length == pytest.approx(4.23, abs=0.005) and merged.width == pytest.approx(0.13, abs=0.005)
+    assert merged.n_points == sum(x.points.shape[0] for x in (a, b, e))
+    assert np.degrees(np.arccos(merged.normal @ [0, -1.0, 0])) < 1.0
+    # A wider gap, a lateral offset or a crossing strip keeps them apart.
+    far = _box(4, _strip(2.9, 3.5))
+    assert len(collinear_groups([a, far], cfg)) == 2
+    assert len(collinear_groups([a, far], cfg.model_copy(update={"merge_max_gap_m": 1.0}))) == 1
+    across = _box(4, np.c_[np.full(400, 2.2), np.zeros(400), np.linspace(0.0, 2.0, 400)])
+    assert len(collinear_groups([a, across], cfg)) == 2
+    assert len(collinear_groups([a, b], cfg.model_copy(update={"merge_max_gap_m": -1.0}))) == 2
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.permutations(range(6)), st.integers(0, 10_000))
+def test_fragment_groups_do_not_depend_on_box_order(order, seed):
+    from explorer.model.fragments import collinear_groups
+
+    rng = np.random.default_rng(seed)
+    cfg = ModelConfig()
+    starts = np.cumsum(rng.uniform(1.0, 2.2, 6))
+    boxes = [_box(k + 1, _strip(s, s + rng.uniform(0.3, 1.5), z=1.0 + rng.uniform(-0.1, 0.1)), label=1 + int(rng.integers(0, 2))) for k, s in enumerate(starts)]
+    key = lambda groups: sorted(sorted(b.box_id for b in g) for g in groups)  # noqa: E731
+    assert key(collinear_groups([boxes[i] for i in order], cfg)) == key(collinear_groups(boxes, cfg))
