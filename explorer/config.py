@@ -121,7 +121,7 @@ class ModelConfig(StageConfig):
     # GM-KUM): strips take the normal of the map surface around them instead of their own RANSAC.
     strip_max_elongation: float = Field(
         0.25, ge=0.0, le=1.0,
-        description="sqrt(lambda2/lambda1) of a deposit's points below which it is a strip (veins 0.01-0.15, patches 0.6-1); 0 = never",
+        description="sqrt(lambda2/lambda1) of a deposit's points below which it is a strip (measured: veins 0.05-0.20, patches 0.44-0.89); 0 = never",
     )
     surface_radius_m: float = Field(0.3, gt=0.0, description="radius of the local map-surface plane fits that orient a strip")
     surface_min_neighbours: int = Field(10, ge=3, description="map points a local surface fit needs")

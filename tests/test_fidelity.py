@@ -41,8 +41,5 @@ def test_procedural_mine_meets_the_bars(tmp_path):
 
 
 @pytest.mark.skipif(not GM_KUM.exists(), reason="../shared/data/worlds/GM-KUM.stl is absent")
-@pytest.mark.xfail(strict=True, reason="known gap (issue 5 open, docs/geometry.md): the plane of a thin vein on GM-KUM's curved "
-                   "walls is near-degenerate for the ground truth and for Model alike; measured recall 0.909, precision 0.667, "
-                   "median normal error 65 deg, IoU 0.21")
 def test_gm_kum_mine_meets_the_bars(tmp_path):
     _assert_bars(*_score(tmp_path, "gm-kum"))

@@ -21,8 +21,8 @@ Surface-oriented deposits: a deposit whose points are elongated (sqrt(lambda2 / 
 `strip_max_elongation`, a vein) is not given its own RANSAC plane, which is undetermined about
 the strip's axis; nor is a deposit whose first plane explains less than `split_inlier_ratio`
 but which is too small to split (a patch on a curved wall, of which the plane catches one
-facet). Given the map points around such a deposit, its normal is the mean local normal of
-that surface (`explorer.model.surface`), its polygon the rectangle of its points within
+facet). Given the map points around such a deposit, its normal is that of the map surface
+under it (`explorer.model.surface`), its polygon the rectangle of its points within
 `strip_inlier_m` of the plane with that normal through their centroid, and it is not split.
 """
 
@@ -155,7 +155,7 @@ def is_strip(points: np.ndarray, config: ModelConfig, weights: np.ndarray | None
 
 def _surface_polygon(p: np.ndarray, viewpoint: np.ndarray, surface: np.ndarray, config: ModelConfig,
                      weights: np.ndarray | None, confidence: np.ndarray | None) -> Polygon | None:
-    """The polygon in the plane through the points' centroid with the surface's mean normal."""
+    """The polygon in the plane through the points' centroid with the surface's normal."""
     normal = surface_normal(p, surface, config.surface_radius_m, viewpoint, config.surface_min_neighbours)
     if normal is None:
         return None
@@ -241,8 +241,8 @@ def fit_polygons(
 def model_boxes(boxes: Iterable, config: ModelConfig, seed: int = 0, surface_of: Callable[[object], np.ndarray] | None = None) -> list[Polygon]:
     """Polygons of Track's `LabelledBox`es (anything with box_id, label, points, weights,
     confidence, viewpoint), in the order given; seed is offset by the box id so a box's
-    polygons do not depend on which other boxes exist. Collinear fragments of one vein are
-    fitted as one deposit (`explorer.model.fragments`), under the smallest member id.
+    polygons do not depend on which other boxes exist - except that collinear fragments of one
+    vein are fitted as one deposit (`explorer.model.fragments`), under the smallest member id.
     surface_of(box) -> (M, 3) map points around the box (anything with aabb_min / aabb_max),
     asked only for the boxes that need them (see `fit_polygons`)."""
     out: list[Polygon] = []
