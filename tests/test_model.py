@@ -192,7 +192,9 @@ def test_thin_vein_on_a_curved_wall_takes_the_wall_normal():
     # A horizontal vein 10 cm wide along a cylindrical wall (radius 2 m) over +-40 degrees of
     # arc: its points lie near the horizontal plane z = 1.2, so RANSAC on the strip alone
     # finds that plane (normal vertical, 90 degrees off). The wall under the vein is symmetric
-    # about the x axis: its mean normal, towards the sensor at the axis, is exactly -x.
+    # about the x axis: its mean normal, towards the sensor at the axis, is exactly -x. The
+    # vein's widened footprint (sagitta 0.47 m) is too curved for one plane, so this takes the
+    # mean-of-local-planes branch of surface_normal; the flat-wall tests below take the other.
     rng = np.random.default_rng(4)
     radius, half = 2.0, np.radians(40)
     # Sampled evenly over its area, as Track's voxel centroids are.

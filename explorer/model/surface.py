@@ -5,7 +5,8 @@ about equally well, so RANSAC on the strip alone picks a rotation about that axi
 random (on the GM-KUM mesh's curved walls: 16-33 degrees from the wall, and sequential RANSAC
 then cut one vein into several polygons). The wall around the strip is seen by the same LiDAR
 and sits in the accumulated map; its local normal is well conditioned and is the direction an
-Inspector must face. So a strip-like deposit takes the mean normal of the map surface under it.
+Inspector must face. So a strip-like deposit (and a small patch too curved for one RANSAC
+plane) takes the normal of the map surface under it.
 
 Pure numpy / scipy: the caller passes the map points near the deposit.
 """
@@ -76,7 +77,7 @@ def surface_normal(
     One plane over the whole widened footprint first, rather than always a mean of small local
     fits: the map is voxel centres (5 cm grid), and a fit over a few decimetres of it tilts
     towards the grid's stair steps (measured on GM-KUM: median normal error 4.7 degrees as a
-    mean of 0.5 m local fits, 3.6 as one fit at 0.3 m).
+    mean of 0.5 m local fits, 3.6 as one fit at 0.3 m; 6.3 as a mean of 0.3 m local fits).
     """
     q = np.asarray(query, dtype=np.float64)
     s = np.asarray(surface, dtype=np.float64)
