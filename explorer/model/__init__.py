@@ -1,5 +1,6 @@
 """Model stage: RANSAC plane and minimum-area rectangle per deposit."""
 
+from explorer.model.fragments import MergedBox, collinear_groups, merge_group
 from explorer.model.plane import Plane, PlaneFitError, fit_plane, orient_normal, refit_svd
 from explorer.model.polygon import (
     Polygon,
@@ -8,16 +9,22 @@ from explorer.model.polygon import (
     model_boxes,
     plane_basis,
 )
+from explorer.model.surface import elongation, surface_normal
 
 __all__ = [
+    "MergedBox",
     "Plane",
     "PlaneFitError",
     "Polygon",
+    "collinear_groups",
+    "elongation",
     "fit_plane",
     "fit_polygons",
+    "merge_group",
     "min_area_rectangle",
     "model_boxes",
     "orient_normal",
     "plane_basis",
     "refit_svd",
+    "surface_normal",
 ]
