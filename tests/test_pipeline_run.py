@@ -109,3 +109,45 @@ def test_oracle_without_ground_truth_is_a_clear_error(recording, tmp_path):
     shutil.copytree(recording / "bag", bag)  # a bag with no ground_truth.json beside it
     with pytest.raises(RunError, match="ground_truth.json"):
         run_offline(bag, tmp_path / "out", load_config(None, []), progress=False)
+
+
+def _curved_wall_scan(index: int, sensor_y: float):
+    """One scan of a cylindrical wall (radius 2 m about the z axis) from (0, sensor_y, 1): a
+    10 cm vein along it (L = 2, S = 1) over +-40 degrees of arc, the rest rock."""
+    from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
+    from explorer.pipeline import PerceivedScan
+
+    rng = np.random.default_rng(index)
+    phi, z = (g.ravel() for g in np.meshgrid(np.arange(-1.2, 1.2, 0.01), np.arange(0.0, 2.5, 0.02)))
+    world = np.c_[2.0 * np.cos(phi), 2.0 * np.sin(phi), z] + rng.normal(0, 0.003, (phi.size, 3))
+    vein = (np.abs(phi) <= np.radians(40)) & (np.abs(z - 1.2) <= 0.05)
+    T = np.eye(4)
+    T[:3, 3] = [0.0, sensor_y, 1.0]
+    cloud = np.zeros(phi.size, AUGMENTED_CLOUD_DTYPE)
+    local = world - T[:3, 3]
+    cloud["x"], cloud["y"], cloud["z"] = local[:, 0], local[:, 1], local[:, 2]
+    cloud["L"][vein], cloud["S"][vein], cloud["c"][vein] = 2, 1, 0.6
+    return PerceivedScan(index, 1000 * index, T, cloud, np.ones(phi.size, bool), np.zeros((0, 2)), {})
+
+
+def test_mapping_orients_a_vein_by_the_map_around_it_and_round_trips():
+    from explorer.pipeline import Mapping
+
+    cfg = load_config(None, DETERMINISTIC)
+    mapping = Mapping(cfg)
+    for k, y in enumerate((-0.3, 0.0, 0.3)):
+        mapping.integrate(_curved_wall_scan(k, y))
+    (poly,) = mapping.polygons()
+    # The wall under the vein is symmetric about the x axis: its normal towards the sensors is -x.
+    assert np.degrees(np.arccos(poly.normal @ [-1.0, 0, 0])) < 2.0
+    assert poly.length == pytest.approx(2 * 2.0 * np.sin(np.radians(40)), abs=0.05)
+    # Model reads the accumulated map, so the map is part of the state a resume restores.
+    resumed = Mapping(cfg)
+    resumed.restore(mapping.state())
+    (again,) = resumed.polygons()
+    np.testing.assert_array_equal(again.normal, poly.normal)
+    np.testing.assert_array_equal(again.corners, poly.corners)
+    # Without the map the vein's own plane is the horizontal plane of the arc.
+    bare = Mapping(load_config(None, [*DETERMINISTIC, "model.strip_max_elongation=0"]))
+    bare.restore(mapping.state())
+    assert np.degrees(np.arccos(abs(bare.polygons()[0].normal @ [-1.0, 0, 0]))) > 45
