@@ -5,8 +5,8 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 # Debian packages: Open3D's runtime libraries; iproute2, nftables and ethtool for the link-fault harness;
-# chromium for the headless render test of the main job's HTML report (tests/test_main_job.py).
-APT_PACKAGES := libusb-1.0-0 libgl1 libegl1 libgomp1 iproute2 nftables ethtool chromium
+# openssl for deploy/tls/make-certs; chromium for the headless render test of the main job's HTML report.
+APT_PACKAGES := libusb-1.0-0 libgl1 libegl1 libgomp1 iproute2 nftables ethtool openssl chromium
 
 .PHONY: setup system-deps run test test-fast schema config-docs lint clean
 

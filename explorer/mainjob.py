@@ -128,7 +128,7 @@ def _stats(session, keys, robot: str, node: str) -> dict | None:
 def _wait_for_router(endpoint: str, serve: subprocess.Popen, log_path: Path, timeout_s: float) -> None:
     """Until the handover node's router accepts TCP on `endpoint`: a client session that retries
     forever would otherwise hang here if serve died before its router came up."""
-    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    host, port = endpoint.split("/", 1)[-1].rsplit(":", 1)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if serve.poll() is not None:
@@ -161,14 +161,14 @@ def _tail(path: Path, n: int = 4000) -> str:
 
 def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: Path, rate: float = 0.0,
                 timeout_s: float = 480.0, progress: bool = True) -> dict[str, Any]:
-    """Start the Inspector and the Explorer's `serve` as separate processes on a fresh loopback
-    port, follow them until the Explorer exits (the Inspector acknowledged the last bundle),
+    """Start the Inspector and the Explorer's `serve` as separate processes (plain TCP on
+    `config.nodes.endpoint`), follow them until the Explorer exits (the Inspector acknowledged the last bundle),
     then stop the Inspector. Returns the link timeline and timings; raises MainJobError."""
     from tqdm import tqdm
 
     from explorer.transport import Keys, open_session
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = config.nodes.endpoint
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     state, inspector_out = out / "explorer_state", out / "inspector"
@@ -386,6 +386,9 @@ def run_main_job(config: MissionConfig, sim: SimConfig | None = None, out_root: 
     from explorer.report import truth_deposits
     from explorer.rerun_log import keyframe_strip, write_rrd
 
+    if config.nodes.tls_root_ca is not None or config.nodes.access_control or config.nodes.signing_key is not None:
+        raise MainJobError("the main job runs its processes on plain loopback TCP; for mutual TLS, access control and "
+                           "signed bundles run serve and listen by hand (docs/security.md)")
     sim = sim or default_sim_config()
     out = Path(out) if out is not None else Path(out_root) / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     out.mkdir(parents=True, exist_ok=True)
@@ -396,7 +399,9 @@ def run_main_job(config: MissionConfig, sim: SimConfig | None = None, out_root: 
     print(f"recording: {recording} ({'cached' if cached else 'simulated now'})", flush=True)
     print(f"segmenter: {segmenter_description(config)}", flush=True)
     config_file = out / "config.yaml"
-    config = config.model_copy(update={"nodes": config.nodes.model_copy(update={"state_dir": out / "explorer_state"})})
+    # A fresh loopback port per run, so a second job (or a test) beside this one cannot cross it.
+    nodes = config.nodes.model_copy(update={"state_dir": out / "explorer_state", "endpoint": f"tcp/127.0.0.1:{free_port()}"})
+    config = config.model_copy(update={"nodes": nodes})
     dump_config(config, config_file)
 
     t = time.monotonic()
