@@ -58,12 +58,23 @@ def default_sim_config(seed: int = 0, duration_s: float = 40.0) -> SimConfig:
     return SimConfig(world="procedural", seed=seed, duration_s=duration_s)
 
 
+def simulator_digest() -> str:
+    """Digest of the simulator's own source (explorer/sim/*.py): its ground truth changes with
+    the code, not only with the config, and a cached mine must not outlive the code it came from."""
+    h = hashlib.sha256()
+    for path in sorted((Path(__file__).parent / "sim").glob("*.py")):
+        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
+
+
 def recording_key(sim: SimConfig) -> str:
-    """Cache folder name: readable part + digest of every simulator field and the ground-truth
-    format version, so a changed config or simulator output format never reuses a stale mine."""
+    """Cache folder name: readable part + digest of every simulator field, the ground-truth
+    format version and the simulator's code, so neither a changed config nor a changed
+    simulator reuses a stale mine."""
     from explorer.sim.run import GT_VERSION
 
-    digest = hashlib.sha256(json.dumps({"sim": sim.model_dump(mode="json"), "gt": GT_VERSION}, sort_keys=True).encode()).hexdigest()[:8]
+    blob = json.dumps({"sim": sim.model_dump(mode="json"), "gt": GT_VERSION, "code": simulator_digest()}, sort_keys=True)
+    digest = hashlib.sha256(blob.encode()).hexdigest()[:8]
     world = Path(str(sim.world)).stem if sim.world not in ("procedural", "gm-kum") else sim.world
     return f"{world}-seed{sim.seed}-{sim.duration_s:g}s-{digest}"
 
