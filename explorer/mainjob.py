@@ -180,6 +180,8 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
     from explorer.transport import Keys, open_session
 
     endpoint = config.nodes.endpoint
+    # The processes run from the repository root: hand them absolute paths.
+    recording, out, config_file = Path(recording).resolve(), Path(out).resolve(), Path(config_file).resolve()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     state, inspector_out = out / "explorer_state", out / "inspector"
@@ -196,10 +198,11 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
     t_replayed = None
     seen_perceive = False
     inspector = serve = None
+    # Files, not pipes: nobody reads a pipe while the mission runs, and a full one blocks logging.
+    log_files = [(logs / "inspector.log").open("w"), (logs / "explorer.log").open("w")]
     try:
-        # Files, not pipes: nobody reads a pipe while the mission runs, and a full one blocks logging.
-        inspector = subprocess.Popen(listen_cmd, cwd=ROOT, stdout=(logs / "inspector.log").open("w"), stderr=subprocess.STDOUT)
-        serve = subprocess.Popen(serve_cmd, cwd=ROOT, stdout=(logs / "explorer.log").open("w"), stderr=subprocess.STDOUT)
+        inspector = subprocess.Popen(listen_cmd, cwd=ROOT, stdout=log_files[0], stderr=subprocess.STDOUT)
+        serve = subprocess.Popen(serve_cmd, cwd=ROOT, stdout=log_files[1], stderr=subprocess.STDOUT)
         _wait_for_router(endpoint, serve, logs / "explorer.log", timeout_s=60.0)
         bar = tqdm(total=n_scans, desc="mission: replay -> map", unit="scan", disable=not progress)
         with open_session(mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
@@ -235,6 +238,8 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
     finally:
         _stop(serve)
         _stop(inspector)
+        for f in log_files:
+            f.close()
     (out / "link_timeline.json").write_text(json.dumps(timeline, indent=0))
     return {"endpoint": endpoint, "scans_in_bag": n_scans, "timeline": timeline,
             "seconds": {"mission": t_done, "replay": t_replayed if t_replayed is not None else float("nan")}}
@@ -411,7 +416,7 @@ def run_main_job(config: MissionConfig, sim: SimConfig | None = None, out_root: 
     print(f"segmenter: {segmenter_description(config)}", flush=True)
     config_file = out / "config.yaml"
     # A fresh loopback port per run, so a second job (or a test) beside this one cannot cross it.
-    nodes = config.nodes.model_copy(update={"state_dir": out / "explorer_state", "endpoint": f"tcp/127.0.0.1:{free_port()}"})
+    nodes = config.nodes.model_copy(update={"state_dir": out.resolve() / "explorer_state", "endpoint": f"tcp/127.0.0.1:{free_port()}"})
     config = config.model_copy(update={"nodes": nodes})
     dump_config(config, config_file)
 

@@ -9,24 +9,15 @@ from __future__ import annotations
 import json
 import re
 import shutil
-import subprocess
-from pathlib import Path
 
 import pytest
+from chromium import CHROMIUM, SKIP_REASON, image_check
 from sim_helpers import short_config
 
 from explorer.config import load_config
 from explorer.mainjob import recording_key, run_main_job
 
 pytestmark = pytest.mark.slow
-CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
-IMG_CHECK = """<script>window.addEventListener('load', function () {
-  var imgs = Array.from(document.images);
-  var bad = imgs.filter(function (i) { return !(i.complete && i.naturalWidth > 0); }).map(function (i) { return i.getAttribute('src'); });
-  var d = document.createElement('div'); d.id = 'imgcheck';
-  d.textContent = 'images=' + imgs.length + ' broken=' + bad.length + ' ' + bad.join(' ');
-  document.body.appendChild(d);
-});</script>"""
 
 
 @pytest.fixture(scope="module")
@@ -60,28 +51,15 @@ def test_outputs_exist_and_agree(job):
     assert (out.parent / "cache" / recording_key(short_config(duration_s=3.0, seed=5)) / "ground_truth.json").exists()
 
 
-def _render(report: Path, tmp_path: Path) -> str:
-    check = report / "imgcheck.html"
-    check.write_text((report / "report.html").read_text().replace("</body>", IMG_CHECK + "</body>"))
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-           "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path / 'chromium'}", "--virtual-time-budget=10000",
-           "--dump-dom", check.as_uri()]
-    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=120).stdout
-    found = re.search(r'<div id="imgcheck">([^<]*)</div>', dom)
-    assert found, dom[-2000:]
-    return found.group(1)
-
-
-@pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (`make setup` installs it: apt-get install chromium)")
+@pytest.mark.skipif(CHROMIUM is None, reason=SKIP_REASON)
 def test_html_report_renders_with_every_image(job, tmp_path):
-    result = _render(job.out / "report", tmp_path)
-    n = int(re.search(r"images=(\d+)", result).group(1))
-    assert n >= 6 and "broken=0" in result, result
+    n, broken = image_check(job.out / "report" / "report.html", tmp_path / "chromium")
+    assert n >= 6 and broken == [], (n, broken)
     # the check itself sees a missing picture
-    broken = tmp_path / "broken"
-    shutil.copytree(job.out / "report", broken)
-    (broken / "top_view.png").unlink()
-    assert "broken=1 top_view.png" in _render(broken, tmp_path)
+    copy = tmp_path / "broken"
+    shutil.copytree(job.out / "report", copy)
+    (copy / "top_view.png").unlink()
+    assert image_check(copy / "report.html", tmp_path / "chromium")[1] == ["top_view.png"]
 
 
 def test_rerun_recording_reads_back(job):
