@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class StageConfig(BaseModel):
@@ -117,6 +117,22 @@ class ModelConfig(StageConfig):
     ransac_backend: Literal["open3d", "numpy"] = Field(
         "open3d", description="open3d = segment_plane (multithreaded, not bit-reproducible); numpy = seeded, bit-reproducible"
     )
+    # A plane through a thin strip is undetermined about the strip's axis (docs/geometry.md,
+    # GM-KUM): strips take the normal of the map surface around them instead of their own RANSAC.
+    strip_max_elongation: float = Field(
+        0.25, ge=0.0, le=1.0,
+        description="sqrt(lambda2/lambda1) of a deposit's points below which it is a strip (measured: veins 0.05-0.20, patches 0.44-0.89); 0 = never",
+    )
+    surface_radius_m: float = Field(0.3, gt=0.0, description="radius of the local map-surface plane fits that orient a strip")
+    surface_min_neighbours: int = Field(10, ge=3, description="map points a local surface fit needs")
+    strip_inlier_m: float = Field(
+        0.3, gt=0.0, description="a strip's points within this of its surface-oriented plane make its polygon (curved walls bend a long vein away from any one plane)"
+    )
+    # Track only merges overlapping boxes; a vein seen in pieces leaves collinear fragments with
+    # gaps between them, each of which would be a deposit (explorer/model/fragments.py).
+    merge_max_gap_m: float = Field(0.75, description="fragments joined to a strip when their gap along its axis is at most this; < 0 = never join")
+    merge_max_offset_m: float = Field(0.2, ge=0.0, description="... and the fragment's centroid is within this of the strip's axis line")
+    merge_max_angle_deg: float = Field(20.0, ge=0.0, le=90.0, description="... and, if the fragment is a strip too, the axes differ by at most this")
 
 
 class PlanConfig(StageConfig):
@@ -156,6 +172,33 @@ class NodesConfig(StageConfig):
         default_factory=lambda: {"camera_info": "camera/camera_info", "tf_static": "tf_static", "odom": "odom", "image": "camera/image_raw", "cloud": "lidar/points"},
         description="live input: role -> Zenoh key carrying that ROS 2 topic's CDR messages (zenoh-bridge-ros2dds names; add labels for simulated ground truth)",
     )
+    # Security (docs/security.md). All three TLS files or none; the endpoint is then tls/HOST:PORT.
+    tls_root_ca: Path | None = Field(None, description="mission CA certificate (PEM) every peer's certificate must chain to; enables mutual TLS")
+    tls_certificate: Path | None = Field(None, description="this Explorer's certificate (PEM), common name = its identity")
+    tls_private_key: Path | None = Field(None, description="the certificate's private key (PEM)")
+    access_control: bool = Field(False, description="the handover router admits only the identities below (needs TLS)")
+    explorer_identities: list[str] = Field(default_factory=lambda: ["explorer-1"], description="certificate common names that may publish bundles, serve chunks and run Explorer nodes")
+    inspector_identities: list[str] = Field(default_factory=lambda: ["inspector-1"], description="certificate common names that may fetch the handover and put acks")
+    signing_key: Path | None = Field(None, description="Ed25519 private key (PEM) the handover node signs every bundle with; Inspectors hold its public key")
+
+    @model_validator(mode="after")
+    def _security_consistent(self) -> NodesConfig:
+        given = [f for f in ("tls_root_ca", "tls_certificate", "tls_private_key") if getattr(self, f) is not None]
+        if given and len(given) != 3:
+            raise ValueError(f"TLS needs tls_root_ca, tls_certificate and tls_private_key together; got only {given}")
+        if given and not self.endpoint.startswith("tls/"):
+            raise ValueError(f"with TLS files the endpoint must be tls/HOST:PORT, got {self.endpoint!r}")
+        if self.access_control and not given:
+            raise ValueError("access_control identifies peers by certificate: set the tls_* files too")
+        return self
+
+    def tls_files(self):
+        """The `explorer.transport.TlsFiles` of this config, or None without TLS."""
+        from explorer.transport import TlsFiles
+
+        if self.tls_root_ca is None:
+            return None
+        return TlsFiles(self.tls_root_ca, self.tls_certificate, self.tls_private_key)
 
 
 class InspectorConfig(StageConfig):

@@ -14,7 +14,7 @@ from contextlib import contextmanager
 from typing import Any
 
 from explorer.config import MissionConfig
-from explorer.transport import Keys, Mode, NodeStats, open_session
+from explorer.transport import Keys, Mode, NodeStats, handover_acl, local_endpoint, open_session
 
 log = logging.getLogger(__name__)
 
@@ -27,16 +27,33 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
+def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
+    """`open_session` arguments of an Explorer process: the router listens on `nodes.endpoint`
+    (with the access control, if on), the others connect to it on this machine; TLS from the
+    nodes section (docs/security.md)."""
+    nodes = config.nodes
+    tls = nodes.tls_files()
+    if nodes.access_control and tls.common_name() not in nodes.explorer_identities:
+        # Else the router's ACL would silently deny this Explorer's own nodes.
+        raise ValueError(f"{tls.certificate}: common name {tls.common_name()!r} is not in nodes.explorer_identities {nodes.explorer_identities}")
+    if mode == "router":
+        acl = handover_acl(nodes.explorer_identities, nodes.inspector_identities) if nodes.access_control else None
+        return {"listen": [nodes.endpoint], "tls": tls, "access_control": acl}
+    return {"connect": [local_endpoint(nodes.endpoint)], "tls": tls}
+
+
 @contextmanager
 def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats, extra: Callable[[], dict[str, Any]] | None = None):
     """Open the node's session (router: listens on the endpoint; client: connects to it),
     declare presence and the stats queryable; yields (session, keys)."""
     endpoint = config.nodes.endpoint
-    # A client waits for its router (started later, or restarting after a crash) instead of
-    # failing: the nodes may come up in any order.
-    kwargs = {"listen": [endpoint]} if mode == "router" else {"connect": [endpoint], "extra_json5": {"connect/exit_on_failure": False, "connect/timeout_ms": -1}}
     keys = Keys(config.mission_id)
     robot = config.robot_id
+    kwargs = session_kwargs(config, mode)
+    if mode != "router":
+        # A client waits for its router (started later, or restarting after a crash) instead of
+        # failing: the nodes may come up in any order.
+        kwargs["extra_json5"] = {"connect/exit_on_failure": False, "connect/timeout_ms": -1}
     with open_session(mode=mode, **kwargs) as session:
         def serve_stats(query) -> None:
             query.reply(keys.stats(robot, node), json.dumps({**stats.as_dict(), **(extra() if extra else {})}))
@@ -49,7 +66,20 @@ def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats,
         finally:
             token.undeclare()
             queryable.undeclare()
-            log.info("%s down: %s", node, json.dumps(stats.as_dict()))
+            final = {**stats.as_dict(), **(extra() if extra else {})}
+            log.info("%s down: %s", node, json.dumps(final))
+            _write_final_stats(config, node, final)
+
+
+def _write_final_stats(config: MissionConfig, node: str, final: dict[str, Any]) -> None:
+    """The last counters, kept at `<state>/stats/<node>.json`: the stats queryable dies with the
+    node, and a supervisor (the main job) reports them after the processes are gone."""
+    try:
+        folder = config.nodes.state_dir / "stats"
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / f"{node}.json").write_text(json.dumps(final, indent=1))
+    except OSError as exc:  # reporting must not turn a clean stop into a crash
+        log.warning("%s: could not write final stats: %s", node, exc)
 
 
 def wait_for_node(session, keys: Keys, robot: str, node: str, timeout_s: float, stop: threading.Event) -> bool:

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from explorer.config import MissionConfig
+from explorer.nodes.common import session_kwargs
 from explorer.transport import Keys, open_session
 
 log = logging.getLogger(__name__)
@@ -72,7 +73,7 @@ def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | No
         cmds["map"] = _node_cmd("map", config_file, overrides, cfg)
         cmds["perceive"] = _node_cmd("perceive", config_file, overrides, cfg, "--input", str(bag), "--rate", str(rate))
         procs["handover"] = _spawn(cmds["handover"])
-        with open_session(mode="client", connect=[cfg.nodes.endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+        with open_session(mode="client", **session_kwargs(cfg, "client"), extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
             procs["map"] = _spawn(cmds["map"])
             procs["perceive"] = _spawn(cmds["perceive"])
             deadline = time.monotonic() + timeout_s
