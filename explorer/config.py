@@ -166,7 +166,7 @@ class NodesConfig(StageConfig):
         60, ge=0, description="perceive keeps its last scans (cloud + odom) for a restarted map node to recover; "
         "cover track.checkpoint_every_frames plus the scans of a restart (~2 MB per 65k-point scan; 0 = none)",
     )
-    gap_wait_s: float = Field(3.0, ge=0.0, description="the map node holds scans after a gap in perceive's frame numbers this long for the missing ones to be recovered")
+    gap_wait_s: float = Field(5.0, ge=0.0, description="the map node holds scans after a gap in perceive's frame numbers this long for the missing ones to be recovered")
     replay_linger_s: float = Field(120.0, ge=0.0, description="after a replay, perceive keeps its cache up until the map node saw the last scan, at most this long")
     ros_keys: dict[str, str] = Field(
         default_factory=lambda: {"camera_info": "camera/camera_info", "tf_static": "tf_static", "odom": "odom", "image": "camera/image_raw", "cloud": "lidar/points"},

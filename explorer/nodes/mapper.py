@@ -209,8 +209,8 @@ class MapNode:
             # is full (perceive shares the router), and nothing would re-send it. Heartbeats let a
             # handover node that still misses one recover it from the cache.
             declare = lambda key: ze.declare_advanced_publisher(  # noqa: E731
-                session, key, cache=ze.CacheConfig(max_samples=1), publisher_detection=True,
-                congestion_control=zenoh.CongestionControl.BLOCK, sample_miss_detection=ze.MissDetectionConfig(heartbeat=1.0))
+                session, key, cache=ze.CacheConfig(max_samples=1, replies_config=ze.RepliesConfig(congestion_control=zenoh.CongestionControl.BLOCK)),
+                publisher_detection=True, congestion_control=zenoh.CongestionControl.BLOCK, sample_miss_detection=ze.MissDetectionConfig(heartbeat=1.0))
             map_pub, graph_pub = declare(keys.map(robot)), declare(keys.scene_graph(robot))
             n = max(1, cfg.scan_cache_frames)
             history = ze.HistoryConfig(detect_late_publishers=True, max_samples=n)

@@ -106,7 +106,10 @@ def _scan_publisher(session, key: str, cache_frames: int, congestion):
     import zenoh.ext as ze
 
     return ze.declare_advanced_publisher(
-        session, key, congestion_control=congestion, cache=ze.CacheConfig(max_samples=cache_frames),
+        # Replies BLOCK too: with the default, a cached 1 MB scan sent to a restarted map node was
+        # dropped whenever the queue was full, and the scan lost after all.
+        session, key, congestion_control=congestion,
+        cache=ze.CacheConfig(max_samples=cache_frames, replies_config=ze.RepliesConfig(congestion_control=congestion)),
         sample_miss_detection=ze.MissDetectionConfig(heartbeat=0.5), publisher_detection=True,
     )
 
