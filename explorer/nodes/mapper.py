@@ -16,6 +16,7 @@ restarted handover node gets the latest of both.
 
 from __future__ import annotations
 
+import datetime
 import logging
 import queue
 import threading
@@ -214,7 +215,8 @@ class MapNode:
             map_pub, graph_pub = declare(keys.map(robot)), declare(keys.scene_graph(robot))
             n = max(1, cfg.scan_cache_frames)
             history = ze.HistoryConfig(detect_late_publishers=True, max_samples=n)
-            recovery = ze.RecoveryConfig(heartbeat=True)
+            # Periodic queries, not heartbeats: a recovery query whose replies are lost is asked again.
+            recovery = ze.RecoveryConfig(periodic_queries=datetime.timedelta(seconds=1), heartbeat=None)
             subs = [ze.declare_advanced_subscriber(session, key, callback, history=history, recovery=recovery)
                     for key, callback in ((keys.cloud(robot), self.on_cloud), (keys.odometry(robot), self.on_odom))]
             last_scan = time.monotonic()
