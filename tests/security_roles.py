@@ -137,14 +137,20 @@ def intruder(kind: str, endpoint: str, certs: Path, other: Path, seconds: float)
         # A forged chunk server (any hash), a validly signed bundle (as if replayed with a new
         # version number: the transport must stop it whatever its signature) and a spoofed ack.
         fake_chunks = session.declare_queryable(KEYS.chunks(), lambda q: q.reply(q.key_expr, b"forged chunk"))
+        deadline = time.monotonic() + seconds
         time.sleep(1.0)
         for _ in range(3):
             for key_expr, blob in injected.items():
                 session.put(key_expr, blob)
             time.sleep(0.3)
-        replies = list(session.get(KEYS.chunk(bundle.tiles[0].content_hash), timeout=2.0))
-        got["chunks"] = sum(1 for r in replies if r.ok is not None and r.ok.payload.to_bytes() != b"forged chunk")
-        time.sleep(max(0.0, seconds - 2.0))
+        # Every intruder gets the same window to read; asking again until it ends keeps a slow
+        # handshake on a loaded machine from passing for a refusal.
+        while time.monotonic() < deadline and not (got["chunks"] and got["bundles"]):
+            connected = connected or bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
+            replies = list(session.get(KEYS.chunk(bundle.tiles[0].content_hash), timeout=2.0))
+            got["chunks"] = got["chunks"] or sum(1 for r in replies if r.ok is not None and r.ok.payload.to_bytes() != b"forged chunk")
+            time.sleep(0.3)
+        time.sleep(1.0)  # anything still in flight arrives (and is counted) before it reports
         for declaration in (fake_chunks, bundles, everything):
             declaration.undeclare()
     print(json.dumps({"kind": kind, "connected": connected, **got}), flush=True)

@@ -97,7 +97,7 @@ def intrusion(certs, tmp_path_factory) -> dict:
     try:
         assert explorer.stdout.readline().strip() == "published v1"
         _wait_for(out / "plan.json", 60)
-        intruders = [_role("intruder", kind, endpoint, str(mission), str(other), "4", log=work / f"{kind}.log") for kind in INTRUDERS]
+        intruders = [_role("intruder", kind, endpoint, str(mission), str(other), "12", log=work / f"{kind}.log") for kind in INTRUDERS]
         results = {}
         for proc in intruders:
             r = _last_json(proc, 90)
