@@ -179,6 +179,10 @@ class Keys:
     def odometry(self, robot: str) -> str:
         return self._k(robot, "odom")
 
+    def scan_archive(self, robot: str, seq: int | None = None) -> str:
+        """Perceive's archived scan `seq` (`.../<seq>/cloud` and `/odom`), all of them for None."""
+        return self._k(robot, "scans") + ("/*" if seq is None else f"/{int(seq)}") + "/*"
+
     def map(self, robot: str) -> str:
         return self._k(robot, "map")
 

@@ -218,3 +218,38 @@ def test_checkpoint_records_where_the_map_stands(config, node, tmp_path):
     again = MapNode(node.config)
     assert (again.last_seq, again.last_stamp, again.mapping.frames_done) == (3, 1_000, 1)
     assert _feed(again, *_pair(config, 1_000, 3)) == 0 and again.stats.errors == {"stale_scan": 1}
+
+
+def test_a_gap_asks_perceives_archive_for_the_missing_scans_again_each_second(config, node):
+    asked: list[tuple[float, int]] = []
+    clock = 0.0
+    node.ask_archive = lambda seq: asked.append((clock, seq))
+    first, *_, sixth = (_pair(config, 1_000 * (i + 1), i, x=5.0 + i) for i in range(6))
+    _feed(node, *first)
+    clock = 1.0
+    assert sum(node.offer(item, now=clock) for item in sixth) == 0  # seq 5 waits: 1-4 are missing
+    for clock in (1.5, 2.2):
+        assert node.drain(now=clock) == 0
+    # Asked when the gap appeared and again a second later, not in between; only the missing seqs.
+    assert asked == [(t, seq) for t in (1.0, 2.2) for seq in (1, 2, 3, 4)]
+
+
+def test_scan_archive_answers_what_it_holds():
+    from explorer.nodes.perceive import ScanArchive
+
+    class Query:
+        def __init__(self, key):
+            self.key_expr, self.replies = key, []
+
+        def reply(self, key, payload):
+            self.replies.append((key, payload))
+
+    archive = ScanArchive(size=2)
+    for seq in range(3):
+        archive.add(seq, b"odom%d" % seq, b"cloud%d" % seq)
+    one, gone, every = Query("persephone/m/r/scans/2/*"), Query("persephone/m/r/scans/0/*"), Query("persephone/m/r/scans/*/*")
+    for query in (one, gone, every):
+        archive.answer(query)
+    assert one.replies == [("persephone/m/r/scans/2/odom", b"odom2"), ("persephone/m/r/scans/2/cloud", b"cloud2")]
+    assert gone.replies == []  # older than the archive: lost, and the map node will count it
+    assert [key for key, _ in every.replies] == [f"persephone/m/r/scans/{s}/{k}" for s in (1, 2) for k in ("odom", "cloud")]

@@ -86,6 +86,8 @@ class MapNode:
         self._odoms: dict[int, tuple[float, int, Odometry]] = {}
         self._ready: dict[int, tuple[float, AugmentedCloud, Odometry]] = {}  # seq -> paired scan
         self.unpaired_s = max(5.0, 2 * config.nodes.gap_wait_s)
+        self.ask_archive: Callable[[int], None] | None = None  # set by run(): query perceive's ScanArchive
+        self._asked_at = -1e9
 
     def on_cloud(self, sample) -> None:
         decoded = decode_counted(sample.payload.to_bytes(), AugmentedCloud, self.stats)
@@ -141,6 +143,7 @@ class MapNode:
             seq = min(self._ready)
             arrived, cloud, odom = self._ready[seq]
             if self.last_seq >= 0 and seq > self.last_seq + 1 and now - arrived < self.config.nodes.gap_wait_s:
+                self._ask_for(range(self.last_seq + 1, seq), now)
                 break
             del self._ready[seq]
             if self._integrate(seq, cloud, odom):
@@ -148,6 +151,21 @@ class MapNode:
                 if after is not None:
                     after()
         return integrated
+
+    def _ask_for(self, missing: range, now: float) -> None:
+        """Ask perceive's archive for the scans of a gap, again every second while it stays open
+        (an answer lost under load is asked for again; at most one scan cache's worth)."""
+        if self.ask_archive is None or now - self._asked_at < 1.0:
+            return
+        self._asked_at = now
+        for seq in list(missing)[-max(1, self.config.nodes.scan_cache_frames):]:
+            if seq not in self._ready:
+                self.ask_archive(seq)
+
+    def on_archived(self, reply) -> None:
+        """An answer of perceive's ScanArchive: `.../scans/<seq>/cloud` or `/odom`."""
+        if reply.ok is not None:
+            (self.on_cloud if str(reply.ok.key_expr).endswith("/cloud") else self.on_odom)(reply.ok)
 
     def _integrate(self, seq: int, cloud: AugmentedCloud, odom: Odometry) -> bool:
         if seq <= self.last_seq:
@@ -220,6 +238,8 @@ class MapNode:
             subs = [ze.declare_advanced_subscriber(session, key, callback, history=history, recovery=recovery)
                     for key, callback in ((keys.cloud(robot), self.on_cloud), (keys.odometry(robot), self.on_odom))]
             last_scan = time.monotonic()
+            if cfg.scan_cache_frames > 0:
+                self.ask_archive = lambda seq: session.get(keys.scan_archive(robot, seq), self.on_archived, timeout=5.0)
 
             def after_scan() -> None:
                 nonlocal last_scan

@@ -121,6 +121,31 @@ def _scan_publisher(session, key: str, cache_frames: int, congestion):
 ODOM_REPEAT_EVERY = 5
 
 
+class ScanArchive:
+    """perceive's last `size` scans by seq (the encoded odometry and cloud), answered on
+    `Keys.scan_archive(robot, seq)/odom|cloud`. A map node that finds a gap in the seqs it
+    received asks for exactly those: unlike the advanced subscriber's history and recovery,
+    which under load sometimes brought nothing back, a lost answer is simply asked again."""
+
+    def __init__(self, size: int):
+        self._scans: deque[tuple[int, bytes, bytes]] = deque(maxlen=max(1, size))
+        self._lock = threading.Lock()
+
+    def add(self, seq: int, odom_blob: bytes, cloud_blob: bytes) -> None:
+        with self._lock:
+            self._scans.append((seq, odom_blob, cloud_blob))
+
+    def answer(self, query) -> None:
+        """Reply to `.../scans/<seq>/*` (or `.../scans/*/*`) with what the archive holds."""
+        asked = str(query.key_expr).split("/")[-2]
+        with self._lock:
+            held = [s for s in self._scans if asked in ("*", str(s[0]))]
+        prefix = str(query.key_expr).rsplit("/", 2)[0]
+        for seq, odom_blob, cloud_blob in held:
+            query.reply(f"{prefix}/{seq}/odom", odom_blob)
+            query.reply(f"{prefix}/{seq}/cloud", cloud_blob)
+
+
 def _repeat_odometry(session, key: str, recent: deque[bytes]) -> None:
     for blob in list(recent)[:-1]:
         session.put(key, blob)
@@ -166,6 +191,8 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         frames = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
         last_sent, last_stamp = -1, -1
         recent_odom: deque[bytes] = deque(maxlen=min(config.nodes.scan_cache_frames, 60))
+        archive = ScanArchive(config.nodes.scan_cache_frames)
+        archive_queryable = session.declare_queryable(keys.scan_archive(robot), archive.answer) if config.nodes.scan_cache_frames > 0 else None
         for index, frame in enumerate(frames):
             if stop.is_set():
                 break
@@ -176,12 +203,14 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
                 log.warning("frame %d skipped: %s", index, exc)
                 continue
             cloud, odom = scan_messages(scan, perception.prompts)
+            blobs = []
             for pub, message in ((odom_pub, odom), (cloud_pub, cloud)):
                 blob = codec.encode(message, mission_id=config.mission_id, sender=robot, seq=index, stamp_ns=time.time_ns())
                 pub.put(blob)
                 stats.count_out(len(blob))
-                if message is odom:
-                    recent_odom.append(blob)
+                blobs.append(blob)
+            recent_odom.append(blobs[0])
+            archive.add(index, *blobs)
             last_sent, last_stamp = index, scan.stamp_ns
             if index % ODOM_REPEAT_EVERY == 0:
                 _repeat_odometry(session, keys.odometry(robot), recent_odom)
@@ -190,6 +219,7 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         if last_sent >= 0 and config.nodes.scan_cache_frames > 0:
             _repeat_odometry(session, keys.odometry(robot), recent_odom)
             _linger_until_mapped(session, keys, robot, last_sent, last_stamp, config.nodes.replay_linger_s, stop)
-        for pub in (cloud_pub, odom_pub):
-            pub.undeclare()
+        for declaration in (cloud_pub, odom_pub, archive_queryable):
+            if declaration is not None:
+                declaration.undeclare()
     return stats
