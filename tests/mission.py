@@ -196,3 +196,13 @@ class Mission:
 
 def digest(bundle: HandoverBundle) -> str:
     return content_digest(bundle.scene_graph, bundle.polygons, bundle.tiles)
+
+
+def report_figures(name: str, figures: dict) -> None:
+    """Print one test's measured figures as a JSON line; with FAULT_FIGURES=path also append it
+    there (docs/reliability.md is written from that file)."""
+    line = json.dumps({"test": name, **figures})
+    print(line)
+    if os.environ.get("FAULT_FIGURES"):
+        with open(os.environ["FAULT_FIGURES"], "a") as f:
+            f.write(line + "\n")

@@ -19,6 +19,14 @@ def short_config(**overrides) -> SimConfig:
     return SimConfig(**base)
 
 
+def short_recording(out: Path, seed: int, duration_s: float = 3.0) -> Path:
+    """Simulate a short_config mission into `out` (bag + ground_truth.json); returns `out`."""
+    from explorer.sim.run import simulate
+
+    simulate(short_config(duration_s=duration_s, seed=seed), out, progress=False)
+    return out
+
+
 def raw_messages(bag: Path) -> list[tuple[str, int, bytes]]:
     with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
         return [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]

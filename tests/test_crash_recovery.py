@@ -15,8 +15,6 @@ there as JSON lines (docs/reliability.md)."""
 
 from __future__ import annotations
 
-import json
-import os
 import random
 import re
 import signal
@@ -25,30 +23,19 @@ import sys
 import time
 
 import pytest
-from mission import INSPECTOR, MISSION, OVERRIDES, ROOT, Mission, digest
+from mission import INSPECTOR, MISSION, OVERRIDES, ROOT, Mission, digest, report_figures
 from ports import free_port
-from sim_helpers import short_config
+from sim_helpers import short_recording
 
 from explorer.handover.chunk_store import ChunkStore
-from explorer.sim.run import simulate
 
 pytestmark = pytest.mark.slow
 SEED = 20261213
 
 
-def report(name: str, figures: dict) -> None:
-    line = json.dumps({"test": name, **figures})
-    print(line)
-    if os.environ.get("FAULT_FIGURES"):
-        with open(os.environ["FAULT_FIGURES"], "a") as f:
-            f.write(line + "\n")
-
-
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim") / "mine"
-    simulate(short_config(duration_s=3.0, seed=5), out, progress=False)
-    return out
+    return short_recording(tmp_path_factory.mktemp("sim") / "mine", seed=5)
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +47,7 @@ def undisturbed(recording, tmp_path_factory):
     finally:
         mission.stop_all()
     bundle = mission.bundle()
-    report("undisturbed", {"seconds": end["seconds"], "frames": end["map"]["frames"], "bundle_version": bundle.bundle_version,
+    report_figures("undisturbed", {"seconds": end["seconds"], "frames": end["map"]["frames"], "bundle_version": bundle.bundle_version,
                            "tiles": len(bundle.tiles), "polygons": len(bundle.polygons)})
     return {"digest": digest(bundle), "frames": end["map"]["frames"], "seconds": end["seconds"], "tiles": {t.content_hash for t in bundle.tiles}}
 
@@ -96,7 +83,7 @@ def test_sigkill_and_restart_mid_mission_ends_with_the_undisturbed_bundle(node, 
     figures = {**kill, "seed": f"{SEED}-{node}", "mission_s": end["seconds"], "undisturbed_s": undisturbed["seconds"], "kill_to_acked_s": recovered_s,
                "frames": end["map"]["frames"], "scans_lost": end["map"]["scans_lost"], "map_errors": end["map"]["errors"],
                "bundle_version": bundle.bundle_version, "inspector_fetched": end["inspector"]["fetched"], "events": mission.events}
-    report(f"sigkill_{node}", figures)
+    report_figures(f"sigkill_{node}", figures)
     assert end["map"]["frames"] == undisturbed["frames"] and end["map"]["scans_lost"] == 0, figures
     assert digest(bundle) == undisturbed["digest"], f"the bundle differs from the undisturbed run's: {figures}"
     view = mission.inspector_view()
@@ -124,7 +111,7 @@ def test_without_the_scan_cache_a_map_kill_loses_its_checkpoint_interval_and_the
     restored = int(re.search(r"map restored from .*: (\d+) scans", mission.log("map")).group(1))
     frames, lost = end["map"]["frames"], end["map"]["scans_lost"]
     figures = {**kill, "restored_frames": restored, "frames": frames, "scans_lost": lost, "undisturbed_frames": undisturbed["frames"]}
-    report("sigkill_map_without_cache", figures)
+    report_figures("sigkill_map_without_cache", figures)
     checkpoint_every = 5
     # What the map held at the kill and lost: less than one checkpoint interval (+1: a scan
     # may land between reading the stats and the kill).
@@ -158,6 +145,6 @@ def test_serve_restarts_a_killed_node_and_the_mission_ends_with_the_undisturbed_
         mission.stop_all()
     assert "map exited with -9: starting it again" in mission.log("serve")
     bundle = mission.bundle()
-    report("serve_restarts_map", {"at_frame": at_frame, "bundle_version": bundle.bundle_version, "events": mission.events})
+    report_figures("serve_restarts_map", {"at_frame": at_frame, "bundle_version": bundle.bundle_version, "events": mission.events})
     assert digest(bundle) == undisturbed["digest"]
     assert mission.inspector_view()["tiles"] == [(t.tile_key, t.content_hash) for t in bundle.tiles]

@@ -5,18 +5,15 @@ only what it lacks. Figures are printed (and appended to FAULT_FIGURES; docs/rel
 
 from __future__ import annotations
 
-import json
-import os
 import sys
 import time
 from pathlib import Path
 
 import pytest
-from mission import INSPECTOR, Mission
-from sim_helpers import short_config
+from mission import INSPECTOR, Mission, report_figures
+from sim_helpers import short_recording
 
 from explorer.handover.chunk_store import ChunkStore
-from explorer.sim.run import simulate
 
 ROOT = Path(__file__).parents[1]
 sys.path.insert(0, str(ROOT / "deploy" / "netns"))
@@ -26,17 +23,8 @@ OK, WHY = linkctl.available()
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(not OK, reason=f"link-fault tests need network namespaces: {WHY}")]
 
 
-def _figures(name: str, figures: dict) -> None:
-    line = json.dumps({"test": name, **figures})
-    print(line)
-    if os.environ.get("FAULT_FIGURES"):
-        with open(os.environ["FAULT_FIGURES"], "a") as f:
-            f.write(line + "\n")
-
-
 def test_explorer_maps_on_while_the_link_is_down_and_the_inspector_catches_up(tmp_path):
-    recording = tmp_path / "mine"
-    simulate(short_config(duration_s=3.0, seed=5), recording, progress=False)
+    recording = short_recording(tmp_path / "mine", seed=5)
     with linkctl.TwoHostLink() as link:
         on = {role: ["ip", "netns", "exec", link.side(role).netns] for role in ("explorer", "inspector")}
         wrap = {"handover": on["explorer"], "map": on["explorer"], "perceive": on["explorer"], "inspector": on["inspector"]}
@@ -66,7 +54,7 @@ def test_explorer_maps_on_while_the_link_is_down_and_the_inspector_catches_up(tm
                "link_up_to_ack_s": round(recovered_s, 1), "final_version": bundle.bundle_version, "frames": mapper["frames"],
                "crossed_bytes": crossed, "chunk_bytes_held": fetched_bytes, "final_tiles_bytes": payload, "ratio_to_chunks": round(crossed / fetched_bytes, 3),
                "mission_s": end["seconds"], "events": mission.events}
-    _figures("link_down_mapping_continues", figures)
+    report_figures("link_down_mapping_continues", figures)
     assert handover["bundle_version"] > first, f"no version was cut while the link was down: {figures}"
     assert mapper["frames"] == 30 and end["map"]["scans_lost"] == 0, figures
     view = mission.inspector_view()

@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from ports import free_port
-from sim_helpers import short_config
+from sim_helpers import short_recording
 
 from explorer.handover.chunk_store import ChunkStore
-from explorer.sim.run import simulate
 from schema import codec
 from schema.messages import HandoverBundle, StandoffPlan
 
@@ -27,9 +26,7 @@ ROOT = Path(__file__).parents[1]
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim") / "mine"
-    simulate(short_config(duration_s=3.0, seed=5), out, progress=False)
-    return out
+    return short_recording(tmp_path_factory.mktemp("sim") / "mine", seed=5)
 
 
 def _start_listen(endpoint: str, out: Path) -> subprocess.Popen:

@@ -14,12 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sim_helpers import short_config
+from sim_helpers import short_recording
 
 from explorer.config import load_config
 from explorer.report import evaluate_run
 from explorer.run import RunError, run_offline
-from explorer.sim.run import simulate
 from schema import codec
 from schema.messages import HandoverBundle
 
@@ -29,9 +28,7 @@ DETERMINISTIC = ["model.ransac_backend=numpy", "track.checkpoint_every_frames=4"
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim") / "mine"
-    simulate(short_config(duration_s=3.0, seed=11), out, progress=False)
-    return out
+    return short_recording(tmp_path_factory.mktemp("sim") / "mine", seed=11)
 
 
 @pytest.fixture(scope="module")

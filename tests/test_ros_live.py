@@ -17,11 +17,10 @@ import zenoh
 from ports import free_port
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
-from sim_helpers import short_config
+from sim_helpers import short_recording
 
 from explorer.datasets.ros_live import LiveRosFrames
 from explorer.datasets.rosbag import RosbagDataset
-from explorer.sim.run import simulate
 from explorer.transport import Keys, open_session
 
 ROOT = Path(__file__).parents[1]
@@ -31,9 +30,7 @@ ROLE_OF_TOPIC = {"/camera/camera_info": "camera_info", "/tf_static": "tf_static"
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim") / "mine"
-    simulate(short_config(duration_s=2.0, seed=9), out, progress=False)
-    return out
+    return short_recording(tmp_path_factory.mktemp("sim") / "mine", seed=9, duration_s=2.0)
 
 
 def _raw(bag: Path) -> list[tuple[str, bytes]]:

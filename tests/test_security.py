@@ -177,15 +177,13 @@ def test_forged_altered_and_unsigned_bundles_through_a_relay_are_rejected_with_r
 def test_secured_serve_and_inspector_end_to_end(certs, tmp_path):
     """`explorer serve` (three processes: the router with TLS, ACL and a signing key, map and
     perceive connecting to it over mTLS on loopback) hands over to `inspector listen`."""
-    from sim_helpers import short_config
+    from sim_helpers import short_recording
 
-    from explorer.sim.run import simulate
     from schema import codec
     from schema.messages import HandoverBundle, StandoffPlan
 
     mission, _ = certs
-    recording = tmp_path / "mine"
-    simulate(short_config(duration_s=3.0, seed=5), recording, progress=False)
+    recording = short_recording(tmp_path / "mine", seed=5)
     port = free_port()
     state, out = tmp_path / "state", tmp_path / "inspector"
     out.mkdir()
