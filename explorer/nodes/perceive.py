@@ -135,6 +135,11 @@ class ScanArchive:
         with self._lock:
             self._scans.append((seq, odom_blob, cloud_blob))
 
+    def recent_odometry(self, limit: int) -> list[bytes]:
+        """The encoded odometry of the newest `limit` archived scans, oldest first."""
+        with self._lock:
+            return [odom for _, odom, _ in list(self._scans)[-limit:]] if limit > 0 else []
+
     def answer(self, query) -> None:
         """Reply to `.../scans/<seq>/*` (or `.../scans/*/*`) with what the archive holds."""
         asked = str(query.key_expr).split("/")[-2]
@@ -146,8 +151,8 @@ class ScanArchive:
             query.reply(f"{prefix}/{seq}/cloud", cloud_blob)
 
 
-def _repeat_odometry(session, key: str, recent: deque[bytes]) -> None:
-    for blob in list(recent)[:-1]:
+def _repeat_odometry(session, key: str, archive: ScanArchive, limit: int) -> None:
+    for blob in archive.recent_odometry(limit)[:-1]:
         session.put(key, blob)
 
 
@@ -190,7 +195,7 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         cloud_pub, odom_pub = (_scan_publisher(session, key, config.nodes.scan_cache_frames, block) for key in (keys.cloud(robot), keys.odometry(robot)))
         frames = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
         last_sent, last_stamp = -1, -1
-        recent_odom: deque[bytes] = deque(maxlen=min(config.nodes.scan_cache_frames, 60))
+        repeat_odom = min(config.nodes.scan_cache_frames, 60)
         archive = ScanArchive(config.nodes.scan_cache_frames)
         archive_queryable = session.declare_queryable(keys.scan_archive(robot), archive.answer) if config.nodes.scan_cache_frames > 0 else None
         for index, frame in enumerate(frames):
@@ -209,15 +214,14 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
                 pub.put(blob)
                 stats.count_out(len(blob))
                 blobs.append(blob)
-            recent_odom.append(blobs[0])
             archive.add(index, *blobs)
             last_sent, last_stamp = index, scan.stamp_ns
             if index % ODOM_REPEAT_EVERY == 0:
-                _repeat_odometry(session, keys.odometry(robot), recent_odom)
+                _repeat_odometry(session, keys.odometry(robot), archive, repeat_odom)
         log.info("input %s done: %d frames sent", bag or "live", stats.sent // 2)
         time.sleep(0.5)  # let the last samples leave before the session closes
         if last_sent >= 0 and config.nodes.scan_cache_frames > 0:
-            _repeat_odometry(session, keys.odometry(robot), recent_odom)
+            _repeat_odometry(session, keys.odometry(robot), archive, repeat_odom)
             _linger_until_mapped(session, keys, robot, last_sent, last_stamp, config.nodes.replay_linger_s, stop)
         for declaration in (cloud_pub, odom_pub, archive_queryable):
             if declaration is not None:
