@@ -53,9 +53,9 @@ def test_transform_tree_chains_and_inverts():
         tree.lookup("camera", "imu")
 
 
-def _write_bag(path, cam: CameraModel, n: int = 6, with_tf: bool = True):
+def _write_bag(path, cam: CameraModel, n: int = 6, with_tf: bool = True, labels_topic: str = "/front/label_ids"):
     """A bag shaped like another robot's: its own topic names, no odometry."""
-    rec = BagRecorder(path, compress=False, topics={"image": "/front/color", "camera_info": "/front/info", "points": "/os1/points", "labels": "/front/label_ids"})
+    rec = BagRecorder(path, compress=False, topics={"image": "/front/color", "camera_info": "/front/info", "points": "/os1/points", "labels": labels_topic})
     T_base_lidar = _T([0, 0, 0.02], [0.1, 0, 1.0])
     R_opt = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
     T_base_cam = np.eye(4)
@@ -95,6 +95,21 @@ def test_rosbag_adapter_reads_any_lens_and_pairs(tmp_path, model, coeffs):
         assert f.cloud.points.shape == (2, 3) and f.cloud.intensity.tolist() == [1.0, 2.0]  # NaN point dropped
         np.testing.assert_allclose(f.T_camera_lidar, T_cl, atol=1e-9)
         assert f.T_world_lidar is None
+
+
+def test_rosbag_adapter_topics_are_named_when_ambiguous(tmp_path):
+    """Two camera-like Image topics: the adapter refuses to guess, and naming them works."""
+    cam = CameraModel(width=32, height=24, K=np.array([[30.0, 0, 16], [0, 30, 12], [0, 0, 1]]))
+    T_cl = _write_bag(tmp_path / "bag", cam, n=3, labels_topic="/front/mono")
+    with pytest.raises(BagError, match="several image topics"):
+        RosbagDataset(tmp_path / "bag")
+    topics = BagTopics(image="/front/color", camera_info="/front/info", cloud="/os1/points", labels="/front/mono")
+    with RosbagDataset(tmp_path / "bag", topics=topics, slop_s=0.02) as ds:
+        assert (ds.topics.image, ds.topics.camera_info, ds.topics.cloud, ds.topics.labels) == ("/front/color", "/front/info", "/os1/points", "/front/mono")
+        frames = list(ds.frames())
+    assert len(frames) == 3
+    assert [int(f.image.labels[0, 0]) for f in frames] == [0, 1, 2]
+    np.testing.assert_allclose(frames[0].T_camera_lidar, T_cl, atol=1e-9)
 
 
 def test_rosbag_adapter_explains_missing_pieces(tmp_path):
