@@ -116,6 +116,7 @@ def test_camera_lidar_agreement(recording):
                 assert far <= 1.5, f"return of deposit {labels[i]} lands {far:.1f} px from it"
         assert n_frames >= 20
     assert total > 1000
+    print(f"camera/LiDAR agreement {hit / total:.3f} over {total} deposit returns")
     assert hit / total >= 0.95, f"agreement {hit / total:.3f} over {total} deposit returns"
 
 
