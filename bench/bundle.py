@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from explorer.config import load_config
-from explorer.datasets.rosbag import RosbagDataset
+from explorer.datasets.rosbag import open_recording
 from explorer.handover.bundle import make_bundle, store_map_tiles
 from explorer.handover.chunk_store import ChunkStore
 from explorer.pipeline import Mapping, Perception, to_schema
@@ -41,7 +41,7 @@ def main() -> None:
     config = load_config(None, [])
     bag, truth = resolve_input(args.input)
     perception, mapping = Perception(config, make_segmenter(config, truth)), Mapping(config, config.nodes.map_voxel_m)
-    with RosbagDataset(bag, slop_s=config.locate.sync_slop_s) as dataset:
+    with open_recording(bag, config) as dataset:
         frames = list(dataset.frames())
     cut = int(len(frames) * args.split)
     with tempfile.TemporaryDirectory() as tmp:

@@ -78,6 +78,18 @@ class SeeConfig(StageConfig):
     oracle: OracleConfig = Field(default_factory=OracleConfig, description="oracle segmenter imperfections")
 
 
+class BagConfig(StageConfig):
+    """Recorded input: the rosbag2 topics the adapter reads (docs/rosbag.md). A topic left null
+    is found by its message type; a bag with several topics of one role must name the one to use."""
+
+    image: str | None = Field(None, description="sensor_msgs/Image or CompressedImage topic; null: the one non-label image topic")
+    camera_info: str | None = Field(None, description="sensor_msgs/CameraInfo topic; null: the one of that type")
+    cloud: str | None = Field(None, description="sensor_msgs/PointCloud2 topic; null: the one non-ground-truth cloud topic")
+    odom: str | None = Field(None, description="nav_msgs/Odometry topic; null: the one of that type, if any")
+    labels: str | None = Field(None, description="ground-truth label image topic (simulation); null: the image topic named ground_truth or label, if any")
+    tf_static: str = Field("/tf_static", description="tf2_msgs/TFMessage topic with the camera-LiDAR extrinsic")
+
+
 class LocateConfig(StageConfig):
     """Locate: LiDAR-camera pairing and projection (paper III-B)."""
 
@@ -213,6 +225,7 @@ class MissionConfig(StageConfig):
 
     mission_id: str = "sim-mission"
     robot_id: str = "explorer-1"
+    bag: BagConfig = Field(default_factory=BagConfig)
     see: SeeConfig = Field(default_factory=SeeConfig)
     locate: LocateConfig = Field(default_factory=LocateConfig)
     track: TrackConfig = Field(default_factory=TrackConfig)

@@ -277,7 +277,7 @@ def map_confidence(map_xyz: np.ndarray, mapping, radius_m: float) -> np.ndarray:
 def keyframes(recording: Path, config: MissionConfig, n: int) -> list[dict[str, Any]]:
     """n frames spread over the recording, segmented again with the mission's segmenter (same
     frame index, so the oracle draws the same imperfections as the perceive node did)."""
-    from explorer.datasets.rosbag import RosbagDataset
+    from explorer.datasets.rosbag import open_recording
     from explorer.pipeline import Perception
     from explorer.run import make_segmenter, resolve_input
 
@@ -288,7 +288,7 @@ def keyframes(recording: Path, config: MissionConfig, n: int) -> list[dict[str, 
     total = _bag_scans(bag)
     wanted = {int(i) for i in np.linspace(0, max(total - 2, 0), n).round()}
     frames = []
-    with RosbagDataset(bag, slop_s=config.locate.sync_slop_s) as dataset:
+    with open_recording(bag, config) as dataset:
         for index, frame in enumerate(dataset.frames()):
             if index in wanted and frame.T_world_lidar is not None:
                 conf = perception.segment(frame, index)

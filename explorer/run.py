@@ -97,7 +97,7 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     """Run the pipeline over a recording, resuming from OUT/checkpoint.npz when present."""
     from tqdm import tqdm
 
-    from explorer.datasets.rosbag import RosbagDataset
+    from explorer.datasets.rosbag import open_recording
 
     bag, truth = resolve_input(input_path)
     out.mkdir(parents=True, exist_ok=True)
@@ -112,7 +112,7 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     errors = errors or {}
     every = config.track.checkpoint_every_frames
     t_start = time.perf_counter()
-    with RosbagDataset(bag, slop_s=config.locate.sync_slop_s) as dataset:
+    with open_recording(bag, config) as dataset:
         frames = tqdm(dataset.frames(), desc=f"explorer run ({getattr(segmenter, 'name', type(segmenter).__name__)})", unit="frame", disable=not progress)
         for index, frame in enumerate(frames):
             if index < mapping.frames_done:

@@ -10,10 +10,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from explorer.camera import CameraModel
+from explorer.config import load_config
 from explorer.datasets import load_ground_truth
 from explorer.datasets.ground_truth import GroundTruthError
 from explorer.datasets.poses import TransformTree
-from explorer.datasets.rosbag import BagError, BagTopics, RosbagDataset
+from explorer.datasets.rosbag import BagError, BagTopics, RosbagDataset, open_recording
 from explorer.sim.recorder import BagRecorder
 from explorer.track.pose import PoseBuffer, PoseError
 
@@ -110,6 +111,20 @@ def test_rosbag_adapter_topics_are_named_when_ambiguous(tmp_path):
     assert len(frames) == 3
     assert [int(f.image.labels[0, 0]) for f in frames] == [0, 1, 2]
     np.testing.assert_allclose(frames[0].T_camera_lidar, T_cl, atol=1e-9)
+
+
+def test_mission_config_names_the_topics(tmp_path):
+    """`--set bag.image=...` (the CLI's overrides, also YAML) reaches the adapter of every command."""
+    cam = CameraModel(width=32, height=24, K=np.array([[30.0, 0, 16], [0, 30, 12], [0, 0, 1]]))
+    _write_bag(tmp_path / "bag", cam, n=2, labels_topic="/front/mono")
+    with pytest.raises(BagError, match="several image topics"):
+        open_recording(tmp_path / "bag", load_config())
+    config = load_config(overrides=["bag.image=/front/color", "bag.labels=/front/mono", "locate.sync_slop_s=0.02"])
+    with open_recording(tmp_path / "bag", config) as ds:
+        assert (ds.topics.image, ds.topics.labels, ds.topics.cloud) == ("/front/color", "/front/mono", "/os1/points")
+        assert len(list(ds.frames())) == 2
+    with pytest.raises(BagError, match="not in bag"):
+        open_recording(tmp_path / "bag", load_config(overrides=["bag.image=/front/color", "bag.labels=/front/mono", "bag.cloud=/velodyne"]))
 
 
 def test_rosbag_adapter_explains_missing_pieces(tmp_path):

@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from rosbags.highlevel import AnyReader
@@ -25,6 +26,9 @@ from explorer.datasets.poses import TransformTree
 from explorer.frames import CameraImage, LidarCloud, OdometrySample, SensorFrame
 from explorer.locate.sync import ApproximateTimeSync
 from explorer.track.pose import PoseBuffer, PoseError
+
+if TYPE_CHECKING:
+    from explorer.config import MissionConfig
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 
@@ -41,6 +45,12 @@ class BagTopics:
     odom: str | None = None
     labels: str | None = None
     tf_static: str = "/tf_static"
+
+
+def open_recording(bag: Path | str, config: MissionConfig) -> RosbagDataset:
+    """The mission's bag, read with its configured topics (`bag.*`) and camera-LiDAR pairing
+    tolerance (`locate.sync_slop_s`)."""
+    return RosbagDataset(bag, topics=BagTopics(**config.bag.model_dump()), slop_s=config.locate.sync_slop_s)
 
 
 def _is_gt(topic: str) -> bool:

@@ -43,11 +43,11 @@ def scan_messages(scan: PerceivedScan, prompts: list[str]) -> tuple[AugmentedClo
 
 def _bag_frames(config: MissionConfig, bag: Path, stop: threading.Event):
     """Frames of a rosbag2 replay, paced by their stamps times nodes.replay_rate (0: no pacing)."""
-    from explorer.datasets.rosbag import RosbagDataset
+    from explorer.datasets.rosbag import open_recording
 
     rate = config.nodes.replay_rate
     t_wall0 = t_bag0 = None
-    with RosbagDataset(bag, slop_s=config.locate.sync_slop_s) as dataset:
+    with open_recording(bag, config) as dataset:
         for frame in dataset.frames():
             if rate > 0:
                 t_wall0 = t_wall0 or time.monotonic()
