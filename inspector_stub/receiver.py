@@ -55,7 +55,9 @@ def fetch_order(bundle: HandoverBundle) -> list[MapTileRef]:
         best_rank, best_dist = float("inf"), float("inf")
         for area in areas:
             a_lo, a_hi = area.centroid - area.extent / 2, area.centroid + area.extent / 2
-            if np.all(a_lo <= hi) and np.all(lo <= a_hi):
+            # A tile holds [lo, hi) (tiles.split_tiles floors to the grid): an area that only
+            # touches its upper face lies in the next tile, not this one.
+            if np.all(a_lo < hi) and np.all(lo <= a_hi):
                 best_rank = min(best_rank, area.priority_rank)
             best_dist = min(best_dist, float(np.linalg.norm(np.clip(area.centroid, lo, hi) - area.centroid)))
         return best_rank, best_dist, tile.tile_key
@@ -91,6 +93,7 @@ class InspectorReceiver:
         if not self.trusted_keys:
             log.warning("no trusted Explorer key: bundle signatures are NOT checked")
         self.fetched = 0  # chunks that crossed the link for this process
+        self.fetched_keys: list[str] = []  # their tile keys, in the order they arrived (fetch_order)
         self.completed_version = 0
         self._newest: HandoverBundle | None = None
         self._arrived = threading.Condition()
@@ -156,6 +159,7 @@ class InspectorReceiver:
                 continue
             self.store.put(chunk.data)
             self.fetched += 1
+            self.fetched_keys.append(tile.tile_key)
             return True
         return False
 

@@ -1,6 +1,6 @@
 """The handover protocol between two OS processes over loopback TCP: a late Inspector gets the
-cached bundle, fetches every chunk by hash, verifies it, and acknowledges; restarted, it
-fetches nothing it already holds."""
+cached bundle, fetches every chunk by hash (highest-priority areas first), verifies it, and
+acknowledges; restarted, it fetches nothing it already holds."""
 
 from __future__ import annotations
 
@@ -11,9 +11,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from ports import free_port
 
 from explorer.handover.chunk_store import ChunkStore
+from inspector_stub.receiver import fetch_order
+from schema.generate import golden_messages
+from schema.messages import MapTileRef
 
 ROLES = Path(__file__).with_name("handover_roles.py")
 ROOT = Path(__file__).parents[1]
@@ -31,6 +35,33 @@ def _last_json(proc: subprocess.Popen, timeout: float) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
+# The golden bundle's areas (tests/handover_roles.py tiles it along x, 10 m tiles "i_0_0"):
+# area rank 0 spans x 0..4.5 m (tile 0), rank 1 spans x 40..41.5 m (tile 4). The other tiles
+# overlap no area and follow by distance to the nearest area centroid: tile 3 (0.75 m from
+# area 1), tile 1 (7.75 m from area 0), tile 5 (9.25 m), tile 2 (10.75 m). Not the key order.
+GOLDEN_FETCH_ORDER = ["0_0_0", "4_0_0", "3_0_0", "1_0_0", "5_0_0", "2_0_0"]
+
+
+def _tiles(n: int) -> list[MapTileRef]:
+    return [MapTileRef(tile_key=f"{i}_0_0", content_hash=f"{i:064x}", codec="test", n_points=1, n_bytes=1, max_error_m=0.01) for i in range(n)]
+
+
+def test_fetch_order_puts_the_highest_priority_area_first():
+    bundle = golden_messages()["handover_bundle"]
+    assert [t.tile_key for t in fetch_order(bundle.model_copy(update={"tiles": _tiles(6)[::-1]}))] == GOLDEN_FETCH_ORDER
+    # Swap the priorities: the far area (x ~ 40 m) is now rank 0, and its tile comes first, then
+    # the near area's. Tile 3 ([30, 40) m) only touches the far area's face at x = 40 m: not its tile.
+    graph = bundle.scene_graph
+    swapped = [a.model_copy(update={"priority_rank": 1 - a.priority_rank}) for a in graph.areas]
+    flipped = bundle.model_copy(update={"tiles": _tiles(6), "scene_graph": graph.model_copy(update={"areas": swapped})})
+    assert [t.tile_key for t in fetch_order(flipped)][:2] == ["4_0_0", "0_0_0"]
+    # A rank-0 area straddling x = 10 m overlaps tiles 0 and 1: both precede rank 1's tile 4.
+    wide = [a.model_copy(update={"centroid": np.array([10.0, 2.0, 0.875]), "extent": np.array([4.0, 0.1, 0.75])}) if a.priority_rank == 0 else a
+            for a in graph.areas]
+    spanning = bundle.model_copy(update={"tiles": _tiles(6), "scene_graph": graph.model_copy(update={"areas": wide})})
+    assert [t.tile_key for t in fetch_order(spanning)][:3] == ["0_0_0", "1_0_0", "4_0_0"]
+
+
 def test_late_inspector_fetches_verifies_acks_and_resumes(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     explorer = _start("explorer", endpoint, tmp_path)
@@ -39,6 +70,7 @@ def test_late_inspector_fetches_verifies_acks_and_resumes(tmp_path):
         time.sleep(1.0)  # the Inspector joins after the bundle was put: it needs the cache
         inspector = _last_json(_start("inspector", endpoint, tmp_path), 90)
         assert inspector["completed"] == [1] and inspector["fetched"] == 6 and inspector["errors"] == {}
+        assert inspector["fetched_keys"] == GOLDEN_FETCH_ORDER  # highest-priority area's tiles first
         served = _last_json(explorer, 90)
         assert served["acks"] == {"inspector-1": 1}
         explorer_files = ChunkStore(tmp_path / "explorer_store").list()
