@@ -1,7 +1,9 @@
 """The Explorer's processes (handover router, map, perceive: `explorer serve`) and an Inspector
 (`inspector listen`), each a separate OS process with its own Zenoh session over loopback, on a
 short simulated recording: the Inspector's plan has v = c + eta * n for every polygon of the
-Explorer's last bundle; a restarted Inspector fetches nothing it holds."""
+Explorer's last bundle; a restarted Inspector fetches nothing it holds; a handover node
+restarted alone serves the whole last version from its store to an Inspector that starts after
+the Explorer finished."""
 
 from __future__ import annotations
 
@@ -29,8 +31,8 @@ def recording(tmp_path_factory):
     return short_recording(tmp_path_factory.mktemp("sim") / "mine", seed=5)
 
 
-def _start_listen(endpoint: str, out: Path) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", "m-test", "--out", str(out)]
+def _start_listen(endpoint: str, out: Path, *extra: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", "m-test", "--out", str(out), *extra]
     out.mkdir(parents=True, exist_ok=True)
     # A file, not a pipe: nobody reads a pipe while it runs, and a full one would block its logging.
     return subprocess.Popen(cmd, cwd=ROOT, stdout=(out.parent / f"{out.name}.log").open("a"), stderr=subprocess.STDOUT, text=True)
@@ -86,3 +88,26 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     stats = json.loads((out / "inspector_stats.json").read_text())
     assert stats["fetched"] == 0, stats
     assert codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle).bundle_version == last.bundle_version
+
+    # The mission is over. Only the handover node is started again on the state (no map node, so
+    # no map to re-cut tiles from), then a fresh Inspector with an empty folder: it gets the last
+    # version from the router's cache and every chunk from the handover node's on-disk store.
+    late = tmp_path / "late-inspector"
+    handover = subprocess.Popen([sys.executable, "-m", "explorer", "node", "handover", "--endpoint", endpoint, "--state", str(state), "--mission", "m-test"],
+                                cwd=ROOT, stdout=(tmp_path / "handover.log").open("w"), stderr=subprocess.STDOUT)
+    try:
+        listener = _start_listen(endpoint, late, "--exit-after-version", str(last.bundle_version))
+        try:
+            listener.wait(timeout=120)
+        finally:
+            log = _stop(listener, late)  # it exits by itself once it planned the last version
+    finally:
+        handover.send_signal(signal.SIGINT)
+        handover.wait(timeout=30)
+    assert listener.returncode == 0, log[-3000:]
+    stats = json.loads((late / "inspector_stats.json").read_text())
+    assert stats["planned_versions"] == [last.bundle_version] and stats["fetched"] == len(last.tiles), stats
+    served = json.loads((state / "stats" / "handover.json").read_text())
+    assert served["graph_seq"] == 0 and served["bundle_version"] == last.bundle_version, served  # no graph came: all from the store
+    late_plan = codec.decode_as((late / "plan.msgpack").read_bytes(), StandoffPlan)
+    assert [t.model_dump_json() for t in late_plan.targets] == [t.model_dump_json() for t in plan.targets]
