@@ -172,6 +172,10 @@ class NodesConfig(StageConfig):
         default_factory=lambda: {"camera_info": "camera/camera_info", "tf_static": "tf_static", "odom": "odom", "image": "camera/image_raw", "cloud": "lidar/points"},
         description="live input: role -> Zenoh key carrying that ROS 2 topic's CDR messages (zenoh-bridge-ros2dds names; add labels for simulated ground truth)",
     )
+    zenoh_config: Path | None = Field(
+        None, description="Zenoh JSON5 file every node's session starts from (deploy/zenoh/explorer.json5: link lease, keep-alive, retry); "
+        "mode, endpoints, scouting, shared memory, TLS and access control are still set by the node",
+    )
     # Security (docs/security.md). All three TLS files or none; the endpoint is then tls/HOST:PORT.
     tls_root_ca: Path | None = Field(None, description="mission CA certificate (PEM) every peer's certificate must chain to; enables mutual TLS")
     tls_certificate: Path | None = Field(None, description="this Explorer's certificate (PEM), common name = its identity")

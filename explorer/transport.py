@@ -111,8 +111,15 @@ def zenoh_config(
     extra_json5: dict[str, Any] | None = None,
     tls: TlsFiles | None = None,
     access_control: dict[str, Any] | None = None,
+    base: str | Path | None = None,
 ):
     """A `zenoh.Config` with the flags every Persephone process shares.
+
+    `base`: a Zenoh JSON5 configuration file to start from (deploy/zenoh/explorer.json5 or
+    inspector.json5): what it tunes and this function does not set (the link's lease and
+    keep-alive, connect retry back-off, ...) applies; mode, endpoints, scouting, shared memory,
+    timestamping, TLS and access control are then set from the arguments, so one file serves
+    every process of a machine whatever its role.
 
     Multicast scouting is off unless asked for: in a mine the endpoints are known and explicit
     `connect`/`listen` keeps two robots from discovering unrelated sessions. With `tls`, every
@@ -130,7 +137,7 @@ def zenoh_config(
         if plain:
             raise ValueError(f"with TLS every endpoint must be tls/HOST:PORT, got {plain}")
 
-    conf = zenoh.Config()
+    conf = zenoh.Config.from_file(str(base)) if base is not None else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("connect/endpoints", json.dumps(connect or []))
     conf.insert_json5("listen/endpoints", json.dumps(listen or []))

@@ -37,6 +37,7 @@ def listen(
     tls_ca: Annotated[Path | None, typer.Option("--tls-ca", help="mission CA certificate (PEM): with --tls-cert/--tls-key, mutual TLS to a tls/ endpoint", exists=True, dir_okay=False)] = None,
     tls_cert: Annotated[Path | None, typer.Option("--tls-cert", help="this Inspector's certificate (PEM); its common name is its identity in the Explorer's access control", exists=True, dir_okay=False)] = None,
     tls_key: Annotated[Path | None, typer.Option("--tls-key", help="the certificate's private key (PEM)", exists=True, dir_okay=False)] = None,
+    zenoh_config: Annotated[Path | None, typer.Option("--zenoh-config", help="Zenoh JSON5 file the session starts from (deploy/zenoh/inspector.json5: lease, keep-alive, connect retry); --connect replaces its endpoints", exists=True, dir_okay=False)] = None,
     explorer_keys: Annotated[list[Path] | None, typer.Option("--explorer-key", help="Explorer's bundle-signing public key (PEM); only bundles it signed are accepted (repeat during a key rotation)", exists=True, dir_okay=False)] = None,
 ) -> None:
     """Receive the handover (resuming from OUT/chunks), verify it and plan stand-off poses."""
@@ -63,5 +64,5 @@ def listen(
         raise typer.BadParameter("a tls/ endpoint needs --tls-ca/--tls-cert/--tls-key, and they need a tls/ endpoint", param_hint="--connect")
     trusted = [load_public_key(p) for p in explorer_keys or []]
     cfg = InspectorConfig() if eta is None else InspectorConfig(eta_m=eta)
-    result = run_listen(connect, mission, out, inspector_id, cfg, stop_on_signals(), exit_after, index, tls=tls, trusted_keys=trusted)
+    result = run_listen(connect, mission, out, inspector_id, cfg, stop_on_signals(), exit_after, index, tls=tls, trusted_keys=trusted, zenoh_config=zenoh_config)
     typer.echo(f"planned versions {result['planned_versions']}, fetched {result['fetched']} chunks -> {out}")

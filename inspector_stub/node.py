@@ -70,11 +70,13 @@ def write_plan(out: Path, bundle: HandoverBundle, plan: StandoffPlan, points: np
 def listen(
     endpoint: str, mission: str, out: Path, inspector_id: str, config: InspectorConfig, stop: threading.Event,
     exit_after_version: int | None = None, inspector_index: int | None = None,
-    tls: TlsFiles | None = None, trusted_keys: list | None = None,
+    tls: TlsFiles | None = None, trusted_keys: list | None = None, zenoh_config: Path | None = None,
 ) -> dict:
     """Run until `stop`, or until a version >= exit_after_version has been planned. Returns stats.
     `tls`: this Inspector's identity for a `tls/` endpoint (mutual TLS); `trusted_keys`: the
-    Explorer's bundle-signing public keys (only bundles they signed are accepted)."""
+    Explorer's bundle-signing public keys (only bundles they signed are accepted);
+    `zenoh_config`: a Zenoh JSON5 file the session starts from (deploy/zenoh/inspector.json5:
+    lease, keep-alive, connect retry), its endpoints replaced by `endpoint`."""
     store = ChunkStore(out / "chunks")
     planned: list[int] = []
 
@@ -88,7 +90,8 @@ def listen(
             stop.set()
 
     keys = Keys(mission)
-    with open_session(mode="peer", connect=[endpoint], tls=tls, extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+    with open_session(mode="peer", connect=[endpoint], tls=tls, base=zenoh_config,
+                      extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
         receiver = InspectorReceiver(session, keys, store, inspector_id, on_complete, trusted_keys=trusted_keys)
 
         def serve_stats(query) -> None:  # like every Explorer node: counters on <id>/stats/inspector

@@ -23,6 +23,9 @@ from schema import codec
 from schema.messages import HandoverBundle, StandoffPlan
 
 ROOT = Path(__file__).parents[1]
+# Every process starts from the committed two-machine configurations (deploy/zenoh/).
+EXPLORER_ZENOH = f"nodes.zenoh_config={ROOT / 'deploy' / 'zenoh' / 'explorer.json5'}"
+INSPECTOR_ZENOH = ["--zenoh-config", str(ROOT / "deploy" / "zenoh" / "inspector.json5")]
 
 
 
@@ -32,7 +35,7 @@ def recording(tmp_path_factory):
 
 
 def _start_listen(endpoint: str, out: Path, *extra: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", "m-test", "--out", str(out), *extra]
+    cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", "m-test", "--out", str(out), *INSPECTOR_ZENOH, *extra]
     out.mkdir(parents=True, exist_ok=True)
     # A file, not a pipe: nobody reads a pipe while it runs, and a full one would block its logging.
     return subprocess.Popen(cmd, cwd=ROOT, stdout=(out.parent / f"{out.name}.log").open("a"), stderr=subprocess.STDOUT, text=True)
@@ -41,7 +44,7 @@ def _start_listen(endpoint: str, out: Path, *extra: str) -> subprocess.Popen:
 def _serve(recording: Path, endpoint: str, state: Path) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", "0", "--endpoint", endpoint,
            "--state", str(state), "--mission", "m-test", "--exit-when-acked", "inspector-1", "--set", "nodes.publish_every_frames=10",
-           "--timeout", "200"]
+           "--set", EXPLORER_ZENOH, "--timeout", "200"]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 
@@ -93,8 +96,8 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     # no map to re-cut tiles from), then a fresh Inspector with an empty folder: it gets the last
     # version from the router's cache and every chunk from the handover node's on-disk store.
     late = tmp_path / "late-inspector"
-    handover = subprocess.Popen([sys.executable, "-m", "explorer", "node", "handover", "--endpoint", endpoint, "--state", str(state), "--mission", "m-test"],
-                                cwd=ROOT, stdout=(tmp_path / "handover.log").open("w"), stderr=subprocess.STDOUT)
+    handover = subprocess.Popen([sys.executable, "-m", "explorer", "node", "handover", "--endpoint", endpoint, "--state", str(state), "--mission", "m-test",
+                                 "--set", EXPLORER_ZENOH], cwd=ROOT, stdout=(tmp_path / "handover.log").open("w"), stderr=subprocess.STDOUT)
     try:
         listener = _start_listen(endpoint, late, "--exit-after-version", str(last.bundle_version))
         try:

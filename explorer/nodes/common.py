@@ -30,7 +30,7 @@ def stop_on_signals() -> threading.Event:
 def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
     """`open_session` arguments of an Explorer process: the router listens on `nodes.endpoint`
     (with the access control, if on), the others connect to it on this machine; TLS from the
-    nodes section (docs/security.md)."""
+    nodes section (docs/security.md); all start from the `nodes.zenoh_config` file, if given."""
     nodes = config.nodes
     tls = nodes.tls_files()
     if nodes.access_control and tls.common_name() not in nodes.explorer_identities:
@@ -38,8 +38,8 @@ def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
         raise ValueError(f"{tls.certificate}: common name {tls.common_name()!r} is not in nodes.explorer_identities {nodes.explorer_identities}")
     if mode == "router":
         acl = handover_acl(nodes.explorer_identities, nodes.inspector_identities) if nodes.access_control else None
-        return {"listen": [nodes.endpoint], "tls": tls, "access_control": acl}
-    return {"connect": [local_endpoint(nodes.endpoint)], "tls": tls}
+        return {"listen": [nodes.endpoint], "tls": tls, "access_control": acl, "base": nodes.zenoh_config}
+    return {"connect": [local_endpoint(nodes.endpoint)], "tls": tls, "base": nodes.zenoh_config}
 
 
 @contextmanager
