@@ -172,6 +172,7 @@ class NodesConfig(StageConfig):
         default_factory=lambda: {"camera_info": "camera/camera_info", "tf_static": "tf_static", "odom": "odom", "image": "camera/image_raw", "cloud": "lidar/points"},
         description="live input: role -> Zenoh key carrying that ROS 2 topic's CDR messages (zenoh-bridge-ros2dds names; add labels for simulated ground truth)",
     )
+    stats_log_s: float = Field(30.0, ge=0.0, description="every node logs its stats (messages, bytes, errors, lag) this often (0 = only at start and exit)")
     zenoh_config: Path | None = Field(
         None, description="Zenoh JSON5 file every node's session starts from (deploy/zenoh/explorer.json5: link lease, keep-alive, retry); "
         "mode, endpoints, scouting, shared memory, TLS and access control are still set by the node",

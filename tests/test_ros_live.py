@@ -70,7 +70,8 @@ def test_bad_cdr_is_a_clear_error():
 def test_perceive_consumes_live_ros_messages_from_zenoh(recording, tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys_json = json.dumps({role: topic.lstrip("/") for topic, role in ROLE_OF_TOPIC.items()})
-    common = ["--endpoint", endpoint, "--state", str(tmp_path / "state"), "--mission", "live", "--set", "nodes.publish_every_frames=5"]
+    common = ["--endpoint", endpoint, "--state", str(tmp_path / "state"), "--mission", "live", "--set", "nodes.publish_every_frames=5",
+              "--set", "nodes.stats_log_s=1"]
     log = (tmp_path / "nodes.log").open("w")
 
     def node(*args):
@@ -111,4 +112,11 @@ def test_perceive_consumes_live_ros_messages_from_zenoh(recording, tmp_path):
             proc.wait(timeout=30)
     # A live stream is never flushed: the last scans wait for a later image or odometry that does
     # not come (the unit test above checks the pairing itself exactly).
-    assert stats.get("frames", 0) >= n_scans - 4, (stats, (tmp_path / "nodes.log").read_text()[-4000:])
+    text = (tmp_path / "nodes.log").read_text()
+    assert stats.get("frames", 0) >= n_scans - 4, (stats, text[-4000:])
+    # Every node logs its counters while it runs (nodes.stats_log_s), not only at exit.
+    for node in ("handover", "map", "perceive"):
+        running = [json.loads(line.split(f" {node} stats: ", 1)[1]) for line in text.splitlines() if f" {node} stats: " in line]
+        assert running and {"received", "sent", "bytes_in", "bytes_out", "errors", "max_lag_s"} <= running[-1].keys(), (node, text[-3000:])
+        if node == "perceive":  # the live ROS messages it consumed are counted in
+            assert running[-1]["received"] > 0 and running[-1]["bytes_in"] > 0, running[-1]

@@ -1,6 +1,6 @@
 """What every Explorer process shares: its session, its presence token, its stats (logged
-periodically and served on `persephone/<mission>/<robot>/stats/<node>`), and a clean stop on
-SIGINT/SIGTERM."""
+every `nodes.stats_log_s` and at exit, and served on `persephone/<mission>/<robot>/stats/<node>`),
+and a clean stop on SIGINT/SIGTERM."""
 
 from __future__ import annotations
 
@@ -61,14 +61,29 @@ def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats,
         queryable = session.declare_queryable(keys.stats(robot, node), serve_stats)
         token = session.liveliness().declare_token(keys.alive(robot, node))
         log.info("%s up: %s %s, mission %s", node, mode, endpoint, config.mission_id)
+        done = threading.Event()
+        logger = threading.Thread(target=_log_stats_every, args=(node, stats, extra, config.nodes.stats_log_s, done), daemon=True)
+        if config.nodes.stats_log_s > 0:
+            logger.start()
         try:
             yield session, keys
         finally:
+            done.set()
             token.undeclare()
             queryable.undeclare()
             final = {**stats.as_dict(), **(extra() if extra else {})}
             log.info("%s down: %s", node, json.dumps(final))
             _write_final_stats(config, node, final)
+
+
+def _log_stats_every(node: str, stats: NodeStats, extra: Callable[[], dict[str, Any]] | None, period_s: float, done: threading.Event) -> None:
+    """Log the node's counters every `period_s` until `done`: a long mission's log shows them
+    while it runs, not only at the end."""
+    while not done.wait(period_s):
+        try:
+            log.info("%s stats: %s", node, json.dumps({**stats.as_dict(), **(extra() if extra else {})}))
+        except Exception as exc:  # a counter read mid-update must not end the logging
+            log.warning("%s: stats not logged: %s", node, exc)
 
 
 def _write_final_stats(config: MissionConfig, node: str, final: dict[str, Any]) -> None:
