@@ -5,6 +5,10 @@ message's fields as a map; every ndarray is a map {dtype, shape, data=bin}. Deco
 and bounded: the input size is capped before parsing, msgpack (unpackb) bounds every container by
 it, ext types are refused, the identifier and the major version are checked before the payload
 is looked at, and every failure is one of the typed errors of `schema.errors`.
+
+No other module imports msgpack (tests/test_project.py checks the whole repository): code that
+must build or rewrite wire trees unchecked, to forge the invalid golden vectors or hostile test
+input, goes through `pack_tree` / `unpack_tree` here.
 """
 
 from __future__ import annotations
@@ -145,6 +149,19 @@ def _check_array_bounds(tree: Any) -> None:
                     raise OversizedMessageError(f"array declares {n_elements} elements of shape {shape} but carries {len(data)} bytes")
             continue
         stack.extend(node.values())
+
+
+def pack_tree(tree: Any) -> bytes:
+    """Plain values (maps, lists, str, int, float, bool, None, bytes) -> msgpack bytes, with no
+    envelope and no validation. For tools that forge messages (invalid golden vectors, hostile
+    test input); a real sender uses `encode`."""
+    return msgpack.packb(tree, use_bin_type=True)
+
+
+def unpack_tree(data: bytes) -> Any:
+    """msgpack bytes -> plain values, with no checks beyond msgpack's own: the wire tree of a
+    message, for tools that inspect or rewrite it. Untrusted input goes through `decode`."""
+    return msgpack.unpackb(bytes(data), raw=False)
 
 
 def decode_as(data: bytes, model: type[M], **kwargs: Any) -> M:

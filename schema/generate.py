@@ -18,7 +18,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import numpy as np
 
 from schema import codec
@@ -156,10 +155,10 @@ def _encode(message: Message, seq: int) -> bytes:
 
 
 def _rewrite(blob: bytes, payload_changes: dict[str, Any] | None = None, **header_changes: Any) -> bytes:
-    tree = msgpack.unpackb(blob, raw=False)
+    tree = codec.unpack_tree(blob)
     tree.update(header_changes)
     tree["payload"].update(payload_changes or {})
-    return msgpack.packb(tree, use_bin_type=True)
+    return codec.pack_tree(tree)
 
 
 def golden_vectors() -> dict[str, bytes]:

@@ -12,7 +12,6 @@ import hashlib
 import struct
 import zlib
 
-import msgpack
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
@@ -74,11 +73,11 @@ def test_every_kind_oversized_foreign_or_future_is_refused(kind):
         blob = _blob(message)
         with pytest.raises(OversizedMessageError):
             codec.decode(blob, max_bytes=len(blob) - 1)
-        tree = msgpack.unpackb(blob, raw=False)
+        tree = codec.unpack_tree(blob)
         with pytest.raises(UnsupportedVersionError):
-            codec.decode(msgpack.packb({**tree, "schema_version": f"{major}.0.0"}, use_bin_type=True))
+            codec.decode(codec.pack_tree({**tree, "schema_version": f"{major}.0.0"}))
         with pytest.raises(WrongIdentifierError):
-            codec.decode(msgpack.packb({**tree, "identifier": identifier}, use_bin_type=True))
+            codec.decode(codec.pack_tree({**tree, "identifier": identifier}))
 
     check()
 
@@ -88,7 +87,7 @@ def test_every_kind_with_a_retyped_field_is_typed_or_decodes(kind):
     @FUZZ
     @given(MESSAGES[kind], st.data(), wire_values)
     def check(message, data, value):
-        tree = msgpack.unpackb(_blob(message), raw=False)
+        tree = codec.unpack_tree(_blob(message))
         target = data.draw(st.sampled_from(["payload", "envelope"]))
         if target == "payload" and tree["payload"]:
             field = data.draw(st.sampled_from(sorted(tree["payload"])))
@@ -96,7 +95,7 @@ def test_every_kind_with_a_retyped_field_is_typed_or_decodes(kind):
         else:
             field = data.draw(st.sampled_from(["kind", "mission_id", "sender", "seq", "stamp_ns", "payload"]))
             tree[field] = value
-        _decode_typed(msgpack.packb(tree, use_bin_type=True))
+        _decode_typed(codec.pack_tree(tree))
 
     check()
 
@@ -108,9 +107,9 @@ MAP_CLOUD = MapCloud(stamp_ns=1, voxel_m=0.05, frames=2, xyz=np.arange(12, dtype
 @given(st.one_of(st.text(max_size=6), st.integers(-(2**63), 2**63 - 1), st.none()), st.lists(st.integers(-3, 2**40) | st.booleans() | st.text(max_size=2), max_size=4),
        st.binary(max_size=64))
 def test_hostile_array_maps_are_typed(dtype, shape, data):
-    tree = msgpack.unpackb(_blob(MAP_CLOUD), raw=False)
+    tree = codec.unpack_tree(_blob(MAP_CLOUD))
     tree["payload"]["xyz"] = {"dtype": dtype, "shape": shape, "data": data}
-    _decode_typed(msgpack.packb(tree, use_bin_type=True))
+    _decode_typed(codec.pack_tree(tree))
 
 
 @FUZZ

@@ -9,7 +9,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import zenoh
 from mission import INSPECTOR, MISSION, ROBOT, Mission
@@ -35,9 +34,9 @@ def _encode(message, seq: int = 0, **envelope) -> bytes:
     blob = codec.encode(message, mission_id=MISSION, sender="intruder", seq=seq, stamp_ns=time.time_ns())
     if not envelope:
         return blob
-    tree = msgpack.unpackb(blob, raw=False)
+    tree = codec.unpack_tree(blob)
     tree.update(envelope)
-    return msgpack.packb(tree, use_bin_type=True)
+    return codec.pack_tree(tree)
 
 
 def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path):

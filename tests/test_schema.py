@@ -7,7 +7,6 @@ import json
 from pathlib import Path
 
 import jsonschema
-import msgpack
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -201,7 +200,7 @@ def test_arrays_travel_as_raw_bytes_not_lists():
     cloud = AugmentedCloud(stamp_ns=0, xyz=np.ones((1000, 3), np.float32), confidence=np.zeros(1000, np.float32),
                            label=np.zeros(1000, np.int32), instance=np.zeros(1000, np.int32), rgb=np.zeros(1000, np.uint32), in_image=np.ones(1000, bool))
     blob = codec.encode(cloud, mission_id="m", sender="s", seq=0, stamp_ns=0)
-    tree = msgpack.unpackb(blob, raw=False)
+    tree = codec.unpack_tree(blob)
     assert tree["payload"]["xyz"] == {"dtype": "<f4", "shape": [1000, 3], "data": np.ones((1000, 3), "<f4").tobytes()}
     assert len(blob) < 1000 * (12 + 4 * 4 + 1) + 400
 
@@ -253,10 +252,10 @@ ODOM = codec.encode(Odometry(stamp_ns=1, position=[1, 2, 3], orientation_xyzw=[0
 
 
 def _patched(payload=None, **header):
-    tree = msgpack.unpackb(ODOM, raw=False)
+    tree = codec.unpack_tree(ODOM)
     tree.update(header)
     tree["payload"].update(payload or {})
-    return msgpack.packb(tree, use_bin_type=True)
+    return codec.pack_tree(tree)
 
 
 @pytest.mark.parametrize(
@@ -278,8 +277,9 @@ def _patched(payload=None, **header):
         (_patched({"stamp_ns": "yesterday"}), MalformedMessageError),
         (_patched(seq=-1), MalformedMessageError),
         (ODOM + b"\x00", MalformedMessageError),
-        (msgpack.packb([1, 2, 3]), MalformedMessageError),
-        (msgpack.packb({"identifier": "persephone.handover", "t": msgpack.ExtType(1, b"x")}), MalformedMessageError),
+        (codec.pack_tree([1, 2, 3]), MalformedMessageError),
+        # {"identifier": ..., "t": ext type 1 holding b"x"}: the nil packed last swapped for fixext1 bytes.
+        (codec.pack_tree({"identifier": "persephone.handover", "t": None})[:-1] + b"\xd4\x01x", MalformedMessageError),
         (b"", MalformedMessageError),
     ],
 )
