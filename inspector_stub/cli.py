@@ -33,7 +33,9 @@ def listen(
     inspector_id: Annotated[str, typer.Option("--id", help="this Inspector's id")] = "inspector-1",
     index: Annotated[int | None, typer.Option("--index", help="plan only the areas assigned to this inspector index")] = None,
     exit_after: Annotated[int | None, typer.Option("--exit-after-version", help="stop once this bundle version is planned")] = None,
-    eta: Annotated[float | None, typer.Option("--eta", help="stand-off distance, metres")] = None,
+    eta: Annotated[float | None, typer.Option("--eta", help="stand-off distance, metres (= --set inspector.eta_m=ETA)")] = None,
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML mission config; the Inspector reads its inspector section", exists=True, dir_okay=False)] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="override one field: inspector.field=value (repeatable)")] = None,
     tls_ca: Annotated[Path | None, typer.Option("--tls-ca", help="mission CA certificate (PEM): with --tls-cert/--tls-key, mutual TLS to a tls/ endpoint", exists=True, dir_okay=False)] = None,
     tls_cert: Annotated[Path | None, typer.Option("--tls-cert", help="this Inspector's certificate (PEM); its common name is its identity in the Explorer's access control", exists=True, dir_okay=False)] = None,
     tls_key: Annotated[Path | None, typer.Option("--tls-key", help="the certificate's private key (PEM)", exists=True, dir_okay=False)] = None,
@@ -44,7 +46,7 @@ def listen(
 
     import zenoh
 
-    from explorer.config import InspectorConfig
+    from explorer.config import load_config
     from explorer.nodes.common import stop_on_signals
     from explorer.transport import TlsFiles
     from inspector_stub.node import listen as run_listen
@@ -62,6 +64,9 @@ def listen(
     if (tls is not None) != connect.startswith("tls/"):
         raise typer.BadParameter("a tls/ endpoint needs --tls-ca/--tls-cert/--tls-key, and they need a tls/ endpoint", param_hint="--connect")
     trusted = [load_public_key(p) for p in explorer_keys or []]
-    cfg = InspectorConfig() if eta is None else InspectorConfig(eta_m=eta)
+    try:
+        cfg = load_config(config, [*(set_ or []), *([f"inspector.eta_m={eta!r}"] if eta is not None else [])]).inspector
+    except ValueError as exc:  # pydantic's ValidationError included
+        raise typer.BadParameter(str(exc), param_hint="--config/--set/--eta") from exc
     result = run_listen(connect, mission, out, inspector_id, cfg, stop_on_signals(), exit_after, index, tls=tls, trusted_keys=trusted)
     typer.echo(f"planned versions {result['planned_versions']}, fetched {result['fetched']} chunks -> {out}")

@@ -2,7 +2,8 @@
 
 For every complete bundle version: the map is assembled from its verified tiles into
 OUT/map.pcd, each polygon gets its stand-off pose v = c + eta * n (heading -n) and coverage
-viewpoints, and the plan is written as OUT/plan.msgpack (`StandoffPlan`) and OUT/plan.json.
+viewpoints, and the plan is written as OUT/plan.msgpack (`StandoffPlan`) and OUT/plan.json,
+with the Inspector config it was made with in OUT/config.yaml.
 Chunks persist in OUT/chunks, so a restarted Inspector fetches only what it lacks.
 """
 
@@ -15,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from explorer.config import InspectorConfig
 from explorer.handover.chunk_store import ChunkStore
@@ -67,6 +69,15 @@ def write_plan(out: Path, bundle: HandoverBundle, plan: StandoffPlan, points: np
     (out / "bundle.json").write_text(bundle.model_dump_json(indent=1))
 
 
+def write_inspector_config(out: Path, config: InspectorConfig) -> Path:
+    """The config the plan is made with, at OUT/config.yaml as a mission file holding only the
+    inspector section (`inspector listen --config OUT/config.yaml` repeats it)."""
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "config.yaml"
+    path.write_text(yaml.safe_dump({"inspector": config.model_dump(mode="json")}, sort_keys=False))
+    return path
+
+
 def listen(
     endpoint: str, mission: str, out: Path, inspector_id: str, config: InspectorConfig, stop: threading.Event,
     exit_after_version: int | None = None, inspector_index: int | None = None,
@@ -76,6 +87,7 @@ def listen(
     `tls`: this Inspector's identity for a `tls/` endpoint (mutual TLS); `trusted_keys`: the
     Explorer's bundle-signing public keys (only bundles they signed are accepted)."""
     store = ChunkStore(out / "chunks")
+    write_inspector_config(out, config)
     planned: list[int] = []
 
     def on_complete(bundle: HandoverBundle) -> None:

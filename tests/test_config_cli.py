@@ -61,3 +61,29 @@ def test_version_does_not_import_heavy_modules():
     code = "import sys; from explorer.cli import app; import inspector_stub.cli; print(sorted(m for m in ('open3d','onnxruntime','zenoh','torch') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "[]"
+
+
+def test_inspector_takes_config_and_per_field_overrides():
+    """`inspector listen --set` reaches the Inspector's config and is validated before any
+    session opens (a negative stand-off is refused with the field's name)."""
+    result = CliRunner().invoke(inspector_app, ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "unused",
+                                                "--set", "inspector.eta_m=-1"])
+    assert result.exit_code == 2 and "eta_m" in result.output, result.output
+    result = CliRunner().invoke(inspector_app, ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "unused",
+                                                "--set", "inspector.footprint=1"])
+    assert result.exit_code == 2 and "footprint" in result.output, result.output
+
+
+def test_every_output_gets_its_config_and_it_reloads(tmp_path):
+    from explorer.config import InspectorConfig
+    from explorer.nodes.common import write_node_config
+    from inspector_stub.node import write_inspector_config
+
+    cfg = load_config(None, [f"nodes.state_dir={tmp_path / 'state'}", "track.rho=0.3"])
+    for node in ("handover", "map", "perceive"):
+        assert load_config(write_node_config(cfg, node)) == cfg
+    assert (tmp_path / "state" / "config" / "map.yaml").is_file()
+    inspector = InspectorConfig(eta_m=1.5, footprint_m=0.25)
+    path = write_inspector_config(tmp_path / "inspector", inspector)
+    assert path == tmp_path / "inspector" / "config.yaml"
+    assert load_config(path).inspector == inspector

@@ -16,6 +16,7 @@ import pytest
 from ports import free_port
 from sim_helpers import short_recording
 
+from explorer.config import InspectorConfig, load_config
 from explorer.handover.chunk_store import ChunkStore
 from schema import codec
 from schema.messages import HandoverBundle, StandoffPlan
@@ -30,7 +31,8 @@ def recording(tmp_path_factory):
 
 
 def _start_listen(endpoint: str, out: Path) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", "m-test", "--out", str(out)]
+    cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", "m-test", "--out", str(out),
+           "--set", "inspector.footprint_m=0.4"]
     out.mkdir(parents=True, exist_ok=True)
     # A file, not a pipe: nobody reads a pipe while it runs, and a full one would block its logging.
     return subprocess.Popen(cmd, cwd=ROOT, stdout=(out.parent / f"{out.name}.log").open("a"), stderr=subprocess.STDOUT, text=True)
@@ -74,6 +76,11 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     assert set(ChunkStore(out / "chunks").list()) >= {t.content_hash for t in last.tiles}
     assert json.loads((out / "plan.json").read_text())["bundle_version"] == last.bundle_version
     assert (out / "map.pcd").stat().st_size > 1000
+    # Each process wrote the config it ran with next to its outputs, the CLI overrides in it.
+    for node in ("handover", "map", "perceive"):
+        used = load_config(state / "config" / f"{node}.yaml")
+        assert (used.mission_id, used.nodes.publish_every_frames, used.nodes.state_dir) == ("m-test", 10, state), node
+    assert load_config(out / "config.yaml").inspector == InspectorConfig(footprint_m=0.4)
 
     # Restart everything on the same state: the mapper restores its checkpoint and skips the
     # replayed scans, the handover node serves its stored bundle, the Inspector fetches nothing.

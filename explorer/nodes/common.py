@@ -1,6 +1,6 @@
 """What every Explorer process shares: its session, its presence token, its stats (logged
-periodically and served on `persephone/<mission>/<robot>/stats/<node>`), and a clean stop on
-SIGINT/SIGTERM."""
+periodically and served on `persephone/<mission>/<robot>/stats/<node>`), the config it runs
+with (written to `<state>/config/<node>.yaml`), and a clean stop on SIGINT/SIGTERM."""
 
 from __future__ import annotations
 
@@ -11,9 +11,10 @@ import threading
 import time
 from collections.abc import Callable
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
-from explorer.config import MissionConfig
+from explorer.config import MissionConfig, dump_config
 from explorer.transport import Keys, Mode, NodeStats, handover_acl, local_endpoint, open_session
 
 log = logging.getLogger(__name__)
@@ -50,6 +51,7 @@ def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats,
     keys = Keys(config.mission_id)
     robot = config.robot_id
     kwargs = session_kwargs(config, mode)
+    write_node_config(config, node)
     if mode != "router":
         # A client waits for its router (started later, or restarting after a crash) instead of
         # failing: the nodes may come up in any order.
@@ -69,6 +71,16 @@ def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats,
             final = {**stats.as_dict(), **(extra() if extra else {})}
             log.info("%s down: %s", node, json.dumps(final))
             _write_final_stats(config, node, final)
+
+
+def write_node_config(config: MissionConfig, node: str) -> Path:
+    """The config this node runs with, at `<state>/config/<node>.yaml` (each node its own file:
+    run on their own, the nodes may be given different files or overrides). Reloads with
+    `load_config`. Rewritten at every start, so after a restart it is the config in force."""
+    path = config.nodes.state_dir / "config" / f"{node}.yaml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    dump_config(config, path)
+    return path
 
 
 def _write_final_stats(config: MissionConfig, node: str, final: dict[str, Any]) -> None:
