@@ -17,6 +17,10 @@ system-deps:
 	  echo "installing Debian packages: $(APT_PACKAGES)"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(APT_PACKAGES); }
 	@command -v node >/dev/null 2>&1 || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nodejs npm; }
+	@# Debian's python3 makes virtualenvs only with python3-venv (ensurepip); it also brings python3 itself.
+	@$(PY) -c "import ensurepip" >/dev/null 2>&1 || { \
+	  echo "installing python3-venv (ensurepip, for the virtualenv)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends python3-venv; }
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
