@@ -2,9 +2,10 @@
 
 Wire format (docs/schema.md): a msgpack map with the envelope fields, `payload` being the
 message's fields as a map; every ndarray is a map {dtype, shape, data=bin}. Decoding is strict
-and bounded: the input size is capped before parsing, msgpack (unpackb) bounds every container by
-it, ext types are refused, the identifier and the major version are checked before the payload
-is looked at, and every failure is one of the typed errors of `schema.errors`.
+and bounded: the input size and its number of values are capped before parsing, msgpack
+(unpackb) bounds every container by the size, ext types are refused, the identifier and the
+major version are checked before the payload is looked at, and every failure is one of the
+typed errors of `schema.errors`.
 
 No other module imports msgpack (tests/test_project.py checks the whole repository): code that
 must build or rewrite wire trees unchecked, to forge the invalid golden vectors or hostile test
@@ -32,6 +33,11 @@ from schema.errors import (
 from schema.messages import IDENTIFIER, MESSAGE_TYPES, SCHEMA_VERSION, Envelope, Message
 
 MAX_MESSAGE_BYTES = 256 * 1024 * 1024
+# Values (every map, list, string, number... counted once) a message may hold. Each becomes a
+# Python object of ~70-230 bytes, so one-byte empty maps filling MAX_MESSAGE_BYTES would build
+# ~18 GB; 2**21 values cap that near 0.3 GB. A bundle takes ~200 values per deposit (its
+# polygon twice, its box), so this still admits ~10,000 deposits; arrays are one bin each.
+MAX_MESSAGE_VALUES = 2**21
 _VERSION = re.compile(r"^(\d+)\.(\d+)\.(\d+)$")
 SUPPORTED_MAJOR = int(SCHEMA_VERSION.split(".")[0])
 
@@ -81,14 +87,66 @@ def parse_version(text: Any) -> tuple[int, int, int]:
     return major, minor, patch
 
 
-def decode(data: bytes, *, expected_kind: str | type[Message] | None = None, max_bytes: int = MAX_MESSAGE_BYTES) -> Decoded:
+# msgpack first bytes 0xc4-0xdf -> (bytes of the length field, fixed bytes after it, values
+# contained per unit of length): bin/str/ext skip their length in bytes, arrays and maps hold
+# that many (maps twice as many) values.
+_HEADERS: dict[int, tuple[int, int, int]] = {
+    0xC4: (1, 0, 0), 0xC5: (2, 0, 0), 0xC6: (4, 0, 0),  # bin 8/16/32
+    0xC7: (1, 1, 0), 0xC8: (2, 1, 0), 0xC9: (4, 1, 0),  # ext 8/16/32 (type byte, then data)
+    0xCA: (0, 4, 0), 0xCB: (0, 8, 0),  # float 32/64
+    0xCC: (0, 1, 0), 0xCD: (0, 2, 0), 0xCE: (0, 4, 0), 0xCF: (0, 8, 0),  # uint 8-64
+    0xD0: (0, 1, 0), 0xD1: (0, 2, 0), 0xD2: (0, 4, 0), 0xD3: (0, 8, 0),  # int 8-64
+    0xD4: (0, 2, 0), 0xD5: (0, 3, 0), 0xD6: (0, 5, 0), 0xD7: (0, 9, 0), 0xD8: (0, 17, 0),  # fixext
+    0xD9: (1, 0, 0), 0xDA: (2, 0, 0), 0xDB: (4, 0, 0),  # str 8/16/32
+    0xDC: (2, 0, 1), 0xDD: (4, 0, 1),  # array 16/32
+    0xDE: (2, 0, 2), 0xDF: (4, 0, 2),  # map 16/32
+}
+
+
+def _check_value_count(data: bytes, limit: int) -> None:
+    """Walk the first msgpack value's headers without building anything and refuse it if it
+    holds more than `limit` values. Cheap for real messages (arrays are single bin values); a
+    hostile one costs at most `limit` steps. Truncation and bad bytes are left to unpackb."""
+    i, n, pending, count = 0, len(data), 1, 0
+    while pending and i < n:
+        pending -= 1
+        count += 1
+        if count > limit:
+            raise OversizedMessageError(f"message holds more than {limit} values")
+        b = data[i]
+        i += 1
+        if b <= 0x7F or b >= 0xE0 or b in (0xC0, 0xC2, 0xC3):  # fixint, nil, false, true
+            continue
+        if b <= 0x8F:  # fixmap
+            pending += 2 * (b & 0x0F)
+        elif b <= 0x9F:  # fixarray
+            pending += b & 0x0F
+        elif b <= 0xBF:  # fixstr
+            i += b & 0x1F
+        elif b in _HEADERS:
+            width, fixed, per = _HEADERS[b]
+            length = int.from_bytes(data[i : i + width], "big") if width else 0
+            i += width
+            if per:
+                pending += per * length
+            else:
+                i += fixed + length
+        else:  # 0xc1 is never used: unpackb rejects it
+            return
+
+
+def decode(
+    data: bytes, *, expected_kind: str | type[Message] | None = None, max_bytes: int = MAX_MESSAGE_BYTES, max_values: int = MAX_MESSAGE_VALUES
+) -> Decoded:
     """bytes -> (envelope, message). Raises a `schema.errors.SchemaError` subclass on any fault."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise MalformedMessageError(f"expected bytes, got {type(data).__name__}")
     if len(data) > max_bytes:
         raise OversizedMessageError(f"message of {len(data)} bytes exceeds the bound of {max_bytes}")
+    data = bytes(data)
+    _check_value_count(data, max_values)
     try:
-        tree = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, ext_hook=_refuse_ext)
+        tree = msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_refuse_ext)
     except MalformedMessageError:
         raise
     except msgpack.ExtraData as exc:

@@ -333,3 +333,52 @@ def test_bit_flips_are_typed_or_decode(index, bit):
         codec.decode(bytes(flipped))
     except SchemaError:
         pass
+
+
+def _n_values(tree) -> int:
+    if isinstance(tree, dict):
+        return 1 + sum(_n_values(k) + _n_values(v) for k, v in tree.items())
+    if isinstance(tree, list):
+        return 1 + sum(_n_values(v) for v in tree)
+    return 1
+
+
+wire_trees = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=40) | st.binary(max_size=300),
+    lambda children: st.lists(children, max_size=20) | st.dictionaries(st.text(max_size=5), children, max_size=20),
+    max_leaves=60,
+)
+
+
+@SETTINGS
+@given(wire_trees)
+def test_value_count_walks_every_msgpack_type(tree):
+    """The pre-parse walk counts exactly the values unpackb would build: the bound holds at the
+    count and refuses one fewer."""
+    blob = codec.pack_tree(tree)
+    n = _n_values(tree)
+    codec._check_value_count(blob, n)
+    with pytest.raises(OversizedMessageError, match=f"more than {n - 1} values"):
+        codec._check_value_count(blob, n - 1)
+
+
+@pytest.mark.parametrize("tree", [list(range(70_000)), {str(i): None for i in range(70_000)}, "s" * 70_000, b"b" * 70_000, ["x" * 300, b"y" * 300]])
+def test_value_count_of_16_and_32_bit_headers(tree):
+    blob = codec.pack_tree(tree)
+    codec._check_value_count(blob, _n_values(tree))
+    with pytest.raises(OversizedMessageError):
+        codec._check_value_count(blob, _n_values(tree) - 1)
+
+
+def test_many_tiny_values_are_refused_before_they_are_built():
+    """4 MiB of one-byte empty maps would be ~300 MB of Python dicts (~18 GB at the byte bound):
+    refused by count, under its own typed error, without unpacking."""
+    n = 4 * 2**20
+    blob = b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n
+    with pytest.raises(OversizedMessageError, match="values"):
+        codec.decode(blob)
+    # A real message is far below the bound: the golden bundle holds ~600 values.
+    bundle = (VECTORS / "handover_bundle.msgpack").read_bytes()
+    codec.decode(bundle, max_values=1000)
+    with pytest.raises(OversizedMessageError):
+        codec.decode(bundle, max_values=500)
