@@ -72,6 +72,8 @@ def test_inspector_takes_config_and_per_field_overrides():
     result = CliRunner().invoke(inspector_app, ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "unused",
                                                 "--set", "inspector.footprint=1"])
     assert result.exit_code == 2 and "footprint" in result.output, result.output
+    result = CliRunner().invoke(inspector_app, ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "unused", "--eta", "0"])
+    assert result.exit_code == 2 and "eta_m" in result.output, result.output
 
 
 def test_every_output_gets_its_config_and_it_reloads(tmp_path):
