@@ -321,11 +321,16 @@ def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list
             centroid=p.centroid, area_m2=p.area, n_points=p.n_points, inlier_ratio=min(max(p.inlier_ratio, 0.0), 1.0),
             bbox_min=p.bbox_min, bbox_max=p.bbox_max, area_id=node.area_id,
         )
-        box = boxes.get(node.box_id)
-        box_msg = msg.DepositBox(
-            bbox_min=box.aabb_min if box is not None else p.bbox_min, bbox_max=box.aabb_max if box is not None else p.bbox_max,
-            n_points=box.n_points if box is not None else p.n_points, n_observations=box.n_observations if box is not None else 0,
-        )
+        # A vein fitted from several collinear Track boxes gets the union of its members' boxes
+        # (points and observations summed: a frame that saw two of them counts twice).
+        members = [boxes[i] for i in (p.member_box_ids or (node.box_id,)) if i in boxes]
+        if members:
+            box_msg = msg.DepositBox(
+                bbox_min=np.min([b.aabb_min for b in members], axis=0), bbox_max=np.max([b.aabb_max for b in members], axis=0),
+                n_points=sum(b.n_points for b in members), n_observations=sum(b.n_observations for b in members),
+            )
+        else:
+            box_msg = msg.DepositBox(bbox_min=p.bbox_min, bbox_max=p.bbox_max, n_points=p.n_points, n_observations=0)
         polygons.append(poly)
         deposits.append(msg.DepositNode(deposit_id=node.deposit_id, mineral=mineral, area_id=node.area_id, box=box_msg, polygons=[poly]))
     areas = [

@@ -280,6 +280,7 @@ def test_collinear_fragments_of_one_vein_make_one_polygon():
     assert [[x.box_id for x in g] for g in groups] == [[1, 4, 5], [2], [3]]
     polys = model_boxes([a, c, d, b, e], cfg, surface_of=lambda box: wall)
     assert [p.deposit_id for p in polys] == [1, 2, 3]
+    assert [p.member_box_ids for p in polys] == [(1, 4, 5), (2,), (3,)]
     merged = polys[0]
     # x from 0 (a) to 4.23 (e's last voxel), z from 0.95 (a's lowest row) to 1.08 (b's highest).
     assert merged.length == pytest.approx(4.23, abs=0.005) and merged.width == pytest.approx(0.13, abs=0.005)

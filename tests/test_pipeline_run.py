@@ -127,6 +127,42 @@ def _curved_wall_scan(index: int, sensor_y: float):
     return PerceivedScan(index, 1000 * index, T, cloud, np.ones(phi.size, bool), np.zeros((0, 2)), {})
 
 
+def test_vein_seen_in_two_pieces_is_one_deposit_in_one_box():
+    """A vein occluded in its middle: two Track boxes, one polygon, and the schema's deposit box
+    is the union of both (not the first piece's box)."""
+    from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
+    from explorer.pipeline import Mapping, PerceivedScan, to_schema
+
+    x, z = (g.ravel() for g in np.meshgrid(np.arange(-0.5, 4.0, 0.01), np.arange(0.0, 2.5, 0.02)))
+    wall = np.c_[x, np.full(x.size, 2.0), z]  # the wall y = 2, seen from y = 0
+    in_vein = np.abs(z - 1.2) <= 0.05
+    pieces = [in_vein & (x <= 1.5), in_vein & (x >= 1.9)]  # 0.4 m hidden between them
+    cfg = load_config(None, DETERMINISTIC)
+    mapping = Mapping(cfg)
+    for k in range(3):
+        cloud = np.zeros(x.size, AUGMENTED_CLOUD_DTYPE)
+        local = wall + np.random.default_rng(k).normal(0, 0.003, wall.shape) - [1.5, 0.0, 1.0]
+        cloud["x"], cloud["y"], cloud["z"] = local.T
+        for instance, piece in enumerate(pieces, start=1):
+            cloud["L"][piece], cloud["S"][piece], cloud["c"][piece] = 2, instance, 0.6
+        T = np.eye(4)
+        T[:3, 3] = [1.5, 0.0, 1.0]
+        mapping.integrate(PerceivedScan(k, 1000 * k, T, cloud, np.ones(x.size, bool), np.zeros((0, 2)), {}))
+    boxes = sorted(mapping.deposit_map.iter_boxes(), key=lambda b: b.box_id)
+    assert len(boxes) == 2
+    polygons = mapping.polygons()
+    (poly,) = polygons
+    assert poly.member_box_ids == tuple(b.box_id for b in boxes) and poly.deposit_id == boxes[0].box_id
+    assert poly.length == pytest.approx(4.49, abs=0.05)  # x from -0.5 to 3.99, the hidden part included
+    graph, (wire,) = to_schema(mapping.scene_graph(polygons, mine_id="m"), mapping)
+    (deposit,) = graph.deposits
+    np.testing.assert_allclose(deposit.box.bbox_min, np.min([b.aabb_min for b in boxes], axis=0))
+    np.testing.assert_allclose(deposit.box.bbox_max, np.max([b.aabb_max for b in boxes], axis=0))
+    assert (deposit.box.bbox_min[0], deposit.box.bbox_max[0]) == (pytest.approx(-0.5, abs=0.03), pytest.approx(3.99, abs=0.03))
+    assert deposit.box.n_points == sum(b.n_points for b in boxes)
+    assert np.all(deposit.box.bbox_min <= wire.bbox_min + 1e-9) and np.all(deposit.box.bbox_max >= wire.bbox_max - 1e-9)
+
+
 def test_mapping_orients_a_vein_by_the_map_around_it_and_round_trips():
     from explorer.pipeline import Mapping
 

@@ -50,6 +50,8 @@ class Polygon:
     points (voxel centroids); n_raw_points: raw LiDAR points they average; inlier_ratio:
     inliers / all points of the deposit. bbox_min / bbox_max: (3,) AABB of the inliers.
     deposit_id: the Track box it came from; plane_index: 0 for the first plane of the box.
+    member_box_ids: every Track box it was fitted from, ascending (several for the collinear
+    fragments of one vein; deposit_id is the smallest).
     """
 
     corners: np.ndarray
@@ -70,6 +72,7 @@ class Polygon:
     plane_index: int = 0
     mean_confidence: float = 0.0
     plane_d: float = 0.0
+    member_box_ids: tuple[int, ...] = ()
 
 
 def plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -251,5 +254,6 @@ def model_boxes(boxes: Iterable, config: ModelConfig, seed: int = 0, surface_of:
         for poly in fit_polygons(box.points, box.viewpoint, config, box.weights, box.confidence, seed + 7919 * box.box_id, surface):
             poly.label = int(box.label)
             poly.deposit_id = int(box.box_id)
+            poly.member_box_ids = tuple(getattr(box, "members", (int(box.box_id),)))
             out.append(poly)
     return out
