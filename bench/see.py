@@ -6,6 +6,7 @@ encoding + one decode batched over P, prompt embeddings cached (prompts are fixe
 
     python bench/see.py --model /tmp/clipseg-random            # exports the full-size random model if absent
     python bench/see.py --model DIR --sizes 640x480 --prompts 1,4 --repeats 2
+    python bench/see.py --model DIR --graph model.onnx          # the community single graph in DIR
 
 Latency of one `segment()` call (preprocessing, inference, resize to the image size and sigmoid all
 included) after one warm-up; both backends in one process with their calls interleaved, and the
@@ -77,7 +78,7 @@ def image(width: int, height: int) -> np.ndarray:
     return np.clip(img + rng.normal(0, 25, img.shape), 0, 255).astype(np.uint8)
 
 
-def ensure_bundles(model: Path, int8_model: Path | None) -> tuple[Path, Path]:
+def ensure_bundles(model: Path, int8_model: Path | None, graph: str = SINGLE) -> tuple[Path, Path]:
     if not (model / "model.json").is_file():
         from explorer.see.export import export
 
@@ -86,7 +87,7 @@ def ensure_bundles(model: Path, int8_model: Path | None) -> tuple[Path, Path]:
             flush=True,
         )
         export(model, random_init=True, single=True)
-    info = read_bundle(model, (SINGLE,))
+    info = read_bundle(model, (graph,))
     if info.precision != "fp32":
         raise SystemExit(f"{model} is {info.precision}; give the fp32 bundle")
     int8_model = int8_model or model.with_name(model.name + "-int8")
@@ -106,22 +107,22 @@ def vm_hwm_mib() -> float:
     return float("nan")
 
 
-def make(folder: str, backend: str, threads: int):
-    cls = ClipSegOnnx if backend == "three" else ClipSegOnnxSingle
+def make(folder: str, backend: str, threads: int, graph: str = SINGLE):
     # no spinning: idle worker threads would burn the shared cores and inflate the CPU times
     cfg = SeeConfig(
         intra_op_threads=threads, providers=["CPUExecutionProvider"], allow_spinning=False
     )
-    seg = cls(Path(folder), cfg)
-    if backend == "three":
-        seg.embed_prompts(PROMPTS)  # the mission's prompts are embedded once, at start-up
+    if backend == "single":
+        return ClipSegOnnxSingle(Path(folder), cfg, graph=graph)
+    seg = ClipSegOnnx(Path(folder), cfg)
+    seg.embed_prompts(PROMPTS)  # the mission's prompts are embedded once, at start-up
     return seg
 
 
-def time_both(folder: str, sizes, counts, repeats: int, threads: int) -> dict:
+def time_both(folder: str, sizes, counts, repeats: int, threads: int, graph: str = SINGLE) -> dict:
     """Both backends in one process, calls interleaved (ref, three, ref, three, ...) so that load
     from other processes on a shared machine hits both alike. -> {(backend, w, h, P): [seconds]}."""
-    segs = {b: make(folder, b, threads) for b in ("single", "three")}
+    segs = {b: make(folder, b, threads, graph) for b in ("single", "three")}
     times: dict = {}
     for w, h in sizes:
         img = image(w, h)
@@ -137,10 +138,10 @@ def time_both(folder: str, sizes, counts, repeats: int, threads: int) -> dict:
     return times
 
 
-def memory_of(folder: str, backend: str, size, p: int, threads: int) -> dict:
+def memory_of(folder: str, backend: str, size, p: int, threads: int, graph: str = SINGLE) -> dict:
     """A fresh process with one backend: RSS after loading, peak RSS over one warm call and one call
     at the largest case (sessions + working memory), and the growth sampled during the second."""
-    seg = make(folder, backend, threads)
+    seg = make(folder, backend, threads, graph)
     img = image(*size)
     seg.segment(img, PROMPTS[:1])
     loaded = psutil.Process().memory_info().rss / 2**20
@@ -166,6 +167,11 @@ def main() -> None:
         default=None,
         help="int8 bundle (default: MODEL-int8, quantised if absent)",
     )
+    ap.add_argument(
+        "--graph",
+        default=SINGLE,
+        help="file name of the single graph in the bundle (the community export: model.onnx)",
+    )
     ap.add_argument("--sizes", default="640x480,1280x720")
     ap.add_argument("--prompts", default="1,2,4,8")
     ap.add_argument("--repeats", type=int, default=2)
@@ -175,7 +181,7 @@ def main() -> None:
     counts = [int(p) for p in args.prompts.split(",")]
     if max(counts) > len(PROMPTS):
         raise SystemExit(f"at most {len(PROMPTS)} prompts")
-    fp32_dir, int8_dir = ensure_bundles(args.model, args.int8_model)
+    fp32_dir, int8_dir = ensure_bundles(args.model, args.int8_model, args.graph)
     print(
         f"CPU: {psutil.cpu_count()} logical cores, onnxruntime intra-op threads = {args.threads}, repeats = {args.repeats}"
     )
@@ -190,12 +196,12 @@ def main() -> None:
     for precision, folder in (("fp32", fp32_dir), ("int8", int8_dir)):
         with ctx.Pool(1) as pool:
             times[precision] = pool.apply(
-                time_both, (str(folder), sizes, counts, args.repeats, args.threads)
+                time_both, (str(folder), sizes, counts, args.repeats, args.threads, args.graph)
             )
         for backend in ("single", "three"):
             with ctx.Pool(1) as pool:
                 mem[(precision, backend)] = pool.apply(
-                    memory_of, (str(folder), backend, big, max(counts), args.threads)
+                    memory_of, (str(folder), backend, big, max(counts), args.threads, args.graph)
                 )
         t = times[precision]
         print(

@@ -7,6 +7,7 @@ full-size reference configuration is checked in the slow suite.
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -122,6 +123,72 @@ def test_single_graph_parity_tiny(tiny, prompts):
     seg = ClipSegOnnxSingle(tiny["dir"])
     img = _image(240, 320, seed=3)
     _close(seg.segment_logits(img, prompts), tiny["ref"].logits(img, prompts))
+
+
+def _community_layout_graph(model, path: Path) -> None:
+    """A single graph laid out like the community export of this model rather than ours: its own
+    file name, inputs in another order with batch and sequence axes dynamic, and an extra output
+    ahead of `logits` (the conditional embedding), so `logits` must be asked for by name."""
+
+    class Community(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.model = model
+
+        def forward(self, input_ids, pixel_values, attention_mask):
+            out = self.model(
+                input_ids=input_ids, pixel_values=pixel_values, attention_mask=attention_mask
+            )
+            return out.conditional_embeddings, out.logits
+
+    ids = torch.full((2, 77), 2, dtype=torch.long)
+    ids[:, 0] = 0
+    mask = torch.ones_like(ids)
+    pixel = torch.randn(2, 3, 352, 352)
+    axes = {"input_ids": {0: "batch", 1: "sequence"}, "attention_mask": {0: "batch", 1: "sequence"}}
+    axes |= {k: {0: "batch"} for k in ("pixel_values", "logits", "conditional_embeddings")}
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            Community().eval(),
+            (ids, pixel, mask),
+            str(path),
+            input_names=["input_ids", "pixel_values", "attention_mask"],
+            output_names=["conditional_embeddings", "logits"],
+            dynamic_axes=axes,
+            opset_version=17,
+            dynamo=False,
+        )
+
+
+def test_single_backend_takes_a_community_layout_graph(tiny, tmp_path):
+    """ClipSegOnnxSingle on a third-party single graph placed in a bundle folder by hand (what
+    docs/models.md tells a user to do with the published export): same logits as transformers,
+    and quantize_bundle gives it an int8 twin for bench/see.py."""
+    import shutil
+
+    from explorer.see.export import quantize_bundle
+
+    folder = tmp_path / "community"
+    folder.mkdir()
+    for name in ("image_encoder.onnx", "text_encoder.onnx", "decoder.onnx", "tokenizer.json"):
+        shutil.copyfile(tiny["dir"] / name, folder / name)
+    info = BundleInfo.model_validate_json((tiny["dir"] / "model.json").read_text())
+    (folder / "model.json").write_text(
+        info.model_copy(update={"has_single_graph": False}).model_dump_json()
+    )
+    _community_layout_graph(tiny["model"], folder / "model.onnx")
+    with pytest.raises(BundleError, match="missing clipseg.onnx"):
+        ClipSegOnnxSingle(folder)
+    seg = ClipSegOnnxSingle(folder, graph="model.onnx")
+    img = _image(240, 320, seed=5)
+    for prompts in (PROMPTS4[:1], PROMPTS4):
+        _close(seg.segment_logits(img, prompts), tiny["ref"].logits(img, prompts))
+    q = tmp_path / "community-int8"
+    quantize_bundle(folder, q)
+    a = seg.segment_logits(img, PROMPTS4)
+    b = ClipSegOnnxSingle(q, graph="model.onnx").segment_logits(img, PROMPTS4)
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.95
 
 
 def test_segment_output_contract_and_cache(tiny):

@@ -447,7 +447,11 @@ def quantize_graph(src: Path, dst: Path, *, per_channel: bool = False) -> None:
 
 
 def quantize_bundle(src: Path, dst: Path, *, per_channel: bool = False) -> BundleInfo:
-    """An int8 copy of the fp32 bundle `src` in `dst` (onnxruntime only; no torch needed)."""
+    """An int8 copy of the fp32 bundle `src` in `dst` (onnxruntime only; no torch needed).
+
+    Every `*.onnx` in `src` is quantised, not only the graphs the exporter names: a single graph
+    dropped in by hand (the community export, docs/models.md) gets its int8 twin for bench/see.py.
+    """
     from explorer.see.bundle import read_bundle
 
     src, dst = Path(src), Path(dst)
@@ -455,7 +459,7 @@ def quantize_bundle(src: Path, dst: Path, *, per_channel: bool = False) -> Bundl
     if info.precision != "fp32":
         raise ExportError(f"{src} is already {info.precision}")
     dst.mkdir(parents=True, exist_ok=True)
-    graphs = [IMAGE_ENCODER, TEXT_ENCODER, DECODER] + ([SINGLE] if info.has_single_graph else [])
+    graphs = sorted(p.name for p in src.glob("*.onnx") if p.is_file())
     for name in graphs:
         quantize_graph(src / name, dst / name, per_channel=per_channel)
     shutil.copyfile(src / TOKENIZER, dst / TOKENIZER)
