@@ -97,3 +97,33 @@ def test_run_see_with_the_oracle_names_the_backend():
         make_segmenter(SeeConfig(segmenter="clipseg"))
     with pytest.raises(ValueError, match="deposit id"):
         make_segmenter(SeeConfig())
+
+
+def test_sessions_take_cuda_first_when_this_onnxruntime_has_it(monkeypatch, tmp_path):
+    """The default provider list puts CUDA first; `make_session` keeps it when the installed
+    onnxruntime offers it (onnxruntime-gpu) and drops it, keeping CPU, when it does not."""
+    import onnxruntime as ort
+
+    from explorer.config import SeeConfig
+    from explorer.see.clipseg import make_session
+
+    made = []
+
+    class FakeSession:
+        def __init__(self, path, sess_options, providers):
+            made.append((path, sess_options.intra_op_num_threads, providers))
+
+    monkeypatch.setattr(ort, "InferenceSession", FakeSession)
+    defaults = SeeConfig().providers
+    assert defaults[0] == "CUDAExecutionProvider" and "CPUExecutionProvider" in defaults
+    gpu_build = ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"]
+    monkeypatch.setattr(ort, "get_available_providers", lambda: gpu_build)
+    make_session(tmp_path / "g.onnx", 3, defaults)
+    assert made[-1] == (
+        str(tmp_path / "g.onnx"),
+        3,
+        ["CUDAExecutionProvider", "CPUExecutionProvider"],
+    )
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CPUExecutionProvider"])
+    make_session(tmp_path / "g.onnx", 3, defaults)
+    assert made[-1][2] == ["CPUExecutionProvider"]
