@@ -187,6 +187,9 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         bag, found = resolve_input(bag_input)
         truth = truth or found
     perception = Perception(config, make_segmenter(config, truth))
+    # the node's own log says what made the confidences: an oracle run must not pass for CLIPSeg's
+    name = getattr(perception.segmenter, "name", type(perception.segmenter).__name__)
+    log.info("segmenter: %s%s", name, " (simulator ground truth degraded like CLIPSeg; no learned model)" if name == "oracle" else "")
     robot = config.robot_id
     with node_session(config, "perceive", "client", stats) as (session, keys):
         if not wait_for_node(session, keys, robot, "map", wait_s, stop):
