@@ -208,6 +208,59 @@ def test_segment_output_contract_and_cache(tiny):
     np.testing.assert_allclose(rev[::-1], conf, atol=1e-6)
 
 
+class _Counting:
+    """An onnxruntime session stand-in that counts `run` calls and the batch of each."""
+
+    def __init__(self, session):
+        self.session, self.batches = session, []
+
+    def run(self, names, feed):
+        self.batches.append({k: v.shape[0] for k, v in feed.items()})
+        return self.session.run(names, feed)
+
+
+def test_one_image_encoding_and_one_batched_decode_per_frame(tiny):
+    """Per frame: the image encoder once, the decoder once over all P prompts, the text encoder
+    never again for prompts already embedded; thread count from SeeConfig reaches the sessions."""
+    seg = ClipSegOnnx(tiny["dir"], SeeConfig(intra_op_threads=1))
+    for sess in (seg._image, seg._text, seg._decoder):
+        assert sess.get_session_options().intra_op_num_threads == 1
+    seg._image, seg._text, seg._decoder = (
+        _Counting(s) for s in (seg._image, seg._text, seg._decoder)
+    )
+    img = _image(90, 120)
+    seg.segment(img, PROMPTS4[:3])
+    assert seg._text.batches == [{"input_ids": 3, "attention_mask": 3}]  # one batch of 3 prompts
+    for _ in range(2):
+        seg.segment(img, PROMPTS4[:3])
+    seg.segment(img, PROMPTS4)  # one new prompt: only it goes through the text encoder
+    assert seg._text.batches[1:] == [{"input_ids": 1, "attention_mask": 1}]
+    assert seg._image.batches == [{"pixel_values": 1}] * 4
+    assert [b["cond"] for b in seg._decoder.batches] == [3, 3, 3, 4]
+    assert all(b["act_0"] == 1 for b in seg._decoder.batches)  # activations not repeated per prompt
+
+
+def test_run_time_imports_neither_transformers_nor_torch(tiny):
+    """Segmenting with a bundle needs onnxruntime and tokenizers only (checked in a fresh process)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "from explorer.see import ClipSegOnnx, ClipSegOnnxSingle\n"
+        f"d = {str(tiny['dir'])!r}\n"
+        "img = np.zeros((40, 50, 3), np.uint8)\n"
+        "assert ClipSegOnnx(d).segment(img, ['iron vein', 'magnesite']).shape == (2, 40, 50)\n"
+        "assert ClipSegOnnxSingle(d).segment(img, ['iron vein']).shape == (1, 40, 50)\n"
+        "bad = sorted(m for m in ('torch', 'transformers') if m in sys.modules)\n"
+        "assert not bad, bad\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+
+
 def test_int8_bundle_runs_and_tracks_fp32(tiny, tmp_path):
     from explorer.see.export import quantize_bundle
 
