@@ -59,6 +59,8 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
         log = _stop(listener, out)
     assert served.returncode == 0, served.stderr[-4000:]
     assert listener.returncode == 0, log[-3000:]
+    # the perceive node says what made its confidence maps: here the oracle, not a learned model
+    assert "segmenter: oracle (simulator ground truth" in served.stdout + served.stderr
     last = codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
     assert last.polygons and last.tiles
     plan = codec.decode_as((out / "plan.msgpack").read_bytes(), StandoffPlan)
