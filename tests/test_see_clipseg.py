@@ -7,6 +7,7 @@ full-size reference configuration is checked in the slow suite.
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -124,6 +125,72 @@ def test_single_graph_parity_tiny(tiny, prompts):
     _close(seg.segment_logits(img, prompts), tiny["ref"].logits(img, prompts))
 
 
+def _community_layout_graph(model, path: Path) -> None:
+    """A single graph laid out like the community export of this model rather than ours: its own
+    file name, inputs in another order with batch and sequence axes dynamic, and an extra output
+    ahead of `logits` (the conditional embedding), so `logits` must be asked for by name."""
+
+    class Community(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.model = model
+
+        def forward(self, input_ids, pixel_values, attention_mask):
+            out = self.model(
+                input_ids=input_ids, pixel_values=pixel_values, attention_mask=attention_mask
+            )
+            return out.conditional_embeddings, out.logits
+
+    ids = torch.full((2, 77), 2, dtype=torch.long)
+    ids[:, 0] = 0
+    mask = torch.ones_like(ids)
+    pixel = torch.randn(2, 3, 352, 352)
+    axes = {"input_ids": {0: "batch", 1: "sequence"}, "attention_mask": {0: "batch", 1: "sequence"}}
+    axes |= {k: {0: "batch"} for k in ("pixel_values", "logits", "conditional_embeddings")}
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            Community().eval(),
+            (ids, pixel, mask),
+            str(path),
+            input_names=["input_ids", "pixel_values", "attention_mask"],
+            output_names=["conditional_embeddings", "logits"],
+            dynamic_axes=axes,
+            opset_version=17,
+            dynamo=False,
+        )
+
+
+def test_single_backend_takes_a_community_layout_graph(tiny, tmp_path):
+    """ClipSegOnnxSingle on a third-party single graph placed in a bundle folder by hand (what
+    docs/models.md tells a user to do with the published export): same logits as transformers,
+    and quantize_bundle gives it an int8 twin for bench/see.py."""
+    import shutil
+
+    from explorer.see.export import quantize_bundle
+
+    folder = tmp_path / "community"
+    folder.mkdir()
+    for name in ("image_encoder.onnx", "text_encoder.onnx", "decoder.onnx", "tokenizer.json"):
+        shutil.copyfile(tiny["dir"] / name, folder / name)
+    info = BundleInfo.model_validate_json((tiny["dir"] / "model.json").read_text())
+    (folder / "model.json").write_text(
+        info.model_copy(update={"has_single_graph": False}).model_dump_json()
+    )
+    _community_layout_graph(tiny["model"], folder / "model.onnx")
+    with pytest.raises(BundleError, match="missing clipseg.onnx"):
+        ClipSegOnnxSingle(folder)
+    seg = ClipSegOnnxSingle(folder, graph="model.onnx")
+    img = _image(240, 320, seed=5)
+    for prompts in (PROMPTS4[:1], PROMPTS4):
+        _close(seg.segment_logits(img, prompts), tiny["ref"].logits(img, prompts))
+    q = tmp_path / "community-int8"
+    quantize_bundle(folder, q)
+    a = seg.segment_logits(img, PROMPTS4)
+    b = ClipSegOnnxSingle(q, graph="model.onnx").segment_logits(img, PROMPTS4)
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.95
+
+
 def test_segment_output_contract_and_cache(tiny):
     seg = ClipSegOnnx(tiny["dir"], SeeConfig(intra_op_threads=1))
     assert isinstance(seg, Segmenter) and seg.name == "clipseg-onnx"
@@ -139,6 +206,59 @@ def test_segment_output_contract_and_cache(tiny):
     # order of prompts permutes the maps and nothing else
     rev = seg.segment(img, PROMPTS4[:2][::-1])
     np.testing.assert_allclose(rev[::-1], conf, atol=1e-6)
+
+
+class _Counting:
+    """An onnxruntime session stand-in that counts `run` calls and the batch of each."""
+
+    def __init__(self, session):
+        self.session, self.batches = session, []
+
+    def run(self, names, feed):
+        self.batches.append({k: v.shape[0] for k, v in feed.items()})
+        return self.session.run(names, feed)
+
+
+def test_one_image_encoding_and_one_batched_decode_per_frame(tiny):
+    """Per frame: the image encoder once, the decoder once over all P prompts, the text encoder
+    never again for prompts already embedded; thread count from SeeConfig reaches the sessions."""
+    seg = ClipSegOnnx(tiny["dir"], SeeConfig(intra_op_threads=1))
+    for sess in (seg._image, seg._text, seg._decoder):
+        assert sess.get_session_options().intra_op_num_threads == 1
+    seg._image, seg._text, seg._decoder = (
+        _Counting(s) for s in (seg._image, seg._text, seg._decoder)
+    )
+    img = _image(90, 120)
+    seg.segment(img, PROMPTS4[:3])
+    assert seg._text.batches == [{"input_ids": 3, "attention_mask": 3}]  # one batch of 3 prompts
+    for _ in range(2):
+        seg.segment(img, PROMPTS4[:3])
+    seg.segment(img, PROMPTS4)  # one new prompt: only it goes through the text encoder
+    assert seg._text.batches[1:] == [{"input_ids": 1, "attention_mask": 1}]
+    assert seg._image.batches == [{"pixel_values": 1}] * 4
+    assert [b["cond"] for b in seg._decoder.batches] == [3, 3, 3, 4]
+    assert all(b["act_0"] == 1 for b in seg._decoder.batches)  # activations not repeated per prompt
+
+
+def test_run_time_imports_neither_transformers_nor_torch(tiny):
+    """Segmenting with a bundle needs onnxruntime and tokenizers only (checked in a fresh process)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "from explorer.see import ClipSegOnnx, ClipSegOnnxSingle\n"
+        f"d = {str(tiny['dir'])!r}\n"
+        "img = np.zeros((40, 50, 3), np.uint8)\n"
+        "assert ClipSegOnnx(d).segment(img, ['iron vein', 'magnesite']).shape == (2, 40, 50)\n"
+        "assert ClipSegOnnxSingle(d).segment(img, ['iron vein']).shape == (1, 40, 50)\n"
+        "bad = sorted(m for m in ('torch', 'transformers') if m in sys.modules)\n"
+        "assert not bad, bad\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
 
 
 def test_int8_bundle_runs_and_tracks_fp32(tiny, tmp_path):
