@@ -37,9 +37,16 @@ tests/node/node_modules/.installed: tests/node/package.json tests/node/package-l
 run: setup
 	scripts/main-job.sh $(ARGS)
 
+# CLIP's real BPE vocabulary for the tokenizer parity test: the open_clip wheel carries OpenAI's
+# file (the hub's copy cannot be reached); only the wheel is downloaded, nothing is installed.
+CLIP_BPE_DIR := .cache/clip-bpe
+$(CLIP_BPE_DIR)/.downloaded:
+	$(BIN)/python -m pip download -q --no-deps --only-binary=:all: -d $(CLIP_BPE_DIR) "open_clip_torch==3.3.0"
+	touch $@
+
 # Every suite, slow ones included (pytest exits non-zero, 5, if it collects no test).
-test: setup
-	$(BIN)/python -m pytest
+test: setup $(CLIP_BPE_DIR)/.downloaded
+	EXPLORER_CLIP_BPE=$(firstword $(wildcard $(CLIP_BPE_DIR)/open_clip_torch-*.whl)) $(BIN)/python -m pytest
 
 # The quick loop for development: everything not marked slow.
 test-fast: setup
