@@ -124,6 +124,8 @@ class Perception:
     def __init__(self, config: MissionConfig, segmenter: Any):
         self.config = config
         self.segmenter = segmenter
+        # Named in every message and output downstream (schema `segmenter`): oracle or model.
+        self.segmenter_description = str(getattr(segmenter, "description", getattr(segmenter, "name", type(segmenter).__name__)))
         self.prompts = list(config.see.prompts)
         if not self.prompts:
             raise PipelineError("at least one prompt is needed")
@@ -197,6 +199,7 @@ class Mapping:
     def __init__(self, config: MissionConfig, map_voxel_m: float = 0.05):
         self.config = config
         self.prompts = list(config.see.prompts)
+        self.segmenter = ""  # what made the labels of the scans integrated (its driver sets it)
         self.deposit_map = DepositMap(config.track)
         self.world_map = VoxelMap(map_voxel_m)
         self.trace = CondensationTrace()
@@ -294,6 +297,7 @@ class Mapping:
             "world_keys": self.world_map.keys,
             "counters": np.array([self.frames_done, self.raw_mineral_points, self.raw_semantic_points], np.int64),
             "confidence": self.confidence_table(),
+            "segmenter": np.array(self.segmenter),
             **{f"trace_{k}": v for k, v in self.trace.as_arrays().items()},
         }
 
@@ -301,6 +305,7 @@ class Mapping:
         self.deposit_map = DepositMap.from_bytes(state["deposit_map"].tobytes(), self.config.track)
         self.world_map.keys = state["world_keys"].astype(np.int64)
         self.world_map._pending = []
+        self.segmenter = str(state.get("segmenter", ""))  # absent in checkpoints older than 1.2
         self.frames_done, self.raw_mineral_points, self.raw_semantic_points = (int(v) for v in state["counters"])
         self.confidence_samples = [state["confidence"]] if len(state["confidence"]) else []
         self.trace = CondensationTrace(*(state[f"trace_{k}"].tolist() for k in ("frame", "raw_mineral_points", "deposits", "polygons")))
@@ -341,4 +346,4 @@ def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list
         for a in graph.areas
     ]
     mine = msg.MineNode(mine_id=graph.mine.mine_id, bbox_min=graph.mine.extent_min, bbox_max=graph.mine.extent_max)
-    return msg.SceneGraph(mine=mine, areas=areas, deposits=deposits), polygons
+    return msg.SceneGraph(segmenter=pipeline.segmenter, mine=mine, areas=areas, deposits=deposits), polygons

@@ -109,6 +109,7 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     checkpoint = out / "checkpoint.npz"
     errors = load_checkpoint(checkpoint, mapping, digest)
     resumed_at = mapping.frames_done if errors is not None else None
+    mapping.segmenter = perception.segmenter_description
     errors = errors or {}
     every = config.track.checkpoint_every_frames
     t_start = time.perf_counter()

@@ -39,7 +39,7 @@ def plan_bundle(bundle: HandoverBundle, inspector_id: str, config: InspectorConf
     owner = {a.area_id: a.assigned_inspector for a in bundle.scene_graph.areas}
     polygons = [p for p in bundle.polygons if inspector_index is None or owner.get(p.area_id) == inspector_index]
     if not polygons:
-        return StandoffPlan(mission_id=bundle.mission_id, inspector_id=inspector_id, bundle_version=bundle.bundle_version)
+        return StandoffPlan(mission_id=bundle.mission_id, inspector_id=inspector_id, bundle_version=bundle.bundle_version, segmenter=bundle.scene_graph.segmenter)
     planned = plan_targets(
         np.array([p.centroid for p in polygons]), np.array([p.normal for p in polygons]), np.array([p.corners for p in polygons]),
         np.array([ranks.get(p.area_id, -1) for p in polygons]), config.eta_m, config.footprint_m,
@@ -52,7 +52,7 @@ def plan_bundle(bundle: HandoverBundle, inspector_id: str, config: InspectorConf
             orientation_xyzw=t.orientation_xyzw, heading=t.heading, standoff_m=config.eta_m,
             viewpoints=[Viewpoint(position=v, orientation_xyzw=t.orientation_xyzw) for v in t.viewpoints],
         ))
-    return StandoffPlan(mission_id=bundle.mission_id, inspector_id=inspector_id, bundle_version=bundle.bundle_version, targets=targets)
+    return StandoffPlan(mission_id=bundle.mission_id, inspector_id=inspector_id, bundle_version=bundle.bundle_version, segmenter=bundle.scene_graph.segmenter, targets=targets)
 
 
 def assemble_map(bundle: HandoverBundle, store: ChunkStore) -> np.ndarray:

@@ -100,8 +100,9 @@ def golden_messages() -> dict[str, Message]:
     """Name -> fixed example message. Values are exact in binary (halves, quarters) on purpose."""
     rng = np.random.default_rng(7)
     n = 5
+    segmenter = "clipseg-onnx (CIDAS/clipseg-rd64-refined, int8)"
     cloud = AugmentedCloud(
-        stamp_ns=STAMP, frame_id="lidar", prompts=["white mineral", "iron vein"],
+        stamp_ns=STAMP, frame_id="lidar", prompts=["white mineral", "iron vein"], segmenter=segmenter,
         xyz=(rng.integers(-64, 64, (n, 3)) / 8.0).astype(np.float32),
         confidence=np.array([0.5, 0.625, 0.0625, 0.75, 0.0], np.float32),
         label=np.array([1, 1, 0, 2, 0], np.int32), instance=np.array([1, 1, 0, 2, 0], np.int32),
@@ -116,6 +117,7 @@ def golden_messages() -> dict[str, Message]:
         for p in (p1, p2, p3)
     ]
     graph = SceneGraph(
+        segmenter=segmenter,
         mine=MineNode(mine_id="procedural-seed-0", bbox_min=[-2.0, -2.0, 0.0], bbox_max=[60.0, 30.0, 3.5]),
         areas=[
             AreaNode(area_id=0, deposit_ids=[1, 2], centroid=[2.25, 2.0, 0.875], extent=[4.5, 0.1, 0.75], density=0.5, priority_rank=0, assigned_inspector=0),
@@ -146,7 +148,7 @@ def golden_messages() -> dict[str, Message]:
         "signed_bundle": golden_signed_bundle(bundle),
         "map_chunk": MapChunk(content_hash=chunk_hash, data=chunk_data),
         "ack": Ack(inspector_id="inspector-1", mission_id=MISSION, bundle_version=3, tiles_held=[chunk_hash], complete=True),
-        "standoff_plan": StandoffPlan(mission_id=MISSION, inspector_id="inspector-1", bundle_version=3, targets=[target]),
+        "standoff_plan": StandoffPlan(mission_id=MISSION, inspector_id="inspector-1", bundle_version=3, segmenter=segmenter, targets=[target]),
     }
 
 

@@ -17,13 +17,16 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from schema.arrays import Array
 
 IDENTIFIER = "persephone.handover"
-SCHEMA_VERSION = "1.1.0"
+SCHEMA_VERSION = "1.2.0"
 
 Vec3 = Annotated[np.ndarray, Array("<f8", (3,))]
 Quat = Annotated[np.ndarray, Array("<f8", (4,))]
 Int64 = Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
 UInt64 = Annotated[int, Field(ge=0, le=2**64 - 1)]
 Sha256Hex = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+# (1.2) What made a message's confidences and labels, so that no consumer mistakes simulated
+# ground truth for a learned model's output. Empty: not stated (a sender older than 1.2).
+Segmenter = Annotated[str, Field(max_length=200, description="what made the confidences and labels: 'oracle' (simulator ground truth degraded like CLIPSeg, no learned model) or 'clipseg-onnx ...' with its model; '' = not stated (sender older than 1.2)")]
 
 
 class Message(BaseModel):
@@ -56,6 +59,7 @@ class AugmentedCloud(Message):
     stamp_ns: Int64
     frame_id: str = "lidar"
     prompts: list[str] = Field(default_factory=list, description="label p means prompts[p-1]")
+    segmenter: Segmenter = ""
     xyz: Annotated[np.ndarray, Array("<f4", (None, 3))]
     confidence: Annotated[np.ndarray, Array("<f4", (None,))]
     label: Annotated[np.ndarray, Array("<i4", (None,))]
@@ -174,6 +178,7 @@ class SceneGraph(Message):
     """Three levels: the mine (root) -> mineral areas -> deposits (polygons + parent box)."""
 
     KIND: ClassVar[str] = "scene_graph"
+    segmenter: Segmenter = ""
     mine: MineNode
     areas: list[AreaNode] = Field(default_factory=list)
     deposits: list[DepositNode] = Field(default_factory=list)
@@ -303,6 +308,7 @@ class StandoffPlan(Message):
     mission_id: str
     inspector_id: str
     bundle_version: int = Field(ge=1)
+    segmenter: Segmenter = ""
     targets: list[StandoffTarget] = Field(default_factory=list)
 
 

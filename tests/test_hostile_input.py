@@ -189,6 +189,21 @@ def test_map_node_counts_and_skips_hostile_scans(config, node):
     assert node.mapping.frames_done == 2 and node.scans_lost == 0
 
 
+def test_map_node_keeps_one_segmenter_per_map(config, node, tmp_path):
+    """The map takes its segmenter from the first scan; a scan labelled by another is refused,
+    and the name survives a checkpoint (it is what the bundle says made the labels)."""
+    oracle = "oracle (simulator ground truth degraded like CLIPSeg; no learned model)"
+    assert _feed(node, *_pair(config, 1_000, 0, segmenter=oracle)) == 1
+    assert node.mapping.segmenter == oracle
+    before = snapshot(node.mapping)
+    assert _feed(node, *_pair(config, 2_000, 1, x=6.0, segmenter="clipseg-onnx (CIDAS/clipseg-rd64-refined, int8)")) == 0
+    assert_unchanged(before, node.mapping)
+    assert node.stats.errors == {"PipelineError": 1}
+    assert _feed(node, *_pair(config, 3_000, 2, x=7.0, segmenter=oracle)) == 1
+    node.save()
+    assert MapNode(node.config).mapping.segmenter == oracle
+
+
 def test_halves_that_never_pair_are_counted(config, node):
     odom, _ = _pair(config, 1_000, 0)
     _, cloud = _pair(config, 2_000, 1)

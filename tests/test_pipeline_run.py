@@ -50,6 +50,7 @@ def test_outputs_and_stats(finished_run):
     bundle = _bundle(out)
     assert json.loads((out / "handover.json").read_text())["bundle_version"] == bundle.bundle_version
     assert stats["segmenter"] == "oracle" and stats["frames"] >= 25 and stats["frame_errors"] == {}
+    assert bundle.scene_graph.segmenter.startswith("oracle (simulator ground truth")  # the bundle says so too
     assert stats["counts"]["polygons"] == len(bundle.polygons) >= 1
     assert stats["counts"]["map_points"] > 10_000
     assert set(stats["stage_time"]) >= {"see", "locate", "track", "model", "plan"}

@@ -194,6 +194,8 @@ def test_single_backend_takes_a_community_layout_graph(tiny, tmp_path):
 def test_segment_output_contract_and_cache(tiny):
     seg = ClipSegOnnx(tiny["dir"], SeeConfig(intra_op_threads=1))
     assert isinstance(seg, Segmenter) and seg.name == "clipseg-onnx"
+    # what every message downstream says made its labels: a random-weight model says so
+    assert seg.description == "clipseg-onnx (tiny-random-init, fp32, RANDOM weights)"
     img = _image(123, 257)
     conf = seg.segment(img, PROMPTS4[:2])
     assert conf.shape == (2, 123, 257) and conf.dtype == np.float32

@@ -178,6 +178,8 @@ class MapNode:
         try:
             if cloud.prompts and cloud.prompts != self.mapping.prompts:
                 raise PipelineError(f"scan at {cloud.stamp_ns}: prompts {cloud.prompts} are not the map's {self.mapping.prompts}; labels would mean other minerals")
+            if cloud.segmenter and self.mapping.segmenter and cloud.segmenter != self.mapping.segmenter:
+                raise PipelineError(f"scan at {cloud.stamp_ns}: labelled by {cloud.segmenter!r}, the map by {self.mapping.segmenter!r}; one map, one segmenter")
             scan = scan_from_messages(cloud, odom, self.mapping.frames_done)
             self.mapping.integrate(scan)
         except (PipelineError, ValueError) as exc:  # checked before any change: the map is intact
@@ -185,6 +187,7 @@ class MapNode:
             log.warning("scan seq %d at %d skipped: %s", seq, cloud.stamp_ns, exc)
             return False
         self.scans_lost += gap  # perceive numbers its frames; these never arrived
+        self.mapping.segmenter = self.mapping.segmenter or cloud.segmenter
         self.last_stamp = scan.stamp_ns
         return True
 

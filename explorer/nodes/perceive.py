@@ -29,10 +29,11 @@ from schema.messages import AugmentedCloud, Odometry
 log = logging.getLogger(__name__)
 
 
-def scan_messages(scan: PerceivedScan, prompts: list[str]) -> tuple[AugmentedCloud, Odometry]:
+def scan_messages(scan: PerceivedScan, prompts: list[str], segmenter: str = "") -> tuple[AugmentedCloud, Odometry]:
+    """One perceived scan as its two messages; `segmenter` names what made its labels."""
     c = scan.cloud
     cloud = AugmentedCloud(
-        stamp_ns=scan.stamp_ns, frame_id="lidar", prompts=prompts, xyz=np.stack([c["x"], c["y"], c["z"]], axis=1),
+        stamp_ns=scan.stamp_ns, frame_id="lidar", prompts=prompts, segmenter=segmenter, xyz=np.stack([c["x"], c["y"], c["z"]], axis=1),
         confidence=c["c"], label=c["L"], instance=c["S"], rgb=c["rgb"], in_image=scan.in_image,
     )
     T = scan.T_world_lidar
@@ -188,8 +189,7 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         truth = truth or found
     perception = Perception(config, make_segmenter(config, truth))
     # the node's own log says what made the confidences: an oracle run must not pass for CLIPSeg's
-    name = getattr(perception.segmenter, "name", type(perception.segmenter).__name__)
-    log.info("segmenter: %s%s", name, " (simulator ground truth degraded like CLIPSeg; no learned model)" if name == "oracle" else "")
+    log.info("segmenter: %s", perception.segmenter_description)
     robot = config.robot_id
     with node_session(config, "perceive", "client", stats) as (session, keys):
         if not wait_for_node(session, keys, robot, "map", wait_s, stop):
@@ -210,7 +210,7 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
                 stats.count_error(type(exc).__name__)
                 log.warning("frame %d skipped: %s", index, exc)
                 continue
-            cloud, odom = scan_messages(scan, perception.prompts)
+            cloud, odom = scan_messages(scan, perception.prompts, perception.segmenter_description)
             blobs = []
             for pub, message in ((odom_pub, odom), (cloud_pub, cloud)):
                 blob = codec.encode(message, mission_id=config.mission_id, sender=robot, seq=index, stamp_ns=time.time_ns())

@@ -107,6 +107,13 @@ class _OnnxBackend:
         self.flush_denormals = config.flush_denormals
         self.tokenizer = ClipTokenizer(self.model_dir / TOKENIZER)
 
+    @property
+    def description(self) -> str:
+        """What made the confidences, as every output names it: backend, weights' source, precision
+        (random weights said so: their masks mean nothing)."""
+        weights = "" if self.info.weights == "pretrained" else ", RANDOM weights"
+        return f"{self.name} ({self.info.source}, {self.info.precision}{weights})"
+
     def _session(self, name: str):
         return make_session(
             self.model_dir / name, self.intra_op_threads, self.providers, self.allow_spinning, self.flush_denormals

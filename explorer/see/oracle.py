@@ -46,6 +46,7 @@ class OracleSegmenter:
     """
 
     name = "oracle"
+    description = "oracle (simulator ground truth degraded like CLIPSeg; no learned model)"
 
     def __init__(
         self,
