@@ -3,7 +3,9 @@
 For every complete bundle version: the map is assembled from its verified tiles into
 OUT/map.pcd, each polygon gets its stand-off pose v = c + eta * n (heading -n) and coverage
 viewpoints, and the plan is written as OUT/plan.msgpack (`StandoffPlan`) and OUT/plan.json,
-with the Inspector config it was made with in OUT/config.yaml.
+with the Inspector config it was made with in OUT/config.yaml. OUT/versions.json lists, per
+version this process completed, the tiles it names, the chunks that crossed the link for it and
+the hashes that were already held (`VersionRecord`), so what a new version cost can be checked.
 Chunks persist in OUT/chunks, so a restarted Inspector fetches only what it lacks.
 """
 
@@ -24,7 +26,7 @@ from explorer.handover.tiles import decode_tile, key_from_str
 from explorer.pcd import write_pcd
 from explorer.track.checkpoint import write_atomic
 from explorer.transport import Keys, TlsFiles, open_session
-from inspector_stub.receiver import InspectorReceiver
+from inspector_stub.receiver import InspectorReceiver, VersionRecord
 from inspector_stub.standoff import plan_targets
 from schema import codec
 from schema.messages import HandoverBundle, StandoffPlan, StandoffTarget, Viewpoint
@@ -69,6 +71,17 @@ def write_plan(out: Path, bundle: HandoverBundle, plan: StandoffPlan, points: np
     (out / "bundle.json").write_text(bundle.model_dump_json(indent=1))
 
 
+def write_versions(out: Path, versions: list[VersionRecord]) -> None:
+    """OUT/versions.json: a JSON list of `VersionRecord`, one per version this process completed
+    (rewritten after each; a restarted Inspector starts a new list)."""
+    write_atomic(out / "versions.json", json.dumps([v.model_dump(mode="json") for v in versions], indent=1).encode())
+
+
+def load_versions(out: Path) -> list[VersionRecord]:
+    """OUT/versions.json back as records."""
+    return [VersionRecord.model_validate(v) for v in json.loads((out / "versions.json").read_text())]
+
+
 def write_inspector_config(out: Path, config: InspectorConfig) -> Path:
     """The config the plan is made with, at OUT/config.yaml as a mission file holding only the
     inspector section (`inspector listen --config OUT/config.yaml` repeats it)."""
@@ -90,14 +103,18 @@ def listen(
     lease, keep-alive, connect retry), its endpoints replaced by `endpoint`."""
     store = ChunkStore(out / "chunks")
     write_inspector_config(out, config)
+    write_versions(out, [])  # not a previous process's list
     planned: list[int] = []
 
     def on_complete(bundle: HandoverBundle) -> None:
         points = assemble_map(bundle, store)
         plan = plan_bundle(bundle, inspector_id, config, inspector_index)
         write_plan(out, bundle, plan, points)
+        write_versions(out, receiver.versions)
         planned.append(bundle.bundle_version)
-        log.info("bundle v%d planned: %d targets, map %d points -> %s", bundle.bundle_version, len(plan.targets), len(points), out)
+        done = receiver.versions[-1]
+        log.info("bundle v%d planned: %d targets, map %d points, %d tiles (%d chunks fetched for it, %d already held) -> %s",
+                 bundle.bundle_version, len(plan.targets), len(points), done.tiles, done.fetched, len(done.held), out)
         if exit_after_version is not None and bundle.bundle_version >= exit_after_version:
             stop.set()
 

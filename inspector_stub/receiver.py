@@ -5,7 +5,8 @@ heartbeat recovery delivers bundle versions; the newest one wins. For it, every 
 local store lacks is fetched by hash, highest-priority areas first, each reply's hash verified
 (by the `MapChunk` decoder and again against the requested hash) and persisted before the next
 fetch, so a killed Inspector restarts without refetching what it holds. When every chunk of a
-version is held, `on_complete(bundle)` runs and an `Ack` is put.
+version is held, a `VersionRecord` of what it cost is appended to `versions`,
+`on_complete(bundle)` runs and an `Ack` is put.
 
 Given the Explorer's public key(s), only bundles it signed are accepted: an unsigned, altered or
 foreign-signed bundle is logged with its reason and counted under that reason in the stats
@@ -22,6 +23,7 @@ from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
+from pydantic import BaseModel, Field
 
 from explorer.transport import Keys, NodeStats, decode_counted
 from schema import codec, signing
@@ -65,6 +67,27 @@ def fetch_order(bundle: HandoverBundle) -> list[MapTileRef]:
     return sorted(bundle.tiles, key=key)
 
 
+class VersionRecord(BaseModel):
+    """What completing one bundle version took this Inspector process (one per completed
+    version, in order; `inspector listen` writes the list to OUT/versions.json).
+
+    A chunk fetched for a version that a newer one superseded before it was complete belongs to
+    the record of the next version completed: counted in `fetched` if that version references
+    it, else listed in `unused`. So the store before a version holds exactly the `hashes` and
+    `unused` of the records before it (plus OUT/chunks as found at start).
+    """
+
+    bundle_version: int = Field(description="the version completed")
+    tiles: int = Field(description="tile refs the version names (MapTileRef entries)")
+    hashes: list[str] = Field(description="distinct chunk content hashes those tiles reference, sorted")
+    held: list[str] = Field(description="of `hashes`, those already in the store before this process fetched anything for this version "
+                                        "(fetched for an earlier version, or found in OUT/chunks at start), sorted")
+    fetched: int = Field(description="chunks of this version that crossed the link since the previous completed version "
+                                     "(len(hashes) - len(held) unless one was fetched twice)")
+    unused: list[str] = Field(default_factory=list, description="hashes fetched since the previous completed version that this one "
+                                                                "does not reference (a version superseded mid-fetch), sorted")
+
+
 class InspectorReceiver:
     """Receives bundles and fetches their chunks. `run()` blocks until `stop` is set."""
 
@@ -95,6 +118,8 @@ class InspectorReceiver:
         self.fetched = 0  # chunks that crossed the link for this process
         self.fetched_keys: list[str] = []  # their tile keys, in the order they arrived (fetch_order)
         self.completed_version = 0
+        self.versions: list[VersionRecord] = []  # one per completed version, in order
+        self._fetched_since: list[str] = []  # hashes fetched since the last completed version
         self._newest: HandoverBundle | None = None
         self._arrived = threading.Condition()
         self._subscriber = ze.declare_advanced_subscriber(
@@ -160,6 +185,7 @@ class InspectorReceiver:
             self.store.put(chunk.data)
             self.fetched += 1
             self.fetched_keys.append(tile.tile_key)
+            self._fetched_since.append(tile.content_hash)
             return True
         return False
 
@@ -180,10 +206,21 @@ class InspectorReceiver:
                 if not self._fetch(tile):
                     time.sleep(retry_s)  # link down or Explorer away: try again later
             if all(self.store.has(t.content_hash) for t in bundle.tiles):
+                self.versions.append(self._record(bundle))
                 self.on_complete(bundle)
                 self.completed_version = bundle.bundle_version
                 self._ack(bundle)
                 log.info("holds bundle v%d (%d tiles, %d fetched by this process); acked", bundle.bundle_version, len(bundle.tiles), self.fetched)
+
+    def _record(self, bundle: HandoverBundle) -> VersionRecord:
+        """The record of `bundle`, just completed; starts the count for the next version."""
+        hashes = {t.content_hash for t in bundle.tiles}
+        fetched = self._fetched_since
+        self._fetched_since = []
+        return VersionRecord(
+            bundle_version=bundle.bundle_version, tiles=len(bundle.tiles), hashes=sorted(hashes), held=sorted(hashes - set(fetched)),
+            fetched=sum(1 for h in fetched if h in hashes), unused=sorted(set(fetched) - hashes),
+        )
 
     def _ack(self, bundle: HandoverBundle) -> None:
         ack = Ack(inspector_id=self.inspector_id, mission_id=bundle.mission_id, bundle_version=bundle.bundle_version,
