@@ -1,9 +1,10 @@
 """The Explorer's processes (handover router, map, perceive: `explorer serve`) and an Inspector
 (`inspector listen`), each a separate OS process with its own Zenoh session over loopback, on a
 short simulated recording: the Inspector's plan has v = c + eta * n for every polygon of the
-Explorer's last bundle; a restarted Inspector fetches nothing it holds; a handover node
-restarted alone serves the whole last version from its store to an Inspector that starts after
-the Explorer finished."""
+Explorer's last bundle; each version after the first fetches only the chunks no earlier version
+brought, and the Explorer's router sees the Inspector's liveliness token while it runs; a
+restarted Inspector fetches nothing it holds; a handover node restarted alone serves the whole
+last version from its store to an Inspector that starts after the Explorer finished."""
 
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ import json
 import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +23,9 @@ from sim_helpers import short_recording
 
 from explorer.config import InspectorConfig, load_config
 from explorer.handover.chunk_store import ChunkStore
+from explorer.transport import Keys, open_session
+from inspector_stub.node import load_versions
+from inspector_stub.receiver import VersionRecord
 from schema import codec
 from schema.messages import HandoverBundle, StandoffPlan
 
@@ -27,7 +33,12 @@ ROOT = Path(__file__).parents[1]
 # Every process starts from the committed two-machine configurations (deploy/zenoh/).
 EXPLORER_ZENOH = f"nodes.zenoh_config={ROOT / 'deploy' / 'zenoh' / 'explorer.json5'}"
 INSPECTOR_ZENOH = ["--zenoh-config", str(ROOT / "deploy" / "zenoh" / "inspector.json5")]
-
+INSPECTOR_ALIVE = Keys("m-test").alive("inspector-1", "inspector")
+# 2 m tiles, not the default 10 m: the 60 m LiDAR sees the whole mapped area (~25 x 24 m) from
+# every pose of this 3 s drive, so each 10 scans add voxels to every 10 m (and 5 m) tile and no
+# tile would be re-used; at 2 m a few sparse tiles (floor stragglers just below z = 0, ceiling
+# edges) stay unchanged between versions, which makes the "only changed tiles" check bite.
+TILES = "handover.tile_size_m=2.0"
 
 
 @pytest.fixture(scope="module")
@@ -44,10 +55,70 @@ def _start_listen(endpoint: str, out: Path, *extra: str) -> subprocess.Popen:
 
 
 def _serve(recording: Path, endpoint: str, state: Path) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", "0", "--endpoint", endpoint,
+    # Niced: on this one machine the Explorer's perception would otherwise starve the Inspector
+    # (a robot with its own CPU in the field), which then falls behind and skips versions (seen:
+    # v1 superseded after 134 of its 160 chunks), leaving no two versions to compare.
+    cmd = ["nice", "-n", "10", sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", "0", "--endpoint", endpoint,
            "--state", str(state), "--mission", "m-test", "--exit-when-acked", "inspector-1", "--set", "nodes.publish_every_frames=10",
-           "--set", EXPLORER_ZENOH, "--timeout", "200"]
+           "--set", EXPLORER_ZENOH, "--set", TILES, "--timeout", "200"]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+
+class LivelinessWatch:
+    """From a client session of the Explorer's router (as the Explorer's nodes look for each
+    other, explorer/nodes/common.py::wait_for_node): polls a liveliness key until a token shows
+    or `stop()`; `seen` holds the key expressions of the tokens that answered."""
+
+    def __init__(self, endpoint: str, key: str):
+        self.endpoint, self.key = endpoint, key
+        self.seen: list[str] = []
+        self.alive = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        with open_session(mode="client", connect=[self.endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+            while not self._stop.is_set() and not self.alive.is_set():
+                try:
+                    replies = list(session.liveliness().get(self.key, timeout=1.0))
+                except Exception:  # the router is not up (yet, or any more)
+                    replies = []
+                self.seen = [str(r.ok.key_expr) for r in replies if r.ok is not None]
+                if self.seen:
+                    self.alive.set()
+                self._stop.wait(0.2)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=30)
+
+
+def _presence_after_exit(endpoint: str, timeout_s: float = 30.0) -> list[str]:
+    """The Inspector's liveliness tokens the router still shows, polled until there are none,
+    once the handover node's own token proves the session routes liveliness queries."""
+    handover_alive = Keys("m-test").alive("explorer-1", "handover")
+    with open_session(mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            router = [r for r in session.liveliness().get(handover_alive, timeout=1.0) if r.ok is not None]
+            inspector = [str(r.ok.key_expr) for r in session.liveliness().get(INSPECTOR_ALIVE, timeout=1.0) if r.ok is not None]
+            if (router and not inspector) or time.monotonic() > deadline:
+                assert router, "no liveliness token of the handover node seen"
+                return inspector
+            time.sleep(0.2)
+
+
+def _check_versions(records: list[VersionRecord]) -> None:
+    """Every record fetched exactly the chunks of its version that the store lacked: those that
+    no earlier completed version referenced (nor a superseded one brought, `unused`). The store
+    starts empty."""
+    before: set[str] = set()
+    for r in records:
+        new = set(r.hashes) - before
+        assert r.fetched == len(new), (r.bundle_version, r.fetched, len(new))  # nothing unchanged crossed again
+        assert set(r.held) == set(r.hashes) & before, r.bundle_version
+        before |= set(r.hashes) | set(r.unused)
 
 
 def _stop(proc: subprocess.Popen, out: Path) -> str:
@@ -60,12 +131,15 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     state, out = tmp_path / "state", tmp_path / "inspector"
     listener = _start_listen(endpoint, out)
+    watch = LivelinessWatch(endpoint, INSPECTOR_ALIVE)
     try:
         served = _serve(recording, endpoint, state)
     finally:
+        watch.stop()
         log = _stop(listener, out)
     assert served.returncode == 0, served.stderr[-4000:]
     assert listener.returncode == 0, log[-3000:]
+    assert watch.seen == [INSPECTOR_ALIVE]  # the Explorer's router saw the Inspector's presence
     last = codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
     assert last.polygons and last.tiles
     plan = codec.decode_as((out / "plan.msgpack").read_bytes(), StandoffPlan)
@@ -81,6 +155,15 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     assert set(ChunkStore(out / "chunks").list()) >= {t.content_hash for t in last.tiles}
     assert json.loads((out / "plan.json").read_text())["bundle_version"] == last.bundle_version
     assert (out / "map.pcd").stat().st_size > 1000
+    # Per version: tiles named, chunks fetched, hashes already held (OUT/versions.json).
+    records = load_versions(out)
+    print(json.dumps({"versions": [{"v": r.bundle_version, "tiles": r.tiles, "fetched": r.fetched, "held": len(r.held), "unused": len(r.unused)}
+                                   for r in records]}))
+    assert [r.bundle_version for r in records] == json.loads((out / "inspector_stats.json").read_text())["planned_versions"]
+    assert records[-1].bundle_version == last.bundle_version and records[-1].hashes == sorted({t.content_hash for t in last.tiles})
+    _check_versions(records)
+    assert sum(r.fetched + len(r.unused) for r in records) == len(ChunkStore(out / "chunks").list())  # each chunk crossed once
+    assert len(records) >= 2 and any(r.held for r in records[1:]), records  # a later version re-used tiles
     # Each process wrote the config it ran with next to its outputs, the CLI overrides in it.
     for node in ("handover", "map", "perceive"):
         used = load_config(state / "config" / f"{node}.yaml")
@@ -97,6 +180,7 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     assert again.returncode == 0, again.stderr[-4000:]
     stats = json.loads((out / "inspector_stats.json").read_text())
     assert stats["fetched"] == 0, stats
+    assert all(r.fetched == 0 and r.held == r.hashes for r in load_versions(out))
     assert codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle).bundle_version == last.bundle_version
 
     # The mission is over. Only the handover node is started again on the state (no map node, so
@@ -104,19 +188,22 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     # version from the router's cache and every chunk from the handover node's on-disk store.
     late = tmp_path / "late-inspector"
     handover = subprocess.Popen([sys.executable, "-m", "explorer", "node", "handover", "--endpoint", endpoint, "--state", str(state), "--mission", "m-test",
-                                 "--set", EXPLORER_ZENOH], cwd=ROOT, stdout=(tmp_path / "handover.log").open("w"), stderr=subprocess.STDOUT)
+                                 "--set", EXPLORER_ZENOH, "--set", TILES], cwd=ROOT, stdout=(tmp_path / "handover.log").open("w"), stderr=subprocess.STDOUT)
     try:
         listener = _start_listen(endpoint, late, "--exit-after-version", str(last.bundle_version))
         try:
             listener.wait(timeout=120)
         finally:
             log = _stop(listener, late)  # it exits by itself once it planned the last version
+        assert _presence_after_exit(endpoint) == [], "the Inspector's token outlived it"
     finally:
         handover.send_signal(signal.SIGINT)
         handover.wait(timeout=30)
     assert listener.returncode == 0, log[-3000:]
     stats = json.loads((late / "inspector_stats.json").read_text())
     assert stats["planned_versions"] == [last.bundle_version] and stats["fetched"] == len(last.tiles), stats
+    [only] = load_versions(late)
+    assert (only.fetched, only.held) == (len(last.tiles), [])
     served = json.loads((state / "stats" / "handover.json").read_text())
     assert served["graph_seq"] == 0 and served["bundle_version"] == last.bundle_version, served  # no graph came: all from the store
     late_plan = codec.decode_as((late / "plan.msgpack").read_bytes(), StandoffPlan)
