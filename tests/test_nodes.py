@@ -54,11 +54,10 @@ def _start_listen(endpoint: str, out: Path, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(cmd, cwd=ROOT, stdout=(out.parent / f"{out.name}.log").open("a"), stderr=subprocess.STDOUT, text=True)
 
 
-def _serve(recording: Path, endpoint: str, state: Path) -> subprocess.CompletedProcess:
-    # Niced: on this one machine the Explorer's perception would otherwise starve the Inspector
-    # (a robot with its own CPU in the field), which then falls behind and skips versions (seen:
-    # v1 superseded after 134 of its 160 chunks), leaving no two versions to compare.
-    cmd = ["nice", "-n", "10", sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", "0", "--endpoint", endpoint,
+def _serve(recording: Path, endpoint: str, state: Path, rate: float = 0.0) -> subprocess.CompletedProcess:
+    """`rate`: replay speed (0: as fast as possible). Niced: on this one machine the Explorer's
+    perception would otherwise starve the Inspector (a robot with its own CPU in the field)."""
+    cmd = ["nice", "-n", "10", sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", str(rate), "--endpoint", endpoint,
            "--state", str(state), "--mission", "m-test", "--exit-when-acked", "inspector-1", "--set", "nodes.publish_every_frames=10",
            "--set", EXPLORER_ZENOH, "--set", TILES, "--timeout", "200"]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
@@ -133,7 +132,10 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     listener = _start_listen(endpoint, out)
     watch = LivelinessWatch(endpoint, INSPECTOR_ALIVE)
     try:
-        served = _serve(recording, endpoint, state)
+        # At a fifth of real time (15 s) a version comes every ~5 s: the Inspector completes each
+        # before the next (as fast as possible, v1 was superseded after 134-137 of its 160 chunks
+        # in some runs, leaving no two versions to compare).
+        served = _serve(recording, endpoint, state, rate=0.2)
     finally:
         watch.stop()
         log = _stop(listener, out)
