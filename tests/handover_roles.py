@@ -99,6 +99,7 @@ def inspector(endpoint: str, workdir: Path, n_tiles: int = 0, timeout_s: float =
         time.sleep(1.0)  # let the ack leave before the session closes
         receiver.close()
         print(json.dumps({"completed": completed, "fetched": receiver.fetched, "fetched_keys": receiver.fetched_keys, "fetched_at": fetched_at, "seconds": time.monotonic() - started,
+                          "versions": [v.model_dump(mode="json") for v in receiver.versions],
                           **receiver.stats.as_dict()}), flush=True)
 
 

@@ -99,6 +99,11 @@ def test_second_version_sends_only_the_changed_tiles(tmp_path):
     assert inspector["completed"] == [1, 2] and served["acks"] == {"inspector-1": 2}
     # v1: 8 chunks; v2 changed one tile and added one: exactly 2 more crossed.
     assert inspector["fetched_at"] == {"1": 8, "2": 10}
+    # ... and its records say so: v2 names 9 tiles, 7 of them already held.
+    v1, v2 = inspector["versions"]
+    assert (v1["bundle_version"], v1["tiles"], v1["fetched"], v1["held"]) == (1, 8, 8, [])
+    assert (v2["bundle_version"], v2["tiles"], v2["fetched"], len(v2["held"]), v2["unused"]) == (2, 9, 2, 7, [])
+    assert set(v2["held"]) <= set(v1["hashes"])
 
 
 def test_inspector_killed_mid_transfer_fetches_only_what_it_lacks(tmp_path):
