@@ -323,6 +323,7 @@ def demo(
     config: ConfigOption = None,
     set_: SetOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="no progress bars")] = False,
+    secure: Annotated[bool, typer.Option("--secure", help="mutual TLS, access control and signed bundles, with identities made for this run (docs/security.md)")] = False,
 ) -> None:
     """The main job: simulate the default mine (cached), run the Explorer's processes and an
     Inspector as separate processes over loopback Zenoh, hand over, plan, then score the received
@@ -341,7 +342,7 @@ def demo(
         raise typer.BadParameter("--segmenter clipseg needs --model DIR (a bundle written by `explorer model export`, docs/models.md)")
     try:
         result = run_main_job(cfg, default_sim_config(seed, duration), out_root=out_root, cache_dir=cache, out=out, rate=rate,
-                              timeout_s=timeout, n_keyframes=keyframes, progress=not quiet)
+                              timeout_s=timeout, n_keyframes=keyframes, progress=not quiet, secure=secure)
     except MainJobError as exc:
         typer.echo(f"main job failed: {exc}", err=True)
         raise typer.Exit(1) from exc

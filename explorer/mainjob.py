@@ -8,7 +8,8 @@ on two robots, then scored and drawn.
    machines; the recording is replayed, the Inspector fetches and verifies the bundle, plans its
    stand-off poses and acknowledges; `serve --exit-when-acked` then stops the Explorer side and
    the Inspector is stopped with SIGINT. A third, read-only session of this process polls the
-   nodes' stats queryables for the progress bar and the link timeline;
+   nodes' stats queryables for the progress bar and the link timeline. With `secure`, the link
+   is mutual TLS with access control and signed bundles, identities made for the run;
 3. scores the bundle *the Inspector received* against the simulator's ground truth
    (`explorer.evaluate`), and writes summary.txt, metrics.json, PNG plots, an HTML report and
    a Rerun recording into `runs/<timestamp>/`.
@@ -105,6 +106,36 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def secure_config(config: MissionConfig, folder: Path) -> MissionConfig:
+    """`config` with the handover secured as on two robots (docs/security.md): a mission CA, the
+    Explorer's and the Inspector's certificates and the bundle-signing key made in `folder` by
+    deploy/tls/make-certs, then mutual TLS, access control by certificate name and signed
+    bundles switched on."""
+    folder = Path(folder).resolve()
+    robot = config.robot_id
+    made = subprocess.run([str(ROOT / "deploy" / "tls" / "make-certs"), str(folder), "--explorer", robot, "--inspector", INSPECTOR_ID],
+                          capture_output=True, text=True)
+    if made.returncode != 0:
+        raise MainJobError(f"deploy/tls/make-certs failed ({made.returncode}):\n{made.stderr[-2000:]}")
+    return config.model_copy(update={"nodes": config.nodes.model_copy(update={
+        "tls_root_ca": folder / "ca.crt", "tls_certificate": folder / f"{robot}.crt", "tls_private_key": folder / f"{robot}.key",
+        "access_control": True, "explorer_identities": [robot], "inspector_identities": [INSPECTOR_ID],
+        "signing_key": folder / "bundle-signing.key",
+    })})
+
+
+def _inspector_security_args(config: MissionConfig) -> list[str]:
+    """`inspector listen` options for a secured mission (secure_config's files), else none."""
+    nodes = config.nodes
+    if nodes.tls_root_ca is None:
+        return []
+    folder = nodes.tls_root_ca.parent
+    args = ["--tls-ca", str(nodes.tls_root_ca), "--tls-cert", str(folder / f"{INSPECTOR_ID}.crt"), "--tls-key", str(folder / f"{INSPECTOR_ID}.key")]
+    if nodes.signing_key is not None:
+        args += ["--explorer-key", str(nodes.signing_key.with_suffix(".pub"))]
+    return args
+
+
 def segmenter_description(config: MissionConfig) -> str:
     """One honest line on what produced the confidence maps."""
     see = config.see
@@ -172,8 +203,8 @@ def _tail(path: Path, n: int = 4000) -> str:
 
 def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: Path, rate: float = 0.0,
                 timeout_s: float = 480.0, progress: bool = True) -> dict[str, Any]:
-    """Start the Inspector and the Explorer's `serve` as separate processes (plain TCP on
-    `config.nodes.endpoint`), follow them until the Explorer exits (the Inspector acknowledged the last bundle),
+    """Start the Inspector and the Explorer's `serve` as separate processes (on
+    `config.nodes.endpoint`: plain TCP, or mutual TLS with secure_config's files), follow them until the Explorer exits (the Inspector acknowledged the last bundle),
     then stop the Inspector. Returns the link timeline and timings; raises MainJobError."""
     from tqdm import tqdm
 
@@ -187,7 +218,7 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
     state, inspector_out = out / "explorer_state", out / "inspector"
     n_scans = _bag_scans(recording / "bag")
     listen_cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", config.mission_id,
-                  "--out", str(inspector_out), "--id", INSPECTOR_ID, "--eta", repr(config.inspector.eta_m)]
+                  "--out", str(inspector_out), "--id", INSPECTOR_ID, "--eta", repr(config.inspector.eta_m), *_inspector_security_args(config)]
     serve_cmd = [sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", repr(rate), "--endpoint", endpoint,
                  "--state", str(state), "--mission", config.mission_id, "--config", str(config_file),
                  "--exit-when-acked", INSPECTOR_ID, "--timeout", repr(timeout_s)]
@@ -205,7 +236,9 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
         serve = subprocess.Popen(serve_cmd, cwd=ROOT, stdout=log_files[1], stderr=subprocess.STDOUT)
         _wait_for_router(endpoint, serve, logs / "explorer.log", timeout_s=60.0)
         bar = tqdm(total=n_scans, desc="mission: replay -> map", unit="scan", disable=not progress)
-        with open_session(mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+        # The supervisor reads the nodes' stats as one of the Explorer's own clients (its identity when secured).
+        with open_session(mode="client", connect=[endpoint], tls=config.nodes.tls_files(),
+                          extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
             while serve.poll() is None:
                 if inspector.poll() is not None:
                     raise MainJobError(f"inspector exited with {inspector.returncode}:\n{_tail(logs / 'inspector.log')}")
@@ -347,7 +380,9 @@ def summarise(out: Path, recording: Path, config: MissionConfig, mission: dict[s
             "raw_over_bundle": raw / max(graph_bytes, 1), "raw_over_bundle_and_map": raw / max(graph_bytes + tiles_bytes, 1),
             "map_compression": 12 * map_points / max(tiles_bytes, 1),
         },
-        "link": {"endpoint": mission["endpoint"], "nodes": node_stats, "inspector": inspector_stats},
+        "link": {"endpoint": mission["endpoint"], "nodes": node_stats, "inspector": inspector_stats,
+                 "security": ("mutual TLS, access control by certificate name, Ed25519-signed bundles"
+                              if config.nodes.access_control and config.nodes.signing_key is not None else "none (plain TCP)")},
         "seconds": mission["seconds"],
         "inspector_poses": [
             {"order": t.order, "deposit": f"{t.deposit_id}.{t.part}", "area": t.area_id, "position": [round(float(v), 3) for v in t.position],
@@ -374,7 +409,8 @@ def format_summary(summary: dict[str, Any]) -> str:
              f"  bundle: graph + polygons                   {_fmt_bytes(b['bundle_graph_and_polygons']):>12}   raw/bundle {b['raw_over_bundle']:,.0f}x",
              f"  map tiles (compressed)                     {_fmt_bytes(b['map_tiles_compressed']):>12}   vs float32 {_fmt_bytes(b['map_raw_float32'])} ({b['map_compression']:.1f}x)",
              f"  raw / (bundle + map)                       {b['raw_over_bundle_and_map']:>11,.0f}x",
-             "== link (loopback Zenoh, separate processes and sessions: " + link["endpoint"] + ")"]
+             "== link (loopback Zenoh, separate processes and sessions: " + link["endpoint"] + ")",
+             f"  security: {link['security']}"]
     lines.append(f"  {'process':<10}{'recv':>7}{'sent':>7}{'bytes in':>12}{'bytes out':>12}{'max lag s':>10}  errors")
     rows = [*link["nodes"].values(), link["inspector"]]
     for s in rows:
@@ -394,17 +430,18 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 def run_main_job(config: MissionConfig, sim: SimConfig | None = None, out_root: Path = Path("runs"), cache_dir: Path = Path("runs/cache"),
                  out: Path | None = None, rate: float = 0.0, timeout_s: float = 480.0, n_keyframes: int = 4, gate_m: float = 1.0,
-                 progress: bool = True) -> MainJobResult:
+                 progress: bool = True, secure: bool = False) -> MainJobResult:
     """The whole main job; see the module docstring. Everything lands in `out` (default
-    out_root/<UTC timestamp>)."""
+    out_root/<UTC timestamp>). secure: the link with mutual TLS, access control and signed
+    bundles, identities made for this run in `out/tls` (secure_config)."""
     from explorer.html_report import write_html_report
     from explorer.plots import plot_fig5, plot_top_view
     from explorer.report import truth_deposits
     from explorer.rerun_log import keyframe_strip, write_rrd
 
     if config.nodes.tls_root_ca is not None or config.nodes.access_control or config.nodes.signing_key is not None:
-        raise MainJobError("the main job runs its processes on plain loopback TCP; for mutual TLS, access control and "
-                           "signed bundles run serve and listen by hand (docs/security.md)")
+        raise MainJobError("the main job makes its own TLS identities and signing key: pass --secure instead of the "
+                           "nodes.tls_*/access_control/signing_key settings (or run serve and listen by hand, docs/security.md)")
     sim = sim or default_sim_config()
     out = Path(out) if out is not None else Path(out_root) / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     out.mkdir(parents=True, exist_ok=True)
@@ -416,8 +453,12 @@ def run_main_job(config: MissionConfig, sim: SimConfig | None = None, out_root: 
     print(f"segmenter: {segmenter_description(config)}", flush=True)
     config_file = out / "config.yaml"
     # A fresh loopback port per run, so a second job (or a test) beside this one cannot cross it.
-    nodes = config.nodes.model_copy(update={"state_dir": out.resolve() / "explorer_state", "endpoint": f"tcp/127.0.0.1:{free_port()}"})
+    nodes = config.nodes.model_copy(update={"state_dir": out.resolve() / "explorer_state",
+                                            "endpoint": f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"})
     config = config.model_copy(update={"nodes": nodes})
+    if secure:
+        config = secure_config(config, out / "tls")
+        print(f"link: mutual TLS, access control, signed bundles (identities in {out / 'tls'})", flush=True)
     dump_config(config, config_file)
 
     t = time.monotonic()

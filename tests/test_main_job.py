@@ -1,5 +1,6 @@
 """The main job (`explorer demo`, explorer/mainjob.py) end to end on a short simulated mission:
-the Explorer's processes and an Inspector as separate processes over loopback Zenoh, then the
+the Explorer's processes and an Inspector as separate processes over loopback Zenoh (plain, and once
+more with --secure: mutual TLS, access control, signed bundles), then the
 received bundle scored and drawn. Checks the outputs exist and agree with each other, that the
 HTML report renders in headless Chromium with every image loaded, and that the Rerun file reads
 back with the entities the docs promise."""
@@ -21,8 +22,12 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def job(tmp_path_factory):
-    root = tmp_path_factory.mktemp("mainjob")
+def root(tmp_path_factory):
+    return tmp_path_factory.mktemp("mainjob")
+
+
+@pytest.fixture(scope="module")
+def job(root):
     cfg = load_config(None, ["nodes.publish_every_frames=10"])
     return run_main_job(cfg, short_config(duration_s=3.0, seed=5), cache_dir=root / "cache", out=root / "run", timeout_s=200,
                         n_keyframes=2, progress=False)
@@ -81,3 +86,23 @@ def test_rerun_recording_reads_back(job):
     assert any("Transform3D:translation" in c for c in entities["/world/inspector"])
     assert "visit" in entities["/world/inspector"] and "frame" in entities["/world/camera/image"]
     assert any("GraphEdges:edges" in c for c in entities["/scene_graph"])
+
+
+def test_secure_main_job_hands_over_the_same_bundle(job, root):
+    """`explorer demo --secure`: its own CA, certificates and signing key, mutual TLS, access
+    control and signed bundles; the Inspector receives and plans the same result."""
+    cfg = load_config(None, ["nodes.publish_every_frames=10"])
+    secure = run_main_job(cfg, short_config(duration_s=3.0, seed=5), cache_dir=root / "cache", out=root / "secure", timeout_s=200,
+                          n_keyframes=0, progress=False, secure=True)
+    summary, plain = (json.loads((r.out / "summary.json").read_text()) for r in (secure, job))
+    assert summary["link"]["endpoint"].startswith("tls/127.0.0.1:") and summary["link"]["security"].startswith("mutual TLS")
+    assert plain["link"]["security"].startswith("none")
+    assert summary["received_equals_sent"]
+    for name in ("ca.crt", "explorer-1.crt", "inspector-1.crt", "bundle-signing.pub"):
+        assert (secure.out / "tls" / name).is_file(), name
+    listen = (secure.out / "logs" / "commands.txt").read_text().splitlines()[0]
+    assert "--tls-cert" in listen and "--explorer-key" in listen
+    # The Inspector checked every bundle's signature: it was given the key and refused none.
+    assert "signatures are NOT checked" not in (secure.out / "logs" / "inspector.log").read_text()
+    assert not summary["link"]["inspector"].get("errors")
+    assert summary["evaluation"]["overall"]["true_positives"] > 0 and len(summary["inspector_poses"]) == summary["counts"]["polygons"] > 0

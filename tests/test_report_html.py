@@ -60,5 +60,5 @@ def test_recording_key_follows_the_config():
 
 def test_main_job_refuses_tls_it_would_not_use(tmp_path):
     cfg = load_config(None, ["nodes.signing_key=/nonexistent.pem"])
-    with pytest.raises(MainJobError, match="plain loopback"):
+    with pytest.raises(MainJobError, match="pass --secure"):
         run_main_job(cfg, out=tmp_path / "run", cache_dir=tmp_path / "cache", progress=False)
