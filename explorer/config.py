@@ -126,6 +126,12 @@ class ModelConfig(StageConfig):
     split_inlier_ratio: float = Field(0.6, ge=0.0, le=1.0, description="below this a large deposit is split")
     split_min_area_m2: float = Field(1.0, ge=0.0, description="only deposits larger than this are split")
     max_planes: int = Field(4, ge=1, description="sequential RANSAC planes per deposit")
+    # A patch on a curved wall is not several faces: split only what is folded (docs/geometry.md).
+    split_min_flatness: float = Field(
+        0.35, ge=0.0, le=1.0,
+        description="only deposits whose sqrt(lambda3/lambda2) is at least this are split (a two-face fold: 0.26 at 30 deg, 0.37 at 45, 0.7 at 90; "
+        "patches on GM-KUM's curved walls 0.15-0.24); thinner ones are oriented by the surface under them; 0 = split by the inlier rule alone",
+    )
     ransac_backend: Literal["open3d", "numpy"] = Field(
         "open3d", description="open3d = segment_plane (multithreaded, not bit-reproducible); numpy = seeded, bit-reproducible"
     )

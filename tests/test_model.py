@@ -231,6 +231,33 @@ def test_surface_normal_is_translation_invariant_and_needs_neighbours():
     assert ratio == pytest.approx(0.05, rel=0.05) and abs(axis[0]) > 0.999
 
 
+def test_large_patch_on_a_curved_wall_is_one_polygon_with_the_wall_normal():
+    # A 1.6 m x 1.4 m patch on a cylindrical wall of radius 2 m (+-23 degrees of arc, sagitta
+    # 0.16 m): no plane explains 60 % of it at 3 cm and it is over 1 m^2, so the inlier rule
+    # alone cuts it into bands and layers (GM-KUM seed 1: four polygons each for two patches,
+    # the later ones with a few per cent of the points spread over the whole patch). Its
+    # flatness is ~0.1, far below a fold's (0.7 for the corner above), so it is one polygon,
+    # oriented by the wall: by symmetry exactly -x, towards the sensor on the axis.
+    from explorer.model.surface import flatness
+
+    rng = np.random.default_rng(6)
+    radius, half = 2.0, 0.8 / 2.0
+    phi, z = (g.ravel() for g in np.meshgrid(np.linspace(-half, half, 80), np.linspace(0.5, 1.9, 70)))
+    patch = np.c_[radius * np.cos(phi), radius * np.sin(phi), z] + rng.normal(0, 0.004, (phi.size, 3))
+    wall = _cylinder_wall(radius, 2.5, 0.05, rng)
+    viewpoint = np.array([0.0, 0.0, 1.2])
+    cfg = ModelConfig(ransac_backend="numpy")
+    assert flatness(patch) < 0.15
+    old = fit_polygons(patch, viewpoint, cfg.model_copy(update={"split_min_flatness": 0.0}), surface=wall)
+    assert len(old) >= 2 and old[0].inlier_ratio < cfg.split_inlier_ratio
+    (p,) = fit_polygons(patch, viewpoint, cfg, surface=wall)
+    assert np.degrees(np.arccos(p.normal @ [-1.0, 0, 0])) < 1.0
+    assert p.inlier_ratio == 1.0 and p.plane_index == 0
+    assert p.length == pytest.approx(2 * radius * np.sin(half), abs=0.03) and p.width == pytest.approx(1.4, abs=0.03)
+    # Without the map it is still one polygon (the first RANSAC plane), not four.
+    assert len(fit_polygons(patch, viewpoint, cfg)) == 1
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-0.4, 0.4)).filter(lambda v: np.linalg.norm(v[:2]) > 0.3),
        st.floats(0.0, np.pi), st.floats(1.0, 5.0), st.floats(0.03, 0.3), st.integers(0, 10_000))

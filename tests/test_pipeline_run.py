@@ -181,7 +181,9 @@ def test_mapping_orients_a_vein_by_the_map_around_it_and_round_trips():
     (again,) = resumed.polygons()
     np.testing.assert_array_equal(again.normal, poly.normal)
     np.testing.assert_array_equal(again.corners, poly.corners)
-    # Without the map the vein's own plane is the horizontal plane of the arc.
-    bare = Mapping(load_config(None, [*DETERMINISTIC, "model.strip_max_elongation=0"]))
+    # Without the map the vein's own plane is the horizontal plane of the arc. (Both rules that
+    # read the map off: the strip rule, and the curved-patch rule, which would take the arc, 10 cm
+    # tall against its 0.47 m sagitta, for a thin patch and orient it by the map too.)
+    bare = Mapping(load_config(None, [*DETERMINISTIC, "model.strip_max_elongation=0", "model.split_min_flatness=0"]))
     bare.restore(mapping.state())
     assert np.degrees(np.arccos(abs(bare.polygons()[0].normal @ [-1.0, 0, 0]))) > 45

@@ -9,7 +9,7 @@ from explorer.model.polygon import (
     model_boxes,
     plane_basis,
 )
-from explorer.model.surface import elongation, surface_normal
+from explorer.model.surface import elongation, flatness, surface_normal
 
 __all__ = [
     "MergedBox",
@@ -20,6 +20,7 @@ __all__ = [
     "elongation",
     "fit_plane",
     "fit_polygons",
+    "flatness",
     "merge_group",
     "min_area_rectangle",
     "model_boxes",

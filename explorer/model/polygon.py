@@ -17,6 +17,14 @@ not one plane (a wall corner, a curved face): planes are taken off one after ano
 sequential RANSAC on the remaining points, up to `max_planes`, each kept while it has at least
 `min_points` inliers.
 
+Curved, not folded: a large deposit is split only if its points are also far from a slab
+(`flatness`, sqrt(lambda3 / lambda2), at least `split_min_flatness`). A patch on a gently curved
+wall is thin against its breadth (0.15-0.24 measured on GM-KUM), and sequential RANSAC cuts it
+into bands and parallel layers - on GM-KUM seed 1 two patches became four polygons each, the
+later ones with 2-10 % of the points spread over the whole patch and normals 30-60 degrees off;
+a deposit folded over a drift corner is not (0.7 at 90 degrees). Such a patch is oriented by
+the surface under it as a whole, like a small non-planar one (below).
+
 Surface-oriented deposits: a deposit whose points are elongated (sqrt(lambda2 / lambda1) below
 `strip_max_elongation`, a vein) is not given its own RANSAC plane, which is undetermined about
 the strip's axis; nor is a deposit whose first plane explains less than `split_inlier_ratio`
@@ -37,7 +45,7 @@ import numpy as np
 from explorer.config import ModelConfig
 from explorer.model.fragments import collinear_groups, merge_group
 from explorer.model.plane import PlaneFitError, fit_plane, orient_normal
-from explorer.model.surface import elongation, surface_normal
+from explorer.model.surface import elongation, flatness, surface_normal
 
 
 @dataclass
@@ -211,9 +219,11 @@ def fit_polygons(
     e1, e2 = first.e1, first.e2
     rel = p - first.centroid
     _, length, width = min_area_rectangle(np.stack([rel @ e1, rel @ e2], 1))
-    if length * width <= config.split_min_area_m2:
-        # Not one plane, yet too small to be several faces: a patch on a curved or rough wall,
-        # of which the plane caught one facet. The surface under it orients it as a whole.
+    if length * width <= config.split_min_area_m2 or flatness(p, weights) < config.split_min_flatness:
+        # Not one plane, yet too small to be several faces, or too thin to be folded over an
+        # edge (its points stay in a slab thin against its breadth): a patch on a curved or
+        # rough wall, of which the plane caught one facet and further planes would catch
+        # parallel layers and bands of it. The surface under it orients it as a whole.
         if around is not None:
             curved = _surface_polygon(p, viewpoint, around(), config, weights, confidence)
             if curved is not None:

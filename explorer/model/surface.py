@@ -31,6 +31,19 @@ def elongation(points: np.ndarray, weights: np.ndarray | None = None) -> tuple[f
     return float(np.sqrt(max(lam[1], 0.0) / max(lam[2], 1e-300))), vec[:, 2]
 
 
+def flatness(points: np.ndarray, weights: np.ndarray | None = None) -> float:
+    """sqrt(lambda3 / lambda2) of the point covariance: a deposit's thickness off its best plane
+    against its breadth. About 0 for a flat patch, 0.1-0.25 for a patch on a gently curved
+    wall (GM-KUM), 0.7 for a deposit folded 90 degrees over a corner (two equal faces); a
+    two-face fold of dihedral turn theta gives about 0.26 at 30 degrees, 0.37 at 45, 0.51 at 60.
+    points: (N >= 3, 3) metres."""
+    p = np.asarray(points, dtype=np.float64)
+    w = np.ones(p.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    rel = p - np.average(p, axis=0, weights=w)
+    lam = np.linalg.eigvalsh((w[:, None] * rel).T @ rel / w.sum())
+    return float(np.sqrt(max(lam[0], 0.0) / max(lam[1], 1e-300)))
+
+
 def _local_normals_mean(q: np.ndarray, s: np.ndarray, lists: list, viewpoint: np.ndarray, min_neighbours: int) -> np.ndarray | None:
     """Mean of the TLS normals of each query point's own neighbourhood, each towards the viewpoint."""
     counts = np.array([len(x) for x in lists], dtype=np.int64)
