@@ -151,6 +151,11 @@ class ModelConfig(StageConfig):
     merge_max_gap_m: float = Field(0.75, description="fragments joined to a strip when their gap along its axis is at most this; < 0 = never join")
     merge_max_offset_m: float = Field(0.2, ge=0.0, description="... and the fragment's centroid is within this of the strip's axis line")
     merge_max_angle_deg: float = Field(20.0, ge=0.0, le=90.0, description="... and, if the fragment is a strip too, the axes differ by at most this")
+    merge_max_piece_elongation: float = Field(
+        0.6, ge=0.0, le=1.0,
+        description="two groups whose union is a strip (gap, offset and angle as above, against the union's axis) join when each is elongated below this "
+        "(pieces of a wide GM-KUM vein 0.38-0.47; round patches have no axis); 0 = only the strip-and-fragment rule",
+    )
 
 
 class PlanConfig(StageConfig):

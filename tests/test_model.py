@@ -322,6 +322,35 @@ def test_collinear_fragments_of_one_vein_make_one_polygon():
     assert len(collinear_groups([a, b], cfg.model_copy(update={"merge_max_gap_m": -1.0}))) == 2
 
 
+def test_pieces_of_a_wide_vein_join_when_together_they_are_a_strip():
+    from explorer.model.fragments import collinear_groups
+
+    cfg = ModelConfig(ransac_backend="numpy")
+    wall = np.stack([g.ravel() for g in np.meshgrid(np.arange(-1, 6, 0.05), [0.0], np.arange(0, 2.5, 0.05))], axis=1)
+    # A vein 4.3 m long and 0.3 m wide seen as four pieces 0.85 m long, 0.3 m apart (GM-KUM seed
+    # 1: one vein, four boxes). Each piece is 0.3 / 0.85 (~0.35) elongated, not a strip, so the
+    # strip-and-fragment rule alone leaves four deposits; together they are a 0.07 strip.
+    pieces = [_box(k + 1, _strip(x, x + 0.85, width=0.3, z=1.0 + 0.02 * k)) for k, x in enumerate((0.0, 1.15, 2.3, 3.45))]
+    assert len(collinear_groups(pieces, cfg.model_copy(update={"merge_max_piece_elongation": 0.0}))) == 4
+    groups = collinear_groups(pieces, cfg)
+    assert [[b.box_id for b in g] for g in groups] == [[1, 2, 3, 4]]
+    (p,) = model_boxes(pieces, cfg, surface_of=lambda box: wall)
+    assert p.member_box_ids == (1, 2, 3, 4) and p.length == pytest.approx(4.28, abs=0.01)
+    assert np.degrees(np.arccos(p.normal @ [0, -1.0, 0])) < 1.0
+    # Not joined: two round patches on one line (no axis of their own), two pieces side by side
+    # (their union is no strip), a piece across the line, a piece beyond the gap, another class.
+    round_a, round_b = _box(1, _strip(0.0, 0.5, width=0.5)), _box(2, _strip(0.8, 1.3, width=0.5))
+    assert len(collinear_groups([round_a, round_b], cfg)) == 2
+    side = _box(2, _strip(0.0, 0.85, width=0.3, z=1.5))
+    assert len(collinear_groups([pieces[0], side], cfg)) == 2
+    across = _box(2, np.c_[np.full(200, 1.0), np.zeros(200), np.linspace(0.6, 1.4, 200)] + [[0.0, 0.0, 0.0]])
+    assert len(collinear_groups([pieces[0], _box(3, np.r_[across.points, across.points + [0.1, 0, 0]])], cfg)) == 2
+    far = _box(2, _strip(1.75, 2.6, width=0.3))
+    assert len(collinear_groups([pieces[0], far], cfg)) == 2
+    other = _box(2, pieces[1].points, label=1)
+    assert len(collinear_groups([pieces[0], other], cfg)) == 2
+
+
 @settings(max_examples=30, deadline=None)
 @given(st.permutations(range(6)), st.integers(0, 10_000))
 def test_fragment_groups_do_not_depend_on_box_order(order, seed):

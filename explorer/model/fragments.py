@@ -6,6 +6,15 @@ that lie on one line with a gap between them and never overlap, so each became a
 its own (on GM-KUM: two veins in two boxes each, precision 0.833 instead of 1). A fragment
 joins a strip when it lies on the strip's axis (lateral offset of its centroid), close to the
 strip's end (gap along the axis) and, if it is a strip itself, runs the same way (axis angle).
+
+A wide vein seen in pieces leaves fragments none of which is a strip (on GM-KUM seed 1 a vein
+4.2 m long and 0.3 m wide came as four boxes 0.8-1.0 m long, sqrt(lambda2/lambda1) 0.38-0.47),
+and the pieces of a curved vein have short, noisy axes of their own. So, after the rule above,
+two groups also join when *together* they are a strip: their union's elongation is below
+`strip_max_elongation`, the gap between them along the union's axis at most `merge_max_gap_m`,
+each centroid within `merge_max_offset_m` of that axis, and each group is itself elongated
+(below `merge_max_piece_elongation`) along it (within `merge_max_angle_deg`). A round blob has no
+axis of its own and joins only by the first rule; two round patches side by side are no strip.
 """
 
 from __future__ import annotations
@@ -96,10 +105,65 @@ def collinear_groups(boxes: Sequence, config: ModelConfig) -> list[list]:
             continue
         if _joins(a, shapes[i], b, shapes[j], config) or _joins(b, shapes[j], a, shapes[i], config):
             parent[max(find(i), find(j))] = min(find(i), find(j))
+    if config.merge_max_piece_elongation > 0:
+        _join_unions(boxes, parent, find, config)
     groups: dict[int, list] = {}
     for k, b in enumerate(boxes):
         groups.setdefault(find(k), []).append(b)
     return list(groups.values())
+
+
+def _union_joins(pa: np.ndarray, wa: np.ndarray, pb: np.ndarray, wb: np.ndarray, config: ModelConfig) -> bool:
+    """Groups a and b (points (N, 3), weights (N,)) together form one strip (module docstring)."""
+    ratio, axis = elongation(np.concatenate([pa, pb]), np.concatenate([wa, wb]))
+    if ratio >= config.strip_max_elongation:
+        return False
+    centre = np.average(np.concatenate([pa, pb]), axis=0, weights=np.concatenate([wa, wb]))
+    for p, w in ((pa, wa), (pb, wb)):
+        own, own_axis = elongation(p, w)
+        if own >= config.merge_max_piece_elongation:
+            return False
+        if np.degrees(np.arccos(min(abs(float(own_axis @ axis)), 1.0))) > config.merge_max_angle_deg:
+            return False
+        d = np.average(p, axis=0, weights=w) - centre
+        if np.linalg.norm(d - (d @ axis) * axis) > config.merge_max_offset_m:
+            return False
+    ta, tb = (pa - centre) @ axis, (pb - centre) @ axis
+    return max(tb.min() - ta.max(), ta.min() - tb.max(), 0.0) <= config.merge_max_gap_m
+
+
+def _join_unions(boxes: list, parent: list[int], find, config: ModelConfig) -> None:
+    """Join groups pairwise while some pair forms a strip together (`_union_joins`), in place on
+    the union-find `parent`. Groups are taken in the order of their smallest box id and the
+    closest candidate pair first, so the result does not depend on the order of `boxes`."""
+    pts = [np.asarray(b.points, dtype=np.float64) for b in boxes]
+    wts = [np.asarray(b.weights, dtype=np.float64) for b in boxes]
+    ids = [int(b.box_id) for b in boxes]
+    refused: set[tuple[tuple[int, ...], tuple[int, ...]]] = set()
+    while True:
+        roots = sorted({find(k) for k in range(len(boxes))}, key=lambda r: min(ids[k] for k in range(len(boxes)) if find(k) == r))
+        members = {r: [k for k in range(len(boxes)) if find(k) == r] for r in roots}
+        P = {r: np.concatenate([pts[k] for k in members[r]]) for r in roots}
+        W = {r: np.concatenate([wts[k] for k in members[r]]) for r in roots}
+        lo = {r: P[r].min(axis=0) for r in roots}
+        hi = {r: P[r].max(axis=0) for r in roots}
+        key = {r: tuple(sorted(ids[k] for k in members[r])) for r in roots}
+        candidates = []
+        for i, a in enumerate(roots):
+            for b in roots[i + 1 :]:
+                if boxes[a].label != boxes[b].label or (key[a], key[b]) in refused:
+                    continue
+                # Bounding boxes further apart than the gap cannot be within it along any axis.
+                sep = float(np.linalg.norm(np.maximum(0.0, np.maximum(lo[a] - hi[b], lo[b] - hi[a]))))
+                if sep <= config.merge_max_gap_m:
+                    candidates.append((sep, key[a], key[b], a, b))
+        for _, ka, kb, a, b in sorted(candidates):
+            if _union_joins(P[a], W[a], P[b], W[b], config):
+                parent[max(a, b)] = min(a, b)
+                break
+            refused.add((ka, kb))
+        else:
+            return
 
 
 def merge_group(group: Sequence):
