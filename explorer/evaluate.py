@@ -139,9 +139,11 @@ def match_deposits(pred: Sequence[Deposit], truth: Sequence[Deposit], gate_m: fl
         dist = np.linalg.norm(P[:, None] - G[None], axis=2)
         gates = np.array([max(gate_m, 0.5 * np.linalg.norm(truth[i].corners[2] - truth[i].corners[0])) for i in gi])
         allowed = dist <= gates[None, :]
-        # Forbidden pairs cost more than any allowed assignment could.
+        # Forbidden pairs cost more than any allowed assignment could, and all the same: were
+        # their distances added, the pairs forced onto a truth that no prediction reaches would
+        # steer which prediction matches a deposit (a far fragment taking it from a near one).
         big = 1.0 + dist[allowed].sum() if allowed.any() else 1.0
-        rows, cols = linear_sum_assignment(np.where(allowed, dist, big + dist))
+        rows, cols = linear_sum_assignment(np.where(allowed, dist, big))
         for r, c in zip(rows, cols, strict=True):
             if not allowed[r, c]:
                 continue

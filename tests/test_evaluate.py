@@ -96,6 +96,18 @@ def test_hungarian_prefers_the_globally_best_assignment():
     assert [(m.pred_index, m.gt_index) for m in ms] == [(0, 0), (1, 1)]
 
 
+def test_an_unreachable_truth_does_not_steer_the_matches():
+    # gt 0 has two candidates, a near piece (0.4 m) and a far one (1.0 m); gt 1, 8 m away, is
+    # within no prediction's gate. The square assignment must still give gt 0 its near piece:
+    # when forbidden pairs cost big + distance, the near piece is "cheaper" to send to gt 1
+    # (7.6 + 1.0 < 0.4 + 8.8) and the far piece took gt 0 (GM-KUM seed 2, deposit 9).
+    truth = [_dep(0, "iron", [0, 0, 0], length=3.0, width=0.4), _dep(1, "iron", [8.0, 0, 0], length=2.0, width=0.1)]
+    pred = [_dep(0, "iron", [0.4, 0, 0]), _dep(1, "iron", [-1.0, 0, 0])]
+    ms = match_deposits(pred, truth, gate_m=1.0)
+    assert [(m.pred_index, m.gt_index) for m in ms] == [(0, 0)]
+    assert ms[0].centroid_error_m == pytest.approx(0.4)
+
+
 def test_ground_truth_from_dict_and_errors():
     d = {"id": 7, "mineral": "iron", "centroid": [0, 0, 0], "normal": [0, 0, 2], "corners": _rect([0, 0, 0], [0, 0, 1]).tolist()}
     g = Deposit.from_dict(d)
