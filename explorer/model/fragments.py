@@ -141,8 +141,10 @@ def _join_unions(boxes: list, parent: list[int], find, config: ModelConfig) -> N
     ids = [int(b.box_id) for b in boxes]
     refused: set[tuple[tuple[int, ...], tuple[int, ...]]] = set()
     while True:
-        roots = sorted({find(k) for k in range(len(boxes))}, key=lambda r: min(ids[k] for k in range(len(boxes)) if find(k) == r))
-        members = {r: [k for k in range(len(boxes)) if find(k) == r] for r in roots}
+        members: dict[int, list[int]] = {}
+        for k in range(len(boxes)):
+            members.setdefault(find(k), []).append(k)
+        roots = sorted(members, key=lambda r: min(ids[k] for k in members[r]))
         P = {r: np.concatenate([pts[k] for k in members[r]]) for r in roots}
         W = {r: np.concatenate([wts[k] for k in members[r]]) for r in roots}
         lo = {r: P[r].min(axis=0) for r in roots}
