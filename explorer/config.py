@@ -126,6 +126,12 @@ class ModelConfig(StageConfig):
     split_inlier_ratio: float = Field(0.6, ge=0.0, le=1.0, description="below this a large deposit is split")
     split_min_area_m2: float = Field(1.0, ge=0.0, description="only deposits larger than this are split")
     max_planes: int = Field(4, ge=1, description="sequential RANSAC planes per deposit")
+    # A patch on a curved wall is not several faces: split only what is folded (docs/geometry.md).
+    split_min_flatness: float = Field(
+        0.35, ge=0.0, le=1.0,
+        description="only deposits whose sqrt(lambda3/lambda2) is at least this are split (a two-face fold: 0.26 at 30 deg, 0.37 at 45, 0.7 at 90; "
+        "patches on GM-KUM's curved walls 0.15-0.24); thinner ones are oriented by the surface under them; 0 = split by the inlier rule alone",
+    )
     ransac_backend: Literal["open3d", "numpy"] = Field(
         "open3d", description="open3d = segment_plane (multithreaded, not bit-reproducible); numpy = seeded, bit-reproducible"
     )
@@ -145,6 +151,11 @@ class ModelConfig(StageConfig):
     merge_max_gap_m: float = Field(0.75, description="fragments joined to a strip when their gap along its axis is at most this; < 0 = never join")
     merge_max_offset_m: float = Field(0.2, ge=0.0, description="... and the fragment's centroid is within this of the strip's axis line")
     merge_max_angle_deg: float = Field(20.0, ge=0.0, le=90.0, description="... and, if the fragment is a strip too, the axes differ by at most this")
+    merge_max_piece_elongation: float = Field(
+        0.6, ge=0.0, le=1.0,
+        description="two groups whose union is a strip (gap, offset and angle as above, against the union's axis) join when each is elongated below this "
+        "(pieces of a wide GM-KUM vein 0.38-0.47; round patches have no axis); 0 = only the strip-and-fragment rule",
+    )
 
 
 class PlanConfig(StageConfig):

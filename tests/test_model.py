@@ -231,6 +231,33 @@ def test_surface_normal_is_translation_invariant_and_needs_neighbours():
     assert ratio == pytest.approx(0.05, rel=0.05) and abs(axis[0]) > 0.999
 
 
+def test_large_patch_on_a_curved_wall_is_one_polygon_with_the_wall_normal():
+    # A 1.6 m x 1.4 m patch on a cylindrical wall of radius 2 m (+-23 degrees of arc, sagitta
+    # 0.16 m): no plane explains 60 % of it at 3 cm and it is over 1 m^2, so the inlier rule
+    # alone cuts it into bands and layers (GM-KUM seed 1: four polygons each for two patches,
+    # the later ones with a few per cent of the points spread over the whole patch). Its
+    # flatness is ~0.1, far below a fold's (0.7 for the corner above), so it is one polygon,
+    # oriented by the wall: by symmetry exactly -x, towards the sensor on the axis.
+    from explorer.model.surface import flatness
+
+    rng = np.random.default_rng(6)
+    radius, half = 2.0, 0.8 / 2.0
+    phi, z = (g.ravel() for g in np.meshgrid(np.linspace(-half, half, 80), np.linspace(0.5, 1.9, 70)))
+    patch = np.c_[radius * np.cos(phi), radius * np.sin(phi), z] + rng.normal(0, 0.004, (phi.size, 3))
+    wall = _cylinder_wall(radius, 2.5, 0.05, rng)
+    viewpoint = np.array([0.0, 0.0, 1.2])
+    cfg = ModelConfig(ransac_backend="numpy")
+    assert flatness(patch) < 0.15
+    old = fit_polygons(patch, viewpoint, cfg.model_copy(update={"split_min_flatness": 0.0}), surface=wall)
+    assert len(old) >= 2 and old[0].inlier_ratio < cfg.split_inlier_ratio
+    (p,) = fit_polygons(patch, viewpoint, cfg, surface=wall)
+    assert np.degrees(np.arccos(p.normal @ [-1.0, 0, 0])) < 1.0
+    assert p.inlier_ratio == 1.0 and p.plane_index == 0
+    assert p.length == pytest.approx(2 * radius * np.sin(half), abs=0.03) and p.width == pytest.approx(1.4, abs=0.03)
+    # Without the map it is still one polygon (the first RANSAC plane), not four.
+    assert len(fit_polygons(patch, viewpoint, cfg)) == 1
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-0.4, 0.4)).filter(lambda v: np.linalg.norm(v[:2]) > 0.3),
        st.floats(0.0, np.pi), st.floats(1.0, 5.0), st.floats(0.03, 0.3), st.integers(0, 10_000))
@@ -293,6 +320,35 @@ def test_collinear_fragments_of_one_vein_make_one_polygon():
     across = _box(4, np.c_[np.full(400, 2.2), np.zeros(400), np.linspace(0.0, 2.0, 400)])
     assert len(collinear_groups([a, across], cfg)) == 2
     assert len(collinear_groups([a, b], cfg.model_copy(update={"merge_max_gap_m": -1.0}))) == 2
+
+
+def test_pieces_of_a_wide_vein_join_when_together_they_are_a_strip():
+    from explorer.model.fragments import collinear_groups
+
+    cfg = ModelConfig(ransac_backend="numpy")
+    wall = np.stack([g.ravel() for g in np.meshgrid(np.arange(-1, 6, 0.05), [0.0], np.arange(0, 2.5, 0.05))], axis=1)
+    # A vein 4.3 m long and 0.3 m wide seen as four pieces 0.85 m long, 0.3 m apart (GM-KUM seed
+    # 1: one vein, four boxes). Each piece is 0.3 / 0.85 (~0.35) elongated, not a strip, so the
+    # strip-and-fragment rule alone leaves four deposits; together they are a 0.07 strip.
+    pieces = [_box(k + 1, _strip(x, x + 0.85, width=0.3, z=1.0 + 0.02 * k)) for k, x in enumerate((0.0, 1.15, 2.3, 3.45))]
+    assert len(collinear_groups(pieces, cfg.model_copy(update={"merge_max_piece_elongation": 0.0}))) == 4
+    groups = collinear_groups(pieces, cfg)
+    assert [[b.box_id for b in g] for g in groups] == [[1, 2, 3, 4]]
+    (p,) = model_boxes(pieces, cfg, surface_of=lambda box: wall)
+    assert p.member_box_ids == (1, 2, 3, 4) and p.length == pytest.approx(4.28, abs=0.01)
+    assert np.degrees(np.arccos(p.normal @ [0, -1.0, 0])) < 1.0
+    # Not joined: two round patches on one line (no axis of their own), two pieces side by side
+    # (their union is no strip), a piece across the line, a piece beyond the gap, another class.
+    round_a, round_b = _box(1, _strip(0.0, 0.5, width=0.5)), _box(2, _strip(0.8, 1.3, width=0.5))
+    assert len(collinear_groups([round_a, round_b], cfg)) == 2
+    side = _box(2, _strip(0.0, 0.85, width=0.3, z=1.5))
+    assert len(collinear_groups([pieces[0], side], cfg)) == 2
+    across = _box(2, np.c_[np.full(200, 1.0), np.zeros(200), np.linspace(0.6, 1.4, 200)] + [[0.0, 0.0, 0.0]])
+    assert len(collinear_groups([pieces[0], _box(3, np.r_[across.points, across.points + [0.1, 0, 0]])], cfg)) == 2
+    far = _box(2, _strip(1.75, 2.6, width=0.3))
+    assert len(collinear_groups([pieces[0], far], cfg)) == 2
+    other = _box(2, pieces[1].points, label=1)
+    assert len(collinear_groups([pieces[0], other], cfg)) == 2
 
 
 @settings(max_examples=30, deadline=None)
