@@ -1,5 +1,6 @@
-"""Geometry stages per frame: Locate, Track, Model on 65k- and 131k-point scans, and Track's
-association cost with 100 vs 10,000 boxes in the map (bar: ratio below 1.5).
+"""Geometry stages per frame: Locate, Track, Model on 65k- and 131k-point scans, Track's
+association cost with 100 vs 10,000 boxes in the map (bar: ratio below 1.5), and the cost per
+box of Model's fragment grouping (`collinear_groups`) with 250 vs 4,000 boxes in the map.
 
 Scans come from the analytic drift (`explorer.testing.drift`): exact ray casting of a 64- or
 128-ring LiDAR and a perfect 640x480 segmentation, so the cost measured is the stages' own.
@@ -17,7 +18,7 @@ import numpy as np
 
 from explorer.config import LocateConfig, ModelConfig, TrackConfig
 from explorer.locate import LidarProjector
-from explorer.model import model_boxes
+from explorer.model import collinear_groups, model_boxes
 from explorer.testing.drift import (
     T_CAMERA_LIDAR,
     DriftScene,
@@ -123,6 +124,33 @@ def association_costs(cls: type[DepositMap], reps: int, sizes: tuple[int, ...] =
     return [float(np.median(t)) for t in times]
 
 
+def _fragment_boxes(n: int, rng: np.random.Generator) -> list:
+    """n deposit boxes along a 1 m-per-box drift wall: half vein pieces (0.2-1.2 m long, some
+    collinear with a neighbour), half round patches, two classes."""
+    from types import SimpleNamespace
+
+    boxes = []
+    for i in range(n):
+        centre = np.array([rng.uniform(0, n), 0.0, rng.uniform(0, 3)])
+        length, width = (rng.uniform(0.2, 1.2), rng.uniform(0.05, 0.3)) if i % 2 else (rng.uniform(0.3, 1.0),) * 2
+        pts = centre + np.c_[rng.uniform(-length / 2, length / 2, 120), rng.normal(0, 0.01, 120), rng.uniform(-width / 2, width / 2, 120)]
+        boxes.append(SimpleNamespace(box_id=i, label=1 + i % 2, points=pts, weights=np.ones(120)))
+    return boxes
+
+
+def grouping_costs(reps: int, sizes: tuple[int, ...] = (250, 4000)) -> list[float]:
+    """Median CPU seconds per box of `collinear_groups` on maps of each size."""
+    config = ModelConfig()
+    maps = [_fragment_boxes(n, np.random.default_rng(3)) for n in sizes]
+    times: list[list[float]] = [[] for _ in sizes]
+    for _ in range(reps):
+        for k, boxes in enumerate(maps):
+            t0 = time.process_time()
+            collinear_groups(boxes, config)
+            times[k].append((time.process_time() - t0) / len(boxes))
+    return [float(np.median(t)) for t in times]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=8)
@@ -148,6 +176,11 @@ def main() -> None:
         small, large = association_costs(cls, reps)
         print(f"{name:>12} {reps:>5} {1e3 * small:>10.2f} {1e3 * large:>11.2f} {large / small:>7.2f}")
     print("bar: hash-grid ratio below 1.5")
+
+    small, large = grouping_costs(max(1, args.reps // 5))
+    print("\nModel's fragment grouping (collinear_groups), CPU time per box")
+    print(f"{'N=250 ms':>10} {'N=4000 ms':>10} {'ratio':>7}")
+    print(f"{1e3 * small:>10.3f} {1e3 * large:>10.3f} {large / small:>7.2f}")
 
 
 if __name__ == "__main__":

@@ -134,38 +134,61 @@ def _union_joins(pa: np.ndarray, wa: np.ndarray, pb: np.ndarray, wb: np.ndarray,
 
 def _join_unions(boxes: list, parent: list[int], find, config: ModelConfig) -> None:
     """Join groups pairwise while some pair forms a strip together (`_union_joins`), in place on
-    the union-find `parent`. Groups are taken in the order of their smallest box id and the
-    closest candidate pair first, so the result does not depend on the order of `boxes`."""
-    pts = [np.asarray(b.points, dtype=np.float64) for b in boxes]
-    wts = [np.asarray(b.weights, dtype=np.float64) for b in boxes]
-    ids = [int(b.box_id) for b in boxes]
-    refused: set[tuple[tuple[int, ...], tuple[int, ...]]] = set()
-    while True:
-        members: dict[int, list[int]] = {}
-        for k in range(len(boxes)):
-            members.setdefault(find(k), []).append(k)
-        roots = sorted(members, key=lambda r: min(ids[k] for k in members[r]))
-        P = {r: np.concatenate([pts[k] for k in members[r]]) for r in roots}
-        W = {r: np.concatenate([wts[k] for k in members[r]]) for r in roots}
-        lo = {r: P[r].min(axis=0) for r in roots}
-        hi = {r: P[r].max(axis=0) for r in roots}
-        key = {r: tuple(sorted(ids[k] for k in members[r])) for r in roots}
-        candidates = []
-        for i, a in enumerate(roots):
-            for b in roots[i + 1 :]:
-                if boxes[a].label != boxes[b].label or (key[a], key[b]) in refused:
-                    continue
-                # Bounding boxes further apart than the gap cannot be within it along any axis.
-                sep = float(np.linalg.norm(np.maximum(0.0, np.maximum(lo[a] - hi[b], lo[b] - hi[a]))))
-                if sep <= config.merge_max_gap_m:
-                    candidates.append((sep, key[a], key[b], a, b))
-        for _, ka, kb, a, b in sorted(candidates):
-            if _union_joins(P[a], W[a], P[b], W[b], config):
-                parent[max(a, b)] = min(a, b)
-                break
-            refused.add((ka, kb))
-        else:
-            return
+    the union-find `parent`. The candidate pairs (same label, bounding boxes at most the gap
+    apart) are tried closest first, ties by the groups' sorted box ids, so the result does not
+    depend on the order of `boxes`; a pair refused stays refused until one of its groups grows.
+    A heap holds the candidates and a join adds only the new group's pairs (one vectorised
+    bounding-box test against the others), not a rescan of every pair per join."""
+    import heapq
+
+    gap = config.merge_max_gap_m
+    n = len(boxes)
+    members: dict[int, list[int]] = {}
+    for k in range(n):
+        members.setdefault(find(k), []).append(k)
+    P = {r: np.concatenate([np.asarray(boxes[k].points, dtype=np.float64) for k in m]) for r, m in members.items()}
+    W = {r: np.concatenate([np.asarray(boxes[k].weights, dtype=np.float64) for k in m]) for r, m in members.items()}
+    key = {r: tuple(sorted(int(boxes[k].box_id) for k in m)) for r, m in members.items()}
+    # Bounding boxes and labels indexed by root (rows of non-roots unused).
+    lo, hi = np.zeros((n, 3)), np.zeros((n, 3))
+    for r in members:
+        lo[r], hi[r] = P[r].min(axis=0), P[r].max(axis=0)
+    label = np.array([int(b.label) for b in boxes])
+    alive = np.zeros(n, bool)
+    alive[list(members)] = True
+    heap: list[tuple[float, tuple[int, ...], tuple[int, ...], int, int]] = []
+
+    def push_pairs(a: int, others: np.ndarray) -> None:
+        """Candidates (a, b) for b in `others`: same label, boxes at most `gap` apart."""
+        others = others[(others != a) & (label[others] == label[a])]
+        sep = np.linalg.norm(np.maximum(0.0, np.maximum(lo[others] - hi[a], lo[a] - hi[others])), axis=1)
+        for b, d in zip(others[sep <= gap].tolist(), sep[sep <= gap].tolist(), strict=True):
+            first, second = (a, b) if key[a] < key[b] else (b, a)
+            heapq.heappush(heap, (d, key[first], key[second], first, second))
+
+    # First candidates through the groups' box centres: boxes at most `gap` apart have centres
+    # at most their half-diagonals plus the gap apart.
+    roots = np.flatnonzero(alive)
+    half = float(np.linalg.norm(hi[roots] - lo[roots], axis=1).max()) / 2
+    near: dict[int, list[int]] = {}
+    for i, j in cKDTree((lo[roots] + hi[roots]) / 2).query_pairs(2 * half + gap):
+        near.setdefault(int(roots[min(i, j)]), []).append(int(roots[max(i, j)]))
+    for a, others in near.items():
+        push_pairs(a, np.array(others))
+    while heap:
+        _, ka, kb, a, b = heapq.heappop(heap)
+        if key.get(a) != ka or key.get(b) != kb:
+            continue  # one of them has grown since: its new pairs are in the heap
+        if not _union_joins(P[a], W[a], P[b], W[b], config):
+            continue
+        keep, gone = min(a, b), max(a, b)
+        parent[gone] = keep
+        P[keep], W[keep] = np.concatenate([P[a], P[b]]), np.concatenate([W[a], W[b]])
+        key[keep] = tuple(sorted(key[a] + key[b]))
+        lo[keep], hi[keep] = np.minimum(lo[a], lo[b]), np.maximum(hi[a], hi[b])
+        del P[gone], W[gone], key[gone]
+        alive[gone] = False
+        push_pairs(keep, np.flatnonzero(alive))
 
 
 def merge_group(group: Sequence):
