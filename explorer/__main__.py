@@ -1,5 +1,5 @@
 """python -m explorer: the explorer command line."""
 
-from explorer.cli import app
+from explorer.cli import entry
 
-app()
+entry()

@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 
 from explorer import __version__
+from explorer.cli_errors import run_cli
 
 app = typer.Typer(
     add_completion=False,
@@ -119,10 +120,12 @@ def model_export(
 def _mission_config(config: Path | None, overrides: list[str] | None, extra: list[str]):
     from explorer.config import load_config
 
+    from explorer.cli_errors import one_line
+
     try:
         return load_config(config, [*(overrides or []), *extra])
     except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from exc
+        raise typer.BadParameter(one_line(exc)) from exc
 
 
 @app.command("run")
@@ -350,3 +353,8 @@ def demo(
     typer.echo("\nsteps: " + ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items()))
     typer.echo(f"outputs in {result.out}: summary.txt, summary.json, metrics.json, report/report.html (+ PNGs), mission.rrd, "
                "inspector/ (plan, map, received bundle), explorer_state/, logs/")
+
+
+def entry() -> None:
+    """The `explorer` console script: every failure a one-line error (explorer/cli_errors.py)."""
+    run_cli(app, "explorer")

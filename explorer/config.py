@@ -10,11 +10,12 @@ Configs load from YAML (`load_config`), take per-field overrides written as dott
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 
 class StageConfig(BaseModel):
@@ -176,6 +177,19 @@ class HandoverConfig(StageConfig):
     chunk_store: Path = Field(Path("chunks"), description="on-disk content-addressed chunk store")
 
 
+_ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.-]*):(\d{1,5})$")
+
+
+def check_endpoint(value: str) -> str:
+    """A Zenoh locator this project speaks: `tcp|udp|tls|quic/HOST:PORT` (IPv6 hosts in []),
+    port 1-65535. Raises ValueError naming the expected form."""
+    m = _ENDPOINT_RE.fullmatch(str(value))
+    if m is None or not 0 < int(m.group(3)) < 65536:
+        raise ValueError(f"endpoint {value!r} is not PROTOCOL/HOST:PORT with PROTOCOL tcp, udp, tls or quic and PORT 1-65535 "
+                         "(e.g. tcp/127.0.0.1:7447, tls/[::1]:7447)")
+    return str(value)
+
+
 class NodesConfig(StageConfig):
     """The Explorer's processes on Zenoh (explorer node ... / explorer serve)."""
 
@@ -208,6 +222,11 @@ class NodesConfig(StageConfig):
     explorer_identities: list[str] = Field(default_factory=lambda: ["explorer-1"], description="certificate common names that may publish bundles, serve chunks and run Explorer nodes")
     inspector_identities: list[str] = Field(default_factory=lambda: ["inspector-1"], description="certificate common names that may fetch the handover and put acks")
     signing_key: Path | None = Field(None, description="Ed25519 private key (PEM) the handover node signs every bundle with; Inspectors hold its public key")
+
+    @field_validator("endpoint")
+    @classmethod
+    def _endpoint_form(cls, value: str) -> str:
+        return check_endpoint(value)
 
     @model_validator(mode="after")
     def _security_consistent(self) -> NodesConfig:

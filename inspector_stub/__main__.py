@@ -1,5 +1,5 @@
 """python -m inspector_stub: the inspector command line."""
 
-from inspector_stub.cli import app
+from inspector_stub.cli import entry
 
-app()
+entry()

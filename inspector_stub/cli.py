@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from explorer.cli_errors import one_line, run_cli
 from inspector_stub import __version__
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Inspector robot stub: receive a handover, plan stand-off poses.")
@@ -55,6 +56,12 @@ def listen(
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     zenoh.init_log_from_env_or("error")  # RUST_LOG=zenoh_link_tls=warn shows refused handshakes
+    from explorer.config import check_endpoint
+
+    try:
+        check_endpoint(connect)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--connect") from exc
     given = [tls_ca, tls_cert, tls_key]
     if any(given) and not all(given):
         raise typer.BadParameter("give --tls-ca, --tls-cert and --tls-key together", param_hint="--tls-*")
@@ -68,6 +75,11 @@ def listen(
     try:
         cfg = load_config(config, [*(set_ or []), *([f"inspector.eta_m={eta!r}"] if eta is not None else [])]).inspector
     except ValueError as exc:  # pydantic's ValidationError included
-        raise typer.BadParameter(str(exc), param_hint="--config/--set/--eta") from exc
+        raise typer.BadParameter(one_line(exc), param_hint="--config/--set/--eta") from exc
     result = run_listen(connect, mission, out, inspector_id, cfg, stop_on_signals(), exit_after, index, tls=tls, trusted_keys=trusted, zenoh_config=zenoh_config)
     typer.echo(f"planned versions {result['planned_versions']}, fetched {result['fetched']} chunks -> {out}")
+
+
+def entry() -> None:
+    """The `inspector` console script: every failure a one-line error (explorer/cli_errors.py)."""
+    run_cli(app, "inspector")

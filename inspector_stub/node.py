@@ -91,6 +91,26 @@ def write_inspector_config(out: Path, config: InspectorConfig) -> Path:
     return path
 
 
+def _report_link(session, endpoint: str, stop: threading.Event, every_s: float = 0.5, remind_s: float = 30.0) -> None:
+    """Log when the Explorer's router comes and goes (the session retries on its own, silently),
+    and remind every `remind_s` while it is not there."""
+    connected, since = False, time.monotonic()
+    while not stop.wait(every_s):
+        try:
+            routers = list(session.info.routers_zid())
+        except Exception:  # noqa: BLE001 - the session is closing
+            return
+        if bool(routers) != connected:
+            connected, since = bool(routers), time.monotonic()
+            if connected:
+                log.info("connected to the Explorer's router at %s (%s)", endpoint, routers[0])
+            else:
+                log.warning("lost the Explorer's router at %s: waiting for it to come back", endpoint)
+        elif not connected and time.monotonic() - since >= remind_s:
+            since = time.monotonic()
+            log.warning("still waiting for the Explorer's router at %s (is `explorer serve` running there?)", endpoint)
+
+
 def listen(
     endpoint: str, mission: str, out: Path, inspector_id: str, config: InspectorConfig, stop: threading.Event,
     exit_after_version: int | None = None, inspector_index: int | None = None,
@@ -119,8 +139,10 @@ def listen(
             stop.set()
 
     keys = Keys(mission)
+    log.info("waiting for the Explorer's router at %s (mission %s, as %s)", endpoint, mission, inspector_id)
     with open_session(mode="peer", connect=[endpoint], tls=tls, base=zenoh_config,
                       extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+        threading.Thread(target=_report_link, args=(session, endpoint, stop), name="link-watch", daemon=True).start()
         receiver = InspectorReceiver(session, keys, store, inspector_id, on_complete, trusted_keys=trusted_keys)
 
         def serve_stats(query) -> None:  # like every Explorer node: counters on <id>/stats/inspector

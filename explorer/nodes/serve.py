@@ -7,9 +7,11 @@ from __future__ import annotations
 import json
 import logging
 import signal
+import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from explorer.config import MissionConfig
@@ -17,6 +19,8 @@ from explorer.nodes.common import session_kwargs
 from explorer.transport import Keys, open_session
 
 log = logging.getLogger(__name__)
+
+ROUTER_START_S = 60.0  # how long the handover node's router may take to come up before serve fails
 
 
 def _die_with_parent() -> None:
@@ -30,6 +34,58 @@ def _die_with_parent() -> None:
 
 def _spawn(cmd: list[str]) -> subprocess.Popen:
     return subprocess.Popen(cmd, preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+
+
+class ServeError(ConnectionError):
+    """The Explorer's processes cannot run here (endpoint taken, router never came up). The
+    message says what to do."""
+
+    hint = ""
+
+
+def _host_port(endpoint: str) -> tuple[str, str, int]:
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    return proto, host.strip("[]"), int(port)
+
+
+def check_endpoint_free(endpoint: str) -> None:
+    """Raise ServeError if something already listens on the router's endpoint (another serve,
+    another program): the handover node's router would fail and its clients wait forever."""
+    proto, host, port = _host_port(endpoint)
+    kind = socket.SOCK_DGRAM if proto in ("udp", "quic") else socket.SOCK_STREAM
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, kind) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a TIME_WAIT remnant is not "taken"
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            raise ServeError(f"cannot listen on {endpoint}: {exc.strerror or exc} (another `explorer serve`, or another "
+                             "program, holds the port): stop it or choose another --endpoint") from exc
+
+
+def wait_for_router(endpoint: str, router: subprocess.Popen, timeout_s: float, what: str = "the handover node",
+                    stopping: Callable[[], bool] = lambda: False, poll_s: float = 0.2) -> bool:
+    """Until the router accepts TCP on `endpoint` (tcp/ and tls/; other protocols are not
+    probed). Raises ServeError when `router` exits first or after `timeout_s`; returns False if
+    `stopping()` turned true meanwhile (Ctrl-C), True once it is up."""
+    proto, host, port = _host_port(endpoint)
+    if host in ("0.0.0.0", "::"):
+        host = "127.0.0.1" if host == "0.0.0.0" else "::1"
+    deadline = time.monotonic() + timeout_s
+    while not stopping():
+        if router.poll() is not None:
+            raise ServeError(f"{what} exited with {router.returncode} before its router on {endpoint} came up (see its log above)")
+        if proto not in ("tcp", "tls"):
+            return True
+        try:
+            with socket.create_connection((host, port), timeout=1.0):
+                return True
+        except OSError:
+            if time.monotonic() > deadline:
+                raise ServeError(f"no router on {endpoint} after {timeout_s:.0f} s: {what} is still starting or stuck") from None
+            time.sleep(poll_s)
+    return False
 
 
 def _stats(session, keys: Keys, robot: str, node: str) -> dict | None:
@@ -72,8 +128,14 @@ def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | No
         cmds["handover"] = _node_cmd("handover", config_file, overrides, cfg)
         cmds["map"] = _node_cmd("map", config_file, overrides, cfg)
         cmds["perceive"] = _node_cmd("perceive", config_file, overrides, cfg, "--input", str(bag), "--rate", str(rate))
+        check_endpoint_free(cfg.nodes.endpoint)
         procs["handover"] = _spawn(cmds["handover"])
-        with open_session(mode="client", **session_kwargs(cfg, "client"), extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+        if not wait_for_router(cfg.nodes.endpoint, procs["handover"], ROUTER_START_S, stopping=lambda: stopping["now"]):
+            return 130
+        # Bounded: a router that vanishes right now fails serve instead of hanging it (SIGINT
+        # cannot interrupt a session that blocks in Zenoh's open).
+        with open_session(mode="client", **session_kwargs(cfg, "client"),
+                          extra_json5={"connect/exit_on_failure": True, "connect/timeout_ms": int(ROUTER_START_S * 1000)}) as session:
             procs["map"] = _spawn(cmds["map"])
             procs["perceive"] = _spawn(cmds["perceive"])
             deadline = time.monotonic() + timeout_s
