@@ -118,9 +118,8 @@ def model_export(
 
 
 def _mission_config(config: Path | None, overrides: list[str] | None, extra: list[str]):
-    from explorer.config import load_config
-
     from explorer.cli_errors import one_line
+    from explorer.config import load_config
 
     try:
         return load_config(config, [*(overrides or []), *extra])
