@@ -51,8 +51,8 @@ def test_one_distribution_three_packages_two_scripts_and_the_extras():
         "schema*",
     ]
     assert PROJECT["scripts"] == {
-        "explorer": "explorer.cli:app",
-        "inspector": "inspector_stub.cli:app",
+        "explorer": "explorer.cli:entry",
+        "inspector": "inspector_stub.cli:entry",
     }
     card = {
         "eclipse-zenoh",
