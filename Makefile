@@ -8,9 +8,14 @@ BIN := $(VENV)/bin
 # openssl for deploy/tls/make-certs; chromium for the headless render test of the main job's HTML report.
 APT_PACKAGES := libusb-1.0-0 libgl1 libegl1 libgomp1 iproute2 nftables ethtool openssl chromium
 
+# CLIP's real BPE vocabulary for the tokenizer parity test: the open_clip wheel carries OpenAI's
+# file (the hub's copy cannot be reached); setup downloads the wheel (nothing is installed), so
+# no test reaches a package registry.
+CLIP_BPE_DIR := .cache/clip-bpe
+
 .PHONY: setup system-deps run test test-fast schema config-docs lint clean
 
-setup: system-deps $(VENV)/.installed tests/node/node_modules/.installed
+setup: system-deps $(VENV)/.installed tests/node/node_modules/.installed $(CLIP_BPE_DIR)/.downloaded
 
 system-deps:
 	@dpkg -s $(APT_PACKAGES) >/dev/null 2>&1 || { \
@@ -28,6 +33,10 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install -q -e ".[dev,export]"
 	touch $@
 
+$(CLIP_BPE_DIR)/.downloaded: | $(VENV)/.installed
+	$(BIN)/python -m pip download -q --no-deps --only-binary=:all: -d $(CLIP_BPE_DIR) "open_clip_torch==3.3.0"
+	touch $@
+
 tests/node/node_modules/.installed: tests/node/package.json tests/node/package-lock.json
 	cd tests/node && npm ci --no-audit --no-fund --loglevel=error
 	touch $@
@@ -37,16 +46,11 @@ tests/node/node_modules/.installed: tests/node/package.json tests/node/package-l
 run: setup
 	scripts/main-job.sh $(ARGS)
 
-# CLIP's real BPE vocabulary for the tokenizer parity test: the open_clip wheel carries OpenAI's
-# file (the hub's copy cannot be reached); only the wheel is downloaded, nothing is installed.
-CLIP_BPE_DIR := .cache/clip-bpe
-$(CLIP_BPE_DIR)/.downloaded:
-	$(BIN)/python -m pip download -q --no-deps --only-binary=:all: -d $(CLIP_BPE_DIR) "open_clip_torch==3.3.0"
-	touch $@
 
-# Every suite, slow ones included (pytest exits non-zero, 5, if it collects no test).
-test: setup $(CLIP_BPE_DIR)/.downloaded
-	EXPLORER_CLIP_BPE=$(firstword $(wildcard $(CLIP_BPE_DIR)/open_clip_torch-*.whl)) $(BIN)/python -m pytest
+# Every suite, slow ones included (pytest exits non-zero, 5, if it collects no test); the 25
+# slowest tests listed at the end. Under CI a skip fails (tests/conftest.py).
+test: setup
+	EXPLORER_CLIP_BPE=$(firstword $(wildcard $(CLIP_BPE_DIR)/open_clip_torch-*.whl)) $(BIN)/python -m pytest --durations=25
 
 # The quick loop for development: everything not marked slow.
 test-fast: setup

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 from mission import INSPECTOR, MISSION, ROBOT, Mission
 from ports import free_port
@@ -22,6 +23,9 @@ from explorer.run import config_digest, load_checkpoint
 from schema import codec
 from schema.generate import golden_messages
 from schema.messages import MapCloud
+
+# Separate processes over Zenoh for a whole mission: minutes on 2 cores.
+pytestmark = pytest.mark.slow
 
 CONFIG = load_config(None, ["model.ransac_backend=numpy", "track.checkpoint_every_frames=5", "nodes.publish_every_frames=10", "nodes.idle_flush_s=1.5"])
 

@@ -29,6 +29,9 @@ from inspector_stub.receiver import VersionRecord
 from schema import codec
 from schema.messages import HandoverBundle, StandoffPlan
 
+# Separate processes over Zenoh for a whole mission: minutes on 2 cores.
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).parents[1]
 # Every process starts from the committed two-machine configurations (deploy/zenoh/).
 EXPLORER_ZENOH = f"nodes.zenoh_config={ROOT / 'deploy' / 'zenoh' / 'explorer.json5'}"

@@ -131,6 +131,7 @@ def _ci_commands() -> list[str]:
         and not line.startswith("#")
         and not line.startswith("set -")
         and not line.startswith("cd ")
+        and line != "export CI=true"  # the CI machine sets it too; skips then fail (tests/conftest.py)
     ]
 
 
@@ -166,9 +167,11 @@ def _fake_checkout(tmp_path: Path, test_source: str | None) -> Path:
     python.chmod(0o755)
     (root / "tests" / "node" / "node_modules").mkdir()
     later = (root / "pyproject.toml").stat().st_mtime + 60  # markers newer than what they depend on
+    (root / ".cache" / "clip-bpe").mkdir(parents=True)
     for marker in (
         root / ".venv" / ".installed",
         root / "tests" / "node" / "node_modules" / ".installed",
+        root / ".cache" / "clip-bpe" / ".downloaded",
     ):
         marker.touch()
         os.utime(marker, (later, later))

@@ -23,6 +23,9 @@ from explorer.datasets.ros_live import LiveRosFrames
 from explorer.datasets.rosbag import RosbagDataset
 from explorer.transport import Keys, open_session
 
+# Separate processes over Zenoh for a whole mission: minutes on 2 cores.
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).parents[1]
 ROLE_OF_TOPIC = {"/camera/camera_info": "camera_info", "/tf_static": "tf_static", "/odom": "odom", "/camera/image_raw": "image",
                  "/lidar/points": "cloud", "/ground_truth/labels": "labels"}
