@@ -190,6 +190,20 @@ def check_endpoint(value: str) -> str:
     return str(value)
 
 
+class PerceiveConfig(StageConfig):
+    """Perceive online (live input, or a replay at nodes.replay_rate > 0): which frames are
+    segmented and how much input may wait (explorer/keyframes.py, docs/live.md)."""
+
+    policy: Literal["auto", "live", "every_frame"] = Field(
+        "auto", description="live: the keyframe policy below; every_frame: segment every frame in order (offline, deterministic); "
+        "auto: live for live input and for a replay at nodes.replay_rate > 0, every_frame at rate 0")
+    keyframe_distance_m: float = Field(0.3, ge=0.0, description="a frame is a keyframe once the LiDAR moved this far since the last one ...")
+    keyframe_rotation_deg: float = Field(10.0, ge=0.0, description="... or turned this much ...")
+    keyframe_max_interval_s: float = Field(1.0, ge=0.0, description="... or this much sensor time passed")
+    input_buffer_frames: int = Field(20, ge=1, description="paired frames that may wait for perceive (oldest dropped and counted beyond): "
+                                     "bounds memory (~2 MB a frame) and latency whatever the segmenter's speed")
+
+
 class NodesConfig(StageConfig):
     """The Explorer's processes on Zenoh (explorer node ... / explorer serve)."""
 
@@ -268,6 +282,7 @@ class MissionConfig(StageConfig):
     plan: PlanConfig = Field(default_factory=PlanConfig)
     handover: HandoverConfig = Field(default_factory=HandoverConfig)
     nodes: NodesConfig = Field(default_factory=NodesConfig)
+    perceive: PerceiveConfig = Field(default_factory=PerceiveConfig)
     inspector: InspectorConfig = Field(default_factory=InspectorConfig)
 
 

@@ -177,6 +177,22 @@ class Perception:
         samples = self._sample_confidence(frame, projector, points, cloud, kept, index)
         return PerceivedScan(index, frame.cloud.stamp_ns, np.asarray(frame.T_world_lidar, np.float64), full, in_image, samples, t)
 
+    def geometry_only(self, frame: SensorFrame, index: int) -> PerceivedScan:
+        """A frame that is not segmented (online, between keyframes): the scan's points for the
+        geometry map, with no semantics (L = S = 0, c = 0, in_image False), no See, no Locate.
+        Raises PipelineError for a frame the map cannot use (no pose, broken points)."""
+        if frame.T_world_lidar is None:
+            raise PipelineError(f"frame {index}: no odometry pose at the scan's stamp")
+        check_transform(frame.T_world_lidar, f"frame {index}: T_world_lidar")
+        points = np.asarray(frame.cloud.points, dtype=np.float32)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise PipelineError(f"frame {index}: LiDAR points must be (N, 3), got {points.shape}")
+        points = points[np.all(np.isfinite(points), axis=1)]
+        cloud = np.zeros(len(points), dtype=AUGMENTED_CLOUD_DTYPE)
+        cloud["x"], cloud["y"], cloud["z"] = points[:, 0], points[:, 1], points[:, 2]
+        return PerceivedScan(index, frame.cloud.stamp_ns, np.asarray(frame.T_world_lidar, np.float64), cloud,
+                             np.zeros(len(points), bool), np.zeros((0, 2)), {})
+
     def _sample_confidence(self, frame, projector, points, cloud, kept, index) -> np.ndarray:
         """Fig. 5a data: c of a subsample of projected points and whether the point is truly
         mineral (ground-truth label image when the recording has one, else the label L)."""

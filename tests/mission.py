@@ -24,7 +24,7 @@ MISSION = "m-test"
 ROBOT = "explorer-1"
 INSPECTOR = "inspector-1"
 # Deterministic Model (numpy RANSAC) so two missions over the same scans give the same bundle.
-OVERRIDES = ["model.ransac_backend=numpy", "track.checkpoint_every_frames=5", "nodes.publish_every_frames=10", "nodes.idle_flush_s=1.5"]
+OVERRIDES = ["model.ransac_backend=numpy", "perceive.policy=every_frame", "track.checkpoint_every_frames=5", "nodes.publish_every_frames=10", "nodes.idle_flush_s=1.5"]
 
 
 @dataclass

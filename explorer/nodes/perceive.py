@@ -20,6 +20,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from explorer.config import MissionConfig
+from explorer.keyframes import NOT_KEYFRAME, OVERFLOW, STALE, KeyframePolicy, LatencyWindow
 from explorer.nodes.common import node_session, wait_for_node
 from explorer.pipeline import PerceivedScan, Perception, PipelineError
 from explorer.transport import NodeStats
@@ -65,7 +66,9 @@ def _live_frames(config: MissionConfig, session, keys, stats: NodeStats, stop: t
 
     from explorer.datasets.ros_live import LiveRosFrames
 
-    inbox: queue.Queue = queue.Queue(maxsize=1000)
+    # Raw messages wait here only until the reader thread pairs them (cheap); the frames wait in
+    # perceive's bounded FrameBuffer, so this stays short.
+    inbox: queue.Queue = queue.Queue(maxsize=200)
     live = LiveRosFrames(slop_ns=int(config.locate.sync_slop_s * 1e9))
     subscribers = []
     for role, key in config.nodes.ros_keys.items():
@@ -176,8 +179,85 @@ def _linger_until_mapped(session, keys, robot: str, last_seq: int, last_stamp_ns
     log.warning("the map node had not seen scan %d after %.0f s; its cache goes with this process", last_seq, timeout_s)
 
 
+class FrameBuffer:
+    """The newest input frames, at most `size`: a reader thread appends (arrival wall time ns,
+    frame); the node takes the oldest. When full the oldest is dropped and counted, so memory
+    is bounded whatever the segmenter's speed."""
+
+    def __init__(self, size: int, stats: NodeStats):
+        self._frames: deque = deque()
+        self._size = max(1, size)
+        self._stats = stats
+        self._cond = threading.Condition()
+        self.closed = False
+
+    def put(self, item) -> None:
+        with self._cond:
+            if len(self._frames) >= self._size:
+                self._frames.popleft()
+                self._stats.count_error(f"frames_{OVERFLOW}")
+            self._frames.append(item)
+            self._cond.notify()
+
+    def close(self) -> None:
+        with self._cond:
+            self.closed = True
+            self._cond.notify_all()
+
+    def get(self, stop: threading.Event, timeout_s: float = 0.2):
+        """The oldest waiting frame and whether a newer one waits behind it; None at the end."""
+        with self._cond:
+            while not self._frames:
+                if self.closed or stop.is_set():
+                    return None
+                self._cond.wait(timeout_s)
+            item = self._frames.popleft()
+            return item, bool(self._frames)
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._frames)
+
+
+def _read_into(frames, buffer: FrameBuffer, stats: NodeStats) -> None:
+    """The reader thread: every frame the input yields, stamped with its arrival (wall clock)."""
+    try:
+        for frame in frames:
+            buffer.put((time.time_ns(), frame))
+    except Exception as exc:  # noqa: BLE001 - a broken input ends the input, counted and logged
+        stats.count_error(f"input_{type(exc).__name__}")
+        log.exception("input failed: %s", exc)
+    finally:
+        buffer.close()
+
+
+def _online_frames(frames, config: MissionConfig, stats: NodeStats, stop: threading.Event, counts: dict):
+    """(arrival ns, frame, segment?) in order under the live policy (explorer/keyframes.py):
+    a reader thread buffers the input, a frame is segmented only if it is a keyframe and the
+    freshest one waiting; the others go on as geometry only, counted by reason."""
+    live = config.perceive
+    policy = KeyframePolicy(live.keyframe_distance_m, live.keyframe_rotation_deg, live.keyframe_max_interval_s)
+    buffer = FrameBuffer(live.input_buffer_frames, stats)
+    reader = threading.Thread(target=_read_into, args=(frames, buffer, stats), name="perceive-input", daemon=True)
+    reader.start()
+    counts["buffer"] = buffer
+    while (got := buffer.get(stop)) is not None:
+        (arrived_ns, frame), behind = got
+        stamp, pose = frame.cloud.stamp_ns, frame.T_world_lidar
+        keyframe = pose is not None and policy.qualifies(stamp, pose)
+        if keyframe and not behind:
+            policy.take(stamp, pose)
+            yield arrived_ns, frame, True
+            continue
+        counts[STALE if keyframe else NOT_KEYFRAME] += 1
+        yield arrived_ns, frame, False
+
+
 def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.Event, wait_s: float = 60.0, truth: Path | None = None) -> NodeStats:
-    """Replay `bag_input`, or with None consume live ROS 2 messages from Zenoh until stopped."""
+    """Replay `bag_input`, or with None consume live ROS 2 messages from Zenoh until stopped.
+
+    Live input, and a replay at `nodes.replay_rate` > 0, run under the live policy (bounded
+    input buffer, keyframes segmented, every scan sent); a replay at rate 0 segments every frame."""
     import zenoh
 
     from explorer.run import make_segmenter, resolve_input
@@ -191,37 +271,59 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
     # the node's own log says what made the confidences: an oracle run must not pass for CLIPSeg's
     log.info("segmenter: %s", perception.segmenter_description)
     robot = config.robot_id
-    with node_session(config, "perceive", "client", stats) as (session, keys):
+    policy = config.perceive.policy
+    online = policy == "live" or (policy == "auto" and (bag is None or config.nodes.replay_rate > 0))
+    counts: dict = {"segmented": 0, "geometry_only": 0, NOT_KEYFRAME: 0, STALE: 0}
+    latency = LatencyWindow()  # arrival at perceive -> scan put, seconds
+
+    def extra() -> dict:
+        buffer = counts.get("buffer")
+        return {"policy": "live" if online else "every_frame", "segmented": counts["segmented"], "geometry_only": counts["geometry_only"],
+                "not_segmented": {NOT_KEYFRAME: counts[NOT_KEYFRAME], STALE: counts[STALE]},
+                "dropped": {OVERFLOW: stats.as_dict()["errors"].get(f"frames_{OVERFLOW}", 0)},
+                "buffered": len(buffer) if buffer is not None else 0, "latency_to_put": latency.as_dict()}
+
+    with node_session(config, "perceive", "client", stats, extra) as (session, keys):
         if not wait_for_node(session, keys, robot, "map", wait_s, stop):
             raise RuntimeError(f"no map node for {robot} after {wait_s:.0f} s")
         block = zenoh.CongestionControl.BLOCK  # on the robot itself a scan is never dropped for speed
         cloud_pub, odom_pub = (_scan_publisher(session, key, config.nodes.scan_cache_frames, block) for key in (keys.cloud(robot), keys.odometry(robot)))
-        frames = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
+        source = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
+        if online:
+            frames = _online_frames(source, config, stats, stop, counts)
+        else:
+            frames = ((time.time_ns(), frame, True) for frame in source)
         last_sent, last_stamp = -1, -1
         repeat_odom = min(config.nodes.scan_cache_frames, 60)
         archive = ScanArchive(config.nodes.scan_cache_frames)
         archive_queryable = session.declare_queryable(keys.scan_archive(robot), archive.answer) if config.nodes.scan_cache_frames > 0 else None
-        for index, frame in enumerate(frames):
+        index = 0  # perceive's seq: only frames sent are numbered, so a dropped one is no gap
+        for arrived_ns, frame, segment in frames:
             if stop.is_set():
                 break
             try:
-                scan = perception.perceive(frame, index)
+                scan = perception.perceive(frame, index) if segment else perception.geometry_only(frame, index)
             except (PipelineError, ValueError) as exc:
                 stats.count_error(type(exc).__name__)
                 log.warning("frame %d skipped: %s", index, exc)
                 continue
+            counts["segmented" if segment else "geometry_only"] += 1
             cloud, odom = scan_messages(scan, perception.prompts, perception.segmenter_description)
             blobs = []
             for pub, message in ((odom_pub, odom), (cloud_pub, cloud)):
-                blob = codec.encode(message, mission_id=config.mission_id, sender=robot, seq=index, stamp_ns=time.time_ns())
+                # The envelope's stamp is the frame's arrival here (wall clock), so the map node
+                # measures sensor-to-map latency across the queueing, segmentation and link.
+                blob = codec.encode(message, mission_id=config.mission_id, sender=robot, seq=index, stamp_ns=arrived_ns)
                 pub.put(blob)
                 stats.count_out(len(blob))
                 blobs.append(blob)
+            latency.add((time.time_ns() - arrived_ns) * 1e-9)
             archive.add(index, *blobs)
             last_sent, last_stamp = index, scan.stamp_ns
             if index % ODOM_REPEAT_EVERY == 0:
                 _repeat_odometry(session, keys.odometry(robot), archive, repeat_odom)
-        log.info("input %s done: %d frames sent", bag or "live", stats.sent // 2)
+            index += 1
+        log.info("input %s done: %d frames sent (%d segmented, %d geometry only)", bag or "live", index, counts["segmented"], counts["geometry_only"])
         time.sleep(0.5)  # let the last samples leave before the session closes
         if last_sent >= 0 and config.nodes.scan_cache_frames > 0:
             _repeat_odometry(session, keys.odometry(robot), archive, repeat_odom)
