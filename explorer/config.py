@@ -229,11 +229,38 @@ class NodesConfig(StageConfig):
         return TlsFiles(self.tls_root_ca, self.tls_certificate, self.tls_private_key)
 
 
+_ROS_NAME = r"^[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$"  # a relative ROS 2 topic name or namespace
+
+
+class Ros2OutputConfig(StageConfig):
+    """The Inspector's ROS 2 outputs (docs/ros2.md): CDR messages on Zenoh keys named the way
+    zenoh-bridge-ros2dds maps a topic (`<namespace>/<topic>` = ROS 2 topic `/<namespace>/<topic>`),
+    latched, from a Zenoh session of their own (never the handover link)."""
+
+    enabled: bool = Field(True, description="publish the plan, markers and map after each completed bundle version")
+    connect: list[str] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"],
+        description="endpoints the outputs' session connects to (retried until they answer): by default a zenoh-bridge-ros2dds started "
+        "with its default listener on this machine",
+    )
+    listen: list[str] = Field(default_factory=list, description="endpoints it listens on instead or as well: a bridge or client started with -e connects here")
+    namespace: str = Field("inspector", pattern=f"^$|{_ROS_NAME}", description="ROS 2 namespace of every topic (no leading slash; empty: none)")
+    frame_id: str = Field("map", min_length=1, description="header frame_id of every message: the Explorer's world frame the plan and map are in")
+    poses_topic: str = Field("standoff_poses", pattern=_ROS_NAME, description="geometry_msgs/msg/PoseArray: the stand-off poses in visit order")
+    path_topic: str = Field("standoff_path", pattern=_ROS_NAME, description="nav_msgs/msg/Path: the same poses as a path in visit order")
+    markers_topic: str = Field("deposit_markers", pattern=_ROS_NAME, description="visualization_msgs/msg/MarkerArray: outline, normal arrow and label per planned polygon")
+    map_topic: str = Field("map_cloud", pattern=_ROS_NAME, description="sensor_msgs/msg/PointCloud2: the received map (x, y, z float32)")
+    normal_arrow_m: float = Field(0.5, gt=0.0, description="length of each polygon's normal arrow marker, metres")
+    outline_width_m: float = Field(0.03, gt=0.0, description="line width of the polygon outlines, metres")
+    label_height_m: float = Field(0.25, gt=0.0, description="text height of the deposit labels, metres")
+
+
 class InspectorConfig(StageConfig):
     """Inspector: stand-off and coverage poses."""
 
     eta_m: float = Field(1.0, gt=0.0, description="payload stand-off distance along the polygon normal")
     footprint_m: float = Field(0.5, gt=0.0, description="payload footprint side at the stand-off; viewpoint spacing")
+    ros2: Ros2OutputConfig = Field(default_factory=Ros2OutputConfig, description="ROS 2 outputs on Zenoh (docs/ros2.md)")
 
 
 class MissionConfig(StageConfig):

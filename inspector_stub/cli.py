@@ -71,3 +71,24 @@ def listen(
         raise typer.BadParameter(str(exc), param_hint="--config/--set/--eta") from exc
     result = run_listen(connect, mission, out, inspector_id, cfg, stop_on_signals(), exit_after, index, tls=tls, trusted_keys=trusted, zenoh_config=zenoh_config)
     typer.echo(f"planned versions {result['planned_versions']}, fetched {result['fetched']} chunks -> {out}")
+
+
+@app.command("export")
+def export(
+    from_: Annotated[Path, typer.Option("--from", help="an `inspector listen` output folder (plan.json, bundle.json, map.pcd, config.yaml)",
+                                        exists=True, file_okay=False)],
+    ros2_bag: Annotated[Path, typer.Option("--ros2-bag", help="rosbag2 folder to create (MCAP storage): poses, path, markers and map, latched")],
+    set_: Annotated[list[str] | None, typer.Option("--set", help="override one output setting: inspector.ros2.field=value (repeatable)")] = None,
+) -> None:
+    """Write the folder's plan, polygon markers and map as an MCAP rosbag2 (Foxglove, `ros2 bag play`; docs/ros2.md)."""
+    from inspector_stub.ros2_io import export_bag
+
+    if ros2_bag.exists():
+        raise typer.BadParameter(f"{ros2_bag} exists already: the bag is written to a new folder", param_hint="--ros2-bag")
+    try:
+        summary = export_bag(from_, ros2_bag, set_)
+    except (FileNotFoundError, ValueError) as exc:  # pydantic's ValidationError included
+        raise typer.BadParameter(str(exc), param_hint="--from/--set") from exc
+    for topic, msgtype in summary["topics"].items():
+        typer.echo(f"{topic}  {msgtype}")
+    typer.echo(f"bundle v{summary['bundle_version']}: {summary['targets']} targets, {summary['map_points']} map points -> {summary['mcap']}")

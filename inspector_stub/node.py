@@ -3,7 +3,9 @@
 For every complete bundle version: the map is assembled from its verified tiles into
 OUT/map.pcd, each polygon gets its stand-off pose v = c + eta * n (heading -n) and coverage
 viewpoints, and the plan is written as OUT/plan.msgpack (`StandoffPlan`) and OUT/plan.json,
-with the Inspector config it was made with in OUT/config.yaml. OUT/versions.json lists, per
+with the Inspector config it was made with in OUT/config.yaml; with `inspector.ros2.enabled`
+the plan, the planned polygons and the map also go out as latched ROS 2 messages on Zenoh
+(inspector_stub/ros2_io.py, docs/ros2.md). OUT/versions.json lists, per
 version this process completed, the tiles it names, the chunks that crossed the link for it and
 the hashes that were already held (`VersionRecord`), so what a new version cost can be checked.
 Chunks persist in OUT/chunks, so a restarted Inspector fetches only what it lacks.
@@ -105,12 +107,28 @@ def listen(
     write_inspector_config(out, config)
     write_versions(out, [])  # not a previous process's list
     planned: list[int] = []
+    ros2 = None
+    if config.ros2.enabled:
+        from inspector_stub.ros2_io import Ros2Publisher
+
+        ros2 = Ros2Publisher(config.ros2)
+
+    def publish_ros2(bundle: HandoverBundle, plan: StandoffPlan, points: np.ndarray) -> None:
+        from inspector_stub.ros2_out import plan_messages
+
+        try:
+            ros2.publish(plan_messages(plan, bundle.polygons, points, config.ros2, bundle.created_ns))
+        except Exception as exc:  # an output that fails must not stop the planning: counted, logged
+            receiver.stats.count_error(f"ros2_{type(exc).__name__}")
+            log.warning("ROS 2 outputs of v%d not published: %s", bundle.bundle_version, exc)
 
     def on_complete(bundle: HandoverBundle) -> None:
         points = assemble_map(bundle, store)
         plan = plan_bundle(bundle, inspector_id, config, inspector_index)
         write_plan(out, bundle, plan, points)
         write_versions(out, receiver.versions)
+        if ros2 is not None:
+            publish_ros2(bundle, plan, points)
         planned.append(bundle.bundle_version)
         done = receiver.versions[-1]
         log.info("bundle v%d planned: %d targets, map %d points, %d tiles (%d chunks fetched for it, %d already held) -> %s",
@@ -125,7 +143,8 @@ def listen(
 
         def serve_stats(query) -> None:  # like every Explorer node: counters on <id>/stats/inspector
             query.reply(keys.stats(inspector_id, "inspector"), json.dumps(
-                {**receiver.stats.as_dict(), "fetched": receiver.fetched, "completed_version": receiver.completed_version, "planned_versions": planned}))
+                {**receiver.stats.as_dict(), "fetched": receiver.fetched, "completed_version": receiver.completed_version, "planned_versions": planned,
+                 **({"ros2": ros2.stats()} if ros2 is not None else {})}))
 
         stats_queryable = session.declare_queryable(keys.stats(inspector_id, "inspector"), serve_stats)
         try:
@@ -134,6 +153,8 @@ def listen(
         finally:
             stats_queryable.undeclare()
             receiver.close()
-    result = {"planned_versions": planned, "fetched": receiver.fetched, **receiver.stats.as_dict()}
+            if ros2 is not None:
+                ros2.close()
+    result = {"planned_versions": planned, "fetched": receiver.fetched, **receiver.stats.as_dict(), **({"ros2": ros2.stats()} if ros2 is not None else {})}
     (out / "inspector_stats.json").write_text(json.dumps(result, indent=1))
     return result
