@@ -234,7 +234,7 @@ _ROS_NAME = r"^[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$"  # a relative 
 
 class Ros2OutputConfig(StageConfig):
     """The Inspector's ROS 2 outputs (docs/ros2.md): CDR messages on Zenoh keys named the way
-    zenoh-bridge-ros2dds maps a topic (`<namespace>/<topic>` = ROS 2 topic `/<namespace>/<topic>`),
+    zenoh-bridge-ros2dds maps a topic (key `<namespace>/<topic>` = ROS 2 topic `/<namespace>/<topic>`),
     latched, from a Zenoh session of their own (never the handover link)."""
 
     enabled: bool = Field(True, description="publish the plan, markers and map after each completed bundle version")
@@ -244,7 +244,11 @@ class Ros2OutputConfig(StageConfig):
         "with its default listener on this machine",
     )
     listen: list[str] = Field(default_factory=list, description="endpoints it listens on instead or as well: a bridge or client started with -e connects here")
-    namespace: str = Field("inspector", pattern=f"^$|{_ROS_NAME}", description="ROS 2 namespace of every topic (no leading slash; empty: none)")
+    namespace: str | None = Field(
+        None, pattern=f"^$|{_ROS_NAME}",
+        description="ROS 2 namespace of every topic (no leading slash; empty: none); null: the Inspector's id as a ROS name "
+        "(inspector-1 -> inspector_1), so several Inspectors behind one bridge do not mix",
+    )
     frame_id: str = Field("map", min_length=1, description="header frame_id of every message: the Explorer's world frame the plan and map are in")
     poses_topic: str = Field("standoff_poses", pattern=_ROS_NAME, description="geometry_msgs/msg/PoseArray: the stand-off poses in visit order")
     path_topic: str = Field("standoff_path", pattern=_ROS_NAME, description="nav_msgs/msg/Path: the same poses as a path in visit order")

@@ -6,7 +6,7 @@ ROS 2 node would put on the wire. All positions are metres in the Explorer's wor
 frame of plan.json and map.pcd), named by `frame_id` (default "map"); quaternions are the plan's
 (x, y, z, w), body x axis along the viewing direction (inspector_stub/standoff.py).
 
-Topics (docs/ros2.md), each relative to a namespace:
+Topics (docs/ros2.md), each relative to a namespace (by default the Inspector's id as a ROS name):
 
 - `geometry_msgs/msg/PoseArray`: one stand-off pose per target, in visit order.
 - `nav_msgs/msg/Path`: the same poses as `PoseStamped`s, in visit order.
@@ -22,6 +22,7 @@ Topics (docs/ros2.md), each relative to a namespace:
 
 from __future__ import annotations
 
+import re
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -81,6 +82,13 @@ class RosMessage:
 def topic_name(namespace: str, topic: str) -> str:
     """Absolute ROS 2 topic name: "/<namespace>/<topic>" ("/<topic>" without a namespace)."""
     return "/" + "/".join(p for p in (namespace.strip("/"), topic.strip("/")) if p)
+
+
+def ros_namespace(inspector_id: str) -> str:
+    """An Inspector id as a ROS 2 namespace token: characters outside [A-Za-z0-9_] become "_",
+    and a leading digit gets a "_" before it ("inspector-1" -> "inspector_1")."""
+    token = re.sub(r"[^A-Za-z0-9_]", "_", inspector_id)
+    return f"_{token}" if not token or token[0].isdigit() else token
 
 
 def zenoh_key(topic: str) -> str:
@@ -203,7 +211,8 @@ def plan_messages(plan: StandoffPlan, polygons: Sequence[InspectionPolygon], poi
     """The four output messages of one planned bundle version, all stamped `stamp_ns` (the
     bundle's creation time: a replayed or exported plan carries the same stamps as the live one):
     poses, path, markers of the planned polygons, map."""
-    ns, frame = config.namespace, config.frame_id
+    ns = ros_namespace(plan.inspector_id) if config.namespace is None else config.namespace
+    frame = config.frame_id
     topics = [config.poses_topic, config.path_topic, config.markers_topic, config.map_topic]
     if len(set(topics)) != len(topics):
         raise ValueError(f"the ROS 2 output topics must differ, got {topics}")

@@ -28,13 +28,15 @@ from inspector_stub.ros2_out import (
     marker_id,
     mineral_colour,
     plan_messages,
+    ros_namespace,
     typestore,
 )
 from schema.generate import golden_messages
 
 MISSION = "ros2-mission"
-TYPES = {"/inspector/standoff_poses": POSE_ARRAY, "/inspector/standoff_path": PATH, "/inspector/deposit_markers": MARKER_ARRAY,
-         "/inspector/map_cloud": POINT_CLOUD2}
+# The default topics of Inspector "inspector-1": its id as the namespace.
+TYPES = {"/inspector_1/standoff_poses": POSE_ARRAY, "/inspector_1/standoff_path": PATH, "/inspector_1/deposit_markers": MARKER_ARRAY,
+         "/inspector_1/map_cloud": POINT_CLOUD2}
 
 
 def inspector_folder(out: Path, config: InspectorConfig | None = None, version: int = 3) -> Path:
@@ -70,7 +72,7 @@ def check_against_folder(decoded: dict[str, object], out: Path, config: Ros2Outp
     targets = sorted(plan["targets"], key=lambda t: t["order"])
     assert targets, "a plan with nothing to check"
     stamp = divmod(bundle["created_ns"], 1_000_000_000)
-    ns = "/" + config.namespace
+    ns = "/" + (ros_namespace(plan["inspector_id"]) if config.namespace is None else config.namespace)
     poses, path = decoded[f"{ns}/{config.poses_topic}"], decoded[f"{ns}/{config.path_topic}"]
     markers, cloud = decoded[f"{ns}/{config.markers_topic}"], decoded[f"{ns}/{config.map_topic}"]
     for header in (poses.header, path.header, cloud.header, *(p.header for p in path.poses), *(m.header for m in markers.markers)):
@@ -137,6 +139,10 @@ def test_settings_rename_topics_and_frame(tmp_path):
         Ros2OutputConfig(map_topic="/absolute")
 
 
+def test_an_inspector_id_becomes_a_ros_namespace():
+    assert [ros_namespace(i) for i in ("inspector-1", "insp.2", "3rd", "ok_4")] == ["inspector_1", "insp_2", "_3rd", "ok_4"]
+
+
 def test_marker_ids_are_stable_and_bounded():
     assert marker_id(7, 2) == 702 and marker_id(7, 2) == marker_id(7, 2)
     assert len({marker_id(d, p) for d in range(50) for p in range(MARKER_PARTS)}) == 50 * MARKER_PARTS
@@ -169,7 +175,7 @@ def test_export_writes_an_mcap_rosbag2_both_readers_open(tmp_path):
 
     out = inspector_folder(tmp_path / "out")
     bag = tmp_path / "plan_bag"
-    result = CliRunner().invoke(app, ["export", "--from", str(out), "--ros2-bag", str(bag)])
+    result = CliRunner(env={"COLUMNS": "2000"}).invoke(app, ["export", "--from", str(out), "--ros2-bag", str(bag)])
     assert result.exit_code == 0, result.output
     [mcap_file] = bag.glob("*.mcap")
     assert (bag / "metadata.yaml").is_file() and str(mcap_file) in result.output
@@ -201,11 +207,11 @@ def test_export_writes_an_mcap_rosbag2_both_readers_open(tmp_path):
     assert set(seen) == set(TYPES)
     check_against_folder(seen, out)
 
-    again = CliRunner().invoke(app, ["export", "--from", str(out), "--ros2-bag", str(bag)])
+    again = CliRunner(env={"COLUMNS": "2000"}).invoke(app, ["export", "--from", str(out), "--ros2-bag", str(bag)])
     assert again.exit_code != 0 and "exists already" in plain(again.output)
     empty = tmp_path / "empty"
     empty.mkdir()
-    missing = CliRunner().invoke(app, ["export", "--from", str(empty), "--ros2-bag", str(tmp_path / "b2")])
+    missing = CliRunner(env={"COLUMNS": "2000"}).invoke(app, ["export", "--from", str(empty), "--ros2-bag", str(tmp_path / "b2")])
     assert missing.exit_code != 0 and "plan.json does not exist" in plain(missing.output)
 
 
@@ -215,7 +221,7 @@ def test_export_follows_the_folders_settings(tmp_path):
 
     out = inspector_folder(tmp_path / "out", InspectorConfig(ros2=Ros2OutputConfig(namespace="insp_a", frame_id="mine")))
     bag = tmp_path / "bag"
-    result = CliRunner().invoke(app, ["export", "--from", str(out), "--ros2-bag", str(bag), "--set", "inspector.ros2.map_topic=cloud"])
+    result = CliRunner(env={"COLUMNS": "2000"}).invoke(app, ["export", "--from", str(out), "--ros2-bag", str(bag), "--set", "inspector.ros2.map_topic=cloud"])
     assert result.exit_code == 0, result.output
     with AnyReader([bag]) as reader:
         assert sorted(c.topic for c in reader.connections) == ["/insp_a/cloud", "/insp_a/deposit_markers", "/insp_a/standoff_path", "/insp_a/standoff_poses"]

@@ -1,0 +1,84 @@
+"""`inspector listen` publishes its ROS 2 outputs in a real mission (tests/mission.py: handover
+router, map, perceive and the Inspector, separate processes over loopback): after the mission a
+late subscriber (a Zenoh advanced subscriber with history, as zenoh-bridge-ros2dds declares for
+a TRANSIENT_LOCAL reader) connecting to the Inspector's ROS 2 endpoint gets the latest message
+of each topic, on the key the bridge maps that topic to, and each decodes (rosbags) to the
+values of the Inspector's plan.json, bundle.json and map.pcd."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import pytest
+from mission import Mission
+from ports import free_port
+from sim_helpers import short_recording
+from test_ros2_out import TYPES, check_against_folder
+
+from explorer.transport import open_session
+from inspector_stub.ros2_out import typestore
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    return short_recording(tmp_path_factory.mktemp("sim") / "mine", seed=5)
+
+
+class RosMission(Mission):
+    """The fault tests' mission, its Inspector's ROS 2 outputs listening on `ros2_endpoint`."""
+
+    ros2_endpoint: str = ""
+
+    def cmd(self, node: str) -> list[str]:
+        cmd = super().cmd(node)
+        if node == "inspector":
+            cmd += ["--set", f"inspector.ros2.listen=[{self.ros2_endpoint}]", "--set", "inspector.ros2.connect=[]"]
+        return cmd
+
+
+def late_subscriber(endpoint: str, keys: list[str], timeout_s: float = 30.0) -> dict[str, list[bytes]]:
+    """Every payload each key delivers to an advanced subscriber with history that joins now."""
+    import zenoh.ext as ze
+
+    got: dict[str, list[bytes]] = {k: [] for k in keys}
+    complete = threading.Event()
+    lock = threading.Lock()
+
+    def on_sample(sample) -> None:
+        with lock:
+            got[str(sample.key_expr)].append(sample.payload.to_bytes())
+            if all(got.values()):
+                complete.set()
+
+    with open_session(mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+        subscribers = [ze.declare_advanced_subscriber(session, key, on_sample, history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1))
+                       for key in keys]
+        complete.wait(timeout_s)
+        complete.clear()
+        complete.wait(1.0)  # anything more (there should be nothing: one sample cached per key)
+        for subscriber in subscribers:
+            subscriber.undeclare()
+    return got
+
+
+def test_listen_publishes_latched_ros2_outputs_a_late_subscriber_gets(recording, tmp_path):
+    mission = RosMission(recording, tmp_path, f"tcp/127.0.0.1:{free_port()}")
+    mission.ros2_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    try:
+        mission.start_all()
+        end = mission.wait_done()
+        version = end["handover"]["bundle_version"]
+        assert json.loads((mission.out / "plan.json").read_text())["bundle_version"] == version
+        keys = [topic.lstrip("/") for topic in TYPES]
+        got = late_subscriber(mission.ros2_endpoint, keys)
+        stats = mission.stats("inspector")
+    finally:
+        mission.stop_all()
+    assert all(len(payloads) == 1 for payloads in got.values()), {k: len(v) for k, v in got.items()}
+    decoded = {"/" + key: typestore().deserialize_cdr(payloads[0], TYPES["/" + key]) for key, payloads in got.items()}
+    check_against_folder(decoded, mission.out)  # the latest: the version the folder holds
+    # Published once per completed version, four messages each.
+    planned = json.loads((mission.out / "inspector_stats.json").read_text())
+    assert planned["ros2"]["published"] == 4 * len(planned["planned_versions"]) and planned["planned_versions"][-1] == version
+    assert stats["ros2"]["topics"] == sorted(TYPES) and not [e for e in planned["errors"] if e.startswith("ros2_")]
