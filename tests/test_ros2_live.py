@@ -76,6 +76,7 @@ def test_listen_publishes_latched_ros2_outputs_a_late_subscriber_gets(recording,
     finally:
         mission.stop_all()
     assert all(len(payloads) == 1 for payloads in got.values()), {k: len(v) for k, v in got.items()}
+    print(json.dumps({"ros2_bytes": {key: len(payloads[0]) for key, payloads in got.items()}, "bundle_version": version}))
     decoded = {"/" + key: typestore().deserialize_cdr(payloads[0], TYPES["/" + key]) for key, payloads in got.items()}
     check_against_folder(decoded, mission.out)  # the latest: the version the folder holds
     # Published once per completed version, four messages each.
