@@ -27,6 +27,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from explorer.config import MissionConfig
+from explorer.keyframes import LatencyWindow
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
 from explorer.nodes.common import node_session
 from explorer.pipeline import Mapping, PerceivedScan, PipelineError, to_schema
@@ -80,6 +81,9 @@ class MapNode:
             except ValueError:
                 log.warning("ignoring unreadable %s", self.version_file)
         self.scans_lost = 0
+        # Sensor-to-map latency: a scan's arrival at perceive to its integration here, seconds.
+        self.latency = LatencyWindow()
+        self._arrived_ns: dict[int, int] = {}  # scan stamp -> arrival at perceive, until integrated
         self.seen_seq = -1  # newest cloud seq received, integrated or not (perceive lingers on it)
         self.inbox: queue.Queue = queue.Queue()
         self._clouds: dict[int, tuple[float, int, AugmentedCloud]] = {}  # stamp -> (arrival, seq, message)
@@ -92,6 +96,8 @@ class MapNode:
     def on_cloud(self, sample) -> None:
         decoded = decode_counted(sample.payload.to_bytes(), AugmentedCloud, self.stats)
         if decoded is not None:
+            # perceive stamps a scan's envelope with the frame's arrival there (wall clock)
+            self._arrived_ns[decoded.message.stamp_ns] = decoded.envelope.stamp_ns
             self.inbox.put((decoded.envelope.seq, decoded.message))
 
     def on_odom(self, sample) -> None:
@@ -187,6 +193,11 @@ class MapNode:
             log.warning("scan seq %d at %d skipped: %s", seq, cloud.stamp_ns, exc)
             return False
         self.scans_lost += gap  # perceive numbers its frames; these never arrived
+        arrived = self._arrived_ns.pop(cloud.stamp_ns, None)
+        if arrived is not None:
+            self.latency.add((time.time_ns() - arrived) * 1e-9)
+        for stamp in [t for t in self._arrived_ns if t <= cloud.stamp_ns]:  # refused or repeated scans
+            del self._arrived_ns[stamp]
         self.mapping.segmenter = self.mapping.segmenter or cloud.segmenter
         self.last_stamp = scan.stamp_ns
         return True
@@ -224,7 +235,8 @@ class MapNode:
         every = self.config.track.checkpoint_every_frames
         extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version,  # noqa: E731
                          "published_at_frame": self.published_at_frame, "last_seq": self.last_seq, "last_stamp_ns": self.last_stamp,
-                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map.keys)}
+                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map.keys),
+                         "latency": self.latency.as_dict()}
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
             # BLOCK: a multi-megabyte map put with the default DROP is lost when the link's queue
