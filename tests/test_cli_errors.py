@@ -61,6 +61,8 @@ CASES = [
     ("explorer", ["model", "export", "--out", "{root}/model"], ["--source", "--random-init", "--tiny"]),
     ("explorer", ["frobnicate"], ["frobnicate"]),
     ("inspector", ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "{root}/insp", "--eta", "-1"], ["eta_m"]),
+    ("inspector", ["export", "--from", "{run}", "--ros2-bag", "{root}/bag2"], ["plan.json"]),
+    ("inspector", ["export", "--from", "{root}/nowhere", "--ros2-bag", "{root}/bag2"], ["does not exist"]),
     ("inspector", ["listen", "--connect", "garbage", "--mission", "m", "--out", "{root}/insp"], ["endpoint"]),
     ("inspector", ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "{root}/insp", "--tls-ca", "{pcd}"], ["--tls"]),
 ]
