@@ -20,6 +20,18 @@ from explorer.mainjob import recording_key, run_main_job
 
 pytestmark = pytest.mark.slow
 
+# numpy RANSAC: deterministic, so the secured run must hand over the very same bundle content.
+MISSION_SETTINGS = ["nodes.publish_every_frames=10", "model.ransac_backend=numpy"]
+
+
+def _bundle_digest(out) -> str:
+    from explorer.handover.bundle import content_digest
+    from schema import codec
+    from schema.messages import HandoverBundle
+
+    bundle = codec.decode_as((out / "explorer_state" / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
+    return content_digest(bundle.scene_graph, bundle.polygons, bundle.tiles)
+
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
@@ -28,7 +40,7 @@ def root(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def job(root):
-    cfg = load_config(None, ["nodes.publish_every_frames=10"])
+    cfg = load_config(None, MISSION_SETTINGS)
     return run_main_job(cfg, short_config(duration_s=3.0, seed=5), cache_dir=root / "cache", out=root / "run", timeout_s=200,
                         n_keyframes=2, progress=False)
 
@@ -91,7 +103,7 @@ def test_rerun_recording_reads_back(job):
 def test_secure_main_job_hands_over_the_same_bundle(job, root):
     """`explorer demo --secure`: its own CA, certificates and signing key, mutual TLS, access
     control and signed bundles; the Inspector receives and plans the same result."""
-    cfg = load_config(None, ["nodes.publish_every_frames=10"])
+    cfg = load_config(None, MISSION_SETTINGS)
     secure = run_main_job(cfg, short_config(duration_s=3.0, seed=5), cache_dir=root / "cache", out=root / "secure", timeout_s=200,
                           n_keyframes=0, progress=False, secure=True)
     summary, plain = (json.loads((r.out / "summary.json").read_text()) for r in (secure, job))
@@ -106,3 +118,6 @@ def test_secure_main_job_hands_over_the_same_bundle(job, root):
     assert "signatures are NOT checked" not in (secure.out / "logs" / "inspector.log").read_text()
     assert not summary["link"]["inspector"].get("errors")
     assert summary["evaluation"]["overall"]["true_positives"] > 0 and len(summary["inspector_poses"]) == summary["counts"]["polygons"] > 0
+    # The same scene graph, polygons and map tiles as the plain run: security changed the link only.
+    assert _bundle_digest(secure.out) == _bundle_digest(job.out)
+    assert summary["inspector_poses"] == plain["inspector_poses"]
