@@ -161,9 +161,11 @@ def _bag_scans(bag: Path) -> int:
 
 
 def _stats(session, keys, robot: str, node: str) -> dict | None:
+    from explorer.transport import read_stats
+
     for reply in session.get(keys.stats(robot, node), timeout=1.0):
-        if reply.ok is not None:
-            return json.loads(reply.ok.payload.to_bytes())
+        if reply.ok is not None and (body := read_stats(reply.ok)) is not None:
+            return body
     return None
 
 

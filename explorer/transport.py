@@ -259,15 +259,199 @@ class NodeStats:
             }
 
 
-def decode_counted(payload: bytes, expected: type[Message] | None, stats: NodeStats) -> codec.Decoded | None:
+def decode_counted(payload: bytes, expected: type[Message] | None, stats: NodeStats, key: str | None = None) -> codec.Decoded | None:
     """Decode one received payload; on any schema fault log it, count it under the error's
-    type name and return None, so a hostile or broken message never stops the node."""
+    type name and return None, so a hostile or broken message never stops the node.
+
+    With `key` (the sample's key expression), the identities the payload claims must be the
+    ones the key names (`claim_mismatch`, the checks of `IDENTITY_RULES`): a message that
+    claims another identity is logged, counted under the check's reason and dropped too."""
     try:
         decoded = codec.decode(payload, expected_kind=expected)
     except SchemaError as exc:
         stats.count_error(type(exc).__name__)
         log.warning("%s: dropped a message: %s: %s", stats.node, type(exc).__name__, exc)
         return None
+    if key is not None:
+        mismatch = claim_mismatch(key, decoded)
+        if mismatch is not None:
+            stats.count_error(mismatch[0])
+            log.warning("%s: dropped a message on %s: %s: %s", stats.node, key, *mismatch)
+            return None
     lag = time.time() - decoded.envelope.stamp_ns * 1e-9
     stats.count_in(len(payload), lag_s=max(lag, 0.0))
     return decoded
+
+
+# --- Identities in keys ------------------------------------------------------------------------
+# The router's access control can only look at a key (and the certificate of who sends on it);
+# what a payload says about its sender it cannot see. So every receiver compares the identity a
+# key names with the identities its payload claims, and drops a message whose claims differ:
+# an Inspector allowed to put on `handover/ack/inspector-1` must not be able to ack as
+# inspector-3 by writing that name inside. IDENTITY_RULES is the list docs/security.md shows
+# (`render_identity_table`; tests/test_identity_binding.py keeps the two equal and proves every
+# listed check refuses a forged message).
+
+ROBOT_DATA = ("cloud", "odom", "map", "scene_graph")
+
+
+@dataclass(frozen=True)
+class KeyIdentity:
+    """What a Persephone key says about who is on it. `kind`: a key of IDENTITY_RULES;
+    `robot`: the robot or Inspector the key names (None where it names none: bundle, chunk);
+    `node`: the node of a stats or presence key, the content hash of a chunk key."""
+
+    kind: str
+    mission: str
+    robot: str | None = None
+    node: str | None = None
+
+
+def parse_key(key_expr: str) -> KeyIdentity:
+    """The one parser of the identities in a key (the inverse of `Keys`); ValueError for a
+    key that is no Persephone key."""
+    parts = str(key_expr).split("/")
+    if len(parts) < 3 or parts[0] != "persephone" or not all(parts):
+        raise ValueError(f"{key_expr!r} is not a persephone/<mission>/... key")
+    mission, rest = parts[1], parts[2:]
+    if rest[0] == "handover":
+        if rest[1:] == ["bundle"]:
+            return KeyIdentity("bundle", mission)
+        if len(rest) == 3 and rest[1] == "ack":
+            return KeyIdentity("ack", mission, robot=rest[2])
+        if len(rest) == 3 and rest[1] == "chunk":
+            return KeyIdentity("chunk", mission, node=rest[2])
+    elif rest[0] == "alive" and len(rest) == 3:
+        return KeyIdentity("alive", mission, robot=rest[1], node=rest[2])
+    elif len(rest) == 3 and rest[1] == "stats":
+        return KeyIdentity("stats", mission, robot=rest[0], node=rest[2])
+    elif len(rest) == 2 and rest[1] in ROBOT_DATA:
+        return KeyIdentity("robot_data", mission, robot=rest[0])
+    elif len(rest) == 4 and rest[1] == "scans" and rest[3] in ("cloud", "odom"):
+        return KeyIdentity("robot_data", mission, robot=rest[0], node=rest[2])
+    raise ValueError(f"{key_expr!r}: not a key kind Persephone uses")
+
+
+@dataclass(frozen=True)
+class IdentityCheck:
+    """One comparison a receiver makes: `claimed` (in the payload) must equal `proven` (what
+    the key names, or what the signature covers); a mismatch is counted under `reason`."""
+
+    reason: str
+    proven: str
+    claimed: str
+
+
+@dataclass(frozen=True)
+class KeyRule:
+    kind: str
+    key: str
+    payload: str
+    acl_proves: str
+    checks: tuple[IdentityCheck, ...]
+    receivers: str
+
+
+_MISSION = IdentityCheck("mission_mismatch", "`<mission>`", "envelope `mission_id`")
+IDENTITY_RULES: dict[str, KeyRule] = {rule.kind: rule for rule in (
+    KeyRule("ack", "persephone/<mission>/handover/ack/<inspector>", "`Ack`",
+            "the sender's certificate CN is `<inspector>` (rule `own-<CN>`), or an Explorer identity",
+            (_MISSION, IdentityCheck("sender_mismatch", "`<inspector>`", "envelope `sender`"),
+             IdentityCheck("ack_name_mismatch", "`<inspector>`", "`Ack.inspector_id`"),
+             IdentityCheck("ack_mission_mismatch", "`<mission>`", "`Ack.mission_id`")),
+            "`HandoverService._on_ack` (handover node)"),
+    KeyRule("robot_data", "persephone/<mission>/<robot>/{cloud,odom,map,scene_graph}, .../<robot>/scans/<seq>/{cloud,odom}",
+            "`AugmentedCloud`, `Odometry`, `MapCloud`, `SceneGraph`",
+            "an Explorer identity (Inspectors may put none of them)",
+            (_MISSION, IdentityCheck("sender_mismatch", "`<robot>`", "envelope `sender`")),
+            "map node `on_cloud`/`on_odom`/`on_archived`, handover node `on_map`/`on_graph`"),
+    KeyRule("stats", "persephone/<mission>/<robot>/stats/<node>", "JSON stats reply",
+            "an Explorer identity (Inspectors may not declare a queryable or reply)",
+            (IdentityCheck("stats_name_mismatch", "`<robot>`, `<node>`", "the reply's `robot`, `node`"),),
+            "`read_stats` (serve's monitor, the main job, perceive's linger)"),
+    KeyRule("alive", "persephone/<mission>/alive/<robot>/<node>", "liveliness token (no payload)",
+            "the declarer's CN is `<robot>` (rule `presence-<CN>`), or an Explorer identity",
+            (),
+            "`wait_for_node` asks for the exact key: the key is the whole claim, the ACL proves it"),
+    KeyRule("bundle", "persephone/<mission>/handover/bundle", "`SignedBundle` (a `HandoverBundle` when unsigned)",
+            "an Explorer identity (the key names no robot: the signature binds the Explorer)",
+            (IdentityCheck("mission_mismatch", "`<mission>`", "outer and inner envelope `mission_id`"),
+             IdentityCheck("wrong_mission", "`<mission>`", "`HandoverBundle.mission_id`"),
+             IdentityCheck("sender_mismatch", "signed inner envelope `sender`", "outer envelope `sender`"),
+             IdentityCheck("explorer_id_mismatch", "signed inner envelope `sender`", "`HandoverBundle.explorer_id`"),
+             IdentityCheck("signer_mismatch", "the Explorer the signing key belongs to (`inspector listen --explorer-id`)", "signed `explorer_id`")),
+            "`InspectorReceiver.open_bundle`"),
+    KeyRule("chunk", "persephone/<mission>/handover/chunk/<hash>", "`MapChunk` reply",
+            "an Explorer identity (Inspectors may not reply)",
+            (IdentityCheck("chunk_hash_mismatch", "`<hash>` (named by the signed bundle)", "`MapChunk.content_hash`"),
+             IdentityCheck("chunk_sender_mismatch", "the verified bundle's `explorer_id`", "envelope `sender`")),
+            "`InspectorReceiver._fetch`"),
+)}
+
+
+def claim_mismatch(key_expr: str, decoded: codec.Decoded) -> tuple[str, str] | None:
+    """(reason, detail) when `decoded`, received on `key_expr`, claims an identity other than
+    the one the key names (the key-vs-payload checks of IDENTITY_RULES), else None."""
+    try:
+        key = parse_key(key_expr)
+    except ValueError as exc:
+        return "unknown_key", str(exc)
+    env, msg = decoded.envelope, decoded.message
+    if env.mission_id != key.mission:
+        return "mission_mismatch", f"envelope mission {env.mission_id!r}, key mission {key.mission!r}"
+    if key.kind in ("ack", "robot_data") and env.sender != key.robot:
+        return "sender_mismatch", f"envelope sender {env.sender!r}, key names {key.robot!r}"
+    if key.kind == "ack":
+        if getattr(msg, "inspector_id", None) != key.robot:
+            return "ack_name_mismatch", f"ack in the name of {getattr(msg, 'inspector_id', None)!r} on {key.robot!r}'s key"
+        if getattr(msg, "mission_id", None) != key.mission:
+            return "ack_mission_mismatch", f"ack for mission {getattr(msg, 'mission_id', None)!r} on mission {key.mission!r}'s key"
+    return None
+
+
+def read_stats(reply_sample, stats: NodeStats | None = None) -> dict[str, Any] | None:
+    """A stats reply (`Keys.stats`) -> its counters, or None (logged, counted in `stats` when
+    given) when it is not JSON or names another robot or node than its key."""
+    key = str(reply_sample.key_expr)
+    try:
+        parsed = parse_key(key)
+        body = json.loads(reply_sample.payload.to_bytes())
+        if parsed.kind != "stats" or not isinstance(body, dict):
+            raise ValueError(f"{key} is not a stats key or the reply is not a JSON object")
+    except ValueError as exc:
+        if stats is not None:
+            stats.count_error("bad_stats_reply")
+        log.warning("dropped a stats reply: %s", exc)
+        return None
+    if (body.get("robot"), body.get("node")) != (parsed.robot, parsed.node):
+        if stats is not None:
+            stats.count_error("stats_name_mismatch")
+        log.warning("dropped a stats reply on %s: it names robot %r node %r", key, body.get("robot"), body.get("node"))
+        return None
+    return body
+
+
+def render_identity_table() -> str:
+    """The markdown table of docs/security.md section 'Identities in keys'."""
+    lines = ["| key | payload | the router's ACL proves | the receiver checks (counted as) | receiver |", "|---|---|---|---|---|"]
+    for rule in IDENTITY_RULES.values():
+        checks = "; ".join(f"{c.claimed} = {c.proven} (`{c.reason}`)" for c in rule.checks) or "nothing in a payload to compare"
+        lines.append(f"| `{rule.key}` | {rule.payload} | {rule.acl_proves} | {checks} | {rule.receivers} |")
+    return "\n".join(lines) + "\n"
+
+
+SECURITY_DOC = Path(__file__).parents[1] / "docs" / "security.md"
+TABLE_START, TABLE_END = "<!-- identity-table:start (python -m explorer.transport) -->\n", "<!-- identity-table:end -->\n"
+
+
+def security_doc_with_table(text: str) -> str:
+    """docs/security.md's text with the identity table between its markers regenerated."""
+    head, start, rest = text.partition(TABLE_START)
+    _, end, tail = rest.partition(TABLE_END)
+    if not start or not end:
+        raise ValueError(f"{SECURITY_DOC} lacks the identity-table markers")
+    return head + start + render_identity_table() + end + tail
+
+
+if __name__ == "__main__":  # regenerate the table in docs/security.md
+    SECURITY_DOC.write_text(security_doc_with_table(SECURITY_DOC.read_text()))

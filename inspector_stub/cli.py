@@ -41,6 +41,7 @@ def listen(
     tls_key: Annotated[Path | None, typer.Option("--tls-key", help="the certificate's private key (PEM)", exists=True, dir_okay=False)] = None,
     zenoh_config: Annotated[Path | None, typer.Option("--zenoh-config", help="Zenoh JSON5 file the session starts from (deploy/zenoh/inspector.json5: lease, keep-alive, connect retry); --connect replaces its endpoints", exists=True, dir_okay=False)] = None,
     explorer_keys: Annotated[list[Path] | None, typer.Option("--explorer-key", help="Explorer's bundle-signing public key (PEM); only bundles it signed are accepted (repeat during a key rotation)", exists=True, dir_okay=False)] = None,
+    explorer_id: Annotated[str | None, typer.Option("--explorer-id", help="the Explorer the --explorer-key keys belong to (its certificate's common name); a bundle naming another Explorer is refused")] = None,
 ) -> None:
     """Receive the handover (resuming from OUT/chunks), verify it and plan stand-off poses."""
     import logging
@@ -69,5 +70,5 @@ def listen(
         cfg = load_config(config, [*(set_ or []), *([f"inspector.eta_m={eta!r}"] if eta is not None else [])]).inspector
     except ValueError as exc:  # pydantic's ValidationError included
         raise typer.BadParameter(str(exc), param_hint="--config/--set/--eta") from exc
-    result = run_listen(connect, mission, out, inspector_id, cfg, stop_on_signals(), exit_after, index, tls=tls, trusted_keys=trusted, zenoh_config=zenoh_config)
+    result = run_listen(connect, mission, out, inspector_id, cfg, stop_on_signals(), exit_after, index, tls=tls, trusted_keys=trusted, zenoh_config=zenoh_config, explorer_id=explorer_id)
     typer.echo(f"planned versions {result['planned_versions']}, fetched {result['fetched']} chunks -> {out}")

@@ -94,11 +94,12 @@ def write_inspector_config(out: Path, config: InspectorConfig) -> Path:
 def listen(
     endpoint: str, mission: str, out: Path, inspector_id: str, config: InspectorConfig, stop: threading.Event,
     exit_after_version: int | None = None, inspector_index: int | None = None,
-    tls: TlsFiles | None = None, trusted_keys: list | None = None, zenoh_config: Path | None = None,
+    tls: TlsFiles | None = None, trusted_keys: list | None = None, zenoh_config: Path | None = None, explorer_id: str | None = None,
 ) -> dict:
     """Run until `stop`, or until a version >= exit_after_version has been planned. Returns stats.
     `tls`: this Inspector's identity for a `tls/` endpoint (mutual TLS); `trusted_keys`: the
-    Explorer's bundle-signing public keys (only bundles they signed are accepted);
+    Explorer's bundle-signing public keys (only bundles they signed are accepted), `explorer_id`
+    the Explorer they belong to (a bundle naming another is refused);
     `zenoh_config`: a Zenoh JSON5 file the session starts from (deploy/zenoh/inspector.json5:
     lease, keep-alive, connect retry), its endpoints replaced by `endpoint`."""
     store = ChunkStore(out / "chunks")
@@ -121,11 +122,11 @@ def listen(
     keys = Keys(mission)
     with open_session(mode="peer", connect=[endpoint], tls=tls, base=zenoh_config,
                       extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
-        receiver = InspectorReceiver(session, keys, store, inspector_id, on_complete, trusted_keys=trusted_keys)
+        receiver = InspectorReceiver(session, keys, store, inspector_id, on_complete, trusted_keys=trusted_keys, explorer_id=explorer_id)
 
         def serve_stats(query) -> None:  # like every Explorer node: counters on <id>/stats/inspector
             query.reply(keys.stats(inspector_id, "inspector"), json.dumps(
-                {**receiver.stats.as_dict(), "fetched": receiver.fetched, "completed_version": receiver.completed_version, "planned_versions": planned}))
+                {**receiver.stats.as_dict(), "robot": inspector_id, "fetched": receiver.fetched, "completed_version": receiver.completed_version, "planned_versions": planned}))
 
         stats_queryable = session.declare_queryable(keys.stats(inspector_id, "inspector"), serve_stats)
         try:

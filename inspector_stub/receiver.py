@@ -101,9 +101,13 @@ class InspectorReceiver:
         fetch_timeout_s: float = 5.0,
         ack_interval_s: float = 3.0,
         trusted_keys: list | None = None,
+        explorer_id: str | None = None,
     ):
         """`trusted_keys`: the Explorer's Ed25519 public keys (`schema.signing.load_public_key`);
-        None or empty accepts unsigned bundles and does not check signatures (a warning says so)."""
+        None or empty accepts unsigned bundles and does not check signatures (a warning says so).
+        `explorer_id`: the Explorer those keys belong to; a bundle whose signed bytes name
+        another Explorer is refused (`signer_mismatch`). None: any name, as long as the
+        bundle's names agree with each other."""
         import zenoh.ext as ze
 
         self.session, self.keys, self.store, self.inspector_id = session, keys, store, inspector_id
@@ -113,6 +117,8 @@ class InspectorReceiver:
         self._last_ack: tuple[float, HandoverBundle] | None = None
         self.stats = NodeStats("inspector")
         self.trusted_keys = list(trusted_keys or [])
+        self.explorer_id = explorer_id
+        self._bundle_sender: str | None = None  # explorer_id of the bundle being fetched: chunks must come from it
         if not self.trusted_keys:
             log.warning("no trusted Explorer key: bundle signatures are NOT checked")
         self.fetched = 0  # chunks that crossed the link for this process
@@ -136,16 +142,19 @@ class InspectorReceiver:
 
     def open_bundle(self, payload: bytes) -> HandoverBundle | None:
         """A received bundle payload -> the bundle, or None (logged, counted by reason) when it
-        is malformed or fails the signature policy."""
+        is malformed, fails the signature policy, or names its Explorer or mission in ways that
+        disagree (the bundle rule of `explorer.transport.IDENTITY_RULES`, in that order)."""
         try:
             decoded = codec.decode(payload)
             outer = decoded.message
+            outer_env = decoded.envelope
             if isinstance(outer, SignedBundle):
                 decoded = signing.verify(outer, self.trusted_keys) if self.trusted_keys else codec.decode(outer.bundle, expected_kind=HandoverBundle)
             elif not isinstance(outer, HandoverBundle):
                 raise UnknownKindError(f"expected a handover bundle, got {decoded.envelope.kind!r}")
             elif self.trusted_keys:
                 raise SignatureError("unsigned_bundle", f"v{outer.bundle_version} from {decoded.envelope.sender!r} carries no signature")
+            self._check_names(outer_env, decoded)
         except SignatureError as exc:
             self.stats.count_error(exc.reason)
             log.warning("%s: rejected a bundle: %s", self.stats.node, exc)
@@ -157,12 +166,26 @@ class InspectorReceiver:
         self.stats.count_in(len(payload), lag_s=max(time.time() - decoded.envelope.stamp_ns * 1e-9, 0.0))
         return decoded.message  # type: ignore[return-value]
 
+    def _check_names(self, outer: codec.Envelope, inner: codec.Decoded) -> None:
+        """The bundle key names no robot (one handover per mission), so the Explorer's name is
+        what the signed bytes say; the unsigned outer envelope and the signer's identity must
+        agree with it. Raises SignatureError with the check's reason."""
+        bundle: HandoverBundle = inner.message  # type: ignore[assignment]
+        for where, mission in (("outer envelope", outer.mission_id), ("inner envelope", inner.envelope.mission_id)):
+            if mission != self.keys.mission:
+                raise SignatureError("mission_mismatch", f"{where} names mission {mission!r}, this Inspector's is {self.keys.mission!r}")
+        if bundle.mission_id != self.keys.mission:
+            raise SignatureError("wrong_mission", f"v{bundle.bundle_version} is mission {bundle.mission_id!r}'s, not {self.keys.mission!r}")
+        if outer.sender != inner.envelope.sender:
+            raise SignatureError("sender_mismatch", f"outer envelope from {outer.sender!r}, signed bytes from {inner.envelope.sender!r}")
+        if bundle.explorer_id != inner.envelope.sender:
+            raise SignatureError("explorer_id_mismatch", f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}, its envelope {inner.envelope.sender!r}")
+        if self.explorer_id is not None and self.trusted_keys and bundle.explorer_id != self.explorer_id:
+            raise SignatureError("signer_mismatch", f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}; the trusted keys are {self.explorer_id!r}'s")
+
     def _on_bundle(self, sample) -> None:
         bundle = self.open_bundle(sample.payload.to_bytes())
         if bundle is None:
-            return
-        if bundle.mission_id != self.keys.mission:
-            self.stats.count_error("wrong_mission")
             return
         with self._arrived:
             if self._newest is None or bundle.bundle_version > self._newest.bundle_version:
@@ -182,6 +205,10 @@ class InspectorReceiver:
             if chunk.content_hash != tile.content_hash:
                 self.stats.count_error("chunk_hash_mismatch")
                 continue
+            if self._bundle_sender is not None and decoded.envelope.sender != self._bundle_sender:
+                self.stats.count_error("chunk_sender_mismatch")
+                log.warning("%s: dropped chunk %s from %r: the bundle is %r's", self.stats.node, tile.content_hash[:12], decoded.envelope.sender, self._bundle_sender)
+                continue
             self.store.put(chunk.data)
             self.fetched += 1
             self.fetched_keys.append(tile.tile_key)
@@ -199,6 +226,7 @@ class InspectorReceiver:
                         self._ack(self._last_ack[1])
                     continue
                 bundle = self._newest
+            self._bundle_sender = bundle.explorer_id
             missing = [t for t in fetch_order(bundle) if not self.store.has(t.content_hash)]
             for tile in missing:
                 if stop.is_set() or (self._newest is not bundle):

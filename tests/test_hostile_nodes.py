@@ -31,7 +31,7 @@ def _scan(stamp_ns: int, x: float):
 
 
 def _encode(message, seq: int = 0, **envelope) -> bytes:
-    blob = codec.encode(message, mission_id=MISSION, sender="intruder", seq=seq, stamp_ns=time.time_ns())
+    blob = codec.encode(message, mission_id=MISSION, sender=ROBOT, seq=seq, stamp_ns=time.time_ns())  # the garbage claims no other identity: that is tests/test_security.py
     if not envelope:
         return blob
     tree = codec.unpack_tree(blob)

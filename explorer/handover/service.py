@@ -105,7 +105,9 @@ class HandoverService:
         self.stats.count_out(len(blob))
 
     def _on_ack(self, sample) -> None:
-        decoded = decode_counted(sample.payload.to_bytes(), Ack, self.stats)
+        # The router proves only that the sender may put on this key (`handover/ack/<its CN>`);
+        # an ack that names another Inspector inside is refused (`ack_name_mismatch`, ...).
+        decoded = decode_counted(sample.payload.to_bytes(), Ack, self.stats, key=str(sample.key_expr))
         if decoded is not None:
             ack: Ack = decoded.message  # type: ignore[assignment]
             self.acks[ack.inspector_id] = ack

@@ -59,7 +59,7 @@ def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats,
         kwargs["extra_json5"] = {"connect/exit_on_failure": False, "connect/timeout_ms": -1}
     with open_session(mode=mode, **kwargs) as session:
         def serve_stats(query) -> None:
-            query.reply(keys.stats(robot, node), json.dumps({**stats.as_dict(), **(extra() if extra else {})}))
+            query.reply(keys.stats(robot, node), json.dumps({**stats.as_dict(), **(extra() if extra else {}), "robot": robot, "node": node}))
 
         queryable = session.declare_queryable(keys.stats(robot, node), serve_stats)
         token = session.liveliness().declare_token(keys.alive(robot, node))

@@ -62,7 +62,7 @@ class HandoverNode:
         self._reported_lost: set[str] = set()
 
     def on_map(self, sample) -> None:
-        decoded = decode_counted(sample.payload.to_bytes(), MapCloud, self.stats)
+        decoded = decode_counted(sample.payload.to_bytes(), MapCloud, self.stats, key=str(sample.key_expr))
         if decoded is not None and not np.all(np.isfinite(decoded.message.xyz)):
             # The schema admits NaN in a map; a tile cannot hold one. Keep the last good map.
             self.stats.count_error("non_finite_map")
@@ -75,7 +75,7 @@ class HandoverNode:
             self._changed.set()
 
     def on_graph(self, sample) -> None:
-        decoded = decode_counted(sample.payload.to_bytes(), SceneGraph, self.stats)
+        decoded = decode_counted(sample.payload.to_bytes(), SceneGraph, self.stats, key=str(sample.key_expr))
         if decoded is not None:
             with self._lock:
                 self._graph = decoded.message  # type: ignore[assignment]

@@ -90,12 +90,12 @@ class MapNode:
         self._asked_at = -1e9
 
     def on_cloud(self, sample) -> None:
-        decoded = decode_counted(sample.payload.to_bytes(), AugmentedCloud, self.stats)
+        decoded = decode_counted(sample.payload.to_bytes(), AugmentedCloud, self.stats, key=str(sample.key_expr))
         if decoded is not None:
             self.inbox.put((decoded.envelope.seq, decoded.message))
 
     def on_odom(self, sample) -> None:
-        decoded = decode_counted(sample.payload.to_bytes(), Odometry, self.stats)
+        decoded = decode_counted(sample.payload.to_bytes(), Odometry, self.stats, key=str(sample.key_expr))
         if decoded is not None:
             self.inbox.put((decoded.envelope.seq, decoded.message))
 

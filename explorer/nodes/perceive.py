@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 from explorer.config import MissionConfig
 from explorer.nodes.common import node_session, wait_for_node
 from explorer.pipeline import PerceivedScan, Perception, PipelineError
-from explorer.transport import NodeStats
+from explorer.transport import NodeStats, read_stats
 from schema import codec
 from schema.messages import AugmentedCloud, Odometry
 
@@ -162,14 +162,13 @@ def _linger_until_mapped(session, keys, robot: str, last_seq: int, last_stamp_ns
     scan (integrated it, or refused it, with nothing waiting on a gap): a map node restarting
     now still recovers the end of the recording from the cache. Seeing the last scan is not
     enough: the recovered ones before it may still be on their way."""
-    import json
 
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not stop.is_set():
         for reply in session.get(keys.stats(robot, "map"), timeout=2.0):
-            if reply.ok is None:
+            s = read_stats(reply.ok) if reply.ok is not None else None
+            if s is None:
                 continue
-            s = json.loads(reply.ok.payload.to_bytes())
             if s.get("last_stamp_ns", -1) >= last_stamp_ns or (s.get("last_seq") == last_seq and not s.get("pending")):
                 return
         stop.wait(0.5)

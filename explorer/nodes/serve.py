@@ -14,7 +14,7 @@ from pathlib import Path
 
 from explorer.config import MissionConfig
 from explorer.nodes.common import session_kwargs
-from explorer.transport import Keys, open_session
+from explorer.transport import Keys, open_session, read_stats
 
 log = logging.getLogger(__name__)
 
@@ -39,8 +39,8 @@ def _stats(session, keys: Keys, robot: str, node: str) -> dict | None:
         log.debug("no stats from %s: %s", node, exc)
         return None
     for reply in replies:
-        if reply.ok is not None:
-            return json.loads(reply.ok.payload.to_bytes())
+        if reply.ok is not None and (body := read_stats(reply.ok)) is not None:
+            return body
     return None
 
 
