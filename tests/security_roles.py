@@ -5,9 +5,17 @@
     intruder  KIND ENDPOINT CERTS OTHER SECONDS  tries to read the handover and to inject a
                                                bundle, a chunk answer and an ack; prints what it got
     relay     ENDPOINT CERTS WORKDIR           a compromised relay: plain TCP, puts forged,
-                                               altered and unsigned bundles; an Inspector behind it
+                                               altered, unsigned and misnamed bundles, then a
+                                               genuine one (the sentinel); an Inspector behind it
     inspector ENDPOINT CERTS WORKDIR SECONDS   an InspectorReceiver trusting the Explorer's key;
-                                               prints completed versions and its stats
+                                               runs until it completes the sentinel version (or
+                                               SECONDS), prints completed versions and its stats
+    watcher   ENDPOINT CERTS                   TLS + ACL Explorer router with signed bundle v1 that
+                                               watches every key an identity can be forged on;
+                                               counts once the forger's sentinel ack arrived
+    forger    ENDPOINT CERTS WORKDIR           holds the genuine inspector-1 certificate: claims
+                                               other identities on every kind of key, then puts
+                                               its genuine sentinel ack; stays until WORKDIR/stop
 """
 
 from __future__ import annotations
@@ -34,6 +42,10 @@ EXPLORERS = ["explorer-1"]
 INSPECTORS = ["inspector-1", "inspector-2"]
 # Each intruder injects its own bundle version, so a leak names its route.
 INJECTED_VERSION = {"no_cert": 101, "other_ca": 102, "unknown_cn": 103, "inspector_2": 104, "plain_tcp": 105}
+# The genuine message that ends a forgery run: sent after every forged one on the same session,
+# so once it has arrived, everything forged before it has arrived or been denied.
+SENTINEL_ACK_VERSION = 77
+SENTINEL_BUNDLE_VERSION = 15
 
 
 def identity(certs: Path, name: str, ca: Path | None = None) -> TlsFiles:
@@ -182,10 +194,30 @@ def relay(endpoint: str, certs: Path, workdir: Path) -> None:
     assert tampered != genuine.bundle
     altered = genuine.model_copy(update={"bundle": tampered})
     forged["bad_signature_tampered"] = codec.encode(altered, mission_id=MISSION, sender="explorer-1", seq=10, stamp_ns=time.time_ns())
+    # Genuinely signed bytes under other names (the relay may not hold the key: re-wrapping needs none).
+    rewrapped = codec.decode_as(signed_blob(bundle.model_copy(update={"bundle_version": 11}), genuine_key, seq=11), SignedBundle)
+    forged["sender_mismatch"] = codec.encode(rewrapped, mission_id=MISSION, sender="explorer-2", seq=11, stamp_ns=time.time_ns())
+    forged["explorer_id_mismatch"] = signed_blob(bundle.model_copy(update={"bundle_version": 12, "explorer_id": "explorer-2"}), genuine_key, seq=12)
+    inner13 = codec.encode(bundle.model_copy(update={"bundle_version": 13, "explorer_id": "explorer-2"}), mission_id=MISSION, sender="explorer-2", seq=13, stamp_ns=time.time_ns())
+    forged["signer_mismatch"] = codec.encode(signing.sign(inner13, genuine_key), mission_id=MISSION, sender="explorer-2", seq=13, stamp_ns=time.time_ns())
+    rewrapped = codec.decode_as(signed_blob(bundle.model_copy(update={"bundle_version": 14}), genuine_key, seq=14), SignedBundle)
+    forged["mission_mismatch"] = codec.encode(rewrapped, mission_id="other-mission", sender="explorer-1", seq=14, stamp_ns=time.time_ns())
+    # Last, the genuine bundle (forwarded unchanged): the Inspector counts once it holds it.
+    forged["sentinel"] = signed_blob(bundle.model_copy(update={"bundle_version": SENTINEL_BUNDLE_VERSION}), genuine_key, seq=SENTINEL_BUNDLE_VERSION)
+
+    asked: set[str] = set()
+
+    def answer(query) -> None:
+        """A chunk's first answer under the relay's own name (refused), later ones as forwarded
+        (two answers to one query would be consolidated into the last by Zenoh)."""
+        h = str(query.key_expr).rsplit("/", 1)[-1]
+        sender = "explorer-1" if h in asked else "relay"
+        asked.add(h)
+        query.reply(query.key_expr, codec.encode(MapChunk(content_hash=h, data=store.get(h)), mission_id=MISSION, sender=sender, seq=0, stamp_ns=0))
+
     with open_session(mode="router", listen=[endpoint]) as session:
         publisher = ze.declare_advanced_publisher(session, KEYS.bundle(), cache=ze.CacheConfig(max_samples=1), publisher_detection=True)
-        chunks = session.declare_queryable(KEYS.chunks(), lambda q: q.reply(q.key_expr, codec.encode(
-            MapChunk(content_hash=(h := str(q.key_expr).rsplit("/", 1)[-1]), data=store.get(h)), mission_id=MISSION, sender="relay", seq=0, stamp_ns=0)))
+        chunks = session.declare_queryable(KEYS.chunks(), answer)
         print("relay up", flush=True)
         while not (workdir / "go").exists():
             time.sleep(0.05)
@@ -206,16 +238,125 @@ def inspector(endpoint: str, certs: Path, workdir: Path, seconds: float) -> None
     completed: list[int] = []
     stop = threading.Event()
     trusted = [signing.load_public_key(certs / "bundle-signing.pub")]
+    sentinel = threading.Event()
+
+    def on_complete(bundle: HandoverBundle) -> None:
+        completed.append(bundle.bundle_version)
+        if bundle.bundle_version == SENTINEL_BUNDLE_VERSION:
+            sentinel.set()
+
     with open_session(connect=[endpoint]) as session:
-        receiver = InspectorReceiver(session, KEYS, store, "inspector-1", lambda b: completed.append(b.bundle_version), trusted_keys=trusted)
+        receiver = InspectorReceiver(session, KEYS, store, "inspector-1", on_complete, trusted_keys=trusted, explorer_id="explorer-1")
         (workdir / "go").touch()
         thread = threading.Thread(target=receiver.run, args=(stop,))
         thread.start()
-        time.sleep(seconds)
+        sentinel.wait(seconds)  # the relay puts the genuine bundle after every forged one
         stop.set()
         thread.join(timeout=10)
         receiver.close()
     print(json.dumps({"completed": completed, "fetched": receiver.fetched, **receiver.stats.as_dict()}), flush=True)
+
+
+def watcher(endpoint: str, certs: Path) -> None:
+    """The Explorer's router (TLS, ACL, signed bundle v1) watching every key an Inspector could
+    claim another identity on: acks (the HandoverService), maps and graphs of any robot (as the
+    handover node reads them), presence tokens and stats replies. Counts when the forger's
+    genuine sentinel ack has arrived, not after a fixed time."""
+    import zenoh
+
+    from explorer.handover.service import HandoverService
+    from explorer.transport import NodeStats, decode_counted, read_stats
+    from schema.messages import MapCloud, SceneGraph
+
+    store = ChunkStore(Path(str(certs) + "-watcher-store"))
+    key = signing.load_private_key(certs / "bundle-signing.key")
+    acl = handover_acl(EXPLORERS, INSPECTORS)
+    data_stats, monitor = NodeStats("map_watch"), NodeStats("monitor")
+    accepted: list[str] = []
+
+    def on_data(kind):
+        def receive(sample) -> None:
+            if decode_counted(sample.payload.to_bytes(), kind, data_stats, key=str(sample.key_expr)) is not None:
+                accepted.append(str(sample.key_expr))
+        return receive
+
+    with open_session(mode="router", listen=[endpoint], tls=identity(certs, "explorer-1"), access_control=acl) as session, \
+            HandoverService(session, KEYS, store, "explorer-1", signing_key=key) as service:
+        own_stats = session.declare_queryable(KEYS.stats("explorer-1", "handover"), lambda q: q.reply(
+            KEYS.stats("explorer-1", "handover"), json.dumps({"robot": "explorer-1", "node": "handover", "forged": False})))
+        subs = [session.declare_subscriber(f"persephone/{MISSION}/*/map", on_data(MapCloud)),
+                session.declare_subscriber(f"persephone/{MISSION}/*/scene_graph", on_data(SceneGraph))]
+        service.publish(real_bundle(store, 1))
+        print("published v1", flush=True)
+        deadline = time.time() + 120
+        while time.time() < deadline and getattr(service.acks.get("inspector-1"), "bundle_version", None) != SENTINEL_ACK_VERSION:
+            time.sleep(0.05)
+        sentinel = getattr(service.acks.get("inspector-1"), "bundle_version", None) == SENTINEL_ACK_VERSION
+        tokens = sorted(str(r.ok.key_expr) for r in session.liveliness().get(KEYS.alive_all(), timeout=2.0) if r.ok is not None)
+        stats_bodies = [b for r in session.get(f"persephone/{MISSION}/*/stats/*", target=zenoh.QueryTarget.ALL, timeout=2.0)
+                        if r.ok is not None and (b := read_stats(r.ok, monitor)) is not None]
+        for declaration in (*subs, own_stats):
+            declaration.undeclare()
+        print(json.dumps({"sentinel": sentinel, "acks": {k: a.bundle_version for k, a in service.acks.items()}, "handover_errors": service.stats.errors,
+                          "data_accepted": accepted, "data_errors": data_stats.errors, "tokens": tokens,
+                          "stats": stats_bodies, "monitor_errors": monitor.errors}), flush=True)
+
+
+def forger(endpoint: str, certs: Path, workdir: Path) -> None:
+    """An Inspector with the genuine inspector-1 certificate claiming other identities on every
+    kind of key: on keys the ACL allows it (its own ack key, its own presence) with payloads
+    naming someone else, and on the others (an Explorer's map, graph and stats, another
+    Inspector's presence) in case the ACL let one through. Then its genuine sentinel ack."""
+    import zenoh.ext as ze
+
+    from schema.messages import MapCloud
+
+    got = {"bundles": 0}
+    sent: dict[str, int] = {}
+    with open_session(mode="peer", connect=[endpoint], tls=identity(certs, "inspector-1"), extra_json5={"connect/timeout_ms": 10000}) as session:
+        reading = ze.declare_advanced_subscriber(session, KEYS.bundle(), lambda s: got.__setitem__("bundles", got["bundles"] + 1),
+                                                 history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1))
+        deadline = time.time() + 60
+        while not got["bundles"] and time.time() < deadline:  # it may read: the handover is up
+            time.sleep(0.1)
+        liveliness = session.liveliness()
+        # Presence: its own (allowed, the positive control) and in other names (denied).
+        tokens = [liveliness.declare_token(KEYS.alive(name, node)) for name, node in
+                  (("inspector-1", "inspector"), ("inspector-3", "inspector"), ("explorer-1", "handover"))]
+        # Stats in other names: an Explorer node's, and its own key answering as another robot.
+        fake = lambda robot, node: lambda q: q.reply(q.key_expr, json.dumps({"robot": robot, "node": node, "forged": True}))  # noqa: E731
+        queryables = [session.declare_queryable(KEYS.stats("explorer-1", "handover"), fake("explorer-1", "handover")),
+                      session.declare_queryable(KEYS.stats("inspector-1", "inspector"), fake("inspector-3", "inspector"))]
+        ack = Ack(inspector_id="inspector-1", mission_id=MISSION, bundle_version=1, tiles_held=[], complete=True)
+        enc = lambda message, sender="inspector-1", mission=MISSION: codec.encode(message, mission_id=mission, sender=sender, seq=1, stamp_ns=time.time_ns())  # noqa: E731
+        own = KEYS.ack("inspector-1")
+        cloud = MapCloud(stamp_ns=1, voxel_m=0.05, frames=1, xyz=np.zeros((8, 3), np.float32))
+        forged = [
+            ("ack_name_mismatch", own, enc(ack.model_copy(update={"inspector_id": "inspector-3"}))),  # issue 16
+            ("sender_mismatch", own, enc(ack, sender="inspector-3")),
+            ("ack_name_mismatch+sender", own, enc(ack.model_copy(update={"inspector_id": "inspector-3"}), sender="inspector-3")),
+            ("mission_mismatch", own, enc(ack, mission="other-mission")),
+            ("ack_mission_mismatch", own, enc(ack.model_copy(update={"mission_id": "other-mission"}))),
+            ("wrong_kind", own, enc(cloud)),  # a map on the ack key
+            ("explorer_ack", own, enc(ack.model_copy(update={"inspector_id": "explorer-1"}), sender="explorer-1")),
+            ("denied_other_ack_key", KEYS.ack("inspector-3"), enc(ack.model_copy(update={"inspector_id": "inspector-3"}), sender="inspector-3")),
+            ("denied_explorer_map", KEYS.map("explorer-1"), enc(cloud, sender="explorer-1")),
+            ("denied_own_map", KEYS.map("inspector-1"), enc(cloud)),
+            ("denied_graph", KEYS.scene_graph("explorer-1"), enc(golden_messages()["scene_graph"], sender="explorer-1")),
+        ]
+        time.sleep(0.5)  # the declarations above go first on this link anyway; this only spaces the log
+        for name, key_expr, blob in forged:
+            session.put(key_expr, blob)
+            sent[name] = sent.get(name, 0) + 1
+        # The genuine sentinel: same session, same key as the forged acks, so it arrives after them.
+        session.put(own, enc(ack.model_copy(update={"bundle_version": SENTINEL_ACK_VERSION})))
+        print("sentinel sent", flush=True)
+        deadline = time.time() + 120
+        while not (workdir / "stop").exists() and time.time() < deadline:
+            time.sleep(0.1)
+        for declaration in (*queryables, *tokens, reading):
+            declaration.undeclare()
+    print(json.dumps({"sent": sent, **got}), flush=True)
 
 
 if __name__ == "__main__":
@@ -228,5 +369,9 @@ if __name__ == "__main__":
         relay(args[0], Path(args[1]), Path(args[2]))
     elif role == "inspector":
         inspector(args[0], Path(args[1]), Path(args[2]), float(args[3]))
+    elif role == "watcher":
+        watcher(args[0], Path(args[1]))
+    elif role == "forger":
+        forger(args[0], Path(args[1]), Path(args[2]))
     else:
         raise SystemExit(f"unknown role {role}")

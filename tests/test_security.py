@@ -161,15 +161,21 @@ def test_forged_altered_and_unsigned_bundles_through_a_relay_are_rejected_with_r
     relay = _role("relay", endpoint, str(mission), str(tmp_path), log=tmp_path / "relay.log")
     try:
         assert relay.stdout.readline().strip() == "relay up"
-        inspector = _role("inspector", endpoint, str(mission), str(tmp_path), "5", log=tmp_path / "inspector.log")
+        inspector = _role("inspector", endpoint, str(mission), str(tmp_path), "60", log=tmp_path / "inspector.log")
         result = _last_json(inspector, 60)
     finally:
         (tmp_path / "stop").touch()
         relay.wait(timeout=20)
     log = (tmp_path / "inspector.log").read_text()
-    assert result["completed"] == [] and result["fetched"] == 0 and result["received"] == 0
-    assert result["errors"] == {"unsigned_bundle": 1, "unknown_signing_key": 1, "bad_signature": 2}, log
-    for reason in ("unsigned_bundle", "unknown_signing_key", "bad_signature"):
+    # Only the genuine sentinel bundle, put after every forged one, was taken and completed.
+    assert result["completed"] == [15] and result["fetched"] > 0, log[-3000:]
+    errors = dict(result["errors"])
+    # Each chunk's first answer came under the relay's own name: refused, asked again.
+    assert errors.pop("chunk_sender_mismatch") == result["fetched"]
+    assert result["received"] == 1 + 2 * result["fetched"]  # a refused chunk was received (decoded), then dropped
+    named = ("sender_mismatch", "explorer_id_mismatch", "signer_mismatch", "mission_mismatch")
+    assert errors == {"unsigned_bundle": 1, "unknown_signing_key": 1, "bad_signature": 2, **{r: 1 for r in named}}, log
+    for reason in ("unsigned_bundle", "unknown_signing_key", "bad_signature", *named):
         assert f"rejected a bundle: {reason}" in log
 
 
@@ -236,3 +242,50 @@ def test_identity_mismatches_are_refused_before_any_session(certs):
     cfg.nodes.explorer_identities = ["explorer-1"]
     assert session_kwargs(cfg, "client")["connect"] == ["tls/127.0.0.1:7447"]
     assert session_kwargs(cfg, "router")["access_control"]["default_permission"] == "deny"
+
+
+@pytest.fixture(scope="module")
+def forgery(certs, tmp_path_factory) -> dict:
+    """The Explorer's secured router (watcher) and a process holding the genuine inspector-1
+    certificate that claims other identities on every kind of key, then puts its genuine
+    sentinel ack; the watcher counts once that sentinel has arrived."""
+    mission, _ = certs
+    work = tmp_path_factory.mktemp("forgery")
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    watcher = _role("watcher", endpoint, str(mission), log=work / "watcher.log")
+    forger = None
+    try:
+        assert watcher.stdout.readline().strip() == "published v1"
+        forger = _role("forger", endpoint, str(mission), str(work), log=work / "forger.log")
+        seen = _last_json(watcher, 150)
+        (work / "stop").touch()
+        forged = _last_json(forger, 30)
+    finally:
+        (work / "stop").touch()
+        for proc in (forger, watcher):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+    return {"explorer": seen, "forger": forged, "log": (work / "watcher.log").read_text()}
+
+
+def test_an_inspector_cannot_ack_in_another_name_through_the_secured_router(forgery):
+    """Issue 16: inspector-1, on its own ack key (which the ACL allows), acked as inspector-3.
+    After the run the Explorer's acks hold only the genuine name, at the genuine sentinel."""
+    explorer = forgery["explorer"]
+    assert explorer["sentinel"], forgery["log"][-3000:]
+    assert explorer["acks"] == {"inspector-1": 77}
+
+
+def test_every_forged_identity_is_refused_and_counted_by_reason(forgery):
+    explorer, sent = forgery["explorer"], forgery["forger"]["sent"]
+    assert forgery["forger"]["bundles"] >= 1  # the forger could read: it was a connected Inspector
+    # On its own ack key, each payload naming someone else was dropped under its reason.
+    assert explorer["handover_errors"] == {"ack_name_mismatch": 1, "sender_mismatch": 3, "mission_mismatch": 1, "ack_mission_mismatch": 1,
+                                           "UnknownKindError": 1}, forgery["log"][-3000:]
+    assert sum(explorer["handover_errors"].values()) == sum(n for name, n in sent.items() if not name.startswith("denied_"))
+    # Maps and graphs in the Explorer's name, on its key or its own, never got past the router.
+    assert explorer["data_accepted"] == [] and explorer["data_errors"] == {}
+    # Presence: its own token is seen (the positive control), none in another name.
+    assert explorer["tokens"] == [f"persephone/sec-mission/alive/{n}" for n in ("explorer-1/handover", "inspector-1/inspector")]
+    # Stats: only the Explorer's own answer; the forger's queryables never got declared.
+    assert explorer["stats"] == [{"robot": "explorer-1", "node": "handover", "forged": False}] and explorer["monitor_errors"] == {}
