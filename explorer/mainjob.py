@@ -132,7 +132,7 @@ def _inspector_security_args(config: MissionConfig) -> list[str]:
     folder = nodes.tls_root_ca.parent
     args = ["--tls-ca", str(nodes.tls_root_ca), "--tls-cert", str(folder / f"{INSPECTOR_ID}.crt"), "--tls-key", str(folder / f"{INSPECTOR_ID}.key")]
     if nodes.signing_key is not None:
-        args += ["--explorer-key", str(nodes.signing_key.with_suffix(".pub"))]
+        args += ["--explorer-key", str(nodes.signing_key.with_suffix(".pub")), "--explorer-id", config.robot_id]
     return args
 
 

@@ -39,7 +39,7 @@ def test_altered_and_foreign_chunk_replies_are_discarded_and_fetched_again(tmp_p
         if attempt == 2:  # second try: a valid chunk, but of another tile
             h = hashes[(hashes.index(h) + 1) % len(hashes)]
         data = explorer_store.get(h)
-        blob = codec.encode(MapChunk(content_hash=h, data=data), mission_id=MISSION, sender="e", seq=0, stamp_ns=0)
+        blob = codec.encode(MapChunk(content_hash=h, data=data), mission_id=MISSION, sender=bundle.explorer_id, seq=0, stamp_ns=0)
         if attempt == 1:  # first try: one bit flipped in the chunk's bytes on the way
             i = blob.index(data[100:132]) + 7
             blob = blob[:i] + bytes([blob[i] ^ 0x10]) + blob[i + 1:]
@@ -51,7 +51,7 @@ def test_altered_and_foreign_chunk_replies_are_discarded_and_fetched_again(tmp_p
     with open_session(listen=[endpoint]) as explorer, open_session(connect=[endpoint]) as inspector:
         publisher = ze.declare_advanced_publisher(explorer, keys.bundle(), cache=ze.CacheConfig(max_samples=1), publisher_detection=True)
         queryable = explorer.declare_queryable(keys.chunks(), serve, complete=True)
-        publisher.put(codec.encode(bundle, mission_id=MISSION, sender="e", seq=1, stamp_ns=time.time_ns()))
+        publisher.put(codec.encode(bundle, mission_id=MISSION, sender=bundle.explorer_id, seq=1, stamp_ns=time.time_ns()))
         inspector_store = ChunkStore(tmp_path / "inspector")
 
         def on_complete(b) -> None:

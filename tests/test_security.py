@@ -91,7 +91,7 @@ def intrusion(certs, tmp_path_factory) -> dict:
     listen = subprocess.Popen(
         [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", "sec-mission", "--out", str(out),
          "--tls-ca", str(mission / "ca.crt"), "--tls-cert", str(mission / "inspector-1.crt"), "--tls-key", str(mission / "inspector-1.key"),
-         "--explorer-key", str(mission / "bundle-signing.pub")],
+         "--explorer-key", str(mission / "bundle-signing.pub"), "--explorer-id", "explorer-1"],
         cwd=ROOT, stdout=(work / "inspector.log").open("w"), stderr=subprocess.STDOUT, text=True,
     )
     try:

@@ -32,9 +32,10 @@ def _signed(key=KEY, inner=INNER) -> bytes:
 def _receiver(trusted) -> InspectorReceiver:
     """The receiver's policy without its session: open_bundle needs none."""
     receiver = InspectorReceiver.__new__(InspectorReceiver)
-    from explorer.transport import NodeStats
+    from explorer.transport import Keys, NodeStats
 
     receiver.stats, receiver.trusted_keys = NodeStats("inspector"), list(trusted)
+    receiver.keys, receiver.explorer_id = Keys(BUNDLE.mission_id), None
     return receiver
 
 
