@@ -14,7 +14,15 @@ import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from explorer.transport import (
-    IDENTITY_RULES, SECURITY_DOC, Keys, NodeStats, decode_counted, open_session, parse_key, read_stats, render_identity_table,
+    IDENTITY_RULES,
+    SECURITY_DOC,
+    Keys,
+    NodeStats,
+    decode_counted,
+    open_session,
+    parse_key,
+    read_stats,
+    render_identity_table,
     security_doc_with_table,
 )
 from schema import codec, signing
@@ -224,3 +232,10 @@ def test_chunks_must_match_the_hash_and_come_from_the_bundles_explorer(receiver)
         assert receiver._fetch(tile) is True and receiver.store.has(tile.content_hash)
     finally:
         receiver.session = session
+
+
+def test_a_message_on_a_key_of_no_known_kind_is_dropped():
+    stats = NodeStats("receiver")
+    blob = codec.encode(_odom(), mission_id=MISSION, sender="explorer-1", seq=1, stamp_ns=1)
+    assert decode_counted(blob, Odometry, stats, key=f"persephone/{MISSION}/explorer-1/odom/extra") is None
+    assert stats.errors == {"unknown_key": 1}

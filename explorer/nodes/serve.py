@@ -4,7 +4,6 @@ to), supervised, and stopped together."""
 
 from __future__ import annotations
 
-import json
 import logging
 import signal
 import subprocess
