@@ -132,7 +132,7 @@ def _inspector_security_args(config: MissionConfig) -> list[str]:
     folder = nodes.tls_root_ca.parent
     args = ["--tls-ca", str(nodes.tls_root_ca), "--tls-cert", str(folder / f"{INSPECTOR_ID}.crt"), "--tls-key", str(folder / f"{INSPECTOR_ID}.key")]
     if nodes.signing_key is not None:
-        args += ["--explorer-key", str(nodes.signing_key.with_suffix(".pub"))]
+        args += ["--explorer-key", str(nodes.signing_key.with_suffix(".pub")), "--explorer-id", config.robot_id]
     return args
 
 
@@ -161,9 +161,11 @@ def _bag_scans(bag: Path) -> int:
 
 
 def _stats(session, keys, robot: str, node: str) -> dict | None:
+    from explorer.transport import read_stats
+
     for reply in session.get(keys.stats(robot, node), timeout=1.0):
-        if reply.ok is not None:
-            return json.loads(reply.ok.payload.to_bytes())
+        if reply.ok is not None and (body := read_stats(reply.ok)) is not None:
+            return body
     return None
 
 
