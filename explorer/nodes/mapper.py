@@ -83,6 +83,7 @@ class MapNode:
         self.scans_lost = 0
         # Sensor-to-map latency: a scan's arrival at perceive to its integration here, seconds.
         self.latency = LatencyWindow()
+        self.scan_seconds = LatencyWindow()  # Track + geometry map per integrated scan (bench/scale.py)
         self._arrived_ns: dict[int, int] = {}  # scan stamp -> arrival at perceive, until integrated
         self.seen_seq = -1  # newest cloud seq received, integrated or not (perceive lingers on it)
         self.inbox: queue.Queue = queue.Queue()
@@ -187,7 +188,9 @@ class MapNode:
             if cloud.segmenter and self.mapping.segmenter and cloud.segmenter != self.mapping.segmenter:
                 raise PipelineError(f"scan at {cloud.stamp_ns}: labelled by {cloud.segmenter!r}, the map by {self.mapping.segmenter!r}; one map, one segmenter")
             scan = scan_from_messages(cloud, odom, self.mapping.frames_done)
+            t0 = time.perf_counter()
             self.mapping.integrate(scan)
+            self.scan_seconds.add(time.perf_counter() - t0)
         except (PipelineError, ValueError) as exc:  # checked before any change: the map is intact
             self.stats.count_error(type(exc).__name__)
             log.warning("scan seq %d at %d skipped: %s", seq, cloud.stamp_ns, exc)
@@ -236,7 +239,7 @@ class MapNode:
         extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version,  # noqa: E731
                          "published_at_frame": self.published_at_frame, "last_seq": self.last_seq, "last_stamp_ns": self.last_stamp,
                          "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map.keys),
-                         "latency": self.latency.as_dict()}
+                         "latency": self.latency.as_dict(), "scan_seconds": self.scan_seconds.as_dict()}
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
             # BLOCK: a multi-megabyte map put with the default DROP is lost when the link's queue
