@@ -24,6 +24,16 @@ class StageConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
+# The harsh oracle profile (issue 14): CLIPSeg on rock it was never trained on. Confidence just
+# above tau on a typical deposit (0.45 +- 0.1 against tau 0.35, so some deposits fall under it),
+# a fifth of each deposit lost in holes, one deposit in ten missed per frame, half of the bright
+# rock firing at 0.5, slivers seen edge-on (under 6 px wide) missed, 15% flicker.
+HARSH_ORACLE: dict[str, float] = {
+    "mineral_conf": 0.45, "deposit_conf_std": 0.1, "pixel_noise_rel_std": 0.15, "miss_fraction": 0.2, "miss_deposit_prob": 0.1,
+    "bright_threshold": 0.6, "false_blob_fraction": 0.5, "false_blob_conf": 0.5, "flicker_std": 0.15, "edge_on_width_px": 6.0,
+}
+
+
 class OracleConfig(StageConfig):
     """Oracle segmenter: ground-truth masks degraded the way CLIPSeg degrades (simulation only).
 
@@ -49,6 +59,18 @@ class OracleConfig(StageConfig):
     false_blob_conf: float = Field(0.45, ge=0.0, le=1.0, description="confidence of a false blob")
     false_blob_classes: list[str] = Field(default_factory=lambda: ["magnesite"], description="classes whose prompts fire on bright rock")
     flicker_std: float = Field(0.05, ge=0.0, description="per-frame, per-prompt multiplicative gain spread")
+    edge_on_width_px: float = Field(0.0, ge=0.0, description="a deposit whose mask is nowhere wider than this (seen edge-on, a sliver) is missed in that frame; 0 = never")
+    profile: Literal["default", "harsh"] = Field(
+        "default", description="harsh: a worse model's errors (lower confidence, more holes and missed deposits, more false blobs on "
+        "bright rock, edge-on misses, stronger flicker) for every field not set explicitly (HARSH_ORACLE in explorer/config.py)")
+
+    @model_validator(mode="after")
+    def _apply_profile(self) -> OracleConfig:
+        if self.profile == "harsh":
+            for name, value in HARSH_ORACLE.items():
+                if name not in self.model_fields_set:
+                    object.__setattr__(self, name, value)  # bypasses validate_assignment (no recursion)
+        return self
 
 
 class SeeConfig(StageConfig):

@@ -152,3 +152,37 @@ def test_ground_truth_setter_and_errors():
         OracleSegmenter({0: "iron"})
     custom = OracleSegmenter(classes, SeeConfig(prompt_classes={"gold": "iron"}))
     assert custom.segment(image, ["gold"], labels=labels).shape == (1, H, W)
+
+
+def test_harsh_profile_is_a_worse_model_and_explicit_fields_win():
+    from explorer.config import HARSH_ORACLE
+
+    harsh = OracleConfig(profile="harsh")
+    for name, value in HARSH_ORACLE.items():
+        assert getattr(harsh, name) == value, name
+    assert OracleConfig(profile="harsh", mineral_conf=0.7).mineral_conf == 0.7  # what the user set stays
+    assert OracleConfig().mineral_conf == 0.6 and OracleConfig().edge_on_width_px == 0.0
+
+    image, labels, classes = _scene()
+    see = SeeConfig()
+    on_deposit, on_bright_rock = labels > 0, (labels == 0) & (image[..., 0] > 200)
+    means = {}
+    for profile in ("default", "harsh"):
+        seg = OracleSegmenter(classes, see, OracleConfig(profile=profile, seed=3))
+        conf = np.stack([seg.segment(image, PROMPTS, labels=labels, frame_index=k) for k in range(6)])
+        best = conf.max(axis=1)  # (frames, H, W): the most confident prompt
+        means[profile] = (float(best[:, on_deposit].mean()), float((best[:, on_bright_rock] > see.tau).mean()))
+    assert means["harsh"][0] < means["default"][0] - 0.05  # lower confidence on deposits
+    assert means["harsh"][1] > means["default"][1]  # more bright rock above tau: false blobs
+
+
+def test_edge_on_slivers_are_missed():
+    image, labels, classes = _scene()
+    labels = labels.copy()
+    labels[labels == 1] = 0
+    labels[10:200, 300:304] = 1  # deposit 1 seen edge-on: a 4 px wide sliver
+    seg = OracleSegmenter(classes, SeeConfig(), OracleConfig(**CLEAN, edge_on_width_px=6.0))
+    conf = seg.segment(image, PROMPTS, labels=labels, frame_index=0)
+    p = PROMPTS.index("white mineral")
+    assert conf[p][labels == 1].max() < 0.1  # missed
+    assert conf[p][labels == 3].min() > 0.5  # a 35 x 45 px deposit of the same class is not

@@ -38,6 +38,19 @@ def _quantile_field(
     return field < np.quantile(field[::4, ::4], fraction)
 
 
+def _slivers(labels: np.ndarray, width_px: float) -> list[int]:
+    """Deposit ids (> 0) whose mask in this int (H, W) label image is nowhere wider than
+    `width_px`: the deposit is seen edge-on (or is a far speck), which CLIPSeg misses."""
+    ids = [int(d) for d in np.unique(labels) if d > 0]
+    if not ids:
+        return []
+    # distance to the nearest other-label pixel: twice its maximum over a deposit is its width
+    inside = cv2.distanceTransform((labels > 0).astype(np.uint8), cv2.DIST_L2, 3)
+    widest = np.zeros(int(labels.max()) + 1, np.float32)
+    np.maximum.at(widest, labels.ravel(), inside.ravel())
+    return [d for d in ids if 2.0 * widest[d] <= width_px]
+
+
 class OracleSegmenter:
     """Ground-truth label image + deposit classes -> (P, H, W) confidences with model-like errors.
 
@@ -119,6 +132,8 @@ class OracleSegmenter:
             [self._deposit_level(int(d)) if d > 0 else 0.0 for d in ids], dtype=np.float32
         )
         dropped = [int(d) for d in ids if d > 0 and rng.random() < cfg.miss_deposit_prob]
+        if cfg.edge_on_width_px > 0:
+            dropped += [d for d in _slivers(labels, cfg.edge_on_width_px) if d not in dropped]
         levels[np.isin(ids, dropped)] = 0.0
         level_img = levels[inverse.reshape(shape)]
         klass = np.array([self.deposit_classes.get(int(d), "") for d in ids], dtype=object)
