@@ -83,43 +83,64 @@ class World:
         self.tri_deposit = np.full(self.triangles.shape[0], -1, dtype=np.int64)
 
     # ---- geometry queries -------------------------------------------------------------
+    def _corner_table(self) -> np.ndarray:
+        """(T, 3, 6) float32: per triangle corner, the shading normal (3) and surface attributes
+        (3) of its vertex, so a hit gathers everything it interpolates in one indexing. Rebuilt
+        when `vertex_normals` or `vertex_attr` is replaced (tests swap in flat normals)."""
+        key = (id(self.vertex_normals), id(self.vertex_attr))
+        if getattr(self, "_corner_key", None) != key:
+            per_vertex = np.concatenate([self.vertex_normals, self.vertex_attr], axis=1).astype(np.float32)
+            self._corner = np.ascontiguousarray(per_vertex[self.triangles])
+            self._corner_key = key
+        return self._corner
+
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
         """Rays (N, 3) origins and unit directions in world -> first hits."""
         d = np.asarray(directions, dtype=np.float32)
-        o = np.broadcast_to(np.asarray(origins, dtype=np.float32), d.shape)
-        ans = self.scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(np.concatenate([o, d], axis=1))))
-        t = ans["t_hit"].numpy()
+        rays = np.empty((d.shape[0], 6), dtype=np.float32)
+        rays[:, :3] = origins
+        rays[:, 3:] = d
+        ans = self.scene.cast_rays(o3d.core.Tensor(rays))
+        t32 = ans["t_hit"].numpy()
         prim = ans["primitive_ids"].numpy().astype(np.int64)
-        valid = np.isfinite(t)
-        prim[~valid] = -1
         uv = ans["primitive_uvs"].numpy()
-        normal = np.zeros((t.size, 3), dtype=np.float32)
-        vi = np.flatnonzero(valid)
-        tv = self.triangles[prim[vi]]
+        valid = np.isfinite(t32)
+        all_hit = bool(valid.all())  # inside a closed mine every ray hits: no compaction
+        vi = slice(None) if all_hit else np.flatnonzero(valid)
+        if not all_hit:
+            prim[~valid] = -1
+        corner = self._corner_table()[prim[vi]]  # (M, 3, 6)
         u, v = uv[vi, 0:1], uv[vi, 1:2]
         w0 = 1 - u - v
-        vn = self.vertex_normals
-        n = w0 * vn[tv[:, 0]] + u * vn[tv[:, 1]] + v * vn[tv[:, 2]]
-        va = self.vertex_attr
-        attr = np.zeros((t.size, 3), dtype=np.float32)
-        attr[vi] = w0 * va[tv[:, 0]] + u * va[tv[:, 1]] + v * va[tv[:, 2]]
-        n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
-        flip = np.einsum("ij,ij->i", n, d[vi]) > 0
-        n[flip] *= -1
-        normal[vi] = n
-        # Hit points in float64: world coordinates reach ~100 m, where float32 keeps ~10 um.
-        pts = np.full((t.size, 3), np.nan)
-        pts[vi] = o[vi].astype(np.float64) + t[vi, None].astype(np.float64) * d[vi]
-        t = t.astype(np.float64)
-        return Hits(t=t, prim=prim, normal=normal, points=pts, uv=uv, attr=attr)
+        interp = w0 * corner[:, 0] + u * corner[:, 1] + v * corner[:, 2]  # (M, 6)
+        n = interp[:, :3]
+        dv = d[vi]
+        nx, ny, nz = n[:, 0], n[:, 1], n[:, 2]
+        norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+        # One scale per hit: 1 / |n|, negated where the normal faces away from the ray.
+        scale = np.where(nx * dv[:, 0] + ny * dv[:, 1] + nz * dv[:, 2] > 0, np.float32(-1), np.float32(1)) / np.maximum(norm, np.float32(1e-12))
+        n = n * scale[:, None]
+        # Hit points in float64: world coordinates reach ~1 km, where float32 keeps ~0.1 mm.
+        if all_hit:
+            normal, attr = n, np.ascontiguousarray(interp[:, 3:])
+            pts = t32.astype(np.float64)[:, None] * dv
+            pts += np.asarray(origins, dtype=np.float32).astype(np.float64)
+        else:
+            normal = np.zeros((t32.size, 3), dtype=np.float32)
+            attr = np.zeros((t32.size, 3), dtype=np.float32)
+            normal[vi], attr[vi] = n, interp[:, 3:]
+            pts = np.full((t32.size, 3), np.nan)
+            o = np.broadcast_to(np.asarray(origins, dtype=np.float32), d.shape)
+            pts[vi] = o[vi].astype(np.float64) + t32[vi, None].astype(np.float64) * dv
+        return Hits(t=t32.astype(np.float64), prim=prim, normal=normal, points=pts, uv=uv, attr=attr)
 
     def occluded(self, origins: np.ndarray, directions: np.ndarray, tfar: np.ndarray) -> np.ndarray:
         """(N,) bool: something lies on origin + t * direction for 0 < t < tfar."""
-        rays = np.concatenate([np.asarray(origins, dtype=np.float32), np.asarray(directions, dtype=np.float32)], axis=1)
-        tfar_t = np.asarray(tfar, dtype=np.float32)
+        rays = np.empty((np.shape(directions)[0], 6), dtype=np.float32)
+        rays[:, :3] = origins
         # Open3D takes a scalar tfar; rays are rescaled so that tfar = 1 for every ray.
-        rays[:, 3:] *= tfar_t[:, None]
-        occ = self.scene.test_occlusions(o3d.core.Tensor(np.ascontiguousarray(rays)), tnear=1e-4, tfar=1.0)
+        np.multiply(directions, np.asarray(tfar, dtype=np.float32)[:, None], out=rays[:, 3:], casting="unsafe")
+        occ = self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=1e-4, tfar=1.0)
         return occ.numpy().astype(bool)
 
     # ---- deposits ---------------------------------------------------------------------
@@ -152,45 +173,44 @@ class World:
         return out
 
     def albedo(self, points: np.ndarray, ids: np.ndarray, attr: np.ndarray) -> np.ndarray:
-        """Diffuse RGB albedo (N, 3) in [0, 1] of surface hits: points (N, 3) world metres,
-        deposit ids (N,) and the hits' interpolated attributes (N, 3) from `cast`."""
+        """Diffuse RGB albedo (N, 3) float32 in [0, 1] of surface hits: points (N, 3) world
+        metres, deposit ids (N,) and the hits' interpolated attributes (N, 3) from `cast`."""
         n = points.shape[0]
-        out = np.empty((n, 3), dtype=np.float32)
         if n == 0:
-            return out
+            return np.empty((0, 3), dtype=np.float32)
+        f32 = np.float32
+        attr = np.asarray(attr, dtype=np.float32)
         tone, mottle, shade = attr[:, 0], attr[:, 1], attr[:, 2]
         # Grain: one hash per 1.5 cm cell, no interpolation (crystals are sharp-edged).
-        cell = np.floor(points / 0.015).astype(np.int64)
-        grain = _hash01(cell[:, 0], cell[:, 1], cell[:, 2], self.seed + 501) * 2.0 - 1.0
-        rock = ids == 0
-        if rock.any():
-            tr = tone[rock]
-            strata = np.sin(points[rock, 2] * 3.1 + 2.0 * tr)
-            f = 1.0 + 0.32 * tr + 0.10 * strata + 0.12 * mottle[rock] + 0.12 * grain[rock]
-            tint = np.stack([1.0 + 0.05 * tr, np.ones_like(tr), 1.0 - 0.06 * tr], axis=1)
-            out[rock] = ROCK_RGB[None, :] * (f * shade[rock])[:, None] * tint
-        if self.deposits and (~rock).any():
-            kind = self._minerals[ids]
-            iron = kind == 1
-            mag = kind == 2
-            if iron.any():
-                f = 1.0 + 0.18 * mottle[iron] + 0.08 * grain[iron]
-                out[iron] = IRON_RGB[None, :] * f[:, None]
-            if mag.any():
-                f = 1.0 - 0.06 * np.abs(mottle[mag]) + 0.03 * grain[mag]
-                out[mag] = MAGNESITE_RGB[None, :] * f[:, None]
-        return np.clip(out, 0.0, 1.0)
+        cell = np.floor(points * (1.0 / 0.015)).astype(np.int64)
+        grain = (_hash01(cell[:, 0], cell[:, 1], cell[:, 2], self.seed + 501) * 2.0 - 1.0).astype(np.float32)
+        # Rock everywhere first (nearly every pixel is rock), then the few deposit hits overwrite.
+        strata = np.sin(points[:, 2].astype(np.float32) * f32(3.1) + f32(2.0) * tone)
+        f = (f32(1.0) + f32(0.32) * tone + f32(0.10) * strata + f32(0.12) * mottle + f32(0.12) * grain) * shade
+        out = np.empty((n, 3), dtype=np.float32)
+        rock = ROCK_RGB.astype(np.float32)
+        out[:, 0] = f * (f32(1.0) + f32(0.05) * tone) * rock[0]
+        out[:, 1] = f * rock[1]
+        out[:, 2] = f * (f32(1.0) - f32(0.06) * tone) * rock[2]
+        if self.deposits:
+            on = np.flatnonzero(ids != 0)
+            if on.size:
+                kind = self._minerals[ids[on]]
+                iron, mag = on[kind == 1], on[kind == 2]
+                out[iron] = IRON_RGB[None, :] * (1.0 + 0.18 * mottle[iron] + 0.08 * grain[iron])[:, None]
+                out[mag] = MAGNESITE_RGB[None, :] * (1.0 - 0.06 * np.abs(mottle[mag]) + 0.03 * grain[mag])[:, None]
+        return np.clip(out, 0.0, 1.0, out=out)
 
     def specular(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-point Blinn-Phong (strength, exponent): damp rock is slightly glossy, magnesite more."""
-        ks = np.full(ids.shape[0], 0.06)
-        ex = np.full(ids.shape[0], 18.0)
+        """Per-point Blinn-Phong (strength, exponent), (N,) float32 each: damp rock is slightly
+        glossy, magnesite more."""
+        ks = np.full(ids.shape[0], 0.06, dtype=np.float32)
+        ex = np.full(ids.shape[0], 18.0, dtype=np.float32)
         if self.deposits:
-            kind = self._minerals[ids]
-            ks[kind == 2] = 0.18
-            ex[kind == 2] = 30.0
-            ks[kind == 1] = 0.12
-            ex[kind == 1] = 40.0
+            on = np.flatnonzero(ids != 0)
+            kind = self._minerals[ids[on]]
+            ks[on[kind == 2]], ex[on[kind == 2]] = 0.18, 30.0
+            ks[on[kind == 1]], ex[on[kind == 1]] = 0.12, 40.0
         return ks, ex
 
     def deposit_surface(self, dep: Deposit, rng: np.random.Generator, spacing: float = 0.015, return_triangles: bool = False):
