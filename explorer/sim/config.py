@@ -25,7 +25,9 @@ class SimConfig(BaseModel):
 
     # Procedural mine.
     total_length_m: float = Field(150.0, gt=10.0, description="summed centreline length of all drifts")
-    n_junctions: int = Field(2, ge=1, le=6, description="branches leaving the main drift")
+    layout: Literal["auto", "straight", "network"] = Field("auto", description="straight: a main drift with dead-end branches, the route along the main drift; network: two parallel drifts joined by cross-cuts, the route a loop that drives back through the first drift (long missions); auto: network from total_length_m >= 500")
+    n_junctions: int = Field(2, ge=1, le=6, description="straight: branches leaving the main drift; network: cross-cuts between the first and last")
+    network_spacing_m: float = Field(25.0, ge=10.0, description="network: distance between the two parallel drifts (the cross-cuts' length)")
     first_junction_m: float = Field(10.0, gt=2.0, description="arc length of the first junction along the main drift")
     drift_width_m: float = Field(4.0, gt=1.5)
     drift_height_m: float = Field(3.5, gt=1.5)
@@ -54,7 +56,7 @@ class SimConfig(BaseModel):
     camera_distortion_model: Literal["plumb_bob", "rational_polynomial", "equidistant", "none"] = "plumb_bob"
     camera_distortion: list[float] = Field(default_factory=lambda: [-0.16, 0.025, 0.0008, -0.0005, 0.0],
         description="ROS order; the default k3 = 0 keeps the radial map monotonic over the whole field")
-    camera_rate_hz: float = Field(10.0, ge=1.0, le=30.0)
+    camera_rate_hz: float = Field(10.0, ge=0.1, le=30.0, description="below lidar_rate_hz for long recordings (e.g. 1 Hz for 30 minutes); label images follow the camera frames")
     camera_phase_s: float = Field(0.021, ge=0.0, description="first camera stamp; the clocks are not triggered together")
     camera_clock_ppm: float = Field(150.0, description="camera clock rate error, parts per million")
     exposure: float = Field(1.3, gt=0.0, description="scales irradiance before the tone curve")

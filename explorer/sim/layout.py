@@ -74,3 +74,80 @@ def procedural_layout(config: SimConfig, rng: np.random.Generator, attempts: int
         if ok:
             return drifts
     raise LayoutError(f"no drift network with {nj} junctions and {clearance:.1f} m clearance in {attempts} attempts")
+
+
+def _arc_lengths(poly: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
+
+
+def _point_at(poly: np.ndarray, s: float) -> tuple[np.ndarray, int]:
+    """Point (2,) at arc length s along poly (K, 2), and the index of the vertex at or before it."""
+    sa = _arc_lengths(poly)
+    i = int(np.clip(np.searchsorted(sa, s, side="right") - 1, 0, len(poly) - 2))
+    f = (s - sa[i]) / max(sa[i + 1] - sa[i], 1e-12)
+    return poly[i] + f * (poly[i + 1] - poly[i]), i
+
+
+def _offset(poly: np.ndarray, distance: float) -> np.ndarray:
+    """The polyline (K, 2) moved sideways by `distance` metres (> 0: to its left)."""
+    d = np.gradient(poly, axis=0)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    left = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    return poly + distance * left
+
+
+def network_layout(config: SimConfig, rng: np.random.Generator, attempts: int = 50) -> tuple[list[np.ndarray], np.ndarray]:
+    """A ladder of drifts for long missions: two parallel drifts A and B, `network_spacing_m`
+    apart, joined by a cross-cut at A's `first_junction_m`, one at A's far end, and
+    `n_junctions` cross-cuts in between (junctions the robot drives past).
+
+    The route drives A to its end, the far cross-cut, B all the way back, the first cross-cut,
+    then A again: a loop that brings the robot back through the drift it mapped first.
+
+    Returns (drifts, route): drifts [A, B, cross-cuts...] as (K_i, 2) float64 centrelines,
+    metres, summing to about total_length_m; route (R, 2) float64 centreline of the drive.
+    Raises LayoutError when the drifts cannot be kept apart after `attempts` tries.
+    """
+    total = config.total_length_m
+    spacing = config.network_spacing_m
+    clearance = config.drift_width_m + 3.0
+    s_j = config.first_junction_m
+    n_mid = config.n_junctions
+    # A + B + cross-cuts = total, with B as long as A beyond the first junction.
+    length_a = (total - (2 + n_mid) * spacing + s_j) / 2.0
+    if length_a < s_j + 4 * spacing:
+        raise LayoutError(f"total_length_m={total} is too short for a network with {spacing} m spacing and {n_mid} middle cross-cuts")
+    for _ in range(attempts):
+        a = _wander(rng, np.zeros(2), 0.0, length_a)
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        b_full = _offset(a, side * spacing)
+        sa = _arc_lengths(a)
+        first = int(np.searchsorted(sa, s_j))
+        b = b_full[first:]
+        if np.any(np.linalg.norm(np.diff(b, axis=0), axis=1) < 1e-6):
+            continue  # the offset folded (a bend tighter than the spacing)
+        cuts_s = np.concatenate([[s_j, sa[-1]], np.sort(rng.uniform(s_j + spacing, sa[-1] - spacing, size=n_mid))])
+        cuts = []
+        for s in cuts_s:
+            p, i = _point_at(a, s)
+            q = b_full[min(int(np.searchsorted(sa, s)), len(a) - 1)]
+            n = max(int(np.ceil(np.linalg.norm(q - p) / 0.25)), 2)
+            cuts.append(p + np.linspace(0.0, 1.0, n + 1)[:, None] * (q - p))
+        # B must stay clear of A except where a cross-cut joins them; A and B must not come
+        # back near their own earlier parts.
+        ok = cKDTree(a).query(b)[0].min() > clearance
+        for poly in (a, b):
+            s_p = _arc_lengths(poly)
+            tree = cKDTree(poly)
+            for k in range(0, len(poly), 40):
+                near = tree.query_ball_point(poly[k], clearance)
+                if any(abs(s_p[j] - s_p[k]) > 3 * clearance for j in near):
+                    ok = False
+                    break
+        if not ok:
+            continue
+        drifts = [a, b, *cuts]
+        # The drive: A out, far cross-cut, B back, first cross-cut, A again.
+        route = np.vstack([a, cuts[1][1:], b[::-1][1:], cuts[0][::-1][1:], a[first + 1 :]])
+        return drifts, route
+    raise LayoutError(f"no drift network of {total} m with {clearance:.1f} m clearance in {attempts} attempts")

@@ -31,11 +31,18 @@ def _resample(poly: np.ndarray, step: float) -> np.ndarray:
     return np.stack([np.interp(t, s, poly[:, 0]), np.interp(t, s, poly[:, 1])], axis=1)
 
 
-def build_drift_mesh(config: SimConfig, drifts: list[np.ndarray], seed: int) -> tuple[np.ndarray, np.ndarray]:
+def build_drift_mesh(config: SimConfig, drifts: list[np.ndarray], seed: int, tile_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Marching-cubes mesh of the network.
 
     Returns vertices (V, 3) float64 metres (world frame, floor near z = 0) and triangles (T, 3)
     int32. Wall displacement is a 5-octave fractal (wavelengths 4 m .. 0.25 m).
+
+    tile_m: None grids the whole bounding box at once (the default small mine). Otherwise the
+    plan is cut into square tiles of about tile_m metres that share their border voxel plane;
+    only tiles within reach of a drift are meshed, so memory follows the drifts' length rather
+    than the bounding box's area (a 1.2 km network spans ~600 x 60 m). Every voxel's value
+    depends only on its global grid index, so neighbouring tiles agree on the shared plane and
+    the union is watertight (seam vertices are duplicated, not merged).
     """
     from skimage.measure import marching_cubes
 
@@ -48,15 +55,47 @@ def build_drift_mesh(config: SimConfig, drifts: list[np.ndarray], seed: int) -> 
     nx, ny = (np.ceil((hi - lo) / h).astype(int) + 1).tolist()
     z0 = -0.3 - 3 * h
     nz = int(np.ceil((config.drift_height_m + config.wall_roughness_m * 2 + 0.3 + 3 * h - z0) / h)) + 1
-    xs = lo[0] + h * np.arange(nx)
-    ys = lo[1] + h * np.arange(ny)
     zs = z0 + h * np.arange(nz)
+    tree = cKDTree(pts2d)
+    if tile_m is None:
+        spans = [((0, nx), (0, ny))]
+    else:
+        step = max(int(round(tile_m / h)), 8)
+        spans = []
+        for i0 in range(0, nx - 1, step):
+            for j0 in range(0, ny - 1, step):
+                i1, j1 = min(i0 + step, nx - 1) + 1, min(j0 + step, ny - 1) + 1
+                centre = lo + h * np.array([(i0 + i1 - 1) / 2, (j0 + j1 - 1) / 2])
+                reach = h * np.hypot(i1 - i0, j1 - j0) / 2 + margin
+                if tree.query(centre, distance_upper_bound=reach)[0] < np.inf:
+                    spans.append(((i0, i1), (j0, j1)))
+    all_v, all_f, offset = [], [], 0
+    for (i0, i1), (j0, j1) in spans:
+        F = _field(config, tree, pts2d, lo, h, (i0, i1), (j0, j1), zs, margin, seed)
+        if F.min() >= 0.0 or F.max() <= 0.0:
+            continue  # no surface in this tile
+        verts, faces, _, _ = marching_cubes(F, level=0.0, spacing=(h, h, h))
+        all_v.append(verts + np.array([lo[0] + h * i0, lo[1] + h * j0, z0]))
+        all_f.append(faces + offset)
+        offset += verts.shape[0]
+    return np.vstack(all_v).astype(np.float64), np.vstack(all_f).astype(np.int32)
+
+
+def _field(config: SimConfig, tree: cKDTree, pts2d: np.ndarray, lo: np.ndarray, h: float, span_x: tuple[int, int], span_y: tuple[int, int], zs: np.ndarray, margin: float, seed: int) -> np.ndarray:
+    """Implicit function F (nx, ny, nz) float32 on the voxel columns [i0, i1) x [j0, j1) of the
+    global grid (origin lo, spacing h), < 0 in the free space."""
+    half_w = config.drift_width_m / 2.0
+    xs = lo[0] + h * np.arange(*span_x)
+    ys = lo[1] + h * np.arange(*span_y)
+    nx, ny, nz = xs.size, ys.size, zs.size
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
     cols = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    dist, _ = cKDTree(pts2d).query(cols, distance_upper_bound=margin)
+    dist, _ = tree.query(cols, distance_upper_bound=margin)
     near = np.isfinite(dist)
     F = np.full((nx * ny, nz), 1.0, dtype=np.float32)
     idx = np.flatnonzero(near)
+    if idx.size == 0:
+        return F.reshape(nx, ny, nz)
     d = dist[idx]
     # Evaluate in column blocks to bound memory of the noise temporaries.
     amp = config.wall_roughness_m
@@ -72,7 +111,4 @@ def build_drift_mesh(config: SimConfig, drifts: list[np.ndarray], seed: int) -> 
         p3 = np.column_stack([cols[idx[ci[b : b + block]]], zs[zi[b : b + block]]])
         wall_noise[ci[b : b + block], zi[b : b + block]] = fbm(p3, 0.25, 5, seed, gain=0.55) * amp
     F[idx] = np.maximum(prof - wall_noise, floor_noise - zs[None, :]).astype(np.float32)
-    F = F.reshape(nx, ny, nz)
-    verts, faces, _, _ = marching_cubes(F, level=0.0, spacing=(h, h, h))
-    verts = verts + np.array([lo[0], lo[1], z0])
-    return verts.astype(np.float64), faces.astype(np.int32)
+    return F.reshape(nx, ny, nz)

@@ -32,16 +32,31 @@ def build_world(config: SimConfig) -> World:
         from explorer.sim.mesh import build_drift_mesh
 
         rng = np.random.default_rng([config.seed, 1])
-        drifts = procedural_layout(config, rng)
-        verts, tris = build_drift_mesh(config, drifts, config.seed)
-        main = np.column_stack([drifts[0], np.zeros(len(drifts[0]))])
-        world = World("procedural", verts, tris, Route.from_polyline(main), config.seed)
+        if resolved_layout(config) == "network":
+            from explorer.sim.layout import network_layout
+
+            drifts, centre = network_layout(config, rng)
+            verts, tris = build_drift_mesh(config, drifts, config.seed, tile_m=20.0)
+            # Wider smoothing: the route turns 90 degrees at each cross-cut junction.
+            route = Route.from_polyline(np.column_stack([centre, np.zeros(len(centre))]), smooth_m=1.5)
+        else:
+            drifts = procedural_layout(config, rng)
+            verts, tris = build_drift_mesh(config, drifts, config.seed)
+            route = Route.from_polyline(np.column_stack([drifts[0], np.zeros(len(drifts[0]))]))
+        world = World("procedural", verts, tris, route, config.seed)
         world.drifts = drifts
         return world
     from explorer.sim.meshworld import load_mesh_world
 
     path = GM_KUM_PATH.resolve() if config.world == "gm-kum" else Path(config.world)
     return load_mesh_world(path, config)
+
+
+def resolved_layout(config: SimConfig) -> str:
+    """The procedural layout config.layout names; "auto" is network from 500 m of drifts."""
+    if config.layout == "auto":
+        return "network" if config.total_length_m >= 500.0 else "straight"
+    return config.layout
 
 
 def sensor_mounts(config: SimConfig) -> dict[str, np.ndarray]:

@@ -248,7 +248,7 @@ def place_deposits(
     """Deposits on the walls beside the driven part of the route.
 
     Candidates are spread along arc lengths s_range (+4 m ahead, which the camera sees at the
-    end); each is the wall hit of a sideways ray at a random height. A candidate is kept when it
+    end), except where the route drives again through a drift it drove before (a loop); each is the wall hit of a sideways ray at a random height. A candidate is kept when it
     overlaps no other, covers at least 40 % of its nominal area on the real wall (junction
     openings and corners reject it), and some camera pose (T_world_camera, (F, 4, 4)) sees its
     centre unoccluded within `deposit_max_view_m`. Ids are 1..N in route order.
@@ -268,7 +268,10 @@ def place_deposits(
     cam_R = camera_poses[:, :3, :3]
     cam_t = camera_poses[:, :3, 3]
     accepted: list[Deposit] = []
+    route_tree = cKDTree(route.xyz[:, :2])
     for s in np.sort(base + jitter):
+        if _revisited(route, route_tree, s, config.drift_width_m):
+            continue  # a second pass through a drift: its walls already got their deposits
         for _ in range(tries):
             dep = _candidate(world, s, accepted, cam_R, cam_t, camera, config, rng, up, ranges)
             if dep is not None:
@@ -277,6 +280,14 @@ def place_deposits(
     for k, dep in enumerate(accepted, start=1):
         dep.id = k
     return accepted
+
+
+def _revisited(route, route_tree: cKDTree, s: float, width: float) -> bool:
+    """True when the route at arc length s runs through a drift it drove earlier (closer
+    than `width` to a route point at least 3 widths of arc length before s, in plan view)."""
+    here = route.at(np.array([s]))[0, :2]
+    near = np.asarray(route_tree.query_ball_point(here, width), dtype=np.int64)
+    return bool(near.size and (route.s[near] < s - 3 * width).any())
 
 
 def _candidate(world, s, accepted, cam_R, cam_t, camera, config, rng, up, ranges):
