@@ -198,17 +198,15 @@ class LidarScanner:
         t = hits.t
         cos_inc = np.abs(_dot3(hits.normal, dirs))
         keep = np.isfinite(t) & (t >= c.lidar_min_range_m) & (t <= c.lidar_max_range_m)
-        # One uniform draw per return decides both losses: a 2 % dropout, and grazing returns
-        # weak and often lost (drop probability rises below ~10 degrees).
-        u = rng.random(t.size, dtype=np.float32)
-        keep &= u >= c.lidar_dropout
-        keep &= (u - np.float32(c.lidar_dropout)) < np.float32(1.0 - c.lidar_dropout) * np.clip(cos_inc / np.float32(0.17), 0.0, 1.0)
+        # The random draws are the ones the renderer always made (same stream, same order), so
+        # a seed gives the same returns as before the speed-up.
+        keep &= rng.random(t.size) >= c.lidar_dropout
+        # Grazing returns are weak and often lost: drop probability rises below ~10 degrees.
+        keep &= rng.random(t.size) < np.clip(cos_inc / 0.17, 0.0, 1.0)
         idx = np.flatnonzero(keep)
         labels = self.world.deposit_ids(hits.points[idx], hits.prim[idx])
         alb = self.world.albedo(hits.points[idx], labels, hits.attr[idx]).mean(axis=1)
-        noise = gaussian_noise(rng, (2, idx.size))
-        t_keep = t[idx].astype(np.float32)
-        rng_noisy = t_keep + np.float32(c.lidar_range_noise_m) * noise[0]
-        pts = self.dirs_lidar[idx] * rng_noisy[:, None]
-        inten = np.clip(np.float32(255.0) * alb * (np.float32(0.35) + np.float32(0.65) * cos_inc[idx]) * np.exp(np.float32(-0.01) * t_keep) + np.float32(2.0) * noise[1], 0, 255)
+        rng_noisy = t[idx] + rng.normal(0.0, c.lidar_range_noise_m, size=idx.size)
+        pts = self.dirs_lidar[idx] * rng_noisy[:, None].astype(np.float32)
+        inten = np.clip(255.0 * alb * (0.35 + 0.65 * cos_inc[idx]) * np.exp(-0.01 * t[idx]) + rng.normal(0, 2.0, idx.size), 0, 255)
         return LidarScan(points=pts.astype(np.float32), intensity=inten.astype(np.float32), labels=labels)
