@@ -25,7 +25,10 @@ from explorer.plan.graph import SceneGraph as PlanGraph
 from explorer.plan.graph import build_scene_graph
 from explorer.see.labels import instance_map, label_map
 from explorer.track.mapper import DepositMap
+from explorer.voxel_map import TiledVoxelMap, VoxelMapError
 from schema import messages as msg
+
+VoxelMap = TiledVoxelMap  # the world map; kept under its old name for callers
 
 # Per-point confidence samples kept for the Fig. 5a histogram (a uniform subsample per frame).
 CONFIDENCE_SAMPLES_PER_FRAME = 2000
@@ -44,51 +47,6 @@ def check_transform(T: np.ndarray, what: str, tol: float = 1e-6) -> None:
     R = T[:3, :3]
     if not np.allclose(T[3], [0, 0, 0, 1], atol=tol) or not np.allclose(R.T @ R, np.eye(3), atol=tol) or np.linalg.det(R) < 0:
         raise PipelineError(f"{what} is not a rigid transform")
-
-
-@dataclass
-class VoxelMap:
-    """The accumulated point-cloud map: one point per occupied world voxel (its first hit's
-    voxel centre), so memory follows the mine's surface, not the mission's length.
-
-    keys: (K,) int64 packed voxel indices (21 bits per axis, offset so negatives fit)."""
-
-    voxel_m: float
-    keys: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    _pending: list[np.ndarray] = field(default_factory=list)
-
-    OFFSET = 1 << 20
-
-    def voxel_keys(self, points_world: np.ndarray) -> np.ndarray:
-        """(N, 3) finite world points -> their unique packed voxel keys; PipelineError (and no
-        change to the map) for a non-finite point or one outside the representable range."""
-        scaled = np.floor(np.asarray(points_world, np.float64) / self.voxel_m)
-        if not np.all(np.isfinite(scaled)):
-            raise PipelineError("map point is NaN or inf")
-        if scaled.size and (scaled.min() < -self.OFFSET or scaled.max() >= self.OFFSET):
-            raise PipelineError(f"map point beyond +-{self.OFFSET * self.voxel_m:.0f} m of the origin")
-        idx = scaled.astype(np.int64) + self.OFFSET
-        return np.unique((idx[:, 0] << 42) | (idx[:, 1] << 21) | idx[:, 2])
-
-    def add(self, points_world: np.ndarray) -> None:
-        self.add_keys(self.voxel_keys(points_world))
-
-    def add_keys(self, keys: np.ndarray) -> None:
-        self._pending.append(keys)
-        if len(self._pending) >= 16:
-            self._compact()
-
-    def _compact(self) -> None:
-        if self._pending:
-            self.keys = np.unique(np.concatenate([self.keys, *self._pending]))
-            self._pending = []
-
-    def points(self) -> np.ndarray:
-        """(K, 3) float32 voxel centres, world frame, sorted by key."""
-        self._compact()
-        mask = (1 << 21) - 1
-        idx = np.stack([(self.keys >> 42) & mask, (self.keys >> 21) & mask, self.keys & mask], axis=1) - self.OFFSET
-        return ((idx + 0.5) * self.voxel_m).astype(np.float32)
 
 
 @dataclass
@@ -201,7 +159,7 @@ class Mapping:
         self.prompts = list(config.see.prompts)
         self.segmenter = ""  # what made the labels of the scans integrated (its driver sets it)
         self.deposit_map = DepositMap(config.track)
-        self.world_map = VoxelMap(map_voxel_m)
+        self.world_map = TiledVoxelMap(map_voxel_m, config.handover.tile_size_m)
         self.trace = CondensationTrace()
         self.frames_done = 0
         self.raw_mineral_points = 0
@@ -239,7 +197,10 @@ class Mapping:
             raise PipelineError(f"scan {scan.index}: labels must be in 0..{len(self.prompts)} (one per prompt), got {cloud['L'].min()}..{cloud['L'].max()}")
         if len(cloud) and cloud["S"].min() < 0:
             raise PipelineError(f"scan {scan.index}: negative instance id")
-        return self.world_map.voxel_keys(transform_points(scan.T_world_lidar, xyz))
+        try:
+            return self.world_map.voxel_keys(transform_points(scan.T_world_lidar, xyz))
+        except VoxelMapError as exc:
+            raise PipelineError(f"scan {scan.index}: {exc}") from exc
 
     def integrate(self, scan: PerceivedScan) -> None:
         """Add one scan. Raises PipelineError (map unchanged) for a scan that fails check_scan."""
@@ -259,15 +220,11 @@ class Mapping:
 
     def polygons(self) -> list[Polygon]:
         t0 = time.perf_counter()
-        world: list[np.ndarray] = []  # decoded once per call, and only if some box is a strip
         pad = self.config.model.surface_radius_m + self.world_map.voxel_m
 
         def surface_of(box) -> np.ndarray:
-            if not world:
-                world.append(self.world_map.points())
-            pts = world[0]
-            inside = np.all((pts >= box.aabb_min - pad) & (pts <= box.aabb_max + pad), axis=1)
-            return pts[inside]
+            # Only the tiles around the box are read (the map is sharded by handover tile).
+            return self.world_map.points_in_aabb(box.aabb_min - pad, box.aabb_max + pad)
 
         polys = model_boxes(self.deposit_map.iter_boxes(min_points=self.config.model.min_points), self.config.model, surface_of=surface_of)
         self.stage_seconds["model"].append(time.perf_counter() - t0)
@@ -291,10 +248,11 @@ class Mapping:
 
     def state(self) -> dict[str, np.ndarray]:
         """Everything needed to continue after frame `frames_done - 1`, as flat arrays."""
-        self.world_map._compact()
+        revisions = self.world_map.revisions
         return {
             "deposit_map": np.frombuffer(self.deposit_map.to_bytes(), np.uint8),
-            "world_keys": self.world_map.keys,
+            "world_keys": self.world_map.keys(),
+            "world_tiles": np.array([(*t, r) for t, r in sorted(revisions.items())], np.int64).reshape(-1, 4),
             "counters": np.array([self.frames_done, self.raw_mineral_points, self.raw_semantic_points], np.int64),
             "confidence": self.confidence_table(),
             "segmenter": np.array(self.segmenter),
@@ -303,8 +261,11 @@ class Mapping:
 
     def restore(self, state: dict[str, np.ndarray]) -> None:
         self.deposit_map = DepositMap.from_bytes(state["deposit_map"].tobytes(), self.config.track)
-        self.world_map.keys = state["world_keys"].astype(np.int64)
-        self.world_map._pending = []
+        self.world_map = TiledVoxelMap(self.world_map.voxel_m, self.world_map.tile_size_m)
+        self.world_map.add_keys(state["world_keys"].astype(np.int64))
+        for i, j, k, revision in state["world_tiles"].tolist() if "world_tiles" in state else ():
+            if (i, j, k) in self.world_map.revisions:
+                self.world_map._revisions[(i, j, k)] = revision
         self.segmenter = str(state.get("segmenter", ""))  # absent in checkpoints older than 1.2
         self.frames_done, self.raw_mineral_points, self.raw_semantic_points = (int(v) for v in state["counters"])
         self.confidence_samples = [state["confidence"]] if len(state["confidence"]) else []

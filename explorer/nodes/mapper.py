@@ -224,7 +224,7 @@ class MapNode:
         every = self.config.track.checkpoint_every_frames
         extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version,  # noqa: E731
                          "published_at_frame": self.published_at_frame, "last_seq": self.last_seq, "last_stamp_ns": self.last_stamp,
-                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map.keys)}
+                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map), "map_tiles": self.mapping.world_map.n_tiles}
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
             # BLOCK: a multi-megabyte map put with the default DROP is lost when the link's queue
