@@ -282,10 +282,10 @@ def restore_mapping(config: MissionConfig, state: Path):
     """The map node's final state (its checkpoint, written on stop): Fig. 5 data, the raw
     semantic cloud size and the deposit points with their confidence."""
     from explorer.pipeline import Mapping
-    from explorer.run import config_digest, load_checkpoint
+    from explorer.run import CHECKPOINT_DIR, config_digest, load_checkpoint
 
     mapping = Mapping(config, config.nodes.map_voxel_m)
-    if load_checkpoint(state / "map" / "checkpoint.npz", mapping, config_digest(config)) is None:
+    if load_checkpoint(state / "map" / CHECKPOINT_DIR, mapping, config_digest(config)) is None:
         raise MainJobError(f"the map node left no checkpoint in {state / 'map'}")
     return mapping
 
@@ -505,20 +505,13 @@ FIG5_CAPTIONS = (
 
 
 def fig5_from_mapping(mapping, bundle, tau: float):
-    from explorer.evaluate import CondensationTrace, Fig5Data, confidence_histogram
+    from explorer.evaluate import Fig5Data
 
-    conf = mapping.confidence_table()
     polygons = bundle.polygons
-    # The map node runs Model only when it publishes, so the trace holds a polygon count at those
-    # scans and 0 between them: carry each count forward (polygons as of the latest Model run).
-    trace = mapping.trace
-    counts, last = [], 0
-    for n in trace.polygons:
-        last = n if n > 0 else last
-        counts.append(last)
-    trace = CondensationTrace(list(trace.frame), list(trace.raw_mineral_points), list(trace.deposits), counts)
+    # The map node runs Model only when it publishes; Mapping's trace carries the polygon count
+    # of the latest Model run forward between those scans.
     return Fig5Data(
-        confidence_histogram(conf[:, 0], conf[:, 1] > 0.5, tau), trace,
+        mapping.confidence_histogram(tau), mapping.trace,
         np.array([p.area_m2 for p in polygons], np.float64),
         np.array([p.n_points / max(p.inlier_ratio, 1e-12) for p in polygons], np.float64),
         np.array([p.inlier_ratio for p in polygons], np.float64),

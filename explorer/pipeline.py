@@ -11,13 +11,19 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from dataclasses import dataclass, field
+from collections.abc import Iterable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from explorer.config import MissionConfig
-from explorer.evaluate import CondensationTrace
+from explorer.evaluate import (
+    CONFIDENCE_BINS,
+    CondensationTrace,
+    confidence_counts,
+    histogram_from_counts,
+)
 from explorer.frames import SensorFrame
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE, LidarProjector, transform_points
 from explorer.model.polygon import Polygon, model_boxes
@@ -30,8 +36,46 @@ from schema import messages as msg
 
 VoxelMap = TiledVoxelMap  # the world map; kept under its old name for callers
 
-# Per-point confidence samples kept for the Fig. 5a histogram (a uniform subsample per frame).
+# Per-point confidence samples drawn per frame for the Fig. 5a histogram (a uniform subsample;
+# Mapping adds them to fixed-size counts, so the number kept does not grow with the mission).
 CONFIDENCE_SAMPLES_PER_FRAME = 2000
+
+
+class StageTimes:
+    """Wall time of one pipeline stage over a mission in fixed memory: count, sum and maximum,
+    and a histogram over log-spaced bins (BINS_PER_DECADE per decade from 1 us to 1000 s, so a
+    quantile is known to within half a bin, about 3 %) for the median and p95."""
+
+    LOW_S, DECADES, BINS_PER_DECADE = 1e-6, 9, 40
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.total_s = 0.0
+        self.max_s = 0.0
+        self.counts = np.zeros(self.DECADES * self.BINS_PER_DECADE, np.int64)
+
+    def add(self, seconds: float) -> None:
+        s = max(float(seconds), 0.0)
+        self.n += 1
+        self.total_s += s
+        self.max_s = max(self.max_s, s)
+        b = int(np.floor(np.log10(max(s, self.LOW_S) / self.LOW_S) * self.BINS_PER_DECADE))
+        self.counts[min(max(b, 0), len(self.counts) - 1)] += 1
+
+    def mean(self) -> float:
+        return self.total_s / self.n if self.n else float("nan")
+
+    def quantile(self, q: float) -> float:
+        """Seconds at quantile q in [0, 1]: the geometric centre of the bin holding it."""
+        if not self.n:
+            return float("nan")
+        b = int(np.searchsorted(np.cumsum(self.counts), q * self.n, side="left"))
+        b = min(b, len(self.counts) - 1)
+        return min(self.LOW_S * 10 ** ((b + 0.5) / self.BINS_PER_DECADE), self.max_s)
+
+    def summary(self) -> dict[str, float | int]:
+        return {"mean_ms": 1e3 * self.mean(), "median_ms": 1e3 * self.quantile(0.5), "p95_ms": 1e3 * self.quantile(0.95),
+                "max_ms": 1e3 * self.max_s, "n": self.n}
 
 
 class PipelineError(ValueError):
@@ -164,8 +208,15 @@ class Mapping:
         self.frames_done = 0
         self.raw_mineral_points = 0
         self.raw_semantic_points = 0
-        self.confidence_samples: list[np.ndarray] = []  # (n, 2): c, is_mineral
-        self.stage_seconds: dict[str, list[float]] = defaultdict(list)
+        # Fig. 5a: (CONFIDENCE_BINS, 2) int64 counts of the frames' samples, column 0 rock, 1 mineral.
+        self.confidence_counts = np.zeros((CONFIDENCE_BINS, 2), np.int64)
+        self.stage_seconds: dict[str, StageTimes] = defaultdict(StageTimes)  # not checkpointed (wall time)
+        # Box id -> revision, bumped whenever Track changes the box: what an incremental
+        # checkpoint compares to know which box shards to rewrite.
+        self.box_revisions: dict[int, int] = {}
+        # Serial of the checkpoint this object last wrote or restored (explorer.map_checkpoint):
+        # a save writes only what changed since that one.
+        self.checkpoint_serial: int | None = None
 
     @property
     def raw_semantic_bytes(self) -> int:
@@ -197,6 +248,9 @@ class Mapping:
             raise PipelineError(f"scan {scan.index}: labels must be in 0..{len(self.prompts)} (one per prompt), got {cloud['L'].min()}..{cloud['L'].max()}")
         if len(cloud) and cloud["S"].min() < 0:
             raise PipelineError(f"scan {scan.index}: negative instance id")
+        samples = np.asarray(scan.confidence_samples)
+        if samples.size and (samples.ndim != 2 or samples.shape[1] != 2 or not np.all(np.isfinite(samples))):
+            raise PipelineError(f"scan {scan.index}: confidence samples must be finite (n, 2) rows (c, is_mineral), got {samples.shape}")
         try:
             return self.world_map.voxel_keys(transform_points(scan.T_world_lidar, xyz))
         except VoxelMapError as exc:
@@ -206,17 +260,23 @@ class Mapping:
         """Add one scan. Raises PipelineError (map unchanged) for a scan that fails check_scan."""
         keys = self.check_scan(scan)
         t0 = time.perf_counter()
-        self.deposit_map.add_cloud(scan.cloud, scan.T_world_lidar, scan.stamp_ns)
+        samples = np.asarray(scan.confidence_samples, np.float64).reshape(-1, 2)
+        counts = confidence_counts(np.clip(samples[:, 0], 0.0, 1.0), samples[:, 1] > 0.5)  # before any change
+        result = self.deposit_map.add_cloud(scan.cloud, scan.T_world_lidar, scan.stamp_ns)
         self.world_map.add_keys(keys)
-        self.stage_seconds["track"].append(time.perf_counter() - t0)
+        self.stage_seconds["track"].add(time.perf_counter() - t0)
+        for box_id in (*result.created, *result.updated):
+            self.box_revisions[box_id] = self.box_revisions.get(box_id, 0) + 1
+        for box_id in result.absorbed:
+            self.box_revisions.pop(box_id, None)
         self.raw_mineral_points += int(np.count_nonzero(scan.cloud["L"] > 0))
         self.raw_semantic_points += int(np.count_nonzero(scan.in_image))
-        if len(scan.confidence_samples):
-            self.confidence_samples.append(scan.confidence_samples)
-        self.trace.append(scan.index, self.raw_mineral_points, len(self.deposit_map), 0)
+        self.confidence_counts += counts
+        # Polygons as of the latest Model run, carried forward (Model runs only at publishes).
+        self.trace.append(scan.index, self.raw_mineral_points, len(self.deposit_map), self.trace.polygons[-1] if len(self.trace) else 0)
         self.frames_done = scan.index + 1
         for stage, seconds in scan.seconds.items():
-            self.stage_seconds[stage].append(seconds)
+            self.stage_seconds[stage].add(seconds)
 
     def polygons(self) -> list[Polygon]:
         t0 = time.perf_counter()
@@ -227,7 +287,7 @@ class Mapping:
             return self.world_map.points_in_aabb(box.aabb_min - pad, box.aabb_max + pad)
 
         polys = model_boxes(self.deposit_map.iter_boxes(min_points=self.config.model.min_points), self.config.model, surface_of=surface_of)
-        self.stage_seconds["model"].append(time.perf_counter() - t0)
+        self.stage_seconds["model"].add(time.perf_counter() - t0)
         if self.trace.polygons:
             self.trace.polygons[-1] = len(polys)
         return polys
@@ -235,7 +295,7 @@ class Mapping:
     def scene_graph(self, polygons: list[Polygon], mine_id: str) -> PlanGraph:
         t0 = time.perf_counter()
         graph = build_scene_graph(polygons, self.config.plan, mine_id)
-        self.stage_seconds["plan"].append(time.perf_counter() - t0)
+        self.stage_seconds["plan"].add(time.perf_counter() - t0)
         return graph
 
     def mineral_of(self, label: int) -> str:
@@ -243,33 +303,78 @@ class Mapping:
         prompt = self.prompts[label - 1]
         return self.config.see.prompt_classes.get(prompt, prompt)
 
-    def confidence_table(self) -> np.ndarray:
-        return np.concatenate(self.confidence_samples) if self.confidence_samples else np.zeros((0, 2))
+    def confidence_histogram(self, tau: float, bins: int = 50) -> dict[str, Any]:
+        """Fig. 5a of the frames integrated so far (`evaluate.histogram_from_counts`)."""
+        return histogram_from_counts(self.confidence_counts, tau, bins)
+
+    # --- state ----------------------------------------------------------------------------
+    # Three parts, so a checkpoint can write each only when it changed: the core (counters,
+    # Fig. 5 data, box revisions, the deposit map's map-wide fields; bounded), the world map's
+    # tiles, and the deposit boxes (any grouping of box ids into shards).
+    def core_state(self) -> dict[str, np.ndarray]:
+        """Everything but the world map's tiles and the deposit boxes, as flat arrays; its size
+        is fixed apart from the box revisions (16 bytes per box) and the merge record."""
+        revisions = sorted(self.box_revisions.items())
+        return {
+            "counters": np.array([self.frames_done, self.raw_mineral_points, self.raw_semantic_points], np.int64),
+            "segmenter": np.array(self.segmenter),
+            "confidence_counts": self.confidence_counts.copy(),
+            "box_revisions": np.array(revisions, np.int64).reshape(-1, 2),
+            **{f"trace_{k}": v for k, v in self.trace.to_arrays().items()},
+            **{f"dm_{k}": v for k, v in self.deposit_map.to_arrays(box_ids=()).items()},
+        }
+
+    def box_arrays(self, box_ids: Iterable[int] | None = None) -> dict[str, np.ndarray]:
+        """The deposit boxes `box_ids` (None: all) as `DepositMap.to_arrays` arrays."""
+        return self.deposit_map.to_arrays(box_ids=box_ids)
 
     def state(self) -> dict[str, np.ndarray]:
         """Everything needed to continue after frame `frames_done - 1`, as flat arrays."""
-        revisions = self.world_map.revisions
+        tiles = self.world_map.tiles()
+        keys = [self.world_map.tile_keys(t) for t in tiles]
         return {
-            "deposit_map": np.frombuffer(self.deposit_map.to_bytes(), np.uint8),
-            "world_keys": self.world_map.keys(),
-            "world_tiles": np.array([(*t, r) for t, r in sorted(revisions.items())], np.int64).reshape(-1, 4),
-            "counters": np.array([self.frames_done, self.raw_mineral_points, self.raw_semantic_points], np.int64),
-            "confidence": self.confidence_table(),
-            "segmenter": np.array(self.segmenter),
-            **{f"trace_{k}": v for k, v in self.trace.as_arrays().items()},
+            **self.core_state(),
+            "world_keys": np.concatenate(keys) if keys else np.zeros(0, np.int64),
+            "world_tiles": np.array([(*t, self.world_map.revisions[t], len(k)) for t, k in zip(tiles, keys, strict=True)], np.int64).reshape(-1, 5),
+            **{f"boxes_{k}": v for k, v in self.box_arrays().items()},
         }
 
     def restore(self, state: dict[str, np.ndarray]) -> None:
-        self.deposit_map = DepositMap.from_bytes(state["deposit_map"].tobytes(), self.config.track)
-        self.world_map = TiledVoxelMap(self.world_map.voxel_m, self.world_map.tile_size_m)
-        self.world_map.add_keys(state["world_keys"].astype(np.int64))
-        for i, j, k, revision in state["world_tiles"].tolist() if "world_tiles" in state else ():
-            if (i, j, k) in self.world_map.revisions:
-                self.world_map._revisions[(i, j, k)] = revision
-        self.segmenter = str(state.get("segmenter", ""))  # absent in checkpoints older than 1.2
-        self.frames_done, self.raw_mineral_points, self.raw_semantic_points = (int(v) for v in state["counters"])
-        self.confidence_samples = [state["confidence"]] if len(state["confidence"]) else []
-        self.trace = CondensationTrace(*(state[f"trace_{k}"].tolist() for k in ("frame", "raw_mineral_points", "deposits", "polygons")))
+        """Inverse of `state()`."""
+        rows = np.asarray(state["world_tiles"], np.int64).reshape(-1, 5)
+        bounds = np.r_[0, np.cumsum(rows[:, 4])]
+        keys = np.asarray(state["world_keys"], np.int64)
+        tiles = [((int(i), int(j), int(k)), keys[bounds[n] : bounds[n + 1]], int(r)) for n, (i, j, k, r, _) in enumerate(rows)]
+        self.restore_parts(state, tiles, [{k[len("boxes_"):]: v for k, v in state.items() if k.startswith("boxes_")}])
+
+    def restore_parts(self, core: dict[str, np.ndarray], tiles: Iterable[tuple[tuple[int, int, int], np.ndarray, int]], box_shards: Iterable[dict[str, np.ndarray]]) -> None:
+        """Restore from `core_state()`, the world map's tiles as (tile, (n,) int64 sorted keys,
+        revision) and the deposit boxes in any number of `box_arrays` shards. PipelineError when
+        the parts do not fit together (the mapping is then unchanged)."""
+        deposit_map = DepositMap.from_arrays({k[len("dm_"):]: v for k, v in core.items() if k.startswith("dm_")}, self.config.track)
+        for shard in box_shards:
+            deposit_map.add_boxes_from_arrays(shard)
+        box_revisions = {int(i): int(r) for i, r in np.asarray(core["box_revisions"], np.int64).reshape(-1, 2)}
+        if set(box_revisions) != set(deposit_map.boxes):
+            raise PipelineError(f"checkpoint holds {len(deposit_map.boxes)} boxes but revisions for {len(box_revisions)}: the parts do not belong together")
+        tiles = list(tiles)
+        world_map = TiledVoxelMap(self.world_map.voxel_m, self.world_map.tile_size_m)
+        try:
+            for tile, keys, revision in tiles:
+                world_map.set_tile(tile, keys, revision)
+        except VoxelMapError:
+            # Tiled under another handover.tile_size_m: the keys are global, so re-tile them
+            # (every tile starts again at revision 1).
+            world_map = TiledVoxelMap(self.world_map.voxel_m, self.world_map.tile_size_m)
+            try:
+                world_map.add_keys(np.concatenate([np.asarray(k, np.int64).reshape(-1) for _, k, _ in tiles] or [np.zeros(0, np.int64)]))
+            except VoxelMapError as exc:
+                raise PipelineError(f"checkpoint world map: {exc}") from exc
+        self.deposit_map, self.world_map, self.box_revisions = deposit_map, world_map, box_revisions
+        self.segmenter = str(core.get("segmenter", ""))
+        self.frames_done, self.raw_mineral_points, self.raw_semantic_points = (int(v) for v in core["counters"])
+        self.confidence_counts = np.asarray(core["confidence_counts"], np.int64).reshape(CONFIDENCE_BINS, 2).copy()
+        self.trace = CondensationTrace.from_arrays({k[len("trace_"):]: v for k, v in core.items() if k.startswith("trace_")})
 
 
 # -- conversion to the wire schema ---------------------------------------------------------------

@@ -16,6 +16,7 @@ from explorer.evaluate import (
     confidence_histogram,
     evaluate,
     format_table,
+    histogram_from_counts,
 )
 from schema import codec
 from schema.messages import HandoverBundle
@@ -34,9 +35,14 @@ def predicted_deposits(bundle: HandoverBundle) -> list[Deposit]:
 
 def fig5_data(run_dir: Path, tau: float) -> Fig5Data:
     with np.load(run_dir / "fig5.npz") as f:
-        conf, trace = f["confidence"], CondensationTrace(*(f[f"trace_{k}"].tolist() for k in ("frame", "raw_mineral_points", "deposits", "polygons")))
+        if "confidence_counts" in f.files:
+            histogram = histogram_from_counts(f["confidence_counts"], tau)
+        else:  # a run before the counts: the (n, 2) table of samples (c, is_mineral)
+            conf = f["confidence"]
+            histogram = confidence_histogram(conf[:, 0], conf[:, 1] > 0.5, tau)
+        trace = CondensationTrace(*(f[f"trace_{k}"].tolist() for k in CondensationTrace.COLUMNS))
         area, points, inlier = f["polygon_area"], f["deposit_points"], f["inlier_ratio"]
-    return Fig5Data(confidence_histogram(conf[:, 0], conf[:, 1] > 0.5, tau), trace, area, points, inlier)
+    return Fig5Data(histogram, trace, area, points, inlier)
 
 
 def evaluate_run(run_dir: Path, truth_path: Path, gate_m: float = 1.0) -> tuple[dict[str, Any], str]:

@@ -5,7 +5,8 @@ Outputs in OUT/: handover.msgpack (the HandoverBundle), handover.json (same, arr
 map.pcd (accumulated map), chunks/ (its tiles, as the handover serves them), semantic_map.pcd (mineral points of every deposit with confidence,
 label and deposit id), config.yaml (as used), fig5.npz (the data of the paper's Fig. 5 panels),
 stats.json (per-stage time per frame, counts,
-bytes of the raw semantic cloud vs the bundle), checkpoint.npz (removed when the run ends).
+bytes of the raw semantic cloud vs the bundle), checkpoint/ (the incremental checkpoint folder,
+removed when the run ends).
 """
 
 from __future__ import annotations
@@ -13,21 +14,26 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import shutil
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from explorer import map_checkpoint
 from explorer.config import MissionConfig, dump_config
 from explorer.handover.bundle import make_bundle, store_map_tiles
 from explorer.handover.chunk_store import ChunkStore
+from explorer.map_checkpoint import CheckpointWrite
 from explorer.pipeline import Mapping, Perception, PipelineError, to_schema
-from explorer.track.checkpoint import write_atomic
 from schema import codec
 from schema.messages import HandoverBundle
 
 log = logging.getLogger(__name__)
+
+
+CHECKPOINT_DIR = "checkpoint"  # under OUT/ (offline run) or nodes.state_dir/map/ (the map node)
 
 
 class RunError(ValueError):
@@ -71,30 +77,24 @@ def config_digest(config: MissionConfig) -> str:
     return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def save_checkpoint(path: Path, mapping: Mapping, digest: str, meta: dict[str, Any]) -> None:
-    """Mapping's state + the config digest + `meta` (JSON: the driver's own counters), atomically."""
-    import io
-
-    buf = io.BytesIO()
-    np.savez(buf, config_digest=np.array(digest), meta=np.array(json.dumps(meta)), **mapping.state())
-    write_atomic(path, buf.getvalue())
+def save_checkpoint(path: Path, mapping: Mapping, digest: str, meta: dict[str, Any]) -> CheckpointWrite:
+    """Mapping's state + the config digest + `meta` (JSON: the driver's own counters) into the
+    checkpoint folder `path`, incrementally (`explorer.map_checkpoint`): only the tiles and
+    deposit boxes changed since the last save are written. Returns what was written."""
+    return map_checkpoint.save(path, mapping, digest, meta)
 
 
 def load_checkpoint(path: Path, mapping: Mapping, digest: str) -> dict[str, Any] | None:
-    """Restore `mapping` from `path` if it exists; returns the saved `meta` (None: no checkpoint)."""
-    if not path.exists():
-        return None
-    with np.load(path, allow_pickle=False) as data:
-        state = {k: data[k] for k in data.files}
-    if str(state.pop("config_digest")) != digest:
-        raise RunError(f"{path} was written with another config; remove it or use another --out")
-    meta = json.loads(str(state.pop("meta")))
-    mapping.restore(state)
-    return meta
+    """Restore `mapping` from the checkpoint folder `path` if it holds one; returns the saved
+    `meta` (None: no checkpoint). RunError for one that cannot be continued."""
+    try:
+        return map_checkpoint.load(path, mapping, digest)
+    except map_checkpoint.CheckpointError as exc:
+        raise RunError(str(exc)) from exc
 
 
 def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bool = True) -> dict[str, Any]:
-    """Run the pipeline over a recording, resuming from OUT/checkpoint.npz when present."""
+    """Run the pipeline over a recording, resuming from OUT/checkpoint/ when present."""
     from tqdm import tqdm
 
     from explorer.datasets.rosbag import open_recording
@@ -106,12 +106,13 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     perception = Perception(config, segmenter)
     mapping = Mapping(config, config.nodes.map_voxel_m)
     digest = config_digest(config)
-    checkpoint = out / "checkpoint.npz"
+    checkpoint = out / CHECKPOINT_DIR
     errors = load_checkpoint(checkpoint, mapping, digest)
     resumed_at = mapping.frames_done if errors is not None else None
     mapping.segmenter = perception.segmenter_description
     errors = errors or {}
     every = config.track.checkpoint_every_frames
+    saves = bytes_written = 0
     t_start = time.perf_counter()
     with open_recording(bag, config) as dataset:
         frames = tqdm(dataset.frames(), desc=f"explorer run ({getattr(segmenter, 'name', type(segmenter).__name__)})", unit="frame", disable=not progress)
@@ -125,7 +126,8 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
                 mapping.frames_done = index + 1
                 log.warning("frame %d skipped: %s", index, exc)
             if mapping.frames_done % every == 0:
-                save_checkpoint(checkpoint, mapping, digest, errors)
+                written = save_checkpoint(checkpoint, mapping, digest, errors)
+                saves, bytes_written = saves + 1, bytes_written + written.bytes_written
         sync = dataset.sync_stats
     polygons = mapping.polygons()
     graph = mapping.scene_graph(polygons, mine_id=bag.parent.name if bag.name == "bag" else bag.name)
@@ -137,9 +139,10 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
         "segmenter": getattr(segmenter, "name", type(segmenter).__name__),
         "input": str(bag), "frames": mapping.frames_done, "resumed_at_frame": resumed_at, "frame_errors": errors,
         "sync": vars(sync) if sync is not None else None, "wall_s": time.perf_counter() - t_start,
+        "checkpoint": {"saves": saves, "bytes_written": bytes_written},
     })
     (out / "stats.json").write_text(json.dumps(stats, indent=1))
-    checkpoint.unlink(missing_ok=True)
+    shutil.rmtree(checkpoint, ignore_errors=True)
     return stats
 
 
@@ -161,11 +164,11 @@ def write_outputs(out: Path, mapping: Mapping, bundle: HandoverBundle, polygons)
         pts, conf, label, deposit = np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32)
     write_pcd(out / "semantic_map.pcd", {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "confidence": conf, "label": label, "deposit": deposit})
     np.savez(
-        out / "fig5.npz", confidence=mapping.confidence_table(), polygon_area=np.array([p.area for p in polygons]),
+        out / "fig5.npz", confidence_counts=mapping.confidence_counts, polygon_area=np.array([p.area for p in polygons]),
         deposit_points=np.array([p.n_points / max(p.inlier_ratio, 1e-12) for p in polygons]), inlier_ratio=np.array([p.inlier_ratio for p in polygons]),
         **{f"trace_{k}": v for k, v in mapping.trace.as_arrays().items()},
     )
-    per_frame = {stage: {"mean_ms": 1e3 * float(np.mean(v)), "median_ms": 1e3 * float(np.median(v)), "n": len(v)} for stage, v in mapping.stage_seconds.items()}
+    per_frame = {stage: times.summary() for stage, times in mapping.stage_seconds.items()}
     graph_bytes = len(codec.encode(bundle.model_copy(update={"tiles": []}), mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=0, stamp_ns=0))
     return {
         "stage_time": per_frame,

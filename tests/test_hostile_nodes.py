@@ -109,7 +109,7 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
     for scan in good:
         expected.integrate(scan)
     restored = Mapping(CONFIG, CONFIG.nodes.map_voxel_m)
-    meta = load_checkpoint(mission.state / "map" / "checkpoint.npz", restored, config_digest(CONFIG))
+    meta = load_checkpoint(mission.state / "map" / "checkpoint", restored, config_digest(CONFIG))
     assert meta["last_seq"] == 4 and restored.frames_done == 2
     np.testing.assert_array_equal(restored.world_map.points(), expected.world_map.points())
     assert len(restored.deposit_map) == len(expected.deposit_map)

@@ -46,7 +46,7 @@ def test_outputs_and_stats(finished_run):
     out, stats = finished_run
     for name in ("handover.msgpack", "handover.json", "map.pcd", "semantic_map.pcd", "config.yaml", "stats.json", "fig5.npz"):
         assert (out / name).exists(), name
-    assert not (out / "checkpoint.npz").exists()
+    assert not (out / "checkpoint").exists()
     bundle = _bundle(out)
     assert json.loads((out / "handover.json").read_text())["bundle_version"] == bundle.bundle_version
     assert stats["segmenter"] == "oracle" and stats["frames"] >= 25 and stats["frame_errors"] == {}
@@ -75,11 +75,11 @@ def test_sigkill_part_way_then_resume_gives_the_same_bundle(finished_run, record
         cmd += ["--set", item]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 120
-    while not (out / "checkpoint.npz").exists() and proc.poll() is None and time.time() < deadline:
+    while not (out / "checkpoint" / "manifest.json").exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert (out / "checkpoint.npz").exists() and not (out / "stats.json").exists(), "the run was not killed part-way"
+    assert (out / "checkpoint" / "manifest.json").exists() and not (out / "stats.json").exists(), "the run was not killed part-way"
     resumed = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     stats = json.loads((out / "stats.json").read_text())
@@ -97,7 +97,7 @@ def test_checkpoint_from_another_config_is_refused(recording, tmp_path):
     from explorer.pipeline import Mapping
     from explorer.run import save_checkpoint
 
-    save_checkpoint(tmp_path / "checkpoint.npz", Mapping(cfg), "0" * 16, {})
+    save_checkpoint(tmp_path / "checkpoint", Mapping(cfg), "0" * 16, {})
     with pytest.raises(RunError, match="another config"):
         run_offline(recording, tmp_path, cfg, progress=False)
 

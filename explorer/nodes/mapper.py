@@ -2,7 +2,8 @@
 
 Subscribes to `.../cloud` and `.../odom`, pairs them by stamp, integrates each scan once (a
 scan no newer than the last one integrated is a repeat, counted and skipped), checkpoints the
-whole persistent map every `track.checkpoint_every_frames` scans to `nodes.state_dir/map/` and
+persistent map every `track.checkpoint_every_frames` scans to `nodes.state_dir/map/checkpoint/`
+(incrementally: the tiles and deposit boxes changed since the last save, `explorer.map_checkpoint`) and
 restores it on start. Clouds and odometry come through advanced subscribers with history and
 heartbeat recovery: perceive caches its last `nodes.scan_cache_frames` scans, so a restarted map
 node gets back the scans after its checkpoint and those put while it was down (the cache is the
@@ -30,7 +31,7 @@ from explorer.config import MissionConfig
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
 from explorer.nodes.common import node_session
 from explorer.pipeline import Mapping, PerceivedScan, PipelineError, to_schema
-from explorer.run import config_digest, load_checkpoint, save_checkpoint
+from explorer.run import CHECKPOINT_DIR, config_digest, load_checkpoint, save_checkpoint
 from explorer.track.checkpoint import write_atomic
 from explorer.transport import NodeStats, decode_counted
 from schema import codec
@@ -58,7 +59,9 @@ class MapNode:
         self.mapping = Mapping(config, config.nodes.map_voxel_m)
         self.state_dir = config.nodes.state_dir / "map"
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        self.checkpoint = self.state_dir / "checkpoint.npz"
+        self.checkpoint = self.state_dir / CHECKPOINT_DIR
+        self.checkpoint_bytes = 0  # written by this process's saves (incremental: changed tiles and boxes)
+        self.checkpoint_saves = 0
         self.digest = config_digest(config)
         self.last_stamp = -1
         # Graph versions keep counting across restarts, so the handover node's view stays monotonic.
@@ -192,8 +195,10 @@ class MapNode:
         return True
 
     def save(self) -> None:
-        save_checkpoint(self.checkpoint, self.mapping, self.digest,
-                        {"last_stamp_ns": self.last_stamp, "last_seq": self.last_seq, "graph_version": self.graph_version})
+        written = save_checkpoint(self.checkpoint, self.mapping, self.digest,
+                                  {"last_stamp_ns": self.last_stamp, "last_seq": self.last_seq, "graph_version": self.graph_version})
+        self.checkpoint_bytes += written.bytes_written
+        self.checkpoint_saves += 1
 
     def publish(self, map_pub, graph_pub) -> None:
         try:
@@ -224,7 +229,8 @@ class MapNode:
         every = self.config.track.checkpoint_every_frames
         extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version,  # noqa: E731
                          "published_at_frame": self.published_at_frame, "last_seq": self.last_seq, "last_stamp_ns": self.last_stamp,
-                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map), "map_tiles": self.mapping.world_map.n_tiles}
+                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map), "map_tiles": self.mapping.world_map.n_tiles,
+                         "checkpoint_saves": self.checkpoint_saves, "checkpoint_bytes": self.checkpoint_bytes}
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
             # BLOCK: a multi-megabyte map put with the default DROP is lost when the link's queue

@@ -319,9 +319,10 @@ class DepositMap:
             box.sensor_positions = box.sensor_positions[::2]
 
     # --- checkpoint ----------------------------------------------------------------------
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        """The whole map as flat numpy arrays (for `np.savez`); boxes in id order."""
-        ids = sorted(self.boxes)
+    def to_arrays(self, box_ids: Iterable[int] | None = None) -> dict[str, np.ndarray]:
+        """The map as flat numpy arrays (for `np.savez`), boxes in id order: all of them, or
+        only `box_ids` (a shard of an incremental checkpoint; the map-wide fields come along)."""
+        ids = sorted(self.boxes) if box_ids is None else sorted(box_ids)
         boxes = [self.boxes[i] for i in ids]
         n_pts = np.array([b.n_points for b in boxes], np.int64)
         n_sen = np.array([b.sensor_positions.shape[0] for b in boxes], np.int64)
@@ -361,8 +362,18 @@ class DepositMap:
         m = cls(config)
         m.frames = int(arrays["frames"])
         m._next_id = int(arrays["next_id"])
+        m._parent = dict(zip(arrays["parent_from"].tolist(), arrays["parent_to"].tolist(), strict=True))
+        m.add_boxes_from_arrays(arrays)
+        return m
+
+    def add_boxes_from_arrays(self, arrays: dict[str, np.ndarray]) -> list[int]:
+        """Insert the boxes of a `to_arrays` dict (a checkpoint shard); returns their ids.
+        TrackError for an id the map already holds."""
         po, so = arrays["point_offsets"], arrays["sensor_offsets"]
-        for k, box_id in enumerate(arrays["box_id"].tolist()):
+        ids = arrays["box_id"].tolist()
+        for k, box_id in enumerate(ids):
+            if box_id in self.boxes:
+                raise TrackError(f"box {box_id} is in two checkpoint shards")
             box = LabelledBox(
                 box_id=box_id,
                 label=int(arrays["label"][k]),
@@ -375,10 +386,9 @@ class DepositMap:
                 first_stamp_ns=int(arrays["first_stamp_ns"][k]),
                 last_stamp_ns=int(arrays["last_stamp_ns"][k]),
             )
-            m.boxes[box_id] = box
-            m._grid(box.label).insert(box_id, *padded_aabb(box.aabb_min, box.aabb_max, config.min_box_extent_m))
-        m._parent = dict(zip(arrays["parent_from"].tolist(), arrays["parent_to"].tolist(), strict=True))
-        return m
+            self.boxes[box_id] = box
+            self._grid(box.label).insert(box_id, *padded_aabb(box.aabb_min, box.aabb_max, self.config.min_box_extent_m))
+        return ids
 
     def to_bytes(self) -> bytes:
         """Compressed npz of `to_arrays` (no pickles)."""

@@ -1,0 +1,230 @@
+"""Incremental checkpoint of `pipeline.Mapping` in a folder (the I/O edge of the map's state;
+shared by `explorer run` and the map node).
+
+Layout of the folder:
+
+- ``manifest.json``: format name and version, the config digest, a save serial, the driver's
+  meta, and every file the checkpoint consists of with its sha256 (tiles with their revision,
+  box shards with their (box id, revision) list). Written atomically and LAST.
+- ``core-S.npz``: `Mapping.core_state()` (counters, Fig. 5 counts and trace, box revisions,
+  the deposit map's map-wide fields); fixed size apart from 16 bytes per box. Every save.
+- ``tile-I_J_K-rR-sS.npy``: the sorted int64 voxel keys of one world-map tile at revision R.
+  Written only when the tile's revision differs from the manifest's.
+- ``boxes-I_J_K-sS.npz``: the deposit boxes whose AABB centre lies in handover tile (I, J, K)
+  (`DepositMap.to_arrays(box_ids)`). Written only when the shard's (id, revision) list changed.
+
+S is the save serial, so no save ever writes a file the current manifest names: a crash at any
+point leaves the previous manifest and all its files valid. Files the new manifest no longer
+names are deleted after it is in place. Bytes written per save therefore follow the tiles and
+boxes that changed (plus the bounded core and manifest), not the mission's length.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from explorer.handover.tiles import key_from_str, key_to_str
+from explorer.track.checkpoint import write_atomic
+
+FORMAT = "explorer.map_checkpoint"
+VERSION = 1
+MANIFEST = "manifest.json"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder that cannot be restored (foreign, old, other config, corrupt)."""
+
+
+@dataclass
+class CheckpointWrite:
+    """What one save did: bytes and files written (manifest included), files deleted."""
+
+    bytes_written: int = 0
+    files_written: int = 0
+    files_deleted: int = 0
+    tiles_written: int = 0
+    box_shards_written: int = 0
+
+
+def _npz(arrays: dict[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def _npy(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, array, allow_pickle=False)
+    return buf.getvalue()
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    """Write + fsync under a temporary name, then rename (the folder is fsynced once later)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def read_manifest(folder: Path) -> dict[str, Any] | None:
+    """The manifest of a checkpoint folder; None when there is none (no checkpoint yet).
+    CheckpointError for an unreadable, foreign or old-version one, or an old single-file
+    checkpoint (``checkpoint.npz``) in the folder's place."""
+    folder = Path(folder)
+    legacy = folder.with_suffix(".npz") if folder.suffix != ".npz" else folder
+    if folder.is_file() or legacy.is_file():
+        raise CheckpointError(
+            f"{legacy if legacy.is_file() else folder} is a single-file checkpoint of an older version; this version keeps an "
+            f"incremental checkpoint folder ({folder.with_suffix('')}/). Remove the old file (its run cannot be resumed) or use another state folder"
+        )
+    path = folder / MANIFEST
+    if not path.exists():
+        return None
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{path} is not readable JSON: {exc}") from exc
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not an {FORMAT} manifest")
+    if manifest.get("version") != VERSION:
+        raise CheckpointError(f"{path} is {FORMAT} version {manifest.get('version')}; this version reads version {VERSION} only")
+    return manifest
+
+
+def _box_shards(mapping) -> dict[str, list[list[int]]]:
+    """Shard name (tile of the box's AABB centre) -> sorted [box id, revision] rows."""
+    tile = mapping.world_map.tile_size_m
+    shards: dict[str, list[list[int]]] = {}
+    for box in mapping.deposit_map.iter_boxes():
+        centre = 0.5 * (box.aabb_min + box.aabb_max)
+        key = tuple(int(v) for v in np.floor(centre / tile))
+        shards.setdefault(key_to_str(key), []).append([box.box_id, mapping.box_revisions[box.box_id]])
+    return {k: sorted(v) for k, v in sorted(shards.items())}
+
+
+def save(folder: Path, mapping, digest: str, meta: dict[str, Any]) -> CheckpointWrite:
+    """Checkpoint `mapping` into `folder`, rewriting only the tiles and box shards that changed
+    since the checkpoint already there (everything when there is none, or when it was not
+    written by this mapping's lineage: `mapping.checkpoint_serial` names the save it last wrote
+    or read). Returns what was written."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        old = read_manifest(folder)
+    except CheckpointError:
+        old = None  # a foreign manifest is replaced whole (never read back by this mapping)
+    same_lineage = (
+        old is not None
+        and old.get("serial") == getattr(mapping, "checkpoint_serial", None)
+        and old.get("tile_size_m") == mapping.world_map.tile_size_m
+        and old.get("voxel_m") == mapping.world_map.voxel_m
+    )
+    old_tiles = old.get("tiles", {}) if same_lineage else {}
+    old_shards = old.get("box_shards", {}) if same_lineage else {}
+    serial = int(old.get("serial", 0)) + 1 if old else 1
+    report = CheckpointWrite()
+
+    def put(name: str, data: bytes) -> dict[str, Any]:
+        _write_file(folder / name, data)
+        report.bytes_written += len(data)
+        report.files_written += 1
+        return {"file": name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+    tiles: dict[str, Any] = {}
+    for key, revision in sorted(mapping.world_map.revisions.items()):
+        name = key_to_str(key)
+        entry = old_tiles.get(name)
+        if entry is not None and entry.get("revision") == revision:
+            tiles[name] = entry
+            continue
+        keys = mapping.world_map.tile_keys(key)
+        tiles[name] = {**put(f"tile-{name}-r{revision}-s{serial}.npy", _npy(keys)), "revision": revision, "voxels": len(keys)}
+        report.tiles_written += 1
+    shards: dict[str, Any] = {}
+    for name, rows in _box_shards(mapping).items():
+        entry = old_shards.get(name)
+        if entry is not None and entry.get("boxes") == rows:
+            shards[name] = entry
+            continue
+        data = _npz(mapping.box_arrays([box_id for box_id, _ in rows]))
+        shards[name] = {**put(f"boxes-{name}-s{serial}.npz", data), "boxes": rows}
+        report.box_shards_written += 1
+    core = put(f"core-{serial}.npz", _npz(mapping.core_state()))
+    _fsync_dir(folder)
+    manifest = {
+        "format": FORMAT, "version": VERSION, "config_digest": digest, "serial": serial,
+        "voxel_m": mapping.world_map.voxel_m, "tile_size_m": mapping.world_map.tile_size_m,
+        "frames_done": mapping.frames_done, "meta": meta, "core": core, "tiles": tiles, "box_shards": shards,
+    }
+    blob = json.dumps(manifest, separators=(",", ":")).encode()
+    write_atomic(folder / MANIFEST, blob)  # the commit point
+    report.bytes_written += len(blob)
+    report.files_written += 1
+    mapping.checkpoint_serial = serial
+    referenced = {MANIFEST, core["file"], *(t["file"] for t in tiles.values()), *(s["file"] for s in shards.values())}
+    for path in folder.iterdir():
+        if path.name not in referenced and path.is_file():
+            path.unlink(missing_ok=True)
+            report.files_deleted += 1
+    return report
+
+
+def _read(folder: Path, entry: dict[str, Any]) -> bytes:
+    name = entry.get("file", "")
+    if not isinstance(name, str) or "/" in name or name.startswith("."):
+        raise CheckpointError(f"checkpoint manifest names an invalid file {name!r}")
+    try:
+        data = (folder / name).read_bytes()
+    except OSError as exc:
+        raise CheckpointError(f"checkpoint file {name} is missing: {exc}") from exc
+    if hashlib.sha256(data).hexdigest() != entry.get("sha256"):
+        raise CheckpointError(f"checkpoint file {name} does not match its hash in the manifest (corrupt)")
+    return data
+
+
+def load(folder: Path, mapping, digest: str) -> dict[str, Any] | None:
+    """Restore `mapping` from the checkpoint in `folder`; returns the saved meta (None: no
+    checkpoint there). CheckpointError (mapping unchanged) for one that cannot be restored;
+    its message says "another config" when the config digest differs."""
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    if manifest is None:
+        return None
+    if manifest.get("config_digest") != digest:
+        raise CheckpointError(f"{folder} was written with another config; remove it or use another --out")
+    try:
+        with np.load(io.BytesIO(_read(folder, manifest["core"])), allow_pickle=False) as z:
+            core = {k: z[k] for k in z.files}
+        tiles = []
+        for name, entry in manifest["tiles"].items():
+            keys = np.load(io.BytesIO(_read(folder, entry)), allow_pickle=False)
+            tiles.append((key_from_str(name), keys, int(entry["revision"])))
+        shards = []
+        for entry in manifest["box_shards"].values():
+            with np.load(io.BytesIO(_read(folder, entry)), allow_pickle=False) as z:
+                shards.append({k: z[k] for k in z.files})
+        mapping.restore_parts(core, tiles, shards)
+    except CheckpointError:
+        raise
+    except (KeyError, TypeError, ValueError, OSError) as exc:
+        raise CheckpointError(f"checkpoint in {folder} cannot be restored: {type(exc).__name__}: {exc}") from exc
+    mapping.checkpoint_serial = int(manifest["serial"])
+    return manifest.get("meta", {})
