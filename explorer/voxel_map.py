@@ -13,7 +13,7 @@ the tiles they fall in: per tile a binary search finds the new keys and one `np.
 them (O(tile) copy, no sort, no global re-sort and no pending buffer to compact later), so the
 cost of a scan follows the tiles it touched, not the map.
 
-State: 8 bytes per voxel (the int64 key) plus about 0.3 kB per tile of Python overhead.
+State: 8 bytes per voxel (the int64 key) plus about 0.5 kB per tile of Python objects.
 """
 
 from __future__ import annotations
