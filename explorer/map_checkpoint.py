@@ -15,7 +15,8 @@ Layout of the folder:
 
 S is the save serial, so no save ever writes a file the current manifest names: a crash at any
 point leaves the previous manifest and all its files valid. Files the new manifest no longer
-names are deleted after it is in place. Bytes written per save therefore follow the tiles and
+names are deleted after it is in place (the folder belongs to the checkpoint: anything else in
+it is deleted too). Bytes written per save therefore follow the tiles and
 boxes that changed (plus the bounded core and manifest), not the mission's length.
 """
 

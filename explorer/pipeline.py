@@ -3,8 +3,11 @@ node's work) and `Mapping` (Track per frame, Model + Plan on demand, the `map` n
 and the conversion of their results into schema messages.
 
 Neither holds files or transport; `explorer/run.py` (offline, both halves in one process) and
-the nodes drive them. Mapping's whole state round-trips through `state()` / `restore()` so a
-killed run resumes from its last checkpoint with the same result.
+the nodes drive them. Mapping's whole state round-trips through `state()` / `restore()` (or in
+parts: `core_state()`, the world map's tiles, shards of deposit boxes, which
+`explorer/map_checkpoint.py` writes incrementally) so a killed run resumes from its last
+checkpoint with the same result. Nothing in Mapping grows with the number of scans, only with
+the mapped surface and the deposits (docs/architecture.md, "Map-node state and checkpoint").
 """
 
 from __future__ import annotations
