@@ -76,6 +76,20 @@ class StageTimes:
         b = min(b, len(self.counts) - 1)
         return min(self.LOW_S * 10 ** ((b + 0.5) / self.BINS_PER_DECADE), self.max_s)
 
+    def copy(self) -> StageTimes:
+        other = StageTimes()
+        other.n, other.total_s, other.max_s, other.counts = self.n, self.total_s, self.max_s, self.counts.copy()
+        return other
+
+    def since(self, earlier: StageTimes) -> StageTimes:
+        """The times added after `earlier` (a `copy()` of this one taken then): a window's
+        count, sum and histogram (its max is the whole mission's)."""
+        window = self.copy()
+        window.n -= earlier.n
+        window.total_s -= earlier.total_s
+        window.counts -= earlier.counts
+        return window
+
     def summary(self) -> dict[str, float | int]:
         return {"mean_ms": 1e3 * self.mean(), "median_ms": 1e3 * self.quantile(0.5), "p95_ms": 1e3 * self.quantile(0.95),
                 "max_ms": 1e3 * self.max_s, "n": self.n}

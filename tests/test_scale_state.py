@@ -132,6 +132,12 @@ def test_stage_times_quantiles_within_a_bin():
     for q in (0.5, 0.95):
         assert t.quantile(q) == pytest.approx(np.quantile(values, q), rel=0.035)
     assert t.n == 10_000 and t.mean() == pytest.approx(values.mean())
+    # A window: the times added after a copy.
+    earlier = t.copy()
+    for v in values[:1000] * 10:
+        t.add(v)
+    window = t.since(earlier)
+    assert window.n == 1000 and window.quantile(0.5) == pytest.approx(10 * np.quantile(values[:1000], 0.5), rel=0.035)
 
 
 def test_checkpoint_writes_only_changed_tiles_and_boxes(tmp_path):

@@ -230,7 +230,8 @@ class MapNode:
         extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version,  # noqa: E731
                          "published_at_frame": self.published_at_frame, "last_seq": self.last_seq, "last_stamp_ns": self.last_stamp,
                          "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map), "map_tiles": self.mapping.world_map.n_tiles,
-                         "checkpoint_saves": self.checkpoint_saves, "checkpoint_bytes": self.checkpoint_bytes}
+                         "checkpoint_saves": self.checkpoint_saves, "checkpoint_bytes": self.checkpoint_bytes,
+                         "stage_ms": {stage: times.summary() for stage, times in list(self.mapping.stage_seconds.items())}}
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
             # BLOCK: a multi-megabyte map put with the default DROP is lost when the link's queue
