@@ -30,6 +30,18 @@ _BITS = 21
 _MASK = (1 << _BITS) - 1
 
 
+def sorted_unique(keys: np.ndarray) -> np.ndarray:
+    """(n,) int64 -> sorted unique copy. A sort and a neighbour mask: cheaper than np.unique's
+    hash path for int64, and almost free for keys that come sorted (as `voxel_keys` returns)."""
+    keys = np.sort(np.asarray(keys, np.int64).reshape(-1))
+    if keys.size > 1:
+        keep = np.empty(keys.size, bool)
+        keep[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=keep[1:])
+        keys = keys[keep]
+    return keys
+
+
 class VoxelMapError(ValueError):
     """A point the map cannot hold (NaN, inf, beyond the key range) or a bad map parameter."""
 
@@ -69,7 +81,7 @@ class TiledVoxelMap:
         if scaled.size and (scaled.min() < -self.OFFSET or scaled.max() >= self.OFFSET):
             raise VoxelMapError(f"map point beyond +-{self.OFFSET * self.voxel_m:.0f} m of the origin")
         idx = scaled.astype(np.int64) + self.OFFSET
-        return np.unique((idx[:, 0] << (2 * _BITS)) | (idx[:, 1] << _BITS) | idx[:, 2])
+        return sorted_unique((idx[:, 0] << (2 * _BITS)) | (idx[:, 1] << _BITS) | idx[:, 2])
 
     def _indices(self, keys: np.ndarray) -> np.ndarray:
         """(n,) packed keys -> (n, 3) int64 signed voxel indices."""
@@ -92,7 +104,7 @@ class TiledVoxelMap:
     def add_keys(self, keys: np.ndarray) -> None:
         """Merge packed voxel keys (any order, repeats allowed) into their tiles; a tile that
         gains a voxel it did not hold gets its revision bumped."""
-        keys = np.unique(np.asarray(keys, np.int64).reshape(-1))
+        keys = sorted_unique(keys)
         if keys.size and (keys.min() < 0 or keys.max() >= 1 << (3 * _BITS)):
             raise VoxelMapError("voxel key outside the packed 63-bit range")
         if not keys.size:
