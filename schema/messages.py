@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from schema.arrays import Array
 
 IDENTIFIER = "persephone.handover"
-SCHEMA_VERSION = "1.2.0"
+SCHEMA_VERSION = "1.3.0"
 
 Vec3 = Annotated[np.ndarray, Array("<f8", (3,))]
 Quat = Annotated[np.ndarray, Array("<f8", (4,))]
@@ -95,7 +95,8 @@ class Odometry(Message):
 
 class MapCloud(Message):
     """A snapshot of the Explorer's accumulated map: one point per occupied voxel (centres),
-    world frame. Passed from the map node to the handover node, which tiles it."""
+    world frame. Passed from the map node to the handover node up to schema 1.2; since 1.3 the
+    nodes send `MapTiles` (only the changed tiles). Kept so that 1.x recordings and peers decode."""
 
     KIND: ClassVar[str] = "map_cloud"
     stamp_ns: Int64
@@ -103,6 +104,89 @@ class MapCloud(Message):
     voxel_m: float = Field(gt=0)
     frames: int = Field(ge=0, description="scans integrated into the map so far")
     xyz: Annotated[np.ndarray, Array("<f4", (None, 3))]
+
+
+# (1.3) A tile key as the handover tiling writes it (explorer/handover/tiles.py key_to_str): bounded
+# integers so that a key always parses and its tile corner stays finite.
+TileKeyStr = Annotated[str, Field(pattern=r"^-?\d{1,13}_-?\d{1,13}_-?\d{1,13}$", description="grid index i_j_k of the tile (tile i_j_k covers [i, j, k] * tile_size_m to + tile_size_m)")]
+_MAX_TILE_INDEX = 2**40
+
+
+def _tile_index(key: str) -> tuple[int, int, int]:
+    i, j, k = (int(v) for v in key.split("_"))
+    if max(abs(i), abs(j), abs(k)) > _MAX_TILE_INDEX:
+        raise ValueError(f"tile key {key!r} is out of range (|index| <= 2**40)")
+    return i, j, k
+
+
+class MapTileEntry(BaseModel):
+    """(1.3) One row of a `MapTiles` manifest: a tile of the map node's map as it is now."""
+
+    model_config = ConfigDict(extra="ignore")
+    tile_key: TileKeyStr
+    revision: int = Field(ge=0, description="bumped by the map node whenever a scan adds a voxel to the tile; comparable only within one map_epoch")
+    n_points: int = Field(ge=0, description="voxels (points) the tile holds at this revision")
+
+
+class MapTilePoints(BaseModel):
+    """(1.3) The points of one changed tile in a `MapTiles` message: every voxel centre of the
+    tile at `revision` (not only the new ones), world frame, metres."""
+
+    model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
+    tile_key: TileKeyStr
+    revision: int = Field(ge=0)
+    xyz: Annotated[np.ndarray, Array("<f4", (None, 3))]
+
+
+class MapTiles(Message):
+    """(1.3) The map node's map as a tiled delta, map node -> handover node (replaces `MapCloud`
+    on the `<robot>/map` key). `manifest` lists every tile of the map as it is now (key, revision,
+    point count); `tiles` carries the full point set of each tile that changed since the map
+    node's previous publish, or of every tile when `snapshot` is true (the first publish after a
+    (re)start, and every answer of the map node's `<robot>/map/tiles` queryable when no tiles are
+    named). A receiver that holds a manifest tile at an older revision missed a delta: it asks
+    the queryable for that tile. Tiles are the handover grid (`tile_size_m`): a point (x, y, z)
+    lies in tile floor((x, y, z) / tile_size_m)."""
+
+    KIND: ClassVar[str] = "map_tiles"
+    stamp_ns: Int64
+    frame_id: str = "map"
+    voxel_m: float = Field(gt=0)
+    tile_size_m: float = Field(gt=0)
+    frames: int = Field(ge=0, description="scans integrated into the map so far")
+    map_epoch: Int64 = Field(0, description="when the map node sending it started (ns): revisions of different epochs are not comparable")
+    snapshot: bool = Field(False, description="true: `tiles` holds every tile of the manifest")
+    manifest: list[MapTileEntry] = Field(default_factory=list)
+    tiles: list[MapTilePoints] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> MapTiles:
+        if not np.isfinite(self.tile_size_m) or not np.isfinite(self.voxel_m):
+            raise ValueError("tile_size_m and voxel_m must be finite")
+        rows = {}
+        for row in self.manifest:
+            _tile_index(row.tile_key)
+            if row.tile_key in rows:
+                raise ValueError(f"tile {row.tile_key} appears twice in the manifest")
+            rows[row.tile_key] = row
+        sent = set()
+        for tile in self.tiles:
+            if tile.tile_key in sent:
+                raise ValueError(f"tile {tile.tile_key} is sent twice")
+            sent.add(tile.tile_key)
+            row = rows.get(tile.tile_key)
+            if row is None:
+                raise ValueError(f"tile {tile.tile_key} is sent but not in the manifest")
+            if (row.revision, row.n_points) != (tile.revision, len(tile.xyz)):
+                raise ValueError(f"tile {tile.tile_key}: sent at revision {tile.revision} with {len(tile.xyz)} points, the manifest says {row.revision} with {row.n_points}")
+            _finite(f"tile {tile.tile_key}", tile.xyz)
+            if len(tile.xyz):
+                inside = np.floor(tile.xyz.astype(np.float64) / self.tile_size_m) == np.asarray(_tile_index(tile.tile_key), np.float64)
+                if not np.all(inside):
+                    raise ValueError(f"tile {tile.tile_key} holds points outside the tile")
+        if self.snapshot and sent != set(rows):
+            raise ValueError(f"a snapshot must send every manifest tile: {len(set(rows) - sent)} missing")
+        return self
 
 
 class InspectionPolygon(Message):
@@ -314,7 +398,7 @@ class StandoffPlan(Message):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     m.KIND: m
-    for m in (AugmentedCloud, Odometry, MapCloud, InspectionPolygon, SceneGraph, MapTileRef, HandoverBundle, SignedBundle, MapChunk, Ack, StandoffPlan)
+    for m in (AugmentedCloud, Odometry, MapCloud, MapTiles, InspectionPolygon, SceneGraph, MapTileRef, HandoverBundle, SignedBundle, MapChunk, Ack, StandoffPlan)
 }
 
 

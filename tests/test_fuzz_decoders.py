@@ -30,6 +30,7 @@ from schema.errors import (
     UnsupportedVersionError,
     WrongIdentifierError,
 )
+from schema.generate import golden_messages
 from schema.messages import MapChunk, MapCloud
 
 FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
@@ -109,6 +110,17 @@ MAP_CLOUD = MapCloud(stamp_ns=1, voxel_m=0.05, frames=2, xyz=np.arange(12, dtype
 def test_hostile_array_maps_are_typed(dtype, shape, data):
     tree = codec.unpack_tree(_blob(MAP_CLOUD))
     tree["payload"]["xyz"] = {"dtype": dtype, "shape": shape, "data": data}
+    _decode_typed(codec.pack_tree(tree))
+
+
+@FUZZ
+@given(st.one_of(st.text(max_size=6), st.integers(-(2**63), 2**63 - 1), st.none()), st.lists(st.integers(-3, 2**40) | st.booleans() | st.text(max_size=2), max_size=4),
+       st.binary(max_size=64), st.sampled_from(["xyz", "revision", "tile_key"]))
+def test_hostile_map_tiles_payload_tiles_are_typed(dtype, shape, data, field):
+    """The array nested in a MapTiles payload tile (1.3), and its key and revision, as garbage."""
+    tree = codec.unpack_tree(_blob(golden_messages()["map_tiles"]))
+    tile = tree["payload"]["tiles"][0]
+    tile[field] = {"dtype": dtype, "shape": shape, "data": data} if field == "xyz" else (data if field == "tile_key" else dtype)
     _decode_typed(codec.pack_tree(tree))
 
 

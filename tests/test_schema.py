@@ -34,7 +34,10 @@ from schema.messages import (
     InspectionPolygon,
     MapChunk,
     MapCloud,
+    MapTileEntry,
+    MapTilePoints,
     MapTileRef,
+    MapTiles,
     MineNode,
     Odometry,
     SceneGraph,
@@ -139,10 +142,30 @@ def plans(draw):
     return StandoffPlan(mission_id=draw(text), inspector_id=draw(text), bundle_version=draw(st.integers(1, 99)), targets=targets)
 
 
+@st.composite
+def map_tiles(draw):
+    """A MapTiles delta: a manifest of distinct tiles, some of them sent with points inside them."""
+    size = draw(st.sampled_from([0.5, 2.0, 10.0]))
+    keys = draw(st.lists(st.tuples(st.integers(-50, 50), st.integers(-50, 50), st.integers(-3, 3)), max_size=6, unique=True))
+    snapshot = draw(st.booleans())
+    manifest, sent = [], []
+    for key in keys:
+        n = draw(st.integers(0, 20))
+        revision = draw(st.integers(0, 10**6))
+        manifest.append(MapTileEntry(tile_key="_".join(map(str, key)), revision=revision, n_points=n))
+        if snapshot or draw(st.booleans()):
+            frac = draw(hnp.arrays(np.float64, (n, 3), elements=st.floats(0.01, 0.99)))
+            xyz = ((np.asarray(key, np.float64) + frac) * size).astype(np.float32)
+            sent.append(MapTilePoints(tile_key=manifest[-1].tile_key, revision=revision, xyz=xyz))
+    return MapTiles(stamp_ns=draw(ints64), voxel_m=draw(st.floats(0.001, 1.0)), tile_size_m=size, frames=draw(st.integers(0, 10**6)),
+                    map_epoch=draw(ints64), snapshot=snapshot, manifest=manifest, tiles=sent)
+
+
 MESSAGES = {
     "augmented_cloud": clouds(),
     "map_cloud": st.builds(MapCloud, stamp_ns=ints64, voxel_m=st.floats(0.001, 1.0), frames=st.integers(0, 10**6),
                            xyz=hnp.arrays(np.float32, st.tuples(st.integers(0, 40), st.just(3)), elements=st.floats(-1e3, 1e3, width=32))),
+    "map_tiles": map_tiles(),
     "odometry": st.builds(Odometry, stamp_ns=ints64, position=vec(3), orientation_xyzw=quat()),
     "inspection_polygon": polygons(),
     "scene_graph": graphs(),
@@ -382,3 +405,63 @@ def test_many_tiny_values_are_refused_before_they_are_built():
     codec.decode(bundle, max_values=1000)
     with pytest.raises(OversizedMessageError):
         codec.decode(bundle, max_values=500)
+
+
+def _golden_tiles_payload() -> dict:
+    return codec.unpack_tree(codec.encode(generate.golden_messages()["map_tiles"], mission_id="m", sender="s", seq=1, stamp_ns=1))["payload"]
+
+
+def _with_payload(payload: dict) -> bytes:
+    tree = codec.unpack_tree(codec.encode(generate.golden_messages()["map_tiles"], mission_id="m", sender="s", seq=1, stamp_ns=1))
+    tree["payload"] = payload
+    return codec.pack_tree(tree)
+
+
+def _nan_points(p: dict) -> None:
+    xyz = np.frombuffer(p["tiles"][0]["xyz"]["data"], np.float32).copy()
+    xyz[1] = np.nan
+    p["tiles"][0]["xyz"]["data"] = xyz.tobytes()
+
+
+def _outside_points(p: dict) -> None:
+    xyz = np.frombuffer(p["tiles"][0]["xyz"]["data"], np.float32).copy()
+    xyz[0] = 10.5  # tile 0_0_0 ends at x = 10 m
+    p["tiles"][0]["xyz"]["data"] = xyz.tobytes()
+
+
+MAP_TILES_HOSTILE = {
+    "key with spaces": lambda p: p["manifest"][0].update(tile_key="1_ 2_3"),
+    "key with a fourth index": lambda p: p["manifest"][0].update(tile_key="1_2_3_4"),
+    "key out of range": lambda p: p["manifest"][0].update(tile_key=f"{2**41}_0_0"),
+    "key with too many digits": lambda p: p["manifest"][0].update(tile_key="12345678901234_0_0"),
+    "payload tile not in the manifest": lambda p: p["tiles"][0].update(tile_key="5_5_5"),
+    "payload at another revision": lambda p: p["tiles"][0].update(revision=8),
+    "manifest point count disagrees": lambda p: p["manifest"][1].update(n_points=3),
+    "manifest tile twice": lambda p: p["manifest"].append(dict(p["manifest"][0])),
+    "payload tile twice": lambda p: p["tiles"].append(dict(p["tiles"][0])),
+    "NaN point": _nan_points,
+    "point outside its tile": _outside_points,
+    "snapshot without every tile": lambda p: p.update(snapshot=True),
+    "negative revision": lambda p: p["manifest"][0].update(revision=-1),
+    "infinite tile size": lambda p: p.update(tile_size_m=float("inf")),
+}
+
+
+@pytest.mark.parametrize("case", sorted(MAP_TILES_HOSTILE))
+def test_map_tiles_hostile_payloads_are_refused(case):
+    assert codec.decode_as(_with_payload(_golden_tiles_payload()), MapTiles).tiles[0].tile_key == "0_0_0"  # the base case is valid
+    payload = _golden_tiles_payload()
+    MAP_TILES_HOSTILE[case](payload)
+    with pytest.raises(MalformedMessageError):
+        codec.decode(_with_payload(payload))
+
+
+@SETTINGS
+@given(map_tiles().filter(lambda m: m.tiles), st.data())
+def test_map_tiles_refuses_a_sent_tile_the_manifest_lacks(message, data):
+    victim = data.draw(st.sampled_from(message.tiles)).tile_key
+    payload = codec.unpack_tree(codec.encode(message, mission_id="m", sender="s", seq=1, stamp_ns=1))
+    assert codec.decode_as(codec.pack_tree(payload), MapTiles).manifest == message.manifest
+    payload["payload"]["manifest"] = [r for r in payload["payload"]["manifest"] if r["tile_key"] != victim]
+    with pytest.raises(MalformedMessageError, match="not in the manifest"):
+        codec.decode(codec.pack_tree(payload))

@@ -158,6 +158,21 @@ for (const file of readdirSync(vectorDir).filter((f) => f.endsWith(".msgpack")).
     // int64 stamps must survive exactly: compare digits with the documented file's text.
     const documented = /"stamp_ns": (-?\d+)/.exec(docText)[1];
     if (tree.stamp_ns.toString() !== documented) throw new Error(`stamp_ns ${tree.stamp_ns} != ${documented}`);
+    // A tiled map delta (1.3): every tile sent is in the manifest at the same revision and point
+    // count, with its points inside the tile; a snapshot sends every manifest tile.
+    if (kind === "map_tiles") {
+      const rows = new Map(values.payload.manifest.map((r) => [r.tile_key, r]));
+      if (rows.size !== values.payload.manifest.length) throw new Error("map_tiles: a manifest tile repeats");
+      for (const t of values.payload.tiles) {
+        const row = rows.get(t.tile_key);
+        if (!row || row.revision !== t.revision || row.n_points !== t.xyz.length) throw new Error(`map_tiles: tile ${t.tile_key} disagrees with the manifest`);
+        const index = t.tile_key.split("_").map(Number);
+        for (const p of t.xyz) {
+          if (p.some((v, a) => Math.floor(v / values.payload.tile_size_m) !== index[a])) throw new Error(`map_tiles: a point of ${t.tile_key} lies outside it`);
+        }
+      }
+      if (values.payload.snapshot && values.payload.tiles.length !== rows.size) throw new Error("map_tiles: a snapshot without every tile");
+    }
     // A signed message: Ed25519 over domain + the inner message's exact bytes, then the inner
     // bytes are themselves a message of the documented kind.
     if (doc.verify) {
