@@ -193,6 +193,11 @@ class Keys:
     def map(self, robot: str) -> str:
         return self._k(robot, "map")
 
+    def map_tiles(self, robot: str) -> str:
+        """The map node's queryable: the current points of the tiles named in the query's
+        payload (comma-separated `i_j_k`), or of every tile when it names none (`MapTiles`)."""
+        return self._k(robot, "map", "tiles")
+
     def scene_graph(self, robot: str) -> str:
         return self._k(robot, "scene_graph")
 

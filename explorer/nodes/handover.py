@@ -1,11 +1,16 @@
 """`explorer node handover`: the Explorer's link to Inspectors, and its Zenoh router.
 
-Takes the map node's latest `MapCloud` and `SceneGraph` (advanced subscribers with history, so
-a restarted handover node catches up), tiles the map into content-addressed chunks in
-`nodes.state_dir/handover/chunks`, and publishes a new `HandoverBundle` version whenever the
-content changed (`HandoverService`: cached bundle, chunk queryable, acks). Unchanged tiles keep
-their hash, so a new version costs an Inspector only the tiles that changed. The latest bundle
-is kept on disk and re-published on restart.
+Takes the map node's `MapTiles` deltas and `SceneGraph` (advanced subscribers with history, so a
+restarted handover node catches up), keeps a table of tiles (`TileTable`: tile key -> revision,
+point digest, chunk ref, persisted in `nodes.state_dir/handover/tiles.json`), encodes only the
+tiles a delta changed into content-addressed chunks in `nodes.state_dir/handover/chunks` and
+reuses the chunk of every other tile, and publishes a new `HandoverBundle` version whenever the
+content changed (`HandoverService`: cached bundle, chunk queryable, acks). When a delta's
+manifest names a tile at a revision the table does not hold (a missed delta, a restart of
+either node) it asks the map node's `<robot>/map/tiles` queryable for those tiles and builds the
+version once they are in. Unchanged tiles keep their hash, so a new version costs the Explorer
+and an Inspector only the tiles that changed. The latest bundle is kept on disk and re-published
+on restart.
 """
 
 from __future__ import annotations
@@ -14,19 +19,21 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from explorer.config import MissionConfig
-from explorer.handover.bundle import content_digest, make_bundle, store_map_tiles
+from explorer.handover.bundle import content_digest, make_bundle
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.service import HandoverService
+from explorer.handover.tile_table import TileTable
 from explorer.nodes.common import node_session
 from explorer.track.checkpoint import write_atomic
 from explorer.transport import NodeStats, decode_counted
 from schema import codec
 from schema.errors import SchemaError
-from schema.messages import HandoverBundle, MapCloud, SceneGraph
+from schema.messages import HandoverBundle, MapTiles, SceneGraph
 from schema.signing import load_private_key
 
 log = logging.getLogger(__name__)
@@ -50,11 +57,16 @@ class HandoverNode:
                 self.digest = content_digest(self.latest.scene_graph, self.latest.polygons, self.latest.tiles)
             except SchemaError as exc:  # a torn or foreign file: start a fresh history, say so
                 log.warning("ignoring %s: %s", self.latest_path, exc)
-        self._map: MapCloud | None = None
+        self.tiles = TileTable(config.handover, self.store, root / "tiles.json")
+        self._manifest: MapTiles | None = None  # the latest delta (its manifest; payload already taken)
+        self._incoming: dict[str, tuple[int, int, np.ndarray]] = {}  # tile key -> (revision, epoch, xyz) not yet in the table
+        self.wanted: list[str] = []  # tiles to ask the map node for (stale in the manifest, or lost chunks)
+        self.ask_tiles: Callable[[list[str]], None] | None = None  # set by run(): query the map node's tiles
+        self._asked_at = -1e9
         self._graph: SceneGraph | None = None
         self._changed = threading.Event()
-        # The map node puts map and graph with the same seq; a bundle pairs only equal seqs
-        # (the large map may arrive after its graph).
+        # The map node puts its tiles and graph with the same seq; a bundle pairs only equal seqs
+        # (the tiles may arrive after their graph).
         self._map_seq = self._graph_seq = -1
         self.service: HandoverService | None = None
         self.graph_seq = 0  # envelope seq (= the map node's graph version) of the last graph used
@@ -62,17 +74,32 @@ class HandoverNode:
         self._reported_lost: set[str] = set()
 
     def on_map(self, sample) -> None:
-        decoded = decode_counted(sample.payload.to_bytes(), MapCloud, self.stats)
-        if decoded is not None and not np.all(np.isfinite(decoded.message.xyz)):
-            # The schema admits NaN in a map; a tile cannot hold one. Keep the last good map.
-            self.stats.count_error("non_finite_map")
-            log.warning("dropped map seq %d: NaN or inf points", decoded.envelope.seq)
-            return
+        """A `MapTiles` delta on `<robot>/map` (the schema refuses NaN points, keys that do not
+        parse and tiles the manifest does not name: counted, the table unchanged)."""
+        decoded = decode_counted(sample.payload.to_bytes(), MapTiles, self.stats)
         if decoded is not None:
-            with self._lock:
-                self._map = decoded.message  # type: ignore[assignment]
-                self._map_seq = decoded.envelope.seq
-            self._changed.set()
+            self.take_tiles(decoded.message, decoded.envelope.seq)  # type: ignore[arg-type]
+
+    def take_tiles(self, message: MapTiles, seq: int | None) -> None:
+        """Queue a message's tiles for the table; with a seq (a delta, not an answer to a
+        question) its manifest becomes the map version the next bundle pairs with its graph."""
+        with self._lock:
+            for tile in message.tiles:
+                held = self._incoming.get(tile.tile_key)
+                if held is None or held[1] != message.map_epoch or held[0] <= tile.revision:
+                    self._incoming[tile.tile_key] = (tile.revision, message.map_epoch, tile.xyz)
+            if seq is not None:
+                self._manifest, self._map_seq = message, seq
+        self._changed.set()
+
+    def on_tiles_reply(self, reply) -> None:
+        """An answer of the map node's tiles queryable."""
+        if reply.ok is None:
+            self.stats.count_error("tiles_query_failed")
+            return
+        decoded = decode_counted(reply.ok.payload.to_bytes(), MapTiles, self.stats)
+        if decoded is not None:
+            self.take_tiles(decoded.message, None)  # type: ignore[arg-type]
 
     def on_graph(self, sample) -> None:
         decoded = decode_counted(sample.payload.to_bytes(), SceneGraph, self.stats)
@@ -82,14 +109,31 @@ class HandoverNode:
                 self._graph_seq = decoded.envelope.seq
             self._changed.set()
 
-    def make_version(self) -> tuple[HandoverBundle | None, int]:
-        """A new bundle from the latest graph and its map (None when nothing changed), and the
-        map node's graph version that was considered (-1: no matching graph and map yet)."""
+    def _take_incoming(self) -> None:
+        """Encode the tiles that came in (only those whose points changed) into the table."""
         with self._lock:
-            graph, map_msg, seq = self._graph, self._map, self._graph_seq
-            if graph is None or map_msg is None or self._map_seq != seq:
+            incoming, self._incoming = self._incoming, {}
+        for key, (revision, epoch, xyz) in incoming.items():
+            self.tiles.apply(key, revision, epoch, xyz)
+
+    def make_version(self) -> tuple[HandoverBundle | None, int]:
+        """A new bundle from the latest graph and the tiles of its map version (None when
+        nothing changed), and the map node's graph version that was considered (-1: no matching
+        graph and map yet, or tiles of it still to come: then `wanted` names them)."""
+        self._take_incoming()
+        with self._lock:
+            graph, tiles_msg, seq = self._graph, self._manifest, self._graph_seq
+            if graph is None or tiles_msg is None or self._map_seq != seq:
                 return None, -1
-        tiles = store_map_tiles(map_msg.xyz, self.config.handover, self.store)
+        stale = self.tiles.stale(tiles_msg.manifest, tiles_msg.map_epoch)
+        if stale:
+            self.wanted = stale
+            log.info("graph %d: %d tiles of its map are not held at their revision; asking the map node", seq, len(stale))
+            return None, -1
+        self.wanted = []
+        encoded_before = self.tiles.tiles_encoded
+        tiles = self.tiles.refs(tiles_msg.manifest)
+        self.tiles.save()
         polygons = [p for d in graph.deposits for p in d.polygons]
         digest = content_digest(graph, polygons, tiles)
         if digest == self.digest:
@@ -99,28 +143,28 @@ class HandoverNode:
         write_atomic(self.latest_path, codec.encode(bundle, mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=version, stamp_ns=bundle.created_ns))
         previous = {t.content_hash for t in self.latest.tiles} if self.latest else set()
         reused = sum(1 for t in tiles if t.content_hash in previous)
-        log.info("bundle v%d: %d polygons, %d tiles (%d unchanged from v%d)", version, len(polygons), len(tiles), reused, version - 1)
+        log.info("bundle v%d: %d polygons, %d tiles (%d unchanged from v%d; %d encoded since)", version, len(polygons), len(tiles), reused, version - 1,
+                 self.tiles.tiles_encoded - encoded_before)
         self.latest, self.digest = bundle, digest
         return bundle, seq
 
     def repair_chunks(self) -> int:
         """Chunks of the latest bundle the store lost (a corrupt file is removed when it is read)
-        are re-encoded from the map they were cut from: tiles are a pure function of the map,
-        so the hashes come out the same. Returns how many came back; counts what stays lost."""
+        are re-encoded from the tile points the table holds: a tile's blob is a pure function of
+        its points, so the hash comes out the same. Tiles whose points are not held (after a
+        restart) are asked of the map node. Returns how many came back; counts what stays lost."""
         if self.latest is None:
             return 0
         missing = self.store.missing([t.content_hash for t in self.latest.tiles])
         if not missing:
             return 0
-        with self._lock:
-            map_msg = self._map if self._map_seq == self.graph_seq else None
-        if map_msg is not None:
-            store_map_tiles(map_msg.xyz, self.config.handover, self.store)
+        _, want = self.tiles.repair(set(missing))
+        self.wanted = sorted(set(self.wanted) | set(want))
         back = len(missing) - len(self.store.missing(missing))
         for _ in range(back):
             self.stats.count_error("chunk_repaired")
         lost = set(self.store.missing(missing)) - self._reported_lost
-        if lost:
+        if lost and not want:
             self._reported_lost |= lost
             self.stats.count_error("chunk_lost")
             log.error("bundle v%d: %d chunks lost from the store and not re-creatable", self.latest.bundle_version, len(missing) - back)
@@ -128,15 +172,32 @@ class HandoverNode:
             log.warning("bundle v%d: re-created %d lost chunks", self.latest.bundle_version, back)
         return back
 
+    def ask_for_wanted(self, now: float | None = None) -> bool:
+        """Ask the map node for the wanted tiles, again every second while some stay wanted
+        (an answer lost under load is asked for again). Returns True when it asked."""
+        now = time.monotonic() if now is None else now
+        if not self.wanted or self.ask_tiles is None or now - self._asked_at < 1.0:
+            return False
+        self._asked_at = now
+        self.ask_tiles(list(self.wanted))
+        return True
+
     def run(self, stop: threading.Event) -> None:
         import zenoh.ext as ze
 
         robot = self.config.robot_id
         extra = lambda: {"bundle_version": self.latest.bundle_version if self.latest else 0, "chunks": len(self.store),  # noqa: E731
-                         "graph_seq": self.graph_seq, "acked": {k: a.bundle_version for k, a in self.service.acks.items()} if self.service else {}}
+                         "graph_seq": self.graph_seq, "tiles_encoded": self.tiles.tiles_encoded, "tiles_reused": self.tiles.tiles_reused,
+                         "tiles_wanted": len(self.wanted), "acked": {k: a.bundle_version for k, a in self.service.acks.items()} if self.service else {}}
         with node_session(self.config, "handover", "router", self.stats, extra) as (session, keys):
             history = ze.HistoryConfig(detect_late_publishers=True, max_samples=1)
-            recovery = ze.RecoveryConfig(heartbeat=True)  # a missed map or graph is fetched from the map node's cache
+            recovery = ze.RecoveryConfig(heartbeat=True)  # a missed delta or graph is fetched from the map node's cache
+            # Tiles a delta's manifest names at a revision not held (a delta older than the cache
+            # was missed, or a restart): asked of the map node by name, all of them if most are.
+            def ask(keys_wanted: list[str]) -> None:
+                payload = b"" if self._manifest is not None and len(keys_wanted) > len(self._manifest.manifest) // 2 else ",".join(keys_wanted).encode()
+                session.get(keys.map_tiles(robot), self.on_tiles_reply, payload=payload, timeout=30.0)
+            self.ask_tiles = ask
             subs = [
                 ze.declare_advanced_subscriber(session, keys.map(robot), self.on_map, history=history, recovery=recovery),
                 ze.declare_advanced_subscriber(session, keys.scene_graph(robot), self.on_graph, history=history, recovery=recovery),
@@ -150,6 +211,8 @@ class HandoverNode:
                     if time.monotonic() >= next_repair:
                         next_repair = time.monotonic() + 2.0
                         self.repair_chunks()
+                    if self.ask_for_wanted():
+                        self._changed.set()  # the answer, or a retry, is checked on the next turn
                     if not self._changed.wait(0.2):
                         continue
                     self._changed.clear()

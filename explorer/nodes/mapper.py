@@ -9,9 +9,12 @@ node gets back the scans after its checkpoint and those put while it was down (t
 loss bound; anything older than the cache is lost, counted as `scans_lost` from the gap in seq).
 Every scan is validated before it touches the map (`Mapping.check_scan`): a broken one is
 counted under its error and skipped, the map unchanged. After `nodes.publish_every_frames` new scans, or `nodes.idle_flush_s`
-after the last one when something changed, it puts the map (`MapCloud`) and then the scene
-graph (`SceneGraph`, polygons inside) on advanced publishers with a cache of one, so a
-restarted handover node gets the latest of both.
+after the last one when something changed, it puts the map's tiles changed since its previous
+publish (`MapTiles`: the manifest of every tile with its revision, the points of the changed
+ones; the first publish after a (re)start is a full snapshot) and then the scene graph
+(`SceneGraph`, polygons inside), both with the same seq, on advanced publishers with a cache of
+one. A handover node that missed a delta, or restarted, asks the `<robot>/map/tiles` queryable
+for the tiles it lacks (or for all of them).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from explorer.config import MissionConfig
+from explorer.handover.tiles import TileError, TileKey, key_from_str, key_to_str
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
 from explorer.nodes.common import node_session
 from explorer.pipeline import Mapping, PerceivedScan, PipelineError, to_schema
@@ -34,7 +38,7 @@ from explorer.run import config_digest, load_checkpoint, save_checkpoint
 from explorer.track.checkpoint import write_atomic
 from explorer.transport import NodeStats, decode_counted
 from schema import codec
-from schema.messages import AugmentedCloud, MapCloud, Odometry
+from schema.messages import AugmentedCloud, MapTileEntry, MapTilePoints, MapTiles, Odometry
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +92,15 @@ class MapNode:
         self.unpaired_s = max(5.0, 2 * config.nodes.gap_wait_s)
         self.ask_archive: Callable[[int], None] | None = None  # set by run(): query perceive's ScanArchive
         self._asked_at = -1e9
+        # Tile revisions as of the last publish: None until the first one, which is then a full
+        # snapshot (a restarted map node does not know what the handover node holds). Revisions
+        # restored from the checkpoint may repeat ones a crashed run published for other points,
+        # so every start is a new epoch.
+        self._published_revisions: dict[TileKey, int] | None = None
+        self.map_epoch = time.time_ns()
+        self.tiles_sent = 0  # tiles whose points went out in deltas (the queryable's answers apart)
+        # The tiles queryable answers on a zenoh thread: integration and answers take turns.
+        self._map_lock = threading.Lock()
 
     def on_cloud(self, sample) -> None:
         decoded = decode_counted(sample.payload.to_bytes(), AugmentedCloud, self.stats)
@@ -181,7 +194,8 @@ class MapNode:
             if cloud.segmenter and self.mapping.segmenter and cloud.segmenter != self.mapping.segmenter:
                 raise PipelineError(f"scan at {cloud.stamp_ns}: labelled by {cloud.segmenter!r}, the map by {self.mapping.segmenter!r}; one map, one segmenter")
             scan = scan_from_messages(cloud, odom, self.mapping.frames_done)
-            self.mapping.integrate(scan)
+            with self._map_lock:
+                self.mapping.integrate(scan)
         except (PipelineError, ValueError) as exc:  # checked before any change: the map is intact
             self.stats.count_error(type(exc).__name__)
             log.warning("scan seq %d at %d skipped: %s", seq, cloud.stamp_ns, exc)
@@ -195,6 +209,18 @@ class MapNode:
         save_checkpoint(self.checkpoint, self.mapping, self.digest,
                         {"last_stamp_ns": self.last_stamp, "last_seq": self.last_seq, "graph_version": self.graph_version})
 
+    def tiles_message(self, send: list[TileKey] | None) -> MapTiles:
+        """The map as `MapTiles`: the manifest of every tile and the points of the tiles in
+        `send` (None: every tile, a snapshot). Costs the manifest (one row per tile) plus the
+        points sent."""
+        world = self.mapping.world_map
+        revisions = dict(world.revisions)
+        manifest = [MapTileEntry(tile_key=key_to_str(t), revision=r, n_points=len(world.tile_keys(t))) for t, r in sorted(revisions.items())]
+        keys = sorted(revisions) if send is None else sorted(t for t in set(send) if t in revisions)
+        tiles = [MapTilePoints(tile_key=key_to_str(t), revision=revisions[t], xyz=world.tile_points(t)) for t in keys]
+        return MapTiles(stamp_ns=time.time_ns(), voxel_m=self.config.nodes.map_voxel_m, tile_size_m=world.tile_size_m, frames=self.mapping.frames_done,
+                        map_epoch=self.map_epoch, snapshot=send is None, manifest=manifest, tiles=tiles)
+
     def publish(self, map_pub, graph_pub) -> None:
         try:
             polygons = self.mapping.polygons()
@@ -205,16 +231,43 @@ class MapNode:
             log.exception("no graph from %d scans: %s", self.mapping.frames_done, exc)
             self.published_at_frame = self.mapping.frames_done
             return
-        map_msg = MapCloud(stamp_ns=time.time_ns(), voxel_m=self.config.nodes.map_voxel_m, frames=self.mapping.frames_done, xyz=self.mapping.world_map.points())
+        world = self.mapping.world_map
+        changed = None if self._published_revisions is None else world.changed_since(self._published_revisions)
+        map_msg = self.tiles_message(changed)
         self.graph_version += 1
         write_atomic(self.version_file, str(self.graph_version).encode())
         for pub, message in ((map_pub, map_msg), (graph_pub, scene_graph)):
             blob = codec.encode(message, mission_id=self.config.mission_id, sender=self.config.robot_id, seq=self.graph_version, stamp_ns=time.time_ns())
             pub.put(blob)
             self.stats.count_out(len(blob))
+        self._published_revisions = dict(world.revisions)
+        self.tiles_sent += len(map_msg.tiles)
         self.published_at_frame = self.mapping.frames_done
-        log.info("published graph %d: %d deposits, %d areas, map %d points after %d scans",
-                 self.graph_version, len(scene_graph.deposits), len(scene_graph.areas), len(map_msg.xyz), self.mapping.frames_done)
+        log.info("published graph %d: %d deposits, %d areas, map %d tiles (%s %d, %d points) after %d scans",
+                 self.graph_version, len(scene_graph.deposits), len(scene_graph.areas), len(map_msg.manifest),
+                 "snapshot of" if map_msg.snapshot else "changed", len(map_msg.tiles), sum(len(t.xyz) for t in map_msg.tiles), self.mapping.frames_done)
+
+    def answer_tiles(self, payload: bytes) -> MapTiles:
+        """The tiles queryable's answer: the current points of the tiles named in `payload`
+        (comma-separated 'i_j_k'; unknown tiles are left out), or a snapshot of every tile when
+        it names none. TileError for a name that is not a tile key."""
+        text = payload.decode("ascii", errors="replace").strip()
+        named = [key_from_str(k) for k in text.split(",")] if text else None
+        with self._map_lock:
+            return self.tiles_message(named)
+
+    def on_tiles_query(self, query, key: str) -> None:
+        try:
+            message = self.answer_tiles(query.payload.to_bytes() if query.payload is not None else b"")
+            blob = codec.encode(message, mission_id=self.config.mission_id, sender=self.config.robot_id, seq=self.graph_version, stamp_ns=time.time_ns())
+        except (TileError, ValueError) as exc:  # a bad question must not stop the node
+            self.stats.count_error(f"tiles_query_{type(exc).__name__}")
+            query.reply_err(str(exc).encode())
+            return
+        import zenoh
+
+        query.reply(key, blob, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.stats.count_out(len(blob))
 
     def run(self, stop: threading.Event) -> None:
         import zenoh
@@ -224,7 +277,8 @@ class MapNode:
         every = self.config.track.checkpoint_every_frames
         extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version,  # noqa: E731
                          "published_at_frame": self.published_at_frame, "last_seq": self.last_seq, "last_stamp_ns": self.last_stamp,
-                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map.keys)}
+                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map.keys),
+                         "tiles_sent": self.tiles_sent}
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
             # BLOCK: a multi-megabyte map put with the default DROP is lost when the link's queue
@@ -234,6 +288,8 @@ class MapNode:
                 session, key, cache=ze.CacheConfig(max_samples=1, replies_config=ze.RepliesConfig(congestion_control=zenoh.CongestionControl.BLOCK)),
                 publisher_detection=True, congestion_control=zenoh.CongestionControl.BLOCK, sample_miss_detection=ze.MissDetectionConfig(heartbeat=1.0))
             map_pub, graph_pub = declare(keys.map(robot)), declare(keys.scene_graph(robot))
+            tiles_key = keys.map_tiles(robot)
+            tiles_queryable = session.declare_queryable(tiles_key, lambda query: self.on_tiles_query(query, tiles_key), complete=True)
             n = max(1, cfg.scan_cache_frames)
             history = ze.HistoryConfig(detect_late_publishers=True, max_samples=n)
             # Periodic queries, not heartbeats: a recovery query whose replies are lost is asked again.
@@ -264,5 +320,5 @@ class MapNode:
                     continue
                 self.offer(message, after=after_scan)
             self.save()
-            for declaration in (*subs, graph_pub, map_pub):
+            for declaration in (*subs, tiles_queryable, graph_pub, map_pub):
                 declaration.undeclare()
