@@ -16,11 +16,12 @@ from ports import free_port
 
 from explorer.config import load_config
 from explorer.handover.chunk_store import ChunkCorruptError, ChunkStore
+from explorer.handover.tiles import key_to_str, split_tiles
 from explorer.nodes.handover import HandoverNode
 from explorer.transport import Keys, open_session
 from inspector_stub.receiver import InspectorReceiver
 from schema import codec
-from schema.messages import MapChunk, MapCloud, MineNode, SceneGraph
+from schema.messages import MapChunk, MapTileEntry, MapTilePoints, MapTiles, MineNode, SceneGraph
 
 
 def test_altered_and_foreign_chunk_replies_are_discarded_and_fetched_again(tmp_path):
@@ -83,7 +84,12 @@ def test_handover_node_recreates_a_chunk_that_rotted_on_its_disk(tmp_path):
     rng = np.random.default_rng(0)
     xyz = (rng.uniform([0, 0, 0], [25, 4, 3], (20_000, 3))).astype(np.float32)
     graph = SceneGraph(mine=MineNode(mine_id="m", bbox_min=[0, 0, 0], bbox_max=[25, 4, 3]))
-    node._map, node._graph, node._map_seq, node._graph_seq = MapCloud(stamp_ns=1, voxel_m=0.05, frames=1, xyz=xyz), graph, 1, 1
+    tiles = {key: xyz[idx] for key, idx in split_tiles(xyz, config.handover.tile_size_m).items()}
+    message = MapTiles(stamp_ns=1, voxel_m=0.05, tile_size_m=config.handover.tile_size_m, frames=1, snapshot=True,
+                       manifest=[MapTileEntry(tile_key=key_to_str(k), revision=1, n_points=len(p)) for k, p in tiles.items()],
+                       tiles=[MapTilePoints(tile_key=key_to_str(k), revision=1, xyz=p) for k, p in tiles.items()])
+    node.take_tiles(message, 1)
+    node._graph, node._graph_seq = graph, 1
     bundle, seq = node.make_version()
     node.graph_seq = seq
     victim = bundle.tiles[1].content_hash
@@ -99,8 +105,9 @@ def test_handover_node_recreates_a_chunk_that_rotted_on_its_disk(tmp_path):
     assert not node.store.has(victim)
     assert node.repair_chunks() == 1
     assert node.store.get(victim) and node.stats.errors == {"chunk_repaired": 1}
-    # Without the map it came from, the loss is counted once, not on every check.
+    # Without the points it came from (nor a map node to ask), the loss is counted once, not on every check.
     node.store.remove(victim)
-    node._map = None
+    for held in node.tiles.tiles.values():
+        held.xyz = None
     assert node.repair_chunks() == 0 and node.repair_chunks() == 0
     assert node.stats.errors == {"chunk_repaired": 1, "chunk_lost": 1}

@@ -21,7 +21,7 @@ from explorer.pipeline import Mapping, Perception
 from explorer.run import config_digest, load_checkpoint
 from schema import codec
 from schema.generate import golden_messages
-from schema.messages import MapCloud
+from schema.messages import MapCloud, MapTileEntry, MapTilePoints, MapTiles
 
 CONFIG = load_config(None, ["model.ransac_backend=numpy", "track.checkpoint_every_frames=5", "nodes.publish_every_frames=10", "nodes.idle_flush_s=1.5"])
 
@@ -72,7 +72,12 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
             "cloud": [np.random.default_rng(0).bytes(300), blob[: len(blob) // 2], _encode(cloud, 1, identifier="ros2.pointcloud"),
                       _encode(cloud, 1, schema_version="2.0.0"), _encode(odom, 1), b""],
             "odom": [b"\x93\x01\x02", _encode(odom, 1, schema_version="9.1.0")],
-            "map": [np.random.default_rng(1).bytes(64), _encode(MapCloud(stamp_ns=1, voxel_m=0.05, frames=1, xyz=np.full((10, 3), np.nan, np.float32)), first["graph_seq"])],
+            # Random bytes, a map as a pre-1.3 sender put it, a tiled delta with NaN points.
+            "map": [np.random.default_rng(1).bytes(64), _encode(MapCloud(stamp_ns=1, voxel_m=0.05, frames=1, xyz=np.zeros((10, 3), np.float32)), first["graph_seq"]),
+                    _encode(MapTiles.model_construct(stamp_ns=1, frame_id="map", voxel_m=0.05, tile_size_m=10.0, frames=1, map_epoch=0, snapshot=False,
+                                                     manifest=[MapTileEntry(tile_key="0_0_0", revision=99, n_points=10)],
+                                                     tiles=[MapTilePoints.model_construct(tile_key="0_0_0", revision=99, xyz=np.full((10, 3), np.nan, np.float32))]),
+                            first["graph_seq"])],
             "scene_graph": [_encode(odom)],
             "bundle": [_encode(golden_messages()["handover_bundle"]), b"\xc1"],  # another mission's bundle; a reserved msgpack byte
             "ack": [_encode(odom), b"\x00" * 10],
@@ -85,7 +90,7 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
         put_scan(_scan(1_700_000, 8.0), 3, label=np.full(len(cloud.xyz), 42, np.int32))  # labels no prompt has
         counted = lambda node, n: (s := mission.stats(node)) and sum(s["errors"].values()) >= n and s  # noqa: E731
         hurt = mission.wait_for(lambda: counted("map", 11), 30, "the map node's error counts")
-        handover = mission.wait_for(lambda: counted("handover", 5), 30, "the handover node's error counts")
+        handover = mission.wait_for(lambda: counted("handover", 6), 30, "the handover node's error counts")
         inspector = mission.wait_for(lambda: counted("inspector", 2), 30, "the Inspector's error counts")
         time.sleep(1.0)  # nothing more arrives late
         hurt, handover, inspector = mission.stats("map"), mission.stats("handover"), mission.stats("inspector")
@@ -93,7 +98,7 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
         assert hurt["frames"] == 1 and hurt["map_points"] == mapper["map_points"] and hurt["boxes"] == mapper["boxes"], hurt
         assert hurt["errors"] == {"MalformedMessageError": 4, "WrongIdentifierError": 1, "UnsupportedVersionError": 2, "UnknownKindError": 1,
                                   "stale_scan": 1, "PipelineError": 2}, hurt["errors"]
-        assert handover["errors"] == {"MalformedMessageError": 2, "non_finite_map": 1, "UnknownKindError": 2}, handover["errors"]
+        assert handover["errors"] == {"MalformedMessageError": 3, "UnknownKindError": 3}, handover["errors"]
         assert handover["bundle_version"] == first["bundle_version"], "garbage made a bundle version"
         assert inspector["errors"] == {"wrong_mission": 1, "MalformedMessageError": 1}, inspector["errors"]
 

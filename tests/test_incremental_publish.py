@@ -271,4 +271,4 @@ def test_repair_re_encodes_a_lost_chunk_from_the_points_held(config):
     restarted.ask_tiles = answer_from(mapper)(restarted)
     restarted.ask_for_wanted(now=0.0)
     restarted.make_version()
-    assert restarted.store.has(victim) and restarted.stats.errors.get("chunk_lost") is None
+    assert restarted.store.has(victim) and restarted.stats.errors == {"chunk_lost": 1}  # counted when found, then re-made

@@ -109,22 +109,19 @@ class HandoverNode:
                 self._graph_seq = decoded.envelope.seq
             self._changed.set()
 
-    def _take_incoming(self) -> None:
-        """Encode the tiles that came in (only those whose points changed) into the table."""
-        with self._lock:
-            incoming, self._incoming = self._incoming, {}
-        for key, (revision, epoch, xyz) in incoming.items():
-            self.tiles.apply(key, revision, epoch, xyz)
-
     def make_version(self) -> tuple[HandoverBundle | None, int]:
         """A new bundle from the latest graph and the tiles of its map version (None when
         nothing changed), and the map node's graph version that was considered (-1: no matching
         graph and map yet, or tiles of it still to come: then `wanted` names them)."""
-        self._take_incoming()
+        # The tiles that came in and the manifest they belong to are taken together: a delta
+        # arriving while this version is built waits for the next (its manifest with it).
         with self._lock:
-            graph, tiles_msg, seq = self._graph, self._manifest, self._graph_seq
-            if graph is None or tiles_msg is None or self._map_seq != seq:
-                return None, -1
+            incoming, self._incoming = self._incoming, {}
+            graph, tiles_msg, seq, map_seq = self._graph, self._manifest, self._graph_seq, self._map_seq
+        for key, (revision, epoch, xyz) in incoming.items():
+            self.tiles.apply(key, revision, epoch, xyz)
+        if graph is None or tiles_msg is None or map_seq != seq:
+            return None, -1
         stale = self.tiles.stale(tiles_msg.manifest, tiles_msg.map_epoch)
         if stale:
             self.wanted = stale
@@ -164,7 +161,7 @@ class HandoverNode:
         for _ in range(back):
             self.stats.count_error("chunk_repaired")
         lost = set(self.store.missing(missing)) - self._reported_lost
-        if lost and not want:
+        if lost:  # counted once; a tile asked of the map node can still bring it back
             self._reported_lost |= lost
             self.stats.count_error("chunk_lost")
             log.error("bundle v%d: %d chunks lost from the store and not re-creatable", self.latest.bundle_version, len(missing) - back)
