@@ -187,7 +187,7 @@ def test_a_missed_delta_is_asked_for_and_ends_with_the_undisturbed_bundle(config
             assert sent(maps.blobs[dropped - 1]) - sent(maps.blobs[dropped]), "the dropped delta must hold a tile the next one does not"
             assert bundle is None and seq == -1 and lossy.wanted, "a manifest naming tiles at revisions not held must not make a version"
             ask = answer_from(mapper)(lossy)
-            lossy.ask_tiles = lambda keys: (asked.append(keys), ask(keys))
+            lossy.ask_tiles = lambda keys, ask=ask: (asked.append(keys), ask(keys))
             assert lossy.ask_for_wanted(now=0.0) and not lossy.ask_for_wanted(now=0.5)  # asked once a second
             bundle, seq = lossy.make_version()
             assert bundle is not None and seq == mapper.graph_version and lossy.wanted == []
@@ -206,7 +206,8 @@ def test_restarts_reuse_chunks_and_end_with_the_undisturbed_bundle(config, tmp_p
     steady = HandoverNode(with_state(config, tmp_path / "steady"))
     handover_cfg = with_state(config, tmp_path / "restarted")
     handover = HandoverNode(handover_cfg)
-    for mapper, maps, graphs in _mission(config, world, xs[:350]):
+    for step in _mission(config, world, xs[:350]):
+        mapper, maps, graphs = step  # the map node goes on after the loop
         n = len(maps.blobs)
         for node in (steady, handover):
             deliver(node, maps, graphs, start=n - 1)
@@ -258,7 +259,8 @@ def test_restarts_reuse_chunks_and_end_with_the_undisturbed_bundle(config, tmp_p
 def test_repair_re_encodes_a_lost_chunk_from_the_points_held(config):
     world = drift_points()
     handover = HandoverNode(config)
-    for mapper, maps, graphs in _mission(config, world, trajectory(40)):
+    for step in _mission(config, world, trajectory(40)):
+        mapper, maps, graphs = step  # asked after the loop
         deliver(handover, maps, graphs, start=len(maps.blobs) - 1)
         handover.make_version()
     victim = handover.latest.tiles[0].content_hash
@@ -272,3 +274,26 @@ def test_repair_re_encodes_a_lost_chunk_from_the_points_held(config):
     restarted.ask_for_wanted(now=0.0)
     restarted.make_version()
     assert restarted.store.has(victim) and restarted.stats.errors == {"chunk_lost": 1}  # counted when found, then re-made
+
+
+def test_a_version_never_names_a_chunk_the_store_lost(config, tmp_path):
+    """A tile whose chunk vanished is re-encoded from its held points before a version names it,
+    or asked for when its points are not held (a restarted node)."""
+    from explorer.handover.tile_table import TileTable
+    from schema.messages import MapTileEntry
+
+    store = ChunkStore(tmp_path / "chunks")
+    table = TileTable(config.handover, store, tmp_path / "tiles.json")
+    xyz = (np.random.default_rng(0).uniform(0.1, 9.9, (500, 3))).astype(np.float32)
+    assert table.apply("0_0_0", 3, 7, xyz) and not table.apply("0_0_0", 3, 7, xyz[::-1])  # same set, other order: no encode
+    manifest = [MapTileEntry(tile_key="0_0_0", revision=3, n_points=500)]
+    ref = table.refs(manifest)[0]
+    table.save()
+    store.remove(ref.content_hash)
+    assert table.stale(manifest, 7) == [] and store.has(ref.content_hash) and table.chunks_remade == 1
+    restarted = TileTable(config.handover, store, tmp_path / "tiles.json")
+    assert restarted.tiles["0_0_0"].ref == ref and restarted.tiles["0_0_0"].xyz is None
+    assert restarted.stale(manifest, 7) == [] and restarted.stale(manifest, 8) == ["0_0_0"]  # another epoch: ask
+    store.remove(ref.content_hash)
+    assert restarted.stale(manifest, 7) == ["0_0_0"]
+    assert restarted.apply("0_0_0", 3, 7, xyz) and restarted.refs(manifest)[0] == ref  # the same bytes again

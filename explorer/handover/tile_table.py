@@ -64,6 +64,7 @@ class TileTable:
         self.tiles: dict[str, HeldTile] = {}
         self.tiles_encoded = 0  # tile blobs encoded for versions (repairs are counted apart)
         self.tiles_reused = 0  # tiles of a built version whose chunk was carried over, not encoded
+        self.chunks_remade = 0  # lost chunks re-encoded from held points while building a version
         self._encoded_since_version: set[str] = set()
         if path is not None and path.exists():
             self._load(path)
@@ -113,12 +114,21 @@ class TileTable:
 
     def stale(self, manifest: list[MapTileEntry], epoch: int) -> list[str]:
         """Manifest tiles the table does not hold at their revision (or newer, same epoch): a
-        missed delta, a restart, or another map-node epoch. These must be asked for."""
+        missed delta, a restart, or another map-node epoch; also held tiles whose chunk the store
+        lost and whose points are not in memory. These must be asked for. A lost chunk whose
+        points are held is re-encoded here (counted in `chunks_remade`), so every ref a version
+        names is in the store. Costs one file check per tile."""
         out = []
         for row in manifest:
             held = self.tiles.get(row.tile_key)
             if held is None or held.epoch != epoch or held.revision < row.revision:
                 out.append(row.tile_key)
+            elif not self.store.has(held.ref.content_hash):
+                if held.xyz is None:
+                    out.append(row.tile_key)
+                else:
+                    self._encode(row.tile_key, held.xyz)
+                    self.chunks_remade += 1
         return out
 
     def refs(self, manifest: list[MapTileEntry]) -> list[MapTileRef]:
