@@ -118,6 +118,7 @@ class HandoverNode:
         with self._lock:
             incoming, self._incoming = self._incoming, {}
             graph, tiles_msg, seq, map_seq = self._graph, self._manifest, self._graph_seq, self._map_seq
+        encoded_before = self.tiles.tiles_encoded
         for key, (revision, epoch, xyz) in incoming.items():
             self.tiles.apply(key, revision, epoch, xyz)
         if graph is None or tiles_msg is None or map_seq != seq:
@@ -128,7 +129,6 @@ class HandoverNode:
             log.info("graph %d: %d tiles of its map are not held at their revision; asking the map node", seq, len(stale))
             return None, -1
         self.wanted = []
-        encoded_before = self.tiles.tiles_encoded
         tiles = self.tiles.refs(tiles_msg.manifest)
         self.tiles.save()
         polygons = [p for d in graph.deposits for p in d.polygons]
@@ -140,7 +140,7 @@ class HandoverNode:
         write_atomic(self.latest_path, codec.encode(bundle, mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=version, stamp_ns=bundle.created_ns))
         previous = {t.content_hash for t in self.latest.tiles} if self.latest else set()
         reused = sum(1 for t in tiles if t.content_hash in previous)
-        log.info("bundle v%d: %d polygons, %d tiles (%d unchanged from v%d; %d encoded since)", version, len(polygons), len(tiles), reused, version - 1,
+        log.info("bundle v%d: %d polygons, %d tiles (%d unchanged from v%d; %d encoded for it)", version, len(polygons), len(tiles), reused, version - 1,
                  self.tiles.tiles_encoded - encoded_before)
         self.latest, self.digest = bundle, digest
         return bundle, seq
