@@ -27,7 +27,15 @@ from explorer.transport import (
 )
 from schema import codec, signing
 from schema.generate import golden_messages
-from schema.messages import Ack, HandoverBundle, MapChunk, MapCloud, Odometry
+from schema.messages import (
+    Ack,
+    HandoverBundle,
+    MapChunk,
+    MapTileEntry,
+    MapTilePoints,
+    MapTiles,
+    Odometry,
+)
 
 MISSION = "m-id"
 KEYS = Keys(MISSION)
@@ -128,11 +136,13 @@ def test_a_map_from_another_robot_name_does_not_reach_the_handover_node(tmp_path
     from explorer.nodes.handover import HandoverNode
 
     node = HandoverNode(load_config(None, [f"nodes.state_dir={tmp_path}", f"mission_id={MISSION}"]))
-    cloud = MapCloud(stamp_ns=1, voxel_m=0.05, frames=1, xyz=np.zeros((4, 3), np.float32))
-    node.on_map(_Sample(KEYS.map("explorer-1"), codec.encode(cloud, mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1)))
-    assert node._map is None and node.stats.errors == {"sender_mismatch": 1}
-    node.on_map(_Sample(KEYS.map("explorer-1"), codec.encode(cloud, mission_id=MISSION, sender="explorer-1", seq=1, stamp_ns=1)))
-    assert node._map is not None
+    xyz = np.full((4, 3), 0.5, np.float32)
+    tiles = MapTiles(stamp_ns=1, voxel_m=0.05, tile_size_m=10.0, frames=1, snapshot=True,
+                     manifest=[MapTileEntry(tile_key="0_0_0", revision=1, n_points=4)], tiles=[MapTilePoints(tile_key="0_0_0", revision=1, xyz=xyz)])
+    node.on_map(_Sample(KEYS.map("explorer-1"), codec.encode(tiles, mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1)))
+    assert node._manifest is None and node.stats.errors == {"sender_mismatch": 1}
+    node.on_map(_Sample(KEYS.map("explorer-1"), codec.encode(tiles, mission_id=MISSION, sender="explorer-1", seq=1, stamp_ns=1)))
+    assert node._manifest is not None
 
 
 def test_stats_replies_must_name_their_key():

@@ -16,6 +16,7 @@ from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
 from explorer.nodes.handover import HandoverNode
 from explorer.nodes.mapper import MapNode
 from explorer.pipeline import PerceivedScan
+from explorer.transport import Keys
 from schema import codec
 from schema.messages import MapTiles
 
@@ -36,9 +37,10 @@ class Wire:
 
 
 class Sample:
-    def __init__(self, blob: bytes):
+    def __init__(self, blob: bytes, key_expr: str = ""):
         self.payload = self
         self._blob = blob
+        self.key_expr = key_expr  # receivers check the key's identity against the payload (issue 16)
 
     def to_bytes(self) -> bytes:
         return self._blob
@@ -92,11 +94,19 @@ def with_state(config, path):
     return config.model_copy(update={"nodes": config.nodes.model_copy(update={"state_dir": path})})
 
 
+def map_key(node) -> str:
+    return Keys(node.config.mission_id).map(node.config.robot_id)
+
+
+def graph_key(node) -> str:
+    return Keys(node.config.mission_id).scene_graph(node.config.robot_id)
+
+
 def deliver(handover: HandoverNode, map_wire: Wire, graph_wire: Wire, start: int = 0) -> None:
     for blob in map_wire.blobs[start:]:
-        handover.on_map(Sample(blob))
+        handover.on_map(Sample(blob, map_key(handover)))
     for blob in graph_wire.blobs[start:]:
-        handover.on_graph(Sample(blob))
+        handover.on_graph(Sample(blob, graph_key(handover)))
 
 
 def answer_from(mapper: MapNode):
@@ -178,7 +188,7 @@ def test_a_missed_delta_is_asked_for_and_ends_with_the_undisturbed_bundle(config
         deliver(steady, maps, graphs, start=n - 1)
         steady.make_version()
         if n == dropped:
-            lossy.on_graph(Sample(graphs.blobs[-1]))  # the graph came, its tiles did not
+            lossy.on_graph(Sample(graphs.blobs[-1], graph_key(lossy)))  # the graph came, its tiles did not
             assert codec.decode_as(maps.blobs[-1], MapTiles).tiles, "the dropped delta must carry tiles for the test to mean anything"
         else:
             deliver(lossy, maps, graphs, start=n - 1)
