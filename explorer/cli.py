@@ -297,7 +297,7 @@ def node_handover(config: ConfigOption = None, set_: SetOption = None, endpoint:
 def serve(
     input: Annotated[Path, typer.Option("--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False)],
     rate: Annotated[float, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as possible")] = 1.0,
-    exit_when_acked: Annotated[str | None, typer.Option("--exit-when-acked", help="stop once this Inspector id holds the last bundle")] = None,
+    exit_when_acked: Annotated[str | None, typer.Option("--exit-when-acked", help="stop once these Inspectors hold the last bundle: an id, ids separated by commas, or `all` (every Inspector the handover node sees alive)")] = None,
     timeout: Annotated[float, typer.Option("--timeout", help="give up (exit 1) after this many seconds")] = 3600.0,
     config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None,
 ) -> None:

@@ -163,7 +163,8 @@ class PlanConfig(StageConfig):
     """Plan: three-level scene graph and inspector assignment (paper III-E)."""
 
     area_linkage_m: float = Field(5.0, gt=0.0, description="single-linkage distance between deposit centroids")
-    n_inspectors: int = Field(1, ge=1)
+    n_inspectors: int = Field(1, ge=1, description="fixed index partition (AreaNode.assigned_inspector) for a bundle that assigns no area by id "
+                              "(offline runs; no Inspector seen); live Inspectors are assigned by id (handover.assign_by_liveliness)")
     density_min_side_m: float = Field(
         1.0, gt=0.0, description="sides of an area's horizontal footprint are clamped to at least this when computing its density"
     )
@@ -175,6 +176,10 @@ class HandoverConfig(StageConfig):
     tile_size_m: float = Field(10.0, gt=0.0)
     map_max_error_m: float = Field(0.01, gt=0.0, description="max per-coordinate quantisation error of the map codec")
     chunk_store: Path = Field(Path("chunks"), description="on-disk content-addressed chunk store")
+    assign_by_liveliness: bool = Field(True, description="assign areas to the Inspectors seen alive (liveliness tokens), by id, in each bundle "
+                                       "(docs/handover.md, Several Inspectors); off: only the fixed plan.n_inspectors index partition")
+    reassign_after_s: float = Field(10.0, ge=0.0, description="an Inspector whose liveliness token is gone this long is no longer live: "
+                                    "its areas go to the others in a new bundle version")
 
 
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.-]*):(\d{1,5})$")
@@ -297,6 +302,8 @@ class InspectorConfig(StageConfig):
 
     eta_m: float = Field(1.0, gt=0.0, description="payload stand-off distance along the polygon normal")
     footprint_m: float = Field(0.5, gt=0.0, description="payload footprint side at the stand-off; viewpoint spacing")
+    plan_others: bool = Field(False, description="where the bundle assigns areas by Inspector id: after this Inspector's own areas, "
+                              "also plan the other Inspectors' (visited after its own); off: only its own")
     ros2: Ros2OutputConfig = Field(default_factory=Ros2OutputConfig, description="ROS 2 outputs on Zenoh (docs/ros2.md)")
 
 

@@ -217,6 +217,10 @@ class Keys:
     def alive(self, robot: str, node: str) -> str:
         return self._k("alive", robot, node)
 
+    def alive_inspectors(self) -> str:
+        """Every Inspector's presence token (`alive/<inspector>/inspector`)."""
+        return self._k("alive") + "/*/inspector"
+
     def alive_all(self) -> str:
         return self._k("alive") + "/**"
 
@@ -372,7 +376,8 @@ IDENTITY_RULES: dict[str, KeyRule] = {rule.kind: rule for rule in (
     KeyRule("alive", "persephone/<mission>/alive/<robot>/<node>", "liveliness token (no payload)",
             "the declarer's CN is `<robot>` (rule `presence-<CN>`), or an Explorer identity",
             (),
-            "`wait_for_node` asks for the exact key: the key is the whole claim, the ACL proves it"),
+            "`wait_for_node` asks for the exact key; the handover node's `InspectorPresence` takes the Inspector id from the key "
+            "(`parse_key`): the key is the whole claim, the ACL proves it"),
     KeyRule("bundle", "persephone/<mission>/handover/bundle", "`SignedBundle` (a `HandoverBundle` when unsigned)",
             "an Explorer identity (the key names no robot: the signature binds the Explorer)",
             (IdentityCheck("mission_mismatch", "`<mission>`", "outer and inner envelope `mission_id`"),

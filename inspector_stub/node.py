@@ -36,12 +36,36 @@ from schema.messages import HandoverBundle, StandoffPlan, StandoffTarget, Viewpo
 log = logging.getLogger(__name__)
 
 
+def areas_to_plan(bundle: HandoverBundle, inspector_id: str, config: InspectorConfig, inspector_index: int | None = None) -> tuple[list[int] | None, list[int]]:
+    """(own, planned): the areas the bundle assigns to `inspector_id` (None when it assigns
+    none by id) and the areas this Inspector plans, own first.
+
+    A bundle that assigns by id (schema 1.3, `HandoverBundle.assignments`) decides: this
+    Inspector's areas, then with `config.plan_others` everybody else's; `inspector_index` is
+    then ignored. Otherwise (an older Explorer, or no Inspector seen): the areas whose
+    `assigned_inspector` is `inspector_index`, or every area when it is None."""
+    all_areas = sorted(a.area_id for a in bundle.scene_graph.areas)
+    own = bundle.areas_of(inspector_id)
+    if own is not None:
+        return own, own + ([a for a in all_areas if a not in own] if config.plan_others else [])
+    if inspector_index is not None:
+        return None, sorted(a.area_id for a in bundle.scene_graph.areas if a.assigned_inspector == inspector_index)
+    return None, all_areas
+
+
 def plan_bundle(bundle: HandoverBundle, inspector_id: str, config: InspectorConfig, inspector_index: int | None = None) -> StandoffPlan:
-    """Stand-off plan for the bundle's polygons (all, or those of areas assigned to
-    `inspector_index`), in visit order: area priority, then a short tour."""
+    """Stand-off plan for the polygons of the areas this Inspector plans (`areas_to_plan`), in
+    visit order: its own areas by priority, then (plan_others) the others' by priority, each
+    with a short tour. Polygons of no area (area_id -1) are planned only when the bundle
+    assigns nothing by id and no index is given (everything)."""
+    own, planned = areas_to_plan(bundle, inspector_id, config, inspector_index)
     ranks = {a.area_id: a.priority_rank for a in bundle.scene_graph.areas}
-    owner = {a.area_id: a.assigned_inspector for a in bundle.scene_graph.areas}
-    polygons = [p for p in bundle.polygons if inspector_index is None or owner.get(p.area_id) == inspector_index]
+    if own is not None:  # others' areas after every own one: ranks shifted past the largest
+        shift = 1 + max(ranks.values(), default=0)
+        ranks = {a: r + (0 if a in own else shift) for a, r in ranks.items()}
+    everything = own is None and inspector_index is None
+    wanted = set(planned)
+    polygons = [p for p in bundle.polygons if everything or p.area_id in wanted]
     if not polygons:
         return StandoffPlan(mission_id=bundle.mission_id, inspector_id=inspector_id, bundle_version=bundle.bundle_version, segmenter=bundle.scene_graph.segmenter)
     planned = plan_targets(
@@ -146,14 +170,17 @@ def listen(
     def on_complete(bundle: HandoverBundle) -> None:
         points = assemble_map(bundle, store)
         plan = plan_bundle(bundle, inspector_id, config, inspector_index)
+        own, areas = areas_to_plan(bundle, inspector_id, config, inspector_index)
+        receiver.versions[-1] = receiver.versions[-1].model_copy(update={"assigned_areas": own, "planned_areas": areas})
         write_plan(out, bundle, plan, points)
         write_versions(out, receiver.versions)
         if ros2 is not None:
             publish_ros2(bundle, plan, points)
         planned.append(bundle.bundle_version)
         done = receiver.versions[-1]
-        log.info("bundle v%d planned: %d targets, map %d points, %d tiles (%d chunks fetched for it, %d already held) -> %s",
-                 bundle.bundle_version, len(plan.targets), len(points), done.tiles, done.fetched, len(done.held), out)
+        log.info("bundle v%d planned: %d targets, map %d points, %d tiles (%d chunks fetched for it, %d already held), areas %s (own %s) -> %s",
+                 bundle.bundle_version, len(plan.targets), len(points), done.tiles, done.fetched, len(done.held), areas,
+                 "all, none assigned by id" if own is None else own, out)
         if exit_after_version is not None and bundle.bundle_version >= exit_after_version:
             stop.set()
 
@@ -167,7 +194,8 @@ def listen(
         def serve_stats(query) -> None:  # like every Explorer node: counters on <id>/stats/inspector
             query.reply(keys.stats(inspector_id, "inspector"), json.dumps(
                 {**receiver.stats.as_dict(), "robot": inspector_id, "fetched": receiver.fetched, "completed_version": receiver.completed_version,
-                 "planned_versions": planned, **({"ros2": ros2.stats()} if ros2 is not None else {})}))
+                 "planned_versions": planned, "assigned_areas": receiver.versions[-1].assigned_areas if receiver.versions else None,
+                 "planned_areas": receiver.versions[-1].planned_areas if receiver.versions else [], **({"ros2": ros2.stats()} if ros2 is not None else {})}))
 
         stats_queryable = session.declare_queryable(keys.stats(inspector_id, "inspector"), serve_stats)
         try:

@@ -86,6 +86,9 @@ class VersionRecord(BaseModel):
                                      "(len(hashes) - len(held) unless one was fetched twice)")
     unused: list[str] = Field(default_factory=list, description="hashes fetched since the previous completed version that this one "
                                                                 "does not reference (a version superseded mid-fetch), sorted")
+    assigned_areas: list[int] | None = Field(None, description="the areas the version assigns to this Inspector by id (schema 1.3 "
+                                                               "`assignments`); None: the version assigns none by id")
+    planned_areas: list[int] = Field(default_factory=list, description="the areas this Inspector planned for the version, its own first")
 
 
 class InspectorReceiver:

@@ -34,6 +34,7 @@ from schema.messages import (
     Envelope,
     HandoverBundle,
     InspectionPolygon,
+    InspectorAreas,
     MapChunk,
     MapCloud,
     MapTileRef,
@@ -121,7 +122,7 @@ def golden_messages() -> dict[str, Message]:
         mine=MineNode(mine_id="procedural-seed-0", bbox_min=[-2.0, -2.0, 0.0], bbox_max=[60.0, 30.0, 3.5]),
         areas=[
             AreaNode(area_id=0, deposit_ids=[1, 2], centroid=[2.25, 2.0, 0.875], extent=[4.5, 0.1, 0.75], density=0.5, priority_rank=0, assigned_inspector=0),
-            AreaNode(area_id=1, deposit_ids=[5], centroid=[40.75, 2.0, 0.875], extent=[1.5, 0.1, 0.75], density=0.25, priority_rank=1, assigned_inspector=0),
+            AreaNode(area_id=1, deposit_ids=[5], centroid=[40.75, 2.0, 0.875], extent=[1.5, 0.1, 0.75], density=0.25, priority_rank=1, assigned_inspector=1),
         ],
         deposits=deposits,
     )
@@ -131,6 +132,7 @@ def golden_messages() -> dict[str, Message]:
     bundle = HandoverBundle(
         bundle_version=3, mission_id=MISSION, created_ns=STAMP, explorer_id="explorer-1", scene_graph=graph,
         polygons=[p1, p2, p3], tiles=[tile], codec=CodecParams(name="pmc1", version=1, max_error_m=0.01, tile_size_m=10.0),
+        assignments=[InspectorAreas(inspector_id="inspector-1", area_ids=[0]), InspectorAreas(inspector_id="inspector-2", area_ids=[1])],
     )
     target = StandoffTarget(
         deposit_id=1, part=0, area_id=0, order=0, position=p1.centroid + p1.normal, orientation_xyzw=[0.0, 0.0, 0.7071067811865476, 0.7071067811865476],

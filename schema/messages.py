@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from schema.arrays import Array
 
 IDENTIFIER = "persephone.handover"
-SCHEMA_VERSION = "1.2.0"
+SCHEMA_VERSION = "1.3.0"
 
 Vec3 = Annotated[np.ndarray, Array("<f8", (3,))]
 Quat = Annotated[np.ndarray, Array("<f8", (4,))]
@@ -164,7 +164,8 @@ class AreaNode(BaseModel):
     extent: Annotated[np.ndarray, Array("<f8", (3,))] = Field(description="axis-aligned size, metres")
     density: float = Field(ge=0, description="deposits per metre of area extent (docs/geometry.md)")
     priority_rank: int = Field(ge=0)
-    assigned_inspector: int = Field(ge=0)
+    assigned_inspector: int = Field(ge=0, description="index of the area's Inspector: since 1.3, where the bundle has `assignments`, "
+                                    "the position of its Inspector in that list (sorted by id); else the Explorer's fixed plan.n_inspectors partition")
 
 
 class MineNode(BaseModel):
@@ -219,8 +220,21 @@ class CodecParams(BaseModel):
     tile_size_m: float = Field(gt=0)
 
 
+class InspectorAreas(BaseModel):
+    """(1.3) The areas one Inspector is to plan first: `area_ids` sorted, possibly empty (a live
+    Inspector with nothing assigned yet)."""
+
+    model_config = ConfigDict(extra="ignore")
+    inspector_id: str = Field(min_length=1, max_length=200, description="the Inspector's id (its liveliness token's and acks' key chunk, its certificate's CN under TLS)")
+    area_ids: list[int] = Field(default_factory=list)
+
+
 class HandoverBundle(Message):
-    """What the Inspector needs: the scene graph, its polygons, the map as tile references."""
+    """What the Inspector needs: the scene graph, its polygons, the map as tile references,
+    and (1.3) which Inspector plans which area: `assignments`, one entry per Inspector the
+    Explorer saw alive, sorted by id, every area of the scene graph in exactly one entry. Empty:
+    no assignment by id (no Inspector seen yet, or a sender older than 1.3); then the areas'
+    `assigned_inspector` index is the Explorer's fixed `plan.n_inspectors` partition."""
 
     KIND: ClassVar[str] = "handover_bundle"
     bundle_version: int = Field(ge=1)
@@ -231,6 +245,27 @@ class HandoverBundle(Message):
     polygons: list[InspectionPolygon] = Field(default_factory=list)
     tiles: list[MapTileRef] = Field(default_factory=list)
     codec: CodecParams
+    assignments: list[InspectorAreas] = Field(default_factory=list, description="(1.3) areas per live Inspector, by id; empty = not assigned by id")
+
+    @model_validator(mode="after")
+    def _partition(self) -> HandoverBundle:
+        if not self.assignments:
+            return self
+        ids = [a.inspector_id for a in self.assignments]
+        if ids != sorted(set(ids)):
+            raise ValueError(f"assignments must name each Inspector once, sorted by id, got {ids}")
+        named = [i for a in self.assignments for i in a.area_ids]
+        areas = {a.area_id for a in self.scene_graph.areas}
+        if len(named) != len(set(named)) or set(named) != areas:
+            raise ValueError(f"assignments must hold every area of the scene graph exactly once: areas {sorted(areas)}, assigned {sorted(named)}")
+        return self
+
+    def areas_of(self, inspector_id: str) -> list[int] | None:
+        """The areas assigned to `inspector_id` ([] if the bundle assigns by id but not to it),
+        or None when the bundle assigns no area by id."""
+        if not self.assignments:
+            return None
+        return next((list(a.area_ids) for a in self.assignments if a.inspector_id == inspector_id), [])
 
 
 class SignedBundle(Message):

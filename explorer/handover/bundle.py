@@ -11,7 +11,7 @@ from explorer.config import HandoverConfig
 from explorer.handover import map_codec
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.tiles import encode_tiles, key_to_str, split_tiles
-from schema.messages import CodecParams, HandoverBundle, InspectionPolygon, MapTileRef, SceneGraph
+from schema.messages import CodecParams, HandoverBundle, InspectionPolygon, InspectorAreas, MapTileRef, SceneGraph
 
 CODEC_NAME = "xmap"
 
@@ -43,10 +43,23 @@ def content_digest(scene_graph: SceneGraph, polygons: list[InspectionPolygon], t
 
 def make_bundle(
     version: int, mission_id: str, explorer_id: str, created_ns: int, scene_graph: SceneGraph,
-    polygons: list[InspectionPolygon], tiles: list[MapTileRef], config: HandoverConfig,
+    polygons: list[InspectionPolygon], tiles: list[MapTileRef], config: HandoverConfig, assignments: list[InspectorAreas] | None = None,
 ) -> HandoverBundle:
+    """`assignments`: the areas per live Inspector (schema 1.3), sorted by id; None or empty:
+    none by id."""
     return HandoverBundle(
         bundle_version=version, mission_id=mission_id, created_ns=created_ns, explorer_id=explorer_id,
-        scene_graph=scene_graph, polygons=polygons, tiles=tiles,
+        scene_graph=scene_graph, polygons=polygons, tiles=tiles, assignments=list(assignments or []),
         codec=CodecParams(name=CODEC_NAME, version=map_codec.VERSION_MAJOR, max_error_m=config.map_max_error_m, tile_size_m=config.tile_size_m),
     )
+
+
+def assignment_digest(content: str, assignments: list[InspectorAreas]) -> str:
+    """A version's content digest with its assignment of areas to Inspectors: a change of the
+    live Inspectors alone is a new version (same graph, polygons and tiles otherwise)."""
+    if not assignments:
+        return content  # as before 1.3: a bundle without assignment keeps its old digest
+    h = hashlib.sha256(content.encode())
+    for a in assignments:
+        h.update(f"|{a.inspector_id}:{','.join(map(str, a.area_ids))}".encode())
+    return h.hexdigest()

@@ -6,6 +6,11 @@ a restarted handover node catches up), tiles the map into content-addressed chun
 content changed (`HandoverService`: cached bundle, chunk queryable, acks). Unchanged tiles keep
 their hash, so a new version costs an Inspector only the tiles that changed. The latest bundle
 is kept on disk and re-published on restart.
+
+Several Inspectors: the node watches the Inspectors' liveliness tokens (`InspectorPresence`)
+and names, in each version, which live Inspector plans which area (`assign_inspectors`,
+`explorer/plan/assign.py`); a change of the live set alone (an Inspector joined, or was gone for
+`handover.reassign_after_s`) is a new version with the same content otherwise.
 """
 
 from __future__ import annotations
@@ -18,15 +23,17 @@ import time
 import numpy as np
 
 from explorer.config import MissionConfig
-from explorer.handover.bundle import content_digest, make_bundle, store_map_tiles
+from explorer.handover.bundle import assignment_digest, content_digest, make_bundle, store_map_tiles
 from explorer.handover.chunk_store import ChunkStore
+from explorer.handover.presence import InspectorPresence
 from explorer.handover.service import HandoverService
 from explorer.nodes.common import node_session
+from explorer.plan.assign import assign_areas
 from explorer.track.checkpoint import write_atomic
 from explorer.transport import NodeStats, decode_counted
 from schema import codec
 from schema.errors import SchemaError
-from schema.messages import HandoverBundle, MapCloud, SceneGraph
+from schema.messages import HandoverBundle, InspectorAreas, MapCloud, SceneGraph
 from schema.signing import load_private_key
 
 log = logging.getLogger(__name__)
@@ -47,7 +54,7 @@ class HandoverNode:
         if self.latest_path.exists():
             try:
                 self.latest = codec.decode_as(self.latest_path.read_bytes(), HandoverBundle)
-                self.digest = content_digest(self.latest.scene_graph, self.latest.polygons, self.latest.tiles)
+                self.digest = assignment_digest(content_digest(self.latest.scene_graph, self.latest.polygons, self.latest.tiles), self.latest.assignments)
             except SchemaError as exc:  # a torn or foreign file: start a fresh history, say so
                 log.warning("ignoring %s: %s", self.latest_path, exc)
         self._map: MapCloud | None = None
@@ -60,6 +67,47 @@ class HandoverNode:
         self.graph_seq = 0  # envelope seq (= the map node's graph version) of the last graph used
         self._lock = threading.Lock()
         self._reported_lost: set[str] = set()
+        self.presence = InspectorPresence(config.handover.reassign_after_s, stats=self.stats)
+        # The Inspectors of the last bundle count as live for reassign_after_s after a restart:
+        # a restarted handover node moves no area before their tokens had a chance to show.
+        self.presence.assume(a.inspector_id for a in (self.latest.assignments if self.latest else []))
+        self._live_last: list[str] = []
+
+    def on_presence(self, sample) -> None:
+        """An Inspector's liveliness token came or went: a new version may be due."""
+        if self.presence.on_sample(sample):
+            self._changed.set()
+
+    def presence_tick(self) -> None:
+        """Wake the loop when the live set changed (an id dropped after reassign_after_s)."""
+        live = self.presence.live()
+        if live != self._live_last:
+            self._live_last = live
+            self._changed.set()
+
+    def assign_inspectors(self, graph: SceneGraph, polygons: list) -> tuple[SceneGraph, list[InspectorAreas]]:
+        """The graph's areas over the live Inspectors (none live: the last bundle's, so areas
+        are never left with nobody), stable against the last bundle's assignment. Returns the
+        graph with each area's `assigned_inspector` = its Inspector's position in the
+        assignment list (sorted ids), and that list; (graph, []) when assigning by id is off
+        or no Inspector was ever seen."""
+        if not self.config.handover.assign_by_liveliness:
+            return graph, []
+        previous = {a.inspector_id: a.area_ids for a in (self.latest.assignments if self.latest else [])}
+        ids = self.presence.live() or sorted(previous)
+        if not ids:
+            return graph, []
+        load = {a.area_id: 0.0 for a in graph.areas}
+        for p in polygons:
+            if p.area_id in load:
+                load[p.area_id] += float(p.area_m2)
+        areas = graph.areas
+        owner_of = assign_areas([a.area_id for a in areas], np.array([a.centroid for a in areas]).reshape(-1, 3),
+                                [load[a.area_id] for a in areas], ids, previous)
+        assignments = [InspectorAreas(inspector_id=i, area_ids=owned) for i, owned in owner_of.items()]
+        index = {area: k for k, (_, owned) in enumerate(owner_of.items()) for area in owned}
+        graph = graph.model_copy(update={"areas": [a.model_copy(update={"assigned_inspector": index[a.area_id]}) for a in areas]})
+        return graph, assignments
 
     def on_map(self, sample) -> None:
         decoded = decode_counted(sample.payload.to_bytes(), MapCloud, self.stats, key=str(sample.key_expr))
@@ -91,15 +139,17 @@ class HandoverNode:
                 return None, -1
         tiles = store_map_tiles(map_msg.xyz, self.config.handover, self.store)
         polygons = [p for d in graph.deposits for p in d.polygons]
-        digest = content_digest(graph, polygons, tiles)
+        graph, assignments = self.assign_inspectors(graph, polygons)
+        digest = assignment_digest(content_digest(graph, polygons, tiles), assignments)
         if digest == self.digest:
             return None, seq
         version = (self.latest.bundle_version if self.latest else 0) + 1
-        bundle = make_bundle(version, self.config.mission_id, self.config.robot_id, time.time_ns(), graph, polygons, tiles, self.config.handover)
+        bundle = make_bundle(version, self.config.mission_id, self.config.robot_id, time.time_ns(), graph, polygons, tiles, self.config.handover, assignments)
         write_atomic(self.latest_path, codec.encode(bundle, mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=version, stamp_ns=bundle.created_ns))
         previous = {t.content_hash for t in self.latest.tiles} if self.latest else set()
         reused = sum(1 for t in tiles if t.content_hash in previous)
-        log.info("bundle v%d: %d polygons, %d tiles (%d unchanged from v%d)", version, len(polygons), len(tiles), reused, version - 1)
+        log.info("bundle v%d: %d polygons, %d tiles (%d unchanged from v%d), areas by Inspector %s", version, len(polygons), len(tiles), reused, version - 1,
+                 {a.inspector_id: a.area_ids for a in assignments} or "none by id")
         self.latest, self.digest = bundle, digest
         return bundle, seq
 
@@ -133,13 +183,17 @@ class HandoverNode:
 
         robot = self.config.robot_id
         extra = lambda: {"bundle_version": self.latest.bundle_version if self.latest else 0, "chunks": len(self.store),  # noqa: E731
-                         "graph_seq": self.graph_seq, "acked": {k: a.bundle_version for k, a in self.service.acks.items()} if self.service else {}}
+                         "graph_seq": self.graph_seq, "acked": {k: a.bundle_version for k, a in self.service.acks.items()} if self.service else {},
+                         "inspectors": self.presence.summary(),
+                         "assignments": {a.inspector_id: a.area_ids for a in self.latest.assignments} if self.latest else {}}
         with node_session(self.config, "handover", "router", self.stats, extra) as (session, keys):
             history = ze.HistoryConfig(detect_late_publishers=True, max_samples=1)
             recovery = ze.RecoveryConfig(heartbeat=True)  # a missed map or graph is fetched from the map node's cache
             subs = [
                 ze.declare_advanced_subscriber(session, keys.map(robot), self.on_map, history=history, recovery=recovery),
                 ze.declare_advanced_subscriber(session, keys.scene_graph(robot), self.on_graph, history=history, recovery=recovery),
+                # history: the tokens of Inspectors that are already up arrive as PUTs at once
+                session.liveliness().declare_subscriber(keys.alive_inspectors(), self.on_presence, history=True),
             ]
             with HandoverService(session, keys, self.store, robot, stats=self.stats, signing_key=self.signing_key) as service:
                 self.service = service
@@ -150,6 +204,7 @@ class HandoverNode:
                     if time.monotonic() >= next_repair:
                         next_repair = time.monotonic() + 2.0
                         self.repair_chunks()
+                    self.presence_tick()
                     if not self._changed.wait(0.2):
                         continue
                     self._changed.clear()

@@ -108,10 +108,35 @@ def _node_cmd(node: str, config_file: Path | None, overrides: list[str], cfg: Mi
     return cmd + list(extra)
 
 
+EVERY_LIVE = "all"  # `--exit-when-acked all`: every Inspector the handover node counts as live
+
+
+def handover_holders(handover: dict, exit_when_acked: str) -> list[str]:
+    """The Inspector ids `exit_when_acked` names: `all` = the handover node's live Inspectors
+    (its stats' `inspectors.live`), else a comma-separated list of ids."""
+    if exit_when_acked == EVERY_LIVE:
+        return list(handover.get("inspectors", {}).get("live", []))
+    return [i for i in exit_when_acked.split(",") if i]
+
+
+def acked_by_all(handover: dict | None, exit_when_acked: str) -> list[str] | None:
+    """Those of the named Inspectors that do not yet hold the handover node's last bundle
+    version ([] = all do); None while there is nothing to wait on yet (no stats, no bundle,
+    or `all` and no Inspector live). An Inspector gone but not yet for
+    handover.reassign_after_s is still live: serve waits for the version that moves its areas."""
+    if not handover or handover.get("bundle_version", 0) <= 0:
+        return None
+    ids = handover_holders(handover, exit_when_acked)
+    if not ids:
+        return None
+    version = handover["bundle_version"]
+    return [i for i in ids if handover.get("acked", {}).get(i) != version]
+
+
 def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | None, overrides: list[str],
               exit_when_acked: str | None = None, timeout_s: float = 3600.0, max_restarts: int = 3) -> int:
     """Run handover, map and perceive; after the replay, wait until the last graph is in a
-    bundle, then until `exit_when_acked` acknowledged it (if given) or Ctrl-C. A node that dies
+    bundle, then until `exit_when_acked` acknowledged it (if given; `acked_by_all`) or Ctrl-C. A node that dies
     is started again on its state (up to `max_restarts` times each; docs/reliability.md: the map
     node resumes from its checkpoint and perceive's scan cache, the handover node from its
     store). Returns an exit code."""
@@ -165,8 +190,9 @@ def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | No
                     continue
                 if exit_when_acked is not None:
                     handover = _stats(session, keys, robot, "handover")
-                    if handover and handover["bundle_version"] > 0 and handover["acked"].get(exit_when_acked) == handover["bundle_version"]:
-                        log.info("%s holds bundle v%d: stopping", exit_when_acked, handover["bundle_version"])
+                    waiting = acked_by_all(handover, exit_when_acked)
+                    if waiting == []:
+                        log.info("%s hold bundle v%d: stopping", handover_holders(handover, exit_when_acked), handover["bundle_version"])
                         break
             else:
                 if not stopping["now"]:

@@ -1,0 +1,121 @@
+"""Which Inspectors the Explorer counts as live, from their liveliness tokens
+(`persephone/<mission>/alive/<inspector>/inspector`, declared by `InspectorReceiver`).
+
+An Inspector is live from its token's first appearance until `reassign_after_s` after the token
+went away (a dropped link, a killed process: the router deletes the token when the session's
+transport closes or its lease expires); a token that comes back within that time keeps it live
+without a gap, so a short outage moves no area. Pure bookkeeping over an injectable monotonic
+clock; the handover node feeds it liveliness samples (`on_sample`).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+from explorer.transport import NodeStats, parse_key
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PresenceEvent:
+    """`what`: 'seen' (token appeared), 'gone' (token deleted), 'dropped' (gone for
+    reassign_after_s: no longer live); `at_s`: the clock's reading (monotonic seconds)."""
+
+    at_s: float
+    inspector_id: str
+    what: str
+
+
+class InspectorPresence:
+    """Thread-safe: liveliness callbacks run on Zenoh's threads, `live()` on the node's loop."""
+
+    def __init__(self, reassign_after_s: float, clock: Callable[[], float] = time.monotonic, stats: NodeStats | None = None):
+        if reassign_after_s < 0:
+            raise ValueError(f"reassign_after_s must be >= 0, got {reassign_after_s}")
+        self.reassign_after_s = float(reassign_after_s)
+        self.clock = clock
+        self.stats = stats or NodeStats("handover")
+        self._present: set[str] = set()
+        self._gone_at: dict[str, float] = {}  # token deleted at; live until + reassign_after_s
+        self.events: list[PresenceEvent] = []
+        self._lock = threading.Lock()
+
+    def assume(self, inspector_ids: Iterable[str]) -> None:
+        """Count these ids as live as if their tokens had just gone (a restarted handover node
+        and the Inspectors of its last bundle): each stays live for reassign_after_s unless
+        its token shows meanwhile, so a restart alone moves no area."""
+        now = self.clock()
+        with self._lock:
+            for i in inspector_ids:
+                if i not in self._present:
+                    self._gone_at.setdefault(i, now)
+
+    def seen(self, inspector_id: str) -> None:
+        with self._lock:
+            if inspector_id not in self._present:
+                self._present.add(inspector_id)
+                self._gone_at.pop(inspector_id, None)
+                self.events.append(PresenceEvent(self.clock(), inspector_id, "seen"))
+                log.info("Inspector %s is alive", inspector_id)
+
+    def gone(self, inspector_id: str) -> None:
+        with self._lock:
+            if inspector_id in self._present:
+                self._present.discard(inspector_id)
+                self._gone_at[inspector_id] = self.clock()
+                self.events.append(PresenceEvent(self.clock(), inspector_id, "gone"))
+                log.warning("Inspector %s's liveliness is gone: its areas move to the others in %.1f s unless it comes back",
+                            inspector_id, self.reassign_after_s)
+
+    def live(self) -> list[str]:
+        """Sorted ids live now; records (once) each id dropped since the last call."""
+        now = self.clock()
+        with self._lock:
+            for i, at in sorted(self._gone_at.items()):
+                if now - at >= self.reassign_after_s:
+                    del self._gone_at[i]
+                    self.events.append(PresenceEvent(now, i, "dropped"))
+                    log.warning("Inspector %s gone for %.1f s: no longer live", i, now - at)
+            return sorted(self._present | set(self._gone_at))
+
+    def seconds_to_next_drop(self) -> float | None:
+        """Until the next id stops being live without news (None: no id is waiting)."""
+        now = self.clock()
+        with self._lock:
+            if not self._gone_at:
+                return None
+            return max(0.0, min(at + self.reassign_after_s - now for at in self._gone_at.values()))
+
+    def on_sample(self, sample) -> bool:
+        """A liveliness sample on `.../alive/<id>/inspector`: PUT = seen, DELETE = gone. The id
+        is the key's (`parse_key`), which the router's ACL proves (rule `presence-<CN>`).
+        Returns whether it was an Inspector's token; anything else is counted and ignored."""
+        import zenoh
+
+        try:
+            key = parse_key(str(sample.key_expr))
+        except ValueError:
+            key = None
+        if key is None or key.kind != "alive" or key.node != "inspector" or not key.robot:
+            self.stats.count_error("bad_presence_key")
+            log.warning("ignored a liveliness token on %s: not an Inspector's", sample.key_expr)
+            return False
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.gone(key.robot)
+        else:
+            self.seen(key.robot)
+        return True
+
+    def summary(self) -> dict:
+        """For the node's stats: the ids live now and the presence events so far (seconds since
+        the first event, so two stats replies can be compared)."""
+        live = self.live()
+        with self._lock:
+            t0 = self.events[0].at_s if self.events else 0.0
+            return {"live": live, "present": sorted(self._present),
+                    "events": [{"at_s": round(e.at_s - t0, 3), "inspector": e.inspector_id, "what": e.what} for e in self.events[-50:]]}
