@@ -269,3 +269,15 @@ def test_handover_node_assigns_live_inspectors_and_reassigns_after_the_grace(tmp
     # A restarted node assumes the last bundle's Inspectors live for the grace: nothing moves.
     again = HandoverNode(cfg)
     assert again.latest.bundle_version == 3 and again.presence.live() == ["insp-1"]
+
+
+def test_an_idle_inspector_takes_the_lost_ones_areas_before_a_neighbour():
+    ids, c, w = drift(2, 8)
+    before = assign_areas(ids, c, w, ["a", "b", "c"])  # two areas, three Inspectors: one idle
+    idle = next(i for i, areas in before.items() if not areas)
+    lost = next(i for i, areas in before.items() if areas)
+    live = [i for i in "abc" if i != lost]
+    after = assign_areas(ids, c, w, live, previous=before)
+    check_partition(after, ids, live)
+    assert after[idle] == before[lost]
+    assert all(set(before[i]) <= set(after[i]) for i in live)

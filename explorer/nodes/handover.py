@@ -72,6 +72,7 @@ class HandoverNode:
         # a restarted handover node moves no area before their tokens had a chance to show.
         self.presence.assume(a.inspector_id for a in (self.latest.assignments if self.latest else []))
         self._live_last: list[str] = []
+        self._tiles_cache: tuple[int, MapCloud, list] | None = None  # (map seq, map, its tiles)
 
     def on_presence(self, sample) -> None:
         """An Inspector's liveliness token came or went: a new version may be due."""
@@ -84,6 +85,17 @@ class HandoverNode:
         if live != self._live_last:
             self._live_last = live
             self._changed.set()
+
+    def tiles_of(self, map_msg: MapCloud, seq: int) -> list:
+        """The map's tiles, stored; re-used while the map is the same message (seq), so a
+        version that only moves areas between Inspectors costs no re-tiling: an Inspector's
+        areas move within reassign_after_s plus the few milliseconds of making that version."""
+        cached = self._tiles_cache
+        if cached is not None and cached[0] == seq and cached[1] is map_msg and not self.store.missing([t.content_hash for t in cached[2]]):
+            return cached[2]
+        tiles = store_map_tiles(map_msg.xyz, self.config.handover, self.store)
+        self._tiles_cache = (seq, map_msg, tiles)
+        return tiles
 
     def assign_inspectors(self, graph: SceneGraph, polygons: list) -> tuple[SceneGraph, list[InspectorAreas]]:
         """The graph's areas over the live Inspectors (none live: the last bundle's, so areas
@@ -137,7 +149,7 @@ class HandoverNode:
             graph, map_msg, seq = self._graph, self._map, self._graph_seq
             if graph is None or map_msg is None or self._map_seq != seq:
                 return None, -1
-        tiles = store_map_tiles(map_msg.xyz, self.config.handover, self.store)
+        tiles = self.tiles_of(map_msg, seq)
         polygons = [p for d in graph.deposits for p in d.polygons]
         graph, assignments = self.assign_inspectors(graph, polygons)
         digest = assignment_digest(content_digest(graph, polygons, tiles), assignments)

@@ -14,11 +14,13 @@ Rules chosen here (docs/handover.md, "Several Inspectors"):
   event that moves areas between two Inspectors that both stay alive: without it a newcomer
   would never get work.
 - Stable update (no Inspector joined): an area whose Inspector is still live keeps it. The
-  others (new areas, areas of an Inspector that was dropped) form maximal runs along the axis;
-  a run between two Inspectors' areas is cut between those two where their loads balance best
-  (earliest cut among equals), a run with one neighbouring Inspector goes to it. Runs are
-  handled in axis order. So each Inspector keeps a contiguous stretch of the drift and only the
-  lost Inspector's (and new) areas move.
+  others (new areas, areas of an Inspector that was dropped) form maximal runs along the axis.
+  A live Inspector that holds nothing (it saw fewer areas than Inspectors so far) takes the
+  heaviest run whole (one run each, in id order); every other run lying between two
+  Inspectors' areas is cut between those two where their loads balance best (earliest cut among
+  equals), a run with one neighbouring Inspector goes to it, in axis order. So only the lost
+  Inspector's (and new) areas move, and each move goes to an idle Inspector or extends a
+  neighbour's stretch of the drift.
 Deterministic: the result depends only on (area ids, centroids, loads, the set of live ids,
 the previous assignment), never on call order or time.
 """
@@ -60,13 +62,35 @@ def _fresh(order: np.ndarray, loads: np.ndarray, ids: list[str], previous: Mappi
     return {int(area_ids[i]): label[r] for r, idx in members.items() for i in idx}
 
 
+def _orphan_runs(owner: list[str | None]) -> list[tuple[int, int]]:
+    """[start, end) of each maximal run of None in `owner`."""
+    runs, j = [], 0
+    while j < len(owner):
+        if owner[j] is None:
+            end = j
+            while end < len(owner) and owner[end] is None:
+                end += 1
+            runs.append((j, end))
+            j = end
+        else:
+            j += 1
+    return runs
+
+
 def _stable(order: np.ndarray, loads: np.ndarray, ids: list[str], kept: dict[int, str], area_ids: np.ndarray) -> dict[int, str]:
-    """Kept owners stay; every run of unowned areas (in axis order) goes to its neighbours."""
-    owner = [kept.get(int(area_ids[i])) for i in order.tolist()]
+    """Kept owners stay; idle Inspectors take the heaviest unowned runs, every other run of
+    unowned areas (in axis order) goes to its neighbours."""
+    owner: list[str | None] = [kept.get(int(area_ids[i])) for i in order.tolist()]
     load_of = dict.fromkeys(ids, 0.0)
     for i in order.tolist():
         if (o := kept.get(int(area_ids[i]))) is not None:
             load_of[o] += float(loads[i])
+    idle = [i for i in ids if i not in set(kept.values())]
+    runs = _orphan_runs(owner)
+    # Heaviest run first (ties: earlier along the axis); each idle Inspector takes one whole run.
+    for (start, end), who in zip(sorted(runs, key=lambda r: (-float(loads[order[r[0]:r[1]]].sum()), r[0])), idle, strict=False):
+        owner[start:end] = [who] * (end - start)
+        load_of[who] += float(loads[order[start:end]].sum())
     j, n = 0, len(owner)
     while j < n:
         if owner[j] is not None:
