@@ -17,7 +17,7 @@ from explorer.plan.graph import balanced_contiguous_partition
 from inspector_stub.node import areas_to_plan, plan_bundle
 from schema import codec
 from schema.generate import golden_messages
-from schema.messages import HandoverBundle, InspectorAreas
+from schema.messages import HandoverBundle
 
 
 def drift(n: int, seed: int = 0) -> tuple[list[int], np.ndarray, np.ndarray]:

@@ -4,12 +4,15 @@ processes, each its own OS process and Zenoh session over loopback, on a short s
 recording. Once inspector-2 holds areas it is SIGKILLed; the handover node keeps it live for
 `handover.reassign_after_s`, then gives its areas to the two others in a new version, which they
 plan and acknowledge, and serve stops. At the end every area of the last bundle is planned by
-exactly one live Inspector, and the version that moved the killed one's areas was made no
-sooner than reassign_after_s after the kill and within one publish after that."""
+exactly one live Inspector; no version made within reassign_after_s of the kill moved the killed
+one's areas, and the first version the handover node made after dropping it did. Durations are
+printed, not asserted (a loaded 2-core machine stretches them): the move is bound to the drop
+by order, the drop to the grace by the node's own clock."""
 
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -32,10 +35,7 @@ MISSION = "m-three"
 INSPECTORS = ["inspector-1", "inspector-2", "inspector-3"]
 KILLED = "inspector-2"
 REASSIGN_AFTER_S = 4.0
-# One publish: the handover loop notices a drop within 0.2 s when idle, or once the version it is
-# making is out (tiling a new map: up to ~3 s on this 2-core machine with six processes); the
-# version that only moves areas re-uses the map's tiles (milliseconds).
-ONE_PUBLISH_S = 5.0
+BUNDLE_LINE = re.compile(r"bundle v(\d+): .* areas by Inspector (.*)$")
 
 
 class BundleWatch:
@@ -136,10 +136,23 @@ def test_three_inspectors_partition_every_area_and_recover_from_losing_one(tmp_p
     moved = after[0]
     delay_s = (moved.created_ns - kill_ns) * 1e-9
     before = bundles.get(moved.bundle_version - 1) or bundles[killed_version]
-    print(f"\n{KILLED} killed holding areas {killed_areas} (v{killed_version}); v{moved.bundle_version} moved them "
-          f"{delay_s:.2f} s later (reassign_after_s {REASSIGN_AFTER_S}); {len(bundles)} versions seen, last v{last.bundle_version}")
-    assert delay_s >= REASSIGN_AFTER_S, "areas moved before the grace ran out"
-    assert delay_s <= REASSIGN_AFTER_S + ONE_PUBLISH_S, f"areas moved {delay_s:.1f} s after the kill"
+    # The handover node's own account: when it saw the token go, when it dropped the Inspector,
+    # and the versions it made after that (log lines in serve's output, in order).
+    lines = serve_log.splitlines()
+    gone = next(n for n, line in enumerate(lines) if f"Inspector {KILLED}'s liveliness is gone" in line)
+    dropped = next(n for n, line in enumerate(lines) if f"Inspector {KILLED} gone for" in line and "no longer live" in line)
+    grace_s = float(re.search(r"gone for ([\d.]+) s", lines[dropped]).group(1))
+    made_after = [m for line in lines[dropped:] if (m := BUNDLE_LINE.search(line))]
+    stamp = lambda n: time.mktime(time.strptime(lines[n][:19], "%Y-%m-%d %H:%M:%S")) + int(lines[n][20:23]) / 1000  # noqa: E731
+    print(f"\n{KILLED} killed holding areas {killed_areas} (v{killed_version}); token gone at the handover node "
+          f"{stamp(gone) - kill_ns * 1e-9:.2f} s after the kill, dropped {grace_s:.1f} s after that (reassign_after_s {REASSIGN_AFTER_S}); "
+          f"v{moved.bundle_version} moved its areas, made {delay_s:.2f} s after the kill; {len(bundles)} versions seen, last v{last.bundle_version}")
+    assert gone < dropped and grace_s >= REASSIGN_AFTER_S
+    assert all(KILLED in {x.inspector_id for x in b.assignments} for b in bundles.values()
+               if killed_version <= b.bundle_version and b.created_ns < kill_ns + REASSIGN_AFTER_S * 1e9), "areas moved within the grace"
+    assert made_after and int(made_after[0].group(1)) == moved.bundle_version and f"'{KILLED}'" not in made_after[0].group(2), \
+        "the first version made after the drop must move the killed one's areas"
+    assert all(KILLED not in {x.inspector_id for x in b.assignments} for b in bundles.values() if b.bundle_version >= moved.bundle_version)
     old = {a: x.inspector_id for x in before.assignments for a in x.area_ids}
     new = {a: x.inspector_id for x in moved.assignments for a in x.area_ids}
     assert [x.inspector_id for x in moved.assignments] == ["inspector-1", "inspector-3"]

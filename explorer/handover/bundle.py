@@ -11,7 +11,14 @@ from explorer.config import HandoverConfig
 from explorer.handover import map_codec
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.tiles import encode_tiles, key_to_str, split_tiles
-from schema.messages import CodecParams, HandoverBundle, InspectionPolygon, InspectorAreas, MapTileRef, SceneGraph
+from schema.messages import (
+    CodecParams,
+    HandoverBundle,
+    InspectionPolygon,
+    InspectorAreas,
+    MapTileRef,
+    SceneGraph,
+)
 
 CODEC_NAME = "xmap"
 
