@@ -241,7 +241,7 @@ def test_handover_node_assigns_live_inspectors_and_reassigns_after_the_grace(tmp
     """HandoverNode.make_version without a session: the live set alone makes new versions."""
     from explorer.config import MissionConfig
     from explorer.nodes.handover import HandoverNode
-    from schema.messages import MapCloud
+    from schema.messages import MapTileEntry, MapTilePoints, MapTiles
 
     clock = FakeClock()
     cfg = MissionConfig.model_validate({"nodes": {"state_dir": str(tmp_path)}, "handover": {"reassign_after_s": 5.0}})
@@ -249,7 +249,10 @@ def test_handover_node_assigns_live_inspectors_and_reassigns_after_the_grace(tmp
     node.presence.clock = clock
     graph = golden_messages()["scene_graph"]
     node._graph, node._graph_seq = graph, 1
-    node._map, node._map_seq = MapCloud(stamp_ns=1, voxel_m=0.05, frames=1, xyz=np.array([[0.1, 0.1, 0.1], [40, 2, 1]], np.float32)), 1
+    points = {"0_0_0": np.array([[0.1, 0.1, 0.1]], np.float32), "4_0_0": np.array([[40, 2, 1]], np.float32)}
+    node.take_tiles(MapTiles(stamp_ns=1, voxel_m=0.05, tile_size_m=cfg.handover.tile_size_m, frames=1, snapshot=True,
+                             manifest=[MapTileEntry(tile_key=k, revision=1, n_points=1) for k in points],
+                             tiles=[MapTilePoints(tile_key=k, revision=1, xyz=xyz) for k, xyz in points.items()]), seq=1)
     v1, _ = node.make_version()
     assert v1.assignments == []  # nobody seen: the fixed index partition only
     for i in ("insp-1", "insp-2"):
