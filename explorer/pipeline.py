@@ -20,7 +20,8 @@ from explorer.config import MissionConfig
 from explorer.evaluate import CondensationTrace
 from explorer.frames import SensorFrame
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE, LidarProjector, transform_points
-from explorer.model.polygon import Polygon, model_boxes
+from explorer.model.incremental import IncrementalModel
+from explorer.model.polygon import Polygon
 from explorer.plan.graph import SceneGraph as PlanGraph
 from explorer.plan.graph import build_scene_graph
 from explorer.see.labels import instance_map, label_map
@@ -89,6 +90,36 @@ class VoxelMap:
         mask = (1 << 21) - 1
         idx = np.stack([(self.keys >> 42) & mask, (self.keys >> 21) & mask, self.keys & mask], axis=1) - self.OFFSET
         return ((idx + 0.5) * self.voxel_m).astype(np.float32)
+
+    def points_in_aabb(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """(n, 3) float32 voxel centres c with lo <= c <= hi (world metres, (3,) each), sorted by
+        key: the same points, in the same order, as masking `points()`.
+
+        The keys are sorted x-major, so every (x, y) column of the query is one contiguous key
+        range: one binary search per column finds it, and only the voxels of those columns are
+        decoded - the cost follows the box, not the map."""
+        self._compact()
+        lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+        if self.keys.size == 0 or np.any(lo > hi):
+            return np.zeros((0, 3), np.float32)
+        # One voxel of margin each side: the exact test is on the float32 centres below.
+        a = np.maximum(np.floor(lo / self.voxel_m).astype(np.int64) - 1 + self.OFFSET, 0)
+        b = np.minimum(np.floor(hi / self.voxel_m).astype(np.int64) + 1 + self.OFFSET, (1 << 21) - 1)
+        ix, iy = np.meshgrid(np.arange(a[0], b[0] + 1), np.arange(a[1], b[1] + 1), indexing="ij")
+        column = (ix.ravel() << 42) | (iy.ravel() << 21)
+        start = np.searchsorted(self.keys, column | a[2], side="left")
+        stop = np.searchsorted(self.keys, column | b[2], side="right")
+        counts = stop - start
+        if not counts.any():
+            return np.zeros((0, 3), np.float32)
+        # Gather the runs [start, stop) of every column, in key order.
+        keep = counts > 0
+        offsets = np.repeat(start[keep] - np.r_[0, np.cumsum(counts[keep])[:-1]], counts[keep])
+        keys = self.keys[np.arange(int(counts.sum())) + offsets]
+        mask = (1 << 21) - 1
+        idx = np.stack([(keys >> 42) & mask, (keys >> 21) & mask, keys & mask], axis=1) - self.OFFSET
+        pts = ((idx + 0.5) * self.voxel_m).astype(np.float32)
+        return pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
 
 
 @dataclass
@@ -202,6 +233,7 @@ class Mapping:
         self.segmenter = ""  # what made the labels of the scans integrated (its driver sets it)
         self.deposit_map = DepositMap(config.track)
         self.world_map = VoxelMap(map_voxel_m)
+        self.model = IncrementalModel(config.model)
         self.trace = CondensationTrace()
         self.frames_done = 0
         self.raw_mineral_points = 0
@@ -258,22 +290,32 @@ class Mapping:
             self.stage_seconds[stage].append(seconds)
 
     def polygons(self) -> list[Polygon]:
+        """Model over every Track box with at least `model.min_points` points, refitting only
+        the deposits whose boxes (or, for surface-oriented ones, whose map neighbourhood)
+        changed since the last call (`explorer.model.incremental`); equal to a from-scratch
+        `model_boxes` on the same state. `model_fits` / `model_cache_hits` count the work."""
         t0 = time.perf_counter()
-        world: list[np.ndarray] = []  # decoded once per call, and only if some box is a strip
         pad = self.config.model.surface_radius_m + self.world_map.voxel_m
 
         def surface_of(box) -> np.ndarray:
-            if not world:
-                world.append(self.world_map.points())
-            pts = world[0]
-            inside = np.all((pts >= box.aabb_min - pad) & (pts <= box.aabb_max + pad), axis=1)
-            return pts[inside]
+            # Only the box's own region of the map is read, never the whole map.
+            return self.world_map.points_in_aabb(box.aabb_min - pad, box.aabb_max + pad)
 
-        polys = model_boxes(self.deposit_map.iter_boxes(min_points=self.config.model.min_points), self.config.model, surface_of=surface_of)
+        polys = self.model.polygons(self.deposit_map.iter_boxes(min_points=self.config.model.min_points), surface_of=surface_of)
         self.stage_seconds["model"].append(time.perf_counter() - t0)
         if self.trace.polygons:
             self.trace.polygons[-1] = len(polys)
         return polys
+
+    @property
+    def model_fits(self) -> int:
+        """Deposits Model has fitted since this Mapping was made or restored."""
+        return self.model.fits
+
+    @property
+    def model_cache_hits(self) -> int:
+        """Deposits whose polygons Model took from its cache (nothing of them changed)."""
+        return self.model.cache_hits
 
     def scene_graph(self, polygons: list[Polygon], mine_id: str) -> PlanGraph:
         t0 = time.perf_counter()
@@ -305,6 +347,7 @@ class Mapping:
         self.deposit_map = DepositMap.from_bytes(state["deposit_map"].tobytes(), self.config.track)
         self.world_map.keys = state["world_keys"].astype(np.int64)
         self.world_map._pending = []
+        self.model = IncrementalModel(self.config.model)  # its cache described the old boxes
         self.segmenter = str(state.get("segmenter", ""))  # absent in checkpoints older than 1.2
         self.frames_done, self.raw_mineral_points, self.raw_semantic_points = (int(v) for v in state["counters"])
         self.confidence_samples = [state["confidence"]] if len(state["confidence"]) else []
@@ -313,19 +356,24 @@ class Mapping:
 
 # -- conversion to the wire schema ---------------------------------------------------------------
 def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list[msg.InspectionPolygon]]:
-    """Plan's scene graph -> the schema's SceneGraph and its polygons (one per deposit node;
-    `part` = plane index within a split Track box). Priority rank 0 = inspect first."""
-    boxes = {b.box_id: b for b in pipeline.deposit_map.iter_boxes()}
+    """Plan's scene graph -> the schema's SceneGraph and its polygons. One DepositNode per
+    deposit (its Track box id, stable across versions), holding every polygon of it (`part` =
+    plane index within a split deposit), in the graph's order. Priority rank 0 = inspect first."""
+    boxes = pipeline.deposit_map.boxes
     polygons: list[msg.InspectionPolygon] = []
-    deposits: list[msg.DepositNode] = []
+    deposits: dict[int, msg.DepositNode] = {}
     for node in graph.deposits:
         p = node.polygon
         mineral = pipeline.mineral_of(node.label)
         poly = msg.InspectionPolygon(
-            deposit_id=node.deposit_id, part=p.plane_index, mineral=mineral, corners=p.corners, normal=p.normal / np.linalg.norm(p.normal),
+            deposit_id=node.deposit_id, part=node.part, mineral=mineral, corners=p.corners, normal=p.normal / np.linalg.norm(p.normal),
             centroid=p.centroid, area_m2=p.area, n_points=p.n_points, inlier_ratio=min(max(p.inlier_ratio, 0.0), 1.0),
             bbox_min=p.bbox_min, bbox_max=p.bbox_max, area_id=node.area_id,
         )
+        polygons.append(poly)
+        if node.deposit_id in deposits:
+            deposits[node.deposit_id].polygons.append(poly)
+            continue
         # A vein fitted from several collinear Track boxes gets the union of its members' boxes
         # (points and observations summed: a frame that saw two of them counts twice).
         members = [boxes[i] for i in (p.member_box_ids or (node.box_id,)) if i in boxes]
@@ -336,8 +384,7 @@ def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list
             )
         else:
             box_msg = msg.DepositBox(bbox_min=p.bbox_min, bbox_max=p.bbox_max, n_points=p.n_points, n_observations=0)
-        polygons.append(poly)
-        deposits.append(msg.DepositNode(deposit_id=node.deposit_id, mineral=mineral, area_id=node.area_id, box=box_msg, polygons=[poly]))
+        deposits[node.deposit_id] = msg.DepositNode(deposit_id=node.deposit_id, mineral=mineral, area_id=node.area_id, box=box_msg, polygons=[poly])
     areas = [
         msg.AreaNode(
             area_id=a.area_id, deposit_ids=list(a.deposit_ids), centroid=a.centroid, extent=np.asarray(a.extent_max) - np.asarray(a.extent_min),
@@ -346,4 +393,4 @@ def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list
         for a in graph.areas
     ]
     mine = msg.MineNode(mine_id=graph.mine.mine_id, bbox_min=graph.mine.extent_min, bbox_max=graph.mine.extent_max)
-    return msg.SceneGraph(segmenter=pipeline.segmenter, mine=mine, areas=areas, deposits=deposits), polygons
+    return msg.SceneGraph(segmenter=pipeline.segmenter, mine=mine, areas=areas, deposits=list(deposits.values())), polygons

@@ -17,13 +17,13 @@ from explorer.plan import (
 )
 
 
-def _poly(centre, length=1.0, width=1.0, deposit_id=0, label=1):
+def _poly(centre, length=1.0, width=1.0, deposit_id=0, label=1, part=0):
     """Polygon on a wall facing -y at `centre`, sides along x (length) and z (width)."""
     c = np.asarray(centre, float)
     e1, e2 = np.array([1.0, 0, 0]), np.array([0, 0, 1.0])
     corners = c + np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) @ np.stack([e1 * length / 2, e2 * width / 2])
     return Polygon(corners, np.array([0, -1.0, 0]), c, length * width, length, width, e1, e2, 100, 100.0, 1.0,
-                   corners.min(0), corners.max(0), label=label, deposit_id=deposit_id)
+                   corners.min(0), corners.max(0), label=label, deposit_id=deposit_id, plane_index=part)
 
 
 def test_single_linkage_chains_and_separates():
@@ -41,17 +41,19 @@ def test_density_priority_and_graph_structure():
         _poly([30, 0, 1], length=4.0, deposit_id=3),  # area 1: 4 m^2 over a 4 m x 1 m footprint
     ]
     g = build_scene_graph(polys, PlanConfig(area_linkage_m=5.0))
-    assert [a.deposit_ids for a in g.areas] == [[0, 1], [2]]
+    # Deposit ids are the polygons' (Track's), area ids their smallest deposit id.
+    assert [a.deposit_ids for a in g.areas] == [[1, 2], [3]] and [a.area_id for a in g.areas] == [1, 3]
     a0, a1 = g.areas
     assert a0.polygon_area == pytest.approx(2.0) and a0.footprint == pytest.approx(1.0)
     assert a0.density == pytest.approx(2.0)
     assert a1.density == pytest.approx(1.0)
     assert (a0.priority, a1.priority) == (1, 2)
     np.testing.assert_allclose(a0.centroid, [0, 0, 1.75])
-    assert [d.area_id for d in g.deposits] == [0, 0, 1] and [d.box_id for d in g.deposits] == [1, 2, 3]
-    assert g.mine.area_ids == [0, 1]
+    assert [d.area_id for d in g.deposits] == [1, 1, 3] and [d.box_id for d in g.deposits] == [1, 2, 3]
+    assert [d.deposit_id for d in g.deposits] == [1, 2, 3] and [d.part for d in g.deposits] == [0, 0, 0]
+    assert g.mine.area_ids == [1, 3]
     np.testing.assert_allclose(g.mine.extent_max, [32, 0, 3.0])
-    assert [d.polygon for d in g.deposits_of(0)] == polys[:2]
+    assert [d.polygon for d in g.deposits_of(1)] == polys[:2] and g.area(3) is a1
     assert build_scene_graph([], PlanConfig()).areas == []
 
 
@@ -66,7 +68,7 @@ def test_assignment_is_balanced_and_spatially_contiguous():
     # Optimal max load for 1..8 in 3 contiguous runs is 15 (1-5 | 6,7 | 8 -> 15, 13, 8).
     assert max(loads) == pytest.approx(15.0)
     assert [a.area_id for a in g.areas_of_inspector(0)] == sorted(
-        [a.area_id for a in g.areas if a.inspector == 0], key=lambda i: g.areas[i].priority
+        [a.area_id for a in g.areas if a.inspector == 0], key=lambda i: g.area(i).priority
     )
     # More inspectors than areas: one area each, extras idle.
     g = build_scene_graph(polys[:2], PlanConfig(area_linkage_m=2.0, n_inspectors=5))
@@ -99,3 +101,59 @@ def test_partition_is_optimal_against_brute_force(loads, k):
 def test_principal_order_follows_the_main_direction():
     c = np.array([[0, 0, 0], [-5, -5.1, 0], [10, 10, 0.1], [3, 3, 0]])
     assert principal_order(c).tolist() == [1, 0, 3, 2]
+
+
+def _group_areas_dense(centroids: np.ndarray, linkage_m: float) -> np.ndarray:
+    """The former algorithm: scipy's single linkage on the dense distance matrix, renumbered by
+    first member (the reference the k-d tree grouping must reproduce)."""
+    from scipy.cluster.hierarchy import fcluster, linkage
+
+    if len(centroids) <= 1:
+        return np.zeros(len(centroids), np.int64)
+    raw = fcluster(linkage(centroids, method="single"), t=linkage_m, criterion="distance")
+    _, first = np.unique(raw, return_index=True)
+    order = {raw[i]: k for k, i in enumerate(sorted(first))}
+    return np.array([order[r] for r in raw], np.int64)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.integers(0, 2**32 - 1), st.integers(0, 120), st.floats(0.5, 8.0),
+    st.sampled_from(["uniform", "clustered", "drift"]),
+)
+def test_grouping_equals_the_dense_single_linkage(seed, n, linkage_m, layout):
+    rng = np.random.default_rng(seed)
+    if layout == "uniform":
+        c = rng.uniform(0, 40, (n, 3))
+    elif layout == "clustered":
+        centres = rng.uniform(0, 60, (max(1, n // 10), 3))
+        c = centres[rng.integers(0, len(centres), n)] + rng.normal(0, 1.5, (n, 3))
+    else:  # deposits along a winding drift, spacing about the linkage distance
+        t = np.sort(rng.uniform(0, 8 * n + 1, n))
+        c = np.c_[t, 5 * np.sin(t / 20), rng.uniform(0, 3, n)]
+    np.testing.assert_array_equal(group_areas(c, linkage_m), _group_areas_dense(c, linkage_m))
+
+
+def test_parts_of_one_deposit_share_an_area():
+    # Deposit 7 has two parts 6 m apart (beyond the linkage): they still make one area, with
+    # deposit 9 chained to its second part; deposit 4 is alone.
+    polys = [_poly([0, 0, 1], deposit_id=7), _poly([6, 0, 1], deposit_id=7, part=1), _poly([9, 0, 1], deposit_id=9),
+             _poly([40, 0, 1], deposit_id=4)]
+    g = build_scene_graph(polys, PlanConfig(area_linkage_m=5.0))
+    assert [(d.deposit_id, d.part, d.area_id) for d in g.deposits] == [(7, 0, 7), (7, 1, 7), (9, 0, 7), (4, 0, 4)]
+    assert sorted((a.area_id, a.deposit_ids) for a in g.areas) == [(4, [4]), (7, [7, 9])]
+    with pytest.raises(ValueError, match="same"):
+        build_scene_graph([polys[0], polys[0]], PlanConfig())
+
+
+def test_area_ids_survive_a_new_deposit_and_a_merge():
+    base = [_poly([0, 0, 1], deposit_id=3), _poly([3, 0, 1], deposit_id=5), _poly([30, 0, 1], deposit_id=8)]
+    v1 = build_scene_graph(base, PlanConfig(area_linkage_m=5.0))
+    # v2: a new deposit 12 joins area 3; a new far one makes area 20; area 8 is untouched.
+    v2 = build_scene_graph([*base, _poly([5, 0, 2], deposit_id=12), _poly([90, 0, 1], deposit_id=20)], PlanConfig(area_linkage_m=5.0))
+    assert {a.area_id: a.deposit_ids for a in v1.areas} == {3: [3, 5], 8: [8]}
+    assert {a.area_id: a.deposit_ids for a in v2.areas} == {3: [3, 5, 12], 8: [8], 20: [20]}
+    # v3: a deposit 2 between areas 3 and 8 bridges them: the merged area takes the smallest id.
+    v3 = build_scene_graph([*base, _poly([8, 0, 1], deposit_id=2), _poly([12, 0, 1], deposit_id=13), _poly([17, 0, 1], deposit_id=14),
+                            _poly([22, 0, 1], deposit_id=15), _poly([26, 0, 1], deposit_id=16)], PlanConfig(area_linkage_m=5.0))
+    assert [a.area_id for a in v3.areas] == [2] and v3.areas[0].deposit_ids == [2, 3, 5, 8, 13, 14, 15, 16]

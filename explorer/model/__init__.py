@@ -1,9 +1,11 @@
 """Model stage: RANSAC plane and minimum-area rectangle per deposit."""
 
 from explorer.model.fragments import MergedBox, collinear_groups, merge_group
+from explorer.model.incremental import IncrementalModel, surface_digest
 from explorer.model.plane import Plane, PlaneFitError, fit_plane, orient_normal, refit_svd
 from explorer.model.polygon import (
     Polygon,
+    fit_box,
     fit_polygons,
     min_area_rectangle,
     model_boxes,
@@ -12,12 +14,14 @@ from explorer.model.polygon import (
 from explorer.model.surface import elongation, flatness, surface_normal
 
 __all__ = [
+    "IncrementalModel",
     "MergedBox",
     "Plane",
     "PlaneFitError",
     "Polygon",
     "collinear_groups",
     "elongation",
+    "fit_box",
     "fit_plane",
     "fit_polygons",
     "flatness",
@@ -27,5 +31,6 @@ __all__ = [
     "orient_normal",
     "plane_basis",
     "refit_svd",
+    "surface_digest",
     "surface_normal",
 ]

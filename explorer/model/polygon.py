@@ -251,19 +251,30 @@ def fit_polygons(
     return out
 
 
+def fit_box(box, config: ModelConfig, seed: int = 0, surface: Callable[[], np.ndarray] | None = None) -> list[Polygon]:
+    """Polygons of one deposit to fit: a Track `LabelledBox` or a `MergedBox` of collinear
+    fragments (anything with box_id, label, points, weights, confidence, viewpoint). The seed
+    is offset by the box id, so the result depends on this deposit alone (and its surface).
+    Every polygon carries label, deposit_id = box_id and member_box_ids."""
+    polys = fit_polygons(box.points, box.viewpoint, config, box.weights, box.confidence, seed + 7919 * int(box.box_id), surface)
+    for poly in polys:
+        poly.label = int(box.label)
+        poly.deposit_id = int(box.box_id)
+        poly.member_box_ids = tuple(getattr(box, "members", (int(box.box_id),)))
+    return polys
+
+
 def model_boxes(boxes: Iterable, config: ModelConfig, seed: int = 0, surface_of: Callable[[object], np.ndarray] | None = None) -> list[Polygon]:
     """Polygons of Track's `LabelledBox`es (anything with box_id, label, points, weights,
     confidence, viewpoint), in the order given; seed is offset by the box id so a box's
     polygons do not depend on which other boxes exist - except that collinear fragments of one
     vein are fitted as one deposit (`explorer.model.fragments`), under the smallest member id.
     surface_of(box) -> (M, 3) map points around the box (anything with aabb_min / aabb_max),
-    asked only for the boxes that need them (see `fit_polygons`)."""
+    asked only for the boxes that need them (see `fit_polygons`). A from-scratch fit of every
+    deposit: `explorer.model.incremental.IncrementalModel` gives the same result refitting only
+    what changed."""
     out: list[Polygon] = []
     for box in (merge_group(g) for g in collinear_groups(list(boxes), config)):
         surface = (lambda b=box: surface_of(b)) if surface_of is not None else None
-        for poly in fit_polygons(box.points, box.viewpoint, config, box.weights, box.confidence, seed + 7919 * box.box_id, surface):
-            poly.label = int(box.label)
-            poly.deposit_id = int(box.box_id)
-            poly.member_box_ids = tuple(getattr(box, "members", (int(box.box_id),)))
-            out.append(poly)
+        out.extend(fit_box(box, config, seed, surface))
     return out

@@ -2,9 +2,18 @@
 (paper III-E). Plain dataclasses: the graph knows nothing of how it is sent.
 
 Rules chosen here:
-- Areas: single-linkage clustering of the deposit (polygon) centroids at `area_linkage_m`
-  (scipy), i.e. two deposits share an area when a chain of deposits links them with every hop
-  shorter than the linkage distance. Area ids are numbered by their first deposit.
+- Deposit ids are Track's: a deposit is one Track box (its id survives merges: the smallest,
+  oldest id) or the collinear fragments of one vein (the smallest member id), and `part`
+  numbers its polygons (a split deposit has several). So ids are stable across versions: a
+  deposit keeps its id until it is merged into an older one. (deposit_id, part) is unique.
+- Areas: single-linkage clustering of the polygon centroids at `area_linkage_m`, i.e. two
+  polygons share an area when a chain of polygons links them with every hop at most the
+  linkage distance; the parts of one deposit always share its area. Computed from the pairs
+  within the linkage distance (a k-d tree, `cKDTree.query_pairs`) and their connected
+  components, never a dense distance matrix: the cost follows the pairs, not N^2. An area's id
+  is its smallest deposit id, so it too survives versions in which its deposits do (an area
+  that merges with another takes the older one's id, one that splits keeps it on the part
+  holding that deposit).
 - Area density = total polygon area (m^2) / horizontal footprint (m^2), where the footprint is
   the x-y extent of the area's polygon corners with each side clamped to at least
   `density_min_side_m`: square metres of mineral per square metre of drift floor, which is what
@@ -22,7 +31,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.cluster.hierarchy import fcluster, linkage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from explorer.config import PlanConfig
 from explorer.model.polygon import Polygon
@@ -30,20 +41,23 @@ from explorer.model.polygon import Polygon
 
 @dataclass
 class DepositNode:
-    """Leaf: one polygon. deposit_id is the node id (index in the graph's deposit list);
-    box_id the Track box it was fitted to (a split box gives several nodes)."""
+    """Leaf: one polygon. deposit_id: the deposit's Track box id (stable across versions, see
+    the module docstring); part: the polygon's index within its deposit (a split deposit gives
+    several nodes, parts 0, 1, ...); box_id: the Track box it was fitted to (= deposit_id)."""
 
     deposit_id: int
     area_id: int
     box_id: int
     label: int
     polygon: Polygon
+    part: int = 0
 
 
 @dataclass
 class AreaNode:
-    """A spatially coherent group of deposits. centroid: (3,) polygon-area-weighted mean of the
-    deposit centroids; extent_min / extent_max: (3,) AABB of their corners, metres;
+    """A spatially coherent group of deposits. area_id: its smallest deposit id; deposit_ids:
+    its deposits' ids, ascending (each once, however many parts); centroid: (3,)
+    polygon-area-weighted mean of the polygon centroids; extent_min / extent_max: (3,) AABB of their corners, metres;
     polygon_area: m^2; footprint: m^2; density: polygon_area / footprint; priority: 1 = first."""
 
     area_id: int
@@ -78,28 +92,52 @@ class SceneGraph:
     def areas_by_priority(self) -> list[AreaNode]:
         return sorted(self.areas, key=lambda a: a.priority)
 
+    def area(self, area_id: int) -> AreaNode:
+        """The area with this id (KeyError if none)."""
+        for a in self.areas:
+            if a.area_id == area_id:
+                return a
+        raise KeyError(f"no area {area_id}; ids: {[a.area_id for a in self.areas]}")
+
     def deposits_of(self, area_id: int) -> list[DepositNode]:
-        return [self.deposits[i] for i in self.areas[area_id].deposit_ids]
+        """The deposit nodes (polygons) of one area, in graph order."""
+        return [d for d in self.deposits if d.area_id == area_id]
 
     def areas_of_inspector(self, inspector: int) -> list[AreaNode]:
         """The inspector's areas in priority order."""
         return [a for a in self.areas_by_priority() if a.inspector == inspector]
 
 
-def group_areas(centroids: np.ndarray, linkage_m: float) -> np.ndarray:
-    """(N, 3) centroids -> (N,) int64 area index 0..A-1, numbered by first member."""
+def group_areas(centroids: np.ndarray, linkage_m: float, together: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) centroids -> (N,) int64 area index 0..A-1, numbered by first member.
+
+    Single linkage at linkage_m: i and j share an area when a chain of centroids links them
+    with every hop at most linkage_m (scipy's `fcluster(linkage(c, "single"), linkage_m,
+    "distance")` partition, which the tests check). together: optional (N,) ints, items with
+    equal values also share an area (the parts of one deposit). The pairs within linkage_m come
+    from a k-d tree and the areas are their connected components: memory and time follow the
+    number of close pairs, not N^2."""
     c = np.asarray(centroids, dtype=np.float64)
     if c.ndim != 2 or c.shape[1] != 3:
         raise ValueError(f"centroids must be (N, 3), got {c.shape}")
-    if c.shape[0] == 0:
-        return np.zeros(0, np.int64)
-    if c.shape[0] == 1:
-        return np.zeros(1, np.int64)
-    raw = fcluster(linkage(c, method="single"), t=linkage_m, criterion="distance")
-    # fcluster merges at distance <= t; renumber by first appearance for stable ids.
+    n = c.shape[0]
+    if n <= 1:
+        return np.zeros(n, np.int64)
+    pairs = cKDTree(c).query_pairs(linkage_m, output_type="ndarray")
+    if together is not None:
+        t = np.asarray(together)
+        if t.shape != (n,):
+            raise ValueError(f"together must be ({n},), got {t.shape}")
+        order = np.argsort(t, kind="stable")
+        same = t[order][1:] == t[order][:-1]
+        pairs = np.concatenate([pairs, np.stack([order[:-1][same], order[1:][same]], axis=1)])
+    graph = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, raw = connected_components(graph, directed=False)
+    # Renumber by first appearance, whatever numbering the components came with.
     _, first = np.unique(raw, return_index=True)
-    order = {raw[i]: k for k, i in enumerate(sorted(first))}
-    return np.array([order[r] for r in raw], np.int64)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return rank[raw]
 
 
 def principal_order(centroids: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
@@ -150,27 +188,41 @@ def balanced_contiguous_partition(loads: Sequence[float], k: int) -> list[int]:
 
 
 def build_scene_graph(polygons: Sequence[Polygon], config: PlanConfig, mine_id: str = "mine") -> SceneGraph:
-    """Polygons (any order; kept as given) -> SceneGraph with areas, priorities, inspectors."""
+    """Polygons (any order; kept as given) -> SceneGraph with areas, priorities, inspectors.
+    Each polygon's deposit_id and plane_index name its node (deposit_id, part); ValueError if
+    two polygons have the same pair."""
     polys = list(polygons)
     if not polys:
         return SceneGraph(MineNode(mine_id, [], np.zeros(3), np.zeros(3)), n_inspectors=config.n_inspectors)
+    ids = np.array([int(p.deposit_id) for p in polys], np.int64)
+    parts = np.array([int(p.plane_index) for p in polys], np.int64)
+    if len(set(zip(ids.tolist(), parts.tolist(), strict=True))) != len(polys):
+        raise ValueError("two polygons have the same (deposit_id, part)")
     centroids = np.array([p.centroid for p in polys])
-    area_of = group_areas(centroids, config.area_linkage_m)
-    deposits = [DepositNode(i, int(area_of[i]), p.deposit_id, p.label, p) for i, p in enumerate(polys)]
+    group = group_areas(centroids, config.area_linkage_m, together=ids)
+    # An area's id is its smallest deposit id (stable across versions, module docstring).
+    area_ids = np.full(int(group.max()) + 1, np.iinfo(np.int64).max)
+    np.minimum.at(area_ids, group, ids)
+    area_of = area_ids[group]
+    deposits = [DepositNode(int(ids[i]), int(area_of[i]), int(ids[i]), p.label, p, int(parts[i])) for i, p in enumerate(polys)]
     areas: list[AreaNode] = []
     side = config.density_min_side_m
-    for a in range(int(area_of.max()) + 1):
-        members = np.flatnonzero(area_of == a).tolist()
-        corners = np.concatenate([polys[i].corners for i in members])
-        area_m2 = np.array([polys[i].area for i in members])
+    corners_all = np.array([p.corners for p in polys])  # (N, 4, 3)
+    area_m2_all = np.array([p.area for p in polys])
+    order = np.argsort(area_of, kind="stable")
+    bounds = np.flatnonzero(np.r_[True, area_of[order][1:] != area_of[order][:-1], True])
+    for start, stop in zip(bounds[:-1], bounds[1:], strict=True):
+        members = order[start:stop]
+        corners = corners_all[members].reshape(-1, 3)
+        area_m2 = area_m2_all[members]
         lo, hi = corners.min(axis=0), corners.max(axis=0)
         footprint = float(np.prod(np.maximum(hi[:2] - lo[:2], side)))
         total = float(area_m2.sum())
         w = area_m2 if total > 0 else np.ones(len(members))
         areas.append(
             AreaNode(
-                area_id=a,
-                deposit_ids=members,
+                area_id=int(area_of[members[0]]),
+                deposit_ids=sorted(set(ids[members].tolist())),
                 centroid=np.average(centroids[members], axis=0, weights=w),
                 extent_min=lo,
                 extent_max=hi,
@@ -182,10 +234,10 @@ def build_scene_graph(polygons: Sequence[Polygon], config: PlanConfig, mine_id: 
     ranked = sorted(areas, key=lambda ar: (-ar.density, -ar.polygon_area, ar.area_id))
     for rank, ar in enumerate(ranked, start=1):
         ar.priority = rank
-    order = principal_order(np.array([ar.centroid for ar in areas]), np.array([ar.polygon_area for ar in areas]))
-    runs = balanced_contiguous_partition([areas[i].polygon_area for i in order], config.n_inspectors)
-    for i, r in zip(order, runs, strict=True):
+    along = principal_order(np.array([ar.centroid for ar in areas]), np.array([ar.polygon_area for ar in areas]))
+    runs = balanced_contiguous_partition([areas[i].polygon_area for i in along], config.n_inspectors)
+    for i, r in zip(along, runs, strict=True):
         areas[i].inspector = int(r)
-    all_corners = np.concatenate([p.corners for p in polys])
+    all_corners = corners_all.reshape(-1, 3)
     mine = MineNode(mine_id, [ar.area_id for ar in areas], all_corners.min(axis=0), all_corners.max(axis=0))
     return SceneGraph(mine, areas, deposits, config.n_inspectors)

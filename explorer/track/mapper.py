@@ -87,6 +87,9 @@ class LabelledBox:
     per centroid; confidence: (N,) float32 mean c per centroid; sensor_positions: (K, 3)
     float64 world positions it was seen from (thinned sample); sensor_sum: (3,) float64 sum of
     all n_observations sensor positions; aabb_min/aabb_max: (3,) float64 of the points.
+    revision: bumped whenever the box's contents change (an observation merged into it, another
+    box absorbed), so (box_id, revision) names one exact content: Model caches its polygons by it.
+    A new box starts at 0.
     """
 
     box_id: int
@@ -99,6 +102,7 @@ class LabelledBox:
     n_observations: int
     first_stamp_ns: int
     last_stamp_ns: int
+    revision: int = 0
     aabb_min: np.ndarray = field(init=False)
     aabb_max: np.ndarray = field(init=False)
 
@@ -248,6 +252,7 @@ class DepositMap:
             target.n_observations += 1
             target.first_stamp_ns = min(target.first_stamp_ns, obs.stamp_ns)
             target.last_stamp_ns = max(target.last_stamp_ns, obs.stamp_ns)
+            target.revision += 1
             for other in matched[1:]:
                 self._absorb(target, other, result)
             target = self._settle(target, result)
@@ -273,6 +278,7 @@ class DepositMap:
         target.n_observations += other.n_observations
         target.first_stamp_ns = min(target.first_stamp_ns, other.first_stamp_ns)
         target.last_stamp_ns = max(target.last_stamp_ns, other.last_stamp_ns)
+        target.revision += 1
         self._parent[other_id] = target.box_id
         for k, v in list(result.absorbed.items()):
             if v == other_id:
@@ -336,6 +342,7 @@ class DepositMap:
             "n_observations": np.array([b.n_observations for b in boxes], np.int64),
             "first_stamp_ns": np.array([b.first_stamp_ns for b in boxes], np.int64),
             "last_stamp_ns": np.array([b.last_stamp_ns for b in boxes], np.int64),
+            "revision": np.array([b.revision for b in boxes], np.int64),
             "sensor_sum": cat([b.sensor_sum[None] for b in boxes], (0, 3), np.float64),
             "point_offsets": np.r_[0, np.cumsum(n_pts)].astype(np.int64),
             "points": cat([b.points for b in boxes], (0, 3), np.float32),
@@ -362,6 +369,9 @@ class DepositMap:
         m.frames = int(arrays["frames"])
         m._next_id = int(arrays["next_id"])
         po, so = arrays["point_offsets"], arrays["sensor_offsets"]
+        # Checkpoints written before revisions existed load with revision 0 (a fresh process has
+        # no Model cache to confuse).
+        revision = arrays["revision"] if "revision" in arrays else np.zeros(len(arrays["box_id"]), np.int64)
         for k, box_id in enumerate(arrays["box_id"].tolist()):
             box = LabelledBox(
                 box_id=box_id,
@@ -374,6 +384,7 @@ class DepositMap:
                 n_observations=int(arrays["n_observations"][k]),
                 first_stamp_ns=int(arrays["first_stamp_ns"][k]),
                 last_stamp_ns=int(arrays["last_stamp_ns"][k]),
+                revision=int(revision[k]),
             )
             m.boxes[box_id] = box
             m._grid(box.label).insert(box_id, *padded_aabb(box.aabb_min, box.aabb_max, config.min_box_extent_m))
