@@ -110,11 +110,16 @@ class InspectionPolygon(Message):
 
     corners: (4, 3) ordered around the rectangle; normal: unit, pointing into the free space the
     deposit was seen from; centroid: projection centroid of the mineral points on the plane.
-    A large non-planar deposit may carry several polygons, told apart by `part`."""
+    A large non-planar deposit may carry several polygons, told apart by `part`.
+
+    deposit_id is the Explorer's persistent deposit id (its Track box id): stable across bundle
+    versions, so an Inspector can carry its progress from one version to the next; it
+    disappears only when the deposit is merged into another (whose id, the older, survives).
+    (deposit_id, part) is unique within a version."""
 
     KIND: ClassVar[str] = "inspection_polygon"
-    deposit_id: int = Field(ge=0)
-    part: int = Field(0, ge=0)
+    deposit_id: int = Field(ge=0, description="persistent deposit id, stable across versions until the deposit merges into an older one")
+    part: int = Field(0, ge=0, description="index of this polygon within its deposit (a split deposit has parts 0, 1, ...)")
     mineral: str
     corners: Annotated[np.ndarray, Array("<f8", (4, 3))]
     normal: Vec3
@@ -146,6 +151,9 @@ class DepositBox(BaseModel):
 
 
 class DepositNode(BaseModel):
+    """One deposit: its persistent id (stable across versions, see `InspectionPolygon`), its
+    box and every polygon of it (parts 0, 1, ...)."""
+
     model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
     deposit_id: int = Field(ge=0)
     mineral: str
@@ -155,7 +163,9 @@ class DepositNode(BaseModel):
 
 
 class AreaNode(BaseModel):
-    """A spatially coherent group of deposits; `priority_rank` 0 is inspected first."""
+    """A spatially coherent group of deposits; `priority_rank` 0 is inspected first. The
+    Explorer numbers an area by its smallest deposit id, so the id persists across versions
+    while that deposit does."""
 
     model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
     area_id: int = Field(ge=0)
