@@ -1,11 +1,15 @@
 """Geometry stages per frame: Locate, Track, Model on 65k- and 131k-point scans, Track's
-association cost with 100 vs 10,000 boxes in the map (bar: ratio below 1.5), and the cost per
-box of Model's fragment grouping (`collinear_groups`) with 250 vs 4,000 boxes in the map.
+association cost with 100 vs 10,000 boxes in the map (bar: ratio below 1.5), the cost per
+box of Model's fragment grouping (`collinear_groups`) with 250 vs 4,000 boxes in the map, and
+Model + Plan per publish on a map of 300 and 3,000 boxes: a full refit (today's whole-map
+surface lookup, and with the per-box map lookup) against the incremental Model that refits only
+what the publish's scans changed, and Plan's k-d tree area grouping against the dense distance
+matrix it replaced.
 
 Scans come from the analytic drift (`explorer.testing.drift`): exact ray casting of a 64- or
 128-ring LiDAR and a perfect 640x480 segmentation, so the cost measured is the stages' own.
 
-    PYTHONPATH=. python bench/geometry.py [--frames 8] [--reps 5]
+    PYTHONPATH=. python bench/geometry.py [--frames 8] [--reps 5] [--only publish]
 """
 
 from __future__ import annotations
@@ -151,14 +155,120 @@ def grouping_costs(reps: int, sizes: tuple[int, ...] = (250, 4000)) -> list[floa
     return [float(np.median(t)) for t in times]
 
 
+def _publish_map(n_boxes: int, rng: np.random.Generator):
+    """A Mapping holding n_boxes deposits along both walls of a straight drift, one every 0.5 m
+    per wall (a third of them veins, 0.8 m x 6 cm strips, which Model orients by the map around
+    them; the rest 0.3 m patches), and the walls in its world map (z 0.7 .. 1.7 m)."""
+    from explorer.config import MissionConfig
+    from explorer.pipeline import Mapping
+
+    mapping = Mapping(MissionConfig())
+    obs = [_wall_deposit(i, rng) for i in range(n_boxes)]
+    mapping.deposit_map.integrate(obs)
+    assert len(mapping.deposit_map) == n_boxes, "bench construction: the seeded boxes must not overlap"
+    _add_wall(mapping, 0.0, 0.25 * n_boxes + 1.0)
+    return mapping
+
+
+def _wall_deposit(i: int, rng: np.random.Generator, x: float | None = None) -> Observation:
+    x = 0.5 * (i // 2) if x is None else x
+    side = 1.0 if i % 2 == 0 else -1.0
+    if i % 3 == 0:  # a vein
+        pts = np.c_[rng.uniform(x, x + 0.45, 150), np.full(150, 2.0 * side) + rng.normal(0, 0.004, 150), rng.uniform(1.5, 1.56, 150)]
+    else:
+        pts = np.c_[rng.uniform(x, x + 0.3, 150), np.full(150, 2.0 * side) + rng.normal(0, 0.004, 150), rng.uniform(0.9, 1.2, 150)]
+    return Observation(1 + i % 2, i, pts.astype(np.float32), np.full(150, 0.6, np.float32), np.array([x, 0.0, 1.2]))
+
+
+def _add_wall(mapping, x0: float, x1: float) -> None:
+    x, z = (g.ravel() for g in np.meshgrid(np.arange(x0, x1, 0.05), np.arange(0.7, 1.7, 0.05)))
+    for side in (1.0, -1.0):
+        mapping.world_map.add(np.c_[x, np.full(x.size, 2.0 * side) + 0.01, z])
+
+
+def _dense_group_areas(centroids: np.ndarray, linkage_m: float) -> np.ndarray:
+    """The former Plan grouping: scipy single linkage on the dense distance matrix."""
+    from scipy.cluster.hierarchy import fcluster, linkage
+
+    return fcluster(linkage(centroids, method="single"), t=linkage_m, criterion="distance")
+
+
+def publish_costs(sizes: tuple[int, ...] = (300, 3000), publishes: int = 3) -> list[dict[str, float]]:
+    """Per map size: CPU seconds of one publish's Model + Plan, full refit vs incremental.
+
+    Each publish follows what 50 scans at the drift's far end do: 2 new deposits and 2 m of new
+    wall beyond the end, 8 deposits near the end re-observed. The incremental Model has seen the
+    previous publish; the full refits fit every deposit from scratch on the same state."""
+    from explorer.model.incremental import IncrementalModel
+    from explorer.plan import build_scene_graph, group_areas
+
+    rows = []
+    for n in sizes:
+        rng = np.random.default_rng(5)
+        mapping = _publish_map(n, rng)
+        cfg = mapping.config
+        mapping.polygons()  # the first publish fits everything
+        world = mapping.world_map.points()
+        pad = cfg.model.surface_radius_m + mapping.world_map.voxel_m
+        end = 0.25 * n
+        inc, full, full_mask, plan, plan_dense, refits = [], [], [], [], [], []
+        for k in range(publishes):
+            x = end + 2.0 * k
+            _add_wall(mapping, x + 1.0, x + 3.0)
+            mapping.deposit_map.integrate([_wall_deposit(n + 2 * k + j, rng, x + 1.2 + 0.6 * j) for j in range(2)])
+            near = [b for b in mapping.deposit_map.iter_boxes() if x - 3.0 < b.aabb_min[0] < x + 1.0][:8]
+            mapping.deposit_map.integrate([Observation(b.label, 0, b.points[:40] + np.float32(0.01), np.full(40, 0.6, np.float32), b.viewpoint) for b in near])
+            t0 = time.process_time()
+            polys = mapping.polygons()
+            inc.append(time.process_time() - t0)
+            refits.append(mapping.model.last_fits)
+            t0 = time.process_time()
+            IncrementalModel(cfg.model).polygons(mapping.deposit_map.iter_boxes(min_points=cfg.model.min_points), surface_of=lambda b: mapping.world_map.points_in_aabb(b.aabb_min - pad, b.aabb_max + pad))
+            full.append(time.process_time() - t0)
+            if k == 0:  # today's whole-map mask per box: once, it is slow
+                world = mapping.world_map.points()
+                t0 = time.process_time()
+                model_boxes(mapping.deposit_map.iter_boxes(min_points=cfg.model.min_points), cfg.model,
+                            surface_of=lambda b: world[np.all((world >= b.aabb_min - pad) & (world <= b.aabb_max + pad), axis=1)])
+                full_mask.append(time.process_time() - t0)
+            centroids = np.array([p.centroid for p in polys])
+            t0 = time.process_time()
+            build_scene_graph(polys, cfg.plan)
+            plan.append(time.process_time() - t0)
+            t0 = time.process_time()
+            group_areas(centroids, cfg.plan.area_linkage_m)
+            t_kd = time.process_time() - t0
+            t0 = time.process_time()
+            _dense_group_areas(centroids, cfg.plan.area_linkage_m)
+            plan_dense.append((time.process_time() - t0, t_kd))
+        rows.append({
+            "boxes": n, "deposits": len(polys), "map_points": len(world), "refits": float(np.mean(refits)),
+            "full_mask": full_mask[0], "full": float(np.median(full)), "incremental": float(np.median(inc)), "plan": float(np.median(plan)),
+            "group_dense": float(np.median([d for d, _ in plan_dense])), "group_kd": float(np.median([g for _, g in plan_dense])),
+        })
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--backend", default="open3d", choices=["open3d", "numpy"], help="RANSAC back end for Model")
+    ap.add_argument("--only", choices=["publish"], help="run only the Model + Plan per publish case")
     args = ap.parse_args()
     import open3d  # noqa: F401  -- imported lazily by the stages; keep its import out of the timings
 
+    if args.only != "publish":
+        stage_benchmarks(args)
+    print("\nModel + Plan per publish (CPU s; 2 new deposits, 8 re-observed, 2 m of new wall per publish; median of 3 publishes)")
+    print(f"{'boxes':>6} {'map pts':>8} {'refits':>6} {'full, map mask':>15} {'full':>8} {'incremental':>12} {'full/inc':>9} {'plan':>7} "
+          f"{'areas dense':>12} {'areas kd':>9} {'dense/kd':>9}")
+    for r in publish_costs():
+        print(f"{r['boxes']:>6} {r['map_points']:>8} {r['refits']:>6.1f} {r['full_mask']:>15.3f} {r['full']:>8.3f} {r['incremental']:>12.3f}"
+              f" {r['full'] / r['incremental']:>9.1f} {r['plan']:>7.3f} {r['group_dense']:>12.4f} {r['group_kd']:>9.4f} {r['group_dense'] / r['group_kd']:>9.1f}")
+
+
+def stage_benchmarks(args) -> None:
     print(f"per-stage time per frame, median of {args.frames} frames (Model: boxes changed that frame, RANSAC {args.backend})")
     print(f"{'scan':>10} {'locate ms':>10} {'track ms':>10} {'model ms':>10} {'total ms':>10} {'refit ms/box':>13} {'pts/box':>8}")
     for rings in (64, 128):

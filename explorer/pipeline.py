@@ -105,8 +105,7 @@ class VoxelMap:
         # One voxel of margin each side: the exact test is on the float32 centres below.
         a = np.maximum(np.floor(lo / self.voxel_m).astype(np.int64) - 1 + self.OFFSET, 0)
         b = np.minimum(np.floor(hi / self.voxel_m).astype(np.int64) + 1 + self.OFFSET, (1 << 21) - 1)
-        ix, iy = np.meshgrid(np.arange(a[0], b[0] + 1), np.arange(a[1], b[1] + 1), indexing="ij")
-        column = (ix.ravel() << 42) | (iy.ravel() << 21)
+        column = ((np.arange(a[0], b[0] + 1)[:, None] << 42) | (np.arange(a[1], b[1] + 1)[None, :] << 21)).ravel()
         start = np.searchsorted(self.keys, column | a[2], side="left")
         stop = np.searchsorted(self.keys, column | b[2], side="right")
         counts = stop - start
@@ -301,7 +300,13 @@ class Mapping:
             # Only the box's own region of the map is read, never the whole map.
             return self.world_map.points_in_aabb(box.aabb_min - pad, box.aabb_max + pad)
 
-        polys = self.model.polygons(self.deposit_map.iter_boxes(min_points=self.config.model.min_points), surface_of=surface_of)
+        # A map that keeps revisions per region (tiles) can name a neighbourhood's state without
+        # reading it: `revision_in_aabb(lo, hi)` -> a hashable that changes whenever a point in
+        # lo..hi may have. Without one, Model digests the neighbourhood's points instead.
+        revision = getattr(self.world_map, "revision_in_aabb", None)
+        surface_key = (lambda box: revision(box.aabb_min - pad, box.aabb_max + pad)) if revision is not None else None
+        boxes = self.deposit_map.iter_boxes(min_points=self.config.model.min_points)
+        polys = self.model.polygons(boxes, surface_of=surface_of, surface_key=surface_key)
         self.stage_seconds["model"].append(time.perf_counter() - t0)
         if self.trace.polygons:
             self.trace.polygons[-1] = len(polys)

@@ -156,7 +156,9 @@ def write_outputs(out: Path, mapping: Mapping, bundle: HandoverBundle, polygons)
         pts = np.concatenate([b.points for b in boxes])
         conf = np.concatenate([b.confidence for b in boxes]).astype(np.float32)
         label = np.concatenate([np.full(b.n_points, b.label, np.int32) for b in boxes])
-        deposit = np.concatenate([np.full(b.n_points, b.box_id, np.int32) for b in boxes])
+        # The deposit id the bundle uses: a vein joined from fragments is its smallest member's.
+        deposit_of = {m: p.deposit_id for p in polygons for m in p.member_box_ids}
+        deposit = np.concatenate([np.full(b.n_points, deposit_of.get(b.box_id, b.box_id), np.int32) for b in boxes])
     else:
         pts, conf, label, deposit = np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32)
     write_pcd(out / "semantic_map.pcd", {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "confidence": conf, "label": label, "deposit": deposit})

@@ -36,7 +36,9 @@ log = logging.getLogger(__name__)
 
 def plan_bundle(bundle: HandoverBundle, inspector_id: str, config: InspectorConfig, inspector_index: int | None = None) -> StandoffPlan:
     """Stand-off plan for the bundle's polygons (all, or those of areas assigned to
-    `inspector_index`), in visit order: area priority, then a short tour."""
+    `inspector_index`), in visit order: area priority, then a short tour. Targets are named by
+    (deposit_id, part), the Explorer's persistent ids: the same deposit has the same id in every
+    bundle version (docs/schema.md), so progress can be carried between versions by id."""
     ranks = {a.area_id: a.priority_rank for a in bundle.scene_graph.areas}
     owner = {a.area_id: a.assigned_inspector for a in bundle.scene_graph.areas}
     polygons = [p for p in bundle.polygons if inspector_index is None or owner.get(p.area_id) == inspector_index]

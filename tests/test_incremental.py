@@ -238,3 +238,37 @@ def test_points_in_aabb_equals_masking_the_whole_map():
         lo, hi = centre - half, centre + half
         np.testing.assert_array_equal(mapping.world_map.points_in_aabb(lo, hi), world[np.all((world >= lo) & (world <= hi), axis=1)])
     assert mapping.world_map.points_in_aabb(np.array([1.0, 0, 0]), np.array([0.0, 1, 1])).shape == (0, 3)
+
+
+def test_memoised_fragment_grouping_equals_the_grouping_from_scratch():
+    """Vein pieces along a wall, some changing between calls: the memo reuses the tests of
+    unchanged boxes and the groups stay those of a fresh `collinear_groups`."""
+    from types import SimpleNamespace
+
+    from explorer.config import ModelConfig
+    from explorer.model.fragments import FragmentMemo, collinear_groups
+
+    rng = np.random.default_rng(8)
+    config = ModelConfig()
+
+    def piece(centre, length, width):
+        return centre + np.c_[rng.uniform(-length / 2, length / 2, 80), rng.normal(0, 0.01, 80), rng.uniform(-width / 2, width / 2, 80)]
+
+    boxes = []
+    for i in range(60):
+        c = np.array([0.7 * i + rng.uniform(-0.2, 0.2), 0.0, 1.0 + 0.05 * (i % 3)])
+        length, width = (rng.uniform(0.3, 0.9), rng.uniform(0.04, 0.25)) if i % 4 else (0.5, 0.5)
+        boxes.append(SimpleNamespace(box_id=i + 1, revision=0, label=1 + (i % 7 == 0), points=piece(c, length, width), weights=np.ones(80)))
+    memo = FragmentMemo()
+    as_ids = lambda groups: [[b.box_id for b in g] for g in groups]  # noqa: E731
+    for round_ in range(4):
+        assert as_ids(collinear_groups(boxes, config, memo)) == as_ids(collinear_groups(boxes, config))
+        memo.prune()
+        misses = memo.misses
+        for b in rng.choice(boxes, 5, replace=False):  # five boxes grow
+            b.points = np.concatenate([b.points, b.points[:20] + rng.normal(0, 0.05, (20, 3))])
+            b.weights = np.ones(len(b.points))
+            b.revision += 1
+        if round_:
+            assert memo.hits > 0 and memo.misses >= misses
+    assert len(memo) > 0

@@ -52,12 +52,60 @@ class _Shape:
     centroid: np.ndarray
     axis: np.ndarray
     strip: bool
+    half: float  # largest |offset| of a point from the centroid along the axis, metres
+    lo: np.ndarray  # (3,) AABB of the points
+    hi: np.ndarray
 
 
 def _shape(box, config: ModelConfig) -> _Shape:
     p = np.asarray(box.points, dtype=np.float64)
     ratio, axis = elongation(p, box.weights)
-    return _Shape(p.mean(axis=0), axis, ratio < config.strip_max_elongation)
+    centroid = p.mean(axis=0)
+    return _Shape(centroid, axis, ratio < config.strip_max_elongation, float(np.abs((p - centroid) @ axis).max()), p.min(axis=0), p.max(axis=0))
+
+
+def box_key(box) -> tuple[int, int] | None:
+    """(box id, revision) of a Track box: names its exact contents; None without a revision."""
+    rev = getattr(box, "revision", None)
+    return None if rev is None else (int(box.box_id), int(rev))
+
+
+class FragmentMemo:
+    """The grouping's per-box shapes and pairwise join tests, kept from one `collinear_groups`
+    call to the next. Each test is a pure function of the contents of the boxes it reads, so it
+    is stored under their (box id, revision) keys and a later call reuses it exactly while
+    those boxes are unchanged: a publish then evaluates only the tests that involve a changed
+    box (or a group that changed). `prune` keeps only what the latest call used, so the memo
+    follows the map, not the mission's history. hits / misses count the lookups."""
+
+    def __init__(self) -> None:
+        self._tables: dict[str, dict] = {"shape": {}, "pair": {}, "union": {}}
+        self._used: dict[str, set] = {name: set() for name in self._tables}
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, table: str, key, compute):
+        """compute() memoised in `table` under key; key None (a box without revision) is not
+        kept."""
+        if key is None:
+            return compute()
+        values = self._tables[table]
+        self._used[table].add(key)
+        if key in values:
+            self.hits += 1
+            return values[key]
+        self.misses += 1
+        values[key] = value = compute()
+        return value
+
+    def prune(self) -> None:
+        for name, values in self._tables.items():
+            used = self._used[name]
+            self._tables[name] = {k: v for k, v in values.items() if k in used}
+            used.clear()
+
+    def __len__(self) -> int:
+        return sum(len(v) for v in self._tables.values())
 
 
 def _joins(a, sa: _Shape, b, sb: _Shape, config: ModelConfig) -> bool:
@@ -75,15 +123,19 @@ def _joins(a, sa: _Shape, b, sb: _Shape, config: ModelConfig) -> bool:
     return gap <= config.merge_max_gap_m
 
 
-def collinear_groups(boxes: Sequence, config: ModelConfig) -> list[list]:
+def collinear_groups(boxes: Sequence, config: ModelConfig, memo: FragmentMemo | None = None) -> list[list]:
     """Partition boxes (LabelledBox-like: box_id, label, points, weights) into groups to fit as
     one deposit each: same label, joined pairwise by the rule above, transitively. Groups keep
     the input order of their first member; members keep input order. merge_max_gap_m < 0 (or
-    strip_max_elongation = 0) leaves every box alone."""
+    strip_max_elongation = 0) leaves every box alone. memo: optional `FragmentMemo` carried
+    between calls (boxes with a `revision`): the same groups, with only the tests involving
+    changed boxes evaluated again."""
     boxes = list(boxes)
     if len(boxes) < 2 or config.merge_max_gap_m < 0 or config.strip_max_elongation <= 0:
         return [[b] for b in boxes]
-    shapes = [_shape(b, config) for b in boxes]
+    memo = FragmentMemo() if memo is None else memo
+    keys = [box_key(b) for b in boxes]
+    shapes = [memo.get("shape", k, lambda b=b: _shape(b, config)) for b, k in zip(boxes, keys, strict=True)]
     parent = list(range(len(boxes)))
 
     def find(i: int) -> int:
@@ -94,7 +146,7 @@ def collinear_groups(boxes: Sequence, config: ModelConfig) -> list[list]:
 
     # Candidate pairs by centroid distance: two fragments' centroids are at most half of each
     # one's extent along the axis plus the gap apart.
-    half = np.array([np.abs((np.asarray(b.points, dtype=np.float64) - s.centroid) @ s.axis).max() for b, s in zip(boxes, shapes, strict=True)])
+    half = np.array([s.half for s in shapes])
     tree = cKDTree(np.array([s.centroid for s in shapes]))
     reach = 2 * float(half.max()) + config.merge_max_gap_m + config.merge_max_offset_m
     for i, j in sorted(tree.query_pairs(reach)):
@@ -103,10 +155,12 @@ def collinear_groups(boxes: Sequence, config: ModelConfig) -> list[list]:
             continue
         if np.linalg.norm(shapes[i].centroid - shapes[j].centroid) > half[i] + half[j] + config.merge_max_gap_m + config.merge_max_offset_m:
             continue
-        if _joins(a, shapes[i], b, shapes[j], config) or _joins(b, shapes[j], a, shapes[i], config):
+        pair = None if keys[i] is None or keys[j] is None else (min(keys[i], keys[j]), max(keys[i], keys[j]))
+        joined = memo.get("pair", pair, lambda i=i, j=j, a=a, b=b: _joins(a, shapes[i], b, shapes[j], config) or _joins(b, shapes[j], a, shapes[i], config))
+        if joined:
             parent[max(find(i), find(j))] = min(find(i), find(j))
     if config.merge_max_piece_elongation > 0:
-        _join_unions(boxes, parent, find, config)
+        _join_unions(boxes, keys, shapes, parent, find, config, memo)
     groups: dict[int, list] = {}
     for k, b in enumerate(boxes):
         groups.setdefault(find(k), []).append(b)
@@ -132,13 +186,15 @@ def _union_joins(pa: np.ndarray, wa: np.ndarray, pb: np.ndarray, wb: np.ndarray,
     return max(tb.min() - ta.max(), ta.min() - tb.max(), 0.0) <= config.merge_max_gap_m
 
 
-def _join_unions(boxes: list, parent: list[int], find, config: ModelConfig) -> None:
+def _join_unions(boxes: list, keys: list, shapes: list, parent: list[int], find, config: ModelConfig, memo: FragmentMemo) -> None:
     """Join groups pairwise while some pair forms a strip together (`_union_joins`), in place on
     the union-find `parent`. The candidate pairs (same label, bounding boxes at most the gap
     apart) are tried closest first, ties by the groups' sorted box ids, so the result does not
     depend on the order of `boxes`; a pair refused stays refused until one of its groups grows.
     A heap holds the candidates and a join adds only the new group's pairs (one vectorised
-    bounding-box test against the others), not a rescan of every pair per join."""
+    bounding-box test against the others), not a rescan of every pair per join. A group's
+    points are its members' in ascending box id order, so each test is a function of the two
+    member sets alone (what lets `memo` keep it)."""
     import heapq
 
     gap = config.merge_max_gap_m
@@ -146,13 +202,23 @@ def _join_unions(boxes: list, parent: list[int], find, config: ModelConfig) -> N
     members: dict[int, list[int]] = {}
     for k in range(n):
         members.setdefault(find(k), []).append(k)
-    P = {r: np.concatenate([np.asarray(boxes[k].points, dtype=np.float64) for k in m]) for r, m in members.items()}
-    W = {r: np.concatenate([np.asarray(boxes[k].weights, dtype=np.float64) for k in m]) for r, m in members.items()}
-    key = {r: tuple(sorted(int(boxes[k].box_id) for k in m)) for r, m in members.items()}
+    ids = [int(b.box_id) for b in boxes]
+    key = {r: tuple(sorted(ids[k] for k in m)) for r, m in members.items()}
+    # A group's content key: its members' (id, revision), None if one has no revision.
+    content = {r: (None if any(keys[k] is None for k in m) else tuple(sorted(keys[k] for k in m))) for r, m in members.items()}
+    points: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def group_points(r: int) -> tuple[np.ndarray, np.ndarray]:
+        if r not in points:
+            m = sorted(members[r], key=lambda k: ids[k])
+            points[r] = (np.concatenate([np.asarray(boxes[k].points, dtype=np.float64) for k in m]),
+                         np.concatenate([np.asarray(boxes[k].weights, dtype=np.float64) for k in m]))
+        return points[r]
+
     # Bounding boxes and labels indexed by root (rows of non-roots unused).
     lo, hi = np.zeros((n, 3)), np.zeros((n, 3))
-    for r in members:
-        lo[r], hi[r] = P[r].min(axis=0), P[r].max(axis=0)
+    for r, m in members.items():
+        lo[r], hi[r] = np.min([shapes[k].lo for k in m], axis=0), np.max([shapes[k].hi for k in m], axis=0)
     label = np.array([int(b.label) for b in boxes])
     alive = np.zeros(n, bool)
     alive[list(members)] = True
@@ -179,14 +245,18 @@ def _join_unions(boxes: list, parent: list[int], find, config: ModelConfig) -> N
         _, ka, kb, a, b = heapq.heappop(heap)
         if key.get(a) != ka or key.get(b) != kb:
             continue  # one of them has grown since: its new pairs are in the heap
-        if not _union_joins(P[a], W[a], P[b], W[b], config):
+        test = (content[a], content[b]) if content[a] is not None and content[b] is not None else None
+        if not memo.get("union", test, lambda a=a, b=b: _union_joins(*group_points(a), *group_points(b), config)):
             continue
         keep, gone = min(a, b), max(a, b)
         parent[gone] = keep
-        P[keep], W[keep] = np.concatenate([P[a], P[b]]), np.concatenate([W[a], W[b]])
+        members[keep] = members[a] + members[b]
         key[keep] = tuple(sorted(key[a] + key[b]))
+        content[keep] = None if content[a] is None or content[b] is None else tuple(sorted(content[a] + content[b]))
+        points.pop(keep, None)
+        points.pop(gone, None)
         lo[keep], hi[keep] = np.minimum(lo[a], lo[b]), np.maximum(hi[a], hi[b])
-        del P[gone], W[gone], key[gone]
+        del members[gone], key[gone], content[gone]
         alive[gone] = False
         push_pairs(keep, np.flatnonzero(alive))
 
