@@ -29,7 +29,8 @@ from explorer.evaluate import (
 )
 from explorer.frames import SensorFrame
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE, LidarProjector, transform_points
-from explorer.model.polygon import Polygon, model_boxes
+from explorer.model.incremental import IncrementalModel
+from explorer.model.polygon import Polygon
 from explorer.plan.graph import SceneGraph as PlanGraph
 from explorer.plan.graph import build_scene_graph
 from explorer.see.labels import instance_map, label_map
@@ -237,6 +238,7 @@ class Mapping:
         self.segmenter = ""  # what made the labels of the scans integrated (its driver sets it)
         self.deposit_map = DepositMap(config.track)
         self.world_map = TiledVoxelMap(map_voxel_m, config.handover.tile_size_m)
+        self.model = IncrementalModel(config.model)
         self.trace = CondensationTrace()
         self.frames_done = 0
         self.raw_mineral_points = 0
@@ -312,18 +314,38 @@ class Mapping:
             self.stage_seconds[stage].add(seconds)
 
     def polygons(self) -> list[Polygon]:
+        """Model over every Track box with at least `model.min_points` points, refitting only
+        the deposits whose boxes (or, for surface-oriented ones, whose map neighbourhood)
+        changed since the last call (`explorer.model.incremental`); equal to a from-scratch
+        `model_boxes` on the same state. `model_fits` / `model_cache_hits` count the work."""
         t0 = time.perf_counter()
         pad = self.config.model.surface_radius_m + self.world_map.voxel_m
 
         def surface_of(box) -> np.ndarray:
-            # Only the tiles around the box are read (the map is sharded by handover tile).
+            # Only the box's own region of the map is read, never the whole map.
             return self.world_map.points_in_aabb(box.aabb_min - pad, box.aabb_max + pad)
 
-        polys = model_boxes(self.deposit_map.iter_boxes(min_points=self.config.model.min_points), self.config.model, surface_of=surface_of)
+        # A map that keeps revisions per region (tiles) can name a neighbourhood's state without
+        # reading it: `revision_in_aabb(lo, hi)` -> a hashable that changes whenever a point in
+        # lo..hi may have. Without one, Model digests the neighbourhood's points instead.
+        revision = getattr(self.world_map, "revision_in_aabb", None)
+        surface_key = (lambda box: revision(box.aabb_min - pad, box.aabb_max + pad)) if revision is not None else None
+        boxes = self.deposit_map.iter_boxes(min_points=self.config.model.min_points)
+        polys = self.model.polygons(boxes, surface_of=surface_of, surface_key=surface_key)
         self.stage_seconds["model"].add(time.perf_counter() - t0)
         if self.trace.polygons:
             self.trace.polygons[-1] = len(polys)
         return polys
+
+    @property
+    def model_fits(self) -> int:
+        """Deposits Model has fitted since this Mapping was made or restored."""
+        return self.model.fits
+
+    @property
+    def model_cache_hits(self) -> int:
+        """Deposits whose polygons Model took from its cache (nothing of them changed)."""
+        return self.model.cache_hits
 
     def scene_graph(self, polygons: list[Polygon], mine_id: str) -> PlanGraph:
         t0 = time.perf_counter()
@@ -404,6 +426,7 @@ class Mapping:
             except VoxelMapError as exc:
                 raise PipelineError(f"checkpoint world map: {exc}") from exc
         self.deposit_map, self.world_map, self.box_revisions = deposit_map, world_map, box_revisions
+        self.model = IncrementalModel(self.config.model)  # its cache described the old boxes
         self.segmenter = str(core.get("segmenter", ""))
         self.frames_done, self.raw_mineral_points, self.raw_semantic_points = (int(v) for v in core["counters"])
         self.confidence_counts = np.asarray(core["confidence_counts"], np.int64).reshape(CONFIDENCE_BINS, 2).copy()
@@ -412,19 +435,24 @@ class Mapping:
 
 # -- conversion to the wire schema ---------------------------------------------------------------
 def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list[msg.InspectionPolygon]]:
-    """Plan's scene graph -> the schema's SceneGraph and its polygons (one per deposit node;
-    `part` = plane index within a split Track box). Priority rank 0 = inspect first."""
-    boxes = {b.box_id: b for b in pipeline.deposit_map.iter_boxes()}
+    """Plan's scene graph -> the schema's SceneGraph and its polygons. One DepositNode per
+    deposit (its Track box id, stable across versions), holding every polygon of it (`part` =
+    plane index within a split deposit), in the graph's order. Priority rank 0 = inspect first."""
+    boxes = pipeline.deposit_map.boxes
     polygons: list[msg.InspectionPolygon] = []
-    deposits: list[msg.DepositNode] = []
+    deposits: dict[int, msg.DepositNode] = {}
     for node in graph.deposits:
         p = node.polygon
         mineral = pipeline.mineral_of(node.label)
         poly = msg.InspectionPolygon(
-            deposit_id=node.deposit_id, part=p.plane_index, mineral=mineral, corners=p.corners, normal=p.normal / np.linalg.norm(p.normal),
+            deposit_id=node.deposit_id, part=node.part, mineral=mineral, corners=p.corners, normal=p.normal / np.linalg.norm(p.normal),
             centroid=p.centroid, area_m2=p.area, n_points=p.n_points, inlier_ratio=min(max(p.inlier_ratio, 0.0), 1.0),
             bbox_min=p.bbox_min, bbox_max=p.bbox_max, area_id=node.area_id,
         )
+        polygons.append(poly)
+        if node.deposit_id in deposits:
+            deposits[node.deposit_id].polygons.append(poly)
+            continue
         # A vein fitted from several collinear Track boxes gets the union of its members' boxes
         # (points and observations summed: a frame that saw two of them counts twice).
         members = [boxes[i] for i in (p.member_box_ids or (node.box_id,)) if i in boxes]
@@ -435,8 +463,7 @@ def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list
             )
         else:
             box_msg = msg.DepositBox(bbox_min=p.bbox_min, bbox_max=p.bbox_max, n_points=p.n_points, n_observations=0)
-        polygons.append(poly)
-        deposits.append(msg.DepositNode(deposit_id=node.deposit_id, mineral=mineral, area_id=node.area_id, box=box_msg, polygons=[poly]))
+        deposits[node.deposit_id] = msg.DepositNode(deposit_id=node.deposit_id, mineral=mineral, area_id=node.area_id, box=box_msg, polygons=[poly])
     areas = [
         msg.AreaNode(
             area_id=a.area_id, deposit_ids=list(a.deposit_ids), centroid=a.centroid, extent=np.asarray(a.extent_max) - np.asarray(a.extent_min),
@@ -445,4 +472,4 @@ def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list
         for a in graph.areas
     ]
     mine = msg.MineNode(mine_id=graph.mine.mine_id, bbox_min=graph.mine.extent_min, bbox_max=graph.mine.extent_max)
-    return msg.SceneGraph(segmenter=pipeline.segmenter, mine=mine, areas=areas, deposits=deposits), polygons
+    return msg.SceneGraph(segmenter=pipeline.segmenter, mine=mine, areas=areas, deposits=list(deposits.values())), polygons

@@ -198,22 +198,33 @@ class TiledVoxelMap:
         """Tiles (ascending) whose revision differs from, or is absent in, `revisions`."""
         return [t for t in sorted(self._revisions) if revisions.get(t) != self._revisions[t]]
 
+    def _tiles_overlapping(self, lo: np.ndarray, hi: np.ndarray) -> list[TileKey]:
+        """Held tiles that can hold a voxel centre in [lo, hi] ((3,) float64 world metres)."""
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(hi < lo):
+            return []
+        t_lo = np.floor(lo / self.tile_size_m).astype(np.int64)
+        t_hi = np.floor(hi / self.tile_size_m).astype(np.int64)
+        if int(np.prod(t_hi - t_lo + 1)) <= len(self._keys):
+            ranges = [range(int(a), int(b) + 1) for a, b in zip(t_lo, t_hi, strict=True)]
+            return [t for t in itertools.product(*ranges) if t in self._keys]
+        return sorted(t for t in self._keys if np.all(np.asarray(t) >= t_lo) and np.all(np.asarray(t) <= t_hi))
+
+    def revision_in_aabb(self, lo: Iterable[float], hi: Iterable[float]) -> tuple[tuple[TileKey, int], ...]:
+        """A hashable that changes whenever a voxel may have been added in [lo, hi]: the
+        (tile, revision) of every tile overlapping it (a new tile there adds an entry). Model
+        keys a deposit's surface neighbourhood by it instead of reading the points."""
+        tiles = self._tiles_overlapping(np.asarray(lo, np.float64).reshape(3), np.asarray(hi, np.float64).reshape(3))
+        return tuple((t, self._revisions[t]) for t in tiles)
+
     def points_in_aabb(self, lo: Iterable[float], hi: Iterable[float]) -> np.ndarray:
         """(n, 3) float32 voxel centres c with lo <= c <= hi per axis (world, metres), sorted by
         voxel key; reads only the tiles overlapping the box and, in each, only the key range of
         the box's x slab."""
         lo = np.asarray(lo, np.float64).reshape(3)
         hi = np.asarray(hi, np.float64).reshape(3)
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(hi < lo):
+        tiles = self._tiles_overlapping(lo, hi)
+        if not tiles:
             return np.zeros((0, 3), np.float32)
-        t_lo = np.floor(lo / self.tile_size_m).astype(np.int64)
-        t_hi = np.floor(hi / self.tile_size_m).astype(np.int64)
-        span = int(np.prod(t_hi - t_lo + 1))
-        if span <= len(self._keys):
-            ranges = [range(int(a), int(b) + 1) for a, b in zip(t_lo, t_hi, strict=True)]
-            tiles = [t for t in itertools.product(*ranges) if t in self._keys]
-        else:
-            tiles = [t for t in self._keys if np.all(np.asarray(t) >= t_lo) and np.all(np.asarray(t) <= t_hi)]
         # Keys are x-major: the voxels whose centre x can lie in [lo_x, hi_x] are one key range
         # (one voxel of margin each side for rounding; the exact test is on the centres).
         ix = np.clip([np.floor(lo[0] / self.voxel_m) - 1, np.floor(hi[0] / self.voxel_m) + 1], -self.OFFSET, self.OFFSET - 1).astype(np.int64)

@@ -57,7 +57,9 @@ def plan_bundle(bundle: HandoverBundle, inspector_id: str, config: InspectorConf
     """Stand-off plan for the polygons of the areas this Inspector plans (`areas_to_plan`), in
     visit order: its own areas by priority, then (plan_others) the others' by priority, each
     with a short tour. Polygons of no area (area_id -1) are planned only when the bundle
-    assigns nothing by id and no index is given (everything)."""
+    assigns nothing by id and no index is given (everything). Targets are named by (deposit_id,
+    part), the Explorer's persistent ids: the same deposit has the same id in every bundle
+    version (docs/schema.md), so progress can be carried between versions by id."""
     own, planned = areas_to_plan(bundle, inspector_id, config, inspector_index)
     ranks = {a.area_id: a.priority_rank for a in bundle.scene_graph.areas}
     if own is not None:  # others' areas after every own one: ranks shifted past the largest
