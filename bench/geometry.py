@@ -1,11 +1,17 @@
 """Geometry stages per frame: Locate, Track, Model on 65k- and 131k-point scans, Track's
-association cost with 100 vs 10,000 boxes in the map (bar: ratio below 1.5), and the cost per
-box of Model's fragment grouping (`collinear_groups`) with 250 vs 4,000 boxes in the map.
+association cost with 100 vs 10,000 boxes in the map (bar: ratio below 1.5), the cost per
+box of Model's fragment grouping (`collinear_groups`) with 250 vs 4,000 boxes in the map, and
+Track per frame and one Model pass on a simulated recording with the oracle segmenter and an
+over-labelling one (the oracle with `see.oracle.over_label_fraction`, most of every image
+labelled, as random-weight CLIPSeg does), each with the cost bounds off (the old code path)
+and on, side by side as ratios.
 
-Scans come from the analytic drift (`explorer.testing.drift`): exact ray casting of a 64- or
-128-ring LiDAR and a perfect 640x480 segmentation, so the cost measured is the stages' own.
+Scans of the first parts come from the analytic drift (`explorer.testing.drift`): exact ray
+casting of a 64- or 128-ring LiDAR and a perfect 640x480 segmentation, so the cost measured is
+the stages' own. The recording (procedural mine, seed 0, 10 s) is simulated once and cached
+under runs/ (a few minutes).
 
-    PYTHONPATH=. python bench/geometry.py [--frames 8] [--reps 5]
+    PYTHONPATH=. python bench/geometry.py [--frames 8] [--reps 5] [--recording DIR] [--no-recording]
 """
 
 from __future__ import annotations
@@ -13,10 +19,11 @@ from __future__ import annotations
 import argparse
 import gc
 import time
+from pathlib import Path
 
 import numpy as np
 
-from explorer.config import LocateConfig, ModelConfig, TrackConfig
+from explorer.config import LocateConfig, MissionConfig, ModelConfig, TrackConfig, load_config
 from explorer.locate import LidarProjector
 from explorer.model import collinear_groups, model_boxes
 from explorer.testing.drift import (
@@ -151,12 +158,96 @@ def grouping_costs(reps: int, sizes: tuple[int, ...] = (250, 4000)) -> list[floa
     return [float(np.median(t)) for t in times]
 
 
+# The cost bounds switched off: the code path before them (docs/geometry.md, "Bounded cost").
+UNBOUNDED = ["track.cluster_voxel_m=0", "track.max_instances_per_frame=0", "model.ransac_max_points=0"]
+DEFAULT_RECORDING = Path("runs/bench_geometry_procedural_s0_10s")
+
+
+def _recording(path: Path) -> Path:
+    if not (path / "bag").is_dir():
+        from explorer.sim.config import SimConfig
+        from explorer.sim.run import simulate
+
+        print(f"simulating the procedural mine (seed 0, 10 s) into {path} once ...", flush=True)
+        simulate(SimConfig(world="procedural", seed=0, duration_s=10.0), path, progress=False)
+    return path
+
+
+def _perceived(recording: Path, config: MissionConfig, max_frames: int) -> list:
+    """See + Locate of the recording's frames once (their cost is not measured here)."""
+    from explorer.datasets.rosbag import open_recording
+    from explorer.pipeline import Perception, PipelineError
+    from explorer.run import make_segmenter, resolve_input
+
+    bag, truth = resolve_input(recording)
+    perception = Perception(config, make_segmenter(config, truth))
+    scans = []
+    with open_recording(bag, config) as dataset:
+        for index, frame in enumerate(dataset.frames()):
+            if index >= max_frames:
+                break
+            try:
+                scans.append(perception.perceive(frame, index))
+            except PipelineError:
+                continue
+    return scans
+
+
+def _map_and_model(scans: list, config: MissionConfig, truth: list) -> dict[str, float]:
+    from explorer.evaluate import Deposit, evaluate
+    from explorer.pipeline import Mapping
+
+    mapping = Mapping(config, config.nodes.map_voxel_m)
+    for scan in scans:
+        mapping.integrate(scan)
+    polygons = mapping.polygons()
+    track = np.asarray(mapping.stage_seconds["track"])
+    metrics = evaluate([Deposit.from_polygon(p, mapping.mineral_of(p.label)) for p in polygons], truth, 1.0)["overall"]
+    stats = mapping.deposit_map.cluster_stats
+    return {
+        "track_median": float(np.median(track)), "track_max": float(track.max()), "model": mapping.stage_seconds["model"][-1],
+        "boxes": len(mapping.deposit_map), "box_points": max((b.n_points for b in mapping.deposit_map.iter_boxes()), default=0),
+        "polygons": len(polygons), "recall": metrics["recall"], "precision": metrics["precision"],
+        "instances": stats.instances / len(scans), "capped": stats.instances_capped / len(scans),
+        "dbscan_points": stats.dbscan_points / len(scans), "downsampled": stats.points_downsampled / len(scans),
+    }
+
+
+def overlabel_costs(recording: Path, max_frames: int, fraction: float) -> None:
+    """Track per frame and one Model pass, oracle vs over-labelling, bounds off vs on."""
+    from explorer.report import truth_deposits
+
+    truth = truth_deposits(recording / "ground_truth.json")
+    segmenters = {"oracle": [], f"over-label {fraction:.2f}": [f"see.oracle.over_label_fraction={fraction}"]}
+    print(f"\nrecording {recording}: Track per frame and one Model pass over the whole map (RANSAC open3d); off = cost bounds off, on = defaults")
+    print(f"{'segmenter':>17} {'bounds':>6} {'track ms':>9} {'max ms':>8} {'model s':>8} {'boxes':>6} {'max pts':>8} {'polys':>6} {'recall':>7} {'prec':>6}"
+          f" {'inst/fr':>8} {'capped/fr':>9} {'dbscan pts/fr':>13} {'downsampled/fr':>14}")
+    for name, overrides in segmenters.items():
+        scans = _perceived(recording, load_config(None, overrides), max_frames)
+        rows = {}
+        for bounds, extra in (("off", UNBOUNDED), ("on", [])):
+            r = rows[bounds] = _map_and_model(scans, load_config(None, overrides + extra), truth)
+            print(f"{name:>17} {bounds:>6} {1e3 * r['track_median']:>9.1f} {1e3 * r['track_max']:>8.0f} {r['model']:>8.2f} {r['boxes']:>6} {r['box_points']:>8}"
+                  f" {r['polygons']:>6} {r['recall']:>7.3f} {r['precision']:>6.3f} {r['instances']:>8.1f} {r['capped']:>9.1f} {r['dbscan_points']:>13.0f} {r['downsampled']:>14.0f}", flush=True)
+        off, on = rows["off"], rows["on"]
+        print(f"{name:>17} {'off/on':>6} {off['track_median'] / on['track_median']:>9.2f} {off['track_max'] / on['track_max']:>8.2f} {off['model'] / on['model']:>8.2f}")
+        del scans
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--backend", default="open3d", choices=["open3d", "numpy"], help="RANSAC back end for Model")
+    ap.add_argument("--recording", type=Path, default=DEFAULT_RECORDING, help="simulator output folder (simulated and cached there when absent)")
+    ap.add_argument("--recording-frames", type=int, default=100, help="frames of the recording to map")
+    ap.add_argument("--over-label-fraction", type=float, default=0.6, help="see.oracle.over_label_fraction of the over-labelling segmenter")
+    ap.add_argument("--no-recording", action="store_true", help="skip the recording case")
+    ap.add_argument("--only-recording", action="store_true", help="run only the recording case")
     args = ap.parse_args()
+    if args.only_recording:
+        overlabel_costs(_recording(args.recording), args.recording_frames, args.over_label_fraction)
+        return
     import open3d  # noqa: F401  -- imported lazily by the stages; keep its import out of the timings
 
     print(f"per-stage time per frame, median of {args.frames} frames (Model: boxes changed that frame, RANSAC {args.backend})")
@@ -181,6 +272,9 @@ def main() -> None:
     print("\nModel's fragment grouping (collinear_groups), CPU time per box")
     print(f"{'N=250 ms':>10} {'N=4000 ms':>10} {'ratio':>7}")
     print(f"{1e3 * small:>10.3f} {1e3 * large:>10.3f} {large / small:>7.2f}")
+
+    if not args.no_recording:
+        overlabel_costs(_recording(args.recording), args.recording_frames, args.over_label_fraction)
 
 
 if __name__ == "__main__":

@@ -48,6 +48,13 @@ class OracleConfig(StageConfig):
     false_blob_conf: float = Field(0.45, ge=0.0, le=1.0, description="confidence of a false blob")
     false_blob_classes: list[str] = Field(default_factory=lambda: ["magnesite"], description="classes whose prompts fire on bright rock")
     flicker_std: float = Field(0.05, ge=0.0, description="per-frame, per-prompt multiplicative gain spread")
+    # An over-labelling model (random-weight CLIPSeg, a real one on bright rock) marks most of
+    # the image: the geometry's cost must stay bounded (bench/geometry.py, docs/geometry.md).
+    over_label_fraction: float = Field(
+        0.0, ge=0.0, le=1.0, description="per prompt, fraction of the image (rock and deposit alike) raised to over_label_conf in large blobs; 0 = off (benchmarks of an over-labelling segmenter)"
+    )
+    over_label_scale_px: float = Field(80.0, gt=0.0, description="size of those blobs")
+    over_label_conf: float = Field(0.5, ge=0.0, le=1.0, description="confidence of an over-labelled blob (above see.tau)")
 
 
 class SeeConfig(StageConfig):
@@ -115,6 +122,18 @@ class TrackConfig(StageConfig):
     )
     index_cell_m: float = Field(2.0, gt=0.0, description="cell side of the spatial hash grid over box AABBs")
     max_sensor_positions: int = Field(64, ge=1, description="sensor positions kept per box (their exact mean is kept apart)")
+    # Bounded cost whatever the segmenter says (docs/geometry.md, "Bounded cost"): an
+    # over-labelling segmenter makes a whole wall one instance of tens of thousands of points.
+    cluster_voxel_m: float = Field(
+        0.1, ge=0.0, description="an instance above cluster_downsample_above_points is clustered on voxel centroids of this side (weighted by their "
+        "point counts) instead of its raw points; 0 = always raw points"
+    )
+    cluster_downsample_above_points: int = Field(
+        4000, ge=0, description="instances with at most this many points keep the exact DBSCAN on raw points"
+    )
+    max_instances_per_frame: int = Field(
+        64, ge=0, description="per frame, only the largest instances (by points) are clustered; the rest are counted as capped; 0 = no cap"
+    )
 
 
 class ModelConfig(StageConfig):
@@ -122,6 +141,9 @@ class ModelConfig(StageConfig):
 
     ransac_delta_m: float = Field(0.03, gt=0.0)
     ransac_iterations: int = Field(1000, ge=1)
+    ransac_max_points: int = Field(
+        20000, ge=0, description="RANSAC hypotheses are scored on a seeded subsample of at most this many of a deposit's points (refit on all); 0 = all points"
+    )
     min_points: int = Field(30, ge=3, description="boxes with fewer points get no polygon")
     split_inlier_ratio: float = Field(0.6, ge=0.0, le=1.0, description="below this a large deposit is split")
     split_min_area_m2: float = Field(1.0, ge=0.0, description="only deposits larger than this are split")

@@ -10,6 +10,7 @@ bytes of the raw semantic cloud vs the bundle), checkpoint.npz (removed when the
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -67,7 +68,7 @@ def make_segmenter(config: MissionConfig, truth: Path | None):
 def config_digest(config: MissionConfig) -> str:
     """Digest of what shapes the persistent map (See, Locate, Track, the map voxel): a
     checkpoint is only continued under the same; endpoints, Model and Plan may change."""
-    relevant = config.model_dump(mode="json", include={"see": True, "locate": True, "track": {"dbscan_eps_m", "dbscan_min_points", "rho", "voxel_m", "min_instance_points", "min_box_extent_m", "index_cell_m", "max_sensor_positions"}, "nodes": {"map_voxel_m"}})
+    relevant = config.model_dump(mode="json", include={"see": True, "locate": True, "track": {"dbscan_eps_m", "dbscan_min_points", "rho", "voxel_m", "min_instance_points", "min_box_extent_m", "index_cell_m", "max_sensor_positions", "cluster_voxel_m", "cluster_downsample_above_points", "max_instances_per_frame"}, "nodes": {"map_voxel_m"}})
     return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -170,6 +171,8 @@ def write_outputs(out: Path, mapping: Mapping, bundle: HandoverBundle, polygons)
     return {
         "stage_time": per_frame,
         "counts": {"boxes": len(boxes), "polygons": len(polygons), "areas": len(bundle.scene_graph.areas), "map_points": len(world), "map_tiles": len(bundle.tiles), "raw_mineral_points": mapping.raw_mineral_points},
+        # What Track's cost bounds did over the mission (instances capped, points clustered on voxels).
+        "track_bounds": dataclasses.asdict(mapping.deposit_map.cluster_stats),
         "bytes": {
             "raw_semantic_cloud": mapping.raw_semantic_bytes, "raw_mineral_points": mapping.raw_mineral_bytes,
             "bundle": len(blob), "bundle_without_tiles": graph_bytes, "map_pcd": map_bytes,

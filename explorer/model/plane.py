@@ -11,6 +11,12 @@ Two RANSAC back ends give the hypothesis:
 Refit: the plane through the inlier centroid with the normal of the smallest singular value
 of the centred inliers (total least squares), then the inliers are re-selected at the same
 distance and refitted until the set stops changing (at most `refine_iterations`).
+
+Bounded cost: RANSAC scores every hypothesis against every point, so on a deposit of a whole
+drift wall (an over-labelling segmenter) it costs iterations x points. With `max_points` the
+hypothesis comes from a seeded uniform subsample of at most that many points, and the refit
+and the final inliers use all of them: a plane holding a fraction f of the points holds about f
+of the subsample too, so the hypothesis is as good, and the refit makes it exact.
 """
 
 from __future__ import annotations
@@ -92,23 +98,31 @@ def fit_plane(
     backend: str = "open3d",
     seed: int = 0,
     refine_iterations: int = 10,
+    max_points: int = 0,
 ) -> Plane:
     """RANSAC plane with distance threshold delta (metres) + iterated total-least-squares refit.
 
-    points: (N >= 3, 3). Returns the refitted Plane; its inliers are the points within delta
-    of the refitted plane. The normal's sign is arbitrary here (see `orient_normal`).
+    points: (N >= 3, 3). max_points > 0: RANSAC runs on a seeded subsample of at most that
+    many points (the refit on all). Returns the refitted Plane; its inliers are the points
+    within delta of the refitted plane. The normal's sign is arbitrary here (see `orient_normal`).
     """
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise PlaneFitError(f"points must be (N, 3), got {p.shape}")
     if p.shape[0] < 3:
         raise PlaneFitError(f"a plane needs at least 3 points, got {p.shape[0]}")
+    sample = p
+    if 3 <= max_points < p.shape[0]:
+        pick = np.sort(np.random.default_rng([seed, 11]).choice(p.shape[0], size=max_points, replace=False))
+        sample = p[pick]
     if backend == "open3d":
-        inliers = _ransac_open3d(p, delta, iterations, seed)
+        inliers = _ransac_open3d(sample, delta, iterations, seed)
     elif backend == "numpy":
-        inliers = _ransac_numpy(p, delta, iterations, seed)
+        inliers = _ransac_numpy(sample, delta, iterations, seed)
     else:
         raise PlaneFitError(f"unknown RANSAC backend {backend!r}; use 'open3d' or 'numpy'")
+    if sample is not p:
+        inliers = pick[inliers]
     if inliers.size < 3:
         raise PlaneFitError(f"RANSAC found only {inliers.size} inliers at delta {delta} m")
     n, d, centroid = refit_svd(p[inliers])

@@ -207,7 +207,7 @@ def fit_polygons(
         strip = _surface_polygon(p, viewpoint, around(), config, weights, confidence)
         if strip is not None:
             return [strip]
-    fit = lambda q, k: fit_plane(q, config.ransac_delta_m, config.ransac_iterations, config.ransac_backend, seed + k)  # noqa: E731
+    fit = lambda q, k: fit_plane(q, config.ransac_delta_m, config.ransac_iterations, config.ransac_backend, seed + k, max_points=config.ransac_max_points)  # noqa: E731
     try:
         plane = fit(p, 0)
     except PlaneFitError:

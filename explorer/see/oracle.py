@@ -154,6 +154,10 @@ class OracleSegmenter:
                 np.maximum(
                     conf, np.where(blobs, np.float32(cfg.false_blob_conf), np.float32(0)), out=conf
                 )
+            if cfg.over_label_fraction > 0:
+                # Drawn only when on, so the default oracle's frames stay what they were.
+                over = _quantile_field(rng, shape, cfg.over_label_scale_px, cfg.over_label_fraction)
+                np.maximum(conf, np.where(over, np.float32(cfg.over_label_conf), np.float32(0)), out=conf)
             if cfg.blur_sigma_px > 0:
                 conf = cv2.GaussianBlur(conf, (0, 0), cfg.blur_sigma_px)
             gain = max(0.0, rng.normal(1.0, cfg.flicker_std))

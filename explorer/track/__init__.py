@@ -2,11 +2,15 @@
 
 from explorer.track.checkpoint import load_checkpoint, save_checkpoint, write_atomic
 from explorer.track.cluster import (
+    ClusterStats,
     Observation,
     TrackError,
     dbscan_labels,
     largest_cluster_mask,
+    largest_cluster_mask_voxels,
     observations_from_cloud,
+    observations_with_stats,
+    weighted_dbscan_labels,
 )
 from explorer.track.mapper import (
     AabbGrid,
@@ -20,6 +24,7 @@ from explorer.track.pose import PoseBuffer, PoseError, interpolate_pose
 
 __all__ = [
     "AabbGrid",
+    "ClusterStats",
     "DepositMap",
     "IntegrateResult",
     "LabelledBox",
@@ -31,9 +36,12 @@ __all__ = [
     "interpolate_pose",
     "iomv",
     "largest_cluster_mask",
+    "largest_cluster_mask_voxels",
     "load_checkpoint",
     "observations_from_cloud",
+    "observations_with_stats",
     "save_checkpoint",
     "voxel_merge",
+    "weighted_dbscan_labels",
     "write_atomic",
 ]

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from explorer.config import TrackConfig
-from explorer.track.cluster import Observation, TrackError, observations_from_cloud
+from explorer.track.cluster import ClusterStats, Observation, TrackError, observations_with_stats
 
 CHECKPOINT_FORMAT = "persephone.deposit_map"
 CHECKPOINT_VERSION = 1
@@ -161,11 +161,13 @@ class AabbGrid:
 @dataclass
 class IntegrateResult:
     """What one `integrate` call did: ids created, ids that received an observation, and
-    absorbed -> surviving id for every merge of existing boxes."""
+    absorbed -> surviving id for every merge of existing boxes; clustering: what the per-frame
+    outlier rejection capped and downsampled (`add_cloud` only; zeros after `integrate`)."""
 
     created: list[int] = field(default_factory=list)
     updated: list[int] = field(default_factory=list)
     absorbed: dict[int, int] = field(default_factory=dict)
+    clustering: ClusterStats = field(default_factory=ClusterStats)
 
 
 class DepositMap:
@@ -178,6 +180,8 @@ class DepositMap:
         self._next_id = 1
         self._parent: dict[int, int] = {}
         self._grids: dict[int, AabbGrid] = {}
+        # Totals over every add_cloud of the mission (checkpointed): what the cost bounds did.
+        self.cluster_stats = ClusterStats()
 
     # --- queries -------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -202,7 +206,11 @@ class DepositMap:
     # --- updates -------------------------------------------------------------------------
     def add_cloud(self, cloud: np.ndarray, T_world_lidar: np.ndarray, stamp_ns: int = 0) -> IntegrateResult:
         """Locate's augmented cloud of one scan (lidar frame) + the lidar pose -> map update."""
-        return self.integrate(observations_from_cloud(cloud, T_world_lidar, self.config, stamp_ns))
+        observations, stats = observations_with_stats(cloud, T_world_lidar, self.config, stamp_ns)
+        result = self.integrate(observations)
+        result.clustering = stats
+        self.cluster_stats.add(stats)
+        return result
 
     def integrate(self, observations: Sequence[Observation]) -> IntegrateResult:
         """Associate one frame's observations with the map; counts as one frame."""
@@ -345,6 +353,7 @@ class DepositMap:
             "sensor_positions": cat([b.sensor_positions for b in boxes], (0, 3), np.float64),
             "parent_from": np.array(sorted(self._parent), np.int64),
             "parent_to": np.array([self._parent[k] for k in sorted(self._parent)], np.int64),
+            "cluster_stats": np.array([getattr(self.cluster_stats, k) for k in ClusterStats.__dataclass_fields__], np.int64),
         }
 
     @classmethod
@@ -361,6 +370,8 @@ class DepositMap:
         m = cls(config)
         m.frames = int(arrays["frames"])
         m._next_id = int(arrays["next_id"])
+        if "cluster_stats" in arrays:  # absent in checkpoints written before the cost bounds
+            m.cluster_stats = ClusterStats(*(int(v) for v in arrays["cluster_stats"]))
         po, so = arrays["point_offsets"], arrays["sensor_offsets"]
         for k, box_id in enumerate(arrays["box_id"].tolist()):
             box = LabelledBox(
