@@ -160,6 +160,19 @@ def grouping_costs(reps: int, sizes: tuple[int, ...] = (250, 4000)) -> list[floa
 
 # The cost bounds switched off: the code path before them (docs/geometry.md, "Bounded cost").
 UNBOUNDED = ["track.cluster_voxel_m=0", "track.max_instances_per_frame=0", "model.ransac_max_points=0"]
+
+
+class RebinningMap(DepositMap):
+    """The map as it merged before the bounds: every merge re-bins the whole box (a sort of all
+    its voxels) instead of merging the new voxels into its sorted set."""
+
+    def _merge_points(self, box, points, weights, confidence):
+        from explorer.track.mapper import voxel_keys, voxel_merge
+
+        box.points, box.weights, box.confidence = voxel_merge(
+            np.r_[box.points, points], np.r_[box.weights, weights], np.r_[box.confidence, confidence], self.config.voxel_m
+        )
+        self._keys[box.box_id] = voxel_keys(box.points, self.config.voxel_m)
 DEFAULT_RECORDING = Path("runs/bench_geometry_procedural_s0_10s")
 
 
@@ -193,13 +206,15 @@ def _perceived(recording: Path, config: MissionConfig, max_frames: int) -> list:
     return scans
 
 
-def _map_and_model(scans: list, config: MissionConfig, truth: list) -> dict[str, float]:
+def _map_and_model(scans: list, config: MissionConfig, truth: list, bounded: bool) -> dict[str, float]:
     from explorer.evaluate import Deposit, evaluate
     from explorer.pipeline import Mapping
 
     mapping = Mapping(config, config.nodes.map_voxel_m)
-    for scan in scans:
-        mapping.integrate(scan)
+    if not bounded:
+        mapping.deposit_map = RebinningMap(config.track)
+    for perceived in scans:
+        mapping.integrate(perceived)
     polygons = mapping.polygons()
     track = np.asarray(mapping.stage_seconds["track"])
     metrics = evaluate([Deposit.from_polygon(p, mapping.mineral_of(p.label)) for p in polygons], truth, 1.0)["overall"]
@@ -226,7 +241,7 @@ def overlabel_costs(recording: Path, max_frames: int, fraction: float) -> None:
         scans = _perceived(recording, load_config(None, overrides), max_frames)
         rows = {}
         for bounds, extra in (("off", UNBOUNDED), ("on", [])):
-            r = rows[bounds] = _map_and_model(scans, load_config(None, overrides + extra), truth)
+            r = rows[bounds] = _map_and_model(scans, load_config(None, overrides + extra), truth, bounds == "on")
             print(f"{name:>17} {bounds:>6} {1e3 * r['track_median']:>9.1f} {1e3 * r['track_max']:>8.0f} {r['model']:>8.2f} {r['boxes']:>6} {r['box_points']:>8}"
                   f" {r['polygons']:>6} {r['recall']:>7.3f} {r['precision']:>6.3f} {r['instances']:>8.1f} {r['capped']:>9.1f} {r['dbscan_points']:>13.0f} {r['downsampled']:>14.0f}", flush=True)
         off, on = rows["off"], rows["on"]
@@ -245,10 +260,11 @@ def main() -> None:
     ap.add_argument("--no-recording", action="store_true", help="skip the recording case")
     ap.add_argument("--only-recording", action="store_true", help="run only the recording case")
     args = ap.parse_args()
+    import open3d  # noqa: F401  -- imported lazily by the stages; keep its import out of the timings
+
     if args.only_recording:
         overlabel_costs(_recording(args.recording), args.recording_frames, args.over_label_fraction)
         return
-    import open3d  # noqa: F401  -- imported lazily by the stages; keep its import out of the timings
 
     print(f"per-stage time per frame, median of {args.frames} frames (Model: boxes changed that frame, RANSAC {args.backend})")
     print(f"{'scan':>10} {'locate ms':>10} {'track ms':>10} {'model ms':>10} {'total ms':>10} {'refit ms/box':>13} {'pts/box':>8}")

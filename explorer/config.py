@@ -142,7 +142,7 @@ class ModelConfig(StageConfig):
     ransac_delta_m: float = Field(0.03, gt=0.0)
     ransac_iterations: int = Field(1000, ge=1)
     ransac_max_points: int = Field(
-        20000, ge=0, description="RANSAC hypotheses are scored on a seeded subsample of at most this many of a deposit's points (refit on all); 0 = all points"
+        5000, ge=0, description="RANSAC hypotheses are scored on a seeded subsample of at most this many of a deposit's points (refit on all); 0 = all points"
     )
     min_points: int = Field(30, ge=3, description="boxes with fewer points get no polygon")
     split_inlier_ratio: float = Field(0.6, ge=0.0, le=1.0, description="below this a large deposit is split")

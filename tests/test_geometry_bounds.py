@@ -18,9 +18,12 @@ from explorer.track import (
     largest_cluster_mask,
     largest_cluster_mask_voxels,
     load_checkpoint,
+    merge_voxels,
     observations_from_cloud,
     observations_with_stats,
     save_checkpoint,
+    voxel_keys,
+    voxel_merge,
     weighted_dbscan_labels,
 )
 
@@ -188,3 +191,21 @@ def test_over_labelling_oracle_labels_most_of_the_image():
     over = OracleSegmenter({1: "iron"}, over_see).segment(image, see.prompts, labels=labels, frame_index=0)
     assert (label_map(plain, see.tau) > 0).mean() < 0.05
     assert (label_map(over, see.tau) > 0).mean() > 0.6
+
+
+def test_merging_voxel_sets_in_turn_equals_rebinning_their_union():
+    # The incremental merge (binary search + insertion) gives bit for bit what voxel_merge of
+    # the concatenation gives: a box that grows by merges is the box re-binned.
+    rng = np.random.default_rng(7)
+    voxel = 0.02
+    base = voxel_merge(rng.uniform(-1, 1, (20_000, 3)).astype(np.float32), np.ones(20_000), rng.uniform(0, 1, 20_000), voxel)
+    for k in range(3):
+        n = 3000 * (k + 1)
+        add = voxel_merge(rng.uniform(-1.2, 0.2, (n, 3)).astype(np.float32) * [1, 1, 0.1], np.ones(n), rng.uniform(0, 1, n), voxel)
+        keys, pts, w, c = merge_voxels(voxel_keys(base[0], voxel), *base, *add, voxel)
+        union = voxel_merge(np.r_[base[0], add[0]], np.r_[base[1], add[1]], np.r_[base[2], add[2]], voxel)
+        for got, want in zip((pts, w, c), union, strict=True):
+            np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(keys, voxel_keys(pts, voxel))
+        assert np.all(np.diff(keys) > 0)
+        base = (pts, w, c)

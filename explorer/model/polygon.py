@@ -232,7 +232,11 @@ def fit_polygons(
     if config.max_planes == 1:
         return [first]
     out = [first]
-    remaining = np.setdiff1d(np.arange(n_total), plane.inliers)
+    # A mask, not np.setdiff1d: on a deposit of a whole drift wall (an over-labelling
+    # segmenter, 260k points) each setdiff1d sorted the whole deposit again.
+    left = np.ones(n_total, bool)
+    left[plane.inliers] = False
+    remaining = np.flatnonzero(left)
     for k in range(1, config.max_planes):
         if remaining.size < config.min_points:
             break
@@ -247,7 +251,8 @@ def fit_polygons(
         poly = _polygon(p, idx, normal, d, n_total, weights, confidence)
         poly.plane_index = k
         out.append(poly)
-        remaining = np.setdiff1d(remaining, idx)
+        left[idx] = False
+        remaining = np.flatnonzero(left)
     return out
 
 

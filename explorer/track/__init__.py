@@ -18,6 +18,8 @@ from explorer.track.mapper import (
     IntegrateResult,
     LabelledBox,
     iomv,
+    merge_voxels,
+    voxel_keys,
     voxel_merge,
 )
 from explorer.track.pose import PoseBuffer, PoseError, interpolate_pose
@@ -38,9 +40,11 @@ __all__ = [
     "largest_cluster_mask",
     "largest_cluster_mask_voxels",
     "load_checkpoint",
+    "merge_voxels",
     "observations_from_cloud",
     "observations_with_stats",
     "save_checkpoint",
+    "voxel_keys",
     "voxel_merge",
     "weighted_dbscan_labels",
     "write_atomic",

@@ -13,6 +13,12 @@ Rules chosen here:
   of raw points each averages: a merge re-bins both sets and the centroid of a voxel is the
   exact mean of every point that ever fell in it, independent of merge order, while memory is
   bounded by the deposit's surface, not by how often it was seen.
+- Bounded cost: a box keeps its centroids sorted by voxel key (the keys are cached, and always
+  equal `voxel_keys` of the centroids), so a merge bins only the new points and merges them
+  into the sorted set (`merge_voxels`: a binary search per new voxel, an insertion for the new
+  ones) instead of re-sorting the whole box. An over-labelling segmenter makes one box of a
+  whole drift wall (hundreds of thousands of voxels) that nearly every observation merges into:
+  a re-sort of it per observation was most of Track's time.
 - Sensor positions: the exact mean is kept (sum and count); at most `max_sensor_positions`
   samples are kept, thinned by dropping every other one when full.
 - Spatial index: a uniform hash grid (cell `index_cell_m`) per class maps cells to the boxes
@@ -37,6 +43,19 @@ _KEY_BITS = 21
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
 
 
+def voxel_keys(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """(N, 3) points, metres -> (N,) int64 packed keys of their world-aligned voxels of side
+    voxel_m (21 bits per axis; TrackError beyond the representable +/- 2^20 voxels)."""
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    q = np.floor(pts / voxel_m).astype(np.int64)
+    if np.abs(q).max() >= _KEY_OFFSET:
+        raise TrackError(f"points beyond +/-{_KEY_OFFSET * voxel_m:.0f} m do not fit the voxel key at voxel {voxel_m} m")
+    q += _KEY_OFFSET
+    return (q[:, 0] << (2 * _KEY_BITS)) | (q[:, 1] << _KEY_BITS) | q[:, 2]
+
+
 def voxel_merge(
     points: np.ndarray, weights: np.ndarray, confidence: np.ndarray, voxel_m: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -49,18 +68,79 @@ def voxel_merge(
     pts = np.asarray(points, dtype=np.float64)
     if pts.shape[0] == 0:
         return np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32)
-    q = np.floor(pts / voxel_m).astype(np.int64)
-    if np.abs(q).max() >= _KEY_OFFSET:
-        raise TrackError(f"points beyond +/-{_KEY_OFFSET * voxel_m:.0f} m do not fit the voxel key at voxel {voxel_m} m")
-    q += _KEY_OFFSET
-    key = (q[:, 0] << (2 * _KEY_BITS)) | (q[:, 1] << _KEY_BITS) | q[:, 2]
-    _, inverse = np.unique(key, return_inverse=True)
+    _, inverse = np.unique(voxel_keys(pts, voxel_m), return_inverse=True)
     n = int(inverse.max()) + 1
     w = np.asarray(weights, dtype=np.float64)
     wsum = np.bincount(inverse, weights=w, minlength=n)
     mean = np.stack([np.bincount(inverse, weights=w * pts[:, i], minlength=n) for i in range(3)], 1) / wsum[:, None]
     conf = np.bincount(inverse, weights=w * np.asarray(confidence, dtype=np.float64), minlength=n) / wsum
     return mean.astype(np.float32), wsum.astype(np.float32), conf.astype(np.float32)
+
+
+def merge_voxels(
+    keys: np.ndarray, points: np.ndarray, weights: np.ndarray, confidence: np.ndarray,
+    new_points: np.ndarray, new_weights: np.ndarray, new_confidence: np.ndarray, voxel_m: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A voxel set plus more voxel entries -> the merged voxel set, without re-sorting it.
+
+    keys (N,) int64 strictly increasing, equal to `voxel_keys(points)`; points (N, 3) float32,
+    weights (N,), confidence (N,) float32 as `voxel_merge` returns them; new_*: another such set
+    (M entries, any order). Returns (keys, points, weights, confidence) of the union: a voxel in
+    both gets the weighted mean, in the arithmetic `voxel_merge` uses on the two entries (old
+    first), so merging in turn and re-binning the concatenation agree wherever a voxel gets at
+    most one entry per merge. Cost: O(M log N) searches plus an O(N + M) insertion. If a merged
+    centroid rounds across its voxel's face (float32; the key of its position changes), the
+    union is re-binned whole with `voxel_merge`, as every merge was before.
+    """
+    new_keys = voxel_keys(new_points, voxel_m)
+    if new_keys.size and np.any(np.diff(new_keys) <= 0):
+        order = np.argsort(new_keys, kind="stable")
+        new_keys, new_points, new_weights, new_confidence = new_keys[order], new_points[order], new_weights[order], new_confidence[order]
+        if np.any(np.diff(new_keys) == 0):
+            return _rebin(np.r_[points, new_points], np.r_[weights, new_weights], np.r_[confidence, new_confidence], voxel_m)
+    pos = np.searchsorted(keys, new_keys)
+    hit = pos < keys.size
+    hit[hit] = keys[pos[hit]] == new_keys[hit]
+    points, weights, confidence = points.copy(), weights.copy(), confidence.copy()
+    if hit.any():
+        at = pos[hit]
+        w_old, w_new = weights[at].astype(np.float64), new_weights[hit].astype(np.float64)
+        w_sum = w_old + w_new
+        mean = (w_old[:, None] * points[at].astype(np.float64) + w_new[:, None] * new_points[hit].astype(np.float64)) / w_sum[:, None]
+        points[at] = mean.astype(np.float32)
+        confidence[at] = ((w_old * confidence[at].astype(np.float64) + w_new * new_confidence[hit].astype(np.float64)) / w_sum).astype(np.float32)
+        weights[at] = w_sum.astype(np.float32)
+        if not np.array_equal(voxel_keys(points[at], voxel_m), keys[at]):
+            return _rebin(np.r_[points, new_points[~hit]], np.r_[weights, new_weights[~hit]], np.r_[confidence, new_confidence[~hit]], voxel_m)
+    miss = ~hit
+    if miss.any():
+        # Slots of the inserted entries in the merged arrays; the old ones fill the rest in order.
+        dest = pos[miss] + np.arange(int(miss.sum()))
+        old = np.ones(keys.size + dest.size, bool)
+        old[dest] = False
+        keys = _interleave(keys, new_keys[miss], dest, old)
+        points = _interleave(points, new_points[miss].astype(np.float32), dest, old)
+        weights = _interleave(weights, new_weights[miss].astype(np.float32), dest, old)
+        confidence = _interleave(confidence, new_confidence[miss].astype(np.float32), dest, old)
+    return keys, points, weights, confidence
+
+
+def _interleave(old_values: np.ndarray, new_values: np.ndarray, dest: np.ndarray, old_slots: np.ndarray) -> np.ndarray:
+    """np.insert by precomputed slots, column by column: on this machine a row-wise copy of an
+    (N, 3) float32 array took 6x as long as three column copies."""
+    out = np.empty((old_slots.size, *old_values.shape[1:]), old_values.dtype)
+    if old_values.ndim == 1:
+        out[dest], out[old_slots] = new_values, old_values
+        return out
+    for k in range(old_values.shape[1]):
+        column = out[:, k]
+        column[dest], column[old_slots] = new_values[:, k], old_values[:, k]
+    return out
+
+
+def _rebin(points, weights, confidence, voxel_m) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    pts, w, c = voxel_merge(points, weights, confidence, voxel_m)
+    return voxel_keys(pts, voxel_m), pts, w, c
 
 
 def padded_aabb(aabb_min: np.ndarray, aabb_max: np.ndarray, min_extent: float) -> tuple[np.ndarray, np.ndarray]:
@@ -106,8 +186,10 @@ class LabelledBox:
         self.refresh_aabb()
 
     def refresh_aabb(self) -> None:
-        self.aabb_min = self.points.min(axis=0).astype(np.float64)
-        self.aabb_max = self.points.max(axis=0).astype(np.float64)
+        # Column by column: min(axis=0) of an (N, 3) array took 9x as long here (260k points).
+        columns = [self.points[:, k] for k in range(3)]
+        self.aabb_min = np.array([c.min() for c in columns], np.float64)
+        self.aabb_max = np.array([c.max() for c in columns], np.float64)
 
     @property
     def viewpoint(self) -> np.ndarray:
@@ -180,6 +262,7 @@ class DepositMap:
         self._next_id = 1
         self._parent: dict[int, int] = {}
         self._grids: dict[int, AabbGrid] = {}
+        self._keys: dict[int, np.ndarray] = {}  # box id -> voxel keys of its points (a cache)
         # Totals over every add_cloud of the mission (checkpointed): what the cost bounds did.
         self.cluster_stats = ClusterStats()
 
@@ -248,9 +331,7 @@ class DepositMap:
                 result.created.append(box.box_id)
                 continue
             target = self.boxes[matched[0]]
-            target.points = np.concatenate([target.points, pts])
-            target.weights = np.concatenate([target.weights, w])
-            target.confidence = np.concatenate([target.confidence, c])
+            self._merge_points(target, pts, w, c)
             target.sensor_positions = np.concatenate([target.sensor_positions, obs.sensor_position[None, :]])
             target.sensor_sum = target.sensor_sum + obs.sensor_position
             target.n_observations += 1
@@ -269,13 +350,30 @@ class DepositMap:
             self._grids[label] = AabbGrid(self.config.index_cell_m)
         return self._grids[label]
 
+    def _box_keys(self, box: LabelledBox) -> np.ndarray:
+        """The box's voxel keys (cached; always `voxel_keys(box.points)`, so a restored map
+        rebuilds the same cache)."""
+        keys = self._keys.get(box.box_id)
+        if keys is None or keys.size != box.n_points:
+            keys = self._keys[box.box_id] = voxel_keys(box.points, self.config.voxel_m)
+        return keys
+
+    def _merge_points(self, box: LabelledBox, points: np.ndarray, weights: np.ndarray, confidence: np.ndarray) -> None:
+        """Bin voxel entries into the box (`merge_voxels`); its AABB is refreshed by `_settle`."""
+        keys = self._box_keys(box)
+        if keys.size and np.any(np.diff(keys) <= 0):
+            # Not a voxel set sorted by key (never written so by this map): re-bin it once.
+            keys, box.points, box.weights, box.confidence = _rebin(box.points, box.weights, box.confidence, self.config.voxel_m)
+        self._keys[box.box_id], box.points, box.weights, box.confidence = merge_voxels(
+            keys, box.points, box.weights, box.confidence, points, weights, confidence, self.config.voxel_m
+        )
+
     def _absorb(self, target: LabelledBox, other_id: int, result: IntegrateResult) -> None:
-        """Move box other_id's contents into target (no re-binning yet)."""
+        """Move box other_id's contents into target (its voxels merged into target's)."""
         other = self.boxes.pop(other_id)
         self._grids[other.label].remove(other_id)
-        target.points = np.concatenate([target.points, other.points])
-        target.weights = np.concatenate([target.weights, other.weights])
-        target.confidence = np.concatenate([target.confidence, other.confidence])
+        self._merge_points(target, other.points, other.weights, other.confidence)
+        self._keys.pop(other_id, None)
         target.sensor_positions = np.concatenate([target.sensor_positions, other.sensor_positions])
         target.sensor_sum = target.sensor_sum + other.sensor_sum
         target.n_observations += other.n_observations
@@ -292,14 +390,11 @@ class DepositMap:
             result.created.remove(other_id)
 
     def _settle(self, target: LabelledBox, result: IntegrateResult) -> LabelledBox:
-        """Re-bin the grown box, then merge every same-class box it now overlaps, repeatedly;
-        returns the surviving box."""
+        """Merge every same-class box the grown box now overlaps, repeatedly; returns the
+        surviving box. (Its voxels are already merged: `_merge_points`.)"""
         cfg = self.config
         grid = self._grid(target.label)
         while True:
-            target.points, target.weights, target.confidence = voxel_merge(
-                target.points, target.weights, target.confidence, cfg.voxel_m
-            )
             self._thin_sensors(target)
             target.refresh_aabb()
             grid.insert(target.box_id, *padded_aabb(target.aabb_min, target.aabb_max, cfg.min_box_extent_m))
