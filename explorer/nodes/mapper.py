@@ -94,8 +94,13 @@ class MapNode:
         self._arrived_ns: dict[int, int] = {}  # scan stamp -> arrival at perceive, until integrated
         self.seen_seq = -1  # newest cloud seq received, integrated or not (perceive lingers on it)
         self.inbox: queue.Queue = queue.Queue()
-        self._clouds: dict[int, tuple[float, int, AugmentedCloud]] = {}  # stamp -> (arrival, seq, message)
-        self._odoms: dict[int, tuple[float, int, Odometry]] = {}
+        # stamp -> (arrival, seq, message, arrival on the idle clock)
+        self._clouds: dict[int, tuple[float, int, AugmentedCloud, float]] = {}
+        self._odoms: dict[int, tuple[float, int, Odometry, float]] = {}
+        # Seconds spent integrating: a half waiting for its partner is late only by the time the
+        # node was free to receive it (after a restart the cache's clouds can arrive a minute
+        # before their odometry, queued behind a slow catch-up: not lost, just not taken yet).
+        self._busy_s = 0.0
         self._ready: dict[int, tuple[float, AugmentedCloud, Odometry]] = {}  # seq -> paired scan
         self.unpaired_s = max(5.0, 2 * config.nodes.gap_wait_s)
         self.ask_archive: Callable[[int], None] | None = None  # set by run(): query perceive's ScanArchive
@@ -144,15 +149,16 @@ class MapNode:
                     self.last_seq = seq  # seen and refused: not a gap to wait for
             return
         table = self._clouds if is_cloud else self._odoms
-        table[message.stamp_ns] = (now, seq, message)
+        idle_clock = now - self._busy_s
+        table[message.stamp_ns] = (now, seq, message, idle_clock)
         stamp = message.stamp_ns
         if stamp in self._clouds and stamp in self._odoms:
-            (arrived, seq, cloud), (_, _, odom) = self._clouds.pop(stamp), self._odoms.pop(stamp)
+            (arrived, seq, cloud, _), (_, _, odom, _) = self._clouds.pop(stamp), self._odoms.pop(stamp)
             self._ready[seq] = (arrived, cloud, odom)
         # Halves whose partner did not come in time are dropped, counted. Not "older than the
         # last pair": after a restart, recovered scans arrive after newer live ones.
         for table in (self._clouds, self._odoms):
-            for t in [t for t, (arrived, _, _) in table.items() if now - arrived > self.unpaired_s]:
+            for t in [t for t, (_, _, _, idle) in table.items() if idle_clock - idle > self.unpaired_s]:
                 del table[t]
                 self.stats.count_error("unpaired")
 
@@ -169,10 +175,12 @@ class MapNode:
                 self._ask_for(range(self.last_seq + 1, seq), now)
                 break
             del self._ready[seq]
+            t0 = time.monotonic()
             if self._integrate(seq, cloud, odom):
                 integrated += 1
                 if after is not None:
-                    after()
+                    after()  # checkpoint, publish: busy too
+            self._busy_s += time.monotonic() - t0
         return integrated
 
     def _ask_for(self, missing: range, now: float) -> None:
