@@ -275,13 +275,15 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
     online = policy == "live" or (policy == "auto" and (bag is None or config.nodes.replay_rate > 0))
     counts: dict = {"segmented": 0, "geometry_only": 0, NOT_KEYFRAME: 0, STALE: 0}
     latency = LatencyWindow()  # arrival at perceive -> scan put, seconds
+    segment_time = LatencyWindow()  # one keyframe's See + Locate (perception.perceive), seconds
 
     def extra() -> dict:
         buffer = counts.get("buffer")
         return {"policy": "live" if online else "every_frame", "segmented": counts["segmented"], "geometry_only": counts["geometry_only"],
                 "not_segmented": {NOT_KEYFRAME: counts[NOT_KEYFRAME], STALE: counts[STALE]},
                 "dropped": {OVERFLOW: stats.as_dict()["errors"].get(f"frames_{OVERFLOW}", 0)},
-                "buffered": len(buffer) if buffer is not None else 0, "latency_to_put": latency.as_dict()}
+                "buffered": len(buffer) if buffer is not None else 0, "latency_to_put": latency.as_dict(),
+                "segment_s": segment_time.as_dict()}
 
     with node_session(config, "perceive", "client", stats, extra) as (session, keys):
         if not wait_for_node(session, keys, robot, "map", wait_s, stop):
@@ -302,7 +304,10 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
             if stop.is_set():
                 break
             try:
+                started = time.perf_counter()
                 scan = perception.perceive(frame, index) if segment else perception.geometry_only(frame, index)
+                if segment:
+                    segment_time.add(time.perf_counter() - started)
             except (PipelineError, ValueError) as exc:
                 stats.count_error(type(exc).__name__)
                 log.warning("frame %d skipped: %s", index, exc)

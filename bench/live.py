@@ -1,0 +1,334 @@
+"""Live benchmark: a recording replayed at real rate (`--rate 1`) through the Explorer's processes
+(`explorer serve`: handover, map, perceive) and an Inspector (`inspector listen`), once per
+segmenter (the oracle, full-size random-weight CLIPSeg fp32, and int8), side by side.
+
+Every `--poll-s` seconds (5) the bench reads the stats queryables of perceive, map and handover
+(`persephone/<mission>/<robot>/stats/<node>`) and the resident memory (psutil RSS) of every
+process: serve's children by their `node <name>` command line, serve itself and the Inspector.
+At the end it takes the nodes' last counters from `<state>/stats/<node>.json` and prints:
+
+- frames: scans in the bag, frames perceive sent (= segmented + geometry only), scans the map
+  integrated (the geometry map is fed by every scan when mapped == sent), dropped by reason
+  (`overflow`: the bounded input buffer was full) and not segmented by reason;
+- keyframes segmented per second of replay, and the keyframe period = 1 / that rate;
+- one segmentation: the median of perceive's `segment_s` (See + Locate of one keyframe,
+  measured inside the perceive process, under the same load);
+- latency to map (arrival at perceive -> integrated in the map node): p50/p95 of the map's
+  last 1,000 scans at the end, and the max of the p95s polled during the replay (each poll's
+  window is the last 1,000 scans, so this covers the whole replay);
+- the bar `2 * keyframe period + 1 segmentation` and pass/fail of the worst p95 against it;
+- memory: per process, the max RSS of the first window after warm-up vs the max of the last
+  window of the replay (windows of `--window-s` 60 s after `--warmup-s` 30 s, shrunk to a third
+  of the replay each for short recordings); flat = last/first <= `--flat-ratio` 1.2.
+
+Writes `--out/live.json` (config, summary and every poll) and `--out/live.png` (RSS and latency
+over time, one column per segmenter).
+
+Run (bundles from `explorer model export --random-init [--int8]`, docs/models.md):
+
+    PYTHONPATH=. python bench/live.py --recording runs/rec300 --segmenters oracle,fp32,int8 \\
+        --fp32-model runs/clipseg-random --int8-model runs/clipseg-random-int8 --out runs/live300
+
+or `--duration 30` instead of `--recording` to simulate one (procedural world, `--seed`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from explorer.mainjob import _bag_scans, _stats, _wait_for_router, free_port  # noqa: E402
+
+INSPECTOR_ID = "inspector-1"
+NODES = ("perceive", "map", "handover")
+
+
+def _recording_seconds(bag: Path) -> float:
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        return reader.duration * 1e-9
+
+
+def _rss_by_process(serve_pid: int, inspector_pid: int) -> dict[str, float]:
+    """MiB resident per process: serve's `node <name>` children by name, serve and the Inspector."""
+    import psutil
+
+    out: dict[str, float] = {}
+    try:
+        serve = psutil.Process(serve_pid)
+        out["serve"] = serve.memory_info().rss / 2**20
+        for child in serve.children(recursive=True):
+            try:
+                cmd = child.cmdline()
+                name = cmd[cmd.index("node") + 1] if "node" in cmd else f"pid{child.pid}"
+                out[name] = out.get(name, 0.0) + child.memory_info().rss / 2**20
+            except (psutil.Error, IndexError):
+                continue
+    except psutil.Error:
+        pass
+    try:
+        out["inspector"] = psutil.Process(inspector_pid).memory_info().rss / 2**20
+    except psutil.Error:
+        pass
+    return {k: round(v, 1) for k, v in out.items()}
+
+
+def _stop(proc: subprocess.Popen | None, timeout_s: float = 30.0) -> None:
+    if proc is None or proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=10)
+
+
+def segmenter_overrides(name: str, models: dict[str, Path]) -> list[str]:
+    if name == "oracle":
+        return ["see.segmenter=oracle"]
+    if name not in models or models[name] is None:
+        raise SystemExit(f"segmenter {name!r} needs --{name}-model DIR (explorer model export --random-init{' --int8' if name == 'int8' else ''})")
+    return ["see.segmenter=clipseg", f"see.model_dir={json.dumps(str(Path(models[name]).resolve()))}"]
+
+
+def run_one(name: str, recording: Path, out: Path, overrides: list[str], poll_s: float, timeout_s: float) -> dict[str, Any]:
+    """One replay at rate 1 through serve + an Inspector; returns every poll and the final stats."""
+    from explorer.config import MissionConfig
+    from explorer.transport import Keys, open_session
+
+    out.mkdir(parents=True, exist_ok=True)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    mission = f"live-{name}"
+    state, inspector_out, logs = out / "state", out / "inspector", out / "logs"
+    logs.mkdir(exist_ok=True)
+    listen_cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", mission, "--out", str(inspector_out), "--id", INSPECTOR_ID]
+    serve_cmd = [sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", "1", "--endpoint", endpoint, "--state", str(state),
+                 "--mission", mission, "--exit-when-acked", INSPECTOR_ID, "--timeout", repr(timeout_s)]
+    for item in overrides:
+        serve_cmd += ["--set", item]
+    (logs / "commands.txt").write_text(" ".join(listen_cmd) + "\n" + " ".join(serve_cmd) + "\n")
+    keys, robot = Keys(mission), MissionConfig().robot_id
+    polls: list[dict[str, Any]] = []
+    files = [(logs / "inspector.log").open("w"), (logs / "explorer.log").open("w")]
+    inspector = serve = None
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    t0 = time.monotonic()
+    try:
+        inspector = subprocess.Popen(listen_cmd, cwd=REPO, stdout=files[0], stderr=subprocess.STDOUT, env=env)
+        serve = subprocess.Popen(serve_cmd, cwd=REPO, stdout=files[1], stderr=subprocess.STDOUT, env=env)
+        _wait_for_router(endpoint, serve, logs / "explorer.log", timeout_s=120.0)
+        with open_session(mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+            next_poll = time.monotonic()
+            while serve.poll() is None:
+                if time.monotonic() - t0 > timeout_s + 120:
+                    raise RuntimeError(f"{name}: serve not done after {timeout_s + 120:.0f} s")
+                next_poll += poll_s
+                time.sleep(max(0.0, next_poll - time.monotonic()))
+                row: dict[str, Any] = {"t_s": round(time.monotonic() - t0, 2), "load1": round(os.getloadavg()[0], 2),
+                                       "rss_mib": _rss_by_process(serve.pid, inspector.pid)}
+                for node in NODES:
+                    try:
+                        row[node] = _stats(session, keys, robot, node)
+                    except Exception:  # a node between restarts answers nothing; the next poll sees it again
+                        row[node] = None
+                polls.append(row)
+                p, m = row["perceive"] or {}, row["map"] or {}
+                print(f"  [{name}] t={row['t_s']:6.0f}s load {row['load1']:4.1f}  sent {p.get('segmented', 0) + p.get('geometry_only', 0):5d} "
+                      f"(seg {p.get('segmented', 0):4d})  mapped {m.get('frames', 0):5d}  map p95 {(m.get('latency') or {}).get('p95_s', float('nan')):6.2f}s  "
+                      f"rss {sum(row['rss_mib'].values()):6.0f} MiB", flush=True)
+        t_done = time.monotonic() - t0
+        if serve.returncode != 0:
+            raise RuntimeError(f"{name}: explorer serve exited with {serve.returncode}; see {logs / 'explorer.log'}")
+    finally:
+        _stop(serve)
+        _stop(inspector)
+        for f in files:
+            f.close()
+    final = {}
+    for node in NODES:
+        path = state / "stats" / f"{node}.json"
+        final[node] = json.loads(path.read_text()) if path.exists() else None
+    return {"name": name, "overrides": overrides, "seconds": round(t_done, 1), "polls": polls, "final": final}
+
+
+def _windows(replay_polls: list[dict], warmup_s: float, window_s: float) -> tuple[list[dict], list[dict], float, float]:
+    """(first window after warm-up, last window) of the replay's polls, with the window length
+    and warm-up used (shrunk for short replays: each a third of the replay)."""
+    if not replay_polls:
+        return [], [], 0.0, 0.0
+    start, end = replay_polls[0]["t_s"], replay_polls[-1]["t_s"]
+    span = end - start
+    if warmup_s + 2 * window_s > span:
+        warmup_s = window_s = span / 3
+    first = [r for r in replay_polls if start + warmup_s <= r["t_s"] <= start + warmup_s + window_s]
+    last = [r for r in replay_polls if r["t_s"] >= end - window_s]
+    return first, last, window_s, warmup_s
+
+
+def summarise(run: dict[str, Any], bag_scans: int, duration_s: float, warmup_s: float, window_s: float, flat_ratio: float) -> dict[str, Any]:
+    perceive, mapper = run["final"]["perceive"] or {}, run["final"]["map"] or {}
+    sent = perceive.get("segmented", 0) + perceive.get("geometry_only", 0)
+    segmented = perceive.get("segmented", 0)
+    keyframes_per_s = segmented / duration_s if duration_s > 0 else float("nan")
+    period_s = 1.0 / keyframes_per_s if keyframes_per_s > 0 else float("inf")
+    segment_s = (perceive.get("segment_s") or {}).get("p50_s", float("nan"))
+    bar_s = 2 * period_s + segment_s
+    latency = mapper.get("latency") or {}
+    polled_p95 = [r["map"]["latency"]["p95_s"] for r in run["polls"] if r.get("map") and (r["map"].get("latency") or {}).get("n")]
+    worst_p95 = max(polled_p95 + [latency.get("p95_s", float("nan"))])
+    # The replay: the polls while perceive answered (it exits when its replay is over).
+    alive = [i for i, r in enumerate(run["polls"]) if r.get("perceive")]
+    replay = run["polls"][alive[0]: alive[-1] + 1] if alive else []
+    first, last, window_used, warmup_used = _windows(replay, warmup_s, window_s)
+    memory = {}
+    for proc in sorted({k for r in replay for k in r["rss_mib"]}):
+        a = max((r["rss_mib"].get(proc, 0.0) for r in first), default=float("nan"))
+        b = max((r["rss_mib"].get(proc, 0.0) for r in last), default=float("nan"))
+        memory[proc] = {"first_max_mib": a, "last_max_mib": b, "ratio": round(b / a, 3) if a and a == a else float("nan")}
+    flat = all(m["ratio"] <= flat_ratio for m in memory.values()) if memory else False
+    loads = [r["load1"] for r in run["polls"]]
+    return {
+        "segmenter": run["name"], "wall_s": run["seconds"], "scans_in_bag": bag_scans, "frames_sent": sent, "segmented": segmented,
+        "geometry_only": perceive.get("geometry_only", 0), "scans_mapped": mapper.get("frames", 0), "every_scan_mapped": mapper.get("frames", -1) == sent,
+        "not_segmented": perceive.get("not_segmented", {}), "dropped": perceive.get("dropped", {}), "errors": perceive.get("errors", {}),
+        "keyframes_per_s": round(keyframes_per_s, 3), "keyframe_period_s": round(period_s, 3), "segment_s": perceive.get("segment_s", {}),
+        "latency_to_map": latency, "latency_to_put": perceive.get("latency_to_put", {}), "worst_polled_p95_s": worst_p95,
+        "bar_s": round(bar_s, 3), "latency_pass": bool(worst_p95 <= bar_s), "memory": memory, "memory_flat": flat,
+        "memory_windows": {"warmup_s": round(warmup_used, 1), "window_s": round(window_used, 1), "flat_ratio": flat_ratio},
+        "map_points_end": mapper.get("map_points"), "load1_mean": round(sum(loads) / len(loads), 2) if loads else float("nan"),
+        "load1_max": max(loads, default=float("nan")),
+    }
+
+
+def table(summaries: list[dict[str, Any]]) -> str:
+    f = lambda v, d=2: f"{v:.{d}f}" if isinstance(v, float) else str(v)  # noqa: E731
+    rows = [
+        ("scans in the bag", lambda s: s["scans_in_bag"]),
+        ("frames sent (segmented + geometry only)", lambda s: f"{s['frames_sent']} ({s['segmented']} + {s['geometry_only']})"),
+        ("scans mapped (= sent?)", lambda s: f"{s['scans_mapped']} ({'yes' if s['every_scan_mapped'] else 'NO'})"),
+        ("dropped: overflow", lambda s: s["dropped"].get("overflow", 0)),
+        ("not segmented: not_keyframe / stale", lambda s: f"{s['not_segmented'].get('not_keyframe', 0)} / {s['not_segmented'].get('stale', 0)}"),
+        ("keyframes segmented per s", lambda s: f(s["keyframes_per_s"], 3)),
+        ("keyframe period s", lambda s: f(s["keyframe_period_s"])),
+        ("one segmentation s (p50 / p95)", lambda s: f"{f(s['segment_s'].get('p50_s', float('nan')), 3)} / {f(s['segment_s'].get('p95_s', float('nan')), 3)}"),
+        ("latency to map s, end: p50 / p95 / max", lambda s: " / ".join(f(s["latency_to_map"].get(k, float("nan"))) for k in ("p50_s", "p95_s", "max_s"))),
+        ("latency to map p95 s, worst poll", lambda s: f(s["worst_polled_p95_s"])),
+        ("bar: 2 periods + 1 segmentation s", lambda s: f(s["bar_s"])),
+        ("latency pass", lambda s: "PASS" if s["latency_pass"] else "FAIL"),
+    ]
+    procs = sorted({p for s in summaries for p in s["memory"]})
+    for proc in procs:
+        rows.append((f"RSS {proc} MiB first -> last (ratio)", lambda s, p=proc: (
+            f"{s['memory'][p]['first_max_mib']:.0f} -> {s['memory'][p]['last_max_mib']:.0f} ({s['memory'][p]['ratio']:.2f})" if p in s["memory"] else "-")))
+    rows += [
+        ("memory flat", lambda s: "PASS" if s["memory_flat"] else "FAIL"),
+        ("map points at the end", lambda s: s["map_points_end"]),
+        ("load average 1 min mean / max", lambda s: f"{f(s['load1_mean'], 1)} / {f(s['load1_max'], 1)}"),
+        ("wall s (start to stop)", lambda s: f(s["wall_s"], 0)),
+    ]
+    cells = [[label] + [str(fn(s)) for s in summaries] for label, fn in rows]
+    head = [""] + [s["segmenter"] for s in summaries]
+    widths = [max(len(r[i]) for r in cells + [head]) for i in range(len(head))]
+    line = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True))  # noqa: E731
+    return "\n".join([line(head), line(["-" * w for w in widths])] + [line(r) for r in cells])
+
+
+def plot(runs: list[dict[str, Any]], summaries: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(runs), figsize=(5.5 * len(runs), 7), squeeze=False, sharex="col")
+    for col, (run, s) in enumerate(zip(runs, summaries, strict=True)):
+        polls = run["polls"]
+        t = [r["t_s"] for r in polls]
+        ax = axes[0][col]
+        for proc in sorted({k for r in polls for k in r["rss_mib"]}):
+            ax.plot(t, [r["rss_mib"].get(proc, float("nan")) for r in polls], label=proc)
+        ax.set_title(f"{s['segmenter']}: RSS per process")
+        ax.set_ylabel("MiB")
+        ax.legend(fontsize=7)
+        ax = axes[1][col]
+        lat = lambda r, k: ((r.get("map") or {}).get("latency") or {}).get(k, float("nan"))  # noqa: E731
+        ax.plot(t, [lat(r, "p50_s") for r in polls], label="map latency p50")
+        ax.plot(t, [lat(r, "p95_s") for r in polls], label="map latency p95")
+        ax.axhline(s["bar_s"], color="red", linestyle="--", label=f"bar {s['bar_s']:.2f} s")
+        ax.set_xlabel("s since start")
+        ax.set_ylabel("s (last 1,000 scans)")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--recording", type=Path, help="simulator output or rosbag2 folder")
+    ap.add_argument("--duration", type=float, help="simulate a recording of this many seconds instead (procedural world)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--segmenters", default="oracle,fp32,int8")
+    ap.add_argument("--fp32-model", type=Path, help="bundle of explorer model export --random-init")
+    ap.add_argument("--int8-model", type=Path, help="bundle of explorer model export --random-init --int8")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--poll-s", type=float, default=5.0)
+    ap.add_argument("--warmup-s", type=float, default=30.0)
+    ap.add_argument("--window-s", type=float, default=60.0)
+    ap.add_argument("--flat-ratio", type=float, default=1.2)
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="extra section.field=value for serve (repeatable)")
+    args = ap.parse_args()
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.recording is None:
+        if args.duration is None:
+            raise SystemExit("give --recording DIR or --duration SECONDS")
+        from explorer.mainjob import default_sim_config, ensure_recording
+
+        args.recording, _ = ensure_recording(default_sim_config(args.seed, args.duration), REPO / "runs" / "cache")
+    recording = args.recording.resolve()
+    from explorer.run import resolve_input
+
+    bag, _ = resolve_input(recording)
+    bag_scans, duration_s = _bag_scans(bag), _recording_seconds(bag)
+    import onnxruntime as ort
+
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("model name")), platform.processor())
+    host = {"cpu": cpu, "cores": os.cpu_count(), "onnxruntime": ort.__version__, "providers": ort.get_available_providers(),
+            "load_at_start": os.getloadavg(), "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    print(f"recording {recording}: {bag_scans} scans over {duration_s:.1f} s; {host['cores']} cores ({cpu}), "
+          f"load {host['load_at_start'][0]:.1f}, onnxruntime providers {host['providers']}", flush=True)
+    models = {"fp32": args.fp32_model, "int8": args.int8_model}
+    runs, summaries = [], []
+    for name in [s.strip() for s in args.segmenters.split(",") if s.strip()]:
+        overrides = segmenter_overrides(name, models) + args.overrides
+        print(f"{name}: serve --rate 1 {' '.join('--set ' + o for o in overrides)}", flush=True)
+        run = run_one(name, recording, args.out / name, overrides, args.poll_s, timeout_s=duration_s * 3 + 600)
+        runs.append(run)
+        summaries.append(summarise(run, bag_scans, duration_s, args.warmup_s, args.window_s, args.flat_ratio))
+        (args.out / "live.json").write_text(json.dumps({"recording": str(recording), "scans_in_bag": bag_scans, "duration_s": duration_s, "host": host,
+                                                        "summaries": summaries, "runs": runs}, indent=1))
+    text = table(summaries)
+    print(f"\nrecording {recording.name}: {duration_s:.0f} s at rate 1; {host['cores']} cores, load at start {host['load_at_start'][0]:.1f}\n{text}")
+    mw = summaries[0]["memory_windows"] if summaries else {}
+    print(f"memory flat: per process, max RSS of the last {mw.get('window_s')} s of the replay <= {mw.get('flat_ratio')}x the max of the "
+          f"{mw.get('window_s')} s after a {mw.get('warmup_s')} s warm-up")
+    (args.out / "table.txt").write_text(text + "\n")
+    plot(runs, summaries, args.out / "live.png")
+    print(f"wrote {args.out / 'live.json'}, {args.out / 'live.png'}, {args.out / 'table.txt'}")
+
+
+if __name__ == "__main__":
+    main()
