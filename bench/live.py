@@ -29,7 +29,9 @@ Run (bundles from `explorer model export --random-init [--int8]`, docs/models.md
     PYTHONPATH=. python bench/live.py --recording runs/rec300 --segmenters oracle,fp32,int8 \\
         --fp32-model runs/clipseg-random --int8-model runs/clipseg-random-int8 --out runs/live300
 
-or `--duration 30` instead of `--recording` to simulate one (procedural world, `--seed`).
+or `--duration 30` instead of `--recording` to simulate one (procedural world, `--seed`);
+`--loop-to 300` replays the recording looped up to 300 s (see loop_recording: when simulating a
+long drive is too slow).
 """
 
 from __future__ import annotations
@@ -61,28 +63,90 @@ def _recording_seconds(bag: Path) -> float:
         return reader.duration * 1e-9
 
 
-def _rss_by_process(serve_pid: int, inspector_pid: int) -> dict[str, float]:
-    """MiB resident per process: serve's `node <name>` children by name, serve and the Inspector."""
+def loop_recording(source: Path, target: Path, duration_s: float) -> Path:
+    """A longer recording made of `source` played again and again (forward) until `duration_s`:
+    every message of loop k is re-stamped by k * (source span + one 0.1 s period), both the bag
+    timestamp and the header stamp inside the CDR (the first field of every stamped message, at
+    bytes 4-12 after the little-endian encapsulation header); `/tf_static` is written once. The
+    robot jumps back to its start pose between loops (one long motion between two scans, which
+    the keyframe policy sees as a keyframe); the world, the ground truth and the sensors' rates
+    are those of `source`. Used when simulating a long mine drive is too slow on a loaded
+    machine: the map re-observes the same area, so the map node's memory grows less than on a
+    drive of new ground of the same length."""
+    import shutil
+    import struct
+
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from explorer.run import resolve_input
+
+    bag, truth = resolve_input(source)
+    if (target / "bag" / "metadata.yaml").exists():
+        return target
+    shutil.rmtree(target, ignore_errors=True)
+    target.mkdir(parents=True)
+    typestore = get_typestore(Stores.ROS2_HUMBLE)
+    with AnyReader([bag]) as reader:
+        span_ns = reader.end_time - reader.start_time
+        shift_ns = span_ns + 100_000_000
+        loops = max(1, int(-(-duration_s * 1e9 // shift_ns)))
+        # Uncompressed: compressing gigabytes again is minutes of CPU on a shared machine.
+        writer = Writer(target / "bag", version=9, storage_plugin=StoragePlugin.MCAP)
+        writer.open()
+        conns = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=typestore) for c in reader.connections}
+        messages = [(conn, stamp_ns, bytes(raw)) for conn, stamp_ns, raw in reader.messages()]
+        for k in range(loops):
+            for conn, stamp_ns, raw in messages:
+                if conn.msgtype == "tf2_msgs/msg/TFMessage":
+                    if k == 0:
+                        writer.write(conns[conn.id], stamp_ns, raw)
+                    continue
+                if raw[:2] != b"\x00\x01":
+                    raise ValueError(f"{conn.topic}: not little-endian CDR, cannot re-stamp")
+                data = bytearray(raw)
+                sec, nanosec = struct.unpack_from("<iI", data, 4)
+                t = sec * 1_000_000_000 + nanosec + k * shift_ns
+                struct.pack_into("<iI", data, 4, t // 1_000_000_000, t % 1_000_000_000)
+                writer.write(conns[conn.id], stamp_ns + k * shift_ns, bytes(data))
+        writer.close()
+    if truth is not None:
+        shutil.copy(truth, target / Path(truth).name)
+    (target / "LOOPED.txt").write_text(f"{source} played {loops} times forward, re-stamped by {shift_ns} ns per loop (bench/live.py loop_recording)\n")
+    return target
+
+
+def _process_usage(serve_pid: int, inspector_pid: int) -> tuple[dict[str, float], dict[str, float]]:
+    """(MiB resident, CPU seconds user+system) per process: serve's `node <name>` children by
+    name, serve itself and the Inspector."""
     import psutil
 
-    out: dict[str, float] = {}
+    rss: dict[str, float] = {}
+    cpu: dict[str, float] = {}
+
+    def add(name: str, proc) -> None:
+        with proc.oneshot():
+            rss[name] = rss.get(name, 0.0) + proc.memory_info().rss / 2**20
+            times = proc.cpu_times()
+            cpu[name] = cpu.get(name, 0.0) + times.user + times.system
+
     try:
         serve = psutil.Process(serve_pid)
-        out["serve"] = serve.memory_info().rss / 2**20
+        add("serve", serve)
         for child in serve.children(recursive=True):
             try:
                 cmd = child.cmdline()
-                name = cmd[cmd.index("node") + 1] if "node" in cmd else f"pid{child.pid}"
-                out[name] = out.get(name, 0.0) + child.memory_info().rss / 2**20
+                add(cmd[cmd.index("node") + 1] if "node" in cmd else f"pid{child.pid}", child)
             except (psutil.Error, IndexError):
                 continue
     except psutil.Error:
         pass
     try:
-        out["inspector"] = psutil.Process(inspector_pid).memory_info().rss / 2**20
+        add("inspector", psutil.Process(inspector_pid))
     except psutil.Error:
         pass
-    return {k: round(v, 1) for k, v in out.items()}
+    return {k: round(v, 1) for k, v in rss.items()}, {k: round(v, 2) for k, v in cpu.items()}
 
 
 def _stop(proc: subprocess.Popen | None, timeout_s: float = 30.0) -> None:
@@ -134,11 +198,13 @@ def run_one(name: str, recording: Path, out: Path, overrides: list[str], poll_s:
             next_poll = time.monotonic()
             while serve.poll() is None:
                 if time.monotonic() - t0 > timeout_s + 120:
-                    raise RuntimeError(f"{name}: serve not done after {timeout_s + 120:.0f} s")
+                    print(f"  [{name}] serve not done after {timeout_s + 120:.0f} s: stopping it", flush=True)
+                    break
                 next_poll += poll_s
                 time.sleep(max(0.0, next_poll - time.monotonic()))
                 row: dict[str, Any] = {"t_s": round(time.monotonic() - t0, 2), "load1": round(os.getloadavg()[0], 2),
-                                       "rss_mib": _rss_by_process(serve.pid, inspector.pid)}
+                                       }
+                row["rss_mib"], row["cpu_s"] = _process_usage(serve.pid, inspector.pid)
                 for node in NODES:
                     try:
                         row[node] = _stats(session, keys, robot, node)
@@ -150,8 +216,8 @@ def run_one(name: str, recording: Path, out: Path, overrides: list[str], poll_s:
                       f"(seg {p.get('segmented', 0):4d})  mapped {m.get('frames', 0):5d}  map p95 {(m.get('latency') or {}).get('p95_s', float('nan')):6.2f}s  "
                       f"rss {sum(row['rss_mib'].values()):6.0f} MiB", flush=True)
         t_done = time.monotonic() - t0
-        if serve.returncode != 0:
-            raise RuntimeError(f"{name}: explorer serve exited with {serve.returncode}; see {logs / 'explorer.log'}")
+        if serve.poll() is not None and serve.returncode != 0:  # e.g. its --timeout: the nodes' last counters are still written, report them
+            print(f"  [{name}] explorer serve exited with {serve.returncode}; see {logs / 'explorer.log'}", flush=True)
     finally:
         _stop(serve)
         _stop(inspector)
@@ -161,7 +227,7 @@ def run_one(name: str, recording: Path, out: Path, overrides: list[str], poll_s:
     for node in NODES:
         path = state / "stats" / f"{node}.json"
         final[node] = json.loads(path.read_text()) if path.exists() else None
-    return {"name": name, "overrides": overrides, "seconds": round(t_done, 1), "polls": polls, "final": final}
+    return {"name": name, "overrides": overrides, "seconds": round(t_done, 1), "serve_rc": serve.returncode, "polls": polls, "final": final}
 
 
 def _windows(replay_polls: list[dict], warmup_s: float, window_s: float) -> tuple[list[dict], list[dict], float, float]:
@@ -200,15 +266,21 @@ def summarise(run: dict[str, Any], bag_scans: int, duration_s: float, warmup_s: 
         memory[proc] = {"first_max_mib": a, "last_max_mib": b, "ratio": round(b / a, 3) if a and a == a else float("nan")}
     flat = all(m["ratio"] <= flat_ratio for m in memory.values()) if memory else False
     loads = [r["load1"] for r in run["polls"]]
+    # CPU per frame sent: what each process needs of a core at the sensor rate, whatever the load.
+    cpu_end = {}
+    for r in run["polls"]:
+        for proc, seconds in (r.get("cpu_s") or {}).items():
+            cpu_end[proc] = max(cpu_end.get(proc, 0.0), seconds)
+    cpu_ms_per_frame = {proc: round(1e3 * seconds / sent, 1) for proc, seconds in cpu_end.items()} if sent else {}
     return {
-        "segmenter": run["name"], "wall_s": run["seconds"], "scans_in_bag": bag_scans, "frames_sent": sent, "segmented": segmented,
+        "segmenter": run["name"], "wall_s": run["seconds"], "serve_rc": run.get("serve_rc"), "scans_in_bag": bag_scans, "frames_sent": sent, "segmented": segmented,
         "geometry_only": perceive.get("geometry_only", 0), "scans_mapped": mapper.get("frames", 0), "every_scan_mapped": mapper.get("frames", -1) == sent,
         "not_segmented": perceive.get("not_segmented", {}), "dropped": perceive.get("dropped", {}), "errors": perceive.get("errors", {}),
         "keyframes_per_s": round(keyframes_per_s, 3), "keyframe_period_s": round(period_s, 3), "segment_s": perceive.get("segment_s", {}),
         "latency_to_map": latency, "latency_to_put": perceive.get("latency_to_put", {}), "worst_polled_p95_s": worst_p95,
         "bar_s": round(bar_s, 3), "latency_pass": bool(worst_p95 <= bar_s), "memory": memory, "memory_flat": flat,
         "memory_windows": {"warmup_s": round(warmup_used, 1), "window_s": round(window_used, 1), "flat_ratio": flat_ratio},
-        "map_points_end": mapper.get("map_points"), "load1_mean": round(sum(loads) / len(loads), 2) if loads else float("nan"),
+        "map_points_end": mapper.get("map_points"), "cpu_s": cpu_end, "cpu_ms_per_frame": cpu_ms_per_frame, "load1_mean": round(sum(loads) / len(loads), 2) if loads else float("nan"),
         "load1_max": max(loads, default=float("nan")),
     }
 
@@ -233,11 +305,13 @@ def table(summaries: list[dict[str, Any]]) -> str:
     for proc in procs:
         rows.append((f"RSS {proc} MiB first -> last (ratio)", lambda s, p=proc: (
             f"{s['memory'][p]['first_max_mib']:.0f} -> {s['memory'][p]['last_max_mib']:.0f} ({s['memory'][p]['ratio']:.2f})" if p in s["memory"] else "-")))
+    for proc in ("perceive", "map", "handover", "inspector"):
+        rows.append((f"CPU ms per frame sent: {proc}", lambda s, p=proc: s["cpu_ms_per_frame"].get(p, "-")))
     rows += [
         ("memory flat", lambda s: "PASS" if s["memory_flat"] else "FAIL"),
         ("map points at the end", lambda s: s["map_points_end"]),
         ("load average 1 min mean / max", lambda s: f"{f(s['load1_mean'], 1)} / {f(s['load1_max'], 1)}"),
-        ("wall s (start to stop)", lambda s: f(s["wall_s"], 0)),
+        ("wall s (start to stop), serve exit code", lambda s: f"{f(s['wall_s'], 0)}, {s['serve_rc']}"),
     ]
     cells = [[label] + [str(fn(s)) for s in summaries] for label, fn in rows]
     head = [""] + [s["segmenter"] for s in summaries]
@@ -280,6 +354,7 @@ def main() -> None:
     ap.add_argument("--recording", type=Path, help="simulator output or rosbag2 folder")
     ap.add_argument("--duration", type=float, help="simulate a recording of this many seconds instead (procedural world)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--loop-to", type=float, help="replay the recording looped (re-stamped) up to this many seconds (loop_recording)")
     ap.add_argument("--segmenters", default="oracle,fp32,int8")
     ap.add_argument("--fp32-model", type=Path, help="bundle of explorer model export --random-init")
     ap.add_argument("--int8-model", type=Path, help="bundle of explorer model export --random-init --int8")
@@ -287,6 +362,7 @@ def main() -> None:
     ap.add_argument("--poll-s", type=float, default=5.0)
     ap.add_argument("--warmup-s", type=float, default=30.0)
     ap.add_argument("--window-s", type=float, default=60.0)
+    ap.add_argument("--timeout-s", type=float, help="serve --timeout per segmenter (default 3 x the recording + 600 s)")
     ap.add_argument("--flat-ratio", type=float, default=1.2)
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="extra section.field=value for serve (repeatable)")
     args = ap.parse_args()
@@ -299,6 +375,8 @@ def main() -> None:
 
         args.recording, _ = ensure_recording(default_sim_config(args.seed, args.duration), REPO / "runs" / "cache")
     recording = args.recording.resolve()
+    if args.loop_to:
+        recording = loop_recording(recording, args.out / f"recording-{recording.name}-loop{args.loop_to:g}s", args.loop_to).resolve()
     from explorer.run import resolve_input
 
     bag, _ = resolve_input(recording)
@@ -315,7 +393,7 @@ def main() -> None:
     for name in [s.strip() for s in args.segmenters.split(",") if s.strip()]:
         overrides = segmenter_overrides(name, models) + args.overrides
         print(f"{name}: serve --rate 1 {' '.join('--set ' + o for o in overrides)}", flush=True)
-        run = run_one(name, recording, args.out / name, overrides, args.poll_s, timeout_s=duration_s * 3 + 600)
+        run = run_one(name, recording, args.out / name, overrides, args.poll_s, timeout_s=args.timeout_s or duration_s * 3 + 600)
         runs.append(run)
         summaries.append(summarise(run, bag_scans, duration_s, args.warmup_s, args.window_s, args.flat_ratio))
         (args.out / "live.json").write_text(json.dumps({"recording": str(recording), "scans_in_bag": bag_scans, "duration_s": duration_s, "host": host,
