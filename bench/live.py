@@ -271,7 +271,9 @@ def summarise(run: dict[str, Any], bag_scans: int, duration_s: float, warmup_s: 
     for r in run["polls"]:
         for proc, seconds in (r.get("cpu_s") or {}).items():
             cpu_end[proc] = max(cpu_end.get(proc, 0.0), seconds)
-    cpu_ms_per_frame = {proc: round(1e3 * seconds / sent, 1) for proc, seconds in cpu_end.items()} if sent else {}
+    # perceive handles every frame sent; map and handover only the scans that reached the map.
+    frames_of = lambda proc: mapper.get("frames", 0) if proc in ("map", "handover") else sent  # noqa: E731
+    cpu_ms_per_frame = {proc: round(1e3 * seconds / frames_of(proc), 1) for proc, seconds in cpu_end.items() if frames_of(proc)}
     return {
         "segmenter": run["name"], "wall_s": run["seconds"], "serve_rc": run.get("serve_rc"), "scans_in_bag": bag_scans, "frames_sent": sent, "segmented": segmented,
         "geometry_only": perceive.get("geometry_only", 0), "scans_mapped": mapper.get("frames", 0), "every_scan_mapped": mapper.get("frames", -1) == sent,
@@ -306,7 +308,7 @@ def table(summaries: list[dict[str, Any]]) -> str:
         rows.append((f"RSS {proc} MiB first -> last (ratio)", lambda s, p=proc: (
             f"{s['memory'][p]['first_max_mib']:.0f} -> {s['memory'][p]['last_max_mib']:.0f} ({s['memory'][p]['ratio']:.2f})" if p in s["memory"] else "-")))
     for proc in ("perceive", "map", "handover", "inspector"):
-        rows.append((f"CPU ms per frame sent: {proc}", lambda s, p=proc: s["cpu_ms_per_frame"].get(p, "-")))
+        rows.append((f"CPU ms per frame: {proc}" + (" (per scan mapped)" if proc in ("map", "handover") else " (per frame sent)"), lambda s, p=proc: s["cpu_ms_per_frame"].get(p, "-")))
     rows += [
         ("memory flat", lambda s: "PASS" if s["memory_flat"] else "FAIL"),
         ("map points at the end", lambda s: s["map_points_end"]),
@@ -352,6 +354,7 @@ def plot(runs: list[dict[str, Any]], summaries: list[dict[str, Any]], path: Path
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--recording", type=Path, help="simulator output or rosbag2 folder")
+    ap.add_argument("--from-json", type=Path, help="no run: summarise, print and plot the runs of a live.json written before")
     ap.add_argument("--duration", type=float, help="simulate a recording of this many seconds instead (procedural world)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--loop-to", type=float, help="replay the recording looped (re-stamped) up to this many seconds (loop_recording)")
@@ -368,6 +371,11 @@ def main() -> None:
     args = ap.parse_args()
 
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.from_json:
+        saved = json.loads(args.from_json.read_text())
+        summaries = [summarise(run, saved["scans_in_bag"], saved["duration_s"], args.warmup_s, args.window_s, args.flat_ratio) for run in saved["runs"]]
+        report(saved["runs"], summaries, saved["host"], saved["recording"], saved["duration_s"], args.out)
+        return
     if args.recording is None:
         if args.duration is None:
             raise SystemExit("give --recording DIR or --duration SECONDS")
@@ -398,14 +406,18 @@ def main() -> None:
         summaries.append(summarise(run, bag_scans, duration_s, args.warmup_s, args.window_s, args.flat_ratio))
         (args.out / "live.json").write_text(json.dumps({"recording": str(recording), "scans_in_bag": bag_scans, "duration_s": duration_s, "host": host,
                                                         "summaries": summaries, "runs": runs}, indent=1))
+    report(runs, summaries, host, str(recording), duration_s, args.out)
+
+
+def report(runs: list[dict], summaries: list[dict], host: dict, recording: str, duration_s: float, out: Path) -> None:
     text = table(summaries)
-    print(f"\nrecording {recording.name}: {duration_s:.0f} s at rate 1; {host['cores']} cores, load at start {host['load_at_start'][0]:.1f}\n{text}")
+    print(f"\nrecording {Path(recording).name}: {duration_s:.0f} s at rate 1; {host['cores']} cores ({host['cpu']}), load at start {host['load_at_start'][0]:.1f}\n{text}")
     mw = summaries[0]["memory_windows"] if summaries else {}
     print(f"memory flat: per process, max RSS of the last {mw.get('window_s')} s of the replay <= {mw.get('flat_ratio')}x the max of the "
           f"{mw.get('window_s')} s after a {mw.get('warmup_s')} s warm-up")
-    (args.out / "table.txt").write_text(text + "\n")
-    plot(runs, summaries, args.out / "live.png")
-    print(f"wrote {args.out / 'live.json'}, {args.out / 'live.png'}, {args.out / 'table.txt'}")
+    (out / "table.txt").write_text(text + "\n")
+    plot(runs, summaries, out / "live.png")
+    print(f"wrote {out / 'live.json'}, {out / 'live.png'}, {out / 'table.txt'}")
 
 
 if __name__ == "__main__":
