@@ -196,8 +196,11 @@ class MapNode:
         arrived = self._arrived_ns.pop(cloud.stamp_ns, None)
         if arrived is not None:
             self.latency.add((time.time_ns() - arrived) * 1e-9)
-        for stamp in [t for t in self._arrived_ns if t <= cloud.stamp_ns]:  # refused or repeated scans
-            del self._arrived_ns[stamp]
+        # on_cloud adds to _arrived_ns from Zenoh's thread: iterate a snapshot (list() of a dict
+        # is one C call under the GIL; a Python-level loop over the dict itself raised "dictionary
+        # changed size during iteration" and killed the node under a backlog, bench/live.py)
+        for stamp in [t for t in list(self._arrived_ns) if t <= cloud.stamp_ns]:  # refused or repeated scans
+            self._arrived_ns.pop(stamp, None)
         self.mapping.segmenter = self.mapping.segmenter or cloud.segmenter
         self.last_stamp = scan.stamp_ns
         return True
