@@ -35,7 +35,7 @@ def _scan(stamp_ns: int, x: float):
 
 
 def _encode(message, seq: int = 0, **envelope) -> bytes:
-    blob = codec.encode(message, mission_id=MISSION, sender="intruder", seq=seq, stamp_ns=time.time_ns())
+    blob = codec.encode(message, mission_id=MISSION, sender=ROBOT, seq=seq, stamp_ns=time.time_ns())  # the garbage claims no other identity: that is tests/test_security.py
     if not envelope:
         return blob
     tree = codec.unpack_tree(blob)
@@ -113,7 +113,7 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
     for scan in good:
         expected.integrate(scan)
     restored = Mapping(CONFIG, CONFIG.nodes.map_voxel_m)
-    meta = load_checkpoint(mission.state / "map" / "checkpoint.npz", restored, config_digest(CONFIG))
+    meta = load_checkpoint(mission.state / "map" / "checkpoint", restored, config_digest(CONFIG))
     assert meta["last_seq"] == 4 and restored.frames_done == 2
     np.testing.assert_array_equal(restored.world_map.points(), expected.world_map.points())
     assert len(restored.deposit_map) == len(expected.deposit_map)

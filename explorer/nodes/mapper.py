@@ -2,7 +2,8 @@
 
 Subscribes to `.../cloud` and `.../odom`, pairs them by stamp, integrates each scan once (a
 scan no newer than the last one integrated is a repeat, counted and skipped), checkpoints the
-whole persistent map every `track.checkpoint_every_frames` scans to `nodes.state_dir/map/` and
+persistent map every `track.checkpoint_every_frames` scans to `nodes.state_dir/map/checkpoint/`
+(incrementally: the tiles and deposit boxes changed since the last save, `explorer.map_checkpoint`) and
 restores it on start. Clouds and odometry come through advanced subscribers with history and
 heartbeat recovery: perceive caches its last `nodes.scan_cache_frames` scans, so a restarted map
 node gets back the scans after its checkpoint and those put while it was down (the cache is the
@@ -31,7 +32,7 @@ from explorer.keyframes import LatencyWindow
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
 from explorer.nodes.common import node_session
 from explorer.pipeline import Mapping, PerceivedScan, PipelineError, to_schema
-from explorer.run import config_digest, load_checkpoint, save_checkpoint
+from explorer.run import CHECKPOINT_DIR, config_digest, load_checkpoint, save_checkpoint
 from explorer.track.checkpoint import write_atomic
 from explorer.transport import NodeStats, decode_counted
 from schema import codec
@@ -59,7 +60,9 @@ class MapNode:
         self.mapping = Mapping(config, config.nodes.map_voxel_m)
         self.state_dir = config.nodes.state_dir / "map"
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        self.checkpoint = self.state_dir / "checkpoint.npz"
+        self.checkpoint = self.state_dir / CHECKPOINT_DIR
+        self.checkpoint_bytes = 0  # written by this process's saves (incremental: changed tiles and boxes)
+        self.checkpoint_saves = 0
         self.digest = config_digest(config)
         self.last_stamp = -1
         # Graph versions keep counting across restarts, so the handover node's view stays monotonic.
@@ -83,6 +86,7 @@ class MapNode:
         self.scans_lost = 0
         # Sensor-to-map latency: a scan's arrival at perceive to its integration here, seconds.
         self.latency = LatencyWindow()
+        self.scan_seconds = LatencyWindow()  # Track + geometry map per integrated scan (bench/scale.py)
         self._arrived_ns: dict[int, int] = {}  # scan stamp -> arrival at perceive, until integrated
         self.seen_seq = -1  # newest cloud seq received, integrated or not (perceive lingers on it)
         self.inbox: queue.Queue = queue.Queue()
@@ -94,14 +98,14 @@ class MapNode:
         self._asked_at = -1e9
 
     def on_cloud(self, sample) -> None:
-        decoded = decode_counted(sample.payload.to_bytes(), AugmentedCloud, self.stats)
+        decoded = decode_counted(sample.payload.to_bytes(), AugmentedCloud, self.stats, key=str(sample.key_expr))
         if decoded is not None:
             # perceive stamps a scan's envelope with the frame's arrival there (wall clock)
             self._arrived_ns[decoded.message.stamp_ns] = decoded.envelope.stamp_ns
             self.inbox.put((decoded.envelope.seq, decoded.message))
 
     def on_odom(self, sample) -> None:
-        decoded = decode_counted(sample.payload.to_bytes(), Odometry, self.stats)
+        decoded = decode_counted(sample.payload.to_bytes(), Odometry, self.stats, key=str(sample.key_expr))
         if decoded is not None:
             self.inbox.put((decoded.envelope.seq, decoded.message))
 
@@ -187,7 +191,9 @@ class MapNode:
             if cloud.segmenter and self.mapping.segmenter and cloud.segmenter != self.mapping.segmenter:
                 raise PipelineError(f"scan at {cloud.stamp_ns}: labelled by {cloud.segmenter!r}, the map by {self.mapping.segmenter!r}; one map, one segmenter")
             scan = scan_from_messages(cloud, odom, self.mapping.frames_done)
+            t0 = time.perf_counter()
             self.mapping.integrate(scan)
+            self.scan_seconds.add(time.perf_counter() - t0)
         except (PipelineError, ValueError) as exc:  # checked before any change: the map is intact
             self.stats.count_error(type(exc).__name__)
             log.warning("scan seq %d at %d skipped: %s", seq, cloud.stamp_ns, exc)
@@ -206,8 +212,10 @@ class MapNode:
         return True
 
     def save(self) -> None:
-        save_checkpoint(self.checkpoint, self.mapping, self.digest,
-                        {"last_stamp_ns": self.last_stamp, "last_seq": self.last_seq, "graph_version": self.graph_version})
+        written = save_checkpoint(self.checkpoint, self.mapping, self.digest,
+                                  {"last_stamp_ns": self.last_stamp, "last_seq": self.last_seq, "graph_version": self.graph_version})
+        self.checkpoint_bytes += written.bytes_written
+        self.checkpoint_saves += 1
 
     def publish(self, map_pub, graph_pub) -> None:
         try:
@@ -238,8 +246,10 @@ class MapNode:
         every = self.config.track.checkpoint_every_frames
         extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version,  # noqa: E731
                          "published_at_frame": self.published_at_frame, "last_seq": self.last_seq, "last_stamp_ns": self.last_stamp,
-                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map.keys),
-                         "latency": self.latency.as_dict()}
+                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map), "map_tiles": self.mapping.world_map.n_tiles,
+                         "checkpoint_saves": self.checkpoint_saves, "checkpoint_bytes": self.checkpoint_bytes,
+                         "stage_ms": {stage: times.summary() for stage, times in list(self.mapping.stage_seconds.items())},
+                         "latency": self.latency.as_dict(), "scan_seconds": self.scan_seconds.as_dict()}
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
             # BLOCK: a multi-megabyte map put with the default DROP is lost when the link's queue
