@@ -245,7 +245,9 @@ def _windows(replay_polls: list[dict], warmup_s: float, window_s: float) -> tupl
 
 
 def summarise(run: dict[str, Any], bag_scans: int, duration_s: float, warmup_s: float, window_s: float, flat_ratio: float) -> dict[str, Any]:
-    perceive, mapper = run["final"]["perceive"] or {}, run["final"]["map"] or {}
+    # A node stopped by serve's --timeout may leave no `<state>/stats/<node>.json`: its last poll then.
+    last_poll = lambda node: next((r[node] for r in reversed(run["polls"]) if r.get(node)), None) or {}  # noqa: E731
+    perceive, mapper = run["final"]["perceive"] or last_poll("perceive"), run["final"]["map"] or last_poll("map")
     sent = perceive.get("segmented", 0) + perceive.get("geometry_only", 0)
     segmented = perceive.get("segmented", 0)
     keyframes_per_s = segmented / duration_s if duration_s > 0 else float("nan")
