@@ -251,6 +251,8 @@ class PerceiveConfig(StageConfig):
     keyframe_max_interval_s: float = Field(1.0, ge=0.0, description="... or this much sensor time passed")
     input_buffer_frames: int = Field(20, ge=1, description="paired frames that may wait for perceive (oldest dropped and counted beyond): "
                                      "bounds memory (~2 MB a frame) and latency whatever the segmenter's speed")
+    max_waiting_frames: int = Field(100, ge=1, description="geometry-only scans that may wait, in order, behind a keyframe being segmented "
+                                    "(~1 MB each); beyond, the input waits in its buffer (10 s at 10 Hz: longer than one CLIPSeg pass on a CPU)")
 
 
 class NodesConfig(StageConfig):
@@ -266,6 +268,8 @@ class NodesConfig(StageConfig):
         60, ge=0, description="perceive keeps its last scans (cloud + odom) for a restarted map node to recover; "
         "cover track.checkpoint_every_frames plus the scans of a restart (~2 MB per 65k-point scan; 0 = none)",
     )
+    map_inbox_scans: int = Field(100, ge=1, description="clouds that may wait in the map node's inbox (~1 MB each); beyond, a cloud is dropped "
+                                 "and counted (inbox_full), and the gap it leaves is asked of perceive's scan archive like any other")
     gap_wait_s: float = Field(5.0, ge=0.0, description="the map node holds scans after a gap in perceive's frame numbers this long for the missing ones to be recovered")
     replay_linger_s: float = Field(120.0, ge=0.0, description="after a replay, perceive keeps its cache up until the map node saw the last scan, at most this long")
     ros_keys: dict[str, str] = Field(

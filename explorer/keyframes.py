@@ -2,11 +2,11 @@
 
 The segmenter (CLIPSeg: 0.4-1.6 s per frame on a 2-core CPU) is slower than the camera
 (10 Hz), so online not every frame can be segmented. Perceive keeps the newest frames in a
-short bounded buffer and, when the segmenter is free, segments a frame only if it is a
+short bounded buffer and hands a frame to the segmenter (its own thread) only if it is a
 *keyframe* — the robot moved `keyframe_distance_m`, turned `keyframe_rotation_deg` or
-`keyframe_max_interval_s` passed since the last keyframe — and it is the freshest frame
-waiting; older frames waiting behind a segmentation go on as geometry only (the map node still
-gets every scan for the point-cloud map). Pure logic on poses and stamps, no I/O.
+`keyframe_max_interval_s` passed since the last keyframe — and the segmenter is free; every
+other frame goes on as geometry only while a segmentation runs (the map node still gets every
+scan for the point-cloud map). Pure logic on poses and stamps, no I/O.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 NOT_KEYFRAME = "not_keyframe"  # too close in distance, angle and time to the last keyframe
-STALE = "stale"  # a newer frame was already waiting: the segmenter takes the freshest
+SEGMENTER_BUSY = "segmenter_busy"  # a keyframe came while the segmenter was still on an earlier one
 OVERFLOW = "overflow"  # the input buffer was full: the frame was dropped entirely
 
 

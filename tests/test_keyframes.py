@@ -1,6 +1,6 @@
 """The live policy of perceive (explorer/keyframes.py, nodes/perceive.py): keyframes by motion
-and time, a bounded input buffer, the freshest frame segmented, every other frame still sent
-as geometry; counted, never timed."""
+and time, a bounded input buffer, keyframes segmented on their own thread while every other
+frame still goes out as geometry, in order; counted, never timed."""
 
 from __future__ import annotations
 
@@ -12,8 +12,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from explorer.config import MissionConfig
-from explorer.keyframes import NOT_KEYFRAME, OVERFLOW, STALE, KeyframePolicy, LatencyWindow
-from explorer.nodes.perceive import FrameBuffer, _online_frames
+from explorer.keyframes import NOT_KEYFRAME, OVERFLOW, SEGMENTER_BUSY, KeyframePolicy, LatencyWindow
+from explorer.nodes.perceive import FrameBuffer, _online_scans
+from explorer.pipeline import PipelineError
 from explorer.transport import NodeStats
 
 
@@ -39,53 +40,122 @@ def test_keyframes_by_distance_rotation_and_time():
 def test_frame_buffer_drops_the_oldest_and_counts_it():
     stats = NodeStats("perceive")
     buffer = FrameBuffer(3, stats)
+    stop = threading.Event()
+    assert buffer.get(stop, wait_s=0.01) is FrameBuffer.EMPTY  # nothing yet, the input goes on
     for i in range(5):
         buffer.put((i, f"frame{i}"))
     buffer.close()
-    stop = threading.Event()
     got = []
     while (item := buffer.get(stop)) is not None:
         got.append(item)
-    assert [frame for (_, frame), _ in got] == ["frame2", "frame3", "frame4"]
-    assert [behind for _, behind in got] == [True, True, False]
+    assert [frame for _, frame in got] == ["frame2", "frame3", "frame4"]
     assert stats.errors == {f"frames_{OVERFLOW}": 2}
 
 
-def test_a_slow_segmenter_segments_the_freshest_frame_and_sends_every_other_as_geometry():
-    """50 frames 1 m apart arrive at once while the segmenter is busy on the first: the buffer
-    keeps the newest 10 (39 dropped, counted), 9 of them go on unsegmented as stale, the
-    freshest is segmented next. Nothing queues beyond the buffer."""
+class FakePerception:
+    """perceive() (a keyframe's See + Locate) waits until `release` is set when `hold` is; the
+    geometry-only path is immediate. Scans are (stamp step, segmented) pairs."""
+
+    def __init__(self, hold: bool = False):
+        self.release = threading.Event()
+        self.hold = hold
+        self.started = threading.Event()
+        self.threads: set[str] = set()
+
+    def perceive(self, frame, index):
+        self.threads.add(threading.current_thread().name)
+        self.started.set()
+        if self.hold:
+            assert self.release.wait(10)
+        if frame.cloud.stamp_ns < 0:
+            raise PipelineError("refused by See")
+        return (frame.cloud.stamp_ns // 100_000_000, True)
+
+    def geometry_only(self, frame, index):
+        return (frame.cloud.stamp_ns // 100_000_000, False)
+
+
+def frames_at(xs, stamps=None):
+    stamps = range(len(xs)) if stamps is None else stamps
+    return [SimpleNamespace(cloud=SimpleNamespace(stamp_ns=k * 100_000_000), T_world_lidar=pose(x=float(x))) for k, x in zip(stamps, xs, strict=True)]
+
+
+def new_counts():
+    return {"segmented": 0, "geometry_only": 0, NOT_KEYFRAME: 0, SEGMENTER_BUSY: 0}
+
+
+def test_geometry_keeps_flowing_while_a_keyframe_is_segmented():
+    """40 frames 1 m apart arrive while the segmenter is on the first: with a 10-frame input
+    buffer none is dropped (their geometry-only scans are made at once and wait, in order,
+    behind the keyframe), then ten more once it is free: all 50 leave in input order, and the
+    next keyframe segmented is the first frame after the segmenter was free again."""
     config = MissionConfig()
     config.perceive.input_buffer_frames = 10
-    frames = [SimpleNamespace(cloud=SimpleNamespace(stamp_ns=k * 100_000_000), T_world_lidar=pose(x=float(k))) for k in range(50)]
-    stats, counts, stop = NodeStats("perceive"), {"segmented": 0, "geometry_only": 0, NOT_KEYFRAME: 0, STALE: 0}, threading.Event()
-    first_taken = threading.Event()
+    frames = frames_at([*range(41), *(40 + 0.01 * k for k in range(1, 10))])  # the last nine: no keyframe
+    stats, counts, stop = NodeStats("perceive"), new_counts(), threading.Event()
+    perception = FakePerception(hold=True)
+    all_in = threading.Event()
 
-    def camera():  # the first frame, then the other 49 at once while it is being segmented
+    def camera():
         yield frames[0]
-        first_taken.wait(10)
-        yield from frames[1:]
+        assert perception.started.wait(10)
+        for frame in frames[1:40]:
+            yield frame
+            threading.Event().wait(0.002)  # a camera, not a burst: the node takes them as they come
+        all_in.set()
+        perception.release.wait(10)
+        threading.Event().wait(0.2)  # the segmenter is free before the last ten come
+        yield from frames[40:]
 
-    out = []
-    for _, frame, segment in _online_frames(camera(), config, stats, stop, counts):
-        out.append((frame.cloud.stamp_ns // 100_000_000, segment))
-        if len(out) == 1:  # the segmenter is busy on the first frame until all input has arrived
-            first_taken.set()
-            buffer = counts["buffer"]
-            while not buffer.closed:
-                threading.Event().wait(0.01)
-    assert out[0] == (0, True)
-    assert [k for k, _ in out[1:]] == list(range(40, 50))  # in order, the oldest dropped
-    assert [seg for _, seg in out[1:]] == [False] * 9 + [True]
-    assert counts[STALE] == 9 and counts[NOT_KEYFRAME] == 0
-    assert stats.errors[f"frames_{OVERFLOW}"] == 39
+    def release_when_all_in():
+        all_in.wait(10)
+        while len(counts["waiting"]) < 40:  # every frame so far taken, none dropped
+            threading.Event().wait(0.01)
+        perception.release.set()
+
+    threading.Thread(target=release_when_all_in, daemon=True).start()
+    out = [scan for _, scan, _ in _online_scans(iter(camera()), perception, config, stats, stop, counts, LatencyWindow())]
+    assert [k for k, _ in out] == list(range(50))  # every frame, in order
+    assert [k for k, seg in out if seg] == [0, 40]
+    assert counts[SEGMENTER_BUSY] == 39 and counts[NOT_KEYFRAME] == 9
+    assert stats.errors.get(f"frames_{OVERFLOW}", 0) == 0
+    assert perception.threads == {"perceive-segment_0"}  # See never ran on the sending thread
+
+
+def test_waiting_scans_are_bounded_and_the_input_waits_beyond():
+    """With at most 5 frames waiting (the held keyframe and 4 scans behind it) and a 10-frame
+    buffer, 30 frames at once: 5 wait, 10 stay buffered, the other 15 are dropped at the input
+    and counted; the first buffered one is the next keyframe."""
+    config = MissionConfig()
+    config.perceive.input_buffer_frames = 10
+    config.perceive.max_waiting_frames = 5
+    frames = frames_at([*range(21), *(20 + 0.01 * k for k in range(1, 10))])  # the last nine: no keyframe
+    stats, counts, stop = NodeStats("perceive"), new_counts(), threading.Event()
+    perception = FakePerception(hold=True)
+
+    def camera():
+        yield frames[0]
+        assert perception.started.wait(10)
+        while len(counts["waiting"]) < 1:
+            threading.Event().wait(0.01)
+        for frame in frames[1:]:
+            yield frame
+            if frame is frames[4]:
+                while len(counts["waiting"]) < 5:
+                    threading.Event().wait(0.01)
+        perception.release.set()
+
+    out = [scan for _, scan, _ in _online_scans(iter(camera()), perception, config, stats, stop, counts, LatencyWindow())]
+    assert [k for k, _ in out] == [*range(5), *range(20, 30)]
+    assert [k for k, seg in out if seg] == [0, 20]
+    assert stats.errors[f"frames_{OVERFLOW}"] == 15
 
 
 def test_frames_between_keyframes_are_not_segmented():
     config = MissionConfig()
     config.perceive.keyframe_distance_m = 0.5
-    frames = [SimpleNamespace(cloud=SimpleNamespace(stamp_ns=k * 100_000_000), T_world_lidar=pose(x=0.25 * k)) for k in range(31)]
-    counts = {"segmented": 0, "geometry_only": 0, NOT_KEYFRAME: 0, STALE: 0}
+    frames = frames_at([0.25 * k for k in range(31)])
+    counts = new_counts()
     consumed = threading.Semaphore(0)
 
     def camera():  # a frame only once the previous one is dealt with: perceive keeps up
@@ -95,12 +165,21 @@ def test_frames_between_keyframes_are_not_segmented():
             yield frame
 
     out = []
-    for _, _, segment in _online_frames(camera(), config, NodeStats("perceive"), threading.Event(), counts):
-        out.append(segment)
+    for _, _, segmented in _online_scans(camera(), FakePerception(), config, NodeStats("perceive"), threading.Event(), counts, LatencyWindow()):
+        out.append(segmented)
         consumed.release()
     # 0.25 m a frame, a keyframe every 0.5 m (0.1 s apart: the 1 s interval never decides)
     assert out == [k % 2 == 0 for k in range(31)]
-    assert counts[NOT_KEYFRAME] == 15 and counts[STALE] == 0
+    assert counts[NOT_KEYFRAME] == 15 and counts[SEGMENTER_BUSY] == 0
+
+
+def test_a_keyframe_see_refuses_still_reaches_the_map_as_geometry():
+    config = MissionConfig()
+    stats = NodeStats("perceive")
+    frames = frames_at([0.0, 1.0, 2.0], stamps=[-1, 1, 2])  # the first is refused by See
+    out = [scan for _, scan, _ in _online_scans(iter(frames), FakePerception(), config, stats, threading.Event(), new_counts(), LatencyWindow())]
+    assert [k for k, _ in out] == [-1, 1, 2] and out[0] == (-1, False)
+    assert stats.errors["PipelineError"] == 1
 
 
 @pytest.mark.parametrize("values", [[0.1] * 10, list(np.linspace(0, 1, 101))])

@@ -94,6 +94,9 @@ class MapNode:
         self._arrived_ns: dict[int, int] = {}  # scan stamp -> arrival at perceive, until integrated
         self.seen_seq = -1  # newest cloud seq received, integrated or not (perceive lingers on it)
         self.inbox: queue.Queue = queue.Queue()
+        # Clouds in the inbox, bounded: a map node that falls behind must not queue scans (and
+        # memory, and latency) without end; odometry (~330 B) is not counted.
+        self.inbox_room = threading.Semaphore(config.nodes.map_inbox_scans)
         # stamp -> (arrival, seq, message, arrival on the idle clock)
         self._clouds: dict[int, tuple[float, int, AugmentedCloud, float]] = {}
         self._odoms: dict[int, tuple[float, int, Odometry, float]] = {}
@@ -116,11 +119,16 @@ class MapNode:
         self._map_lock = threading.Lock()
 
     def on_cloud(self, sample) -> None:
+        if not self.inbox_room.acquire(blocking=False):
+            self.stats.count_error("inbox_full")  # a gap now, asked of perceive's archive later
+            return
         decoded = decode_counted(sample.payload.to_bytes(), AugmentedCloud, self.stats, key=str(sample.key_expr))
-        if decoded is not None:
-            # perceive stamps a scan's envelope with the frame's arrival there (wall clock)
-            self._arrived_ns[decoded.message.stamp_ns] = decoded.envelope.stamp_ns
-            self.inbox.put((decoded.envelope.seq, decoded.message))
+        if decoded is None:
+            self.inbox_room.release()
+            return
+        # perceive stamps a scan's envelope with the frame's arrival there (wall clock)
+        self._arrived_ns[decoded.message.stamp_ns] = decoded.envelope.stamp_ns
+        self.inbox.put((decoded.envelope.seq, decoded.message))
 
     def on_odom(self, sample) -> None:
         decoded = decode_counted(sample.payload.to_bytes(), Odometry, self.stats, key=str(sample.key_expr))
@@ -306,7 +314,7 @@ class MapNode:
         cfg = self.config.nodes
         every = self.config.track.checkpoint_every_frames
         extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version,  # noqa: E731
-                         "published_at_frame": self.published_at_frame, "last_seq": self.last_seq, "last_stamp_ns": self.last_stamp,
+                         "published_at_frame": self.published_at_frame, "inbox": self.inbox.qsize(), "last_seq": self.last_seq, "last_stamp_ns": self.last_stamp,
                          "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map), "map_tiles": self.mapping.world_map.n_tiles,
                          "checkpoint_saves": self.checkpoint_saves, "checkpoint_bytes": self.checkpoint_bytes,
                          "stage_ms": {stage: times.summary() for stage, times in list(self.mapping.stage_seconds.items())},
@@ -351,6 +359,8 @@ class MapNode:
                     if self.mapping.frames_done > max(self.published_at_frame, 0) and time.monotonic() - last_scan > cfg.idle_flush_s:
                         self.publish(map_pub, graph_pub)
                     continue
+                if isinstance(message[1], AugmentedCloud):
+                    self.inbox_room.release()
                 self.offer(message, after=after_scan)
             self.save()
             for declaration in (*subs, tiles_queryable, graph_pub, map_pub):

@@ -14,13 +14,17 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from explorer.config import MissionConfig
-from explorer.keyframes import NOT_KEYFRAME, OVERFLOW, STALE, KeyframePolicy, LatencyWindow
+from explorer.keyframes import NOT_KEYFRAME, OVERFLOW, SEGMENTER_BUSY, KeyframePolicy, LatencyWindow
 from explorer.nodes.common import node_session, wait_for_node
 from explorer.pipeline import PerceivedScan, Perception, PipelineError
 from explorer.transport import NodeStats, read_stats
@@ -183,6 +187,8 @@ class FrameBuffer:
     frame); the node takes the oldest. When full the oldest is dropped and counted, so memory
     is bounded whatever the segmenter's speed."""
 
+    EMPTY = ()  # get(): nothing arrived within the wait (the input goes on)
+
     def __init__(self, size: int, stats: NodeStats):
         self._frames: deque = deque()
         self._size = max(1, size)
@@ -203,15 +209,19 @@ class FrameBuffer:
             self.closed = True
             self._cond.notify_all()
 
-    def get(self, stop: threading.Event, timeout_s: float = 0.2):
-        """The oldest waiting frame and whether a newer one waits behind it; None at the end."""
+    def get(self, stop: threading.Event, wait_s: float | None = None, poll_s: float = 0.2):
+        """The oldest waiting frame; None at the end of the input (or on stop); `EMPTY` when
+        `wait_s` is given and nothing arrived within it."""
+        deadline = None if wait_s is None else time.monotonic() + wait_s
         with self._cond:
             while not self._frames:
                 if self.closed or stop.is_set():
                     return None
-                self._cond.wait(timeout_s)
-            item = self._frames.popleft()
-            return item, bool(self._frames)
+                left = poll_s if deadline is None else min(poll_s, deadline - time.monotonic())
+                if left <= 0:
+                    return self.EMPTY
+                self._cond.wait(left)
+            return self._frames.popleft()
 
     def __len__(self) -> int:
         with self._cond:
@@ -230,26 +240,114 @@ def _read_into(frames, buffer: FrameBuffer, stats: NodeStats) -> None:
         buffer.close()
 
 
-def _online_frames(frames, config: MissionConfig, stats: NodeStats, stop: threading.Event, counts: dict):
-    """(arrival ns, frame, segment?) in order under the live policy (explorer/keyframes.py):
-    a reader thread buffers the input, a frame is segmented only if it is a keyframe and the
-    freshest one waiting; the others go on as geometry only, counted by reason."""
+def _timed(window: LatencyWindow, work: Callable, *args):
+    started = time.perf_counter()
+    try:
+        return work(*args)
+    finally:
+        window.add(time.perf_counter() - started)
+
+
+def _geometry_scan(perception: Perception, frame, index: int, stats: NodeStats) -> PerceivedScan | None:
+    try:
+        return perception.geometry_only(frame, index)
+    except (PipelineError, ValueError) as exc:
+        stats.count_error(type(exc).__name__)
+        log.warning("frame %d skipped: %s", index, exc)
+        return None
+
+
+def _every_frame_scans(frames, perception: Perception, stats: NodeStats, segment_time: LatencyWindow):
+    """(arrival ns, scan, segmented) for every input frame, each segmented, in order (offline:
+    deterministic, as fast as the segmenter goes). A frame perception refuses is counted and
+    skipped; the index counts the frames perceived, as the map node's frame count does."""
+    index = 0
+    for frame in frames:
+        arrived_ns = time.time_ns()
+        try:
+            scan = _timed(segment_time, perception.perceive, frame, index)
+        except (PipelineError, ValueError) as exc:
+            stats.count_error(type(exc).__name__)
+            log.warning("frame %d skipped: %s", index, exc)
+            continue
+        yield arrived_ns, scan, True
+        index += 1
+
+
+@dataclass
+class _Waiting:
+    """A frame on its way out, in input order: its geometry-only scan, or the segmentation of
+    a keyframe still running on the segmenter's thread."""
+
+    arrived_ns: int
+    index: int
+    scan: PerceivedScan | None = None
+    keyframe: Future | None = None
+    frame: Any = None  # a keyframe's input, for its geometry if segmentation refuses it
+
+    def ready(self) -> bool:
+        return self.keyframe is None or self.keyframe.done()
+
+
+def _online_scans(frames, perception: Perception, config: MissionConfig, stats: NodeStats, stop: threading.Event,
+                  counts: dict, segment_time: LatencyWindow):
+    """(arrival ns, scan, segmented) in input order under the live policy (explorer/keyframes.py).
+
+    Three threads: the reader buffers the input (bounded, oldest dropped and counted); the
+    segmenter runs See + Locate on one keyframe at a time; this one takes every buffered frame
+    at once, hands it to the segmenter if it is a keyframe and the segmenter is free, else
+    makes its geometry-only scan (no semantics, cheap) so the map still gets every scan. Scans
+    leave in input order (the map node integrates in stamp order), so a geometry-only scan
+    waits at most one segmentation behind the keyframe ahead of it; at most
+    `perceive.max_waiting_frames` wait, beyond which the input waits in its buffer."""
     live = config.perceive
     policy = KeyframePolicy(live.keyframe_distance_m, live.keyframe_rotation_deg, live.keyframe_max_interval_s)
     buffer = FrameBuffer(live.input_buffer_frames, stats)
     reader = threading.Thread(target=_read_into, args=(frames, buffer, stats), name="perceive-input", daemon=True)
     reader.start()
     counts["buffer"] = buffer
-    while (got := buffer.get(stop)) is not None:
-        (arrived_ns, frame), behind = got
-        stamp, pose = frame.cloud.stamp_ns, frame.T_world_lidar
-        keyframe = pose is not None and policy.qualifies(stamp, pose)
-        if keyframe and not behind:
-            policy.take(stamp, pose)
-            yield arrived_ns, frame, True
-            continue
-        counts[STALE if keyframe else NOT_KEYFRAME] += 1
-        yield arrived_ns, frame, False
+    waiting: deque[_Waiting] = deque()
+    counts["waiting"] = waiting
+    segmenting: Future | None = None
+    index, ended = 0, False
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="perceive-segment") as segmenter:
+        while not stop.is_set():
+            while waiting and waiting[0].ready():
+                done = waiting.popleft()
+                if done.keyframe is None:
+                    yield done.arrived_ns, done.scan, False
+                    continue
+                try:
+                    yield done.arrived_ns, done.keyframe.result(), True
+                except (PipelineError, ValueError) as exc:  # not segmentable: its geometry still goes
+                    stats.count_error(type(exc).__name__)
+                    log.warning("keyframe %d not segmented: %s", done.index, exc)
+                    if (scan := _geometry_scan(perception, done.frame, done.index, stats)) is not None:
+                        yield done.arrived_ns, scan, False
+            if ended or len(waiting) >= live.max_waiting_frames:
+                if not waiting:
+                    return
+                wait([waiting[0].keyframe], timeout=0.2)  # the keyframe ahead of every waiting scan
+                continue
+            got = buffer.get(stop, wait_s=0.05)
+            if got is None:
+                ended = True
+                continue
+            if got is FrameBuffer.EMPTY:
+                continue
+            arrived_ns, frame = got
+            stamp, pose = frame.cloud.stamp_ns, frame.T_world_lidar
+            keyframe = pose is not None and policy.qualifies(stamp, pose)
+            if keyframe and (segmenting is None or segmenting.done()):
+                policy.take(stamp, pose)
+                segmenting = segmenter.submit(_timed, segment_time, perception.perceive, frame, index)
+                waiting.append(_Waiting(arrived_ns, index, keyframe=segmenting, frame=frame))
+            else:
+                counts[SEGMENTER_BUSY if keyframe else NOT_KEYFRAME] += 1
+                if (scan := _geometry_scan(perception, frame, index, stats)) is None:
+                    continue
+                waiting.append(_Waiting(arrived_ns, index, scan=scan))
+            index += 1
 
 
 def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.Event, wait_s: float = 60.0, truth: Path | None = None) -> NodeStats:
@@ -272,17 +370,17 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
     robot = config.robot_id
     policy = config.perceive.policy
     online = policy == "live" or (policy == "auto" and (bag is None or config.nodes.replay_rate > 0))
-    counts: dict = {"segmented": 0, "geometry_only": 0, NOT_KEYFRAME: 0, STALE: 0}
+    counts: dict = {"segmented": 0, "geometry_only": 0, NOT_KEYFRAME: 0, SEGMENTER_BUSY: 0}
     latency = LatencyWindow()  # arrival at perceive -> scan put, seconds
     segment_time = LatencyWindow()  # one keyframe's See + Locate (perception.perceive), seconds
 
     def extra() -> dict:
-        buffer = counts.get("buffer")
+        buffer, waiting = counts.get("buffer"), counts.get("waiting")
         return {"policy": "live" if online else "every_frame", "segmented": counts["segmented"], "geometry_only": counts["geometry_only"],
-                "not_segmented": {NOT_KEYFRAME: counts[NOT_KEYFRAME], STALE: counts[STALE]},
+                "not_segmented": {NOT_KEYFRAME: counts[NOT_KEYFRAME], SEGMENTER_BUSY: counts[SEGMENTER_BUSY]},
                 "dropped": {OVERFLOW: stats.as_dict()["errors"].get(f"frames_{OVERFLOW}", 0)},
-                "buffered": len(buffer) if buffer is not None else 0, "latency_to_put": latency.as_dict(),
-                "segment_s": segment_time.as_dict()}
+                "buffered": len(buffer) if buffer is not None else 0, "waiting": len(waiting) if waiting is not None else 0,
+                "latency_to_put": latency.as_dict(), "segment_s": segment_time.as_dict()}
 
     with node_session(config, "perceive", "client", stats, extra) as (session, keys):
         if not wait_for_node(session, keys, robot, "map", wait_s, stop):
@@ -291,27 +389,18 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         cloud_pub, odom_pub = (_scan_publisher(session, key, config.nodes.scan_cache_frames, block) for key in (keys.cloud(robot), keys.odometry(robot)))
         source = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
         if online:
-            frames = _online_frames(source, config, stats, stop, counts)
+            scans = _online_scans(source, perception, config, stats, stop, counts, segment_time)
         else:
-            frames = ((time.time_ns(), frame, True) for frame in source)
+            scans = _every_frame_scans(source, perception, stats, segment_time)
         last_sent, last_stamp = -1, -1
         repeat_odom = min(config.nodes.scan_cache_frames, 60)
         archive = ScanArchive(config.nodes.scan_cache_frames)
         archive_queryable = session.declare_queryable(keys.scan_archive(robot), archive.answer) if config.nodes.scan_cache_frames > 0 else None
         index = 0  # perceive's seq: only frames sent are numbered, so a dropped one is no gap
-        for arrived_ns, frame, segment in frames:
+        for arrived_ns, scan, segmented in scans:
             if stop.is_set():
                 break
-            try:
-                started = time.perf_counter()
-                scan = perception.perceive(frame, index) if segment else perception.geometry_only(frame, index)
-                if segment:
-                    segment_time.add(time.perf_counter() - started)
-            except (PipelineError, ValueError) as exc:
-                stats.count_error(type(exc).__name__)
-                log.warning("frame %d skipped: %s", index, exc)
-                continue
-            counts["segmented" if segment else "geometry_only"] += 1
+            counts["segmented" if segmented else "geometry_only"] += 1
             cloud, odom = scan_messages(scan, perception.prompts, perception.segmenter_description)
             blobs = []
             for pub, message in ((odom_pub, odom), (cloud_pub, cloud)):
