@@ -193,7 +193,8 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
     """serve (handover, map, perceive) + inspector listen at rate 0; stats and RSS per poll."""
     import psutil
 
-    from explorer.transport import Keys, open_session, read_stats
+    from explorer.status import query_status
+    from explorer.transport import Keys, open_session
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     mission = "scale"
@@ -215,11 +216,8 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
                 time.sleep(poll_s)
                 row = {"t_s": time.monotonic() - t0}
                 for robot, node in (("explorer-1", "map"), ("explorer-1", "handover"), ("explorer-1", "perceive"), ("inspector-1", "inspector")):
-                    try:
-                        replies = list(session.get(keys.stats(robot, node), timeout=3.0))
-                        row[node] = next((read_stats(r.ok) for r in replies if r.ok is not None), None)
-                    except Exception:  # noqa: BLE001 - a node between restarts
-                        row[node] = None
+                    status = query_status(session, keys, robot, node, timeout_s=3.0)  # None: a node between restarts
+                    row[node] = status.as_wire() if status is not None else None
                 rss = {"inspector": _rss_mb(listen.pid), "serve": _rss_mb(serve.pid)}
                 for child in psutil.Process(serve.pid).children():
                     cmd = child.cmdline()

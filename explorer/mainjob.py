@@ -160,15 +160,6 @@ def _bag_scans(bag: Path) -> int:
         return max((c.msgcount for c in reader.connections if c.msgtype == "sensor_msgs/msg/PointCloud2" and "ground_truth" not in c.topic), default=0)
 
 
-def _stats(session, keys, robot: str, node: str) -> dict | None:
-    from explorer.transport import read_stats
-
-    for reply in session.get(keys.stats(robot, node), timeout=1.0):
-        if reply.ok is not None and (body := read_stats(reply.ok)) is not None:
-            return body
-    return None
-
-
 def _wait_for_router(endpoint: str, serve: subprocess.Popen, log_path: Path, timeout_s: float) -> None:
     """Until the handover node's router accepts TCP on `endpoint`: a client session that retries
     forever would otherwise hang here if serve died before its router came up."""
@@ -210,6 +201,7 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
     then stop the Inspector. Returns the link timeline and timings; raises MainJobError."""
     from tqdm import tqdm
 
+    from explorer.status import HandoverStatus, MapStatus, query_status
     from explorer.transport import Keys, open_session
 
     endpoint = config.nodes.endpoint
@@ -248,17 +240,17 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
                     raise MainJobError(f"mission not done after {timeout_s + 60:.0f} s:\n{_tail(logs / 'explorer.log')}")
                 time.sleep(1.0)
                 row: dict[str, Any] = {"t_s": round(time.monotonic() - t0, 2)}
-                for node in ("perceive", "map", "handover"):
-                    row[node] = _stats(session, keys, robot, node)
+                status = {node: query_status(session, keys, robot, node, timeout_s=1.0) for node in ("perceive", "map", "handover")}
+                row.update({node: s.as_wire() if s is not None else None for node, s in status.items()})
                 timeline.append(row)
-                mapper, handover = row["map"], row["handover"]
-                seen_perceive = seen_perceive or row["perceive"] is not None
-                if t_replayed is None and seen_perceive and row["perceive"] is None:
+                mapper, handover = status["map"], status["handover"]
+                seen_perceive = seen_perceive or status["perceive"] is not None
+                if t_replayed is None and seen_perceive and status["perceive"] is None:
                     t_replayed = row["t_s"]  # perceive exits when its replay is over
-                if mapper:
-                    bar.n = min(mapper["frames"], n_scans) if n_scans else mapper["frames"]
-                if handover:
-                    bar.set_postfix_str(f"bundle v{handover['bundle_version']}, acked {handover['acked'].get(INSPECTOR_ID, 0)}")
+                if isinstance(mapper, MapStatus):
+                    bar.n = min(mapper.frames, n_scans) if n_scans else mapper.frames
+                if isinstance(handover, HandoverStatus):
+                    bar.set_postfix_str(f"bundle v{handover.bundle_version}, acked {handover.acked.get(INSPECTOR_ID, 0)}")
                 bar.refresh()
             bar.n = timeline[-1]["map"]["frames"] if timeline and timeline[-1]["map"] else bar.n
             bar.total = max(bar.n, 1)  # pairs, not scans: a scan without an image in slop is never a frame

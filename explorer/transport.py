@@ -78,11 +78,16 @@ def handover_acl(explorers: list[str], inspectors: list[str]) -> dict[str, Any]:
 
     Rules are from the router's side: `ingress` is what a peer sends it, `egress` what it
     forwards to a peer. Key chunks starting with `@` (the advanced publisher's cache and
-    heartbeats under `.../@adv/...`) are verbatim: `**` does not cover them, so they are named."""
+    heartbeats under `.../@adv/...`) are verbatim: `**` does not cover them, so they are named.
+
+    What an Inspector may receive, ask for, put and declare comes from the channel table
+    (`explorer.channels`, each channel's `InspectorRights`)."""
     if not explorers:
         raise ValueError("access control needs at least one Explorer identity")
+    from explorer.channels import inspector_own, inspector_scopes  # the table's Inspector rights
+
     ours = ["persephone/**", "persephone/**/@adv/**"]
-    readable = ["persephone/*/handover/**", "persephone/*/handover/**/@adv/**", "persephone/*/alive/**", "persephone/*/*/stats/*"]
+    readable = inspector_scopes()
     rules: list[dict[str, Any]] = [
         {"id": "explorer", "permission": "allow", "flows": ["ingress", "egress"], "messages": _ALL_MESSAGES, "key_exprs": ours},
         # What an Inspector may receive: the handover, presence, stats answers.
@@ -95,8 +100,9 @@ def handover_acl(explorers: list[str], inspectors: list[str]) -> dict[str, Any]:
     policies: list[dict[str, Any]] = [{"id": "explorers", "rules": ["explorer"], "subjects": ["explorers"]}]
     for name in inspectors:
         Keys("m").ack(name)  # a common name must be a valid key chunk: it becomes one below
-        rules.append({"id": f"own-{name}", "permission": "allow", "flows": ["ingress"], "messages": ["put"], "key_exprs": [f"persephone/*/handover/ack/{name}"]})
-        rules.append({"id": f"presence-{name}", "permission": "allow", "flows": ["ingress"], "messages": ["liveliness_token"], "key_exprs": [f"persephone/*/alive/{name}/**"]})
+        own = inspector_own(name)
+        rules.append({"id": f"own-{name}", "permission": "allow", "flows": ["ingress"], "messages": ["put"], "key_exprs": [own["put"]]})
+        rules.append({"id": f"presence-{name}", "permission": "allow", "flows": ["ingress"], "messages": ["liveliness_token"], "key_exprs": [own["liveliness_token"]]})
         subjects.append({"id": f"inspector {name}", "cert_common_names": [name]})
         policies.append({"id": f"inspector {name}", "rules": ["inspector-receive", "inspector-ask", f"own-{name}", f"presence-{name}"], "subjects": [f"inspector {name}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}

@@ -22,10 +22,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from explorer import channels
 from explorer.config import InspectorConfig
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.tiles import decode_tile, key_from_str
 from explorer.pcd import write_pcd
+from explorer.status import InspectorStatus
 from explorer.track.checkpoint import write_atomic
 from explorer.transport import Keys, TlsFiles, open_session
 from inspector_stub.receiver import InspectorReceiver, VersionRecord
@@ -193,13 +195,16 @@ def listen(
         threading.Thread(target=_report_link, args=(session, endpoint, stop), name="link-watch", daemon=True).start()
         receiver = InspectorReceiver(session, keys, store, inspector_id, on_complete, trusted_keys=trusted_keys, explorer_id=explorer_id)
 
-        def serve_stats(query) -> None:  # like every Explorer node: counters on <id>/stats/inspector
-            query.reply(keys.stats(inspector_id, "inspector"), json.dumps(
-                {**receiver.stats.as_dict(), "robot": inspector_id, "fetched": receiver.fetched, "completed_version": receiver.completed_version,
-                 "planned_versions": planned, "assigned_areas": receiver.versions[-1].assigned_areas if receiver.versions else None,
-                 "planned_areas": receiver.versions[-1].planned_areas if receiver.versions else [], **({"ros2": ros2.stats()} if ros2 is not None else {})}))
+        def status() -> InspectorStatus:  # one shape: the stats reply and inspector_stats.json
+            return InspectorStatus(
+                **receiver.stats.as_dict(), robot=inspector_id, fetched=receiver.fetched, completed_version=receiver.completed_version,
+                planned_versions=list(planned), assigned_areas=receiver.versions[-1].assigned_areas if receiver.versions else None,
+                planned_areas=receiver.versions[-1].planned_areas if receiver.versions else [], ros2=ros2.stats() if ros2 is not None else None)
 
-        stats_queryable = session.declare_queryable(keys.stats(inspector_id, "inspector"), serve_stats)
+        def serve_stats(query) -> None:  # like every Explorer node: counters on <id>/stats/inspector
+            query.reply(keys.stats(inspector_id, "inspector"), json.dumps(status().as_wire()))
+
+        stats_queryable = channels.queryable(session, channels.channel("stats"), keys, serve_stats, robot=inspector_id, node="inspector")
         try:
             receiver.run(stop)
             time.sleep(0.5)  # the ack of the last version leaves before the session closes
@@ -208,6 +213,6 @@ def listen(
             receiver.close()
             if ros2 is not None:
                 ros2.close()
-    result = {"planned_versions": planned, "fetched": receiver.fetched, **receiver.stats.as_dict(), **({"ros2": ros2.stats()} if ros2 is not None else {})}
+    result = status().as_wire()
     (out / "inspector_stats.json").write_text(json.dumps(result, indent=1))
     return result

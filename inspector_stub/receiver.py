@@ -25,6 +25,7 @@ from typing import Protocol
 import numpy as np
 from pydantic import BaseModel, Field
 
+from explorer import channels
 from explorer.transport import Keys, NodeStats, decode_counted
 from schema import codec, signing
 from schema.errors import SchemaError, SignatureError, UnknownKindError
@@ -111,8 +112,6 @@ class InspectorReceiver:
         `explorer_id`: the Explorer those keys belong to; a bundle whose signed bytes name
         another Explorer is refused (`signer_mismatch`). None: any name, as long as the
         bundle's names agree with each other."""
-        import zenoh.ext as ze
-
         self.session, self.keys, self.store, self.inspector_id = session, keys, store, inspector_id
         self.on_complete = on_complete
         self.fetch_timeout_s = fetch_timeout_s
@@ -131,13 +130,9 @@ class InspectorReceiver:
         self._fetched_since: list[str] = []  # hashes fetched since the last completed version
         self._newest: HandoverBundle | None = None
         self._arrived = threading.Condition()
-        self._subscriber = ze.declare_advanced_subscriber(
-            session, keys.bundle(), self._on_bundle,
-            history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1),
-            recovery=ze.RecoveryConfig(heartbeat=True),
-        )
-        self._ack_pub = session.declare_publisher(keys.ack(inspector_id))
-        self._token = session.liveliness().declare_token(keys.alive(inspector_id, "inspector"))
+        self._subscriber = channels.subscriber(session, channels.channel("bundle"), keys, self._on_bundle)
+        self._ack_pub = channels.publisher(session, channels.channel("ack"), keys, inspector=inspector_id)
+        self._token = channels.token(session, keys, inspector_id, "inspector")
 
     def close(self) -> None:
         for declaration in (self._token, self._ack_pub, self._subscriber):
@@ -197,7 +192,7 @@ class InspectorReceiver:
 
     def _fetch(self, tile: MapTileRef) -> bool:
         """One chunk by hash; True when it is verified and persisted."""
-        for reply in self.session.get(self.keys.chunk(tile.content_hash), timeout=self.fetch_timeout_s):
+        for reply in channels.get(self.session, channels.channel("chunk"), self.keys, timeout_s=self.fetch_timeout_s, content_hash=tile.content_hash):
             if reply.ok is None:
                 self.stats.count_error("chunk_reply_error")
                 continue

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from explorer import channels
 from explorer.config import Ros2OutputConfig, load_config
 from explorer.pcd import read_pcd
 from explorer.transport import open_session
@@ -34,12 +35,9 @@ class Ros2Publisher:
     """Latched publishers of the Inspector's ROS 2 outputs on their own Zenoh session (peer)."""
 
     def __init__(self, config: Ros2OutputConfig):
-        import zenoh
-
         self.config = config
         self.session = open_session(mode="peer", connect=list(config.connect), listen=list(config.listen),
                                     extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1})
-        self._block = zenoh.CongestionControl.BLOCK  # a latched message is never dropped for speed
         self._publishers: dict[str, object] = {}
         self._lock = threading.Lock()
         self.published = 0
@@ -47,14 +45,9 @@ class Ros2Publisher:
         log.info("ROS 2 outputs on Zenoh (connect %s, listen %s)", config.connect, config.listen)
 
     def _publisher(self, key: str):
-        import zenoh.ext as ze
-
+        # latched (cache 1) and BLOCK: a latched message is never dropped for speed (the channel table)
         if key not in self._publishers:
-            self._publishers[key] = ze.declare_advanced_publisher(
-                self.session, key, congestion_control=self._block,
-                cache=ze.CacheConfig(max_samples=1, replies_config=ze.RepliesConfig(congestion_control=self._block)),
-                publisher_detection=True,
-            )
+            self._publishers[key] = channels.publisher(self.session, channels.channel("ros_output"), key=key)
         return self._publishers[key]
 
     def publish(self, messages: list[RosMessage]) -> int:

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from explorer.handover.bundle import content_digest
+from explorer.status import query_status
 from explorer.transport import Keys, open_session
 from schema import codec
 from schema.messages import HandoverBundle
@@ -132,15 +133,9 @@ class Mission:
         return self.query_stats(node)
 
     def query_stats(self, node: str) -> dict | None:
-        robot = INSPECTOR if node == "inspector" else ROBOT
-        try:
-            replies = list(self.session.get(self.keys.stats(robot, node), timeout=2.0))
-        except Exception:  # the router may be down right now
-            return None
-        for reply in replies:
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
-        return None
+        """The node's status as its wire JSON (None: no valid answer; the router may be down)."""
+        status = query_status(self.session, self.keys, INSPECTOR if node == "inspector" else ROBOT, node)
+        return status.as_wire() if status is not None else None
 
     def wait_for(self, predicate, timeout: float, what: str, poll_s: float = 0.2):
         deadline = time.monotonic() + timeout

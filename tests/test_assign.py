@@ -12,6 +12,7 @@ import pytest
 from explorer.config import InspectorConfig
 from explorer.handover.presence import InspectorPresence
 from explorer.nodes.serve import acked_by_all
+from explorer.status import HandoverStatus, parse_status
 from explorer.plan.assign import assign_areas
 from explorer.plan.graph import balanced_contiguous_partition
 from inspector_stub.node import areas_to_plan, plan_bundle
@@ -227,12 +228,14 @@ def test_each_inspector_plans_its_own_areas_first():
 
 
 def test_exit_when_acked_all_waits_for_every_live_inspector():
-    stats = {"bundle_version": 4, "acked": {"a": 4, "b": 3}, "inspectors": {"live": ["a", "b"]}}
+    body = {"node": "handover", "robot": "explorer-1", "bundle_version": 4, "acked": {"a": 4, "b": 3}, "inspectors": {"live": ["a", "b"]}}
+    stats = parse_status(body)
+    assert isinstance(stats, HandoverStatus)
     assert acked_by_all(stats, "all") == ["b"]
     assert acked_by_all(stats, "a") == []
     assert acked_by_all(stats, "a,b") == ["b"]
-    assert acked_by_all({**stats, "inspectors": {"live": []}}, "all") is None
-    assert acked_by_all({**stats, "bundle_version": 0}, "all") is None
+    assert acked_by_all(parse_status({**body, "inspectors": {"live": []}}), "all") is None
+    assert acked_by_all(parse_status({**body, "bundle_version": 0}), "all") is None
     assert acked_by_all(None, "all") is None
     assert acked_by_all({**stats, "acked": {"a": 4, "b": 4}}, "all") == []
 

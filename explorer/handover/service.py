@@ -19,6 +19,7 @@ import threading
 import time
 from typing import Protocol
 
+from explorer import channels
 from explorer.transport import Keys, NodeStats, decode_counted
 from schema import codec, signing
 from schema.messages import Ack, HandoverBundle, MapChunk
@@ -35,12 +36,11 @@ class ChunkSource(Protocol):
 class HandoverService:
     """Publishes bundles and serves their chunks. Use as a context manager around a session."""
 
-    def __init__(self, session, keys: Keys, store: ChunkSource, explorer_id: str, heartbeat_s: float = 1.0, stats: NodeStats | None = None,
+    def __init__(self, session, keys: Keys, store: ChunkSource, explorer_id: str, heartbeat_s: float | None = None, stats: NodeStats | None = None,
                  signing_key=None):
         """`signing_key`: an Ed25519 private key (`schema.signing.load_private_key`), or None to
-        publish unsigned bundles (only Inspectors without a trusted key accept those)."""
-        import zenoh.ext as ze
-
+        publish unsigned bundles (only Inspectors without a trusted key accept those).
+        `heartbeat_s`: the bundle publisher's heartbeat; None: the channel table's."""
         self.session, self.keys, self.store, self.explorer_id = session, keys, store, explorer_id
         self.signing_key = signing_key
         self.stats = stats or NodeStats("handover")
@@ -48,13 +48,10 @@ class HandoverService:
         self.latest: HandoverBundle | None = None
         self._seq = 0
         self._lock = threading.Lock()
-        self._publisher = ze.declare_advanced_publisher(
-            session, keys.bundle(), cache=ze.CacheConfig(max_samples=1),
-            sample_miss_detection=ze.MissDetectionConfig(heartbeat=heartbeat_s), publisher_detection=True,
-        )
-        self._chunks = session.declare_queryable(keys.chunks(), self._serve_chunk, complete=True)
-        self._ack_sub = session.declare_subscriber(keys.acks(), self._on_ack)
-        self._token = session.liveliness().declare_token(keys.alive(explorer_id, "handover"))
+        self._publisher = channels.publisher(session, channels.channel("bundle"), keys, heartbeat_s=heartbeat_s)
+        self._chunks = channels.queryable(session, channels.channel("chunk"), keys, self._serve_chunk, key=keys.chunks())
+        self._ack_sub = channels.subscriber(session, channels.channel("ack"), keys, self._on_ack, key=keys.acks())
+        self._token = channels.token(session, keys, explorer_id, "handover")
 
     def __enter__(self) -> HandoverService:
         return self
@@ -101,7 +98,7 @@ class HandoverService:
             log.warning("chunk %s not served: %s", content_hash[:12], exc)
             query.reply_err(str(exc).encode())
             return
-        query.reply(self.keys.chunk(content_hash), blob)
+        channels.reply(query, channels.channel("chunk"), self.keys.chunk(content_hash), blob)
         self.stats.count_out(len(blob))
 
     def _on_ack(self, sample) -> None:

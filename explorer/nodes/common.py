@@ -15,6 +15,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from explorer import channels
 from explorer.config import MissionConfig, dump_config
 from explorer.transport import Keys, Mode, NodeStats, handover_acl, local_endpoint, open_session
 
@@ -61,8 +62,8 @@ def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats,
         def serve_stats(query) -> None:
             query.reply(keys.stats(robot, node), json.dumps({**stats.as_dict(), **(extra() if extra else {}), "robot": robot, "node": node}))
 
-        queryable = session.declare_queryable(keys.stats(robot, node), serve_stats)
-        token = session.liveliness().declare_token(keys.alive(robot, node))
+        queryable = channels.queryable(session, channels.channel("stats"), keys, serve_stats, robot=robot, node=node)
+        token = channels.token(session, keys, robot, node)
         log.info("%s up: %s %s, mission %s", node, mode, endpoint, config.mission_id)
         done = threading.Event()
         logger = threading.Thread(target=_log_stats_every, args=(node, stats, extra, config.nodes.stats_log_s, done), daemon=True)
@@ -114,7 +115,7 @@ def wait_for_node(session, keys: Keys, robot: str, node: str, timeout_s: float, 
     """Block until `node`'s liveliness token is visible (or timeout / stop)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not stop.is_set():
-        if list(session.liveliness().get(keys.alive(robot, node), timeout=1.0)):
+        if list(channels.liveliness_get(session, keys, robot, node, timeout_s=1.0)):
             return True
         time.sleep(0.2)
     return False

@@ -28,6 +28,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from explorer import channels
 from explorer.config import MissionConfig
 from explorer.handover.bundle import assignment_digest, content_digest, make_bundle
 from explorer.handover.chunk_store import ChunkStore
@@ -229,8 +230,6 @@ class HandoverNode:
         return True
 
     def run(self, stop: threading.Event) -> None:
-        import zenoh.ext as ze
-
         robot = self.config.robot_id
         extra = lambda: {"bundle_version": self.latest.bundle_version if self.latest else 0, "chunks": len(self.store),  # noqa: E731
                          "graph_seq": self.graph_seq, "tiles_encoded": self.tiles.tiles_encoded, "tiles_reused": self.tiles.tiles_reused,
@@ -238,19 +237,18 @@ class HandoverNode:
                          "inspectors": self.presence.summary(),
                          "assignments": {a.inspector_id: a.area_ids for a in self.latest.assignments} if self.latest else {}}
         with node_session(self.config, "handover", "router", self.stats, extra) as (session, keys):
-            history = ze.HistoryConfig(detect_late_publishers=True, max_samples=1)
-            recovery = ze.RecoveryConfig(heartbeat=True)  # a missed delta or graph is fetched from the map node's cache
             # Tiles a delta's manifest names at a revision not held (a delta older than the cache
             # was missed, or a restart): asked of the map node by name, all of them if most are.
             def ask(keys_wanted: list[str]) -> None:
                 payload = b"" if self._manifest is not None and len(keys_wanted) > len(self._manifest.manifest) // 2 else ",".join(keys_wanted).encode()
-                session.get(keys.map_tiles(robot), self.on_tiles_reply, payload=payload, timeout=30.0)
+                channels.get(session, channels.channel("map_tiles"), keys, handler=self.on_tiles_reply, payload=payload, robot=robot)
             self.ask_tiles = ask
             subs = [
-                ze.declare_advanced_subscriber(session, keys.map(robot), self.on_map, history=history, recovery=recovery),
-                ze.declare_advanced_subscriber(session, keys.scene_graph(robot), self.on_graph, history=history, recovery=recovery),
+                # history + recovery: a missed delta or graph is fetched from the map node's cache
+                channels.subscriber(session, channels.channel("map"), keys, self.on_map, robot=robot),
+                channels.subscriber(session, channels.channel("scene_graph"), keys, self.on_graph, robot=robot),
                 # history: the tokens of Inspectors that are already up arrive as PUTs at once
-                session.liveliness().declare_subscriber(keys.alive_inspectors(), self.on_presence, history=True),
+                channels.liveliness_subscriber(session, keys.alive_inspectors(), self.on_presence),
             ]
             with HandoverService(session, keys, self.store, robot, stats=self.stats, signing_key=self.signing_key) as service:
                 self.service = service

@@ -20,7 +20,6 @@ for the tiles it lacks (or for all of them).
 
 from __future__ import annotations
 
-import datetime
 import logging
 import queue
 import threading
@@ -30,6 +29,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from explorer import channels
 from explorer.config import MissionConfig
 from explorer.handover.tiles import TileError, TileKey, key_from_str, key_to_str
 from explorer.keyframes import LatencyWindow
@@ -291,15 +291,10 @@ class MapNode:
             self.stats.count_error(f"tiles_query_{type(exc).__name__}")
             query.reply_err(str(exc).encode())
             return
-        import zenoh
-
-        query.reply(key, blob, congestion_control=zenoh.CongestionControl.BLOCK)
+        channels.reply(query, channels.channel("map_tiles"), key, blob)
         self.stats.count_out(len(blob))
 
     def run(self, stop: threading.Event) -> None:
-        import zenoh
-        import zenoh.ext as ze
-
         cfg = self.config.nodes
         every = self.config.track.checkpoint_every_frames
         extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version,  # noqa: E731
@@ -311,24 +306,16 @@ class MapNode:
                          "tiles_sent": self.tiles_sent}
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
-            # BLOCK: a multi-megabyte map put with the default DROP is lost when the link's queue
-            # is full (perceive shares the router), and nothing would re-send it. Heartbeats let a
-            # handover node that still misses one recover it from the cache.
-            declare = lambda key: ze.declare_advanced_publisher(  # noqa: E731
-                session, key, cache=ze.CacheConfig(max_samples=1, replies_config=ze.RepliesConfig(congestion_control=zenoh.CongestionControl.BLOCK)),
-                publisher_detection=True, congestion_control=zenoh.CongestionControl.BLOCK, sample_miss_detection=ze.MissDetectionConfig(heartbeat=1.0))
-            map_pub, graph_pub = declare(keys.map(robot)), declare(keys.scene_graph(robot))
+            # Map and graph BLOCK and keep their last sample in a cache; scans are recovered from
+            # perceive's cache by periodic queries (QoS and why: the channel table).
+            map_pub, graph_pub = (channels.publisher(session, channels.channel(name), keys, robot=robot) for name in ("map", "scene_graph"))
             tiles_key = keys.map_tiles(robot)
-            tiles_queryable = session.declare_queryable(tiles_key, lambda query: self.on_tiles_query(query, tiles_key), complete=True)
-            n = max(1, cfg.scan_cache_frames)
-            history = ze.HistoryConfig(detect_late_publishers=True, max_samples=n)
-            # Periodic queries, not heartbeats: a recovery query whose replies are lost is asked again.
-            recovery = ze.RecoveryConfig(periodic_queries=datetime.timedelta(seconds=1), heartbeat=None)
-            subs = [ze.declare_advanced_subscriber(session, key, callback, history=history, recovery=recovery)
-                    for key, callback in ((keys.cloud(robot), self.on_cloud), (keys.odometry(robot), self.on_odom))]
+            tiles_queryable = channels.queryable(session, channels.channel("map_tiles"), keys, lambda query: self.on_tiles_query(query, tiles_key), robot=robot)
+            subs = [channels.subscriber(session, channels.channel(name), keys, callback, config=self.config, robot=robot)
+                    for name, callback in (("cloud", self.on_cloud), ("odom", self.on_odom))]
             last_scan = time.monotonic()
             if cfg.scan_cache_frames > 0:
-                self.ask_archive = lambda seq: session.get(keys.scan_archive(robot, seq), self.on_archived, timeout=5.0)
+                self.ask_archive = lambda seq: channels.get(session, channels.channel("scan_archive"), keys, handler=self.on_archived, robot=robot, seq=seq)
 
             def after_scan() -> None:
                 nonlocal last_scan

@@ -19,11 +19,13 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from explorer import channels
 from explorer.config import MissionConfig
 from explorer.keyframes import NOT_KEYFRAME, OVERFLOW, STALE, KeyframePolicy, LatencyWindow
 from explorer.nodes.common import node_session, wait_for_node
 from explorer.pipeline import PerceivedScan, Perception, PipelineError
-from explorer.transport import NodeStats, read_stats
+from explorer.status import MapStatus, query_status
+from explorer.transport import NodeStats
 from schema import codec
 from schema.messages import AugmentedCloud, Odometry
 
@@ -77,9 +79,9 @@ def _live_frames(config: MissionConfig, session, keys, stats: NodeStats, stop: t
                 inbox.put_nowait((role, sample.payload.to_bytes()))
             except queue.Full:
                 stats.count_error("inbox_full")
-        subscribers.append(session.declare_subscriber(key, on_sample))
+        subscribers.append(channels.subscriber(session, channels.channel("ros_input"), keys, on_sample, key=key))
     # Presence of the input itself: a bridge (or a test) can wait for it before it publishes.
-    token = session.liveliness().declare_token(keys.alive(config.robot_id, "perceive_input"))
+    token = channels.token(session, keys, config.robot_id, "perceive_input")
     log.info("live ROS 2 input on %s", dict(config.nodes.ros_keys))
     try:
         while not stop.is_set():
@@ -99,23 +101,6 @@ def _live_frames(config: MissionConfig, session, keys, stats: NodeStats, stop: t
             sub.undeclare()
         for reason, n in live.dropped.items():
             stats.errors[reason] = n
-
-
-def _scan_publisher(session, key: str, cache_frames: int, congestion):
-    """A publisher of scans; with a cache, an advanced one: a map node that restarts (or
-    misses samples while its router is away) recovers the last `cache_frames` scans from it
-    (heartbeat miss detection, history), so a crash loses none that the cache still holds."""
-    if cache_frames <= 0:
-        return session.declare_publisher(key, congestion_control=congestion)
-    import zenoh.ext as ze
-
-    return ze.declare_advanced_publisher(
-        # Replies BLOCK too: with the default, a cached 1 MB scan sent to a restarted map node was
-        # dropped whenever the queue was full, and the scan lost after all.
-        session, key, congestion_control=congestion,
-        cache=ze.CacheConfig(max_samples=cache_frames, replies_config=ze.RepliesConfig(congestion_control=congestion)),
-        sample_miss_detection=ze.MissDetectionConfig(heartbeat=0.5), publisher_detection=True,
-    )
 
 
 # Odometry is tiny (~330 B) and a scan cannot be mapped without it: every few scans the recent
@@ -155,9 +140,9 @@ class ScanArchive:
             query.reply(f"{prefix}/{seq}/cloud", cloud_blob)
 
 
-def _repeat_odometry(session, key: str, archive: ScanArchive, limit: int) -> None:
+def _repeat_odometry(session, keys, robot: str, archive: ScanArchive, limit: int) -> None:
     for blob in archive.recent_odometry(limit)[:-1]:
-        session.put(key, blob)
+        channels.put(session, channels.channel("odom_repeat"), keys, blob, robot=robot)
 
 
 def _linger_until_mapped(session, keys, robot: str, last_seq: int, last_stamp_ns: int, timeout_s: float, stop: threading.Event) -> None:
@@ -168,12 +153,9 @@ def _linger_until_mapped(session, keys, robot: str, last_seq: int, last_stamp_ns
 
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not stop.is_set():
-        for reply in session.get(keys.stats(robot, "map"), timeout=2.0):
-            s = read_stats(reply.ok) if reply.ok is not None else None
-            if s is None:
-                continue
-            if s.get("last_stamp_ns", -1) >= last_stamp_ns or (s.get("last_seq") == last_seq and not s.get("pending")):
-                return
+        mapper = query_status(session, keys, robot, "map")
+        if isinstance(mapper, MapStatus) and mapper.has_dealt_with(last_seq, last_stamp_ns):
+            return
         stop.wait(0.5)
     log.warning("the map node had not seen scan %d after %.0f s; its cache goes with this process", last_seq, timeout_s)
 
@@ -257,7 +239,6 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
 
     Live input, and a replay at `nodes.replay_rate` > 0, run under the live policy (bounded
     input buffer, keyframes segmented, every scan sent); a replay at rate 0 segments every frame."""
-    import zenoh
 
     from explorer.run import make_segmenter, resolve_input
 
@@ -285,8 +266,10 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
     with node_session(config, "perceive", "client", stats, extra) as (session, keys):
         if not wait_for_node(session, keys, robot, "map", wait_s, stop):
             raise RuntimeError(f"no map node for {robot} after {wait_s:.0f} s")
-        block = zenoh.CongestionControl.BLOCK  # on the robot itself a scan is never dropped for speed
-        cloud_pub, odom_pub = (_scan_publisher(session, key, config.nodes.scan_cache_frames, block) for key in (keys.cloud(robot), keys.odometry(robot)))
+        # Scans BLOCK (on the robot itself a scan is never dropped for speed); with a cache an
+        # advanced publisher: a map node that restarts, or misses samples while its router is
+        # away, recovers the last `nodes.scan_cache_frames` scans from it (the channel table).
+        cloud_pub, odom_pub = (channels.publisher(session, channels.channel(name), keys, config=config, robot=robot) for name in ("cloud", "odom"))
         source = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
         if online:
             frames = _online_frames(source, config, stats, stop, counts)
@@ -295,7 +278,7 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         last_sent, last_stamp = -1, -1
         repeat_odom = min(config.nodes.scan_cache_frames, 60)
         archive = ScanArchive(config.nodes.scan_cache_frames)
-        archive_queryable = session.declare_queryable(keys.scan_archive(robot), archive.answer) if config.nodes.scan_cache_frames > 0 else None
+        archive_queryable = channels.queryable(session, channels.channel("scan_archive"), keys, archive.answer, robot=robot) if config.nodes.scan_cache_frames > 0 else None
         index = 0  # perceive's seq: only frames sent are numbered, so a dropped one is no gap
         for arrived_ns, frame, segment in frames:
             if stop.is_set():
@@ -320,12 +303,12 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
             archive.add(index, *blobs)
             last_sent, last_stamp = index, scan.stamp_ns
             if index % ODOM_REPEAT_EVERY == 0:
-                _repeat_odometry(session, keys.odometry(robot), archive, repeat_odom)
+                _repeat_odometry(session, keys, robot, archive, repeat_odom)
             index += 1
         log.info("input %s done: %d frames sent (%d segmented, %d geometry only)", bag or "live", index, counts["segmented"], counts["geometry_only"])
         time.sleep(0.5)  # let the last samples leave before the session closes
         if last_sent >= 0 and config.nodes.scan_cache_frames > 0:
-            _repeat_odometry(session, keys.odometry(robot), archive, repeat_odom)
+            _repeat_odometry(session, keys, robot, archive, repeat_odom)
             _linger_until_mapped(session, keys, robot, last_sent, last_stamp, config.nodes.replay_linger_s, stop)
         for declaration in (cloud_pub, odom_pub, archive_queryable):
             if declaration is not None:

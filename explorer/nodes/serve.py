@@ -15,7 +15,8 @@ from pathlib import Path
 
 from explorer.config import MissionConfig
 from explorer.nodes.common import session_kwargs
-from explorer.transport import Keys, open_session, read_stats
+from explorer.status import HandoverStatus, MapStatus, query_status
+from explorer.transport import Keys, open_session
 
 log = logging.getLogger(__name__)
 
@@ -87,18 +88,6 @@ def wait_for_router(endpoint: str, router: subprocess.Popen, timeout_s: float, w
     return False
 
 
-def _stats(session, keys: Keys, robot: str, node: str) -> dict | None:
-    try:
-        replies = list(session.get(keys.stats(robot, node), timeout=2.0))
-    except Exception as exc:  # the router is restarting
-        log.debug("no stats from %s: %s", node, exc)
-        return None
-    for reply in replies:
-        if reply.ok is not None and (body := read_stats(reply.ok)) is not None:
-            return body
-    return None
-
-
 def _node_cmd(node: str, config_file: Path | None, overrides: list[str], cfg: MissionConfig, *extra: str) -> list[str]:
     cmd = [sys.executable, "-m", "explorer", "node", node, "--endpoint", cfg.nodes.endpoint, "--state", str(cfg.nodes.state_dir), "--mission", cfg.mission_id]
     if config_file:
@@ -111,26 +100,25 @@ def _node_cmd(node: str, config_file: Path | None, overrides: list[str], cfg: Mi
 EVERY_LIVE = "all"  # `--exit-when-acked all`: every Inspector the handover node counts as live
 
 
-def handover_holders(handover: dict, exit_when_acked: str) -> list[str]:
+def handover_holders(handover: HandoverStatus, exit_when_acked: str) -> list[str]:
     """The Inspector ids `exit_when_acked` names: `all` = the handover node's live Inspectors
     (its stats' `inspectors.live`), else a comma-separated list of ids."""
     if exit_when_acked == EVERY_LIVE:
-        return list(handover.get("inspectors", {}).get("live", []))
+        return list(handover.inspectors.live)
     return [i for i in exit_when_acked.split(",") if i]
 
 
-def acked_by_all(handover: dict | None, exit_when_acked: str) -> list[str] | None:
+def acked_by_all(handover: HandoverStatus | None, exit_when_acked: str) -> list[str] | None:
     """Those of the named Inspectors that do not yet hold the handover node's last bundle
     version ([] = all do); None while there is nothing to wait on yet (no stats, no bundle,
     or `all` and no Inspector live). An Inspector gone but not yet for
     handover.reassign_after_s is still live: serve waits for the version that moves its areas."""
-    if not handover or handover.get("bundle_version", 0) <= 0:
+    if handover is None or handover.bundle_version <= 0:
         return None
     ids = handover_holders(handover, exit_when_acked)
     if not ids:
         return None
-    version = handover["bundle_version"]
-    return [i for i in ids if handover.get("acked", {}).get(i) != version]
+    return [i for i in ids if handover.acked.get(i) != handover.bundle_version]
 
 
 def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | None, overrides: list[str],
@@ -180,19 +168,19 @@ def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | No
                 if procs["perceive"].poll() is None:
                     continue
                 if not done:
-                    mapper, handover = _stats(session, keys, robot, "map"), _stats(session, keys, robot, "handover")
-                    done = bool(mapper and handover and mapper["frames"] > 0 and mapper["published_at_frame"] == mapper["frames"]
-                                and not mapper.get("pending") and handover["graph_seq"] >= mapper["graph_version"] and handover["bundle_version"] > 0)
+                    mapper, handover = query_status(session, keys, robot, "map"), query_status(session, keys, robot, "handover")
+                    done = (isinstance(mapper, MapStatus) and isinstance(handover, HandoverStatus)
+                            and mapper.all_published() and handover.bundle_for(mapper))
                     if done:
-                        log.info("replay done: %d scans, bundle v%d out", mapper["frames"], handover["bundle_version"])
+                        log.info("replay done: %d scans, bundle v%d out", mapper.frames, handover.bundle_version)
                         if exit_when_acked is None:
                             log.info("serving until Ctrl-C")
                     continue
                 if exit_when_acked is not None:
-                    handover = _stats(session, keys, robot, "handover")
-                    waiting = acked_by_all(handover, exit_when_acked)
+                    handover = query_status(session, keys, robot, "handover")
+                    waiting = acked_by_all(handover if isinstance(handover, HandoverStatus) else None, exit_when_acked)
                     if waiting == []:
-                        log.info("%s hold bundle v%d: stopping", handover_holders(handover, exit_when_acked), handover["bundle_version"])
+                        log.info("%s hold bundle v%d: stopping", handover_holders(handover, exit_when_acked), handover.bundle_version)
                         break
             else:
                 if not stopping["now"]:

@@ -1,0 +1,158 @@
+"""Typed status of each Persephone process, as its stats queryable answers (`Keys.stats`, the
+`stats` channel) and as the supervisors decide on it.
+
+A node's reply on the wire is a JSON object; its field names are the contract (tools, tests
+and bench/ read them), so these models only validate what is there: each names the fields
+something decides on, extra fields are kept (a node may add optional counters). One
+`query_status(session, keys, robot, node)` asks and validates; `explorer serve`, the main job
+(`explorer demo`) and perceive's linger decide on the typed fields, never on dict lookups.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+log = logging.getLogger(__name__)
+
+
+class ProcessStatus(BaseModel):
+    """What every process counts (`transport.NodeStats`) and whose reply it is."""
+
+    model_config = ConfigDict(extra="allow")
+
+    node: str
+    robot: str | None = None  # the robot (or Inspector) whose key the reply came on
+    received: int = 0
+    sent: int = 0
+    bytes_in: int = 0
+    bytes_out: int = 0
+    errors: dict[str, int] = Field(default_factory=dict)
+    max_lag_s: float = 0.0
+
+    def as_wire(self) -> dict[str, Any]:
+        """The JSON object a stats reply carries (extra counters included)."""
+        return self.model_dump(mode="json")
+
+
+class PerceiveStatus(ProcessStatus):
+    policy: str = "every_frame"  # "live" or "every_frame"
+    segmented: int = 0
+    geometry_only: int = 0
+    not_segmented: dict[str, int] = Field(default_factory=dict)
+    dropped: dict[str, int] = Field(default_factory=dict)
+    buffered: int = 0
+    latency_to_put: dict[str, Any] = Field(default_factory=dict)
+
+
+class MapStatus(ProcessStatus):
+    """The map node. `frames`: scans integrated; `published_at_frame`: `frames` at the last
+    publish; `pending`: scans waiting on a gap; `last_seq` / `last_stamp_ns`: the last scan dealt
+    with (-1: none)."""
+
+    frames: int
+    graph_version: int
+    published_at_frame: int
+    last_seq: int = -1
+    last_stamp_ns: int = -1
+    pending: int = 0
+    boxes: int = 0
+    scans_lost: int = 0
+    seen_seq: int = -1
+    map_points: int = 0
+    map_tiles: int = 0
+    checkpoint_saves: int = 0
+    checkpoint_bytes: int = 0
+    tiles_sent: int = 0
+
+    def all_published(self) -> bool:
+        """Every scan integrated so far is in the last published map, and none waits on a gap."""
+        return self.frames > 0 and self.published_at_frame == self.frames and not self.pending
+
+    def has_dealt_with(self, last_seq: int, last_stamp_ns: int) -> bool:
+        """The scan (`last_seq`, `last_stamp_ns`) is integrated or refused, nothing waiting on a gap."""
+        return self.last_stamp_ns >= last_stamp_ns or (self.last_seq == last_seq and not self.pending)
+
+
+class PresenceSummary(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    live: list[str] = Field(default_factory=list)
+    present: list[str] = Field(default_factory=list)
+    events: list[dict[str, Any]] = Field(default_factory=list)
+
+
+class HandoverStatus(ProcessStatus):
+    """The handover node. `bundle_version`: the last published (0: none yet); `graph_seq`: the
+    map node's graph version it last took; `acked`: Inspector id -> bundle version it holds."""
+
+    bundle_version: int
+    graph_seq: int = -1
+    acked: dict[str, int] = Field(default_factory=dict)
+    inspectors: PresenceSummary = Field(default_factory=PresenceSummary)
+    chunks: int = 0
+    tiles_encoded: int = 0
+    tiles_reused: int = 0
+    tiles_wanted: int = 0
+    assignments: dict[str, list[int]] = Field(default_factory=dict)
+
+    def bundle_for(self, mapper: MapStatus) -> bool:
+        """A bundle is out and it is built from the map node's last graph."""
+        return self.bundle_version > 0 and self.graph_seq >= mapper.graph_version
+
+
+class InspectorStatus(ProcessStatus):
+    """The Inspector (`inspector listen`): its stats reply and its `inspector_stats.json`.
+    `fetched`: chunks that crossed the link; `completed_version`: the last bundle held whole."""
+
+    fetched: int = 0
+    completed_version: int = 0
+    planned_versions: list[int] = Field(default_factory=list)
+    assigned_areas: list[int] | None = None
+    planned_areas: list[int] = Field(default_factory=list)
+    ros2: dict[str, Any] | None = None  # the ROS 2 outputs' counters, absent when they are off
+
+    def as_wire(self) -> dict[str, Any]:
+        body = super().as_wire()
+        if body.get("ros2") is None:
+            body.pop("ros2", None)
+        return body
+
+
+Status = PerceiveStatus | MapStatus | HandoverStatus | InspectorStatus | ProcessStatus
+STATUS_MODELS: dict[str, type[ProcessStatus]] = {
+    "perceive": PerceiveStatus, "map": MapStatus, "handover": HandoverStatus, "inspector": InspectorStatus,
+}
+
+
+def parse_status(body: dict[str, Any]) -> Status:
+    """A stats JSON object -> its process's model (by its `node`; ProcessStatus for a node
+    without one). ValidationError when a field something decides on is missing or mistyped."""
+    model = STATUS_MODELS.get(str(body.get("node")), ProcessStatus)
+    return model.model_validate(body)
+
+
+def query_status(session, keys, robot: str, node: str, timeout_s: float | None = None, stats=None) -> Status | None:
+    """Ask `node` of `robot` for its status (the `stats` channel); None when it does not answer
+    (down, restarting, the router away) or its reply is not a valid status of that node (logged,
+    counted in `stats`, a `transport.NodeStats`, when given)."""
+    from explorer import channels
+    from explorer.transport import read_stats
+
+    try:
+        replies = list(channels.get(session, channels.channel("stats"), keys, timeout_s=timeout_s, robot=robot, node=node))
+    except Exception as exc:  # noqa: BLE001 - the router is restarting: no answer this time
+        log.debug("no status from %s/%s: %s", robot, node, exc)
+        return None
+    for reply in replies:
+        if reply.ok is None or (body := read_stats(reply.ok, stats)) is None:
+            continue
+        try:
+            return parse_status(body)
+        except ValidationError as exc:
+            if stats is not None:
+                stats.count_error("bad_status")
+            log.warning("dropped a status reply of %s/%s: %s", robot, node, exc.errors()[:3])
+    return None
