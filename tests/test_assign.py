@@ -237,7 +237,7 @@ def test_exit_when_acked_all_waits_for_every_live_inspector():
     assert acked_by_all(parse_status({**body, "inspectors": {"live": []}}), "all") is None
     assert acked_by_all(parse_status({**body, "bundle_version": 0}), "all") is None
     assert acked_by_all(None, "all") is None
-    assert acked_by_all({**stats, "acked": {"a": 4, "b": 4}}, "all") == []
+    assert acked_by_all(stats.model_copy(update={"acked": {"a": 4, "b": 4}}), "all") == []
 
 
 def test_handover_node_assigns_live_inspectors_and_reassigns_after_the_grace(tmp_path):
