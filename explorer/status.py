@@ -43,8 +43,10 @@ class PerceiveStatus(ProcessStatus):
     geometry_only: int = 0
     not_segmented: dict[str, int] = Field(default_factory=dict)
     dropped: dict[str, int] = Field(default_factory=dict)
-    buffered: int = 0
+    buffered: int = 0  # frames in the input buffer
+    waiting: int = 0  # scans waiting, in order, behind a keyframe being segmented
     latency_to_put: dict[str, Any] = Field(default_factory=dict)
+    segment_s: dict[str, Any] = Field(default_factory=dict)  # one keyframe's See + Locate, p50/p95/max s
 
 
 class MapStatus(ProcessStatus):
@@ -58,6 +60,7 @@ class MapStatus(ProcessStatus):
     last_seq: int = -1
     last_stamp_ns: int = -1
     pending: int = 0
+    inbox: int = 0  # messages waiting in the inbox (clouds bounded by nodes.map_inbox_scans)
     boxes: int = 0
     scans_lost: int = 0
     seen_seq: int = -1
