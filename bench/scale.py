@@ -134,6 +134,8 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
                 before = mapper.checkpoint_bytes
                 mapper.save()
                 row["checkpoint_bytes"] += mapper.checkpoint_bytes - before
+                for part in ("tile_bytes", "box_bytes", "core_bytes"):
+                    row[part] = row.get(part, 0) + getattr(mapper.last_checkpoint, part)
             if frames % every_publish == 0:
                 row["versions"].append(version(minute))
                 if minute % 5 == 4 and not any(p["minute"] == minute for p in probes):
@@ -160,6 +162,7 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
         table.append({
             "minute": minute, "scans": r["scans"], "scan_ms_median": 1e3 * float(np.median(cpu)), "scan_ms_p95": 1e3 * float(np.percentile(cpu, 95)),
             "checkpoint_bytes": r["checkpoint_bytes"], "checkpoint_bytes_per_scan": r["checkpoint_bytes"] / max(r["scans"], 1),
+            **{f"checkpoint_{part}": r.get(part, 0) for part in ("tile_bytes", "box_bytes", "core_bytes")},
             "versions": len(v), "version_cpu_s": sum(x["publish_cpu_s"] + x["version_cpu_s"] for x in v),
             "model_plan_cpu_s": sum(x["publish_cpu_s"] for x in v), "tiles_encoded": sum(x["tiles_encoded"] for x in v),
             "new_chunk_bytes": sum(x["new_chunk_bytes"] for x in v), "delta_bytes": sum(x["delta_bytes"] for x in v),
@@ -252,9 +255,11 @@ def report(result: dict, out: Path) -> dict:
     if off:
         rows = off["per_minute"][1:] if len(off["per_minute"]) > 10 else off["per_minute"]  # minute 0: warm-up
         print("\noffline (this process, CPU time), per minute of mission:")
-        print(f"{'min':>4} {'scans':>5} {'scan ms':>8} {'p95':>7} {'ckpt B/scan':>11} {'vers':>4} {'vers cpu s':>10} {'tiles enc':>9} {'new chunk B':>11} {'voxels':>9} {'boxes':>6} {'rss MB':>7}")
+        print(f"{'min':>4} {'scans':>5} {'scan ms':>8} {'p95':>7} {'ckpt B/scan':>11} {'tiles':>7} {'boxes':>7} {'vers':>4} {'vers cpu s':>10} {'tiles enc':>9} {'new chunk B':>11} {'voxels':>9} {'boxes':>6} {'rss MB':>7}")
+        print("     (ckpt B/scan: checkpoint bytes written per scan, of which tiles: world-map tile files, boxes: deposit box shards)")
         for r in off["per_minute"]:
-            print(f"{r['minute']:>4} {r['scans']:>5} {r['scan_ms_median']:>8.1f} {r['scan_ms_p95']:>7.1f} {r['checkpoint_bytes_per_scan']:>11.0f} {r['versions']:>4}"
+            print(f"{r['minute']:>4} {r['scans']:>5} {r['scan_ms_median']:>8.1f} {r['scan_ms_p95']:>7.1f} {r['checkpoint_bytes_per_scan']:>11.0f}"
+                  f" {r.get('checkpoint_tile_bytes', 0) / max(r['scans'], 1):>7.0f} {r.get('checkpoint_box_bytes', 0) / max(r['scans'], 1):>7.0f} {r['versions']:>4}"
                   f" {r['version_cpu_s']:>10.2f} {r['tiles_encoded']:>9} {r['new_chunk_bytes']:>11} {r['voxels']:>9} {r['boxes']:>6} {r['rss_mb']:>7.0f}")
         print("\nfull encode of the whole map vs a version in which no tile changed (CPU s):")
         for p in off["probes"]:

@@ -8,8 +8,12 @@ Layout of the folder:
   box shards with their (box id, revision) list). Written atomically and LAST.
 - ``core-S.npz``: `Mapping.core_state()` (counters, Fig. 5 counts and trace, box revisions,
   the deposit map's map-wide fields); fixed size apart from 16 bytes per box. Every save.
-- ``tile-I_J_K-rR-sS.npy``: the sorted int64 voxel keys of one world-map tile at revision R.
-  Written only when the tile's revision differs from the manifest's.
+- ``tile-I_J_K-rR-sS.npy``: sorted int64 voxel keys of one world-map tile: a *base* (all its
+  keys at revision R) followed by *deltas* (only the keys added since the save before,
+  `TiledVoxelMap.added_since_saved`). A tile whose revision differs from the manifest's gets a
+  delta; a new base instead when it has none, when its deltas would reach `MAX_DELTAS` files
+  or hold as many keys as its base (so a restore reads at most `MAX_DELTAS + 1` files per tile
+  and the rewrites cost at most as many bytes as the deltas they fold in).
 - ``boxes-I_J_K-sS.npz``: the deposit boxes whose AABB centre lies in handover tile (I, J, K)
   (`DepositMap.to_arrays(box_ids)`). Written only when the shard's (id, revision) list changed.
 
@@ -17,7 +21,10 @@ S is the save serial, so no save ever writes a file the current manifest names: 
 point leaves the previous manifest and all its files valid. Files the new manifest no longer
 names are deleted after it is in place (the folder belongs to the checkpoint: anything else in
 it is deleted too). Bytes written per save therefore follow the tiles and
-boxes that changed (plus the bounded core and manifest), not the mission's length.
+boxes that changed (plus the bounded core and manifest), not the mission's length: for the
+world map, the voxels that are new (a revisit of mapped drift writes little), not the tiles.
+
+Version 2 (per-tile file lists); a version-1 manifest (one base file per tile) is read too.
 """
 
 from __future__ import annotations
@@ -36,8 +43,10 @@ from explorer.handover.tiles import key_from_str, key_to_str
 from explorer.track.checkpoint import write_atomic
 
 FORMAT = "explorer.map_checkpoint"
-VERSION = 1
+VERSION = 2
+READS = (1, 2)  # version 1: one "file" per tile, no deltas
 MANIFEST = "manifest.json"
+MAX_DELTAS = 16  # delta files per tile before a new base
 
 
 class CheckpointError(ValueError):
@@ -51,8 +60,12 @@ class CheckpointWrite:
     bytes_written: int = 0
     files_written: int = 0
     files_deleted: int = 0
-    tiles_written: int = 0
+    tiles_written: int = 0  # tile files: bases and deltas
+    tile_deltas_written: int = 0
+    tile_bytes: int = 0
     box_shards_written: int = 0
+    box_bytes: int = 0
+    core_bytes: int = 0
 
 
 def _npz(arrays: dict[str, np.ndarray]) -> bytes:
@@ -105,8 +118,8 @@ def read_manifest(folder: Path) -> dict[str, Any] | None:
         raise CheckpointError(f"{path} is not readable JSON: {exc}") from exc
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an {FORMAT} manifest")
-    if manifest.get("version") != VERSION:
-        raise CheckpointError(f"{path} is {FORMAT} version {manifest.get('version')}; this version reads version {VERSION} only")
+    if manifest.get("version") not in READS:
+        raise CheckpointError(f"{path} is {FORMAT} version {manifest.get('version')}; this version reads versions {', '.join(map(str, READS))}")
     return manifest
 
 
@@ -149,16 +162,30 @@ def save(folder: Path, mapping, digest: str, meta: dict[str, Any]) -> Checkpoint
         report.files_written += 1
         return {"file": name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
+    world = mapping.world_map
     tiles: dict[str, Any] = {}
-    for key, revision in sorted(mapping.world_map.revisions.items()):
+    for key, revision in sorted(world.revisions.items()):
         name = key_to_str(key)
         entry = old_tiles.get(name)
         if entry is not None and entry.get("revision") == revision:
             tiles[name] = entry
             continue
-        keys = mapping.world_map.tile_keys(key)
-        tiles[name] = {**put(f"tile-{name}-r{revision}-s{serial}.npy", _npy(keys)), "revision": revision, "voxels": len(keys)}
+        files = _tile_files(entry)
+        added = world.added_since_saved(key)
+        n_held = len(world.tile_keys(key))
+        base_voxels = files[0].get("voxels", 0) if files else 0
+        delta_voxels = sum(f.get("voxels", 0) for f in files[1:]) + len(added)
+        # A delta only onto files known to hold exactly the rest of the tile (else a new base).
+        if files and added.size and entry.get("voxels", -1) + len(added) == n_held and len(files) < MAX_DELTAS and delta_voxels < base_voxels:
+            written = {**put(f"tile-{name}-r{revision}-s{serial}.npy", _npy(added)), "voxels": len(added)}
+            files = [*files, written]
+            report.tile_deltas_written += 1
+        else:
+            keys = world.tile_keys(key)
+            files = [{**put(f"tile-{name}-r{revision}-s{serial}.npy", _npy(keys)), "voxels": len(keys)}]
         report.tiles_written += 1
+        report.tile_bytes += files[-1]["bytes"]
+        tiles[name] = {"revision": revision, "voxels": n_held, "files": files}
     shards: dict[str, Any] = {}
     for name, rows in _box_shards(mapping).items():
         entry = old_shards.get(name)
@@ -168,7 +195,9 @@ def save(folder: Path, mapping, digest: str, meta: dict[str, Any]) -> Checkpoint
         data = _npz(mapping.box_arrays([box_id for box_id, _ in rows]))
         shards[name] = {**put(f"boxes-{name}-s{serial}.npz", data), "boxes": rows}
         report.box_shards_written += 1
+        report.box_bytes += len(data)
     core = put(f"core-{serial}.npz", _npz(mapping.core_state()))
+    report.core_bytes = core["bytes"]
     _fsync_dir(folder)
     manifest = {
         "format": FORMAT, "version": VERSION, "config_digest": digest, "serial": serial,
@@ -180,12 +209,20 @@ def save(folder: Path, mapping, digest: str, meta: dict[str, Any]) -> Checkpoint
     report.bytes_written += len(blob)
     report.files_written += 1
     mapping.checkpoint_serial = serial
-    referenced = {MANIFEST, core["file"], *(t["file"] for t in tiles.values()), *(s["file"] for s in shards.values())}
+    world.mark_saved()  # only now: a save that failed before its manifest leaves the journal whole
+    referenced = {MANIFEST, core["file"], *(f["file"] for t in tiles.values() for f in _tile_files(t)), *(s["file"] for s in shards.values())}
     for path in folder.iterdir():
         if path.name not in referenced and path.is_file():
             path.unlink(missing_ok=True)
             report.files_deleted += 1
     return report
+
+
+def _tile_files(entry: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """A manifest's tile entry -> its files, base first (version 1: the one base file)."""
+    if entry is None:
+        return []
+    return list(entry["files"]) if "files" in entry else [entry]
 
 
 def _read(folder: Path, entry: dict[str, Any]) -> bytes:
@@ -216,7 +253,8 @@ def load(folder: Path, mapping, digest: str) -> dict[str, Any] | None:
             core = {k: z[k] for k in z.files}
         tiles = []
         for name, entry in manifest["tiles"].items():
-            keys = np.load(io.BytesIO(_read(folder, entry)), allow_pickle=False)
+            parts = [np.load(io.BytesIO(_read(folder, f)), allow_pickle=False) for f in _tile_files(entry)]
+            keys = np.sort(np.concatenate(parts)) if len(parts) > 1 else parts[0]  # deltas hold only new keys
             tiles.append((key_from_str(name), keys, int(entry["revision"])))
         shards = []
         for entry in manifest["box_shards"].values():
@@ -228,4 +266,5 @@ def load(folder: Path, mapping, digest: str) -> dict[str, Any] | None:
     except (KeyError, TypeError, ValueError, OSError) as exc:
         raise CheckpointError(f"checkpoint in {folder} cannot be restored: {type(exc).__name__}: {exc}") from exc
     mapping.checkpoint_serial = int(manifest["serial"])
+    mapping.world_map.mark_saved()  # as restored: nothing unsaved
     return manifest.get("meta", {})

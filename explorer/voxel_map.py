@@ -13,7 +13,12 @@ the tiles they fall in: per tile a binary search finds the new keys and one `np.
 them (O(tile) copy, no sort, no global re-sort and no pending buffer to compact later), so the
 cost of a scan follows the tiles it touched, not the map.
 
-State: 8 bytes per voxel (the int64 key) plus about 0.5 kB per tile of Python objects.
+The map also keeps, per tile, the keys added since the last `mark_saved()` (the checkpoint's
+journal, `added_since_saved`), so an incremental checkpoint writes only the voxels that are
+new, not whole tiles.
+
+State: 8 bytes per voxel (the int64 key) plus about 0.5 kB per tile of Python objects, plus 8
+bytes per voxel added since the last checkpoint.
 """
 
 from __future__ import annotations
@@ -66,6 +71,7 @@ class TiledVoxelMap:
         self.tile_size_m = float(tile_size_m)
         self._keys: dict[TileKey, np.ndarray] = {}  # tile -> (n,) int64 sorted unique voxel keys
         self._revisions: dict[TileKey, int] = {}
+        self._unsaved: dict[TileKey, list[np.ndarray]] = {}  # tile -> keys added since mark_saved()
         self._n = 0
         self.tiles_compacted = 0
         self.last_tiles_touched = 0
@@ -127,17 +133,18 @@ class TiledVoxelMap:
         """Sorted unique keys of one tile -> merged into it."""
         held = self._keys.get(tile)
         if held is None:
-            self._keys[tile] = keys.copy()
-            new = len(keys)
+            self._keys[tile] = added = keys.copy()
         else:
             pos = np.searchsorted(held, keys)
             known = np.zeros(len(keys), bool)
             inside = pos < len(held)
             known[inside] = held[pos[inside]] == keys[inside]
-            new = len(keys) - int(np.count_nonzero(known))
-            if not new:
+            if known.all():
                 return
-            self._keys[tile] = np.insert(held, pos[~known], keys[~known])
+            added = keys[~known]
+            self._keys[tile] = np.insert(held, pos[~known], added)
+        new = len(added)
+        self._unsaved.setdefault(tile, []).append(added)
         self._n += new
         self._revisions[tile] = self._revisions.get(tile, 0) + 1
         self.tiles_compacted += 1
@@ -150,11 +157,25 @@ class TiledVoxelMap:
         self._n += len(keys) - len(self._keys.get(tile, ()))
         self._keys[tile] = keys.copy()
         self._revisions[tile] = int(revision)
+        self._unsaved.pop(tile, None)  # restored: as saved
 
     def clear(self) -> None:
         self._keys.clear()
         self._revisions.clear()
+        self._unsaved.clear()
         self._n = 0
+
+    # --- the checkpoint's journal -----------------------------------------------------------
+    def added_since_saved(self, tile: TileKey) -> np.ndarray:
+        """(n,) int64 sorted keys added to `tile` since the last `mark_saved()` (none: empty)."""
+        parts = self._unsaved.get(tile)
+        if not parts:
+            return np.zeros(0, np.int64)
+        return np.sort(np.concatenate(parts)) if len(parts) > 1 else parts[0]
+
+    def mark_saved(self) -> None:
+        """What the map holds now is in the checkpoint: the journal starts empty."""
+        self._unsaved.clear()
 
     # --- queries --------------------------------------------------------------------------
     def __len__(self) -> int:

@@ -62,6 +62,9 @@ def _serve(recording: Path, endpoint: str, state: Path, rate: float = 0.0) -> su
     perception would otherwise starve the Inspector (a robot with its own CPU in the field)."""
     cmd = ["nice", "-n", "10", sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", str(rate), "--endpoint", endpoint,
            "--state", str(state), "--mission", "m-test", "--exit-when-acked", "inspector-1", "--set", "nodes.publish_every_frames=10",
+           # every frame segmented at any rate: the restart below replays at rate 0, and scans it
+           # integrates again (after the last checkpoint) must be the same as the first run's
+           "--set", "perceive.policy=every_frame",
            "--set", EXPLORER_ZENOH, "--set", TILES, "--timeout", "200"]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
 

@@ -159,16 +159,53 @@ def test_checkpoint_writes_only_changed_tiles_and_boxes(tmp_path):
     # New surface above the wall's top in tile (0, 0, 0) only: that tile alone is rewritten.
     mapping.integrate(drift_scan(40, x_robot=5.0, wall_top_m=3.5))
     assert mapping.world_map.changed_since({t: e["revision"] for t, e in ((tuple(int(v) for v in k.split("_")), e) for k, e in manifest["tiles"].items())}) == [(0, 0, 0)]
+    added = len(mapping.world_map.added_since_saved((0, 0, 0)))
     third = map_checkpoint.save(folder, mapping, "d", {})
-    assert third.tiles_written == 1 and third.files_deleted >= 2  # the old tile file and the old core
-    # The folder holds one file per tile and shard + core + manifest, whatever the scan count.
+    # ... as a delta of just the new voxels (a 128-byte .npy header and 8 bytes a key)
+    assert third.tiles_written == third.tile_deltas_written == 1 and 0 < added and third.tile_bytes == 128 + 8 * added
+    assert third.files_deleted >= 1  # the old core
     names = sorted(p.name for p in folder.iterdir())
-    assert len(names) == 4 + 4 + 2 and not any(n.startswith(".") for n in names)
+    assert len(names) == 4 + 1 + 4 + 2 and not any(n.startswith(".") for n in names)
+    restored = Mapping(CONFIG, CONFIG.nodes.map_voxel_m)
+    map_checkpoint.load(folder, restored, "d")
+    assert_same_state(mapping, restored)
+    # Files stay bounded whatever the scan count: per tile a base and at most MAX_DELTAS deltas.
     for index in range(41, 200):
         mapping.integrate(drift_scan(index))
         if index % 20 == 0:
             map_checkpoint.save(folder, mapping, "d", {})
-    assert len(list(folder.iterdir())) == 10 and folder_bytes(folder) < full_size * 1.2
+    map_checkpoint.save(folder, mapping, "d", {})
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert all(1 <= len(t["files"]) <= 1 + map_checkpoint.MAX_DELTAS for t in manifest["tiles"].values())
+    assert len(list(folder.iterdir())) <= 4 * (1 + map_checkpoint.MAX_DELTAS) + 4 + 2 and folder_bytes(folder) < full_size * 2.2
+    restored = Mapping(CONFIG, CONFIG.nodes.map_voxel_m)
+    map_checkpoint.load(folder, restored, "d")
+    assert_same_state(mapping, restored)
+
+
+def test_a_revisit_checkpoints_the_new_voxels_not_the_tiles(tmp_path):
+    """Scans over mapped drift add few voxels to big tiles: the checkpoint writes deltas of those
+    voxels, far fewer bytes than the tiles; a delta chain that would outgrow its base becomes
+    a new base; what is restored equals what was saved."""
+    folder = tmp_path / "checkpoint"
+    mapping = Mapping(CONFIG, CONFIG.nodes.map_voxel_m)
+    for index in range(35):
+        mapping.integrate(drift_scan(index))
+    map_checkpoint.save(folder, mapping, "d", {})
+    tile_bytes = sum(8 * len(mapping.world_map.tile_keys(t)) for t in mapping.world_map.tiles())
+    written = []
+    for index in range(35, 60):  # the second pass, a little higher: a few new voxels per tile
+        mapping.integrate(drift_scan(index, wall_top_m=3.0 + 0.01 * (index - 34)))
+        written.append(map_checkpoint.save(folder, mapping, "d", {}))
+    deltas = [w for w in written if w.tile_deltas_written]
+    assert deltas and sum(w.tile_bytes for w in written) < tile_bytes
+    manifest = json.loads((folder / "manifest.json").read_text())
+    for entry in manifest["tiles"].values():
+        base, *rest = entry["files"]
+        assert sum(f["voxels"] for f in rest) < base["voxels"] and base["voxels"] + sum(f["voxels"] for f in rest) == entry["voxels"]
+    restored = Mapping(CONFIG, CONFIG.nodes.map_voxel_m)
+    map_checkpoint.load(folder, restored, "d")
+    assert_same_state(mapping, restored)
 
 
 def run_with_kill(folder, n_scans: int, kill_at: int, every: int = 5) -> Mapping:

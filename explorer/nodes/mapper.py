@@ -65,7 +65,8 @@ class MapNode:
         self.state_dir = config.nodes.state_dir / "map"
         self.state_dir.mkdir(parents=True, exist_ok=True)
         self.checkpoint = self.state_dir / CHECKPOINT_DIR
-        self.checkpoint_bytes = 0  # written by this process's saves (incremental: changed tiles and boxes)
+        self.checkpoint_bytes = 0  # written by this process's saves (incremental: new voxels, changed boxes)
+        self.last_checkpoint = None  # the last save's map_checkpoint.CheckpointWrite
         self.checkpoint_saves = 0
         self.digest = config_digest(config)
         self.last_stamp = -1
@@ -245,6 +246,7 @@ class MapNode:
         written = save_checkpoint(self.checkpoint, self.mapping, self.digest,
                                   {"last_stamp_ns": self.last_stamp, "last_seq": self.last_seq, "graph_version": self.graph_version})
         self.checkpoint_bytes += written.bytes_written
+        self.last_checkpoint = written
         self.checkpoint_saves += 1
 
     def tiles_message(self, send: list[TileKey] | None) -> MapTiles:
