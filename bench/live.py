@@ -50,7 +50,8 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from explorer.mainjob import _bag_scans, _stats, _wait_for_router, free_port  # noqa: E402
+from explorer.mainjob import _bag_scans, _wait_for_router, free_port  # noqa: E402
+from explorer.status import query_status  # noqa: E402
 
 INSPECTOR_ID = "inspector-1"
 NODES = ("perceive", "map", "handover")
@@ -207,7 +208,8 @@ def run_one(name: str, recording: Path, out: Path, overrides: list[str], poll_s:
                 row["rss_mib"], row["cpu_s"] = _process_usage(serve.pid, inspector.pid)
                 for node in NODES:
                     try:
-                        row[node] = _stats(session, keys, robot, node)
+                        status = query_status(session, keys, robot, node, timeout_s=1.0)
+                        row[node] = status.model_dump() if status is not None else None  # NaN kept (as_wire: JSON null)
                     except Exception:  # a node between restarts answers nothing; the next poll sees it again
                         row[node] = None
                 polls.append(row)
