@@ -4,7 +4,8 @@ of one blob): for *every* message kind, truncated, oversized, retyped fields, fo
 identifiers and future major versions; hostile array maps; chunks whose hash lies; map codec
 blobs mutated with their CRCs recomputed (so the mutation reaches the stream decoders); tiles
 under random keys; and live ROS 2 messages that are valid CDR but nonsense. The only thing a
-decoder may do with bad input is raise its own typed error (a ValueError)."""
+decoder may do with bad input is raise its own typed error (a ValueError); what it accepts must
+re-encode to the same bytes, with an envelope field kept exactly as sent."""
 
 from __future__ import annotations
 
@@ -46,11 +47,21 @@ def _blob(message) -> bytes:
     return codec.encode(message, mission_id="m", sender="s", seq=1, stamp_ns=2)
 
 
-def _decode_typed(blob: bytes, **kwargs) -> None:
+def _decode_typed(blob: bytes, **kwargs) -> codec.Decoded | None:
+    """Refused with the codec's own typed error (None), or accepted, and then the message must be
+    a fixed point of the codec: encoding what was decoded and decoding that again gives the same
+    envelope and the same bytes (nothing accepted that the schema cannot carry)."""
     try:
-        codec.decode(blob, **kwargs)
+        decoded = codec.decode(blob, **kwargs)
     except SchemaError:
-        pass
+        return None
+    env = decoded.envelope
+    again_blob = codec.encode(decoded.message, mission_id=env.mission_id, sender=env.sender, seq=env.seq, stamp_ns=env.stamp_ns)
+    again = codec.decode(again_blob, **kwargs)
+    assert again.envelope.model_dump(exclude={"payload"}) == env.model_dump(exclude={"payload"})
+    assert type(again.message) is type(decoded.message) and again.message.KIND == env.kind
+    assert codec.encode(again.message, mission_id=env.mission_id, sender=env.sender, seq=env.seq, stamp_ns=env.stamp_ns) == again_blob
+    return decoded
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -96,7 +107,17 @@ def test_every_kind_with_a_retyped_field_is_typed_or_decodes(kind):
         else:
             field = data.draw(st.sampled_from(["kind", "mission_id", "sender", "seq", "stamp_ns", "payload"]))
             tree[field] = value
-        _decode_typed(codec.pack_tree(tree))
+        decoded = _decode_typed(codec.pack_tree(tree))
+        if decoded is not None and target == "envelope" and field in ("mission_id", "sender", "seq", "stamp_ns"):
+            # accepted only as it was sent: never a string taken for a number or the reverse
+            kept = getattr(decoded.envelope, field)
+            assert kept == value and type(kept) is type(value), (field, value, kept)
+        if decoded is not None and target == "payload" and tree["payload"]:
+            # the retyped field came through as a value of the field's own type, not the garbage
+            # under another type (a payload field's garbage decodes only where the type allows it)
+            original = getattr(message, field)
+            if original is not None:  # an optional field may take any value of its type
+                assert type(getattr(decoded.message, field)) is type(original), (field, value)
 
     check()
 
