@@ -209,9 +209,10 @@ class PlanConfig(StageConfig):
     area_linkage_m: float = Field(5.0, gt=0.0, description="single-linkage distance between deposit centroids")
     n_inspectors: int = Field(1, ge=1, description="fixed index partition (AreaNode.assigned_inspector) for a bundle that assigns no area by id "
                               "(offline runs; no Inspector seen); live Inspectors are assigned by id (handover.assign_by_liveliness)")
-    density_min_side_m: float = Field(
-        1.0, gt=0.0, description="sides of an area's horizontal footprint are clamped to at least this when computing its density"
-    )
+    area_max_extent_m: float = Field(25.0, gt=0.0, description="an area whose deposits spread further along the drift is cut into "
+                                     "consecutive areas each spanning at most this (explorer/plan/graph.py)")
+    density_min_length_m: float = Field(5.0, gt=0.0, description="an area's length along the drift is clamped to at least this when "
+                                        "computing its density (deposits per metre): an isolated detection scores at most 1 / this")
 
 
 class HandoverConfig(StageConfig):

@@ -12,7 +12,9 @@ from explorer.model import Polygon
 from explorer.plan import (
     balanced_contiguous_partition,
     build_scene_graph,
+    cap_extent,
     group_areas,
+    horizontal_length,
     principal_order,
 )
 
@@ -36,17 +38,17 @@ def test_single_linkage_chains_and_separates():
 
 def test_density_priority_and_graph_structure():
     polys = [
-        _poly([0, 0, 1], deposit_id=1),  # area 0: two 1 m^2 polygons within a 1 m x 1 m footprint
+        _poly([0, 0, 1], deposit_id=1),  # area 0: two deposits within 1 m (length clamped to 5 m)
         _poly([0.0, 0.0, 2.5], deposit_id=2),
-        _poly([30, 0, 1], length=4.0, deposit_id=3),  # area 1: 4 m^2 over a 4 m x 1 m footprint
+        _poly([30, 0, 1], length=4.0, deposit_id=3),  # area 1: one 4 m vein alone
     ]
     g = build_scene_graph(polys, PlanConfig(area_linkage_m=5.0))
     # Deposit ids are the polygons' (Track's), area ids their smallest deposit id.
     assert [a.deposit_ids for a in g.areas] == [[1, 2], [3]] and [a.area_id for a in g.areas] == [1, 3]
     a0, a1 = g.areas
-    assert a0.polygon_area == pytest.approx(2.0) and a0.footprint == pytest.approx(1.0)
-    assert a0.density == pytest.approx(2.0)
-    assert a1.density == pytest.approx(1.0)
+    assert a0.polygon_area == pytest.approx(2.0) and a0.length == pytest.approx(5.0)
+    assert a0.density == pytest.approx(2 / 5.0)  # deposits per metre of drift
+    assert a1.density == pytest.approx(1 / 5.0)
     assert (a0.priority, a1.priority) == (1, 2)
     np.testing.assert_allclose(a0.centroid, [0, 0, 1.75])
     assert [d.area_id for d in g.deposits] == [1, 1, 3] and [d.box_id for d in g.deposits] == [1, 2, 3]
@@ -55,6 +57,42 @@ def test_density_priority_and_graph_structure():
     np.testing.assert_allclose(g.mine.extent_max, [32, 0, 3.0])
     assert [d.polygon for d in g.deposits_of(1)] == polys[:2] and g.area(3) is a1
     assert build_scene_graph([], PlanConfig()).areas == []
+
+
+def test_an_isolated_vein_is_demoted_below_pockets_spread_over_a_drift():
+    """The paper ranks areas by the density of the deposits they hold, demoting isolated
+    detections: one 4 x 0.3 m vein alone comes after four 0.5 m pockets spread over 6 m, although
+    it has more polygon area per square metre of floor (the rule this replaced ranked it first)."""
+    vein = _poly([40, 0, 1.5], length=4.0, width=0.3, deposit_id=1)
+    pockets = [_poly([2.0 * k, 0, 1.5], length=0.5, width=0.5, deposit_id=10 + k) for k in range(4)]  # 0..6 m
+    g = build_scene_graph([vein, *pockets], PlanConfig(area_linkage_m=5.0))
+    first, second = g.areas_by_priority()
+    assert first.deposit_ids == [10, 11, 12, 13] and second.deposit_ids == [1]
+    assert first.density == pytest.approx(4 / 6.5) and second.density == pytest.approx(1 / 5.0)
+    assert vein.area / 4.0 > sum(p.area for p in pockets) / 6.5  # the old m^2-per-floor rule ranked it first
+
+
+def test_length_follows_a_diagonal_drift_not_its_bounding_box():
+    along = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)
+    pts = np.array([along * t + [0, 0, z] for t in (0.0, 3.0, 8.0) for z in (0.0, 2.0)])
+    assert horizontal_length(pts) == pytest.approx(8.0)
+    assert horizontal_length(pts[:1]) == 0.0
+
+
+def test_areas_are_capped_in_extent_along_the_drift():
+    """Deposits every 4 m along 60 m of a diagonal drift chain into one single-linkage area; the
+    cap cuts it into consecutive pieces of at most 25 m of centroids, parts of a deposit kept."""
+    d = np.array([3.0, 4.0, 0.0]) / 5.0
+    centroids = np.array([d * 4.0 * k + [0, 0, 1.5] for k in range(16)] + [d * 4.0 * 3 + [0, 0, 2.0]])  # deposit 3 has two parts
+    ids = np.array([*range(16), 3])
+    group = group_areas(centroids, 5.0, together=ids)
+    assert set(group.tolist()) == {0}
+    capped = cap_extent(group, centroids, ids, 25.0)
+    assert capped.tolist()[:16] == [0] * 7 + [1] * 7 + [2] * 2 and capped[16] == capped[3]  # 0-24 m, 28-52 m, 56-60 m
+    assert cap_extent(group, centroids, ids, 100.0).tolist() == [0] * 17
+    g = build_scene_graph([_poly(c, deposit_id=int(i), part=int(k == 16)) for k, (c, i) in enumerate(zip(centroids, ids, strict=True))],
+                          PlanConfig(area_linkage_m=5.0, area_max_extent_m=25.0))
+    assert [a.area_id for a in g.areas] == [0, 7, 14] and [len(a.deposit_ids) for a in g.areas] == [7, 7, 2]
 
 
 def test_assignment_is_balanced_and_spatially_contiguous():
@@ -155,5 +193,5 @@ def test_area_ids_survive_a_new_deposit_and_a_merge():
     assert {a.area_id: a.deposit_ids for a in v2.areas} == {3: [3, 5, 12], 8: [8], 20: [20]}
     # v3: a deposit 2 between areas 3 and 8 bridges them: the merged area takes the smallest id.
     v3 = build_scene_graph([*base, _poly([8, 0, 1], deposit_id=2), _poly([12, 0, 1], deposit_id=13), _poly([17, 0, 1], deposit_id=14),
-                            _poly([22, 0, 1], deposit_id=15), _poly([26, 0, 1], deposit_id=16)], PlanConfig(area_linkage_m=5.0))
+                            _poly([22, 0, 1], deposit_id=15), _poly([26, 0, 1], deposit_id=16)], PlanConfig(area_linkage_m=5.0, area_max_extent_m=30.0))
     assert [a.area_id for a in v3.areas] == [2] and v3.areas[0].deposit_ids == [2, 3, 5, 8, 13, 14, 15, 16]

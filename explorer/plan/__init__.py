@@ -7,7 +7,9 @@ from explorer.plan.graph import (
     SceneGraph,
     balanced_contiguous_partition,
     build_scene_graph,
+    cap_extent,
     group_areas,
+    horizontal_length,
     principal_order,
 )
 
@@ -18,6 +20,8 @@ __all__ = [
     "SceneGraph",
     "balanced_contiguous_partition",
     "build_scene_graph",
+    "cap_extent",
     "group_areas",
+    "horizontal_length",
     "principal_order",
 ]

@@ -14,10 +14,17 @@ Rules chosen here:
   is its smallest deposit id, so it too survives versions in which its deposits do (an area
   that merges with another takes the older one's id, one that splits keeps it on the part
   holding that deposit).
-- Area density = total polygon area (m^2) / horizontal footprint (m^2), where the footprint is
-  the x-y extent of the area's polygon corners with each side clamped to at least
-  `density_min_side_m`: square metres of mineral per square metre of drift floor, which is what
-  an inspector drives over. Priority 1 = densest; ties by total polygon area, then area id.
+- Areas are capped in extent: an area whose deposits' centroids spread over more than
+  `area_max_extent_m` along its principal horizontal axis (single linkage chains deposits met
+  every few metres along a whole drift) is cut there into consecutive pieces, each spanning at
+  most that much, a new piece starting at the first deposit beyond it; each piece is an area
+  (its id its smallest deposit id). An area stays something one Inspector visits in one go.
+- Area density, as the paper ranks areas, = deposits per metre of drift: the number of the
+  area's deposits over its *length* (the extent of its polygon corners along its principal
+  horizontal axis, so a diagonal drift is not inflated), the length clamped to at least
+  `density_min_length_m`. An isolated detection is thereby demoted whatever its size: one
+  4 m vein alone scores 1 / 5 m, four pockets over 6 m score 4 / 6 m. Priority 1 = densest;
+  ties by more deposits, then total polygon area, then area id.
 - Assignment to k inspectors: areas are ordered along the principal axis of their centroids
   (the drift's main direction; ties by area id) and cut into k contiguous runs that minimise
   the largest run's total polygon area (the inspection workload), by exact dynamic programming.
@@ -58,7 +65,8 @@ class AreaNode:
     """A spatially coherent group of deposits. area_id: its smallest deposit id; deposit_ids:
     its deposits' ids, ascending (each once, however many parts); centroid: (3,)
     polygon-area-weighted mean of the polygon centroids; extent_min / extent_max: (3,) AABB of their corners, metres;
-    polygon_area: m^2; footprint: m^2; density: polygon_area / footprint; priority: 1 = first."""
+    polygon_area: m^2; length: m along the area's principal horizontal axis (clamped to
+    density_min_length_m); density: deposits per metre of length; priority: 1 = first."""
 
     area_id: int
     deposit_ids: list[int]
@@ -66,7 +74,7 @@ class AreaNode:
     extent_min: np.ndarray
     extent_max: np.ndarray
     polygon_area: float
-    footprint: float
+    length: float
     density: float
     priority: int = 0
     inspector: int = 0
@@ -140,6 +148,56 @@ def group_areas(centroids: np.ndarray, linkage_m: float, together: np.ndarray | 
     return rank[raw]
 
 
+def _horizontal_axis(xy: np.ndarray) -> np.ndarray:
+    """(N, 2) points -> (2,) unit principal direction (x when they have no spread)."""
+    centred = xy - xy.mean(axis=0)
+    if len(xy) < 2 or not np.any(centred):
+        return np.array([1.0, 0.0])
+    return np.linalg.svd(centred, full_matrices=False)[2][0]
+
+
+def horizontal_length(points: np.ndarray) -> float:
+    """(N, 3) points -> their extent (m) along their principal horizontal (x-y) axis."""
+    xy = np.asarray(points, np.float64)[:, :2]
+    along = xy @ _horizontal_axis(xy)
+    return float(along.max() - along.min()) if len(xy) else 0.0
+
+
+def cap_extent(group: np.ndarray, centroids: np.ndarray, ids: np.ndarray, max_extent_m: float) -> np.ndarray:
+    """(N,) area index, (N, 3) polygon centroids, (N,) deposit ids -> (N,) area index (0..A'-1,
+    numbered by first member) where every area whose deposits spread over more than
+    `max_extent_m` along its principal horizontal axis is cut into consecutive pieces, each
+    spanning at most `max_extent_m` of deposit centroids (a piece starts at the first deposit
+    beyond its first one's reach). The polygons of one deposit stay together."""
+    group = np.asarray(group, np.int64)
+    out = group.copy()
+    next_label = int(group.max()) + 1 if group.size else 0
+    for g in np.unique(group):
+        members = np.flatnonzero(group == g)
+        deposit_ids, inverse = np.unique(ids[members], return_inverse=True)
+        if len(deposit_ids) < 2:
+            continue
+        centres = np.zeros((len(deposit_ids), 3))
+        np.add.at(centres, inverse, centroids[members])
+        centres /= np.bincount(inverse)[:, None]
+        along = centres[:, :2] @ _horizontal_axis(centres[:, :2])
+        if along.max() - along.min() <= max_extent_m:
+            continue
+        order = np.argsort(along, kind="stable")
+        piece = np.empty(len(deposit_ids), np.int64)
+        start, label = along[order[0]], int(g)
+        for k in order:
+            if along[k] - start > max_extent_m:
+                start, label = along[k], next_label
+                next_label += 1
+            piece[k] = label
+        out[members] = piece[inverse]
+    _, first = np.unique(out, return_index=True)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return rank[np.unique(out, return_inverse=True)[1]]
+
+
 def principal_order(centroids: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """(A, 3) points -> (A,) indices sorted along their (weighted) principal axis; the axis sign
     is fixed so that its largest component is positive, ties keep index order."""
@@ -199,14 +257,13 @@ def build_scene_graph(polygons: Sequence[Polygon], config: PlanConfig, mine_id: 
     if len(set(zip(ids.tolist(), parts.tolist(), strict=True))) != len(polys):
         raise ValueError("two polygons have the same (deposit_id, part)")
     centroids = np.array([p.centroid for p in polys])
-    group = group_areas(centroids, config.area_linkage_m, together=ids)
+    group = cap_extent(group_areas(centroids, config.area_linkage_m, together=ids), centroids, ids, config.area_max_extent_m)
     # An area's id is its smallest deposit id (stable across versions, module docstring).
     area_ids = np.full(int(group.max()) + 1, np.iinfo(np.int64).max)
     np.minimum.at(area_ids, group, ids)
     area_of = area_ids[group]
     deposits = [DepositNode(int(ids[i]), int(area_of[i]), int(ids[i]), p.label, p, int(parts[i])) for i, p in enumerate(polys)]
     areas: list[AreaNode] = []
-    side = config.density_min_side_m
     corners_all = np.array([p.corners for p in polys])  # (N, 4, 3)
     area_m2_all = np.array([p.area for p in polys])
     order = np.argsort(area_of, kind="stable")
@@ -216,22 +273,23 @@ def build_scene_graph(polygons: Sequence[Polygon], config: PlanConfig, mine_id: 
         corners = corners_all[members].reshape(-1, 3)
         area_m2 = area_m2_all[members]
         lo, hi = corners.min(axis=0), corners.max(axis=0)
-        footprint = float(np.prod(np.maximum(hi[:2] - lo[:2], side)))
+        length = max(horizontal_length(corners), config.density_min_length_m)
         total = float(area_m2.sum())
         w = area_m2 if total > 0 else np.ones(len(members))
+        deposit_ids = sorted(set(ids[members].tolist()))
         areas.append(
             AreaNode(
                 area_id=int(area_of[members[0]]),
-                deposit_ids=sorted(set(ids[members].tolist())),
+                deposit_ids=deposit_ids,
                 centroid=np.average(centroids[members], axis=0, weights=w),
                 extent_min=lo,
                 extent_max=hi,
                 polygon_area=total,
-                footprint=footprint,
-                density=total / footprint,
+                length=length,
+                density=len(deposit_ids) / length,
             )
         )
-    ranked = sorted(areas, key=lambda ar: (-ar.density, -ar.polygon_area, ar.area_id))
+    ranked = sorted(areas, key=lambda ar: (-ar.density, -len(ar.deposit_ids), -ar.polygon_area, ar.area_id))
     for rank, ar in enumerate(ranked, start=1):
         ar.priority = rank
     along = principal_order(np.array([ar.centroid for ar in areas]), np.array([ar.polygon_area for ar in areas]))
