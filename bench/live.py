@@ -50,8 +50,9 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from explorer.mainjob import _bag_scans, _wait_for_router, free_port  # noqa: E402
+from explorer.mainjob import _bag_scans, free_port  # noqa: E402
 from explorer.status import query_status  # noqa: E402
+from explorer.supervisor import wait_for_router  # noqa: E402
 
 INSPECTOR_ID = "inspector-1"
 NODES = ("perceive", "map", "handover")
@@ -194,7 +195,7 @@ def run_one(name: str, recording: Path, out: Path, overrides: list[str], poll_s:
     try:
         inspector = subprocess.Popen(listen_cmd, cwd=REPO, stdout=files[0], stderr=subprocess.STDOUT, env=env)
         serve = subprocess.Popen(serve_cmd, cwd=REPO, stdout=files[1], stderr=subprocess.STDOUT, env=env)
-        _wait_for_router(endpoint, serve, logs / "explorer.log", timeout_s=120.0)
+        wait_for_router(endpoint, serve, 120.0, what="explorer serve")
         with open_session(mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
             next_poll = time.monotonic()
             while serve.poll() is None:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import signal
 import socket
 import subprocess
 import sys
@@ -160,33 +159,6 @@ def _bag_scans(bag: Path) -> int:
         return max((c.msgcount for c in reader.connections if c.msgtype == "sensor_msgs/msg/PointCloud2" and "ground_truth" not in c.topic), default=0)
 
 
-def _wait_for_router(endpoint: str, serve: subprocess.Popen, log_path: Path, timeout_s: float) -> None:
-    """Until the handover node's router accepts TCP on `endpoint`: a client session that retries
-    forever would otherwise hang here if serve died before its router came up."""
-    host, port = endpoint.split("/", 1)[-1].rsplit(":", 1)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if serve.poll() is not None:
-            raise MainJobError(f"explorer serve exited with {serve.returncode} before its router came up:\n{_tail(log_path)}")
-        try:
-            with socket.create_connection((host, int(port)), timeout=1.0):
-                return
-        except OSError:
-            time.sleep(0.2)
-    raise MainJobError(f"no router on {endpoint} after {timeout_s:.0f} s:\n{_tail(log_path)}")
-
-
-def _stop(proc: subprocess.Popen | None, timeout_s: float = 30.0) -> None:
-    if proc is None or proc.poll() is not None:
-        return
-    proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(timeout=10)
-
-
 def _tail(path: Path, n: int = 4000) -> str:
     try:
         return path.read_text(errors="replace")[-n:]
@@ -202,6 +174,7 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
     from tqdm import tqdm
 
     from explorer.status import HandoverStatus, MapStatus, query_status
+    from explorer.supervisor import Supervisor, SupervisorError, wait_for_router
     from explorer.transport import Keys, open_session
 
     endpoint = config.nodes.endpoint
@@ -222,13 +195,13 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
     t0 = time.monotonic()
     t_replayed = None
     seen_perceive = False
-    inspector = serve = None
-    # Files, not pipes: nobody reads a pipe while the mission runs, and a full one blocks logging.
-    log_files = [(logs / "inspector.log").open("w"), (logs / "explorer.log").open("w")]
-    try:
-        inspector = subprocess.Popen(listen_cmd, cwd=ROOT, stdout=log_files[0], stderr=subprocess.STDOUT)
-        serve = subprocess.Popen(serve_cmd, cwd=ROOT, stdout=log_files[1], stderr=subprocess.STDOUT)
-        _wait_for_router(endpoint, serve, logs / "explorer.log", timeout_s=60.0)
+    with Supervisor() as procs:  # stops serve (its nodes with it), then the Inspector, however this ends
+        inspector = procs.start("inspector", listen_cmd, log=logs / "inspector.log", cwd=ROOT)
+        serve = procs.start("serve", serve_cmd, log=logs / "explorer.log", cwd=ROOT)
+        try:
+            wait_for_router(endpoint, serve, 60.0, what="explorer serve")
+        except SupervisorError as exc:
+            raise MainJobError(f"{exc}:\n{_tail(logs / 'explorer.log')}") from exc
         bar = tqdm(total=n_scans, desc="mission: replay -> map", unit="scan", disable=not progress)
         # The supervisor reads the nodes' stats as one of the Explorer's own clients (its identity when secured).
         with open_session(mode="client", connect=[endpoint], tls=config.nodes.tls_files(),
@@ -259,14 +232,8 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
         t_done = time.monotonic() - t0
         if serve.returncode != 0:
             raise MainJobError(f"explorer serve exited with {serve.returncode}:\n{_tail(logs / 'explorer.log')}")
-        _stop(inspector)
-        if inspector.returncode != 0:
+        if procs.stop("inspector") != 0:
             raise MainJobError(f"inspector exited with {inspector.returncode}:\n{_tail(logs / 'inspector.log')}")
-    finally:
-        _stop(serve)
-        _stop(inspector)
-        for f in log_files:
-            f.close()
     (out / "link_timeline.json").write_text(json.dumps(timeline, indent=0))
     return {"endpoint": endpoint, "scans_in_bag": n_scans, "timeline": timeline,
             "seconds": {"mission": t_done, "replay": t_replayed if t_replayed is not None else float("nan")}}

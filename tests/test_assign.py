@@ -12,9 +12,9 @@ import pytest
 from explorer.config import InspectorConfig
 from explorer.handover.presence import InspectorPresence
 from explorer.nodes.serve import acked_by_all
-from explorer.status import HandoverStatus, parse_status
 from explorer.plan.assign import assign_areas
 from explorer.plan.graph import balanced_contiguous_partition
+from explorer.status import HandoverStatus, parse_status
 from inspector_stub.node import areas_to_plan, plan_bundle
 from schema import codec
 from schema.generate import golden_messages

@@ -10,7 +10,13 @@ from pathlib import Path
 import pytest
 
 from explorer import channels
-from explorer.channels import CHANNELS, Channel, Qos, architecture_doc_with_table, render_channel_table
+from explorer.channels import (
+    CHANNELS,
+    Channel,
+    Qos,
+    architecture_doc_with_table,
+    render_channel_table,
+)
 from explorer.transport import IDENTITY_RULES, Keys, handover_acl, parse_key
 
 ROOT = Path(__file__).parents[1]
