@@ -13,6 +13,7 @@ from explorer.frames import CameraImage, LidarCloud, SensorFrame
 from explorer.nodes.mapper import MapNode
 from explorer.nodes.perceive import scan_messages
 from explorer.pipeline import Mapping, PerceivedScan, Perception, PipelineError
+from schema import codec
 
 # lidar (x forward, y left, z up) -> camera optical (x right, y down, z forward)
 T_CAMERA_LIDAR = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], float)
@@ -247,6 +248,46 @@ def test_a_gap_asks_perceives_archive_for_the_missing_scans_again_each_second(co
         assert node.drain(now=clock) == 0
     # Asked when the gap appeared and again a second later, not in between; only the missing seqs.
     assert asked == [(t, seq) for t in (1.0, 2.2) for seq in (1, 2, 3, 4)]
+
+
+class _Sample:
+    def __init__(self, blob: bytes, key: str):
+        self.payload, self._blob, self.key_expr = self, blob, key
+
+    def to_bytes(self) -> bytes:
+        return self._blob
+
+
+def test_a_full_inbox_drops_clouds_counted_and_asks_for_them_back(config, tmp_path):
+    """At most nodes.map_inbox_scans clouds wait in the inbox; beyond, a cloud is dropped
+    undecoded and counted, and its seq (even the last of a replay, with no later scan to show
+    the gap) is asked of perceive's archive once the node is free; the answer is integrated."""
+    from explorer.transport import Keys
+
+    cfg = config.model_copy(update={"nodes": config.nodes.model_copy(update={"state_dir": tmp_path, "map_inbox_scans": 2})})
+    node = MapNode(cfg)
+    asked: list[int] = []
+    node.ask_archive = asked.append
+    key = Keys(cfg.mission_id).cloud(cfg.robot_id)
+    pairs = [_pair(cfg, 1_000 * (i + 1), i, x=5.0 + i) for i in range(3)]
+    blobs = {i: (codec.encode(o, mission_id=cfg.mission_id, sender=cfg.robot_id, seq=i, stamp_ns=1),
+                 codec.encode(c, mission_id=cfg.mission_id, sender=cfg.robot_id, seq=i, stamp_ns=1)) for i, ((_, o), (_, c)) in enumerate(pairs)}
+    for i in range(3):
+        node.on_cloud(_Sample(blobs[i][1], key))
+    assert node.inbox.qsize() == 2 and node.stats.errors == {"inbox_full": 1} and node.seen_seq == 2
+    for i in range(2):  # the node takes what waited (as its run loop does), with the odometry
+        _, message = node.inbox.get_nowait()
+        node.inbox_room.release()
+        node.offer((i, message), now=0.0)
+        node.offer(pairs[i][0], now=0.0)
+    assert node.mapping.frames_done == 2 and node.last_seq == 1
+    node.offer(pairs[2][0], now=0.5)  # the dropped scan's odometry came through
+    node.drain(now=1.0)
+    assert asked and set(asked) == {2}  # the tail nobody else would report missing, and only it
+    node.on_cloud(_Sample(blobs[2][1], key))  # the archive's answer
+    _, message = node.inbox.get_nowait()
+    node.inbox_room.release()
+    assert node.offer((2, message), now=1.5) == 1 and node.mapping.frames_done == 3 and node.scans_lost == 0
 
 
 def test_scan_archive_answers_what_it_holds():

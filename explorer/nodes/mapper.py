@@ -24,7 +24,7 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -43,6 +43,16 @@ from schema import codec
 from schema.messages import AugmentedCloud, MapTileEntry, MapTilePoints, MapTiles, Odometry
 
 log = logging.getLogger(__name__)
+
+
+def _envelope_seq(blob: bytes) -> int:
+    """The seq an AugmentedCloud's envelope claims, without decoding it (-1 when unreadable)."""
+    try:
+        tree = codec.unpack_tree(blob)
+        seq = tree.get("seq") if isinstance(tree, dict) and tree.get("kind") == AugmentedCloud.KIND else None
+    except Exception:  # noqa: BLE001 - whatever the bytes are, they are only not a seq
+        return -1
+    return seq if isinstance(seq, int) and 0 <= seq < 2**63 else -1
 
 
 def scan_from_messages(cloud: AugmentedCloud, odom: Odometry, index: int) -> PerceivedScan:
@@ -120,10 +130,14 @@ class MapNode:
         self._map_lock = threading.Lock()
 
     def on_cloud(self, sample) -> None:
+        blob = sample.payload.to_bytes()
         if not self.inbox_room.acquire(blocking=False):
-            self.stats.count_error("inbox_full")  # a gap now, asked of perceive's archive later
+            # Dropped undecoded; its seq (read from the envelope alone) marks a gap to ask
+            # perceive's archive for once there is room, even when no later scan comes.
+            self.stats.count_error("inbox_full")
+            self.seen_seq = max(self.seen_seq, _envelope_seq(blob))
             return
-        decoded = decode_counted(sample.payload.to_bytes(), AugmentedCloud, self.stats, key=str(sample.key_expr))
+        decoded = decode_counted(blob, AugmentedCloud, self.stats, key=str(sample.key_expr))
         if decoded is None:
             self.inbox_room.release()
             return
@@ -177,6 +191,10 @@ class MapNode:
         restart, or by heartbeat recovery), then goes on without them and counts them lost."""
         now = time.monotonic() if now is None else now
         integrated = 0
+        if not self._ready and self.last_seq >= 0 and self.seen_seq > self.last_seq and self.inbox.empty():
+            # clouds dropped at a full inbox (those here waiting for their odometry are not missing)
+            waiting = {seq for _, seq, _, _ in list(self._clouds.values())}
+            self._ask_for([s for s in range(self.last_seq + 1, self.seen_seq + 1) if s not in waiting], now)
         while self._ready:
             seq = min(self._ready)
             arrived, cloud, odom = self._ready[seq]
@@ -192,7 +210,7 @@ class MapNode:
             self._busy_s += time.monotonic() - t0
         return integrated
 
-    def _ask_for(self, missing: range, now: float) -> None:
+    def _ask_for(self, missing: Sequence[int], now: float) -> None:
         """Ask perceive's archive for the scans of a gap, again every second while it stays open
         (an answer lost under load is asked for again; at most one scan cache's worth)."""
         if self.ask_archive is None or now - self._asked_at < 1.0:
@@ -210,6 +228,7 @@ class MapNode:
     def _integrate(self, seq: int, cloud: AugmentedCloud, odom: Odometry) -> bool:
         if seq <= self.last_seq:
             self.last_seq = seq - 1  # perceive restarted: it numbers from 0 again
+            self.seen_seq = seq
         gap = seq - self.last_seq - 1 if self.last_seq >= 0 else 0
         self.last_seq = seq
         if cloud.stamp_ns <= self.last_stamp:  # came after the gap wait let newer scans in
