@@ -1,6 +1,7 @@
 """Processes for tests/test_security.py, each its own OS process and Zenoh session on loopback.
 
     explorer  ENDPOINT CERTS WORKDIR           TLS router + access control + signed bundle v1;
+                                               publishes a genuine v2 (the sentinel) once WORKDIR/sentinel exists;
                                                runs until WORKDIR/stop exists, prints acks + stats
     intruder  KIND ENDPOINT CERTS OTHER SECONDS  tries to read the handover and to inject a
                                                bundle, a chunk answer and an ack; prints what it got
@@ -94,9 +95,16 @@ def explorer(endpoint: str, certs: Path, workdir: Path) -> None:
 
         forged_replies = 0
         deadline = time.time() + 120
+        sentinel_out = False
         while not (workdir / "stop").exists() and time.time() < deadline:
             for reply in session.get(KEYS.chunk(first.tiles[0].content_hash), target=zenoh.QueryTarget.ALL, timeout=0.5):
                 forged_replies += reply.ok is not None and reply.ok.payload.to_bytes() == b"forged chunk"
+            if not sentinel_out and (workdir / "sentinel").exists():
+                # After every intruder is done: a genuine v2 that the Inspector must plan, so the
+                # test counts what leaked once it has, not after a fixed sleep.
+                service.publish(real_bundle(store, 2))
+                sentinel_out = True
+                print("published v2", flush=True)
             time.sleep(0.1)
         watch.undeclare()
         watch_acks.undeclare()

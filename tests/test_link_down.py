@@ -1,7 +1,8 @@
 """A real mission (tests/mission.py) across the two-namespace link (deploy/netns/linkctl.py)
 whose link goes down after the Inspector got a first version: the Explorer keeps mapping and
 cutting versions, and when the link returns the Inspector catches up on the latest one, fetching
-only what it lacks. Figures are printed (and appended to FAULT_FIGURES; docs/reliability.md)."""
+only what it lacks, and ends with the bundle an undisturbed run of the same recording ends with.
+Figures are printed (and appended to FAULT_FIGURES; docs/reliability.md)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ import time
 from pathlib import Path
 
 import pytest
-from mission import INSPECTOR, Mission, report_figures
+from mission import INSPECTOR, Mission, digest, report_figures
+from ports import free_port
 from sim_helpers import short_recording
 
 from explorer.handover.chunk_store import ChunkStore
@@ -47,6 +49,13 @@ def test_explorer_maps_on_while_the_link_is_down_and_the_inspector_catches_up(tm
         finally:
             mission.stop_all()
     bundle = mission.bundle()
+    # The same recording with nothing disturbed, over loopback: the same content at the end.
+    calm = Mission(recording, tmp_path / "undisturbed", f"tcp/127.0.0.1:{free_port()}")
+    try:
+        calm.start_all()
+        calm.wait_done(timeout=90)
+    finally:
+        calm.stop_all()
     payload = sum(t.n_bytes for t in bundle.tiles)
     held = ChunkStore(mission.out / "chunks")
     fetched_bytes = held.stats().bytes
@@ -60,3 +69,4 @@ def test_explorer_maps_on_while_the_link_is_down_and_the_inspector_catches_up(tm
     view = mission.inspector_view()
     assert view["bundle_version"] == bundle.bundle_version and view["tiles"] == [(t.tile_key, t.content_hash) for t in bundle.tiles]
     assert set(held.list()) >= {t.content_hash for t in bundle.tiles}
+    assert digest(bundle) == digest(calm.bundle()), "the outage changed what was handed over"

@@ -102,7 +102,13 @@ def intrusion(certs, tmp_path_factory) -> dict:
         for proc in intruders:
             r = _last_json(proc, 90)
             results[r["kind"]] = r
-        time.sleep(1.5)  # anything that leaked has reached the Inspector by now
+        # The sentinel: a genuine v2 put after every intruder is done. Once the Inspector planned
+        # it, whatever an intruder got through would have reached it before.
+        (work / "sentinel").touch()
+        assert explorer.stdout.readline().strip() == "published v2"
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and json.loads((out / "plan.json").read_text()).get("bundle_version") != 2:
+            time.sleep(0.2)
         listen.send_signal(signal.SIGINT)
         listen.wait(timeout=30)
         (work / "stop").touch()
@@ -117,10 +123,10 @@ def intrusion(certs, tmp_path_factory) -> dict:
 
 def test_signed_mtls_handover_completes(intrusion):
     inspector, explorer = intrusion["inspector"], intrusion["explorer"]
-    assert inspector["planned_versions"] == [1], intrusion["inspector_log"][-3000:]
+    assert inspector["planned_versions"] == [1, 2], intrusion["inspector_log"][-3000:]
     assert inspector["errors"] == {} and inspector["fetched"] > 0
-    assert intrusion["plan"]["bundle_version"] == 1 and intrusion["plan"]["targets"]
-    assert explorer["acks"] == {"inspector-1": 1}
+    assert intrusion["plan"]["bundle_version"] == 2 and intrusion["plan"]["targets"]
+    assert explorer["acks"] == {"inspector-1": 2}
     assert "signatures are NOT checked" not in intrusion["inspector_log"]
 
 
@@ -141,17 +147,17 @@ def test_inspector_identity_may_read_but_cannot_publish_a_bundle_or_ack_for_anot
     assert got["connected"] and got["bundles"] >= 1 and got["chunks"] == 1, got  # reading is allowed
     # ... but its (validly signed!) bundle v104, its chunk answers and its ack as inspector-1
     # never got past the router: the ACL, not the signature, stopped them.
-    assert intrusion["explorer"]["bundles_seen"] == 1  # the router saw only its own v1
-    assert intrusion["explorer"]["acks_seen"] == [["inspector-1", 1]]  # and only the real Inspector's ack
+    assert intrusion["explorer"]["bundles_seen"] == 2  # the router saw only its own v1 and v2
+    assert intrusion["explorer"]["acks_seen"] == [["inspector-1", 1], ["inspector-1", 2]]  # and only the real Inspector's acks
     assert intrusion["explorer"]["forged_chunk_replies"] == 0  # its chunk queryable never got declared
 
 
 def test_nothing_injected_reached_the_inspector_or_the_explorer(intrusion):
-    assert intrusion["inspector"]["planned_versions"] == [1]
+    assert intrusion["inspector"]["planned_versions"] == [1, 2]
     inspector = intrusion["inspector"]
-    # Received: the one genuine bundle and the chunks it fetched; no error: nothing else arrived.
-    assert inspector["received"] == 1 + inspector["fetched"] and inspector["errors"] == {}
-    assert intrusion["explorer"]["acks_seen"] == [["inspector-1", 1]]
+    # Received: the two genuine bundles and the chunks it fetched; no error: nothing else arrived.
+    assert inspector["received"] == 2 + inspector["fetched"] and inspector["errors"] == {}
+    assert intrusion["explorer"]["acks_seen"] == [["inspector-1", 1], ["inspector-1", 2]]
     assert intrusion["explorer"]["errors"] == {}
 
 
