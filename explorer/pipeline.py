@@ -21,14 +21,14 @@ from typing import Any
 import numpy as np
 
 from explorer.config import MissionConfig
-from explorer.evaluate import (
+from explorer.frames import SensorFrame
+from explorer.locate.project import AUGMENTED_CLOUD_DTYPE, LidarProjector, transform_points
+from explorer.map_stats import (
     CONFIDENCE_BINS,
     CondensationTrace,
     confidence_counts,
     histogram_from_counts,
 )
-from explorer.frames import SensorFrame
-from explorer.locate.project import AUGMENTED_CLOUD_DTYPE, LidarProjector, transform_points
 from explorer.model.incremental import IncrementalModel
 from explorer.model.polygon import Polygon
 from explorer.plan.graph import SceneGraph as PlanGraph
@@ -359,7 +359,7 @@ class Mapping:
         return self.config.see.prompt_classes.get(prompt, prompt)
 
     def confidence_histogram(self, tau: float, bins: int = 50) -> dict[str, Any]:
-        """Fig. 5a of the frames integrated so far (`evaluate.histogram_from_counts`)."""
+        """Fig. 5a of the frames integrated so far (`map_stats.histogram_from_counts`)."""
         return histogram_from_counts(self.confidence_counts, tau, bins)
 
     # --- state ----------------------------------------------------------------------------

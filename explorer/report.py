@@ -10,14 +10,13 @@ from typing import Any
 import numpy as np
 
 from explorer.evaluate import (
-    CondensationTrace,
     Deposit,
     Fig5Data,
     confidence_histogram,
     evaluate,
     format_table,
-    histogram_from_counts,
 )
+from explorer.map_stats import CondensationTrace, histogram_from_counts
 from schema import codec
 from schema.messages import HandoverBundle
 

@@ -7,7 +7,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from explorer.evaluate import (
-    CondensationTrace,
     Deposit,
     EvaluationError,
     Fig5Data,
@@ -18,6 +17,7 @@ from explorer.evaluate import (
     match_deposits,
     normal_error_deg,
 )
+from explorer.map_stats import CondensationTrace
 from explorer.model import plane_basis
 
 

@@ -12,13 +12,13 @@ import pytest
 
 from explorer import map_checkpoint
 from explorer.config import load_config
-from explorer.evaluate import (
+from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
+from explorer.map_stats import (
     CONFIDENCE_BINS,
     CondensationTrace,
     confidence_counts,
     histogram_from_counts,
 )
-from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
 from explorer.pipeline import Mapping, PerceivedScan, StageTimes
 
 CONFIG = load_config(None, ["model.ransac_backend=numpy"])
