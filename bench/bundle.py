@@ -19,8 +19,8 @@ from explorer.config import load_config
 from explorer.datasets.rosbag import open_recording
 from explorer.handover.bundle import make_bundle, store_map_tiles
 from explorer.handover.chunk_store import ChunkStore
+from explorer.inputs import make_segmenter, resolve_input
 from explorer.pipeline import Mapping, Perception, to_schema
-from explorer.run import make_segmenter, resolve_input
 from schema import codec
 
 

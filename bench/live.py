@@ -81,7 +81,7 @@ def loop_recording(source: Path, target: Path, duration_s: float) -> Path:
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from explorer.run import resolve_input
+    from explorer.inputs import resolve_input
 
     bag, truth = resolve_input(source)
     if (target / "bag" / "metadata.yaml").exists():
@@ -391,7 +391,7 @@ def main() -> None:
     recording = args.recording.resolve()
     if args.loop_to:
         recording = loop_recording(recording, args.out / f"recording-{recording.name}-loop{args.loop_to:g}s", args.loop_to).resolve()
-    from explorer.run import resolve_input
+    from explorer.inputs import resolve_input
 
     bag, _ = resolve_input(recording)
     bag_scans, duration_s = _bag_scans(bag), _recording_seconds(bag)

@@ -53,8 +53,8 @@ def _recording(path: Path) -> Path:
 def _perceived(recording: Path, config: MissionConfig, max_frames: int) -> list:
     """See + Locate of the recording's frames once (their cost is not measured here)."""
     from explorer.datasets.rosbag import open_recording
+    from explorer.inputs import make_segmenter, resolve_input
     from explorer.pipeline import Perception, PipelineError
-    from explorer.run import make_segmenter, resolve_input
 
     bag, truth = resolve_input(recording)
     perception = Perception(config, make_segmenter(config, truth))

@@ -78,11 +78,11 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
     from explorer.datasets.rosbag import open_recording
     from explorer.handover.bundle import store_map_tiles
     from explorer.handover.chunk_store import ChunkStore
+    from explorer.inputs import make_segmenter, resolve_input
     from explorer.nodes.handover import HandoverNode
     from explorer.nodes.mapper import MapNode
     from explorer.nodes.perceive import scan_messages
     from explorer.pipeline import Perception, PipelineError
-    from explorer.run import make_segmenter, resolve_input
     from explorer.transport import Keys
 
     config = load_config(None, [f"nodes.state_dir={json.dumps(str(work / 'state'))}", "model.ransac_backend=numpy", *overrides])
@@ -175,7 +175,7 @@ def recording_seconds(recording: Path) -> float:
     """Duration of the recording's bag (first to last message), seconds."""
     from rosbags.highlevel import AnyReader
 
-    from explorer.run import resolve_input
+    from explorer.inputs import resolve_input
 
     bag, _ = resolve_input(recording)
     with AnyReader([bag]) as reader:

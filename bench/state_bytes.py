@@ -17,8 +17,8 @@ from pathlib import Path
 from explorer import map_checkpoint
 from explorer.config import load_config
 from explorer.datasets.rosbag import open_recording
+from explorer.inputs import make_segmenter, resolve_input
 from explorer.pipeline import Mapping, Perception
-from explorer.run import make_segmenter, resolve_input
 
 
 def box_memory_bytes(box) -> int:

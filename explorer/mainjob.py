@@ -275,11 +275,12 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
 def restore_mapping(config: MissionConfig, state: Path):
     """The map node's final state (its checkpoint, written on stop): Fig. 5 data, the raw
     semantic cloud size and the deposit points with their confidence."""
+    from explorer import map_checkpoint
     from explorer.pipeline import Mapping
-    from explorer.run import CHECKPOINT_DIR, config_digest, load_checkpoint
 
     mapping = Mapping(config, config.nodes.map_voxel_m)
-    if load_checkpoint(state / "map" / CHECKPOINT_DIR, mapping, config_digest(config)) is None:
+    folder = state / "map" / map_checkpoint.CHECKPOINT_DIR
+    if map_checkpoint.load(folder, mapping, map_checkpoint.config_digest(config)) is None:
         raise MainJobError(f"the map node left no checkpoint in {state / 'map'}")
     return mapping
 
@@ -305,8 +306,8 @@ def keyframes(recording: Path, config: MissionConfig, n: int) -> list[dict[str, 
     """n frames spread over the recording, segmented again with the mission's segmenter (same
     frame index, so the oracle draws the same imperfections as the perceive node did)."""
     from explorer.datasets.rosbag import open_recording
+    from explorer.inputs import make_segmenter, resolve_input
     from explorer.pipeline import Perception
-    from explorer.run import make_segmenter, resolve_input
 
     if n <= 0:
         return []

@@ -25,6 +25,10 @@ boxes that changed (plus the bounded core and manifest), not the mission's lengt
 world map, the voxels that are new (a revisit of mapped drift writes little), not the tiles.
 
 Version 2 (per-tile file lists); a version-1 manifest (one base file per tile) is read too.
+
+A checkpoint is continued only under the same `config_digest`: a digest of the config sections
+that shape the map's state, derived from their values (every field counts unless listed in
+`RUNTIME_ONLY`), so a new field refuses an old checkpoint instead of silently resuming it.
 """
 
 from __future__ import annotations
@@ -32,21 +36,29 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from explorer.config import MissionConfig
+from explorer.files import fsync_dir, write_atomic, write_synced
 from explorer.handover.tiles import key_from_str, key_to_str
-from explorer.track.checkpoint import write_atomic
 
 FORMAT = "explorer.map_checkpoint"
 VERSION = 2
 READS = (1, 2)  # version 1: one "file" per tile, no deltas
 MANIFEST = "manifest.json"
 MAX_DELTAS = 16  # delta files per tile before a new base
+CHECKPOINT_DIR = "checkpoint"  # under OUT/ (offline run) or nodes.state_dir/map/ (the map node)
+
+# The config that shapes the persistent map: these sections whole, less their runtime-only
+# fields, plus the named fields of other sections. Endpoints, Model and Plan may change
+# between a save and its restore (they act on the map, they are not in it).
+DIGEST_SECTIONS = ("see", "locate", "track")
+DIGEST_FIELDS = {"nodes": ("map_voxel_m",)}
+RUNTIME_ONLY = {"track": {"checkpoint_every_frames"}}
 
 
 class CheckpointError(ValueError):
@@ -80,22 +92,16 @@ def _npy(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _write_file(path: Path, data: bytes) -> None:
-    """Write + fsync under a temporary name, then rename (the folder is fsynced once later)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+def config_digest(config: MissionConfig) -> str:
+    """16 hex digits of the config's map-shaping part (`DIGEST_SECTIONS` less `RUNTIME_ONLY`,
+    `DIGEST_FIELDS`), from the sections' own dumps: a field added to one of them counts
+    without being listed here."""
+    state: dict[str, Any] = {
+        name: getattr(config, name).model_dump(mode="json", exclude=RUNTIME_ONLY.get(name)) for name in DIGEST_SECTIONS
+    }
+    for name, fields in DIGEST_FIELDS.items():
+        state[name] = getattr(config, name).model_dump(mode="json", include=set(fields))
+    return hashlib.sha256(json.dumps(state, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def read_manifest(folder: Path) -> dict[str, Any] | None:
@@ -157,7 +163,7 @@ def save(folder: Path, mapping, digest: str, meta: dict[str, Any]) -> Checkpoint
     report = CheckpointWrite()
 
     def put(name: str, data: bytes) -> dict[str, Any]:
-        _write_file(folder / name, data)
+        write_synced(folder / name, data)  # the folder is synced once, before the manifest
         report.bytes_written += len(data)
         report.files_written += 1
         return {"file": name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
@@ -198,7 +204,7 @@ def save(folder: Path, mapping, digest: str, meta: dict[str, Any]) -> Checkpoint
         report.box_bytes += len(data)
     core = put(f"core-{serial}.npz", _npz(mapping.core_state()))
     report.core_bytes = core["bytes"]
-    _fsync_dir(folder)
+    fsync_dir(folder)
     manifest = {
         "format": FORMAT, "version": VERSION, "config_digest": digest, "serial": serial,
         "voxel_m": mapping.world_map.voxel_m, "tile_size_m": mapping.world_map.tile_size_m,

@@ -12,7 +12,6 @@ removed when the run ends).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import shutil
@@ -26,7 +25,8 @@ from explorer import map_checkpoint
 from explorer.config import MissionConfig, dump_config
 from explorer.handover.bundle import make_bundle, store_map_tiles
 from explorer.handover.chunk_store import ChunkStore
-from explorer.map_checkpoint import CheckpointWrite
+from explorer.inputs import InputError, make_segmenter, resolve_input
+from explorer.map_checkpoint import CHECKPOINT_DIR, config_digest
 from explorer.pipeline import Mapping, Perception, PipelineError, to_schema
 from schema import codec
 from schema.messages import HandoverBundle
@@ -34,64 +34,9 @@ from schema.messages import HandoverBundle
 log = logging.getLogger(__name__)
 
 
-CHECKPOINT_DIR = "checkpoint"  # under OUT/ (offline run) or nodes.state_dir/map/ (the map node)
-
-
-class RunError(ValueError):
-    """Inputs the run cannot start from (no bag, no ground truth for the oracle, ...)."""
-
-
-def resolve_input(path: Path) -> tuple[Path, Path | None]:
-    """A simulator output folder (bag/ + ground_truth.json) or a bare rosbag2 folder ->
-    (bag folder, ground-truth file or None)."""
-    path = Path(path)
-    if (path / "bag").is_dir():
-        truth = path / "ground_truth.json"
-        return path / "bag", truth if truth.exists() else None
-    if (path / "metadata.yaml").exists():
-        truth = path.parent / "ground_truth.json"
-        return path, truth if truth.exists() else None
-    raise RunError(f"{path} is neither a rosbag2 folder (metadata.yaml) nor a simulator output (bag/)")
-
-
-def make_segmenter(config: MissionConfig, truth: Path | None):
-    """The configured segmenter. The oracle needs the recording's ground truth (deposit classes)."""
-    see = config.see
-    if see.segmenter == "oracle":
-        from explorer.datasets.ground_truth import load_ground_truth
-        from explorer.see.oracle import OracleSegmenter
-
-        if truth is None:
-            raise RunError("the oracle segmenter needs ground_truth.json beside the bag; for a real bag use --segmenter clipseg --model DIR")
-        return OracleSegmenter(load_ground_truth(truth).classes, see)
-    from explorer.see.clipseg import ClipSegOnnx
-
-    if see.model_dir is None:
-        raise RunError("--segmenter clipseg needs --model DIR (a bundle written by `explorer model export`)")
-    return ClipSegOnnx(see.model_dir, see)
-
-
-def config_digest(config: MissionConfig) -> str:
-    """Digest of what shapes the persistent map (See, Locate, Track, the map voxel): a
-    checkpoint is only continued under the same; endpoints, Model and Plan may change."""
-    relevant = config.model_dump(mode="json", include={"see": True, "locate": True, "track": {"dbscan_eps_m", "dbscan_min_points", "rho", "voxel_m", "min_instance_points", "min_box_extent_m", "index_cell_m", "max_sensor_positions", "cluster_voxel_m", "cluster_downsample_above_points", "max_instances_per_frame"}, "nodes": {"map_voxel_m"}})
-    return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def save_checkpoint(path: Path, mapping: Mapping, digest: str, meta: dict[str, Any]) -> CheckpointWrite:
-    """Mapping's state + the config digest + `meta` (JSON: the driver's own counters) into the
-    checkpoint folder `path`, incrementally (`explorer.map_checkpoint`): only the tiles and
-    deposit boxes changed since the last save are written. Returns what was written."""
-    return map_checkpoint.save(path, mapping, digest, meta)
-
-
-def load_checkpoint(path: Path, mapping: Mapping, digest: str) -> dict[str, Any] | None:
-    """Restore `mapping` from the checkpoint folder `path` if it holds one; returns the saved
-    `meta` (None: no checkpoint). RunError for one that cannot be continued."""
-    try:
-        return map_checkpoint.load(path, mapping, digest)
-    except map_checkpoint.CheckpointError as exc:
-        raise RunError(str(exc)) from exc
+# The offline run's errors are its inputs' (a recording, ground truth, a model, a checkpoint it
+# can continue): one class, so the CLI turns each into a one-line message.
+RunError = InputError
 
 
 def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bool = True) -> dict[str, Any]:
@@ -108,7 +53,10 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     mapping = Mapping(config, config.nodes.map_voxel_m)
     digest = config_digest(config)
     checkpoint = out / CHECKPOINT_DIR
-    errors = load_checkpoint(checkpoint, mapping, digest)
+    try:
+        errors = map_checkpoint.load(checkpoint, mapping, digest)
+    except map_checkpoint.CheckpointError as exc:
+        raise RunError(str(exc)) from exc
     resumed_at = mapping.frames_done if errors is not None else None
     mapping.segmenter = perception.segmenter_description
     errors = errors or {}
@@ -127,7 +75,7 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
                 mapping.frames_done = index + 1
                 log.warning("frame %d skipped: %s", index, exc)
             if mapping.frames_done % every == 0:
-                written = save_checkpoint(checkpoint, mapping, digest, errors)
+                written = map_checkpoint.save(checkpoint, mapping, digest, errors)
                 saves, bytes_written = saves + 1, bytes_written + written.bytes_written
         sync = dataset.sync_stats
     polygons = mapping.polygons()

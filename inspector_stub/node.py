@@ -24,11 +24,11 @@ import yaml
 
 from explorer import channels
 from explorer.config import InspectorConfig
+from explorer.files import write_atomic
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.tiles import decode_tile, key_from_str
 from explorer.pcd import write_pcd
 from explorer.status import InspectorStatus
-from explorer.track.checkpoint import write_atomic
 from explorer.transport import Keys, TlsFiles, open_session
 from inspector_stub.receiver import InspectorReceiver, VersionRecord
 from inspector_stub.standoff import plan_targets

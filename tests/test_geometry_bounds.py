@@ -17,11 +17,9 @@ from explorer.track import (
     dbscan_labels,
     largest_cluster_mask,
     largest_cluster_mask_voxels,
-    load_checkpoint,
     merge_voxels,
     observations_from_cloud,
     observations_with_stats,
-    save_checkpoint,
     voxel_keys,
     voxel_merge,
     weighted_dbscan_labels,
@@ -108,13 +106,12 @@ def test_instances_beyond_the_cap_are_counted_not_lost_silently():
     assert m.cluster_stats.instances_capped == 8
 
 
-def test_cluster_stats_survive_a_checkpoint(tmp_path):
+def test_cluster_stats_survive_a_checkpoint():
     rng = np.random.default_rng(3)
     xyz = _wall(6000, rng, 3.0, 2.0)
     m = DepositMap(TrackConfig())
     m.add_cloud(_cloud(xyz, np.ones(len(xyz), np.int32), np.ones(len(xyz), np.int32)), np.eye(4))
-    save_checkpoint(m, tmp_path / "map.npz")
-    assert load_checkpoint(tmp_path / "map.npz").cluster_stats == m.cluster_stats
+    assert DepositMap.from_bytes(m.to_bytes()).cluster_stats == m.cluster_stats
     assert m.cluster_stats.points_downsampled == 6000
 
 

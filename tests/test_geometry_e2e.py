@@ -7,6 +7,7 @@ import pytest
 
 from explorer.config import LocateConfig, ModelConfig, PlanConfig, TrackConfig
 from explorer.evaluate import Deposit, evaluate
+from explorer.files import write_atomic
 from explorer.locate import LidarProjector
 from explorer.model import model_boxes
 from explorer.plan import build_scene_graph
@@ -19,7 +20,7 @@ from explorer.testing.drift import (
     scan,
     segment,
 )
-from explorer.track import DepositMap, PoseBuffer, load_checkpoint, save_checkpoint
+from explorer.track import DepositMap, PoseBuffer
 
 MINERALS = {1: "iron", 2: "magnesite"}
 
@@ -43,8 +44,8 @@ def _run(tmp_path=None, interrupt_at=None):
     dm = DepositMap(TrackConfig())
     for k, (stamp, true_pose) in enumerate(frames):
         if interrupt_at is not None and k == interrupt_at:
-            save_checkpoint(dm, tmp_path / "map.npz")
-            dm = load_checkpoint(tmp_path / "map.npz")
+            write_atomic(tmp_path / "map.npz", dm.to_bytes())
+            dm = DepositMap.from_bytes((tmp_path / "map.npz").read_bytes())
         points = scan(scene, true_pose, dirs, range_noise_m=0.01, rng=rng)
         conf, labels, inst, rgb = segment(scene, cam, true_pose)
         cloud = projector.augment(points, conf, labels, inst, rgb)

@@ -17,9 +17,9 @@ from ports import free_port
 from test_hostile_input import ConstantSegmenter, frame, wall
 
 from explorer.config import load_config
+from explorer.map_checkpoint import config_digest, load
 from explorer.nodes.perceive import scan_messages
 from explorer.pipeline import Mapping, Perception
-from explorer.run import config_digest, load_checkpoint
 from schema import codec
 from schema.generate import golden_messages
 from schema.messages import MapCloud, MapTileEntry, MapTilePoints, MapTiles
@@ -118,7 +118,7 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
     for scan in good:
         expected.integrate(scan)
     restored = Mapping(CONFIG, CONFIG.nodes.map_voxel_m)
-    meta = load_checkpoint(mission.state / "map" / "checkpoint", restored, config_digest(CONFIG))
+    meta = load(mission.state / "map" / "checkpoint", restored, config_digest(CONFIG))
     assert meta["last_seq"] == 4 and restored.frames_done == 2
     np.testing.assert_array_equal(restored.world_map.points(), expected.world_map.points())
     assert len(restored.deposit_map) == len(expected.deposit_map)

@@ -94,10 +94,10 @@ def test_sigkill_part_way_then_resume_gives_the_same_bundle(finished_run, record
 
 def test_checkpoint_from_another_config_is_refused(recording, tmp_path):
     cfg = load_config(None, DETERMINISTIC)
+    from explorer import map_checkpoint
     from explorer.pipeline import Mapping
-    from explorer.run import save_checkpoint
 
-    save_checkpoint(tmp_path / "checkpoint", Mapping(cfg), "0" * 16, {})
+    map_checkpoint.save(tmp_path / "checkpoint", Mapping(cfg), "0" * 16, {})
     with pytest.raises(RunError, match="another config"):
         run_offline(recording, tmp_path, cfg, progress=False)
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from explorer import map_checkpoint
-from explorer.config import load_config
+from explorer.config import TrackConfig, load_config
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
 from explorer.map_stats import (
     CONFIDENCE_BINS,
@@ -279,6 +279,39 @@ def test_a_crash_in_the_middle_of_a_save_leaves_the_previous_checkpoint(tmp_path
     map_checkpoint.save(folder, restored, "d", {"at": 40})
     assert_same_state(mapping, restored)
     assert len(list(folder.iterdir())) == 2 + restored.world_map.n_tiles + len(json.loads((folder / "manifest.json").read_text())["box_shards"])
+
+
+def _other(value):
+    """A valid value of the same type that differs."""
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, int):
+        return value + 1
+    return value * 2 + 0.125
+
+
+def test_config_digest_follows_every_track_field_added_or_changed():
+    """The digest is derived from the sections themselves: changing any Track field (but the
+    runtime-only checkpoint interval), or adding one, refuses an old checkpoint."""
+    digest = map_checkpoint.config_digest
+    base = digest(CONFIG)
+    for name in TrackConfig.model_fields:
+        track = CONFIG.track.model_copy(update={name: _other(getattr(CONFIG.track, name))})
+        changed = digest(CONFIG.model_copy(update={"track": track}))
+        if name in map_checkpoint.RUNTIME_ONLY["track"]:
+            assert changed == base, name
+        else:
+            assert changed != base, name
+
+    class NewTrack(TrackConfig):
+        new_knob: float = 1.0  # a field nobody listed anywhere
+
+    assert digest(CONFIG.model_copy(update={"track": NewTrack(**CONFIG.track.model_dump())})) != base
+    assert digest(load_config(None, ["model.ransac_backend=numpy", "see.tau=0.4"])) != base
+    assert digest(load_config(None, ["model.ransac_backend=numpy", "nodes.map_voxel_m=0.1"])) != base
+    # What acts on the map, not in it, may change between a save and its restore.
+    same = ["model.ransac_backend=open3d", "plan.area_linkage_m=7", "nodes.endpoint=tcp/127.0.0.1:9999", "track.checkpoint_every_frames=3"]
+    assert digest(load_config(None, same)) == base
 
 
 def test_foreign_old_and_corrupt_checkpoints_are_refused_clearly(tmp_path):

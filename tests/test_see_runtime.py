@@ -78,14 +78,15 @@ def test_bundle_validation(tmp_path):
 
 def test_run_see_with_the_oracle_names_the_backend():
     from explorer.config import SeeConfig
-    from explorer.see.stage import make_segmenter, run_see
+    from explorer.see.oracle import OracleSegmenter
+    from explorer.see.stage import run_see
 
     cfg = SeeConfig(a_min_px=50)
     labels = np.zeros((120, 160), np.int32)
     labels[10:60, 10:70] = 1  # magnesite
     labels[70:110, 90:150] = 2  # iron
     image = np.full((120, 160, 3), 60, np.uint8)
-    seg = make_segmenter(cfg, {1: "magnesite", 2: "iron"})
+    seg = OracleSegmenter({1: "magnesite", 2: "iron"}, cfg)
     res = run_see(seg, image, cfg, labels=labels)
     assert res.segmenter == "oracle" and res.prompts == ("white mineral", "iron vein")
     assert res.confidence.shape == (2, 120, 160) and res.labels.dtype == np.int32
@@ -93,10 +94,16 @@ def test_run_see_with_the_oracle_names_the_backend():
     assert res.labels[35, 40] == 1 and res.labels[90, 120] == 2 and res.labels[5, 150] == 0
     assert res.instances[35, 40] != res.instances[90, 120] and res.instances[35, 40] > 0
     assert res.pixel_confidence.shape == (120, 160)
-    with pytest.raises(ValueError, match="model_dir"):
-        make_segmenter(SeeConfig(segmenter="clipseg"))
-    with pytest.raises(ValueError, match="deposit id"):
-        make_segmenter(SeeConfig())
+
+
+def test_the_segmenter_factory_says_what_each_backend_needs():
+    from explorer.config import load_config
+    from explorer.inputs import InputError, make_segmenter
+
+    with pytest.raises(InputError, match="--model DIR"):
+        make_segmenter(load_config(None, ["see.segmenter=clipseg"]), None)
+    with pytest.raises(InputError, match="ground_truth.json"):
+        make_segmenter(load_config(None, []), None)
 
 
 def test_sessions_take_cuda_first_when_this_onnxruntime_has_it(monkeypatch, tmp_path):

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from explorer.config import TrackConfig
+from explorer.files import write_atomic
 from explorer.locate import AUGMENTED_CLOUD_DTYPE
 from explorer.track import (
     AabbGrid,
@@ -19,9 +20,7 @@ from explorer.track import (
     dbscan_labels,
     iomv,
     largest_cluster_mask,
-    load_checkpoint,
     observations_from_cloud,
-    save_checkpoint,
     voxel_merge,
 )
 
@@ -209,9 +208,9 @@ def test_checkpoint_round_trip_and_resume_equals_uninterrupted(tmp_path):
     for f in frames[:2]:
         resumed.integrate(f)
     path = tmp_path / "map.npz"
-    nbytes = save_checkpoint(resumed, path)
-    assert nbytes == path.stat().st_size > 0
-    resumed = load_checkpoint(path)
+    write_atomic(path, resumed.to_bytes())
+    assert path.stat().st_size > 0
+    resumed = DepositMap.from_bytes(path.read_bytes())
     assert resumed.config == CFG
     for f in frames[2:]:
         resumed.integrate(f)

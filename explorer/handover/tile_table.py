@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from explorer.config import HandoverConfig
+from explorer.files import write_atomic
 from explorer.handover.bundle import CODEC_NAME
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.tiles import encode_tile, key_from_str
-from explorer.track.checkpoint import write_atomic
 from schema.messages import MapTileEntry, MapTileRef
 
 log = logging.getLogger(__name__)

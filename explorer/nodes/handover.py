@@ -30,6 +30,7 @@ import numpy as np
 
 from explorer import channels
 from explorer.config import MissionConfig
+from explorer.files import write_atomic
 from explorer.handover.bundle import assignment_digest, content_digest, make_bundle
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.presence import InspectorPresence
@@ -37,7 +38,6 @@ from explorer.handover.service import HandoverService
 from explorer.handover.tile_table import TileTable
 from explorer.nodes.common import node_session
 from explorer.plan.assign import assign_areas
-from explorer.track.checkpoint import write_atomic
 from explorer.transport import NodeStats, decode_counted
 from schema import codec
 from schema.errors import SchemaError

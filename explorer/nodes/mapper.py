@@ -29,15 +29,15 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from explorer import channels
+from explorer import channels, map_checkpoint
 from explorer.config import MissionConfig
+from explorer.files import write_atomic
 from explorer.handover.tiles import TileError, TileKey, key_from_str, key_to_str
 from explorer.keyframes import LatencyWindow
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
+from explorer.map_checkpoint import CHECKPOINT_DIR, config_digest
 from explorer.nodes.common import node_session
 from explorer.pipeline import Mapping, PerceivedScan, PipelineError, to_schema
-from explorer.run import CHECKPOINT_DIR, config_digest, load_checkpoint, save_checkpoint
-from explorer.track.checkpoint import write_atomic
 from explorer.transport import NodeStats, decode_counted
 from schema import codec
 from schema.messages import AugmentedCloud, MapTileEntry, MapTilePoints, MapTiles, Odometry
@@ -75,7 +75,7 @@ class MapNode:
         self.published_at_frame = -1
         self.last_seq = -1  # perceive's envelope seq (its frame index) of the last scan integrated
         self.version_file = self.state_dir / "graph_version"
-        restored = load_checkpoint(self.checkpoint, self.mapping, self.digest)
+        restored = map_checkpoint.load(self.checkpoint, self.mapping, self.digest)
         if restored is not None:
             self.last_stamp = int(restored.get("last_stamp_ns", -1))
             self.last_seq = int(restored.get("last_seq", -1))
@@ -243,8 +243,8 @@ class MapNode:
         return True
 
     def save(self) -> None:
-        written = save_checkpoint(self.checkpoint, self.mapping, self.digest,
-                                  {"last_stamp_ns": self.last_stamp, "last_seq": self.last_seq, "graph_version": self.graph_version})
+        written = map_checkpoint.save(self.checkpoint, self.mapping, self.digest,
+                                      {"last_stamp_ns": self.last_stamp, "last_seq": self.last_seq, "graph_version": self.graph_version})
         self.checkpoint_bytes += written.bytes_written
         self.last_checkpoint = written
         self.checkpoint_saves += 1

@@ -338,7 +338,7 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
     Live input, and a replay at `nodes.replay_rate` > 0, run under the live policy (bounded
     input buffer, keyframes segmented, every scan sent); a replay at rate 0 segments every frame."""
 
-    from explorer.run import make_segmenter, resolve_input
+    from explorer.inputs import make_segmenter, resolve_input
 
     stats = NodeStats("perceive")
     bag = None

@@ -2,14 +2,14 @@
 
 `Segmenter` backends: `ClipSegOnnx` (three ONNX graphs, the deployed one), `ClipSegOnnxSingle`
 (single-graph reference), `OracleSegmenter` (simulation only). `label_map` / `instance_map` turn
-confidences into L and S; `run_see` does the whole stage on one frame. Exporting needs the `[export]` extra; nothing here imports torch.
+confidences into L and S; `run_see` does the whole stage on one frame (the backend from `explorer.inputs.make_segmenter`). Exporting needs the `[export]` extra; nothing here imports torch.
 """
 
 from explorer.see.clipseg import ClipSegOnnx, ClipSegOnnxSingle
 from explorer.see.labels import instance_map, label_map
 from explorer.see.oracle import OracleSegmenter
 from explorer.see.segmenter import Segmenter, SegmenterInputError
-from explorer.see.stage import SeeResult, make_segmenter, run_see
+from explorer.see.stage import SeeResult, run_see
 
 __all__ = [
     "ClipSegOnnx",
@@ -20,6 +20,5 @@ __all__ = [
     "SegmenterInputError",
     "instance_map",
     "label_map",
-    "make_segmenter",
     "run_see",
 ]

@@ -1,8 +1,8 @@
 """The See stage on one frame: segmenter -> confidences -> label map L -> instance map S.
 
-`make_segmenter` picks the backend from `SeeConfig`; `run_see` applies it and the pure label /
-instance functions, and returns a `SeeResult` that names the backend, so an oracle-made result
-can never be taken for CLIPSeg's downstream.
+`run_see` applies a segmenter (the one factory: `explorer.inputs.make_segmenter`) and the pure
+label / instance functions, and returns a `SeeResult` that names the backend, so an oracle-made
+result can never be taken for CLIPSeg's downstream.
 """
 
 from __future__ import annotations
@@ -34,24 +34,6 @@ class SeeResult:
     def pixel_confidence(self) -> np.ndarray:
         """float32 (H, W): the confidence of each pixel's most confident prompt (the c of q)."""
         return self.confidence.max(axis=0)
-
-
-def make_segmenter(config: SeeConfig, deposit_classes: dict[int, str] | None = None) -> Segmenter:
-    """The backend `config.segmenter` names: "clipseg" needs `config.model_dir`, "oracle" the
-    simulator's deposit id -> mineral class table."""
-    if config.segmenter == "clipseg":
-        if config.model_dir is None:
-            raise ValueError(
-                "see.segmenter = clipseg needs see.model_dir (a bundle from `explorer model export`)"
-            )
-        from explorer.see.clipseg import ClipSegOnnx
-
-        return ClipSegOnnx(config.model_dir, config)
-    if deposit_classes is None:
-        raise ValueError("the oracle segmenter needs the recording's deposit id -> class table")
-    from explorer.see.oracle import OracleSegmenter
-
-    return OracleSegmenter(deposit_classes, config)
 
 
 def run_see(

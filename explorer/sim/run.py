@@ -15,13 +15,13 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
+from explorer.datasets.ground_truth import GT_FORMAT
 from explorer.sim.config import SimConfig
 from explorer.sim.deposits import MINERALS
 from explorer.sim.trajectory import Route, Trajectory, mount_transform, odometry
 from explorer.sim.world import World, place_deposits
 
 GM_KUM_PATH = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "worlds" / "GM-KUM.stl"
-GT_FORMAT = "explorer-sim-ground-truth"
 GT_VERSION = 1
 
 

@@ -1,6 +1,5 @@
 """Track stage: per-instance outlier rejection, world transform, persistent labelled boxes."""
 
-from explorer.track.checkpoint import load_checkpoint, save_checkpoint, write_atomic
 from explorer.track.cluster import (
     ClusterStats,
     Observation,
@@ -39,13 +38,10 @@ __all__ = [
     "iomv",
     "largest_cluster_mask",
     "largest_cluster_mask_voxels",
-    "load_checkpoint",
     "merge_voxels",
     "observations_from_cloud",
     "observations_with_stats",
-    "save_checkpoint",
     "voxel_keys",
     "voxel_merge",
     "weighted_dbscan_labels",
-    "write_atomic",
 ]
