@@ -306,14 +306,6 @@ class NodesConfig(StageConfig):
             raise ValueError("access_control identifies peers by certificate: set the tls_* files too")
         return self
 
-    def tls_files(self):
-        """The `explorer.transport.TlsFiles` of this config, or None without TLS."""
-        from explorer.transport import TlsFiles
-
-        if self.tls_root_ca is None:
-            return None
-        return TlsFiles(self.tls_root_ca, self.tls_certificate, self.tls_private_key)
-
 
 _ROS_NAME = r"^[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$"  # a relative ROS 2 topic name or namespace
 

@@ -202,7 +202,7 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
     from tqdm import tqdm
 
     from explorer.status import HandoverStatus, MapStatus, query_status
-    from explorer.transport import Keys, open_session
+    from explorer.transport import Keys, TlsFiles, open_session
 
     endpoint = config.nodes.endpoint
     # The processes run from the repository root: hand them absolute paths.
@@ -231,7 +231,7 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
         _wait_for_router(endpoint, serve, logs / "explorer.log", timeout_s=60.0)
         bar = tqdm(total=n_scans, desc="mission: replay -> map", unit="scan", disable=not progress)
         # The supervisor reads the nodes' stats as one of the Explorer's own clients (its identity when secured).
-        with open_session(mode="client", connect=[endpoint], tls=config.nodes.tls_files(),
+        with open_session(mode="client", connect=[endpoint], tls=TlsFiles.of(config.nodes),
                           extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
             while serve.poll() is None:
                 if inspector.poll() is not None:

@@ -35,6 +35,14 @@ class TlsFiles:
     certificate: Path
     private_key: Path
 
+    @classmethod
+    def of(cls, nodes) -> TlsFiles | None:
+        """The identity a `config.NodesConfig` names (its tls_* files), or None without TLS.
+        Here, not in the config: the config is read by every layer and imports no transport."""
+        if nodes.tls_root_ca is None:
+            return None
+        return cls(nodes.tls_root_ca, nodes.tls_certificate, nodes.tls_private_key)
+
     def check(self) -> None:
         for name in ("root_ca", "certificate", "private_key"):
             path = Path(getattr(self, name))

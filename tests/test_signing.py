@@ -9,6 +9,7 @@ import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from explorer.config import load_config
+from explorer.transport import TlsFiles
 from inspector_stub.receiver import InspectorReceiver
 from schema import codec, signing
 from schema.errors import SchemaError, SignatureError, UnknownKindError
@@ -127,6 +128,6 @@ def test_security_config_must_be_consistent(overrides, match):
 def test_secured_config_loads():
     cfg = load_config(overrides=["nodes.endpoint=tls/0.0.0.0:7447", "nodes.tls_root_ca=/a", "nodes.tls_certificate=/b", "nodes.tls_private_key=/c",
                                  "nodes.access_control=true", "nodes.inspector_identities=[inspector-1, inspector-2]"])
-    assert cfg.nodes.tls_files().certificate.name == "b" and cfg.nodes.inspector_identities == ["inspector-1", "inspector-2"]
+    assert TlsFiles.of(cfg.nodes).certificate.name == "b" and cfg.nodes.inspector_identities == ["inspector-1", "inspector-2"]
     assert isinstance(SchemaError("x"), ValueError) and issubclass(SignatureError, SchemaError)
     assert HandoverBundle.KIND == "handover_bundle"

@@ -17,7 +17,15 @@ from typing import Any
 
 from explorer import channels
 from explorer.config import MissionConfig, dump_config
-from explorer.transport import Keys, Mode, NodeStats, handover_acl, local_endpoint, open_session
+from explorer.transport import (
+    Keys,
+    Mode,
+    NodeStats,
+    TlsFiles,
+    handover_acl,
+    local_endpoint,
+    open_session,
+)
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +43,7 @@ def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
     (with the access control, if on), the others connect to it on this machine; TLS from the
     nodes section (docs/security.md); all start from the `nodes.zenoh_config` file, if given."""
     nodes = config.nodes
-    tls = nodes.tls_files()
+    tls = TlsFiles.of(nodes)
     if nodes.access_control and tls.common_name() not in nodes.explorer_identities:
         # Else the router's ACL would silently deny this Explorer's own nodes.
         raise ValueError(f"{tls.certificate}: common name {tls.common_name()!r} is not in nodes.explorer_identities {nodes.explorer_identities}")
