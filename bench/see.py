@@ -80,7 +80,7 @@ def image(width: int, height: int) -> np.ndarray:
 
 def ensure_bundles(model: Path, int8_model: Path | None, graph: str = SINGLE) -> tuple[Path, Path]:
     if not (model / "model.json").is_file():
-        from explorer.see.export import export
+        from explorer_tools.clipseg_export import export
 
         print(
             f"exporting the full-size random-init CLIPSeg (+ single graph) to {model} ...",
@@ -92,7 +92,7 @@ def ensure_bundles(model: Path, int8_model: Path | None, graph: str = SINGLE) ->
         raise SystemExit(f"{model} is {info.precision}; give the fp32 bundle")
     int8_model = int8_model or model.with_name(model.name + "-int8")
     if not (int8_model / "model.json").is_file():
-        from explorer.see.export import quantize_bundle
+        from explorer_tools.clipseg_export import quantize_bundle
 
         print(f"quantising to {int8_model} ...", flush=True)
         quantize_bundle(model, int8_model)

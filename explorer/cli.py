@@ -96,7 +96,7 @@ def model_export(
     opset: Annotated[int, typer.Option("--opset", help="ONNX opset")] = 17,
 ) -> None:
     """Export CLIPSeg to the three-graph ONNX bundle (needs the "export" extra: torch, transformers, onnx)."""
-    from explorer.see.export import ExportError, export
+    from explorer_tools.clipseg_export import ExportError, export
 
     try:
         info = export(

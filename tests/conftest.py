@@ -51,7 +51,7 @@ def shared_data() -> Path:
 def tiny_clipseg_bundle(tmp_path_factory) -> Path:
     """A tiny CLIPSeg (random weights) exported by the project's own exporter: the real
     three-graph onnxruntime path at a test's cost (accuracy means nothing with random weights)."""
-    from explorer.see.export import export_model, load_source
+    from explorer_tools.clipseg_export import export_model, load_source
 
     model, processor, vocab, merges, info = load_source(tiny=True, seed=0)
     out = tmp_path_factory.mktemp("tiny_clipseg")

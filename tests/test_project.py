@@ -50,6 +50,11 @@ def test_one_distribution_three_packages_two_scripts_and_the_extras():
         "inspector_stub*",
         "schema*",
     ]
+    # The exporter lives outside the runtime package but ships with it (`explorer model export`).
+    from setuptools import find_packages
+
+    found = find_packages(str(ROOT), include=PYPROJECT["tool"]["setuptools"]["packages"]["find"]["include"])
+    assert "explorer_tools" in found and "explorer.see" in found and not any(p.startswith("tests") for p in found)
     assert PROJECT["scripts"] == {
         "explorer": "explorer.cli:entry",
         "inspector": "inspector_stub.cli:entry",

@@ -19,8 +19,8 @@ pytest.importorskip("transformers", reason="export tests need the [export] extra
 from explorer.config import SeeConfig  # noqa: E402
 from explorer.see.bundle import BundleError, BundleInfo  # noqa: E402
 from explorer.see.clipseg import ClipSegOnnx, ClipSegOnnxSingle, preprocess  # noqa: E402
-from explorer.see.export import REFERENCE_PREPROCESSOR, export_model, load_source  # noqa: E402
 from explorer.see.segmenter import Segmenter, SegmenterInputError  # noqa: E402
+from explorer_tools.clipseg_export import REFERENCE_PREPROCESSOR, export_model, load_source  # noqa: E402
 
 PROMPTS4 = ["white mineral", "iron vein", "magnesite", "a photo of rock"]
 
@@ -167,7 +167,7 @@ def test_single_backend_takes_a_community_layout_graph(tiny, tmp_path):
     and quantize_bundle gives it an int8 twin for bench/see.py."""
     import shutil
 
-    from explorer.see.export import quantize_bundle
+    from explorer_tools.clipseg_export import quantize_bundle
 
     folder = tmp_path / "community"
     folder.mkdir()
@@ -264,7 +264,7 @@ def test_run_time_imports_neither_transformers_nor_torch(tiny):
 
 
 def test_int8_bundle_runs_and_tracks_fp32(tiny, tmp_path):
-    from explorer.see.export import quantize_bundle
+    from explorer_tools.clipseg_export import quantize_bundle
 
     q = tmp_path / "int8"
     assert quantize_bundle(tiny["dir"], q).precision == "int8"

@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from explorer.see.export import TINY_CORPUS, TINY_MERGES
 from explorer.see.tokenizer import (
     BOS,
     EOS,
@@ -23,6 +22,7 @@ from explorer.see.tokenizer import (
     vocab_from_merges,
     write_tokenizer_json,
 )
+from explorer_tools.clipseg_export import TINY_CORPUS, TINY_MERGES
 
 PROMPTS = [
     "white mineral",

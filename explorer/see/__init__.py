@@ -2,7 +2,9 @@
 
 `Segmenter` backends: `ClipSegOnnx` (three ONNX graphs, the deployed one), `ClipSegOnnxSingle`
 (single-graph reference), `OracleSegmenter` (simulation only). `label_map` / `instance_map` turn
-confidences into L and S; `run_see` does the whole stage on one frame (the backend from `explorer.inputs.make_segmenter`). Exporting needs the `[export]` extra; nothing here imports torch.
+confidences into L and S; `run_see` does the whole stage on one frame (the backend from
+`explorer.inputs.make_segmenter`). Exporting is `explorer_tools.clipseg_export` (the `[export]`
+extra), outside this package: nothing here imports torch.
 """
 
 from explorer.see.clipseg import ClipSegOnnx, ClipSegOnnxSingle
