@@ -263,7 +263,7 @@ def node_perceive(
     config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None,
 ) -> None:
     """See + Locate per frame; puts AugmentedCloud and Odometry messages."""
-    from explorer.nodes.common import stop_on_signals
+    from explorer.cli_errors import stop_on_signals
     from explorer.nodes.perceive import run_perceive
 
     _logging()
@@ -276,7 +276,7 @@ def node_perceive(
 @node_app.command("map")
 def node_map(config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None) -> None:
     """Track + Model + Plan; owns the persistent map; publishes the graph and the map."""
-    from explorer.nodes.common import stop_on_signals
+    from explorer.cli_errors import stop_on_signals
     from explorer.nodes.mapper import MapNode
 
     _logging()
@@ -286,7 +286,7 @@ def node_map(config: ConfigOption = None, set_: SetOption = None, endpoint: Endp
 @node_app.command("handover")
 def node_handover(config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None) -> None:
     """The Zenoh router of the Explorer: versioned bundles, chunks by hash, acks."""
-    from explorer.nodes.common import stop_on_signals
+    from explorer.cli_errors import stop_on_signals
     from explorer.nodes.handover import HandoverNode
 
     _logging()

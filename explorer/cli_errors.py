@@ -9,12 +9,17 @@ recording that is not a bag, an endpoint nobody answers on) into
 on stderr with exit code 2. Anything else (a bug) is one line too, with exit code 1. The
 traceback is still there for whoever needs it: `--debug` anywhere on the command line, or
 `PERSEPHONE_DEBUG=1` in the environment.
+
+And one way for a long-running command (a node, `inspector listen`) to be stopped:
+`stop_on_signals`. Here rather than with the nodes, so the Inspector needs no Explorer node code.
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 from typing import Any
 
 import typer
@@ -22,6 +27,14 @@ import typer
 DEBUG_ENV = "PERSEPHONE_DEBUG"
 USAGE_EXIT = 2
 BUG_EXIT = 1
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (the main thread's handlers)."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
 
 
 def one_line(exc: BaseException) -> str:

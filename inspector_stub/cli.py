@@ -49,8 +49,8 @@ def listen(
 
     import zenoh
 
+    from explorer.cli_errors import stop_on_signals
     from explorer.config import load_config
-    from explorer.nodes.common import stop_on_signals
     from explorer.transport import TlsFiles
     from inspector_stub.node import listen as run_listen
     from schema.signing import load_public_key

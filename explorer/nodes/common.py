@@ -1,13 +1,12 @@
 """What every Explorer process shares: its session, its presence token, its stats (logged
 every `nodes.stats_log_s` and at exit, and served on `persephone/<mission>/<robot>/stats/<node>`),
-the config it runs with (written to `<state>/config/<node>.yaml`), and a clean stop on
-SIGINT/SIGTERM."""
+the config it runs with (written to `<state>/config/<node>.yaml`); a clean stop on SIGINT/SIGTERM
+is `explorer.cli_errors.stop_on_signals`, shared with the Inspector."""
 
 from __future__ import annotations
 
 import json
 import logging
-import signal
 import threading
 import time
 from collections.abc import Callable
@@ -28,14 +27,6 @@ from explorer.transport import (
 )
 
 log = logging.getLogger(__name__)
-
-
-def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (the main thread's handlers)."""
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    return stop
 
 
 def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
