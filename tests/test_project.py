@@ -1,9 +1,11 @@
 """The foundation the rest stands on: the layout, one distribution with its extras and console
 scripts, the README's two commands with `.ci/run` calling exactly its test command, a test run
-that collects nothing failing loudly, and msgpack confined to the one codec module."""
+that collects nothing failing loudly, msgpack confined to the one codec module, and the layers'
+import contract (docs/architecture.md, "Layers")."""
 
 from __future__ import annotations
 
+import ast
 import os
 import re
 import shutil
@@ -243,3 +245,134 @@ def test_only_the_codec_module_imports_msgpack():
         if pattern.search(path.read_text(errors="replace")):
             offenders.append(str(rel))
     assert offenders == ["schema/codec.py"], offenders
+
+
+# --- The layers' import contract (docs/architecture.md, "Layers") --------------------------------
+# Read statically with `ast`: every import in a file counts, those inside functions and under
+# TYPE_CHECKING included (a lazy import is still a dependency), and import_module("...") literals.
+
+LOCAL = ("explorer", "explorer_tools", "inspector_stub", "schema")
+# Pure stages and the handover core: arrays and messages in and out, no transport, no driver.
+STAGES = (
+    "explorer.see", "explorer.locate", "explorer.track", "explorer.model", "explorer.plan",
+    "explorer.voxel_map", "explorer.pipeline", "explorer.map_stats", "explorer.frames",
+    "explorer.camera", "explorer.keyframes", "explorer.handover.tiles", "explorer.handover.map_codec",
+    "explorer.handover.bundle", "explorer.handover.chunk_store", "explorer.handover.tile_table",
+)
+# What every layer may use: atomic files, the checkpoint format, inputs and the segmenter factory.
+NEUTRAL = ("explorer.files", "explorer.map_checkpoint", "explorer.inputs", "explorer.config")
+TRANSPORT = ("zenoh", "explorer.transport", "explorer.channels", "explorer.status", "explorer.nodes",
+             "explorer.handover.service", "explorer.handover.presence")
+DRIVERS = ("explorer.run", "explorer.mainjob", "explorer.cli", "explorer.evaluate", "explorer.report",
+           "explorer.plots", "explorer.html_report", "explorer.rerun_log", "explorer_tools")
+# The Inspector (its own machine) needs from the Explorer's tree only: the wire contract (schema),
+# the handover core it decodes tiles and keeps chunks with, the transport (sessions, the channel
+# table, typed status), atomic files, its config sections, the PCD writer and the CLI's one-line
+# errors and signal stop.
+INSPECTOR_MAY_IMPORT = (
+    "schema", "inspector_stub", "explorer.handover.tiles", "explorer.handover.map_codec",
+    "explorer.handover.chunk_store", "explorer.transport", "explorer.channels", "explorer.status",
+    "explorer.files", "explorer.config", "explorer.pcd", "explorer.cli_errors",
+)
+EXPORT_EXTRA = ("torch", "transformers", "onnx", "explorer_tools")
+
+
+def _module_of(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _imports(path: Path) -> set[str]:
+    """Every module name `path` imports; `from a import b` gives a and a.b (b may be a module)."""
+    module = _module_of(path)
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            names |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parent = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join([*parent, base] if base else parent)
+            names.add(base)
+            names |= {f"{base}.{a.name}" for a in node.names if a.name != "*" and not a.name.startswith("__")}
+        elif (isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None)) == "import_module"
+              and node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
+            names.add(node.args[0].value)
+    return names
+
+
+def _under(name: str, prefixes: tuple[str, ...]) -> bool:
+    return any(name == p or name.startswith(p + ".") for p in prefixes)
+
+
+def _sources() -> dict[str, set[str]]:
+    files = [p for top in (*LOCAL, "bench") for p in (ROOT / top).rglob("*.py")]
+    return {_module_of(p): _imports(p) for p in files}
+
+
+def _offenders(importers: tuple[str, ...], forbidden: tuple[str, ...], except_: tuple[str, ...] = ()) -> list[str]:
+    return sorted(
+        f"{module} imports {name}"
+        for module, names in _sources().items()
+        if _under(module, importers) and not _under(module, except_)
+        for name in names
+        if _under(name, forbidden)
+    )
+
+
+def test_stages_never_import_transport_or_nodes():
+    assert _offenders((*STAGES, *NEUTRAL), TRANSPORT) == []
+
+
+def test_stages_never_import_a_driver_or_the_scoring():
+    """The pipeline fills what evaluate reads (explorer.map_stats), never the other way."""
+    assert _offenders((*STAGES, *NEUTRAL), DRIVERS) == []
+
+
+def test_online_code_never_imports_the_offline_driver():
+    """The nodes, the main job and bench/ share explorer.inputs and explorer.map_checkpoint
+    with `explorer run` instead of importing it."""
+    assert _offenders(("explorer.nodes", "explorer.mainjob", "explorer.handover", "bench"), ("explorer.run",)) == []
+
+
+def test_schema_imports_nothing_local():
+    assert _offenders(("schema",), ("explorer", "explorer_tools", "inspector_stub")) == []
+
+
+def test_the_inspector_imports_only_schema_the_handover_core_and_transport():
+    offenders = sorted(
+        f"{module} imports {name}"
+        for module, names in _sources().items()
+        if _under(module, ("inspector_stub",))
+        for name in names
+        if _under(name, LOCAL) and name != "explorer" and not _under(name, INSPECTOR_MAY_IMPORT)
+    )
+    assert offenders == []
+
+
+def test_config_imports_nothing_local():
+    """Every layer reads the config, the Inspector included: it depends on no other layer."""
+    assert _offenders(("explorer.config",), LOCAL) == []
+
+
+def test_the_runtime_never_imports_the_export_extra():
+    """torch, transformers and onnx are the [export] extra's; only `explorer model export`
+    reaches the exporter, lazily."""
+    assert _offenders(("explorer", "inspector_stub", "schema"), EXPORT_EXTRA, except_=("explorer.cli",)) == []
+
+
+def test_the_inspector_loads_no_stage_and_no_opencv():
+    """What the imports above mean at run time: `inspector listen` starts without OpenCV or any
+    Explorer stage (it once loaded Track, and OpenCV with it, to write a file atomically)."""
+    code = (
+        "import sys, inspector_stub.cli, inspector_stub.node, inspector_stub.receiver, inspector_stub.ros2_io\n"
+        "bad = ('cv2', 'torch', 'open3d', 'explorer.see', 'explorer.locate', 'explorer.track', 'explorer.model',"
+        " 'explorer.plan', 'explorer.pipeline', 'explorer.nodes', 'explorer.run')\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('cv2', 'torch', 'open3d') or m in bad))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"
