@@ -337,6 +337,13 @@ def test_online_code_never_imports_the_offline_driver():
     assert _offenders(("explorer.nodes", "explorer.mainjob", "explorer.handover", "bench"), ("explorer.run",)) == []
 
 
+def test_transport_never_imports_nodes_drivers_or_the_inspector():
+    """The transport layer is shared by the Explorer's nodes and the Inspector: it sits below both."""
+    transport = ("explorer.transport", "explorer.channels", "explorer.status", "explorer.handover.service", "explorer.handover.presence")
+    assert _offenders(transport, ("explorer.nodes", *DRIVERS, "inspector_stub")) == []
+    assert _offenders(("explorer",), ("inspector_stub",)) == []  # the Explorer never imports the Inspector
+
+
 def test_schema_imports_nothing_local():
     assert _offenders(("schema",), ("explorer", "explorer_tools", "inspector_stub")) == []
 
