@@ -24,6 +24,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from explorer.files import fsync_dir
+
 _HEX64 = re.compile(r"[0-9a-f]{64}")
 DEFAULT_MAX_CHUNK_BYTES = 256 * 1024 * 1024
 
@@ -69,14 +71,6 @@ def check_chunk_id(h: str) -> str:
     if not isinstance(h, str) or _HEX64.fullmatch(h) is None:
         raise InvalidChunkId(f"chunk id must be 64 lowercase hex digits, got {h!r:.80}")
     return h
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -151,9 +145,9 @@ class ChunkStore:
             raise
         os.close(fd)
         os.replace(tmp, final)
-        _fsync_dir(shard)
+        fsync_dir(shard)
         if new_shard:
-            _fsync_dir(self._objects)
+            fsync_dir(self._objects)
         return h
 
     def _intact(self, final: Path, h: str, size: int) -> bool:
