@@ -64,7 +64,7 @@ config-docs: setup
 	$(BIN)/python -m explorer.config_docs
 
 lint: setup
-	$(BIN)/ruff check explorer inspector_stub schema tests bench
+	$(BIN)/ruff check explorer explorer_tools inspector_stub schema tests bench
 
 clean:
 	rm -rf $(VENV) tests/node/node_modules .pytest_cache
