@@ -1,13 +1,12 @@
 """What every Explorer process shares: its session, its presence token, its stats (logged
 every `nodes.stats_log_s` and at exit, and served on `persephone/<mission>/<robot>/stats/<node>`),
-the config it runs with (written to `<state>/config/<node>.yaml`), and a clean stop on
-SIGINT/SIGTERM."""
+the config it runs with (written to `<state>/config/<node>.yaml`); a clean stop on SIGINT/SIGTERM
+is `explorer.cli_errors.stop_on_signals`, shared with the Inspector."""
 
 from __future__ import annotations
 
 import json
 import logging
-import signal
 import threading
 import time
 from collections.abc import Callable
@@ -17,17 +16,17 @@ from typing import Any
 
 from explorer import channels
 from explorer.config import MissionConfig, dump_config
-from explorer.transport import Keys, Mode, NodeStats, handover_acl, local_endpoint, open_session
+from explorer.transport import (
+    Keys,
+    Mode,
+    NodeStats,
+    TlsFiles,
+    handover_acl,
+    local_endpoint,
+    open_session,
+)
 
 log = logging.getLogger(__name__)
-
-
-def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (the main thread's handlers)."""
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    return stop
 
 
 def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
@@ -35,7 +34,7 @@ def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
     (with the access control, if on), the others connect to it on this machine; TLS from the
     nodes section (docs/security.md); all start from the `nodes.zenoh_config` file, if given."""
     nodes = config.nodes
-    tls = nodes.tls_files()
+    tls = TlsFiles.of(nodes)
     if nodes.access_control and tls.common_name() not in nodes.explorer_identities:
         # Else the router's ACL would silently deny this Explorer's own nodes.
         raise ValueError(f"{tls.certificate}: common name {tls.common_name()!r} is not in nodes.explorer_identities {nodes.explorer_identities}")
