@@ -42,7 +42,7 @@ tests/node/node_modules/.installed: tests/node/package.json tests/node/package-l
 	touch $@
 
 # The main job on the embedded default (procedural mine, oracle segmenter): scripts/main-job.sh
-# -> `explorer demo` (explorer/mainjob.py); outputs in runs/<timestamp>/. Options: make run ARGS="--help".
+# -> `explorer demo` (explorer/mainjob/); outputs in runs/<timestamp>/. Options: make run ARGS="--help".
 run: setup
 	scripts/main-job.sh $(ARGS)
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The main job (`make run`): `explorer demo` (explorer/mainjob.py). It simulates the embedded
+# The main job (`make run`): `explorer demo` (explorer/mainjob/). It simulates the embedded
 # default mine (procedural, seed 0, 40 s; cached in runs/cache/), runs the Explorer's processes
 # (`explorer serve`: handover, map, perceive) and an Inspector (`inspector listen`) as separate
 # processes with their own Zenoh sessions on loopback, hands over and plans, then scores the

@@ -1,4 +1,4 @@
-"""The main job (`explorer demo`, explorer/mainjob.py) end to end on a short simulated mission:
+"""The main job (`explorer demo`, explorer/mainjob/) end to end on a short simulated mission:
 the Explorer's processes and an Inspector as separate processes over loopback Zenoh (plain, and once
 more with --secure: mutual TLS, access control, signed bundles), then the
 received bundle scored and drawn. Checks the outputs exist and agree with each other, that the
