@@ -36,6 +36,8 @@ class SimConfig(BaseModel):
     wall_roughness_m: float = Field(0.2, ge=0.0, description="amplitude of the multi-scale wall displacement")
     floor_roughness_m: float = Field(0.03, ge=0.0)
 
+    world_yaw_deg: float = Field(0.0, ge=-360.0, le=360.0, description="turns the whole mine (mesh, route, deposits, odometry, ground truth) about the vertical axis through the world origin, degrees counter-clockwise seen from above; 0 leaves the recording byte-for-byte as it was")
+
     # Deposits.
     deposits_per_10m: float = Field(4.0, gt=0.0, description="deposit candidates per 10 m of driven path")
     iron_fraction: float = Field(0.5, ge=0.0, le=1.0)

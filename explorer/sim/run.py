@@ -92,6 +92,48 @@ class SimResult:
     seconds: dict = field(default_factory=dict)
 
 
+def world_rotation(yaw_deg: float) -> np.ndarray:
+    """T_world_mine (4, 4): the rotation by yaw_deg (degrees, counter-clockwise seen from +z)
+    about the vertical axis through the origin, from the frame the mine is built and rendered in
+    to the `world` frame the recording publishes. Identity (exactly) at 0."""
+    T = np.eye(4)
+    if yaw_deg != 0.0:
+        T[:3, :3] = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
+    return T
+
+
+def rotate_ground_truth(gt: dict, T_world_mine: np.ndarray) -> dict:
+    """A copy of a ground_truth.json object with every world-frame quantity (deposit centroids,
+    normals, rectangles, shape centres and axes, the route polyline) mapped by T_world_mine
+    (4, 4, a rotation about z). Body-frame data (mounts, camera) and scalars stay as they are."""
+    import copy
+
+    R = T_world_mine[:3, :3]
+    t = T_world_mine[:3, 3]
+    out = copy.deepcopy(gt)
+
+    def point(p):
+        return (R @ np.asarray(p, dtype=np.float64) + t).tolist()
+
+    def vector(v):
+        return (R @ np.asarray(v, dtype=np.float64)).tolist()
+
+    for d in out["deposits"]:
+        d["centroid"] = point(d["centroid"])
+        d["normal"] = vector(d["normal"])
+        d["rectangle"] = [point(c) for c in d["rectangle"]]
+        shape = d.get("shape", {})
+        if "center" in shape:
+            shape["center"] = point(shape["center"])
+        for key in ("normal", "t1", "t2"):
+            if key in shape:
+                shape[key] = vector(shape[key])
+    route = out.get("route", {})
+    if "polyline" in route:
+        route["polyline"] = np.round(np.asarray([point(p) for p in route["polyline"]]), 3).tolist()
+    return out
+
+
 def surface_normal(world: World, triangles: np.ndarray, weights: np.ndarray, towards: np.ndarray) -> np.ndarray:
     """Area-weighted mean of the mesh face normals under a deposit: triangles (M,) of its surface
     samples, weights (M,) their areas, each face normal first turned to the side of `towards`
@@ -176,6 +218,16 @@ def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResu
     T_wb_lid = traj.poses(times["lidar"])
     T_wb_odo = traj.poses(times["odom"])
     T_ob_odo = odometry(T_wb_odo, config, config.seed)
+    # world_yaw_deg: the mine is built and rendered in its own frame and the recording's world
+    # frame is that frame turned about z. Rendering is invariant under a rigid motion of the
+    # whole scene (the rock's texture moves with it), so the sensor-frame streams (images,
+    # scans, labels) are those of the unturned mine, exactly, and everything expressed in the
+    # world frame is turned: the true poses, the odometry (its frame starts on the turned world;
+    # drift integrates body-frame steps, so it turns with it) and the ground truth.
+    T_world_mine = world_rotation(config.world_yaw_deg)
+    if config.world_yaw_deg != 0.0:
+        T_wb_odo = T_world_mine @ T_wb_odo
+        T_ob_odo = T_world_mine @ T_ob_odo
     start = config.start_time_ns
 
     def ns(t: float) -> int:
@@ -261,8 +313,13 @@ def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResu
         "streams": {k: int(v.size) for k, v in times.items()},
         "mesh": {"vertices": int(world.vertices.shape[0]), "triangles": int(world.triangles.shape[0])},
     }
-    (out_dir / "ground_truth.json").write_text(json.dumps(gt, indent=1))
+    gt_world = gt
+    if config.world_yaw_deg != 0.0:
+        gt_world = rotate_ground_truth(gt, T_world_mine)
+        gt_world["world_yaw_deg"] = config.world_yaw_deg
+    (out_dir / "ground_truth.json").write_text(json.dumps(gt_world, indent=1))
     (out_dir / "sim_config.yaml").write_text(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False))
+    # The top view is drawn in the mine's own frame (the same picture at any world_yaw_deg).
     write_preview(out_dir / "preview.png", sheet, world, traj, gt)
     seconds["ground_truth"] = time.perf_counter() - t0
     return SimResult(out_dir=out_dir, n_camera=int(times["camera"].size), n_lidar=int(times["lidar"].size), n_odom=int(times["odom"].size), n_deposits=len(deposits), seconds=seconds)
