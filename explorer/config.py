@@ -144,6 +144,13 @@ class TrackConfig(StageConfig):
         0.05, gt=0.0, description="AABB sides shorter than this are padded to it before the overlap test (wall patches are nearly flat)"
     )
     index_cell_m: float = Field(2.0, gt=0.0, description="cell side of the spatial hash grid over box AABBs")
+    # Axis-aligned boxes of anything diagonal to the world axes (a vein dipping on a wall, any
+    # deposit in a drift that does not run along x or y) are mostly empty, so the IoMV gate alone
+    # merges parallel veins a metre apart and deposits across a diagonal drift (docs/geometry.md).
+    association_max_gap_m: float = Field(
+        0.5, ge=0.0, description="two boxes (or an observation and a box) that pass the IoMV gate associate only if some point of one lies within "
+        "this distance of some point of the other (2 x dbscan_eps_m; chosen on simulator seeds 0-2); 0 = the IoMV gate alone (the paper)"
+    )
     max_sensor_positions: int = Field(64, ge=1, description="sensor positions kept per box (their exact mean is kept apart)")
     # Bounded cost whatever the segmenter says (docs/geometry.md, "Bounded cost"): an
     # over-labelling segmenter makes a whole wall one instance of tens of thousands of points.

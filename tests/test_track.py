@@ -235,3 +235,92 @@ def test_memory_stays_bounded_under_repeated_observation():
     assert box.n_points <= 21 * 21 * 2  # voxels of a 1 m x 1 m patch, +-1 layer
     assert box.sensor_positions.shape[0] <= 8
     np.testing.assert_allclose(box.viewpoint, [14.5, -3, 0])
+
+
+def _vein(start, direction, length, width_dir, width=0.1, n=600, seed=0, label=1, sensor=(0.0, -3.0, 1.0)):
+    """Points of a thin strip: start (3,), unit direction (3,) and width direction (3,), metres."""
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(0.0, length, n)[:, None]
+    w = rng.uniform(-width / 2, width / 2, n)[:, None]
+    pts = np.asarray(start, float) + s * np.asarray(direction, float) + w * np.asarray(width_dir, float)
+    pts += rng.normal(0.0, 0.005, pts.shape)
+    return Observation(label, 1, pts.astype(np.float32), np.full(n, 0.7, np.float32), np.asarray(sensor, float))
+
+
+def test_parallel_veins_at_45_degrees_stay_apart_only_with_the_proximity_condition():
+    # Two parallel 3 m veins dipping at 45 degrees on the wall y = 0, 1 m apart (perpendicular,
+    # in the wall). Their AABBs (2.1 x 2.1 m in x-z, shifted 0.71 m in x and in z) overlap by
+    # IoMV 1.41^2 / 2.12^2 = 0.44 > rho although no point of one is within 0.9 m of the other.
+    d = np.array([1.0, 0.0, 1.0]) / np.sqrt(2)
+    across = np.array([-1.0, 0.0, 1.0]) / np.sqrt(2)
+    a = _vein([0.0, 0.0, 0.0], d, 3.0, across, seed=1)
+    b = _vein(1.0 * across, d, 3.0, across, seed=2)
+    lo_a, hi_a = a.points.min(0), a.points.max(0)
+    lo_b, hi_b = b.points.min(0), b.points.max(0)
+    assert iomv(lo_a, hi_a, lo_b, hi_b, 0.05) > 0.3
+    gaps = np.linalg.norm(a.points[:, None, :] - b.points[None, :, :], axis=2)
+    assert gaps.min() > 0.85
+    paper = DepositMap(TrackConfig(association_max_gap_m=0.0))
+    paper.integrate([a])
+    paper.integrate([b])
+    assert len(paper) == 1  # the failure: one box for two veins
+    m = DepositMap(TrackConfig())
+    m.integrate([a])
+    r = m.integrate([b])
+    assert len(m) == 2 and r.created == [2]
+    # a second, overlapping view of vein a still lands in its box, and bridging pieces of one
+    # vein still merge transitively
+    r = m.integrate([_vein(0.5 * d, d, 3.0, across, seed=3)])
+    assert r.updated == [1] and len(m) == 2
+    assert m.boxes[1].n_observations == 2
+
+
+def test_deposits_across_a_diagonal_drift_stay_apart():
+    # A drift along the world diagonal, 3.5 m wide: the AABB of an 8 m vein along one wall is a
+    # 5.7 m square reaching 4 m off the vein, over the drift to the other wall, so a patch on the
+    # opposite wall overlaps it although the two are 3.5 m apart.
+    along = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)
+    left = np.array([-1.0, 1.0, 0.0]) / np.sqrt(2)
+    up = np.array([0.0, 0.0, 1.0])
+    vein = _vein(1.75 * left + [0.0, 0.0, 1.0], along, 8.0, up, width=0.2, n=2000, seed=4)
+    rng = np.random.default_rng(5)
+    uv = rng.uniform(-0.3, 0.3, (500, 2))
+    centre = -1.75 * left + 4.0 * along + [0.0, 0.0, 1.0]
+    patch_pts = (centre + uv[:, :1] * along + uv[:, 1:] * up + rng.normal(0, 0.005, (500, 1)) * left).astype(np.float32)
+    patch = Observation(1, 2, patch_pts, np.full(500, 0.7, np.float32), np.zeros(3))
+    assert iomv(vein.points.min(0), vein.points.max(0), patch_pts.min(0), patch_pts.max(0), 0.05) > 0.1
+    assert np.linalg.norm(vein.points[:, None] - patch_pts[None], axis=2).min() > 3.0
+    paper = DepositMap(TrackConfig(association_max_gap_m=0.0))
+    paper.integrate([vein, patch])
+    assert len(paper) == 1
+    m = DepositMap(TrackConfig())
+    m.integrate([vein, patch])
+    assert len(m) == 2
+    # the same, with the map turned back to the world axes: no overlap, two boxes either way
+    R = Rotation.from_euler("z", -45, degrees=True).as_matrix().astype(np.float32)
+    turned = [Observation(o.label, o.instance, o.points @ R.T, o.confidence, o.sensor_position) for o in (vein, patch)]
+    aligned = DepositMap(TrackConfig(association_max_gap_m=0.0))
+    aligned.integrate(turned)
+    assert len(aligned) == 2
+
+
+def test_grown_box_absorbs_a_neighbour_only_when_their_points_are_close():
+    # Box 1 and box 2 do not pass the gate; an observation bridging them merges all three only
+    # where it comes close to both (transitive merge keeps the proximity condition).
+    m = DepositMap(CFG)
+    m.integrate([_patch(0, 1), _patch(1.5, 2.5)])
+    m.integrate([_patch(0.5, 2.0, seed=4)])
+    assert list(m.boxes) == [1]
+
+
+def test_points_within_equals_brute_force():
+    from explorer.track import points_within
+
+    rng = np.random.default_rng(0)
+    for k in range(30):
+        a = rng.uniform(0, 2, (rng.integers(1, 50), 3))
+        b = rng.uniform(0, 2, (rng.integers(1, 50), 3)) + rng.uniform(-1, 1, 3)
+        gap = float(rng.uniform(0.01, 0.5))
+        brute = bool((np.linalg.norm(a[:, None] - b[None], axis=2) <= gap).any())
+        assert points_within(a, b, gap) == brute, k
+    assert not points_within(np.zeros((0, 3)), np.zeros((3, 3)), 1.0)

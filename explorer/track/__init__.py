@@ -19,6 +19,7 @@ from explorer.track.mapper import (
     LabelledBox,
     iomv,
     merge_voxels,
+    points_within,
     voxel_keys,
     voxel_merge,
 )
@@ -43,6 +44,7 @@ __all__ = [
     "merge_voxels",
     "observations_from_cloud",
     "observations_with_stats",
+    "points_within",
     "save_checkpoint",
     "voxel_keys",
     "voxel_merge",

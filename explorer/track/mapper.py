@@ -9,6 +9,12 @@ Rules chosen here:
   against its neighbours until nothing more overlaps: merging is transitive. The surviving id
   is the smallest (oldest) one; absorbed ids stay resolvable through a union-find
   (`resolve`), so anything that recorded an old id can still find its deposit.
+- Proximity: IoMV on axis-aligned boxes depends on the deposit's orientation to the world
+  axes: the AABB of a vein at 45 degrees is mostly empty, and two parallel veins a metre apart,
+  or deposits on both walls of a diagonal drift, overlap by IoMV. Two boxes that pass the gate
+  associate only if their points also come within `association_max_gap_m` of each other (the
+  closest pair of points, box voxel centroids or the observation's raw points), which does not
+  depend on orientation and costs only the points near the overlap.
 - Points are kept per box as voxel centroids (`voxel_m` grid, world aligned) with the number
   of raw points each averages: a merge re-bins both sets and the centroid of a voxel is the
   exact mean of every point that ever fell in it, independent of merge order, while memory is
@@ -141,6 +147,32 @@ def _interleave(old_values: np.ndarray, new_values: np.ndarray, dest: np.ndarray
 def _rebin(points, weights, confidence, voxel_m) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     pts, w, c = voxel_merge(points, weights, confidence, voxel_m)
     return voxel_keys(pts, voxel_m), pts, w, c
+
+
+def points_within(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
+    """True when some point of a (N, 3) lies within gap (metres, Euclidean) of some point of b
+    (M, 3), both in one frame. Only the points of each inside the other's AABB grown by gap
+    can be that close, so the KD-tree is built on those alone."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.shape[0] == 0 or b.shape[0] == 0:
+        return False
+    a = a[_inside(a, b.min(axis=0) - gap, b.max(axis=0) + gap)]
+    if a.shape[0] == 0:
+        return False
+    b = b[_inside(b, a.min(axis=0) - gap, a.max(axis=0) + gap)]
+    if b.shape[0] == 0:
+        return False
+    from scipy.spatial import cKDTree
+
+    small, large = (a, b) if a.shape[0] <= b.shape[0] else (b, a)
+    dist, _ = cKDTree(small).query(large, k=1, distance_upper_bound=gap)
+    return bool(np.any(dist <= gap))
+
+
+def _inside(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(N,) bool: points (N, 3) within the closed box lo..hi (3,)."""
+    return np.all((points >= lo) & (points <= hi), axis=1)
 
 
 def padded_aabb(aabb_min: np.ndarray, aabb_max: np.ndarray, min_extent: float) -> tuple[np.ndarray, np.ndarray]:
@@ -314,6 +346,7 @@ class DepositMap:
                 i
                 for i in self.candidates(obs.label, lo, hi)
                 if iomv(lo, hi, self.boxes[i].aabb_min, self.boxes[i].aabb_max, cfg.min_box_extent_m) > cfg.rho
+                and self._near(obs.points, lo, hi, self.boxes[i])
             )
             pts, w, c = voxel_merge(obs.points, np.ones(obs.points.shape[0]), obs.confidence, cfg.voxel_m)
             if not matched:
@@ -349,6 +382,30 @@ class DepositMap:
                 result.updated.append(target.box_id)
         self.frames += 1
         return result
+
+    def _near(self, points: np.ndarray, lo: np.ndarray, hi: np.ndarray, box: LabelledBox) -> bool:
+        """The proximity condition of association: some of points (N, 3), whose AABB is lo..hi,
+        lies within `association_max_gap_m` of some of box's points (always true when it is 0)."""
+        gap = self.config.association_max_gap_m
+        if gap <= 0.0:
+            return True
+        return points_within(points, self._points_near(box, lo, hi), gap)
+
+    def _points_near(self, box: LabelledBox, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """The box's points within `association_max_gap_m` of the AABB lo..hi (at least those):
+        the voxel keys are sorted with x most significant, so the x range is one slice found by
+        binary search, and only that slice is filtered. Costs O(log N + slice), not the box."""
+        gap = self.config.association_max_gap_m
+        keys = self._box_keys(box)
+        if keys.size and np.all(np.diff(keys) > 0):
+            v = self.config.voxel_m
+            qx = np.floor(np.array([lo[0] - gap, hi[0] + gap]) / v).astype(np.int64) + _KEY_OFFSET
+            qx = np.clip(qx, 0, (1 << _KEY_BITS) - 1)
+            a, b = np.searchsorted(keys, [qx[0] << (2 * _KEY_BITS), (qx[1] + 1) << (2 * _KEY_BITS)])
+            points = box.points[a:b]
+        else:
+            points = box.points
+        return points[_inside(points, np.asarray(lo) - gap, np.asarray(hi) + gap)]
 
     def _grid(self, label: int) -> AabbGrid:
         if label not in self._grids:
@@ -409,6 +466,7 @@ class DepositMap:
                 for i in self.candidates(target.label, target.aabb_min, target.aabb_max)
                 if i != target.box_id
                 and iomv(target.aabb_min, target.aabb_max, self.boxes[i].aabb_min, self.boxes[i].aabb_max, cfg.min_box_extent_m) > cfg.rho
+                and self._near(self._points_near(target, self.boxes[i].aabb_min, self.boxes[i].aabb_max), target.aabb_min, target.aabb_max, self.boxes[i])
             )
             if not overlapping:
                 return target
