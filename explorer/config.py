@@ -198,6 +198,16 @@ class ModelConfig(StageConfig):
     strip_inlier_m: float = Field(
         0.3, gt=0.0, description="a strip's points within this of its surface-oriented plane make its polygon (curved walls bend a long vein away from any one plane)"
     )
+    # Paper eqs. 5-7: the rectangle and centroid come from the deposit's points projected on the
+    # plane, not only from the RANSAC inliers that fit it (docs/geometry.md, "The paper's polygon").
+    polygon_support: Literal["inliers", "deposit"] = Field(
+        "inliers", description="points whose projections on the fitted plane make the rectangle and the centroid of a deposit fitted by one RANSAC "
+        "plane: inliers = the RANSAC inliers (within ransac_delta_m); deposit = all the deposit's points (eqs. 5-7), within polygon_band_m of the "
+        "plane. The inliers fit the plane either way; a split deposit's faces keep their own inliers"
+    )
+    polygon_band_m: float = Field(
+        0.0, ge=0.0, description="with polygon_support=deposit, only points within this distance of the plane (at least ransac_delta_m); 0 = every point"
+    )
     # Track only merges overlapping boxes; a vein seen in pieces leaves collinear fragments with
     # gaps between them, each of which would be a deposit (explorer/model/fragments.py).
     merge_max_gap_m: float = Field(0.75, description="fragments joined to a strip when their gap along its axis is at most this; < 0 = never join")

@@ -362,3 +362,56 @@ def test_fragment_groups_do_not_depend_on_box_order(order, seed):
     boxes = [_box(k + 1, _strip(s, s + rng.uniform(0.3, 1.5), z=1.0 + rng.uniform(-0.1, 0.1)), label=1 + int(rng.integers(0, 2))) for k, s in enumerate(starts)]
     key = lambda groups: sorted(sorted(b.box_id for b in g) for g in groups)  # noqa: E731
     assert key(collinear_groups([boxes[i] for i in order], cfg)) == key(collinear_groups(boxes, cfg))
+
+
+def _bent_patch(seed=0):
+    """A 1.5 x 1 m patch on the wall x = 0 whose last 0.5 m (y > 1) curls away from the wall by
+    up to 12 cm (far beyond RANSAC's 3 cm): 2,000 points, the sensor at +x."""
+    rng = np.random.default_rng(seed)
+    y = rng.uniform(0.0, 1.5, 2000)
+    z = rng.uniform(0.0, 1.0, 2000)
+    x = np.where(y > 1.0, -0.48 * (y - 1.0) ** 2, 0.0) + rng.normal(0, 0.003, 2000)
+    return np.c_[x, y, z]
+
+
+def test_paper_polygon_covers_every_point_of_the_deposit():
+    pts = _bent_patch()
+    view = np.array([3.0, 0.75, 0.5])
+    cfg = ModelConfig(ransac_backend="numpy", polygon_support="inliers")
+    (inl,) = fit_polygons(pts, view, cfg)
+    (dep,) = fit_polygons(pts, view, cfg.model_copy(update={"polygon_support": "deposit"}))
+    # the inliers fit the plane either way
+    np.testing.assert_allclose(dep.normal, inl.normal, atol=1e-12)
+    assert dep.n_points == inl.n_points and dep.inlier_ratio == inl.inlier_ratio
+    assert np.degrees(np.arccos(dep.normal @ [1.0, 0.0, 0.0])) < 1.0
+    # inliers only: the curl is cut off; the paper's rectangle spans the whole 1.5 m
+    assert inl.length < 1.4 and dep.length == pytest.approx(1.5, abs=0.02)
+    assert dep.width == pytest.approx(1.0, abs=0.02)
+    # centroid = mean of the projections of every point (eq. 6), on the plane
+    d = dep.plane_d
+    proj = pts - np.outer(pts @ dep.normal + d, dep.normal)
+    np.testing.assert_allclose(dep.centroid, proj.mean(axis=0), atol=1e-9)
+    assert abs(dep.centroid @ dep.normal + d) < 1e-9
+    assert abs(inl.centroid @ inl.normal + inl.plane_d) < 1e-9
+    # every projected point inside the rectangle
+    c = dep.corners
+    u = (c[1] - c[0]) / dep.length
+    v = (c[3] - c[0]) / dep.width
+    rel = proj - c[0]
+    assert ((rel @ u >= -1e-9) & (rel @ u <= dep.length + 1e-9) & (rel @ v >= -1e-9) & (rel @ v <= dep.width + 1e-9)).all()
+    # a band about the plane: the rectangle of exactly the points within 5 cm of it
+    (band,) = fit_polygons(pts, view, cfg.model_copy(update={"polygon_support": "deposit", "polygon_band_m": 0.05}))
+    near = pts[np.abs(pts @ band.normal + band.plane_d) <= 0.05]
+    ub = (band.corners[1] - band.corners[0]) / band.length
+    assert band.length == pytest.approx(np.ptp(near @ ub), abs=1e-9)
+    assert inl.length + 0.05 < band.length < dep.length - 0.05
+
+
+def test_split_faces_keep_their_own_inliers_with_the_paper_polygon():
+    rng = np.random.default_rng(2)
+    a = np.c_[np.zeros(1500), rng.uniform(0, 2, 1500), rng.uniform(0, 2, 1500)]
+    b = np.c_[rng.uniform(0, 2, 1500), np.zeros(1500), rng.uniform(0, 2, 1500)]
+    pts = np.r_[a, b] + rng.normal(0, 0.004, (3000, 3))
+    cfg = ModelConfig(ransac_backend="numpy", polygon_support="deposit")
+    polys = fit_polygons(pts, np.array([3.0, 3.0, 1.0]), cfg)
+    assert len(polys) == 2 and all(p.area == pytest.approx(4.0, rel=0.05) for p in polys)

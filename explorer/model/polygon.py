@@ -3,11 +3,15 @@
 For one deposit (world-frame points + the mean position it was seen from):
 1. plane by RANSAC + least-squares refit (`explorer.model.plane`), normal oriented towards the
    viewpoint (free space);
-2. inliers projected onto the plane; basis (e1, e2) by Gram-Schmidt of the world axis least
-   aligned with the normal, e2 = n x e1, so (e1, e2, n) is right-handed;
-3. 2D coordinates about the projected centroid; minimum-area rectangle by OpenCV
-   (`cv2.minAreaRect`, float32); its orientation is kept but its extents are recomputed in
-   float64 from the points, so the rectangle covers every inlier exactly;
+2. points projected onto the plane - the inliers, or with `polygon_support` "deposit" all the
+   deposit's points (paper eqs. 5-7; optionally only those within `polygon_band_m` of the
+   plane), while the plane itself is always fitted to the inliers; basis (e1, e2) by
+   Gram-Schmidt of the world axis least aligned with the normal, e2 = n x e1, so (e1, e2, n)
+   is right-handed;
+3. 2D coordinates about the projection centroid (the mean of the projected points, on the
+   plane: the schema's `centroid`); minimum-area rectangle by OpenCV (`cv2.minAreaRect`,
+   float32); its orientation is kept but its extents are recomputed in float64 from the
+   points, so the rectangle covers every projected point exactly;
 4. corners lifted to 3D, ordered counter-clockwise seen from the normal side, starting at
    the (min u, min v) corner, with corners[1] - corners[0] along the longer side.
 
@@ -53,10 +57,12 @@ class Polygon:
     """One inspection polygon, world frame, metres.
 
     corners: (4, 3) float64, counter-clockwise seen from the normal side. normal: (3,) unit,
-    towards free space. centroid: (3,) mean of the inliers (lies on the plane). area: m^2 of
-    the rectangle; length >= width its sides. e1, e2: (3,) in-plane basis. n_points: inlier
-    points (voxel centroids); n_raw_points: raw LiDAR points they average; inlier_ratio:
-    inliers / all points of the deposit. bbox_min / bbox_max: (3,) AABB of the inliers.
+    towards free space. centroid: (3,) projection centroid on the plane of the points the
+    rectangle is fitted to (the inliers, or the deposit's points: `ModelConfig.polygon_support`).
+    area: m^2 of the rectangle; length >= width its sides. e1, e2: (3,) in-plane basis.
+    n_points: inlier points (voxel centroids); n_raw_points: raw LiDAR points they average;
+    inlier_ratio: inliers / all points of the deposit. bbox_min / bbox_max: (3,) AABB of the
+    points the rectangle is fitted to (unprojected).
     deposit_id: the Track box it came from; plane_index: 0 for the first plane of the box.
     member_box_ids: every Track box it was fitted from, ascending (several for the collinear
     fragments of one vein; deposit_id is the smallest).
@@ -130,11 +136,17 @@ def min_area_rectangle(xy: np.ndarray) -> tuple[np.ndarray, float, float]:
 
 
 def _polygon(points: np.ndarray, inliers: np.ndarray, normal: np.ndarray, d: float, n_total: int,
-             weights: np.ndarray | None, confidence: np.ndarray | None) -> Polygon:
+             weights: np.ndarray | None, confidence: np.ndarray | None, support: np.ndarray | None = None) -> Polygon:
+    """The polygon of the plane n.x + d = 0 (normal (3,) unit, d metres) through `inliers`
+    (indices into points (N, 3)): rectangle and centroid from the projections on the plane of
+    points[support] (default: the inliers; paper eqs. 5-7), counts and confidence from the
+    inliers. The centroid is the mean of the projections, so it lies on the plane."""
     inl = points[inliers]
-    centroid = inl.mean(axis=0)
+    sup = inl if support is None else points[support]
+    mean = sup.mean(axis=0)
+    centroid = mean - (normal @ mean + d) * normal
     e1, e2 = plane_basis(normal)
-    rel = inl - centroid
+    rel = sup - centroid
     xy = np.stack([rel @ e1, rel @ e2], axis=1)
     c2, length, width = min_area_rectangle(xy)
     # The 2D frame sits on the plane through the centroid, so lifting needs no offset along n.
@@ -151,11 +163,23 @@ def _polygon(points: np.ndarray, inliers: np.ndarray, normal: np.ndarray, d: flo
         n_points=int(inliers.size),
         n_raw_points=float(weights[inliers].sum()) if weights is not None else float(inliers.size),
         inlier_ratio=inliers.size / n_total,
-        bbox_min=inl.min(axis=0),
-        bbox_max=inl.max(axis=0),
+        bbox_min=sup.min(axis=0),
+        bbox_max=sup.max(axis=0),
         mean_confidence=float(np.average(confidence[inliers], weights=None if weights is None else weights[inliers])) if confidence is not None else 0.0,
         plane_d=float(d),
     )
+
+
+def polygon_support(points: np.ndarray, normal: np.ndarray, d: float, config: ModelConfig) -> np.ndarray | None:
+    """Indices of the deposit's points (N, 3) that make the rectangle and centroid of its one
+    RANSAC plane n.x + d = 0: None (= the inliers) for `polygon_support` "inliers", else every
+    point, or those within `polygon_band_m` (never less than the inliers' delta) of the plane."""
+    if config.polygon_support == "inliers":
+        return None
+    if config.polygon_band_m <= 0.0:
+        return np.arange(points.shape[0])
+    band = max(config.polygon_band_m, config.ransac_delta_m)
+    return np.flatnonzero(np.abs(points @ normal + d) <= band)
 
 
 def is_strip(points: np.ndarray, config: ModelConfig, weights: np.ndarray | None = None) -> bool:
@@ -214,8 +238,12 @@ def fit_polygons(
         return []
     normal, d = orient_normal(plane.normal, plane.d, viewpoint)
     first = _polygon(p, plane.inliers, normal, d, n_total, weights, confidence)
+    support = polygon_support(p, normal, d, config)
+    # One polygon for the whole deposit: its rectangle from the deposit's points (eqs. 5-7) when
+    # so configured; a split keeps each face's inliers (the other faces' points are not on it).
+    whole = first if support is None else _polygon(p, plane.inliers, normal, d, n_total, weights, confidence, support)
     if first.inlier_ratio >= config.split_inlier_ratio:
-        return [first]
+        return [whole]
     e1, e2 = first.e1, first.e2
     rel = p - first.centroid
     _, length, width = min_area_rectangle(np.stack([rel @ e1, rel @ e2], 1))
@@ -228,9 +256,9 @@ def fit_polygons(
             curved = _surface_polygon(p, viewpoint, around(), config, weights, confidence)
             if curved is not None:
                 return [curved]
-        return [first]
+        return [whole]
     if config.max_planes == 1:
-        return [first]
+        return [whole]
     out = [first]
     # A mask, not np.setdiff1d: on a deposit of a whole drift wall (an over-labelling
     # segmenter, 260k points) each setdiff1d sorted the whole deposit again.
