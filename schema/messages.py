@@ -193,7 +193,9 @@ class InspectionPolygon(Message):
     """An oriented inspection rectangle on a deposit's fitted plane (paper eq. 5-8).
 
     corners: (4, 3) ordered around the rectangle; normal: unit, pointing into the free space the
-    deposit was seen from; centroid: projection centroid of the mineral points on the plane.
+    deposit was seen from; centroid: projection centroid, on the plane, of the deposit's mineral
+    points the rectangle is fitted to (the Explorer: paper eq. 6 on the deposit's points, all of
+    them or those near the plane as configured; a split deposit's part: the points of that face).
     A large non-planar deposit may carry several polygons, told apart by `part`.
 
     deposit_id is the Explorer's persistent deposit id (its Track box id): stable across bundle
