@@ -201,9 +201,9 @@ class ModelConfig(StageConfig):
     # Paper eqs. 5-7: the rectangle and centroid come from the deposit's points projected on the
     # plane, not only from the RANSAC inliers that fit it (docs/geometry.md, "The paper's polygon").
     polygon_support: Literal["inliers", "deposit"] = Field(
-        "inliers", description="points whose projections on the fitted plane make the rectangle and the centroid of a deposit fitted by one RANSAC "
+        "deposit", description="points whose projections on the fitted plane make the rectangle and the centroid of a deposit fitted by one RANSAC "
         "plane: inliers = the RANSAC inliers (within ransac_delta_m); deposit = all the deposit's points (eqs. 5-7), within polygon_band_m of the "
-        "plane. The inliers fit the plane either way; a split deposit's faces keep their own inliers"
+        "plane (the default: IoU on simulator seeds 0-2, docs/geometry.md). The inliers fit the plane either way; a split deposit's faces keep their own inliers"
     )
     polygon_band_m: float = Field(
         0.0, ge=0.0, description="with polygon_support=deposit, only points within this distance of the plane (at least ransac_delta_m); 0 = every point"
