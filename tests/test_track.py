@@ -314,7 +314,7 @@ def test_grown_box_absorbs_a_neighbour_only_when_their_points_are_close():
 
 
 def test_points_within_equals_brute_force():
-    from explorer.track import points_within
+    from explorer.track.mapper import points_within
 
     rng = np.random.default_rng(0)
     for k in range(30):

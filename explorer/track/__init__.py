@@ -19,7 +19,6 @@ from explorer.track.mapper import (
     LabelledBox,
     iomv,
     merge_voxels,
-    points_within,
     voxel_keys,
     voxel_merge,
 )
@@ -44,7 +43,6 @@ __all__ = [
     "merge_voxels",
     "observations_from_cloud",
     "observations_with_stats",
-    "points_within",
     "save_checkpoint",
     "voxel_keys",
     "voxel_merge",
