@@ -23,7 +23,7 @@ def recordings(tmp_path_factory):
     out = {}
     for yaw in (0.0, YAW):
         # odom_drift on: the drift must turn with the world as well
-        simulate(short_config(duration_s=1.0, world_yaw_deg=yaw, odom_drift=True), root / f"yaw{yaw:g}", progress=False)
+        simulate(short_config(duration_s=2.5, world_yaw_deg=yaw, odom_drift=True), root / f"yaw{yaw:g}", progress=False)
         out[yaw] = root / f"yaw{yaw:g}"
     return out
 
@@ -110,3 +110,28 @@ def test_sensor_streams_unchanged_and_poses_turned(recordings):
             assert np.allclose(R @ R0, R1, atol=1e-9)
             # body-frame twist does not turn
             assert np.isclose(a.twist.twist.linear.x, b.twist.twist.linear.x, atol=1e-9)
+
+
+def test_pipeline_polygons_turn_with_the_world(recordings, tmp_path):
+    """Track and Model on the turned recording give the unturned polygons turned: nothing of
+    the pipeline depends on the world's orientation beyond its world-aligned voxel grids."""
+    import json as _json
+
+    from explorer.config import load_config
+    from explorer.run import run_offline
+
+    cfg = load_config(None, ["model.ransac_backend=numpy"])
+    polys = {}
+    for yaw, rec in recordings.items():
+        run_offline(rec, tmp_path / f"run{yaw:g}", cfg, progress=False)
+        polys[yaw] = _json.loads((tmp_path / f"run{yaw:g}" / "handover.json").read_text())["polygons"]
+    assert len(polys[0.0]) == len(polys[YAW]) >= 1
+    R = _Rz(YAW)
+    for p0 in polys[0.0]:
+        c = R @ np.asarray(p0["centroid"])
+        p1 = min((p for p in polys[YAW] if p["mineral"] == p0["mineral"]), key=lambda p: np.linalg.norm(np.asarray(p["centroid"]) - c))
+        err = {"centroid_m": float(np.linalg.norm(np.asarray(p1["centroid"]) - c)),
+               "normal_deg": float(np.degrees(np.arccos(np.clip(np.asarray(p1["normal"]) @ (R @ np.asarray(p0["normal"])), -1, 1)))),
+               "area": p1["area_m2"] / p0["area_m2"]}
+        # measured on this 2.5 s mine: 9.5 mm, 0.17 degrees, area ratio 0.9999 (one iron vein)
+        assert err["centroid_m"] < 0.05 and err["normal_deg"] < 2.0 and 0.9 < err["area"] < 1.1, err
