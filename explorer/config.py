@@ -144,6 +144,13 @@ class TrackConfig(StageConfig):
         0.05, gt=0.0, description="AABB sides shorter than this are padded to it before the overlap test (wall patches are nearly flat)"
     )
     index_cell_m: float = Field(2.0, gt=0.0, description="cell side of the spatial hash grid over box AABBs")
+    # Axis-aligned boxes of anything diagonal to the world axes (a vein dipping on a wall, any
+    # deposit in a drift that does not run along x or y) are mostly empty, so the IoMV gate alone
+    # merges parallel veins a metre apart and deposits across a diagonal drift (docs/geometry.md).
+    association_max_gap_m: float = Field(
+        0.5, ge=0.0, description="two boxes (or an observation and a box) that pass the IoMV gate associate only if some point of one lies within "
+        "this distance of some point of the other (2 x dbscan_eps_m; chosen on simulator seeds 0-2); 0 = the IoMV gate alone (the paper)"
+    )
     max_sensor_positions: int = Field(64, ge=1, description="sensor positions kept per box (their exact mean is kept apart)")
     # Bounded cost whatever the segmenter says (docs/geometry.md, "Bounded cost"): an
     # over-labelling segmenter makes a whole wall one instance of tens of thousands of points.
@@ -190,6 +197,16 @@ class ModelConfig(StageConfig):
     surface_min_neighbours: int = Field(10, ge=3, description="map points a local surface fit needs")
     strip_inlier_m: float = Field(
         0.3, gt=0.0, description="a strip's points within this of its surface-oriented plane make its polygon (curved walls bend a long vein away from any one plane)"
+    )
+    # Paper eqs. 5-7: the rectangle and centroid come from the deposit's points projected on the
+    # plane, not only from the RANSAC inliers that fit it (docs/geometry.md, "The paper's polygon").
+    polygon_support: Literal["inliers", "deposit"] = Field(
+        "deposit", description="points whose projections on the fitted plane make the rectangle and the centroid of a deposit fitted by one RANSAC "
+        "plane: inliers = the RANSAC inliers (within ransac_delta_m); deposit = all the deposit's points (eqs. 5-7), within polygon_band_m of the "
+        "plane (the default: IoU on simulator seeds 0-2, docs/geometry.md). The inliers fit the plane either way; a split deposit's faces keep their own inliers"
+    )
+    polygon_band_m: float = Field(
+        0.0, ge=0.0, description="with polygon_support=deposit, only points within this distance of the plane (at least ransac_delta_m); 0 = every point"
     )
     # Track only merges overlapping boxes; a vein seen in pieces leaves collinear fragments with
     # gaps between them, each of which would be a deposit (explorer/model/fragments.py).
