@@ -269,6 +269,9 @@ class PerceiveConfig(StageConfig):
     keyframe_max_interval_s: float = Field(1.0, ge=0.0, description="... or this much sensor time passed")
     input_buffer_frames: int = Field(20, ge=1, description="paired frames that may wait for perceive (oldest dropped and counted beyond): "
                                      "bounds memory (~2 MB a frame) and latency whatever the segmenter's speed")
+    segmenter_nice: int = Field(10, ge=0, le=19, description="online, the segmenter's threads (See + Locate, onnxruntime's pools) run this "
+                                "much nicer than the geometry path, and onnxruntime's idle threads do not spin: a busy CPU costs keyframes, "
+                                "not latency (0: same priority, spinning as see.allow_spinning says)")
     max_waiting_frames: int = Field(100, ge=1, description="geometry-only scans that may wait, in order, behind a keyframe being segmented "
                                     "(~1 MB each); beyond, the input waits in its buffer (10 s at 10 Hz: longer than one CLIPSeg pass on a CPU)")
 

@@ -11,6 +11,7 @@ goes out unheard.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -222,6 +223,27 @@ def _read_into(frames, buffer: FrameBuffer, stats: NodeStats) -> None:
         buffer.close()
 
 
+def _thread_ids() -> set[int]:
+    """The native ids of this process's threads (Linux; empty elsewhere)."""
+    try:
+        return {int(t) for t in os.listdir("/proc/self/task")}
+    except OSError:
+        return set()
+
+
+def _renice(thread_ids: set[int], nice: int) -> None:
+    """Make these threads `nice` steps nicer than now (Linux: niceness is per thread, and a
+    thread may always lower its own priority): under a full CPU they get what the geometry
+    path leaves. A thread that is gone, or a platform without it, is skipped."""
+    if nice <= 0:
+        return
+    for tid in thread_ids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+        except (OSError, AttributeError):
+            pass
+
+
 def _timed(window: LatencyWindow, work: Callable, *args):
     started = time.perf_counter()
     try:
@@ -292,7 +314,8 @@ def _online_scans(frames, perception: Perception, config: MissionConfig, stats: 
     counts["waiting"] = waiting
     segmenting: Future | None = None
     index, ended = 0, False
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="perceive-segment") as segmenter:
+    nice = config.perceive.segmenter_nice
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="perceive-segment", initializer=lambda: _renice({threading.get_native_id()}, nice)) as segmenter:
         while not stop.is_set():
             while waiting and waiting[0].ready():
                 done = waiting.popleft()
@@ -345,12 +368,19 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
     if bag_input is not None:
         bag, found = resolve_input(bag_input)
         truth = truth or found
+    policy = config.perceive.policy
+    online = policy == "live" or (policy == "auto" and (bag is None or config.nodes.replay_rate > 0))
+    nice = config.perceive.segmenter_nice if online else 0
+    if nice:
+        # Online the segmenter yields to the geometry path: onnxruntime's idle threads must not
+        # spin on cores the map needs, and every thread it makes now runs nicer (below).
+        config = config.model_copy(update={"see": config.see.model_copy(update={"allow_spinning": False})})
+    threads_before = _thread_ids()
     perception = Perception(config, make_segmenter(config, truth))
+    segmenter_threads = _thread_ids() - threads_before  # onnxruntime's intra-op pools (none for the oracle)
     # the node's own log says what made the confidences: an oracle run must not pass for CLIPSeg's
     log.info("segmenter: %s", perception.segmenter_description)
     robot = config.robot_id
-    policy = config.perceive.policy
-    online = policy == "live" or (policy == "auto" and (bag is None or config.nodes.replay_rate > 0))
     counts: dict = {"segmented": 0, "geometry_only": 0, NOT_KEYFRAME: 0, SEGMENTER_BUSY: 0}
     latency = LatencyWindow()  # arrival at perceive -> scan put, seconds
     segment_time = LatencyWindow()  # one keyframe's See + Locate (perception.perceive), seconds
@@ -372,6 +402,7 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         cloud_pub, odom_pub = (channels.publisher(session, channels.channel(name), keys, config=config, robot=robot) for name in ("cloud", "odom"))
         source = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
         if online:
+            _renice(segmenter_threads, nice)
             scans = _online_scans(source, perception, config, stats, stop, counts, segment_time)
         else:
             scans = _every_frame_scans(source, perception, stats, segment_time)
