@@ -63,8 +63,12 @@ schema: setup
 config-docs: setup
 	$(BIN)/python -m explorer.config_docs
 
+# Style, as CI checks it: the layout of `ruff format` (120 columns) and ruff's rules, long lines
+# included (160 at most). `ruff format explorer explorer_tools inspector_stub schema tests bench` fixes the layout.
+LINT_PATHS := explorer explorer_tools inspector_stub schema tests bench
 lint: setup
-	$(BIN)/ruff check explorer explorer_tools inspector_stub schema tests bench
+	$(BIN)/ruff format --check $(LINT_PATHS)
+	$(BIN)/ruff check $(LINT_PATHS)
 
 clean:
 	rm -rf $(VENV) tests/node/node_modules .pytest_cache

@@ -28,14 +28,23 @@ def version(mapping: Mapping, number: int, config, store: ChunkStore):
     polygons = mapping.polygons()
     graph, inspection = to_schema(mapping.scene_graph(polygons, "bench"), mapping)
     tiles = store_map_tiles(mapping.world_map.points(), config.handover, store)
-    bundle = make_bundle(number, config.mission_id, config.robot_id, time.time_ns(), graph, inspection, tiles, config.handover)
-    blob = codec.encode(bundle.model_copy(update={"tiles": []}), mission_id="bench", sender="bench", seq=number, stamp_ns=0)
+    bundle = make_bundle(
+        number, config.mission_id, config.robot_id, time.time_ns(), graph, inspection, tiles, config.handover
+    )
+    blob = codec.encode(
+        bundle.model_copy(update={"tiles": []}), mission_id="bench", sender="bench", seq=number, stamp_ns=0
+    )
     return bundle, len(blob)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--input", type=Path, default=Path("runs/cache/procedural-seed0-40s"), help="simulator output (make run creates it)")
+    parser.add_argument(
+        "--input",
+        type=Path,
+        default=Path("runs/cache/procedural-seed0-40s"),
+        help="simulator output (make run creates it)",
+    )
     parser.add_argument("--split", type=float, default=0.5, help="fraction of frames before version 1")
     args = parser.parse_args()
     config = load_config(None, [])
@@ -57,15 +66,26 @@ def main() -> None:
     v1_hashes = {t.content_hash for t in v1.tiles}
     changed = [t for t in v2.tiles if t.content_hash not in v1_hashes]
     tiles_v2 = sum(t.n_bytes for t in v2.tiles)
-    print(f"{args.input}: {len(frames)} frames, v1 after {cut}; {len(v2.polygons)} polygons, {len(v2.tiles)} tiles in v2")
+    print(
+        f"{args.input}: {len(frames)} frames, v1 after {cut}; {len(v2.polygons)} polygons, {len(v2.tiles)} tiles in v2"
+    )
     print(f"{'quantity':<46}{'bytes':>14}{'ratio':>12}")
     print(f"{'raw semantic cloud (Locate output, v1 / v2)':<46}{raw_semantic_v1:>14,}{mapping.raw_semantic_bytes:>14,}")
     print(f"{'  its mineral points (v2)':<46}{mapping.raw_mineral_bytes:>14,}")
-    print(f"{'bundle graph + polygons v1':<46}{v1_graph:>14,}{raw_semantic_v1 / v1_graph:>11.0f}x smaller than raw semantic")
-    print(f"{'bundle graph + polygons v2':<46}{v2_graph:>14,}{mapping.raw_semantic_bytes / v2_graph:>11.0f}x smaller than raw semantic")
+    print(
+        f"{'bundle graph + polygons v1':<46}{v1_graph:>14,}{raw_semantic_v1 / v1_graph:>11.0f}x smaller than raw semantic"
+    )
+    print(
+        f"{'bundle graph + polygons v2':<46}{v2_graph:>14,}{mapping.raw_semantic_bytes / v2_graph:>11.0f}x smaller than raw semantic"
+    )
     print(f"{'':<46}{'':>14}{mapping.raw_mineral_bytes / v2_graph:>11.0f}x smaller than mineral points")
-    print(f"{'map tiles v2 (codec, 1 cm)':<46}{tiles_v2:>14,}{raw_map / tiles_v2:>11.1f}x smaller than float32 ({raw_map:,} B)")
-    print(f"{'v2 tiles not in v1 (what v2 sends)':<46}{sum(t.n_bytes for t in changed):>14,}{sum(t.n_bytes for t in changed) / tiles_v2:>11.2f} of v2's tiles ({len(changed)}/{len(v2.tiles)})")
+    print(
+        f"{'map tiles v2 (codec, 1 cm)':<46}{tiles_v2:>14,}{raw_map / tiles_v2:>11.1f}x smaller than float32 ({raw_map:,} B)"
+    )
+    print(
+        f"{'v2 tiles not in v1 (what v2 sends)':<46}{sum(t.n_bytes for t in changed):>14,}"
+        f"{sum(t.n_bytes for t in changed) / tiles_v2:>11.2f} of v2's tiles ({len(changed)}/{len(v2.tiles)})"
+    )
 
 
 if __name__ == "__main__":

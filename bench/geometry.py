@@ -90,8 +90,12 @@ def _filled_map(n_boxes: int, rng: np.random.Generator) -> DepositMap:
     obs = []
     for i in range(n_boxes):
         x, side = 0.5 * (i // 2), 1.0 if i % 2 == 0 else -1.0
-        pts = np.c_[rng.uniform(x, x + 0.3, 40), np.full(40, 2.0 * side) + rng.normal(0, 0.005, 40), rng.uniform(1, 1.3, 40)]
-        obs.append(Observation(1 + i % 2, i, pts.astype(np.float32), np.full(40, 0.6, np.float32), np.array([x, 0.0, 1.2])))
+        pts = np.c_[
+            rng.uniform(x, x + 0.3, 40), np.full(40, 2.0 * side) + rng.normal(0, 0.005, 40), rng.uniform(1, 1.3, 40)
+        ]
+        obs.append(
+            Observation(1 + i % 2, i, pts.astype(np.float32), np.full(40, 0.6, np.float32), np.array([x, 0.0, 1.2]))
+        )
     m.integrate(obs)
     assert len(m) == n_boxes, "bench construction: the seeded boxes must not overlap"
     return m
@@ -103,8 +107,12 @@ def _frame(rng: np.random.Generator) -> list[Observation]:
     obs = []
     for j in range(10):
         x = 0.5 * j + (0.05 if j % 2 == 0 else 0.36)
-        pts = np.c_[rng.uniform(x, x + 0.12, 60), np.full(60, 2.0) + rng.normal(0, 0.005, 60), rng.uniform(1.05, 1.25, 60)]
-        obs.append(Observation(1, 1000 + j, pts.astype(np.float32), np.full(60, 0.6, np.float32), np.array([x, 0.0, 1.2])))
+        pts = np.c_[
+            rng.uniform(x, x + 0.12, 60), np.full(60, 2.0) + rng.normal(0, 0.005, 60), rng.uniform(1.05, 1.25, 60)
+        ]
+        obs.append(
+            Observation(1, 1000 + j, pts.astype(np.float32), np.full(60, 0.6, np.float32), np.array([x, 0.0, 1.2]))
+        )
     return obs
 
 
@@ -137,7 +145,14 @@ def _fragment_boxes(n: int, rng: np.random.Generator) -> list:
     for i in range(n):
         centre = np.array([rng.uniform(0, n), 0.0, rng.uniform(0, 3)])
         length, width = (rng.uniform(0.2, 1.2), rng.uniform(0.05, 0.3)) if i % 2 else (rng.uniform(0.3, 1.0),) * 2
-        pts = centre + np.c_[rng.uniform(-length / 2, length / 2, 120), rng.normal(0, 0.01, 120), rng.uniform(-width / 2, width / 2, 120)]
+        pts = (
+            centre
+            + np.c_[
+                rng.uniform(-length / 2, length / 2, 120),
+                rng.normal(0, 0.01, 120),
+                rng.uniform(-width / 2, width / 2, 120),
+            ]
+        )
         boxes.append(SimpleNamespace(box_id=i, label=1 + i % 2, points=pts, weights=np.ones(120)))
     return boxes
 
@@ -174,9 +189,17 @@ def _wall_deposit(i: int, rng: np.random.Generator, x: float | None = None) -> O
     x = 0.5 * (i // 2) if x is None else x
     side = 1.0 if i % 2 == 0 else -1.0
     if i % 3 == 0:  # a vein
-        pts = np.c_[rng.uniform(x, x + 0.45, 150), np.full(150, 2.0 * side) + rng.normal(0, 0.004, 150), rng.uniform(1.5, 1.56, 150)]
+        pts = np.c_[
+            rng.uniform(x, x + 0.45, 150),
+            np.full(150, 2.0 * side) + rng.normal(0, 0.004, 150),
+            rng.uniform(1.5, 1.56, 150),
+        ]
     else:
-        pts = np.c_[rng.uniform(x, x + 0.3, 150), np.full(150, 2.0 * side) + rng.normal(0, 0.004, 150), rng.uniform(0.9, 1.2, 150)]
+        pts = np.c_[
+            rng.uniform(x, x + 0.3, 150),
+            np.full(150, 2.0 * side) + rng.normal(0, 0.004, 150),
+            rng.uniform(0.9, 1.2, 150),
+        ]
     return Observation(1 + i % 2, i, pts.astype(np.float32), np.full(150, 0.6, np.float32), np.array([x, 0.0, 1.2]))
 
 
@@ -217,19 +240,32 @@ def publish_costs(sizes: tuple[int, ...] = (300, 3000), publishes: int = 3) -> l
             _add_wall(mapping, x + 1.0, x + 3.0)
             mapping.deposit_map.integrate([_wall_deposit(n + 2 * k + j, rng, x + 1.2 + 0.6 * j) for j in range(2)])
             near = [b for b in mapping.deposit_map.iter_boxes() if x - 3.0 < b.aabb_min[0] < x + 1.0][:8]
-            mapping.deposit_map.integrate([Observation(b.label, 0, b.points[:40] + np.float32(0.01), np.full(40, 0.6, np.float32), b.viewpoint) for b in near])
+            mapping.deposit_map.integrate(
+                [
+                    Observation(b.label, 0, b.points[:40] + np.float32(0.01), np.full(40, 0.6, np.float32), b.viewpoint)
+                    for b in near
+                ]
+            )
             t0 = time.process_time()
             polys = mapping.polygons()
             inc.append(time.process_time() - t0)
             refits.append(mapping.model.last_fits)
             t0 = time.process_time()
-            IncrementalModel(cfg.model).polygons(mapping.deposit_map.iter_boxes(min_points=cfg.model.min_points), surface_of=lambda b: mapping.world_map.points_in_aabb(b.aabb_min - pad, b.aabb_max + pad))  # noqa: B023
+            IncrementalModel(cfg.model).polygons(
+                mapping.deposit_map.iter_boxes(min_points=cfg.model.min_points),
+                surface_of=lambda b: mapping.world_map.points_in_aabb(b.aabb_min - pad, b.aabb_max + pad),  # noqa: B023
+            )
             full.append(time.process_time() - t0)
             if k == 0:  # today's whole-map mask per box: once, it is slow
                 world = mapping.world_map.points()
                 t0 = time.process_time()
-                model_boxes(mapping.deposit_map.iter_boxes(min_points=cfg.model.min_points), cfg.model,
-                            surface_of=lambda b: world[np.all((world >= b.aabb_min - pad) & (world <= b.aabb_max + pad), axis=1)])  # noqa: B023
+                model_boxes(
+                    mapping.deposit_map.iter_boxes(min_points=cfg.model.min_points),
+                    cfg.model,
+                    surface_of=lambda b: world[  # noqa: B023
+                        np.all((world >= b.aabb_min - pad) & (world <= b.aabb_max + pad), axis=1)  # noqa: B023
+                    ],
+                )
                 full_mask.append(time.process_time() - t0)
             centroids = np.array([p.centroid for p in polys])
             t0 = time.process_time()
@@ -241,11 +277,20 @@ def publish_costs(sizes: tuple[int, ...] = (300, 3000), publishes: int = 3) -> l
             t0 = time.process_time()
             _dense_group_areas(centroids, cfg.plan.area_linkage_m)
             plan_dense.append((time.process_time() - t0, t_kd))
-        rows.append({
-            "boxes": n, "deposits": len(polys), "map_points": len(world), "refits": float(np.mean(refits)),
-            "full_mask": full_mask[0], "full": float(np.median(full)), "incremental": float(np.median(inc)), "plan": float(np.median(plan)),
-            "group_dense": float(np.median([d for d, _ in plan_dense])), "group_kd": float(np.median([g for _, g in plan_dense])),
-        })
+        rows.append(
+            {
+                "boxes": n,
+                "deposits": len(polys),
+                "map_points": len(world),
+                "refits": float(np.mean(refits)),
+                "full_mask": full_mask[0],
+                "full": float(np.median(full)),
+                "incremental": float(np.median(inc)),
+                "plan": float(np.median(plan)),
+                "group_dense": float(np.median([d for d, _ in plan_dense])),
+                "group_kd": float(np.median([g for _, g in plan_dense])),
+            }
+        )
     return rows
 
 
@@ -260,17 +305,27 @@ def main() -> None:
 
     if args.only != "publish":
         stage_benchmarks(args)
-    print("\nModel + Plan per publish (CPU s; 2 new deposits, 8 re-observed, 2 m of new wall per publish; median of 3 publishes)")
-    print(f"{'boxes':>6} {'map pts':>8} {'refits':>6} {'full, map mask':>15} {'full':>8} {'incremental':>12} {'full/inc':>9} {'plan':>7} "
-          f"{'areas dense':>12} {'areas kd':>9} {'dense/kd':>9}")
+    print(
+        "\nModel + Plan per publish (CPU s; 2 new deposits, 8 re-observed, 2 m of new wall per publish; median of 3 publishes)"
+    )
+    print(
+        f"{'boxes':>6} {'map pts':>8} {'refits':>6} {'full, map mask':>15} {'full':>8} {'incremental':>12} {'full/inc':>9} {'plan':>7} "
+        f"{'areas dense':>12} {'areas kd':>9} {'dense/kd':>9}"
+    )
     for r in publish_costs():
-        print(f"{r['boxes']:>6} {r['map_points']:>8} {r['refits']:>6.1f} {r['full_mask']:>15.3f} {r['full']:>8.3f} {r['incremental']:>12.3f}"
-              f" {r['full'] / r['incremental']:>9.1f} {r['plan']:>7.3f} {r['group_dense']:>12.4f} {r['group_kd']:>9.4f} {r['group_dense'] / r['group_kd']:>9.1f}")
+        print(
+            f"{r['boxes']:>6} {r['map_points']:>8} {r['refits']:>6.1f} {r['full_mask']:>15.3f} {r['full']:>8.3f} {r['incremental']:>12.3f}"
+            f" {r['full'] / r['incremental']:>9.1f} {r['plan']:>7.3f} {r['group_dense']:>12.4f} {r['group_kd']:>9.4f} {r['group_dense'] / r['group_kd']:>9.1f}"
+        )
 
 
 def stage_benchmarks(args) -> None:
-    print(f"per-stage time per frame, median of {args.frames} frames (Model: boxes changed that frame, RANSAC {args.backend})")
-    print(f"{'scan':>10} {'locate ms':>10} {'track ms':>10} {'model ms':>10} {'total ms':>10} {'refit ms/box':>13} {'pts/box':>8}")
+    print(
+        f"per-stage time per frame, median of {args.frames} frames (Model: boxes changed that frame, RANSAC {args.backend})"
+    )
+    print(
+        f"{'scan':>10} {'locate ms':>10} {'track ms':>10} {'model ms':>10} {'total ms':>10} {'refit ms/box':>13} {'pts/box':>8}"
+    )
     for rings in (64, 128):
         r = stage_times(rings, args.frames, args.backend)
         total = r["locate"] + r["track"] + r["model"]

@@ -165,9 +165,7 @@ def bench_ours(name, pts, ref, tree, e) -> Row:
     dec, t_dec = _timed(map_codec.decode_points, blob)
     err = two_way_linf(ref, tree, dec)
     n = len(pts)
-    return Row(
-        name, n, e, "ours", len(blob), err, n / t_enc / 1e6, n / t_dec / 1e6, f"{len(dec)} voxels"
-    )
+    return Row(name, n, e, "ours", len(blob), err, n / t_enc / 1e6, n / t_dec / 1e6, f"{len(dec)} voxels")
 
 
 def _draco_once(pts, bits, qrange=None, origin=None):
@@ -309,11 +307,7 @@ def main() -> None:
                 show(r)
             if name == "tunnel-sim":
                 show(bench_tiling(name, pts, e, args.tile_size))
-            fair = [
-                r
-                for r in dracos
-                if r.measured_error_m <= ours.measured_error_m and r.codec != "draco-grid-voxels"
-            ]
+            fair = [r for r in dracos if r.measured_error_m <= ours.measured_error_m and r.codec != "draco-grid-voxels"]
             best = min(fair, key=lambda r: r.bytes)
             summary.append(
                 (
@@ -335,9 +329,7 @@ def main() -> None:
     print("\n# ratios: zstd(raw float32) bytes / our bytes")
     for r in rows:
         if r.codec == "ours":
-            print(
-                f"{r.cloud:<14} e={r.max_error_m * 1e3:>4.1f} mm  zstd/ours = {zs[r.cloud] / r.bytes:6.2f}x"
-            )
+            print(f"{r.cloud:<14} e={r.max_error_m * 1e3:>4.1f} mm  zstd/ours = {zs[r.cloud] / r.bytes:6.2f}x")
     if args.json:
         args.json.write_text(json.dumps([asdict(r) for r in rows], indent=1))
 

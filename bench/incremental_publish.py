@@ -74,11 +74,19 @@ def main() -> None:
         config = load_config(None, [f'nodes.state_dir="{tmp}/state"'])
         world = build_map(args.copies, args.spacing, config.nodes.map_voxel_m, config.handover.tile_size_m)
         points = world.points()
-        print(f"map: {len(points):,} voxels in {world.n_tiles} tiles ({args.copies} copies of a 50 m drift, {args.spacing:.0f} m apart)")
+        print(
+            f"map: {len(points):,} voxels in {world.n_tiles} tiles ({args.copies} copies of a 50 m drift, {args.spacing:.0f} m apart)"
+        )
 
         def full_encode():
             refs = store_map_tiles(points, config.handover, ChunkStore(Path(tempfile.mkdtemp(dir=tmp)) / "full"))
-            blob = codec.encode(MapCloud(stamp_ns=1, voxel_m=world.voxel_m, frames=1, xyz=points), mission_id="b", sender="b", seq=1, stamp_ns=1)
+            blob = codec.encode(
+                MapCloud(stamp_ns=1, voxel_m=world.voxel_m, frames=1, xyz=points),
+                mission_id="b",
+                sender="b",
+                seq=1,
+                stamp_ns=1,
+            )
             return refs, len(blob)
 
         cpu(full_encode)  # warm-up: first-call costs (imports, caches) are not a version's
@@ -87,7 +95,13 @@ def main() -> None:
         mapper = MapNode(config)
         mapper.mapping.world_map = world
         handover = HandoverNode(config)
-        graph = codec.encode(SceneGraph(mine=MineNode(mine_id="b", bbox_min=[0, 0, 0], bbox_max=[1, 1, 1])), mission_id="b", sender="b", seq=1, stamp_ns=1)
+        graph = codec.encode(
+            SceneGraph(mine=MineNode(mine_id="b", bbox_min=[0, 0, 0], bbox_max=[1, 1, 1])),
+            mission_id="b",
+            sender="b",
+            seq=1,
+            stamp_ns=1,
+        )
         published: dict = {}
 
         def version(seq: int, send):
@@ -100,21 +114,33 @@ def main() -> None:
 
         (first_bytes, first_encoded, first_bundle), t_first = cpu(version, 1, None)
         published.update(world.revisions)
-        assert [t.content_hash for t in first_bundle.tiles] == [t.content_hash for t in full_refs], "incremental tiles differ from a whole-map encode"
+        assert [t.content_hash for t in first_bundle.tiles] == [t.content_hash for t in full_refs], (
+            "incremental tiles differ from a whole-map encode"
+        )
         (none_bytes, none_encoded, _), t_none = cpu(version, 2, world.changed_since(published))
         tile = world.tiles()[len(world.tiles()) // 2]
-        world.add(world.tile_points(tile)[:1].astype(np.float64) + world.voxel_m * 0.6)  # one new voxel beside one of the tile's
+        world.add(
+            world.tile_points(tile)[:1].astype(np.float64) + world.voxel_m * 0.6
+        )  # one new voxel beside one of the tile's
         changed = world.changed_since(published)
         (one_bytes, one_encoded, one_bundle), t_one = cpu(version, 3, changed)
 
     print(f"{'case':<44}{'CPU s':>9}{'vs full':>10}{'tiles encoded':>15}{'map message B':>16}")
-    print(f"{'full encode (store_map_tiles + MapCloud)':<44}{t_full:>9.2f}{1.0:>10.3f}{len(full_refs):>15}{cloud_bytes:>16,}")
-    print(f"{'first version (snapshot MapTiles)':<44}{t_first:>9.2f}{t_first / t_full:>10.3f}{first_encoded:>15}{first_bytes:>16,}")
+    print(
+        f"{'full encode (store_map_tiles + MapCloud)':<44}{t_full:>9.2f}{1.0:>10.3f}{len(full_refs):>15}{cloud_bytes:>16,}"
+    )
+    print(
+        f"{'first version (snapshot MapTiles)':<44}{t_first:>9.2f}{t_first / t_full:>10.3f}{first_encoded:>15}{first_bytes:>16,}"
+    )
     print(f"{'no tile changed':<44}{t_none:>9.3f}{t_none / t_full:>10.3f}{none_encoded:>15}{none_bytes:>16,}")
-    print(f"{f'one tile changed ({len(changed)} in the delta)':<44}{t_one:>9.3f}{t_one / t_full:>10.3f}{one_encoded:>15}{one_bytes:>16,}")
+    print(
+        f"{f'one tile changed ({len(changed)} in the delta)':<44}{t_one:>9.3f}{t_one / t_full:>10.3f}{one_encoded:>15}{one_bytes:>16,}"
+    )
     print(f"no-change version / first version (every tile encoded through the table): {t_none / t_first:.4f}")
-    print(f"bar: no-change version <= 5% of a full encode: {'met' if t_none <= 0.05 * min(t_full, t_first) else 'NOT met'} "
-          f"({100 * t_none / t_full:.2f}% of store_map_tiles, {100 * t_none / t_first:.2f}% of the first version)")
+    print(
+        f"bar: no-change version <= 5% of a full encode: {'met' if t_none <= 0.05 * min(t_full, t_first) else 'NOT met'} "
+        f"({100 * t_none / t_full:.2f}% of store_map_tiles, {100 * t_none / t_first:.2f}% of the first version)"
+    )
 
 
 if __name__ == "__main__":

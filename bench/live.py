@@ -115,7 +115,9 @@ def loop_recording(source: Path, target: Path, duration_s: float) -> Path:
         writer.close()
     if truth is not None:
         shutil.copy(truth, target / Path(truth).name)
-    (target / "LOOPED.txt").write_text(f"{source} played {loops} times forward, re-stamped by {shift_ns} ns per loop (bench/live.py loop_recording)\n")
+    (target / "LOOPED.txt").write_text(
+        f"{source} played {loops} times forward, re-stamped by {shift_ns} ns per loop (bench/live.py loop_recording)\n"
+    )
     return target
 
 
@@ -166,11 +168,15 @@ def segmenter_overrides(name: str, models: dict[str, Path]) -> list[str]:
     if name == "oracle":
         return ["see.segmenter=oracle"]
     if name not in models or models[name] is None:
-        raise SystemExit(f"segmenter {name!r} needs --{name}-model DIR (explorer model export --random-init{' --int8' if name == 'int8' else ''})")
+        raise SystemExit(
+            f"segmenter {name!r} needs --{name}-model DIR (explorer model export --random-init{' --int8' if name == 'int8' else ''})"
+        )
     return ["see.segmenter=clipseg", f"see.model_dir={json.dumps(str(Path(models[name]).resolve()))}"]
 
 
-def run_one(name: str, recording: Path, out: Path, overrides: list[str], poll_s: float, timeout_s: float) -> dict[str, Any]:
+def run_one(
+    name: str, recording: Path, out: Path, overrides: list[str], poll_s: float, timeout_s: float
+) -> dict[str, Any]:
     """One replay at rate 1 through serve + an Inspector; returns every poll and the final stats."""
     from explorer.config import MissionConfig
     from explorer.transport import Keys, open_session
@@ -180,9 +186,40 @@ def run_one(name: str, recording: Path, out: Path, overrides: list[str], poll_s:
     mission = f"live-{name}"
     state, inspector_out, logs = out / "state", out / "inspector", out / "logs"
     logs.mkdir(exist_ok=True)
-    listen_cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", mission, "--out", str(inspector_out), "--id", INSPECTOR_ID]
-    serve_cmd = [sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", "1", "--endpoint", endpoint, "--state", str(state),
-                 "--mission", mission, "--exit-when-acked", INSPECTOR_ID, "--timeout", repr(timeout_s)]
+    listen_cmd = [
+        sys.executable,
+        "-m",
+        "inspector_stub",
+        "listen",
+        "--connect",
+        endpoint,
+        "--mission",
+        mission,
+        "--out",
+        str(inspector_out),
+        "--id",
+        INSPECTOR_ID,
+    ]
+    serve_cmd = [
+        sys.executable,
+        "-m",
+        "explorer",
+        "serve",
+        "--input",
+        str(recording),
+        "--rate",
+        "1",
+        "--endpoint",
+        endpoint,
+        "--state",
+        str(state),
+        "--mission",
+        mission,
+        "--exit-when-acked",
+        INSPECTOR_ID,
+        "--timeout",
+        repr(timeout_s),
+    ]
     for item in overrides:
         serve_cmd += ["--set", item]
     (logs / "commands.txt").write_text(" ".join(listen_cmd) + "\n" + " ".join(serve_cmd) + "\n")
@@ -196,7 +233,9 @@ def run_one(name: str, recording: Path, out: Path, overrides: list[str], poll_s:
         inspector = subprocess.Popen(listen_cmd, cwd=REPO, stdout=files[0], stderr=subprocess.STDOUT, env=env)
         serve = subprocess.Popen(serve_cmd, cwd=REPO, stdout=files[1], stderr=subprocess.STDOUT, env=env)
         wait_for_router(endpoint, serve, 120.0, what="explorer serve")
-        with open_session(mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+        with open_session(
+            mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}
+        ) as session:
             next_poll = time.monotonic()
             while serve.poll() is None:
                 if time.monotonic() - t0 > timeout_s + 120:
@@ -204,8 +243,10 @@ def run_one(name: str, recording: Path, out: Path, overrides: list[str], poll_s:
                     break
                 next_poll += poll_s
                 time.sleep(max(0.0, next_poll - time.monotonic()))
-                row: dict[str, Any] = {"t_s": round(time.monotonic() - t0, 2), "load1": round(os.getloadavg()[0], 2),
-                                       }
+                row: dict[str, Any] = {
+                    "t_s": round(time.monotonic() - t0, 2),
+                    "load1": round(os.getloadavg()[0], 2),
+                }
                 row["rss_mib"], row["cpu_s"] = _process_usage(serve.pid, inspector.pid)
                 for node in NODES:
                     try:
@@ -215,11 +256,16 @@ def run_one(name: str, recording: Path, out: Path, overrides: list[str], poll_s:
                         row[node] = None
                 polls.append(row)
                 p, m = row["perceive"] or {}, row["map"] or {}
-                print(f"  [{name}] t={row['t_s']:6.0f}s load {row['load1']:4.1f}  sent {p.get('segmented', 0) + p.get('geometry_only', 0):5d} "
-                      f"(seg {p.get('segmented', 0):4d})  mapped {m.get('frames', 0):5d}  map p95 {(m.get('latency') or {}).get('p95_s', float('nan')):6.2f}s  "
-                      f"rss {sum(row['rss_mib'].values()):6.0f} MiB", flush=True)
+                print(
+                    f"  [{name}] t={row['t_s']:6.0f}s load {row['load1']:4.1f}  sent {p.get('segmented', 0) + p.get('geometry_only', 0):5d} "
+                    f"(seg {p.get('segmented', 0):4d})  mapped {m.get('frames', 0):5d}  map p95 {(m.get('latency') or {}).get('p95_s', float('nan')):6.2f}s  "
+                    f"rss {sum(row['rss_mib'].values()):6.0f} MiB",
+                    flush=True,
+                )
         t_done = time.monotonic() - t0
-        if serve.poll() is not None and serve.returncode != 0:  # e.g. its --timeout: the nodes' last counters are still written, report them
+        if (
+            serve.poll() is not None and serve.returncode != 0
+        ):  # e.g. its --timeout: the nodes' last counters are still written, report them
             print(f"  [{name}] explorer serve exited with {serve.returncode}; see {logs / 'explorer.log'}", flush=True)
     finally:
         _stop(serve)
@@ -230,7 +276,14 @@ def run_one(name: str, recording: Path, out: Path, overrides: list[str], poll_s:
     for node in NODES:
         path = state / "stats" / f"{node}.json"
         final[node] = json.loads(path.read_text()) if path.exists() else None
-    return {"name": name, "overrides": overrides, "seconds": round(t_done, 1), "serve_rc": serve.returncode, "polls": polls, "final": final}
+    return {
+        "name": name,
+        "overrides": overrides,
+        "seconds": round(t_done, 1),
+        "serve_rc": serve.returncode,
+        "polls": polls,
+        "final": final,
+    }
 
 
 def _windows(replay_polls: list[dict], warmup_s: float, window_s: float) -> tuple[list[dict], list[dict], float, float]:
@@ -247,7 +300,9 @@ def _windows(replay_polls: list[dict], warmup_s: float, window_s: float) -> tupl
     return first, last, window_s, warmup_s
 
 
-def summarise(run: dict[str, Any], bag_scans: int, duration_s: float, warmup_s: float, window_s: float, flat_ratio: float) -> dict[str, Any]:
+def summarise(
+    run: dict[str, Any], bag_scans: int, duration_s: float, warmup_s: float, window_s: float, flat_ratio: float
+) -> dict[str, Any]:
     # A node stopped by serve's --timeout may leave no `<state>/stats/<node>.json`: its last poll then.
     last_poll = lambda node: next((r[node] for r in reversed(run["polls"]) if r.get(node)), None) or {}  # noqa: E731
     perceive, mapper = run["final"]["perceive"] or last_poll("perceive"), run["final"]["map"] or last_poll("map")
@@ -258,17 +313,23 @@ def summarise(run: dict[str, Any], bag_scans: int, duration_s: float, warmup_s: 
     segment_s = (perceive.get("segment_s") or {}).get("p50_s", float("nan"))
     bar_s = 2 * period_s + segment_s
     latency = mapper.get("latency") or {}
-    polled_p95 = [r["map"]["latency"]["p95_s"] for r in run["polls"] if r.get("map") and (r["map"].get("latency") or {}).get("n")]
+    polled_p95 = [
+        r["map"]["latency"]["p95_s"] for r in run["polls"] if r.get("map") and (r["map"].get("latency") or {}).get("n")
+    ]
     worst_p95 = max(polled_p95 + [latency.get("p95_s", float("nan"))])
     # The replay: the polls while perceive answered (it exits when its replay is over).
     alive = [i for i, r in enumerate(run["polls"]) if r.get("perceive")]
-    replay = run["polls"][alive[0]: alive[-1] + 1] if alive else []
+    replay = run["polls"][alive[0] : alive[-1] + 1] if alive else []
     first, last, window_used, warmup_used = _windows(replay, warmup_s, window_s)
     memory = {}
     for proc in sorted({k for r in replay for k in r["rss_mib"]}):
         a = max((r["rss_mib"].get(proc, 0.0) for r in first), default=float("nan"))
         b = max((r["rss_mib"].get(proc, 0.0) for r in last), default=float("nan"))
-        memory[proc] = {"first_max_mib": a, "last_max_mib": b, "ratio": round(b / a, 3) if a and a == a else float("nan")}
+        memory[proc] = {
+            "first_max_mib": a,
+            "last_max_mib": b,
+            "ratio": round(b / a, 3) if a and a == a else float("nan"),
+        }
     flat = all(m["ratio"] <= flat_ratio for m in memory.values()) if memory else False
     loads = [r["load1"] for r in run["polls"]]
     # CPU per frame sent: what each process needs of a core at the sensor rate, whatever the load.
@@ -278,17 +339,42 @@ def summarise(run: dict[str, Any], bag_scans: int, duration_s: float, warmup_s: 
             cpu_end[proc] = max(cpu_end.get(proc, 0.0), seconds)
     # perceive handles every frame sent; map and handover only the scans that reached the map.
     frames_of = lambda proc: mapper.get("frames", 0) if proc in ("map", "handover") else sent  # noqa: E731
-    cpu_ms_per_frame = {proc: round(1e3 * seconds / frames_of(proc), 1) for proc, seconds in cpu_end.items() if frames_of(proc)}
+    cpu_ms_per_frame = {
+        proc: round(1e3 * seconds / frames_of(proc), 1) for proc, seconds in cpu_end.items() if frames_of(proc)
+    }
     return {
-        "segmenter": run["name"], "wall_s": run["seconds"], "serve_rc": run.get("serve_rc"), "scans_in_bag": bag_scans, "frames_sent": sent, "segmented": segmented,
-        "geometry_only": perceive.get("geometry_only", 0), "scans_mapped": mapper.get("frames", 0), "every_scan_mapped": mapper.get("frames", -1) == sent,
-        "not_segmented": perceive.get("not_segmented", {}), "dropped": perceive.get("dropped", {}), "errors": perceive.get("errors", {}),
+        "segmenter": run["name"],
+        "wall_s": run["seconds"],
+        "serve_rc": run.get("serve_rc"),
+        "scans_in_bag": bag_scans,
+        "frames_sent": sent,
+        "segmented": segmented,
+        "geometry_only": perceive.get("geometry_only", 0),
+        "scans_mapped": mapper.get("frames", 0),
+        "every_scan_mapped": mapper.get("frames", -1) == sent,
+        "not_segmented": perceive.get("not_segmented", {}),
+        "dropped": perceive.get("dropped", {}),
+        "errors": perceive.get("errors", {}),
         "map_errors": mapper.get("errors", {}),
-        "keyframes_per_s": round(keyframes_per_s, 3), "keyframe_period_s": round(period_s, 3), "segment_s": perceive.get("segment_s", {}),
-        "latency_to_map": latency, "latency_to_put": perceive.get("latency_to_put", {}), "worst_polled_p95_s": worst_p95,
-        "bar_s": round(bar_s, 3), "latency_pass": bool(worst_p95 <= bar_s), "memory": memory, "memory_flat": flat,
-        "memory_windows": {"warmup_s": round(warmup_used, 1), "window_s": round(window_used, 1), "flat_ratio": flat_ratio},
-        "map_points_end": mapper.get("map_points"), "cpu_s": cpu_end, "cpu_ms_per_frame": cpu_ms_per_frame, "load1_mean": round(sum(loads) / len(loads), 2) if loads else float("nan"),
+        "keyframes_per_s": round(keyframes_per_s, 3),
+        "keyframe_period_s": round(period_s, 3),
+        "segment_s": perceive.get("segment_s", {}),
+        "latency_to_map": latency,
+        "latency_to_put": perceive.get("latency_to_put", {}),
+        "worst_polled_p95_s": worst_p95,
+        "bar_s": round(bar_s, 3),
+        "latency_pass": bool(worst_p95 <= bar_s),
+        "memory": memory,
+        "memory_flat": flat,
+        "memory_windows": {
+            "warmup_s": round(warmup_used, 1),
+            "window_s": round(window_used, 1),
+            "flat_ratio": flat_ratio,
+        },
+        "map_points_end": mapper.get("map_points"),
+        "cpu_s": cpu_end,
+        "cpu_ms_per_frame": cpu_ms_per_frame,
+        "load1_mean": round(sum(loads) / len(loads), 2) if loads else float("nan"),
         "load1_max": max(loads, default=float("nan")),
     }
 
@@ -297,25 +383,53 @@ def table(summaries: list[dict[str, Any]]) -> str:
     f = lambda v, d=2: f"{v:.{d}f}" if isinstance(v, float) else str(v)  # noqa: E731
     rows = [
         ("scans in the bag", lambda s: s["scans_in_bag"]),
-        ("frames sent (segmented + geometry only)", lambda s: f"{s['frames_sent']} ({s['segmented']} + {s['geometry_only']})"),
+        (
+            "frames sent (segmented + geometry only)",
+            lambda s: f"{s['frames_sent']} ({s['segmented']} + {s['geometry_only']})",
+        ),
         ("scans mapped (= sent?)", lambda s: f"{s['scans_mapped']} ({'yes' if s['every_scan_mapped'] else 'NO'})"),
         ("dropped: overflow", lambda s: s["dropped"].get("overflow", 0)),
-        ("not segmented: not_keyframe / segmenter_busy", lambda s: f"{s['not_segmented'].get('not_keyframe', 0)} / {s['not_segmented'].get('segmenter_busy', 0)}"),
+        (
+            "not segmented: not_keyframe / segmenter_busy",
+            lambda s: f"{s['not_segmented'].get('not_keyframe', 0)} / {s['not_segmented'].get('segmenter_busy', 0)}",
+        ),
         ("map inbox full (clouds dropped there)", lambda s: s.get("map_errors", {}).get("inbox_full", 0)),
         ("keyframes segmented per s", lambda s: f(s["keyframes_per_s"], 3)),
         ("keyframe period s", lambda s: f(s["keyframe_period_s"])),
-        ("one segmentation s (p50 / p95)", lambda s: f"{f(s['segment_s'].get('p50_s', float('nan')), 3)} / {f(s['segment_s'].get('p95_s', float('nan')), 3)}"),
-        ("latency to map s, end: p50 / p95 / max", lambda s: " / ".join(f(s["latency_to_map"].get(k, float("nan"))) for k in ("p50_s", "p95_s", "max_s"))),
+        (
+            "one segmentation s (p50 / p95)",
+            lambda s: (
+                f"{f(s['segment_s'].get('p50_s', float('nan')), 3)} / {f(s['segment_s'].get('p95_s', float('nan')), 3)}"
+            ),
+        ),
+        (
+            "latency to map s, end: p50 / p95 / max",
+            lambda s: " / ".join(f(s["latency_to_map"].get(k, float("nan"))) for k in ("p50_s", "p95_s", "max_s")),
+        ),
         ("latency to map p95 s, worst poll", lambda s: f(s["worst_polled_p95_s"])),
         ("bar: 2 periods + 1 segmentation s", lambda s: f(s["bar_s"])),
         ("latency pass", lambda s: "PASS" if s["latency_pass"] else "FAIL"),
     ]
     procs = sorted({p for s in summaries for p in s["memory"]})
     for proc in procs:
-        rows.append((f"RSS {proc} MiB first -> last (ratio)", lambda s, p=proc: (
-            f"{s['memory'][p]['first_max_mib']:.0f} -> {s['memory'][p]['last_max_mib']:.0f} ({s['memory'][p]['ratio']:.2f})" if p in s["memory"] else "-")))
+        rows.append(
+            (
+                f"RSS {proc} MiB first -> last (ratio)",
+                lambda s, p=proc: (
+                    f"{s['memory'][p]['first_max_mib']:.0f} -> {s['memory'][p]['last_max_mib']:.0f} ({s['memory'][p]['ratio']:.2f})"
+                    if p in s["memory"]
+                    else "-"
+                ),
+            )
+        )
     for proc in ("perceive", "map", "handover", "inspector"):
-        rows.append((f"CPU ms per frame: {proc}" + (" (per scan mapped)" if proc in ("map", "handover") else " (per frame sent)"), lambda s, p=proc: s["cpu_ms_per_frame"].get(p, "-")))
+        rows.append(
+            (
+                f"CPU ms per frame: {proc}"
+                + (" (per scan mapped)" if proc in ("map", "handover") else " (per frame sent)"),
+                lambda s, p=proc: s["cpu_ms_per_frame"].get(p, "-"),
+            )
+        )
     rows += [
         ("memory flat", lambda s: "PASS" if s["memory_flat"] else "FAIL"),
         ("map points at the end", lambda s: s["map_points_end"]),
@@ -361,10 +475,18 @@ def plot(runs: list[dict[str, Any]], summaries: list[dict[str, Any]], path: Path
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--recording", type=Path, help="simulator output or rosbag2 folder")
-    ap.add_argument("--from-json", type=Path, help="no run: summarise, print and plot the runs of a live.json written before")
-    ap.add_argument("--duration", type=float, help="simulate a recording of this many seconds instead (procedural world)")
+    ap.add_argument(
+        "--from-json", type=Path, help="no run: summarise, print and plot the runs of a live.json written before"
+    )
+    ap.add_argument(
+        "--duration", type=float, help="simulate a recording of this many seconds instead (procedural world)"
+    )
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--loop-to", type=float, help="replay the recording looped (re-stamped) up to this many seconds (loop_recording)")
+    ap.add_argument(
+        "--loop-to",
+        type=float,
+        help="replay the recording looped (re-stamped) up to this many seconds (loop_recording)",
+    )
     ap.add_argument("--segmenters", default="oracle,fp32,int8")
     ap.add_argument("--fp32-model", type=Path, help="bundle of explorer model export --random-init")
     ap.add_argument("--int8-model", type=Path, help="bundle of explorer model export --random-init --int8")
@@ -374,13 +496,18 @@ def main() -> None:
     ap.add_argument("--window-s", type=float, default=60.0)
     ap.add_argument("--timeout-s", type=float, help="serve --timeout per segmenter (default 3 x the recording + 600 s)")
     ap.add_argument("--flat-ratio", type=float, default=1.2)
-    ap.add_argument("--set", dest="overrides", action="append", default=[], help="extra section.field=value for serve (repeatable)")
+    ap.add_argument(
+        "--set", dest="overrides", action="append", default=[], help="extra section.field=value for serve (repeatable)"
+    )
     args = ap.parse_args()
 
     args.out.mkdir(parents=True, exist_ok=True)
     if args.from_json:
         saved = json.loads(args.from_json.read_text())
-        summaries = [summarise(run, saved["scans_in_bag"], saved["duration_s"], args.warmup_s, args.window_s, args.flat_ratio) for run in saved["runs"]]
+        summaries = [
+            summarise(run, saved["scans_in_bag"], saved["duration_s"], args.warmup_s, args.window_s, args.flat_ratio)
+            for run in saved["runs"]
+        ]
         report(saved["runs"], summaries, saved["host"], saved["recording"], saved["duration_s"], args.out)
         return
     if args.recording is None:
@@ -391,37 +518,73 @@ def main() -> None:
         args.recording, _ = ensure_recording(default_sim_config(args.seed, args.duration), REPO / "runs" / "cache")
     recording = args.recording.resolve()
     if args.loop_to:
-        recording = loop_recording(recording, args.out / f"recording-{recording.name}-loop{args.loop_to:g}s", args.loop_to).resolve()
+        recording = loop_recording(
+            recording, args.out / f"recording-{recording.name}-loop{args.loop_to:g}s", args.loop_to
+        ).resolve()
     from explorer.inputs import resolve_input
 
     bag, _ = resolve_input(recording)
     bag_scans, duration_s = _bag_scans(bag), _recording_seconds(bag)
     import onnxruntime as ort
 
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("model name")), platform.processor())
-    host = {"cpu": cpu, "cores": os.cpu_count(), "onnxruntime": ort.__version__, "providers": ort.get_available_providers(),
-            "load_at_start": os.getloadavg(), "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    print(f"recording {recording}: {bag_scans} scans over {duration_s:.1f} s; {host['cores']} cores ({cpu}), "
-          f"load {host['load_at_start'][0]:.1f}, onnxruntime providers {host['providers']}", flush=True)
+    cpu = next(
+        (
+            line.split(":", 1)[1].strip()
+            for line in Path("/proc/cpuinfo").read_text().splitlines()
+            if line.startswith("model name")
+        ),
+        platform.processor(),
+    )
+    host = {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "onnxruntime": ort.__version__,
+        "providers": ort.get_available_providers(),
+        "load_at_start": os.getloadavg(),
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    print(
+        f"recording {recording}: {bag_scans} scans over {duration_s:.1f} s; {host['cores']} cores ({cpu}), "
+        f"load {host['load_at_start'][0]:.1f}, onnxruntime providers {host['providers']}",
+        flush=True,
+    )
     models = {"fp32": args.fp32_model, "int8": args.int8_model}
     runs, summaries = [], []
     for name in [s.strip() for s in args.segmenters.split(",") if s.strip()]:
         overrides = segmenter_overrides(name, models) + args.overrides
         print(f"{name}: serve --rate 1 {' '.join('--set ' + o for o in overrides)}", flush=True)
-        run = run_one(name, recording, args.out / name, overrides, args.poll_s, timeout_s=args.timeout_s or duration_s * 3 + 600)
+        run = run_one(
+            name, recording, args.out / name, overrides, args.poll_s, timeout_s=args.timeout_s or duration_s * 3 + 600
+        )
         runs.append(run)
         summaries.append(summarise(run, bag_scans, duration_s, args.warmup_s, args.window_s, args.flat_ratio))
-        (args.out / "live.json").write_text(json.dumps({"recording": str(recording), "scans_in_bag": bag_scans, "duration_s": duration_s, "host": host,
-                                                        "summaries": summaries, "runs": runs}, indent=1))
+        (args.out / "live.json").write_text(
+            json.dumps(
+                {
+                    "recording": str(recording),
+                    "scans_in_bag": bag_scans,
+                    "duration_s": duration_s,
+                    "host": host,
+                    "summaries": summaries,
+                    "runs": runs,
+                },
+                indent=1,
+            )
+        )
     report(runs, summaries, host, str(recording), duration_s, args.out)
 
 
 def report(runs: list[dict], summaries: list[dict], host: dict, recording: str, duration_s: float, out: Path) -> None:
     text = table(summaries)
-    print(f"\nrecording {Path(recording).name}: {duration_s:.0f} s at rate 1; {host['cores']} cores ({host['cpu']}), load at start {host['load_at_start'][0]:.1f}\n{text}")
+    print(
+        f"\nrecording {Path(recording).name}: {duration_s:.0f} s at rate 1; {host['cores']} cores ({host['cpu']}), "
+        f"load at start {host['load_at_start'][0]:.1f}\n{text}"
+    )
     mw = summaries[0]["memory_windows"] if summaries else {}
-    print(f"memory flat: per process, max RSS of the last {mw.get('window_s')} s of the replay <= {mw.get('flat_ratio')}x the max of the "
-          f"{mw.get('window_s')} s after a {mw.get('warmup_s')} s warm-up")
+    print(
+        f"memory flat: per process, max RSS of the last {mw.get('window_s')} s of the replay <= {mw.get('flat_ratio')}x the max of the "
+        f"{mw.get('window_s')} s after a {mw.get('warmup_s')} s warm-up"
+    )
     (out / "table.txt").write_text(text + "\n")
     plot(runs, summaries, out / "live.png")
     print(f"wrote {out / 'live.json'}, {out / 'live.png'}, {out / 'table.txt'}")

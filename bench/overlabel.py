@@ -32,7 +32,10 @@ class RebinningMap(DepositMap):
         from explorer.track.mapper import voxel_keys, voxel_merge
 
         box.points, box.weights, box.confidence = voxel_merge(
-            np.r_[box.points, points], np.r_[box.weights, weights], np.r_[box.confidence, confidence], self.config.voxel_m
+            np.r_[box.points, points],
+            np.r_[box.weights, weights],
+            np.r_[box.confidence, confidence],
+            self.config.voxel_m,
         )
         self._keys[box.box_id] = voxel_keys(box.points, self.config.voxel_m)
 
@@ -91,11 +94,18 @@ def _map_and_model(scans: list, config: MissionConfig, truth: list, bounded: boo
     metrics = evaluate([Deposit.from_polygon(p, mapping.mineral_of(p.label)) for p in polygons], truth, 1.0)["overall"]
     stats = mapping.deposit_map.cluster_stats
     return {
-        "track_median": float(np.median(track)), "track_p95": float(np.percentile(track, 95)), "model": model,
-        "boxes": len(mapping.deposit_map), "box_points": max((b.n_points for b in mapping.deposit_map.iter_boxes()), default=0),
-        "polygons": len(polygons), "recall": metrics["recall"], "precision": metrics["precision"],
-        "instances": stats.instances / len(scans), "capped": stats.instances_capped / len(scans),
-        "dbscan_points": stats.dbscan_points / len(scans), "downsampled": stats.points_downsampled / len(scans),
+        "track_median": float(np.median(track)),
+        "track_p95": float(np.percentile(track, 95)),
+        "model": model,
+        "boxes": len(mapping.deposit_map),
+        "box_points": max((b.n_points for b in mapping.deposit_map.iter_boxes()), default=0),
+        "polygons": len(polygons),
+        "recall": metrics["recall"],
+        "precision": metrics["precision"],
+        "instances": stats.instances / len(scans),
+        "capped": stats.instances_capped / len(scans),
+        "dbscan_points": stats.dbscan_points / len(scans),
+        "downsampled": stats.points_downsampled / len(scans),
     }
 
 
@@ -105,26 +115,48 @@ def overlabel_costs(recording: Path, max_frames: int, fraction: float) -> None:
 
     truth = truth_deposits(recording / "ground_truth.json")
     segmenters = {"oracle": [], f"over-label {fraction:.2f}": [f"see.oracle.over_label_fraction={fraction}"]}
-    print(f"\nrecording {recording}: CPU time of Track per frame (median, p95) and of one Model pass over the whole map (RANSAC open3d); off = cost bounds off, on = defaults")
-    print(f"{'segmenter':>17} {'bounds':>6} {'track ms':>9} {'p95 ms':>8} {'model s':>8} {'boxes':>6} {'max pts':>8} {'polys':>6} {'recall':>7} {'prec':>6}"
-          f" {'inst/fr':>8} {'capped/fr':>9} {'dbscan pts/fr':>13} {'downsampled/fr':>14}")
+    print(
+        f"\nrecording {recording}: CPU time of Track per frame (median, p95) and of one Model pass over the whole map "
+        f"(RANSAC open3d); off = cost bounds off, on = defaults"
+    )
+    print(
+        f"{'segmenter':>17} {'bounds':>6} {'track ms':>9} {'p95 ms':>8} {'model s':>8} {'boxes':>6} {'max pts':>8} {'polys':>6} {'recall':>7} {'prec':>6}"
+        f" {'inst/fr':>8} {'capped/fr':>9} {'dbscan pts/fr':>13} {'downsampled/fr':>14}"
+    )
     for name, overrides in segmenters.items():
         scans = _perceived(recording, load_config(None, overrides), max_frames)
         rows = {}
         for bounds, extra in (("off", UNBOUNDED), ("on", [])):
             r = rows[bounds] = _map_and_model(scans, load_config(None, overrides + extra), truth, bounds == "on")
-            print(f"{name:>17} {bounds:>6} {1e3 * r['track_median']:>9.1f} {1e3 * r['track_p95']:>8.0f} {r['model']:>8.2f} {r['boxes']:>6} {r['box_points']:>8}"
-                  f" {r['polygons']:>6} {r['recall']:>7.3f} {r['precision']:>6.3f} {r['instances']:>8.1f} {r['capped']:>9.1f} {r['dbscan_points']:>13.0f} {r['downsampled']:>14.0f}", flush=True)
+            print(
+                f"{name:>17} {bounds:>6} {1e3 * r['track_median']:>9.1f} {1e3 * r['track_p95']:>8.0f} {r['model']:>8.2f} {r['boxes']:>6} {r['box_points']:>8}"
+                f" {r['polygons']:>6} {r['recall']:>7.3f} {r['precision']:>6.3f} {r['instances']:>8.1f} "
+                f"{r['capped']:>9.1f} {r['dbscan_points']:>13.0f} {r['downsampled']:>14.0f}",
+                flush=True,
+            )
         off, on = rows["off"], rows["on"]
-        print(f"{name:>17} {'off/on':>6} {off['track_median'] / on['track_median']:>9.2f} {off['track_p95'] / on['track_p95']:>8.2f} {off['model'] / on['model']:>8.2f}")
+        print(
+            f"{name:>17} {'off/on':>6} {off['track_median'] / on['track_median']:>9.2f} "
+            f"{off['track_p95'] / on['track_p95']:>8.2f} {off['model'] / on['model']:>8.2f}"
+        )
         del scans
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--recording", type=Path, default=DEFAULT_RECORDING, help="simulator output folder (simulated and cached there when absent)")
+    ap.add_argument(
+        "--recording",
+        type=Path,
+        default=DEFAULT_RECORDING,
+        help="simulator output folder (simulated and cached there when absent)",
+    )
     ap.add_argument("--recording-frames", type=int, default=100, help="frames of the recording to map")
-    ap.add_argument("--over-label-fraction", type=float, default=0.6, help="see.oracle.over_label_fraction of the over-labelling segmenter")
+    ap.add_argument(
+        "--over-label-fraction",
+        type=float,
+        default=0.6,
+        help="see.oracle.over_label_fraction of the over-labelling segmenter",
+    )
     args = ap.parse_args()
     import open3d  # noqa: F401  -- imported lazily by the stages; keep its import out of the timings
 

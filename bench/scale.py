@@ -85,7 +85,9 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
     from explorer.pipeline import Perception, PipelineError
     from explorer.transport import Keys
 
-    config = load_config(None, [f"nodes.state_dir={json.dumps(str(work / 'state'))}", "model.ransac_backend=numpy", *overrides])
+    config = load_config(
+        None, [f"nodes.state_dir={json.dumps(str(work / 'state'))}", "model.ransac_backend=numpy", *overrides]
+    )
     bag, truth = resolve_input(recording)
     perception = Perception(config, make_segmenter(config, truth))
     mapper, handover = MapNode(config), HandoverNode(config)
@@ -111,9 +113,15 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
         c2 = time.process_time()
         new = [t for t in (bundle.tiles if bundle else []) if t.content_hash not in held]
         held.update(t.content_hash for t in new)
-        return {"minute": minute, "publish_cpu_s": c1 - c0, "version_cpu_s": c2 - c1, "tiles_encoded": handover.tiles.tiles_encoded - encoded,
-                "tiles": len(handover.latest.tiles) if handover.latest else 0, "new_chunk_bytes": sum(t.n_bytes for t in new),
-                "delta_bytes": len(maps.blobs[-1])}
+        return {
+            "minute": minute,
+            "publish_cpu_s": c1 - c0,
+            "version_cpu_s": c2 - c1,
+            "tiles_encoded": handover.tiles.tiles_encoded - encoded,
+            "tiles": len(handover.latest.tiles) if handover.latest else 0,
+            "new_chunk_bytes": sum(t.n_bytes for t in new),
+            "delta_bytes": len(maps.blobs[-1]),
+        }
 
     with open_recording(bag, config) as dataset:
         for index, frame in enumerate(dataset.frames()):
@@ -145,9 +153,16 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
                     with tempfile.TemporaryDirectory(dir=work) as scratch:
                         store_map_tiles(mapper.mapping.world_map.points(), config.handover, ChunkStore(Path(scratch)))
                     full = time.process_time() - c0
-                    probes.append({"minute": minute, "voxels": len(mapper.mapping.world_map), "tiles": mapper.mapping.world_map.n_tiles,
-                                   "full_encode_cpu_s": full, "no_change_cpu_s": same["publish_cpu_s"] + same["version_cpu_s"],
-                                   "no_change_tiles_encoded": same["tiles_encoded"]})
+                    probes.append(
+                        {
+                            "minute": minute,
+                            "voxels": len(mapper.mapping.world_map),
+                            "tiles": mapper.mapping.world_map.n_tiles,
+                            "full_encode_cpu_s": full,
+                            "no_change_cpu_s": same["publish_cpu_s"] + same["version_cpu_s"],
+                            "no_change_tiles_encoded": same["tiles_encoded"],
+                        }
+                    )
                     print(f"  minute {minute}: {probes[-1]}", flush=True)
             row["rss_mb"] = _rss_mb()
             row["voxels"] = len(mapper.mapping.world_map)
@@ -159,15 +174,27 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
         r = rows[minute]
         cpu = np.asarray(r["scan_cpu_s"])
         v = r["versions"]
-        table.append({
-            "minute": minute, "scans": r["scans"], "scan_ms_median": 1e3 * float(np.median(cpu)), "scan_ms_p95": 1e3 * float(np.percentile(cpu, 95)),
-            "checkpoint_bytes": r["checkpoint_bytes"], "checkpoint_bytes_per_scan": r["checkpoint_bytes"] / max(r["scans"], 1),
-            **{f"checkpoint_{part}": r.get(part, 0) for part in ("tile_bytes", "box_bytes", "core_bytes")},
-            "versions": len(v), "version_cpu_s": sum(x["publish_cpu_s"] + x["version_cpu_s"] for x in v),
-            "model_plan_cpu_s": sum(x["publish_cpu_s"] for x in v), "tiles_encoded": sum(x["tiles_encoded"] for x in v),
-            "new_chunk_bytes": sum(x["new_chunk_bytes"] for x in v), "delta_bytes": sum(x["delta_bytes"] for x in v),
-            "rss_mb": r["rss_mb"], "voxels": r["voxels"], "boxes": r["boxes"], "wall_s": r["wall_s"],
-        })
+        table.append(
+            {
+                "minute": minute,
+                "scans": r["scans"],
+                "scan_ms_median": 1e3 * float(np.median(cpu)),
+                "scan_ms_p95": 1e3 * float(np.percentile(cpu, 95)),
+                "checkpoint_bytes": r["checkpoint_bytes"],
+                "checkpoint_bytes_per_scan": r["checkpoint_bytes"] / max(r["scans"], 1),
+                **{f"checkpoint_{part}": r.get(part, 0) for part in ("tile_bytes", "box_bytes", "core_bytes")},
+                "versions": len(v),
+                "version_cpu_s": sum(x["publish_cpu_s"] + x["version_cpu_s"] for x in v),
+                "model_plan_cpu_s": sum(x["publish_cpu_s"] for x in v),
+                "tiles_encoded": sum(x["tiles_encoded"] for x in v),
+                "new_chunk_bytes": sum(x["new_chunk_bytes"] for x in v),
+                "delta_bytes": sum(x["delta_bytes"] for x in v),
+                "rss_mb": r["rss_mb"],
+                "voxels": r["voxels"],
+                "boxes": r["boxes"],
+                "wall_s": r["wall_s"],
+            }
+        )
     return {"per_minute": table, "probes": probes, "checkpoint_bytes_on_disk": _du(work / "state" / "map")}
 
 
@@ -204,21 +231,66 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
     sets = [x for o in ["model.ransac_backend=numpy", *overrides] for x in ("--set", o)]
     logs = work / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    listen = subprocess.Popen([sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", mission, "--out", str(work / "inspector")],
-                              cwd=ROOT, stdout=(logs / "inspector.log").open("w"), stderr=subprocess.STDOUT)
+    listen = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "inspector_stub",
+            "listen",
+            "--connect",
+            endpoint,
+            "--mission",
+            mission,
+            "--out",
+            str(work / "inspector"),
+        ],
+        cwd=ROOT,
+        stdout=(logs / "inspector.log").open("w"),
+        stderr=subprocess.STDOUT,
+    )
     t0 = time.monotonic()
-    serve = subprocess.Popen([sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", "0", "--endpoint", endpoint,
-                              "--state", str(work / "state"), "--mission", mission, "--exit-when-acked", "inspector-1", "--timeout", "7200", *sets],
-                             cwd=ROOT, stdout=(logs / "serve.log").open("w"), stderr=subprocess.STDOUT)
+    serve = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "explorer",
+            "serve",
+            "--input",
+            str(recording),
+            "--rate",
+            "0",
+            "--endpoint",
+            endpoint,
+            "--state",
+            str(work / "state"),
+            "--mission",
+            mission,
+            "--exit-when-acked",
+            "inspector-1",
+            "--timeout",
+            "7200",
+            *sets,
+        ],
+        cwd=ROOT,
+        stdout=(logs / "serve.log").open("w"),
+        stderr=subprocess.STDOUT,
+    )
     samples = []
     keys = Keys(mission)
     time.sleep(5.0)
     try:
-        with open_session(mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+        with open_session(
+            mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}
+        ) as session:
             while serve.poll() is None:
                 time.sleep(poll_s)
                 row = {"t_s": time.monotonic() - t0}
-                for robot, node in (("explorer-1", "map"), ("explorer-1", "handover"), ("explorer-1", "perceive"), ("inspector-1", "inspector")):
+                for robot, node in (
+                    ("explorer-1", "map"),
+                    ("explorer-1", "handover"),
+                    ("explorer-1", "perceive"),
+                    ("inspector-1", "inspector"),
+                ):
                     status = query_status(session, keys, robot, node, timeout_s=3.0)  # None: a node between restarts
                     row[node] = status.as_wire() if status is not None else None
                 rss = {"inspector": _rss_mb(listen.pid), "serve": _rss_mb(serve.pid)}
@@ -229,7 +301,11 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
                 row["rss_mb"] = rss
                 samples.append(row)
                 m = row.get("map") or {}
-                print(f"  t {row['t_s']:6.0f} s: map {m.get('frames', '?')} scans, {m.get('map_points', '?')} voxels, rss {json.dumps({k: round(v) for k, v in rss.items()})}", flush=True)
+                print(
+                    f"  t {row['t_s']:6.0f} s: map {m.get('frames', '?')} scans, {m.get('map_points', '?')} voxels, "
+                    f"rss {json.dumps({k: round(v) for k, v in rss.items()})}",
+                    flush=True,
+                )
     finally:
         if serve.poll() is None:
             serve.terminate()
@@ -237,10 +313,19 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
         listen.terminate()
         listen.wait(timeout=60)
     wall = time.monotonic() - t0
-    final = {n: json.loads(p.read_text()) for n in ("map", "handover", "perceive") if (p := work / "state" / "stats" / f"{n}.json").exists()}
+    final = {
+        n: json.loads(p.read_text())
+        for n in ("map", "handover", "perceive")
+        if (p := work / "state" / "stats" / f"{n}.json").exists()
+    }
     inspector = work / "inspector" / "inspector_stats.json"
-    return {"wall_s": wall, "serve_rc": serve.returncode, "samples": samples, "final": final,
-            "inspector": json.loads(inspector.read_text()) if inspector.exists() else None}
+    return {
+        "wall_s": wall,
+        "serve_rc": serve.returncode,
+        "samples": samples,
+        "final": final,
+        "inspector": json.loads(inspector.read_text()) if inspector.exists() else None,
+    }
 
 
 def _ratio(rows: list[dict], key: str, minutes: int = 5) -> float:
@@ -255,20 +340,33 @@ def report(result: dict, out: Path) -> dict:
     if off:
         rows = off["per_minute"][1:] if len(off["per_minute"]) > 10 else off["per_minute"]  # minute 0: warm-up
         print("\noffline (this process, CPU time), per minute of mission:")
-        print(f"{'min':>4} {'scans':>5} {'scan ms':>8} {'p95':>7} {'ckpt B/scan':>11} {'tiles':>7} {'boxes':>7} {'vers':>4} {'vers cpu s':>10} {'tiles enc':>9} {'new chunk B':>11} {'voxels':>9} {'boxes':>6} {'rss MB':>7}")
-        print("     (ckpt B/scan: checkpoint bytes written per scan, of which tiles: world-map tile files, boxes: deposit box shards)")
+        print(
+            f"{'min':>4} {'scans':>5} {'scan ms':>8} {'p95':>7} {'ckpt B/scan':>11} {'tiles':>7} {'boxes':>7} "
+            f"{'vers':>4} {'vers cpu s':>10} {'tiles enc':>9} {'new chunk B':>11} {'voxels':>9} {'boxes':>6} {'rss MB':>7}"
+        )
+        print(
+            "     (ckpt B/scan: checkpoint bytes written per scan, of which tiles: world-map tile files, boxes: deposit box shards)"
+        )
         for r in off["per_minute"]:
-            print(f"{r['minute']:>4} {r['scans']:>5} {r['scan_ms_median']:>8.1f} {r['scan_ms_p95']:>7.1f} {r['checkpoint_bytes_per_scan']:>11.0f}"
-                  f" {r.get('checkpoint_tile_bytes', 0) / max(r['scans'], 1):>7.0f} {r.get('checkpoint_box_bytes', 0) / max(r['scans'], 1):>7.0f} {r['versions']:>4}"
-                  f" {r['version_cpu_s']:>10.2f} {r['tiles_encoded']:>9} {r['new_chunk_bytes']:>11} {r['voxels']:>9} {r['boxes']:>6} {r['rss_mb']:>7.0f}")
+            print(
+                f"{r['minute']:>4} {r['scans']:>5} {r['scan_ms_median']:>8.1f} {r['scan_ms_p95']:>7.1f} {r['checkpoint_bytes_per_scan']:>11.0f}"
+                f" {r.get('checkpoint_tile_bytes', 0) / max(r['scans'], 1):>7.0f} "
+                f"{r.get('checkpoint_box_bytes', 0) / max(r['scans'], 1):>7.0f} {r['versions']:>4}"
+                f" {r['version_cpu_s']:>10.2f} {r['tiles_encoded']:>9} {r['new_chunk_bytes']:>11} {r['voxels']:>9} {r['boxes']:>6} {r['rss_mb']:>7.0f}"
+            )
         print("\nfull encode of the whole map vs a version in which no tile changed (CPU s):")
         for p in off["probes"]:
-            print(f"  minute {p['minute']:>3}: {p['voxels']:>9} voxels, {p['tiles']:>4} tiles: full {p['full_encode_cpu_s']:.3f} s, no change {p['no_change_cpu_s']:.4f} s "
-                  f"({p['no_change_cpu_s'] / p['full_encode_cpu_s']:.4f}), {p['no_change_tiles_encoded']} tiles encoded")
+            print(
+                f"  minute {p['minute']:>3}: {p['voxels']:>9} voxels, {p['tiles']:>4} tiles: full "
+                f"{p['full_encode_cpu_s']:.3f} s, no change {p['no_change_cpu_s']:.4f} s "
+                f"({p['no_change_cpu_s'] / p['full_encode_cpu_s']:.4f}), {p['no_change_tiles_encoded']} tiles encoded"
+            )
         bars["scan_cost_last_over_first"] = _ratio(rows, "scan_ms_median")
         bars["scan_p95_last_over_first"] = _ratio(rows, "scan_ms_p95")
         bars["checkpoint_bytes_last_over_first"] = _ratio(rows, "checkpoint_bytes_per_scan")
-        bars["no_change_over_full"] = max((p["no_change_cpu_s"] / p["full_encode_cpu_s"] for p in off["probes"]), default=float("nan"))
+        bars["no_change_over_full"] = max(
+            (p["no_change_cpu_s"] / p["full_encode_cpu_s"] for p in off["probes"]), default=float("nan")
+        )
     proc = result.get("processes")
     if proc:
         final = proc["final"].get("map", {})
@@ -280,15 +378,23 @@ def report(result: dict, out: Path) -> dict:
                 first.setdefault(k, v)
         # What the map costs beyond the process itself (interpreter, numpy, Open3D: ~300 MB at
         # the first sample): resident growth per voxel mapped. The total per voxel beside it.
-        bars["map_rss_growth_bytes_per_voxel"] = (peak.get("map", np.nan) - first.get("map", np.nan)) * 2**20 / max(voxels, 1)
+        bars["map_rss_growth_bytes_per_voxel"] = (
+            (peak.get("map", np.nan) - first.get("map", np.nan)) * 2**20 / max(voxels, 1)
+        )
         bars["map_rss_total_bytes_per_voxel"] = peak.get("map", np.nan) * 2**20 / max(voxels, 1)
         bars["replay_wall_over_mission"] = proc["wall_s"] / max(result.get("mission_s") or 1, 1)
-        print(f"\nprocesses: serve exit {proc['serve_rc']}, {proc['wall_s']:.0f} s wall for a {result.get('mission_s', 0):.0f} s mission; "
-              f"{final.get('frames')} scans, {voxels} voxels; peak RSS MB {json.dumps({k: round(v) for k, v in peak.items()})}")
+        print(
+            f"\nprocesses: serve exit {proc['serve_rc']}, {proc['wall_s']:.0f} s wall for a {result.get('mission_s', 0):.0f} s mission; "
+            f"{final.get('frames')} scans, {voxels} voxels; peak RSS MB {json.dumps({k: round(v) for k, v in peak.items()})}"
+        )
         hand = proc["final"].get("handover", {})
-        print(f"  handover: bundle v{hand.get('bundle_version')}, tiles encoded {hand.get('tiles_encoded')}, reused {hand.get('tiles_reused')}; "
-              f"inspector fetched {(proc['inspector'] or {}).get('fetched')} chunks, {(proc['inspector'] or {}).get('bytes_in')} bytes in")
-        print(f"  map: scan s {final.get('scan_seconds')}, checkpoint bytes {final.get('checkpoint_bytes')} in {final.get('checkpoint_saves')} saves")
+        print(
+            f"  handover: bundle v{hand.get('bundle_version')}, tiles encoded {hand.get('tiles_encoded')}, reused {hand.get('tiles_reused')}; "
+            f"inspector fetched {(proc['inspector'] or {}).get('fetched')} chunks, {(proc['inspector'] or {}).get('bytes_in')} bytes in"
+        )
+        print(
+            f"  map: scan s {final.get('scan_seconds')}, checkpoint bytes {final.get('checkpoint_bytes')} in {final.get('checkpoint_saves')} saves"
+        )
     print("\nbars:")
     limits = {**BARS, "map_rss_growth_bytes_per_voxel": RSS_BYTES_PER_VOXEL, "replay_wall_over_mission": 1.0}
     for name, value in bars.items():
@@ -319,7 +425,12 @@ def _plot(result: dict, path: Path) -> None:
         axes[0, 1].plot(m, [r["checkpoint_bytes_per_scan"] / 1e3 for r in rows])
         axes[0, 1].set(title="checkpoint bytes written per scan", xlabel="mission minute", ylabel="kB")
         axes[1, 0].plot(m, [r["version_cpu_s"] / max(r["versions"], 1) for r in rows], label="Model+Plan+version")
-        axes[1, 0].plot([p["minute"] for p in off["probes"]], [p["full_encode_cpu_s"] for p in off["probes"]], "o-", label="full encode (before)")
+        axes[1, 0].plot(
+            [p["minute"] for p in off["probes"]],
+            [p["full_encode_cpu_s"] for p in off["probes"]],
+            "o-",
+            label="full encode (before)",
+        )
         axes[1, 0].set(title="CPU per version", xlabel="mission minute", ylabel="s")
         axes[1, 0].legend()
         axes[1, 1].plot(m, [r["rss_mb"] for r in rows], label="offline process")
@@ -339,17 +450,27 @@ def main() -> None:
     ap.add_argument("--recording", type=Path, required=True, help="simulator output folder (bag/ + ground_truth.json)")
     ap.add_argument("--out", type=Path, default=Path("runs/scale"))
     ap.add_argument("--only", choices=["offline", "processes"])
-    ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override for both runs (repeatable)")
+    ap.add_argument(
+        "--set", dest="overrides", action="append", default=[], help="config override for both runs (repeatable)"
+    )
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    result: dict = {"recording": str(args.recording), "overrides": args.overrides, "load_before": os.getloadavg(),
-                    "mission_s": recording_seconds(args.recording)}
+    result: dict = {
+        "recording": str(args.recording),
+        "overrides": args.overrides,
+        "load_before": os.getloadavg(),
+        "mission_s": recording_seconds(args.recording),
+    }
     if args.only != "processes":
         print("offline run ...", flush=True)
-        result["offline"] = offline(args.recording.resolve(), args.overrides, Path(tempfile.mkdtemp(prefix="offline-", dir=args.out)))
+        result["offline"] = offline(
+            args.recording.resolve(), args.overrides, Path(tempfile.mkdtemp(prefix="offline-", dir=args.out))
+        )
     if args.only != "offline":
         print("processes run ...", flush=True)
-        result["processes"] = processes(args.recording.resolve(), args.overrides, Path(tempfile.mkdtemp(prefix="processes-", dir=args.out)))
+        result["processes"] = processes(
+            args.recording.resolve(), args.overrides, Path(tempfile.mkdtemp(prefix="processes-", dir=args.out))
+        )
     result["load_after"] = os.getloadavg()
     report(result, args.out)
 

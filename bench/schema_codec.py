@@ -33,8 +33,13 @@ def main() -> None:
     rng = np.random.default_rng(0)
     n = args.points
     cloud = AugmentedCloud(
-        stamp_ns=time.time_ns(), xyz=rng.normal(0, 10, (n, 3)).astype(np.float32), confidence=rng.random(n, dtype=np.float32),
-        label=rng.integers(0, 3, n, dtype=np.int32), instance=rng.integers(0, 9, n, dtype=np.int32), rgb=rng.integers(0, 2**24, n, dtype=np.uint32), in_image=rng.random(n) < 0.3,
+        stamp_ns=time.time_ns(),
+        xyz=rng.normal(0, 10, (n, 3)).astype(np.float32),
+        confidence=rng.random(n, dtype=np.float32),
+        label=rng.integers(0, 3, n, dtype=np.int32),
+        instance=rng.integers(0, 9, n, dtype=np.int32),
+        rgb=rng.integers(0, 2**24, n, dtype=np.uint32),
+        in_image=rng.random(n) < 0.3,
     )
     raw_bytes = sum(getattr(cloud, f).nbytes for f in ("xyz", "confidence", "label", "instance", "rgb", "in_image"))
     blob = codec.encode(cloud, mission_id="bench", sender="bench", seq=0, stamp_ns=0)
@@ -47,7 +52,9 @@ def main() -> None:
     print(f"{'form':<10}{'bytes':>14}{'vs raw':>9}{'encode ms':>12}{'decode ms':>12}")
     print(f"{'msgpack':<10}{len(blob):>14,}{len(blob) / raw_bytes:>9.3f}{t_enc * 1e3:>12.1f}{t_dec * 1e3:>12.1f}")
     print(f"{'json':<10}{len(text):>14,}{len(text) / raw_bytes:>9.3f}{t_jenc * 1e3:>12.1f}{t_jdec * 1e3:>12.1f}")
-    print(f"ratios json/msgpack: bytes {len(text) / len(blob):.1f}x, encode {t_jenc / t_enc:.1f}x, decode {t_jdec / t_dec:.1f}x")
+    print(
+        f"ratios json/msgpack: bytes {len(text) / len(blob):.1f}x, encode {t_jenc / t_enc:.1f}x, decode {t_jdec / t_dec:.1f}x"
+    )
 
 
 if __name__ == "__main__":

@@ -72,9 +72,7 @@ class PeakRss:
 def image(width: int, height: int) -> np.ndarray:
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[0:height, 0:width]
-    img = np.stack(
-        [xx * 200 / width, yy * 180 / height, (xx + yy) * 120 / (width + height)], axis=-1
-    )
+    img = np.stack([xx * 200 / width, yy * 180 / height, (xx + yy) * 120 / (width + height)], axis=-1)
     return np.clip(img + rng.normal(0, 25, img.shape), 0, 255).astype(np.uint8)
 
 
@@ -109,9 +107,7 @@ def vm_hwm_mib() -> float:
 
 def make(folder: str, backend: str, threads: int, graph: str = SINGLE):
     # no spinning: idle worker threads would burn the shared cores and inflate the CPU times
-    cfg = SeeConfig(
-        intra_op_threads=threads, providers=["CPUExecutionProvider"], allow_spinning=False
-    )
+    cfg = SeeConfig(intra_op_threads=threads, providers=["CPUExecutionProvider"], allow_spinning=False)
     if backend == "single":
         return ClipSegOnnxSingle(Path(folder), cfg, graph=graph)
     seg = ClipSegOnnx(Path(folder), cfg)
@@ -152,9 +148,7 @@ def memory_of(folder: str, backend: str, size, p: int, threads: int, graph: str 
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument(
         "--model",
         type=Path,
@@ -234,9 +228,7 @@ def main() -> None:
             cells = []
             for p in counts:
                 r = min(times["fp32"][(backend, w, h, p)]) / min(times["int8"][(backend, w, h, p)])
-                c = min(times["fp32"][("cpu", backend, w, h, p)]) / min(
-                    times["int8"][("cpu", backend, w, h, p)]
-                )
+                c = min(times["fp32"][("cpu", backend, w, h, p)]) / min(times["int8"][("cpu", backend, w, h, p)])
                 cells.append(f"P={p} {r:4.2f}x (CPU {c:4.2f}x)")
             print(f"  {backend:6s} {w:4d}x{h:<4d} " + "  ".join(cells))
 

@@ -49,7 +49,11 @@ def reference_cast(world, origins: np.ndarray, directions: np.ndarray) -> Hits:
 def reference_occluded(world, origins, directions, tfar) -> np.ndarray:
     rays = np.concatenate([np.asarray(origins, dtype=np.float32), np.asarray(directions, dtype=np.float32)], axis=1)
     rays[:, 3:] *= np.asarray(tfar, dtype=np.float32)[:, None]
-    return world.scene.test_occlusions(o3d.core.Tensor(np.ascontiguousarray(rays)), tnear=1e-4, tfar=1.0).numpy().astype(bool)
+    return (
+        world.scene.test_occlusions(o3d.core.Tensor(np.ascontiguousarray(rays)), tnear=1e-4, tfar=1.0)
+        .numpy()
+        .astype(bool)
+    )
 
 
 def reference_albedo(world, points, ids, attr) -> np.ndarray:
@@ -155,5 +159,7 @@ def reference_scan(world, config, dirs_lidar: np.ndarray, T_world_lidar: np.ndar
     alb = reference_albedo(world, hits.points[idx], labels, hits.attr[idx]).mean(axis=1)
     rng_noisy = t[idx] + rng.normal(0.0, c.lidar_range_noise_m, size=idx.size)
     pts = dirs_lidar[idx] * rng_noisy[:, None]
-    inten = np.clip(255.0 * alb * (0.35 + 0.65 * cos_inc[idx]) * np.exp(-0.01 * t[idx]) + rng.normal(0, 2.0, idx.size), 0, 255)
+    inten = np.clip(
+        255.0 * alb * (0.35 + 0.65 * cos_inc[idx]) * np.exp(-0.01 * t[idx]) + rng.normal(0, 2.0, idx.size), 0, 255
+    )
     return pts.astype(np.float32), inten.astype(np.float32), labels

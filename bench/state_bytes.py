@@ -22,13 +22,31 @@ from explorer.pipeline import Mapping, Perception
 
 
 def box_memory_bytes(box) -> int:
-    return sum(a.nbytes for a in (box.points, box.weights, box.confidence, box.sensor_positions, box.sensor_sum, box.aabb_min, box.aabb_max))
+    return sum(
+        a.nbytes
+        for a in (
+            box.points,
+            box.weights,
+            box.confidence,
+            box.sensor_positions,
+            box.sensor_sum,
+            box.aabb_min,
+            box.aabb_max,
+        )
+    )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--input", type=Path, default=Path("runs/cache/procedural-seed0-40s"), help="simulator output (make run creates it)")
-    parser.add_argument("--every", type=int, default=20, help="checkpoint interval, scans (track.checkpoint_every_frames)")
+    parser.add_argument(
+        "--input",
+        type=Path,
+        default=Path("runs/cache/procedural-seed0-40s"),
+        help="simulator output (make run creates it)",
+    )
+    parser.add_argument(
+        "--every", type=int, default=20, help="checkpoint interval, scans (track.checkpoint_every_frames)"
+    )
     parser.add_argument("--set", action="append", default=[], help="config override key=value (repeatable)")
     args = parser.parse_args()
     config = load_config(None, ["model.ransac_backend=numpy", *args.set])
@@ -44,8 +62,10 @@ def main() -> None:
             if mapping.frames_done % args.every == 0:
                 w = map_checkpoint.save(folder, mapping, "bench", {})
                 written.append(w.bytes_written)
-                print(f"{mapping.frames_done:>6} {len(mapping.world_map):>9} {mapping.world_map.n_tiles:>6} {len(mapping.deposit_map):>6} "
-                      f"{w.tiles_written:>8} {w.box_shards_written:>9} {w.bytes_written:>14,}")
+                print(
+                    f"{mapping.frames_done:>6} {len(mapping.world_map):>9} {mapping.world_map.n_tiles:>6} {len(mapping.deposit_map):>6} "
+                    f"{w.tiles_written:>8} {w.box_shards_written:>9} {w.bytes_written:>14,}"
+                )
         w = map_checkpoint.save(folder, mapping, "bench", {})
         files = {p.name: p.stat().st_size for p in folder.iterdir()}
     voxels, boxes = len(mapping.world_map), list(mapping.deposit_map.iter_boxes())
@@ -53,14 +73,22 @@ def main() -> None:
     shard_bytes = sum(v for k, v in files.items() if k.startswith("boxes-"))
     core_bytes = sum(v for k, v in files.items() if k.startswith("core-"))
     box_points = sum(b.n_points for b in boxes)
-    print(f"\nscans {mapping.frames_done}, voxels {voxels:,} in {mapping.world_map.n_tiles} tiles, deposit boxes {len(boxes)} ({box_points:,} points)")
-    print(f"checkpoint folder {sum(files.values()):,} B: tiles {tile_bytes / max(voxels, 1):.2f} B/voxel, "
-          f"box shards {shard_bytes / max(len(boxes), 1):,.0f} B/box ({shard_bytes / max(box_points, 1):.1f} B/box point), "
-          f"core {core_bytes:,} B, manifest {files['manifest.json']:,} B")
-    print(f"in memory: world map keys {mapping.world_map.state_bytes() / max(voxels, 1):.1f} B/voxel, "
-          f"boxes {sum(map(box_memory_bytes, boxes)) / max(len(boxes), 1):,.0f} B/box (arrays only)")
+    print(
+        f"\nscans {mapping.frames_done}, voxels {voxels:,} in {mapping.world_map.n_tiles} tiles, deposit boxes {len(boxes)} ({box_points:,} points)"
+    )
+    print(
+        f"checkpoint folder {sum(files.values()):,} B: tiles {tile_bytes / max(voxels, 1):.2f} B/voxel, "
+        f"box shards {shard_bytes / max(len(boxes), 1):,.0f} B/box ({shard_bytes / max(box_points, 1):.1f} B/box point), "
+        f"core {core_bytes:,} B, manifest {files['manifest.json']:,} B"
+    )
+    print(
+        f"in memory: world map keys {mapping.world_map.state_bytes() / max(voxels, 1):.1f} B/voxel, "
+        f"boxes {sum(map(box_memory_bytes, boxes)) / max(len(boxes), 1):,.0f} B/box (arrays only)"
+    )
     if written:
-        print(f"bytes written per save: first {written[0]:,}, last {written[-1]:,}, median {sorted(written)[len(written) // 2]:,}")
+        print(
+            f"bytes written per save: first {written[0]:,}, last {written[-1]:,}, median {sorted(written)[len(written) // 2]:,}"
+        )
 
 
 if __name__ == "__main__":

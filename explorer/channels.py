@@ -66,7 +66,10 @@ class Qos:
         """The QoS as the docs table shows it."""
         parts = []
         if self.cache is not None:
-            parts.append(f"advanced publisher, cache {self.cache}" + (" (0: a plain publisher)" if isinstance(self.cache, str) else ""))
+            parts.append(
+                f"advanced publisher, cache {self.cache}"
+                + (" (0: a plain publisher)" if isinstance(self.cache, str) else "")
+            )
         parts.append(self.congestion.upper()) if self.congestion == "block" else None
         if self.replies_block:
             parts.append("cache replies BLOCK")
@@ -153,60 +156,196 @@ class Channel:
 # dropped whenever the link's queue was full. The cache's replies BLOCK too: a cached scan sent
 # to a restarted map node was otherwise dropped the same way. The map node recovers by periodic
 # queries, not heartbeats: a recovery query whose replies are lost is asked again.
-_SCAN = Qos(congestion="block", cache="nodes.scan_cache_frames", replies_block=True, heartbeat_s=0.5, publisher_detection=True,
-            history="nodes.scan_cache_frames", recovery="periodic_1s")
+_SCAN = Qos(
+    congestion="block",
+    cache="nodes.scan_cache_frames",
+    replies_block=True,
+    heartbeat_s=0.5,
+    publisher_detection=True,
+    history="nodes.scan_cache_frames",
+    recovery="periodic_1s",
+)
 # Map and graph: BLOCK, since a multi-megabyte map put with DROP is lost when the queue is full
 # (perceive shares the router) and nothing would re-send it; heartbeats let a handover node that
 # still misses one recover it from the cache.
-_MAP = Qos(congestion="block", cache=1, replies_block=True, heartbeat_s=1.0, publisher_detection=True, history=1, recovery="heartbeat")
+_MAP = Qos(
+    congestion="block",
+    cache=1,
+    replies_block=True,
+    heartbeat_s=1.0,
+    publisher_detection=True,
+    history=1,
+    recovery="heartbeat",
+)
 _HANDOVER_SCOPE = "persephone/*/handover/**"
 
 CHANNELS: tuple[Channel, ...] = (
-    Channel("ros_input", None, "publish", "ROS 2 CDR (`sensor_msgs/PointCloud2`, `Image`, `CameraInfo`, `Odometry`)", ("bridge",), ("perceive",),
-            Qos(), "live sensor input (a zenoh-bridge-ros2dds forwards the robot's topics)", key_doc="<nodes.ros_keys> (config)"),
-    Channel("cloud", "cloud", "publish", "`AugmentedCloud`", ("perceive",), ("map",), _SCAN,
-            "the whole scan, semantics where it projected", identity="robot_data"),
-    Channel("odom", "odometry", "publish", "`Odometry`", ("perceive",), ("map",), _SCAN,
-            "the LiDAR pose at the scan's stamp", identity="robot_data"),
-    Channel("odom_repeat", "odometry", "put", "`Odometry`", ("perceive",), ("map",), Qos(),
-            "every few scans the recent odometry is put again outside the cache (plain puts; the map node ignores the stale ones): "
-            "odometry a router restart lost still arrives", identity="robot_data"),
-    Channel("scan_archive", "scan_archive", "queryable", "`AugmentedCloud` and `Odometry` replies (`.../<seq>/cloud`, `.../<seq>/odom`)",
-            ("perceive",), ("map",), Qos(query_timeout_s=5.0),
-            "perceive's archive of the last `nodes.scan_cache_frames` scans: the map node asks for a scan it missed by seq", identity="robot_data",
-            key_doc="<robot>/scans/<seq>/{cloud,odom}"),
-    Channel("map", "map", "publish", "`MapTiles`", ("map",), ("handover",), _MAP,
-            "manifest of every voxel-map tile with its revision, points of the tiles changed since the last publish (a snapshot first)",
-            identity="robot_data"),
-    Channel("map_tiles", "map_tiles", "queryable", "`MapTiles` reply", ("map",), ("handover",),
-            Qos(complete=True, reply_block=True, query_timeout_s=30.0),
-            "the named tiles' current points (all, as a snapshot, when the payload names none): asked when a manifest names a tile "
-            "at a revision the handover node does not hold; Explorer identities only (the ACL's `persephone/**` rule), the reply's "
-            "key is not checked against its payload (no IDENTITY_RULES row)"),
-    Channel("scene_graph", "scene_graph", "publish", "`SceneGraph`", ("map",), ("handover",), _MAP,
-            "deposits and areas with their polygons, same seq as its map", identity="robot_data"),
-    Channel("bundle", "bundle", "publish", "`SignedBundle` (a `HandoverBundle` when unsigned)", ("handover",), ("inspector",),
-            Qos(cache=1, heartbeat_s=1.0, publisher_detection=True, history=1, recovery="heartbeat"),
-            "the handover: assignments, the map's chunk references, the scene graph", identity="bundle",
-            inspector=InspectorRights(_HANDOVER_SCOPE)),
-    Channel("chunk", "chunk", "queryable", "`MapChunk` reply", ("handover",), ("inspector",),
-            Qos(complete=True, query_timeout_s=5.0), "one map tile's points by content hash, one reply per hash", identity="chunk",
-            inspector=InspectorRights(_HANDOVER_SCOPE)),
-    Channel("ack", "ack", "publish", "`Ack`", ("inspector",), ("handover",), Qos(),
-            "what the Inspector holds; re-put every 3 s while idle", identity="ack",
-            inspector=InspectorRights(_HANDOVER_SCOPE, own="persephone/*/handover/ack/{cn}", own_message="put")),
-    Channel("alive", "alive", "liveliness", "liveliness token (no payload)", ("every node",), ("perceive", "handover", "monitor"),
-            Qos(liveliness_history=True),
-            "presence: perceive waits for `map`'s before replaying; the handover node assigns areas among the Inspectors whose "
-            "`alive/<id>/inspector` it sees (docs/handover.md, section 9)", identity="alive",
-            inspector=InspectorRights("persephone/*/alive/**", own="persephone/*/alive/{cn}/**", own_message="liveliness_token")),
-    Channel("stats", "stats", "queryable", "JSON counters (`explorer.status`: one pydantic model per process)", ("every node",),
-            ("monitor",), Qos(query_timeout_s=2.0),
-            "messages, bytes, errors by type, lag, progress; each Explorer node also logs them every `nodes.stats_log_s`; "
-            "the Inspector answers under its own id", identity="stats", inspector=InspectorRights("persephone/*/*/stats/*")),
-    Channel("ros_output", None, "publish", "ROS 2 CDR (`visualization_msgs/MarkerArray`, `PointCloud2`, ...)", ("inspector",), ("bridge",),
-            Qos(congestion="block", cache=1, replies_block=True, publisher_detection=True),
-            "the Inspector's outputs for RViz (latched: a late RViz gets the last of each)", key_doc="<ROS 2 topic keys of inspector_stub/ros2_out.py>"),
+    Channel(
+        "ros_input",
+        None,
+        "publish",
+        "ROS 2 CDR (`sensor_msgs/PointCloud2`, `Image`, `CameraInfo`, `Odometry`)",
+        ("bridge",),
+        ("perceive",),
+        Qos(),
+        "live sensor input (a zenoh-bridge-ros2dds forwards the robot's topics)",
+        key_doc="<nodes.ros_keys> (config)",
+    ),
+    Channel(
+        "cloud",
+        "cloud",
+        "publish",
+        "`AugmentedCloud`",
+        ("perceive",),
+        ("map",),
+        _SCAN,
+        "the whole scan, semantics where it projected",
+        identity="robot_data",
+    ),
+    Channel(
+        "odom",
+        "odometry",
+        "publish",
+        "`Odometry`",
+        ("perceive",),
+        ("map",),
+        _SCAN,
+        "the LiDAR pose at the scan's stamp",
+        identity="robot_data",
+    ),
+    Channel(
+        "odom_repeat",
+        "odometry",
+        "put",
+        "`Odometry`",
+        ("perceive",),
+        ("map",),
+        Qos(),
+        "every few scans the recent odometry is put again outside the cache (plain puts; the map node ignores the stale ones): "
+        "odometry a router restart lost still arrives",
+        identity="robot_data",
+    ),
+    Channel(
+        "scan_archive",
+        "scan_archive",
+        "queryable",
+        "`AugmentedCloud` and `Odometry` replies (`.../<seq>/cloud`, `.../<seq>/odom`)",
+        ("perceive",),
+        ("map",),
+        Qos(query_timeout_s=5.0),
+        "perceive's archive of the last `nodes.scan_cache_frames` scans: the map node asks for a scan it missed by seq",
+        identity="robot_data",
+        key_doc="<robot>/scans/<seq>/{cloud,odom}",
+    ),
+    Channel(
+        "map",
+        "map",
+        "publish",
+        "`MapTiles`",
+        ("map",),
+        ("handover",),
+        _MAP,
+        "manifest of every voxel-map tile with its revision, points of the tiles changed since the last publish (a snapshot first)",
+        identity="robot_data",
+    ),
+    Channel(
+        "map_tiles",
+        "map_tiles",
+        "queryable",
+        "`MapTiles` reply",
+        ("map",),
+        ("handover",),
+        Qos(complete=True, reply_block=True, query_timeout_s=30.0),
+        "the named tiles' current points (all, as a snapshot, when the payload names none): asked when a manifest names a tile "
+        "at a revision the handover node does not hold; Explorer identities only (the ACL's `persephone/**` rule), the reply's "
+        "key is not checked against its payload (no IDENTITY_RULES row)",
+    ),
+    Channel(
+        "scene_graph",
+        "scene_graph",
+        "publish",
+        "`SceneGraph`",
+        ("map",),
+        ("handover",),
+        _MAP,
+        "deposits and areas with their polygons, same seq as its map",
+        identity="robot_data",
+    ),
+    Channel(
+        "bundle",
+        "bundle",
+        "publish",
+        "`SignedBundle` (a `HandoverBundle` when unsigned)",
+        ("handover",),
+        ("inspector",),
+        Qos(cache=1, heartbeat_s=1.0, publisher_detection=True, history=1, recovery="heartbeat"),
+        "the handover: assignments, the map's chunk references, the scene graph",
+        identity="bundle",
+        inspector=InspectorRights(_HANDOVER_SCOPE),
+    ),
+    Channel(
+        "chunk",
+        "chunk",
+        "queryable",
+        "`MapChunk` reply",
+        ("handover",),
+        ("inspector",),
+        Qos(complete=True, query_timeout_s=5.0),
+        "one map tile's points by content hash, one reply per hash",
+        identity="chunk",
+        inspector=InspectorRights(_HANDOVER_SCOPE),
+    ),
+    Channel(
+        "ack",
+        "ack",
+        "publish",
+        "`Ack`",
+        ("inspector",),
+        ("handover",),
+        Qos(),
+        "what the Inspector holds; re-put every 3 s while idle",
+        identity="ack",
+        inspector=InspectorRights(_HANDOVER_SCOPE, own="persephone/*/handover/ack/{cn}", own_message="put"),
+    ),
+    Channel(
+        "alive",
+        "alive",
+        "liveliness",
+        "liveliness token (no payload)",
+        ("every node",),
+        ("perceive", "handover", "monitor"),
+        Qos(liveliness_history=True),
+        "presence: perceive waits for `map`'s before replaying; the handover node assigns areas among the Inspectors whose "
+        "`alive/<id>/inspector` it sees (docs/handover.md, section 9)",
+        identity="alive",
+        inspector=InspectorRights(
+            "persephone/*/alive/**", own="persephone/*/alive/{cn}/**", own_message="liveliness_token"
+        ),
+    ),
+    Channel(
+        "stats",
+        "stats",
+        "queryable",
+        "JSON counters (`explorer.status`: one pydantic model per process)",
+        ("every node",),
+        ("monitor",),
+        Qos(query_timeout_s=2.0),
+        "messages, bytes, errors by type, lag, progress; each Explorer node also logs them every `nodes.stats_log_s`; "
+        "the Inspector answers under its own id",
+        identity="stats",
+        inspector=InspectorRights("persephone/*/*/stats/*"),
+    ),
+    Channel(
+        "ros_output",
+        None,
+        "publish",
+        "ROS 2 CDR (`visualization_msgs/MarkerArray`, `PointCloud2`, ...)",
+        ("inspector",),
+        ("bridge",),
+        Qos(congestion="block", cache=1, replies_block=True, publisher_detection=True),
+        "the Inspector's outputs for RViz (latched: a late RViz gets the last of each)",
+        key_doc="<ROS 2 topic keys of inspector_stub/ros2_out.py>",
+    ),
 )
 BY_NAME: dict[str, Channel] = {c.name: c for c in CHANNELS}
 assert all(c.identity is None or c.identity in IDENTITY_RULES for c in CHANNELS)
@@ -217,6 +356,7 @@ def channel(name: str) -> Channel:
 
 
 # --- The Zenoh adapter ---------------------------------------------------------------------------
+
 
 def _size(value: int | str | None, config: Any) -> int | None:
     if value is None or isinstance(value, int):
@@ -247,7 +387,15 @@ def _put_options(qos: Qos) -> dict[str, Any]:
     return options
 
 
-def publisher(session, ch: Channel, keys: Keys | None = None, *, config: Any = None, heartbeat_s: float | None = None, **key_params: Any):
+def publisher(
+    session,
+    ch: Channel,
+    keys: Keys | None = None,
+    *,
+    config: Any = None,
+    heartbeat_s: float | None = None,
+    **key_params: Any,
+):
     """Declare the publisher of `ch` (an advanced one when its QoS has a cache that is not 0).
     `config`: the MissionConfig sizes named by field are read from; `heartbeat_s` overrides the
     table's heartbeat (a test's faster one)."""
@@ -259,7 +407,9 @@ def publisher(session, ch: Channel, keys: Keys | None = None, *, config: Any = N
     import zenoh.ext as ze
 
     replies = ze.RepliesConfig(congestion_control=_congestion("block")) if qos.replies_block else None
-    options: dict[str, Any] = {"cache": ze.CacheConfig(max_samples=cache, **({"replies_config": replies} if replies else {}))}
+    options: dict[str, Any] = {
+        "cache": ze.CacheConfig(max_samples=cache, **({"replies_config": replies} if replies else {}))
+    }
     beat = heartbeat_s if heartbeat_s is not None else qos.heartbeat_s
     if beat is not None:
         options["sample_miss_detection"] = ze.MissDetectionConfig(heartbeat=beat)
@@ -278,7 +428,9 @@ def subscriber(session, ch: Channel, keys: Keys | None, callback: Callable, *, c
 
     options: dict[str, Any] = {}
     if qos.history is not None:
-        options["history"] = ze.HistoryConfig(detect_late_publishers=True, max_samples=max(1, _size(qos.history, config)))
+        options["history"] = ze.HistoryConfig(
+            detect_late_publishers=True, max_samples=max(1, _size(qos.history, config))
+        )
     if qos.recovery == "heartbeat":
         options["recovery"] = ze.RecoveryConfig(heartbeat=True)
     elif qos.recovery == "periodic_1s":
@@ -305,8 +457,16 @@ def reply(query, ch: Channel, key: str, payload: bytes | str) -> None:
         query.reply(key, payload)
 
 
-def get(session, ch: Channel, keys: Keys | None, *, handler: Callable | None = None, payload: bytes | None = None,
-        timeout_s: float | None = None, **key_params: Any):
+def get(
+    session,
+    ch: Channel,
+    keys: Keys | None,
+    *,
+    handler: Callable | None = None,
+    payload: bytes | None = None,
+    timeout_s: float | None = None,
+    **key_params: Any,
+):
     """Query `ch`: the replies (an iterable) or, with `handler`, call it per reply.
     `timeout_s` overrides the table's (a caller's own deadline)."""
     options: dict[str, Any] = {"timeout": timeout_s if timeout_s is not None else ch.qos.query_timeout_s}
@@ -332,6 +492,7 @@ def liveliness_get(session, keys: Keys, robot: str, node: str, timeout_s: float 
 
 # --- Access control and docs -------------------------------------------------------------------
 
+
 def inspector_scopes() -> list[str]:
     """What an Inspector may receive and ask for, in table order: each channel's scope, and for
     an advanced publisher's channel the scope's `@adv/**` twin (its cache and heartbeats)."""
@@ -342,26 +503,43 @@ def inspector_scopes() -> list[str]:
         wanted = [ch.inspector.scope] + ([ch.inspector.scope + "/@adv/**"] if ch.qos.cache is not None else [])
         scopes += [s for s in wanted if s not in scopes]
     # the @adv twin of a scope sits right after it
-    return sorted(scopes, key=lambda s: scopes.index(s.removesuffix("/@adv/**")) + (0.5 if s.endswith("/@adv/**") else 0))
+    return sorted(
+        scopes, key=lambda s: scopes.index(s.removesuffix("/@adv/**")) + (0.5 if s.endswith("/@adv/**") else 0)
+    )
 
 
 def inspector_own(common_name: str) -> dict[str, str]:
     """The key expression an Inspector with this certificate common name may put or declare,
     by ACL message type."""
-    return {ch.inspector.own_message: ch.inspector.own.format(cn=common_name) for ch in CHANNELS
-            if ch.inspector is not None and ch.inspector.own is not None}
+    return {
+        ch.inspector.own_message: ch.inspector.own.format(cn=common_name)
+        for ch in CHANNELS
+        if ch.inspector is not None and ch.inspector.own is not None
+    }
 
 
 def render_channel_table() -> str:
     """The markdown keys table of docs/architecture.md."""
     lines = ["| key | message | from -> to | how (QoS) | what for |", "|---|---|---|---|---|"]
     for ch in CHANNELS:
-        how = ("put, " if ch.pattern == "put" else "queryable, " if ch.pattern == "queryable" and not ch.qos.complete else "") + ch.qos.describe()
+        how = (
+            "put, "
+            if ch.pattern == "put"
+            else "queryable, "
+            if ch.pattern == "queryable" and not ch.qos.complete
+            else ""
+        ) + ch.qos.describe()
         if ch.inspector is not None:
             verb = {"put": "put", "liveliness_token": "declare a token"}.get(ch.inspector.own_message or "", "")
-            own = f"; an Inspector may {verb} only on `{ch.inspector.own}` (`{{cn}}`: its certificate's common name)" if ch.inspector.own else ""
+            own = (
+                f"; an Inspector may {verb} only on `{ch.inspector.own}` (`{{cn}}`: its certificate's common name)"
+                if ch.inspector.own
+                else ""
+            )
             how += f"; ACL: Inspectors {'receive' if ch.inspector.receive else 'nothing'} (`{ch.inspector.scope}`){own}"
-        arrow = f"{', '.join(ch.publishers)} -> {', '.join(ch.subscribers)}" + (" (query)" if ch.pattern == "queryable" else "")
+        arrow = f"{', '.join(ch.publishers)} -> {', '.join(ch.subscribers)}" + (
+            " (query)" if ch.pattern == "queryable" else ""
+        )
         lines.append(f"| `{ch.template()}` | {ch.message} | {arrow} | {how} | {ch.purpose} (`{ch.name}`) |")
     return "\n".join(lines) + "\n"
 

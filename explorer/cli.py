@@ -41,9 +41,7 @@ def _version(value: bool) -> None:
 def main(
     version: Annotated[
         bool,
-        typer.Option(
-            "--version", callback=_version, is_eager=True, help="print the version and exit"
-        ),
+        typer.Option("--version", callback=_version, is_eager=True, help="print the version and exit"),
     ] = False,
 ) -> None:
     """Explorer robot: mineral perception and handover."""
@@ -65,22 +63,16 @@ def model_export(
     out: Annotated[Path, typer.Option("--out", help="bundle folder to write")],
     source: Annotated[
         str | None,
-        typer.Option(
-            "--source", help="hub id (CIDAS/clipseg-rd64-refined) or a save_pretrained folder"
-        ),
+        typer.Option("--source", help="hub id (CIDAS/clipseg-rd64-refined) or a save_pretrained folder"),
     ] = None,
     random_init: Annotated[
         bool,
-        typer.Option(
-            "--random-init", help="full-size reference configuration, random weights (offline)"
-        ),
+        typer.Option("--random-init", help="full-size reference configuration, random weights (offline)"),
     ] = False,
     tiny: Annotated[
         bool, typer.Option("--tiny", help="tiny configuration, random weights (offline, for tests)")
     ] = False,
-    int8: Annotated[
-        bool, typer.Option("--int8", help="onnxruntime dynamic int8 quantisation of the graphs")
-    ] = False,
+    int8: Annotated[bool, typer.Option("--int8", help="onnxruntime dynamic int8 quantisation of the graphs")] = False,
     single: Annotated[
         bool, typer.Option("--single", help="also write the single-graph reference clipseg.onnx")
     ] = False,
@@ -129,11 +121,32 @@ def _mission_config(config: Path | None, overrides: list[str] | None, extra: lis
 
 @app.command("run")
 def run(
-    input: Annotated[Path, typer.Option("--input", "-i", help="rosbag2 folder, or a simulator output folder (bag/ + ground_truth.json)", exists=True, file_okay=False)],
-    out: Annotated[Path, typer.Option("--out", "-o", help="output folder; a run killed part-way resumes from its checkpoint here")],
-    prompt: Annotated[list[str] | None, typer.Option("--prompt", "-p", help="free-text prompt, one class each (repeatable)")] = None,
-    segmenter: Annotated[str | None, typer.Option("--segmenter", help="oracle (simulation ground truth degraded like a model) or clipseg")] = None,
-    model: Annotated[Path | None, typer.Option("--model", help="CLIPSeg model bundle folder (with --segmenter clipseg)", exists=True, file_okay=False)] = None,
+    input: Annotated[
+        Path,
+        typer.Option(
+            "--input",
+            "-i",
+            help="rosbag2 folder, or a simulator output folder (bag/ + ground_truth.json)",
+            exists=True,
+            file_okay=False,
+        ),
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="output folder; a run killed part-way resumes from its checkpoint here")
+    ],
+    prompt: Annotated[
+        list[str] | None, typer.Option("--prompt", "-p", help="free-text prompt, one class each (repeatable)")
+    ] = None,
+    segmenter: Annotated[
+        str | None,
+        typer.Option("--segmenter", help="oracle (simulation ground truth degraded like a model) or clipseg"),
+    ] = None,
+    model: Annotated[
+        Path | None,
+        typer.Option(
+            "--model", help="CLIPSeg model bundle folder (with --segmenter clipseg)", exists=True, file_okay=False
+        ),
+    ] = None,
     config: ConfigOption = None,
     set_: SetOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
@@ -165,22 +178,36 @@ def run(
 
 @app.command("evaluate")
 def evaluate(
-    run_dir: Annotated[Path, typer.Option("--run", help="output folder of `explorer run`", exists=True, file_okay=False)],
-    truth: Annotated[Path, typer.Option("--truth", help="ground_truth.json of the recording", exists=True, dir_okay=False)],
-    gate_m: Annotated[float, typer.Option("--gate", help="matching gate, metres (at least half the deposit's diagonal)")] = 1.0,
+    run_dir: Annotated[
+        Path, typer.Option("--run", help="output folder of `explorer run`", exists=True, file_okay=False)
+    ],
+    truth: Annotated[
+        Path, typer.Option("--truth", help="ground_truth.json of the recording", exists=True, dir_okay=False)
+    ],
+    gate_m: Annotated[
+        float, typer.Option("--gate", help="matching gate, metres (at least half the deposit's diagonal)")
+    ] = 1.0,
 ) -> None:
     """Score a run against ground truth: writes RUN/metrics.json and RUN/plots/, prints a table."""
     from explorer.report import evaluate_run
 
     metrics, table = evaluate_run(run_dir, truth, gate_m)
     typer.echo(table)
+
+
 @app.command("sim")
 def sim(
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder: bag/, ground_truth.json, preview.png")],
-    world: Annotated[str, typer.Option("--world", help="procedural | gm-kum | path to an STL/OBJ/PLY mine mesh")] = "procedural",
+    world: Annotated[
+        str, typer.Option("--world", help="procedural | gm-kum | path to an STL/OBJ/PLY mine mesh")
+    ] = "procedural",
     seed: Annotated[int, typer.Option("--seed", help="random seed")] = 0,
-    duration: Annotated[float | None, typer.Option("--duration", help="recorded seconds (default: SimConfig.duration_s)")] = None,
-    sim_config: Annotated[Path | None, typer.Option("--sim-config", help="YAML file of SimConfig fields", exists=True, dir_okay=False)] = None,
+    duration: Annotated[
+        float | None, typer.Option("--duration", help="recorded seconds (default: SimConfig.duration_s)")
+    ] = None,
+    sim_config: Annotated[
+        Path | None, typer.Option("--sim-config", help="YAML file of SimConfig fields", exists=True, dir_okay=False)
+    ] = None,
     set_: SetOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
 ) -> None:
@@ -211,7 +238,9 @@ def sim(
 
 
 @app.command("bag-info")
-def bag_info(path: Annotated[Path, typer.Argument(help="bag folder, or a simulation output folder holding bag/", exists=True)]) -> None:
+def bag_info(
+    path: Annotated[Path, typer.Argument(help="bag folder, or a simulation output folder holding bag/", exists=True)],
+) -> None:
     """List a bag's topics with message types, counts and rates."""
     from explorer.datasets.rosbag import bag_summary
 
@@ -225,8 +254,12 @@ def bag_info(path: Annotated[Path, typer.Argument(help="bag folder, or a simulat
 
 node_app = typer.Typer(no_args_is_help=True, help="Run one Explorer process on Zenoh.")
 app.add_typer(node_app, name="node")
-EndpointOption = Annotated[str | None, typer.Option("--endpoint", help="Zenoh endpoint of the handover node's router (default nodes.endpoint)")]
-StateOption = Annotated[Path | None, typer.Option("--state", help="state folder: checkpoints, chunks, bundles (default nodes.state_dir)")]
+EndpointOption = Annotated[
+    str | None, typer.Option("--endpoint", help="Zenoh endpoint of the handover node's router (default nodes.endpoint)")
+]
+StateOption = Annotated[
+    Path | None, typer.Option("--state", help="state folder: checkpoints, chunks, bundles (default nodes.state_dir)")
+]
 MissionOption = Annotated[str | None, typer.Option("--mission", help="mission id (default mission_id)")]
 
 
@@ -256,11 +289,32 @@ def _logging() -> None:
 
 @node_app.command("perceive")
 def node_perceive(
-    input: Annotated[Path | None, typer.Option("--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False)] = None,
-    live: Annotated[bool, typer.Option("--live", help="consume live ROS 2 CDR messages from the Zenoh keys of nodes.ros_keys")] = False,
-    truth: Annotated[Path | None, typer.Option("--truth", help="ground_truth.json for the oracle segmenter on live simulated input", exists=True, dir_okay=False)] = None,
-    rate: Annotated[float | None, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as possible")] = None,
-    config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None,
+    input: Annotated[
+        Path | None,
+        typer.Option(
+            "--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False
+        ),
+    ] = None,
+    live: Annotated[
+        bool, typer.Option("--live", help="consume live ROS 2 CDR messages from the Zenoh keys of nodes.ros_keys")
+    ] = False,
+    truth: Annotated[
+        Path | None,
+        typer.Option(
+            "--truth",
+            help="ground_truth.json for the oracle segmenter on live simulated input",
+            exists=True,
+            dir_okay=False,
+        ),
+    ] = None,
+    rate: Annotated[
+        float | None, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as possible")
+    ] = None,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    endpoint: EndpointOption = None,
+    state: StateOption = None,
+    mission: MissionOption = None,
 ) -> None:
     """See + Locate per frame; puts AugmentedCloud and Odometry messages."""
     from explorer.cli_errors import stop_on_signals
@@ -269,12 +323,20 @@ def node_perceive(
     _logging()
     if (input is None) == (not live):
         raise typer.BadParameter("give exactly one of --input BAG and --live")
-    cfg = _node_config(config, set_, endpoint, state, mission, [f"nodes.replay_rate={rate}"] if rate is not None else [])
+    cfg = _node_config(
+        config, set_, endpoint, state, mission, [f"nodes.replay_rate={rate}"] if rate is not None else []
+    )
     run_perceive(cfg, input, stop_on_signals(), truth=truth)
 
 
 @node_app.command("map")
-def node_map(config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None) -> None:
+def node_map(
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    endpoint: EndpointOption = None,
+    state: StateOption = None,
+    mission: MissionOption = None,
+) -> None:
     """Track + Model + Plan; owns the persistent map; publishes the graph and the map."""
     from explorer.cli_errors import stop_on_signals
     from explorer.nodes.mapper import MapNode
@@ -284,7 +346,13 @@ def node_map(config: ConfigOption = None, set_: SetOption = None, endpoint: Endp
 
 
 @node_app.command("handover")
-def node_handover(config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None) -> None:
+def node_handover(
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    endpoint: EndpointOption = None,
+    state: StateOption = None,
+    mission: MissionOption = None,
+) -> None:
     """The Zenoh router of the Explorer: versioned bundles, chunks by hash, acks."""
     from explorer.cli_errors import stop_on_signals
     from explorer.nodes.handover import HandoverNode
@@ -295,11 +363,26 @@ def node_handover(config: ConfigOption = None, set_: SetOption = None, endpoint:
 
 @app.command("serve")
 def serve(
-    input: Annotated[Path, typer.Option("--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False)],
+    input: Annotated[
+        Path,
+        typer.Option(
+            "--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False
+        ),
+    ],
     rate: Annotated[float, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as possible")] = 1.0,
-    exit_when_acked: Annotated[str | None, typer.Option("--exit-when-acked", help="stop once these Inspectors hold the last bundle: an id, ids separated by commas, or `all` (every Inspector the handover node sees alive)")] = None,
+    exit_when_acked: Annotated[
+        str | None,
+        typer.Option(
+            "--exit-when-acked",
+            help="stop once these Inspectors hold the last bundle: an id, ids separated by commas, or `all` (every Inspector the handover node sees alive)",
+        ),
+    ] = None,
     timeout: Annotated[float, typer.Option("--timeout", help="give up (exit 1) after this many seconds")] = 3600.0,
-    config: ConfigOption = None, set_: SetOption = None, endpoint: EndpointOption = None, state: StateOption = None, mission: MissionOption = None,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    endpoint: EndpointOption = None,
+    state: StateOption = None,
+    mission: MissionOption = None,
 ) -> None:
     """All three Explorer processes (handover, map, perceive), each its own OS process and Zenoh
     session; stops them when the replay is over and the last bundle is out, or on Ctrl-C."""
@@ -314,18 +397,38 @@ def serve(
 def demo(
     out: Annotated[Path | None, typer.Option("--out", "-o", help="run folder (default runs/<UTC timestamp>)")] = None,
     out_root: Annotated[Path, typer.Option("--out-root", help="parent of the timestamped run folder")] = Path("runs"),
-    cache: Annotated[Path, typer.Option("--cache", help="simulated recordings, keyed by a digest of the simulator config")] = Path("runs/cache"),
+    cache: Annotated[
+        Path, typer.Option("--cache", help="simulated recordings, keyed by a digest of the simulator config")
+    ] = Path("runs/cache"),
     seed: Annotated[int, typer.Option("--seed", help="simulator seed")] = 0,
     duration: Annotated[float, typer.Option("--duration", help="simulated seconds of driving")] = 40.0,
     segmenter: Annotated[str | None, typer.Option("--segmenter", help="oracle (default) or clipseg")] = None,
-    model: Annotated[Path | None, typer.Option("--model", help="CLIPSeg bundle folder (with --segmenter clipseg; docs/models.md)", exists=True, file_okay=False)] = None,
-    rate: Annotated[float, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as the nodes go")] = 0.0,
+    model: Annotated[
+        Path | None,
+        typer.Option(
+            "--model",
+            help="CLIPSeg bundle folder (with --segmenter clipseg; docs/models.md)",
+            exists=True,
+            file_okay=False,
+        ),
+    ] = None,
+    rate: Annotated[
+        float, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as the nodes go")
+    ] = 0.0,
     timeout: Annotated[float, typer.Option("--timeout", help="give up on the mission after this many seconds")] = 480.0,
-    keyframes: Annotated[int, typer.Option("--keyframes", help="camera keyframes with confidence heat maps in the Rerun file")] = 4,
+    keyframes: Annotated[
+        int, typer.Option("--keyframes", help="camera keyframes with confidence heat maps in the Rerun file")
+    ] = 4,
     config: ConfigOption = None,
     set_: SetOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="no progress bars")] = False,
-    secure: Annotated[bool, typer.Option("--secure", help="mutual TLS, access control and signed bundles, with identities made for this run (docs/security.md)")] = False,
+    secure: Annotated[
+        bool,
+        typer.Option(
+            "--secure",
+            help="mutual TLS, access control and signed bundles, with identities made for this run (docs/security.md)",
+        ),
+    ] = False,
 ) -> None:
     """The main job: simulate the default mine (cached), run the Explorer's processes and an
     Inspector as separate processes over loopback Zenoh, hand over, plan, then score the received
@@ -341,17 +444,31 @@ def demo(
         extra.append(f"see.model_dir={json.dumps(str(model.resolve()))}")
     cfg = _mission_config(config, set_, extra)
     if cfg.see.segmenter == "clipseg" and cfg.see.model_dir is None:
-        raise typer.BadParameter("--segmenter clipseg needs --model DIR (a bundle written by `explorer model export`, docs/models.md)")
+        raise typer.BadParameter(
+            "--segmenter clipseg needs --model DIR (a bundle written by `explorer model export`, docs/models.md)"
+        )
     try:
-        result = run_main_job(cfg, default_sim_config(seed, duration), out_root=out_root, cache_dir=cache, out=out, rate=rate,
-                              timeout_s=timeout, n_keyframes=keyframes, progress=not quiet, secure=secure)
+        result = run_main_job(
+            cfg,
+            default_sim_config(seed, duration),
+            out_root=out_root,
+            cache_dir=cache,
+            out=out,
+            rate=rate,
+            timeout_s=timeout,
+            n_keyframes=keyframes,
+            progress=not quiet,
+            secure=secure,
+        )
     except MainJobError as exc:
         typer.echo(f"main job failed: {exc}", err=True)
         raise typer.Exit(1) from exc
     typer.echo(result.table)
     typer.echo("\nsteps: " + ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items()))
-    typer.echo(f"outputs in {result.out}: summary.txt, summary.json, metrics.json, report/report.html (+ PNGs), mission.rrd, "
-               "inspector/ (plan, map, received bundle), explorer_state/, logs/")
+    typer.echo(
+        f"outputs in {result.out}: summary.txt, summary.json, metrics.json, report/report.html (+ PNGs), mission.rrd, "
+        "inspector/ (plan, map, received bundle), explorer_state/, logs/"
+    )
 
 
 def entry() -> None:

@@ -56,7 +56,11 @@ def _is_input_error(exc: BaseException) -> bool:
     if isinstance(exc, ValueError | OSError | KeyError | LookupError | TimeoutError):
         return True
     # rosbags' reader errors (a .pcd given as a bag, a torn bag) do not derive from ValueError.
-    return type(exc).__module__.startswith("rosbags") or type(exc).__name__ in {"AnyReaderError", "ReaderError", "ZError"}
+    return type(exc).__module__.startswith("rosbags") or type(exc).__name__ in {
+        "AnyReaderError",
+        "ReaderError",
+        "ZError",
+    }
 
 
 def _hint(exc: BaseException, prog: str) -> str:

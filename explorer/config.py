@@ -29,8 +29,16 @@ class StageConfig(BaseModel):
 # a fifth of each deposit lost in holes, one deposit in ten missed per frame, half of the bright
 # rock firing at 0.5, slivers seen edge-on (under 6 px wide) missed, 15% flicker.
 HARSH_ORACLE: dict[str, float] = {
-    "mineral_conf": 0.45, "deposit_conf_std": 0.1, "pixel_noise_rel_std": 0.15, "miss_fraction": 0.2, "miss_deposit_prob": 0.1,
-    "bright_threshold": 0.6, "false_blob_fraction": 0.5, "false_blob_conf": 0.5, "flicker_std": 0.15, "edge_on_width_px": 6.0,
+    "mineral_conf": 0.45,
+    "deposit_conf_std": 0.1,
+    "pixel_noise_rel_std": 0.15,
+    "miss_fraction": 0.2,
+    "miss_deposit_prob": 0.1,
+    "bright_threshold": 0.6,
+    "false_blob_fraction": 0.5,
+    "false_blob_conf": 0.5,
+    "flicker_std": 0.15,
+    "edge_on_width_px": 6.0,
 }
 
 
@@ -46,30 +54,54 @@ class OracleConfig(StageConfig):
     mineral_conf: float = Field(0.6, ge=0.0, le=1.0, description="mean confidence on a detected deposit")
     deposit_conf_std: float = Field(0.05, ge=0.0, description="per-deposit spread of that level (stable over frames)")
     rock_conf: float = Field(0.02, ge=0.0, le=1.0, description="confidence on rock")
-    pixel_noise_rel_std: float = Field(0.08, ge=0.0, description="multiplicative spatially-correlated pixel noise, relative std")
+    pixel_noise_rel_std: float = Field(
+        0.08, ge=0.0, description="multiplicative spatially-correlated pixel noise, relative std"
+    )
     noise_scale_px: float = Field(6.0, gt=0.0, description="correlation length of the pixel noise")
     blur_sigma_px: float = Field(3.0, ge=0.0, description="Gaussian blur of the map: soft edges")
     erode_px: int = Field(2, ge=0, description="deposit masks shrink by this much before blurring")
-    miss_fraction: float = Field(0.08, ge=0.0, le=1.0, description="fraction of deposit area lost as low-frequency holes")
+    miss_fraction: float = Field(
+        0.08, ge=0.0, le=1.0, description="fraction of deposit area lost as low-frequency holes"
+    )
     miss_scale_px: float = Field(30.0, gt=0.0, description="size of those holes")
-    miss_deposit_prob: float = Field(0.03, ge=0.0, le=1.0, description="per frame, chance that a whole deposit is missed")
-    bright_threshold: float = Field(0.7, ge=0.0, le=1.0, description="rock with luma (0..1) above this can give false blobs")
-    false_blob_fraction: float = Field(0.3, ge=0.0, le=1.0, description="fraction of bright rock that turns into false blobs")
+    miss_deposit_prob: float = Field(
+        0.03, ge=0.0, le=1.0, description="per frame, chance that a whole deposit is missed"
+    )
+    bright_threshold: float = Field(
+        0.7, ge=0.0, le=1.0, description="rock with luma (0..1) above this can give false blobs"
+    )
+    false_blob_fraction: float = Field(
+        0.3, ge=0.0, le=1.0, description="fraction of bright rock that turns into false blobs"
+    )
     false_blob_scale_px: float = Field(12.0, gt=0.0, description="size of the false blobs")
     false_blob_conf: float = Field(0.45, ge=0.0, le=1.0, description="confidence of a false blob")
-    false_blob_classes: list[str] = Field(default_factory=lambda: ["magnesite"], description="classes whose prompts fire on bright rock")
+    false_blob_classes: list[str] = Field(
+        default_factory=lambda: ["magnesite"], description="classes whose prompts fire on bright rock"
+    )
     flicker_std: float = Field(0.05, ge=0.0, description="per-frame, per-prompt multiplicative gain spread")
     # An over-labelling model (random-weight CLIPSeg, a real one on bright rock) marks most of
     # the image: the geometry's cost must stay bounded (bench/geometry.py, docs/geometry.md).
     over_label_fraction: float = Field(
-        0.0, ge=0.0, le=1.0, description="per prompt, fraction of the image (rock and deposit alike) raised to over_label_conf in large blobs; 0 = off (benchmarks of an over-labelling segmenter)"
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="per prompt, fraction of the image (rock and deposit alike) raised to over_label_conf in large "
+        "blobs; 0 = off (benchmarks of an over-labelling segmenter)",
     )
     over_label_scale_px: float = Field(80.0, gt=0.0, description="size of those blobs")
-    over_label_conf: float = Field(0.5, ge=0.0, le=1.0, description="confidence of an over-labelled blob (above see.tau)")
-    edge_on_width_px: float = Field(0.0, ge=0.0, description="a deposit whose mask is nowhere wider than this (seen edge-on, a sliver) is missed in that frame; 0 = never")
+    over_label_conf: float = Field(
+        0.5, ge=0.0, le=1.0, description="confidence of an over-labelled blob (above see.tau)"
+    )
+    edge_on_width_px: float = Field(
+        0.0,
+        ge=0.0,
+        description="a deposit whose mask is nowhere wider than this (seen edge-on, a sliver) is missed in that frame; 0 = never",
+    )
     profile: Literal["default", "harsh"] = Field(
-        "default", description="harsh: a worse model's errors (lower confidence, more holes and missed deposits, more false blobs on "
-        "bright rock, edge-on misses, stronger flicker) for every field not set explicitly (HARSH_ORACLE in explorer/config.py)")
+        "default",
+        description="harsh: a worse model's errors (lower confidence, more holes and missed deposits, more false blobs on "
+        "bright rock, edge-on misses, stronger flicker) for every field not set explicitly (HARSH_ORACLE in explorer/config.py)",
+    )
 
     @model_validator(mode="after")
     def _apply_profile(self) -> OracleConfig:
@@ -86,9 +118,15 @@ class SeeConfig(StageConfig):
     segmenter: Literal["oracle", "clipseg"] = Field(
         "oracle", description="oracle = simulator ground truth degraded like a real model; clipseg = ONNX model bundle"
     )
-    model_dir: Path | None = Field(None, description="CLIPSeg model bundle folder (image/text encoder, decoder, tokenizer)")
-    prompts: list[str] = Field(default_factory=lambda: ["white mineral", "iron vein"], description="free-text prompts, one class each")
-    tau: float = Field(0.35, ge=0.0, le=1.0, description="confidence threshold = constant background channel of the argmax")
+    model_dir: Path | None = Field(
+        None, description="CLIPSeg model bundle folder (image/text encoder, decoder, tokenizer)"
+    )
+    prompts: list[str] = Field(
+        default_factory=lambda: ["white mineral", "iron vein"], description="free-text prompts, one class each"
+    )
+    tau: float = Field(
+        0.35, ge=0.0, le=1.0, description="confidence threshold = constant background channel of the argmax"
+    )
     a_min_px: int = Field(200, ge=0, description="contours with fewer pixels are dropped")
     intra_op_threads: int = Field(2, ge=1, description="onnxruntime intra-op threads")
     flush_denormals: bool = Field(
@@ -96,13 +134,20 @@ class SeeConfig(StageConfig):
         description="onnxruntime flushes denormals to zero: faster softmax on extreme logits, but it sets the CPU's FTZ/DAZ "
         "state for the whole process (seen only with unit-variance random weights, which the exporter no longer makes)",
     )
-    allow_spinning: bool = Field(True, description="onnxruntime idle threads spin: lower latency on dedicated cores, wasted CPU on shared ones")
+    allow_spinning: bool = Field(
+        True, description="onnxruntime idle threads spin: lower latency on dedicated cores, wasted CPU on shared ones"
+    )
     providers: list[str] = Field(
         default_factory=lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"],
         description="onnxruntime execution providers in preference order; unavailable ones are skipped",
     )
     prompt_classes: dict[str, str] = Field(
-        default_factory=lambda: {"white mineral": "magnesite", "magnesite": "magnesite", "iron vein": "iron", "iron": "iron"},
+        default_factory=lambda: {
+            "white mineral": "magnesite",
+            "magnesite": "magnesite",
+            "iron vein": "iron",
+            "iron": "iron",
+        },
         description="oracle only: prompt -> simulated mineral class",
     )
     oracle: OracleConfig = Field(default_factory=OracleConfig, description="oracle segmenter imperfections")
@@ -112,11 +157,18 @@ class BagConfig(StageConfig):
     """Recorded input: the rosbag2 topics the adapter reads (docs/rosbag.md). A topic left null
     is found by its message type; a bag with several topics of one role must name the one to use."""
 
-    image: str | None = Field(None, description="sensor_msgs/Image or CompressedImage topic; null: the one non-label image topic")
+    image: str | None = Field(
+        None, description="sensor_msgs/Image or CompressedImage topic; null: the one non-label image topic"
+    )
     camera_info: str | None = Field(None, description="sensor_msgs/CameraInfo topic; null: the one of that type")
-    cloud: str | None = Field(None, description="sensor_msgs/PointCloud2 topic; null: the one non-ground-truth cloud topic")
+    cloud: str | None = Field(
+        None, description="sensor_msgs/PointCloud2 topic; null: the one non-ground-truth cloud topic"
+    )
     odom: str | None = Field(None, description="nav_msgs/Odometry topic; null: the one of that type, if any")
-    labels: str | None = Field(None, description="ground-truth label image topic (simulation); null: the image topic named ground_truth or label, if any")
+    labels: str | None = Field(
+        None,
+        description="ground-truth label image topic (simulation); null: the image topic named ground_truth or label, if any",
+    )
     tf_static: str = Field("/tf_static", description="tf2_msgs/TFMessage topic with the camera-LiDAR extrinsic")
 
 
@@ -134,35 +186,49 @@ class LocateConfig(StageConfig):
 class TrackConfig(StageConfig):
     """Track: per-instance outlier rejection and cross-view association (paper III-C)."""
 
-    dbscan_eps_m: float = Field(0.25, gt=0.0, description="tuned on the simulator (brief: 0.10): thin veins seen by 64 rings fall apart into ring fragments at 0.10")
+    dbscan_eps_m: float = Field(
+        0.25,
+        gt=0.0,
+        description="tuned on the simulator (brief: 0.10): thin veins seen by 64 rings fall apart into ring fragments at 0.10",
+    )
     dbscan_min_points: int = Field(10, ge=1)
     rho: float = Field(0.10, ge=0.0, le=1.0, description="merge if intersection-over-minimum-volume > rho")
     voxel_m: float = Field(0.02, gt=0.0, description="per-box voxel downsampling")
     min_instance_points: int = Field(10, ge=1, description="instances with fewer projected points are ignored")
     checkpoint_every_frames: int = Field(20, ge=1, description="mapper checkpoint interval")
     min_box_extent_m: float = Field(
-        0.05, gt=0.0, description="AABB sides shorter than this are padded to it before the overlap test (wall patches are nearly flat)"
+        0.05,
+        gt=0.0,
+        description="AABB sides shorter than this are padded to it before the overlap test (wall patches are nearly flat)",
     )
     index_cell_m: float = Field(2.0, gt=0.0, description="cell side of the spatial hash grid over box AABBs")
     # Axis-aligned boxes of anything diagonal to the world axes (a vein dipping on a wall, any
     # deposit in a drift that does not run along x or y) are mostly empty, so the IoMV gate alone
     # merges parallel veins a metre apart and deposits across a diagonal drift (docs/geometry.md).
     association_max_gap_m: float = Field(
-        0.5, ge=0.0, description="two boxes (or an observation and a box) that pass the IoMV gate associate only if some point of one lies within "
-        "this distance of some point of the other (2 x dbscan_eps_m; chosen on simulator seeds 0-2); 0 = the IoMV gate alone (the paper)"
+        0.5,
+        ge=0.0,
+        description="two boxes (or an observation and a box) that pass the IoMV gate associate only if some point of one lies within "
+        "this distance of some point of the other (2 x dbscan_eps_m; chosen on simulator seeds 0-2); 0 = the IoMV gate alone (the paper)",
     )
-    max_sensor_positions: int = Field(64, ge=1, description="sensor positions kept per box (their exact mean is kept apart)")
+    max_sensor_positions: int = Field(
+        64, ge=1, description="sensor positions kept per box (their exact mean is kept apart)"
+    )
     # Bounded cost whatever the segmenter says (docs/geometry.md, "Bounded cost"): an
     # over-labelling segmenter makes a whole wall one instance of tens of thousands of points.
     cluster_voxel_m: float = Field(
-        0.1, ge=0.0, description="an instance above cluster_downsample_above_points is clustered on voxel centroids of this side (weighted by their "
-        "point counts) instead of its raw points; 0 = always raw points"
+        0.1,
+        ge=0.0,
+        description="an instance above cluster_downsample_above_points is clustered on voxel centroids of this side (weighted by their "
+        "point counts) instead of its raw points; 0 = always raw points",
     )
     cluster_downsample_above_points: int = Field(
         4000, ge=0, description="instances with at most this many points keep the exact DBSCAN on raw points"
     )
     max_instances_per_frame: int = Field(
-        64, ge=0, description="per frame, only the largest instances (by points) are clustered; the rest are counted as capped; 0 = no cap"
+        64,
+        ge=0,
+        description="per frame, only the largest instances (by points) are clustered; the rest are counted as capped; 0 = no cap",
     )
 
 
@@ -172,7 +238,9 @@ class ModelConfig(StageConfig):
     ransac_delta_m: float = Field(0.03, gt=0.0)
     ransac_iterations: int = Field(1000, ge=1)
     ransac_max_points: int = Field(
-        5000, ge=0, description="RANSAC hypotheses are scored on a seeded subsample of at most this many of a deposit's points (refit on all); 0 = all points"
+        5000,
+        ge=0,
+        description="RANSAC hypotheses are scored on a seeded subsample of at most this many of a deposit's points (refit on all); 0 = all points",
     )
     min_points: int = Field(30, ge=3, description="boxes with fewer points get no polygon")
     split_inlier_ratio: float = Field(0.6, ge=0.0, le=1.0, description="below this a large deposit is split")
@@ -180,41 +248,62 @@ class ModelConfig(StageConfig):
     max_planes: int = Field(4, ge=1, description="sequential RANSAC planes per deposit")
     # A patch on a curved wall is not several faces: split only what is folded (docs/geometry.md).
     split_min_flatness: float = Field(
-        0.35, ge=0.0, le=1.0,
+        0.35,
+        ge=0.0,
+        le=1.0,
         description="only deposits whose sqrt(lambda3/lambda2) is at least this are split (a two-face fold: 0.26 at 30 deg, 0.37 at 45, 0.7 at 90; "
         "patches on GM-KUM's curved walls 0.15-0.24); thinner ones are oriented by the surface under them; 0 = split by the inlier rule alone",
     )
     ransac_backend: Literal["open3d", "numpy"] = Field(
-        "open3d", description="open3d = segment_plane (multithreaded, not bit-reproducible); numpy = seeded, bit-reproducible"
+        "open3d",
+        description="open3d = segment_plane (multithreaded, not bit-reproducible); numpy = seeded, bit-reproducible",
     )
     # A plane through a thin strip is undetermined about the strip's axis (docs/geometry.md,
     # GM-KUM): strips take the normal of the map surface around them instead of their own RANSAC.
     strip_max_elongation: float = Field(
-        0.25, ge=0.0, le=1.0,
+        0.25,
+        ge=0.0,
+        le=1.0,
         description="sqrt(lambda2/lambda1) of a deposit's points below which it is a strip (measured: veins 0.05-0.20, patches 0.44-0.89); 0 = never",
     )
-    surface_radius_m: float = Field(0.3, gt=0.0, description="radius of the local map-surface plane fits that orient a strip")
+    surface_radius_m: float = Field(
+        0.3, gt=0.0, description="radius of the local map-surface plane fits that orient a strip"
+    )
     surface_min_neighbours: int = Field(10, ge=3, description="map points a local surface fit needs")
     strip_inlier_m: float = Field(
-        0.3, gt=0.0, description="a strip's points within this of its surface-oriented plane make its polygon (curved walls bend a long vein away from any one plane)"
+        0.3,
+        gt=0.0,
+        description="a strip's points within this of its surface-oriented plane make its polygon (curved walls bend a long vein away from any one plane)",
     )
     # Paper eqs. 5-7: the rectangle and centroid come from the deposit's points projected on the
     # plane, not only from the RANSAC inliers that fit it (docs/geometry.md, "The paper's polygon").
     polygon_support: Literal["inliers", "deposit"] = Field(
-        "deposit", description="points whose projections on the fitted plane make the rectangle and the centroid of a deposit fitted by one RANSAC "
+        "deposit",
+        description="points whose projections on the fitted plane make the rectangle and the centroid of a deposit fitted by one RANSAC "
         "plane: inliers = the RANSAC inliers (within ransac_delta_m); deposit = all the deposit's points (eqs. 5-7), within polygon_band_m of the "
-        "plane (the default: IoU on simulator seeds 0-2, docs/geometry.md). The inliers fit the plane either way; a split deposit's faces keep their own inliers"
+        "plane (the default: IoU on simulator seeds 0-2, docs/geometry.md). The inliers fit the plane either way; a "
+        "split deposit's faces keep their own inliers",
     )
     polygon_band_m: float = Field(
-        0.0, ge=0.0, description="with polygon_support=deposit, only points within this distance of the plane (at least ransac_delta_m); 0 = every point"
+        0.0,
+        ge=0.0,
+        description="with polygon_support=deposit, only points within this distance of the plane (at least ransac_delta_m); 0 = every point",
     )
     # Track only merges overlapping boxes; a vein seen in pieces leaves collinear fragments with
     # gaps between them, each of which would be a deposit (explorer/model/fragments.py).
-    merge_max_gap_m: float = Field(0.75, description="fragments joined to a strip when their gap along its axis is at most this; < 0 = never join")
-    merge_max_offset_m: float = Field(0.2, ge=0.0, description="... and the fragment's centroid is within this of the strip's axis line")
-    merge_max_angle_deg: float = Field(20.0, ge=0.0, le=90.0, description="... and, if the fragment is a strip too, the axes differ by at most this")
+    merge_max_gap_m: float = Field(
+        0.75, description="fragments joined to a strip when their gap along its axis is at most this; < 0 = never join"
+    )
+    merge_max_offset_m: float = Field(
+        0.2, ge=0.0, description="... and the fragment's centroid is within this of the strip's axis line"
+    )
+    merge_max_angle_deg: float = Field(
+        20.0, ge=0.0, le=90.0, description="... and, if the fragment is a strip too, the axes differ by at most this"
+    )
     merge_max_piece_elongation: float = Field(
-        0.6, ge=0.0, le=1.0,
+        0.6,
+        ge=0.0,
+        le=1.0,
         description="two groups whose union is a strip (gap, offset and angle as above, against the union's axis) join when each is elongated below this "
         "(pieces of a wide GM-KUM vein 0.38-0.47; round patches have no axis); 0 = only the strip-and-fragment rule",
     )
@@ -224,12 +313,24 @@ class PlanConfig(StageConfig):
     """Plan: three-level scene graph and inspector assignment (paper III-E)."""
 
     area_linkage_m: float = Field(5.0, gt=0.0, description="single-linkage distance between deposit centroids")
-    n_inspectors: int = Field(1, ge=1, description="fixed index partition (AreaNode.assigned_inspector) for a bundle that assigns no area by id "
-                              "(offline runs; no Inspector seen); live Inspectors are assigned by id (handover.assign_by_liveliness)")
-    area_max_extent_m: float = Field(25.0, gt=0.0, description="an area whose deposits spread further along the drift is cut into "
-                                     "consecutive areas each spanning at most this (explorer/plan/graph.py)")
-    density_min_length_m: float = Field(5.0, gt=0.0, description="an area's length along the drift is clamped to at least this when "
-                                        "computing its density (deposits per metre): an isolated detection scores at most 1 / this")
+    n_inspectors: int = Field(
+        1,
+        ge=1,
+        description="fixed index partition (AreaNode.assigned_inspector) for a bundle that assigns no area by id "
+        "(offline runs; no Inspector seen); live Inspectors are assigned by id (handover.assign_by_liveliness)",
+    )
+    area_max_extent_m: float = Field(
+        25.0,
+        gt=0.0,
+        description="an area whose deposits spread further along the drift is cut into "
+        "consecutive areas each spanning at most this (explorer/plan/graph.py)",
+    )
+    density_min_length_m: float = Field(
+        5.0,
+        gt=0.0,
+        description="an area's length along the drift is clamped to at least this when "
+        "computing its density (deposits per metre): an isolated detection scores at most 1 / this",
+    )
 
 
 class HandoverConfig(StageConfig):
@@ -238,10 +339,17 @@ class HandoverConfig(StageConfig):
     tile_size_m: float = Field(10.0, gt=0.0)
     map_max_error_m: float = Field(0.01, gt=0.0, description="max per-coordinate quantisation error of the map codec")
     chunk_store: Path = Field(Path("chunks"), description="on-disk content-addressed chunk store")
-    assign_by_liveliness: bool = Field(True, description="assign areas to the Inspectors seen alive (liveliness tokens), by id, in each bundle "
-                                       "(docs/handover.md, Several Inspectors); off: only the fixed plan.n_inspectors index partition")
-    reassign_after_s: float = Field(10.0, ge=0.0, description="an Inspector whose liveliness token is gone this long is no longer live: "
-                                    "its areas go to the others in a new bundle version")
+    assign_by_liveliness: bool = Field(
+        True,
+        description="assign areas to the Inspectors seen alive (liveliness tokens), by id, in each bundle "
+        "(docs/handover.md, Several Inspectors); off: only the fixed plan.n_inspectors index partition",
+    )
+    reassign_after_s: float = Field(
+        10.0,
+        ge=0.0,
+        description="an Inspector whose liveliness token is gone this long is no longer live: "
+        "its areas go to the others in a new bundle version",
+    )
 
 
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.-]*):(\d{1,5})$")
@@ -252,8 +360,10 @@ def check_endpoint(value: str) -> str:
     port 1-65535. Raises ValueError naming the expected form."""
     m = _ENDPOINT_RE.fullmatch(str(value))
     if m is None or not 0 < int(m.group(3)) < 65536:
-        raise ValueError(f"endpoint {value!r} is not PROTOCOL/HOST:PORT with PROTOCOL tcp, udp, tls or quic and PORT 1-65535 "
-                         "(e.g. tcp/127.0.0.1:7447, tls/[::1]:7447)")
+        raise ValueError(
+            f"endpoint {value!r} is not PROTOCOL/HOST:PORT with PROTOCOL tcp, udp, tls or quic and PORT 1-65535 "
+            "(e.g. tcp/127.0.0.1:7447, tls/[::1]:7447)"
+        )
     return str(value)
 
 
@@ -262,54 +372,117 @@ class PerceiveConfig(StageConfig):
     segmented and how much input may wait (explorer/keyframes.py, docs/live.md)."""
 
     policy: Literal["auto", "live", "every_frame"] = Field(
-        "auto", description="live: the keyframe policy below; every_frame: segment every frame in order (offline, deterministic); "
-        "auto: live for live input and for a replay at nodes.replay_rate > 0, every_frame at rate 0")
-    keyframe_distance_m: float = Field(0.3, ge=0.0, description="a frame is a keyframe once the LiDAR moved this far since the last one ...")
+        "auto",
+        description="live: the keyframe policy below; every_frame: segment every frame in order (offline, deterministic); "
+        "auto: live for live input and for a replay at nodes.replay_rate > 0, every_frame at rate 0",
+    )
+    keyframe_distance_m: float = Field(
+        0.3, ge=0.0, description="a frame is a keyframe once the LiDAR moved this far since the last one ..."
+    )
     keyframe_rotation_deg: float = Field(10.0, ge=0.0, description="... or turned this much ...")
     keyframe_max_interval_s: float = Field(1.0, ge=0.0, description="... or this much sensor time passed")
-    input_buffer_frames: int = Field(20, ge=1, description="paired frames that may wait for perceive (oldest dropped and counted beyond): "
-                                     "bounds memory (~2 MB a frame) and latency whatever the segmenter's speed")
-    segmenter_nice: int = Field(10, ge=0, le=19, description="online, the segmenter's threads (See + Locate, onnxruntime's pools) run this "
-                                "much nicer than the geometry path, and onnxruntime's idle threads do not spin: a busy CPU costs keyframes, "
-                                "not latency (0: same priority, spinning as see.allow_spinning says)")
-    max_waiting_frames: int = Field(100, ge=1, description="geometry-only scans that may wait, in order, behind a keyframe being segmented "
-                                    "(~1 MB each); beyond, the input waits in its buffer (10 s at 10 Hz: longer than one CLIPSeg pass on a CPU)")
+    input_buffer_frames: int = Field(
+        20,
+        ge=1,
+        description="paired frames that may wait for perceive (oldest dropped and counted beyond): "
+        "bounds memory (~2 MB a frame) and latency whatever the segmenter's speed",
+    )
+    segmenter_nice: int = Field(
+        10,
+        ge=0,
+        le=19,
+        description="online, the segmenter's threads (See + Locate, onnxruntime's pools) run this "
+        "much nicer than the geometry path, and onnxruntime's idle threads do not spin: a busy CPU costs keyframes, "
+        "not latency (0: same priority, spinning as see.allow_spinning says)",
+    )
+    max_waiting_frames: int = Field(
+        100,
+        ge=1,
+        description="geometry-only scans that may wait, in order, behind a keyframe being segmented "
+        "(~1 MB each); beyond, the input waits in its buffer (10 s at 10 Hz: longer than one CLIPSeg pass on a CPU)",
+    )
 
 
 class NodesConfig(StageConfig):
     """The Explorer's processes on Zenoh (explorer node ... / explorer serve)."""
 
-    endpoint: str = Field("tcp/127.0.0.1:7447", description="the handover node's router listens here; the other nodes and Inspectors connect")
-    state_dir: Path = Field(Path("explorer_state"), description="checkpoints, chunk store and bundle history of the nodes")
+    endpoint: str = Field(
+        "tcp/127.0.0.1:7447",
+        description="the handover node's router listens here; the other nodes and Inspectors connect",
+    )
+    state_dir: Path = Field(
+        Path("explorer_state"), description="checkpoints, chunk store and bundle history of the nodes"
+    )
     replay_rate: float = Field(1.0, ge=0.0, description="bag replay speed (1 = real time, 0 = as fast as possible)")
-    publish_every_frames: int = Field(50, ge=1, description="the map node publishes graph + map after this many new scans")
+    publish_every_frames: int = Field(
+        50, ge=1, description="the map node publishes graph + map after this many new scans"
+    )
     idle_flush_s: float = Field(2.0, gt=0.0, description="... or when no scan came for this long and something changed")
     map_voxel_m: float = Field(0.05, gt=0.0, description="voxel of the accumulated map handed to the Inspector")
     scan_cache_frames: int = Field(
-        60, ge=0, description="perceive keeps its last scans (cloud + odom) for a restarted map node to recover; "
+        60,
+        ge=0,
+        description="perceive keeps its last scans (cloud + odom) for a restarted map node to recover; "
         "cover track.checkpoint_every_frames plus the scans of a restart (~2 MB per 65k-point scan; 0 = none)",
     )
-    map_inbox_scans: int = Field(100, ge=1, description="clouds that may wait in the map node's inbox (~1 MB each); beyond, a cloud is dropped "
-                                 "and counted (inbox_full), and the gap it leaves is asked of perceive's scan archive like any other")
-    gap_wait_s: float = Field(5.0, ge=0.0, description="the map node holds scans after a gap in perceive's frame numbers this long for the missing ones to be recovered")
-    replay_linger_s: float = Field(120.0, ge=0.0, description="after a replay, perceive keeps its cache up until the map node saw the last scan, at most this long")
-    ros_keys: dict[str, str] = Field(
-        default_factory=lambda: {"camera_info": "camera/camera_info", "tf_static": "tf_static", "odom": "odom", "image": "camera/image_raw", "cloud": "lidar/points"},
-        description="live input: role -> Zenoh key carrying that ROS 2 topic's CDR messages (zenoh-bridge-ros2dds names; add labels for simulated ground truth)",
+    map_inbox_scans: int = Field(
+        100,
+        ge=1,
+        description="clouds that may wait in the map node's inbox (~1 MB each); beyond, a cloud is dropped "
+        "and counted (inbox_full), and the gap it leaves is asked of perceive's scan archive like any other",
     )
-    stats_log_s: float = Field(30.0, ge=0.0, description="every node logs its stats (messages, bytes, errors, lag) this often (0 = only at start and exit)")
+    gap_wait_s: float = Field(
+        5.0,
+        ge=0.0,
+        description="the map node holds scans after a gap in perceive's frame numbers this long for the missing ones to be recovered",
+    )
+    replay_linger_s: float = Field(
+        120.0,
+        ge=0.0,
+        description="after a replay, perceive keeps its cache up until the map node saw the last scan, at most this long",
+    )
+    ros_keys: dict[str, str] = Field(
+        default_factory=lambda: {
+            "camera_info": "camera/camera_info",
+            "tf_static": "tf_static",
+            "odom": "odom",
+            "image": "camera/image_raw",
+            "cloud": "lidar/points",
+        },
+        description="live input: role -> Zenoh key carrying that ROS 2 topic's CDR messages (zenoh-bridge-ros2dds "
+        "names; add labels for simulated ground truth)",
+    )
+    stats_log_s: float = Field(
+        30.0,
+        ge=0.0,
+        description="every node logs its stats (messages, bytes, errors, lag) this often (0 = only at start and exit)",
+    )
     zenoh_config: Path | None = Field(
-        None, description="Zenoh JSON5 file every node's session starts from (deploy/zenoh/explorer.json5: link lease, keep-alive, retry); "
+        None,
+        description="Zenoh JSON5 file every node's session starts from (deploy/zenoh/explorer.json5: link lease, keep-alive, retry); "
         "mode, endpoints, scouting, shared memory, TLS and access control are still set by the node",
     )
     # Security (docs/security.md). All three TLS files or none; the endpoint is then tls/HOST:PORT.
-    tls_root_ca: Path | None = Field(None, description="mission CA certificate (PEM) every peer's certificate must chain to; enables mutual TLS")
-    tls_certificate: Path | None = Field(None, description="this Explorer's certificate (PEM), common name = its identity")
+    tls_root_ca: Path | None = Field(
+        None, description="mission CA certificate (PEM) every peer's certificate must chain to; enables mutual TLS"
+    )
+    tls_certificate: Path | None = Field(
+        None, description="this Explorer's certificate (PEM), common name = its identity"
+    )
     tls_private_key: Path | None = Field(None, description="the certificate's private key (PEM)")
     access_control: bool = Field(False, description="the handover router admits only the identities below (needs TLS)")
-    explorer_identities: list[str] = Field(default_factory=lambda: ["explorer-1"], description="certificate common names that may publish bundles, serve chunks and run Explorer nodes")
-    inspector_identities: list[str] = Field(default_factory=lambda: ["inspector-1"], description="certificate common names that may fetch the handover and put acks")
-    signing_key: Path | None = Field(None, description="Ed25519 private key (PEM) the handover node signs every bundle with; Inspectors hold its public key")
+    explorer_identities: list[str] = Field(
+        default_factory=lambda: ["explorer-1"],
+        description="certificate common names that may publish bundles, serve chunks and run Explorer nodes",
+    )
+    inspector_identities: list[str] = Field(
+        default_factory=lambda: ["inspector-1"],
+        description="certificate common names that may fetch the handover and put acks",
+    )
+    signing_key: Path | None = Field(
+        None,
+        description="Ed25519 private key (PEM) the handover node signs every bundle with; Inspectors hold its public key",
+    )
 
     @field_validator("endpoint")
     @classmethod
@@ -342,17 +515,37 @@ class Ros2OutputConfig(StageConfig):
         description="endpoints the outputs' session connects to (retried until they answer): by default a zenoh-bridge-ros2dds started "
         "with its default listener on this machine",
     )
-    listen: list[str] = Field(default_factory=list, description="endpoints it listens on instead or as well: a bridge or client started with -e connects here")
+    listen: list[str] = Field(
+        default_factory=list,
+        description="endpoints it listens on instead or as well: a bridge or client started with -e connects here",
+    )
     namespace: str | None = Field(
-        None, pattern=f"^$|{_ROS_NAME}",
+        None,
+        pattern=f"^$|{_ROS_NAME}",
         description="ROS 2 namespace of every topic (no leading slash; empty: none); null: the Inspector's id as a ROS name "
         "(inspector-1 -> inspector_1), so several Inspectors behind one bridge do not mix",
     )
-    frame_id: str = Field("map", min_length=1, description="header frame_id of every message: the Explorer's world frame the plan and map are in")
-    poses_topic: str = Field("standoff_poses", pattern=_ROS_NAME, description="geometry_msgs/msg/PoseArray: the stand-off poses in visit order")
-    path_topic: str = Field("standoff_path", pattern=_ROS_NAME, description="nav_msgs/msg/Path: the same poses as a path in visit order")
-    markers_topic: str = Field("deposit_markers", pattern=_ROS_NAME, description="visualization_msgs/msg/MarkerArray: outline, normal arrow and label per planned polygon")
-    map_topic: str = Field("map_cloud", pattern=_ROS_NAME, description="sensor_msgs/msg/PointCloud2: the received map (x, y, z float32)")
+    frame_id: str = Field(
+        "map",
+        min_length=1,
+        description="header frame_id of every message: the Explorer's world frame the plan and map are in",
+    )
+    poses_topic: str = Field(
+        "standoff_poses",
+        pattern=_ROS_NAME,
+        description="geometry_msgs/msg/PoseArray: the stand-off poses in visit order",
+    )
+    path_topic: str = Field(
+        "standoff_path", pattern=_ROS_NAME, description="nav_msgs/msg/Path: the same poses as a path in visit order"
+    )
+    markers_topic: str = Field(
+        "deposit_markers",
+        pattern=_ROS_NAME,
+        description="visualization_msgs/msg/MarkerArray: outline, normal arrow and label per planned polygon",
+    )
+    map_topic: str = Field(
+        "map_cloud", pattern=_ROS_NAME, description="sensor_msgs/msg/PointCloud2: the received map (x, y, z float32)"
+    )
     normal_arrow_m: float = Field(0.5, gt=0.0, description="length of each polygon's normal arrow marker, metres")
     outline_width_m: float = Field(0.03, gt=0.0, description="line width of the polygon outlines, metres")
     label_height_m: float = Field(0.25, gt=0.0, description="text height of the deposit labels, metres")
@@ -363,9 +556,14 @@ class InspectorConfig(StageConfig):
 
     eta_m: float = Field(1.0, gt=0.0, description="payload stand-off distance along the polygon normal")
     footprint_m: float = Field(0.5, gt=0.0, description="payload footprint side at the stand-off; viewpoint spacing")
-    plan_others: bool = Field(False, description="where the bundle assigns areas by Inspector id: after this Inspector's own areas, "
-                              "also plan the other Inspectors' (visited after its own); off: only its own")
-    ros2: Ros2OutputConfig = Field(default_factory=Ros2OutputConfig, description="ROS 2 outputs on Zenoh (docs/ros2.md)")
+    plan_others: bool = Field(
+        False,
+        description="where the bundle assigns areas by Inspector id: after this Inspector's own areas, "
+        "also plan the other Inspectors' (visited after its own); off: only its own",
+    )
+    ros2: Ros2OutputConfig = Field(
+        default_factory=Ros2OutputConfig, description="ROS 2 outputs on Zenoh (docs/ros2.md)"
+    )
 
 
 class MissionConfig(StageConfig):

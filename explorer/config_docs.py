@@ -106,7 +106,9 @@ def _section(model: type[BaseModel], prefix: str, level: int) -> list[str]:
             subsections.append((ann, f"{prefix}.{name}" if prefix else name))
             rows.append(f"| `{name}` | section | | | see `{prefix + '.' if prefix else ''}{name}` below |")
             continue
-        rows.append(f"| `{name}` | {_cell(_type_name(ann))} | {_cell(_default(field))} | {_cell(_constraints(field))} | {_cell(field.description or '')} |")
+        rows.append(
+            f"| `{name}` | {_cell(_type_name(ann))} | {_cell(_default(field))} | {_cell(_constraints(field))} | {_cell(field.description or '')} |"
+        )
     lines += ["| field | type | default | limits | meaning |", "|---|---|---|---|---|", *rows, ""]
     for sub, path in subsections:
         lines += _section(sub, path, level + 1 if level < 3 else level)

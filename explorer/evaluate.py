@@ -92,7 +92,9 @@ def _signed_area_2d(p: np.ndarray) -> float:
     return float(0.5 * (x @ np.roll(y, -1) - y @ np.roll(x, -1)))
 
 
-def iou_in_plane(pred_corners: np.ndarray, gt_corners: np.ndarray, gt_normal: np.ndarray, gt_centroid: np.ndarray) -> float:
+def iou_in_plane(
+    pred_corners: np.ndarray, gt_corners: np.ndarray, gt_normal: np.ndarray, gt_centroid: np.ndarray
+) -> float:
     """IoU of two convex quadrilaterals ((4, 3) each) after orthogonal projection onto the plane
     through gt_centroid with normal gt_normal."""
     e1, e2 = plane_basis(gt_normal)
@@ -150,7 +152,14 @@ def match_deposits(pred: Sequence[Deposit], truth: Sequence[Deposit], gate_m: fl
                 continue
             p, g = pred[pi[r]], truth[gi[c]]
             matches.append(
-                Match(pi[r], gi[c], mineral, float(dist[r, c]), normal_error_deg(p.normal, g.normal), iou_in_plane(p.corners, g.corners, g.normal, g.centroid))
+                Match(
+                    pi[r],
+                    gi[c],
+                    mineral,
+                    float(dist[r, c]),
+                    normal_error_deg(p.normal, g.normal),
+                    iou_in_plane(p.corners, g.corners, g.normal, g.centroid),
+                )
             )
     return sorted(matches, key=lambda m: m.gt_index)
 
@@ -185,7 +194,9 @@ def evaluate(pred: Sequence[Deposit], truth: Sequence[Deposit], gate_m: float = 
         "gate_m": gate_m,
         "overall": _scores(len(pred), len(truth), ms),
         "per_mineral": {
-            m: _scores(sum(d.mineral == m for d in pred), sum(d.mineral == m for d in truth), [x for x in ms if x.mineral == m])
+            m: _scores(
+                sum(d.mineral == m for d in pred), sum(d.mineral == m for d in truth), [x for x in ms if x.mineral == m]
+            )
             for m in minerals
         },
         "matches": [

@@ -42,7 +42,9 @@ def make_segmenter(config: MissionConfig, truth: Path | None) -> Segmenter:
         from explorer.see.oracle import OracleSegmenter
 
         if truth is None:
-            raise InputError("the oracle segmenter needs ground_truth.json beside the bag; for a real bag use --segmenter clipseg --model DIR")
+            raise InputError(
+                "the oracle segmenter needs ground_truth.json beside the bag; for a real bag use --segmenter clipseg --model DIR"
+            )
         return OracleSegmenter(load_ground_truth(truth).classes, see)
     from explorer.see.clipseg import ClipSegOnnx
 

@@ -72,4 +72,9 @@ class LatencyWindow:
         return float(np.quantile(np.fromiter(self._recent, float), q)) if self._recent else float("nan")
 
     def as_dict(self) -> dict[str, float]:
-        return {"n": self.count, "p50_s": round(self.quantile(0.5), 4), "p95_s": round(self.quantile(0.95), 4), "max_s": round(self.max_s, 4)}
+        return {
+            "n": self.count,
+            "p50_s": round(self.quantile(0.5), 4),
+            "p95_s": round(self.quantile(0.95), 4),
+            "max_s": round(self.max_s, 4),
+        }

@@ -125,7 +125,9 @@ def read_manifest(folder: Path) -> dict[str, Any] | None:
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an {FORMAT} manifest")
     if manifest.get("version") not in READS:
-        raise CheckpointError(f"{path} is {FORMAT} version {manifest.get('version')}; this version reads versions {', '.join(map(str, READS))}")
+        raise CheckpointError(
+            f"{path} is {FORMAT} version {manifest.get('version')}; this version reads versions {', '.join(map(str, READS))}"
+        )
     return manifest
 
 
@@ -182,7 +184,13 @@ def save(folder: Path, mapping, digest: str, meta: dict[str, Any]) -> Checkpoint
         base_voxels = files[0].get("voxels", 0) if files else 0
         delta_voxels = sum(f.get("voxels", 0) for f in files[1:]) + len(added)
         # A delta only onto files known to hold exactly the rest of the tile (else a new base).
-        if files and added.size and entry.get("voxels", -1) + len(added) == n_held and len(files) < MAX_DELTAS and delta_voxels < base_voxels:
+        if (
+            files
+            and added.size
+            and entry.get("voxels", -1) + len(added) == n_held
+            and len(files) < MAX_DELTAS
+            and delta_voxels < base_voxels
+        ):
             written = {**put(f"tile-{name}-r{revision}-s{serial}.npy", _npy(added)), "voxels": len(added)}
             files = [*files, written]
             report.tile_deltas_written += 1
@@ -206,9 +214,17 @@ def save(folder: Path, mapping, digest: str, meta: dict[str, Any]) -> Checkpoint
     report.core_bytes = core["bytes"]
     fsync_dir(folder)
     manifest = {
-        "format": FORMAT, "version": VERSION, "config_digest": digest, "serial": serial,
-        "voxel_m": mapping.world_map.voxel_m, "tile_size_m": mapping.world_map.tile_size_m,
-        "frames_done": mapping.frames_done, "meta": meta, "core": core, "tiles": tiles, "box_shards": shards,
+        "format": FORMAT,
+        "version": VERSION,
+        "config_digest": digest,
+        "serial": serial,
+        "voxel_m": mapping.world_map.voxel_m,
+        "tile_size_m": mapping.world_map.tile_size_m,
+        "frames_done": mapping.frames_done,
+        "meta": meta,
+        "core": core,
+        "tiles": tiles,
+        "box_shards": shards,
     }
     blob = json.dumps(manifest, separators=(",", ":")).encode()
     write_atomic(folder / MANIFEST, blob)  # the commit point
@@ -216,7 +232,12 @@ def save(folder: Path, mapping, digest: str, meta: dict[str, Any]) -> Checkpoint
     report.files_written += 1
     mapping.checkpoint_serial = serial
     world.mark_saved()  # only now: a save that failed before its manifest leaves the journal whole
-    referenced = {MANIFEST, core["file"], *(f["file"] for t in tiles.values() for f in _tile_files(t)), *(s["file"] for s in shards.values())}
+    referenced = {
+        MANIFEST,
+        core["file"],
+        *(f["file"] for t in tiles.values() for f in _tile_files(t)),
+        *(s["file"] for s in shards.values()),
+    }
     for path in folder.iterdir():
         if path.name not in referenced and path.is_file():
             path.unlink(missing_ok=True)

@@ -38,10 +38,16 @@ def histogram_from_counts(counts: np.ndarray, tau: float, bins: int = 50) -> dic
     with `bins` bins (must divide CONFIDENCE_BINS)."""
     counts = np.asarray(counts, np.int64)
     if counts.shape != (CONFIDENCE_BINS, 2) or CONFIDENCE_BINS % bins:
-        raise MapStatsError(f"counts must be ({CONFIDENCE_BINS}, 2) and bins divide {CONFIDENCE_BINS}, got {counts.shape}, {bins}")
+        raise MapStatsError(
+            f"counts must be ({CONFIDENCE_BINS}, 2) and bins divide {CONFIDENCE_BINS}, got {counts.shape}, {bins}"
+        )
     coarse = counts.reshape(bins, CONFIDENCE_BINS // bins, 2).sum(axis=1)
-    return {"bin_edges": np.linspace(0.0, 1.0, bins + 1), "mineral": coarse[:, 1], "rock": coarse[:, 0], "tau": float(tau)}
-
+    return {
+        "bin_edges": np.linspace(0.0, 1.0, bins + 1),
+        "mineral": coarse[:, 1],
+        "rock": coarse[:, 0],
+        "tau": float(tau),
+    }
 
 
 @dataclass

@@ -30,19 +30,24 @@ def write_pcd(path: Path, fields: dict[str, np.ndarray]) -> int:
         if a.dtype.kind not in _TYPE:
             raise PcdError(f"field {name}: dtype {a.dtype} has no PCD type")
         table[name] = a
-    header = "\n".join([
-        "# .PCD v0.7 - Point Cloud Data file format",
-        "VERSION 0.7",
-        "FIELDS " + " ".join(fields),
-        "SIZE " + " ".join(str(a.dtype.itemsize) for a in arrays),
-        "TYPE " + " ".join(_TYPE[a.dtype.kind] for a in arrays),
-        "COUNT " + " ".join("1" for _ in arrays),
-        f"WIDTH {count}",
-        "HEIGHT 1",
-        "VIEWPOINT 0 0 0 1 0 0 0",
-        f"POINTS {count}",
-        "DATA binary",
-    ]) + "\n"
+    header = (
+        "\n".join(
+            [
+                "# .PCD v0.7 - Point Cloud Data file format",
+                "VERSION 0.7",
+                "FIELDS " + " ".join(fields),
+                "SIZE " + " ".join(str(a.dtype.itemsize) for a in arrays),
+                "TYPE " + " ".join(_TYPE[a.dtype.kind] for a in arrays),
+                "COUNT " + " ".join("1" for _ in arrays),
+                f"WIDTH {count}",
+                "HEIGHT 1",
+                "VIEWPOINT 0 0 0 1 0 0 0",
+                f"POINTS {count}",
+                "DATA binary",
+            ]
+        )
+        + "\n"
+    )
     blob = header.encode() + table.tobytes()
     Path(path).write_bytes(blob)
     return len(blob)
@@ -75,7 +80,9 @@ def read_pcd(path: Path) -> dict[str, np.ndarray]:
     except (KeyError, IndexError, ValueError) as exc:
         raise PcdError(f"{path}: incomplete header ({exc})") from None
     kinds = {"F": "f", "I": "i", "U": "u"}
-    dtype = np.dtype([(n, f"<{kinds[t]}{s}", (c,) if c > 1 else ()) for n, s, t, c in zip(names, sizes, types, counts, strict=True)])
+    dtype = np.dtype(
+        [(n, f"<{kinds[t]}{s}", (c,) if c > 1 else ()) for n, s, t, c in zip(names, sizes, types, counts, strict=True)]
+    )
     if encoding == "binary":
         need = n_points * dtype.itemsize
         if len(raw) - offset < need:

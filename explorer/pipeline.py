@@ -92,8 +92,13 @@ class StageTimes:
         return window
 
     def summary(self) -> dict[str, float | int]:
-        return {"mean_ms": 1e3 * self.mean(), "median_ms": 1e3 * self.quantile(0.5), "p95_ms": 1e3 * self.quantile(0.95),
-                "max_ms": 1e3 * self.max_s, "n": self.n}
+        return {
+            "mean_ms": 1e3 * self.mean(),
+            "median_ms": 1e3 * self.quantile(0.5),
+            "p95_ms": 1e3 * self.quantile(0.95),
+            "max_ms": 1e3 * self.max_s,
+            "n": self.n,
+        }
 
 
 class PipelineError(ValueError):
@@ -107,7 +112,11 @@ def check_transform(T: np.ndarray, what: str, tol: float = 1e-6) -> None:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise PipelineError(f"{what} must be a finite (4, 4) transform, got shape {T.shape}")
     R = T[:3, :3]
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=tol) or not np.allclose(R.T @ R, np.eye(3), atol=tol) or np.linalg.det(R) < 0:
+    if (
+        not np.allclose(T[3], [0, 0, 0, 1], atol=tol)
+        or not np.allclose(R.T @ R, np.eye(3), atol=tol)
+        or np.linalg.det(R) < 0
+    ):
         raise PipelineError(f"{what} is not a rigid transform")
 
 
@@ -145,7 +154,9 @@ class Perception:
         self.config = config
         self.segmenter = segmenter
         # Named in every message and output downstream (schema `segmenter`): oracle or model.
-        self.segmenter_description = str(getattr(segmenter, "description", getattr(segmenter, "name", type(segmenter).__name__)))
+        self.segmenter_description = str(
+            getattr(segmenter, "description", getattr(segmenter, "name", type(segmenter).__name__))
+        )
         self.prompts = list(config.see.prompts)
         if not self.prompts:
             raise PipelineError("at least one prompt is needed")
@@ -153,7 +164,14 @@ class Perception:
 
     def _projector(self, frame: SensorFrame) -> LidarProjector:
         cam = frame.image.camera
-        key = (cam.width, cam.height, cam.K.tobytes(), cam.distortion_model, cam.distortion.tobytes(), np.asarray(frame.T_camera_lidar).tobytes())
+        key = (
+            cam.width,
+            cam.height,
+            cam.K.tobytes(),
+            cam.distortion_model,
+            cam.distortion.tobytes(),
+            np.asarray(frame.T_camera_lidar).tobytes(),
+        )
         if key not in self._projectors:
             self._projectors[key] = LidarProjector(cam, frame.T_camera_lidar, self.config.locate)
         return self._projectors[key]
@@ -162,7 +180,9 @@ class Perception:
         image = frame.image.image
         if getattr(self.segmenter, "name", "") == "oracle":
             if frame.image.labels is None:
-                raise PipelineError("the oracle segmenter needs ground-truth label images; this recording has none (use --segmenter clipseg)")
+                raise PipelineError(
+                    "the oracle segmenter needs ground-truth label images; this recording has none (use --segmenter clipseg)"
+                )
             return self.segmenter.segment(image, self.prompts, labels=frame.image.labels, frame_index=index)
         return self.segmenter.segment(image, self.prompts)
 
@@ -176,7 +196,9 @@ class Perception:
         check_transform(frame.T_camera_lidar, f"frame {index}: T_camera_lidar")
         cam = frame.image.camera
         if frame.image.image.shape != (cam.height, cam.width, 3) or frame.image.image.dtype != np.uint8:
-            raise PipelineError(f"frame {index}: image {frame.image.image.shape} {frame.image.image.dtype} contradicts the calibration {cam.height}x{cam.width}x3 uint8")
+            raise PipelineError(
+                f"frame {index}: image {frame.image.image.shape} {frame.image.image.dtype} contradicts the calibration {cam.height}x{cam.width}x3 uint8"
+            )
         points = np.asarray(frame.cloud.points, dtype=np.float32)
         if points.ndim != 2 or points.shape[1] != 3:
             raise PipelineError(f"frame {index}: LiDAR points must be (N, 3), got {points.shape}")
@@ -195,7 +217,9 @@ class Perception:
         in_image[kept] = True
         t["locate"] = time.perf_counter() - t0
         samples = self._sample_confidence(frame, projector, points, cloud, kept, index)
-        return PerceivedScan(index, frame.cloud.stamp_ns, np.asarray(frame.T_world_lidar, np.float64), full, in_image, samples, t)
+        return PerceivedScan(
+            index, frame.cloud.stamp_ns, np.asarray(frame.T_world_lidar, np.float64), full, in_image, samples, t
+        )
 
     def geometry_only(self, frame: SensorFrame, index: int) -> PerceivedScan:
         """A frame that is not segmented (online, between keyframes): the scan's points for the
@@ -210,8 +234,15 @@ class Perception:
         points = points[np.all(np.isfinite(points), axis=1)]
         cloud = np.zeros(len(points), dtype=AUGMENTED_CLOUD_DTYPE)
         cloud["x"], cloud["y"], cloud["z"] = points[:, 0], points[:, 1], points[:, 2]
-        return PerceivedScan(index, frame.cloud.stamp_ns, np.asarray(frame.T_world_lidar, np.float64), cloud,
-                             np.zeros(len(points), bool), np.zeros((0, 2)), {})
+        return PerceivedScan(
+            index,
+            frame.cloud.stamp_ns,
+            np.asarray(frame.T_world_lidar, np.float64),
+            cloud,
+            np.zeros(len(points), bool),
+            np.zeros((0, 2)),
+            {},
+        )
 
     def _sample_confidence(self, frame, projector, points, cloud, kept, index) -> np.ndarray:
         """Fig. 5a data: c of a subsample of projected points and whether the point is truly
@@ -271,7 +302,9 @@ class Mapping:
         if not isinstance(cloud, np.ndarray) or cloud.dtype != AUGMENTED_CLOUD_DTYPE or cloud.ndim != 1:
             raise PipelineError(f"scan {scan.index}: cloud must be a 1-D AUGMENTED_CLOUD_DTYPE array")
         if np.shape(scan.in_image) != cloud.shape:
-            raise PipelineError(f"scan {scan.index}: in_image has {np.shape(scan.in_image)} entries for {cloud.shape} points")
+            raise PipelineError(
+                f"scan {scan.index}: in_image has {np.shape(scan.in_image)} entries for {cloud.shape} points"
+            )
         check_transform(scan.T_world_lidar, f"scan {scan.index}: T_world_lidar")
         xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1)
         bad = int(np.count_nonzero(~np.all(np.isfinite(xyz), axis=1)))
@@ -280,12 +313,16 @@ class Mapping:
         if not np.all(np.isfinite(cloud["c"])) or np.any(cloud["c"] < 0) or np.any(cloud["c"] > 1):
             raise PipelineError(f"scan {scan.index}: confidence outside [0, 1]")
         if len(cloud) and (cloud["L"].min() < 0 or cloud["L"].max() > len(self.prompts)):
-            raise PipelineError(f"scan {scan.index}: labels must be in 0..{len(self.prompts)} (one per prompt), got {cloud['L'].min()}..{cloud['L'].max()}")
+            raise PipelineError(
+                f"scan {scan.index}: labels must be in 0..{len(self.prompts)} (one per prompt), got {cloud['L'].min()}..{cloud['L'].max()}"
+            )
         if len(cloud) and cloud["S"].min() < 0:
             raise PipelineError(f"scan {scan.index}: negative instance id")
         samples = np.asarray(scan.confidence_samples)
         if samples.size and (samples.ndim != 2 or samples.shape[1] != 2 or not np.all(np.isfinite(samples))):
-            raise PipelineError(f"scan {scan.index}: confidence samples must be finite (n, 2) rows (c, is_mineral), got {samples.shape}")
+            raise PipelineError(
+                f"scan {scan.index}: confidence samples must be finite (n, 2) rows (c, is_mineral), got {samples.shape}"
+            )
         try:
             return self.world_map.voxel_keys(transform_points(scan.T_world_lidar, xyz))
         except VoxelMapError as exc:
@@ -308,7 +345,12 @@ class Mapping:
         self.raw_semantic_points += int(np.count_nonzero(scan.in_image))
         self.confidence_counts += counts
         # Polygons as of the latest Model run, carried forward (Model runs only at publishes).
-        self.trace.append(scan.index, self.raw_mineral_points, len(self.deposit_map), self.trace.polygons[-1] if len(self.trace) else 0)
+        self.trace.append(
+            scan.index,
+            self.raw_mineral_points,
+            len(self.deposit_map),
+            self.trace.polygons[-1] if len(self.trace) else 0,
+        )
         self.frames_done = scan.index + 1
         for stage, seconds in scan.seconds.items():
             self.stage_seconds[stage].add(seconds)
@@ -390,7 +432,9 @@ class Mapping:
         return {
             **self.core_state(),
             "world_keys": np.concatenate(keys) if keys else np.zeros(0, np.int64),
-            "world_tiles": np.array([(*t, self.world_map.revisions[t], len(k)) for t, k in zip(tiles, keys, strict=True)], np.int64).reshape(-1, 5),
+            "world_tiles": np.array(
+                [(*t, self.world_map.revisions[t], len(k)) for t, k in zip(tiles, keys, strict=True)], np.int64
+            ).reshape(-1, 5),
             **{f"boxes_{k}": v for k, v in self.box_arrays().items()},
         }
 
@@ -399,19 +443,31 @@ class Mapping:
         rows = np.asarray(state["world_tiles"], np.int64).reshape(-1, 5)
         bounds = np.r_[0, np.cumsum(rows[:, 4])]
         keys = np.asarray(state["world_keys"], np.int64)
-        tiles = [((int(i), int(j), int(k)), keys[bounds[n] : bounds[n + 1]], int(r)) for n, (i, j, k, r, _) in enumerate(rows)]
-        self.restore_parts(state, tiles, [{k[len("boxes_"):]: v for k, v in state.items() if k.startswith("boxes_")}])
+        tiles = [
+            ((int(i), int(j), int(k)), keys[bounds[n] : bounds[n + 1]], int(r))
+            for n, (i, j, k, r, _) in enumerate(rows)
+        ]
+        self.restore_parts(state, tiles, [{k[len("boxes_") :]: v for k, v in state.items() if k.startswith("boxes_")}])
 
-    def restore_parts(self, core: dict[str, np.ndarray], tiles: Iterable[tuple[tuple[int, int, int], np.ndarray, int]], box_shards: Iterable[dict[str, np.ndarray]]) -> None:
+    def restore_parts(
+        self,
+        core: dict[str, np.ndarray],
+        tiles: Iterable[tuple[tuple[int, int, int], np.ndarray, int]],
+        box_shards: Iterable[dict[str, np.ndarray]],
+    ) -> None:
         """Restore from `core_state()`, the world map's tiles as (tile, (n,) int64 sorted keys,
         revision) and the deposit boxes in any number of `box_arrays` shards. PipelineError when
         the parts do not fit together (the mapping is then unchanged)."""
-        deposit_map = DepositMap.from_arrays({k[len("dm_"):]: v for k, v in core.items() if k.startswith("dm_")}, self.config.track)
+        deposit_map = DepositMap.from_arrays(
+            {k[len("dm_") :]: v for k, v in core.items() if k.startswith("dm_")}, self.config.track
+        )
         for shard in box_shards:
             deposit_map.add_boxes_from_arrays(shard)
         box_revisions = {int(i): int(r) for i, r in np.asarray(core["box_revisions"], np.int64).reshape(-1, 2)}
         if set(box_revisions) != set(deposit_map.boxes):
-            raise PipelineError(f"checkpoint holds {len(deposit_map.boxes)} boxes but revisions for {len(box_revisions)}: the parts do not belong together")
+            raise PipelineError(
+                f"checkpoint holds {len(deposit_map.boxes)} boxes but revisions for {len(box_revisions)}: the parts do not belong together"
+            )
         tiles = list(tiles)
         world_map = TiledVoxelMap(self.world_map.voxel_m, self.world_map.tile_size_m)
         try:
@@ -422,7 +478,11 @@ class Mapping:
             # (every tile starts again at revision 1).
             world_map = TiledVoxelMap(self.world_map.voxel_m, self.world_map.tile_size_m)
             try:
-                world_map.add_keys(np.concatenate([np.asarray(k, np.int64).reshape(-1) for _, k, _ in tiles] or [np.zeros(0, np.int64)]))
+                world_map.add_keys(
+                    np.concatenate(
+                        [np.asarray(k, np.int64).reshape(-1) for _, k, _ in tiles] or [np.zeros(0, np.int64)]
+                    )
+                )
             except VoxelMapError as exc:
                 raise PipelineError(f"checkpoint world map: {exc}") from exc
         self.deposit_map, self.world_map, self.box_revisions = deposit_map, world_map, box_revisions
@@ -430,7 +490,9 @@ class Mapping:
         self.segmenter = str(core.get("segmenter", ""))
         self.frames_done, self.raw_mineral_points, self.raw_semantic_points = (int(v) for v in core["counters"])
         self.confidence_counts = np.asarray(core["confidence_counts"], np.int64).reshape(CONFIDENCE_BINS, 2).copy()
-        self.trace = CondensationTrace.from_arrays({k[len("trace_"):]: v for k, v in core.items() if k.startswith("trace_")})
+        self.trace = CondensationTrace.from_arrays(
+            {k[len("trace_") :]: v for k, v in core.items() if k.startswith("trace_")}
+        )
 
 
 # -- conversion to the wire schema ---------------------------------------------------------------
@@ -445,9 +507,18 @@ def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list
         p = node.polygon
         mineral = pipeline.mineral_of(node.label)
         poly = msg.InspectionPolygon(
-            deposit_id=node.deposit_id, part=node.part, mineral=mineral, corners=p.corners, normal=p.normal / np.linalg.norm(p.normal),
-            centroid=p.centroid, area_m2=p.area, n_points=p.n_points, inlier_ratio=min(max(p.inlier_ratio, 0.0), 1.0),
-            bbox_min=p.bbox_min, bbox_max=p.bbox_max, area_id=node.area_id,
+            deposit_id=node.deposit_id,
+            part=node.part,
+            mineral=mineral,
+            corners=p.corners,
+            normal=p.normal / np.linalg.norm(p.normal),
+            centroid=p.centroid,
+            area_m2=p.area,
+            n_points=p.n_points,
+            inlier_ratio=min(max(p.inlier_ratio, 0.0), 1.0),
+            bbox_min=p.bbox_min,
+            bbox_max=p.bbox_max,
+            area_id=node.area_id,
         )
         polygons.append(poly)
         if node.deposit_id in deposits:
@@ -458,18 +529,29 @@ def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list
         members = [boxes[i] for i in (p.member_box_ids or (node.box_id,)) if i in boxes]
         if members:
             box_msg = msg.DepositBox(
-                bbox_min=np.min([b.aabb_min for b in members], axis=0), bbox_max=np.max([b.aabb_max for b in members], axis=0),
-                n_points=sum(b.n_points for b in members), n_observations=sum(b.n_observations for b in members),
+                bbox_min=np.min([b.aabb_min for b in members], axis=0),
+                bbox_max=np.max([b.aabb_max for b in members], axis=0),
+                n_points=sum(b.n_points for b in members),
+                n_observations=sum(b.n_observations for b in members),
             )
         else:
             box_msg = msg.DepositBox(bbox_min=p.bbox_min, bbox_max=p.bbox_max, n_points=p.n_points, n_observations=0)
-        deposits[node.deposit_id] = msg.DepositNode(deposit_id=node.deposit_id, mineral=mineral, area_id=node.area_id, box=box_msg, polygons=[poly])
+        deposits[node.deposit_id] = msg.DepositNode(
+            deposit_id=node.deposit_id, mineral=mineral, area_id=node.area_id, box=box_msg, polygons=[poly]
+        )
     areas = [
         msg.AreaNode(
-            area_id=a.area_id, deposit_ids=list(a.deposit_ids), centroid=a.centroid, extent=np.asarray(a.extent_max) - np.asarray(a.extent_min),
-            density=a.density, priority_rank=a.priority - 1, assigned_inspector=a.inspector,
+            area_id=a.area_id,
+            deposit_ids=list(a.deposit_ids),
+            centroid=a.centroid,
+            extent=np.asarray(a.extent_max) - np.asarray(a.extent_min),
+            density=a.density,
+            priority_rank=a.priority - 1,
+            assigned_inspector=a.inspector,
         )
         for a in graph.areas
     ]
     mine = msg.MineNode(mine_id=graph.mine.mine_id, bbox_min=graph.mine.extent_min, bbox_max=graph.mine.extent_max)
-    return msg.SceneGraph(segmenter=pipeline.segmenter, mine=mine, areas=areas, deposits=list(deposits.values())), polygons
+    return msg.SceneGraph(
+        segmenter=pipeline.segmenter, mine=mine, areas=areas, deposits=list(deposits.values())
+    ), polygons

@@ -81,8 +81,15 @@ def plot_fig5(data: Fig5Data, out_dir: Path, dpi: int = 120) -> list[Path]:
 MINERAL_COLOURS = {"iron": "tab:red", "magnesite": "tab:cyan"}
 
 
-def plot_top_view(map_xyz: np.ndarray, bundle, plan, truth=(), out_path: Path = Path("top_view.png"), dpi: int = 130,
-                  max_points: int = 200_000) -> Path:
+def plot_top_view(
+    map_xyz: np.ndarray,
+    bundle,
+    plan,
+    truth=(),
+    out_path: Path = Path("top_view.png"),
+    dpi: int = 130,
+    max_points: int = 200_000,
+) -> Path:
     """Top view (x right, y up, world frame, metres) of the mine, whole and zoomed onto the
     deposits: map points from above (grey, darker = higher), the bundle's polygons by mineral,
     the ground-truth rectangles dashed (if given: objects with corners and mineral), each area's
@@ -104,8 +111,10 @@ def plot_top_view(map_xyz: np.ndarray, bundle, plan, truth=(), out_path: Path = 
     focus += [np.asarray([t.position[:2] for t in targets])] if targets else []
     fig, axes = plt.subplots(2, 1, figsize=(11, 9.5), gridspec_kw={"height_ratios": [1, 1.4]})
     _top_view_axes(axes[0], pts, bundle, targets, truth, labels=False, point_size=0.3)
-    axes[0].set_title(f"Top view: {len(bundle.polygons)} polygons, {len(bundle.scene_graph.areas)} areas, "
-                      f"{len(targets)} stand-off poses (bundle v{bundle.bundle_version})")
+    axes[0].set_title(
+        f"Top view: {len(bundle.polygons)} polygons, {len(bundle.scene_graph.areas)} areas, "
+        f"{len(targets)} stand-off poses (bundle v{bundle.bundle_version})"
+    )
     _top_view_axes(axes[1], pts, bundle, targets, truth, labels=True, point_size=1.0)
     if focus:
         lo, hi = np.concatenate(focus).min(0) - 2.0, np.concatenate(focus).max(0) + 2.0
@@ -126,10 +135,28 @@ def _top_view_axes(ax, pts: np.ndarray, bundle, targets, truth, labels: bool, po
     from matplotlib.patches import Rectangle
 
     if len(pts):
-        ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, 2], cmap="Greys", vmin=pts[:, 2].min() - 2.0, s=point_size, alpha=0.35,
-                   linewidths=0, rasterized=True)
+        ax.scatter(
+            pts[:, 0],
+            pts[:, 1],
+            c=pts[:, 2],
+            cmap="Greys",
+            vmin=pts[:, 2].min() - 2.0,
+            s=point_size,
+            alpha=0.35,
+            linewidths=0,
+            rasterized=True,
+        )
     for d in truth:
-        ax.add_patch(PolygonPatch(np.asarray(d.corners)[:, :2], closed=True, fill=False, ls="--", lw=0.9, ec=MINERAL_COLOURS.get(d.mineral, "k")))
+        ax.add_patch(
+            PolygonPatch(
+                np.asarray(d.corners)[:, :2],
+                closed=True,
+                fill=False,
+                ls="--",
+                lw=0.9,
+                ec=MINERAL_COLOURS.get(d.mineral, "k"),
+            )
+        )
     for p in bundle.polygons:
         colour = MINERAL_COLOURS.get(p.mineral, "tab:purple")
         ax.add_patch(PolygonPatch(np.asarray(p.corners)[:, :2], closed=True, fc=colour, ec=colour, lw=2.0, alpha=0.9))
@@ -137,19 +164,38 @@ def _top_view_axes(ax, pts: np.ndarray, bundle, targets, truth, labels: bool, po
         c, e = np.asarray(a.centroid), np.maximum(np.asarray(a.extent), 0.5) + 1.0
         ax.add_patch(Rectangle((c[0] - e[0] / 2, c[1] - e[1] / 2), e[0], e[1], fill=False, ec="tab:green", lw=1.2))
         if labels:
-            ax.annotate(f"area {a.area_id}: priority {a.priority_rank + 1}, {len(a.deposit_ids)} deposits", (c[0] - e[0] / 2, c[1] + e[1] / 2),
-                        fontsize=8, color="darkgreen", va="bottom", xytext=(0, 2), textcoords="offset points")
+            ax.annotate(
+                f"area {a.area_id}: priority {a.priority_rank + 1}, {len(a.deposit_ids)} deposits",
+                (c[0] - e[0] / 2, c[1] + e[1] / 2),
+                fontsize=8,
+                color="darkgreen",
+                va="bottom",
+                xytext=(0, 2),
+                textcoords="offset points",
+            )
     if targets:
         pos = np.array([t.position for t in targets])
         head = np.array([t.heading for t in targets])
         ax.plot(pos[:, 0], pos[:, 1], "-", color="tab:blue", lw=0.8, alpha=0.7, label="Inspector tour")
-        ax.quiver(pos[:, 0], pos[:, 1], head[:, 0], head[:, 1], color="tab:blue", angles="xy", scale_units="xy", scale=1.2, width=0.003,
-                  label="stand-off pose (heading)")
+        ax.quiver(
+            pos[:, 0],
+            pos[:, 1],
+            head[:, 0],
+            head[:, 1],
+            color="tab:blue",
+            angles="xy",
+            scale_units="xy",
+            scale=1.2,
+            width=0.003,
+            label="stand-off pose (heading)",
+        )
         if labels:
             for t, p in zip(targets, pos, strict=True):
                 ax.annotate(str(t.order), p[:2], fontsize=7, color="navy", xytext=(3, 3), textcoords="offset points")
     if labels:
-        handles = [PolygonPatch(np.zeros((3, 2)), fc=c, ec="k", label=f"{m} polygon") for m, c in MINERAL_COLOURS.items()]
+        handles = [
+            PolygonPatch(np.zeros((3, 2)), fc=c, ec="k", label=f"{m} polygon") for m, c in MINERAL_COLOURS.items()
+        ]
         handles.append(PolygonPatch(np.zeros((3, 2)), fill=False, ls="--", ec="k", label="ground truth"))
         ax.legend(handles=handles + ax.get_legend_handles_labels()[0], loc="best", fontsize=7)
     ax.set_aspect("equal")

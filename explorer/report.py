@@ -29,7 +29,10 @@ def truth_deposits(truth_path: Path) -> list[Deposit]:
 
 
 def predicted_deposits(bundle: HandoverBundle) -> list[Deposit]:
-    return [Deposit(f"{p.deposit_id}.{p.part}", p.mineral, p.centroid, p.normal, p.corners, p.area_m2) for p in bundle.polygons]
+    return [
+        Deposit(f"{p.deposit_id}.{p.part}", p.mineral, p.centroid, p.normal, p.corners, p.area_m2)
+        for p in bundle.polygons
+    ]
 
 
 def fig5_data(run_dir: Path, tau: float) -> Fig5Data:

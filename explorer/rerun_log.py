@@ -47,7 +47,9 @@ def heat_overlay(image: np.ndarray, conf: np.ndarray, alpha: float = 0.6) -> np.
     return (image * (1 - w) + heat * w).astype(np.uint8)
 
 
-def keyframe_strip(keyframes: list[dict[str, Any]], prompts: list[str], path: Path, tile_width: int = 320) -> Path | None:
+def keyframe_strip(
+    keyframes: list[dict[str, Any]], prompts: list[str], path: Path, tile_width: int = 320
+) -> Path | None:
     """A PNG grid: one row per keyframe, the camera image then one heat map per prompt."""
     from PIL import Image, ImageDraw
 
@@ -76,8 +78,17 @@ def keyframe_strip(keyframes: list[dict[str, Any]], prompts: list[str], path: Pa
     return path
 
 
-def write_rrd(path: Path, map_xyz: np.ndarray, map_conf: np.ndarray, bundle, plan, keyframes: list[dict[str, Any]],
-              prompts: list[str], max_map_points: int = 150_000, application_id: str = "persephone_mission") -> Path:
+def write_rrd(
+    path: Path,
+    map_xyz: np.ndarray,
+    map_conf: np.ndarray,
+    bundle,
+    plan,
+    keyframes: list[dict[str, Any]],
+    prompts: list[str],
+    max_map_points: int = 150_000,
+    application_id: str = "persephone_mission",
+) -> Path:
     """Write the recording to `path` and return it.
 
     map_xyz (N, 3) float, map_conf (N,) in [0, 1]; bundle: HandoverBundle; plan: StandoffPlan;
@@ -96,7 +107,11 @@ def write_rrd(path: Path, map_xyz: np.ndarray, map_conf: np.ndarray, bundle, pla
     if len(xyz) > max_map_points:  # keep the file small; mineral points are always kept
         keep = conf > 0
         rest = np.flatnonzero(~keep)
-        pick = np.random.default_rng(0).choice(rest, size=max(0, max_map_points - int(keep.sum())), replace=False) if len(rest) else rest
+        pick = (
+            np.random.default_rng(0).choice(rest, size=max(0, max_map_points - int(keep.sum())), replace=False)
+            if len(rest)
+            else rest
+        )
         keep[pick] = True
         xyz, conf = xyz[keep], conf[keep]
     rec.log("world/map", rr.Points3D(xyz, colors=confidence_colours(conf), radii=0.02), static=True)
@@ -105,9 +120,21 @@ def write_rrd(path: Path, map_xyz: np.ndarray, map_conf: np.ndarray, bundle, pla
         name = f"world/deposits/{p.deposit_id}_{p.part}"
         corners = np.asarray(p.corners, np.float32)
         colour = MINERAL_RGB.get(p.mineral, (180, 80, 200))
-        rec.log(name, rr.LineStrips3D([np.vstack([corners, corners[:1]])], colors=[colour], radii=0.015,
-                                      labels=[f"{p.mineral} {p.deposit_id}.{p.part} ({p.area_m2:.2f} m2)"]), static=True)
-        rec.log(f"{name}/normal", rr.Arrows3D(origins=[p.centroid], vectors=[0.5 * np.asarray(p.normal)], colors=[colour]), static=True)
+        rec.log(
+            name,
+            rr.LineStrips3D(
+                [np.vstack([corners, corners[:1]])],
+                colors=[colour],
+                radii=0.015,
+                labels=[f"{p.mineral} {p.deposit_id}.{p.part} ({p.area_m2:.2f} m2)"],
+            ),
+            static=True,
+        )
+        rec.log(
+            f"{name}/normal",
+            rr.Arrows3D(origins=[p.centroid], vectors=[0.5 * np.asarray(p.normal)], colors=[colour]),
+            static=True,
+        )
 
     graph = bundle.scene_graph
     mine_c = 0.5 * (np.asarray(graph.mine.bbox_min) + np.asarray(graph.mine.bbox_max))
@@ -128,9 +155,17 @@ def write_rrd(path: Path, map_xyz: np.ndarray, map_conf: np.ndarray, bundle, pla
         if d.area_id in area_c:
             edges.append((f"area_{d.area_id}", f"deposit_{d.deposit_id}"))
             strips.append([area_c[d.area_id], dep_c[d.deposit_id]])
-    rec.log("world/scene_graph/nodes", rr.Points3D(np.array(node_pos, np.float32), labels=node_labels, radii=0.08), static=True)
+    rec.log(
+        "world/scene_graph/nodes",
+        rr.Points3D(np.array(node_pos, np.float32), labels=node_labels, radii=0.08),
+        static=True,
+    )
     if strips:
-        rec.log("world/scene_graph/edges", rr.LineStrips3D(np.array(strips, np.float32), radii=0.01, colors=[(60, 180, 75)]), static=True)
+        rec.log(
+            "world/scene_graph/edges",
+            rr.LineStrips3D(np.array(strips, np.float32), radii=0.01, colors=[(60, 180, 75)]),
+            static=True,
+        )
     rec.log("scene_graph", rr.GraphNodes(node_ids, labels=node_labels), static=True)
     if edges:
         rec.log("scene_graph", rr.GraphEdges(edges, graph_type="directed"), static=True)
@@ -141,22 +176,48 @@ def write_rrd(path: Path, map_xyz: np.ndarray, map_conf: np.ndarray, bundle, pla
         image = np.asarray(frame["image"])
         h, w = image.shape[:2]
         rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-        rec.log("world/camera", rr.Pinhole(image_from_camera=np.asarray(frame["K"]), width=w, height=h, image_plane_distance=1.0))
+        rec.log(
+            "world/camera",
+            rr.Pinhole(image_from_camera=np.asarray(frame["K"]), width=w, height=h, image_plane_distance=1.0),
+        )
         rec.log("world/camera/image", rr.Image(image).compress(jpeg_quality=70))
         for prompt, c in zip(prompts, np.asarray(frame["confidence"]), strict=False):
-            rec.log(f"world/camera/confidence/{prompt.translate(ENTITY_SAFE)}", rr.Image(heat_overlay(image, c)).compress(jpeg_quality=70))
+            rec.log(
+                f"world/camera/confidence/{prompt.translate(ENTITY_SAFE)}",
+                rr.Image(heat_overlay(image, c)).compress(jpeg_quality=70),
+            )
 
     rec.reset_time()  # the poses live on their own timeline, not on the camera's
     targets = sorted(plan.targets, key=lambda t: t.order)
     if targets:
-        rec.log("world/inspector_tour", rr.LineStrips3D([np.array([t.position for t in targets], np.float32)], colors=[(30, 90, 220)], radii=0.02), static=True)
+        rec.log(
+            "world/inspector_tour",
+            rr.LineStrips3D([np.array([t.position for t in targets], np.float32)], colors=[(30, 90, 220)], radii=0.02),
+            static=True,
+        )
     for t in targets:
         rec.set_time("visit", sequence=int(t.order))
-        rec.log("world/inspector", rr.Transform3D(translation=t.position, quaternion=rr.Quaternion(xyzw=t.orientation_xyzw)), rr.TransformAxes3D(0.3))
-        rec.log("world/inspector_heading", rr.Arrows3D(origins=[t.position], vectors=[t.standoff_m * np.asarray(t.heading)], colors=[(30, 90, 220)],
-                                                       labels=[f"#{t.order} deposit {t.deposit_id}.{t.part}"]))
+        rec.log(
+            "world/inspector",
+            rr.Transform3D(translation=t.position, quaternion=rr.Quaternion(xyzw=t.orientation_xyzw)),
+            rr.TransformAxes3D(0.3),
+        )
+        rec.log(
+            "world/inspector_heading",
+            rr.Arrows3D(
+                origins=[t.position],
+                vectors=[t.standoff_m * np.asarray(t.heading)],
+                colors=[(30, 90, 220)],
+                labels=[f"#{t.order} deposit {t.deposit_id}.{t.part}"],
+            ),
+        )
         if t.viewpoints:
-            rec.log("world/inspector_viewpoints", rr.Points3D(np.array([v.position for v in t.viewpoints], np.float32), radii=0.04, colors=[(30, 90, 220)]))
+            rec.log(
+                "world/inspector_viewpoints",
+                rr.Points3D(
+                    np.array([v.position for v in t.viewpoints], np.float32), radii=0.04, colors=[(30, 90, 220)]
+                ),
+            )
     rec.flush()
     rec.disconnect()
     return path

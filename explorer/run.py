@@ -64,7 +64,12 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     saves = bytes_written = 0
     t_start = time.perf_counter()
     with open_recording(bag, config) as dataset:
-        frames = tqdm(dataset.frames(), desc=f"explorer run ({getattr(segmenter, 'name', type(segmenter).__name__)})", unit="frame", disable=not progress)
+        frames = tqdm(
+            dataset.frames(),
+            desc=f"explorer run ({getattr(segmenter, 'name', type(segmenter).__name__)})",
+            unit="frame",
+            disable=not progress,
+        )
         for index, frame in enumerate(frames):
             if index < mapping.frames_done:
                 continue  # done before the checkpoint
@@ -82,14 +87,22 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     graph = mapping.scene_graph(polygons, mine_id=bag.parent.name if bag.name == "bag" else bag.name)
     scene_graph, inspection_polygons = to_schema(graph, mapping)
     tiles = store_map_tiles(mapping.world_map.points(), config.handover, ChunkStore(out / "chunks"))
-    bundle = make_bundle(1, config.mission_id, config.robot_id, time.time_ns(), scene_graph, inspection_polygons, tiles, config.handover)
+    bundle = make_bundle(
+        1, config.mission_id, config.robot_id, time.time_ns(), scene_graph, inspection_polygons, tiles, config.handover
+    )
     stats = write_outputs(out, mapping, bundle, polygons)
-    stats.update({
-        "segmenter": getattr(segmenter, "name", type(segmenter).__name__),
-        "input": str(bag), "frames": mapping.frames_done, "resumed_at_frame": resumed_at, "frame_errors": errors,
-        "sync": vars(sync) if sync is not None else None, "wall_s": time.perf_counter() - t_start,
-        "checkpoint": {"saves": saves, "bytes_written": bytes_written},
-    })
+    stats.update(
+        {
+            "segmenter": getattr(segmenter, "name", type(segmenter).__name__),
+            "input": str(bag),
+            "frames": mapping.frames_done,
+            "resumed_at_frame": resumed_at,
+            "frame_errors": errors,
+            "sync": vars(sync) if sync is not None else None,
+            "wall_s": time.perf_counter() - t_start,
+            "checkpoint": {"saves": saves, "bytes_written": bytes_written},
+        }
+    )
     (out / "stats.json").write_text(json.dumps(stats, indent=1))
     shutil.rmtree(checkpoint, ignore_errors=True)
     return stats
@@ -98,7 +111,13 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
 def write_outputs(out: Path, mapping: Mapping, bundle: HandoverBundle, polygons) -> dict[str, Any]:
     from explorer.pcd import write_pcd
 
-    blob = codec.encode(bundle, mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=bundle.bundle_version, stamp_ns=bundle.created_ns)
+    blob = codec.encode(
+        bundle,
+        mission_id=bundle.mission_id,
+        sender=bundle.explorer_id,
+        seq=bundle.bundle_version,
+        stamp_ns=bundle.created_ns,
+    )
     (out / "handover.msgpack").write_bytes(blob)
     (out / "handover.json").write_text(bundle.model_dump_json(indent=1))
     world = mapping.world_map.points()
@@ -112,24 +131,54 @@ def write_outputs(out: Path, mapping: Mapping, bundle: HandoverBundle, polygons)
         deposit_of = {m: p.deposit_id for p in polygons for m in p.member_box_ids}
         deposit = np.concatenate([np.full(b.n_points, deposit_of.get(b.box_id, b.box_id), np.int32) for b in boxes])
     else:
-        pts, conf, label, deposit = np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32)
-    write_pcd(out / "semantic_map.pcd", {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "confidence": conf, "label": label, "deposit": deposit})
+        pts, conf, label, deposit = (
+            np.zeros((0, 3), np.float32),
+            np.zeros(0, np.float32),
+            np.zeros(0, np.int32),
+            np.zeros(0, np.int32),
+        )
+    write_pcd(
+        out / "semantic_map.pcd",
+        {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "confidence": conf, "label": label, "deposit": deposit},
+    )
     np.savez(
-        out / "fig5.npz", confidence_counts=mapping.confidence_counts, polygon_area=np.array([p.area for p in polygons]),
-        deposit_points=np.array([p.n_points / max(p.inlier_ratio, 1e-12) for p in polygons]), inlier_ratio=np.array([p.inlier_ratio for p in polygons]),
+        out / "fig5.npz",
+        confidence_counts=mapping.confidence_counts,
+        polygon_area=np.array([p.area for p in polygons]),
+        deposit_points=np.array([p.n_points / max(p.inlier_ratio, 1e-12) for p in polygons]),
+        inlier_ratio=np.array([p.inlier_ratio for p in polygons]),
         **{f"trace_{k}": v for k, v in mapping.trace.as_arrays().items()},
     )
     per_frame = {stage: times.summary() for stage, times in mapping.stage_seconds.items()}
-    graph_bytes = len(codec.encode(bundle.model_copy(update={"tiles": []}), mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=0, stamp_ns=0))
+    graph_bytes = len(
+        codec.encode(
+            bundle.model_copy(update={"tiles": []}),
+            mission_id=bundle.mission_id,
+            sender=bundle.explorer_id,
+            seq=0,
+            stamp_ns=0,
+        )
+    )
     return {
         "stage_time": per_frame,
-        "counts": {"boxes": len(boxes), "polygons": len(polygons), "areas": len(bundle.scene_graph.areas), "map_points": len(world), "map_tiles": len(bundle.tiles), "raw_mineral_points": mapping.raw_mineral_points},
+        "counts": {
+            "boxes": len(boxes),
+            "polygons": len(polygons),
+            "areas": len(bundle.scene_graph.areas),
+            "map_points": len(world),
+            "map_tiles": len(bundle.tiles),
+            "raw_mineral_points": mapping.raw_mineral_points,
+        },
         # What Track's cost bounds did over the mission (instances capped, points clustered on voxels).
         "track_bounds": dataclasses.asdict(mapping.deposit_map.cluster_stats),
         "bytes": {
-            "raw_semantic_cloud": mapping.raw_semantic_bytes, "raw_mineral_points": mapping.raw_mineral_bytes,
-            "bundle": len(blob), "bundle_without_tiles": graph_bytes, "map_pcd": map_bytes,
-            "map_tiles": sum(t.n_bytes for t in bundle.tiles), "map_raw_float32": 12 * len(world),
+            "raw_semantic_cloud": mapping.raw_semantic_bytes,
+            "raw_mineral_points": mapping.raw_mineral_bytes,
+            "bundle": len(blob),
+            "bundle_without_tiles": graph_bytes,
+            "map_pcd": map_bytes,
+            "map_tiles": sum(t.n_bytes for t in bundle.tiles),
+            "map_raw_float32": 12 * len(world),
             "raw_over_bundle": mapping.raw_semantic_bytes / max(graph_bytes, 1),
             "mineral_over_bundle": mapping.raw_mineral_bytes / max(graph_bytes, 1),
         },

@@ -126,7 +126,10 @@ class InspectorStatus(ProcessStatus):
 
 Status = PerceiveStatus | MapStatus | HandoverStatus | InspectorStatus | ProcessStatus
 STATUS_MODELS: dict[str, type[ProcessStatus]] = {
-    "perceive": PerceiveStatus, "map": MapStatus, "handover": HandoverStatus, "inspector": InspectorStatus,
+    "perceive": PerceiveStatus,
+    "map": MapStatus,
+    "handover": HandoverStatus,
+    "inspector": InspectorStatus,
 }
 
 
@@ -145,7 +148,9 @@ def query_status(session, keys, robot: str, node: str, timeout_s: float | None =
     from explorer.transport import read_stats
 
     try:
-        replies = list(channels.get(session, channels.channel("stats"), keys, timeout_s=timeout_s, robot=robot, node=node))
+        replies = list(
+            channels.get(session, channels.channel("stats"), keys, timeout_s=timeout_s, robot=robot, node=node)
+        )
     except Exception as exc:  # noqa: BLE001 - the router is restarting: no answer this time
         log.debug("no status from %s/%s: %s", robot, node, exc)
         return None

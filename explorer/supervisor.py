@@ -61,12 +61,20 @@ def check_endpoint_free(endpoint: str) -> None:
         try:
             probe.bind((host, port))
         except OSError as exc:
-            raise SupervisorError(f"cannot listen on {endpoint}: {exc.strerror or exc} (another `explorer serve`, or another "
-                                  "program, holds the port): stop it or choose another --endpoint") from exc
+            raise SupervisorError(
+                f"cannot listen on {endpoint}: {exc.strerror or exc} (another `explorer serve`, or another "
+                "program, holds the port): stop it or choose another --endpoint"
+            ) from exc
 
 
-def wait_for_router(endpoint: str, router: subprocess.Popen, timeout_s: float, what: str = "the handover node",
-                    stopping: Callable[[], bool] = lambda: False, poll_s: float = 0.2) -> bool:
+def wait_for_router(
+    endpoint: str,
+    router: subprocess.Popen,
+    timeout_s: float,
+    what: str = "the handover node",
+    stopping: Callable[[], bool] = lambda: False,
+    poll_s: float = 0.2,
+) -> bool:
     """Until the router accepts TCP on `endpoint` (tcp/ and tls/; other protocols are not
     probed). Raises SupervisorError when `router` (the process that runs it) exits first or
     after `timeout_s`; returns False if `stopping()` turned true meanwhile, True once it is up."""
@@ -76,7 +84,9 @@ def wait_for_router(endpoint: str, router: subprocess.Popen, timeout_s: float, w
     deadline = time.monotonic() + timeout_s
     while not stopping():
         if router.poll() is not None:
-            raise SupervisorError(f"{what} exited with {router.returncode} before its router on {endpoint} came up (see its log)")
+            raise SupervisorError(
+                f"{what} exited with {router.returncode} before its router on {endpoint} came up (see its log)"
+            )
         if proto not in ("tcp", "tls"):
             return True
         try:
@@ -84,7 +94,9 @@ def wait_for_router(endpoint: str, router: subprocess.Popen, timeout_s: float, w
                 return True
         except OSError:
             if time.monotonic() > deadline:
-                raise SupervisorError(f"no router on {endpoint} after {timeout_s:.0f} s: {what} is still starting or stuck") from None
+                raise SupervisorError(
+                    f"no router on {endpoint} after {timeout_s:.0f} s: {what} is still starting or stuck"
+                ) from None
             time.sleep(poll_s)
     return False
 
@@ -107,8 +119,13 @@ class Child:
         if self.log is not None and self._log_file is None:
             self._log_file = self.log.open("w")  # a file, not a pipe: nobody reads a pipe while it runs
         out = self._log_file if self._log_file is not None else None
-        self.proc = subprocess.Popen(self.cmd, cwd=self.cwd, stdout=out, stderr=subprocess.STDOUT if out else None,
-                                     preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+        self.proc = subprocess.Popen(
+            self.cmd,
+            cwd=self.cwd,
+            stdout=out,
+            stderr=subprocess.STDOUT if out else None,
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+        )
         return self.proc
 
     @property
@@ -156,7 +173,9 @@ class Supervisor:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
 
-    def start(self, name: str, cmd: list[str], log: Path | None = None, max_restarts: int = 0, cwd: Path | None = None) -> subprocess.Popen:
+    def start(
+        self, name: str, cmd: list[str], log: Path | None = None, max_restarts: int = 0, cwd: Path | None = None
+    ) -> subprocess.Popen:
         child = self.children[name] = Child(name, list(cmd), log, max_restarts, cwd)
         return child.spawn()
 
@@ -184,7 +203,13 @@ class Supervisor:
         if child.restarts >= child.max_restarts:
             return False
         child.restarts += 1
-        log.warning("%s exited with %s: starting it again on its state (restart %d of %d)", name, child.returncode, child.restarts, child.max_restarts)
+        log.warning(
+            "%s exited with %s: starting it again on its state (restart %d of %d)",
+            name,
+            child.returncode,
+            child.restarts,
+            child.max_restarts,
+        )
         child.spawn()
         return True
 

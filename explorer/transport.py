@@ -47,7 +47,9 @@ class TlsFiles:
         for name in ("root_ca", "certificate", "private_key"):
             path = Path(getattr(self, name))
             if not path.is_file():
-                raise FileNotFoundError(f"TLS {name.replace('_', ' ')} {path} does not exist (make it with deploy/tls/make-certs)")
+                raise FileNotFoundError(
+                    f"TLS {name.replace('_', ' ')} {path} does not exist (make it with deploy/tls/make-certs)"
+                )
 
     def common_name(self) -> str:
         """The certificate's subject common name: the identity the access control sees."""
@@ -71,8 +73,17 @@ def local_endpoint(endpoint: str) -> str:
 
 
 # ACL message types (Zenoh 1.x access_control).
-_ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
-                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
+_ALL_MESSAGES = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "liveliness_query",
+    "declare_liveliness_subscriber",
+]
 
 
 def handover_acl(explorers: list[str], inspectors: list[str]) -> dict[str, Any]:
@@ -97,22 +108,61 @@ def handover_acl(explorers: list[str], inspectors: list[str]) -> dict[str, Any]:
     ours = ["persephone/**", "persephone/**/@adv/**"]
     readable = inspector_scopes()
     rules: list[dict[str, Any]] = [
-        {"id": "explorer", "permission": "allow", "flows": ["ingress", "egress"], "messages": _ALL_MESSAGES, "key_exprs": ours},
+        {
+            "id": "explorer",
+            "permission": "allow",
+            "flows": ["ingress", "egress"],
+            "messages": _ALL_MESSAGES,
+            "key_exprs": ours,
+        },
         # What an Inspector may receive: the handover, presence, stats answers.
-        {"id": "inspector-receive", "permission": "allow", "flows": ["egress"], "messages": _ALL_MESSAGES, "key_exprs": readable},
+        {
+            "id": "inspector-receive",
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": _ALL_MESSAGES,
+            "key_exprs": readable,
+        },
         # What it may ask for: declarations of interest and queries (answered only by the Explorer).
-        {"id": "inspector-ask", "permission": "allow", "flows": ["ingress"],
-         "messages": ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"], "key_exprs": readable},
+        {
+            "id": "inspector-ask",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"],
+            "key_exprs": readable,
+        },
     ]
     subjects: list[dict[str, Any]] = [{"id": "explorers", "cert_common_names": list(explorers)}]
     policies: list[dict[str, Any]] = [{"id": "explorers", "rules": ["explorer"], "subjects": ["explorers"]}]
     for name in inspectors:
         Keys("m").ack(name)  # a common name must be a valid key chunk: it becomes one below
         own = inspector_own(name)
-        rules.append({"id": f"own-{name}", "permission": "allow", "flows": ["ingress"], "messages": ["put"], "key_exprs": [own["put"]]})
-        rules.append({"id": f"presence-{name}", "permission": "allow", "flows": ["ingress"], "messages": ["liveliness_token"], "key_exprs": [own["liveliness_token"]]})
+        rules.append(
+            {
+                "id": f"own-{name}",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["put"],
+                "key_exprs": [own["put"]],
+            }
+        )
+        rules.append(
+            {
+                "id": f"presence-{name}",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["liveliness_token"],
+                "key_exprs": [own["liveliness_token"]],
+            }
+        )
         subjects.append({"id": f"inspector {name}", "cert_common_names": [name]})
-        policies.append({"id": f"inspector {name}", "rules": ["inspector-receive", "inspector-ask", f"own-{name}", f"presence-{name}"], "subjects": [f"inspector {name}"]})
+        policies.append(
+            {
+                "id": f"inspector {name}",
+                "rules": ["inspector-receive", "inspector-ask", f"own-{name}", f"presence-{name}"],
+                "subjects": [f"inspector {name}"],
+            }
+        )
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -277,12 +327,19 @@ class NodeStats:
     def as_dict(self) -> dict[str, Any]:
         with self._lock:
             return {
-                "node": self.node, "received": self.received, "sent": self.sent, "bytes_in": self.bytes_in,
-                "bytes_out": self.bytes_out, "errors": dict(self.errors), "max_lag_s": self.max_lag_s,
+                "node": self.node,
+                "received": self.received,
+                "sent": self.sent,
+                "bytes_in": self.bytes_in,
+                "bytes_out": self.bytes_out,
+                "errors": dict(self.errors),
+                "max_lag_s": self.max_lag_s,
             }
 
 
-def decode_counted(payload: bytes, expected: type[Message] | None, stats: NodeStats, key: str | None = None) -> codec.Decoded | None:
+def decode_counted(
+    payload: bytes, expected: type[Message] | None, stats: NodeStats, key: str | None = None
+) -> codec.Decoded | None:
     """Decode one received payload; on any schema fault log it, count it under the error's
     type name and return None, so a hostile or broken message never stops the node.
 
@@ -376,41 +433,80 @@ class KeyRule:
 
 
 _MISSION = IdentityCheck("mission_mismatch", "`<mission>`", "envelope `mission_id`")
-IDENTITY_RULES: dict[str, KeyRule] = {rule.kind: rule for rule in (
-    KeyRule("ack", "persephone/<mission>/handover/ack/<inspector>", "`Ack`",
+IDENTITY_RULES: dict[str, KeyRule] = {
+    rule.kind: rule
+    for rule in (
+        KeyRule(
+            "ack",
+            "persephone/<mission>/handover/ack/<inspector>",
+            "`Ack`",
             "the sender's certificate CN is `<inspector>` (rule `own-<CN>`), or an Explorer identity",
-            (_MISSION, IdentityCheck("sender_mismatch", "`<inspector>`", "envelope `sender`"),
-             IdentityCheck("ack_name_mismatch", "`<inspector>`", "`Ack.inspector_id`"),
-             IdentityCheck("ack_mission_mismatch", "`<mission>`", "`Ack.mission_id`")),
-            "`HandoverService._on_ack` (handover node)"),
-    KeyRule("robot_data", "persephone/<mission>/<robot>/{cloud,odom,map,scene_graph}, .../<robot>/scans/<seq>/{cloud,odom}",
+            (
+                _MISSION,
+                IdentityCheck("sender_mismatch", "`<inspector>`", "envelope `sender`"),
+                IdentityCheck("ack_name_mismatch", "`<inspector>`", "`Ack.inspector_id`"),
+                IdentityCheck("ack_mission_mismatch", "`<mission>`", "`Ack.mission_id`"),
+            ),
+            "`HandoverService._on_ack` (handover node)",
+        ),
+        KeyRule(
+            "robot_data",
+            "persephone/<mission>/<robot>/{cloud,odom,map,scene_graph}, .../<robot>/scans/<seq>/{cloud,odom}",
             "`AugmentedCloud`, `Odometry`, `MapCloud`, `SceneGraph`",
             "an Explorer identity (Inspectors may put none of them)",
             (_MISSION, IdentityCheck("sender_mismatch", "`<robot>`", "envelope `sender`")),
-            "map node `on_cloud`/`on_odom`/`on_archived`, handover node `on_map`/`on_graph`"),
-    KeyRule("stats", "persephone/<mission>/<robot>/stats/<node>", "JSON stats reply",
+            "map node `on_cloud`/`on_odom`/`on_archived`, handover node `on_map`/`on_graph`",
+        ),
+        KeyRule(
+            "stats",
+            "persephone/<mission>/<robot>/stats/<node>",
+            "JSON stats reply",
             "an Explorer identity (Inspectors may not declare a queryable or reply)",
             (IdentityCheck("stats_name_mismatch", "`<robot>`, `<node>`", "the reply's `robot`, `node`"),),
-            "`read_stats` (serve's monitor, the main job, perceive's linger)"),
-    KeyRule("alive", "persephone/<mission>/alive/<robot>/<node>", "liveliness token (no payload)",
+            "`read_stats` (serve's monitor, the main job, perceive's linger)",
+        ),
+        KeyRule(
+            "alive",
+            "persephone/<mission>/alive/<robot>/<node>",
+            "liveliness token (no payload)",
             "the declarer's CN is `<robot>` (rule `presence-<CN>`), or an Explorer identity",
             (),
             "`wait_for_node` asks for the exact key; the handover node's `InspectorPresence` takes the Inspector id from the key "
-            "(`parse_key`): the key is the whole claim, the ACL proves it"),
-    KeyRule("bundle", "persephone/<mission>/handover/bundle", "`SignedBundle` (a `HandoverBundle` when unsigned)",
+            "(`parse_key`): the key is the whole claim, the ACL proves it",
+        ),
+        KeyRule(
+            "bundle",
+            "persephone/<mission>/handover/bundle",
+            "`SignedBundle` (a `HandoverBundle` when unsigned)",
             "an Explorer identity (the key names no robot: the signature binds the Explorer)",
-            (IdentityCheck("mission_mismatch", "`<mission>`", "outer and inner envelope `mission_id`"),
-             IdentityCheck("wrong_mission", "`<mission>`", "`HandoverBundle.mission_id`"),
-             IdentityCheck("sender_mismatch", "signed inner envelope `sender`", "outer envelope `sender`"),
-             IdentityCheck("explorer_id_mismatch", "signed inner envelope `sender`", "`HandoverBundle.explorer_id`"),
-             IdentityCheck("signer_mismatch", "the Explorer the signing key belongs to (`inspector listen --explorer-id`)", "signed `explorer_id`")),
-            "`InspectorReceiver.open_bundle`"),
-    KeyRule("chunk", "persephone/<mission>/handover/chunk/<hash>", "`MapChunk` reply",
+            (
+                IdentityCheck("mission_mismatch", "`<mission>`", "outer and inner envelope `mission_id`"),
+                IdentityCheck("wrong_mission", "`<mission>`", "`HandoverBundle.mission_id`"),
+                IdentityCheck("sender_mismatch", "signed inner envelope `sender`", "outer envelope `sender`"),
+                IdentityCheck("explorer_id_mismatch", "signed inner envelope `sender`", "`HandoverBundle.explorer_id`"),
+                IdentityCheck(
+                    "signer_mismatch",
+                    "the Explorer the signing key belongs to (`inspector listen --explorer-id`)",
+                    "signed `explorer_id`",
+                ),
+            ),
+            "`InspectorReceiver.open_bundle`",
+        ),
+        KeyRule(
+            "chunk",
+            "persephone/<mission>/handover/chunk/<hash>",
+            "`MapChunk` reply",
             "an Explorer identity (Inspectors may not reply)",
-            (IdentityCheck("chunk_hash_mismatch", "`<hash>` (named by the signed bundle)", "`MapChunk.content_hash`"),
-             IdentityCheck("chunk_sender_mismatch", "the verified bundle's `explorer_id`", "envelope `sender`")),
-            "`InspectorReceiver._fetch`"),
-)}
+            (
+                IdentityCheck(
+                    "chunk_hash_mismatch", "`<hash>` (named by the signed bundle)", "`MapChunk.content_hash`"
+                ),
+                IdentityCheck("chunk_sender_mismatch", "the verified bundle's `explorer_id`", "envelope `sender`"),
+            ),
+            "`InspectorReceiver._fetch`",
+        ),
+    )
+}
 
 
 def claim_mismatch(key_expr: str, decoded: codec.Decoded) -> tuple[str, str] | None:
@@ -427,9 +523,15 @@ def claim_mismatch(key_expr: str, decoded: codec.Decoded) -> tuple[str, str] | N
         return "sender_mismatch", f"envelope sender {env.sender!r}, key names {key.robot!r}"
     if key.kind == "ack":
         if getattr(msg, "inspector_id", None) != key.robot:
-            return "ack_name_mismatch", f"ack in the name of {getattr(msg, 'inspector_id', None)!r} on {key.robot!r}'s key"
+            return (
+                "ack_name_mismatch",
+                f"ack in the name of {getattr(msg, 'inspector_id', None)!r} on {key.robot!r}'s key",
+            )
         if getattr(msg, "mission_id", None) != key.mission:
-            return "ack_mission_mismatch", f"ack for mission {getattr(msg, 'mission_id', None)!r} on mission {key.mission!r}'s key"
+            return (
+                "ack_mission_mismatch",
+                f"ack for mission {getattr(msg, 'mission_id', None)!r} on mission {key.mission!r}'s key",
+            )
     return None
 
 
@@ -457,15 +559,24 @@ def read_stats(reply_sample, stats: NodeStats | None = None) -> dict[str, Any] |
 
 def render_identity_table() -> str:
     """The markdown table of docs/security.md section 'Identities in keys'."""
-    lines = ["| key | payload | the router's ACL proves | the receiver checks (counted as) | receiver |", "|---|---|---|---|---|"]
+    lines = [
+        "| key | payload | the router's ACL proves | the receiver checks (counted as) | receiver |",
+        "|---|---|---|---|---|",
+    ]
     for rule in IDENTITY_RULES.values():
-        checks = "; ".join(f"{c.claimed} = {c.proven} (`{c.reason}`)" for c in rule.checks) or "nothing in a payload to compare"
+        checks = (
+            "; ".join(f"{c.claimed} = {c.proven} (`{c.reason}`)" for c in rule.checks)
+            or "nothing in a payload to compare"
+        )
         lines.append(f"| `{rule.key}` | {rule.payload} | {rule.acl_proves} | {checks} | {rule.receivers} |")
     return "\n".join(lines) + "\n"
 
 
 SECURITY_DOC = Path(__file__).parents[1] / "docs" / "security.md"
-TABLE_START, TABLE_END = "<!-- identity-table:start (python -m explorer.transport) -->\n", "<!-- identity-table:end -->\n"
+TABLE_START, TABLE_END = (
+    "<!-- identity-table:start (python -m explorer.transport) -->\n",
+    "<!-- identity-table:end -->\n",
+)
 
 
 def security_doc_with_table(text: str) -> str:

@@ -248,7 +248,9 @@ class TiledVoxelMap:
             return np.zeros((0, 3), np.float32)
         # Keys are x-major: the voxels whose centre x can lie in [lo_x, hi_x] are one key range
         # (one voxel of margin each side for rounding; the exact test is on the centres).
-        ix = np.clip([np.floor(lo[0] / self.voxel_m) - 1, np.floor(hi[0] / self.voxel_m) + 1], -self.OFFSET, self.OFFSET - 1).astype(np.int64)
+        ix = np.clip(
+            [np.floor(lo[0] / self.voxel_m) - 1, np.floor(hi[0] / self.voxel_m) + 1], -self.OFFSET, self.OFFSET - 1
+        ).astype(np.int64)
         k_lo, k_hi = int(ix[0] + self.OFFSET) << (2 * _BITS), int(ix[1] + self.OFFSET + 1) << (2 * _BITS)
         parts = []
         for t in tiles:

@@ -165,11 +165,7 @@ def _fan_in_reinit(model) -> None:
     from torch import nn
 
     dec = model.decoder
-    heads = [
-        m
-        for m in dec.transposed_convolution.modules()
-        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d))
-    ]
+    heads = [m for m in dec.transposed_convolution.modules() if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d))]
     for module in [*dec.reduces, dec.film_mul, dec.film_add, *heads]:
         module.reset_parameters()
 
@@ -217,9 +213,7 @@ def load_source(
     else:
         merges = learn_bpe(TINY_CORPUS, TINY_MERGES)
         vocab = vocab_from_merges(merges)
-        tok_src = (
-            f"learned: {len(merges)} merges on the built-in tiny corpus (not CLIP's vocabulary)"
-        )
+        tok_src = f"learned: {len(merges)} merges on the built-in tiny corpus (not CLIP's vocabulary)"
     cfg = json.loads(json.dumps(TINY_CONFIG if tiny else REFERENCE_CONFIG))
     cfg["text_config"]["vocab_size"] = max(len(vocab), 49408 if random_init else 0)
     torch.manual_seed(seed)
@@ -266,9 +260,7 @@ def _wrappers(model):
 
     class TextEncoder(Wrapper):
         def forward(self, input_ids, attention_mask):
-            return self.model.clip.get_text_features(
-                input_ids=input_ids, attention_mask=attention_mask
-            ).pooler_output
+            return self.model.clip.get_text_features(input_ids=input_ids, attention_mask=attention_mask).pooler_output
 
     class Decoder(Wrapper):
         """One image's activations + P prompt embeddings -> P logit maps.
@@ -284,9 +276,7 @@ def _wrappers(model):
             *acts, cond = args
             dec = self.model.decoder
             output = None
-            for i, (act, layer, reduce) in enumerate(
-                zip(acts[::-1], dec.layers, dec.reduces, strict=True)
-            ):
+            for i, (act, layer, reduce) in enumerate(zip(acts[::-1], dec.layers, dec.reduces, strict=True)):
                 reduced = reduce(act)
                 output = reduced if output is None else reduced + output
                 if i == dec.conditional_layer:
@@ -300,9 +290,7 @@ def _wrappers(model):
 
     class Single(Wrapper):
         def forward(self, input_ids, attention_mask, pixel_values):
-            return self.model(
-                input_ids=input_ids, pixel_values=pixel_values, attention_mask=attention_mask
-            ).logits
+            return self.model(input_ids=input_ids, pixel_values=pixel_values, attention_mask=attention_mask).logits
 
     return ImageEncoder().eval(), TextEncoder().eval(), Decoder().eval(), Single().eval()
 
@@ -390,10 +378,7 @@ def export_model(
                     str(work / SINGLE),
                     input_names=["input_ids", "attention_mask", "pixel_values"],
                     output_names=["logits"],
-                    dynamic_axes={
-                        k: {0: "batch"}
-                        for k in ("input_ids", "attention_mask", "pixel_values", "logits")
-                    },
+                    dynamic_axes={k: {0: "batch"} for k in ("input_ids", "attention_mask", "pixel_values", "logits")},
                     opset_version=opset,
                     dynamo=False,
                 )
@@ -484,6 +469,4 @@ def export(
     model, processor, vocab, merges, info = load_source(
         source, random_init=random_init, tiny=tiny, bpe_vocab=bpe_vocab, seed=seed
     )
-    return export_model(
-        model, processor, vocab, merges, info, out, int8=int8, single=single, opset=opset
-    )
+    return export_model(model, processor, vocab, merges, info, out, int8=int8, single=single, opset=opset)

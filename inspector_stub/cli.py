@@ -10,7 +10,9 @@ import typer
 from explorer.cli_errors import one_line, run_cli
 from inspector_stub import __version__
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Inspector robot stub: receive a handover, plan stand-off poses.")
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, help="Inspector robot stub: receive a handover, plan stand-off poses."
+)
 
 
 def _version(value: bool) -> None:
@@ -21,28 +23,89 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def main(
-    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="print the version and exit")] = False,
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="print the version and exit")
+    ] = False,
 ) -> None:
     """Inspector robot stub."""
 
 
 @app.command("listen")
 def listen(
-    connect: Annotated[str, typer.Option("--connect", help="Zenoh endpoint of the Explorer's router, e.g. tcp/10.0.0.1:7447")],
+    connect: Annotated[
+        str, typer.Option("--connect", help="Zenoh endpoint of the Explorer's router, e.g. tcp/10.0.0.1:7447")
+    ],
     mission: Annotated[str, typer.Option("--mission", help="mission id")],
     out: Annotated[Path, typer.Option("--out", help="output folder: plan.json, plan.msgpack, map.pcd, chunks/")],
     inspector_id: Annotated[str, typer.Option("--id", help="this Inspector's id")] = "inspector-1",
-    index: Annotated[int | None, typer.Option("--index", help="plan only the areas assigned to this inspector index")] = None,
-    exit_after: Annotated[int | None, typer.Option("--exit-after-version", help="stop once this bundle version is planned")] = None,
-    eta: Annotated[float | None, typer.Option("--eta", help="stand-off distance, metres (= --set inspector.eta_m=ETA)")] = None,
-    config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML mission config; the Inspector reads its inspector section", exists=True, dir_okay=False)] = None,
-    set_: Annotated[list[str] | None, typer.Option("--set", help="override one field: inspector.field=value (repeatable)")] = None,
-    tls_ca: Annotated[Path | None, typer.Option("--tls-ca", help="mission CA certificate (PEM): with --tls-cert/--tls-key, mutual TLS to a tls/ endpoint", exists=True, dir_okay=False)] = None,
-    tls_cert: Annotated[Path | None, typer.Option("--tls-cert", help="this Inspector's certificate (PEM); its common name is its identity in the Explorer's access control", exists=True, dir_okay=False)] = None,
-    tls_key: Annotated[Path | None, typer.Option("--tls-key", help="the certificate's private key (PEM)", exists=True, dir_okay=False)] = None,
-    zenoh_config: Annotated[Path | None, typer.Option("--zenoh-config", help="Zenoh JSON5 file the session starts from (deploy/zenoh/inspector.json5: lease, keep-alive, connect retry); --connect replaces its endpoints", exists=True, dir_okay=False)] = None,
-    explorer_keys: Annotated[list[Path] | None, typer.Option("--explorer-key", help="Explorer's bundle-signing public key (PEM); only bundles it signed are accepted (repeat during a key rotation)", exists=True, dir_okay=False)] = None,
-    explorer_id: Annotated[str | None, typer.Option("--explorer-id", help="the Explorer the --explorer-key keys belong to (its certificate's common name); a bundle naming another Explorer is refused")] = None,
+    index: Annotated[
+        int | None, typer.Option("--index", help="plan only the areas assigned to this inspector index")
+    ] = None,
+    exit_after: Annotated[
+        int | None, typer.Option("--exit-after-version", help="stop once this bundle version is planned")
+    ] = None,
+    eta: Annotated[
+        float | None, typer.Option("--eta", help="stand-off distance, metres (= --set inspector.eta_m=ETA)")
+    ] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option(
+            "--config",
+            "-c",
+            help="YAML mission config; the Inspector reads its inspector section",
+            exists=True,
+            dir_okay=False,
+        ),
+    ] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="override one field: inspector.field=value (repeatable)")
+    ] = None,
+    tls_ca: Annotated[
+        Path | None,
+        typer.Option(
+            "--tls-ca",
+            help="mission CA certificate (PEM): with --tls-cert/--tls-key, mutual TLS to a tls/ endpoint",
+            exists=True,
+            dir_okay=False,
+        ),
+    ] = None,
+    tls_cert: Annotated[
+        Path | None,
+        typer.Option(
+            "--tls-cert",
+            help="this Inspector's certificate (PEM); its common name is its identity in the Explorer's access control",
+            exists=True,
+            dir_okay=False,
+        ),
+    ] = None,
+    tls_key: Annotated[
+        Path | None, typer.Option("--tls-key", help="the certificate's private key (PEM)", exists=True, dir_okay=False)
+    ] = None,
+    zenoh_config: Annotated[
+        Path | None,
+        typer.Option(
+            "--zenoh-config",
+            help="Zenoh JSON5 file the session starts from (deploy/zenoh/inspector.json5: lease, keep-alive, connect retry); --connect replaces its endpoints",
+            exists=True,
+            dir_okay=False,
+        ),
+    ] = None,
+    explorer_keys: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--explorer-key",
+            help="Explorer's bundle-signing public key (PEM); only bundles it signed are accepted (repeat during a key rotation)",
+            exists=True,
+            dir_okay=False,
+        ),
+    ] = None,
+    explorer_id: Annotated[
+        str | None,
+        typer.Option(
+            "--explorer-id",
+            help="the Explorer the --explorer-key keys belong to (its certificate's common name); a bundle naming another Explorer is refused",
+        ),
+    ] = None,
 ) -> None:
     """Receive the handover (resuming from OUT/chunks), verify it and plan stand-off poses."""
     import logging
@@ -68,38 +131,75 @@ def listen(
         raise typer.BadParameter("give --tls-ca, --tls-cert and --tls-key together", param_hint="--tls-*")
     tls = TlsFiles(tls_ca, tls_cert, tls_key) if all(given) else None
     if tls is not None and tls.common_name() != inspector_id:
-        raise typer.BadParameter(f"--id {inspector_id!r} differs from the certificate's common name {tls.common_name()!r}: "
-                                 "the Explorer accepts acks only in the certificate's name", param_hint="--id")
+        raise typer.BadParameter(
+            f"--id {inspector_id!r} differs from the certificate's common name {tls.common_name()!r}: "
+            "the Explorer accepts acks only in the certificate's name",
+            param_hint="--id",
+        )
     if (tls is not None) != connect.startswith("tls/"):
-        raise typer.BadParameter("a tls/ endpoint needs --tls-ca/--tls-cert/--tls-key, and they need a tls/ endpoint", param_hint="--connect")
+        raise typer.BadParameter(
+            "a tls/ endpoint needs --tls-ca/--tls-cert/--tls-key, and they need a tls/ endpoint", param_hint="--connect"
+        )
     trusted = [load_public_key(p) for p in explorer_keys or []]
     try:
         cfg = load_config(config, [*(set_ or []), *([f"inspector.eta_m={eta!r}"] if eta is not None else [])]).inspector
     except ValueError as exc:  # pydantic's ValidationError included
         raise typer.BadParameter(one_line(exc), param_hint="--config/--set/--eta") from exc
-    result = run_listen(connect, mission, out, inspector_id, cfg, stop_on_signals(), exit_after, index, tls=tls, trusted_keys=trusted, zenoh_config=zenoh_config, explorer_id=explorer_id)
+    result = run_listen(
+        connect,
+        mission,
+        out,
+        inspector_id,
+        cfg,
+        stop_on_signals(),
+        exit_after,
+        index,
+        tls=tls,
+        trusted_keys=trusted,
+        zenoh_config=zenoh_config,
+        explorer_id=explorer_id,
+    )
     typer.echo(f"planned versions {result['planned_versions']}, fetched {result['fetched']} chunks -> {out}")
 
 
 @app.command("export")
 def export(
-    from_: Annotated[Path, typer.Option("--from", help="an `inspector listen` output folder (plan.json, bundle.json, map.pcd, config.yaml)",
-                                        exists=True, file_okay=False)],
-    ros2_bag: Annotated[Path, typer.Option("--ros2-bag", help="rosbag2 folder to create (MCAP storage): poses, path, markers and map, latched")],
-    set_: Annotated[list[str] | None, typer.Option("--set", help="override one output setting: inspector.ros2.field=value (repeatable)")] = None,
+    from_: Annotated[
+        Path,
+        typer.Option(
+            "--from",
+            help="an `inspector listen` output folder (plan.json, bundle.json, map.pcd, config.yaml)",
+            exists=True,
+            file_okay=False,
+        ),
+    ],
+    ros2_bag: Annotated[
+        Path,
+        typer.Option(
+            "--ros2-bag", help="rosbag2 folder to create (MCAP storage): poses, path, markers and map, latched"
+        ),
+    ],
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="override one output setting: inspector.ros2.field=value (repeatable)"),
+    ] = None,
 ) -> None:
     """Write the folder's plan, polygon markers and map as an MCAP rosbag2 (Foxglove, `ros2 bag play`; docs/ros2.md)."""
     from inspector_stub.ros2_io import export_bag
 
     if ros2_bag.exists():
-        raise typer.BadParameter(f"{ros2_bag} exists already: the bag is written to a new folder", param_hint="--ros2-bag")
+        raise typer.BadParameter(
+            f"{ros2_bag} exists already: the bag is written to a new folder", param_hint="--ros2-bag"
+        )
     try:
         summary = export_bag(from_, ros2_bag, set_)
     except (FileNotFoundError, ValueError) as exc:  # pydantic's ValidationError included
         raise typer.BadParameter(one_line(exc), param_hint="--from/--set") from exc
     for topic, msgtype in summary["topics"].items():
         typer.echo(f"{topic}  {msgtype}")
-    typer.echo(f"bundle v{summary['bundle_version']}: {summary['targets']} targets, {summary['map_points']} map points -> {summary['mcap']}")
+    typer.echo(
+        f"bundle v{summary['bundle_version']}: {summary['targets']} targets, {summary['map_points']} map points -> {summary['mcap']}"
+    )
 
 
 def entry() -> None:

@@ -38,7 +38,9 @@ from schema.messages import HandoverBundle, StandoffPlan, StandoffTarget, Viewpo
 log = logging.getLogger(__name__)
 
 
-def areas_to_plan(bundle: HandoverBundle, inspector_id: str, config: InspectorConfig, inspector_index: int | None = None) -> tuple[list[int] | None, list[int]]:
+def areas_to_plan(
+    bundle: HandoverBundle, inspector_id: str, config: InspectorConfig, inspector_index: int | None = None
+) -> tuple[list[int] | None, list[int]]:
     """(own, planned): the areas the bundle assigns to `inspector_id` (None when it assigns
     none by id) and the areas this Inspector plans, own first.
 
@@ -55,7 +57,9 @@ def areas_to_plan(bundle: HandoverBundle, inspector_id: str, config: InspectorCo
     return None, all_areas
 
 
-def plan_bundle(bundle: HandoverBundle, inspector_id: str, config: InspectorConfig, inspector_index: int | None = None) -> StandoffPlan:
+def plan_bundle(
+    bundle: HandoverBundle, inspector_id: str, config: InspectorConfig, inspector_index: int | None = None
+) -> StandoffPlan:
     """Stand-off plan for the polygons of the areas this Inspector plans (`areas_to_plan`), in
     visit order: its own areas by priority, then (plan_others) the others' by priority, each
     with a short tour. Polygons of no area (area_id -1) are planned only when the bundle
@@ -71,32 +75,63 @@ def plan_bundle(bundle: HandoverBundle, inspector_id: str, config: InspectorConf
     wanted = set(planned)
     polygons = [p for p in bundle.polygons if everything or p.area_id in wanted]
     if not polygons:
-        return StandoffPlan(mission_id=bundle.mission_id, inspector_id=inspector_id, bundle_version=bundle.bundle_version, segmenter=bundle.scene_graph.segmenter)
+        return StandoffPlan(
+            mission_id=bundle.mission_id,
+            inspector_id=inspector_id,
+            bundle_version=bundle.bundle_version,
+            segmenter=bundle.scene_graph.segmenter,
+        )
     planned = plan_targets(
-        np.array([p.centroid for p in polygons]), np.array([p.normal for p in polygons]), np.array([p.corners for p in polygons]),
-        np.array([ranks.get(p.area_id, -1) for p in polygons]), config.eta_m, config.footprint_m,
+        np.array([p.centroid for p in polygons]),
+        np.array([p.normal for p in polygons]),
+        np.array([p.corners for p in polygons]),
+        np.array([ranks.get(p.area_id, -1) for p in polygons]),
+        config.eta_m,
+        config.footprint_m,
     )
     targets = []
     for t in planned:
         p = polygons[t.index]
-        targets.append(StandoffTarget(
-            deposit_id=p.deposit_id, part=p.part, area_id=p.area_id, order=t.order, position=t.position,
-            orientation_xyzw=t.orientation_xyzw, heading=t.heading, standoff_m=config.eta_m,
-            viewpoints=[Viewpoint(position=v, orientation_xyzw=t.orientation_xyzw) for v in t.viewpoints],
-        ))
-    return StandoffPlan(mission_id=bundle.mission_id, inspector_id=inspector_id, bundle_version=bundle.bundle_version, segmenter=bundle.scene_graph.segmenter, targets=targets)
+        targets.append(
+            StandoffTarget(
+                deposit_id=p.deposit_id,
+                part=p.part,
+                area_id=p.area_id,
+                order=t.order,
+                position=t.position,
+                orientation_xyzw=t.orientation_xyzw,
+                heading=t.heading,
+                standoff_m=config.eta_m,
+                viewpoints=[Viewpoint(position=v, orientation_xyzw=t.orientation_xyzw) for v in t.viewpoints],
+            )
+        )
+    return StandoffPlan(
+        mission_id=bundle.mission_id,
+        inspector_id=inspector_id,
+        bundle_version=bundle.bundle_version,
+        segmenter=bundle.scene_graph.segmenter,
+        targets=targets,
+    )
 
 
 def assemble_map(bundle: HandoverBundle, store: ChunkStore) -> np.ndarray:
     """(N, 3) float32 world-frame map from the bundle's tiles (each hash re-checked on read)."""
-    parts = [decode_tile(key_from_str(t.tile_key), store.get(t.content_hash), bundle.codec.tile_size_m)[0] for t in bundle.tiles]
+    parts = [
+        decode_tile(key_from_str(t.tile_key), store.get(t.content_hash), bundle.codec.tile_size_m)[0]
+        for t in bundle.tiles
+    ]
     return np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
 
 
 def write_plan(out: Path, bundle: HandoverBundle, plan: StandoffPlan, points: np.ndarray) -> None:
     out.mkdir(parents=True, exist_ok=True)
     write_pcd(out / "map.pcd", {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]})
-    write_atomic(out / "plan.msgpack", codec.encode(plan, mission_id=plan.mission_id, sender=plan.inspector_id, seq=plan.bundle_version, stamp_ns=time.time_ns()))
+    write_atomic(
+        out / "plan.msgpack",
+        codec.encode(
+            plan, mission_id=plan.mission_id, sender=plan.inspector_id, seq=plan.bundle_version, stamp_ns=time.time_ns()
+        ),
+    )
     write_atomic(out / "plan.json", plan.model_dump_json(indent=1).encode())
     (out / "bundle.json").write_text(bundle.model_dump_json(indent=1))
 
@@ -142,9 +177,18 @@ def _report_link(session, endpoint: str, stop: threading.Event, every_s: float =
 
 
 def listen(
-    endpoint: str, mission: str, out: Path, inspector_id: str, config: InspectorConfig, stop: threading.Event,
-    exit_after_version: int | None = None, inspector_index: int | None = None,
-    tls: TlsFiles | None = None, trusted_keys: list | None = None, zenoh_config: Path | None = None, explorer_id: str | None = None,
+    endpoint: str,
+    mission: str,
+    out: Path,
+    inspector_id: str,
+    config: InspectorConfig,
+    stop: threading.Event,
+    exit_after_version: int | None = None,
+    inspector_index: int | None = None,
+    tls: TlsFiles | None = None,
+    trusted_keys: list | None = None,
+    zenoh_config: Path | None = None,
+    explorer_id: str | None = None,
 ) -> dict:
     """Run until `stop`, or until a version >= exit_after_version has been planned. Returns stats.
     `tls`: this Inspector's identity for a `tls/` endpoint (mutual TLS); `trusted_keys`: the
@@ -182,29 +226,53 @@ def listen(
             publish_ros2(bundle, plan, points)
         planned.append(bundle.bundle_version)
         done = receiver.versions[-1]
-        log.info("bundle v%d planned: %d targets, map %d points, %d tiles (%d chunks fetched for it, %d already held), areas %s (own %s) -> %s",
-                 bundle.bundle_version, len(plan.targets), len(points), done.tiles, done.fetched, len(done.held), areas,
-                 "all, none assigned by id" if own is None else own, out)
+        log.info(
+            "bundle v%d planned: %d targets, map %d points, %d tiles (%d chunks fetched for it, %d already held), areas %s (own %s) -> %s",
+            bundle.bundle_version,
+            len(plan.targets),
+            len(points),
+            done.tiles,
+            done.fetched,
+            len(done.held),
+            areas,
+            "all, none assigned by id" if own is None else own,
+            out,
+        )
         if exit_after_version is not None and bundle.bundle_version >= exit_after_version:
             stop.set()
 
     keys = Keys(mission)
     log.info("waiting for the Explorer's router at %s (mission %s, as %s)", endpoint, mission, inspector_id)
-    with open_session(mode="peer", connect=[endpoint], tls=tls, base=zenoh_config,
-                      extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+    with open_session(
+        mode="peer",
+        connect=[endpoint],
+        tls=tls,
+        base=zenoh_config,
+        extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1},
+    ) as session:
         threading.Thread(target=_report_link, args=(session, endpoint, stop), name="link-watch", daemon=True).start()
-        receiver = InspectorReceiver(session, keys, store, inspector_id, on_complete, trusted_keys=trusted_keys, explorer_id=explorer_id)
+        receiver = InspectorReceiver(
+            session, keys, store, inspector_id, on_complete, trusted_keys=trusted_keys, explorer_id=explorer_id
+        )
 
         def status() -> InspectorStatus:  # one shape: the stats reply and inspector_stats.json
             return InspectorStatus(
-                **receiver.stats.as_dict(), robot=inspector_id, fetched=receiver.fetched, completed_version=receiver.completed_version,
-                planned_versions=list(planned), assigned_areas=receiver.versions[-1].assigned_areas if receiver.versions else None,
-                planned_areas=receiver.versions[-1].planned_areas if receiver.versions else [], ros2=ros2.stats() if ros2 is not None else None)
+                **receiver.stats.as_dict(),
+                robot=inspector_id,
+                fetched=receiver.fetched,
+                completed_version=receiver.completed_version,
+                planned_versions=list(planned),
+                assigned_areas=receiver.versions[-1].assigned_areas if receiver.versions else None,
+                planned_areas=receiver.versions[-1].planned_areas if receiver.versions else [],
+                ros2=ros2.stats() if ros2 is not None else None,
+            )
 
         def serve_stats(query) -> None:  # like every Explorer node: counters on <id>/stats/inspector
             query.reply(keys.stats(inspector_id, "inspector"), json.dumps(status().as_wire()))
 
-        stats_queryable = channels.queryable(session, channels.channel("stats"), keys, serve_stats, robot=inspector_id, node="inspector")
+        stats_queryable = channels.queryable(
+            session, channels.channel("stats"), keys, serve_stats, robot=inspector_id, node="inspector"
+        )
         try:
             receiver.run(stop)
             time.sleep(0.5)  # the ack of the last version leaves before the session closes

@@ -81,15 +81,27 @@ class VersionRecord(BaseModel):
     bundle_version: int = Field(description="the version completed")
     tiles: int = Field(description="tile refs the version names (MapTileRef entries)")
     hashes: list[str] = Field(description="distinct chunk content hashes those tiles reference, sorted")
-    held: list[str] = Field(description="of `hashes`, those already in the store before this process fetched anything for this version "
-                                        "(fetched for an earlier version, or found in OUT/chunks at start), sorted")
-    fetched: int = Field(description="chunks of this version that crossed the link since the previous completed version "
-                                     "(len(hashes) - len(held) unless one was fetched twice)")
-    unused: list[str] = Field(default_factory=list, description="hashes fetched since the previous completed version that this one "
-                                                                "does not reference (a version superseded mid-fetch), sorted")
-    assigned_areas: list[int] | None = Field(None, description="the areas the version assigns to this Inspector by id (schema 1.3 "
-                                                               "`assignments`); None: the version assigns none by id")
-    planned_areas: list[int] = Field(default_factory=list, description="the areas this Inspector planned for the version, its own first")
+    held: list[str] = Field(
+        description="of `hashes`, those already in the store before this process fetched anything for this version "
+        "(fetched for an earlier version, or found in OUT/chunks at start), sorted"
+    )
+    fetched: int = Field(
+        description="chunks of this version that crossed the link since the previous completed version "
+        "(len(hashes) - len(held) unless one was fetched twice)"
+    )
+    unused: list[str] = Field(
+        default_factory=list,
+        description="hashes fetched since the previous completed version that this one "
+        "does not reference (a version superseded mid-fetch), sorted",
+    )
+    assigned_areas: list[int] | None = Field(
+        None,
+        description="the areas the version assigns to this Inspector by id (schema 1.3 "
+        "`assignments`); None: the version assigns none by id",
+    )
+    planned_areas: list[int] = Field(
+        default_factory=list, description="the areas this Inspector planned for the version, its own first"
+    )
 
 
 class InspectorReceiver:
@@ -147,11 +159,17 @@ class InspectorReceiver:
             outer = decoded.message
             outer_env = decoded.envelope
             if isinstance(outer, SignedBundle):
-                decoded = signing.verify(outer, self.trusted_keys) if self.trusted_keys else codec.decode(outer.bundle, expected_kind=HandoverBundle)
+                decoded = (
+                    signing.verify(outer, self.trusted_keys)
+                    if self.trusted_keys
+                    else codec.decode(outer.bundle, expected_kind=HandoverBundle)
+                )
             elif not isinstance(outer, HandoverBundle):
                 raise UnknownKindError(f"expected a handover bundle, got {decoded.envelope.kind!r}")
             elif self.trusted_keys:
-                raise SignatureError("unsigned_bundle", f"v{outer.bundle_version} from {decoded.envelope.sender!r} carries no signature")
+                raise SignatureError(
+                    "unsigned_bundle", f"v{outer.bundle_version} from {decoded.envelope.sender!r} carries no signature"
+                )
             self._check_names(outer_env, decoded)
         except SignatureError as exc:
             self.stats.count_error(exc.reason)
@@ -171,15 +189,28 @@ class InspectorReceiver:
         bundle: HandoverBundle = inner.message  # type: ignore[assignment]
         for where, mission in (("outer envelope", outer.mission_id), ("inner envelope", inner.envelope.mission_id)):
             if mission != self.keys.mission:
-                raise SignatureError("mission_mismatch", f"{where} names mission {mission!r}, this Inspector's is {self.keys.mission!r}")
+                raise SignatureError(
+                    "mission_mismatch", f"{where} names mission {mission!r}, this Inspector's is {self.keys.mission!r}"
+                )
         if bundle.mission_id != self.keys.mission:
-            raise SignatureError("wrong_mission", f"v{bundle.bundle_version} is mission {bundle.mission_id!r}'s, not {self.keys.mission!r}")
+            raise SignatureError(
+                "wrong_mission",
+                f"v{bundle.bundle_version} is mission {bundle.mission_id!r}'s, not {self.keys.mission!r}",
+            )
         if outer.sender != inner.envelope.sender:
-            raise SignatureError("sender_mismatch", f"outer envelope from {outer.sender!r}, signed bytes from {inner.envelope.sender!r}")
+            raise SignatureError(
+                "sender_mismatch", f"outer envelope from {outer.sender!r}, signed bytes from {inner.envelope.sender!r}"
+            )
         if bundle.explorer_id != inner.envelope.sender:
-            raise SignatureError("explorer_id_mismatch", f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}, its envelope {inner.envelope.sender!r}")
+            raise SignatureError(
+                "explorer_id_mismatch",
+                f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}, its envelope {inner.envelope.sender!r}",
+            )
         if self.explorer_id is not None and self.trusted_keys and bundle.explorer_id != self.explorer_id:
-            raise SignatureError("signer_mismatch", f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}; the trusted keys are {self.explorer_id!r}'s")
+            raise SignatureError(
+                "signer_mismatch",
+                f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}; the trusted keys are {self.explorer_id!r}'s",
+            )
 
     def _on_bundle(self, sample) -> None:
         bundle = self.open_bundle(sample.payload.to_bytes())
@@ -192,7 +223,13 @@ class InspectorReceiver:
 
     def _fetch(self, tile: MapTileRef) -> bool:
         """One chunk by hash; True when it is verified and persisted."""
-        for reply in channels.get(self.session, channels.channel("chunk"), self.keys, timeout_s=self.fetch_timeout_s, content_hash=tile.content_hash):
+        for reply in channels.get(
+            self.session,
+            channels.channel("chunk"),
+            self.keys,
+            timeout_s=self.fetch_timeout_s,
+            content_hash=tile.content_hash,
+        ):
             if reply.ok is None:
                 self.stats.count_error("chunk_reply_error")
                 continue
@@ -205,7 +242,13 @@ class InspectorReceiver:
                 continue
             if self._bundle_sender is not None and decoded.envelope.sender != self._bundle_sender:
                 self.stats.count_error("chunk_sender_mismatch")
-                log.warning("%s: dropped chunk %s from %r: the bundle is %r's", self.stats.node, tile.content_hash[:12], decoded.envelope.sender, self._bundle_sender)
+                log.warning(
+                    "%s: dropped chunk %s from %r: the bundle is %r's",
+                    self.stats.node,
+                    tile.content_hash[:12],
+                    decoded.envelope.sender,
+                    self._bundle_sender,
+                )
                 continue
             self.store.put(chunk.data)
             self.fetched += 1
@@ -236,7 +279,12 @@ class InspectorReceiver:
                 self.on_complete(bundle)
                 self.completed_version = bundle.bundle_version
                 self._ack(bundle)
-                log.info("holds bundle v%d (%d tiles, %d fetched by this process); acked", bundle.bundle_version, len(bundle.tiles), self.fetched)
+                log.info(
+                    "holds bundle v%d (%d tiles, %d fetched by this process); acked",
+                    bundle.bundle_version,
+                    len(bundle.tiles),
+                    self.fetched,
+                )
 
     def _record(self, bundle: HandoverBundle) -> VersionRecord:
         """The record of `bundle`, just completed; starts the count for the next version."""
@@ -244,14 +292,29 @@ class InspectorReceiver:
         fetched = self._fetched_since
         self._fetched_since = []
         return VersionRecord(
-            bundle_version=bundle.bundle_version, tiles=len(bundle.tiles), hashes=sorted(hashes), held=sorted(hashes - set(fetched)),
-            fetched=sum(1 for h in fetched if h in hashes), unused=sorted(set(fetched) - hashes),
+            bundle_version=bundle.bundle_version,
+            tiles=len(bundle.tiles),
+            hashes=sorted(hashes),
+            held=sorted(hashes - set(fetched)),
+            fetched=sum(1 for h in fetched if h in hashes),
+            unused=sorted(set(fetched) - hashes),
         )
 
     def _ack(self, bundle: HandoverBundle) -> None:
-        ack = Ack(inspector_id=self.inspector_id, mission_id=bundle.mission_id, bundle_version=bundle.bundle_version,
-                  tiles_held=[t.content_hash for t in bundle.tiles], complete=True)
-        blob = codec.encode(ack, mission_id=self.keys.mission, sender=self.inspector_id, seq=bundle.bundle_version, stamp_ns=time.time_ns())
+        ack = Ack(
+            inspector_id=self.inspector_id,
+            mission_id=bundle.mission_id,
+            bundle_version=bundle.bundle_version,
+            tiles_held=[t.content_hash for t in bundle.tiles],
+            complete=True,
+        )
+        blob = codec.encode(
+            ack,
+            mission_id=self.keys.mission,
+            sender=self.inspector_id,
+            seq=bundle.bundle_version,
+            stamp_ns=time.time_ns(),
+        )
         self._ack_pub.put(blob)
         self._last_ack = (time.monotonic(), bundle)
         self.stats.count_out(len(blob))

@@ -36,8 +36,12 @@ class Ros2Publisher:
 
     def __init__(self, config: Ros2OutputConfig):
         self.config = config
-        self.session = open_session(mode="peer", connect=list(config.connect), listen=list(config.listen),
-                                    extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1})
+        self.session = open_session(
+            mode="peer",
+            connect=list(config.connect),
+            listen=list(config.listen),
+            extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1},
+        )
         self._publishers: dict[str, object] = {}
         self._lock = threading.Lock()
         self.published = 0
@@ -64,7 +68,11 @@ class Ros2Publisher:
 
     def stats(self) -> dict:
         with self._lock:
-            return {"published": self.published, "bytes_out": self.bytes_out, "topics": sorted("/" + k for k in self._publishers)}
+            return {
+                "published": self.published,
+                "bytes_out": self.bytes_out,
+                "topics": sorted("/" + k for k in self._publishers),
+            }
 
     def close(self) -> None:
         with self._lock:
@@ -79,11 +87,15 @@ def read_output_folder(out: Path) -> tuple[StandoffPlan, HandoverBundle, np.ndar
     out = Path(out)
     for name in ("plan.json", "bundle.json", "map.pcd"):
         if not (out / name).is_file():
-            raise FileNotFoundError(f"{out / name} does not exist: not an `inspector listen` output folder, or no version planned yet")
+            raise FileNotFoundError(
+                f"{out / name} does not exist: not an `inspector listen` output folder, or no version planned yet"
+            )
     plan = StandoffPlan.model_validate_json((out / "plan.json").read_text())
     bundle = HandoverBundle.model_validate_json((out / "bundle.json").read_text())
     if plan.bundle_version != bundle.bundle_version:
-        raise ValueError(f"{out}: plan.json is of version {plan.bundle_version}, bundle.json of {bundle.bundle_version}")
+        raise ValueError(
+            f"{out}: plan.json is of version {plan.bundle_version}, bundle.json of {bundle.bundle_version}"
+        )
     columns = read_pcd(out / "map.pcd")
     points = np.stack([columns["x"], columns["y"], columns["z"]], axis=1).astype(np.float32)
     return plan, bundle, points
@@ -107,9 +119,17 @@ def latched_qos():
     )
 
     never = QosTime(sec=0, nsec=0)
-    return Qos(history=QosHistory.KEEP_LAST, depth=1, reliability=QosReliability.RELIABLE, durability=QosDurability.TRANSIENT_LOCAL,
-               deadline=never, lifespan=never, liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=never,
-               avoid_ros_namespace_conventions=False)
+    return Qos(
+        history=QosHistory.KEEP_LAST,
+        depth=1,
+        reliability=QosReliability.RELIABLE,
+        durability=QosDurability.TRANSIENT_LOCAL,
+        deadline=never,
+        lifespan=never,
+        liveliness=QosLiveliness.AUTOMATIC,
+        liveliness_lease_duration=never,
+        avoid_ros_namespace_conventions=False,
+    )
 
 
 def write_bag(messages: list[RosMessage], bag: Path, stamp_ns: int) -> Path:
@@ -121,7 +141,9 @@ def write_bag(messages: list[RosMessage], bag: Path, stamp_ns: int) -> Path:
     writer = Writer(Path(bag), version=8, storage_plugin=StoragePlugin.MCAP)
     with writer:
         for message in messages:
-            connection = writer.add_connection(message.topic, message.msgtype, typestore=typestore(), offered_qos_profiles=[latched_qos()])
+            connection = writer.add_connection(
+                message.topic, message.msgtype, typestore=typestore(), offered_qos_profiles=[latched_qos()]
+            )
             writer.write(connection, int(stamp_ns), message.cdr())
     return writer.storage.path if writer.storage is not None else Path(bag) / f"{Path(bag).name}.mcap"
 
@@ -132,5 +154,11 @@ def export_bag(out: Path, bag: Path, overrides: list[str] | None = None) -> dict
     config = output_config(out, overrides)
     messages = plan_messages(plan, bundle.polygons, points, config, bundle.created_ns)
     mcap = write_bag(messages, bag, bundle.created_ns)
-    return {"bag": str(bag), "mcap": str(mcap), "bundle_version": plan.bundle_version, "topics": {m.topic: m.msgtype for m in messages},
-            "targets": len(plan.targets), "map_points": len(points)}
+    return {
+        "bag": str(bag),
+        "mcap": str(mcap),
+        "bundle_version": plan.bundle_version,
+        "topics": {m.topic: m.msgtype for m in messages},
+        "targets": len(plan.targets),
+        "map_points": len(points),
+    }

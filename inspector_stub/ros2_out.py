@@ -46,8 +46,18 @@ INT32_MAX = 2**31 - 1
 # Fixed colours (RGB, 0-1): the project's two simulated minerals, then a palette (Tableau 10)
 # that any other mineral name picks from by CRC-32, so a mineral has the same colour in every run.
 MINERAL_COLOURS = {"magnesite": (0.30, 0.75, 0.93), "iron": (0.85, 0.33, 0.10)}
-PALETTE = [(0.12, 0.47, 0.71), (1.00, 0.50, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16), (0.58, 0.40, 0.74),
-           (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.50, 0.50, 0.50), (0.74, 0.74, 0.13), (0.09, 0.75, 0.81)]
+PALETTE = [
+    (0.12, 0.47, 0.71),
+    (1.00, 0.50, 0.05),
+    (0.17, 0.63, 0.17),
+    (0.84, 0.15, 0.16),
+    (0.58, 0.40, 0.74),
+    (0.55, 0.34, 0.29),
+    (0.89, 0.47, 0.76),
+    (0.50, 0.50, 0.50),
+    (0.74, 0.74, 0.13),
+    (0.09, 0.75, 0.81),
+]
 _FLOAT32 = 7  # sensor_msgs/msg/PointField.FLOAT32
 
 
@@ -105,7 +115,9 @@ def mineral_colour(mineral: str) -> tuple[float, float, float]:
 def marker_id(deposit_id: int, part: int) -> int:
     """The int32 marker id of polygon (deposit_id, part): the same in every bundle version."""
     if not 0 <= part < MARKER_PARTS:
-        raise ValueError(f"polygon part {part} of deposit {deposit_id} does not fit a marker id (parts 0-{MARKER_PARTS - 1})")
+        raise ValueError(
+            f"polygon part {part} of deposit {deposit_id} does not fit a marker id (parts 0-{MARKER_PARTS - 1})"
+        )
     ident = deposit_id * MARKER_PARTS + part
     if not 0 <= ident <= INT32_MAX:
         raise ValueError(f"deposit id {deposit_id} does not fit an int32 marker id")
@@ -115,7 +127,9 @@ def marker_id(deposit_id: int, part: int) -> int:
 def header(frame_id: str, stamp_ns: int):
     """std_msgs/msg/Header at `stamp_ns` (nanoseconds since the epoch)."""
     sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    return _t("std_msgs/msg/Header")(stamp=_t("builtin_interfaces/msg/Time")(sec=sec, nanosec=nanosec), frame_id=frame_id)
+    return _t("std_msgs/msg/Header")(
+        stamp=_t("builtin_interfaces/msg/Time")(sec=sec, nanosec=nanosec), frame_id=frame_id
+    )
 
 
 def _point(xyz) -> object:
@@ -125,7 +139,9 @@ def _point(xyz) -> object:
 
 def _pose(position, orientation_xyzw) -> object:
     qx, qy, qz, qw = (float(v) for v in orientation_xyzw)
-    return _t("geometry_msgs/msg/Pose")(position=_point(position), orientation=_t("geometry_msgs/msg/Quaternion")(x=qx, y=qy, z=qz, w=qw))
+    return _t("geometry_msgs/msg/Pose")(
+        position=_point(position), orientation=_t("geometry_msgs/msg/Quaternion")(x=qx, y=qy, z=qz, w=qw)
+    )
 
 
 def _visit_order(plan: StandoffPlan):
@@ -134,35 +150,71 @@ def _visit_order(plan: StandoffPlan):
 
 def pose_array(plan: StandoffPlan, frame_id: str, stamp_ns: int):
     """geometry_msgs/msg/PoseArray: the stand-off pose (position, orientation) of every target, in visit order."""
-    return _t(POSE_ARRAY)(header=header(frame_id, stamp_ns), poses=[_pose(t.position, t.orientation_xyzw) for t in _visit_order(plan)])
+    return _t(POSE_ARRAY)(
+        header=header(frame_id, stamp_ns), poses=[_pose(t.position, t.orientation_xyzw) for t in _visit_order(plan)]
+    )
 
 
 def standoff_path(plan: StandoffPlan, frame_id: str, stamp_ns: int):
     """nav_msgs/msg/Path: the stand-off poses in visit order, each a PoseStamped with the path's header."""
     stamped = _t("geometry_msgs/msg/PoseStamped")
-    return _t(PATH)(header=header(frame_id, stamp_ns),
-                    poses=[stamped(header=header(frame_id, stamp_ns), pose=_pose(t.position, t.orientation_xyzw)) for t in _visit_order(plan)])
+    return _t(PATH)(
+        header=header(frame_id, stamp_ns),
+        poses=[
+            stamped(header=header(frame_id, stamp_ns), pose=_pose(t.position, t.orientation_xyzw))
+            for t in _visit_order(plan)
+        ],
+    )
 
 
-def _marker(frame_id: str, stamp_ns: int, ns: str, ident: int, kind: int, action: int, *, position=(0.0, 0.0, 0.0),
-            scale=(0.0, 0.0, 0.0), rgba=(0.0, 0.0, 0.0, 0.0), points: Sequence = (), text: str = ""):
+def _marker(
+    frame_id: str,
+    stamp_ns: int,
+    ns: str,
+    ident: int,
+    kind: int,
+    action: int,
+    *,
+    position=(0.0, 0.0, 0.0),
+    scale=(0.0, 0.0, 0.0),
+    rgba=(0.0, 0.0, 0.0, 0.0),
+    points: Sequence = (),
+    text: str = "",
+):
     m = _t("visualization_msgs/msg/Marker")
     r, g, b, a = (float(v) for v in rgba)
     sx, sy, sz = (float(v) for v in scale)
     return m(
-        header=header(frame_id, stamp_ns), ns=ns, id=ident, type=kind, action=action,
-        pose=_pose(position, (0.0, 0.0, 0.0, 1.0)), scale=_t("geometry_msgs/msg/Vector3")(x=sx, y=sy, z=sz),
+        header=header(frame_id, stamp_ns),
+        ns=ns,
+        id=ident,
+        type=kind,
+        action=action,
+        pose=_pose(position, (0.0, 0.0, 0.0, 1.0)),
+        scale=_t("geometry_msgs/msg/Vector3")(x=sx, y=sy, z=sz),
         color=_t("std_msgs/msg/ColorRGBA")(r=r, g=g, b=b, a=a),
         lifetime=_t("builtin_interfaces/msg/Duration")(sec=0, nanosec=0),  # 0: until replaced or deleted
-        frame_locked=False, points=[_point(p) for p in points], colors=[],
-        texture_resource="", texture=_t("sensor_msgs/msg/CompressedImage")(header=header("", 0), format="", data=np.zeros(0, np.uint8)),
-        uv_coordinates=[], text=text, mesh_resource="",
-        mesh_file=_t("visualization_msgs/msg/MeshFile")(filename="", data=np.zeros(0, np.uint8)), mesh_use_embedded_materials=False,
+        frame_locked=False,
+        points=[_point(p) for p in points],
+        colors=[],
+        texture_resource="",
+        texture=_t("sensor_msgs/msg/CompressedImage")(header=header("", 0), format="", data=np.zeros(0, np.uint8)),
+        uv_coordinates=[],
+        text=text,
+        mesh_resource="",
+        mesh_file=_t("visualization_msgs/msg/MeshFile")(filename="", data=np.zeros(0, np.uint8)),
+        mesh_use_embedded_materials=False,
     )
 
 
-def polygon_markers(polygons: Sequence[InspectionPolygon], frame_id: str, stamp_ns: int, arrow_m: float = 0.5,
-                    line_width_m: float = 0.03, text_height_m: float = 0.25):
+def polygon_markers(
+    polygons: Sequence[InspectionPolygon],
+    frame_id: str,
+    stamp_ns: int,
+    arrow_m: float = 0.5,
+    line_width_m: float = 0.03,
+    text_height_m: float = 0.25,
+):
     """visualization_msgs/msg/MarkerArray: DELETEALL, then per polygon (in the given order) its
     outline (LINE_STRIP through corners 0-1-2-3-0), normal (ARROW from the centroid to
     centroid + arrow_m * normal) and label (TEXT_VIEW_FACING at the arrow's tip), all in the
@@ -175,13 +227,47 @@ def polygon_markers(polygons: Sequence[InspectionPolygon], frame_id: str, stamp_
         corners = np.asarray(p.corners, dtype=np.float64)
         centroid, normal = np.asarray(p.centroid, dtype=np.float64), np.asarray(p.normal, dtype=np.float64)
         tip = centroid + arrow_m * normal
-        markers.append(_marker(frame_id, stamp_ns, MARKER_NAMESPACES["outline"], ident, m.LINE_STRIP, m.ADD,
-                               scale=(line_width_m, 0.0, 0.0), rgba=rgba, points=[*corners, corners[0]]))
+        markers.append(
+            _marker(
+                frame_id,
+                stamp_ns,
+                MARKER_NAMESPACES["outline"],
+                ident,
+                m.LINE_STRIP,
+                m.ADD,
+                scale=(line_width_m, 0.0, 0.0),
+                rgba=rgba,
+                points=[*corners, corners[0]],
+            )
+        )
         # ARROW by points: scale = shaft diameter, head diameter, head length.
-        markers.append(_marker(frame_id, stamp_ns, MARKER_NAMESPACES["normal"], ident, m.ARROW, m.ADD,
-                               scale=(0.1 * arrow_m, 0.2 * arrow_m, 0.3 * arrow_m), rgba=rgba, points=[centroid, tip]))
-        markers.append(_marker(frame_id, stamp_ns, MARKER_NAMESPACES["label"], ident, m.TEXT_VIEW_FACING, m.ADD, position=tip,
-                               scale=(0.0, 0.0, text_height_m), rgba=(1.0, 1.0, 1.0, 1.0), text=f"{p.deposit_id}.{p.part} {p.mineral}"))
+        markers.append(
+            _marker(
+                frame_id,
+                stamp_ns,
+                MARKER_NAMESPACES["normal"],
+                ident,
+                m.ARROW,
+                m.ADD,
+                scale=(0.1 * arrow_m, 0.2 * arrow_m, 0.3 * arrow_m),
+                rgba=rgba,
+                points=[centroid, tip],
+            )
+        )
+        markers.append(
+            _marker(
+                frame_id,
+                stamp_ns,
+                MARKER_NAMESPACES["label"],
+                ident,
+                m.TEXT_VIEW_FACING,
+                m.ADD,
+                position=tip,
+                scale=(0.0, 0.0, text_height_m),
+                rgba=(1.0, 1.0, 1.0, 1.0),
+                text=f"{p.deposit_id}.{p.part} {p.mineral}",
+            )
+        )
     return _t(MARKER_ARRAY)(markers=markers)
 
 
@@ -191,9 +277,15 @@ def point_cloud(points: np.ndarray, frame_id: str, stamp_ns: int):
     xyz = np.ascontiguousarray(np.asarray(points, dtype="<f4").reshape(-1, 3))
     field = _t("sensor_msgs/msg/PointField")
     return _t(POINT_CLOUD2)(
-        header=header(frame_id, stamp_ns), height=1, width=len(xyz),
+        header=header(frame_id, stamp_ns),
+        height=1,
+        width=len(xyz),
         fields=[field(name=n, offset=4 * i, datatype=_FLOAT32, count=1) for i, n in enumerate("xyz")],
-        is_bigendian=False, point_step=12, row_step=12 * len(xyz), data=xyz.view(np.uint8).reshape(-1), is_dense=bool(np.isfinite(xyz).all()),
+        is_bigendian=False,
+        point_step=12,
+        row_step=12 * len(xyz),
+        data=xyz.view(np.uint8).reshape(-1),
+        is_dense=bool(np.isfinite(xyz).all()),
     )
 
 
@@ -206,8 +298,13 @@ def planned_polygons(plan: StandoffPlan, polygons: Sequence[InspectionPolygon]) 
     return [by_key[(t.deposit_id, t.part)] for t in _visit_order(plan)]
 
 
-def plan_messages(plan: StandoffPlan, polygons: Sequence[InspectionPolygon], points: np.ndarray, config: Ros2OutputConfig,
-                  stamp_ns: int) -> list[RosMessage]:
+def plan_messages(
+    plan: StandoffPlan,
+    polygons: Sequence[InspectionPolygon],
+    points: np.ndarray,
+    config: Ros2OutputConfig,
+    stamp_ns: int,
+) -> list[RosMessage]:
     """The four output messages of one planned bundle version, all stamped `stamp_ns` (the
     bundle's creation time: a replayed or exported plan carries the same stamps as the live one):
     poses, path, markers of the planned polygons, map."""
@@ -219,7 +316,17 @@ def plan_messages(plan: StandoffPlan, polygons: Sequence[InspectionPolygon], poi
     return [
         RosMessage(topic_name(ns, config.poses_topic), POSE_ARRAY, pose_array(plan, frame, stamp_ns)),
         RosMessage(topic_name(ns, config.path_topic), PATH, standoff_path(plan, frame, stamp_ns)),
-        RosMessage(topic_name(ns, config.markers_topic), MARKER_ARRAY,
-                   polygon_markers(planned_polygons(plan, polygons), frame, stamp_ns, config.normal_arrow_m, config.outline_width_m, config.label_height_m)),
+        RosMessage(
+            topic_name(ns, config.markers_topic),
+            MARKER_ARRAY,
+            polygon_markers(
+                planned_polygons(plan, polygons),
+                frame,
+                stamp_ns,
+                config.normal_arrow_m,
+                config.outline_width_m,
+                config.label_height_m,
+            ),
+        ),
         RosMessage(topic_name(ns, config.map_topic), POINT_CLOUD2, point_cloud(points, frame, stamp_ns)),
     ]

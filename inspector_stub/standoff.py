@@ -92,8 +92,12 @@ def tour_order(points: np.ndarray, start: np.ndarray | None = None) -> list[int]
         for i in range(0, k - 1):
             for j in range(i + 1, k):
                 # Reverse order[i..j]: replaces edges (i-1, i) and (j, j+1) by (i-1, j) and (i, j+1).
-                before = np.linalg.norm(stop(i - 1) - stop(i)) + (np.linalg.norm(stop(j) - stop(j + 1)) if j + 1 < k else 0.0)
-                after = np.linalg.norm(stop(i - 1) - stop(j)) + (np.linalg.norm(stop(i) - stop(j + 1)) if j + 1 < k else 0.0)
+                before = np.linalg.norm(stop(i - 1) - stop(i)) + (
+                    np.linalg.norm(stop(j) - stop(j + 1)) if j + 1 < k else 0.0
+                )
+                after = np.linalg.norm(stop(i - 1) - stop(j)) + (
+                    np.linalg.norm(stop(i) - stop(j + 1)) if j + 1 < k else 0.0
+                )
                 if after < before - 1e-9:
                     order[i : j + 1] = order[i : j + 1][::-1]
                     improved = True
@@ -139,7 +143,11 @@ def plan_targets(
         here = poses[visit[-1]][0]
     return [
         PlannedTarget(
-            index=i, order=order, position=poses[i][0], orientation_xyzw=poses[i][1], heading=poses[i][2],
+            index=i,
+            order=order,
+            position=poses[i][0],
+            orientation_xyzw=poses[i][1],
+            heading=poses[i][2],
             viewpoints=coverage_positions(corners[i], normals[i], eta_m, footprint_m),
         )
         for order, i in enumerate(visit)

@@ -44,8 +44,10 @@ def from_wire(value: dict[str, Any], expected_dtype: str | None = None) -> np.nd
         raise ValueError(f"array dtype {dtype!r} is not one of {sorted(WIRE_DTYPES)}")
     if expected_dtype is not None and dtype != expected_dtype:
         raise ValueError(f"array dtype {dtype} where {expected_dtype} is required")
-    if not isinstance(shape, list | tuple) or len(shape) > 8 or not all(
-        isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape
+    if (
+        not isinstance(shape, list | tuple)
+        or len(shape) > 8
+        or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)
     ):
         raise ValueError(f"array shape must be a list of at most 8 non-negative ints, got {shape!r}")
     if not isinstance(data, bytes | bytearray | memoryview):
@@ -57,7 +59,9 @@ def from_wire(value: dict[str, Any], expected_dtype: str | None = None) -> np.nd
             raise ValueError(f"array shape {list(shape)} exceeds the bound of {MAX_ARRAY_ELEMENTS} elements")
     itemsize = np.dtype(dtype).itemsize
     if n_elements * itemsize != len(data):
-        raise ValueError(f"array of shape {list(shape)} {dtype} needs {n_elements * itemsize} bytes, data has {len(data)}")
+        raise ValueError(
+            f"array of shape {list(shape)} {dtype} needs {n_elements * itemsize} bytes, data has {len(data)}"
+        )
     return np.frombuffer(bytes(data), dtype=dtype).reshape(shape).copy()
 
 
@@ -82,9 +86,15 @@ class Array:
     shape: tuple[int | None, ...]
 
     def _check_shape(self, arr: np.ndarray) -> None:
-        if arr.ndim != len(self.shape) or any(w is not None and w != d for w, d in zip(self.shape, arr.shape, strict=True)):
+        if arr.ndim != len(self.shape) or any(
+            w is not None and w != d for w, d in zip(self.shape, arr.shape, strict=True)
+        ):
             pattern = "x".join("N" if w is None else str(w) for w in self.shape)
-            raise PydanticCustomError("array_shape", "array of shape {got} where {want} is required", {"got": "x".join(map(str, arr.shape)) or "scalar", "want": pattern})
+            raise PydanticCustomError(
+                "array_shape",
+                "array of shape {got} where {want} is required",
+                {"got": "x".join(map(str, arr.shape)) or "scalar", "want": pattern},
+            )
 
     def validate(self, value: Any) -> np.ndarray:
         if isinstance(value, dict):
@@ -98,7 +108,11 @@ class Array:
             except (TypeError, ValueError) as exc:
                 raise PydanticCustomError("array_type", "not an array: {reason}", {"reason": str(exc)}) from None
             if src.dtype == object or not _castable(src, np.dtype(self.dtype)):
-                raise PydanticCustomError("array_dtype", "array of dtype {got} cannot become {want}", {"got": str(src.dtype), "want": self.dtype})
+                raise PydanticCustomError(
+                    "array_dtype",
+                    "array of dtype {got} cannot become {want}",
+                    {"got": str(src.dtype), "want": self.dtype},
+                )
             arr = np.ascontiguousarray(src, dtype=self.dtype)
         self._check_shape(arr)
         return arr
@@ -109,7 +123,9 @@ class Array:
             serialization=core_schema.plain_serializer_function_ser_schema(lambda a: a.tolist(), when_used="json"),
         )
 
-    def __get_pydantic_json_schema__(self, schema: core_schema.CoreSchema, handler: GetJsonSchemaHandler) -> dict[str, Any]:
+    def __get_pydantic_json_schema__(
+        self, schema: core_schema.CoreSchema, handler: GetJsonSchemaHandler
+    ) -> dict[str, Any]:
         def nested(dims: tuple[int | None, ...]) -> dict[str, Any]:
             if not dims:
                 kind = "number" if self.dtype[1] == "f" else ("boolean" if self.dtype[1] == "b" else "integer")
@@ -126,7 +142,12 @@ class Array:
             "description": "raw little-endian C-order bytes; data is base64 in a JSON rendering, bin in msgpack",
             "properties": {
                 "dtype": {"const": self.dtype},
-                "shape": {"type": "array", "prefixItems": shape_items, "minItems": len(self.shape), "maxItems": len(self.shape)},
+                "shape": {
+                    "type": "array",
+                    "prefixItems": shape_items,
+                    "minItems": len(self.shape),
+                    "maxItems": len(self.shape),
+                },
                 "data": {"type": "string", "contentEncoding": "base64"},
             },
             "required": ["dtype", "shape", "data"],

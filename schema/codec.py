@@ -91,15 +91,34 @@ def parse_version(text: Any) -> tuple[int, int, int]:
 # contained per unit of length): bin/str/ext skip their length in bytes, arrays and maps hold
 # that many (maps twice as many) values.
 _HEADERS: dict[int, tuple[int, int, int]] = {
-    0xC4: (1, 0, 0), 0xC5: (2, 0, 0), 0xC6: (4, 0, 0),  # bin 8/16/32
-    0xC7: (1, 1, 0), 0xC8: (2, 1, 0), 0xC9: (4, 1, 0),  # ext 8/16/32 (type byte, then data)
-    0xCA: (0, 4, 0), 0xCB: (0, 8, 0),  # float 32/64
-    0xCC: (0, 1, 0), 0xCD: (0, 2, 0), 0xCE: (0, 4, 0), 0xCF: (0, 8, 0),  # uint 8-64
-    0xD0: (0, 1, 0), 0xD1: (0, 2, 0), 0xD2: (0, 4, 0), 0xD3: (0, 8, 0),  # int 8-64
-    0xD4: (0, 2, 0), 0xD5: (0, 3, 0), 0xD6: (0, 5, 0), 0xD7: (0, 9, 0), 0xD8: (0, 17, 0),  # fixext
-    0xD9: (1, 0, 0), 0xDA: (2, 0, 0), 0xDB: (4, 0, 0),  # str 8/16/32
-    0xDC: (2, 0, 1), 0xDD: (4, 0, 1),  # array 16/32
-    0xDE: (2, 0, 2), 0xDF: (4, 0, 2),  # map 16/32
+    0xC4: (1, 0, 0),
+    0xC5: (2, 0, 0),
+    0xC6: (4, 0, 0),  # bin 8/16/32
+    0xC7: (1, 1, 0),
+    0xC8: (2, 1, 0),
+    0xC9: (4, 1, 0),  # ext 8/16/32 (type byte, then data)
+    0xCA: (0, 4, 0),
+    0xCB: (0, 8, 0),  # float 32/64
+    0xCC: (0, 1, 0),
+    0xCD: (0, 2, 0),
+    0xCE: (0, 4, 0),
+    0xCF: (0, 8, 0),  # uint 8-64
+    0xD0: (0, 1, 0),
+    0xD1: (0, 2, 0),
+    0xD2: (0, 4, 0),
+    0xD3: (0, 8, 0),  # int 8-64
+    0xD4: (0, 2, 0),
+    0xD5: (0, 3, 0),
+    0xD6: (0, 5, 0),
+    0xD7: (0, 9, 0),
+    0xD8: (0, 17, 0),  # fixext
+    0xD9: (1, 0, 0),
+    0xDA: (2, 0, 0),
+    0xDB: (4, 0, 0),  # str 8/16/32
+    0xDC: (2, 0, 1),
+    0xDD: (4, 0, 1),  # array 16/32
+    0xDE: (2, 0, 2),
+    0xDF: (4, 0, 2),  # map 16/32
 }
 
 
@@ -136,7 +155,11 @@ def _check_value_count(data: bytes, limit: int) -> None:
 
 
 def decode(
-    data: bytes, *, expected_kind: str | type[Message] | None = None, max_bytes: int = MAX_MESSAGE_BYTES, max_values: int = MAX_MESSAGE_VALUES
+    data: bytes,
+    *,
+    expected_kind: str | type[Message] | None = None,
+    max_bytes: int = MAX_MESSAGE_BYTES,
+    max_values: int = MAX_MESSAGE_VALUES,
 ) -> Decoded:
     """bytes -> (envelope, message). Raises a `schema.errors.SchemaError` subclass on any fault."""
     if not isinstance(data, bytes | bytearray | memoryview):
@@ -200,11 +223,15 @@ def _check_array_bounds(tree: Any) -> None:
                     break  # malformed, not oversized: the model validator reports it
                 n_elements *= d
                 if n_elements > MAX_ARRAY_ELEMENTS:
-                    raise OversizedMessageError(f"array declares shape {shape}, over the bound of {MAX_ARRAY_ELEMENTS} elements")
+                    raise OversizedMessageError(
+                        f"array declares shape {shape}, over the bound of {MAX_ARRAY_ELEMENTS} elements"
+                    )
             else:
                 if n_elements > len(data):
                     # Every wire dtype is at least one byte per element.
-                    raise OversizedMessageError(f"array declares {n_elements} elements of shape {shape} but carries {len(data)} bytes")
+                    raise OversizedMessageError(
+                        f"array declares {n_elements} elements of shape {shape} but carries {len(data)} bytes"
+                    )
             continue
         stack.extend(node.values())
 

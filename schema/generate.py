@@ -70,7 +70,9 @@ def golden_signed_bundle(bundle: HandoverBundle) -> SignedBundle:
     """The golden bundle encoded as the Explorer sends it, signed with the golden key."""
     from schema import signing
 
-    inner = codec.encode(bundle, mission_id=MISSION, sender=bundle.explorer_id, seq=bundle.bundle_version, stamp_ns=STAMP)
+    inner = codec.encode(
+        bundle, mission_id=MISSION, sender=bundle.explorer_id, seq=bundle.bundle_version, stamp_ns=STAMP
+    )
     return signing.sign(inner, golden_signing_key())
 
 
@@ -94,9 +96,17 @@ def json_schemas() -> dict[str, dict[str, Any]]:
 def _polygon(deposit_id: int, x: float, area_id: int) -> InspectionPolygon:
     corners = np.array([[x, 2.0, 0.5], [x + 1.5, 2.0, 0.5], [x + 1.5, 2.0, 1.25], [x, 2.0, 1.25]])
     return InspectionPolygon(
-        deposit_id=deposit_id, mineral="magnesite" if deposit_id % 2 else "iron", corners=corners,
-        normal=[0.0, -1.0, 0.0], centroid=corners.mean(axis=0), area_m2=1.125, n_points=812,
-        inlier_ratio=0.875, bbox_min=[x, 1.95, 0.5], bbox_max=[x + 1.5, 2.05, 1.25], area_id=area_id,
+        deposit_id=deposit_id,
+        mineral="magnesite" if deposit_id % 2 else "iron",
+        corners=corners,
+        normal=[0.0, -1.0, 0.0],
+        centroid=corners.mean(axis=0),
+        area_m2=1.125,
+        n_points=812,
+        inlier_ratio=0.875,
+        bbox_min=[x, 1.95, 0.5],
+        bbox_max=[x + 1.5, 2.05, 1.25],
+        area_id=area_id,
     )
 
 
@@ -106,51 +116,119 @@ def golden_messages() -> dict[str, Message]:
     n = 5
     segmenter = "clipseg-onnx (CIDAS/clipseg-rd64-refined, int8)"
     cloud = AugmentedCloud(
-        stamp_ns=STAMP, frame_id="lidar", prompts=["white mineral", "iron vein"], segmenter=segmenter,
+        stamp_ns=STAMP,
+        frame_id="lidar",
+        prompts=["white mineral", "iron vein"],
+        segmenter=segmenter,
         xyz=(rng.integers(-64, 64, (n, 3)) / 8.0).astype(np.float32),
         confidence=np.array([0.5, 0.625, 0.0625, 0.75, 0.0], np.float32),
-        label=np.array([1, 1, 0, 2, 0], np.int32), instance=np.array([1, 1, 0, 2, 0], np.int32),
+        label=np.array([1, 1, 0, 2, 0], np.int32),
+        instance=np.array([1, 1, 0, 2, 0], np.int32),
         rgb=np.array([0xF0F0F0, 0xEEEEEE, 0x404040, 0x8B3A1A, 0], np.uint32),
         in_image=np.array([True, True, True, True, False]),
     )
     odom = Odometry(stamp_ns=STAMP, position=[12.5, -3.25, 0.75], orientation_xyzw=[0.0, 0.0, 0.6, 0.8])
     p1, p2, p3 = _polygon(1, 0.0, 0), _polygon(2, 3.0, 0), _polygon(5, 40.0, 1)
     deposits = [
-        DepositNode(deposit_id=p.deposit_id, mineral=p.mineral, area_id=p.area_id,
-                    box=DepositBox(bbox_min=p.bbox_min, bbox_max=p.bbox_max, n_points=p.n_points, n_observations=9), polygons=[p])
+        DepositNode(
+            deposit_id=p.deposit_id,
+            mineral=p.mineral,
+            area_id=p.area_id,
+            box=DepositBox(bbox_min=p.bbox_min, bbox_max=p.bbox_max, n_points=p.n_points, n_observations=9),
+            polygons=[p],
+        )
         for p in (p1, p2, p3)
     ]
     graph = SceneGraph(
         segmenter=segmenter,
         mine=MineNode(mine_id="procedural-seed-0", bbox_min=[-2.0, -2.0, 0.0], bbox_max=[60.0, 30.0, 3.5]),
         areas=[
-            AreaNode(area_id=0, deposit_ids=[1, 2], centroid=[2.25, 2.0, 0.875], extent=[4.5, 0.1, 0.75], density=0.5, priority_rank=0, assigned_inspector=0),
-            AreaNode(area_id=1, deposit_ids=[5], centroid=[40.75, 2.0, 0.875], extent=[1.5, 0.1, 0.75], density=0.25, priority_rank=1, assigned_inspector=1),
+            AreaNode(
+                area_id=0,
+                deposit_ids=[1, 2],
+                centroid=[2.25, 2.0, 0.875],
+                extent=[4.5, 0.1, 0.75],
+                density=0.5,
+                priority_rank=0,
+                assigned_inspector=0,
+            ),
+            AreaNode(
+                area_id=1,
+                deposit_ids=[5],
+                centroid=[40.75, 2.0, 0.875],
+                extent=[1.5, 0.1, 0.75],
+                density=0.25,
+                priority_rank=1,
+                assigned_inspector=1,
+            ),
         ],
         deposits=deposits,
     )
     chunk_data = bytes(range(32))
     chunk_hash = hashlib.sha256(chunk_data).hexdigest()
-    tile = MapTileRef(tile_key="0_0_0", content_hash=chunk_hash, codec="pmc1", n_points=1234, n_bytes=len(chunk_data), max_error_m=0.01)
+    tile = MapTileRef(
+        tile_key="0_0_0",
+        content_hash=chunk_hash,
+        codec="pmc1",
+        n_points=1234,
+        n_bytes=len(chunk_data),
+        max_error_m=0.01,
+    )
     bundle = HandoverBundle(
-        bundle_version=3, mission_id=MISSION, created_ns=STAMP, explorer_id="explorer-1", scene_graph=graph,
-        polygons=[p1, p2, p3], tiles=[tile], codec=CodecParams(name="pmc1", version=1, max_error_m=0.01, tile_size_m=10.0),
-        assignments=[InspectorAreas(inspector_id="inspector-1", area_ids=[0]), InspectorAreas(inspector_id="inspector-2", area_ids=[1])],
+        bundle_version=3,
+        mission_id=MISSION,
+        created_ns=STAMP,
+        explorer_id="explorer-1",
+        scene_graph=graph,
+        polygons=[p1, p2, p3],
+        tiles=[tile],
+        codec=CodecParams(name="pmc1", version=1, max_error_m=0.01, tile_size_m=10.0),
+        assignments=[
+            InspectorAreas(inspector_id="inspector-1", area_ids=[0]),
+            InspectorAreas(inspector_id="inspector-2", area_ids=[1]),
+        ],
     )
     target = StandoffTarget(
-        deposit_id=1, part=0, area_id=0, order=0, position=p1.centroid + p1.normal, orientation_xyzw=[0.0, 0.0, 0.7071067811865476, 0.7071067811865476],
-        heading=-p1.normal, standoff_m=1.0,
-        viewpoints=[Viewpoint(position=[0.375, 1.0, 0.875], orientation_xyzw=[0.0, 0.0, 0.7071067811865476, 0.7071067811865476])],
+        deposit_id=1,
+        part=0,
+        area_id=0,
+        order=0,
+        position=p1.centroid + p1.normal,
+        orientation_xyzw=[0.0, 0.0, 0.7071067811865476, 0.7071067811865476],
+        heading=-p1.normal,
+        standoff_m=1.0,
+        viewpoints=[
+            Viewpoint(position=[0.375, 1.0, 0.875], orientation_xyzw=[0.0, 0.0, 0.7071067811865476, 0.7071067811865476])
+        ],
     )
     return {
         "augmented_cloud": cloud,
         "odometry": odom,
-        "map_cloud": MapCloud(stamp_ns=STAMP, voxel_m=0.05, frames=12, xyz=np.array([[0.025, 0.025, 0.025], [1.025, -2.025, 0.475]], np.float32)),
+        "map_cloud": MapCloud(
+            stamp_ns=STAMP,
+            voxel_m=0.05,
+            frames=12,
+            xyz=np.array([[0.025, 0.025, 0.025], [1.025, -2.025, 0.475]], np.float32),
+        ),
         "map_tiles": MapTiles(
-            stamp_ns=STAMP, voxel_m=0.05, tile_size_m=10.0, frames=12, map_epoch=STAMP - 60_000_000_000, snapshot=False,
-            manifest=[MapTileEntry(tile_key="-1_0_0", revision=4, n_points=1), MapTileEntry(tile_key="0_0_0", revision=7, n_points=2),
-                      MapTileEntry(tile_key="0_-1_0", revision=2, n_points=1)],
-            tiles=[MapTilePoints(tile_key="0_0_0", revision=7, xyz=np.array([[0.025, 0.025, 0.025], [9.975, 0.475, 2.525]], np.float32))],
+            stamp_ns=STAMP,
+            voxel_m=0.05,
+            tile_size_m=10.0,
+            frames=12,
+            map_epoch=STAMP - 60_000_000_000,
+            snapshot=False,
+            manifest=[
+                MapTileEntry(tile_key="-1_0_0", revision=4, n_points=1),
+                MapTileEntry(tile_key="0_0_0", revision=7, n_points=2),
+                MapTileEntry(tile_key="0_-1_0", revision=2, n_points=1),
+            ],
+            tiles=[
+                MapTilePoints(
+                    tile_key="0_0_0",
+                    revision=7,
+                    xyz=np.array([[0.025, 0.025, 0.025], [9.975, 0.475, 2.525]], np.float32),
+                )
+            ],
         ),
         "inspection_polygon": p1,
         "scene_graph": graph,
@@ -158,8 +236,12 @@ def golden_messages() -> dict[str, Message]:
         "handover_bundle": bundle,
         "signed_bundle": golden_signed_bundle(bundle),
         "map_chunk": MapChunk(content_hash=chunk_hash, data=chunk_data),
-        "ack": Ack(inspector_id="inspector-1", mission_id=MISSION, bundle_version=3, tiles_held=[chunk_hash], complete=True),
-        "standoff_plan": StandoffPlan(mission_id=MISSION, inspector_id="inspector-1", bundle_version=3, segmenter=segmenter, targets=[target]),
+        "ack": Ack(
+            inspector_id="inspector-1", mission_id=MISSION, bundle_version=3, tiles_held=[chunk_hash], complete=True
+        ),
+        "standoff_plan": StandoffPlan(
+            mission_id=MISSION, inspector_id="inspector-1", bundle_version=3, segmenter=segmenter, targets=[target]
+        ),
     }
 
 
@@ -198,7 +280,9 @@ def golden_vectors() -> dict[str, bytes]:
     doc["verify"] = {
         "algorithm": "ed25519",
         "public_key_raw_hex": public.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw).hex(),
-        "public_key_pem": public.public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo).decode(),
+        "public_key_pem": public.public_bytes(
+            serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo
+        ).decode(),
         "signed_bytes": "SIGNING_DOMAIN + payload.bundle",
         "signing_domain_hex": SIGNING_DOMAIN.hex(),
         "inner_kind": "handover_bundle",
@@ -216,7 +300,9 @@ def golden_vectors() -> dict[str, bytes]:
         files[f"{name}.msgpack"] = blob
         files[f"{name}.json"] = (json.dumps({"valid": False, "error": error}, indent=1) + "\n").encode()
     # A newer minor version with extra fields (envelope and payload) must still decode, to the same values.
-    files["newer_minor.msgpack"] = _rewrite(odom, {"covariance_hint": [1, 2, 3]}, schema_version="1.7.0", route_hint="relay-2")
+    files["newer_minor.msgpack"] = _rewrite(
+        odom, {"covariance_hint": [1, 2, 3]}, schema_version="1.7.0", route_hint="relay-2"
+    )
     doc = json.loads(files["odometry.json"])
     doc["envelope"]["schema_version"] = "1.7.0"
     files["newer_minor.json"] = (json.dumps(doc, indent=1) + "\n").encode()
@@ -224,7 +310,9 @@ def golden_vectors() -> dict[str, bytes]:
 
 
 def expected_files() -> dict[Path, bytes]:
-    files = {JSON_DIR / name: (json.dumps(s, indent=1, sort_keys=True) + "\n").encode() for name, s in json_schemas().items()}
+    files = {
+        JSON_DIR / name: (json.dumps(s, indent=1, sort_keys=True) + "\n").encode() for name, s in json_schemas().items()
+    }
     files.update({VECTOR_DIR / name: blob for name, blob in golden_vectors().items()})
     return files
 

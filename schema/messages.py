@@ -26,7 +26,14 @@ UInt64 = Annotated[int, Field(ge=0, le=2**64 - 1)]
 Sha256Hex = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
 # (1.2) What made a message's confidences and labels, so that no consumer mistakes simulated
 # ground truth for a learned model's output. Empty: not stated (a sender older than 1.2).
-Segmenter = Annotated[str, Field(max_length=200, description="what made the confidences and labels: 'oracle' (simulator ground truth degraded like CLIPSeg, no learned model) or 'clipseg-onnx ...' with its model; '' = not stated (sender older than 1.2)")]
+Segmenter = Annotated[
+    str,
+    Field(
+        max_length=200,
+        description="what made the confidences and labels: 'oracle' (simulator ground truth degraded like CLIPSeg, no "
+        "learned model) or 'clipseg-onnx ...' with its model; '' = not stated (sender older than 1.2)",
+    ),
+]
 
 
 class Message(BaseModel):
@@ -34,7 +41,9 @@ class Message(BaseModel):
 
     KIND: ClassVar[str] = ""
     # bytes fields are base64 in the JSON rendering (bin in msgpack).
-    model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True, ser_json_bytes="base64", val_json_bytes="base64")
+    model_config = ConfigDict(
+        extra="ignore", arbitrary_types_allowed=True, ser_json_bytes="base64", val_json_bytes="base64"
+    )
 
 
 def _unit(v: np.ndarray, name: str, tol: float = 1e-3) -> None:
@@ -108,7 +117,13 @@ class MapCloud(Message):
 
 # (1.3) A tile key as the handover tiling writes it (explorer/handover/tiles.py key_to_str): bounded
 # integers so that a key always parses and its tile corner stays finite.
-TileKeyStr = Annotated[str, Field(pattern=r"^-?\d{1,13}_-?\d{1,13}_-?\d{1,13}$", description="grid index i_j_k of the tile (tile i_j_k covers [i, j, k] * tile_size_m to + tile_size_m)")]
+TileKeyStr = Annotated[
+    str,
+    Field(
+        pattern=r"^-?\d{1,13}_-?\d{1,13}_-?\d{1,13}$",
+        description="grid index i_j_k of the tile (tile i_j_k covers [i, j, k] * tile_size_m to + tile_size_m)",
+    ),
+]
 _MAX_TILE_INDEX = 2**40
 
 
@@ -124,7 +139,10 @@ class MapTileEntry(BaseModel):
 
     model_config = ConfigDict(extra="ignore")
     tile_key: TileKeyStr
-    revision: int = Field(ge=0, description="bumped by the map node whenever a scan adds a voxel to the tile; comparable only within one map_epoch")
+    revision: int = Field(
+        ge=0,
+        description="bumped by the map node whenever a scan adds a voxel to the tile; comparable only within one map_epoch",
+    )
     n_points: int = Field(ge=0, description="voxels (points) the tile holds at this revision")
 
 
@@ -154,7 +172,9 @@ class MapTiles(Message):
     voxel_m: float = Field(gt=0)
     tile_size_m: float = Field(gt=0)
     frames: int = Field(ge=0, description="scans integrated into the map so far")
-    map_epoch: Int64 = Field(0, description="when the map node sending it started (ns): revisions of different epochs are not comparable")
+    map_epoch: Int64 = Field(
+        0, description="when the map node sending it started (ns): revisions of different epochs are not comparable"
+    )
     snapshot: bool = Field(False, description="true: `tiles` holds every tile of the manifest")
     manifest: list[MapTileEntry] = Field(default_factory=list)
     tiles: list[MapTilePoints] = Field(default_factory=list)
@@ -178,10 +198,14 @@ class MapTiles(Message):
             if row is None:
                 raise ValueError(f"tile {tile.tile_key} is sent but not in the manifest")
             if (row.revision, row.n_points) != (tile.revision, len(tile.xyz)):
-                raise ValueError(f"tile {tile.tile_key}: sent at revision {tile.revision} with {len(tile.xyz)} points, the manifest says {row.revision} with {row.n_points}")
+                raise ValueError(
+                    f"tile {tile.tile_key}: sent at revision {tile.revision} with {len(tile.xyz)} points, the manifest says {row.revision} with {row.n_points}"
+                )
             _finite(f"tile {tile.tile_key}", tile.xyz)
             if len(tile.xyz):
-                inside = np.floor(tile.xyz.astype(np.float64) / self.tile_size_m) == np.asarray(_tile_index(tile.tile_key), np.float64)
+                inside = np.floor(tile.xyz.astype(np.float64) / self.tile_size_m) == np.asarray(
+                    _tile_index(tile.tile_key), np.float64
+                )
                 if not np.all(inside):
                     raise ValueError(f"tile {tile.tile_key} holds points outside the tile")
         if self.snapshot and sent != set(rows):
@@ -204,8 +228,12 @@ class InspectionPolygon(Message):
     (deposit_id, part) is unique within a version."""
 
     KIND: ClassVar[str] = "inspection_polygon"
-    deposit_id: int = Field(ge=0, description="persistent deposit id, stable across versions until the deposit merges into an older one")
-    part: int = Field(0, ge=0, description="index of this polygon within its deposit (a split deposit has parts 0, 1, ...)")
+    deposit_id: int = Field(
+        ge=0, description="persistent deposit id, stable across versions until the deposit merges into an older one"
+    )
+    part: int = Field(
+        0, ge=0, description="index of this polygon within its deposit (a split deposit has parts 0, 1, ...)"
+    )
     mineral: str
     corners: Annotated[np.ndarray, Array("<f8", (4, 3))]
     normal: Vec3
@@ -260,8 +288,11 @@ class AreaNode(BaseModel):
     extent: Annotated[np.ndarray, Array("<f8", (3,))] = Field(description="axis-aligned size, metres")
     density: float = Field(ge=0, description="deposits per metre of area extent (docs/geometry.md)")
     priority_rank: int = Field(ge=0)
-    assigned_inspector: int = Field(ge=0, description="index of the area's Inspector: since 1.3, where the bundle has `assignments`, "
-                                    "the position of its Inspector in that list (sorted by id); else the Explorer's fixed plan.n_inspectors partition")
+    assigned_inspector: int = Field(
+        ge=0,
+        description="index of the area's Inspector: since 1.3, where the bundle has `assignments`, "
+        "the position of its Inspector in that list (sorted by id); else the Explorer's fixed plan.n_inspectors partition",
+    )
 
 
 class MineNode(BaseModel):
@@ -321,7 +352,11 @@ class InspectorAreas(BaseModel):
     Inspector with nothing assigned yet)."""
 
     model_config = ConfigDict(extra="ignore")
-    inspector_id: str = Field(min_length=1, max_length=200, description="the Inspector's id (its liveliness token's and acks' key chunk, its certificate's CN under TLS)")
+    inspector_id: str = Field(
+        min_length=1,
+        max_length=200,
+        description="the Inspector's id (its liveliness token's and acks' key chunk, its certificate's CN under TLS)",
+    )
     area_ids: list[int] = Field(default_factory=list)
 
 
@@ -341,7 +376,9 @@ class HandoverBundle(Message):
     polygons: list[InspectionPolygon] = Field(default_factory=list)
     tiles: list[MapTileRef] = Field(default_factory=list)
     codec: CodecParams
-    assignments: list[InspectorAreas] = Field(default_factory=list, description="(1.3) areas per live Inspector, by id; empty = not assigned by id")
+    assignments: list[InspectorAreas] = Field(
+        default_factory=list, description="(1.3) areas per live Inspector, by id; empty = not assigned by id"
+    )
 
     @model_validator(mode="after")
     def _partition(self) -> HandoverBundle:
@@ -353,7 +390,9 @@ class HandoverBundle(Message):
         named = [i for a in self.assignments for i in a.area_ids]
         areas = {a.area_id for a in self.scene_graph.areas}
         if len(named) != len(set(named)) or set(named) != areas:
-            raise ValueError(f"assignments must hold every area of the scene graph exactly once: areas {sorted(areas)}, assigned {sorted(named)}")
+            raise ValueError(
+                f"assignments must hold every area of the scene graph exactly once: areas {sorted(areas)}, assigned {sorted(named)}"
+            )
         return self
 
     def areas_of(self, inspector_id: str) -> list[int] | None:
@@ -374,7 +413,9 @@ class SignedBundle(Message):
     KIND: ClassVar[str] = "signed_bundle"
     bundle: bytes
     algorithm: str = "ed25519"
-    key_id: str = Field(pattern=r"^[0-9a-f]{16}$", description="first 16 hex digits of sha256 of the raw 32-byte public key")
+    key_id: str = Field(
+        pattern=r"^[0-9a-f]{16}$", description="first 16 hex digits of sha256 of the raw 32-byte public key"
+    )
     signature: bytes = Field(description="64 bytes")
 
     @model_validator(mode="after")
@@ -398,7 +439,9 @@ class MapChunk(Message):
     def _hash_matches(self) -> MapChunk:
         actual = hashlib.sha256(self.data).hexdigest()
         if actual != self.content_hash:
-            raise ValueError(f"chunk content hash mismatch: declared {self.content_hash[:12]}..., data hashes to {actual[:12]}...")
+            raise ValueError(
+                f"chunk content hash mismatch: declared {self.content_hash[:12]}..., data hashes to {actual[:12]}..."
+            )
         return self
 
 
@@ -445,7 +488,20 @@ class StandoffPlan(Message):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     m.KIND: m
-    for m in (AugmentedCloud, Odometry, MapCloud, MapTiles, InspectionPolygon, SceneGraph, MapTileRef, HandoverBundle, SignedBundle, MapChunk, Ack, StandoffPlan)
+    for m in (
+        AugmentedCloud,
+        Odometry,
+        MapCloud,
+        MapTiles,
+        InspectionPolygon,
+        SceneGraph,
+        MapTileRef,
+        HandoverBundle,
+        SignedBundle,
+        MapChunk,
+        Ack,
+        StandoffPlan,
+    )
 }
 
 

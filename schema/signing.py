@@ -56,7 +56,12 @@ def key_id(key: Ed25519PublicKey | Ed25519PrivateKey) -> str:
 
 def sign(bundle_blob: bytes, key: Ed25519PrivateKey) -> SignedBundle:
     """Wrap an encoded `handover_bundle` message in its signature."""
-    return SignedBundle(bundle=bytes(bundle_blob), algorithm=ALGORITHM, key_id=key_id(key), signature=key.sign(SIGNING_DOMAIN + bytes(bundle_blob)))
+    return SignedBundle(
+        bundle=bytes(bundle_blob),
+        algorithm=ALGORITHM,
+        key_id=key_id(key),
+        signature=key.sign(SIGNING_DOMAIN + bytes(bundle_blob)),
+    )
 
 
 def verify(signed: SignedBundle, trusted: Ed25519PublicKey | Iterable[Ed25519PublicKey]) -> codec.Decoded:
@@ -72,5 +77,7 @@ def verify(signed: SignedBundle, trusted: Ed25519PublicKey | Iterable[Ed25519Pub
     try:
         key.verify(signed.signature, SIGNING_DOMAIN + signed.bundle)
     except InvalidSignature:
-        raise SignatureError("bad_signature", f"signature does not match the {len(signed.bundle)} signed bytes (key {signed.key_id})") from None
+        raise SignatureError(
+            "bad_signature", f"signature does not match the {len(signed.bundle)} signed bytes (key {signed.key_id})"
+        ) from None
     return codec.decode(signed.bundle, expected_kind=HandoverBundle)

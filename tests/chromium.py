@@ -23,8 +23,20 @@ def image_check(page: Path, profile: Path) -> tuple[int, list[str]]:
     """(number of <img> on the page, src of those that did not load)."""
     check = page.with_name("imgcheck-" + page.name)
     check.write_text(page.read_text().replace("</body>", IMG_CHECK + "</body>"))
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-           "--disable-sync", "--no-first-run", f"--user-data-dir={profile}", "--virtual-time-budget=10000", "--dump-dom", check.as_uri()]
+    cmd = [
+        CHROMIUM,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--no-first-run",
+        f"--user-data-dir={profile}",
+        "--virtual-time-budget=10000",
+        "--dump-dom",
+        check.as_uri(),
+    ]
     try:
         dom = subprocess.run(cmd, capture_output=True, text=True, timeout=120).stdout
     finally:

@@ -36,7 +36,10 @@ def pytest_runtest_makereport(item, call):
         return
     reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
     report.outcome = "failed"
-    report.longrepr = f"skipped under CI, which must run every test ({reason}); install what it needs in `make setup` or add it to CI_ALLOWED_SKIPS in tests/conftest.py with the reason"
+    report.longrepr = (
+        f"skipped under CI, which must run every test ({reason}); install what it needs in `make setup` "
+        "or add it to CI_ALLOWED_SKIPS in tests/conftest.py with the reason"
+    )
 
 
 @pytest.fixture(scope="session")

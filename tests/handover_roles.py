@@ -26,7 +26,16 @@ def make_bundle(store: ChunkStore, version: int, n_tiles: int, seed: int) -> Han
     tiles = []
     for i in range(n_tiles):
         data = rng.bytes(20_000 + 997 * i)
-        tiles.append(MapTileRef(tile_key=f"{i}_0_0", content_hash=store.put(data), codec="test", n_points=1, n_bytes=len(data), max_error_m=0.01))
+        tiles.append(
+            MapTileRef(
+                tile_key=f"{i}_0_0",
+                content_hash=store.put(data),
+                codec="test",
+                n_points=1,
+                n_bytes=len(data),
+                max_error_m=0.01,
+            )
+        )
     bundle = golden_messages()["handover_bundle"]
     return bundle.model_copy(update={"bundle_version": version, "tiles": tiles})
 
@@ -36,7 +45,16 @@ def second_version(store: ChunkStore, first: HandoverBundle) -> HandoverBundle:
     tiles = list(first.tiles[:-1])
     for key, seed in ((first.tiles[-1].tile_key, 100), (f"{len(first.tiles)}_0_0", 101)):
         data = np.random.default_rng(seed).bytes(30_000)
-        tiles.append(MapTileRef(tile_key=key, content_hash=store.put(data), codec="test", n_points=1, n_bytes=len(data), max_error_m=0.01))
+        tiles.append(
+            MapTileRef(
+                tile_key=key,
+                content_hash=store.put(data),
+                codec="test",
+                n_points=1,
+                n_bytes=len(data),
+                max_error_m=0.01,
+            )
+        )
     return first.model_copy(update={"bundle_version": 2, "tiles": tiles})
 
 
@@ -52,14 +70,23 @@ def _identity(certs: Path, name: str) -> TlsFiles:
     return TlsFiles(certs / "ca.crt", certs / f"{name}.crt", certs / f"{name}.key")
 
 
-def explorer(endpoint: str, workdir: Path, n_tiles: int = 6, timeout_s: float = 60, versions: int = 1, certs: Path | None = None) -> None:
+def explorer(
+    endpoint: str, workdir: Path, n_tiles: int = 6, timeout_s: float = 60, versions: int = 1, certs: Path | None = None
+) -> None:
     from explorer.handover.service import HandoverService
     from schema.signing import load_private_key
 
     store = ChunkStore(workdir / "explorer_store")
-    secure = {"tls": _identity(certs, "explorer-1"), "access_control": handover_acl(["explorer-1"], ["inspector-1"])} if certs else {}
+    secure = (
+        {"tls": _identity(certs, "explorer-1"), "access_control": handover_acl(["explorer-1"], ["inspector-1"])}
+        if certs
+        else {}
+    )
     key = load_private_key(certs / "bundle-signing.key") if certs else None
-    with open_session(listen=[endpoint], **secure) as session, HandoverService(session, Keys(MISSION), store, "explorer-1", signing_key=key) as service:
+    with (
+        open_session(listen=[endpoint], **secure) as session,
+        HandoverService(session, Keys(MISSION), store, "explorer-1", signing_key=key) as service,
+    ):
         deadline = time.time() + timeout_s
         first = make_bundle(store, 1, n_tiles, seed=1)
         service.publish(first)
@@ -69,10 +96,15 @@ def explorer(endpoint: str, workdir: Path, n_tiles: int = 6, timeout_s: float = 
             service.publish(second_version(store, first))
             print("published v2", flush=True)
             _wait_ack(service, 2, deadline)
-        print(json.dumps({"acks": {k: a.bundle_version for k, a in service.acks.items()}, **service.stats.as_dict()}), flush=True)
+        print(
+            json.dumps({"acks": {k: a.bundle_version for k, a in service.acks.items()}, **service.stats.as_dict()}),
+            flush=True,
+        )
 
 
-def inspector(endpoint: str, workdir: Path, n_tiles: int = 0, timeout_s: float = 60, versions: int = 1, certs: Path | None = None) -> None:
+def inspector(
+    endpoint: str, workdir: Path, n_tiles: int = 0, timeout_s: float = 60, versions: int = 1, certs: Path | None = None
+) -> None:
     from inspector_stub.receiver import InspectorReceiver
     from schema.signing import load_public_key
 
@@ -98,9 +130,20 @@ def inspector(endpoint: str, workdir: Path, n_tiles: int = 0, timeout_s: float =
         stop.set()
         time.sleep(1.0)  # let the ack leave before the session closes
         receiver.close()
-        print(json.dumps({"completed": completed, "fetched": receiver.fetched, "fetched_keys": receiver.fetched_keys, "fetched_at": fetched_at, "seconds": time.monotonic() - started,
-                          "versions": [v.model_dump(mode="json") for v in receiver.versions],
-                          **receiver.stats.as_dict()}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "completed": completed,
+                    "fetched": receiver.fetched,
+                    "fetched_keys": receiver.fetched_keys,
+                    "fetched_at": fetched_at,
+                    "seconds": time.monotonic() - started,
+                    "versions": [v.model_dump(mode="json") for v in receiver.versions],
+                    **receiver.stats.as_dict(),
+                }
+            ),
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -25,7 +25,13 @@ MISSION = "m-test"
 ROBOT = "explorer-1"
 INSPECTOR = "inspector-1"
 # Deterministic Model (numpy RANSAC) so two missions over the same scans give the same bundle.
-OVERRIDES = ["model.ransac_backend=numpy", "perceive.policy=every_frame", "track.checkpoint_every_frames=5", "nodes.publish_every_frames=10", "nodes.idle_flush_s=1.5"]
+OVERRIDES = [
+    "model.ransac_backend=numpy",
+    "perceive.policy=every_frame",
+    "track.checkpoint_every_frames=5",
+    "nodes.publish_every_frames=10",
+    "nodes.idle_flush_s=1.5",
+]
 
 
 @dataclass
@@ -51,8 +57,33 @@ class Mission:
     # -- processes ------------------------------------------------------------------------
     def cmd(self, node: str) -> list[str]:
         if node == "inspector":
-            return [sys.executable, "-m", "inspector_stub", "listen", "--connect", self.endpoint, "--mission", MISSION, "--out", str(self.out), "--id", INSPECTOR]
-        cmd = [sys.executable, "-m", "explorer", "node", node, "--endpoint", self.endpoint, "--state", str(self.state), "--mission", MISSION]
+            return [
+                sys.executable,
+                "-m",
+                "inspector_stub",
+                "listen",
+                "--connect",
+                self.endpoint,
+                "--mission",
+                MISSION,
+                "--out",
+                str(self.out),
+                "--id",
+                INSPECTOR,
+            ]
+        cmd = [
+            sys.executable,
+            "-m",
+            "explorer",
+            "node",
+            node,
+            "--endpoint",
+            self.endpoint,
+            "--state",
+            str(self.state),
+            "--mission",
+            MISSION,
+        ]
         for item in OVERRIDES + self.overrides:
             cmd += ["--set", item]
         if node == "perceive":
@@ -62,7 +93,9 @@ class Mission:
     def start(self, node: str) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
         log = (self.root / f"{node}.log").open("a")  # a file: a full pipe nobody reads would block the node
-        self.procs[node] = subprocess.Popen(self.wrap.get(node, []) + self.cmd(node), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        self.procs[node] = subprocess.Popen(
+            self.wrap.get(node, []) + self.cmd(node), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT
+        )
         self.event("start", node)
 
     def kill(self, node: str) -> None:
@@ -108,7 +141,11 @@ class Mission:
     @property
     def session(self):
         if self._session is None:
-            self._session = open_session(mode="client", connect=[self.endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1})
+            self._session = open_session(
+                mode="client",
+                connect=[self.endpoint],
+                extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1},
+            )
         return self._session
 
     def _observe(self) -> None:
@@ -145,10 +182,14 @@ class Mission:
                 return value
             for name, proc in self.procs.items():
                 if proc.poll() not in (None, 0):
-                    raise AssertionError(f"{name} exited with {proc.returncode} while waiting for {what}:\n{self.log(name)[-3000:]}")
+                    raise AssertionError(
+                        f"{name} exited with {proc.returncode} while waiting for {what}:\n{self.log(name)[-3000:]}"
+                    )
             time.sleep(poll_s)
-        raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}; events {self.events}\n"
-                             + "\n".join(f"--- {n}\n{self.log(n)[-1500:]}" for n in self.procs))
+        raise AssertionError(
+            f"timed out after {timeout:.0f} s waiting for {what}; events {self.events}\n"
+            + "\n".join(f"--- {n}\n{self.log(n)[-1500:]}" for n in self.procs)
+        )
 
     def frames(self) -> int:
         mapper = self.stats("map")
@@ -157,6 +198,7 @@ class Mission:
     def wait_done(self, timeout: float = 120.0) -> dict:
         """Until perceive has replayed everything, the map node has published its last graph,
         the handover node has cut a bundle from it and the Inspector has acknowledged that."""
+
         def done():
             explored = self.explorer_done()
             if explored is None:
@@ -164,7 +206,12 @@ class Mission:
             mapper, handover = explored
             if handover["acked"].get(INSPECTOR) != handover["bundle_version"]:
                 return None
-            return {"map": mapper, "handover": handover, "inspector": self.stats("inspector"), "seconds": round(time.monotonic() - self.t0, 1)}
+            return {
+                "map": mapper,
+                "handover": handover,
+                "inspector": self.stats("inspector"),
+                "seconds": round(time.monotonic() - self.t0, 1),
+            }
 
         return self.wait_for(done, timeout, "the end of the mission", poll_s=0.5)
 
@@ -174,7 +221,13 @@ class Mission:
         if self.procs["perceive"].poll() is None:
             return None
         mapper, handover = self.stats("map"), self.stats("handover")
-        if not (mapper and handover and mapper["frames"] > 0 and mapper["published_at_frame"] == mapper["frames"] and not mapper["pending"]):
+        if not (
+            mapper
+            and handover
+            and mapper["frames"] > 0
+            and mapper["published_at_frame"] == mapper["frames"]
+            and not mapper["pending"]
+        ):
             return None
         if handover["graph_seq"] < mapper["graph_version"] or handover["bundle_version"] == 0:
             return None
@@ -186,7 +239,10 @@ class Mission:
     def inspector_view(self) -> dict:
         """The version the Inspector last planned and the tiles it assembled it from."""
         doc = json.loads((self.out / "bundle.json").read_text())
-        return {"bundle_version": doc["bundle_version"], "tiles": [(t["tile_key"], t["content_hash"]) for t in doc["tiles"]]}
+        return {
+            "bundle_version": doc["bundle_version"],
+            "tiles": [(t["tile_key"], t["content_hash"]) for t in doc["tiles"]],
+        }
 
 
 def digest(bundle: HandoverBundle) -> str:

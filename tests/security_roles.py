@@ -1,22 +1,22 @@
 """Processes for tests/test_security.py, each its own OS process and Zenoh session on loopback.
 
-    explorer  ENDPOINT CERTS WORKDIR           TLS router + access control + signed bundle v1;
-                                               publishes a genuine v2 (the sentinel) once WORKDIR/sentinel exists;
-                                               runs until WORKDIR/stop exists, prints acks + stats
-    intruder  KIND ENDPOINT CERTS OTHER SECONDS  tries to read the handover and to inject a
-                                               bundle, a chunk answer and an ack; prints what it got
-    relay     ENDPOINT CERTS WORKDIR           a compromised relay: plain TCP, puts forged,
-                                               altered, unsigned and misnamed bundles, then a
-                                               genuine one (the sentinel); an Inspector behind it
-    inspector ENDPOINT CERTS WORKDIR SECONDS   an InspectorReceiver trusting the Explorer's key;
-                                               runs until it completes the sentinel version (or
-                                               SECONDS), prints completed versions and its stats
-    watcher   ENDPOINT CERTS                   TLS + ACL Explorer router with signed bundle v1 that
-                                               watches every key an identity can be forged on;
-                                               counts once the forger's sentinel ack arrived
-    forger    ENDPOINT CERTS WORKDIR           holds the genuine inspector-1 certificate: claims
-                                               other identities on every kind of key, then puts
-                                               its genuine sentinel ack; stays until WORKDIR/stop
+explorer  ENDPOINT CERTS WORKDIR           TLS router + access control + signed bundle v1;
+                                           publishes a genuine v2 (the sentinel) once WORKDIR/sentinel exists;
+                                           runs until WORKDIR/stop exists, prints acks + stats
+intruder  KIND ENDPOINT CERTS OTHER SECONDS  tries to read the handover and to inject a
+                                           bundle, a chunk answer and an ack; prints what it got
+relay     ENDPOINT CERTS WORKDIR           a compromised relay: plain TCP, puts forged,
+                                           altered, unsigned and misnamed bundles, then a
+                                           genuine one (the sentinel); an Inspector behind it
+inspector ENDPOINT CERTS WORKDIR SECONDS   an InspectorReceiver trusting the Explorer's key;
+                                           runs until it completes the sentinel version (or
+                                           SECONDS), prints completed versions and its stats
+watcher   ENDPOINT CERTS                   TLS + ACL Explorer router with signed bundle v1 that
+                                           watches every key an identity can be forged on;
+                                           counts once the forger's sentinel ack arrived
+forger    ENDPOINT CERTS WORKDIR           holds the genuine inspector-1 certificate: claims
+                                           other identities on every kind of key, then puts
+                                           its genuine sentinel ack; stays until WORKDIR/stop
 """
 
 from __future__ import annotations
@@ -65,7 +65,9 @@ def real_bundle(store: ChunkStore, version: int) -> HandoverBundle:
 
 def signed_blob(bundle: HandoverBundle, key, seq: int = 1) -> bytes:
     inner = codec.encode(bundle, mission_id=MISSION, sender="explorer-1", seq=seq, stamp_ns=time.time_ns())
-    return codec.encode(signing.sign(inner, key), mission_id=MISSION, sender="explorer-1", seq=seq, stamp_ns=time.time_ns())
+    return codec.encode(
+        signing.sign(inner, key), mission_id=MISSION, sender="explorer-1", seq=seq, stamp_ns=time.time_ns()
+    )
 
 
 def explorer(endpoint: str, certs: Path, workdir: Path) -> None:
@@ -74,8 +76,12 @@ def explorer(endpoint: str, certs: Path, workdir: Path) -> None:
     store = ChunkStore(workdir / "explorer_store")
     key = signing.load_private_key(certs / "bundle-signing.key")
     acl = handover_acl(EXPLORERS, INSPECTORS)
-    with open_session(mode="router", listen=[endpoint], tls=identity(certs, "explorer-1"), access_control=acl) as session, \
-            HandoverService(session, KEYS, store, "explorer-1", signing_key=key) as service:
+    with (
+        open_session(
+            mode="router", listen=[endpoint], tls=identity(certs, "explorer-1"), access_control=acl
+        ) as session,
+        HandoverService(session, KEYS, store, "explorer-1", signing_key=key) as service,
+    ):
         # The router's own view of the bundle key: an injected bundle would show up here too.
         seen: list[str] = []
         acks_seen: set[tuple[str, int]] = set()
@@ -97,7 +103,9 @@ def explorer(endpoint: str, certs: Path, workdir: Path) -> None:
         deadline = time.time() + 120
         sentinel_out = False
         while not (workdir / "stop").exists() and time.time() < deadline:
-            for reply in session.get(KEYS.chunk(first.tiles[0].content_hash), target=zenoh.QueryTarget.ALL, timeout=0.5):
+            for reply in session.get(
+                KEYS.chunk(first.tiles[0].content_hash), target=zenoh.QueryTarget.ALL, timeout=0.5
+            ):
                 forged_replies += reply.ok is not None and reply.ok.payload.to_bytes() == b"forged chunk"
             if not sentinel_out and (workdir / "sentinel").exists():
                 # After every intruder is done: a genuine v2 that the Inspector must plan, so the
@@ -108,9 +116,18 @@ def explorer(endpoint: str, certs: Path, workdir: Path) -> None:
             time.sleep(0.1)
         watch.undeclare()
         watch_acks.undeclare()
-        print(json.dumps({"acks": {k: a.bundle_version for k, a in service.acks.items()}, "bundles_seen": len(seen),
-                          "acks_seen": sorted(acks_seen), "forged_chunk_replies": forged_replies,
-                          **service.stats.as_dict()}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "acks": {k: a.bundle_version for k, a in service.acks.items()},
+                    "bundles_seen": len(seen),
+                    "acks_seen": sorted(acks_seen),
+                    "forged_chunk_replies": forged_replies,
+                    **service.stats.as_dict(),
+                }
+            ),
+            flush=True,
+        )
 
 
 def intruder(kind: str, endpoint: str, certs: Path, other: Path, seconds: float) -> None:
@@ -137,8 +154,10 @@ def intruder(kind: str, endpoint: str, certs: Path, other: Path, seconds: float)
     store = ChunkStore(Path(str(certs) + f"-{kind}-store"))
     bundle = real_bundle(store, version)
     ack = Ack(inspector_id="inspector-1", mission_id=MISSION, bundle_version=version, tiles_held=[], complete=True)
-    injected = {KEYS.bundle(): signed_blob(bundle, key, seq=version),
-                KEYS.ack("inspector-1"): codec.encode(ack, mission_id=MISSION, sender="inspector-1", seq=version, stamp_ns=0)}
+    injected = {
+        KEYS.bundle(): signed_blob(bundle, key, seq=version),
+        KEYS.ack("inspector-1"): codec.encode(ack, mission_id=MISSION, sender="inspector-1", seq=version, stamp_ns=0),
+    }
     own = set(injected.values())
     import zenoh.ext as ze
 
@@ -146,13 +165,17 @@ def intruder(kind: str, endpoint: str, certs: Path, other: Path, seconds: float)
         def count(sample) -> None:
             if sample.payload.to_bytes() not in own:  # its own puts come back to it locally
                 got[name] += 1
+
         return count
 
     with open_session(mode="peer", connect=[endpoint], tls=tls, extra_json5=extra) as session:
         connected = bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
         everything = session.declare_subscriber("persephone/**", counter("anything"))
         bundles = ze.declare_advanced_subscriber(
-            session, KEYS.bundle(), counter("bundles"), history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1),
+            session,
+            KEYS.bundle(),
+            counter("bundles"),
+            history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1),
         )
         # A forged chunk server (any hash), a validly signed bundle (as if replayed with a new
         # version number: the transport must stop it whatever its signature) and a spoofed ack.
@@ -168,7 +191,9 @@ def intruder(kind: str, endpoint: str, certs: Path, other: Path, seconds: float)
         while time.monotonic() < deadline and not (got["chunks"] and got["bundles"]):
             connected = connected or bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
             replies = list(session.get(KEYS.chunk(bundle.tiles[0].content_hash), timeout=2.0))
-            got["chunks"] = got["chunks"] or sum(1 for r in replies if r.ok is not None and r.ok.payload.to_bytes() != b"forged chunk")
+            got["chunks"] = got["chunks"] or sum(
+                1 for r in replies if r.ok is not None and r.ok.payload.to_bytes() != b"forged chunk"
+            )
             time.sleep(0.3)
         time.sleep(1.0)  # anything still in flight arrives (and is counted) before it reports
         for declaration in (fake_chunks, bundles, everything):
@@ -189,29 +214,65 @@ def relay(endpoint: str, certs: Path, workdir: Path) -> None:
     bundle = real_bundle(store, 1)
     forged = {}
     # Unsigned.
-    forged["unsigned_bundle"] = codec.encode(bundle.model_copy(update={"bundle_version": 7}), mission_id=MISSION, sender="explorer-1", seq=7, stamp_ns=time.time_ns())
+    forged["unsigned_bundle"] = codec.encode(
+        bundle.model_copy(update={"bundle_version": 7}),
+        mission_id=MISSION,
+        sender="explorer-1",
+        seq=7,
+        stamp_ns=time.time_ns(),
+    )
     # Signed by another key.
     forged["unknown_signing_key"] = signed_blob(bundle.model_copy(update={"bundle_version": 8}), thief_key, seq=8)
     # Another key's signature under the genuine key's id.
-    inner9 = codec.encode(bundle.model_copy(update={"bundle_version": 9}), mission_id=MISSION, sender="explorer-1", seq=9, stamp_ns=time.time_ns())
+    inner9 = codec.encode(
+        bundle.model_copy(update={"bundle_version": 9}),
+        mission_id=MISSION,
+        sender="explorer-1",
+        seq=9,
+        stamp_ns=time.time_ns(),
+    )
     wrong = signing.sign(inner9, thief_key).model_copy(update={"key_id": signing.key_id(genuine_key)})
-    forged["bad_signature_key"] = codec.encode(wrong, mission_id=MISSION, sender="explorer-1", seq=9, stamp_ns=time.time_ns())
+    forged["bad_signature_key"] = codec.encode(
+        wrong, mission_id=MISSION, sender="explorer-1", seq=9, stamp_ns=time.time_ns()
+    )
     # The genuine signature over bytes altered in transit: version 1 -> 10 inside the signed blob.
     genuine = codec.decode_as(signed_blob(bundle, genuine_key), SignedBundle)
     tampered = genuine.bundle.replace(b"\xaebundle_version\x01", b"\xaebundle_version\x0a", 1)
     assert tampered != genuine.bundle
     altered = genuine.model_copy(update={"bundle": tampered})
-    forged["bad_signature_tampered"] = codec.encode(altered, mission_id=MISSION, sender="explorer-1", seq=10, stamp_ns=time.time_ns())
+    forged["bad_signature_tampered"] = codec.encode(
+        altered, mission_id=MISSION, sender="explorer-1", seq=10, stamp_ns=time.time_ns()
+    )
     # Genuinely signed bytes under other names (the relay may not hold the key: re-wrapping needs none).
-    rewrapped = codec.decode_as(signed_blob(bundle.model_copy(update={"bundle_version": 11}), genuine_key, seq=11), SignedBundle)
-    forged["sender_mismatch"] = codec.encode(rewrapped, mission_id=MISSION, sender="explorer-2", seq=11, stamp_ns=time.time_ns())
-    forged["explorer_id_mismatch"] = signed_blob(bundle.model_copy(update={"bundle_version": 12, "explorer_id": "explorer-2"}), genuine_key, seq=12)
-    inner13 = codec.encode(bundle.model_copy(update={"bundle_version": 13, "explorer_id": "explorer-2"}), mission_id=MISSION, sender="explorer-2", seq=13, stamp_ns=time.time_ns())
-    forged["signer_mismatch"] = codec.encode(signing.sign(inner13, genuine_key), mission_id=MISSION, sender="explorer-2", seq=13, stamp_ns=time.time_ns())
-    rewrapped = codec.decode_as(signed_blob(bundle.model_copy(update={"bundle_version": 14}), genuine_key, seq=14), SignedBundle)
-    forged["mission_mismatch"] = codec.encode(rewrapped, mission_id="other-mission", sender="explorer-1", seq=14, stamp_ns=time.time_ns())
+    rewrapped = codec.decode_as(
+        signed_blob(bundle.model_copy(update={"bundle_version": 11}), genuine_key, seq=11), SignedBundle
+    )
+    forged["sender_mismatch"] = codec.encode(
+        rewrapped, mission_id=MISSION, sender="explorer-2", seq=11, stamp_ns=time.time_ns()
+    )
+    forged["explorer_id_mismatch"] = signed_blob(
+        bundle.model_copy(update={"bundle_version": 12, "explorer_id": "explorer-2"}), genuine_key, seq=12
+    )
+    inner13 = codec.encode(
+        bundle.model_copy(update={"bundle_version": 13, "explorer_id": "explorer-2"}),
+        mission_id=MISSION,
+        sender="explorer-2",
+        seq=13,
+        stamp_ns=time.time_ns(),
+    )
+    forged["signer_mismatch"] = codec.encode(
+        signing.sign(inner13, genuine_key), mission_id=MISSION, sender="explorer-2", seq=13, stamp_ns=time.time_ns()
+    )
+    rewrapped = codec.decode_as(
+        signed_blob(bundle.model_copy(update={"bundle_version": 14}), genuine_key, seq=14), SignedBundle
+    )
+    forged["mission_mismatch"] = codec.encode(
+        rewrapped, mission_id="other-mission", sender="explorer-1", seq=14, stamp_ns=time.time_ns()
+    )
     # Last, the genuine bundle (forwarded unchanged): the Inspector counts once it holds it.
-    forged["sentinel"] = signed_blob(bundle.model_copy(update={"bundle_version": SENTINEL_BUNDLE_VERSION}), genuine_key, seq=SENTINEL_BUNDLE_VERSION)
+    forged["sentinel"] = signed_blob(
+        bundle.model_copy(update={"bundle_version": SENTINEL_BUNDLE_VERSION}), genuine_key, seq=SENTINEL_BUNDLE_VERSION
+    )
 
     asked: set[str] = set()
 
@@ -221,10 +282,17 @@ def relay(endpoint: str, certs: Path, workdir: Path) -> None:
         h = str(query.key_expr).rsplit("/", 1)[-1]
         sender = "explorer-1" if h in asked else "relay"
         asked.add(h)
-        query.reply(query.key_expr, codec.encode(MapChunk(content_hash=h, data=store.get(h)), mission_id=MISSION, sender=sender, seq=0, stamp_ns=0))
+        query.reply(
+            query.key_expr,
+            codec.encode(
+                MapChunk(content_hash=h, data=store.get(h)), mission_id=MISSION, sender=sender, seq=0, stamp_ns=0
+            ),
+        )
 
     with open_session(mode="router", listen=[endpoint]) as session:
-        publisher = ze.declare_advanced_publisher(session, KEYS.bundle(), cache=ze.CacheConfig(max_samples=1), publisher_detection=True)
+        publisher = ze.declare_advanced_publisher(
+            session, KEYS.bundle(), cache=ze.CacheConfig(max_samples=1), publisher_detection=True
+        )
         chunks = session.declare_queryable(KEYS.chunks(), answer)
         print("relay up", flush=True)
         while not (workdir / "go").exists():
@@ -254,7 +322,9 @@ def inspector(endpoint: str, certs: Path, workdir: Path, seconds: float) -> None
             sentinel.set()
 
     with open_session(connect=[endpoint]) as session:
-        receiver = InspectorReceiver(session, KEYS, store, "inspector-1", on_complete, trusted_keys=trusted, explorer_id="explorer-1")
+        receiver = InspectorReceiver(
+            session, KEYS, store, "inspector-1", on_complete, trusted_keys=trusted, explorer_id="explorer-1"
+        )
         (workdir / "go").touch()
         thread = threading.Thread(target=receiver.run, args=(stop,))
         thread.start()
@@ -286,28 +356,60 @@ def watcher(endpoint: str, certs: Path) -> None:
         def receive(sample) -> None:
             if decode_counted(sample.payload.to_bytes(), kind, data_stats, key=str(sample.key_expr)) is not None:
                 accepted.append(str(sample.key_expr))
+
         return receive
 
-    with open_session(mode="router", listen=[endpoint], tls=identity(certs, "explorer-1"), access_control=acl) as session, \
-            HandoverService(session, KEYS, store, "explorer-1", signing_key=key) as service:
-        own_stats = session.declare_queryable(KEYS.stats("explorer-1", "handover"), lambda q: q.reply(
-            KEYS.stats("explorer-1", "handover"), json.dumps({"robot": "explorer-1", "node": "handover", "forged": False})))
-        subs = [session.declare_subscriber(f"persephone/{MISSION}/*/map", on_data(MapCloud)),
-                session.declare_subscriber(f"persephone/{MISSION}/*/scene_graph", on_data(SceneGraph))]
+    with (
+        open_session(
+            mode="router", listen=[endpoint], tls=identity(certs, "explorer-1"), access_control=acl
+        ) as session,
+        HandoverService(session, KEYS, store, "explorer-1", signing_key=key) as service,
+    ):
+        own_stats = session.declare_queryable(
+            KEYS.stats("explorer-1", "handover"),
+            lambda q: q.reply(
+                KEYS.stats("explorer-1", "handover"),
+                json.dumps({"robot": "explorer-1", "node": "handover", "forged": False}),
+            ),
+        )
+        subs = [
+            session.declare_subscriber(f"persephone/{MISSION}/*/map", on_data(MapCloud)),
+            session.declare_subscriber(f"persephone/{MISSION}/*/scene_graph", on_data(SceneGraph)),
+        ]
         service.publish(real_bundle(store, 1))
         print("published v1", flush=True)
         deadline = time.time() + 120
-        while time.time() < deadline and getattr(service.acks.get("inspector-1"), "bundle_version", None) != SENTINEL_ACK_VERSION:
+        while (
+            time.time() < deadline
+            and getattr(service.acks.get("inspector-1"), "bundle_version", None) != SENTINEL_ACK_VERSION
+        ):
             time.sleep(0.05)
         sentinel = getattr(service.acks.get("inspector-1"), "bundle_version", None) == SENTINEL_ACK_VERSION
-        tokens = sorted(str(r.ok.key_expr) for r in session.liveliness().get(KEYS.alive_all(), timeout=2.0) if r.ok is not None)
-        stats_bodies = [b for r in session.get(f"persephone/{MISSION}/*/stats/*", target=zenoh.QueryTarget.ALL, timeout=2.0)
-                        if r.ok is not None and (b := read_stats(r.ok, monitor)) is not None]
+        tokens = sorted(
+            str(r.ok.key_expr) for r in session.liveliness().get(KEYS.alive_all(), timeout=2.0) if r.ok is not None
+        )
+        stats_bodies = [
+            b
+            for r in session.get(f"persephone/{MISSION}/*/stats/*", target=zenoh.QueryTarget.ALL, timeout=2.0)
+            if r.ok is not None and (b := read_stats(r.ok, monitor)) is not None
+        ]
         for declaration in (*subs, own_stats):
             declaration.undeclare()
-        print(json.dumps({"sentinel": sentinel, "acks": {k: a.bundle_version for k, a in service.acks.items()}, "handover_errors": service.stats.errors,
-                          "data_accepted": accepted, "data_errors": data_stats.errors, "tokens": tokens,
-                          "stats": stats_bodies, "monitor_errors": monitor.errors}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "sentinel": sentinel,
+                    "acks": {k: a.bundle_version for k, a in service.acks.items()},
+                    "handover_errors": service.stats.errors,
+                    "data_accepted": accepted,
+                    "data_errors": data_stats.errors,
+                    "tokens": tokens,
+                    "stats": stats_bodies,
+                    "monitor_errors": monitor.errors,
+                }
+            ),
+            flush=True,
+        )
 
 
 def forger(endpoint: str, certs: Path, workdir: Path) -> None:
@@ -321,36 +423,62 @@ def forger(endpoint: str, certs: Path, workdir: Path) -> None:
 
     got = {"bundles": 0}
     sent: dict[str, int] = {}
-    with open_session(mode="peer", connect=[endpoint], tls=identity(certs, "inspector-1"), extra_json5={"connect/timeout_ms": 10000}) as session:
-        reading = ze.declare_advanced_subscriber(session, KEYS.bundle(), lambda s: got.__setitem__("bundles", got["bundles"] + 1),
-                                                 history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1))
+    with open_session(
+        mode="peer", connect=[endpoint], tls=identity(certs, "inspector-1"), extra_json5={"connect/timeout_ms": 10000}
+    ) as session:
+        reading = ze.declare_advanced_subscriber(
+            session,
+            KEYS.bundle(),
+            lambda s: got.__setitem__("bundles", got["bundles"] + 1),
+            history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1),
+        )
         deadline = time.time() + 60
         while not got["bundles"] and time.time() < deadline:  # it may read: the handover is up
             time.sleep(0.1)
         liveliness = session.liveliness()
         # Presence: its own (allowed, the positive control) and in other names (denied).
-        tokens = [liveliness.declare_token(KEYS.alive(name, node)) for name, node in
-                  (("inspector-1", "inspector"), ("inspector-3", "inspector"), ("explorer-1", "handover"))]
+        tokens = [
+            liveliness.declare_token(KEYS.alive(name, node))
+            for name, node in (("inspector-1", "inspector"), ("inspector-3", "inspector"), ("explorer-1", "handover"))
+        ]
         # Stats in other names: an Explorer node's, and its own key answering as another robot.
-        fake = lambda robot, node: lambda q: q.reply(q.key_expr, json.dumps({"robot": robot, "node": node, "forged": True}))  # noqa: E731
-        queryables = [session.declare_queryable(KEYS.stats("explorer-1", "handover"), fake("explorer-1", "handover")),
-                      session.declare_queryable(KEYS.stats("inspector-1", "inspector"), fake("inspector-3", "inspector"))]
+        fake = lambda robot, node: (  # noqa: E731
+            lambda q: q.reply(q.key_expr, json.dumps({"robot": robot, "node": node, "forged": True}))
+        )
+        queryables = [
+            session.declare_queryable(KEYS.stats("explorer-1", "handover"), fake("explorer-1", "handover")),
+            session.declare_queryable(KEYS.stats("inspector-1", "inspector"), fake("inspector-3", "inspector")),
+        ]
         ack = Ack(inspector_id="inspector-1", mission_id=MISSION, bundle_version=1, tiles_held=[], complete=True)
-        enc = lambda message, sender="inspector-1", mission=MISSION: codec.encode(message, mission_id=mission, sender=sender, seq=1, stamp_ns=time.time_ns())  # noqa: E731
+        enc = lambda message, sender="inspector-1", mission=MISSION: codec.encode(  # noqa: E731
+            message, mission_id=mission, sender=sender, seq=1, stamp_ns=time.time_ns()
+        )
         own = KEYS.ack("inspector-1")
         cloud = MapCloud(stamp_ns=1, voxel_m=0.05, frames=1, xyz=np.zeros((8, 3), np.float32))
         forged = [
             ("ack_name_mismatch", own, enc(ack.model_copy(update={"inspector_id": "inspector-3"}))),  # issue 16
             ("sender_mismatch", own, enc(ack, sender="inspector-3")),
-            ("ack_name_mismatch+sender", own, enc(ack.model_copy(update={"inspector_id": "inspector-3"}), sender="inspector-3")),
+            (
+                "ack_name_mismatch+sender",
+                own,
+                enc(ack.model_copy(update={"inspector_id": "inspector-3"}), sender="inspector-3"),
+            ),
             ("mission_mismatch", own, enc(ack, mission="other-mission")),
             ("ack_mission_mismatch", own, enc(ack.model_copy(update={"mission_id": "other-mission"}))),
             ("wrong_kind", own, enc(cloud)),  # a map on the ack key
             ("explorer_ack", own, enc(ack.model_copy(update={"inspector_id": "explorer-1"}), sender="explorer-1")),
-            ("denied_other_ack_key", KEYS.ack("inspector-3"), enc(ack.model_copy(update={"inspector_id": "inspector-3"}), sender="inspector-3")),
+            (
+                "denied_other_ack_key",
+                KEYS.ack("inspector-3"),
+                enc(ack.model_copy(update={"inspector_id": "inspector-3"}), sender="inspector-3"),
+            ),
             ("denied_explorer_map", KEYS.map("explorer-1"), enc(cloud, sender="explorer-1")),
             ("denied_own_map", KEYS.map("inspector-1"), enc(cloud)),
-            ("denied_graph", KEYS.scene_graph("explorer-1"), enc(golden_messages()["scene_graph"], sender="explorer-1")),
+            (
+                "denied_graph",
+                KEYS.scene_graph("explorer-1"),
+                enc(golden_messages()["scene_graph"], sender="explorer-1"),
+            ),
         ]
         time.sleep(0.5)  # the declarations above go first on this link anyway; this only spaces the log
         for name, key_expr, blob in forged:

@@ -13,8 +13,18 @@ from explorer.sim.config import SimConfig
 
 def short_config(**overrides) -> SimConfig:
     """A few seconds through a small mine, small camera: seconds, not minutes, per run."""
-    base = dict(duration_s=2.5, total_length_m=40.0, n_junctions=1, first_junction_m=6.0, camera_width=320, camera_height=240, speed_mps=1.0,
-                deposits_per_10m=10.0, lidar_columns=1024, start_offset_m=2.0)
+    base = dict(
+        duration_s=2.5,
+        total_length_m=40.0,
+        n_junctions=1,
+        first_junction_m=6.0,
+        camera_width=320,
+        camera_height=240,
+        speed_mps=1.0,
+        deposits_per_10m=10.0,
+        lidar_columns=1024,
+        start_offset_m=2.0,
+    )
     base.update(overrides)
     return SimConfig(**base)
 

@@ -148,7 +148,12 @@ def test_presence_keeps_a_gone_inspector_live_for_reassign_after_s():
     assert p.live() == ["insp-1", "insp-2"] and p.seconds_to_next_drop() == pytest.approx(0.1)
     clock.t += 0.1
     assert p.live() == ["insp-1"]
-    assert [(e.inspector_id, e.what) for e in p.events] == [("insp-2", "seen"), ("insp-1", "seen"), ("insp-2", "gone"), ("insp-2", "dropped")]
+    assert [(e.inspector_id, e.what) for e in p.events] == [
+        ("insp-2", "seen"),
+        ("insp-1", "seen"),
+        ("insp-2", "gone"),
+        ("insp-2", "dropped"),
+    ]
     assert p.events[-1].at_s - p.events[-2].at_s == pytest.approx(10.0)
     # A token back within the grace: no drop, no gap.
     p.gone("insp-1")
@@ -198,12 +203,16 @@ def test_bundle_assignments_must_partition_the_areas():
     b = golden_bundle()
     assert b.areas_of("inspector-2") == [1] and b.areas_of("nobody") == []
     assert b.model_copy(update={"assignments": []}).areas_of("inspector-1") is None
-    back = codec.decode_as(codec.encode(b, mission_id=b.mission_id, sender=b.explorer_id, seq=1, stamp_ns=1), HandoverBundle)
+    back = codec.decode_as(
+        codec.encode(b, mission_id=b.mission_id, sender=b.explorer_id, seq=1, stamp_ns=1), HandoverBundle
+    )
     assert back.assignments == b.assignments
     data = b.model_dump()
-    for bad in ([{"inspector_id": "inspector-1", "area_ids": [0, 1]}, {"inspector_id": "inspector-2", "area_ids": [1]}],
-                [{"inspector_id": "inspector-1", "area_ids": [0]}],
-                [{"inspector_id": "b", "area_ids": [0]}, {"inspector_id": "a", "area_ids": [1]}]):
+    for bad in (
+        [{"inspector_id": "inspector-1", "area_ids": [0, 1]}, {"inspector_id": "inspector-2", "area_ids": [1]}],
+        [{"inspector_id": "inspector-1", "area_ids": [0]}],
+        [{"inspector_id": "b", "area_ids": [0]}, {"inspector_id": "a", "area_ids": [1]}],
+    ):
         with pytest.raises(ValueError):
             HandoverBundle.model_validate({**data, "assignments": bad})
 
@@ -228,7 +237,13 @@ def test_each_inspector_plans_its_own_areas_first():
 
 
 def test_exit_when_acked_all_waits_for_every_live_inspector():
-    body = {"node": "handover", "robot": "explorer-1", "bundle_version": 4, "acked": {"a": 4, "b": 3}, "inspectors": {"live": ["a", "b"]}}
+    body = {
+        "node": "handover",
+        "robot": "explorer-1",
+        "bundle_version": 4,
+        "acked": {"a": 4, "b": 3},
+        "inspectors": {"live": ["a", "b"]},
+    }
     stats = parse_status(body)
     assert isinstance(stats, HandoverStatus)
     assert acked_by_all(stats, "all") == ["b"]
@@ -253,9 +268,18 @@ def test_handover_node_assigns_live_inspectors_and_reassigns_after_the_grace(tmp
     graph = golden_messages()["scene_graph"]
     node._graph, node._graph_seq = graph, 1
     points = {"0_0_0": np.array([[0.1, 0.1, 0.1]], np.float32), "4_0_0": np.array([[40, 2, 1]], np.float32)}
-    node.take_tiles(MapTiles(stamp_ns=1, voxel_m=0.05, tile_size_m=cfg.handover.tile_size_m, frames=1, snapshot=True,
-                             manifest=[MapTileEntry(tile_key=k, revision=1, n_points=1) for k in points],
-                             tiles=[MapTilePoints(tile_key=k, revision=1, xyz=xyz) for k, xyz in points.items()]), seq=1)
+    node.take_tiles(
+        MapTiles(
+            stamp_ns=1,
+            voxel_m=0.05,
+            tile_size_m=cfg.handover.tile_size_m,
+            frames=1,
+            snapshot=True,
+            manifest=[MapTileEntry(tile_key=k, revision=1, n_points=1) for k in points],
+            tiles=[MapTilePoints(tile_key=k, revision=1, xyz=xyz) for k, xyz in points.items()],
+        ),
+        seq=1,
+    )
     v1, _ = node.make_version()
     assert v1.assignments == []  # nobody seen: the fixed index partition only
     for i in ("insp-1", "insp-2"):
@@ -263,7 +287,9 @@ def test_handover_node_assigns_live_inspectors_and_reassigns_after_the_grace(tmp
     v2, _ = node.make_version()
     assert v2.bundle_version == 2 and [a.inspector_id for a in v2.assignments] == ["insp-1", "insp-2"]
     assert sorted(a for x in v2.assignments for a in x.area_ids) == [0, 1]
-    assert {a.area_id: a.assigned_inspector for a in v2.scene_graph.areas} == {a: k for k, x in enumerate(v2.assignments) for a in x.area_ids}
+    assert {a.area_id: a.assigned_inspector for a in v2.scene_graph.areas} == {
+        a: k for k, x in enumerate(v2.assignments) for a in x.area_ids
+    }
     assert [t.content_hash for t in v2.tiles] == [t.content_hash for t in v1.tiles]
     assert node.make_version()[0] is None  # nothing changed
     node.presence.gone("insp-2")

@@ -77,8 +77,10 @@ def test_config_sizes_are_read_from_the_config():
         channels._size("nodes.scan_cache_frames", None)
 
 
-ZENOH_QOS = re.compile(r"CongestionControl|CacheConfig|HistoryConfig|RecoveryConfig|MissDetectionConfig|declare_advanced_|"
-                       r"declare_publisher\(|declare_subscriber\(|declare_queryable\(|liveliness\(\)|session\.put\(|session\.get\(")
+ZENOH_QOS = re.compile(
+    r"CongestionControl|CacheConfig|HistoryConfig|RecoveryConfig|MissDetectionConfig|declare_advanced_|"
+    r"declare_publisher\(|declare_subscriber\(|declare_queryable\(|liveliness\(\)|session\.put\(|session\.get\("
+)
 
 
 def test_nodes_declare_by_channel_not_with_zenoh_literals():
@@ -91,6 +93,11 @@ def test_nodes_declare_by_channel_not_with_zenoh_literals():
                 continue
             for n, line in enumerate(path.read_text().splitlines(), 1):
                 code = line.split("#", 1)[0]
-                if ZENOH_QOS.search(code) and not code.lstrip().startswith(('"', "'")) and "_ALL_MESSAGES" not in code and '"messages"' not in code:
+                if (
+                    ZENOH_QOS.search(code)
+                    and not code.lstrip().startswith(('"', "'"))
+                    and "_ALL_MESSAGES" not in code
+                    and '"messages"' not in code
+                ):
                     offenders.append(f"{path.relative_to(ROOT)}:{n}: {line.strip()}")
     assert not offenders, "declare through explorer.channels:\n" + "\n".join(offenders)

@@ -23,7 +23,9 @@ def _run(prog: str, *args: str, timeout: float = 90.0, env: dict | None = None) 
 def files(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("cli")
     pcd = root / "cloud.pcd"
-    pcd.write_text("# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA ascii\n0 0 0\n")
+    pcd.write_text(
+        "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA ascii\n0 0 0\n"
+    )
     bad_yaml = root / "bad.yaml"
     bad_yaml.write_text("track:\n  rho: 7\n")
     not_a_bag = root / "not_a_bag"
@@ -45,9 +47,17 @@ CASES = [
     ("explorer", ["bag-info", "{pcd}"], ["rosbag2"]),
     ("explorer", ["bag-info", "{root}/nowhere"], ["does not exist"]),
     ("explorer", ["bag-info", "{not_a_bag}"], ["rosbag2"]),
-    ("explorer", ["run", "--input", "{not_a_bag}", "--out", "{root}/out", "--set", "track.rho=7"], ["track.rho", "less than or equal to 1"]),
+    (
+        "explorer",
+        ["run", "--input", "{not_a_bag}", "--out", "{root}/out", "--set", "track.rho=7"],
+        ["track.rho", "less than or equal to 1"],
+    ),
     ("explorer", ["run", "--input", "{not_a_bag}", "--out", "{root}/out", "--config", "{bad_yaml}"], ["track.rho"]),
-    ("explorer", ["run", "--input", "{not_a_bag}", "--out", "{root}/out"], ["ground_truth.json", "--segmenter clipseg"]),
+    (
+        "explorer",
+        ["run", "--input", "{not_a_bag}", "--out", "{root}/out"],
+        ["ground_truth.json", "--segmenter clipseg"],
+    ),
     ("explorer", ["run", "--input", "{not_a_bag}", "--out", "{root}/out", "--segmenter", "magic"], ["see.segmenter"]),
     ("explorer", ["evaluate", "--run", "{run}", "--truth", "{truth}"], ["handover.msgpack"]),
     ("explorer", ["config", "show", "--set", "nodes.endpoint=garbage"], ["endpoint", "PROTOCOL/HOST:PORT"]),
@@ -60,11 +70,19 @@ CASES = [
     ("explorer", ["demo", "--segmenter", "clipseg"], ["--model"]),
     ("explorer", ["model", "export", "--out", "{root}/model"], ["--source", "--random-init", "--tiny"]),
     ("explorer", ["frobnicate"], ["frobnicate"]),
-    ("inspector", ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "{root}/insp", "--eta", "-1"], ["eta_m"]),
+    (
+        "inspector",
+        ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "{root}/insp", "--eta", "-1"],
+        ["eta_m"],
+    ),
     ("inspector", ["export", "--from", "{run}", "--ros2-bag", "{root}/bag2"], ["plan.json"]),
     ("inspector", ["export", "--from", "{root}/nowhere", "--ros2-bag", "{root}/bag2"], ["does not exist"]),
     ("inspector", ["listen", "--connect", "garbage", "--mission", "m", "--out", "{root}/insp"], ["endpoint"]),
-    ("inspector", ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "{root}/insp", "--tls-ca", "{pcd}"], ["--tls"]),
+    (
+        "inspector",
+        ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "{root}/insp", "--tls-ca", "{pcd}"],
+        ["--tls"],
+    ),
 ]
 
 
@@ -95,15 +113,35 @@ def test_serve_on_a_taken_port_fails_at_once(files):
         port = holder.getsockname()[1]
         bag = files["root"] / "bag"
         bag.mkdir(exist_ok=True)
-        result = _run("explorer", "serve", "--input", str(bag), "--endpoint", f"tcp/127.0.0.1:{port}", "--state", str(files["root"] / "state"),
-                      timeout=60)
+        result = _run(
+            "explorer",
+            "serve",
+            "--input",
+            str(bag),
+            "--endpoint",
+            f"tcp/127.0.0.1:{port}",
+            "--state",
+            str(files["root"] / "state"),
+            timeout=60,
+        )
     assert result.returncode == 2, result.stderr
     line = result.stderr.strip().splitlines()[-1]
     assert f"cannot listen on tcp/127.0.0.1:{port}" in line and "choose another --endpoint" in line, line
 
 
 def test_a_good_command_still_succeeds():
-    result = _run("explorer", "config", "show", "--set", "nodes.endpoint=tls/[::1]:7447", "--set", "nodes.tls_root_ca=a",
-                  "--set", "nodes.tls_certificate=b", "--set", "nodes.tls_private_key=c")
+    result = _run(
+        "explorer",
+        "config",
+        "show",
+        "--set",
+        "nodes.endpoint=tls/[::1]:7447",
+        "--set",
+        "nodes.tls_root_ca=a",
+        "--set",
+        "nodes.tls_certificate=b",
+        "--set",
+        "nodes.tls_private_key=c",
+    )
     assert result.returncode == 0 and "tls/[::1]:7447" in result.stdout, result.stderr
     assert _run("inspector", "--version").returncode == 0

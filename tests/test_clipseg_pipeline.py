@@ -32,20 +32,66 @@ def test_serve_with_clipseg_at_real_rate_hands_over_a_bundle(recording, tiny_cli
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     state, out = tmp_path / "state", tmp_path / "inspector"
     out.mkdir()
-    listen = subprocess.Popen([sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", "m-clip", "--out", str(out),
-                               "--set", "inspector.footprint_m=0.4"], cwd=ROOT, stdout=(tmp_path / "inspector.log").open("w"), stderr=subprocess.STDOUT)
+    listen = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "inspector_stub",
+            "listen",
+            "--connect",
+            endpoint,
+            "--mission",
+            "m-clip",
+            "--out",
+            str(out),
+            "--set",
+            "inspector.footprint_m=0.4",
+        ],
+        cwd=ROOT,
+        stdout=(tmp_path / "inspector.log").open("w"),
+        stderr=subprocess.STDOUT,
+    )
     try:
         served = subprocess.run(
-            [sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", "1", "--endpoint", endpoint, "--state", str(state),
-             "--mission", "m-clip", "--exit-when-acked", "inspector-1", "--timeout", "240", "--set", "see.segmenter=clipseg",
-             "--set", f"see.model_dir={json.dumps(str(tiny_clipseg_bundle))}", "--set", "nodes.publish_every_frames=10"],
-            cwd=ROOT, capture_output=True, text=True, timeout=330)
+            [
+                sys.executable,
+                "-m",
+                "explorer",
+                "serve",
+                "--input",
+                str(recording),
+                "--rate",
+                "1",
+                "--endpoint",
+                endpoint,
+                "--state",
+                str(state),
+                "--mission",
+                "m-clip",
+                "--exit-when-acked",
+                "inspector-1",
+                "--timeout",
+                "240",
+                "--set",
+                "see.segmenter=clipseg",
+                "--set",
+                f"see.model_dir={json.dumps(str(tiny_clipseg_bundle))}",
+                "--set",
+                "nodes.publish_every_frames=10",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=330,
+        )
     finally:
         listen.terminate()
         listen.wait(timeout=30)
     assert served.returncode == 0, served.stderr[-4000:]
     bundle = codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
-    assert bundle.scene_graph.segmenter.startswith("clipseg-onnx") and "RANDOM" in bundle.scene_graph.segmenter, bundle.scene_graph.segmenter
+    assert bundle.scene_graph.segmenter.startswith("clipseg-onnx") and "RANDOM" in bundle.scene_graph.segmenter, (
+        bundle.scene_graph.segmenter
+    )
     assert bundle.tiles, "the map reached the bundle"
     perceive = json.loads((state / "stats" / "perceive.json").read_text())
     mapper = json.loads((state / "stats" / "map.json").read_text())

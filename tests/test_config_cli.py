@@ -18,7 +18,12 @@ def test_defaults_are_the_briefs_starting_values_or_tuned():
     cfg = MissionConfig()
     assert (cfg.see.tau, cfg.see.a_min_px) == (0.35, 200)
     # DBSCAN eps was tuned on the simulator from the brief's 0.10 to 0.25 (docs/geometry.md).
-    assert (cfg.track.dbscan_eps_m, cfg.track.dbscan_min_points, cfg.track.rho, cfg.track.voxel_m) == (0.25, 10, 0.10, 0.02)
+    assert (cfg.track.dbscan_eps_m, cfg.track.dbscan_min_points, cfg.track.rho, cfg.track.voxel_m) == (
+        0.25,
+        10,
+        0.10,
+        0.02,
+    )
     assert (cfg.model.ransac_delta_m, cfg.model.ransac_iterations) == (0.03, 1000)
     assert (cfg.plan.area_linkage_m, cfg.inspector.eta_m) == (5.0, 1.0)
 
@@ -58,7 +63,10 @@ def test_cli_versions_and_config_show():
 
 
 def test_version_does_not_import_heavy_modules():
-    code = "import sys; from explorer.cli import app; import inspector_stub.cli; print(sorted(m for m in ('open3d','onnxruntime','zenoh','torch') if m in sys.modules))"
+    code = (
+        "import sys; from explorer.cli import app; import inspector_stub.cli; "
+        "print(sorted(m for m in ('open3d','onnxruntime','zenoh','torch') if m in sys.modules))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "[]"
 
@@ -66,13 +74,29 @@ def test_version_does_not_import_heavy_modules():
 def test_inspector_takes_config_and_per_field_overrides():
     """`inspector listen --set` reaches the Inspector's config and is validated before any
     session opens (a negative stand-off is refused with the field's name)."""
-    result = CliRunner().invoke(inspector_app, ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "unused",
-                                                "--set", "inspector.eta_m=-1"])
+    result = CliRunner().invoke(
+        inspector_app,
+        ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "unused", "--set", "inspector.eta_m=-1"],
+    )
     assert result.exit_code == 2 and "eta_m" in result.output, result.output
-    result = CliRunner().invoke(inspector_app, ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "unused",
-                                                "--set", "inspector.footprint=1"])
+    result = CliRunner().invoke(
+        inspector_app,
+        [
+            "listen",
+            "--connect",
+            "tcp/127.0.0.1:1",
+            "--mission",
+            "m",
+            "--out",
+            "unused",
+            "--set",
+            "inspector.footprint=1",
+        ],
+    )
     assert result.exit_code == 2 and "footprint" in result.output, result.output
-    result = CliRunner().invoke(inspector_app, ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "unused", "--eta", "0"])
+    result = CliRunner().invoke(
+        inspector_app, ["listen", "--connect", "tcp/127.0.0.1:1", "--mission", "m", "--out", "unused", "--eta", "0"]
+    )
     assert result.exit_code == 2 and "eta_m" in result.output, result.output
 
 

@@ -40,19 +40,25 @@ def test_altered_and_foreign_chunk_replies_are_discarded_and_fetched_again(tmp_p
         if attempt == 2:  # second try: a valid chunk, but of another tile
             h = hashes[(hashes.index(h) + 1) % len(hashes)]
         data = explorer_store.get(h)
-        blob = codec.encode(MapChunk(content_hash=h, data=data), mission_id=MISSION, sender=bundle.explorer_id, seq=0, stamp_ns=0)
+        blob = codec.encode(
+            MapChunk(content_hash=h, data=data), mission_id=MISSION, sender=bundle.explorer_id, seq=0, stamp_ns=0
+        )
         if attempt == 1:  # first try: one bit flipped in the chunk's bytes on the way
             i = blob.index(data[100:132]) + 7
-            blob = blob[:i] + bytes([blob[i] ^ 0x10]) + blob[i + 1:]
+            blob = blob[:i] + bytes([blob[i] ^ 0x10]) + blob[i + 1 :]
         query.reply(keys.chunk(requested), blob)
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     completed: list[int] = []
     stop = threading.Event()
     with open_session(listen=[endpoint]) as explorer, open_session(connect=[endpoint]) as inspector:
-        publisher = ze.declare_advanced_publisher(explorer, keys.bundle(), cache=ze.CacheConfig(max_samples=1), publisher_detection=True)
+        publisher = ze.declare_advanced_publisher(
+            explorer, keys.bundle(), cache=ze.CacheConfig(max_samples=1), publisher_detection=True
+        )
         queryable = explorer.declare_queryable(keys.chunks(), serve, complete=True)
-        publisher.put(codec.encode(bundle, mission_id=MISSION, sender=bundle.explorer_id, seq=1, stamp_ns=time.time_ns()))
+        publisher.put(
+            codec.encode(bundle, mission_id=MISSION, sender=bundle.explorer_id, seq=1, stamp_ns=time.time_ns())
+        )
         inspector_store = ChunkStore(tmp_path / "inspector")
 
         def on_complete(b) -> None:
@@ -85,9 +91,15 @@ def test_handover_node_recreates_a_chunk_that_rotted_on_its_disk(tmp_path):
     xyz = (rng.uniform([0, 0, 0], [25, 4, 3], (20_000, 3))).astype(np.float32)
     graph = SceneGraph(mine=MineNode(mine_id="m", bbox_min=[0, 0, 0], bbox_max=[25, 4, 3]))
     tiles = {key: xyz[idx] for key, idx in split_tiles(xyz, config.handover.tile_size_m).items()}
-    message = MapTiles(stamp_ns=1, voxel_m=0.05, tile_size_m=config.handover.tile_size_m, frames=1, snapshot=True,
-                       manifest=[MapTileEntry(tile_key=key_to_str(k), revision=1, n_points=len(p)) for k, p in tiles.items()],
-                       tiles=[MapTilePoints(tile_key=key_to_str(k), revision=1, xyz=p) for k, p in tiles.items()])
+    message = MapTiles(
+        stamp_ns=1,
+        voxel_m=0.05,
+        tile_size_m=config.handover.tile_size_m,
+        frames=1,
+        snapshot=True,
+        manifest=[MapTileEntry(tile_key=key_to_str(k), revision=1, n_points=len(p)) for k, p in tiles.items()],
+        tiles=[MapTilePoints(tile_key=key_to_str(k), revision=1, xyz=p) for k, p in tiles.items()],
+    )
     node.take_tiles(message, 1)
     node._graph, node._graph_seq = graph, 1
     bundle, seq = node.make_version()

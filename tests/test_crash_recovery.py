@@ -47,9 +47,22 @@ def undisturbed(recording, tmp_path_factory):
     finally:
         mission.stop_all()
     bundle = mission.bundle()
-    report_figures("undisturbed", {"seconds": end["seconds"], "frames": end["map"]["frames"], "bundle_version": bundle.bundle_version,
-                           "tiles": len(bundle.tiles), "polygons": len(bundle.polygons)})
-    return {"digest": digest(bundle), "frames": end["map"]["frames"], "seconds": end["seconds"], "tiles": {t.content_hash for t in bundle.tiles}}
+    report_figures(
+        "undisturbed",
+        {
+            "seconds": end["seconds"],
+            "frames": end["map"]["frames"],
+            "bundle_version": bundle.bundle_version,
+            "tiles": len(bundle.tiles),
+            "polygons": len(bundle.polygons),
+        },
+    )
+    return {
+        "digest": digest(bundle),
+        "frames": end["map"]["frames"],
+        "seconds": end["seconds"],
+        "tiles": {t.content_hash for t in bundle.tiles},
+    }
 
 
 def _kill_and_restart(mission: Mission, node: str, rng: random.Random, frames: tuple[int, int] = (6, 16)) -> dict:
@@ -57,7 +70,11 @@ def _kill_and_restart(mission: Mission, node: str, rng: random.Random, frames: t
     at_frame, pause_s = rng.randint(*frames), round(rng.uniform(1.0, 2.5), 2)
     if node == "inspector":  # mid-transfer: once it holds some chunks of a first version
         chunks = mission.out / "chunks"
-        mission.wait_for(lambda: mission.frames() >= at_frame and chunks.exists() and len(ChunkStore(chunks)) > 0, 60, "inspector chunks")
+        mission.wait_for(
+            lambda: mission.frames() >= at_frame and chunks.exists() and len(ChunkStore(chunks)) > 0,
+            60,
+            "inspector chunks",
+        )
     else:
         mission.wait_for(lambda: mission.frames() >= at_frame, 60, f"{at_frame} scans in the map")
     before = mission.stats("map") or {}
@@ -65,7 +82,13 @@ def _kill_and_restart(mission: Mission, node: str, rng: random.Random, frames: t
     killed_at = time.monotonic()
     time.sleep(pause_s)
     mission.start(node)
-    return {"node": node, "at_frame": at_frame, "map_frames_at_kill": before.get("frames"), "pause_s": pause_s, "killed_at": killed_at}
+    return {
+        "node": node,
+        "at_frame": at_frame,
+        "map_frames_at_kill": before.get("frames"),
+        "pause_s": pause_s,
+        "killed_at": killed_at,
+    }
 
 
 @pytest.mark.parametrize("node", ["map", "handover", "inspector"])
@@ -80,9 +103,19 @@ def test_sigkill_and_restart_mid_mission_ends_with_the_undisturbed_bundle(node, 
     finally:
         mission.stop_all()
     bundle = mission.bundle()
-    figures = {**kill, "seed": f"{SEED}-{node}", "mission_s": end["seconds"], "undisturbed_s": undisturbed["seconds"], "kill_to_acked_s": recovered_s,
-               "frames": end["map"]["frames"], "scans_lost": end["map"]["scans_lost"], "map_errors": end["map"]["errors"],
-               "bundle_version": bundle.bundle_version, "inspector_fetched": end["inspector"]["fetched"], "events": mission.events}
+    figures = {
+        **kill,
+        "seed": f"{SEED}-{node}",
+        "mission_s": end["seconds"],
+        "undisturbed_s": undisturbed["seconds"],
+        "kill_to_acked_s": recovered_s,
+        "frames": end["map"]["frames"],
+        "scans_lost": end["map"]["scans_lost"],
+        "map_errors": end["map"]["errors"],
+        "bundle_version": bundle.bundle_version,
+        "inspector_fetched": end["inspector"]["fetched"],
+        "events": mission.events,
+    }
     report_figures(f"sigkill_{node}", figures)
     assert end["map"]["frames"] == undisturbed["frames"] and end["map"]["scans_lost"] == 0, figures
     assert digest(bundle) == undisturbed["digest"], f"the bundle differs from the undisturbed run's: {figures}"
@@ -95,22 +128,34 @@ def test_sigkill_and_restart_mid_mission_ends_with_the_undisturbed_bundle(node, 
     assert set(ChunkStore(mission.out / "chunks").list()) >= undisturbed["tiles"]
 
 
-def test_without_the_scan_cache_a_map_kill_loses_its_checkpoint_interval_and_the_outage(recording, undisturbed, tmp_path):
+def test_without_the_scan_cache_a_map_kill_loses_its_checkpoint_interval_and_the_outage(
+    recording, undisturbed, tmp_path
+):
     """The loss bound made explicit: the scans after the last checkpoint and those put while the
     map node was down are gone, the rest is kept, and the map node counts the gap. A slower
     replay, so the restarted node is back before the recording ends and sees the gap."""
     rng = random.Random(f"{SEED}-nocache")
-    mission = Mission(recording, tmp_path, f"tcp/127.0.0.1:{free_port()}", rate=0.25, overrides=["nodes.scan_cache_frames=0"])
+    mission = Mission(
+        recording, tmp_path, f"tcp/127.0.0.1:{free_port()}", rate=0.25, overrides=["nodes.scan_cache_frames=0"]
+    )
     try:
         mission.start_all()
-        kill = _kill_and_restart(mission, "map", rng, frames=(6, 10))  # early: the restarted node must see scans after its gap
+        kill = _kill_and_restart(
+            mission, "map", rng, frames=(6, 10)
+        )  # early: the restarted node must see scans after its gap
         end = mission.wait_done()
     finally:
         mission.stop_all()
     kill.pop("killed_at")
     restored = int(re.search(r"map restored from .*: (\d+) scans", mission.log("map")).group(1))
     frames, lost = end["map"]["frames"], end["map"]["scans_lost"]
-    figures = {**kill, "restored_frames": restored, "frames": frames, "scans_lost": lost, "undisturbed_frames": undisturbed["frames"]}
+    figures = {
+        **kill,
+        "restored_frames": restored,
+        "frames": frames,
+        "scans_lost": lost,
+        "undisturbed_frames": undisturbed["frames"],
+    }
     report_figures("sigkill_map_without_cache", figures)
     checkpoint_every = 5
     # What the map held at the kill and lost: less than one checkpoint interval (+1: a scan
@@ -120,15 +165,35 @@ def test_without_the_scan_cache_a_map_kill_loses_its_checkpoint_interval_and_the
     assert lost > 0 and frames + lost == undisturbed["frames"], figures
 
 
-def test_serve_restarts_a_killed_node_and_the_mission_ends_with_the_undisturbed_bundle(recording, undisturbed, tmp_path):
+def test_serve_restarts_a_killed_node_and_the_mission_ends_with_the_undisturbed_bundle(
+    recording, undisturbed, tmp_path
+):
     """`explorer serve` supervises its nodes: the map node SIGKILLed under it is started again
     on its state, and serve still exits 0 once the Inspector holds the last bundle."""
     import psutil
 
     rng = random.Random(f"{SEED}-serve")
     mission = Mission(recording, tmp_path, f"tcp/127.0.0.1:{free_port()}")
-    cmd = [sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", str(mission.rate), "--endpoint", mission.endpoint,
-           "--state", str(mission.state), "--mission", MISSION, "--exit-when-acked", INSPECTOR, "--timeout", "200"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "explorer",
+        "serve",
+        "--input",
+        str(recording),
+        "--rate",
+        str(mission.rate),
+        "--endpoint",
+        mission.endpoint,
+        "--state",
+        str(mission.state),
+        "--mission",
+        MISSION,
+        "--exit-when-acked",
+        INSPECTOR,
+        "--timeout",
+        "200",
+    ]
     for item in OVERRIDES:
         cmd += ["--set", item]
     try:
@@ -145,6 +210,8 @@ def test_serve_restarts_a_killed_node_and_the_mission_ends_with_the_undisturbed_
         mission.stop_all()
     assert "map exited with -9: starting it again" in mission.log("serve")
     bundle = mission.bundle()
-    report_figures("serve_restarts_map", {"at_frame": at_frame, "bundle_version": bundle.bundle_version, "events": mission.events})
+    report_figures(
+        "serve_restarts_map", {"at_frame": at_frame, "bundle_version": bundle.bundle_version, "events": mission.events}
+    )
     assert digest(bundle) == undisturbed["digest"]
     assert mission.inspector_view()["tiles"] == [(t.tile_key, t.content_hash) for t in bundle.tiles]

@@ -56,7 +56,11 @@ def test_transform_tree_chains_and_inverts():
 
 def _write_bag(path, cam: CameraModel, n: int = 6, with_tf: bool = True, labels_topic: str = "/front/label_ids"):
     """A bag shaped like another robot's: its own topic names, no odometry."""
-    rec = BagRecorder(path, compress=False, topics={"image": "/front/color", "camera_info": "/front/info", "points": "/os1/points", "labels": labels_topic})
+    rec = BagRecorder(
+        path,
+        compress=False,
+        topics={"image": "/front/color", "camera_info": "/front/info", "points": "/os1/points", "labels": labels_topic},
+    )
     T_base_lidar = _T([0, 0, 0.02], [0.1, 0, 1.0])
     R_opt = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
     T_base_cam = np.eye(4)
@@ -78,13 +82,27 @@ def _write_bag(path, cam: CameraModel, n: int = 6, with_tf: bool = True, labels_
 
 @pytest.mark.parametrize(
     "model,coeffs",
-    [("rational_polynomial", [-0.2, 0.05, 0.001, -0.001, 0.0, 0.01, 0.002, 0.0]), ("equidistant", [0.1, -0.02, 0.003, -0.001]), ("plumb_bob", [-0.1, 0.01, 0, 0, 0])],
+    [
+        ("rational_polynomial", [-0.2, 0.05, 0.001, -0.001, 0.0, 0.01, 0.002, 0.0]),
+        ("equidistant", [0.1, -0.02, 0.003, -0.001]),
+        ("plumb_bob", [-0.1, 0.01, 0, 0, 0]),
+    ],
 )
 def test_rosbag_adapter_reads_any_lens_and_pairs(tmp_path, model, coeffs):
-    cam = CameraModel(width=64, height=48, K=np.array([[50.0, 0, 31.5], [0, 51.0, 23.5], [0, 0, 1]]), distortion_model=model, distortion=np.array(coeffs))
+    cam = CameraModel(
+        width=64,
+        height=48,
+        K=np.array([[50.0, 0, 31.5], [0, 51.0, 23.5], [0, 0, 1]]),
+        distortion_model=model,
+        distortion=np.array(coeffs),
+    )
     T_cl = _write_bag(tmp_path / "bag", cam)
     with RosbagDataset(tmp_path / "bag", slop_s=0.02) as ds:
-        assert (ds.topics.image, ds.topics.cloud, ds.topics.labels) == ("/front/color", "/os1/points", "/front/label_ids")
+        assert (ds.topics.image, ds.topics.cloud, ds.topics.labels) == (
+            "/front/color",
+            "/os1/points",
+            "/front/label_ids",
+        )
         assert ds.camera.distortion_model == model
         np.testing.assert_allclose(ds.camera.distortion, coeffs)
         frames = list(ds.frames())
@@ -106,7 +124,12 @@ def test_rosbag_adapter_topics_are_named_when_ambiguous(tmp_path):
         RosbagDataset(tmp_path / "bag")
     topics = BagTopics(image="/front/color", camera_info="/front/info", cloud="/os1/points", labels="/front/mono")
     with RosbagDataset(tmp_path / "bag", topics=topics, slop_s=0.02) as ds:
-        assert (ds.topics.image, ds.topics.camera_info, ds.topics.cloud, ds.topics.labels) == ("/front/color", "/front/info", "/os1/points", "/front/mono")
+        assert (ds.topics.image, ds.topics.camera_info, ds.topics.cloud, ds.topics.labels) == (
+            "/front/color",
+            "/front/info",
+            "/os1/points",
+            "/front/mono",
+        )
         frames = list(ds.frames())
     assert len(frames) == 3
     assert [int(f.image.labels[0, 0]) for f in frames] == [0, 1, 2]
@@ -124,7 +147,10 @@ def test_mission_config_names_the_topics(tmp_path):
         assert (ds.topics.image, ds.topics.labels, ds.topics.cloud) == ("/front/color", "/front/mono", "/os1/points")
         assert len(list(ds.frames())) == 2
     with pytest.raises(BagError, match="not in bag"):
-        open_recording(tmp_path / "bag", load_config(overrides=["bag.image=/front/color", "bag.labels=/front/mono", "bag.cloud=/velodyne"]))
+        open_recording(
+            tmp_path / "bag",
+            load_config(overrides=["bag.image=/front/color", "bag.labels=/front/mono", "bag.cloud=/velodyne"]),
+        )
 
 
 def test_rosbag_adapter_explains_missing_pieces(tmp_path):
@@ -141,8 +167,25 @@ def test_rosbag_adapter_explains_missing_pieces(tmp_path):
 
 
 def test_load_ground_truth_validates(tmp_path):
-    good = {"format": "explorer-sim-ground-truth", "version": 1, "world": "w", "seed": 1, "frame_id": "world", "classes": {"1": "iron"},
-            "deposits": [{"id": 1, "mineral": "iron", "centroid": [0, 0, 1], "normal": [0, 1, 0], "rectangle": [[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1]], "area_m2": 0.5, "max_pixels": 9}]}
+    good = {
+        "format": "explorer-sim-ground-truth",
+        "version": 1,
+        "world": "w",
+        "seed": 1,
+        "frame_id": "world",
+        "classes": {"1": "iron"},
+        "deposits": [
+            {
+                "id": 1,
+                "mineral": "iron",
+                "centroid": [0, 0, 1],
+                "normal": [0, 1, 0],
+                "rectangle": [[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1]],
+                "area_m2": 0.5,
+                "max_pixels": 9,
+            }
+        ],
+    }
     (tmp_path / "ground_truth.json").write_text(json.dumps(good))
     gt = load_ground_truth(tmp_path)
     assert gt.classes == {1: "iron"} and gt.by_id(1).rectangle.shape == (4, 3) and gt.by_id(1).extra["max_pixels"] == 9

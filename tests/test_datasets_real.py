@@ -39,7 +39,12 @@ def test_kitti_projection_matches_the_kitti_formula():
         uv, ok = frame.image.camera.project(pc[front])
         assert ok.all()
         np.testing.assert_allclose(uv, ref_uv, atol=1e-6)
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < frame.image.camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < frame.image.camera.height)
+        inside = (
+            (uv[:, 0] >= 0)
+            & (uv[:, 0] < frame.image.camera.width)
+            & (uv[:, 1] >= 0)
+            & (uv[:, 1] < frame.image.camera.height)
+        )
         assert inside.sum() > 10000
         assert frame.image.image.shape == (frame.image.camera.height, frame.image.camera.width, 3)
 

@@ -40,8 +40,12 @@ def _area(c):
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda v: np.linalg.norm(v) > 0.1),
-       st.floats(0.1, 5), st.floats(0.1, 5), st.floats(0, 3.14))
+@given(
+    st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda v: np.linalg.norm(v) > 0.1),
+    st.floats(0.1, 5),
+    st.floats(0.1, 5),
+    st.floats(0, 3.14),
+)
 def test_iou_of_identical_is_one_and_reversed_order_too(normal, length, width, spin):
     c = _rect([1, 2, 3], normal, length, width, spin)
     assert iou_in_plane(c, c, normal, c.mean(0)) == pytest.approx(1.0, abs=1e-5)
@@ -55,7 +59,9 @@ def test_iou_known_values():
     # Off the plane by 0.3 m along the normal: projection removes the offset.
     assert iou_in_plane(gt + [0, 0.3, 0], gt, [0, -1, 0], [0, 0, 0]) == pytest.approx(1.0, abs=1e-6)
     # A quarter-size square inside: 1 / 4.
-    assert iou_in_plane(_rect([0.5, 0, 0.5], [0, -1, 0], 1, 1), gt, [0, -1, 0], [0, 0, 0]) == pytest.approx(0.25, abs=1e-6)
+    assert iou_in_plane(_rect([0.5, 0, 0.5], [0, -1, 0], 1, 1), gt, [0, -1, 0], [0, 0, 0]) == pytest.approx(
+        0.25, abs=1e-6
+    )
     # Perpendicular to the ground-truth plane: no area in it.
     assert iou_in_plane(_rect([0, 0, 0], [1, 0, 0], 2, 2), gt, [0, -1, 0], [0, 0, 0]) == pytest.approx(0.0, abs=1e-6)
 
@@ -67,7 +73,11 @@ def test_normal_error():
 
 
 def test_matching_is_one_to_one_same_class_and_gated():
-    truth = [_dep(10, "iron", [0, 0, 0]), _dep(11, "iron", [3, 0, 0]), _dep(12, "magnesite", [10, 0, 0], length=4, width=4)]
+    truth = [
+        _dep(10, "iron", [0, 0, 0]),
+        _dep(11, "iron", [3, 0, 0]),
+        _dep(12, "magnesite", [10, 0, 0], length=4, width=4),
+    ]
     pred = [
         _dep(0, "iron", [0.1, 0, 0]),  # -> 10
         _dep(1, "iron", [0.2, 0, 0]),  # duplicate of 10: false positive
@@ -109,7 +119,13 @@ def test_an_unreachable_truth_does_not_steer_the_matches():
 
 
 def test_ground_truth_from_dict_and_errors():
-    d = {"id": 7, "mineral": "iron", "centroid": [0, 0, 0], "normal": [0, 0, 2], "corners": _rect([0, 0, 0], [0, 0, 1]).tolist()}
+    d = {
+        "id": 7,
+        "mineral": "iron",
+        "centroid": [0, 0, 0],
+        "normal": [0, 0, 2],
+        "corners": _rect([0, 0, 0], [0, 0, 1]).tolist(),
+    }
     g = Deposit.from_dict(d)
     assert g.area == pytest.approx(2.0) and np.allclose(g.normal, [0, 0, 1])
     with pytest.raises(EvaluationError, match="lacks field 'mineral'"):
@@ -138,5 +154,10 @@ def test_fig5_data_and_plots(tmp_path):
     data = Fig5Data.from_run(conf, conf > 0.35, 0.35, trace, polys)
     assert data.deposit_points[0] == pytest.approx(400)
     paths = plot_fig5(data, tmp_path / "plots")
-    assert [p.name for p in paths] == ["confidence_histogram.png", "condensation.png", "polygon_area.png", "inlier_ratio_vs_size.png"]
+    assert [p.name for p in paths] == [
+        "confidence_histogram.png",
+        "condensation.png",
+        "polygon_area.png",
+        "inlier_ratio_vs_size.png",
+    ]
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in paths)

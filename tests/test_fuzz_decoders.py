@@ -34,10 +34,17 @@ from schema.errors import (
 from schema.generate import golden_messages
 from schema.messages import MapChunk, MapCloud
 
-FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+FUZZ = settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much]
+)
 KINDS = sorted(MESSAGES)
 wire_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**70), 2**70).filter(lambda v: -(2**63) <= v < 2**64) | st.floats() | st.text(max_size=8) | st.binary(max_size=16),
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**70), 2**70).filter(lambda v: -(2**63) <= v < 2**64)
+    | st.floats()
+    | st.text(max_size=8)
+    | st.binary(max_size=16),
     lambda children: st.lists(children, max_size=3) | st.dictionaries(st.text(max_size=5), children, max_size=3),
     max_leaves=8,
 )
@@ -56,11 +63,16 @@ def _decode_typed(blob: bytes, **kwargs) -> codec.Decoded | None:
     except SchemaError:
         return None
     env = decoded.envelope
-    again_blob = codec.encode(decoded.message, mission_id=env.mission_id, sender=env.sender, seq=env.seq, stamp_ns=env.stamp_ns)
+    again_blob = codec.encode(
+        decoded.message, mission_id=env.mission_id, sender=env.sender, seq=env.seq, stamp_ns=env.stamp_ns
+    )
     again = codec.decode(again_blob, **kwargs)
     assert again.envelope.model_dump(exclude={"payload"}) == env.model_dump(exclude={"payload"})
     assert type(again.message) is type(decoded.message) and again.message.KIND == env.kind
-    assert codec.encode(again.message, mission_id=env.mission_id, sender=env.sender, seq=env.seq, stamp_ns=env.stamp_ns) == again_blob
+    assert (
+        codec.encode(again.message, mission_id=env.mission_id, sender=env.sender, seq=env.seq, stamp_ns=env.stamp_ns)
+        == again_blob
+    )
     return decoded
 
 
@@ -126,8 +138,11 @@ MAP_CLOUD = MapCloud(stamp_ns=1, voxel_m=0.05, frames=2, xyz=np.arange(12, dtype
 
 
 @FUZZ
-@given(st.one_of(st.text(max_size=6), st.integers(-(2**63), 2**63 - 1), st.none()), st.lists(st.integers(-3, 2**40) | st.booleans() | st.text(max_size=2), max_size=4),
-       st.binary(max_size=64))
+@given(
+    st.one_of(st.text(max_size=6), st.integers(-(2**63), 2**63 - 1), st.none()),
+    st.lists(st.integers(-3, 2**40) | st.booleans() | st.text(max_size=2), max_size=4),
+    st.binary(max_size=64),
+)
 def test_hostile_array_maps_are_typed(dtype, shape, data):
     tree = codec.unpack_tree(_blob(MAP_CLOUD))
     tree["payload"]["xyz"] = {"dtype": dtype, "shape": shape, "data": data}
@@ -135,13 +150,19 @@ def test_hostile_array_maps_are_typed(dtype, shape, data):
 
 
 @FUZZ
-@given(st.one_of(st.text(max_size=6), st.integers(-(2**63), 2**63 - 1), st.none()), st.lists(st.integers(-3, 2**40) | st.booleans() | st.text(max_size=2), max_size=4),
-       st.binary(max_size=64), st.sampled_from(["xyz", "revision", "tile_key"]))
+@given(
+    st.one_of(st.text(max_size=6), st.integers(-(2**63), 2**63 - 1), st.none()),
+    st.lists(st.integers(-3, 2**40) | st.booleans() | st.text(max_size=2), max_size=4),
+    st.binary(max_size=64),
+    st.sampled_from(["xyz", "revision", "tile_key"]),
+)
 def test_hostile_map_tiles_payload_tiles_are_typed(dtype, shape, data, field):
     """The array nested in a MapTiles payload tile (1.3), and its key and revision, as garbage."""
     tree = codec.unpack_tree(_blob(golden_messages()["map_tiles"]))
     tile = tree["payload"]["tiles"][0]
-    tile[field] = {"dtype": dtype, "shape": shape, "data": data} if field == "xyz" else (data if field == "tile_key" else dtype)
+    tile[field] = (
+        {"dtype": dtype, "shape": shape, "data": data} if field == "xyz" else (data if field == "tile_key" else dtype)
+    )
     _decode_typed(codec.pack_tree(tree))
 
 
@@ -150,10 +171,21 @@ def test_hostile_map_tiles_payload_tiles_are_typed(dtype, shape, data, field):
 def test_a_chunk_whose_hash_lies_is_refused(data, other):
     claimed = hashlib.sha256(other).hexdigest()
     assume(claimed != hashlib.sha256(data).hexdigest())
-    blob = codec.encode(MapChunk.model_construct(content_hash=claimed, data=data), mission_id="m", sender="s", seq=0, stamp_ns=0)
+    blob = codec.encode(
+        MapChunk.model_construct(content_hash=claimed, data=data), mission_id="m", sender="s", seq=0, stamp_ns=0
+    )
     with pytest.raises(MalformedMessageError, match="hash mismatch"):
         codec.decode(blob)
-    good = codec.decode_as(codec.encode(MapChunk(content_hash=hashlib.sha256(data).hexdigest(), data=data), mission_id="m", sender="s", seq=0, stamp_ns=0), MapChunk)
+    good = codec.decode_as(
+        codec.encode(
+            MapChunk(content_hash=hashlib.sha256(data).hexdigest(), data=data),
+            mission_id="m",
+            sender="s",
+            seq=0,
+            stamp_ns=0,
+        ),
+        MapChunk,
+    )
     assert good.data == data
 
 
@@ -219,19 +251,56 @@ u32 = st.integers(0, 70)
 
 def test_nonsense_point_clouds_and_images_are_value_errors(ros):
     T = ros.types
-    fields = st.lists(st.builds(lambda name, off, dt, n: T["sensor_msgs/msg/PointField"](name=name, offset=off, datatype=dt, count=n),
-                                st.sampled_from(["x", "y", "z", "intensity", "x"]), st.integers(0, 40), st.integers(0, 9), st.integers(0, 3)), max_size=5)
+    fields = st.lists(
+        st.builds(
+            lambda name, off, dt, n: T["sensor_msgs/msg/PointField"](name=name, offset=off, datatype=dt, count=n),
+            st.sampled_from(["x", "y", "z", "intensity", "x"]),
+            st.integers(0, 40),
+            st.integers(0, 9),
+            st.integers(0, 3),
+        ),
+        max_size=5,
+    )
 
     @FUZZ
-    @given(fields, u32, u32, st.integers(0, 40), st.integers(0, 200), st.binary(max_size=600), st.booleans(),
-           st.sampled_from(["rgb8", "bgr8", "mono8", "mono16", "rgba8", "32FC1", "yuv422", ""]), st.integers(0, 300))
+    @given(
+        fields,
+        u32,
+        u32,
+        st.integers(0, 40),
+        st.integers(0, 200),
+        st.binary(max_size=600),
+        st.booleans(),
+        st.sampled_from(["rgb8", "bgr8", "mono8", "mono16", "rgba8", "32FC1", "yuv422", ""]),
+        st.integers(0, 300),
+    )
     def check(pfields, height, width, point_step, row_step, data, big, encoding, step):
         live = LiveRosFrames(slop_ns=10**8)
         raw = np.frombuffer(data, np.uint8)
-        cloud = T["sensor_msgs/msg/PointCloud2"](header=_header(ros, 1), height=height, width=width, fields=pfields, is_bigendian=big,
-                                                point_step=point_step, row_step=row_step, data=raw, is_dense=False)
-        image = T["sensor_msgs/msg/Image"](header=_header(ros, 1, "camera"), height=height, width=width, encoding=encoding, is_bigendian=big, step=step, data=raw)
-        for role, msg, typename in (("cloud", cloud, "sensor_msgs/msg/PointCloud2"), ("labels", image, "sensor_msgs/msg/Image")):
+        cloud = T["sensor_msgs/msg/PointCloud2"](
+            header=_header(ros, 1),
+            height=height,
+            width=width,
+            fields=pfields,
+            is_bigendian=big,
+            point_step=point_step,
+            row_step=row_step,
+            data=raw,
+            is_dense=False,
+        )
+        image = T["sensor_msgs/msg/Image"](
+            header=_header(ros, 1, "camera"),
+            height=height,
+            width=width,
+            encoding=encoding,
+            is_bigendian=big,
+            step=step,
+            data=raw,
+        )
+        for role, msg, typename in (
+            ("cloud", cloud, "sensor_msgs/msg/PointCloud2"),
+            ("labels", image, "sensor_msgs/msg/Image"),
+        ):
             try:
                 live.push(role, ros.serialize_cdr(msg, typename))
             except ValueError:
@@ -245,16 +314,41 @@ def test_nonsense_camera_info_and_transforms_are_value_errors_or_dropped(ros):
     floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
     @FUZZ
-    @given(u32, u32, st.lists(floats, min_size=9, max_size=9), st.sampled_from(["plumb_bob", "equidistant", "fisheye", ""]),
-           st.lists(floats, min_size=4, max_size=4), st.lists(floats, min_size=3, max_size=3))
+    @given(
+        u32,
+        u32,
+        st.lists(floats, min_size=9, max_size=9),
+        st.sampled_from(["plumb_bob", "equidistant", "fisheye", ""]),
+        st.lists(floats, min_size=4, max_size=4),
+        st.lists(floats, min_size=3, max_size=3),
+    )
     def check(height, width, k, model, q, t):
         live = LiveRosFrames(slop_ns=10**8)
         info = T["sensor_msgs/msg/CameraInfo"](
-            header=_header(ros, 1, "camera"), height=height, width=width, distortion_model=model, d=np.zeros(5), k=np.array(k), r=np.eye(3).ravel(),
-            p=np.zeros(12), binning_x=0, binning_y=0, roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
-        tf = T["geometry_msgs/msg/TransformStamped"](header=_header(ros, 1, "base_link"), child_frame_id="lidar", transform=T["geometry_msgs/msg/Transform"](
-            translation=T["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]), rotation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])))
-        for role, msg, typename in (("camera_info", info, "sensor_msgs/msg/CameraInfo"), ("tf_static", T["tf2_msgs/msg/TFMessage"](transforms=[tf]), "tf2_msgs/msg/TFMessage")):
+            header=_header(ros, 1, "camera"),
+            height=height,
+            width=width,
+            distortion_model=model,
+            d=np.zeros(5),
+            k=np.array(k),
+            r=np.eye(3).ravel(),
+            p=np.zeros(12),
+            binning_x=0,
+            binning_y=0,
+            roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+        )
+        tf = T["geometry_msgs/msg/TransformStamped"](
+            header=_header(ros, 1, "base_link"),
+            child_frame_id="lidar",
+            transform=T["geometry_msgs/msg/Transform"](
+                translation=T["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]),
+                rotation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
+            ),
+        )
+        for role, msg, typename in (
+            ("camera_info", info, "sensor_msgs/msg/CameraInfo"),
+            ("tf_static", T["tf2_msgs/msg/TFMessage"](transforms=[tf]), "tf2_msgs/msg/TFMessage"),
+        ):
             try:
                 live.push(role, ros.serialize_cdr(msg, typename))
             except ValueError:

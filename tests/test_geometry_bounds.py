@@ -195,10 +195,14 @@ def test_merging_voxel_sets_in_turn_equals_rebinning_their_union():
     # the concatenation gives: a box that grows by merges is the box re-binned.
     rng = np.random.default_rng(7)
     voxel = 0.02
-    base = voxel_merge(rng.uniform(-1, 1, (20_000, 3)).astype(np.float32), np.ones(20_000), rng.uniform(0, 1, 20_000), voxel)
+    base = voxel_merge(
+        rng.uniform(-1, 1, (20_000, 3)).astype(np.float32), np.ones(20_000), rng.uniform(0, 1, 20_000), voxel
+    )
     for k in range(3):
         n = 3000 * (k + 1)
-        add = voxel_merge(rng.uniform(-1.2, 0.2, (n, 3)).astype(np.float32) * [1, 1, 0.1], np.ones(n), rng.uniform(0, 1, n), voxel)
+        add = voxel_merge(
+            rng.uniform(-1.2, 0.2, (n, 3)).astype(np.float32) * [1, 1, 0.1], np.ones(n), rng.uniform(0, 1, n), voxel
+        )
         keys, pts, w, c = merge_voxels(voxel_keys(base[0], voxel), *base, *add, voxel)
         union = voxel_merge(np.r_[base[0], add[0]], np.r_[base[1], add[1]], np.r_[base[2], add[2]], voxel)
         for got, want in zip((pts, w, c), union, strict=True):

@@ -23,7 +23,6 @@ ROLES = Path(__file__).with_name("handover_roles.py")
 ROOT = Path(__file__).parents[1]
 
 
-
 def _start(role: str, endpoint: str, workdir: Path, n_tiles: int = 6, versions: int = 1) -> subprocess.Popen:
     cmd = [sys.executable, str(ROLES), role, endpoint, str(workdir), str(n_tiles), "90", str(versions)]
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -43,7 +42,10 @@ GOLDEN_FETCH_ORDER = ["0_0_0", "4_0_0", "3_0_0", "1_0_0", "5_0_0", "2_0_0"]
 
 
 def _tiles(n: int) -> list[MapTileRef]:
-    return [MapTileRef(tile_key=f"{i}_0_0", content_hash=f"{i:064x}", codec="test", n_points=1, n_bytes=1, max_error_m=0.01) for i in range(n)]
+    return [
+        MapTileRef(tile_key=f"{i}_0_0", content_hash=f"{i:064x}", codec="test", n_points=1, n_bytes=1, max_error_m=0.01)
+        for i in range(n)
+    ]
 
 
 def test_fetch_order_puts_the_highest_priority_area_first():
@@ -56,8 +58,12 @@ def test_fetch_order_puts_the_highest_priority_area_first():
     flipped = bundle.model_copy(update={"tiles": _tiles(6), "scene_graph": graph.model_copy(update={"areas": swapped})})
     assert [t.tile_key for t in fetch_order(flipped)][:2] == ["4_0_0", "0_0_0"]
     # A rank-0 area straddling x = 10 m overlaps tiles 0 and 1: both precede rank 1's tile 4.
-    wide = [a.model_copy(update={"centroid": np.array([10.0, 2.0, 0.875]), "extent": np.array([4.0, 0.1, 0.75])}) if a.priority_rank == 0 else a
-            for a in graph.areas]
+    wide = [
+        a.model_copy(update={"centroid": np.array([10.0, 2.0, 0.875]), "extent": np.array([4.0, 0.1, 0.75])})
+        if a.priority_rank == 0
+        else a
+        for a in graph.areas
+    ]
     spanning = bundle.model_copy(update={"tiles": _tiles(6), "scene_graph": graph.model_copy(update={"areas": wide})})
     assert [t.tile_key for t in fetch_order(spanning)][:3] == ["0_0_0", "1_0_0", "4_0_0"]
 
@@ -124,6 +130,8 @@ def test_inspector_killed_mid_transfer_fetches_only_what_it_lacks(tmp_path):
         again = _last_json(_start("inspector", endpoint, tmp_path), 120)
         assert again["completed"] == [1]
         assert again["fetched"] == n_tiles - held
-        assert sorted(ChunkStore(tmp_path / "inspector_store").list()) == sorted(ChunkStore(tmp_path / "explorer_store").list())
+        assert sorted(ChunkStore(tmp_path / "inspector_store").list()) == sorted(
+            ChunkStore(tmp_path / "explorer_store").list()
+        )
     finally:
         explorer.kill()

@@ -37,11 +37,20 @@ def wall(n: int = 40, x: float = 5.0) -> np.ndarray:
     return np.stack([np.full(y.size, x), y.ravel(), z.ravel()], axis=1).astype(np.float32)
 
 
-def frame(stamp_ns: int = 1_000, points: np.ndarray | None = None, image: np.ndarray | None = None, pose: np.ndarray | None = None,
-          extrinsic: np.ndarray | None = T_CAMERA_LIDAR) -> SensorFrame:
+def frame(
+    stamp_ns: int = 1_000,
+    points: np.ndarray | None = None,
+    image: np.ndarray | None = None,
+    pose: np.ndarray | None = None,
+    extrinsic: np.ndarray | None = T_CAMERA_LIDAR,
+) -> SensorFrame:
     image = np.full((48, 64, 3), 90, np.uint8) if image is None else image
-    return SensorFrame(image=CameraImage(stamp_ns, image, CAMERA), cloud=LidarCloud(stamp_ns, wall() if points is None else points),
-                       T_camera_lidar=extrinsic, T_world_lidar=np.eye(4) if pose is None else pose)
+    return SensorFrame(
+        image=CameraImage(stamp_ns, image, CAMERA),
+        cloud=LidarCloud(stamp_ns, wall() if points is None else points),
+        T_camera_lidar=extrinsic,
+        T_world_lidar=np.eye(4) if pose is None else pose,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +108,17 @@ def test_empty_and_all_mineral_masks_map_without_error(config, value, mineral):
         (dict(pose=np.diag([1.0, 1.0, -1.0, 1.0])), "T_world_lidar is not a rigid"),
         (dict(points=np.zeros((10, 2), np.float32)), "must be \\(N, 3\\)"),
     ],
-    ids=["short-image", "grey-image", "float-image", "no-extrinsic", "nan-extrinsic", "scaled-extrinsic", "inf-pose", "mirror-pose", "2d-points"],
+    ids=[
+        "short-image",
+        "grey-image",
+        "float-image",
+        "no-extrinsic",
+        "nan-extrinsic",
+        "scaled-extrinsic",
+        "inf-pose",
+        "mirror-pose",
+        "2d-points",
+    ],
 )
 def test_perception_refuses_broken_frames_with_a_typed_error(config, bad, match):
     with pytest.raises(PipelineError, match=match):
@@ -141,7 +160,9 @@ def _broken(scan: PerceivedScan, what: str) -> PerceivedScan:
     return PerceivedScan(scan.index, scan.stamp_ns, T, cloud, in_image, scan.confidence_samples, {})
 
 
-@pytest.mark.parametrize("what", ["nan", "inf", "label", "negative-label", "instance", "confidence", "pose", "far", "in_image", "dtype"])
+@pytest.mark.parametrize(
+    "what", ["nan", "inf", "label", "negative-label", "instance", "confidence", "pose", "far", "in_image", "dtype"]
+)
 def test_a_rejected_scan_leaves_the_map_untouched(config, what):
     mapping = Mapping(config, 0.05)
     good = perceive(config, frame(stamp_ns=1_000))
@@ -197,7 +218,9 @@ def test_map_node_keeps_one_segmenter_per_map(config, node, tmp_path):
     assert _feed(node, *_pair(config, 1_000, 0, segmenter=oracle)) == 1
     assert node.mapping.segmenter == oracle
     before = snapshot(node.mapping)
-    assert _feed(node, *_pair(config, 2_000, 1, x=6.0, segmenter="clipseg-onnx (CIDAS/clipseg-rd64-refined, int8)")) == 0
+    assert (
+        _feed(node, *_pair(config, 2_000, 1, x=6.0, segmenter="clipseg-onnx (CIDAS/clipseg-rd64-refined, int8)")) == 0
+    )
     assert_unchanged(before, node.mapping)
     assert node.stats.errors == {"PipelineError": 1}
     assert _feed(node, *_pair(config, 3_000, 2, x=7.0, segmenter=oracle)) == 1
@@ -264,14 +287,21 @@ def test_a_full_inbox_drops_clouds_counted_and_asks_for_them_back(config, tmp_pa
     the gap) is asked of perceive's archive once the node is free; the answer is integrated."""
     from explorer.transport import Keys
 
-    cfg = config.model_copy(update={"nodes": config.nodes.model_copy(update={"state_dir": tmp_path, "map_inbox_scans": 2})})
+    cfg = config.model_copy(
+        update={"nodes": config.nodes.model_copy(update={"state_dir": tmp_path, "map_inbox_scans": 2})}
+    )
     node = MapNode(cfg)
     asked: list[int] = []
     node.ask_archive = asked.append
     key = Keys(cfg.mission_id).cloud(cfg.robot_id)
     pairs = [_pair(cfg, 1_000 * (i + 1), i, x=5.0 + i) for i in range(3)]
-    blobs = {i: (codec.encode(o, mission_id=cfg.mission_id, sender=cfg.robot_id, seq=i, stamp_ns=1),
-                 codec.encode(c, mission_id=cfg.mission_id, sender=cfg.robot_id, seq=i, stamp_ns=1)) for i, ((_, o), (_, c)) in enumerate(pairs)}
+    blobs = {
+        i: (
+            codec.encode(o, mission_id=cfg.mission_id, sender=cfg.robot_id, seq=i, stamp_ns=1),
+            codec.encode(c, mission_id=cfg.mission_id, sender=cfg.robot_id, seq=i, stamp_ns=1),
+        )
+        for i, ((_, o), (_, c)) in enumerate(pairs)
+    }
     for i in range(3):
         node.on_cloud(_Sample(blobs[i][1], key))
     assert node.inbox.qsize() == 2 and node.stats.errors == {"inbox_full": 1} and node.seen_seq == 2
@@ -303,9 +333,15 @@ def test_scan_archive_answers_what_it_holds():
     archive = ScanArchive(size=2)
     for seq in range(3):
         archive.add(seq, b"odom%d" % seq, b"cloud%d" % seq)
-    one, gone, every = Query("persephone/m/r/scans/2/*"), Query("persephone/m/r/scans/0/*"), Query("persephone/m/r/scans/*/*")
+    one, gone, every = (
+        Query("persephone/m/r/scans/2/*"),
+        Query("persephone/m/r/scans/0/*"),
+        Query("persephone/m/r/scans/*/*"),
+    )
     for query in (one, gone, every):
         archive.answer(query)
     assert one.replies == [("persephone/m/r/scans/2/odom", b"odom2"), ("persephone/m/r/scans/2/cloud", b"cloud2")]
     assert gone.replies == []  # older than the archive: lost, and the map node will count it
-    assert [key for key, _ in every.replies] == [f"persephone/m/r/scans/{s}/{k}" for s in (1, 2) for k in ("odom", "cloud")]
+    assert [key for key, _ in every.replies] == [
+        f"persephone/m/r/scans/{s}/{k}" for s in (1, 2) for k in ("odom", "cloud")
+    ]

@@ -27,7 +27,15 @@ from schema.messages import MapCloud, MapTileEntry, MapTilePoints, MapTiles
 # Separate processes over Zenoh for a whole mission: minutes on 2 cores.
 pytestmark = pytest.mark.slow
 
-CONFIG = load_config(None, ["model.ransac_backend=numpy", "track.checkpoint_every_frames=5", "nodes.publish_every_frames=10", "nodes.idle_flush_s=1.5"])
+CONFIG = load_config(
+    None,
+    [
+        "model.ransac_backend=numpy",
+        "track.checkpoint_every_frames=5",
+        "nodes.publish_every_frames=10",
+        "nodes.idle_flush_s=1.5",
+    ],
+)
 
 
 def _scan(stamp_ns: int, x: float):
@@ -35,7 +43,9 @@ def _scan(stamp_ns: int, x: float):
 
 
 def _encode(message, seq: int = 0, **envelope) -> bytes:
-    blob = codec.encode(message, mission_id=MISSION, sender=ROBOT, seq=seq, stamp_ns=time.time_ns())  # the garbage claims no other identity: that is tests/test_security.py
+    blob = codec.encode(
+        message, mission_id=MISSION, sender=ROBOT, seq=seq, stamp_ns=time.time_ns()
+    )  # the garbage claims no other identity: that is tests/test_security.py
     if not envelope:
         return blob
     tree = codec.unpack_tree(blob)
@@ -51,11 +61,21 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
         mission.start("inspector")
         mission.start("map")
         session = mission.session
-        mission.wait_for(lambda: mission.stats("map") and mission.stats("inspector"), 60, "the map node and the Inspector")
+        mission.wait_for(
+            lambda: mission.stats("map") and mission.stats("inspector"), 60, "the map node and the Inspector"
+        )
         block = zenoh.CongestionControl.BLOCK
-        pubs = {name: session.declare_publisher(key, congestion_control=block) for name, key in (
-            ("cloud", mission.keys.cloud(ROBOT)), ("odom", mission.keys.odometry(ROBOT)), ("map", mission.keys.map(ROBOT)),
-            ("scene_graph", mission.keys.scene_graph(ROBOT)), ("bundle", mission.keys.bundle()), ("ack", mission.keys.ack("intruder")))}
+        pubs = {
+            name: session.declare_publisher(key, congestion_control=block)
+            for name, key in (
+                ("cloud", mission.keys.cloud(ROBOT)),
+                ("odom", mission.keys.odometry(ROBOT)),
+                ("map", mission.keys.map(ROBOT)),
+                ("scene_graph", mission.keys.scene_graph(ROBOT)),
+                ("bundle", mission.keys.bundle()),
+                ("ack", mission.keys.ack("intruder")),
+            )
+        }
         time.sleep(1.0)  # let the subscriptions reach this session
 
         def put_scan(scan, seq: int, **cloud_updates) -> None:
@@ -64,7 +84,11 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
             pubs["cloud"].put(_encode(cloud.model_copy(update=cloud_updates), seq))
 
         put_scan(good[0], 0)
-        first = mission.wait_for(lambda: (s := mission.stats("handover")) and s["bundle_version"] >= 1 and s, 60, "bundle v1 from the first scan")
+        first = mission.wait_for(
+            lambda: (s := mission.stats("handover")) and s["bundle_version"] >= 1 and s,
+            60,
+            "bundle v1 from the first scan",
+        )
         mapper = mission.stats("map")
         assert mapper["frames"] == 1
 
@@ -73,17 +97,45 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
         nan_xyz = cloud.xyz.copy()
         nan_xyz[::3] = np.nan
         garbage = {
-            "cloud": [np.random.default_rng(0).bytes(300), blob[: len(blob) // 2], _encode(cloud, 1, identifier="ros2.pointcloud"),
-                      _encode(cloud, 1, schema_version="2.0.0"), _encode(odom, 1), b""],
+            "cloud": [
+                np.random.default_rng(0).bytes(300),
+                blob[: len(blob) // 2],
+                _encode(cloud, 1, identifier="ros2.pointcloud"),
+                _encode(cloud, 1, schema_version="2.0.0"),
+                _encode(odom, 1),
+                b"",
+            ],
             "odom": [b"\x93\x01\x02", _encode(odom, 1, schema_version="9.1.0")],
             # Random bytes, a map as a pre-1.3 sender put it, a tiled delta with NaN points.
-            "map": [np.random.default_rng(1).bytes(64), _encode(MapCloud(stamp_ns=1, voxel_m=0.05, frames=1, xyz=np.zeros((10, 3), np.float32)), first["graph_seq"]),
-                    _encode(MapTiles.model_construct(stamp_ns=1, frame_id="map", voxel_m=0.05, tile_size_m=10.0, frames=1, map_epoch=0, snapshot=False,
-                                                     manifest=[MapTileEntry(tile_key="0_0_0", revision=99, n_points=10)],
-                                                     tiles=[MapTilePoints.model_construct(tile_key="0_0_0", revision=99, xyz=np.full((10, 3), np.nan, np.float32))]),
-                            first["graph_seq"])],
+            "map": [
+                np.random.default_rng(1).bytes(64),
+                _encode(
+                    MapCloud(stamp_ns=1, voxel_m=0.05, frames=1, xyz=np.zeros((10, 3), np.float32)), first["graph_seq"]
+                ),
+                _encode(
+                    MapTiles.model_construct(
+                        stamp_ns=1,
+                        frame_id="map",
+                        voxel_m=0.05,
+                        tile_size_m=10.0,
+                        frames=1,
+                        map_epoch=0,
+                        snapshot=False,
+                        manifest=[MapTileEntry(tile_key="0_0_0", revision=99, n_points=10)],
+                        tiles=[
+                            MapTilePoints.model_construct(
+                                tile_key="0_0_0", revision=99, xyz=np.full((10, 3), np.nan, np.float32)
+                            )
+                        ],
+                    ),
+                    first["graph_seq"],
+                ),
+            ],
             "scene_graph": [_encode(odom)],
-            "bundle": [_encode(golden_messages()["handover_bundle"]), b"\xc1"],  # another mission's bundle; a reserved msgpack byte
+            "bundle": [
+                _encode(golden_messages()["handover_bundle"]),
+                b"\xc1",
+            ],  # another mission's bundle; a reserved msgpack byte
             "ack": [_encode(odom), b"\x00" * 10],
         }
         for name, blobs in garbage.items():
@@ -99,17 +151,28 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
         time.sleep(1.0)  # nothing more arrives late
         hurt, handover, inspector = mission.stats("map"), mission.stats("handover"), mission.stats("inspector")
         assert all(p.poll() is None for p in mission.procs.values()), "a node died of garbage"
-        assert hurt["frames"] == 1 and hurt["map_points"] == mapper["map_points"] and hurt["boxes"] == mapper["boxes"], hurt
-        assert hurt["errors"] == {"MalformedMessageError": 4, "WrongIdentifierError": 1, "UnsupportedVersionError": 2, "UnknownKindError": 1,
-                                  "stale_scan": 1, "PipelineError": 2}, hurt["errors"]
+        assert (
+            hurt["frames"] == 1 and hurt["map_points"] == mapper["map_points"] and hurt["boxes"] == mapper["boxes"]
+        ), hurt
+        assert hurt["errors"] == {
+            "MalformedMessageError": 4,
+            "WrongIdentifierError": 1,
+            "UnsupportedVersionError": 2,
+            "UnknownKindError": 1,
+            "stale_scan": 1,
+            "PipelineError": 2,
+        }, hurt["errors"]
         assert handover["errors"] == {"MalformedMessageError": 3, "UnknownKindError": 3}, handover["errors"]
         assert handover["bundle_version"] == first["bundle_version"], "garbage made a bundle version"
         assert inspector["errors"] == {"wrong_mission": 1, "MalformedMessageError": 1}, inspector["errors"]
 
         put_scan(good[1], 4)  # and the map goes on with the next good scan
         mission.wait_for(lambda: mission.stats("map")["frames"] == 2, 30, "the second good scan")
-        later = mission.wait_for(lambda: (s := mission.stats("handover")) and s["acked"].get(INSPECTOR, 0) > first["bundle_version"] and s, 60,
-                                 "a new version from the good scan, acked")
+        later = mission.wait_for(
+            lambda: (s := mission.stats("handover")) and s["acked"].get(INSPECTOR, 0) > first["bundle_version"] and s,
+            60,
+            "a new version from the good scan, acked",
+        )
         assert later["bundle_version"] == first["bundle_version"] + 1
     finally:
         mission.stop_all()

@@ -44,29 +44,43 @@ KEYS = Keys(MISSION)
 def test_security_doc_table_is_the_code():
     text = SECURITY_DOC.read_text()
     assert render_identity_table() in text
-    assert security_doc_with_table(text) == text, "docs/security.md's identity table is stale: run `python -m explorer.transport`"
+    assert security_doc_with_table(text) == text, (
+        "docs/security.md's identity table is stale: run `python -m explorer.transport`"
+    )
 
 
 def test_every_reason_in_the_table_is_tested_here():
     """The parametrized cases below cover exactly the reasons the table lists."""
     listed = {(kind, c.reason) for kind, rule in IDENTITY_RULES.items() for c in rule.checks}
-    tested = {(kind, reason) for kind, reason, *_ in KEY_CASES} | {("bundle", r) for r in BUNDLE_CASES} | set(OTHER_CASES)
+    tested = (
+        {(kind, reason) for kind, reason, *_ in KEY_CASES} | {("bundle", r) for r in BUNDLE_CASES} | set(OTHER_CASES)
+    )
     assert listed == tested
 
 
 def test_parse_key_inverts_keys():
     cases = {
-        KEYS.ack("inspector-2"): ("ack", "inspector-2", None), KEYS.bundle(): ("bundle", None, None),
-        KEYS.chunk("ab12"): ("chunk", None, "ab12"), KEYS.alive("explorer-1", "map"): ("alive", "explorer-1", "map"),
+        KEYS.ack("inspector-2"): ("ack", "inspector-2", None),
+        KEYS.bundle(): ("bundle", None, None),
+        KEYS.chunk("ab12"): ("chunk", None, "ab12"),
+        KEYS.alive("explorer-1", "map"): ("alive", "explorer-1", "map"),
         KEYS.stats("inspector-1", "inspector"): ("stats", "inspector-1", "inspector"),
-        KEYS.map("explorer-1"): ("robot_data", "explorer-1", None), KEYS.scene_graph("explorer-1"): ("robot_data", "explorer-1", None),
-        KEYS.cloud("explorer-2"): ("robot_data", "explorer-2", None), KEYS.odometry("explorer-2"): ("robot_data", "explorer-2", None),
+        KEYS.map("explorer-1"): ("robot_data", "explorer-1", None),
+        KEYS.scene_graph("explorer-1"): ("robot_data", "explorer-1", None),
+        KEYS.cloud("explorer-2"): ("robot_data", "explorer-2", None),
+        KEYS.odometry("explorer-2"): ("robot_data", "explorer-2", None),
         KEYS.scan_archive("explorer-1", 7).replace("*", "cloud"): ("robot_data", "explorer-1", "7"),
     }
     for key, (kind, robot, node) in cases.items():
         parsed = parse_key(key)
         assert (parsed.kind, parsed.mission, parsed.robot, parsed.node) == (kind, MISSION, robot, node), key
-    for bad in ("persephone/m", "other/m/handover/bundle", "persephone/m/handover/ack", "persephone/m/explorer-1/mapx", "persephone//explorer-1/map"):
+    for bad in (
+        "persephone/m",
+        "other/m/handover/bundle",
+        "persephone/m/handover/ack",
+        "persephone/m/explorer-1/mapx",
+        "persephone//explorer-1/map",
+    ):
         with pytest.raises(ValueError):
             parse_key(bad)
 
@@ -103,7 +117,9 @@ KEY_CASES = [
 ]
 
 
-@pytest.mark.parametrize(("kind", "reason", "key", "message", "mission", "sender"), KEY_CASES, ids=[f"{c[0]}-{c[1]}" for c in KEY_CASES])
+@pytest.mark.parametrize(
+    ("kind", "reason", "key", "message", "mission", "sender"), KEY_CASES, ids=[f"{c[0]}-{c[1]}" for c in KEY_CASES]
+)
 def test_a_forged_claim_is_dropped_and_counted_under_its_reason(kind, reason, key, message, mission, sender):
     stats = NodeStats("receiver")
     forged = codec.encode(message, mission_id=mission, sender=sender, seq=1, stamp_ns=time.time_ns())
@@ -111,8 +127,15 @@ def test_a_forged_claim_is_dropped_and_counted_under_its_reason(kind, reason, ke
     assert decode_counted(forged, type(message), stats, key=key) is None
     assert stats.errors == {reason: 1} and stats.received == 0
     owner = parse_key(key).robot
-    genuine = codec.encode(message.model_copy(update={"inspector_id": owner, "mission_id": MISSION}) if isinstance(message, Ack) else message,
-                           mission_id=MISSION, sender=owner, seq=2, stamp_ns=time.time_ns())
+    genuine = codec.encode(
+        message.model_copy(update={"inspector_id": owner, "mission_id": MISSION})
+        if isinstance(message, Ack)
+        else message,
+        mission_id=MISSION,
+        sender=owner,
+        seq=2,
+        stamp_ns=time.time_ns(),
+    )
     assert decode_counted(genuine, type(message), stats, key=key) is not None  # the positive control
     assert stats.errors == {reason: 1} and stats.received == 1
 
@@ -124,8 +147,12 @@ def test_the_handover_service_files_no_ack_under_another_name():
     service = HandoverService.__new__(HandoverService)  # only the ack path: no session needed
     service.stats, service.acks = NodeStats("handover"), {}
     key = KEYS.ack("inspector-1")
-    service._on_ack(_Sample(key, codec.encode(_ack("inspector-3"), mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1)))
-    service._on_ack(_Sample(key, codec.encode(_ack("inspector-3"), mission_id=MISSION, sender="inspector-3", seq=1, stamp_ns=1)))
+    service._on_ack(
+        _Sample(key, codec.encode(_ack("inspector-3"), mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1))
+    )
+    service._on_ack(
+        _Sample(key, codec.encode(_ack("inspector-3"), mission_id=MISSION, sender="inspector-3", seq=1, stamp_ns=1))
+    )
     assert service.acks == {} and service.stats.errors == {"ack_name_mismatch": 1, "sender_mismatch": 1}
     service._on_ack(_Sample(key, codec.encode(_ack(), mission_id=MISSION, sender="inspector-1", seq=2, stamp_ns=1)))
     assert list(service.acks) == ["inspector-1"]
@@ -137,18 +164,36 @@ def test_a_map_from_another_robot_name_does_not_reach_the_handover_node(tmp_path
 
     node = HandoverNode(load_config(None, [f"nodes.state_dir={tmp_path}", f"mission_id={MISSION}"]))
     xyz = np.full((4, 3), 0.5, np.float32)
-    tiles = MapTiles(stamp_ns=1, voxel_m=0.05, tile_size_m=10.0, frames=1, snapshot=True,
-                     manifest=[MapTileEntry(tile_key="0_0_0", revision=1, n_points=4)], tiles=[MapTilePoints(tile_key="0_0_0", revision=1, xyz=xyz)])
-    node.on_map(_Sample(KEYS.map("explorer-1"), codec.encode(tiles, mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1)))
+    tiles = MapTiles(
+        stamp_ns=1,
+        voxel_m=0.05,
+        tile_size_m=10.0,
+        frames=1,
+        snapshot=True,
+        manifest=[MapTileEntry(tile_key="0_0_0", revision=1, n_points=4)],
+        tiles=[MapTilePoints(tile_key="0_0_0", revision=1, xyz=xyz)],
+    )
+    node.on_map(
+        _Sample(
+            KEYS.map("explorer-1"), codec.encode(tiles, mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1)
+        )
+    )
     assert node._manifest is None and node.stats.errors == {"sender_mismatch": 1}
-    node.on_map(_Sample(KEYS.map("explorer-1"), codec.encode(tiles, mission_id=MISSION, sender="explorer-1", seq=1, stamp_ns=1)))
+    node.on_map(
+        _Sample(KEYS.map("explorer-1"), codec.encode(tiles, mission_id=MISSION, sender="explorer-1", seq=1, stamp_ns=1))
+    )
     assert node._manifest is not None
 
 
 def test_stats_replies_must_name_their_key():
     stats = NodeStats("monitor")
     key = KEYS.stats("explorer-1", "map")
-    assert read_stats(_Sample(key, json.dumps({"robot": "explorer-1", "node": "map", "frames": 3}).encode()), stats)["frames"] == 3
+    assert (
+        read_stats(_Sample(key, json.dumps({"robot": "explorer-1", "node": "map", "frames": 3}).encode()), stats)[
+            "frames"
+        ]
+        == 3
+    )
     for body in ({"robot": "inspector-1", "node": "map"}, {"robot": "explorer-1", "node": "handover"}, {"node": "map"}):
         assert read_stats(_Sample(key, json.dumps(body).encode()), stats) is None
     assert read_stats(_Sample(key, b"not json"), stats) is None
@@ -165,9 +210,17 @@ def _bundle(explorer_id="explorer-1", mission_id=MISSION) -> HandoverBundle:
     return golden.model_copy(update={"explorer_id": explorer_id, "mission_id": mission_id})
 
 
-def _signed(bundle: HandoverBundle, inner_sender="explorer-1", outer_sender="explorer-1", inner_mission=MISSION, outer_mission=MISSION) -> bytes:
+def _signed(
+    bundle: HandoverBundle,
+    inner_sender="explorer-1",
+    outer_sender="explorer-1",
+    inner_mission=MISSION,
+    outer_mission=MISSION,
+) -> bytes:
     inner = codec.encode(bundle, mission_id=inner_mission, sender=inner_sender, seq=1, stamp_ns=time.time_ns())
-    return codec.encode(signing.sign(inner, KEY), mission_id=outer_mission, sender=outer_sender, seq=1, stamp_ns=time.time_ns())
+    return codec.encode(
+        signing.sign(inner, KEY), mission_id=outer_mission, sender=outer_sender, seq=1, stamp_ns=time.time_ns()
+    )
 
 
 BUNDLE_CASES = {
@@ -177,7 +230,11 @@ BUNDLE_CASES = {
     "explorer_id_mismatch": lambda: _signed(_bundle("explorer-2")),
     "signer_mismatch": lambda: _signed(_bundle("explorer-2"), inner_sender="explorer-2", outer_sender="explorer-2"),
 }
-OTHER_CASES = [("chunk", "chunk_hash_mismatch"), ("chunk", "chunk_sender_mismatch"), ("stats", "stats_name_mismatch")]  # tested below and above
+OTHER_CASES = [
+    ("chunk", "chunk_hash_mismatch"),
+    ("chunk", "chunk_sender_mismatch"),
+    ("stats", "stats_name_mismatch"),
+]  # tested below and above
 
 
 @pytest.fixture(scope="module")
@@ -185,7 +242,15 @@ def receiver():
     from inspector_stub.receiver import InspectorReceiver
 
     with open_session() as session:
-        rx = InspectorReceiver(session, KEYS, _Store(), "inspector-1", lambda b: None, trusted_keys=[KEY.public_key()], explorer_id="explorer-1")
+        rx = InspectorReceiver(
+            session,
+            KEYS,
+            _Store(),
+            "inspector-1",
+            lambda b: None,
+            trusted_keys=[KEY.public_key()],
+            explorer_id="explorer-1",
+        )
         yield rx
         rx.close()
 
@@ -231,8 +296,12 @@ def test_chunks_must_match_the_hash_and_come_from_the_bundles_explorer(receiver)
     from schema.messages import MapTileRef
 
     data, other = b"tile bytes", b"other tile"
-    tile = MapTileRef(tile_key="0_0_0", content_hash=content_hash(data), codec="test", n_points=1, n_bytes=len(data), max_error_m=0.01)
-    chunk = lambda d, sender: codec.encode(MapChunk(content_hash=content_hash(d), data=d), mission_id=MISSION, sender=sender, seq=0, stamp_ns=1)  # noqa: E731
+    tile = MapTileRef(
+        tile_key="0_0_0", content_hash=content_hash(data), codec="test", n_points=1, n_bytes=len(data), max_error_m=0.01
+    )
+    chunk = lambda d, sender: codec.encode(  # noqa: E731
+        MapChunk(content_hash=content_hash(d), data=d), mission_id=MISSION, sender=sender, seq=0, stamp_ns=1
+    )
     receiver.stats, receiver._bundle_sender, session = NodeStats("inspector"), "explorer-1", receiver.session
     try:
         receiver.session = _ChunkSession([chunk(other, "explorer-1"), chunk(data, "relay")])

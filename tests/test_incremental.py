@@ -58,7 +58,9 @@ def _drive(mapping: Mapping, frames: range, scene: DriftScene, rng: np.random.Ge
         cloud, kept = projector.augment(points, conf, labels, inst, rgb, return_index=True)
         in_image = np.zeros(len(points), bool)
         in_image[kept] = True
-        mapping.integrate(PerceivedScan(k, 10**9 + k * 10**8, T, full_scan_cloud(points, cloud, kept), in_image, np.zeros((0, 2)), {}))
+        mapping.integrate(
+            PerceivedScan(k, 10**9 + k * 10**8, T, full_scan_cloud(points, cloud, kept), in_image, np.zeros((0, 2)), {})
+        )
 
 
 def _fresh(mapping: Mapping) -> list:
@@ -69,7 +71,11 @@ def _fresh(mapping: Mapping) -> list:
     def surface_of(box):
         return world[np.all((world >= box.aabb_min - pad) & (world <= box.aabb_max + pad), axis=1)]
 
-    return model_boxes(mapping.deposit_map.iter_boxes(min_points=mapping.config.model.min_points), mapping.config.model, surface_of=surface_of)
+    return model_boxes(
+        mapping.deposit_map.iter_boxes(min_points=mapping.config.model.min_points),
+        mapping.config.model,
+        surface_of=surface_of,
+    )
 
 
 def _assert_same(a: list, b: list) -> None:
@@ -94,12 +100,19 @@ def versions():
         _drive(mapping, range(start, start + 8), scene, rng)
         polys = mapping.polygons()
         graph, wire = to_schema(mapping.scene_graph(polys, mine_id="m"), mapping)
-        out.append({
-            "polygons": polys, "fresh": _fresh(mapping), "graph": graph, "wire": wire,
-            "fits": mapping.model.last_fits, "hits": mapping.model.last_cache_hits, "cached": len(mapping.model),
-            "surface_oriented": sum(e.surface is not None for e in mapping.model._cache.values()),
-            "resolve": {i: mapping.deposit_map.resolve(i) for i in range(1, mapping.deposit_map._next_id)},
-        })
+        out.append(
+            {
+                "polygons": polys,
+                "fresh": _fresh(mapping),
+                "graph": graph,
+                "wire": wire,
+                "fits": mapping.model.last_fits,
+                "hits": mapping.model.last_cache_hits,
+                "cached": len(mapping.model),
+                "surface_oriented": sum(e.surface is not None for e in mapping.model._cache.values()),
+                "resolve": {i: mapping.deposit_map.resolve(i) for i in range(1, mapping.deposit_map._next_id)},
+            }
+        )
     return out
 
 
@@ -148,7 +161,9 @@ def _patch(x: float, seed: int, z=(0.8, 1.6), n: int = 400) -> np.ndarray:
 
 
 def _obs(points: np.ndarray, label: int = 2) -> Observation:
-    return Observation(label, 1, points, np.full(len(points), 0.6, np.float32), np.array([float(points[:, 0].mean()), 0.0, 1.2]))
+    return Observation(
+        label, 1, points, np.full(len(points), 0.6, np.float32), np.array([float(points[:, 0].mean()), 0.0, 1.2])
+    )
 
 
 def test_a_publish_after_one_box_changed_refits_only_that_box():
@@ -166,7 +181,10 @@ def test_a_publish_after_one_box_changed_refits_only_that_box():
     assert (mapping.model.last_fits, mapping.model.last_cache_hits) == (1, 4)
     assert (mapping.model_fits, mapping.model_cache_hits) == (6, 9)
     _assert_same([p for p in second if p.deposit_id != 3], [p for p in first if p.deposit_id != 3])
-    assert next(p for p in second if p.deposit_id == 3).n_raw_points > next(p for p in first if p.deposit_id == 3).n_raw_points
+    assert (
+        next(p for p in second if p.deposit_id == 3).n_raw_points
+        > next(p for p in first if p.deposit_id == 3).n_raw_points
+    )
     _assert_same(second, _fresh(mapping))
 
 
@@ -215,7 +233,9 @@ def test_a_split_deposit_is_one_node_with_numbered_parts():
     a = np.c_[rng.uniform(0, 1.5, 1500), np.full(1500, 2.0), rng.uniform(0.5, 1.5, 1500)]
     b = np.c_[np.zeros(1500), rng.uniform(0.5, 2.0, 1500), rng.uniform(0.5, 1.5, 1500)]
     pts = np.concatenate([a, b]).astype(np.float32)
-    mapping.deposit_map.integrate([Observation(2, 1, pts, np.full(len(pts), 0.6, np.float32), np.array([1.0, 1.0, 1.0]))])
+    mapping.deposit_map.integrate(
+        [Observation(2, 1, pts, np.full(len(pts), 0.6, np.float32), np.array([1.0, 1.0, 1.0]))]
+    )
     polys = mapping.polygons()
     assert [(p.deposit_id, p.plane_index) for p in polys] == [(1, 0), (1, 1)]
     graph, wire = to_schema(mapping.scene_graph(polys, mine_id="m"), mapping)
@@ -263,13 +283,24 @@ def test_memoised_fragment_grouping_equals_the_grouping_from_scratch():
     config = ModelConfig()
 
     def piece(centre, length, width):
-        return centre + np.c_[rng.uniform(-length / 2, length / 2, 80), rng.normal(0, 0.01, 80), rng.uniform(-width / 2, width / 2, 80)]
+        return (
+            centre
+            + np.c_[
+                rng.uniform(-length / 2, length / 2, 80),
+                rng.normal(0, 0.01, 80),
+                rng.uniform(-width / 2, width / 2, 80),
+            ]
+        )
 
     boxes = []
     for i in range(60):
         c = np.array([0.7 * i + rng.uniform(-0.2, 0.2), 0.0, 1.0 + 0.05 * (i % 3)])
         length, width = (rng.uniform(0.3, 0.9), rng.uniform(0.04, 0.25)) if i % 4 else (0.5, 0.5)
-        boxes.append(SimpleNamespace(box_id=i + 1, revision=0, label=1 + (i % 7 == 0), points=piece(c, length, width), weights=np.ones(80)))
+        boxes.append(
+            SimpleNamespace(
+                box_id=i + 1, revision=0, label=1 + (i % 7 == 0), points=piece(c, length, width), weights=np.ones(80)
+            )
+        )
     memo = FragmentMemo()
     as_ids = lambda groups: [[b.box_id for b in g] for g in groups]  # noqa: E731
     for round_ in range(4):

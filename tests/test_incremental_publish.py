@@ -77,17 +77,26 @@ def trajectory(seconds: float = 240) -> np.ndarray:
 
 
 def scan_at(world: np.ndarray, x: float, index: int) -> PerceivedScan:
-    near = world[np.searchsorted(world[:, 0], x - RANGE_M):np.searchsorted(world[:, 0], x + RANGE_M)]
+    near = world[np.searchsorted(world[:, 0], x - RANGE_M) : np.searchsorted(world[:, 0], x + RANGE_M)]
     cloud = np.zeros(len(near), AUGMENTED_CLOUD_DTYPE)
     cloud["x"], cloud["y"], cloud["z"] = near[:, 0] - x, near[:, 1], near[:, 2]
     T = np.eye(4)
     T[0, 3] = x
-    return PerceivedScan(index, 1_000_000 + index * 100_000_000, T, cloud, np.zeros(len(near), bool), np.zeros((0, 2)), {})
+    return PerceivedScan(
+        index, 1_000_000 + index * 100_000_000, T, cloud, np.zeros(len(near), bool), np.zeros((0, 2)), {}
+    )
 
 
 @pytest.fixture()
 def config(tmp_path):
-    return load_config(None, [f'nodes.state_dir="{tmp_path / "state"}"', f"nodes.publish_every_frames={PUBLISH_EVERY}", "model.ransac_backend=numpy"])
+    return load_config(
+        None,
+        [
+            f'nodes.state_dir="{tmp_path / "state"}"',
+            f"nodes.publish_every_frames={PUBLISH_EVERY}",
+            "model.ransac_backend=numpy",
+        ],
+    )
 
 
 def with_state(config, path):
@@ -111,11 +120,20 @@ def deliver(handover: HandoverNode, map_wire: Wire, graph_wire: Wire, start: int
 
 def answer_from(mapper: MapNode):
     """The map node's tiles queryable, through the codec, as `ask_tiles` for a handover node."""
+
     def ask(handover: HandoverNode):
         def tiles(keys: list[str]) -> None:
-            blob = codec.encode(mapper.answer_tiles(",".join(keys).encode()), mission_id="m", sender="r", seq=mapper.graph_version, stamp_ns=1)
+            blob = codec.encode(
+                mapper.answer_tiles(",".join(keys).encode()),
+                mission_id="m",
+                sender="r",
+                seq=mapper.graph_version,
+                stamp_ns=1,
+            )
             handover.on_tiles_reply(Reply(blob))
+
         return tiles
+
     return ask
 
 
@@ -138,19 +156,27 @@ def test_every_version_after_the_first_encodes_exactly_its_changed_tiles(config,
         message = codec.decode_as(maps.blobs[-1], MapTiles)
         manifest = {row.tile_key: row.revision for row in message.manifest}
         changed = {k for k, r in manifest.items() if previous.get(k) != r}
-        assert {t.tile_key for t in message.tiles} == changed, f"delta {len(maps.blobs)} sent other tiles than the changed ones"
+        assert {t.tile_key for t in message.tiles} == changed, (
+            f"delta {len(maps.blobs)} sent other tiles than the changed ones"
+        )
         assert message.snapshot == (len(maps.blobs) == 1)
         encoded, reused = handover.tiles.tiles_encoded, handover.tiles.tiles_reused
         deliver(handover, maps, graphs, start=len(maps.blobs) - 1)
         bundle, seq = handover.make_version()
         assert seq == mapper.graph_version and handover.wanted == []
-        assert handover.tiles.tiles_encoded - encoded == len(changed), f"version {seq}: encoded {handover.tiles.tiles_encoded - encoded} tiles, {len(changed)} changed"
+        assert handover.tiles.tiles_encoded - encoded == len(changed), (
+            f"version {seq}: encoded {handover.tiles.tiles_encoded - encoded} tiles, {len(changed)} changed"
+        )
         assert handover.tiles.tiles_reused - reused == len(manifest) - len(changed)
         encoded_total += len(changed)
         versions += bundle is not None
         if len(maps.blobs) in (1, 12, 24, len(xs) // PUBLISH_EVERY):  # the bundle is the whole-map encode
-            whole = store_map_tiles(mapper.mapping.world_map.points(), config.handover, ChunkStore(tmp_path / f"whole{len(maps.blobs)}"))
-            assert [(t.tile_key, t.content_hash, t.n_points) for t in handover.latest.tiles] == [(t.tile_key, t.content_hash, t.n_points) for t in whole]
+            whole = store_map_tiles(
+                mapper.mapping.world_map.points(), config.handover, ChunkStore(tmp_path / f"whole{len(maps.blobs)}")
+            )
+            assert [(t.tile_key, t.content_hash, t.n_points) for t in handover.latest.tiles] == [
+                (t.tile_key, t.content_hash, t.n_points) for t in whole
+            ]
         previous = manifest
     n_tiles = len(previous)
     n_publishes = len(xs) // PUBLISH_EVERY
@@ -189,13 +215,19 @@ def test_a_missed_delta_is_asked_for_and_ends_with_the_undisturbed_bundle(config
         steady.make_version()
         if n == dropped:
             lossy.on_graph(Sample(graphs.blobs[-1], graph_key(lossy)))  # the graph came, its tiles did not
-            assert codec.decode_as(maps.blobs[-1], MapTiles).tiles, "the dropped delta must carry tiles for the test to mean anything"
+            assert codec.decode_as(maps.blobs[-1], MapTiles).tiles, (
+                "the dropped delta must carry tiles for the test to mean anything"
+            )
         else:
             deliver(lossy, maps, graphs, start=n - 1)
         bundle, seq = lossy.make_version()
         if n == dropped + 1:
-            assert sent(maps.blobs[dropped - 1]) - sent(maps.blobs[dropped]), "the dropped delta must hold a tile the next one does not"
-            assert bundle is None and seq == -1 and lossy.wanted, "a manifest naming tiles at revisions not held must not make a version"
+            assert sent(maps.blobs[dropped - 1]) - sent(maps.blobs[dropped]), (
+                "the dropped delta must hold a tile the next one does not"
+            )
+            assert bundle is None and seq == -1 and lossy.wanted, (
+                "a manifest naming tiles at revisions not held must not make a version"
+            )
             ask = answer_from(mapper)(lossy)
             lossy.ask_tiles = lambda keys, ask=ask: (asked.append(keys), ask(keys))
             assert lossy.ask_for_wanted(now=0.0) and not lossy.ask_for_wanted(now=0.5)  # asked once a second
@@ -260,8 +292,12 @@ def test_restarts_reuse_chunks_and_end_with_the_undisturbed_bundle(config, tmp_p
                 node.make_version()
             if len(maps2.blobs) == 1:
                 snapshot = codec.decode_as(maps2.blobs[0], MapTiles)
-                assert snapshot.snapshot and len(snapshot.tiles) == len(snapshot.manifest) > len(changed_since_checkpoint)
-                assert restarted.tiles.tiles_encoded - encoded <= len(changed_since_checkpoint | sent(maps2.blobs[0]) - {t.tile_key for t in held.tiles})
+                assert snapshot.snapshot and len(snapshot.tiles) == len(snapshot.manifest) > len(
+                    changed_since_checkpoint
+                )
+                assert restarted.tiles.tiles_encoded - encoded <= len(
+                    changed_since_checkpoint | sent(maps2.blobs[0]) - {t.tile_key for t in held.tiles}
+                )
                 assert restarted.tiles.tiles_encoded - encoded < len(snapshot.tiles)
     assert [t.content_hash for t in restarted.latest.tiles] == [t.content_hash for t in steady.latest.tiles]
 
@@ -283,7 +319,9 @@ def test_repair_re_encodes_a_lost_chunk_from_the_points_held(config):
     restarted.ask_tiles = answer_from(mapper)(restarted)
     restarted.ask_for_wanted(now=0.0)
     restarted.make_version()
-    assert restarted.store.has(victim) and restarted.stats.errors == {"chunk_lost": 1}  # counted when found, then re-made
+    assert restarted.store.has(victim) and restarted.stats.errors == {
+        "chunk_lost": 1
+    }  # counted when found, then re-made
 
 
 def test_a_version_never_names_a_chunk_the_store_lost(config, tmp_path):
@@ -295,7 +333,9 @@ def test_a_version_never_names_a_chunk_the_store_lost(config, tmp_path):
     store = ChunkStore(tmp_path / "chunks")
     table = TileTable(config.handover, store, tmp_path / "tiles.json")
     xyz = (np.random.default_rng(0).uniform(0.1, 9.9, (500, 3))).astype(np.float32)
-    assert table.apply("0_0_0", 3, 7, xyz) and not table.apply("0_0_0", 3, 7, xyz[::-1])  # same set, other order: no encode
+    assert table.apply("0_0_0", 3, 7, xyz) and not table.apply(
+        "0_0_0", 3, 7, xyz[::-1]
+    )  # same set, other order: no encode
     manifest = [MapTileEntry(tile_key="0_0_0", revision=3, n_points=500)]
     ref = table.refs(manifest)[0]
     table.save()

@@ -77,7 +77,10 @@ class FakePerception:
 
 def frames_at(xs, stamps=None):
     stamps = range(len(xs)) if stamps is None else stamps
-    return [SimpleNamespace(cloud=SimpleNamespace(stamp_ns=k * 100_000_000), T_world_lidar=pose(x=float(x))) for k, x in zip(stamps, xs, strict=True)]
+    return [
+        SimpleNamespace(cloud=SimpleNamespace(stamp_ns=k * 100_000_000), T_world_lidar=pose(x=float(x)))
+        for k, x in zip(stamps, xs, strict=True)
+    ]
 
 
 def new_counts():
@@ -114,7 +117,9 @@ def test_geometry_keeps_flowing_while_a_keyframe_is_segmented():
         perception.release.set()
 
     threading.Thread(target=release_when_all_in, daemon=True).start()
-    out = [scan for _, scan, _ in _online_scans(iter(camera()), perception, config, stats, stop, counts, LatencyWindow())]
+    out = [
+        scan for _, scan, _ in _online_scans(iter(camera()), perception, config, stats, stop, counts, LatencyWindow())
+    ]
     assert [k for k, _ in out] == list(range(50))  # every frame, in order
     assert [k for k, seg in out if seg] == [0, 40]
     assert counts[SEGMENTER_BUSY] == 39 and counts[NOT_KEYFRAME] == 9
@@ -145,7 +150,9 @@ def test_waiting_scans_are_bounded_and_the_input_waits_beyond():
                     threading.Event().wait(0.01)
         perception.release.set()
 
-    out = [scan for _, scan, _ in _online_scans(iter(camera()), perception, config, stats, stop, counts, LatencyWindow())]
+    out = [
+        scan for _, scan, _ in _online_scans(iter(camera()), perception, config, stats, stop, counts, LatencyWindow())
+    ]
     assert [k for k, _ in out] == [*range(5), *range(20, 30)]
     assert [k for k, seg in out if seg] == [0, 20]
     assert stats.errors[f"frames_{OVERFLOW}"] == 15
@@ -165,7 +172,9 @@ def test_frames_between_keyframes_are_not_segmented():
             yield frame
 
     out = []
-    for _, _, segmented in _online_scans(camera(), FakePerception(), config, NodeStats("perceive"), threading.Event(), counts, LatencyWindow()):
+    for _, _, segmented in _online_scans(
+        camera(), FakePerception(), config, NodeStats("perceive"), threading.Event(), counts, LatencyWindow()
+    ):
         out.append(segmented)
         consumed.release()
     # 0.25 m a frame, a keyframe every 0.5 m (0.1 s apart: the 1 s interval never decides)
@@ -177,7 +186,12 @@ def test_a_keyframe_see_refuses_still_reaches_the_map_as_geometry():
     config = MissionConfig()
     stats = NodeStats("perceive")
     frames = frames_at([0.0, 1.0, 2.0], stamps=[-1, 1, 2])  # the first is refused by See
-    out = [scan for _, scan, _ in _online_scans(iter(frames), FakePerception(), config, stats, threading.Event(), new_counts(), LatencyWindow())]
+    out = [
+        scan
+        for _, scan, _ in _online_scans(
+            iter(frames), FakePerception(), config, stats, threading.Event(), new_counts(), LatencyWindow()
+        )
+    ]
     assert [k for k, _ in out] == [-1, 1, 2] and out[0] == (-1, False)
     assert stats.errors["PipelineError"] == 1
 

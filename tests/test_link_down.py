@@ -29,16 +29,27 @@ def test_explorer_maps_on_while_the_link_is_down_and_the_inspector_catches_up(tm
     recording = short_recording(tmp_path / "mine", seed=5)
     with linkctl.TwoHostLink() as link:
         on = {role: ["ip", "netns", "exec", link.side(role).netns] for role in ("explorer", "inspector")}
-        wrap = {"handover": on["explorer"], "map": on["explorer"], "perceive": on["explorer"], "inspector": on["inspector"]}
-        mission = Mission(recording, tmp_path / "mission", f"tcp/{link.explorer.address}:7447", wrap=wrap, observer=on["explorer"])
+        wrap = {
+            "handover": on["explorer"],
+            "map": on["explorer"],
+            "perceive": on["explorer"],
+            "inspector": on["inspector"],
+        }
+        mission = Mission(
+            recording, tmp_path / "mission", f"tcp/{link.explorer.address}:7447", wrap=wrap, observer=on["explorer"]
+        )
         try:
             mission.start_all()
-            first = mission.wait_for(lambda: (mission.stats("handover") or {}).get("acked", {}).get(INSPECTOR), 90, "a first acked version")
+            first = mission.wait_for(
+                lambda: (mission.stats("handover") or {}).get("acked", {}).get(INSPECTOR), 90, "a first acked version"
+            )
             link.set_link(False)
             down = time.monotonic()
             mission.event("link down", "link", inspector_holds=first)
             # The Explorer goes on: every scan is mapped and new versions are cut while the Inspector is away.
-            mapper, handover = mission.wait_for(mission.explorer_done, 120, "the Explorer's last bundle with the link down")
+            mapper, handover = mission.wait_for(
+                mission.explorer_done, 120, "the Explorer's last bundle with the link down"
+            )
             time.sleep(max(0.0, 5.0 - (time.monotonic() - down)))  # a real outage: at least 5 s
             link.set_link(True)
             up = time.monotonic()
@@ -59,14 +70,26 @@ def test_explorer_maps_on_while_the_link_is_down_and_the_inspector_catches_up(tm
     payload = sum(t.n_bytes for t in bundle.tiles)
     held = ChunkStore(mission.out / "chunks")
     fetched_bytes = held.stats().bytes
-    figures = {"inspector_had": first, "versions_cut_while_down": handover["bundle_version"] - first, "down_s": round(up - down, 1),
-               "link_up_to_ack_s": round(recovered_s, 1), "final_version": bundle.bundle_version, "frames": mapper["frames"],
-               "crossed_bytes": crossed, "chunk_bytes_held": fetched_bytes, "final_tiles_bytes": payload, "ratio_to_chunks": round(crossed / fetched_bytes, 3),
-               "mission_s": end["seconds"], "events": mission.events}
+    figures = {
+        "inspector_had": first,
+        "versions_cut_while_down": handover["bundle_version"] - first,
+        "down_s": round(up - down, 1),
+        "link_up_to_ack_s": round(recovered_s, 1),
+        "final_version": bundle.bundle_version,
+        "frames": mapper["frames"],
+        "crossed_bytes": crossed,
+        "chunk_bytes_held": fetched_bytes,
+        "final_tiles_bytes": payload,
+        "ratio_to_chunks": round(crossed / fetched_bytes, 3),
+        "mission_s": end["seconds"],
+        "events": mission.events,
+    }
     report_figures("link_down_mapping_continues", figures)
     assert handover["bundle_version"] > first, f"no version was cut while the link was down: {figures}"
     assert mapper["frames"] == 30 and end["map"]["scans_lost"] == 0, figures
     view = mission.inspector_view()
-    assert view["bundle_version"] == bundle.bundle_version and view["tiles"] == [(t.tile_key, t.content_hash) for t in bundle.tiles]
+    assert view["bundle_version"] == bundle.bundle_version and view["tiles"] == [
+        (t.tile_key, t.content_hash) for t in bundle.tiles
+    ]
     assert set(held.list()) >= {t.content_hash for t in bundle.tiles}
     assert digest(bundle) == digest(calm.bundle()), "the outage changed what was handed over"

@@ -23,8 +23,12 @@ OK, WHY = linkctl.available()
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(not OK, reason=f"link-fault tests need network namespaces: {WHY}")]
 
 
-def _role(link, role: str, endpoint: str, workdir: Path, n_tiles: int, timeout_s: float, certs: Path | None = None) -> subprocess.Popen:
-    cmd = [sys.executable, str(ROLES), role, endpoint, str(workdir), str(n_tiles), str(timeout_s)] + (["1", str(certs)] if certs else [])
+def _role(
+    link, role: str, endpoint: str, workdir: Path, n_tiles: int, timeout_s: float, certs: Path | None = None
+) -> subprocess.Popen:
+    cmd = [sys.executable, str(ROLES), role, endpoint, str(workdir), str(n_tiles), str(timeout_s)] + (
+        ["1", str(certs)] if certs else []
+    )
     return link.popen(role, cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -37,7 +41,12 @@ def test_handover_survives_loss_rate_cap_and_outages(tmp_path, secured):
         certs = None
         if secured:
             certs = tmp_path / "certs"
-            subprocess.run([str(ROOT / "deploy" / "tls" / "make-certs"), str(certs), "--san", f"IP:{link.explorer.address}"], check=True, capture_output=True, timeout=60)
+            subprocess.run(
+                [str(ROOT / "deploy" / "tls" / "make-certs"), str(certs), "--san", f"IP:{link.explorer.address}"],
+                check=True,
+                capture_output=True,
+                timeout=60,
+            )
         endpoint = f"{'tls' if secured else 'tcp'}/{link.explorer.address}:7447"
         link.set_loss(20, 20)
         link.set_rate("2mbit")

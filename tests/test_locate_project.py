@@ -26,6 +26,7 @@ _absent = pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data/real is a
 def needs_shared(fn):
     return pytest.mark.needs_shared(_absent(fn))
 
+
 K = np.array([[400.0, 0.0, 159.5], [0.0, 400.0, 119.5], [0.0, 0.0, 1.0]])
 # Lidar x forward, y left, z up -> camera optical x right, y down, z forward.
 T_CAM_LIDAR = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
@@ -129,7 +130,9 @@ def test_depth_test_stops_label_bleeding_behind_a_foreground_edge():
     n = len(near)
     off = augment_cloud(p_lidar, T_CAM_LIDAR, cam, conf, labels, inst, rgb, LocateConfig(depth_test=False))
     assert (off["L"][n:] == 1).all()  # bleeding without the test
-    on = augment_cloud(p_lidar, T_CAM_LIDAR, cam, conf, labels, inst, rgb, LocateConfig(depth_test=True, depth_test_kernel_px=3))
+    on = augment_cloud(
+        p_lidar, T_CAM_LIDAR, cam, conf, labels, inst, rgb, LocateConfig(depth_test=True, depth_test_kernel_px=3)
+    )
     assert (on["L"][:n] == 1).all() and (on["S"][:n] == 3).all()
     assert (on["L"][n:] == 0).all() and (on["S"][n:] == 0).all() and (on["c"][n:] == 0).all()
 

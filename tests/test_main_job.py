@@ -29,7 +29,9 @@ def _bundle_digest(out) -> str:
     from schema import codec
     from schema.messages import HandoverBundle
 
-    bundle = codec.decode_as((out / "explorer_state" / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
+    bundle = codec.decode_as(
+        (out / "explorer_state" / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle
+    )
     return content_digest(bundle.scene_graph, bundle.polygons, bundle.tiles)
 
 
@@ -41,16 +43,39 @@ def root(tmp_path_factory):
 @pytest.fixture(scope="module")
 def job(root):
     cfg = load_config(None, MISSION_SETTINGS)
-    return run_main_job(cfg, short_config(duration_s=3.0, seed=5), cache_dir=root / "cache", out=root / "run", timeout_s=200,
-                        n_keyframes=2, progress=False)
+    return run_main_job(
+        cfg,
+        short_config(duration_s=3.0, seed=5),
+        cache_dir=root / "cache",
+        out=root / "run",
+        timeout_s=200,
+        n_keyframes=2,
+        progress=False,
+    )
 
 
 def test_outputs_exist_and_agree(job):
     out = job.out
-    for name in ("summary.txt", "summary.json", "metrics.json", "config.yaml", "mission.rrd", "link_timeline.json",
-                 "report/report.html", "report/top_view.png", "report/keyframes.png", "report/confidence_histogram.png", "report/condensation.png",
-                 "report/polygon_area.png", "report/inlier_ratio_vs_size.png", "inspector/plan.json", "inspector/bundle.json",
-                 "inspector/map.pcd", "inspector/inspector_stats.json", "explorer_state/handover/latest_bundle.msgpack"):
+    for name in (
+        "summary.txt",
+        "summary.json",
+        "metrics.json",
+        "config.yaml",
+        "mission.rrd",
+        "link_timeline.json",
+        "report/report.html",
+        "report/top_view.png",
+        "report/keyframes.png",
+        "report/confidence_histogram.png",
+        "report/condensation.png",
+        "report/polygon_area.png",
+        "report/inlier_ratio_vs_size.png",
+        "inspector/plan.json",
+        "inspector/bundle.json",
+        "inspector/map.pcd",
+        "inspector/inspector_stats.json",
+        "explorer_state/handover/latest_bundle.msgpack",
+    ):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     summary = json.loads((out / "summary.json").read_text())
     assert summary["received_equals_sent"]
@@ -85,8 +110,17 @@ def test_rerun_recording_reads_back(job):
     entities = rrd_entities(job.out / "mission.rrd")
     summary = json.loads((job.out / "summary.json").read_text())
     paths = set(entities)
-    for required in ("/world/map", "/world/scene_graph/edges", "/world/scene_graph/nodes", "/scene_graph", "/world/camera",
-                     "/world/camera/image", "/world/inspector", "/world/inspector_heading", "/world/inspector_tour"):
+    for required in (
+        "/world/map",
+        "/world/scene_graph/edges",
+        "/world/scene_graph/nodes",
+        "/scene_graph",
+        "/world/camera",
+        "/world/camera/image",
+        "/world/inspector",
+        "/world/inspector_heading",
+        "/world/inspector_tour",
+    ):
         assert required in paths, sorted(paths)
     polygons = {p for p in paths if re.fullmatch(r"/world/deposits/\d+_\d+", p)}
     assert len(polygons) == summary["counts"]["polygons"]
@@ -104,10 +138,20 @@ def test_secure_main_job_hands_over_the_same_bundle(job, root):
     """`explorer demo --secure`: its own CA, certificates and signing key, mutual TLS, access
     control and signed bundles; the Inspector receives and plans the same result."""
     cfg = load_config(None, MISSION_SETTINGS)
-    secure = run_main_job(cfg, short_config(duration_s=3.0, seed=5), cache_dir=root / "cache", out=root / "secure", timeout_s=200,
-                          n_keyframes=0, progress=False, secure=True)
+    secure = run_main_job(
+        cfg,
+        short_config(duration_s=3.0, seed=5),
+        cache_dir=root / "cache",
+        out=root / "secure",
+        timeout_s=200,
+        n_keyframes=0,
+        progress=False,
+        secure=True,
+    )
     summary, plain = (json.loads((r.out / "summary.json").read_text()) for r in (secure, job))
-    assert summary["link"]["endpoint"].startswith("tls/127.0.0.1:") and summary["link"]["security"].startswith("mutual TLS")
+    assert summary["link"]["endpoint"].startswith("tls/127.0.0.1:") and summary["link"]["security"].startswith(
+        "mutual TLS"
+    )
     assert plain["link"]["security"].startswith("none")
     assert summary["received_equals_sent"]
     for name in ("ca.crt", "explorer-1.crt", "inspector-1.crt", "bundle-signing.pub"):
@@ -117,7 +161,10 @@ def test_secure_main_job_hands_over_the_same_bundle(job, root):
     # The Inspector checked every bundle's signature: it was given the key and refused none.
     assert "signatures are NOT checked" not in (secure.out / "logs" / "inspector.log").read_text()
     assert not summary["link"]["inspector"].get("errors")
-    assert summary["evaluation"]["overall"]["true_positives"] > 0 and len(summary["inspector_poses"]) == summary["counts"]["polygons"] > 0
+    assert (
+        summary["evaluation"]["overall"]["true_positives"] > 0
+        and len(summary["inspector_poses"]) == summary["counts"]["polygons"] > 0
+    )
     # The same scene graph, polygons and map tiles as the plain run: security changed the link only.
     assert _bundle_digest(secure.out) == _bundle_digest(job.out)
     assert summary["inspector_poses"] == plain["inspector_poses"]

@@ -51,7 +51,10 @@ def _noisy_plane(normal, n=600, noise=0.005, outliers=60, seed=0, offset=2.0):
 
 
 @settings(max_examples=25, deadline=None)
-@given(st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda v: np.linalg.norm(v) > 0.2), st.integers(0, 10_000))
+@given(
+    st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda v: np.linalg.norm(v) > 0.2),
+    st.integers(0, 10_000),
+)
 def test_plane_fit_recovers_the_normal_of_a_noisy_plane(normal, seed):
     pts, n_true = _noisy_plane(normal, seed=seed)
     plane = fit_plane(pts, delta=0.02, iterations=200, backend="numpy", seed=seed)
@@ -157,8 +160,12 @@ def test_non_planar_deposit_is_split_into_one_polygon_per_face():
 
 
 @settings(max_examples=25, deadline=None)
-@given(st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda v: np.linalg.norm(v) > 0.2),
-       st.floats(0.2, 4.0), st.floats(0.2, 4.0), st.integers(0, 10_000))
+@given(
+    st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda v: np.linalg.norm(v) > 0.2),
+    st.floats(0.2, 4.0),
+    st.floats(0.2, 4.0),
+    st.integers(0, 10_000),
+)
 def test_polygon_covers_every_inlier_in_3d(normal, sx, sy, seed):
     rng = np.random.default_rng(seed)
     n = np.asarray(normal) / np.linalg.norm(normal)
@@ -259,8 +266,13 @@ def test_large_patch_on_a_curved_wall_is_one_polygon_with_the_wall_normal():
 
 
 @settings(max_examples=25, deadline=None)
-@given(st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-0.4, 0.4)).filter(lambda v: np.linalg.norm(v[:2]) > 0.3),
-       st.floats(0.0, np.pi), st.floats(1.0, 5.0), st.floats(0.03, 0.3), st.integers(0, 10_000))
+@given(
+    st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-0.4, 0.4)).filter(lambda v: np.linalg.norm(v[:2]) > 0.3),
+    st.floats(0.0, np.pi),
+    st.floats(1.0, 5.0),
+    st.floats(0.03, 0.3),
+    st.integers(0, 10_000),
+)
 def test_strip_on_a_flat_wall_has_the_wall_normal(normal, angle, length, width, seed):
     rng = np.random.default_rng(seed)
     n = np.asarray(normal) / np.linalg.norm(normal)
@@ -273,7 +285,9 @@ def test_strip_on_a_flat_wall_has_the_wall_normal(normal, angle, length, width, 
     g = np.arange(-1.0, 1.0, 0.05)
     a, b = np.meshgrid(g * (length / 2 + 0.5), g)
     wall = centre + a.reshape(-1, 1) * axis + b.reshape(-1, 1) * across + rng.normal(0, 0.005, (a.size, 1)) * n
-    (p,) = fit_polygons(strip, np.zeros(3), ModelConfig(ransac_backend="numpy", ransac_iterations=100), seed=seed, surface=wall)
+    (p,) = fit_polygons(
+        strip, np.zeros(3), ModelConfig(ransac_backend="numpy", ransac_iterations=100), seed=seed, surface=wall
+    )
     assert np.degrees(np.arccos(np.clip(p.normal @ -n, -1, 1))) < 1.0  # towards the sensor at the origin
     assert p.length == pytest.approx(length, rel=0.05) and p.width <= width * 1.05 + 0.02
 
@@ -282,8 +296,17 @@ def _box(box_id, points, label=2, viewpoint=(0.0, -3.0, 1.0), n_obs=10):
     from types import SimpleNamespace
 
     p = np.asarray(points, dtype=np.float32)
-    return SimpleNamespace(box_id=box_id, label=label, points=p, weights=np.ones(len(p), np.float32), confidence=np.full(len(p), 0.6, np.float32),
-                           viewpoint=np.asarray(viewpoint, float), n_observations=n_obs, aabb_min=p.min(0).astype(float), aabb_max=p.max(0).astype(float))
+    return SimpleNamespace(
+        box_id=box_id,
+        label=label,
+        points=p,
+        weights=np.ones(len(p), np.float32),
+        confidence=np.full(len(p), 0.6, np.float32),
+        viewpoint=np.asarray(viewpoint, float),
+        n_observations=n_obs,
+        aabb_min=p.min(0).astype(float),
+        aabb_max=p.max(0).astype(float),
+    )
 
 
 def _strip(x0, x1, z=1.0, width=0.1, rng=None, y=0.0, step=0.02):
@@ -330,7 +353,9 @@ def test_pieces_of_a_wide_vein_join_when_together_they_are_a_strip():
     # A vein 4.3 m long and 0.3 m wide seen as four pieces 0.85 m long, 0.3 m apart (GM-KUM seed
     # 1: one vein, four boxes). Each piece is 0.3 / 0.85 (~0.35) elongated, not a strip, so the
     # strip-and-fragment rule alone leaves four deposits; together they are a 0.07 strip.
-    pieces = [_box(k + 1, _strip(x, x + 0.85, width=0.3, z=1.0 + 0.02 * k)) for k, x in enumerate((0.0, 1.15, 2.3, 3.45))]
+    pieces = [
+        _box(k + 1, _strip(x, x + 0.85, width=0.3, z=1.0 + 0.02 * k)) for k, x in enumerate((0.0, 1.15, 2.3, 3.45))
+    ]
     assert len(collinear_groups(pieces, cfg.model_copy(update={"merge_max_piece_elongation": 0.0}))) == 4
     groups = collinear_groups(pieces, cfg)
     assert [[b.box_id for b in g] for g in groups] == [[1, 2, 3, 4]]
@@ -359,7 +384,14 @@ def test_fragment_groups_do_not_depend_on_box_order(order, seed):
     rng = np.random.default_rng(seed)
     cfg = ModelConfig()
     starts = np.cumsum(rng.uniform(1.0, 2.2, 6))
-    boxes = [_box(k + 1, _strip(s, s + rng.uniform(0.3, 1.5), z=1.0 + rng.uniform(-0.1, 0.1)), label=1 + int(rng.integers(0, 2))) for k, s in enumerate(starts)]
+    boxes = [
+        _box(
+            k + 1,
+            _strip(s, s + rng.uniform(0.3, 1.5), z=1.0 + rng.uniform(-0.1, 0.1)),
+            label=1 + int(rng.integers(0, 2)),
+        )
+        for k, s in enumerate(starts)
+    ]
     key = lambda groups: sorted(sorted(b.box_id for b in g) for g in groups)  # noqa: E731
     assert key(collinear_groups([boxes[i] for i in order], cfg)) == key(collinear_groups(boxes, cfg))
 
@@ -398,7 +430,9 @@ def test_paper_polygon_covers_every_point_of_the_deposit():
     u = (c[1] - c[0]) / dep.length
     v = (c[3] - c[0]) / dep.width
     rel = proj - c[0]
-    assert ((rel @ u >= -1e-9) & (rel @ u <= dep.length + 1e-9) & (rel @ v >= -1e-9) & (rel @ v <= dep.width + 1e-9)).all()
+    assert (
+        (rel @ u >= -1e-9) & (rel @ u <= dep.length + 1e-9) & (rel @ v >= -1e-9) & (rel @ v <= dep.width + 1e-9)
+    ).all()
     # a band about the plane: the rectangle of exactly the points within 5 cm of it
     (band,) = fit_polygons(pts, view, cfg.model_copy(update={"polygon_support": "deposit", "polygon_band_m": 0.05}))
     near = pts[np.abs(pts @ band.normal + band.plane_d) <= 0.05]

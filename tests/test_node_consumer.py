@@ -27,7 +27,9 @@ def _node() -> str:
 
 
 def _consume(schema_dir: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([_node(), "consumer.mjs", str(schema_dir)], cwd=NODE_DIR, capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [_node(), "consumer.mjs", str(schema_dir)], cwd=NODE_DIR, capture_output=True, text=True, timeout=120
+    )
 
 
 def test_node_decodes_and_validates_every_vector():

@@ -50,22 +50,65 @@ def recording(tmp_path_factory):
 
 
 def _start_listen(endpoint: str, out: Path, *extra: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", "m-test", "--out", str(out), *INSPECTOR_ZENOH,
-           "--set", "inspector.footprint_m=0.4", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "inspector_stub",
+        "listen",
+        "--connect",
+        endpoint,
+        "--mission",
+        "m-test",
+        "--out",
+        str(out),
+        *INSPECTOR_ZENOH,
+        "--set",
+        "inspector.footprint_m=0.4",
+        *extra,
+    ]
     out.mkdir(parents=True, exist_ok=True)
     # A file, not a pipe: nobody reads a pipe while it runs, and a full one would block its logging.
-    return subprocess.Popen(cmd, cwd=ROOT, stdout=(out.parent / f"{out.name}.log").open("a"), stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        cmd, cwd=ROOT, stdout=(out.parent / f"{out.name}.log").open("a"), stderr=subprocess.STDOUT, text=True
+    )
 
 
 def _serve(recording: Path, endpoint: str, state: Path, rate: float = 0.0) -> subprocess.CompletedProcess:
     """`rate`: replay speed (0: as fast as possible). Niced: on this one machine the Explorer's
     perception would otherwise starve the Inspector (a robot with its own CPU in the field)."""
-    cmd = ["nice", "-n", "10", sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", str(rate), "--endpoint", endpoint,
-           "--state", str(state), "--mission", "m-test", "--exit-when-acked", "inspector-1", "--set", "nodes.publish_every_frames=10",
-           # every frame segmented at any rate: the restart below replays at rate 0, and scans it
-           # integrates again (after the last checkpoint) must be the same as the first run's
-           "--set", "perceive.policy=every_frame",
-           "--set", EXPLORER_ZENOH, "--set", TILES, "--timeout", "200"]
+    cmd = [
+        "nice",
+        "-n",
+        "10",
+        sys.executable,
+        "-m",
+        "explorer",
+        "serve",
+        "--input",
+        str(recording),
+        "--rate",
+        str(rate),
+        "--endpoint",
+        endpoint,
+        "--state",
+        str(state),
+        "--mission",
+        "m-test",
+        "--exit-when-acked",
+        "inspector-1",
+        "--set",
+        "nodes.publish_every_frames=10",
+        # every frame segmented at any rate: the restart below replays at rate 0, and scans it
+        # integrates again (after the last checkpoint) must be the same as the first run's
+        "--set",
+        "perceive.policy=every_frame",
+        "--set",
+        EXPLORER_ZENOH,
+        "--set",
+        TILES,
+        "--timeout",
+        "200",
+    ]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 
@@ -83,7 +126,11 @@ class LivelinessWatch:
         self._thread.start()
 
     def _run(self) -> None:
-        with open_session(mode="client", connect=[self.endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+        with open_session(
+            mode="client",
+            connect=[self.endpoint],
+            extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1},
+        ) as session:
             while not self._stop.is_set() and not self.alive.is_set():
                 try:
                     replies = list(session.liveliness().get(self.key, timeout=1.0))
@@ -103,11 +150,15 @@ def _presence_after_exit(endpoint: str, timeout_s: float = 30.0) -> list[str]:
     """The Inspector's liveliness tokens the router still shows, polled until there are none,
     once the handover node's own token proves the session routes liveliness queries."""
     handover_alive = Keys("m-test").alive("explorer-1", "handover")
-    with open_session(mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+    with open_session(
+        mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}
+    ) as session:
         deadline = time.monotonic() + timeout_s
         while True:
             router = [r for r in session.liveliness().get(handover_alive, timeout=1.0) if r.ok is not None]
-            inspector = [str(r.ok.key_expr) for r in session.liveliness().get(INSPECTOR_ALIVE, timeout=1.0) if r.ok is not None]
+            inspector = [
+                str(r.ok.key_expr) for r in session.liveliness().get(INSPECTOR_ALIVE, timeout=1.0) if r.ok is not None
+            ]
             if (router and not inspector) or time.monotonic() > deadline:
                 assert router, "no liveliness token of the handover node seen"
                 return inspector
@@ -169,12 +220,32 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     assert (out / "map.pcd").stat().st_size > 1000
     # Per version: tiles named, chunks fetched, hashes already held (OUT/versions.json).
     records = load_versions(out)
-    print(json.dumps({"versions": [{"v": r.bundle_version, "tiles": r.tiles, "fetched": r.fetched, "held": len(r.held), "unused": len(r.unused)}
-                                   for r in records]}))
-    assert [r.bundle_version for r in records] == json.loads((out / "inspector_stats.json").read_text())["planned_versions"]
-    assert records[-1].bundle_version == last.bundle_version and records[-1].hashes == sorted({t.content_hash for t in last.tiles})
+    print(
+        json.dumps(
+            {
+                "versions": [
+                    {
+                        "v": r.bundle_version,
+                        "tiles": r.tiles,
+                        "fetched": r.fetched,
+                        "held": len(r.held),
+                        "unused": len(r.unused),
+                    }
+                    for r in records
+                ]
+            }
+        )
+    )
+    assert [r.bundle_version for r in records] == json.loads((out / "inspector_stats.json").read_text())[
+        "planned_versions"
+    ]
+    assert records[-1].bundle_version == last.bundle_version and records[-1].hashes == sorted(
+        {t.content_hash for t in last.tiles}
+    )
     _check_versions(records)
-    assert sum(r.fetched + len(r.unused) for r in records) == len(ChunkStore(out / "chunks").list())  # each chunk crossed once
+    assert sum(r.fetched + len(r.unused) for r in records) == len(
+        ChunkStore(out / "chunks").list()
+    )  # each chunk crossed once
     assert len(records) >= 2 and any(r.held for r in records[1:]), records  # a later version re-used tiles
     # Each process wrote the config it ran with next to its outputs, the CLI overrides in it.
     for node in ("handover", "map", "perceive"):
@@ -193,14 +264,37 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     stats = json.loads((out / "inspector_stats.json").read_text())
     assert stats["fetched"] == 0, stats
     assert all(r.fetched == 0 and r.held == r.hashes for r in load_versions(out))
-    assert codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle).bundle_version == last.bundle_version
+    assert (
+        codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle).bundle_version
+        == last.bundle_version
+    )
 
     # The mission is over. Only the handover node is started again on the state (no map node, so
     # no map to re-cut tiles from), then a fresh Inspector with an empty folder: it gets the last
     # version from the router's cache and every chunk from the handover node's on-disk store.
     late = tmp_path / "late-inspector"
-    handover = subprocess.Popen([sys.executable, "-m", "explorer", "node", "handover", "--endpoint", endpoint, "--state", str(state), "--mission", "m-test",
-                                 "--set", EXPLORER_ZENOH, "--set", TILES], cwd=ROOT, stdout=(tmp_path / "handover.log").open("w"), stderr=subprocess.STDOUT)
+    handover = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "explorer",
+            "node",
+            "handover",
+            "--endpoint",
+            endpoint,
+            "--state",
+            str(state),
+            "--mission",
+            "m-test",
+            "--set",
+            EXPLORER_ZENOH,
+            "--set",
+            TILES,
+        ],
+        cwd=ROOT,
+        stdout=(tmp_path / "handover.log").open("w"),
+        stderr=subprocess.STDOUT,
+    )
     try:
         listener = _start_listen(endpoint, late, "--exit-after-version", str(last.bundle_version))
         try:
@@ -217,6 +311,8 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     [only] = load_versions(late)
     assert (only.fetched, only.held) == (len(last.tiles), [])
     served = json.loads((state / "stats" / "handover.json").read_text())
-    assert served["graph_seq"] == 0 and served["bundle_version"] == last.bundle_version, served  # no graph came: all from the store
+    assert served["graph_seq"] == 0 and served["bundle_version"] == last.bundle_version, (
+        served
+    )  # no graph came: all from the store
     late_plan = codec.decode_as((late / "plan.msgpack").read_bytes(), StandoffPlan)
     assert [t.model_dump_json() for t in late_plan.targets] == [t.model_dump_json() for t in plan.targets]

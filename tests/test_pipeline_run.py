@@ -44,7 +44,15 @@ def _bundle(out: Path) -> HandoverBundle:
 
 def test_outputs_and_stats(finished_run):
     out, stats = finished_run
-    for name in ("handover.msgpack", "handover.json", "map.pcd", "semantic_map.pcd", "config.yaml", "stats.json", "fig5.npz"):
+    for name in (
+        "handover.msgpack",
+        "handover.json",
+        "map.pcd",
+        "semantic_map.pcd",
+        "config.yaml",
+        "stats.json",
+        "fig5.npz",
+    ):
         assert (out / name).exists(), name
     assert not (out / "checkpoint").exists()
     bundle = _bundle(out)
@@ -65,12 +73,26 @@ def test_evaluate_writes_metrics_and_plots(finished_run, recording):
     assert (out / "metrics.json").exists() and "overall" in table
     assert metrics["overall"]["true_positives"] >= 1
     assert sorted(p.name for p in (out / "plots").glob("*.png")) == [
-        "condensation.png", "confidence_histogram.png", "inlier_ratio_vs_size.png", "polygon_area.png"]
+        "condensation.png",
+        "confidence_histogram.png",
+        "inlier_ratio_vs_size.png",
+        "polygon_area.png",
+    ]
 
 
 def test_sigkill_part_way_then_resume_gives_the_same_bundle(finished_run, recording, tmp_path):
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-c", "from explorer.cli import app; app()", "run", "--input", str(recording), "--out", str(out), "--quiet"]
+    cmd = [
+        sys.executable,
+        "-c",
+        "from explorer.cli import app; app()",
+        "run",
+        "--input",
+        str(recording),
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     for item in DETERMINISTIC:
         cmd += ["--set", item]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -79,7 +101,9 @@ def test_sigkill_part_way_then_resume_gives_the_same_bundle(finished_run, record
         time.sleep(0.02)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert (out / "checkpoint" / "manifest.json").exists() and not (out / "stats.json").exists(), "the run was not killed part-way"
+    assert (out / "checkpoint" / "manifest.json").exists() and not (out / "stats.json").exists(), (
+        "the run was not killed part-way"
+    )
     resumed = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     stats = json.loads((out / "stats.json").read_text())
@@ -159,7 +183,10 @@ def test_vein_seen_in_two_pieces_is_one_deposit_in_one_box():
     (deposit,) = graph.deposits
     np.testing.assert_allclose(deposit.box.bbox_min, np.min([b.aabb_min for b in boxes], axis=0))
     np.testing.assert_allclose(deposit.box.bbox_max, np.max([b.aabb_max for b in boxes], axis=0))
-    assert (deposit.box.bbox_min[0], deposit.box.bbox_max[0]) == (pytest.approx(-0.5, abs=0.03), pytest.approx(3.99, abs=0.03))
+    assert (deposit.box.bbox_min[0], deposit.box.bbox_max[0]) == (
+        pytest.approx(-0.5, abs=0.03),
+        pytest.approx(3.99, abs=0.03),
+    )
     assert deposit.box.n_points == sum(b.n_points for b in boxes)
     assert np.all(deposit.box.bbox_min <= wire.bbox_min + 1e-9) and np.all(deposit.box.bbox_max >= wire.bbox_max - 1e-9)
 

@@ -24,8 +24,24 @@ def _poly(centre, length=1.0, width=1.0, deposit_id=0, label=1, part=0):
     c = np.asarray(centre, float)
     e1, e2 = np.array([1.0, 0, 0]), np.array([0, 0, 1.0])
     corners = c + np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) @ np.stack([e1 * length / 2, e2 * width / 2])
-    return Polygon(corners, np.array([0, -1.0, 0]), c, length * width, length, width, e1, e2, 100, 100.0, 1.0,
-                   corners.min(0), corners.max(0), label=label, deposit_id=deposit_id, plane_index=part)
+    return Polygon(
+        corners,
+        np.array([0, -1.0, 0]),
+        c,
+        length * width,
+        length,
+        width,
+        e1,
+        e2,
+        100,
+        100.0,
+        1.0,
+        corners.min(0),
+        corners.max(0),
+        label=label,
+        deposit_id=deposit_id,
+        plane_index=part,
+    )
 
 
 def test_single_linkage_chains_and_separates():
@@ -83,15 +99,19 @@ def test_areas_are_capped_in_extent_along_the_drift():
     """Deposits every 4 m along 60 m of a diagonal drift chain into one single-linkage area; the
     cap cuts it into consecutive pieces of at most 25 m of centroids, parts of a deposit kept."""
     d = np.array([3.0, 4.0, 0.0]) / 5.0
-    centroids = np.array([d * 4.0 * k + [0, 0, 1.5] for k in range(16)] + [d * 4.0 * 3 + [0, 0, 2.0]])  # deposit 3 has two parts
+    centroids = np.array(
+        [d * 4.0 * k + [0, 0, 1.5] for k in range(16)] + [d * 4.0 * 3 + [0, 0, 2.0]]
+    )  # deposit 3 has two parts
     ids = np.array([*range(16), 3])
     group = group_areas(centroids, 5.0, together=ids)
     assert set(group.tolist()) == {0}
     capped = cap_extent(group, centroids, ids, 25.0)
     assert capped.tolist()[:16] == [0] * 7 + [1] * 7 + [2] * 2 and capped[16] == capped[3]  # 0-24 m, 28-52 m, 56-60 m
     assert cap_extent(group, centroids, ids, 100.0).tolist() == [0] * 17
-    g = build_scene_graph([_poly(c, deposit_id=int(i), part=int(k == 16)) for k, (c, i) in enumerate(zip(centroids, ids, strict=True))],
-                          PlanConfig(area_linkage_m=5.0, area_max_extent_m=25.0))
+    g = build_scene_graph(
+        [_poly(c, deposit_id=int(i), part=int(k == 16)) for k, (c, i) in enumerate(zip(centroids, ids, strict=True))],
+        PlanConfig(area_linkage_m=5.0, area_max_extent_m=25.0),
+    )
     assert [a.area_id for a in g.areas] == [0, 7, 14] and [len(a.deposit_ids) for a in g.areas] == [7, 7, 2]
 
 
@@ -156,7 +176,9 @@ def _group_areas_dense(centroids: np.ndarray, linkage_m: float) -> np.ndarray:
 
 @settings(max_examples=150, deadline=None)
 @given(
-    st.integers(0, 2**32 - 1), st.integers(0, 120), st.floats(0.5, 8.0),
+    st.integers(0, 2**32 - 1),
+    st.integers(0, 120),
+    st.floats(0.5, 8.0),
     st.sampled_from(["uniform", "clustered", "drift"]),
 )
 def test_grouping_equals_the_dense_single_linkage(seed, n, linkage_m, layout):
@@ -175,8 +197,12 @@ def test_grouping_equals_the_dense_single_linkage(seed, n, linkage_m, layout):
 def test_parts_of_one_deposit_share_an_area():
     # Deposit 7 has two parts 6 m apart (beyond the linkage): they still make one area, with
     # deposit 9 chained to its second part; deposit 4 is alone.
-    polys = [_poly([0, 0, 1], deposit_id=7), _poly([6, 0, 1], deposit_id=7, part=1), _poly([9, 0, 1], deposit_id=9),
-             _poly([40, 0, 1], deposit_id=4)]
+    polys = [
+        _poly([0, 0, 1], deposit_id=7),
+        _poly([6, 0, 1], deposit_id=7, part=1),
+        _poly([9, 0, 1], deposit_id=9),
+        _poly([40, 0, 1], deposit_id=4),
+    ]
     g = build_scene_graph(polys, PlanConfig(area_linkage_m=5.0))
     assert [(d.deposit_id, d.part, d.area_id) for d in g.deposits] == [(7, 0, 7), (7, 1, 7), (9, 0, 7), (4, 0, 4)]
     assert sorted((a.area_id, a.deposit_ids) for a in g.areas) == [(4, [4]), (7, [7, 9])]
@@ -188,10 +214,21 @@ def test_area_ids_survive_a_new_deposit_and_a_merge():
     base = [_poly([0, 0, 1], deposit_id=3), _poly([3, 0, 1], deposit_id=5), _poly([30, 0, 1], deposit_id=8)]
     v1 = build_scene_graph(base, PlanConfig(area_linkage_m=5.0))
     # v2: a new deposit 12 joins area 3; a new far one makes area 20; area 8 is untouched.
-    v2 = build_scene_graph([*base, _poly([5, 0, 2], deposit_id=12), _poly([90, 0, 1], deposit_id=20)], PlanConfig(area_linkage_m=5.0))
+    v2 = build_scene_graph(
+        [*base, _poly([5, 0, 2], deposit_id=12), _poly([90, 0, 1], deposit_id=20)], PlanConfig(area_linkage_m=5.0)
+    )
     assert {a.area_id: a.deposit_ids for a in v1.areas} == {3: [3, 5], 8: [8]}
     assert {a.area_id: a.deposit_ids for a in v2.areas} == {3: [3, 5, 12], 8: [8], 20: [20]}
     # v3: a deposit 2 between areas 3 and 8 bridges them: the merged area takes the smallest id.
-    v3 = build_scene_graph([*base, _poly([8, 0, 1], deposit_id=2), _poly([12, 0, 1], deposit_id=13), _poly([17, 0, 1], deposit_id=14),
-                            _poly([22, 0, 1], deposit_id=15), _poly([26, 0, 1], deposit_id=16)], PlanConfig(area_linkage_m=5.0, area_max_extent_m=30.0))
+    v3 = build_scene_graph(
+        [
+            *base,
+            _poly([8, 0, 1], deposit_id=2),
+            _poly([12, 0, 1], deposit_id=13),
+            _poly([17, 0, 1], deposit_id=14),
+            _poly([22, 0, 1], deposit_id=15),
+            _poly([26, 0, 1], deposit_id=16),
+        ],
+        PlanConfig(area_linkage_m=5.0, area_max_extent_m=30.0),
+    )
     assert [a.area_id for a in v3.areas] == [2] and v3.areas[0].deposit_ids == [2, 3, 5, 8, 13, 14, 15, 16]

@@ -72,9 +72,7 @@ def test_one_distribution_three_packages_two_scripts_and_the_extras():
         "pydantic",
     }
     assert card <= _names(PROJECT["dependencies"])
-    assert any(re.fullmatch(r"pydantic>=2[^,]*,<3", r) for r in PROJECT["dependencies"]), (
-        "pydantic v2"
-    )
+    assert any(re.fullmatch(r"pydantic>=2[^,]*,<3", r) for r in PROJECT["dependencies"]), "pydantic v2"
     extras = PROJECT["optional-dependencies"]
     assert {"torch", "transformers", "onnx"} <= _names(extras["export"])
     assert {"pytest", "hypothesis", "ruff"} <= _names(extras["dev"])
@@ -89,9 +87,7 @@ def test_versions_agree():
 def _installed_script(name: str) -> Path:
     try:
         entry = {
-            e.name: e.value
-            for e in metadata.distribution(PROJECT["name"]).entry_points
-            if e.group == "console_scripts"
+            e.name: e.value for e in metadata.distribution(PROJECT["name"]).entry_points if e.group == "console_scripts"
         }
     except metadata.PackageNotFoundError:
         pytest.skip(f"{PROJECT['name']} is not installed: run `make setup`")
@@ -186,9 +182,7 @@ def _fake_checkout(tmp_path: Path, test_source: str | None) -> Path:
 
 
 def _setup_is_done() -> None:
-    packages = (
-        re.search(r"^APT_PACKAGES := (.+)$", (ROOT / "Makefile").read_text(), re.M).group(1).split()
-    )
+    packages = re.search(r"^APT_PACKAGES := (.+)$", (ROOT / "Makefile").read_text(), re.M).group(1).split()
     if shutil.which("make") is None or shutil.which("node") is None or shutil.which("dpkg") is None:
         pytest.skip("needs make, node and dpkg (run `make setup`)")
     if subprocess.run(["dpkg", "-s", *packages], capture_output=True).returncode != 0:
@@ -199,9 +193,7 @@ def test_ci_fails_when_pytest_collects_nothing(tmp_path):
     """pytest exits 5 when it collects no test; `make test` and `.ci/run` must fail with it, not
     pass. The same checkout with one passing test passes, so the failure is the empty run's."""
     _setup_is_done()
-    env = {
-        k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "PYTEST_ADDOPTS")
-    }
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "PYTEST_ADDOPTS")}
     env["PYTHONPATH"] = str(ROOT)
     empty = subprocess.run(
         [str(_fake_checkout(tmp_path / "empty", None) / ".ci" / "run")],
@@ -213,13 +205,7 @@ def test_ci_fails_when_pytest_collects_nothing(tmp_path):
     assert empty.returncode != 0, empty.stdout + empty.stderr
     assert "no tests ran" in empty.stdout
     one = subprocess.run(
-        [
-            str(
-                _fake_checkout(tmp_path / "one", "def test_one():\n    assert True\n")
-                / ".ci"
-                / "run"
-            )
-        ],
+        [str(_fake_checkout(tmp_path / "one", "def test_one():\n    assert True\n") / ".ci" / "run")],
         capture_output=True,
         text=True,
         env=env,
@@ -254,25 +240,62 @@ def test_only_the_codec_module_imports_msgpack():
 LOCAL = ("explorer", "explorer_tools", "inspector_stub", "schema")
 # Pure stages and the handover core: arrays and messages in and out, no transport, no driver.
 STAGES = (
-    "explorer.see", "explorer.locate", "explorer.track", "explorer.model", "explorer.plan",
-    "explorer.voxel_map", "explorer.pipeline", "explorer.map_stats", "explorer.frames",
-    "explorer.camera", "explorer.keyframes", "explorer.handover.tiles", "explorer.handover.map_codec",
-    "explorer.handover.bundle", "explorer.handover.chunk_store", "explorer.handover.tile_table",
+    "explorer.see",
+    "explorer.locate",
+    "explorer.track",
+    "explorer.model",
+    "explorer.plan",
+    "explorer.voxel_map",
+    "explorer.pipeline",
+    "explorer.map_stats",
+    "explorer.frames",
+    "explorer.camera",
+    "explorer.keyframes",
+    "explorer.handover.tiles",
+    "explorer.handover.map_codec",
+    "explorer.handover.bundle",
+    "explorer.handover.chunk_store",
+    "explorer.handover.tile_table",
 )
 # What every layer may use: atomic files, the checkpoint format, inputs and the segmenter factory.
 NEUTRAL = ("explorer.files", "explorer.map_checkpoint", "explorer.inputs", "explorer.config")
-TRANSPORT = ("zenoh", "explorer.transport", "explorer.channels", "explorer.status", "explorer.nodes",
-             "explorer.handover.service", "explorer.handover.presence")
-DRIVERS = ("explorer.run", "explorer.mainjob", "explorer.cli", "explorer.evaluate", "explorer.report",
-           "explorer.plots", "explorer.html_report", "explorer.rerun_log", "explorer_tools")
+TRANSPORT = (
+    "zenoh",
+    "explorer.transport",
+    "explorer.channels",
+    "explorer.status",
+    "explorer.nodes",
+    "explorer.handover.service",
+    "explorer.handover.presence",
+)
+DRIVERS = (
+    "explorer.run",
+    "explorer.mainjob",
+    "explorer.cli",
+    "explorer.evaluate",
+    "explorer.report",
+    "explorer.plots",
+    "explorer.html_report",
+    "explorer.rerun_log",
+    "explorer_tools",
+)
 # The Inspector (its own machine) needs from the Explorer's tree only: the wire contract (schema),
 # the handover core it decodes tiles and keeps chunks with, the transport (sessions, the channel
 # table, typed status), atomic files, its config sections, the PCD writer and the CLI's one-line
 # errors and signal stop.
 INSPECTOR_MAY_IMPORT = (
-    "schema", "inspector_stub", "explorer.handover.tiles", "explorer.handover.map_codec",
-    "explorer.handover.chunk_store", "explorer.transport", "explorer.channels", "explorer.status",
-    "explorer.files", "explorer.config", "explorer.pcd", "explorer.cli_errors",
+    "schema",
+    "inspector_stub",
+    "explorer.handover.tiles",
+    "explorer.handover.map_codec",
+    "explorer.handover.chunk_store",
+    "explorer.transport",
+    "explorer.channels",
+    "explorer.status",
+    "explorer.files",
+    "explorer.config",
+    "explorer.pcd",
+    "explorer.cli_errors",
 )
 EXPORT_EXTRA = ("torch", "transformers", "onnx", "explorer_tools")
 
@@ -297,8 +320,13 @@ def _imports(path: Path) -> set[str]:
                 base = ".".join([*parent, base] if base else parent)
             names.add(base)
             names |= {f"{base}.{a.name}" for a in node.names if a.name != "*" and not a.name.startswith("__")}
-        elif (isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None)) == "import_module"
-              and node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
+        elif (
+            isinstance(node, ast.Call)
+            and getattr(node.func, "attr", getattr(node.func, "id", None)) == "import_module"
+            and node.args
+            and isinstance(node.args[0], ast.Constant)
+            and isinstance(node.args[0].value, str)
+        ):
             names.add(node.args[0].value)
     return names
 
@@ -339,7 +367,13 @@ def test_online_code_never_imports_the_offline_driver():
 
 def test_transport_never_imports_nodes_drivers_or_the_inspector():
     """The transport layer is shared by the Explorer's nodes and the Inspector: it sits below both."""
-    transport = ("explorer.transport", "explorer.channels", "explorer.status", "explorer.handover.service", "explorer.handover.presence")
+    transport = (
+        "explorer.transport",
+        "explorer.channels",
+        "explorer.status",
+        "explorer.handover.service",
+        "explorer.handover.presence",
+    )
     assert _offenders(transport, ("explorer.nodes", *DRIVERS, "inspector_stub")) == []
     assert _offenders(("explorer",), ("inspector_stub",)) == []  # the Explorer never imports the Inspector
 

@@ -51,9 +51,15 @@ def late_subscriber(endpoint: str, keys: list[str], timeout_s: float = 30.0) -> 
             if all(got.values()):
                 complete.set()
 
-    with open_session(mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
-        subscribers = [ze.declare_advanced_subscriber(session, key, on_sample, history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1))
-                       for key in keys]
+    with open_session(
+        mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}
+    ) as session:
+        subscribers = [
+            ze.declare_advanced_subscriber(
+                session, key, on_sample, history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1)
+            )
+            for key in keys
+        ]
         complete.wait(timeout_s)
         complete.clear()
         complete.wait(1.0)  # anything more (there should be nothing: one sample cached per key)
@@ -76,10 +82,15 @@ def test_listen_publishes_latched_ros2_outputs_a_late_subscriber_gets(recording,
     finally:
         mission.stop_all()
     assert all(len(payloads) == 1 for payloads in got.values()), {k: len(v) for k, v in got.items()}
-    print(json.dumps({"ros2_bytes": {key: len(payloads[0]) for key, payloads in got.items()}, "bundle_version": version}))
+    print(
+        json.dumps({"ros2_bytes": {key: len(payloads[0]) for key, payloads in got.items()}, "bundle_version": version})
+    )
     decoded = {"/" + key: typestore().deserialize_cdr(payloads[0], TYPES["/" + key]) for key, payloads in got.items()}
     check_against_folder(decoded, mission.out)  # the latest: the version the folder holds
     # Published once per completed version, four messages each.
     planned = json.loads((mission.out / "inspector_stats.json").read_text())
-    assert planned["ros2"]["published"] == 4 * len(planned["planned_versions"]) and planned["planned_versions"][-1] == version
+    assert (
+        planned["ros2"]["published"] == 4 * len(planned["planned_versions"])
+        and planned["planned_versions"][-1] == version
+    )
     assert stats["ros2"]["topics"] == sorted(TYPES) and not [e for e in planned["errors"] if e.startswith("ros2_")]

@@ -35,8 +35,12 @@ from schema.generate import golden_messages
 
 MISSION = "ros2-mission"
 # The default topics of Inspector "inspector-1": its id as the namespace.
-TYPES = {"/inspector_1/standoff_poses": POSE_ARRAY, "/inspector_1/standoff_path": PATH, "/inspector_1/deposit_markers": MARKER_ARRAY,
-         "/inspector_1/map_cloud": POINT_CLOUD2}
+TYPES = {
+    "/inspector_1/standoff_poses": POSE_ARRAY,
+    "/inspector_1/standoff_path": PATH,
+    "/inspector_1/deposit_markers": MARKER_ARRAY,
+    "/inspector_1/map_cloud": POINT_CLOUD2,
+}
 
 
 def inspector_folder(out: Path, config: InspectorConfig | None = None, version: int = 3) -> Path:
@@ -47,7 +51,16 @@ def inspector_folder(out: Path, config: InspectorConfig | None = None, version: 
     points = np.random.default_rng(3).uniform([0, 0, 0], [24, 18, 4], size=(3000, 3))
     graph = golden_messages()["scene_graph"]
     polygons = [p for d in graph.deposits for p in d.polygons]
-    bundle = make_bundle(version, MISSION, "explorer-1", 1_765_000_000_123_456_789, graph, polygons, store_map_tiles(points, HandoverConfig(), store), HandoverConfig())
+    bundle = make_bundle(
+        version,
+        MISSION,
+        "explorer-1",
+        1_765_000_000_123_456_789,
+        graph,
+        polygons,
+        store_map_tiles(points, HandoverConfig(), store),
+        HandoverConfig(),
+    )
     write_inspector_config(out, config)
     write_plan(out, bundle, plan_bundle(bundle, "inspector-1", config), assemble_map(bundle, store))
     return out
@@ -75,7 +88,13 @@ def check_against_folder(decoded: dict[str, object], out: Path, config: Ros2Outp
     ns = "/" + (ros_namespace(plan["inspector_id"]) if config.namespace is None else config.namespace)
     poses, path = decoded[f"{ns}/{config.poses_topic}"], decoded[f"{ns}/{config.path_topic}"]
     markers, cloud = decoded[f"{ns}/{config.markers_topic}"], decoded[f"{ns}/{config.map_topic}"]
-    for header in (poses.header, path.header, cloud.header, *(p.header for p in path.poses), *(m.header for m in markers.markers)):
+    for header in (
+        poses.header,
+        path.header,
+        cloud.header,
+        *(p.header for p in path.poses),
+        *(m.header for m in markers.markers),
+    ):
         assert (header.frame_id, header.stamp.sec, header.stamp.nanosec) == (config.frame_id, *stamp)
 
     # Poses and path: the targets' positions and orientations, in visit order.
@@ -95,14 +114,18 @@ def check_against_folder(decoded: dict[str, object], out: Path, config: Ros2Outp
         polygon = polygons[(target["deposit_id"], target["part"])]
         outline, arrow, label = rest[3 * i : 3 * i + 3]
         ident = target["deposit_id"] * MARKER_PARTS + target["part"]
-        assert [(m.ns, m.id, m.action) for m in (outline, arrow, label)] == [(MARKER_NAMESPACES[k], ident, marker.ADD) for k in ("outline", "normal", "label")]
+        assert [(m.ns, m.id, m.action) for m in (outline, arrow, label)] == [
+            (MARKER_NAMESPACES[k], ident, marker.ADD) for k in ("outline", "normal", "label")
+        ]
         assert (outline.type, arrow.type, label.type) == (marker.LINE_STRIP, marker.ARROW, marker.TEXT_VIEW_FACING)
         corners = np.array(polygon["corners"])
         np.testing.assert_array_equal([[q.x, q.y, q.z] for q in outline.points], np.vstack([corners, corners[:1]]))
         start, tip = ([q.x, q.y, q.z] for q in arrow.points)
         np.testing.assert_array_equal(start, polygon["centroid"])
         np.testing.assert_allclose((np.array(tip) - start) / config.normal_arrow_m, polygon["normal"], atol=1e-12)
-        np.testing.assert_allclose([label.pose.position.x, label.pose.position.y, label.pose.position.z], tip, atol=1e-12)
+        np.testing.assert_allclose(
+            [label.pose.position.x, label.pose.position.y, label.pose.position.z], tip, atol=1e-12
+        )
         assert label.text == f"{polygon['deposit_id']}.{polygon['part']} {polygon['mineral']}"
         colour = mineral_colour(polygon["mineral"])
         for m in (outline, arrow):
@@ -110,8 +133,18 @@ def check_against_folder(decoded: dict[str, object], out: Path, config: Ros2Outp
 
     # PointCloud2: x, y, z float32, the map's points in order.
     columns = read_output_folder(out)[2]
-    assert [(f.name, f.offset, f.datatype, f.count) for f in cloud.fields] == [("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1)]
-    assert (cloud.height, cloud.width, cloud.point_step, cloud.row_step, cloud.is_bigendian) == (1, len(columns), 12, 12 * len(columns), False)
+    assert [(f.name, f.offset, f.datatype, f.count) for f in cloud.fields] == [
+        ("x", 0, 7, 1),
+        ("y", 4, 7, 1),
+        ("z", 8, 7, 1),
+    ]
+    assert (cloud.height, cloud.width, cloud.point_step, cloud.row_step, cloud.is_bigendian) == (
+        1,
+        len(columns),
+        12,
+        12 * len(columns),
+        False,
+    )
     np.testing.assert_array_equal(np.frombuffer(cloud.data.tobytes(), "<f4").reshape(-1, 3), columns)
 
 
@@ -130,9 +163,16 @@ def test_settings_rename_topics_and_frame(tmp_path):
     out = inspector_folder(tmp_path / "out", InspectorConfig(ros2=config))
     plan, bundle, points = read_output_folder(out)
     messages = plan_messages(plan, bundle.polygons, points, config, bundle.created_ns)
-    assert [m.key for m in messages] == ["robots/insp_2/poses", "robots/insp_2/standoff_path", "robots/insp_2/deposit_markers", "robots/insp_2/map_cloud"]
+    assert [m.key for m in messages] == [
+        "robots/insp_2/poses",
+        "robots/insp_2/standoff_path",
+        "robots/insp_2/deposit_markers",
+        "robots/insp_2/map_cloud",
+    ]
     check_against_folder({m.topic: decode(m) for m in messages}, out, config)
-    assert [m.topic for m in plan_messages(plan, bundle.polygons, points, Ros2OutputConfig(namespace=""), 0)][0] == "/standoff_poses"
+    assert [m.topic for m in plan_messages(plan, bundle.polygons, points, Ros2OutputConfig(namespace=""), 0)][
+        0
+    ] == "/standoff_poses"
     with pytest.raises(ValueError, match="must differ"):
         plan_messages(plan, bundle.polygons, points, Ros2OutputConfig(path_topic="standoff_poses"), 0)
     with pytest.raises(ValueError):
@@ -140,7 +180,12 @@ def test_settings_rename_topics_and_frame(tmp_path):
 
 
 def test_an_inspector_id_becomes_a_ros_namespace():
-    assert [ros_namespace(i) for i in ("inspector-1", "insp.2", "3rd", "ok_4")] == ["inspector_1", "insp_2", "_3rd", "ok_4"]
+    assert [ros_namespace(i) for i in ("inspector-1", "insp.2", "3rd", "ok_4")] == [
+        "inspector_1",
+        "insp_2",
+        "_3rd",
+        "ok_4",
+    ]
 
 
 def test_marker_ids_are_stable_and_bounded():
@@ -211,7 +256,9 @@ def test_export_writes_an_mcap_rosbag2_both_readers_open(tmp_path):
     assert again.exit_code != 0 and "exists already" in plain(again.output)
     empty = tmp_path / "empty"
     empty.mkdir()
-    missing = CliRunner(env={"COLUMNS": "2000"}).invoke(app, ["export", "--from", str(empty), "--ros2-bag", str(tmp_path / "b2")])
+    missing = CliRunner(env={"COLUMNS": "2000"}).invoke(
+        app, ["export", "--from", str(empty), "--ros2-bag", str(tmp_path / "b2")]
+    )
     assert missing.exit_code != 0 and "plan.json does not exist" in plain(missing.output)
 
 
@@ -219,12 +266,21 @@ def test_export_follows_the_folders_settings(tmp_path):
     """The folder's config.yaml names the topics and frame; --set overrides them."""
     from rosbags.highlevel import AnyReader
 
-    out = inspector_folder(tmp_path / "out", InspectorConfig(ros2=Ros2OutputConfig(namespace="insp_a", frame_id="mine")))
+    out = inspector_folder(
+        tmp_path / "out", InspectorConfig(ros2=Ros2OutputConfig(namespace="insp_a", frame_id="mine"))
+    )
     bag = tmp_path / "bag"
-    result = CliRunner(env={"COLUMNS": "2000"}).invoke(app, ["export", "--from", str(out), "--ros2-bag", str(bag), "--set", "inspector.ros2.map_topic=cloud"])
+    result = CliRunner(env={"COLUMNS": "2000"}).invoke(
+        app, ["export", "--from", str(out), "--ros2-bag", str(bag), "--set", "inspector.ros2.map_topic=cloud"]
+    )
     assert result.exit_code == 0, result.output
     with AnyReader([bag]) as reader:
-        assert sorted(c.topic for c in reader.connections) == ["/insp_a/cloud", "/insp_a/deposit_markers", "/insp_a/standoff_path", "/insp_a/standoff_poses"]
+        assert sorted(c.topic for c in reader.connections) == [
+            "/insp_a/cloud",
+            "/insp_a/deposit_markers",
+            "/insp_a/standoff_path",
+            "/insp_a/standoff_poses",
+        ]
         for connection, _, raw in reader.messages():
             message = reader.deserialize(raw, connection.msgtype)
             headers = [m.header for m in message.markers] if connection.msgtype == MARKER_ARRAY else [message.header]

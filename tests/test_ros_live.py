@@ -27,8 +27,14 @@ from explorer.transport import Keys, open_session
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).parents[1]
-ROLE_OF_TOPIC = {"/camera/camera_info": "camera_info", "/tf_static": "tf_static", "/odom": "odom", "/camera/image_raw": "image",
-                 "/lidar/points": "cloud", "/ground_truth/labels": "labels"}
+ROLE_OF_TOPIC = {
+    "/camera/camera_info": "camera_info",
+    "/tf_static": "tf_static",
+    "/odom": "odom",
+    "/camera/image_raw": "image",
+    "/lidar/points": "cloud",
+    "/ground_truth/labels": "labels",
+}
 
 
 @pytest.fixture(scope="module")
@@ -69,26 +75,50 @@ def test_bad_cdr_is_a_clear_error():
         LiveRosFrames(slop_ns=1).push("sonar", b"")
 
 
-
 def test_perceive_consumes_live_ros_messages_from_zenoh(recording, tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys_json = json.dumps({role: topic.lstrip("/") for topic, role in ROLE_OF_TOPIC.items()})
-    common = ["--endpoint", endpoint, "--state", str(tmp_path / "state"), "--mission", "live", "--set", "nodes.publish_every_frames=5",
-              "--set", "nodes.stats_log_s=1"]
+    common = [
+        "--endpoint",
+        endpoint,
+        "--state",
+        str(tmp_path / "state"),
+        "--mission",
+        "live",
+        "--set",
+        "nodes.publish_every_frames=5",
+        "--set",
+        "nodes.stats_log_s=1",
+    ]
     log = (tmp_path / "nodes.log").open("w")
 
     def node(*args):
-        return subprocess.Popen([sys.executable, "-m", "explorer", "node", *args, *common], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        return subprocess.Popen(
+            [sys.executable, "-m", "explorer", "node", *args, *common], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT
+        )
 
     procs = [node("handover")]
     time.sleep(2.0)
-    procs += [node("map"), node("perceive", "--live", "--truth", str(recording / "ground_truth.json"), "--set", f"nodes.ros_keys={keys_json}")]
+    procs += [
+        node("map"),
+        node(
+            "perceive",
+            "--live",
+            "--truth",
+            str(recording / "ground_truth.json"),
+            "--set",
+            f"nodes.ros_keys={keys_json}",
+        ),
+    ]
     keys = Keys("live")
     try:
         with open_session(mode="client", connect=[endpoint], extra_json5={"connect/timeout_ms": -1}) as session:
             deadline = time.time() + 60
             # perceive announces its input once its ROS subscribers exist (after it saw the map node).
-            while not list(session.liveliness().get(keys.alive("explorer-1", "perceive_input"), timeout=1.0)) and time.time() < deadline:
+            while (
+                not list(session.liveliness().get(keys.alive("explorer-1", "perceive_input"), timeout=1.0))
+                and time.time() < deadline
+            ):
                 time.sleep(0.2)
             time.sleep(0.5)
             messages = _raw(recording / "bag")
@@ -97,7 +127,9 @@ def test_perceive_consumes_live_ros_messages_from_zenoh(recording, tmp_path):
                 key = topic.lstrip("/")
                 # A bridge forwards reliable ROS topics with blocking congestion control; the
                 # default (drop) lost ~8 of 183 samples when CI's two cores were busy.
-                publishers.setdefault(key, session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK))
+                publishers.setdefault(
+                    key, session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                )
                 publishers[key].put(raw)
                 time.sleep(0.003)
             n_scans = sum(1 for t, _ in messages if t == "/lidar/points")
@@ -119,7 +151,12 @@ def test_perceive_consumes_live_ros_messages_from_zenoh(recording, tmp_path):
     assert stats.get("frames", 0) >= n_scans - 4, (stats, text[-4000:])
     # Every node logs its counters while it runs (nodes.stats_log_s), not only at exit.
     for node in ("handover", "map", "perceive"):
-        running = [json.loads(line.split(f" {node} stats: ", 1)[1]) for line in text.splitlines() if f" {node} stats: " in line]
-        assert running and {"received", "sent", "bytes_in", "bytes_out", "errors", "max_lag_s"} <= running[-1].keys(), (node, text[-3000:])
+        running = [
+            json.loads(line.split(f" {node} stats: ", 1)[1]) for line in text.splitlines() if f" {node} stats: " in line
+        ]
+        assert running and {"received", "sent", "bytes_in", "bytes_out", "errors", "max_lag_s"} <= running[-1].keys(), (
+            node,
+            text[-3000:],
+        )
         if node == "perceive":  # the live ROS messages it consumed are counted in
             assert running[-1]["received"] > 0 and running[-1]["bytes_in"] > 0, running[-1]

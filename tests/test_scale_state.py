@@ -36,7 +36,10 @@ def drift_scan(index: int, x_robot: float | None = None, wall_top_m: float = 3.0
     """The wall y = 2.01 seen from (x_robot, 0, 1) over +-3 m: a fixed grid of points offset
     from the 5 cm voxel boundaries (the same world points every time), veins labelled."""
     x_robot = robot_x(index) if x_robot is None else x_robot
-    x, z = (g.ravel() for g in np.meshgrid(np.arange(-3.0, 3.0, 0.06) + 0.013 + np.round(x_robot), np.arange(0.013, wall_top_m, 0.06)))
+    x, z = (
+        g.ravel()
+        for g in np.meshgrid(np.arange(-3.0, 3.0, 0.06) + 0.013 + np.round(x_robot), np.arange(0.013, wall_top_m, 0.06))
+    )
     world = np.c_[x, np.full(x.size, 2.01), z]
     T = np.eye(4)
     T[:3, 3] = [x_robot, 0.0, 1.0]
@@ -85,7 +88,9 @@ def test_state_does_not_grow_with_scans_over_the_same_surface(long_run):
     assert s50["confidence_counts"].shape == s500["confidence_counts"].shape == (CONFIDENCE_BINS, 2)
     assert s500["confidence_counts"].sum() == 500 * 500 and s50["confidence_counts"].sum() == 50 * 500
     assert len(s500["trace_frame"]) <= mapping.trace.capacity + 1
-    assert all(b.sensor_positions.shape[0] <= CONFIG.track.max_sensor_positions for b in mapping.deposit_map.iter_boxes())
+    assert all(
+        b.sensor_positions.shape[0] <= CONFIG.track.max_sensor_positions for b in mapping.deposit_map.iter_boxes()
+    )
     # So the whole state after 500 scans exceeds that after 50 by at most the growth those bounds
     # allow (trace rows of 4 int64, sensor samples of 3 float64), not by scan count.
     bound = (mapping.trace.capacity + 1) * 32 + len(VEINS_X) * CONFIG.track.max_sensor_positions * 24
@@ -158,7 +163,9 @@ def test_checkpoint_writes_only_changed_tiles_and_boxes(tmp_path):
     assert again.bytes_written < first.bytes_written / 4
     # New surface above the wall's top in tile (0, 0, 0) only: that tile alone is rewritten.
     mapping.integrate(drift_scan(40, x_robot=5.0, wall_top_m=3.5))
-    assert mapping.world_map.changed_since({t: e["revision"] for t, e in ((tuple(int(v) for v in k.split("_")), e) for k, e in manifest["tiles"].items())}) == [(0, 0, 0)]
+    assert mapping.world_map.changed_since(
+        {t: e["revision"] for t, e in ((tuple(int(v) for v in k.split("_")), e) for k, e in manifest["tiles"].items())}
+    ) == [(0, 0, 0)]
     added = len(mapping.world_map.added_since_saved((0, 0, 0)))
     third = map_checkpoint.save(folder, mapping, "d", {})
     # ... as a delta of just the new voxels (a 128-byte .npy header and 8 bytes a key)
@@ -177,7 +184,10 @@ def test_checkpoint_writes_only_changed_tiles_and_boxes(tmp_path):
     map_checkpoint.save(folder, mapping, "d", {})
     manifest = json.loads((folder / "manifest.json").read_text())
     assert all(1 <= len(t["files"]) <= 1 + map_checkpoint.MAX_DELTAS for t in manifest["tiles"].values())
-    assert len(list(folder.iterdir())) <= 4 * (1 + map_checkpoint.MAX_DELTAS) + 4 + 2 and folder_bytes(folder) < full_size * 2.2
+    assert (
+        len(list(folder.iterdir())) <= 4 * (1 + map_checkpoint.MAX_DELTAS) + 4 + 2
+        and folder_bytes(folder) < full_size * 2.2
+    )
     restored = Mapping(CONFIG, CONFIG.nodes.map_voxel_m)
     map_checkpoint.load(folder, restored, "d")
     assert_same_state(mapping, restored)
@@ -202,7 +212,10 @@ def test_a_revisit_checkpoints_the_new_voxels_not_the_tiles(tmp_path):
     manifest = json.loads((folder / "manifest.json").read_text())
     for entry in manifest["tiles"].values():
         base, *rest = entry["files"]
-        assert sum(f["voxels"] for f in rest) < base["voxels"] and base["voxels"] + sum(f["voxels"] for f in rest) == entry["voxels"]
+        assert (
+            sum(f["voxels"] for f in rest) < base["voxels"]
+            and base["voxels"] + sum(f["voxels"] for f in rest) == entry["voxels"]
+        )
     restored = Mapping(CONFIG, CONFIG.nodes.map_voxel_m)
     map_checkpoint.load(folder, restored, "d")
     assert_same_state(mapping, restored)
@@ -278,7 +291,9 @@ def test_a_crash_in_the_middle_of_a_save_leaves_the_previous_checkpoint(tmp_path
         restored.integrate(drift_scan(index))
     map_checkpoint.save(folder, restored, "d", {"at": 40})
     assert_same_state(mapping, restored)
-    assert len(list(folder.iterdir())) == 2 + restored.world_map.n_tiles + len(json.loads((folder / "manifest.json").read_text())["box_shards"])
+    assert len(list(folder.iterdir())) == 2 + restored.world_map.n_tiles + len(
+        json.loads((folder / "manifest.json").read_text())["box_shards"]
+    )
 
 
 def _other(value):
@@ -310,7 +325,12 @@ def test_config_digest_follows_every_track_field_added_or_changed():
     assert digest(load_config(None, ["model.ransac_backend=numpy", "see.tau=0.4"])) != base
     assert digest(load_config(None, ["model.ransac_backend=numpy", "nodes.map_voxel_m=0.1"])) != base
     # What acts on the map, not in it, may change between a save and its restore.
-    same = ["model.ransac_backend=open3d", "plan.area_linkage_m=7", "nodes.endpoint=tcp/127.0.0.1:9999", "track.checkpoint_every_frames=3"]
+    same = [
+        "model.ransac_backend=open3d",
+        "plan.area_linkage_m=7",
+        "nodes.endpoint=tcp/127.0.0.1:9999",
+        "track.checkpoint_every_frames=3",
+    ]
     assert digest(load_config(None, same)) == base
 
 
@@ -347,7 +367,9 @@ def test_state_bytes_per_voxel_and_per_deposit(long_run):
     voxels, box_points = len(mapping.world_map), len(s500["boxes_points"])
     assert mapping.world_map.state_bytes() == 8 * voxels
     per_box_point = npz_bytes({k: v for k, v in s500.items() if k.startswith("boxes_")}) / box_points
-    print(f"voxels {voxels}, map key bytes/voxel {mapping.world_map.state_bytes() / voxels:.1f}, "
-          f"deposit boxes {len(mapping.deposit_map)}, box points {box_points}, checkpoint bytes/box point {per_box_point:.1f}, "
-          f"core bytes {npz_bytes(mapping.core_state())}")
+    print(
+        f"voxels {voxels}, map key bytes/voxel {mapping.world_map.state_bytes() / voxels:.1f}, "
+        f"deposit boxes {len(mapping.deposit_map)}, box points {box_points}, checkpoint bytes/box point {per_box_point:.1f}, "
+        f"core bytes {npz_bytes(mapping.core_state())}"
+    )
     assert per_box_point < 64

@@ -70,11 +70,15 @@ def quat():
 def clouds(draw):
     n = draw(st.integers(0, 50))
     return AugmentedCloud(
-        stamp_ns=draw(ints64), frame_id=draw(text), prompts=draw(st.lists(text, max_size=3)),
+        stamp_ns=draw(ints64),
+        frame_id=draw(text),
+        prompts=draw(st.lists(text, max_size=3)),
         xyz=draw(hnp.arrays(np.float32, (n, 3), elements=st.floats(-1e3, 1e3, width=32))),
         confidence=draw(hnp.arrays(np.float32, (n,), elements=st.floats(0, 1, width=32))),
-        label=draw(hnp.arrays(np.int32, (n,))), instance=draw(hnp.arrays(np.int32, (n,))),
-        rgb=draw(hnp.arrays(np.uint32, (n,))), in_image=draw(hnp.arrays(np.bool_, (n,))),
+        label=draw(hnp.arrays(np.int32, (n,))),
+        instance=draw(hnp.arrays(np.int32, (n,))),
+        rgb=draw(hnp.arrays(np.uint32, (n,))),
+        in_image=draw(hnp.arrays(np.bool_, (n,))),
     )
 
 
@@ -82,10 +86,17 @@ def clouds(draw):
 def polygons(draw, deposit_id=None, area_id=None):
     lo = draw(vec(3))
     return InspectionPolygon(
-        deposit_id=deposit_id if deposit_id is not None else draw(st.integers(0, 10**6)), part=draw(st.integers(0, 4)),
-        mineral=draw(text), corners=draw(hnp.arrays(np.float64, (4, 3), elements=finite)), normal=draw(unit3()),
-        centroid=draw(vec(3)), area_m2=draw(st.floats(0, 1e3)), n_points=draw(st.integers(0, 10**7)),
-        inlier_ratio=draw(st.floats(0, 1)), bbox_min=lo, bbox_max=lo + draw(hnp.arrays(np.float64, (3,), elements=st.floats(0, 10))),
+        deposit_id=deposit_id if deposit_id is not None else draw(st.integers(0, 10**6)),
+        part=draw(st.integers(0, 4)),
+        mineral=draw(text),
+        corners=draw(hnp.arrays(np.float64, (4, 3), elements=finite)),
+        normal=draw(unit3()),
+        centroid=draw(vec(3)),
+        area_m2=draw(st.floats(0, 1e3)),
+        n_points=draw(st.integers(0, 10**7)),
+        inlier_ratio=draw(st.floats(0, 1)),
+        bbox_min=lo,
+        bbox_max=lo + draw(hnp.arrays(np.float64, (3,), elements=st.floats(0, 10))),
         area_id=area_id if area_id is not None else draw(st.integers(-1, 100)),
     )
 
@@ -96,22 +107,56 @@ def graphs(draw):
     deposits = []
     for i in range(n):
         p = draw(polygons(deposit_id=i, area_id=0))
-        deposits.append(DepositNode(deposit_id=i, mineral=p.mineral, area_id=0, box=DepositBox(bbox_min=p.bbox_min, bbox_max=p.bbox_max, n_points=3, n_observations=2), polygons=[p]))
-    areas = [AreaNode(area_id=0, deposit_ids=list(range(n)), centroid=draw(vec(3)), extent=[1.0, 2.0, 3.0], density=1.5, priority_rank=0, assigned_inspector=0)]
-    return SceneGraph(mine=MineNode(mine_id=draw(text), bbox_min=[0, 0, 0], bbox_max=[1, 1, 1]), areas=areas, deposits=deposits)
+        deposits.append(
+            DepositNode(
+                deposit_id=i,
+                mineral=p.mineral,
+                area_id=0,
+                box=DepositBox(bbox_min=p.bbox_min, bbox_max=p.bbox_max, n_points=3, n_observations=2),
+                polygons=[p],
+            )
+        )
+    areas = [
+        AreaNode(
+            area_id=0,
+            deposit_ids=list(range(n)),
+            centroid=draw(vec(3)),
+            extent=[1.0, 2.0, 3.0],
+            density=1.5,
+            priority_rank=0,
+            assigned_inspector=0,
+        )
+    ]
+    return SceneGraph(
+        mine=MineNode(mine_id=draw(text), bbox_min=[0, 0, 0], bbox_max=[1, 1, 1]), areas=areas, deposits=deposits
+    )
 
 
 hashes = st.binary(max_size=16).map(lambda b: hashlib.sha256(b).hexdigest())
-tiles = st.builds(MapTileRef, tile_key=st.tuples(st.integers(-99, 99), st.integers(-99, 99), st.integers(-9, 9)).map(lambda t: "_".join(map(str, t))),
-                  content_hash=hashes, codec=text, n_points=st.integers(0, 10**9), n_bytes=st.integers(0, 10**9), max_error_m=st.floats(1e-4, 1.0))
+tiles = st.builds(
+    MapTileRef,
+    tile_key=st.tuples(st.integers(-99, 99), st.integers(-99, 99), st.integers(-9, 9)).map(
+        lambda t: "_".join(map(str, t))
+    ),
+    content_hash=hashes,
+    codec=text,
+    n_points=st.integers(0, 10**9),
+    n_bytes=st.integers(0, 10**9),
+    max_error_m=st.floats(1e-4, 1.0),
+)
 
 
 @st.composite
 def bundles(draw):
     graph = draw(graphs())
     return HandoverBundle(
-        bundle_version=draw(st.integers(1, 10**6)), mission_id=draw(text), created_ns=draw(ints64), explorer_id=draw(text), scene_graph=graph,
-        polygons=[p for d in graph.deposits for p in d.polygons], tiles=draw(st.lists(tiles, max_size=4)),
+        bundle_version=draw(st.integers(1, 10**6)),
+        mission_id=draw(text),
+        created_ns=draw(ints64),
+        explorer_id=draw(text),
+        scene_graph=graph,
+        polygons=[p for d in graph.deposits for p in d.polygons],
+        tiles=draw(st.lists(tiles, max_size=4)),
         codec=CodecParams(name="pmc1", version=1, max_error_m=0.01, tile_size_m=10.0),
     )
 
@@ -128,25 +173,41 @@ def signed_bundles(draw):
 
     from schema import signing
 
-    inner = codec.encode(draw(bundles()), mission_id="m", sender="e", seq=draw(st.integers(0, 99)), stamp_ns=draw(ints64))
+    inner = codec.encode(
+        draw(bundles()), mission_id="m", sender="e", seq=draw(st.integers(0, 99)), stamp_ns=draw(ints64)
+    )
     return signing.sign(inner, Ed25519PrivateKey.from_private_bytes(draw(st.binary(min_size=32, max_size=32))))
 
 
 @st.composite
 def plans(draw):
     targets = [
-        StandoffTarget(deposit_id=i, area_id=0, order=i, position=draw(vec(3)), orientation_xyzw=draw(quat()), heading=draw(unit3()), standoff_m=1.0,
-                       viewpoints=[Viewpoint(position=draw(vec(3)), orientation_xyzw=draw(quat())) for _ in range(draw(st.integers(0, 3)))])
+        StandoffTarget(
+            deposit_id=i,
+            area_id=0,
+            order=i,
+            position=draw(vec(3)),
+            orientation_xyzw=draw(quat()),
+            heading=draw(unit3()),
+            standoff_m=1.0,
+            viewpoints=[
+                Viewpoint(position=draw(vec(3)), orientation_xyzw=draw(quat())) for _ in range(draw(st.integers(0, 3)))
+            ],
+        )
         for i in range(draw(st.integers(0, 3)))
     ]
-    return StandoffPlan(mission_id=draw(text), inspector_id=draw(text), bundle_version=draw(st.integers(1, 99)), targets=targets)
+    return StandoffPlan(
+        mission_id=draw(text), inspector_id=draw(text), bundle_version=draw(st.integers(1, 99)), targets=targets
+    )
 
 
 @st.composite
 def map_tiles(draw):
     """A MapTiles delta: a manifest of distinct tiles, some of them sent with points inside them."""
     size = draw(st.sampled_from([0.5, 2.0, 10.0]))
-    keys = draw(st.lists(st.tuples(st.integers(-50, 50), st.integers(-50, 50), st.integers(-3, 3)), max_size=6, unique=True))
+    keys = draw(
+        st.lists(st.tuples(st.integers(-50, 50), st.integers(-50, 50), st.integers(-3, 3)), max_size=6, unique=True)
+    )
     snapshot = draw(st.booleans())
     manifest, sent = [], []
     for key in keys:
@@ -157,14 +218,27 @@ def map_tiles(draw):
             frac = draw(hnp.arrays(np.float64, (n, 3), elements=st.floats(0.01, 0.99)))
             xyz = ((np.asarray(key, np.float64) + frac) * size).astype(np.float32)
             sent.append(MapTilePoints(tile_key=manifest[-1].tile_key, revision=revision, xyz=xyz))
-    return MapTiles(stamp_ns=draw(ints64), voxel_m=draw(st.floats(0.001, 1.0)), tile_size_m=size, frames=draw(st.integers(0, 10**6)),
-                    map_epoch=draw(ints64), snapshot=snapshot, manifest=manifest, tiles=sent)
+    return MapTiles(
+        stamp_ns=draw(ints64),
+        voxel_m=draw(st.floats(0.001, 1.0)),
+        tile_size_m=size,
+        frames=draw(st.integers(0, 10**6)),
+        map_epoch=draw(ints64),
+        snapshot=snapshot,
+        manifest=manifest,
+        tiles=sent,
+    )
 
 
 MESSAGES = {
     "augmented_cloud": clouds(),
-    "map_cloud": st.builds(MapCloud, stamp_ns=ints64, voxel_m=st.floats(0.001, 1.0), frames=st.integers(0, 10**6),
-                           xyz=hnp.arrays(np.float32, st.tuples(st.integers(0, 40), st.just(3)), elements=st.floats(-1e3, 1e3, width=32))),
+    "map_cloud": st.builds(
+        MapCloud,
+        stamp_ns=ints64,
+        voxel_m=st.floats(0.001, 1.0),
+        frames=st.integers(0, 10**6),
+        xyz=hnp.arrays(np.float32, st.tuples(st.integers(0, 40), st.just(3)), elements=st.floats(-1e3, 1e3, width=32)),
+    ),
     "map_tiles": map_tiles(),
     "odometry": st.builds(Odometry, stamp_ns=ints64, position=vec(3), orientation_xyzw=quat()),
     "inspection_polygon": polygons(),
@@ -173,7 +247,14 @@ MESSAGES = {
     "handover_bundle": bundles(),
     "signed_bundle": signed_bundles(),
     "map_chunk": chunks(),
-    "ack": st.builds(Ack, inspector_id=text, mission_id=text, bundle_version=st.integers(1, 99), tiles_held=st.lists(hashes, max_size=3), complete=st.booleans()),
+    "ack": st.builds(
+        Ack,
+        inspector_id=text,
+        mission_id=text,
+        bundle_version=st.integers(1, 99),
+        tiles_held=st.lists(hashes, max_size=3),
+        complete=st.booleans(),
+    ),
     "standoff_plan": plans(),
 }
 
@@ -220,8 +301,15 @@ def test_round_trip(kind):
 
 
 def test_arrays_travel_as_raw_bytes_not_lists():
-    cloud = AugmentedCloud(stamp_ns=0, xyz=np.ones((1000, 3), np.float32), confidence=np.zeros(1000, np.float32),
-                           label=np.zeros(1000, np.int32), instance=np.zeros(1000, np.int32), rgb=np.zeros(1000, np.uint32), in_image=np.ones(1000, bool))
+    cloud = AugmentedCloud(
+        stamp_ns=0,
+        xyz=np.ones((1000, 3), np.float32),
+        confidence=np.zeros(1000, np.float32),
+        label=np.zeros(1000, np.int32),
+        instance=np.zeros(1000, np.int32),
+        rgb=np.zeros(1000, np.uint32),
+        in_image=np.ones(1000, bool),
+    )
     blob = codec.encode(cloud, mission_id="m", sender="s", seq=0, stamp_ns=0)
     tree = codec.unpack_tree(blob)
     assert tree["payload"]["xyz"] == {"dtype": "<f4", "shape": [1000, 3], "data": np.ones((1000, 3), "<f4").tobytes()}
@@ -271,7 +359,13 @@ def test_vectors_validate_against_json_schema(name):
     jsonschema.validate(doc["payload"], schemas[f"{doc['envelope']['kind']}.json"])
 
 
-ODOM = codec.encode(Odometry(stamp_ns=1, position=[1, 2, 3], orientation_xyzw=[0, 0, 0, 1]), mission_id="m", sender="s", seq=0, stamp_ns=1)
+ODOM = codec.encode(
+    Odometry(stamp_ns=1, position=[1, 2, 3], orientation_xyzw=[0, 0, 0, 1]),
+    mission_id="m",
+    sender="s",
+    seq=0,
+    stamp_ns=1,
+)
 
 
 def _patched(payload=None, **header):
@@ -334,7 +428,9 @@ def test_newer_minor_unknown_fields_are_ignored():
 
 def test_chunk_hash_is_checked():
     with pytest.raises(MalformedMessageError, match="hash mismatch"):
-        blob = codec.encode(MapChunk.model_construct(content_hash="0" * 64, data=b"abc"), mission_id="m", sender="s", seq=0, stamp_ns=0)
+        blob = codec.encode(
+            MapChunk.model_construct(content_hash="0" * 64, data=b"abc"), mission_id="m", sender="s", seq=0, stamp_ns=0
+        )
         codec.decode(blob)
 
 
@@ -367,7 +463,12 @@ def _n_values(tree) -> int:
 
 
 wire_trees = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=40) | st.binary(max_size=300),
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=40)
+    | st.binary(max_size=300),
     lambda children: st.lists(children, max_size=20) | st.dictionaries(st.text(max_size=5), children, max_size=20),
     max_leaves=60,
 )
@@ -385,7 +486,10 @@ def test_value_count_walks_every_msgpack_type(tree):
         codec._check_value_count(blob, n - 1)
 
 
-@pytest.mark.parametrize("tree", [list(range(70_000)), {str(i): None for i in range(70_000)}, "s" * 70_000, b"b" * 70_000, ["x" * 300, b"y" * 300]])
+@pytest.mark.parametrize(
+    "tree",
+    [list(range(70_000)), {str(i): None for i in range(70_000)}, "s" * 70_000, b"b" * 70_000, ["x" * 300, b"y" * 300]],
+)
 def test_value_count_of_16_and_32_bit_headers(tree):
     blob = codec.pack_tree(tree)
     codec._check_value_count(blob, _n_values(tree))
@@ -408,11 +512,15 @@ def test_many_tiny_values_are_refused_before_they_are_built():
 
 
 def _golden_tiles_payload() -> dict:
-    return codec.unpack_tree(codec.encode(generate.golden_messages()["map_tiles"], mission_id="m", sender="s", seq=1, stamp_ns=1))["payload"]
+    return codec.unpack_tree(
+        codec.encode(generate.golden_messages()["map_tiles"], mission_id="m", sender="s", seq=1, stamp_ns=1)
+    )["payload"]
 
 
 def _with_payload(payload: dict) -> bytes:
-    tree = codec.unpack_tree(codec.encode(generate.golden_messages()["map_tiles"], mission_id="m", sender="s", seq=1, stamp_ns=1))
+    tree = codec.unpack_tree(
+        codec.encode(generate.golden_messages()["map_tiles"], mission_id="m", sender="s", seq=1, stamp_ns=1)
+    )
     tree["payload"] = payload
     return codec.pack_tree(tree)
 
@@ -449,7 +557,9 @@ MAP_TILES_HOSTILE = {
 
 @pytest.mark.parametrize("case", sorted(MAP_TILES_HOSTILE))
 def test_map_tiles_hostile_payloads_are_refused(case):
-    assert codec.decode_as(_with_payload(_golden_tiles_payload()), MapTiles).tiles[0].tile_key == "0_0_0"  # the base case is valid
+    assert (
+        codec.decode_as(_with_payload(_golden_tiles_payload()), MapTiles).tiles[0].tile_key == "0_0_0"
+    )  # the base case is valid
     payload = _golden_tiles_payload()
     MAP_TILES_HOSTILE[case](payload)
     with pytest.raises(MalformedMessageError):

@@ -35,7 +35,9 @@ def certs(tmp_path_factory) -> tuple[Path, Path]:
 
 def _role(*args: str, log: Path | None = None) -> subprocess.Popen:
     err = log.open("w") if log else subprocess.PIPE
-    return subprocess.Popen([sys.executable, str(ROLES), *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True)
+    return subprocess.Popen(
+        [sys.executable, str(ROLES), *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True
+    )
 
 
 def _last_json(proc: subprocess.Popen, timeout: float) -> dict:
@@ -56,9 +58,18 @@ def test_make_certs_makes_a_ca_named_identities_and_no_key_in_git(certs):
     for name in ("ca", "explorer-1", "inspector-1", "inspector-2"):
         assert (mission / f"{name}.crt").is_file()
     for name in ("explorer-1", "inspector-1"):
-        subject = subprocess.run(["openssl", "x509", "-in", str(mission / f"{name}.crt"), "-noout", "-subject"], capture_output=True, text=True, check=True).stdout
+        subject = subprocess.run(
+            ["openssl", "x509", "-in", str(mission / f"{name}.crt"), "-noout", "-subject"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
         assert f"CN = {name}" in subject or f"CN={name}" in subject
-        verified = subprocess.run(["openssl", "verify", "-CAfile", str(mission / "ca.crt"), str(mission / f"{name}.crt")], capture_output=True, text=True)
+        verified = subprocess.run(
+            ["openssl", "verify", "-CAfile", str(mission / "ca.crt"), str(mission / f"{name}.crt")],
+            capture_output=True,
+            text=True,
+        )
         assert verified.returncode == 0, verified.stdout + verified.stderr
     assert all((p.stat().st_mode & 0o077) == 0 for p in mission.glob("*.key"))
     tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
@@ -71,10 +82,14 @@ def test_tls_config_refuses_plain_endpoints_and_missing_files(certs, tmp_path):
     with pytest.raises(ValueError, match="tls/HOST:PORT"):
         zenoh_config(connect=["tcp/127.0.0.1:7447"], tls=tls)
     with pytest.raises(FileNotFoundError, match="make-certs"):
-        zenoh_config(connect=["tls/127.0.0.1:7447"], tls=TlsFiles(tmp_path / "ca.crt", tls.certificate, tls.private_key))
+        zenoh_config(
+            connect=["tls/127.0.0.1:7447"], tls=TlsFiles(tmp_path / "ca.crt", tls.certificate, tls.private_key)
+        )
     with pytest.raises(ValueError, match="certificate"):
         zenoh_config(listen=["tcp/127.0.0.1:7447"], access_control=handover_acl(["explorer-1"], ["inspector-1"]))
-    conf = zenoh_config(connect=["tls/127.0.0.1:7447"], tls=tls, access_control=handover_acl(["explorer-1"], ["inspector-1"]))
+    conf = zenoh_config(
+        connect=["tls/127.0.0.1:7447"], tls=tls, access_control=handover_acl(["explorer-1"], ["inspector-1"])
+    )
     assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
     assert json.loads(conf.get_json("transport/link/protocols")) == ["tls"]
 
@@ -89,15 +104,40 @@ def intrusion(certs, tmp_path_factory) -> dict:
     explorer = _role("explorer", endpoint, str(mission), str(work), log=work / "explorer.log")
     out = work / "inspector"
     listen = subprocess.Popen(
-        [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", "sec-mission", "--out", str(out),
-         "--tls-ca", str(mission / "ca.crt"), "--tls-cert", str(mission / "inspector-1.crt"), "--tls-key", str(mission / "inspector-1.key"),
-         "--explorer-key", str(mission / "bundle-signing.pub"), "--explorer-id", "explorer-1"],
-        cwd=ROOT, stdout=(work / "inspector.log").open("w"), stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "inspector_stub",
+            "listen",
+            "--connect",
+            endpoint,
+            "--mission",
+            "sec-mission",
+            "--out",
+            str(out),
+            "--tls-ca",
+            str(mission / "ca.crt"),
+            "--tls-cert",
+            str(mission / "inspector-1.crt"),
+            "--tls-key",
+            str(mission / "inspector-1.key"),
+            "--explorer-key",
+            str(mission / "bundle-signing.pub"),
+            "--explorer-id",
+            "explorer-1",
+        ],
+        cwd=ROOT,
+        stdout=(work / "inspector.log").open("w"),
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     try:
         assert explorer.stdout.readline().strip() == "published v1"
         _wait_for(out / "plan.json", 60)
-        intruders = [_role("intruder", kind, endpoint, str(mission), str(other), "12", log=work / f"{kind}.log") for kind in INTRUDERS]
+        intruders = [
+            _role("intruder", kind, endpoint, str(mission), str(other), "12", log=work / f"{kind}.log")
+            for kind in INTRUDERS
+        ]
         results = {}
         for proc in intruders:
             r = _last_json(proc, 90)
@@ -117,8 +157,13 @@ def intrusion(certs, tmp_path_factory) -> dict:
         for proc in (listen, explorer):
             if proc.poll() is None:
                 proc.kill()
-    return {"intruders": results, "explorer": served, "inspector": json.loads((out / "inspector_stats.json").read_text()),
-            "inspector_log": (work / "inspector.log").read_text(), "plan": json.loads((out / "plan.json").read_text())}
+    return {
+        "intruders": results,
+        "explorer": served,
+        "inspector": json.loads((out / "inspector_stats.json").read_text()),
+        "inspector_log": (work / "inspector.log").read_text(),
+        "plan": json.loads((out / "plan.json").read_text()),
+    }
 
 
 def test_signed_mtls_handover_completes(intrusion):
@@ -148,7 +193,10 @@ def test_inspector_identity_may_read_but_cannot_publish_a_bundle_or_ack_for_anot
     # ... but its (validly signed!) bundle v104, its chunk answers and its ack as inspector-1
     # never got past the router: the ACL, not the signature, stopped them.
     assert intrusion["explorer"]["bundles_seen"] == 2  # the router saw only its own v1 and v2
-    assert intrusion["explorer"]["acks_seen"] == [["inspector-1", 1], ["inspector-1", 2]]  # and only the real Inspector's acks
+    assert intrusion["explorer"]["acks_seen"] == [
+        ["inspector-1", 1],
+        ["inspector-1", 2],
+    ]  # and only the real Inspector's acks
     assert intrusion["explorer"]["forged_chunk_replies"] == 0  # its chunk queryable never got declared
 
 
@@ -200,16 +248,61 @@ def test_secured_serve_and_inspector_end_to_end(certs, tmp_path):
     state, out = tmp_path / "state", tmp_path / "inspector"
     out.mkdir()
     listen = subprocess.Popen(
-        [sys.executable, "-m", "inspector_stub", "listen", "--connect", f"tls/127.0.0.1:{port}", "--mission", "m-sec", "--out", str(out),
-         "--tls-ca", str(mission / "ca.crt"), "--tls-cert", str(mission / "inspector-1.crt"), "--tls-key", str(mission / "inspector-1.key"),
-         "--explorer-key", str(mission / "bundle-signing.pub")],
-        cwd=ROOT, stdout=(tmp_path / "inspector.log").open("w"), stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "inspector_stub",
+            "listen",
+            "--connect",
+            f"tls/127.0.0.1:{port}",
+            "--mission",
+            "m-sec",
+            "--out",
+            str(out),
+            "--tls-ca",
+            str(mission / "ca.crt"),
+            "--tls-cert",
+            str(mission / "inspector-1.crt"),
+            "--tls-key",
+            str(mission / "inspector-1.key"),
+            "--explorer-key",
+            str(mission / "bundle-signing.pub"),
+        ],
+        cwd=ROOT,
+        stdout=(tmp_path / "inspector.log").open("w"),
+        stderr=subprocess.STDOUT,
+        text=True,
     )
-    security = [f"nodes.tls_root_ca={mission / 'ca.crt'}", f"nodes.tls_certificate={mission / 'explorer-1.crt'}",
-                f"nodes.tls_private_key={mission / 'explorer-1.key'}", "nodes.access_control=true", f"nodes.signing_key={mission / 'bundle-signing.key'}"]
-    cmd = [sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", "0", "--endpoint", f"tls/0.0.0.0:{port}",
-           "--state", str(state), "--mission", "m-sec", "--exit-when-acked", "inspector-1", "--timeout", "200",
-           "--set", "nodes.publish_every_frames=10", *[a for s in security for a in ("--set", s)]]
+    security = [
+        f"nodes.tls_root_ca={mission / 'ca.crt'}",
+        f"nodes.tls_certificate={mission / 'explorer-1.crt'}",
+        f"nodes.tls_private_key={mission / 'explorer-1.key'}",
+        "nodes.access_control=true",
+        f"nodes.signing_key={mission / 'bundle-signing.key'}",
+    ]
+    cmd = [
+        sys.executable,
+        "-m",
+        "explorer",
+        "serve",
+        "--input",
+        str(recording),
+        "--rate",
+        "0",
+        "--endpoint",
+        f"tls/0.0.0.0:{port}",
+        "--state",
+        str(state),
+        "--mission",
+        "m-sec",
+        "--exit-when-acked",
+        "inspector-1",
+        "--timeout",
+        "200",
+        "--set",
+        "nodes.publish_every_frames=10",
+        *[a for s in security for a in ("--set", s)],
+    ]
     try:
         served = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     finally:
@@ -238,11 +331,37 @@ def test_identity_mismatches_are_refused_before_any_session(certs):
     from inspector_stub.cli import app
 
     mission, _ = certs
-    result = CliRunner().invoke(app, ["listen", "--connect", "tls/127.0.0.1:1", "--mission", "m", "--out", str(mission / "unused"), "--id", "inspector-2",
-                                      "--tls-ca", str(mission / "ca.crt"), "--tls-cert", str(mission / "inspector-1.crt"), "--tls-key", str(mission / "inspector-1.key")])
+    result = CliRunner().invoke(
+        app,
+        [
+            "listen",
+            "--connect",
+            "tls/127.0.0.1:1",
+            "--mission",
+            "m",
+            "--out",
+            str(mission / "unused"),
+            "--id",
+            "inspector-2",
+            "--tls-ca",
+            str(mission / "ca.crt"),
+            "--tls-cert",
+            str(mission / "inspector-1.crt"),
+            "--tls-key",
+            str(mission / "inspector-1.key"),
+        ],
+    )
     assert result.exit_code == 2 and "common name" in result.output
-    cfg = load_config(overrides=["nodes.endpoint=tls/0.0.0.0:7447", f"nodes.tls_root_ca={mission / 'ca.crt'}", f"nodes.tls_certificate={mission / 'explorer-1.crt'}",
-                                 f"nodes.tls_private_key={mission / 'explorer-1.key'}", "nodes.access_control=true", "nodes.explorer_identities=[explorer-9]"])
+    cfg = load_config(
+        overrides=[
+            "nodes.endpoint=tls/0.0.0.0:7447",
+            f"nodes.tls_root_ca={mission / 'ca.crt'}",
+            f"nodes.tls_certificate={mission / 'explorer-1.crt'}",
+            f"nodes.tls_private_key={mission / 'explorer-1.key'}",
+            "nodes.access_control=true",
+            "nodes.explorer_identities=[explorer-9]",
+        ]
+    )
     with pytest.raises(ValueError, match="explorer_identities"):
         session_kwargs(cfg, "router")
     cfg.nodes.explorer_identities = ["explorer-1"]
@@ -286,12 +405,24 @@ def test_every_forged_identity_is_refused_and_counted_by_reason(forgery):
     explorer, sent = forgery["explorer"], forgery["forger"]["sent"]
     assert forgery["forger"]["bundles"] >= 1  # the forger could read: it was a connected Inspector
     # On its own ack key, each payload naming someone else was dropped under its reason.
-    assert explorer["handover_errors"] == {"ack_name_mismatch": 1, "sender_mismatch": 3, "mission_mismatch": 1, "ack_mission_mismatch": 1,
-                                           "UnknownKindError": 1}, forgery["log"][-3000:]
-    assert sum(explorer["handover_errors"].values()) == sum(n for name, n in sent.items() if not name.startswith("denied_"))
+    assert explorer["handover_errors"] == {
+        "ack_name_mismatch": 1,
+        "sender_mismatch": 3,
+        "mission_mismatch": 1,
+        "ack_mission_mismatch": 1,
+        "UnknownKindError": 1,
+    }, forgery["log"][-3000:]
+    assert sum(explorer["handover_errors"].values()) == sum(
+        n for name, n in sent.items() if not name.startswith("denied_")
+    )
     # Maps and graphs in the Explorer's name, on its key or its own, never got past the router.
     assert explorer["data_accepted"] == [] and explorer["data_errors"] == {}
     # Presence: its own token is seen (the positive control), none in another name.
-    assert explorer["tokens"] == [f"persephone/sec-mission/alive/{n}" for n in ("explorer-1/handover", "inspector-1/inspector")]
+    assert explorer["tokens"] == [
+        f"persephone/sec-mission/alive/{n}" for n in ("explorer-1/handover", "inspector-1/inspector")
+    ]
     # Stats: only the Explorer's own answer; the forger's queryables never got declared.
-    assert explorer["stats"] == [{"robot": "explorer-1", "node": "handover", "forged": False}] and explorer["monitor_errors"] == {}
+    assert (
+        explorer["stats"] == [{"robot": "explorer-1", "node": "handover", "forged": False}]
+        and explorer["monitor_errors"] == {}
+    )

@@ -43,9 +43,7 @@ class Reference:
 
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "vocab.json").write_text(json.dumps(vocab))
-        (folder / "merges.txt").write_text(
-            "#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n"
-        )
+        (folder / "merges.txt").write_text("#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n")
         self.tokenizer = CLIPTokenizer.from_pretrained(str(folder))
         self.processor = ViTImageProcessorPil(**REFERENCE_PREPROCESSOR)
         self.model = model
@@ -85,12 +83,8 @@ def _close(a: np.ndarray, b: np.ndarray, tol: float = 1e-3) -> float:
     err = float(np.abs(a - b).max())
     spread = float(b.std())
     assert spread > 0, "reference logits are constant: the check would be vacuous"
-    assert err <= tol, (
-        f"max |onnx - torch| = {err:.2e} > {tol:.0e} (max |ref| = {np.abs(b).max():.3g})"
-    )
-    assert err <= 1e-3 * spread, (
-        f"max |onnx - torch| = {err:.2e} > 0.1% of the logits' std {spread:.3g}"
-    )
+    assert err <= tol, f"max |onnx - torch| = {err:.2e} > {tol:.0e} (max |ref| = {np.abs(b).max():.3g})"
+    assert err <= 1e-3 * spread, f"max |onnx - torch| = {err:.2e} > 0.1% of the logits' std {spread:.3g}"
     return err
 
 
@@ -136,9 +130,7 @@ def _community_layout_graph(model, path: Path) -> None:
             self.model = model
 
         def forward(self, input_ids, pixel_values, attention_mask):
-            out = self.model(
-                input_ids=input_ids, pixel_values=pixel_values, attention_mask=attention_mask
-            )
+            out = self.model(input_ids=input_ids, pixel_values=pixel_values, attention_mask=attention_mask)
             return out.conditional_embeddings, out.logits
 
     ids = torch.full((2, 77), 2, dtype=torch.long)
@@ -174,9 +166,7 @@ def test_single_backend_takes_a_community_layout_graph(tiny, tmp_path):
     for name in ("image_encoder.onnx", "text_encoder.onnx", "decoder.onnx", "tokenizer.json"):
         shutil.copyfile(tiny["dir"] / name, folder / name)
     info = BundleInfo.model_validate_json((tiny["dir"] / "model.json").read_text())
-    (folder / "model.json").write_text(
-        info.model_copy(update={"has_single_graph": False}).model_dump_json()
-    )
+    (folder / "model.json").write_text(info.model_copy(update={"has_single_graph": False}).model_dump_json())
     _community_layout_graph(tiny["model"], folder / "model.onnx")
     with pytest.raises(BundleError, match="missing clipseg.onnx"):
         ClipSegOnnxSingle(folder)
@@ -227,9 +217,7 @@ def test_one_image_encoding_and_one_batched_decode_per_frame(tiny):
     seg = ClipSegOnnx(tiny["dir"], SeeConfig(intra_op_threads=1))
     for sess in (seg._image, seg._text, seg._decoder):
         assert sess.get_session_options().intra_op_num_threads == 1
-    seg._image, seg._text, seg._decoder = (
-        _Counting(s) for s in (seg._image, seg._text, seg._decoder)
-    )
+    seg._image, seg._text, seg._decoder = (_Counting(s) for s in (seg._image, seg._text, seg._decoder))
     img = _image(90, 120)
     seg.segment(img, PROMPTS4[:3])
     assert seg._text.batches == [{"input_ids": 3, "attention_mask": 3}]  # one batch of 3 prompts
@@ -257,9 +245,7 @@ def test_run_time_imports_neither_transformers_nor_torch(tiny):
         "bad = sorted(m for m in ('torch', 'transformers') if m in sys.modules)\n"
         "assert not bad, bad\n"
     )
-    result = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120
-    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-2000:]
 
 
@@ -340,9 +326,7 @@ def test_cli_rejects_conflicting_sources(tmp_path):
 
     from explorer.cli import app
 
-    result = CliRunner().invoke(
-        app, ["model", "export", "--tiny", "--random-init", "--out", str(tmp_path / "x")]
-    )
+    result = CliRunner().invoke(app, ["model", "export", "--tiny", "--random-init", "--out", str(tmp_path / "x")])
     assert result.exit_code != 0
     assert "exactly one" in result.output
 
@@ -352,9 +336,7 @@ def test_three_graph_parity_full_size(tmp_path_factory):
     """The full-size reference configuration (CIDAS/clipseg-rd64-refined shapes), random weights."""
     model, processor, vocab, merges, info = load_source(random_init=True, seed=1)
     assert model.config.vision_config.patch_size == 16 and model.config.reduce_dim == 64
-    assert (
-        model.config.extract_layers == [3, 6, 9] and model.config.use_complex_transposed_convolution
-    )
+    assert model.config.extract_layers == [3, 6, 9] and model.config.use_complex_transposed_convolution
     out = tmp_path_factory.mktemp("full_bundle")
     export_model(model, processor, vocab, merges, info, out)
     ref = Reference(model, vocab, merges, tmp_path_factory.mktemp("full_vocab"))

@@ -70,9 +70,7 @@ def test_soft_edges():
     conf = OracleSegmenter(classes).segment(image, PROMPTS, labels=labels, frame_index=0)
     # intermediate values exist between rock and mineral levels, along the deposit rims
     assert ((conf[0] > 0.1) & (conf[0] < 0.4)).sum() > 500
-    sharp = OracleSegmenter(classes, oracle=OracleConfig(**CLEAN)).segment(
-        image, PROMPTS, labels=labels
-    )
+    sharp = OracleSegmenter(classes, oracle=OracleConfig(**CLEAN)).segment(image, PROMPTS, labels=labels)
     assert ((sharp[0] > 0.1) & (sharp[0] < 0.4)).sum() == 0
     assert conf.min() >= 0 and conf.max() <= 1 and conf.dtype == np.float32
 
@@ -83,10 +81,7 @@ def test_missed_parts_and_missed_deposits():
     holes = OracleConfig(**{**CLEAN, "miss_fraction": 0.3})
     lost = [
         (
-            OracleSegmenter(classes, oracle=holes).segment(
-                image, PROMPTS, labels=labels, frame_index=f
-            )[0][mag]
-            < 0.1
+            OracleSegmenter(classes, oracle=holes).segment(image, PROMPTS, labels=labels, frame_index=f)[0][mag] < 0.1
         ).mean()
         for f in range(8)
     ]
@@ -102,9 +97,7 @@ def test_false_blobs_only_on_bright_rock_for_white_mineral():
     patch = (slice(205, 230), slice(15, 115))
     bright = conf[0][patch]
     assert 0.1 < np.isclose(bright, 0.45).mean() < 0.6
-    assert conf[1][patch].max() == pytest.approx(
-        0.02
-    )  # the iron prompt does not fire on white rock
+    assert conf[1][patch].max() == pytest.approx(0.02)  # the iron prompt does not fire on white rock
     dark_rock = (labels == 0) & (image[..., 0] < 100)
     assert conf[0][dark_rock].max() == pytest.approx(0.02)
 

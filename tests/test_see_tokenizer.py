@@ -38,9 +38,7 @@ PROMPTS = [
 def _write_vocab_folder(vocab, merges, folder: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "vocab.json").write_text(json.dumps(vocab))
-    (folder / "merges.txt").write_text(
-        "#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n"
-    )
+    (folder / "merges.txt").write_text("#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n")
     return folder
 
 
@@ -51,9 +49,7 @@ def _real_bpe() -> Path | None:
 
 
 def _parity(vocab, merges, tmp_path):
-    transformers = pytest.importorskip(
-        "transformers", reason="parity needs transformers (the [export] extra)"
-    )
+    transformers = pytest.importorskip("transformers", reason="parity needs transformers (the [export] extra)")
     folder = _write_vocab_folder(vocab, merges, tmp_path / "vocab")
     write_tokenizer_json(vocab, merges, tmp_path / "tokenizer.json")
     ours = ClipTokenizer(tmp_path / "tokenizer.json")
@@ -110,9 +106,7 @@ def test_vocab_folder_and_gz_give_the_same_vocabulary(tmp_path):
     merges = learn_bpe(TINY_CORPUS, 50)
     # an OpenAI-style gz: a header line, then merges
     gz = tmp_path / "bpe.txt.gz"
-    gz.write_bytes(
-        gzip.compress(("#version\n" + "\n".join(" ".join(m) for m in merges) + "\n").encode())
-    )
+    gz.write_bytes(gzip.compress(("#version\n" + "\n".join(" ".join(m) for m in merges) + "\n").encode()))
     v_gz, m_gz = load_bpe(gz)
     folder = _write_vocab_folder(vocab_from_merges(merges), merges, tmp_path / "f")
     v_dir, m_dir = load_bpe(folder)

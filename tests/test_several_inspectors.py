@@ -50,16 +50,27 @@ class BundleWatch:
         self._thread.start()
 
     def _on_bundle(self, sample) -> None:
-        decoded = decode_counted(sample.payload.to_bytes(), HandoverBundle, NodeStats("watch"), key=str(sample.key_expr))
+        decoded = decode_counted(
+            sample.payload.to_bytes(), HandoverBundle, NodeStats("watch"), key=str(sample.key_expr)
+        )
         if decoded is not None:
             self.seen.append((decoded.message, time.time_ns()))
 
     def _run(self) -> None:
         import zenoh.ext as ze
 
-        with open_session(mode="client", connect=[self.endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
-            sub = ze.declare_advanced_subscriber(session, Keys(MISSION).bundle(), self._on_bundle,
-                                                 history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1), recovery=ze.RecoveryConfig(heartbeat=True))
+        with open_session(
+            mode="client",
+            connect=[self.endpoint],
+            extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1},
+        ) as session:
+            sub = ze.declare_advanced_subscriber(
+                session,
+                Keys(MISSION).bundle(),
+                self._on_bundle,
+                history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1),
+                recovery=ze.RecoveryConfig(heartbeat=True),
+            )
             self._stop.wait()
             sub.undeclare()
 
@@ -69,10 +80,28 @@ class BundleWatch:
 
 
 def _listen(endpoint: str, out: Path, inspector_id: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", MISSION, "--out", str(out), "--id", inspector_id,
-           "--zenoh-config", str(ROOT / "deploy" / "zenoh" / "inspector.json5"), "--set", "inspector.footprint_m=0.4"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "inspector_stub",
+        "listen",
+        "--connect",
+        endpoint,
+        "--mission",
+        MISSION,
+        "--out",
+        str(out),
+        "--id",
+        inspector_id,
+        "--zenoh-config",
+        str(ROOT / "deploy" / "zenoh" / "inspector.json5"),
+        "--set",
+        "inspector.footprint_m=0.4",
+    ]
     out.mkdir(parents=True, exist_ok=True)
-    return subprocess.Popen(cmd, cwd=ROOT, stdout=(out.parent / f"{out.name}.log").open("a"), stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        cmd, cwd=ROOT, stdout=(out.parent / f"{out.name}.log").open("a"), stderr=subprocess.STDOUT, text=True
+    )
 
 
 def _latest_record(out: Path):
@@ -87,19 +116,50 @@ def test_three_inspectors_partition_every_area_and_recover_from_losing_one(tmp_p
     recording = short_recording(tmp_path / "mine", seed=5)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     outs = {i: tmp_path / i for i in INSPECTORS}
-    serve_cmd = ["nice", "-n", "10", sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", "0", "--endpoint", endpoint,
-                 "--state", str(tmp_path / "state"), "--mission", MISSION, "--exit-when-acked", "all", "--timeout", "240",
-                 "--set", f"nodes.zenoh_config={ROOT / 'deploy' / 'zenoh' / 'explorer.json5'}", "--set", "nodes.publish_every_frames=10",
-                 # 1 m linkage: this drive's deposits form three areas (5 m: fewer than Inspectors).
-                 "--set", "plan.area_linkage_m=1.0", "--set", f"handover.reassign_after_s={REASSIGN_AFTER_S}"]
-    serve = subprocess.Popen(serve_cmd, cwd=ROOT, stdout=(tmp_path / "serve.log").open("w"), stderr=subprocess.STDOUT, text=True)
+    serve_cmd = [
+        "nice",
+        "-n",
+        "10",
+        sys.executable,
+        "-m",
+        "explorer",
+        "serve",
+        "--input",
+        str(recording),
+        "--rate",
+        "0",
+        "--endpoint",
+        endpoint,
+        "--state",
+        str(tmp_path / "state"),
+        "--mission",
+        MISSION,
+        "--exit-when-acked",
+        "all",
+        "--timeout",
+        "240",
+        "--set",
+        f"nodes.zenoh_config={ROOT / 'deploy' / 'zenoh' / 'explorer.json5'}",
+        "--set",
+        "nodes.publish_every_frames=10",
+        # 1 m linkage: this drive's deposits form three areas (5 m: fewer than Inspectors).
+        "--set",
+        "plan.area_linkage_m=1.0",
+        "--set",
+        f"handover.reassign_after_s={REASSIGN_AFTER_S}",
+    ]
+    serve = subprocess.Popen(
+        serve_cmd, cwd=ROOT, stdout=(tmp_path / "serve.log").open("w"), stderr=subprocess.STDOUT, text=True
+    )
     procs = {i: _listen(endpoint, outs[i], i) for i in INSPECTORS}
     watch = BundleWatch(endpoint)
     kill_ns = None
     try:
         deadline = time.monotonic() + 240
         while kill_ns is None and time.monotonic() < deadline:
-            assert serve.poll() is None, f"serve ended before {KILLED} held areas:\n{(tmp_path / 'serve.log').read_text()[-3000:]}"
+            assert serve.poll() is None, (
+                f"serve ended before {KILLED} held areas:\n{(tmp_path / 'serve.log').read_text()[-3000:]}"
+            )
             record = _latest_record(outs[KILLED])
             if record is not None and record.assigned_areas:
                 procs[KILLED].send_signal(signal.SIGKILL)
@@ -128,10 +188,18 @@ def test_three_inspectors_partition_every_area_and_recover_from_losing_one(tmp_p
         named = [a for x in b.assignments for a in x.area_ids]
         assert sorted(named) == sorted(a.area_id for a in b.scene_graph.areas) and len(named) == len(set(named))
     three = [b for b in bundles.values() if [x.inspector_id for x in b.assignments] == INSPECTORS]
-    assert three, f"no version assigned areas to all three Inspectors: {[(b.bundle_version, b.assignments) for b in bundles.values()]}"
+    assert three, (
+        f"no version assigned areas to all three Inspectors: {[(b.bundle_version, b.assignments) for b in bundles.values()]}"
+    )
     # The version that moved the killed one's areas, and when it was made.
-    after = sorted((b for b in bundles.values() if b.bundle_version > killed_version and KILLED not in {x.inspector_id for x in b.assignments}),
-                   key=lambda b: b.bundle_version)
+    after = sorted(
+        (
+            b
+            for b in bundles.values()
+            if b.bundle_version > killed_version and KILLED not in {x.inspector_id for x in b.assignments}
+        ),
+        key=lambda b: b.bundle_version,
+    )
     assert after, f"no version without {KILLED} after v{killed_version}"
     moved = after[0]
     delay_s = (moved.created_ns - kill_ns) * 1e-9
@@ -140,19 +208,33 @@ def test_three_inspectors_partition_every_area_and_recover_from_losing_one(tmp_p
     # and the versions it made after that (log lines in serve's output, in order).
     lines = serve_log.splitlines()
     gone = next(n for n, line in enumerate(lines) if f"Inspector {KILLED}'s liveliness is gone" in line)
-    dropped = next(n for n, line in enumerate(lines) if f"Inspector {KILLED} gone for" in line and "no longer live" in line)
+    dropped = next(
+        n for n, line in enumerate(lines) if f"Inspector {KILLED} gone for" in line and "no longer live" in line
+    )
     grace_s = float(re.search(r"gone for ([\d.]+) s", lines[dropped]).group(1))
     made_after = [m for line in lines[dropped:] if (m := BUNDLE_LINE.search(line))]
     stamp = lambda n: time.mktime(time.strptime(lines[n][:19], "%Y-%m-%d %H:%M:%S")) + int(lines[n][20:23]) / 1000  # noqa: E731
-    print(f"\n{KILLED} killed holding areas {killed_areas} (v{killed_version}); token gone at the handover node "
-          f"{stamp(gone) - kill_ns * 1e-9:.2f} s after the kill, dropped {grace_s:.1f} s after that (reassign_after_s {REASSIGN_AFTER_S}); "
-          f"v{moved.bundle_version} moved its areas, made {delay_s:.2f} s after the kill; {len(bundles)} versions seen, last v{last.bundle_version}")
+    print(
+        f"\n{KILLED} killed holding areas {killed_areas} (v{killed_version}); token gone at the handover node "
+        f"{stamp(gone) - kill_ns * 1e-9:.2f} s after the kill, dropped {grace_s:.1f} s after that (reassign_after_s {REASSIGN_AFTER_S}); "
+        f"v{moved.bundle_version} moved its areas, made {delay_s:.2f} s after the kill; {len(bundles)} versions seen, last v{last.bundle_version}"
+    )
     assert gone < dropped and grace_s >= REASSIGN_AFTER_S
-    assert all(KILLED in {x.inspector_id for x in b.assignments} for b in bundles.values()
-               if killed_version <= b.bundle_version and b.created_ns < kill_ns + REASSIGN_AFTER_S * 1e9), "areas moved within the grace"
-    assert made_after and int(made_after[0].group(1)) == moved.bundle_version and f"'{KILLED}'" not in made_after[0].group(2), \
-        "the first version made after the drop must move the killed one's areas"
-    assert all(KILLED not in {x.inspector_id for x in b.assignments} for b in bundles.values() if b.bundle_version >= moved.bundle_version)
+    assert all(
+        KILLED in {x.inspector_id for x in b.assignments}
+        for b in bundles.values()
+        if killed_version <= b.bundle_version and b.created_ns < kill_ns + REASSIGN_AFTER_S * 1e9
+    ), "areas moved within the grace"
+    assert (
+        made_after
+        and int(made_after[0].group(1)) == moved.bundle_version
+        and f"'{KILLED}'" not in made_after[0].group(2)
+    ), "the first version made after the drop must move the killed one's areas"
+    assert all(
+        KILLED not in {x.inspector_id for x in b.assignments}
+        for b in bundles.values()
+        if b.bundle_version >= moved.bundle_version
+    )
     old = {a: x.inspector_id for x in before.assignments for a in x.area_ids}
     new = {a: x.inspector_id for x in moved.assignments for a in x.area_ids}
     assert [x.inspector_id for x in moved.assignments] == ["inspector-1", "inspector-3"]
@@ -173,6 +255,11 @@ def test_three_inspectors_partition_every_area_and_recover_from_losing_one(tmp_p
     assert sorted(planned) == sorted(a.area_id for a in last.scene_graph.areas)
     assert all(len(who) == 1 for who in planned.values()), planned
     with_polygons = {p.area_id for p in last.polygons}
-    targets = {i: {t.area_id for t in StandoffPlan.model_validate_json((outs[i] / "plan.json").read_text()).targets} for i in live}
+    targets = {
+        i: {t.area_id for t in StandoffPlan.model_validate_json((outs[i] / "plan.json").read_text()).targets}
+        for i in live
+    }
     assert set().union(*targets.values()) == with_polygons and not (targets[live[0]] & targets[live[1]])
-    assert f"{live} hold bundle v{last.bundle_version}: stopping" in serve_log  # `--exit-when-acked all`: the two live ones
+    assert (
+        f"{live} hold bundle v{last.bundle_version}: stopping" in serve_log
+    )  # `--exit-when-acked all`: the two live ones

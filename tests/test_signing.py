@@ -23,7 +23,10 @@ INNER = codec.encode(BUNDLE, mission_id="golden-mission", sender="explorer-1", s
 
 def _is_bundle(message) -> bool:
     """The golden bundle (models with arrays do not compare with ==: re-encode instead)."""
-    return isinstance(message, HandoverBundle) and codec.encode(message, mission_id="golden-mission", sender="explorer-1", seq=3, stamp_ns=1) == INNER
+    return (
+        isinstance(message, HandoverBundle)
+        and codec.encode(message, mission_id="golden-mission", sender="explorer-1", seq=3, stamp_ns=1) == INNER
+    )
 
 
 def _signed(key=KEY, inner=INNER) -> bytes:
@@ -94,7 +97,9 @@ def test_inspector_policy_with_a_trusted_key(caplog):
         assert receiver.open_bundle(_signed()[:-5]) is None  # truncated: malformed, not a signature fault
     assert receiver.stats.errors == {"unsigned_bundle": 1, "unknown_signing_key": 1, "MalformedMessageError": 1}
     assert receiver.stats.received == 1
-    assert "rejected a bundle: unsigned_bundle" in caplog.text and "rejected a bundle: unknown_signing_key" in caplog.text
+    assert (
+        "rejected a bundle: unsigned_bundle" in caplog.text and "rejected a bundle: unknown_signing_key" in caplog.text
+    )
 
 
 def test_inspector_without_a_key_accepts_both_forms():
@@ -108,26 +113,48 @@ def test_key_files_from_make_certs_load(tmp_path):
     import subprocess
     from pathlib import Path
 
-    subprocess.run([str(Path(__file__).parents[1] / "deploy" / "tls" / "make-certs"), str(tmp_path)], check=True, capture_output=True, timeout=60)
-    private, public = signing.load_private_key(tmp_path / "bundle-signing.key"), signing.load_public_key(tmp_path / "bundle-signing.pub")
+    subprocess.run(
+        [str(Path(__file__).parents[1] / "deploy" / "tls" / "make-certs"), str(tmp_path)],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
+    private, public = (
+        signing.load_private_key(tmp_path / "bundle-signing.key"),
+        signing.load_public_key(tmp_path / "bundle-signing.pub"),
+    )
     assert signing.key_id(private) == signing.key_id(public)
     with pytest.raises(ValueError, match="not an Ed25519"):
         signing.load_private_key(tmp_path / "explorer-1.key")  # the TLS key is ECDSA
 
 
-@pytest.mark.parametrize("overrides, match", [
-    (["nodes.tls_root_ca=/ca.crt"], "together"),
-    (["nodes.access_control=true"], "tls_"),
-    (["nodes.tls_root_ca=/a", "nodes.tls_certificate=/b", "nodes.tls_private_key=/c"], "tls/HOST:PORT"),
-])
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (["nodes.tls_root_ca=/ca.crt"], "together"),
+        (["nodes.access_control=true"], "tls_"),
+        (["nodes.tls_root_ca=/a", "nodes.tls_certificate=/b", "nodes.tls_private_key=/c"], "tls/HOST:PORT"),
+    ],
+)
 def test_security_config_must_be_consistent(overrides, match):
     with pytest.raises(ValueError, match=match):
         load_config(overrides=overrides)
 
 
 def test_secured_config_loads():
-    cfg = load_config(overrides=["nodes.endpoint=tls/0.0.0.0:7447", "nodes.tls_root_ca=/a", "nodes.tls_certificate=/b", "nodes.tls_private_key=/c",
-                                 "nodes.access_control=true", "nodes.inspector_identities=[inspector-1, inspector-2]"])
-    assert TlsFiles.of(cfg.nodes).certificate.name == "b" and cfg.nodes.inspector_identities == ["inspector-1", "inspector-2"]
+    cfg = load_config(
+        overrides=[
+            "nodes.endpoint=tls/0.0.0.0:7447",
+            "nodes.tls_root_ca=/a",
+            "nodes.tls_certificate=/b",
+            "nodes.tls_private_key=/c",
+            "nodes.access_control=true",
+            "nodes.inspector_identities=[inspector-1, inspector-2]",
+        ]
+    )
+    assert TlsFiles.of(cfg.nodes).certificate.name == "b" and cfg.nodes.inspector_identities == [
+        "inspector-1",
+        "inspector-2",
+    ]
     assert isinstance(SchemaError("x"), ValueError) and issubclass(SignatureError, SchemaError)
     assert HandoverBundle.KIND == "handover_bundle"

@@ -68,7 +68,9 @@ def test_rates_and_unsynchronised_clocks(recording):
     # One ground-truth label image per camera frame, with its image's stamp and size.
     label_msgs = topic_messages(out / "bag", "/ground_truth/labels")
     assert [rm.stamp_ns(m.header) for m in label_msgs] == cam.tolist()
-    assert {(m.height, m.width, m.encoding) for m in label_msgs} == {(config.camera_height, config.camera_width, "mono16")}
+    assert {(m.height, m.width, m.encoding) for m in label_msgs} == {
+        (config.camera_height, config.camera_width, "mono16")
+    }
     gaps = np.abs(cam[:, None] - lid[None, :]).min(axis=1)
     assert gaps.min() > 1_000_000  # no image shares a stamp with a scan: the clocks are not triggered together
     assert gaps.max() < 50_000_000
@@ -89,7 +91,10 @@ def test_camera_lidar_agreement(recording):
     only what the bag records: CameraInfo, /tf_static and odometry (for the motion between the
     unsynchronised image and scan stamps)."""
     out, _, _ = recording
-    lidar_labels = {rm.stamp_ns(m.header): rm.cloud_fields(m)["deposit_id"].astype(np.int64) for m in topic_messages(out / "bag", "/ground_truth/lidar_labels")}
+    lidar_labels = {
+        rm.stamp_ns(m.header): rm.cloud_fields(m)["deposit_id"].astype(np.int64)
+        for m in topic_messages(out / "bag", "/ground_truth/lidar_labels")
+    }
     with RosbagDataset(out / "bag") as ds:
         odom = ds.pose_buffer()
         T_base_camera = ds.tf.lookup("base_link", "camera_optical")
@@ -125,7 +130,10 @@ def test_static_extrinsic_alone_matches_closely(recording):
     stamp offset (<= 50 ms): a 2-degree extrinsic error, or projecting without the lens
     distortion the image was rendered through, drops it far more."""
     out, _, _ = recording
-    lidar_labels = {rm.stamp_ns(m.header): rm.cloud_fields(m)["deposit_id"].astype(np.int64) for m in topic_messages(out / "bag", "/ground_truth/lidar_labels")}
+    lidar_labels = {
+        rm.stamp_ns(m.header): rm.cloud_fields(m)["deposit_id"].astype(np.int64)
+        for m in topic_messages(out / "bag", "/ground_truth/lidar_labels")
+    }
     hit = total = wrong_hit = pinhole_hit = 0
     with RosbagDataset(out / "bag") as ds:
         # The same intrinsics with the lens distortion ignored: the image was rendered through
@@ -134,7 +142,11 @@ def test_static_extrinsic_alone_matches_closely(recording):
         assert ds.camera.distortion_model != "none"
         for frame in ds.frames():
             labels = lidar_labels[frame.cloud.stamp_ns]
-            for T, cam, case in ((frame.T_camera_lidar, frame.image.camera, "good"), (_perturbed(frame.T_camera_lidar), frame.image.camera, "extrinsic"), (frame.T_camera_lidar, pinhole, "distortion")):
+            for T, cam, case in (
+                (frame.T_camera_lidar, frame.image.camera, "good"),
+                (_perturbed(frame.T_camera_lidar), frame.image.camera, "extrinsic"),
+                (frame.T_camera_lidar, pinhole, "distortion"),
+            ):
                 pc = frame.cloud.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
                 uv, front = cam.project(pc)
                 got, inside = nearest_pixel_labels(frame.image.labels, np.where(front[:, None], uv, -10.0))
@@ -149,7 +161,9 @@ def test_static_extrinsic_alone_matches_closely(recording):
                     pinhole_hit += agree
     assert hit / total >= 0.9
     assert wrong_hit < 0.8 * hit  # a 2-degree extrinsic error is caught
-    print(f"agreement {hit / total:.3f}, 2-degree extrinsic {wrong_hit / total:.3f}, no distortion {pinhole_hit / total:.3f}")
+    print(
+        f"agreement {hit / total:.3f}, 2-degree extrinsic {wrong_hit / total:.3f}, no distortion {pinhole_hit / total:.3f}"
+    )
     assert pinhole_hit < 0.8 * hit, f"ignoring the distortion kept {pinhole_hit} of {hit} agreeing returns"
 
 
@@ -206,8 +220,29 @@ def test_cli_sim_and_bag_info(tmp_path):
 
     runner = CliRunner()
     out = tmp_path / "cli"
-    args = ["sim", "--world", "procedural", "--seed", "3", "--duration", "0.3", "--out", str(out),
-            "--set", "camera_width=64", "--set", "camera_height=48", "--set", "lidar_columns=128", "--set", "lidar_beams=8", "--set", "total_length_m=30", "--set", "n_junctions=1"]
+    args = [
+        "sim",
+        "--world",
+        "procedural",
+        "--seed",
+        "3",
+        "--duration",
+        "0.3",
+        "--out",
+        str(out),
+        "--set",
+        "camera_width=64",
+        "--set",
+        "camera_height=48",
+        "--set",
+        "lidar_columns=128",
+        "--set",
+        "lidar_beams=8",
+        "--set",
+        "total_length_m=30",
+        "--set",
+        "n_junctions=1",
+    ]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert (out / "bag").is_dir() and (out / "ground_truth.json").exists() and (out / "preview.png").exists()
@@ -219,7 +254,12 @@ def test_cli_sim_and_bag_info(tmp_path):
     assert info.exit_code == 0, info.output
     rows = {line.split()[0]: line.split() for line in info.output.splitlines()[1:] if line.strip()}
     assert set(rows) == set(TOPICS.values())
-    for topic, stream, rate in (("/camera/image_raw", "camera", 10.0), ("/lidar/points", "lidar", 10.0), ("/odom", "odom", 50.0), ("/ground_truth/labels", "camera", 10.0)):
+    for topic, stream, rate in (
+        ("/camera/image_raw", "camera", 10.0),
+        ("/lidar/points", "lidar", 10.0),
+        ("/odom", "odom", 50.0),
+        ("/ground_truth/labels", "camera", 10.0),
+    ):
         assert int(rows[topic][2]) == streams[stream], rows[topic]
         assert float(rows[topic][3]) == pytest.approx(rate, rel=0.02), rows[topic]
     assert rows["/tf_static"][1:] == ["tf2_msgs/msg/TFMessage", "1", "0.00"]

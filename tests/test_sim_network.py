@@ -64,11 +64,20 @@ def test_kilometre_network_has_junctions_a_loop_and_a_drivable_route(seed):
 def compact():
     """A 320 m network (two ~140 m drifts, 15 m apart), meshed, with deposits placed; the
     360 m drive goes round the loop and 55 m into the first drift again."""
-    cfg = SimConfig(layout="network", total_length_m=320.0, network_spacing_m=15.0, n_junctions=1, duration_s=480.0, camera_rate_hz=1.0)
+    cfg = SimConfig(
+        layout="network",
+        total_length_m=320.0,
+        network_spacing_m=15.0,
+        n_junctions=1,
+        duration_s=480.0,
+        camera_rate_hz=1.0,
+    )
     world = build_world(cfg)
     traj = Trajectory(world.route, cfg, cfg.seed)
     T_wc = traj.poses(sensor_times(cfg)["camera"]) @ sensor_mounts(cfg)["T_base_camera"]
-    deposits = place_deposits(world, traj.driven_range(), T_wc, camera_model(cfg), cfg, np.random.default_rng([cfg.seed, 2]))
+    deposits = place_deposits(
+        world, traj.driven_range(), T_wc, camera_model(cfg), cfg, np.random.default_rng([cfg.seed, 2])
+    )
     world.set_deposits(deposits)
     return cfg, world, traj
 
@@ -97,7 +106,9 @@ def test_network_deposits_along_the_whole_drive_and_not_twice(compact):
     cfg, world, traj = compact
     s0, s1 = traj.driven_range()
     assert s1 - s0 > 250.0
-    cand = np.array([world.route.s[np.argmin(np.linalg.norm(world.route.xyz - d.center, axis=1))] for d in world.deposits])
+    cand = np.array(
+        [world.route.s[np.argmin(np.linalg.norm(world.route.xyz - d.center, axis=1))] for d in world.deposits]
+    )
     # Every 50 m of drive up to the revisit has deposits beside it.
     again = _revisits(world.route, cfg.drift_width_m)
     first_again = world.route.s[np.flatnonzero(again)[0]]
@@ -108,7 +119,9 @@ def test_network_deposits_along_the_whole_drive_and_not_twice(compact):
     assert s1 > first_again + 40.0
     T_wc = traj.poses(sensor_times(cfg)["camera"]) @ sensor_mounts(cfg)["T_base_camera"]
     again_only = place_deposits(world, (first_again + 5.0, s1), T_wc, camera_model(cfg), cfg, np.random.default_rng(5))
-    first_pass = place_deposits(world, (s0, s0 + s1 - first_again - 5.0), T_wc, camera_model(cfg), cfg, np.random.default_rng(5))
+    first_pass = place_deposits(
+        world, (s0, s0 + s1 - first_again - 5.0), T_wc, camera_model(cfg), cfg, np.random.default_rng(5)
+    )
     assert len(again_only) == 0 and len(first_pass) >= 5
     # Ground-truth surfaces exist for every deposit (the ground-truth file measures them).
     for dep in world.deposits[:: max(len(world.deposits) // 8, 1)]:
@@ -117,7 +130,9 @@ def test_network_deposits_along_the_whole_drive_and_not_twice(compact):
 
 
 def test_camera_rate_below_lidar_rate(tmp_path):
-    cfg = short_config(duration_s=2.0, camera_rate_hz=2.0, camera_width=96, camera_height=72, lidar_columns=256, lidar_beams=16)
+    cfg = short_config(
+        duration_s=2.0, camera_rate_hz=2.0, camera_width=96, camera_height=72, lidar_columns=256, lidar_beams=16
+    )
     result = simulate(cfg, tmp_path / "slow", progress=False)
     topics = [t for t, _, _ in raw_messages(tmp_path / "slow" / "bag")]
     n_cam = sum(t == "/camera/image_raw" for t in topics)

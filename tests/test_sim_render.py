@@ -22,7 +22,14 @@ AXIS = np.array([1.0, 0.0, 0.0])
 
 
 def _config(**kw) -> SimConfig:
-    base = dict(camera_width=160, camera_height=120, camera_distortion_model="none", camera_distortion=[], pixel_noise=0.0, haze_per_m=0.0)
+    base = dict(
+        camera_width=160,
+        camera_height=120,
+        camera_distortion_model="none",
+        camera_distortion=[],
+        pixel_noise=0.0,
+        haze_per_m=0.0,
+    )
     base.update(kw)
     return SimConfig(**base)
 
@@ -46,7 +53,13 @@ def _world(pieces, uniform_albedo: float | None = 0.3, specular: bool = True) ->
         verts.append(v)
         tris.append(t + offset)
         offset += v.shape[0]
-    world = World("test-wall", np.vstack(verts), np.vstack(tris), Route.from_polyline(np.array([[0.0, 0, 0], [1.0, 0, 0]])), seed=0)
+    world = World(
+        "test-wall",
+        np.vstack(verts),
+        np.vstack(tris),
+        Route.from_polyline(np.array([[0.0, 0, 0], [1.0, 0, 0]])),
+        seed=0,
+    )
     # Flat shading normals (no bump texture) so that the incidence angle is the geometric one.
     tri = world.vertices[world.triangles]
     face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -71,7 +84,9 @@ def _render(world: World, config: SimConfig, cam_x: float = 0.0, light_offset=(0
     T = np.eye(4)
     T[:3, :3] = R_LOOK_X
     T[:3, 3] = [cam_x, 0.0, 0.0]
-    frame = CameraRenderer(world, cam, config).render(T, T[:3, 3] + np.asarray(light_offset), AXIS, np.random.default_rng(seed))
+    frame = CameraRenderer(world, cam, config).render(
+        T, T[:3, 3] + np.asarray(light_offset), AXIS, np.random.default_rng(seed)
+    )
     return frame, cam, T
 
 
@@ -120,7 +135,9 @@ def test_incidence_angle_cosine():
     expected = np.full(ok.size, np.nan)
     expected[ok] = (-(rays[ok] @ n_tilt) / h_tilt.t[ok] ** 2) / (-(rays[ok] @ n_flat) / h_flat.t[ok] ** 2)
     assert ok.sum() > 500
-    measured = (_radiance(tilt.image, cfg).reshape(-1, 3)[ok] / _radiance(flat.image, cfg).reshape(-1, 3)[ok]).mean(axis=1)
+    measured = (_radiance(tilt.image, cfg).reshape(-1, 3)[ok] / _radiance(flat.image, cfg).reshape(-1, 3)[ok]).mean(
+        axis=1
+    )
     np.testing.assert_allclose(np.median(measured / expected[ok]), 1.0, atol=0.02)
     # At the centre of the view the drop is about cos(60 degrees) = 0.5, not 1 (no cosine law).
     centre = (np.abs(h_tilt.points[:, 1]) < 0.05) & (np.abs(h_tilt.points[:, 2]) < 0.3)
@@ -163,11 +180,17 @@ def test_cast_shadows_follow_the_geometry():
     in_shadow = (np.abs(q[:, 1]) < 0.2) & (np.abs(q[:, 2] - 0.3) < 0.2)
     assert in_shadow.sum() > 100
     dark = (shaded.image.reshape(-1, 3)[on_wall] == 0).all(axis=1)
-    assert dark[in_shadow].mean() > 0.95 and dark[~in_shadow].mean() < 0.01, (dark[in_shadow].mean(), dark[~in_shadow].mean())
+    assert dark[in_shadow].mean() > 0.95 and dark[~in_shadow].mean() < 0.01, (
+        dark[in_shadow].mean(),
+        dark[~in_shadow].mean(),
+    )
     assert (bare.image.reshape(-1, 3)[on_wall][in_shadow] > 40).all()  # lit without the board
     lit = ~in_shadow
     same = lit & ~dark
-    assert np.abs(shaded.image.reshape(-1, 3)[on_wall][same].astype(int) - bare.image.reshape(-1, 3)[on_wall][same]).max() <= 1
+    assert (
+        np.abs(shaded.image.reshape(-1, 3)[on_wall][same].astype(int) - bare.image.reshape(-1, 3)[on_wall][same]).max()
+        <= 1
+    )
 
 
 def test_headlight_is_the_only_light():
@@ -197,7 +220,10 @@ def test_dust_haze_dims_the_wall_and_glows():
     assert miss.sum() > 500
     assert (clear.image[miss] == 0).all() and (dusty.image[miss] > 10).all()
     wall = _mid(clear.image) & ~miss
-    x_clear, x_dusty = _radiance(clear.image, cfg_clear)[wall].mean(axis=1), _radiance(dusty.image, cfg_dusty)[wall].mean(axis=1)
+    x_clear, x_dusty = (
+        _radiance(clear.image, cfg_clear)[wall].mean(axis=1),
+        _radiance(dusty.image, cfg_dusty)[wall].mean(axis=1),
+    )
     spread = lambda x: np.percentile(x, 95) - np.percentile(x, 5)  # noqa: E731
     # The wall is 4-5.6 m away: exp(-0.1 t) keeps 0.57-0.67 of its contrast.
     assert 0.5 < spread(x_dusty) / spread(x_clear) < 0.72
@@ -221,8 +247,26 @@ def test_rock_texture_and_mineral_colours():
     cfg = _config()
     world = _world([_wall(3.0)], uniform_albedo=None, specular=False)
     n, up, side = np.array([-1.0, 0, 0]), np.array([0.0, 0, 1]), np.array([0.0, 1, 0])
-    vein = Deposit(id=1, mineral="iron", center=np.array([3.0, 0.6, 0.0]), normal=n, t1=up, t2=np.cross(n, up), length=2.0, width=0.25)
-    patch = Deposit(id=2, mineral="magnesite", center=np.array([3.0, -0.8, 0.0]), normal=n, t1=side, t2=np.cross(n, side), radius=0.4, harmonics=np.zeros((3, 2)))
+    vein = Deposit(
+        id=1,
+        mineral="iron",
+        center=np.array([3.0, 0.6, 0.0]),
+        normal=n,
+        t1=up,
+        t2=np.cross(n, up),
+        length=2.0,
+        width=0.25,
+    )
+    patch = Deposit(
+        id=2,
+        mineral="magnesite",
+        center=np.array([3.0, -0.8, 0.0]),
+        normal=n,
+        t1=side,
+        t2=np.cross(n, side),
+        radius=0.4,
+        harmonics=np.zeros((3, 2)),
+    )
     world.set_deposits([vein, patch])
     frame, _, _ = _render(world, cfg)
     grey, _, _ = _render(_world([_wall(3.0)], uniform_albedo=0.33, specular=False), cfg)
@@ -236,5 +280,7 @@ def test_rock_texture_and_mineral_colours():
     mean = {"rock": albedo[rock].mean(axis=0), "iron": albedo[iron].mean(axis=0), "mag": albedo[mag].mean(axis=0)}
     r, g, b = mean["iron"]
     assert r > 1.8 * g and g > b  # red-brown
-    assert mean["iron"].sum() < 0.6 * mean["rock"].sum() and mean["rock"].sum() < 0.6 * mean["mag"].sum()  # high contrast both ways
+    assert (
+        mean["iron"].sum() < 0.6 * mean["rock"].sum() and mean["rock"].sum() < 0.6 * mean["mag"].sum()
+    )  # high contrast both ways
     assert mean["mag"].min() > 0.9 * mean["mag"].max() and mean["mag"].mean() > 0.75  # white, not tinted

@@ -62,11 +62,31 @@ def test_mesh_is_closed_around_the_robot(world):
 
 def test_deposit_contains_vein_and_patch():
     c = np.zeros(3)
-    vein = Deposit(id=1, mineral="iron", center=c, normal=np.array([0, -1.0, 0]), t1=np.array([1.0, 0, 0]), t2=np.array([0, 0, 1.0]), length=3.0, width=0.2)
+    vein = Deposit(
+        id=1,
+        mineral="iron",
+        center=c,
+        normal=np.array([0, -1.0, 0]),
+        t1=np.array([1.0, 0, 0]),
+        t2=np.array([0, 0, 1.0]),
+        length=3.0,
+        width=0.2,
+    )
     pts = np.array([[0, 0, 0], [1.4, 0, 0.05], [1.6, 0, 0], [0, 0, 0.15], [0, 0.6, 0]])
     np.testing.assert_array_equal(vein.contains(pts), [True, True, False, False, False])
-    patch = Deposit(id=2, mineral="magnesite", center=c, normal=np.array([0, -1.0, 0]), t1=np.array([1.0, 0, 0]), t2=np.array([0, 0, 1.0]), radius=0.5, harmonics=np.zeros((3, 2)))
-    np.testing.assert_array_equal(patch.contains(np.array([[0.4, 0, 0], [0.6, 0, 0], [0, 0.1, 0.3]])), [True, False, True])
+    patch = Deposit(
+        id=2,
+        mineral="magnesite",
+        center=c,
+        normal=np.array([0, -1.0, 0]),
+        t1=np.array([1.0, 0, 0]),
+        t2=np.array([0, 0, 1.0]),
+        radius=0.5,
+        harmonics=np.zeros((3, 2)),
+    )
+    np.testing.assert_array_equal(
+        patch.contains(np.array([[0.4, 0, 0], [0.6, 0, 0], [0, 0.1, 0.3]])), [True, False, True]
+    )
 
 
 def test_label_lookup_agrees_with_shape(world):
@@ -78,7 +98,9 @@ def test_label_lookup_agrees_with_shape(world):
     cfg = short_config()
     traj = Trajectory(world.route, cfg, cfg.seed)
     T_wc = traj.poses(sensor_times(cfg)["camera"]) @ sensor_mounts(cfg)["T_base_camera"]
-    deps = place_deposits(world, traj.driven_range(), T_wc, camera_model(cfg), cfg, np.random.default_rng([cfg.seed, 2]))
+    deps = place_deposits(
+        world, traj.driven_range(), T_wc, camera_model(cfg), cfg, np.random.default_rng([cfg.seed, 2])
+    )
     world.set_deposits(deps)
     assert len(deps) >= 2
     for dep in deps:
@@ -96,7 +118,15 @@ def test_label_lookup_agrees_with_shape(world):
 
 
 def _tiny(seed: int) -> SimConfig:
-    return short_config(seed=seed, duration_s=0.35, camera_width=96, camera_height=72, lidar_columns=256, lidar_beams=16, total_length_m=30.0)
+    return short_config(
+        seed=seed,
+        duration_s=0.35,
+        camera_width=96,
+        camera_height=72,
+        lidar_columns=256,
+        lidar_beams=16,
+        total_length_m=30.0,
+    )
 
 
 def test_same_seed_identical_and_different_seed_differs(tmp_path):
@@ -177,7 +207,9 @@ def test_rolling_lidar_skews_a_moving_scan(world):
     T_bl = sensor_mounts(cfg)["T_base_lidar"]
     still = LidarScanner(world, cfg).scan(traj.poses(np.array([1.0]))[0] @ T_bl, np.random.default_rng(0))
     cols = 1.0 + np.arange(cfg.lidar_columns) / cfg.lidar_columns / cfg.lidar_rate_hz
-    rolled = LidarScanner(world, cfg.model_copy(update={"lidar_rolling": True})).scan(traj.poses(cols) @ T_bl, np.random.default_rng(0))
+    rolled = LidarScanner(world, cfg.model_copy(update={"lidar_rolling": True})).scan(
+        traj.poses(cols) @ T_bl, np.random.default_rng(0)
+    )
     assert still.points.shape[0] > 30000
     r_still = np.linalg.norm(still.points, axis=1)
     assert 0.3 <= r_still.min() and r_still.max() <= cfg.lidar_max_range_m
@@ -193,7 +225,9 @@ def test_user_mesh_route_follows_the_drifts(tmp_path, world):
 
     from explorer.sim.meshworld import load_mesh_world
 
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(world.vertices), o3d.utility.Vector3iVector(world.triangles))
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(world.vertices), o3d.utility.Vector3iVector(world.triangles)
+    )
     path = tmp_path / "mine.ply"
     o3d.io.write_triangle_mesh(str(path), mesh)
     found = load_mesh_world(path, short_config())

@@ -48,9 +48,17 @@ def test_rotating_ground_truth_composes_and_keeps_geometry(yaw, a):
     n = rng.normal(size=3)
     n /= np.linalg.norm(n)
     rect = (c + rng.normal(size=(4, 3))).tolist()
-    gt = {"deposits": [{"centroid": c.tolist(), "normal": n.tolist(), "rectangle": rect,
-                        "shape": {"center": c.tolist(), "normal": n.tolist(), "t1": [1.0, 0.0, 0.0], "t2": [0.0, 0.0, 1.0]}}],
-          "route": {"polyline": [[0.0, 0.0, 0.0], [1.0, 2.0, 0.5]]}}
+    gt = {
+        "deposits": [
+            {
+                "centroid": c.tolist(),
+                "normal": n.tolist(),
+                "rectangle": rect,
+                "shape": {"center": c.tolist(), "normal": n.tolist(), "t1": [1.0, 0.0, 0.0], "t2": [0.0, 0.0, 1.0]},
+            }
+        ],
+        "route": {"polyline": [[0.0, 0.0, 0.0], [1.0, 2.0, 0.5]]},
+    }
     once = rotate_ground_truth(rotate_ground_truth(gt, world_rotation(a)), world_rotation(yaw))
     both = rotate_ground_truth(gt, world_rotation(a + yaw))
     d1, d2 = once["deposits"][0], both["deposits"][0]
@@ -78,7 +86,15 @@ def test_ground_truth_is_the_unturned_one_turned(recordings):
         for key in ("t1", "t2", "normal"):
             assert np.allclose(R @ np.asarray(d0["shape"][key]), d1["shape"][key], atol=1e-9)
         # scalars, visibility and the recording's own counts are the same
-        for key in ("rectangle_size_m", "rectangle_area_m2", "area_m2", "plane_rms_m", "camera_frames_seen", "max_pixels", "lidar_points"):
+        for key in (
+            "rectangle_size_m",
+            "rectangle_area_m2",
+            "area_m2",
+            "plane_rms_m",
+            "camera_frames_seen",
+            "max_pixels",
+            "lidar_points",
+        ):
             assert d0[key] == d1[key], key
     assert np.allclose(np.asarray(g0["route"]["polyline"]) @ R.T, g1["route"]["polyline"], atol=2e-3)
     assert g0["mounts"] == g1["mounts"] and g0["camera"] == g1["camera"] and g0["streams"] == g1["streams"]
@@ -87,7 +103,14 @@ def test_ground_truth_is_the_unturned_one_turned(recordings):
 def test_sensor_streams_unchanged_and_poses_turned(recordings):
     m0 = raw_messages(recordings[0.0] / "bag")
     m1 = raw_messages(recordings[YAW] / "bag")
-    same = ("/lidar/points", "/ground_truth/lidar_labels", "/camera/image_raw", "/ground_truth/labels", "/camera/camera_info", "/tf_static")
+    same = (
+        "/lidar/points",
+        "/ground_truth/lidar_labels",
+        "/camera/image_raw",
+        "/ground_truth/labels",
+        "/camera/camera_info",
+        "/tf_static",
+    )
     for topic in same:
         a = [(t, raw) for tp, t, raw in m0 if tp == topic]
         b = [(t, raw) for tp, t, raw in m1 if tp == topic]
@@ -129,9 +152,16 @@ def test_pipeline_polygons_turn_with_the_world(recordings, tmp_path):
     R = _Rz(YAW)
     for p0 in polys[0.0]:
         c = R @ np.asarray(p0["centroid"])
-        p1 = min((p for p in polys[YAW] if p["mineral"] == p0["mineral"]), key=lambda p: np.linalg.norm(np.asarray(p["centroid"]) - c))
-        err = {"centroid_m": float(np.linalg.norm(np.asarray(p1["centroid"]) - c)),
-               "normal_deg": float(np.degrees(np.arccos(np.clip(np.asarray(p1["normal"]) @ (R @ np.asarray(p0["normal"])), -1, 1)))),
-               "area": p1["area_m2"] / p0["area_m2"]}
+        p1 = min(
+            (p for p in polys[YAW] if p["mineral"] == p0["mineral"]),
+            key=lambda p: np.linalg.norm(np.asarray(p["centroid"]) - c),
+        )
+        err = {
+            "centroid_m": float(np.linalg.norm(np.asarray(p1["centroid"]) - c)),
+            "normal_deg": float(
+                np.degrees(np.arccos(np.clip(np.asarray(p1["normal"]) @ (R @ np.asarray(p0["normal"])), -1, 1)))
+            ),
+            "area": p1["area_m2"] / p0["area_m2"],
+        }
         # measured on this 2.5 s mine: 9.5 mm, 0.17 degrees, area ratio 0.9999 (one iron vein)
         assert err["centroid_m"] < 0.05 and err["normal_deg"] < 2.0 and 0.9 < err["area"] < 1.1, err

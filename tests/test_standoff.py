@@ -15,7 +15,11 @@ from inspector_stub.standoff import (
 )
 
 finite = st.floats(-50, 50, allow_nan=False)
-unit = hnp.arrays(np.float64, 3, elements=st.floats(-1, 1)).filter(lambda v: np.linalg.norm(v) > 0.1).map(lambda v: v / np.linalg.norm(v))
+unit = (
+    hnp.arrays(np.float64, 3, elements=st.floats(-1, 1))
+    .filter(lambda v: np.linalg.norm(v) > 0.1)
+    .map(lambda v: v / np.linalg.norm(v))
+)
 
 
 @settings(max_examples=60, deadline=None)
@@ -75,7 +79,9 @@ def test_line_of_targets_is_toured_in_order():
 def test_plan_visits_areas_by_priority():
     centroids = np.array([[0, 0, 1.0], [30, 0, 1.0], [1, 0, 1.0], [31, 0, 1.0]])
     normals = np.tile([0, -1.0, 0], (4, 1))
-    corners = np.stack([c + np.array([[-0.5, 0, -0.5], [0.5, 0, -0.5], [0.5, 0, 0.5], [-0.5, 0, 0.5]]) for c in centroids])
+    corners = np.stack(
+        [c + np.array([[-0.5, 0, -0.5], [0.5, 0, -0.5], [0.5, 0, 0.5], [-0.5, 0, 0.5]]) for c in centroids]
+    )
     plan = plan_targets(centroids, normals, corners, area_ranks=np.array([1, 0, 1, 0]), eta_m=1.0, footprint_m=0.5)
     assert [t.index for t in plan][:2] in ([1, 3], [3, 1])  # rank-0 area first
     assert [t.order for t in plan] == [0, 1, 2, 3]

@@ -49,9 +49,7 @@ def test_bad_key_strings_rejected(text):
 
 
 def test_split_uses_the_global_grid():
-    pts = np.array(
-        [[0.0, 0, 0], [9.99, 0, 0], [10.0, 0, 0], [-0.01, 0, 0], [25, -25, 3]], np.float32
-    )
+    pts = np.array([[0.0, 0, 0], [9.99, 0, 0], [10.0, 0, 0], [-0.01, 0, 0], [25, -25, 3]], np.float32)
     groups = tiles.split_tiles(pts, 10.0)
     assert list(groups) == [(-1, 0, 0), (0, 0, 0), (1, 0, 0), (2, -3, 0)]
     assert groups[(0, 0, 0)].tolist() == [0, 1]
@@ -116,9 +114,7 @@ def test_blob_presented_under_the_wrong_key_is_rejected():
 def test_blob_whose_points_leave_the_tile_is_rejected():
     key = (0, 0, 0)
     # A valid blob anchored at the tile corner but reaching 3 m past a 1 m tile.
-    blob = map_codec.encode(
-        np.array([[0.1, 0.1, 0.1], [3.0, 0.5, 0.5]], np.float32), 0.01, origin=np.zeros(3)
-    )
+    blob = map_codec.encode(np.array([[0.1, 0.1, 0.1], [3.0, 0.5, 0.5]], np.float32), 0.01, origin=np.zeros(3))
     with pytest.raises(tiles.TileError, match="outside"):
         tiles.decode_tile(key, blob, 1.0)
 

@@ -173,7 +173,9 @@ def test_observations_from_cloud_keeps_largest_cluster_in_world_frame():
     cloud["c"] = 0.6
     T = np.eye(4)
     T[:3, 3] = [10, 0, 1]
-    obs = observations_from_cloud(cloud, T, TrackConfig(dbscan_eps_m=0.1, dbscan_min_points=5, min_instance_points=10), 7)
+    obs = observations_from_cloud(
+        cloud, T, TrackConfig(dbscan_eps_m=0.1, dbscan_min_points=5, min_instance_points=10), 7
+    )
     assert len(obs) == 1
     o = obs[0]
     assert (o.label, o.instance, o.stamp_ns) == (2, 4, 7)
@@ -185,13 +187,31 @@ def test_observations_from_cloud_keeps_largest_cluster_in_world_frame():
 
 
 @settings(max_examples=30, deadline=None)
-@given(st.lists(st.tuples(st.floats(-20, 20), st.floats(-20, 20), st.floats(-3, 3), st.floats(0.05, 4), st.floats(0.05, 4), st.floats(0.0, 0.5)), min_size=1, max_size=40), st.floats(0.3, 5.0))
+@given(
+    st.lists(
+        st.tuples(
+            st.floats(-20, 20),
+            st.floats(-20, 20),
+            st.floats(-3, 3),
+            st.floats(0.05, 4),
+            st.floats(0.05, 4),
+            st.floats(0.0, 0.5),
+        ),
+        min_size=1,
+        max_size=40,
+    ),
+    st.floats(0.3, 5.0),
+)
 def test_grid_query_equals_brute_force(boxes, cell):
     grid = AabbGrid(cell)
     for i, (x, y, z, dx, dy, dz) in enumerate(boxes):
         grid.insert(i, np.array([x, y, z]), np.array([x + dx, y + dy, z + dz]))
     lo, hi = np.array([-2.0, -2.0, -1.0]), np.array([3.0, 1.0, 1.0])
-    brute = {i for i, (x, y, z, dx, dy, dz) in enumerate(boxes) if x <= hi[0] and x + dx >= lo[0] and y <= hi[1] and y + dy >= lo[1] and z <= hi[2] and z + dz >= lo[2]}
+    brute = {
+        i
+        for i, (x, y, z, dx, dy, dz) in enumerate(boxes)
+        if x <= hi[0] and x + dx >= lo[0] and y <= hi[1] and y + dy >= lo[1] and z <= hi[2] and z + dz >= lo[2]
+    }
     assert brute <= grid.query(lo, hi)  # the grid may add near misses, never lose a hit
     for i in range(0, len(boxes), 2):
         grid.remove(i)

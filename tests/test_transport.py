@@ -16,14 +16,17 @@ from explorer.transport import Keys
 ROLES = Path(__file__).with_name("zenoh_roles.py")
 
 
-
 def test_two_processes_exchange_messages_and_count_errors():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     root = str(Path(__file__).parents[1])
     env_cmd = [sys.executable, str(ROLES)]
-    listener = subprocess.Popen(env_cmd + ["listener", endpoint, "20"], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    listener = subprocess.Popen(
+        env_cmd + ["listener", endpoint, "20"], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     try:
-        talker = subprocess.run(env_cmd + ["talker", endpoint, "20"], cwd=root, capture_output=True, text=True, timeout=60)
+        talker = subprocess.run(
+            env_cmd + ["talker", endpoint, "20"], cwd=root, capture_output=True, text=True, timeout=60
+        )
         assert talker.returncode == 0, talker.stderr
         stats = json.loads(talker.stdout.strip().splitlines()[-1])
     finally:

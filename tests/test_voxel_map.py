@@ -129,7 +129,11 @@ def test_bad_points_and_parameters_are_refused_without_changing_the_map():
 
 @settings(max_examples=60, deadline=None)
 @given(
-    batches=st.lists(arrays(np.float64, st.tuples(st.integers(0, 60), st.just(3)), elements=st.floats(-30, 30)), min_size=1, max_size=5),
+    batches=st.lists(
+        arrays(np.float64, st.tuples(st.integers(0, 60), st.just(3)), elements=st.floats(-30, 30)),
+        min_size=1,
+        max_size=5,
+    ),
     voxel=st.sampled_from([0.05, 0.1, 0.37]),
     tile=st.sampled_from([1.0, 2.5, 10.0]),
 )

@@ -53,10 +53,20 @@ def talker(endpoint: str, count: int) -> None:
         publisher = session.declare_publisher(KEYS.odometry("robot"))
         time.sleep(0.5)  # let the subscription propagate to this session
         publisher.put(b"\x93\x01\x02")  # not an envelope: must be counted, not crash the listener
-        publisher.put(codec.encode(Odometry(stamp_ns=1, position=[0, 0, 0], orientation_xyzw=[0, 0, 0, 1]), mission_id="x", sender="t", seq=0, stamp_ns=1)[:-3])
+        publisher.put(
+            codec.encode(
+                Odometry(stamp_ns=1, position=[0, 0, 0], orientation_xyzw=[0, 0, 0, 1]),
+                mission_id="x",
+                sender="t",
+                seq=0,
+                stamp_ns=1,
+            )[:-3]
+        )
         for seq in range(count):
             msg = Odometry(stamp_ns=time.time_ns(), position=np.array([seq, 0.0, 0.0]), orientation_xyzw=[0, 0, 0, 1.0])
-            publisher.put(codec.encode(msg, mission_id="test-mission", sender="talker", seq=seq, stamp_ns=time.time_ns()))
+            publisher.put(
+                codec.encode(msg, mission_id="test-mission", sender="talker", seq=seq, stamp_ns=time.time_ns())
+            )
         time.sleep(1.0)
         replies = list(session.get(KEYS.stats("robot", "listener"), timeout=5.0))
         print(json.dumps(json.loads(replies[0].ok.payload.to_bytes())))

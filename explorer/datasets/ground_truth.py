@@ -61,10 +61,28 @@ def load_ground_truth(path: Path | str) -> GroundTruth:
             rect = np.asarray(e["rectangle"], dtype=np.float64)
             if rect.shape != (4, 3):
                 raise GroundTruthError(f"{p}: deposit {e.get('id')} rectangle has shape {rect.shape}, expected (4, 3)")
-            extra = {k: v for k, v in e.items() if k not in ("id", "mineral", "centroid", "normal", "rectangle", "area_m2")}
-            deposits.append(GroundTruthDeposit(id=int(e["id"]), mineral=str(e["mineral"]), centroid=np.asarray(e["centroid"], dtype=np.float64),
-                                               normal=np.asarray(e["normal"], dtype=np.float64), rectangle=rect, area_m2=float(e["area_m2"]), extra=extra))
+            extra = {
+                k: v for k, v in e.items() if k not in ("id", "mineral", "centroid", "normal", "rectangle", "area_m2")
+            }
+            deposits.append(
+                GroundTruthDeposit(
+                    id=int(e["id"]),
+                    mineral=str(e["mineral"]),
+                    centroid=np.asarray(e["centroid"], dtype=np.float64),
+                    normal=np.asarray(e["normal"], dtype=np.float64),
+                    rectangle=rect,
+                    area_m2=float(e["area_m2"]),
+                    extra=extra,
+                )
+            )
         except KeyError as exc:
             raise GroundTruthError(f"{p}: deposit entry lacks {exc}") from None
     classes = {int(k): v for k, v in raw["classes"].items()}
-    return GroundTruth(deposits=deposits, classes=classes, world=raw.get("world", ""), seed=int(raw.get("seed", -1)), frame_id=raw.get("frame_id", "world"), raw=raw)
+    return GroundTruth(
+        deposits=deposits,
+        classes=classes,
+        world=raw.get("world", ""),
+        seed=int(raw.get("seed", -1)),
+        frame_id=raw.get("frame_id", "world"),
+        raw=raw,
+    )

@@ -76,8 +76,15 @@ class KittiObjectDataset:
         scan = scan.reshape(-1, 4)
         cam, T_cl = calibration(read_calib(self.root / "calib" / f"{frame_id}.txt"), bgr.shape[1], bgr.shape[0])
         stamp = int(frame_id) * 100_000_000 if frame_id.isdigit() else 0
-        image = CameraImage(stamp_ns=stamp, image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), camera=cam, frame_id="camera_2_rect")
-        cloud = LidarCloud(stamp_ns=stamp, points=np.ascontiguousarray(scan[:, :3]), frame_id="velodyne", intensity=np.ascontiguousarray(scan[:, 3]))
+        image = CameraImage(
+            stamp_ns=stamp, image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), camera=cam, frame_id="camera_2_rect"
+        )
+        cloud = LidarCloud(
+            stamp_ns=stamp,
+            points=np.ascontiguousarray(scan[:, :3]),
+            frame_id="velodyne",
+            intensity=np.ascontiguousarray(scan[:, 3]),
+        )
         return SensorFrame(image=image, cloud=cloud, T_camera_lidar=T_cl, T_world_lidar=None)
 
     def __iter__(self) -> Iterator[SensorFrame]:

@@ -44,7 +44,9 @@ def load_pjlab(folder: Path | str) -> SensorFrame:
     intr = sorted(folder.glob("*-intrinsic.json"))
     extr = sorted(folder.glob("*-extrinsic.json"))
     if len(intr) != 1 or len(extr) != 1:
-        raise PjlabError(f"{folder}: need one *-intrinsic.json and one *-extrinsic.json, found {len(intr)} and {len(extr)}")
+        raise PjlabError(
+            f"{folder}: need one *-intrinsic.json and one *-extrinsic.json, found {len(intr)} and {len(extr)}"
+        )
     pi, pe = _param(intr[0]), _param(extr[0])
     K = np.asarray(pi["cam_K"]["data"], dtype=np.float64).reshape(3, 3)
     dist = np.asarray(pi["cam_dist"]["data"], dtype=np.float64).ravel()
@@ -62,7 +64,12 @@ def load_pjlab(folder: Path | str) -> SensorFrame:
     cam = CameraModel(width=w, height=h, K=K, distortion_model="plumb_bob", distortion=dist)
     pts, inten = read_pcd(pcds[0])
     return SensorFrame(
-        image=CameraImage(stamp_ns=0, image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), camera=cam, frame_id=pe.get("target_sensor_name", "camera")),
+        image=CameraImage(
+            stamp_ns=0,
+            image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+            camera=cam,
+            frame_id=pe.get("target_sensor_name", "camera"),
+        ),
         cloud=LidarCloud(stamp_ns=0, points=pts, frame_id="lidar", intensity=inten),
         T_camera_lidar=T,
         T_world_lidar=None,

@@ -98,7 +98,13 @@ class LiveRosFrames:
                 self.dropped["image_before_camera_info"] += 1
                 return []
             stamp = rm.stamp_ns(msg.header)
-            image = CameraImage(stamp_ns=stamp, image=rm.rgb_image(msg), camera=self.camera, frame_id=msg.header.frame_id, labels=self._labels.pop(stamp, None))
+            image = CameraImage(
+                stamp_ns=stamp,
+                image=rm.rgb_image(msg),
+                camera=self.camera,
+                frame_id=msg.header.frame_id,
+                labels=self._labels.pop(stamp, None),
+            )
             if image.labels is None:
                 self._recent_images[stamp] = image
                 while len(self._recent_images) > 16:
@@ -107,7 +113,11 @@ class LiveRosFrames:
         elif role == "cloud":
             points, intensity, _ = rm.cloud_xyz(msg)
             stamp = rm.stamp_ns(msg.header)
-            self._queue(self.sync.push_cloud(stamp, LidarCloud(stamp_ns=stamp, points=points, frame_id=msg.header.frame_id, intensity=intensity)))
+            self._queue(
+                self.sync.push_cloud(
+                    stamp, LidarCloud(stamp_ns=stamp, points=points, frame_id=msg.header.frame_id, intensity=intensity)
+                )
+            )
         return self._release()
 
     def _queue(self, pairs) -> None:
@@ -128,5 +138,7 @@ class LiveRosFrames:
             except (KeyError, PoseError) as exc:
                 self.dropped[type(exc).__name__] += 1
                 continue
-            out.append(SensorFrame(image=p.image, cloud=p.cloud, T_camera_lidar=T_camera_lidar, T_world_lidar=T_world_lidar))
+            out.append(
+                SensorFrame(image=p.image, cloud=p.cloud, T_camera_lidar=T_camera_lidar, T_world_lidar=T_world_lidar)
+            )
         return out

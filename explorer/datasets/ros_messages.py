@@ -13,10 +13,28 @@ class MessageError(ValueError):
     """A message cannot be decoded (unknown encoding, missing field, bad sizes)."""
 
 
-_IMAGE_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8UC1": 1, "8UC3": 3, "mono16": 1, "16UC1": 1, "32SC1": 1}
+_IMAGE_CHANNELS = {
+    "rgb8": 3,
+    "bgr8": 3,
+    "rgba8": 4,
+    "bgra8": 4,
+    "mono8": 1,
+    "8UC1": 1,
+    "8UC3": 3,
+    "mono16": 1,
+    "16UC1": 1,
+    "32SC1": 1,
+}
 _IMAGE_DTYPE = {"mono16": "u2", "16UC1": "u2", "32SC1": "i4"}
 _POINT_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
-DISTORTION_ALIASES = {"plumb_bob": "plumb_bob", "rational_polynomial": "rational_polynomial", "equidistant": "equidistant", "fisheye": "equidistant", "": "none", "none": "none"}
+DISTORTION_ALIASES = {
+    "plumb_bob": "plumb_bob",
+    "rational_polynomial": "rational_polynomial",
+    "equidistant": "equidistant",
+    "fisheye": "equidistant",
+    "": "none",
+    "none": "none",
+}
 
 
 def stamp_ns(header) -> int:
@@ -76,7 +94,9 @@ def camera_model(msg) -> CameraModel:
     """sensor_msgs/CameraInfo -> CameraModel (plumb_bob, rational_polynomial, equidistant)."""
     model = DISTORTION_ALIASES.get(msg.distortion_model)
     if model is None:
-        raise MessageError(f"unsupported distortion_model {msg.distortion_model!r}; supported: {sorted(DISTORTION_ALIASES)}")
+        raise MessageError(
+            f"unsupported distortion_model {msg.distortion_model!r}; supported: {sorted(DISTORTION_ALIASES)}"
+        )
     d = np.asarray(msg.d, dtype=np.float64)
     if model == "plumb_bob" and d.size == 0:
         model = "none"

@@ -65,8 +65,14 @@ class RosbagDataset:
     scan header. base_frame: odometry child frame, default its child_frame_id.
     """
 
-    def __init__(self, path: Path | str, topics: BagTopics | None = None, slop_s: float = 0.05,
-                 camera_frame: str | None = None, lidar_frame: str | None = None):
+    def __init__(
+        self,
+        path: Path | str,
+        topics: BagTopics | None = None,
+        slop_s: float = 0.05,
+        camera_frame: str | None = None,
+        lidar_frame: str | None = None,
+    ):
         self.path = Path(path)
         if not self.path.exists():
             raise BagError(f"bag {self.path} does not exist")
@@ -93,7 +99,9 @@ class RosbagDataset:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _pick(self, wanted: tuple[str, ...], given: str | None, role: str, gt: bool | None, required: bool) -> str | None:
+    def _pick(
+        self, wanted: tuple[str, ...], given: str | None, role: str, gt: bool | None, required: bool
+    ) -> str | None:
         if given is not None:
             if given not in self.topic_types:
                 raise BagError(f"{role} topic {given!r} not in bag; topics: {sorted(self.topic_types)}")
@@ -112,7 +120,9 @@ class RosbagDataset:
     def _resolve_topics(self, t: BagTopics) -> BagTopics:
         return BagTopics(
             image=self._pick(IMAGE_TYPES, t.image, "image", gt=False, required=True),
-            camera_info=self._pick(("sensor_msgs/msg/CameraInfo",), t.camera_info, "camera_info", gt=None, required=True),
+            camera_info=self._pick(
+                ("sensor_msgs/msg/CameraInfo",), t.camera_info, "camera_info", gt=None, required=True
+            ),
             cloud=self._pick(("sensor_msgs/msg/PointCloud2",), t.cloud, "point cloud", gt=False, required=True),
             odom=self._pick(("nav_msgs/msg/Odometry",), t.odom, "odometry", gt=False, required=False),
             labels=self._pick(("sensor_msgs/msg/Image",), t.labels, "labels", gt=True, required=False),
@@ -143,7 +153,12 @@ class RosbagDataset:
         if self.topics.odom is None:
             return
         for _, msg in self._messages(self.topics.odom):
-            yield OdometrySample(stamp_ns=rm.stamp_ns(msg.header), T_world_base=rm.pose_matrix(msg.pose.pose), frame_id=msg.header.frame_id, child_frame_id=msg.child_frame_id)
+            yield OdometrySample(
+                stamp_ns=rm.stamp_ns(msg.header),
+                T_world_base=rm.pose_matrix(msg.pose.pose),
+                frame_id=msg.header.frame_id,
+                child_frame_id=msg.child_frame_id,
+            )
 
     def pose_buffer(self) -> PoseBuffer | None:
         """T_odom_base(t) over the bag's odometry (`.at(stamp_ns)`), or None without odometry."""
@@ -200,7 +215,12 @@ class RosbagDataset:
                     pending_labels[stamp] = labels
                 continue
             if topic == t.image:
-                img = CameraImage(stamp_ns=stamp, image=rm.rgb_image(msg), camera=self.camera, frame_id=self._camera_frame or msg.header.frame_id)
+                img = CameraImage(
+                    stamp_ns=stamp,
+                    image=rm.rgb_image(msg),
+                    camera=self.camera,
+                    frame_id=self._camera_frame or msg.header.frame_id,
+                )
                 if stamp in pending_labels:
                     img.labels = pending_labels.pop(stamp)
                 elif t.labels is not None:
@@ -211,7 +231,9 @@ class RosbagDataset:
                 pairs = sync.push_image(stamp, img)
             else:
                 pts, inten, _ = rm.cloud_xyz(msg)
-                cloud = LidarCloud(stamp_ns=stamp, points=pts, frame_id=self._lidar_frame or msg.header.frame_id, intensity=inten)
+                cloud = LidarCloud(
+                    stamp_ns=stamp, points=pts, frame_id=self._lidar_frame or msg.header.frame_id, intensity=inten
+                )
                 pairs = sync.push_cloud(stamp, cloud)
             for image, cloud in pairs:
                 yield make_frame(image, cloud)

@@ -30,10 +30,16 @@ def store_map_tiles(points: np.ndarray, config: HandoverConfig, store: ChunkStor
     counts = {key: len(idx) for key, idx in split_tiles(points, config.tile_size_m).items()}
     refs = []
     for key, blob in encode_tiles(points, config.tile_size_m, config.map_max_error_m).items():
-        refs.append(MapTileRef(
-            tile_key=key_to_str(key), content_hash=store.put(blob), codec=CODEC_NAME, n_points=counts[key],
-            n_bytes=len(blob), max_error_m=config.map_max_error_m,
-        ))
+        refs.append(
+            MapTileRef(
+                tile_key=key_to_str(key),
+                content_hash=store.put(blob),
+                codec=CODEC_NAME,
+                n_points=counts[key],
+                n_bytes=len(blob),
+                max_error_m=config.map_max_error_m,
+            )
+        )
     return refs
 
 
@@ -49,15 +55,33 @@ def content_digest(scene_graph: SceneGraph, polygons: list[InspectionPolygon], t
 
 
 def make_bundle(
-    version: int, mission_id: str, explorer_id: str, created_ns: int, scene_graph: SceneGraph,
-    polygons: list[InspectionPolygon], tiles: list[MapTileRef], config: HandoverConfig, assignments: list[InspectorAreas] | None = None,
+    version: int,
+    mission_id: str,
+    explorer_id: str,
+    created_ns: int,
+    scene_graph: SceneGraph,
+    polygons: list[InspectionPolygon],
+    tiles: list[MapTileRef],
+    config: HandoverConfig,
+    assignments: list[InspectorAreas] | None = None,
 ) -> HandoverBundle:
     """`assignments`: the areas per live Inspector (schema 1.3), sorted by id; None or empty:
     none by id."""
     return HandoverBundle(
-        bundle_version=version, mission_id=mission_id, created_ns=created_ns, explorer_id=explorer_id,
-        scene_graph=scene_graph, polygons=polygons, tiles=tiles, assignments=list(assignments or []),
-        codec=CodecParams(name=CODEC_NAME, version=map_codec.VERSION_MAJOR, max_error_m=config.map_max_error_m, tile_size_m=config.tile_size_m),
+        bundle_version=version,
+        mission_id=mission_id,
+        created_ns=created_ns,
+        explorer_id=explorer_id,
+        scene_graph=scene_graph,
+        polygons=polygons,
+        tiles=tiles,
+        assignments=list(assignments or []),
+        codec=CodecParams(
+            name=CODEC_NAME,
+            version=map_codec.VERSION_MAJOR,
+            max_error_m=config.map_max_error_m,
+            tile_size_m=config.tile_size_m,
+        ),
     )
 
 

@@ -122,9 +122,7 @@ class ChunkStore:
             raise ChunkStoreError(f"chunk must be bytes, got {type(data).__name__}")
         data = bytes(data)
         if len(data) > self.max_chunk_bytes:
-            raise ChunkTooLargeError(
-                f"chunk of {len(data)} bytes is above the store limit of {self.max_chunk_bytes}"
-            )
+            raise ChunkTooLargeError(f"chunk of {len(data)} bytes is above the store limit of {self.max_chunk_bytes}")
         h = chunk_id(data)
         final = self.path(h)
         if self._intact(final, h, len(data)):

@@ -153,12 +153,8 @@ def grid_step(max_error: float, max_abs_coordinate: float) -> float:
     the float32 output, not only in exact arithmetic.
     """
     if not np.isfinite(max_error) or max_error <= 0:
-        raise MapCodecError(
-            f"max_error must be a positive finite number of metres, got {max_error!r}"
-        )
-    margin = (
-        float(np.spacing(np.float32(abs(max_abs_coordinate)) * np.float32(1.0001))) * 1.5 + 1e-12
-    )
+        raise MapCodecError(f"max_error must be a positive finite number of metres, got {max_error!r}")
+    margin = float(np.spacing(np.float32(abs(max_abs_coordinate)) * np.float32(1.0001))) * 1.5 + 1e-12
     if max_error <= 2 * margin:
         raise MapCodecError(
             f"max_error {max_error} m is too small for float32 coordinates of magnitude "
@@ -233,9 +229,7 @@ def _unpack_suffixes(bits: np.ndarray, width: int) -> np.ndarray:
     return np.bitwise_or.reduce(b, axis=1) if width else np.zeros(len(b), np.uint64)
 
 
-def _octree_encode(
-    codes: np.ndarray, depth: int, isolate: bool = True
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _octree_encode(codes: np.ndarray, depth: int, isolate: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sorted unique leaf Morton codes -> (occupancy bytes, isolation bits, suffix bits).
 
     Level by level, the internal nodes still in the tree (not isolated) emit their occupancy byte;
@@ -302,8 +296,7 @@ def _octree_decode(
         k = len(nodes)
         if pos + k > len(occ):
             raise MapCodecError(
-                f"occupancy stream too short: level {level} needs {k} bytes at offset {pos}, "
-                f"stream has {len(occ)}"
+                f"occupancy stream too short: level {level} needs {k} bytes at offset {pos}, stream has {len(occ)}"
             )
         level_occ = occ[pos : pos + k]
         pos += k
@@ -311,9 +304,7 @@ def _octree_decode(
             raise MapCodecError(f"occupancy byte 0 at level {level}: a node with no children")
         counts = _POPCOUNT[level_occ]
         if n_leaves + int(counts.sum()) > n_points:
-            raise MapCodecError(
-                f"octree level {level + 1} has more nodes than the {n_points} points declared"
-            )
+            raise MapCodecError(f"octree level {level + 1} has more nodes than the {n_points} points declared")
         sel = np.flatnonzero(_CHILD_BITS[level_occ].reshape(-1))
         children = (np.repeat(nodes, 8)[sel] << _U(3)) | (sel % 8).astype(np.uint64)
         below = depth - level - 1
@@ -343,9 +334,7 @@ def _octree_decode(
         if len(bits) - used >= 8 or np.any(bits[used:]):
             raise MapCodecError(f"{name} stream has trailing data after bit {used}")
     if n_leaves != n_points:
-        raise MapCodecError(
-            f"octree has {n_leaves} leaves but the header declares {n_points} points"
-        )
+        raise MapCodecError(f"octree has {n_leaves} leaves but the header declares {n_points} points")
     return np.sort(np.concatenate(leaves))
 
 
@@ -355,9 +344,7 @@ def _octree_decode(
 def _compress(data: bytes) -> tuple[int, bytes]:
     if not data:
         return METHOD_STORED, b""
-    filters = [
-        {"id": lzma.FILTER_LZMA2, "preset": _LZMA_PRESET, "dict_size": _lzma_dict_size(len(data))}
-    ]
+    filters = [{"id": lzma.FILTER_LZMA2, "preset": _LZMA_PRESET, "dict_size": _lzma_dict_size(len(data))}]
     packed = lzma.compress(data, format=lzma.FORMAT_RAW, filters=filters)
     if len(packed) >= len(data):
         return METHOD_STORED, data
@@ -367,14 +354,11 @@ def _compress(data: bytes) -> tuple[int, bytes]:
 def _decompress(method: int, payload: bytes, expected_len: int, what: str) -> bytes:
     if method == METHOD_STORED:
         if len(payload) != expected_len:
-            raise MapCodecError(
-                f"{what}: stored payload is {len(payload)} bytes, header says {expected_len}"
-            )
+            raise MapCodecError(f"{what}: stored payload is {len(payload)} bytes, header says {expected_len}")
         return payload
     if expected_len > _LZMA_MAX_RATIO * len(payload) + _LZMA_SLACK:
         raise MapCodecError(
-            f"{what}: declared size {expected_len} is impossible for a {len(payload)}-byte "
-            "LZMA2 payload"
+            f"{what}: declared size {expected_len} is impossible for a {len(payload)}-byte LZMA2 payload"
         )
     filters = [{"id": lzma.FILTER_LZMA2, "dict_size": _lzma_dict_size(expected_len)}]
     dec = lzma.LZMADecompressor(format=lzma.FORMAT_RAW, filters=filters)
@@ -385,9 +369,7 @@ def _decompress(method: int, payload: bytes, expected_len: int, what: str) -> by
     except lzma.LZMAError as exc:
         raise MapCodecError(f"{what}: corrupt LZMA2 payload ({exc})") from exc
     if len(out) != expected_len or extra:
-        raise MapCodecError(
-            f"{what}: LZMA2 payload does not decode to the declared {expected_len} bytes"
-        )
+        raise MapCodecError(f"{what}: LZMA2 payload does not decode to the declared {expected_len} bytes")
     if not dec.eof:
         raise MapCodecError(f"{what}: LZMA2 payload is truncated (no end marker)")
     if dec.unused_data:
@@ -430,9 +412,7 @@ def encode(
     if attribute is not None:
         attr = np.asarray(attribute)
         if attr.dtype != np.uint8 or attr.shape != (len(inverse),):
-            raise MapCodecError(
-                f"attribute must be uint8 of shape ({len(inverse)},), got {attr.dtype} {attr.shape}"
-            )
+            raise MapCodecError(f"attribute must be uint8 of shape ({len(inverse)},), got {attr.dtype} {attr.shape}")
         per_voxel = np.zeros(n, dtype=np.uint8)
         np.maximum.at(per_voxel, inverse, attr)
         attr_bytes = per_voxel.tobytes()
@@ -480,8 +460,7 @@ def read_header(blob: bytes) -> MapHeader:
         raise MapCodecError(f"map blob truncated: {len(blob)} bytes, header needs {HEADER_SIZE}")
     if blob[4] != VERSION_MAJOR:
         raise MapCodecError(
-            f"map blob version {blob[4]}.{blob[5]} is not supported "
-            f"(this decoder reads {VERSION_MAJOR}.x)"
+            f"map blob version {blob[4]}.{blob[5]} is not supported (this decoder reads {VERSION_MAJOR}.x)"
         )
     if len(blob) < HEADER_SIZE:
         raise MapCodecError(f"map blob truncated: {len(blob)} bytes, header needs {HEADER_SIZE}")
@@ -521,9 +500,7 @@ def read_header(blob: bytes) -> MapHeader:
     )
 
 
-def decode(
-    blob: bytes, max_points: int = DEFAULT_MAX_POINTS
-) -> tuple[np.ndarray, np.ndarray | None]:
+def decode(blob: bytes, max_points: int = DEFAULT_MAX_POINTS) -> tuple[np.ndarray, np.ndarray | None]:
     """Decode a map blob.
 
     Args:
@@ -554,13 +531,10 @@ def decode(
     for name, got, lim in zip(STREAM_NAMES, h.raw_lens, limits, strict=True):
         if got > lim:
             raise MapCodecError(
-                f"map blob declares a {got}-byte {name} stream, impossible for {n} points "
-                f"at depth {depth}"
+                f"map blob declares a {got}-byte {name} stream, impossible for {n} points at depth {depth}"
             )
     if h.has_attribute and h.raw_lens[STREAM_ATTRIBUTE] != n:
-        raise MapCodecError(
-            f"attribute stream has {h.raw_lens[STREAM_ATTRIBUTE]} bytes for {n} points"
-        )
+        raise MapCodecError(f"attribute stream has {h.raw_lens[STREAM_ATTRIBUTE]} bytes for {n} points")
     payload = blob[HEADER_SIZE:]
     want = sum(h.payload_lens)
     if len(payload) != want:
@@ -573,18 +547,14 @@ def decode(
         raise MapCodecError("map blob payload checksum mismatch (corrupt payload)")
     streams = []
     offset = 0
-    for name, method, raw_len, plen in zip(
-        STREAM_NAMES, h.methods, h.raw_lens, h.payload_lens, strict=True
-    ):
+    for name, method, raw_len, plen in zip(STREAM_NAMES, h.methods, h.raw_lens, h.payload_lens, strict=True):
         streams.append(_decompress(method, payload[offset : offset + plen], raw_len, name))
         offset += plen
     occ = np.frombuffer(streams[STREAM_OCCUPANCY], dtype=np.uint8)
     iso = np.unpackbits(np.frombuffer(streams[STREAM_ISOLATION], np.uint8), bitorder="little")
     suf = np.unpackbits(np.frombuffer(streams[STREAM_SUFFIX], np.uint8), bitorder="little")
     codes = _octree_decode(occ, iso, suf, depth, n)
-    attribute = (
-        np.frombuffer(streams[STREAM_ATTRIBUTE], np.uint8).copy() if h.has_attribute else None
-    )
+    attribute = np.frombuffer(streams[STREAM_ATTRIBUTE], np.uint8).copy() if h.has_attribute else None
     q = morton_decode(codes)
     points = (np.asarray(h.origin) + q.astype(np.float64) * h.step).astype(np.float32)
     return points, attribute

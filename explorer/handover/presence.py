@@ -34,7 +34,9 @@ class PresenceEvent:
 class InspectorPresence:
     """Thread-safe: liveliness callbacks run on Zenoh's threads, `live()` on the node's loop."""
 
-    def __init__(self, reassign_after_s: float, clock: Callable[[], float] = time.monotonic, stats: NodeStats | None = None):
+    def __init__(
+        self, reassign_after_s: float, clock: Callable[[], float] = time.monotonic, stats: NodeStats | None = None
+    ):
         if reassign_after_s < 0:
             raise ValueError(f"reassign_after_s must be >= 0, got {reassign_after_s}")
         self.reassign_after_s = float(reassign_after_s)
@@ -69,8 +71,11 @@ class InspectorPresence:
                 self._present.discard(inspector_id)
                 self._gone_at[inspector_id] = self.clock()
                 self.events.append(PresenceEvent(self.clock(), inspector_id, "gone"))
-                log.warning("Inspector %s's liveliness is gone: its areas move to the others in %.1f s unless it comes back",
-                            inspector_id, self.reassign_after_s)
+                log.warning(
+                    "Inspector %s's liveliness is gone: its areas move to the others in %.1f s unless it comes back",
+                    inspector_id,
+                    self.reassign_after_s,
+                )
 
     def live(self) -> list[str]:
         """Sorted ids live now; records (once) each id dropped since the last call."""
@@ -117,5 +122,11 @@ class InspectorPresence:
         live = self.live()
         with self._lock:
             t0 = self.events[0].at_s if self.events else 0.0
-            return {"live": live, "present": sorted(self._present),
-                    "events": [{"at_s": round(e.at_s - t0, 3), "inspector": e.inspector_id, "what": e.what} for e in self.events[-50:]]}
+            return {
+                "live": live,
+                "present": sorted(self._present),
+                "events": [
+                    {"at_s": round(e.at_s - t0, 3), "inspector": e.inspector_id, "what": e.what}
+                    for e in self.events[-50:]
+                ],
+            }

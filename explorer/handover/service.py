@@ -36,8 +36,16 @@ class ChunkSource(Protocol):
 class HandoverService:
     """Publishes bundles and serves their chunks. Use as a context manager around a session."""
 
-    def __init__(self, session, keys: Keys, store: ChunkSource, explorer_id: str, heartbeat_s: float | None = None, stats: NodeStats | None = None,
-                 signing_key=None):
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        store: ChunkSource,
+        explorer_id: str,
+        heartbeat_s: float | None = None,
+        stats: NodeStats | None = None,
+        signing_key=None,
+    ):
         """`signing_key`: an Ed25519 private key (`schema.signing.load_private_key`), or None to
         publish unsigned bundles (only Inspectors without a trusted key accept those).
         `heartbeat_s`: the bundle publisher's heartbeat; None: the channel table's."""
@@ -49,7 +57,9 @@ class HandoverService:
         self._seq = 0
         self._lock = threading.Lock()
         self._publisher = channels.publisher(session, channels.channel("bundle"), keys, heartbeat_s=heartbeat_s)
-        self._chunks = channels.queryable(session, channels.channel("chunk"), keys, self._serve_chunk, key=keys.chunks())
+        self._chunks = channels.queryable(
+            session, channels.channel("chunk"), keys, self._serve_chunk, key=keys.chunks()
+        )
         self._ack_sub = channels.subscriber(session, channels.channel("ack"), keys, self._on_ack, key=keys.acks())
         self._token = channels.token(session, keys, explorer_id, "handover")
 
@@ -72,16 +82,30 @@ class HandoverService:
         """Put one bundle version; every tile it names must already be in the store."""
         missing = [t.content_hash for t in bundle.tiles if not self.store.has(t.content_hash)]
         if missing:
-            raise ValueError(f"bundle v{bundle.bundle_version} names {len(missing)} chunks the store lacks, e.g. {missing[0][:12]}")
+            raise ValueError(
+                f"bundle v{bundle.bundle_version} names {len(missing)} chunks the store lacks, e.g. {missing[0][:12]}"
+            )
         seq, stamp = self._next_seq(), time.time_ns()
         blob = codec.encode(bundle, mission_id=self.keys.mission, sender=self.explorer_id, seq=seq, stamp_ns=stamp)
         if self.signing_key is not None:
-            blob = codec.encode(signing.sign(blob, self.signing_key), mission_id=self.keys.mission, sender=self.explorer_id, seq=seq, stamp_ns=stamp)
+            blob = codec.encode(
+                signing.sign(blob, self.signing_key),
+                mission_id=self.keys.mission,
+                sender=self.explorer_id,
+                seq=seq,
+                stamp_ns=stamp,
+            )
         self._publisher.put(blob)
         self.latest = bundle
         self.stats.count_out(len(blob))
-        log.info("published bundle v%d: %d polygons, %d tiles, %d bytes%s", bundle.bundle_version, len(bundle.polygons), len(bundle.tiles), len(blob),
-                 f", signed by key {signing.key_id(self.signing_key)}" if self.signing_key is not None else ", unsigned")
+        log.info(
+            "published bundle v%d: %d polygons, %d tiles, %d bytes%s",
+            bundle.bundle_version,
+            len(bundle.polygons),
+            len(bundle.tiles),
+            len(blob),
+            f", signed by key {signing.key_id(self.signing_key)}" if self.signing_key is not None else ", unsigned",
+        )
         return len(blob)
 
     def _serve_chunk(self, query) -> None:
@@ -92,7 +116,13 @@ class HandoverService:
                 query.reply_err(f"no chunk {content_hash}".encode())
                 return
             data = self.store.get(content_hash)
-            blob = codec.encode(MapChunk(content_hash=content_hash, data=data), mission_id=self.keys.mission, sender=self.explorer_id, seq=self._next_seq(), stamp_ns=time.time_ns())
+            blob = codec.encode(
+                MapChunk(content_hash=content_hash, data=data),
+                mission_id=self.keys.mission,
+                sender=self.explorer_id,
+                seq=self._next_seq(),
+                stamp_ns=time.time_ns(),
+            )
         except Exception as exc:  # a bad request or a corrupt file must not stop the service
             self.stats.count_error(type(exc).__name__)
             log.warning("chunk %s not served: %s", content_hash[:12], exc)
@@ -108,4 +138,10 @@ class HandoverService:
         if decoded is not None:
             ack: Ack = decoded.message  # type: ignore[assignment]
             self.acks[ack.inspector_id] = ack
-            log.info("ack from %s: v%d, %d tiles, complete=%s", ack.inspector_id, ack.bundle_version, len(ack.tiles_held), ack.complete)
+            log.info(
+                "ack from %s: v%d, %d tiles, complete=%s",
+                ack.inspector_id,
+                ack.bundle_version,
+                len(ack.tiles_held),
+                ack.complete,
+            )

@@ -72,11 +72,19 @@ class TileTable:
     def _load(self, path: Path) -> None:
         try:
             doc = json.loads(path.read_text())
-            if doc.get("version") != TABLE_VERSION or doc.get("tile_size_m") != self.config.tile_size_m or doc.get("max_error_m") != self.config.map_max_error_m:
+            if (
+                doc.get("version") != TABLE_VERSION
+                or doc.get("tile_size_m") != self.config.tile_size_m
+                or doc.get("max_error_m") != self.config.map_max_error_m
+            ):
                 log.warning("ignoring %s: written for another tiling or codec", path)
                 return
-            self.tiles = {key: HeldTile(int(row["revision"]), int(row["epoch"]), str(row["digest"]), MapTileRef.model_validate(row["ref"]))
-                          for key, row in doc["tiles"].items()}
+            self.tiles = {
+                key: HeldTile(
+                    int(row["revision"]), int(row["epoch"]), str(row["digest"]), MapTileRef.model_validate(row["ref"])
+                )
+                for key, row in doc["tiles"].items()
+            }
         except (ValueError, KeyError, TypeError) as exc:  # torn or foreign: start empty, the map node resends
             log.warning("ignoring %s: %s", path, exc)
             self.tiles = {}
@@ -84,15 +92,32 @@ class TileTable:
     def save(self) -> None:
         if self.path is None:
             return
-        doc = {"version": TABLE_VERSION, "tile_size_m": self.config.tile_size_m, "max_error_m": self.config.map_max_error_m,
-               "tiles": {key: {"revision": t.revision, "epoch": t.epoch, "digest": t.digest, "ref": t.ref.model_dump(mode="json")}
-                         for key, t in self.tiles.items()}}
+        doc = {
+            "version": TABLE_VERSION,
+            "tile_size_m": self.config.tile_size_m,
+            "max_error_m": self.config.map_max_error_m,
+            "tiles": {
+                key: {
+                    "revision": t.revision,
+                    "epoch": t.epoch,
+                    "digest": t.digest,
+                    "ref": t.ref.model_dump(mode="json"),
+                }
+                for key, t in self.tiles.items()
+            },
+        }
         write_atomic(self.path, json.dumps(doc, separators=(",", ":")).encode())
 
     def _encode(self, key: str, xyz: np.ndarray) -> MapTileRef:
         blob = encode_tile(key_from_str(key), xyz, self.config.tile_size_m, self.config.map_max_error_m)
-        return MapTileRef(tile_key=key, content_hash=self.store.put(blob), codec=CODEC_NAME, n_points=len(xyz),
-                          n_bytes=len(blob), max_error_m=self.config.map_max_error_m)
+        return MapTileRef(
+            tile_key=key,
+            content_hash=self.store.put(blob),
+            codec=CODEC_NAME,
+            n_points=len(xyz),
+            n_bytes=len(blob),
+            max_error_m=self.config.map_max_error_m,
+        )
 
     def apply(self, key: str, revision: int, epoch: int, xyz: np.ndarray) -> bool:
         """Take the points (n, 3) float32 of one tile at `revision` of `epoch`. Encodes and stores

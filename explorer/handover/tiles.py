@@ -91,9 +91,7 @@ def split_tiles(points: np.ndarray, tile_size: float) -> dict[TileKey, np.ndarra
     uniq, inverse = np.unique(keys.astype(np.int64), axis=0, return_inverse=True)
     order = np.argsort(inverse.reshape(-1), kind="stable")
     bounds = np.searchsorted(inverse.reshape(-1)[order], np.arange(len(uniq) + 1))
-    return {
-        tuple(int(v) for v in uniq[t]): order[bounds[t] : bounds[t + 1]] for t in range(len(uniq))
-    }
+    return {tuple(int(v) for v in uniq[t]): order[bounds[t] : bounds[t + 1]] for t in range(len(uniq))}
 
 
 def encode_tile(
@@ -105,9 +103,7 @@ def encode_tile(
 ) -> bytes:
     """Encode the points of one tile (all must lie inside it) on the tile's own grid."""
     origin = tile_origin(key, tile_size)
-    return map_codec.encode(
-        points, max_error, origin=origin, attribute=attribute, extent_hint=float(tile_size)
-    )
+    return map_codec.encode(points, max_error, origin=origin, attribute=attribute, extent_hint=float(tile_size))
 
 
 def encode_tiles(
@@ -134,9 +130,7 @@ def encode_tiles(
     out: dict[TileKey, bytes] = {}
     pts = np.asarray(points)
     for key, idx in split_tiles(pts, tile_size).items():
-        out[key] = encode_tile(
-            key, pts[idx], tile_size, max_error, None if attribute is None else attribute[idx]
-        )
+        out[key] = encode_tile(key, pts[idx], tile_size, max_error, None if attribute is None else attribute[idx])
     return out
 
 
@@ -159,8 +153,7 @@ def decode_tile(
     header = map_codec.read_header(blob)
     if not np.array_equal(np.asarray(header.origin), origin):
         raise TileError(
-            f"tile {key_to_str(key)}: blob grid origin {header.origin} is not the tile corner "
-            f"{tuple(origin.tolist())}"
+            f"tile {key_to_str(key)}: blob grid origin {header.origin} is not the tile corner {tuple(origin.tolist())}"
         )
     points, attribute = map_codec.decode(blob, max_points=max_points)
     if len(points):

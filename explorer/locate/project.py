@@ -86,8 +86,18 @@ def _max_image_radius(camera: CameraModel) -> float:
     theta = np.linspace(0.0, np.deg2rad(89.5), 1000)
     r = np.tan(theta)
     # Uniform azimuths plus those of the image corners, where the in-image radius peaks.
-    corners = np.array([[-0.5, -0.5], [camera.width - 0.5, -0.5], [-0.5, camera.height - 0.5], [camera.width - 0.5, camera.height - 0.5]])
-    az = np.r_[np.linspace(0.0, 2 * np.pi, 90, endpoint=False), np.arctan2(corners[:, 1] - camera.cy, corners[:, 0] - camera.cx)]
+    corners = np.array(
+        [
+            [-0.5, -0.5],
+            [camera.width - 0.5, -0.5],
+            [-0.5, camera.height - 0.5],
+            [camera.width - 0.5, camera.height - 0.5],
+        ]
+    )
+    az = np.r_[
+        np.linspace(0.0, 2 * np.pi, 90, endpoint=False),
+        np.arctan2(corners[:, 1] - camera.cy, corners[:, 0] - camera.cx),
+    ]
     xy = (r[None, :, None] * np.stack([np.cos(az), np.sin(az)], 1)[:, None, :]).reshape(-1, 2)
     xy_d = camera.distort_normalized(xy).reshape(az.size, r.size, 2)
     r_d = np.hypot(xy_d[..., 0], xy_d[..., 1])
@@ -123,7 +133,9 @@ class LidarProjector:
         if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
             raise LocateError(f"T_camera_lidar must be a (4, 4) homogeneous transform, got {T.shape}")
         if self.config.min_depth_m >= self.config.max_depth_m:
-            raise LocateError(f"min_depth_m {self.config.min_depth_m} must be below max_depth_m {self.config.max_depth_m}")
+            raise LocateError(
+                f"min_depth_m {self.config.min_depth_m} must be below max_depth_m {self.config.max_depth_m}"
+            )
         if self.config.depth_test_kernel_px % 2 != 1:
             raise LocateError(f"depth_test_kernel_px must be odd, got {self.config.depth_test_kernel_px}")
         self.T_camera_lidar = T
@@ -158,7 +170,9 @@ class LidarProjector:
         if k > 1:
             # Grey erosion is the minimum filter; inf pads empty pixels and is never the minimum
             # next to a real depth.
-            zbuf = cv2.erode(zbuf.reshape(h, w), np.ones((k, k), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=np.inf).ravel()
+            zbuf = cv2.erode(
+                zbuf.reshape(h, w), np.ones((k, k), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=np.inf
+            ).ravel()
         return depth <= zbuf[flat] + self.config.depth_margin_m
 
     def augment(
@@ -190,7 +204,9 @@ class LidarProjector:
         labels = np.asarray(labels)
         n_classes = conf.shape[0]
         if labels.size and (labels.min() < 0 or labels.max() > n_classes):
-            raise LocateError(f"labels must lie in 0..{n_classes} (P = {n_classes} prompts), got {labels.min()}..{labels.max()}")
+            raise LocateError(
+                f"labels must lie in 0..{n_classes} (P = {n_classes} prompts), got {labels.min()}..{labels.max()}"
+            )
 
         index, pix, depth = self.project(points_lidar)
         u, v = pix[:, 0], pix[:, 1]

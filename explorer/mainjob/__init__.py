@@ -48,9 +48,26 @@ from explorer.mainjob.summary import (
 from explorer.sim.config import SimConfig
 
 __all__ = [
-    "INSPECTOR_ID", "ROOT", "MainJobError", "MainJobResult", "default_sim_config", "ensure_recording", "fig5_from_mapping", "format_summary",
-    "free_port", "keyframes", "map_confidence", "recording_key", "restore_mapping", "run_main_job", "run_mission", "secure_config",
-    "segmenter_description", "simulator_digest", "summarise", "_bag_scans",
+    "INSPECTOR_ID",
+    "ROOT",
+    "MainJobError",
+    "MainJobResult",
+    "default_sim_config",
+    "ensure_recording",
+    "fig5_from_mapping",
+    "format_summary",
+    "free_port",
+    "keyframes",
+    "map_confidence",
+    "recording_key",
+    "restore_mapping",
+    "run_main_job",
+    "run_mission",
+    "secure_config",
+    "segmenter_description",
+    "simulator_digest",
+    "summarise",
+    "_bag_scans",
 ]
 
 
@@ -62,9 +79,19 @@ class MainJobResult:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def run_main_job(config: MissionConfig, sim: SimConfig | None = None, out_root: Path = Path("runs"), cache_dir: Path = Path("runs/cache"),
-                 out: Path | None = None, rate: float = 0.0, timeout_s: float = 480.0, n_keyframes: int = 4, gate_m: float = 1.0,
-                 progress: bool = True, secure: bool = False) -> MainJobResult:
+def run_main_job(
+    config: MissionConfig,
+    sim: SimConfig | None = None,
+    out_root: Path = Path("runs"),
+    cache_dir: Path = Path("runs/cache"),
+    out: Path | None = None,
+    rate: float = 0.0,
+    timeout_s: float = 480.0,
+    n_keyframes: int = 4,
+    gate_m: float = 1.0,
+    progress: bool = True,
+    secure: bool = False,
+) -> MainJobResult:
     """The whole main job; see the module docstring. Everything lands in `out` (default
     out_root/<UTC timestamp>). secure: the link with mutual TLS, access control and signed
     bundles, identities made for this run in `out/tls` (secure_config)."""
@@ -74,8 +101,10 @@ def run_main_job(config: MissionConfig, sim: SimConfig | None = None, out_root: 
     from explorer.rerun_log import keyframe_strip, write_rrd
 
     if config.nodes.tls_root_ca is not None or config.nodes.access_control or config.nodes.signing_key is not None:
-        raise MainJobError("the main job makes its own TLS identities and signing key: pass --secure instead of the "
-                           "nodes.tls_*/access_control/signing_key settings (or run serve and listen by hand, docs/security.md)")
+        raise MainJobError(
+            "the main job makes its own TLS identities and signing key: pass --secure instead of the "
+            "nodes.tls_*/access_control/signing_key settings (or run serve and listen by hand, docs/security.md)"
+        )
     sim = sim or default_sim_config()
     out = Path(out) if out is not None else Path(out_root) / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     out.mkdir(parents=True, exist_ok=True)
@@ -87,8 +116,12 @@ def run_main_job(config: MissionConfig, sim: SimConfig | None = None, out_root: 
     print(f"segmenter: {segmenter_description(config)}", flush=True)
     config_file = out / "config.yaml"
     # A fresh loopback port per run, so a second job (or a test) beside this one cannot cross it.
-    nodes = config.nodes.model_copy(update={"state_dir": out.resolve() / "explorer_state",
-                                            "endpoint": f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"})
+    nodes = config.nodes.model_copy(
+        update={
+            "state_dir": out.resolve() / "explorer_state",
+            "endpoint": f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}",
+        }
+    )
     config = config.model_copy(update={"nodes": nodes})
     if secure:
         config = secure_config(config, out / "tls")
@@ -108,8 +141,14 @@ def run_main_job(config: MissionConfig, sim: SimConfig | None = None, out_root: 
     truth = truth_deposits(recording / "ground_truth.json")
     map_xyz = mapping.world_map.points()
     plot_top_view(map_xyz, bundle, plan, truth, report / "top_view.png")
-    images.insert(0, ("top_view.png", "Top view of the mine: the map from above, the received polygons by mineral (ground truth dashed), "
-                      "areas with their priority rank, the Inspector's stand-off poses in visit order."))
+    images.insert(
+        0,
+        (
+            "top_view.png",
+            "Top view of the mine: the map from above, the received polygons by mineral (ground truth dashed), "
+            "areas with their priority rank, the Inspector's stand-off poses in visit order.",
+        ),
+    )
     seconds["evaluate + plots"] = time.monotonic() - t
 
     t = time.monotonic()
@@ -117,12 +156,23 @@ def run_main_job(config: MissionConfig, sim: SimConfig | None = None, out_root: 
     conf = map_confidence(map_xyz, mapping, radius_m=2 * config.nodes.map_voxel_m)
     rrd = write_rrd(out / "mission.rrd", map_xyz, conf, bundle, plan, frames, list(config.see.prompts))
     if keyframe_strip(frames, list(config.see.prompts), report / "keyframes.png") is not None:
-        images.insert(1, ("keyframes.png", "Camera keyframes and the segmenter's confidence per prompt as heat maps "
-                          f"({summary['segmenter'].split(':')[0]} segmenter; the same frames are in mission.rrd)."))
+        images.insert(
+            1,
+            (
+                "keyframes.png",
+                "Camera keyframes and the segmenter's confidence per prompt as heat maps "
+                f"({summary['segmenter'].split(':')[0]} segmenter; the same frames are in mission.rrd).",
+            ),
+        )
     seconds["rerun"] = time.monotonic() - t
 
     summary["seconds"].update({f"step {k}": v for k, v in seconds.items()})
-    summary["outputs"] = {"rerun": rrd.name, "report": "report/report.html", "metrics": "metrics.json", "summary": "summary.txt"}
+    summary["outputs"] = {
+        "rerun": rrd.name,
+        "report": "report/report.html",
+        "metrics": "metrics.json",
+        "summary": "summary.txt",
+    }
     table = format_summary(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
     (out / "summary.txt").write_text(table + "\n")

@@ -29,7 +29,9 @@ def recording_key(sim: SimConfig) -> str:
     simulator reuses a stale mine."""
     from explorer.sim.run import GT_VERSION
 
-    blob = json.dumps({"sim": sim.model_dump(mode="json"), "gt": GT_VERSION, "code": simulator_digest()}, sort_keys=True)
+    blob = json.dumps(
+        {"sim": sim.model_dump(mode="json"), "gt": GT_VERSION, "code": simulator_digest()}, sort_keys=True
+    )
     digest = hashlib.sha256(blob.encode()).hexdigest()[:8]
     world = Path(str(sim.world)).stem if sim.world not in ("procedural", "gm-kum") else sim.world
     return f"{world}-seed{sim.seed}-{sim.duration_s:g}s-{digest}"

@@ -30,15 +30,28 @@ def secure_config(config: MissionConfig, folder: Path) -> MissionConfig:
     bundles switched on."""
     folder = Path(folder).resolve()
     robot = config.robot_id
-    made = subprocess.run([str(ROOT / "deploy" / "tls" / "make-certs"), str(folder), "--explorer", robot, "--inspector", INSPECTOR_ID],
-                          capture_output=True, text=True)
+    made = subprocess.run(
+        [str(ROOT / "deploy" / "tls" / "make-certs"), str(folder), "--explorer", robot, "--inspector", INSPECTOR_ID],
+        capture_output=True,
+        text=True,
+    )
     if made.returncode != 0:
         raise MainJobError(f"deploy/tls/make-certs failed ({made.returncode}):\n{made.stderr[-2000:]}")
-    return config.model_copy(update={"nodes": config.nodes.model_copy(update={
-        "tls_root_ca": folder / "ca.crt", "tls_certificate": folder / f"{robot}.crt", "tls_private_key": folder / f"{robot}.key",
-        "access_control": True, "explorer_identities": [robot], "inspector_identities": [INSPECTOR_ID],
-        "signing_key": folder / "bundle-signing.key",
-    })})
+    return config.model_copy(
+        update={
+            "nodes": config.nodes.model_copy(
+                update={
+                    "tls_root_ca": folder / "ca.crt",
+                    "tls_certificate": folder / f"{robot}.crt",
+                    "tls_private_key": folder / f"{robot}.key",
+                    "access_control": True,
+                    "explorer_identities": [robot],
+                    "inspector_identities": [INSPECTOR_ID],
+                    "signing_key": folder / "bundle-signing.key",
+                }
+            )
+        }
+    )
 
 
 def _inspector_security_args(config: MissionConfig) -> list[str]:
@@ -47,7 +60,14 @@ def _inspector_security_args(config: MissionConfig) -> list[str]:
     if nodes.tls_root_ca is None:
         return []
     folder = nodes.tls_root_ca.parent
-    args = ["--tls-ca", str(nodes.tls_root_ca), "--tls-cert", str(folder / f"{INSPECTOR_ID}.crt"), "--tls-key", str(folder / f"{INSPECTOR_ID}.key")]
+    args = [
+        "--tls-ca",
+        str(nodes.tls_root_ca),
+        "--tls-cert",
+        str(folder / f"{INSPECTOR_ID}.crt"),
+        "--tls-key",
+        str(folder / f"{INSPECTOR_ID}.key"),
+    ]
     if nodes.signing_key is not None:
         args += ["--explorer-key", str(nodes.signing_key.with_suffix(".pub")), "--explorer-id", config.robot_id]
     return args
@@ -57,7 +77,14 @@ def _bag_scans(bag: Path) -> int:
     from rosbags.highlevel import AnyReader
 
     with AnyReader([bag]) as reader:
-        return max((c.msgcount for c in reader.connections if c.msgtype == "sensor_msgs/msg/PointCloud2" and "ground_truth" not in c.topic), default=0)
+        return max(
+            (
+                c.msgcount
+                for c in reader.connections
+                if c.msgtype == "sensor_msgs/msg/PointCloud2" and "ground_truth" not in c.topic
+            ),
+            default=0,
+        )
 
 
 def _tail(path: Path, n: int = 4000) -> str:
@@ -67,11 +94,19 @@ def _tail(path: Path, n: int = 4000) -> str:
         return ""
 
 
-def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: Path, rate: float = 0.0,
-                timeout_s: float = 480.0, progress: bool = True) -> dict[str, Any]:
+def run_mission(
+    recording: Path,
+    out: Path,
+    config: MissionConfig,
+    config_file: Path,
+    rate: float = 0.0,
+    timeout_s: float = 480.0,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Start the Inspector and the Explorer's `serve` as separate processes (on
-    `config.nodes.endpoint`: plain TCP, or mutual TLS with secure_config's files), follow them until the Explorer exits (the Inspector acknowledged the last bundle),
-    then stop the Inspector. Returns the link timeline and timings; raises MainJobError."""
+    `config.nodes.endpoint`: plain TCP, or mutual TLS with secure_config's files), follow them
+    until the Explorer exits (the Inspector acknowledged the last bundle), then stop the Inspector.
+    Returns the link timeline and timings; raises MainJobError."""
     from tqdm import tqdm
 
     from explorer.status import HandoverStatus, MapStatus, query_status
@@ -85,11 +120,45 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
     logs.mkdir(parents=True, exist_ok=True)
     state, inspector_out = out / "explorer_state", out / "inspector"
     n_scans = _bag_scans(recording / "bag")
-    listen_cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", endpoint, "--mission", config.mission_id,
-                  "--out", str(inspector_out), "--id", INSPECTOR_ID, "--eta", repr(config.inspector.eta_m), *_inspector_security_args(config)]
-    serve_cmd = [sys.executable, "-m", "explorer", "serve", "--input", str(recording), "--rate", repr(rate), "--endpoint", endpoint,
-                 "--state", str(state), "--mission", config.mission_id, "--config", str(config_file),
-                 "--exit-when-acked", INSPECTOR_ID, "--timeout", repr(timeout_s)]
+    listen_cmd = [
+        sys.executable,
+        "-m",
+        "inspector_stub",
+        "listen",
+        "--connect",
+        endpoint,
+        "--mission",
+        config.mission_id,
+        "--out",
+        str(inspector_out),
+        "--id",
+        INSPECTOR_ID,
+        "--eta",
+        repr(config.inspector.eta_m),
+        *_inspector_security_args(config),
+    ]
+    serve_cmd = [
+        sys.executable,
+        "-m",
+        "explorer",
+        "serve",
+        "--input",
+        str(recording),
+        "--rate",
+        repr(rate),
+        "--endpoint",
+        endpoint,
+        "--state",
+        str(state),
+        "--mission",
+        config.mission_id,
+        "--config",
+        str(config_file),
+        "--exit-when-acked",
+        INSPECTOR_ID,
+        "--timeout",
+        repr(timeout_s),
+    ]
     (logs / "commands.txt").write_text(" ".join(listen_cmd) + "\n" + " ".join(serve_cmd) + "\n")
     keys, robot = Keys(config.mission_id), config.robot_id
     timeline: list[dict[str, Any]] = []
@@ -105,16 +174,27 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
             raise MainJobError(f"{exc}:\n{_tail(logs / 'explorer.log')}") from exc
         bar = tqdm(total=n_scans, desc="mission: replay -> map", unit="scan", disable=not progress)
         # The supervisor reads the nodes' stats as one of the Explorer's own clients (its identity when secured).
-        with open_session(mode="client", connect=[endpoint], tls=TlsFiles.of(config.nodes),
-                          extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}) as session:
+        with open_session(
+            mode="client",
+            connect=[endpoint],
+            tls=TlsFiles.of(config.nodes),
+            extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1},
+        ) as session:
             while serve.poll() is None:
                 if inspector.poll() is not None:
-                    raise MainJobError(f"inspector exited with {inspector.returncode}:\n{_tail(logs / 'inspector.log')}")
+                    raise MainJobError(
+                        f"inspector exited with {inspector.returncode}:\n{_tail(logs / 'inspector.log')}"
+                    )
                 if time.monotonic() - t0 > timeout_s + 60:
-                    raise MainJobError(f"mission not done after {timeout_s + 60:.0f} s:\n{_tail(logs / 'explorer.log')}")
+                    raise MainJobError(
+                        f"mission not done after {timeout_s + 60:.0f} s:\n{_tail(logs / 'explorer.log')}"
+                    )
                 time.sleep(1.0)
                 row: dict[str, Any] = {"t_s": round(time.monotonic() - t0, 2)}
-                status = {node: query_status(session, keys, robot, node, timeout_s=1.0) for node in ("perceive", "map", "handover")}
+                status = {
+                    node: query_status(session, keys, robot, node, timeout_s=1.0)
+                    for node in ("perceive", "map", "handover")
+                }
                 row.update({node: s.as_wire() if s is not None else None for node, s in status.items()})
                 timeline.append(row)
                 mapper, handover = status["map"], status["handover"]
@@ -124,7 +204,9 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
                 if isinstance(mapper, MapStatus):
                     bar.n = min(mapper.frames, n_scans) if n_scans else mapper.frames
                 if isinstance(handover, HandoverStatus):
-                    bar.set_postfix_str(f"bundle v{handover.bundle_version}, acked {handover.acked.get(INSPECTOR_ID, 0)}")
+                    bar.set_postfix_str(
+                        f"bundle v{handover.bundle_version}, acked {handover.acked.get(INSPECTOR_ID, 0)}"
+                    )
                 bar.refresh()
             bar.n = timeline[-1]["map"]["frames"] if timeline and timeline[-1]["map"] else bar.n
             bar.total = max(bar.n, 1)  # pairs, not scans: a scan without an image in slop is never a frame
@@ -136,5 +218,9 @@ def run_mission(recording: Path, out: Path, config: MissionConfig, config_file: 
         if procs.stop("inspector") != 0:
             raise MainJobError(f"inspector exited with {inspector.returncode}:\n{_tail(logs / 'inspector.log')}")
     (out / "link_timeline.json").write_text(json.dumps(timeline, indent=0))
-    return {"endpoint": endpoint, "scans_in_bag": n_scans, "timeline": timeline,
-            "seconds": {"mission": t_done, "replay": t_replayed if t_replayed is not None else float("nan")}}
+    return {
+        "endpoint": endpoint,
+        "scans_in_bag": n_scans,
+        "timeline": timeline,
+        "seconds": {"mission": t_done, "replay": t_replayed if t_replayed is not None else float("nan")},
+    }

@@ -19,8 +19,10 @@ def segmenter_description(config: MissionConfig) -> str:
     """One honest line on what produced the confidence maps."""
     see = config.see
     if see.segmenter == "oracle":
-        return ("oracle: the simulator's ground-truth masks degraded the way CLIPSeg errs (no learned model ran); "
-                "for the real CLIPSeg export a bundle (docs/models.md) and pass --segmenter clipseg --model DIR")
+        return (
+            "oracle: the simulator's ground-truth masks degraded the way CLIPSeg errs (no learned model ran); "
+            "for the real CLIPSeg export a bundle (docs/models.md) and pass --segmenter clipseg --model DIR"
+        )
     weights = "?"
     try:
         from explorer.see.bundle import MODEL_JSON
@@ -81,8 +83,16 @@ def keyframes(recording: Path, config: MissionConfig, n: int) -> list[dict[str, 
             if index in wanted and frame.T_world_lidar is not None:
                 conf = perception.segment(frame, index)
                 T_world_camera = np.asarray(frame.T_world_lidar) @ np.linalg.inv(np.asarray(frame.T_camera_lidar))
-                frames.append({"index": index, "stamp_ns": frame.image.stamp_ns, "image": frame.image.image, "confidence": conf,
-                               "K": frame.image.camera.K, "T_world_camera": T_world_camera})
+                frames.append(
+                    {
+                        "index": index,
+                        "stamp_ns": frame.image.stamp_ns,
+                        "image": frame.image.image,
+                        "confidence": conf,
+                        "K": frame.image.camera.K,
+                        "T_world_camera": T_world_camera,
+                    }
+                )
             if index >= max(wanted):
                 break
     return frames
@@ -96,7 +106,9 @@ def _fmt_bytes(n: float) -> str:
     return str(n)
 
 
-def summarise(out: Path, recording: Path, config: MissionConfig, mission: dict[str, Any], gate_m: float = 1.0) -> tuple[dict[str, Any], Any, Any, Any]:
+def summarise(
+    out: Path, recording: Path, config: MissionConfig, mission: dict[str, Any], gate_m: float = 1.0
+) -> tuple[dict[str, Any], Any, Any, Any]:
     """Evaluate the received bundle and gather bytes, link and pose statistics (JSON-ready).
     Returns (summary, bundle, plan, mapping)."""
     from explorer.evaluate import evaluate
@@ -113,8 +125,18 @@ def summarise(out: Path, recording: Path, config: MissionConfig, mission: dict[s
     metrics = evaluate(predicted_deposits(received), truth_deposits(recording / "ground_truth.json"), gate_m)
     node_stats = {p.stem: json.loads(p.read_text()) for p in sorted((state / "stats").glob("*.json"))}
     inspector_stats = json.loads((insp / "inspector_stats.json").read_text())
-    graph_bytes = len(codec.encode(received.model_copy(update={"tiles": []}), mission_id=received.mission_id, sender=received.explorer_id, seq=0, stamp_ns=0))
-    bundle_bytes = len(codec.encode(received, mission_id=received.mission_id, sender=received.explorer_id, seq=0, stamp_ns=0))
+    graph_bytes = len(
+        codec.encode(
+            received.model_copy(update={"tiles": []}),
+            mission_id=received.mission_id,
+            sender=received.explorer_id,
+            seq=0,
+            stamp_ns=0,
+        )
+    )
+    bundle_bytes = len(
+        codec.encode(received, mission_id=received.mission_id, sender=received.explorer_id, seq=0, stamp_ns=0)
+    )
     tiles_bytes = sum(t.n_bytes for t in received.tiles)
     map_points = sum(t.n_points for t in received.tiles)
     raw = mapping.raw_semantic_bytes
@@ -122,30 +144,62 @@ def summarise(out: Path, recording: Path, config: MissionConfig, mission: dict[s
     summary = {
         "segmenter": segmenter_description(config),
         "recording": str(recording),
-        "received_equals_sent": content_digest(received.scene_graph, received.polygons, received.tiles) == content_digest(sent.scene_graph, sent.polygons, sent.tiles)
+        "received_equals_sent": content_digest(received.scene_graph, received.polygons, received.tiles)
+        == content_digest(sent.scene_graph, sent.polygons, sent.tiles)
         and received.bundle_version == sent.bundle_version,
         "bundle_version": received.bundle_version,
         "evaluation": metrics,
-        "counts": {"scans_integrated": mapping.frames_done, "deposits": len(received.scene_graph.deposits), "polygons": len(received.polygons),
-                   "areas": len(received.scene_graph.areas), "map_points": map_points, "map_tiles": len(received.tiles)},
+        "counts": {
+            "scans_integrated": mapping.frames_done,
+            "deposits": len(received.scene_graph.deposits),
+            "polygons": len(received.polygons),
+            "areas": len(received.scene_graph.areas),
+            "map_points": map_points,
+            "map_tiles": len(received.tiles),
+        },
         "bytes": {
-            "raw_semantic_cloud": raw, "perceive_to_map_on_wire": perceive.get("bytes_out"),
-            "bundle_graph_and_polygons": graph_bytes, "bundle_with_tile_list": bundle_bytes,
-            "map_tiles_compressed": tiles_bytes, "map_raw_float32": 12 * map_points,
-            "raw_over_bundle": raw / max(graph_bytes, 1), "raw_over_bundle_and_map": raw / max(graph_bytes + tiles_bytes, 1),
+            "raw_semantic_cloud": raw,
+            "perceive_to_map_on_wire": perceive.get("bytes_out"),
+            "bundle_graph_and_polygons": graph_bytes,
+            "bundle_with_tile_list": bundle_bytes,
+            "map_tiles_compressed": tiles_bytes,
+            "map_raw_float32": 12 * map_points,
+            "raw_over_bundle": raw / max(graph_bytes, 1),
+            "raw_over_bundle_and_map": raw / max(graph_bytes + tiles_bytes, 1),
             "map_compression": 12 * map_points / max(tiles_bytes, 1),
         },
-        "link": {"endpoint": mission["endpoint"], "nodes": node_stats, "inspector": inspector_stats,
-                 "security": ("mutual TLS, access control by certificate name, Ed25519-signed bundles"
-                              if config.nodes.access_control and config.nodes.signing_key is not None else "none (plain TCP)")},
+        "link": {
+            "endpoint": mission["endpoint"],
+            "nodes": node_stats,
+            "inspector": inspector_stats,
+            "security": (
+                "mutual TLS, access control by certificate name, Ed25519-signed bundles"
+                if config.nodes.access_control and config.nodes.signing_key is not None
+                else "none (plain TCP)"
+            ),
+        },
         "seconds": mission["seconds"],
         "inspector_poses": [
-            {"order": t.order, "deposit": f"{t.deposit_id}.{t.part}", "area": t.area_id, "position": [round(float(v), 3) for v in t.position],
-             "heading": [round(float(v), 3) for v in t.heading], "viewpoints": len(t.viewpoints)}
+            {
+                "order": t.order,
+                "deposit": f"{t.deposit_id}.{t.part}",
+                "area": t.area_id,
+                "position": [round(float(v), 3) for v in t.position],
+                "heading": [round(float(v), 3) for v in t.heading],
+                "viewpoints": len(t.viewpoints),
+            }
             for t in sorted(plan.targets, key=lambda t: t.order)
         ],
-        "areas": [{"area": a.area_id, "priority_rank": a.priority_rank, "deposits": len(a.deposit_ids), "density": a.density, "inspector": a.assigned_inspector}
-                  for a in sorted(received.scene_graph.areas, key=lambda a: a.priority_rank)],
+        "areas": [
+            {
+                "area": a.area_id,
+                "priority_rank": a.priority_rank,
+                "deposits": len(a.deposit_ids),
+                "density": a.density,
+                "inspector": a.assigned_inspector,
+            }
+            for a in sorted(received.scene_graph.areas, key=lambda a: a.priority_rank)
+        ],
     }
     return summary, received, plan, mapping
 
@@ -155,23 +209,35 @@ def format_summary(summary: dict[str, Any]) -> str:
     from explorer.evaluate import format_table
 
     b, c, link = summary["bytes"], summary["counts"], summary["link"]
-    lines = [f"segmenter: {summary['segmenter']}", "",
-             "== deposits found vs ground truth (received bundle v{}; identical to the one sent: {})".format(summary["bundle_version"], "yes" if summary["received_equals_sent"] else "NO"),
-             format_table(summary["evaluation"]), "",
-             f"== scene graph: {c['deposits']} deposits, {c['polygons']} polygons, {c['areas']} areas; map {c['map_points']:,} points in {c['map_tiles']} tiles",
-             "== bytes",
-             f"  raw semantic cloud (all projected points, {c['scans_integrated']} scans) {_fmt_bytes(b['raw_semantic_cloud']):>12}",
-             f"  bundle: graph + polygons                   {_fmt_bytes(b['bundle_graph_and_polygons']):>12}   raw/bundle {b['raw_over_bundle']:,.0f}x",
-             f"  map tiles (compressed)                     {_fmt_bytes(b['map_tiles_compressed']):>12}   vs float32 {_fmt_bytes(b['map_raw_float32'])} ({b['map_compression']:.1f}x)",
-             f"  raw / (bundle + map)                       {b['raw_over_bundle_and_map']:>11,.0f}x",
-             "== link (loopback Zenoh, separate processes and sessions: " + link["endpoint"] + ")",
-             f"  security: {link['security']}"]
+    lines = [
+        f"segmenter: {summary['segmenter']}",
+        "",
+        "== deposits found vs ground truth (received bundle v{}; identical to the one sent: {})".format(
+            summary["bundle_version"], "yes" if summary["received_equals_sent"] else "NO"
+        ),
+        format_table(summary["evaluation"]),
+        "",
+        f"== scene graph: {c['deposits']} deposits, {c['polygons']} polygons, {c['areas']} areas; map {c['map_points']:,} points in {c['map_tiles']} tiles",
+        "== bytes",
+        f"  raw semantic cloud (all projected points, {c['scans_integrated']} scans) {_fmt_bytes(b['raw_semantic_cloud']):>12}",
+        f"  bundle: graph + polygons                   {_fmt_bytes(b['bundle_graph_and_polygons']):>12}   raw/bundle {b['raw_over_bundle']:,.0f}x",
+        f"  map tiles (compressed)                     {_fmt_bytes(b['map_tiles_compressed']):>12}   vs float32 "
+        f"{_fmt_bytes(b['map_raw_float32'])} ({b['map_compression']:.1f}x)",
+        f"  raw / (bundle + map)                       {b['raw_over_bundle_and_map']:>11,.0f}x",
+        "== link (loopback Zenoh, separate processes and sessions: " + link["endpoint"] + ")",
+        f"  security: {link['security']}",
+    ]
     lines.append(f"  {'process':<10}{'recv':>7}{'sent':>7}{'bytes in':>12}{'bytes out':>12}{'max lag s':>10}  errors")
     rows = [*link["nodes"].values(), link["inspector"]]
     for s in rows:
-        lines.append(f"  {s.get('node', '?'):<10}{s.get('received', 0):>7}{s.get('sent', 0):>7}{_fmt_bytes(s.get('bytes_in', 0)):>12}{_fmt_bytes(s.get('bytes_out', 0)):>12}"
-                     f"{s.get('max_lag_s', 0.0):>10.2f}  {s.get('errors') or '-'}")
-    lines.append(f"  inspector fetched {link['inspector'].get('fetched', 0)} chunks, planned versions {link['inspector'].get('planned_versions')}")
+        lines.append(
+            f"  {s.get('node', '?'):<10}{s.get('received', 0):>7}{s.get('sent', 0):>7}"
+            f"{_fmt_bytes(s.get('bytes_in', 0)):>12}{_fmt_bytes(s.get('bytes_out', 0)):>12}"
+            f"{s.get('max_lag_s', 0.0):>10.2f}  {s.get('errors') or '-'}"
+        )
+    lines.append(
+        f"  inspector fetched {link['inspector'].get('fetched', 0)} chunks, planned versions {link['inspector'].get('planned_versions')}"
+    )
     sec = summary["seconds"]
     lines.append(f"  mission wall time {sec['mission']:.1f} s (replay over after {sec['replay']:.1f} s)")
     lines.append("== Inspector stand-off poses (visit order)")
@@ -198,7 +264,8 @@ def fig5_from_mapping(mapping, bundle, tau: float):
     # The map node runs Model only when it publishes; Mapping's trace carries the polygon count
     # of the latest Model run forward between those scans.
     return Fig5Data(
-        mapping.confidence_histogram(tau), mapping.trace,
+        mapping.confidence_histogram(tau),
+        mapping.trace,
         np.array([p.area_m2 for p in polygons], np.float64),
         np.array([p.n_points / max(p.inlier_ratio, 1e-12) for p in polygons], np.float64),
         np.array([p.inlier_ratio for p in polygons], np.float64),

@@ -61,7 +61,14 @@ def _shape(box, config: ModelConfig) -> _Shape:
     p = np.asarray(box.points, dtype=np.float64)
     ratio, axis = elongation(p, box.weights)
     centroid = p.mean(axis=0)
-    return _Shape(centroid, axis, ratio < config.strip_max_elongation, float(np.abs((p - centroid) @ axis).max()), p.min(axis=0), p.max(axis=0))
+    return _Shape(
+        centroid,
+        axis,
+        ratio < config.strip_max_elongation,
+        float(np.abs((p - centroid) @ axis).max()),
+        p.min(axis=0),
+        p.max(axis=0),
+    )
 
 
 def box_key(box) -> tuple[int, int] | None:
@@ -153,10 +160,19 @@ def collinear_groups(boxes: Sequence, config: ModelConfig, memo: FragmentMemo | 
         a, b = boxes[i], boxes[j]
         if a.label != b.label or find(i) == find(j):
             continue
-        if np.linalg.norm(shapes[i].centroid - shapes[j].centroid) > half[i] + half[j] + config.merge_max_gap_m + config.merge_max_offset_m:
+        if (
+            np.linalg.norm(shapes[i].centroid - shapes[j].centroid)
+            > half[i] + half[j] + config.merge_max_gap_m + config.merge_max_offset_m
+        ):
             continue
         pair = None if keys[i] is None or keys[j] is None else (min(keys[i], keys[j]), max(keys[i], keys[j]))
-        joined = memo.get("pair", pair, lambda i=i, j=j, a=a, b=b: _joins(a, shapes[i], b, shapes[j], config) or _joins(b, shapes[j], a, shapes[i], config))
+        joined = memo.get(
+            "pair",
+            pair,
+            lambda i=i, j=j, a=a, b=b: (
+                _joins(a, shapes[i], b, shapes[j], config) or _joins(b, shapes[j], a, shapes[i], config)
+            ),
+        )
         if joined:
             parent[max(find(i), find(j))] = min(find(i), find(j))
     if config.merge_max_piece_elongation > 0:
@@ -186,7 +202,9 @@ def _union_joins(pa: np.ndarray, wa: np.ndarray, pb: np.ndarray, wb: np.ndarray,
     return max(tb.min() - ta.max(), ta.min() - tb.max(), 0.0) <= config.merge_max_gap_m
 
 
-def _join_unions(boxes: list, keys: list, shapes: list, parent: list[int], find, config: ModelConfig, memo: FragmentMemo) -> None:
+def _join_unions(
+    boxes: list, keys: list, shapes: list, parent: list[int], find, config: ModelConfig, memo: FragmentMemo
+) -> None:
     """Join groups pairwise while some pair forms a strip together (`_union_joins`), in place on
     the union-find `parent`. The candidate pairs (same label, bounding boxes at most the gap
     apart) are tried closest first, ties by the groups' sorted box ids, so the result does not
@@ -205,14 +223,18 @@ def _join_unions(boxes: list, keys: list, shapes: list, parent: list[int], find,
     ids = [int(b.box_id) for b in boxes]
     key = {r: tuple(sorted(ids[k] for k in m)) for r, m in members.items()}
     # A group's content key: its members' (id, revision), None if one has no revision.
-    content = {r: (None if any(keys[k] is None for k in m) else tuple(sorted(keys[k] for k in m))) for r, m in members.items()}
+    content = {
+        r: (None if any(keys[k] is None for k in m) else tuple(sorted(keys[k] for k in m))) for r, m in members.items()
+    }
     points: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def group_points(r: int) -> tuple[np.ndarray, np.ndarray]:
         if r not in points:
             m = sorted(members[r], key=lambda k: ids[k])
-            points[r] = (np.concatenate([np.asarray(boxes[k].points, dtype=np.float64) for k in m]),
-                         np.concatenate([np.asarray(boxes[k].weights, dtype=np.float64) for k in m]))
+            points[r] = (
+                np.concatenate([np.asarray(boxes[k].points, dtype=np.float64) for k in m]),
+                np.concatenate([np.asarray(boxes[k].weights, dtype=np.float64) for k in m]),
+            )
         return points[r]
 
     # Bounding boxes and labels indexed by root (rows of non-roots unused).
@@ -269,9 +291,14 @@ def merge_group(group: Sequence):
     points = np.concatenate([b.points for b in group])
     ids = sorted(int(b.box_id) for b in group)
     return MergedBox(
-        box_id=ids[0], label=int(group[0].label), points=points,
-        weights=np.concatenate([b.weights for b in group]), confidence=np.concatenate([b.confidence for b in group]),
+        box_id=ids[0],
+        label=int(group[0].label),
+        points=points,
+        weights=np.concatenate([b.weights for b in group]),
+        confidence=np.concatenate([b.confidence for b in group]),
         viewpoint=(obs[:, None] * np.array([b.viewpoint for b in group])).sum(axis=0) / obs.sum(),
-        members=tuple(ids), aabb_min=points.min(axis=0).astype(np.float64), aabb_max=points.max(axis=0).astype(np.float64),
+        members=tuple(ids),
+        aabb_min=points.min(axis=0).astype(np.float64),
+        aabb_max=points.max(axis=0).astype(np.float64),
         n_observations=int(obs.sum()),
     )

@@ -94,8 +94,12 @@ class IncrementalModel:
         self._cache.clear()
         self.grouping = FragmentMemo()
 
-    def polygons(self, boxes: Iterable, surface_of: Callable[[object], np.ndarray] | None = None,
-                 surface_key: Callable[[object], object] | None = None) -> list[Polygon]:
+    def polygons(
+        self,
+        boxes: Iterable,
+        surface_of: Callable[[object], np.ndarray] | None = None,
+        surface_key: Callable[[object], object] | None = None,
+    ) -> list[Polygon]:
         """Polygons of Track's boxes, equal to `model_boxes(boxes, config, seed, surface_of)`.
 
         boxes: `LabelledBox`-like (box_id, revision, label, points, weights, confidence,
@@ -114,7 +118,10 @@ class IncrementalModel:
             key = group_key(group)
             entry = self._cache.get(key) if key is not None else None
             if entry is not None and entry.surface is not None:
-                region = SimpleNamespace(aabb_min=np.min([b.aabb_min for b in group], axis=0), aabb_max=np.max([b.aabb_max for b in group], axis=0))
+                region = SimpleNamespace(
+                    aabb_min=np.min([b.aabb_min for b in group], axis=0),
+                    aabb_max=np.max([b.aabb_max for b in group], axis=0),
+                )
                 if surface_of is None or key_of(region) != entry.surface:
                     entry = None
             if entry is None:

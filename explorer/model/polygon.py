@@ -135,8 +135,16 @@ def min_area_rectangle(xy: np.ndarray) -> tuple[np.ndarray, float, float]:
     return corners, float(hi_u - lo_u), float(hi_v - lo_v)
 
 
-def _polygon(points: np.ndarray, inliers: np.ndarray, normal: np.ndarray, d: float, n_total: int,
-             weights: np.ndarray | None, confidence: np.ndarray | None, support: np.ndarray | None = None) -> Polygon:
+def _polygon(
+    points: np.ndarray,
+    inliers: np.ndarray,
+    normal: np.ndarray,
+    d: float,
+    n_total: int,
+    weights: np.ndarray | None,
+    confidence: np.ndarray | None,
+    support: np.ndarray | None = None,
+) -> Polygon:
     """The polygon of the plane n.x + d = 0 (normal (3,) unit, d metres) through `inliers`
     (indices into points (N, 3)): rectangle and centroid from the projections on the plane of
     points[support] (default: the inliers; paper eqs. 5-7), counts and confidence from the
@@ -165,7 +173,9 @@ def _polygon(points: np.ndarray, inliers: np.ndarray, normal: np.ndarray, d: flo
         inlier_ratio=inliers.size / n_total,
         bbox_min=sup.min(axis=0),
         bbox_max=sup.max(axis=0),
-        mean_confidence=float(np.average(confidence[inliers], weights=None if weights is None else weights[inliers])) if confidence is not None else 0.0,
+        mean_confidence=float(np.average(confidence[inliers], weights=None if weights is None else weights[inliers]))
+        if confidence is not None
+        else 0.0,
         plane_d=float(d),
     )
 
@@ -185,11 +195,19 @@ def polygon_support(points: np.ndarray, normal: np.ndarray, d: float, config: Mo
 def is_strip(points: np.ndarray, config: ModelConfig, weights: np.ndarray | None = None) -> bool:
     """The deposit's points (N, 3) are elongated enough to be oriented by their surface."""
     p = np.asarray(points, dtype=np.float64)
-    return config.strip_max_elongation > 0 and p.shape[0] >= 3 and elongation(p, weights)[0] < config.strip_max_elongation
+    return (
+        config.strip_max_elongation > 0 and p.shape[0] >= 3 and elongation(p, weights)[0] < config.strip_max_elongation
+    )
 
 
-def _surface_polygon(p: np.ndarray, viewpoint: np.ndarray, surface: np.ndarray, config: ModelConfig,
-                     weights: np.ndarray | None, confidence: np.ndarray | None) -> Polygon | None:
+def _surface_polygon(
+    p: np.ndarray,
+    viewpoint: np.ndarray,
+    surface: np.ndarray,
+    config: ModelConfig,
+    weights: np.ndarray | None,
+    confidence: np.ndarray | None,
+) -> Polygon | None:
     """The polygon in the plane through the points' centroid with the surface's normal."""
     normal = surface_normal(p, surface, config.surface_radius_m, viewpoint, config.surface_min_neighbours)
     if normal is None:
@@ -226,12 +244,19 @@ def fit_polygons(
     if n_total < config.min_points:
         return []
     viewpoint = np.asarray(viewpoint, dtype=np.float64)
-    around = (lambda: surface() if callable(surface) else surface) if surface is not None else None  # noqa: E731
+    around = (lambda: surface() if callable(surface) else surface) if surface is not None else None
     if around is not None and is_strip(p, config, weights):
         strip = _surface_polygon(p, viewpoint, around(), config, weights, confidence)
         if strip is not None:
             return [strip]
-    fit = lambda q, k: fit_plane(q, config.ransac_delta_m, config.ransac_iterations, config.ransac_backend, seed + k, max_points=config.ransac_max_points)  # noqa: E731
+    fit = lambda q, k: fit_plane(  # noqa: E731
+        q,
+        config.ransac_delta_m,
+        config.ransac_iterations,
+        config.ransac_backend,
+        seed + k,
+        max_points=config.ransac_max_points,
+    )
     try:
         plane = fit(p, 0)
     except PlaneFitError:
@@ -289,7 +314,9 @@ def fit_box(box, config: ModelConfig, seed: int = 0, surface: Callable[[], np.nd
     fragments (anything with box_id, label, points, weights, confidence, viewpoint). The seed
     is offset by the box id, so the result depends on this deposit alone (and its surface).
     Every polygon carries label, deposit_id = box_id and member_box_ids."""
-    polys = fit_polygons(box.points, box.viewpoint, config, box.weights, box.confidence, seed + 7919 * int(box.box_id), surface)
+    polys = fit_polygons(
+        box.points, box.viewpoint, config, box.weights, box.confidence, seed + 7919 * int(box.box_id), surface
+    )
     for poly in polys:
         poly.label = int(box.label)
         poly.deposit_id = int(box.box_id)
@@ -297,7 +324,9 @@ def fit_box(box, config: ModelConfig, seed: int = 0, surface: Callable[[], np.nd
     return polys
 
 
-def model_boxes(boxes: Iterable, config: ModelConfig, seed: int = 0, surface_of: Callable[[object], np.ndarray] | None = None) -> list[Polygon]:
+def model_boxes(
+    boxes: Iterable, config: ModelConfig, seed: int = 0, surface_of: Callable[[object], np.ndarray] | None = None
+) -> list[Polygon]:
     """Polygons of Track's `LabelledBox`es (anything with box_id, label, points, weights,
     confidence, viewpoint), in the order given; seed is offset by the box id so a box's
     polygons do not depend on which other boxes exist - except that collinear fragments of one

@@ -44,7 +44,9 @@ def flatness(points: np.ndarray, weights: np.ndarray | None = None) -> float:
     return float(np.sqrt(max(lam[0], 0.0) / max(lam[1], 1e-300)))
 
 
-def _local_normals_mean(q: np.ndarray, s: np.ndarray, lists: list, viewpoint: np.ndarray, min_neighbours: int) -> np.ndarray | None:
+def _local_normals_mean(
+    q: np.ndarray, s: np.ndarray, lists: list, viewpoint: np.ndarray, min_neighbours: int
+) -> np.ndarray | None:
     """Mean of the TLS normals of each query point's own neighbourhood, each towards the viewpoint."""
     counts = np.array([len(x) for x in lists], dtype=np.int64)
     ok = counts >= min_neighbours

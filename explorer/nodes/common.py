@@ -37,7 +37,9 @@ def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
     tls = TlsFiles.of(nodes)
     if nodes.access_control and tls.common_name() not in nodes.explorer_identities:
         # Else the router's ACL would silently deny this Explorer's own nodes.
-        raise ValueError(f"{tls.certificate}: common name {tls.common_name()!r} is not in nodes.explorer_identities {nodes.explorer_identities}")
+        raise ValueError(
+            f"{tls.certificate}: common name {tls.common_name()!r} is not in nodes.explorer_identities {nodes.explorer_identities}"
+        )
     if mode == "router":
         acl = handover_acl(nodes.explorer_identities, nodes.inspector_identities) if nodes.access_control else None
         return {"listen": [nodes.endpoint], "tls": tls, "access_control": acl, "base": nodes.zenoh_config}
@@ -45,7 +47,9 @@ def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
 
 
 @contextmanager
-def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats, extra: Callable[[], dict[str, Any]] | None = None):
+def node_session(
+    config: MissionConfig, node: str, mode: Mode, stats: NodeStats, extra: Callable[[], dict[str, Any]] | None = None
+):
     """Open the node's session (router: listens on the endpoint; client: connects to it),
     declare presence and the stats queryable; yields (session, keys)."""
     endpoint = config.nodes.endpoint
@@ -58,14 +62,20 @@ def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats,
         # failing: the nodes may come up in any order.
         kwargs["extra_json5"] = {"connect/exit_on_failure": False, "connect/timeout_ms": -1}
     with open_session(mode=mode, **kwargs) as session:
+
         def serve_stats(query) -> None:
-            query.reply(keys.stats(robot, node), json.dumps({**stats.as_dict(), **(extra() if extra else {}), "robot": robot, "node": node}))
+            query.reply(
+                keys.stats(robot, node),
+                json.dumps({**stats.as_dict(), **(extra() if extra else {}), "robot": robot, "node": node}),
+            )
 
         queryable = channels.queryable(session, channels.channel("stats"), keys, serve_stats, robot=robot, node=node)
         token = channels.token(session, keys, robot, node)
         log.info("%s up: %s %s, mission %s", node, mode, endpoint, config.mission_id)
         done = threading.Event()
-        logger = threading.Thread(target=_log_stats_every, args=(node, stats, extra, config.nodes.stats_log_s, done), daemon=True)
+        logger = threading.Thread(
+            target=_log_stats_every, args=(node, stats, extra, config.nodes.stats_log_s, done), daemon=True
+        )
         if config.nodes.stats_log_s > 0:
             logger.start()
         try:
@@ -79,7 +89,9 @@ def node_session(config: MissionConfig, node: str, mode: Mode, stats: NodeStats,
             _write_final_stats(config, node, final)
 
 
-def _log_stats_every(node: str, stats: NodeStats, extra: Callable[[], dict[str, Any]] | None, period_s: float, done: threading.Event) -> None:
+def _log_stats_every(
+    node: str, stats: NodeStats, extra: Callable[[], dict[str, Any]] | None, period_s: float, done: threading.Event
+) -> None:
     """Log the node's counters every `period_s` until `done`: a long mission's log shows them
     while it runs, not only at the end."""
     while not done.wait(period_s):

@@ -62,12 +62,17 @@ class HandoverNode:
         if self.latest_path.exists():
             try:
                 self.latest = codec.decode_as(self.latest_path.read_bytes(), HandoverBundle)
-                self.digest = assignment_digest(content_digest(self.latest.scene_graph, self.latest.polygons, self.latest.tiles), self.latest.assignments)
+                self.digest = assignment_digest(
+                    content_digest(self.latest.scene_graph, self.latest.polygons, self.latest.tiles),
+                    self.latest.assignments,
+                )
             except SchemaError as exc:  # a torn or foreign file: start a fresh history, say so
                 log.warning("ignoring %s: %s", self.latest_path, exc)
         self.tiles = TileTable(config.handover, self.store, root / "tiles.json")
         self._manifest: MapTiles | None = None  # the latest delta (its manifest; payload already taken)
-        self._incoming: dict[str, tuple[int, int, np.ndarray]] = {}  # tile key -> (revision, epoch, xyz) not yet in the table
+        self._incoming: dict[
+            str, tuple[int, int, np.ndarray]
+        ] = {}  # tile key -> (revision, epoch, xyz) not yet in the table
         self.wanted: list[str] = []  # tiles to ask the map node for (stale in the manifest, or lost chunks)
         self.ask_tiles: Callable[[list[str]], None] | None = None  # set by run(): query the map node's tiles
         self._asked_at = -1e9
@@ -115,11 +120,18 @@ class HandoverNode:
             if p.area_id in load:
                 load[p.area_id] += float(p.area_m2)
         areas = graph.areas
-        owner_of = assign_areas([a.area_id for a in areas], np.array([a.centroid for a in areas]).reshape(-1, 3),
-                                [load[a.area_id] for a in areas], ids, previous)
+        owner_of = assign_areas(
+            [a.area_id for a in areas],
+            np.array([a.centroid for a in areas]).reshape(-1, 3),
+            [load[a.area_id] for a in areas],
+            ids,
+            previous,
+        )
         assignments = [InspectorAreas(inspector_id=i, area_ids=owned) for i, owned in owner_of.items()]
         index = {area: k for k, (_, owned) in enumerate(owner_of.items()) for area in owned}
-        graph = graph.model_copy(update={"areas": [a.model_copy(update={"assigned_inspector": index[a.area_id]}) for a in areas]})
+        graph = graph.model_copy(
+            update={"areas": [a.model_copy(update={"assigned_inspector": index[a.area_id]}) for a in areas]}
+        )
         return graph, assignments
 
     def on_map(self, sample) -> None:
@@ -175,7 +187,9 @@ class HandoverNode:
         stale = self.tiles.stale(tiles_msg.manifest, tiles_msg.map_epoch)
         if stale:
             self.wanted = stale
-            log.info("graph %d: %d tiles of its map are not held at their revision; asking the map node", seq, len(stale))
+            log.info(
+                "graph %d: %d tiles of its map are not held at their revision; asking the map node", seq, len(stale)
+            )
             return None, -1
         self.wanted = []
         tiles = self.tiles.refs(tiles_msg.manifest)
@@ -186,12 +200,35 @@ class HandoverNode:
         if digest == self.digest:
             return None, seq
         version = (self.latest.bundle_version if self.latest else 0) + 1
-        bundle = make_bundle(version, self.config.mission_id, self.config.robot_id, time.time_ns(), graph, polygons, tiles, self.config.handover, assignments)
-        write_atomic(self.latest_path, codec.encode(bundle, mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=version, stamp_ns=bundle.created_ns))
+        bundle = make_bundle(
+            version,
+            self.config.mission_id,
+            self.config.robot_id,
+            time.time_ns(),
+            graph,
+            polygons,
+            tiles,
+            self.config.handover,
+            assignments,
+        )
+        write_atomic(
+            self.latest_path,
+            codec.encode(
+                bundle, mission_id=bundle.mission_id, sender=bundle.explorer_id, seq=version, stamp_ns=bundle.created_ns
+            ),
+        )
         previous = {t.content_hash for t in self.latest.tiles} if self.latest else set()
         reused = sum(1 for t in tiles if t.content_hash in previous)
-        log.info("bundle v%d: %d polygons, %d tiles (%d unchanged from v%d; %d encoded for it), areas by Inspector %s", version, len(polygons), len(tiles),
-                 reused, version - 1, self.tiles.tiles_encoded - encoded_before, {a.inspector_id: a.area_ids for a in assignments} or "none by id")
+        log.info(
+            "bundle v%d: %d polygons, %d tiles (%d unchanged from v%d; %d encoded for it), areas by Inspector %s",
+            version,
+            len(polygons),
+            len(tiles),
+            reused,
+            version - 1,
+            self.tiles.tiles_encoded - encoded_before,
+            {a.inspector_id: a.area_ids for a in assignments} or "none by id",
+        )
         self.latest, self.digest = bundle, digest
         return bundle, seq
 
@@ -214,7 +251,11 @@ class HandoverNode:
         if lost:  # counted once; a tile asked of the map node can still bring it back
             self._reported_lost |= lost
             self.stats.count_error("chunk_lost")
-            log.error("bundle v%d: %d chunks lost from the store and not re-creatable", self.latest.bundle_version, len(missing) - back)
+            log.error(
+                "bundle v%d: %d chunks lost from the store and not re-creatable",
+                self.latest.bundle_version,
+                len(missing) - back,
+            )
         if back:
             log.warning("bundle v%d: re-created %d lost chunks", self.latest.bundle_version, back)
         return back
@@ -231,17 +272,35 @@ class HandoverNode:
 
     def run(self, stop: threading.Event) -> None:
         robot = self.config.robot_id
-        extra = lambda: {"bundle_version": self.latest.bundle_version if self.latest else 0, "chunks": len(self.store),  # noqa: E731
-                         "graph_seq": self.graph_seq, "tiles_encoded": self.tiles.tiles_encoded, "tiles_reused": self.tiles.tiles_reused,
-                         "tiles_wanted": len(self.wanted), "acked": {k: a.bundle_version for k, a in self.service.acks.items()} if self.service else {},
-                         "inspectors": self.presence.summary(),
-                         "assignments": {a.inspector_id: a.area_ids for a in self.latest.assignments} if self.latest else {}}
+        extra = lambda: {  # noqa: E731
+            "bundle_version": self.latest.bundle_version if self.latest else 0,
+            "chunks": len(self.store),
+            "graph_seq": self.graph_seq,
+            "tiles_encoded": self.tiles.tiles_encoded,
+            "tiles_reused": self.tiles.tiles_reused,
+            "tiles_wanted": len(self.wanted),
+            "acked": {k: a.bundle_version for k, a in self.service.acks.items()} if self.service else {},
+            "inspectors": self.presence.summary(),
+            "assignments": {a.inspector_id: a.area_ids for a in self.latest.assignments} if self.latest else {},
+        }
         with node_session(self.config, "handover", "router", self.stats, extra) as (session, keys):
             # Tiles a delta's manifest names at a revision not held (a delta older than the cache
             # was missed, or a restart): asked of the map node by name, all of them if most are.
             def ask(keys_wanted: list[str]) -> None:
-                payload = b"" if self._manifest is not None and len(keys_wanted) > len(self._manifest.manifest) // 2 else ",".join(keys_wanted).encode()
-                channels.get(session, channels.channel("map_tiles"), keys, handler=self.on_tiles_reply, payload=payload, robot=robot)
+                payload = (
+                    b""
+                    if self._manifest is not None and len(keys_wanted) > len(self._manifest.manifest) // 2
+                    else ",".join(keys_wanted).encode()
+                )
+                channels.get(
+                    session,
+                    channels.channel("map_tiles"),
+                    keys,
+                    handler=self.on_tiles_reply,
+                    payload=payload,
+                    robot=robot,
+                )
+
             self.ask_tiles = ask
             subs = [
                 # history + recovery: a missed delta or graph is fetched from the map node's cache
@@ -250,7 +309,9 @@ class HandoverNode:
                 # history: the tokens of Inspectors that are already up arrive as PUTs at once
                 channels.liveliness_subscriber(session, keys.alive_inspectors(), self.on_presence),
             ]
-            with HandoverService(session, keys, self.store, robot, stats=self.stats, signing_key=self.signing_key) as service:
+            with HandoverService(
+                session, keys, self.store, robot, stats=self.stats, signing_key=self.signing_key
+            ) as service:
                 self.service = service
                 if self.latest is not None:
                     service.publish(self.latest)

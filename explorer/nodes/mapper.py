@@ -64,7 +64,9 @@ def scan_from_messages(cloud: AugmentedCloud, odom: Odometry, index: int) -> Per
     T[:3, 3] = odom.position
     # Fig. 5a samples: no ground truth reaches the map node, so "mineral" means labelled here.
     samples = np.stack([cloud.confidence, cloud.label > 0], axis=1).astype(np.float64)[cloud.in_image]
-    return PerceivedScan(index, cloud.stamp_ns, T, full, cloud.in_image.copy(), samples[:: max(1, len(samples) // 2000)], {})
+    return PerceivedScan(
+        index, cloud.stamp_ns, T, full, cloud.in_image.copy(), samples[:: max(1, len(samples) // 2000)], {}
+    )
 
 
 class MapNode:
@@ -90,7 +92,12 @@ class MapNode:
             self.last_stamp = int(restored.get("last_stamp_ns", -1))
             self.last_seq = int(restored.get("last_seq", -1))
             self.graph_version = int(restored.get("graph_version", 0))
-            log.info("map restored from %s: %d scans, %d boxes", self.checkpoint, self.mapping.frames_done, len(self.mapping.deposit_map))
+            log.info(
+                "map restored from %s: %d scans, %d boxes",
+                self.checkpoint,
+                self.mapping.frames_done,
+                len(self.mapping.deposit_map),
+            )
         # Versions published after the last checkpoint must not be reused (the handover node pairs
         # a graph with the map of the same version), so the counter has its own file.
         if self.version_file.exists():
@@ -150,7 +157,12 @@ class MapNode:
         if decoded is not None:
             self.inbox.put((decoded.envelope.seq, decoded.message))
 
-    def offer(self, item: tuple[int, AugmentedCloud | Odometry], now: float | None = None, after: Callable[[], None] | None = None) -> int:
+    def offer(
+        self,
+        item: tuple[int, AugmentedCloud | Odometry],
+        now: float | None = None,
+        after: Callable[[], None] | None = None,
+    ) -> int:
         """One decoded (seq, cloud or odometry) message in; integrates what is ready, in
         perceive's order, calling `after()` after each scan. Returns how many were integrated."""
         now = time.monotonic() if now is None else now
@@ -216,7 +228,7 @@ class MapNode:
         if self.ask_archive is None or now - self._asked_at < 1.0:
             return
         self._asked_at = now
-        for seq in list(missing)[-max(1, self.config.nodes.scan_cache_frames):]:
+        for seq in list(missing)[-max(1, self.config.nodes.scan_cache_frames) :]:
             if seq not in self._ready:
                 self.ask_archive(seq)
 
@@ -236,9 +248,13 @@ class MapNode:
             return False
         try:
             if cloud.prompts and cloud.prompts != self.mapping.prompts:
-                raise PipelineError(f"scan at {cloud.stamp_ns}: prompts {cloud.prompts} are not the map's {self.mapping.prompts}; labels would mean other minerals")
+                raise PipelineError(
+                    f"scan at {cloud.stamp_ns}: prompts {cloud.prompts} are not the map's {self.mapping.prompts}; labels would mean other minerals"
+                )
             if cloud.segmenter and self.mapping.segmenter and cloud.segmenter != self.mapping.segmenter:
-                raise PipelineError(f"scan at {cloud.stamp_ns}: labelled by {cloud.segmenter!r}, the map by {self.mapping.segmenter!r}; one map, one segmenter")
+                raise PipelineError(
+                    f"scan at {cloud.stamp_ns}: labelled by {cloud.segmenter!r}, the map by {self.mapping.segmenter!r}; one map, one segmenter"
+                )
             scan = scan_from_messages(cloud, odom, self.mapping.frames_done)
             t0 = time.perf_counter()
             with self._map_lock:
@@ -262,8 +278,12 @@ class MapNode:
         return True
 
     def save(self) -> None:
-        written = map_checkpoint.save(self.checkpoint, self.mapping, self.digest,
-                                      {"last_stamp_ns": self.last_stamp, "last_seq": self.last_seq, "graph_version": self.graph_version})
+        written = map_checkpoint.save(
+            self.checkpoint,
+            self.mapping,
+            self.digest,
+            {"last_stamp_ns": self.last_stamp, "last_seq": self.last_seq, "graph_version": self.graph_version},
+        )
         self.checkpoint_bytes += written.bytes_written
         self.last_checkpoint = written
         self.checkpoint_saves += 1
@@ -274,11 +294,22 @@ class MapNode:
         points sent."""
         world = self.mapping.world_map
         revisions = dict(world.revisions)
-        manifest = [MapTileEntry(tile_key=key_to_str(t), revision=r, n_points=len(world.tile_keys(t))) for t, r in sorted(revisions.items())]
+        manifest = [
+            MapTileEntry(tile_key=key_to_str(t), revision=r, n_points=len(world.tile_keys(t)))
+            for t, r in sorted(revisions.items())
+        ]
         keys = sorted(revisions) if send is None else sorted(t for t in set(send) if t in revisions)
         tiles = [MapTilePoints(tile_key=key_to_str(t), revision=revisions[t], xyz=world.tile_points(t)) for t in keys]
-        return MapTiles(stamp_ns=time.time_ns(), voxel_m=self.config.nodes.map_voxel_m, tile_size_m=world.tile_size_m, frames=self.mapping.frames_done,
-                        map_epoch=self.map_epoch, snapshot=send is None, manifest=manifest, tiles=tiles)
+        return MapTiles(
+            stamp_ns=time.time_ns(),
+            voxel_m=self.config.nodes.map_voxel_m,
+            tile_size_m=world.tile_size_m,
+            frames=self.mapping.frames_done,
+            map_epoch=self.map_epoch,
+            snapshot=send is None,
+            manifest=manifest,
+            tiles=tiles,
+        )
 
     def publish(self, map_pub, graph_pub) -> None:
         try:
@@ -296,15 +327,29 @@ class MapNode:
         self.graph_version += 1
         write_atomic(self.version_file, str(self.graph_version).encode())
         for pub, message in ((map_pub, map_msg), (graph_pub, scene_graph)):
-            blob = codec.encode(message, mission_id=self.config.mission_id, sender=self.config.robot_id, seq=self.graph_version, stamp_ns=time.time_ns())
+            blob = codec.encode(
+                message,
+                mission_id=self.config.mission_id,
+                sender=self.config.robot_id,
+                seq=self.graph_version,
+                stamp_ns=time.time_ns(),
+            )
             pub.put(blob)
             self.stats.count_out(len(blob))
         self._published_revisions = dict(world.revisions)
         self.tiles_sent += len(map_msg.tiles)
         self.published_at_frame = self.mapping.frames_done
-        log.info("published graph %d: %d deposits, %d areas, map %d tiles (%s %d, %d points) after %d scans",
-                 self.graph_version, len(scene_graph.deposits), len(scene_graph.areas), len(map_msg.manifest),
-                 "snapshot of" if map_msg.snapshot else "changed", len(map_msg.tiles), sum(len(t.xyz) for t in map_msg.tiles), self.mapping.frames_done)
+        log.info(
+            "published graph %d: %d deposits, %d areas, map %d tiles (%s %d, %d points) after %d scans",
+            self.graph_version,
+            len(scene_graph.deposits),
+            len(scene_graph.areas),
+            len(map_msg.manifest),
+            "snapshot of" if map_msg.snapshot else "changed",
+            len(map_msg.tiles),
+            sum(len(t.xyz) for t in map_msg.tiles),
+            self.mapping.frames_done,
+        )
 
     def answer_tiles(self, payload: bytes) -> MapTiles:
         """The tiles queryable's answer: the current points of the tiles named in `payload`
@@ -318,7 +363,13 @@ class MapNode:
     def on_tiles_query(self, query, key: str) -> None:
         try:
             message = self.answer_tiles(query.payload.to_bytes() if query.payload is not None else b"")
-            blob = codec.encode(message, mission_id=self.config.mission_id, sender=self.config.robot_id, seq=self.graph_version, stamp_ns=time.time_ns())
+            blob = codec.encode(
+                message,
+                mission_id=self.config.mission_id,
+                sender=self.config.robot_id,
+                seq=self.graph_version,
+                stamp_ns=time.time_ns(),
+            )
         except (TileError, ValueError) as exc:  # a bad question must not stop the node
             self.stats.count_error(f"tiles_query_{type(exc).__name__}")
             query.reply_err(str(exc).encode())
@@ -329,25 +380,51 @@ class MapNode:
     def run(self, stop: threading.Event) -> None:
         cfg = self.config.nodes
         every = self.config.track.checkpoint_every_frames
-        extra = lambda: {"frames": self.mapping.frames_done, "boxes": len(self.mapping.deposit_map), "graph_version": self.graph_version,  # noqa: E731
-                         "published_at_frame": self.published_at_frame, "inbox": self.inbox.qsize(), "last_seq": self.last_seq, "last_stamp_ns": self.last_stamp,
-                         "scans_lost": self.scans_lost, "seen_seq": self.seen_seq, "pending": len(self._ready), "map_points": len(self.mapping.world_map), "map_tiles": self.mapping.world_map.n_tiles,
-                         "checkpoint_saves": self.checkpoint_saves, "checkpoint_bytes": self.checkpoint_bytes,
-                         "stage_ms": {stage: times.summary() for stage, times in list(self.mapping.stage_seconds.items())},
-                         "latency": self.latency.as_dict(), "scan_seconds": self.scan_seconds.as_dict(),
-                         "tiles_sent": self.tiles_sent}
+        extra = lambda: {  # noqa: E731
+            "frames": self.mapping.frames_done,
+            "boxes": len(self.mapping.deposit_map),
+            "graph_version": self.graph_version,
+            "published_at_frame": self.published_at_frame,
+            "inbox": self.inbox.qsize(),
+            "last_seq": self.last_seq,
+            "last_stamp_ns": self.last_stamp,
+            "scans_lost": self.scans_lost,
+            "seen_seq": self.seen_seq,
+            "pending": len(self._ready),
+            "map_points": len(self.mapping.world_map),
+            "map_tiles": self.mapping.world_map.n_tiles,
+            "checkpoint_saves": self.checkpoint_saves,
+            "checkpoint_bytes": self.checkpoint_bytes,
+            "stage_ms": {stage: times.summary() for stage, times in list(self.mapping.stage_seconds.items())},
+            "latency": self.latency.as_dict(),
+            "scan_seconds": self.scan_seconds.as_dict(),
+            "tiles_sent": self.tiles_sent,
+        }
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
             # Map and graph BLOCK and keep their last sample in a cache; scans are recovered from
             # perceive's cache by periodic queries (QoS and why: the channel table).
-            map_pub, graph_pub = (channels.publisher(session, channels.channel(name), keys, robot=robot) for name in ("map", "scene_graph"))
+            map_pub, graph_pub = (
+                channels.publisher(session, channels.channel(name), keys, robot=robot)
+                for name in ("map", "scene_graph")
+            )
             tiles_key = keys.map_tiles(robot)
-            tiles_queryable = channels.queryable(session, channels.channel("map_tiles"), keys, lambda query: self.on_tiles_query(query, tiles_key), robot=robot)
-            subs = [channels.subscriber(session, channels.channel(name), keys, callback, config=self.config, robot=robot)
-                    for name, callback in (("cloud", self.on_cloud), ("odom", self.on_odom))]
+            tiles_queryable = channels.queryable(
+                session,
+                channels.channel("map_tiles"),
+                keys,
+                lambda query: self.on_tiles_query(query, tiles_key),
+                robot=robot,
+            )
+            subs = [
+                channels.subscriber(session, channels.channel(name), keys, callback, config=self.config, robot=robot)
+                for name, callback in (("cloud", self.on_cloud), ("odom", self.on_odom))
+            ]
             last_scan = time.monotonic()
             if cfg.scan_cache_frames > 0:
-                self.ask_archive = lambda seq: channels.get(session, channels.channel("scan_archive"), keys, handler=self.on_archived, robot=robot, seq=seq)
+                self.ask_archive = lambda seq: channels.get(
+                    session, channels.channel("scan_archive"), keys, handler=self.on_archived, robot=robot, seq=seq
+                )
 
             def after_scan() -> None:
                 nonlocal last_scan
@@ -364,7 +441,10 @@ class MapNode:
                     message = self.inbox.get(timeout=0.2)
                 except queue.Empty:
                     self.drain(after=after_scan)  # a gap that waited long enough
-                    if self.mapping.frames_done > max(self.published_at_frame, 0) and time.monotonic() - last_scan > cfg.idle_flush_s:
+                    if (
+                        self.mapping.frames_done > max(self.published_at_frame, 0)
+                        and time.monotonic() - last_scan > cfg.idle_flush_s
+                    ):
                         self.publish(map_pub, graph_pub)
                     continue
                 if isinstance(message[1], AugmentedCloud):

@@ -41,12 +41,26 @@ def scan_messages(scan: PerceivedScan, prompts: list[str], segmenter: str = "") 
     """One perceived scan as its two messages; `segmenter` names what made its labels."""
     c = scan.cloud
     cloud = AugmentedCloud(
-        stamp_ns=scan.stamp_ns, frame_id="lidar", prompts=prompts, segmenter=segmenter, xyz=np.stack([c["x"], c["y"], c["z"]], axis=1),
-        confidence=c["c"], label=c["L"], instance=c["S"], rgb=c["rgb"], in_image=scan.in_image,
+        stamp_ns=scan.stamp_ns,
+        frame_id="lidar",
+        prompts=prompts,
+        segmenter=segmenter,
+        xyz=np.stack([c["x"], c["y"], c["z"]], axis=1),
+        confidence=c["c"],
+        label=c["L"],
+        instance=c["S"],
+        rgb=c["rgb"],
+        in_image=scan.in_image,
     )
     T = scan.T_world_lidar
     q = Rotation.from_matrix(T[:3, :3]).as_quat()
-    odom = Odometry(stamp_ns=scan.stamp_ns, frame_id="map", child_frame_id="lidar", position=T[:3, 3], orientation_xyzw=q / np.linalg.norm(q))
+    odom = Odometry(
+        stamp_ns=scan.stamp_ns,
+        frame_id="map",
+        child_frame_id="lidar",
+        position=T[:3, 3],
+        orientation_xyzw=q / np.linalg.norm(q),
+    )
     return cloud, odom
 
 
@@ -79,11 +93,13 @@ def _live_frames(config: MissionConfig, session, keys, stats: NodeStats, stop: t
     live = LiveRosFrames(slop_ns=int(config.locate.sync_slop_s * 1e9))
     subscribers = []
     for role, key in config.nodes.ros_keys.items():
+
         def on_sample(sample, role=role) -> None:
             try:
                 inbox.put_nowait((role, sample.payload.to_bytes()))
             except queue.Full:
                 stats.count_error("inbox_full")
+
         subscribers.append(channels.subscriber(session, channels.channel("ros_input"), keys, on_sample, key=key))
     # Presence of the input itself: a bridge (or a test) can wait for it before it publishes.
     token = channels.token(session, keys, config.robot_id, "perceive_input")
@@ -150,7 +166,9 @@ def _repeat_odometry(session, keys, robot: str, archive: ScanArchive, limit: int
         channels.put(session, channels.channel("odom_repeat"), keys, blob, robot=robot)
 
 
-def _linger_until_mapped(session, keys, robot: str, last_seq: int, last_stamp_ns: int, timeout_s: float, stop: threading.Event) -> None:
+def _linger_until_mapped(
+    session, keys, robot: str, last_seq: int, last_stamp_ns: int, timeout_s: float, stop: threading.Event
+) -> None:
     """After a replay, keep the scan cache alive until the map node has dealt with the last
     scan (integrated it, or refused it, with nothing waiting on a gap): a map node restarting
     now still recovers the end of the recording from the cache. Seeing the last scan is not
@@ -293,8 +311,15 @@ class _Waiting:
         return self.keyframe is None or self.keyframe.done()
 
 
-def _online_scans(frames, perception: Perception, config: MissionConfig, stats: NodeStats, stop: threading.Event,
-                  counts: dict, segment_time: LatencyWindow):
+def _online_scans(
+    frames,
+    perception: Perception,
+    config: MissionConfig,
+    stats: NodeStats,
+    stop: threading.Event,
+    counts: dict,
+    segment_time: LatencyWindow,
+):
     """(arrival ns, scan, segmented) in input order under the live policy (explorer/keyframes.py).
 
     Three threads: the reader buffers the input (bounded, oldest dropped and counted); the
@@ -315,7 +340,11 @@ def _online_scans(frames, perception: Perception, config: MissionConfig, stats: 
     segmenting: Future | None = None
     index, ended = 0, False
     nice = config.perceive.segmenter_nice
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="perceive-segment", initializer=lambda: _renice({threading.get_native_id()}, nice)) as segmenter:
+    with ThreadPoolExecutor(
+        max_workers=1,
+        thread_name_prefix="perceive-segment",
+        initializer=lambda: _renice({threading.get_native_id()}, nice),
+    ) as segmenter:
         while not stop.is_set():
             while waiting and waiting[0].ready():
                 done = waiting.popleft()
@@ -355,7 +384,13 @@ def _online_scans(frames, perception: Perception, config: MissionConfig, stats: 
             index += 1
 
 
-def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.Event, wait_s: float = 60.0, truth: Path | None = None) -> NodeStats:
+def run_perceive(
+    config: MissionConfig,
+    bag_input: Path | None,
+    stop: threading.Event,
+    wait_s: float = 60.0,
+    truth: Path | None = None,
+) -> NodeStats:
     """Replay `bag_input`, or with None consume live ROS 2 messages from Zenoh until stopped.
 
     Live input, and a replay at `nodes.replay_rate` > 0, run under the live policy (bounded
@@ -387,11 +422,17 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
 
     def extra() -> dict:
         buffer, waiting = counts.get("buffer"), counts.get("waiting")
-        return {"policy": "live" if online else "every_frame", "segmented": counts["segmented"], "geometry_only": counts["geometry_only"],
-                "not_segmented": {NOT_KEYFRAME: counts[NOT_KEYFRAME], SEGMENTER_BUSY: counts[SEGMENTER_BUSY]},
-                "dropped": {OVERFLOW: stats.as_dict()["errors"].get(f"frames_{OVERFLOW}", 0)},
-                "buffered": len(buffer) if buffer is not None else 0, "waiting": len(waiting) if waiting is not None else 0,
-                "latency_to_put": latency.as_dict(), "segment_s": segment_time.as_dict()}
+        return {
+            "policy": "live" if online else "every_frame",
+            "segmented": counts["segmented"],
+            "geometry_only": counts["geometry_only"],
+            "not_segmented": {NOT_KEYFRAME: counts[NOT_KEYFRAME], SEGMENTER_BUSY: counts[SEGMENTER_BUSY]},
+            "dropped": {OVERFLOW: stats.as_dict()["errors"].get(f"frames_{OVERFLOW}", 0)},
+            "buffered": len(buffer) if buffer is not None else 0,
+            "waiting": len(waiting) if waiting is not None else 0,
+            "latency_to_put": latency.as_dict(),
+            "segment_s": segment_time.as_dict(),
+        }
 
     with node_session(config, "perceive", "client", stats, extra) as (session, keys):
         if not wait_for_node(session, keys, robot, "map", wait_s, stop):
@@ -399,7 +440,10 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         # Scans BLOCK (on the robot itself a scan is never dropped for speed); with a cache an
         # advanced publisher: a map node that restarts, or misses samples while its router is
         # away, recovers the last `nodes.scan_cache_frames` scans from it (the channel table).
-        cloud_pub, odom_pub = (channels.publisher(session, channels.channel(name), keys, config=config, robot=robot) for name in ("cloud", "odom"))
+        cloud_pub, odom_pub = (
+            channels.publisher(session, channels.channel(name), keys, config=config, robot=robot)
+            for name in ("cloud", "odom")
+        )
         source = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
         if online:
             _renice(segmenter_threads, nice)
@@ -409,7 +453,11 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
         last_sent, last_stamp = -1, -1
         repeat_odom = min(config.nodes.scan_cache_frames, 60)
         archive = ScanArchive(config.nodes.scan_cache_frames)
-        archive_queryable = channels.queryable(session, channels.channel("scan_archive"), keys, archive.answer, robot=robot) if config.nodes.scan_cache_frames > 0 else None
+        archive_queryable = (
+            channels.queryable(session, channels.channel("scan_archive"), keys, archive.answer, robot=robot)
+            if config.nodes.scan_cache_frames > 0
+            else None
+        )
         index = 0  # perceive's seq: only frames sent are numbered, so a dropped one is no gap
         for arrived_ns, scan, segmented in scans:
             if stop.is_set():
@@ -430,7 +478,13 @@ def run_perceive(config: MissionConfig, bag_input: Path | None, stop: threading.
             if index % ODOM_REPEAT_EVERY == 0:
                 _repeat_odometry(session, keys, robot, archive, repeat_odom)
             index += 1
-        log.info("input %s done: %d frames sent (%d segmented, %d geometry only)", bag or "live", index, counts["segmented"], counts["geometry_only"])
+        log.info(
+            "input %s done: %d frames sent (%d segmented, %d geometry only)",
+            bag or "live",
+            index,
+            counts["segmented"],
+            counts["geometry_only"],
+        )
         time.sleep(0.5)  # let the last samples leave before the session closes
         if last_sent >= 0 and config.nodes.scan_cache_frames > 0:
             _repeat_odometry(session, keys, robot, archive, repeat_odom)

@@ -21,7 +21,19 @@ ROUTER_START_S = 60.0  # how long the handover node's router may take to come up
 
 
 def _node_cmd(node: str, config_file: Path | None, overrides: list[str], cfg: MissionConfig, *extra: str) -> list[str]:
-    cmd = [sys.executable, "-m", "explorer", "node", node, "--endpoint", cfg.nodes.endpoint, "--state", str(cfg.nodes.state_dir), "--mission", cfg.mission_id]
+    cmd = [
+        sys.executable,
+        "-m",
+        "explorer",
+        "node",
+        node,
+        "--endpoint",
+        cfg.nodes.endpoint,
+        "--state",
+        str(cfg.nodes.state_dir),
+        "--mission",
+        cfg.mission_id,
+    ]
     if config_file:
         cmd += ["--config", str(config_file)]
     for item in overrides:
@@ -53,8 +65,16 @@ def acked_by_all(handover: HandoverStatus | None, exit_when_acked: str) -> list[
     return [i for i in ids if handover.acked.get(i) != handover.bundle_version]
 
 
-def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | None, overrides: list[str],
-              exit_when_acked: str | None = None, timeout_s: float = 3600.0, max_restarts: int = 3) -> int:
+def serve_all(
+    cfg: MissionConfig,
+    bag: Path,
+    rate: float,
+    config_file: Path | None,
+    overrides: list[str],
+    exit_when_acked: str | None = None,
+    timeout_s: float = 3600.0,
+    max_restarts: int = 3,
+) -> int:
     """Run handover, map and perceive; after the replay, wait until the last graph is in a
     bundle, then until `exit_when_acked` acknowledged it (if given; `acked_by_all`) or Ctrl-C. A node that dies
     is started again on its state (up to `max_restarts` times each; docs/reliability.md: the map
@@ -74,8 +94,11 @@ def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | No
             return 130
         # Bounded: a router that vanishes right now fails serve instead of hanging it (SIGINT
         # cannot interrupt a session that blocks in Zenoh's open).
-        with open_session(mode="client", **session_kwargs(cfg, "client"),
-                          extra_json5={"connect/exit_on_failure": True, "connect/timeout_ms": int(ROUTER_START_S * 1000)}) as session:
+        with open_session(
+            mode="client",
+            **session_kwargs(cfg, "client"),
+            extra_json5={"connect/exit_on_failure": True, "connect/timeout_ms": int(ROUTER_START_S * 1000)},
+        ) as session:
             nodes.start("map", cmds["map"], max_restarts=max_restarts)
             nodes.start("perceive", cmds["perceive"], max_restarts=max_restarts)
             deadline = time.monotonic() + timeout_s
@@ -86,15 +109,24 @@ def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | No
                 dead = nodes.died(may_finish=("perceive",))  # perceive ends with its replay
                 for name in dead:
                     if not nodes.restart(name):
-                        log.error("%s exited with %s, restarted %d times already", name, nodes.returncode(name), max_restarts)
+                        log.error(
+                            "%s exited with %s, restarted %d times already", name, nodes.returncode(name), max_restarts
+                        )
                         return 1
                     done = False  # whatever it adds must reach a bundle again
                 if nodes.returncode("perceive") is None:
                     continue
                 if not done:
-                    mapper, handover = query_status(session, keys, robot, "map"), query_status(session, keys, robot, "handover")
-                    done = (isinstance(mapper, MapStatus) and isinstance(handover, HandoverStatus)
-                            and mapper.all_published() and handover.bundle_for(mapper))
+                    mapper, handover = (
+                        query_status(session, keys, robot, "map"),
+                        query_status(session, keys, robot, "handover"),
+                    )
+                    done = (
+                        isinstance(mapper, MapStatus)
+                        and isinstance(handover, HandoverStatus)
+                        and mapper.all_published()
+                        and handover.bundle_for(mapper)
+                    )
                     if done:
                         log.info("replay done: %d scans, bundle v%d out", mapper.frames, handover.bundle_version)
                         if exit_when_acked is None:
@@ -104,11 +136,22 @@ def serve_all(cfg: MissionConfig, bag: Path, rate: float, config_file: Path | No
                     handover = query_status(session, keys, robot, "handover")
                     waiting = acked_by_all(handover if isinstance(handover, HandoverStatus) else None, exit_when_acked)
                     if waiting == []:
-                        log.info("%s hold bundle v%d: stopping", handover_holders(handover, exit_when_acked), handover.bundle_version)
+                        log.info(
+                            "%s hold bundle v%d: stopping",
+                            handover_holders(handover, exit_when_acked),
+                            handover.bundle_version,
+                        )
                         break
             else:
                 if not nodes.stopping:
                     alive = [n for n in nodes.children if nodes.returncode(n) is None]
-                    log.error("timed out after %.0f s: done=%s, running %s, map %s, handover %s", timeout_s, done, alive, mapper, handover)
+                    log.error(
+                        "timed out after %.0f s: done=%s, running %s, map %s, handover %s",
+                        timeout_s,
+                        done,
+                        alive,
+                        mapper,
+                        handover,
+                    )
                     code = 1
     return code

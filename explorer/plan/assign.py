@@ -34,7 +34,9 @@ import numpy as np
 from explorer.plan.graph import balanced_contiguous_partition, principal_order
 
 
-def _fresh(order: np.ndarray, loads: np.ndarray, ids: list[str], previous: Mapping[int, str], area_ids: np.ndarray) -> dict[int, str]:
+def _fresh(
+    order: np.ndarray, loads: np.ndarray, ids: list[str], previous: Mapping[int, str], area_ids: np.ndarray
+) -> dict[int, str]:
     """Balanced contiguous runs along `order`, labelled to keep the previous owners' load."""
     runs = balanced_contiguous_partition(loads[order].tolist(), len(ids))
     members: dict[int, list[int]] = {}
@@ -77,7 +79,9 @@ def _orphan_runs(owner: list[str | None]) -> list[tuple[int, int]]:
     return runs
 
 
-def _stable(order: np.ndarray, loads: np.ndarray, ids: list[str], kept: dict[int, str], area_ids: np.ndarray) -> dict[int, str]:
+def _stable(
+    order: np.ndarray, loads: np.ndarray, ids: list[str], kept: dict[int, str], area_ids: np.ndarray
+) -> dict[int, str]:
     """Kept owners stay; idle Inspectors take the heaviest unowned runs, every other run of
     unowned areas (in axis order) goes to its neighbours."""
     owner: list[str | None] = [kept.get(int(area_ids[i])) for i in order.tolist()]
@@ -88,7 +92,9 @@ def _stable(order: np.ndarray, loads: np.ndarray, ids: list[str], kept: dict[int
     idle = [i for i in ids if i not in set(kept.values())]
     runs = _orphan_runs(owner)
     # Heaviest run first (ties: earlier along the axis); each idle Inspector takes one whole run.
-    for (start, end), who in zip(sorted(runs, key=lambda r: (-float(loads[order[r[0]:r[1]]].sum()), r[0])), idle, strict=False):
+    for (start, end), who in zip(
+        sorted(runs, key=lambda r: (-float(loads[order[r[0] : r[1]]].sum()), r[0])), idle, strict=False
+    ):
         owner[start:end] = [who] * (end - start)
         load_of[who] += float(loads[order[start:end]].sum())
     j, n = 0, len(owner)
@@ -120,7 +126,10 @@ def _stable(order: np.ndarray, loads: np.ndarray, ids: list[str], kept: dict[int
 
 
 def assign_areas(
-    area_ids: Sequence[int], centroids: np.ndarray, loads: Sequence[float], inspectors: Sequence[str],
+    area_ids: Sequence[int],
+    centroids: np.ndarray,
+    loads: Sequence[float],
+    inspectors: Sequence[str],
     previous: Mapping[str, Sequence[int]] | None = None,
 ) -> dict[str, list[int]]:
     """Every area to exactly one of `inspectors` (the live ids).

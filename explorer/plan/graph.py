@@ -257,12 +257,16 @@ def build_scene_graph(polygons: Sequence[Polygon], config: PlanConfig, mine_id: 
     if len(set(zip(ids.tolist(), parts.tolist(), strict=True))) != len(polys):
         raise ValueError("two polygons have the same (deposit_id, part)")
     centroids = np.array([p.centroid for p in polys])
-    group = cap_extent(group_areas(centroids, config.area_linkage_m, together=ids), centroids, ids, config.area_max_extent_m)
+    group = cap_extent(
+        group_areas(centroids, config.area_linkage_m, together=ids), centroids, ids, config.area_max_extent_m
+    )
     # An area's id is its smallest deposit id (stable across versions, module docstring).
     area_ids = np.full(int(group.max()) + 1, np.iinfo(np.int64).max)
     np.minimum.at(area_ids, group, ids)
     area_of = area_ids[group]
-    deposits = [DepositNode(int(ids[i]), int(area_of[i]), int(ids[i]), p.label, p, int(parts[i])) for i, p in enumerate(polys)]
+    deposits = [
+        DepositNode(int(ids[i]), int(area_of[i]), int(ids[i]), p.label, p, int(parts[i])) for i, p in enumerate(polys)
+    ]
     areas: list[AreaNode] = []
     corners_all = np.array([p.corners for p in polys])  # (N, 4, 3)
     area_m2_all = np.array([p.area for p in polys])

@@ -44,17 +44,11 @@ class BundleInfo(BaseModel):
         description="random = random weights, for tests and benchmarks only"
     )
     input_size: tuple[int, int] = Field(description="model input (height, width), pixels")
-    image_mean: tuple[float, float, float] = Field(
-        description="RGB mean, from the source's image processor config"
-    )
-    image_std: tuple[float, float, float] = Field(
-        description="RGB std, from the source's image processor config"
-    )
+    image_mean: tuple[float, float, float] = Field(description="RGB mean, from the source's image processor config")
+    image_std: tuple[float, float, float] = Field(description="RGB std, from the source's image processor config")
     rescale_factor: float = Field(description="uint8 -> float scale before normalising (1/255)")
     resample: int = Field(description="PIL resample filter of the processor (2 = bilinear)")
-    extract_layers: list[int] = Field(
-        description="0-based CLIP vision layers whose outputs the decoder reads"
-    )
+    extract_layers: list[int] = Field(description="0-based CLIP vision layers whose outputs the decoder reads")
     patch_size: int
     projection_dim: int
     context_length: int = 77
@@ -62,26 +56,20 @@ class BundleInfo(BaseModel):
     precision: Literal["fp32", "int8"]
     tokenizer_source: str = Field(description="where the BPE vocabulary came from")
     has_single_graph: bool = False
-    versions: dict[str, str] = Field(
-        default_factory=dict, description="torch / transformers / onnx used to export"
-    )
+    versions: dict[str, str] = Field(default_factory=dict, description="torch / transformers / onnx used to export")
 
 
 def read_bundle(model_dir: Path, need: tuple[str, ...]) -> BundleInfo:
     """Validate that `model_dir` holds `model.json` plus the files in `need`; return its info."""
     model_dir = Path(model_dir)
     if not model_dir.is_dir():
-        raise BundleError(
-            f"model bundle {model_dir} is not a folder (export one with `explorer model export`)"
-        )
+        raise BundleError(f"model bundle {model_dir} is not a folder (export one with `explorer model export`)")
     info_path = model_dir / MODEL_JSON
     if not info_path.is_file():
         raise BundleError(f"{model_dir}: no {MODEL_JSON}; not a model bundle")
     info = BundleInfo.model_validate_json(info_path.read_text())
     if info.format_version != FORMAT_VERSION:
-        raise BundleError(
-            f"{model_dir}: bundle format {info.format_version}, this code reads {FORMAT_VERSION}"
-        )
+        raise BundleError(f"{model_dir}: bundle format {info.format_version}, this code reads {FORMAT_VERSION}")
     missing = [name for name in need if not (model_dir / name).is_file()]
     if missing:
         raise BundleError(f"{model_dir}: missing {', '.join(missing)}")

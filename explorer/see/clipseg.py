@@ -72,9 +72,7 @@ def make_session(
     available = set(ort.get_available_providers())
     chosen = [p for p in providers if p in available]
     if not chosen:
-        raise BundleError(
-            f"none of the providers {providers} is available (have {sorted(available)})"
-        )
+        raise BundleError(f"none of the providers {providers} is available (have {sorted(available)})")
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = intra_op_threads
     opts.inter_op_num_threads = 1
@@ -206,9 +204,7 @@ class ClipSegOnnxSingle(_OnnxBackend):
         self._session_single = self._session(graph)
         names = {i.name for i in self._session_single.get_inputs()}
         if not {"input_ids", "attention_mask", "pixel_values"} <= names:
-            raise BundleError(
-                f"{graph}: inputs {sorted(names)}, expected input_ids, attention_mask, pixel_values"
-            )
+            raise BundleError(f"{graph}: inputs {sorted(names)}, expected input_ids, attention_mask, pixel_values")
 
     def segment_logits(self, image: np.ndarray, prompts: list[str]) -> np.ndarray:
         prompts = check_inputs(image, prompts)

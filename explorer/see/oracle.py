@@ -25,9 +25,7 @@ def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], scale_px: fl
     return cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
 
 
-def _quantile_field(
-    rng: np.random.Generator, shape: tuple[int, int], scale_px: float, fraction: float
-) -> np.ndarray:
+def _quantile_field(rng: np.random.Generator, shape: tuple[int, int], scale_px: float, fraction: float) -> np.ndarray:
     """Boolean (H, W), True on about `fraction` of the pixels, in blobs of about `scale_px`."""
     if fraction <= 0.0:
         return np.zeros(shape, dtype=bool)
@@ -87,9 +85,7 @@ class OracleSegmenter:
     def _deposit_level(self, deposit_id: int) -> float:
         # seeded by deposit id, not frame: a deposit keeps its "appearance" across frames
         rng = np.random.default_rng([self.cfg.seed, 1, deposit_id])
-        return float(
-            np.clip(rng.normal(self.cfg.mineral_conf, self.cfg.deposit_conf_std), 0.0, 1.0)
-        )
+        return float(np.clip(rng.normal(self.cfg.mineral_conf, self.cfg.deposit_conf_std), 0.0, 1.0))
 
     def segment(
         self,
@@ -111,14 +107,10 @@ class OracleSegmenter:
             )
         labels = np.asarray(labels)
         if labels.shape != image.shape[:2] or not np.issubdtype(labels.dtype, np.integer):
-            raise SegmenterInputError(
-                f"labels must be integer {image.shape[:2]}, got {labels.dtype} {labels.shape}"
-            )
+            raise SegmenterInputError(f"labels must be integer {image.shape[:2]}, got {labels.dtype} {labels.shape}")
         unknown = [p for p in prompts if p not in self.see.prompt_classes]
         if unknown:
-            raise SegmenterInputError(
-                f"prompts {unknown} have no class in SeeConfig.prompt_classes"
-            )
+            raise SegmenterInputError(f"prompts {unknown} have no class in SeeConfig.prompt_classes")
         if frame_index is None:
             frame_index = self.frame_index
             self.frame_index += 1
@@ -128,9 +120,7 @@ class OracleSegmenter:
 
         # per-pixel detection level: the deposit's own level, 0 where not a deposit of any class
         ids, inverse = np.unique(labels, return_inverse=True)
-        levels = np.array(
-            [self._deposit_level(int(d)) if d > 0 else 0.0 for d in ids], dtype=np.float32
-        )
+        levels = np.array([self._deposit_level(int(d)) if d > 0 else 0.0 for d in ids], dtype=np.float32)
         dropped = [int(d) for d in ids if d > 0 and rng.random() < cfg.miss_deposit_prob]
         if cfg.edge_on_width_px > 0:
             dropped += [d for d in _slivers(labels, cfg.edge_on_width_px) if d not in dropped]
@@ -142,11 +132,7 @@ class OracleSegmenter:
         luma = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
         luma = cv2.GaussianBlur(luma, (0, 0), 2.0)
         bright_rock = (luma > cfg.bright_threshold) & (labels == 0)
-        kernel = (
-            cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.erode_px + 1,) * 2)
-            if cfg.erode_px
-            else None
-        )
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.erode_px + 1,) * 2) if cfg.erode_px else None
 
         out = np.empty((len(prompts), *shape), dtype=np.float32)
         for p, prompt in enumerate(prompts):
@@ -155,20 +141,12 @@ class OracleSegmenter:
             mask = in_class.astype(np.uint8)
             if kernel is not None:
                 mask = cv2.erode(mask, kernel)
-            keep = (
-                (mask == 1)
-                & ~_quantile_field(rng, shape, cfg.miss_scale_px, cfg.miss_fraction)
-                & (level_img > 0)
-            )
+            keep = (mask == 1) & ~_quantile_field(rng, shape, cfg.miss_scale_px, cfg.miss_fraction) & (level_img > 0)
             conf = np.full(shape, cfg.rock_conf, dtype=np.float32)
             conf[keep] = level_img[keep]
             if cls in cfg.false_blob_classes and bright_rock.any():
-                blobs = bright_rock & _quantile_field(
-                    rng, shape, cfg.false_blob_scale_px, cfg.false_blob_fraction
-                )
-                np.maximum(
-                    conf, np.where(blobs, np.float32(cfg.false_blob_conf), np.float32(0)), out=conf
-                )
+                blobs = bright_rock & _quantile_field(rng, shape, cfg.false_blob_scale_px, cfg.false_blob_fraction)
+                np.maximum(conf, np.where(blobs, np.float32(cfg.false_blob_conf), np.float32(0)), out=conf)
             if cfg.over_label_fraction > 0:
                 # Drawn only when on, so the default oracle's frames stay what they were.
                 over = _quantile_field(rng, shape, cfg.over_label_scale_px, cfg.over_label_fraction)
@@ -177,9 +155,7 @@ class OracleSegmenter:
                 conf = cv2.GaussianBlur(conf, (0, 0), cfg.blur_sigma_px)
             gain = max(0.0, rng.normal(1.0, cfg.flicker_std))
             conf *= np.float32(gain) * (
-                1.0
-                + np.float32(cfg.pixel_noise_rel_std)
-                * _smooth_noise(rng, shape, cfg.noise_scale_px)
+                1.0 + np.float32(cfg.pixel_noise_rel_std) * _smooth_noise(rng, shape, cfg.noise_scale_px)
             )
             np.clip(conf, 0.0, 1.0, out=conf)
             out[p] = conf

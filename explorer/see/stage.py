@@ -36,9 +36,7 @@ class SeeResult:
         return self.confidence.max(axis=0)
 
 
-def run_see(
-    segmenter: Segmenter, image: np.ndarray, config: SeeConfig, **segment_kwargs
-) -> SeeResult:
+def run_see(segmenter: Segmenter, image: np.ndarray, config: SeeConfig, **segment_kwargs) -> SeeResult:
     """Segment `image` (uint8 (H, W, 3) RGB) for `config.prompts`, then L (tau) and S (a_min_px).
 
     `segment_kwargs` go to the backend (the oracle's `labels=` ground truth).

@@ -42,11 +42,7 @@ class TokenizerError(ValueError):
 @lru_cache
 def bytes_to_unicode() -> dict[int, str]:
     """GPT-2/CLIP reversible byte -> printable unicode character table (256 entries, CLIP order)."""
-    bs = (
-        list(range(ord("!"), ord("~") + 1))
-        + list(range(ord("¡"), ord("¬") + 1))
-        + list(range(ord("®"), ord("ÿ") + 1))
-    )
+    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
     cs = bs[:]
     n = 0
     for b in range(256):
@@ -165,9 +161,7 @@ def learn_bpe(corpus: list[str], n_merges: int) -> list[tuple[str, str]]:
     return merges
 
 
-def build_tokenizer(
-    vocab: dict[str, int], merges: list[tuple[str, str]], context_length: int = CONTEXT_LENGTH
-):
+def build_tokenizer(vocab: dict[str, int], merges: list[tuple[str, str]], context_length: int = CONTEXT_LENGTH):
     """A `tokenizers.Tokenizer` equal to CLIP's: pads with EOS and truncates to `context_length`."""
     from tokenizers import Regex, Tokenizer, decoders, normalizers, pre_tokenizers, processors
     from tokenizers.models import BPE

@@ -66,20 +66,48 @@ class Deposit:
         r = np.hypot(a, bs)
         phi = np.arctan2(bs, a)
         k = np.arange(2, 2 + self.harmonics.shape[0])
-        rad = self.radius * (1.0 + (self.harmonics[:, 0][None, :] * np.cos(k[None, :] * phi[:, None] + self.harmonics[:, 1][None, :])).sum(axis=1))
+        rad = self.radius * (
+            1.0
+            + (self.harmonics[:, 0][None, :] * np.cos(k[None, :] * phi[:, None] + self.harmonics[:, 1][None, :])).sum(
+                axis=1
+            )
+        )
         return (r <= np.maximum(rad, 0.25 * self.radius)) & (depth <= self.depth_tol)
 
     def to_json(self) -> dict:
         shape = (
-            {"kind": "vein", "length_m": self.length, "width_m": self.width, "bend_per_m": self.bend, "wiggle": list(self.wiggle), "ripple": list(self.ripple)}
+            {
+                "kind": "vein",
+                "length_m": self.length,
+                "width_m": self.width,
+                "bend_per_m": self.bend,
+                "wiggle": list(self.wiggle),
+                "ripple": list(self.ripple),
+            }
             if self.mineral == "iron"
             else {"kind": "patch", "radius_m": self.radius, "aspect": self.aspect, "harmonics": self.harmonics.tolist()}
         )
-        shape.update({"center": self.center.tolist(), "normal": self.normal.tolist(), "t1": self.t1.tolist(), "t2": self.t2.tolist(), "depth_tol_m": self.depth_tol})
+        shape.update(
+            {
+                "center": self.center.tolist(),
+                "normal": self.normal.tolist(),
+                "t1": self.t1.tolist(),
+                "t2": self.t2.tolist(),
+                "depth_tol_m": self.depth_tol,
+            }
+        )
         return shape
 
 
-def random_deposit(rng: np.random.Generator, mineral: str, center: np.ndarray, normal: np.ndarray, up: np.ndarray, along: np.ndarray, ranges: dict) -> Deposit:
+def random_deposit(
+    rng: np.random.Generator,
+    mineral: str,
+    center: np.ndarray,
+    normal: np.ndarray,
+    up: np.ndarray,
+    along: np.ndarray,
+    ranges: dict,
+) -> Deposit:
     """A deposit of random shape at a wall point. up/along: unit world vertical and drift
     direction, used to orient veins mostly along the drift, dipping by up to +-30 degrees."""
     n = normal / np.linalg.norm(normal)
@@ -97,7 +125,14 @@ def random_deposit(rng: np.random.Generator, mineral: str, center: np.ndarray, n
         t1 = np.cos(dip) * h_axis + np.sin(dip) * v_axis
         t2 = np.cross(n, t1)
         return Deposit(
-            id=0, mineral="iron", center=center, normal=n, t1=t1, t2=t2, length=length, width=width,
+            id=0,
+            mineral="iron",
+            center=center,
+            normal=n,
+            t1=t1,
+            t2=t2,
+            length=length,
+            width=width,
             bend=float(rng.uniform(-0.04, 0.04)),
             wiggle=(float(rng.uniform(0.0, 0.08)), float(rng.uniform(1.0, 3.0)), float(rng.uniform(0, 2 * np.pi))),
             ripple=(float(rng.uniform(0.1, 0.4)), float(rng.uniform(0.4, 1.2)), float(rng.uniform(0, 2 * np.pi))),
@@ -107,5 +142,17 @@ def random_deposit(rng: np.random.Generator, mineral: str, center: np.ndarray, n
     t1 = np.cos(rot) * h_axis + np.sin(rot) * v_axis
     t2 = np.cross(n, t1)
     k = np.arange(2, 8)
-    harm = np.stack([rng.uniform(0.0, 0.22, size=k.size) / np.sqrt(k - 1), rng.uniform(0, 2 * np.pi, size=k.size)], axis=1)
-    return Deposit(id=0, mineral="magnesite", center=center, normal=n, t1=t1, t2=t2, radius=size / 2, aspect=float(rng.uniform(0.6, 1.0)), harmonics=harm)
+    harm = np.stack(
+        [rng.uniform(0.0, 0.22, size=k.size) / np.sqrt(k - 1), rng.uniform(0, 2 * np.pi, size=k.size)], axis=1
+    )
+    return Deposit(
+        id=0,
+        mineral="magnesite",
+        center=center,
+        normal=n,
+        t1=t1,
+        t2=t2,
+        radius=size / 2,
+        aspect=float(rng.uniform(0.6, 1.0)),
+        harmonics=harm,
+    )

@@ -15,7 +15,9 @@ class LayoutError(ValueError):
     """No drift network satisfying the spacing constraints was found."""
 
 
-def _wander(rng: np.random.Generator, start: np.ndarray, heading: float, length: float, step: float = 0.25) -> np.ndarray:
+def _wander(
+    rng: np.random.Generator, start: np.ndarray, heading: float, length: float, step: float = 0.25
+) -> np.ndarray:
     """Polyline (K, 2) from `start`, heading (rad), whose heading drifts smoothly (a few degrees per 5 m)."""
     n = max(int(np.ceil(length / step)), 2)
     # Heading rate as a smoothed random walk: real drifts follow the ore body, rarely straight.
@@ -40,15 +42,21 @@ def procedural_layout(config: SimConfig, rng: np.random.Generator, attempts: int
     for _ in range(attempts):
         main_len = total * rng.uniform(0.45, 0.55)
         if config.first_junction_m >= main_len - 2.0:
-            raise LayoutError(f"first_junction_m={config.first_junction_m} leaves no room on a {main_len:.0f} m main drift")
+            raise LayoutError(
+                f"first_junction_m={config.first_junction_m} leaves no room on a {main_len:.0f} m main drift"
+            )
         main = _wander(rng, np.zeros(2), 0.0, main_len)
         branch_total = total - main_len
         weights = rng.uniform(0.7, 1.3, size=nj)
         lengths = branch_total * weights / weights.sum()
         # Junction positions: the first near the start so that short recordings pass one.
         if nj > 1 and main_len - 4.0 <= config.first_junction_m + 8.0:
-            raise LayoutError(f"total_length_m={total} is too short for {nj} junctions (main drift {main_len:.0f} m, first junction at {config.first_junction_m} m)")
-        later = np.sort(rng.uniform(config.first_junction_m + 8.0, main_len - 4.0, size=nj - 1)) if nj > 1 else np.zeros(0)
+            raise LayoutError(
+                f"total_length_m={total} is too short for {nj} junctions (main drift {main_len:.0f} m, first junction at {config.first_junction_m} m)"
+            )
+        later = (
+            np.sort(rng.uniform(config.first_junction_m + 8.0, main_len - 4.0, size=nj - 1)) if nj > 1 else np.zeros(0)
+        )
         at = np.concatenate([[config.first_junction_m], later])
         s_main = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(main, axis=0), axis=1))])
         drifts = [main]
@@ -96,7 +104,9 @@ def _offset(poly: np.ndarray, distance: float) -> np.ndarray:
     return poly + distance * left
 
 
-def network_layout(config: SimConfig, rng: np.random.Generator, attempts: int = 50) -> tuple[list[np.ndarray], np.ndarray]:
+def network_layout(
+    config: SimConfig, rng: np.random.Generator, attempts: int = 50
+) -> tuple[list[np.ndarray], np.ndarray]:
     """A ladder of drifts for long missions: two parallel drifts A and B, `network_spacing_m`
     apart, joined by a cross-cut at A's `first_junction_m`, one at A's far end, and
     `n_junctions` cross-cuts in between (junctions the robot drives past).
@@ -116,7 +126,9 @@ def network_layout(config: SimConfig, rng: np.random.Generator, attempts: int = 
     # A + B + cross-cuts = total, with B as long as A beyond the first junction.
     length_a = (total - (2 + n_mid) * spacing + s_j) / 2.0
     if length_a < s_j + 4 * spacing:
-        raise LayoutError(f"total_length_m={total} is too short for a network with {spacing} m spacing and {n_mid} middle cross-cuts")
+        raise LayoutError(
+            f"total_length_m={total} is too short for a network with {spacing} m spacing and {n_mid} middle cross-cuts"
+        )
     for _ in range(attempts):
         a = _wander(rng, np.zeros(2), 0.0, length_a)
         side = 1.0 if rng.random() < 0.5 else -1.0

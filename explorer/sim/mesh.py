@@ -31,7 +31,9 @@ def _resample(poly: np.ndarray, step: float) -> np.ndarray:
     return np.stack([np.interp(t, s, poly[:, 0]), np.interp(t, s, poly[:, 1])], axis=1)
 
 
-def build_drift_mesh(config: SimConfig, drifts: list[np.ndarray], seed: int, tile_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def build_drift_mesh(
+    config: SimConfig, drifts: list[np.ndarray], seed: int, tile_m: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Marching-cubes mesh of the network.
 
     Returns vertices (V, 3) float64 metres (world frame, floor near z = 0) and triangles (T, 3)
@@ -81,7 +83,18 @@ def build_drift_mesh(config: SimConfig, drifts: list[np.ndarray], seed: int, til
     return np.vstack(all_v).astype(np.float64), np.vstack(all_f).astype(np.int32)
 
 
-def _field(config: SimConfig, tree: cKDTree, pts2d: np.ndarray, lo: np.ndarray, h: float, span_x: tuple[int, int], span_y: tuple[int, int], zs: np.ndarray, margin: float, seed: int) -> np.ndarray:
+def _field(
+    config: SimConfig,
+    tree: cKDTree,
+    pts2d: np.ndarray,
+    lo: np.ndarray,
+    h: float,
+    span_x: tuple[int, int],
+    span_y: tuple[int, int],
+    zs: np.ndarray,
+    margin: float,
+    seed: int,
+) -> np.ndarray:
     """Implicit function F (nx, ny, nz) float32 on the voxel columns [i0, i1) x [j0, j1) of the
     global grid (origin lo, spacing h), < 0 in the free space."""
     half_w = config.drift_width_m / 2.0

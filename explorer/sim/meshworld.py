@@ -41,7 +41,9 @@ def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(mesh.vertices, dtype=np.float64).copy(), np.asarray(mesh.triangles, dtype=np.int32).copy()
 
 
-def floor_map(vertices: np.ndarray, triangles: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def floor_map(
+    vertices: np.ndarray, triangles: np.ndarray, cell_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per grid column: floor z (nx, ny; NaN if none), headroom (m), |n_z| of the floor, and the
     grid origin (2,). Column centres are origin + cell_m * (i, j)."""
     scene = o3d.t.geometry.RaycastingScene()
@@ -100,7 +102,9 @@ def longest_skeleton_path(mask: np.ndarray) -> np.ndarray:
             rows.append(np.flatnonzero(good))
             cols.append(j[good])
             w.append(np.full(good.sum(), np.hypot(dx, dy)))
-    graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(cells.shape[0],) * 2).tocsr()
+    graph = coo_matrix(
+        (np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(cells.shape[0],) * 2
+    ).tocsr()
     _, comp = connected_components(graph, directed=False)
     big = np.argmax(np.bincount(comp))
     start = int(np.flatnonzero(comp == big)[0])
@@ -114,7 +118,9 @@ def longest_skeleton_path(mask: np.ndarray) -> np.ndarray:
     return cells[path[::-1]]
 
 
-def load_mesh_world(path: Path, config: SimConfig, cell_m: float = 0.25, min_headroom_m: float = 2.0, clearance_m: float = 1.0) -> World:
+def load_mesh_world(
+    path: Path, config: SimConfig, cell_m: float = 0.25, min_headroom_m: float = 2.0, clearance_m: float = 1.0
+) -> World:
     """World of a mine mesh with an automatically found route (see the module docstring)."""
     verts, tris = read_mesh(path)
     floor, head, nz, origin = floor_map(verts, tris, cell_m)
@@ -123,7 +129,9 @@ def load_mesh_world(path: Path, config: SimConfig, cell_m: float = 0.25, min_hea
     clear = ndimage.distance_transform_edt(drivable) * cell_m
     mask = clear >= clearance_m
     if mask.sum() < 20:
-        raise WorldError(f"{path}: no floor with {min_headroom_m} m headroom and {clearance_m} m clearance (is it metres, z up?)")
+        raise WorldError(
+            f"{path}: no floor with {min_headroom_m} m headroom and {clearance_m} m clearance (is it metres, z up?)"
+        )
     cells = longest_skeleton_path(mask)
     # Floor heights along the path, filled where the grid has none, then lifted 0 m (base_link on the floor).
     f = floor.copy()
@@ -131,7 +139,9 @@ def load_mesh_world(path: Path, config: SimConfig, cell_m: float = 0.25, min_hea
     if nan.any():
         idx = ndimage.distance_transform_edt(nan, return_distances=False, return_indices=True)
         f = f[tuple(idx)]
-    xyz = np.column_stack([origin[0] + cell_m * cells[:, 0], origin[1] + cell_m * cells[:, 1], f[cells[:, 0], cells[:, 1]]])
+    xyz = np.column_stack(
+        [origin[0] + cell_m * cells[:, 0], origin[1] + cell_m * cells[:, 1], f[cells[:, 0], cells[:, 1]]]
+    )
     route = Route.from_polyline(xyz, smooth_m=1.0)
     if route.length < 5.0:
         raise WorldError(f"{path}: the longest drivable path is only {route.length:.1f} m")

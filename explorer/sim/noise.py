@@ -49,7 +49,9 @@ def value_noise(points: np.ndarray, frequency: float, seed: int) -> np.ndarray:
     return out * 2.0 - 1.0
 
 
-def fbm(points: np.ndarray, base_frequency: float, octaves: int, seed: int, gain: float = 0.5, lacunarity: float = 2.0) -> np.ndarray:
+def fbm(
+    points: np.ndarray, base_frequency: float, octaves: int, seed: int, gain: float = 0.5, lacunarity: float = 2.0
+) -> np.ndarray:
     """Fractal sum of `octaves` value-noise layers, normalised to about [-1, 1]."""
     total = np.zeros(np.asarray(points).shape[0])
     amplitude, norm, freq = 1.0, 0.0, base_frequency

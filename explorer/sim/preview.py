@@ -44,7 +44,16 @@ def _overlay(image: np.ndarray, labels: np.ndarray, classes: dict[str, str], k: 
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(out, contours, -1, colour, 1)
         ys, xs = np.nonzero(mask)
-        cv2.putText(out, str(int(i)), (int(xs.mean()), int(ys.mean())), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            out,
+            str(int(i)),
+            (int(xs.mean()), int(ys.mean())),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.5,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
     cv2.putText(out, f"frame {k}", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
     return np.hstack([bgr, out])
 
@@ -73,8 +82,26 @@ def _top_view(world, traj, gt: dict, height_px: int) -> np.ndarray:
     for d in gt["deposits"]:
         p = px(np.asarray(d["centroid"]))
         cv2.circle(img, tuple(int(v) for v in p), 4, CLASS_BGR[d["mineral"]], -1, cv2.LINE_AA)
-        cv2.putText(img, str(d["id"]), (int(p[0]) + 5, int(p[1]) - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
-    cv2.putText(img, f"{gt['world']} seed {gt['seed']}: {len(gt['deposits'])} deposits (red iron, cyan magnesite), green = driven", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            str(d["id"]),
+            (int(p[0]) + 5, int(p[1]) - 4),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.4,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
+    cv2.putText(
+        img,
+        f"{gt['world']} seed {gt['seed']}: {len(gt['deposits'])} deposits (red iron, cyan magnesite), green = driven",
+        (6, 16),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.45,
+        (255, 255, 255),
+        1,
+        cv2.LINE_AA,
+    )
     return img
 
 
@@ -83,7 +110,10 @@ def write_preview(path: Path, sheet: ContactSheet, world, traj, gt: dict) -> Non
     if tiles:
         tw = max(t.shape[1] for t in tiles)
         half = [cv2.resize(t, (tw // 2, t.shape[0] * (tw // 2) // t.shape[1])) for t in tiles]
-        rows = [np.hstack(half[i : i + 2]) if i + 1 < len(half) else np.hstack([half[i], np.zeros_like(half[i])]) for i in range(0, len(half), 2)]
+        rows = [
+            np.hstack(half[i : i + 2]) if i + 1 < len(half) else np.hstack([half[i], np.zeros_like(half[i])])
+            for i in range(0, len(half), 2)
+        ]
         sheet_img = np.vstack(rows)
     else:
         sheet_img = np.zeros((240, 640, 3), dtype=np.uint8)

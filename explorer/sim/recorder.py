@@ -70,7 +70,10 @@ class BagRecorder:
             self.writer.close()
 
     def _header(self, stamp_ns: int, frame_id: str):
-        return self._Header(stamp=self._Time(sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000)), frame_id=frame_id)
+        return self._Header(
+            stamp=self._Time(sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000)),
+            frame_id=frame_id,
+        )
 
     def _write(self, key: str, stamp_ns: int, msg) -> None:
         self.writer.write(self.conns[key], int(stamp_ns), self.ts.serialize_cdr(msg, TYPES[key]))
@@ -79,7 +82,15 @@ class BagRecorder:
         """rgb: (H, W, 3) uint8."""
         h, w, _ = rgb.shape
         Image = self.ts.types["sensor_msgs/msg/Image"]
-        msg = Image(header=self._header(stamp_ns, FRAMES["camera"]), height=h, width=w, encoding="rgb8", is_bigendian=0, step=3 * w, data=np.ascontiguousarray(rgb).reshape(-1))
+        msg = Image(
+            header=self._header(stamp_ns, FRAMES["camera"]),
+            height=h,
+            width=w,
+            encoding="rgb8",
+            is_bigendian=0,
+            step=3 * w,
+            data=np.ascontiguousarray(rgb).reshape(-1),
+        )
         self._write(key, stamp_ns, msg)
 
     def labels(self, stamp_ns: int, labels: np.ndarray) -> None:
@@ -89,7 +100,15 @@ class BagRecorder:
         h, w = labels.shape
         Image = self.ts.types["sensor_msgs/msg/Image"]
         data = np.ascontiguousarray(labels.astype("<u2")).view(np.uint8).reshape(-1)
-        msg = Image(header=self._header(stamp_ns, FRAMES["camera"]), height=h, width=w, encoding="mono16", is_bigendian=0, step=2 * w, data=data)
+        msg = Image(
+            header=self._header(stamp_ns, FRAMES["camera"]),
+            height=h,
+            width=w,
+            encoding="mono16",
+            is_bigendian=0,
+            step=2 * w,
+            data=data,
+        )
         self._write("labels", stamp_ns, msg)
 
     def camera_info(self, stamp_ns: int, cam: CameraModel) -> None:
@@ -98,11 +117,17 @@ class BagRecorder:
         P = np.zeros((3, 4))
         P[:, :3] = cam.K
         msg = CameraInfo(
-            header=self._header(stamp_ns, FRAMES["camera"]), height=cam.height, width=cam.width,
+            header=self._header(stamp_ns, FRAMES["camera"]),
+            height=cam.height,
+            width=cam.width,
             distortion_model=cam.distortion_model if cam.distortion_model != "none" else "plumb_bob",
             d=np.asarray(cam.distortion, dtype=np.float64) if cam.distortion_model != "none" else np.zeros(5),
-            k=cam.K.reshape(-1).astype(np.float64), r=np.eye(3).reshape(-1), p=P.reshape(-1),
-            binning_x=0, binning_y=0, roi=ROI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+            k=cam.K.reshape(-1).astype(np.float64),
+            r=np.eye(3).reshape(-1),
+            p=P.reshape(-1),
+            binning_x=0,
+            binning_y=0,
+            roi=ROI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
         )
         self._write("camera_info", stamp_ns, msg)
 
@@ -115,27 +140,61 @@ class BagRecorder:
         for (name, _, _), col in zip(fields, columns, strict=True):
             arr[name] = col
         pf = [PointField(name=name, offset=dtype.fields[name][1], datatype=code, count=1) for name, _, code in fields]
-        msg = PointCloud2(header=self._header(stamp_ns, FRAMES["lidar"]), height=1, width=n, fields=pf, is_bigendian=False, point_step=dtype.itemsize, row_step=dtype.itemsize * n, data=arr.view(np.uint8).reshape(-1), is_dense=True)
+        msg = PointCloud2(
+            header=self._header(stamp_ns, FRAMES["lidar"]),
+            height=1,
+            width=n,
+            fields=pf,
+            is_bigendian=False,
+            point_step=dtype.itemsize,
+            row_step=dtype.itemsize * n,
+            data=arr.view(np.uint8).reshape(-1),
+            is_dense=True,
+        )
         self._write(key, stamp_ns, msg)
 
     def points(self, stamp_ns: int, xyz: np.ndarray, intensity: np.ndarray) -> None:
         """xyz: (N, 3) float32 lidar frame metres; intensity (N,) float32."""
-        self._cloud("points", stamp_ns, [("x", "<f4", 7), ("y", "<f4", 7), ("z", "<f4", 7), ("intensity", "<f4", 7)], [xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity])
+        self._cloud(
+            "points",
+            stamp_ns,
+            [("x", "<f4", 7), ("y", "<f4", 7), ("z", "<f4", 7), ("intensity", "<f4", 7)],
+            [xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity],
+        )
 
     def lidar_labels(self, stamp_ns: int, labels: np.ndarray) -> None:
         """Per-point deposit ids (N,), aligned with the /lidar/points message of the same stamp."""
         self._cloud("lidar_labels", stamp_ns, [("deposit_id", "<u4", 6)], [labels.astype(np.uint32)])
 
-    def odometry(self, stamp_ns: int, T_odom_base: np.ndarray, v_base: np.ndarray, w_base: np.ndarray, key: str = "odom") -> None:
+    def odometry(
+        self, stamp_ns: int, T_odom_base: np.ndarray, v_base: np.ndarray, w_base: np.ndarray, key: str = "odom"
+    ) -> None:
         t = self.ts.types
         q = Rotation.from_matrix(T_odom_base[:3, :3]).as_quat()  # x y z w
         frame = FRAMES["odom"] if key == "odom" else FRAMES["world"]
         cov = np.zeros(36)
         cov[[0, 7, 14, 21, 28, 35]] = [1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-4]
         msg = t["nav_msgs/msg/Odometry"](
-            header=self._header(stamp_ns, frame), child_frame_id=FRAMES["base"],
-            pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=t["geometry_msgs/msg/Pose"](position=t["geometry_msgs/msg/Point"](x=float(T_odom_base[0, 3]), y=float(T_odom_base[1, 3]), z=float(T_odom_base[2, 3])), orientation=t["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))), covariance=cov),
-            twist=t["geometry_msgs/msg/TwistWithCovariance"](twist=t["geometry_msgs/msg/Twist"](linear=t["geometry_msgs/msg/Vector3"](x=float(v_base[0]), y=float(v_base[1]), z=float(v_base[2])), angular=t["geometry_msgs/msg/Vector3"](x=float(w_base[0]), y=float(w_base[1]), z=float(w_base[2]))), covariance=cov.copy()),
+            header=self._header(stamp_ns, frame),
+            child_frame_id=FRAMES["base"],
+            pose=t["geometry_msgs/msg/PoseWithCovariance"](
+                pose=t["geometry_msgs/msg/Pose"](
+                    position=t["geometry_msgs/msg/Point"](
+                        x=float(T_odom_base[0, 3]), y=float(T_odom_base[1, 3]), z=float(T_odom_base[2, 3])
+                    ),
+                    orientation=t["geometry_msgs/msg/Quaternion"](
+                        x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])
+                    ),
+                ),
+                covariance=cov,
+            ),
+            twist=t["geometry_msgs/msg/TwistWithCovariance"](
+                twist=t["geometry_msgs/msg/Twist"](
+                    linear=t["geometry_msgs/msg/Vector3"](x=float(v_base[0]), y=float(v_base[1]), z=float(v_base[2])),
+                    angular=t["geometry_msgs/msg/Vector3"](x=float(w_base[0]), y=float(w_base[1]), z=float(w_base[2])),
+                ),
+                covariance=cov.copy(),
+            ),
         )
         self._write(key, stamp_ns, msg)
 
@@ -145,5 +204,18 @@ class BagRecorder:
         out = []
         for parent, child, T in transforms:
             q = Rotation.from_matrix(T[:3, :3]).as_quat()
-            out.append(t["geometry_msgs/msg/TransformStamped"](header=self._header(stamp_ns, parent), child_frame_id=child, transform=t["geometry_msgs/msg/Transform"](translation=t["geometry_msgs/msg/Vector3"](x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])), rotation=t["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))))
+            out.append(
+                t["geometry_msgs/msg/TransformStamped"](
+                    header=self._header(stamp_ns, parent),
+                    child_frame_id=child,
+                    transform=t["geometry_msgs/msg/Transform"](
+                        translation=t["geometry_msgs/msg/Vector3"](
+                            x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])
+                        ),
+                        rotation=t["geometry_msgs/msg/Quaternion"](
+                            x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])
+                        ),
+                    ),
+                )
+            )
         self._write("tf_static", stamp_ns, t["tf2_msgs/msg/TFMessage"](transforms=out))

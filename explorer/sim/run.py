@@ -77,7 +77,10 @@ def sensor_times(config: SimConfig) -> dict[str, np.ndarray]:
     d = config.duration_s
     cam_period = (1.0 / config.camera_rate_hz) * (1.0 + config.camera_clock_ppm * 1e-6)
     cam = config.camera_phase_s + cam_period * np.arange(int(np.floor((d - config.camera_phase_s) / cam_period)) + 1)
-    lid = config.lidar_phase_s + np.arange(int(np.floor((d - config.lidar_phase_s) * config.lidar_rate_hz)) + 1) / config.lidar_rate_hz
+    lid = (
+        config.lidar_phase_s
+        + np.arange(int(np.floor((d - config.lidar_phase_s) * config.lidar_rate_hz)) + 1) / config.lidar_rate_hz
+    )
     odo = np.arange(int(np.floor(d * config.odom_rate_hz)) + 1) / config.odom_rate_hz
     return {"camera": cam[cam <= d], "lidar": lid[lid <= d], "odom": odo}
 
@@ -156,7 +159,9 @@ def deposit_ground_truth(world: World, dep, seed: int) -> dict:
     with. For a broad patch the two agree (`pca_normal_deg` records the difference)."""
     import cv2
 
-    pts, area, tris, weights = world.deposit_surface(dep, np.random.default_rng([seed, 31, dep.id]), return_triangles=True)
+    pts, area, tris, weights = world.deposit_surface(
+        dep, np.random.default_rng([seed, 31, dep.id]), return_triangles=True
+    )
     if pts.shape[0] < 10:
         raise ValueError(f"deposit {dep.id} has only {pts.shape[0]} surface samples")
     centroid = pts.mean(axis=0)
@@ -244,11 +249,16 @@ def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResu
     render_s = {"camera": 0.0, "lidar": 0.0}
     bag_dir = out_dir / "bag"
     with BagRecorder(bag_dir, compress=config.compress) as bag:
-        bag.tf_static(start, [
-            (FRAMES["base"], FRAMES["lidar"], mounts["T_base_lidar"]),
-            (FRAMES["base"], FRAMES["camera"], mounts["T_base_camera"]),
-        ])
-        bar = tqdm(total=len(times["camera"]) + len(times["lidar"]), desc="simulate", unit="frame", disable=not progress)
+        bag.tf_static(
+            start,
+            [
+                (FRAMES["base"], FRAMES["lidar"], mounts["T_base_lidar"]),
+                (FRAMES["base"], FRAMES["camera"], mounts["T_base_camera"]),
+            ],
+        )
+        bar = tqdm(
+            total=len(times["camera"]) + len(times["lidar"]), desc="simulate", unit="frame", disable=not progress
+        )
         dt = 1.0 / config.odom_rate_hz
         for stamp, kind, k in events:
             if kind == 0:
@@ -256,12 +266,17 @@ def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResu
                 for key, T in (("odom", T_ob_odo), ("gt_odom", T_wb_odo)):
                     step = np.linalg.inv(T[kp]) @ T[kn]
                     span = max(kn - kp, 1) * dt
-                    bag.odometry(stamp, T[k], step[:3, 3] / span, Rotation.from_matrix(step[:3, :3]).as_rotvec() / span, key=key)
+                    bag.odometry(
+                        stamp, T[k], step[:3, 3] / span, Rotation.from_matrix(step[:3, :3]).as_rotvec() / span, key=key
+                    )
             elif kind == 1:
                 tic = time.perf_counter()
                 rng = np.random.default_rng([config.seed, 3, k])
                 if config.lidar_rolling:
-                    col_t = times["lidar"][k] + np.arange(config.lidar_columns) / config.lidar_columns / config.lidar_rate_hz
+                    col_t = (
+                        times["lidar"][k]
+                        + np.arange(config.lidar_columns) / config.lidar_columns / config.lidar_rate_hz
+                    )
                     pose = traj.poses(col_t) @ mounts["T_base_lidar"]
                 else:
                     pose = T_wb_lid[k] @ mounts["T_base_lidar"]
@@ -295,7 +310,13 @@ def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResu
     gt_deposits = []
     for dep in deposits:
         entry = deposit_ground_truth(world, dep, config.seed)
-        entry.update({"camera_frames_seen": seen_frames[dep.id], "max_pixels": max_pixels[dep.id], "lidar_points": lidar_hits[dep.id]})
+        entry.update(
+            {
+                "camera_frames_seen": seen_frames[dep.id],
+                "max_pixels": max_pixels[dep.id],
+                "lidar_points": lidar_hits[dep.id],
+            }
+        )
         gt_deposits.append(entry)
     s_lo, s_hi = traj.driven_range()
     gt = {
@@ -307,9 +328,19 @@ def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResu
         "classes": {str(d.id): d.mineral for d in deposits},
         "minerals": list(MINERALS),
         "deposits": gt_deposits,
-        "route": {"length_m": world.route.length, "driven_m": [s_lo, s_hi], "polyline": world.route.xyz[::20].round(3).tolist()},
+        "route": {
+            "length_m": world.route.length,
+            "driven_m": [s_lo, s_hi],
+            "polyline": world.route.xyz[::20].round(3).tolist(),
+        },
         "mounts": {k: v.tolist() for k, v in mounts.items()},
-        "camera": {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "distortion_model": cam.distortion_model, "distortion": cam.distortion.tolist()},
+        "camera": {
+            "width": cam.width,
+            "height": cam.height,
+            "K": cam.K.tolist(),
+            "distortion_model": cam.distortion_model,
+            "distortion": cam.distortion.tolist(),
+        },
         "streams": {k: int(v.size) for k, v in times.items()},
         "mesh": {"vertices": int(world.vertices.shape[0]), "triangles": int(world.triangles.shape[0])},
     }
@@ -322,4 +353,11 @@ def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResu
     # The top view is drawn in the mine's own frame (the same picture at any world_yaw_deg).
     write_preview(out_dir / "preview.png", sheet, world, traj, gt)
     seconds["ground_truth"] = time.perf_counter() - t0
-    return SimResult(out_dir=out_dir, n_camera=int(times["camera"].size), n_lidar=int(times["lidar"].size), n_odom=int(times["odom"].size), n_deposits=len(deposits), seconds=seconds)
+    return SimResult(
+        out_dir=out_dir,
+        n_camera=int(times["camera"].size),
+        n_lidar=int(times["lidar"].size),
+        n_odom=int(times["odom"].size),
+        n_deposits=len(deposits),
+        seconds=seconds,
+    )

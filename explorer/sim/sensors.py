@@ -26,7 +26,13 @@ def camera_model(config: SimConfig) -> CameraModel:
     w, h = config.camera_width, config.camera_height
     fx = (w / 2) / np.tan(np.deg2rad(config.camera_hfov_deg) / 2)
     K = np.array([[fx, 0.0, w / 2 - 0.5 + 0.013 * w], [0.0, fx, h / 2 - 0.5 - 0.009 * h], [0.0, 0.0, 1.0]])
-    return CameraModel(width=w, height=h, K=K, distortion_model=config.camera_distortion_model, distortion=np.asarray(config.camera_distortion))
+    return CameraModel(
+        width=w,
+        height=h,
+        K=K,
+        distortion_model=config.camera_distortion_model,
+        distortion=np.asarray(config.camera_distortion),
+    )
 
 
 @dataclass
@@ -63,7 +69,9 @@ class CameraRenderer:
         self.config = config
         self.rays_cam = camera.pixel_rays().reshape(-1, 3).astype(np.float32)  # (H*W, 3), solved once
 
-    def render(self, T_world_camera: np.ndarray, light_pos: np.ndarray, light_axis: np.ndarray, rng: np.random.Generator) -> CameraRender:
+    def render(
+        self, T_world_camera: np.ndarray, light_pos: np.ndarray, light_axis: np.ndarray, rng: np.random.Generator
+    ) -> CameraRender:
         """Render one frame. T_world_camera: (4, 4) optical-frame pose; light_pos (3,) and unit
         light_axis (3,) in world. rng drives the sensor noise."""
         c = self.config
@@ -95,7 +103,9 @@ class CameraRenderer:
             ldir = to_l / dist_l[:, None]
             n_dot_l = _dot3(n, ldir)
             cos_i = np.clip(n_dot_l, 0.0, 1.0)
-            cone = _power(np.clip(-_dot3(ldir, np.asarray(light_axis, dtype=np.float32)), 0.0, 1.0), c.headlight_cone_exponent)
+            cone = _power(
+                np.clip(-_dot3(ldir, np.asarray(light_axis, dtype=np.float32)), 0.0, 1.0), c.headlight_cone_exponent
+            )
             irr = f32(c.headlight_power) * cone * cos_i / np.square(np.maximum(dist_l, f32(0.2)))
             lit = np.flatnonzero(cos_i > 0)
             # Shadow rays start off the surface so they do not hit their own triangle.
@@ -114,7 +124,11 @@ class CameraRenderer:
             diffuse = irr * trans
             diffuse *= -exposure
             spec_term = np.zeros_like(diffuse)
-            spec_term[sel] = (np.asarray(ks, dtype=np.float32) * np.power(n_dot_h[sel], np.asarray(ex, dtype=np.float32)) * irr[sel]) * trans[sel] * -exposure
+            spec_term[sel] = (
+                (np.asarray(ks, dtype=np.float32) * np.power(n_dot_h[sel], np.asarray(ex, dtype=np.float32)) * irr[sel])
+                * trans[sel]
+                * -exposure
+            )
             # -x = -exposure ((alb irr + spec) trans + airlight haze_rgb), per channel.
             hit_x = alb * diffuse[:, None]
             hit_x += spec_term[:, None]
@@ -178,7 +192,11 @@ class LidarScanner:
         # Column 0 fires facing backwards and the head spins counter-clockwise, like common units.
         az = np.pi - 2 * np.pi * np.arange(c.lidar_columns) / c.lidar_columns
         E, A = np.meshgrid(elev, az, indexing="ij")  # (beams, columns)
-        self.dirs_lidar = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], axis=-1).reshape(-1, 3).astype(np.float32)
+        self.dirs_lidar = (
+            np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], axis=-1)
+            .reshape(-1, 3)
+            .astype(np.float32)
+        )
         self.column = np.tile(np.arange(c.lidar_columns), c.lidar_beams)
 
     def scan(self, T_world_lidar: np.ndarray | list, rng: np.random.Generator) -> LidarScan:
@@ -208,5 +226,7 @@ class LidarScanner:
         alb = self.world.albedo(hits.points[idx], labels, hits.attr[idx]).mean(axis=1)
         rng_noisy = t[idx] + rng.normal(0.0, c.lidar_range_noise_m, size=idx.size)
         pts = self.dirs_lidar[idx] * rng_noisy[:, None].astype(np.float32)
-        inten = np.clip(255.0 * alb * (0.35 + 0.65 * cos_inc[idx]) * np.exp(-0.01 * t[idx]) + rng.normal(0, 2.0, idx.size), 0, 255)
+        inten = np.clip(
+            255.0 * alb * (0.35 + 0.65 * cos_inc[idx]) * np.exp(-0.01 * t[idx]) + rng.normal(0, 2.0, idx.size), 0, 255
+        )
         return LidarScan(points=pts.astype(np.float32), intensity=inten.astype(np.float32), labels=labels)

@@ -64,7 +64,9 @@ def _pose(xyz: np.ndarray, rpy: np.ndarray) -> np.ndarray:
     return T
 
 
-def mount_transform(xyz: tuple[float, float, float], rpy_deg: tuple[float, float, float], optical: bool = False) -> np.ndarray:
+def mount_transform(
+    xyz: tuple[float, float, float], rpy_deg: tuple[float, float, float], optical: bool = False
+) -> np.ndarray:
     """T_base_sensor (4, 4) from a mounting position and roll-pitch-yaw (degrees, body axes).
     optical=True appends the body->optical rotation (z forward, x right, y down)."""
     T = _pose(np.asarray(xyz, dtype=np.float64), np.deg2rad(rpy_deg))
@@ -88,7 +90,9 @@ class Trajectory:
         c = self.config
         t = np.asarray(t, dtype=np.float64)
         # Speed varies by +-8 % about the nominal; clipped at the end of the route (robot stops).
-        s = c.start_offset_m + c.speed_mps * (t + 0.08 * 4.0 / (2 * np.pi) * np.sin(2 * np.pi * t / 4.0 + self._phase[0]))
+        s = c.start_offset_m + c.speed_mps * (
+            t + 0.08 * 4.0 / (2 * np.pi) * np.sin(2 * np.pi * t / 4.0 + self._phase[0])
+        )
         return np.clip(s, 0.0, self.end_s)
 
     def driven_range(self) -> tuple[float, float]:

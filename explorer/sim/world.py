@@ -53,11 +53,15 @@ class World:
         if self.triangles.ndim != 2 or self.triangles.shape[1] != 3 or self.triangles.shape[0] == 0:
             raise WorldError(f"world {name!r}: needs a non-empty (T, 3) triangle array, got {self.triangles.shape}")
         self.route = route
-        legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(self.vertices), o3d.utility.Vector3iVector(self.triangles))
+        legacy = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(self.vertices), o3d.utility.Vector3iVector(self.triangles)
+        )
         legacy.compute_vertex_normals()
         self.vertex_normals = np.asarray(legacy.vertex_normals).astype(np.float32)
         self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)), o3d.core.Tensor(self.triangles.astype(np.uint32)))
+        self.scene.add_triangles(
+            o3d.core.Tensor(self.vertices.astype(np.float32)), o3d.core.Tensor(self.triangles.astype(np.uint32))
+        )
         tri = self.vertices[self.triangles]
         self.tri_centroids = tri.mean(axis=1)
         cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -118,7 +122,9 @@ class World:
         nx, ny, nz = n[:, 0], n[:, 1], n[:, 2]
         norm = np.sqrt(nx * nx + ny * ny + nz * nz)
         # One scale per hit: 1 / |n|, negated where the normal faces away from the ray.
-        scale = np.where(nx * dv[:, 0] + ny * dv[:, 1] + nz * dv[:, 2] > 0, np.float32(-1), np.float32(1)) / np.maximum(norm, np.float32(1e-12))
+        scale = np.where(nx * dv[:, 0] + ny * dv[:, 1] + nz * dv[:, 2] > 0, np.float32(-1), np.float32(1)) / np.maximum(
+            norm, np.float32(1e-12)
+        )
         n = n * scale[:, None]
         # Hit points in float64: world coordinates reach ~1 km, where float32 keeps ~0.1 mm.
         if all_hit:
@@ -155,9 +161,13 @@ class World:
             self._minerals[d.id] = 1 if d.mineral == "iron" else 2
         self.tri_deposit[:] = -1
         for index, dep in enumerate(self.deposits):
-            cand = np.asarray(self._tri_tree.query_ball_point(dep.center, dep.bound_radius + self._max_tri_radius), dtype=np.int64)
+            cand = np.asarray(
+                self._tri_tree.query_ball_point(dep.center, dep.bound_radius + self._max_tri_radius), dtype=np.int64
+            )
             if cand.size:
-                keep = np.abs((self.tri_centroids[cand] - dep.center) @ dep.normal) <= dep.depth_tol + self._max_tri_radius
+                keep = (
+                    np.abs((self.tri_centroids[cand] - dep.center) @ dep.normal) <= dep.depth_tol + self._max_tri_radius
+                )
                 self.tri_deposit[cand[keep]] = index
 
     def deposit_ids(self, points: np.ndarray, prim: np.ndarray) -> np.ndarray:
@@ -213,14 +223,22 @@ class World:
             ks[on[kind == 1]], ex[on[kind == 1]] = 0.12, 40.0
         return ks, ex
 
-    def deposit_surface(self, dep: Deposit, rng: np.random.Generator, spacing: float = 0.015, return_triangles: bool = False):
+    def deposit_surface(
+        self, dep: Deposit, rng: np.random.Generator, spacing: float = 0.015, return_triangles: bool = False
+    ):
         """Uniform samples of the deposit's surface: points (M, 3) world metres and its area m^2
         (Monte Carlo over the candidate triangles, about one sample per spacing^2); with
         `return_triangles` also the (M,) int64 mesh triangle of each sample and its (M,) area
         weight, m^2 (they sum to the area)."""
-        cand = np.asarray(self._tri_tree.query_ball_point(dep.center, dep.bound_radius + self._max_tri_radius), dtype=np.int64)
+        cand = np.asarray(
+            self._tri_tree.query_ball_point(dep.center, dep.bound_radius + self._max_tri_radius), dtype=np.int64
+        )
         if cand.size == 0:
-            return (np.zeros((0, 3)), 0.0, np.zeros(0, np.int64), np.zeros(0)) if return_triangles else (np.zeros((0, 3)), 0.0)
+            return (
+                (np.zeros((0, 3)), 0.0, np.zeros(0, np.int64), np.zeros(0))
+                if return_triangles
+                else (np.zeros((0, 3)), 0.0)
+            )
         areas = self.tri_areas[cand]
         counts = np.maximum(np.ceil(areas / spacing**2).astype(np.int64), 1)
         tri_idx = np.repeat(cand, counts)
@@ -248,7 +266,8 @@ def place_deposits(
     """Deposits on the walls beside the driven part of the route.
 
     Candidates are spread along arc lengths s_range (+4 m ahead, which the camera sees at the
-    end), except where the route drives again through a drift it drove before (a loop); each is the wall hit of a sideways ray at a random height. A candidate is kept when it
+    end), except where the route drives again through a drift it drove before (a loop); each is
+    the wall hit of a sideways ray at a random height. A candidate is kept when it
     overlaps no other, covers at least 40 % of its nominal area on the real wall (junction
     openings and corners reject it), and some camera pose (T_world_camera, (F, 4, 4)) sees its
     centre unoccluded within `deposit_max_view_m`. Ids are 1..N in route order.
@@ -264,7 +283,11 @@ def place_deposits(
     n_cand = max(int(np.ceil((s1 - s0) / 10.0 * config.deposits_per_10m)), 1)
     base = np.linspace(s0, s1, n_cand + 2)[1:-1]
     jitter = rng.uniform(-0.35, 0.35, size=n_cand) * (s1 - s0) / (n_cand + 1)
-    ranges = {"vein_length_m": config.vein_length_m, "vein_width_m": config.vein_width_m, "patch_size_m": config.patch_size_m}
+    ranges = {
+        "vein_length_m": config.vein_length_m,
+        "vein_width_m": config.vein_width_m,
+        "patch_size_m": config.patch_size_m,
+    }
     cam_R = camera_poses[:, :3, :3]
     cam_t = camera_poses[:, :3, 3]
     accepted: list[Deposit] = []

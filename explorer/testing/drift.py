@@ -60,7 +60,11 @@ class DriftScene:
         o, d = np.asarray(origins, float), np.asarray(dirs, float)
         t = np.full(d.shape[0], np.inf)
         with np.errstate(divide="ignore", invalid="ignore"):
-            for axis, lo, hi in ((0, self.x_min, self.x_max), (1, -self.half_width, self.half_width), (2, 0.0, self.height)):
+            for axis, lo, hi in (
+                (0, self.x_min, self.x_max),
+                (1, -self.half_width, self.half_width),
+                (2, 0.0, self.height),
+            ):
                 t_hi = np.where(d[:, axis] > 0, (hi - o[:, axis]) / d[:, axis], np.inf)
                 t_lo = np.where(d[:, axis] < 0, (lo - o[:, axis]) / d[:, axis], np.inf)
                 t = np.minimum(t, np.minimum(t_hi, t_lo))
@@ -78,7 +82,16 @@ class DriftScene:
         for p in self.patches:
             y = p.side * self.half_width
             corners = np.array([[p.x0, y, p.z0], [p.x1, y, p.z0], [p.x1, y, p.z1], [p.x0, y, p.z1]])
-            out.append(Deposit(p.deposit_id, p.mineral, corners.mean(0), [0.0, -p.side, 0.0], corners, (p.x1 - p.x0) * (p.z1 - p.z0)))
+            out.append(
+                Deposit(
+                    p.deposit_id,
+                    p.mineral,
+                    corners.mean(0),
+                    [0.0, -p.side, 0.0],
+                    corners,
+                    (p.x1 - p.x0) * (p.z1 - p.z0),
+                )
+            )
         return out
 
     def label_of(self, deposit_id: int) -> int:
@@ -93,7 +106,9 @@ def pose(x: float, y: float, z: float, yaw_deg: float, pitch_deg: float = 0.0) -
     return T
 
 
-def lidar_directions(rings: int = 64, columns: int = 1024, fov_up_deg: float = 22.5, fov_down_deg: float = -22.5) -> np.ndarray:
+def lidar_directions(
+    rings: int = 64, columns: int = 1024, fov_up_deg: float = 22.5, fov_down_deg: float = -22.5
+) -> np.ndarray:
     """(rings * columns, 3) unit beam directions in the LiDAR frame, ring-major."""
     el = np.radians(np.linspace(fov_down_deg, fov_up_deg, rings))
     az = np.linspace(-np.pi, np.pi, columns, endpoint=False)
@@ -101,8 +116,13 @@ def lidar_directions(rings: int = 64, columns: int = 1024, fov_up_deg: float = 2
     return np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
 
 
-def scan(scene: DriftScene, T_world_lidar: np.ndarray, directions: np.ndarray, range_noise_m: float = 0.01,
-         rng: np.random.Generator | None = None) -> np.ndarray:
+def scan(
+    scene: DriftScene,
+    T_world_lidar: np.ndarray,
+    directions: np.ndarray,
+    range_noise_m: float = 0.01,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
     """One LiDAR scan: (N, 3) float32 points in the LiDAR frame, with Gaussian range noise."""
     rng = rng or np.random.default_rng(0)
     R, t0 = T_world_lidar[:3, :3], T_world_lidar[:3, 3]
@@ -117,8 +137,14 @@ def camera(width: int = 160, height: int = 120, f: float = 80.0) -> CameraModel:
     return CameraModel(width, height, K, "plumb_bob", np.array([-0.05, 0.01, 0.0, 0.0, 0.0]))
 
 
-def segment(scene: DriftScene, cam: CameraModel, T_world_lidar: np.ndarray, n_classes: int = 2,
-            mineral_conf: float = 0.7, rock_conf: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def segment(
+    scene: DriftScene,
+    cam: CameraModel,
+    T_world_lidar: np.ndarray,
+    n_classes: int = 2,
+    mineral_conf: float = 0.7,
+    rock_conf: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """A perfect segmentation of what the camera sees: (confidence (P, H, W) float32, labels
     (H, W) int32, instances (H, W) int32 = deposit id, rgb (H, W, 3) uint8)."""
     T_world_cam = T_world_lidar @ np.linalg.inv(T_CAMERA_LIDAR)

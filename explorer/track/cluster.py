@@ -129,7 +129,10 @@ def weighted_dbscan_labels(points: np.ndarray, weights: np.ndarray, eps: float, 
     labels = np.full(n, -1, np.int64)
     labels[core] = component[core]
     # Border points: a non-core point within eps of a core one takes the lowest-index core's cluster.
-    border, anchor = np.r_[i[core[j] & ~core[i]], j[core[i] & ~core[j]]], np.r_[j[core[j] & ~core[i]], i[core[i] & ~core[j]]]
+    border, anchor = (
+        np.r_[i[core[j] & ~core[i]], j[core[i] & ~core[j]]],
+        np.r_[j[core[j] & ~core[i]], i[core[i] & ~core[j]]],
+    )
     if border.size:
         order = np.lexsort((anchor, border))
         border, anchor = border[order], anchor[order]
@@ -158,11 +161,16 @@ def voxel_centroids(points: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.
     key = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
     _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
-    centroids = np.stack([np.bincount(inverse, weights=pts[:, k], minlength=counts.size) for k in range(3)], 1) / counts[:, None]
+    centroids = (
+        np.stack([np.bincount(inverse, weights=pts[:, k], minlength=counts.size) for k in range(3)], 1)
+        / counts[:, None]
+    )
     return centroids, counts, inverse
 
 
-def largest_cluster_mask_voxels(points: np.ndarray, eps: float, min_points: int, voxel_m: float) -> tuple[np.ndarray, int]:
+def largest_cluster_mask_voxels(
+    points: np.ndarray, eps: float, min_points: int, voxel_m: float
+) -> tuple[np.ndarray, int]:
     """The largest cluster, found on voxel centroids: (N, 3) points -> ((N,) bool mask of every
     point in the kept voxels, number of centroids DBSCAN ran on). Cluster size is counted in raw
     points; ties go to the cluster holding the lowest voxel. All False when every voxel is noise."""
@@ -221,7 +229,9 @@ def observations_with_stats(
         idx = sel[s:e]
         xyz = np.stack([cloud["x"][idx], cloud["y"][idx], cloud["z"][idx]], 1)
         if config.cluster_voxel_m > 0 and idx.size > config.cluster_downsample_above_points:
-            keep, n_dbscan = largest_cluster_mask_voxels(xyz, config.dbscan_eps_m, config.dbscan_min_points, config.cluster_voxel_m)
+            keep, n_dbscan = largest_cluster_mask_voxels(
+                xyz, config.dbscan_eps_m, config.dbscan_min_points, config.cluster_voxel_m
+            )
             stats.instances_downsampled += 1
             stats.points_downsampled += int(idx.size)
         else:

@@ -57,7 +57,9 @@ def voxel_keys(points: np.ndarray, voxel_m: float) -> np.ndarray:
         return np.zeros(0, np.int64)
     q = np.floor(pts / voxel_m).astype(np.int64)
     if np.abs(q).max() >= _KEY_OFFSET:
-        raise TrackError(f"points beyond +/-{_KEY_OFFSET * voxel_m:.0f} m do not fit the voxel key at voxel {voxel_m} m")
+        raise TrackError(
+            f"points beyond +/-{_KEY_OFFSET * voxel_m:.0f} m do not fit the voxel key at voxel {voxel_m} m"
+        )
     q += _KEY_OFFSET
     return (q[:, 0] << (2 * _KEY_BITS)) | (q[:, 1] << _KEY_BITS) | q[:, 2]
 
@@ -84,8 +86,14 @@ def voxel_merge(
 
 
 def merge_voxels(
-    keys: np.ndarray, points: np.ndarray, weights: np.ndarray, confidence: np.ndarray,
-    new_points: np.ndarray, new_weights: np.ndarray, new_confidence: np.ndarray, voxel_m: float,
+    keys: np.ndarray,
+    points: np.ndarray,
+    weights: np.ndarray,
+    confidence: np.ndarray,
+    new_points: np.ndarray,
+    new_weights: np.ndarray,
+    new_confidence: np.ndarray,
+    voxel_m: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """A voxel set plus more voxel entries -> the merged voxel set, without re-sorting it.
 
@@ -101,9 +109,16 @@ def merge_voxels(
     new_keys = voxel_keys(new_points, voxel_m)
     if new_keys.size and np.any(np.diff(new_keys) <= 0):
         order = np.argsort(new_keys, kind="stable")
-        new_keys, new_points, new_weights, new_confidence = new_keys[order], new_points[order], new_weights[order], new_confidence[order]
+        new_keys, new_points, new_weights, new_confidence = (
+            new_keys[order],
+            new_points[order],
+            new_weights[order],
+            new_confidence[order],
+        )
         if np.any(np.diff(new_keys) == 0):
-            return _rebin(np.r_[points, new_points], np.r_[weights, new_weights], np.r_[confidence, new_confidence], voxel_m)
+            return _rebin(
+                np.r_[points, new_points], np.r_[weights, new_weights], np.r_[confidence, new_confidence], voxel_m
+            )
     pos = np.searchsorted(keys, new_keys)
     hit = pos < keys.size
     hit[hit] = keys[pos[hit]] == new_keys[hit]
@@ -112,12 +127,21 @@ def merge_voxels(
         at = pos[hit]
         w_old, w_new = weights[at].astype(np.float64), new_weights[hit].astype(np.float64)
         w_sum = w_old + w_new
-        mean = (w_old[:, None] * points[at].astype(np.float64) + w_new[:, None] * new_points[hit].astype(np.float64)) / w_sum[:, None]
+        mean = (
+            w_old[:, None] * points[at].astype(np.float64) + w_new[:, None] * new_points[hit].astype(np.float64)
+        ) / w_sum[:, None]
         points[at] = mean.astype(np.float32)
-        confidence[at] = ((w_old * confidence[at].astype(np.float64) + w_new * new_confidence[hit].astype(np.float64)) / w_sum).astype(np.float32)
+        confidence[at] = (
+            (w_old * confidence[at].astype(np.float64) + w_new * new_confidence[hit].astype(np.float64)) / w_sum
+        ).astype(np.float32)
         weights[at] = w_sum.astype(np.float32)
         if not np.array_equal(voxel_keys(points[at], voxel_m), keys[at]):
-            return _rebin(np.r_[points, new_points[~hit]], np.r_[weights, new_weights[~hit]], np.r_[confidence, new_confidence[~hit]], voxel_m)
+            return _rebin(
+                np.r_[points, new_points[~hit]],
+                np.r_[weights, new_weights[~hit]],
+                np.r_[confidence, new_confidence[~hit]],
+                voxel_m,
+            )
     miss = ~hit
     if miss.any():
         # Slots of the inserted entries in the merged arrays; the old ones fill the rest in order.
@@ -441,7 +465,9 @@ class DepositMap:
         keys = self._box_keys(box)
         if keys.size and np.any(np.diff(keys) <= 0):
             # Not a voxel set sorted by key (never written so by this map): re-bin it once.
-            keys, box.points, box.weights, box.confidence = _rebin(box.points, box.weights, box.confidence, self.config.voxel_m)
+            keys, box.points, box.weights, box.confidence = _rebin(
+                box.points, box.weights, box.confidence, self.config.voxel_m
+            )
         self._keys[box.box_id], box.points, box.weights, box.confidence = merge_voxels(
             keys, box.points, box.weights, box.confidence, points, weights, confidence, self.config.voxel_m
         )
@@ -481,8 +507,20 @@ class DepositMap:
                 i
                 for i in self.candidates(target.label, target.aabb_min, target.aabb_max)
                 if i != target.box_id
-                and iomv(target.aabb_min, target.aabb_max, self.boxes[i].aabb_min, self.boxes[i].aabb_max, cfg.min_box_extent_m) > cfg.rho
-                and self._near(self._points_near(target, self.boxes[i].aabb_min, self.boxes[i].aabb_max), target.aabb_min, target.aabb_max, self.boxes[i])
+                and iomv(
+                    target.aabb_min,
+                    target.aabb_max,
+                    self.boxes[i].aabb_min,
+                    self.boxes[i].aabb_max,
+                    cfg.min_box_extent_m,
+                )
+                > cfg.rho
+                and self._near(
+                    self._points_near(target, self.boxes[i].aabb_min, self.boxes[i].aabb_max),
+                    target.aabb_min,
+                    target.aabb_max,
+                    self.boxes[i],
+                )
             )
             if not overlapping:
                 return target
@@ -530,7 +568,9 @@ class DepositMap:
             "sensor_positions": cat([b.sensor_positions for b in boxes], (0, 3), np.float64),
             "parent_from": np.array(sorted(self._parent), np.int64),
             "parent_to": np.array([self._parent[k] for k in sorted(self._parent)], np.int64),
-            "cluster_stats": np.array([getattr(self.cluster_stats, k) for k in ClusterStats.__dataclass_fields__], np.int64),
+            "cluster_stats": np.array(
+                [getattr(self.cluster_stats, k) for k in ClusterStats.__dataclass_fields__], np.int64
+            ),
         }
 
     @classmethod

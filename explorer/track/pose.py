@@ -66,7 +66,9 @@ class PoseBuffer:
             raise PoseError("no odometry received yet")
         first, last = self._stamps[0], self._stamps[-1]
         if t_ns < first - self.max_extrapolation_ns or t_ns > last + self.max_extrapolation_ns:
-            raise PoseError(f"stamp {t_ns} outside the odometry span [{first}, {last}] (+/- {self.max_extrapolation_ns} ns)")
+            raise PoseError(
+                f"stamp {t_ns} outside the odometry span [{first}, {last}] (+/- {self.max_extrapolation_ns} ns)"
+            )
         if t_ns <= first:
             return self._poses[0].copy()
         if t_ns >= last:
