@@ -390,8 +390,10 @@ def table(summaries: list[dict[str, Any]]) -> str:
         ("scans mapped (= sent?)", lambda s: f"{s['scans_mapped']} ({'yes' if s['every_scan_mapped'] else 'NO'})"),
         ("dropped: overflow", lambda s: s["dropped"].get("overflow", 0)),
         (
-            "not segmented: not_keyframe / segmenter_busy",
-            lambda s: f"{s['not_segmented'].get('not_keyframe', 0)} / {s['not_segmented'].get('segmenter_busy', 0)}",
+            "not segmented: not_keyframe / segmenter_busy / late",
+            lambda s: " / ".join(
+                str(s["not_segmented"].get(k, 0)) for k in ("not_keyframe", "segmenter_busy", "segmentation_late")
+            ),
         ),
         ("map inbox full (clouds dropped there)", lambda s: s.get("map_errors", {}).get("inbox_full", 0)),
         ("keyframes segmented per s", lambda s: f(s["keyframes_per_s"], 3)),

@@ -395,6 +395,13 @@ class PerceiveConfig(StageConfig):
         "much nicer than the geometry path, and onnxruntime's idle threads do not spin: a busy CPU costs keyframes, "
         "not latency (0: same priority, spinning as see.allow_spinning says)",
     )
+    keyframe_wait_factor: float = Field(
+        2.0,
+        ge=0.0,
+        description="the scans behind a keyframe wait for its segmentation at most this many median segmentations (and at "
+        "least keyframe_max_interval_s); a keyframe that takes longer goes out as geometry only and its labels are dropped "
+        "when they come (segmentation_late; 0: wait always)",
+    )
     max_waiting_frames: int = Field(
         100,
         ge=1,

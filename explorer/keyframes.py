@@ -18,6 +18,7 @@ import numpy as np
 
 NOT_KEYFRAME = "not_keyframe"  # too close in distance, angle and time to the last keyframe
 SEGMENTER_BUSY = "segmenter_busy"  # a keyframe came while the segmenter was still on an earlier one
+SEGMENTATION_LATE = "segmentation_late"  # segmented too slowly: it went out as geometry, its labels dropped
 OVERFLOW = "overflow"  # the input buffer was full: the frame was dropped entirely
 
 

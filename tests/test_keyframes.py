@@ -5,6 +5,7 @@ frame still goes out as geometry, in order; counted, never timed."""
 from __future__ import annotations
 
 import threading
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -12,7 +13,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from explorer.config import MissionConfig
-from explorer.keyframes import NOT_KEYFRAME, OVERFLOW, SEGMENTER_BUSY, KeyframePolicy, LatencyWindow
+from explorer.keyframes import NOT_KEYFRAME, OVERFLOW, SEGMENTATION_LATE, SEGMENTER_BUSY, KeyframePolicy, LatencyWindow
 from explorer.nodes.perceive import FrameBuffer, _online_scans
 from explorer.pipeline import PipelineError
 from explorer.transport import NodeStats
@@ -84,7 +85,7 @@ def frames_at(xs, stamps=None):
 
 
 def new_counts():
-    return {"segmented": 0, "geometry_only": 0, NOT_KEYFRAME: 0, SEGMENTER_BUSY: 0}
+    return {"segmented": 0, "geometry_only": 0, NOT_KEYFRAME: 0, SEGMENTER_BUSY: 0, SEGMENTATION_LATE: 0}
 
 
 def test_geometry_keeps_flowing_while_a_keyframe_is_segmented():
@@ -156,6 +157,36 @@ def test_waiting_scans_are_bounded_and_the_input_waits_beyond():
     assert [k for k, _ in out] == [*range(5), *range(20, 30)]
     assert [k for k, seg in out if seg] == [0, 20]
     assert stats.errors[f"frames_{OVERFLOW}"] == 15
+
+
+def test_a_keyframe_segmented_too_slowly_goes_out_as_geometry_and_the_scans_behind_it_do_not_wait():
+    """Five segmentations of 0.1 s set the median; the next hangs: after keyframe_wait_factor (2)
+    medians (the 1 s floor off here) it goes out as geometry only, counted segmentation_late, and
+    the scans behind it follow at once; its labels, when they come, are dropped."""
+    config = MissionConfig()
+    config.perceive.keyframe_max_interval_s = 0.0  # every frame a keyframe when the segmenter is free
+    stats, counts, stop = NodeStats("perceive"), new_counts(), threading.Event()
+    window = LatencyWindow()
+    for _ in range(5):
+        window.add(0.1)
+    release = threading.Event()
+
+    class Hangs(FakePerception):
+        def perceive(self, frame, index):
+            if index == 0:
+                assert release.wait(10)
+            return super().perceive(frame, index)
+
+    frames = frames_at([0.0, 1.0, 2.0])
+    started = time.monotonic()
+    out = []
+    for _, scan, segmented in _online_scans(iter(frames), Hangs(), config, stats, stop, counts, window):
+        out.append((scan, segmented, time.monotonic() - started))
+    release.set()
+    assert [(k, seg) for (k, seg), _, _ in out] == [(0, False), (1, False), (2, False)]
+    assert [seg for _, seg, _ in out] == [False, False, False]
+    assert counts[SEGMENTATION_LATE] == 1 and counts[SEGMENTER_BUSY] == 2  # the segmenter stayed on the first
+    assert out[0][2] < 5.0  # after ~2 x 0.1 s, not the 10 s the segmentation would have taken
 
 
 def test_frames_between_keyframes_are_not_segmented():

@@ -26,7 +26,14 @@ from scipy.spatial.transform import Rotation
 
 from explorer import channels
 from explorer.config import MissionConfig
-from explorer.keyframes import NOT_KEYFRAME, OVERFLOW, SEGMENTER_BUSY, KeyframePolicy, LatencyWindow
+from explorer.keyframes import (
+    NOT_KEYFRAME,
+    OVERFLOW,
+    SEGMENTATION_LATE,
+    SEGMENTER_BUSY,
+    KeyframePolicy,
+    LatencyWindow,
+)
 from explorer.nodes.common import node_session, wait_for_node
 from explorer.pipeline import PerceivedScan, Perception, PipelineError
 from explorer.status import MapStatus, query_status
@@ -306,9 +313,17 @@ class _Waiting:
     scan: PerceivedScan | None = None
     keyframe: Future | None = None
     frame: Any = None  # a keyframe's input, for its geometry if segmentation refuses it
+    submitted: float = 0.0  # time.monotonic() when the keyframe went to the segmenter
 
     def ready(self) -> bool:
         return self.keyframe is None or self.keyframe.done()
+
+    def late(self, segment_time: LatencyWindow, factor: float, floor_s: float) -> bool:
+        """A keyframe still being segmented after `factor` median segmentations, and at least
+        `floor_s` (0 factor: never late)."""
+        if self.keyframe is None or factor <= 0 or segment_time.count < 5 or self.keyframe.done():
+            return False
+        return time.monotonic() - self.submitted > max(factor * segment_time.quantile(0.5), floor_s)
 
 
 def _online_scans(
@@ -327,7 +342,10 @@ def _online_scans(
     at once, hands it to the segmenter if it is a keyframe and the segmenter is free, else
     makes its geometry-only scan (no semantics, cheap) so the map still gets every scan. Scans
     leave in input order (the map node integrates in stamp order), so a geometry-only scan
-    waits at most one segmentation behind the keyframe ahead of it; at most
+    waits behind the keyframe ahead of it, but not longer than `perceive.keyframe_wait_factor`
+    median segmentations (and at least one `keyframe_max_interval_s`, so a fast segmenter is
+    never cut short): a keyframe that takes longer goes out as geometry only and its labels are
+    dropped when they come (counted `segmentation_late`). At most
     `perceive.max_waiting_frames` wait, beyond which the input waits in its buffer."""
     live = config.perceive
     policy = KeyframePolicy(live.keyframe_distance_m, live.keyframe_rotation_deg, live.keyframe_max_interval_s)
@@ -346,10 +364,18 @@ def _online_scans(
         initializer=lambda: _renice({threading.get_native_id()}, nice),
     ) as segmenter:
         while not stop.is_set():
-            while waiting and waiting[0].ready():
+            while waiting and (
+                waiting[0].ready()
+                or waiting[0].late(segment_time, live.keyframe_wait_factor, live.keyframe_max_interval_s)
+            ):
                 done = waiting.popleft()
                 if done.keyframe is None:
                     yield done.arrived_ns, done.scan, False
+                    continue
+                if not done.keyframe.done():  # too late: the scans behind it must not wait longer
+                    counts[SEGMENTATION_LATE] += 1
+                    if (scan := _geometry_scan(perception, done.frame, done.index, stats)) is not None:
+                        yield done.arrived_ns, scan, False
                     continue
                 try:
                     yield done.arrived_ns, done.keyframe.result(), True
@@ -375,7 +401,9 @@ def _online_scans(
             if keyframe and (segmenting is None or segmenting.done()):
                 policy.take(stamp, pose)
                 segmenting = segmenter.submit(_timed, segment_time, perception.perceive, frame, index)
-                waiting.append(_Waiting(arrived_ns, index, keyframe=segmenting, frame=frame))
+                waiting.append(
+                    _Waiting(arrived_ns, index, keyframe=segmenting, frame=frame, submitted=time.monotonic())
+                )
             else:
                 counts[SEGMENTER_BUSY if keyframe else NOT_KEYFRAME] += 1
                 if (scan := _geometry_scan(perception, frame, index, stats)) is None:
@@ -416,7 +444,7 @@ def run_perceive(
     # the node's own log says what made the confidences: an oracle run must not pass for CLIPSeg's
     log.info("segmenter: %s", perception.segmenter_description)
     robot = config.robot_id
-    counts: dict = {"segmented": 0, "geometry_only": 0, NOT_KEYFRAME: 0, SEGMENTER_BUSY: 0}
+    counts: dict = {"segmented": 0, "geometry_only": 0, NOT_KEYFRAME: 0, SEGMENTER_BUSY: 0, SEGMENTATION_LATE: 0}
     latency = LatencyWindow()  # arrival at perceive -> scan put, seconds
     segment_time = LatencyWindow()  # one keyframe's See + Locate (perception.perceive), seconds
 
@@ -426,7 +454,7 @@ def run_perceive(
             "policy": "live" if online else "every_frame",
             "segmented": counts["segmented"],
             "geometry_only": counts["geometry_only"],
-            "not_segmented": {NOT_KEYFRAME: counts[NOT_KEYFRAME], SEGMENTER_BUSY: counts[SEGMENTER_BUSY]},
+            "not_segmented": {reason: counts[reason] for reason in (NOT_KEYFRAME, SEGMENTER_BUSY, SEGMENTATION_LATE)},
             "dropped": {OVERFLOW: stats.as_dict()["errors"].get(f"frames_{OVERFLOW}", 0)},
             "buffered": len(buffer) if buffer is not None else 0,
             "waiting": len(waiting) if waiting is not None else 0,
