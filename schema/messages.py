@@ -509,7 +509,8 @@ class Envelope(BaseModel):
     """The header on every serialised message. `identifier` never changes; `schema_version`
     is semantic (a decoder accepts its own major version, any minor)."""
 
-    model_config = ConfigDict(extra="ignore")
+    # strict: a header field is taken only as the type it is (a "1", 1.0 or False seq is refused)
+    model_config = ConfigDict(extra="ignore", strict=True)
     identifier: str = IDENTIFIER
     schema_version: str = SCHEMA_VERSION
     kind: str
