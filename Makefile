@@ -47,9 +47,9 @@ run: setup
 	scripts/main-job.sh $(ARGS)
 
 
-# Every suite, slow ones included (pytest exits non-zero, 5, if it collects no test); the 25
-# slowest tests listed at the end. Under CI a skip fails (tests/conftest.py).
-test: setup
+# The style (lint), then every suite, slow ones included (pytest exits non-zero, 5, if it collects
+# no test); the 25 slowest tests listed at the end. Under CI a skip fails (tests/conftest.py).
+test: setup lint
 	EXPLORER_CLIP_BPE=$(firstword $(wildcard $(CLIP_BPE_DIR)/open_clip_torch-*.whl)) $(BIN)/python -m pytest --durations=25
 
 # The quick loop for development: everything not marked slow.
@@ -65,10 +65,10 @@ config-docs: setup
 
 # Style, as CI checks it: the layout of `ruff format` (120 columns) and ruff's rules, long lines
 # included (160 at most). `ruff format explorer explorer_tools inspector_stub schema tests bench` fixes the layout.
-LINT_PATHS := explorer explorer_tools inspector_stub schema tests bench
+LINT_PATHS := $(wildcard explorer explorer_tools inspector_stub schema tests bench)
 lint: setup
-	$(BIN)/ruff format --check $(LINT_PATHS)
-	$(BIN)/ruff check $(LINT_PATHS)
+	$(BIN)/python -m ruff format --check $(LINT_PATHS)
+	$(BIN)/python -m ruff check $(LINT_PATHS)
 
 clean:
 	rm -rf $(VENV) tests/node/node_modules .pytest_cache

@@ -253,6 +253,13 @@ def test_exit_when_acked_all_waits_for_every_live_inspector():
     assert acked_by_all(parse_status({**body, "bundle_version": 0}), "all") is None
     assert acked_by_all(None, "all") is None
     assert acked_by_all(stats.model_copy(update={"acked": {"a": 4, "b": 4}}), "all") == []
+    # "c" just dropped out of the live set, but the last version still gives it areas: the
+    # version that moves them is being cut, so there is nothing to stop on yet.
+    moving = stats.model_copy(update={"acked": {"a": 4, "b": 4}, "assignments": {"a": [1], "b": [], "c": [2]}})
+    assert acked_by_all(moving, "all") is None
+    assert acked_by_all(moving, "a,b") == []  # named Inspectors: only theirs counts
+    moved = moving.model_copy(update={"assignments": {"a": [1, 2], "b": []}})
+    assert acked_by_all(moved, "all") == []
 
 
 def test_handover_node_assigns_live_inspectors_and_reassigns_after_the_grace(tmp_path):

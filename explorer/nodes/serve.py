@@ -56,11 +56,15 @@ def acked_by_all(handover: HandoverStatus | None, exit_when_acked: str) -> list[
     """Those of the named Inspectors that do not yet hold the handover node's last bundle
     version ([] = all do); None while there is nothing to wait on yet (no stats, no bundle,
     or `all` and no Inspector live). An Inspector gone but not yet for
-    handover.reassign_after_s is still live: serve waits for the version that moves its areas."""
+    handover.reassign_after_s is still live: serve waits for the version that moves its areas;
+    with `all`, also while the last version still assigns areas to an Inspector no longer live
+    (the live set already dropped it, the version that moves its areas is being cut)."""
     if handover is None or handover.bundle_version <= 0:
         return None
     ids = handover_holders(handover, exit_when_acked)
     if not ids:
+        return None
+    if exit_when_acked == EVERY_LIVE and any(areas and i not in ids for i, areas in handover.assignments.items()):
         return None
     return [i for i in ids if handover.acked.get(i) != handover.bundle_version]
 
