@@ -129,6 +129,11 @@ class Match:
     iou: float
 
 
+def match_gate(truth: Deposit, gate_m: float) -> float:
+    """How far (m) a prediction's centroid may lie from this ground truth's: max(gate_m, half its diagonal)."""
+    return max(gate_m, 0.5 * float(np.linalg.norm(truth.corners[2] - truth.corners[0])))
+
+
 def match_deposits(pred: Sequence[Deposit], truth: Sequence[Deposit], gate_m: float = 1.0) -> list[Match]:
     """One-to-one matches (see the module docstring for the rule), sorted by gt_index."""
     matches: list[Match] = []
@@ -140,7 +145,7 @@ def match_deposits(pred: Sequence[Deposit], truth: Sequence[Deposit], gate_m: fl
         P = np.array([pred[i].centroid for i in pi])
         G = np.array([truth[i].centroid for i in gi])
         dist = np.linalg.norm(P[:, None] - G[None], axis=2)
-        gates = np.array([max(gate_m, 0.5 * np.linalg.norm(truth[i].corners[2] - truth[i].corners[0])) for i in gi])
+        gates = np.array([match_gate(truth[i], gate_m) for i in gi])
         allowed = dist <= gates[None, :]
         # Forbidden pairs cost more than any allowed assignment could, and all the same: were
         # their distances added, the pairs forced onto a truth that no prediction reaches would

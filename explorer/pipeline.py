@@ -29,12 +29,13 @@ from explorer.map_stats import (
     confidence_counts,
     histogram_from_counts,
 )
+from explorer.miss_trace import FrameTruth, frame_truth
 from explorer.model.incremental import IncrementalModel
 from explorer.model.polygon import Polygon
 from explorer.plan.graph import SceneGraph as PlanGraph
 from explorer.plan.graph import build_scene_graph
 from explorer.see.labels import instance_map, label_map
-from explorer.track.mapper import DepositMap
+from explorer.track.mapper import DepositMap, IntegrateResult
 from explorer.voxel_map import TiledVoxelMap, VoxelMapError
 from schema import messages as msg
 
@@ -124,7 +125,9 @@ def check_transform(T: np.ndarray, what: str, tol: float = 1e-6) -> None:
 class PerceivedScan:
     """One scan after See + Locate. cloud: (N,) AUGMENTED_CLOUD_DTYPE, lidar frame, every finite
     point of the scan; points outside the image keep L = S = 0, c = 0, rgb = 0.
-    confidence_samples: (n, 2) float64 (c, is_mineral) for the Fig. 5a histogram."""
+    confidence_samples: (n, 2) float64 (c, is_mineral) for the Fig. 5a histogram.
+    truth: the segmentation laid over the ground-truth label image (`Perception.trace_truth`
+    on a simulated recording), else None."""
 
     index: int
     stamp_ns: int
@@ -133,6 +136,7 @@ class PerceivedScan:
     in_image: np.ndarray  # (N,) bool: the point projected into the image
     confidence_samples: np.ndarray
     seconds: dict[str, float]
+    truth: FrameTruth | None = None
 
 
 def full_scan_cloud(points: np.ndarray, projected: np.ndarray, kept: np.ndarray) -> np.ndarray:
@@ -148,11 +152,13 @@ class Perception:
 
     segmenter: anything with `segment(image, prompts) -> (P, H, W)`; the oracle (name
     "oracle") is also given the frame's ground-truth labels and its index, so a resumed run
-    draws the same imperfections."""
+    draws the same imperfections. trace_truth: lay each frame's labels and instances over its
+    ground-truth label image when it has one (`PerceivedScan.truth`, for `explorer.miss_trace`)."""
 
-    def __init__(self, config: MissionConfig, segmenter: Any):
+    def __init__(self, config: MissionConfig, segmenter: Any, trace_truth: bool = False):
         self.config = config
         self.segmenter = segmenter
+        self.trace_truth = trace_truth
         # Named in every message and output downstream (schema `segmenter`): oracle or model.
         self.segmenter_description = str(
             getattr(segmenter, "description", getattr(segmenter, "name", type(segmenter).__name__))
@@ -217,8 +223,11 @@ class Perception:
         in_image[kept] = True
         t["locate"] = time.perf_counter() - t0
         samples = self._sample_confidence(frame, projector, points, cloud, kept, index)
+        truth = None
+        if self.trace_truth and frame.image.labels is not None:
+            truth = frame_truth(frame.image.labels, labels, instances, len(self.prompts))
         return PerceivedScan(
-            index, frame.cloud.stamp_ns, np.asarray(frame.T_world_lidar, np.float64), full, in_image, samples, t
+            index, frame.cloud.stamp_ns, np.asarray(frame.T_world_lidar, np.float64), full, in_image, samples, t, truth
         )
 
     def geometry_only(self, frame: SensorFrame, index: int) -> PerceivedScan:
@@ -328,8 +337,9 @@ class Mapping:
         except VoxelMapError as exc:
             raise PipelineError(f"scan {scan.index}: {exc}") from exc
 
-    def integrate(self, scan: PerceivedScan) -> None:
-        """Add one scan. Raises PipelineError (map unchanged) for a scan that fails check_scan."""
+    def integrate(self, scan: PerceivedScan) -> IntegrateResult:
+        """Add one scan; returns what Track did with it. Raises PipelineError (map unchanged)
+        for a scan that fails check_scan."""
         keys = self.check_scan(scan)
         t0 = time.perf_counter()
         samples = np.asarray(scan.confidence_samples, np.float64).reshape(-1, 2)
@@ -354,6 +364,7 @@ class Mapping:
         self.frames_done = scan.index + 1
         for stage, seconds in scan.seconds.items():
             self.stage_seconds[stage].add(seconds)
+        return result
 
     def polygons(self) -> list[Polygon]:
         """Model over every Track box with at least `model.min_points` points, refitting only

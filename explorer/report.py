@@ -15,8 +15,10 @@ from explorer.evaluate import (
     confidence_histogram,
     evaluate,
     format_table,
+    match_gate,
 )
 from explorer.map_stats import CondensationTrace, histogram_from_counts
+from explorer.miss_trace import explain, format_explanations
 from schema import codec
 from schema.messages import HandoverBundle
 
@@ -48,13 +50,34 @@ def fig5_data(run_dir: Path, tau: float) -> Fig5Data:
 
 
 def evaluate_run(run_dir: Path, truth_path: Path, gate_m: float = 1.0) -> tuple[dict[str, Any], str]:
-    """Writes RUN/metrics.json and RUN/plots/*.png; returns the metrics and the printed table."""
+    """Writes RUN/metrics.json and RUN/plots/*.png; returns the metrics and the printed table
+    (with, when the run traced the recording's ground truth, the reason for every miss)."""
     from explorer.config import load_config
     from explorer.plots import plot_fig5
 
     bundle = codec.decode_as((run_dir / "handover.msgpack").read_bytes(), HandoverBundle)
-    metrics = evaluate(predicted_deposits(bundle), truth_deposits(truth_path), gate_m)
+    pred, truth = predicted_deposits(bundle), truth_deposits(truth_path)
+    metrics = evaluate(pred, truth, gate_m)
+    config = load_config(run_dir / "config.yaml")
+    table = format_table(metrics)
+    if (run_dir / "miss_trace.json").exists():
+        trace = json.loads((run_dir / "miss_trace.json").read_text())
+        gaps = {
+            (p.deposit_id, t.deposit_id): (float(np.linalg.norm(p.centroid - t.centroid)), match_gate(t, gate_m))
+            for p in pred
+            for t in truth
+            if p.mineral == t.mineral
+        }
+        metrics["explanations"] = explain(
+            metrics,
+            [t.deposit_id for t in truth],
+            [t.mineral for t in truth],
+            [p.deposit_id for p in pred],
+            gaps,
+            trace,
+            config.see.a_min_px,
+        )
+        table += "\n" + format_explanations(metrics["explanations"])
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
-    tau = load_config(run_dir / "config.yaml").see.tau
-    plot_fig5(fig5_data(run_dir, tau), run_dir / "plots")
-    return metrics, format_table(metrics)
+    plot_fig5(fig5_data(run_dir, config.see.tau), run_dir / "plots")
+    return metrics, table

@@ -5,7 +5,8 @@ Outputs in OUT/: handover.msgpack (the HandoverBundle), handover.json (same, arr
 map.pcd (accumulated map), chunks/ (its tiles, as the handover serves them), semantic_map.pcd (mineral points of every deposit with confidence,
 label and deposit id), config.yaml (as used), fig5.npz (the data of the paper's Fig. 5 panels),
 stats.json (per-stage time per frame, counts,
-bytes of the raw semantic cloud vs the bundle), checkpoint/ (the incremental checkpoint folder,
+bytes of the raw semantic cloud vs the bundle), miss_trace.json (on a simulated recording: how far
+each ground-truth deposit got, for `explorer evaluate`'s reasons; `explorer.miss_trace`), checkpoint/ (the incremental checkpoint folder,
 removed when the run ends).
 """
 
@@ -27,6 +28,7 @@ from explorer.handover.bundle import make_bundle, store_map_tiles
 from explorer.handover.chunk_store import ChunkStore
 from explorer.inputs import InputError, make_segmenter, resolve_input
 from explorer.map_checkpoint import CHECKPOINT_DIR, config_digest
+from explorer.miss_trace import MissTrace
 from explorer.pipeline import Mapping, Perception, PipelineError, to_schema
 from schema import codec
 from schema.messages import HandoverBundle
@@ -49,8 +51,9 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     out.mkdir(parents=True, exist_ok=True)
     dump_config(config, out / "config.yaml")
     segmenter = make_segmenter(config, truth)
-    perception = Perception(config, segmenter)
+    perception = Perception(config, segmenter, trace_truth=truth is not None)
     mapping = Mapping(config, config.nodes.map_voxel_m)
+    trace = _miss_trace(config, truth, mapping) if truth is not None else None
     digest = config_digest(config)
     checkpoint = out / CHECKPOINT_DIR
     try:
@@ -74,7 +77,10 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
             if index < mapping.frames_done:
                 continue  # done before the checkpoint
             try:
-                mapping.integrate(perception.perceive(frame, index))
+                scan = perception.perceive(frame, index)
+                result = mapping.integrate(scan)
+                if trace is not None and scan.truth is not None:
+                    trace.add(scan.truth, scan.cloud["S"], result.observed)
             except (PipelineError, ValueError) as exc:
                 errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
                 mapping.frames_done = index + 1
@@ -91,6 +97,11 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
         1, config.mission_id, config.robot_id, time.time_ns(), scene_graph, inspection_polygons, tiles, config.handover
     )
     stats = write_outputs(out, mapping, bundle, polygons)
+    if trace is not None:
+        deposit_of_box = {m: p.deposit_id for p in polygons for m in p.member_box_ids}
+        traced = trace.to_dict(mapping.deposit_map.resolve, deposit_of_box)
+        traced["from_frame"] = resumed_at or 0  # a resumed run traces the frames after its checkpoint only
+        (out / "miss_trace.json").write_text(json.dumps(traced, indent=1))
     stats.update(
         {
             "segmenter": getattr(segmenter, "name", type(segmenter).__name__),
@@ -106,6 +117,15 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     (out / "stats.json").write_text(json.dumps(stats, indent=1))
     shutil.rmtree(checkpoint, ignore_errors=True)
     return stats
+
+
+def _miss_trace(config: MissionConfig, truth: Path, mapping: Mapping) -> MissTrace:
+    """The trace of a simulated recording: each ground-truth deposit's label is its mineral's prompt."""
+    from explorer.datasets.ground_truth import load_ground_truth
+
+    labels = {mapping.mineral_of(p): p for p in range(len(mapping.prompts), 0, -1)}  # the first prompt wins
+    classes = load_ground_truth(truth).classes
+    return MissTrace({d: labels.get(m, 0) for d, m in classes.items()}, config.track.min_instance_points)
 
 
 def write_outputs(out: Path, mapping: Mapping, bundle: HandoverBundle, polygons) -> dict[str, Any]:

@@ -72,6 +72,17 @@ def test_evaluate_writes_metrics_and_plots(finished_run, recording):
     metrics, table = evaluate_run(out, recording / "ground_truth.json")
     assert (out / "metrics.json").exists() and "overall" in table
     assert metrics["overall"]["true_positives"] >= 1
+    # The run traced the ground truth: every deposit has a verdict, the matched ones (whole or
+    # split) are the true positives, and every false positive has its origin.
+    assert (out / "miss_trace.json").exists() and "per deposit:" in table
+    verdicts = [e["verdict"] for e in metrics["explanations"]["truth"]]
+    assert len(verdicts) == metrics["overall"]["n_truth"]
+    assert sum(v in ("matched", "split") for v in verdicts) == metrics["overall"]["true_positives"]
+    assert (
+        len(metrics["explanations"]["false_positives"])
+        == metrics["overall"]["n_pred"] - metrics["overall"]["true_positives"]
+    )
+    assert all(e["reason"] for e in metrics["explanations"]["truth"] + metrics["explanations"]["false_positives"])
     assert sorted(p.name for p in (out / "plots").glob("*.png")) == [
         "condensation.png",
         "confidence_histogram.png",

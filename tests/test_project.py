@@ -248,6 +248,7 @@ STAGES = (
     "explorer.voxel_map",
     "explorer.pipeline",
     "explorer.map_stats",
+    "explorer.miss_trace",
     "explorer.frames",
     "explorer.camera",
     "explorer.keyframes",

@@ -319,12 +319,14 @@ class AabbGrid:
 @dataclass
 class IntegrateResult:
     """What one `integrate` call did: ids created, ids that received an observation, and
-    absorbed -> surviving id for every merge of existing boxes; clustering: what the per-frame
+    absorbed -> surviving id for every merge of existing boxes; observed: (instance S, id of the
+    box that took it, its points) per observation, in order; clustering: what the per-frame
     outlier rejection capped and downsampled (`add_cloud` only; zeros after `integrate`)."""
 
     created: list[int] = field(default_factory=list)
     updated: list[int] = field(default_factory=list)
     absorbed: dict[int, int] = field(default_factory=dict)
+    observed: list[tuple[int, int, int]] = field(default_factory=list)
     clustering: ClusterStats = field(default_factory=ClusterStats)
 
 
@@ -406,6 +408,7 @@ class DepositMap:
                 self.boxes[box.box_id] = box
                 self._grid(box.label).insert(box.box_id, *padded_aabb(box.aabb_min, box.aabb_max, cfg.min_box_extent_m))
                 result.created.append(box.box_id)
+                result.observed.append((obs.instance, box.box_id, int(obs.points.shape[0])))
                 continue
             target = self.boxes[matched[0]]
             self._merge_points(target, pts, w, c)
@@ -418,6 +421,7 @@ class DepositMap:
             for other in matched[1:]:
                 self._absorb(target, other, result)
             target = self._settle(target, result)
+            result.observed.append((obs.instance, target.box_id, int(obs.points.shape[0])))
             if target.box_id not in result.updated and target.box_id not in result.created:
                 result.updated.append(target.box_id)
         self.frames += 1

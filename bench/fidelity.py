@@ -1,0 +1,238 @@
+"""Fidelity off the tuning set (issue 14, part 7): seeds 20-29 of both mines, 40 s each.
+
+Per (mine, seed) two recordings, `explorer sim` with odometry drift on (`odom_drift=true`, the
+simulator's stated rates: yaw random walk `odom_yaw_drift_deg_per_m` 0.05 deg per sqrt(m), scale
+error 0.5 %): the world as it is (0 degrees) and turned by 45 degrees (`world_yaw_deg=45`). Then
+`explorer run` (oracle segmenter, the frozen defaults) + `explorer evaluate` in four variants:
+
+- `drift`: the 0-degree recording on its drifting /odom (the acceptance variant);
+- `truth_odom`: the same recording on /ground_truth/odom, so drift's cost is the difference;
+- `yaw45`: the 45-degree recording, drifting /odom;
+- `harsh`: the 0-degree recording, drifting /odom, `see.oracle.profile=harsh`.
+
+Recordings and runs are kept under --work (a finished run is not redone, so a sweep that was
+stopped goes on where it stopped); the table is printed and written as WORK/fidelity.md and
+WORK/fidelity.json. Jobs run as separate processes, `--jobs` at a time, each one thread.
+
+    PYTHONPATH=. python bench/fidelity.py --work runs/fidelity [--seeds 20-29] [--mines procedural,gm-kum]
+        [--variants drift,truth_odom,yaw45,harsh] [--jobs 2] [--only sim]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DURATION_S = 40.0
+# Variant -> (recording yaw in degrees, `explorer run` overrides).
+VARIANTS: dict[str, tuple[int, list[str]]] = {
+    "drift": (0, []),
+    "truth_odom": (0, ["bag.odom=/ground_truth/odom"]),
+    "yaw45": (45, []),
+    "harsh": (0, ["see.oracle.profile=harsh"]),
+}
+BARS = {"mean_recall": 0.9, "mean_precision": 0.9, "worst": 0.75, "median_normal_deg": 5.0, "median_iou": 0.6}
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env.pop("CI", None)
+    return env
+
+
+def _call(args: list[str], log: Path) -> None:
+    with log.open("a") as f:
+        f.write(f"$ {' '.join(args)}\n")
+        f.flush()
+        done = subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, env=_env(), cwd=ROOT)
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(args[:4])} ... failed ({done.returncode}); see {log}")
+
+
+def recording(work: Path, mine: str, seed: int, yaw: int) -> Path:
+    """The recording's folder, simulated if it is not there yet."""
+    rec = work / f"{mine}-s{seed}-y{yaw}"
+    if (rec / "ground_truth.json").exists():
+        return rec
+    shutil.rmtree(rec, ignore_errors=True)
+    work.mkdir(parents=True, exist_ok=True)
+    sets = ["odom_drift=true", f"world_yaw_deg={yaw}"]
+    _call(
+        [sys.executable, "-m", "explorer", "sim", "--out", str(rec), "--world", mine, "--seed", str(seed)]
+        + ["--duration", str(DURATION_S), "--quiet"]
+        + [a for s in sets for a in ("--set", s)],
+        work / f"{rec.name}.log",
+    )
+    return rec
+
+
+def scored_run(work: Path, mine: str, seed: int, variant: str) -> dict:
+    """metrics.json of one variant's run (run + evaluate when not there yet), with the run's stats."""
+    yaw, sets = VARIANTS[variant]
+    rec = recording(work, mine, seed, yaw)
+    out = rec / f"run_{variant}"
+    if not (out / "metrics.json").exists():
+        shutil.rmtree(out, ignore_errors=True)
+        log = work / f"{rec.name}.log"
+        _call(
+            [sys.executable, "-m", "explorer", "run", "-i", str(rec), "-o", str(out), "--quiet"]
+            + [a for s in sets for a in ("--set", s)],
+            log,
+        )
+        _call(
+            [
+                sys.executable,
+                "-m",
+                "explorer",
+                "evaluate",
+                "--run",
+                str(out),
+                "--truth",
+                str(rec / "ground_truth.json"),
+            ],
+            log,
+        )
+    metrics = json.loads((out / "metrics.json").read_text())
+    return {"mine": mine, "seed": seed, "variant": variant, **_figures(metrics)}
+
+
+def _figures(metrics: dict) -> dict:
+    o = metrics["overall"]
+    return {
+        "n_truth": o["n_truth"],
+        "n_pred": o["n_pred"],
+        "precision": o["precision"],
+        "recall": o["recall"],
+        "normal_deg": o["normal_error_deg"]["median"],
+        "iou": o["iou"]["median"],
+        "centroid_m": o["centroid_error_m"]["median"],
+    }
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Per (mine, variant) and over both mines per variant: mean, worst seed and the median of
+    the per-seed medians, and whether the acceptance bars hold."""
+    out: dict[str, dict] = {}
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["mine"], r["variant"]), []).append(r)
+        groups.setdefault(("both", r["variant"]), []).append(r)
+    for (mine, variant), rs in sorted(groups.items()):
+        p = np.array([r["precision"] for r in rs])
+        rc = np.array([r["recall"] for r in rs])
+        normal = np.array([r["normal_deg"] for r in rs if r["normal_deg"] is not None])
+        iou = np.array([r["iou"] for r in rs if r["iou"] is not None])
+        s = {
+            "n": len(rs),
+            "mean_precision": float(p.mean()),
+            "mean_recall": float(rc.mean()),
+            "worst_precision": float(p.min()),
+            "worst_recall": float(rc.min()),
+            "median_normal_deg": float(np.median(normal)) if normal.size else None,
+            "worst_normal_deg": float(normal.max()) if normal.size else None,
+            "median_iou": float(np.median(iou)) if iou.size else None,
+            "worst_iou": float(iou.min()) if iou.size else None,
+        }
+        s["bars_met"] = bool(
+            s["mean_precision"] >= BARS["mean_precision"]
+            and s["mean_recall"] >= BARS["mean_recall"]
+            and min(s["worst_precision"], s["worst_recall"]) >= BARS["worst"]
+            and s["median_normal_deg"] is not None
+            and s["median_normal_deg"] <= BARS["median_normal_deg"]
+            and s["median_iou"] >= BARS["median_iou"]
+        )
+        out[f"{mine}/{variant}"] = s
+    return out
+
+
+def markdown(rows: list[dict], summary: dict, variants: list[str]) -> str:
+    def cell(r: dict) -> str:
+        n = "-" if r["normal_deg"] is None else f"{r['normal_deg']:.2f}"
+        i = "-" if r["iou"] is None else f"{r['iou']:.3f}"
+        return f"{r['n_pred']}/{r['n_truth']} {r['precision']:.3f} / {r['recall']:.3f} / {n} / {i}"
+
+    by = {(r["mine"], r["seed"], r["variant"]): r for r in rows}
+    lines = [
+        "| mine | seed | " + " | ".join(variants) + " |",
+        "|---|---|" + "---|" * len(variants),
+    ]
+    for mine, seed in sorted({(r["mine"], r["seed"]) for r in rows}):
+        cells = [cell(by[mine, seed, v]) if (mine, seed, v) in by else "" for v in variants]
+        lines.append(f"| {mine} | {seed} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "| mine | variant | seeds | mean P | mean R | worst P | worst R | median normal | worst normal | median IoU | worst IoU | bars |",
+    ]
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for key, s in summary.items():
+        mine, variant = key.split("/")
+
+        def f(v, fmt):
+            return "-" if v is None else format(v, fmt)
+
+        lines.append(
+            f"| {mine} | {variant} | {s['n']} | {s['mean_precision']:.3f} | {s['mean_recall']:.3f} | "
+            f"{s['worst_precision']:.3f} | {s['worst_recall']:.3f} | {f(s['median_normal_deg'], '.2f')} | "
+            f"{f(s['worst_normal_deg'], '.2f')} | {f(s['median_iou'], '.3f')} | {f(s['worst_iou'], '.3f')} | "
+            f"{'met' if s['bars_met'] else 'missed'} |"
+        )
+    return "\n".join(lines)
+
+
+def _seeds(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out += list(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--seeds", default="20-29")
+    ap.add_argument("--mines", default="procedural,gm-kum")
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--only", choices=["sim"], help="sim: make the recordings only")
+    args = ap.parse_args()
+    seeds, mines, variants = _seeds(args.seeds), args.mines.split(","), args.variants.split(",")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        ap.error(f"unknown variants {unknown}; known: {list(VARIANTS)}")
+    t0 = time.perf_counter()
+    if args.only == "sim":
+        jobs = sorted({(m, s, VARIANTS[v][0]) for m in mines for s in seeds for v in variants})
+        with ThreadPoolExecutor(args.jobs) as pool:
+            for rec in pool.map(lambda j: recording(args.work, *j), jobs):
+                print(f"{rec.name} ({time.perf_counter() - t0:.0f} s)", flush=True)
+        return
+
+    # One job per (mine, seed): its variants in order, so a recording's runs follow its simulation.
+    def job(ms: tuple[str, int]) -> list[dict]:
+        rows = [scored_run(args.work, ms[0], ms[1], v) for v in variants]
+        print(f"{ms[0]} seed {ms[1]} done ({time.perf_counter() - t0:.0f} s)", flush=True)
+        return rows
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        rows = [r for rs in pool.map(job, [(m, s) for m in mines for s in seeds]) for r in rs]
+    summary = summarise(rows)
+    table = markdown(rows, summary, variants)
+    print("cells: polygons/deposits, precision / recall / median normal error (deg) / median IoU\n")
+    print(table)
+    (args.work / "fidelity.md").write_text(table + "\n")
+    (args.work / "fidelity.json").write_text(json.dumps({"rows": rows, "summary": summary, "bars": BARS}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
