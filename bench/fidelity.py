@@ -10,12 +10,19 @@ error 0.5 %): the world as it is (0 degrees) and turned by 45 degrees (`world_ya
 - `yaw45`: the 45-degree recording, drifting /odom;
 - `harsh`: the 0-degree recording, drifting /odom, `see.oracle.profile=harsh`.
 
+`--revisit SEEDS` measures instead what drift does where the route comes back (issue 14, part 1):
+per seed a 215 s drive round a small network (`layout=network`, 130 m of drifts 10 m apart; the
+route drives A, B back and A again, the second pass of A 120 m of path after the first), camera
+320 x 240 at 2 Hz, LiDAR 32 x 512 at 2 Hz, drifting /odom; runs with re-localisation off
+(`relocalise.enabled=false`), on (the default) and on /ground_truth/odom with it off.
+
 Recordings and runs are kept under --work (a finished run is not redone, so a sweep that was
 stopped goes on where it stopped); the table is printed and written as WORK/fidelity.md and
 WORK/fidelity.json. Jobs run as separate processes, `--jobs` at a time, each one thread.
 
     PYTHONPATH=. python bench/fidelity.py --work runs/fidelity [--seeds 20-29] [--mines procedural,gm-kum]
         [--variants drift,truth_odom,yaw45,harsh] [--jobs 2] [--only sim]
+    PYTHONPATH=. python bench/fidelity.py --work runs/fidelity --revisit 1,2
 """
 
 from __future__ import annotations
@@ -41,12 +48,29 @@ VARIANTS: dict[str, tuple[int, list[str]]] = {
     "yaw45": (45, []),
     "harsh": (0, ["see.oracle.profile=harsh"]),
 }
+REVISIT_SIM = [
+    "layout=network",
+    "total_length_m=130",
+    "network_spacing_m=10",
+    "n_junctions=1",
+    "odom_drift=true",
+    "camera_width=320",
+    "camera_height=240",
+    "camera_rate_hz=2",
+    "lidar_rate_hz=2",
+    "lidar_beams=32",
+    "lidar_columns=512",
+]
+REVISIT_RUNS = {
+    "relocalise off": ["relocalise.enabled=false"],
+    "relocalise on": [],
+    "ground-truth odometry": ["relocalise.enabled=false", "bag.odom=/ground_truth/odom"],
+}
 BARS = {"mean_recall": 0.9, "mean_precision": 0.9, "worst": 0.75, "median_normal_deg": 5.0, "median_iou": 0.6}
 
 
 def _env() -> dict[str, str]:
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    env.pop("CI", None)
     return env
 
 
@@ -106,9 +130,63 @@ def scored_run(work: Path, mine: str, seed: int, variant: str) -> dict:
     return {"mine": mine, "seed": seed, "variant": variant, **_figures(metrics)}
 
 
+def revisit_rows(work: Path, seed: int) -> list[dict]:
+    """The revisit drive of one seed, simulated if needed, scored in the three REVISIT_RUNS."""
+    rec = work / f"revisit-s{seed}"
+    log = work / f"{rec.name}.log"
+    if not (rec / "ground_truth.json").exists():
+        shutil.rmtree(rec, ignore_errors=True)
+        work.mkdir(parents=True, exist_ok=True)
+        _call(
+            [sys.executable, "-m", "explorer", "sim", "--out", str(rec), "--seed", str(seed), "--duration", "215"]
+            + ["--quiet"]
+            + [a for s in REVISIT_SIM for a in ("--set", s)],
+            log,
+        )
+    rows = []
+    for name, sets in REVISIT_RUNS.items():
+        out = rec / f"run_{name.replace(' ', '_')}"
+        if not (out / "metrics.json").exists():
+            shutil.rmtree(out, ignore_errors=True)
+            _call(
+                [sys.executable, "-m", "explorer", "run", "-i", str(rec), "-o", str(out), "--quiet"]
+                + [a for s in sets for a in ("--set", s)],
+                log,
+            )
+            _call(
+                [
+                    sys.executable,
+                    "-m",
+                    "explorer",
+                    "evaluate",
+                    "--run",
+                    str(out),
+                    "--truth",
+                    str(rec / "ground_truth.json"),
+                ],
+                log,
+            )
+        metrics = json.loads((out / "metrics.json").read_text())
+        verdicts = [e["verdict"] for e in metrics.get("explanations", {}).get("false_positives", [])]
+        stats = json.loads((out / "stats.json").read_text())
+        rows.append(
+            {
+                "seed": seed,
+                "run": name,
+                **_figures(metrics),
+                "split_pieces": verdicts.count("split piece"),
+                "relocalise": stats.get("relocalise"),
+                "relocalise_p95_ms": stats["stage_time"].get("relocalise", {}).get("p95_ms"),
+            }
+        )
+    return rows
+
+
 def _figures(metrics: dict) -> dict:
     o = metrics["overall"]
     return {
+        "normals": [m["normal_error_deg"] for m in metrics["matches"]],
+        "ious": [m["iou"] for m in metrics["matches"]],
         "n_truth": o["n_truth"],
         "n_pred": o["n_pred"],
         "precision": o["precision"],
@@ -120,8 +198,9 @@ def _figures(metrics: dict) -> dict:
 
 
 def summarise(rows: list[dict]) -> dict:
-    """Per (mine, variant) and over both mines per variant: mean, worst seed and the median of
-    the per-seed medians, and whether the acceptance bars hold."""
+    """Per (mine, variant) and over both mines per variant: mean and worst seed of precision and
+    recall, the median normal error and IoU over every matched deposit of those seeds (and the
+    worst seed's median), and whether the acceptance bars hold."""
     out: dict[str, dict] = {}
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in rows:
@@ -130,8 +209,10 @@ def summarise(rows: list[dict]) -> dict:
     for (mine, variant), rs in sorted(groups.items()):
         p = np.array([r["precision"] for r in rs])
         rc = np.array([r["recall"] for r in rs])
-        normal = np.array([r["normal_deg"] for r in rs if r["normal_deg"] is not None])
-        iou = np.array([r["iou"] for r in rs if r["iou"] is not None])
+        normal = np.array([v for r in rs for v in r["normals"]])
+        iou = np.array([v for r in rs for v in r["ious"]])
+        seed_normal = [r["normal_deg"] for r in rs if r["normal_deg"] is not None]
+        seed_iou = [r["iou"] for r in rs if r["iou"] is not None]
         s = {
             "n": len(rs),
             "mean_precision": float(p.mean()),
@@ -139,9 +220,9 @@ def summarise(rows: list[dict]) -> dict:
             "worst_precision": float(p.min()),
             "worst_recall": float(rc.min()),
             "median_normal_deg": float(np.median(normal)) if normal.size else None,
-            "worst_normal_deg": float(normal.max()) if normal.size else None,
+            "worst_normal_deg": max(seed_normal) if seed_normal else None,
             "median_iou": float(np.median(iou)) if iou.size else None,
-            "worst_iou": float(iou.min()) if iou.size else None,
+            "worst_iou": min(seed_iou) if seed_iou else None,
         }
         s["bars_met"] = bool(
             s["mean_precision"] >= BARS["mean_precision"]
@@ -171,7 +252,7 @@ def markdown(rows: list[dict], summary: dict, variants: list[str]) -> str:
         lines.append(f"| {mine} | {seed} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "| mine | variant | seeds | mean P | mean R | worst P | worst R | median normal | worst normal | median IoU | worst IoU | bars |",
+        "| mine | variant | seeds | mean P | mean R | worst P | worst R | median normal | worst seed's | median IoU | worst seed's | bars |",
     ]
     lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for key, s in summary.items():
@@ -205,7 +286,24 @@ def main() -> None:
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--only", choices=["sim"], help="sim: make the recordings only")
+    ap.add_argument("--revisit", help="seeds of the revisit drive (measures drift where the route comes back)")
     args = ap.parse_args()
+    if args.revisit:
+        rows = [r for seed in _seeds(args.revisit) for r in revisit_rows(args.work, seed)]
+        print(
+            "| seed | run | polygons / deposits | precision | recall | split pieces | median centroid error m | "
+            "median IoU | revisit scans / registrations accepted / rejected |"
+        )
+        print("|---|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            rl = r["relocalise"] or {}
+            print(
+                f"| {r['seed']} | {r['run']} | {r['n_pred']} / {r['n_truth']} | {r['precision']:.3f} | {r['recall']:.3f} | "
+                f"{r['split_pieces']} | {r['centroid_m']:.3f} | {r['iou']:.3f} | "
+                f"{rl.get('revisit_scans', 0)} / {rl.get('accepted', 0)} / {rl.get('rejected', 0)} |"
+            )
+        (args.work / "revisit.json").write_text(json.dumps(rows, indent=1))
+        return
     seeds, mines, variants = _seeds(args.seeds), args.mines.split(","), args.variants.split(",")
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:

@@ -232,6 +232,53 @@ class TrackConfig(StageConfig):
     )
 
 
+class RelocaliseConfig(StageConfig):
+    """Re-localisation on revisits (explorer/track/relocalise.py): where the route comes back to a
+    drift it mapped long ago, the scan is registered to that map (ICP) and the odometry corrected,
+    so the drift accumulated in between does not make a second box of every deposit there."""
+
+    enabled: bool = Field(True, description="off: the odometry pose is used as it comes, as in the paper")
+    revisit_radius_m: float = Field(
+        3.0, gt=0.0, description="a scan is a revisit when the sensor was this close to here revisit_min_path_m ago"
+    )
+    revisit_min_path_m: float = Field(
+        30.0, gt=0.0, description="path (m) that must lie between the two visits (a single pass never triggers)"
+    )
+    sample_every_m: float = Field(
+        1.0, gt=0.0, description="the sensor's past positions are kept one per this much path"
+    )
+    map_radius_m: float = Field(
+        10.0, gt=1.0, description="the map within this distance of the sensor is the ICP target"
+    )
+    voxel_m: float = Field(0.2, gt=0.0, description="scan and map are downsampled to this voxel side for ICP")
+    normal_radius_m: float = Field(0.6, gt=0.0, description="neighbourhood of the map's normals (point-to-plane)")
+    max_correspondence_m: list[float] = Field(
+        default_factory=lambda: [1.5, 0.6, 0.25],
+        min_length=1,
+        description="ICP pair distance per round, coarse to fine: the first must exceed the drift expected at a revisit",
+    )
+    max_iterations: int = Field(30, ge=1, description="ICP iterations per round")
+    every_scans: int = Field(
+        3,
+        ge=1,
+        description="register every this many revisit scans (ICP costs 0.1-0.4 s); the others keep the last correction",
+    )
+    min_points: int = Field(200, ge=3, description="fewer downsampled scan or map points: no registration")
+    min_constraint: float = Field(
+        0.001,
+        ge=0.0,
+        le=1.0 / 3.0,
+        description="accept only if the pairs' normals pin the translation in every direction: smallest eigenvalue of mean(n n^T) "
+        "(0 for a flat wall or a smooth straight drift, 1/3 at best)",
+    )
+    min_fitness: float = Field(
+        0.6, ge=0.0, le=1.0, description="accept only if this fraction of the scan lies on the map"
+    )
+    max_rmse_m: float = Field(0.1, gt=0.0, description="accept only if the pairs' RMSE is at most this")
+    max_correction_m: float = Field(3.0, gt=0.0, description="accept only if the pose moves by at most this")
+    max_correction_deg: float = Field(5.0, gt=0.0, description="and turns by at most this")
+
+
 class ModelConfig(StageConfig):
     """Model: RANSAC plane and minimum-area rectangle (paper III-D)."""
 
@@ -582,6 +629,7 @@ class MissionConfig(StageConfig):
     see: SeeConfig = Field(default_factory=SeeConfig)
     locate: LocateConfig = Field(default_factory=LocateConfig)
     track: TrackConfig = Field(default_factory=TrackConfig)
+    relocalise: RelocaliseConfig = Field(default_factory=RelocaliseConfig)
     model: ModelConfig = Field(default_factory=ModelConfig)
     plan: PlanConfig = Field(default_factory=PlanConfig)
     handover: HandoverConfig = Field(default_factory=HandoverConfig)

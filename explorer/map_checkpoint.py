@@ -56,7 +56,7 @@ CHECKPOINT_DIR = "checkpoint"  # under OUT/ (offline run) or nodes.state_dir/map
 # The config that shapes the persistent map: these sections whole, less their runtime-only
 # fields, plus the named fields of other sections. Endpoints, Model and Plan may change
 # between a save and its restore (they act on the map, they are not in it).
-DIGEST_SECTIONS = ("see", "locate", "track")
+DIGEST_SECTIONS = ("see", "locate", "track", "relocalise")
 DIGEST_FIELDS = {"nodes": ("map_voxel_m",)}
 RUNTIME_ONLY = {"track": {"checkpoint_every_frames"}}
 

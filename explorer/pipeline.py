@@ -15,7 +15,7 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -36,6 +36,7 @@ from explorer.plan.graph import SceneGraph as PlanGraph
 from explorer.plan.graph import build_scene_graph
 from explorer.see.labels import instance_map, label_map
 from explorer.track.mapper import DepositMap, IntegrateResult
+from explorer.track.relocalise import RevisitDetector, register_scan
 from explorer.voxel_map import TiledVoxelMap, VoxelMapError
 from schema import messages as msg
 
@@ -268,6 +269,28 @@ class Perception:
         return np.stack([cloud["c"][pick].astype(np.float64), is_mineral.astype(np.float64)], axis=1)
 
 
+@dataclass
+class RelocaliseCounts:
+    """Over the mission: scans found to be revisits, registrations accepted and rejected, the
+    last accepted correction's size (m) and the last registration's translation constraint."""
+
+    revisit_scans: int = 0
+    accepted: int = 0
+    rejected: int = 0
+    last_step_m: float = 0.0
+    last_constraint: float = 0.0
+
+    def as_tuple(self) -> tuple[float, ...]:
+        return (self.revisit_scans, self.accepted, self.rejected, self.last_step_m, self.last_constraint)
+
+    @classmethod
+    def from_tuple(cls, values) -> RelocaliseCounts:
+        if values is None:
+            return cls()
+        v = np.asarray(values, np.float64).reshape(5)
+        return cls(int(v[0]), int(v[1]), int(v[2]), float(v[3]), float(v[4]))
+
+
 class Mapping:
     """Track + the accumulated map + Model + Plan (the `map` node's work). Its whole state
     round-trips through `state()` / `restore()`."""
@@ -278,6 +301,11 @@ class Mapping:
         self.segmenter = ""  # what made the labels of the scans integrated (its driver sets it)
         self.deposit_map = DepositMap(config.track)
         self.world_map = TiledVoxelMap(map_voxel_m, config.handover.tile_size_m)
+        # Re-localisation on revisits: world-from-odometry correction (4, 4), applied to every
+        # scan's pose before anything of it enters the maps, and where the sensor has been.
+        self.pose_correction = np.eye(4)
+        self.revisits = RevisitDetector(config.relocalise)
+        self.relocalisation = RelocaliseCounts()
         self.model = IncrementalModel(config.model)
         self.trace = CondensationTrace()
         self.frames_done = 0
@@ -307,6 +335,10 @@ class Mapping:
     def check_scan(self, scan: PerceivedScan) -> np.ndarray:
         """Validate a scan before anything of it enters the persistent map; returns its world
         voxel keys. Raises PipelineError naming the fault (the map is untouched)."""
+        self._validate(scan)
+        return self._world_keys(scan)
+
+    def _validate(self, scan: PerceivedScan) -> None:
         cloud = scan.cloud
         if not isinstance(cloud, np.ndarray) or cloud.dtype != AUGMENTED_CLOUD_DTYPE or cloud.ndim != 1:
             raise PipelineError(f"scan {scan.index}: cloud must be a 1-D AUGMENTED_CLOUD_DTYPE array")
@@ -332,6 +364,9 @@ class Mapping:
             raise PipelineError(
                 f"scan {scan.index}: confidence samples must be finite (n, 2) rows (c, is_mineral), got {samples.shape}"
             )
+
+    def _world_keys(self, scan: PerceivedScan) -> np.ndarray:
+        xyz = np.stack([scan.cloud["x"], scan.cloud["y"], scan.cloud["z"]], axis=1)
         try:
             return self.world_map.voxel_keys(transform_points(scan.T_world_lidar, xyz))
         except VoxelMapError as exc:
@@ -339,8 +374,13 @@ class Mapping:
 
     def integrate(self, scan: PerceivedScan) -> IntegrateResult:
         """Add one scan; returns what Track did with it. Raises PipelineError (map unchanged)
-        for a scan that fails check_scan."""
-        keys = self.check_scan(scan)
+        for a scan that fails check_scan. The scan's pose is the odometry's, corrected where a
+        revisit re-localised it (`relocalise`)."""
+        self._validate(scan)
+        t0 = time.perf_counter()
+        scan = self._relocalised(scan)
+        self.stage_seconds["relocalise"].add(time.perf_counter() - t0)
+        keys = self._world_keys(scan)
         t0 = time.perf_counter()
         samples = np.asarray(scan.confidence_samples, np.float64).reshape(-1, 2)
         counts = confidence_counts(np.clip(samples[:, 0], 0.0, 1.0), samples[:, 1] > 0.5)  # before any change
@@ -365,6 +405,32 @@ class Mapping:
         for stage, seconds in scan.seconds.items():
             self.stage_seconds[stage].add(seconds)
         return result
+
+    def _relocalised(self, scan: PerceivedScan) -> PerceivedScan:
+        """The scan with its pose corrected: by the last accepted registration, and on a revisit
+        registered to the map there (explorer/track/relocalise.py)."""
+        cfg = self.config.relocalise
+        if not cfg.enabled:
+            return scan
+        T = self.pose_correction @ scan.T_world_lidar
+        position = T[:3, 3]
+        self.revisits.advance(position)
+        if self.revisits.is_revisit(position):
+            self.relocalisation.revisit_scans += 1
+            if (self.relocalisation.revisit_scans - 1) % cfg.every_scans:
+                return replace(scan, T_world_lidar=T)
+            lo, hi = position - cfg.map_radius_m, position + cfg.map_radius_m
+            xyz = np.stack([scan.cloud["x"], scan.cloud["y"], scan.cloud["z"]], axis=1)
+            got = register_scan(xyz, T, self.world_map.points_in_aabb(lo, hi), cfg)
+            self.relocalisation.last_constraint = got.constraint
+            if got.accepted:
+                self.relocalisation.accepted += 1
+                self.relocalisation.last_step_m = float(np.linalg.norm(got.T_world_lidar[:3, 3] - position))
+                T = got.T_world_lidar
+                self.pose_correction = T @ np.linalg.inv(scan.T_world_lidar)
+            else:
+                self.relocalisation.rejected += 1
+        return replace(scan, T_world_lidar=T)
 
     def polygons(self) -> list[Polygon]:
         """Model over every Track box with at least `model.min_points` points, refitting only
@@ -430,6 +496,9 @@ class Mapping:
             "box_revisions": np.array(revisions, np.int64).reshape(-1, 2),
             **{f"trace_{k}": v for k, v in self.trace.to_arrays().items()},
             **{f"dm_{k}": v for k, v in self.deposit_map.to_arrays(box_ids=()).items()},
+            "pose_correction": self.pose_correction.copy(),
+            "relocalise_counts": np.array(self.relocalisation.as_tuple(), np.float64),
+            **{f"revisit_{k}": v for k, v in self.revisits.to_arrays().items()},
         }
 
     def box_arrays(self, box_ids: Iterable[int] | None = None) -> dict[str, np.ndarray]:
@@ -503,6 +572,15 @@ class Mapping:
         self.confidence_counts = np.asarray(core["confidence_counts"], np.int64).reshape(CONFIDENCE_BINS, 2).copy()
         self.trace = CondensationTrace.from_arrays(
             {k[len("trace_") :]: v for k, v in core.items() if k.startswith("trace_")}
+        )
+        # A checkpoint from before re-localisation: no correction, no past positions.
+        self.pose_correction = np.asarray(core.get("pose_correction", np.eye(4)), np.float64).reshape(4, 4).copy()
+        self.relocalisation = RelocaliseCounts.from_tuple(core.get("relocalise_counts"))
+        revisit = {k[len("revisit_") :]: v for k, v in core.items() if k.startswith("revisit_")}
+        self.revisits = (
+            RevisitDetector.from_arrays(revisit, self.config.relocalise)
+            if revisit
+            else RevisitDetector(self.config.relocalise)
         )
 
 

@@ -112,6 +112,7 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
             "sync": vars(sync) if sync is not None else None,
             "wall_s": time.perf_counter() - t_start,
             "checkpoint": {"saves": saves, "bytes_written": bytes_written},
+            "relocalise": dataclasses.asdict(mapping.relocalisation),
         }
     )
     (out / "stats.json").write_text(json.dumps(stats, indent=1))

@@ -1,0 +1,150 @@
+"""Re-localisation on revisits (explorer/track/relocalise.py): the revisit rule on paths, ICP of
+a scan against a rough-walled drift from a guess off by the drift of a revisit, its refusals,
+and Mapping on an out-and-back drive whose odometry is off on the way back: re-localised, the
+way back adds (almost) no ghost voxels, and the correction is the drift."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from explorer.config import MissionConfig, RelocaliseConfig
+from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
+from explorer.pipeline import Mapping, PerceivedScan
+from explorer.track.relocalise import RevisitDetector, register_scan
+
+
+def _pose(x: float, y: float, yaw_deg: float, z: float = 1.0) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
+    T[:3, 3] = (x, y, z)
+    return T
+
+
+def _drift_surface(x_max: float, step: float = 0.1) -> np.ndarray:
+    """(N, 3) points of a 4 m wide, 3.5 m high drift along x from -5 to x_max with rough walls
+    (incommensurate bumps, so the drift's axis is constrained too) and a flat floor and roof."""
+    xs = np.arange(-5.0, x_max, step)
+    zs = np.arange(0.0, 3.5, step)
+    X, Z = np.meshgrid(xs, zs, indexing="ij")
+    bump = 0.15 * np.sin(1.3 * X) * np.cos(1.7 * Z) + 0.12 * np.sin(0.37 * X + 1.0) + 0.08 * np.sin(2.9 * X + Z)
+    walls = [np.stack([X, s * (2.0 + bump), Z], -1).reshape(-1, 3) for s in (-1.0, 1.0)]
+    ys = np.arange(-2.0, 2.0, step)
+    X2, Y2 = np.meshgrid(xs, ys, indexing="ij")
+    flats = [np.stack([X2, Y2, np.full_like(X2, z)], -1).reshape(-1, 3) for z in (0.0, 3.5)]
+    return np.concatenate(walls + flats).astype(np.float32)
+
+
+def _smooth_drift(x_max: float, step: float = 0.1) -> np.ndarray:
+    """The same drift with flat walls: nothing pins a shift along its axis."""
+    surface = _drift_surface(x_max, step).astype(np.float64)
+    walls = np.abs(np.abs(surface[:, 1]) - 2.0) < 0.5
+    surface[walls, 1] = 2.0 * np.sign(surface[walls, 1])
+    return surface.astype(np.float32)
+
+
+def _scan(surface: np.ndarray, T_world_lidar: np.ndarray, reach: float = 12.0) -> np.ndarray:
+    """The surface points within `reach` of the sensor, in the lidar frame."""
+    near = surface[np.linalg.norm(surface[:, :2] - T_world_lidar[:2, 3], axis=1) < reach].astype(np.float64)
+    inv = np.linalg.inv(T_world_lidar)
+    return (near @ inv[:3, :3].T + inv[:3, 3]).astype(np.float32)
+
+
+def test_revisit_needs_the_sensor_back_where_it_was_long_ago():
+    cfg = RelocaliseConfig(revisit_radius_m=3.0, revisit_min_path_m=30.0)
+    straight = RevisitDetector(cfg)
+    fired = []
+    for x in np.arange(0.0, 100.0, 0.5):  # one pass: never
+        straight.advance(np.array([x, 0.0, 1.0]))
+        fired.append(straight.is_revisit(np.array([x, 0.0, 1.0])))
+    assert not any(fired)
+    back = RevisitDetector(cfg)
+    path = np.r_[np.arange(0.0, 40.0, 0.5), np.arange(40.0, 0.0, -0.5)]
+    fired = []
+    for x in path:
+        back.advance(np.array([x, 0.0, 1.0]))
+        fired.append(back.is_revisit(np.array([x, 0.0, 1.0])))
+    first = path[80 + int(np.argmax(fired[80:]))]
+    # back at x it was at 30 m of path ago, less the 3 m radius: 40 - (30 - 3) / 2 = 26.5
+    assert not any(fired[:80]) and 26.0 <= first <= 27.0 and all(fired[80 + int(np.argmax(fired[80:])) :])
+    restored = RevisitDetector.from_arrays(back.to_arrays(), cfg)
+    assert restored.path_m == back.path_m and restored.is_revisit(np.array([5.0, 0, 1.0]))
+
+
+def test_icp_puts_a_drifted_scan_back_on_the_map():
+    surface = _drift_surface(40.0)
+    truth = _pose(20.0, 0.3, 2.0)
+    scan = _scan(surface, truth)
+    cfg = RelocaliseConfig()
+    guess = _pose(0.8, -0.5, 1.5) @ truth  # the drift of a revisit: ~1 m and 1.5 degrees
+    got = register_scan(scan, guess, surface, cfg)
+    assert got.accepted, got.reason
+    assert np.linalg.norm(got.T_world_lidar[:3, 3] - truth[:3, 3]) < 0.05
+    err = Rotation.from_matrix(got.T_world_lidar[:3, :3] @ truth[:3, :3].T).magnitude()
+    assert np.degrees(err) < 0.3
+    assert got.constraint > cfg.min_constraint
+    assert got.fitness > 0.9 and got.rmse_m <= cfg.max_rmse_m  # pairs of 0.2 m voxel centroids: ~half a voxel apart
+
+
+def test_icp_refuses_what_it_cannot_trust():
+    surface = _drift_surface(40.0)
+    truth = _pose(20.0, 0.0, 0.0)
+    scan = _scan(surface, truth)
+    tight = RelocaliseConfig(max_correction_m=0.3)
+    far = register_scan(scan, _pose(1.0, 0.0, 0.0) @ truth, surface, tight)
+    assert (
+        not far.accepted and "correction" in far.reason and np.array_equal(far.T_world_lidar, _pose(1.0, 0, 0) @ truth)
+    )
+    few = register_scan(scan[:50], truth, surface, RelocaliseConfig())
+    assert not few.accepted and few.reason == "too few points"
+    elsewhere = register_scan(scan, truth, surface[surface[:, 0] > 35.0], RelocaliseConfig())  # the map is not here
+    assert not elsewhere.accepted
+    # Degenerate geometry: ICP may slide along a smooth drift or a flat wall; both refused.
+    smooth = _smooth_drift(40.0)
+    slide = register_scan(_scan(smooth, truth), _pose(0.5, 0.2, 0.5) @ truth, smooth, RelocaliseConfig())
+    assert not slide.accepted and slide.reason.startswith("degenerate") and slide.constraint < 1e-3
+    wall = smooth[np.abs(smooth[:, 1] - 2.0) < 1e-6]
+    flat = register_scan(_scan(wall, truth), _pose(0.3, 0.0, 0.0) @ truth, wall, RelocaliseConfig())
+    assert not flat.accepted and flat.reason.startswith("degenerate") and flat.constraint < 1e-6
+
+
+def _perceived(index: int, scan: np.ndarray, T: np.ndarray) -> PerceivedScan:
+    cloud = np.zeros(len(scan), dtype=AUGMENTED_CLOUD_DTYPE)
+    cloud["x"], cloud["y"], cloud["z"] = scan[:, 0], scan[:, 1], scan[:, 2]
+    return PerceivedScan(index, index * 10**8, T, cloud, np.zeros(len(scan), bool), np.zeros((0, 2)), {})
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_out_and_back_with_drifted_odometry(enabled):
+    """Out 40 m and back; on the way back the odometry is 0.6 m and 1 degree off (the drift of
+    the turn). Re-localised, the way back past the first revisit adds no ghost walls: voxels
+    off the true surface, counted where no scan from before the first revisit (at x = 26.5 m,
+    seeing 12 m) reached (x < 14 m)."""
+    surface = _drift_surface(45.0)
+    drift = _pose(0.6, -0.4, 1.0, z=0.0)
+    config = MissionConfig.model_validate({"relocalise": {"enabled": enabled, "every_scans": 1}})
+    mapping = Mapping(config, 0.05)
+    xs = np.r_[np.arange(0.0, 40.0, 1.0), np.arange(40.0, 0.0, -1.0)]
+    for i, x in enumerate(xs):
+        back = i >= 40
+        truth = _pose(x, 0.0, 180.0 if back else 0.0)
+        mapping.integrate(_perceived(i, _scan(surface, truth), drift @ truth if back else truth))
+    points = mapping.world_map.points()
+    off_surface = cKDTree(surface).query(points)[0] > 0.15
+    ghosts = int(np.count_nonzero(off_surface & (points[:, 0] < 14.0)))
+    counts = mapping.relocalisation
+    if enabled:
+        assert counts.revisit_scans > 0 and counts.accepted >= counts.revisit_scans - 2
+        # the correction undoes the drift
+        residual = mapping.pose_correction @ drift
+        assert np.linalg.norm(residual[:3, 3]) < 0.1 + 0.02 * np.linalg.norm(truth[:3, 3])
+        assert ghosts < 100, ghosts
+    else:
+        assert counts.revisit_scans == 0 and np.array_equal(mapping.pose_correction, np.eye(4))
+        assert ghosts > 10_000, ghosts  # the ghost of every wall
+    restored = Mapping(config, 0.05)
+    restored.restore(mapping.state())
+    assert np.array_equal(restored.pose_correction, mapping.pose_correction)
+    assert restored.revisits.path_m == mapping.revisits.path_m
