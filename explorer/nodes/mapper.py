@@ -20,6 +20,7 @@ for the tiles it lacks (or for all of them).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import queue
 import threading
@@ -399,6 +400,7 @@ class MapNode:
             "latency": self.latency.as_dict(),
             "scan_seconds": self.scan_seconds.as_dict(),
             "tiles_sent": self.tiles_sent,
+            "relocalise": dataclasses.asdict(self.mapping.relocalisation),
         }
         with node_session(self.config, "map", "client", self.stats, extra) as (session, keys):
             robot = self.config.robot_id
