@@ -133,7 +133,7 @@ def write_plan(out: Path, bundle: HandoverBundle, plan: StandoffPlan, points: np
         ),
     )
     write_atomic(out / "plan.json", plan.model_dump_json(indent=1).encode())
-    (out / "bundle.json").write_text(bundle.model_dump_json(indent=1))
+    write_atomic(out / "bundle.json", bundle.model_dump_json(indent=1).encode())
 
 
 def write_versions(out: Path, versions: list[VersionRecord]) -> None:
@@ -152,7 +152,7 @@ def write_inspector_config(out: Path, config: InspectorConfig) -> Path:
     inspector section (`inspector listen --config OUT/config.yaml` repeats it)."""
     out.mkdir(parents=True, exist_ok=True)
     path = out / "config.yaml"
-    path.write_text(yaml.safe_dump({"inspector": config.model_dump(mode="json")}, sort_keys=False))
+    write_atomic(path, yaml.safe_dump({"inspector": config.model_dump(mode="json")}, sort_keys=False).encode())
     return path
 
 
@@ -282,5 +282,5 @@ def listen(
             if ros2 is not None:
                 ros2.close()
     result = status().as_wire()
-    (out / "inspector_stats.json").write_text(json.dumps(result, indent=1))
+    write_atomic(out / "inspector_stats.json", json.dumps(result, indent=1).encode())
     return result

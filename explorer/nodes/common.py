@@ -16,6 +16,7 @@ from typing import Any
 
 from explorer import channels
 from explorer.config import MissionConfig, dump_config
+from explorer.files import write_atomic
 from explorer.transport import (
     Keys,
     Mode,
@@ -117,7 +118,7 @@ def _write_final_stats(config: MissionConfig, node: str, final: dict[str, Any]) 
     try:
         folder = config.nodes.state_dir / "stats"
         folder.mkdir(parents=True, exist_ok=True)
-        (folder / f"{node}.json").write_text(json.dumps(final, indent=1))
+        write_atomic(folder / f"{node}.json", json.dumps(final, indent=1).encode())
     except OSError as exc:  # reporting must not turn a clean stop into a crash
         log.warning("%s: could not write final stats: %s", node, exc)
 
