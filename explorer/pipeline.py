@@ -378,9 +378,15 @@ class Mapping:
         revisit re-localised it (`relocalise`)."""
         self._validate(scan)
         t0 = time.perf_counter()
+        undo = (self.revisits.mark(), self.pose_correction, replace(self.relocalisation))
         scan = self._relocalised(scan)
         self.stage_seconds["relocalise"].add(time.perf_counter() - t0)
-        keys = self._world_keys(scan)
+        try:
+            keys = self._world_keys(scan)
+        except PipelineError:  # the map is unchanged, and so is where the sensor has been
+            self.revisits.rewind(undo[0])
+            self.pose_correction, self.relocalisation = undo[1], undo[2]
+            raise
         t0 = time.perf_counter()
         samples = np.asarray(scan.confidence_samples, np.float64).reshape(-1, 2)
         counts = confidence_counts(np.clip(samples[:, 0], 0.0, 1.0), samples[:, 1] > 0.5)  # before any change

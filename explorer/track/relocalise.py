@@ -66,6 +66,14 @@ class RevisitDetector:
             self._samples.append(p)
             self._sample_path.append(self.path_m)
 
+    def mark(self) -> tuple[float, np.ndarray | None, int]:
+        """What `rewind` needs to undo the `advance` calls after it."""
+        return (self.path_m, self._last, len(self._samples))
+
+    def rewind(self, mark: tuple[float, np.ndarray | None, int]) -> None:
+        self.path_m, self._last, n = mark
+        del self._samples[n:], self._sample_path[n:]
+
     def is_revisit(self, position: np.ndarray) -> bool:
         """True when the sensor was within revisit_radius_m of here revisit_min_path_m of path ago."""
         if not self._samples:
