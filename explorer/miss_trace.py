@@ -174,9 +174,9 @@ class MissTrace:
         }
 
 
-def _dominant(counts: Mapping[str, int], skip: str | None = None) -> str | None:
-    items = [(n, k) for k, n in counts.items() if k != skip]
-    return max(items, key=lambda t: (t[0], -len(t[1]), t[1]))[1] if items else None
+def _dominant(counts: Mapping[str, int]) -> str | None:
+    """The key with the most points (ties: the shorter, then the smaller key), None if empty."""
+    return min(counts.items(), key=lambda kv: (-kv[1], len(kv[0]), kv[0]))[0] if counts else None
 
 
 def explain(
@@ -184,7 +184,7 @@ def explain(
     truth_ids: Sequence[int],
     truth_minerals: Sequence[str],
     pred_ids: Sequence[str],
-    pred_centroid_gap: Mapping[tuple[str, int], float],
+    pred_centroid_gap: Mapping[tuple[str, int], tuple[float, float]],
     trace: Mapping[str, Any],
     a_min_px: int,
 ) -> dict[str, Any]:
@@ -239,7 +239,7 @@ def explain(
 def _truth_verdict(tid, rec, matched_truth, deposit_matches, pred_ids, gaps, trace, a_min_px) -> tuple[str, str]:
     if rec is None:
         return ("untraced", "not in the trace (the run did not trace this recording's frames)")
-    held = {k: v for k, v in rec["held_by"].items()}
+    held = dict(rec["held_by"])
     polygons = [k for k in held if k != "none"]
     if tid in matched_truth:
         if len(polygons) > 1:
