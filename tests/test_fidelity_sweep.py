@@ -26,7 +26,9 @@ SEEDS = (20, 21, 22)
 MINES = ("procedural", "gm-kum")
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(3600)]
 
-# (mine, seed) -> why it misses; filled from the sweep's figures (docs/geometry.md).
+# Known misses, each a strict xfail with its figures: (mine, seed) -> why, mine -> why. None of
+# these six recordings misses a bar (the sweep's figures: docs/geometry.md); a rule change that
+# makes one miss must be recorded here, with the figures, or fixed.
 KNOWN_SEED_MISSES: dict[tuple[str, int], str] = {}
 KNOWN_MINE_MISSES: dict[str, str] = {}
 
