@@ -184,7 +184,11 @@ def revisit_rows(work: Path, seed: int) -> list[dict]:
 
 def _figures(metrics: dict) -> dict:
     o = metrics["overall"]
+    why = metrics.get("explanations", {"truth": [], "false_positives": []})
     return {
+        # what `explorer evaluate` says of each deposit not matched whole and of each false positive
+        "misses": sorted(e["verdict"] for e in why["truth"] if e["verdict"] != "matched"),
+        "false_positives": sorted(e["verdict"] for e in why["false_positives"]),
         "normals": [m["normal_error_deg"] for m in metrics["matches"]],
         "ious": [m["iou"] for m in metrics["matches"]],
         "n_truth": o["n_truth"],
@@ -252,6 +256,17 @@ def markdown(rows: list[dict], summary: dict, variants: list[str]) -> str:
         lines.append(f"| {mine} | {seed} | " + " | ".join(cells) + " |")
     lines += [
         "",
+        "| mine | variant | deposits not matched whole, by verdict | false positives, by origin |",
+        "|---|---|---|---|",
+    ]
+    for mine, variant in sorted({(r["mine"], r["variant"]) for r in rows}):
+        rs = [r for r in rows if r["mine"] == mine and r["variant"] == variant]
+        lines.append(
+            f"| {mine} | {variant} | {_counts(v for r in rs for v in r['misses'])} | "
+            f"{_counts(v for r in rs for v in r['false_positives'])} |"
+        )
+    lines += [
+        "",
         "| mine | variant | seeds | mean P | mean R | worst P | worst R | median normal | worst seed's | median IoU | worst seed's | bars |",
     ]
     lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -268,6 +283,13 @@ def markdown(rows: list[dict], summary: dict, variants: list[str]) -> str:
             f"{'met' if s['bars_met'] else 'missed'} |"
         )
     return "\n".join(lines)
+
+
+def _counts(verdicts) -> str:
+    counts: dict[str, int] = {}
+    for v in verdicts:
+        counts[v] = counts.get(v, 0) + 1
+    return ", ".join(f"{k} {n}" for k, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))) or "none"
 
 
 def _seeds(text: str) -> list[int]:
