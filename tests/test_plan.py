@@ -108,6 +108,16 @@ def test_areas_are_capped_in_extent_along_the_drift():
     capped = cap_extent(group, centroids, ids, 25.0)
     assert capped.tolist()[:16] == [0] * 7 + [1] * 7 + [2] * 2 and capped[16] == capped[3]  # 0-24 m, 28-52 m, 56-60 m
     assert cap_extent(group, centroids, ids, 100.0).tolist() == [0] * 17
+    # Two such drifts, their polygons interleaved in the input: each capped as if alone.
+    both = np.concatenate([centroids, centroids + [0.0, 0.0, 50.0]])[np.argsort(np.r_[0:34:2, 1:34:2])]
+    both_ids = np.concatenate([ids, ids + 100])[np.argsort(np.r_[0:34:2, 1:34:2])]
+    both_group = np.r_[0, 1][np.arange(34) % 2]
+    both_capped = cap_extent(both_group, both, both_ids, 25.0)
+    for side in (0, 1):
+        alone = cap_extent(np.zeros(17, np.int64), both[side::2], both_ids[side::2], 25.0)
+        _, pieces = np.unique(both_capped[side::2], return_inverse=True)
+        assert (pieces == alone).all()
+    assert cap_extent(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64), 25.0).size == 0
     g = build_scene_graph(
         [_poly(c, deposit_id=int(i), part=int(k == 16)) for k, (c, i) in enumerate(zip(centroids, ids, strict=True))],
         PlanConfig(area_linkage_m=5.0, area_max_extent_m=25.0),

@@ -170,10 +170,17 @@ def cap_extent(group: np.ndarray, centroids: np.ndarray, ids: np.ndarray, max_ex
     spanning at most `max_extent_m` of deposit centroids (a piece starts at the first deposit
     beyond its first one's reach). The polygons of one deposit stay together."""
     group = np.asarray(group, np.int64)
+    if not group.size:
+        return group.copy()
     out = group.copy()
-    next_label = int(group.max()) + 1 if group.size else 0
-    for g in np.unique(group):
-        members = np.flatnonzero(group == g)
+    next_label = int(group.max()) + 1
+    # One stable sort by area, then each area's members are a slice in index order: O(N log N),
+    # where one `group == g` scan per area was O(N A).
+    by_area = np.argsort(group, kind="stable")
+    bounds = np.flatnonzero(np.r_[True, group[by_area][1:] != group[by_area][:-1], True])
+    for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True):
+        members = by_area[a:b]
+        g = group[members[0]]
         deposit_ids, inverse = np.unique(ids[members], return_inverse=True)
         if len(deposit_ids) < 2:
             continue
