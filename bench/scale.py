@@ -195,7 +195,21 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
                 "wall_s": r["wall_s"],
             }
         )
-    return {"per_minute": table, "probes": probes, "checkpoint_bytes_on_disk": _du(work / "state" / "map")}
+    counts = mapper.mapping.relocalisation
+    relocalise = {
+        "revisit_scans": counts.revisit_scans,
+        "accepted": counts.accepted,
+        "rejected": counts.rejected,
+        # wall time of the step on every scan; a registration is the top of it
+        "relocalise_ms_max": mapper.mapping.stage_seconds["relocalise"].summary()["max_ms"],
+        "relocalise_total_s": mapper.mapping.stage_seconds["relocalise"].total_s,
+    }
+    return {
+        "per_minute": table,
+        "probes": probes,
+        "checkpoint_bytes_on_disk": _du(work / "state" / "map"),
+        "relocalise": relocalise,
+    }
 
 
 def recording_seconds(recording: Path) -> float:
@@ -361,6 +375,8 @@ def report(result: dict, out: Path) -> dict:
                 f"{p['full_encode_cpu_s']:.3f} s, no change {p['no_change_cpu_s']:.4f} s "
                 f"({p['no_change_cpu_s'] / p['full_encode_cpu_s']:.4f}), {p['no_change_tiles_encoded']} tiles encoded"
             )
+        if off.get("relocalise"):
+            print(f"\nre-localisation on revisits: {json.dumps(off['relocalise'])}")
         bars["scan_cost_last_over_first"] = _ratio(rows, "scan_ms_median")
         bars["scan_p95_last_over_first"] = _ratio(rows, "scan_ms_p95")
         bars["checkpoint_bytes_last_over_first"] = _ratio(rows, "checkpoint_bytes_per_scan")

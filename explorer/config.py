@@ -258,18 +258,20 @@ class RelocaliseConfig(StageConfig):
         description="ICP pair distance per round, coarse to fine: the first must exceed the drift expected at a revisit",
     )
     max_iterations: int = Field(30, ge=1, description="ICP iterations per round")
-    every_scans: int = Field(
-        3,
-        ge=1,
-        description="register every this many revisit scans (ICP costs 0.1-0.4 s); the others keep the last correction",
+    every_m: float = Field(
+        3.0,
+        ge=0.0,
+        description="on a revisit, register at most once per this much path (ICP costs 0.1-0.4 s; drift grows with "
+        "path, not with the scan rate); the scans between keep the last correction. 0: every revisit scan",
     )
     min_points: int = Field(200, ge=3, description="fewer downsampled scan or map points: no registration")
     min_constraint: float = Field(
-        0.001,
+        0.02,
         ge=0.0,
         le=1.0 / 3.0,
-        description="accept only if the pairs' normals pin the translation in every direction: smallest eigenvalue of mean(n n^T) "
-        "(0 for a flat wall or a smooth straight drift, 1/3 at best)",
+        description="ICP's translation is kept only along directions its pairs pin: eigenvalue of mean(n n^T) over the "
+        "pairs' normals >= this (eigenvalues sum to 1; the axis of a straight drift gives 0.003-0.006, where ICP slides); "
+        "the guess stays along weaker ones; refused when fewer than two directions are pinned",
     )
     min_fitness: float = Field(
         0.6, ge=0.0, le=1.0, description="accept only if this fraction of the scan lies on the map"

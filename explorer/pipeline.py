@@ -420,10 +420,10 @@ class Mapping:
             return scan
         T = self.pose_correction @ scan.T_world_lidar
         position = T[:3, 3]
-        self.revisits.advance(position)
+        self.revisits.advance(position, scan.T_world_lidar[:3, 3])
         if self.revisits.is_revisit(position):
             self.relocalisation.revisit_scans += 1
-            if (self.relocalisation.revisit_scans - 1) % cfg.every_scans:
+            if not self.revisits.registration_due():
                 return replace(scan, T_world_lidar=T)
             lo, hi = position - cfg.map_radius_m, position + cfg.map_radius_m
             xyz = np.stack([scan.cloud["x"], scan.cloud["y"], scan.cloud["z"]], axis=1)

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -23,13 +25,17 @@ def _pose(x: float, y: float, yaw_deg: float, z: float = 1.0) -> np.ndarray:
     return T
 
 
-def _drift_surface(x_max: float, step: float = 0.1) -> np.ndarray:
+def _drift_surface(x_max: float, step: float = 0.1, roughness: float = 2.0) -> np.ndarray:
     """(N, 3) points of a 4 m wide, 3.5 m high drift along x from -5 to x_max with rough walls
-    (incommensurate bumps, so the drift's axis is constrained too) and a flat floor and roof."""
+    (incommensurate bumps of up to 0.35 m * roughness, blasting's overbreak) and a flat floor and
+    roof. At roughness 2 the walls pin the drift's axis (eigenvalue ~0.04 >= min_constraint);
+    at 1 they hardly do (~0.01, like the simulator's drifts)."""
     xs = np.arange(-5.0, x_max, step)
     zs = np.arange(0.0, 3.5, step)
     X, Z = np.meshgrid(xs, zs, indexing="ij")
-    bump = 0.15 * np.sin(1.3 * X) * np.cos(1.7 * Z) + 0.12 * np.sin(0.37 * X + 1.0) + 0.08 * np.sin(2.9 * X + Z)
+    bump = roughness * (
+        0.15 * np.sin(1.3 * X) * np.cos(1.7 * Z) + 0.12 * np.sin(0.37 * X + 1.0) + 0.08 * np.sin(2.9 * X + Z)
+    )
     walls = [np.stack([X, s * (2.0 + bump), Z], -1).reshape(-1, 3) for s in (-1.0, 1.0)]
     ys = np.arange(-2.0, 2.0, step)
     X2, Y2 = np.meshgrid(xs, ys, indexing="ij")
@@ -39,10 +45,7 @@ def _drift_surface(x_max: float, step: float = 0.1) -> np.ndarray:
 
 def _smooth_drift(x_max: float, step: float = 0.1) -> np.ndarray:
     """The same drift with flat walls: nothing pins a shift along its axis."""
-    surface = _drift_surface(x_max, step).astype(np.float64)
-    walls = np.abs(np.abs(surface[:, 1]) - 2.0) < 0.5
-    surface[walls, 1] = 2.0 * np.sign(surface[walls, 1])
-    return surface.astype(np.float32)
+    return _drift_surface(x_max, step, roughness=0.0)
 
 
 def _scan(surface: np.ndarray, T_world_lidar: np.ndarray, reach: float = 12.0) -> np.ndarray:
@@ -73,6 +76,64 @@ def test_revisit_needs_the_sensor_back_where_it_was_long_ago():
     assert restored.path_m == back.path_m and restored.is_revisit(np.array([5.0, 0, 1.0]))
 
 
+@settings(max_examples=40, deadline=None)
+@given(
+    steps=st.lists(
+        st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-0.3, 0.3)), min_size=1, max_size=150
+    ),
+    rewind_at=st.integers(0, 150),
+)
+def test_revisit_index_answers_as_a_scan_over_every_sample(steps, rewind_at):
+    """The hash grid gives what a scan over every remembered position gives, after a rewind too."""
+    cfg = RelocaliseConfig(revisit_radius_m=3.0, revisit_min_path_m=8.0, sample_every_m=0.5)
+    detector = RevisitDetector(cfg)
+    position, mark = np.zeros(3), None
+    for k, step in enumerate(steps):
+        if k == rewind_at:
+            mark = (detector.mark(), position.copy())
+        position = position + np.asarray(step)
+        detector.advance(position)
+        samples, sample_path = detector._xyz[: detector._n], detector._path[: detector._n]
+        old = sample_path <= detector.path_m - cfg.revisit_min_path_m
+        expected = bool(old.any()) and bool(np.linalg.norm(samples[old] - position, axis=1).min() <= 3.0)
+        assert detector.is_revisit(position) == expected
+    if mark is not None:
+        detector.rewind(mark[0])
+        fresh = RevisitDetector(cfg)
+        replay = np.zeros(3)
+        for step in steps[:rewind_at]:
+            replay = replay + np.asarray(step)
+            fresh.advance(replay)
+        assert detector._n == fresh._n and detector._cells == fresh._cells and detector.path_m == fresh.path_m
+    restored = RevisitDetector.from_arrays(detector.to_arrays(), cfg)
+    assert restored._cells == detector._cells and restored.is_revisit(position) == detector.is_revisit(position)
+
+
+def test_registration_is_due_once_per_every_m_of_path_whatever_the_scan_rate():
+    for spacing in (0.075, 0.375):  # 10 Hz and 2 Hz at 0.75 m/s
+        detector = RevisitDetector(RelocaliseConfig(every_m=3.0))
+        due = []
+        for x in np.arange(0.0, 30.0, spacing):
+            detector.advance(np.array([x, 0.0, 1.0]))
+            due.append(detector.registration_due())
+        assert due[0] and sum(due) == 10  # at 0, 3, ..., 27 m
+        mark = detector.mark()
+        detector.advance(np.array([31.0, 0.0, 1.0]))
+        assert detector.registration_due()
+        detector.rewind(mark)
+        assert not detector.registration_due()  # the attempt at 31 m is undone with its scan
+    # The path is the odometry's: a correction that jumps the corrected position adds none.
+    detector = RevisitDetector(RelocaliseConfig())
+    for k, x in enumerate(np.arange(0.0, 10.0, 0.5)):
+        jump = 0.4 * (-1) ** k  # a correction flip-flopping across the drift
+        detector.advance(np.array([x, jump, 1.0]), np.array([x, 0.0, 1.0]))
+    assert detector.path_m == pytest.approx(9.5)
+    # A checkpoint from before registered_at_m (state of 4 values): the next revisit scan registers.
+    arrays = RevisitDetector(RelocaliseConfig()).to_arrays()
+    arrays["state"] = arrays["state"][:4]
+    assert RevisitDetector.from_arrays(arrays, RelocaliseConfig()).registration_due()
+
+
 def test_icp_puts_a_drifted_scan_back_on_the_map():
     surface = _drift_surface(40.0)
     truth = _pose(20.0, 0.3, 2.0)
@@ -101,10 +162,14 @@ def test_icp_refuses_what_it_cannot_trust():
     assert not few.accepted and few.reason == "too few points"
     elsewhere = register_scan(scan, truth, surface[surface[:, 0] > 35.0], RelocaliseConfig())  # the map is not here
     assert not elsewhere.accepted
-    # Degenerate geometry: ICP may slide along a smooth drift or a flat wall; both refused.
+    # Degenerate geometry: ICP may slide along a smooth drift or a flat wall.
     smooth = _smooth_drift(40.0)
-    slide = register_scan(_scan(smooth, truth), _pose(0.5, 0.2, 0.5) @ truth, smooth, RelocaliseConfig())
-    assert not slide.accepted and slide.reason.startswith("degenerate") and slide.constraint < 1e-3
+    # A smooth drift pins all but its axis: the pose is corrected across it, the guess kept along it.
+    guess = _pose(0.5, 0.2, 0.5) @ truth
+    slide = register_scan(_scan(smooth, truth), guess, smooth, RelocaliseConfig())
+    assert slide.accepted and slide.constraint < 1e-3
+    assert slide.T_world_lidar[0, 3] == pytest.approx(guess[0, 3], abs=1e-3)
+    assert abs(slide.T_world_lidar[1, 3] - truth[1, 3]) < 0.05
     wall = smooth[np.abs(smooth[:, 1] - 2.0) < 1e-6]
     flat = register_scan(_scan(wall, truth), _pose(0.3, 0.0, 0.0) @ truth, wall, RelocaliseConfig())
     assert not flat.accepted and flat.reason.startswith("degenerate") and flat.constraint < 1e-6
@@ -124,7 +189,7 @@ def test_out_and_back_with_drifted_odometry(enabled):
     seeing 12 m) reached (x < 14 m)."""
     surface = _drift_surface(45.0)
     drift = _pose(0.6, -0.4, 1.0, z=0.0)
-    config = MissionConfig.model_validate({"relocalise": {"enabled": enabled, "every_scans": 1}})
+    config = MissionConfig.model_validate({"relocalise": {"enabled": enabled, "every_m": 0.0}})
     mapping = Mapping(config, 0.05)
     xs = np.r_[np.arange(0.0, 40.0, 1.0), np.arange(40.0, 0.0, -1.0)]
     for i, x in enumerate(xs):
@@ -143,7 +208,7 @@ def test_out_and_back_with_drifted_odometry(enabled):
         assert ghosts < 100, ghosts
     else:
         assert counts.revisit_scans == 0 and np.array_equal(mapping.pose_correction, np.eye(4))
-        assert ghosts > 10_000, ghosts  # the ghost of every wall
+        assert ghosts > 5_000, ghosts  # the ghost of every wall
     restored = Mapping(config, 0.05)
     restored.restore(mapping.state())
     assert np.array_equal(restored.pose_correction, mapping.pose_correction)

@@ -46,51 +46,93 @@ class Registration:
 
 
 class RevisitDetector:
-    """Where the sensor has been: (K, 3) positions, one per `sample_every_m` of path, with the
-    path length (m) at each; `is_revisit(position)` after `advance(position)` each scan."""
+    """Where the sensor has been: (K, 3) world positions, one per `sample_every_m` of path, with
+    the path length (m) at each; `is_revisit(position)` after `advance(position)` each scan, and
+    `registration_due()` on a revisit, at most once per `every_m` of path.
+
+    The samples are indexed by a hash grid of `revisit_radius_m` cells, so a query reads the 27
+    cells around the sensor: its cost does not grow with the path (a scan over every sample cost
+    0.6 ms per scan after 1.35 km)."""
 
     def __init__(self, config: RelocaliseConfig):
         self.config = config
         self.path_m = 0.0
+        self.registered_at_m = -np.inf  # path length at the last registration attempt
         self._last: np.ndarray | None = None
-        self._samples: list[np.ndarray] = []
-        self._sample_path: list[float] = []
+        self._xyz = np.empty((0, 3), np.float64)  # capacity grows by doubling; rows < _n are used
+        self._path = np.empty(0, np.float64)
+        self._n = 0
+        self._cells: dict[tuple[int, int, int], list[int]] = {}
 
-    def advance(self, position: np.ndarray) -> None:
-        """The sensor's (3,) world position at this scan: adds the path since the last one."""
+    def _cell(self, position: np.ndarray) -> tuple[int, int, int]:
+        i, j, k = np.floor(position / self.config.revisit_radius_m).astype(np.int64)
+        return int(i), int(j), int(k)
+
+    def _append(self, position: np.ndarray, path_m: float) -> None:
+        if self._n == len(self._path):
+            capacity = max(64, 2 * self._n)
+            self._xyz = np.resize(self._xyz, (capacity, 3))
+            self._path = np.resize(self._path, capacity)
+        self._xyz[self._n], self._path[self._n] = position, path_m
+        self._cells.setdefault(self._cell(position), []).append(self._n)
+        self._n += 1
+
+    def advance(self, position: np.ndarray, odometry_position: np.ndarray | None = None) -> None:
+        """The sensor's (3,) world position at this scan (remembered) and its (3,) position in
+        the odometry frame, on which the path is measured (default: `position`): a correction
+        that changes moves the corrected position by a jump, not by driving."""
         p = np.asarray(position, np.float64)
+        o = p if odometry_position is None else np.asarray(odometry_position, np.float64)
         if self._last is not None:
-            self.path_m += float(np.linalg.norm(p - self._last))
-        self._last = p
-        if not self._sample_path or self.path_m - self._sample_path[-1] >= self.config.sample_every_m:
-            self._samples.append(p)
-            self._sample_path.append(self.path_m)
+            self.path_m += float(np.linalg.norm(o - self._last))
+        self._last = o
+        if self._n == 0 or self.path_m - self._path[self._n - 1] >= self.config.sample_every_m:
+            self._append(p, self.path_m)
 
-    def mark(self) -> tuple[float, np.ndarray | None, int]:
-        """What `rewind` needs to undo the `advance` calls after it."""
-        return (self.path_m, self._last, len(self._samples))
+    def mark(self) -> tuple[float, float, np.ndarray | None, int]:
+        """What `rewind` needs to undo the `advance` and `registration_due` calls after it."""
+        return (self.path_m, self.registered_at_m, self._last, self._n)
 
-    def rewind(self, mark: tuple[float, np.ndarray | None, int]) -> None:
-        self.path_m, self._last, n = mark
-        del self._samples[n:], self._sample_path[n:]
+    def rewind(self, mark: tuple[float, float, np.ndarray | None, int]) -> None:
+        self.path_m, self.registered_at_m, self._last, n = mark
+        for index in range(self._n - 1, n - 1, -1):  # newest first: each is the last of its cell
+            key = self._cell(self._xyz[index])
+            self._cells[key].pop()
+            if not self._cells[key]:
+                del self._cells[key]
+        self._n = min(self._n, n)
 
     def is_revisit(self, position: np.ndarray) -> bool:
         """True when the sensor was within revisit_radius_m of here revisit_min_path_m of path ago."""
-        if not self._samples:
+        p = np.asarray(position, np.float64)
+        i, j, k = self._cell(p)
+        near = [
+            index
+            for di in (-1, 0, 1)
+            for dj in (-1, 0, 1)
+            for dk in (-1, 0, 1)
+            for index in self._cells.get((i + di, j + dj, k + dk), ())
+        ]
+        if not near:
             return False
-        old = np.asarray(self._sample_path) <= self.path_m - self.config.revisit_min_path_m
-        if not old.any():
+        near = np.asarray(near)
+        old = near[self._path[near] <= self.path_m - self.config.revisit_min_path_m]
+        return bool(old.size) and bool(np.linalg.norm(self._xyz[old] - p, axis=1).min() <= self.config.revisit_radius_m)
+
+    def registration_due(self) -> bool:
+        """On a revisit scan: True (and noted) when `every_m` of path lies since the last
+        attempt, so the first revisit scan registers at once whatever the scan rate."""
+        if self.path_m - self.registered_at_m < self.config.every_m:
             return False
-        d = np.linalg.norm(np.asarray(self._samples)[old] - np.asarray(position, np.float64), axis=1)
-        return bool(d.min() <= self.config.revisit_radius_m)
+        self.registered_at_m = self.path_m
+        return True
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        samples = np.asarray(self._samples, np.float64).reshape(-1, 3)
         last = np.full(3, np.nan) if self._last is None else self._last
         return {
-            "samples": samples,
-            "sample_path": np.asarray(self._sample_path, np.float64),
-            "state": np.r_[self.path_m, last],
+            "samples": self._xyz[: self._n].copy(),
+            "sample_path": self._path[: self._n].copy(),
+            "state": np.r_[self.path_m, last, self.registered_at_m],
         }
 
     @classmethod
@@ -99,8 +141,14 @@ class RevisitDetector:
         state = np.asarray(arrays["state"], np.float64)
         out.path_m = float(state[0])
         out._last = None if np.isnan(state[1]) else state[1:4].copy()
-        out._samples = [row.copy() for row in np.asarray(arrays["samples"], np.float64).reshape(-1, 3)]
-        out._sample_path = [float(v) for v in np.asarray(arrays["sample_path"], np.float64)]
+        if state.size > 4:  # checkpoints before registered_at_m: the next revisit scan registers
+            out.registered_at_m = float(state[4])
+        for position, path_m in zip(
+            np.asarray(arrays["samples"], np.float64).reshape(-1, 3),
+            np.asarray(arrays["sample_path"], np.float64),
+            strict=True,
+        ):
+            out._append(position, float(path_m))
         return out
 
 
@@ -119,10 +167,15 @@ def register_scan(
     scan_lidar: (N, 3) float32 points, lidar frame, metres; T_guess: (4, 4) float64 world-from-
     lidar pose to start from; map_world: (M, 3) map points, world frame. Both are downsampled to
     `voxel_m`; the map's normals from `normal_radius_m` neighbourhoods. ICP runs once per
-    distance in `max_correspondence_m` (coarse to fine), each from the last result. Accepted when
-    the pairs pin every direction of translation (`translation_constraint` >= min_constraint: a
-    flat wall or a smooth drift lets ICP slide), fitness >= min_fitness, RMSE <= max_rmse_m and
-    the pose moved by at most max_correction_m / max_correction_deg from the guess."""
+    distance in `max_correspondence_m` (coarse to fine), each from the last result.
+
+    ICP's translation is kept only along the directions its pairs pin down: eigenvectors of
+    mean(n n^T) over the pairs' map normals whose eigenvalue is >= `min_constraint`; along a
+    weaker one (the axis of a straight drift, whose walls are nearly parallel to it) the guess
+    stays, because there ICP slides to wherever the last iteration left it (0.1-0.9 m along the
+    drift on the simulated revisits, with every pair on the map). Refused when fewer than two
+    directions are pinned (a flat wall), or fitness < min_fitness, RMSE > max_rmse_m, or a
+    correction beyond max_correction_m / max_correction_deg."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -146,37 +199,43 @@ def register_scan(
         T = np.asarray(result.transformation, np.float64)
     assert result is not None
     step = np.linalg.inv(T_guess) @ T
-    moved_m = float(np.linalg.norm(T[:3, 3] - T_guess[:3, 3]))
     turned_deg = float(np.degrees(np.arccos(np.clip((np.trace(step[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
     fitness, rmse = float(result.fitness), float(result.inlier_rmse)
-    constraint = translation_constraint(
+    pinned, axes = translation_constraint(
         np.asarray(source.points) @ T[:3, :3].T + T[:3, 3],
         np.asarray(target.points),
         np.asarray(target.normals),
         config.max_correspondence_m[-1],
     )
+    trusted = axes[:, pinned >= config.min_constraint]  # (3, k) unit directions ICP may move along
+    T = T.copy()
+    T[:3, 3] = T_guess[:3, 3] + trusted @ (trusted.T @ (T[:3, 3] - T_guess[:3, 3]))
+    moved_m = float(np.linalg.norm(T[:3, 3] - T_guess[:3, 3]))
     reason = ""
-    if constraint < config.min_constraint:
-        reason = f"degenerate: weakest translation constraint {constraint:.4f} < {config.min_constraint}"
+    if trusted.shape[1] < 2:
+        reason = f"degenerate: {trusted.shape[1]} direction(s) of translation pinned (eigenvalues {np.round(pinned, 4).tolist()})"
     elif fitness < config.min_fitness:
         reason = f"fitness {fitness:.2f} < {config.min_fitness}"
     elif rmse > config.max_rmse_m:
         reason = f"rmse {rmse:.3f} m > {config.max_rmse_m}"
     elif moved_m > config.max_correction_m or turned_deg > config.max_correction_deg:
         reason = f"correction {moved_m:.2f} m / {turned_deg:.2f} deg beyond the bound"
-    return Registration(T if not reason else T_guess, fitness, rmse, not reason, reason, constraint)
+    return Registration(T if not reason else T_guess, fitness, rmse, not reason, reason, float(pinned[0]))
 
 
-def translation_constraint(source_world: np.ndarray, target: np.ndarray, normals: np.ndarray, distance: float) -> float:
-    """How well point-to-plane pairs pin the translation down in its weakest direction: the
-    smallest eigenvalue of mean(n n^T) over the source points (N, 3) paired with a target point
-    (M, 3) within `distance` (n: that target point's unit normal, (M, 3)). 1/3 for normals spread
-    evenly over all directions, 0 along a direction no normal has a component in: a flat wall
-    (any shift along it), a smooth straight drift (a shift along its axis)."""
+def translation_constraint(
+    source_world: np.ndarray, target: np.ndarray, normals: np.ndarray, distance: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """How well point-to-plane pairs pin the translation down, direction by direction: the
+    eigenvalues (3,) ascending and unit eigenvectors (3, 3) (columns) of mean(n n^T) over the
+    source points (N, 3) paired with a target point (M, 3) within `distance` (n: that target
+    point's unit normal, (M, 3)). Eigenvalues sum to 1: 1/3 each for normals spread evenly over
+    all directions, 0 along a direction no normal has a component in (any shift along a flat
+    wall, a shift along the axis of a smooth straight drift)."""
     from scipy.spatial import cKDTree
 
     d, i = cKDTree(target).query(source_world, distance_upper_bound=distance)
     n = normals[i[np.isfinite(d)]]
     if len(n) < 3:
-        return 0.0
-    return float(np.linalg.eigvalsh(n.T @ n / len(n))[0])
+        return np.zeros(3), np.eye(3)
+    return np.linalg.eigh(n.T @ n / len(n))
