@@ -117,6 +117,41 @@ def test_label_lookup_agrees_with_shape(world):
         assert close.mean() > 0.8 and (ids[close] == dep.id).mean() > 0.97
 
 
+def test_deposits_sharing_a_large_triangle_keep_their_own_hits():
+    """A flat face of a real mesh is a few large triangles: two deposits side by side on one
+    triangle each keep every point of their own shape (before, the one installed last owned
+    the triangle and the other's hits on it rendered as rock)."""
+    from explorer.sim.trajectory import Route
+    from explorer.sim.world import World
+
+    # A 6 x 3 m wall in the plane y = 2 facing -y, two triangles only.
+    verts = np.array([[-3.0, 2, 0], [3.0, 2, 0], [3.0, 2, 3], [-3.0, 2, 3]])
+    wall = World(
+        "flat-face",
+        verts,
+        np.array([[0, 1, 2], [0, 2, 3]]),
+        Route.from_polyline(np.array([[-2.0, 0, 0], [2.0, 0, 0]])),
+        seed=0,
+    )
+    patch = dict(
+        mineral="magnesite",
+        normal=np.array([0, -1.0, 0]),
+        t1=np.array([1.0, 0, 0]),
+        t2=np.array([0, 0, 1.0]),
+        radius=0.4,
+        harmonics=np.zeros((3, 2)),
+    )
+    left = Deposit(id=1, center=np.array([-0.6, 2.0, 1.5]), **patch)
+    right = Deposit(id=2, center=np.array([0.6, 2.0, 1.5]), **patch)
+    wall.set_deposits([left, right])
+    for dep in (left, right):
+        pts, area, tris, _ = wall.deposit_surface(dep, np.random.default_rng(0), spacing=0.02, return_triangles=True)
+        assert area == pytest.approx(np.pi * 0.4**2, rel=0.05)
+        np.testing.assert_array_equal(wall.deposit_ids(pts, tris), dep.id)
+    between = np.array([[0.0, 2.0, 1.5], [0.0, 2.0, 0.3]])
+    np.testing.assert_array_equal(wall.deposit_ids(between, np.array([0, 0])), 0)
+
+
 def _tiny(seed: int) -> SimConfig:
     return short_config(
         seed=seed,

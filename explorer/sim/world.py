@@ -21,6 +21,7 @@ from explorer.sim.trajectory import Route
 ROCK_RGB = np.array([0.36, 0.335, 0.30])
 IRON_RGB = np.array([0.30, 0.105, 0.06])
 MAGNESITE_RGB = np.array([0.90, 0.89, 0.85])
+SHARED = -2  # tri_deposit of a triangle that more than one deposit may cover (World._shared_triangles)
 
 
 class WorldError(ValueError):
@@ -85,6 +86,7 @@ class World:
         self.deposits: list[Deposit] = []
         self._minerals = np.zeros(1, dtype=np.int8)
         self.tri_deposit = np.full(self.triangles.shape[0], -1, dtype=np.int64)
+        self._shared_triangles: dict[int, np.ndarray] = {}  # deposit index -> sorted SHARED triangles it may cover
 
     # ---- geometry queries -------------------------------------------------------------
     def _corner_table(self) -> np.ndarray:
@@ -159,16 +161,28 @@ class World:
         self._minerals = np.zeros(len(self.deposits) + 1, dtype=np.int8)
         for d in self.deposits:
             self._minerals[d.id] = 1 if d.mineral == "iron" else 2
+        # A large triangle (a flat face of a real mesh) may carry two deposits side by side: such
+        # a triangle is marked SHARED and each of its deposits keeps it in its own list. Before,
+        # the deposit installed last owned it, and the other's part on it rendered as rock while
+        # its ground truth (sampled from the shape) kept it: on GM-KUM, 10 of the 13 seeds 0-2 and
+        # 20-29 had such a deposit, up to 73 % of its area (seed 21's deposit 6).
         self.tri_deposit[:] = -1
-        for index, dep in enumerate(self.deposits):
+        self._shared_triangles = {}
+        candidates = []
+        for dep in self.deposits:
             cand = np.asarray(
                 self._tri_tree.query_ball_point(dep.center, dep.bound_radius + self._max_tri_radius), dtype=np.int64
             )
-            if cand.size:
-                keep = (
-                    np.abs((self.tri_centroids[cand] - dep.center) @ dep.normal) <= dep.depth_tol + self._max_tri_radius
-                )
-                self.tri_deposit[cand[keep]] = index
+            keep = np.abs((self.tri_centroids[cand] - dep.center) @ dep.normal) <= dep.depth_tol + self._max_tri_radius
+            candidates.append(cand[keep])
+        claims = np.bincount(np.concatenate(candidates or [np.zeros(0, np.int64)]), minlength=self.triangles.shape[0])
+        for index, tris in enumerate(candidates):
+            alone = tris[claims[tris] == 1]
+            self.tri_deposit[alone] = index
+            shared = np.sort(tris[claims[tris] > 1])
+            if shared.size:
+                self._shared_triangles[index] = shared
+        self.tri_deposit[claims > 1] = SHARED
 
     def deposit_ids(self, points: np.ndarray, prim: np.ndarray) -> np.ndarray:
         """Surface points (N, 3) with their triangle indices (N,) -> deposit ids (N,) int32, 0 = rock."""
@@ -180,6 +194,11 @@ class World:
             sel = np.flatnonzero(cand == index)
             dep = self.deposits[index]
             out[sel[dep.contains(points[sel])]] = dep.id
+        on_shared = np.flatnonzero(cand == SHARED)
+        for index, tris in self._shared_triangles.items() if on_shared.size else ():
+            sel = on_shared[np.isin(prim[on_shared], tris)]
+            sel = sel[out[sel] == 0]  # deposits do not overlap: the first that contains a point has it
+            out[sel[self.deposits[index].contains(points[sel])]] = self.deposits[index].id
         return out
 
     def albedo(self, points: np.ndarray, ids: np.ndarray, attr: np.ndarray) -> np.ndarray:
