@@ -195,14 +195,14 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
                 "wall_s": r["wall_s"],
             }
         )
-    counts = mapper.mapping.relocalisation
+    counts, times = mapper.mapping.relocalisation, mapper.mapping.stage_seconds["relocalise"]
     relocalise = {
         "revisit_scans": counts.revisit_scans,
         "accepted": counts.accepted,
         "rejected": counts.rejected,
         # wall time of the step on every scan; a registration is the top of it
-        "relocalise_ms_max": mapper.mapping.stage_seconds["relocalise"].summary()["max_ms"],
-        "relocalise_total_s": mapper.mapping.stage_seconds["relocalise"].total_s,
+        "relocalise_ms_max": 1e3 * times.max_s,
+        "relocalise_total_s": times.total_s,
     }
     return {
         "per_minute": table,

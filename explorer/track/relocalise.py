@@ -34,8 +34,8 @@ from explorer.config import RelocaliseConfig
 class Registration:
     """What one ICP of a scan against the map gave: T_world_lidar (4, 4) float64, the fraction
     of the (downsampled) scan within the last correspondence distance of the map, the RMSE (m)
-    of those pairs, whether it passed the acceptance tests (`reason` says which failed) and its
-    `translation_constraint`."""
+    of those pairs, whether it passed the acceptance tests (`reason` says which failed) and the
+    smallest eigenvalue of its `translation_constraint` (how well its weakest direction is pinned)."""
 
     T_world_lidar: np.ndarray
     fitness: float
