@@ -19,6 +19,7 @@ from typing import Any, Literal
 
 from schema import codec
 from schema.errors import SchemaError
+from schema.limits import MAX_MESSAGE_BYTES
 from schema.messages import Message
 
 log = logging.getLogger(__name__)
@@ -166,6 +167,10 @@ def handover_acl(explorers: list[str], inspectors: list[str]) -> dict[str, Any]:
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
+# Zenoh's receive bound per message: the schema's ceiling plus room for Zenoh's own framing.
+LINK_MAX_MESSAGE_BYTES = MAX_MESSAGE_BYTES + 1024 * 1024
+
+
 def zenoh_config(
     mode: Mode = "peer",
     connect: list[str] | None = None,
@@ -209,6 +214,9 @@ def zenoh_config(
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(shared_memory))
     # Advanced publishers' caches (late-joining Inspectors get the latest bundle) need timestamps.
     conf.insert_json5("timestamping/enabled", json.dumps(True))
+    # Zenoh reassembles a message of up to this size before anything of ours sees it (its
+    # default is 1 GiB): no legitimate message is larger than the schema's ceiling.
+    conf.insert_json5("transport/link/rx/max_message_size", json.dumps(LINK_MAX_MESSAGE_BYTES))
     if tls is not None:
         files = {"root_ca_certificate": tls.root_ca}
         for side in ("listen", "connect"):  # the same identity whether this side listens or dials

@@ -80,10 +80,19 @@ def _castable(src: np.ndarray, target: np.dtype) -> bool:
 
 @dataclass(frozen=True)
 class Array:
-    """pydantic annotation for an ndarray field of one dtype and a shape pattern."""
+    """pydantic annotation for an ndarray field of one dtype and a shape pattern. `max_len`:
+    the most a free (None) dimension may be (`schema.limits`); an array with a free dimension
+    must state it."""
 
     dtype: str
     shape: tuple[int | None, ...]
+    max_len: int | None = None
+
+    def wire_bound(self, where: str) -> tuple[int, int]:
+        """(msgpack bytes, values) of this field's wire map at its largest (`schema.limits`)."""
+        from schema.limits import array_wire_bound
+
+        return array_wire_bound(self.dtype, self.shape, self.max_len, where)
 
     def _check_shape(self, arr: np.ndarray) -> None:
         if arr.ndim != len(self.shape) or any(
@@ -94,6 +103,12 @@ class Array:
                 "array_shape",
                 "array of shape {got} where {want} is required",
                 {"got": "x".join(map(str, arr.shape)) or "scalar", "want": pattern},
+            )
+        if self.max_len is not None and any(w is None and d > self.max_len for w, d in zip(self.shape, arr.shape)):
+            raise PydanticCustomError(
+                "array_too_long",
+                "array of shape {got}: a free dimension may hold at most {max_len}",
+                {"got": "x".join(map(str, arr.shape)), "max_len": self.max_len},
             )
 
     def validate(self, value: Any) -> np.ndarray:
@@ -133,6 +148,8 @@ class Array:
             out: dict[str, Any] = {"type": "array", "items": nested(dims[1:])}
             if dims[0] is not None:
                 out["minItems"] = out["maxItems"] = dims[0]
+            elif self.max_len is not None:
+                out["maxItems"] = self.max_len
             return out
 
         shape_items = [{"type": "integer", "minimum": 0} if w is None else {"const": w} for w in self.shape]

@@ -23,6 +23,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from schema.arrays import MAX_ARRAY_ELEMENTS, to_wire
+from schema.limits import MAX_MESSAGE_BYTES, MAX_MESSAGE_VALUES, kind_bound
 from schema.errors import (
     MalformedMessageError,
     OversizedMessageError,
@@ -32,16 +33,11 @@ from schema.errors import (
 )
 from schema.messages import IDENTIFIER, MESSAGE_TYPES, SCHEMA_VERSION, Envelope, Message
 
-MAX_MESSAGE_BYTES = 256 * 1024 * 1024
-# Values (every map, list, string, number... counted once) a message may hold. Each becomes a
-# Python object of ~70-230 bytes, so one-byte empty maps filling MAX_MESSAGE_BYTES would build
-# ~18 GB; 2**21 values cap that near 0.3 GB. A bundle takes ~200 values per deposit (its
-# polygon twice, its box), so this still admits ~10,000 deposits; arrays are one bin each.
-MAX_MESSAGE_VALUES = 2**21
 _VERSION = re.compile(r"^(\d+)\.(\d+)\.(\d+)$")
 SUPPORTED_MAJOR = int(SCHEMA_VERSION.split(".")[0])
 
 M = TypeVar("M", bound=Message)
+ExpectedKind = str | type[Message] | tuple[str | type[Message], ...] | None
 
 
 @dataclass(frozen=True)
@@ -122,10 +118,11 @@ _HEADERS: dict[int, tuple[int, int, int]] = {
 }
 
 
-def _check_value_count(data: bytes, limit: int) -> None:
+def _check_value_count(data: bytes, limit: int) -> int:
     """Walk the first msgpack value's headers without building anything and refuse it if it
-    holds more than `limit` values. Cheap for real messages (arrays are single bin values); a
-    hostile one costs at most `limit` steps. Truncation and bad bytes are left to unpackb."""
+    holds more than `limit` values; returns how many it holds. Cheap for real messages (arrays
+    are single bin values); a hostile one costs at most `limit` steps. Truncation and bad bytes
+    are left to unpackb."""
     i, n, pending, count = 0, len(data), 1, 0
     while pending and i < n:
         pending -= 1
@@ -151,23 +148,46 @@ def _check_value_count(data: bytes, limit: int) -> None:
             else:
                 i += fixed + length
         else:  # 0xc1 is never used: unpackb rejects it
-            return
+            return count
+    return count
+
+
+def _expected_models(expected_kind: ExpectedKind) -> tuple[type[Message], ...]:
+    if expected_kind is None:
+        return tuple(MESSAGE_TYPES.values())
+    kinds = expected_kind if isinstance(expected_kind, tuple) else (expected_kind,)
+    models = []
+    for kind in kinds:
+        model = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else kind
+        if model is None or MESSAGE_TYPES.get(model.KIND) is not model:
+            raise ValueError(f"{kind!r} is not a registered message kind")
+        models.append(model)
+    return tuple(models)
 
 
 def decode(
     data: bytes,
     *,
-    expected_kind: str | type[Message] | None = None,
+    expected_kind: ExpectedKind = None,
     max_bytes: int = MAX_MESSAGE_BYTES,
     max_values: int = MAX_MESSAGE_VALUES,
 ) -> Decoded:
-    """bytes -> (envelope, message). Raises a `schema.errors.SchemaError` subclass on any fault."""
+    """bytes -> (envelope, message). Raises a `schema.errors.SchemaError` subclass on any fault.
+
+    `expected_kind`: the kind (or a tuple of kinds) the caller accepts; any other is refused.
+    The message is held to its kind's bound (`schema.limits.kind_bound`) before anything is
+    built: with `expected_kind` given, to the largest bound of the kinds expected before the
+    bytes are parsed, then to the bound of the kind the envelope names before the payload is
+    validated. `max_bytes` / `max_values` tighten the bounds further."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise MalformedMessageError(f"expected bytes, got {type(data).__name__}")
+    expected = _expected_models(expected_kind)
+    max_bytes = min(max_bytes, max(kind_bound(m).max_bytes for m in expected))
+    max_values = min(max_values, max(kind_bound(m).max_values for m in expected))
     if len(data) > max_bytes:
         raise OversizedMessageError(f"message of {len(data)} bytes exceeds the bound of {max_bytes}")
     data = bytes(data)
-    _check_value_count(data, max_values)
+    n_values = _check_value_count(data, max_values)
     try:
         tree = msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_refuse_ext)
     except MalformedMessageError:
@@ -185,18 +205,25 @@ def decode(
         raise UnsupportedVersionError(
             f"schema_version {tree['schema_version']} has major {major}; this decoder implements {SUPPORTED_MAJOR}.x (its own is {SCHEMA_VERSION})"
         )
+    named = tree.get("kind")
+    model = MESSAGE_TYPES.get(named) if isinstance(named, str) else None
+    if model is not None and model in expected:
+        bound = kind_bound(model)
+        if len(data) > bound.max_bytes or n_values > bound.max_values:
+            raise OversizedMessageError(
+                f"{named} message of {len(data)} bytes and {n_values} values exceeds its kind's bound of "
+                f"{bound.max_bytes} bytes and {bound.max_values} values"
+            )
     _check_array_bounds(tree)
     try:
         envelope = Envelope.model_validate(tree)
     except ValidationError as exc:
         raise MalformedMessageError(f"bad envelope: {_summary(exc)}") from None
-    model = MESSAGE_TYPES.get(envelope.kind)
     if model is None:
         raise UnknownKindError(f"unknown message kind {envelope.kind!r}; known: {sorted(MESSAGE_TYPES)}")
-    if expected_kind is not None:
-        want = expected_kind if isinstance(expected_kind, str) else expected_kind.KIND
-        if envelope.kind != want:
-            raise UnknownKindError(f"expected a {want!r} message, got {envelope.kind!r}")
+    if model not in expected:
+        want = " or ".join(repr(m.KIND) for m in expected)
+        raise UnknownKindError(f"expected a {want} message, got {envelope.kind!r}")
     try:
         message = model.model_validate(envelope.payload)
     except ValidationError as exc:
@@ -255,6 +282,8 @@ def decode_as(data: bytes, model: type[M], **kwargs: Any) -> M:
 
 
 def _summary(exc: ValidationError, limit: int = 3) -> str:
+    # Every list field fails fast and is bounded (schema.limits), so errors() stays short: a
+    # hostile list costs one error, not one per element.
     parts = [f"{'.'.join(map(str, e['loc'])) or '<root>'}: {e['msg']}" for e in exc.errors()[:limit]]
     more = exc.error_count() - limit
     return "; ".join(parts) + (f" (+{more} more)" if more > 0 else "")

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from schema import codec
+from schema.limits import kind_bound
 from schema.messages import (
     IDENTIFIER,
     MESSAGE_TYPES,
@@ -85,7 +86,12 @@ def json_schemas() -> dict[str, dict[str, Any]]:
     env["properties"]["kind"] = {"enum": sorted(MESSAGE_TYPES)}
     out["envelope.json"] = env
     for kind, model in sorted(MESSAGE_TYPES.items()):
-        out[f"{kind}.json"] = model.model_json_schema()
+        out[f"{kind}.json"] = schema = model.model_json_schema()
+        # (1.4) The kind's bound, envelope included (schema/limits.py): a consumer refuses a
+        # message over it before validating anything.
+        bound = kind_bound(model)
+        schema["x-max-message-bytes"] = bound.max_bytes
+        schema["x-max-message-values"] = bound.max_values
     for name, schema in out.items():
         schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
         schema["$id"] = f"urn:persephone:schema:{SCHEMA_VERSION.split('.')[0]}:{name.removesuffix('.json')}"
@@ -289,12 +295,17 @@ def golden_vectors() -> dict[str, bytes]:
     }
     files["signed_bundle.json"] = (json.dumps(doc, indent=1) + "\n").encode()
     odom = blobs["odometry"]
+    # (1.4) An ack of one-byte entries, one more value than its kind's bound: refused before
+    # any entry is validated (a 2.1 MB one with 2 M entries once cost 8.8 s and 2.3 GB).
+    over = kind_bound(Ack).max_values
+    flooded_ack = _rewrite(blobs["ack"], {"tiles_held": [0] * over})
     lying_position = {"position": {"dtype": "<f8", "shape": [2**40], "data": bytes(24)}}
     invalid = {
         "invalid_identifier": (_rewrite(odom, identifier="ros2.bag"), "WrongIdentifierError"),
         "invalid_future_major": (_rewrite(odom, schema_version="2.0.0"), "UnsupportedVersionError"),
         "invalid_truncated": (odom[: len(odom) // 2], "MalformedMessageError"),
         "invalid_array_length": (_rewrite(odom, lying_position), "OversizedMessageError"),
+        "invalid_oversized_ack": (flooded_ack, "OversizedMessageError"),
     }
     for name, (blob, error) in invalid.items():
         files[f"{name}.msgpack"] = blob

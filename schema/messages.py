@@ -14,22 +14,25 @@ from typing import Annotated, Any, ClassVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from schema import limits
 from schema.arrays import Array
 
 IDENTIFIER = "persephone.handover"
-SCHEMA_VERSION = "1.3.0"
+SCHEMA_VERSION = "1.4.0"
 
 Vec3 = Annotated[np.ndarray, Array("<f8", (3,))]
 Quat = Annotated[np.ndarray, Array("<f8", (4,))]
 Int64 = Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
 UInt64 = Annotated[int, Field(ge=0, le=2**64 - 1)]
-Sha256Hex = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+Sha256Hex = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$", max_length=limits.SHA256_HEX)]
+# (1.4) Every string, list and bytes field is bounded by a limit of `schema.limits`.
+Name = Annotated[str, Field(max_length=limits.NAME_CHARS)]
 # (1.2) What made a message's confidences and labels, so that no consumer mistakes simulated
 # ground truth for a learned model's output. Empty: not stated (a sender older than 1.2).
 Segmenter = Annotated[
     str,
     Field(
-        max_length=200,
+        max_length=limits.NAME_CHARS,
         description="what made the confidences and labels: 'oracle' (simulator ground truth degraded like CLIPSeg, no "
         "learned model) or 'clipseg-onnx ...' with its model; '' = not stated (sender older than 1.2)",
     ),
@@ -66,15 +69,17 @@ class AugmentedCloud(Message):
 
     KIND: ClassVar[str] = "augmented_cloud"
     stamp_ns: Int64
-    frame_id: str = "lidar"
-    prompts: list[str] = Field(default_factory=list, description="label p means prompts[p-1]")
+    frame_id: Name = "lidar"
+    prompts: list[Annotated[str, Field(max_length=limits.PROMPT_CHARS)]] = Field(
+        default_factory=list, max_length=limits.PROMPTS, description="label p means prompts[p-1]"
+    )
     segmenter: Segmenter = ""
-    xyz: Annotated[np.ndarray, Array("<f4", (None, 3))]
-    confidence: Annotated[np.ndarray, Array("<f4", (None,))]
-    label: Annotated[np.ndarray, Array("<i4", (None,))]
-    instance: Annotated[np.ndarray, Array("<i4", (None,))]
-    rgb: Annotated[np.ndarray, Array("<u4", (None,))]
-    in_image: Annotated[np.ndarray, Array("|b1", (None,))]
+    xyz: Annotated[np.ndarray, Array("<f4", (None, 3), max_len=limits.SCAN_POINTS)]
+    confidence: Annotated[np.ndarray, Array("<f4", (None,), max_len=limits.SCAN_POINTS)]
+    label: Annotated[np.ndarray, Array("<i4", (None,), max_len=limits.SCAN_POINTS)]
+    instance: Annotated[np.ndarray, Array("<i4", (None,), max_len=limits.SCAN_POINTS)]
+    rgb: Annotated[np.ndarray, Array("<u4", (None,), max_len=limits.SCAN_POINTS)]
+    in_image: Annotated[np.ndarray, Array("|b1", (None,), max_len=limits.SCAN_POINTS)]
 
     @model_validator(mode="after")
     def _same_length(self) -> AugmentedCloud:
@@ -90,8 +95,8 @@ class Odometry(Message):
 
     KIND: ClassVar[str] = "odometry"
     stamp_ns: Int64
-    frame_id: str = "map"
-    child_frame_id: str = "base_link"
+    frame_id: Name = "map"
+    child_frame_id: Name = "base_link"
     position: Vec3
     orientation_xyzw: Quat
 
@@ -109,10 +114,10 @@ class MapCloud(Message):
 
     KIND: ClassVar[str] = "map_cloud"
     stamp_ns: Int64
-    frame_id: str = "map"
+    frame_id: Name = "map"
     voxel_m: float = Field(gt=0)
     frames: int = Field(ge=0, description="scans integrated into the map so far")
-    xyz: Annotated[np.ndarray, Array("<f4", (None, 3))]
+    xyz: Annotated[np.ndarray, Array("<f4", (None, 3), max_len=limits.MAP_POINTS)]
 
 
 # (1.3) A tile key as the handover tiling writes it (explorer/handover/tiles.py key_to_str): bounded
@@ -121,6 +126,7 @@ TileKeyStr = Annotated[
     str,
     Field(
         pattern=r"^-?\d{1,13}_-?\d{1,13}_-?\d{1,13}$",
+        max_length=44,
         description="grid index i_j_k of the tile (tile i_j_k covers [i, j, k] * tile_size_m to + tile_size_m)",
     ),
 ]
@@ -153,7 +159,7 @@ class MapTilePoints(BaseModel):
     model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
     tile_key: TileKeyStr
     revision: int = Field(ge=0)
-    xyz: Annotated[np.ndarray, Array("<f4", (None, 3))]
+    xyz: Annotated[np.ndarray, Array("<f4", (None, 3), max_len=limits.MAP_POINTS)]
 
 
 class MapTiles(Message):
@@ -168,7 +174,7 @@ class MapTiles(Message):
 
     KIND: ClassVar[str] = "map_tiles"
     stamp_ns: Int64
-    frame_id: str = "map"
+    frame_id: Name = "map"
     voxel_m: float = Field(gt=0)
     tile_size_m: float = Field(gt=0)
     frames: int = Field(ge=0, description="scans integrated into the map so far")
@@ -176,8 +182,8 @@ class MapTiles(Message):
         0, description="when the map node sending it started (ns): revisions of different epochs are not comparable"
     )
     snapshot: bool = Field(False, description="true: `tiles` holds every tile of the manifest")
-    manifest: list[MapTileEntry] = Field(default_factory=list)
-    tiles: list[MapTilePoints] = Field(default_factory=list)
+    manifest: list[MapTileEntry] = Field(default_factory=list, max_length=limits.MAP_TILES, fail_fast=True)
+    tiles: list[MapTilePoints] = Field(default_factory=list, max_length=limits.MAP_TILES, fail_fast=True)
 
     @model_validator(mode="after")
     def _consistent(self) -> MapTiles:
@@ -234,7 +240,7 @@ class InspectionPolygon(Message):
     part: int = Field(
         0, ge=0, description="index of this polygon within its deposit (a split deposit has parts 0, 1, ...)"
     )
-    mineral: str
+    mineral: Name
     corners: Annotated[np.ndarray, Array("<f8", (4, 3))]
     normal: Vec3
     centroid: Vec3
@@ -270,10 +276,12 @@ class DepositNode(BaseModel):
 
     model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
     deposit_id: int = Field(ge=0)
-    mineral: str
+    mineral: Name
     area_id: int = Field(ge=-1)
     box: DepositBox
-    polygons: list[InspectionPolygon] = Field(default_factory=list)
+    polygons: list[InspectionPolygon] = Field(
+        default_factory=list, max_length=limits.POLYGONS_PER_DEPOSIT, fail_fast=True
+    )
 
 
 class AreaNode(BaseModel):
@@ -283,7 +291,7 @@ class AreaNode(BaseModel):
 
     model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
     area_id: int = Field(ge=0)
-    deposit_ids: list[int]
+    deposit_ids: list[int] = Field(max_length=limits.DEPOSITS_PER_AREA, fail_fast=True)
     centroid: Vec3
     extent: Annotated[np.ndarray, Array("<f8", (3,))] = Field(description="axis-aligned size, metres")
     density: float = Field(ge=0, description="deposits per metre of area extent (docs/geometry.md)")
@@ -297,7 +305,7 @@ class AreaNode(BaseModel):
 
 class MineNode(BaseModel):
     model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
-    mine_id: str
+    mine_id: Name
     bbox_min: Vec3
     bbox_max: Vec3
 
@@ -308,8 +316,8 @@ class SceneGraph(Message):
     KIND: ClassVar[str] = "scene_graph"
     segmenter: Segmenter = ""
     mine: MineNode
-    areas: list[AreaNode] = Field(default_factory=list)
-    deposits: list[DepositNode] = Field(default_factory=list)
+    areas: list[AreaNode] = Field(default_factory=list, max_length=limits.AREAS, fail_fast=True)
+    deposits: list[DepositNode] = Field(default_factory=list, max_length=limits.DEPOSITS, fail_fast=True)
 
     @model_validator(mode="after")
     def _consistent(self) -> SceneGraph:
@@ -331,9 +339,9 @@ class MapTileRef(Message):
     """One map tile: an immutable content-addressed chunk fetched by its sha256 hash."""
 
     KIND: ClassVar[str] = "map_tile_ref"
-    tile_key: str = Field(pattern=r"^-?\d+_-?\d+_-?\d+$", description="grid index i_j_k of the tile")
+    tile_key: str = Field(pattern=r"^-?\d+_-?\d+_-?\d+$", max_length=44, description="grid index i_j_k of the tile")
     content_hash: Sha256Hex
-    codec: str
+    codec: Name
     n_points: int = Field(ge=0)
     n_bytes: int = Field(ge=0)
     max_error_m: float = Field(gt=0)
@@ -341,7 +349,7 @@ class MapTileRef(Message):
 
 class CodecParams(BaseModel):
     model_config = ConfigDict(extra="ignore")
-    name: str
+    name: Name
     version: int = Field(ge=0)
     max_error_m: float = Field(gt=0)
     tile_size_m: float = Field(gt=0)
@@ -357,7 +365,7 @@ class InspectorAreas(BaseModel):
         max_length=200,
         description="the Inspector's id (its liveliness token's and acks' key chunk, its certificate's CN under TLS)",
     )
-    area_ids: list[int] = Field(default_factory=list)
+    area_ids: list[int] = Field(default_factory=list, max_length=limits.AREAS, fail_fast=True)
 
 
 class HandoverBundle(Message):
@@ -369,15 +377,25 @@ class HandoverBundle(Message):
 
     KIND: ClassVar[str] = "handover_bundle"
     bundle_version: int = Field(ge=1)
-    mission_id: str
+    mission_id: Name
     created_ns: Int64
-    explorer_id: str
+    explorer_id: Name
+    run_epoch: str = Field(
+        "",
+        pattern=r"^([0-9a-f]{16})?$",
+        max_length=16,
+        description="(1.4) random, drawn when the Explorer's handover state is created and kept across its restarts: "
+        "versions are comparable only within one epoch; '' = not stated (a sender older than 1.4)",
+    )
     scene_graph: SceneGraph
-    polygons: list[InspectionPolygon] = Field(default_factory=list)
-    tiles: list[MapTileRef] = Field(default_factory=list)
+    polygons: list[InspectionPolygon] = Field(default_factory=list, max_length=limits.POLYGONS, fail_fast=True)
+    tiles: list[MapTileRef] = Field(default_factory=list, max_length=limits.MAP_TILES, fail_fast=True)
     codec: CodecParams
     assignments: list[InspectorAreas] = Field(
-        default_factory=list, description="(1.3) areas per live Inspector, by id; empty = not assigned by id"
+        default_factory=list,
+        max_length=limits.INSPECTORS,
+        fail_fast=True,
+        description="(1.3) areas per live Inspector, by id; empty = not assigned by id",
     )
 
     @model_validator(mode="after")
@@ -403,6 +421,10 @@ class HandoverBundle(Message):
         return next((list(a.area_ids) for a in self.assignments if a.inspector_id == inspector_id), [])
 
 
+_BUNDLE_BYTES = limits.MaxBytes(limits.BUNDLE_BYTES)
+_CHUNK_BYTES = limits.MaxBytes(limits.CHUNK_BYTES)
+
+
 class SignedBundle(Message):
     """A `HandoverBundle` as the Explorer signed it (schema 1.1): `bundle` holds the complete
     encoded `handover_bundle` message (envelope and payload) byte for byte, `signature` is
@@ -411,18 +433,21 @@ class SignedBundle(Message):
     `schema/signing.py` signs and verifies; a receiver decodes `bundle` only after the check."""
 
     KIND: ClassVar[str] = "signed_bundle"
-    bundle: bytes
-    algorithm: str = "ed25519"
+    bundle: Annotated[bytes, _BUNDLE_BYTES]
+    algorithm: Name = "ed25519"
     key_id: str = Field(
-        pattern=r"^[0-9a-f]{16}$", description="first 16 hex digits of sha256 of the raw 32-byte public key"
+        pattern=r"^[0-9a-f]{16}$",
+        max_length=16,
+        description="first 16 hex digits of sha256 of the raw 32-byte public key",
     )
-    signature: bytes = Field(description="64 bytes")
+    signature: Annotated[bytes, limits.MaxBytes(limits.SIGNATURE_BYTES)] = Field(description="64 bytes")
 
     @model_validator(mode="after")
     def _sizes(self) -> SignedBundle:
         # Checked here, not as JSON Schema lengths: those would count base64 characters.
         if not self.bundle:
             raise ValueError("signed bundle is empty")
+        _BUNDLE_BYTES.check(self.bundle, "bundle")
         if len(self.signature) != 64:
             raise ValueError(f"an Ed25519 signature is 64 bytes, got {len(self.signature)}")
         return self
@@ -433,10 +458,11 @@ class MapChunk(Message):
 
     KIND: ClassVar[str] = "map_chunk"
     content_hash: Sha256Hex
-    data: bytes
+    data: Annotated[bytes, _CHUNK_BYTES]
 
     @model_validator(mode="after")
     def _hash_matches(self) -> MapChunk:
+        _CHUNK_BYTES.check(self.data, "data")
         actual = hashlib.sha256(self.data).hexdigest()
         if actual != self.content_hash:
             raise ValueError(
@@ -449,10 +475,10 @@ class Ack(Message):
     """The Inspector holds (and has verified) these tiles of a bundle version."""
 
     KIND: ClassVar[str] = "ack"
-    inspector_id: str
-    mission_id: str
+    inspector_id: Name
+    mission_id: Name
     bundle_version: int = Field(ge=1)
-    tiles_held: list[Sha256Hex] = Field(default_factory=list)
+    tiles_held: list[Sha256Hex] = Field(default_factory=list, max_length=limits.MAP_TILES, fail_fast=True)
     complete: bool = False
 
 
@@ -474,16 +500,16 @@ class StandoffTarget(BaseModel):
     orientation_xyzw: Quat
     heading: Vec3 = Field(description="unit viewing direction, = -normal")
     standoff_m: float = Field(gt=0)
-    viewpoints: list[Viewpoint] = Field(default_factory=list)
+    viewpoints: list[Viewpoint] = Field(default_factory=list, max_length=limits.VIEWPOINTS_PER_TARGET, fail_fast=True)
 
 
 class StandoffPlan(Message):
     KIND: ClassVar[str] = "standoff_plan"
-    mission_id: str
-    inspector_id: str
+    mission_id: Name
+    inspector_id: Name
     bundle_version: int = Field(ge=1)
     segmenter: Segmenter = ""
-    targets: list[StandoffTarget] = Field(default_factory=list)
+    targets: list[StandoffTarget] = Field(default_factory=list, max_length=limits.POLYGONS, fail_fast=True)
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
@@ -511,11 +537,11 @@ class Envelope(BaseModel):
 
     # strict: a header field is taken only as the type it is (a "1", 1.0 or False seq is refused)
     model_config = ConfigDict(extra="ignore", strict=True)
-    identifier: str = IDENTIFIER
-    schema_version: str = SCHEMA_VERSION
-    kind: str
-    mission_id: str
-    sender: str
+    identifier: Name = IDENTIFIER
+    schema_version: Name = SCHEMA_VERSION
+    kind: Name
+    mission_id: Name
+    sender: Name
     seq: UInt64
     stamp_ns: Int64
     payload: dict[str, Any]

@@ -98,7 +98,25 @@ function decodeEnvelope(bytes) {
   if (!m) throw new SchemaError("MalformedMessageError", "bad schema_version");
   if (Number(m[1]) !== SUPPORTED_MAJOR) throw new SchemaError("UnsupportedVersionError", `major ${m[1]}`);
   checkArrayBounds(tree);
+  // (1.4) Each kind's bound (x-max-message-bytes / -values of its JSON Schema, schema/limits.py):
+  // a message over it is refused before its payload is validated.
+  const schema = kindSchemas[tree.kind];
+  if (schema) {
+    const values = countValues(tree);
+    if (bytes.length > schema["x-max-message-bytes"] || values > schema["x-max-message-values"]) {
+      throw new SchemaError("OversizedMessageError", `${tree.kind}: ${bytes.length} bytes, ${values} values over its bound`);
+    }
+  }
   return tree;
+}
+
+// Values as schema/codec.py counts them: every map, list, string, number, bin, nil once, a map's keys included.
+function countValues(node) {
+  if (Array.isArray(node)) return 1 + node.reduce((n, x) => n + countValues(x), 0);
+  if (node !== null && typeof node === "object" && !(node instanceof Uint8Array)) {
+    return 1 + Object.values(node).reduce((n, x) => n + 1 + countValues(x), 0);
+  }
+  return 1;
 }
 
 function deepEqual(a, b, path) {
@@ -116,8 +134,11 @@ function deepEqual(a, b, path) {
 const schemaDir = process.argv[2] ?? "../../schema";
 const ajv = new Ajv2020({ strict: false, allErrors: true, validateFormats: false });
 const validators = {};
+const kindSchemas = {};
 for (const f of readdirSync(join(schemaDir, "json"))) {
-  validators[f.replace(/\.json$/, "")] = ajv.compile(JSON.parse(readFileSync(join(schemaDir, "json", f), "utf8")));
+  const schema = JSON.parse(readFileSync(join(schemaDir, "json", f), "utf8"));
+  kindSchemas[f.replace(/\.json$/, "")] = schema;
+  validators[f.replace(/\.json$/, "")] = ajv.compile(schema);
 }
 
 let passed = 0;
