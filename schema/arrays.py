@@ -104,7 +104,9 @@ class Array:
                 "array of shape {got} where {want} is required",
                 {"got": "x".join(map(str, arr.shape)) or "scalar", "want": pattern},
             )
-        if self.max_len is not None and any(w is None and d > self.max_len for w, d in zip(self.shape, arr.shape)):
+        if self.max_len is not None and any(
+            w is None and d > self.max_len for w, d in zip(self.shape, arr.shape, strict=True)
+        ):
             raise PydanticCustomError(
                 "array_too_long",
                 "array of shape {got}: a free dimension may hold at most {max_len}",

@@ -23,7 +23,6 @@ import numpy as np
 from pydantic import ValidationError
 
 from schema.arrays import MAX_ARRAY_ELEMENTS, to_wire
-from schema.limits import MAX_MESSAGE_BYTES, MAX_MESSAGE_VALUES, kind_bound
 from schema.errors import (
     MalformedMessageError,
     OversizedMessageError,
@@ -31,6 +30,7 @@ from schema.errors import (
     UnsupportedVersionError,
     WrongIdentifierError,
 )
+from schema.limits import MAX_MESSAGE_BYTES, MAX_MESSAGE_VALUES, kind_bound
 from schema.messages import IDENTIFIER, MESSAGE_TYPES, SCHEMA_VERSION, Envelope, Message
 
 _VERSION = re.compile(r"^(\d+)\.(\d+)\.(\d+)$")

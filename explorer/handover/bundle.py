@@ -64,14 +64,16 @@ def make_bundle(
     tiles: list[MapTileRef],
     config: HandoverConfig,
     assignments: list[InspectorAreas] | None = None,
+    run_epoch: str = "",
 ) -> HandoverBundle:
     """`assignments`: the areas per live Inspector (schema 1.3), sorted by id; None or empty:
-    none by id."""
+    none by id. `run_epoch`: the Explorer's handover state's epoch (schema 1.4, 16 hex digits)."""
     return HandoverBundle(
         bundle_version=version,
         mission_id=mission_id,
         created_ns=created_ns,
         explorer_id=explorer_id,
+        run_epoch=run_epoch,
         scene_graph=scene_graph,
         polygons=polygons,
         tiles=tiles,

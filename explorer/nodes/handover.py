@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -68,6 +69,9 @@ class HandoverNode:
                 )
             except SchemaError as exc:  # a torn or foreign file: start a fresh history, say so
                 log.warning("ignoring %s: %s", self.latest_path, exc)
+        # Versions count on from the latest bundle, in its epoch; a fresh history (versions from 1
+        # again) gets a new one, so an Inspector can tell it from a replay of an older bundle.
+        self.run_epoch = self.latest.run_epoch if self.latest and self.latest.run_epoch else secrets.token_hex(8)
         self.tiles = TileTable(config.handover, self.store, root / "tiles.json")
         self._manifest: MapTiles | None = None  # the latest delta (its manifest; payload already taken)
         self._incoming: dict[
@@ -210,6 +214,7 @@ class HandoverNode:
             tiles,
             self.config.handover,
             assignments,
+            run_epoch=self.run_epoch,
         )
         write_atomic(
             self.latest_path,
