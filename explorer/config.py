@@ -617,6 +617,12 @@ class InspectorConfig(StageConfig):
         description="where the bundle assigns areas by Inspector id: after this Inspector's own areas, "
         "also plan the other Inspectors' (visited after its own); off: only its own",
     )
+    max_bundle_age_s: float | None = Field(
+        None,
+        gt=0.0,
+        description="refuse a bundle created longer ago than this (counted stale_bundle; needs the robots' clocks "
+        "within it of each other); None: no bound. Older versions than the newest accepted are refused anyway (rollback)",
+    )
     ros2: Ros2OutputConfig = Field(
         default_factory=Ros2OutputConfig, description="ROS 2 outputs on Zenoh (docs/ros2.md)"
     )

@@ -252,7 +252,15 @@ def listen(
     ) as session:
         threading.Thread(target=_report_link, args=(session, endpoint, stop), name="link-watch", daemon=True).start()
         receiver = InspectorReceiver(
-            session, keys, store, inspector_id, on_complete, trusted_keys=trusted_keys, explorer_id=explorer_id
+            session,
+            keys,
+            store,
+            inspector_id,
+            on_complete,
+            trusted_keys=trusted_keys,
+            explorer_id=explorer_id,
+            accepted_path=out / "accepted_bundles.json",
+            max_bundle_age_s=config.max_bundle_age_s,
         )
 
         def status() -> InspectorStatus:  # one shape: the stats reply and inspector_stats.json

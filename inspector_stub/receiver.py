@@ -20,6 +20,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -27,6 +28,7 @@ from pydantic import BaseModel, Field
 
 from explorer import channels
 from explorer.transport import Keys, NodeStats, decode_counted
+from inspector_stub import rollback
 from schema import codec, signing
 from schema.errors import SchemaError, SignatureError, UnknownKindError
 from schema.messages import Ack, HandoverBundle, MapChunk, MapTileRef, SignedBundle
@@ -118,12 +120,17 @@ class InspectorReceiver:
         ack_interval_s: float = 3.0,
         trusted_keys: list | None = None,
         explorer_id: str | None = None,
+        accepted_path: Path | None = None,
+        max_bundle_age_s: float | None = None,
     ):
         """`trusted_keys`: the Explorer's Ed25519 public keys (`schema.signing.load_public_key`);
         None or empty accepts unsigned bundles and does not check signatures (a warning says so).
         `explorer_id`: the Explorer those keys belong to; a bundle whose signed bytes name
         another Explorer is refused (`signer_mismatch`). None: any name, as long as the
-        bundle's names agree with each other."""
+        bundle's names agree with each other. `accepted_path`: where the newest bundle accepted
+        per signer is kept across restarts (OUT/accepted_bundles.json); an older one is refused
+        as `rollback` (inspector_stub/rollback.py). `max_bundle_age_s`: refuse bundles created
+        longer ago (`stale_bundle`); None: no bound."""
         self.session, self.keys, self.store, self.inspector_id = session, keys, store, inspector_id
         self.on_complete = on_complete
         self.fetch_timeout_s = fetch_timeout_s
@@ -141,6 +148,11 @@ class InspectorReceiver:
         self.versions: list[VersionRecord] = []  # one per completed version, in order
         self._fetched_since: list[str] = []  # hashes fetched since the last completed version
         self._newest: HandoverBundle | None = None
+        self._completed: HandoverBundle | None = None
+        self.accepted_path = accepted_path
+        self.guard = rollback.RollbackGuard(
+            rollback.load(accepted_path) if accepted_path is not None else None, max_age_s=max_bundle_age_s
+        )
         self._arrived = threading.Condition()
         self._subscriber = channels.subscriber(session, channels.channel("bundle"), keys, self._on_bundle)
         self._ack_pub = channels.publisher(session, channels.channel("ack"), keys, inspector=inspector_id)
@@ -171,6 +183,9 @@ class InspectorReceiver:
                     "unsigned_bundle", f"v{outer.bundle_version} from {decoded.envelope.sender!r} carries no signature"
                 )
             self._check_names(outer_env, decoded)
+            self._check_rollback(
+                decoded.message, outer.key_id if isinstance(outer, SignedBundle) else rollback.UNSIGNED
+            )
         except SignatureError as exc:
             self.stats.count_error(exc.reason)
             log.warning("%s: rejected a bundle: %s", self.stats.node, exc)
@@ -212,12 +227,21 @@ class InspectorReceiver:
                 f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}; the trusted keys are {self.explorer_id!r}'s",
             )
 
+    def _check_rollback(self, bundle: HandoverBundle, key_id: str) -> None:
+        """Refuse a bundle older than the newest accepted from its signer (or too old), else
+        record it as the newest. Raises SignatureError with the reason."""
+        refusal = self.guard.refusal(bundle, key_id, time.time_ns())
+        if refusal is not None:
+            raise SignatureError(*refusal)
+        if self.guard.accept(bundle, key_id) and self.accepted_path is not None:
+            rollback.save(self.accepted_path, self.guard.accepted())
+
     def _on_bundle(self, sample) -> None:
         bundle = self.open_bundle(sample.payload.to_bytes())
         if bundle is None:
             return
         with self._arrived:
-            if self._newest is None or bundle.bundle_version > self._newest.bundle_version:
+            if rollback.is_newer(bundle, self._newest):
                 self._newest = bundle
                 self._arrived.notify_all()
 
@@ -260,7 +284,7 @@ class InspectorReceiver:
     def run(self, stop: threading.Event, retry_s: float = 0.5) -> None:
         while not stop.is_set():
             with self._arrived:
-                if self._newest is None or self._newest.bundle_version <= self.completed_version:
+                if self._newest is None or not rollback.is_newer(self._newest, self._completed):
                     self._arrived.wait(timeout=0.5)
                     # Re-ack now and then: an ack put while the link was down is lost.
                     if self._last_ack and time.monotonic() - self._last_ack[0] > self.ack_interval_s:
@@ -278,6 +302,7 @@ class InspectorReceiver:
                 self.versions.append(self._record(bundle))
                 self.on_complete(bundle)
                 self.completed_version = bundle.bundle_version
+                self._completed = bundle
                 self._ack(bundle)
                 log.info(
                     "holds bundle v%d (%d tiles, %d fetched by this process); acked",

@@ -11,6 +11,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from explorer.config import load_config
 from explorer.transport import TlsFiles
 from inspector_stub.receiver import InspectorReceiver
+from inspector_stub.rollback import RollbackGuard
 from schema import codec, signing
 from schema.errors import SchemaError, SignatureError, UnknownKindError
 from schema.generate import golden_messages, golden_signing_key
@@ -40,6 +41,7 @@ def _receiver(trusted) -> InspectorReceiver:
 
     receiver.stats, receiver.trusted_keys = NodeStats("inspector"), list(trusted)
     receiver.keys, receiver.explorer_id = Keys(BUNDLE.mission_id), None
+    receiver.guard, receiver.accepted_path = RollbackGuard(), None
     return receiver
 
 
