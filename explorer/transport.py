@@ -21,6 +21,7 @@ from schema import codec
 from schema.errors import SchemaError
 from schema.limits import MAX_MESSAGE_BYTES
 from schema.messages import Message
+from schema.signing import check_private_file
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +52,7 @@ class TlsFiles:
                 raise FileNotFoundError(
                     f"TLS {name.replace('_', ' ')} {path} does not exist (make it with deploy/tls/make-certs)"
                 )
+        check_private_file(self.private_key)
 
     def common_name(self) -> str:
         """The certificate's subject common name: the identity the access control sees."""

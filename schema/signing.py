@@ -30,8 +30,17 @@ SIGNING_DOMAIN = b"persephone.handover.bundle.v1\x00"
 ALGORITHM = "ed25519"
 
 
+def check_private_file(path: Path) -> None:
+    """Refuse a private key file that its group or others may read or write: a key anyone on
+    the robot can read is no longer private (make-certs writes them mode 600)."""
+    mode = Path(path).stat().st_mode & 0o777
+    if mode & 0o077:
+        raise PermissionError(f"{path}: private key is mode {mode:03o}, readable beyond its owner: chmod 600 {path}")
+
+
 def load_private_key(path: Path) -> Ed25519PrivateKey:
-    """The Explorer's signing key from a PEM file (unencrypted PKCS#8)."""
+    """The Explorer's signing key from a PEM file (unencrypted PKCS#8), mode 600 or stricter."""
+    check_private_file(path)
     key = serialization.load_pem_private_key(Path(path).read_bytes(), password=None)
     if not isinstance(key, Ed25519PrivateKey):
         raise ValueError(f"{path}: not an Ed25519 private key ({type(key).__name__})")

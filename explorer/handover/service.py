@@ -126,7 +126,8 @@ class HandoverService:
         except Exception as exc:  # a bad request or a corrupt file must not stop the service
             self.stats.count_error(type(exc).__name__)
             log.warning("chunk %s not served: %s", content_hash[:12], exc)
-            query.reply_err(str(exc).encode())
+            # what was wrong, never the exception's text: it can name the store's path on this host
+            query.reply_err(f"chunk {content_hash[:64]} not served ({type(exc).__name__})".encode())
             return
         channels.reply(query, channels.channel("chunk"), self.keys.chunk(content_hash), blob)
         self.stats.count_out(len(blob))
