@@ -382,6 +382,27 @@ class PlanConfig(StageConfig):
     )
 
 
+class BudgetConfig(StageConfig):
+    """Per-identity budgets of the handover node (token buckets, explorer/handover/budget.py):
+    what one admitted peer may spend before its messages are refused, counted, unserved."""
+
+    acks_per_s: float = Field(
+        2.0, gt=0.0, description="acks per second per Inspector (it acks each version and re-acks every few seconds)"
+    )
+    ack_burst: float = Field(20.0, ge=1.0, description="acks an Inspector may send at once")
+    presence_changes_per_s: float = Field(
+        0.5, gt=0.0, description="liveliness changes per second per Inspector that are logged and recorded"
+    )
+    presence_burst: float = Field(10.0, ge=1.0)
+    chunk_queries_per_s: float = Field(
+        4.0,
+        gt=0.0,
+        description="queries per second for one chunk (a query names no proven sender: budgeted per content hash)",
+    )
+    chunk_query_burst: float = Field(32.0, ge=1.0, description="queries for one chunk at once (Inspectors and relays)")
+    presence_events_kept: int = Field(256, ge=1, description="presence events kept for the status (oldest dropped)")
+
+
 class HandoverConfig(StageConfig):
     """Handover: tiled compressed map, content-addressed chunks, versioned bundles."""
 
@@ -399,6 +420,7 @@ class HandoverConfig(StageConfig):
         description="an Inspector whose liveliness token is gone this long is no longer live: "
         "its areas go to the others in a new bundle version",
     )
+    budgets: BudgetConfig = Field(default_factory=BudgetConfig, description="per-identity budgets (docs/security.md)")
 
 
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.-]*):(\d{1,5})$")
