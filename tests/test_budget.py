@@ -73,3 +73,49 @@ def test_never_more_than_burst_plus_rate_times_elapsed(rate, burst, gaps):
 def test_a_budget_must_be_positive():
     with pytest.raises(ValueError):
         Rate(0.0, 5.0)
+
+
+def test_the_handover_service_spends_the_budgets(tmp_path):
+    """A real HandoverService on a Zenoh session: an ack flood on one Inspector's key is
+    refused before decoding while another Inspector's ack is taken; one chunk asked for over
+    and over is refused while another chunk is served."""
+    import time
+
+    from explorer.handover.chunk_store import ChunkStore
+    from explorer.handover.service import HandoverService
+    from explorer.transport import Keys, open_session
+    from schema import codec
+    from schema.messages import Ack
+
+    keys = Keys("budget-mission")
+    store = ChunkStore(tmp_path / "chunks")
+    hot, cold = store.put(b"hot chunk"), store.put(b"cold chunk")
+    clock = Clock()
+    budgets = Budgets({"ack": Rate(1.0, 3.0), "chunk_query": Rate(1.0, 2.0)}, clock)
+
+    def ack(name: str, seq: int) -> bytes:
+        msg = Ack(inspector_id=name, mission_id=keys.mission, bundle_version=seq, complete=True)
+        return codec.encode(msg, mission_id=keys.mission, sender=name, seq=seq, stamp_ns=time.time_ns())
+
+    with (
+        open_session(mode="peer") as session,
+        HandoverService(session, keys, store, "explorer-1", budgets=budgets) as svc,
+    ):
+        for seq in range(1, 41):
+            session.put(keys.ack("inspector-1"), ack("inspector-1", seq))
+        session.put(keys.ack("inspector-2"), ack("inspector-2", 7))
+        deadline = time.monotonic() + 10
+        while "inspector-2" not in svc.acks or svc.stats.as_dict()["errors"].get("ack_rate_limited", 0) < 37:
+            assert time.monotonic() < deadline, svc.stats.as_dict()
+            time.sleep(0.05)
+        assert svc.acks["inspector-1"].bundle_version == 3, "the first three (the burst) were taken"
+        assert svc.acks["inspector-2"].bundle_version == 7
+
+        def fetch(content_hash: str) -> bool:
+            replies = list(session.get(keys.chunk(content_hash), timeout=2.0))
+            return any(r.ok is not None for r in replies)
+
+        assert [fetch(hot) for _ in range(5)] == [True, True, False, False, False]
+        assert fetch(cold), "another chunk is served as before"
+        errors = svc.stats.as_dict()["errors"]
+        assert errors["chunk_rate_limited"] == 3 and errors["ack_rate_limited"] == 37

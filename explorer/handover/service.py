@@ -20,6 +20,8 @@ import time
 from typing import Protocol
 
 from explorer import channels
+from explorer.config import BudgetConfig
+from explorer.handover.budget import Budgets, handover_budgets
 from explorer.transport import Keys, NodeStats, decode_counted
 from schema import codec, signing
 from schema.messages import Ack, HandoverBundle, MapChunk
@@ -45,13 +47,17 @@ class HandoverService:
         heartbeat_s: float | None = None,
         stats: NodeStats | None = None,
         signing_key=None,
+        budgets: Budgets | None = None,
     ):
         """`signing_key`: an Ed25519 private key (`schema.signing.load_private_key`), or None to
         publish unsigned bundles (only Inspectors without a trusted key accept those).
-        `heartbeat_s`: the bundle publisher's heartbeat; None: the channel table's."""
+        `heartbeat_s`: the bundle publisher's heartbeat; None: the channel table's. `budgets`:
+        the per-identity budgets acks and chunk queries spend (explorer/handover/budget.py);
+        None: the defaults of `config.BudgetConfig`."""
         self.session, self.keys, self.store, self.explorer_id = session, keys, store, explorer_id
         self.signing_key = signing_key
         self.stats = stats or NodeStats("handover")
+        self.budgets = budgets or handover_budgets(BudgetConfig())
         self.acks: dict[str, Ack] = {}
         self.latest: HandoverBundle | None = None
         self._seq = 0
@@ -110,6 +116,10 @@ class HandoverService:
 
     def _serve_chunk(self, query) -> None:
         content_hash = str(query.key_expr).rsplit("/", 1)[-1]
+        if not self.budgets.allow("chunk_query", content_hash[:64]):
+            self.stats.count_error("chunk_rate_limited")
+            query.reply_err(f"chunk {content_hash[:64]}: asked too often, try again later".encode())
+            return
         try:
             if not self.store.has(content_hash):
                 self.stats.count_error("unknown_chunk")
@@ -135,6 +145,10 @@ class HandoverService:
     def _on_ack(self, sample) -> None:
         # The router proves only that the sender may put on this key (`handover/ack/<its CN>`);
         # an ack that names another Inspector inside is refused (`ack_name_mismatch`, ...).
+        # Its budget is the key's Inspector's, spent before the ack is decoded.
+        if not self.budgets.allow("ack", str(sample.key_expr).rsplit("/", 1)[-1]):
+            self.stats.count_error("ack_rate_limited")
+            return
         decoded = decode_counted(sample.payload.to_bytes(), Ack, self.stats, key=str(sample.key_expr))
         if decoded is not None:
             ack: Ack = decoded.message  # type: ignore[assignment]

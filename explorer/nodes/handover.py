@@ -32,6 +32,7 @@ import numpy as np
 from explorer import channels
 from explorer.config import MissionConfig
 from explorer.files import write_atomic
+from explorer.handover.budget import handover_budgets
 from explorer.handover.bundle import assignment_digest, content_digest, make_bundle
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.presence import InspectorPresence
@@ -315,7 +316,13 @@ class HandoverNode:
                 channels.liveliness_subscriber(session, keys.alive_inspectors(), self.on_presence),
             ]
             with HandoverService(
-                session, keys, self.store, robot, stats=self.stats, signing_key=self.signing_key
+                session,
+                keys,
+                self.store,
+                robot,
+                stats=self.stats,
+                signing_key=self.signing_key,
+                budgets=handover_budgets(self.config.handover.budgets),
             ) as service:
                 self.service = service
                 if self.latest is not None:
