@@ -119,3 +119,21 @@ def test_the_handover_service_spends_the_budgets(tmp_path):
         assert fetch(cold), "another chunk is served as before"
         errors = svc.stats.as_dict()["errors"]
         assert errors["chunk_rate_limited"] == 3 and errors["ack_rate_limited"] == 37
+
+
+def test_a_flapping_token_is_tracked_but_not_logged_or_kept_beyond_its_budget():
+    from explorer.handover.presence import InspectorPresence
+
+    clock = Clock()
+    budgets = Budgets({"presence": Rate(0.5, 4.0)}, clock)
+    presence = InspectorPresence(5.0, clock=clock, budgets=budgets, events_kept=3)
+    for _ in range(1000):
+        presence.seen("inspector-1")
+        presence.gone("inspector-1")
+    presence.seen("inspector-2")
+    assert presence.live() == ["inspector-1", "inspector-2"], "the state stays true whatever the budget"
+    assert [e.what for e in presence.events] == ["seen", "gone", "seen"][: len(presence.events)]
+    assert len(presence.events) == 3, "history capped"
+    assert presence.stats.as_dict()["errors"]["presence_rate_limited"] == 2000 - 4
+    clock.t = 100.0
+    assert presence.live() == ["inspector-2"], "gone for longer than reassign_after_s"

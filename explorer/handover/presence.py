@@ -13,9 +13,11 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
+from explorer.handover.budget import Budgets
 from explorer.transport import NodeStats, parse_key
 
 log = logging.getLogger(__name__)
@@ -35,8 +37,17 @@ class InspectorPresence:
     """Thread-safe: liveliness callbacks run on Zenoh's threads, `live()` on the node's loop."""
 
     def __init__(
-        self, reassign_after_s: float, clock: Callable[[], float] = time.monotonic, stats: NodeStats | None = None
+        self,
+        reassign_after_s: float,
+        clock: Callable[[], float] = time.monotonic,
+        stats: NodeStats | None = None,
+        budgets: Budgets | None = None,
+        events_kept: int = 256,
     ):
+        """`budgets`: the "presence" budget per Inspector (explorer/handover/budget.py): a token
+        that flaps faster still counts (the state stays true) but its changes beyond the budget
+        are neither logged nor recorded, counted `presence_rate_limited`; None: no budget.
+        `events_kept`: the newest presence events kept for the status."""
         if reassign_after_s < 0:
             raise ValueError(f"reassign_after_s must be >= 0, got {reassign_after_s}")
         self.reassign_after_s = float(reassign_after_s)
@@ -44,7 +55,8 @@ class InspectorPresence:
         self.stats = stats or NodeStats("handover")
         self._present: set[str] = set()
         self._gone_at: dict[str, float] = {}  # token deleted at; live until + reassign_after_s
-        self.events: list[PresenceEvent] = []
+        self.budgets = budgets
+        self.events: deque[PresenceEvent] = deque(maxlen=events_kept)
         self._lock = threading.Lock()
 
     def assume(self, inspector_ids: Iterable[str]) -> None:
@@ -62,20 +74,29 @@ class InspectorPresence:
             if inspector_id not in self._present:
                 self._present.add(inspector_id)
                 self._gone_at.pop(inspector_id, None)
-                self.events.append(PresenceEvent(self.clock(), inspector_id, "seen"))
-                log.info("Inspector %s is alive", inspector_id)
+                if self._recorded(inspector_id):
+                    self.events.append(PresenceEvent(self.clock(), inspector_id, "seen"))
+                    log.info("Inspector %s is alive", inspector_id)
 
     def gone(self, inspector_id: str) -> None:
         with self._lock:
             if inspector_id in self._present:
                 self._present.discard(inspector_id)
                 self._gone_at[inspector_id] = self.clock()
-                self.events.append(PresenceEvent(self.clock(), inspector_id, "gone"))
-                log.warning(
-                    "Inspector %s's liveliness is gone: its areas move to the others in %.1f s unless it comes back",
-                    inspector_id,
-                    self.reassign_after_s,
-                )
+                if self._recorded(inspector_id):
+                    self.events.append(PresenceEvent(self.clock(), inspector_id, "gone"))
+                    log.warning(
+                        "Inspector %s's liveliness is gone: its areas move to the others in %.1f s unless it comes back",
+                        inspector_id,
+                        self.reassign_after_s,
+                    )
+
+    def _recorded(self, inspector_id: str) -> bool:
+        """Whether a change of `inspector_id`'s token is within its budget (logged, kept)."""
+        if self.budgets is None or self.budgets.allow("presence", inspector_id):
+            return True
+        self.stats.count_error("presence_rate_limited")
+        return False
 
     def live(self) -> list[str]:
         """Sorted ids live now; records (once) each id dropped since the last call."""
@@ -127,6 +148,6 @@ class InspectorPresence:
                 "present": sorted(self._present),
                 "events": [
                     {"at_s": round(e.at_s - t0, 3), "inspector": e.inspector_id, "what": e.what}
-                    for e in self.events[-50:]
+                    for e in list(self.events)[-50:]
                 ],
             }

@@ -90,7 +90,13 @@ class HandoverNode:
         self.graph_seq = 0  # envelope seq (= the map node's graph version) of the last graph used
         self._lock = threading.Lock()
         self._reported_lost: set[str] = set()
-        self.presence = InspectorPresence(config.handover.reassign_after_s, stats=self.stats)
+        self.budgets = handover_budgets(config.handover.budgets)  # one set: the presence and the service spend it
+        self.presence = InspectorPresence(
+            config.handover.reassign_after_s,
+            stats=self.stats,
+            budgets=self.budgets,
+            events_kept=config.handover.budgets.presence_events_kept,
+        )
         # The Inspectors of the last bundle count as live for reassign_after_s after a restart:
         # a restarted handover node moves no area before their tokens had a chance to show.
         self.presence.assume(a.inspector_id for a in (self.latest.assignments if self.latest else []))
@@ -322,7 +328,7 @@ class HandoverNode:
                 robot,
                 stats=self.stats,
                 signing_key=self.signing_key,
-                budgets=handover_budgets(self.config.handover.budgets),
+                budgets=self.budgets,
             ) as service:
                 self.service = service
                 if self.latest is not None:
