@@ -204,6 +204,15 @@ def xmap_blob():
     return map_codec.encode(pts, 0.005, origin=np.zeros(3), attribute=rng.integers(0, 255, len(pts)).astype(np.uint8))
 
 
+def test_an_xmap_origin_float32_cannot_hold_is_a_codec_error(xmap_blob):
+    """Found by the fuzz test below: byte 31 (the origin's x) set to 0x48 makes x ~1e40, which the
+    CRCs cannot catch once recomputed and float32 turns into inf."""
+    blob = bytearray(xmap_blob)
+    blob[31] = 72
+    with pytest.raises(MapCodecError, match="non-finite"):
+        map_codec.decode(_recrc(blob), max_points=10_000)
+
+
 def test_mutated_xmap_with_valid_crcs_is_a_codec_error_or_decodes_in_bounds(xmap_blob):
     @FUZZ
     @given(st.lists(st.tuples(st.integers(0, len(xmap_blob) - 1), st.integers(0, 255)), min_size=1, max_size=4))

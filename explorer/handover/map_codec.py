@@ -557,6 +557,9 @@ def decode(blob: bytes, max_points: int = DEFAULT_MAX_POINTS) -> tuple[np.ndarra
     attribute = np.frombuffer(streams[STREAM_ATTRIBUTE], np.uint8).copy() if h.has_attribute else None
     q = morton_decode(codes)
     points = (np.asarray(h.origin) + q.astype(np.float64) * h.step).astype(np.float32)
+    if not np.all(np.isfinite(points)):
+        # an origin or step that the CRC does not catch (a forged header) but float32 cannot hold
+        raise MapCodecError(f"map blob decodes to non-finite points (origin {h.origin}, step {h.step:g})")
     return points, attribute
 
 
