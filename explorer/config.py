@@ -395,11 +395,11 @@ class BudgetConfig(StageConfig):
     )
     presence_burst: float = Field(10.0, ge=1.0)
     chunk_queries_per_s: float = Field(
-        4.0,
+        20.0,
         gt=0.0,
         description="queries per second for one chunk (a query names no proven sender: budgeted per content hash)",
     )
-    chunk_query_burst: float = Field(32.0, ge=1.0, description="queries for one chunk at once (Inspectors and relays)")
+    chunk_query_burst: float = Field(64.0, ge=1.0, description="queries for one chunk at once (Inspectors and relays)")
     presence_events_kept: int = Field(256, ge=1, description="presence events kept for the status (oldest dropped)")
 
 

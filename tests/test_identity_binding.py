@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
+from explorer.config import BudgetConfig
+from explorer.handover.budget import handover_budgets
 from explorer.transport import (
     IDENTITY_RULES,
     SECURITY_DOC,
@@ -146,6 +148,7 @@ def test_the_handover_service_files_no_ack_under_another_name():
 
     service = HandoverService.__new__(HandoverService)  # only the ack path: no session needed
     service.stats, service.acks = NodeStats("handover"), {}
+    service.budgets = handover_budgets(BudgetConfig())
     key = KEYS.ack("inspector-1")
     service._on_ack(
         _Sample(key, codec.encode(_ack("inspector-3"), mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1))
