@@ -179,7 +179,7 @@ def run_one(
 ) -> dict[str, Any]:
     """One replay at rate 1 through serve + an Inspector; returns every poll and the final stats."""
     from explorer.config import MissionConfig
-    from explorer.transport import Keys, open_session
+    from explorer.transport import Keys, connect_retry, open_session
 
     out.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -233,9 +233,7 @@ def run_one(
         inspector = subprocess.Popen(listen_cmd, cwd=REPO, stdout=files[0], stderr=subprocess.STDOUT, env=env)
         serve = subprocess.Popen(serve_cmd, cwd=REPO, stdout=files[1], stderr=subprocess.STDOUT, env=env)
         wait_for_router(endpoint, serve, 120.0, what="explorer serve")
-        with open_session(
-            mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}
-        ) as session:
+        with open_session(mode="client", connect=[endpoint], extra_json5=connect_retry()) as session:
             next_poll = time.monotonic()
             while serve.poll() is None:
                 if time.monotonic() - t0 > timeout_s + 120:

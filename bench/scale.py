@@ -238,7 +238,7 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
     import psutil
 
     from explorer.status import query_status
-    from explorer.transport import Keys, open_session
+    from explorer.transport import Keys, connect_retry, open_session
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     mission = "scale"
@@ -293,9 +293,7 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
     keys = Keys(mission)
     time.sleep(5.0)
     try:
-        with open_session(
-            mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}
-        ) as session:
+        with open_session(mode="client", connect=[endpoint], extra_json5=connect_retry()) as session:
             while serve.poll() is None:
                 time.sleep(poll_s)
                 row = {"t_s": time.monotonic() - t0}

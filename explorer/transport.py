@@ -232,6 +232,19 @@ def open_session(**kwargs: Any):
     return zenoh.open(zenoh_config(**kwargs))
 
 
+def connect_retry(timeout_s: float | None = None, exit_on_failure: bool | None = None) -> dict[str, Any]:
+    """`extra_json5` for a session that dials a router which may not be up yet (started later,
+    restarting after a crash, across a link that is down): keep dialling for `timeout_s` seconds,
+    None for ever. `exit_on_failure` (default: whether a `timeout_s` is given): `zenoh.open`
+    fails once the time is up instead of opening a session that goes on trying in the back."""
+    if exit_on_failure is None:
+        exit_on_failure = timeout_s is not None
+    return {
+        "connect/exit_on_failure": exit_on_failure,
+        "connect/timeout_ms": -1 if timeout_s is None else int(timeout_s * 1000),
+    }
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key expressions of one mission."""

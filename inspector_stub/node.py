@@ -29,7 +29,7 @@ from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.tiles import decode_tile, key_from_str
 from explorer.pcd import write_pcd
 from explorer.status import InspectorStatus
-from explorer.transport import Keys, TlsFiles, open_session
+from explorer.transport import Keys, TlsFiles, connect_retry, open_session
 from inspector_stub.receiver import InspectorReceiver, VersionRecord
 from inspector_stub.standoff import plan_targets
 from schema import codec
@@ -248,7 +248,7 @@ def listen(
         connect=[endpoint],
         tls=tls,
         base=zenoh_config,
-        extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1},
+        extra_json5=connect_retry(),
     ) as session:
         threading.Thread(target=_report_link, args=(session, endpoint, stop), name="link-watch", daemon=True).start()
         receiver = InspectorReceiver(

@@ -24,7 +24,7 @@ import numpy as np
 from explorer import channels
 from explorer.config import Ros2OutputConfig, load_config
 from explorer.pcd import read_pcd
-from explorer.transport import open_session
+from explorer.transport import connect_retry, open_session
 from inspector_stub.ros2_out import RosMessage, plan_messages, typestore
 from schema.messages import HandoverBundle, StandoffPlan
 
@@ -40,7 +40,7 @@ class Ros2Publisher:
             mode="peer",
             connect=list(config.connect),
             listen=list(config.listen),
-            extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1},
+            extra_json5=connect_retry(),
         )
         self._publishers: dict[str, object] = {}
         self._lock = threading.Lock()

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from explorer.handover.bundle import content_digest
 from explorer.status import query_status
-from explorer.transport import Keys, open_session
+from explorer.transport import Keys, connect_retry, open_session
 from schema import codec
 from schema.messages import HandoverBundle
 
@@ -144,7 +144,7 @@ class Mission:
             self._session = open_session(
                 mode="client",
                 connect=[self.endpoint],
-                extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1},
+                extra_json5=connect_retry(),
             )
         return self._session
 

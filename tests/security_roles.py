@@ -32,7 +32,7 @@ import numpy as np
 from explorer.config import HandoverConfig
 from explorer.handover.bundle import make_bundle, store_map_tiles
 from explorer.handover.chunk_store import ChunkStore
-from explorer.transport import Keys, TlsFiles, handover_acl, open_session
+from explorer.transport import Keys, TlsFiles, connect_retry, handover_acl, open_session
 from schema import codec, signing
 from schema.generate import golden_messages
 from schema.messages import Ack, HandoverBundle, MapChunk, SignedBundle
@@ -134,7 +134,7 @@ def intruder(kind: str, endpoint: str, certs: Path, other: Path, seconds: float)
     """One hostile peer. Kinds: no_cert (trusts the CA, offers no certificate), other_ca (a
     certificate from another CA), unknown_cn (a mission-CA certificate the ACL does not name),
     inspector_2 (a real Inspector identity: may read, may not publish), plain_tcp (no TLS)."""
-    extra: dict = {"connect/timeout_ms": 3000, "connect/exit_on_failure": False}
+    extra: dict = connect_retry(3.0, exit_on_failure=False)
     tls = None
     if kind == "no_cert":
         # A plain TLS client that trusts the mission CA but has no certificate: the router must
@@ -424,7 +424,10 @@ def forger(endpoint: str, certs: Path, workdir: Path) -> None:
     got = {"bundles": 0}
     sent: dict[str, int] = {}
     with open_session(
-        mode="peer", connect=[endpoint], tls=identity(certs, "inspector-1"), extra_json5={"connect/timeout_ms": 10000}
+        mode="peer",
+        connect=[endpoint],
+        tls=identity(certs, "inspector-1"),
+        extra_json5=connect_retry(10.0, exit_on_failure=False),
     ) as session:
         reading = ze.declare_advanced_subscriber(
             session,

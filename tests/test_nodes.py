@@ -23,7 +23,7 @@ from sim_helpers import short_recording
 
 from explorer.config import InspectorConfig, load_config
 from explorer.handover.chunk_store import ChunkStore
-from explorer.transport import Keys, open_session
+from explorer.transport import Keys, connect_retry, open_session
 from inspector_stub.node import load_versions
 from inspector_stub.receiver import VersionRecord
 from schema import codec
@@ -129,7 +129,7 @@ class LivelinessWatch:
         with open_session(
             mode="client",
             connect=[self.endpoint],
-            extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1},
+            extra_json5=connect_retry(),
         ) as session:
             while not self._stop.is_set() and not self.alive.is_set():
                 try:
@@ -150,9 +150,7 @@ def _presence_after_exit(endpoint: str, timeout_s: float = 30.0) -> list[str]:
     """The Inspector's liveliness tokens the router still shows, polled until there are none,
     once the handover node's own token proves the session routes liveliness queries."""
     handover_alive = Keys("m-test").alive("explorer-1", "handover")
-    with open_session(
-        mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}
-    ) as session:
+    with open_session(mode="client", connect=[endpoint], extra_json5=connect_retry()) as session:
         deadline = time.monotonic() + timeout_s
         while True:
             router = [r for r in session.liveliness().get(handover_alive, timeout=1.0) if r.ok is not None]

@@ -16,7 +16,7 @@ from ports import free_port
 from sim_helpers import short_recording
 from test_ros2_out import TYPES, check_against_folder
 
-from explorer.transport import open_session
+from explorer.transport import connect_retry, open_session
 from inspector_stub.ros2_out import typestore
 
 
@@ -51,9 +51,7 @@ def late_subscriber(endpoint: str, keys: list[str], timeout_s: float = 30.0) -> 
             if all(got.values()):
                 complete.set()
 
-    with open_session(
-        mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}
-    ) as session:
+    with open_session(mode="client", connect=[endpoint], extra_json5=connect_retry()) as session:
         subscribers = [
             ze.declare_advanced_subscriber(
                 session, key, on_sample, history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1)

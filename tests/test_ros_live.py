@@ -21,7 +21,7 @@ from sim_helpers import short_recording
 
 from explorer.datasets.ros_live import LiveRosFrames
 from explorer.datasets.rosbag import RosbagDataset
-from explorer.transport import Keys, open_session
+from explorer.transport import Keys, connect_retry, open_session
 
 # Separate processes over Zenoh for a whole mission: minutes on 2 cores.
 pytestmark = pytest.mark.slow
@@ -112,7 +112,7 @@ def test_perceive_consumes_live_ros_messages_from_zenoh(recording, tmp_path):
     ]
     keys = Keys("live")
     try:
-        with open_session(mode="client", connect=[endpoint], extra_json5={"connect/timeout_ms": -1}) as session:
+        with open_session(mode="client", connect=[endpoint], extra_json5=connect_retry()) as session:
             deadline = time.time() + 60
             # perceive announces its input once its ROS subscribers exist (after it saw the map node).
             while (

@@ -24,7 +24,7 @@ import pytest
 from ports import free_port
 from sim_helpers import short_recording
 
-from explorer.transport import Keys, NodeStats, decode_counted, open_session
+from explorer.transport import Keys, NodeStats, connect_retry, decode_counted, open_session
 from inspector_stub.node import load_versions
 from schema.messages import HandoverBundle, StandoffPlan
 
@@ -62,7 +62,7 @@ class BundleWatch:
         with open_session(
             mode="client",
             connect=[self.endpoint],
-            extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1},
+            extra_json5=connect_retry(),
         ) as session:
             sub = ze.declare_advanced_subscriber(
                 session,

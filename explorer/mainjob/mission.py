@@ -111,7 +111,7 @@ def run_mission(
 
     from explorer.status import HandoverStatus, MapStatus, query_status
     from explorer.supervisor import Supervisor, SupervisorError, wait_for_router
-    from explorer.transport import Keys, TlsFiles, open_session
+    from explorer.transport import Keys, TlsFiles, connect_retry, open_session
 
     endpoint = config.nodes.endpoint
     # The processes run from the repository root: hand them absolute paths.
@@ -178,7 +178,7 @@ def run_mission(
             mode="client",
             connect=[endpoint],
             tls=TlsFiles.of(config.nodes),
-            extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1},
+            extra_json5=connect_retry(),
         ) as session:
             while serve.poll() is None:
                 if inspector.poll() is not None:

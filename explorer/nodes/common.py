@@ -22,6 +22,7 @@ from explorer.transport import (
     Mode,
     NodeStats,
     TlsFiles,
+    connect_retry,
     handover_acl,
     local_endpoint,
     open_session,
@@ -61,7 +62,7 @@ def node_session(
     if mode != "router":
         # A client waits for its router (started later, or restarting after a crash) instead of
         # failing: the nodes may come up in any order.
-        kwargs["extra_json5"] = {"connect/exit_on_failure": False, "connect/timeout_ms": -1}
+        kwargs["extra_json5"] = connect_retry()
     with open_session(mode=mode, **kwargs) as session:
 
         def serve_stats(query) -> None:

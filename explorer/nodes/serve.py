@@ -13,7 +13,7 @@ from explorer.config import MissionConfig
 from explorer.nodes.common import session_kwargs
 from explorer.status import HandoverStatus, MapStatus, query_status
 from explorer.supervisor import Supervisor, check_endpoint_free, wait_for_router
-from explorer.transport import Keys, open_session
+from explorer.transport import Keys, connect_retry, open_session
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ def serve_all(
         with open_session(
             mode="client",
             **session_kwargs(cfg, "client"),
-            extra_json5={"connect/exit_on_failure": True, "connect/timeout_ms": int(ROUTER_START_S * 1000)},
+            extra_json5=connect_retry(ROUTER_START_S),
         ) as session:
             nodes.start("map", cmds["map"], max_restarts=max_restarts)
             nodes.start("perceive", cmds["perceive"], max_restarts=max_restarts)
