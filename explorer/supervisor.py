@@ -3,7 +3,8 @@ Explorer nodes, restarted on a crash) and the main job (`explorer demo`: `explor
 Inspector) start, watch and stop their OS processes the same way.
 
 - A child gets SIGTERM when its supervisor dies, even by SIGKILL (Linux `prctl`), so no node
-  outlives it.
+  outlives it (start children from a thread that lives as long as the supervisor: the signal
+  follows the thread that forked, the main thread in every caller here).
 - Children stop in reverse start order: SIGINT (each node's clean shutdown: checkpoint, last
   samples out), SIGKILL after `stop_timeout_s`.
 - A router that cannot come up fails at once with a one-line `SupervisorError` (its endpoint
@@ -16,6 +17,7 @@ Only process and socket plumbing: what a mission waits for (stats, acks) is its 
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import socket
 import subprocess
@@ -36,12 +38,17 @@ class SupervisorError(ConnectionError):
     hint = ""
 
 
-def _die_with_parent() -> None:
-    """In the child before exec: SIGTERM when the supervisor dies, even by SIGKILL."""
+def _die_with(parent_pid: int) -> Callable[[], None]:
+    """What a child runs before exec: SIGTERM when the supervisor dies, even by SIGKILL."""
     import ctypes
 
-    PR_SET_PDEATHSIG = 1
-    ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    def arm() -> None:
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent_pid:  # the supervisor died between fork and prctl: nobody would signal
+            os._exit(128 + signal.SIGTERM)
+
+    return arm
 
 
 def _host_port(endpoint: str) -> tuple[str, str, int]:
@@ -103,28 +110,33 @@ def wait_for_router(
 
 @dataclass
 class Child:
-    """One supervised process. `log`: stdout and stderr go to this file (None: inherited);
-    `max_restarts`: how often `Supervisor.restart` may start it again after it died."""
+    """One supervised process. `log`: stdout and stderr go to this file (None: inherited),
+    opened with `log_mode` ("w" truncates, "a" appends: a process started again on the same log);
+    `max_restarts`: how often `Supervisor.restart` may start it again after it died; `env`:
+    variables set over this process's own environment (None: it inherits it unchanged)."""
 
     name: str
     cmd: list[str]
     log: Path | None = None
     max_restarts: int = 0
     cwd: Path | None = None
+    env: dict[str, str] | None = None
+    log_mode: str = "w"
     proc: subprocess.Popen | None = None
     restarts: int = 0
     _log_file: IO | None = field(default=None, repr=False)
 
     def spawn(self) -> subprocess.Popen:
         if self.log is not None and self._log_file is None:
-            self._log_file = self.log.open("w")  # a file, not a pipe: nobody reads a pipe while it runs
+            self._log_file = self.log.open(self.log_mode)  # a file, not a pipe: nobody reads a pipe while it runs
         out = self._log_file if self._log_file is not None else None
         self.proc = subprocess.Popen(
             self.cmd,
             cwd=self.cwd,
+            env={**os.environ, **self.env} if self.env else None,
             stdout=out,
             stderr=subprocess.STDOUT if out else None,
-            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+            preexec_fn=_die_with(os.getpid()) if sys.platform.startswith("linux") else None,
         )
         return self.proc
 
@@ -149,7 +161,9 @@ class Child:
 
 
 class Supervisor:
-    """Children started in order, stopped in reverse on exit (also on an exception).
+    """Children started in order, stopped in reverse on exit (also on an exception), one after
+    the other: a child is gone before the one started before it gets its SIGINT (the clients
+    before their router).
 
     `handle_signals`: SIGINT and SIGTERM to this process set `stopping` (the caller's loop ends
     and everything stops cleanly) instead of raising KeyboardInterrupt; the previous handlers
@@ -174,9 +188,25 @@ class Supervisor:
             signal.signal(sig, handler)
 
     def start(
-        self, name: str, cmd: list[str], log: Path | None = None, max_restarts: int = 0, cwd: Path | None = None
+        self,
+        name: str,
+        cmd: list[str],
+        log: Path | None = None,
+        max_restarts: int = 0,
+        cwd: Path | None = None,
+        env: dict[str, str] | None = None,
     ) -> subprocess.Popen:
-        child = self.children[name] = Child(name, list(cmd), log, max_restarts, cwd)
+        """Start `cmd` as `name` (`Child` says what the arguments mean). A name started before
+        must have exited: it is started anew (its restart count from 0, its log appended), and
+        keeps its place in the stop order."""
+        log_mode = "w"
+        if name in self.children:
+            old = self.children[name]
+            if old.returncode is None and old.proc is not None:
+                raise ValueError(f"{name} is still running (pid {old.proc.pid}): stop it before starting it again")
+            old.stop(self.stop_timeout_s)  # closes its log
+            log_mode = "a"
+        child = self.children[name] = Child(name, list(cmd), log, max_restarts, cwd, dict(env or {}), log_mode)
         return child.spawn()
 
     def proc(self, name: str) -> subprocess.Popen:
