@@ -40,10 +40,9 @@ import argparse
 import json
 import os
 import platform
-import signal
-import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -51,8 +50,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from explorer.mainjob import _bag_scans, free_port  # noqa: E402
+from explorer.mission import Mission, commands_text  # noqa: E402
 from explorer.status import query_status  # noqa: E402
-from explorer.supervisor import wait_for_router  # noqa: E402
+from explorer.supervisor import Supervisor, wait_for_router  # noqa: E402
 
 INSPECTOR_ID = "inspector-1"
 NODES = ("perceive", "map", "handover")
@@ -153,17 +153,6 @@ def _process_usage(serve_pid: int, inspector_pid: int) -> tuple[dict[str, float]
     return {k: round(v, 1) for k, v in rss.items()}, {k: round(v, 2) for k, v in cpu.items()}
 
 
-def _stop(proc: subprocess.Popen | None, timeout_s: float = 30.0) -> None:
-    if proc is None or proc.poll() is not None:
-        return
-    proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(timeout=10)
-
-
 def segmenter_overrides(name: str, models: dict[str, Path]) -> list[str]:
     if name == "oracle":
         return ["see.segmenter=oracle"]
@@ -186,52 +175,26 @@ def run_one(
     mission = f"live-{name}"
     state, inspector_out, logs = out / "state", out / "inspector", out / "logs"
     logs.mkdir(exist_ok=True)
-    listen_cmd = [
-        sys.executable,
-        "-m",
-        "inspector_stub",
-        "listen",
-        "--connect",
-        endpoint,
-        "--mission",
+    spec = Mission(
         mission,
-        "--out",
-        str(inspector_out),
-        "--id",
-        INSPECTOR_ID,
-    ]
-    serve_cmd = [
-        sys.executable,
-        "-m",
-        "explorer",
-        "serve",
-        "--input",
-        str(recording),
-        "--rate",
-        "1",
-        "--endpoint",
         endpoint,
-        "--state",
-        str(state),
-        "--mission",
-        mission,
-        "--exit-when-acked",
-        INSPECTOR_ID,
-        "--timeout",
-        repr(timeout_s),
-    ]
-    for item in overrides:
-        serve_cmd += ["--set", item]
-    (logs / "commands.txt").write_text(" ".join(listen_cmd) + "\n" + " ".join(serve_cmd) + "\n")
+        state,
+        overrides=tuple(overrides),
+        logs=logs,
+        env={"PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")},
+        cwd=REPO,
+    )
+    listen = spec.inspector(inspector_out, INSPECTOR_ID)
+    explorer = replace(
+        spec.serve(recording, 1, exit_when_acked=INSPECTOR_ID, timeout_s=timeout_s), log=logs / "explorer.log"
+    )
+    (logs / "commands.txt").write_text(commands_text([listen, explorer]))
     keys, robot = Keys(mission), MissionConfig().robot_id
     polls: list[dict[str, Any]] = []
-    files = [(logs / "inspector.log").open("w"), (logs / "explorer.log").open("w")]
-    inspector = serve = None
-    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     t0 = time.monotonic()
-    try:
-        inspector = subprocess.Popen(listen_cmd, cwd=REPO, stdout=files[0], stderr=subprocess.STDOUT, env=env)
-        serve = subprocess.Popen(serve_cmd, cwd=REPO, stdout=files[1], stderr=subprocess.STDOUT, env=env)
+    with Supervisor(stop_timeout_s=30.0) as procs:  # stops serve (its nodes with it), then the Inspector
+        inspector = listen.start(procs)
+        serve = explorer.start(procs)
         wait_for_router(endpoint, serve, 120.0, what="explorer serve")
         with open_session(mode="client", connect=[endpoint], extra_json5=connect_retry()) as session:
             next_poll = time.monotonic()
@@ -265,11 +228,6 @@ def run_one(
             serve.poll() is not None and serve.returncode != 0
         ):  # e.g. its --timeout: the nodes' last counters are still written, report them
             print(f"  [{name}] explorer serve exited with {serve.returncode}; see {logs / 'explorer.log'}", flush=True)
-    finally:
-        _stop(serve)
-        _stop(inspector)
-        for f in files:
-            f.close()
     final = {}
     for node in NODES:
         path = state / "stats" / f"{node}.json"

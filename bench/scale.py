@@ -27,8 +27,6 @@ import argparse
 import json
 import os
 import socket
-import subprocess
-import sys
 import tempfile
 import time
 from collections import defaultdict
@@ -237,62 +235,28 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
     """serve (handover, map, perceive) + inspector listen at rate 0; stats and RSS per poll."""
     import psutil
 
+    from explorer.mission import Mission
     from explorer.status import query_status
+    from explorer.supervisor import Supervisor, wait_for_router
     from explorer.transport import Keys, connect_retry, open_session
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     mission = "scale"
-    sets = [x for o in ["model.ransac_backend=numpy", *overrides] for x in ("--set", o)]
     logs = work / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    listen = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "inspector_stub",
-            "listen",
-            "--connect",
-            endpoint,
-            "--mission",
-            mission,
-            "--out",
-            str(work / "inspector"),
-        ],
-        cwd=ROOT,
-        stdout=(logs / "inspector.log").open("w"),
-        stderr=subprocess.STDOUT,
+    spec = Mission(
+        mission, endpoint, work / "state", overrides=("model.ransac_backend=numpy", *overrides), logs=logs, cwd=ROOT
     )
-    t0 = time.monotonic()
-    serve = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "explorer",
-            "serve",
-            "--input",
-            str(recording),
-            "--rate",
-            "0",
-            "--endpoint",
-            endpoint,
-            "--state",
-            str(work / "state"),
-            "--mission",
-            mission,
-            "--exit-when-acked",
-            "inspector-1",
-            "--timeout",
-            "7200",
-            *sets,
-        ],
-        cwd=ROOT,
-        stdout=(logs / "serve.log").open("w"),
-        stderr=subprocess.STDOUT,
-    )
+    listen = spec.inspector(work / "inspector")
+    serve_process = spec.serve(recording, 0, exit_when_acked="inspector-1", timeout_s=7200)
     samples = []
     keys = Keys(mission)
-    time.sleep(5.0)
-    try:
+    # SIGINT, then SIGKILL after 120 s: the nodes' final stats are written on a clean stop
+    with Supervisor(stop_timeout_s=120.0) as procs:
+        inspector = listen.start(procs)
+        t0 = time.monotonic()
+        serve = serve_process.start(procs)
+        wait_for_router(endpoint, serve, 120.0, what="explorer serve")
         with open_session(mode="client", connect=[endpoint], extra_json5=connect_retry()) as session:
             while serve.poll() is None:
                 time.sleep(poll_s)
@@ -305,7 +269,7 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
                 ):
                     status = query_status(session, keys, robot, node, timeout_s=3.0)  # None: a node between restarts
                     row[node] = status.as_wire() if status is not None else None
-                rss = {"inspector": _rss_mb(listen.pid), "serve": _rss_mb(serve.pid)}
+                rss = {"inspector": _rss_mb(inspector.pid), "serve": _rss_mb(serve.pid)}
                 for child in psutil.Process(serve.pid).children():
                     cmd = child.cmdline()
                     if "node" in cmd:
@@ -318,12 +282,6 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
                     f"rss {json.dumps({k: round(v) for k, v in rss.items()})}",
                     flush=True,
                 )
-    finally:
-        if serve.poll() is None:
-            serve.terminate()
-        serve.wait(timeout=120)
-        listen.terminate()
-        listen.wait(timeout=60)
     wall = time.monotonic() - t0
     final = {
         n: json.loads(p.read_text())

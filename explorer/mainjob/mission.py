@@ -7,14 +7,14 @@ from __future__ import annotations
 
 import json
 import socket
-import subprocess
-import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from explorer.config import MissionConfig
 from explorer.mainjob.common import INSPECTOR_ID, ROOT, MainJobError
+from explorer.mission import Mission, Security, commands_text
 
 
 def free_port() -> int:
@@ -28,49 +28,11 @@ def secure_config(config: MissionConfig, folder: Path) -> MissionConfig:
     Explorer's and the Inspector's certificates and the bundle-signing key made in `folder` by
     deploy/tls/make-certs, then mutual TLS, access control by certificate name and signed
     bundles switched on."""
-    folder = Path(folder).resolve()
-    robot = config.robot_id
-    made = subprocess.run(
-        [str(ROOT / "deploy" / "tls" / "make-certs"), str(folder), "--explorer", robot, "--inspector", INSPECTOR_ID],
-        capture_output=True,
-        text=True,
-    )
-    if made.returncode != 0:
-        raise MainJobError(f"deploy/tls/make-certs failed ({made.returncode}):\n{made.stderr[-2000:]}")
-    return config.model_copy(
-        update={
-            "nodes": config.nodes.model_copy(
-                update={
-                    "tls_root_ca": folder / "ca.crt",
-                    "tls_certificate": folder / f"{robot}.crt",
-                    "tls_private_key": folder / f"{robot}.key",
-                    "access_control": True,
-                    "explorer_identities": [robot],
-                    "inspector_identities": [INSPECTOR_ID],
-                    "signing_key": folder / "bundle-signing.key",
-                }
-            )
-        }
-    )
-
-
-def _inspector_security_args(config: MissionConfig) -> list[str]:
-    """`inspector listen` options for a secured mission (secure_config's files), else none."""
-    nodes = config.nodes
-    if nodes.tls_root_ca is None:
-        return []
-    folder = nodes.tls_root_ca.parent
-    args = [
-        "--tls-ca",
-        str(nodes.tls_root_ca),
-        "--tls-cert",
-        str(folder / f"{INSPECTOR_ID}.crt"),
-        "--tls-key",
-        str(folder / f"{INSPECTOR_ID}.key"),
-    ]
-    if nodes.signing_key is not None:
-        args += ["--explorer-key", str(nodes.signing_key.with_suffix(".pub")), "--explorer-id", config.robot_id]
-    return args
+    try:
+        security = Security.make(folder, config.robot_id, [INSPECTOR_ID])
+    except RuntimeError as exc:
+        raise MainJobError(str(exc)) from exc
+    return config.model_copy(update={"nodes": config.nodes.model_copy(update=security.nodes_settings())})
 
 
 def _bag_scans(bag: Path) -> int:
@@ -120,54 +82,28 @@ def run_mission(
     logs.mkdir(parents=True, exist_ok=True)
     state, inspector_out = out / "explorer_state", out / "inspector"
     n_scans = _bag_scans(recording / "bag")
-    listen_cmd = [
-        sys.executable,
-        "-m",
-        "inspector_stub",
-        "listen",
-        "--connect",
-        endpoint,
-        "--mission",
+    mission = Mission(
         config.mission_id,
-        "--out",
-        str(inspector_out),
-        "--id",
-        INSPECTOR_ID,
-        "--eta",
-        repr(config.inspector.eta_m),
-        *_inspector_security_args(config),
-    ]
-    serve_cmd = [
-        sys.executable,
-        "-m",
-        "explorer",
-        "serve",
-        "--input",
-        str(recording),
-        "--rate",
-        repr(rate),
-        "--endpoint",
         endpoint,
-        "--state",
-        str(state),
-        "--mission",
-        config.mission_id,
-        "--config",
-        str(config_file),
-        "--exit-when-acked",
-        INSPECTOR_ID,
-        "--timeout",
-        repr(timeout_s),
-    ]
-    (logs / "commands.txt").write_text(" ".join(listen_cmd) + "\n" + " ".join(serve_cmd) + "\n")
+        state,
+        config_file=config_file,
+        security=Security.of_nodes(config.nodes, config.robot_id),
+        logs=logs,
+        cwd=ROOT,
+    )
+    listen = mission.inspector(inspector_out, INSPECTOR_ID, eta_m=config.inspector.eta_m)
+    explorer = replace(
+        mission.serve(recording, rate, exit_when_acked=INSPECTOR_ID, timeout_s=timeout_s), log=logs / "explorer.log"
+    )
+    (logs / "commands.txt").write_text(commands_text([listen, explorer]))
     keys, robot = Keys(config.mission_id), config.robot_id
     timeline: list[dict[str, Any]] = []
     t0 = time.monotonic()
     t_replayed = None
     seen_perceive = False
     with Supervisor() as procs:  # stops serve (its nodes with it), then the Inspector, however this ends
-        inspector = procs.start("inspector", listen_cmd, log=logs / "inspector.log", cwd=ROOT)
-        serve = procs.start("serve", serve_cmd, log=logs / "explorer.log", cwd=ROOT)
+        inspector = listen.start(procs)
+        serve = explorer.start(procs)
         try:
             wait_for_router(endpoint, serve, 60.0, what="explorer serve")
         except SupervisorError as exc:

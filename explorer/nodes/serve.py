@@ -5,11 +5,11 @@ to), supervised, and stopped together."""
 from __future__ import annotations
 
 import logging
-import sys
 import time
 from pathlib import Path
 
 from explorer.config import MissionConfig
+from explorer.mission import Mission
 from explorer.nodes.common import session_kwargs
 from explorer.status import HandoverStatus, MapStatus, query_status
 from explorer.supervisor import Supervisor, check_endpoint_free, wait_for_router
@@ -18,27 +18,6 @@ from explorer.transport import Keys, connect_retry, open_session
 log = logging.getLogger(__name__)
 
 ROUTER_START_S = 60.0  # how long the handover node's router may take to come up before serve fails
-
-
-def _node_cmd(node: str, config_file: Path | None, overrides: list[str], cfg: MissionConfig, *extra: str) -> list[str]:
-    cmd = [
-        sys.executable,
-        "-m",
-        "explorer",
-        "node",
-        node,
-        "--endpoint",
-        cfg.nodes.endpoint,
-        "--state",
-        str(cfg.nodes.state_dir),
-        "--mission",
-        cfg.mission_id,
-    ]
-    if config_file:
-        cmd += ["--config", str(config_file)]
-    for item in overrides:
-        cmd += ["--set", item]
-    return cmd + list(extra)
 
 
 EVERY_LIVE = "all"  # `--exit-when-acked all`: every Inspector the handover node counts as live
@@ -85,15 +64,13 @@ def serve_all(
     node resumes from its checkpoint and perceive's scan cache, the handover node from its
     store). Returns an exit code."""
     keys, robot = Keys(cfg.mission_id), cfg.robot_id
-    cmds = {
-        "handover": _node_cmd("handover", config_file, overrides, cfg),
-        "map": _node_cmd("map", config_file, overrides, cfg),
-        "perceive": _node_cmd("perceive", config_file, overrides, cfg, "--input", str(bag), "--rate", str(rate)),
-    }
+    handover_node, map_node, perceive_node = Mission.of_config(cfg, config_file, overrides).nodes(
+        bag, rate, max_restarts
+    )
     check_endpoint_free(cfg.nodes.endpoint)
     code = 0
     with Supervisor(handle_signals=True) as nodes:  # stops perceive, map, handover (SIGINT) however this ends
-        router = nodes.start("handover", cmds["handover"], max_restarts=max_restarts)
+        router = handover_node.start(nodes)
         if not wait_for_router(cfg.nodes.endpoint, router, ROUTER_START_S, stopping=lambda: nodes.stopping):
             return 130
         # Bounded: a router that vanishes right now fails serve instead of hanging it (SIGINT
@@ -103,8 +80,8 @@ def serve_all(
             **session_kwargs(cfg, "client"),
             extra_json5=connect_retry(ROUTER_START_S),
         ) as session:
-            nodes.start("map", cmds["map"], max_restarts=max_restarts)
-            nodes.start("perceive", cmds["perceive"], max_restarts=max_restarts)
+            map_node.start(nodes)
+            perceive_node.start(nodes)
             deadline = time.monotonic() + timeout_s
             done = False
             mapper = handover = None
