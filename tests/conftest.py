@@ -60,3 +60,13 @@ def tiny_clipseg_bundle(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tiny_clipseg")
     export_model(model, processor, vocab, merges, info, out)
     return out
+
+
+@pytest.fixture
+def supervisor():
+    """An explorer/supervisor.py Supervisor for a test's processes: whatever the test left
+    running is stopped at its end (reverse start order, SIGINT then SIGKILL after 60 s)."""
+    from explorer.supervisor import Supervisor
+
+    with Supervisor(stop_timeout_s=60.0) as sup:
+        yield sup

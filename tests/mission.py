@@ -1,7 +1,8 @@
 """A real mission for the fault tests: the three Explorer nodes (handover router, map,
 perceive) and an Inspector, each its own OS process and Zenoh session, started one by one (not
 through `explorer serve`, which stops everything when a node dies) so a test can SIGKILL any of
-them and start it again on the same state. Counters come from the nodes' stats queryables."""
+them and start it again on the same state. The processes are explorer/mission.py's, run by
+explorer/supervisor.py. Counters come from the nodes' stats queryables."""
 
 from __future__ import annotations
 
@@ -15,7 +16,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from explorer.handover.bundle import content_digest
+from explorer.mission import Mission as MissionSpec
+from explorer.mission import Process
 from explorer.status import query_status
+from explorer.supervisor import Supervisor
 from explorer.transport import Keys, connect_retry, open_session
 from schema import codec
 from schema.messages import HandoverBundle
@@ -43,60 +47,45 @@ class Mission:
     overrides: list[str] = field(default_factory=list)
     wrap: dict[str, list[str]] = field(default_factory=dict)  # node -> command prefix (e.g. ip netns exec NS)
     observer: list[str] | None = None  # prefix to run the stats observer (tests/mission_observer.py) with
-    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     events: list[dict] = field(default_factory=list)  # what the test did, when (logged in the report)
 
     def __post_init__(self) -> None:
         self.state, self.out = self.root / "state", self.root / "inspector"
         self.keys = Keys(MISSION)
         self.t0 = time.monotonic()
+        self.supervisor = Supervisor(stop_timeout_s=20.0)
         self._session = None
         self._observer: subprocess.Popen | None = None
         self._observed: dict[str, dict | None] = {}
 
     # -- processes ------------------------------------------------------------------------
-    def cmd(self, node: str) -> list[str]:
+    @property
+    def spec(self) -> MissionSpec:
+        """The mission's processes as explorer/mission.py describes them."""
+        return MissionSpec(
+            MISSION, self.endpoint, self.state, overrides=tuple(OVERRIDES + self.overrides), logs=self.root, cwd=ROOT
+        )
+
+    @property
+    def procs(self) -> dict[str, subprocess.Popen]:
+        return {name: child.proc for name, child in self.supervisor.children.items() if child.proc is not None}
+
+    def process(self, node: str) -> Process:
         if node == "inspector":
-            return [
-                sys.executable,
-                "-m",
-                "inspector_stub",
-                "listen",
-                "--connect",
-                self.endpoint,
-                "--mission",
-                MISSION,
-                "--out",
-                str(self.out),
-                "--id",
-                INSPECTOR,
-            ]
-        cmd = [
-            sys.executable,
-            "-m",
-            "explorer",
-            "node",
-            node,
-            "--endpoint",
-            self.endpoint,
-            "--state",
-            str(self.state),
-            "--mission",
-            MISSION,
-        ]
-        for item in OVERRIDES + self.overrides:
-            cmd += ["--set", item]
+            return self.spec.inspector(self.out, INSPECTOR)
         if node == "perceive":
-            cmd += ["--input", str(self.recording), "--rate", str(self.rate)]
-        return cmd
+            return self.spec.node(node, recording=self.recording, rate=self.rate)
+        return self.spec.node(node)
 
     def start(self, node: str) -> None:
+        """Start `node` (again, after a kill: on the same state, its log appended)."""
+        self.start_process(self.process(node).wrapped(*self.wrap.get(node, [])))
+
+    def start_process(self, process: Process) -> subprocess.Popen:
         self.root.mkdir(parents=True, exist_ok=True)
-        log = (self.root / f"{node}.log").open("a")  # a file: a full pipe nobody reads would block the node
-        self.procs[node] = subprocess.Popen(
-            self.wrap.get(node, []) + self.cmd(node), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT
-        )
-        self.event("start", node)
+        proc = process.start(self.supervisor)
+        self.event("start", process.name)
+        return proc
 
     def kill(self, node: str) -> None:
         proc = self.procs[node]
@@ -119,16 +108,9 @@ class Mission:
         self.start("perceive")
 
     def stop_all(self) -> None:
-        for node in ("perceive", "map", "inspector", "handover"):
-            proc = self.procs.get(node)
-            if proc is not None and proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        for proc in self.procs.values():
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        """In reverse start order (perceive, map, the Inspector, the router last): SIGINT,
+        SIGKILL after 20 s."""
+        self.supervisor.stop_all()
         if self._session is not None:
             self._session.close()
             self._session = None

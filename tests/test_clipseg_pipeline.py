@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 from ports import free_port
 from sim_helpers import short_recording
 
+from explorer.mission import Mission as MissionSpec
 from schema import codec
 from schema.messages import HandoverBundle
 
@@ -28,65 +28,28 @@ def recording(tmp_path_factory):
     return short_recording(tmp_path_factory.mktemp("sim") / "mine", seed=11, duration_s=3.0)
 
 
-def test_serve_with_clipseg_at_real_rate_hands_over_a_bundle(recording, tiny_clipseg_bundle, tmp_path):
+def test_serve_with_clipseg_at_real_rate_hands_over_a_bundle(recording, tiny_clipseg_bundle, tmp_path, supervisor):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     state, out = tmp_path / "state", tmp_path / "inspector"
     out.mkdir()
-    listen = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "inspector_stub",
-            "listen",
-            "--connect",
-            endpoint,
-            "--mission",
-            "m-clip",
-            "--out",
-            str(out),
-            "--set",
-            "inspector.footprint_m=0.4",
-        ],
+    mission = MissionSpec(
+        "m-clip",
+        endpoint,
+        state,
+        overrides=(
+            "see.segmenter=clipseg",
+            f"see.model_dir={json.dumps(str(tiny_clipseg_bundle))}",
+            "nodes.publish_every_frames=10",
+        ),
+        logs=tmp_path,
         cwd=ROOT,
-        stdout=(tmp_path / "inspector.log").open("w"),
-        stderr=subprocess.STDOUT,
     )
+    mission.inspector(out, overrides=["inspector.footprint_m=0.4"]).start(supervisor)
+    serve = mission.serve(recording, 1, exit_when_acked="inspector-1", timeout_s=240)
     try:
-        served = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "explorer",
-                "serve",
-                "--input",
-                str(recording),
-                "--rate",
-                "1",
-                "--endpoint",
-                endpoint,
-                "--state",
-                str(state),
-                "--mission",
-                "m-clip",
-                "--exit-when-acked",
-                "inspector-1",
-                "--timeout",
-                "240",
-                "--set",
-                "see.segmenter=clipseg",
-                "--set",
-                f"see.model_dir={json.dumps(str(tiny_clipseg_bundle))}",
-                "--set",
-                "nodes.publish_every_frames=10",
-            ],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=330,
-        )
+        served = subprocess.run(serve.cmd, cwd=ROOT, capture_output=True, text=True, timeout=330)
     finally:
-        listen.terminate()
-        listen.wait(timeout=30)
+        supervisor.stop("inspector")
     assert served.returncode == 0, served.stderr[-4000:]
     bundle = codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
     assert bundle.scene_graph.segmenter.startswith("clipseg-onnx") and "RANDOM" in bundle.scene_graph.segmenter, (

@@ -18,12 +18,10 @@ from __future__ import annotations
 import random
 import re
 import signal
-import subprocess
-import sys
 import time
 
 import pytest
-from mission import INSPECTOR, MISSION, OVERRIDES, ROOT, Mission, digest, report_figures
+from mission import INSPECTOR, Mission, digest, report_figures
 from ports import free_port
 from sim_helpers import short_recording
 
@@ -174,32 +172,11 @@ def test_serve_restarts_a_killed_node_and_the_mission_ends_with_the_undisturbed_
 
     rng = random.Random(f"{SEED}-serve")
     mission = Mission(recording, tmp_path, f"tcp/127.0.0.1:{free_port()}")
-    cmd = [
-        sys.executable,
-        "-m",
-        "explorer",
-        "serve",
-        "--input",
-        str(recording),
-        "--rate",
-        str(mission.rate),
-        "--endpoint",
-        mission.endpoint,
-        "--state",
-        str(mission.state),
-        "--mission",
-        MISSION,
-        "--exit-when-acked",
-        INSPECTOR,
-        "--timeout",
-        "200",
-    ]
-    for item in OVERRIDES:
-        cmd += ["--set", item]
     try:
         mission.start("inspector")
-        log = (tmp_path / "serve.log").open("w")
-        mission.procs["serve"] = serve = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        serve = mission.start_process(
+            mission.spec.serve(recording, mission.rate, exit_when_acked=INSPECTOR, timeout_s=200)
+        )
         at_frame = rng.randint(6, 16)
         mission.wait_for(lambda: mission.frames() >= at_frame, 90, f"{at_frame} scans in the map")
         (child,) = [p for p in psutil.Process(serve.pid).children() if "map" in p.cmdline()[4:6]]

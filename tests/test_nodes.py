@@ -9,11 +9,10 @@ last version from its store to an Inspector that starts after the Explorer finis
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
-import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +20,11 @@ import pytest
 from ports import free_port
 from sim_helpers import short_recording
 
+from explorer import mission as mission_spec
 from explorer.config import InspectorConfig, load_config
 from explorer.handover.chunk_store import ChunkStore
+from explorer.mission import Mission as MissionSpec
+from explorer.supervisor import Supervisor
 from explorer.transport import Keys, connect_retry, open_session
 from inspector_stub.node import load_versions
 from inspector_stub.receiver import VersionRecord
@@ -34,8 +36,7 @@ pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).parents[1]
 # Every process starts from the committed two-machine configurations (deploy/zenoh/).
-EXPLORER_ZENOH = f"nodes.zenoh_config={ROOT / 'deploy' / 'zenoh' / 'explorer.json5'}"
-INSPECTOR_ZENOH = ["--zenoh-config", str(ROOT / "deploy" / "zenoh" / "inspector.json5")]
+EXPLORER_ZENOH, INSPECTOR_ZENOH = mission_spec.EXPLORER_ZENOH, mission_spec.INSPECTOR_ZENOH
 INSPECTOR_ALIVE = Keys("m-test").alive("inspector-1", "inspector")
 # 2 m tiles, not the default 10 m: the 60 m LiDAR sees the whole mapped area (~25 x 24 m) from
 # every pose of this 3 s drive, so each 10 scans add voxels to every 10 m (and 5 m) tile and no
@@ -49,67 +50,31 @@ def recording(tmp_path_factory):
     return short_recording(tmp_path_factory.mktemp("sim") / "mine", seed=5)
 
 
-def _start_listen(endpoint: str, out: Path, *extra: str) -> subprocess.Popen:
-    cmd = [
-        sys.executable,
-        "-m",
-        "inspector_stub",
-        "listen",
-        "--connect",
-        endpoint,
-        "--mission",
-        "m-test",
-        "--out",
-        str(out),
-        *INSPECTOR_ZENOH,
-        "--set",
-        "inspector.footprint_m=0.4",
-        *extra,
-    ]
-    out.mkdir(parents=True, exist_ok=True)
-    # A file, not a pipe: nobody reads a pipe while it runs, and a full one would block its logging.
-    return subprocess.Popen(
-        cmd, cwd=ROOT, stdout=(out.parent / f"{out.name}.log").open("a"), stderr=subprocess.STDOUT, text=True
+def _mission(endpoint: str, state: Path, logs: Path) -> MissionSpec:
+    """The mission's processes; each log at `logs/<name>.log`."""
+    return MissionSpec(
+        "m-test", endpoint, state, overrides=(TILES,), explorer_zenoh=EXPLORER_ZENOH, logs=logs, cwd=ROOT
     )
 
 
-def _serve(recording: Path, endpoint: str, state: Path, rate: float = 0.0) -> subprocess.CompletedProcess:
+def _start_listen(supervisor: Supervisor, mission: MissionSpec, out: Path, *extra: str) -> subprocess.Popen:
+    """`inspector listen` into `out`, named (and logged, appended) as `out`'s folder name."""
+    out.mkdir(parents=True, exist_ok=True)
+    listen = mission.inspector(
+        out, None, *extra, zenoh_config=INSPECTOR_ZENOH, overrides=["inspector.footprint_m=0.4"], name=out.name
+    )
+    return listen.start(supervisor)
+
+
+def _serve(mission: MissionSpec, recording: Path, rate: float = 0.0) -> subprocess.CompletedProcess:
     """`rate`: replay speed (0: as fast as possible). Niced: on this one machine the Explorer's
     perception would otherwise starve the Inspector (a robot with its own CPU in the field)."""
-    cmd = [
-        "nice",
-        "-n",
-        "10",
-        sys.executable,
-        "-m",
-        "explorer",
-        "serve",
-        "--input",
-        str(recording),
-        "--rate",
-        str(rate),
-        "--endpoint",
-        endpoint,
-        "--state",
-        str(state),
-        "--mission",
-        "m-test",
-        "--exit-when-acked",
-        "inspector-1",
-        "--set",
-        "nodes.publish_every_frames=10",
-        # every frame segmented at any rate: the restart below replays at rate 0, and scans it
-        # integrates again (after the last checkpoint) must be the same as the first run's
-        "--set",
-        "perceive.policy=every_frame",
-        "--set",
-        EXPLORER_ZENOH,
-        "--set",
-        TILES,
-        "--timeout",
-        "200",
-    ]
-    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    # every frame segmented at any rate: the restart below replays at rate 0, and scans it
+    # integrates again (after the last checkpoint) must be the same as the first run's
+    serve = replace(
+        mission, overrides=("nodes.publish_every_frames=10", "perceive.policy=every_frame", *mission.overrides)
+    ).serve(recording, rate, exit_when_acked="inspector-1", timeout_s=200)
+    return subprocess.run(serve.wrapped("nice", "-n", "10").cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 
 class LivelinessWatch:
@@ -175,25 +140,25 @@ def _check_versions(records: list[VersionRecord]) -> None:
         before |= set(r.hashes) | set(r.unused)
 
 
-def _stop(proc: subprocess.Popen, out: Path) -> str:
-    proc.send_signal(signal.SIGINT)
-    proc.wait(timeout=60)
+def _stop(supervisor: Supervisor, out: Path) -> str:
+    supervisor.stop(out.name)
     return (out.parent / f"{out.name}.log").read_text()
 
 
-def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
+def test_serve_and_inspector_in_separate_processes(recording, tmp_path, supervisor):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     state, out = tmp_path / "state", tmp_path / "inspector"
-    listener = _start_listen(endpoint, out)
+    mission = _mission(endpoint, state, tmp_path)
+    listener = _start_listen(supervisor, mission, out)
     watch = LivelinessWatch(endpoint, INSPECTOR_ALIVE)
     try:
         # At a tenth of real time (30 s) a version comes every ~10 s: the Inspector completes each
         # before the next (as fast as possible, v1 was superseded after 134-137 of its 160 chunks
         # in some runs, leaving no two versions to compare).
-        served = _serve(recording, endpoint, state, rate=0.1)
+        served = _serve(mission, recording, rate=0.1)
     finally:
         watch.stop()
-        log = _stop(listener, out)
+        log = _stop(supervisor, out)
     assert served.returncode == 0, served.stderr[-4000:]
     assert listener.returncode == 0, log[-3000:]
     # the perceive node says what made its confidence maps: here the oracle, not a learned model
@@ -253,11 +218,11 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
 
     # Restart everything on the same state: the mapper restores its checkpoint and skips the
     # replayed scans, the handover node serves its stored bundle, the Inspector fetches nothing.
-    listener = _start_listen(endpoint, out)
+    _start_listen(supervisor, mission, out)
     try:
-        again = _serve(recording, endpoint, state)
+        again = _serve(mission, recording)
     finally:
-        _stop(listener, out)
+        _stop(supervisor, out)
     assert again.returncode == 0, again.stderr[-4000:]
     stats = json.loads((out / "inspector_stats.json").read_text())
     assert stats["fetched"] == 0, stats
@@ -271,38 +236,16 @@ def test_serve_and_inspector_in_separate_processes(recording, tmp_path):
     # no map to re-cut tiles from), then a fresh Inspector with an empty folder: it gets the last
     # version from the router's cache and every chunk from the handover node's on-disk store.
     late = tmp_path / "late-inspector"
-    handover = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "explorer",
-            "node",
-            "handover",
-            "--endpoint",
-            endpoint,
-            "--state",
-            str(state),
-            "--mission",
-            "m-test",
-            "--set",
-            EXPLORER_ZENOH,
-            "--set",
-            TILES,
-        ],
-        cwd=ROOT,
-        stdout=(tmp_path / "handover.log").open("w"),
-        stderr=subprocess.STDOUT,
-    )
+    mission.node("handover").start(supervisor)
     try:
-        listener = _start_listen(endpoint, late, "--exit-after-version", str(last.bundle_version))
+        listener = _start_listen(supervisor, mission, late, "--exit-after-version", str(last.bundle_version))
         try:
             listener.wait(timeout=120)
         finally:
-            log = _stop(listener, late)  # it exits by itself once it planned the last version
+            log = _stop(supervisor, late)  # it exits by itself once it planned the last version
         assert _presence_after_exit(endpoint) == [], "the Inspector's token outlived it"
     finally:
-        handover.send_signal(signal.SIGINT)
-        handover.wait(timeout=30)
+        supervisor.stop("handover")
     assert listener.returncode == 0, log[-3000:]
     stats = json.loads((late / "inspector_stats.json").read_text())
     assert stats["planned_versions"] == [last.bundle_version] and stats["fetched"] == len(last.tiles), stats

@@ -11,7 +11,7 @@ import json
 import threading
 
 import pytest
-from mission import Mission
+from mission import INSPECTOR, Mission
 from ports import free_port
 from sim_helpers import short_recording
 from test_ros2_out import TYPES, check_against_folder
@@ -30,11 +30,11 @@ class RosMission(Mission):
 
     ros2_endpoint: str = ""
 
-    def cmd(self, node: str) -> list[str]:
-        cmd = super().cmd(node)
+    def process(self, node: str):
         if node == "inspector":
-            cmd += ["--set", f"inspector.ros2.listen=[{self.ros2_endpoint}]", "--set", "inspector.ros2.connect=[]"]
-        return cmd
+            ros2 = [f"inspector.ros2.listen=[{self.ros2_endpoint}]", "inspector.ros2.connect=[]"]
+            return self.spec.inspector(self.out, INSPECTOR, overrides=ros2)
+        return super().process(node)
 
 
 def late_subscriber(endpoint: str, keys: list[str], timeout_s: float = 30.0) -> dict[str, list[bytes]]:

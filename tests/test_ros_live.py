@@ -5,9 +5,6 @@ test process that publishes a recording's raw messages."""
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -21,6 +18,8 @@ from sim_helpers import short_recording
 
 from explorer.datasets.ros_live import LiveRosFrames
 from explorer.datasets.rosbag import RosbagDataset
+from explorer.mission import Mission as MissionSpec
+from explorer.supervisor import wait_for_router
 from explorer.transport import Keys, connect_retry, open_session
 
 # Separate processes over Zenoh for a whole mission: minutes on 2 cores.
@@ -75,41 +74,22 @@ def test_bad_cdr_is_a_clear_error():
         LiveRosFrames(slop_ns=1).push("sonar", b"")
 
 
-def test_perceive_consumes_live_ros_messages_from_zenoh(recording, tmp_path):
+def test_perceive_consumes_live_ros_messages_from_zenoh(recording, tmp_path, supervisor):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys_json = json.dumps({role: topic.lstrip("/") for topic, role in ROLE_OF_TOPIC.items()})
-    common = [
-        "--endpoint",
-        endpoint,
-        "--state",
-        str(tmp_path / "state"),
-        "--mission",
+    mission = MissionSpec(
         "live",
-        "--set",
-        "nodes.publish_every_frames=5",
-        "--set",
-        "nodes.stats_log_s=1",
-    ]
-    log = (tmp_path / "nodes.log").open("w")
-
-    def node(*args):
-        return subprocess.Popen(
-            [sys.executable, "-m", "explorer", "node", *args, *common], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT
-        )
-
-    procs = [node("handover")]
-    time.sleep(2.0)
-    procs += [
-        node("map"),
-        node(
-            "perceive",
-            "--live",
-            "--truth",
-            str(recording / "ground_truth.json"),
-            "--set",
-            f"nodes.ros_keys={keys_json}",
-        ),
-    ]
+        endpoint,
+        tmp_path / "state",
+        overrides=("nodes.publish_every_frames=5", "nodes.stats_log_s=1"),
+        logs=tmp_path,
+        cwd=ROOT,
+    )
+    router = mission.node("handover").start(supervisor)
+    wait_for_router(endpoint, router, 60.0)
+    mission.node("map").start(supervisor)
+    live = ("--live", "--truth", str(recording / "ground_truth.json"), "--set", f"nodes.ros_keys={keys_json}")
+    mission.node("perceive", *live).start(supervisor)
     keys = Keys("live")
     try:
         with open_session(mode="client", connect=[endpoint], extra_json5=connect_retry()) as session:
@@ -141,13 +121,10 @@ def test_perceive_consumes_live_ros_messages_from_zenoh(recording, tmp_path):
                     break
                 time.sleep(0.5)
     finally:
-        for proc in reversed(procs):
-            proc.send_signal(signal.SIGINT)
-        for proc in procs:
-            proc.wait(timeout=30)
+        supervisor.stop_all()  # perceive, map, then the router
     # A live stream is never flushed: the last scans wait for a later image or odometry that does
     # not come (the unit test above checks the pairing itself exactly).
-    text = (tmp_path / "nodes.log").read_text()
+    text = "".join((tmp_path / f"{node}.log").read_text() for node in ("handover", "map", "perceive"))
     assert stats.get("frames", 0) >= n_scans - 4, (stats, text[-4000:])
     # Every node logs its counters while it runs (nodes.stats_log_s), not only at exit.
     for node in ("handover", "map", "perceive"):

@@ -14,6 +14,9 @@ from pathlib import Path
 import pytest
 from ports import free_port
 
+from explorer.mission import Mission as MissionSpec
+from explorer.mission import Security
+from explorer.supervisor import Supervisor
 from explorer.transport import TlsFiles, handover_acl, zenoh_config
 
 ROOT = Path(__file__).parents[1]
@@ -103,34 +106,9 @@ def intrusion(certs, tmp_path_factory) -> dict:
     endpoint = f"tls/127.0.0.1:{free_port()}"
     explorer = _role("explorer", endpoint, str(mission), str(work), log=work / "explorer.log")
     out = work / "inspector"
-    listen = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "inspector_stub",
-            "listen",
-            "--connect",
-            endpoint,
-            "--mission",
-            "sec-mission",
-            "--out",
-            str(out),
-            "--tls-ca",
-            str(mission / "ca.crt"),
-            "--tls-cert",
-            str(mission / "inspector-1.crt"),
-            "--tls-key",
-            str(mission / "inspector-1.key"),
-            "--explorer-key",
-            str(mission / "bundle-signing.pub"),
-            "--explorer-id",
-            "explorer-1",
-        ],
-        cwd=ROOT,
-        stdout=(work / "inspector.log").open("w"),
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    procs = Supervisor(stop_timeout_s=30.0)
+    spec = MissionSpec("sec-mission", endpoint, work / "state", security=Security(mission), logs=work, cwd=ROOT)
+    listen = spec.inspector(out).start(procs)
     try:
         assert explorer.stdout.readline().strip() == "published v1"
         _wait_for(out / "plan.json", 60)
@@ -157,6 +135,7 @@ def intrusion(certs, tmp_path_factory) -> dict:
         for proc in (listen, explorer):
             if proc.poll() is None:
                 proc.kill()
+        procs.stop_all()  # closes the Inspector's log
     return {
         "intruders": results,
         "explorer": served,
@@ -234,7 +213,7 @@ def test_forged_altered_and_unsigned_bundles_through_a_relay_are_rejected_with_r
 
 
 @pytest.mark.slow
-def test_secured_serve_and_inspector_end_to_end(certs, tmp_path):
+def test_secured_serve_and_inspector_end_to_end(certs, tmp_path, supervisor):
     """`explorer serve` (three processes: the router with TLS, ACL and a signing key, map and
     perceive connecting to it over mTLS on loopback) hands over to `inspector listen`."""
     from sim_helpers import short_recording
@@ -247,67 +226,21 @@ def test_secured_serve_and_inspector_end_to_end(certs, tmp_path):
     port = free_port()
     state, out = tmp_path / "state", tmp_path / "inspector"
     out.mkdir()
-    listen = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "inspector_stub",
-            "listen",
-            "--connect",
-            f"tls/127.0.0.1:{port}",
-            "--mission",
-            "m-sec",
-            "--out",
-            str(out),
-            "--tls-ca",
-            str(mission / "ca.crt"),
-            "--tls-cert",
-            str(mission / "inspector-1.crt"),
-            "--tls-key",
-            str(mission / "inspector-1.key"),
-            "--explorer-key",
-            str(mission / "bundle-signing.pub"),
-        ],
-        cwd=ROOT,
-        stdout=(tmp_path / "inspector.log").open("w"),
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    security = [
-        f"nodes.tls_root_ca={mission / 'ca.crt'}",
-        f"nodes.tls_certificate={mission / 'explorer-1.crt'}",
-        f"nodes.tls_private_key={mission / 'explorer-1.key'}",
-        "nodes.access_control=true",
-        f"nodes.signing_key={mission / 'bundle-signing.key'}",
-    ]
-    cmd = [
-        sys.executable,
-        "-m",
-        "explorer",
-        "serve",
-        "--input",
-        str(recording),
-        "--rate",
-        "0",
-        "--endpoint",
-        f"tls/0.0.0.0:{port}",
-        "--state",
-        str(state),
-        "--mission",
+    spec = MissionSpec(
         "m-sec",
-        "--exit-when-acked",
-        "inspector-1",
-        "--timeout",
-        "200",
-        "--set",
-        "nodes.publish_every_frames=10",
-        *[a for s in security for a in ("--set", s)],
-    ]
+        f"tls/0.0.0.0:{port}",  # the Inspector dials it on loopback, which the Explorer's certificate names
+        state,
+        overrides=("nodes.publish_every_frames=10",),
+        security=Security(mission, name_explorer=False),
+        logs=tmp_path,
+        cwd=ROOT,
+    )
+    spec.inspector(out).start(supervisor)
+    serve = spec.serve(recording, 0, exit_when_acked="inspector-1", timeout_s=200)
     try:
-        served = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+        served = subprocess.run(serve.cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     finally:
-        listen.send_signal(signal.SIGINT)
-        listen.wait(timeout=60)
+        supervisor.stop("inspector")
     log = (tmp_path / "inspector.log").read_text()
     assert served.returncode == 0, served.stderr[-4000:]
     assert "signed by key" in served.stderr

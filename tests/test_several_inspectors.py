@@ -14,8 +14,6 @@ from __future__ import annotations
 import json
 import re
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -24,6 +22,8 @@ import pytest
 from ports import free_port
 from sim_helpers import short_recording
 
+from explorer.mission import EXPLORER_ZENOH, INSPECTOR_ZENOH
+from explorer.mission import Mission as MissionSpec
 from explorer.transport import Keys, NodeStats, connect_retry, decode_counted, open_session
 from inspector_stub.node import load_versions
 from schema.messages import HandoverBundle, StandoffPlan
@@ -79,31 +79,6 @@ class BundleWatch:
         self._thread.join(timeout=30)
 
 
-def _listen(endpoint: str, out: Path, inspector_id: str) -> subprocess.Popen:
-    cmd = [
-        sys.executable,
-        "-m",
-        "inspector_stub",
-        "listen",
-        "--connect",
-        endpoint,
-        "--mission",
-        MISSION,
-        "--out",
-        str(out),
-        "--id",
-        inspector_id,
-        "--zenoh-config",
-        str(ROOT / "deploy" / "zenoh" / "inspector.json5"),
-        "--set",
-        "inspector.footprint_m=0.4",
-    ]
-    out.mkdir(parents=True, exist_ok=True)
-    return subprocess.Popen(
-        cmd, cwd=ROOT, stdout=(out.parent / f"{out.name}.log").open("a"), stderr=subprocess.STDOUT, text=True
-    )
-
-
 def _latest_record(out: Path):
     try:
         records = load_versions(out)
@@ -112,46 +87,33 @@ def _latest_record(out: Path):
     return records[-1] if records else None
 
 
-def test_three_inspectors_partition_every_area_and_recover_from_losing_one(tmp_path):
+def test_three_inspectors_partition_every_area_and_recover_from_losing_one(tmp_path, supervisor):
     recording = short_recording(tmp_path / "mine", seed=5)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     outs = {i: tmp_path / i for i in INSPECTORS}
-    serve_cmd = [
-        "nice",
-        "-n",
-        "10",
-        sys.executable,
-        "-m",
-        "explorer",
-        "serve",
-        "--input",
-        str(recording),
-        "--rate",
-        "0",
-        "--endpoint",
-        endpoint,
-        "--state",
-        str(tmp_path / "state"),
-        "--mission",
+    mission = MissionSpec(
         MISSION,
-        "--exit-when-acked",
-        "all",
-        "--timeout",
-        "240",
-        "--set",
-        f"nodes.zenoh_config={ROOT / 'deploy' / 'zenoh' / 'explorer.json5'}",
-        "--set",
-        "nodes.publish_every_frames=10",
-        # 1 m linkage: this drive's deposits form three areas (5 m: fewer than Inspectors).
-        "--set",
-        "plan.area_linkage_m=1.0",
-        "--set",
-        f"handover.reassign_after_s={REASSIGN_AFTER_S}",
-    ]
-    serve = subprocess.Popen(
-        serve_cmd, cwd=ROOT, stdout=(tmp_path / "serve.log").open("w"), stderr=subprocess.STDOUT, text=True
+        endpoint,
+        tmp_path / "state",
+        overrides=(
+            "nodes.publish_every_frames=10",
+            # 1 m linkage: this drive's deposits form three areas (5 m: fewer than Inspectors).
+            "plan.area_linkage_m=1.0",
+            f"handover.reassign_after_s={REASSIGN_AFTER_S}",
+        ),
+        explorer_zenoh=EXPLORER_ZENOH,
+        logs=tmp_path,  # serve.log, <inspector id>.log
+        cwd=ROOT,
     )
-    procs = {i: _listen(endpoint, outs[i], i) for i in INSPECTORS}
+    serve_process = mission.serve(recording, 0, exit_when_acked="all", timeout_s=240).wrapped("nice", "-n", "10")
+    serve = serve_process.start(supervisor)
+    procs = {}
+    for i in INSPECTORS:
+        outs[i].mkdir(parents=True, exist_ok=True)
+        listen = mission.inspector(
+            outs[i], i, zenoh_config=INSPECTOR_ZENOH, overrides=["inspector.footprint_m=0.4"], name=i
+        )
+        procs[i] = listen.start(supervisor)
     watch = BundleWatch(endpoint)
     kill_ns = None
     try:
@@ -171,13 +133,7 @@ def test_three_inspectors_partition_every_area_and_recover_from_losing_one(tmp_p
         procs[KILLED].wait(timeout=10)
         assert serve.wait(timeout=240) == 0, (tmp_path / "serve.log").read_text()[-4000:]
     finally:
-        for p in [*procs.values(), serve]:
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-                try:
-                    p.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        supervisor.stop_all()  # the Inspectors, then serve (if it is still running)
         watch.stop()
     serve_log = (tmp_path / "serve.log").read_text()
 
