@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -31,6 +32,7 @@ import numpy as np
 from explorer import channels
 from explorer.config import MissionConfig
 from explorer.files import write_atomic
+from explorer.handover.budget import handover_budgets
 from explorer.handover.bundle import assignment_digest, content_digest, make_bundle
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.presence import InspectorPresence
@@ -68,6 +70,9 @@ class HandoverNode:
                 )
             except SchemaError as exc:  # a torn or foreign file: start a fresh history, say so
                 log.warning("ignoring %s: %s", self.latest_path, exc)
+        # Versions count on from the latest bundle, in its epoch; a fresh history (versions from 1
+        # again) gets a new one, so an Inspector can tell it from a replay of an older bundle.
+        self.run_epoch = self.latest.run_epoch if self.latest and self.latest.run_epoch else secrets.token_hex(8)
         self.tiles = TileTable(config.handover, self.store, root / "tiles.json")
         self._manifest: MapTiles | None = None  # the latest delta (its manifest; payload already taken)
         self._incoming: dict[
@@ -210,6 +215,7 @@ class HandoverNode:
             tiles,
             self.config.handover,
             assignments,
+            run_epoch=self.run_epoch,
         )
         write_atomic(
             self.latest_path,
@@ -310,7 +316,13 @@ class HandoverNode:
                 channels.liveliness_subscriber(session, keys.alive_inspectors(), self.on_presence),
             ]
             with HandoverService(
-                session, keys, self.store, robot, stats=self.stats, signing_key=self.signing_key
+                session,
+                keys,
+                self.store,
+                robot,
+                stats=self.stats,
+                signing_key=self.signing_key,
+                budgets=handover_budgets(self.config.handover.budgets),
             ) as service:
                 self.service = service
                 if self.latest is not None:
