@@ -6,7 +6,8 @@ that starts a mission (the main job, `explorer serve`, bench/live.py, bench/scal
 multi-process tests) builds its commands here and starts them with `Process.start` on an
 `explorer.supervisor.Supervisor`.
 
-A `Mission` is a pure description (dataclasses, no I/O but `Security.make`).
+Building a `Mission` and its processes does no I/O: `Security.make` runs make-certs and
+`Process.start` starts the process.
 """
 
 from __future__ import annotations
