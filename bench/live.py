@@ -178,8 +178,9 @@ def run_one(
     name: str, recording: Path, out: Path, overrides: list[str], poll_s: float, timeout_s: float
 ) -> dict[str, Any]:
     """One replay at rate 1 through serve + an Inspector; returns every poll and the final stats."""
+    from explorer.channels import Keys
     from explorer.config import MissionConfig
-    from explorer.transport import Keys, open_session
+    from explorer.transport import open_session
 
     out.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"

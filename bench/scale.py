@@ -74,6 +74,7 @@ def _minute(stamp_ns: int, t0_ns: int) -> int:
 def offline(recording: Path, overrides: list[str], work: Path) -> dict:
     """Per minute of mission: scans, CPU per scan (median, p95), checkpoint bytes, versions with
     their CPU, tiles encoded and new chunk bytes, RSS; plus full-encode vs no-change versions."""
+    from explorer.channels import Keys
     from explorer.config import load_config
     from explorer.datasets.rosbag import open_recording
     from explorer.handover.bundle import store_map_tiles
@@ -83,7 +84,6 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
     from explorer.nodes.mapper import MapNode
     from explorer.nodes.perceive import scan_messages
     from explorer.pipeline import Perception, PipelineError
-    from explorer.transport import Keys
 
     config = load_config(
         None, [f"nodes.state_dir={json.dumps(str(work / 'state'))}", "model.ransac_backend=numpy", *overrides]
@@ -237,8 +237,9 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
     """serve (handover, map, perceive) + inspector listen at rate 0; stats and RSS per poll."""
     import psutil
 
+    from explorer.channels import Keys
     from explorer.status import query_status
-    from explorer.transport import Keys, open_session
+    from explorer.transport import open_session
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     mission = "scale"

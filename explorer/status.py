@@ -19,7 +19,7 @@ log = logging.getLogger(__name__)
 
 
 class ProcessStatus(BaseModel):
-    """What every process counts (`transport.NodeStats`) and whose reply it is."""
+    """What every process counts (`node_stats.NodeStats`) and whose reply it is."""
 
     model_config = ConfigDict(extra="allow")
 
@@ -143,9 +143,9 @@ def parse_status(body: dict[str, Any]) -> Status:
 def query_status(session, keys, robot: str, node: str, timeout_s: float | None = None, stats=None) -> Status | None:
     """Ask `node` of `robot` for its status (the `stats` channel); None when it does not answer
     (down, restarting, the router away) or its reply is not a valid status of that node (logged,
-    counted in `stats`, a `transport.NodeStats`, when given)."""
+    counted in `stats`, a `node_stats.NodeStats`, when given)."""
     from explorer import channels
-    from explorer.transport import read_stats
+    from explorer.node_stats import read_stats
 
     try:
         replies = list(

@@ -23,13 +23,14 @@ import numpy as np
 import yaml
 
 from explorer import channels
+from explorer.channels import Keys
 from explorer.config import InspectorConfig
 from explorer.files import write_atomic
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.tiles import decode_tile, key_from_str
 from explorer.pcd import write_pcd
 from explorer.status import InspectorStatus
-from explorer.transport import Keys, TlsFiles, open_session
+from explorer.transport import TlsFiles, open_session
 from inspector_stub.receiver import InspectorReceiver, VersionRecord
 from inspector_stub.standoff import plan_targets
 from schema import codec

@@ -26,7 +26,8 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from explorer import channels
-from explorer.transport import Keys, NodeStats, decode_counted
+from explorer.channels import Keys
+from explorer.node_stats import NodeStats, decode_counted
 from schema import codec, signing
 from schema.errors import SchemaError, SignatureError, UnknownKindError
 from schema.messages import Ack, HandoverBundle, MapChunk, MapTileRef, SignedBundle
@@ -153,7 +154,7 @@ class InspectorReceiver:
     def open_bundle(self, payload: bytes) -> HandoverBundle | None:
         """A received bundle payload -> the bundle, or None (logged, counted by reason) when it
         is malformed, fails the signature policy, or names its Explorer or mission in ways that
-        disagree (the bundle rule of `explorer.transport.IDENTITY_RULES`, in that order)."""
+        disagree (the bundle rule of `explorer.channels.BUNDLE`, in that order)."""
         try:
             decoded = codec.decode(payload)
             outer = decoded.message

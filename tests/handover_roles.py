@@ -13,8 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from explorer.acl import handover_acl
+from explorer.channels import Keys
 from explorer.handover.chunk_store import ChunkStore
-from explorer.transport import Keys, TlsFiles, handover_acl, open_session
+from explorer.transport import TlsFiles, open_session
 from schema.generate import golden_messages
 from schema.messages import HandoverBundle, MapTileRef
 

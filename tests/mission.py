@@ -14,9 +14,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from explorer.channels import Keys
 from explorer.handover.bundle import content_digest
 from explorer.status import query_status
-from explorer.transport import Keys, open_session
+from explorer.transport import open_session
 from schema import codec
 from schema.messages import HandoverBundle
 

@@ -29,10 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
+from explorer.acl import handover_acl
+from explorer.channels import Keys
 from explorer.config import HandoverConfig
 from explorer.handover.bundle import make_bundle, store_map_tiles
 from explorer.handover.chunk_store import ChunkStore
-from explorer.transport import Keys, TlsFiles, handover_acl, open_session
+from explorer.transport import TlsFiles, open_session
 from schema import codec, signing
 from schema.generate import golden_messages
 from schema.messages import Ack, HandoverBundle, MapChunk, SignedBundle
@@ -343,7 +345,7 @@ def watcher(endpoint: str, certs: Path) -> None:
     import zenoh
 
     from explorer.handover.service import HandoverService
-    from explorer.transport import NodeStats, decode_counted, read_stats
+    from explorer.node_stats import NodeStats, decode_counted, read_stats
     from schema.messages import MapCloud, SceneGraph
 
     store = ChunkStore(Path(str(certs) + "-watcher-store"))

@@ -5,19 +5,23 @@ parser knows, and no node declares a stream with Zenoh QoS literals of its own."
 from __future__ import annotations
 
 import re
+import sys
 from pathlib import Path
 
 import pytest
 
 from explorer import channels
+from explorer.acl import handover_acl, receivable
 from explorer.channels import (
     CHANNELS,
+    IDENTITY_RULES,
     Channel,
+    Keys,
     Qos,
     architecture_doc_with_table,
+    parse_key,
     render_channel_table,
 )
-from explorer.transport import IDENTITY_RULES, Keys, handover_acl, parse_key
 
 ROOT = Path(__file__).parents[1]
 
@@ -42,7 +46,7 @@ def test_every_channel_key_is_a_key_the_identity_rules_know(ch):
     params = {"robot": "explorer-1", "node": "map", "content_hash": "ab" * 32, "inspector": "inspector-1", "seq": 3}
     import inspect
 
-    method = getattr(Keys("m1"), ch.key)
+    method = getattr(Keys("m1"), ch.key.method)
     key = ch.key_for(Keys("m1"), **{p: params[p] for p in inspect.signature(method).parameters})
     if ch.name == "scan_archive":
         key = key.rsplit("/", 1)[0] + "/cloud"  # the replies' key: `.../<seq>/cloud`
@@ -51,19 +55,20 @@ def test_every_channel_key_is_a_key_the_identity_rules_know(ch):
             parse_key(key)
         return
     parsed = parse_key(key)
-    assert parsed.kind == ch.identity and parsed.kind in IDENTITY_RULES
+    assert parsed.kind == ch.identity.kind and parsed.kind in IDENTITY_RULES
 
 
 def test_acl_inspector_rights_come_from_the_table():
     acl = handover_acl(["explorer-1"], ["inspector-7"])
     rules = {r["id"]: r for r in acl["rules"]}
-    assert rules["inspector-receive"]["key_exprs"] == channels.inspector_scopes() == rules["inspector-ask"]["key_exprs"]
+    scopes = receivable("inspector")
+    assert rules["inspector-receive"]["key_exprs"] == scopes == rules["inspector-ask"]["key_exprs"]
     # every channel an Inspector receives is covered by a scope, and an advanced one by its @adv twin
     for ch in CHANNELS:
-        if ch.inspector is not None:
-            assert ch.inspector.scope in channels.inspector_scopes()
+        if (rights := ch.rights_of("inspector")) is not None:
+            assert rights.scope in scopes
             if ch.qos.cache is not None:
-                assert ch.inspector.scope + "/@adv/**" in channels.inspector_scopes()
+                assert rights.scope + "/@adv/**" in scopes
     assert rules["own-inspector-7"]["key_exprs"] == ["persephone/*/handover/ack/inspector-7"]
     assert rules["presence-inspector-7"]["key_exprs"] == ["persephone/*/alive/inspector-7/**"]
 
@@ -101,3 +106,62 @@ def test_nodes_declare_by_channel_not_with_zenoh_literals():
                 ):
                     offenders.append(f"{path.relative_to(ROOT)}:{n}: {line.strip()}")
     assert not offenders, "declare through explorer.channels:\n" + "\n".join(offenders)
+
+
+def _table_with_the_docs_example_row(tmp_path, monkeypatch):
+    """explorer/channels.py with the example row of docs/architecture.md ('Adding a stream')
+    appended to CHANNELS, imported as a module of its own."""
+    import importlib.util
+
+    doc = channels.ARCHITECTURE_DOC.read_text()
+    row = doc.split("<!-- example-row:start -->\n```python\n", 1)[1].split("```\n<!-- example-row:end -->", 1)[0]
+    source = Path(channels.__file__).read_text()
+    end = "\n)\nBY_NAME: dict[str, Channel]"
+    assert source.count(end) == 1
+    path = tmp_path / "channels_with_relay.py"
+    path.write_text(source.replace(end, "\n" + row.rstrip() + end))
+    spec = importlib.util.spec_from_file_location("channels_with_relay", path)
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_new_stream_is_one_row(tmp_path, monkeypatch):
+    """The docs' example: one row gives the relay's key, its parse, its identity check, both
+    generated tables and the relay's ACL policy, and leaves every Inspector right as it was."""
+    import time
+
+    import numpy as np
+
+    from explorer import acl
+    from schema import codec
+    from schema.messages import Odometry
+
+    ext = _table_with_the_docs_example_row(tmp_path, monkeypatch)
+    key = ext.Keys("m1").relay_status("relay-1")
+    assert key == "persephone/m1/relay/relay-1/status"
+    assert ext.parse_key(key) == ext.KeyIdentity("relay_status", "m1", robot="relay-1")
+    assert not hasattr(channels.Keys, "relay_status")  # the real table is untouched
+    with pytest.raises(ValueError):
+        parse_key(key)
+
+    odom = Odometry(stamp_ns=1, position=np.zeros(3), orientation_xyzw=[0, 0, 0, 1.0])
+    forged = codec.decode(codec.encode(odom, mission_id="m1", sender="relay-2", seq=1, stamp_ns=time.time_ns()))
+    genuine = codec.decode(codec.encode(odom, mission_id="m1", sender="relay-1", seq=1, stamp_ns=time.time_ns()))
+    assert ext.claim_mismatch(key, forged)[0] == "sender_mismatch"
+    assert ext.claim_mismatch(key, genuine) is None
+
+    assert "`relay/<relay>/status`" in ext.render_channel_table()
+    assert "(`relay_status`)" in ext.render_channel_table()
+    assert "`persephone/<mission>/relay/<relay>/status`" in ext.render_identity_table()
+    assert set(ext.IDENTITY_RULES) == set(IDENTITY_RULES) | {"relay_status"}
+
+    before = handover_acl(["explorer-1"], ["inspector-1"])
+    monkeypatch.setattr(acl, "CHANNELS", ext.CHANNELS)
+    after = handover_acl(["explorer-1"], ["inspector-1"], {"relay": ["relay-1"]})
+    rules = {r["id"]: r for r in after["rules"]}
+    assert rules["own-relay-1"]["key_exprs"] == ["persephone/*/relay/relay-1/status"]
+    assert rules["relay-receive"]["key_exprs"] == ["persephone/*/relay/**"]
+    assert {"id": "relay relay-1", "cert_common_names": ["relay-1"]} in after["subjects"]
+    assert [r for r in after["rules"] if not r["id"].startswith(("relay", "own-relay"))] == before["rules"]

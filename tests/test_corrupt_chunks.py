@@ -14,11 +14,12 @@ import numpy as np
 from handover_roles import MISSION, make_bundle
 from ports import free_port
 
+from explorer.channels import Keys
 from explorer.config import load_config
 from explorer.handover.chunk_store import ChunkCorruptError, ChunkStore
 from explorer.handover.tiles import key_to_str, split_tiles
 from explorer.nodes.handover import HandoverNode
-from explorer.transport import Keys, open_session
+from explorer.transport import open_session
 from inspector_stub.receiver import InspectorReceiver
 from schema import codec
 from schema.messages import MapChunk, MapTileEntry, MapTilePoints, MapTiles, MineNode, SceneGraph

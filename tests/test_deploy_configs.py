@@ -34,7 +34,7 @@ def test_tls_configs_are_mutual_tls_only(name):
 
 def test_explorer_tls_acl_is_what_the_code_builds():
     """The committed example and `nodes.access_control=true` must enforce the same rules."""
-    from explorer.transport import handover_acl
+    from explorer.acl import handover_acl
 
     committed = zenoh.Config.from_file(str(CONFIGS[0].parent / "explorer-tls.json5"))
     built = zenoh.Config()

@@ -285,7 +285,7 @@ def test_a_full_inbox_drops_clouds_counted_and_asks_for_them_back(config, tmp_pa
     """At most nodes.map_inbox_scans clouds wait in the inbox; beyond, a cloud is dropped
     undecoded and counted, and its seq (even the last of a replay, with no later scan to show
     the gap) is asked of perceive's archive once the node is free; the answer is integrated."""
-    from explorer.transport import Keys
+    from explorer.channels import Keys
 
     cfg = config.model_copy(
         update={"nodes": config.nodes.model_copy(update={"state_dir": tmp_path, "map_inbox_scans": 2})}

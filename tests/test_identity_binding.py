@@ -13,18 +13,16 @@ import numpy as np
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from explorer.transport import (
+from explorer.channels import (
     IDENTITY_RULES,
     SECURITY_DOC,
     Keys,
-    NodeStats,
-    decode_counted,
-    open_session,
     parse_key,
-    read_stats,
     render_identity_table,
     security_doc_with_table,
 )
+from explorer.node_stats import NodeStats, decode_counted, read_stats
+from explorer.transport import open_session
 from schema import codec, signing
 from schema.generate import golden_messages
 from schema.messages import (
@@ -45,7 +43,7 @@ def test_security_doc_table_is_the_code():
     text = SECURITY_DOC.read_text()
     assert render_identity_table() in text
     assert security_doc_with_table(text) == text, (
-        "docs/security.md's identity table is stale: run `python -m explorer.transport`"
+        "docs/security.md's identity table is stale: run `python -m explorer.channels`"
     )
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from explorer.channels import Keys
 from explorer.config import load_config
 from explorer.handover.bundle import content_digest, store_map_tiles
 from explorer.handover.chunk_store import ChunkStore
@@ -16,7 +17,6 @@ from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
 from explorer.nodes.handover import HandoverNode
 from explorer.nodes.mapper import MapNode
 from explorer.pipeline import PerceivedScan
-from explorer.transport import Keys
 from schema import codec
 from schema.messages import MapTiles
 

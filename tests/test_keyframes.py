@@ -14,9 +14,9 @@ from scipy.spatial.transform import Rotation
 
 from explorer.config import MissionConfig
 from explorer.keyframes import NOT_KEYFRAME, OVERFLOW, SEGMENTATION_LATE, SEGMENTER_BUSY, KeyframePolicy, LatencyWindow
+from explorer.node_stats import NodeStats
 from explorer.nodes.perceive import FrameBuffer, _online_scans
 from explorer.pipeline import PipelineError
-from explorer.transport import NodeStats
 
 
 def pose(x: float = 0.0, yaw_deg: float = 0.0) -> np.ndarray:

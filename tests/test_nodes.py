@@ -21,9 +21,10 @@ import pytest
 from ports import free_port
 from sim_helpers import short_recording
 
+from explorer.channels import Keys
 from explorer.config import InspectorConfig, load_config
 from explorer.handover.chunk_store import ChunkStore
-from explorer.transport import Keys, open_session
+from explorer.transport import open_session
 from inspector_stub.node import load_versions
 from inspector_stub.receiver import VersionRecord
 from schema import codec

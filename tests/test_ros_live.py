@@ -19,9 +19,10 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from sim_helpers import short_recording
 
+from explorer.channels import Keys
 from explorer.datasets.ros_live import LiveRosFrames
 from explorer.datasets.rosbag import RosbagDataset
-from explorer.transport import Keys, open_session
+from explorer.transport import open_session
 
 # Separate processes over Zenoh for a whole mission: minutes on 2 cores.
 pytestmark = pytest.mark.slow

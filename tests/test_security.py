@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 from ports import free_port
 
-from explorer.transport import TlsFiles, handover_acl, zenoh_config
+from explorer.acl import handover_acl
+from explorer.transport import TlsFiles, zenoh_config
 
 ROOT = Path(__file__).parents[1]
 ROLES = Path(__file__).with_name("security_roles.py")

@@ -24,7 +24,9 @@ import pytest
 from ports import free_port
 from sim_helpers import short_recording
 
-from explorer.transport import Keys, NodeStats, decode_counted, open_session
+from explorer.channels import Keys
+from explorer.node_stats import NodeStats, decode_counted
+from explorer.transport import open_session
 from inspector_stub.node import load_versions
 from schema.messages import HandoverBundle, StandoffPlan
 

@@ -36,7 +36,8 @@ def _signed(key=KEY, inner=INNER) -> bytes:
 def _receiver(trusted) -> InspectorReceiver:
     """The receiver's policy without its session: open_bundle needs none."""
     receiver = InspectorReceiver.__new__(InspectorReceiver)
-    from explorer.transport import Keys, NodeStats
+    from explorer.channels import Keys
+    from explorer.node_stats import NodeStats
 
     receiver.stats, receiver.trusted_keys = NodeStats("inspector"), list(trusted)
     receiver.keys, receiver.explorer_id = Keys(BUNDLE.mission_id), None

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from ports import free_port
 
-from explorer.transport import Keys
+from explorer.channels import Keys
 
 ROLES = Path(__file__).with_name("zenoh_roles.py")
 

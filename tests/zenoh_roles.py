@@ -9,7 +9,9 @@ import time
 
 import numpy as np
 
-from explorer.transport import Keys, NodeStats, decode_counted, open_session
+from explorer.channels import Keys
+from explorer.node_stats import NodeStats, decode_counted
+from explorer.transport import open_session
 from schema import codec
 from schema.messages import Odometry
 

@@ -16,7 +16,8 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
-from explorer.transport import NodeStats, parse_key
+from explorer.channels import parse_key
+from explorer.node_stats import NodeStats
 
 log = logging.getLogger(__name__)
 

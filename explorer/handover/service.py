@@ -20,7 +20,8 @@ import time
 from typing import Protocol
 
 from explorer import channels
-from explorer.transport import Keys, NodeStats, decode_counted
+from explorer.channels import Keys
+from explorer.node_stats import NodeStats, decode_counted
 from schema import codec, signing
 from schema.messages import Ack, HandoverBundle, MapChunk
 

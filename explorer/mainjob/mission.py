@@ -109,9 +109,10 @@ def run_mission(
     Returns the link timeline and timings; raises MainJobError."""
     from tqdm import tqdm
 
+    from explorer.channels import Keys
     from explorer.status import HandoverStatus, MapStatus, query_status
     from explorer.supervisor import Supervisor, SupervisorError, wait_for_router
-    from explorer.transport import Keys, TlsFiles, open_session
+    from explorer.transport import TlsFiles, open_session
 
     endpoint = config.nodes.endpoint
     # The processes run from the repository root: hand them absolute paths.

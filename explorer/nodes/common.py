@@ -15,17 +15,12 @@ from pathlib import Path
 from typing import Any
 
 from explorer import channels
+from explorer.acl import handover_acl
+from explorer.channels import Keys
 from explorer.config import MissionConfig, dump_config
 from explorer.files import write_atomic
-from explorer.transport import (
-    Keys,
-    Mode,
-    NodeStats,
-    TlsFiles,
-    handover_acl,
-    local_endpoint,
-    open_session,
-)
+from explorer.node_stats import NodeStats
+from explorer.transport import Mode, TlsFiles, local_endpoint, open_session
 
 log = logging.getLogger(__name__)
 

@@ -36,9 +36,9 @@ from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.presence import InspectorPresence
 from explorer.handover.service import HandoverService
 from explorer.handover.tile_table import TileTable
+from explorer.node_stats import NodeStats, decode_counted
 from explorer.nodes.common import node_session
 from explorer.plan.assign import assign_areas
-from explorer.transport import NodeStats, decode_counted
 from schema import codec
 from schema.errors import SchemaError
 from schema.messages import HandoverBundle, InspectorAreas, MapTiles, SceneGraph

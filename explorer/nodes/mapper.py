@@ -37,9 +37,9 @@ from explorer.handover.tiles import TileError, TileKey, key_from_str, key_to_str
 from explorer.keyframes import LatencyWindow
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
 from explorer.map_checkpoint import CHECKPOINT_DIR, config_digest
+from explorer.node_stats import NodeStats, decode_counted
 from explorer.nodes.common import node_session
 from explorer.pipeline import Mapping, PerceivedScan, PipelineError, to_schema
-from explorer.transport import NodeStats, decode_counted
 from schema import codec
 from schema.messages import AugmentedCloud, MapTileEntry, MapTilePoints, MapTiles, Odometry
 

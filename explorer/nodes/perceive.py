@@ -34,10 +34,10 @@ from explorer.keyframes import (
     KeyframePolicy,
     LatencyWindow,
 )
+from explorer.node_stats import NodeStats
 from explorer.nodes.common import node_session, wait_for_node
 from explorer.pipeline import PerceivedScan, Perception, PipelineError
 from explorer.status import MapStatus, query_status
-from explorer.transport import NodeStats
 from schema import codec
 from schema.messages import AugmentedCloud, Odometry
 

@@ -9,11 +9,12 @@ import sys
 import time
 from pathlib import Path
 
+from explorer.channels import Keys
 from explorer.config import MissionConfig
 from explorer.nodes.common import session_kwargs
 from explorer.status import HandoverStatus, MapStatus, query_status
 from explorer.supervisor import Supervisor, check_endpoint_free, wait_for_router
-from explorer.transport import Keys, open_session
+from explorer.transport import open_session
 
 log = logging.getLogger(__name__)
 

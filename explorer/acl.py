@@ -1,0 +1,138 @@
+"""The Explorer router's access control, generated from the channel table's rights.
+
+Each row of `explorer.channels` says what a role other than an Explorer may do on it
+(`channels.Rights`: receive, and the one key it may put or declare a token on). Here those rights
+become the Zenoh `access_control` section, one policy per certificate common name
+(docs/security.md). A new role (a relay) is rights on the rows plus its names here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from explorer.channels import CHANNELS, Keys
+
+# ACL message types (Zenoh 1.x access_control).
+_ALL_MESSAGES = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "liveliness_query",
+    "declare_liveliness_subscriber",
+]
+_ASK_MESSAGES = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
+# A role's own keys, by ACL message: the rule's id prefix (`own-<CN>`, `presence-<CN>`).
+_OWN_RULE = {"put": "own", "liveliness_token": "presence"}
+
+
+def receivable(role: str) -> list[str]:
+    """What a certificate of `role` may receive and ask for, in table order: each channel's
+    scope, and for an advanced publisher's channel the scope's `@adv/**` twin (its cache and
+    heartbeats) right after it."""
+    scopes: list[str] = []
+    for ch in CHANNELS:
+        rights = ch.rights_of(role)
+        if rights is None or not rights.receive:
+            continue
+        wanted = [rights.scope] + ([rights.scope + "/@adv/**"] if ch.qos.cache is not None else [])
+        scopes += [s for s in wanted if s not in scopes]
+    return sorted(
+        scopes, key=lambda s: scopes.index(s.removesuffix("/@adv/**")) + (0.5 if s.endswith("/@adv/**") else 0)
+    )
+
+
+def own_keys(role: str, common_name: str) -> dict[str, list[str]]:
+    """The key expressions a certificate of `role` with this common name may put or declare a
+    token on, by ACL message type, in table order."""
+    own: dict[str, list[str]] = {}
+    for ch in CHANNELS:
+        rights = ch.rights_of(role)
+        if rights is not None and rights.own is not None:
+            own.setdefault(rights.own_message, []).append(rights.own.format(cn=common_name))
+    return own
+
+
+def _role(role: str, names: Sequence[str]) -> tuple[list[dict], list[dict], list[dict]]:
+    """The rules, subjects and policies of every certificate of `role`."""
+    readable = receivable(role)
+    rules: list[dict[str, Any]] = [
+        # What it may receive (the router forwards it): the handover, presence, stats answers.
+        {
+            "id": f"{role}-receive",
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": _ALL_MESSAGES,
+            "key_exprs": readable,
+        },
+        # What it may ask for: declarations of interest and queries (answered only by the Explorer).
+        {
+            "id": f"{role}-ask",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": _ASK_MESSAGES,
+            "key_exprs": readable,
+        },
+    ]
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for name in names:
+        Keys("m").ack(name)  # a common name must be a valid key chunk: it becomes one in its own keys
+        own = [
+            {
+                "id": f"{_OWN_RULE[message]}-{name}",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": [message],
+                "key_exprs": keys,
+            }
+            for message, keys in own_keys(role, name).items()
+        ]
+        rules += own
+        subjects.append({"id": f"{role} {name}", "cert_common_names": [name]})
+        policies.append(
+            {
+                "id": f"{role} {name}",
+                "rules": [f"{role}-receive", f"{role}-ask", *(r["id"] for r in own)],
+                "subjects": [f"{role} {name}"],
+            }
+        )
+    return rules, subjects, policies
+
+
+def handover_acl(
+    explorers: list[str], inspectors: list[str], others: Mapping[str, Sequence[str]] | None = None
+) -> dict[str, Any]:
+    """The Explorer router's `access_control` section. Default deny. Certificate common names in
+    `explorers` may do anything under `persephone/` (the Explorer's own nodes connect with its
+    certificate). Each name in `inspectors` gets the rows' `inspector` rights: it may read the
+    handover (subscribe, query, receive) and put only its own ack (`handover/ack/<name>`) and
+    presence (`alive/<name>/...`): no bundle, no chunk reply, no queryable, no ack in another
+    Inspector's name. So an Inspector's id must be its certificate's common name. `others`: more
+    roles' names (role -> common names), each getting the rows' rights of its role. Any other
+    peer, even with a certificate of the mission CA, gets nothing.
+
+    Rules are from the router's side: `ingress` is what a peer sends it, `egress` what it
+    forwards to a peer. Key chunks starting with `@` (the advanced publisher's cache and
+    heartbeats under `.../@adv/...`) are verbatim: `**` does not cover them, so they are named."""
+    if not explorers:
+        raise ValueError("access control needs at least one Explorer identity")
+    rules: list[dict[str, Any]] = [
+        {
+            "id": "explorer",
+            "permission": "allow",
+            "flows": ["ingress", "egress"],
+            "messages": _ALL_MESSAGES,
+            "key_exprs": ["persephone/**", "persephone/**/@adv/**"],
+        }
+    ]
+    subjects: list[dict[str, Any]] = [{"id": "explorers", "cert_common_names": list(explorers)}]
+    policies: list[dict[str, Any]] = [{"id": "explorers", "rules": ["explorer"], "subjects": ["explorers"]}]
+    for role, names in {"inspector": inspectors, **(others or {})}.items():
+        role_rules, role_subjects, role_policies = _role(role, names)
+        rules, subjects, policies = rules + role_rules, subjects + role_subjects, policies + role_policies
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
