@@ -846,6 +846,13 @@ def liveliness_subscriber(session, key: str, callback: Callable):
     return session.liveliness().declare_subscriber(key, callback, history=channel("alive").qos.liveliness_history)
 
 
+def token_gone(sample) -> bool:
+    """Whether a liveliness sample says its token went away (DELETE) rather than appeared."""
+    import zenoh
+
+    return sample.kind == zenoh.SampleKind.DELETE
+
+
 def liveliness_get(session, keys: Keys, robot: str, node: str, timeout_s: float = 1.0):
     return session.liveliness().get(channel("alive").key_for(keys, robot=robot, node=node), timeout=timeout_s)
 

@@ -279,12 +279,12 @@ def _node_config(config, set_, endpoint, state, mission, extra=()):
 def _logging() -> None:
     import logging
 
-    import zenoh
+    from explorer.transport import init_log
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     # Zenoh's own log (refused TLS handshakes, dropped links) on stderr: errors by default,
     # more with RUST_LOG, e.g. RUST_LOG=zenoh_link_tls=warn (docs/security.md).
-    zenoh.init_log_from_env_or("error")
+    init_log("error")
 
 
 @node_app.command("perceive")

@@ -110,16 +110,14 @@ def listen(
     """Receive the handover (resuming from OUT/chunks), verify it and plan stand-off poses."""
     import logging
 
-    import zenoh
-
     from explorer.cli_errors import stop_on_signals
     from explorer.config import load_config
-    from explorer.transport import TlsFiles
+    from explorer.transport import TlsFiles, init_log
     from inspector_stub.node import listen as run_listen
     from schema.signing import load_public_key
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    zenoh.init_log_from_env_or("error")  # RUST_LOG=zenoh_link_tls=warn shows refused handshakes
+    init_log("error")  # RUST_LOG=zenoh_link_tls=warn shows refused handshakes
     from explorer.config import check_endpoint
 
     try:

@@ -354,6 +354,157 @@ def _offenders(importers: tuple[str, ...], forbidden: tuple[str, ...], except_: 
     )
 
 
+# Every module in one layer, lowest first: a module may import its own layer and those below, never
+# one above (the most specific prefix names a module's layer; `pkg.__init__` is a package's own
+# file). Within transport the order is sessions < channel rows < what is built on the rows, so
+# transport.py never reaches back into the table.
+LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("wire contract", ("schema",)),
+    ("base", ("explorer.__init__", "explorer.config", "explorer.files", "explorer.cli_errors", "explorer.pcd")),
+    ("stages", (*STAGES, "explorer.handover.__init__")),
+    ("sources", ("explorer.datasets", "explorer.sim")),  # recordings and the simulator: frames in
+    ("neutral", ("explorer.inputs", "explorer.map_checkpoint")),
+    ("sessions", ("explorer.transport",)),
+    ("channel rows", ("explorer.channels",)),
+    ("on the rows", ("explorer.node_stats", "explorer.acl", "explorer.status", "explorer.supervisor")),
+    ("handover service", ("explorer.handover.service", "explorer.handover.presence")),
+    ("processes", ("explorer.nodes", "inspector_stub")),
+    (
+        "drivers",
+        (
+            "explorer.run",
+            "explorer.mainjob",
+            "explorer.cli",
+            "explorer.__main__",
+            "explorer.evaluate",
+            "explorer.report",
+            "explorer.plots",
+            "explorer.html_report",
+            "explorer.rerun_log",
+            "explorer.config_docs",
+            "explorer.testing",
+            "explorer_tools",
+        ),
+    ),
+    ("bench", ("bench",)),
+)
+# The only production modules that talk to Zenoh itself; everything else goes through them.
+ZENOH_MODULES = ("explorer.transport", "explorer.channels")
+
+
+def _packages() -> set[str]:
+    return {_module_of(p) for top in (*LOCAL, "bench") for p in (ROOT / top).rglob("__init__.py")}
+
+
+def _layer_of(module: str, packages: set[str]) -> int | None:
+    """The index in LAYERS of `module`'s layer (its most specific prefix), None if it has none."""
+    name = module + ".__init__" if module in packages else module
+    found = [(len(p), i) for i, (_, prefixes) in enumerate(LAYERS) for p in prefixes if _under(name, (p,))]
+    return max(found)[1] if found else None
+
+
+def _upward(graph: dict[str, set[str]], packages: set[str]) -> list[str]:
+    """Every import of a module from a higher layer than the importer's."""
+    layer = {m: _layer_of(m, packages) for m in graph}
+    return sorted(
+        f"{m} ({LAYERS[layer[m]][0]}) imports {n} ({LAYERS[layer[n]][0]})"
+        for m, names in graph.items()
+        for n in names
+        if n in graph and layer[m] is not None and layer[n] is not None and layer[n] > layer[m]
+    )
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import cycles of `graph` (its strongly connected components of more than one module,
+    Tarjan's algorithm without recursion)."""
+    edges = {m: sorted(n for n in names if n in graph and n != m) for m, names in graph.items()}
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    cycles: list[list[str]] = []
+    for root in sorted(edges):
+        if root in index:
+            continue
+        work = [(root, 0)]
+        while work:
+            v, i = work.pop()
+            if i == 0:
+                index[v] = low[v] = len(index)
+                stack.append(v)
+                on_stack.add(v)
+            if i < len(edges[v]):
+                work.append((v, i + 1))
+                w = edges[v][i]
+                if w not in index:
+                    work.append((w, 0))
+                elif w in on_stack:
+                    low[v] = min(low[v], index[w])
+                continue
+            if low[v] == index[v]:
+                component = []
+                while True:
+                    w = stack.pop()
+                    on_stack.discard(w)
+                    component.append(w)
+                    if w == v:
+                        break
+                if len(component) > 1:
+                    cycles.append(sorted(component))
+            if work:
+                parent = work[-1][0]
+                low[parent] = min(low[parent], low[v])
+    return cycles
+
+
+def test_every_module_has_a_layer():
+    packages = _packages()
+    assert [m for m in sorted(_sources()) if _layer_of(m, packages) is None] == []
+
+
+def test_nothing_imports_from_a_higher_layer():
+    assert _upward(_sources(), _packages()) == []
+
+
+def test_no_import_cycle():
+    """Function-level imports count too: a lazy import that closes a circle still makes two
+    modules one (transport and channels once did)."""
+    assert _cycles(_sources()) == []
+
+
+def test_only_transport_and_channels_import_zenoh():
+    """Zenoh sits behind the sessions (explorer/transport.py) and the channel adapter
+    (explorer/channels.py); tests and bench/ drive real sessions and are not production code."""
+    importers = sorted(
+        module
+        for module, names in _sources().items()
+        if not _under(module, ("bench",)) and any(_under(n, ("zenoh",)) for n in names)
+    )
+    assert importers == sorted(ZENOH_MODULES)
+
+
+def test_the_contract_checks_fail_on_a_cycle_and_an_upward_import():
+    """The checks above on a made-up graph: they can fail."""
+    graph = {
+        "explorer.transport": {"explorer.channels"},  # sessions reaching up to the rows ...
+        "explorer.channels": {"explorer.transport", "schema.codec"},  # ... and back: a circle
+        "explorer.pipeline": {"explorer.config"},
+        "explorer.config": set(),
+        "schema.codec": set(),
+        "explorer.nodes.mapper": {"explorer.pipeline", "explorer.nodes.common"},
+        "explorer.nodes.common": {"explorer.nodes.mapper"},
+    }
+    assert _cycles(graph) == [
+        ["explorer.channels", "explorer.transport"],
+        ["explorer.nodes.common", "explorer.nodes.mapper"],
+    ]
+    assert _upward(graph, set()) == ["explorer.transport (sessions) imports explorer.channels (channel rows)"]
+    assert (
+        _layer_of("explorer.handover", {"explorer.handover"}) == 2
+        and _layer_of("explorer.handover.service", set()) == 8
+    )
+
+
 def test_stages_never_import_transport_or_nodes():
     assert _offenders((*STAGES, *NEUTRAL), TRANSPORT) == []
 

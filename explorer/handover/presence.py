@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
-from explorer.channels import parse_key
+from explorer.channels import parse_key, token_gone
 from explorer.node_stats import NodeStats
 
 log = logging.getLogger(__name__)
@@ -101,8 +101,6 @@ class InspectorPresence:
         """A liveliness sample on `.../alive/<id>/inspector`: PUT = seen, DELETE = gone. The id
         is the key's (`parse_key`), which the router's ACL proves (rule `presence-<CN>`).
         Returns whether it was an Inspector's token; anything else is counted and ignored."""
-        import zenoh
-
         try:
             key = parse_key(str(sample.key_expr))
         except ValueError:
@@ -111,7 +109,7 @@ class InspectorPresence:
             self.stats.count_error("bad_presence_key")
             log.warning("ignored a liveliness token on %s: not an Inspector's", sample.key_expr)
             return False
-        if sample.kind == zenoh.SampleKind.DELETE:
+        if token_gone(sample):
             self.gone(key.robot)
         else:
             self.seen(key.robot)
