@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import importlib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -329,36 +331,38 @@ def node_perceive(
     run_perceive(cfg, input, stop_on_signals(), truth=truth)
 
 
-@node_app.command("map")
-def node_map(
-    config: ConfigOption = None,
-    set_: SetOption = None,
-    endpoint: EndpointOption = None,
-    state: StateOption = None,
-    mission: MissionOption = None,
-) -> None:
-    """Track + Model + Plan; owns the persistent map; publishes the graph and the map."""
-    from explorer.cli_errors import stop_on_signals
-    from explorer.nodes.mapper import MapNode
+def _node_command(name: str, load_node: Callable[[], type], doc: str) -> None:
+    """Register `explorer node NAME`, the one body of the nodes that take only the common
+    options: read the config, start logging, run the node `load_node()` gives until a signal.
+    `load_node` imports the node's module when the command runs, not when the CLI loads."""
 
-    _logging()
-    MapNode(_node_config(config, set_, endpoint, state, mission)).run(stop_on_signals())
+    def command(
+        config: ConfigOption = None,
+        set_: SetOption = None,
+        endpoint: EndpointOption = None,
+        state: StateOption = None,
+        mission: MissionOption = None,
+    ) -> None:
+        from explorer.cli_errors import stop_on_signals
+
+        _logging()
+        load_node()(_node_config(config, set_, endpoint, state, mission)).run(stop_on_signals())
+
+    command.__doc__ = doc
+    command.__name__ = f"node_{name}"
+    node_app.command(name)(command)
 
 
-@node_app.command("handover")
-def node_handover(
-    config: ConfigOption = None,
-    set_: SetOption = None,
-    endpoint: EndpointOption = None,
-    state: StateOption = None,
-    mission: MissionOption = None,
-) -> None:
-    """The Zenoh router of the Explorer: versioned bundles, chunks by hash, acks."""
-    from explorer.cli_errors import stop_on_signals
-    from explorer.nodes.handover import HandoverNode
-
-    _logging()
-    HandoverNode(_node_config(config, set_, endpoint, state, mission)).run(stop_on_signals())
+_node_command(
+    "map",
+    lambda: importlib.import_module("explorer.nodes.mapper").MapNode,
+    "Track + Model + Plan; owns the persistent map; publishes the graph and the map.",
+)
+_node_command(
+    "handover",
+    lambda: importlib.import_module("explorer.nodes.handover").HandoverNode,
+    "The Zenoh router of the Explorer: versioned bundles, chunks by hash, acks.",
+)
 
 
 @app.command("serve")

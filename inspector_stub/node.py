@@ -269,7 +269,9 @@ def listen(
             )
 
         def serve_stats(query) -> None:  # like every Explorer node: counters on <id>/stats/inspector
-            query.reply(keys.stats(inspector_id, "inspector"), json.dumps(status().as_wire()))
+            channels.reply(
+                query, channels.channel("stats"), keys.stats(inspector_id, "inspector"), json.dumps(status().as_wire())
+            )
 
         stats_queryable = channels.queryable(
             session, channels.channel("stats"), keys, serve_stats, robot=inspector_id, node="inspector"

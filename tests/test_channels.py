@@ -84,7 +84,8 @@ def test_config_sizes_are_read_from_the_config():
 
 ZENOH_QOS = re.compile(
     r"CongestionControl|CacheConfig|HistoryConfig|RecoveryConfig|MissDetectionConfig|declare_advanced_|"
-    r"declare_publisher\(|declare_subscriber\(|declare_queryable\(|liveliness\(\)|session\.put\(|session\.get\("
+    r"declare_publisher\(|declare_subscriber\(|declare_queryable\(|liveliness\(\)|session\.put\(|session\.get\(|"
+    r"(?<!channels)\.reply\("
 )
 
 

@@ -60,7 +60,9 @@ def node_session(
     with open_session(mode=mode, **kwargs) as session:
 
         def serve_stats(query) -> None:
-            query.reply(
+            channels.reply(
+                query,
+                channels.channel("stats"),
                 keys.stats(robot, node),
                 json.dumps({**stats.as_dict(), **(extra() if extra else {}), "robot": robot, "node": node}),
             )

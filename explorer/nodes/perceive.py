@@ -163,9 +163,10 @@ class ScanArchive:
         with self._lock:
             held = [s for s in self._scans if asked in ("*", str(s[0]))]
         prefix = str(query.key_expr).rsplit("/", 2)[0]
+        archive = channels.channel("scan_archive")
         for seq, odom_blob, cloud_blob in held:
-            query.reply(f"{prefix}/{seq}/odom", odom_blob)
-            query.reply(f"{prefix}/{seq}/cloud", cloud_blob)
+            channels.reply(query, archive, f"{prefix}/{seq}/odom", odom_blob)
+            channels.reply(query, archive, f"{prefix}/{seq}/cloud", cloud_blob)
 
 
 def _repeat_odometry(session, keys, robot: str, archive: ScanArchive, limit: int) -> None:
