@@ -257,6 +257,7 @@ STAGES = (
     "explorer.handover.bundle",
     "explorer.handover.chunk_store",
     "explorer.handover.tile_table",
+    "explorer.handover.budget",
 )
 # What every layer may use: atomic files, the checkpoint format, inputs and the segmenter factory.
 NEUTRAL = ("explorer.files", "explorer.map_checkpoint", "explorer.inputs", "explorer.config")
