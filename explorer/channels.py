@@ -64,6 +64,13 @@ class Key:
     optional: tuple[str, ...] = ()
     wildcards: dict[str, str] = field(default_factory=dict, hash=False)
 
+    def __post_init__(self) -> None:
+        params = self.params()
+        if self.who is not None and self.who not in params:
+            raise ValueError(f"Keys.{self.method}: who={self.who!r} is none of its parameters {params}")
+        if len(params) - (self.who is not None) > 1 or not set(self.optional) <= set(params):
+            raise ValueError(f"Keys.{self.method}: a key names who and at most one more thing (node, hash, seq)")
+
     def segments(self) -> list[str]:
         return self.pattern.split("/")
 

@@ -166,3 +166,15 @@ def test_a_new_stream_is_one_row(tmp_path, monkeypatch):
     assert rules["relay-receive"]["key_exprs"] == ["persephone/*/relay/**"]
     assert {"id": "relay relay-1", "cert_common_names": ["relay-1"]} in after["subjects"]
     assert [r for r in after["rules"] if not r["id"].startswith(("relay", "own-relay"))] == before["rules"]
+
+
+def test_a_key_pattern_must_say_whose_key_it_is():
+    """KeyIdentity has room for who is on a key and one more thing: a row that asks more fails
+    when the table is read, not when a receiver first parses its key."""
+    from explorer.channels import Key
+
+    with pytest.raises(ValueError, match="who="):
+        Key("x", "handover/<name>")  # `who` defaults to robot, which it does not name
+    with pytest.raises(ValueError, match="at most one more"):
+        Key("x", "<robot>/<a>/<b>")
+    assert Key("x", "handover/<name>", who="name").build("m", name="n") == "persephone/m/handover/n"
