@@ -32,6 +32,7 @@ import numpy as np
 from explorer import channels
 from explorer.config import MissionConfig
 from explorer.files import write_atomic
+from explorer.handover.budget import handover_budgets
 from explorer.handover.bundle import assignment_digest, content_digest, make_bundle
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.presence import InspectorPresence
@@ -89,7 +90,13 @@ class HandoverNode:
         self.graph_seq = 0  # envelope seq (= the map node's graph version) of the last graph used
         self._lock = threading.Lock()
         self._reported_lost: set[str] = set()
-        self.presence = InspectorPresence(config.handover.reassign_after_s, stats=self.stats)
+        self.budgets = handover_budgets(config.handover.budgets)  # one set: the presence and the service spend it
+        self.presence = InspectorPresence(
+            config.handover.reassign_after_s,
+            stats=self.stats,
+            budgets=self.budgets,
+            events_kept=config.handover.budgets.presence_events_kept,
+        )
         # The Inspectors of the last bundle count as live for reassign_after_s after a restart:
         # a restarted handover node moves no area before their tokens had a chance to show.
         self.presence.assume(a.inspector_id for a in (self.latest.assignments if self.latest else []))
@@ -315,7 +322,13 @@ class HandoverNode:
                 channels.liveliness_subscriber(session, keys.alive_inspectors(), self.on_presence),
             ]
             with HandoverService(
-                session, keys, self.store, robot, stats=self.stats, signing_key=self.signing_key
+                session,
+                keys,
+                self.store,
+                robot,
+                stats=self.stats,
+                signing_key=self.signing_key,
+                budgets=self.budgets,
             ) as service:
                 self.service = service
                 if self.latest is not None:
