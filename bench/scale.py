@@ -72,6 +72,7 @@ def _minute(stamp_ns: int, t0_ns: int) -> int:
 def offline(recording: Path, overrides: list[str], work: Path) -> dict:
     """Per minute of mission: scans, CPU per scan (median, p95), checkpoint bytes, versions with
     their CPU, tiles encoded and new chunk bytes, RSS; plus full-encode vs no-change versions."""
+    from explorer.channels import Keys
     from explorer.config import load_config
     from explorer.datasets.rosbag import open_recording
     from explorer.handover.bundle import store_map_tiles
@@ -81,7 +82,6 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
     from explorer.nodes.mapper import MapNode
     from explorer.nodes.perceive import scan_messages
     from explorer.pipeline import Perception, PipelineError
-    from explorer.transport import Keys
 
     config = load_config(
         None, [f"nodes.state_dir={json.dumps(str(work / 'state'))}", "model.ransac_backend=numpy", *overrides]
@@ -235,10 +235,11 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
     """serve (handover, map, perceive) + inspector listen at rate 0; stats and RSS per poll."""
     import psutil
 
+    from explorer.channels import Keys
     from explorer.mission import Mission
     from explorer.status import query_status
     from explorer.supervisor import Supervisor, wait_for_router
-    from explorer.transport import Keys, connect_retry, open_session
+    from explorer.transport import connect_retry, open_session
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     mission = "scale"

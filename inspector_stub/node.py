@@ -23,13 +23,14 @@ import numpy as np
 import yaml
 
 from explorer import channels
+from explorer.channels import Keys
 from explorer.config import InspectorConfig
 from explorer.files import write_atomic
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.tiles import decode_tile, key_from_str
 from explorer.pcd import write_pcd
 from explorer.status import InspectorStatus
-from explorer.transport import Keys, TlsFiles, connect_retry, open_session
+from explorer.transport import TlsFiles, connect_retry, open_session
 from inspector_stub.receiver import InspectorReceiver, VersionRecord
 from inspector_stub.standoff import plan_targets
 from schema import codec
@@ -276,7 +277,9 @@ def listen(
             )
 
         def serve_stats(query) -> None:  # like every Explorer node: counters on <id>/stats/inspector
-            query.reply(keys.stats(inspector_id, "inspector"), json.dumps(status().as_wire()))
+            channels.reply(
+                query, channels.channel("stats"), keys.stats(inspector_id, "inspector"), json.dumps(status().as_wire())
+            )
 
         stats_queryable = channels.queryable(
             session, channels.channel("stats"), keys, serve_stats, robot=inspector_id, node="inspector"

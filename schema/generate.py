@@ -21,7 +21,6 @@ from typing import Any
 import numpy as np
 
 from schema import codec
-from schema.limits import kind_bound
 from schema.messages import (
     IDENTIFIER,
     MESSAGE_TYPES,
@@ -89,7 +88,7 @@ def json_schemas() -> dict[str, dict[str, Any]]:
         out[f"{kind}.json"] = schema = model.model_json_schema()
         # (1.4) The kind's bound, envelope included (schema/limits.py): a consumer refuses a
         # message over it before validating anything.
-        bound = kind_bound(model)
+        bound = codec.kind_bound(model)
         schema["x-max-message-bytes"] = bound.max_bytes
         schema["x-max-message-values"] = bound.max_values
     for name, schema in out.items():
@@ -297,7 +296,7 @@ def golden_vectors() -> dict[str, bytes]:
     odom = blobs["odometry"]
     # (1.4) An ack of one-byte entries, one more value than its kind's bound: refused before
     # any entry is validated (a 2.1 MB one with 2 M entries once cost 8.8 s and 2.3 GB).
-    over = kind_bound(Ack).max_values
+    over = codec.kind_bound(Ack).max_values
     flooded_ack = _rewrite(blobs["ack"], {"tiles_held": [0] * over})
     lying_position = {"position": {"dtype": "<f8", "shape": [2**40], "data": bytes(24)}}
     invalid = {

@@ -15,12 +15,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from explorer.channels import Keys
 from explorer.handover.bundle import content_digest
 from explorer.mission import Mission as MissionSpec
 from explorer.mission import Process
 from explorer.status import query_status
 from explorer.supervisor import Supervisor
-from explorer.transport import Keys, connect_retry, open_session
+from explorer.transport import connect_retry, open_session
 from schema import codec
 from schema.messages import HandoverBundle
 

@@ -81,9 +81,10 @@ def test_the_handover_service_spends_the_budgets(tmp_path):
     and over is refused while another chunk is served."""
     import time
 
+    from explorer.channels import Keys
     from explorer.handover.chunk_store import ChunkStore
     from explorer.handover.service import HandoverService
-    from explorer.transport import Keys, open_session
+    from explorer.transport import open_session
     from schema import codec
     from schema.messages import Ack
 

@@ -21,11 +21,12 @@ from ports import free_port
 from sim_helpers import short_recording
 
 from explorer import mission as mission_spec
+from explorer.channels import Keys
 from explorer.config import InspectorConfig, load_config
 from explorer.handover.chunk_store import ChunkStore
 from explorer.mission import Mission as MissionSpec
 from explorer.supervisor import Supervisor
-from explorer.transport import Keys, connect_retry, open_session
+from explorer.transport import connect_retry, open_session
 from inspector_stub.node import load_versions
 from inspector_stub.receiver import VersionRecord
 from schema import codec

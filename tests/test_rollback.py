@@ -8,7 +8,8 @@ import json
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from explorer.transport import Keys, open_session
+from explorer.channels import Keys
+from explorer.transport import open_session
 from inspector_stub import rollback
 from inspector_stub.receiver import InspectorReceiver
 from schema import codec, signing

@@ -14,10 +14,11 @@ from pathlib import Path
 import pytest
 from ports import free_port
 
+from explorer.acl import handover_acl
 from explorer.mission import Mission as MissionSpec
 from explorer.mission import Security
 from explorer.supervisor import Supervisor
-from explorer.transport import TlsFiles, handover_acl, zenoh_config
+from explorer.transport import TlsFiles, zenoh_config
 
 ROOT = Path(__file__).parents[1]
 ROLES = Path(__file__).with_name("security_roles.py")

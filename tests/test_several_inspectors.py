@@ -22,9 +22,11 @@ import pytest
 from ports import free_port
 from sim_helpers import short_recording
 
+from explorer.channels import Keys
 from explorer.mission import EXPLORER_ZENOH, INSPECTOR_ZENOH
 from explorer.mission import Mission as MissionSpec
-from explorer.transport import Keys, NodeStats, connect_retry, decode_counted, open_session
+from explorer.node_stats import NodeStats, decode_counted
+from explorer.transport import connect_retry, open_session
 from inspector_stub.node import load_versions
 from schema.messages import HandoverBundle, StandoffPlan
 

@@ -20,9 +20,10 @@ import time
 from typing import Protocol
 
 from explorer import channels
+from explorer.channels import Keys
 from explorer.config import BudgetConfig
 from explorer.handover.budget import Budgets, handover_budgets
-from explorer.transport import Keys, NodeStats, decode_counted
+from explorer.node_stats import NodeStats, decode_counted
 from schema import codec, signing
 from schema.messages import Ack, HandoverBundle, MapChunk
 

@@ -15,18 +15,12 @@ from pathlib import Path
 from typing import Any
 
 from explorer import channels
+from explorer.acl import handover_acl
+from explorer.channels import Keys
 from explorer.config import MissionConfig, dump_config
 from explorer.files import write_atomic
-from explorer.transport import (
-    Keys,
-    Mode,
-    NodeStats,
-    TlsFiles,
-    connect_retry,
-    handover_acl,
-    local_endpoint,
-    open_session,
-)
+from explorer.node_stats import NodeStats
+from explorer.transport import Mode, TlsFiles, connect_retry, local_endpoint, open_session
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +60,9 @@ def node_session(
     with open_session(mode=mode, **kwargs) as session:
 
         def serve_stats(query) -> None:
-            query.reply(
+            channels.reply(
+                query,
+                channels.channel("stats"),
                 keys.stats(robot, node),
                 json.dumps({**stats.as_dict(), **(extra() if extra else {}), "robot": robot, "node": node}),
             )

@@ -34,10 +34,10 @@ from explorer.keyframes import (
     KeyframePolicy,
     LatencyWindow,
 )
+from explorer.node_stats import NodeStats
 from explorer.nodes.common import node_session, wait_for_node
 from explorer.pipeline import PerceivedScan, Perception, PipelineError
 from explorer.status import MapStatus, query_status
-from explorer.transport import NodeStats
 from schema import codec
 from schema.messages import AugmentedCloud, Odometry
 
@@ -163,9 +163,10 @@ class ScanArchive:
         with self._lock:
             held = [s for s in self._scans if asked in ("*", str(s[0]))]
         prefix = str(query.key_expr).rsplit("/", 2)[0]
+        archive = channels.channel("scan_archive")
         for seq, odom_blob, cloud_blob in held:
-            query.reply(f"{prefix}/{seq}/odom", odom_blob)
-            query.reply(f"{prefix}/{seq}/cloud", cloud_blob)
+            channels.reply(query, archive, f"{prefix}/{seq}/odom", odom_blob)
+            channels.reply(query, archive, f"{prefix}/{seq}/cloud", cloud_blob)
 
 
 def _repeat_odometry(session, keys, robot: str, archive: ScanArchive, limit: int) -> None:
