@@ -10,8 +10,11 @@ something decides on, extra fields are kept (a node may add optional counters). 
 
 from __future__ import annotations
 
+import json
 import logging
-from typing import Any
+import threading
+from pathlib import Path
+from typing import Any, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -19,7 +22,7 @@ log = logging.getLogger(__name__)
 
 
 class ProcessStatus(BaseModel):
-    """What every process counts (`transport.NodeStats`) and whose reply it is."""
+    """What every process counts (`NodeStats`, below, counts these very fields) and whose reply it is."""
 
     model_config = ConfigDict(extra="allow")
 
@@ -35,6 +38,54 @@ class ProcessStatus(BaseModel):
     def as_wire(self) -> dict[str, Any]:
         """The JSON object a stats reply carries (extra counters included)."""
         return self.model_dump(mode="json")
+
+
+# The counters `NodeStats` keeps: ProcessStatus's fields but whose reply it is.
+COUNTERS = tuple(name for name in ProcessStatus.model_fields if name not in ("node", "robot"))
+S = TypeVar("S", bound=ProcessStatus)
+
+
+class NodeStats:
+    """The live counters a process logs and serves on its stats key: `ProcessStatus`'s fields
+    (`node`, `received`, `errors`, ...; read them as attributes), counted thread-safely (zenoh
+    callbacks run on zenoh's threads). `status(Model, **progress)` is the typed status."""
+
+    def __init__(self, node: str):
+        self._lock = threading.Lock()
+        self._counts = ProcessStatus(node=node)
+
+    def __getattr__(self, name: str) -> Any:
+        if name in COUNTERS or name == "node":
+            return getattr(self._counts, name)
+        raise AttributeError(name)
+
+    def count_in(self, n_bytes: int, lag_s: float | None = None) -> None:
+        with self._lock:
+            self._counts.received += 1
+            self._counts.bytes_in += n_bytes
+            if lag_s is not None:
+                self._counts.max_lag_s = max(self._counts.max_lag_s, lag_s)
+
+    def count_out(self, n_bytes: int) -> None:
+        with self._lock:
+            self._counts.sent += 1
+            self._counts.bytes_out += n_bytes
+
+    def count_error(self, reason: str) -> None:
+        with self._lock:
+            self._counts.errors[reason] = self._counts.errors.get(reason, 0) + 1
+
+    def as_dict(self) -> dict[str, Any]:
+        """`node` and the counters, as JSON."""
+        with self._lock:
+            return self._counts.model_dump(include={"node", *COUNTERS})
+
+    def status(self, model: type[S] = ProcessStatus, **fields: Any) -> S:
+        """The counters with a node's own fields (`robot`, progress) as its typed status."""
+        return model.model_validate({**self.as_dict(), **fields})
+
+    def __repr__(self) -> str:
+        return f"NodeStats({self.as_dict()})"
 
 
 class PerceiveStatus(ProcessStatus):
@@ -69,6 +120,10 @@ class MapStatus(ProcessStatus):
     checkpoint_saves: int = 0
     checkpoint_bytes: int = 0
     tiles_sent: int = 0
+    stage_ms: dict[str, Any] = Field(default_factory=dict)  # per pipeline stage, its time summary
+    latency: dict[str, Any] = Field(default_factory=dict)  # arrival at perceive -> integrated, s
+    scan_seconds: dict[str, Any] = Field(default_factory=dict)  # Track + geometry map per scan, s
+    relocalise: dict[str, Any] = Field(default_factory=dict)  # re-localisation counts
 
     def all_published(self) -> bool:
         """Every scan integrated so far is in the last published map, and none waits on a gap."""
@@ -138,6 +193,18 @@ def parse_status(body: dict[str, Any]) -> Status:
     without one). ValidationError when a field something decides on is missing or mistyped."""
     model = STATUS_MODELS.get(str(body.get("node")), ProcessStatus)
     return model.model_validate(body)
+
+
+def read_status_file(path: Path) -> Status | None:
+    """A node's final counters (`<state>/stats/<node>.json`, written as it stops) as its typed
+    status; None when the file is missing, not JSON or not a valid status (logged)."""
+    try:
+        return parse_status(json.loads(path.read_text()))
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as exc:  # ValidationError is a ValueError
+        log.warning("unreadable final status %s: %s", path, exc)
+        return None
 
 
 def query_status(session, keys, robot: str, node: str, timeout_s: float | None = None, stats=None) -> Status | None:

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import json
 import logging
-import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from explorer.status import NodeStats
 from schema import codec
 from schema.errors import SchemaError
 from schema.messages import Message
@@ -292,49 +292,6 @@ class Keys:
 
     def alive_all(self) -> str:
         return self._k("alive") + "/**"
-
-
-@dataclass
-class NodeStats:
-    """Counters a node logs and serves on its stats key. Thread-safe: zenoh callbacks run on
-    zenoh's threads."""
-
-    node: str
-    received: int = 0
-    sent: int = 0
-    bytes_in: int = 0
-    bytes_out: int = 0
-    errors: dict[str, int] = field(default_factory=dict)
-    max_lag_s: float = 0.0
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
-
-    def count_in(self, n_bytes: int, lag_s: float | None = None) -> None:
-        with self._lock:
-            self.received += 1
-            self.bytes_in += n_bytes
-            if lag_s is not None:
-                self.max_lag_s = max(self.max_lag_s, lag_s)
-
-    def count_out(self, n_bytes: int) -> None:
-        with self._lock:
-            self.sent += 1
-            self.bytes_out += n_bytes
-
-    def count_error(self, reason: str) -> None:
-        with self._lock:
-            self.errors[reason] = self.errors.get(reason, 0) + 1
-
-    def as_dict(self) -> dict[str, Any]:
-        with self._lock:
-            return {
-                "node": self.node,
-                "received": self.received,
-                "sent": self.sent,
-                "bytes_in": self.bytes_in,
-                "bytes_out": self.bytes_out,
-                "errors": dict(self.errors),
-                "max_lag_s": self.max_lag_s,
-            }
 
 
 def decode_counted(

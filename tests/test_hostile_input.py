@@ -10,8 +10,10 @@ import pytest
 from explorer.camera import CameraModel
 from explorer.config import load_config
 from explorer.frames import CameraImage, LidarCloud, SensorFrame
+from explorer.nodes.map_core import MapCore
 from explorer.nodes.mapper import MapNode
-from explorer.nodes.perceive import scan_messages
+from explorer.nodes.outputs import Ask
+from explorer.nodes.perceive_core import scan_messages
 from explorer.pipeline import Mapping, PerceivedScan, Perception, PipelineError
 from schema import codec
 
@@ -176,11 +178,34 @@ def test_a_rejected_scan_leaves_the_map_untouched(config, what):
     assert mapping.frames_done == 2
 
 
-# -- the map node's message handling (no Zenoh: its pairing and integration) ---------------------
+# -- the map node's message handling (its core, no Zenoh: pairing and integration) ---------------
+def _core(config) -> MapCore:
+    """A map core on a stopped clock: nothing is published for being idle."""
+    return MapCore(config, clock=lambda: 0.0)
+
+
 @pytest.fixture
 def node(config, tmp_path):
     cfg = config.model_copy(update={"nodes": config.nodes.model_copy(update={"state_dir": tmp_path})})
-    return MapNode(cfg)
+    return _core(cfg)
+
+
+def _offer(core: MapCore, item, now: float, asked: list | None = None) -> int:
+    """One (seq, message) in at `now`; how many scans it let in (questions into `asked`)."""
+    before = core.mapping.frames_done
+    out = core.take(*item, now=now)
+    if asked is not None:
+        asked += [(now, o.fields["seq"]) for o in out if isinstance(o, Ask)]
+    return core.mapping.frames_done - before
+
+
+def _drain(core: MapCore, now: float, asked: list | None = None) -> int:
+    """The core's clock ticks at `now`; how many scans it let in (questions into `asked`)."""
+    before = core.mapping.frames_done
+    out = core.tick(now=now)
+    if asked is not None:
+        asked += [(now, o.fields["seq"]) for o in out if isinstance(o, Ask)]
+    return core.mapping.frames_done - before
 
 
 def _pair(config, stamp_ns: int, seq: int, x: float = 5.0, **cloud_updates):
@@ -188,10 +213,10 @@ def _pair(config, stamp_ns: int, seq: int, x: float = 5.0, **cloud_updates):
     return (seq, odom), (seq, cloud.model_copy(update=cloud_updates))
 
 
-def _feed(node: MapNode, *items, now: float = 0.0) -> int:
+def _feed(node: MapCore, *items, now: float = 0.0) -> int:
     """Offer messages at one moment; then whatever waits on a gap goes in (its wait is over)."""
-    integrated = sum(node.offer(item, now=now) for item in items)
-    return integrated + node.drain(now=now + node.config.nodes.gap_wait_s + 1)
+    integrated = sum(_offer(node, item, now=now) for item in items)
+    return integrated + _drain(node, now=now + node.config.nodes.gap_wait_s + 1)
 
 
 def test_map_node_counts_and_skips_hostile_scans(config, node):
@@ -225,7 +250,7 @@ def test_map_node_keeps_one_segmenter_per_map(config, node, tmp_path):
     assert node.stats.errors == {"PipelineError": 1}
     assert _feed(node, *_pair(config, 3_000, 2, x=7.0, segmenter=oracle)) == 1
     node.save()
-    assert MapNode(node.config).mapping.segmenter == oracle
+    assert _core(node.config).mapping.segmenter == oracle
 
 
 def test_halves_that_never_pair_are_counted(config, node):
@@ -242,43 +267,32 @@ def test_scans_are_integrated_in_perceive_order_across_a_gap(config, node):
     to fill (up to nodes.gap_wait_s), so the map sees every scan, in order."""
     first, second, third, fourth = (_pair(config, 1_000 * (i + 1), i, x=5.0 + i) for i in range(4))
     assert _feed(node, *first) == 1
-    assert sum(node.offer(item, now=1.0) for item in (*fourth, *third)) == 0  # seq 3, then 2: 1 is missing
-    assert sum(node.offer(item, now=2.0) for item in second) == 3  # the gap fills: 1, 2, 3 in order
+    assert sum(_offer(node, item, now=1.0) for item in (*fourth, *third)) == 0  # seq 3, then 2: 1 is missing
+    assert sum(_offer(node, item, now=2.0) for item in second) == 3  # the gap fills: 1, 2, 3 in order
     assert node.last_seq == 3 and node.scans_lost == 0 and node.stats.errors == {}
     # A gap that never fills: after the wait the node goes on and counts the loss.
-    assert sum(node.offer(item, now=3.0) for item in _pair(config, 9_000, 8, x=9.0)) == 0
-    assert node.drain(now=3.0 + config.nodes.gap_wait_s + 0.1) == 1
+    assert sum(_offer(node, item, now=3.0) for item in _pair(config, 9_000, 8, x=9.0)) == 0
+    assert _drain(node, now=3.0 + config.nodes.gap_wait_s + 0.1) == 1
     assert node.scans_lost == 4 and node.mapping.frames_done == 5
 
 
 def test_checkpoint_records_where_the_map_stands(config, node, tmp_path):
     _feed(node, *_pair(config, 1_000, 3))
     node.save()
-    again = MapNode(node.config)
+    again = _core(node.config)
     assert (again.last_seq, again.last_stamp, again.mapping.frames_done) == (3, 1_000, 1)
     assert _feed(again, *_pair(config, 1_000, 3)) == 0 and again.stats.errors == {"stale_scan": 1}
 
 
 def test_a_gap_asks_perceives_archive_for_the_missing_scans_again_each_second(config, node):
     asked: list[tuple[float, int]] = []
-    clock = 0.0
-    node.ask_archive = lambda seq: asked.append((clock, seq))
     first, *_, sixth = (_pair(config, 1_000 * (i + 1), i, x=5.0 + i) for i in range(6))
     _feed(node, *first)
-    clock = 1.0
-    assert sum(node.offer(item, now=clock) for item in sixth) == 0  # seq 5 waits: 1-4 are missing
+    assert sum(_offer(node, item, now=1.0, asked=asked) for item in sixth) == 0  # seq 5 waits: 1-4 are missing
     for clock in (1.5, 2.2):
-        assert node.drain(now=clock) == 0
+        assert _drain(node, now=clock, asked=asked) == 0
     # Asked when the gap appeared and again a second later, not in between; only the missing seqs.
     assert asked == [(t, seq) for t in (1.0, 2.2) for seq in (1, 2, 3, 4)]
-
-
-class _Sample:
-    def __init__(self, blob: bytes, key: str):
-        self.payload, self._blob, self.key_expr = self, blob, key
-
-    def to_bytes(self) -> bytes:
-        return self._blob
 
 
 def test_a_full_inbox_drops_clouds_counted_and_asks_for_them_back(config, tmp_path):
@@ -290,9 +304,9 @@ def test_a_full_inbox_drops_clouds_counted_and_asks_for_them_back(config, tmp_pa
     cfg = config.model_copy(
         update={"nodes": config.nodes.model_copy(update={"state_dir": tmp_path, "map_inbox_scans": 2})}
     )
-    node = MapNode(cfg)
-    asked: list[int] = []
-    node.ask_archive = asked.append
+    node = MapNode(cfg)  # the shell's inbox, no session
+    node.core.clock = lambda: 0.0
+    asked: list[tuple[float, int]] = []
     key = Keys(cfg.mission_id).cloud(cfg.robot_id)
     pairs = [_pair(cfg, 1_000 * (i + 1), i, x=5.0 + i) for i in range(3)]
     blobs = {
@@ -302,22 +316,23 @@ def test_a_full_inbox_drops_clouds_counted_and_asks_for_them_back(config, tmp_pa
         )
         for i, ((_, o), (_, c)) in enumerate(pairs)
     }
+    core = node.core
     for i in range(3):
-        node.on_cloud(_Sample(blobs[i][1], key))
-    assert node.inbox.qsize() == 2 and node.stats.errors == {"inbox_full": 1} and node.seen_seq == 2
+        node.on_cloud(key, blobs[i][1])
+    assert node.inbox.qsize() == 2 and node.stats.errors == {"inbox_full": 1} and core.seen_seq == 2
     for i in range(2):  # the node takes what waited (as its run loop does), with the odometry
-        _, message = node.inbox.get_nowait()
+        _, message, _ = node.inbox.get_nowait()
         node.inbox_room.release()
-        node.offer((i, message), now=0.0)
-        node.offer(pairs[i][0], now=0.0)
-    assert node.mapping.frames_done == 2 and node.last_seq == 1
-    node.offer(pairs[2][0], now=0.5)  # the dropped scan's odometry came through
-    node.drain(now=1.0)
-    assert asked and set(asked) == {2}  # the tail nobody else would report missing, and only it
-    node.on_cloud(_Sample(blobs[2][1], key))  # the archive's answer
-    _, message = node.inbox.get_nowait()
+        _offer(core, (i, message), now=0.0, asked=asked)
+        _offer(core, pairs[i][0], now=0.0, asked=asked)
+    assert core.mapping.frames_done == 2 and core.last_seq == 1
+    _offer(core, pairs[2][0], now=0.5, asked=asked)  # the dropped scan's odometry came through
+    _drain(core, now=1.0, asked=asked)
+    assert asked and {seq for _, seq in asked} == {2}  # the tail nobody else would report missing, and only it
+    node.on_cloud(key, blobs[2][1])  # the archive's answer
+    _, message, _ = node.inbox.get_nowait()
     node.inbox_room.release()
-    assert node.offer((2, message), now=1.5) == 1 and node.mapping.frames_done == 3 and node.scans_lost == 0
+    assert _offer(core, (2, message), now=1.5) == 1 and core.mapping.frames_done == 3 and core.scans_lost == 0
 
 
 def test_scan_archive_answers_what_it_holds():

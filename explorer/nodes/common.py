@@ -17,6 +17,7 @@ from typing import Any
 from explorer import channels
 from explorer.config import MissionConfig, dump_config
 from explorer.files import write_atomic
+from explorer.status import ProcessStatus
 from explorer.transport import (
     Keys,
     Mode,
@@ -49,10 +50,11 @@ def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
 
 @contextmanager
 def node_session(
-    config: MissionConfig, node: str, mode: Mode, stats: NodeStats, extra: Callable[[], dict[str, Any]] | None = None
+    config: MissionConfig, node: str, mode: Mode, stats: NodeStats, status: Callable[[], ProcessStatus] | None = None
 ):
     """Open the node's session (router: listens on the endpoint; client: connects to it),
-    declare presence and the stats queryable; yields (session, keys)."""
+    declare presence and the stats queryable (it answers `status()`, the node's typed status;
+    without one its counters); yields (session, keys)."""
     endpoint = config.nodes.endpoint
     keys = Keys(config.mission_id)
     robot = config.robot_id
@@ -62,20 +64,24 @@ def node_session(
         # A client waits for its router (started later, or restarting after a crash) instead of
         # failing: the nodes may come up in any order.
         kwargs["extra_json5"] = {"connect/exit_on_failure": False, "connect/timeout_ms": -1}
+    status = status or (lambda: stats.status(robot=robot))
+
+    def wire() -> dict[str, Any]:
+        # Python values, not as_wire's JSON mode: an empty latency window's NaN stays NaN (json.dumps
+        # writes it as readers have always parsed it).
+        return {**status().model_dump(), "robot": robot, "node": node}
+
     with open_session(mode=mode, **kwargs) as session:
 
         def serve_stats(query) -> None:
-            query.reply(
-                keys.stats(robot, node),
-                json.dumps({**stats.as_dict(), **(extra() if extra else {}), "robot": robot, "node": node}),
-            )
+            query.reply(keys.stats(robot, node), json.dumps(wire()))
 
         queryable = channels.queryable(session, channels.channel("stats"), keys, serve_stats, robot=robot, node=node)
         token = channels.token(session, keys, robot, node)
         log.info("%s up: %s %s, mission %s", node, mode, endpoint, config.mission_id)
         done = threading.Event()
         logger = threading.Thread(
-            target=_log_stats_every, args=(node, stats, extra, config.nodes.stats_log_s, done), daemon=True
+            target=_log_stats_every, args=(node, wire, config.nodes.stats_log_s, done), daemon=True
         )
         if config.nodes.stats_log_s > 0:
             logger.start()
@@ -85,19 +91,17 @@ def node_session(
             done.set()
             token.undeclare()
             queryable.undeclare()
-            final = {**stats.as_dict(), **(extra() if extra else {})}
+            final = wire()
             log.info("%s down: %s", node, json.dumps(final))
             _write_final_stats(config, node, final)
 
 
-def _log_stats_every(
-    node: str, stats: NodeStats, extra: Callable[[], dict[str, Any]] | None, period_s: float, done: threading.Event
-) -> None:
-    """Log the node's counters every `period_s` until `done`: a long mission's log shows them
+def _log_stats_every(node: str, wire: Callable[[], dict[str, Any]], period_s: float, done: threading.Event) -> None:
+    """Log the node's status every `period_s` until `done`: a long mission's log shows it
     while it runs, not only at the end."""
     while not done.wait(period_s):
         try:
-            log.info("%s stats: %s", node, json.dumps({**stats.as_dict(), **(extra() if extra else {})}))
+            log.info("%s stats: %s", node, json.dumps(wire()))
         except Exception as exc:  # a counter read mid-update must not end the logging
             log.warning("%s: stats not logged: %s", node, exc)
 
