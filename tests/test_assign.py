@@ -176,22 +176,15 @@ def test_presence_assumed_ids_expire_unless_seen():
         InspectorPresence(-1.0)
 
 
-class _Sample:
-    def __init__(self, key, kind):
-        self.key_expr, self.kind = key, kind
-
-
-def test_presence_from_liveliness_samples_takes_the_id_from_the_key():
-    import zenoh
-
+def test_presence_from_liveliness_tokens_takes_the_id_from_the_key():
     clock = FakeClock()
     p = InspectorPresence(0.0, clock=clock)
-    assert p.on_sample(_Sample("persephone/m/alive/insp-7/inspector", zenoh.SampleKind.PUT))
+    assert p.on_token("persephone/m/alive/insp-7/inspector", alive=True)
     assert p.live() == ["insp-7"]
-    assert not p.on_sample(_Sample("persephone/m/alive/explorer-1/handover", zenoh.SampleKind.PUT))
-    assert not p.on_sample(_Sample("not/a/key", zenoh.SampleKind.PUT))
+    assert not p.on_token("persephone/m/alive/explorer-1/handover", alive=True)
+    assert not p.on_token("not/a/key", alive=True)
     assert p.stats.errors == {"bad_presence_key": 2}
-    assert p.on_sample(_Sample("persephone/m/alive/insp-7/inspector", zenoh.SampleKind.DELETE))
+    assert p.on_token("persephone/m/alive/insp-7/inspector", alive=False)
     assert p.live() == []
 
 
@@ -263,17 +256,17 @@ def test_exit_when_acked_all_waits_for_every_live_inspector():
 
 
 def test_handover_node_assigns_live_inspectors_and_reassigns_after_the_grace(tmp_path):
-    """HandoverNode.make_version without a session: the live set alone makes new versions."""
+    """HandoverCore.make_version (no session): the live set alone makes new versions."""
     from explorer.config import MissionConfig
-    from explorer.nodes.handover import HandoverNode
+    from explorer.nodes.handover_core import HandoverCore
     from schema.messages import MapTileEntry, MapTilePoints, MapTiles
 
     clock = FakeClock()
     cfg = MissionConfig.model_validate({"nodes": {"state_dir": str(tmp_path)}, "handover": {"reassign_after_s": 5.0}})
-    node = HandoverNode(cfg)
+    node = HandoverCore(cfg)
     node.presence.clock = clock
     graph = golden_messages()["scene_graph"]
-    node._graph, node._graph_seq = graph, 1
+    node.take_graph(graph, 1)
     points = {"0_0_0": np.array([[0.1, 0.1, 0.1]], np.float32), "4_0_0": np.array([[40, 2, 1]], np.float32)}
     node.take_tiles(
         MapTiles(
@@ -306,7 +299,7 @@ def test_handover_node_assigns_live_inspectors_and_reassigns_after_the_grace(tmp
     v3, _ = node.make_version()
     assert [(a.inspector_id, a.area_ids) for a in v3.assignments] == [("insp-1", [0, 1])]
     # A restarted node assumes the last bundle's Inspectors live for the grace: nothing moves.
-    again = HandoverNode(cfg)
+    again = HandoverCore(cfg)
     assert again.latest.bundle_version == 3 and again.presence.live() == ["insp-1"]
 
 

@@ -17,7 +17,7 @@ from ports import free_port
 from explorer.config import load_config
 from explorer.handover.chunk_store import ChunkCorruptError, ChunkStore
 from explorer.handover.tiles import key_to_str, split_tiles
-from explorer.nodes.handover import HandoverNode
+from explorer.nodes.handover_core import HandoverCore
 from explorer.transport import Keys, open_session
 from inspector_stub.receiver import InspectorReceiver
 from schema import codec
@@ -86,7 +86,7 @@ def test_altered_and_foreign_chunk_replies_are_discarded_and_fetched_again(tmp_p
 
 def test_handover_node_recreates_a_chunk_that_rotted_on_its_disk(tmp_path):
     config = load_config(None, [f"nodes.state_dir={str(tmp_path)!r}".replace("'", '"')])
-    node = HandoverNode(config)
+    node = HandoverCore(config)
     rng = np.random.default_rng(0)
     xyz = (rng.uniform([0, 0, 0], [25, 4, 3], (20_000, 3))).astype(np.float32)
     graph = SceneGraph(mine=MineNode(mine_id="m", bbox_min=[0, 0, 0], bbox_max=[25, 4, 3]))
@@ -101,7 +101,7 @@ def test_handover_node_recreates_a_chunk_that_rotted_on_its_disk(tmp_path):
         tiles=[MapTilePoints(tile_key=key_to_str(k), revision=1, xyz=p) for k, p in tiles.items()],
     )
     node.take_tiles(message, 1)
-    node._graph, node._graph_seq = graph, 1
+    node.take_graph(graph, 1)
     bundle, seq = node.make_version()
     node.graph_seq = seq
     victim = bundle.tiles[1].content_hash

@@ -174,15 +174,11 @@ def test_a_map_from_another_robot_name_does_not_reach_the_handover_node(tmp_path
         tiles=[MapTilePoints(tile_key="0_0_0", revision=1, xyz=xyz)],
     )
     node.on_map(
-        _Sample(
-            KEYS.map("explorer-1"), codec.encode(tiles, mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1)
-        )
+        KEYS.map("explorer-1"), codec.encode(tiles, mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1)
     )
-    assert node._manifest is None and node.stats.errors == {"sender_mismatch": 1}
-    node.on_map(
-        _Sample(KEYS.map("explorer-1"), codec.encode(tiles, mission_id=MISSION, sender="explorer-1", seq=1, stamp_ns=1))
-    )
-    assert node._manifest is not None
+    assert node.core._manifest is None and node.stats.errors == {"sender_mismatch": 1}
+    node.on_map(KEYS.map("explorer-1"), codec.encode(tiles, mission_id=MISSION, sender="explorer-1", seq=1, stamp_ns=1))
+    assert node.core._manifest is not None
 
 
 def test_stats_replies_must_name_their_key():

@@ -1,8 +1,8 @@
 """Incremental publish (issue 12, part 3), counted in-process: the map node's `MapTiles` deltas
 carry only the tiles a scan changed, and the handover node encodes exactly those and reuses the
-chunk of every other tile. Drives `MapNode.publish` and `HandoverNode.make_version` through fake
-publishers and samples that carry the real encoded bytes (no zenoh), over a synthetic mission of
-several minutes along a drift with stops, a revisit, a missed delta and restarts."""
+chunk of every other tile. Drives the node cores (`MapCore.publish`, `HandoverCore.make_version`)
+directly, each message through the codec as it would cross the wire (no zenoh), over a synthetic
+mission of several minutes along a drift with stops, a revisit, a missed delta and restarts."""
 
 from __future__ import annotations
 
@@ -13,12 +13,12 @@ from explorer.config import load_config
 from explorer.handover.bundle import content_digest, store_map_tiles
 from explorer.handover.chunk_store import ChunkStore
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
-from explorer.nodes.handover import HandoverNode
-from explorer.nodes.mapper import MapNode
+from explorer.nodes.handover_core import HandoverCore
+from explorer.nodes.map_core import MapCore
+from explorer.nodes.outputs import Ask
 from explorer.pipeline import PerceivedScan
-from explorer.transport import Keys
 from schema import codec
-from schema.messages import MapTiles
+from schema.messages import MapTiles, SceneGraph
 
 RATE_HZ = 5  # scans per second (half a real LiDAR's, to keep the test short)
 PUBLISH_EVERY = 25  # nodes.publish_every_frames: a version every 5 s of mission, as by default
@@ -27,29 +27,16 @@ RANGE_M = 4.0
 
 
 class Wire:
-    """A publisher that keeps what was put; `samples()` hands the bytes out as zenoh would."""
+    """What the map core put on one channel, encoded as its shell would."""
 
     def __init__(self):
         self.blobs: list[bytes] = []
 
-    def put(self, blob: bytes) -> None:
-        self.blobs.append(blob)
 
-
-class Sample:
-    def __init__(self, blob: bytes, key_expr: str = ""):
-        self.payload = self
-        self._blob = blob
-        self.key_expr = key_expr  # receivers check the key's identity against the payload (issue 16)
-
-    def to_bytes(self) -> bytes:
-        return self._blob
-
-
-class Reply:
-    def __init__(self, blob: bytes):
-        self.ok = Sample(blob)
-        self.ok.payload = Sample(blob)
+def publish(mapper: MapCore, maps: Wire, graphs: Wire) -> None:
+    for out in mapper.publish():
+        blob = codec.encode(out.message, mission_id="m", sender="r", seq=out.seq, stamp_ns=1)
+        (maps if out.channel == "map" else graphs).blobs.append(blob)
 
 
 def drift_points() -> np.ndarray:
@@ -103,38 +90,24 @@ def with_state(config, path):
     return config.model_copy(update={"nodes": config.nodes.model_copy(update={"state_dir": path})})
 
 
-def map_key(node) -> str:
-    return Keys(node.config.mission_id).map(node.config.robot_id)
-
-
-def graph_key(node) -> str:
-    return Keys(node.config.mission_id).scene_graph(node.config.robot_id)
-
-
-def deliver(handover: HandoverNode, map_wire: Wire, graph_wire: Wire, start: int = 0) -> None:
+def deliver(handover: HandoverCore, map_wire: Wire, graph_wire: Wire, start: int = 0) -> None:
     for blob in map_wire.blobs[start:]:
-        handover.on_map(Sample(blob, map_key(handover)))
+        handover.take_tiles(codec.decode_as(blob, MapTiles), codec.decode(blob).envelope.seq)
     for blob in graph_wire.blobs[start:]:
-        handover.on_graph(Sample(blob, graph_key(handover)))
+        deliver_graph(handover, blob)
 
 
-def answer_from(mapper: MapNode):
-    """The map node's tiles queryable, through the codec, as `ask_tiles` for a handover node."""
+def deliver_graph(handover: HandoverCore, blob: bytes) -> None:
+    handover.take_graph(codec.decode_as(blob, SceneGraph), codec.decode(blob).envelope.seq)
 
-    def ask(handover: HandoverNode):
-        def tiles(keys: list[str]) -> None:
-            blob = codec.encode(
-                mapper.answer_tiles(",".join(keys).encode()),
-                mission_id="m",
-                sender="r",
-                seq=mapper.graph_version,
-                stamp_ns=1,
-            )
-            handover.on_tiles_reply(Reply(blob))
 
-        return tiles
-
-    return ask
+def answer(mapper: MapCore, handover: HandoverCore, ask: Ask | None) -> None:
+    """The map core answers the handover core's question for tiles, through the codec."""
+    assert ask is not None and ask.channel == "map_tiles"
+    blob = codec.encode(
+        mapper.answer_tiles(ask.payload), mission_id="m", sender="r", seq=mapper.graph_version, stamp_ns=1
+    )
+    handover.take_tiles(codec.decode_as(blob, MapTiles), None)
 
 
 def test_every_version_after_the_first_encodes_exactly_its_changed_tiles(config, tmp_path):
@@ -143,8 +116,8 @@ def test_every_version_after_the_first_encodes_exactly_its_changed_tiles(config,
     chunk, and the bundle's tiles are byte for byte those of a whole-map encode."""
     world = drift_points()
     xs = trajectory(240)
-    mapper = MapNode(config)
-    handover = HandoverNode(config)
+    mapper = MapCore(config)
+    handover = HandoverCore(config)
     maps, graphs = Wire(), Wire()
     previous: dict[str, int] = {}
     versions = encoded_total = 0
@@ -152,7 +125,7 @@ def test_every_version_after_the_first_encodes_exactly_its_changed_tiles(config,
         mapper.mapping.integrate(scan_at(world, float(x), index))
         if (index + 1) % PUBLISH_EVERY:
             continue
-        mapper.publish(maps, graphs)
+        publish(mapper, maps, graphs)
         message = codec.decode_as(maps.blobs[-1], MapTiles)
         manifest = {row.tile_key: row.revision for row in message.manifest}
         changed = {k for k, r in manifest.items() if previous.get(k) != r}
@@ -190,20 +163,20 @@ def test_every_version_after_the_first_encodes_exactly_its_changed_tiles(config,
 
 def _mission(config, world, xs, drop: set[int] = frozenset()):
     """Run the map node over `xs`, publishing every PUBLISH_EVERY scans; yields per publish."""
-    mapper = MapNode(config)
+    mapper = MapCore(config)
     maps, graphs = Wire(), Wire()
     for index, x in enumerate(xs):
         mapper.mapping.integrate(scan_at(world, float(x), index))
         if (index + 1) % PUBLISH_EVERY == 0:
-            mapper.publish(maps, graphs)
+            publish(mapper, maps, graphs)
             yield mapper, maps, graphs
 
 
 def test_a_missed_delta_is_asked_for_and_ends_with_the_undisturbed_bundle(config, tmp_path):
     world = drift_points()
     xs = trajectory(90)
-    steady = HandoverNode(with_state(config, tmp_path / "steady"))
-    lossy = HandoverNode(with_state(config, tmp_path / "lossy"))
+    steady = HandoverCore(with_state(config, tmp_path / "steady"))
+    lossy = HandoverCore(with_state(config, tmp_path / "lossy"))
     # The 3rd delta never reaches the lossy node: the scans' leading edge crossed from tile x=0
     # into x=1 then, so tile 0's last change is in it alone (checked below).
     dropped = 3
@@ -214,7 +187,7 @@ def test_a_missed_delta_is_asked_for_and_ends_with_the_undisturbed_bundle(config
         deliver(steady, maps, graphs, start=n - 1)
         steady.make_version()
         if n == dropped:
-            lossy.on_graph(Sample(graphs.blobs[-1], graph_key(lossy)))  # the graph came, its tiles did not
+            deliver_graph(lossy, graphs.blobs[-1])  # the graph came, its tiles did not
             assert codec.decode_as(maps.blobs[-1], MapTiles).tiles, (
                 "the dropped delta must carry tiles for the test to mean anything"
             )
@@ -228,9 +201,10 @@ def test_a_missed_delta_is_asked_for_and_ends_with_the_undisturbed_bundle(config
             assert bundle is None and seq == -1 and lossy.wanted, (
                 "a manifest naming tiles at revisions not held must not make a version"
             )
-            ask = answer_from(mapper)(lossy)
-            lossy.ask_tiles = lambda keys, ask=ask: (asked.append(keys), ask(keys))
-            assert lossy.ask_for_wanted(now=0.0) and not lossy.ask_for_wanted(now=0.5)  # asked once a second
+            question = lossy.ask_for_wanted(now=0.0)
+            assert question is not None and lossy.ask_for_wanted(now=0.5) is None  # asked once a second
+            asked.append(question.payload.decode().split(","))
+            answer(mapper, lossy, question)
             bundle, seq = lossy.make_version()
             assert bundle is not None and seq == mapper.graph_version and lossy.wanted == []
     assert len(asked) == 1 and set(asked[0]) == sent(maps.blobs[dropped - 1]) - sent(maps.blobs[dropped])
@@ -245,9 +219,9 @@ def test_restarts_reuse_chunks_and_end_with_the_undisturbed_bundle(config, tmp_p
     the tiles that did not change; both end with the undisturbed bundle."""
     world = drift_points()
     xs = trajectory(90)
-    steady = HandoverNode(with_state(config, tmp_path / "steady"))
+    steady = HandoverCore(with_state(config, tmp_path / "steady"))
     handover_cfg = with_state(config, tmp_path / "restarted")
-    handover = HandoverNode(handover_cfg)
+    handover = HandoverCore(handover_cfg)
     for step in _mission(config, world, xs[:350]):
         mapper, maps, graphs = step  # the map node goes on after the loop
         n = len(maps.blobs)
@@ -260,32 +234,31 @@ def test_restarts_reuse_chunks_and_end_with_the_undisturbed_bundle(config, tmp_p
     for index in range(350, 400):
         mapper.mapping.integrate(scan_at(world, float(xs[index]), index))
         if (index + 1) % PUBLISH_EVERY == 0:
-            mapper.publish(maps, graphs)
+            publish(mapper, maps, graphs)
             deliver(steady, maps, graphs, start=len(maps.blobs) - 1)
             steady.make_version()
-    restarted = HandoverNode(handover_cfg)
+    restarted = HandoverCore(handover_cfg)
     assert restarted.latest.bundle_version == held.bundle_version and len(restarted.tiles.tiles) == len(held.tiles)
-    restarted.ask_tiles = answer_from(mapper)(restarted)
     deliver(restarted, maps, graphs, start=len(maps.blobs) - 1)  # the cached latest delta
     assert restarted.make_version() == (None, -1)
     sent = lambda blob: {t.tile_key for t in codec.decode_as(blob, MapTiles).tiles}  # noqa: E731
     missed = sent(maps.blobs[-2]) - sent(maps.blobs[-1])
     assert missed and set(restarted.wanted) == missed, "only the tiles changed in the delta it missed are asked for"
-    restarted.ask_for_wanted(now=0.0)
+    answer(mapper, restarted, restarted.ask_for_wanted(now=0.0))
     bundle, _ = restarted.make_version()
     assert bundle is not None and restarted.tiles.tiles_encoded == len(sent(maps.blobs[-1])) + len(missed)
     assert [t.content_hash for t in bundle.tiles] == [t.content_hash for t in steady.latest.tiles]
     # The map node restarts from its checkpoint (scan 350) and integrates scans 350.. again:
     # its first publish is a snapshot of a new epoch; only the tiles whose points differ from
     # the held ones (those changed after scan 350) are encoded for it.
-    again = MapNode(config)
+    again = MapCore(config)
     assert again.mapping.frames_done == 350 and again.map_epoch != mapper.map_epoch
     changed_since_checkpoint = sent(maps.blobs[-2]) | sent(maps.blobs[-1])
     maps2, graphs2 = Wire(), Wire()
     for index in range(350, 450):
         again.mapping.integrate(scan_at(world, float(xs[index]), index))
         if (index + 1) % PUBLISH_EVERY == 0:
-            again.publish(maps2, graphs2)
+            publish(again, maps2, graphs2)
             encoded = restarted.tiles.tiles_encoded
             for node in (steady, restarted):
                 deliver(node, maps2, graphs2, start=len(maps2.blobs) - 1)
@@ -304,7 +277,7 @@ def test_restarts_reuse_chunks_and_end_with_the_undisturbed_bundle(config, tmp_p
 
 def test_repair_re_encodes_a_lost_chunk_from_the_points_held(config):
     world = drift_points()
-    handover = HandoverNode(config)
+    handover = HandoverCore(config)
     for step in _mission(config, world, trajectory(40)):
         mapper, maps, graphs = step  # asked after the loop
         deliver(handover, maps, graphs, start=len(maps.blobs) - 1)
@@ -313,11 +286,10 @@ def test_repair_re_encodes_a_lost_chunk_from_the_points_held(config):
     handover.store.remove(victim)
     assert handover.repair_chunks() == 1 and handover.store.has(victim)
     # After a restart the points are not held: the tile is asked of the map node, then re-made.
-    restarted = HandoverNode(config)
+    restarted = HandoverCore(config)
     restarted.store.remove(victim)
     assert restarted.repair_chunks() == 0 and restarted.wanted == [handover.latest.tiles[0].tile_key]
-    restarted.ask_tiles = answer_from(mapper)(restarted)
-    restarted.ask_for_wanted(now=0.0)
+    answer(mapper, restarted, restarted.ask_for_wanted(now=0.0))
     restarted.make_version()
     assert restarted.store.has(victim) and restarted.stats.errors == {
         "chunk_lost": 1

@@ -97,23 +97,27 @@ class InspectorPresence:
             return max(0.0, min(at + self.reassign_after_s - now for at in self._gone_at.values()))
 
     def on_sample(self, sample) -> bool:
-        """A liveliness sample on `.../alive/<id>/inspector`: PUT = seen, DELETE = gone. The id
-        is the key's (`parse_key`), which the router's ACL proves (rule `presence-<CN>`).
-        Returns whether it was an Inspector's token; anything else is counted and ignored."""
+        """A liveliness sample (PUT = seen, DELETE = gone): `on_token`."""
         import zenoh
 
+        return self.on_token(str(sample.key_expr), alive=sample.kind != zenoh.SampleKind.DELETE)
+
+    def on_token(self, key_expr: str, alive: bool) -> bool:
+        """A liveliness token on `.../alive/<id>/inspector` appeared (`alive`) or went. The id
+        is the key's (`parse_key`), which the router's ACL proves (rule `presence-<CN>`).
+        Returns whether it was an Inspector's token; anything else is counted and ignored."""
         try:
-            key = parse_key(str(sample.key_expr))
+            key = parse_key(key_expr)
         except ValueError:
             key = None
         if key is None or key.kind != "alive" or key.node != "inspector" or not key.robot:
             self.stats.count_error("bad_presence_key")
-            log.warning("ignored a liveliness token on %s: not an Inspector's", sample.key_expr)
+            log.warning("ignored a liveliness token on %s: not an Inspector's", key_expr)
             return False
-        if sample.kind == zenoh.SampleKind.DELETE:
-            self.gone(key.robot)
-        else:
+        if alive:
             self.seen(key.robot)
+        else:
+            self.gone(key.robot)
         return True
 
     def summary(self) -> dict:
