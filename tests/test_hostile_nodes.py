@@ -18,7 +18,7 @@ from test_hostile_input import ConstantSegmenter, frame, wall
 
 from explorer.config import load_config
 from explorer.map_checkpoint import config_digest, load
-from explorer.nodes.perceive import scan_messages
+from explorer.nodes.perceive_core import scan_messages
 from explorer.pipeline import Mapping, Perception
 from schema import codec
 from schema.generate import golden_messages

@@ -21,9 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from scipy.spatial.transform import Rotation
-
 from explorer import channels
 from explorer.config import MissionConfig
 from explorer.keyframes import (
@@ -35,40 +32,13 @@ from explorer.keyframes import (
     LatencyWindow,
 )
 from explorer.nodes.common import node_session, wait_for_node
+from explorer.nodes.perceive_core import PerceiveCore
 from explorer.pipeline import PerceivedScan, Perception, PipelineError
 from explorer.status import MapStatus, query_status
 from explorer.transport import NodeStats
 from schema import codec
-from schema.messages import AugmentedCloud, Odometry
 
 log = logging.getLogger(__name__)
-
-
-def scan_messages(scan: PerceivedScan, prompts: list[str], segmenter: str = "") -> tuple[AugmentedCloud, Odometry]:
-    """One perceived scan as its two messages; `segmenter` names what made its labels."""
-    c = scan.cloud
-    cloud = AugmentedCloud(
-        stamp_ns=scan.stamp_ns,
-        frame_id="lidar",
-        prompts=prompts,
-        segmenter=segmenter,
-        xyz=np.stack([c["x"], c["y"], c["z"]], axis=1),
-        confidence=c["c"],
-        label=c["L"],
-        instance=c["S"],
-        rgb=c["rgb"],
-        in_image=scan.in_image,
-    )
-    T = scan.T_world_lidar
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
-    odom = Odometry(
-        stamp_ns=scan.stamp_ns,
-        frame_id="map",
-        child_frame_id="lidar",
-        position=T[:3, 3],
-        orientation_xyzw=q / np.linalg.norm(q),
-    )
-    return cloud, odom
 
 
 def _bag_frames(config: MissionConfig, bag: Path, stop: threading.Event):
@@ -332,8 +302,9 @@ def _online_scans(
     config: MissionConfig,
     stats: NodeStats,
     stop: threading.Event,
-    counts: dict,
+    counts: dict[str, int],
     segment_time: LatencyWindow,
+    held: dict,
 ):
     """(arrival ns, scan, segmented) in input order under the live policy (explorer/keyframes.py).
 
@@ -352,9 +323,9 @@ def _online_scans(
     buffer = FrameBuffer(live.input_buffer_frames, stats)
     reader = threading.Thread(target=_read_into, args=(frames, buffer, stats), name="perceive-input", daemon=True)
     reader.start()
-    counts["buffer"] = buffer
+    held["buffer"] = buffer
     waiting: deque[_Waiting] = deque()
-    counts["waiting"] = waiting
+    held["waiting"] = waiting
     segmenting: Future | None = None
     index, ended = 0, False
     nice = config.perceive.segmenter_nice
@@ -426,7 +397,6 @@ def run_perceive(
 
     from explorer.inputs import make_segmenter, resolve_input
 
-    stats = NodeStats("perceive")
     bag = None
     if bag_input is not None:
         bag, found = resolve_input(bag_input)
@@ -444,25 +414,17 @@ def run_perceive(
     # the node's own log says what made the confidences: an oracle run must not pass for CLIPSeg's
     log.info("segmenter: %s", perception.segmenter_description)
     robot = config.robot_id
-    counts: dict = {"segmented": 0, "geometry_only": 0, NOT_KEYFRAME: 0, SEGMENTER_BUSY: 0, SEGMENTATION_LATE: 0}
-    latency = LatencyWindow()  # arrival at perceive -> scan put, seconds
-    segment_time = LatencyWindow()  # one keyframe's See + Locate (perception.perceive), seconds
+    core = PerceiveCore(online, perception.prompts, perception.segmenter_description)
+    stats = core.stats
+    held: dict = {}  # the live policy's input buffer and waiting scans, for the status
 
-    def extra() -> dict:
-        buffer, waiting = counts.get("buffer"), counts.get("waiting")
-        return {
-            "policy": "live" if online else "every_frame",
-            "segmented": counts["segmented"],
-            "geometry_only": counts["geometry_only"],
-            "not_segmented": {reason: counts[reason] for reason in (NOT_KEYFRAME, SEGMENTER_BUSY, SEGMENTATION_LATE)},
-            "dropped": {OVERFLOW: stats.as_dict()["errors"].get(f"frames_{OVERFLOW}", 0)},
-            "buffered": len(buffer) if buffer is not None else 0,
-            "waiting": len(waiting) if waiting is not None else 0,
-            "latency_to_put": latency.as_dict(),
-            "segment_s": segment_time.as_dict(),
-        }
+    def status():
+        buffer, waiting = held.get("buffer"), held.get("waiting")
+        return core.status(
+            buffered=len(buffer) if buffer is not None else 0, waiting=len(waiting) if waiting is not None else 0
+        )
 
-    with node_session(config, "perceive", "client", stats, extra) as (session, keys):
+    with node_session(config, "perceive", "client", stats, status) as (session, keys):
         if not wait_for_node(session, keys, robot, "map", wait_s, stop):
             raise RuntimeError(f"no map node for {robot} after {wait_s:.0f} s")
         # Scans BLOCK (on the robot itself a scan is never dropped for speed); with a cache an
@@ -475,10 +437,10 @@ def run_perceive(
         source = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
         if online:
             _renice(segmenter_threads, nice)
-            scans = _online_scans(source, perception, config, stats, stop, counts, segment_time)
+            scans = _online_scans(source, perception, config, stats, stop, core.counts, core.segment_time, held)
         else:
-            scans = _every_frame_scans(source, perception, stats, segment_time)
-        last_sent, last_stamp = -1, -1
+            scans = _every_frame_scans(source, perception, stats, core.segment_time)
+        publishers = {"cloud": cloud_pub, "odom": odom_pub}
         repeat_odom = min(config.nodes.scan_cache_frames, 60)
         archive = ScanArchive(config.nodes.scan_cache_frames)
         archive_queryable = (
@@ -486,32 +448,30 @@ def run_perceive(
             if config.nodes.scan_cache_frames > 0
             else None
         )
-        index = 0  # perceive's seq: only frames sent are numbered, so a dropped one is no gap
         for arrived_ns, scan, segmented in scans:
             if stop.is_set():
                 break
-            counts["segmented" if segmented else "geometry_only"] += 1
-            cloud, odom = scan_messages(scan, perception.prompts, perception.segmenter_description)
             blobs = []
-            for pub, message in ((odom_pub, odom), (cloud_pub, cloud)):
+            for out in core.scan_out(scan, segmented):
                 # The envelope's stamp is the frame's arrival here (wall clock), so the map node
                 # measures sensor-to-map latency across the queueing, segmentation and link.
-                blob = codec.encode(message, mission_id=config.mission_id, sender=robot, seq=index, stamp_ns=arrived_ns)
-                pub.put(blob)
+                blob = codec.encode(
+                    out.message, mission_id=config.mission_id, sender=robot, seq=out.seq, stamp_ns=arrived_ns
+                )
+                publishers[out.channel].put(blob)
                 stats.count_out(len(blob))
                 blobs.append(blob)
-            latency.add((time.time_ns() - arrived_ns) * 1e-9)
-            archive.add(index, *blobs)
-            last_sent, last_stamp = index, scan.stamp_ns
-            if index % ODOM_REPEAT_EVERY == 0:
+            core.sent((time.time_ns() - arrived_ns) * 1e-9)
+            archive.add(core.last_sent, *blobs)
+            if core.last_sent % ODOM_REPEAT_EVERY == 0:
                 _repeat_odometry(session, keys, robot, archive, repeat_odom)
-            index += 1
+        last_sent, last_stamp = core.last_sent, core.last_stamp
         log.info(
             "input %s done: %d frames sent (%d segmented, %d geometry only)",
             bag or "live",
-            index,
-            counts["segmented"],
-            counts["geometry_only"],
+            core.next_seq,
+            core.counts["segmented"],
+            core.counts["geometry_only"],
         )
         time.sleep(0.5)  # let the last samples leave before the session closes
         if last_sent >= 0 and config.nodes.scan_cache_frames > 0:
