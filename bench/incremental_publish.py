@@ -34,20 +34,11 @@ from handover import synthetic_tunnel  # noqa: E402
 from explorer.config import load_config  # noqa: E402
 from explorer.handover.bundle import store_map_tiles  # noqa: E402
 from explorer.handover.chunk_store import ChunkStore  # noqa: E402
-from explorer.nodes.handover import HandoverNode  # noqa: E402
-from explorer.nodes.mapper import MapNode  # noqa: E402
+from explorer.nodes.handover_core import HandoverCore  # noqa: E402
+from explorer.nodes.map_core import MapCore  # noqa: E402
 from explorer.voxel_map import TiledVoxelMap  # noqa: E402
 from schema import codec  # noqa: E402
-from schema.messages import MapCloud, MineNode, SceneGraph  # noqa: E402
-
-
-class Sample:
-    def __init__(self, blob: bytes):
-        self.payload = self
-        self._blob = blob
-
-    def to_bytes(self) -> bytes:
-        return self._blob
+from schema.messages import MapCloud, MapTiles, MineNode, SceneGraph  # noqa: E402
 
 
 def cpu(fn, *args):
@@ -92,9 +83,9 @@ def main() -> None:
         cpu(full_encode)  # warm-up: first-call costs (imports, caches) are not a version's
         (full_refs, cloud_bytes), t_full = cpu(full_encode)
 
-        mapper = MapNode(config)
+        mapper = MapCore(config)
         mapper.mapping.world_map = world
-        handover = HandoverNode(config)
+        handover = HandoverCore(config)
         graph = codec.encode(
             SceneGraph(mine=MineNode(mine_id="b", bbox_min=[0, 0, 0], bbox_max=[1, 1, 1])),
             mission_id="b",
@@ -106,8 +97,8 @@ def main() -> None:
 
         def version(seq: int, send):
             blob = codec.encode(mapper.tiles_message(send), mission_id="b", sender="b", seq=seq, stamp_ns=1)
-            handover.on_map(Sample(blob))
-            handover.on_graph(Sample(codec.pack_tree({**codec.unpack_tree(graph), "seq": seq})))
+            handover.take_tiles(codec.decode_as(blob, MapTiles), seq)  # decoded as the node's shell would
+            handover.take_graph(codec.decode_as(graph, SceneGraph), seq)
             encoded = handover.tiles.tiles_encoded
             bundle, _ = handover.make_version()
             return len(blob), handover.tiles.tiles_encoded - encoded, bundle

@@ -51,7 +51,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from explorer.mainjob import _bag_scans, free_port  # noqa: E402
-from explorer.status import query_status  # noqa: E402
+from explorer.status import query_status, read_status_file  # noqa: E402
 from explorer.supervisor import wait_for_router  # noqa: E402
 
 INSPECTOR_ID = "inspector-1"
@@ -275,7 +275,8 @@ def run_one(
     final = {}
     for node in NODES:
         path = state / "stats" / f"{node}.json"
-        final[node] = json.loads(path.read_text()) if path.exists() else None
+        status = read_status_file(path)  # typed: a node's file that is not its status is None
+        final[node] = status.model_dump() if status is not None else None
     return {
         "name": name,
         "overrides": overrides,

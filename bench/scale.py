@@ -3,9 +3,10 @@
 Two runs over one long recording (a 30-minute, >= 1 km procedural mine; see docs/scale.md for
 the command that simulates it), each reported per minute of mission time:
 
-1. **offline**: the map node's and the handover node's own code in this process, without Zenoh
-   (`MapNode._integrate` per scan, `MapNode.save` every `track.checkpoint_every_frames`,
-   `MapNode.publish` + `HandoverNode.make_version` every `nodes.publish_every_frames`), so
+1. **offline**: the map node's and the handover node's cores in this process, without Zenoh
+   (`MapCore.integrate` per scan, `MapCore.save` every `track.checkpoint_every_frames`,
+   `MapCore.publish` + `HandoverCore.make_version` every `nodes.publish_every_frames`, each
+   message through the codec as on the wire), so
    CPU time per scan, per checkpoint and per version is the code's own; at the end of every
    5 minutes a *full* encode of the whole map (what every version cost before) and a version in
    which no tile changed, side by side.
@@ -41,26 +42,6 @@ RSS_BYTES_PER_VOXEL = 400  # the map node's resident growth per voxel of the map
 BARS = {"scan_cost_last_over_first": 1.3, "no_change_over_full": 0.05, "checkpoint_bytes_last_over_first": 1.3}
 
 
-class Wire:
-    """A publisher that keeps what was put (the map node's map and graph publishers)."""
-
-    def __init__(self):
-        self.blobs: list[bytes] = []
-
-    def put(self, blob: bytes) -> None:
-        self.blobs.append(blob)
-
-
-class Sample:
-    """What a Zenoh subscriber hands a callback: payload bytes and the key."""
-
-    def __init__(self, blob: bytes, key_expr: str):
-        self.payload, self._blob, self.key_expr = self, blob, key_expr
-
-    def to_bytes(self) -> bytes:
-        return self._blob
-
-
 def _rss_mb(pid: int | None = None) -> float:
     import psutil
 
@@ -79,21 +60,19 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
     from explorer.handover.bundle import store_map_tiles
     from explorer.handover.chunk_store import ChunkStore
     from explorer.inputs import make_segmenter, resolve_input
-    from explorer.nodes.handover import HandoverNode
-    from explorer.nodes.mapper import MapNode
-    from explorer.nodes.perceive import scan_messages
+    from explorer.nodes.handover_core import HandoverCore
+    from explorer.nodes.map_core import MapCore
+    from explorer.nodes.perceive_core import scan_messages
     from explorer.pipeline import Perception, PipelineError
-    from explorer.transport import Keys
+    from schema import codec
+    from schema.messages import MapTiles, SceneGraph
 
     config = load_config(
         None, [f"nodes.state_dir={json.dumps(str(work / 'state'))}", "model.ransac_backend=numpy", *overrides]
     )
     bag, truth = resolve_input(recording)
     perception = Perception(config, make_segmenter(config, truth))
-    mapper, handover = MapNode(config), HandoverNode(config)
-    keys = Keys(config.mission_id)
-    map_key, graph_key = keys.map(config.robot_id), keys.scene_graph(config.robot_id)
-    maps, graphs = Wire(), Wire()
+    mapper, handover = MapCore(config), HandoverCore(config)
     every_save, every_publish = config.track.checkpoint_every_frames, config.nodes.publish_every_frames
     rows: dict[int, dict] = defaultdict(lambda: {"scan_cpu_s": [], "checkpoint_bytes": 0, "versions": [], "scans": 0})
     probes: list[dict] = []
@@ -104,11 +83,19 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
     def version(minute: int) -> dict:
         """Publish, deliver and cut a version; CPU of each side, tiles encoded, new chunk bytes."""
         c0 = time.process_time()
-        mapper.publish(maps, graphs)
+        blobs = {
+            out.channel: codec.encode(
+                out.message, mission_id=config.mission_id, sender=config.robot_id, seq=out.seq, stamp_ns=time.time_ns()
+            )
+            for out in mapper.publish()
+        }
         c1 = time.process_time()
         encoded = handover.tiles.tiles_encoded
-        handover.on_map(Sample(maps.blobs[-1], map_key))
-        handover.on_graph(Sample(graphs.blobs[-1], graph_key))
+        if blobs:  # none when Model or Plan refused this map (counted by the core)
+            handover.take_tiles(codec.decode_as(blobs["map"], MapTiles), codec.decode(blobs["map"]).envelope.seq)
+            handover.take_graph(
+                codec.decode_as(blobs["scene_graph"], SceneGraph), codec.decode(blobs["scene_graph"]).envelope.seq
+            )
         bundle, _ = handover.make_version()
         c2 = time.process_time()
         new = [t for t in (bundle.tiles if bundle else []) if t.content_hash not in held]
@@ -120,7 +107,7 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
             "tiles_encoded": handover.tiles.tiles_encoded - encoded,
             "tiles": len(handover.latest.tiles) if handover.latest else 0,
             "new_chunk_bytes": sum(t.n_bytes for t in new),
-            "delta_bytes": len(maps.blobs[-1]),
+            "delta_bytes": len(blobs.get("map", b"")),
         }
 
     with open_recording(bag, config) as dataset:
@@ -134,7 +121,7 @@ def offline(recording: Path, overrides: list[str], work: Path) -> dict:
             minute = _minute(scan.stamp_ns, t0_ns)
             row = rows[minute]
             c0 = time.process_time()
-            mapper._integrate(index, cloud, odom)
+            mapper.integrate(index, cloud, odom)
             row["scan_cpu_s"].append(time.process_time() - c0)
             row["scans"] += 1
             frames = mapper.mapping.frames_done
@@ -237,7 +224,7 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
     """serve (handover, map, perceive) + inspector listen at rate 0; stats and RSS per poll."""
     import psutil
 
-    from explorer.status import query_status
+    from explorer.status import query_status, read_status_file
     from explorer.transport import Keys, open_session
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -328,17 +315,17 @@ def processes(recording: Path, overrides: list[str], work: Path, poll_s: float =
         listen.wait(timeout=60)
     wall = time.monotonic() - t0
     final = {
-        n: json.loads(p.read_text())
+        n: status.model_dump()
         for n in ("map", "handover", "perceive")
-        if (p := work / "state" / "stats" / f"{n}.json").exists()
+        if (status := read_status_file(work / "state" / "stats" / f"{n}.json")) is not None
     }
-    inspector = work / "inspector" / "inspector_stats.json"
+    inspector = read_status_file(work / "inspector" / "inspector_stats.json")
     return {
         "wall_s": wall,
         "serve_rc": serve.returncode,
         "samples": samples,
         "final": final,
-        "inspector": json.loads(inspector.read_text()) if inspector.exists() else None,
+        "inspector": inspector.as_wire() if inspector is not None else None,
     }
 
 

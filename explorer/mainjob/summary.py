@@ -114,6 +114,7 @@ def summarise(
     from explorer.evaluate import evaluate
     from explorer.handover.bundle import content_digest
     from explorer.report import predicted_deposits, truth_deposits
+    from explorer.status import read_status_file
     from schema import codec
     from schema.messages import HandoverBundle, StandoffPlan
 
@@ -123,8 +124,11 @@ def summarise(
     plan = StandoffPlan.model_validate_json((insp / "plan.json").read_text())
     mapping = restore_mapping(config, state)
     metrics = evaluate(predicted_deposits(received), truth_deposits(recording / "ground_truth.json"), gate_m)
-    node_stats = {p.stem: json.loads(p.read_text()) for p in sorted((state / "stats").glob("*.json"))}
-    inspector_stats = json.loads((insp / "inspector_stats.json").read_text())
+    # The nodes' final counters, through their typed status (an unreadable file is logged, left out).
+    statuses = {p.stem: read_status_file(p) for p in sorted((state / "stats").glob("*.json"))}
+    node_stats = {name: status.model_dump() for name, status in statuses.items() if status is not None}
+    inspector = read_status_file(insp / "inspector_stats.json")
+    inspector_stats = inspector.as_wire() if inspector is not None else {}
     graph_bytes = len(
         codec.encode(
             received.model_copy(update={"tiles": []}),
@@ -140,7 +144,7 @@ def summarise(
     tiles_bytes = sum(t.n_bytes for t in received.tiles)
     map_points = sum(t.n_points for t in received.tiles)
     raw = mapping.raw_semantic_bytes
-    perceive = node_stats.get("perceive", {})
+    perceive = statuses.get("perceive")
     summary = {
         "segmenter": segmenter_description(config),
         "recording": str(recording),
@@ -159,7 +163,7 @@ def summarise(
         },
         "bytes": {
             "raw_semantic_cloud": raw,
-            "perceive_to_map_on_wire": perceive.get("bytes_out"),
+            "perceive_to_map_on_wire": perceive.bytes_out if perceive is not None else None,
             "bundle_graph_and_polygons": graph_bytes,
             "bundle_with_tile_list": bundle_bytes,
             "map_tiles_compressed": tiles_bytes,

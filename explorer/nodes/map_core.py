@@ -142,6 +142,10 @@ class MapCore:
         and returns what to send after it (publishes due, questions for a gap). `more_waiting`:
         the shell holds more messages (a seq not yet taken is then not asked for)."""
         now = self.clock() if now is None else now
+        if not isinstance(message, (AugmentedCloud, Odometry)):  # a shell's bug, not the sender's
+            self.stats.count_error("unexpected_message")
+            log.warning("map core: ignored a %s (seq %d): it takes clouds and odometry", type(message).__name__, seq)
+            return self._drain(now, more_waiting)
         self._pair(seq, message, now, sent_ns)
         return self._drain(now, more_waiting)
 
