@@ -304,7 +304,7 @@ def _online_scans(
     stop: threading.Event,
     counts: dict[str, int],
     segment_time: LatencyWindow,
-    held: dict,
+    held: dict | None = None,
 ):
     """(arrival ns, scan, segmented) in input order under the live policy (explorer/keyframes.py).
 
@@ -323,6 +323,7 @@ def _online_scans(
     buffer = FrameBuffer(live.input_buffer_frames, stats)
     reader = threading.Thread(target=_read_into, args=(frames, buffer, stats), name="perceive-input", daemon=True)
     reader.start()
+    held = counts if held is None else held  # where the buffer and waiting scans are shown (the status)
     held["buffer"] = buffer
     waiting: deque[_Waiting] = deque()
     held["waiting"] = waiting
