@@ -20,6 +20,7 @@ whatever may make a new version.
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 
@@ -60,6 +61,9 @@ class HandoverCore:
                 )
             except SchemaError as exc:  # a torn or foreign file: start a fresh history, say so
                 log.warning("ignoring %s: %s", self.latest_path, exc)
+        # Versions count on from the latest bundle, in its epoch; a fresh history (versions from 1
+        # again) gets a new one, so an Inspector can tell it from a replay of an older bundle.
+        self.run_epoch = self.latest.run_epoch if self.latest and self.latest.run_epoch else secrets.token_hex(8)
         self.tiles = TileTable(config.handover, self.store, root / "tiles.json")
         self._manifest: MapTiles | None = None  # the latest delta (its manifest; payload already taken)
         self._incoming: dict[
@@ -178,6 +182,7 @@ class HandoverCore:
             tiles,
             self.config.handover,
             assignments,
+            run_epoch=self.run_epoch,
         )
         write_atomic(
             self.latest_path,
