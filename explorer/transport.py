@@ -503,12 +503,16 @@ def claim_mismatch(key_expr: str, decoded: codec.Decoded) -> tuple[str, str] | N
 
 
 def read_stats(reply_sample, stats: NodeStats | None = None) -> dict[str, Any] | None:
-    """A stats reply (`Keys.stats`) -> its counters, or None (logged, counted in `stats` when
-    given) when it is not JSON or names another robot or node than its key."""
-    key = str(reply_sample.key_expr)
+    """A stats reply (`Keys.stats`) -> its counters: `stats_body` of its key and payload."""
+    return stats_body(str(reply_sample.key_expr), reply_sample.payload.to_bytes(), stats)
+
+
+def stats_body(key: str, payload: bytes, stats: NodeStats | None = None) -> dict[str, Any] | None:
+    """A stats reply's payload on `key` -> its counters, or None (logged, counted in `stats`
+    when given) when it is not JSON or names another robot or node than its key."""
     try:
         parsed = parse_key(key)
-        body = json.loads(reply_sample.payload.to_bytes())
+        body = json.loads(payload)
         if parsed.kind != "stats" or not isinstance(body, dict):
             raise ValueError(f"{key} is not a stats key or the reply is not a JSON object")
     except ValueError as exc:

@@ -257,29 +257,36 @@ class InspectorReceiver:
             if reply.ok is None:
                 self.stats.count_error("chunk_reply_error")
                 continue
-            decoded = decode_counted(reply.ok.payload.to_bytes(), MapChunk, self.stats)
-            if decoded is None:
-                continue  # a corrupt chunk: counted, fetched again on the next pass
-            chunk: MapChunk = decoded.message  # type: ignore[assignment]
-            if chunk.content_hash != tile.content_hash:
-                self.stats.count_error("chunk_hash_mismatch")
-                continue
-            if self._bundle_sender is not None and decoded.envelope.sender != self._bundle_sender:
-                self.stats.count_error("chunk_sender_mismatch")
-                log.warning(
-                    "%s: dropped chunk %s from %r: the bundle is %r's",
-                    self.stats.node,
-                    tile.content_hash[:12],
-                    decoded.envelope.sender,
-                    self._bundle_sender,
-                )
-                continue
-            self.store.put(chunk.data)
-            self.fetched += 1
-            self.fetched_keys.append(tile.tile_key)
-            self._fetched_since.append(tile.content_hash)
-            return True
+            if self.take_chunk(tile, reply.ok.payload.to_bytes()):
+                return True
         return False
+
+    def take_chunk(self, tile: MapTileRef, blob: bytes) -> bool:
+        """One encoded `MapChunk` answered for `tile`; True when it is verified and persisted.
+        A corrupt chunk, one of another hash or from another Explorer than the bundle's is
+        counted and dropped (fetched again on the next pass)."""
+        decoded = decode_counted(blob, MapChunk, self.stats)
+        if decoded is None:
+            return False
+        chunk: MapChunk = decoded.message  # type: ignore[assignment]
+        if chunk.content_hash != tile.content_hash:
+            self.stats.count_error("chunk_hash_mismatch")
+            return False
+        if self._bundle_sender is not None and decoded.envelope.sender != self._bundle_sender:
+            self.stats.count_error("chunk_sender_mismatch")
+            log.warning(
+                "%s: dropped chunk %s from %r: the bundle is %r's",
+                self.stats.node,
+                tile.content_hash[:12],
+                decoded.envelope.sender,
+                self._bundle_sender,
+            )
+            return False
+        self.store.put(chunk.data)
+        self.fetched += 1
+        self.fetched_keys.append(tile.tile_key)
+        self._fetched_since.append(tile.content_hash)
+        return True
 
     def run(self, stop: threading.Event, retry_s: float = 0.5) -> None:
         while not stop.is_set():

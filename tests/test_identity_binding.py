@@ -21,9 +21,9 @@ from explorer.transport import (
     decode_counted,
     open_session,
     parse_key,
-    read_stats,
     render_identity_table,
     security_doc_with_table,
+    stats_body,
 )
 from schema import codec, signing
 from schema.generate import golden_messages
@@ -85,19 +85,6 @@ def test_parse_key_inverts_keys():
             parse_key(bad)
 
 
-class _Sample:
-    def __init__(self, key: str, payload: bytes):
-        self.key_expr, self.payload = key, _Bytes(payload)
-
-
-class _Bytes:
-    def __init__(self, data: bytes):
-        self.data = data
-
-    def to_bytes(self) -> bytes:
-        return self.data
-
-
 def _ack(inspector_id="inspector-1", mission_id=MISSION) -> Ack:
     return Ack(inspector_id=inspector_id, mission_id=mission_id, bundle_version=1, tiles_held=[], complete=True)
 
@@ -147,14 +134,14 @@ def test_the_handover_service_files_no_ack_under_another_name():
     service = HandoverService.__new__(HandoverService)  # only the ack path: no session needed
     service.stats, service.acks = NodeStats("handover"), {}
     key = KEYS.ack("inspector-1")
-    service._on_ack(
-        _Sample(key, codec.encode(_ack("inspector-3"), mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1))
+    service.take_ack(
+        key, codec.encode(_ack("inspector-3"), mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1)
     )
-    service._on_ack(
-        _Sample(key, codec.encode(_ack("inspector-3"), mission_id=MISSION, sender="inspector-3", seq=1, stamp_ns=1))
+    service.take_ack(
+        key, codec.encode(_ack("inspector-3"), mission_id=MISSION, sender="inspector-3", seq=1, stamp_ns=1)
     )
     assert service.acks == {} and service.stats.errors == {"ack_name_mismatch": 1, "sender_mismatch": 1}
-    service._on_ack(_Sample(key, codec.encode(_ack(), mission_id=MISSION, sender="inspector-1", seq=2, stamp_ns=1)))
+    service.take_ack(key, codec.encode(_ack(), mission_id=MISSION, sender="inspector-1", seq=2, stamp_ns=1))
     assert list(service.acks) == ["inspector-1"]
 
 
@@ -185,14 +172,11 @@ def test_stats_replies_must_name_their_key():
     stats = NodeStats("monitor")
     key = KEYS.stats("explorer-1", "map")
     assert (
-        read_stats(_Sample(key, json.dumps({"robot": "explorer-1", "node": "map", "frames": 3}).encode()), stats)[
-            "frames"
-        ]
-        == 3
+        stats_body(key, json.dumps({"robot": "explorer-1", "node": "map", "frames": 3}).encode(), stats)["frames"] == 3
     )
     for body in ({"robot": "inspector-1", "node": "map"}, {"robot": "explorer-1", "node": "handover"}, {"node": "map"}):
-        assert read_stats(_Sample(key, json.dumps(body).encode()), stats) is None
-    assert read_stats(_Sample(key, b"not json"), stats) is None
+        assert stats_body(key, json.dumps(body).encode(), stats) is None
+    assert stats_body(key, b"not json", stats) is None
     assert stats.errors == {"stats_name_mismatch": 3, "bad_stats_reply": 1}
 
 
@@ -274,19 +258,6 @@ def test_a_bundle_naming_its_explorer_inconsistently_is_refused(receiver, reason
     assert receiver.stats.errors == {reason: 1}
 
 
-class _Reply:
-    def __init__(self, payload: bytes):
-        self.ok = _Sample("unused", payload)
-
-
-class _ChunkSession:
-    def __init__(self, blobs: list[bytes]):
-        self.blobs = blobs
-
-    def get(self, key, timeout):
-        return [_Reply(b) for b in self.blobs]
-
-
 def test_chunks_must_match_the_hash_and_come_from_the_bundles_explorer(receiver):
     from explorer.handover.chunk_store import chunk_id as content_hash
     from schema.messages import MapTileRef
@@ -298,15 +269,13 @@ def test_chunks_must_match_the_hash_and_come_from_the_bundles_explorer(receiver)
     chunk = lambda d, sender: codec.encode(  # noqa: E731
         MapChunk(content_hash=content_hash(d), data=d), mission_id=MISSION, sender=sender, seq=0, stamp_ns=1
     )
-    receiver.stats, receiver._bundle_sender, session = NodeStats("inspector"), "explorer-1", receiver.session
-    try:
-        receiver.session = _ChunkSession([chunk(other, "explorer-1"), chunk(data, "relay")])
-        assert receiver._fetch(tile) is False and not receiver.store.has(tile.content_hash)
-        assert receiver.stats.errors == {"chunk_hash_mismatch": 1, "chunk_sender_mismatch": 1}
-        receiver.session = _ChunkSession([chunk(data, "explorer-1")])
-        assert receiver._fetch(tile) is True and receiver.store.has(tile.content_hash)
-    finally:
-        receiver.session = session
+    receiver.stats, receiver._bundle_sender = NodeStats("inspector"), "explorer-1"
+    assert not receiver.take_chunk(tile, chunk(other, "explorer-1")) and not receiver.take_chunk(
+        tile, chunk(data, "relay")
+    )
+    assert not receiver.store.has(tile.content_hash)
+    assert receiver.stats.errors == {"chunk_hash_mismatch": 1, "chunk_sender_mismatch": 1}
+    assert receiver.take_chunk(tile, chunk(data, "explorer-1")) and receiver.store.has(tile.content_hash)
 
 
 def test_a_message_on_a_key_of_no_known_kind_is_dropped():

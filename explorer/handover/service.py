@@ -133,9 +133,13 @@ class HandoverService:
         self.stats.count_out(len(blob))
 
     def _on_ack(self, sample) -> None:
-        # The router proves only that the sender may put on this key (`handover/ack/<its CN>`);
-        # an ack that names another Inspector inside is refused (`ack_name_mismatch`, ...).
-        decoded = decode_counted(sample.payload.to_bytes(), Ack, self.stats, key=str(sample.key_expr))
+        self.take_ack(str(sample.key_expr), sample.payload.to_bytes())
+
+    def take_ack(self, key: str, blob: bytes) -> None:
+        """An encoded `Ack` put on `key`. The router proves only that the sender may put on this
+        key (`handover/ack/<its CN>`); an ack that names another Inspector inside is refused
+        (`ack_name_mismatch`, ...), counted."""
+        decoded = decode_counted(blob, Ack, self.stats, key=key)
         if decoded is not None:
             ack: Ack = decoded.message  # type: ignore[assignment]
             self.acks[ack.inspector_id] = ack
