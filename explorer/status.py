@@ -6,6 +6,11 @@ and bench/ read them), so these models only validate what is there: each names t
 something decides on, extra fields are kept (a node may add optional counters). One
 `query_status(session, keys, robot, node)` asks and validates; `explorer serve`, the main job
 (`explorer demo`) and perceive's linger decide on the typed fields, never on dict lookups.
+
+Typed on the writing side too: `NodeStats` counts `ProcessStatus`'s own fields (`COUNTERS`), a
+node core's `status()` returns its model (`MapStatus`, `HandoverStatus`, `PerceiveStatus`),
+which the stats queryable serves and the node writes to `<state>/stats/<node>.json` as it stops;
+`read_status_file` reads such a file back into its model.
 """
 
 from __future__ import annotations

@@ -139,8 +139,10 @@ class MapCore:
     ) -> list[Output]:
         """One decoded message (`seq`: its envelope's; `sent_ns`: a cloud envelope's stamp, its
         arrival at perceive, for the latency) in; integrates what is ready, in perceive's order,
-        and returns what to send after it (publishes due, questions for a gap). `more_waiting`:
-        the shell holds more messages (a seq not yet taken is then not asked for)."""
+        and returns what to send after it (publishes due, questions for a gap), in order. A
+        catch-up that integrates many scans at once (a gap filled after a restart) returns every
+        version it made together, put by the shell when it returns. `more_waiting`: the shell
+        holds more messages (a seq not yet taken is then not asked for)."""
         now = self.clock() if now is None else now
         if not isinstance(message, (AugmentedCloud, Odometry)):  # a shell's bug, not the sender's
             self.stats.count_error("unexpected_message")
