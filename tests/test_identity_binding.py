@@ -132,7 +132,10 @@ def test_the_handover_service_files_no_ack_under_another_name():
     from explorer.handover.service import HandoverService
 
     service = HandoverService.__new__(HandoverService)  # only the ack path: no session needed
-    service.stats, service.acks = NodeStats("handover"), {}
+    from explorer.config import BudgetConfig
+    from explorer.handover.budget import handover_budgets
+
+    service.stats, service.acks, service.budgets = NodeStats("handover"), {}, handover_budgets(BudgetConfig())
     key = KEYS.ack("inspector-1")
     service.take_ack(
         key, codec.encode(_ack("inspector-3"), mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from explorer.channels import Keys  # the key table (generated from the channel rows)
 from explorer.config import load_config
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
 from explorer.nodes.handover import HandoverNode
@@ -21,7 +22,6 @@ from explorer.nodes.outputs import Ask, Put
 from explorer.nodes.perceive_core import PerceiveCore, scan_messages
 from explorer.pipeline import PerceivedScan
 from explorer.status import COUNTERS, HandoverStatus, MapStatus, NodeStats, PerceiveStatus, ProcessStatus
-from explorer.transport import Keys
 from schema import codec
 from schema.messages import AugmentedCloud, MapTiles, Odometry, SceneGraph
 

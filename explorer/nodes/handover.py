@@ -90,7 +90,7 @@ class HandoverNode:
             # history: the tokens of Inspectors that are already up arrive as PUTs at once
             subs.append(channels.liveliness_subscriber(session, keys.alive_inspectors(), self.on_presence))
             with HandoverService(
-                session, keys, core.store, robot, stats=self.stats, signing_key=self.signing_key
+                session, keys, core.store, robot, stats=self.stats, signing_key=self.signing_key, budgets=core.budgets
             ) as service:
                 self.service = service
                 if core.latest is not None:
