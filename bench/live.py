@@ -51,7 +51,8 @@ sys.path.insert(0, str(REPO))
 
 from explorer.mainjob import _bag_scans, free_port  # noqa: E402
 from explorer.mission import Mission, commands_text  # noqa: E402
-from explorer.status import query_status  # noqa: E402
+from explorer.node_stats import query_status  # noqa: E402
+from explorer.status import read_status_file  # noqa: E402
 from explorer.supervisor import Supervisor, wait_for_router  # noqa: E402
 
 INSPECTOR_ID = "inspector-1"
@@ -232,7 +233,8 @@ def run_one(
     final = {}
     for node in NODES:
         path = state / "stats" / f"{node}.json"
-        final[node] = json.loads(path.read_text()) if path.exists() else None
+        status = read_status_file(path)  # typed: a node's file that is not its status is None
+        final[node] = status.model_dump() if status is not None else None
     return {
         "name": name,
         "overrides": overrides,

@@ -8,60 +8,19 @@ from __future__ import annotations
 
 import json
 import logging
-import threading
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
+from pydantic import ValidationError
+
+from explorer import channels
 from explorer.channels import claim_mismatch, parse_key
+from explorer.status import NodeStats, Status, parse_status
 from schema import codec
 from schema.errors import SchemaError
 from schema.messages import Message
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class NodeStats:
-    """Counters a node logs and serves on its stats key. Thread-safe: zenoh callbacks run on
-    zenoh's threads."""
-
-    node: str
-    received: int = 0
-    sent: int = 0
-    bytes_in: int = 0
-    bytes_out: int = 0
-    errors: dict[str, int] = field(default_factory=dict)
-    max_lag_s: float = 0.0
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
-
-    def count_in(self, n_bytes: int, lag_s: float | None = None) -> None:
-        with self._lock:
-            self.received += 1
-            self.bytes_in += n_bytes
-            if lag_s is not None:
-                self.max_lag_s = max(self.max_lag_s, lag_s)
-
-    def count_out(self, n_bytes: int) -> None:
-        with self._lock:
-            self.sent += 1
-            self.bytes_out += n_bytes
-
-    def count_error(self, reason: str) -> None:
-        with self._lock:
-            self.errors[reason] = self.errors.get(reason, 0) + 1
-
-    def as_dict(self) -> dict[str, Any]:
-        with self._lock:
-            return {
-                "node": self.node,
-                "received": self.received,
-                "sent": self.sent,
-                "bytes_in": self.bytes_in,
-                "bytes_out": self.bytes_out,
-                "errors": dict(self.errors),
-                "max_lag_s": self.max_lag_s,
-            }
 
 
 def decode_counted(
@@ -91,12 +50,16 @@ def decode_counted(
 
 
 def read_stats(reply_sample, stats: NodeStats | None = None) -> dict[str, Any] | None:
-    """A stats reply (`Keys.stats`) -> its counters, or None (logged, counted in `stats` when
-    given) when it is not JSON or names another robot or node than its key."""
-    key = str(reply_sample.key_expr)
+    """A stats reply (`Keys.stats`) -> its counters: `stats_body` of its key and payload."""
+    return stats_body(str(reply_sample.key_expr), reply_sample.payload.to_bytes(), stats)
+
+
+def stats_body(key: str, payload: bytes, stats: NodeStats | None = None) -> dict[str, Any] | None:
+    """A stats reply's payload on `key` -> its counters, or None (logged, counted in `stats`
+    when given) when it is not JSON or names another robot or node than its key."""
     try:
         parsed = parse_key(key)
-        body = json.loads(reply_sample.payload.to_bytes())
+        body = json.loads(payload)
         if parsed.kind != "stats" or not isinstance(body, dict):
             raise ValueError(f"{key} is not a stats key or the reply is not a JSON object")
     except ValueError as exc:
@@ -110,3 +73,26 @@ def read_stats(reply_sample, stats: NodeStats | None = None) -> dict[str, Any] |
         log.warning("dropped a stats reply on %s: it names robot %r node %r", key, body.get("robot"), body.get("node"))
         return None
     return body
+
+
+def query_status(session, keys, robot: str, node: str, timeout_s: float | None = None, stats=None) -> Status | None:
+    """Ask `node` of `robot` for its status (the `stats` channel); None when it does not answer
+    (down, restarting, the router away) or its reply is not a valid status of that node (logged,
+    counted in `stats`, a `node_stats.NodeStats`, when given)."""
+    try:
+        replies = list(
+            channels.get(session, channels.channel("stats"), keys, timeout_s=timeout_s, robot=robot, node=node)
+        )
+    except Exception as exc:  # noqa: BLE001 - the router is restarting: no answer this time
+        log.debug("no status from %s/%s: %s", robot, node, exc)
+        return None
+    for reply in replies:
+        if reply.ok is None or (body := read_stats(reply.ok, stats)) is None:
+            continue
+        try:
+            return parse_status(body)
+        except ValidationError as exc:
+            if stats is not None:
+                stats.count_error("bad_status")
+            log.warning("dropped a status reply of %s/%s: %s", robot, node, exc.errors()[:3])
+    return None

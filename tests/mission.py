@@ -19,7 +19,7 @@ from explorer.channels import Keys
 from explorer.handover.bundle import content_digest
 from explorer.mission import Mission as MissionSpec
 from explorer.mission import Process
-from explorer.status import query_status
+from explorer.node_stats import query_status
 from explorer.supervisor import Supervisor
 from explorer.transport import connect_retry, open_session
 from schema import codec

@@ -367,7 +367,10 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("neutral", ("explorer.inputs", "explorer.map_checkpoint")),
     ("sessions", ("explorer.transport",)),
     ("channel rows", ("explorer.channels",)),
-    ("on the rows", ("explorer.node_stats", "explorer.acl", "explorer.status", "explorer.supervisor", "explorer.mission")),
+    (
+        "on the rows",
+        ("explorer.node_stats", "explorer.acl", "explorer.status", "explorer.supervisor", "explorer.mission"),
+    ),
     ("handover service", ("explorer.handover.service", "explorer.handover.presence")),
     ("processes", ("explorer.nodes", "inspector_stub")),
     (

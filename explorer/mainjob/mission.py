@@ -72,7 +72,8 @@ def run_mission(
     from tqdm import tqdm
 
     from explorer.channels import Keys
-    from explorer.status import HandoverStatus, MapStatus, query_status
+    from explorer.node_stats import query_status
+    from explorer.status import HandoverStatus, MapStatus
     from explorer.supervisor import Supervisor, SupervisorError, wait_for_router
     from explorer.transport import TlsFiles, connect_retry, open_session
 

@@ -11,8 +11,9 @@ from pathlib import Path
 from explorer.channels import Keys
 from explorer.config import MissionConfig
 from explorer.mission import Mission
+from explorer.node_stats import query_status
 from explorer.nodes.common import session_kwargs
-from explorer.status import HandoverStatus, MapStatus, query_status
+from explorer.status import HandoverStatus, MapStatus
 from explorer.supervisor import Supervisor, check_endpoint_free, wait_for_router
 from explorer.transport import connect_retry, open_session
 
