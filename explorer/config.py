@@ -621,8 +621,39 @@ class Ros2OutputConfig(StageConfig):
         pattern=_ROS_NAME,
         description="visualization_msgs/msg/MarkerArray: outline, normal arrow and label per planned polygon",
     )
+    tiles_topic: str = Field(
+        "map_tiles",
+        pattern=_ROS_NAME,
+        description="namespace of the tiled map: one latched sensor_msgs/msg/PointCloud2 topic per handover tile "
+        "(<tiles_topic>/t_<i>_<j>_<k>, a minus sign written m), published only when the tile's content hash changes",
+    )
+    tiles_index_topic: str = Field(
+        "map_tiles_index",
+        pattern=_ROS_NAME,
+        description="diagnostic_msgs/msg/DiagnosticStatus naming every tile topic and its content hash, published "
+        "when a tile changed",
+    )
+    overview: bool = Field(
+        True, description="also publish a decimated whole-map cloud (voxel centres) when a tile changed"
+    )
+    overview_topic: str = Field(
+        "map_overview", pattern=_ROS_NAME, description="sensor_msgs/msg/PointCloud2: the decimated whole map"
+    )
+    overview_voxel_m: float = Field(
+        0.2, gt=0.0, description="voxel edge of the overview, metres (doubled until it fits overview_max_points)"
+    )
+    overview_max_points: int = Field(
+        20_000, gt=0, description="at most this many points in the overview (12 bytes each)"
+    )
+    whole_map: bool = Field(
+        False,
+        description="also publish the whole received map as one PointCloud2 on map_topic after every plan "
+        "(the former output: its bytes grow with the map, per plan)",
+    )
     map_topic: str = Field(
-        "map_cloud", pattern=_ROS_NAME, description="sensor_msgs/msg/PointCloud2: the received map (x, y, z float32)"
+        "map_cloud",
+        pattern=_ROS_NAME,
+        description="sensor_msgs/msg/PointCloud2: the whole received map (x, y, z float32), with whole_map",
     )
     normal_arrow_m: float = Field(0.5, gt=0.0, description="length of each polygon's normal arrow marker, metres")
     outline_width_m: float = Field(0.03, gt=0.0, description="line width of the polygon outlines, metres")

@@ -176,7 +176,8 @@ def export(
     ros2_bag: Annotated[
         Path,
         typer.Option(
-            "--ros2-bag", help="rosbag2 folder to create (MCAP storage): poses, path, markers and map, latched"
+            "--ros2-bag",
+            help="rosbag2 folder to create (MCAP storage): poses, path, markers and the map (a topic per tile), latched",
         ),
     ],
     set_: Annotated[
@@ -195,10 +196,17 @@ def export(
         summary = export_bag(from_, ros2_bag, set_)
     except (FileNotFoundError, ValueError) as exc:  # pydantic's ValidationError included
         raise typer.BadParameter(one_line(exc), param_hint="--from/--set") from exc
+    tile_topics = [t for t in summary["topics"] if "/t_" in t]
     for topic, msgtype in summary["topics"].items():
-        typer.echo(f"{topic}  {msgtype}")
+        if topic not in tile_topics:
+            typer.echo(f"{topic}  {msgtype}")
+    if tile_topics:
+        typer.echo(
+            f"{tile_topics[0].rsplit('/', 1)[0]}/t_*  {summary['topics'][tile_topics[0]]} ({len(tile_topics)} tiles)"
+        )
     typer.echo(
-        f"bundle v{summary['bundle_version']}: {summary['targets']} targets, {summary['map_points']} map points -> {summary['mcap']}"
+        f"bundle v{summary['bundle_version']}: {summary['targets']} targets, {summary['map_points']} map points "
+        f"in {summary['tiles']} tiles -> {summary['mcap']}"
     )
 
 

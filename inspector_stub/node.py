@@ -4,8 +4,9 @@ For every complete bundle version: the map is assembled from its verified tiles 
 OUT/map.pcd, each polygon gets its stand-off pose v = c + eta * n (heading -n) and coverage
 viewpoints, and the plan is written as OUT/plan.msgpack (`StandoffPlan`) and OUT/plan.json,
 with the Inspector config it was made with in OUT/config.yaml; with `inspector.ros2.enabled`
-the plan, the planned polygons and the map also go out as latched ROS 2 messages on Zenoh
-(inspector_stub/ros2_io.py, docs/ros2.md). OUT/versions.json lists, per
+the plan and the planned polygons also go out as latched ROS 2 messages on Zenoh, and the map
+as one latched cloud per tile, put only when the tile changed (inspector_stub/ros2_io.py,
+docs/ros2.md). OUT/versions.json lists, per
 version this process completed, the tiles it names, the chunks that crossed the link for it and
 the hashes that were already held (`VersionRecord`), so what a new version cost can be checked.
 Chunks persist in OUT/chunks, so a restarted Inspector fetches only what it lacks.
@@ -31,6 +32,7 @@ from explorer.pcd import write_pcd
 from explorer.status import InspectorStatus
 from explorer.transport import Keys, TlsFiles, open_session
 from inspector_stub.receiver import InspectorReceiver, VersionRecord
+from inspector_stub.ros2_out import TileCloud
 from inspector_stub.standoff import plan_targets
 from schema import codec
 from schema.messages import HandoverBundle, StandoffPlan, StandoffTarget, Viewpoint
@@ -114,13 +116,27 @@ def plan_bundle(
     )
 
 
-def assemble_map(bundle: HandoverBundle, store: ChunkStore) -> np.ndarray:
-    """(N, 3) float32 world-frame map from the bundle's tiles (each hash re-checked on read)."""
-    parts = [
-        decode_tile(key_from_str(t.tile_key), store.get(t.content_hash), bundle.codec.tile_size_m)[0]
+def decode_map_tiles(bundle: HandoverBundle, store: ChunkStore) -> list[TileCloud]:
+    """The bundle's tiles decoded, in bundle order: key, content hash and (N, 3) float32
+    world-frame points of each (each hash re-checked on read)."""
+    return [
+        TileCloud(
+            t.tile_key,
+            t.content_hash,
+            decode_tile(key_from_str(t.tile_key), store.get(t.content_hash), bundle.codec.tile_size_m)[0],
+        )
         for t in bundle.tiles
     ]
-    return np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
+
+
+def join_tiles(tiles: list[TileCloud]) -> np.ndarray:
+    """(N, 3) float32 map: the tiles' points concatenated in order (what OUT/map.pcd holds)."""
+    return np.concatenate([t.points for t in tiles]) if tiles else np.zeros((0, 3), np.float32)
+
+
+def assemble_map(bundle: HandoverBundle, store: ChunkStore) -> np.ndarray:
+    """(N, 3) float32 world-frame map from the bundle's tiles (each hash re-checked on read)."""
+    return join_tiles(decode_map_tiles(bundle, store))
 
 
 def write_plan(out: Path, bundle: HandoverBundle, plan: StandoffPlan, points: np.ndarray) -> None:
@@ -206,24 +222,26 @@ def listen(
 
         ros2 = Ros2Publisher(config.ros2)
 
-    def publish_ros2(bundle: HandoverBundle, plan: StandoffPlan, points: np.ndarray) -> None:
+    def publish_ros2(bundle: HandoverBundle, plan: StandoffPlan, tiles: list[TileCloud], points: np.ndarray) -> None:
         from inspector_stub.ros2_out import plan_messages
 
         try:
             ros2.publish(plan_messages(plan, bundle.polygons, points, config.ros2, bundle.created_ns))
+            ros2.publish_map(inspector_id, tiles, bundle.created_ns, bundle.bundle_version)
         except Exception as exc:  # an output that fails must not stop the planning: counted, logged
             receiver.stats.count_error(f"ros2_{type(exc).__name__}")
             log.warning("ROS 2 outputs of v%d not published: %s", bundle.bundle_version, exc)
 
     def on_complete(bundle: HandoverBundle) -> None:
-        points = assemble_map(bundle, store)
+        tiles = decode_map_tiles(bundle, store)
+        points = join_tiles(tiles)
         plan = plan_bundle(bundle, inspector_id, config, inspector_index)
         own, areas = areas_to_plan(bundle, inspector_id, config, inspector_index)
         receiver.versions[-1] = receiver.versions[-1].model_copy(update={"assigned_areas": own, "planned_areas": areas})
         write_plan(out, bundle, plan, points)
         write_versions(out, receiver.versions)
         if ros2 is not None:
-            publish_ros2(bundle, plan, points)
+            publish_ros2(bundle, plan, tiles, points)
         planned.append(bundle.bundle_version)
         done = receiver.versions[-1]
         log.info(

@@ -25,7 +25,7 @@ from explorer import channels
 from explorer.config import Ros2OutputConfig, load_config
 from explorer.pcd import read_pcd
 from explorer.transport import open_session
-from inspector_stub.ros2_out import RosMessage, plan_messages, typestore
+from inspector_stub.ros2_out import RosMessage, TileCloud, TiledMapOutput, plan_messages, typestore
 from schema.messages import HandoverBundle, StandoffPlan
 
 log = logging.getLogger(__name__)
@@ -46,6 +46,9 @@ class Ros2Publisher:
         self._lock = threading.Lock()
         self.published = 0
         self.bytes_out = 0
+        self.tiled_map = TiledMapOutput(config)
+        self.map_bytes_out = 0  # tile clouds, index and overview
+        self.tiles_published = 0
         log.info("ROS 2 outputs on Zenoh (connect %s, listen %s)", config.connect, config.listen)
 
     def _publisher(self, key: str):
@@ -62,8 +65,19 @@ class Ros2Publisher:
                 blob = message.cdr()
                 self._publisher(message.key).put(blob)
                 total += len(blob)
-            self.published += len(messages)
-            self.bytes_out += total
+                self.published += 1
+                self.bytes_out += len(blob)
+        return total
+
+    def publish_map(self, inspector_id: str, tiles: list[TileCloud], stamp_ns: int, version: int) -> int:
+        """Put the tile clouds that changed since the last call (and the index and overview when
+        any did; nothing when none did). Returns the bytes put; counted as map bytes."""
+        messages = self.tiled_map.messages(inspector_id, tiles, stamp_ns, version)
+        total = self.publish(messages)
+        self.tiled_map.commit()
+        with self._lock:
+            self.map_bytes_out += total
+            self.tiles_published += sum(1 for m in messages if f"/{self.config.tiles_topic}/t_" in m.topic)
         return total
 
     def stats(self) -> dict:
@@ -71,6 +85,8 @@ class Ros2Publisher:
             return {
                 "published": self.published,
                 "bytes_out": self.bytes_out,
+                "map_bytes_out": self.map_bytes_out,
+                "tiles_published": self.tiles_published,
                 "topics": sorted("/" + k for k in self._publishers),
             }
 
@@ -148,17 +164,38 @@ def write_bag(messages: list[RosMessage], bag: Path, stamp_ns: int) -> Path:
     return writer.storage.path if writer.storage is not None else Path(bag) / f"{Path(bag).name}.mcap"
 
 
+def output_tiles(out: Path, bundle: HandoverBundle, points: np.ndarray) -> list[TileCloud]:
+    """The folder's map as the bundle's tiles: decoded from OUT/chunks (each hash re-checked),
+    and checked against OUT/map.pcd, which is those tiles concatenated in bundle order."""
+    from explorer.handover.chunk_store import ChunkStore
+    from inspector_stub.node import decode_map_tiles, join_tiles
+
+    store = ChunkStore(Path(out) / "chunks")
+    missing = [t.tile_key for t in bundle.tiles if not store.has(t.content_hash)]
+    if missing:
+        raise FileNotFoundError(f"{out}/chunks lacks the chunks of tiles {missing[:5]} ({len(missing)} in all)")
+    tiles = decode_map_tiles(bundle, store)
+    if not np.array_equal(join_tiles(tiles), points):
+        raise ValueError(f"{out}: map.pcd is not the bundle's tiles (another version's map?)")
+    return tiles
+
+
 def export_bag(out: Path, bag: Path, overrides: list[str] | None = None) -> dict:
-    """`inspector export --ros2-bag`: the folder's plan, markers and map as an MCAP rosbag2."""
+    """`inspector export --ros2-bag`: the folder's plan and markers, and its map as the tiled
+    output (each tile's cloud once, the index, the overview; the whole map as one cloud too
+    only with `whole_map`), as an MCAP rosbag2."""
     plan, bundle, points = read_output_folder(out)
     config = output_config(out, overrides)
+    tiles = output_tiles(out, bundle, points)
     messages = plan_messages(plan, bundle.polygons, points, config, bundle.created_ns)
-    mcap = write_bag(messages, bag, bundle.created_ns)
+    map_messages = TiledMapOutput(config).messages(plan.inspector_id, tiles, bundle.created_ns, bundle.bundle_version)
+    mcap = write_bag(messages + map_messages, bag, bundle.created_ns)
     return {
         "bag": str(bag),
         "mcap": str(mcap),
         "bundle_version": plan.bundle_version,
-        "topics": {m.topic: m.msgtype for m in messages},
+        "topics": {m.topic: m.msgtype for m in messages + map_messages},
         "targets": len(plan.targets),
         "map_points": len(points),
+        "tiles": len(tiles),
     }

@@ -16,15 +16,19 @@ Topics (docs/ros2.md), each relative to a namespace (by default the Inspector's 
   "<deposit_id>.<part> <mineral>" at the arrow's tip, coloured by mineral. Marker id =
   deposit_id * MARKER_PARTS + part in the namespaces of `MARKER_NAMESPACES`, so a polygon keeps
   its markers across bundle versions.
-- `sensor_msgs/msg/PointCloud2`: the received map, fields x, y, z float32, little endian,
-  height 1 (unordered), 12 bytes a point.
+- The map, tiled (`TiledMapOutput`): one `sensor_msgs/msg/PointCloud2` topic per handover tile
+  (`<tiles_topic>/t_<i>_<j>_<k>`), put only when the tile's content hash changes (an emptied
+  tile gets an empty cloud), a `diagnostic_msgs/msg/DiagnosticStatus` index naming every tile
+  topic and hash, and optionally a decimated whole-map overview cloud (voxel centres, bounded
+  in points). The whole map as one cloud (`map_topic`) only with `whole_map`.
+  Every cloud: fields x, y, z float32, little endian, height 1 (unordered), 12 bytes a point.
 """
 
 from __future__ import annotations
 
 import re
 import zlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
 
@@ -38,6 +42,7 @@ POSE_ARRAY = "geometry_msgs/msg/PoseArray"
 PATH = "nav_msgs/msg/Path"
 MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
 POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
+DIAGNOSTIC_STATUS = "diagnostic_msgs/msg/DiagnosticStatus"
 
 MARKER_PARTS = 100  # marker id = deposit_id * MARKER_PARTS + part
 MARKER_NAMESPACES = {"outline": "deposit_outline", "normal": "deposit_normal", "label": "deposit_label"}
@@ -298,6 +303,19 @@ def planned_polygons(plan: StandoffPlan, polygons: Sequence[InspectionPolygon]) 
     return [by_key[(t.deposit_id, t.part)] for t in _visit_order(plan)]
 
 
+def output_namespace(inspector_id: str, config: Ros2OutputConfig) -> str:
+    """The namespace every output topic is under: `config.namespace`, or the Inspector's id as a ROS name."""
+    return ros_namespace(inspector_id) if config.namespace is None else config.namespace
+
+
+def _check_topics_differ(config: Ros2OutputConfig) -> None:
+    topics = [config.poses_topic, config.path_topic, config.markers_topic, config.tiles_topic, config.tiles_index_topic]
+    topics += [config.map_topic] if config.whole_map else []
+    topics += [config.overview_topic] if config.overview else []
+    if len(set(topics)) != len(topics):
+        raise ValueError(f"the ROS 2 output topics must differ, got {topics}")
+
+
 def plan_messages(
     plan: StandoffPlan,
     polygons: Sequence[InspectionPolygon],
@@ -305,15 +323,14 @@ def plan_messages(
     config: Ros2OutputConfig,
     stamp_ns: int,
 ) -> list[RosMessage]:
-    """The four output messages of one planned bundle version, all stamped `stamp_ns` (the
+    """The plan's output messages of one planned bundle version, all stamped `stamp_ns` (the
     bundle's creation time: a replayed or exported plan carries the same stamps as the live one):
-    poses, path, markers of the planned polygons, map."""
-    ns = ros_namespace(plan.inspector_id) if config.namespace is None else config.namespace
+    poses, path, markers of the planned polygons, and with `config.whole_map` the whole map
+    `points` (N, 3) as one cloud. The tiled map is `TiledMapOutput`'s."""
+    ns = output_namespace(plan.inspector_id, config)
     frame = config.frame_id
-    topics = [config.poses_topic, config.path_topic, config.markers_topic, config.map_topic]
-    if len(set(topics)) != len(topics):
-        raise ValueError(f"the ROS 2 output topics must differ, got {topics}")
-    return [
+    _check_topics_differ(config)
+    messages = [
         RosMessage(topic_name(ns, config.poses_topic), POSE_ARRAY, pose_array(plan, frame, stamp_ns)),
         RosMessage(topic_name(ns, config.path_topic), PATH, standoff_path(plan, frame, stamp_ns)),
         RosMessage(
@@ -328,5 +345,147 @@ def plan_messages(
                 config.label_height_m,
             ),
         ),
-        RosMessage(topic_name(ns, config.map_topic), POINT_CLOUD2, point_cloud(points, frame, stamp_ns)),
     ]
+    if config.whole_map:
+        messages.append(
+            RosMessage(topic_name(ns, config.map_topic), POINT_CLOUD2, point_cloud(points, frame, stamp_ns))
+        )
+    return messages
+
+
+# --- the tiled map -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TileCloud:
+    """One handover tile, decoded: `tile_key` "i_j_k", the `content_hash` of its chunk (sha256
+    hex, what the bundle pins), `points` (N, 3) float32 metres in the world frame."""
+
+    tile_key: str
+    content_hash: str
+    points: np.ndarray
+
+
+def tile_token(tile_key: str) -> str:
+    """A tile key as a ROS name token: "t_" + the key, each minus sign written "m"
+    ("-3_4_0" -> "t_m3_4_0"): a ROS name token starts with a letter and has no "-"."""
+    if not re.fullmatch(r"-?\d+_-?\d+_-?\d+", tile_key):
+        raise ValueError(f"tile key {tile_key!r} is not of the form 'i_j_k' with integers i, j, k")
+    return "t_" + tile_key.replace("-", "m")
+
+
+def tile_key_of_token(token: str) -> str:
+    """`tile_token`'s inverse: "t_m3_4_0" -> "-3_4_0"."""
+    if not re.fullmatch(r"t_m?\d+_m?\d+_m?\d+", token):
+        raise ValueError(f"{token!r} is not a tile topic token (t_<i>_<j>_<k>, minus written m)")
+    return token[2:].replace("m", "-")
+
+
+def tile_topic(ns: str, config: Ros2OutputConfig, tile_key: str) -> str:
+    """The absolute topic of one tile's cloud: /<ns>/<tiles_topic>/t_<i>_<j>_<k>."""
+    return topic_name(ns, f"{config.tiles_topic}/{tile_token(tile_key)}")
+
+
+def voxel_centres(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """(M, 3) float32 centres of the `voxel_m` cubes (grid at the world origin) that hold at
+    least one of `points` (N, 3) metres, sorted by voxel index (deterministic)."""
+    xyz = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if not len(xyz):
+        return np.zeros((0, 3), np.float32)
+    cells = np.unique(np.floor(xyz / voxel_m).astype(np.int64), axis=0)
+    return ((cells + 0.5) * voxel_m).astype(np.float32)
+
+
+def overview_points(voxel_sets: Sequence[np.ndarray], voxel_m: float, max_points: int) -> np.ndarray:
+    """The decimated whole map: the union of per-tile `voxel_centres(..., voxel_m)` (a voxel
+    that two tiles share, where the tile edge is off the voxel grid, counted once),
+    re-voxelised at 2, 4, ... x `voxel_m` until at most `max_points` remain. (M, 3) float32,
+    M <= max_points."""
+    size = voxel_m
+    centres = voxel_centres(np.concatenate(voxel_sets), size) if len(voxel_sets) else np.zeros((0, 3), np.float32)
+    while len(centres) > max_points:
+        size *= 2.0
+        centres = voxel_centres(centres, size)
+    return centres
+
+
+def tile_index(tiles: Mapping[str, str], ns: str, config: Ros2OutputConfig, stamp_ns: int, version: int):
+    """diagnostic_msgs/msg/DiagnosticStatus: level OK, name "<ns>/<tiles_topic>", message
+    "bundle v<version>: <n> tiles", one KeyValue per tile (key: its absolute topic, value: its
+    content hash), sorted by topic: what a ROS 2 node needs to subscribe to every tile."""
+    status = _t(DIAGNOSTIC_STATUS)
+    key_value = _t("diagnostic_msgs/msg/KeyValue")
+    del stamp_ns  # DiagnosticStatus has no header; the tiles' own headers carry the stamp
+    values = sorted((tile_topic(ns, config, k), h) for k, h in tiles.items())
+    return status(
+        level=status.OK,
+        name=topic_name(ns, config.tiles_topic),
+        message=f"bundle v{version}: {len(values)} tiles",
+        hardware_id="",
+        values=[key_value(key=k, value=v) for k, v in values],
+    )
+
+
+class TiledMapOutput:
+    """The map as per-tile clouds that follow what changed (state: the content hash last put
+    on each tile topic, and each tile's overview voxels by hash).
+
+    `messages()` returns, for one planned version, a cloud for every tile whose hash differs
+    from the one last returned for its key (all tiles the first time), an empty cloud for every
+    tile the version no longer has, and, when any of those exist, the index and (with
+    `config.overview`) the overview. A version in which no tile changed returns nothing.
+    The state moves on at `commit()`, once the messages are out: after a failed put the same
+    tiles are returned again for the next version."""
+
+    def __init__(self, config: Ros2OutputConfig):
+        self.config = config
+        self.published: dict[str, str] = {}  # tile key -> content hash last put on its topic
+        self._voxels: dict[str, tuple[str, np.ndarray]] = {}  # tile key -> (hash, overview voxel centres)
+        self._pending: dict[str, str] | None = None
+
+    def messages(self, inspector_id: str, tiles: Sequence[TileCloud], stamp_ns: int, version: int) -> list[RosMessage]:
+        config = self.config
+        _check_topics_differ(config)
+        ns, frame = output_namespace(inspector_id, config), config.frame_id
+        current = {t.tile_key: t for t in tiles}
+        if len(current) != len(tiles):
+            raise ValueError("the version names a tile twice")
+        changed = [t for t in tiles if self.published.get(t.tile_key) != t.content_hash]
+        removed = sorted(k for k in self.published if k not in current)
+        if not changed and not removed:
+            return []
+        out = [
+            RosMessage(tile_topic(ns, config, t.tile_key), POINT_CLOUD2, point_cloud(t.points, frame, stamp_ns))
+            for t in changed
+        ]
+        out += [
+            RosMessage(tile_topic(ns, config, k), POINT_CLOUD2, point_cloud(np.zeros((0, 3)), frame, stamp_ns))
+            for k in removed
+        ]
+        published = {k: t.content_hash for k, t in current.items()}
+        out.append(
+            RosMessage(
+                topic_name(ns, config.tiles_index_topic),
+                DIAGNOSTIC_STATUS,
+                tile_index(published, ns, config, stamp_ns, version),
+            )
+        )
+        if config.overview:
+            for t in tiles:  # voxelised once per tile version
+                if self._voxels.get(t.tile_key, ("",))[0] != t.content_hash:
+                    self._voxels[t.tile_key] = (t.content_hash, voxel_centres(t.points, config.overview_voxel_m))
+            for k in [k for k in self._voxels if k not in current]:
+                del self._voxels[k]
+            overview = overview_points(
+                [self._voxels[k][1] for k in sorted(current)], config.overview_voxel_m, config.overview_max_points
+            )
+            out.append(
+                RosMessage(topic_name(ns, config.overview_topic), POINT_CLOUD2, point_cloud(overview, frame, stamp_ns))
+            )
+        self._pending = published
+        return out
+
+    def commit(self) -> None:
+        """The messages of the last `messages()` call are out: their hashes are what the topics hold."""
+        if self._pending is not None:
+            self.published, self._pending = self._pending, None

@@ -19,6 +19,7 @@ from inspector_stub.cli import app
 from inspector_stub.node import assemble_map, plan_bundle, write_inspector_config, write_plan
 from inspector_stub.ros2_io import read_output_folder
 from inspector_stub.ros2_out import (
+    DIAGNOSTIC_STATUS,
     MARKER_ARRAY,
     MARKER_NAMESPACES,
     MARKER_PARTS,
@@ -29,18 +30,20 @@ from inspector_stub.ros2_out import (
     mineral_colour,
     plan_messages,
     ros_namespace,
+    tile_token,
     typestore,
 )
 from schema.generate import golden_messages
 
 MISSION = "ros2-mission"
-# The default topics of Inspector "inspector-1": its id as the namespace.
+# The default plan topics of Inspector "inspector-1": its id as the namespace (the tiled map:
+# tests/test_ros2_tiles.py); the whole map as one cloud only with whole_map.
 TYPES = {
     "/inspector_1/standoff_poses": POSE_ARRAY,
     "/inspector_1/standoff_path": PATH,
     "/inspector_1/deposit_markers": MARKER_ARRAY,
-    "/inspector_1/map_cloud": POINT_CLOUD2,
 }
+WHOLE_MAP = {**TYPES, "/inspector_1/map_cloud": POINT_CLOUD2}
 
 
 def inspector_folder(out: Path, config: InspectorConfig | None = None, version: int = 3) -> Path:
@@ -78,7 +81,8 @@ def decode(message_or_raw, msgtype: str | None = None):
 
 
 def check_against_folder(decoded: dict[str, object], out: Path, config: Ros2OutputConfig | None = None) -> None:
-    """Decoded messages by topic against the folder's plan.json, bundle.json and map.pcd."""
+    """Decoded messages by topic against the folder's plan.json, bundle.json and map.pcd (the
+    whole-map cloud where there is one)."""
     config = config or Ros2OutputConfig()
     plan = json.loads((out / "plan.json").read_text())
     bundle = json.loads((out / "bundle.json").read_text())
@@ -87,11 +91,11 @@ def check_against_folder(decoded: dict[str, object], out: Path, config: Ros2Outp
     stamp = divmod(bundle["created_ns"], 1_000_000_000)
     ns = "/" + (ros_namespace(plan["inspector_id"]) if config.namespace is None else config.namespace)
     poses, path = decoded[f"{ns}/{config.poses_topic}"], decoded[f"{ns}/{config.path_topic}"]
-    markers, cloud = decoded[f"{ns}/{config.markers_topic}"], decoded[f"{ns}/{config.map_topic}"]
+    markers, cloud = decoded[f"{ns}/{config.markers_topic}"], decoded.get(f"{ns}/{config.map_topic}")
     for header in (
         poses.header,
         path.header,
-        cloud.header,
+        *([cloud.header] if cloud is not None else []),
         *(p.header for p in path.poses),
         *(m.header for m in markers.markers),
     ):
@@ -132,6 +136,8 @@ def check_against_folder(decoded: dict[str, object], out: Path, config: Ros2Outp
             assert (m.color.r, m.color.g, m.color.b, m.color.a) == pytest.approx((*colour, 1.0))
 
     # PointCloud2: x, y, z float32, the map's points in order.
+    if cloud is None:
+        return
     columns = read_output_folder(out)[2]
     assert [(f.name, f.offset, f.datatype, f.count) for f in cloud.fields] == [
         ("x", 0, 7, 1),
@@ -156,10 +162,15 @@ def test_every_message_decodes_and_matches_the_plan(tmp_path):
     assert {m.topic: m.msgtype for m in messages} == TYPES
     assert [m.key for m in messages] == [t.lstrip("/") for t in TYPES]  # zenoh-bridge-ros2dds' keys
     check_against_folder({m.topic: decode(m) for m in messages}, out)
+    whole = plan_messages(plan, bundle.polygons, points, Ros2OutputConfig(whole_map=True), bundle.created_ns)
+    assert {m.topic: m.msgtype for m in whole} == WHOLE_MAP
+    check_against_folder({m.topic: decode(m) for m in whole}, out)
 
 
 def test_settings_rename_topics_and_frame(tmp_path):
-    config = Ros2OutputConfig(namespace="robots/insp_2", frame_id="mine", poses_topic="poses", normal_arrow_m=0.8)
+    config = Ros2OutputConfig(
+        namespace="robots/insp_2", frame_id="mine", poses_topic="poses", normal_arrow_m=0.8, whole_map=True
+    )
     out = inspector_folder(tmp_path / "out", InspectorConfig(ros2=config))
     plan, bundle, points = read_output_folder(out)
     messages = plan_messages(plan, bundle.polygons, points, config, bundle.created_ns)
@@ -175,6 +186,8 @@ def test_settings_rename_topics_and_frame(tmp_path):
     ] == "/standoff_poses"
     with pytest.raises(ValueError, match="must differ"):
         plan_messages(plan, bundle.polygons, points, Ros2OutputConfig(path_topic="standoff_poses"), 0)
+    with pytest.raises(ValueError, match="must differ"):
+        plan_messages(plan, bundle.polygons, points, Ros2OutputConfig(tiles_index_topic="deposit_markers"), 0)
     with pytest.raises(ValueError):
         Ros2OutputConfig(map_topic="/absolute")
 
@@ -225,11 +238,14 @@ def test_export_writes_an_mcap_rosbag2_both_readers_open(tmp_path):
     [mcap_file] = bag.glob("*.mcap")
     assert (bag / "metadata.yaml").is_file() and str(mcap_file) in result.output
 
-    # rosbags: the four topics with their types, one message each, latched QoS offered.
+    # rosbags: the plan topics and the tiled map's with their types, one message each, latched QoS offered.
     created = json.loads((out / "bundle.json").read_text())["created_ns"]
+    bundle = json.loads((out / "bundle.json").read_text())
+    map_topics = {"/inspector_1/map_tiles_index": DIAGNOSTIC_STATUS, "/inspector_1/map_overview": POINT_CLOUD2}
+    map_topics |= {f"/inspector_1/map_tiles/{tile_token(t['tile_key'])}": POINT_CLOUD2 for t in bundle["tiles"]}
     decoded = {}
     with AnyReader([bag]) as reader:
-        assert {c.topic: c.msgtype for c in reader.connections} == TYPES
+        assert {c.topic: c.msgtype for c in reader.connections} == TYPES | map_topics
         for c in reader.connections:
             assert c.msgcount == 1
             [qos] = c.ext.offered_qos_profiles
@@ -243,13 +259,13 @@ def test_export_writes_an_mcap_rosbag2_both_readers_open(tmp_path):
     with mcap_file.open("rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        assert summary.statistics.message_count == 4
+        assert summary.statistics.message_count == len(TYPES) + len(map_topics)
         seen = {}
         for schema, channel, message in reader.iter_messages():
             assert (channel.message_encoding, schema.encoding) == ("cdr", "ros2msg")
-            assert schema.name == TYPES[channel.topic] and message.log_time == created
+            assert schema.name == (TYPES | map_topics)[channel.topic] and message.log_time == created
             seen[channel.topic] = decode(message.data, schema.name)
-    assert set(seen) == set(TYPES)
+    assert set(seen) == set(TYPES) | set(map_topics)
     check_against_folder(seen, out)
 
     again = CliRunner(env={"COLUMNS": "2000"}).invoke(app, ["export", "--from", str(out), "--ros2-bag", str(bag)])
@@ -271,17 +287,25 @@ def test_export_follows_the_folders_settings(tmp_path):
     )
     bag = tmp_path / "bag"
     result = CliRunner(env={"COLUMNS": "2000"}).invoke(
-        app, ["export", "--from", str(out), "--ros2-bag", str(bag), "--set", "inspector.ros2.map_topic=cloud"]
+        app,
+        [
+            *("export", "--from", str(out), "--ros2-bag", str(bag)),
+            *("--set", "inspector.ros2.map_topic=cloud", "--set", "inspector.ros2.whole_map=true"),
+            *("--set", "inspector.ros2.overview=false"),
+        ],
     )
     assert result.exit_code == 0, result.output
     with AnyReader([bag]) as reader:
-        assert sorted(c.topic for c in reader.connections) == [
+        assert sorted(c.topic for c in reader.connections if "/map_tiles/" not in c.topic) == [
             "/insp_a/cloud",
             "/insp_a/deposit_markers",
+            "/insp_a/map_tiles_index",
             "/insp_a/standoff_path",
             "/insp_a/standoff_poses",
         ]
         for connection, _, raw in reader.messages():
             message = reader.deserialize(raw, connection.msgtype)
+            if connection.msgtype == DIAGNOSTIC_STATUS:
+                continue  # no header
             headers = [m.header for m in message.markers] if connection.msgtype == MARKER_ARRAY else [message.header]
             assert {h.frame_id for h in headers} == {"mine"}
