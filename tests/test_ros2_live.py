@@ -3,21 +3,26 @@ router, map, perceive and the Inspector, separate processes over loopback): afte
 late subscriber (a Zenoh advanced subscriber with history, as zenoh-bridge-ros2dds declares for
 a TRANSIENT_LOCAL reader) connecting to the Inspector's ROS 2 endpoint gets the latest message
 of each topic, on the key the bridge maps that topic to, and each decodes (rosbags) to the
-values of the Inspector's plan.json, bundle.json and map.pcd."""
+values of the Inspector's plan.json and bundle.json; subscribing, as a ROS 2 node would, to
+every tile topic the index names, it gets one cloud per tile, and together they are map.pcd."""
 
 from __future__ import annotations
 
 import json
 import threading
 
+import numpy as np
 import pytest
 from mission import Mission
 from ports import free_port
 from sim_helpers import short_recording
 from test_ros2_out import TYPES, check_against_folder
+from test_ros2_tiles import reassemble
 
 from explorer.transport import open_session
-from inspector_stub.ros2_out import typestore
+from inspector_stub.ros2_io import read_output_folder
+from inspector_stub.ros2_out import DIAGNOSTIC_STATUS, typestore
+from schema.messages import HandoverBundle
 
 
 @pytest.fixture(scope="module")
@@ -78,19 +83,38 @@ def test_listen_publishes_latched_ros2_outputs_a_late_subscriber_gets(recording,
         assert json.loads((mission.out / "plan.json").read_text())["bundle_version"] == version
         keys = [topic.lstrip("/") for topic in TYPES]
         got = late_subscriber(mission.ros2_endpoint, keys)
+        [index_blob] = late_subscriber(mission.ros2_endpoint, ["inspector_1/map_tiles_index"])[
+            "inspector_1/map_tiles_index"
+        ]
+        index = typestore().deserialize_cdr(index_blob, DIAGNOSTIC_STATUS)
+        tiles = late_subscriber(mission.ros2_endpoint, [kv.key.lstrip("/") for kv in index.values])
         stats = mission.stats("inspector")
     finally:
         mission.stop_all()
     assert all(len(payloads) == 1 for payloads in got.values()), {k: len(v) for k, v in got.items()}
+    assert all(len(payloads) == 1 for payloads in tiles.values()), {k: len(v) for k, v in tiles.items()}
+    bundle = HandoverBundle.model_validate_json((mission.out / "bundle.json").read_text())
+    assert {kv.value for kv in index.values} == {t.content_hash for t in bundle.tiles}
     print(
-        json.dumps({"ros2_bytes": {key: len(payloads[0]) for key, payloads in got.items()}, "bundle_version": version})
+        json.dumps(
+            {
+                "ros2_bytes": {key: len(payloads[0]) for key, payloads in got.items()},
+                "late_joiner_tile_bytes": sum(len(p[0]) for p in tiles.values()),
+                "tiles": len(tiles),
+                "bundle_version": version,
+                "map_bytes_out": stats["ros2"]["map_bytes_out"],
+                "tiles_published": stats["ros2"]["tiles_published"],
+            }
+        )
     )
     decoded = {"/" + key: typestore().deserialize_cdr(payloads[0], TYPES["/" + key]) for key, payloads in got.items()}
     check_against_folder(decoded, mission.out)  # the latest: the version the folder holds
-    # Published once per completed version, four messages each.
-    planned = json.loads((mission.out / "inspector_stats.json").read_text())
-    assert (
-        planned["ros2"]["published"] == 4 * len(planned["planned_versions"])
-        and planned["planned_versions"][-1] == version
+    np.testing.assert_array_equal(
+        reassemble({k: v[0] for k, v in tiles.items()}, bundle), read_output_folder(mission.out)[2]
     )
-    assert stats["ros2"]["topics"] == sorted(TYPES) and not [e for e in planned["errors"] if e.startswith("ros2_")]
+    # Three plan messages per completed version; the map only for tiles that changed.
+    planned = json.loads((mission.out / "inspector_stats.json").read_text())
+    assert planned["planned_versions"][-1] == version
+    assert planned["ros2"]["published"] >= 3 * len(planned["planned_versions"]) + len(bundle.tiles)
+    assert planned["ros2"]["tiles_published"] >= len(bundle.tiles)
+    assert set(TYPES) <= set(stats["ros2"]["topics"]) and not [e for e in planned["errors"] if e.startswith("ros2_")]

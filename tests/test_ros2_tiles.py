@@ -231,7 +231,10 @@ def test_a_late_subscriber_gets_every_tile_and_the_map_pcd(tmp_path):
                 # No max_samples: with a wildcard, zenoh-ext applies it to the whole history
                 # query (max_samples=1 returned 1-4 of 6 tiles, tried here); each tile's cache
                 # holds one sample anyway.
-                late, f"{TILES}/*", on_late, history=ze.HistoryConfig(detect_late_publishers=True)
+                late,
+                f"{TILES}/*",
+                on_late,
+                history=ze.HistoryConfig(detect_late_publishers=True),
             )
             every.wait(20)
             time.sleep(1.0)  # anything more would be a stale version (there is none: one cached per tile)
