@@ -2,13 +2,16 @@
 
 `Ros2Publisher` puts each message's CDR bytes on the key zenoh-bridge-ros2dds maps its topic to
 (`inspector/standoff_poses` for `/inspector/standoff_poses`), from a Zenoh session of its own
-(`inspector.ros2.connect` / `listen`; never the handover link to the Explorer, which a map cloud
-per version would load). Each key has an advanced publisher with a cache of one sample and
-publisher detection: a subscriber that joins late with history (an advanced subscriber, as the
-bridge declares for a TRANSIENT_LOCAL reader) gets the latest message, like a latched topic.
+(`inspector.ros2.connect` / `listen`; never the handover link to the Explorer). Each key, each
+map tile's included, has an advanced publisher with a cache of one sample and publisher
+detection: a subscriber that joins late with history (an advanced subscriber, as the bridge
+declares for a TRANSIENT_LOCAL reader) gets the latest message of each, like a latched topic;
+so a late joiner gets the current map tile by tile while nothing is put again. The map goes
+through `publish_map`, which puts only the tiles whose content hash changed.
 
 `export_bag` writes the plan, markers and map of an Inspector's output folder (plan.json,
-bundle.json, map.pcd, config.yaml) as a rosbag2 in MCAP storage: one message per topic, stamped
+bundle.json, map.pcd, chunks/, config.yaml) as a rosbag2 in MCAP storage (the map as the live
+output has it: each tile's cloud once, the index, the overview): one message per topic, stamped
 with the bundle's creation time, each topic offering TRANSIENT_LOCAL / KEEP_LAST 1 / RELIABLE
 QoS, so `ros2 bag play` republishes them latched; Foxglove opens the .mcap file directly.
 """
@@ -77,8 +80,11 @@ class Ros2Publisher:
         self.tiled_map.commit()
         with self._lock:
             self.map_bytes_out += total
-            self.tiles_published += sum(1 for m in messages if f"/{self.config.tiles_topic}/t_" in m.topic)
+            self.tiles_published += sum(1 for m in messages if self._is_tile(m.key))
         return total
+
+    def _is_tile(self, key: str) -> bool:
+        return f"/{self.config.tiles_topic}/t_" in "/" + key
 
     def stats(self) -> dict:
         with self._lock:
@@ -87,7 +93,9 @@ class Ros2Publisher:
                 "bytes_out": self.bytes_out,
                 "map_bytes_out": self.map_bytes_out,
                 "tiles_published": self.tiles_published,
-                "topics": sorted("/" + k for k in self._publishers),
+                # the tile topics by count: a list of them would grow the stats with the map
+                "topics": sorted("/" + k for k in self._publishers if not self._is_tile(k)),
+                "tile_topics": sum(1 for k in self._publishers if self._is_tile(k)),
             }
 
     def close(self) -> None:

@@ -117,4 +117,6 @@ def test_listen_publishes_latched_ros2_outputs_a_late_subscriber_gets(recording,
     assert planned["planned_versions"][-1] == version
     assert planned["ros2"]["published"] >= 3 * len(planned["planned_versions"]) + len(bundle.tiles)
     assert planned["ros2"]["tiles_published"] >= len(bundle.tiles)
+    assert stats["ros2"]["tile_topics"] >= len(bundle.tiles)
+    assert set(stats["ros2"]["topics"]) == set(TYPES) | {"/inspector_1/map_tiles_index", "/inspector_1/map_overview"}
     assert set(TYPES) <= set(stats["ros2"]["topics"]) and not [e for e in planned["errors"] if e.startswith("ros2_")]

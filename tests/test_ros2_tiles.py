@@ -213,7 +213,12 @@ def test_a_late_subscriber_gets_every_tile_and_the_map_pcd(tmp_path):
             while time.monotonic() < deadline and sum(n for _, n in live) < sum(put_per_version):
                 time.sleep(0.1)
             sub.undeclare()
-        assert sum(n for _, n in live) == sum(put_per_version) == publisher.stats()["map_bytes_out"]
+        stats = publisher.stats()
+        assert sum(n for _, n in live) == sum(put_per_version) == stats["map_bytes_out"] == stats["bytes_out"]
+        assert stats["topics"] == [f"/{NS}/map_overview", f"/{NS}/map_tiles_index"]
+        assert stats["tile_topics"] == len(store_versions[-1][1])
+        # every tile cloud put, per version: the changed tiles only (4, 0, 1, 4, 0 of 4, 4, 4, 6, 6)
+        assert stats["tiles_published"] == 9
         assert put_per_version[1] == 0 and put_per_version[4] == 0 and put_per_version[2] < put_per_version[0]
 
         got: dict[str, list[bytes]] = {}
