@@ -12,7 +12,8 @@ drift and add 2 % more points there (a revisit re-observes tiles already sent). 
 changed tiles (the map's tile revisions) are encoded with the handover codec into a chunk store,
 decoded as the Inspector does, and handed to `TiledMapOutput` (what `inspector listen` publishes)
 and to `plan_messages(whole_map=True)`'s map cloud (what it published before). Every figure is
-a count of CDR bytes, not a time.
+a count of CDR bytes, not a time (the CPU seconds of the tiled output per version, serialising
+and, with --zenoh, putting included, are printed as well).
 
 "Distinct tile versions received" is every (tile, content hash) pair the Inspector completed,
 counted as 12 bytes a decoded point (float32 x, y, z, what a cloud of it carries; the chunks that
@@ -143,12 +144,14 @@ def main() -> None:
             tiles = [tiles_now[k] for k in sorted(tiles_now)]
             whole_points = np.concatenate([t.points for t in tiles])
             before = whole_map_cdr_bytes(whole_points)
+            cpu0 = time.process_time()
             if publisher is not None:
                 after = publisher.publish_map(INSPECTOR, tiles, 1_765_000_000_000_000_000 + v, v)
             else:
                 messages = output.messages(INSPECTOR, tiles, 1_765_000_000_000_000_000 + v, v)
                 output.commit()
                 after = sum(len(m.cdr()) for m in messages)
+            cpu_s = time.process_time() - cpu0
             rows.append(
                 {
                     "version": v,
@@ -157,11 +160,12 @@ def main() -> None:
                     "tiles_changed": len(changed),
                     "whole_map_bytes": before,
                     "tiled_bytes": after,
+                    "tiled_cpu_s": cpu_s,
                 }
             )
             print(
                 f"v{v:2d}: {len(whole_points):>9,} points in {len(tiles):3d} tiles, {len(changed):3d} changed: "
-                f"whole map {before:>12,} B, tiled {after:>11,} B",
+                f"whole map {before:>12,} B, tiled {after:>11,} B ({cpu_s * 1e3:.0f} ms CPU)",
                 flush=True,
             )
         late = None
@@ -190,6 +194,7 @@ def main() -> None:
         "tiled_over_distinct": after_total / received_bytes,
         "whole_over_tiled": before_total / after_total,
         "current_map_tile_cloud_bytes": current,
+        "tiled_cpu_s_max": max(r["tiled_cpu_s"] for r in rows),
         "rows": rows,
     }
     if publisher is not None:

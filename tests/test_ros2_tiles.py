@@ -292,3 +292,19 @@ def test_export_writes_each_tile_once(tmp_path):
         app, ["export", "--from", str(out), "--ros2-bag", str(tmp_path / "b2")]
     )
     assert missing.exit_code != 0 and "lacks the chunks" in " ".join(missing.output.split())
+
+
+def test_map_bytes_over_the_versions_stay_near_the_distinct_tile_versions(tmp_path):
+    """The acceptance bar on this small mission: all map bytes put over the five versions are
+    at most 1.3x the distinct tile versions received (12 B a decoded point). Without the
+    overview: on a map this small (uniform random points, one per 0.2 m voxel) the overview is
+    nearly the map itself; bench/ros2_map.py measures it on a 2.3 M-voxel drive, overview on."""
+    output = TiledMapOutput(Ros2OutputConfig(overview=False))
+    distinct: dict[tuple[str, str], int] = {}
+    put = 0
+    for bundle, tiles in versions(ChunkStore(tmp_path / "chunks")):
+        put += sum(len(m.cdr()) for m in output.messages("inspector-1", tiles, 0, bundle.bundle_version))
+        output.commit()
+        distinct.update({(t.tile_key, t.content_hash): len(t.points) for t in tiles})
+    received = 12 * sum(distinct.values())
+    assert received < put <= 1.3 * received
