@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import re
 import zlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
 
@@ -396,17 +396,23 @@ def voxel_centres(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return ((cells + 0.5) * voxel_m).astype(np.float32)
 
 
-def overview_points(voxel_sets: Sequence[np.ndarray], voxel_m: float, max_points: int) -> np.ndarray:
-    """The decimated whole map: the union of per-tile `voxel_centres(..., voxel_m)` (a voxel
-    that two tiles share, where the tile edge is off the voxel grid, counted once),
-    re-voxelised at 2, 4, ... x `voxel_m` until at most `max_points` remain. (M, 3) float32,
-    M <= max_points."""
-    size = voxel_m
-    centres = voxel_centres(np.concatenate(voxel_sets), size) if len(voxel_sets) else np.zeros((0, 3), np.float32)
-    while len(centres) > max_points:
-        size *= 2.0
-        centres = voxel_centres(centres, size)
-    return centres
+def overview_points(tile_voxels: Callable[[int], Sequence[np.ndarray]], voxel_m: float, max_points: int) -> np.ndarray:
+    """The decimated whole map, from per-tile voxel centres: `tile_voxels(level)` gives every
+    tile's `voxel_centres(points, voxel_m * 2**level)`. The level is the smallest at which the
+    tiles' counts add up to at most `max_points`; the result is their union at that level (a
+    voxel two tiles share, where a tile edge is off that grid, once), sorted. (M, 3) float32,
+    M <= max_points. Per tile and level the centres can be cached (`TiledMapOutput` does), so a
+    version costs the changed tiles and a union of at most `max_points` rows, not the map."""
+    level, previous = 0, None
+    while True:
+        sets = list(tile_voxels(level))
+        count = sum(len(v) for v in sets)
+        if count <= max_points or count == previous:  # fits, or every tile is one voxel already
+            break
+        level, previous = level + 1, count
+    if not sets:
+        return np.zeros((0, 3), np.float32)
+    return voxel_centres(np.concatenate(sets), voxel_m * 2**level)[:max_points]
 
 
 def tile_index(tiles: Mapping[str, str], ns: str, config: Ros2OutputConfig, stamp_ns: int, version: int):
@@ -440,7 +446,7 @@ class TiledMapOutput:
     def __init__(self, config: Ros2OutputConfig):
         self.config = config
         self.published: dict[str, str] = {}  # tile key -> content hash last put on its topic
-        self._voxels: dict[str, tuple[str, np.ndarray]] = {}  # tile key -> (hash, overview voxel centres)
+        self._voxels: dict[str, tuple[str, dict[int, np.ndarray]]] = {}  # tile key -> (hash, level -> overview voxels)
         self._pending: dict[str, str] | None = None
 
     def messages(self, inspector_id: str, tiles: Sequence[TileCloud], stamp_ns: int, version: int) -> list[RosMessage]:
@@ -471,19 +477,32 @@ class TiledMapOutput:
             )
         )
         if config.overview:
-            for t in tiles:  # voxelised once per tile version
-                if self._voxels.get(t.tile_key, ("",))[0] != t.content_hash:
-                    self._voxels[t.tile_key] = (t.content_hash, voxel_centres(t.points, config.overview_voxel_m))
+            for t in tiles:  # voxelised once per tile version (and level)
+                if self._voxels.get(t.tile_key, ("", {}))[0] != t.content_hash:
+                    self._voxels[t.tile_key] = (t.content_hash, {0: voxel_centres(t.points, config.overview_voxel_m)})
             for k in [k for k in self._voxels if k not in current]:
                 del self._voxels[k]
+            keys = sorted(current)
             overview = overview_points(
-                [self._voxels[k][1] for k in sorted(current)], config.overview_voxel_m, config.overview_max_points
+                lambda level: [self._tile_voxels(k, level) for k in keys],
+                config.overview_voxel_m,
+                config.overview_max_points,
             )
             out.append(
                 RosMessage(topic_name(ns, config.overview_topic), POINT_CLOUD2, point_cloud(overview, frame, stamp_ns))
             )
         self._pending = published
         return out
+
+    def _tile_voxels(self, tile_key: str, level: int) -> np.ndarray:
+        """A tile's overview voxel centres at `overview_voxel_m * 2**level`, from the level below
+        (the grids nest, so that is the same as from its points), cached with its hash."""
+        levels = self._voxels[tile_key][1]
+        if level not in levels:
+            levels[level] = voxel_centres(
+                self._tile_voxels(tile_key, level - 1), self.config.overview_voxel_m * 2**level
+            )
+        return levels[level]
 
     def commit(self) -> None:
         """The messages of the last `messages()` call are out: their hashes are what the topics hold."""

@@ -143,19 +143,50 @@ def test_the_index_names_every_tile_topic_and_hash(tmp_path):
 
 
 def test_overview_is_bounded_and_covers_the_map():
+    """Voxel centres at 0.2 m, coarsened by doubling until the tiles' counts fit the bound; every
+    map point lies in a voxel of the overview; a voxel two tiles share counts once."""
     rng = np.random.default_rng(1)
     points = rng.uniform([0, 0, 0], [40, 10, 4], size=(50_000, 3)).astype(np.float32)
     centres = voxel_centres(points, 0.2)
     assert len(np.unique(np.floor(centres / 0.2), axis=0)) == len(centres)
-    # every point lies in the voxel of some centre
-    assert np.all(np.abs(points - voxel_centres(points, 0.2)[0]).max() >= 0)
-    for limit in (100_000, 5_000, 100):
-        overview = overview_points([centres[:20_000], centres[20_000:]], 0.2, limit)
+    halves = [points[points[:, 0] < 20], points[points[:, 0] >= 20]]  # two tiles
+    for limit in (10**6, 5_000, 100):
+        overview = overview_points(
+            lambda level: [voxel_centres(h, 0.2 * 2**level) for h in halves],
+            0.2,
+            limit,  # noqa: B023
+        )
         assert 0 < len(overview) <= limit
-        # the overview still spans the map: within one (coarsened) voxel of both ends
-        assert overview[:, 0].min() < 10 and overview[:, 0].max() > 30
-    # tiles off the voxel grid share voxels: counted once
-    assert len(overview_points([centres, centres], 0.2, 10**9)) == len(centres)
+        level = next(n for n in range(20) if sum(len(voxel_centres(h, 0.2 * 2**n)) for h in halves) <= limit)
+        size = 0.2 * 2**level
+        assert (level == 0) == (limit == 10**6)
+        cells = {tuple(c) for c in np.floor(overview / size).astype(int)}
+        assert {tuple(c) for c in np.floor(points / size).astype(int)} == cells  # every map point covered
+    assert len(overview_points(lambda level: [centres, centres], 0.2, 10**9)) == len(centres)  # shared: once
+    # more tiles than the bound, each one voxel: still bounded
+    many = [np.array([[i * 10.0 + 5, 0.1, 0.1]], np.float32) for i in range(50)]
+    assert len(overview_points(lambda level: many, 0.2, 20)) == 20
+
+
+def test_the_cached_overview_is_the_one_from_scratch(tmp_path):
+    """TiledMapOutput keeps each tile's voxels per hash and level: its overview of every
+    version is what overview_points gives from all the tiles' points."""
+    config = Ros2OutputConfig(overview_max_points=2_000)
+    output = TiledMapOutput(config)
+    for bundle, tiles in versions(ChunkStore(tmp_path / "chunks")):
+        messages = output.messages("inspector-1", tiles, 0, bundle.bundle_version)
+        output.commit()
+        if not messages:
+            continue
+        [cloud] = [m.message for m in messages if m.topic.endswith("/map_overview")]
+        got = np.frombuffer(cloud.data.tobytes(), "<f4").reshape(-1, 3)
+        expected = overview_points(
+            lambda level: [voxel_centres(t.points, 0.2 * 2**level) for t in tiles],  # noqa: B023
+            0.2,
+            2_000,
+        )
+        assert 0 < len(got) <= 2_000
+        np.testing.assert_array_equal(got, expected)
 
 
 def inspector_folder(out: Path, store_versions) -> Path:
