@@ -103,14 +103,14 @@ def main() -> None:
     live_bytes: list[int] = []
     lock = threading.Lock()
     if args.zenoh:
-        from explorer.transport import open_session
+        from explorer.transport import connect_retry, open_session
         from inspector_stub.ros2_io import Ros2Publisher
 
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
         publisher = Ros2Publisher(Ros2OutputConfig(listen=[endpoint], connect=[]))
-        client = {"connect/exit_on_failure": False, "connect/timeout_ms": -1}
+        client = connect_retry()
         subscriber_session = open_session(mode="client", connect=[endpoint], extra_json5=client)
 
         def on_sample(sample) -> None:

@@ -13,13 +13,13 @@ import threading
 
 import numpy as np
 import pytest
-from mission import Mission
+from mission import INSPECTOR, Mission
 from ports import free_port
 from sim_helpers import short_recording
 from test_ros2_out import TYPES, check_against_folder
 from test_ros2_tiles import reassemble
 
-from explorer.transport import open_session
+from explorer.transport import connect_retry, open_session
 from inspector_stub.ros2_io import read_output_folder
 from inspector_stub.ros2_out import DIAGNOSTIC_STATUS, typestore
 from schema.messages import HandoverBundle
@@ -35,11 +35,11 @@ class RosMission(Mission):
 
     ros2_endpoint: str = ""
 
-    def cmd(self, node: str) -> list[str]:
-        cmd = super().cmd(node)
+    def process(self, node: str):
         if node == "inspector":
-            cmd += ["--set", f"inspector.ros2.listen=[{self.ros2_endpoint}]", "--set", "inspector.ros2.connect=[]"]
-        return cmd
+            ros2 = [f"inspector.ros2.listen=[{self.ros2_endpoint}]", "inspector.ros2.connect=[]"]
+            return self.spec.inspector(self.out, INSPECTOR, overrides=ros2)
+        return super().process(node)
 
 
 def late_subscriber(endpoint: str, keys: list[str], timeout_s: float = 30.0) -> dict[str, list[bytes]]:
@@ -56,9 +56,7 @@ def late_subscriber(endpoint: str, keys: list[str], timeout_s: float = 30.0) -> 
             if all(got.values()):
                 complete.set()
 
-    with open_session(
-        mode="client", connect=[endpoint], extra_json5={"connect/exit_on_failure": False, "connect/timeout_ms": -1}
-    ) as session:
+    with open_session(mode="client", connect=[endpoint], extra_json5=connect_retry()) as session:
         subscribers = [
             ze.declare_advanced_subscriber(
                 session, key, on_sample, history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1)

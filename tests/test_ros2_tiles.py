@@ -19,7 +19,7 @@ from ports import free_port
 from explorer.config import HandoverConfig, InspectorConfig, Ros2OutputConfig
 from explorer.handover.bundle import make_bundle, store_map_tiles
 from explorer.handover.chunk_store import ChunkStore
-from explorer.transport import open_session
+from explorer.transport import connect_retry, open_session
 from inspector_stub.node import decode_map_tiles, join_tiles, plan_bundle, write_inspector_config, write_plan
 from inspector_stub.ros2_out import (
     DIAGNOSTIC_STATUS,
@@ -230,7 +230,7 @@ def test_a_late_subscriber_gets_every_tile_and_the_map_pcd(tmp_path):
         with lock:
             live.append((str(sample.key_expr), len(sample.payload.to_bytes())))
 
-    client = {"connect/exit_on_failure": False, "connect/timeout_ms": -1}
+    client = connect_retry()
     try:
         with open_session(mode="client", connect=[endpoint], extra_json5=client) as watcher:
             sub = watcher.declare_subscriber(f"{NS}/**", on_live)
