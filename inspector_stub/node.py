@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from explorer import channels
+from explorer import channels, notify
 from explorer.config import InspectorConfig
 from explorer.files import write_atomic
 from explorer.handover.chunk_store import ChunkStore
@@ -169,8 +169,10 @@ def _report_link(session, endpoint: str, stop: threading.Event, every_s: float =
             connected, since = bool(routers), time.monotonic()
             if connected:
                 log.info("connected to the Explorer's router at %s (%s)", endpoint, routers[0])
+                notify.status(f"connected to the Explorer's router at {endpoint}")
             else:
                 log.warning("lost the Explorer's router at %s: waiting for it to come back", endpoint)
+                notify.status(f"waiting for the Explorer's router at {endpoint}")
         elif not connected and time.monotonic() - since >= remind_s:
             since = time.monotonic()
             log.warning("still waiting for the Explorer's router at %s (is `explorer serve` running there?)", endpoint)
@@ -281,10 +283,15 @@ def listen(
         stats_queryable = channels.queryable(
             session, channels.channel("stats"), keys, serve_stats, robot=inspector_id, node="inspector"
         )
+        # Ready once the session is open and the receiver listens, not once the router is reached:
+        # the Inspector may boot long before the Explorer is in radio range (systemd would time
+        # out the start); the link's state follows as STATUS= from _report_link.
+        notify.ready(f"{inspector_id} listening, waiting for the Explorer's router at {endpoint}")
         try:
             receiver.run(stop)
             time.sleep(0.5)  # the ack of the last version leaves before the session closes
         finally:
+            notify.stopping()
             stats_queryable.undeclare()
             receiver.close()
             if ros2 is not None:

@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+from explorer import notify
+from explorer.channels import liveliness_get
 from explorer.config import MissionConfig
 from explorer.nodes.common import session_kwargs
 from explorer.status import HandoverStatus, MapStatus, query_status
@@ -39,6 +41,18 @@ def _node_cmd(node: str, config_file: Path | None, overrides: list[str], cfg: Mi
     for item in overrides:
         cmd += ["--set", item]
     return cmd + list(extra)
+
+
+def nodes_up(session, keys: Keys, robot: str, nodes: Supervisor) -> bool:
+    """Whether every node serve started is up: its presence token visible on the router (perceive
+    may instead have finished its replay already). Serve tells systemd READY=1 at that point
+    (explorer/notify.py; deploy/systemd/persephone-explorer.service is Type=notify)."""
+    for node in nodes.children:
+        if node == "perceive" and nodes.returncode(node) == 0:
+            continue
+        if not list(liveliness_get(session, keys, robot, node, timeout_s=1.0)):
+            return False
+    return True
 
 
 EVERY_LIVE = "all"  # `--exit-when-acked all`: every Inspector the handover node counts as live
@@ -106,10 +120,13 @@ def serve_all(
             nodes.start("map", cmds["map"], max_restarts=max_restarts)
             nodes.start("perceive", cmds["perceive"], max_restarts=max_restarts)
             deadline = time.monotonic() + timeout_s
-            done = False
+            done = ready = False
             mapper = handover = None
             while not nodes.stopping and time.monotonic() < deadline:
                 time.sleep(0.5)
+                if not ready and nodes_up(session, keys, robot, nodes):
+                    notify.ready(f"{', '.join(nodes.children)} up on {cfg.nodes.endpoint}")
+                    ready = True
                 dead = nodes.died(may_finish=("perceive",))  # perceive ends with its replay
                 for name in dead:
                     if not nodes.restart(name):
@@ -158,4 +175,5 @@ def serve_all(
                         handover,
                     )
                     code = 1
+            notify.stopping("stopping the nodes")
     return code
