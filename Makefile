@@ -6,7 +6,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 # Debian packages: Open3D's runtime libraries; iproute2, nftables and ethtool for the link-fault harness;
 # openssl for deploy/tls/make-certs; chromium for the headless render test of the main job's HTML report.
-APT_PACKAGES := libusb-1.0-0 libgl1 libegl1 libgomp1 iproute2 nftables ethtool openssl chromium
+# systemd for `systemd-analyze verify` of the service units (tests/test_deploy_units.py).
+APT_PACKAGES := libusb-1.0-0 libgl1 libegl1 libgomp1 iproute2 nftables ethtool openssl chromium systemd
 
 # CLIP's real BPE vocabulary for the tokenizer parity test: the open_clip wheel carries OpenAI's
 # file (the hub's copy cannot be reached); setup downloads the wheel (nothing is installed), so

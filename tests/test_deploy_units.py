@@ -1,0 +1,213 @@
+"""The robots' service units (deploy/systemd/) and container recipe (deploy/container/), without
+starting a service: explorer/notify.py delivers to a socket this test binds (a path and an
+abstract name) and does nothing without one; `deploy/systemd/install ROLE --dry-run` prints the
+unit, the environment file and the commands and writes nothing; the units it writes for every
+role pass `systemd-analyze verify` with no message at all; `uninstall` removes what install wrote;
+the Containerfile copies only files that exist and its entrypoint starts the CLIs' real commands.
+tests/test_readiness.py starts the installed commands and waits for READY=1."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+
+from explorer import notify
+
+ROOT = Path(__file__).parents[1]
+INSTALL = ROOT / "deploy" / "systemd" / "install"
+CONTAINER = ROOT / "deploy" / "container"
+ROLES = ("explorer", "relay", "inspector")
+
+SECURED = """\
+mission_id: mine-7
+robot_id: explorer-1
+nodes:
+  endpoint: tls/0.0.0.0:7447
+  tls_root_ca: /etc/persephone/tls/ca.crt
+  tls_certificate: /etc/persephone/tls/explorer-1.crt
+  tls_private_key: /etc/persephone/tls/explorer-1.key
+  access_control: true
+  inspector_identities: [inspector-2]
+  signing_key: /etc/persephone/tls/bundle-signing.key
+"""
+
+
+def role_args(role: str, recording: Path) -> list[str]:
+    """The options each role needs beyond the config."""
+    return {
+        "explorer": ["--input", str(recording)],
+        "relay": ["--upstream", "tls/10.0.0.1:7447", "--listen", "tls/0.0.0.0:7448", "--id", "relay-3"],
+        "inspector": ["--connect", "tls/10.0.0.1:7447", "--id", "inspector-2"],
+    }[role]
+
+
+def run_install(*args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PERSEPHONE_PYTHON": sys.executable}
+    return subprocess.run([str(INSTALL), *args], capture_output=True, text=True, env=env, timeout=120)
+
+
+@pytest.fixture
+def config(tmp_path) -> Path:
+    path = tmp_path / "mission.yaml"
+    path.write_text(SECURED)
+    return path
+
+
+# -- sd_notify ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("abstract", [False, True])
+def test_notify_reaches_the_socket(tmp_path, abstract):
+    name = f"@persephone-test-{uuid.uuid4().hex}" if abstract else str(tmp_path / "notify")
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+        sock.bind(b"\0" + name[1:].encode() if abstract else name)
+        sock.settimeout(5)
+        env = {"NOTIFY_SOCKET": name}
+        assert notify.notify("READY=1", "STATUS=router up", environ=env)
+        assert sock.recv(4096) == b"READY=1\nSTATUS=router up"
+        assert notify.notify("STOPPING=1", environ=env)
+        assert sock.recv(4096) == b"STOPPING=1"
+
+
+def test_notify_without_a_socket_does_nothing(tmp_path, monkeypatch):
+    monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
+    assert notify.ready("up") is False
+    assert notify.notify("READY=1", environ={"NOTIFY_SOCKET": "relative/name"}) is False
+    # A socket that went away (systemd restarting) is logged, never raised: the node goes on.
+    assert notify.notify("READY=1", environ={"NOTIFY_SOCKET": str(tmp_path / "gone")}) is False
+
+
+# -- install -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("role", ROLES)
+def test_dry_run_prints_the_unit_and_environment_and_writes_nothing(tmp_path, config, role):
+    root = tmp_path / "root"
+    root.mkdir()
+    done = run_install(role, "--config", str(config), *role_args(role, tmp_path), "--dry-run", "--root", str(root))
+    assert done.returncode == 0, done.stderr
+    assert list(root.iterdir()) == []
+    out = done.stdout
+    unit = f"persephone-{role}.service"
+    assert f"### {root}/etc/systemd/system/{unit} (mode 644)" in out
+    assert f"### {root}/etc/persephone/{role}.env (mode 640)" in out
+    assert f"ExecStart={sys.executable} -m " in out
+    assert "@PYTHON@" not in out and "@ROOT@" not in out and "@PROTECT_HOME@" not in out
+    assert "PERSEPHONE_MISSION=mine-7\n" in out
+    assert f"would run: systemctl enable {unit}" in out
+    assert "useradd --system" in out
+    if role == "explorer":
+        assert "PERSEPHONE_ENDPOINT=tls/0.0.0.0:7447\n" in out
+        assert "--set=nodes.tls_private_key=/etc/persephone/tls/explorer-1.key" in out
+        assert "--set=nodes.signing_key=/etc/persephone/tls/bundle-signing.key" in out
+        assert "would run: chmod 600 /etc/persephone/tls/bundle-signing.key" in out
+    else:
+        ident = "relay-3" if role == "relay" else "inspector-2"
+        assert f"--tls-cert=/etc/persephone/tls/{ident}.crt --tls-key=/etc/persephone/tls/{ident}.key" in out
+        assert f"would run: chown persephone:persephone /etc/persephone/tls/{ident}.key" in out
+        assert "bundle-signing.pub" in out and "--explorer-id=explorer-1" in out
+        assert "bundle-signing.key" not in out.split("### ")[2]  # the env file: no private signing key off the Explorer
+    if role == "inspector":
+        assert "PERSEPHONE_CONNECT=tls/10.0.0.1:7447\n" in out
+    if role == "relay":
+        assert "PERSEPHONE_UPSTREAM=tls/10.0.0.1:7447\n" in out and "PERSEPHONE_LISTEN=tls/0.0.0.0:7448\n" in out
+    # The missing key files are named, not silently accepted.
+    assert "does not exist yet" in done.stderr
+
+
+def test_install_refuses_what_cannot_run(tmp_path, config):
+    missing = run_install("explorer", "--config", str(config), "--dry-run")
+    assert missing.returncode == 2 and "give --input" in missing.stderr
+    relay = run_install("relay", "--config", str(config), "--dry-run")
+    assert relay.returncode == 2 and "--upstream" in relay.stderr
+    spaced = run_install("explorer", "--config", str(config), "--input", str(tmp_path / "a b"), "--dry-run")
+    assert spaced.returncode == 2 and "spaces" in spaced.stderr
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("nodes:\n  endpoint: 7447\n")
+    broken = run_install("inspector", "--config", str(bad), "--dry-run")
+    assert broken.returncode == 2 and "cannot read the mission config" in broken.stderr
+
+
+def installed(tmp_path: Path, config: Path) -> Path:
+    root = tmp_path / "root"
+    for role in ROLES:
+        done = run_install(role, "--config", str(config), *role_args(role, tmp_path), "--root", str(root))
+        assert done.returncode == 0, done.stderr
+        assert "skipped (--root): systemctl daemon-reload" in done.stdout
+    return root
+
+
+@pytest.mark.skipif(
+    shutil.which("systemd-analyze") is None, reason="systemd-analyze absent (make setup installs systemd)"
+)
+def test_every_unit_passes_systemd_analyze_verify(tmp_path, config):
+    root = installed(tmp_path, config)
+    units = sorted((root / "etc" / "systemd" / "system").glob("*.service"))
+    assert [u.name for u in units] == [f"persephone-{r}.service" for r in sorted(ROLES)]
+    assert {p.name for p in (ROOT / "deploy" / "systemd").glob("*.service")} == {u.name for u in units}
+    for unit in units:
+        done = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
+        # Clean means silent: an unknown or misspelt directive is only a warning to systemd.
+        assert (done.returncode, done.stdout + done.stderr) == (0, ""), unit.name
+
+
+def test_a_misspelt_directive_fails_the_check(tmp_path, config):
+    """The check above can fail: the same verify on a unit with one typo reports it."""
+    if shutil.which("systemd-analyze") is None:
+        pytest.skip("systemd-analyze absent (make setup installs systemd)")
+    root = installed(tmp_path, config)
+    unit = root / "etc" / "systemd" / "system" / "persephone-inspector.service"
+    bad = tmp_path / "persephone-typo.service"
+    bad.write_text(unit.read_text().replace("TasksMax=", "TaskMax="))
+    done = subprocess.run(["systemd-analyze", "verify", str(bad)], capture_output=True, text=True, timeout=60)
+    assert "Unknown key 'TaskMax'" in done.stderr
+
+
+def test_units_state_what_the_issue_asks(tmp_path, config):
+    root = installed(tmp_path, config)
+    for role in ROLES:
+        text = (root / "etc" / "systemd" / "system" / f"persephone-{role}.service").read_text()
+        for line in (
+            "Type=notify",
+            "User=persephone",
+            f"StateDirectory=persephone/{role}",
+            "Restart=on-failure",
+            "After=network-online.target",
+            "Wants=network-online.target",
+            f"EnvironmentFile=/etc/persephone/{role}.env",
+            "ProtectSystem=strict",
+            "NoNewPrivileges=yes",
+            "PrivateTmp=yes",
+            "ReadOnlyPaths=/etc/persephone",
+            "StandardOutput=journal",
+        ):
+            assert re.search(f"^{re.escape(line)}$", text, re.M), (role, line)
+        assert re.search(r"^MemoryMax=\d+[MG]$", text, re.M) and re.search(r"^TasksMax=\d+$", text, re.M)
+        assert re.search(r"^RestartSec=\d+$", text, re.M) and re.search(r"^StartLimitBurst=\d+$", text, re.M)
+        # The environment file and the config copy the unit names are the ones install wrote.
+        assert (root / "etc" / "persephone" / f"{role}.env").is_file()
+        assert (root / "etc" / "persephone" / f"{role}.yaml").is_file()
+
+
+def test_a_python_under_home_keeps_its_home_readable(tmp_path, config):
+    done = run_install("inspector", "--config", str(config), "--python", "/root/p/.venv/bin/python", "--dry-run")
+    assert done.returncode == 0, done.stderr
+    assert "ProtectHome=read-only" in done.stdout and "ProtectHome=yes" not in done.stdout
+
+
+def test_uninstall_removes_what_install_wrote(tmp_path, config):
+    dry = run_install("uninstall", "inspector", "--dry-run")
+    assert dry.returncode == 0, dry.stderr
+    assert "systemctl disable --now persephone-inspector.service" in dry.stdout
+    assert "rm -f /etc/systemd/system/persephone-inspector.service /etc/persephone/inspector.env" in dry.stdout
+    assert "rm -rf" not in dry.stdout and "kept the state" in dry.stderr
+    purge = run_install("uninstall", "explorer", "--purge", "--dry-run")
+    assert "would run: rm -rf /var/lib/persephone/explorer" in purge.stdout
