@@ -1,0 +1,180 @@
+"""Readiness as systemd sees it: the exact command line of each installed unit (its ExecStart with
+its EnvironmentFile and %S expanded the way systemd does) runs with NOTIFY_SOCKET naming a socket
+this test binds. `explorer serve` sends READY=1 once, and only when the handover router, map and
+perceive all show their presence tokens; `inspector listen` sends READY=1 with no Explorer
+anywhere (its session is up, the router may be hours away), then STATUS=connected once serve's
+router is there; SIGTERM (what `systemctl stop` sends) brings STOPPING=1 and a clean exit 0.
+A short simulated recording replayed slowly, plain TCP on a free loopback port."""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+from ports import free_port
+from sim_helpers import short_recording
+
+from explorer import channels
+from explorer.transport import Keys, open_session
+
+pytestmark = pytest.mark.slow  # three Zenoh processes and a short simulation: tens of seconds
+
+ROOT = Path(__file__).parents[1]
+INSTALL = ROOT / "deploy" / "systemd" / "install"
+MISSION = "m-ready"
+READY_TIMEOUT_S = 180.0  # as the unit's TimeoutStartSec for serve: on a loaded 2-core machine
+
+
+def parse_env_file(path: Path) -> dict[str, str]:
+    """systemd's EnvironmentFile: KEY=VALUE lines, # comments, a value in double quotes."""
+    env = {}
+    for line in path.read_text().splitlines():
+        if not line.strip() or line.startswith("#"):
+            continue
+        key, _, value = line.partition("=")
+        env[key] = value[1:-1] if value.startswith('"') and value.endswith('"') else value
+    return env
+
+
+def exec_start(unit: Path, env: dict[str, str], state_root: Path) -> list[str]:
+    """The unit's ExecStart as systemd runs it (systemd.service(5), "Command lines"): `%S` is the
+    state root, `${VAR}` is one word, a word that is `$VAR` is the value split at whitespace
+    (zero or more words)."""
+    line = next(ln for ln in unit.read_text().splitlines() if ln.startswith("ExecStart="))
+    argv: list[str] = []
+    for word in shlex.split(line.removeprefix("ExecStart=").replace("%S", str(state_root))):
+        if re.fullmatch(r"\$[A-Z_]+", word):
+            argv += env.get(word[1:], "").split()
+        else:
+            argv.append(re.sub(r"\$\{([A-Z_]+)\}", lambda m: env[m.group(1)], word))
+    return argv
+
+
+class NotifySocket:
+    """A datagram socket as systemd's: `name` for NOTIFY_SOCKET, `messages` received so far."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(b"\0" + name[1:].encode() if name.startswith("@") else name)
+        self.messages: list[str] = []
+
+    def wait_for(self, field: str, proc: subprocess.Popen, timeout_s: float) -> float:
+        """Until a message holds the line `field`; its arrival time. Fails if `proc` exits first."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            assert proc.poll() is None, f"exited with {proc.returncode} before {field}"
+            self.sock.settimeout(0.5)
+            try:
+                message = self.sock.recv(4096).decode()
+            except TimeoutError:
+                continue
+            self.messages.append(message)
+            if field in message.split("\n"):
+                return time.monotonic()
+        raise AssertionError(f"no {field} within {timeout_s:.0f} s; got {self.messages}")
+
+    def drain(self) -> list[str]:
+        self.sock.settimeout(0.2)
+        try:
+            while True:
+                self.messages.append(self.sock.recv(4096).decode())
+        except TimeoutError:
+            return self.messages
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def install(role: str, root: Path, config: Path, *args: str) -> list[str]:
+    """`deploy/systemd/install ROLE --root ROOT`, then the command its unit would run."""
+    env = {**os.environ, "PERSEPHONE_PYTHON": sys.executable}
+    done = subprocess.run(
+        [str(INSTALL), role, "--config", str(config), "--root", str(root), *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    etc = root / "etc"
+    unit_env = parse_env_file(etc / "persephone" / f"{role}.env")
+    # The unit reads /etc/persephone/ROLE.yaml; here it lies under ROOT.
+    for key, value in unit_env.items():
+        unit_env[key] = value.replace("/etc/persephone/", f"{etc}/persephone/")
+    state = root / "var" / "lib"
+    (state / "persephone" / role).mkdir(parents=True, exist_ok=True)  # systemd's StateDirectory=
+    return exec_start(etc / "systemd" / "system" / f"persephone-{role}.service", unit_env, state)
+
+
+def start(cmd: list[str], notify: NotifySocket, cwd: Path, log: Path) -> subprocess.Popen:
+    env = {**os.environ, "NOTIFY_SOCKET": notify.name}
+    return subprocess.Popen(cmd, cwd=cwd, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT)
+
+
+def stop(proc: subprocess.Popen, timeout_s: float = 90.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    return proc.wait(timeout=timeout_s)
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    return short_recording(tmp_path_factory.mktemp("sim") / "mine", seed=5, duration_s=2.0)
+
+
+def test_serve_and_inspector_report_ready_once_their_sessions_are_up(tmp_path, recording):
+    port = free_port()
+    config = tmp_path / "mission.yaml"
+    # Replay slowly (0.1 of real time): perceive is still running when readiness is checked.
+    config.write_text(f"mission_id: {MISSION}\nnodes:\n  endpoint: tcp/127.0.0.1:{port}\n")
+    root = tmp_path / "root"
+    serve_cmd = install("explorer", root, config, "--input", str(recording), "--rate", "0.1")
+    listen_cmd = install("inspector", root, config)
+    assert serve_cmd[1:4] == ["-m", "explorer", "serve"] and listen_cmd[1:4] == ["-m", "inspector_stub", "listen"]
+    assert serve_cmd[serve_cmd.index("--state") + 1] == str(root / "var/lib/persephone/explorer")  # %S
+
+    inspector_sock = NotifySocket(str(tmp_path / "inspector.notify"))  # a path
+    explorer_sock = NotifySocket(f"@persephone-ready-{uuid.uuid4().hex}")  # an abstract name
+    state = root / "var" / "lib" / "persephone"
+    listen = serve = None
+    try:
+        # The Inspector first, with no Explorer: ready as soon as its own session is up.
+        listen = start(listen_cmd, inspector_sock, state / "inspector", tmp_path / "inspector.log")
+        inspector_sock.wait_for("READY=1", listen, READY_TIMEOUT_S)
+        assert not any("connected to" in m for m in inspector_sock.messages)
+
+        serve = start(serve_cmd, explorer_sock, state / "explorer", tmp_path / "serve.log")
+        explorer_sock.wait_for("READY=1", serve, READY_TIMEOUT_S)
+        # READY came after the nodes were up: their presence tokens are there now (a router
+        # that listens is not enough), and perceive is still replaying.
+        with open_session(mode="client", connect=[f"tcp/127.0.0.1:{port}"]) as session:
+            for node in ("handover", "map", "perceive"):
+                assert list(channels.liveliness_get(session, Keys(MISSION), "explorer-1", node, 5.0)), node
+        assert (state / "explorer" / "config").is_dir()  # the nodes write into the unit's state folder
+
+        inspector_sock.wait_for(f"STATUS=connected to the Explorer's router at tcp/127.0.0.1:{port}", listen, 60.0)
+
+        assert stop(serve) == 0
+        assert stop(listen) == 0
+        for sock in (explorer_sock, inspector_sock):
+            messages = sock.drain()
+            assert sum("READY=1" in m.split("\n") for m in messages) == 1, messages
+            assert any("STOPPING=1" in m.split("\n") for m in messages), messages
+        assert any("STATUS=handover, map, perceive up on" in m for m in explorer_sock.messages)
+    finally:
+        for proc in (serve, listen):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        explorer_sock.close()
+        inspector_sock.close()
