@@ -211,3 +211,125 @@ def test_uninstall_removes_what_install_wrote(tmp_path, config):
     assert "rm -rf" not in dry.stdout and "kept the state" in dry.stderr
     purge = run_install("uninstall", "explorer", "--purge", "--dry-run")
     assert "would run: rm -rf /var/lib/persephone/explorer" in purge.stdout
+
+
+# -- container ---------------------------------------------------------------------------------
+# Docker and podman cannot build here (no daemon, no registry): what can be checked without
+# them is that the recipe refers to files and commands that exist and starts what the units do.
+
+
+def containerfile() -> list[tuple[str, str]]:
+    """(instruction, arguments) of deploy/container/Containerfile, continuation lines joined."""
+    text = (CONTAINER / "Containerfile").read_text().replace("\\\n", " ")
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith("#")]
+    return [(ln.split(None, 1)[0].upper(), ln.split(None, 1)[1]) for ln in lines]
+
+
+def test_containerfile_copies_files_that_exist_and_enters_through_the_role_switch():
+    steps = containerfile()
+    assert [a for i, a in steps if i == "FROM"][1:] and " AS build" in steps[0][1]  # multi-stage
+    copied, sources_copied = {}, set()
+    for instruction, args in steps:
+        if instruction != "COPY" or args.startswith("--from="):
+            continue
+        *sources, dest = args.split()
+        for source in sources:
+            assert (ROOT / source).exists(), f"COPY {source}: not in the repository"
+            copied[dest] = source
+            sources_copied.add(source)
+    entry = next(a for i, a in steps if i == "ENTRYPOINT")
+    (path,) = re.findall(r'"([^"]+)"', entry)
+    assert copied[path] == "deploy/container/entrypoint.sh"
+    assert os.access(ROOT / copied[path], os.X_OK)
+    assert subprocess.run(["sh", "-n", str(ROOT / copied[path])]).returncode == 0
+    # The runtime installs the wheel only; the wheel is built from the package sources copied.
+    assert any(i == "RUN" and "pip install" in a and "--no-index" in a for i, a in steps)
+    for package in ("explorer", "inspector_stub", "schema", "pyproject.toml"):
+        assert package in sources_copied
+    assert "deploy/zenoh" in sources_copied
+
+
+def test_the_wheel_holds_what_the_entrypoint_runs(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    archive = subprocess.run(
+        ["git", "-C", str(ROOT), "ls-files", "-co", "--exclude-standard"], capture_output=True, text=True
+    )
+    for name in archive.stdout.split():  # the build context the Containerfile copies (tracked files and new ones)
+        if name.split("/")[0] in (
+            "pyproject.toml",
+            "README.md",
+            "explorer",
+            "explorer_tools",
+            "inspector_stub",
+            "schema",
+        ):
+            (src / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / name, src / name)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(tmp_path),
+            str(src),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    import zipfile
+
+    (wheel,) = tmp_path.glob("persephone_handover-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for module in ("explorer/__main__.py", "inspector_stub/__main__.py", "explorer/notify.py", "schema/json/ack.json"):
+        assert module in names
+
+
+@pytest.mark.parametrize("role", ROLES)
+def test_entrypoint_runs_the_units_command(tmp_path, config, role):
+    """The same env file (quotes kept, as `docker run --env-file` reads it) gives the entrypoint
+    the unit's argv, the interpreter aside."""
+    from systemd_units import exec_start, parse_env_file
+
+    root = installed(tmp_path, config)
+    env_file = root / "etc" / "persephone" / f"{role}.env"
+    unit = root / "etc" / "systemd" / "system" / f"persephone-{role}.service"
+    state = tmp_path / "state"
+    expected = exec_start(unit, parse_env_file(env_file), state)
+    stub = tmp_path / "python"
+    stub.write_text('#!/bin/sh\nfor a in "$@"; do printf "%s\\n" "$a"; done\n')
+    stub.chmod(0o755)
+    env = {"PATH": os.environ["PATH"], **parse_env_file(env_file, unquote=False)}
+    env |= {"PERSEPHONE_PYTHON": str(stub), "PERSEPHONE_STATE": str(state / "persephone")}
+    done = subprocess.run([str(CONTAINER / "entrypoint.sh"), role], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == expected[1:]
+    # Extra options go last; a missing variable is named.
+    extra = subprocess.run(
+        [str(CONTAINER / "entrypoint.sh"), role, "--set", "x.y=1"], capture_output=True, text=True, env=env
+    )
+    assert extra.stdout.splitlines()[-2:] == ["--set", "x.y=1"]
+    env.pop("PERSEPHONE_MISSION")
+    missing = subprocess.run([str(CONTAINER / "entrypoint.sh"), role], capture_output=True, text=True, env=env)
+    assert missing.returncode == 2 and "needs PERSEPHONE_MISSION" in missing.stderr
+
+
+def test_the_roles_commands_exist():
+    """Each role's command answers --help (the relay's once `explorer relay` is in this checkout:
+    docs/deploy.md says where its readiness hook goes)."""
+    commands = {"explorer": ["explorer", "serve"], "inspector": ["inspector_stub", "listen"]}
+    top = subprocess.run([sys.executable, "-m", "explorer", "--help"], capture_output=True, text=True, timeout=120)
+    if re.search(r"^\W*relay\b", top.stdout, re.M):
+        commands["relay"] = ["explorer", "relay"]
+    for role, (module, command) in commands.items():
+        done = subprocess.run(
+            [sys.executable, "-m", module, command, "--help"], capture_output=True, text=True, timeout=120
+        )
+        assert done.returncode == 0, (role, done.stderr)

@@ -9,8 +9,6 @@ A short simulated recording replayed slowly, plain TCP on a free loopback port."
 from __future__ import annotations
 
 import os
-import re
-import shlex
 import signal
 import socket
 import subprocess
@@ -22,6 +20,7 @@ from pathlib import Path
 import pytest
 from ports import free_port
 from sim_helpers import short_recording
+from systemd_units import exec_start, parse_env_file
 
 from explorer import channels
 from explorer.transport import Keys, open_session
@@ -32,31 +31,6 @@ ROOT = Path(__file__).parents[1]
 INSTALL = ROOT / "deploy" / "systemd" / "install"
 MISSION = "m-ready"
 READY_TIMEOUT_S = 180.0  # as the unit's TimeoutStartSec for serve: on a loaded 2-core machine
-
-
-def parse_env_file(path: Path) -> dict[str, str]:
-    """systemd's EnvironmentFile: KEY=VALUE lines, # comments, a value in double quotes."""
-    env = {}
-    for line in path.read_text().splitlines():
-        if not line.strip() or line.startswith("#"):
-            continue
-        key, _, value = line.partition("=")
-        env[key] = value[1:-1] if value.startswith('"') and value.endswith('"') else value
-    return env
-
-
-def exec_start(unit: Path, env: dict[str, str], state_root: Path) -> list[str]:
-    """The unit's ExecStart as systemd runs it (systemd.service(5), "Command lines"): `%S` is the
-    state root, `${VAR}` is one word, a word that is `$VAR` is the value split at whitespace
-    (zero or more words)."""
-    line = next(ln for ln in unit.read_text().splitlines() if ln.startswith("ExecStart="))
-    argv: list[str] = []
-    for word in shlex.split(line.removeprefix("ExecStart=").replace("%S", str(state_root))):
-        if re.fullmatch(r"\$[A-Z_]+", word):
-            argv += env.get(word[1:], "").split()
-        else:
-            argv.append(re.sub(r"\$\{([A-Z_]+)\}", lambda m: env[m.group(1)], word))
-    return argv
 
 
 class NotifySocket:
