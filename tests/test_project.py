@@ -297,6 +297,7 @@ INSPECTOR_MAY_IMPORT = (
     "explorer.config",
     "explorer.pcd",
     "explorer.cli_errors",
+    "explorer.notify",
 )
 EXPORT_EXTRA = ("torch", "transformers", "onnx", "explorer_tools")
 
@@ -392,6 +393,11 @@ def test_the_inspector_imports_only_schema_the_handover_core_and_transport():
         if _under(name, LOCAL) and name != "explorer" and not _under(name, INSPECTOR_MAY_IMPORT)
     )
     assert offenders == []
+
+
+def test_notify_imports_nothing_local():
+    """sd_notify (readiness to systemd) is called by serve, the Inspector and the relay: the standard library only."""
+    assert _offenders(("explorer.notify",), LOCAL) == []
 
 
 def test_config_imports_nothing_local():
