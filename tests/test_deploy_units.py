@@ -333,3 +333,23 @@ def test_the_roles_commands_exist():
             [sys.executable, "-m", module, command, "--help"], capture_output=True, text=True, timeout=120
         )
         assert done.returncode == 0, (role, done.stderr)
+
+
+def test_the_sandbox_scores_low_exposure(tmp_path, config):
+    """`systemd-analyze security` (offline: it reads the unit, no running systemd) rates each unit's
+    sandbox from 0 (locked down) to 10 (none); the units score 1.4, "OK" (a unit with no sandboxing
+    at all scores 9.6). Bar: 2.0, so that dropping a hardening line fails here."""
+    if shutil.which("systemd-analyze") is None:
+        pytest.skip("systemd-analyze absent (make setup installs systemd)")
+    root = installed(tmp_path, config)
+    units = root / "etc" / "systemd" / "system"
+    for role in ROLES:
+        done = subprocess.run(
+            ["systemd-analyze", "security", "--offline=yes", f"persephone-{role}.service"],
+            capture_output=True,
+            text=True,
+            cwd=units,
+            timeout=60,
+        )
+        (level,) = re.findall(r"Overall exposure level for \S+: ([\d.]+)", done.stdout + done.stderr)
+        assert float(level) <= 2.0, (role, level)
