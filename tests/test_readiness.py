@@ -4,7 +4,8 @@ this test binds. `explorer serve` sends READY=1 once, and only when the handover
 perceive all show their presence tokens; `inspector listen` sends READY=1 with no Explorer
 anywhere (its session is up, the router may be hours away), then STATUS=connected once serve's
 router is there; SIGTERM (what `systemctl stop` sends) brings STOPPING=1 and a clean exit 0.
-A short simulated recording replayed slowly, plain TCP on a free loopback port."""
+A short simulated recording replayed slowly, on a free loopback port, in clear and secured
+(mutual TLS, access control, signed bundles: the options install derived from the config)."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ from sim_helpers import short_recording
 from systemd_units import exec_start, parse_env_file
 
 from explorer import channels
-from explorer.transport import Keys, open_session
+from explorer.transport import Keys, TlsFiles, open_session
 
 pytestmark = pytest.mark.slow  # three Zenoh processes and a short simulation: tens of seconds
 
@@ -106,16 +107,58 @@ def recording(tmp_path_factory):
     return short_recording(tmp_path_factory.mktemp("sim") / "mine", seed=5, duration_s=2.0)
 
 
-def test_serve_and_inspector_report_ready_once_their_sessions_are_up(tmp_path, recording):
+def secured_config(tmp_path: Path, port: int) -> tuple[str, TlsFiles]:
+    """A mission YAML's text with mutual TLS, access control and signed bundles (files from
+    deploy/tls/make-certs), and the Explorer's identity for the test's own session."""
+    tls = tmp_path / "tls"
+    made = subprocess.run(
+        [
+            str(ROOT / "deploy" / "tls" / "make-certs"),
+            str(tls),
+            "--explorer",
+            "explorer-1",
+            "--inspector",
+            "inspector-1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert made.returncode == 0, made.stderr
+    text = (
+        f"mission_id: {MISSION}\nnodes:\n  endpoint: tls/127.0.0.1:{port}\n"
+        f"  tls_root_ca: {tls}/ca.crt\n  tls_certificate: {tls}/explorer-1.crt\n"
+        f"  tls_private_key: {tls}/explorer-1.key\n  access_control: true\n"
+        f"  inspector_identities: [inspector-1]\n  signing_key: {tls}/bundle-signing.key\n"
+    )
+    return text, TlsFiles(tls / "ca.crt", tls / "explorer-1.crt", tls / "explorer-1.key")
+
+
+@pytest.mark.parametrize("secured", [False, True], ids=["tcp", "tls"])
+def test_serve_and_inspector_report_ready_once_their_sessions_are_up(tmp_path, recording, secured):
+    """Secured: the environment files carry the security options install derived from the
+    config (the Explorer's --set=nodes.tls_*, the Inspector's --tls-* and --explorer-key), and
+    the processes start with them."""
     port = free_port()
     config = tmp_path / "mission.yaml"
+    proto, tls = "tcp", None
+    if secured:
+        text, tls = secured_config(tmp_path, port)
+        proto = "tls"
+    else:
+        text = f"mission_id: {MISSION}\nnodes:\n  endpoint: tcp/127.0.0.1:{port}\n"
+    config.write_text(text)
+    endpoint = f"{proto}/127.0.0.1:{port}"
     # Replay slowly (0.1 of real time): perceive is still running when readiness is checked.
-    config.write_text(f"mission_id: {MISSION}\nnodes:\n  endpoint: tcp/127.0.0.1:{port}\n")
     root = tmp_path / "root"
     serve_cmd = install("explorer", root, config, "--input", str(recording), "--rate", "0.1")
     listen_cmd = install("inspector", root, config)
     assert serve_cmd[1:4] == ["-m", "explorer", "serve"] and listen_cmd[1:4] == ["-m", "inspector_stub", "listen"]
     assert serve_cmd[serve_cmd.index("--state") + 1] == str(root / "var/lib/persephone/explorer")  # %S
+    if secured:
+        assert "--set=nodes.signing_key=" + str(tmp_path / "tls" / "bundle-signing.key") in serve_cmd
+        assert "--explorer-key=" + str(tmp_path / "tls" / "bundle-signing.pub") in listen_cmd
+        assert "--tls-key=" + str(tmp_path / "tls" / "inspector-1.key") in listen_cmd
 
     inspector_sock = NotifySocket(str(tmp_path / "inspector.notify"))  # a path
     explorer_sock = NotifySocket(f"@persephone-ready-{uuid.uuid4().hex}")  # an abstract name
@@ -131,12 +174,12 @@ def test_serve_and_inspector_report_ready_once_their_sessions_are_up(tmp_path, r
         explorer_sock.wait_for("READY=1", serve, READY_TIMEOUT_S)
         # READY came after the nodes were up: their presence tokens are there now (a router
         # that listens is not enough), and perceive is still replaying.
-        with open_session(mode="client", connect=[f"tcp/127.0.0.1:{port}"]) as session:
+        with open_session(mode="client", connect=[endpoint], tls=tls) as session:
             for node in ("handover", "map", "perceive"):
                 assert list(channels.liveliness_get(session, Keys(MISSION), "explorer-1", node, 5.0)), node
         assert (state / "explorer" / "config").is_dir()  # the nodes write into the unit's state folder
 
-        inspector_sock.wait_for(f"STATUS=connected to the Explorer's router at tcp/127.0.0.1:{port}", listen, 60.0)
+        inspector_sock.wait_for(f"STATUS=connected to the Explorer's router at {endpoint}", listen, 60.0)
 
         assert stop(serve) == 0
         assert stop(listen) == 0
