@@ -43,18 +43,6 @@ def _node_cmd(node: str, config_file: Path | None, overrides: list[str], cfg: Mi
     return cmd + list(extra)
 
 
-def nodes_up(session, keys: Keys, robot: str, nodes: Supervisor) -> bool:
-    """Whether every node serve started is up: its presence token visible on the router (perceive
-    may instead have finished its replay already). Serve tells systemd READY=1 at that point
-    (explorer/notify.py; deploy/systemd/persephone-explorer.service is Type=notify)."""
-    for node in nodes.children:
-        if node == "perceive" and nodes.returncode(node) == 0:
-            continue
-        if not list(liveliness_get(session, keys, robot, node, timeout_s=1.0)):
-            return False
-    return True
-
-
 EVERY_LIVE = "all"  # `--exit-when-acked all`: every Inspector the handover node counts as live
 
 
@@ -81,6 +69,18 @@ def acked_by_all(handover: HandoverStatus | None, exit_when_acked: str) -> list[
     if exit_when_acked == EVERY_LIVE and any(areas and i not in ids for i, areas in handover.assignments.items()):
         return None
     return [i for i in ids if handover.acked.get(i) != handover.bundle_version]
+
+
+def nodes_up(session, keys: Keys, robot: str, nodes: Supervisor) -> bool:
+    """Whether every node serve started is up: its presence token visible on the router (perceive
+    may instead have finished its replay already). Serve tells systemd READY=1 at that point
+    (explorer/notify.py; deploy/systemd/persephone-explorer.service is Type=notify)."""
+    for node in nodes.children:
+        if node == "perceive" and nodes.returncode(node) == 0:
+            continue
+        if not list(liveliness_get(session, keys, robot, node, timeout_s=1.0)):
+            return False
+    return True
 
 
 def serve_all(
