@@ -353,3 +353,18 @@ def test_the_sandbox_scores_low_exposure(tmp_path, config):
         )
         (level,) = re.findall(r"Overall exposure level for \S+: ([\d.]+)", done.stdout + done.stderr)
         assert float(level) <= 2.0, (role, level)
+
+
+def test_a_real_install_needs_a_running_systemd(monkeypatch, capsys, config):
+    """Without systemd as init (no /run/systemd/system: this machine, a container) a real install
+    refuses before it creates a user or writes a file, instead of failing at `systemctl enable`."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("persephone_install", INSTALL.with_suffix(".py"))
+    install = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(install)
+    monkeypatch.setattr(install, "SYSTEMD_RUN", Path("/nonexistent/run/systemd/system"))
+    monkeypatch.setattr(install.os, "geteuid", lambda: 0)
+    monkeypatch.setattr(install, "carry_out", lambda *a, **k: pytest.fail("install went ahead"))
+    assert install.main(["inspector", "--config", str(config)]) == 2
+    assert "systemd does not run this machine" in capsys.readouterr().err

@@ -41,6 +41,7 @@ USER = "persephone"
 ETC = Path("/etc/persephone")
 UNIT_DIR = Path("/etc/systemd/system")
 STATE = Path("/var/lib/persephone")
+SYSTEMD_RUN = Path("/run/systemd/system")
 # What `explorer serve` runs until a clean stop: its own --timeout defaults to an hour, after which
 # it exits 1 (and systemd would restart it); a service serves for 30 days unless stopped.
 SERVE_TIMEOUT_S = 30 * 24 * 3600
@@ -298,8 +299,13 @@ def main(argv: list[str] | None = None) -> int:
     if not args.dry_run and root == Path("/") and os.geteuid() != 0:
         print("install: run as root (or with --dry-run, or --root DIR)", file=sys.stderr)
         return 2
-    if not args.dry_run and root == Path("/") and shutil.which("systemctl") is None:
-        print("install: no systemctl here: this machine does not run systemd (see deploy/container/)", file=sys.stderr)
+    # sd_booted(): systemd is the init system only where /run/systemd/system exists. Refuse before
+    # anything is written rather than leave a user and files behind a failed `systemctl enable`.
+    if not args.dry_run and root == Path("/") and (shutil.which("systemctl") is None or not SYSTEMD_RUN.is_dir()):
+        print(
+            "install: systemd does not run this machine (no /run/systemd/system): see deploy/container/",
+            file=sys.stderr,
+        )
         return 2
     try:
         plan = uninstall_plan(args) if args.action == "uninstall" else install_plan(args)
