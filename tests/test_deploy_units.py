@@ -362,6 +362,7 @@ def test_a_real_install_needs_a_running_systemd(monkeypatch, capsys, config):
 
     spec = importlib.util.spec_from_file_location("persephone_install", INSTALL.with_suffix(".py"))
     install = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, install)  # its dataclasses look their module up
     spec.loader.exec_module(install)
     monkeypatch.setattr(install, "SYSTEMD_RUN", Path("/nonexistent/run/systemd/system"))
     monkeypatch.setattr(install.os, "geteuid", lambda: 0)
