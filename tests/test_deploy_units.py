@@ -106,14 +106,14 @@ def test_dry_run_prints_the_unit_and_environment_and_writes_nothing(tmp_path, co
     assert "useradd --system" in out
     if role == "explorer":
         assert "PERSEPHONE_ENDPOINT=tls/0.0.0.0:7447\n" in out
-        assert "--set=nodes.tls_private_key=/etc/persephone/tls/explorer-1.key" in out
-        assert "--set=nodes.signing_key=/etc/persephone/tls/bundle-signing.key" in out
+        assert "--set nodes.tls_private_key=/etc/persephone/tls/explorer-1.key" in out
+        assert "--set nodes.signing_key=/etc/persephone/tls/bundle-signing.key" in out
         assert "would run: chmod 600 /etc/persephone/tls/bundle-signing.key" in out
     else:
         ident = "relay-3" if role == "relay" else "inspector-2"
-        assert f"--tls-cert=/etc/persephone/tls/{ident}.crt --tls-key=/etc/persephone/tls/{ident}.key" in out
+        assert f"--tls-cert /etc/persephone/tls/{ident}.crt --tls-key /etc/persephone/tls/{ident}.key" in out
         assert f"would run: chown persephone:persephone /etc/persephone/tls/{ident}.key" in out
-        assert "bundle-signing.pub" in out and "--explorer-id=explorer-1" in out
+        assert "bundle-signing.pub" in out and "--explorer-id explorer-1" in out
         assert "bundle-signing.key" not in out.split("### ")[2]  # the env file: no private signing key off the Explorer
     if role == "inspector":
         assert "PERSEPHONE_CONNECT=tls/10.0.0.1:7447\n" in out
@@ -321,18 +321,19 @@ def test_entrypoint_runs_the_units_command(tmp_path, config, role):
     assert missing.returncode == 2 and "needs PERSEPHONE_MISSION" in missing.stderr
 
 
-def test_the_roles_commands_exist():
+def test_the_roles_commands_exist(tmp_path):
     """Each role's command answers --help (the relay's once `explorer relay` is in this checkout:
     docs/deploy.md says where its readiness hook goes)."""
-    commands = {"explorer": ["explorer", "serve"], "inspector": ["inspector_stub", "listen"]}
+    from explorer.mission import Mission
+
+    mission = Mission("m", "tcp/127.0.0.1:7447", tmp_path / "state")
+    commands = [mission.serve(tmp_path, 1.0).cmd[:4], mission.inspector(tmp_path / "out").cmd[:4]]
     top = subprocess.run([sys.executable, "-m", "explorer", "--help"], capture_output=True, text=True, timeout=120)
     if re.search(r"^\W*relay\b", top.stdout, re.M):
-        commands["relay"] = ["explorer", "relay"]
-    for role, (module, command) in commands.items():
-        done = subprocess.run(
-            [sys.executable, "-m", module, command, "--help"], capture_output=True, text=True, timeout=120
-        )
-        assert done.returncode == 0, (role, done.stderr)
+        commands.append([sys.executable, "-m", "explorer", "relay"])
+    for command in commands:
+        done = subprocess.run([*command, "--help"], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, (command, done.stderr)
 
 
 def test_the_sandbox_scores_low_exposure(tmp_path, config):

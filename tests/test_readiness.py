@@ -24,6 +24,7 @@ from sim_helpers import short_recording
 from systemd_units import exec_start, parse_env_file
 
 from explorer import channels
+from explorer.mission import Mission, Security
 from explorer.transport import Keys, TlsFiles, open_session
 
 pytestmark = pytest.mark.slow  # three Zenoh processes and a short simulation: tens of seconds
@@ -137,8 +138,9 @@ def secured_config(tmp_path: Path, port: int) -> tuple[str, TlsFiles]:
 @pytest.mark.parametrize("secured", [False, True], ids=["tcp", "tls"])
 def test_serve_and_inspector_report_ready_once_their_sessions_are_up(tmp_path, recording, secured):
     """Secured: the environment files carry the security options install derived from the
-    config (the Explorer's --set=nodes.tls_*, the Inspector's --tls-* and --explorer-key), and
-    the processes start with them."""
+    config (the Explorer's --set nodes.tls_*, the Inspector's --tls-* and --explorer-key), and
+    the processes start with them. Either way each unit's command is the one explorer/mission.py
+    builds for the role."""
     port = free_port()
     config = tmp_path / "mission.yaml"
     proto, tls = "tcp", None
@@ -153,16 +155,40 @@ def test_serve_and_inspector_report_ready_once_their_sessions_are_up(tmp_path, r
     root = tmp_path / "root"
     serve_cmd = install("explorer", root, config, "--input", str(recording), "--rate", "0.1")
     listen_cmd = install("inspector", root, config)
-    assert serve_cmd[1:4] == ["-m", "explorer", "serve"] and listen_cmd[1:4] == ["-m", "inspector_stub", "listen"]
-    assert serve_cmd[serve_cmd.index("--state") + 1] == str(root / "var/lib/persephone/explorer")  # %S
+    state = root / "var" / "lib" / "persephone"
+    etc = root / "etc" / "persephone"
+    items = []
     if secured:
-        assert "--set=nodes.signing_key=" + str(tmp_path / "tls" / "bundle-signing.key") in serve_cmd
-        assert "--explorer-key=" + str(tmp_path / "tls" / "bundle-signing.pub") in listen_cmd
-        assert "--tls-key=" + str(tmp_path / "tls" / "inspector-1.key") in listen_cmd
+        items = [
+            f"nodes.{n}={tmp_path / 'tls' / f}"
+            for n, f in (
+                ("tls_root_ca", "ca.crt"),
+                ("tls_certificate", "explorer-1.crt"),
+                ("tls_private_key", "explorer-1.key"),
+            )
+        ]
+        items += ["nodes.access_control=true", f"nodes.signing_key={tmp_path / 'tls' / 'bundle-signing.key'}"]
+    zenoh = ROOT / "deploy" / "zenoh"
+    explorer = Mission(
+        MISSION,
+        endpoint,
+        state / "explorer",
+        config_file=etc / "explorer.yaml",
+        overrides=tuple(items),
+        explorer_zenoh=zenoh / "explorer.json5",
+        python=sys.executable,
+    )
+    assert serve_cmd == explorer.serve(recording, 0.1, timeout_s=30 * 24 * 3600.0).cmd
+    security = Security(tmp_path / "tls") if secured else None
+    inspector = Mission(MISSION, endpoint, state / "explorer", security=security, python=sys.executable)
+    out = state / "inspector"
+    expected = inspector.inspector(
+        out, "inspector-1", "--config", str(etc / "inspector.yaml"), zenoh_config=zenoh / "inspector.json5"
+    )
+    assert listen_cmd == expected.cmd
 
     inspector_sock = NotifySocket(str(tmp_path / "inspector.notify"))  # a path
     explorer_sock = NotifySocket(f"@persephone-ready-{uuid.uuid4().hex}")  # an abstract name
-    state = root / "var" / "lib" / "persephone"
     listen = serve = None
     try:
         # The Inspector first, with no Explorer: ready as soon as its own session is up.

@@ -16,15 +16,16 @@ role=${1:-}
 [ $# -gt 0 ] && shift
 security=$(unquote "${PERSEPHONE_SECURITY:-}")
 args=$(unquote "${PERSEPHONE_ARGS:-}")
+# Unset (not empty: a config that names its own Zenoh file): the image's committed files.
 case "$role" in
 explorer)
   need PERSEPHONE_MISSION; need PERSEPHONE_ENDPOINT; need PERSEPHONE_INPUT
-  [ -n "$args" ] || args="--set=nodes.zenoh_config=$zenoh/explorer.json5"
-  # shellcheck disable=SC2086 # $security and $args are lists of words, as in the unit
-  exec "$python" -m explorer serve --input "$PERSEPHONE_INPUT" --rate "${PERSEPHONE_RATE:-1}" \
+  zenoh_args=$(unquote "${PERSEPHONE_ZENOH-"--set nodes.zenoh_config=$zenoh/explorer.json5"}")
+  # shellcheck disable=SC2086 # $security, $zenoh_args and $args are lists of words, as in the unit
+  exec "$python" -m explorer serve --input "$PERSEPHONE_INPUT" --rate "${PERSEPHONE_RATE:-1.0}" \
     --endpoint "$PERSEPHONE_ENDPOINT" --state "$state/explorer" --mission "$PERSEPHONE_MISSION" \
-    ${PERSEPHONE_CONFIG:+--config "$PERSEPHONE_CONFIG"} --timeout "${PERSEPHONE_TIMEOUT_S:-2592000}" \
-    $security $args "$@" ;;
+    ${PERSEPHONE_CONFIG:+--config "$PERSEPHONE_CONFIG"} $security $zenoh_args $args \
+    --timeout "${PERSEPHONE_TIMEOUT_S:-2592000.0}" "$@" ;;
 relay)
   need PERSEPHONE_MISSION; need PERSEPHONE_UPSTREAM; need PERSEPHONE_LISTEN; need PERSEPHONE_EXPLORER_KEY
   # shellcheck disable=SC2086
@@ -33,10 +34,11 @@ relay)
     --explorer-key "$PERSEPHONE_EXPLORER_KEY" $security $args "$@" ;;
 inspector)
   need PERSEPHONE_MISSION; need PERSEPHONE_CONNECT
-  [ -n "$args" ] || args="--zenoh-config=$zenoh/inspector.json5"
+  zenoh_args=$(unquote "${PERSEPHONE_ZENOH-"--zenoh-config $zenoh/inspector.json5"}")
   # shellcheck disable=SC2086
   exec "$python" -m inspector_stub listen --connect "$PERSEPHONE_CONNECT" --mission "$PERSEPHONE_MISSION" \
-    --out "$state/inspector" --id "${PERSEPHONE_ID:-inspector-1}" $security $args "$@" ;;
+    --out "$state/inspector" --id "${PERSEPHONE_ID:-inspector-1}" $zenoh_args $security \
+    ${PERSEPHONE_CONFIG:+--config "$PERSEPHONE_CONFIG"} $args "$@" ;;
 *)
   echo "usage: persephone-entrypoint explorer|relay|inspector [options] (docs/deploy.md)" >&2
   [ "$role" = "--help" ] || [ "$role" = "-h" ]

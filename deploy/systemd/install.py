@@ -101,8 +101,16 @@ def _local(endpoint: str) -> str:
     return endpoint.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
 
 
+def _sets(items: list[str]) -> list[str]:
+    return [w for item in items for w in ("--set", item)]
+
+
 def role_values(role: str, cfg, config_copy: Path, args) -> tuple[dict[str, object], list[Path], list[Path]]:
-    """(the env file's variables, the files the role reads, the private keys among them)."""
+    """(the env file's variables, the files the role reads, the private keys among them). The
+    variables fill the unit's ExecStart so that it is the argv explorer/mission.py builds for the
+    role (`Mission.serve`, `Mission.inspector` with its `Security.inspector_args`)."""
+    from explorer.mission import Security
+
     nodes = cfg.nodes
     tls = [nodes.tls_root_ca, nodes.tls_certificate, nodes.tls_private_key]
     secured = all(f is not None for f in tls)
@@ -113,64 +121,73 @@ def role_values(role: str, cfg, config_copy: Path, args) -> tuple[dict[str, obje
     if role == "explorer":
         if args.input is None:
             raise InstallError("explorer: give --input (the recording `explorer serve` replays)")
+        items = []
         if secured:
-            security += [f"--set=nodes.{n}={_word(n, getattr(nodes, n))}" for n in ("tls_root_ca", "tls_certificate")]
-            security += [f"--set=nodes.tls_private_key={_word('tls_private_key', nodes.tls_private_key)}"]
-            security += [f"--set=nodes.access_control={str(nodes.access_control).lower()}"]
+            items += [f"nodes.{n}={_word(n, getattr(nodes, n))}" for n in ("tls_root_ca", "tls_certificate")]
+            items += [f"nodes.tls_private_key={_word('tls_private_key', nodes.tls_private_key)}"]
+            items += [f"nodes.access_control={str(nodes.access_control).lower()}"]
             reads += [Path(nodes.tls_root_ca), Path(nodes.tls_certificate)]
             keys += [Path(nodes.tls_private_key)]
         if nodes.signing_key is not None:
-            security += [f"--set=nodes.signing_key={_word('signing_key', nodes.signing_key)}"]
+            items += [f"nodes.signing_key={_word('signing_key', nodes.signing_key)}"]
             keys += [Path(nodes.signing_key)]
-        extra = [] if nodes.zenoh_config else [f"--set=nodes.zenoh_config={zenoh / 'explorer.json5'}"]
         values = {
             "PERSEPHONE_MISSION": cfg.mission_id,
             "PERSEPHONE_ENDPOINT": nodes.endpoint,
             "PERSEPHONE_INPUT": Path(args.input).resolve(),
-            "PERSEPHONE_RATE": args.rate,
+            "PERSEPHONE_RATE": repr(float(args.rate)),
             "PERSEPHONE_CONFIG": config_copy,
-            "PERSEPHONE_TIMEOUT_S": SERVE_TIMEOUT_S,
-            "PERSEPHONE_SECURITY": security,
-            "PERSEPHONE_ARGS": extra,
+            "PERSEPHONE_SECURITY": _sets(items),
+            # The config's own Zenoh file if it names one, else the committed one.
+            "PERSEPHONE_ZENOH": [] if nodes.zenoh_config else _sets([f"nodes.zenoh_config={zenoh / 'explorer.json5'}"]),
+            "PERSEPHONE_ARGS": [],
+            "PERSEPHONE_TIMEOUT_S": repr(float(SERVE_TIMEOUT_S)),
         }
         return values, reads, keys
     ident = args.id or ("inspector-1" if role == "inspector" else "relay-1")
     tls_dir = Path(args.tls_dir) if args.tls_dir else (Path(nodes.tls_root_ca).parent if secured else None)
+    files = Security(tls_dir or Path("/nonexistent"), cfg.robot_id, (ident,), signed=nodes.signing_key is not None)
     if tls_dir is not None:
-        ca, cert, key = tls_dir / "ca.crt", tls_dir / f"{ident}.crt", tls_dir / f"{ident}.key"
-        security += [f"--tls-ca={ca}", f"--tls-cert={cert}", f"--tls-key={key}"]
-        reads += [ca, cert]
-        keys += [key]
+        reads += [files.root_ca, files.certificate(ident)]
+        keys += [files.private_key(ident)]
+    if role == "inspector":
+        pub = Path(nodes.signing_key).with_suffix(".pub") if nodes.signing_key is not None else None
+        if tls_dir is not None:
+            security = files.inspector_args(ident)  # TLS files, and the signing key's .pub beside them
+            pub = files.signing_key.with_suffix(".pub") if files.signed else None
+        elif pub is not None:  # signed bundles over a clear link
+            security = ["--explorer-key", str(pub), "--explorer-id", cfg.robot_id]
+        reads += [pub] if pub is not None else []
+        values = {
+            "PERSEPHONE_MISSION": cfg.mission_id,
+            "PERSEPHONE_CONNECT": args.connect or _local(nodes.endpoint),
+            "PERSEPHONE_ID": ident,
+            "PERSEPHONE_ZENOH": ["--zenoh-config", zenoh / "inspector.json5"],
+            "PERSEPHONE_SECURITY": security,
+            "PERSEPHONE_CONFIG": config_copy,
+            "PERSEPHONE_ARGS": [],
+        }
+        return values, reads, keys
+    # relay (explorer/mission.py builds no relay command yet: the unit's own)
+    if args.upstream is None or args.listen is None:
+        raise InstallError("relay: give --upstream (the Explorer's or the next relay's router) and --listen")
     explorer_key = Path(args.explorer_key) if args.explorer_key else None
     if explorer_key is None and nodes.signing_key is not None:
         explorer_key = Path(nodes.signing_key).with_suffix(".pub")
-    if role == "inspector":
-        connect = args.connect or _local(nodes.endpoint)
-        if explorer_key is not None:
-            security += [f"--explorer-key={explorer_key}", f"--explorer-id={cfg.robot_id}"]
-            reads += [explorer_key]
-        values = {
-            "PERSEPHONE_MISSION": cfg.mission_id,
-            "PERSEPHONE_CONNECT": connect,
-            "PERSEPHONE_ID": ident,
-            "PERSEPHONE_SECURITY": security,
-            "PERSEPHONE_ARGS": [f"--config={config_copy}", f"--zenoh-config={zenoh / 'inspector.json5'}"],
-        }
-        return values, reads, keys
-    # relay
-    if args.upstream is None or args.listen is None:
-        raise InstallError("relay: give --upstream (the Explorer's or the next relay's router) and --listen")
     if explorer_key is None:
         raise InstallError("relay: give --explorer-key (the Explorer's bundle-signing public key) or nodes.signing_key")
     reads += [explorer_key]
+    if tls_dir is not None:
+        security = ["--tls-ca", str(files.root_ca), "--tls-cert", str(files.certificate(ident))]
+        security += ["--tls-key", str(files.private_key(ident))]
     values = {
         "PERSEPHONE_MISSION": cfg.mission_id,
         "PERSEPHONE_UPSTREAM": args.upstream,
         "PERSEPHONE_LISTEN": args.listen,
         "PERSEPHONE_ID": ident,
         "PERSEPHONE_EXPLORER_KEY": explorer_key,
-        "PERSEPHONE_SECURITY": [*security, f"--explorer-id={cfg.robot_id}"],
-        "PERSEPHONE_ARGS": [f"--config={config_copy}"],
+        "PERSEPHONE_SECURITY": [*security, "--explorer-id", cfg.robot_id],
+        "PERSEPHONE_ARGS": ["--config", config_copy],
     }
     return values, reads, keys
 
@@ -280,10 +297,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
         else:
             p.add_argument("--id", help=f"this {role}'s id = its certificate's common name ({role}-1)")
             p.add_argument("--tls-dir", help="folder of ca.crt, ID.crt, ID.key (default: that of nodes.tls_root_ca)")
-            p.add_argument("--explorer-key", help="the bundle-signing public key (default: nodes.signing_key's .pub)")
         if role == "inspector":
             p.add_argument("--connect", help="the Explorer's router or a relay, e.g. tls/10.0.0.1:7447")
         if role == "relay":
+            p.add_argument("--explorer-key", help="the bundle-signing public key (default: nodes.signing_key's .pub)")
             p.add_argument("--upstream", help="the Explorer's (or the next relay's) router, e.g. tls/10.0.0.1:7447")
             p.add_argument("--listen", help="where Inspectors and downstream relays connect, e.g. tls/0.0.0.0:7448")
         p.set_defaults(role=role)
