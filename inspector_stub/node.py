@@ -23,15 +23,15 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from explorer import channels
+from explorer import channels, notify
 from explorer.channels import Keys
 from explorer.config import InspectorConfig
 from explorer.files import write_atomic
 from explorer.handover.chunk_store import ChunkStore
-from explorer.handover.tiles import decode_tile, key_from_str
 from explorer.pcd import write_pcd
 from explorer.status import InspectorStatus
 from explorer.transport import TlsFiles, connect_retry, open_session
+from inspector_stub.map_tiles import decode_map_tiles, join_tiles
 from inspector_stub.receiver import InspectorReceiver, VersionRecord
 from inspector_stub.ros2_out import TileCloud
 from inspector_stub.standoff import plan_targets
@@ -117,24 +117,6 @@ def plan_bundle(
     )
 
 
-def decode_map_tiles(bundle: HandoverBundle, store: ChunkStore) -> list[TileCloud]:
-    """The bundle's tiles decoded, in bundle order: key, content hash and (N, 3) float32
-    world-frame points of each (each hash re-checked on read)."""
-    return [
-        TileCloud(
-            t.tile_key,
-            t.content_hash,
-            decode_tile(key_from_str(t.tile_key), store.get(t.content_hash), bundle.codec.tile_size_m)[0],
-        )
-        for t in bundle.tiles
-    ]
-
-
-def join_tiles(tiles: list[TileCloud]) -> np.ndarray:
-    """(N, 3) float32 map: the tiles' points concatenated in order (what OUT/map.pcd holds)."""
-    return np.concatenate([t.points for t in tiles]) if tiles else np.zeros((0, 3), np.float32)
-
-
 def assemble_map(bundle: HandoverBundle, store: ChunkStore) -> np.ndarray:
     """(N, 3) float32 world-frame map from the bundle's tiles (each hash re-checked on read)."""
     return join_tiles(decode_map_tiles(bundle, store))
@@ -186,8 +168,10 @@ def _report_link(session, endpoint: str, stop: threading.Event, every_s: float =
             connected, since = bool(routers), time.monotonic()
             if connected:
                 log.info("connected to the Explorer's router at %s (%s)", endpoint, routers[0])
+                notify.status(f"connected to the Explorer's router at {endpoint}")
             else:
                 log.warning("lost the Explorer's router at %s: waiting for it to come back", endpoint)
+                notify.status(f"waiting for the Explorer's router at {endpoint}")
         elif not connected and time.monotonic() - since >= remind_s:
             since = time.monotonic()
             log.warning("still waiting for the Explorer's router at %s (is `explorer serve` running there?)", endpoint)
@@ -302,10 +286,15 @@ def listen(
         stats_queryable = channels.queryable(
             session, channels.channel("stats"), keys, serve_stats, robot=inspector_id, node="inspector"
         )
+        # Ready once the session is open and the receiver listens, not once the router is reached:
+        # the Inspector may boot long before the Explorer is in radio range (systemd would time
+        # out the start); the link's state follows as STATUS= from _report_link.
+        notify.ready(f"{inspector_id} listening, waiting for the Explorer's router at {endpoint}")
         try:
             receiver.run(stop)
             time.sleep(0.5)  # the ack of the last version leaves before the session closes
         finally:
+            notify.stopping()
             stats_queryable.undeclare()
             receiver.close()
             if ros2 is not None:

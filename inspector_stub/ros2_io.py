@@ -176,7 +176,7 @@ def output_tiles(out: Path, bundle: HandoverBundle, points: np.ndarray) -> list[
     """The folder's map as the bundle's tiles: decoded from OUT/chunks (each hash re-checked),
     and checked against OUT/map.pcd, which is those tiles concatenated in bundle order."""
     from explorer.handover.chunk_store import ChunkStore
-    from inspector_stub.node import decode_map_tiles, join_tiles
+    from inspector_stub.map_tiles import decode_map_tiles, join_tiles
 
     store = ChunkStore(Path(out) / "chunks")
     missing = [t.tile_key for t in bundle.tiles if not store.has(t.content_hash)]

@@ -301,6 +301,7 @@ INSPECTOR_MAY_IMPORT = (
     "explorer.config",
     "explorer.pcd",
     "explorer.cli_errors",
+    "explorer.notify",
 )
 EXPORT_EXTRA = ("torch", "transformers", "onnx", "explorer_tools")
 
@@ -361,7 +362,17 @@ def _offenders(importers: tuple[str, ...], forbidden: tuple[str, ...], except_: 
 # transport.py never reaches back into the table.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("wire contract", ("schema",)),
-    ("base", ("explorer.__init__", "explorer.config", "explorer.files", "explorer.cli_errors", "explorer.pcd")),
+    (
+        "base",
+        (
+            "explorer.__init__",
+            "explorer.config",
+            "explorer.files",
+            "explorer.cli_errors",
+            "explorer.pcd",
+            "explorer.notify",
+        ),
+    ),
     ("stages", (*STAGES, "explorer.handover.__init__")),
     ("sources", ("explorer.datasets", "explorer.sim")),  # recordings and the simulator: frames in
     ("neutral", ("explorer.inputs", "explorer.map_checkpoint")),
@@ -552,6 +563,11 @@ def test_the_inspector_imports_only_schema_the_handover_core_and_transport():
         if _under(name, LOCAL) and name != "explorer" and not _under(name, INSPECTOR_MAY_IMPORT)
     )
     assert offenders == []
+
+
+def test_notify_imports_nothing_local():
+    """sd_notify (readiness to systemd) is called by serve, the Inspector and the relay: the standard library only."""
+    assert _offenders(("explorer.notify",), LOCAL) == []
 
 
 def test_config_imports_nothing_local():

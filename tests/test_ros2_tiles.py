@@ -20,7 +20,8 @@ from explorer.config import HandoverConfig, InspectorConfig, Ros2OutputConfig
 from explorer.handover.bundle import make_bundle, store_map_tiles
 from explorer.handover.chunk_store import ChunkStore
 from explorer.transport import connect_retry, open_session
-from inspector_stub.node import decode_map_tiles, join_tiles, plan_bundle, write_inspector_config, write_plan
+from inspector_stub.map_tiles import decode_map_tiles, join_tiles
+from inspector_stub.node import plan_bundle, write_inspector_config, write_plan
 from inspector_stub.ros2_out import (
     DIAGNOSTIC_STATUS,
     POINT_CLOUD2,

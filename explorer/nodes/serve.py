@@ -8,7 +8,8 @@ import logging
 import time
 from pathlib import Path
 
-from explorer.channels import Keys
+from explorer import notify
+from explorer.channels import Keys, liveliness_get
 from explorer.config import MissionConfig
 from explorer.mission import Mission
 from explorer.node_stats import query_status
@@ -50,6 +51,18 @@ def acked_by_all(handover: HandoverStatus | None, exit_when_acked: str) -> list[
     return [i for i in ids if handover.acked.get(i) != handover.bundle_version]
 
 
+def nodes_up(session, keys: Keys, robot: str, nodes: Supervisor) -> bool:
+    """Whether every node serve started is up: its presence token visible on the router (perceive
+    may instead have finished its replay already). Serve tells systemd READY=1 at that point
+    (explorer/notify.py; deploy/systemd/persephone-explorer.service is Type=notify)."""
+    for node in nodes.children:
+        if node == "perceive" and nodes.returncode(node) == 0:
+            continue
+        if not list(liveliness_get(session, keys, robot, node, timeout_s=1.0)):
+            return False
+    return True
+
+
 def serve_all(
     cfg: MissionConfig,
     bag: Path,
@@ -85,10 +98,13 @@ def serve_all(
             map_node.start(nodes)
             perceive_node.start(nodes)
             deadline = time.monotonic() + timeout_s
-            done = False
+            done = ready = False
             mapper = handover = None
             while not nodes.stopping and time.monotonic() < deadline:
                 time.sleep(0.5)
+                if not ready and nodes_up(session, keys, robot, nodes):
+                    notify.ready(f"{', '.join(nodes.children)} up on {cfg.nodes.endpoint}")
+                    ready = True
                 dead = nodes.died(may_finish=("perceive",))  # perceive ends with its replay
                 for name in dead:
                     if not nodes.restart(name):
@@ -137,4 +153,5 @@ def serve_all(
                         handover,
                     )
                     code = 1
+            notify.stopping("stopping the nodes")
     return code
