@@ -12,6 +12,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from explorer.channels import CHANNELS, Keys
+from schema import codec, messages
 
 # ACL message types (Zenoh 1.x access_control).
 _ALL_MESSAGES = [
@@ -136,3 +137,45 @@ def handover_acl(
         role_rules, role_subjects, role_policies = _role(role, names)
         rules, subjects, policies = rules + role_rules, subjects + role_subjects, policies + role_policies
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+# What a query from outside the Explorer may carry: a chunk query names its chunk in its key and
+# carries no payload.
+QUERY_BYTES = 4096
+
+
+def size_filters() -> list[dict[str, Any]]:
+    """The Explorer router's Zenoh `low_pass_filter` section, from the rows' rights: a put on a
+    key a role other than an Explorer may put on (an Inspector's ack) is dropped by Zenoh itself
+    above the bound of the row's message kind (`codec.kind_bound`), and a query on a queryable such
+    a role may ask above `QUERY_BYTES`, before any of it reaches a node or is copied into Python.
+    The nodes' own bounded decoding still applies below it (issue 20: an admitted Inspector's
+    oversized acks cost the router their copies into Python otherwise)."""
+    by_name = {m.__name__: m for m in messages.MESSAGE_TYPES.values()}
+    puts: dict[int, list[str]] = {}
+    queries: list[str] = []
+    for ch in CHANNELS:
+        for rights in ch.rights:
+            if rights.own_message == "put" and rights.own is not None:
+                model = by_name[ch.message.strip("`")]
+                key = rights.own.replace("{cn}", "*")
+                keys = puts.setdefault(codec.kind_bound(model).max_bytes, [])
+                keys.append(key) if key not in keys else None
+            if ch.pattern == "queryable" and rights.receive and ch.key is not None:
+                key = "persephone/*/" + "/".join("*" if seg.startswith("<") else seg for seg in ch.key.segments())
+                queries.append(key) if key not in queries else None
+    filters = [
+        {"id": f"put-bound-{size}", "flows": ["ingress"], "messages": ["put"], "key_exprs": keys, "size_limit": size}
+        for size, keys in sorted(puts.items())
+    ]
+    if queries:
+        filters.append(
+            {
+                "id": "query-bound",
+                "flows": ["ingress"],
+                "messages": ["query"],
+                "key_exprs": queries,
+                "size_limit": QUERY_BYTES,
+            }
+        )
+    return filters

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from explorer import channels
-from explorer.acl import handover_acl
+from explorer.acl import handover_acl, size_filters
 from explorer.channels import Keys
 from explorer.config import MissionConfig, dump_config
 from explorer.files import write_atomic
@@ -39,7 +39,13 @@ def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
         )
     if mode == "router":
         acl = handover_acl(nodes.explorer_identities, nodes.inspector_identities) if nodes.access_control else None
-        return {"listen": [nodes.endpoint], "tls": tls, "access_control": acl, "base": nodes.zenoh_config}
+        return {
+            "listen": [nodes.endpoint],
+            "tls": tls,
+            "access_control": acl,
+            "base": nodes.zenoh_config,
+            "extra_json5": {"low_pass_filter": size_filters()},
+        }
     return {"connect": [local_endpoint(nodes.endpoint)], "tls": tls, "base": nodes.zenoh_config}
 
 
