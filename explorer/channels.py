@@ -28,7 +28,7 @@ from explorer.transport import IDENTITY_RULES, Keys
 
 Congestion = Literal["block", "drop"]
 Pattern = Literal["publish", "put", "queryable", "liveliness"]
-Role = Literal["perceive", "map", "handover", "inspector", "bridge", "monitor", "every node"]
+Role = Literal["perceive", "map", "handover", "inspector", "relay", "bridge", "monitor", "every node"]
 
 
 @dataclass(frozen=True)
@@ -114,6 +114,19 @@ class InspectorRights:
 
 
 @dataclass(frozen=True)
+class RelayRights:
+    """What a router's access control lets a breadcrumb relay (certificate `relay-<n>`,
+    docs/relay.md) do on a channel (`transport.handover_acl`, the `relay-*` rules). A relay
+    receives everything on `scope` (and its `@adv/**` twin where the channel's publisher has a
+    cache); `send` are the ACL message types it may send in on it, on `scope` with `{cn}`
+    standing for its certificate's common name. What a relay sends it cannot forge: bundles are
+    signed, chunks named by their hash, and acks checked against their key (docs/relay.md)."""
+
+    scope: str
+    send: tuple[str, ...] = ("declare_subscriber", "query")
+
+
+@dataclass(frozen=True)
 class Channel:
     """One stream. `key`: the `Keys` method that builds its key (None: the key comes from the
     config or the message, `key_doc` says which); `message`: the schema message class name,
@@ -131,6 +144,7 @@ class Channel:
     identity: str | None = None  # the IDENTITY_RULES kind its receiver checks
     inspector: InspectorRights | None = None
     key_doc: str | None = None
+    relay: RelayRights | None = None
 
     def key_for(self, keys: Keys | None, **params: Any) -> str:
         """The channel's key from `keys` and the `Keys` method's parameters; `key=` gives a key
@@ -282,6 +296,21 @@ CHANNELS: tuple[Channel, ...] = (
         "the handover: assignments, the map's chunk references, the scene graph",
         identity="bundle",
         inspector=InspectorRights(_HANDOVER_SCOPE),
+        # A relay re-publishes the signed bytes on its own advanced publisher (a cache of 1 and
+        # its liveliness token under @adv) and asks its neighbours' caches for history.
+        relay=RelayRights(
+            "persephone/*/handover/bundle",
+            send=(
+                "put",
+                "declare_subscriber",
+                "query",
+                "reply",
+                "declare_queryable",
+                "liveliness_token",
+                "declare_liveliness_subscriber",
+                "liveliness_query",
+            ),
+        ),
     ),
     Channel(
         "chunk",
@@ -296,6 +325,19 @@ CHANNELS: tuple[Channel, ...] = (
         inspector=InspectorRights(_HANDOVER_SCOPE),
     ),
     Channel(
+        "relay_chunk",
+        "chunk",
+        "queryable",
+        "`MapChunk` reply (the envelope names the bundle's Explorer)",
+        ("relay",),
+        ("inspector", "relay"),
+        Qos(query_timeout_s=5.0),
+        "a breadcrumb relay answers for the chunks it holds (docs/relay.md); not complete, so a query that reaches the "
+        "Explorer's complete queryable goes to it, and one that does not reaches every relay that may hold the chunk",
+        identity="chunk",
+        relay=RelayRights("persephone/*/handover/chunk/*", send=("declare_queryable", "reply", "query")),
+    ),
+    Channel(
         "ack",
         "ack",
         "publish",
@@ -306,6 +348,8 @@ CHANNELS: tuple[Channel, ...] = (
         "what the Inspector holds; re-put every 3 s while idle",
         identity="ack",
         inspector=InspectorRights(_HANDOVER_SCOPE, own="persephone/*/handover/ack/{cn}", own_message="put"),
+        # A relay puts every Inspector's newest ack upstream again, byte for byte (store and forward).
+        relay=RelayRights("persephone/*/handover/ack/*", send=("put", "declare_subscriber")),
     ),
     Channel(
         "alive",
@@ -321,6 +365,7 @@ CHANNELS: tuple[Channel, ...] = (
         inspector=InspectorRights(
             "persephone/*/alive/**", own="persephone/*/alive/{cn}/**", own_message="liveliness_token"
         ),
+        relay=RelayRights("persephone/*/alive/**", send=("declare_liveliness_subscriber", "liveliness_query")),
     ),
     Channel(
         "stats",
@@ -334,6 +379,7 @@ CHANNELS: tuple[Channel, ...] = (
         "the Inspector answers under its own id",
         identity="stats",
         inspector=InspectorRights("persephone/*/*/stats/*"),
+        relay=RelayRights("persephone/*/*/stats/*", send=("query",)),
     ),
     Channel(
         "ros_output",
@@ -518,6 +564,33 @@ def inspector_own(common_name: str) -> dict[str, str]:
     }
 
 
+def relay_rules() -> list[tuple[str, list[str], list[str]]]:
+    """What a relay may send in, per channel of the table: (channel name, ACL message types,
+    key expressions: the scope and, for an advanced publisher's channel, its `@adv/**` twin)."""
+    return [
+        (ch.name, list(ch.relay.send), [ch.relay.scope] + ([ch.relay.scope + "/@adv/**"] if ch.qos.cache else []))
+        for ch in CHANNELS
+        if ch.relay is not None
+    ]
+
+
+def relay_scopes() -> list[str]:
+    """Everything a relay may receive (be forwarded samples, replies, declarations of)."""
+    scopes: list[str] = []
+    for _, _, keys in relay_rules():
+        scopes += [k for k in keys if k not in scopes]
+    return scopes
+
+
+def relay_own(common_name: str) -> dict[str, str]:
+    """The key expressions only this relay may declare on: its presence token and its stats
+    queryable (`{cn}`: its certificate's common name)."""
+    return {
+        "liveliness_token": f"persephone/*/alive/{common_name}/**",
+        "stats": f"persephone/*/{common_name}/stats/relay",
+    }
+
+
 def render_channel_table() -> str:
     """The markdown keys table of docs/architecture.md."""
     lines = ["| key | message | from -> to | how (QoS) | what for |", "|---|---|---|---|---|"]
@@ -537,6 +610,8 @@ def render_channel_table() -> str:
                 else ""
             )
             how += f"; ACL: Inspectors {'receive' if ch.inspector.receive else 'nothing'} (`{ch.inspector.scope}`){own}"
+        if ch.relay is not None:
+            how += f"; ACL: relays receive and send {', '.join(ch.relay.send)} (`{ch.relay.scope}`)"
         arrow = f"{', '.join(ch.publishers)} -> {', '.join(ch.subscribers)}" + (
             " (query)" if ch.pattern == "queryable" else ""
         )

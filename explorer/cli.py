@@ -393,6 +393,78 @@ def serve(
     raise typer.Exit(serve_all(cfg, input, rate, config, set_ or [], exit_when_acked, timeout))
 
 
+@app.command("relay")
+def relay(
+    upstream: Annotated[
+        str,
+        typer.Option("--upstream", help="the upstream hop's router: the Explorer's or another relay's, tcp/HOST:PORT"),
+    ],
+    listen: Annotated[
+        str, typer.Option("--listen", help="where downstream relays and Inspectors connect, e.g. tcp/0.0.0.0:7448")
+    ],
+    store: Annotated[Path, typer.Option("--store", help="relay state: bundles/, chunks/, acks/, stats/relay.json")],
+    explorer_key: Annotated[
+        Path,
+        typer.Option(
+            "--explorer-key",
+            help="the Explorer's bundle-signing public key (PEM): only bundles it signed are kept",
+            exists=True,
+            dir_okay=False,
+        ),
+    ],
+    mission: MissionOption = None,
+    relay_id: Annotated[
+        str, typer.Option("--id", help="this relay's id (its certificate's common name with TLS), e.g. relay-1")
+    ] = "relay-1",
+    explorer_id: Annotated[
+        str | None, typer.Option("--explorer-id", help="the Explorer the key belongs to (default robot_id)")
+    ] = None,
+    zenoh_config: Annotated[
+        Path | None,
+        typer.Option(
+            "--zenoh-config", help="Zenoh JSON5 file the session starts from (= nodes.zenoh_config)", exists=True
+        ),
+    ] = None,
+    tls_ca: Annotated[
+        Path | None, typer.Option("--tls-ca", help="mission CA (PEM): mutual TLS on both hops", exists=True)
+    ] = None,
+    tls_cert: Annotated[
+        Path | None, typer.Option("--tls-cert", help="this relay's certificate (PEM), common name = --id", exists=True)
+    ] = None,
+    tls_key: Annotated[
+        Path | None, typer.Option("--tls-key", help="the certificate's private key (PEM)", exists=True)
+    ] = None,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+) -> None:
+    """A breadcrumb relay: keeps the Explorer's newest signed bundle and its chunks on disk,
+    serves them downstream whether or not the Explorer is reachable, carries acks back
+    (docs/relay.md)."""
+    import json
+
+    from explorer.cli_errors import one_line, stop_on_signals
+    from explorer.config import check_endpoint
+    from explorer.relay.node import RelayNode
+    from explorer.transport import TlsFiles
+    from schema.signing import load_public_key
+
+    _logging()
+    tls_given = [f for f in (tls_ca, tls_cert, tls_key) if f is not None]
+    if tls_given and len(tls_given) != 3:
+        raise typer.BadParameter("TLS needs --tls-ca, --tls-cert and --tls-key together")
+    extra = [f"nodes.zenoh_config={json.dumps(str(zenoh_config))}"] if zenoh_config else []
+    cfg = _node_config(config, set_, None, None, mission, extra)
+    try:
+        for endpoint in (upstream, listen):
+            check_endpoint(endpoint)
+        key = load_public_key(explorer_key)
+    except ValueError as exc:
+        raise typer.BadParameter(one_line(exc)) from exc
+    tls = TlsFiles(tls_ca, tls_cert, tls_key) if tls_given else TlsFiles.of(cfg.nodes)
+    node = RelayNode(cfg, upstream, listen, store, [key], relay_id=relay_id, explorer_id=explorer_id, tls=tls)
+    node.run(stop_on_signals())
+
+
 @app.command("demo")
 def demo(
     out: Annotated[Path | None, typer.Option("--out", "-o", help="run folder (default runs/<UTC timestamp>)")] = None,

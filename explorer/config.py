@@ -399,6 +399,12 @@ class HandoverConfig(StageConfig):
         description="an Inspector whose liveliness token is gone this long is no longer live: "
         "its areas go to the others in a new bundle version",
     )
+    ack_live_s: float = Field(
+        600.0,
+        ge=0.0,
+        description="an Inspector known only by its acks (behind breadcrumb relays no liveliness token reaches the "
+        "Explorer, docs/relay.md) stays live this long after its last ack",
+    )
 
 
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.-]*):(\d{1,5})$")
@@ -535,6 +541,11 @@ class NodesConfig(StageConfig):
         default_factory=lambda: ["inspector-1"],
         description="certificate common names that may fetch the handover and put acks",
     )
+    relay_identities: list[str] = Field(
+        default_factory=list,
+        description="certificate common names of breadcrumb relays (`relay-<n>`, docs/relay.md): they may re-publish "
+        "bundles, answer chunk queries and forward every Inspector's ack (the channel table's relay rights)",
+    )
     signing_key: Path | None = Field(
         None,
         description="Ed25519 private key (PEM) the handover node signs every bundle with; Inspectors hold its public key",
@@ -622,6 +633,32 @@ class InspectorConfig(StageConfig):
     )
 
 
+class RelayConfig(StageConfig):
+    """A breadcrumb relay (`explorer relay`, docs/relay.md): store-and-forward of the handover."""
+
+    max_store_bytes: int = Field(
+        512 * 1024 * 1024,
+        gt=0,
+        description="bound on the chunk bytes the relay stores; chunks no kept version references go first, then older "
+        "versions; tiles of the newest version beyond it are not fetched (counted `store_full`)",
+    )
+    keep_versions: int = Field(
+        2, ge=1, description="signed bundle versions kept (the newest first); their chunks are never evicted"
+    )
+    fetch_timeout_s: float = Field(5.0, gt=0.0, description="how long one chunk query upstream waits for its replies")
+    fetches_in_flight: int = Field(
+        4, ge=1, description="chunk queries upstream at one time (a slow hop is kept busy, not flooded)"
+    )
+    retry_s: float = Field(0.5, gt=0.0, description="pause after a round that fetched nothing (upstream away)")
+    ack_repeat_s: float = Field(
+        5.0,
+        gt=0.0,
+        description="every cached ack is put again this often, and at once when a hop comes up: a put lost on a dying "
+        "hop is not lost for good",
+    )
+    stats_every_s: float = Field(1.0, gt=0.0, description="STORE/stats/relay.json is rewritten this often")
+
+
 class MissionConfig(StageConfig):
     """Everything a run needs, one section per stage."""
 
@@ -638,6 +675,7 @@ class MissionConfig(StageConfig):
     nodes: NodesConfig = Field(default_factory=NodesConfig)
     perceive: PerceiveConfig = Field(default_factory=PerceiveConfig)
     inspector: InspectorConfig = Field(default_factory=InspectorConfig)
+    relay: RelayConfig = Field(default_factory=RelayConfig)
 
 
 def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:

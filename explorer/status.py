@@ -124,12 +124,37 @@ class InspectorStatus(ProcessStatus):
         return body
 
 
-Status = PerceiveStatus | MapStatus | HandoverStatus | InspectorStatus | ProcessStatus
+class RelayStatus(ProcessStatus):
+    """A breadcrumb relay (`explorer relay`): its stats reply and STORE/stats/relay.json.
+    Versions and counts are of this relay's store; bytes are chunk payload bytes (the
+    `MapChunk` messages), not what the link carried around them."""
+
+    bundle_version: int = 0  # the newest signed version kept (0: none yet)
+    kept_versions: list[int] = Field(default_factory=list)
+    chunks_held: int = 0
+    store_bytes: int = 0
+    max_store_bytes: int = 0
+    wanted: int = 0  # chunks of the kept versions not held yet (fetched while upstream is up)
+    complete: bool = False  # every chunk of the newest version is held
+    chunks_fetched: int = 0
+    bytes_fetched: int = 0
+    chunks_served: int = 0
+    bytes_served: int = 0
+    bundles_kept: int = 0
+    bundles_republished: int = 0
+    evicted: int = 0
+    acks: dict[str, int] = Field(default_factory=dict)  # newest ack held per Inspector: its bundle version
+    acks_forwarded: int = 0
+    hops_up: int = 0  # times a neighbour session (upstream or downstream) came up
+
+
+Status = PerceiveStatus | MapStatus | HandoverStatus | InspectorStatus | RelayStatus | ProcessStatus
 STATUS_MODELS: dict[str, type[ProcessStatus]] = {
     "perceive": PerceiveStatus,
     "map": MapStatus,
     "handover": HandoverStatus,
     "inspector": InspectorStatus,
+    "relay": RelayStatus,
 }
 
 

@@ -86,7 +86,9 @@ _ALL_MESSAGES = [
 ]
 
 
-def handover_acl(explorers: list[str], inspectors: list[str]) -> dict[str, Any]:
+def handover_acl(
+    explorers: list[str], inspectors: list[str], relays: list[str] | tuple[str, ...] = ()
+) -> dict[str, Any]:
     """The Explorer router's `access_control` section. Default deny. Certificate common names in
     `explorers` may do anything under `persephone/` (the Explorer's own nodes connect with its
     certificate). Each name in `inspectors` may read the handover (subscribe, query, receive)
@@ -100,7 +102,13 @@ def handover_acl(explorers: list[str], inspectors: list[str]) -> dict[str, Any]:
     heartbeats under `.../@adv/...`) are verbatim: `**` does not cover them, so they are named.
 
     What an Inspector may receive, ask for, put and declare comes from the channel table
-    (`explorer.channels`, each channel's `InspectorRights`)."""
+    (`explorer.channels`, each channel's `InspectorRights`). Each name in `relays` (breadcrumb
+    relays, docs/relay.md) gets the table's `RelayRights`: it receives the handover, acks,
+    presence and stats, re-publishes bundles, answers chunk queries and puts acks in any
+    Inspector's name (forwarded bytes the Explorer checks against their key), and declares
+    only its own presence token and stats queryable. The same rules serve a relay's own
+    router, where the upstream router (the Explorer or another relay) and the downstream
+    relays and Inspectors connect."""
     if not explorers:
         raise ValueError("access control needs at least one Explorer identity")
     from explorer.channels import inspector_own, inspector_scopes  # the table's Inspector rights
@@ -162,6 +170,45 @@ def handover_acl(explorers: list[str], inspectors: list[str]) -> dict[str, Any]:
                 "rules": ["inspector-receive", "inspector-ask", f"own-{name}", f"presence-{name}"],
                 "subjects": [f"inspector {name}"],
             }
+        )
+    if relays:
+        from explorer.channels import relay_own, relay_rules, relay_scopes
+
+        rules.append(
+            {
+                "id": "relay-receive",
+                "permission": "allow",
+                "flows": ["egress"],
+                "messages": _ALL_MESSAGES,
+                "key_exprs": relay_scopes(),
+            }
+        )
+        for name, messages, key_exprs in relay_rules():
+            rules.append(
+                {
+                    "id": f"relay-{name}",
+                    "permission": "allow",
+                    "flows": ["ingress"],
+                    "messages": messages,
+                    "key_exprs": key_exprs,
+                }
+            )
+        table_rules = ["relay-receive"] + [f"relay-{name}" for name, _, _ in relay_rules()]
+    for name in relays:
+        Keys("m").alive(name, "relay")  # a common name must be a valid key chunk
+        own = relay_own(name)
+        rules.append(
+            {
+                "id": f"relay-own-{name}",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["liveliness_token", "declare_queryable", "reply"],
+                "key_exprs": [own["liveliness_token"], own["stats"]],
+            }
+        )
+        subjects.append({"id": f"relay {name}", "cert_common_names": [name]})
+        policies.append(
+            {"id": f"relay {name}", "rules": [*table_rules, f"relay-own-{name}"], "subjects": [f"relay {name}"]}
         )
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 

@@ -22,14 +22,14 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
-import numpy as np
 from pydantic import BaseModel, Field
 
 from explorer import channels
+from explorer.handover.bundle import fetch_order, open_bundle_payload, tile_bounds  # noqa: F401 (re-exported)
 from explorer.transport import Keys, NodeStats, decode_counted
-from schema import codec, signing
-from schema.errors import SchemaError, SignatureError, UnknownKindError
-from schema.messages import Ack, HandoverBundle, MapChunk, MapTileRef, SignedBundle
+from schema import codec
+from schema.errors import SchemaError, SignatureError
+from schema.messages import Ack, HandoverBundle, MapChunk, MapTileRef
 
 log = logging.getLogger(__name__)
 
@@ -38,34 +38,6 @@ class ChunkStore(Protocol):
     def has(self, content_hash: str) -> bool: ...
 
     def put(self, data: bytes) -> str: ...
-
-
-def tile_bounds(tile_key: str, tile_size_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Tile key `i_j_k` -> (min corner, max corner), metres, world frame."""
-    index = np.array([int(v) for v in tile_key.split("_")], dtype=np.float64)
-    return index * tile_size_m, (index + 1) * tile_size_m
-
-
-def fetch_order(bundle: HandoverBundle) -> list[MapTileRef]:
-    """Tiles sorted for fetching: first those overlapping the highest-priority area (rank 0),
-    then the next area's, ...; ties and tiles near no area by distance to the nearest area
-    centroid. Deterministic for a given bundle."""
-    areas = bundle.scene_graph.areas
-    size = bundle.codec.tile_size_m
-
-    def key(tile: MapTileRef) -> tuple[float, float, str]:
-        lo, hi = tile_bounds(tile.tile_key, size)
-        best_rank, best_dist = float("inf"), float("inf")
-        for area in areas:
-            a_lo, a_hi = area.centroid - area.extent / 2, area.centroid + area.extent / 2
-            # A tile holds [lo, hi) (tiles.split_tiles floors to the grid): an area that only
-            # touches its upper face lies in the next tile, not this one.
-            if np.all(a_lo < hi) and np.all(lo <= a_hi):
-                best_rank = min(best_rank, area.priority_rank)
-            best_dist = min(best_dist, float(np.linalg.norm(np.clip(area.centroid, lo, hi) - area.centroid)))
-        return best_rank, best_dist, tile.tile_key
-
-    return sorted(bundle.tiles, key=key)
 
 
 class VersionRecord(BaseModel):
@@ -153,24 +125,10 @@ class InspectorReceiver:
     def open_bundle(self, payload: bytes) -> HandoverBundle | None:
         """A received bundle payload -> the bundle, or None (logged, counted by reason) when it
         is malformed, fails the signature policy, or names its Explorer or mission in ways that
-        disagree (the bundle rule of `explorer.transport.IDENTITY_RULES`, in that order)."""
+        disagree (the bundle rule of `explorer.transport.IDENTITY_RULES`, in that order;
+        `explorer.handover.bundle.open_bundle_payload`, which relays use too)."""
         try:
-            decoded = codec.decode(payload)
-            outer = decoded.message
-            outer_env = decoded.envelope
-            if isinstance(outer, SignedBundle):
-                decoded = (
-                    signing.verify(outer, self.trusted_keys)
-                    if self.trusted_keys
-                    else codec.decode(outer.bundle, expected_kind=HandoverBundle)
-                )
-            elif not isinstance(outer, HandoverBundle):
-                raise UnknownKindError(f"expected a handover bundle, got {decoded.envelope.kind!r}")
-            elif self.trusted_keys:
-                raise SignatureError(
-                    "unsigned_bundle", f"v{outer.bundle_version} from {decoded.envelope.sender!r} carries no signature"
-                )
-            self._check_names(outer_env, decoded)
+            decoded = open_bundle_payload(payload, self.trusted_keys, self.keys.mission, self.explorer_id)
         except SignatureError as exc:
             self.stats.count_error(exc.reason)
             log.warning("%s: rejected a bundle: %s", self.stats.node, exc)
@@ -181,36 +139,6 @@ class InspectorReceiver:
             return None
         self.stats.count_in(len(payload), lag_s=max(time.time() - decoded.envelope.stamp_ns * 1e-9, 0.0))
         return decoded.message  # type: ignore[return-value]
-
-    def _check_names(self, outer: codec.Envelope, inner: codec.Decoded) -> None:
-        """The bundle key names no robot (one handover per mission), so the Explorer's name is
-        what the signed bytes say; the unsigned outer envelope and the signer's identity must
-        agree with it. Raises SignatureError with the check's reason."""
-        bundle: HandoverBundle = inner.message  # type: ignore[assignment]
-        for where, mission in (("outer envelope", outer.mission_id), ("inner envelope", inner.envelope.mission_id)):
-            if mission != self.keys.mission:
-                raise SignatureError(
-                    "mission_mismatch", f"{where} names mission {mission!r}, this Inspector's is {self.keys.mission!r}"
-                )
-        if bundle.mission_id != self.keys.mission:
-            raise SignatureError(
-                "wrong_mission",
-                f"v{bundle.bundle_version} is mission {bundle.mission_id!r}'s, not {self.keys.mission!r}",
-            )
-        if outer.sender != inner.envelope.sender:
-            raise SignatureError(
-                "sender_mismatch", f"outer envelope from {outer.sender!r}, signed bytes from {inner.envelope.sender!r}"
-            )
-        if bundle.explorer_id != inner.envelope.sender:
-            raise SignatureError(
-                "explorer_id_mismatch",
-                f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}, its envelope {inner.envelope.sender!r}",
-            )
-        if self.explorer_id is not None and self.trusted_keys and bundle.explorer_id != self.explorer_id:
-            raise SignatureError(
-                "signer_mismatch",
-                f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}; the trusted keys are {self.explorer_id!r}'s",
-            )
 
     def _on_bundle(self, sample) -> None:
         bundle = self.open_bundle(sample.payload.to_bytes())

@@ -11,6 +11,8 @@ from explorer.config import HandoverConfig
 from explorer.handover import map_codec
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.tiles import encode_tiles, key_to_str, split_tiles
+from schema import codec, signing
+from schema.errors import SignatureError, UnknownKindError
 from schema.messages import (
     CodecParams,
     HandoverBundle,
@@ -18,6 +20,7 @@ from schema.messages import (
     InspectorAreas,
     MapTileRef,
     SceneGraph,
+    SignedBundle,
 )
 
 CODEC_NAME = "xmap"
@@ -94,3 +97,86 @@ def assignment_digest(content: str, assignments: list[InspectorAreas]) -> str:
     for a in assignments:
         h.update(f"|{a.inspector_id}:{','.join(map(str, a.area_ids))}".encode())
     return h.hexdigest()
+
+
+def tile_bounds(tile_key: str, tile_size_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Tile key `i_j_k` -> (min corner, max corner), metres, world frame."""
+    index = np.array([int(v) for v in tile_key.split("_")], dtype=np.float64)
+    return index * tile_size_m, (index + 1) * tile_size_m
+
+
+def fetch_order(bundle: HandoverBundle) -> list[MapTileRef]:
+    """Tiles sorted for fetching: first those overlapping the highest-priority area (rank 0),
+    then the next area's, ...; ties and tiles near no area by distance to the nearest area
+    centroid. Deterministic for a given bundle."""
+    areas = bundle.scene_graph.areas
+    size = bundle.codec.tile_size_m
+
+    def key(tile: MapTileRef) -> tuple[float, float, str]:
+        lo, hi = tile_bounds(tile.tile_key, size)
+        best_rank, best_dist = float("inf"), float("inf")
+        for area in areas:
+            a_lo, a_hi = area.centroid - area.extent / 2, area.centroid + area.extent / 2
+            # A tile holds [lo, hi) (tiles.split_tiles floors to the grid): an area that only
+            # touches its upper face lies in the next tile, not this one.
+            if np.all(a_lo < hi) and np.all(lo <= a_hi):
+                best_rank = min(best_rank, area.priority_rank)
+            best_dist = min(best_dist, float(np.linalg.norm(np.clip(area.centroid, lo, hi) - area.centroid)))
+        return best_rank, best_dist, tile.tile_key
+
+    return sorted(bundle.tiles, key=key)
+
+
+def open_bundle_payload(
+    payload: bytes, trusted_keys: list, mission: str, explorer_id: str | None = None
+) -> codec.Decoded:
+    """A received bundle payload (a `SignedBundle`, or a `HandoverBundle` when `trusted_keys` is
+    empty) -> the decoded inner bundle, after the signature check and the bundle rule of
+    `explorer.transport.IDENTITY_RULES`. Shared by the Inspector and the relays, so both refuse
+    the same bundles. Raises `SignatureError` (its `reason` names the check) or another
+    `SchemaError` for bytes that are no bundle."""
+    decoded = codec.decode(payload)
+    outer, outer_env = decoded.message, decoded.envelope
+    if isinstance(outer, SignedBundle):
+        decoded = (
+            signing.verify(outer, trusted_keys)
+            if trusted_keys
+            else codec.decode(outer.bundle, expected_kind=HandoverBundle)
+        )
+    elif not isinstance(outer, HandoverBundle):
+        raise UnknownKindError(f"expected a handover bundle, got {decoded.envelope.kind!r}")
+    elif trusted_keys:
+        raise SignatureError(
+            "unsigned_bundle", f"v{outer.bundle_version} from {decoded.envelope.sender!r} carries no signature"
+        )
+    check_bundle_names(outer_env, decoded, mission, explorer_id if trusted_keys else None)
+    return decoded
+
+
+def check_bundle_names(outer: codec.Envelope, inner: codec.Decoded, mission: str, explorer_id: str | None) -> None:
+    """The bundle key names no robot (one handover per mission), so the Explorer's name is
+    what the signed bytes say; the unsigned outer envelope and the signer's identity must
+    agree with it. `explorer_id`: the Explorer the trusted keys belong to (None: any).
+    Raises SignatureError with the check's reason."""
+    bundle: HandoverBundle = inner.message  # type: ignore[assignment]
+    for where, named in (("outer envelope", outer.mission_id), ("inner envelope", inner.envelope.mission_id)):
+        if named != mission:
+            raise SignatureError("mission_mismatch", f"{where} names mission {named!r}, the receiver's is {mission!r}")
+    if bundle.mission_id != mission:
+        raise SignatureError(
+            "wrong_mission", f"v{bundle.bundle_version} is mission {bundle.mission_id!r}'s, not {mission!r}"
+        )
+    if outer.sender != inner.envelope.sender:
+        raise SignatureError(
+            "sender_mismatch", f"outer envelope from {outer.sender!r}, signed bytes from {inner.envelope.sender!r}"
+        )
+    if bundle.explorer_id != inner.envelope.sender:
+        raise SignatureError(
+            "explorer_id_mismatch",
+            f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}, its envelope {inner.envelope.sender!r}",
+        )
+    if explorer_id is not None and bundle.explorer_id != explorer_id:
+        raise SignatureError(
+            "signer_mismatch",
+            f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}; the trusted keys are {explorer_id!r}'s",
+        )

@@ -4,7 +4,10 @@
 An Inspector is live from its token's first appearance until `reassign_after_s` after the token
 went away (a dropped link, a killed process: the router deletes the token when the session's
 transport closes or its lease expires); a token that comes back within that time keeps it live
-without a gap, so a short outage moves no area. Pure bookkeeping over an injectable monotonic
+without a gap, so a short outage moves no area. Behind breadcrumb relays no token reaches the
+Explorer (a token lives only while a path does); there an Inspector's ack, carried back by the
+relays (docs/relay.md), is its presence: `heard` counts it live for `heard_live_s` after the
+last ack that came in. Pure bookkeeping over an injectable monotonic
 clock; the handover node feeds it liveliness samples (`on_sample`).
 """
 
@@ -23,8 +26,9 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class PresenceEvent:
-    """`what`: 'seen' (token appeared), 'gone' (token deleted), 'dropped' (gone for
-    reassign_after_s: no longer live); `at_s`: the clock's reading (monotonic seconds)."""
+    """`what`: 'seen' (token appeared), 'gone' (token deleted), 'heard' (an ack came in from an
+    Inspector not live before), 'dropped' (gone for reassign_after_s, or heard_live_s after its
+    last ack: no longer live); `at_s`: the clock's reading (monotonic seconds)."""
 
     at_s: float
     inspector_id: str
@@ -35,11 +39,19 @@ class InspectorPresence:
     """Thread-safe: liveliness callbacks run on Zenoh's threads, `live()` on the node's loop."""
 
     def __init__(
-        self, reassign_after_s: float, clock: Callable[[], float] = time.monotonic, stats: NodeStats | None = None
+        self,
+        reassign_after_s: float,
+        clock: Callable[[], float] = time.monotonic,
+        stats: NodeStats | None = None,
+        heard_live_s: float | None = None,
     ):
+        """`heard_live_s`: how long an Inspector known only by its acks stays live after the
+        last one (None: `reassign_after_s`)."""
         if reassign_after_s < 0:
             raise ValueError(f"reassign_after_s must be >= 0, got {reassign_after_s}")
         self.reassign_after_s = float(reassign_after_s)
+        self.heard_live_s = float(reassign_after_s if heard_live_s is None else heard_live_s)
+        self._heard_at: dict[str, float] = {}  # last ack of an Inspector without a token
         self.clock = clock
         self.stats = stats or NodeStats("handover")
         self._present: set[str] = set()
@@ -62,13 +74,29 @@ class InspectorPresence:
             if inspector_id not in self._present:
                 self._present.add(inspector_id)
                 self._gone_at.pop(inspector_id, None)
+                self._heard_at.pop(inspector_id, None)
                 self.events.append(PresenceEvent(self.clock(), inspector_id, "seen"))
                 log.info("Inspector %s is alive", inspector_id)
+
+    def heard(self, inspector_id: str) -> bool:
+        """An ack of this Inspector arrived (directly, or forwarded by relays). Returns whether
+        that made it live (it was not before): a new version is then due."""
+        with self._lock:
+            now = self.clock()
+            if inspector_id in self._present:
+                return False  # its token governs: an ack adds nothing
+            was_live = inspector_id in self._gone_at or inspector_id in self._heard_at
+            self._heard_at[inspector_id] = now
+            if not was_live:
+                self.events.append(PresenceEvent(now, inspector_id, "heard"))
+                log.info("Inspector %s is alive: its ack came in (no liveliness token reaches here)", inspector_id)
+            return not was_live
 
     def gone(self, inspector_id: str) -> None:
         with self._lock:
             if inspector_id in self._present:
                 self._present.discard(inspector_id)
+                self._heard_at.pop(inspector_id, None)
                 self._gone_at[inspector_id] = self.clock()
                 self.events.append(PresenceEvent(self.clock(), inspector_id, "gone"))
                 log.warning(
@@ -84,17 +112,24 @@ class InspectorPresence:
             for i, at in sorted(self._gone_at.items()):
                 if now - at >= self.reassign_after_s:
                     del self._gone_at[i]
-                    self.events.append(PresenceEvent(now, i, "dropped"))
-                    log.warning("Inspector %s gone for %.1f s: no longer live", i, now - at)
-            return sorted(self._present | set(self._gone_at))
+                    if i not in self._heard_at:
+                        self.events.append(PresenceEvent(now, i, "dropped"))
+                        log.warning("Inspector %s gone for %.1f s: no longer live", i, now - at)
+            for i, at in sorted(self._heard_at.items()):
+                if now - at >= self.heard_live_s:
+                    del self._heard_at[i]
+                    if i not in self._present and i not in self._gone_at:
+                        self.events.append(PresenceEvent(now, i, "dropped"))
+                        log.warning("Inspector %s: no token and no ack for %.1f s: no longer live", i, now - at)
+            return sorted(self._present | set(self._gone_at) | set(self._heard_at))
 
     def seconds_to_next_drop(self) -> float | None:
         """Until the next id stops being live without news (None: no id is waiting)."""
         now = self.clock()
         with self._lock:
-            if not self._gone_at:
-                return None
-            return max(0.0, min(at + self.reassign_after_s - now for at in self._gone_at.values()))
+            due = [at + self.reassign_after_s - now for at in self._gone_at.values()]
+            due += [at + self.heard_live_s - now for at in self._heard_at.values()]
+            return max(0.0, min(due)) if due else None
 
     def on_sample(self, sample) -> bool:
         """A liveliness sample on `.../alive/<id>/inspector`: PUT = seen, DELETE = gone. The id

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from typing import Protocol
 
 from explorer import channels
@@ -36,6 +37,8 @@ class ChunkSource(Protocol):
 class HandoverService:
     """Publishes bundles and serves their chunks. Use as a context manager around a session."""
 
+    on_ack: Callable[[Ack], None] | None = None  # see __init__
+
     def __init__(
         self,
         session,
@@ -45,12 +48,16 @@ class HandoverService:
         heartbeat_s: float | None = None,
         stats: NodeStats | None = None,
         signing_key=None,
+        on_ack: Callable[[Ack], None] | None = None,
     ):
         """`signing_key`: an Ed25519 private key (`schema.signing.load_private_key`), or None to
         publish unsigned bundles (only Inspectors without a trusted key accept those).
-        `heartbeat_s`: the bundle publisher's heartbeat; None: the channel table's."""
+        `heartbeat_s`: the bundle publisher's heartbeat; None: the channel table's.
+        `on_ack(ack)`: called for each accepted ack (the handover node's presence: behind
+        relays an ack is all that reaches the Explorer of an Inspector)."""
         self.session, self.keys, self.store, self.explorer_id = session, keys, store, explorer_id
         self.signing_key = signing_key
+        self.on_ack = on_ack
         self.stats = stats or NodeStats("handover")
         self.acks: dict[str, Ack] = {}
         self.latest: HandoverBundle | None = None
@@ -137,7 +144,13 @@ class HandoverService:
         decoded = decode_counted(sample.payload.to_bytes(), Ack, self.stats, key=str(sample.key_expr))
         if decoded is not None:
             ack: Ack = decoded.message  # type: ignore[assignment]
+            held = self.acks.get(ack.inspector_id)
+            if held is not None and held.bundle_version > ack.bundle_version:
+                # A relay's cached ack can arrive after a newer one came straight: keep the newest.
+                return
             self.acks[ack.inspector_id] = ack
+            if self.on_ack is not None:
+                self.on_ack(ack)
             log.info(
                 "ack from %s: v%d, %d tiles, complete=%s",
                 ack.inspector_id,

@@ -85,7 +85,9 @@ class HandoverNode:
         self.graph_seq = 0  # envelope seq (= the map node's graph version) of the last graph used
         self._lock = threading.Lock()
         self._reported_lost: set[str] = set()
-        self.presence = InspectorPresence(config.handover.reassign_after_s, stats=self.stats)
+        self.presence = InspectorPresence(
+            config.handover.reassign_after_s, stats=self.stats, heard_live_s=config.handover.ack_live_s
+        )
         # The Inspectors of the last bundle count as live for reassign_after_s after a restart:
         # a restarted handover node moves no area before their tokens had a chance to show.
         self.presence.assume(a.inspector_id for a in (self.latest.assignments if self.latest else []))
@@ -94,6 +96,11 @@ class HandoverNode:
     def on_presence(self, sample) -> None:
         """An Inspector's liveliness token came or went: a new version may be due."""
         if self.presence.on_sample(sample):
+            self._changed.set()
+
+    def on_ack(self, ack) -> None:
+        """An Inspector's ack (straight, or carried back by relays): it is live."""
+        if self.presence.heard(ack.inspector_id):
             self._changed.set()
 
     def presence_tick(self) -> None:
@@ -310,7 +317,7 @@ class HandoverNode:
                 channels.liveliness_subscriber(session, keys.alive_inspectors(), self.on_presence),
             ]
             with HandoverService(
-                session, keys, self.store, robot, stats=self.stats, signing_key=self.signing_key
+                session, keys, self.store, robot, stats=self.stats, signing_key=self.signing_key, on_ack=self.on_ack
             ) as service:
                 self.service = service
                 if self.latest is not None:

@@ -1,0 +1,1 @@
+"""Breadcrumb relays: store-and-forward of the handover (docs/relay.md)."""

@@ -1,0 +1,137 @@
+"""Processes and fixtures for tests/test_relay*.py and bench/relay.py: the default simulated
+mission's handover state (`build_mission_state`), an Explorer that publishes it signed and
+records acks (`explorer` role), each in its own OS process and Zenoh session. Relays and the
+Inspector run as the real commands (`explorer relay`, `inspector listen`).
+
+The mission state: the default simulator world (`SimConfig()`, seed 0), its surface sampled at
+the map voxel (`nodes.map_voxel_m`) over the drift's first `length_m` metres, tiled and encoded
+by the handover codec into content-addressed chunks (real xmap chunk sizes), with the golden
+scene graph and polygons. Written once per test session, as `STATE/handover/latest_bundle.msgpack`
+and `STATE/handover/chunks/`, like the handover node's own state folder."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from explorer.handover.chunk_store import ChunkStore
+from explorer.transport import Keys, TlsFiles, handover_acl, open_session
+from schema import codec
+from schema.messages import HandoverBundle
+
+MISSION = "relay-mission"
+EXPLORER = "explorer-1"
+
+
+def build_mission_state(state: Path, length_m: float = 1000.0, seed: int = 0) -> HandoverBundle:
+    """Write the mission's handover state under `state` (see the module docstring); returns the bundle."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from explorer.config import MissionConfig
+    from explorer.files import write_atomic
+    from explorer.handover.bundle import make_bundle, store_map_tiles
+    from explorer.sim.config import SimConfig
+    from explorer.sim.run import build_world
+    from schema.generate import golden_messages
+
+    config = MissionConfig(mission_id=MISSION, robot_id=EXPLORER)
+    world = build_world(SimConfig(seed=seed))
+    rng = np.random.default_rng(seed)
+    tri = world.vertices[world.triangles]
+    along = tri.mean(axis=1)[:, 0]
+    keep = (along >= world.vertices[:, 0].min()) & (along <= world.vertices[:, 0].min() + length_m)
+    tri, areas = tri[keep], world.tri_areas[keep]
+    n = int(areas.sum() / config.nodes.map_voxel_m**2)
+    pick = rng.choice(len(tri), size=n, p=areas / areas.sum())
+    u, v = rng.random((2, n))
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    t = tri[pick]
+    points = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+    # One point per map voxel, as the voxel map keeps.
+    voxels = np.unique(np.floor(points / config.nodes.map_voxel_m).astype(np.int64), axis=0)
+    points = ((voxels + 0.5) * config.nodes.map_voxel_m).astype(np.float32)
+    root = state / "handover"
+    store = ChunkStore(root / "chunks")
+    tiles = store_map_tiles(points, config.handover, store)
+    golden = golden_messages()["handover_bundle"]
+    bundle = make_bundle(
+        1, MISSION, EXPLORER, time.time_ns(), golden.scene_graph, golden.polygons, tiles, config.handover
+    )
+    write_atomic(
+        root / "latest_bundle.msgpack",
+        codec.encode(bundle, mission_id=MISSION, sender=EXPLORER, seq=1, stamp_ns=bundle.created_ns),
+    )
+    key = Ed25519PrivateKey.generate()
+    if not (state / "bundle-signing.key").exists():
+        (state / "bundle-signing.key").write_bytes(
+            key.private_bytes(
+                serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+            )
+        )
+        (state / "bundle-signing.pub").write_bytes(
+            key.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+        )
+    return bundle
+
+
+def explorer(endpoint: str, state: Path, timeout_s: float, certs: Path | None = None) -> None:
+    """Publish the state's bundle (signed) and serve its chunks until every Inspector in
+    `want_ack` (argv) acked it, or `timeout_s`; prints one JSON line of acks and presence."""
+    from explorer.handover.presence import InspectorPresence
+    from explorer.handover.service import HandoverService
+    from schema.signing import load_private_key
+
+    root = state / "handover"
+    store = ChunkStore(root / "chunks")
+    bundle = codec.decode_as((root / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
+    presence = InspectorPresence(10.0, heard_live_s=600.0)
+    secure = {}
+    if certs is not None:
+        secure = {
+            "tls": TlsFiles(certs / "ca.crt", certs / f"{EXPLORER}.crt", certs / f"{EXPLORER}.key"),
+            "access_control": handover_acl([EXPLORER], ["inspector-1"], ["relay-1", "relay-2"]),
+        }
+    with (
+        open_session(mode="router", listen=[endpoint], **secure) as session,
+        HandoverService(
+            session,
+            Keys(MISSION),
+            store,
+            EXPLORER,
+            signing_key=load_private_key(state / "bundle-signing.key"),
+            on_ack=lambda ack: presence.heard(ack.inspector_id),
+        ) as service,
+    ):
+        service.publish(bundle)
+        print("published v1", flush=True)
+        deadline = time.time() + timeout_s
+        while time.time() < deadline:
+            ack = service.acks.get("inspector-1")
+            if ack is not None and ack.bundle_version >= bundle.bundle_version and ack.complete:
+                break
+            time.sleep(0.1)
+        print(
+            json.dumps(
+                {
+                    "acks": {k: a.bundle_version for k, a in service.acks.items()},
+                    "live": presence.live(),
+                    **service.stats.as_dict(),
+                }
+            ),
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    role = sys.argv[1]
+    if role == "state":
+        b = build_mission_state(Path(sys.argv[2]))
+        print(json.dumps({"tiles": len(b.tiles), "bytes": sum(t.n_bytes for t in b.tiles)}))
+    elif role == "explorer":
+        explorer(sys.argv[2], Path(sys.argv[3]), float(sys.argv[4]), Path(sys.argv[5]) if len(sys.argv) > 5 else None)

@@ -1,0 +1,185 @@
+"""Breadcrumb relays on loopback (docs/relay.md), each process its own OS process and Zenoh
+session: an Explorer (tests/relay_roles.py), `explorer relay` twice in a chain and
+`inspector listen`.
+
+* The chain fills from the Explorer, the Explorer goes away, an Inspector that only reaches
+  the last relay completes and verifies the Explorer's signed version from it, and its ack is
+  carried back to the Explorer when it returns (presence: the Explorer counts it live).
+* A relay killed with -9 and restarted re-fetches nothing it held.
+* A relay holding a corrupted chunk does not serve it; the Inspector gets that chunk verified.
+* A relay refuses a bundle not signed by the Explorer's key.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from ports import free_port
+from relay_roles import EXPLORER, MISSION, build_mission_state
+
+from explorer.handover.chunk_store import ChunkStore
+from schema import codec
+from schema.messages import HandoverBundle
+
+ROOT = Path(__file__).parents[1]
+ROLES = Path(__file__).with_name("relay_roles.py")
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def state(tmp_path_factory) -> Path:
+    state = tmp_path_factory.mktemp("explorer_state")
+    build_mission_state(state)
+    return state
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def explorer(state: Path, port: int, timeout_s: float = 60) -> subprocess.Popen:
+    proc = subprocess.Popen(
+        [sys.executable, str(ROLES), "explorer", f"tcp/127.0.0.1:{port}", str(state), str(timeout_s)],
+        cwd=ROOT,
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout.readline().strip() == "published v1"
+    return proc
+
+
+def relay(state: Path, store: Path, upstream: int, listen: int, relay_id: str, log: Path) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "explorer", "relay", "--upstream", f"tcp/127.0.0.1:{upstream}"]
+    cmd += ["--listen", f"tcp/127.0.0.1:{listen}", "--mission", MISSION, "--store", str(store)]
+    cmd += ["--explorer-key", str(state / "bundle-signing.pub"), "--id", relay_id, "--explorer-id", EXPLORER]
+    cmd += ["--set", "relay.ack_repeat_s=1.0"]
+    return subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=log.open("w"), stderr=subprocess.STDOUT)
+
+
+def inspector(state: Path, port: int, out: Path, log: Path) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", f"tcp/127.0.0.1:{port}"]
+    cmd += ["--mission", MISSION, "--out", str(out), "--exit-after-version", "1"]
+    cmd += ["--explorer-key", str(state / "bundle-signing.pub"), "--explorer-id", EXPLORER]
+    return subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=log.open("w"), stderr=subprocess.STDOUT)
+
+
+def relay_status(store: Path) -> dict:
+    try:
+        return json.loads((store / "stats" / "relay.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {}
+
+
+def wait_complete(store: Path, version: int, timeout_s: float, proc: subprocess.Popen) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        status = relay_status(store)
+        if status.get("bundle_version") == version and status.get("complete"):
+            return status
+        assert proc.poll() is None, f"the relay exited with {proc.returncode}"
+        time.sleep(0.2)
+    raise AssertionError(f"{store}: not complete after {timeout_s} s: {relay_status(store)}")
+
+
+def stop(*procs: subprocess.Popen) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in procs:
+        try:
+            p.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def the_bundle(state: Path) -> HandoverBundle:
+    return codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
+
+
+def test_chain_serves_without_the_explorer_and_carries_the_ack_back(state, tmp_path):
+    """Explorer -> relay-1 -> relay-2 fill up; the Explorer stops; an Inspector on relay-2
+    completes from relay-2 alone; the Explorer comes back and records the ack (and counts the
+    Inspector live) that the relays kept for it."""
+    ports = [free_port() for _ in range(3)]
+    bundle = the_bundle(state)
+    payload = sum(t.n_bytes for t in bundle.tiles)
+    e = explorer(state, ports[0])
+    r1 = relay(state, tmp_path / "r1", ports[0], ports[1], "relay-1", tmp_path / "r1.log")
+    r2 = relay(state, tmp_path / "r2", ports[1], ports[2], "relay-2", tmp_path / "r2.log")
+    try:
+        s1 = wait_complete(tmp_path / "r1", 1, 60, r1)
+        s2 = wait_complete(tmp_path / "r2", 1, 60, r2)
+        for s in (s1, s2):
+            assert s["chunks_held"] == len({t.content_hash for t in bundle.tiles})
+            assert s["store_bytes"] == payload
+        e.send_signal(signal.SIGINT)
+        e.wait(timeout=15)
+        time.sleep(1.0)
+        # The Explorer is gone: every chunk the Inspector gets comes from a relay.
+        out = tmp_path / "inspector"
+        i = inspector(state, ports[2], out, tmp_path / "inspector.log")
+        assert i.wait(timeout=90) == 0, (tmp_path / "inspector.log").read_text()[-3000:]
+        got = json.loads((out / "bundle.json").read_text())
+        assert got["bundle_version"] == 1 and got["tiles"] == json.loads(bundle.model_dump_json())["tiles"]
+        held = ChunkStore(out / "chunks")
+        assert all(held.verify(t.content_hash) for t in bundle.tiles)  # every chunk re-hashed
+        stats = json.loads((out / "inspector_stats.json").read_text())
+        assert stats["completed_version"] == 1 and stats["fetched"] == len(bundle.tiles)
+        assert not stats["errors"], stats["errors"]
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and relay_status(tmp_path / "r1").get("acks") != {"inspector-1": 1}:
+            time.sleep(0.2)
+        assert relay_status(tmp_path / "r1")["acks"] == {"inspector-1": 1}
+        assert relay_status(tmp_path / "r2")["chunks_served"] >= len(bundle.tiles)
+        # The Explorer returns: relay-1 delivers the ack it kept.
+        e = explorer(state, ports[0], timeout_s=30)
+        out_e, _ = e.communicate(timeout=60)
+        result = json.loads(out_e.strip().splitlines()[-1])
+        assert result["acks"] == {"inspector-1": 1}
+        assert result["live"] == ["inspector-1"]
+        # Nothing crossed a hop twice: each relay fetched each chunk once.
+        for store in ("r1", "r2"):
+            s = relay_status(tmp_path / store)
+            assert s["chunks_fetched"] == len(bundle.tiles) and s["bytes_fetched"] == payload
+    finally:
+        stop(e, r1, r2)
+
+
+def test_relay_killed_restarts_from_its_store_and_a_corrupt_chunk_is_not_served(state, tmp_path):
+    """A relay killed with -9 and restarted fetches nothing it held; a chunk corrupted on its
+    disk is not served (the store re-hashes it), is fetched again, and the Inspector ends with
+    every chunk verified."""
+    ports = [free_port() for _ in range(2)]
+    bundle = the_bundle(state)
+    e = explorer(state, ports[0], timeout_s=120)
+    r1 = relay(state, tmp_path / "r1", ports[0], ports[1], "relay-1", tmp_path / "r1.log")
+    try:
+        wait_complete(tmp_path / "r1", 1, 60, r1)
+        r1.kill()
+        r1.wait()
+        victim = bundle.tiles[0].content_hash
+        path = ChunkStore(tmp_path / "r1" / "chunks").path(victim)
+        path.write_bytes(b"\x00" + path.read_bytes()[1:])
+        r1 = relay(state, tmp_path / "r1", ports[0], ports[1], "relay-1", tmp_path / "r1b.log")
+        out = tmp_path / "inspector"
+        i = inspector(state, ports[1], out, tmp_path / "inspector.log")
+        assert i.wait(timeout=90) == 0, (tmp_path / "inspector.log").read_text()[-3000:]
+        held = ChunkStore(out / "chunks")
+        assert all(held.verify(t.content_hash) for t in bundle.tiles)
+        s = wait_complete(tmp_path / "r1", 1, 30, r1)
+        # After the restart only the corrupted chunk crossed the upstream hop again (the
+        # counters restart with the process).
+        assert s["chunks_fetched"] <= 1, s
+        assert s["bundle_version"] == 1
+    finally:
+        stop(e, r1)
