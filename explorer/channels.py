@@ -61,6 +61,10 @@ class Qos:
     query_timeout_s: float | None = None
     complete: bool = False
     reply_block: bool = False  # a queryable's replies use BLOCK congestion
+    # A `get` receives every reply, not Zenoh's default consolidation (one reply per key, the
+    # latest): with several holders of a chunk (relays, docs/relay.md) a forged reply must not
+    # hide the genuine one.
+    every_reply: bool = False
 
     def describe(self) -> str:
         """The QoS as the docs table shows it."""
@@ -95,6 +99,8 @@ class Qos:
             parts.append("subscriber gets the tokens already alive")
         if self.query_timeout_s is not None:
             parts.append(f"query timeout {self.query_timeout_s:g} s")
+        if self.every_reply:
+            parts.append("every reply (no consolidation)")
         return ", ".join(parts) or "Zenoh defaults (DROP)"
 
 
@@ -318,9 +324,9 @@ CHANNELS: tuple[Channel, ...] = (
         "queryable",
         "`MapChunk` reply",
         ("handover",),
-        ("inspector",),
-        Qos(complete=True, query_timeout_s=5.0),
-        "one map tile's points by content hash, one reply per hash",
+        ("inspector", "relay"),
+        Qos(complete=True, query_timeout_s=5.0, every_reply=True),
+        "one map tile's points by content hash, one reply per holder: the asker takes the first whose hash verifies",
         identity="chunk",
         inspector=InspectorRights(_HANDOVER_SCOPE),
     ),
@@ -516,6 +522,10 @@ def get(
     """Query `ch`: the replies (an iterable) or, with `handler`, call it per reply.
     `timeout_s` overrides the table's (a caller's own deadline)."""
     options: dict[str, Any] = {"timeout": timeout_s if timeout_s is not None else ch.qos.query_timeout_s}
+    if ch.qos.every_reply:
+        import zenoh
+
+        options["consolidation"] = zenoh.ConsolidationMode.NONE
     if payload is not None:
         options["payload"] = payload
     key = ch.key_for(keys, **key_params)

@@ -128,10 +128,43 @@ def explorer(endpoint: str, state: Path, timeout_s: float, certs: Path | None = 
         )
 
 
+def forger(endpoint: str, state: Path, timeout_s: float) -> None:
+    """A hostile holder of the map: joins a relay's router and answers every chunk query with
+    the right chunk's reply, one byte of its data altered (the hash no longer matches)."""
+    from explorer import channels
+    from schema.messages import MapChunk
+
+    keys = Keys(MISSION)
+    store = ChunkStore(state / "handover" / "chunks")
+    served = [0]
+
+    def answer(query) -> None:
+        h = str(query.key_expr).rsplit("/", 1)[-1]
+        if not store.has(h):
+            return
+        blob = bytearray(
+            codec.encode(
+                MapChunk(content_hash=h, data=store.get(h)), mission_id=MISSION, sender=EXPLORER, seq=1, stamp_ns=1
+            )
+        )
+        blob[-1] ^= 0xFF  # the last byte of the chunk's data
+        query.reply(keys.chunk(h), bytes(blob))
+        served[0] += 1
+
+    with open_session(mode="client", connect=[endpoint]) as session:
+        q = channels.queryable(session, channels.channel("relay_chunk"), keys, answer, key=keys.chunks())
+        print("forging", flush=True)
+        sys.stdin.readline()  # until the test closes stdin (or timeout_s)
+        q.undeclare()
+    print(json.dumps({"served": served[0]}), flush=True)
+
+
 if __name__ == "__main__":
     role = sys.argv[1]
     if role == "state":
         b = build_mission_state(Path(sys.argv[2]))
         print(json.dumps({"tiles": len(b.tiles), "bytes": sum(t.n_bytes for t in b.tiles)}))
+    elif role == "forger":
+        forger(sys.argv[2], Path(sys.argv[3]), float(sys.argv[4]))
     elif role == "explorer":
         explorer(sys.argv[2], Path(sys.argv[3]), float(sys.argv[4]), Path(sys.argv[5]) if len(sys.argv) > 5 else None)

@@ -24,6 +24,7 @@ import pytest
 from ports import free_port
 from relay_roles import EXPLORER, MISSION, build_mission_state
 
+from explorer.handover.bundle import fetch_order
 from explorer.handover.chunk_store import ChunkStore
 from schema import codec
 from schema.messages import HandoverBundle
@@ -156,30 +157,79 @@ def test_chain_serves_without_the_explorer_and_carries_the_ack_back(state, tmp_p
 
 
 def test_relay_killed_restarts_from_its_store_and_a_corrupt_chunk_is_not_served(state, tmp_path):
-    """A relay killed with -9 and restarted fetches nothing it held; a chunk corrupted on its
-    disk is not served (the store re-hashes it), is fetched again, and the Inspector ends with
-    every chunk verified."""
+    """A relay killed with -9 and restarted fetches nothing it held. A chunk corrupted on its
+    disk is not served (the store re-hashes every read): with the Explorer away the Inspector
+    cannot complete; once the Explorer is back the relay fetches that one chunk again, and the
+    Inspector ends with every chunk verified."""
     ports = [free_port() for _ in range(2)]
     bundle = the_bundle(state)
     e = explorer(state, ports[0], timeout_s=120)
     r1 = relay(state, tmp_path / "r1", ports[0], ports[1], "relay-1", tmp_path / "r1.log")
+    i = None
     try:
         wait_complete(tmp_path / "r1", 1, 60, r1)
         r1.kill()
         r1.wait()
-        victim = bundle.tiles[0].content_hash
+        stop(e)
+        victim = fetch_order(bundle)[0].content_hash  # the first tile the Inspector asks for
         path = ChunkStore(tmp_path / "r1" / "chunks").path(victim)
         path.write_bytes(b"\x00" + path.read_bytes()[1:])
         r1 = relay(state, tmp_path / "r1", ports[0], ports[1], "relay-1", tmp_path / "r1b.log")
         out = tmp_path / "inspector"
         i = inspector(state, ports[1], out, tmp_path / "inspector.log")
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not relay_status(tmp_path / "r1").get("errors", {}).get(
+            "stored_chunk_corrupt"
+        ):
+            time.sleep(0.2)
+        status = relay_status(tmp_path / "r1")
+        assert status["errors"].get("stored_chunk_corrupt") == 1, status
+        assert status["chunks_fetched"] == 0 and i.poll() is None  # no Explorer: the Inspector waits
+        e = explorer(state, ports[0], timeout_s=60)
         assert i.wait(timeout=90) == 0, (tmp_path / "inspector.log").read_text()[-3000:]
         held = ChunkStore(out / "chunks")
         assert all(held.verify(t.content_hash) for t in bundle.tiles)
-        s = wait_complete(tmp_path / "r1", 1, 30, r1)
-        # After the restart only the corrupted chunk crossed the upstream hop again (the
-        # counters restart with the process).
-        assert s["chunks_fetched"] <= 1, s
-        assert s["bundle_version"] == 1
+        status = wait_complete(tmp_path / "r1", 1, 30, r1)
+        assert status["chunks_fetched"] == 1, status  # only the corrupted chunk crossed again
     finally:
-        stop(e, r1)
+        stop(*(p for p in (e, r1, i) if p is not None))
+
+
+def test_a_forged_chunk_reply_is_counted_and_skipped(state, tmp_path):
+    """A hostile peer on the relay's router answers every chunk query with altered data; the
+    Inspector gets every reply (the chunk channel's `every_reply`: without it Zenoh keeps one
+    reply per key and a forged one can hide the genuine), counts each forged one it reads,
+    takes the relay's genuine one, and verifies every chunk."""
+    ports = [free_port() for _ in range(2)]
+    bundle = the_bundle(state)
+    e = explorer(state, ports[0], timeout_s=60)
+    r1 = relay(state, tmp_path / "r1", ports[0], ports[1], "relay-1", tmp_path / "r1.log")
+    forger = i = None
+    try:
+        wait_complete(tmp_path / "r1", 1, 60, r1)
+        stop(e)
+        forger = subprocess.Popen(
+            [sys.executable, str(ROLES), "forger", f"tcp/127.0.0.1:{ports[1]}", str(state), "60"],
+            cwd=ROOT,
+            env=_env(),
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert forger.stdout.readline().strip() == "forging"
+        time.sleep(1.0)
+        out = tmp_path / "inspector"
+        i = inspector(state, ports[1], out, tmp_path / "inspector.log")
+        assert i.wait(timeout=90) == 0, (tmp_path / "inspector.log").read_text()[-3000:]
+        forged, _ = forger.communicate(input="\n", timeout=30)
+        served = json.loads(forged.strip().splitlines()[-1])["served"]
+        stats = json.loads((out / "inspector_stats.json").read_text())
+        held = ChunkStore(out / "chunks")
+        assert all(held.verify(t.content_hash) for t in bundle.tiles)
+        assert stats["completed_version"] == 1 and stats["fetched"] == len(bundle.tiles)
+        # Every chunk query reached the forger; the replies the Inspector read before the
+        # genuine one (the order is the network's) were refused by the hash check, nothing else.
+        assert served >= len(bundle.tiles)
+        assert set(stats["errors"]) <= {"MalformedMessageError"} and sum(stats["errors"].values()) <= served
+    finally:
+        stop(*(p for p in (e, r1, forger, i) if p is not None))
