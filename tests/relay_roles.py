@@ -80,9 +80,12 @@ def build_mission_state(state: Path, length_m: float = 1000.0, seed: int = 0) ->
     return bundle
 
 
-def explorer(endpoint: str, state: Path, timeout_s: float, certs: Path | None = None) -> None:
+def explorer(
+    endpoint: str, state: Path, timeout_s: float, certs: Path | None = None, base: Path | None = None
+) -> None:
     """Publish the state's bundle (signed) and serve its chunks until every Inspector in
-    `want_ack` (argv) acked it, or `timeout_s`; prints one JSON line of acks and presence."""
+    `inspector-1` acked it, or `timeout_s`; prints one JSON line of acks and presence. `base`:
+    the Zenoh JSON5 file the session starts from (a test's short lease)."""
     from explorer.handover.presence import InspectorPresence
     from explorer.handover.service import HandoverService
     from schema.signing import load_private_key
@@ -98,7 +101,7 @@ def explorer(endpoint: str, state: Path, timeout_s: float, certs: Path | None = 
             "access_control": handover_acl([EXPLORER], ["inspector-1"], ["relay-1", "relay-2"]),
         }
     with (
-        open_session(mode="router", listen=[endpoint], **secure) as session,
+        open_session(mode="router", listen=[endpoint], base=base, **secure) as session,
         HandoverService(
             session,
             Keys(MISSION),
@@ -167,4 +170,5 @@ if __name__ == "__main__":
     elif role == "forger":
         forger(sys.argv[2], Path(sys.argv[3]), float(sys.argv[4]))
     elif role == "explorer":
-        explorer(sys.argv[2], Path(sys.argv[3]), float(sys.argv[4]), Path(sys.argv[5]) if len(sys.argv) > 5 else None)
+        extra = [None if a == "-" else Path(a) for a in sys.argv[5:7]]
+        explorer(sys.argv[2], Path(sys.argv[3]), float(sys.argv[4]), *extra)
