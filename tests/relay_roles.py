@@ -74,15 +74,14 @@ def build_mission_state(state: Path, length_m: float = 1000.0, seed: int = 0) ->
                 serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
             )
         )
+        (state / "bundle-signing.key").chmod(0o600)
         (state / "bundle-signing.pub").write_bytes(
             key.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
         )
     return bundle
 
 
-def explorer(
-    endpoint: str, state: Path, timeout_s: float, certs: Path | None = None, base: Path | None = None
-) -> None:
+def explorer(endpoint: str, state: Path, timeout_s: float, certs: Path | None = None, base: Path | None = None) -> None:
     """Publish the state's bundle (signed) and serve its chunks until every Inspector in
     `inspector-1` acked it, or `timeout_s`; prints one JSON line of acks and presence. `base`:
     the Zenoh JSON5 file the session starts from (a test's short lease)."""

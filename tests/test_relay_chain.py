@@ -129,7 +129,8 @@ def test_two_relays_with_disjoint_windows_loss_and_rate_cap(tmp_path):
             p.wait(timeout=15)
     status = {n: json.loads((tmp_path / n / "stats" / "relay.json").read_text()) for n in ("relay-1", "relay-2")}
     payload = sum(t.n_bytes for t in bundle.tiles)
-    signed = (tmp_path / "relay-2" / "bundles" / "v1.msgpack").read_bytes()
+    (signed_path,) = (tmp_path / "relay-2" / "bundles").glob("v1-*.msgpack")
+    signed = signed_path.read_bytes()
     carried = payload + len(signed)
     report = {
         "payload_bytes": payload,

@@ -67,14 +67,16 @@ def make_bundle(
     tiles: list[MapTileRef],
     config: HandoverConfig,
     assignments: list[InspectorAreas] | None = None,
+    run_epoch: str = "",
 ) -> HandoverBundle:
     """`assignments`: the areas per live Inspector (schema 1.3), sorted by id; None or empty:
-    none by id."""
+    none by id. `run_epoch`: the Explorer's handover state's epoch (schema 1.4, 16 hex digits)."""
     return HandoverBundle(
         bundle_version=version,
         mission_id=mission_id,
         created_ns=created_ns,
         explorer_id=explorer_id,
+        run_epoch=run_epoch,
         scene_graph=scene_graph,
         polygons=polygons,
         tiles=tiles,
@@ -129,9 +131,10 @@ def fetch_order(bundle: HandoverBundle) -> list[MapTileRef]:
 
 def open_bundle_payload(
     payload: bytes, trusted_keys: list, mission: str, explorer_id: str | None = None
-) -> codec.Decoded:
+) -> tuple[codec.Decoded, str | None]:
     """A received bundle payload (a `SignedBundle`, or a `HandoverBundle` when `trusted_keys` is
-    empty) -> the decoded inner bundle, after the signature check and the bundle rule of
+    empty) -> (the decoded inner bundle, the signing key's id or None when unsigned), after the
+    signature check and the bundle rule of
     `explorer.transport.IDENTITY_RULES`. Shared by the Inspector and the relays, so both refuse
     the same bundles. Raises `SignatureError` (its `reason` names the check) or another
     `SchemaError` for bytes that are no bundle."""
@@ -150,7 +153,7 @@ def open_bundle_payload(
             "unsigned_bundle", f"v{outer.bundle_version} from {decoded.envelope.sender!r} carries no signature"
         )
     check_bundle_names(outer_env, decoded, mission, explorer_id if trusted_keys else None)
-    return decoded
+    return decoded, outer.key_id if isinstance(outer, SignedBundle) else None
 
 
 def check_bundle_names(outer: codec.Envelope, inner: codec.Decoded, mission: str, explorer_id: str | None) -> None:

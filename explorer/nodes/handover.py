@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -31,6 +32,7 @@ import numpy as np
 from explorer import channels
 from explorer.config import MissionConfig
 from explorer.files import write_atomic
+from explorer.handover.budget import handover_budgets
 from explorer.handover.bundle import assignment_digest, content_digest, make_bundle
 from explorer.handover.chunk_store import ChunkStore
 from explorer.handover.presence import InspectorPresence
@@ -68,6 +70,9 @@ class HandoverNode:
                 )
             except SchemaError as exc:  # a torn or foreign file: start a fresh history, say so
                 log.warning("ignoring %s: %s", self.latest_path, exc)
+        # Versions count on from the latest bundle, in its epoch; a fresh history (versions from 1
+        # again) gets a new one, so an Inspector can tell it from a replay of an older bundle.
+        self.run_epoch = self.latest.run_epoch if self.latest and self.latest.run_epoch else secrets.token_hex(8)
         self.tiles = TileTable(config.handover, self.store, root / "tiles.json")
         self._manifest: MapTiles | None = None  # the latest delta (its manifest; payload already taken)
         self._incoming: dict[
@@ -85,8 +90,13 @@ class HandoverNode:
         self.graph_seq = 0  # envelope seq (= the map node's graph version) of the last graph used
         self._lock = threading.Lock()
         self._reported_lost: set[str] = set()
+        self.budgets = handover_budgets(config.handover.budgets)  # one set: the presence and the service spend it
         self.presence = InspectorPresence(
-            config.handover.reassign_after_s, stats=self.stats, heard_live_s=config.handover.ack_live_s
+            config.handover.reassign_after_s,
+            stats=self.stats,
+            budgets=self.budgets,
+            events_kept=config.handover.budgets.presence_events_kept,
+            heard_live_s=config.handover.ack_live_s,
         )
         # The Inspectors of the last bundle count as live for reassign_after_s after a restart:
         # a restarted handover node moves no area before their tokens had a chance to show.
@@ -217,6 +227,7 @@ class HandoverNode:
             tiles,
             self.config.handover,
             assignments,
+            run_epoch=self.run_epoch,
         )
         write_atomic(
             self.latest_path,
@@ -317,7 +328,14 @@ class HandoverNode:
                 channels.liveliness_subscriber(session, keys.alive_inspectors(), self.on_presence),
             ]
             with HandoverService(
-                session, keys, self.store, robot, stats=self.stats, signing_key=self.signing_key, on_ack=self.on_ack
+                session,
+                keys,
+                self.store,
+                robot,
+                stats=self.stats,
+                signing_key=self.signing_key,
+                budgets=self.budgets,
+                on_ack=self.on_ack,
             ) as service:
                 self.service = service
                 if self.latest is not None:

@@ -4,7 +4,8 @@ Inspector. `explorer.relay.node` moves the bytes.
 
 Layout under the relay's STORE folder::
 
-    bundles/v<version>.msgpack   a kept version: the `SignedBundle` message exactly as received
+    bundles/v<version>-<h>.msgpack  a kept version (h: its payload's sha256, 12 digits): the
+                                 `SignedBundle` message exactly as received
     chunks/                      the content-addressed chunk store (`ChunkStore`)
     acks/<inspector>.msgpack     the newest `Ack` of that Inspector, exactly as received
     stats/relay.json             `RelayStatus` (written by the node)
@@ -19,6 +20,8 @@ with -9 restarts from what it holds and fetches none of it again.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import logging
 import threading
 import time
@@ -30,6 +33,7 @@ from explorer.files import write_atomic
 from explorer.handover.bundle import fetch_order, open_bundle_payload
 from explorer.handover.chunk_store import ChunkCorruptError, ChunkNotFoundError, ChunkStore, check_chunk_id
 from explorer.transport import Keys, NodeStats, decode_counted, parse_key
+from inspector_stub.rollback import is_newer  # the Inspector's order of versions, so both agree
 from schema import codec
 from schema.errors import SchemaError, SignatureError
 from schema.messages import Ack, HandoverBundle, MapChunk
@@ -49,6 +53,15 @@ class KeptVersion:
     @property
     def hashes(self) -> set[str]:
         return {t.content_hash for t in self.bundle.tiles}
+
+    @property
+    def file_name(self) -> str:
+        return f"v{self.version}-{hashlib.sha256(self.payload).hexdigest()[:12]}.msgpack"
+
+
+def _newest_first(a: KeptVersion, b: KeptVersion) -> int:
+    """Versions of one run (`run_epoch`) by number, of two runs by creation time."""
+    return -1 if is_newer(a.bundle, b.bundle) else 1 if is_newer(b.bundle, a.bundle) else 0
 
 
 @dataclass(frozen=True)
@@ -110,7 +123,9 @@ class RelayCore:
     def _load(self) -> None:
         for path in sorted(self._bundles_dir.glob("v*.msgpack")):
             try:
-                decoded = open_bundle_payload(path.read_bytes(), self.trusted_keys, self.keys.mission, self.explorer_id)
+                decoded, _ = open_bundle_payload(
+                    path.read_bytes(), self.trusted_keys, self.keys.mission, self.explorer_id
+                )
             except SchemaError as exc:  # torn, foreign, or signed by a key no longer trusted
                 self.stats.count_error("stored_bundle_refused")
                 log.warning("relay: removing %s: %s", path, exc)
@@ -118,7 +133,9 @@ class RelayCore:
                 continue
             bundle: HandoverBundle = decoded.message  # type: ignore[assignment]
             self.kept.append(KeptVersion(bundle.bundle_version, path.read_bytes(), bundle))
-        self.kept.sort(key=lambda k: -k.version)
+        self.kept.sort(key=functools.cmp_to_key(_newest_first))
+        for old in self.kept[self.config.keep_versions :]:
+            (self._bundles_dir / old.file_name).unlink(missing_ok=True)
         del self.kept[self.config.keep_versions :]
         for path in sorted(self._acks_dir.glob("*.msgpack")):
             inspector = path.stem
@@ -151,9 +168,10 @@ class RelayCore:
         """A bundle payload from any neighbour. Kept (persisted, returned: the node re-publishes
         it) when its signature and names verify and it is newer than every version held; an
         older or equal version returns None silently (a neighbour's echo), a refused one is
-        counted under its reason."""
+        counted under its reason. Newer is the Inspector's order (`rollback.is_newer`): by
+        version within one run of the Explorer (`run_epoch`), by creation time across runs."""
         try:
-            decoded = open_bundle_payload(payload, self.trusted_keys, self.keys.mission, self.explorer_id)
+            decoded, _ = open_bundle_payload(payload, self.trusted_keys, self.keys.mission, self.explorer_id)
         except SignatureError as exc:
             self.stats.count_error(exc.reason)
             log.warning("relay: refused a bundle: %s", exc)
@@ -164,13 +182,13 @@ class RelayCore:
             return None
         bundle: HandoverBundle = decoded.message  # type: ignore[assignment]
         with self._lock:
-            if self.kept and bundle.bundle_version <= self.kept[0].version:
+            if self.kept and not is_newer(bundle, self.kept[0].bundle):
                 return None
             kept = KeptVersion(bundle.bundle_version, bytes(payload), bundle)
-            write_atomic(self._bundles_dir / f"v{kept.version}.msgpack", kept.payload)
+            write_atomic(self._bundles_dir / kept.file_name, kept.payload)
             self.kept.insert(0, kept)
             for old in self.kept[self.config.keep_versions :]:
-                (self._bundles_dir / f"v{old.version}.msgpack").unlink(missing_ok=True)
+                (self._bundles_dir / old.file_name).unlink(missing_ok=True)
             del self.kept[self.config.keep_versions :]
             self.counters["bundles_kept"] += 1
             self.stats.count_in(len(payload))
@@ -286,7 +304,7 @@ class RelayCore:
                 if sum(self._sizes.values()) <= self.config.max_store_bytes or len(self.kept) <= 1:
                     break
                 old = self.kept.pop()
-                (self._bundles_dir / f"v{old.version}.msgpack").unlink(missing_ok=True)
+                (self._bundles_dir / old.file_name).unlink(missing_ok=True)
                 log.info("relay: dropped v%d to stay within max_store_bytes", old.version)
             self.counters["evicted"] += removed
         return removed
