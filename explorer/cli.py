@@ -452,15 +452,20 @@ def relay(
     tls_given = [f for f in (tls_ca, tls_cert, tls_key) if f is not None]
     if tls_given and len(tls_given) != 3:
         raise typer.BadParameter("TLS needs --tls-ca, --tls-cert and --tls-key together")
+    # The relay's router listens on --listen: that is its nodes.endpoint (the TLS and access
+    # control checks of the nodes section apply to it as to the Explorer's router).
     extra = [f"nodes.zenoh_config={json.dumps(str(zenoh_config))}"] if zenoh_config else []
-    cfg = _node_config(config, set_, None, None, mission, extra)
+    for field, path in (("tls_root_ca", tls_ca), ("tls_certificate", tls_cert), ("tls_private_key", tls_key)):
+        if path is not None:
+            extra.append(f"nodes.{field}={json.dumps(str(path))}")
+    cfg = _node_config(config, set_, listen, None, mission, extra)
     try:
         for endpoint in (upstream, listen):
             check_endpoint(endpoint)
         key = load_public_key(explorer_key)
     except ValueError as exc:
         raise typer.BadParameter(one_line(exc)) from exc
-    tls = TlsFiles(tls_ca, tls_cert, tls_key) if tls_given else TlsFiles.of(cfg.nodes)
+    tls = TlsFiles.of(cfg.nodes)
     node = RelayNode(cfg, upstream, listen, store, [key], relay_id=relay_id, explorer_id=explorer_id, tls=tls)
     node.run(stop_on_signals())
 

@@ -61,7 +61,15 @@ def build_mission_state(state: Path, length_m: float = 1000.0, seed: int = 0) ->
     tiles = store_map_tiles(points, config.handover, store)
     golden = golden_messages()["handover_bundle"]
     bundle = make_bundle(
-        1, MISSION, EXPLORER, time.time_ns(), golden.scene_graph, golden.polygons, tiles, config.handover
+        1,
+        MISSION,
+        EXPLORER,
+        time.time_ns(),
+        golden.scene_graph,
+        golden.polygons,
+        tiles,
+        config.handover,
+        run_epoch=f"{seed:016x}",
     )
     write_atomic(
         root / "latest_bundle.msgpack",

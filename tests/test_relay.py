@@ -45,9 +45,11 @@ def _env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
-def explorer(state: Path, port: int, timeout_s: float = 60) -> subprocess.Popen:
+def explorer(state: Path, port: int, timeout_s: float = 60, certs: Path | None = None) -> subprocess.Popen:
+    proto = "tls" if certs else "tcp"
     proc = subprocess.Popen(
-        [sys.executable, str(ROLES), "explorer", f"tcp/127.0.0.1:{port}", str(state), str(timeout_s)],
+        [sys.executable, str(ROLES), "explorer", f"{proto}/127.0.0.1:{port}", str(state), str(timeout_s)]
+        + ([str(certs)] if certs else []),
         cwd=ROOT,
         env=_env(),
         stdout=subprocess.PIPE,
@@ -58,18 +60,29 @@ def explorer(state: Path, port: int, timeout_s: float = 60) -> subprocess.Popen:
     return proc
 
 
-def relay(state: Path, store: Path, upstream: int, listen: int, relay_id: str, log: Path) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "explorer", "relay", "--upstream", f"tcp/127.0.0.1:{upstream}"]
-    cmd += ["--listen", f"tcp/127.0.0.1:{listen}", "--mission", MISSION, "--store", str(store)]
+def relay(
+    state: Path, store: Path, upstream: int, listen: int, relay_id: str, log: Path, certs: Path | None = None
+) -> subprocess.Popen:
+    proto = "tls" if certs else "tcp"
+    cmd = [sys.executable, "-m", "explorer", "relay", "--upstream", f"{proto}/127.0.0.1:{upstream}"]
+    cmd += ["--listen", f"{proto}/127.0.0.1:{listen}", "--mission", MISSION, "--store", str(store)]
     cmd += ["--explorer-key", str(state / "bundle-signing.pub"), "--id", relay_id, "--explorer-id", EXPLORER]
     cmd += ["--set", "relay.ack_repeat_s=1.0"]
+    if certs:  # mutual TLS on both hops, and the channel table's rules on the relay's own router
+        cmd += ["--tls-ca", str(certs / "ca.crt"), "--tls-cert", str(certs / f"{relay_id}.crt")]
+        cmd += ["--tls-key", str(certs / f"{relay_id}.key"), "--set", "nodes.access_control=true"]
+        cmd += ["--set", "nodes.relay_identities=[relay-1,relay-2]"]
     return subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=log.open("w"), stderr=subprocess.STDOUT)
 
 
-def inspector(state: Path, port: int, out: Path, log: Path) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", f"tcp/127.0.0.1:{port}"]
+def inspector(state: Path, port: int, out: Path, log: Path, certs: Path | None = None) -> subprocess.Popen:
+    proto = "tls" if certs else "tcp"
+    cmd = [sys.executable, "-m", "inspector_stub", "listen", "--connect", f"{proto}/127.0.0.1:{port}"]
     cmd += ["--mission", MISSION, "--out", str(out), "--exit-after-version", "1"]
     cmd += ["--explorer-key", str(state / "bundle-signing.pub"), "--explorer-id", EXPLORER]
+    if certs:
+        cmd += ["--tls-ca", str(certs / "ca.crt"), "--tls-cert", str(certs / "inspector-1.crt")]
+        cmd += ["--tls-key", str(certs / "inspector-1.key")]
     return subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=log.open("w"), stderr=subprocess.STDOUT)
 
 
@@ -233,3 +246,37 @@ def test_a_forged_chunk_reply_is_counted_and_skipped(state, tmp_path):
         assert set(stats["errors"]) <= {"MalformedMessageError"} and sum(stats["errors"].values()) <= served
     finally:
         stop(*(p for p in (e, r1, forger, i) if p is not None))
+
+
+def test_secured_relay_serves_and_one_the_acl_does_not_name_gets_nothing(state, tmp_path):
+    """Mutual TLS and the routers' access control across a relay (docs/security.md): relay-1,
+    named by the ACL, fills and serves an Inspector over TLS and carries its ack back; relay-9,
+    with a certificate of the same mission CA that no rule names, gets no bundle and no chunk."""
+    certs = tmp_path / "certs"
+    subprocess.run(
+        [str(ROOT / "deploy" / "tls" / "make-certs"), str(certs), "--relay", "relay-1", "--relay", "relay-9"],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
+    ports = [free_port() for _ in range(3)]
+    bundle = the_bundle(state)
+    e = explorer(state, ports[0], timeout_s=90, certs=certs)
+    r1 = relay(state, tmp_path / "r1", ports[0], ports[1], "relay-1", tmp_path / "r1.log", certs)
+    r9 = relay(state, tmp_path / "r9", ports[0], ports[2], "relay-9", tmp_path / "r9.log", certs)
+    i = None
+    try:
+        wait_complete(tmp_path / "r1", 1, 60, r1)
+        out = tmp_path / "inspector"
+        i = inspector(state, ports[1], out, tmp_path / "inspector.log", certs)
+        assert i.wait(timeout=90) == 0, (tmp_path / "inspector.log").read_text()[-3000:]
+        assert all(ChunkStore(out / "chunks").verify(t.content_hash) for t in bundle.tiles)
+        out_e, _ = e.communicate(timeout=60)
+        assert json.loads(out_e.strip().splitlines()[-1])["acks"] == {"inspector-1": 1}
+        # relay-9 was connected all along (its TLS handshake succeeds: same CA) but the ACL
+        # forwarded nothing to it.
+        s9 = relay_status(tmp_path / "r9")
+        assert r9.poll() is None and s9["bundle_version"] == 0 and s9["chunks_held"] == 0, s9
+        assert s9["hops_up"] >= 1, "relay-9 never reached the Explorer's router: the test proves nothing"
+    finally:
+        stop(*(p for p in (e, r1, r9, i) if p is not None))
