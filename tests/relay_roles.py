@@ -12,6 +12,7 @@ and `STATE/handover/chunks/`, like the handover node's own state folder."""
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -167,6 +168,137 @@ def forger(endpoint: str, state: Path, timeout_s: float) -> None:
         sys.stdin.readline()  # until the test closes stdin (or timeout_s)
         q.undeclare()
     print(json.dumps({"served": served[0]}), flush=True)
+
+
+# A short lease: a session over a hop that went down is closed in 3 s, so a relay does not keep
+# routing queries to a neighbour that is gone (docs/relay.md, limits); a quick reconnect.
+CHAIN_ZENOH_JSON5 = """{
+  transport: { shared_memory: { enabled: false }, link: { tx: { lease: 3000, keep_alive: 4 } } },
+  connect: { retry: { period_init_ms: 250, period_max_ms: 1000, period_increase_factor: 2 } },
+}
+"""
+
+
+def run_chain(
+    workdir: Path,
+    windows: list | None,
+    relays: int = 2,
+    loss_pct: int = 10,
+    rate: str = "4mbit",
+    kill_relay_after_window: int | None = None,
+    timeout_s: float = 200.0,
+) -> dict:
+    """One mission over a chain of network namespaces (deploy/netns/chain.py, root): the
+    Explorer (this module's role) on host 0, `explorer relay` on hosts 1..relays, `inspector
+    listen` on the last host, `loss_pct` loss and `rate` on every hop. `windows`: the hops'
+    up windows (`chain.disjoint_windows`, `random_schedule`); None: every hop up throughout.
+    `kill_relay_after_window`: relay-1 is killed with -9 just after that window ends and
+    started again on its store. Returns what was measured: times from the schedule's start
+    (the Explorer published before it), bytes per hop and direction, the processes' results."""
+    sys.path.insert(0, str(Path(__file__).parents[1] / "deploy" / "netns"))
+    import chain as chainctl
+
+    root = Path(__file__).parents[1]
+    env = {**__import__("os").environ, "PYTHONPATH": str(root)}
+    state = workdir / "explorer_state"
+    bundle = build_mission_state(state)
+    base = workdir / "zenoh.json5"
+    base.write_text(CHAIN_ZENOH_JSON5)
+    pub = state / "bundle-signing.pub"
+    names = ["explorer"] + [f"relay-{k}" for k in range(1, relays + 1)] + ["inspector"]
+    last = len(names) - 1
+    out = workdir / "inspector"
+    with chainctl.Chain(names) as chain:
+        chain.set_loss(loss_pct)
+        chain.set_rate(rate)
+        chain.all_down() if windows is not None else None
+        logs: list = []
+
+        def start_relay(host: int) -> subprocess.Popen:
+            name = names[host]
+            log = (workdir / f"{name}.{len(logs)}.log").open("w")
+            logs.append(log)
+            cmd = [sys.executable, "-m", "explorer", "relay", "--upstream"]
+            cmd += [f"tcp/{chain.upstream_address(host)}:{7446 + host}", "--listen", f"tcp/0.0.0.0:{7447 + host}"]
+            cmd += ["--mission", MISSION, "--store", str(workdir / name), "--explorer-key", str(pub), "--id", name]
+            cmd += ["--explorer-id", EXPLORER, "--zenoh-config", str(base), "--set", "relay.ack_repeat_s=2"]
+            return chain.popen(host, cmd, cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT)
+
+        explorer = chain.popen(
+            0,
+            [sys.executable, str(Path(__file__)), "explorer", f"tcp/{chain.listen_address(0)}:7447", str(state)]
+            + [str(timeout_s), "-", str(base)],
+            cwd=root,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert explorer.stdout.readline().strip() == "published v1"
+        procs = {host: start_relay(host) for host in range(1, last)}
+        inspector_log = (workdir / "inspector.log").open("w")
+        inspector = chain.popen(
+            last,
+            [sys.executable, "-m", "inspector_stub", "listen", "--connect"]
+            + [f"tcp/{chain.upstream_address(last)}:{7446 + last}", "--mission", MISSION, "--out", str(out)]
+            + ["--exit-after-version", "1", "--explorer-key", str(pub), "--explorer-id", EXPLORER]
+            + ["--zenoh-config", str(base)],
+            cwd=root,
+            env=env,
+            stdout=inspector_log,
+            stderr=subprocess.STDOUT,
+        )
+        time.sleep(3.0)  # every process up (and, with windows, every hop down)
+        t0 = time.monotonic()
+        schedule = chain.run_schedule(windows) if windows is not None else None
+        killed_status = None
+        if kill_relay_after_window is not None:
+            time.sleep(max(0.0, t0 + windows[kill_relay_after_window].end_s + 0.3 - time.monotonic()))
+            killed_status = json.loads((workdir / "relay-1" / "stats" / "relay.json").read_text())
+            procs[1].kill()
+            procs[1].wait()
+            procs[1] = start_relay(1)
+        inspector_rc = inspector.wait(timeout=timeout_s)
+        completed_s = time.monotonic() - t0
+        explorer_out, explorer_err = explorer.communicate(timeout=timeout_s)
+        acked_s = time.monotonic() - t0
+        if schedule is not None:
+            schedule.join(timeout=timeout_s)
+        to_inspector = {k: chain.accepted_bytes(k, "inspector") for k in range(last)}
+        to_explorer = {k: chain.accepted_bytes(k, "explorer") for k in range(last)}
+        for proc in procs.values():
+            proc.terminate()
+            proc.wait(timeout=15)
+        for log in [*logs, inspector_log]:
+            log.close()
+    status = {names[h]: json.loads((workdir / names[h] / "stats" / "relay.json").read_text()) for h in range(1, last)}
+    (signed_path,) = (workdir / names[last - 1] / "bundles").glob("v1-*.msgpack")
+    payload = sum(t.n_bytes for t in bundle.tiles)
+    carried = payload + len(signed_path.read_bytes())
+    explorer_lines = explorer_out.strip().splitlines()
+    return {
+        "bundle": bundle,
+        "out": out,
+        "inspector_rc": inspector_rc,
+        "explorer": json.loads(explorer_lines[-1]) if explorer_lines else {"error": explorer_err[-2000:]},
+        "relays": status,
+        "relay_1_before_kill": killed_status,
+        "report": {
+            "relays": relays,
+            "loss_pct": loss_pct,
+            "rate": rate,
+            "payload_bytes": payload,
+            "signed_bundle_bytes": carried - payload,
+            "tiles": len(bundle.tiles),
+            "windows": [[w.hop, w.start_s, w.end_s] for w in windows] if windows is not None else None,
+            "end_to_end_s": chainctl.end_to_end_time(windows, last) if windows is not None else None,
+            "completed_s": round(completed_s, 2),
+            "acked_s": round(acked_s, 2),
+            "hop_bytes_to_inspector": to_inspector,
+            "hop_ratio": {k: round(v / carried, 3) for k, v in to_inspector.items()},
+            "hop_bytes_to_explorer": to_explorer,
+        },
+    }
 
 
 if __name__ == "__main__":
