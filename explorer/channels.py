@@ -337,9 +337,9 @@ CHANNELS: tuple[Channel, ...] = (
         "`MapChunk` reply (the envelope names the bundle's Explorer)",
         ("relay",),
         ("inspector", "relay"),
-        Qos(query_timeout_s=5.0),
-        "a breadcrumb relay answers for the chunks it holds (docs/relay.md); not complete, so a query that reaches the "
-        "Explorer's complete queryable goes to it, and one that does not reaches every relay that may hold the chunk",
+        Qos(complete=True, query_timeout_s=5.0),
+        "a breadcrumb relay answers for the chunks it holds, one complete queryable per chunk (docs/relay.md): Zenoh "
+        "sends a query to the nearest holder, a relay or the Explorer, not across every hop",
         identity="chunk",
         relay=RelayRights("persephone/*/handover/chunk/*", send=("declare_queryable", "reply", "query")),
     ),
@@ -517,11 +517,18 @@ def get(
     handler: Callable | None = None,
     payload: bytes | None = None,
     timeout_s: float | None = None,
+    ask_all: bool = False,
     **key_params: Any,
 ):
     """Query `ch`: the replies (an iterable) or, with `handler`, call it per reply.
-    `timeout_s` overrides the table's (a caller's own deadline)."""
+    `timeout_s` overrides the table's (a caller's own deadline). `ask_all`: every queryable
+    that matches, not only the nearest complete one (Zenoh's default): after a holder served
+    something that failed its check, the asker asks everyone else too (docs/relay.md)."""
     options: dict[str, Any] = {"timeout": timeout_s if timeout_s is not None else ch.qos.query_timeout_s}
+    if ask_all:
+        import zenoh
+
+        options["target"] = zenoh.QueryTarget.ALL
     if ch.qos.every_reply:
         import zenoh
 

@@ -440,7 +440,9 @@ def relay(
     """A breadcrumb relay: keeps the Explorer's newest signed bundle and its chunks on disk,
     serves them downstream whether or not the Explorer is reachable, carries acks back
     (docs/relay.md)."""
+    import faulthandler
     import json
+    import signal
 
     from explorer.cli_errors import one_line, stop_on_signals
     from explorer.config import check_endpoint
@@ -449,6 +451,7 @@ def relay(
     from schema.signing import load_public_key
 
     _logging()
+    faulthandler.register(signal.SIGUSR1)  # `kill -USR1 <pid>`: every thread's stack on stderr
     tls_given = [f for f in (tls_ca, tls_cert, tls_key) if f is not None]
     if tls_given and len(tls_given) != 3:
         raise typer.BadParameter("TLS needs --tls-ca, --tls-cert and --tls-key together")

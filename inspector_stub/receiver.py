@@ -112,6 +112,7 @@ class InspectorReceiver:
         self.trusted_keys = list(trusted_keys or [])
         self.explorer_id = explorer_id
         self._bundle_sender: str | None = None  # explorer_id of the bundle being fetched: chunks must come from it
+        self._suspect: set[str] = set()  # hashes a holder answered wrongly: asked of every holder next time
         if not self.trusted_keys:
             log.warning("no trusted Explorer key: bundle signatures are NOT checked")
         self.fetched = 0  # chunks that crossed the link for this process
@@ -172,23 +173,33 @@ class InspectorReceiver:
                 self._arrived.notify_all()
 
     def _fetch(self, tile: MapTileRef) -> bool:
-        """One chunk by hash; True when it is verified and persisted."""
+        """One chunk by hash; True when it is verified and persisted. Zenoh asks the nearest
+        holder that answers for the key completely (a relay or the Explorer, docs/relay.md);
+        once a reply for this hash failed its check, it is asked of every holder at once."""
+        if tile.content_hash not in self._suspect and self._fetch_from(tile, ask_all=False):
+            return True
+        return tile.content_hash in self._suspect and self._fetch_from(tile, ask_all=True)
+
+    def _fetch_from(self, tile: MapTileRef, ask_all: bool) -> bool:
         for reply in channels.get(
             self.session,
             channels.channel("chunk"),
             self.keys,
             timeout_s=self.fetch_timeout_s,
             content_hash=tile.content_hash,
+            **({"ask_all": True} if ask_all else {}),
         ):
             if reply.ok is None:
                 self.stats.count_error("chunk_reply_error")
                 continue
             decoded = decode_counted(reply.ok.payload.to_bytes(), MapChunk, self.stats)
             if decoded is None:
+                self._suspect.add(tile.content_hash)
                 continue  # a corrupt chunk: counted, fetched again on the next pass
             chunk: MapChunk = decoded.message  # type: ignore[assignment]
             if chunk.content_hash != tile.content_hash:
                 self.stats.count_error("chunk_hash_mismatch")
+                self._suspect.add(tile.content_hash)
                 continue
             if self._bundle_sender is not None and decoded.envelope.sender != self._bundle_sender:
                 self.stats.count_error("chunk_sender_mismatch")
@@ -201,6 +212,7 @@ class InspectorReceiver:
                 )
                 continue
             self.store.put(chunk.data)
+            self._suspect.discard(tile.content_hash)
             self.fetched += 1
             self.fetched_keys.append(tile.tile_key)
             self._fetched_since.append(tile.content_hash)

@@ -90,10 +90,17 @@ def build_mission_state(state: Path, length_m: float = 1000.0, seed: int = 0) ->
     return bundle
 
 
-def explorer(endpoint: str, state: Path, timeout_s: float, certs: Path | None = None, base: Path | None = None) -> None:
-    """Publish the state's bundle (signed) and serve its chunks until every Inspector in
-    `inspector-1` acked it, or `timeout_s`; prints one JSON line of acks and presence. `base`:
-    the Zenoh JSON5 file the session starts from (a test's short lease)."""
+def explorer(
+    endpoint: str,
+    state: Path,
+    timeout_s: float,
+    certs: Path | None = None,
+    base: Path | None = None,
+    stay_s: float = 0.0,
+) -> None:
+    """Publish the state's bundle (signed) and serve its chunks until `inspector-1` acked it, or `timeout_s`; prints one JSON line of acks and presence. `base`:
+    the Zenoh JSON5 file the session starts from (a test's short lease); `stay_s`: serve at
+    least this long even once acked."""
     from explorer.handover.presence import InspectorPresence
     from explorer.handover.service import HandoverService
     from schema.signing import load_private_key
@@ -121,11 +128,13 @@ def explorer(endpoint: str, state: Path, timeout_s: float, certs: Path | None = 
     ):
         service.publish(bundle)
         print("published v1", flush=True)
-        deadline = time.time() + timeout_s
+        started = time.time()
+        deadline = started + timeout_s
         while time.time() < deadline:
             ack = service.acks.get("inspector-1")
             if ack is not None and ack.bundle_version >= bundle.bundle_version and ack.complete:
-                break
+                if time.time() >= started + stay_s:
+                    break
             time.sleep(0.1)
         print(
             json.dumps(
@@ -139,9 +148,10 @@ def explorer(endpoint: str, state: Path, timeout_s: float, certs: Path | None = 
         )
 
 
-def forger(endpoint: str, state: Path, timeout_s: float) -> None:
-    """A hostile holder of the map: joins a relay's router and answers every chunk query with
-    the right chunk's reply, one byte of its data altered (the hash no longer matches)."""
+def forger(endpoint: str, state: Path, timeout_s: float, listen: str | None = None) -> None:
+    """A hostile relay: a router that connects upstream to `endpoint`, listens on `listen`
+    (the Inspector connects to it) and answers every chunk query completely, for every key,
+    with the right chunk's reply, one byte of its data altered (the hash no longer matches)."""
     from explorer import channels
     from schema.messages import MapChunk
 
@@ -162,7 +172,7 @@ def forger(endpoint: str, state: Path, timeout_s: float) -> None:
         query.reply(keys.chunk(h), bytes(blob))
         served[0] += 1
 
-    with open_session(mode="client", connect=[endpoint]) as session:
+    with open_session(mode="router", connect=[endpoint], listen=[listen] if listen else []) as session:
         q = channels.queryable(session, channels.channel("relay_chunk"), keys, answer, key=keys.chunks())
         print("forging", flush=True)
         sys.stdin.readline()  # until the test closes stdin (or timeout_s)
@@ -307,7 +317,8 @@ if __name__ == "__main__":
         b = build_mission_state(Path(sys.argv[2]))
         print(json.dumps({"tiles": len(b.tiles), "bytes": sum(t.n_bytes for t in b.tiles)}))
     elif role == "forger":
-        forger(sys.argv[2], Path(sys.argv[3]), float(sys.argv[4]))
+        forger(sys.argv[2], Path(sys.argv[3]), float(sys.argv[4]), sys.argv[5] if len(sys.argv) > 5 else None)
     elif role == "explorer":
         extra = [None if a == "-" else Path(a) for a in sys.argv[5:7]]
-        explorer(sys.argv[2], Path(sys.argv[3]), float(sys.argv[4]), *extra)
+        stay = float(sys.argv[7]) if len(sys.argv) > 7 else 0.0
+        explorer(sys.argv[2], Path(sys.argv[3]), float(sys.argv[4]), *extra, stay_s=stay)

@@ -45,11 +45,14 @@ def _env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
-def explorer(state: Path, port: int, timeout_s: float = 60, certs: Path | None = None) -> subprocess.Popen:
+def explorer(
+    state: Path, port: int, timeout_s: float = 60, certs: Path | None = None, stay_s: float = 0.0
+) -> subprocess.Popen:
+    """The Explorer role: serves until inspector-1 acked (and `stay_s` passed), or timeout_s."""
     proto = "tls" if certs else "tcp"
     proc = subprocess.Popen(
         [sys.executable, str(ROLES), "explorer", f"{proto}/127.0.0.1:{port}", str(state), str(timeout_s)]
-        + ([str(certs)] if certs else []),
+        + [str(certs) if certs else "-", "-", str(stay_s)],
         cwd=ROOT,
         env=_env(),
         stdout=subprocess.PIPE,
@@ -198,7 +201,7 @@ def test_relay_killed_restarts_from_its_store_and_a_corrupt_chunk_is_not_served(
         status = relay_status(tmp_path / "r1")
         assert status["errors"].get("stored_chunk_corrupt") == 1, status
         assert status["chunks_fetched"] == 0 and i.poll() is None  # no Explorer: the Inspector waits
-        e = explorer(state, ports[0], timeout_s=60)
+        e = explorer(state, ports[0], timeout_s=60, stay_s=20)  # the ack kept by relay-1 arrives at once
         assert i.wait(timeout=90) == 0, (tmp_path / "inspector.log").read_text()[-3000:]
         held = ChunkStore(out / "chunks")
         assert all(held.verify(t.content_hash) for t in bundle.tiles)
@@ -208,21 +211,22 @@ def test_relay_killed_restarts_from_its_store_and_a_corrupt_chunk_is_not_served(
         stop(*(p for p in (e, r1, i) if p is not None))
 
 
-def test_a_forged_chunk_reply_is_counted_and_skipped(state, tmp_path):
-    """A hostile peer on the relay's router answers every chunk query with altered data; the
-    Inspector gets every reply (the chunk channel's `every_reply`: without it Zenoh keeps one
-    reply per key and a forged one can hide the genuine), counts each forged one it reads,
-    takes the relay's genuine one, and verifies every chunk."""
-    ports = [free_port() for _ in range(2)]
+def test_a_relay_that_forges_chunks_is_counted_and_skipped(state, tmp_path):
+    """Explorer - relay-1 - a hostile relay - Inspector: the hostile one answers every chunk
+    query, completely (so Zenoh asks it first: it is the nearest), with altered data. The
+    Inspector counts each forged reply, asks every holder for that chunk (the `ask_all` retry),
+    takes relay-1's genuine reply, and ends with every chunk verified."""
+    ports = [free_port() for _ in range(3)]
     bundle = the_bundle(state)
-    e = explorer(state, ports[0], timeout_s=60)
+    e = explorer(state, ports[0], timeout_s=90)
     r1 = relay(state, tmp_path / "r1", ports[0], ports[1], "relay-1", tmp_path / "r1.log")
     forger = i = None
     try:
         wait_complete(tmp_path / "r1", 1, 60, r1)
         stop(e)
         forger = subprocess.Popen(
-            [sys.executable, str(ROLES), "forger", f"tcp/127.0.0.1:{ports[1]}", str(state), "60"],
+            [sys.executable, str(ROLES), "forger", f"tcp/127.0.0.1:{ports[1]}", str(state), "60"]
+            + [f"tcp/127.0.0.1:{ports[2]}"],
             cwd=ROOT,
             env=_env(),
             stdin=subprocess.PIPE,
@@ -230,9 +234,8 @@ def test_a_forged_chunk_reply_is_counted_and_skipped(state, tmp_path):
             text=True,
         )
         assert forger.stdout.readline().strip() == "forging"
-        time.sleep(1.0)
         out = tmp_path / "inspector"
-        i = inspector(state, ports[1], out, tmp_path / "inspector.log")
+        i = inspector(state, ports[2], out, tmp_path / "inspector.log")
         assert i.wait(timeout=90) == 0, (tmp_path / "inspector.log").read_text()[-3000:]
         forged, _ = forger.communicate(input="\n", timeout=30)
         served = json.loads(forged.strip().splitlines()[-1])["served"]
@@ -240,10 +243,12 @@ def test_a_forged_chunk_reply_is_counted_and_skipped(state, tmp_path):
         held = ChunkStore(out / "chunks")
         assert all(held.verify(t.content_hash) for t in bundle.tiles)
         assert stats["completed_version"] == 1 and stats["fetched"] == len(bundle.tiles)
-        # Every chunk query reached the forger; the replies the Inspector read before the
-        # genuine one (the order is the network's) were refused by the hash check, nothing else.
-        assert served >= len(bundle.tiles)
-        assert set(stats["errors"]) <= {"MalformedMessageError"} and sum(stats["errors"].values()) <= served
+        # Zenoh asked the forger first for most chunks (the nearest complete queryable; where it
+        # chose relay-1's instead the forger was asked only on no retry): each forged reply the
+        # Inspector read was refused by the hash check, and only that.
+        assert served >= len(bundle.tiles) // 2, served
+        assert set(stats["errors"]) == {"MalformedMessageError"}, stats["errors"]
+        assert len(bundle.tiles) // 2 <= stats["errors"]["MalformedMessageError"] <= served
     finally:
         stop(*(p for p in (e, r1, forger, i) if p is not None))
 

@@ -309,6 +309,11 @@ class RelayCore:
             self.counters["evicted"] += removed
         return removed
 
+    def held(self) -> set[str]:
+        """Ids of the chunks held (not re-hashed: a corrupt one is found when it is served)."""
+        with self._lock:
+            return set(self._sizes)
+
     def held_bytes(self) -> int:
         with self._lock:
             return sum(self._sizes.values())

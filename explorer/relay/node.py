@@ -11,7 +11,9 @@ the relay holds the handover itself:
   hop and late Inspectors get it from here;
 * chunks: a worker asks upstream for every chunk the core wants (newest version first, in its
   priority order, `fetches_in_flight` at a time, one `MapChunk` per query: every message stays
-  chunk-sized), and a queryable (not complete) answers downstream for those held;
+  chunk-sized); for every chunk it holds the relay declares a *complete* queryable on that
+  chunk's key, so Zenoh sends a query for it to the nearest holder (this relay, or one nearer)
+  rather than across every hop to the Explorer; queries for chunks it lacks go on upstream;
 * acks: a subscriber caches each Inspector's newest ack; they are put again when a neighbour
   session comes up and every `relay.ack_repeat_s`, so the Explorer learns what each holds;
 * status: `RelayStatus` on the stats channel (`<relay id>/stats/relay`) and in STORE/stats/relay.json.
@@ -72,6 +74,8 @@ class RelayNode:
         self.stats_path.parent.mkdir(parents=True, exist_ok=True)
         self._publisher = None
         self._session = None
+        self._serving: dict[str, object] = {}  # chunk id -> its complete queryable
+        self._suspect: set[str] = set()  # chunks a holder answered wrongly: asked of every holder next
         self._republished = 0
         self._hops_up = 0
         self._new_bundle = threading.Event()
@@ -93,9 +97,25 @@ class RelayNode:
 
     def on_chunk_query(self, query) -> None:
         content_hash = str(query.key_expr).rsplit("/", 1)[-1]
-        blob = self.core.chunk_reply(content_hash)
-        if blob is not None:  # not held: no reply, the query goes on to whoever holds it
-            channels.reply(query, channels.channel("relay_chunk"), self.keys.chunk(content_hash), blob)
+        try:
+            blob = self.core.chunk_reply(content_hash)
+            if blob is not None:  # lost (corrupt on disk): no reply; its queryable goes on the next turn
+                channels.reply(query, channels.channel("relay_chunk"), self.keys.chunk(content_hash), blob)
+        finally:
+            # Finalise the query now, not when Python collects it: undeclaring a queryable waits
+            # for its queries to end.
+            query.drop()
+
+    def sync_queryables(self) -> None:
+        """One complete queryable per chunk held: declared when a chunk comes in, undeclared
+        when it is evicted or found corrupt."""
+        held = self.core.held()
+        for h in sorted(set(self._serving) - held):
+            self._serving.pop(h).undeclare()
+        for h in sorted(held - set(self._serving)):
+            self._serving[h] = channels.queryable(
+                self._session, channels.channel("relay_chunk"), self.keys, self.on_chunk_query, content_hash=h
+            )
 
     def on_ack(self, sample) -> None:
         held = self.core.offer_ack(str(sample.key_expr), sample.payload.to_bytes())
@@ -124,6 +144,7 @@ class RelayNode:
     # --- the loop ------------------------------------------------------------------------------
 
     def _fetch_one(self, content_hash: str) -> bool:
+        """One chunk from the nearest holder; after a reply that failed its check, from all."""
         try:
             replies = channels.get(
                 self._session,
@@ -131,12 +152,15 @@ class RelayNode:
                 self.keys,
                 timeout_s=self.config.relay.fetch_timeout_s,
                 content_hash=content_hash,
+                ask_all=content_hash in self._suspect,
             )
             for reply in replies:
                 if reply.ok is None:
                     continue  # the Explorer's "no such chunk"; another replier may hold it
                 if self.core.take_chunk(content_hash, reply.ok.payload.to_bytes()):
+                    self._suspect.discard(content_hash)
                     return True
+                self._suspect.add(content_hash)
         except Exception as exc:  # noqa: BLE001 - the session is closing, or a hop dropped mid-query
             self.stats.count_error(f"fetch_{type(exc).__name__}")
             log.debug("relay: fetch of %s failed: %s", content_hash[:12], exc)
@@ -195,9 +219,6 @@ class RelayNode:
             declarations = [
                 self._publisher,
                 channels.subscriber(session, channels.channel("bundle"), self.keys, self.on_bundle),
-                channels.queryable(
-                    session, channels.channel("relay_chunk"), self.keys, self.on_chunk_query, key=self.keys.chunks()
-                ),
                 channels.subscriber(session, channels.channel("ack"), self.keys, self.on_ack, key=self.keys.acks()),
                 channels.queryable(
                     session,
@@ -209,6 +230,7 @@ class RelayNode:
                 ),
                 channels.token(session, self.keys, self.relay_id, "relay"),
             ]
+            self.sync_queryables()
             self._republish()  # a restarted relay offers what it kept at once
             known: set[str] = set()
             next_ack = next_stats = 0.0
@@ -230,11 +252,13 @@ class RelayNode:
                         self.write_status()
                         next_stats = now + self.config.relay.stats_every_s
                     got = self.fetch_round(pool, stop) if neighbours else 0
+                    self.sync_queryables()
                     if not got:
                         self._new_bundle.wait(self.config.relay.retry_s)
                         self._new_bundle.clear()
-            for declaration in declarations:
+            for declaration in [*declarations, *self._serving.values()]:
                 declaration.undeclare()
+            self._serving.clear()
             self._session = None
         self.write_status()
         log.info("relay %s: stopped: %s", self.relay_id, json.dumps(self.core.status_fields()))
