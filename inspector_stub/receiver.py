@@ -203,6 +203,7 @@ class InspectorReceiver:
                 continue
             if self._bundle_sender is not None and decoded.envelope.sender != self._bundle_sender:
                 self.stats.count_error("chunk_sender_mismatch")
+                self._suspect.add(tile.content_hash)
                 log.warning(
                     "%s: dropped chunk %s from %r: the bundle is %r's",
                     self.stats.node,

@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from explorer.transport import (
@@ -286,8 +287,10 @@ class _Reply:
 class _ChunkSession:
     def __init__(self, blobs: list[bytes]):
         self.blobs = blobs
+        self.asked: list = []
 
-    def get(self, key, timeout, consolidation=None):  # the chunk channel asks for every reply
+    def get(self, key, timeout, **options):  # consolidation, target: every reply, every holder
+        self.asked.append(options.get("target"))
         return [_Reply(b) for b in self.blobs]
 
 
@@ -306,7 +309,9 @@ def test_chunks_must_match_the_hash_and_come_from_the_bundles_explorer(receiver)
     try:
         receiver.session = _ChunkSession([chunk(other, "explorer-1"), chunk(data, "relay")])
         assert receiver._fetch(tile) is False and not receiver.store.has(tile.content_hash)
-        assert receiver.stats.errors == {"chunk_hash_mismatch": 1, "chunk_sender_mismatch": 1}
+        # Asked of the nearest holder, then (its replies failed) of every holder: counted twice.
+        assert receiver.session.asked == [None, zenoh.QueryTarget.ALL]
+        assert receiver.stats.errors == {"chunk_hash_mismatch": 2, "chunk_sender_mismatch": 2}
         receiver.session = _ChunkSession([chunk(data, "explorer-1")])
         assert receiver._fetch(tile) is True and receiver.store.has(tile.content_hash)
     finally:
