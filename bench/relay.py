@@ -39,7 +39,7 @@ RELAYS = list(range(1, 9))
 OUTAGES = [0.0, 0.2, 0.4, 0.6, 0.8]
 
 
-def measure(workdir: Path) -> dict:
+def measure(workdir: Path, only: list[str] | None = None) -> dict:
     scenarios = {
         "disjoint": chainctl.disjoint_windows(3, 12.0, gap_s=1.0, back=True),
         "path": None,
@@ -49,6 +49,8 @@ def measure(workdir: Path) -> dict:
     }
     results = {}
     for name, windows in scenarios.items():
+        if only and name not in only:
+            continue
         run = run_chain(workdir / name, windows, relays=2, loss_pct=10, rate="4mbit", timeout_s=400.0)
         report = run["report"]
         report["inspector_rc"] = run["inspector_rc"]
@@ -62,7 +64,8 @@ def measure(workdir: Path) -> dict:
             )
         results[name] = report
         print(name, json.dumps(report), flush=True)
-    results["outage_cost_s"] = round(results["outage"]["completed_s"] - results["path"]["completed_s"], 2)
+    if "outage" in results and "path" in results:
+        results["outage_cost_s"] = round(results["outage"]["completed_s"] - results["path"]["completed_s"], 2)
     return results
 
 
@@ -148,6 +151,7 @@ def main() -> None:
     parser.add_argument("--skip-measure", action="store_true", help="only the simulation (no root needed)")
     parser.add_argument("--efficiency", type=float, default=None, help="goodput share (default: measured)")
     parser.add_argument("--seeds", type=int, default=30)
+    parser.add_argument("--scenarios", nargs="*", help="measure only these (disjoint path outage random)")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
@@ -158,10 +162,10 @@ def main() -> None:
             ok, why = chainctl.available()
             if not ok:
                 raise SystemExit(f"measuring needs network namespaces: {why} (or --skip-measure)")
-            measured = measure(Path(tmp))
+            measured = measure(Path(tmp), args.scenarios)
     efficiency = args.efficiency
     if efficiency is None:
-        ratios = list(measured["disjoint"]["hop_ratio"].values()) if measured else [1.15]
+        ratios = list(measured["disjoint"]["hop_ratio"].values()) if measured and "disjoint" in measured else [1.14]
         efficiency = 1.0 / statistics.mean(ratios)
     sim = simulate(sizes, efficiency, args.seeds)
     result = {"chunk_sizes": sizes, "measured": measured, "simulated": sim}

@@ -260,7 +260,8 @@ def run_chain(
         )
         time.sleep(3.0)  # every process up (and, with windows, every hop down)
         t0 = time.monotonic()
-        schedule = chain.run_schedule(windows) if windows is not None else None
+        if windows is not None:
+            chain.run_schedule(windows)
         killed_status = None
         if kill_relay_after_window is not None:
             time.sleep(max(0.0, t0 + windows[kill_relay_after_window].end_s + 0.3 - time.monotonic()))
@@ -272,8 +273,7 @@ def run_chain(
         completed_s = time.monotonic() - t0
         explorer_out, explorer_err = explorer.communicate(timeout=timeout_s)
         acked_s = time.monotonic() - t0
-        if schedule is not None:
-            schedule.join(timeout=timeout_s)
+        chain.stop_schedule()
         to_inspector = {k: chain.accepted_bytes(k, "inspector") for k in range(last)}
         to_explorer = {k: chain.accepted_bytes(k, "explorer") for k in range(last)}
         for proc in procs.values():

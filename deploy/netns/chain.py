@@ -234,6 +234,12 @@ class Chain:
         self._thread.start()
         return self._thread
 
+    def stop_schedule(self) -> None:
+        """End a running schedule where it is (the hops stay as they are)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
     # -- processes and counters -----------------------------------------------------------------
     def popen(self, host: int, cmd: list[str], **kwargs) -> subprocess.Popen:
         return subprocess.Popen(["ip", "netns", "exec", self.netns[host], *cmd], **kwargs)
