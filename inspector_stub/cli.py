@@ -110,16 +110,14 @@ def listen(
     """Receive the handover (resuming from OUT/chunks), verify it and plan stand-off poses."""
     import logging
 
-    import zenoh
-
     from explorer.cli_errors import stop_on_signals
     from explorer.config import load_config
-    from explorer.transport import TlsFiles
+    from explorer.transport import TlsFiles, init_log
     from inspector_stub.node import listen as run_listen
     from schema.signing import load_public_key
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    zenoh.init_log_from_env_or("error")  # RUST_LOG=zenoh_link_tls=warn shows refused handshakes
+    init_log("error")  # RUST_LOG=zenoh_link_tls=warn shows refused handshakes
     from explorer.config import check_endpoint
 
     try:
@@ -176,7 +174,8 @@ def export(
     ros2_bag: Annotated[
         Path,
         typer.Option(
-            "--ros2-bag", help="rosbag2 folder to create (MCAP storage): poses, path, markers and map, latched"
+            "--ros2-bag",
+            help="rosbag2 folder to create (MCAP storage): poses, path, markers and the map (a topic per tile), latched",
         ),
     ],
     set_: Annotated[
@@ -195,10 +194,17 @@ def export(
         summary = export_bag(from_, ros2_bag, set_)
     except (FileNotFoundError, ValueError) as exc:  # pydantic's ValidationError included
         raise typer.BadParameter(one_line(exc), param_hint="--from/--set") from exc
+    tile_topics = [t for t in summary["topics"] if "/t_" in t]
     for topic, msgtype in summary["topics"].items():
-        typer.echo(f"{topic}  {msgtype}")
+        if topic not in tile_topics:
+            typer.echo(f"{topic}  {msgtype}")
+    if tile_topics:
+        typer.echo(
+            f"{tile_topics[0].rsplit('/', 1)[0]}/t_*  {summary['topics'][tile_topics[0]]} ({len(tile_topics)} tiles)"
+        )
     typer.echo(
-        f"bundle v{summary['bundle_version']}: {summary['targets']} targets, {summary['map_points']} map points -> {summary['mcap']}"
+        f"bundle v{summary['bundle_version']}: {summary['targets']} targets, {summary['map_points']} map points "
+        f"in {summary['tiles']} tiles -> {summary['mcap']}"
     )
 
 

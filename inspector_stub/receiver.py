@@ -26,8 +26,9 @@ from typing import Protocol
 from pydantic import BaseModel, Field
 
 from explorer import channels
+from explorer.channels import Keys
 from explorer.handover.bundle import fetch_order, open_bundle_payload, tile_bounds  # noqa: F401 (re-exported)
-from explorer.transport import Keys, NodeStats, decode_counted
+from explorer.node_stats import NodeStats, decode_counted
 from inspector_stub import rollback
 from schema import codec
 from schema.errors import SchemaError, SignatureError
@@ -138,7 +139,7 @@ class InspectorReceiver:
     def open_bundle(self, payload: bytes) -> HandoverBundle | None:
         """A received bundle payload -> the bundle, or None (logged, counted by reason) when it
         is malformed, fails the signature policy, or names its Explorer or mission in ways that
-        disagree (the bundle rule of `explorer.transport.IDENTITY_RULES`, in that order;
+        disagree (the bundle rule of `explorer.channels.BUNDLE`, in that order;
         `explorer.handover.bundle.open_bundle_payload`, which relays use too)."""
         try:
             decoded, key_id = open_bundle_payload(payload, self.trusted_keys, self.keys.mission, self.explorer_id)
@@ -192,33 +193,40 @@ class InspectorReceiver:
             if reply.ok is None:
                 self.stats.count_error("chunk_reply_error")
                 continue
-            decoded = decode_counted(reply.ok.payload.to_bytes(), MapChunk, self.stats)
-            if decoded is None:
-                self._suspect.add(tile.content_hash)
-                continue  # a corrupt chunk: counted, fetched again on the next pass
-            chunk: MapChunk = decoded.message  # type: ignore[assignment]
-            if chunk.content_hash != tile.content_hash:
-                self.stats.count_error("chunk_hash_mismatch")
-                self._suspect.add(tile.content_hash)
-                continue
-            if self._bundle_sender is not None and decoded.envelope.sender != self._bundle_sender:
-                self.stats.count_error("chunk_sender_mismatch")
-                self._suspect.add(tile.content_hash)
-                log.warning(
-                    "%s: dropped chunk %s from %r: the bundle is %r's",
-                    self.stats.node,
-                    tile.content_hash[:12],
-                    decoded.envelope.sender,
-                    self._bundle_sender,
-                )
-                continue
-            self.store.put(chunk.data)
-            self._suspect.discard(tile.content_hash)
-            self.fetched += 1
-            self.fetched_keys.append(tile.tile_key)
-            self._fetched_since.append(tile.content_hash)
-            return True
+            if self.take_chunk(tile, reply.ok.payload.to_bytes()):
+                return True
         return False
+
+    def take_chunk(self, tile: MapTileRef, blob: bytes) -> bool:
+        """One encoded `MapChunk` answered for `tile`; True when it is verified and persisted.
+        A corrupt chunk, one of another hash or from another Explorer than the bundle's is
+        counted and dropped (fetched again on the next pass)."""
+        decoded = decode_counted(blob, MapChunk, self.stats)
+        if decoded is None:
+            self._suspect.add(tile.content_hash)  # asked of every holder next (`_fetch`)
+            return False
+        chunk: MapChunk = decoded.message  # type: ignore[assignment]
+        if chunk.content_hash != tile.content_hash:
+            self.stats.count_error("chunk_hash_mismatch")
+            self._suspect.add(tile.content_hash)
+            return False
+        if self._bundle_sender is not None and decoded.envelope.sender != self._bundle_sender:
+            self.stats.count_error("chunk_sender_mismatch")
+            self._suspect.add(tile.content_hash)
+            log.warning(
+                "%s: dropped chunk %s from %r: the bundle is %r's",
+                self.stats.node,
+                tile.content_hash[:12],
+                decoded.envelope.sender,
+                self._bundle_sender,
+            )
+            return False
+        self.store.put(chunk.data)
+        self._suspect.discard(tile.content_hash)
+        self.fetched += 1
+        self.fetched_keys.append(tile.tile_key)
+        self._fetched_since.append(tile.content_hash)
+        return True
 
     def run(self, stop: threading.Event, retry_s: float = 0.5) -> None:
         while not stop.is_set():

@@ -30,13 +30,21 @@ from schema.errors import (
     UnsupportedVersionError,
     WrongIdentifierError,
 )
-from schema.limits import MAX_MESSAGE_BYTES, MAX_MESSAGE_VALUES, kind_bound
+from schema.limits import MAX_MESSAGE_BYTES, MAX_MESSAGE_VALUES, KindBound, bound_in_envelope
 from schema.messages import IDENTIFIER, MESSAGE_TYPES, SCHEMA_VERSION, Envelope, Message
 
 _VERSION = re.compile(r"^(\d+)\.(\d+)\.(\d+)$")
 SUPPORTED_MAJOR = int(SCHEMA_VERSION.split(".")[0])
 
 M = TypeVar("M", bound=Message)
+
+
+def kind_bound(model: type[Message]) -> KindBound:
+    """The bound of one message kind, envelope included (`schema.limits.bound_in_envelope`).
+    Raises UnboundedFieldError when a field of the model (or of a model inside it) is unbounded."""
+    return bound_in_envelope(model, Envelope)
+
+
 ExpectedKind = str | type[Message] | tuple[str | type[Message], ...] | None
 
 
@@ -175,7 +183,7 @@ def decode(
     """bytes -> (envelope, message). Raises a `schema.errors.SchemaError` subclass on any fault.
 
     `expected_kind`: the kind (or a tuple of kinds) the caller accepts; any other is refused.
-    The message is held to its kind's bound (`schema.limits.kind_bound`) before anything is
+    The message is held to its kind's bound (`kind_bound`) before anything is
     built: with `expected_kind` given, to the largest bound of the kinds expected before the
     bytes are parsed, then to the bound of the kind the envelope names before the payload is
     validated. `max_bytes` / `max_values` tighten the bounds further."""

@@ -96,9 +96,9 @@ def _max_len(metadata: list[Any], where: str) -> int:
 
 
 def _bound(tp: Any, metadata: list[Any], where: str) -> tuple[int, int]:
-    """(bytes, values) of the largest value of type `tp` with `metadata` (Field constraints)."""
-    from schema.arrays import Array
-
+    """(bytes, values) of the largest value of type `tp` with `metadata` (Field constraints).
+    An array field is known by its `schema.arrays.Array` marker's `wire_bound` (not imported:
+    arrays asks this module for an array's bound)."""
     origin = typing.get_origin(tp)
     if origin is typing.Annotated:
         inner, *extra = typing.get_args(tp)
@@ -106,7 +106,7 @@ def _bound(tp: Any, metadata: list[Any], where: str) -> tuple[int, int]:
         flat = [c for m in extra for c in (m.metadata if isinstance(m, FieldInfo) else [m])]
         return _bound(inner, [*metadata, *flat], where)
     for m in metadata:
-        if isinstance(m, Array):
+        if callable(getattr(m, "wire_bound", None)):
             return m.wire_bound(where)
     if origin in (Union, types.UnionType):
         parts = [_bound(t, metadata, where) for t in typing.get_args(tp) if t is not type(None)]
@@ -146,12 +146,11 @@ def _model_bound(model: type[BaseModel], exclude: frozenset[str] = frozenset()) 
 
 
 @cache
-def kind_bound(model: type[BaseModel]) -> KindBound:
-    """The bound of one message kind, envelope included. Raises UnboundedFieldError when a
-    field of the model (or of a model inside it) is unbounded."""
-    from schema.messages import Envelope
-
-    env_bytes, env_values = _model_bound(Envelope, frozenset({"payload"}))
+def bound_in_envelope(model: type[BaseModel], envelope: type[BaseModel]) -> KindBound:
+    """The bound of one message kind inside `envelope` (`schema.messages.Envelope`, given, not
+    imported: messages takes its limits from here; `schema.codec.kind_bound` passes it).
+    Raises UnboundedFieldError when a field of the model (or of a model inside it) is unbounded."""
+    env_bytes, env_values = _model_bound(envelope, frozenset({"payload"}))
     env_bytes, env_values = env_bytes + _HEADER + len("payload"), env_values + 1
     payload_bytes, payload_values = _model_bound(model)
     return KindBound(

@@ -19,8 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from explorer.acl import handover_acl
+from explorer.channels import Keys
 from explorer.handover.chunk_store import ChunkStore
-from explorer.transport import Keys, TlsFiles, handover_acl, open_session
+from explorer.transport import TlsFiles, open_session
 from schema import codec
 from schema.messages import HandoverBundle
 
@@ -113,7 +115,7 @@ def explorer(
     if certs is not None:
         secure = {
             "tls": TlsFiles(certs / "ca.crt", certs / f"{EXPLORER}.crt", certs / f"{EXPLORER}.key"),
-            "access_control": handover_acl([EXPLORER], ["inspector-1"], ["relay-1", "relay-2"]),
+            "access_control": handover_acl([EXPLORER], ["inspector-1"], {"relay": ["relay-1", "relay-2"]}),
         }
     with (
         open_session(mode="router", listen=[endpoint], base=base, **secure) as session,

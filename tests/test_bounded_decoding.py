@@ -38,11 +38,11 @@ def _ack_tree(tiles_held: list) -> dict:
 def test_every_kind_is_bounded():
     """kind_bound walks every field: an unbounded list, string, bytes or array would raise."""
     for kind, model in MESSAGE_TYPES.items():
-        bound = limits.kind_bound(model)
+        bound = codec.kind_bound(model)
         assert 0 < bound.max_bytes <= limits.MAX_MESSAGE_BYTES, kind
         assert 0 < bound.max_values <= limits.MAX_MESSAGE_VALUES, kind
     # The Inspector-sent ack is bounded by its stated limit, not by the global ceilings.
-    ack = limits.kind_bound(Ack)
+    ack = codec.kind_bound(Ack)
     assert ack.max_values < limits.MAP_TILES + limits.NEWER_MINOR_VALUES + 100
     assert ack.max_bytes < limits.MAP_TILES * (limits.SHA256_HEX + 8) + limits.NEWER_MINOR_BYTES + 10_000
 

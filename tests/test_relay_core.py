@@ -7,11 +7,11 @@ from pathlib import Path
 import pytest
 from relay_roles import EXPLORER, MISSION, build_mission_state
 
+from explorer.channels import Keys
 from explorer.config import RelayConfig
 from explorer.handover.bundle import fetch_order
 from explorer.handover.presence import InspectorPresence
 from explorer.relay.core import RelayCore
-from explorer.transport import Keys
 from schema import codec
 from schema.messages import Ack, HandoverBundle
 from schema.signing import load_public_key

@@ -20,8 +20,9 @@ from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
+from explorer.channels import parse_key, token_gone
 from explorer.handover.budget import Budgets
-from explorer.transport import NodeStats, parse_key
+from explorer.node_stats import NodeStats
 
 log = logging.getLogger(__name__)
 
@@ -150,23 +151,25 @@ class InspectorPresence:
             return max(0.0, min(due)) if due else None
 
     def on_sample(self, sample) -> bool:
-        """A liveliness sample on `.../alive/<id>/inspector`: PUT = seen, DELETE = gone. The id
+        """A liveliness sample (PUT = seen, DELETE = gone): `on_token`."""
+        return self.on_token(str(sample.key_expr), alive=not token_gone(sample))
+
+    def on_token(self, key_expr: str, alive: bool) -> bool:
+        """A liveliness token on `.../alive/<id>/inspector` appeared (`alive`) or went. The id
         is the key's (`parse_key`), which the router's ACL proves (rule `presence-<CN>`).
         Returns whether it was an Inspector's token; anything else is counted and ignored."""
-        import zenoh
-
         try:
-            key = parse_key(str(sample.key_expr))
+            key = parse_key(key_expr)
         except ValueError:
             key = None
         if key is None or key.kind != "alive" or key.node != "inspector" or not key.robot:
             self.stats.count_error("bad_presence_key")
-            log.warning("ignored a liveliness token on %s: not an Inspector's", sample.key_expr)
+            log.warning("ignored a liveliness token on %s: not an Inspector's", key_expr)
             return False
-        if sample.kind == zenoh.SampleKind.DELETE:
-            self.gone(key.robot)
-        else:
+        if alive:
             self.seen(key.robot)
+        else:
+            self.gone(key.robot)
         return True
 
     def summary(self) -> dict:

@@ -21,9 +21,10 @@ from collections.abc import Callable
 from typing import Protocol
 
 from explorer import channels
+from explorer.channels import Keys
 from explorer.config import BudgetConfig
 from explorer.handover.budget import Budgets, handover_budgets
-from explorer.transport import Keys, NodeStats, decode_counted
+from explorer.node_stats import NodeStats, decode_counted
 from schema import codec, signing
 from schema.messages import Ack, HandoverBundle, MapChunk
 
@@ -150,13 +151,17 @@ class HandoverService:
         self.stats.count_out(len(blob))
 
     def _on_ack(self, sample) -> None:
-        # The router proves only that the sender may put on this key (`handover/ack/<its CN>`);
-        # an ack that names another Inspector inside is refused (`ack_name_mismatch`, ...).
-        # Its budget is the key's Inspector's, spent before the ack is decoded.
-        if not self.budgets.allow("ack", str(sample.key_expr).rsplit("/", 1)[-1]):
+        self.take_ack(str(sample.key_expr), sample.payload.to_bytes())
+
+    def take_ack(self, key: str, blob: bytes) -> None:
+        """An encoded `Ack` put on `key`. The router proves only that the sender may put on this
+        key (`handover/ack/<its CN>`); an ack that names another Inspector inside is refused
+        (`ack_name_mismatch`, ...), counted. Its budget is the key's Inspector's, spent before
+        the ack is decoded (`ack_rate_limited`)."""
+        if not self.budgets.allow("ack", key.rsplit("/", 1)[-1]):
             self.stats.count_error("ack_rate_limited")
             return
-        decoded = decode_counted(sample.payload.to_bytes(), Ack, self.stats, key=str(sample.key_expr))
+        decoded = decode_counted(blob, Ack, self.stats, key=key)
         if decoded is not None:
             ack: Ack = decoded.message  # type: ignore[assignment]
             held = self.acks.get(ack.inspector_id)

@@ -5,40 +5,22 @@ to), supervised, and stopped together."""
 from __future__ import annotations
 
 import logging
-import sys
 import time
 from pathlib import Path
 
+from explorer import notify
+from explorer.channels import Keys, liveliness_get
 from explorer.config import MissionConfig
+from explorer.mission import Mission
+from explorer.node_stats import query_status
 from explorer.nodes.common import session_kwargs
-from explorer.status import HandoverStatus, MapStatus, query_status
+from explorer.status import HandoverStatus, MapStatus
 from explorer.supervisor import Supervisor, check_endpoint_free, wait_for_router
-from explorer.transport import Keys, open_session
+from explorer.transport import connect_retry, open_session
 
 log = logging.getLogger(__name__)
 
 ROUTER_START_S = 60.0  # how long the handover node's router may take to come up before serve fails
-
-
-def _node_cmd(node: str, config_file: Path | None, overrides: list[str], cfg: MissionConfig, *extra: str) -> list[str]:
-    cmd = [
-        sys.executable,
-        "-m",
-        "explorer",
-        "node",
-        node,
-        "--endpoint",
-        cfg.nodes.endpoint,
-        "--state",
-        str(cfg.nodes.state_dir),
-        "--mission",
-        cfg.mission_id,
-    ]
-    if config_file:
-        cmd += ["--config", str(config_file)]
-    for item in overrides:
-        cmd += ["--set", item]
-    return cmd + list(extra)
 
 
 EVERY_LIVE = "all"  # `--exit-when-acked all`: every Inspector the handover node counts as live
@@ -69,6 +51,18 @@ def acked_by_all(handover: HandoverStatus | None, exit_when_acked: str) -> list[
     return [i for i in ids if handover.acked.get(i) != handover.bundle_version]
 
 
+def nodes_up(session, keys: Keys, robot: str, nodes: Supervisor) -> bool:
+    """Whether every node serve started is up: its presence token visible on the router (perceive
+    may instead have finished its replay already). Serve tells systemd READY=1 at that point
+    (explorer/notify.py; deploy/systemd/persephone-explorer.service is Type=notify)."""
+    for node in nodes.children:
+        if node == "perceive" and nodes.returncode(node) == 0:
+            continue
+        if not list(liveliness_get(session, keys, robot, node, timeout_s=1.0)):
+            return False
+    return True
+
+
 def serve_all(
     cfg: MissionConfig,
     bag: Path,
@@ -85,15 +79,13 @@ def serve_all(
     node resumes from its checkpoint and perceive's scan cache, the handover node from its
     store). Returns an exit code."""
     keys, robot = Keys(cfg.mission_id), cfg.robot_id
-    cmds = {
-        "handover": _node_cmd("handover", config_file, overrides, cfg),
-        "map": _node_cmd("map", config_file, overrides, cfg),
-        "perceive": _node_cmd("perceive", config_file, overrides, cfg, "--input", str(bag), "--rate", str(rate)),
-    }
+    handover_node, map_node, perceive_node = Mission.of_config(cfg, config_file, overrides).nodes(
+        bag, rate, max_restarts
+    )
     check_endpoint_free(cfg.nodes.endpoint)
     code = 0
     with Supervisor(handle_signals=True) as nodes:  # stops perceive, map, handover (SIGINT) however this ends
-        router = nodes.start("handover", cmds["handover"], max_restarts=max_restarts)
+        router = handover_node.start(nodes)
         if not wait_for_router(cfg.nodes.endpoint, router, ROUTER_START_S, stopping=lambda: nodes.stopping):
             return 130
         # Bounded: a router that vanishes right now fails serve instead of hanging it (SIGINT
@@ -101,15 +93,18 @@ def serve_all(
         with open_session(
             mode="client",
             **session_kwargs(cfg, "client"),
-            extra_json5={"connect/exit_on_failure": True, "connect/timeout_ms": int(ROUTER_START_S * 1000)},
+            extra_json5=connect_retry(ROUTER_START_S),
         ) as session:
-            nodes.start("map", cmds["map"], max_restarts=max_restarts)
-            nodes.start("perceive", cmds["perceive"], max_restarts=max_restarts)
+            map_node.start(nodes)
+            perceive_node.start(nodes)
             deadline = time.monotonic() + timeout_s
-            done = False
+            done = ready = False
             mapper = handover = None
             while not nodes.stopping and time.monotonic() < deadline:
                 time.sleep(0.5)
+                if not ready and nodes_up(session, keys, robot, nodes):
+                    notify.ready(f"{', '.join(nodes.children)} up on {cfg.nodes.endpoint}")
+                    ready = True
                 dead = nodes.died(may_finish=("perceive",))  # perceive ends with its replay
                 for name in dead:
                     if not nodes.restart(name):
@@ -158,4 +153,5 @@ def serve_all(
                         handover,
                     )
                     code = 1
+            notify.stopping("stopping the nodes")
     return code

@@ -28,11 +28,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from explorer.channels import Keys, parse_key
 from explorer.config import RelayConfig
 from explorer.files import write_atomic
 from explorer.handover.bundle import fetch_order, open_bundle_payload
 from explorer.handover.chunk_store import ChunkCorruptError, ChunkNotFoundError, ChunkStore, check_chunk_id
-from explorer.transport import Keys, NodeStats, decode_counted, parse_key
+from explorer.node_stats import NodeStats, decode_counted
 from inspector_stub.rollback import is_newer  # the Inspector's order of versions, so both agree
 from schema import codec
 from schema.errors import SchemaError, SignatureError

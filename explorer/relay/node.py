@@ -29,11 +29,14 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from explorer import channels
+from explorer.acl import handover_acl
+from explorer.channels import Keys
 from explorer.config import MissionConfig
 from explorer.files import write_atomic
+from explorer.node_stats import NodeStats
 from explorer.relay.core import RelayCore
 from explorer.status import RelayStatus
-from explorer.transport import Keys, NodeStats, TlsFiles, handover_acl, open_session
+from explorer.transport import TlsFiles, open_session
 
 log = logging.getLogger(__name__)
 
@@ -191,7 +194,7 @@ class RelayNode:
     def run(self, stop: threading.Event) -> None:
         nodes = self.config.nodes
         acl = (
-            handover_acl(nodes.explorer_identities, nodes.inspector_identities, nodes.relay_identities)
+            handover_acl(nodes.explorer_identities, nodes.inspector_identities, {"relay": nodes.relay_identities})
             if nodes.access_control
             else None
         )
@@ -224,7 +227,12 @@ class RelayNode:
                     session,
                     channels.channel("stats"),
                     self.keys,
-                    lambda q: q.reply(self.keys.stats(self.relay_id, "relay"), json.dumps(self.status().as_wire())),
+                    lambda q: channels.reply(
+                        q,
+                        channels.channel("stats"),
+                        self.keys.stats(self.relay_id, "relay"),
+                        json.dumps(self.status().as_wire()),
+                    ),
                     robot=self.relay_id,
                     node="relay",
                 ),
