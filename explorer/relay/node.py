@@ -28,7 +28,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from explorer import channels
+from explorer import channels, notify
 from explorer.acl import handover_acl
 from explorer.channels import Keys
 from explorer.config import MissionConfig
@@ -240,6 +240,8 @@ class RelayNode:
             ]
             self.sync_queryables()
             self._republish()  # a restarted relay offers what it kept at once
+            # systemd readiness (docs/deploy.md): the router is up, whether or not upstream is in range.
+            notify.ready(f"relay {self.relay_id}: upstream {self.upstream}, listening on {self.listen}")
             known: set[str] = set()
             next_ack = next_stats = 0.0
             with ThreadPoolExecutor(self.config.relay.fetches_in_flight, thread_name_prefix="relay-fetch") as pool:
@@ -264,6 +266,7 @@ class RelayNode:
                     if not got:
                         self._new_bundle.wait(self.config.relay.retry_s)
                         self._new_bundle.clear()
+            notify.stopping()
             for declaration in [*declarations, *self._serving.values()]:
                 declaration.undeclare()
             self._serving.clear()
