@@ -152,13 +152,14 @@ def main() -> None:
     parser.add_argument("--efficiency", type=float, default=None, help="goodput share (default: measured)")
     parser.add_argument("--seeds", type=int, default=30)
     parser.add_argument("--scenarios", nargs="*", help="measure only these (disjoint path outage random)")
+    parser.add_argument("--measured", type=Path, help="take the measured part from this relay.json (no root)")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         bundle = build_mission_state(Path(tmp) / "state")
         sizes = [t.n_bytes for t in bundle.tiles]  # the Inspector's order is by area; sizes are what matter
-        measured = None
-        if not args.skip_measure:
+        measured = json.loads(args.measured.read_text())["measured"] if args.measured else None
+        if not args.skip_measure and measured is None:
             ok, why = chainctl.available()
             if not ok:
                 raise SystemExit(f"measuring needs network namespaces: {why} (or --skip-measure)")

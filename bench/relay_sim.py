@@ -74,7 +74,7 @@ def simulate(
     schedules = {link: link_schedule(rng, horizon_s, outage, cycle_s) for link in links}
     rate = rate_Bps * efficiency
     if not store_and_forward:
-        return _end_to_end(chunk_sizes, links, schedules, rate, reconnect_s, horizon_s)
+        return _end_to_end(chunk_sizes, links, schedules, rate, reconnect_s, horizon_s, efficiency)
     holds = [set() for _ in range(n_nodes)]
     holds[source] = set(range(len(chunk_sizes)))
     neighbours: dict[int, list[tuple[int, int]]] = {n: [] for n in range(n_nodes)}
@@ -155,7 +155,7 @@ def simulate(
     return Result(delivered, link_bytes, sum(chunk_sizes), link_payload)
 
 
-def _end_to_end(chunk_sizes, links, schedules, rate, reconnect_s, horizon_s) -> Result:
+def _end_to_end(chunk_sizes, links, schedules, rate, reconnect_s, horizon_s, efficiency) -> Result:
     """Routers only: the path is up when every link is; a chunk cut mid-way is sent again."""
     toggles = sorted({t for s in schedules.values() for t in s})
 
@@ -182,9 +182,10 @@ def _end_to_end(chunk_sizes, links, schedules, rate, reconnect_s, horizon_s) -> 
             t_chunk = t
         if c == len(chunk_sizes):
             payload = sum(chunk_sizes)
-            return Result(t_chunk, {link: sent for link in links}, payload, {link: payload for link in links})
+            wire = sent / efficiency  # bytes on the wire, as the store-and-forward model counts them
+            return Result(t_chunk, {link: wire for link in links}, payload, {link: payload for link in links})
         sent += max(0.0, hi - t) * rate  # the cut chunk
-    return Result(None, {link: sent for link in links}, sum(chunk_sizes), {})
+    return Result(None, {link: sent / efficiency for link in links}, sum(chunk_sizes), {})
 
 
 def chain_links(relays: int) -> list[tuple[int, int]]:
