@@ -28,7 +28,8 @@ _ALL_MESSAGES = [
 ]
 _ASK_MESSAGES = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
 # A role's own keys, by ACL message: the rule's id prefix (`own-<CN>`, `presence-<CN>`).
-_OWN_RULE = {"put": "own", "liveliness_token": "presence"}
+_OWN_RULE = {"put": "own", "liveliness_token": "presence", "queryable": "answer"}
+_OWN_MESSAGES = {"put": ["put"], "liveliness_token": ["liveliness_token"], "queryable": ["declare_queryable", "reply"]}
 
 
 def receivable(role: str) -> list[str]:
@@ -79,6 +80,22 @@ def _role(role: str, names: Sequence[str]) -> tuple[list[dict], list[dict], list
             "key_exprs": readable,
         },
     ]
+    # What every name of the role may send in on a channel itself (`Rights.send`: a relay's
+    # re-published bundles, chunk answers, forwarded acks), one rule per channel.
+    sends = []
+    for ch in CHANNELS:
+        rights = ch.rights_of(role)
+        if rights is not None and rights.send:
+            sends.append(
+                {
+                    "id": f"{role}-send-{ch.name}",
+                    "permission": "allow",
+                    "flows": ["ingress"],
+                    "messages": list(rights.send),
+                    "key_exprs": [rights.scope] + ([rights.scope + "/@adv/**"] if ch.qos.cache is not None else []),
+                }
+            )
+    rules += sends
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for name in names:
@@ -88,7 +105,7 @@ def _role(role: str, names: Sequence[str]) -> tuple[list[dict], list[dict], list
                 "id": f"{_OWN_RULE[message]}-{name}",
                 "permission": "allow",
                 "flows": ["ingress"],
-                "messages": [message],
+                "messages": _OWN_MESSAGES[message],
                 "key_exprs": keys,
             }
             for message, keys in own_keys(role, name).items()
@@ -98,7 +115,7 @@ def _role(role: str, names: Sequence[str]) -> tuple[list[dict], list[dict], list
         policies.append(
             {
                 "id": f"{role} {name}",
-                "rules": [f"{role}-receive", f"{role}-ask", *(r["id"] for r in own)],
+                "rules": [f"{role}-receive", f"{role}-ask", *(r["id"] for r in sends), *(r["id"] for r in own)],
                 "subjects": [f"{role} {name}"],
             }
         )
@@ -156,11 +173,13 @@ def size_filters() -> list[dict[str, Any]]:
     queries: list[str] = []
     for ch in CHANNELS:
         for rights in ch.rights:
-            if rights.own_message == "put" and rights.own is not None:
-                model = by_name[ch.message.strip("`")]
-                key = rights.own.replace("{cn}", "*")
-                keys = puts.setdefault(codec.kind_bound(model).max_bytes, [])
-                keys.append(key) if key not in keys else None
+            put_keys = [rights.own.replace("{cn}", "*")] if rights.own_message == "put" and rights.own else []
+            put_keys += [rights.scope] if "put" in rights.send else []
+            if put_keys:
+                # the largest of the row's kinds ("`SignedBundle` (a `HandoverBundle` when unsigned)")
+                kinds = [by_name[w.strip("`(),")] for w in ch.message.split() if w.strip("`(),") in by_name]
+                keys = puts.setdefault(max(codec.kind_bound(m).max_bytes for m in kinds), [])
+                keys.extend(k for k in put_keys if k not in keys)
             if ch.pattern == "queryable" and rights.receive and ch.key is not None:
                 key = "persephone/*/" + "/".join("*" if seg.startswith("<") else seg for seg in ch.key.segments())
                 queries.append(key) if key not in queries else None

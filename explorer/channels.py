@@ -31,7 +31,7 @@ from schema import codec
 
 Congestion = Literal["block", "drop"]
 Pattern = Literal["publish", "put", "queryable", "liveliness"]
-Process = Literal["perceive", "map", "handover", "inspector", "bridge", "monitor", "every node"]
+Process = Literal["perceive", "map", "handover", "inspector", "relay", "bridge", "monitor", "every node"]
 
 
 # --- Keys -----------------------------------------------------------------------------------------
@@ -288,14 +288,19 @@ class Rights:
     (`explorer.acl.handover_acl`; an Explorer identity may do anything under `persephone/`).
     `scope`: the ACL key expression that covers the channel (several channels may share one);
     `receive`: it may subscribe to / query the channel and be forwarded its samples and replies;
-    `own`: the one key expression it may put (`put`) or declare a liveliness token on
-    (`liveliness_token`), `{cn}` standing for its certificate's common name."""
+    `own`: the one key expression it may put (`put`), declare a liveliness token on
+    (`liveliness_token`) or answer (`queryable`: declare a queryable and reply), `{cn}`
+    standing for its certificate's common name. `send`: more ACL message types it may send in
+    on `scope` itself, for every name: a breadcrumb relay (docs/relay.md) re-publishes bundles,
+    answers chunk queries and forwards any Inspector's ack; what it sends it cannot forge
+    (bundles are signed, chunks named by their hash, acks checked against their key)."""
 
     role: str
     scope: str
     receive: bool = True
     own: str | None = None
-    own_message: Literal["put", "liveliness_token"] | None = None
+    own_message: Literal["put", "liveliness_token", "queryable"] | None = None
+    send: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -328,6 +333,10 @@ class Qos:
     query_timeout_s: float | None = None
     complete: bool = False
     reply_block: bool = False  # a queryable's replies use BLOCK congestion
+    # A `get` receives every reply, not Zenoh's default consolidation (one reply per key, the
+    # latest): with several holders of a chunk (relays, docs/relay.md) a forged reply must not
+    # hide the genuine one.
+    every_reply: bool = False
 
     def describe(self) -> str:
         """The QoS as the docs table shows it."""
@@ -362,6 +371,8 @@ class Qos:
             parts.append("subscriber gets the tokens already alive")
         if self.query_timeout_s is not None:
             parts.append(f"query timeout {self.query_timeout_s:g} s")
+        if self.every_reply:
+            parts.append("every reply (no consolidation)")
         return ", ".join(parts) or "Zenoh defaults (DROP)"
 
 
@@ -430,6 +441,19 @@ _MAP = Qos(
     recovery="heartbeat",
 )
 _HANDOVER_SCOPE = "persephone/*/handover/**"
+_CHUNK_KEY = Key("chunk", "handover/chunk/<content_hash>", who=None, wildcards={"chunks": "handover/chunk/*"})
+# What a breadcrumb relay re-publishing bundles sends: the samples, its advanced publisher's cache
+# (a queryable and its replies) and liveliness token under @adv, and its own subscriber's asks.
+_RELAY_BUNDLE = (
+    "put",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
 _ODOM_KEY = Key("odometry", "<robot>/odom")  # the odometry stream and its repeats outside the cache
 
 CHANNELS: tuple[Channel, ...] = (
@@ -533,19 +557,38 @@ CHANNELS: tuple[Channel, ...] = (
         Qos(cache=1, heartbeat_s=1.0, publisher_detection=True, history=1, recovery="heartbeat"),
         "the handover: assignments, the map's chunk references, the scene graph",
         identity=BUNDLE,
-        rights=(Rights("inspector", _HANDOVER_SCOPE),),
+        rights=(
+            Rights("inspector", _HANDOVER_SCOPE),
+            Rights("relay", "persephone/*/handover/bundle", send=_RELAY_BUNDLE),
+        ),
     ),
     Channel(
         "chunk",
-        Key("chunk", "handover/chunk/<content_hash>", who=None, wildcards={"chunks": "handover/chunk/*"}),
+        _CHUNK_KEY,
         "queryable",
         "`MapChunk` reply",
         ("handover",),
-        ("inspector",),
-        Qos(complete=True, query_timeout_s=5.0),
-        "one map tile's points by content hash, one reply per hash",
+        ("inspector", "relay"),
+        Qos(complete=True, query_timeout_s=5.0, every_reply=True),
+        "one map tile's points by content hash, one reply per holder: the asker takes the first whose hash verifies, "
+        "and asks every holder (`get(ask_all=True)`) after one failed",
         identity=CHUNK,
-        rights=(Rights("inspector", _HANDOVER_SCOPE),),
+        rights=(
+            Rights("inspector", _HANDOVER_SCOPE),
+            Rights("relay", "persephone/*/handover/chunk/*", send=("query",)),
+        ),
+    ),
+    Channel(
+        "relay_chunk",
+        _CHUNK_KEY,
+        "queryable",
+        "`MapChunk` reply (the envelope names the bundle's Explorer)",
+        ("relay",),
+        ("inspector", "relay"),
+        Qos(complete=True, query_timeout_s=5.0),
+        "a breadcrumb relay answers for the chunks it holds, one complete queryable per chunk (docs/relay.md)",
+        identity=CHUNK,
+        rights=(Rights("relay", "persephone/*/handover/chunk/*", send=("declare_queryable", "reply")),),
     ),
     Channel(
         "ack",
@@ -557,7 +600,11 @@ CHANNELS: tuple[Channel, ...] = (
         Qos(),
         "what the Inspector holds; re-put every 3 s while idle",
         identity=ACK,
-        rights=(Rights("inspector", _HANDOVER_SCOPE, own="persephone/*/handover/ack/{cn}", own_message="put"),),
+        rights=(
+            Rights("inspector", _HANDOVER_SCOPE, own="persephone/*/handover/ack/{cn}", own_message="put"),
+            # A relay puts every Inspector's newest ack upstream again, byte for byte (store and forward).
+            Rights("relay", "persephone/*/handover/ack/*", send=("put",)),
+        ),
     ),
     Channel(
         "alive",
@@ -578,6 +625,7 @@ CHANNELS: tuple[Channel, ...] = (
             Rights(
                 "inspector", "persephone/*/alive/**", own="persephone/*/alive/{cn}/**", own_message="liveliness_token"
             ),
+            Rights("relay", "persephone/*/alive/**", own="persephone/*/alive/{cn}/**", own_message="liveliness_token"),
         ),
     ),
     Channel(
@@ -591,7 +639,10 @@ CHANNELS: tuple[Channel, ...] = (
         "messages, bytes, errors by type, lag, progress; each Explorer node also logs them every `nodes.stats_log_s`; "
         "the Inspector answers under its own id",
         identity=STATS,
-        rights=(Rights("inspector", "persephone/*/*/stats/*"),),
+        rights=(
+            Rights("inspector", "persephone/*/*/stats/*"),
+            Rights("relay", "persephone/*/*/stats/*", own="persephone/*/{cn}/stats/relay", own_message="queryable"),
+        ),
     ),
     Channel(
         "ros_output",
@@ -832,11 +883,21 @@ def get(
     handler: Callable | None = None,
     payload: bytes | None = None,
     timeout_s: float | None = None,
+    ask_all: bool = False,
     **key_params: Any,
 ):
     """Query `ch`: the replies (an iterable) or, with `handler`, call it per reply.
-    `timeout_s` overrides the table's (a caller's own deadline)."""
+    `timeout_s` overrides the table's (a caller's own deadline). `ask_all`: every queryable
+    that matches, not only the nearest complete one (Zenoh's default): after a holder served
+    something that failed its check, the asker asks everyone else too (docs/relay.md)."""
     options: dict[str, Any] = {"timeout": timeout_s if timeout_s is not None else ch.qos.query_timeout_s}
+    if ch.qos.every_reply or ask_all:
+        import zenoh
+
+        if ch.qos.every_reply:
+            options["consolidation"] = zenoh.ConsolidationMode.NONE
+        if ask_all:
+            options["target"] = zenoh.QueryTarget.ALL
     if payload is not None:
         options["payload"] = payload
     key = ch.key_for(keys, **key_params)
@@ -866,7 +927,7 @@ def liveliness_get(session, keys: Keys, robot: str, node: str, timeout_s: float 
 
 # --- Docs -------------------------------------------------------------------------------------
 
-_VERBS = {"put": "put", "liveliness_token": "declare a token"}
+_VERBS = {"put": "put", "liveliness_token": "declare a token", "queryable": "answer"}
 
 
 def render_channel_table() -> str:
@@ -887,7 +948,11 @@ def render_channel_table() -> str:
                 if rights.own
                 else ""
             )
-            how += f"; ACL: {rights.role.capitalize()}s {'receive' if rights.receive else 'nothing'} (`{rights.scope}`){own}"
+            send = f", send {', '.join(rights.send)}" if rights.send else ""
+            how += (
+                f"; ACL: {rights.role.capitalize()}s {'receive' if rights.receive else 'nothing'}{send} "
+                f"(`{rights.scope}`){own}"
+            )
         arrow = f"{', '.join(ch.publishers)} -> {', '.join(ch.subscribers)}" + (
             " (query)" if ch.pattern == "queryable" else ""
         )

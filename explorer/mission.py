@@ -268,11 +268,14 @@ class Mission:
         overrides: Iterable[str] = (),
         exit_after_version: int | None = None,
         name: str | None = None,
+        connect: str | None = None,
     ) -> Process:
         """`inspector listen` into `out` as `inspector_id` (None: the CLI's default,
         inspector-1), connecting to the Explorer's router (on this machine: a listener on every
-        interface is dialled on loopback). `extra` goes last."""
-        argv = [self.python, "-m", "inspector_stub", "listen", "--connect", local_endpoint(self.endpoint)]
+        interface is dialled on loopback), or to `connect` (a breadcrumb relay's endpoint,
+        docs/relay.md). `extra` goes last."""
+        endpoint = connect if connect is not None else local_endpoint(self.endpoint)
+        argv = [self.python, "-m", "inspector_stub", "listen", "--connect", endpoint]
         argv += ["--mission", self.mission_id, "--out", str(out)]
         if inspector_id is not None:
             argv += ["--id", inspector_id]

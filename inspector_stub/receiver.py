@@ -23,16 +23,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
 
-import numpy as np
 from pydantic import BaseModel, Field
 
 from explorer import channels
 from explorer.channels import Keys
+from explorer.handover.bundle import fetch_order, open_bundle_payload, tile_bounds  # noqa: F401 (re-exported)
 from explorer.node_stats import NodeStats, decode_counted
 from inspector_stub import rollback
-from schema import codec, signing
-from schema.errors import SchemaError, SignatureError, UnknownKindError
-from schema.messages import Ack, HandoverBundle, MapChunk, MapTileRef, SignedBundle
+from schema import codec
+from schema.errors import SchemaError, SignatureError
+from schema.messages import Ack, HandoverBundle, MapChunk, MapTileRef
 
 log = logging.getLogger(__name__)
 
@@ -41,34 +41,6 @@ class ChunkStore(Protocol):
     def has(self, content_hash: str) -> bool: ...
 
     def put(self, data: bytes) -> str: ...
-
-
-def tile_bounds(tile_key: str, tile_size_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Tile key `i_j_k` -> (min corner, max corner), metres, world frame."""
-    index = np.array([int(v) for v in tile_key.split("_")], dtype=np.float64)
-    return index * tile_size_m, (index + 1) * tile_size_m
-
-
-def fetch_order(bundle: HandoverBundle) -> list[MapTileRef]:
-    """Tiles sorted for fetching: first those overlapping the highest-priority area (rank 0),
-    then the next area's, ...; ties and tiles near no area by distance to the nearest area
-    centroid. Deterministic for a given bundle."""
-    areas = bundle.scene_graph.areas
-    size = bundle.codec.tile_size_m
-
-    def key(tile: MapTileRef) -> tuple[float, float, str]:
-        lo, hi = tile_bounds(tile.tile_key, size)
-        best_rank, best_dist = float("inf"), float("inf")
-        for area in areas:
-            a_lo, a_hi = area.centroid - area.extent / 2, area.centroid + area.extent / 2
-            # A tile holds [lo, hi) (tiles.split_tiles floors to the grid): an area that only
-            # touches its upper face lies in the next tile, not this one.
-            if np.all(a_lo < hi) and np.all(lo <= a_hi):
-                best_rank = min(best_rank, area.priority_rank)
-            best_dist = min(best_dist, float(np.linalg.norm(np.clip(area.centroid, lo, hi) - area.centroid)))
-        return best_rank, best_dist, tile.tile_key
-
-    return sorted(bundle.tiles, key=key)
 
 
 class VersionRecord(BaseModel):
@@ -141,6 +113,7 @@ class InspectorReceiver:
         self.trusted_keys = list(trusted_keys or [])
         self.explorer_id = explorer_id
         self._bundle_sender: str | None = None  # explorer_id of the bundle being fetched: chunks must come from it
+        self._suspect: set[str] = set()  # hashes a holder answered wrongly: asked of every holder next time
         if not self.trusted_keys:
             log.warning("no trusted Explorer key: bundle signatures are NOT checked")
         self.fetched = 0  # chunks that crossed the link for this process
@@ -166,27 +139,11 @@ class InspectorReceiver:
     def open_bundle(self, payload: bytes) -> HandoverBundle | None:
         """A received bundle payload -> the bundle, or None (logged, counted by reason) when it
         is malformed, fails the signature policy, or names its Explorer or mission in ways that
-        disagree (the bundle rule of `explorer.channels.BUNDLE`, in that order)."""
+        disagree (the bundle rule of `explorer.channels.BUNDLE`, in that order;
+        `explorer.handover.bundle.open_bundle_payload`, which relays use too)."""
         try:
-            decoded = codec.decode(payload)
-            outer = decoded.message
-            outer_env = decoded.envelope
-            if isinstance(outer, SignedBundle):
-                decoded = (
-                    signing.verify(outer, self.trusted_keys)
-                    if self.trusted_keys
-                    else codec.decode(outer.bundle, expected_kind=HandoverBundle)
-                )
-            elif not isinstance(outer, HandoverBundle):
-                raise UnknownKindError(f"expected a handover bundle, got {decoded.envelope.kind!r}")
-            elif self.trusted_keys:
-                raise SignatureError(
-                    "unsigned_bundle", f"v{outer.bundle_version} from {decoded.envelope.sender!r} carries no signature"
-                )
-            self._check_names(outer_env, decoded)
-            self._check_rollback(
-                decoded.message, outer.key_id if isinstance(outer, SignedBundle) else rollback.UNSIGNED
-            )
+            decoded, key_id = open_bundle_payload(payload, self.trusted_keys, self.keys.mission, self.explorer_id)
+            self._check_rollback(decoded.message, key_id or rollback.UNSIGNED)
         except SignatureError as exc:
             self.stats.count_error(exc.reason)
             log.warning("%s: rejected a bundle: %s", self.stats.node, exc)
@@ -197,36 +154,6 @@ class InspectorReceiver:
             return None
         self.stats.count_in(len(payload), lag_s=max(time.time() - decoded.envelope.stamp_ns * 1e-9, 0.0))
         return decoded.message  # type: ignore[return-value]
-
-    def _check_names(self, outer: codec.Envelope, inner: codec.Decoded) -> None:
-        """The bundle key names no robot (one handover per mission), so the Explorer's name is
-        what the signed bytes say; the unsigned outer envelope and the signer's identity must
-        agree with it. Raises SignatureError with the check's reason."""
-        bundle: HandoverBundle = inner.message  # type: ignore[assignment]
-        for where, mission in (("outer envelope", outer.mission_id), ("inner envelope", inner.envelope.mission_id)):
-            if mission != self.keys.mission:
-                raise SignatureError(
-                    "mission_mismatch", f"{where} names mission {mission!r}, this Inspector's is {self.keys.mission!r}"
-                )
-        if bundle.mission_id != self.keys.mission:
-            raise SignatureError(
-                "wrong_mission",
-                f"v{bundle.bundle_version} is mission {bundle.mission_id!r}'s, not {self.keys.mission!r}",
-            )
-        if outer.sender != inner.envelope.sender:
-            raise SignatureError(
-                "sender_mismatch", f"outer envelope from {outer.sender!r}, signed bytes from {inner.envelope.sender!r}"
-            )
-        if bundle.explorer_id != inner.envelope.sender:
-            raise SignatureError(
-                "explorer_id_mismatch",
-                f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}, its envelope {inner.envelope.sender!r}",
-            )
-        if self.explorer_id is not None and self.trusted_keys and bundle.explorer_id != self.explorer_id:
-            raise SignatureError(
-                "signer_mismatch",
-                f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}; the trusted keys are {self.explorer_id!r}'s",
-            )
 
     def _check_rollback(self, bundle: HandoverBundle, key_id: str) -> None:
         """Refuse a bundle older than the newest accepted from its signer (or too old), else
@@ -247,13 +174,21 @@ class InspectorReceiver:
                 self._arrived.notify_all()
 
     def _fetch(self, tile: MapTileRef) -> bool:
-        """One chunk by hash; True when it is verified and persisted."""
+        """One chunk by hash; True when it is verified and persisted. Zenoh asks the nearest
+        holder that answers for the key completely (a relay or the Explorer, docs/relay.md);
+        once a reply for this hash failed its check, it is asked of every holder at once."""
+        if tile.content_hash not in self._suspect and self._fetch_from(tile, ask_all=False):
+            return True
+        return tile.content_hash in self._suspect and self._fetch_from(tile, ask_all=True)
+
+    def _fetch_from(self, tile: MapTileRef, ask_all: bool) -> bool:
         for reply in channels.get(
             self.session,
             channels.channel("chunk"),
             self.keys,
             timeout_s=self.fetch_timeout_s,
             content_hash=tile.content_hash,
+            **({"ask_all": True} if ask_all else {}),
         ):
             if reply.ok is None:
                 self.stats.count_error("chunk_reply_error")
@@ -268,13 +203,16 @@ class InspectorReceiver:
         counted and dropped (fetched again on the next pass)."""
         decoded = decode_counted(blob, MapChunk, self.stats)
         if decoded is None:
+            self._suspect.add(tile.content_hash)  # asked of every holder next (`_fetch`)
             return False
         chunk: MapChunk = decoded.message  # type: ignore[assignment]
         if chunk.content_hash != tile.content_hash:
             self.stats.count_error("chunk_hash_mismatch")
+            self._suspect.add(tile.content_hash)
             return False
         if self._bundle_sender is not None and decoded.envelope.sender != self._bundle_sender:
             self.stats.count_error("chunk_sender_mismatch")
+            self._suspect.add(tile.content_hash)
             log.warning(
                 "%s: dropped chunk %s from %r: the bundle is %r's",
                 self.stats.node,
@@ -284,6 +222,7 @@ class InspectorReceiver:
             )
             return False
         self.store.put(chunk.data)
+        self._suspect.discard(tile.content_hash)
         self.fetched += 1
         self.fetched_keys.append(tile.tile_key)
         self._fetched_since.append(tile.content_hash)

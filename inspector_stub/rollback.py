@@ -26,6 +26,7 @@ from pathlib import Path
 from pydantic import BaseModel, Field, ValidationError
 
 from explorer.files import write_atomic
+from explorer.handover.bundle import is_newer  # noqa: F401 (the order the guard keeps; re-exported)
 from schema.messages import HandoverBundle
 
 log = logging.getLogger(__name__)
@@ -48,15 +49,6 @@ class AcceptedBundles(BaseModel):
     """The file's content: one record per (mission, key_id)."""
 
     records: list[AcceptedBundle] = Field(default_factory=list)
-
-
-def is_newer(bundle: HandoverBundle, than: HandoverBundle | None) -> bool:
-    """The order the guard keeps: within an epoch by version, across epochs by creation time."""
-    if than is None:
-        return True
-    if bundle.run_epoch == than.run_epoch:
-        return bundle.bundle_version > than.bundle_version
-    return bundle.created_ns > than.created_ns
 
 
 class RollbackGuard:

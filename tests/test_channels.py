@@ -163,9 +163,11 @@ def test_a_new_stream_is_one_row(tmp_path, monkeypatch):
     after = handover_acl(["explorer-1"], ["inspector-1"], {"relay": ["relay-1"]})
     rules = {r["id"]: r for r in after["rules"]}
     assert rules["own-relay-1"]["key_exprs"] == ["persephone/*/relay/relay-1/status"]
-    assert rules["relay-receive"]["key_exprs"] == ["persephone/*/relay/**"]
+    # The table's real relay rights (docs/relay.md) come with it; the example adds its scope.
+    assert "persephone/*/relay/**" in rules["relay-receive"]["key_exprs"]
     assert {"id": "relay relay-1", "cert_common_names": ["relay-1"]} in after["subjects"]
-    assert [r for r in after["rules"] if not r["id"].startswith(("relay", "own-relay"))] == before["rules"]
+    relay_rules = ("relay", "own-relay", "presence-relay", "answer-relay")
+    assert [r for r in after["rules"] if not r["id"].startswith(relay_rules)] == before["rules"]
 
 
 def test_a_key_pattern_must_say_whose_key_it_is():

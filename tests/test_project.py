@@ -293,6 +293,7 @@ INSPECTOR_MAY_IMPORT = (
     "explorer.handover.tiles",
     "explorer.handover.map_codec",
     "explorer.handover.chunk_store",
+    "explorer.handover.bundle",
     "explorer.transport",
     "explorer.channels",
     "explorer.node_stats",
@@ -383,7 +384,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
         ("explorer.node_stats", "explorer.acl", "explorer.status", "explorer.supervisor", "explorer.mission"),
     ),
     ("handover service", ("explorer.handover.service", "explorer.handover.presence")),
-    ("processes", ("explorer.nodes", "inspector_stub")),
+    ("processes", ("explorer.nodes", "explorer.relay", "inspector_stub")),
     (
         "drivers",
         (

@@ -38,7 +38,11 @@ def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
             f"{tls.certificate}: common name {tls.common_name()!r} is not in nodes.explorer_identities {nodes.explorer_identities}"
         )
     if mode == "router":
-        acl = handover_acl(nodes.explorer_identities, nodes.inspector_identities) if nodes.access_control else None
+        acl = (
+            handover_acl(nodes.explorer_identities, nodes.inspector_identities, {"relay": nodes.relay_identities})
+            if nodes.access_control
+            else None
+        )
         return {
             "listen": [nodes.endpoint],
             "tls": tls,

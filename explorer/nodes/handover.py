@@ -9,8 +9,9 @@ published by `HandoverService` (cached bundle, chunk queryable, acks; signed wit
 `<robot>/map/tiles` queryable, the answers back to the core. The latest bundle is re-published
 on restart.
 
-Several Inspectors: the node watches the Inspectors' liveliness tokens and feeds them to the
-core's `InspectorPresence`; a change of the live set alone (an Inspector joined, or was gone for
+Several Inspectors: the node watches the Inspectors' liveliness tokens and feeds them, and the
+Inspectors' acks (behind breadcrumb relays the only sign of them that arrives, docs/relay.md),
+to the core's `InspectorPresence`; a change of the live set alone (an Inspector joined, or was gone for
 `handover.reassign_after_s`) is a new version with the same content otherwise.
 """
 
@@ -90,7 +91,14 @@ class HandoverNode:
             # history: the tokens of Inspectors that are already up arrive as PUTs at once
             subs.append(channels.liveliness_subscriber(session, keys.alive_inspectors(), self.on_presence))
             with HandoverService(
-                session, keys, core.store, robot, stats=self.stats, signing_key=self.signing_key, budgets=core.budgets
+                session,
+                keys,
+                core.store,
+                robot,
+                stats=self.stats,
+                signing_key=self.signing_key,
+                budgets=core.budgets,
+                on_ack=lambda ack: core.on_ack(ack.inspector_id),
             ) as service:
                 self.service = service
                 if core.latest is not None:

@@ -86,11 +86,18 @@ class HandoverCore:
             stats=self.stats,
             budgets=self.budgets,
             events_kept=config.handover.budgets.presence_events_kept,
+            heard_live_s=config.handover.ack_live_s,
         )
         # The Inspectors of the last bundle count as live for reassign_after_s after a restart:
         # a restarted handover node moves no area before their tokens had a chance to show.
         self.presence.assume(a.inspector_id for a in (self.latest.assignments if self.latest else []))
         self._live_last: list[str] = []
+
+    def on_ack(self, inspector_id: str) -> None:
+        """An Inspector's ack came in (straight, or carried back by relays, docs/relay.md): it
+        is live; one not live before makes a new version due."""
+        if self.presence.heard(inspector_id):
+            self.changed.set()
 
     def presence_tick(self) -> None:
         """Wake the loop when the live set changed (an id dropped after reassign_after_s)."""
