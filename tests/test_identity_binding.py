@@ -290,7 +290,7 @@ class _ChunkSession:
     def __init__(self, blobs: list[bytes]):
         self.blobs = blobs
 
-    def get(self, key, timeout):
+    def get(self, key, timeout, consolidation=None):  # the chunk channel asks for every reply
         return [_Reply(b) for b in self.blobs]
 
 

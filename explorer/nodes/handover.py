@@ -96,6 +96,7 @@ class HandoverNode:
             stats=self.stats,
             budgets=self.budgets,
             events_kept=config.handover.budgets.presence_events_kept,
+            heard_live_s=config.handover.ack_live_s,
         )
         # The Inspectors of the last bundle count as live for reassign_after_s after a restart:
         # a restarted handover node moves no area before their tokens had a chance to show.
@@ -105,6 +106,11 @@ class HandoverNode:
     def on_presence(self, sample) -> None:
         """An Inspector's liveliness token came or went: a new version may be due."""
         if self.presence.on_sample(sample):
+            self._changed.set()
+
+    def on_ack(self, ack) -> None:
+        """An Inspector's ack (straight, or carried back by relays): it is live."""
+        if self.presence.heard(ack.inspector_id):
             self._changed.set()
 
     def presence_tick(self) -> None:
@@ -329,6 +335,7 @@ class HandoverNode:
                 stats=self.stats,
                 signing_key=self.signing_key,
                 budgets=self.budgets,
+                on_ack=self.on_ack,
             ) as service:
                 self.service = service
                 if self.latest is not None:
