@@ -221,3 +221,38 @@ def test_serve_and_inspector_report_ready_once_their_sessions_are_up(tmp_path, r
                 proc.wait()
         explorer_sock.close()
         inspector_sock.close()
+
+
+def test_relay_reports_ready_with_its_upstream_out_of_range(tmp_path):
+    """`explorer relay` from its installed unit: READY=1 once its router session is open, with no
+    Explorer upstream (a relay is placed before the robots drive past it); SIGTERM: STOPPING=1, 0."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    public = tmp_path / "bundle-signing.pub"
+    public.write_bytes(
+        Ed25519PrivateKey.generate()
+        .public_key()
+        .public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+    )
+    upstream, listen = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    config = tmp_path / "mission.yaml"
+    config.write_text(f"mission_id: {MISSION}\nnodes:\n  endpoint: {upstream}\n")
+    root = tmp_path / "root"
+    args = ("--upstream", upstream, "--listen", listen, "--explorer-key", str(public), "--id", "relay-2")
+    relay_cmd = install("relay", root, config, *args)
+    sock = NotifySocket(str(tmp_path / "relay.notify"))
+    relay = start(relay_cmd, sock, root / "var" / "lib" / "persephone" / "relay", tmp_path / "relay.log")
+    try:
+        sock.wait_for("READY=1", relay, READY_TIMEOUT_S)
+        assert any(f"relay relay-2: upstream {upstream}, listening on {listen}" in m for m in sock.messages)
+        assert stop(relay) == 0
+        messages = sock.drain()
+        assert sum("READY=1" in m.split("\n") for m in messages) == 1
+        assert any("STOPPING=1" in m.split("\n") for m in messages), messages
+        assert (root / "var" / "lib" / "persephone" / "relay" / "stats" / "relay.json").is_file()  # its --store
+    finally:
+        if relay.poll() is None:
+            relay.kill()
+            relay.wait()
+        sock.close()

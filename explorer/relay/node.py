@@ -26,7 +26,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from explorer import channels
+from explorer import channels, notify
 from explorer.config import MissionConfig
 from explorer.files import write_atomic
 from explorer.relay.core import RelayCore
@@ -210,6 +210,9 @@ class RelayNode:
                 channels.token(session, self.keys, self.relay_id, "relay"),
             ]
             self._republish()  # a restarted relay offers what it kept at once
+            # Ready with the session open and everything declared, whether or not the upstream is in
+            # range (deploy/systemd/persephone-relay.service is Type=notify; docs/deploy.md).
+            notify.ready(f"relay {self.relay_id}: upstream {self.upstream}, listening on {self.listen}")
             known: set[str] = set()
             next_ack = next_stats = 0.0
             with ThreadPoolExecutor(self.config.relay.fetches_in_flight, thread_name_prefix="relay-fetch") as pool:
@@ -233,6 +236,7 @@ class RelayNode:
                     if not got:
                         self._new_bundle.wait(self.config.relay.retry_s)
                         self._new_bundle.clear()
+            notify.stopping()
             for declaration in declarations:
                 declaration.undeclare()
             self._session = None
