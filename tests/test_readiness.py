@@ -3,7 +3,8 @@ its EnvironmentFile and %S expanded the way systemd does) runs with NOTIFY_SOCKE
 this test binds. `explorer serve` sends READY=1 once, and only when the handover router, map and
 perceive all show their presence tokens; `inspector listen` sends READY=1 with no Explorer
 anywhere (its session is up, the router may be hours away), then STATUS=connected once serve's
-router is there; SIGTERM (what `systemctl stop` sends) brings STOPPING=1 and a clean exit 0.
+router is there; `explorer relay` sends READY=1 with its upstream out of range; SIGTERM (what
+`systemctl stop` sends) brings STOPPING=1 and a clean exit 0.
 A short simulated recording replayed slowly, on a free loopback port, in clear and secured
 (mutual TLS, access control, signed bundles: the options install derived from the config)."""
 
