@@ -241,7 +241,8 @@ class RelayNode:
             ]
             self.sync_queryables()
             self._republish()  # a restarted relay offers what it kept at once
-            # systemd readiness (docs/deploy.md): the router is up, whether or not upstream is in range.
+            # Ready with the session open and everything declared, whether or not the upstream is in
+            # range (deploy/systemd/persephone-relay.service is Type=notify; docs/deploy.md).
             notify.ready(f"relay {self.relay_id}: upstream {self.upstream}, listening on {self.listen}")
             known: set[str] = set()
             next_ack = next_stats = 0.0
