@@ -1,0 +1,431 @@
+"""Abuse bench (issue 20 part 7): an admitted Inspector attacks the secured Explorer while an
+honest Inspector completes its handover.
+
+    PYTHONPATH=. python bench/abuse.py [--seconds 6] [--tiles 60] [--attacker-mbit 4,0] [--out runs/abuse.json]
+
+Every role is its own OS process and Zenoh session over loopback with mutual TLS: the Explorer
+(a router with the access control of docs/security.md, the real `HandoverService` and
+`InspectorPresence` with the handover node's default budgets, a signed bundle of real map
+tiles), the attacker holding the genuine `inspector-1` certificate, and the honest
+`inspector-2` (an `InspectorReceiver` trusting the Explorer's key). One run undisturbed, then one
+per attack, each started before the honest Inspector and lasting `--seconds`:
+
+- `oversized`: on its own, allowed ack key, a message over the bound of every kind (the 2.1 MB
+  ack of 2 M entries, 5 MB acks, over-long strings and lists, every other kind too);
+- `ack_flood`: valid acks in its own name as fast as it can put them;
+- `query_flood`: chunk queries as fast as it can ask, for the bundle's chunks and for hashes
+  the Explorer does not hold;
+- `flap`: its liveliness token declared and undeclared as fast as it can.
+
+Printed per attack: the Explorer's peak RSS and CPU against the undisturbed run, the honest
+Inspector's completion time as a ratio to its undisturbed time, what the attacker sent and what
+the Explorer counted, by reason, and what its router dropped before any node saw it (Zenoh's
+size filter of `explorer.acl.size_filters`: puts above their kind's bound). Every hostile
+message is one of the two: the attacker puts with BLOCK congestion, so none is lost on the way,
+and `sent == counted + dropped by the router` is checked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+MISSION = "abuse-mission"
+ATTACKS = ("oversized", "ack_flood", "query_flood", "flap")
+# Bytes a message costs on a link at least (Zenoh, TLS, TCP and IP framing of a small message).
+OVERHEAD_BYTES = 200
+
+
+def _cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _tls(certs: Path, name: str):
+    from explorer.transport import TlsFiles
+
+    return TlsFiles(certs / "ca.crt", certs / f"{name}.crt", certs / f"{name}.key")
+
+
+# --- roles --------------------------------------------------------------------------------------
+
+
+def explorer_role(endpoint: str, certs: Path, workdir: Path, tiles: int) -> None:
+    """The secured Explorer: serves one signed bundle until WORKDIR/stop, then prints its counts."""
+    from explorer import channels
+    from explorer.acl import handover_acl, size_filters
+    from explorer.channels import Keys
+    from explorer.config import BudgetConfig, HandoverConfig
+    from explorer.handover.budget import handover_budgets
+    from explorer.handover.bundle import make_bundle, store_map_tiles
+    from explorer.handover.chunk_store import ChunkStore
+    from explorer.handover.presence import InspectorPresence
+    from explorer.handover.service import HandoverService
+    from explorer.node_stats import NodeStats
+    from explorer.transport import open_session
+    from schema import signing
+    from schema.generate import golden_messages
+
+    keys = Keys(MISSION)
+    config = HandoverConfig()
+    store = ChunkStore(workdir / "explorer_chunks")
+    # `tiles` tiles of 10 m along a drift, each a few thousand voxels of wall
+    rng = np.random.default_rng(1)
+    points = np.concatenate(
+        [rng.uniform([10 * i, 0, 0], [10 * i + 10, 4, 3], size=(20_000, 3)) for i in range(tiles)]
+    ).astype(np.float64)
+    refs = store_map_tiles(points, config, store)
+    graph = golden_messages()["scene_graph"]
+    polygons = [p for d in graph.deposits for p in d.polygons]
+    bundle = make_bundle(
+        1, MISSION, "explorer-1", time.time_ns(), graph, polygons, refs, config, run_epoch="0123456789abcdef"
+    )
+    stats = NodeStats("handover")
+    budgets = handover_budgets(BudgetConfig())
+    presence = InspectorPresence(10.0, stats=stats, budgets=budgets)
+    key = signing.load_private_key(certs / "bundle-signing.key")
+    acl = handover_acl(["explorer-1"], ["inspector-1", "inspector-2"])
+    cpu0 = _cpu_s()
+    with (
+        open_session(
+            mode="router",
+            listen=[endpoint],
+            tls=_tls(certs, "explorer-1"),
+            access_control=acl,
+            extra_json5={"low_pass_filter": size_filters()},
+        ) as session,
+        HandoverService(session, keys, store, "explorer-1", stats=stats, signing_key=key, budgets=budgets) as service,
+    ):
+        tokens = channels.liveliness_subscriber(session, keys.alive_inspectors(), presence.on_sample)
+        service.publish(bundle)
+        (workdir / "hashes.json").write_text(json.dumps([t.content_hash for t in bundle.tiles]))
+        (workdir / "ready").touch()
+        while not (workdir / "stop").exists():
+            time.sleep(0.05)
+        tokens.undeclare()
+        result = {
+            "acks": {k: a.bundle_version for k, a in service.acks.items()},
+            "presence_events": len(presence.events),
+            "cpu_s": _cpu_s() - cpu0,
+            "peak_rss_mb": _peak_rss_mb(),
+            **stats.as_dict(),
+        }
+    print(json.dumps(result), flush=True)
+
+
+def inspector_role(endpoint: str, certs: Path, workdir: Path) -> None:
+    """The honest Inspector: completes version 1, prints how long it took from its session."""
+    import threading
+
+    from explorer.channels import Keys
+    from explorer.handover.chunk_store import ChunkStore
+    from explorer.transport import connect_retry, open_session
+    from inspector_stub.receiver import InspectorReceiver
+    from schema import signing
+
+    stop = threading.Event()
+    done: dict = {}
+
+    def on_complete(bundle) -> None:
+        done["version"] = bundle.bundle_version
+        stop.set()
+
+    key = signing.load_public_key(certs / "bundle-signing.pub")
+    t0 = time.monotonic()
+    with open_session(
+        mode="peer", connect=[endpoint], tls=_tls(certs, "inspector-2"), extra_json5=connect_retry()
+    ) as session:
+        receiver = InspectorReceiver(
+            session, Keys(MISSION), ChunkStore(workdir / "inspector_chunks"), "inspector-2", on_complete,
+            trusted_keys=[key],
+        )  # fmt: skip
+        threading.Timer(120.0, stop.set).start()
+        receiver.run(stop)
+        seconds = time.monotonic() - t0
+        time.sleep(0.5)  # the ack leaves before the session closes
+        receiver.close()
+    print(json.dumps({"completed": done.get("version"), "seconds": seconds, **receiver.stats.as_dict()}), flush=True)
+
+
+def _hostile_messages() -> list[tuple[str, bytes]]:
+    """(reason it is hostile, bytes) of every kind, each over its bound or over-long, as the
+    attacker puts them on its own ack key."""
+    from schema import codec, limits
+    from schema.generate import golden_messages
+    from schema.messages import SCHEMA_VERSION
+
+    def tree(kind: str, payload: dict) -> bytes:
+        return codec.pack_tree(
+            {
+                "identifier": "persephone.handover",
+                "schema_version": SCHEMA_VERSION,
+                "kind": kind,
+                "mission_id": MISSION,
+                "sender": "inspector-1",
+                "seq": 1,
+                "stamp_ns": time.time_ns(),
+                "payload": payload,
+            }
+        )
+
+    ack = {"inspector_id": "inspector-1", "mission_id": MISSION, "bundle_version": 1, "complete": True}
+    out = [
+        ("ack of 2,097,052 entries (2.1 MB)", tree("ack", {**ack, "tiles_held": [1] * 2_097_052})),
+        ("ack of 5 MB", tree("ack", {**ack, "tiles_held": ["0" * 64] * 75_000})),
+        ("ack with a 1 MB name", tree("ack", {**ack, "inspector_id": "x" * 1_000_000})),
+        ("ack over-long list", tree("ack", {**ack, "tiles_held": ["0" * 64] * (limits.MAP_TILES + 1)})),
+        ("ack over-long string", tree("ack", {**ack, "mission_id": "m" * (limits.NAME_CHARS + 1)})),
+    ]
+    for kind, message in sorted(golden_messages().items()):
+        wire = codec.unpack_tree(codec.encode(message, mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1))
+        out.append((f"{kind} padded to 5 MB", tree(wire["kind"], {**wire["payload"], "padding": b"\0" * 5_000_000})))
+        out.append((f"{kind} on the ack key", tree(wire["kind"], wire["payload"])))
+    return out
+
+
+def attacker_role(attack: str, endpoint: str, certs: Path, workdir: Path, seconds: float, mbit: float) -> None:
+    """inspector-1, genuine certificate, attacking for `seconds` at up to `mbit` Mbit/s of what it
+    sends (0: as fast as it can; a radio link caps a real attacker); prints what it sent."""
+    import zenoh
+
+    from explorer.acl import size_filters
+    from explorer.channels import Keys
+    from explorer.transport import connect_retry, open_session
+    from schema import codec
+    from schema.messages import Ack
+
+    keys = Keys(MISSION)
+    sent = 0
+    # what the Explorer's router drops itself (Zenoh's low_pass_filter, explorer.acl.size_filters):
+    # puts on the ack key above the ack's bound never reach the handover node to be counted there
+    ack_limit = next(f["size_limit"] for f in size_filters() if "put" in f["messages"])
+    over_filter = 0
+    sent_bytes = 0
+    t_start = [0.0]
+
+    def pace(n_bytes: int) -> None:
+        """Hold the attack to `mbit` (each message costs at least OVERHEAD bytes on a link)."""
+        nonlocal sent_bytes
+        sent_bytes += max(n_bytes, OVERHEAD_BYTES)
+        if mbit > 0:
+            ahead = sent_bytes * 8 / (mbit * 1e6) - (time.monotonic() - t_start[0])
+            if ahead > 0:
+                time.sleep(ahead)
+
+    with open_session(
+        mode="peer", connect=[endpoint], tls=_tls(certs, "inspector-1"), extra_json5=connect_retry()
+    ) as session:
+        time.sleep(1.0)  # the link is up
+        (workdir / "attacking").touch()
+        t_start[0] = time.monotonic()
+        end = time.monotonic() + seconds
+        ack_key = keys.ack("inspector-1")
+        if attack == "oversized":
+            pub = session.declare_publisher(ack_key, congestion_control=zenoh.CongestionControl.BLOCK)
+            messages = _hostile_messages()
+            while time.monotonic() < end:
+                for _, blob in messages:
+                    if time.monotonic() >= end:
+                        break
+                    pub.put(blob)
+                    sent += 1
+                    over_filter += len(blob) > ack_limit
+                    pace(len(blob))
+                time.sleep(0.5)
+            pub.undeclare()
+        elif attack == "ack_flood":
+            pub = session.declare_publisher(ack_key, congestion_control=zenoh.CongestionControl.BLOCK)
+            msg = Ack(inspector_id="inspector-1", mission_id=MISSION, bundle_version=1, complete=True)
+            while time.monotonic() < end:
+                blob = codec.encode(msg, mission_id=MISSION, sender="inspector-1", seq=sent + 1, stamp_ns=1)
+                pub.put(blob)
+                sent += 1
+                pace(len(blob))
+            pub.undeclare()
+        elif attack == "query_flood":
+            hashes = json.loads((workdir / "hashes.json").read_text()) + [f"{i:064x}" for i in range(16)]
+            while time.monotonic() < end:
+                for reply in session.get(keys.chunk(hashes[sent % len(hashes)]), timeout=1.0):
+                    del reply
+                sent += 1
+                pace(0)
+        elif attack == "flap":
+            while time.monotonic() < end:
+                token = session.liveliness().declare_token(keys.alive("inspector-1", "inspector"))
+                token.undeclare()
+                sent += 2
+                pace(0)
+                pace(0)
+        else:
+            raise SystemExit(f"unknown attack {attack}")
+        time.sleep(1.0)  # what was put reaches the Explorer before the session closes
+    print(json.dumps({"attack": attack, "sent": sent, "dropped_by_router": over_filter}), flush=True)
+
+
+# --- the bench ----------------------------------------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _role(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, __file__, "role", *args], stdout=subprocess.PIPE, text=True, cwd=ROOT, env=None
+    )
+
+
+def _last_json(proc: subprocess.Popen, timeout: float) -> dict:
+    out, _ = proc.communicate(timeout=timeout)
+    lines = [line for line in out.splitlines() if line.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"role exited {proc.returncode} with {out[-2000:]!r}")
+    return json.loads(lines[-1])
+
+
+def _wait(path: Path, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{path} did not appear in {timeout} s")
+        time.sleep(0.05)
+
+
+def run_once(certs: Path, attack: str | None, seconds: float, tiles: int, mbit: float = 0.0) -> dict:
+    """One Explorer, one honest Inspector and, unless `attack` is None, one attacker."""
+    with tempfile.TemporaryDirectory(prefix="abuse-") as tmp:
+        workdir = Path(tmp)
+        endpoint = f"tls/localhost:{_free_port()}"
+        explorer = _role("explorer", endpoint, str(certs), str(workdir), str(tiles))
+        try:
+            _wait(workdir / "ready", 120)
+            attacker = None
+            if attack is not None:
+                attacker = _role("attacker", attack, endpoint, str(certs), str(workdir), str(seconds), str(mbit))
+                _wait(workdir / "attacking", 60)
+                time.sleep(min(1.0, seconds / 4))  # the attack is under way before the honest one starts
+            honest = _last_json(_role("inspector", endpoint, str(certs), str(workdir)), timeout=180)
+            attacked = _last_json(attacker, timeout=seconds + 120) if attacker is not None else None
+        finally:
+            (workdir / "stop").touch()
+        explorer_out = _last_json(explorer, timeout=60)
+    return {"attack": attack, "explorer": explorer_out, "honest": honest, "attacker": attacked}
+
+
+def make_certs(out: Path) -> Path:
+    certs = out / "mission"
+    subprocess.run(
+        [
+            str(ROOT / "deploy" / "tls" / "make-certs"),
+            str(certs),
+            "--inspector",
+            "inspector-1",
+            "--inspector",
+            "inspector-2",
+        ],
+        check=True,
+        capture_output=True,
+    )
+    return certs
+
+
+def summarise(baseline: dict, run: dict) -> dict:
+    """The figures of one attack against the undisturbed run."""
+    ex, base = run["explorer"], baseline["explorer"]
+    errors = ex["errors"]
+    sent = run["attacker"]["sent"]
+    if run["attack"] == "oversized":
+        counted = sum(errors.values())
+    elif run["attack"] == "ack_flood":
+        counted = errors.get("ack_rate_limited", 0) + ex["received"] - base["received"]
+    elif run["attack"] == "query_flood":
+        counted = errors.get("chunk_rate_limited", 0) + errors.get("unknown_chunk", 0) + ex["sent"] - base["sent"]
+    else:  # flap: every change is an event or a refusal; the honest token's one change aside
+        counted = ex["presence_events"] - base["presence_events"] + errors.get("presence_rate_limited", 0)
+    dropped_by_router = run["attacker"].get("dropped_by_router", 0)
+    return {
+        "attack": run["attack"],
+        "dropped_by_router": dropped_by_router,
+        "honest_completed": run["honest"]["completed"],
+        "honest_time_ratio": run["honest"]["seconds"] / baseline["honest"]["seconds"],
+        "explorer_peak_rss_ratio": ex["peak_rss_mb"] / base["peak_rss_mb"],
+        "explorer_peak_rss_mb": ex["peak_rss_mb"],
+        "explorer_cpu_ratio": ex["cpu_s"] / max(base["cpu_s"], 1e-3),
+        "sent": sent,
+        "counted": counted,
+        "errors": errors,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv and argv[0] == "role":
+        role, *args = argv[1:]
+        if role == "explorer":
+            explorer_role(args[0], Path(args[1]), Path(args[2]), int(args[3]))
+        elif role == "inspector":
+            inspector_role(args[0], Path(args[1]), Path(args[2]))
+        elif role == "attacker":
+            attacker_role(args[0], args[1], Path(args[2]), Path(args[3]), float(args[4]), float(args[5]))
+        return 0
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=float, default=6.0, help="how long each attack lasts")
+    parser.add_argument("--tiles", type=int, default=60, help="map tiles of the bundle the honest Inspector fetches")
+    parser.add_argument("--attacks", default=",".join(ATTACKS))
+    parser.add_argument(
+        "--attacker-mbit",
+        default="4,0",
+        help="the attacker's rate caps, Mbit/s, one table each (4: a breadcrumb radio hop; 0: as fast as loopback allows)",
+    )
+    parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
+    args = parser.parse_args(argv)
+    tables = {}
+    with tempfile.TemporaryDirectory(prefix="abuse-certs-") as tmp:
+        certs = make_certs(Path(tmp))
+        baseline = run_once(certs, None, args.seconds, args.tiles)
+        for mbit in (float(m) for m in args.attacker_mbit.split(",")):
+            tables[mbit] = [
+                summarise(baseline, run_once(certs, a, args.seconds, args.tiles, mbit)) for a in args.attacks.split(",")
+            ]
+    print(
+        f"undisturbed: honest Inspector {baseline['honest']['seconds']:.2f} s, Explorer peak RSS "
+        f"{baseline['explorer']['peak_rss_mb']:.0f} MB, CPU {baseline['explorer']['cpu_s']:.2f} s"
+    )
+    for mbit, rows in tables.items():
+        print(f"attacker {'uncapped (loopback)' if mbit == 0 else f'at {mbit:g} Mbit/s'}:")
+        print(
+            f"{'attack':<12} {'honest':>7} {'time x':>7} {'RSS x':>6} {'CPU x':>6} {'sent':>8} {'counted':>8} {'router':>7}  reasons"
+        )
+        for r in rows:
+            reasons = ", ".join(f"{k} {v}" for k, v in sorted(r["errors"].items()))
+            print(
+                f"{r['attack']:<12} {str(r['honest_completed']):>7} {r['honest_time_ratio']:7.2f} "
+                f"{r['explorer_peak_rss_ratio']:6.2f} {r['explorer_cpu_ratio']:6.2f} {r['sent']:8d} {r['counted']:8d} "
+                f"{r['dropped_by_router']:7d}  {reasons}"
+            )
+    if args.out is not None:
+        args.out.write_text(
+            json.dumps({"baseline": baseline, "attacks": {str(m): rows for m, rows in tables.items()}}, indent=1)
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,64 @@
+"""The abuse bench as a test (issue 20 part 7): separate processes over mutual TLS, the attacker
+holding the genuine inspector-1 certificate, as fast as loopback lets it (the worst case for
+what is counted and for memory), while the honest inspector-2 completes its handover. Counts and memory, never time: every hostile message is
+counted by the Explorer by reason or dropped by its router's size filter, the honest Inspector
+completes the Explorer's version under every attack, and the Explorer's peak RSS stays within
+1.3x of the undisturbed run (the times are bench/abuse.py's, docs/security.md)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(shutil.which("openssl") is None, reason="make-certs needs openssl")]
+
+
+@pytest.fixture(scope="module")
+def abuse(tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("abuse") / "abuse.json"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    subprocess.run(
+        [sys.executable, "bench/abuse.py", *"--seconds 3 --tiles 30 --attacker-mbit 0".split(), "--out", str(out)],
+        cwd=ROOT,
+        env=env,
+        check=True,
+        capture_output=True,
+        timeout=900,
+    )
+    return json.loads(out.read_text())
+
+
+def _rows(abuse: dict) -> dict[str, dict]:
+    return {r["attack"]: r for r in abuse["attacks"]["0.0"]}
+
+
+def test_the_honest_inspector_completes_under_every_attack(abuse):
+    assert abuse["baseline"]["honest"]["completed"] == 1
+    for attack, row in _rows(abuse).items():
+        assert row["honest_completed"] == 1, attack
+
+
+def test_every_hostile_message_is_counted_or_dropped_by_the_router(abuse):
+    rows = _rows(abuse)
+    for attack in ("oversized", "ack_flood", "query_flood"):
+        row = rows[attack]
+        assert row["sent"] > 0 and row["counted"] + row["dropped_by_router"] == row["sent"], (attack, row)
+    oversized = rows["oversized"]["errors"]
+    assert oversized.get("OversizedMessageError", 0) > 0 and oversized.get("UnknownKindError", 0) > 0
+    assert rows["oversized"]["dropped_by_router"] > 0, "acks over the kind's bound never reach the node"
+    assert rows["ack_flood"]["errors"].get("ack_rate_limited", 0) > 0
+    # Zenoh may merge a token declared and undeclared before it travels: what arrives is counted
+    flap = rows["flap"]
+    assert 0 < flap["counted"] <= flap["sent"] and flap["errors"].get("presence_rate_limited", 0) > 0
+
+
+def test_the_explorers_memory_stays_within_1_3x(abuse):
+    for attack, row in _rows(abuse).items():
+        assert row["explorer_peak_rss_ratio"] <= 1.3, (attack, row["explorer_peak_rss_mb"])
