@@ -263,6 +263,26 @@ StateOption = Annotated[
     Path | None, typer.Option("--state", help="state folder: checkpoints, chunks, bundles (default nodes.state_dir)")
 ]
 MissionOption = Annotated[str | None, typer.Option("--mission", help="mission id (default mission_id)")]
+ProfileOption = Annotated[
+    bool | None,
+    typer.Option(
+        "--secure/--insecure",
+        help="--secure: refuse to start unless mutual TLS, access control and bundle signing are all set; --insecure: "
+        "a lab run with whatever is set, after a warning (= security.profile secure/lab; neither: secure when the "
+        "TLS files are set, docs/security.md)",
+    ),
+]
+
+
+def _explorer_config(prog, config, set_, endpoint, state, mission, secure, extra=()):
+    """`_node_config` of an Explorer process (`prog`: its command, for the banner), held to its
+    security profile."""
+    from explorer.cli_errors import enforce_profile, profile_override
+    from explorer.security_profile import explorer_pieces
+
+    cfg = _node_config(config, set_, endpoint, state, mission, [*extra, *profile_override(secure)])
+    enforce_profile(explorer_pieces(cfg.nodes), cfg.security.profile, prog)
+    return cfg
 
 
 def _node_config(config, set_, endpoint, state, mission, extra=()):
@@ -317,6 +337,7 @@ def node_perceive(
     endpoint: EndpointOption = None,
     state: StateOption = None,
     mission: MissionOption = None,
+    secure: ProfileOption = None,
 ) -> None:
     """See + Locate per frame; puts AugmentedCloud and Odometry messages."""
     from explorer.cli_errors import stop_on_signals
@@ -325,8 +346,15 @@ def node_perceive(
     _logging()
     if (input is None) == (not live):
         raise typer.BadParameter("give exactly one of --input BAG and --live")
-    cfg = _node_config(
-        config, set_, endpoint, state, mission, [f"nodes.replay_rate={rate}"] if rate is not None else []
+    cfg = _explorer_config(
+        "explorer node perceive",
+        config,
+        set_,
+        endpoint,
+        state,
+        mission,
+        secure,
+        [f"nodes.replay_rate={rate}"] if rate is not None else [],
     )
     run_perceive(cfg, input, stop_on_signals(), truth=truth)
 
@@ -342,11 +370,13 @@ def _node_command(name: str, load_node: Callable[[], type], doc: str) -> None:
         endpoint: EndpointOption = None,
         state: StateOption = None,
         mission: MissionOption = None,
+        secure: ProfileOption = None,
     ) -> None:
         from explorer.cli_errors import stop_on_signals
 
         _logging()
-        load_node()(_node_config(config, set_, endpoint, state, mission)).run(stop_on_signals())
+        cfg = _explorer_config(f"explorer node {name}", config, set_, endpoint, state, mission, secure)
+        load_node()(cfg).run(stop_on_signals())
 
     command.__doc__ = doc
     command.__name__ = f"node_{name}"
@@ -387,13 +417,14 @@ def serve(
     endpoint: EndpointOption = None,
     state: StateOption = None,
     mission: MissionOption = None,
+    secure: ProfileOption = None,
 ) -> None:
     """All three Explorer processes (handover, map, perceive), each its own OS process and Zenoh
     session; stops them when the replay is over and the last bundle is out, or on Ctrl-C."""
     from explorer.nodes.serve import serve_all
 
     _logging()
-    cfg = _node_config(config, set_, endpoint, state, mission)
+    cfg = _explorer_config("explorer serve", config, set_, endpoint, state, mission, secure)
     raise typer.Exit(serve_all(cfg, input, rate, config, set_ or [], exit_when_acked, timeout))
 
 
@@ -440,6 +471,7 @@ def relay(
     ] = None,
     config: ConfigOption = None,
     set_: SetOption = None,
+    secure: ProfileOption = None,
 ) -> None:
     """A breadcrumb relay: keeps the Explorer's newest signed bundle and its chunks on disk,
     serves them downstream whether or not the Explorer is reachable, carries acks back
@@ -465,13 +497,18 @@ def relay(
     for field, path in (("tls_root_ca", tls_ca), ("tls_certificate", tls_cert), ("tls_private_key", tls_key)):
         if path is not None:
             extra.append(f"nodes.{field}={json.dumps(str(path))}")
-    cfg = _node_config(config, set_, listen, None, mission, extra)
+    from explorer.cli_errors import enforce_profile, profile_override
+
+    cfg = _node_config(config, set_, listen, None, mission, [*extra, *profile_override(secure)])
     try:
         for endpoint in (upstream, listen):
             check_endpoint(endpoint)
         key = load_public_key(explorer_key)
     except ValueError as exc:
         raise typer.BadParameter(one_line(exc)) from exc
+    from explorer.security_profile import relay_pieces
+
+    enforce_profile(relay_pieces(cfg.nodes), cfg.security.profile, "explorer relay")
     tls = TlsFiles.of(cfg.nodes)
     node = RelayNode(cfg, upstream, listen, store, [key], relay_id=relay_id, explorer_id=explorer_id, tls=tls)
     node.run(stop_on_signals())
@@ -510,7 +547,8 @@ def demo(
         bool,
         typer.Option(
             "--secure",
-            help="mutual TLS, access control and signed bundles, with identities made for this run (docs/security.md)",
+            help="mutual TLS, access control and signed bundles, with identities made for this run, every process "
+            "started with --secure (= security.profile secure; without: a lab run, docs/security.md)",
         ),
     ] = False,
 ) -> None:
@@ -527,6 +565,7 @@ def demo(
     if model:
         extra.append(f"see.model_dir={json.dumps(str(model.resolve()))}")
     cfg = _mission_config(config, set_, extra)
+    secure = secure or cfg.security.profile == "secure"
     if cfg.see.segmenter == "clipseg" and cfg.see.model_dir is None:
         raise typer.BadParameter(
             "--segmenter clipseg needs --model DIR (a bundle written by `explorer model export`, docs/models.md)"

@@ -10,6 +10,9 @@ on stderr with exit code 2. Anything else (a bug) is one line too, with exit cod
 traceback is still there for whoever needs it: `--debug` anywhere on the command line, or
 `PERSEPHONE_DEBUG=1` in the environment.
 
+And one way for every process of a mission to start under its security profile
+(`enforce_profile`: a partial setup refused as one line, a lab run announced by a banner).
+
 And one way for a long-running command (a node, `inspector listen`) to be stopped:
 `stop_on_signals`. Here rather than with the nodes, so the Inspector needs no Explorer node code.
 """
@@ -35,6 +38,23 @@ def stop_on_signals() -> threading.Event:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     return stop
+
+
+def profile_override(secure: bool | None) -> list[str]:
+    """`--secure` / `--insecure` (True / False) as the `security.profile` config override; none
+    without either."""
+    return [] if secure is None else [f"security.profile={'secure' if secure else 'lab'}"]
+
+
+def enforce_profile(pieces: Any, profile: str | None, prog: str) -> None:
+    """Hold a process's security `pieces` (explorer.security_profile.Pieces) to `profile`: a
+    partial setup raises SecurityProfileError (a ValueError: `run_cli` prints it as one line,
+    exit 2); a lab run prints its WARNING banner on stderr."""
+    from explorer.security_profile import check
+
+    banner = check(pieces, profile).banner(prog)  # type: ignore[arg-type]
+    if banner is not None:
+        print(banner, file=sys.stderr, flush=True)
 
 
 def one_line(exc: BaseException) -> str:

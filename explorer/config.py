@@ -718,6 +718,18 @@ class RelayConfig(StageConfig):
     stats_every_s: float = Field(1.0, gt=0.0, description="STORE/stats/relay.json is rewritten this often")
 
 
+class SecurityConfig(StageConfig):
+    """The security profile every process of the mission starts under (docs/security.md,
+    explorer/security_profile.py); the `--secure` / `--insecure` flags override it."""
+
+    profile: Literal["secure", "lab"] | None = Field(
+        None,
+        description="secure: mutual TLS, access control and bundle signing (Explorer), --explorer-key (Inspector, relay) "
+        "all required, a missing one refused at start; lab: runs with whatever is set, after a WARNING banner naming "
+        "what is off; null: secure when the TLS files are set, else lab",
+    )
+
+
 class MissionConfig(StageConfig):
     """Everything a run needs, one section per stage."""
 
@@ -735,6 +747,7 @@ class MissionConfig(StageConfig):
     perceive: PerceiveConfig = Field(default_factory=PerceiveConfig)
     inspector: InspectorConfig = Field(default_factory=InspectorConfig)
     relay: RelayConfig = Field(default_factory=RelayConfig)
+    security: SecurityConfig = Field(default_factory=SecurityConfig)
 
 
 def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:

@@ -17,7 +17,7 @@ import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from explorer.supervisor import Supervisor
 from explorer.transport import local_endpoint
@@ -171,7 +171,9 @@ class Mission:
     on it, every other process connects to it); `state`: the Explorer's state folder;
     `config_file` and `overrides`: the YAML config and `--set` items of every Explorer process
     (`explorer_zenoh`: the Zenoh file they start from, as `nodes.zenoh_config`); `security`:
-    mutual TLS, access control and signed bundles for every process; `logs`: a process's log
+    mutual TLS, access control and signed bundles for every process; `profile`: the security
+    profile every process is started under, `--secure` or `--insecure` (lab) on its command line
+    (None: neither, the process infers it: explorer/security_profile.py); `logs`: a process's log
     is `logs/<name>.log` (None: inherited); `env`: variables set for every process; `cwd`: where
     they run (None: here; relative paths above are then read from here)."""
 
@@ -182,6 +184,7 @@ class Mission:
     overrides: tuple[str, ...] = ()
     explorer_zenoh: Path | None = None
     security: Security | None = None
+    profile: Literal["secure", "lab"] | None = None
     logs: Path | None = None
     env: Mapping[str, str] = field(default_factory=dict)
     cwd: Path | None = None
@@ -193,6 +196,10 @@ class Mission:
         `config_file` and `overrides` are handed on to its nodes unchanged)."""
         nodes = config.nodes
         return cls(config.mission_id, nodes.endpoint, Path(nodes.state_dir), config_file, tuple(overrides), **kwargs)
+
+    def profile_args(self) -> list[str]:
+        """`--secure`, `--insecure` or nothing, as `profile` says."""
+        return {"secure": ["--secure"], "lab": ["--insecure"], None: []}[self.profile]
 
     def _process(self, name: str, argv: list[str], **kwargs) -> Process:
         log = self.logs / f"{name}.log" if self.logs is not None else None
@@ -208,7 +215,7 @@ class Mission:
             sets.append(f"nodes.zenoh_config={self.explorer_zenoh}")
         if self.security is not None:
             sets += self.security.explorer_overrides()
-        return args + _sets(sets)
+        return args + self.profile_args() + _sets(sets)
 
     def node(
         self,
@@ -285,6 +292,7 @@ class Mission:
             argv += ["--zenoh-config", str(zenoh_config)]
         if self.security is not None:
             argv += self.security.inspector_args(inspector_id or "inspector-1")
+        argv += self.profile_args()
         if exit_after_version is not None:
             argv += ["--exit-after-version", str(exit_after_version)]
         argv += _sets(overrides)

@@ -106,6 +106,14 @@ def listen(
             help="the Explorer the --explorer-key keys belong to (its certificate's common name); a bundle naming another Explorer is refused",
         ),
     ] = None,
+    secure: Annotated[
+        bool | None,
+        typer.Option(
+            "--secure/--insecure",
+            help="--secure: refuse to start without mutual TLS and --explorer-key; --insecure: a lab run with whatever "
+            "is given, after a warning (= security.profile secure/lab; neither: secure over a tls/ endpoint, docs/security.md)",
+        ),
+    ] = None,
 ) -> None:
     """Receive the handover (resuming from OUT/chunks), verify it and plan stand-off poses."""
     import logging
@@ -139,10 +147,16 @@ def listen(
             "a tls/ endpoint needs --tls-ca/--tls-cert/--tls-key, and they need a tls/ endpoint", param_hint="--connect"
         )
     trusted = [load_public_key(p) for p in explorer_keys or []]
+    from explorer.cli_errors import enforce_profile, profile_override
+    from explorer.security_profile import inspector_pieces
+
+    overrides = [*(set_ or []), *([f"inspector.eta_m={eta!r}"] if eta is not None else []), *profile_override(secure)]
     try:
-        cfg = load_config(config, [*(set_ or []), *([f"inspector.eta_m={eta!r}"] if eta is not None else [])]).inspector
+        mission_cfg = load_config(config, overrides)
     except ValueError as exc:  # pydantic's ValidationError included
         raise typer.BadParameter(one_line(exc), param_hint="--config/--set/--eta") from exc
+    enforce_profile(inspector_pieces(tls is not None, len(trusted)), mission_cfg.security.profile, "inspector listen")
+    cfg = mission_cfg.inspector
     result = run_listen(
         connect,
         mission,

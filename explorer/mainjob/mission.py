@@ -84,12 +84,15 @@ def run_mission(
     logs.mkdir(parents=True, exist_ok=True)
     state, inspector_out = out / "explorer_state", out / "inspector"
     n_scans = _bag_scans(recording / "bag")
+    security = Security.of_nodes(config.nodes, config.robot_id)
     mission = Mission(
         config.mission_id,
         endpoint,
         state,
         config_file=config_file,
-        security=Security.of_nodes(config.nodes, config.robot_id),
+        security=security,
+        # Secured: every process is started with --secure, so a piece lost on the way is a refusal.
+        profile="secure" if security is not None else None,
         logs=logs,
         cwd=ROOT,
     )

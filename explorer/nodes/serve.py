@@ -79,9 +79,9 @@ def serve_all(
     node resumes from its checkpoint and perceive's scan cache, the handover node from its
     store). Returns an exit code."""
     keys, robot = Keys(cfg.mission_id), cfg.robot_id
-    handover_node, map_node, perceive_node = Mission.of_config(cfg, config_file, overrides).nodes(
-        bag, rate, max_restarts
-    )
+    handover_node, map_node, perceive_node = Mission.of_config(
+        cfg, config_file, overrides, profile=cfg.security.profile
+    ).nodes(bag, rate, max_restarts)
     check_endpoint_free(cfg.nodes.endpoint)
     code = 0
     with Supervisor(handle_signals=True) as nodes:  # stops perceive, map, handover (SIGINT) however this ends
