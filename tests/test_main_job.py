@@ -156,8 +156,17 @@ def test_secure_main_job_hands_over_the_same_bundle(job, root):
     assert summary["received_equals_sent"]
     for name in ("ca.crt", "explorer-1.crt", "inspector-1.crt", "bundle-signing.pub"):
         assert (secure.out / "tls" / name).is_file(), name
-    listen = (secure.out / "logs" / "commands.txt").read_text().splitlines()[0]
+    listen, serve = (secure.out / "logs" / "commands.txt").read_text().splitlines()
     assert "--tls-cert" in listen and "--explorer-key" in listen
+    # Every process started under the secure profile (a piece lost on the way would be refused),
+    # serve's nodes too; the plain run is a lab run and says so in every process's log.
+    assert "--secure" in listen.split() and "--secure" in serve.split()
+    for node in ("handover", "map", "perceive"):
+        config = load_config(secure.out / "explorer_state" / "config" / f"{node}.yaml")
+        assert config.security.profile == "secure", node
+    for log in ("inspector.log", "explorer.log"):
+        assert "NOT SECURED" not in (secure.out / "logs" / log).read_text(), log
+        assert "WARNING: NOT SECURED (no TLS files" in (job.out / "logs" / log).read_text(), log
     # The Inspector checked every bundle's signature: it was given the key and refused none.
     assert "signatures are NOT checked" not in (secure.out / "logs" / "inspector.log").read_text()
     assert not summary["link"]["inspector"].get("errors")

@@ -302,6 +302,7 @@ INSPECTOR_MAY_IMPORT = (
     "explorer.config",
     "explorer.pcd",
     "explorer.cli_errors",
+    "explorer.security_profile",
     "explorer.notify",
 )
 EXPORT_EXTRA = ("torch", "transformers", "onnx", "explorer_tools")
@@ -370,6 +371,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "explorer.config",
             "explorer.files",
             "explorer.cli_errors",
+            "explorer.security_profile",
             "explorer.pcd",
             "explorer.notify",
         ),

@@ -233,11 +233,14 @@ def test_secured_serve_and_inspector_end_to_end(certs, tmp_path, supervisor):
         state,
         overrides=("nodes.publish_every_frames=10",),
         security=Security(mission, name_explorer=False),
+        profile="secure",  # `--secure` on serve (handed on to its nodes) and on listen
         logs=tmp_path,
         cwd=ROOT,
     )
-    spec.inspector(out).start(supervisor)
+    listen = spec.inspector(out)
     serve = spec.serve(recording, 0, exit_when_acked="inspector-1", timeout_s=200)
+    assert "--secure" in listen.cmd and "--secure" in serve.cmd
+    listen.start(supervisor)
     try:
         served = subprocess.run(serve.cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     finally:
@@ -245,6 +248,9 @@ def test_secured_serve_and_inspector_end_to_end(certs, tmp_path, supervisor):
     log = (tmp_path / "inspector.log").read_text()
     assert served.returncode == 0, served.stderr[-4000:]
     assert "signed by key" in served.stderr
+    assert "NOT SECURED" not in served.stderr + log
+    for node in ("handover", "map", "perceive"):  # serve started each node under the secure profile
+        assert "profile: secure" in (state / "config" / f"{node}.yaml").read_text(), node
     last = codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
     plan = codec.decode_as((out / "plan.msgpack").read_bytes(), StandoffPlan)
     assert plan.bundle_version == last.bundle_version and plan.targets, log[-3000:]

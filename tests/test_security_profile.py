@@ -112,7 +112,14 @@ def test_the_pieces_come_from_the_config_and_the_options(tmp_path):
 def certs(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("tls")
     subprocess.run(
-        [str(Path(__file__).parents[1] / "deploy" / "tls" / "make-certs"), str(folder), "--inspector", "inspector-1"],
+        [
+            str(Path(__file__).parents[1] / "deploy" / "tls" / "make-certs"),
+            str(folder),
+            "--inspector",
+            "inspector-1",
+            "--relay",
+            "relay-1",
+        ],
         check=True,
         capture_output=True,
         timeout=60,
@@ -157,6 +164,18 @@ REFUSED = [
     ),
     # --secure on a clear link: everything missing.
     ("explorer", lambda c, t: ["node", "map", "--state", str(t), "--secure"], ["mutual TLS", "nodes.signing_key"]),
+    # serve, TLS only: refused before it starts any node.
+    ("explorer", lambda c, t: ["serve", "--input", str(c), "--state", str(t), *_explorer_tls(c)], ["access_control"]),
+    # A relay over TLS whose router has no access control.
+    (
+        "explorer",
+        lambda c, t: (
+            ["relay", "--upstream", "tls/127.0.0.1:1", "--listen", "tls/127.0.0.1:2", "--store", str(t)]
+            + ["--explorer-key", str(c / "bundle-signing.pub"), "--tls-ca", str(c / "ca.crt")]
+            + ["--tls-cert", str(c / "relay-1.crt"), "--tls-key", str(c / "relay-1.key")]
+        ),
+        ["access control on its router"],
+    ),
     # An Inspector over TLS without --explorer-key.
     (
         "inspector",
