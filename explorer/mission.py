@@ -66,8 +66,10 @@ class Security:
     mission CA `ca.crt`, `<name>.crt`/`<name>.key` per identity (the certificate's common name
     is the identity the router's access control sees) and the Explorer's bundle-signing key
     `bundle-signing.key` (its public half `.pub` goes to every Inspector). `signed`: the
-    Explorer signs its bundles and Inspectors accept only those; `name_explorer`: an Inspector
-    also refuses a bundle that names another Explorer than `explorer_id`."""
+    Explorer signs its bundles and Inspectors accept only those (False: a partial setup, which
+    its processes refuse at start unless the mission's `profile` is "lab",
+    explorer/security_profile.py); `name_explorer`: an Inspector also refuses a bundle that
+    names another Explorer than `explorer_id`."""
 
     folder: Path
     explorer_id: str = "explorer-1"

@@ -64,6 +64,19 @@ def test_of_config_is_what_serve_hands_its_nodes(tmp_path):
     assert mission.node("map").log is None
 
 
+def test_the_profile_is_on_every_command_the_cli_parses_it_and_serve_hands_it_on(tmp_path):
+    (tmp_path / "rec").mkdir()
+    for profile, secure in (("secure", True), ("lab", False), (None, None)):
+        mission = _mission(tmp_path, profile=profile)
+        commands = [mission.serve(tmp_path / "rec", 0.0), *mission.nodes(tmp_path / "rec", 0.0)]
+        for process in commands:
+            assert _parsed(explorer_app, process.cmd[3:])["secure"] is secure, (profile, process.name)
+        assert _parsed(inspector_app, mission.inspector(tmp_path / "out").cmd[3:])["secure"] is secure, profile
+    # What serve gives its nodes: the profile its own config ended with (flag or file).
+    cfg = load_config(overrides=["security.profile=lab"])
+    assert Mission.of_config(cfg, None, [], profile=cfg.security.profile).node("map").cmd.count("--insecure") == 1
+
+
 def test_the_inspector_dials_a_listener_on_every_interface_on_loopback(tmp_path):
     listen = _mission(tmp_path).inspector(tmp_path / "out", "inspector-2", eta_m=1.5, overrides=["inspector.x=1"])
     params = _parsed(inspector_app, listen.cmd[3:])
