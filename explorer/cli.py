@@ -471,7 +471,14 @@ def relay(
     ] = None,
     config: ConfigOption = None,
     set_: SetOption = None,
-    secure: ProfileOption = None,
+    secure: Annotated[
+        bool | None,
+        typer.Option(
+            "--secure/--insecure",
+            help="--secure: refuse to start unless mutual TLS and access control on its router are set; --insecure: "
+            "a lab run, after a warning (= security.profile secure/lab; neither: secure with the TLS files)",
+        ),
+    ] = None,
 ) -> None:
     """A breadcrumb relay: keeps the Explorer's newest signed bundle and its chunks on disk,
     serves them downstream whether or not the Explorer is reachable, carries acks back

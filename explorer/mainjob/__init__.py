@@ -126,6 +126,10 @@ def run_main_job(
     if secure:
         config = secure_config(config, out / "tls")
         print(f"link: mutual TLS, access control, signed bundles (identities in {out / 'tls'})", flush=True)
+    else:
+        print(
+            "link: plain TCP on loopback, a lab run: no TLS, no access control, unsigned bundles (--secure)", flush=True
+        )
     dump_config(config, config_file)
 
     t = time.monotonic()
