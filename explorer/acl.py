@@ -3,7 +3,7 @@
 Each row of `explorer.channels` says what a role other than an Explorer may do on it
 (`channels.Rights`: receive, and the one key it may put or declare a token on). Here those rights
 become the Zenoh `access_control` section, one policy per certificate common name
-(docs/security.md). A new role (a relay) is rights on the rows plus its names here.
+(docs/security.md). A new role (a relay, a live-input bridge) is rights on the rows plus its names here.
 """
 
 from __future__ import annotations
@@ -48,38 +48,65 @@ def receivable(role: str) -> list[str]:
     )
 
 
-def own_keys(role: str, common_name: str) -> dict[str, list[str]]:
+def check_ros_keys(ros_keys: Sequence[str]) -> list[str]:
+    """The live-input keys (`nodes.ros_keys`' values) as ACL key expressions, checked: each is a
+    plain key (no wildcard, no `@` chunk, no empty chunk), outside `persephone/`, since a bridge
+    may put on every one of them and a key under `persephone/` would let it put Explorer data."""
+    keys: list[str] = []
+    for key in ros_keys:
+        chunks = str(key).split("/")
+        if not all(chunks) or any(c in key for c in "*$?#") or any(c.startswith("@") for c in chunks):
+            raise ValueError(f"live-input key {key!r}: a plain key (no wildcard, no @ chunk, no empty chunk)")
+        if chunks[0] == "persephone":
+            raise ValueError(f"live-input key {key!r} lies under persephone/: the bridge could put Explorer data there")
+        keys.append(key) if key not in keys else None
+    return keys
+
+
+def own_keys(role: str, common_name: str, ros_keys: Sequence[str] = ()) -> dict[str, list[str]]:
     """The key expressions a certificate of `role` with this common name may put or declare a
-    token on, by ACL message type, in table order."""
+    token on, by ACL message type, in table order. A right on `{ros_key}` gives one key per
+    live-input key in `ros_keys`."""
     own: dict[str, list[str]] = {}
     for ch in CHANNELS:
         rights = ch.rights_of(role)
-        if rights is not None and rights.own is not None:
-            own.setdefault(rights.own_message, []).append(rights.own.format(cn=common_name))
-    return own
+        if rights is None or rights.own is None:
+            continue
+        expanded = (
+            [rights.own.format(cn=common_name, ros_key=k) for k in ros_keys]
+            if "{ros_key}" in rights.own
+            else [rights.own.format(cn=common_name)]
+        )
+        keys = own.setdefault(rights.own_message, [])
+        keys.extend(k for k in expanded if k not in keys)
+    return {message: keys for message, keys in own.items() if keys}
 
 
-def _role(role: str, names: Sequence[str]) -> tuple[list[dict], list[dict], list[dict]]:
+def _role(role: str, names: Sequence[str], ros_keys: Sequence[str] = ()) -> tuple[list[dict], list[dict], list[dict]]:
     """The rules, subjects and policies of every certificate of `role`."""
     readable = receivable(role)
-    rules: list[dict[str, Any]] = [
-        # What it may receive (the router forwards it): the handover, presence, stats answers.
-        {
-            "id": f"{role}-receive",
-            "permission": "allow",
-            "flows": ["egress"],
-            "messages": _ALL_MESSAGES,
-            "key_exprs": readable,
-        },
-        # What it may ask for: declarations of interest and queries (answered only by the Explorer).
-        {
-            "id": f"{role}-ask",
-            "permission": "allow",
-            "flows": ["ingress"],
-            "messages": _ASK_MESSAGES,
-            "key_exprs": readable,
-        },
-    ]
+    rules: list[dict[str, Any]] = (
+        [
+            # What it may receive (the router forwards it): the handover, presence, stats answers.
+            {
+                "id": f"{role}-receive",
+                "permission": "allow",
+                "flows": ["egress"],
+                "messages": _ALL_MESSAGES,
+                "key_exprs": readable,
+            },
+            # What it may ask for: declarations of interest and queries (answered only by the Explorer).
+            {
+                "id": f"{role}-ask",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": _ASK_MESSAGES,
+                "key_exprs": readable,
+            },
+        ]
+        if readable
+        else []  # a role that receives nothing (a bridge) gets no rule with an empty key list
+    )
     # What every name of the role may send in on a channel itself (`Rights.send`: a relay's
     # re-published bundles, chunk answers, forwarded acks), one rule per channel.
     sends = []
@@ -96,6 +123,7 @@ def _role(role: str, names: Sequence[str]) -> tuple[list[dict], list[dict], list
                 }
             )
     rules += sends
+    asks = [f"{role}-receive", f"{role}-ask"] if readable else []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for name in names:
@@ -108,14 +136,14 @@ def _role(role: str, names: Sequence[str]) -> tuple[list[dict], list[dict], list
                 "messages": _OWN_MESSAGES[message],
                 "key_exprs": keys,
             }
-            for message, keys in own_keys(role, name).items()
+            for message, keys in own_keys(role, name, ros_keys).items()
         ]
         rules += own
         subjects.append({"id": f"{role} {name}", "cert_common_names": [name]})
         policies.append(
             {
                 "id": f"{role} {name}",
-                "rules": [f"{role}-receive", f"{role}-ask", *(r["id"] for r in sends), *(r["id"] for r in own)],
+                "rules": [*asks, *(r["id"] for r in sends), *(r["id"] for r in own)],
                 "subjects": [f"{role} {name}"],
             }
         )
@@ -123,7 +151,10 @@ def _role(role: str, names: Sequence[str]) -> tuple[list[dict], list[dict], list
 
 
 def handover_acl(
-    explorers: list[str], inspectors: list[str], others: Mapping[str, Sequence[str]] | None = None
+    explorers: list[str],
+    inspectors: list[str],
+    others: Mapping[str, Sequence[str]] | None = None,
+    ros_keys: Sequence[str] = (),
 ) -> dict[str, Any]:
     """The Explorer router's `access_control` section. Default deny. Certificate common names in
     `explorers` may do anything under `persephone/` (the Explorer's own nodes connect with its
@@ -134,24 +165,32 @@ def handover_acl(
     roles' names (role -> common names), each getting the rows' rights of its role. Any other
     peer, even with a certificate of the mission CA, gets nothing.
 
+    `ros_keys`: the live-input keys (`nodes.ros_keys`' values, outside `persephone/`): the
+    Explorer's identities may do anything on them too (perceive subscribes), and each name of
+    role `bridge` in `others` may put on them and do nothing else (the `ros_input` row's rights):
+    it reads nothing, puts no Persephone key, declares no token or queryable.
+
     Rules are from the router's side: `ingress` is what a peer sends it, `egress` what it
     forwards to a peer. Key chunks starting with `@` (the advanced publisher's cache and
     heartbeats under `.../@adv/...`) are verbatim: `**` does not cover them, so they are named."""
     if not explorers:
         raise ValueError("access control needs at least one Explorer identity")
+    live = check_ros_keys(ros_keys)
+    if (others or {}).get("bridge") and not live:
+        raise ValueError("bridge identities put on the live-input keys: give ros_keys (nodes.ros_keys)")
     rules: list[dict[str, Any]] = [
         {
             "id": "explorer",
             "permission": "allow",
             "flows": ["ingress", "egress"],
             "messages": _ALL_MESSAGES,
-            "key_exprs": ["persephone/**", "persephone/**/@adv/**"],
+            "key_exprs": ["persephone/**", "persephone/**/@adv/**", *live],
         }
     ]
     subjects: list[dict[str, Any]] = [{"id": "explorers", "cert_common_names": list(explorers)}]
     policies: list[dict[str, Any]] = [{"id": "explorers", "rules": ["explorer"], "subjects": ["explorers"]}]
     for role, names in {"inspector": inspectors, **(others or {})}.items():
-        role_rules, role_subjects, role_policies = _role(role, names)
+        role_rules, role_subjects, role_policies = _role(role, names, live)
         rules, subjects, policies = rules + role_rules, subjects + role_subjects, policies + role_policies
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
@@ -173,6 +212,8 @@ def size_filters() -> list[dict[str, Any]]:
     queries: list[str] = []
     for ch in CHANNELS:
         for rights in ch.rights:
+            if "{ros_key}" in (rights.own or ""):
+                continue  # ROS 2 CDR, no schema kind: perceive's decoder refuses what does not parse
             put_keys = [rights.own.replace("{cn}", "*")] if rights.own_message == "put" and rights.own else []
             put_keys += [rights.scope] if "put" in rights.send else []
             if put_keys:

@@ -290,7 +290,9 @@ class Rights:
     `receive`: it may subscribe to / query the channel and be forwarded its samples and replies;
     `own`: the one key expression it may put (`put`), declare a liveliness token on
     (`liveliness_token`) or answer (`queryable`: declare a queryable and reply), `{cn}`
-    standing for its certificate's common name. `send`: more ACL message types it may send in
+    standing for its certificate's common name, and `{ros_key}` for each live-input key the
+    config names (`nodes.ros_keys`: a key of the robot's own, given to the ACL by
+    `handover_acl(ros_keys=)`, not a Persephone key). `send`: more ACL message types it may send in
     on `scope` itself, for every name: a breadcrumb relay (docs/relay.md) re-publishes bundles,
     answers chunk queries and forwards any Inspector's ack; what it sends it cannot forge
     (bundles are signed, chunks named by their hash, acks checked against their key)."""
@@ -465,7 +467,9 @@ CHANNELS: tuple[Channel, ...] = (
         ("bridge",),
         ("perceive",),
         Qos(),
-        "live sensor input (a zenoh-bridge-ros2dds forwards the robot's topics)",
+        "live sensor input (a zenoh-bridge-ros2dds forwards the robot's topics); under access control the bridge's "
+        "certificate (`bridge-<robot>`, in `nodes.bridge_identities`) may put on the configured keys and nothing else",
+        rights=(Rights("bridge", "{ros_key}", receive=False, own="{ros_key}", own_message="put"),),
         key_doc="<nodes.ros_keys> (config)",
     ),
     Channel(
@@ -930,6 +934,10 @@ def liveliness_get(session, keys: Keys, robot: str, node: str, timeout_s: float 
 _VERBS = {"put": "put", "liveliness_token": "declare a token", "queryable": "answer"}
 
 
+def _article(role: str) -> str:
+    return "an" if role[:1].lower() in "aeiou" else "a"
+
+
 def render_channel_table() -> str:
     """The markdown keys table of docs/architecture.md."""
     lines = ["| key | message | from -> to | how (QoS) | what for |", "|---|---|---|---|---|"]
@@ -942,9 +950,14 @@ def render_channel_table() -> str:
             else ""
         ) + ch.qos.describe()
         for rights in ch.rights:
+            placeholder = (
+                "(`{ros_key}`: each key of `nodes.ros_keys`)"
+                if "{ros_key}" in (rights.own or "")
+                else "(`{cn}`: its certificate's common name)"
+            )
             own = (
-                f"; an {rights.role.capitalize()} may {_VERBS[rights.own_message]} only on `{rights.own}` "
-                "(`{cn}`: its certificate's common name)"
+                f"; {_article(rights.role)} {rights.role.capitalize()} may {_VERBS[rights.own_message]} only on "
+                f"`{rights.own}` {placeholder}"
                 if rights.own
                 else ""
             )

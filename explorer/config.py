@@ -568,6 +568,11 @@ class NodesConfig(StageConfig):
         description="certificate common names of breadcrumb relays (`relay-<n>`, docs/relay.md): they may re-publish "
         "bundles, answer chunk queries and forward every Inspector's ack (the channel table's relay rights)",
     )
+    bridge_identities: list[str] = Field(
+        default_factory=list,
+        description="certificate common names of the live-input bridges (`bridge-<robot>`, `make-certs --bridge`, docs/live.md): "
+        "under access_control they may put on the keys of ros_keys and nothing else; empty: no bridge is admitted",
+    )
     signing_key: Path | None = Field(
         None,
         description="Ed25519 private key (PEM) the handover node signs every bundle with; Inspectors hold its public key",

@@ -39,7 +39,12 @@ def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
         )
     if mode == "router":
         acl = (
-            handover_acl(nodes.explorer_identities, nodes.inspector_identities, {"relay": nodes.relay_identities})
+            handover_acl(
+                nodes.explorer_identities,
+                nodes.inspector_identities,
+                {"relay": nodes.relay_identities, "bridge": nodes.bridge_identities},
+                ros_keys=list(nodes.ros_keys.values()),
+            )
             if nodes.access_control
             else None
         )

@@ -403,6 +403,12 @@ def run_perceive(
     if bag_input is not None:
         bag, found = resolve_input(bag_input)
         truth = truth or found
+    elif config.nodes.access_control and not config.nodes.bridge_identities:
+        # The router would deny every sensor message of a bridge it does not name: say so at start.
+        raise ValueError(
+            "live input under access control: nodes.bridge_identities names no bridge certificate, so the router "
+            "denies every sensor message (make-certs --bridge bridge-<robot>, docs/live.md)"
+        )
     policy = config.perceive.policy
     online = policy == "live" or (policy == "auto" and (bag is None or config.nodes.replay_rate > 0))
     nice = config.perceive.segmenter_nice if online else 0
