@@ -82,6 +82,29 @@ def own_keys(role: str, common_name: str, ros_keys: Sequence[str] = ()) -> dict[
     return {message: keys for message, keys in own.items() if keys}
 
 
+def _hears(role: str, name: str, ros_keys: Sequence[str]) -> list[dict[str, Any]]:
+    """The egress rule of `Rights.hears`: what the router may forward to this name on its own
+    keys (a bridge's publishers hear of the subscribers they write to), one rule per name."""
+    messages: list[str] = []
+    keys: list[str] = []
+    for ch in CHANNELS:
+        rights = ch.rights_of(role)
+        if rights is None or not rights.hears or rights.own is None:
+            continue
+        messages += [m for m in rights.hears if m not in messages]
+        own = (
+            [rights.own.format(cn=name, ros_key=k) for k in ros_keys]
+            if "{ros_key}" in rights.own
+            else [rights.own.format(cn=name)]
+        )
+        keys += [k for k in own if k not in keys]
+    if not keys:
+        return []
+    return [
+        {"id": f"hears-{name}", "permission": "allow", "flows": ["egress"], "messages": messages, "key_exprs": keys}
+    ]
+
+
 def _role(role: str, names: Sequence[str], ros_keys: Sequence[str] = ()) -> tuple[list[dict], list[dict], list[dict]]:
     """The rules, subjects and policies of every certificate of `role`."""
     readable = receivable(role)
@@ -138,12 +161,13 @@ def _role(role: str, names: Sequence[str], ros_keys: Sequence[str] = ()) -> tupl
             }
             for message, keys in own_keys(role, name, ros_keys).items()
         ]
-        rules += own
+        hears = _hears(role, name, ros_keys)
+        rules += own + hears
         subjects.append({"id": f"{role} {name}", "cert_common_names": [name]})
         policies.append(
             {
                 "id": f"{role} {name}",
-                "rules": [*asks, *(r["id"] for r in sends), *(r["id"] for r in own)],
+                "rules": [*asks, *(r["id"] for r in sends), *(r["id"] for r in own + hears)],
                 "subjects": [f"{role} {name}"],
             }
         )

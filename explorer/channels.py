@@ -295,7 +295,10 @@ class Rights:
     `handover_acl(ros_keys=)`, not a Persephone key). `send`: more ACL message types it may send in
     on `scope` itself, for every name: a breadcrumb relay (docs/relay.md) re-publishes bundles,
     answers chunk queries and forwards any Inspector's ack; what it sends it cannot forge
-    (bundles are signed, chunks named by their hash, acks checked against their key)."""
+    (bundles are signed, chunks named by their hash, acks checked against their key).
+    `hears`: ACL message types the router may forward to it on its `own` keys though it
+    receives nothing there: a publisher must hear of the subscribers it writes to (Zenoh's
+    write-side filtering: a publisher that knows of no subscriber drops its puts locally)."""
 
     role: str
     scope: str
@@ -303,6 +306,7 @@ class Rights:
     own: str | None = None
     own_message: Literal["put", "liveliness_token", "queryable"] | None = None
     send: tuple[str, ...] = ()
+    hears: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -469,7 +473,18 @@ CHANNELS: tuple[Channel, ...] = (
         Qos(),
         "live sensor input (a zenoh-bridge-ros2dds forwards the robot's topics); under access control the bridge's "
         "certificate (`bridge-<robot>`, in `nodes.bridge_identities`) may put on the configured keys and nothing else",
-        rights=(Rights("bridge", "{ros_key}", receive=False, own="{ros_key}", own_message="put"),),
+        # The bridge's publishers hear of perceive's subscribers (else they drop every sample: found
+        # by experiment: perceive got 5 messages of the replayed bag), and get nothing else.
+        rights=(
+            Rights(
+                "bridge",
+                "{ros_key}",
+                receive=False,
+                own="{ros_key}",
+                own_message="put",
+                hears=("declare_subscriber",),
+            ),
+        ),
         key_doc="<nodes.ros_keys> (config)",
     ),
     Channel(
@@ -962,6 +977,7 @@ def render_channel_table() -> str:
                 else ""
             )
             send = f", send {', '.join(rights.send)}" if rights.send else ""
+            send += f", hear {', '.join(rights.hears)} on its own keys" if rights.hears else ""
             how += (
                 f"; ACL: {rights.role.capitalize()}s {'receive' if rights.receive else 'nothing'}{send} "
                 f"(`{rights.scope}`){own}"
