@@ -180,3 +180,72 @@ def test_a_key_pattern_must_say_whose_key_it_is():
     with pytest.raises(ValueError, match="at most one more"):
         Key("x", "<robot>/<a>/<b>")
     assert Key("x", "handover/<name>", who="name").build("m", name="n") == "persephone/m/handover/n"
+
+
+LIVE_KEYS = ["camera/camera_info", "tf_static", "odom", "camera/image_raw", "lidar/points"]
+
+
+def test_a_bridge_may_put_on_the_configured_sensor_keys_only():
+    """Issue 20 part 4: the `ros_input` row's bridge rights, expanded over the configured keys:
+    put on each, hear of their subscribers, nothing else (no receive or ask rule, no token, no
+    Persephone key); the Explorer's identities may use the sensor keys (perceive subscribes)."""
+    before = handover_acl(["explorer-1"], ["inspector-1"])
+    acl = handover_acl(["explorer-1"], ["inspector-1"], {"bridge": ["bridge-explorer-1"]}, ros_keys=LIVE_KEYS)
+    rules = {r["id"]: r for r in acl["rules"]}
+    bridge = [r for r in acl["rules"] if "bridge" in r["id"]]
+    assert [r["id"] for r in bridge] == ["own-bridge-explorer-1", "hears-bridge-explorer-1"]
+    assert rules["own-bridge-explorer-1"] == {
+        "id": "own-bridge-explorer-1",
+        "permission": "allow",
+        "flows": ["ingress"],
+        "messages": ["put"],
+        "key_exprs": LIVE_KEYS,
+    }
+    assert rules["hears-bridge-explorer-1"]["flows"] == ["egress"]
+    assert rules["hears-bridge-explorer-1"]["messages"] == ["declare_subscriber"]
+    assert receivable("bridge") == []
+    policy = next(p for p in acl["policies"] if p["id"] == "bridge bridge-explorer-1")
+    assert policy["rules"] == ["own-bridge-explorer-1", "hears-bridge-explorer-1"]
+    assert rules["explorer"]["key_exprs"] == ["persephone/**", "persephone/**/@adv/**", *LIVE_KEYS]
+    # Every other rule is what it was without a bridge.
+    others = [r for r in acl["rules"] if "bridge" not in r["id"] and r["id"] != "explorer"]
+    assert others == [r for r in before["rules"] if r["id"] != "explorer"]
+    # The Zenoh router takes it.
+    import json
+
+    import zenoh
+
+    zenoh.Config().insert_json5("access_control", json.dumps(acl))
+
+
+@pytest.mark.parametrize("key", ["persephone/m/handover/ack/inspector-1", "lidar/*", "a//b", "odom/@adv/x", "x/**"])
+def test_a_live_key_under_persephone_or_not_plain_is_refused(key):
+    with pytest.raises(ValueError, match="live-input key"):
+        handover_acl(["explorer-1"], ["inspector-1"], {"bridge": ["bridge-explorer-1"]}, ros_keys=[key])
+    with pytest.raises(ValueError, match="ros_keys"):
+        handover_acl(["explorer-1"], ["inspector-1"], {"bridge": ["bridge-explorer-1"]})
+
+
+def test_the_explorer_router_names_the_bridges_and_the_sensor_keys(monkeypatch):
+    """`nodes.bridge_identities` and `nodes.ros_keys` reach the router's ACL; the low-pass filters
+    (schema kinds' bounds) are unchanged by the CDR row."""
+    from explorer.acl import size_filters
+    from explorer.config import MissionConfig
+    from explorer.nodes.common import session_kwargs
+    from explorer.transport import TlsFiles
+
+    files = {f"tls_{f}": f"/x/{f}" for f in ("root_ca", "certificate", "private_key")}
+    cfg = MissionConfig(
+        nodes={
+            "endpoint": "tls/0.0.0.0:7447",
+            **files,
+            "access_control": True,
+            "bridge_identities": ["bridge-explorer-1"],
+        }
+    )
+    monkeypatch.setattr(TlsFiles, "common_name", lambda self: "explorer-1")  # no files: not opened here
+    acl = session_kwargs(cfg, "router")["access_control"]
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert rules["own-bridge-explorer-1"]["key_exprs"] == list(cfg.nodes.ros_keys.values())
+    assert {"id": "bridge bridge-explorer-1", "cert_common_names": ["bridge-explorer-1"]} in acl["subjects"]
+    assert not any(k in f["key_exprs"] for f in size_filters() for k in cfg.nodes.ros_keys.values())

@@ -34,6 +34,16 @@ def test_inspectors_are_clients_only_and_the_explorer_both(mission):
     assert _usages(mission / "explorer-1.crt") == {ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH}
 
 
+def test_a_bridge_is_a_client_only(tmp_path):
+    """`make-certs --bridge`: the live-input bridge only dials the Explorer's router."""
+    out = tmp_path / "mission"
+    subprocess.run([str(MAKE_CERTS), str(out), "--bridge", "bridge-explorer-1"], check=True, capture_output=True)
+    assert _usages(out / "bridge-explorer-1.crt") == {ExtendedKeyUsageOID.CLIENT_AUTH}
+    cert = x509.load_pem_x509_certificate((out / "bridge-explorer-1.crt").read_bytes())
+    assert cert.subject.get_attributes_for_oid(x509.NameOID.COMMON_NAME)[0].value == "bridge-explorer-1"
+    assert (out / "bridge-explorer-1.key").stat().st_mode & 0o077 == 0
+
+
 def test_the_ca_key_is_kept_apart(mission):
     assert not (mission / "ca.key").exists()
     assert sorted(p.name for p in mission.glob("*.key")) == ["bundle-signing.key", "explorer-1.key", "inspector-1.key"]
