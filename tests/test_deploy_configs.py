@@ -33,12 +33,16 @@ def test_tls_configs_are_mutual_tls_only(name):
 
 
 def test_explorer_tls_acl_is_what_the_code_builds():
-    """The committed example and `nodes.access_control=true` must enforce the same rules."""
+    """The committed example and `nodes.access_control=true` must enforce the same rules (with the
+    default live-input keys and the robot's bridge `bridge-explorer-1`, docs/live.md)."""
     from explorer.acl import handover_acl
+    from explorer.config import NodesConfig
 
     committed = zenoh.Config.from_file(str(CONFIGS[0].parent / "explorer-tls.json5"))
     built = zenoh.Config()
-    built.insert_json5("access_control", json.dumps(handover_acl(["explorer-1"], ["inspector-1"])))
+    ros_keys = list(NodesConfig().ros_keys.values())
+    acl = handover_acl(["explorer-1"], ["inspector-1"], {"bridge": ["bridge-explorer-1"]}, ros_keys=ros_keys)
+    built.insert_json5("access_control", json.dumps(acl))
     assert json.loads(committed.get_json("access_control")) == json.loads(built.get_json("access_control"))
 
 
