@@ -268,3 +268,17 @@ def test_secured_live_input_through_the_bridge_identity(recording, live_certs, t
     assert not any(reason.startswith("bad_") for reason in perceive.get("errors", {})), perceive
     # ... and the bridge read nothing: not the bundle, the map, the clouds the Explorer put.
     assert bridge_read == [], bridge_read[:5]
+
+
+def test_live_input_under_access_control_without_a_bridge_identity_is_refused_at_start(live_certs):
+    """The router would deny every sensor message of a bridge it does not name: perceive says so
+    before it opens a session, instead of waiting for input that never comes."""
+    import threading
+
+    from explorer.config import load_config
+    from explorer.nodes.perceive import run_perceive
+
+    settings = Security(live_certs).explorer_overrides()
+    cfg = load_config(overrides=["nodes.endpoint=tls/127.0.0.1:1", *settings])
+    with pytest.raises(ValueError, match="bridge_identities"):
+        run_perceive(cfg, None, threading.Event(), wait_s=0.1)
