@@ -206,6 +206,15 @@ _MISSION = IdentityCheck(
 )
 _SENDER = _differs("envelope sender", lambda env, msg: env.sender, lambda key: key.robot)
 
+LIVE_INPUT = IdentityRule(
+    "live_input",
+    "ROS 2 CDR (no identity inside)",
+    "the sender's certificate CN is in `nodes.bridge_identities` (rule `own-<CN>`: put on the configured keys only), "
+    "or an Explorer identity",
+    (),
+    "perceive `_live_frames`: the key is the whole claim, the ACL proves it; what does not decode as its role's ROS "
+    "type is counted (`bad_<role>`)",
+)
 ROBOT_DATA = IdentityRule(
     "robot_data",
     "`AugmentedCloud`, `Odometry`, `MapCloud`, `SceneGraph`",
@@ -388,7 +397,8 @@ class Channel:
     the message, `key_doc` says which); `message`: the schema message class name, or what else
     the payload is; `publishers` / `subscribers`: the processes on each side (for a queryable:
     who answers / who asks); `identity`: what its receiver checks of a payload against the key
-    (None: nothing, and `parse_key` refuses its keys); `rights`: what a role other than an
+    (None: nothing, and `parse_key` refuses its keys; a row
+    without a `Key`, live input, is in the identity table but not in `parse_key`); `rights`: what a role other than an
     Explorer may do on it, one `Rights` per role (none: Explorer identities only)."""
 
     name: str
@@ -485,6 +495,7 @@ CHANNELS: tuple[Channel, ...] = (
                 hears=("declare_subscriber",),
             ),
         ),
+        identity=LIVE_INPUT,
         key_doc="<nodes.ros_keys> (config)",
     ),
     Channel(
@@ -763,16 +774,20 @@ def parse_key(key_expr: str) -> KeyIdentity:
 
 
 def _identity_rules() -> dict[str, KeyRule]:
+    """Every row's identity rule with its keys, in table order; a row whose keys come from the
+    config (live input) shows its `key_doc` (`parse_key` knows only the rows with a `Key`)."""
     patterns: dict[str, list[str]] = {}
     rules: dict[str, IdentityRule] = {}
-    for key, rule in _IDENTIFIED:
+    for ch in CHANNELS:
+        rule = ch.identity
+        if rule is None:
+            continue
         if rules.setdefault(rule.kind, rule) is not rule:
             raise ValueError(f"two identity rules are named {rule.kind!r}")
-        patterns.setdefault(rule.kind, []).append(key.shown())
-    return {
-        kind: KeyRule(**rule.__dict__, key=", ".join(f"persephone/<mission>/{p}" for p in patterns[kind]))
-        for kind, rule in rules.items()
-    }
+        shown = f"persephone/<mission>/{ch.key.shown()}" if ch.key is not None else ch.template()
+        if shown not in patterns.setdefault(rule.kind, []):
+            patterns[rule.kind].append(shown)
+    return {kind: KeyRule(**rule.__dict__, key=", ".join(patterns[kind])) for kind, rule in rules.items()}
 
 
 IDENTITY_RULES: dict[str, KeyRule] = _identity_rules()
