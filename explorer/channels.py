@@ -994,7 +994,7 @@ def render_channel_table() -> str:
             send = f", send {', '.join(rights.send)}" if rights.send else ""
             send += f", hear {', '.join(rights.hears)} on its own keys" if rights.hears else ""
             how += (
-                f"; ACL: {rights.role.capitalize()}s {'receive' if rights.receive else 'nothing'}{send} "
+                f"; ACL: {rights.role.capitalize()}s {'receive' if rights.receive else 'receive nothing'}{send} "
                 f"(`{rights.scope}`){own}"
             )
         arrow = f"{', '.join(ch.publishers)} -> {', '.join(ch.subscribers)}" + (
