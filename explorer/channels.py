@@ -206,6 +206,15 @@ _MISSION = IdentityCheck(
 )
 _SENDER = _differs("envelope sender", lambda env, msg: env.sender, lambda key: key.robot)
 
+LIVE_INPUT = IdentityRule(
+    "live_input",
+    "ROS 2 CDR (no identity inside)",
+    "the sender's certificate CN is in `nodes.bridge_identities` (rule `own-<CN>`: put on the configured keys only), "
+    "or an Explorer identity",
+    (),
+    "perceive `_live_frames`: the key is the whole claim, the ACL proves it; what does not decode as its role's ROS "
+    "type is counted (`bad_<role>`)",
+)
 ROBOT_DATA = IdentityRule(
     "robot_data",
     "`AugmentedCloud`, `Odometry`, `MapCloud`, `SceneGraph`",
@@ -290,10 +299,15 @@ class Rights:
     `receive`: it may subscribe to / query the channel and be forwarded its samples and replies;
     `own`: the one key expression it may put (`put`), declare a liveliness token on
     (`liveliness_token`) or answer (`queryable`: declare a queryable and reply), `{cn}`
-    standing for its certificate's common name. `send`: more ACL message types it may send in
+    standing for its certificate's common name, and `{ros_key}` for each live-input key the
+    config names (`nodes.ros_keys`: a key of the robot's own, given to the ACL by
+    `handover_acl(ros_keys=)`, not a Persephone key). `send`: more ACL message types it may send in
     on `scope` itself, for every name: a breadcrumb relay (docs/relay.md) re-publishes bundles,
     answers chunk queries and forwards any Inspector's ack; what it sends it cannot forge
-    (bundles are signed, chunks named by their hash, acks checked against their key)."""
+    (bundles are signed, chunks named by their hash, acks checked against their key).
+    `hears`: ACL message types the router may forward to it on its `own` keys though it
+    receives nothing there: a publisher must hear of the subscribers it writes to (Zenoh's
+    write-side filtering: a publisher that knows of no subscriber drops its puts locally)."""
 
     role: str
     scope: str
@@ -301,6 +315,7 @@ class Rights:
     own: str | None = None
     own_message: Literal["put", "liveliness_token", "queryable"] | None = None
     send: tuple[str, ...] = ()
+    hears: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -382,7 +397,8 @@ class Channel:
     the message, `key_doc` says which); `message`: the schema message class name, or what else
     the payload is; `publishers` / `subscribers`: the processes on each side (for a queryable:
     who answers / who asks); `identity`: what its receiver checks of a payload against the key
-    (None: nothing, and `parse_key` refuses its keys); `rights`: what a role other than an
+    (None: nothing, and `parse_key` refuses its keys; a row
+    without a `Key`, live input, is in the identity table but not in `parse_key`); `rights`: what a role other than an
     Explorer may do on it, one `Rights` per role (none: Explorer identities only)."""
 
     name: str
@@ -465,7 +481,21 @@ CHANNELS: tuple[Channel, ...] = (
         ("bridge",),
         ("perceive",),
         Qos(),
-        "live sensor input (a zenoh-bridge-ros2dds forwards the robot's topics)",
+        "live sensor input (a zenoh-bridge-ros2dds forwards the robot's topics); under access control the bridge's "
+        "certificate (`bridge-<robot>`, in `nodes.bridge_identities`) may put on the configured keys and nothing else",
+        # The bridge's publishers hear of perceive's subscribers (else they drop every sample: found
+        # by experiment: perceive got 5 messages of the replayed bag), and get nothing else.
+        rights=(
+            Rights(
+                "bridge",
+                "{ros_key}",
+                receive=False,
+                own="{ros_key}",
+                own_message="put",
+                hears=("declare_subscriber",),
+            ),
+        ),
+        identity=LIVE_INPUT,
         key_doc="<nodes.ros_keys> (config)",
     ),
     Channel(
@@ -744,16 +774,20 @@ def parse_key(key_expr: str) -> KeyIdentity:
 
 
 def _identity_rules() -> dict[str, KeyRule]:
+    """Every row's identity rule with its keys, in table order; a row whose keys come from the
+    config (live input) shows its `key_doc` (`parse_key` knows only the rows with a `Key`)."""
     patterns: dict[str, list[str]] = {}
     rules: dict[str, IdentityRule] = {}
-    for key, rule in _IDENTIFIED:
+    for ch in CHANNELS:
+        rule = ch.identity
+        if rule is None:
+            continue
         if rules.setdefault(rule.kind, rule) is not rule:
             raise ValueError(f"two identity rules are named {rule.kind!r}")
-        patterns.setdefault(rule.kind, []).append(key.shown())
-    return {
-        kind: KeyRule(**rule.__dict__, key=", ".join(f"persephone/<mission>/{p}" for p in patterns[kind]))
-        for kind, rule in rules.items()
-    }
+        shown = f"persephone/<mission>/{ch.key.shown()}" if ch.key is not None else ch.template()
+        if shown not in patterns.setdefault(rule.kind, []):
+            patterns[rule.kind].append(shown)
+    return {kind: KeyRule(**rule.__dict__, key=", ".join(patterns[kind])) for kind, rule in rules.items()}
 
 
 IDENTITY_RULES: dict[str, KeyRule] = _identity_rules()
@@ -930,6 +964,10 @@ def liveliness_get(session, keys: Keys, robot: str, node: str, timeout_s: float 
 _VERBS = {"put": "put", "liveliness_token": "declare a token", "queryable": "answer"}
 
 
+def _article(role: str) -> str:
+    return "an" if role[:1].lower() in "aeiou" else "a"
+
+
 def render_channel_table() -> str:
     """The markdown keys table of docs/architecture.md."""
     lines = ["| key | message | from -> to | how (QoS) | what for |", "|---|---|---|---|---|"]
@@ -942,15 +980,21 @@ def render_channel_table() -> str:
             else ""
         ) + ch.qos.describe()
         for rights in ch.rights:
+            placeholder = (
+                "(`{ros_key}`: each key of `nodes.ros_keys`)"
+                if "{ros_key}" in (rights.own or "")
+                else "(`{cn}`: its certificate's common name)"
+            )
             own = (
-                f"; an {rights.role.capitalize()} may {_VERBS[rights.own_message]} only on `{rights.own}` "
-                "(`{cn}`: its certificate's common name)"
+                f"; {_article(rights.role)} {rights.role.capitalize()} may {_VERBS[rights.own_message]} only on "
+                f"`{rights.own}` {placeholder}"
                 if rights.own
                 else ""
             )
             send = f", send {', '.join(rights.send)}" if rights.send else ""
+            send += f", hear {', '.join(rights.hears)} on its own keys" if rights.hears else ""
             how += (
-                f"; ACL: {rights.role.capitalize()}s {'receive' if rights.receive else 'nothing'}{send} "
+                f"; ACL: {rights.role.capitalize()}s {'receive' if rights.receive else 'receive nothing'}{send} "
                 f"(`{rights.scope}`){own}"
             )
         arrow = f"{', '.join(ch.publishers)} -> {', '.join(ch.subscribers)}" + (
