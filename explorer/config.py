@@ -568,6 +568,11 @@ class NodesConfig(StageConfig):
         description="certificate common names of breadcrumb relays (`relay-<n>`, docs/relay.md): they may re-publish "
         "bundles, answer chunk queries and forward every Inspector's ack (the channel table's relay rights)",
     )
+    bridge_identities: list[str] = Field(
+        default_factory=list,
+        description="certificate common names of the live-input bridges (`bridge-<robot>`, `make-certs --bridge`, docs/live.md): "
+        "under access_control they may put on the keys of ros_keys and nothing else; empty: no bridge is admitted",
+    )
     signing_key: Path | None = Field(
         None,
         description="Ed25519 private key (PEM) the handover node signs every bundle with; Inspectors hold its public key",
@@ -718,6 +723,18 @@ class RelayConfig(StageConfig):
     stats_every_s: float = Field(1.0, gt=0.0, description="STORE/stats/relay.json is rewritten this often")
 
 
+class SecurityConfig(StageConfig):
+    """The security profile every process of the mission starts under (docs/security.md,
+    explorer/security_profile.py); the `--secure` / `--insecure` flags override it."""
+
+    profile: Literal["secure", "lab"] | None = Field(
+        None,
+        description="secure: mutual TLS, access control and bundle signing (Explorer), --explorer-key (Inspector, relay) "
+        "all required, a missing one refused at start; lab: runs with whatever is set, after a WARNING banner naming "
+        "what is off; null: secure when the TLS files are set, else lab",
+    )
+
+
 class MissionConfig(StageConfig):
     """Everything a run needs, one section per stage."""
 
@@ -735,6 +752,7 @@ class MissionConfig(StageConfig):
     perceive: PerceiveConfig = Field(default_factory=PerceiveConfig)
     inspector: InspectorConfig = Field(default_factory=InspectorConfig)
     relay: RelayConfig = Field(default_factory=RelayConfig)
+    security: SecurityConfig = Field(default_factory=SecurityConfig)
 
 
 def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:
