@@ -153,8 +153,11 @@ def inspector_role(endpoint: str, certs: Path, workdir: Path) -> None:
             session, Keys(MISSION), ChunkStore(workdir / "inspector_chunks"), "inspector-2", on_complete,
             trusted_keys=[key],
         )  # fmt: skip
-        threading.Timer(120.0, stop.set).start()
+        give_up = threading.Timer(120.0, stop.set)
+        give_up.daemon = True  # else the process outlives its handover by the timer's 120 s
+        give_up.start()
         receiver.run(stop)
+        give_up.cancel()
         seconds = time.monotonic() - t0
         time.sleep(0.5)  # the ack leaves before the session closes
         receiver.close()
