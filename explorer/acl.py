@@ -247,7 +247,8 @@ def size_filters() -> list[dict[str, Any]]:
                 keys.extend(k for k in put_keys if k not in keys)
             if ch.pattern == "queryable" and rights.receive and ch.key is not None:
                 key = "persephone/*/" + "/".join("*" if seg.startswith("<") else seg for seg in ch.key.segments())
-                queries.append(key) if key not in queries else None
+                if key not in queries:
+                    queries.append(key)
     filters = [
         {"id": f"put-bound-{size}", "flows": ["ingress"], "messages": ["put"], "key_exprs": keys, "size_limit": size}
         for size, keys in sorted(puts.items())

@@ -1,8 +1,9 @@
 """The stated limits every message is bounded by, and each kind's bound derived from them.
 
 Every list, string and bytes field of `schema.messages` takes its `max_length` from a limit
-here, and every array with a free dimension its `max_len`. `kind_bound(model)` walks a model's
-fields and adds up what its largest legitimate message can hold: msgpack bytes and values
+here, and every array with a free dimension its `max_len`. `bound_in_envelope` (called as
+`schema.codec.kind_bound(model)`) walks a model's fields and adds up what its largest
+legitimate message can hold: msgpack bytes and values
 (every map, list, string, number counted once). The codec checks a message against its kind's
 bound before it builds or validates anything, so a hostile message costs what its kind may
 legitimately cost, not what its size or the global ceilings allow (docs/schema.md, Limits).
