@@ -41,6 +41,10 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run as a script from anywhere: bench.results
+
+from bench import results  # noqa: E402
+
 DURATION_S = 40.0
 # Variant -> (recording yaw in degrees, `explorer run` overrides).
 VARIANTS: dict[str, tuple[int, list[str]]] = {
@@ -308,8 +312,10 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--only", choices=["sim"], help="sim: make the recordings only")
     ap.add_argument("--revisit", help="seeds of the revisit drive (measures drift where the route comes back)")
+    results.add_arguments(ap)
     args = ap.parse_args()
     if args.revisit:
+        run = results.start("fidelity", variant="revisit")
         rows = [r for seed in _seeds(args.revisit) for r in revisit_rows(args.work, seed)]
         print(
             "| seed | run | polygons / deposits | precision | recall | split pieces | median centroid error m | "
@@ -324,6 +330,7 @@ def main() -> None:
                 f"{rl.get('revisit_scans', 0)} / {rl.get('accepted', 0)} / {rl.get('rejected', 0)} |"
             )
         (args.work / "revisit.json").write_text(json.dumps(rows, indent=1))
+        print(f"saved {run.save({'rows': rows}, directory=args.results)}")
         return
     seeds, mines, variants = _seeds(args.seeds), args.mines.split(","), args.variants.split(",")
     unknown = [v for v in variants if v not in VARIANTS]
