@@ -11,17 +11,21 @@ frames, version 2 at the end.
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from explorer.config import load_config
-from explorer.datasets.rosbag import open_recording
-from explorer.handover.bundle import make_bundle, store_map_tiles
-from explorer.handover.chunk_store import ChunkStore
-from explorer.inputs import make_segmenter, resolve_input
-from explorer.pipeline import Mapping, Perception, to_schema
-from schema import codec
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script: bench.results
+
+from bench import results  # noqa: E402
+from explorer.config import load_config  # noqa: E402
+from explorer.datasets.rosbag import open_recording  # noqa: E402
+from explorer.handover.bundle import make_bundle, store_map_tiles  # noqa: E402
+from explorer.handover.chunk_store import ChunkStore  # noqa: E402
+from explorer.inputs import make_segmenter, resolve_input  # noqa: E402
+from explorer.pipeline import Mapping, Perception, to_schema  # noqa: E402
+from schema import codec  # noqa: E402
 
 
 def version(mapping: Mapping, number: int, config, store: ChunkStore):
@@ -46,7 +50,9 @@ def main() -> None:
         help="simulator output (make run creates it)",
     )
     parser.add_argument("--split", type=float, default=0.5, help="fraction of frames before version 1")
+    results.add_arguments(parser)
     args = parser.parse_args()
+    run = results.start("bundle")
     config = load_config(None, [])
     bag, truth = resolve_input(args.input)
     perception, mapping = Perception(config, make_segmenter(config, truth)), Mapping(config, config.nodes.map_voxel_m)
@@ -86,6 +92,21 @@ def main() -> None:
         f"{'v2 tiles not in v1 (what v2 sends)':<46}{sum(t.n_bytes for t in changed):>14,}"
         f"{sum(t.n_bytes for t in changed) / tiles_v2:>11.2f} of v2's tiles ({len(changed)}/{len(v2.tiles)})"
     )
+    figures = {
+        "input": str(args.input),
+        "frames": len(frames),
+        "v1_after_frames": cut,
+        "polygons_v2": len(v2.polygons),
+        "tiles_v2": len(v2.tiles),
+        "raw_semantic_bytes": {"v1": raw_semantic_v1, "v2": mapping.raw_semantic_bytes},
+        "raw_mineral_bytes_v2": mapping.raw_mineral_bytes,
+        "bundle_graph_polygons_bytes": {"v1": v1_graph, "v2": v2_graph},
+        "map_tiles_bytes_v2": tiles_v2,
+        "map_float32_bytes": raw_map,
+        "v2_changed_tiles": len(changed),
+        "v2_changed_tile_bytes": sum(t.n_bytes for t in changed),
+    }
+    print(f"saved {run.save(figures, directory=args.results)}")
 
 
 if __name__ == "__main__":

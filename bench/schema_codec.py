@@ -8,12 +8,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from schema import codec
-from schema.messages import AugmentedCloud
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script: bench.results
+
+from bench import results  # noqa: E402
+from schema import codec  # noqa: E402
+from schema.messages import AugmentedCloud  # noqa: E402
 
 
 def best_of(repeats: int, fn) -> float:
@@ -29,7 +34,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=131072)
     parser.add_argument("--repeats", type=int, default=5)
+    results.add_arguments(parser)
     args = parser.parse_args()
+    run = results.start("schema_codec")
     rng = np.random.default_rng(0)
     n = args.points
     cloud = AugmentedCloud(
@@ -55,6 +62,14 @@ def main() -> None:
     print(
         f"ratios json/msgpack: bytes {len(text) / len(blob):.1f}x, encode {t_jenc / t_enc:.1f}x, decode {t_jdec / t_dec:.1f}x"
     )
+    figures = {
+        "points": n,
+        "repeats": args.repeats,
+        "raw_bytes": raw_bytes,
+        "msgpack": {"bytes": len(blob), "encode_ms": t_enc * 1e3, "decode_ms": t_dec * 1e3},
+        "json": {"bytes": len(text), "encode_ms": t_jenc * 1e3, "decode_ms": t_jdec * 1e3},
+    }
+    print(f"saved {run.save(figures, directory=args.results)}")
 
 
 if __name__ == "__main__":
