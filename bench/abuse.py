@@ -40,6 +40,10 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run as a script: bench.results
+
+from bench import results  # noqa: E402
+
 MISSION = "abuse-mission"
 ATTACKS = ("oversized", "ack_flood", "query_flood", "flap")
 # Bytes a message costs on a link at least (Zenoh, TLS, TCP and IP framing of a small message).
@@ -398,7 +402,9 @@ def main(argv: list[str] | None = None) -> int:
         help="the attacker's rate caps, Mbit/s, one table each (4: a breadcrumb radio hop; 0: as fast as loopback allows)",
     )
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
+    results.add_arguments(parser)
     args = parser.parse_args(argv)
+    run = results.start("abuse")
     tables = {}
     with tempfile.TemporaryDirectory(prefix="abuse-certs-") as tmp:
         certs = make_certs(Path(tmp))
@@ -423,10 +429,15 @@ def main(argv: list[str] | None = None) -> int:
                 f"{r['explorer_peak_rss_ratio']:6.2f} {r['explorer_cpu_ratio']:6.2f} {r['sent']:8d} {r['counted']:8d} "
                 f"{r['dropped_by_router']:7d}  {reasons}"
             )
+    figures = {
+        "seconds": args.seconds,
+        "tiles": args.tiles,
+        "baseline": baseline,
+        "attacks": {str(m): rows for m, rows in tables.items()},
+    }
     if args.out is not None:
-        args.out.write_text(
-            json.dumps({"baseline": baseline, "attacks": {str(m): rows for m, rows in tables.items()}}, indent=1)
-        )
+        args.out.write_text(json.dumps(figures, indent=1))
+    print(f"saved {run.save(figures, directory=args.results)}")
     return 0
 
 

@@ -16,14 +16,19 @@ from __future__ import annotations
 
 import argparse
 import gc
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from explorer.config import LocateConfig, ModelConfig, TrackConfig
-from explorer.locate import LidarProjector
-from explorer.model import collinear_groups, model_boxes
-from explorer.testing.drift import (
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script: bench.results
+
+from bench import results  # noqa: E402
+from explorer.config import LocateConfig, ModelConfig, TrackConfig  # noqa: E402
+from explorer.locate import LidarProjector  # noqa: E402
+from explorer.model import collinear_groups, model_boxes  # noqa: E402
+from explorer.testing.drift import (  # noqa: E402
     T_CAMERA_LIDAR,
     DriftScene,
     camera,
@@ -32,7 +37,7 @@ from explorer.testing.drift import (
     scan,
     segment,
 )
-from explorer.track import DepositMap, Observation
+from explorer.track import DepositMap, Observation  # noqa: E402
 
 
 def stage_times(rings: int, frames: int, backend: str) -> dict[str, float]:
@@ -300,11 +305,14 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--backend", default="open3d", choices=["open3d", "numpy"], help="RANSAC back end for Model")
     ap.add_argument("--only", choices=["publish"], help="run only the Model + Plan per publish case")
+    results.add_arguments(ap)
     args = ap.parse_args()
+    run = results.start("geometry", variant="publish" if args.only == "publish" else None)
     import open3d  # noqa: F401  -- imported lazily by the stages; keep its import out of the timings
 
+    figures: dict = {"frames": args.frames, "reps": args.reps, "backend": args.backend}
     if args.only != "publish":
-        stage_benchmarks(args)
+        figures.update(stage_benchmarks(args))
     print(
         "\nModel + Plan per publish (CPU s; 2 new deposits, 8 re-observed, 2 m of new wall per publish; median of 3 publishes)"
     )
@@ -312,14 +320,18 @@ def main() -> None:
         f"{'boxes':>6} {'map pts':>8} {'refits':>6} {'full, map mask':>15} {'full':>8} {'incremental':>12} {'full/inc':>9} {'plan':>7} "
         f"{'areas dense':>12} {'areas kd':>9} {'dense/kd':>9}"
     )
-    for r in publish_costs():
+    figures["publish"] = publish_costs()
+    for r in figures["publish"]:
         print(
             f"{r['boxes']:>6} {r['map_points']:>8} {r['refits']:>6.1f} {r['full_mask']:>15.3f} {r['full']:>8.3f} {r['incremental']:>12.3f}"
             f" {r['full'] / r['incremental']:>9.1f} {r['plan']:>7.3f} {r['group_dense']:>12.4f} {r['group_kd']:>9.4f} {r['group_dense'] / r['group_kd']:>9.1f}"
         )
+    print(f"saved {run.save(figures, directory=args.results)}")
 
 
-def stage_benchmarks(args) -> None:
+def stage_benchmarks(args) -> dict:
+    """Per-stage times, association and grouping costs: printed, and returned (seconds) for the saved result."""
+    out: dict = {"stages": [], "association": {}}
     print(
         f"per-stage time per frame, median of {args.frames} frames (Model: boxes changed that frame, RANSAC {args.backend})"
     )
@@ -328,6 +340,7 @@ def stage_benchmarks(args) -> None:
     )
     for rings in (64, 128):
         r = stage_times(rings, args.frames, args.backend)
+        out["stages"].append({"rings": rings, **r})
         total = r["locate"] + r["track"] + r["model"]
         print(
             f"{r['points']:>10} {1e3 * r['locate']:>10.1f} {1e3 * r['track']:>10.1f} {1e3 * r['model']:>10.1f} {1e3 * total:>10.1f}"
@@ -339,6 +352,7 @@ def stage_benchmarks(args) -> None:
     for name, cls in (("hash grid", DepositMap), ("linear scan", LinearScanMap)):
         reps = args.reps if cls is DepositMap else max(1, args.reps // 3)
         small, large = association_costs(cls, reps)
+        out["association"][name] = {"reps": reps, "n100_s": small, "n10000_s": large}
         print(f"{name:>12} {reps:>5} {1e3 * small:>10.2f} {1e3 * large:>11.2f} {large / small:>7.2f}")
     print("bar: hash-grid ratio below 1.5")
 
@@ -346,6 +360,8 @@ def stage_benchmarks(args) -> None:
     print("\nModel's fragment grouping (collinear_groups), CPU time per box")
     print(f"{'N=250 ms':>10} {'N=4000 ms':>10} {'ratio':>7}")
     print(f"{1e3 * small:>10.3f} {1e3 * large:>10.3f} {large / small:>7.2f}")
+    out["grouping_per_box_s"] = {"n250": small, "n4000": large}
+    return out
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -33,9 +34,12 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from explorer.handover import map_codec, tiles
-
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # run as a script: bench.results
+
+from bench import results  # noqa: E402
+from explorer.handover import map_codec, tiles  # noqa: E402
+
 SHARED_REAL = REPO.parent / "shared" / "data" / "real"
 ERRORS_M = (0.001, 0.005, 0.01)
 
@@ -269,7 +273,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="10 m tunnel instead of 50 m")
     ap.add_argument("--json", type=Path, help="write all rows here")
     ap.add_argument("--tile-size", type=float, default=10.0)
+    results.add_arguments(ap)
     args = ap.parse_args()
+    run = results.start("handover", variant="quick" if args.quick else None)
 
     clouds = [("tunnel-sim", synthetic_tunnel(10.0 if args.quick else 50.0))]
     real = load_kitti() + load_pjlab()
@@ -332,6 +338,21 @@ def main() -> None:
             print(f"{r.cloud:<14} e={r.max_error_m * 1e3:>4.1f} mm  zstd/ours = {zs[r.cloud] / r.bytes:6.2f}x")
     if args.json:
         args.json.write_text(json.dumps([asdict(r) for r in rows], indent=1))
+    ratios = [
+        {
+            "cloud": n,
+            "max_error_m": e,
+            "draco_over_ours_bytes": ratio,
+            "draco": c,
+            "encode_speed": es,
+            "decode_speed": ds,
+        }
+        for n, e, ratio, c, es, ds in summary
+    ]
+    saved = run.save(
+        {"real_data": bool(real), "rows": [asdict(r) for r in rows], "ratios": ratios}, directory=args.results
+    )
+    print(f"saved {saved}")
 
 
 if __name__ == "__main__":

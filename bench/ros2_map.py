@@ -36,9 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]
 from handover import synthetic_tunnel  # noqa: E402
 
+from bench import results  # noqa: E402
 from explorer.config import Ros2OutputConfig, load_config  # noqa: E402
 from explorer.handover.chunk_store import ChunkStore  # noqa: E402
 from explorer.handover.tiles import decode_tile, encode_tiles, key_to_str  # noqa: E402
@@ -91,7 +92,9 @@ def main() -> None:
     )
     parser.add_argument("--zenoh", action="store_true", help="also publish through Ros2Publisher and count subscribers")
     parser.add_argument("--json", type=Path, help="write the figures here")
+    results.add_arguments(parser)
     args = parser.parse_args()
+    run = results.start("ros2_map", variant="zenoh" if args.zenoh else None)
     config = load_config(None, [])
     ros2 = Ros2OutputConfig()
     output = TiledMapOutput(ros2)
@@ -203,6 +206,7 @@ def main() -> None:
     print(json.dumps({k: v for k, v in result.items() if k != "rows"}, indent=1))
     if args.json:
         args.json.write_text(json.dumps(result, indent=1))
+    print(f"saved {run.save({'copies': args.copies, 'versions': args.versions, **result}, directory=args.results)}")
 
 
 def late_joiner(session, n_tiles: int, timeout_s: float = 30.0) -> dict:

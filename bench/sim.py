@@ -21,9 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]
 from sim_reference import reference_render, reference_scan  # noqa: E402
 
+from bench import results  # noqa: E402
 from explorer.sim.config import SimConfig  # noqa: E402
 from explorer.sim.run import build_world, sensor_mounts, sensor_times  # noqa: E402
 from explorer.sim.sensors import CameraRenderer, LidarScanner, camera_model  # noqa: E402
@@ -98,7 +99,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=5)
     ap.add_argument("--world", default="procedural")
+    results.add_arguments(ap)
     args = ap.parse_args()
+    run = results.start("sim", variant=None if args.world == "procedural" else args.world)
     default = SimConfig(world=args.world, duration_s=40.0)
     tic = time.perf_counter()
     world = build_world(default)
@@ -150,6 +153,16 @@ def main() -> None:
         for which in ("old", "new"):
             est = dur * cam_hz * base[f"cam_{which}_cpu"] + dur * default.lidar_rate_hz * base[f"lid_{which}_cpu"]
             print(f"estimated sensor rendering CPU for the {label}, {which} renderer: {est:.0f} s")
+    figures = {
+        "world": args.world,
+        "frames": args.frames,
+        "triangles": int(world.triangles.shape[0]),
+        "deposits": len(world.deposits),
+        "camera_rate_hz": default.camera_rate_hz,
+        "lidar_rate_hz": default.lidar_rate_hz,
+        "configs": [{"config": name, **m} for name, m in rows],
+    }
+    print(f"saved {run.save(figures, directory=args.results)}")
 
 
 if __name__ == "__main__":

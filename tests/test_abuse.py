@@ -22,10 +22,19 @@ pytestmark = [pytest.mark.slow, pytest.mark.skipif(shutil.which("openssl") is No
 
 @pytest.fixture(scope="module")
 def abuse(tmp_path_factory) -> dict:
-    out = tmp_path_factory.mktemp("abuse") / "abuse.json"
+    folder = tmp_path_factory.mktemp("abuse")
+    out = folder / "abuse.json"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     subprocess.run(
-        [sys.executable, "bench/abuse.py", *"--seconds 3 --tiles 30 --attacker-mbit 0".split(), "--out", str(out)],
+        [
+            sys.executable,
+            "bench/abuse.py",
+            *"--seconds 3 --tiles 30 --attacker-mbit 0".split(),
+            "--out",
+            str(out),
+            "--results",
+            str(folder),
+        ],
         cwd=ROOT,
         env=env,
         check=True,
