@@ -2,8 +2,10 @@
 
 Under CI (`CI` set, as `.ci/run` does) a skipped test fails the run: a missing Chromium,
 network namespace support, `../shared`, the CLIP BPE file or Node must not turn into a green
-run that proved nothing. The only skips CI accepts are the ones in `CI_ALLOWED_SKIPS` below,
-each with the reason it cannot run on the CI machine (docs/reliability.md, "The suite").
+run that proved nothing. That holds for skips at collection too (a module-level
+`pytest.importorskip` or `pytest.skip(allow_module_level=True)`): the module's collection then
+fails. The only skips CI accepts are the ones in `CI_ALLOWED_SKIPS` below, each with the reason
+it cannot run on the CI machine (docs/reliability.md, "The suite").
 """
 
 from __future__ import annotations
@@ -39,6 +41,22 @@ def pytest_runtest_makereport(item, call):
     report.longrepr = (
         f"skipped under CI, which must run every test ({reason}); install what it needs in `make setup` "
         "or add it to CI_ALLOWED_SKIPS in tests/conftest.py with the reason"
+    )
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    """A skip raised while collecting a module skips every test in it without a run-time report,
+    so pytest_runtest_makereport never sees it: under CI it fails the module's collection."""
+    outcome = yield
+    report = outcome.get_result()
+    if not (_in_ci() and report.skipped) or _allowed(report.nodeid):
+        return
+    reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+    report.outcome = "failed"
+    report.longrepr = (
+        f"{report.nodeid} skipped at collection under CI, which must run every test ({reason}); install what it "
+        "needs in `make setup` or add it to CI_ALLOWED_SKIPS in tests/conftest.py with the reason"
     )
 
 

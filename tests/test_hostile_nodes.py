@@ -15,6 +15,7 @@ import zenoh
 from mission import INSPECTOR, MISSION, ROBOT, Mission
 from ports import free_port
 from test_hostile_input import ConstantSegmenter, frame, wall
+from waits import wait_matched
 
 from explorer.config import load_config
 from explorer.map_checkpoint import config_digest, load
@@ -53,6 +54,20 @@ def _encode(message, seq: int = 0, **envelope) -> bytes:
     return codec.pack_tree(tree)
 
 
+def assert_garbage_counted(hurt: dict, handover: dict, inspector: dict) -> None:
+    """Every piece of the test's garbage counted once, under its reason, by the node it reached."""
+    assert hurt["errors"] == {
+        "MalformedMessageError": 4,
+        "WrongIdentifierError": 1,
+        "UnsupportedVersionError": 2,
+        "UnknownKindError": 1,
+        "stale_scan": 1,
+        "PipelineError": 2,
+    }, hurt["errors"]
+    assert handover["errors"] == {"MalformedMessageError": 3, "UnknownKindError": 3}, handover["errors"]
+    assert inspector["errors"] == {"wrong_mission": 1, "MalformedMessageError": 1}, inspector["errors"]
+
+
 def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path):
     mission = Mission(Path("."), tmp_path, f"tcp/127.0.0.1:{free_port()}")
     good = [_scan(1_000_000, 5.0), _scan(2_000_000, 6.0)]
@@ -76,7 +91,8 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
                 ("ack", mission.keys.ack("intruder")),
             )
         }
-        time.sleep(1.0)  # let the subscriptions reach this session
+        # The nodes' subscriptions have reached this session: what it puts now is routed to them.
+        wait_matched(pubs.values(), 30, "the nodes' subscriptions to every key this test puts")
 
         def put_scan(scan, seq: int, **cloud_updates) -> None:
             cloud, odom = scan_messages(scan, list(CONFIG.see.prompts))
@@ -148,23 +164,12 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
         hurt = mission.wait_for(lambda: counted("map", 11), 30, "the map node's error counts")
         handover = mission.wait_for(lambda: counted("handover", 6), 30, "the handover node's error counts")
         inspector = mission.wait_for(lambda: counted("inspector", 2), 30, "the Inspector's error counts")
-        time.sleep(1.0)  # nothing more arrives late
-        hurt, handover, inspector = mission.stats("map"), mission.stats("handover"), mission.stats("inspector")
         assert all(p.poll() is None for p in mission.procs.values()), "a node died of garbage"
         assert (
             hurt["frames"] == 1 and hurt["map_points"] == mapper["map_points"] and hurt["boxes"] == mapper["boxes"]
         ), hurt
-        assert hurt["errors"] == {
-            "MalformedMessageError": 4,
-            "WrongIdentifierError": 1,
-            "UnsupportedVersionError": 2,
-            "UnknownKindError": 1,
-            "stale_scan": 1,
-            "PipelineError": 2,
-        }, hurt["errors"]
-        assert handover["errors"] == {"MalformedMessageError": 3, "UnknownKindError": 3}, handover["errors"]
+        assert_garbage_counted(hurt, handover, inspector)
         assert handover["bundle_version"] == first["bundle_version"], "garbage made a bundle version"
-        assert inspector["errors"] == {"wrong_mission": 1, "MalformedMessageError": 1}, inspector["errors"]
 
         put_scan(good[1], 4)  # and the map goes on with the next good scan
         mission.wait_for(lambda: mission.stats("map")["frames"] == 2, 30, "the second good scan")
@@ -174,6 +179,9 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
             "a new version from the good scan, acked",
         )
         assert later["bundle_version"] == first["bundle_version"] + 1
+        # Nothing more came late: the good scan and the version it made went through every node
+        # after the garbage (one session, one link), and the counts have not moved.
+        assert_garbage_counted(mission.stats("map"), mission.stats("handover"), mission.stats("inspector"))
     finally:
         mission.stop_all()
     # What the map node checkpointed at its stop is exactly the two good scans.
