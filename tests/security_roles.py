@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from waits import wait_until
 
 from explorer.acl import handover_acl
 from explorer.channels import Keys
@@ -171,7 +172,10 @@ def intruder(kind: str, endpoint: str, certs: Path, other: Path, seconds: float)
         return count
 
     with open_session(mode="peer", connect=[endpoint], tls=tls, extra_json5=extra) as session:
-        connected = bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
+
+        def linked() -> bool:
+            return bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
+
         everything = session.declare_subscriber("persephone/**", counter("anything"))
         bundles = ze.declare_advanced_subscriber(
             session,
@@ -183,21 +187,26 @@ def intruder(kind: str, endpoint: str, certs: Path, other: Path, seconds: float)
         # version number: the transport must stop it whatever its signature) and a spoofed ack.
         fake_chunks = session.declare_queryable(KEYS.chunks(), lambda q: q.reply(q.key_expr, b"forged chunk"))
         deadline = time.monotonic() + seconds
-        time.sleep(1.0)
+        # Until the router's transport is up (a refused intruder: until the window ends), then
+        # the puts: an admitted one's would be routed, so what the test sees is the ACL's doing.
+        try:
+            connected = wait_until(linked, seconds / 2, "a link to the router", poll_s=0.1)
+        except AssertionError:
+            connected = False
         for _ in range(3):
             for key_expr, blob in injected.items():
                 session.put(key_expr, blob)
-            time.sleep(0.3)
         # Every intruder gets the same window to read; asking again until it ends keeps a slow
         # handshake on a loaded machine from passing for a refusal.
         while time.monotonic() < deadline and not (got["chunks"] and got["bundles"]):
-            connected = connected or bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
+            connected = connected or linked()
+            for key_expr, blob in injected.items():
+                session.put(key_expr, blob)
             replies = list(session.get(KEYS.chunk(bundle.tiles[0].content_hash), timeout=2.0))
             got["chunks"] = got["chunks"] or sum(
                 1 for r in replies if r.ok is not None and r.ok.payload.to_bytes() != b"forged chunk"
             )
             time.sleep(0.3)
-        time.sleep(1.0)  # anything still in flight arrives (and is counted) before it reports
         for declaration in (fake_chunks, bundles, everything):
             declaration.undeclare()
     print(json.dumps({"kind": kind, "connected": connected, **got}), flush=True)
@@ -295,18 +304,19 @@ def relay(endpoint: str, certs: Path, workdir: Path) -> None:
         publisher = ze.declare_advanced_publisher(
             session, KEYS.bundle(), cache=ze.CacheConfig(max_samples=1), publisher_detection=True
         )
+        # A plain publisher on the same key only for its matching status: the Inspector's
+        # subscription has reached this router, so no forged put goes unrouted.
+        matching = session.declare_publisher(KEYS.bundle())
         chunks = session.declare_queryable(KEYS.chunks(), answer)
         print("relay up", flush=True)
-        while not (workdir / "go").exists():
-            time.sleep(0.05)
-        for name, blob in forged.items():
+        wait_until(lambda: (workdir / "go").exists(), 60, "the Inspector's go file")
+        wait_until(lambda: matching.matching_status.matching, 60, "the Inspector's bundle subscription")
+        for name, blob in forged.items():  # one publisher: they arrive in this order, the sentinel last
             publisher.put(blob)
             print(f"put {name}", flush=True)
-            time.sleep(0.5)
-        while not (workdir / "stop").exists():
-            time.sleep(0.1)
-        chunks.undeclare()
-        publisher.undeclare()
+        wait_until(lambda: (workdir / "stop").exists(), 120, "the test's stop file", poll_s=0.1)
+        for declaration in (chunks, matching, publisher):
+            declaration.undeclare()
 
 
 def inspector(endpoint: str, certs: Path, workdir: Path, seconds: float) -> None:
@@ -437,9 +447,7 @@ def forger(endpoint: str, certs: Path, workdir: Path) -> None:
             lambda s: got.__setitem__("bundles", got["bundles"] + 1),
             history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1),
         )
-        deadline = time.time() + 60
-        while not got["bundles"] and time.time() < deadline:  # it may read: the handover is up
-            time.sleep(0.1)
+        wait_until(lambda: got["bundles"], 60, "the bundle, which it may read (the handover is up)", poll_s=0.1)
         liveliness = session.liveliness()
         # Presence: its own (allowed, the positive control) and in other names (denied).
         tokens = [
@@ -485,16 +493,13 @@ def forger(endpoint: str, certs: Path, workdir: Path) -> None:
                 enc(golden_messages()["scene_graph"], sender="explorer-1"),
             ),
         ]
-        time.sleep(0.5)  # the declarations above go first on this link anyway; this only spaces the log
         for name, key_expr, blob in forged:
             session.put(key_expr, blob)
             sent[name] = sent.get(name, 0) + 1
         # The genuine sentinel: same session, same key as the forged acks, so it arrives after them.
         session.put(own, enc(ack.model_copy(update={"bundle_version": SENTINEL_ACK_VERSION})))
         print("sentinel sent", flush=True)
-        deadline = time.time() + 120
-        while not (workdir / "stop").exists() and time.time() < deadline:
-            time.sleep(0.1)
+        wait_until(lambda: (workdir / "stop").exists(), 120, "the test's stop file", poll_s=0.1)
         for declaration in (*queryables, *tokens, reading):
             declaration.undeclare()
     print(json.dumps({"sent": sent, **got}), flush=True)

@@ -72,8 +72,9 @@ def test_late_inspector_fetches_verifies_acks_and_resumes(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     explorer = _start("explorer", endpoint, tmp_path)
     try:
+        # The Explorer prints this once publish() has put v1 into its publisher's cache, and the
+        # Inspector's process starts only now: it joins after the put, so it needs the cache.
         assert explorer.stdout.readline().strip() == "published v1"
-        time.sleep(1.0)  # the Inspector joins after the bundle was put: it needs the cache
         inspector = _last_json(_start("inspector", endpoint, tmp_path), 90)
         assert inspector["completed"] == [1] and inspector["fetched"] == 6 and inspector["errors"] == {}
         assert inspector["fetched_keys"] == GOLDEN_FETCH_ORDER  # highest-priority area's tiles first

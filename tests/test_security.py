@@ -164,6 +164,9 @@ def test_peer_without_a_valid_certificate_receives_nothing_and_injects_nothing(i
 
 def test_mission_certificate_unknown_to_the_acl_gets_nothing(intrusion):
     got = intrusion["intruders"]["unknown_cn"]
+    # Its certificate is the mission CA's: the TLS link is up (else "nothing" would prove nothing),
+    # and the access control, which names no such identity, lets nothing through either way.
+    assert got["connected"] is True, got
     assert got["bundles"] == got["chunks"] == got["anything"] == 0, got
 
 
