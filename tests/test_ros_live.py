@@ -16,6 +16,7 @@ from ports import free_port
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from sim_helpers import short_recording
+from waits import wait_matched, wait_until
 
 from explorer.channels import Keys
 from explorer.datasets.ros_live import LiveRosFrames
@@ -53,16 +54,22 @@ def _raw(bag: Path) -> list[tuple[str, bytes]]:
     return [m for m in messages if m[0] in static] + [m for m in messages if m[0] not in static]
 
 
-def _replay(session, messages: list[tuple[str, bytes]]) -> None:
-    """Put each raw CDR message on its topic's key, as a zenoh-bridge-ros2dds does."""
-    publishers = {}
+def _replay(session, messages: list[tuple[str, bytes]], timeout_s: float | None = 60.0) -> None:
+    """Put each raw CDR message on its topic's key, as a zenoh-bridge-ros2dds does, once every
+    topic's publisher matches perceive's subscriber (none of the first messages goes unrouted).
+    `timeout_s` None: no matching wait, for a session the access control shows no subscriber
+    (the caller has its own proof that the route is up)."""
+    # A bridge forwards reliable ROS topics with blocking congestion control; the
+    # default (drop) lost ~8 of 183 samples when CI's two cores were busy.
+    publishers = {
+        key: session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        for key in dict.fromkeys(topic.lstrip("/") for topic, _ in messages)
+    }
+    if timeout_s is not None:
+        wait_matched(publishers.values(), timeout_s, f"perceive's subscribers on {sorted(publishers)}")
     for topic, raw in messages:
-        key = topic.lstrip("/")
-        # A bridge forwards reliable ROS topics with blocking congestion control; the
-        # default (drop) lost ~8 of 183 samples when CI's two cores were busy.
-        publishers.setdefault(key, session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK))
-        publishers[key].put(raw)
-        time.sleep(0.003)
+        publishers[topic.lstrip("/")].put(raw)
+        time.sleep(0.003)  # pacing at about a sensor's rate, not a wait for anything
 
 
 def _map_stats(session, keys: Keys, frames: int, deadline: float) -> dict:
@@ -78,11 +85,16 @@ def _map_stats(session, keys: Keys, frames: int, deadline: float) -> dict:
 
 
 def _wait_for_input(session, keys: Keys, deadline: float) -> None:
-    """Until perceive announces its live input (its ROS subscribers exist)."""
-    while not list(session.liveliness().get(keys.alive("explorer-1", "perceive_input"), timeout=1.0)):
-        assert time.time() < deadline, "perceive never announced its live input"
-        time.sleep(0.2)
-    time.sleep(0.5)
+    """Until perceive announces its live input (its ROS subscribers exist; AssertionError at
+    `deadline`). The replay then waits for its publishers to match those subscribers."""
+    key = keys.alive("explorer-1", "perceive_input")
+    tokens = wait_until(
+        lambda: [r for r in session.liveliness().get(key, timeout=1.0) if r.ok is not None],
+        max(deadline - time.time(), 0.0),
+        "perceive's live-input token",
+        poll_s=0.2,
+    )
+    assert [str(r.ok.key_expr) for r in tokens] == [key], tokens
 
 
 def test_live_frames_equal_the_bag_adapters(recording):
@@ -241,7 +253,10 @@ def test_secured_live_input_through_the_bridge_identity(recording, live_certs, t
             while not any(k == ros_keys["tf_static"] for k, _ in seen):
                 assert time.time() < deadline, "the bridge's own sensor key never arrived"
                 time.sleep(0.1)
-            _replay(bridge, messages)
+            # The bridge may read nothing, so the ACL hides perceive's subscribers from it: no
+            # matching status. Its sentinel above proved the router routes its sensor keys, and
+            # perceive's token (declared after its subscribers) that they are there.
+            _replay(bridge, messages, timeout_s=None)
             stats = _map_stats(watcher, keys, n_scans - 4, deadline + 60)
             bundle = tmp_path / "state" / "handover" / "latest_bundle.msgpack"
             while not bundle.exists() and time.time() < deadline + 90:
