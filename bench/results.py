@@ -8,7 +8,8 @@ A result file holds:
     format      "persephone-bench-result/1"
     bench       the bench's name, e.g. "scale" (lowercase letters, digits, "_")
     variant     null or a short name of the configuration, e.g. "short" (same alphabet plus "-")
-    commit      {"sha": 40 hex digits or null, "dirty": true when tracked files differed from it}
+    commit      {"sha": 40 hex digits or null, "dirty": true when tracked files differed from it}, taken
+                when the run started (the code that ran); "at_save" too when HEAD had moved by the end
     command     the argv the bench ran with (argv[0] relative to the repository when inside it)
     started_utc, finished_utc   ISO 8601, seconds
     machine     CPU model, logical and usable cores, memory, load averages at start and at the end,
@@ -211,6 +212,7 @@ class BenchRun:
     argv: list[str] = field(default_factory=lambda: list(sys.argv))
     started: float = field(default_factory=time.time)
     load_at_start: list[float] | None = field(default_factory=_load)
+    commit: dict[str, Any] = field(default_factory=git_commit)
 
     def __post_init__(self) -> None:
         result_name(self.bench, self.variant)  # fail at the start, not after an hour's run
@@ -219,10 +221,14 @@ class BenchRun:
         """Write `<directory or docs/results>/<bench>[-<variant>].json` and return its path. The
         file is written whole and renamed into place, so a reader never sees half of it."""
         machine = {**machine_facts(), "load_at_start": self.load_at_start, **_jsonable(machine_extra or {}, "machine")}
+        commit = dict(self.commit)
+        now = git_commit()
+        if now["sha"] != commit["sha"]:
+            commit["at_save"] = now
         result = BenchResult(
             bench=self.bench,
             variant=self.variant,
-            commit=git_commit(),
+            commit=commit,
             command=_command(self.argv),
             started_utc=_utc(self.started),
             finished_utc=_utc(time.time()),
