@@ -14,7 +14,8 @@ A result file holds:
     started_utc, finished_utc   ISO 8601, seconds
     machine     CPU model, logical and usable cores, memory, load averages at start and at the end,
                 Python and platform, plus whatever the bench adds (e.g. onnxruntime's providers)
-    figures     the bench's own figures: any JSON (numpy scalars and arrays are converted)
+    figures     the bench's own figures: any JSON (numpy scalars and arrays are converted; NaN and
+                infinities are written as null)
 
 Use from a bench:
 
@@ -144,15 +145,14 @@ def _command(argv: list[str]) -> list[str]:
 
 def _jsonable(value: Any, where: str = "figures") -> Any:
     """Plain JSON from the bench's figures: numpy scalars/arrays, tuples, Paths converted; NaN and
-    infinities refused (JSON has none, and a figure that is not a number should be null)."""
+    infinities become null (JSON has none; a long run must not be lost at its end for a ratio
+    that had no denominator)."""
     if value is None or isinstance(value, (bool, str)):
         return value
     if isinstance(value, int):
         return int(value)
     if isinstance(value, float):
-        if not math.isfinite(value):
-            raise ResultError(f"{where}: {value} is not a finite number (use null)")
-        return value
+        return value if math.isfinite(value) else None
     if isinstance(value, Path):
         return str(value)
     if isinstance(value, dict):

@@ -28,6 +28,7 @@ import argparse
 import json
 import os
 import socket
+import sys
 import tempfile
 import time
 from collections import defaultdict
@@ -36,6 +37,10 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run as a script: bench.results
+
+from bench import results  # noqa: E402
+
 RSS_BYTES_PER_VOXEL = 400  # the map node's resident growth per voxel of the map, at most (bar)
 BARS = {"scan_cost_last_over_first": 1.3, "no_change_over_full": 0.05, "checkpoint_bytes_last_over_first": 1.3}
 
@@ -414,7 +419,10 @@ def main() -> None:
     ap.add_argument(
         "--set", dest="overrides", action="append", default=[], help="config override for both runs (repeatable)"
     )
+    ap.add_argument("--variant", help="name of the saved result's configuration: docs/results/scale-<variant>.json")
+    results.add_arguments(ap)
     args = ap.parse_args()
+    run = results.start("scale", variant=args.variant)
     args.out.mkdir(parents=True, exist_ok=True)
     result: dict = {
         "recording": str(args.recording),
@@ -434,6 +442,7 @@ def main() -> None:
         )
     result["load_after"] = os.getloadavg()
     report(result, args.out)
+    print(f"saved {run.save(result, directory=args.results)}")
 
 
 if __name__ == "__main__":

@@ -51,7 +51,12 @@ def test_bad_names_are_refused_before_the_run(bench, variant):
         results.start(bench, variant)
 
 
-@pytest.mark.parametrize("figure", [float("nan"), float("inf"), np.float64("nan"), object(), {(1, 2): 3}])
+def test_non_finite_figures_are_written_as_null(tmp_path):
+    results.save("scale", {"ratio": float("nan"), "p95": [np.float64("inf"), 1.5]}, directory=tmp_path)
+    assert results.load("scale", directory=tmp_path).figures == {"ratio": None, "p95": [None, 1.5]}
+
+
+@pytest.mark.parametrize("figure", [object(), {(1, 2): 3}, {1.5: "float key"}])
 def test_figures_that_are_not_json_are_refused_and_nothing_is_written(tmp_path, figure):
     with pytest.raises(ResultError, match="figures"):
         results.save("scale", {"bad": figure}, directory=tmp_path)
