@@ -1,0 +1,479 @@
+"""The figure tables of docs/benchmarks.md and docs/scale.md, generated from the saved bench
+results under docs/results/ (bench/results.py), so that a figure in the docs is the figure a
+bench wrote, and a test fails when the two disagree:
+
+    python -m bench.tables            # (re)write the generated blocks of both pages
+    python -m bench.tables --check    # exit 1 if a block differs from what its results give
+
+A generated block sits between two marker lines in the page,
+
+    <!-- bench.tables begin NAME -->
+    ...
+    <!-- bench.tables end NAME -->
+
+and everything between them is this module's output; the rest of the page is prose. A row whose
+result file is absent says so ("not re-measured in this run") instead of keeping old figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from bench.results import RESULTS_DIR, ROOT, BenchResult, ResultError, load_path, result_name
+
+DOCS = ROOT / "docs"
+PAGES = (DOCS / "benchmarks.md", DOCS / "scale.md")
+_BLOCK = re.compile(
+    r"(?P<begin><!-- bench\.tables begin (?P<name>[a-z0-9_-]+) -->\n)(?P<body>.*?)(?P<end><!-- bench\.tables end (?P=name) -->)",
+    re.S,
+)
+
+
+class TableError(ValueError):
+    """A page whose markers are broken, or a block no renderer knows."""
+
+
+Results = dict[str, BenchResult]  # result file name -> result
+
+
+# --- formatting ----------------------------------------------------------------------------------
+
+
+def _n(value: float, digits: int = 0) -> str:
+    return f"{value:,.{digits}f}"
+
+
+def _span(values: list[float], digits: int = 2, unit: str = "") -> str:
+    lo, hi = min(values), max(values)
+    return (
+        f"{lo:.{digits}f}{unit}"
+        if f"{lo:.{digits}f}" == f"{hi:.{digits}f}"
+        else f"{lo:.{digits}f}-{hi:.{digits}f}{unit}"
+    )
+
+
+def _verdict(value: float, bar: float, below: bool = True) -> str:
+    return "met" if (value <= bar if below else value >= bar) else "**missed**"
+
+
+def _provenance(result: BenchResult) -> str:
+    load = result.machine.get("load_at_start") or result.machine.get("load") or [float("nan")]
+    sha = (result.commit.get("sha") or "unknown")[:7] + ("+" if result.commit.get("dirty") else "")
+    name = result_name(result.bench, result.variant)
+    return (
+        f"[{name}](results/{name}): {result.started_utc[:10]}, commit {sha}, "
+        f"{result.machine.get('cores')} cores, load {load[0]:.1f}"
+    )
+
+
+# --- the headline rows of docs/benchmarks.md -----------------------------------------------------
+
+
+def _schema_codec(r: BenchResult) -> str:
+    f = r.figures
+    mp, js = f["msgpack"], f["json"]
+    return (
+        f"one {_n(f['points'])}-point augmented cloud: msgpack with raw arrays {_n(mp['bytes'])} B "
+        f"({mp['bytes'] / f['raw_bytes']:.3f}x the raw arrays), encode {mp['encode_ms']:.1f} ms, decode "
+        f"{mp['decode_ms']:.1f} ms (best of {f['repeats']}); its JSON rendering {js['bytes'] / mp['bytes']:.1f}x the "
+        f"bytes, {js['encode_ms'] / mp['encode_ms']:.0f}x slower to encode, {js['decode_ms'] / mp['decode_ms']:.0f}x "
+        "slower to decode"
+    )
+
+
+def _geometry_stages(r: BenchResult) -> str:
+    parts = []
+    for s in r.figures["stages"]:
+        total = 1e3 * (s["locate"] + s["track"] + s["model"])
+        parts.append(
+            f"{_n(s['points'])}-point scan: Locate {1e3 * s['locate']:.1f} + Track {1e3 * s['track']:.1f} + "
+            f"Model {1e3 * s['model']:.1f} = {total:.0f} ms"
+        )
+    return "; ".join(parts) + f" (medians of {r.figures['frames']} frames; the frame budget is 100 ms)"
+
+
+def _geometry_association(r: BenchResult) -> str:
+    grid, linear = r.figures["association"]["hash grid"], r.figures["association"]["linear scan"]
+    ratio = grid["n10000_s"] / grid["n100_s"]
+    g = r.figures["grouping_per_box_s"]
+    return (
+        f"100 -> 10,000 boxes: {1e3 * grid['n100_s']:.1f} -> {1e3 * grid['n10000_s']:.1f} ms per frame, ratio "
+        f"{ratio:.2f} with the hash grid (bar < 1.5: {_verdict(ratio, 1.5)}); "
+        f"{linear['n10000_s'] / linear['n100_s']:.0f}x without it; fragment grouping per box 250 -> 4,000 boxes "
+        f"{g['n4000'] / g['n250']:.2f}x"
+    )
+
+
+def _geometry_publish(r: BenchResult) -> str:
+    parts = []
+    for p in r.figures["publish"]:
+        parts.append(
+            f"{_n(p['boxes'])} boxes {p['incremental']:.2f} s vs {p['full']:.2f} s full refit "
+            f"({p['full'] / p['incremental']:.1f}x; {p['full_mask']:.2f} s with the whole-map surface mask)"
+        )
+    kd = ", ".join(f"{p['group_dense'] / p['group_kd']:.1f}x" for p in r.figures["publish"])
+    return (
+        "CPU s per publish (2 new deposits, 8 re-observed, 2 m of new wall): "
+        + "; ".join(parts)
+        + f"; area grouping k-d tree vs dense matrix {kd} faster"
+    )
+
+
+def _revisit(r: BenchResult) -> str:
+    rows = r.figures["rows"]
+    seeds = sorted({row["seed"] for row in rows})
+    order = ("relocalise off", "relocalise on", "ground-truth odometry")
+    dup = []
+    for seed in seeds:
+        by_run = {row["run"]: row for row in rows if row["seed"] == seed}
+        dup.append(f"{' / '.join(str(by_run[name]['split_pieces']) for name in order)} (seed {seed})")
+    on = [row for row in rows if row["run"] == "relocalise on"]
+    regs = ", ".join(f"{row['relocalise']['accepted']} of {row['relocalise']['revisit_scans']}" for row in on)
+    return (
+        f"duplicates (split pieces) {', '.join(dup)}; registrations accepted of revisit scans {regs}; "
+        f"precision off / on {_span([row['precision'] for row in rows if row['run'] == 'relocalise off'], 3)} / "
+        f"{_span([row['precision'] for row in on], 3)}"
+    )
+
+
+def _sim(r: BenchResult) -> str:
+    f = r.figures
+    d = next(c for c in f["configs"] if c["config"].startswith("default"))
+    per_second = f["camera_rate_hz"] * d["cam_new_cpu"] + f["lidar_rate_hz"] * d["lid_new_cpu"]
+    return (
+        f"640x480 camera {1 / d['cam_new_cpu']:.1f} frames per CPU s ({d['cam_old_cpu'] / d['cam_new_cpu']:.2f}x "
+        f"the old renderer), 64x1024 LiDAR {1 / d['lid_new_cpu']:.1f} scans per CPU s "
+        f"({d['lid_old_cpu'] / d['lid_new_cpu']:.2f}x); one second of the default mission "
+        f"({f['camera_rate_hz']:g} + {f['lidar_rate_hz']:g} Hz) costs {per_second:.2f} CPU s "
+        f"({1 / per_second:.2f}x real time on one core); noise-free images as the old renderer's but "
+        f"{100 * d['diff_frac']:.4f} % of pixels (at most {d['diff_max']} DN)"
+    )
+
+
+def _handover(r: BenchResult) -> str:
+    ratios = r.figures["ratios"]
+    clouds = sorted({x["cloud"] for x in ratios})
+    bounds = sorted({x["max_error_m"] for x in ratios})
+    worst = min(ratios, key=lambda x: x["draco_over_ours_bytes"])
+    return (
+        f"Draco needs {_span([x['draco_over_ours_bytes'] for x in ratios])}x our bytes "
+        f"({', '.join(clouds)}; {', '.join(f'{1e3 * b:g}' for b in bounds)} mm); the closest: "
+        f"{worst['cloud']} at {1e3 * worst['max_error_m']:g} mm, {worst['draco']}"
+        + ("" if r.figures["real_data"] else "; the real clouds (../shared/data/real) were absent")
+    )
+
+
+def _ros2_map(r: BenchResult) -> str:
+    f = r.figures
+    text = (
+        f"{f['versions']} versions of a synthetic drive ({f['final_points'] / 1e6:.1f} M voxels, {f['final_tiles']} "
+        f"tiles): {_n(f['whole_map_bytes'])} B whole map per plan, {_n(f['tiled_bytes'])} B tiled "
+        f"({f['whole_over_tiled']:.1f}x less), **{f['tiled_over_distinct']:.3f}x** the "
+        f"{f['distinct_tile_versions_bytes'] / 1e6:.1f} MB of distinct tile versions received (bar 1.3x: "
+        f"{_verdict(f['tiled_over_distinct'], 1.3)})"
+    )
+    late = f.get("zenoh_late_joiner")
+    if late:
+        text += (
+            f"; through Zenoh a late joiner gets the {late['tiles']} current tiles, {late['bytes'] / 1e6:.1f} MB, once"
+        )
+    return text
+
+
+def _abuse(r: BenchResult) -> str:
+    f = r.figures
+    honest = f["baseline"]["honest"]
+    parts = []
+    for mbit, rows in f["attacks"].items():
+        cap = "uncapped" if float(mbit) == 0 else f"at {float(mbit):g} Mbit/s"
+        cells = ", ".join(f"{row['attack']} {row['honest_time_ratio']:.2f}" for row in rows)
+        rss = max(row["explorer_peak_rss_ratio"] for row in rows)
+        done = all(row["honest_completed"] == 1 for row in rows)
+        parts.append(
+            f"{cap}: honest time x {cells}; Explorer peak RSS at most {rss:.2f}x (bar 1.3x: {_verdict(rss, 1.3)}); "
+            f"the honest Inspector {'completed under every attack' if done else '**did not complete under every attack**'}"
+        )
+    return (
+        f"{f['tiles']}-tile signed bundle over mTLS + ACL, attacks of {f['seconds']:g} s, undisturbed "
+        f"{honest['seconds']:.2f} s; time bar 1.5x; " + "; ".join(parts)
+    )
+
+
+def _bundle(r: BenchResult) -> str:
+    f = r.figures
+    raw, graph = f["raw_semantic_bytes"]["v2"], f["bundle_graph_polygons_bytes"]["v2"]
+    return (
+        f"{_n(graph)} B vs {_n(raw)} B: {raw / graph:,.0f}x smaller (bar 100x: {_verdict(raw / graph, 100, below=False)}); "
+        f"{f['raw_mineral_bytes_v2'] / graph:,.0f}x smaller than the mineral points alone; map tiles "
+        f"{f['map_float32_bytes'] / f['map_tiles_bytes_v2']:.1f}x smaller than float32; version 2 sends "
+        f"{f['v2_changed_tiles']} of {f['tiles_v2']} tiles"
+    )
+
+
+def _scale_headline(r: BenchResult) -> str:
+    bars = r.figures.get("bars", {})
+    return (
+        f"{r.figures['mission_s'] / 60:.0f}-minute light-sensor mission (a shorter configuration): map CPU per scan "
+        f"last 5 min / first 5 {bars.get('scan_cost_last_over_first', float('nan')):.2f} (bar 1.3), p95 "
+        f"{bars.get('scan_p95_last_over_first', float('nan')):.2f}; checkpoint bytes per scan "
+        f"{bars.get('checkpoint_bytes_last_over_first', float('nan')):.2f} (bar 1.3); no-change version "
+        f"{100 * bars.get('no_change_over_full', float('nan')):.1f} % of a full encode (bar 5 %); details in scale.md"
+    )
+
+
+@dataclass(frozen=True)
+class Row:
+    what: str
+    command: str
+    source: str | None  # result file name; None: no bench writes one (say where the figure is)
+    headline: Callable[[BenchResult], str] | None
+    details: str
+
+
+NOT_RE_MEASURED = "**not re-measured in this run**: no saved result (earlier figures below)"
+
+ROWS: tuple[Row, ...] = (
+    Row(
+        "See: three graphs vs reference usage; int8 vs fp32",
+        "`PYTHONPATH=. python bench/see.py --repeats 3`",
+        "see.json",
+        None,
+        "[models.md](models.md#measured-figures)",
+    ),
+    Row(
+        "Locate + Track + Model per frame",
+        "`PYTHONPATH=. python bench/geometry.py`",
+        "geometry.json",
+        _geometry_stages,
+        "[geometry.md](geometry.md)",
+    ),
+    Row(
+        "Track: cost vs map size",
+        "same run",
+        "geometry.json",
+        _geometry_association,
+        "[geometry.md](geometry.md)",
+    ),
+    Row(
+        "Model + Plan per publish: incremental vs full refit",
+        "same run (`--only publish` for this part alone)",
+        "geometry.json",
+        _geometry_publish,
+        "[geometry.md](geometry.md)",
+    ),
+    Row(
+        "Drift on a revisit: re-localisation off / on / exact odometry",
+        "`PYTHONPATH=. python bench/fidelity.py --work runs/fidelity --revisit 1,2`",
+        "fidelity-revisit.json",
+        _revisit,
+        "[geometry.md](geometry.md#odometry-drift-and-re-localisation-on-revisits)",
+    ),
+    Row(
+        "Track + Model with an over-labelling segmenter",
+        "`PYTHONPATH=. python bench/overlabel.py --recording-frames 40`",
+        "overlabel.json",
+        None,
+        "[geometry.md](geometry.md#bounded-cost-whatever-the-segmenter-says)",
+    ),
+    Row(
+        "Map codec vs Draco at the same max error",
+        "`PYTHONPATH=. python bench/handover.py`",
+        "handover.json",
+        _handover,
+        "[handover.md](handover.md#6-measured-figures)",
+    ),
+    Row(
+        "Handover bundle vs raw semantic cloud",
+        "`PYTHONPATH=. python bench/bundle.py`",
+        "bundle.json",
+        _bundle,
+        "[handover.md](handover.md#7-bundles-and-versions-on-a-pipeline-run)",
+    ),
+    Row(
+        "Simulator speed",
+        "`PYTHONPATH=. python bench/sim.py`",
+        "sim.json",
+        _sim,
+        "[simulator.md](simulator.md#speed-benchsimpy)",
+    ),
+    Row(
+        "Schema codec",
+        "`PYTHONPATH=. python bench/schema_codec.py --repeats 3`",
+        "schema_codec.json",
+        _schema_codec,
+        "[schema.md](schema.md)",
+    ),
+    Row(
+        "Live: real rate through the processes",
+        "`PYTHONPATH=. python bench/live.py --recording REC ...`",
+        "live.json",
+        None,
+        "[live.md](live.md#measured-real-rate-on-this-machine-benchlivepy)",
+    ),
+    Row(
+        "Long missions",
+        "`PYTHONPATH=. python bench/scale.py --recording runs/mine600 --variant 10min-light ...`",
+        "scale-10min-light.json",
+        _scale_headline,
+        "[scale.md](scale.md)",
+    ),
+    Row(
+        "Abuse: an admitted Inspector attacks the secured Explorer",
+        "`PYTHONPATH=. python bench/abuse.py --seconds 5`",
+        "abuse.json",
+        _abuse,
+        "[security.md](security.md#bounded-under-abuse-budgets-and-size-filters-since-schema-14)",
+    ),
+    Row(
+        "Breadcrumb relays",
+        "`PYTHONPATH=. python bench/relay.py` (root, netns)",
+        "relay.json",
+        None,
+        "[relay.md](relay.md)",
+    ),
+    Row(
+        "Inspector ROS 2 map bytes: whole map per plan vs tiled",
+        "`PYTHONPATH=. python bench/ros2_map.py --zenoh`",
+        "ros2_map-zenoh.json",
+        _ros2_map,
+        "[ros2.md](ros2.md#the-map-follows-what-changed)",
+    ),
+)
+
+
+def headline_table(found: Results) -> str:
+    lines = ["| what | command | measured (bar) | saved result | details |", "|---|---|---|---|---|"]
+    for row in ROWS:
+        result = found.get(row.source) if row.source else None
+        if result is not None and row.headline is not None:
+            cell, where = row.headline(result), _provenance(result)
+        else:
+            cell, where = NOT_RE_MEASURED, "none"
+        lines.append(f"| {row.what} | {row.command} | {cell} | {where} | {row.details} |")
+    return "\n".join(lines) + "\n"
+
+
+# --- docs/scale.md ------------------------------------------------------------------------------
+
+
+def scale_tables(found: Results) -> str:
+    result = found.get("scale-10min-light.json")
+    if result is None:
+        return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
+    f = result.figures
+    lines = [
+        f"From {_provenance(result)}; recording `{f['recording']}` ({f['mission_s']:.0f} s), "
+        f"overrides {', '.join(f'`{o}`' for o in f['overrides']) or 'none'}.",
+        "",
+    ]
+    off = f.get("offline")
+    if off:
+        lines += [
+            "Offline, per minute of mission (CPU time of this process):",
+            "",
+            "| minute | scans | scan ms median | p95 | checkpoint B/scan | versions | version CPU s | tiles encoded | voxels | boxes |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for m in off["per_minute"]:
+            lines.append(
+                f"| {m['minute']} | {m['scans']} | {m['scan_ms_median']:.1f} | {m['scan_ms_p95']:.1f} | "
+                f"{m['checkpoint_bytes_per_scan']:,.0f} | {m['versions']} | {m['version_cpu_s']:.2f} | "
+                f"{m['tiles_encoded']} | {m['voxels']:,} | {m['boxes']} |"
+            )
+        lines += [
+            "",
+            "| minute | voxels | tiles | full encode CPU s | no change CPU s | ratio |",
+            "|---:|---:|---:|---:|---:|---:|",
+        ]
+        for p in off["probes"]:
+            lines.append(
+                f"| {p['minute']} | {p['voxels']:,} | {p['tiles']} | {p['full_encode_cpu_s']:.2f} | "
+                f"{p['no_change_cpu_s']:.3f} | {p['no_change_cpu_s'] / p['full_encode_cpu_s']:.4f} |"
+            )
+        lines.append("")
+    bars = f.get("bars", {})
+    limits = {
+        "scan_cost_last_over_first": ("map per-scan CPU, median, last 5 minutes / first 5", 1.3),
+        "scan_p95_last_over_first": ("map per-scan CPU, p95, last 5 minutes / first 5", None),
+        "checkpoint_bytes_last_over_first": ("checkpoint bytes written per scan, last 5 minutes / first 5", 1.3),
+        "no_change_over_full": ("a version in which no tile changed / a full encode (worst probe)", 0.05),
+        "map_rss_growth_bytes_per_voxel": ("map-node RSS growth per map voxel, bytes", 400),
+        "replay_wall_over_mission": ("replay wall time / mission time (processes, `--rate 0`)", 1.0),
+    }
+    lines += ["| bar (ratio within the run) | measured | bar |", "|---|---:|---:|"]
+    for key, (label, bar) in limits.items():
+        if key not in bars:
+            continue
+        value = bars[key]
+        shown = "n/a" if value is None else (f"{value:.0f}" if key.endswith("per_voxel") else f"{value:.4g}")
+        verdict = "" if bar is None or value is None else f" ({_verdict(value, bar)})"
+        lines.append(f"| {label} | {shown} | {'-' if bar is None else f'<= {bar:g}'}{verdict} |")
+    return "\n".join(lines) + "\n"
+
+
+RENDERERS: dict[str, Callable[[Results], str]] = {"headline": headline_table, "scale": scale_tables}
+
+
+# --- the pages -----------------------------------------------------------------------------------
+
+
+def load_results(directory: Path | None = None) -> Results:
+    folder = Path(directory if directory is not None else RESULTS_DIR)
+    out: Results = {}
+    for path in sorted(folder.glob("*.json")):
+        out[path.name] = load_path(path)
+    return out
+
+
+def blocks(text: str) -> list[str]:
+    """Names of the generated blocks in a page, in order; TableError on a stray or unknown marker."""
+    names = [m.group("name") for m in _BLOCK.finditer(text)]
+    markers = re.findall(r"<!-- bench\.tables (?:begin|end) [a-z0-9_-]+ -->", text)
+    if len(markers) != 2 * len(names):
+        raise TableError("a bench.tables begin marker without its end (or the reverse)")
+    unknown = [n for n in names if n not in RENDERERS]
+    if unknown:
+        raise TableError(f"unknown generated blocks {unknown}; known: {sorted(RENDERERS)}")
+    return names
+
+
+def render_page(text: str, found: Results) -> str:
+    blocks(text)
+    return _BLOCK.sub(lambda m: m.group("begin") + RENDERERS[m.group("name")](found) + m.group("end"), text)
+
+
+def quoted_sources() -> set[str]:
+    """The result files the tables read."""
+    return {row.source for row in ROWS if row.source} | {"scale-10min-light.json"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="exit 1 if a page's generated blocks are stale")
+    ap.add_argument("--results", type=Path, default=RESULTS_DIR)
+    args = ap.parse_args(argv)
+    try:
+        found = load_results(args.results)
+        stale = []
+        for page in PAGES:
+            text = page.read_text()
+            new = render_page(text, found)
+            if new != text:
+                stale.append(page)
+                if not args.check:
+                    page.write_text(new)
+    except (ResultError, TableError, KeyError) as error:
+        print(f"bench.tables: {error}", file=sys.stderr)
+        return 2
+    for page in stale:
+        print(f"{page.relative_to(ROOT)}: {'stale' if args.check else 'regenerated'}")
+    return 1 if args.check and stale else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
