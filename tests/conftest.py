@@ -5,7 +5,7 @@ network namespace support, `../shared`, the CLIP BPE file or Node must not turn 
 run that proved nothing. That holds for skips at collection too (a module-level
 `pytest.importorskip` or `pytest.skip(allow_module_level=True)`): the module's collection then
 fails. The only skips CI accepts are the ones in `CI_ALLOWED_SKIPS` below, each with the reason
-it cannot run on the CI machine (docs/reliability.md, "The suite").
+it cannot run on the CI machine (docs/reliability.md, section 5 "The suite").
 """
 
 from __future__ import annotations

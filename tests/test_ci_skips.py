@@ -110,3 +110,10 @@ def test_an_allowed_prefix_lets_a_collection_skip_through(scratch):
     conftest.write_text(text.replace(rule, 'CI_ALLOWED_SKIPS: dict[str, str] = {"test_scratch_skip.py": "scratch"}'))
     done = _pytest(folder, "true")
     assert done.returncode == 0 and "1 passed, 1 skipped" in done.stdout, done.stdout
+
+
+def test_the_docs_section_the_rule_cites_exists():
+    cited = CONFTEST.read_text().split('docs/reliability.md, section 5 "', 1)[1].split('"', 1)[0]
+    doc = (CONFTEST.parents[1] / "docs" / "reliability.md").read_text()
+    assert f"## 5. {cited}\n" in doc
+    assert "pytest_make_collect_report" in doc and "CI_ALLOWED_SKIPS" in doc
