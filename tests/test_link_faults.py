@@ -1,12 +1,16 @@
 """The handover across a broken link between two network namespaces (deploy/netns/linkctl.py):
 20% loss each way, a 2 Mbit/s cap and three 15 s outages during the transfer. Every chunk
-arrives verified, nothing twice, and the bytes that crossed stay within 1.3x of the payload."""
+arrives verified, nothing twice, and the bytes that crossed stay within 1.3x of the payload.
+
+The outages follow the transfer's progress, not the clock: each starts once the Inspector holds
+another quarter of the chunks, so all three fall during the transfer however fast it runs."""
 
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -32,6 +36,32 @@ def _role(
     return link.popen(role, cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+def outages_by_progress(
+    link, store: Path, n_tiles: int, count: int, duration_s: float, stop: threading.Event, timeout_s: float
+) -> tuple[threading.Thread, list[tuple[float, float, int]]]:
+    """In the background: outage k (1..count) of `duration_s` once the Inspector's store holds
+    k / (count + 1) of the `n_tiles` chunks. Fills the returned list with (down, up, chunks held
+    when it went down), monotonic times; gives up at `stop` or after `timeout_s`."""
+    log: list[tuple[float, float, int]] = []
+
+    def worker() -> None:
+        deadline = time.monotonic() + timeout_s
+        for k in range(1, count + 1):
+            want = k * n_tiles // (count + 1)
+            while (held := len(ChunkStore(store))) < want:
+                if stop.wait(0.2) or time.monotonic() > deadline:
+                    return
+            down = time.monotonic()
+            link.set_link(False)
+            stop.wait(duration_s)
+            link.set_link(True)
+            log.append((down, time.monotonic(), held))
+
+    thread = threading.Thread(target=worker, daemon=True)
+    thread.start()
+    return thread, log
+
+
 @pytest.mark.parametrize("secured", [False, True], ids=["tcp", "mtls-acl-signed"])
 def test_handover_survives_loss_rate_cap_and_outages(tmp_path, secured):
     """Secured: the same over mutual TLS, with the router's access control and signed bundles
@@ -55,10 +85,14 @@ def test_handover_survives_loss_rate_cap_and_outages(tmp_path, secured):
         payload = ChunkStore(tmp_path / "explorer_store").stats().bytes
         t0 = time.monotonic()
         inspector = _role(link, "inspector", endpoint, tmp_path, n_tiles, 400, certs)
-        outages = link.schedule_outages(start_s=3.0, every_s=22.0, duration_s=15.0, count=3)
-        out, err = inspector.communicate(timeout=460)
+        stop = threading.Event()
+        outage_thread, outages = outages_by_progress(link, tmp_path / "inspector_store", n_tiles, 3, 15.0, stop, 400)
+        try:
+            out, err = inspector.communicate(timeout=460)
+        finally:
+            stop.set()
+            outage_thread.join(timeout=60)
         elapsed = time.monotonic() - t0
-        link.wait_outages(timeout=60)
         crossed = link.accepted_bytes("inspector")
         explorer_out, explorer_err = explorer.communicate(timeout=60)
     assert inspector.returncode == 0, err[-3000:]
@@ -67,7 +101,8 @@ def test_handover_survives_loss_rate_cap_and_outages(tmp_path, secured):
     print(report)
     assert result["completed"] == [1], report
     assert not {"unsigned_bundle", "bad_signature", "unknown_signing_key"} & result["errors"].keys(), report
-    assert len(outages) == 3 and outages[-1][1] - t0 < elapsed, "all three outages fell during the transfer"
+    assert len(outages) == 3, f"three outages during the transfer, not {outages}; {report}"
+    assert all(0 < held < n_tiles for _, _, held in outages), outages  # each cut a transfer under way
     held = ChunkStore(tmp_path / "inspector_store").list()
     assert held == ChunkStore(tmp_path / "explorer_store").list()
     assert result["fetched"] == n_tiles, "a chunk was fetched twice"
