@@ -28,9 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]
 from handover import synthetic_tunnel  # noqa: E402
 
+from bench import results  # noqa: E402
 from explorer.config import load_config  # noqa: E402
 from explorer.handover.bundle import store_map_tiles  # noqa: E402
 from explorer.handover.chunk_store import ChunkStore  # noqa: E402
@@ -60,7 +61,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--copies", type=int, default=6, help="copies of the 50 m drift (6: about 2 M voxels)")
     parser.add_argument("--spacing", type=float, default=45.0, help="metres between copies along the drift")
+    results.add_arguments(parser)
     args = parser.parse_args()
+    run = results.start("incremental_publish")
     with tempfile.TemporaryDirectory() as tmp:
         config = load_config(None, [f'nodes.state_dir="{tmp}/state"'])
         world = build_map(args.copies, args.spacing, config.nodes.map_voxel_m, config.handover.tile_size_m)
@@ -132,6 +135,25 @@ def main() -> None:
         f"bar: no-change version <= 5% of a full encode: {'met' if t_none <= 0.05 * min(t_full, t_first) else 'NOT met'} "
         f"({100 * t_none / t_full:.2f}% of store_map_tiles, {100 * t_none / t_first:.2f}% of the first version)"
     )
+    figures = {
+        "copies": args.copies,
+        "voxels": len(points),
+        "tiles": world.n_tiles,
+        "cpu_s": {"full_encode": t_full, "first_version": t_first, "no_change": t_none, "one_tile": t_one},
+        "tiles_encoded": {
+            "full_encode": len(full_refs),
+            "first_version": first_encoded,
+            "no_change": none_encoded,
+            "one_tile": one_encoded,
+        },
+        "map_message_bytes": {
+            "full_encode": cloud_bytes,
+            "first_version": first_bytes,
+            "no_change": none_bytes,
+            "one_tile": one_bytes,
+        },
+    }
+    print(f"saved {run.save(figures, directory=args.results)}")
 
 
 if __name__ == "__main__":

@@ -49,6 +49,7 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench import results  # noqa: E402
 from explorer.mainjob import _bag_scans, free_port  # noqa: E402
 from explorer.mission import Mission, commands_text  # noqa: E402
 from explorer.node_stats import query_status  # noqa: E402
@@ -460,7 +461,10 @@ def main() -> None:
     ap.add_argument(
         "--set", dest="overrides", action="append", default=[], help="extra section.field=value for serve (repeatable)"
     )
+    ap.add_argument("--variant", help="name of the saved result's configuration: docs/results/live-<variant>.json")
+    results.add_arguments(ap)
     args = ap.parse_args()
+    saved_run = results.start("live", variant=args.variant)
 
     args.out.mkdir(parents=True, exist_ok=True)
     if args.from_json:
@@ -533,6 +537,15 @@ def main() -> None:
             )
         )
     report(runs, summaries, host, str(recording), duration_s, args.out)
+    figures = {
+        "recording": str(recording),
+        "scans_in_bag": bag_scans,
+        "duration_s": duration_s,
+        "overrides": args.overrides,
+        "host": host,
+        "summaries": summaries,  # every poll stays in --out/live.json
+    }
+    print(f"saved {saved_run.save(figures, directory=args.results)}")
 
 
 def report(runs: list[dict], summaries: list[dict], host: dict, recording: str, duration_s: float, out: Path) -> None:

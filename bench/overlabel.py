@@ -12,13 +12,17 @@ minutes). CPU time, not wall time: on a shared machine the wall clock swings sev
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from explorer.config import MissionConfig, load_config
-from explorer.track import DepositMap
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script: bench.results
+
+from bench import results  # noqa: E402
+from explorer.config import MissionConfig, load_config  # noqa: E402
+from explorer.track import DepositMap  # noqa: E402
 
 # The cost bounds switched off: the code path before them (docs/geometry.md, "Bounded cost").
 UNBOUNDED = ["track.cluster_voxel_m=0", "track.max_instances_per_frame=0", "model.ransac_max_points=0"]
@@ -109,8 +113,9 @@ def _map_and_model(scans: list, config: MissionConfig, truth: list, bounded: boo
     }
 
 
-def overlabel_costs(recording: Path, max_frames: int, fraction: float) -> None:
-    """Track per frame and one Model pass, oracle vs over-labelling, bounds off vs on."""
+def overlabel_costs(recording: Path, max_frames: int, fraction: float) -> dict:
+    """Track per frame and one Model pass, oracle vs over-labelling, bounds off vs on: printed,
+    and returned as {segmenter: {"off": row, "on": row}} (CPU seconds)."""
     from explorer.report import truth_deposits
 
     truth = truth_deposits(recording / "ground_truth.json")
@@ -123,9 +128,10 @@ def overlabel_costs(recording: Path, max_frames: int, fraction: float) -> None:
         f"{'segmenter':>17} {'bounds':>6} {'track ms':>9} {'p95 ms':>8} {'model s':>8} {'boxes':>6} {'max pts':>8} {'polys':>6} {'recall':>7} {'prec':>6}"
         f" {'inst/fr':>8} {'capped/fr':>9} {'dbscan pts/fr':>13} {'downsampled/fr':>14}"
     )
+    table: dict = {}
     for name, overrides in segmenters.items():
         scans = _perceived(recording, load_config(None, overrides), max_frames)
-        rows = {}
+        rows = table[name] = {}
         for bounds, extra in (("off", UNBOUNDED), ("on", [])):
             r = rows[bounds] = _map_and_model(scans, load_config(None, overrides + extra), truth, bounds == "on")
             print(
@@ -140,6 +146,7 @@ def overlabel_costs(recording: Path, max_frames: int, fraction: float) -> None:
             f"{off['track_p95'] / on['track_p95']:>8.2f} {off['model'] / on['model']:>8.2f}"
         )
         del scans
+    return table
 
 
 def main() -> None:
@@ -157,10 +164,20 @@ def main() -> None:
         default=0.6,
         help="see.oracle.over_label_fraction of the over-labelling segmenter",
     )
+    results.add_arguments(ap)
     args = ap.parse_args()
+    run = results.start("overlabel")
     import open3d  # noqa: F401  -- imported lazily by the stages; keep its import out of the timings
 
-    overlabel_costs(_recording(args.recording), args.recording_frames, args.over_label_fraction)
+    recording = _recording(args.recording)
+    table = overlabel_costs(recording, args.recording_frames, args.over_label_fraction)
+    figures = {
+        "recording": str(recording),
+        "frames": args.recording_frames,
+        "over_label_fraction": args.over_label_fraction,
+        "segmenters": table,
+    }
+    print(f"saved {run.save(figures, directory=args.results)}")
 
 
 if __name__ == "__main__":

@@ -29,11 +29,13 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).parents[1]
-sys.path[:0] = [str(ROOT / "tests"), str(ROOT / "deploy" / "netns"), str(ROOT / "bench")]
+sys.path[:0] = [str(ROOT / "tests"), str(ROOT / "deploy" / "netns"), str(ROOT / "bench"), str(ROOT)]
 
 import chain as chainctl  # noqa: E402
 import relay_sim  # noqa: E402
 from relay_roles import build_mission_state, run_chain  # noqa: E402
+
+from bench import results  # noqa: E402
 
 RELAYS = list(range(1, 9))
 OUTAGES = [0.0, 0.2, 0.4, 0.6, 0.8]
@@ -153,7 +155,11 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=30)
     parser.add_argument("--scenarios", nargs="*", help="measure only these (disjoint path outage random)")
     parser.add_argument("--measured", type=Path, help="take the measured part from this relay.json (no root)")
+    results.add_arguments(parser)
     args = parser.parse_args()
+    # A saved result holds what this run measured: --measured (an earlier run's part) or
+    # --skip-measure make a simulation-only result.
+    run = results.start("relay", variant="sim-only" if (args.skip_measure or args.measured) else None)
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         bundle = build_mission_state(Path(tmp) / "state")
@@ -173,6 +179,10 @@ def main() -> None:
     (args.out / "relay.json").write_text(json.dumps(result, indent=1))
     plot(sim, ROOT / "docs" / "img" / "relay.png")
     print(f"wrote {args.out / 'relay.json'} and docs/img/relay.png")
+    saved = {**result, "measured": None if args.measured else measured, "efficiency": efficiency}
+    if args.measured:
+        saved["measured_from"] = str(args.measured)
+    print(f"saved {run.save(saved, directory=args.results)}")
 
 
 if __name__ == "__main__":

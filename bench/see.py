@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing
 import statistics
+import sys
 import threading
 import time
 from pathlib import Path
@@ -28,9 +29,12 @@ from pathlib import Path
 import numpy as np
 import psutil
 
-from explorer.config import SeeConfig
-from explorer.see.bundle import SINGLE, read_bundle
-from explorer.see.clipseg import ClipSegOnnx, ClipSegOnnxSingle
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script: bench.results
+
+from bench import results  # noqa: E402
+from explorer.config import SeeConfig  # noqa: E402
+from explorer.see.bundle import SINGLE, read_bundle  # noqa: E402
+from explorer.see.clipseg import ClipSegOnnx, ClipSegOnnxSingle  # noqa: E402
 
 PROMPTS = [
     "white mineral",
@@ -170,7 +174,9 @@ def main() -> None:
     ap.add_argument("--prompts", default="1,2,4,8")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    results.add_arguments(ap)
     args = ap.parse_args()
+    run = results.start("see")
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     counts = [int(p) for p in args.prompts.split(",")]
     if max(counts) > len(PROMPTS):
@@ -231,6 +237,27 @@ def main() -> None:
                 c = min(times["fp32"][("cpu", backend, w, h, p)]) / min(times["int8"][("cpu", backend, w, h, p)])
                 cells.append(f"P={p} {r:4.2f}x (CPU {c:4.2f}x)")
             print(f"  {backend:6s} {w:4d}x{h:<4d} " + "  ".join(cells))
+    figures = {
+        "threads": args.threads,
+        "repeats": args.repeats,
+        "latency": [  # seconds of every repeat: wall (latency_s) and process CPU (cpu_s)
+            {
+                "precision": precision,
+                "backend": backend,
+                "width": w,
+                "height": h,
+                "prompts": p,
+                "latency_s": times[precision][(backend, w, h, p)],
+                "cpu_s": times[precision][("cpu", backend, w, h, p)],
+            }
+            for precision in times
+            for backend in ("single", "three")
+            for w, h in sizes
+            for p in counts
+        ],
+        "memory_mib": [{"precision": pr, "backend": b, **m} for (pr, b), m in mem.items()],
+    }
+    print(f"saved {run.save(figures, directory=args.results)}")
 
 
 if __name__ == "__main__":

@@ -11,14 +11,18 @@ bounded core, and the in-memory bytes of the world map's keys and the boxes' arr
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 from pathlib import Path
 
-from explorer import map_checkpoint
-from explorer.config import load_config
-from explorer.datasets.rosbag import open_recording
-from explorer.inputs import make_segmenter, resolve_input
-from explorer.pipeline import Mapping, Perception
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script: bench.results
+
+from bench import results  # noqa: E402
+from explorer import map_checkpoint  # noqa: E402
+from explorer.config import load_config  # noqa: E402
+from explorer.datasets.rosbag import open_recording  # noqa: E402
+from explorer.inputs import make_segmenter, resolve_input  # noqa: E402
+from explorer.pipeline import Mapping, Perception  # noqa: E402
 
 
 def box_memory_bytes(box) -> int:
@@ -48,7 +52,9 @@ def main() -> None:
         "--every", type=int, default=20, help="checkpoint interval, scans (track.checkpoint_every_frames)"
     )
     parser.add_argument("--set", action="append", default=[], help="config override key=value (repeatable)")
+    results.add_arguments(parser)
     args = parser.parse_args()
+    run = results.start("state_bytes")
     config = load_config(None, ["model.ransac_backend=numpy", *args.set])
     bag, truth = resolve_input(args.input)
     perception = Perception(config, make_segmenter(config, truth))
@@ -89,6 +95,27 @@ def main() -> None:
         print(
             f"bytes written per save: first {written[0]:,}, last {written[-1]:,}, median {sorted(written)[len(written) // 2]:,}"
         )
+    figures = {
+        "input": str(args.input),
+        "every": args.every,
+        "scans": mapping.frames_done,
+        "voxels": voxels,
+        "tiles": mapping.world_map.n_tiles,
+        "boxes": len(boxes),
+        "box_points": box_points,
+        "checkpoint_bytes": {
+            "total": sum(files.values()),
+            "tiles": tile_bytes,
+            "box_shards": shard_bytes,
+            "core": core_bytes,
+        },
+        "memory_bytes": {
+            "world_map_keys": mapping.world_map.state_bytes(),
+            "box_arrays": sum(map(box_memory_bytes, boxes)),
+        },
+        "bytes_written_per_save": written,
+    }
+    print(f"saved {run.save(figures, directory=args.results)}")
 
 
 if __name__ == "__main__":

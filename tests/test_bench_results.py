@@ -93,3 +93,23 @@ def test_benches_run_as_scripts_can_import_it(tmp_path):
         [sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True, check=True
     )
     assert results.load_path(tmp_path / out.stdout.strip()).command == [str(script)]
+
+
+BENCHES = sorted(
+    p.name for p in (ROOT / "bench").glob("*.py") if p.name not in {"__init__.py", "results.py", "tables.py"}
+)
+LIBRARIES = {"relay_sim.py", "sim_reference.py"}  # imported by benches, not run: no result of their own
+
+
+@pytest.mark.parametrize("name", [n for n in BENCHES if n not in LIBRARIES])
+def test_every_bench_saves_through_bench_results_and_runs_as_a_script(name, tmp_path):
+    """Every bench starts a BenchRun and saves it, and takes --results; `--help` from another
+    folder without PYTHONPATH proves its imports (bench.results included) work as a script."""
+    text = (ROOT / "bench" / name).read_text()
+    assert "results.start(" in text and ".save(" in text and "results.add_arguments(" in text, name
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / name), "--help"], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "--results" in done.stdout
