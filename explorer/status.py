@@ -128,6 +128,8 @@ class MapStatus(ProcessStatus):
     tiles_sent: int = 0
     stage_ms: dict[str, Any] = Field(default_factory=dict)  # per pipeline stage, its time summary
     latency: dict[str, Any] = Field(default_factory=dict)  # arrival at perceive -> integrated, s
+    latency_labelled: dict[str, Any] = Field(default_factory=dict)  # ... of labelled keyframes only
+    latency_geometry: dict[str, Any] = Field(default_factory=dict)  # ... of geometry-only scans only
     scan_seconds: dict[str, Any] = Field(default_factory=dict)  # Track + geometry map per scan, s
     relocalise: dict[str, Any] = Field(default_factory=dict)  # re-localisation counts
 

@@ -68,6 +68,20 @@ def stopped(config) -> MapCore:
 # --- the map core --------------------------------------------------------------------------------
 
 
+def test_map_core_latency_split_by_labelled_keyframes_and_geometry_only_scans(config):
+    """bench/live.py grades the two kinds against their own budgets: a cloud with points in the
+    image is a labelled keyframe, one without is geometry only."""
+    core = stopped(config)
+    for i in range(4):
+        cloud, odom = pair(i, x=0.2 * i)
+        if i % 2:
+            cloud = cloud.model_copy(update={"in_image": np.ones(len(cloud.in_image), bool)})
+        feed(core, i, cloud, odom)
+    status = core.status()
+    assert status.latency["n"] == 4
+    assert status.latency_labelled["n"] == 2 and status.latency_geometry["n"] == 2
+
+
 def test_map_core_publishes_the_map_and_graph_every_n_scans_with_one_seq(config):
     core = stopped(config)
     assert core.start() == []  # nothing held: nothing to re-announce

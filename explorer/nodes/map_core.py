@@ -100,6 +100,8 @@ class MapCore:
         self.scans_lost = 0
         # Sensor-to-map latency: a scan's arrival at perceive to its integration here, seconds.
         self.latency = LatencyWindow()
+        # ... split by kind: labelled keyframes (points in the image) and geometry-only scans
+        self.latency_labelled, self.latency_geometry = LatencyWindow(), LatencyWindow()
         self.scan_seconds = LatencyWindow()  # Track + geometry map per integrated scan (bench/scale.py)
         self._arrived_ns: dict[int, int] = {}  # scan stamp -> arrival at perceive, until integrated
         self.seen_seq = -1  # newest cloud seq received, integrated or not (perceive lingers on it)
@@ -273,7 +275,9 @@ class MapCore:
         self.scans_lost += gap  # perceive numbers its frames; these never arrived
         arrived = self._arrived_ns.pop(cloud.stamp_ns, None)
         if arrived is not None:
-            self.latency.add((time.time_ns() - arrived) * 1e-9)
+            seconds = (time.time_ns() - arrived) * 1e-9
+            self.latency.add(seconds)
+            (self.latency_labelled if cloud.in_image.any() else self.latency_geometry).add(seconds)
         for stamp in [t for t in self._arrived_ns if t <= cloud.stamp_ns]:  # refused or repeated scans
             self._arrived_ns.pop(stamp, None)
         self.mapping.segmenter = self.mapping.segmenter or cloud.segmenter
@@ -381,6 +385,8 @@ class MapCore:
             checkpoint_bytes=self.checkpoint_bytes,
             stage_ms={stage: times.summary() for stage, times in list(self.mapping.stage_seconds.items())},
             latency=self.latency.as_dict(),
+            latency_labelled=self.latency_labelled.as_dict(),
+            latency_geometry=self.latency_geometry.as_dict(),
             scan_seconds=self.scan_seconds.as_dict(),
             tiles_sent=self.tiles_sent,
             relocalise=dataclasses.asdict(self.mapping.relocalisation),
