@@ -16,10 +16,20 @@ At the end it takes the nodes' last counters from `<state>/stats/<node>.json` an
 - latency to map (arrival at perceive -> integrated in the map node): p50/p95 of the map's
   last 1,000 scans at the end, and the max of the p95s polled during the replay (each poll's
   window is the last 1,000 scans, so this covers the whole replay);
-- the bar `2 * keyframe period + 1 segmentation` and pass/fail of the worst p95 against it;
+- the same latency split into geometry-only scans and labelled keyframes (the map node's
+  `latency_geometry` and `latency_labelled`), worst polled p95 of each;
 - memory: per process, the max RSS of the first window after warm-up vs the max of the last
   window of the replay (windows of `--window-s` 60 s after `--warmup-s` 30 s, shrunk to a third
-  of the replay each for short recordings); flat = last/first <= `--flat-ratio` 1.2.
+  of the replay each for short recordings); and the map node's RSS growth per new map voxel
+  from the end of the warm-up to the end of the replay.
+
+The bars are constants of bench/bars.py, fixed before the run (none is derived from what the run
+measured): geometry-only scans' latency p95 <= GEOMETRY_LATENCY_P95_S (2 s), labelled keyframes'
+<= LABELLED_LATENCY_P95_S (3 s), at least MIN_KEYFRAMES_PER_S (0.5) labelled keyframes per second
+of replay, map-node RSS growth <= 400 B per new map voxel and every other process's RSS ratio
+<= 1.2. The per-voxel figure needs new ground: on a looped recording (`--loop-to`) it is not
+taken (the map stops growing after the first pass), so memory flatness is graded on a recording
+that does not repeat.
 
 Writes `--out/live.json` (config, summary and every poll) and `--out/live.png` (RSS and latency
 over time, one column per segmenter).
@@ -49,7 +59,7 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bench import results  # noqa: E402
+from bench import bars, results  # noqa: E402
 from explorer.mainjob import _bag_scans, free_port  # noqa: E402
 from explorer.mission import Mission, commands_text  # noqa: E402
 from explorer.node_stats import query_status  # noqa: E402
@@ -260,8 +270,27 @@ def _windows(replay_polls: list[dict], warmup_s: float, window_s: float) -> tupl
     return first, last, window_s, warmup_s
 
 
+def _worst_p95(run: dict[str, Any], final: dict, field: str) -> float:
+    """The worst p95 of the map's `field` latency window over the polls and the final stats (each
+    window is the last 1,000 scans, so the polls cover the whole replay); NaN when none came."""
+    polled = [
+        r["map"][field]["p95_s"]
+        for r in run["polls"]
+        if r.get("map") and (r["map"].get(field) or {}).get("n") and r["map"][field].get("p95_s") is not None
+    ]
+    end = (final.get(field) or {}).get("p95_s")
+    values = [v for v in polled + ([end] if (final.get(field) or {}).get("n") else []) if v == v]
+    return max(values, default=float("nan"))
+
+
 def summarise(
-    run: dict[str, Any], bag_scans: int, duration_s: float, warmup_s: float, window_s: float, flat_ratio: float
+    run: dict[str, Any],
+    bag_scans: int,
+    duration_s: float,
+    warmup_s: float,
+    window_s: float,
+    flat_ratio: float,
+    looped: bool = False,
 ) -> dict[str, Any]:
     # A node stopped by serve's --timeout may leave no `<state>/stats/<node>.json`: its last poll then.
     last_poll = lambda node: next((r[node] for r in reversed(run["polls"]) if r.get(node)), None) or {}  # noqa: E731
@@ -270,8 +299,6 @@ def summarise(
     segmented = perceive.get("segmented", 0)
     keyframes_per_s = segmented / duration_s if duration_s > 0 else float("nan")
     period_s = 1.0 / keyframes_per_s if keyframes_per_s > 0 else float("inf")
-    segment_s = (perceive.get("segment_s") or {}).get("p50_s", float("nan"))
-    bar_s = 2 * period_s + segment_s
     latency = mapper.get("latency") or {}
     polled_p95 = [
         r["map"]["latency"]["p95_s"] for r in run["polls"] if r.get("map") and (r["map"].get("latency") or {}).get("n")
@@ -291,6 +318,21 @@ def summarise(
             "ratio": round(b / a, 3) if a and a == a else float("nan"),
         }
     flat = all(m["ratio"] <= flat_ratio for m in memory.values()) if memory else False
+    # The map node's growth per new map voxel, from the first poll after the warm-up; on a looped
+    # recording the map stops growing after the first pass, so no figure is taken there.
+    per_voxel = bars.memory_per_new_voxel(
+        [(r["t_s"], r["rss_mib"].get("map", float("nan")), (r.get("map") or {}).get("map_points")) for r in replay],
+        (replay[0]["t_s"] + warmup_used) if replay else 0.0,
+    )
+    others = [m["ratio"] for proc, m in memory.items() if proc != "map"]
+    measured = {
+        "geometry_latency_p95_s": _worst_p95(run, mapper, "latency_geometry"),
+        "labelled_latency_p95_s": _worst_p95(run, mapper, "latency_labelled"),
+        "min_keyframes_per_s": keyframes_per_s,
+        "map_rss_bytes_per_new_voxel": float("nan") if looped else per_voxel["bytes_per_new_voxel"],
+        "other_rss_ratio": max(others, default=float("nan")),
+    }
+    graded = bars.grade(measured, bars.LIVE_BARS)
     loads = [r["load1"] for r in run["polls"]]
     # CPU per frame sent: what each process needs of a core at the sensor rate, whatever the load.
     cpu_end = {}
@@ -322,8 +364,11 @@ def summarise(
         "latency_to_map": latency,
         "latency_to_put": perceive.get("latency_to_put", {}),
         "worst_polled_p95_s": worst_p95,
-        "bar_s": round(bar_s, 3),
-        "latency_pass": bool(worst_p95 <= bar_s),
+        "latency_labelled": mapper.get("latency_labelled", {}),
+        "latency_geometry": mapper.get("latency_geometry", {}),
+        "bars": graded,
+        "looped_recording": looped,
+        "memory_per_new_voxel": per_voxel,
         "memory": memory,
         "memory_flat": flat,
         "memory_windows": {
@@ -337,6 +382,18 @@ def summarise(
         "load1_mean": round(sum(loads) / len(loads), 2) if loads else float("nan"),
         "load1_max": max(loads, default=float("nan")),
     }
+
+
+def _bar_cell(name: str):
+    def cell(s: dict[str, Any]) -> str:
+        g = (s.get("bars") or {}).get(name)
+        if g is None:
+            return "-"
+        if g["value"] is None:
+            return "not measured" + (" (looped recording)" if s.get("looped_recording") else "")
+        return f"{g['value']:.3g} {'met' if g['met'] else 'MISSED'}"
+
+    return cell
 
 
 def table(summaries: list[dict[str, Any]]) -> str:
@@ -369,9 +426,15 @@ def table(summaries: list[dict[str, Any]]) -> str:
             lambda s: " / ".join(f(s["latency_to_map"].get(k, float("nan"))) for k in ("p50_s", "p95_s", "max_s")),
         ),
         ("latency to map p95 s, worst poll", lambda s: f(s["worst_polled_p95_s"])),
-        ("bar: 2 periods + 1 segmentation s", lambda s: f(s["bar_s"])),
-        ("latency pass", lambda s: "PASS" if s["latency_pass"] else "FAIL"),
     ]
+    for name, label in (
+        ("geometry_latency_p95_s", "geometry-only scans: latency p95 s, worst poll"),
+        ("labelled_latency_p95_s", "labelled keyframes: latency p95 s, worst poll"),
+        ("min_keyframes_per_s", "labelled keyframes per s (at least)"),
+        ("map_rss_bytes_per_new_voxel", "map RSS growth per new map voxel, B"),
+        ("other_rss_ratio", "other processes' RSS, last / first window (worst)"),
+    ):
+        rows.append((f"bar: {label} <= {bars.LIVE_BARS[name]:g}".replace("(at least) <=", ">="), _bar_cell(name)))
     procs = sorted({p for s in summaries for p in s["memory"]})
     for proc in procs:
         rows.append(
@@ -425,7 +488,14 @@ def plot(runs: list[dict[str, Any]], summaries: list[dict[str, Any]], path: Path
         lat = lambda r, k: ((r.get("map") or {}).get("latency") or {}).get(k, float("nan"))  # noqa: E731
         ax.plot(t, [lat(r, "p50_s") for r in polls], label="map latency p50")
         ax.plot(t, [lat(r, "p95_s") for r in polls], label="map latency p95")
-        ax.axhline(s["bar_s"], color="red", linestyle="--", label=f"bar {s['bar_s']:.2f} s")
+        for field, budget, colour in (
+            ("latency_geometry", bars.GEOMETRY_LATENCY_P95_S, "tab:green"),
+            ("latency_labelled", bars.LABELLED_LATENCY_P95_S, "tab:red"),
+        ):
+            kind = field.split("_")[1]
+            p95 = [((r.get("map") or {}).get(field) or {}).get("p95_s", float("nan")) for r in polls]
+            ax.plot(t, p95, color=colour, linewidth=0.8, label=f"{kind} p95")
+            ax.axhline(budget, color=colour, linestyle="--", label=f"{kind} budget {budget:g} s")
         ax.set_xlabel("s since start")
         ax.set_ylabel("s (last 1,000 scans)")
         ax.legend(fontsize=7)
@@ -457,7 +527,7 @@ def main() -> None:
     ap.add_argument("--warmup-s", type=float, default=30.0)
     ap.add_argument("--window-s", type=float, default=60.0)
     ap.add_argument("--timeout-s", type=float, help="serve --timeout per segmenter (default 3 x the recording + 600 s)")
-    ap.add_argument("--flat-ratio", type=float, default=1.2)
+    ap.add_argument("--flat-ratio", type=float, default=bars.LIVE_OTHER_RSS_RATIO)
     ap.add_argument(
         "--set", dest="overrides", action="append", default=[], help="extra section.field=value for serve (repeatable)"
     )
@@ -470,7 +540,15 @@ def main() -> None:
     if args.from_json:
         saved = json.loads(args.from_json.read_text())
         summaries = [
-            summarise(run, saved["scans_in_bag"], saved["duration_s"], args.warmup_s, args.window_s, args.flat_ratio)
+            summarise(
+                run,
+                saved["scans_in_bag"],
+                saved["duration_s"],
+                args.warmup_s,
+                args.window_s,
+                args.flat_ratio,
+                looped=bool(saved.get("looped")),
+            )
             for run in saved["runs"]
         ]
         report(saved["runs"], summaries, saved["host"], saved["recording"], saved["duration_s"], args.out)
@@ -522,13 +600,18 @@ def main() -> None:
             name, recording, args.out / name, overrides, args.poll_s, timeout_s=args.timeout_s or duration_s * 3 + 600
         )
         runs.append(run)
-        summaries.append(summarise(run, bag_scans, duration_s, args.warmup_s, args.window_s, args.flat_ratio))
+        summaries.append(
+            summarise(
+                run, bag_scans, duration_s, args.warmup_s, args.window_s, args.flat_ratio, looped=bool(args.loop_to)
+            )
+        )
         (args.out / "live.json").write_text(
             json.dumps(
                 {
                     "recording": str(recording),
                     "scans_in_bag": bag_scans,
                     "duration_s": duration_s,
+                    "looped": bool(args.loop_to),
                     "host": host,
                     "summaries": summaries,
                     "runs": runs,
@@ -541,6 +624,8 @@ def main() -> None:
         "recording": str(recording),
         "scans_in_bag": bag_scans,
         "duration_s": duration_s,
+        "looped": bool(args.loop_to),
+        "bars": bars.LIVE_BARS,
         "overrides": args.overrides,
         "host": host,
         "summaries": summaries,  # every poll stays in --out/live.json

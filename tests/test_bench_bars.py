@@ -194,3 +194,50 @@ def test_memory_per_new_voxel_needs_new_ground():
     assert r["bytes_per_new_voxel"] == pytest.approx(6.5 * 2**20 / 65_000)
     looped = [(t, 300.0 + t / 10, 50_000) for t in range(0, 100, 5)]  # the map stopped growing
     assert math.isnan(bars.memory_per_new_voxel(looped, warmup_s=30)["bytes_per_new_voxel"])
+
+
+def _live_run(keyframes: int, map_points_growth: int) -> dict:
+    polls = []
+    for k in range(1, 41):
+        latency = {"n": 10 * k, "p50_s": 0.5, "p95_s": 1.0}
+        polls.append(
+            {
+                "t_s": 5.0 * k,
+                "load1": 2.0,
+                "rss_mib": {"map": 400.0 + k, "perceive": 800.0, "handover": 170.0},
+                "cpu_s": {"map": k, "perceive": 2 * k},
+                "perceive": {"segmented": keyframes * k // 40, "geometry_only": 50 * k},
+                "map": {
+                    "frames": 50 * k,
+                    "map_points": 100_000 + map_points_growth * k,
+                    "latency": latency,
+                    "latency_geometry": {"n": 10 * k, "p95_s": 1.5 if k != 20 else 2.5},
+                    "latency_labelled": {"n": k, "p95_s": 2.0},
+                },
+            }
+        )
+    final = {"perceive": polls[-1]["perceive"], "map": polls[-1]["map"], "handover": None}
+    return {"name": "oracle", "seconds": 205.0, "serve_rc": 0, "polls": polls, "final": final}
+
+
+def test_live_bars_do_not_loosen_when_fewer_keyframes_are_segmented():
+    from bench.live import summarise
+
+    many = summarise(_live_run(400, 5_000), 2000, 200.0, 30.0, 60.0, 1.2)
+    few = summarise(_live_run(40, 5_000), 2000, 200.0, 30.0, 60.0, 1.2)
+    assert many["bars"]["min_keyframes_per_s"]["met"] and not few["bars"]["min_keyframes_per_s"]["met"]
+    for s in (many, few):  # the latency budgets are the same constants whatever the keyframe rate
+        assert s["bars"]["geometry_latency_p95_s"] == {"value": 2.5, "bar": bars.GEOMETRY_LATENCY_P95_S, "met": False}
+        assert s["bars"]["labelled_latency_p95_s"]["met"]
+    # 1 MiB per 5 s poll against 5,000 new voxels: ~210 B per new voxel, within 400
+    assert many["bars"]["map_rss_bytes_per_new_voxel"]["met"]
+    assert 150 < many["bars"]["map_rss_bytes_per_new_voxel"]["value"] < 250
+
+
+def test_live_memory_per_new_voxel_is_not_taken_on_a_looped_recording():
+    from bench.live import summarise
+
+    looped = summarise(_live_run(400, 5_000), 2000, 200.0, 30.0, 60.0, 1.2, looped=True)
+    assert looped["bars"]["map_rss_bytes_per_new_voxel"] == {"value": None, "bar": 400, "met": False}
+    flat_map = summarise(_live_run(400, 0), 2000, 200.0, 30.0, 60.0, 1.2)  # the map stopped growing
+    assert flat_map["bars"]["map_rss_bytes_per_new_voxel"]["value"] is None
