@@ -41,7 +41,7 @@ from handover import synthetic_tunnel  # noqa: E402
 
 from explorer.config import Ros2OutputConfig, load_config  # noqa: E402
 from explorer.handover.chunk_store import ChunkStore  # noqa: E402
-from explorer.handover.tiles import decode_tile, encode_tiles, key_to_str  # noqa: E402
+from explorer.handover.tiles import decode_tile, encode_tiles, key_from_str, key_to_str  # noqa: E402
 from explorer.voxel_map import TiledVoxelMap  # noqa: E402
 from inspector_stub.ros2_out import POINT_CLOUD2, TileCloud, TiledMapOutput, point_cloud, typestore  # noqa: E402
 
@@ -79,6 +79,68 @@ def drive(copies: int, spacing_m: float, versions: int, revisits: int, voxel_m: 
         yield v, world, changed
 
 
+def synthetic_versions(args, config, store: ChunkStore):
+    """Per version of `drive`: (version, {tile name: (content hash, decoded (N, 3) float32 points,
+    chunk bytes)} of the tiles that changed), encoded with the handover codec into `store`."""
+    for v, world, changed in drive(
+        args.copies, args.spacing, args.versions, args.revisits, config.nodes.map_voxel_m, config.handover.tile_size_m
+    ):
+        out = {}
+        for tile in changed:
+            points = world.tile_points(tile).astype(np.float32)
+            [(key, blob)] = encode_tiles(points, config.handover.tile_size_m, config.handover.map_max_error_m).items()
+            out[key_to_str(key)] = (store.put(blob), decode_tile(key, blob, config.handover.tile_size_m)[0], len(blob))
+        yield v, out
+
+
+def recording_versions(recording: Path, overrides: list[str], work: Path):
+    """Per handover version of a recorded mission, as the Explorer's cores make them (perception,
+    `MapCore` every scan, `MapCore.publish` + `HandoverCore.make_version` every
+    `nodes.publish_every_frames`, bench/scale.py's offline run): (version, {tile name: (content hash,
+    decoded points, chunk bytes)} of the bundle's tiles whose chunk the previous version did not
+    name), decoded from the handover's own chunk store as the Inspector decodes what it fetched."""
+    from explorer.datasets.rosbag import open_recording
+    from explorer.inputs import make_segmenter, resolve_input
+    from explorer.nodes.handover_core import HandoverCore
+    from explorer.nodes.map_core import MapCore
+    from explorer.nodes.perceive_core import scan_messages
+    from explorer.pipeline import Perception, PipelineError
+
+    config = load_config(
+        None, [f"nodes.state_dir={json.dumps(str(work / 'state'))}", "model.ransac_backend=numpy", *overrides]
+    )
+    bag, truth = resolve_input(recording)
+    perception = Perception(config, make_segmenter(config, truth))
+    mapper, handover = MapCore(config), HandoverCore(config)
+    named: dict[str, str] = {}  # tile -> content hash of the last version
+    with open_recording(bag, config) as dataset:
+        for index, frame in enumerate(dataset.frames()):
+            try:
+                scan = perception.perceive(frame, index)
+            except PipelineError:
+                continue
+            mapper.integrate(index, *scan_messages(scan, perception.prompts, perception.segmenter_description))
+            if mapper.mapping.frames_done % config.nodes.publish_every_frames:
+                continue
+            for out in mapper.publish():
+                if out.channel == "map":
+                    handover.take_tiles(out.message, out.seq)
+                elif out.channel == "scene_graph":
+                    handover.take_graph(out.message, out.seq)
+            bundle, _ = handover.make_version()
+            if bundle is None:
+                continue
+            changed = {}
+            for t in bundle.tiles:
+                if named.get(t.tile_key) != t.content_hash:
+                    blob = handover.store.get(t.content_hash)
+                    points = decode_tile(key_from_str(t.tile_key), blob, bundle.codec.tile_size_m)[0]
+                    changed[t.tile_key] = (t.content_hash, points, len(blob))
+            named = {t.tile_key: t.content_hash for t in bundle.tiles}
+            print(f"  scan {index}: version {bundle.bundle_version}", flush=True)
+            yield bundle.bundle_version, changed
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--copies", type=int, default=6, help="copies of the 50 m drift (6: about 2 M voxels)")
@@ -89,6 +151,12 @@ def main() -> None:
     parser.add_argument(
         "--revisits", type=int, default=3, help="of those, the last ones drive back over the first drift"
     )
+    parser.add_argument(
+        "--recording",
+        type=Path,
+        help="take the versions from this simulator recording through the Explorer's cores instead of the synthetic drive",
+    )
+    parser.add_argument("--set", action="append", default=[], help="config overrides for --recording (key=value)")
     parser.add_argument("--zenoh", action="store_true", help="also publish through Ros2Publisher and count subscribers")
     parser.add_argument("--json", type=Path, help="write the figures here")
     args = parser.parse_args()
@@ -120,26 +188,15 @@ def main() -> None:
         live_sub = subscriber_session.declare_subscriber("inspector_1/**", on_sample)
         time.sleep(1.0)
     with tempfile.TemporaryDirectory() as tmp:
-        store = ChunkStore(Path(tmp) / "chunks")
-        for v, world, changed in drive(
-            args.copies,
-            args.spacing,
-            args.versions,
-            args.revisits,
-            config.nodes.map_voxel_m,
-            config.handover.tile_size_m,
-        ):
-            for tile in changed:
-                points = world.tile_points(tile).astype(np.float32)
-                [(key, blob)] = encode_tiles(
-                    points, config.handover.tile_size_m, config.handover.map_max_error_m
-                ).items()
-                content_hash = store.put(blob)
-                decoded = decode_tile(key, blob, config.handover.tile_size_m)[0]
-                name = key_to_str(key)
+        if args.recording is not None:
+            versions = recording_versions(args.recording, args.set, Path(tmp))
+        else:
+            versions = synthetic_versions(args, config, ChunkStore(Path(tmp) / "chunks"))
+        for v, changed in versions:
+            for name, (content_hash, decoded, n_bytes) in changed.items():
                 if (name, content_hash) not in distinct:
                     distinct[(name, content_hash)] = len(decoded)
-                    chunk_bytes += len(blob)
+                    chunk_bytes += n_bytes
                 tiles_now[name] = TileCloud(name, content_hash, decoded)
             tiles = [tiles_now[k] for k in sorted(tiles_now)]
             whole_points = np.concatenate([t.points for t in tiles])
