@@ -1,14 +1,16 @@
 """Abuse bench (issue 20 part 7): an admitted Inspector attacks the secured Explorer while an
 honest Inspector completes its handover.
 
-    PYTHONPATH=. python bench/abuse.py [--seconds 6] [--tiles 60] [--attacker-mbit 4,0] [--out runs/abuse.json]
+    PYTHONPATH=. python bench/abuse.py [--seconds 6] [--tiles 60] [--attacker-mbit 4,0] [--repeat 5] [--out runs/abuse.json]
 
 Every role is its own OS process and Zenoh session over loopback with mutual TLS: the Explorer
 (a router with the access control of docs/security.md, the real `HandoverService` and
 `InspectorPresence` with the handover node's default budgets, a signed bundle of real map
 tiles), the attacker holding the genuine `inspector-1` certificate, and the honest
 `inspector-2` (an `InspectorReceiver` trusting the Explorer's key). One run undisturbed, then one
-per attack, each started before the honest Inspector and lasting `--seconds`:
+per attack, each started before the honest Inspector and lasting `--seconds`; every run
+`--repeat` times, the medians compared (a peer session's open now and then waits Zenoh's
+`scouting/delay` of 0.5 s, attacked or not, which one run against one would read as the attack's):
 
 - `oversized`: on its own, allowed ack key, a message over the bound of every kind (the 2.1 MB
   ack of 2 M entries, 5 MB acks, over-long strings and lists, every other kind too);
@@ -149,6 +151,7 @@ def inspector_role(endpoint: str, certs: Path, workdir: Path) -> None:
     with open_session(
         mode="peer", connect=[endpoint], tls=_tls(certs, "inspector-2"), extra_json5=connect_retry()
     ) as session:
+        open_s = time.monotonic() - t0  # a peer's open may wait Zenoh's scouting/delay, 0.5 s
         receiver = InspectorReceiver(
             session, Keys(MISSION), ChunkStore(workdir / "inspector_chunks"), "inspector-2", on_complete,
             trusted_keys=[key],
@@ -161,7 +164,12 @@ def inspector_role(endpoint: str, certs: Path, workdir: Path) -> None:
         seconds = time.monotonic() - t0
         time.sleep(0.5)  # the ack leaves before the session closes
         receiver.close()
-    print(json.dumps({"completed": done.get("version"), "seconds": seconds, **receiver.stats.as_dict()}), flush=True)
+    print(
+        json.dumps(
+            {"completed": done.get("version"), "seconds": seconds, "open_s": open_s, **receiver.stats.as_dict()}
+        ),
+        flush=True,
+    )
 
 
 def _hostile_messages() -> list[tuple[str, bytes]]:
@@ -348,30 +356,47 @@ def make_certs(out: Path) -> Path:
     return certs
 
 
-def summarise(baseline: dict, run: dict) -> dict:
-    """The figures of one attack against the undisturbed run."""
-    ex, base = run["explorer"], baseline["explorer"]
+def _counted(attack: str, ex: dict, base: dict) -> int:
+    """What the Explorer counted of one attack run's hostile messages (`base`: an undisturbed run)."""
     errors = ex["errors"]
-    sent = run["attacker"]["sent"]
-    if run["attack"] == "oversized":
-        counted = sum(errors.values())
-    elif run["attack"] == "ack_flood":
-        counted = errors.get("ack_rate_limited", 0) + ex["received"] - base["received"]
-    elif run["attack"] == "query_flood":
-        counted = errors.get("chunk_rate_limited", 0) + errors.get("unknown_chunk", 0) + ex["sent"] - base["sent"]
-    else:  # flap: every change is an event or a refusal; the honest token's one change aside
-        counted = ex["presence_events"] - base["presence_events"] + errors.get("presence_rate_limited", 0)
-    dropped_by_router = run["attacker"].get("dropped_by_router", 0)
+    if attack == "oversized":
+        return sum(errors.values())
+    if attack == "ack_flood":
+        return errors.get("ack_rate_limited", 0) + ex["received"] - base["received"]
+    if attack == "query_flood":
+        return errors.get("chunk_rate_limited", 0) + errors.get("unknown_chunk", 0) + ex["sent"] - base["sent"]
+    # flap: every change is an event or a refusal; the honest token's one change aside
+    return ex["presence_events"] - base["presence_events"] + errors.get("presence_rate_limited", 0)
+
+
+def summarise(baselines: list[dict], runs: list[dict]) -> dict:
+    """The figures of one attack, repeated, against the undisturbed runs: the honest Inspector's
+    time as the ratio of the medians (one run is at the mercy of a 0.5 s session-open stall,
+    docs/security.md), each run's own ratio beside it; peak RSS as the worst attacked run over the
+    worst undisturbed one; messages summed over the runs."""
+    base_s = float(np.median([b["honest"]["seconds"] for b in baselines]))
+    base = baselines[0]["explorer"]
+    errors: dict[str, int] = {}
+    for r in runs:
+        for k, v in r["explorer"]["errors"].items():
+            errors[k] = errors.get(k, 0) + v
+    completed = {r["honest"]["completed"] for r in runs}
     return {
-        "attack": run["attack"],
-        "dropped_by_router": dropped_by_router,
-        "honest_completed": run["honest"]["completed"],
-        "honest_time_ratio": run["honest"]["seconds"] / baseline["honest"]["seconds"],
-        "explorer_peak_rss_ratio": ex["peak_rss_mb"] / base["peak_rss_mb"],
-        "explorer_peak_rss_mb": ex["peak_rss_mb"],
-        "explorer_cpu_ratio": ex["cpu_s"] / max(base["cpu_s"], 1e-3),
-        "sent": sent,
-        "counted": counted,
+        "attack": runs[0]["attack"],
+        "runs": len(runs),
+        "dropped_by_router": sum(r["attacker"].get("dropped_by_router", 0) for r in runs),
+        "honest_completed": completed.pop() if len(completed) == 1 else None,
+        "honest_seconds_median": float(np.median([r["honest"]["seconds"] for r in runs])),
+        "honest_time_ratio": float(np.median([r["honest"]["seconds"] for r in runs])) / base_s,
+        "honest_time_ratio_each": [r["honest"]["seconds"] / base_s for r in runs],
+        "honest_open_s_each": [r["honest"]["open_s"] for r in runs],
+        "explorer_peak_rss_ratio": max(r["explorer"]["peak_rss_mb"] for r in runs)
+        / max(b["explorer"]["peak_rss_mb"] for b in baselines),
+        "explorer_peak_rss_mb": max(r["explorer"]["peak_rss_mb"] for r in runs),
+        "explorer_cpu_ratio": float(np.median([r["explorer"]["cpu_s"] for r in runs]))
+        / max(float(np.median([b["explorer"]["cpu_s"] for b in baselines])), 1e-3),
+        "sent": sum(r["attacker"]["sent"] for r in runs),
+        "counted": sum(_counted(r["attack"], r["explorer"], base) for r in runs),
         "errors": errors,
     }
 
@@ -397,35 +422,42 @@ def main(argv: list[str] | None = None) -> int:
         default="4,0",
         help="the attacker's rate caps, Mbit/s, one table each (4: a breadcrumb radio hop; 0: as fast as loopback allows)",
     )
+    parser.add_argument(
+        "--repeat", type=int, default=5, help="runs of each attack and of the undisturbed handover (medians compared)"
+    )
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     args = parser.parse_args(argv)
     tables = {}
     with tempfile.TemporaryDirectory(prefix="abuse-certs-") as tmp:
         certs = make_certs(Path(tmp))
-        baseline = run_once(certs, None, args.seconds, args.tiles)
+        baselines = [run_once(certs, None, args.seconds, args.tiles) for _ in range(args.repeat)]
         for mbit in (float(m) for m in args.attacker_mbit.split(",")):
             tables[mbit] = [
-                summarise(baseline, run_once(certs, a, args.seconds, args.tiles, mbit)) for a in args.attacks.split(",")
+                summarise(baselines, [run_once(certs, a, args.seconds, args.tiles, mbit) for _ in range(args.repeat)])
+                for a in args.attacks.split(",")
             ]
+    honest_s = [b["honest"]["seconds"] for b in baselines]
     print(
-        f"undisturbed: honest Inspector {baseline['honest']['seconds']:.2f} s, Explorer peak RSS "
-        f"{baseline['explorer']['peak_rss_mb']:.0f} MB, CPU {baseline['explorer']['cpu_s']:.2f} s"
+        f"undisturbed ({args.repeat} runs): honest Inspector median {np.median(honest_s):.2f} s "
+        f"({min(honest_s):.2f}-{max(honest_s):.2f}), Explorer peak RSS "
+        f"{max(b['explorer']['peak_rss_mb'] for b in baselines):.0f} MB"
     )
     for mbit, rows in tables.items():
         print(f"attacker {'uncapped (loopback)' if mbit == 0 else f'at {mbit:g} Mbit/s'}:")
         print(
-            f"{'attack':<12} {'honest':>7} {'time x':>7} {'RSS x':>6} {'CPU x':>6} {'sent':>8} {'counted':>8} {'router':>7}  reasons"
+            f"{'attack':<12} {'honest':>7} {'time x':>7} {'each run':>16} {'RSS x':>6} {'CPU x':>6} {'sent':>8} {'counted':>8} {'router':>7}  reasons"
         )
         for r in rows:
             reasons = ", ".join(f"{k} {v}" for k, v in sorted(r["errors"].items()))
             print(
                 f"{r['attack']:<12} {str(r['honest_completed']):>7} {r['honest_time_ratio']:7.2f} "
+                f"{min(r['honest_time_ratio_each']):7.2f}-{max(r['honest_time_ratio_each']):<8.2f} "
                 f"{r['explorer_peak_rss_ratio']:6.2f} {r['explorer_cpu_ratio']:6.2f} {r['sent']:8d} {r['counted']:8d} "
                 f"{r['dropped_by_router']:7d}  {reasons}"
             )
     if args.out is not None:
         args.out.write_text(
-            json.dumps({"baseline": baseline, "attacks": {str(m): rows for m, rows in tables.items()}}, indent=1)
+            json.dumps({"baselines": baselines, "attacks": {str(m): rows for m, rows in tables.items()}}, indent=1)
         )
     return 0
 

@@ -25,7 +25,13 @@ def abuse(tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("abuse") / "abuse.json"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     subprocess.run(
-        [sys.executable, "bench/abuse.py", *"--seconds 3 --tiles 30 --attacker-mbit 0".split(), "--out", str(out)],
+        [
+            sys.executable,
+            "bench/abuse.py",
+            *"--seconds 3 --tiles 30 --attacker-mbit 0 --repeat 1".split(),
+            "--out",
+            str(out),
+        ],
         cwd=ROOT,
         env=env,
         check=True,
@@ -40,7 +46,7 @@ def _rows(abuse: dict) -> dict[str, dict]:
 
 
 def test_the_honest_inspector_completes_under_every_attack(abuse):
-    assert abuse["baseline"]["honest"]["completed"] == 1
+    assert [b["honest"]["completed"] for b in abuse["baselines"]] == [1]
     for attack, row in _rows(abuse).items():
         assert row["honest_completed"] == 1, attack
 
