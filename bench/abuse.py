@@ -42,6 +42,10 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run as a script: bench.results
+
+from bench import results  # noqa: E402
+
 MISSION = "abuse-mission"
 ATTACKS = ("oversized", "ack_flood", "query_flood", "flap")
 # Bytes a message costs on a link at least (Zenoh, TLS, TCP and IP framing of a small message).
@@ -426,7 +430,9 @@ def main(argv: list[str] | None = None) -> int:
         "--repeat", type=int, default=5, help="runs of each attack and of the undisturbed handover (medians compared)"
     )
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
+    results.add_arguments(parser)
     args = parser.parse_args(argv)
+    run = results.start("abuse")
     tables = {}
     with tempfile.TemporaryDirectory(prefix="abuse-certs-") as tmp:
         certs = make_certs(Path(tmp))
@@ -455,10 +461,16 @@ def main(argv: list[str] | None = None) -> int:
                 f"{r['explorer_peak_rss_ratio']:6.2f} {r['explorer_cpu_ratio']:6.2f} {r['sent']:8d} {r['counted']:8d} "
                 f"{r['dropped_by_router']:7d}  {reasons}"
             )
+    figures = {
+        "seconds": args.seconds,
+        "tiles": args.tiles,
+        "repeat": args.repeat,
+        "baselines": baselines,
+        "attacks": {str(m): rows for m, rows in tables.items()},
+    }
     if args.out is not None:
-        args.out.write_text(
-            json.dumps({"baselines": baselines, "attacks": {str(m): rows for m, rows in tables.items()}}, indent=1)
-        )
+        args.out.write_text(json.dumps(figures, indent=1))
+    print(f"saved {run.save(figures, directory=args.results)}")
     return 0
 
 
