@@ -162,7 +162,9 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="write the figures here")
     results.add_arguments(parser)
     args = parser.parse_args()
-    run = results.start("ros2_map", variant="zenoh" if args.zenoh else None)
+    variant = [args.recording.name.lower()] if args.recording is not None else []
+    variant += ["zenoh"] if args.zenoh else []
+    run = results.start("ros2_map", variant="-".join(variant) or None)
     config = load_config(None, [])
     ros2 = Ros2OutputConfig()
     output = TiledMapOutput(ros2)
@@ -263,7 +265,11 @@ def main() -> None:
     print(json.dumps({k: v for k, v in result.items() if k != "rows"}, indent=1))
     if args.json:
         args.json.write_text(json.dumps(result, indent=1))
-    print(f"saved {run.save({'copies': args.copies, 'versions': args.versions, **result}, directory=args.results)}")
+    if args.recording is not None:
+        source = {"recording": args.recording.name, "overrides": args.set}
+    else:
+        source = {"copies": args.copies, "versions": args.versions, "revisits": args.revisits}
+    print(f"saved {run.save({'source': source, **result}, directory=args.results)}")
 
 
 def late_joiner(session, n_tiles: int, timeout_s: float = 30.0) -> dict:
