@@ -170,8 +170,10 @@ def _handover(r: BenchResult) -> str:
 
 def _ros2_map(r: BenchResult) -> str:
     f = r.figures
+    recording = f.get("source", {}).get("recording")
+    drive = f"the recorded mission {recording}" if recording else "a synthetic drive"
     text = (
-        f"{f['versions']} versions of a synthetic drive ({f['final_points'] / 1e6:.1f} M voxels, {f['final_tiles']} "
+        f"{f['versions']} versions of {drive} ({f['final_points'] / 1e6:.1f} M voxels, {f['final_tiles']} "
         f"tiles): {_n(f['whole_map_bytes'])} B whole map per plan, {_n(f['tiled_bytes'])} B tiled "
         f"({f['whole_over_tiled']:.1f}x less), **{f['tiled_over_distinct']:.3f}x** the "
         f"{f['distinct_tile_versions_bytes'] / 1e6:.1f} MB of distinct tile versions received (bar 1.3x: "
@@ -340,6 +342,13 @@ ROWS: tuple[Row, ...] = (
         "Inspector ROS 2 map bytes: whole map per plan vs tiled",
         "`PYTHONPATH=. python bench/ros2_map.py --zenoh`",
         "ros2_map-zenoh.json",
+        _ros2_map,
+        "[ros2.md](ros2.md#the-map-follows-what-changed)",
+    ),
+    Row(
+        "Inspector ROS 2 map bytes on the 30-minute mission",
+        "`PYTHONPATH=. python bench/ros2_map.py --recording runs/mine1200 --set locate.sync_slop_s=0.25 --zenoh`",
+        "ros2_map-mine1200-zenoh.json",
         _ros2_map,
         "[ros2.md](ros2.md#the-map-follows-what-changed)",
     ),
