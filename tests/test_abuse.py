@@ -29,7 +29,7 @@ def abuse(tmp_path_factory) -> dict:
         [
             sys.executable,
             "bench/abuse.py",
-            *"--seconds 3 --tiles 30 --attacker-mbit 0".split(),
+            *"--seconds 3 --tiles 30 --attacker-mbit 0 --repeat 1".split(),
             "--out",
             str(out),
             "--results",
@@ -49,7 +49,7 @@ def _rows(abuse: dict) -> dict[str, dict]:
 
 
 def test_the_honest_inspector_completes_under_every_attack(abuse):
-    assert abuse["baseline"]["honest"]["completed"] == 1
+    assert [b["honest"]["completed"] for b in abuse["baselines"]] == [1]
     for attack, row in _rows(abuse).items():
         assert row["honest_completed"] == 1, attack
 
