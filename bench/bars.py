@@ -273,9 +273,16 @@ def scale_measured(offline: dict | None, processes: dict | None, mission_s: floa
     if processes:
         samples, final = processes["samples"], processes.get("final") or {}
         voxels = (final.get("map") or {}).get("map_points") or 0
-        rss = [s["rss_mb"]["map"] for s in samples if "map" in (s.get("rss_mb") or {})]
-        growth = (max(rss) - rss[0]) * 2**20 / voxels if rss and voxels else float("nan")
-        out["map_rss_growth_bytes_per_voxel"] = {"value": growth, "voxels": voxels}
+        # from the first poll after the map integrated a scan: the process's imports (Open3D, the
+        # pipeline) land with the first scan and are not the map's
+        mapping = [
+            (s["rss_mb"]["map"], (s.get("map") or {}).get("map_points") or 0)
+            for s in samples
+            if "map" in (s.get("rss_mb") or {}) and ((s.get("map") or {}).get("frames") or 0) > 0
+        ]
+        new_voxels = voxels - mapping[0][1] if mapping else 0
+        growth = (max(r for r, _ in mapping) - mapping[0][0]) * 2**20 / new_voxels if new_voxels > 0 else float("nan")
+        out["map_rss_growth_bytes_per_voxel"] = {"value": growth, "voxels": voxels, "new_voxels": new_voxels}
         minutes, cost = poll_intervals(samples)
         out["proc_scan_median_last_over_first"] = last_over_first(minutes, cost, 0.5).as_dict()
         out["proc_scan_p95_last_over_first"] = last_over_first(minutes, cost, 0.95).as_dict()
