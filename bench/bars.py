@@ -273,12 +273,12 @@ def scale_measured(offline: dict | None, processes: dict | None, mission_s: floa
     if processes:
         samples, final = processes["samples"], processes.get("final") or {}
         voxels = (final.get("map") or {}).get("map_points") or 0
-        # from the first poll after the map integrated a scan: the process's imports (Open3D, the
-        # pipeline) land with the first scan and are not the map's
+        # from the first poll after the map published a version: the process's lazy imports
+        # (Open3D, Model, Plan) land with its first scans and first publish, and are not the map's
         mapping = [
             (s["rss_mb"]["map"], (s.get("map") or {}).get("map_points") or 0)
             for s in samples
-            if "map" in (s.get("rss_mb") or {}) and ((s.get("map") or {}).get("frames") or 0) > 0
+            if "map" in (s.get("rss_mb") or {}) and ((s.get("map") or {}).get("graph_version") or 0) > 0
         ]
         new_voxels = voxels - mapping[0][1] if mapping else 0
         growth = (max(r for r, _ in mapping) - mapping[0][0]) * 2**20 / new_voxels if new_voxels > 0 else float("nan")

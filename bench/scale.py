@@ -380,6 +380,7 @@ def processes_per_minute(samples: list[dict]) -> list[dict]:
     for minute in sorted({int(s["t_s"] // 60) for s in polled}):
         inside = [s for s in polled if int(s["t_s"] // 60) == minute]
         end = inside[-1]
+        during = [s for s in inside if id(s) in lag_at]  # the lag of the minute's last poll during the replay
         cpu, frames = (end.get("cpu_s") or {}).get("map", np.nan), end["map"].get("frames", 0)
         before = previous or {"cpu": np.nan, "frames": 0}
         if previous is None:  # the first minute: from the process's start
@@ -388,7 +389,7 @@ def processes_per_minute(samples: list[dict]) -> list[dict]:
             {
                 "minute": minute,
                 "scans": frames,
-                "lag_s": lag_at.get(id(end), float("nan")),
+                "lag_s": lag_at[id(during[-1])] if during else float("nan"),
                 "map_cpu_ms_per_scan": 1e3 * (cpu - before["cpu"]) / (frames - before["frames"])
                 if frames > before["frames"]
                 else float("nan"),

@@ -370,8 +370,38 @@ def headline_table(found: Results) -> str:
 # --- docs/scale.md ------------------------------------------------------------------------------
 
 
-def scale_tables(found: Results) -> str:
-    result = found.get("scale-10min-light.json")
+# The scale results docs/scale.md quotes, each in its own block: (block name, result file).
+SCALE_RESULTS = (
+    ("scale", "scale-10min-light.json"),
+    ("scale_30min", "scale-30min-light.json"),
+    ("scale_30min_rate1", "scale-30min-light-rate1.json"),
+    ("scale_default", "scale-2min-default-rate1.json"),
+)
+# bench/bars.py's names, as the tables label them (the bar itself is the graded one in the result)
+_SCALE_LABELS = {
+    "scan_median_last_over_first": "map CPU per scan (decode + integrate + checkpoints amortised), median, last 5 min / first 5",
+    "scan_cost_last_over_first": "map per-scan CPU, median, last 5 minutes / first 5",
+    "scan_p95_last_over_first": "map CPU per scan, p95, last 5 min / first 5",
+    "version_cpu_last_over_first": "CPU per version (map publish + handover version), median, last 5 min / first 5",
+    "checkpoint_bytes_last_over_first": "checkpoint bytes written per scan, last 5 minutes / first 5",
+    "no_change_over_full": "a version after scans that changed no tile / a full encode (worst probe)",
+    "map_rss_growth_bytes_per_voxel": "map-node RSS growth per map voxel, bytes",
+    "proc_scan_median_last_over_first": "processes: map process CPU per scan (all it does, per 5 s poll), median, last 5 / first 5",
+    "proc_scan_p95_last_over_first": "processes: the same, p95",
+    "replay_lag_max_s": "processes at rate 1: newest mapped scan behind wall time (growth since the first), worst poll, s",
+    "replay_dropped": "processes: frames dropped (perceive overflow + map inbox full)",
+    "replay_wall_over_mission": "processes: replay wall time / mission time",
+}
+_OLD_LIMITS = {  # results saved before bench/bars.py graded them
+    "scan_cost_last_over_first": 1.3,
+    "checkpoint_bytes_last_over_first": 1.3,
+    "no_change_over_full": 0.05,
+    "map_rss_growth_bytes_per_voxel": 400,
+    "replay_wall_over_mission": 1.0,
+}
+
+
+def _scale_block(result: BenchResult | None) -> str:
     if result is None:
         return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
     f = result.figures
@@ -394,38 +424,73 @@ def scale_tables(found: Results) -> str:
                 f"{m['checkpoint_bytes_per_scan']:,.0f} | {m['versions']} | {m['version_cpu_s']:.2f} | "
                 f"{m['tiles_encoded']} | {m['voxels']:,} | {m['boxes']} |"
             )
+        new_probe = any("no_change_tiles_changed" in p for p in off["probes"])
         lines += [
             "",
-            "| minute | voxels | tiles | full encode CPU s | no change CPU s | ratio |",
-            "|---:|---:|---:|---:|---:|---:|",
+            "| minute | voxels | tiles | full encode CPU s | no change CPU s | ratio |"
+            + (" still scans | tiles they changed | tiles sent |" if new_probe else ""),
+            "|---:|---:|---:|---:|---:|---:|" + ("---:|---:|---:|" if new_probe else ""),
         ]
         for p in off["probes"]:
             lines.append(
                 f"| {p['minute']} | {p['voxels']:,} | {p['tiles']} | {p['full_encode_cpu_s']:.2f} | "
                 f"{p['no_change_cpu_s']:.3f} | {p['no_change_cpu_s'] / p['full_encode_cpu_s']:.4f} |"
+                + (
+                    f" {p['no_change_scans']} | {p['no_change_tiles_changed']} | {p['no_change_delta_tiles']} |"
+                    if new_probe
+                    else ""
+                )
             )
         lines.append("")
-    bars = f.get("bars", {})
-    limits = {
-        "scan_cost_last_over_first": ("map per-scan CPU, median, last 5 minutes / first 5", 1.3),
-        "scan_p95_last_over_first": ("map per-scan CPU, p95, last 5 minutes / first 5", None),
-        "checkpoint_bytes_last_over_first": ("checkpoint bytes written per scan, last 5 minutes / first 5", 1.3),
-        "no_change_over_full": ("a version in which no tile changed / a full encode (worst probe)", 0.05),
-        "map_rss_growth_bytes_per_voxel": ("map-node RSS growth per map voxel, bytes", 400),
-        "replay_wall_over_mission": ("replay wall time / mission time (processes, `--rate 0`)", 1.0),
-    }
-    lines += ["| bar (ratio within the run) | measured | bar |", "|---|---:|---:|"]
-    for key, (label, bar) in limits.items():
-        if key not in bars:
-            continue
-        value = bars[key]
+    proc = f.get("processes")
+    if proc and proc.get("per_minute"):
+        lines += [
+            f"Through the processes at rate {proc.get('rate', 0):g}, per wall minute: serve exit {proc['serve_rc']}, "
+            f"{proc['wall_s']:.0f} s of wall time for the {f['mission_s']:.0f} s mission.",
+            "",
+            "| wall minute | scans mapped | lag s | map CPU ms per scan | voxels | map RSS MB |",
+            "|---:|---:|---:|---:|---:|---:|",
+        ]
+        for m in proc["per_minute"]:
+            lag = "-" if m["lag_s"] is None or m["lag_s"] != m["lag_s"] else f"{m['lag_s']:.1f}"
+            cpu = m["map_cpu_ms_per_scan"]
+            cpu = "-" if cpu is None or cpu != cpu else f"{cpu:.1f}"
+            lines.append(
+                f"| {m['minute']} | {m['scans']:,} | {lag} | {cpu} | {m['voxels']:,} | {m['map_rss_mb']:.0f} |"
+            )
+        lines.append("")
+    graded = f.get("graded")
+    if graded is None:  # an earlier result: its bars with the limits of the time
+        graded = {
+            k: {
+                "value": v,
+                "bar": _OLD_LIMITS.get(k),
+                "met": v is not None and k in _OLD_LIMITS and v <= _OLD_LIMITS[k],
+            }
+            for k, v in f.get("bars", {}).items()
+        }
+    measured = f.get("measured", {})
+    lines += ["| bar (bench/bars.py, fixed before the run) | measured | windows | bar |", "|---|---:|---|---:|"]
+    for key, g in graded.items():
+        value, bar = g["value"], g["bar"]
         shown = "n/a" if value is None else (f"{value:.0f}" if key.endswith("per_voxel") else f"{value:.4g}")
-        verdict = "" if bar is None or value is None else f" ({_verdict(value, bar)})"
-        lines.append(f"| {label} | {shown} | {'-' if bar is None else f'<= {bar:g}'}{verdict} |")
+        w = measured.get(key, {})
+        windows = (
+            f"minutes {w['first_minutes'][0]}-{w['first_minutes'][1]} vs {w['last_minutes'][0]}-{w['last_minutes'][1]}"
+            if "first_minutes" in w
+            else ""
+        )
+        verdict = "" if bar is None else f" ({'met' if g['met'] else '**missed**'})"
+        lines.append(
+            f"| {_SCALE_LABELS.get(key, key)} | {shown} | {windows} | {'-' if bar is None else f'<= {bar:g}'}{verdict} |"
+        )
     return "\n".join(lines) + "\n"
 
 
-RENDERERS: dict[str, Callable[[Results], str]] = {"headline": headline_table, "scale": scale_tables}
+RENDERERS: dict[str, Callable[[Results], str]] = {
+    "headline": headline_table,
+    **{block: (lambda found, name=name: _scale_block(found.get(name))) for block, name in SCALE_RESULTS},
+}
 
 
 # --- the pages -----------------------------------------------------------------------------------
@@ -458,7 +523,7 @@ def render_page(text: str, found: Results) -> str:
 
 def quoted_sources() -> set[str]:
     """The result files the tables read."""
-    return {row.source for row in ROWS if row.source} | {"scale-10min-light.json"}
+    return {row.source for row in ROWS if row.source} | {name for _, name in SCALE_RESULTS}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -161,7 +161,12 @@ def test_scale_measured_from_synthetic_runs():
     samples = [
         {
             "t_s": 5.0 * k,
-            "map": {"frames": 50 * k, "last_stamp_ns": s0 + int(5e9 * k) - int(0.2e9 * k), "map_points": 1000 * k},
+            "map": {
+                "frames": 50 * k,
+                "last_stamp_ns": s0 + int(5e9 * k) - int(0.2e9 * k),
+                "map_points": 1000 * k,
+                "graph_version": k // 2,
+            },
             "cpu_s": {"map": 0.5 * k},
             "rss_mb": {"map": 300 + k},
         }
@@ -180,8 +185,8 @@ def test_scale_measured_from_synthetic_runs():
     assert m["no_change_over_full"]["value"] == pytest.approx(0.025)
     assert m["replay_dropped"]["value"] == 3
     assert m["replay_lag_max_s"]["value"] == pytest.approx(0.2 * 28)
-    # from the first poll with a scan (1,000 voxels, 301 MiB) to the peak (329 MiB, 29,000 voxels)
-    assert m["map_rss_growth_bytes_per_voxel"]["value"] == pytest.approx(28 * 2**20 / 28_000)
+    # from the first poll after a version (2,000 voxels, 302 MiB) to the peak (329 MiB, 29,000 voxels)
+    assert m["map_rss_growth_bytes_per_voxel"]["value"] == pytest.approx(27 * 2**20 / 27_000)
     assert m["proc_scan_median_last_over_first"]["value"] == pytest.approx(1.0)
     g = bars.grade({k: v["value"] for k, v in m.items()}, bars.SCALE_BARS)
     assert not g["version_cpu_last_over_first"]["met"] and not g["replay_lag_max_s"]["met"]
