@@ -217,15 +217,31 @@ def _bundle(r: BenchResult) -> str:
     )
 
 
+def _graded_cell(g: dict) -> str:
+    value = "n/a" if g["value"] is None else f"{g['value']:.3g}"
+    return f"{value} (bar {g['bar']:g}: {'met' if g['met'] else '**missed**'})"
+
+
 def _scale_headline(r: BenchResult) -> str:
-    bars = r.figures.get("bars", {})
-    return (
-        f"{r.figures['mission_s'] / 60:.0f}-minute light-sensor mission (a shorter configuration): map CPU per scan "
-        f"last 5 min / first 5 {bars.get('scan_cost_last_over_first', float('nan')):.2f} (bar 1.3), p95 "
-        f"{bars.get('scan_p95_last_over_first', float('nan')):.2f}; checkpoint bytes per scan "
-        f"{bars.get('checkpoint_bytes_last_over_first', float('nan')):.2f} (bar 1.3); no-change version "
-        f"{100 * bars.get('no_change_over_full', float('nan')):.1f} % of a full encode (bar 5 %); details in scale.md"
-    )
+    graded = r.figures.get("graded")
+    if graded is None:  # saved before bench/bars.py graded the results
+        bars = r.figures.get("bars", {})
+        return (
+            f"{r.figures['mission_s'] / 60:.0f}-minute light-sensor mission (a shorter configuration): map CPU per scan "
+            f"last 5 min / first 5 {bars.get('scan_cost_last_over_first', float('nan')):.2f} (bar 1.3), p95 "
+            f"{bars.get('scan_p95_last_over_first', float('nan')):.2f}; checkpoint bytes per scan "
+            f"{bars.get('checkpoint_bytes_last_over_first', float('nan')):.2f} (bar 1.3); no-change version "
+            f"{100 * bars.get('no_change_over_full', float('nan')):.1f} % of a full encode (bar 5 %); details in scale.md"
+        )
+    shown = {
+        "scan_median_last_over_first": "map CPU per scan, median, last 5 min / first 5",
+        "scan_p95_last_over_first": "p95",
+        "version_cpu_last_over_first": "CPU per version",
+        "checkpoint_bytes_last_over_first": "checkpoint bytes per scan",
+        "no_change_over_full": "no-change version / full encode",
+    }
+    cells = [f"{label} {_graded_cell(g)}" for key, label in shown.items() if (g := graded.get(key))]
+    return f"{r.figures['mission_s'] / 60:.0f}-minute light-sensor mission, offline: " + "; ".join(cells)
 
 
 @dataclass(frozen=True)
@@ -319,8 +335,8 @@ ROWS: tuple[Row, ...] = (
     ),
     Row(
         "Long missions",
-        "`PYTHONPATH=. python bench/scale.py --recording runs/mine600 --variant 10min-light ...`",
-        "scale-10min-light.json",
+        "`PYTHONPATH=. python bench/scale.py --recording runs/mine1200 --only offline --variant 30min-light ...`",
+        "scale-30min-light.json",
         _scale_headline,
         "[scale.md](scale.md)",
     ),
