@@ -278,6 +278,21 @@ def recording_seconds(recording: Path) -> float:
         return reader.duration * 1e-9
 
 
+def recording_facts(recording: Path) -> dict:
+    """What the recording holds: bytes on disk, and the simulator's sensor settings when it is a
+    simulator output (its sim_config.yaml): camera size and rate, LiDAR beams, columns and rate."""
+    import yaml
+
+    facts: dict = {"bytes_on_disk": _du(recording)}
+    config = recording / "sim_config.yaml"
+    if config.exists():
+        tree = yaml.safe_load(config.read_text()) or {}
+        keys = ("duration_s", "total_length_m", "camera_width", "camera_height", "camera_rate_hz")
+        keys += ("lidar_beams", "lidar_columns", "lidar_rate_hz", "odom_rate_hz", "seed", "world")
+        facts["sim"] = {k: tree[k] for k in keys if k in tree}
+    return facts
+
+
 def _du(path: Path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) if path.exists() else 0
 
@@ -551,6 +566,7 @@ def main() -> None:
         "overrides": args.overrides,
         "load_before": os.getloadavg(),
         "mission_s": recording_seconds(args.recording),
+        "recording_facts": recording_facts(args.recording),
     }
     if args.only != "processes":
         print("offline run ...", flush=True)

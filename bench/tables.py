@@ -426,6 +426,16 @@ def _scale_block(result: BenchResult | None) -> str:
         f"overrides {', '.join(f'`{o}`' for o in f['overrides']) or 'none'}.",
         "",
     ]
+    facts = f.get("recording_facts") or {}
+    sim = facts.get("sim")
+    if sim:
+        lines += [
+            f"Sensors of the recording: camera {sim['camera_width']}x{sim['camera_height']} at "
+            f"{sim['camera_rate_hz']:g} Hz, LiDAR {sim['lidar_beams']}x{sim['lidar_columns']} at {sim['lidar_rate_hz']:g} Hz; "
+            f"{facts['bytes_on_disk'] / 1e9:.2f} GB on disk; load average at the start "
+            f"{f['load_before'][0]:.1f}, at the end {f['load_after'][0]:.1f} (2 cores).",
+            "",
+        ]
     off = f.get("offline")
     if off:
         lines += [
