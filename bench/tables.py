@@ -471,9 +471,23 @@ def _scale_block(result: BenchResult | None) -> str:
     proc = f.get("processes")
     if proc and proc.get("per_minute"):
         lines += [
-            f"Through the processes at rate {proc.get('rate', 0):g}, per wall minute: serve exit {proc['serve_rc']}, "
+            f"Through the processes at rate {proc.get('rate', 0):g}: serve exit {proc['serve_rc']}, "
             f"{proc['wall_s']:.0f} s of wall time for the {f['mission_s']:.0f} s mission.",
             "",
+        ]
+        perceive, mapper = (proc.get("final") or {}).get("perceive") or {}, (proc.get("final") or {}).get("map") or {}
+        if perceive:
+            latency = mapper.get("latency") or {}
+            lines += [
+                f"Perceive sent {perceive.get('segmented', 0) + perceive.get('geometry_only', 0):,} scans "
+                f"({perceive.get('segmented', 0):,} segmented keyframes, {perceive.get('geometry_only', 0):,} geometry only) "
+                f"and dropped {(perceive.get('dropped') or {}).get('overflow', 0):,} frames for overflow; one segmentation "
+                f"{(perceive.get('segment_s') or {}).get('p50_s', float('nan')):.2f} s (p50). The map integrated "
+                f"{mapper.get('frames', 0):,}; arrival at perceive to integrated in the map, last 1,000 scans: p50 "
+                f"{latency.get('p50_s', float('nan')):.2f} s, p95 {latency.get('p95_s', float('nan')):.2f} s.",
+                "",
+            ]
+        lines += [
             "| wall minute | scans mapped | lag s | map CPU ms per scan | voxels | map RSS MB |",
             "|---:|---:|---:|---:|---:|---:|",
         ]
