@@ -217,6 +217,25 @@ def _bundle(r: BenchResult) -> str:
     )
 
 
+def _live_headline(r: BenchResult) -> str:
+    labels = {
+        "geometry_latency_p95_s": "geometry-only latency p95 s",
+        "labelled_latency_p95_s": "labelled keyframes' p95 s",
+        "min_keyframes_per_s": "keyframes per s (at least)",
+        "map_rss_bytes_per_new_voxel": "map RSS B per new voxel",
+        "other_rss_ratio": "other RSS ratio",
+    }
+    cells = []
+    for s in r.figures["summaries"]:
+        graded = s.get("bars") or {}
+        cells.append(
+            f"{s['segmenter']}, {r.figures['duration_s']:.0f} s{' looped' if r.figures.get('looped') else ''}: "
+            f"{s['scans_mapped']:,} of {s['scans_in_bag']:,} scans mapped, {s['dropped'].get('overflow', 0):,} dropped; "
+            + "; ".join(f"{label} {_graded_cell(graded[k])}" for k, label in labels.items() if k in graded)
+        )
+    return " / ".join(cells)
+
+
 def _graded_cell(g: dict) -> str:
     value = "n/a" if g["value"] is None else f"{g['value']:.3g}"
     return f"{value} (bar {g['bar']:g}: {'met' if g['met'] else '**missed**'})"
@@ -328,9 +347,9 @@ ROWS: tuple[Row, ...] = (
     ),
     Row(
         "Live: real rate through the processes",
-        "`PYTHONPATH=. python bench/live.py --recording REC ...`",
-        "live.json",
-        None,
+        "`PYTHONPATH=. python bench/live.py --recording runs/default120 --segmenters oracle --variant default-2min-oracle`",
+        "live-default-2min-oracle.json",
+        _live_headline,
         "[live.md](live.md#measured-real-rate-on-this-machine-benchlivepy)",
     ),
     Row(
