@@ -27,7 +27,7 @@ from pathlib import Path
 from bench.results import RESULTS_DIR, ROOT, BenchResult, ResultError, load_path, result_name
 
 DOCS = ROOT / "docs"
-PAGES = (DOCS / "benchmarks.md", DOCS / "scale.md")
+PAGES = (DOCS / "benchmarks.md", DOCS / "scale.md", DOCS / "live.md")
 _BLOCK = re.compile(
     r"(?P<begin><!-- bench\.tables begin (?P<name>[a-z0-9_-]+) -->\n)(?P<body>.*?)(?P<end><!-- bench\.tables end (?P=name) -->)",
     re.S,
@@ -546,7 +546,71 @@ def _scale_block(result: BenchResult | None) -> str:
     return "\n".join(lines) + "\n"
 
 
+# --- docs/live.md -------------------------------------------------------------------------------
+
+LIVE_RESULT = "live-default-2min-oracle.json"
+
+
+def live_table(found: Results) -> str:
+    result = found.get(LIVE_RESULT)
+    if result is None:
+        return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
+    f = result.figures
+    runs = f["summaries"]
+    lines = [
+        f"From {_provenance(result)}; recording `{f['recording']}` ({f['duration_s']:.0f} s, "
+        f"{'looped' if f.get('looped') else 'not looped'}), overrides {', '.join(f'`{o}`' for o in f['overrides']) or 'none'}.",
+        "",
+        "| | " + " | ".join(s["segmenter"] for s in runs) + " |",
+        "|---|" + "---:|" * len(runs),
+    ]
+
+    def row(label: str, cell: Callable[[dict], str]) -> None:
+        lines.append(f"| {label} | " + " | ".join(cell(s) for s in runs) + " |")
+
+    row(
+        "scans in the bag / sent / mapped",
+        lambda s: f"{s['scans_in_bag']:,} / {s['frames_sent']:,} / {s['scans_mapped']:,}",
+    )
+    row("dropped for overflow (perceive)", lambda s: f"{s['dropped'].get('overflow', 0):,}")
+    row("segmented keyframes / geometry only", lambda s: f"{s['segmented']:,} / {s['geometry_only']:,}")
+    row(
+        "one segmentation p50 / p95 s",
+        lambda s: f"{s['segment_s'].get('p50_s', float('nan')):.2f} / {s['segment_s'].get('p95_s', float('nan')):.2f}",
+    )
+    labels = {
+        "geometry_latency_p95_s": "geometry-only scans: latency p95 s, worst poll",
+        "labelled_latency_p95_s": "labelled keyframes: latency p95 s, worst poll",
+        "min_keyframes_per_s": "labelled keyframes per s",
+        "map_rss_bytes_per_new_voxel": "map RSS growth per new map voxel, B",
+        "other_rss_ratio": "other processes' RSS, last / first window, worst",
+    }
+    for key, label in labels.items():
+        bar = next((s["bars"][key]["bar"] for s in runs if key in (s.get("bars") or {})), None)
+        if bar is None:
+            continue
+        row(
+            f"{label} (bar {'>=' if key.startswith('min_') else '<='} {bar:g})",
+            lambda s, k=key: (
+                _graded_cell(s["bars"][k]).split(" (bar")[0] + (" met" if s["bars"][k]["met"] else " **missed**")
+            ),
+        )
+    procs = sorted({p for s in runs for p in s["memory"]})
+    for proc in procs:
+        row(
+            f"RSS {proc} MiB, first -> last window",
+            lambda s, p=proc: (
+                f"{s['memory'][p]['first_max_mib']:.0f} -> {s['memory'][p]['last_max_mib']:.0f}"
+                if p in s["memory"]
+                else "-"
+            ),
+        )
+    row("load average, 1 min, mean", lambda s: f"{s['load1_mean']:.1f}")
+    return "\n".join(lines) + "\n"
+
+
 RENDERERS: dict[str, Callable[[Results], str]] = {
+    "live": live_table,
     "headline": headline_table,
     **{block: (lambda found, name=name: _scale_block(found.get(name))) for block, name in SCALE_RESULTS},
 }
@@ -582,7 +646,7 @@ def render_page(text: str, found: Results) -> str:
 
 def quoted_sources() -> set[str]:
     """The result files the tables read."""
-    return {row.source for row in ROWS if row.source} | {name for _, name in SCALE_RESULTS}
+    return {row.source for row in ROWS if row.source} | {name for _, name in SCALE_RESULTS} | {LIVE_RESULT}
 
 
 def main(argv: list[str] | None = None) -> int:
