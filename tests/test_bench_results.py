@@ -98,7 +98,7 @@ def test_benches_run_as_scripts_can_import_it(tmp_path):
 BENCHES = sorted(
     p.name for p in (ROOT / "bench").glob("*.py") if p.name not in {"__init__.py", "results.py", "tables.py"}
 )
-LIBRARIES = {"relay_sim.py", "sim_reference.py"}  # imported by benches, not run: no result of their own
+LIBRARIES = {"bars.py", "relay_sim.py", "sim_reference.py"}  # imported by benches, not run: no result of their own
 
 
 @pytest.mark.parametrize("name", [n for n in BENCHES if n not in LIBRARIES])
