@@ -469,6 +469,14 @@ def _scale_block(result: BenchResult | None) -> str:
                 f"{m['checkpoint_bytes_per_scan']:,.0f} | {m['versions']} | {m['version_cpu_s']:.2f} | "
                 f"{m['tiles_encoded']} | {m['voxels']:,} | {m['boxes']} |"
             )
+        reloc = off.get("relocalise")
+        if reloc:
+            lines += [
+                "",
+                f"Re-localisation on revisits: {reloc['revisit_scans']:,} revisit scans, {reloc['accepted']} registrations "
+                f"accepted, {reloc['rejected']} rejected; {reloc['relocalise_total_s']:.1f} s in all (wall), the longest "
+                f"{reloc['relocalise_ms_max']:.0f} ms.",
+            ]
         new_probe = any("no_change_tiles_changed" in p for p in off["probes"])
         lines += [
             "",
