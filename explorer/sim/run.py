@@ -192,47 +192,51 @@ def deposit_ground_truth(world: World, dep, seed: int) -> dict:
     }
 
 
-def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResult:
-    """Run the whole simulation; see the module docstring for the outputs."""
+@dataclass
+class Drive:
+    """One robot's drive: capture times per stream (seconds, `sensor_times`), true poses
+    T_world_base (N, 4, 4) at the LiDAR and camera stamps, odometry T_odom_base and true
+    T_world_base at the odometry stamps, and the trajectory (for rolling-shutter scans)."""
+
+    times: dict[str, np.ndarray]
+    T_wb_lid: np.ndarray
+    T_wb_cam: np.ndarray
+    T_ob_odo: np.ndarray
+    T_wb_odo: np.ndarray
+    traj: Trajectory
+
+
+def record_drive(
+    world: World,
+    bag_dir: Path,
+    config: SimConfig,
+    seed: int,
+    mounts: dict[str, np.ndarray],
+    cam,
+    drive: Drive,
+    deposits: list,
+    sheet,
+    progress: bool,
+) -> tuple[dict[int, int], dict[int, int], dict[int, int], dict[str, float]]:
+    """Render one drive's streams through `world` and write them to a rosbag2 at bag_dir.
+    Random streams are [seed, 3, k] per scan and [seed, 4, k] per image. Returns per deposit id
+    the camera frames that saw it, its largest pixel count and its LiDAR returns, and the CPU
+    seconds spent rendering each sensor."""
     from tqdm import tqdm
 
-    from explorer.sim.preview import ContactSheet, write_preview
     from explorer.sim.recorder import FRAMES, BagRecorder
-    from explorer.sim.sensors import CameraRenderer, LidarScanner, camera_model
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    seconds: dict[str, float] = {}
-    t0 = time.perf_counter()
-    world = build_world(config)
-    seconds["world"] = time.perf_counter() - t0
-
-    cam = camera_model(config)
-    mounts = sensor_mounts(config)
-    traj = Trajectory(world.route, config, config.seed)
-    times = sensor_times(config)
-    T_wb_cam = traj.poses(times["camera"])
-    T_wc = T_wb_cam @ mounts["T_base_camera"]
-    t0 = time.perf_counter()
-    deposits = place_deposits(world, traj.driven_range(), T_wc, cam, config, np.random.default_rng([config.seed, 2]))
-    world.set_deposits(deposits)
-    seconds["deposits"] = time.perf_counter() - t0
+    from explorer.sim.sensors import CameraRenderer, LidarScanner
 
     renderer = CameraRenderer(world, cam, config)
     scanner = LidarScanner(world, config)
-    T_wb_lid = traj.poses(times["lidar"])
-    T_wb_odo = traj.poses(times["odom"])
-    T_ob_odo = odometry(T_wb_odo, config, config.seed)
-    # world_yaw_deg: the mine is built and rendered in its own frame and the recording's world
-    # frame is that frame turned about z. Rendering is invariant under a rigid motion of the
-    # whole scene (the rock's texture moves with it), so the sensor-frame streams (images,
-    # scans, labels) are those of the unturned mine, exactly, and everything expressed in the
-    # world frame is turned: the true poses, the odometry (its frame starts on the turned world;
-    # drift integrates body-frame steps, so it turns with it) and the ground truth.
-    T_world_mine = world_rotation(config.world_yaw_deg)
-    if config.world_yaw_deg != 0.0:
-        T_wb_odo = T_world_mine @ T_wb_odo
-        T_ob_odo = T_world_mine @ T_ob_odo
+    times, T_wb_lid, T_wb_cam, T_ob_odo, T_wb_odo = (
+        drive.times,
+        drive.T_wb_lid,
+        drive.T_wb_cam,
+        drive.T_ob_odo,
+        drive.T_wb_odo,
+    )
+    T_wc = T_wb_cam @ mounts["T_base_camera"]
     start = config.start_time_ns
 
     def ns(t: float) -> int:
@@ -245,9 +249,7 @@ def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResu
     seen_frames = {d.id: 0 for d in deposits}
     max_pixels = {d.id: 0 for d in deposits}
     lidar_hits = {d.id: 0 for d in deposits}
-    sheet = ContactSheet(n_slots=6, n_frames=len(times["camera"]))
     render_s = {"camera": 0.0, "lidar": 0.0}
-    bag_dir = out_dir / "bag"
     with BagRecorder(bag_dir, compress=config.compress) as bag:
         bag.tf_static(
             start,
@@ -271,13 +273,13 @@ def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResu
                     )
             elif kind == 1:
                 tic = time.perf_counter()
-                rng = np.random.default_rng([config.seed, 3, k])
+                rng = np.random.default_rng([seed, 3, k])
                 if config.lidar_rolling:
                     col_t = (
                         times["lidar"][k]
                         + np.arange(config.lidar_columns) / config.lidar_columns / config.lidar_rate_hz
                     )
-                    pose = traj.poses(col_t) @ mounts["T_base_lidar"]
+                    pose = drive.traj.poses(col_t) @ mounts["T_base_lidar"]
                 else:
                     pose = T_wb_lid[k] @ mounts["T_base_lidar"]
                 scan = scanner.scan(pose, rng)
@@ -292,7 +294,7 @@ def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResu
                 T = T_wc[k]
                 light = T_wb_cam[k] @ mounts["T_base_light"]
                 axis = light[:3, 0]
-                frame = renderer.render(T, light[:3, 3], axis, np.random.default_rng([config.seed, 4, k]))
+                frame = renderer.render(T, light[:3, 3], axis, np.random.default_rng([seed, 4, k]))
                 render_s["camera"] += time.perf_counter() - tic
                 bag.image(stamp, frame.image)
                 bag.labels(stamp, frame.labels)
@@ -304,6 +306,51 @@ def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResu
                 sheet.offer(k, stamp, frame.image, frame.labels)
                 bar.update()
         bar.close()
+    return seen_frames, max_pixels, lidar_hits, render_s
+
+
+def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResult:
+    """Run the whole simulation; see the module docstring for the outputs."""
+    from explorer.sim.preview import ContactSheet, write_preview
+    from explorer.sim.recorder import FRAMES
+    from explorer.sim.sensors import camera_model
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    seconds: dict[str, float] = {}
+    t0 = time.perf_counter()
+    world = build_world(config)
+    seconds["world"] = time.perf_counter() - t0
+
+    cam = camera_model(config)
+    mounts = sensor_mounts(config)
+    traj = Trajectory(world.route, config, config.seed)
+    times = sensor_times(config)
+    T_wb_cam = traj.poses(times["camera"])
+    T_wc = T_wb_cam @ mounts["T_base_camera"]
+    t0 = time.perf_counter()
+    deposits = place_deposits(world, traj.driven_range(), T_wc, cam, config, np.random.default_rng([config.seed, 2]))
+    world.set_deposits(deposits)
+    seconds["deposits"] = time.perf_counter() - t0
+
+    T_wb_lid = traj.poses(times["lidar"])
+    T_wb_odo = traj.poses(times["odom"])
+    T_ob_odo = odometry(T_wb_odo, config, config.seed)
+    # world_yaw_deg: the mine is built and rendered in its own frame and the recording's world
+    # frame is that frame turned about z. Rendering is invariant under a rigid motion of the
+    # whole scene (the rock's texture moves with it), so the sensor-frame streams (images,
+    # scans, labels) are those of the unturned mine, exactly, and everything expressed in the
+    # world frame is turned: the true poses, the odometry (its frame starts on the turned world;
+    # drift integrates body-frame steps, so it turns with it) and the ground truth.
+    T_world_mine = world_rotation(config.world_yaw_deg)
+    if config.world_yaw_deg != 0.0:
+        T_wb_odo = T_world_mine @ T_wb_odo
+        T_ob_odo = T_world_mine @ T_ob_odo
+    sheet = ContactSheet(n_slots=6, n_frames=len(times["camera"]))
+    drive = Drive(times, T_wb_lid, T_wb_cam, T_ob_odo, T_wb_odo, traj)
+    seen_frames, max_pixels, lidar_hits, render_s = record_drive(
+        world, out_dir / "bag", config, config.seed, mounts, cam, drive, deposits, sheet, progress
+    )
     seconds.update({f"render_{k}": v for k, v in render_s.items()})
 
     t0 = time.perf_counter()
