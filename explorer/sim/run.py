@@ -309,10 +309,52 @@ def record_drive(
     return seen_frames, max_pixels, lidar_hits, render_s
 
 
+def ground_truth_record(
+    world: World,
+    config: SimConfig,
+    deposits: list,
+    gt_deposits: list[dict],
+    driven_m: tuple[float, float],
+    mounts: dict[str, np.ndarray],
+    cam,
+    times: dict[str, np.ndarray],
+) -> dict:
+    """The ground_truth.json object of one recording (docs/simulator.md): the deposits'
+    entries `gt_deposits` (deposit_ground_truth plus what the recording saw of each), the route
+    with the arc lengths driven along it, mounts, camera, stream and mesh sizes."""
+    from explorer.sim.recorder import FRAMES
+
+    s_lo, s_hi = driven_m
+    return {
+        "format": GT_FORMAT,
+        "version": GT_VERSION,
+        "world": world.name,
+        "seed": config.seed,
+        "frame_id": FRAMES["world"],
+        "classes": {str(d.id): d.mineral for d in deposits},
+        "minerals": list(MINERALS),
+        "deposits": gt_deposits,
+        "route": {
+            "length_m": world.route.length,
+            "driven_m": [s_lo, s_hi],
+            "polyline": world.route.xyz[::20].round(3).tolist(),
+        },
+        "mounts": {k: v.tolist() for k, v in mounts.items()},
+        "camera": {
+            "width": cam.width,
+            "height": cam.height,
+            "K": cam.K.tolist(),
+            "distortion_model": cam.distortion_model,
+            "distortion": cam.distortion.tolist(),
+        },
+        "streams": {k: int(v.size) for k, v in times.items()},
+        "mesh": {"vertices": int(world.vertices.shape[0]), "triangles": int(world.triangles.shape[0])},
+    }
+
+
 def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResult:
     """Run the whole simulation; see the module docstring for the outputs."""
     from explorer.sim.preview import ContactSheet, write_preview
-    from explorer.sim.recorder import FRAMES
     from explorer.sim.sensors import camera_model
 
     out_dir = Path(out_dir)
@@ -365,32 +407,7 @@ def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResu
             }
         )
         gt_deposits.append(entry)
-    s_lo, s_hi = traj.driven_range()
-    gt = {
-        "format": GT_FORMAT,
-        "version": GT_VERSION,
-        "world": world.name,
-        "seed": config.seed,
-        "frame_id": FRAMES["world"],
-        "classes": {str(d.id): d.mineral for d in deposits},
-        "minerals": list(MINERALS),
-        "deposits": gt_deposits,
-        "route": {
-            "length_m": world.route.length,
-            "driven_m": [s_lo, s_hi],
-            "polyline": world.route.xyz[::20].round(3).tolist(),
-        },
-        "mounts": {k: v.tolist() for k, v in mounts.items()},
-        "camera": {
-            "width": cam.width,
-            "height": cam.height,
-            "K": cam.K.tolist(),
-            "distortion_model": cam.distortion_model,
-            "distortion": cam.distortion.tolist(),
-        },
-        "streams": {k: int(v.size) for k, v in times.items()},
-        "mesh": {"vertices": int(world.vertices.shape[0]), "triangles": int(world.triangles.shape[0])},
-    }
+    gt = ground_truth_record(world, config, deposits, gt_deposits, traj.driven_range(), mounts, cam, times)
     gt_world = gt
     if config.world_yaw_deg != 0.0:
         gt_world = rotate_ground_truth(gt, T_world_mine)

@@ -274,7 +274,7 @@ class World:
 
 def place_deposits(
     world: World,
-    s_range: tuple[float, float],
+    s_range: tuple[float, float] | list[tuple[float, float]],
     camera_poses: np.ndarray,
     camera,
     config,
@@ -290,15 +290,30 @@ def place_deposits(
     overlaps no other, covers at least 40 % of its nominal area on the real wall (junction
     openings and corners reject it), and some camera pose (T_world_camera, (F, 4, 4)) sees its
     centre unoccluded within `deposit_max_view_m`. Ids are 1..N in route order.
+
+    s_range may be a list of (start, end) arc lengths (a fleet: one per robot's part of the
+    route), placed one after another from the same random stream; a single range places exactly
+    what it always did.
     """
+    ranges_s = [s_range] if isinstance(s_range, tuple) else list(s_range)
     up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, dtype=np.float64)
+    accepted: list[Deposit] = []
+    for one in ranges_s:
+        _place_along(world, one, camera_poses, camera, config, rng, up, tries, accepted)
+    for k, dep in enumerate(accepted, start=1):
+        dep.id = k
+    return accepted
+
+
+def _place_along(world, s_range, camera_poses, camera, config, rng, up, tries, accepted: list[Deposit]) -> None:
+    """Appends to `accepted` the deposits of one range of arc lengths (see place_deposits)."""
     route = world.route
     # The camera looks ahead: a deposit beside the start is never in view, one up to ~6 m
     # beyond the end of the drive is.
     s0 = max(s_range[0] + 2.5, 0.5)
     s1 = min(s_range[1] + 6.0, route.length - 0.5)
     if s1 <= s0:
-        return []
+        return
     n_cand = max(int(np.ceil((s1 - s0) / 10.0 * config.deposits_per_10m)), 1)
     base = np.linspace(s0, s1, n_cand + 2)[1:-1]
     jitter = rng.uniform(-0.35, 0.35, size=n_cand) * (s1 - s0) / (n_cand + 1)
@@ -309,7 +324,6 @@ def place_deposits(
     }
     cam_R = camera_poses[:, :3, :3]
     cam_t = camera_poses[:, :3, 3]
-    accepted: list[Deposit] = []
     route_tree = cKDTree(route.xyz[:, :2])
     for s in np.sort(base + jitter):
         if _revisited(route, route_tree, s, config.drift_width_m):
@@ -319,9 +333,6 @@ def place_deposits(
             if dep is not None:
                 accepted.append(dep)
                 break
-    for k, dep in enumerate(accepted, start=1):
-        dep.id = k
-    return accepted
 
 
 def _revisited(route, route_tree: cKDTree, s: float, width: float) -> bool:
