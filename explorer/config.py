@@ -281,6 +281,59 @@ class RelocaliseConfig(StageConfig):
     max_correction_deg: float = Field(5.0, gt=0.0, description="and turns by at most this")
 
 
+class AlignConfig(StageConfig):
+    """This Explorer's frame in the mission (issue 23, part 4; explorer/fleet/align.py). The
+    default is a shared mission frame: the odometry started from a surveyed pose, `world_from_odom`
+    (4x4, mission world from this Explorer's odometry frame; identity: the odometry frame is the
+    mission frame). When the start was not surveyed, the map is registered to the map of
+    `reference_explorer` where the two overlap: a global match of FPFH features (RANSAC), then
+    point-to-plane ICP coarse to fine (track/relocalise.register_scan's checks), accepted only when
+    the pairs pin the translation in all three directions."""
+
+    world_from_odom: list[list[float]] = Field(
+        default_factory=lambda: [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ],
+        description="4x4 row-major: mission world from this Explorer's odometry frame (the surveyed start pose)",
+    )
+    surveyed: bool = Field(
+        True, description="false: world_from_odom is unknown and the map is registered to reference_explorer's"
+    )
+    reference_explorer: str = Field(
+        "", description="the Explorer whose map (in the mission frame) this one registers to"
+    )
+    coarse_voxel_m: float = Field(0.3, gt=0.0, description="both maps are downsampled to this for the global match")
+    voxel_m: float = Field(0.15, gt=0.0, description="and to this for ICP")
+    feature_radius_m: float = Field(1.5, gt=0.0, description="FPFH neighbourhood for the global match")
+    ransac_distance_m: float = Field(0.6, gt=0.0, description="RANSAC inlier distance of the global match")
+    ransac_iterations: int = Field(200_000, ge=1000, description="RANSAC trials of the global match")
+    overlap_margin_m: float = Field(
+        1.0, gt=0.0, description="after the global match, points within this of the other map form the overlap"
+    )
+    min_overlap_points: int = Field(
+        1500, ge=3, description="fewer downsampled points in the overlap: refused (too little overlap)"
+    )
+    max_correspondence_m: list[float] = Field(
+        default_factory=lambda: [1.0, 0.4, 0.15],
+        min_length=1,
+        description="ICP pair distance per round, coarse to fine",
+    )
+    max_iterations: int = Field(50, ge=1, description="ICP iterations per round")
+    normal_radius_m: float = Field(0.75, gt=0.0, description="neighbourhood of the reference map's normals")
+    min_constraint: float = Field(
+        0.02,
+        ge=0.0,
+        le=1.0 / 3.0,
+        description="every direction of translation must be pinned: smallest eigenvalue of mean(n n^T) over the "
+        "pairs' normals at least this (a straight drift's axis gives 0.003-0.006)",
+    )
+    min_fitness: float = Field(0.6, ge=0.0, le=1.0, description="fraction of the overlap on the other map after ICP")
+    max_rmse_m: float = Field(0.1, gt=0.0, description="RMSE of the ICP pairs at the finest round")
+
+
 class ModelConfig(StageConfig):
     """Model: RANSAC plane and minimum-area rectangle (paper III-D)."""
 
@@ -745,6 +798,7 @@ class MissionConfig(StageConfig):
     locate: LocateConfig = Field(default_factory=LocateConfig)
     track: TrackConfig = Field(default_factory=TrackConfig)
     relocalise: RelocaliseConfig = Field(default_factory=RelocaliseConfig)
+    align: AlignConfig = Field(default_factory=AlignConfig)
     model: ModelConfig = Field(default_factory=ModelConfig)
     plan: PlanConfig = Field(default_factory=PlanConfig)
     handover: HandoverConfig = Field(default_factory=HandoverConfig)
