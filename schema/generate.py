@@ -31,7 +31,10 @@ from schema.messages import (
     CodecParams,
     DepositBox,
     DepositNode,
+    DepositSource,
     Envelope,
+    ExplorerVersion,
+    FrameAlignment,
     HandoverBundle,
     InspectionPolygon,
     InspectorAreas,
@@ -192,6 +195,16 @@ def golden_messages() -> dict[str, Message]:
             InspectorAreas(inspector_id="inspector-1", area_ids=[0]),
             InspectorAreas(inspector_id="inspector-2", area_ids=[1]),
         ],
+        # (1.5) registered to explorer-2's map: a quarter turn about z and an offset, exact in binary
+        alignment=FrameAlignment(
+            world_from_odom=np.array(
+                [[0.0, -1.0, 0.0, 12.5], [1.0, 0.0, 0.0, -3.25], [0.0, 0.0, 1.0, 0.125], [0.0, 0.0, 0.0, 1.0]]
+            ),
+            status="registered",
+            reference_explorer="explorer-2",
+            fitness=0.875,
+            rmse_m=0.03125,
+        ),
     )
     target = StandoffTarget(
         deposit_id=1,
@@ -204,6 +217,11 @@ def golden_messages() -> dict[str, Message]:
         standoff_m=1.0,
         viewpoints=[
             Viewpoint(position=[0.375, 1.0, 0.875], orientation_xyzw=[0.0, 0.0, 0.7071067811865476, 0.7071067811865476])
+        ],
+        # (1.5) a deposit both Explorers saw, planned once from explorer-1's polygon
+        sources=[
+            DepositSource(explorer_id="explorer-1", deposit_id=1),
+            DepositSource(explorer_id="explorer-2", deposit_id=14),
         ],
     )
     return {
@@ -245,7 +263,15 @@ def golden_messages() -> dict[str, Message]:
             inspector_id="inspector-1", mission_id=MISSION, bundle_version=3, tiles_held=[chunk_hash], complete=True
         ),
         "standoff_plan": StandoffPlan(
-            mission_id=MISSION, inspector_id="inspector-1", bundle_version=3, segmenter=segmenter, targets=[target]
+            mission_id=MISSION,
+            inspector_id="inspector-1",
+            bundle_version=3,
+            segmenter=segmenter,
+            targets=[target],
+            bundles=[
+                ExplorerVersion(explorer_id="explorer-1", bundle_version=3),
+                ExplorerVersion(explorer_id="explorer-2", bundle_version=2),
+            ],
         ),
     }
 
@@ -316,6 +342,19 @@ def golden_vectors() -> dict[str, bytes]:
     doc = json.loads(files["odometry.json"])
     doc["envelope"]["schema_version"] = "1.7.0"
     files["newer_minor.json"] = (json.dumps(doc, indent=1) + "\n").encode()
+    # (1.5) A bundle as a 1.4 sender writes it (no alignment): still decodes, alignment None.
+    older = golden_messages()["handover_bundle"].model_copy(update={"alignment": None})
+    tree = codec.unpack_tree(_rewrite(_encode(older, 99), schema_version="1.4.0"))
+    del tree["payload"]["alignment"]  # a field 1.4 does not know is absent, not null
+    files["older_minor.msgpack"] = codec.pack_tree(tree)
+    decoded = codec.decode(files["older_minor.msgpack"])
+    doc = {
+        "valid": True,
+        "envelope": decoded.envelope.model_dump(mode="json", exclude={"payload"}),
+        "payload": older.model_dump(mode="json"),  # alignment None: the decoder's default for an absent field
+        "absent_on_wire": ["alignment"],
+    }
+    files["older_minor.json"] = (json.dumps(doc, indent=1) + "\n").encode()
     return files
 
 

@@ -45,6 +45,8 @@ POLYGONS_PER_DEPOSIT = 64  # parts a split deposit may have
 AREAS = DEPOSITS  # an area holds at least one deposit
 DEPOSITS_PER_AREA = 1024
 INSPECTORS = 256  # Inspectors of one mission
+EXPLORERS = 64  # (1.5) Explorers of one mission (a fleet)
+SOURCES_PER_TARGET = EXPLORERS  # (1.5) (Explorer, deposit) pairs one planned deposit merges, at most one per Explorer
 VIEWPOINTS_PER_TARGET = 4096  # coverage viewpoints of one polygon
 CHUNK_BYTES = 64 * 1024 * 1024  # one map tile's compressed chunk
 BUNDLE_BYTES = 128 * 1024 * 1024  # one encoded bundle, inside a SignedBundle
@@ -109,6 +111,9 @@ def _bound(tp: Any, metadata: list[Any], where: str) -> tuple[int, int]:
     for m in metadata:
         if callable(getattr(m, "wire_bound", None)):
             return m.wire_bound(where)
+    if origin is typing.Literal:
+        # a choice of constants (str, int, bool): its longest
+        return max((_HEADER + 4 * len(v) if isinstance(v, str) else _SCALAR) for v in typing.get_args(tp)), 1
     if origin in (Union, types.UnionType):
         parts = [_bound(t, metadata, where) for t in typing.get_args(tp) if t is not type(None)]
         return max(p[0] for p in parts), max(p[1] for p in parts)

@@ -9,7 +9,7 @@ fields without breaking this decoder (see docs/schema.md, versioning policy).
 from __future__ import annotations
 
 import hashlib
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -18,7 +18,7 @@ from schema import limits
 from schema.arrays import Array
 
 IDENTIFIER = "persephone.handover"
-SCHEMA_VERSION = "1.4.0"
+SCHEMA_VERSION = "1.5.0"
 
 Vec3 = Annotated[np.ndarray, Array("<f8", (3,))]
 Quat = Annotated[np.ndarray, Array("<f8", (4,))]
@@ -368,6 +368,48 @@ class InspectorAreas(BaseModel):
     area_ids: list[int] = Field(default_factory=list, max_length=limits.AREAS, fail_fast=True)
 
 
+Transform4 = Annotated[np.ndarray, Array("<f8", (4, 4))]
+
+
+class FrameAlignment(BaseModel):
+    """(1.5) How a bundle's map and polygons (in the Explorer's odometry frame `odom`) relate to
+    the mission frame (`world`) a fleet's Inspectors plan in (docs/fleet.md, Frames).
+
+    `world_from_odom`: (4, 4) float64 rigid transform T_world_odom (maps odom-frame points to
+    world, metres), last row (0, 0, 0, 1). `status`: 'surveyed' (the Explorer's odometry starts
+    from a surveyed pose, configured per Explorer), 'registered' (found by registering this
+    Explorer's map to `reference_explorer`'s where they overlap), 'refused' (registration was
+    tried and refused for `reason`: too little overlap, degenerate, not converged; then
+    `world_from_odom` is the identity and no Inspector may plan the bundle in the common frame).
+    `fitness` / `rmse_m`: the registration's inlier fraction and inlier RMS error (0 when not
+    registered)."""
+
+    model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
+    world_from_odom: Transform4
+    status: Literal["surveyed", "registered", "refused"]
+    reason: Name = Field("", description="why the alignment was refused ('' unless status is 'refused')")
+    reference_explorer: Name = Field(
+        "", description="the Explorer whose map this one was registered to ('' when surveyed)"
+    )
+    fitness: float = Field(0.0, ge=0, le=1, description="inlier fraction of the registration, 0 when not registered")
+    rmse_m: float = Field(0.0, ge=0, description="inlier RMS error of the registration, metres, 0 when not registered")
+
+    @model_validator(mode="after")
+    def _rigid(self) -> FrameAlignment:
+        t = self.world_from_odom
+        _finite("world_from_odom", t)
+        if not np.allclose(t[3], [0.0, 0.0, 0.0, 1.0]):
+            raise ValueError(f"world_from_odom's last row must be (0, 0, 0, 1), got {t[3].tolist()}")
+        r = t[:3, :3]
+        if not np.allclose(r.T @ r, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
+            raise ValueError("world_from_odom's rotation is not a rotation (orthonormal, det +1)")
+        if self.status == "refused" and not self.reason:
+            raise ValueError("a refused alignment states its reason")
+        if self.status == "registered" and not self.reference_explorer:
+            raise ValueError("a registered alignment names the Explorer it was registered to")
+        return self
+
+
 class HandoverBundle(Message):
     """What the Inspector needs: the scene graph, its polygons, the map as tile references,
     and (1.3) which Inspector plans which area: `assignments`, one entry per Inspector the
@@ -396,6 +438,11 @@ class HandoverBundle(Message):
         max_length=limits.INSPECTORS,
         fail_fast=True,
         description="(1.3) areas per live Inspector, by id; empty = not assigned by id",
+    )
+    alignment: FrameAlignment | None = Field(
+        None,
+        description="(1.5) how the bundle's odometry frame maps to the mission frame; None: not stated (the "
+        "Explorer's frame is the mission frame, as for a sender older than 1.5)",
     )
 
     @model_validator(mode="after")
@@ -488,8 +535,20 @@ class Viewpoint(BaseModel):
     orientation_xyzw: Quat
 
 
+class DepositSource(BaseModel):
+    """(1.5) One Explorer's deposit behind a planned target: the Explorer's id and its
+    persistent deposit id (`InspectionPolygon.deposit_id`)."""
+
+    model_config = ConfigDict(extra="ignore")
+    explorer_id: Name
+    deposit_id: int = Field(ge=0)
+
+
 class StandoffTarget(BaseModel):
-    """Nominal pose v = centroid + eta * n looking along -n, then coverage viewpoints."""
+    """Nominal pose v = centroid + eta * n looking along -n, then coverage viewpoints.
+    (1.5) `sources`: every (Explorer, deposit) the target stands for, the one whose polygon was
+    planned first; a deposit two Explorers saw is planned once and names both. Empty: a sender
+    older than 1.5 (the plan's one bundle's Explorer, `deposit_id`)."""
 
     model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True)
     deposit_id: int = Field(ge=0)
@@ -501,15 +560,43 @@ class StandoffTarget(BaseModel):
     heading: Vec3 = Field(description="unit viewing direction, = -normal")
     standoff_m: float = Field(gt=0)
     viewpoints: list[Viewpoint] = Field(default_factory=list, max_length=limits.VIEWPOINTS_PER_TARGET, fail_fast=True)
+    sources: list[DepositSource] = Field(default_factory=list, max_length=limits.SOURCES_PER_TARGET, fail_fast=True)
+
+    @model_validator(mode="after")
+    def _distinct_sources(self) -> StandoffTarget:
+        named = [(s.explorer_id, s.deposit_id) for s in self.sources]
+        if len(named) != len(set(named)):
+            raise ValueError(f"target of deposit {self.deposit_id} names a source twice: {named}")
+        return self
+
+
+class ExplorerVersion(BaseModel):
+    """(1.5) One Explorer's bundle version a plan was made from."""
+
+    model_config = ConfigDict(extra="ignore")
+    explorer_id: Name
+    bundle_version: int = Field(ge=1)
 
 
 class StandoffPlan(Message):
+    """The Inspector's tour. `bundle_version`: the version planned (with several Explorers, the
+    highest of `bundles`); (1.5) `bundles`: every Explorer's version the plan covers, sorted
+    by Explorer id (empty: a sender older than 1.5, one Explorer)."""
+
     KIND: ClassVar[str] = "standoff_plan"
     mission_id: Name
     inspector_id: Name
     bundle_version: int = Field(ge=1)
     segmenter: Segmenter = ""
     targets: list[StandoffTarget] = Field(default_factory=list, max_length=limits.POLYGONS, fail_fast=True)
+    bundles: list[ExplorerVersion] = Field(default_factory=list, max_length=limits.EXPLORERS, fail_fast=True)
+
+    @model_validator(mode="after")
+    def _one_version_per_explorer(self) -> StandoffPlan:
+        ids = [b.explorer_id for b in self.bundles]
+        if ids != sorted(set(ids)):
+            raise ValueError(f"bundles must name each Explorer once, sorted by id, got {ids}")
+        return self
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {

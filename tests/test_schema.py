@@ -575,3 +575,81 @@ def test_map_tiles_refuses_a_sent_tile_the_manifest_lacks(message, data):
     payload["payload"]["manifest"] = [r for r in payload["payload"]["manifest"] if r["tile_key"] != victim]
     with pytest.raises(MalformedMessageError, match="not in the manifest"):
         codec.decode(codec.pack_tree(payload))
+
+
+def test_a_1_4_bundle_decodes_without_the_1_5_fields():
+    """(1.5) Minor bump: what a 1.4 Explorer sends (no alignment) decodes, alignment None."""
+    decoded = codec.decode((VECTORS / "older_minor.msgpack").read_bytes())
+    assert decoded.envelope.schema_version == "1.4.0"
+    assert "alignment" not in codec.unpack_tree((VECTORS / "older_minor.msgpack").read_bytes())["payload"]
+    assert decoded.message.alignment is None and decoded.message.explorer_id == "explorer-1"
+    plan = codec.decode_as(_patched_plan(), StandoffPlan)
+    assert plan.bundles == [] and all(t.sources == [] for t in plan.targets)
+
+
+def _patched_plan() -> bytes:
+    """The golden plan as a 1.4 sender writes it: no `bundles`, no target `sources`."""
+    tree = codec.unpack_tree((VECTORS / "standoff_plan.msgpack").read_bytes())
+    tree["schema_version"] = "1.4.0"
+    del tree["payload"]["bundles"]
+    for t in tree["payload"]["targets"]:
+        del t["sources"]
+    return codec.pack_tree(tree)
+
+
+def _alignment(**changes):
+    from schema.messages import FrameAlignment
+
+    fields = {"world_from_odom": np.eye(4), "status": "surveyed", **changes}
+    return FrameAlignment(**fields)
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"world_from_odom": np.diag([1.0, 1.0, -1.0, 1.0])}, "not a rotation"),
+        ({"world_from_odom": np.vstack([np.eye(4)[:3], [0.0, 0.0, 1.0, 1.0]])}, "last row"),
+        ({"world_from_odom": np.full((4, 4), np.nan)}, "NaN"),
+        ({"world_from_odom": np.eye(3)}, "shape"),
+        ({"status": "refused"}, "reason"),
+        ({"status": "registered"}, "names the Explorer"),
+        ({"status": "guessed"}, "surveyed"),
+    ],
+)
+def test_frame_alignment_refuses_what_is_no_rigid_transform(changes, message):
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match=message):
+        _alignment(**changes)
+
+
+def test_fleet_fields_are_bounded_and_checked():
+    from pydantic import ValidationError
+
+    from schema import limits
+    from schema.messages import DepositSource, ExplorerVersion
+
+    golden = generate.golden_messages()
+    target = golden["standoff_plan"].targets[0]
+    twice = [DepositSource(explorer_id="explorer-1", deposit_id=1)] * 2
+    with pytest.raises(ValidationError, match="twice"):
+        StandoffPlan.model_validate(
+            {**golden["standoff_plan"].model_dump(), "targets": [{**target.model_dump(), "sources": twice}]}
+        )
+    with pytest.raises(ValidationError, match="sorted"):
+        golden["standoff_plan"].model_validate(
+            {
+                **golden["standoff_plan"].model_dump(),
+                "bundles": [
+                    ExplorerVersion(explorer_id="b", bundle_version=1),
+                    ExplorerVersion(explorer_id="a", bundle_version=1),
+                ],
+            }
+        )
+    many = [DepositSource(explorer_id=f"e{i}", deposit_id=1) for i in range(limits.SOURCES_PER_TARGET + 1)]
+    with pytest.raises(ValidationError, match="at most"):
+        StandoffPlan.model_validate(
+            {**golden["standoff_plan"].model_dump(), "targets": [{**target.model_dump(), "sources": many}]}
+        )
+    # kind_bound covers the new fields (an unbounded one raises UnboundedFieldError)
+    assert codec.kind_bound(StandoffPlan).max_bytes > 0 and codec.kind_bound(HandoverBundle).max_bytes > 0

@@ -172,7 +172,13 @@ for (const file of readdirSync(vectorDir).filter((f) => f.endsWith(".msgpack")).
     const values = render(tree, true);
     if (!validators[kind](values.payload)) throw new Error(`${kind} list payload: ${ajv.errorsText(validators[kind].errors)}`);
     // Newer-minor vectors carry unknown fields that a decoder ignores: compare only documented keys.
-    const payload = Object.fromEntries(Object.keys(doc.payload).map((k) => [k, values.payload[k]]));
+    // (1.5) An older minor's vector lacks the fields added since (`absent_on_wire`): a decoder
+    // gives them their documented default (null), and they must really be absent.
+    const absent = doc.absent_on_wire ?? [];
+    for (const k of absent) if (k in values.payload) throw new Error(`${k} is on the wire of an older-minor vector`);
+    const payload = Object.fromEntries(
+      Object.keys(doc.payload).map((k) => [k, absent.includes(k) ? null : values.payload[k]]),
+    );
     deepEqual(payload, doc.payload, "payload");
     const envelope = Object.fromEntries(Object.keys(doc.envelope).map((k) => [k, values[k]]));
     deepEqual(envelope, doc.envelope, "envelope");
