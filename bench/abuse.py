@@ -236,7 +236,7 @@ def attacker_role(attack: str, endpoint: str, certs: Path, workdir: Path, second
         (workdir / "attacking").touch()
         t_start[0] = time.monotonic()
         end = time.monotonic() + seconds
-        ack_key = keys.ack("inspector-1")
+        ack_key = keys.ack("explorer-1", "inspector-1")
         if attack == "oversized":
             pub = session.declare_publisher(ack_key, congestion_control=zenoh.CongestionControl.BLOCK)
             messages = _hostile_messages()
@@ -262,7 +262,7 @@ def attacker_role(attack: str, endpoint: str, certs: Path, workdir: Path, second
         elif attack == "query_flood":
             hashes = json.loads((workdir / "hashes.json").read_text()) + [f"{i:064x}" for i in range(16)]
             while time.monotonic() < end:
-                for reply in session.get(keys.chunk(hashes[sent % len(hashes)]), timeout=1.0):
+                for reply in session.get(keys.chunk("explorer-1", hashes[sent % len(hashes)]), timeout=1.0):
                     del reply
                 sent += 1
                 pace(0)

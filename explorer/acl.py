@@ -82,6 +82,13 @@ def own_keys(role: str, common_name: str, ros_keys: Sequence[str] = ()) -> dict[
     return {message: keys for message, keys in own.items() if keys}
 
 
+def explorer_own_keys(name: str) -> list[str]:
+    """The key expressions an Explorer certificate with this common name may send anything on:
+    its own name's keys (its nodes' data, stats and handover) with their `@adv` twins, and its
+    presence tokens."""
+    return [f"persephone/*/{name}/**", f"persephone/*/{name}/**/@adv/**", f"persephone/*/alive/{name}/**"]
+
+
 def _hears(role: str, name: str, ros_keys: Sequence[str]) -> list[dict[str, Any]]:
     """The egress rule of `Rights.hears`: what the router may forward to this name on its own
     keys (a bridge's publishers hear of the subscribers they write to), one rule per name."""
@@ -180,14 +187,19 @@ def handover_acl(
     others: Mapping[str, Sequence[str]] | None = None,
     ros_keys: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """The Explorer router's `access_control` section. Default deny. Certificate common names in
-    `explorers` may do anything under `persephone/` (the Explorer's own nodes connect with its
-    certificate). Each name in `inspectors` gets the rows' `inspector` rights: it may read the
-    handover (subscribe, query, receive) and put only its own ack (`handover/ack/<name>`) and
+    """The Explorer router's `access_control` section. Default deny. Each certificate common
+    name in `explorers` (the Explorer's own nodes connect with its certificate) may receive and
+    ask for anything under `persephone/`, but (schema 1.5, a fleet: docs/fleet.md) put, reply,
+    declare a queryable or a token only under its own name: `persephone/*/<name>/**` (its data,
+    stats and handover: `<name>/handover/...`) and its presence `persephone/*/alive/<name>/**`,
+    so one Explorer's certificate cannot publish a bundle, serve a chunk or answer in another's
+    name. Each name in `inspectors` gets the rows' `inspector` rights: it may read the handover
+    (subscribe, query, receive) and put only its own acks (`<explorer>/handover/ack/<name>`) and
     presence (`alive/<name>/...`): no bundle, no chunk reply, no queryable, no ack in another
-    Inspector's name. So an Inspector's id must be its certificate's common name. `others`: more
-    roles' names (role -> common names), each getting the rows' rights of its role. Any other
-    peer, even with a certificate of the mission CA, gets nothing.
+    Inspector's name. So an Inspector's id must be its certificate's common name, and an
+    Explorer's robot id its own. `others`: more roles' names (role -> common names), each
+    getting the rows' rights of its role. Any other peer, even with a certificate of the mission
+    CA, gets nothing.
 
     `ros_keys`: the live-input keys (`nodes.ros_keys`' values, outside `persephone/`): the
     Explorer's identities may do anything on them too (perceive subscribes), and each name of
@@ -202,17 +214,45 @@ def handover_acl(
     live = check_ros_keys(ros_keys)
     if (others or {}).get("bridge") and not live:
         raise ValueError("bridge identities put on the live-input keys: give ros_keys (nodes.ros_keys)")
+    everything = ["persephone/**", "persephone/**/@adv/**"]
     rules: list[dict[str, Any]] = [
+        # What the router forwards to an Explorer, and what it may ask for, anywhere.
         {
-            "id": "explorer",
+            "id": "explorer-receive",
             "permission": "allow",
-            "flows": ["ingress", "egress"],
+            "flows": ["egress"],
             "messages": _ALL_MESSAGES,
-            "key_exprs": ["persephone/**", "persephone/**/@adv/**", *live],
-        }
+            "key_exprs": [*everything, *live],
+        },
+        {
+            "id": "explorer-ask",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": _ASK_MESSAGES,
+            "key_exprs": everything,
+        },
     ]
-    subjects: list[dict[str, Any]] = [{"id": "explorers", "cert_common_names": list(explorers)}]
-    policies: list[dict[str, Any]] = [{"id": "explorers", "rules": ["explorer"], "subjects": ["explorers"]}]
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for name in dict.fromkeys(explorers):
+        Keys("m").bundle(name)  # a common name must be a valid key chunk: its keys start with it
+        rules.append(
+            {
+                "id": f"explorer-own-{name}",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": _ALL_MESSAGES,
+                "key_exprs": explorer_own_keys(name) + live,
+            }
+        )
+        subjects.append({"id": f"explorer {name}", "cert_common_names": [name]})
+        policies.append(
+            {
+                "id": f"explorer {name}",
+                "rules": ["explorer-receive", "explorer-ask", f"explorer-own-{name}"],
+                "subjects": [f"explorer {name}"],
+            }
+        )
     for role, names in {"inspector": inspectors, **(others or {})}.items():
         role_rules, role_subjects, role_policies = _role(role, names, live)
         rules, subjects, policies = rules + role_rules, subjects + role_subjects, policies + role_policies

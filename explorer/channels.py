@@ -54,8 +54,10 @@ class Key:
     Segments: a literal; `<name>` a parameter of the method (`<name:int>`: an integer; one
     named in `optional` defaults to None, which gives `*`); `{a,b}` a last chunk the publisher
     picks (the method gives `*`, the parser accepts a or b). `who`: the parameter that names the
-    identity on the key (`KeyIdentity.robot`: a robot, an Inspector); the other parameter, if
-    any, is `KeyIdentity.node`. `wildcards`: more `Keys` methods, each a key expression over the
+    identity on the key (`KeyIdentity.robot`: a robot, an Inspector); `explorer`: (1.5) the
+    parameter that names the Explorer whose handover the key belongs to (`KeyIdentity.explorer`;
+    it may be `who` itself: an Explorer's bundle); the one other parameter, if any, is
+    `KeyIdentity.node`. `wildcards`: more `Keys` methods, each a key expression over the
     pattern (`*` and `**` chunks), by method name."""
 
     method: str
@@ -63,13 +65,21 @@ class Key:
     who: str | None = "robot"
     optional: tuple[str, ...] = ()
     wildcards: dict[str, str] = field(default_factory=dict, hash=False)
+    explorer: str | None = None
 
     def __post_init__(self) -> None:
         params = self.params()
-        if self.who is not None and self.who not in params:
-            raise ValueError(f"Keys.{self.method}: who={self.who!r} is none of its parameters {params}")
-        if len(params) - (self.who is not None) > 1 or not set(self.optional) <= set(params):
-            raise ValueError(f"Keys.{self.method}: a key names who and at most one more thing (node, hash, seq)")
+        for role, name in (("who", self.who), ("explorer", self.explorer)):
+            if name is not None and name not in params:
+                raise ValueError(f"Keys.{self.method}: {role}={name!r} is none of its parameters {params}")
+        if len(set(params) - {self.who, self.explorer}) > 1 or not set(self.optional) <= set(params):
+            raise ValueError(
+                f"Keys.{self.method}: a key names who, the Explorer and at most one more thing (node, hash, seq)"
+            )
+
+    def node_param(self) -> str | None:
+        """The parameter that is neither `who` nor `explorer` (`KeyIdentity.node`), if any."""
+        return next((p for p in self.params() if p not in (self.who, self.explorer)), None)
 
     def segments(self) -> list[str]:
         return self.pattern.split("/")
@@ -135,14 +145,16 @@ class Keys:
 @dataclass(frozen=True)
 class KeyIdentity:
     """What a Persephone key says about who is on it. `kind`: a key of IDENTITY_RULES;
-    `robot`: the robot or Inspector the key names (None where it names none: bundle, chunk);
+    `robot`: the robot or Inspector the key names (the Explorer of a bundle or chunk key);
     `node`: the node of a stats or presence key, the content hash of a chunk key, the seq of an
-    archived scan."""
+    archived scan; `explorer`: (1.5) the Explorer whose handover a bundle, chunk or ack key
+    belongs to (None on other keys)."""
 
     kind: str
     mission: str
     robot: str | None = None
     node: str | None = None
+    explorer: str | None = None
 
 
 # --- Identities in keys ------------------------------------------------------------------------
@@ -225,27 +237,31 @@ ROBOT_DATA = IdentityRule(
 BUNDLE = IdentityRule(
     "bundle",
     "`SignedBundle` (a `HandoverBundle` when unsigned)",
-    "an Explorer identity (the key names no robot: the signature binds the Explorer)",
+    "the sender's certificate CN is `<explorer>` (an Explorer puts only under its own name, rule `explorer-own-<CN>`), "
+    "or a relay re-publishing it; the signature binds the Explorer",
     (
         IdentityCheck("mission_mismatch", "`<mission>`", "outer and inner envelope `mission_id`"),
         IdentityCheck("wrong_mission", "`<mission>`", "`HandoverBundle.mission_id`"),
         IdentityCheck("sender_mismatch", "signed inner envelope `sender`", "outer envelope `sender`"),
         IdentityCheck("explorer_id_mismatch", "signed inner envelope `sender`", "`HandoverBundle.explorer_id`"),
+        IdentityCheck("key_explorer_mismatch", "`<explorer>`", "signed `HandoverBundle.explorer_id`"),
         IdentityCheck(
             "signer_mismatch",
-            "the Explorer the signing key belongs to (`inspector listen --explorer-id`)",
+            "the Explorer the signing key belongs to (`inspector listen --explorer-key NAME=PATH`)",
             "signed `explorer_id`",
         ),
     ),
-    "`InspectorReceiver.open_bundle`",
+    "`InspectorReceiver.open_bundle` (one receiver per Explorer, `inspector_stub/fleet.py`)",
 )
 CHUNK = IdentityRule(
     "chunk",
     "`MapChunk` reply",
-    "an Explorer identity (Inspectors may not reply)",
+    "the replier's certificate CN is `<explorer>` (rule `explorer-own-<CN>`), or a relay's (Inspectors may not reply)",
     (
         IdentityCheck("chunk_hash_mismatch", "`<sha256>` (named by the signed bundle)", "`MapChunk.content_hash`"),
-        IdentityCheck("chunk_sender_mismatch", "the verified bundle's `explorer_id`", "envelope `sender`"),
+        IdentityCheck(
+            "chunk_sender_mismatch", "`<explorer>` = the verified bundle's `explorer_id`", "envelope `sender`"
+        ),
     ),
     "`InspectorReceiver._fetch`",
 )
@@ -456,8 +472,11 @@ _MAP = Qos(
     history=1,
     recovery="heartbeat",
 )
-_HANDOVER_SCOPE = "persephone/*/handover/**"
-_CHUNK_KEY = Key("chunk", "handover/chunk/<content_hash>", who=None, wildcards={"chunks": "handover/chunk/*"})
+# (1.5) Every handover key names its Explorer: `<explorer>/handover/...` (a fleet, docs/fleet.md).
+_HANDOVER_SCOPE = "persephone/*/*/handover/**"
+_CHUNK_KEY = Key(
+    "chunk", "<explorer>/handover/chunk/<content_hash>", who="explorer", explorer="explorer", optional=("content_hash",)
+)
 # What a breadcrumb relay re-publishing bundles sends: the samples, its advanced publisher's cache
 # (a queryable and its replies) and liveliness token under @adv, and its own subscriber's asks.
 _RELAY_BUNDLE = (
@@ -579,7 +598,7 @@ CHANNELS: tuple[Channel, ...] = (
     ),
     Channel(
         "bundle",
-        Key("bundle", "handover/bundle", who=None),
+        Key("bundle", "<explorer>/handover/bundle", who="explorer", explorer="explorer", optional=("explorer",)),
         "publish",
         "`SignedBundle` (a `HandoverBundle` when unsigned)",
         ("handover",),
@@ -589,7 +608,7 @@ CHANNELS: tuple[Channel, ...] = (
         identity=BUNDLE,
         rights=(
             Rights("inspector", _HANDOVER_SCOPE),
-            Rights("relay", "persephone/*/handover/bundle", send=_RELAY_BUNDLE),
+            Rights("relay", "persephone/*/*/handover/bundle", send=_RELAY_BUNDLE),
         ),
     ),
     Channel(
@@ -605,7 +624,7 @@ CHANNELS: tuple[Channel, ...] = (
         identity=CHUNK,
         rights=(
             Rights("inspector", _HANDOVER_SCOPE),
-            Rights("relay", "persephone/*/handover/chunk/*", send=("query",)),
+            Rights("relay", "persephone/*/*/handover/chunk/*", send=("query",)),
         ),
     ),
     Channel(
@@ -618,11 +637,17 @@ CHANNELS: tuple[Channel, ...] = (
         Qos(complete=True, query_timeout_s=5.0),
         "a breadcrumb relay answers for the chunks it holds, one complete queryable per chunk (docs/relay.md)",
         identity=CHUNK,
-        rights=(Rights("relay", "persephone/*/handover/chunk/*", send=("declare_queryable", "reply")),),
+        rights=(Rights("relay", "persephone/*/*/handover/chunk/*", send=("declare_queryable", "reply")),),
     ),
     Channel(
         "ack",
-        Key("ack", "handover/ack/<inspector>", who="inspector", wildcards={"acks": "handover/ack/*"}),
+        Key(
+            "ack",
+            "<explorer>/handover/ack/<inspector>",
+            who="inspector",
+            explorer="explorer",
+            optional=("explorer", "inspector"),
+        ),
         "publish",
         "`Ack`",
         ("inspector",),
@@ -631,9 +656,9 @@ CHANNELS: tuple[Channel, ...] = (
         "what the Inspector holds; re-put every 3 s while idle",
         identity=ACK,
         rights=(
-            Rights("inspector", _HANDOVER_SCOPE, own="persephone/*/handover/ack/{cn}", own_message="put"),
+            Rights("inspector", _HANDOVER_SCOPE, own="persephone/*/*/handover/ack/{cn}", own_message="put"),
             # A relay puts every Inspector's newest ack upstream again, byte for byte (store and forward).
-            Rights("relay", "persephone/*/handover/ack/*", send=("put",)),
+            Rights("relay", "persephone/*/*/handover/ack/*", send=("put",)),
         ),
     ),
     Channel(
@@ -755,7 +780,11 @@ for _key in _row_keys().values():
 _IDENTIFIED: tuple[tuple[Key, IdentityRule], ...] = tuple(
     dict.fromkeys((ch.key, ch.identity) for ch in CHANNELS if ch.identity is not None and ch.key is not None)
 )
-_RESERVED = frozenset(key.segments()[0] for key in _row_keys().values() if not key.segments()[0].startswith(("<", "{")))
+# `handover` too: up to schema 1.4 the handover's keys began with it (`handover/bundle`), so no
+# robot may be named so.
+_RESERVED = frozenset(
+    {"handover"} | {key.segments()[0] for key in _row_keys().values() if not key.segments()[0].startswith(("<", "{"))}
+)
 
 
 def parse_key(key_expr: str) -> KeyIdentity:
@@ -768,8 +797,14 @@ def parse_key(key_expr: str) -> KeyIdentity:
     for key, rule in _IDENTIFIED:
         values = key.match(rest, _RESERVED)
         if values is not None:
-            who = values.pop(key.who) if key.who is not None else None
-            return KeyIdentity(rule.kind, mission, robot=who, node=next(iter(values.values()), None))
+            node = key.node_param()
+            return KeyIdentity(
+                rule.kind,
+                mission,
+                robot=values.get(key.who) if key.who is not None else None,
+                node=values.get(node) if node is not None else None,
+                explorer=values.get(key.explorer) if key.explorer is not None else None,
+            )
     raise ValueError(f"{key_expr!r}: not a key kind Persephone uses")
 
 

@@ -95,15 +95,20 @@ class InspectorReceiver:
         explorer_id: str | None = None,
         accepted_path: Path | None = None,
         max_bundle_age_s: float | None = None,
+        announce: bool = True,
     ):
         """`trusted_keys`: the Explorer's Ed25519 public keys (`schema.signing.load_public_key`);
         None or empty accepts unsigned bundles and does not check signatures (a warning says so).
-        `explorer_id`: the Explorer those keys belong to; a bundle whose signed bytes name
-        another Explorer is refused (`signer_mismatch`). None: any name, as long as the
-        bundle's names agree with each other. `accepted_path`: where the newest bundle accepted
+        `explorer_id`: the Explorer those keys belong to and whose handover keys
+        (`<explorer>/handover/...`, schema 1.5) it subscribes to; a bundle whose signed bytes
+        name another Explorer is refused (`signer_mismatch`). None: it listens on every
+        Explorer's bundle key and binds to the first Explorer whose bundle it accepts (one
+        Explorer per receiver: `inspector_stub/fleet.py` runs one per Explorer); bundles of
+        others are then counted `other_explorer` and dropped. `accepted_path`: where the newest bundle accepted
         per signer is kept across restarts (OUT/accepted_bundles.json); an older one is refused
         as `rollback` (inspector_stub/rollback.py). `max_bundle_age_s`: refuse bundles created
-        longer ago (`stale_bundle`); None: no bound."""
+        longer ago (`stale_bundle`); None: no bound. `announce`: declare this Inspector's
+        presence token (a fleet's receivers share one, `inspector_stub/fleet.py`)."""
         self.session, self.keys, self.store, self.inspector_id = session, keys, store, inspector_id
         self.on_complete = on_complete
         self.fetch_timeout_s = fetch_timeout_s
@@ -128,21 +133,48 @@ class InspectorReceiver:
             rollback.load(accepted_path) if accepted_path is not None else None, max_age_s=max_bundle_age_s
         )
         self._arrived = threading.Condition()
-        self._subscriber = channels.subscriber(session, channels.channel("bundle"), keys, self._on_bundle)
-        self._ack_pub = channels.publisher(session, channels.channel("ack"), keys, inspector=inspector_id)
-        self._token = channels.token(session, keys, inspector_id, "inspector")
+        self._ack_pub = None  # on `<explorer>/handover/ack/<inspector_id>`, once the Explorer is known
+        self._bound: str | None = explorer_id  # the Explorer whose handover this receiver takes
+        self._bind_lock = threading.Lock()
+        if explorer_id is not None:
+            self._declare_ack(explorer_id)
+        # last: a cached bundle arrives on Zenoh's thread as soon as the subscriber is declared
+        self._subscriber = channels.subscriber(
+            session, channels.channel("bundle"), keys, self._on_bundle, explorer=explorer_id
+        )
+        self._token = channels.token(session, keys, inspector_id, "inspector") if announce else None
+
+    def _declare_ack(self, explorer: str) -> None:
+        self._ack_pub = channels.publisher(
+            self.session, channels.channel("ack"), self.keys, explorer=explorer, inspector=self.inspector_id
+        )
+
+    @property
+    def explorer(self) -> str | None:
+        """The Explorer this receiver takes the handover of (None: none accepted yet)."""
+        return self._bound
 
     def close(self) -> None:
         for declaration in (self._token, self._ack_pub, self._subscriber):
-            declaration.undeclare()
+            if declaration is not None:
+                declaration.undeclare()
 
-    def open_bundle(self, payload: bytes) -> HandoverBundle | None:
+    def open_bundle(self, payload: bytes, key: str | None = None) -> HandoverBundle | None:
         """A received bundle payload -> the bundle, or None (logged, counted by reason) when it
         is malformed, fails the signature policy, or names its Explorer or mission in ways that
         disagree (the bundle rule of `explorer.channels.BUNDLE`, in that order;
-        `explorer.handover.bundle.open_bundle_payload`, which relays use too)."""
+        `explorer.handover.bundle.open_bundle_payload`, which relays use too). `key`: the key
+        it came on, whose Explorer the bundle must name (`key_explorer_mismatch`)."""
         try:
-            decoded, key_id = open_bundle_payload(payload, self.trusted_keys, self.keys.mission, self.explorer_id)
+            key_explorer = channels.parse_key(key).explorer if key is not None else None
+        except ValueError:
+            self.stats.count_error("unknown_key")
+            log.warning("%s: dropped a bundle on %s: not a bundle key", self.stats.node, key)
+            return None
+        try:
+            decoded, key_id = open_bundle_payload(
+                payload, self.trusted_keys, self.keys.mission, self.explorer_id, key_explorer
+            )
             self._check_rollback(decoded.message, key_id or rollback.UNSIGNED)
         except SignatureError as exc:
             self.stats.count_error(exc.reason)
@@ -165,13 +197,26 @@ class InspectorReceiver:
             rollback.save(self.accepted_path, self.guard.accepted())
 
     def _on_bundle(self, sample) -> None:
-        bundle = self.open_bundle(sample.payload.to_bytes())
-        if bundle is None:
+        bundle = self.open_bundle(sample.payload.to_bytes(), str(sample.key_expr))
+        if bundle is None or not self._bind(bundle.explorer_id):
             return
         with self._arrived:
             if rollback.is_newer(bundle, self._newest):
                 self._newest = bundle
                 self._arrived.notify_all()
+
+    def _bind(self, explorer: str) -> bool:
+        """Whether a verified bundle of `explorer` is this receiver's: its own Explorer's, or
+        the first one's an unbound receiver accepts (it then acks on that Explorer's key)."""
+        with self._bind_lock:
+            if self._bound is None:
+                self._bound = explorer
+                self._declare_ack(explorer)
+                log.info("%s: takes the handover of Explorer %s", self.stats.node, explorer)
+            if explorer != self._bound:
+                self.stats.count_error("other_explorer")
+                return False
+            return True
 
     def _fetch(self, tile: MapTileRef) -> bool:
         """One chunk by hash; True when it is verified and persisted. Zenoh asks the nearest
@@ -187,6 +232,7 @@ class InspectorReceiver:
             channels.channel("chunk"),
             self.keys,
             timeout_s=self.fetch_timeout_s,
+            explorer=self._bundle_sender,
             content_hash=tile.content_hash,
             **({"ask_all": True} if ask_all else {}),
         ):

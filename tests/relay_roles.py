@@ -172,11 +172,11 @@ def forger(endpoint: str, state: Path, timeout_s: float, listen: str | None = No
             )
         )
         blob[-1] ^= 0xFF  # the last byte of the chunk's data
-        query.reply(keys.chunk(h), bytes(blob))
+        query.reply(keys.chunk(EXPLORER, h), bytes(blob))
         served[0] += 1
 
     with open_session(mode="router", connect=[endpoint], listen=[listen] if listen else []) as session:
-        q = channels.queryable(session, channels.channel("relay_chunk"), keys, answer, key=keys.chunks())
+        q = channels.queryable(session, channels.channel("relay_chunk"), keys, answer, key=keys.chunk(EXPLORER))
         print("forging", flush=True)
         sys.stdin.readline()  # until the test closes stdin (or timeout_s)
         q.undeclare()

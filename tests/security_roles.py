@@ -92,8 +92,8 @@ def explorer(endpoint: str, certs: Path, workdir: Path) -> None:
             ack = codec.decode_as(sample.payload.to_bytes(), Ack)
             acks_seen.add((ack.inspector_id, ack.bundle_version))
 
-        watch = session.declare_subscriber(KEYS.bundle(), lambda s: seen.append(str(s.key_expr)))
-        watch_acks = session.declare_subscriber(KEYS.acks(), on_ack)
+        watch = session.declare_subscriber(KEYS.bundle("explorer-1"), lambda s: seen.append(str(s.key_expr)))
+        watch_acks = session.declare_subscriber(KEYS.ack("explorer-1"), on_ack)
         first = real_bundle(store, 1)
         service.publish(first)
         print("published v1", flush=True)
@@ -106,7 +106,7 @@ def explorer(endpoint: str, certs: Path, workdir: Path) -> None:
         sentinel_out = False
         while not (workdir / "stop").exists() and time.time() < deadline:
             for reply in session.get(
-                KEYS.chunk(first.tiles[0].content_hash), target=zenoh.QueryTarget.ALL, timeout=0.5
+                KEYS.chunk("explorer-1", first.tiles[0].content_hash), target=zenoh.QueryTarget.ALL, timeout=0.5
             ):
                 forged_replies += reply.ok is not None and reply.ok.payload.to_bytes() == b"forged chunk"
             if not sentinel_out and (workdir / "sentinel").exists():
@@ -157,8 +157,10 @@ def intruder(kind: str, endpoint: str, certs: Path, other: Path, seconds: float)
     bundle = real_bundle(store, version)
     ack = Ack(inspector_id="inspector-1", mission_id=MISSION, bundle_version=version, tiles_held=[], complete=True)
     injected = {
-        KEYS.bundle(): signed_blob(bundle, key, seq=version),
-        KEYS.ack("inspector-1"): codec.encode(ack, mission_id=MISSION, sender="inspector-1", seq=version, stamp_ns=0),
+        KEYS.bundle("explorer-1"): signed_blob(bundle, key, seq=version),
+        KEYS.ack("explorer-1", "inspector-1"): codec.encode(
+            ack, mission_id=MISSION, sender="inspector-1", seq=version, stamp_ns=0
+        ),
     }
     own = set(injected.values())
     import zenoh.ext as ze
@@ -175,13 +177,15 @@ def intruder(kind: str, endpoint: str, certs: Path, other: Path, seconds: float)
         everything = session.declare_subscriber("persephone/**", counter("anything"))
         bundles = ze.declare_advanced_subscriber(
             session,
-            KEYS.bundle(),
+            KEYS.bundle("explorer-1"),
             counter("bundles"),
             history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1),
         )
         # A forged chunk server (any hash), a validly signed bundle (as if replayed with a new
         # version number: the transport must stop it whatever its signature) and a spoofed ack.
-        fake_chunks = session.declare_queryable(KEYS.chunks(), lambda q: q.reply(q.key_expr, b"forged chunk"))
+        fake_chunks = session.declare_queryable(
+            KEYS.chunk("explorer-1"), lambda q: q.reply(q.key_expr, b"forged chunk")
+        )
         deadline = time.monotonic() + seconds
         time.sleep(1.0)
         for _ in range(3):
@@ -192,7 +196,7 @@ def intruder(kind: str, endpoint: str, certs: Path, other: Path, seconds: float)
         # handshake on a loaded machine from passing for a refusal.
         while time.monotonic() < deadline and not (got["chunks"] and got["bundles"]):
             connected = connected or bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
-            replies = list(session.get(KEYS.chunk(bundle.tiles[0].content_hash), timeout=2.0))
+            replies = list(session.get(KEYS.chunk("explorer-1", bundle.tiles[0].content_hash), timeout=2.0))
             got["chunks"] = got["chunks"] or sum(
                 1 for r in replies if r.ok is not None and r.ok.payload.to_bytes() != b"forged chunk"
             )
@@ -262,7 +266,9 @@ def relay(endpoint: str, certs: Path, workdir: Path) -> None:
         seq=13,
         stamp_ns=time.time_ns(),
     )
-    forged["signer_mismatch"] = codec.encode(
+    # (1.5) put on explorer-1's bundle key, which the Inspector listens to: refused there as
+    # `key_explorer_mismatch` before the signer's check (tests/test_identity_binding.py has that one)
+    forged["key_explorer_mismatch"] = codec.encode(
         signing.sign(inner13, genuine_key), mission_id=MISSION, sender="explorer-2", seq=13, stamp_ns=time.time_ns()
     )
     rewrapped = codec.decode_as(
@@ -293,9 +299,9 @@ def relay(endpoint: str, certs: Path, workdir: Path) -> None:
 
     with open_session(mode="router", listen=[endpoint]) as session:
         publisher = ze.declare_advanced_publisher(
-            session, KEYS.bundle(), cache=ze.CacheConfig(max_samples=1), publisher_detection=True
+            session, KEYS.bundle("explorer-1"), cache=ze.CacheConfig(max_samples=1), publisher_detection=True
         )
-        chunks = session.declare_queryable(KEYS.chunks(), answer)
+        chunks = session.declare_queryable(KEYS.chunk("explorer-1"), answer)
         print("relay up", flush=True)
         while not (workdir / "go").exists():
             time.sleep(0.05)
@@ -433,7 +439,7 @@ def forger(endpoint: str, certs: Path, workdir: Path) -> None:
     ) as session:
         reading = ze.declare_advanced_subscriber(
             session,
-            KEYS.bundle(),
+            KEYS.bundle("explorer-1"),
             lambda s: got.__setitem__("bundles", got["bundles"] + 1),
             history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1),
         )
@@ -458,7 +464,7 @@ def forger(endpoint: str, certs: Path, workdir: Path) -> None:
         enc = lambda message, sender="inspector-1", mission=MISSION: codec.encode(  # noqa: E731
             message, mission_id=mission, sender=sender, seq=1, stamp_ns=time.time_ns()
         )
-        own = KEYS.ack("inspector-1")
+        own = KEYS.ack("explorer-1", "inspector-1")
         cloud = MapCloud(stamp_ns=1, voxel_m=0.05, frames=1, xyz=np.zeros((8, 3), np.float32))
         forged = [
             ("ack_name_mismatch", own, enc(ack.model_copy(update={"inspector_id": "inspector-3"}))),  # issue 16
@@ -474,7 +480,7 @@ def forger(endpoint: str, certs: Path, workdir: Path) -> None:
             ("explorer_ack", own, enc(ack.model_copy(update={"inspector_id": "explorer-1"}), sender="explorer-1")),
             (
                 "denied_other_ack_key",
-                KEYS.ack("inspector-3"),
+                KEYS.ack("explorer-1", "inspector-3"),
                 enc(ack.model_copy(update={"inspector_id": "inspector-3"}), sender="inspector-3"),
             ),
             ("denied_explorer_map", KEYS.map("explorer-1"), enc(cloud, sender="explorer-1")),

@@ -103,8 +103,8 @@ def test_the_handover_service_spends_the_budgets(tmp_path):
         HandoverService(session, keys, store, "explorer-1", budgets=budgets) as svc,
     ):
         for seq in range(1, 41):
-            session.put(keys.ack("inspector-1"), ack("inspector-1", seq))
-        session.put(keys.ack("inspector-2"), ack("inspector-2", 7))
+            session.put(keys.ack("explorer-1", "inspector-1"), ack("inspector-1", seq))
+        session.put(keys.ack("explorer-1", "inspector-2"), ack("inspector-2", 7))
         deadline = time.monotonic() + 10
         while "inspector-2" not in svc.acks or svc.stats.as_dict()["errors"].get("ack_rate_limited", 0) < 37:
             assert time.monotonic() < deadline, svc.stats.as_dict()
@@ -113,7 +113,7 @@ def test_the_handover_service_spends_the_budgets(tmp_path):
         assert svc.acks["inspector-2"].bundle_version == 7
 
         def fetch(content_hash: str) -> bool:
-            replies = list(session.get(keys.chunk(content_hash), timeout=2.0))
+            replies = list(session.get(keys.chunk("explorer-1", content_hash), timeout=2.0))
             return any(r.ok is not None for r in replies)
 
         assert [fetch(hot) for _ in range(5)] == [True, True, False, False, False]
@@ -155,11 +155,11 @@ def test_the_router_drops_a_put_over_its_kinds_bound_before_any_node_sees_it():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     seen: list[int] = []
     with open_session(mode="router", listen=[endpoint], extra_json5={"low_pass_filter": size_filters()}) as router:
-        sub = router.declare_subscriber(keys.acks(), lambda s: seen.append(len(s.payload.to_bytes())))
+        sub = router.declare_subscriber(keys.ack("explorer-1"), lambda s: seen.append(len(s.payload.to_bytes())))
         with open_session(mode="peer", connect=[endpoint], extra_json5=connect_retry(10.0)) as inspector:
             time.sleep(0.5)
-            inspector.put(keys.ack("inspector-1"), b"\0" * 5_000_000)
-            inspector.put(keys.ack("inspector-1"), b"\0" * 1000)
+            inspector.put(keys.ack("explorer-1", "inspector-1"), b"\0" * 5_000_000)
+            inspector.put(keys.ack("explorer-1", "inspector-1"), b"\0" * 1000)
             deadline = time.monotonic() + 10
             while not seen and time.monotonic() < deadline:
                 time.sleep(0.05)

@@ -43,7 +43,14 @@ def test_table_names_every_channel_once_and_the_doc_follows_a_qos_change(monkeyp
 
 @pytest.mark.parametrize("ch", [c for c in CHANNELS if c.key is not None], ids=lambda c: c.name)
 def test_every_channel_key_is_a_key_the_identity_rules_know(ch):
-    params = {"robot": "explorer-1", "node": "map", "content_hash": "ab" * 32, "inspector": "inspector-1", "seq": 3}
+    params = {
+        "robot": "explorer-1",
+        "explorer": "explorer-1",
+        "node": "map",
+        "content_hash": "ab" * 32,
+        "inspector": "inspector-1",
+        "seq": 3,
+    }
     import inspect
 
     method = getattr(Keys("m1"), ch.key.method)
@@ -69,7 +76,7 @@ def test_acl_inspector_rights_come_from_the_table():
             assert rights.scope in scopes
             if ch.qos.cache is not None:
                 assert rights.scope + "/@adv/**" in scopes
-    assert rules["own-inspector-7"]["key_exprs"] == ["persephone/*/handover/ack/inspector-7"]
+    assert rules["own-inspector-7"]["key_exprs"] == ["persephone/*/*/handover/ack/inspector-7"]
     assert rules["presence-inspector-7"]["key_exprs"] == ["persephone/*/alive/inspector-7/**"]
 
 
@@ -180,6 +187,42 @@ def test_a_key_pattern_must_say_whose_key_it_is():
     with pytest.raises(ValueError, match="at most one more"):
         Key("x", "<robot>/<a>/<b>")
     assert Key("x", "handover/<name>", who="name").build("m", name="n") == "persephone/m/handover/n"
+    # (1.5) the Explorer a handover key belongs to is a third thing it may name, once
+    ack = Key("x", "<explorer>/handover/ack/<inspector>", who="inspector", explorer="explorer")
+    assert ack.node_param() is None and ack.build("m", explorer="e", inspector="i") == "persephone/m/e/handover/ack/i"
+    with pytest.raises(ValueError, match="explorer="):
+        Key("x", "handover/<inspector>", who="inspector", explorer="explorer")
+    with pytest.raises(ValueError, match="at most one more"):
+        Key("x", "<explorer>/<inspector>/<a>/<b>", who="inspector", explorer="explorer")
+
+
+def test_each_explorer_certificate_sends_only_under_its_own_name():
+    """Issue 23: the ACL gives every Explorer identity its own name's keys to send on, and lets
+    it receive and ask for everything."""
+    acl = handover_acl(["explorer-1", "explorer-2"], ["inspector-1"])
+    rules = {r["id"]: r for r in acl["rules"]}
+    for name in ("explorer-1", "explorer-2"):
+        own = rules[f"explorer-own-{name}"]
+        assert own["flows"] == ["ingress"] and "put" in own["messages"] and "reply" in own["messages"]
+        assert own["key_exprs"] == [
+            f"persephone/*/{name}/**",
+            f"persephone/*/{name}/**/@adv/**",
+            f"persephone/*/alive/{name}/**",
+        ]
+        policy = next(p for p in acl["policies"] if p["id"] == f"explorer {name}")
+        assert policy["rules"] == ["explorer-receive", "explorer-ask", f"explorer-own-{name}"]
+    assert "put" not in rules["explorer-ask"]["messages"] and rules["explorer-receive"]["flows"] == ["egress"]
+    # every key an Explorer's handover sends on lies in its own rule
+    keys = Keys("m")
+    for key in (keys.bundle("explorer-2"), keys.chunk("explorer-2", "ab"), keys.alive("explorer-2", "handover")):
+        assert any(_covers(expr, key) for expr in rules["explorer-own-explorer-2"]["key_exprs"])
+        assert not any(_covers(expr, key) for expr in rules["explorer-own-explorer-1"]["key_exprs"])
+
+
+def _covers(expr: str, key: str) -> bool:
+    import zenoh
+
+    return zenoh.KeyExpr(expr).intersects(zenoh.KeyExpr(key))
 
 
 LIVE_KEYS = ["camera/camera_info", "tf_static", "odom", "camera/image_raw", "lidar/points"]
@@ -206,10 +249,12 @@ def test_a_bridge_may_put_on_the_configured_sensor_keys_only():
     assert receivable("bridge") == []
     policy = next(p for p in acl["policies"] if p["id"] == "bridge bridge-explorer-1")
     assert policy["rules"] == ["own-bridge-explorer-1", "hears-bridge-explorer-1"]
-    assert rules["explorer"]["key_exprs"] == ["persephone/**", "persephone/**/@adv/**", *LIVE_KEYS]
+    assert rules["explorer-receive"]["key_exprs"] == ["persephone/**", "persephone/**/@adv/**", *LIVE_KEYS]
+    assert rules["explorer-own-explorer-1"]["key_exprs"][-len(LIVE_KEYS) :] == LIVE_KEYS
     # Every other rule is what it was without a bridge.
-    others = [r for r in acl["rules"] if "bridge" not in r["id"] and r["id"] != "explorer"]
-    assert others == [r for r in before["rules"] if r["id"] != "explorer"]
+    explorer_rules = ("explorer-receive", "explorer-own-explorer-1")
+    others = [r for r in acl["rules"] if "bridge" not in r["id"] and r["id"] not in explorer_rules]
+    assert others == [r for r in before["rules"] if r["id"] not in explorer_rules]
     # The Zenoh router takes it.
     import json
 
@@ -218,7 +263,9 @@ def test_a_bridge_may_put_on_the_configured_sensor_keys_only():
     zenoh.Config().insert_json5("access_control", json.dumps(acl))
 
 
-@pytest.mark.parametrize("key", ["persephone/m/handover/ack/inspector-1", "lidar/*", "a//b", "odom/@adv/x", "x/**"])
+@pytest.mark.parametrize(
+    "key", ["persephone/m/explorer-1/handover/ack/inspector-1", "lidar/*", "a//b", "odom/@adv/x", "x/**"]
+)
 def test_a_live_key_under_persephone_or_not_plain_is_refused(key):
     with pytest.raises(ValueError, match="live-input key"):
         handover_acl(["explorer-1"], ["inspector-1"], {"bridge": ["bridge-explorer-1"]}, ros_keys=[key])

@@ -47,16 +47,16 @@ def test_altered_and_foreign_chunk_replies_are_discarded_and_fetched_again(tmp_p
         if attempt == 1:  # first try: one bit flipped in the chunk's bytes on the way
             i = blob.index(data[100:132]) + 7
             blob = blob[:i] + bytes([blob[i] ^ 0x10]) + blob[i + 1 :]
-        query.reply(keys.chunk(requested), blob)
+        query.reply(keys.chunk(bundle.explorer_id, requested), blob)
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     completed: list[int] = []
     stop = threading.Event()
     with open_session(listen=[endpoint]) as explorer, open_session(connect=[endpoint]) as inspector:
         publisher = ze.declare_advanced_publisher(
-            explorer, keys.bundle(), cache=ze.CacheConfig(max_samples=1), publisher_detection=True
+            explorer, keys.bundle(bundle.explorer_id), cache=ze.CacheConfig(max_samples=1), publisher_detection=True
         )
-        queryable = explorer.declare_queryable(keys.chunks(), serve, complete=True)
+        queryable = explorer.declare_queryable(keys.chunk(bundle.explorer_id), serve, complete=True)
         publisher.put(
             codec.encode(bundle, mission_id=MISSION, sender=bundle.explorer_id, seq=1, stamp_ns=time.time_ns())
         )

@@ -72,8 +72,8 @@ def test_garbage_on_running_nodes_is_counted_and_the_map_stays_correct(tmp_path)
                 ("odom", mission.keys.odometry(ROBOT)),
                 ("map", mission.keys.map(ROBOT)),
                 ("scene_graph", mission.keys.scene_graph(ROBOT)),
-                ("bundle", mission.keys.bundle()),
-                ("ack", mission.keys.ack("intruder")),
+                ("bundle", mission.keys.bundle(ROBOT)),
+                ("ack", mission.keys.ack(ROBOT, "intruder")),
             )
         }
         time.sleep(1.0)  # let the subscriptions reach this session

@@ -60,9 +60,9 @@ def test_every_reason_in_the_table_is_tested_here():
 
 def test_parse_key_inverts_keys():
     cases = {
-        KEYS.ack("inspector-2"): ("ack", "inspector-2", None),
-        KEYS.bundle(): ("bundle", None, None),
-        KEYS.chunk("ab12"): ("chunk", None, "ab12"),
+        KEYS.ack("explorer-1", "inspector-2"): ("ack", "inspector-2", None),
+        KEYS.bundle("explorer-1"): ("bundle", "explorer-1", None),
+        KEYS.chunk("explorer-2", "ab12"): ("chunk", "explorer-2", "ab12"),
         KEYS.alive("explorer-1", "map"): ("alive", "explorer-1", "map"),
         KEYS.stats("inspector-1", "inspector"): ("stats", "inspector-1", "inspector"),
         KEYS.map("explorer-1"): ("robot_data", "explorer-1", None),
@@ -74,10 +74,17 @@ def test_parse_key_inverts_keys():
     for key, (kind, robot, node) in cases.items():
         parsed = parse_key(key)
         assert (parsed.kind, parsed.mission, parsed.robot, parsed.node) == (kind, MISSION, robot, node), key
+    # (1.5) the handover's keys name their Explorer; no other key does
+    explorers = {key: parse_key(key).explorer for key in cases}
+    assert explorers[KEYS.ack("explorer-1", "inspector-2")] == explorers[KEYS.bundle("explorer-1")] == "explorer-1"
+    assert explorers[KEYS.chunk("explorer-2", "ab12")] == "explorer-2"
+    assert [k for k, e in explorers.items() if e is None] == [k for k in cases if "/handover/" not in k]
     for bad in (
         "persephone/m",
-        "other/m/handover/bundle",
-        "persephone/m/handover/ack",
+        "other/m/explorer-1/handover/bundle",
+        "persephone/m/handover/bundle",  # schema 1.4's key: no Explorer named
+        "persephone/m/handover/chunk/ab12",
+        "persephone/m/explorer-1/handover/ack",
         "persephone/m/explorer-1/mapx",
         "persephone//explorer-1/map",
     ):
@@ -95,10 +102,17 @@ def _odom() -> Odometry:
 
 # (key kind, reason, key, message, envelope mission, envelope sender): each forges one claim.
 KEY_CASES = [
-    ("ack", "mission_mismatch", KEYS.ack("inspector-1"), _ack(), "other-mission", "inspector-1"),
-    ("ack", "sender_mismatch", KEYS.ack("inspector-1"), _ack(), MISSION, "inspector-3"),
-    ("ack", "ack_name_mismatch", KEYS.ack("inspector-1"), _ack("inspector-3"), MISSION, "inspector-1"),
-    ("ack", "ack_mission_mismatch", KEYS.ack("inspector-1"), _ack(mission_id="other-mission"), MISSION, "inspector-1"),
+    ("ack", "mission_mismatch", KEYS.ack("explorer-1", "inspector-1"), _ack(), "other-mission", "inspector-1"),
+    ("ack", "sender_mismatch", KEYS.ack("explorer-1", "inspector-1"), _ack(), MISSION, "inspector-3"),
+    ("ack", "ack_name_mismatch", KEYS.ack("explorer-1", "inspector-1"), _ack("inspector-3"), MISSION, "inspector-1"),
+    (
+        "ack",
+        "ack_mission_mismatch",
+        KEYS.ack("explorer-1", "inspector-1"),
+        _ack(mission_id="other-mission"),
+        MISSION,
+        "inspector-1",
+    ),
     ("robot_data", "mission_mismatch", KEYS.odometry("explorer-1"), _odom(), "other-mission", "explorer-1"),
     ("robot_data", "sender_mismatch", KEYS.odometry("explorer-1"), _odom(), MISSION, "inspector-1"),
 ]
@@ -133,7 +147,7 @@ def test_the_handover_service_files_no_ack_under_another_name():
 
     service = HandoverService.__new__(HandoverService)  # only the ack path: no session needed
     service.stats, service.acks, service.budgets = NodeStats("handover"), {}, handover_budgets(BudgetConfig())
-    key = KEYS.ack("inspector-1")
+    key = KEYS.ack("explorer-1", "inspector-1")
     service.take_ack(
         key, codec.encode(_ack("inspector-3"), mission_id=MISSION, sender="inspector-1", seq=1, stamp_ns=1)
     )
@@ -208,8 +222,22 @@ BUNDLE_CASES = {
     "wrong_mission": lambda: _signed(_bundle(mission_id="other-mission")),
     "sender_mismatch": lambda: _signed(_bundle(), outer_sender="explorer-2"),  # a relay re-wraps a genuine bundle
     "explorer_id_mismatch": lambda: _signed(_bundle("explorer-2")),
-    "signer_mismatch": lambda: _signed(_bundle("explorer-2"), inner_sender="explorer-2", outer_sender="explorer-2"),
+    # (1.5) explorer-1's genuine bundle put on explorer-2's key (by a relay: explorer-2's own certificate may put
+    # there, but cannot sign as explorer-1)
+    "key_explorer_mismatch": lambda: (_signed(_bundle()), KEYS.bundle("explorer-2")),
+    # a bundle naming explorer-2 throughout, on explorer-2's key, signed with explorer-1's key
+    "signer_mismatch": lambda: (
+        _signed(_bundle("explorer-2"), inner_sender="explorer-2", outer_sender="explorer-2"),
+        KEYS.bundle("explorer-2"),
+    ),
 }
+
+
+def _payload_and_key(case) -> tuple[bytes, str]:
+    """A case's forged payload and the key it comes on (explorer-1's bundle key unless it says)."""
+    return case if isinstance(case, tuple) else (case, KEYS.bundle("explorer-1"))
+
+
 OTHER_CASES = [
     ("chunk", "chunk_hash_mismatch"),
     ("chunk", "chunk_sender_mismatch"),
@@ -252,9 +280,9 @@ class _Store:
 @pytest.mark.parametrize("reason", list(BUNDLE_CASES))
 def test_a_bundle_naming_its_explorer_inconsistently_is_refused(receiver, reason):
     receiver.stats = NodeStats("inspector")
-    assert receiver.open_bundle(BUNDLE_CASES[reason]()) is None
+    assert receiver.open_bundle(*_payload_and_key(BUNDLE_CASES[reason]())) is None
     assert receiver.stats.errors == {reason: 1}
-    assert receiver.open_bundle(_signed(_bundle())) is not None  # the genuine one passes
+    assert receiver.open_bundle(_signed(_bundle()), KEYS.bundle("explorer-1")) is not None  # the genuine one passes
     assert receiver.stats.errors == {reason: 1}
 
 

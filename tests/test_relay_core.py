@@ -72,9 +72,9 @@ def test_core_keeps_the_newest_ack_per_inspector_and_refuses_one_in_another_name
     trusted = [load_public_key(state / "bundle-signing.pub")]
     keys = Keys(MISSION)
     core = RelayCore(tmp_path / "relay", RelayConfig(), keys, trusted, explorer_id=EXPLORER)
-    assert core.offer_ack(keys.ack("inspector-1"), _ack("inspector-1", 2)) is not None
-    assert core.offer_ack(keys.ack("inspector-1"), _ack("inspector-1", 1)) is None  # older: kept v2
-    assert core.offer_ack(keys.ack("inspector-1"), _ack("inspector-2", 3, sender="inspector-1")) is None
+    assert core.offer_ack(keys.ack(EXPLORER, "inspector-1"), _ack("inspector-1", 2)) is not None
+    assert core.offer_ack(keys.ack(EXPLORER, "inspector-1"), _ack("inspector-1", 1)) is None  # older: kept v2
+    assert core.offer_ack(keys.ack(EXPLORER, "inspector-1"), _ack("inspector-2", 3, sender="inspector-1")) is None
     assert core.stats.errors == {"ack_name_mismatch": 1}
     again = RelayCore(tmp_path / "relay", RelayConfig(), keys, trusted, explorer_id=EXPLORER)
     assert [(a.inspector_id, a.bundle_version) for a in again.acks_to_forward()] == [("inspector-1", 2)]

@@ -225,7 +225,12 @@ def test_secured_live_input_through_the_bridge_identity(recording, live_certs, t
             deadline = time.time() + 90
             _wait_for_input(watcher, keys, deadline)
             # Denied: the bridge on Persephone keys, then its sentinel on its own sensor key.
-            denied = [keys.ack("inspector-1"), keys.cloud("explorer-2"), keys.cloud("explorer-1"), keys.bundle()]
+            denied = [
+                keys.ack("explorer-1", "inspector-1"),
+                keys.cloud("explorer-2"),
+                keys.cloud("explorer-1"),
+                keys.bundle("explorer-1"),
+            ]
             for key in denied:
                 bridge.put(key, forged)
             static = [m for m in messages if m[0] == "/tf_static"]
@@ -234,8 +239,8 @@ def test_secured_live_input_through_the_bridge_identity(recording, live_certs, t
             with session_of("inspector-1") as inspector:
                 for key in ("lidar/points", "odom", "camera/image_raw"):
                     inspector.put(key, forged)
-                inspector.put(keys.ack("inspector-1"), forged)
-                while not any(k == keys.ack("inspector-1") for k, _ in seen):
+                inspector.put(keys.ack("explorer-1", "inspector-1"), forged)
+                while not any(k == keys.ack("explorer-1", "inspector-1") for k, _ in seen):
                     assert time.time() < deadline, "the Inspector's own ack never arrived"
                     time.sleep(0.1)
             while not any(k == ros_keys["tf_static"] for k, _ in seen):
@@ -263,7 +268,7 @@ def test_secured_live_input_through_the_bridge_identity(recording, live_certs, t
     # Nothing forged got past the router: of the forged payloads the watcher saw only the
     # Inspector's on its own ack key (its one allowed put, the sentinel); none of the bridge's on
     # Persephone keys (perceive's clouds and the bundle are the Explorer's own), none on a sensor key.
-    assert [k for k, payload in seen if payload == forged] == [keys.ack("inspector-1")]
+    assert [k for k, payload in seen if payload == forged] == [keys.ack("explorer-1", "inspector-1")]
     assert keys.cloud("explorer-2") not in {k for k, _ in seen}
     assert not any(reason.startswith("bad_") for reason in perceive.get("errors", {})), perceive
     # ... and the bridge read nothing: not the bundle, the map, the clouds the Explorer put.

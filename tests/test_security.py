@@ -207,7 +207,7 @@ def test_forged_altered_and_unsigned_bundles_through_a_relay_are_rejected_with_r
     # Each chunk's first answer came under the relay's own name: refused, asked again.
     assert errors.pop("chunk_sender_mismatch") == result["fetched"]
     assert result["received"] == 1 + 2 * result["fetched"]  # a refused chunk was received (decoded), then dropped
-    named = ("sender_mismatch", "explorer_id_mismatch", "signer_mismatch", "mission_mismatch")
+    named = ("sender_mismatch", "explorer_id_mismatch", "key_explorer_mismatch", "mission_mismatch")
     assert errors == {"unsigned_bundle": 1, "unknown_signing_key": 1, "bad_signature": 2, **{r: 1 for r in named}}, log
     for reason in ("unsigned_bundle", "unknown_signing_key", "bad_signature", *named):
         assert f"rejected a bundle: {reason}" in log

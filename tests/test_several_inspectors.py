@@ -68,7 +68,7 @@ class BundleWatch:
         ) as session:
             sub = ze.declare_advanced_subscriber(
                 session,
-                Keys(MISSION).bundle(),
+                Keys(MISSION).bundle("explorer-1"),
                 self._on_bundle,
                 history=ze.HistoryConfig(detect_late_publishers=True, max_samples=1),
                 recovery=ze.RecoveryConfig(heartbeat=True),

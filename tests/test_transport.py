@@ -39,6 +39,6 @@ def test_two_processes_exchange_messages_and_count_errors():
 
 def test_keys_refuse_wildcards_in_parts():
     keys = Keys("m1")
-    assert keys.chunk("ab" * 32) == "persephone/m1/handover/chunk/" + "ab" * 32
+    assert keys.chunk("explorer-1", "ab" * 32) == "persephone/m1/explorer-1/handover/chunk/" + "ab" * 32
     with pytest.raises(ValueError):
         keys.cloud("robot/*")

@@ -130,12 +130,13 @@ def fetch_order(bundle: HandoverBundle) -> list[MapTileRef]:
 
 
 def open_bundle_payload(
-    payload: bytes, trusted_keys: list, mission: str, explorer_id: str | None = None
+    payload: bytes, trusted_keys: list, mission: str, explorer_id: str | None = None, key_explorer: str | None = None
 ) -> tuple[codec.Decoded, str | None]:
     """A received bundle payload (a `SignedBundle`, or a `HandoverBundle` when `trusted_keys` is
     empty) -> (the decoded inner bundle, the signing key's id or None when unsigned), after the
     signature check and the bundle rule of
-    `explorer.transport.IDENTITY_RULES`. Shared by the Inspector and the relays, so both refuse
+    `explorer.transport.IDENTITY_RULES`; `key_explorer`: the Explorer the key it came on
+    names (`<explorer>/handover/bundle`, schema 1.5; None: not checked). Shared by the Inspector and the relays, so both refuse
     the same bundles. Raises `SignatureError` (its `reason` names the check) or another
     `SchemaError` for bytes that are no bundle."""
     decoded = codec.decode(payload)
@@ -152,15 +153,22 @@ def open_bundle_payload(
         raise SignatureError(
             "unsigned_bundle", f"v{outer.bundle_version} from {decoded.envelope.sender!r} carries no signature"
         )
-    check_bundle_names(outer_env, decoded, mission, explorer_id if trusted_keys else None)
+    check_bundle_names(outer_env, decoded, mission, explorer_id if trusted_keys else None, key_explorer)
     return decoded, outer.key_id if isinstance(outer, SignedBundle) else None
 
 
-def check_bundle_names(outer: codec.Envelope, inner: codec.Decoded, mission: str, explorer_id: str | None) -> None:
-    """The bundle key names no robot (one handover per mission), so the Explorer's name is
-    what the signed bytes say; the unsigned outer envelope and the signer's identity must
-    agree with it. `explorer_id`: the Explorer the trusted keys belong to (None: any).
-    Raises SignatureError with the check's reason."""
+def check_bundle_names(
+    outer: codec.Envelope,
+    inner: codec.Decoded,
+    mission: str,
+    explorer_id: str | None,
+    key_explorer: str | None = None,
+) -> None:
+    """The Explorer's name is what the signed bytes say; the unsigned outer envelope, the key
+    the bundle came on (`key_explorer`, since 1.5 `<explorer>/handover/bundle`: the router lets
+    only that Explorer's certificate put there) and the signer's identity must agree with it.
+    `explorer_id`: the Explorer the trusted keys belong to (None: any). Raises SignatureError
+    with the check's reason."""
     bundle: HandoverBundle = inner.message  # type: ignore[assignment]
     for where, named in (("outer envelope", outer.mission_id), ("inner envelope", inner.envelope.mission_id)):
         if named != mission:
@@ -177,6 +185,11 @@ def check_bundle_names(outer: codec.Envelope, inner: codec.Decoded, mission: str
         raise SignatureError(
             "explorer_id_mismatch",
             f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r}, its envelope {inner.envelope.sender!r}",
+        )
+    if key_explorer is not None and bundle.explorer_id != key_explorer:
+        raise SignatureError(
+            "key_explorer_mismatch",
+            f"v{bundle.bundle_version} names Explorer {bundle.explorer_id!r} but came on {key_explorer!r}'s key",
         )
     if explorer_id is not None and bundle.explorer_id != explorer_id:
         raise SignatureError(

@@ -4,7 +4,7 @@
   sample-miss detection and publisher detection, so an Inspector that joins late or comes back
   after an outage gets the newest version without the Explorer re-publishing.
 * Chunks are served by content hash from a queryable declared *complete* on
-  `.../handover/chunk/*`: the reply is a `MapChunk` (its hash re-checked by every decoder).
+  `<explorer>/handover/chunk/*`: the reply is a `MapChunk` (its hash re-checked by every decoder).
 * Acks from Inspectors are collected; presence is a liveliness token.
 * With a signing key every bundle goes out as a `SignedBundle` (Ed25519 over the encoded
   bundle, `schema/signing.py`), so an Inspector can refuse one that the Explorer did not make.
@@ -70,11 +70,16 @@ class HandoverService:
         self.latest: HandoverBundle | None = None
         self._seq = 0
         self._lock = threading.Lock()
-        self._publisher = channels.publisher(session, channels.channel("bundle"), keys, heartbeat_s=heartbeat_s)
-        self._chunks = channels.queryable(
-            session, channels.channel("chunk"), keys, self._serve_chunk, key=keys.chunks()
+        # (1.5) every key under this Explorer's name: `<explorer_id>/handover/...`
+        self._publisher = channels.publisher(
+            session, channels.channel("bundle"), keys, heartbeat_s=heartbeat_s, explorer=explorer_id
         )
-        self._ack_sub = channels.subscriber(session, channels.channel("ack"), keys, self._on_ack, key=keys.acks())
+        self._chunks = channels.queryable(
+            session, channels.channel("chunk"), keys, self._serve_chunk, key=keys.chunk(explorer_id)
+        )
+        self._ack_sub = channels.subscriber(
+            session, channels.channel("ack"), keys, self._on_ack, key=keys.ack(explorer_id)
+        )
         self._token = channels.token(session, keys, explorer_id, "handover")
 
     def __enter__(self) -> HandoverService:
@@ -147,7 +152,7 @@ class HandoverService:
             # what was wrong, never the exception's text: it can name the store's path on this host
             query.reply_err(f"chunk {content_hash[:64]} not served ({type(exc).__name__})".encode())
             return
-        channels.reply(query, channels.channel("chunk"), self.keys.chunk(content_hash), blob)
+        channels.reply(query, channels.channel("chunk"), self.keys.chunk(self.explorer_id, content_hash), blob)
         self.stats.count_out(len(blob))
 
     def _on_ack(self, sample) -> None:
@@ -155,7 +160,7 @@ class HandoverService:
 
     def take_ack(self, key: str, blob: bytes) -> None:
         """An encoded `Ack` put on `key`. The router proves only that the sender may put on this
-        key (`handover/ack/<its CN>`); an ack that names another Inspector inside is refused
+        key (`<explorer>/handover/ack/<its CN>`); an ack that names another Inspector inside is refused
         (`ack_name_mismatch`, ...), counted. Its budget is the key's Inspector's, spent before
         the ack is decoded (`ack_rate_limited`)."""
         if not self.budgets.allow("ack", key.rsplit("/", 1)[-1]):

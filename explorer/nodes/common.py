@@ -37,6 +37,12 @@ def session_kwargs(config: MissionConfig, mode: Mode) -> dict[str, Any]:
         raise ValueError(
             f"{tls.certificate}: common name {tls.common_name()!r} is not in nodes.explorer_identities {nodes.explorer_identities}"
         )
+    if nodes.access_control and tls.common_name() != config.robot_id:
+        # The router lets an Explorer's certificate send only under its own name (a fleet, docs/fleet.md).
+        raise ValueError(
+            f"{tls.certificate}: common name {tls.common_name()!r} differs from robot_id {config.robot_id!r}: under access "
+            "control an Explorer publishes only under its certificate's name"
+        )
     if mode == "router":
         acl = (
             handover_acl(

@@ -137,10 +137,11 @@ class RelayCore:
         for old in self.kept[self.config.keep_versions :]:
             (self._bundles_dir / old.file_name).unlink(missing_ok=True)
         del self.kept[self.config.keep_versions :]
-        for path in sorted(self._acks_dir.glob("*.msgpack")):
+        # acks are kept by Inspector under the relayed Explorer's keys: without its name, none
+        for path in sorted(self._acks_dir.glob("*.msgpack")) if self.explorer_id is not None else []:
             inspector = path.stem
             try:
-                key = self.keys.ack(inspector)
+                key = self.keys.ack(self.explorer_id, inspector)
             except ValueError:
                 path.unlink(missing_ok=True)
                 continue

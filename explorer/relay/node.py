@@ -63,6 +63,7 @@ class RelayNode:
                 f"{tls.certificate}: common name {tls.common_name()!r}, but the relay's id is {relay_id!r}"
             )
         self.keys = Keys(config.mission_id)
+        self.explorer_id = explorer_id or config.robot_id  # (1.5) the Explorer whose handover keys it relays
         self.stats = NodeStats("relay")
         self.store_dir = Path(store)
         self.core = RelayCore(
@@ -70,7 +71,7 @@ class RelayNode:
             config.relay,
             self.keys,
             trusted_keys,
-            explorer_id=explorer_id or config.robot_id,
+            explorer_id=self.explorer_id,
             stats=self.stats,
         )
         self.stats_path = self.store_dir / "stats" / "relay.json"
@@ -103,7 +104,9 @@ class RelayNode:
         try:
             blob = self.core.chunk_reply(content_hash)
             if blob is not None:  # lost (corrupt on disk): no reply; its queryable goes on the next turn
-                channels.reply(query, channels.channel("relay_chunk"), self.keys.chunk(content_hash), blob)
+                channels.reply(
+                    query, channels.channel("relay_chunk"), self.keys.chunk(self.explorer_id, content_hash), blob
+                )
         finally:
             # Finalise the query now, not when Python collects it: undeclaring a queryable waits
             # for its queries to end.
@@ -117,7 +120,12 @@ class RelayNode:
             self._serving.pop(h).undeclare()
         for h in sorted(held - set(self._serving)):
             self._serving[h] = channels.queryable(
-                self._session, channels.channel("relay_chunk"), self.keys, self.on_chunk_query, content_hash=h
+                self._session,
+                channels.channel("relay_chunk"),
+                self.keys,
+                self.on_chunk_query,
+                explorer=self.explorer_id,
+                content_hash=h,
             )
 
     def on_ack(self, sample) -> None:
@@ -154,6 +162,7 @@ class RelayNode:
                 channels.channel("chunk"),
                 self.keys,
                 timeout_s=self.config.relay.fetch_timeout_s,
+                explorer=self.explorer_id,
                 content_hash=content_hash,
                 ask_all=content_hash in self._suspect,
             )
@@ -219,11 +228,17 @@ class RelayNode:
             extra_json5={**connect_retry(), "low_pass_filter": size_filters()},
         ) as session:
             self._session = session
-            self._publisher = channels.publisher(session, channels.channel("bundle"), self.keys)
+            self._publisher = channels.publisher(
+                session, channels.channel("bundle"), self.keys, explorer=self.explorer_id
+            )
             declarations = [
                 self._publisher,
-                channels.subscriber(session, channels.channel("bundle"), self.keys, self.on_bundle),
-                channels.subscriber(session, channels.channel("ack"), self.keys, self.on_ack, key=self.keys.acks()),
+                channels.subscriber(
+                    session, channels.channel("bundle"), self.keys, self.on_bundle, explorer=self.explorer_id
+                ),
+                channels.subscriber(
+                    session, channels.channel("ack"), self.keys, self.on_ack, key=self.keys.ack(self.explorer_id)
+                ),
                 channels.queryable(
                     session,
                     channels.channel("stats"),
