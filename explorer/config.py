@@ -305,6 +305,9 @@ class AlignConfig(StageConfig):
     reference_explorer: str = Field(
         "", description="the Explorer whose map (in the mission frame) this one registers to"
     )
+    reference_run: str = Field(
+        "", description="explorer run: the reference Explorer's run folder (its map.pcd and bundle) to register to"
+    )
     coarse_voxel_m: float = Field(0.3, gt=0.0, description="both maps are downsampled to this for the global match")
     voxel_m: float = Field(0.15, gt=0.0, description="and to this for ICP")
     feature_radius_m: float = Field(1.5, gt=0.0, description="FPFH neighbourhood for the global match")

@@ -31,8 +31,14 @@ def truth_deposits(truth_path: Path) -> list[Deposit]:
 
 
 def predicted_deposits(bundle: HandoverBundle) -> list[Deposit]:
+    """The bundle's polygons in the mission frame: moved by its alignment's world_from_odom (schema
+    1.5) when it states one that was not refused, as they are otherwise."""
+    T = np.eye(4)
+    if bundle.alignment is not None and bundle.alignment.status != "refused":
+        T = np.asarray(bundle.alignment.world_from_odom, np.float64)
+    R, t = T[:3, :3], T[:3, 3]
     return [
-        Deposit(f"{p.deposit_id}.{p.part}", p.mineral, p.centroid, p.normal, p.corners, p.area_m2)
+        Deposit(f"{p.deposit_id}.{p.part}", p.mineral, R @ p.centroid + t, R @ p.normal, p.corners @ R.T + t, p.area_m2)
         for p in bundle.polygons
     ]
 

@@ -93,8 +93,17 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     graph = mapping.scene_graph(polygons, mine_id=bag.parent.name if bag.name == "bag" else bag.name)
     scene_graph, inspection_polygons = to_schema(graph, mapping)
     tiles = store_map_tiles(mapping.world_map.points(), config.handover, ChunkStore(out / "chunks"))
+    alignment = run_alignment(config, mapping.world_map.points())
     bundle = make_bundle(
-        1, config.mission_id, config.robot_id, time.time_ns(), scene_graph, inspection_polygons, tiles, config.handover
+        1,
+        config.mission_id,
+        config.robot_id,
+        time.time_ns(),
+        scene_graph,
+        inspection_polygons,
+        tiles,
+        config.handover,
+        alignment=alignment,
     )
     stats = write_outputs(out, mapping, bundle, polygons)
     if trace is not None:
@@ -118,6 +127,31 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     (out / "stats.json").write_text(json.dumps(stats, indent=1))
     shutil.rmtree(checkpoint, ignore_errors=True)
     return stats
+
+
+def run_alignment(config: MissionConfig, map_odom: np.ndarray):
+    """The bundle's FrameAlignment (explorer/fleet/align.py): the surveyed world_from_odom, or this
+    map registered to the reference Explorer's, read from its run folder (`align.reference_run`:
+    its map.pcd, odometry frame, put in the mission frame by its own bundle's alignment)."""
+    from explorer.fleet.align import explorer_alignment, frame_alignment
+
+    reference = None
+    if not config.align.surveyed and config.align.reference_run:
+        from explorer.pcd import read_pcd
+
+        folder = Path(config.align.reference_run)
+        ref_bundle = codec.decode_as((folder / "handover.msgpack").read_bytes(), HandoverBundle)
+        fields = read_pcd(folder / "map.pcd")
+        reference = np.column_stack([fields["x"], fields["y"], fields["z"]]).astype(np.float64)
+        if ref_bundle.alignment is not None:
+            if ref_bundle.alignment.status == "refused":
+                raise RunError(f"{folder}: the reference Explorer's own alignment was refused")
+            T = np.asarray(ref_bundle.alignment.world_from_odom, np.float64)
+            reference = reference @ T[:3, :3].T + T[:3, 3]
+    result = explorer_alignment(config.align, map_odom, reference)
+    if result.status == "refused":
+        log.warning("alignment refused (%s): %s", result.reason, result.detail)
+    return frame_alignment(result, config.align.reference_explorer)
 
 
 def _miss_trace(config: MissionConfig, truth: Path, mapping: Mapping) -> MissTrace:

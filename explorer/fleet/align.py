@@ -192,3 +192,35 @@ def alignment_error(T_est: np.ndarray, T_true: np.ndarray, at: np.ndarray) -> tu
     R = T_est[:3, :3].T @ T_true[:3, :3]
     angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
     return float(np.linalg.norm(moved)), angle
+
+
+def frame_alignment(alignment: Alignment, reference_explorer: str = ""):
+    """The schema's FrameAlignment (1.5) for a bundle, or None for a surveyed identity (the
+    Explorer's frame is the mission frame: the bundle stays as a one-Explorer mission's was). A
+    refused alignment carries the identity, as the schema asks, and its reason."""
+    from schema.messages import FrameAlignment
+
+    if alignment.status == "surveyed":
+        if np.array_equal(alignment.T_ref_odom, np.eye(4)):
+            return None
+        return FrameAlignment(world_from_odom=alignment.T_ref_odom, status="surveyed")
+    registered = alignment.status == "registered"
+    return FrameAlignment(
+        world_from_odom=alignment.T_ref_odom if registered else np.eye(4),
+        status=alignment.status,
+        reason=alignment.reason,
+        reference_explorer=reference_explorer,
+        fitness=float(np.clip(alignment.fitness, 0.0, 1.0)),
+        rmse_m=float(alignment.rmse_m) if np.isfinite(alignment.rmse_m) else 0.0,
+    )
+
+
+def explorer_alignment(config: AlignConfig, map_odom: np.ndarray, reference_world: np.ndarray | None) -> Alignment:
+    """This Explorer's alignment: the configured surveyed pose, or (config.surveyed false) its map
+    (N, 3), odometry frame, registered to the reference map (M, 3), mission frame; refused as
+    `too_few_points` when there is no reference map to register to."""
+    if config.surveyed:
+        return surveyed(config)
+    if reference_world is None or len(reference_world) == 0:
+        return Alignment(np.eye(4), "refused", "too_few_points", "no reference map to register to")
+    return register_maps(map_odom, reference_world, config)

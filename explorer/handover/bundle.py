@@ -15,6 +15,7 @@ from schema import codec, signing
 from schema.errors import SignatureError, UnknownKindError
 from schema.messages import (
     CodecParams,
+    FrameAlignment,
     HandoverBundle,
     InspectionPolygon,
     InspectorAreas,
@@ -68,9 +69,11 @@ def make_bundle(
     config: HandoverConfig,
     assignments: list[InspectorAreas] | None = None,
     run_epoch: str = "",
+    alignment: FrameAlignment | None = None,
 ) -> HandoverBundle:
     """`assignments`: the areas per live Inspector (schema 1.3), sorted by id; None or empty:
-    none by id. `run_epoch`: the Explorer's handover state's epoch (schema 1.4, 16 hex digits)."""
+    none by id. `run_epoch`: the Explorer's handover state's epoch (schema 1.4, 16 hex digits).
+    `alignment`: the odometry frame in the mission frame (schema 1.5; None: they are one)."""
     return HandoverBundle(
         bundle_version=version,
         mission_id=mission_id,
@@ -81,6 +84,7 @@ def make_bundle(
         polygons=polygons,
         tiles=tiles,
         assignments=list(assignments or []),
+        alignment=alignment,
         codec=CodecParams(
             name=CODEC_NAME,
             version=map_codec.VERSION_MAJOR,
