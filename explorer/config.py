@@ -327,13 +327,15 @@ class AlignConfig(StageConfig):
     max_iterations: int = Field(50, ge=1, description="ICP iterations per round")
     normal_radius_m: float = Field(0.75, gt=0.0, description="neighbourhood of the reference map's normals")
     min_constraint: float = Field(
-        0.02,
+        0.05,
         ge=0.0,
         le=1.0 / 3.0,
         description="every direction of translation must be pinned: smallest eigenvalue of mean(n n^T) over the "
-        "pairs' normals at least this (a straight drift's axis gives 0.003-0.006)",
+        "pairs' normals at least this (a straight drift's axis gives 0.003-0.006; docs/fleet.md, Frames)",
     )
-    min_fitness: float = Field(0.6, ge=0.0, le=1.0, description="fraction of the overlap on the other map after ICP")
+    min_fitness: float = Field(
+        0.8, ge=0.0, le=1.0, description="fraction of the overlap on the other map after ICP (docs/fleet.md, Frames)"
+    )
     max_rmse_m: float = Field(0.1, gt=0.0, description="RMSE of the ICP pairs at the finest round")
 
 

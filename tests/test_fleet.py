@@ -137,22 +137,19 @@ def test_a_deposit_both_explorers_saw_is_kept_once(fleet, runs):
             ].explorer_id
 
 
-def test_maps_that_do_not_overlap_are_refused_with_a_named_reason(fleet, runs):
-    """Bravo's map cut to what lies more than 15 m from anything alpha mapped (the far end of B):
-    routes that share nothing."""
-    from scipy.spatial import cKDTree
-
+def test_maps_that_do_not_overlap_are_refused_with_a_named_reason(fleet, runs, tmp_path):
+    """Bravo on a route that does not overlap alpha's: in the same mine (seed 0), along B, ending
+    30 m before the cross-cut (the fleet's small default sensors: its map is all this needs)."""
     _, record = fleet
-    T_alpha, T_bravo = (np.asarray(r["T_world_odom"]) for r in record["robots"])
+    apart = two_robot_fleet(fleet_mine(seed=0), overlap_m=20.0, overlapping=False)
+    simulate_fleet(apart.model_copy(update={"robots": apart.robots[1:]}), tmp_path / "sim", progress=False)
+    run_offline(tmp_path / "sim" / "bravo", tmp_path / "run", load_config(None, ["robot_id=bravo"]), progress=False)
 
-    def points(name, T):
-        f = read_pcd(runs / name / "map.pcd")
-        xyz = np.column_stack([f["x"], f["y"], f["z"]]).astype(np.float64)
-        return xyz, xyz @ T[:3, :3].T + T[:3, 3]
+    def points(folder):
+        f = read_pcd(folder / "map.pcd")
+        return np.column_stack([f["x"], f["y"], f["z"]]).astype(np.float64)
 
-    _, alpha_world = points("alpha", T_alpha)
-    bravo_odom, bravo_world = points("bravo", T_bravo)
-    far = cKDTree(alpha_world[::20]).query(bravo_world)[0] > 15.0
-    assert far.sum() > 20_000
-    result = register_maps(bravo_odom[far], alpha_world, load_config().align)
+    T_alpha = np.asarray(record["robots"][0]["T_world_odom"])
+    alpha_world = points(runs / "alpha") @ T_alpha[:3, :3].T + T_alpha[:3, 3]
+    result = register_maps(points(tmp_path / "run"), alpha_world, load_config().align)
     assert result.status == "refused" and result.reason in REFUSALS, (result.reason, result.detail)
