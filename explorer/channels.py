@@ -666,14 +666,19 @@ CHANNELS: tuple[Channel, ...] = (
         Key(
             "alive",
             "alive/<robot>/<node>",
-            wildcards={"alive_inspectors": "alive/*/inspector", "alive_all": "alive/**"},
+            wildcards={
+                "alive_inspectors": "alive/*/inspector",
+                "alive_handovers": "alive/*/handover",
+                "alive_all": "alive/**",
+            },
         ),
         "liveliness",
         "liveliness token (no payload)",
         ("every node",),
-        ("perceive", "handover", "monitor"),
+        ("perceive", "handover", "inspector", "monitor"),
         Qos(liveliness_history=True),
-        "presence: perceive waits for `map`'s before replaying; the handover node assigns areas among the Inspectors whose "
+        "presence: perceive waits for `map`'s before replaying; a fleet Inspector finds the mission's Explorers by their "
+        "`alive/<explorer>/handover` (docs/fleet.md); the handover node assigns areas among the Inspectors whose "
         "`alive/<id>/inspector` it sees (docs/handover.md, section 9)",
         identity=ALIVE,
         rights=(

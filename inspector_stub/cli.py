@@ -33,7 +33,12 @@ def main(
 @app.command("listen")
 def listen(
     connect: Annotated[
-        str, typer.Option("--connect", help="Zenoh endpoint of the Explorer's router, e.g. tcp/10.0.0.1:7447")
+        list[str],
+        typer.Option(
+            "--connect",
+            help="Zenoh endpoint of the Explorer's router, e.g. tcp/10.0.0.1:7447 (with --fleet repeatable: each "
+            "Explorer's router, or the mission network's)",
+        ),
     ],
     mission: Annotated[str, typer.Option("--mission", help="mission id")],
     out: Annotated[Path, typer.Option("--out", help="output folder: plan.json, plan.msgpack, map.pcd, chunks/")],
@@ -91,12 +96,12 @@ def listen(
         ),
     ] = None,
     explorer_keys: Annotated[
-        list[Path] | None,
+        list[str] | None,
         typer.Option(
             "--explorer-key",
-            help="Explorer's bundle-signing public key (PEM); only bundles it signed are accepted (repeat during a key rotation)",
-            exists=True,
-            dir_okay=False,
+            help="NAME=PATH: Explorer NAME's bundle-signing public key (PEM); only bundles NAME signed with it are taken "
+            "from NAME (repeat per Explorer, and per key during a rotation). PATH alone: the one Explorer's key "
+            "(--explorer-id names it)",
         ),
     ] = None,
     explorer_id: Annotated[
@@ -106,6 +111,15 @@ def listen(
             help="the Explorer the --explorer-key keys belong to (its certificate's common name); a bundle naming another Explorer is refused",
         ),
     ] = None,
+    fleet: Annotated[
+        bool,
+        typer.Option(
+            "--fleet",
+            help="take the handover of every Explorer of the mission (found by liveliness, or named by "
+            "--explorer-key NAME=PATH) and plan one tour over all of them (docs/fleet.md); on by itself with keys "
+            "of two Explorers",
+        ),
+    ] = False,
     secure: Annotated[
         bool | None,
         typer.Option(
@@ -129,7 +143,8 @@ def listen(
     from explorer.config import check_endpoint
 
     try:
-        check_endpoint(connect)
+        for endpoint in connect:
+            check_endpoint(endpoint)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--connect") from exc
     given = [tls_ca, tls_cert, tls_key]
@@ -142,11 +157,31 @@ def listen(
             "the Explorer accepts acks only in the certificate's name",
             param_hint="--id",
         )
-    if (tls is not None) != connect.startswith("tls/"):
+    if any((tls is not None) != e.startswith("tls/") for e in connect):
         raise typer.BadParameter(
             "a tls/ endpoint needs --tls-ca/--tls-cert/--tls-key, and they need a tls/ endpoint", param_hint="--connect"
         )
-    trusted = [load_public_key(p) for p in explorer_keys or []]
+    try:
+        named, unnamed = parse_explorer_keys(explorer_keys or [])
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--explorer-key") from exc
+    if unnamed and explorer_id is not None:
+        named, unnamed = {explorer_id: unnamed}, []
+    fleet = fleet or len(named) > 1
+    if not fleet and len(named) == 1:  # NAME=PATH for the one Explorer: the old form, bound to it
+        if explorer_id is not None and explorer_id not in named:
+            raise typer.BadParameter(
+                f"--explorer-id {explorer_id!r} has no key: {sorted(named)}", param_hint="--explorer-id"
+            )
+        (explorer_id, unnamed), named = next(iter(named.items())), {}
+    if fleet and unnamed:
+        raise typer.BadParameter(
+            "with --fleet every key names its Explorer: --explorer-key NAME=PATH", param_hint="--explorer-key"
+        )
+    if not fleet and len(connect) > 1:
+        raise typer.BadParameter("several --connect endpoints are for a fleet: add --fleet", param_hint="--connect")
+    trusted = [load_public_key(p) for p in unnamed]
+    trusted_by_explorer = {name: [load_public_key(p) for p in paths] for name, paths in named.items()}
     from explorer.cli_errors import enforce_profile, profile_override
     from explorer.security_profile import inspector_pieces
 
@@ -155,10 +190,19 @@ def listen(
         mission_cfg = load_config(config, overrides)
     except ValueError as exc:  # pydantic's ValidationError included
         raise typer.BadParameter(one_line(exc), param_hint="--config/--set/--eta") from exc
-    enforce_profile(inspector_pieces(tls is not None, len(trusted)), mission_cfg.security.profile, "inspector listen")
+    n_keys = len(trusted) + sum(len(k) for k in trusted_by_explorer.values())
+    enforce_profile(inspector_pieces(tls is not None, n_keys), mission_cfg.security.profile, "inspector listen")
     cfg = mission_cfg.inspector
+    if fleet:
+        from inspector_stub.fleet import listen_fleet
+
+        result = listen_fleet(
+            connect, mission, out, inspector_id, cfg, stop_on_signals(), tls, trusted_by_explorer, zenoh_config
+        )
+        typer.echo(f"planned {len(result['planned_versions'])} times, fetched {result['fetched']} chunks -> {out}")
+        return
     result = run_listen(
-        connect,
+        connect[0],
         mission,
         out,
         inspector_id,
@@ -172,6 +216,29 @@ def listen(
         explorer_id=explorer_id,
     )
     typer.echo(f"planned versions {result['planned_versions']}, fetched {result['fetched']} chunks -> {out}")
+
+
+def parse_explorer_keys(items: list[str]) -> tuple[dict[str, list[Path]], list[Path]]:
+    """`--explorer-key` items -> ({Explorer name: its key files}, key files named by no Explorer).
+    NAME=PATH names its Explorer (a valid key chunk); PATH alone is the one Explorer's key
+    (the form before fleets). Raises ValueError for a missing file or mixed forms."""
+    from explorer.channels import Keys
+
+    named: dict[str, list[Path]] = {}
+    unnamed: list[Path] = []
+    for item in items:
+        name, sep, path = item.partition("=")
+        if sep and not Path(item).is_file():
+            Keys("m").bundle(name)  # a name must be a key chunk: its handover keys start with it
+            named.setdefault(name, []).append(Path(path))
+        else:
+            unnamed.append(Path(item))
+    for path in [*unnamed, *(p for paths in named.values() for p in paths)]:
+        if not path.is_file():
+            raise ValueError(f"{path}: no such key file")
+    if named and unnamed:
+        raise ValueError("give every key as NAME=PATH, or one Explorer's keys as PATH alone, not both")
+    return named, unnamed
 
 
 @app.command("export")

@@ -1,0 +1,297 @@
+"""`inspector listen --fleet`: one Inspector, many Explorers (issue 23 part 2, docs/fleet.md).
+
+The Explorers of the mission are found by their handover node's liveliness token
+(`alive/<explorer>/handover`) and, when the Inspector trusts named keys (`--explorer-key
+NAME=PATH`), are those names from the start (behind relays no token arrives). Each Explorer gets
+its own `InspectorReceiver` on its own keys (`<explorer>/handover/...`), with its own chunk store
+and state under OUT/explorers/<explorer>/ (chunks/, accepted_bundles.json, versions.json,
+bundle.json), so each one resumes on its own after a restart. Whenever one Explorer's version is
+complete, the latest complete bundle of every Explorer is planned as one tour
+(`fleet_plan.plan_fleet`) into OUT/plan.json and OUT/plan.msgpack, the map of every Explorer in
+the mission frame into OUT/map.pcd, and OUT/fleet.json says, per Explorer, the version planned
+and its areas assigned to and planned by this Inspector. The receivers share one presence token.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import numpy as np
+
+from explorer import channels
+from explorer.channels import Keys, parse_key, token_gone
+from explorer.config import InspectorConfig
+from explorer.files import write_atomic
+from explorer.handover.chunk_store import ChunkStore
+from explorer.node_stats import NodeStats
+from explorer.pcd import write_pcd
+from inspector_stub.fleet_plan import FleetPlan, plan_fleet, world_from_odom
+from inspector_stub.map_tiles import decode_map_tiles, join_tiles
+from inspector_stub.node import write_versions
+from inspector_stub.receiver import InspectorReceiver
+from schema import codec
+from schema.messages import HandoverBundle
+
+log = logging.getLogger(__name__)
+
+
+class FleetReceiver:
+    """The Inspector's receivers, one per Explorer, on one session. `trusted`: Explorer id ->
+    its bundle-signing public keys; empty: no signature checked (a lab run), any Explorer taken.
+    With `trusted`, only those Explorers are taken (a token of another is counted
+    `untrusted_explorer`). `on_plan(fleet_plan)` runs after each replan."""
+
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        out: Path,
+        inspector_id: str,
+        config: InspectorConfig,
+        trusted: Mapping[str, list] | None = None,
+        on_plan: Callable[[FleetPlan], None] | None = None,
+    ):
+        self.session, self.keys, self.out, self.inspector_id, self.config = session, keys, out, inspector_id, config
+        self.trusted = dict(trusted or {})
+        self.on_plan = on_plan
+        self.stats = NodeStats("inspector")
+        self.receivers: dict[str, InspectorReceiver] = {}
+        self.complete: dict[str, HandoverBundle] = {}  # latest complete bundle per Explorer
+        self.stores: dict[str, ChunkStore] = {}
+        self.latest_plan: FleetPlan | None = None
+        self._lock = threading.Lock()
+        self._plan_lock = threading.Lock()
+        self._threads: list[threading.Thread] = []
+        self._stop: threading.Event | None = None
+        self._token = channels.token(session, keys, inspector_id, "inspector")
+        for explorer in sorted(self.trusted):
+            self.add(explorer)
+        self._discovery = channels.liveliness_subscriber(session, keys.alive_handovers(), self._on_token)
+
+    def folder(self, explorer: str) -> Path:
+        return self.out / "explorers" / explorer
+
+    def _on_token(self, sample) -> None:
+        if token_gone(sample):
+            return  # its receiver stays: the Explorer may come back, its last bundle is still planned
+        try:
+            explorer = parse_key(str(sample.key_expr)).robot
+        except ValueError:
+            explorer = None
+        if not explorer:
+            self.stats.count_error("bad_presence_key")
+            return
+        if self.trusted and explorer not in self.trusted:
+            self.stats.count_error("untrusted_explorer")
+            log.warning("Explorer %s is alive but no --explorer-key names it: its handover is not taken", explorer)
+            return
+        self.add(explorer)
+
+    def add(self, explorer: str) -> None:
+        """Start taking `explorer`'s handover (once)."""
+        with self._lock:
+            if explorer in self.receivers:
+                return
+            folder = self.folder(explorer)
+            folder.mkdir(parents=True, exist_ok=True)
+            write_versions(folder, [])  # this process's list
+            store = self.stores[explorer] = ChunkStore(folder / "chunks")
+            receiver = InspectorReceiver(
+                self.session,
+                self.keys,
+                store,
+                self.inspector_id,
+                lambda bundle, e=explorer: self._completed(e, bundle),
+                trusted_keys=self.trusted.get(explorer),
+                explorer_id=explorer,
+                accepted_path=folder / "accepted_bundles.json",
+                max_bundle_age_s=self.config.max_bundle_age_s,
+                announce=False,
+            )
+            self.receivers[explorer] = receiver
+            log.info("taking Explorer %s's handover -> %s", explorer, folder)
+            if self._stop is not None:
+                self._start(explorer, receiver)
+
+    def _start(self, explorer: str, receiver: InspectorReceiver) -> None:
+        thread = threading.Thread(target=receiver.run, args=(self._stop,), name=f"rx-{explorer}", daemon=True)
+        thread.start()
+        self._threads.append(thread)
+
+    def _completed(self, explorer: str, bundle: HandoverBundle) -> None:
+        """One Explorer's version is held whole (on its receiver's thread): replan everything."""
+        folder = self.folder(explorer)
+        write_atomic(folder / "bundle.json", bundle.model_dump_json(indent=1).encode())
+        with self._plan_lock:
+            self.complete[explorer] = bundle
+            fleet = plan_fleet(dict(self.complete), self.inspector_id, self.config)
+            share = fleet.shares[explorer]
+            receiver = self.receivers[explorer]
+            receiver.versions[-1] = receiver.versions[-1].model_copy(
+                update={"assigned_areas": share.assigned_areas, "planned_areas": share.planned_areas}
+            )
+            write_versions(folder, receiver.versions)
+            self._write(fleet)
+            self.latest_plan = fleet
+        log.info(
+            "Explorer %s v%d planned with %s: %d targets; areas by Explorer %s",
+            explorer,
+            bundle.bundle_version,
+            {e: b.bundle_version for e, b in sorted(self.complete.items())},
+            len(fleet.plan.targets),
+            {e: s.planned_areas for e, s in sorted(fleet.shares.items())},
+        )
+        if self.on_plan is not None:
+            self.on_plan(fleet)
+
+    def _write(self, fleet: FleetPlan) -> None:
+        plan = fleet.plan
+        clouds = []
+        for explorer, bundle in sorted(self.complete.items()):
+            t = world_from_odom(bundle)
+            if t is None:
+                continue
+            points = join_tiles(decode_map_tiles(bundle, self.stores[explorer])).astype(np.float64)
+            clouds.append((points @ t[:3, :3].T + t[:3, 3]).astype(np.float32))
+        points = np.concatenate(clouds) if clouds else np.zeros((0, 3), np.float32)
+        write_pcd(self.out / "map.pcd", {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]})
+        write_atomic(
+            self.out / "plan.msgpack",
+            codec.encode(
+                plan,
+                mission_id=plan.mission_id,
+                sender=self.inspector_id,
+                seq=plan.bundle_version,
+                stamp_ns=time.time_ns(),
+            ),
+        )
+        write_atomic(self.out / "plan.json", plan.model_dump_json(indent=1).encode())
+        summary = {
+            explorer: {
+                "bundle_version": share.bundle_version,
+                "assigned_areas": share.assigned_areas,
+                "planned_areas": share.planned_areas,
+                "refused": share.refused,
+            }
+            for explorer, share in sorted(fleet.shares.items())
+        }
+        write_atomic(self.out / "fleet.json", json.dumps(summary, indent=1).encode())
+
+    def run(self, stop: threading.Event) -> None:
+        """Every receiver's loop, each on its thread, until `stop`."""
+        with self._lock:
+            self._stop = stop
+            for explorer, receiver in sorted(self.receivers.items()):
+                self._start(explorer, receiver)
+        stop.wait()
+        for thread in list(self._threads):
+            thread.join(timeout=10)
+
+    @property
+    def fetched(self) -> int:
+        return sum(r.fetched for r in self.receivers.values())
+
+    def status_fields(self) -> dict:
+        """`node` and the counters of every receiver added up with this one's own (as
+        `NodeStats.as_dict`: received, sent, bytes, errors by reason, the largest lag)."""
+        parts = [self.stats.as_dict(), *(r.stats.as_dict() for r in self.receivers.values())]
+        total = {"node": "inspector", "errors": {}, "max_lag_s": max(p["max_lag_s"] for p in parts)}
+        for name in ("received", "sent", "bytes_in", "bytes_out"):
+            total[name] = sum(p[name] for p in parts)
+        for p in parts:
+            for reason, n in p["errors"].items():
+                total["errors"][reason] = total["errors"].get(reason, 0) + n
+        return total
+
+    def close(self) -> None:
+        self._discovery.undeclare()
+        for receiver in self.receivers.values():
+            receiver.close()
+        self._token.undeclare()
+
+
+def listen_fleet(
+    endpoints: list[str],
+    mission: str,
+    out: Path,
+    inspector_id: str,
+    config: InspectorConfig,
+    stop: threading.Event,
+    tls=None,
+    trusted: Mapping[str, list] | None = None,
+    zenoh_config: Path | None = None,
+) -> dict:
+    """`inspector listen --fleet`: run until `stop`, connected to `endpoints` (each Explorer's
+    router, or the mission network's). Returns the stats (also in OUT/inspector_stats.json)."""
+    from explorer import notify
+    from explorer.status import InspectorStatus
+    from explorer.transport import connect_retry, open_session
+    from inspector_stub.node import _report_link, write_inspector_config
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_inspector_config(out, config)
+    keys = Keys(mission)
+    planned: list[dict[str, int]] = []
+    log.info(
+        "fleet Inspector %s: mission %s, routers %s, Explorers %s",
+        inspector_id,
+        mission,
+        endpoints,
+        sorted(trusted or {}) or "any",
+    )
+    with open_session(
+        mode="peer", connect=list(endpoints), tls=tls, base=zenoh_config, extra_json5=connect_retry()
+    ) as session:
+        for endpoint in endpoints[:1]:  # one link watch: the session's routers, whichever answer
+            threading.Thread(
+                target=_report_link, args=(session, endpoint, stop), name="link-watch", daemon=True
+            ).start()
+        fleet = FleetReceiver(
+            session,
+            keys,
+            out,
+            inspector_id,
+            config,
+            trusted,
+            on_plan=lambda f: planned.append({e: s.bundle_version for e, s in f.shares.items()}),
+        )
+
+        def status() -> InspectorStatus:
+            plan = fleet.latest_plan
+            return InspectorStatus(
+                **fleet.status_fields(),
+                robot=inspector_id,
+                fetched=fleet.fetched,
+                completed_version=plan.plan.bundle_version if plan else 0,
+                planned_versions=[max(p.values()) for p in planned],
+                assigned_areas=None,
+                planned_areas=[],
+                explorers={e: vars(s) for e, s in sorted(plan.shares.items())} if plan else {},
+            )
+
+        stats_queryable = channels.queryable(
+            session,
+            channels.channel("stats"),
+            keys,
+            lambda q: channels.reply(
+                q, channels.channel("stats"), keys.stats(inspector_id, "inspector"), json.dumps(status().as_wire())
+            ),
+            robot=inspector_id,
+            node="inspector",
+        )
+        notify.ready(f"{inspector_id} listening to the fleet at {', '.join(endpoints)}")
+        try:
+            fleet.run(stop)
+            time.sleep(0.5)  # the last acks leave before the session closes
+        finally:
+            notify.stopping()
+            stats_queryable.undeclare()
+            fleet.close()
+    result = status().as_wire()
+    write_atomic(out / "inspector_stats.json", json.dumps(result, indent=1).encode())
+    return result
