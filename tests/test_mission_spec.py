@@ -81,7 +81,7 @@ def test_the_inspector_dials_a_listener_on_every_interface_on_loopback(tmp_path)
     listen = _mission(tmp_path).inspector(tmp_path / "out", "inspector-2", eta_m=1.5, overrides=["inspector.x=1"])
     params = _parsed(inspector_app, listen.cmd[3:])
     assert (params["connect"], params["mission"], params["inspector_id"]) == (
-        "tcp/127.0.0.1:7447",
+        ["tcp/127.0.0.1:7447"],  # (issue 23) repeatable: a fleet Inspector dials every Explorer's router
         "m-spec",
         "inspector-2",
     )
@@ -101,7 +101,8 @@ def test_security_gives_each_side_its_own_files(tmp_path):
         folder / "inspector-2.crt",
         folder / "inspector-2.key",
     )
-    assert listen["explorer_keys"] == [folder / "bundle-signing.pub"] and listen["explorer_id"] == "explorer-7"
+    # (issue 23) PATH alone: the one Explorer's key, bound to --explorer-id (NAME=PATH names it in a fleet)
+    assert listen["explorer_keys"] == [str(folder / "bundle-signing.pub")] and listen["explorer_id"] == "explorer-7"
     sets = _parsed(explorer_app, mission.node("handover").cmd[3:])["set_"]
     cfg = load_config(overrides=[*sets, "nodes.endpoint=tls/0.0.0.0:7447"])  # what the Explorer's nodes run with
     assert cfg.nodes.tls_root_ca == folder / "ca.crt" and cfg.nodes.tls_certificate == folder / "explorer-7.crt"
