@@ -137,7 +137,7 @@ _SHOWN = {"content_hash": "sha256"}
 @dataclass(frozen=True)
 class Keys:
     """Key expressions of one mission: one method per row's `Key` (and its wildcards),
-    generated from CHANNELS below (`Keys(m).ack("inspector-1")`)."""
+    generated from CHANNELS below (`Keys(m).ack("explorer-1", "inspector-1")`)."""
 
     mission: str
 
@@ -434,7 +434,7 @@ class Channel:
 
     def key_for(self, keys: Keys | None, **params: Any) -> str:
         """The channel's key from `keys` and the `Keys` method's parameters; `key=` gives a key
-        expression instead (a wildcard over the channel, as `Keys.acks()`, or, for a channel
+        expression instead (a wildcard over the channel, as `Keys.ack(explorer)`: every Inspector's acks to it, or, for a channel
         without a `Keys` method, the key from the config)."""
         if "key" in params:
             return str(params["key"])
