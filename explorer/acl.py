@@ -157,7 +157,7 @@ def _role(role: str, names: Sequence[str], ros_keys: Sequence[str] = ()) -> tupl
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for name in names:
-        Keys("m").ack(name)  # a common name must be a valid key chunk: it becomes one in its own keys
+        Keys("m").ack("explorer", name)  # a common name must be a valid key chunk: it becomes one in its own keys
         own = [
             {
                 "id": f"{_OWN_RULE[message]}-{name}",
