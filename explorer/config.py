@@ -734,6 +734,18 @@ class Ros2OutputConfig(StageConfig):
     label_height_m: float = Field(0.25, gt=0.0, description="text height of the deposit labels, metres")
 
 
+class MergeConfig(StageConfig):
+    """A deposit two Explorers saw, planned once (explorer/fleet/merge.py): when two Explorers'
+    polygons, in the mission frame, are one deposit."""
+
+    enabled: bool = Field(True, description="off: every Explorer's polygons are planned as they come")
+    min_overlap: float = Field(
+        0.2, gt=0.0, le=1.0, description="in-plane intersection over the smaller polygon's area at least this"
+    )
+    max_normal_deg: float = Field(45.0, gt=0.0, le=180.0, description="normals at most this far apart, degrees")
+    max_plane_gap_m: float = Field(0.5, gt=0.0, description="centroids at most this far apart along the normal")
+
+
 class InspectorConfig(StageConfig):
     """Inspector: stand-off and coverage poses."""
 
@@ -752,6 +764,9 @@ class InspectorConfig(StageConfig):
     )
     ros2: Ros2OutputConfig = Field(
         default_factory=Ros2OutputConfig, description="ROS 2 outputs on Zenoh (docs/ros2.md)"
+    )
+    merge: MergeConfig = Field(
+        default_factory=MergeConfig, description="a fleet: deposits two Explorers saw, planned once (docs/fleet.md)"
     )
 
 

@@ -9,6 +9,12 @@ plans their polygons as one tour: its own areas first by their Explorer's priori
 put in the mission frame by its `alignment` (`world_from_odom`, schema 1.5); a bundle whose
 alignment was refused is not planned (its areas are listed under `refused`). Every target
 names its source, (Explorer, deposit id), in `sources`.
+
+A deposit two Explorers saw is planned once (`config.merge`, explorer/fleet/merge.py): the
+polygons of every Explorer, all areas, are merged in the mission frame first, the better-observed
+Explorer's polygons of each group are kept and name every source, the others' dropped. Every
+Inspector merges the same bundles the same way, so a deposit is planned by exactly one of them:
+the one the keeper's area is assigned to.
 """
 
 from __future__ import annotations
@@ -78,6 +84,26 @@ def polygon_in_world(polygon: InspectionPolygon, t_world_odom: np.ndarray) -> In
     )
 
 
+def merged_sources(
+    bundles: Mapping[str, HandoverBundle], config: InspectorConfig
+) -> dict[tuple[str, int, int], list[tuple[str, int]]] | None:
+    """(explorer, deposit_id, part) of every polygon to plan -> the (explorer, deposit_id) sources it
+    stands for, keeper first, over every Explorer whose alignment is usable, all areas; a polygon
+    not in it is another Explorer's deposit seen better. None when merging is off or there is one
+    Explorer (nothing to merge: every polygon is planned as it comes)."""
+    from explorer.fleet.merge import bundle_sightings, merge_sightings
+
+    usable = {e: t for e in sorted(bundles) if (t := world_from_odom(bundles[e])) is not None}
+    if not config.merge.enabled or len(usable) < 2:
+        return None
+    sightings = [s for e, t in usable.items() for s in bundle_sightings(bundles[e], t, e)]
+    out = {}
+    for group in merge_sightings(sightings, config.merge):
+        for i in group.keep:
+            out[(sightings[i].explorer_id, sightings[i].deposit_id, sightings[i].part)] = group.sources
+    return out
+
+
 def plan_fleet(bundles: Mapping[str, HandoverBundle], inspector_id: str, config: InspectorConfig) -> FleetPlan:
     """One plan over the latest complete bundle of each Explorer (`bundles`: Explorer id ->
     bundle, at least one). Targets in visit order, positions in the mission frame (metres);
@@ -87,6 +113,7 @@ def plan_fleet(bundles: Mapping[str, HandoverBundle], inspector_id: str, config:
     explorers = sorted(bundles)
     polygons: list[tuple[str, InspectionPolygon, int]] = []  # (explorer, polygon in world, own?)
     shares: dict[str, ExplorerShare] = {}
+    sources = merged_sources(bundles, config)
     for explorer in explorers:
         bundle = bundles[explorer]
         own, planned = areas_to_plan(bundle, inspector_id, config)
@@ -99,6 +126,8 @@ def plan_fleet(bundles: Mapping[str, HandoverBundle], inspector_id: str, config:
         wanted = set(planned)
         everything = own is None  # an Explorer that assigns nothing by id: all of it
         for p in bundle.polygons:
+            if sources is not None and (explorer, p.deposit_id, p.part) not in sources:
+                continue  # another Explorer saw this deposit better: planned from its polygon
             if everything or p.area_id in wanted:
                 mine = everything or p.area_id in (own or [])
                 polygons.append((explorer, polygon_in_world(p, t), ranks.get(p.area_id, -1) if mine else -2))
@@ -141,7 +170,10 @@ def plan_fleet(bundles: Mapping[str, HandoverBundle], inspector_id: str, config:
                 heading=t.heading,
                 standoff_m=config.eta_m,
                 viewpoints=[Viewpoint(position=v, orientation_xyzw=t.orientation_xyzw) for v in t.viewpoints],
-                sources=[DepositSource(explorer_id=explorer, deposit_id=p.deposit_id)],
+                sources=[
+                    DepositSource(explorer_id=e, deposit_id=d)
+                    for e, d in (sources or {}).get((explorer, p.deposit_id, p.part), [(explorer, p.deposit_id)])
+                ],
             )
         )
     return FleetPlan(plan.model_copy(update={"targets": out}), shares)

@@ -137,6 +137,53 @@ def test_a_deposit_both_explorers_saw_is_kept_once(fleet, runs):
             ].explorer_id
 
 
+def test_two_inspectors_plan_every_deposit_either_explorer_saw_exactly_once(fleet, runs):
+    """The worst case for duplicates: each Explorer gives all its areas to a different Inspector
+    (alpha's to inspector-1, bravo's to inspector-2). Both Inspectors merge the same two bundles,
+    so a deposit both saw is planned only by the Inspector its better-observed polygon's area
+    belongs to; together they plan every deposit either saw once."""
+    from explorer.config import InspectorConfig
+    from inspector_stub.fleet_plan import plan_fleet
+    from schema.messages import InspectorAreas
+
+    _, record = fleet
+    owner = {"alpha": "inspector-1", "bravo": "inspector-2"}
+    bundles = {}
+    for name, inspector in owner.items():
+        bundle = _bundle(runs / name)
+        areas = sorted(a.area_id for a in bundle.scene_graph.areas)
+        split = [
+            InspectorAreas(inspector_id=i, area_ids=areas if i == inspector else []) for i in sorted(owner.values())
+        ]
+        bundles[name] = bundle.model_copy(update={"assignments": split})
+    polygons = {(n, p.deposit_id, p.part): p for n, b in bundles.items() for p in b.polygons}
+    targets = [t for i in sorted(owner.values()) for t in plan_fleet(bundles, i, InspectorConfig()).plan.targets]
+    planned = []
+    for t in targets:
+        explorer = t.sources[0].explorer_id
+        p = polygons[(explorer, t.deposit_id, t.part)]
+        T = np.asarray(bundles[explorer].alignment.world_from_odom)
+        planned.append(
+            Deposit(
+                f"{explorer}.{t.deposit_id}.{t.part}",
+                p.mineral,
+                T[:3, :3] @ p.centroid + T[:3, 3],
+                T[:3, :3] @ p.normal,
+                p.corners @ T[:3, :3].T + T[:3, 3],
+                0,
+            )
+        )
+    truth = [Deposit.from_dict({**d, "corners": d["rectangle"]}) for d in record["deposits"] if d["seen_by"]]
+    overall = evaluate(planned, truth)["overall"]
+    assert overall["precision"] == 1.0 and overall["recall"] >= 0.9, overall  # no deposit twice, hardly one missed
+    both = [t for t in targets if {s.explorer_id for s in t.sources} == {"alpha", "bravo"}]
+    assert len(both) >= 3
+    # Merging off: the duplicates come back.
+    off = InspectorConfig(merge={"enabled": False})
+    n_off = sum(len(plan_fleet(bundles, i, off).plan.targets) for i in sorted(owner.values()))
+    assert n_off >= len(targets) + 3
+
+
 def test_maps_that_do_not_overlap_are_refused_with_a_named_reason(fleet, runs, tmp_path):
     """Bravo on a route that does not overlap alpha's: in the same mine (seed 0), along B, ending
     30 m before the cross-cut (the fleet's small default sensors: its map is all this needs)."""

@@ -27,21 +27,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
+from explorer.config import MergeConfig
 from explorer.evaluate import overlap_in_plane
-
-
-class MergeConfig(BaseModel):
-    """When two Explorers' polygons are one deposit (explorer/fleet/merge.py)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    min_overlap: float = Field(
-        0.2, gt=0.0, le=1.0, description="in-plane intersection over the smaller polygon's area at least this"
-    )
-    max_normal_deg: float = Field(45.0, gt=0.0, le=180.0, description="normals at most this far apart")
-    max_plane_gap_m: float = Field(0.5, gt=0.0, description="centroids at most this far apart along the normal")
 
 
 @dataclass
@@ -140,14 +128,15 @@ def _observed(sightings: Sequence[Sighting], own: list[int], explorer: str) -> t
     return (-max(sightings[i].views for i in own), -sum(sightings[i].points for i in own), explorer)
 
 
-def bundle_sightings(bundle, world_from_odom: np.ndarray) -> list[Sighting]:
+def bundle_sightings(bundle, world_from_odom: np.ndarray, explorer_id: str | None = None) -> list[Sighting]:
     """The sightings of one HandoverBundle's polygons, moved into the common frame by
-    world_from_odom (4, 4) T_world_odom; views from the scene graph's deposit boxes."""
+    world_from_odom (4, 4) T_world_odom; views from the scene graph's deposit boxes; named by
+    `explorer_id` (default the bundle's own)."""
     R, t = np.asarray(world_from_odom, np.float64)[:3, :3], np.asarray(world_from_odom, np.float64)[:3, 3]
     views = {d.deposit_id: d.box.n_observations for d in bundle.scene_graph.deposits}
     return [
         Sighting(
-            explorer_id=bundle.explorer_id,
+            explorer_id=explorer_id or bundle.explorer_id,
             deposit_id=p.deposit_id,
             part=p.part,
             mineral=p.mineral,
