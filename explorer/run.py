@@ -122,6 +122,7 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
             "wall_s": time.perf_counter() - t_start,
             "checkpoint": {"saves": saves, "bytes_written": bytes_written},
             "relocalise": dataclasses.asdict(mapping.relocalisation),
+            "alignment": bundle.alignment.model_dump(mode="json") if bundle.alignment else None,
         }
     )
     (out / "stats.json").write_text(json.dumps(stats, indent=1))

@@ -26,8 +26,9 @@ import numpy as np
 from explorer.config import AlignConfig, RelocaliseConfig
 from explorer.track.relocalise import register_scan
 
-# Why an alignment was refused, by name: the counters a node keeps.
-REFUSALS = ("too_few_points", "too_little_overlap", "degenerate", "poor_fit")
+# Why an alignment was refused, by name: the counters a node keeps (`not_registered`: the start
+# was not surveyed and nothing registered the map, as in the live handover node).
+REFUSALS = ("too_few_points", "too_little_overlap", "degenerate", "poor_fit", "not_registered")
 
 
 @dataclass

@@ -28,6 +28,7 @@ import numpy as np
 
 from explorer.config import MissionConfig
 from explorer.files import write_atomic
+from explorer.fleet.align import Alignment, frame_alignment, surveyed
 from explorer.handover.budget import handover_budgets
 from explorer.handover.bundle import assignment_digest, content_digest, make_bundle
 from explorer.handover.chunk_store import ChunkStore
@@ -46,6 +47,14 @@ log = logging.getLogger(__name__)
 class HandoverCore:
     def __init__(self, config: MissionConfig):
         self.config = config
+        # The surveyed start (align.world_from_odom) rides on every bundle. This node runs no
+        # map-to-map registration (docs/fleet.md, Frames: `explorer run` does): an unsurveyed
+        # start is published as refused, so no Inspector plans the map in a frame it is not in.
+        self.alignment = frame_alignment(
+            surveyed(config.align)
+            if config.align.surveyed
+            else Alignment(np.eye(4), "refused", "not_registered", "start not surveyed; no live registration")
+        )
         self.stats = NodeStats("handover")
         root = config.nodes.state_dir / "handover"
         root.mkdir(parents=True, exist_ok=True)
@@ -197,6 +206,7 @@ class HandoverCore:
             self.config.handover,
             assignments,
             run_epoch=self.run_epoch,
+            alignment=self.alignment,
         )
         write_atomic(
             self.latest_path,
