@@ -1,0 +1,217 @@
+"""A fleet on the link (issue 23, part 8): bytes each Inspector fetches per Explorer and how long,
+over a sweep of fleet sizes (Explorers x Inspectors), with the Explorers replaying recorded
+handovers instead of perceiving.
+
+    python bench/fleet_link.py --runs RUNS [--sizes 1x1,2x1,2x2,3x2,4x2] [--timeout 300] [--variant NAME]
+
+RUNS holds `explorer run` outputs (bench/fleet.py's fidelity runs: RUNS/alpha, RUNS/bravo). Explorer
+k of a fleet is `explorer-<k>`: a real handover node (`explorer node handover`, its own router on
+loopback) fed by a replay process that puts the recorded run's map (one MapTiles snapshot of its
+map.pcd) and scene graph on the Explorer's `map` and `scene_graph` keys, as the map node would;
+explorer-0, 2, ... replay alpha, explorer-1, 3, ... bravo, each with its recorded alignment as
+its `align.world_from_odom` (surveyed). Each Inspector is `inspector listen --fleet` connected to
+every Explorer's router. A size's run ends when every Inspector holds a complete bundle of every
+Explorer (its fleet.json names them all) or at --timeout. Per Explorer and Inspector: bytes held
+(the bundle plus its chunks on disk), seconds from start to complete; per size: wall time, targets
+planned over all Inspectors, and CPU seconds of all processes (2 cores shared with the machine's
+other work: the wall times are what this machine gave, not what the code needs).
+
+The result is saved through bench/results.py (docs/results/fleet_link[-VARIANT].json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # run as a script: bench.results, explorer
+
+from bench import results  # noqa: E402
+
+MISSION = "m-fleet-bench"
+
+
+def replay(run_dir: Path, endpoint: str, mission: str, robot: str, stopfile: Path) -> None:
+    """Put a recorded run's map and scene graph for the Explorer's handover node, then wait."""
+    from explorer import channels
+    from explorer.channels import Keys
+    from explorer.config import HandoverConfig
+    from explorer.pcd import read_pcd
+    from explorer.transport import connect_retry, open_session
+    from schema import codec
+    from schema.messages import HandoverBundle, MapTileEntry, MapTilePoints, MapTiles
+
+    bundle = codec.decode_as((run_dir / "handover.msgpack").read_bytes(), HandoverBundle)
+    f = read_pcd(run_dir / "map.pcd")
+    xyz = np.column_stack([f["x"], f["y"], f["z"]]).astype(np.float32)
+    tile_m = HandoverConfig().tile_size_m
+    keys_ijk = np.floor(xyz.astype(np.float64) / tile_m).astype(np.int64)
+    order = np.lexsort(keys_ijk.T[::-1])
+    xyz, keys_ijk = xyz[order], keys_ijk[order]
+    cuts = np.flatnonzero(np.any(np.diff(keys_ijk, axis=0) != 0, axis=1)) + 1
+    tiles = [
+        MapTilePoints(tile_key="_".join(map(str, k[0])), revision=1, xyz=p)
+        for p, k in zip(np.split(xyz, cuts), np.split(keys_ijk, cuts), strict=True)
+    ]
+    snapshot = MapTiles(
+        stamp_ns=time.time_ns(),
+        voxel_m=0.05,
+        tile_size_m=tile_m,
+        frames=1,
+        map_epoch=1,
+        snapshot=True,
+        manifest=[MapTileEntry(tile_key=t.tile_key, revision=1, n_points=len(t.xyz)) for t in tiles],
+        tiles=tiles,
+    )
+    keys = Keys(mission)
+    with open_session(mode="client", connect=[endpoint], extra_json5=connect_retry()) as session:
+        pubs = {n: channels.publisher(session, channels.channel(n), keys, robot=robot) for n in ("map", "scene_graph")}
+        stamp = time.time_ns()
+        pubs["map"].put(codec.encode(snapshot, mission_id=mission, sender=robot, seq=1, stamp_ns=stamp))
+        graph = bundle.scene_graph
+        pubs["scene_graph"].put(codec.encode(graph, mission_id=mission, sender=robot, seq=1, stamp_ns=stamp))
+        print("fed", flush=True)
+        while not stopfile.exists():
+            time.sleep(0.2)
+        for pub in pubs.values():
+            pub.undeclare()
+
+
+def _read(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def _held_bytes(folder: Path) -> int:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+
+
+def one_size(runs: Path, n_explorers: int, n_inspectors: int, work: Path, timeout_s: float) -> dict:
+    from explorer.mainjob.mission import free_port
+    from explorer.mission import EXPLORER_ZENOH, INSPECTOR_ZENOH
+    from explorer.mission import Mission as MissionSpec
+    from explorer.supervisor import Supervisor
+    from schema import codec
+    from schema.messages import HandoverBundle, StandoffPlan
+
+    work.mkdir(parents=True, exist_ok=True)
+    stopfile = work / "stop"
+    sources = ["alpha", "bravo"]
+    explorers = [f"explorer-{k}" for k in range(n_explorers)]
+    inspectors = [f"inspector-{k + 1}" for k in range(n_inspectors)]
+    replays, missions = [], {}
+    cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    started = time.monotonic()
+    with Supervisor(stop_timeout_s=30.0) as supervisor:
+        for k, explorer in enumerate(explorers):
+            run_dir = runs / sources[k % 2]
+            alignment = codec.decode_as((run_dir / "handover.msgpack").read_bytes(), HandoverBundle).alignment
+            T = np.eye(4) if alignment is None else np.asarray(alignment.world_from_odom)
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
+            missions[explorer] = spec = MissionSpec(
+                MISSION,
+                endpoint,
+                work / explorer,
+                overrides=(f"robot_id={explorer}", f"align.world_from_odom={json.dumps(T.tolist())}"),
+                explorer_zenoh=EXPLORER_ZENOH,
+                logs=work,
+                cwd=REPO,
+            )
+            spec.node("handover", name=f"handover-{explorer}").start(supervisor)
+            log = (work / f"replay-{explorer}.log").open("w")
+            replays.append(
+                subprocess.Popen(
+                    [sys.executable, __file__, "replay", str(run_dir), endpoint, MISSION, explorer, str(stopfile)],
+                    cwd=REPO,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    env={**os.environ, "PYTHONPATH": str(REPO)},
+                )
+            )
+        first = missions[explorers[0]]
+        outs = {i: work / i for i in inspectors}
+        for i in inspectors:
+            connect = [a for e in explorers[1:] for a in ("--connect", missions[e].endpoint)]
+            first.inspector(outs[i], i, "--fleet", *connect, zenoh_config=INSPECTOR_ZENOH, name=i).start(supervisor)
+        complete_s: dict[str, dict[str, float]] = {i: {} for i in inspectors}
+        deadline = started + timeout_s
+        while time.monotonic() < deadline:
+            for i in inspectors:
+                fleet = _read(outs[i] / "fleet.json") or {}
+                for e in explorers:
+                    if e in fleet and e not in complete_s[i]:
+                        complete_s[i][e] = time.monotonic() - started
+            if all(len(v) == n_explorers for v in complete_s.values()):
+                break
+            time.sleep(0.5)
+        wall = time.monotonic() - started
+        time.sleep(2.0)  # the last plan written after the last bundle
+        per = {}
+        targets = merged = 0
+        for i in inspectors:
+            plan_path = outs[i] / "plan.json"
+            if plan_path.exists():
+                plan = StandoffPlan.model_validate_json(plan_path.read_text())
+                targets += len(plan.targets)
+                merged += sum(len({s.explorer_id for s in t.sources}) > 1 for t in plan.targets)
+            per[i] = {
+                e: {
+                    "complete_s": complete_s[i].get(e),
+                    "held_bytes": _held_bytes(outs[i] / "explorers" / e) if (outs[i] / "explorers" / e).exists() else 0,
+                }
+                for e in explorers
+            }
+        stopfile.touch()
+        supervisor.stop_all()
+    for proc in replays:
+        proc.wait(timeout=60)
+    cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return {
+        "explorers": n_explorers,
+        "inspectors": n_inspectors,
+        "all_complete": all(len(v) == n_explorers for v in complete_s.values()),
+        "wall_s": wall,
+        "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime),
+        "targets_planned": targets,
+        "targets_naming_several_explorers": merged,
+        "per_inspector": per,
+        "load_after": os.getloadavg(),
+    }
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "replay":
+        replay(Path(sys.argv[2]), sys.argv[3], sys.argv[4], sys.argv[5], Path(sys.argv[6]))
+        return
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=Path, required=True, help="folder with explorer run outputs alpha/ and bravo/")
+    ap.add_argument("--sizes", default="1x1,2x1,2x2,3x2,4x2", help="Explorers x Inspectors, comma separated")
+    ap.add_argument("--timeout", type=float, default=300.0, help="seconds per size")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/persephone-bench-fleet-link"))
+    ap.add_argument("--variant", default=None)
+    results.add_arguments(ap)
+    args = ap.parse_args()
+    run = results.start("fleet_link", variant=args.variant)
+    rows = []
+    for size in args.sizes.split(","):
+        e, i = (int(v) for v in size.split("x"))
+        row = one_size(args.runs, e, i, args.work / size, args.timeout)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    path = run.save({"sizes": rows}, directory=args.results)
+    print(f"saved {path}")
+
+
+if __name__ == "__main__":
+    main()
