@@ -239,6 +239,40 @@ def sim(
     typer.echo("seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in result.seconds.items()))
 
 
+@app.command("sim-fleet")
+def sim_fleet(
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder: <robot>/bag, ground_truth.json; fleet.json")],
+    seed: Annotated[int, typer.Option("--seed", help="seed of the mine and its deposits")] = 0,
+    overlap_m: Annotated[float, typer.Option("--overlap", help="metres of drift A both robots drive")] = 20.0,
+    apart: Annotated[bool, typer.Option("--apart", help="routes that do not overlap (bravo stays on B)")] = False,
+    told: Annotated[bool, typer.Option("--told", help="bravo's start pose is told to the pipeline")] = False,
+    drift: Annotated[bool, typer.Option("--drift", help="odometry drift on both robots")] = False,
+    fleet_config: Annotated[
+        Path | None, typer.Option("--fleet-config", help="YAML FleetSimConfig (overrides the options above)")
+    ] = None,
+    set_: SetOption = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
+) -> None:
+    """Simulate a fleet: two (or, from --fleet-config, more) robots through one network mine (docs/fleet.md)."""
+    import yaml
+
+    from explorer.config import parse_override
+    from explorer.sim.fleet import FleetSimConfig, fleet_mine, simulate_fleet, two_robot_fleet
+
+    if fleet_config is not None:
+        fleet = FleetSimConfig.model_validate(yaml.safe_load(fleet_config.read_text()))
+    else:
+        sets = dict(parse_override(t) for t in set_ or [])
+        mine = fleet_mine(seed=seed, **{k.removeprefix("sim."): v for k, v in sets.items()})
+        fleet = two_robot_fleet(mine, overlap_m=overlap_m, overlapping=not apart, told=told, drift=drift)
+    record = simulate_fleet(fleet, out, progress=not quiet)
+    for robot in record["robots"]:
+        typer.echo(
+            f"{robot['name']}: {len(robot['deposits_seen'])} deposits seen, start pose told: {robot['start_pose_told']}"
+        )
+    typer.echo(f"driven overlap {record['driven_overlap_m']} m; {len(record['deposits'])} deposits in {out}/fleet.json")
+
+
 @app.command("bag-info")
 def bag_info(
     path: Annotated[Path, typer.Argument(help="bag folder, or a simulation output folder holding bag/", exists=True)],
