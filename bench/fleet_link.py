@@ -3,6 +3,7 @@ over a sweep of fleet sizes (Explorers x Inspectors), with the Explorers replayi
 handovers instead of perceiving.
 
     python bench/fleet_link.py --runs RUNS [--sizes 1x1,2x1,2x2,3x2,4x2] [--timeout 300] [--variant NAME]
+    python bench/fleet_link.py plot docs/results/fleet_link.json docs/img/fleet_sweep.png
 
 RUNS holds `explorer run` outputs (bench/fleet.py's fidelity runs: RUNS/alpha, RUNS/bravo). Explorer
 k of a fleet is `explorer-<k>`: a real handover node (`explorer node handover`, its own router on
@@ -190,7 +191,33 @@ def one_size(runs: Path, n_explorers: int, n_inspectors: int, work: Path, timeou
     }
 
 
+def plot(rows: list[dict], path: Path) -> None:
+    """Time until every Inspector held every Explorer's handover, and bytes each Inspector held
+    per Explorer, against the fleet size (Explorers x Inspectors)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = [f"{r['explorers']}x{r['inspectors']}" for r in rows]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax1.bar(labels, [r["wall_s"] for r in rows], color="#4878a8")
+    ax1.set_xlabel("Explorers x Inspectors")
+    ax1.set_ylabel("s until every Inspector holds every Explorer")
+    held = [np.mean([v["held_bytes"] for per in r["per_inspector"].values() for v in per.values()]) / 1e3 for r in rows]
+    ax2.bar(labels, held, color="#a86848")
+    ax2.set_xlabel("Explorers x Inspectors")
+    ax2.set_ylabel("kB held per Explorer per Inspector")
+    fig.suptitle("A fleet on loopback, Explorers replaying recorded handovers (2 shared cores)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
 def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "plot":
+        plot(results.load_path(Path(sys.argv[2])).figures["sizes"], Path(sys.argv[3]))
+        return
     if len(sys.argv) > 1 and sys.argv[1] == "replay":
         replay(Path(sys.argv[2]), sys.argv[3], sys.argv[4], sys.argv[5], Path(sys.argv[6]))
         return
