@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -47,10 +48,17 @@ HALF_RESOLUTION = [
 ]
 
 
+def explorer_run(recording: Path, out: Path, overrides: list[str]) -> None:
+    """`explorer run` on a recording, as its CLI (the bench drives the offline driver from outside)."""
+    import subprocess
+
+    sets = [a for o in overrides for a in ("--set", o)]
+    cmd = [sys.executable, "-m", "explorer", "run", "--input", str(recording), "--out", str(out), "--quiet", *sets]
+    subprocess.run(cmd, check=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+
+
 def fleet_runs(work: Path, seed: int, sensors: dict, overlapping: bool, drift: bool, overrides: list[str]) -> dict:
     """Simulate (once) a two-Explorer fleet and run `explorer run` on both; returns paths and seconds."""
-    from explorer.config import load_config
-    from explorer.run import run_offline
     from explorer.sim.fleet import fleet_mine, simulate_fleet, two_robot_fleet
 
     sim_dir = work / "sim"
@@ -79,7 +87,7 @@ def fleet_runs(work: Path, seed: int, sensors: dict, overlapping: bool, drift: b
         out = runs / robot["name"]
         if not (out / "stats.json").exists():
             tic = time.perf_counter()
-            run_offline(sim_dir / robot["name"], out, load_config(None, overrides + extra), progress=False)
+            explorer_run(sim_dir / robot["name"], out, overrides + extra)
             seconds[f"run_{robot['name']}"] = time.perf_counter() - tic
     return {"sim": sim_dir, "runs": runs, "record": record, "seconds": seconds}
 
@@ -105,7 +113,6 @@ def alignment_row(work: Path, seed: int, overlapping: bool, drift: bool, referen
     the overlapping fleet of the same seed (`reference_work`)."""
     from explorer.config import load_config
     from explorer.fleet.align import alignment_error, register_maps
-    from explorer.run import run_offline
     from explorer.sim.fleet import fleet_mine, simulate_fleet, two_robot_fleet
 
     seconds = {}
@@ -125,7 +132,7 @@ def alignment_row(work: Path, seed: int, overlapping: bool, drift: bool, referen
             simulate_fleet(apart.model_copy(update={"robots": apart.robots[1:]}), sim_dir, progress=False)
             seconds["simulate"] = time.perf_counter() - tic
         if not (bravo_run / "stats.json").exists():
-            run_offline(sim_dir / "bravo", bravo_run, load_config(None, ["robot_id=bravo"]), progress=False)
+            explorer_run(sim_dir / "bravo", bravo_run, ["robot_id=bravo"])
         T_true = np.asarray(json.loads((sim_dir / "fleet.json").read_text())["robots"][0]["T_world_odom"])
         overlap_m = 0.0
         bundle_status = None

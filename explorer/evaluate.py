@@ -21,12 +21,11 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from explorer.map_stats import CondensationTrace
-from explorer.model.polygon import Polygon, plane_basis
+from explorer.model.polygon import Polygon, overlap_in_plane
 
 
 class EvaluationError(ValueError):
@@ -85,32 +84,6 @@ class Deposit:
 def _area_3d(corners: np.ndarray) -> float:
     c = np.asarray(corners, dtype=np.float64)
     return float(0.5 * np.linalg.norm(sum(np.cross(c[i], c[(i + 1) % len(c)]) for i in range(len(c)))))
-
-
-def _signed_area_2d(p: np.ndarray) -> float:
-    x, y = p[:, 0], p[:, 1]
-    return float(0.5 * (x @ np.roll(y, -1) - y @ np.roll(x, -1)))
-
-
-def overlap_in_plane(
-    a_corners: np.ndarray, b_corners: np.ndarray, normal: np.ndarray, centroid: np.ndarray
-) -> tuple[float, float, float]:
-    """Intersection and the two areas (m^2) of two convex quadrilaterals ((4, 3) each) after
-    orthogonal projection onto the plane through `centroid` with `normal`."""
-    e1, e2 = plane_basis(normal)
-    origin = np.asarray(centroid, dtype=np.float64)
-
-    def flat(c: np.ndarray) -> np.ndarray:
-        rel = np.asarray(c, dtype=np.float64) - origin
-        q = np.stack([rel @ e1, rel @ e2], 1)
-        return q[::-1] if _signed_area_2d(q) < 0 else q
-
-    a, b = flat(a_corners), flat(b_corners)
-    area_a, area_b = abs(_signed_area_2d(a)), abs(_signed_area_2d(b))
-    if area_a <= 0 or area_b <= 0:
-        return 0.0, area_a, area_b
-    inter, _ = cv2.intersectConvexConvex(a.astype(np.float32), b.astype(np.float32))
-    return max(float(inter), 0.0), area_a, area_b
 
 
 def iou_in_plane(

@@ -240,6 +240,7 @@ def test_only_the_codec_module_imports_msgpack():
 LOCAL = ("explorer", "explorer_tools", "inspector_stub", "schema")
 # Pure stages and the handover core: arrays and messages in and out, no transport, no driver.
 STAGES = (
+    "explorer.fleet",
     "explorer.see",
     "explorer.locate",
     "explorer.track",
@@ -304,6 +305,7 @@ INSPECTOR_MAY_IMPORT = (
     "explorer.cli_errors",
     "explorer.security_profile",
     "explorer.notify",
+    "explorer.fleet.merge",  # a fleet's Inspector merges deposits two Explorers saw (pure)
 )
 EXPORT_EXTRA = ("torch", "transformers", "onnx", "explorer_tools")
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from explorer.config import MergeConfig
-from explorer.evaluate import overlap_in_plane
+from explorer.model.polygon import overlap_in_plane
 
 
 @dataclass
