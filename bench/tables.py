@@ -168,6 +168,42 @@ def _handover(r: BenchResult) -> str:
     )
 
 
+def _fleet_link(r: BenchResult) -> str:
+    rows = r.figures["sizes"]
+    held = [v["held_bytes"] for row in rows for per in row["per_inspector"].values() for v in per.values()]
+    sizes = ", ".join(f"{row['explorers']}x{row['inspectors']} {row['wall_s']:.0f} s" for row in rows)
+    complete = all(row["all_complete"] for row in rows)
+    return (
+        f"Explorers x Inspectors on loopback, replaying recorded handovers: every Inspector held every Explorer's "
+        f"handover ({'all sizes' if complete else '**not all sizes**'}) after {sizes}; "
+        f"{min(held) / 1e3:.0f}-{max(held) / 1e3:.0f} kB per Explorer per Inspector; "
+        f"targets planned over all Inspectors {', '.join(str(row['targets_planned']) for row in rows)} "
+        "(the 3rd and 4th Explorers replay the first two: their deposits merged, planned once)"
+    )
+
+
+def _fleet(r: BenchResult) -> str:
+    f = r.figures
+    a = f["alignment_summary"]
+    text = (
+        f"alignment from an untold start, routes overlapping 20 m: {a['registered']}/{a['overlapping']} registered, "
+        f"worst {a['max_error_m']:.3f} m / {a['max_error_deg']:.2f} deg "
+        f"(bar 0.10 m / 1 deg: {_verdict(a['max_error_m'], 0.10)}, {_verdict(a['max_error_deg'], 1.0)}); "
+        f"routes apart: {a['apart_refused']}/{a['apart']} refused ({', '.join(a['refusal_reasons']) or 'none'})"
+    )
+    m = f.get("fidelity_merge")
+    if m:
+        per = "; ".join(
+            f"{name} recall {v['recall']:.2f} precision {v['precision']:.2f}" for name, v in m["per_explorer"].items()
+        )
+        text += (
+            f"; two Explorers, {m['truth_deposits']} deposits ({m['seen_by_both']} seen by both): {per} (bar 0.9); "
+            f"polygons beyond the true positives {m['before_merge']['duplicates_or_false']} before merging, "
+            f"{m['after_merge']['duplicates_or_false']} after (recall {m['after_merge']['recall']:.2f})"
+        )
+    return text
+
+
 def _ros2_map(r: BenchResult) -> str:
     f = r.figures
     recording = f.get("source", {}).get("recording")
@@ -351,6 +387,20 @@ ROWS: tuple[Row, ...] = (
         "ros2_map-mine1200-zenoh.json",
         _ros2_map,
         "[ros2.md](ros2.md#the-map-follows-what-changed)",
+    ),
+    Row(
+        "A fleet: alignment, per-Explorer fidelity, merging",
+        "`PYTHONPATH=. python bench/fleet.py --variant tuning`",
+        "fleet-tuning.json",
+        _fleet,
+        "[fleet.md](fleet.md#measured)",
+    ),
+    Row(
+        "A fleet on the link: Explorers x Inspectors",
+        "`PYTHONPATH=. python bench/fleet_link.py --runs RUNS`",
+        "fleet_link.json",
+        _fleet_link,
+        "[fleet.md](fleet.md#measured)",
     ),
 )
 
