@@ -271,6 +271,8 @@ def export(
         raise typer.BadParameter(
             f"{ros2_bag} exists already: the bag is written to a new folder", param_hint="--ros2-bag"
         )
+    if (from_ / "fleet.json").is_file():  # an `inspector listen --fleet` folder (docs/fleet.md)
+        from inspector_stub.fleet import export_fleet_bag as export_bag
     try:
         summary = export_bag(from_, ros2_bag, set_)
     except (FileNotFoundError, ValueError) as exc:  # pydantic's ValidationError included

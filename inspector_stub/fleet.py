@@ -55,7 +55,15 @@ class FleetReceiver:
         config: InspectorConfig,
         trusted: Mapping[str, list] | None = None,
         on_plan: Callable[[FleetPlan], None] | None = None,
+        ros2=None,
     ):
+        """`ros2`: a `ros2_io.Ros2Publisher` the fleet's outputs go out on (None: none)."""
+        self.ros2 = ros2
+        self._map_output = None
+        if ros2 is not None:
+            from inspector_stub.fleet_ros2 import FleetMapOutput
+
+            self._map_output = FleetMapOutput(config.ros2)
         self.session, self.keys, self.out, self.inspector_id, self.config = session, keys, out, inspector_id, config
         self.trusted = dict(trusted or {})
         self.on_plan = on_plan
@@ -136,8 +144,10 @@ class FleetReceiver:
                 update={"assigned_areas": share.assigned_areas, "planned_areas": share.planned_areas}
             )
             write_versions(folder, receiver.versions)
-            self._write(fleet)
+            tiles = self._write(fleet)
             self.latest_plan = fleet
+            if self.ros2 is not None:
+                self._publish_ros2(fleet, tiles)
         log.info(
             "Explorer %s v%d planned with %s: %d targets; areas by Explorer %s",
             explorer,
@@ -149,14 +159,30 @@ class FleetReceiver:
         if self.on_plan is not None:
             self.on_plan(fleet)
 
-    def _write(self, fleet: FleetPlan) -> None:
+    def _publish_ros2(self, fleet: FleetPlan, tiles: dict) -> None:
+        """The fleet's ROS 2 outputs (inspector_stub/fleet_ros2.py); a failure is counted, logged."""
+        from inspector_stub.fleet_ros2 import fleet_plan_messages
+
+        stamp = max(b.created_ns for b in self.complete.values())
+        try:
+            self.ros2.publish(fleet_plan_messages(fleet.plan, self.complete, self.config.ros2, stamp))
+            self.ros2.publish(self._map_output.messages(self.inspector_id, tiles, self.complete, stamp))
+            self._map_output.commit()
+        except Exception as exc:  # an output that fails must not stop the planning
+            self.stats.count_error(f"ros2_{type(exc).__name__}")
+            log.warning("fleet ROS 2 outputs not published: %s", exc)
+
+    def _write(self, fleet: FleetPlan) -> dict:
+        """OUT/plan.*, OUT/map.pcd (every Explorer's map in the mission frame), OUT/fleet.json.
+        Returns each Explorer's decoded tiles (in its own frame)."""
         plan = fleet.plan
-        clouds = []
+        clouds, tiles = [], {}
         for explorer, bundle in sorted(self.complete.items()):
+            tiles[explorer] = decode_map_tiles(bundle, self.stores[explorer])
             t = world_from_odom(bundle)
             if t is None:
                 continue
-            points = join_tiles(decode_map_tiles(bundle, self.stores[explorer])).astype(np.float64)
+            points = join_tiles(tiles[explorer]).astype(np.float64)
             clouds.append((points @ t[:3, :3].T + t[:3, 3]).astype(np.float32))
         points = np.concatenate(clouds) if clouds else np.zeros((0, 3), np.float32)
         write_pcd(self.out / "map.pcd", {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]})
@@ -181,6 +207,7 @@ class FleetReceiver:
             for explorer, share in sorted(fleet.shares.items())
         }
         write_atomic(self.out / "fleet.json", json.dumps(summary, indent=1).encode())
+        return tiles
 
     def run(self, stop: threading.Event) -> None:
         """Every receiver's loop, each on its thread, until `stop`."""
@@ -251,6 +278,11 @@ def listen_fleet(
             threading.Thread(
                 target=_report_link, args=(session, endpoint, stop), name="link-watch", daemon=True
             ).start()
+        ros2 = None
+        if config.ros2.enabled:
+            from inspector_stub.ros2_io import Ros2Publisher
+
+            ros2 = Ros2Publisher(config.ros2)
         fleet = FleetReceiver(
             session,
             keys,
@@ -259,6 +291,7 @@ def listen_fleet(
             config,
             trusted,
             on_plan=lambda f: planned.append({e: s.bundle_version for e, s in f.shares.items()}),
+            ros2=ros2,
         )
 
         def status() -> InspectorStatus:
@@ -272,6 +305,7 @@ def listen_fleet(
                 assigned_areas=None,
                 planned_areas=[],
                 explorers={e: vars(s) for e, s in sorted(plan.shares.items())} if plan else {},
+                ros2=ros2.stats() if ros2 is not None else None,
             )
 
         stats_queryable = channels.queryable(
@@ -292,6 +326,45 @@ def listen_fleet(
             notify.stopping()
             stats_queryable.undeclare()
             fleet.close()
+            if ros2 is not None:
+                ros2.close()
     result = status().as_wire()
     write_atomic(out / "inspector_stats.json", json.dumps(result, indent=1).encode())
     return result
+
+
+def export_fleet_bag(out: Path, bag: Path, overrides: list[str] | None = None) -> dict:
+    """`inspector export --ros2-bag` of a fleet folder (OUT/fleet.json): the plan, its markers
+    and every Explorer's map as the live fleet output has them (inspector_stub/fleet_ros2.py),
+    as an MCAP rosbag2, stamped with the newest bundle's creation time."""
+    from inspector_stub.fleet_ros2 import FleetMapOutput, fleet_plan_messages
+    from inspector_stub.ros2_io import output_config, write_bag
+    from schema.messages import StandoffPlan
+
+    plan = StandoffPlan.model_validate_json((out / "plan.json").read_text())
+    bundles = {
+        v.explorer_id: HandoverBundle.model_validate_json(
+            (out / "explorers" / v.explorer_id / "bundle.json").read_text()
+        )
+        for v in plan.bundles
+    }
+    for v in plan.bundles:
+        if bundles[v.explorer_id].bundle_version != v.bundle_version:
+            raise ValueError(
+                f"{out}: plan.json planned {v.explorer_id} v{v.bundle_version}, its bundle.json is another"
+            )
+    config = output_config(out, overrides)
+    stamp = max(b.created_ns for b in bundles.values())
+    tiles = {e: decode_map_tiles(b, ChunkStore(out / "explorers" / e / "chunks")) for e, b in bundles.items()}
+    messages = fleet_plan_messages(plan, bundles, config, stamp)
+    messages += FleetMapOutput(config).messages(plan.inspector_id, tiles, bundles, stamp)
+    mcap = write_bag(messages, bag, stamp)
+    return {
+        "bag": str(bag),
+        "mcap": str(mcap),
+        "bundle_version": plan.bundle_version,
+        "topics": {m.topic: m.msgtype for m in messages},
+        "targets": len(plan.targets),
+        "map_points": sum(len(t.points) for ts in tiles.values() for t in ts),
+        "tiles": sum(len(ts) for ts in tiles.values()),
+    }

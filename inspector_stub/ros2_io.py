@@ -84,7 +84,9 @@ class Ros2Publisher:
         return total
 
     def _is_tile(self, key: str) -> bool:
-        return f"/{self.config.tiles_topic}/t_" in "/" + key
+        # `<tiles_topic>/t_*`, or a fleet's `<tiles_topic>/<explorer>/t_*` (inspector_stub/fleet_ros2.py)
+        head, _, tail = ("/" + key).partition(f"/{self.config.tiles_topic}/")
+        return bool(_) and (tail.startswith("t_") or "/t_" in tail)
 
     def stats(self) -> dict:
         with self._lock:

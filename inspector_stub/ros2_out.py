@@ -219,13 +219,19 @@ def polygon_markers(
     arrow_m: float = 0.5,
     line_width_m: float = 0.03,
     text_height_m: float = 0.25,
+    ns_prefix: str = "",
+    delete_all: bool = True,
 ):
     """visualization_msgs/msg/MarkerArray: DELETEALL, then per polygon (in the given order) its
     outline (LINE_STRIP through corners 0-1-2-3-0), normal (ARROW from the centroid to
     centroid + arrow_m * normal) and label (TEXT_VIEW_FACING at the arrow's tip), all in the
-    mineral's colour (the label in white for legibility) with id `marker_id(deposit_id, part)`."""
+    mineral's colour (the label in white for legibility) with id `marker_id(deposit_id, part)`.
+    `ns_prefix`: put before every namespace (`<prefix>/deposit_outline`: a fleet names the
+    Explorer there, so two Explorers' deposit ids do not collide); `delete_all`: False leaves
+    the DELETEALL out (a fleet's array has one, first)."""
     m = _t("visualization_msgs/msg/Marker")
-    markers = [_marker(frame_id, stamp_ns, "", 0, m.ARROW, m.DELETEALL)]
+    markers = [_marker(frame_id, stamp_ns, "", 0, m.ARROW, m.DELETEALL)] if delete_all else []
+    spaces = {k: f"{ns_prefix}/{v}" if ns_prefix else v for k, v in MARKER_NAMESPACES.items()}
     for p in polygons:
         ident = marker_id(p.deposit_id, p.part)
         rgba = (*mineral_colour(p.mineral), 1.0)
@@ -236,7 +242,7 @@ def polygon_markers(
             _marker(
                 frame_id,
                 stamp_ns,
-                MARKER_NAMESPACES["outline"],
+                spaces["outline"],
                 ident,
                 m.LINE_STRIP,
                 m.ADD,
@@ -250,7 +256,7 @@ def polygon_markers(
             _marker(
                 frame_id,
                 stamp_ns,
-                MARKER_NAMESPACES["normal"],
+                spaces["normal"],
                 ident,
                 m.ARROW,
                 m.ADD,
@@ -263,7 +269,7 @@ def polygon_markers(
             _marker(
                 frame_id,
                 stamp_ns,
-                MARKER_NAMESPACES["label"],
+                spaces["label"],
                 ident,
                 m.TEXT_VIEW_FACING,
                 m.ADD,
