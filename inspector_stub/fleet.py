@@ -166,7 +166,7 @@ class FleetReceiver:
         stamp = max(b.created_ns for b in self.complete.values())
         try:
             self.ros2.publish(fleet_plan_messages(fleet.plan, self.complete, self.config.ros2, stamp))
-            self.ros2.publish(self._map_output.messages(self.inspector_id, tiles, self.complete, stamp))
+            self.ros2.publish_map_messages(self._map_output.messages(self.inspector_id, tiles, self.complete, stamp))
             self._map_output.commit()
         except Exception as exc:  # an output that fails must not stop the planning
             self.stats.count_error(f"ros2_{type(exc).__name__}")

@@ -76,8 +76,13 @@ class Ros2Publisher:
         """Put the tile clouds that changed since the last call (and the index and overview when
         any did; nothing when none did). Returns the bytes put; counted as map bytes."""
         messages = self.tiled_map.messages(inspector_id, tiles, stamp_ns, version)
-        total = self.publish(messages)
+        total = self.publish_map_messages(messages)
         self.tiled_map.commit()
+        return total
+
+    def publish_map_messages(self, messages: list[RosMessage]) -> int:
+        """Put map messages (tile clouds, index, overview; a fleet's per Explorer), counted as map bytes."""
+        total = self.publish(messages)
         with self._lock:
             self.map_bytes_out += total
             self.tiles_published += sum(1 for m in messages if self._is_tile(m.key))

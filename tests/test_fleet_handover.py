@@ -153,6 +153,11 @@ def test_two_explorers_two_inspectors_every_area_planned_once_and_reassigned(tmp
         for name, proc in procs.items():
             if name.startswith("feeder"):
                 proc.wait(timeout=30)
+    # inspector-1 stopped cleanly: nothing refused, and its ROS 2 outputs carried both Explorers' maps
+    stats = _read(outs["inspector-1"] / "inspector_stats.json")
+    assert stats["errors"] == {} and sorted(stats["explorers"]) == sorted(EXPLORERS), stats
+    tiles = sum(len(_bundle(outs["inspector-1"], e).tiles) for e in EXPLORERS)
+    assert stats["ros2"]["tiles_published"] >= tiles and stats["ros2"]["map_bytes_out"] > 0, stats["ros2"]
 
 
 @pytest.fixture(scope="module")
