@@ -3,7 +3,8 @@
 and two `inspector listen --fleet` processes that connect to both routers, each its own OS
 process and Zenoh session over loopback. Every area of both Explorers is planned by exactly one
 live Inspector; once inspector-2 is SIGKILLed, both Explorers hand its areas to inspector-1, which
-plans every area of both. And under access control, an Explorer's certificate cannot publish, serve
+plans every area of both; restarted, inspector-2 gets areas of both again and resumes from each
+Explorer's own chunk store, fetching nothing twice. And under access control, an Explorer's certificate cannot publish, serve
 or declare presence under another Explorer's name. Waits are polls with deadlines; durations are
 printed, never asserted."""
 
@@ -147,6 +148,18 @@ def test_two_explorers_two_inspectors_every_area_planned_once_and_reassigned(tmp
         for explorer in EXPLORERS:
             log = (tmp_path / f"handover-{explorer}.log").read_text()
             assert f"Inspector {KILLED} gone for" in log, log[-2000:]
+
+        # inspector-2 comes back on its folder: both Explorers give it areas again, and it resumes
+        # from each Explorer's own chunk store (nothing of either map crosses the link again).
+        again = first.inspector(
+            outs[KILLED], KILLED, "--fleet", "--connect", second.endpoint, zenoh_config=INSPECTOR_ZENOH, name=KILLED
+        )
+        procs[KILLED] = again.start(supervisor)
+        shares = _wait(lambda: _shares(outs, INSPECTORS), 120, "both Explorers assigning to both again", procs)
+        assert all(all(by.values()) for by in shares.values()), shares
+        for explorer in EXPLORERS:
+            records = json.loads((outs[KILLED] / "explorers" / explorer / "versions.json").read_text())
+            assert records and records[0]["fetched"] == 0 and records[0]["held"] == records[0]["hashes"], records
     finally:
         stopfile.touch()
         supervisor.stop_all()
