@@ -161,7 +161,7 @@ class KeyIdentity:
 # The router's access control can only look at a key (and the certificate of who sends on it);
 # what a payload says about its sender it cannot see. So every receiver compares the identity a
 # key names with the identities its payload claims, and drops a message whose claims differ:
-# an Inspector allowed to put on `handover/ack/inspector-1` must not be able to ack as
+# an Inspector allowed to put on `<explorer>/handover/ack/inspector-1` must not be able to ack as
 # inspector-3 by writing that name inside. A row's `identity` is that rule; IDENTITY_RULES
 # gathers them for docs/security.md (`render_identity_table`; tests/test_identity_binding.py keeps
 # the two equal and proves every listed check refuses a forged message).
