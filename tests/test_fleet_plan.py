@@ -1,5 +1,6 @@
 """One Inspector's tour over several Explorers' bundles (inspector_stub/fleet_plan.py) and the
-`--explorer-key NAME=PATH` parsing of `inspector listen` (issue 23 part 2)."""
+`--explorer-key NAME=PATH` parsing of `inspector listen`, and each Explorer taken only with
+its own keys (issue 23 parts 1-2)."""
 
 from __future__ import annotations
 
@@ -81,3 +82,60 @@ def test_explorer_keys_name_their_explorer(tmp_path):
         parse_explorer_keys([f"explorer-1={tmp_path / 'missing.pub'}"])
     with pytest.raises(ValueError, match="free of"):
         parse_explorer_keys([f"explorer/1={a}"])
+
+
+def test_each_explorer_is_taken_only_with_its_own_keys(tmp_path):
+    """FleetReceiver over real Zenoh sessions (one process): explorer-a signs with the key the
+    Inspector trusts for it and is planned; explorer-b signs with a key the Inspector does not
+    hold for explorer-b and is refused; explorer-c, alive but named by no key, is not taken."""
+    import threading
+    import time
+
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+    from ports import free_port
+
+    from explorer.channels import Keys
+    from explorer.handover.bundle import store_map_tiles
+    from explorer.handover.chunk_store import ChunkStore
+    from explorer.handover.service import HandoverService
+    from explorer.transport import open_session
+    from inspector_stub.fleet import FleetReceiver
+
+    keys = Keys("m")
+    key_a, key_b = Ed25519PrivateKey.generate(), Ed25519PrivateKey.generate()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    stop = threading.Event()
+    with open_session(mode="router", listen=[endpoint]) as explorer, open_session(connect=[endpoint]) as inspector:
+        services = {}
+        for name, key, y in (("explorer-a", key_a, 0.0), ("explorer-b", key_b, 40.0), ("explorer-c", None, 80.0)):
+            store = ChunkStore(tmp_path / name)
+            graph, _ = scene(y)
+            tiles = store_map_tiles(np.array([[1.0, y + 2, 0.5], [13.0, y + 2, 0.5]]), HandoverConfig(), store)
+            polygons = [p for d in graph.deposits for p in d.polygons]
+            services[name] = HandoverService(explorer, keys, store, name, signing_key=key)
+            services[name].publish(make_bundle(1, "m", name, time.time_ns(), graph, polygons, tiles, HandoverConfig()))
+        trusted = {"explorer-a": [key_a.public_key()], "explorer-b": [key_a.public_key()]}
+        fleet = FleetReceiver(inspector, keys, tmp_path / "out", "inspector-1", InspectorConfig(), trusted)
+        thread = threading.Thread(target=fleet.run, args=(stop,))
+        thread.start()
+        try:
+            deadline = time.monotonic() + 60
+            while not (
+                fleet.latest_plan is not None
+                and fleet.receivers["explorer-b"].stats.errors.get("unknown_signing_key")
+                and fleet.stats.errors.get("untrusted_explorer")
+            ):
+                assert time.monotonic() < deadline, (fleet.latest_plan, fleet.status_fields())
+                time.sleep(0.1)
+        finally:
+            stop.set()
+            thread.join(timeout=30)
+            fleet.close()
+            for service in services.values():
+                service.close()
+    assert sorted(fleet.receivers) == ["explorer-a", "explorer-b"]  # explorer-c: alive, but no key names it
+    assert sorted(fleet.complete) == ["explorer-a"]
+    plan = fleet.latest_plan.plan
+    assert {s.explorer_id for t in plan.targets for s in t.sources} == {"explorer-a"} and len(plan.targets) == 4
+    assert (tmp_path / "out" / "explorers" / "explorer-a" / "bundle.json").is_file()
+    assert not (tmp_path / "out" / "explorers" / "explorer-b" / "bundle.json").exists()
