@@ -145,7 +145,8 @@ def register_maps(
             f"(at least {config.min_overlap_points})",
             overlap_points=len(overlap),
         )
-    # The reference around the overlap only, so ICP's target holds no drift the other never saw.
+    # The reference around the overlap only: ICP's pairs, fitness and pinned directions then speak
+    # of what both maps hold, not of drifts only the reference mapped.
     near_src, _ = cKDTree(src_world).query(
         ref, distance_upper_bound=config.overlap_margin_m + config.max_correspondence_m[0]
     )
