@@ -396,6 +396,13 @@ ROWS: tuple[Row, ...] = (
         "[fleet.md](fleet.md#measured)",
     ),
     Row(
+        "A fleet on seeds nobody tuned on",
+        "`PYTHONPATH=. python bench/fleet.py --variant heldout --align-seeds 40,41,42 --apart-seeds 40 --fidelity-seed 40`",
+        "fleet-heldout.json",
+        _fleet,
+        "[fleet.md](fleet.md#measured)",
+    ),
+    Row(
         "A fleet on the link: Explorers x Inspectors",
         "`PYTHONPATH=. python bench/fleet_link.py --runs RUNS`",
         "fleet_link.json",
