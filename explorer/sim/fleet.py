@@ -47,7 +47,7 @@ from explorer.sim.run import (
     sensor_times,
 )
 from explorer.sim.trajectory import Route, Trajectory, odometry
-from explorer.sim.world import World, _seen, place_deposits
+from explorer.sim.world import World, camera_sees, place_deposits
 
 FLEET_FORMAT = "explorer-sim-fleet"
 FLEET_VERSION = 1
@@ -255,7 +255,9 @@ def simulate_fleet(fleet: FleetSimConfig, out_dir: Path, progress: bool = True) 
             world, robot_dir / "bag", config, config.seed, mounts, cam, drive, deposits, sheet, progress
         )
         T_wc = T_wb_cam @ mounts["T_base_camera"]
-        mine = [d for d in deposits if _seen(world, d, T_wc[:, :3, :3], T_wc[:, :3, 3], cam, sim.deposit_max_view_m)]
+        mine = [
+            d for d in deposits if camera_sees(world, d, T_wc[:, :3, :3], T_wc[:, :3, 3], cam, sim.deposit_max_view_m)
+        ]
         entries = []
         for d in mine:
             seen_by[d.id].append(robot.name)

@@ -381,7 +381,7 @@ def _candidate(world, s, accepted, cam_R, cam_t, camera, config, rng, up, ranges
         dep.radius = min(dep.radius, max((height - 0.3) / 1.5, 0.15))
     if any(np.linalg.norm(dep.center - o.center) < dep.bound_radius + o.bound_radius + 0.15 for o in accepted):
         return None
-    if not _seen(world, dep, cam_R, cam_t, camera, config.deposit_max_view_m):
+    if not camera_sees(world, dep, cam_R, cam_t, camera, config.deposit_max_view_m):
         return None
     nominal = dep.length * dep.width if mineral == "iron" else np.pi * dep.radius**2 * dep.aspect
     _, area = world.deposit_surface(dep, np.random.default_rng([world.seed, 99, len(accepted)]), spacing=0.03)
@@ -390,7 +390,7 @@ def _candidate(world, s, accepted, cam_R, cam_t, camera, config, rng, up, ranges
     return dep
 
 
-def _seen(world: World, dep: Deposit, cam_R: np.ndarray, cam_t: np.ndarray, camera, max_view: float) -> bool:
+def camera_sees(world: World, dep: Deposit, cam_R: np.ndarray, cam_t: np.ndarray, camera, max_view: float) -> bool:
     """Some camera pose sees the deposit centre: in front, inside the image, close, unoccluded."""
     rel = dep.center[None, :] - cam_t
     dist = np.linalg.norm(rel, axis=1)
