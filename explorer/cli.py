@@ -259,12 +259,15 @@ def sim_fleet(
     from explorer.config import parse_override
     from explorer.sim.fleet import FleetSimConfig, fleet_mine, simulate_fleet, two_robot_fleet
 
-    if fleet_config is not None:
-        fleet = FleetSimConfig.model_validate(yaml.safe_load(fleet_config.read_text()))
-    else:
-        sets = dict(parse_override(t) for t in set_ or [])
-        mine = fleet_mine(seed=seed, **{k.removeprefix("sim."): v for k, v in sets.items()})
-        fleet = two_robot_fleet(mine, overlap_m=overlap_m, overlapping=not apart, told=told, drift=drift)
+    try:
+        if fleet_config is not None:
+            fleet = FleetSimConfig.model_validate(yaml.safe_load(fleet_config.read_text()))
+        else:
+            sets = dict(parse_override(t) for t in set_ or [])
+            mine = fleet_mine(seed=seed, **{k.removeprefix("sim."): v for k, v in sets.items()})
+            fleet = two_robot_fleet(mine, overlap_m=overlap_m, overlapping=not apart, told=told, drift=drift)
+    except ValueError as exc:  # pydantic's ValidationError is one
+        raise typer.BadParameter(str(exc)) from exc
     record = simulate_fleet(fleet, out, progress=not quiet)
     for robot in record["robots"]:
         typer.echo(
