@@ -178,6 +178,11 @@ def listen(
         raise typer.BadParameter(
             "with --fleet every key names its Explorer: --explorer-key NAME=PATH", param_hint="--explorer-key"
         )
+    if fleet and (exit_after is not None or index is not None):
+        raise typer.BadParameter(
+            "--exit-after-version and --index are for one Explorer (a fleet plans what each Explorer assigns it)",
+            param_hint="--fleet",
+        )
     if not fleet and len(connect) > 1:
         raise typer.BadParameter("several --connect endpoints are for a fleet: add --fleet", param_hint="--connect")
     trusted = [load_public_key(p) for p in unnamed]
