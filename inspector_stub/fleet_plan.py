@@ -85,7 +85,8 @@ def plan_fleet(bundles: Mapping[str, HandoverBundle], inspector_id: str, config:
     if not bundles:
         raise ValueError("plan_fleet needs at least one Explorer's bundle")
     explorers = sorted(bundles)
-    polygons: list[tuple[str, InspectionPolygon, int]] = []  # (explorer, polygon in world, own?)
+    # (explorer, polygon in the mission frame, its area's priority rank, whether the area is own)
+    polygons: list[tuple[str, InspectionPolygon, int, bool]] = []
     shares: dict[str, ExplorerShare] = {}
     for explorer in explorers:
         bundle = bundles[explorer]
@@ -96,19 +97,17 @@ def plan_fleet(bundles: Mapping[str, HandoverBundle], inspector_id: str, config:
             continue
         shares[explorer] = ExplorerShare(bundle.bundle_version, own, planned)
         ranks = {a.area_id: a.priority_rank for a in bundle.scene_graph.areas}
-        wanted = set(planned)
-        everything = own is None  # an Explorer that assigns nothing by id: all of it
+        everything = own is None  # an Explorer that assigns nothing by id: all of it, as its own
+        wanted, mine = set(planned), set(own or [])
         for p in bundle.polygons:
             if everything or p.area_id in wanted:
-                mine = everything or p.area_id in (own or [])
-                polygons.append((explorer, polygon_in_world(p, t), ranks.get(p.area_id, -1) if mine else -2))
-    # Own areas by rank (every Explorer's rank r together), then the others' after the largest.
-    own_ranks = [r for _, _, r in polygons if r >= 0]
-    shift = 1 + max(own_ranks, default=0)
-    ranks = []
-    for explorer, p, r in polygons:
-        other_rank = {a.area_id: a.priority_rank for a in bundles[explorer].scene_graph.areas}.get(p.area_id, -1)
-        ranks.append(r if r != -2 else (shift + other_rank if other_rank >= 0 else -1))
+                polygons.append(
+                    (explorer, polygon_in_world(p, t), ranks.get(p.area_id, -1), everything or p.area_id in mine)
+                )
+    # Own areas by rank (every Explorer's rank r together), then the others' after the largest own
+    # rank; a polygon of no area (-1) last.
+    shift = 1 + max((r for _, _, r, own in polygons if own), default=0)
+    ranks = [r if r < 0 or own else shift + r for _, _, r, own in polygons]
     segmenters = sorted({bundles[e].scene_graph.segmenter for e in explorers} - {""})
     plan = StandoffPlan(
         mission_id=bundles[explorers[0]].mission_id,
@@ -120,16 +119,16 @@ def plan_fleet(bundles: Mapping[str, HandoverBundle], inspector_id: str, config:
     if not polygons:
         return FleetPlan(plan, shares)
     targets = plan_targets(
-        np.array([p.centroid for _, p, _ in polygons]),
-        np.array([p.normal for _, p, _ in polygons]),
-        np.array([p.corners for _, p, _ in polygons]),
+        np.array([p.centroid for _, p, _, _ in polygons]),
+        np.array([p.normal for _, p, _, _ in polygons]),
+        np.array([p.corners for _, p, _, _ in polygons]),
         np.array(ranks),
         config.eta_m,
         config.footprint_m,
     )
     out = []
     for t in targets:
-        explorer, p, _ = polygons[t.index]
+        explorer, p, _, _ = polygons[t.index]
         out.append(
             StandoffTarget(
                 deposit_id=p.deposit_id,

@@ -104,19 +104,12 @@ def fleet_plan_messages(
     """Poses, path and markers of a fleet plan (`plan.targets[i].sources[0]` names the Explorer
     whose polygon was planned), and the Explorers' frames on /tf_static."""
     ns, frame = output_namespace(plan.inspector_id, config), config.frame_id
+    polygons = {e: {(p.deposit_id, p.part): p for p in b.polygons} for e, b in bundles.items()}
     by_explorer: dict[str, list] = {}
     for target in sorted(plan.targets, key=lambda t: t.order):
         explorer = target.sources[0].explorer_id if target.sources else ""
-        bundle = bundles.get(explorer)
-        t = world_from_odom(bundle) if bundle is not None else None
-        polygon = next(
-            (
-                p
-                for p in (bundle.polygons if bundle else [])
-                if (p.deposit_id, p.part) == (target.deposit_id, target.part)
-            ),
-            None,
-        )
+        polygon = polygons.get(explorer, {}).get((target.deposit_id, target.part))
+        t = world_from_odom(bundles[explorer]) if polygon is not None else None
         if polygon is None or t is None:
             raise ValueError(f"the plan targets {explorer}'s polygon {target.deposit_id}.{target.part}, which it lacks")
         by_explorer.setdefault(explorer, []).append(polygon_in_world(polygon, t))
