@@ -14,7 +14,7 @@ APT_PACKAGES := libusb-1.0-0 libgl1 libegl1 libgomp1 iproute2 nftables ethtool o
 # no test reaches a package registry.
 CLIP_BPE_DIR := .cache/clip-bpe
 
-.PHONY: setup system-deps run test test-fast schema config-docs lint clean
+.PHONY: setup system-deps run test test-fast schema config-docs bench-tables lint clean
 
 setup: system-deps $(VENV)/.installed tests/node/node_modules/.installed $(CLIP_BPE_DIR)/.downloaded
 
@@ -63,6 +63,11 @@ schema: setup
 # Regenerate docs/config.md from the pydantic configs (tests/test_config_docs.py checks it).
 config-docs: setup
 	$(BIN)/python -m explorer.config_docs
+
+# Regenerate the figure tables of docs/benchmarks.md and docs/scale.md from docs/results/*.json
+# (tests/test_bench_tables.py checks them).
+bench-tables: setup
+	$(BIN)/python -m bench.tables
 
 # Style, as CI checks it: the layout of `ruff format` (120 columns) and ruff's rules, long lines
 # included (160 at most). `ruff format explorer explorer_tools inspector_stub schema tests bench` fixes the layout.
