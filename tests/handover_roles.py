@@ -130,7 +130,13 @@ def inspector(
         thread.start()
         thread.join(timeout=timeout_s)
         stop.set()
-        time.sleep(1.0)  # let the ack leave before the session closes
+        if completed:
+            # The ack is out; the Explorer role leaves once it holds the ack of its last version:
+            # until its presence token is gone, so this session does not close on an ack in flight.
+            explorer_alive = Keys(MISSION).alive("explorer-1", "handover")
+            deadline = time.monotonic() + 30
+            while list(session.liveliness().get(explorer_alive, timeout=1.0)) and time.monotonic() < deadline:
+                time.sleep(0.1)
         receiver.close()
         print(
             json.dumps(
