@@ -215,6 +215,45 @@ def _bundle(r: BenchResult) -> str:
     )
 
 
+def _see(r: BenchResult) -> str:
+    """Three-graph vs reference usage and int8 vs fp32, on the minimum CPU time of the repeats."""
+    cells = {
+        (c["precision"], c["backend"], c["width"], c["height"], c["prompts"]): min(c["cpu_s"])
+        for c in r.figures["latency"]
+    }
+    sizes = sorted({(w, h) for _, _, w, h, _ in cells})
+    counts = sorted({p for *_, p in cells if p >= 2})
+    parts = []
+    for precision in ("fp32", "int8"):
+        for w, h in sizes:
+            ratios = [cells[(precision, "single", w, h, p)] / cells[(precision, "three", w, h, p)] for p in counts]
+            met = all(x >= 0.7 * p for x, p in zip(ratios, counts, strict=True))
+            shown = " / ".join(f"{x:.2f}x" for x in ratios)
+            parts.append(f"{precision} {w}x{h} {shown} ({'met' if met else '**missed**'})")
+    int8 = [cells[("fp32", "three", w, h, p)] / cells[("int8", "three", w, h, p)] for w, h in sizes for p in counts]
+    peak = {(m["precision"], m["backend"]): m["peak"] for m in r.figures["memory_mib"]}
+    return (
+        f"three-graph vs reference, P = {' / '.join(map(str, counts))} prompts, CPU time: {'; '.join(parts)} "
+        f"(bar 0.7 P); int8 vs fp32 (three-graph) {_span(int8)}x in CPU time (bar 1.8x: "
+        f"{_verdict(min(int8), 1.8, below=False)}); peak RSS three-graph int8 {peak[('int8', 'three')]:.0f} MiB vs fp32 "
+        f"{peak[('fp32', 'three')]:.0f} MiB; {r.figures['threads']} onnxruntime threads, best of {r.figures['repeats']}"
+    )
+
+
+def _overlabel(r: BenchResult) -> str:
+    f = r.figures
+    parts = []
+    for name, rows in f["segmenters"].items():
+        off, on = rows["off"], rows["on"]
+        parts.append(
+            f"{name}: Track {1e3 * off['track_median']:.0f} -> {1e3 * on['track_median']:.0f} ms CPU per frame "
+            f"({off['track_median'] / on['track_median']:.2f}x; p95 {off['track_p95'] / on['track_p95']:.2f}x), one Model "
+            f"pass {off['model']:.2f} -> {on['model']:.2f} s ({off['model'] / on['model']:.2f}x), polygons "
+            f"{off['polygons']} / {on['polygons']}, recall {off['recall']:.3f} / {on['recall']:.3f}"
+        )
+    return f"{f['frames']} frames, cost bounds off -> on: " + "; ".join(parts)
+
+
 def _scale_headline(r: BenchResult) -> str:
     bars = r.figures.get("bars", {})
     return (
@@ -242,7 +281,7 @@ ROWS: tuple[Row, ...] = (
         "See: three graphs vs reference usage; int8 vs fp32",
         "`PYTHONPATH=. python bench/see.py --repeats 3`",
         "see.json",
-        None,
+        _see,
         "[models.md](models.md#measured-figures)",
     ),
     Row(
@@ -277,7 +316,7 @@ ROWS: tuple[Row, ...] = (
         "Track + Model with an over-labelling segmenter",
         "`PYTHONPATH=. python bench/overlabel.py --recording-frames 40`",
         "overlabel.json",
-        None,
+        _overlabel,
         "[geometry.md](geometry.md#bounded-cost-whatever-the-segmenter-says)",
     ),
     Row(
