@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import shlex
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -398,11 +399,14 @@ def headline_table(found: Results) -> str:
     lines = ["| what | command | measured (bar) | saved result | details |", "|---|---|---|---|---|"]
     for row in ROWS:
         result = found.get(row.source) if row.source else None
+        command = row.command
         if result is not None and row.headline is not None:
             cell, where = row.headline(result), _provenance(result)
+            if row.command != "same run":  # the command line the result was made with
+                command = f"`PYTHONPATH=. python {shlex.join(result.command)}`"
         else:
             cell, where = NOT_RE_MEASURED, "none"
-        lines.append(f"| {row.what} | {row.command} | {cell} | {where} | {row.details} |")
+        lines.append(f"| {row.what} | {command} | {cell} | {where} | {row.details} |")
     return "\n".join(lines) + "\n"
 
 
