@@ -359,7 +359,7 @@ ROWS: tuple[Row, ...] = (
     ),
     Row(
         "Long missions",
-        "`PYTHONPATH=. python bench/scale.py --recording runs/mine600 --variant 10min-light ...`",
+        "`PYTHONPATH=. python bench/scale.py --recording runs/mine1200-600s --variant 10min-light ...`",
         "scale-10min-light.json",
         _scale_headline,
         "[scale.md](scale.md)",
