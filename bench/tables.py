@@ -448,6 +448,22 @@ def scale_tables(found: Results) -> str:
                 f"{p['no_change_cpu_s']:.3f} | {p['no_change_cpu_s'] / p['full_encode_cpu_s']:.4f} |"
             )
         lines.append("")
+    proc = f.get("processes")
+    if proc:
+        final, hand = proc["final"].get("map", {}), proc["final"].get("handover", {})
+        peak: dict[str, float] = {}
+        for sample in proc["samples"]:
+            for name, mb in sample["rss_mb"].items():
+                peak[name] = max(peak.get(name, 0.0), mb)
+        lines += [
+            f"Processes (`explorer serve --rate 0` + `inspector listen`, loopback Zenoh): serve exited "
+            f"{proc['serve_rc']} after {proc['wall_s']:.0f} s of wall time for the {f['mission_s']:.0f} s mission; the map "
+            f"node mapped {final.get('frames')} scans into {final.get('map_points', 0) / 1e6:.2f} M voxels; the handover "
+            f"node made version {hand.get('bundle_version')}, encoding {hand.get('tiles_encoded')} tiles and re-using "
+            f"{hand.get('tiles_reused')}; the Inspector fetched {(proc.get('inspector') or {}).get('fetched')} chunks. "
+            "Peak RSS MB: " + ", ".join(f"{name} {mb:.0f}" for name, mb in sorted(peak.items())) + ".",
+            "",
+        ]
     bars = f.get("bars", {})
     limits = {
         "scan_cost_last_over_first": ("map per-scan CPU, median, last 5 minutes / first 5", 1.3),
