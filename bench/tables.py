@@ -257,6 +257,38 @@ def _overlabel(r: BenchResult) -> str:
     return f"{f['frames']} frames, cost bounds off -> on: " + "; ".join(parts)
 
 
+def _relay(r: BenchResult) -> str:
+    f = r.figures
+    parts = []
+    m = f.get("measured") or {}
+    d = m.get("disjoint")
+    if d:
+        ratios = list(d["hop_ratio"].values())
+        parts.append(
+            f"{d['relays']}-relay chain, {d['loss_pct']} % loss, {d['rate']} per hop, one hop up at a time: bytes per hop "
+            f"{' / '.join(f'{x:.2f}' for x in ratios)}x the payload (bar 1.3x: {_verdict(max(ratios), 1.3)}), complete "
+            f"{d['completed_s']:.1f} s after {d['window_s_before_completion']:.1f} s of windows, ack at the Explorer "
+            f"{d['acked_s']:.1f} s"
+        )
+    if m.get("path"):
+        parts.append(
+            f"every hop up at once: {_span(list(m['path']['hop_ratio'].values()), 1)}x per hop, complete in "
+            f"{m['path']['completed_s']:.1f} s"
+        )
+    if "outage_cost_s" in m:
+        parts.append(f"a 10 s outage of the middle hop costs {m['outage_cost_s']:.1f} s")
+    if m.get("random"):
+        parts.append(f"random hop windows: complete at {m['random']['completed_s']:.1f} s")
+    chain = f["simulated"]["chain"].get("8/0.4")
+    if chain:
+        with_relays, routers = chain["store_and_forward"]["median_s"], chain["routers_only"]["median_s"]
+        parts.append(
+            f"simulation, 8 relays at 40 % down: {with_relays} s median with relays, "
+            + (f"{routers} s without" if routers is not None else "never delivered without")
+        )
+    return "; ".join(parts) if parts else "simulation only"
+
+
 def _scale_headline(r: BenchResult) -> str:
     bars = r.figures.get("bars", {})
     return (
@@ -375,7 +407,7 @@ ROWS: tuple[Row, ...] = (
         "Breadcrumb relays",
         "`PYTHONPATH=. python bench/relay.py` (root, netns)",
         "relay.json",
-        None,
+        _relay,
         "[relay.md](relay.md)",
     ),
     Row(
