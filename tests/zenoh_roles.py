@@ -8,6 +8,7 @@ import threading
 import time
 
 import numpy as np
+from waits import wait_matched, wait_until
 
 from explorer.channels import Keys
 from explorer.node_stats import NodeStats, decode_counted
@@ -23,6 +24,7 @@ def listener(endpoint: str, expected: int) -> None:
     stats = NodeStats("listener")
     seqs: list[int] = []
     done = threading.Event()
+    answered = threading.Event()  # a stats reply that held every expected sample went out
 
     def on_sample(sample) -> None:
         decoded = decode_counted(sample.payload.to_bytes(), Odometry, stats)
@@ -32,7 +34,10 @@ def listener(endpoint: str, expected: int) -> None:
                 done.set()
 
     def on_query(query) -> None:
+        complete = done.is_set()
         query.reply(KEYS.stats("robot", "listener"), json.dumps({**stats.as_dict(), "seqs": seqs}))
+        if complete:
+            answered.set()
 
     with open_session(listen=[endpoint]) as session:
         # Keep every declaration referenced: a dropped token is undeclared.
@@ -40,7 +45,7 @@ def listener(endpoint: str, expected: int) -> None:
         queryable = session.declare_queryable(KEYS.stats("robot", "listener"), on_query)
         token = session.liveliness().declare_token(KEYS.alive("robot", "listener"))
         done.wait(30)
-        time.sleep(2.0)  # stay up so the talker can read the stats
+        answered.wait(30)  # up until the talker has read the complete stats
         for declaration in (token, queryable, subscriber):
             declaration.undeclare()
 
@@ -53,7 +58,8 @@ def talker(endpoint: str, count: int) -> None:
                 raise SystemExit("listener never became alive")
             time.sleep(0.2)
         publisher = session.declare_publisher(KEYS.odometry("robot"))
-        time.sleep(0.5)  # let the subscription propagate to this session
+        # The listener's subscription has reached this session: nothing put now goes unrouted.
+        wait_matched([publisher], 20, "the listener's odometry subscription")
         publisher.put(b"\x93\x01\x02")  # not an envelope: must be counted, not crash the listener
         publisher.put(
             codec.encode(
@@ -69,9 +75,13 @@ def talker(endpoint: str, count: int) -> None:
             publisher.put(
                 codec.encode(msg, mission_id="test-mission", sender="talker", seq=seq, stamp_ns=time.time_ns())
             )
-        time.sleep(1.0)
-        replies = list(session.get(KEYS.stats("robot", "listener"), timeout=5.0))
-        print(json.dumps(json.loads(replies[0].ok.payload.to_bytes())))
+
+        def complete_stats() -> dict | None:
+            replies = [r for r in session.get(KEYS.stats("robot", "listener"), timeout=5.0) if r.ok is not None]
+            body = json.loads(replies[0].ok.payload.to_bytes()) if replies else {}
+            return body if len(body.get("seqs", [])) >= count else None
+
+        print(json.dumps(wait_until(complete_stats, 20, f"the listener's stats with {count} samples", poll_s=0.2)))
 
 
 if __name__ == "__main__":
