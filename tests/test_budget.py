@@ -143,9 +143,8 @@ def test_a_flapping_token_is_tracked_but_not_logged_or_kept_beyond_its_budget():
 def test_the_router_drops_a_put_over_its_kinds_bound_before_any_node_sees_it():
     """explorer.acl.size_filters on the Explorer's router (Zenoh's low_pass_filter): a 5 MB put
     on an ack key never reaches a subscriber; an ack within the bound does."""
-    import time
-
     from ports import free_port
+    from waits import wait_matched, wait_until
 
     from explorer.acl import size_filters
     from explorer.channels import Keys
@@ -157,12 +156,11 @@ def test_the_router_drops_a_put_over_its_kinds_bound_before_any_node_sees_it():
     with open_session(mode="router", listen=[endpoint], extra_json5={"low_pass_filter": size_filters()}) as router:
         sub = router.declare_subscriber(keys.acks(), lambda s: seen.append(len(s.payload.to_bytes())))
         with open_session(mode="peer", connect=[endpoint], extra_json5=connect_retry(10.0)) as inspector:
-            time.sleep(0.5)
-            inspector.put(keys.ack("inspector-1"), b"\0" * 5_000_000)
-            inspector.put(keys.ack("inspector-1"), b"\0" * 1000)
-            deadline = time.monotonic() + 10
-            while not seen and time.monotonic() < deadline:
-                time.sleep(0.05)
-            time.sleep(0.5)
+            ack = inspector.declare_publisher(keys.ack("inspector-1"))
+            wait_matched([ack], 10, "the router's ack subscription")
+            ack.put(b"\0" * 5_000_000)
+            ack.put(b"\0" * 1000)  # one publisher, in order: the big one would have come first
+            wait_until(lambda: seen, 10, "the small ack")
+            ack.undeclare()
         sub.undeclare()
     assert seen == [1000]
