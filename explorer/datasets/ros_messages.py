@@ -91,16 +91,17 @@ def label_image(msg) -> np.ndarray:
 
 
 def camera_model(msg) -> CameraModel:
-    """sensor_msgs/CameraInfo -> CameraModel (plumb_bob, rational_polynomial, equidistant)."""
+    """sensor_msgs/CameraInfo (ROS 2 or ROS 1) -> CameraModel (plumb_bob, rational_polynomial, equidistant)."""
     model = DISTORTION_ALIASES.get(msg.distortion_model)
     if model is None:
         raise MessageError(
             f"unsupported distortion_model {msg.distortion_model!r}; supported: {sorted(DISTORTION_ALIASES)}"
         )
-    d = np.asarray(msg.d, dtype=np.float64)
+    # ROS 2 names the arrays d, k; ROS 1 (a .bag read by rosbags) D, K.
+    d = np.asarray(msg.d if hasattr(msg, "d") else msg.D, dtype=np.float64)
     if model == "plumb_bob" and d.size == 0:
         model = "none"
-    K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
+    K = np.asarray(msg.k if hasattr(msg, "k") else msg.K, dtype=np.float64).reshape(3, 3)
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise MessageError(f"CameraInfo has no intrinsics (K = {K.ravel().tolist()})")
     return CameraModel(width=int(msg.width), height=int(msg.height), K=K, distortion_model=model, distortion=d)

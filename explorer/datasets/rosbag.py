@@ -77,8 +77,8 @@ class RosbagDataset:
         if not self.path.exists():
             raise BagError(f"bag {self.path} does not exist")
         self.slop_ns = int(round(slop_s * 1e9))
-        self._reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
-        self._reader.open()
+        self.damage: str | None = None  # where reading stopped early (a damaged or truncated file)
+        self._reader = _open_reader(self.path, self)
         self.topic_types = {c.topic: c.msgtype for c in self._reader.connections}
         self.topics = self._resolve_topics(topics or BagTopics())
         self.camera = self._read_camera_info()
@@ -130,13 +130,29 @@ class RosbagDataset:
         )
 
     def _messages(self, *topics: str | None):
+        """(topic, message) of `topics` in time order, up to the first message that does not read
+        (a damaged file: `damage` says where; what came before is yielded)."""
         conns = [c for c in self._reader.connections if c.topic in {t for t in topics if t}]
-        for conn, _, raw in self._reader.messages(connections=conns):
-            yield conn.topic, self._reader.deserialize(raw, conn.msgtype)
+        messages = iter(self._reader.messages(connections=conns))
+        while True:
+            try:
+                conn, _, raw = next(messages)
+                msg = self._reader.deserialize(raw, conn.msgtype)
+            except StopIteration:
+                break
+            except Exception as exc:  # noqa: BLE001 - only reading and decoding the file's bytes is in here
+                self.damage = self.damage or f"{self.path.name} is damaged: {type(exc).__name__}: {exc}"
+                return
+            yield conn.topic, msg
+        salvaged = getattr(self._reader, "damage", None)
+        if salvaged is not None:
+            self.damage = self.damage or f"{self.path.name} is damaged: {salvaged}"
 
     def _read_camera_info(self) -> CameraModel:
         for _, msg in self._messages(self.topics.camera_info):
             return rm.camera_model(msg)
+        if self.damage:
+            raise BagError(f"{self.damage}; no camera_info message before the damage")
         raise BagError(f"camera_info topic {self.topics.camera_info!r} has no messages")
 
     def _read_tf_static(self) -> TransformTree:
@@ -242,6 +258,27 @@ class RosbagDataset:
 
     def __iter__(self) -> Iterator[SensorFrame]:
         return self.frames()
+
+
+def _open_reader(path: Path, dataset: RosbagDataset):
+    """`AnyReader` on the bag, or, where its index does not read (a truncated or damaged file),
+    `salvage.SalvageReader` walking it front to back (`dataset.damage` says so)."""
+    from explorer.datasets.salvage import SalvageError, salvage_reader
+
+    try:
+        reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        reader.open()
+        return reader
+    except Exception as exc:  # noqa: BLE001 - rosbags', sqlite's and the decompressors' errors alike
+        opened = exc
+    try:
+        salvaged = salvage_reader(path)
+    except (SalvageError, OSError):
+        raise opened from None
+    if not salvaged.connections:
+        raise opened
+    dataset.damage = f"{path.name} is damaged: " + (salvaged.damage or f"its index does not read ({opened})")
+    return salvaged
 
 
 def bag_summary(path: Path | str) -> list[dict]:
