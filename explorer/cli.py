@@ -33,6 +33,12 @@ SetOption = Annotated[
 ]
 
 
+INPUT_HELP = (
+    "recording: rosbag2 folder (MCAP or sqlite3), ROS 1 .bag, KITTI odometry sequence / raw drive / object "
+    "frames folder, PJLab calibration folder, or a simulator output (bag/ + ground_truth.json); docs/own-data.md"
+)
+
+
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"explorer {__version__}")
@@ -128,9 +134,8 @@ def run(
         typer.Option(
             "--input",
             "-i",
-            help="rosbag2 folder, or a simulator output folder (bag/ + ground_truth.json)",
+            help=INPUT_HELP,
             exists=True,
-            file_okay=False,
         ),
     ],
     out: Annotated[
@@ -157,6 +162,7 @@ def run(
     import json
 
     from explorer.run import RunError, run_offline
+    from explorer.run_outcome import NothingMapped, damaged_line
 
     extra = []
     if prompt:
@@ -168,6 +174,8 @@ def run(
     cfg = _mission_config(config, set_, extra)
     try:
         stats = run_offline(input, out, cfg, progress=not quiet)
+    except NothingMapped:
+        raise  # its own line: the cause and the fix
     except RunError as exc:
         raise typer.BadParameter(str(exc)) from exc
     counts, size = stats["counts"], stats["bytes"]
@@ -176,6 +184,9 @@ def run(
         f"{counts['areas']} areas; bundle {size['bundle_without_tiles']:,} B vs raw semantic cloud {size['raw_semantic_cloud']:,} B "
         f"({size['raw_over_bundle']:.0f}x) -> {out}"
     )
+    if stats["input_damage"]:
+        typer.echo(f"explorer: error: {damaged_line(stats['input_damage'], stats['frames'], out)}", err=True)
+        raise typer.Exit(2)
 
 
 @app.command("evaluate")
@@ -241,17 +252,23 @@ def sim(
 
 @app.command("bag-info")
 def bag_info(
-    path: Annotated[Path, typer.Argument(help="bag folder, or a simulation output folder holding bag/", exists=True)],
+    path: Annotated[
+        Path,
+        typer.Argument(help="a recording of any format `explorer run --input` takes (docs/own-data.md)", exists=True),
+    ],
+    config: ConfigOption = None,
+    set_: SetOption = None,
 ) -> None:
-    """List a bag's topics with message types, counts and rates."""
-    from explorer.datasets.rosbag import bag_summary
+    """What a recording holds (a bag's topics with types, counts and rates) and which streams a
+    run uses; exit 2 when it is damaged."""
+    from explorer.datasets.recording import info_lines
 
-    bag = path / "bag" if (path / "bag").is_dir() else path
-    rows = bag_summary(bag)
-    width = max((len(r["topic"]) for r in rows), default=5)
-    typer.echo(f"{'topic':<{width}}  {'type':<32} {'count':>7} {'rate_hz':>8}")
-    for r in rows:
-        typer.echo(f"{r['topic']:<{width}}  {r['type']:<32} {r['count']:>7} {r['rate_hz']:>8.2f}")
+    lines, damage = info_lines(path, _mission_config(config, set_, []))
+    for line in lines:
+        typer.echo(line)
+    if damage:
+        typer.echo(f"explorer: error: input damaged: {damage}; a run maps the frames before the damage", err=True)
+        raise typer.Exit(2)
 
 
 node_app = typer.Typer(no_args_is_help=True, help="Run one Explorer process on Zenoh.")
@@ -313,9 +330,7 @@ def _logging() -> None:
 def node_perceive(
     input: Annotated[
         Path | None,
-        typer.Option(
-            "--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False
-        ),
+        typer.Option("--input", "-i", help=INPUT_HELP + ", replayed", exists=True),
     ] = None,
     live: Annotated[
         bool, typer.Option("--live", help="consume live ROS 2 CDR messages from the Zenoh keys of nodes.ros_keys")
@@ -399,9 +414,7 @@ _node_command(
 def serve(
     input: Annotated[
         Path,
-        typer.Option(
-            "--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False
-        ),
+        typer.Option("--input", "-i", help=INPUT_HELP + ", replayed", exists=True),
     ],
     rate: Annotated[float, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as possible")] = 1.0,
     exit_when_acked: Annotated[

@@ -21,16 +21,17 @@ class InputError(ValueError):
 
 
 def resolve_input(path: Path) -> tuple[Path, Path | None]:
-    """A simulator output folder (bag/ + ground_truth.json) or a bare rosbag2 folder ->
-    (bag folder, ground-truth file or None)."""
-    path = Path(path)
-    if (path / "bag").is_dir():
-        truth = path / "ground_truth.json"
-        return path / "bag", truth if truth.exists() else None
-    if (path / "metadata.yaml").exists():
-        truth = path.parent / "ground_truth.json"
-        return path, truth if truth.exists() else None
-    raise InputError(f"{path} is neither a rosbag2 folder (metadata.yaml) nor a simulator output (bag/)")
+    """A recording of any format `explorer.datasets.detect` knows (a simulator output folder,
+    rosbag2, ROS 1 .bag, KITTI, PJLab) -> (what its adapter opens: the bag folder or file, the
+    dataset folder; ground-truth file or None). `explorer.datasets.recording.open_recording`
+    opens the first."""
+    from explorer.datasets.detect import UnknownInput, detect_input
+
+    try:
+        detected = detect_input(path)
+    except UnknownInput as exc:
+        raise InputError(str(exc)) from None
+    return detected.path, detected.truth
 
 
 def make_segmenter(config: MissionConfig, truth: Path | None) -> Segmenter:

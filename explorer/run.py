@@ -1,5 +1,7 @@
-"""`explorer run`: the whole Explorer pipeline offline, from a rosbag2 recording to the handover
-bundle, with a progress bar, checkpoints and resume.
+"""`explorer run`: the whole Explorer pipeline offline, from a recording (any format
+`explorer.datasets.detect` knows) to the handover bundle, with a progress bar, checkpoints and
+resume. A run that maps nothing fails without writing a map; one whose input is damaged maps
+the frames before the damage and says where it stopped (`explorer.run_outcome`).
 
 Outputs in OUT/: handover.msgpack (the HandoverBundle), handover.json (same, arrays as lists),
 map.pcd (accumulated map), chunks/ (its tiles, as the handover serves them), semantic_map.pcd (mineral points of every deposit with confidence,
@@ -45,7 +47,8 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     """Run the pipeline over a recording, resuming from OUT/checkpoint/ when present."""
     from tqdm import tqdm
 
-    from explorer.datasets.rosbag import open_recording
+    from explorer.datasets.recording import open_recording
+    from explorer.run_outcome import SkipLog, check_mapped
 
     bag, truth = resolve_input(input_path)
     out.mkdir(parents=True, exist_ok=True)
@@ -65,6 +68,7 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     errors = errors or {}
     every = config.track.checkpoint_every_frames
     saves = bytes_written = 0
+    skips, placed, seen = SkipLog(), 0, 0
     t_start = time.perf_counter()
     with open_recording(bag, config) as dataset:
         frames = tqdm(
@@ -74,21 +78,29 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
             disable=not progress,
         )
         for index, frame in enumerate(frames):
+            seen = index + 1
             if index < mapping.frames_done:
                 continue  # done before the checkpoint
             try:
                 scan = perception.perceive(frame, index)
                 result = mapping.integrate(scan)
+                placed += 1
                 if trace is not None and scan.truth is not None:
                     trace.add(scan.truth, scan.cloud["S"], result.observed)
             except (PipelineError, ValueError) as exc:
                 errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
                 mapping.frames_done = index + 1
-                log.warning("frame %d skipped: %s", index, exc)
+                skips.skipped(index, exc)
             if mapping.frames_done % every == 0:
                 written = map_checkpoint.save(checkpoint, mapping, digest, errors)
                 saves, bytes_written = saves + 1, bytes_written + written.bytes_written
         sync = dataset.sync_stats
+        try:  # no scan placed: no result to write (and no checkpoint to resume)
+            check_mapped(len(mapping.world_map.points()), placed, seen, skips, dataset, input_path.name)
+        except RunError:
+            shutil.rmtree(checkpoint, ignore_errors=True)
+            raise
+        damage = dataset.damage
     polygons = mapping.polygons()
     graph = mapping.scene_graph(polygons, mine_id=bag.parent.name if bag.name == "bag" else bag.name)
     scene_graph, inspection_polygons = to_schema(graph, mapping)
@@ -107,6 +119,8 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
             "segmenter": getattr(segmenter, "name", type(segmenter).__name__),
             "input": str(bag),
             "frames": mapping.frames_done,
+            "input_format": getattr(dataset, "kind", None),
+            "input_damage": damage,
             "resumed_at_frame": resumed_at,
             "frame_errors": errors,
             "sync": vars(sync) if sync is not None else None,

@@ -7,7 +7,8 @@ files they hold (nothing is opened or decoded here, so a wrong folder is refused
 | `rosbag2` | `metadata.yaml` with `.mcap` or `.db3` storage files |
 | `ros1` | a `.bag` file, or a folder holding exactly one |
 | `kitti_odometry` | `velodyne/*.bin`, `image_2/*.png`, `calib.txt` (optional `times.txt`, `poses/NN.txt` two levels up or `poses.txt`) |
-| `kitti_raw` | `velodyne_points/data/*.bin`, `image_02/data/*.png`, `calib_cam_to_cam.txt` and `calib_velo_to_cam.txt` beside it or one level up (optional `oxts/data/*.txt`) |
+| `kitti_raw` | `velodyne_points/data/*.bin`, `image_02/data/*.png`, `calib_cam_to_cam.txt` and
+  `calib_velo_to_cam.txt` beside it or one level up (optional `oxts/data/*.txt`) |
 | `kitti_object` | `velodyne/*.bin`, `image_2/*.png`, `calib/*.txt` (one calibration per frame) |
 | `pjlab` | `*-intrinsic.json`, `*-extrinsic.json`, a `.pcd` and a `.png`/`.jpg` (PJLab SensorsCalibration) |
 """
@@ -41,6 +42,8 @@ KIND_NAMES = {
 class UnknownInput(ValueError):
     """A path that is none of the known input formats."""
 
+    hint = "docs/own-data.md shows each format's layout"
+
 
 @dataclass(frozen=True)
 class DetectedInput:
@@ -54,7 +57,11 @@ class DetectedInput:
 
     @property
     def name(self) -> str:
-        return ("simulator output, " if self.simulator else "") + KIND_NAMES[self.kind]
+        name = KIND_NAMES[self.kind]
+        if self.kind == "rosbag2":
+            storage = [s for s, pattern in (("MCAP", "*.mcap"), ("sqlite3", "*.db3")) if _any(self.path, pattern)]
+            name += f" ({', '.join(storage) or 'no storage file'})"
+        return ("simulator output, " if self.simulator else "") + name
 
 
 def _any(folder: Path, pattern: str) -> bool:

@@ -145,6 +145,9 @@ class _Sequence:
     def __iter__(self) -> Iterator[SensorFrame]:
         return self.frames()
 
+    def describe(self) -> list[str]:
+        return list(self.found)
+
     def _calibration(self, width: int, height: int):
         raise NotImplementedError
 

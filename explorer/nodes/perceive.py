@@ -42,8 +42,9 @@ log = logging.getLogger(__name__)
 
 
 def _bag_frames(config: MissionConfig, bag: Path, stop: threading.Event):
-    """Frames of a rosbag2 replay, paced by their stamps times nodes.replay_rate (0: no pacing)."""
-    from explorer.datasets.rosbag import open_recording
+    """Frames of a recorded replay (any input format), paced by their stamps times
+    nodes.replay_rate (0: no pacing)."""
+    from explorer.datasets.recording import open_recording
 
     rate = config.nodes.replay_rate
     t_wall0 = t_bag0 = None
@@ -56,6 +57,8 @@ def _bag_frames(config: MissionConfig, bag: Path, stop: threading.Event):
                 if delay > 0 and stop.wait(delay):
                     return
             yield frame
+        if dataset.damage:
+            log.error("input damaged, replay ends here: %s", dataset.damage)
 
 
 def _live_frames(config: MissionConfig, session, keys, stats: NodeStats, stop: threading.Event):

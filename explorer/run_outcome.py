@@ -1,0 +1,124 @@
+"""How an offline run ends when its input let it map nothing, or stopped at damage.
+
+A run that placed no scan in the map has no result: it fails with one line naming the cause
+(no pose, no pair, every frame refused, damage before the first frame) and the fix, and
+writes no map (`NothingMapped`, an InputError: exit 2). A run whose input is damaged part-way
+maps the frames before the damage, writes its outputs, then fails with one line saying where
+the reading stopped (`damaged_line`, exit 2 from the CLI).
+
+`SkipLog` keeps the log of refused frames short: the first few of each reason are logged,
+the rest counted.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+
+from explorer.inputs import InputError
+
+log = logging.getLogger("explorer.run")
+
+NO_POSE = "no odometry pose"  # explorer.pipeline's refusal of a frame without T_world_lidar
+
+
+class NothingMapped(InputError):
+    """No scan of the input could be placed in the map."""
+
+    def __init__(self, message: str, fix: str):
+        super().__init__(message)
+        self.hint = fix  # cli_errors.run_cli prints it after the message
+
+
+class SkipLog:
+    """Refused frames by reason (the exception's message up to its first ':' after the frame
+    number), the first `shown` of each logged as a warning."""
+
+    def __init__(self, shown: int = 3):
+        self.shown = shown
+        self.count: Counter[str] = Counter()
+        self.first: dict[str, str] = {}
+
+    def skipped(self, index: int, exc: Exception) -> None:
+        text = str(exc)
+        reason = NO_POSE if NO_POSE in text else type(exc).__name__
+        self.count[reason] += 1
+        self.first.setdefault(reason, text)
+        if self.count[reason] <= self.shown:
+            log.warning("frame %d skipped: %s", index, exc)
+        elif self.count[reason] == self.shown + 1:
+            log.warning("more frames skipped for the same reason (%s): counted in stats.json", reason)
+
+    @property
+    def total(self) -> int:
+        return sum(self.count.values())
+
+
+def _run_has_option(option: str) -> bool:
+    """Whether `explorer run` takes `option` (the fix names only options that exist)."""
+    try:
+        import typer.main
+
+        from explorer.cli import app
+
+        command = typer.main.get_command(app).commands["run"]  # type: ignore[attr-defined]
+        return any(option in p.opts for p in command.params)
+    except Exception:  # noqa: BLE001 - a hint, never a reason to fail
+        return False
+
+
+def no_pose_fix() -> str:
+    record = "record odometry (a nav_msgs/Odometry topic; several: --set bag.odom=TOPIC) or give the data's poses"
+    if _run_has_option("--odometry"):
+        return f"run with `--odometry lidar` (LiDAR odometry from the scans themselves), or {record}"
+    return f"{record}, or run a LiDAR odometry such as KISS-ICP over the scans first (docs/own-data.md)"
+
+
+def check_mapped(map_points: int, placed: int, frames_seen: int, skips: SkipLog, dataset, input_name: str) -> None:
+    """Raise NothingMapped when the map holds no point. map_points: points in the world map;
+    placed: scans integrated this run; frames_seen: frames the input yielded; dataset: the
+    recording (its damage, pose source, pairing counts)."""
+    if map_points > 0:
+        return
+    from explorer.datasets.recording import no_pose_reason
+
+    damage = getattr(dataset, "damage", None)
+    where = f"{input_name} ({getattr(dataset, 'kind', 'recording')})"
+    if frames_seen == 0:
+        if damage:
+            raise NothingMapped(
+                f"nothing mapped: {damage}, before any frame could be read",
+                "the start of the file is gone; copy the recording again",
+            )
+        sync = getattr(dataset, "sync_stats", None)
+        if sync is not None and sync.unmatched_images and sync.unmatched_clouds:
+            raise NothingMapped(
+                f"nothing mapped: {where} holds {sync.unmatched_images} images and {sync.unmatched_clouds} scans but "
+                "no image within locate.sync_slop_s of a scan",
+                "check both streams' header stamps, or widen the pairing with --set locate.sync_slop_s=0.1",
+            )
+        raise NothingMapped(
+            f"nothing mapped: {where} yields no camera + LiDAR frame",
+            "check with `explorer bag-info` that it holds images, camera_info and point clouds",
+        )
+    if placed > 0:
+        raise NothingMapped(
+            f"nothing mapped: the {placed} scans placed left no point in the map",
+            "check locate.min_depth_m / max_depth_m and the scans' units (metres)",
+        )
+    if skips.count.get(NO_POSE, 0) == skips.total and skips.total:
+        raise NothingMapped(
+            f"nothing mapped: none of the {frames_seen} frames of {where} has a pose: {no_pose_reason(dataset)}",
+            no_pose_fix(),
+        )
+    reason, n = skips.count.most_common(1)[0] if skips.count else ("unknown", 0)
+    raise NothingMapped(
+        f"nothing mapped: every one of the {frames_seen} frames was refused ({n} for {reason}, the first: "
+        f"{skips.first.get(reason, '?')})",
+        "fix what the first refusal names; the frame warnings above list the first few",
+    )
+
+
+def damaged_line(damage: str, frames: int, out) -> str:
+    """The one line of a run that stopped at damage after mapping `frames` frames."""
+    return f"input damaged: {damage}; the {frames} frames before the damage are mapped in {out}"
