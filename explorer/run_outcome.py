@@ -13,6 +13,7 @@ the rest counted.
 from __future__ import annotations
 
 import logging
+import re
 from collections import Counter
 
 from explorer.inputs import InputError
@@ -40,14 +41,14 @@ class SkipLog:
         self.first: dict[str, str] = {}
 
     def skipped(self, index: int, exc: Exception) -> None:
-        text = str(exc)
-        reason = NO_POSE if NO_POSE in text else type(exc).__name__
+        text = " ".join(str(exc).split())
+        reason = NO_POSE if NO_POSE in text else re.sub(r"^(frame|scan) \d+: ", "", text)[:160]
         self.count[reason] += 1
         self.first.setdefault(reason, text)
         if self.count[reason] <= self.shown:
             log.warning("frame %d skipped: %s", index, exc)
         elif self.count[reason] == self.shown + 1:
-            log.warning("more frames skipped for the same reason (%s): counted in stats.json", reason)
+            log.warning("more frames skipped for the same reason (%s): counted in stats.json", reason[:60])
 
     @property
     def total(self) -> int:
@@ -83,7 +84,7 @@ def check_mapped(map_points: int, placed: int, frames_seen: int, skips: SkipLog,
     from explorer.datasets.recording import no_pose_reason
 
     damage = getattr(dataset, "damage", None)
-    where = f"{input_name} ({getattr(dataset, 'kind', 'recording')})"
+    where = f"{input_name} (a {getattr(dataset, 'kind', 'recording')})"
     if frames_seen == 0:
         if damage:
             raise NothingMapped(
@@ -108,14 +109,14 @@ def check_mapped(map_points: int, placed: int, frames_seen: int, skips: SkipLog,
         )
     if skips.count.get(NO_POSE, 0) == skips.total and skips.total:
         raise NothingMapped(
-            f"nothing mapped: none of the {frames_seen} frames of {where} has a pose: {no_pose_reason(dataset)}",
+            f"nothing mapped: none of the {frames_seen} frames has a pose: {no_pose_reason(dataset)}",
             no_pose_fix(),
         )
     reason, n = skips.count.most_common(1)[0] if skips.count else ("unknown", 0)
+    others = f" ({skips.total - n} for other reasons)" if skips.total > n else ""
     raise NothingMapped(
-        f"nothing mapped: every one of the {frames_seen} frames was refused ({n} for {reason}, the first: "
-        f"{skips.first.get(reason, '?')})",
-        "fix what the first refusal names; the frame warnings above list the first few",
+        f"nothing mapped: every one of the {frames_seen} frames was refused, {n} with: {reason}{others}",
+        "fix what the refusal names; the frame warnings above show the first few",
     )
 
 

@@ -3,7 +3,8 @@ plain files for KITTI): a LiDAR and a camera facing a wall, driving toward it, w
 and /tf_static, as another robot would record them (its own topic names).
 
 `write_bag(path, storage)`: storage "mcap" (rosbag2, zstd chunks), "sqlite3" (rosbag2) or
-"ros1" (a ROS 1 .bag, path is the file). `write_truth(folder)`: a simulator-format
+"ros1" (a ROS 1 .bag, path is the file), with an all-rock label image per image (labels=True).
+`write_truth(folder)`: a simulator-format
 ground_truth.json with no deposits, so the oracle segmenter runs (every pixel rock) and the
 runs map geometry only. `damage(file, offset, size)`: overwrite bytes in place.
 """
@@ -26,7 +27,13 @@ T_BASE_LIDAR[:3, 3] = [0.1, 0.0, 0.5]
 T_BASE_CAMERA = np.eye(4)
 T_BASE_CAMERA[:3, :3] = R_OPTICAL
 T_BASE_CAMERA[:3, 3] = [0.2, 0.0, 0.5]
-TOPICS = {"image": "/front/image", "info": "/front/camera_info", "cloud": "/velo/points", "odom": "/wheel/odom"}
+TOPICS = {
+    "image": "/front/image",
+    "info": "/front/camera_info",
+    "cloud": "/velo/points",
+    "odom": "/wheel/odom",
+    "labels": "/front/ground_truth/labels",
+}
 STEP_M = 0.1  # forward per frame
 PERIOD_NS = 100_000_000
 
@@ -58,7 +65,7 @@ def _header(ts, ros1: bool, stamp_ns: int, frame: str, seq: int = 0):
     return H(stamp=_time(ts, stamp_ns), frame_id=frame)
 
 
-def _messages(ts, ros1: bool, n: int, odometry: bool, scale: int):
+def _messages(ts, ros1: bool, n: int, odometry: bool, scale: int, labels: bool):
     """(topic, msgtype, stamp_ns, message) in time order."""
     t = ts.types
     out = []
@@ -138,6 +145,23 @@ def _messages(ts, ros1: bool, n: int, odometry: bool, scale: int):
                 ),
             )
         )
+        if labels:  # every pixel rock (0): what the oracle segmenter needs, beside write_truth
+            out.append(
+                (
+                    TOPICS["labels"],
+                    "sensor_msgs/msg/Image",
+                    img_stamp,
+                    t["sensor_msgs/msg/Image"](
+                        header=_header(ts, ros1, img_stamp, "camera_optical", k),
+                        height=HEIGHT * scale,
+                        width=WIDTH * scale,
+                        encoding="mono8",
+                        is_bigendian=0,
+                        step=WIDTH * scale,
+                        data=np.zeros(HEIGHT * WIDTH * scale * scale, np.uint8),
+                    ),
+                )
+            )
         Ks = np.diag([scale, scale, 1.0]) @ K
         Ks[:2, 2] = (K[:2, 2] + 0.5) * scale - 0.5
         P = np.concatenate([Ks, np.zeros((3, 1))], axis=1).ravel()
@@ -159,7 +183,7 @@ def _messages(ts, ros1: bool, n: int, odometry: bool, scale: int):
     return out
 
 
-def write_bag(path: Path, storage: str, n: int = 8, odometry: bool = True, scale: int = 1) -> Path:
+def write_bag(path: Path, storage: str, n: int = 8, odometry: bool = True, scale: int = 1, labels: bool = True) -> Path:
     """A recording of n scans and images (10 Hz, 64x48 times `scale`) in `storage` ("mcap",
     "sqlite3", "ros1") at `path`. rosbags writes 1 MiB chunks: damage that should leave frames
     before it needs a bag of several (n=40, scale=4 is about 10 MB)."""
@@ -168,7 +192,7 @@ def write_bag(path: Path, storage: str, n: int = 8, odometry: bool = True, scale
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     if ros1:  # ROS 1's tf2_msgs is not in rosbags' Noetic store
         ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
-    messages = _messages(ts, ros1, n, odometry, scale)
+    messages = _messages(ts, ros1, n, odometry, scale, labels)
     if ros1:
         from rosbags.rosbag1 import Writer as Writer1
 
