@@ -273,3 +273,41 @@ def damage(file: Path, offset: int, size: int, seed: int = 0) -> None:
 def truncate(file: Path, keep: int) -> None:
     with open(file, "r+b") as f:
         f.truncate(keep)
+
+
+def write_kitti_raw(root: Path, n: int = 6, oxts: bool = True) -> Path:
+    """`root/2011_09_26/2011_09_26_drive_0001_sync/` (velodyne_points, image_02, oxts, timestamps)
+    with the date folder's calib_*.txt: the wall scene in KITTI's raw layout, driving east at
+    STEP_M a frame; returns the drive folder."""
+    date = Path(root) / "2011_09_26"
+    drive = date / "2011_09_26_drive_0001_sync"
+    for sub in ("velodyne_points/data", "image_02/data", "oxts/data"):
+        (drive / sub).mkdir(parents=True)
+    P2 = np.concatenate([K, np.array([[-0.06 * K[0, 0]], [0.0], [0.0]])], axis=1)
+    flat = " ".join
+    (date / "calib_cam_to_cam.txt").write_text(
+        "calib_time: 09-Jan-2012 13:57:47\n"
+        f"R_rect_00: {flat(f'{v:.6e}' for v in np.eye(3).ravel())}\n"
+        f"P_rect_02: {flat(f'{v:.6e}' for v in P2.ravel())}\n"
+    )
+    (date / "calib_velo_to_cam.txt").write_text(
+        f"calib_time: 15-Mar-2012 11:37:16\nR: {flat(f'{v:.6e}' for v in R_OPTICAL.T.ravel())}\nT: 0 0 0\n"
+    )
+    (date / "calib_imu_to_velo.txt").write_text(
+        f"calib_time: 25-May-2012 16:47:16\nR: {flat(f'{v:.6e}' for v in np.eye(3).ravel())}\nT: -0.8 0.3 -0.9\n"
+    )
+    lat0, lon0, earth = 49.0, 8.4, 6378137.0
+    dlon = np.rad2deg(STEP_M / (np.cos(np.deg2rad(lat0)) * earth))  # STEP_M east a frame
+    stamps = []
+    for k in range(n):
+        pts = wall_points(STEP_M * k, seed=k)
+        np.concatenate([pts, np.full((len(pts), 1), 0.5, np.float32)], axis=1).astype(np.float32).tofile(
+            drive / "velodyne_points" / "data" / f"{k:010d}.bin"
+        )
+        cv2.imwrite(str(drive / "image_02" / "data" / f"{k:010d}.png"), image(k))
+        if oxts:
+            row = [lat0, lon0 + k * dlon, 110.0, 0.0, 0.0, 0.0] + [0.0] * 24
+            (drive / "oxts" / "data" / f"{k:010d}.txt").write_text(" ".join(f"{v:.12f}" for v in row) + "\n")
+        stamps.append(f"2011-09-26 13:02:{25 + k // 10:02d}.{(k % 10) * 100_000_000 + 12345:09d}\n")
+    (drive / "velodyne_points" / "timestamps.txt").write_text("".join(stamps))
+    return drive

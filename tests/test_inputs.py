@@ -1,0 +1,290 @@
+"""Every input format from the command line (issue 24 parts 1, 4, 5): `explorer run --input` and
+`explorer bag-info` on rosbag2 (MCAP, sqlite3) and ROS 1 bags written here with `rosbags`, KITTI
+odometry sequences and raw drives written here, and the real KITTI object frames and PJLab
+layout in ../shared/data; a run that maps nothing, and damaged or truncated input of every
+format, end with one line and exit 2 (the CLI run as a subprocess, as a user runs it)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from bag_writers import damage, truncate, write_bag, write_kitti_odometry, write_kitti_raw, write_truth
+
+from explorer.datasets.detect import UnknownInput, detect_input
+from explorer.pcd import read_pcd
+
+ROOT = Path(__file__).resolve().parents[1]
+N = 8  # frames of the small recordings
+
+
+def explorer(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.run(
+        [sys.executable, "-m", "explorer", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env
+    )
+
+
+def error_lines(result: subprocess.CompletedProcess) -> list[str]:
+    """stderr's `explorer: error:` lines; a traceback anywhere fails the test."""
+    assert "Traceback" not in result.stderr and "Traceback" not in result.stdout, result.stderr[-3000:]
+    return [line for line in result.stderr.splitlines() if line.startswith("explorer: error: ")]
+
+
+def one_error(result: subprocess.CompletedProcess) -> str:
+    """The run failed with exit 2 and ended with exactly one error line; returns it."""
+    assert result.returncode == 2, (result.returncode, result.stdout[-2000:], result.stderr[-3000:])
+    lines = error_lines(result)
+    assert len(lines) == 1, result.stderr[-3000:]
+    assert result.stderr.strip().splitlines()[-1] == lines[0]
+    return lines[0]
+
+
+def wall_spread(map_pcd: Path, above: float) -> tuple[float, float, int]:
+    """(mean x, std x, count) of the map's points above z = `above`: the wall the recordings face.
+    A wrong pose smears it along x; right poses keep it one voxel thick."""
+    cloud = read_pcd(map_pcd)
+    wall = cloud["z"] > above
+    return float(cloud["x"][wall].mean()), float(cloud["x"][wall].std()), int(wall.sum())
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory) -> dict[str, Path]:
+    """The small recordings, one folder each with an all-rock ground truth for the oracle."""
+    root = tmp_path_factory.mktemp("inputs")
+    out = {}
+    for storage in ("mcap", "sqlite3", "ros1"):
+        folder = root / storage
+        folder.mkdir()
+        write_truth(folder)
+        write_bag(folder / ("drive.bag" if storage == "ros1" else "bag"), storage, n=N)
+        out[storage] = folder
+    out["no_odometry"] = root / "no_odometry"
+    out["no_odometry"].mkdir()
+    write_truth(out["no_odometry"])
+    write_bag(out["no_odometry"] / "bag", "mcap", n=4, odometry=False)
+    out["kitti_odometry"] = write_kitti_odometry(root / "kitti_odometry", n=6)
+    out["kitti_raw"] = write_kitti_raw(root / "kitti_raw", n=6)
+    return out
+
+
+# ---- detection ------------------------------------------------------------------------------
+def test_every_layout_is_detected_and_an_unknown_folder_gets_one_line(recordings, tmp_path, shared_data):
+    expect = {
+        recordings["mcap"]: ("rosbag2", "bag"),  # a folder holding bag/ and ground truth
+        recordings["mcap"] / "bag": ("rosbag2", "bag"),
+        recordings["sqlite3"] / "bag": ("rosbag2", "bag"),
+        recordings["ros1"]: ("ros1", "drive.bag"),  # a folder holding one .bag
+        recordings["ros1"] / "drive.bag": ("ros1", "drive.bag"),
+        recordings["kitti_odometry"]: ("kitti_odometry", "00"),
+        recordings["kitti_raw"]: ("kitti_raw", "2011_09_26_drive_0001_sync"),
+        shared_data / "real/kitti/training": ("kitti_object", "training"),
+        shared_data / "real/pjlab_lidar2camera/auto_calib": ("pjlab", "auto_calib"),
+    }
+    for path, (kind, name) in expect.items():
+        found = detect_input(path)
+        assert (found.kind, found.path.name) == (kind, name), path
+    assert detect_input(recordings["mcap"]).truth == recordings["mcap"] / "ground_truth.json"
+    assert detect_input(recordings["ros1"]).truth == recordings["ros1"] / "ground_truth.json"
+    assert detect_input(recordings["mcap"] / "bag").name == "rosbag2 (MCAP)"
+    assert detect_input(recordings["sqlite3"] / "bag").name == "rosbag2 (sqlite3)"
+
+    (tmp_path / "photos").mkdir()
+    (tmp_path / "photos" / "a.png").write_bytes(b"")
+    with pytest.raises(UnknownInput) as refused:
+        detect_input(tmp_path / "photos")
+    text = str(refused.value)
+    assert "\n" not in text and "a.png" in text
+    for name in ("rosbag2", "ROS 1", "KITTI odometry", "KITTI raw", "KITTI object", "PJLab"):
+        assert name in text, (name, text)
+    result = explorer("run", "--input", str(tmp_path / "photos"), "--out", str(tmp_path / "out"))
+    line = one_error(result)
+    assert "looked for" in line and "KITTI object frames" in line and "a.png" in line
+
+
+# ---- explorer run on each format -----------------------------------------------------------
+def test_run_maps_each_bag_storage_alike(recordings, tmp_path):
+    """rosbag2 MCAP, rosbag2 sqlite3 and a ROS 1 .bag (given as the file and as its folder) of
+    the same drive: exit 0, every frame mapped, the same map, the wall one voxel thick."""
+    maps = {}
+    for name, path in (
+        ("mcap", recordings["mcap"]),
+        ("sqlite3", recordings["sqlite3"] / "bag"),
+        ("ros1", recordings["ros1"] / "drive.bag"),
+        ("ros1-folder", recordings["ros1"]),
+    ):
+        out = tmp_path / name
+        result = explorer("run", "--input", str(path), "--out", str(out), "--quiet")
+        assert result.returncode == 0, (name, result.stderr[-3000:])
+        assert not error_lines(result)
+        stats = json.loads((out / "stats.json").read_text())
+        assert stats["frames"] == N and stats["frame_errors"] == {} and stats["input_damage"] is None, stats
+        maps[name] = stats["counts"]["map_points"]
+        x, spread, count = wall_spread(out / "map.pcd", above=0.2)
+        assert abs(x - 6.0) < 0.05 and spread < 0.05 and count > 1000, (name, x, spread, count)
+    assert len(set(maps.values())) == 1 and min(maps.values()) > 5000, maps
+    assert json.loads((tmp_path / "ros1" / "stats.json").read_text())["input_format"] == "ROS 1 bag"
+
+
+@pytest.mark.parametrize("layout", ["kitti_odometry", "kitti_raw"])
+def test_run_maps_a_kitti_sequence_with_its_poses(recordings, layout, tiny_clipseg_bundle, tmp_path):
+    """The odometry layout posed by poses/00.txt, the raw layout by its oxts: the wall stays one
+    voxel thick in the map (a pose read wrongly would smear it over the 0.5 m driven)."""
+    out = tmp_path / layout
+    result = explorer(
+        "run",
+        "--input",
+        str(recordings[layout]),
+        "--out",
+        str(out),
+        "--quiet",
+        "--segmenter",
+        "clipseg",
+        "--model",
+        str(tiny_clipseg_bundle),
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["frames"] == 6 and stats["frame_errors"] == {}, stats
+    cloud = read_pcd(out / "map.pcd")
+    floor = float(np.median(cloud["z"]))  # most points are floor
+    _, spread, count = wall_spread(out / "map.pcd", above=floor + 0.3)
+    assert spread < 0.05 and count > 1000, (spread, count)
+
+
+def _odometry_option() -> bool:
+    from explorer.run_outcome import _run_has_option
+
+    return _run_has_option("--odometry")
+
+
+@pytest.mark.parametrize("folder", ["real/kitti/training", "real/pjlab_lidar2camera/auto_calib"])
+def test_run_reads_the_real_kitti_object_frames_and_pjlab_layout(shared_data, folder, tiny_clipseg_bundle, tmp_path):
+    """The real KITTI object frames and PJLab layout go into `explorer run` as they are. Neither
+    holds a pose: without LiDAR odometry the run reads every frame, maps nothing and says so in
+    one line naming the cause, with exit 2 and no map.pcd; with `--odometry lidar` (where the
+    CLI has it) the scans are placed by it and mapped."""
+    out = tmp_path / "out"
+    args = ["run", "--input", str(shared_data / folder), "--out", str(out), "--quiet"]
+    args += ["--segmenter", "clipseg", "--model", str(tiny_clipseg_bundle)]
+    if _odometry_option():
+        result = explorer(*args, "--odometry", "lidar")
+        assert result.returncode == 0, result.stderr[-3000:]
+        assert read_pcd(out / "map.pcd")["x"].size > 1000
+        return
+    line = one_error(explorer(*args))
+    frames = 3 if "kitti" in folder else 1
+    assert f"none of the {frames} frames has a pose" in line, line
+    assert "without poses" in line or "without a pose" in line, line
+    assert "odometry" in line.split(";", 1)[1], line  # the fix
+    assert not (out / "map.pcd").exists() and not (out / "checkpoint").exists()
+
+
+# ---- nothing mapped -------------------------------------------------------------------------
+def test_a_run_that_maps_nothing_fails_with_one_line_and_no_map(recordings, tmp_path):
+    out = tmp_path / "out"
+    line = one_error(explorer("run", "--input", str(recordings["no_odometry"]), "--out", str(out), "--quiet"))
+    assert "nothing mapped: none of the 4 frames has a pose: the bag has no nav_msgs/Odometry topic" in line, line
+    fix = line.split(";", 1)[1]
+    assert "odometry" in fix and ("--odometry lidar" in fix) == _odometry_option(), line
+    assert not (out / "map.pcd").exists() and not (out / "handover.msgpack").exists()
+    assert not (out / "checkpoint").exists()
+
+
+# ---- damaged and truncated input ------------------------------------------------------------
+@pytest.fixture(scope="module")
+def big_bags(tmp_path_factory) -> dict[str, Path]:
+    """40-frame bags of several 1 MiB chunks (about 7 MB), so damage leaves frames before it."""
+    root = tmp_path_factory.mktemp("big")
+    out = {}
+    for storage in ("mcap", "sqlite3", "ros1"):
+        folder = root / storage
+        folder.mkdir()
+        write_truth(folder)
+        write_bag(folder / ("drive.bag" if storage == "ros1" else "bag"), storage, n=40, scale=4)
+        out[storage] = folder
+    return out
+
+
+def _storage_file(folder: Path) -> Path:
+    return next(p for pattern in ("*.bag", "bag/*.mcap", "bag/*.db3") for p in folder.glob(pattern))
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3", "ros1"])
+@pytest.mark.parametrize("harm", ["overwritten", "truncated"])
+def test_damaged_bag_is_read_up_to_the_damage(big_bags, storage, harm, tmp_path):
+    """200 kB overwritten in the middle, or the file cut at 60 %: the frames before the damage
+    are mapped and written, the damage is one line, exit 2."""
+    folder = tmp_path / storage
+    shutil.copytree(big_bags[storage], folder)
+    file = _storage_file(folder)
+    size = file.stat().st_size
+    if harm == "overwritten":
+        damage(file, size // 2, 200_000)
+    else:
+        truncate(file, int(size * 0.6))
+    out = tmp_path / "out"
+    line = one_error(explorer("run", "--input", str(folder), "--out", str(out), "--quiet"))
+    assert line.startswith("explorer: error: input damaged: ") and "frames before the damage are mapped" in line
+    stats = json.loads((out / "stats.json").read_text())
+    assert 5 <= stats["frames"] < 40 and stats["input_damage"], stats
+    assert f"the {stats['frames']} frames before" in line
+    assert read_pcd(out / "map.pcd")["x"].size > 1000
+    info = explorer("bag-info", str(folder))
+    assert "input damaged" in one_error(info) and "format: " in info.stdout
+
+
+def test_damaged_kitti_frame_ends_the_reading_there(recordings, tiny_clipseg_bundle, tmp_path):
+    seq = tmp_path / "sequences" / "00"
+    shutil.copytree(recordings["kitti_odometry"].parent.parent, tmp_path, dirs_exist_ok=True)
+    truncate(seq / "velodyne" / "000004.bin", 1000 * 16 + 7)  # not a whole number of points
+    out = tmp_path / "out"
+    args = ["--segmenter", "clipseg", "--model", str(tiny_clipseg_bundle), "--quiet"]
+    line = one_error(explorer("run", "--input", str(seq), "--out", str(out), *args))
+    assert "KITTI odometry sequence frame 4 (000004) is damaged" in line and "the 4 frames before" in line, line
+    assert json.loads((out / "stats.json").read_text())["frames"] == 4
+
+
+def test_damaged_pjlab_scan_is_one_line(shared_data, tiny_clipseg_bundle, tmp_path):
+    folder = tmp_path / "pjlab"
+    shutil.copytree(shared_data / "real/pjlab_lidar2camera/auto_calib", folder)
+    truncate(folder / "calib.pcd", 3000)
+    out = tmp_path / "out"
+    args = ["--segmenter", "clipseg", "--model", str(tiny_clipseg_bundle), "--quiet"]
+    line = one_error(explorer("run", "--input", str(folder), "--out", str(out), *args))
+    assert "nothing mapped" in line and "PJLab frame is damaged" in line, line
+    assert not (out / "map.pcd").exists()
+
+
+# ---- bag-info -------------------------------------------------------------------------------
+def test_bag_info_says_what_was_found_and_used_for_every_format(recordings, shared_data):
+    from typer.testing import CliRunner
+
+    from explorer.cli import app
+
+    runner = CliRunner()
+    expect = {
+        recordings["mcap"]: ["format: simulator output, rosbag2 (MCAP)", "posed by odometry topic /wheel/odom"],
+        recordings["sqlite3"] / "bag": ["format: rosbag2 (sqlite3)", "cloud: /velo/points"],
+        recordings["ros1"]: ["format: ROS 1 bag", "image: /front/image (sensor_msgs/msg/Image, 64x48, plumb_bob)"],
+        recordings["no_odometry"]: ["poses: none", "no pose (the bag has no nav_msgs/Odometry topic"],
+        recordings["kitti_odometry"]: ["format: KITTI odometry sequence", "posed by ground-truth poses", "frames: 6"],
+        recordings["kitti_raw"]: ["format: KITTI raw drive", "posed by oxts/data/ GPS/IMU poses (6)", "frames: 6"],
+        shared_data / "real/kitti/training": ["format: KITTI object frames", "no pose", "frames: 3 read"],
+        shared_data / "real/pjlab_lidar2camera/auto_calib": ["format: PJLab", "calib.pcd", "frames: 1 read"],
+    }
+    for path, words in expect.items():
+        result = runner.invoke(app, ["bag-info", str(path)])
+        assert result.exit_code == 0, (path, result.output)
+        for word in words:
+            assert word in result.output, (word, result.output)
+    table = runner.invoke(app, ["bag-info", str(recordings["ros1"])]).output.split("\n\n")[0].splitlines()
+    rows = {line.split()[0]: line.split() for line in table[1:]}
+    assert rows["/velo/points"][1:3] == ["sensor_msgs/msg/PointCloud2", str(N)]
+    assert rows["/wheel/odom"][2] == str(2 * N)
