@@ -252,7 +252,11 @@ def test_cli_sim_and_bag_info(tmp_path):
     assert "simulate: 100%" in result.output and f"{n_frames}/{n_frames}" in result.output, result.output
     info = runner.invoke(app, ["bag-info", str(out)])
     assert info.exit_code == 0, info.output
-    rows = {line.split()[0]: line.split() for line in info.output.splitlines()[1:] if line.strip()}
+    table, streams_used = info.output.split("\n\n", 1)  # the topic table, then what a run uses
+    rows = {line.split()[0]: line.split() for line in table.splitlines()[1:] if line.strip()}
+    assert (
+        "format: simulator output, rosbag2 (MCAP)" in streams_used and "posed by odometry topic /odom" in streams_used
+    )
     assert set(rows) == set(TOPICS.values())
     for topic, stream, rate in (
         ("/camera/image_raw", "camera", 10.0),
