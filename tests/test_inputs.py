@@ -288,3 +288,16 @@ def test_bag_info_says_what_was_found_and_used_for_every_format(recordings, shar
     rows = {line.split()[0]: line.split() for line in table[1:]}
     assert rows["/velo/points"][1:3] == ["sensor_msgs/msg/PointCloud2", str(N)]
     assert rows["/wheel/odom"][2] == str(2 * N)
+
+
+def test_the_perceive_node_replays_every_format(recordings):
+    """`explorer node perceive --input` / `explorer serve --input` replay through the same opener."""
+    import threading
+
+    from explorer.config import load_config
+    from explorer.nodes.perceive import _bag_frames
+
+    config = load_config(overrides=["nodes.replay_rate=0"])
+    for path, n in ((recordings["ros1"] / "drive.bag", N), (recordings["kitti_raw"], 6)):
+        frames = list(_bag_frames(config, path, threading.Event()))
+        assert len(frames) == n and all(f.T_world_lidar is not None for f in frames), path
