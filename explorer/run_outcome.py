@@ -68,11 +68,18 @@ def _run_has_option(option: str) -> bool:
         return False
 
 
-def no_pose_fix() -> str:
-    record = "record odometry (a nav_msgs/Odometry topic; several: --set bag.odom=TOPIC) or give the data's poses"
+def no_pose_fix(dataset=None) -> str:
+    """How to give a recording's scans a pose: its format's way (`pose_fix`), LiDAR odometry."""
+    from explorer.datasets.recording import pose_fix
+
+    given = pose_fix(dataset)
     if _run_has_option("--odometry"):
-        return f"run with `--odometry lidar` (LiDAR odometry from the scans themselves), or {record}"
-    return f"{record}, or run a LiDAR odometry such as KISS-ICP over the scans first (docs/own-data.md)"
+        return "run with `--odometry lidar` (LiDAR odometry from the scans themselves)" + (
+            f", or {given}" if given else ""
+        )
+    return (
+        f"{given}, or " if given else ""
+    ) + "run a LiDAR odometry such as KISS-ICP over the scans first (docs/own-data.md)"
 
 
 def check_mapped(map_points: int, placed: int, frames_seen: int, skips: SkipLog, dataset, input_name: str) -> None:
@@ -108,10 +115,8 @@ def check_mapped(map_points: int, placed: int, frames_seen: int, skips: SkipLog,
             "check locate.min_depth_m / max_depth_m and the scans' units (metres)",
         )
     if skips.count.get(NO_POSE, 0) == skips.total and skips.total:
-        raise NothingMapped(
-            f"nothing mapped: none of the {frames_seen} frames has a pose: {no_pose_reason(dataset)}",
-            no_pose_fix(),
-        )
+        frames = "the only frame has no pose" if frames_seen == 1 else f"none of the {frames_seen} frames has a pose"
+        raise NothingMapped(f"nothing mapped: {frames}: {no_pose_reason(dataset)}", no_pose_fix(dataset))
     reason, n = skips.count.most_common(1)[0] if skips.count else ("unknown", 0)
     others = f" ({skips.total - n} for other reasons)" if skips.total > n else ""
     raise NothingMapped(

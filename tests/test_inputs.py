@@ -179,8 +179,7 @@ def test_run_reads_the_real_kitti_object_frames_and_pjlab_layout(shared_data, fo
         assert read_pcd(out / "map.pcd")["x"].size > 1000
         return
     line = one_error(explorer(*args))
-    frames = 3 if "kitti" in folder else 1
-    assert f"none of the {frames} frames has a pose" in line, line
+    assert ("none of the 3 frames has a pose" if "kitti" in folder else "the only frame has no pose") in line, line
     assert "without poses" in line or "without a pose" in line, line
     assert "odometry" in line.split(";", 1)[1], line  # the fix
     assert not (out / "map.pcd").exists() and not (out / "checkpoint").exists()

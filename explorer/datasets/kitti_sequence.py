@@ -130,6 +130,7 @@ class _Sequence:
         self.T_world_lidar: np.ndarray | None = None  # (N, 4, 4) when the data holds poses
         self.pose_source: str | None = None
         self.no_pose_reason = ""
+        self.pose_fix = ""  # how to give the frames poses in the data itself
         self.found: list[str] = []
         self._calib: tuple | None = None  # (T_camera_lidar (4, 4), dict the CameraModel is made from)
 
@@ -223,6 +224,9 @@ class KittiOdometrySequence(_Sequence):
                 f"the sequence has no poses (looked for {self.root.parent.parent.name}/poses/{self.root.name}.txt "
                 "and poses.txt)"
             )
+            self.pose_fix = (
+                f"put its poses (3x4 camera-0 poses, a line a scan) in poses/{self.root.name}.txt beside sequences/"
+            )
         self.found.append(f"poses: {self.pose_source or 'none'}")
 
     def _calibration(self, width: int, height: int):
@@ -268,8 +272,10 @@ class KittiRawDrive(_Sequence):
             self.pose_source = f"oxts/data/ GPS/IMU poses ({len(rows)})"
         elif oxts:
             self.no_pose_reason = f"the drive has oxts/ but no {imu.name} to place the LiDAR on the IMU"
+            self.pose_fix = f"put the date's {imu.name} beside its other calib_*.txt"
         else:
             self.no_pose_reason = "the drive has no oxts/ (GPS/IMU) poses"
+            self.pose_fix = "take the drive's oxts/ folder from the same KITTI download"
         self.found.append(f"poses: {self.pose_source or 'none'}")
 
     def _calibration(self, width: int, height: int):

@@ -29,6 +29,7 @@ class PjlabRecording:
     sync_stats = None
     pose_source = None
     no_pose_reason = "the PJLab calibration layout is one scan and one image, without a pose"
+    pose_fix = ""
 
     def __init__(self, folder: Path | str):
         self.folder = Path(folder)
@@ -101,6 +102,15 @@ def no_pose_reason(dataset) -> str:
     if hasattr(dataset, "no_pose_reason"):
         return dataset.no_pose_reason
     return "the bag has no nav_msgs/Odometry topic (bag.odom)"
+
+
+def pose_fix(dataset) -> str:
+    """How to give this format's frames poses in the data itself ("" where it has no way)."""
+    if dataset is None:
+        return ""
+    if hasattr(dataset, "pose_fix"):
+        return dataset.pose_fix
+    return "record a nav_msgs/Odometry topic (several: name one with --set bag.odom=TOPIC)"
 
 
 def describe(dataset) -> list[str]:
