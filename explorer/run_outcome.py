@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import re
+import sys
 from collections import Counter
 
 from explorer.inputs import InputError
@@ -56,27 +57,40 @@ class SkipLog:
 
 
 def _run_has_option(option: str) -> bool:
-    """Whether `explorer run` takes `option` (the fix names only options that exist)."""
+    """Whether the `explorer run` command line in this process takes `option` (the fix names
+    only options that exist). Read from the loaded CLI: run_offline called from Python has none."""
+    cli = sys.modules.get("explorer.cli")  # not imported here: the CLI imports this module
+    if cli is None:
+        return False
     try:
         import typer.main
 
-        from explorer.cli import app
-
-        command = typer.main.get_command(app).commands["run"]  # type: ignore[attr-defined]
+        command = typer.main.get_command(cli.app).commands["run"]  # type: ignore[attr-defined]
         return any(option in p.opts for p in command.params)
     except Exception:  # noqa: BLE001 - a hint, never a reason to fail
         return False
 
 
+def lidar_odometry_fix() -> str | None:
+    """How to ask for LiDAR odometry here: the run option where the CLI has it, else the config
+    field where the config has it, else None (this checkout has no LiDAR odometry)."""
+    from explorer.config import MissionConfig
+
+    if _run_has_option("--odometry"):
+        return "run with `--odometry lidar` (LiDAR odometry from the scans themselves)"
+    if "odometry" in MissionConfig.model_fields:
+        return "run with `--set odometry.source=lidar` (LiDAR odometry from the scans themselves)"
+    return None
+
+
 def no_pose_fix(dataset=None) -> str:
-    """How to give a recording's scans a pose: its format's way (`pose_fix`), LiDAR odometry."""
+    """How to give a recording's scans a pose: LiDAR odometry, the format's own way (`pose_fix`)."""
     from explorer.datasets.recording import pose_fix
 
     given = pose_fix(dataset)
-    if _run_has_option("--odometry"):
-        return "run with `--odometry lidar` (LiDAR odometry from the scans themselves)" + (
-            f", or {given}" if given else ""
-        )
+    lidar = lidar_odometry_fix()
+    if lidar:
+        return lidar + (f", or {given}" if given else "")
     return (
         f"{given}, or " if given else ""
     ) + "run a LiDAR odometry such as KISS-ICP over the scans first (docs/own-data.md)"

@@ -159,9 +159,12 @@ def test_run_maps_a_kitti_sequence_with_its_poses(recordings, layout, tiny_clips
 
 
 def _odometry_option() -> bool:
-    from explorer.run_outcome import _run_has_option
+    """Whether `explorer run` has `--odometry` (issue 24 part 2, another branch)."""
+    import typer.main
 
-    return _run_has_option("--odometry")
+    from explorer.cli import app
+
+    return any("--odometry" in p.opts for p in typer.main.get_command(app).commands["run"].params)
 
 
 @pytest.mark.parametrize("folder", ["real/kitti/training", "real/pjlab_lidar2camera/auto_calib"])
@@ -191,7 +194,7 @@ def test_a_run_that_maps_nothing_fails_with_one_line_and_no_map(recordings, tmp_
     line = one_error(explorer("run", "--input", str(recordings["no_odometry"]), "--out", str(out), "--quiet"))
     assert "nothing mapped: none of the 4 frames has a pose: the bag has no nav_msgs/Odometry topic" in line, line
     fix = line.split(";", 1)[1]
-    assert "odometry" in fix and ("--odometry lidar" in fix) == _odometry_option(), line
+    assert "odometry" in fix.lower() and ("--odometry lidar" in fix) == _odometry_option(), line
     assert not (out / "map.pcd").exists() and not (out / "handover.msgpack").exists()
     assert not (out / "checkpoint").exists()
 

@@ -391,6 +391,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
         "drivers",
         (
             "explorer.run",
+            "explorer.run_outcome",
             "explorer.mainjob",
             "explorer.cli",
             "explorer.__main__",
