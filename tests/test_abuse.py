@@ -22,10 +22,19 @@ pytestmark = [pytest.mark.slow, pytest.mark.skipif(shutil.which("openssl") is No
 
 @pytest.fixture(scope="module")
 def abuse(tmp_path_factory) -> dict:
-    out = tmp_path_factory.mktemp("abuse") / "abuse.json"
+    folder = tmp_path_factory.mktemp("abuse")
+    out = folder / "abuse.json"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     subprocess.run(
-        [sys.executable, "bench/abuse.py", *"--seconds 3 --tiles 30 --attacker-mbit 0".split(), "--out", str(out)],
+        [
+            sys.executable,
+            "bench/abuse.py",
+            *"--seconds 3 --tiles 30 --attacker-mbit 0 --repeat 1".split(),
+            "--out",
+            str(out),
+            "--results",
+            str(folder),
+        ],
         cwd=ROOT,
         env=env,
         check=True,
@@ -40,7 +49,7 @@ def _rows(abuse: dict) -> dict[str, dict]:
 
 
 def test_the_honest_inspector_completes_under_every_attack(abuse):
-    assert abuse["baseline"]["honest"]["completed"] == 1
+    assert [b["honest"]["completed"] for b in abuse["baselines"]] == [1]
     for attack, row in _rows(abuse).items():
         assert row["honest_completed"] == 1, attack
 
