@@ -251,6 +251,8 @@ def test_damaged_kitti_frame_ends_the_reading_there(recordings, tiny_clipseg_bun
     line = one_error(explorer("run", "--input", str(seq), "--out", str(out), *args))
     assert "KITTI odometry sequence frame 4 (000004) is damaged" in line and "the 4 frames before" in line, line
     assert json.loads((out / "stats.json").read_text())["frames"] == 4
+    info = explorer("bag-info", str(seq))
+    assert "frames: 4 whole" in info.stdout and "frame 4 (000004) is damaged" in one_error(info)
 
 
 def test_damaged_pjlab_scan_is_one_line(shared_data, tiny_clipseg_bundle, tmp_path):
@@ -276,9 +278,17 @@ def test_bag_info_says_what_was_found_and_used_for_every_format(recordings, shar
         recordings["sqlite3"] / "bag": ["format: rosbag2 (sqlite3)", "cloud: /velo/points"],
         recordings["ros1"]: ["format: ROS 1 bag", "image: /front/image (sensor_msgs/msg/Image, 64x48, plumb_bob)"],
         recordings["no_odometry"]: ["poses: none", "no pose (the bag has no nav_msgs/Odometry topic"],
-        recordings["kitti_odometry"]: ["format: KITTI odometry sequence", "posed by ground-truth poses", "frames: 6"],
-        recordings["kitti_raw"]: ["format: KITTI raw drive", "posed by oxts/data/ GPS/IMU poses (6)", "frames: 6"],
-        shared_data / "real/kitti/training": ["format: KITTI object frames", "no pose", "frames: 3 read"],
+        recordings["kitti_odometry"]: [
+            "format: KITTI odometry sequence",
+            "posed by ground-truth poses",
+            "frames: 6 whole",
+        ],
+        recordings["kitti_raw"]: [
+            "format: KITTI raw drive",
+            "posed by oxts/data/ GPS/IMU poses (6)",
+            "frames: 6 whole",
+        ],
+        shared_data / "real/kitti/training": ["format: KITTI object frames", "no pose", "frames: 3 whole"],
         shared_data / "real/pjlab_lidar2camera/auto_calib": ["format: PJLab", "calib.pcd", "frames: 1 read"],
     }
     for path, words in expect.items():

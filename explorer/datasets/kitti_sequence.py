@@ -149,6 +149,18 @@ class _Sequence:
     def describe(self) -> list[str]:
         return list(self.found)
 
+    def check(self) -> int:
+        """Cheap look over every frame without decoding it (for `explorer bag-info`): each scan a
+        whole number of points, each image present. Returns the frames before the first that
+        fails (all of them when none does) and sets `damage` for it."""
+        for i, (scan, image) in enumerate(zip(self.scans, self.images, strict=True)):
+            size = scan.stat().st_size if scan.is_file() else 0
+            if size == 0 or size % 16 or not image.is_file():
+                what = f"{size} bytes is not whole 16-byte points" if size % 16 or not size else f"no {image.name}"
+                self.damage = f"{self.kind} frame {i} ({scan.stem}) is damaged: {what}"
+                return i
+        return len(self.scans)
+
     def _calibration(self, width: int, height: int):
         raise NotImplementedError
 

@@ -194,8 +194,9 @@ def info_lines(path: Path | str, config: MissionConfig) -> tuple[list[str], str 
             "uses: every paired camera + LiDAR frame, "
             + (f"posed by {source}" if source else f"no pose ({no_pose_reason(dataset)})")
         )
-        if detected.kind not in ("rosbag2", "ros1") and damage is None:
-            n = sum(1 for _ in dataset.frames())  # folder formats: the frames are checked by reading them
-            lines.append(f"frames: {n} read")
+        if hasattr(dataset, "check"):  # KITTI: every file looked at, none decoded (a sequence is GBs)
+            lines.append(f"frames: {dataset.check()} whole (scan sizes and images checked, not decoded)")
+        elif detected.kind not in ("rosbag2", "ros1"):
+            lines.append(f"frames: {sum(1 for _ in dataset.frames())} read")
         damage = damage or dataset.damage
     return lines, damage
