@@ -16,6 +16,7 @@ What came before is yielded; `damage` says where it stopped.
 from __future__ import annotations
 
 import bz2
+import mmap
 import sqlite3
 import struct
 from collections.abc import Iterator
@@ -178,14 +179,26 @@ def _mcap_walk(buf: bytes, pos: int, end: int, schemas: dict, nested: bool, base
             raise _Stop(f"unknown record 0x{op:02x} at byte {where}")
 
 
+def _mapped(path: Path, magic: bytes, what: str):
+    """The file memory-mapped (a bag of many GB is not read into memory), checked for `magic`."""
+    with open(path, "rb") as f:
+        if path.stat().st_size < len(magic):
+            raise SalvageError(f"{path.name} is not {what} (shorter than its magic)")
+        buf = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    if buf[: len(magic)] != magic:
+        buf.close()
+        raise SalvageError(f"{path.name} is not {what} (no magic)")
+    return buf
+
+
 def _mcap_records(path: Path):
-    buf = path.read_bytes()
-    if not buf.startswith(MCAP_MAGIC):
-        raise SalvageError(f"{path.name} is not an MCAP file (no magic)")
+    buf = _mapped(path, MCAP_MAGIC, "an MCAP file")
     try:
         yield from _mcap_walk(buf, len(MCAP_MAGIC), len(buf), {}, False, 0)
     except (struct.error, UnicodeDecodeError) as exc:
         raise _Stop(f"a record does not parse ({type(exc).__name__}: {exc})") from None
+    finally:
+        buf.close()
 
 
 # ---- rosbag2 sqlite3 ------------------------------------------------------------------------
@@ -285,13 +298,13 @@ def _ros2_name(ros1_type: str) -> str:
 
 
 def _ros1_records(path: Path):
-    buf = path.read_bytes()
-    if not buf.startswith(ROS1_MAGIC):
-        raise SalvageError(f"{path.name} is not a ROS 1 bag (no '#ROSBAG V2.0' line)")
+    buf = _mapped(path, ROS1_MAGIC, "a ROS 1 bag ('#ROSBAG V2.0')")
     try:
         yield from _ros1_walk(buf, len(ROS1_MAGIC), False, 0)
     except (KeyError, struct.error, UnicodeDecodeError) as exc:
         raise _Stop(f"a record does not parse ({type(exc).__name__}: {exc})") from None
+    finally:
+        buf.close()
 
 
 def salvage_reader(path: Path) -> SalvageReader:
