@@ -192,7 +192,7 @@ def write_bag(path: Path, storage: str, n: int = 8, odometry: bool = True, scale
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     if ros1:  # ROS 1's tf2_msgs is not in rosbags' Noetic store
         ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
-    messages = _messages(ts, ros1, n, odometry, scale, labels)
+    messages = sorted(_messages(ts, ros1, n, odometry, scale, labels), key=lambda m: m[2])  # as a recorder: by time
     if ros1:
         from rosbags.rosbag1 import Writer as Writer1
 

@@ -313,3 +313,26 @@ def test_the_perceive_node_replays_every_format(recordings):
     for path, n in ((recordings["ros1"] / "drive.bag", N), (recordings["kitti_raw"], 6)):
         frames = list(_bag_frames(config, path, threading.Event()))
         assert len(frames) == n and all(f.T_world_lidar is not None for f in frames), path
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3", "ros1"])
+def test_the_front_to_back_reader_reads_a_whole_bag_as_rosbags_does(recordings, storage):
+    """explorer.datasets.salvage on an undamaged bag: every message rosbags reads by the index,
+    the same bytes, in time order (the writer's order), and no damage."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    from explorer.datasets.salvage import salvage_reader
+
+    path = recordings[storage] / ("drive.bag" if storage == "ros1" else "bag")
+    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+        indexed = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+        types = {c.topic: c.msgtype for c in reader.connections}
+    salvaged = salvage_reader(path)
+    walked = [(c.topic, t, bytes(raw)) for c, t, raw in salvaged.messages()]
+    assert salvaged.damage is None
+    assert {c.topic: c.msgtype for c in salvaged.connections} == types
+    assert sorted(walked) == sorted(indexed) and len(walked) == 1 + N * 6  # tf_static; 2 odometry, 4 sensor a frame
+    assert [t for _, t, _ in walked] == sorted(t for _, t, _ in walked)
+    info = next(raw for topic, _, raw in walked if topic == "/front/camera_info")
+    assert salvaged.deserialize(info, types["/front/camera_info"]).width == 64
