@@ -141,4 +141,4 @@ def check_mapped(map_points: int, placed: int, frames_seen: int, skips: SkipLog,
 
 def damaged_line(damage: str, frames: int, out) -> str:
     """The one line of a run that stopped at damage after mapping `frames` frames."""
-    return f"input damaged: {damage}; the {frames} frames before the damage are mapped in {out}"
+    return f"input damaged: {damage}; {frames} frames were read before it, their map and bundle are in {out}"

@@ -233,10 +233,10 @@ def test_damaged_bag_is_read_up_to_the_damage(big_bags, storage, harm, tmp_path)
         truncate(file, int(size * 0.6))
     out = tmp_path / "out"
     line = one_error(explorer("run", "--input", str(folder), "--out", str(out), "--quiet"))
-    assert line.startswith("explorer: error: input damaged: ") and "frames before the damage are mapped" in line
+    assert line.startswith("explorer: error: input damaged: ") and "their map and bundle are in" in line
     stats = json.loads((out / "stats.json").read_text())
     assert 5 <= stats["frames"] < 40 and stats["input_damage"], stats
-    assert f"the {stats['frames']} frames before" in line
+    assert f"; {stats['frames']} frames were read before it" in line
     assert read_pcd(out / "map.pcd")["x"].size > 1000
     info = explorer("bag-info", str(folder))
     assert "input damaged" in one_error(info) and "format: " in info.stdout
@@ -249,7 +249,9 @@ def test_damaged_kitti_frame_ends_the_reading_there(recordings, tiny_clipseg_bun
     out = tmp_path / "out"
     args = ["--segmenter", "clipseg", "--model", str(tiny_clipseg_bundle), "--quiet"]
     line = one_error(explorer("run", "--input", str(seq), "--out", str(out), *args))
-    assert "KITTI odometry sequence frame 4 (000004) is damaged" in line and "the 4 frames before" in line, line
+    assert "KITTI odometry sequence frame 4 (000004) is damaged" in line and "; 4 frames were read before it" in line, (
+        line
+    )
     assert json.loads((out / "stats.json").read_text())["frames"] == 4
     info = explorer("bag-info", str(seq))
     assert "frames: 4 whole" in info.stdout and "frame 4 (000004) is damaged" in one_error(info)
