@@ -103,6 +103,8 @@ def test_every_layout_is_detected_and_an_unknown_folder_gets_one_line(recordings
     assert "\n" not in text and "a.png" in text
     for name in ("rosbag2", "ROS 1", "KITTI odometry", "KITTI raw", "KITTI object", "PJLab"):
         assert name in text, (name, text)
+    with pytest.raises(UnknownInput, match="00 inside is a KITTI odometry sequence: give that"):
+        detect_input(recordings["kitti_odometry"].parent)  # sequences/, not sequences/00
     result = explorer("run", "--input", str(tmp_path / "photos"), "--out", str(tmp_path / "out"))
     line = one_error(result)
     assert "looked for" in line and "KITTI object frames" in line and "a.png" in line

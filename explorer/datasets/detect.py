@@ -83,9 +83,9 @@ def _truth_beside(path: Path) -> Path | None:
     return None
 
 
-def detect_input(path: Path | str) -> DetectedInput:
-    """The format of the recording at `path`; UnknownInput (one line: the formats and what was
-    looked for) when it is none of them."""
+def detect_input(path: Path | str, look_inside: bool = True) -> DetectedInput:
+    """The format of the recording at `path`; UnknownInput (one line: the formats, what was
+    looked for, and a recording one level down when there is one) when it is none of them."""
     path = Path(path)
     if not path.exists():
         raise UnknownInput(f"{path} does not exist")
@@ -120,7 +120,21 @@ def detect_input(path: Path | str) -> DetectedInput:
         shown = f"{len(bags)} .bag files (give one): " + shown
     elif _any(path, "*.mcap") or _any(path, "*.db3"):
         shown = "a .mcap/.db3 without metadata.yaml (give the rosbag2 folder `ros2 bag record` wrote): " + shown
+    inner = _recording_inside(path) if look_inside else None
+    if inner is not None:
+        shown = f"{shown}; {inner.path.relative_to(path)} inside is a {inner.name}: give that"
     raise UnknownInput(_unknown(path, shown or "an empty folder"))
+
+
+def _recording_inside(path: Path) -> DetectedInput | None:
+    """The first recording one level down (`sequences/` holding `00/`, a date folder holding its
+    drives), to name in the refusal."""
+    for child in sorted(p for p in path.iterdir() if p.is_dir())[:50]:
+        try:
+            return detect_input(child, look_inside=False)
+        except UnknownInput:
+            continue
+    return None
 
 
 def _unknown(path: Path, found: str) -> str:
