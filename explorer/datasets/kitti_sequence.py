@@ -164,8 +164,15 @@ class _Sequence:
     def _calibration(self, width: int, height: int):
         raise NotImplementedError
 
-    def frames(self) -> Iterator[SensorFrame]:
-        """The frames in order; stops at the first damaged one (`damage` says which)."""
+    @property
+    def has_odometry(self) -> bool:
+        """The frames carry poses of their own (poses/NN.txt, oxts), as a bag's odometry topic."""
+        return self.pose_source is not None
+
+    def frames(self, unpaired: bool = False) -> Iterator[SensorFrame]:
+        """The frames in order; stops at the first damaged one (`damage` says which). Every scan
+        has its image here, so `unpaired` (RosbagDataset's: scans without an image too) changes
+        nothing."""
         for i, scan_path in enumerate(self.scans):
             try:
                 scan = read_scan(scan_path)
@@ -314,7 +321,7 @@ class KittiObjectFrames(_Sequence):
             "poses: none",
         ]
 
-    def frames(self) -> Iterator[SensorFrame]:
+    def frames(self, unpaired: bool = False) -> Iterator[SensorFrame]:
         for i, frame_id in enumerate(self._dataset.ids):
             try:
                 read_scan(self.scans[i])  # whole points, finite: the object reader checks less

@@ -3,7 +3,7 @@
 raw drives and object frames, the PJLab calibration layout.
 
 Every recording it returns has what a driver uses: `frames()` (SensorFrames in time order, up
-to any damage), `damage` (None, or one line saying where the reading stopped), `sync_stats`
+to any damage; `frames(unpaired=True)` as RosbagDataset takes it), `has_odometry`, `damage` (None, or one line saying where the reading stopped), `sync_stats`
 (the camera-LiDAR pairing's counts, or None), `pose_source` (where the frames' world poses come
 from, or None) and `no_pose_reason`, `describe()` (lines for `explorer bag-info`), and it is a
 context manager.
@@ -51,7 +51,10 @@ class PjlabRecording:
     def close(self) -> None:
         pass
 
-    def frames(self) -> Iterator[SensorFrame]:
+    has_odometry = False
+
+    def frames(self, unpaired: bool = False) -> Iterator[SensorFrame]:
+        """The one frame (`unpaired`, as RosbagDataset takes it, changes nothing: it has its image)."""
         from explorer.datasets.pjlab import PjlabError, load_pjlab
 
         try:
