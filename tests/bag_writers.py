@@ -65,7 +65,7 @@ def _header(ts, ros1: bool, stamp_ns: int, frame: str, seq: int = 0):
     return H(stamp=_time(ts, stamp_ns), frame_id=frame)
 
 
-def _messages(ts, ros1: bool, n: int, odometry: bool, scale: int, labels: bool):
+def _messages(ts, ros1: bool, n: int, odometry: bool, scale: int, labels: bool, odom_clock_ns: int = 0):
     """(topic, msgtype, stamp_ns, message) in time order."""
     t = ts.types
     out = []
@@ -90,6 +90,7 @@ def _messages(ts, ros1: bool, n: int, odometry: bool, scale: int, labels: bool):
             for j in range(2):  # 20 Hz odometry spanning every scan
                 s = stamp + j * PERIOD_NS // 2
                 x = STEP_M * (s - 1_000_000_000) / PERIOD_NS
+                s += odom_clock_ns  # an odometry stamped by another clock
                 pose = t["geometry_msgs/msg/Pose"](
                     position=t["geometry_msgs/msg/Point"](x=x, y=0.0, z=0.0),
                     orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
@@ -183,16 +184,27 @@ def _messages(ts, ros1: bool, n: int, odometry: bool, scale: int, labels: bool):
     return out
 
 
-def write_bag(path: Path, storage: str, n: int = 8, odometry: bool = True, scale: int = 1, labels: bool = True) -> Path:
+def write_bag(
+    path: Path,
+    storage: str,
+    n: int = 8,
+    odometry: bool = True,
+    scale: int = 1,
+    labels: bool = True,
+    odom_clock_ns: int = 0,
+) -> Path:
     """A recording of n scans and images (10 Hz, 64x48 times `scale`) in `storage` ("mcap",
     "sqlite3", "ros1") at `path`. rosbags writes 1 MiB chunks: damage that should leave frames
-    before it needs a bag of several (n=40, scale=4 is about 10 MB)."""
+    before it needs a bag of several (n=40, scale=4 is about 7 MB). odom_clock_ns: the odometry's
+    stamps shifted by this much (stamped by another clock than the sensors)."""
     path = Path(path)
     ros1 = storage == "ros1"
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     if ros1:  # ROS 1's tf2_msgs is not in rosbags' Noetic store
         ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
-    messages = sorted(_messages(ts, ros1, n, odometry, scale, labels), key=lambda m: m[2])  # as a recorder: by time
+    messages = sorted(
+        _messages(ts, ros1, n, odometry, scale, labels, odom_clock_ns), key=lambda m: m[2]
+    )  # as a recorder: by time
     if ros1:
         from rosbags.rosbag1 import Writer as Writer1
 

@@ -69,6 +69,10 @@ def recordings(tmp_path_factory) -> dict[str, Path]:
     out["no_odometry"].mkdir()
     write_truth(out["no_odometry"])
     write_bag(out["no_odometry"] / "bag", "mcap", n=4, odometry=False)
+    out["odometry_clock"] = root / "odometry_clock"
+    out["odometry_clock"].mkdir()
+    write_truth(out["odometry_clock"])
+    write_bag(out["odometry_clock"] / "bag", "mcap", n=4, odom_clock_ns=1000 * 10**9)
     out["kitti_odometry"] = write_kitti_odometry(root / "kitti_odometry", n=6)
     out["kitti_raw"] = write_kitti_raw(root / "kitti_raw", n=6)
     return out
@@ -192,13 +196,29 @@ def test_run_reads_the_real_kitti_object_frames_and_pjlab_layout(shared_data, fo
 
 # ---- nothing mapped -------------------------------------------------------------------------
 def test_a_run_that_maps_nothing_fails_with_one_line_and_no_map(recordings, tmp_path):
+    """Odometry stamped by another clock than the sensors (1000 s later): the run uses the topic,
+    no scan gets a pose, and the run says so in one line, exit 2, with no map, bundle or checkpoint."""
     out = tmp_path / "out"
-    line = one_error(explorer("run", "--input", str(recordings["no_odometry"]), "--out", str(out), "--quiet"))
-    assert "nothing mapped: none of the 4 frames has a pose: the bag has no nav_msgs/Odometry topic" in line, line
+    line = one_error(explorer("run", "--input", str(recordings["odometry_clock"]), "--out", str(out), "--quiet"))
+    assert "nothing mapped: none of the 4 frames has a pose: the odometry on /wheel/odom spans 1001.000" in line
+    assert "no scan's stamp falls inside it" in line, line
     fix = line.split(";", 1)[1]
     assert "odometry" in fix.lower() and ("--odometry lidar" in fix) == _odometry_option(), line
     assert not (out / "map.pcd").exists() and not (out / "handover.msgpack").exists()
-    assert not (out / "checkpoint").exists()
+    assert not (out / "checkpoint").exists() and (out / "config.yaml").exists()
+
+
+def test_a_bag_without_odometry_maps_only_on_lidar_odometry(recordings, tmp_path):
+    """Without an odometry topic: where this checkout has LiDAR odometry (`--odometry`), the
+    default maps on it; where it has none, the run fails in one line naming the cause."""
+    out = tmp_path / "out"
+    result = explorer("run", "--input", str(recordings["no_odometry"]), "--out", str(out), "--quiet")
+    if _odometry_option():
+        assert result.returncode == 0 and read_pcd(out / "map.pcd")["x"].size > 1000, result.stderr[-3000:]
+        return
+    line = one_error(result)
+    assert "none of the 4 frames has a pose: the bag has no nav_msgs/Odometry topic" in line, line
+    assert "record a nav_msgs/Odometry topic" in line and not (out / "map.pcd").exists()
 
 
 # ---- damaged and truncated input ------------------------------------------------------------

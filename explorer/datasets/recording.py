@@ -102,9 +102,18 @@ def pose_source(dataset) -> str | None:
 
 
 def no_pose_reason(dataset) -> str:
+    """Why a recording's frames have no pose, one clause."""
     if hasattr(dataset, "no_pose_reason"):
         return dataset.no_pose_reason
-    return "the bag has no nav_msgs/Odometry topic (bag.odom)"
+    odom = dataset.topics.odom
+    if odom is None:
+        return "the bag has no nav_msgs/Odometry topic (bag.odom)"
+    buffer = dataset.pose_buffer()
+    span = buffer.span() if buffer is not None else None
+    if span is None:
+        return f"its odometry topic {odom} has no message"
+    first, last = (f"{t * 1e-9:.3f}" for t in span)
+    return f"the odometry on {odom} spans {first} to {last} s and no scan's stamp falls inside it (another clock?)"
 
 
 def pose_fix(dataset) -> str:

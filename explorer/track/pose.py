@@ -51,6 +51,10 @@ class PoseBuffer:
     def __len__(self) -> int:
         return len(self._stamps)
 
+    def span(self) -> tuple[int, int] | None:
+        """(first, last) stamp ns held, None when empty."""
+        return (self._stamps[0], self._stamps[-1]) if self._stamps else None
+
     def append(self, stamp_ns: int, T_world_base: np.ndarray) -> None:
         T = _check_pose(T_world_base)
         if self._stamps and stamp_ns <= self._stamps[-1]:
