@@ -94,6 +94,10 @@ class NodeStats:
         return f"NodeStats({self.as_dict()})"
 
 
+# The error perceive counts when its replay stopped at damaged input; `explorer serve` exits 2 on it.
+INPUT_DAMAGED = "input_damaged"
+
+
 class PerceiveStatus(ProcessStatus):
     policy: str = "every_frame"  # "live" or "every_frame"
     segmented: int = 0

@@ -360,3 +360,35 @@ def test_the_front_to_back_reader_reads_a_whole_bag_as_rosbags_does(recordings, 
     assert [t for _, t, _ in walked] == sorted(t for _, t, _ in walked)
     info = next(raw for topic, _, raw in walked if topic == "/front/camera_info")
     assert salvaged.deserialize(info, types["/front/camera_info"]).width == 64
+
+
+@pytest.mark.slow
+def test_serve_replays_a_damaged_bag_up_to_the_damage_and_exits_2(big_bags, tmp_path, supervisor):
+    """`explorer serve` on the MCAP bag with 200 kB overwritten: the Explorer's processes map and
+    hand over the frames before the damage, the Inspector gets the bundle, and serve ends with
+    the damage line and exit 2 (not 0)."""
+    from ports import free_port
+
+    from explorer.mission import Mission
+
+    folder = tmp_path / "mcap"
+    shutil.copytree(big_bags["mcap"], folder)
+    file = _storage_file(folder)
+    damage(file, file.stat().st_size // 2, 200_000)
+    state, inspector_out = tmp_path / "state", tmp_path / "inspector"
+    inspector_out.mkdir()
+    mission = Mission("m-damaged", f"tcp/127.0.0.1:{free_port()}", state, logs=tmp_path, cwd=ROOT)
+    mission.inspector(inspector_out).start(supervisor)
+    serve = mission.serve(folder, 0, exit_when_acked="inspector-1", timeout_s=240)
+    try:
+        served = subprocess.run(serve.cmd, cwd=ROOT, capture_output=True, text=True, timeout=330)
+    finally:
+        supervisor.stop("inspector")
+    assert served.returncode == 2, (served.returncode, served.stderr[-3000:])
+    assert "Traceback" not in served.stderr
+    assert served.stderr.strip().splitlines()[-1].startswith("explorer: error: input damaged: the replay of ")
+    perceive = json.loads((state / "stats" / "perceive.json").read_text())
+    mapper = json.loads((state / "stats" / "map.json").read_text())
+    assert perceive["errors"] == {"input_damaged": 1}, perceive
+    assert 5 <= mapper["frames"] < 40, mapper
+    assert (state / "handover" / "latest_bundle.msgpack").is_file()

@@ -35,15 +35,16 @@ from explorer.node_stats import NodeStats, query_status
 from explorer.nodes.common import node_session, wait_for_node
 from explorer.nodes.perceive_core import PerceiveCore
 from explorer.pipeline import PerceivedScan, Perception, PipelineError
-from explorer.status import MapStatus
+from explorer.status import INPUT_DAMAGED, MapStatus
 from schema import codec
 
 log = logging.getLogger(__name__)
 
 
-def _bag_frames(config: MissionConfig, bag: Path, stop: threading.Event):
+def _bag_frames(config: MissionConfig, bag: Path, stop: threading.Event, stats: NodeStats | None = None):
     """Frames of a recorded replay (any input format), paced by their stamps times
-    nodes.replay_rate (0: no pacing)."""
+    nodes.replay_rate (0: no pacing). Damaged input ends the replay at the damage, counted as
+    the `input_damaged` error (serve exits 2 on it)."""
     from explorer.datasets.recording import open_recording
 
     rate = config.nodes.replay_rate
@@ -59,6 +60,8 @@ def _bag_frames(config: MissionConfig, bag: Path, stop: threading.Event):
             yield frame
         if dataset.damage:
             log.error("input damaged, replay ends here: %s", dataset.damage)
+            if stats is not None:
+                stats.count_error(INPUT_DAMAGED)
 
 
 def _live_frames(config: MissionConfig, session, keys, stats: NodeStats, stop: threading.Event):
@@ -445,7 +448,11 @@ def run_perceive(
             channels.publisher(session, channels.channel(name), keys, config=config, robot=robot)
             for name in ("cloud", "odom")
         )
-        source = _bag_frames(config, bag, stop) if bag is not None else _live_frames(config, session, keys, stats, stop)
+        source = (
+            _bag_frames(config, bag, stop, stats)
+            if bag is not None
+            else _live_frames(config, session, keys, stats, stop)
+        )
         if online:
             _renice(segmenter_threads, nice)
             scans = _online_scans(source, perception, config, stats, stop, core.counts, core.segment_time, held)

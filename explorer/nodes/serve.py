@@ -4,7 +4,9 @@ to), supervised, and stopped together."""
 
 from __future__ import annotations
 
+import json
 import logging
+import sys
 import time
 from pathlib import Path
 
@@ -14,7 +16,7 @@ from explorer.config import MissionConfig
 from explorer.mission import Mission
 from explorer.node_stats import query_status
 from explorer.nodes.common import session_kwargs
-from explorer.status import HandoverStatus, MapStatus
+from explorer.status import INPUT_DAMAGED, HandoverStatus, MapStatus
 from explorer.supervisor import Supervisor, check_endpoint_free, wait_for_router
 from explorer.transport import connect_retry, open_session
 
@@ -154,4 +156,21 @@ def serve_all(
                     )
                     code = 1
             notify.stopping("stopping the nodes")
+    if code == 0 and _replay_damaged(cfg):
+        print(
+            f"explorer: error: input damaged: the replay of {bag} stopped at the damage (perceive's log says where); "
+            "the bundle holds the frames before it",
+            file=sys.stderr,
+            flush=True,
+        )
+        code = 2
     return code
+
+
+def _replay_damaged(cfg: MissionConfig) -> bool:
+    """Whether perceive's replay stopped at damaged input (its final stats, written as it exits)."""
+    try:
+        final = json.loads((cfg.nodes.state_dir / "stats" / "perceive.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return bool(final.get("errors", {}).get(INPUT_DAMAGED))
