@@ -392,3 +392,20 @@ def test_serve_replays_a_damaged_bag_up_to_the_damage_and_exits_2(big_bags, tmp_
     assert perceive["errors"] == {"input_damaged": 1}, perceive
     assert 5 <= mapper["frames"] < 40, mapper
     assert (state / "handover" / "latest_bundle.msgpack").is_file()
+
+
+def test_serve_on_input_that_maps_nothing_ends_at_once_with_one_line(recordings, tmp_path):
+    """`explorer serve` whose replay gives the map no scan (odometry in another clock): it ends
+    as soon as perceive's replay is over, with one line and exit 2, not at its timeout."""
+    from ports import free_port
+
+    from explorer.mission import Mission
+
+    mission = Mission("m-nothing", f"tcp/127.0.0.1:{free_port()}", tmp_path / "state", logs=tmp_path, cwd=ROOT)
+    serve = mission.serve(recordings["odometry_clock"], 0, timeout_s=300)
+    served = subprocess.run(serve.cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert served.returncode == 2, (served.returncode, served.stderr[-3000:])
+    assert "Traceback" not in served.stderr
+    last = served.stderr.strip().splitlines()[-1]
+    assert last.startswith("explorer: error: nothing mapped: perceive's replay sent no scan: every frame was refused")
+    assert not (tmp_path / "state" / "handover" / "latest_bundle.msgpack").exists()

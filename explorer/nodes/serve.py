@@ -86,6 +86,7 @@ def serve_all(
     ).nodes(bag, rate, max_restarts)
     check_endpoint_free(cfg.nodes.endpoint)
     code = 0
+    last_line = None  # the one line serve ends on when its input let it map nothing or was damaged
     with Supervisor(handle_signals=True) as nodes:  # stops perceive, map, handover (SIGINT) however this ends
         router = handover_node.start(nodes)
         if not wait_for_router(cfg.nodes.endpoint, router, ROUTER_START_S, stopping=lambda: nodes.stopping):
@@ -117,6 +118,10 @@ def serve_all(
                     done = False  # whatever it adds must reach a bundle again
                 if nodes.returncode("perceive") is None:
                     continue
+                refused = _replay_sent_nothing(cfg) if not done else None
+                if refused is not None:  # nothing can map: say so now, not at the timeout
+                    code, last_line = 2, refused
+                    break
                 if not done:
                     mapper, handover = (
                         query_status(session, keys, robot, "map"),
@@ -157,14 +162,36 @@ def serve_all(
                     code = 1
             notify.stopping("stopping the nodes")
     if code == 0 and _replay_damaged(cfg):
-        print(
-            f"explorer: error: input damaged: the replay of {bag} stopped at the damage (perceive's log says where); "
-            "the bundle holds the frames before it",
-            file=sys.stderr,
-            flush=True,
-        )
         code = 2
+        last_line = (
+            f"input damaged: the replay of {bag} stopped at the damage (perceive's log says where); the bundle "
+            "holds the frames before it"
+        )
+    if last_line is not None:  # after the nodes' own last log lines
+        print(f"explorer: error: {last_line}", file=sys.stderr, flush=True)
     return code
+
+
+def _replay_sent_nothing(cfg: MissionConfig) -> str | None:
+    """The one line to end on when perceive's replay is over and it sent no scan at all (every
+    frame refused, none paired, damage before the first): the map can never get one."""
+    try:
+        final = json.loads((cfg.nodes.state_dir / "stats" / "perceive.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if final.get("sent", 0) > 0:
+        return None
+    errors = final.get("errors", {})
+    if errors.get(INPUT_DAMAGED):
+        cause = "the input is damaged before its first frame"
+    elif errors:
+        cause = "every frame was refused (" + ", ".join(f"{n} {reason}" for reason, n in sorted(errors.items())) + ")"
+    else:
+        cause = "the recording yielded no camera + LiDAR frame"
+    return (
+        f"nothing mapped: perceive's replay sent no scan: {cause}; its log above says why (`explorer run` on the "
+        "same input names the cause and the fix in one line, docs/own-data.md)"
+    )
 
 
 def _replay_damaged(cfg: MissionConfig) -> bool:
