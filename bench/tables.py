@@ -189,7 +189,7 @@ def _ros2_map(r: BenchResult) -> str:
 
 def _abuse(r: BenchResult) -> str:
     f = r.figures
-    honest = f["baseline"]["honest"]
+    undisturbed = sorted(b["honest"]["seconds"] for b in f["baselines"])
     parts = []
     for mbit, rows in f["attacks"].items():
         cap = "uncapped" if float(mbit) == 0 else f"at {float(mbit):g} Mbit/s"
@@ -201,8 +201,9 @@ def _abuse(r: BenchResult) -> str:
             f"the honest Inspector {'completed under every attack' if done else '**did not complete under every attack**'}"
         )
     return (
-        f"{f['tiles']}-tile signed bundle over mTLS + ACL, attacks of {f['seconds']:g} s, undisturbed "
-        f"{honest['seconds']:.2f} s; time bar 1.5x; " + "; ".join(parts)
+        f"{f['tiles']}-tile signed bundle over mTLS + ACL, attacks of {f['seconds']:g} s, each run "
+        f"{f['repeat']} times, medians compared; undisturbed median {undisturbed[len(undisturbed) // 2]:.2f} s; "
+        f"time bar 1.5x; " + "; ".join(parts)
     )
 
 
@@ -326,7 +327,7 @@ ROWS: tuple[Row, ...] = (
     ),
     Row(
         "Abuse: an admitted Inspector attacks the secured Explorer",
-        "`PYTHONPATH=. python bench/abuse.py --seconds 5`",
+        "`PYTHONPATH=. python bench/abuse.py --seconds 5 --repeat 5`",
         "abuse.json",
         _abuse,
         "[security.md](security.md#bounded-under-abuse-budgets-and-size-filters-since-schema-14)",
