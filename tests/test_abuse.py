@@ -7,7 +7,6 @@ completes the Explorer's version under every attack, and the Explorer's peak RSS
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import subprocess
@@ -16,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from bench import results
+
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(shutil.which("openssl") is None, reason="make-certs needs openssl")]
 
@@ -23,15 +24,12 @@ pytestmark = [pytest.mark.slow, pytest.mark.skipif(shutil.which("openssl") is No
 @pytest.fixture(scope="module")
 def abuse(tmp_path_factory) -> dict:
     folder = tmp_path_factory.mktemp("abuse")
-    out = folder / "abuse.json"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     subprocess.run(
         [
             sys.executable,
             "bench/abuse.py",
             *"--seconds 3 --tiles 30 --attacker-mbit 0 --repeat 1".split(),
-            "--out",
-            str(out),
             "--results",
             str(folder),
         ],
@@ -41,7 +39,7 @@ def abuse(tmp_path_factory) -> dict:
         capture_output=True,
         timeout=900,
     )
-    return json.loads(out.read_text())
+    return results.load_path(folder / "abuse.json").figures  # what the bench saved
 
 
 def _rows(abuse: dict) -> dict[str, dict]:
