@@ -12,7 +12,9 @@ map.pcd) and scene graph on the Explorer's `map` and `scene_graph` keys, as the 
 explorer-0, 2, ... replay alpha, explorer-1, 3, ... bravo, each with its recorded alignment as
 its `align.world_from_odom` (surveyed). Each Inspector is `inspector listen --fleet` connected to
 every Explorer's router. A size's run ends when every Inspector holds a complete bundle of every
-Explorer (its fleet.json names them all) or at --timeout. Per Explorer and Inspector: bytes held
+Explorer (its fleet.json names them all) or at --timeout. With --truth (the recording's fleet.json),
+two-Explorer sizes score every Inspector's planned targets together against the deposits either
+Explorer saw: each planned exactly once is precision 1 and recall 1. Per Explorer and Inspector: bytes held
 (the bundle plus its chunks on disk), seconds from start to complete; per size: wall time, targets
 planned over all Inspectors, and CPU seconds of all processes (2 cores shared with the machine's
 other work: the wall times are what this machine gave, not what the code needs).
@@ -98,7 +100,41 @@ def _held_bytes(folder: Path) -> int:
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
 
 
-def one_size(runs: Path, n_explorers: int, n_inspectors: int, work: Path, timeout_s: float) -> dict:
+def planned_against_truth(outs: dict[str, Path], truth_path: Path) -> dict:
+    """Every Inspector's planned targets, as the polygons they were planned from (in the mission
+    frame, from the bundle each Inspector holds), scored against the fleet's truth (fleet.json:
+    every deposit some Explorer saw): a deposit planned twice is a false positive."""
+    from explorer.evaluate import Deposit, evaluate
+    from schema.messages import HandoverBundle, StandoffPlan
+
+    record = json.loads(truth_path.read_text())
+    truth = [Deposit.from_dict({**d, "corners": d["rectangle"]}) for d in record["deposits"] if d["seen_by"]]
+    planned = []
+    for inspector, out in outs.items():
+        plan = StandoffPlan.model_validate_json((out / "plan.json").read_text())
+        for t in plan.targets:
+            explorer = t.sources[0].explorer_id
+            bundle = HandoverBundle.model_validate_json((out / "explorers" / explorer / "bundle.json").read_text())
+            T = np.eye(4) if bundle.alignment is None else np.asarray(bundle.alignment.world_from_odom)
+            p = next(q for q in bundle.polygons if (q.deposit_id, q.part) == (t.deposit_id, t.part))
+            R, c = T[:3, :3], T[:3, 3]
+            planned.append(
+                Deposit(
+                    f"{inspector}.{explorer}.{p.deposit_id}.{p.part}",
+                    p.mineral,
+                    R @ p.centroid + c,
+                    R @ p.normal,
+                    p.corners @ R.T + c,
+                    0,
+                )
+            )
+    overall = evaluate(planned, truth)["overall"]
+    return {k: overall[k] for k in ("n_pred", "n_truth", "true_positives", "precision", "recall")}
+
+
+def one_size(
+    runs: Path, n_explorers: int, n_inspectors: int, work: Path, timeout_s: float, truth: Path | None = None
+) -> dict:
     from explorer.mainjob.mission import free_port
     from explorer.mission import EXPLORER_ZENOH, INSPECTOR_ZENOH
     from explorer.mission import Mission as MissionSpec
@@ -173,6 +209,7 @@ def one_size(runs: Path, n_explorers: int, n_inspectors: int, work: Path, timeou
                 }
                 for e in explorers
             }
+        scored = planned_against_truth(outs, truth) if truth is not None and n_explorers == 2 else None
         stopfile.touch()
         supervisor.stop_all()
     for proc in replays:
@@ -186,6 +223,7 @@ def one_size(runs: Path, n_explorers: int, n_inspectors: int, work: Path, timeou
         "cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime),
         "targets_planned": targets,
         "targets_naming_several_explorers": merged,
+        "planned_against_truth": scored,
         "per_inspector": per,
         "load_after": os.getloadavg(),
     }
@@ -225,6 +263,9 @@ def main() -> None:
     ap.add_argument("--runs", type=Path, required=True, help="folder with explorer run outputs alpha/ and bravo/")
     ap.add_argument("--sizes", default="1x1,2x1,2x2,3x2,4x2", help="Explorers x Inspectors, comma separated")
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds per size")
+    ap.add_argument(
+        "--truth", type=Path, default=None, help="the recording's fleet.json: score two-Explorer plans against it"
+    )
     ap.add_argument("--work", type=Path, default=Path("/tmp/persephone-bench-fleet-link"))
     ap.add_argument("--variant", default=None)
     results.add_arguments(ap)
@@ -233,7 +274,7 @@ def main() -> None:
     rows = []
     for size in args.sizes.split(","):
         e, i = (int(v) for v in size.split("x"))
-        row = one_size(args.runs, e, i, args.work / size, args.timeout)
+        row = one_size(args.runs, e, i, args.work / size, args.timeout, args.truth)
         rows.append(row)
         print(json.dumps(row), flush=True)
     path = run.save({"sizes": rows}, directory=args.results)
