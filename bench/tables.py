@@ -183,6 +183,17 @@ def _fleet_link(r: BenchResult) -> str:
     )
 
 
+def _fleet_truth(r: BenchResult) -> str:
+    row = r.figures["sizes"][0]
+    t = row["planned_against_truth"]
+    return (
+        f"{row['explorers']} Explorers x {row['inspectors']} Inspectors, separate processes on loopback, replaying "
+        f"the two-Explorer fleet: {t['n_pred']} targets planned over all Inspectors for {t['n_truth']} deposits either "
+        f"Explorer saw, {t['true_positives']} matched (precision {t['precision']:.2f}, recall {t['recall']:.2f}: each "
+        f"planned exactly once), {row['targets_naming_several_explorers']} naming both Explorers"
+    )
+
+
 def _fleet(r: BenchResult) -> str:
     f = r.figures
     a = f["alignment_summary"]
@@ -473,6 +484,13 @@ ROWS: tuple[Row, ...] = (
         "`PYTHONPATH=. python bench/fleet.py --variant heldout --align-seeds 40,41,42 --apart-seeds 40 --fidelity-seed 40`",
         "fleet-heldout.json",
         _fleet,
+        "[fleet.md](fleet.md#measured)",
+    ),
+    Row(
+        "A fleet: every deposit planned exactly once over two Inspectors",
+        "`PYTHONPATH=. python bench/fleet_link.py --runs RUNS --truth SIM/fleet.json --sizes 2x2 --variant 2x2-truth`",
+        "fleet_link-2x2-truth.json",
+        _fleet_truth,
         "[fleet.md](fleet.md#measured)",
     ),
     Row(
