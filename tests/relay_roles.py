@@ -12,12 +12,15 @@ and `STATE/handover/chunks/`, like the handover node's own state folder."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from waits import NotifySocket
 
 from explorer.acl import handover_acl
 from explorer.channels import Keys
@@ -226,6 +229,10 @@ def run_chain(
         chain.set_rate(rate)
         chain.all_down() if windows is not None else None
         logs: list = []
+        # systemd's readiness protocol (explorer/notify.py): a socket file per process, which a
+        # process in another network namespace reaches; short, for the 108-byte path limit
+        sockets_dir = Path(tempfile.mkdtemp(prefix="notify-", dir="/tmp"))
+        ready = {name: NotifySocket(str(sockets_dir / name)) for name in names[1:]}
 
         def start_relay(host: int) -> subprocess.Popen:
             name = names[host]
@@ -235,7 +242,8 @@ def run_chain(
             cmd += [f"tcp/{chain.upstream_address(host)}:{7446 + host}", "--listen", f"tcp/0.0.0.0:{7447 + host}"]
             cmd += ["--mission", MISSION, "--store", str(workdir / name), "--explorer-key", str(pub), "--id", name]
             cmd += ["--explorer-id", EXPLORER, "--zenoh-config", str(base), "--set", "relay.ack_repeat_s=2"]
-            return chain.popen(host, cmd, cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT)
+            notify_env = {**env, "NOTIFY_SOCKET": ready[name].name}
+            return chain.popen(host, cmd, cwd=root, env=notify_env, stdout=log, stderr=subprocess.STDOUT)
 
         explorer = chain.popen(
             0,
@@ -266,11 +274,14 @@ def run_chain(
                 connect=relay_endpoint,
             ).cmd,
             cwd=root,
-            env=env,
+            env={**env, "NOTIFY_SOCKET": ready["inspector"].name},
             stdout=inspector_log,
             stderr=subprocess.STDOUT,
         )
-        time.sleep(3.0)  # every process up (and, with windows, every hop down)
+        # every process up: a relay is ready with its upstream out of range, the Inspector with
+        # no Explorer in reach (docs/deploy.md), so this holds whatever the windows
+        for host in range(1, last + 1):
+            ready[names[host]].wait_for("READY=1", procs.get(host, inspector), 120)
         t0 = time.monotonic()
         if windows is not None:
             chain.run_schedule(windows)
@@ -293,6 +304,9 @@ def run_chain(
             proc.wait(timeout=15)
         for log in [*logs, inspector_log]:
             log.close()
+        for notify_socket in ready.values():
+            notify_socket.close()
+        shutil.rmtree(sockets_dir, ignore_errors=True)
     status = {names[h]: json.loads((workdir / names[h] / "stats" / "relay.json").read_text()) for h in range(1, last)}
     (signed_path,) = (workdir / names[last - 1] / "bundles").glob("v1-*.msgpack")
     payload = sum(t.n_bytes for t in bundle.tiles)

@@ -12,10 +12,8 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 
@@ -23,6 +21,7 @@ import pytest
 from ports import free_port
 from sim_helpers import short_recording
 from systemd_units import exec_start, parse_env_file
+from waits import NotifySocket
 
 from explorer import channels
 from explorer.channels import Keys
@@ -35,42 +34,6 @@ ROOT = Path(__file__).parents[1]
 INSTALL = ROOT / "deploy" / "systemd" / "install"
 MISSION = "m-ready"
 READY_TIMEOUT_S = 180.0  # as the unit's TimeoutStartSec for serve: on a loaded 2-core machine
-
-
-class NotifySocket:
-    """A datagram socket as systemd's: `name` for NOTIFY_SOCKET, `messages` received so far."""
-
-    def __init__(self, name: str):
-        self.name = name
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(b"\0" + name[1:].encode() if name.startswith("@") else name)
-        self.messages: list[str] = []
-
-    def wait_for(self, field: str, proc: subprocess.Popen, timeout_s: float) -> float:
-        """Until a message holds the line `field`; its arrival time. Fails if `proc` exits first."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            assert proc.poll() is None, f"exited with {proc.returncode} before {field}"
-            self.sock.settimeout(0.5)
-            try:
-                message = self.sock.recv(4096).decode()
-            except TimeoutError:
-                continue
-            self.messages.append(message)
-            if field in message.split("\n"):
-                return time.monotonic()
-        raise AssertionError(f"no {field} within {timeout_s:.0f} s; got {self.messages}")
-
-    def drain(self) -> list[str]:
-        self.sock.settimeout(0.2)
-        try:
-            while True:
-                self.messages.append(self.sock.recv(4096).decode())
-        except TimeoutError:
-            return self.messages
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 def install(role: str, root: Path, config: Path, *args: str) -> list[str]:

@@ -141,8 +141,7 @@ def test_chain_serves_without_the_explorer_and_carries_the_ack_back(state, tmp_p
             assert s["chunks_held"] == len({t.content_hash for t in bundle.tiles})
             assert s["store_bytes"] == payload
         e.send_signal(signal.SIGINT)
-        e.wait(timeout=15)
-        time.sleep(1.0)
+        e.wait(timeout=15)  # its links close with it: the relays route no query its way
         # The Explorer is gone: every chunk the Inspector gets comes from a relay.
         out = tmp_path / "inspector"
         i = inspector(state, ports[2], out, tmp_path / "inspector.log")

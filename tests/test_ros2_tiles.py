@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from ports import free_port
+from waits import wait_matched
 
 from explorer.config import HandoverConfig, InspectorConfig, Ros2OutputConfig
 from explorer.handover.bundle import make_bundle, store_map_tiles
@@ -235,7 +236,9 @@ def test_a_late_subscriber_gets_every_tile_and_the_map_pcd(tmp_path):
     try:
         with open_session(mode="client", connect=[endpoint], extra_json5=client) as watcher:
             sub = watcher.declare_subscriber(f"{NS}/**", on_live)
-            time.sleep(1.0)  # the subscription reaches the publisher's session
+            probe = publisher.session.declare_publisher(f"{NS}/probe")  # sees the subscription once it arrived
+            wait_matched([probe], 20, "the live subscription at the publisher's session")
+            probe.undeclare()
             put_per_version = []
             for bundle, tiles in store_versions:
                 put_per_version.append(
@@ -273,8 +276,10 @@ def test_a_late_subscriber_gets_every_tile_and_the_map_pcd(tmp_path):
                 on_late,
                 history=ze.HistoryConfig(detect_late_publishers=True),
             )
-            every.wait(20)
-            time.sleep(1.0)  # anything more would be a stale version (there is none: one cached per tile)
+            assert every.wait(20), f"the late joiner got {len(got)} of {len(bundle.tiles)} tiles"
+            # a quiet second after the last tile: anything more would be a stale version (the
+            # assertion below that each tile came once needs time for a second copy to show)
+            time.sleep(1.0)
             late_sub.undeclare()
     finally:
         publisher.close()

@@ -3,6 +3,8 @@ never a fixed sleep standing in for "long enough" (docs/reliability.md, "The sui
 
 from __future__ import annotations
 
+import socket
+import subprocess
 import time
 from collections.abc import Callable, Iterable
 from typing import TypeVar
@@ -29,3 +31,39 @@ def wait_matched(entities: Iterable, timeout_s: float, what: str) -> None:
     it sends now is routed to them, not dropped for want of a route."""
     pending = list(entities)
     wait_until(lambda: all(e.matching_status.matching for e in pending), timeout_s, what)
+
+
+class NotifySocket:
+    """A datagram socket as systemd's: `name` for NOTIFY_SOCKET, `messages` received so far."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(b"\0" + name[1:].encode() if name.startswith("@") else name)
+        self.messages: list[str] = []
+
+    def wait_for(self, field: str, proc: subprocess.Popen, timeout_s: float) -> float:
+        """Until a message holds the line `field`; its arrival time. Fails if `proc` exits first."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            assert proc.poll() is None, f"exited with {proc.returncode} before {field}"
+            self.sock.settimeout(0.5)
+            try:
+                message = self.sock.recv(4096).decode()
+            except TimeoutError:
+                continue
+            self.messages.append(message)
+            if field in message.split("\n"):
+                return time.monotonic()
+        raise AssertionError(f"no {field} within {timeout_s:.0f} s; got {self.messages}")
+
+    def drain(self) -> list[str]:
+        self.sock.settimeout(0.2)
+        try:
+            while True:
+                self.messages.append(self.sock.recv(4096).decode())
+        except TimeoutError:
+            return self.messages
+
+    def close(self) -> None:
+        self.sock.close()
