@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import shlex
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -168,6 +169,53 @@ def _handover(r: BenchResult) -> str:
     )
 
 
+def _fleet_link(r: BenchResult) -> str:
+    rows = r.figures["sizes"]
+    held = [v["held_bytes"] for row in rows for per in row["per_inspector"].values() for v in per.values()]
+    sizes = ", ".join(f"{row['explorers']}x{row['inspectors']} {row['wall_s']:.0f} s" for row in rows)
+    complete = all(row["all_complete"] for row in rows)
+    return (
+        f"Explorers x Inspectors on loopback, replaying recorded handovers: every Inspector held every Explorer's "
+        f"handover ({'all sizes' if complete else '**not all sizes**'}) after {sizes}; "
+        f"{min(held) / 1e3:.0f}-{max(held) / 1e3:.0f} kB per Explorer per Inspector; "
+        f"targets planned over all Inspectors {', '.join(str(row['targets_planned']) for row in rows)} "
+        "(the 3rd and 4th Explorers replay the first two: their deposits merged, planned once)"
+    )
+
+
+def _fleet_truth(r: BenchResult) -> str:
+    row = r.figures["sizes"][0]
+    t = row["planned_against_truth"]
+    return (
+        f"{row['explorers']} Explorers x {row['inspectors']} Inspectors, separate processes on loopback, replaying "
+        f"the two-Explorer fleet: {t['n_pred']} targets planned over all Inspectors for {t['n_truth']} deposits either "
+        f"Explorer saw, {t['true_positives']} matched (precision {t['precision']:.2f}, recall {t['recall']:.2f}: each "
+        f"planned exactly once), {row['targets_naming_several_explorers']} naming both Explorers"
+    )
+
+
+def _fleet(r: BenchResult) -> str:
+    f = r.figures
+    a = f["alignment_summary"]
+    text = (
+        f"alignment from an untold start, routes overlapping 20 m: {a['registered']}/{a['overlapping']} registered, "
+        f"worst {a['max_error_m']:.3f} m / {a['max_error_deg']:.2f} deg "
+        f"(bar 0.10 m / 1 deg: {_verdict(a['max_error_m'], 0.10)}, {_verdict(a['max_error_deg'], 1.0)}); "
+        f"routes apart: {a['apart_refused']}/{a['apart']} refused ({', '.join(a['refusal_reasons']) or 'none'})"
+    )
+    m = f.get("fidelity_merge")
+    if m:
+        per = "; ".join(
+            f"{name} recall {v['recall']:.2f} precision {v['precision']:.2f}" for name, v in m["per_explorer"].items()
+        )
+        text += (
+            f"; two Explorers, {m['truth_deposits']} deposits ({m['seen_by_both']} seen by both): {per} (bar 0.9); "
+            f"polygons beyond the true positives {m['before_merge']['duplicates_or_false']} before merging, "
+            f"{m['after_merge']['duplicates_or_false']} after (recall {m['after_merge']['recall']:.2f})"
+        )
+    return text
+
+
 def _ros2_map(r: BenchResult) -> str:
     f = r.figures
     recording = f.get("source", {}).get("recording")
@@ -189,7 +237,7 @@ def _ros2_map(r: BenchResult) -> str:
 
 def _abuse(r: BenchResult) -> str:
     f = r.figures
-    honest = f["baseline"]["honest"]
+    undisturbed = sorted(b["honest"]["seconds"] for b in f["baselines"])
     parts = []
     for mbit, rows in f["attacks"].items():
         cap = "uncapped" if float(mbit) == 0 else f"at {float(mbit):g} Mbit/s"
@@ -201,8 +249,9 @@ def _abuse(r: BenchResult) -> str:
             f"the honest Inspector {'completed under every attack' if done else '**did not complete under every attack**'}"
         )
     return (
-        f"{f['tiles']}-tile signed bundle over mTLS + ACL, attacks of {f['seconds']:g} s, undisturbed "
-        f"{honest['seconds']:.2f} s; time bar 1.5x; " + "; ".join(parts)
+        f"{f['tiles']}-tile signed bundle over mTLS + ACL, attacks of {f['seconds']:g} s, each run "
+        f"{f['repeat']} times, medians compared; undisturbed median {undisturbed[len(undisturbed) // 2]:.2f} s; "
+        f"time bar 1.5x; " + "; ".join(parts)
     )
 
 
@@ -239,6 +288,77 @@ def _live_headline(r: BenchResult) -> str:
 def _graded_cell(g: dict) -> str:
     value = "n/a" if g["value"] is None else f"{g['value']:.3g}"
     return f"{value} (bar {g['bar']:g}: {'met' if g['met'] else '**missed**'})"
+
+
+def _see(r: BenchResult) -> str:
+    """Three-graph vs reference usage and int8 vs fp32, on the minimum CPU time of the repeats."""
+    cells = {
+        (c["precision"], c["backend"], c["width"], c["height"], c["prompts"]): min(c["cpu_s"])
+        for c in r.figures["latency"]
+    }
+    sizes = sorted({(w, h) for _, _, w, h, _ in cells})
+    counts = sorted({p for *_, p in cells if p >= 2})
+    parts = []
+    for precision in ("fp32", "int8"):
+        for w, h in sizes:
+            ratios = [cells[(precision, "single", w, h, p)] / cells[(precision, "three", w, h, p)] for p in counts]
+            met = all(x >= 0.7 * p for x, p in zip(ratios, counts, strict=True))
+            shown = " / ".join(f"{x:.2f}x" for x in ratios)
+            parts.append(f"{precision} {w}x{h} {shown} ({'met' if met else '**missed**'})")
+    int8 = [cells[("fp32", "three", w, h, p)] / cells[("int8", "three", w, h, p)] for w, h in sizes for p in counts]
+    peak = {(m["precision"], m["backend"]): m["peak"] for m in r.figures["memory_mib"]}
+    return (
+        f"three-graph vs reference, P = {' / '.join(map(str, counts))} prompts, CPU time: {'; '.join(parts)} "
+        f"(bar 0.7 P); int8 vs fp32 (three-graph) {_span(int8)}x in CPU time (bar 1.8x: "
+        f"{_verdict(min(int8), 1.8, below=False)}); peak RSS three-graph int8 {peak[('int8', 'three')]:.0f} MiB vs fp32 "
+        f"{peak[('fp32', 'three')]:.0f} MiB; {r.figures['threads']} onnxruntime threads, best of {r.figures['repeats']}"
+    )
+
+
+def _overlabel(r: BenchResult) -> str:
+    f = r.figures
+    parts = []
+    for name, rows in f["segmenters"].items():
+        off, on = rows["off"], rows["on"]
+        parts.append(
+            f"{name}: Track {1e3 * off['track_median']:.0f} -> {1e3 * on['track_median']:.0f} ms CPU per frame "
+            f"({off['track_median'] / on['track_median']:.2f}x; p95 {off['track_p95'] / on['track_p95']:.2f}x), one Model "
+            f"pass {off['model']:.2f} -> {on['model']:.2f} s ({off['model'] / on['model']:.2f}x), polygons "
+            f"{off['polygons']} / {on['polygons']}, recall {off['recall']:.3f} / {on['recall']:.3f}"
+        )
+    return f"{f['frames']} frames, cost bounds off -> on: " + "; ".join(parts)
+
+
+def _relay(r: BenchResult) -> str:
+    f = r.figures
+    parts = []
+    m = f.get("measured") or {}
+    d = m.get("disjoint")
+    if d:
+        ratios = list(d["hop_ratio"].values())
+        parts.append(
+            f"{d['relays']}-relay chain, {d['loss_pct']} % loss, {d['rate']} per hop, one hop up at a time: bytes per hop "
+            f"{' / '.join(f'{x:.2f}' for x in ratios)}x the payload (bar 1.3x: {_verdict(max(ratios), 1.3)}), complete "
+            f"{d['completed_s']:.1f} s after {d['window_s_before_completion']:.1f} s of windows, ack at the Explorer "
+            f"{d['acked_s']:.1f} s"
+        )
+    if m.get("path"):
+        parts.append(
+            f"every hop up at once: {_span(list(m['path']['hop_ratio'].values()), 1)}x per hop, complete in "
+            f"{m['path']['completed_s']:.1f} s"
+        )
+    if "outage_cost_s" in m:
+        parts.append(f"a 10 s outage of the middle hop costs {m['outage_cost_s']:.1f} s")
+    if m.get("random"):
+        parts.append(f"random hop windows: complete at {m['random']['completed_s']:.1f} s")
+    chain = f["simulated"]["chain"].get("8/0.4")
+    if chain:
+        with_relays, routers = chain["store_and_forward"]["median_s"], chain["routers_only"]["median_s"]
+        parts.append(
+            f"simulation, 8 relays at 40 % down: {with_relays} s median with relays, "
+            + (f"{routers} s without" if routers is not None else "never delivered without")
+        )
+    return "; ".join(parts) if parts else "simulation only"
 
 
 def _scale_headline(r: BenchResult) -> str:
@@ -279,7 +399,7 @@ ROWS: tuple[Row, ...] = (
         "See: three graphs vs reference usage; int8 vs fp32",
         "`PYTHONPATH=. python bench/see.py --repeats 3`",
         "see.json",
-        None,
+        _see,
         "[models.md](models.md#measured-figures)",
     ),
     Row(
@@ -314,7 +434,7 @@ ROWS: tuple[Row, ...] = (
         "Track + Model with an over-labelling segmenter",
         "`PYTHONPATH=. python bench/overlabel.py --recording-frames 40`",
         "overlabel.json",
-        None,
+        _overlabel,
         "[geometry.md](geometry.md#bounded-cost-whatever-the-segmenter-says)",
     ),
     Row(
@@ -361,7 +481,7 @@ ROWS: tuple[Row, ...] = (
     ),
     Row(
         "Abuse: an admitted Inspector attacks the secured Explorer",
-        "`PYTHONPATH=. python bench/abuse.py --seconds 5`",
+        "`PYTHONPATH=. python bench/abuse.py --seconds 5 --repeat 5`",
         "abuse.json",
         _abuse,
         "[security.md](security.md#bounded-under-abuse-budgets-and-size-filters-since-schema-14)",
@@ -370,7 +490,7 @@ ROWS: tuple[Row, ...] = (
         "Breadcrumb relays",
         "`PYTHONPATH=. python bench/relay.py` (root, netns)",
         "relay.json",
-        None,
+        _relay,
         "[relay.md](relay.md)",
     ),
     Row(
@@ -387,6 +507,34 @@ ROWS: tuple[Row, ...] = (
         _ros2_map,
         "[ros2.md](ros2.md#the-map-follows-what-changed)",
     ),
+    Row(
+        "A fleet: alignment, per-Explorer fidelity, merging",
+        "`PYTHONPATH=. python bench/fleet.py --variant tuning`",
+        "fleet-tuning.json",
+        _fleet,
+        "[fleet.md](fleet.md#measured)",
+    ),
+    Row(
+        "A fleet on seeds nobody tuned on",
+        "`PYTHONPATH=. python bench/fleet.py --variant heldout --align-seeds 40,41,42 --apart-seeds 40 --fidelity-seed 40`",
+        "fleet-heldout.json",
+        _fleet,
+        "[fleet.md](fleet.md#measured)",
+    ),
+    Row(
+        "A fleet: every deposit planned exactly once over two Inspectors",
+        "`PYTHONPATH=. python bench/fleet_link.py --runs RUNS --truth SIM/fleet.json --sizes 2x2 --variant 2x2-truth`",
+        "fleet_link-2x2-truth.json",
+        _fleet_truth,
+        "[fleet.md](fleet.md#measured)",
+    ),
+    Row(
+        "A fleet on the link: Explorers x Inspectors",
+        "`PYTHONPATH=. python bench/fleet_link.py --runs RUNS`",
+        "fleet_link.json",
+        _fleet_link,
+        "[fleet.md](fleet.md#measured)",
+    ),
 )
 
 
@@ -394,11 +542,14 @@ def headline_table(found: Results) -> str:
     lines = ["| what | command | measured (bar) | saved result | details |", "|---|---|---|---|---|"]
     for row in ROWS:
         result = found.get(row.source) if row.source else None
+        command = row.command
         if result is not None and row.headline is not None:
             cell, where = row.headline(result), _provenance(result)
+            if row.command != "same run":  # the command line the result was made with
+                command = f"`PYTHONPATH=. python {shlex.join(result.command)}`"
         else:
             cell, where = NOT_RE_MEASURED, "none"
-        lines.append(f"| {row.what} | {row.command} | {cell} | {where} | {row.details} |")
+        lines.append(f"| {row.what} | {command} | {cell} | {where} | {row.details} |")
     return "\n".join(lines) + "\n"
 
 
@@ -426,6 +577,12 @@ _SCALE_LABELS = {
     "replay_lag_max_s": "processes at rate 1: newest mapped scan behind wall time (growth since the first), worst poll, s",
     "replay_dropped": "processes: frames dropped (perceive overflow + map inbox full)",
     "replay_wall_over_mission": "processes: replay wall time / mission time",
+}
+_EARLIER_LABELS = {  # what the same names measured before bench/bars.py
+    "scan_p95_last_over_first": "map per-scan CPU (integrate only), p95, median of per-minute p95s, last 5 / first 5",
+    "scan_cost_last_over_first": "map per-scan CPU (integrate only), median of per-minute medians, last 5 / first 5",
+    "no_change_over_full": "the same map published twice (no scan between) / a full encode (worst probe)",
+    "map_rss_total_bytes_per_voxel": "map-node peak RSS per map voxel, process included, bytes",
 }
 _OLD_LIMITS = {  # results saved before bench/bars.py graded them
     "scan_cost_last_over_first": 1.3,
@@ -526,6 +683,21 @@ def _scale_block(result: BenchResult | None) -> str:
                 f"| {m['minute']} | {m['scans']:,} | {lag} | {cpu} | {m['voxels']:,} | {m['map_rss_mb']:.0f} |"
             )
         lines.append("")
+    elif proc:  # saved before the per-minute rows
+        final, hand = proc["final"].get("map", {}), proc["final"].get("handover", {})
+        peak: dict[str, float] = {}
+        for sample in proc["samples"]:
+            for name, mb in sample["rss_mb"].items():
+                peak[name] = max(peak.get(name, 0.0), mb)
+        lines += [
+            f"Processes (`explorer serve --rate 0` + `inspector listen`, loopback Zenoh): serve exited "
+            f"{proc['serve_rc']} after {proc['wall_s']:.0f} s of wall time for the {f['mission_s']:.0f} s mission; the map "
+            f"node mapped {final.get('frames')} scans into {final.get('map_points', 0) / 1e6:.2f} M voxels; the handover "
+            f"node made version {hand.get('bundle_version')}, encoding {hand.get('tiles_encoded')} tiles and re-using "
+            f"{hand.get('tiles_reused')}; the Inspector fetched {(proc.get('inspector') or {}).get('fetched')} chunks. "
+            "Peak RSS MB: " + ", ".join(f"{name} {mb:.0f}" for name, mb in sorted(peak.items())) + ".",
+            "",
+        ]
     graded = f.get("graded")
     if graded is None:  # an earlier result: its bars with the limits of the time
         graded = {
@@ -537,7 +709,11 @@ def _scale_block(result: BenchResult | None) -> str:
             for k, v in f.get("bars", {}).items()
         }
     measured = f.get("measured", {})
-    lines += ["| bar (bench/bars.py, fixed before the run) | measured | windows | bar |", "|---|---:|---|---:|"]
+    earlier = "graded" not in f
+    head = (
+        "bar (the limits of the time, before bench/bars.py)" if earlier else "bar (bench/bars.py, fixed before the run)"
+    )
+    lines += [f"| {head} | measured | windows | bar |", "|---|---:|---|---:|"]
     for key, g in graded.items():
         value, bar = g["value"], g["bar"]
         shown = "n/a" if value is None else (f"{value:.0f}" if key.endswith("per_voxel") else f"{value:.4g}")
@@ -549,7 +725,8 @@ def _scale_block(result: BenchResult | None) -> str:
         )
         verdict = "" if bar is None else f" ({'met' if g['met'] else '**missed**'})"
         lines.append(
-            f"| {_SCALE_LABELS.get(key, key)} | {shown} | {windows} | {'-' if bar is None else f'<= {bar:g}'}{verdict} |"
+            f"| {(_EARLIER_LABELS if earlier else {}).get(key) or _SCALE_LABELS.get(key, key)} | {shown} | {windows} | "
+            f"{'-' if bar is None else f'<= {bar:g}'}{verdict} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -21,12 +21,11 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from explorer.map_stats import CondensationTrace
-from explorer.model.polygon import Polygon, plane_basis
+from explorer.model.polygon import Polygon, overlap_in_plane
 
 
 class EvaluationError(ValueError):
@@ -87,30 +86,14 @@ def _area_3d(corners: np.ndarray) -> float:
     return float(0.5 * np.linalg.norm(sum(np.cross(c[i], c[(i + 1) % len(c)]) for i in range(len(c)))))
 
 
-def _signed_area_2d(p: np.ndarray) -> float:
-    x, y = p[:, 0], p[:, 1]
-    return float(0.5 * (x @ np.roll(y, -1) - y @ np.roll(x, -1)))
-
-
 def iou_in_plane(
     pred_corners: np.ndarray, gt_corners: np.ndarray, gt_normal: np.ndarray, gt_centroid: np.ndarray
 ) -> float:
     """IoU of two convex quadrilaterals ((4, 3) each) after orthogonal projection onto the plane
     through gt_centroid with normal gt_normal."""
-    e1, e2 = plane_basis(gt_normal)
-    origin = np.asarray(gt_centroid, dtype=np.float64)
-
-    def flat(c: np.ndarray) -> np.ndarray:
-        rel = np.asarray(c, dtype=np.float64) - origin
-        q = np.stack([rel @ e1, rel @ e2], 1)
-        return q[::-1] if _signed_area_2d(q) < 0 else q
-
-    a, b = flat(pred_corners), flat(gt_corners)
-    area_a, area_b = abs(_signed_area_2d(a)), abs(_signed_area_2d(b))
+    inter, area_a, area_b = overlap_in_plane(pred_corners, gt_corners, gt_normal, gt_centroid)
     if area_a <= 0 or area_b <= 0:
         return 0.0
-    inter, _ = cv2.intersectConvexConvex(a.astype(np.float32), b.astype(np.float32))
-    inter = max(float(inter), 0.0)
     return inter / (area_a + area_b - inter)
 
 
