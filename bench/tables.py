@@ -1,4 +1,4 @@
-"""The figure tables of docs/benchmarks.md and docs/scale.md, generated from the saved bench
+"""The figure tables of docs/benchmarks.md, docs/scale.md and docs/live.md, generated from the saved bench
 results under docs/results/ (bench/results.py), so that a figure in the docs is the figure a
 bench wrote, and a test fails when the two disagree:
 
