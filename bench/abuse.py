@@ -8,9 +8,10 @@ Every role is its own OS process and Zenoh session over loopback with mutual TLS
 `InspectorPresence` with the handover node's default budgets, a signed bundle of real map
 tiles), the attacker holding the genuine `inspector-1` certificate, and the honest
 `inspector-2` (an `InspectorReceiver` trusting the Explorer's key). One run undisturbed, then one
-per attack, each started before the honest Inspector and lasting `--seconds`; every run
-`--repeat` times, the medians compared (a peer session's open now and then waits Zenoh's
-`scouting/delay` of 0.5 s, attacked or not, which one run against one would read as the attack's):
+per attack, each started before the honest Inspector and lasting `--seconds`; all of it
+`--repeat` times, interleaved, and the medians compared (a peer session's open now and then
+waits Zenoh's `scouting/delay` of 0.5 s, attacked or not, which one run against one would read
+as the attack's cost; a change of the machine's load hits every row alike):
 
 - `oversized`: on its own, allowed ack key, a message over the bound of every kind (the 2.1 MB
   ack of 2 M entries, 5 MB acks, over-long strings and lists, every other kind too);
@@ -433,15 +434,17 @@ def main(argv: list[str] | None = None) -> int:
     results.add_arguments(parser)
     args = parser.parse_args(argv)
     run = results.start("abuse")
-    tables = {}
     with tempfile.TemporaryDirectory(prefix="abuse-certs-") as tmp:
         certs = make_certs(Path(tmp))
-        baselines = [run_once(certs, None, args.seconds, args.tiles) for _ in range(args.repeat)]
-        for mbit in (float(m) for m in args.attacker_mbit.split(",")):
-            tables[mbit] = [
-                summarise(baselines, [run_once(certs, a, args.seconds, args.tiles, mbit) for _ in range(args.repeat)])
-                for a in args.attacks.split(",")
-            ]
+        caps = [float(m) for m in args.attacker_mbit.split(",")]
+        attacks = args.attacks.split(",")
+        baselines: list[dict] = []
+        attacked: dict[tuple[float, str], list[dict]] = {(m, a): [] for m in caps for a in attacks}
+        for _ in range(args.repeat):  # interleaved: a change of the machine's load hits every row alike
+            baselines.append(run_once(certs, None, args.seconds, args.tiles))
+            for mbit, attack in attacked:
+                attacked[mbit, attack].append(run_once(certs, attack, args.seconds, args.tiles, mbit))
+        tables = {m: [summarise(baselines, attacked[m, a]) for a in attacks] for m in caps}
     honest_s = [b["honest"]["seconds"] for b in baselines]
     print(
         f"undisturbed ({args.repeat} runs): honest Inspector median {np.median(honest_s):.2f} s "
