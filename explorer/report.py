@@ -37,6 +37,17 @@ def predicted_deposits(bundle: HandoverBundle) -> list[Deposit]:
     ]
 
 
+def map_surface(run_dir: Path) -> np.ndarray | None:
+    """(M, 3) float64 world-frame points of the run's map (RUN/map.pcd), or None without one."""
+    from explorer.pcd import read_pcd
+
+    path = run_dir / "map.pcd"
+    if not path.exists():
+        return None
+    f = read_pcd(path)
+    return np.stack([f["x"], f["y"], f["z"]], axis=1).astype(np.float64)
+
+
 def fig5_data(run_dir: Path, tau: float) -> Fig5Data:
     with np.load(run_dir / "fig5.npz") as f:
         if "confidence_counts" in f.files:
@@ -51,13 +62,15 @@ def fig5_data(run_dir: Path, tau: float) -> Fig5Data:
 
 def evaluate_run(run_dir: Path, truth_path: Path, gate_m: float = 1.0) -> tuple[dict[str, Any], str]:
     """Writes RUN/metrics.json and RUN/plots/*.png; returns the metrics and the printed table
-    (with, when the run traced the recording's ground truth, the reason for every miss)."""
+    (with, when the run traced the recording's ground truth, the reason for every miss). The
+    strict score's off-plane offset is measured against the run's map (RUN/map.pcd) when it is
+    there, else against the ground-truth planes."""
     from explorer.config import load_config
     from explorer.plots import plot_fig5
 
     bundle = codec.decode_as((run_dir / "handover.msgpack").read_bytes(), HandoverBundle)
     pred, truth = predicted_deposits(bundle), truth_deposits(truth_path)
-    metrics = evaluate(pred, truth, gate_m)
+    metrics = evaluate(pred, truth, gate_m, map_surface(run_dir))
     config = load_config(run_dir / "config.yaml")
     table = format_table(metrics)
     if (run_dir / "miss_trace.json").exists():

@@ -5,17 +5,21 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial import cKDTree
 
 from explorer.evaluate import (
     Deposit,
     EvaluationError,
     Fig5Data,
+    StrictBars,
     confidence_histogram,
     evaluate,
     format_table,
     iou_in_plane,
     match_deposits,
     normal_error_deg,
+    surface_offset,
+    union_iou_in_plane,
 )
 from explorer.map_stats import CondensationTrace
 from explorer.model import plane_basis
@@ -56,7 +60,8 @@ def test_iou_known_values():
     gt = _rect([0, 0, 0], [0, -1, 0], 2, 2)
     shifted = gt + [1.0, 0, 0]  # half overlap: 2 / (4 + 4 - 2)
     assert iou_in_plane(shifted, gt, [0, -1, 0], [0, 0, 0]) == pytest.approx(2 / 6, abs=1e-6)
-    # Off the plane by 0.3 m along the normal: projection removes the offset.
+    # Off the plane by 0.3 m along the normal: the projection removes the offset, so the in-plane
+    # IoU alone cannot see it; the strict score's offset does (test_strict_catches_a_polygon_off_the_wall).
     assert iou_in_plane(gt + [0, 0.3, 0], gt, [0, -1, 0], [0, 0, 0]) == pytest.approx(1.0, abs=1e-6)
     # A quarter-size square inside: 1 / 4.
     assert iou_in_plane(_rect([0.5, 0, 0.5], [0, -1, 0], 1, 1), gt, [0, -1, 0], [0, 0, 0]) == pytest.approx(
@@ -161,3 +166,127 @@ def test_fig5_data_and_plots(tmp_path):
         "inlier_ratio_vs_size.png",
     ]
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in paths)
+
+
+# --- strict scoring -------------------------------------------------------------------------
+
+
+def _wall(y=0.0, x=(-4, 4), z=(-2, 2), step=0.05):
+    """Map points of a wall y = const (the mapped surface), a 5 cm grid like the voxel map."""
+    xs, zs = np.meshgrid(np.arange(x[0], x[1] + 1e-9, step), np.arange(z[0], z[1] + 1e-9, step))
+    return np.c_[xs.ravel(), np.full(xs.size, y), zs.ravel()]
+
+
+def _with_normal(d, normal):
+    return Deposit(d.deposit_id, d.mineral, d.centroid, normal, d.corners, d.area)
+
+
+def test_the_issues_fragment_scores_lenient_one_and_strict_zero():
+    # A 5 x 0.2 m vein on the wall y = 0 facing -y; the one prediction is a 0.5 x 0.2 m fragment
+    # 2.2 m along it from its centre, its normal flipped into the rock.
+    vein = _dep(1, "iron", [0, 0, 0], length=5.0, width=0.2)
+    fragment = _with_normal(_dep(0, "iron", [2.2, 0, 0], length=0.5, width=0.2), [0, 1, 0])
+    r = evaluate([fragment], [vein], surface=_wall())
+    o = r["overall"]
+    assert o["precision"] == 1.0 and o["recall"] == 1.0  # the lenient score is fooled
+    assert r["matches"][0]["normal_error_deg"] == pytest.approx(180.0)
+    assert r["matches"][0]["iou"] == pytest.approx(0.1, abs=1e-3)
+    assert o["strict_true_positives"] == 0 and o["strict_recall"] == 0.0
+    (d,) = r["strict"]
+    assert d["failed"] == ["iou", "normal"] and not d["found"]
+    assert d["offset_m"] == pytest.approx(0.0, abs=1e-9) and d["offset_reference"] == "map"
+    assert o["pieces_per_found_deposit"] == 1.0
+
+
+def test_strict_catches_a_polygon_off_the_wall():
+    gt = _dep(1, "iron", [0, 0, 0], length=2, width=2)
+    off = Deposit(0, "iron", gt.centroid + [0, -0.3, 0], gt.normal, gt.corners + [0, -0.3, 0], gt.area)
+    for surface, reference in ((_wall(), "map"), (None, "truth")):
+        r = evaluate([off], [gt], surface=surface)
+        (d,) = r["strict"]
+        assert r["matches"][0]["iou"] == pytest.approx(1.0, abs=1e-6)  # lenient: perfect
+        assert d["offset_reference"] == reference
+        assert d["offset_m"] == pytest.approx(0.3, abs=1e-6) and d["failed"] == ["offset"]
+        assert r["overall"]["strict_recall"] == 0.0 and r["overall"]["recall"] == 1.0
+    # 0.08 m in front of the wall is within the bar; behind it (into the rock) counts the same.
+    for dy, found in ((-0.08, True), (0.08, True), (0.12, False)):
+        near = Deposit(0, "iron", gt.centroid + [0, dy, 0], gt.normal, gt.corners + [0, dy, 0], gt.area)
+        (d,) = evaluate([near], [gt], surface=_wall())["strict"]
+        assert d["offset_m"] == pytest.approx(abs(dy), abs=1e-6) and d["found"] is found
+
+
+def test_a_drifted_map_is_not_penalised_twice():
+    # The whole map is 0.25 m behind the true wall (drift along the normal) and the polygon lies
+    # on the map's wall: the offset from the map's surface is 0, the map's own offset is reported.
+    gt = _dep(1, "iron", [0, 0, 0], length=2, width=2)
+    shifted = Deposit(0, "iron", gt.centroid + [0, 0.25, 0], gt.normal, gt.corners + [0, 0.25, 0], gt.area)
+    (d,) = evaluate([shifted], [gt], surface=_wall(y=0.25))["strict"]
+    assert d["offset_m"] == pytest.approx(0.0, abs=1e-9) and d["found"]
+    # The truth rectangle stands 0.25 m in front of the mapped wall (its normal is -y).
+    assert d["map_offset_m"] == pytest.approx(0.25, abs=1e-9)
+    # Against the truth plane (no map) the same polygon is 0.25 m off and fails.
+    (d,) = evaluate([shifted], [gt])["strict"]
+    assert d["offset_m"] == pytest.approx(0.25, abs=1e-9) and d["failed"] == ["offset"]
+
+
+def test_pieces_together_make_the_iou():
+    # A 4 x 0.5 m vein in two halves with a 0.2 m gap: the match alone has IoU 1.8 / 4 = 0.45
+    # (below 0.5), the two pieces together 3.6 / 4 = 0.9; the normals are 4 and 14 degrees off,
+    # 6.5 area-weighted (3 : 1 areas), so strict holds although one piece alone is 14 off.
+    vein = _dep(1, "iron", [0, 0, 0], length=4.0, width=0.5)
+    tilt = lambda deg: [np.sin(np.radians(deg)), -np.cos(np.radians(deg)), 0]  # noqa: E731
+    a = _with_normal(_dep(0, "iron", [-0.9, 0, 0], length=1.8, width=0.5), tilt(4))
+    b = _with_normal(_dep(1, "iron", [1.4, 0, 0], length=0.6, width=0.5), tilt(14))
+    c = _dep(2, "iron", [1.0, 0, 0], length=0.2, width=0.5)  # third piece: fills part of the gap side
+    r = evaluate([a, b], [vein], surface=_wall())
+    (d,) = r["strict"]
+    assert sorted(d["pieces"]) == [0, 1] and d["pieces"][0] == r["matches"][0]["pred"]
+    assert d["iou"] == pytest.approx((1.8 + 0.6) / 4.0, abs=5e-3)
+    assert d["normal_error_deg"] == pytest.approx((1.8 * 4 + 0.6 * 14) / 2.4, abs=1e-6)
+    assert d["found"] and r["overall"]["pieces_per_found_deposit"] == 2.0
+    assert r["overall"]["precision"] == 0.5  # the lenient score counts the second piece against precision
+    # Overlapping pieces are not counted twice in the union.
+    assert union_iou_in_plane([a.corners, a.corners, c.corners], vein.corners, vein.normal, vein.centroid) == (
+        pytest.approx(2.0 / 4.0, abs=5e-3)
+    )
+
+
+def test_a_piece_goes_to_the_nearest_deposit_of_its_mineral_within_its_gate():
+    truth = [_dep(1, "iron", [0, 0, 0]), _dep(2, "iron", [3, 0, 0]), _dep(3, "magnesite", [0.3, 0, 0])]
+    pred = [
+        _dep(0, "iron", [0.1, 0, 0]),  # matches 1
+        _dep(1, "iron", [3.1, 0, 0]),  # matches 2
+        _dep(2, "iron", [2.2, 0, 0]),  # unmatched, nearer 2 (0.8 m, in its gate) than 1 (2.2 m, outside)
+        _dep(3, "iron", [0.4, 0, 0]),  # unmatched, 0.4 m from 1, not magnesite 3's
+        _dep(4, "iron", [9, 0, 0]),  # in no gate: no deposit's piece
+    ]
+    r = evaluate(pred, truth, surface=_wall(x=(-4, 12)))
+    pieces = {d["truth_id"]: sorted(d["pieces"]) for d in r["strict"]}
+    assert pieces == {1: [0, 3], 2: [1, 2], 3: []}
+    assert r["strict"][2]["failed"] == ["none found"]
+    assert r["per_mineral"]["magnesite"]["strict_recall"] == 0.0
+
+
+def test_surface_offset_needs_a_surface_under_the_polygon():
+    wall = _wall()
+    tree = cKDTree(wall)
+    gt = _rect([0, 0, 0], [0, -1, 0], 1, 1)
+    assert surface_offset(gt, [0, -1, 0], wall, tree) == pytest.approx(0.0)
+    assert surface_offset(gt + [0, -0.2, 0], [0, -1, 0], wall, tree) == pytest.approx(0.2)
+    # Flipped normal: the height is along the polygon's own normal, so the sign flips.
+    assert surface_offset(gt + [0, -0.2, 0], [0, 1, 0], wall, tree) == pytest.approx(-0.2)
+    # Past the slab, or beyond the wall's edge: nothing under it, not measured, and strict fails.
+    assert surface_offset(gt + [0, -0.6, 0], [0, -1, 0], wall, tree) is None
+    assert surface_offset(gt + [6, 0, 0], [0, -1, 0], wall, tree) is None
+    far = _dep(0, "iron", [0, -0.6, 0], length=1, width=1)
+    (d,) = evaluate([far], [_dep(1, "iron", [0, 0, 0], length=1, width=1)], surface=wall)["strict"]
+    assert d["offset_m"] is None and "offset" in d["failed"]
+    bars = StrictBars(surface_slab_m=1.0)
+    assert surface_offset(gt + [0, -0.6, 0], [0, -1, 0], wall, tree, bars) == pytest.approx(0.6)
+
+
+def test_the_table_has_the_strict_columns():
+    gt = _dep(1, "iron", [0, 0, 0], length=2, width=2)
+    table = format_table(evaluate([gt], [gt], surface=_wall()))
+    assert "strict R" in table and "pieces" in table and "offset m" in table
+    assert "1.000" in table.splitlines()[-2]

@@ -123,7 +123,9 @@ def summarise(
     sent = codec.decode_as((state / "handover" / "latest_bundle.msgpack").read_bytes(), HandoverBundle)
     plan = StandoffPlan.model_validate_json((insp / "plan.json").read_text())
     mapping = restore_mapping(config, state)
-    metrics = evaluate(predicted_deposits(received), truth_deposits(recording / "ground_truth.json"), gate_m)
+    # The strict offset is measured against the Explorer's own map (docs/evaluation.md).
+    surface = mapping.world_map.points()
+    metrics = evaluate(predicted_deposits(received), truth_deposits(recording / "ground_truth.json"), gate_m, surface)
     # The nodes' final counters, through their typed status (an unreadable file is logged, left out).
     statuses = {p.stem: read_status_file(p) for p in sorted((state / "stats").glob("*.json"))}
     node_stats = {name: status.model_dump() for name, status in statuses.items() if status is not None}
