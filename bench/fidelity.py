@@ -67,6 +67,10 @@ REVISIT_RUNS = {
     "relocalise on": [],
     "ground-truth odometry": ["relocalise.enabled=false", "bag.odom=/ground_truth/odom"],
 }
+# The acceptance bars: means over a mine's seeds, the worst seed's precision and recall, and the
+# median normal error and IoU both pooled over every matched deposit of the mine and per seed (a
+# pooled median let GM-KUM seed 22's 9.19 degrees pass inside 4.40). Strict recall (`explorer
+# evaluate`'s strict score) is reported beside them; no bar was set on it before it was measured.
 BARS = {"mean_recall": 0.9, "mean_precision": 0.9, "worst": 0.75, "median_normal_deg": 5.0, "median_iou": 0.6}
 
 
@@ -106,14 +110,16 @@ def scored_run(work: Path, mine: str, seed: int, variant: str) -> dict:
     yaw, sets = VARIANTS[variant]
     rec = recording(work, mine, seed, yaw)
     out = rec / f"run_{variant}"
+    log = work / f"{rec.name}.log"
     if not (out / "metrics.json").exists():
         shutil.rmtree(out, ignore_errors=True)
-        log = work / f"{rec.name}.log"
         _call(
             [sys.executable, "-m", "explorer", "run", "-i", str(rec), "-o", str(out), "--quiet"]
             + [a for s in sets for a in ("--set", s)],
             log,
         )
+    if not (out / "metrics.json").exists() or "strict" not in json.loads((out / "metrics.json").read_text()):
+        # scored now, or scored before the strict score: the run stands, evaluate again
         _call(
             [
                 sys.executable,
@@ -199,7 +205,29 @@ def _figures(metrics: dict) -> dict:
         "normal_deg": o["normal_error_deg"]["median"],
         "iou": o["iou"]["median"],
         "centroid_m": o["centroid_error_m"]["median"],
+        # the strict score (a run scored before it has none)
+        "strict_recall": o.get("strict_recall"),
+        "pieces_per_found": o.get("pieces_per_found_deposit"),
+        "offset_m": (o.get("offset_m") or {}).get("median"),
+        "strict": [
+            {k: d[k] for k in ("truth_id", "mineral", "iou", "normal_error_deg", "offset_m", "map_offset_m", "failed")}
+            for d in metrics.get("strict", [])
+        ],
     }
+
+
+def seed_bars_missed(row: dict) -> list[str]:
+    """The per-seed bars a row misses: "P", "R" (worst-seed 0.75), "normal" (median > 5 deg), "IoU" (< 0.6)."""
+    out = []
+    if row["precision"] is None or row["precision"] < BARS["worst"]:
+        out.append("P")
+    if row["recall"] is None or row["recall"] < BARS["worst"]:
+        out.append("R")
+    if row["normal_deg"] is None or row["normal_deg"] > BARS["median_normal_deg"]:
+        out.append("normal")
+    if row["iou"] is None or row["iou"] < BARS["median_iou"]:
+        out.append("IoU")
+    return out
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -228,8 +256,14 @@ def summarise(rows: list[dict]) -> dict:
             "worst_normal_deg": max(seed_normal) if seed_normal else None,
             "median_iou": float(np.median(iou)) if iou.size else None,
             "worst_iou": min(seed_iou) if seed_iou else None,
+            "mean_strict_recall": _mean([r.get("strict_recall") for r in rs]),
+            "worst_strict_recall": _min([r.get("strict_recall") for r in rs]),
+            "mean_pieces_per_found": _mean([r.get("pieces_per_found") for r in rs]),
+            "median_offset_m": _median([d["offset_m"] for r in rs for d in r.get("strict", [])]),
+            # seed -> the per-seed bars it misses
+            "seeds_missing_bars": {str(r["seed"]): m for r in rs if (m := seed_bars_missed(r))},
         }
-        s["bars_met"] = bool(
+        s["pooled_bars_met"] = bool(
             s["mean_precision"] >= BARS["mean_precision"]
             and s["mean_recall"] >= BARS["mean_recall"]
             and min(s["worst_precision"], s["worst_recall"]) >= BARS["worst"]
@@ -237,15 +271,36 @@ def summarise(rows: list[dict]) -> dict:
             and s["median_normal_deg"] <= BARS["median_normal_deg"]
             and s["median_iou"] >= BARS["median_iou"]
         )
+        s["bars_met"] = s["pooled_bars_met"] and not s["seeds_missing_bars"]
         out[f"{mine}/{variant}"] = s
     return out
+
+
+def _known(values) -> list[float]:
+    return [float(v) for v in values if v is not None]
+
+
+def _mean(values) -> float | None:
+    v = _known(values)
+    return float(np.mean(v)) if v else None
+
+
+def _min(values) -> float | None:
+    v = _known(values)
+    return min(v) if v else None
+
+
+def _median(values) -> float | None:
+    v = _known(values)
+    return float(np.median(v)) if v else None
 
 
 def markdown(rows: list[dict], summary: dict, variants: list[str]) -> str:
     def cell(r: dict) -> str:
         n = "-" if r["normal_deg"] is None else f"{r['normal_deg']:.2f}"
         i = "-" if r["iou"] is None else f"{r['iou']:.3f}"
-        return f"{r['n_pred']}/{r['n_truth']} {r['precision']:.3f} / {r['recall']:.3f} / {n} / {i}"
+        sr = "-" if r.get("strict_recall") is None else f"{r['strict_recall']:.3f}"
+        return f"{r['n_pred']}/{r['n_truth']} {r['precision']:.3f} / {r['recall']:.3f} / {n} / {i} / {sr}"
 
     by = {(r["mine"], r["seed"], r["variant"]): r for r in rows}
     lines = [
@@ -268,9 +323,11 @@ def markdown(rows: list[dict], summary: dict, variants: list[str]) -> str:
         )
     lines += [
         "",
-        "| mine | variant | seeds | mean P | mean R | worst P | worst R | median normal | worst seed's | median IoU | worst seed's | bars |",
+        "| mine | variant | seeds | mean P | mean R | worst P | worst R | median normal | worst seed's | median IoU "
+        "| worst seed's | mean strict R | worst strict R | pieces per found | median offset m | seeds missing a bar "
+        "| bars |",
     ]
-    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for key, s in summary.items():
         mine, variant = key.split("/")
 
@@ -281,9 +338,15 @@ def markdown(rows: list[dict], summary: dict, variants: list[str]) -> str:
             f"| {mine} | {variant} | {s['n']} | {s['mean_precision']:.3f} | {s['mean_recall']:.3f} | "
             f"{s['worst_precision']:.3f} | {s['worst_recall']:.3f} | {f(s['median_normal_deg'], '.2f')} | "
             f"{f(s['worst_normal_deg'], '.2f')} | {f(s['median_iou'], '.3f')} | {f(s['worst_iou'], '.3f')} | "
-            f"{'met' if s['bars_met'] else 'missed'} |"
+            f"{f(s['mean_strict_recall'], '.3f')} | {f(s['worst_strict_recall'], '.3f')} | "
+            f"{f(s['mean_pieces_per_found'], '.2f')} | {f(s['median_offset_m'], '.3f')} | "
+            f"{_missing(s['seeds_missing_bars'])} | {'met' if s['bars_met'] else 'missed'} |"
         )
     return "\n".join(lines)
+
+
+def _missing(seeds: dict) -> str:
+    return ", ".join(f"{seed} ({' '.join(bars)})" for seed, bars in seeds.items()) or "none"
 
 
 def _counts(verdicts) -> str:
@@ -347,7 +410,7 @@ def main() -> None:
         rows = [r for rs in pool.map(job, [(m, s) for m in mines for s in seeds]) for r in rs]
     summary = summarise(rows)
     table = markdown(rows, summary, variants)
-    print("cells: polygons/deposits, precision / recall / median normal error (deg) / median IoU\n")
+    print("cells: polygons/deposits, precision / recall / median normal error (deg) / median IoU / strict recall\n")
     print(table)
     (args.work / "fidelity.md").write_text(table + "\n")
     (args.work / "fidelity.json").write_text(json.dumps({"rows": rows, "summary": summary, "bars": BARS}, indent=1))

@@ -2,9 +2,11 @@
 sweep's 20-29, never used to choose a threshold), 40 s each, on the drifting /odom, through
 `bench/fidelity.py` (separate `explorer sim` / `run` / `evaluate` processes, two at a time).
 
-Per seed, the acceptance's worst-seed bar: precision and recall >= 0.75. Per mine over the three
-seeds: mean precision and recall >= 0.9, median normal error <= 5 degrees and median IoU >= 0.6
-over every matched deposit. A known miss is a strict xfail carrying its figures (the whole sweep
+Per seed: the acceptance's worst-seed bar, precision and recall >= 0.75, and the median normal
+error <= 5 degrees and median IoU >= 0.6 over that seed's matched deposits (a median pooled over a
+mine let one seed's 9 degrees pass inside it); its strict score (`explorer evaluate`) is there and
+no higher than the lenient one. Per mine over the three seeds: mean precision and recall >= 0.9,
+median normal error <= 5 degrees and median IoU >= 0.6 over every matched deposit. A known miss is a strict xfail carrying its figures (the whole sweep
 and what each miss was: docs/geometry.md, "Fidelity off the tuning set").
 
 EXPLORER_FIDELITY_WORK=DIR keeps the recordings and runs in DIR (a finished run is not redone), to
@@ -61,6 +63,9 @@ def test_every_seed_meets_the_worst_seed_bar(sweep, mine, seed):
     (row,) = [r for r in sweep["rows"] if r["mine"] == mine and r["seed"] == seed and r["variant"] == "drift"]
     assert row["n_truth"] >= 5, row
     assert row["precision"] >= 0.75 and row["recall"] >= 0.75, row
+    assert row["normal_deg"] <= 5.0 and row["iou"] >= 0.6, row
+    assert row["strict_recall"] is not None and row["strict_recall"] <= row["recall"], row
+    assert len(row["strict"]) == row["n_truth"], row
 
 
 @pytest.mark.parametrize("mine", [_mine_param(m) for m in MINES])
@@ -69,3 +74,4 @@ def test_each_mine_meets_the_bars_over_its_seeds(sweep, mine):
     assert s["n"] == len(SEEDS)
     assert s["mean_precision"] >= 0.9 and s["mean_recall"] >= 0.9, s
     assert s["median_normal_deg"] <= 5.0 and s["median_iou"] >= 0.6, s
+    assert s["pooled_bars_met"], s
