@@ -213,6 +213,41 @@ def test_ground_truth_geometry(recording):
             assert 0.15 <= long_side <= 3.2
 
 
+def test_ground_truth_surface_cells(recording, tmp_path):
+    out, _, _ = recording
+    gt = load_ground_truth(out)
+    for d in gt.deposits:
+        cells = d.extra["surface_cells"]
+        xyz, normal, area = (np.asarray(cells[k]) for k in ("xyz", "normal", "area"))
+        assert xyz.shape == normal.shape and area.shape == (xyz.shape[0],) and area.min() > 0
+        assert area.sum() == pytest.approx(d.area_m2, rel=1e-3)
+        assert np.allclose(np.linalg.norm(normal, axis=1), 1.0, atol=1e-4)
+        # every cell faces into the drift with the deposit, and they average to about its normal
+        # (not exactly: each cell's normal is made unit, so a cell whose faces disagree on the
+        # rough wall weighs more than its share; up to 3.8 degrees measured here)
+        assert (normal @ d.normal).min() > 0
+        mean = (area[:, None] * normal).sum(axis=0)
+        assert np.degrees(np.arccos(min(1.0, mean @ d.normal / np.linalg.norm(mean)))) < 6.0
+        # the cells lie on the deposit: within its rectangle's extent of its centroid
+        assert (
+            np.linalg.norm(xyz - d.centroid, axis=1).max()
+            <= 0.5 * np.linalg.norm(d.rectangle[2] - d.rectangle[0]) + 0.3
+        )
+    # A recording made before the cells gets the same ones from its own config, nothing rendered.
+    from explorer.sim.run import add_surface_cells
+
+    old = json.loads((out / "ground_truth.json").read_text())
+    for d in old["deposits"]:
+        del d["surface_cells"]
+    (tmp_path / "ground_truth.json").write_text(json.dumps(old))
+    (tmp_path / "sim_config.yaml").write_text((out / "sim_config.yaml").read_text())
+    assert add_surface_cells(tmp_path) is True
+    assert json.loads((tmp_path / "ground_truth.json").read_text()) == json.loads(
+        (out / "ground_truth.json").read_text()
+    )
+    assert add_surface_cells(tmp_path) is False
+
+
 def test_cli_sim_and_bag_info(tmp_path):
     from typer.testing import CliRunner
 

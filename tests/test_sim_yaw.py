@@ -85,6 +85,10 @@ def test_ground_truth_is_the_unturned_one_turned(recordings):
         assert np.allclose(np.asarray(d0["rectangle"]) @ R.T, d1["rectangle"], atol=1e-9)
         for key in ("t1", "t2", "normal"):
             assert np.allclose(R @ np.asarray(d0["shape"][key]), d1["shape"][key], atol=1e-9)
+        c0, c1 = d0["surface_cells"], d1["surface_cells"]
+        assert np.allclose(np.asarray(c0["xyz"]) @ R.T, c1["xyz"], atol=2e-4)  # rounded to 0.1 mm
+        assert np.allclose(np.asarray(c0["normal"]) @ R.T, c1["normal"], atol=2e-5)
+        assert c0["area"] == c1["area"]
         # scalars, visibility and the recording's own counts are the same
         for key in (
             "rectangle_size_m",

@@ -74,6 +74,32 @@ class Deposit:
         )
         return (r <= np.maximum(rad, 0.25 * self.radius)) & (depth <= self.depth_tol)
 
+    @classmethod
+    def from_json(cls, shape: dict, deposit_id: int, mineral: str) -> Deposit:
+        """The deposit a ground-truth entry's "shape" (`to_json`) describes, in that entry's frame."""
+        axes = {k: np.asarray(shape[k], dtype=np.float64) for k in ("center", "normal", "t1", "t2")}
+        if shape["kind"] == "vein":
+            return cls(
+                deposit_id,
+                mineral,
+                **axes,
+                length=float(shape["length_m"]),
+                width=float(shape["width_m"]),
+                bend=float(shape["bend_per_m"]),
+                wiggle=tuple(shape["wiggle"]),
+                ripple=tuple(shape["ripple"]),
+                depth_tol=float(shape["depth_tol_m"]),
+            )
+        return cls(
+            deposit_id,
+            mineral,
+            **axes,
+            radius=float(shape["radius_m"]),
+            aspect=float(shape["aspect"]),
+            harmonics=np.asarray(shape["harmonics"], dtype=np.float64).reshape(-1, 2),
+            depth_tol=float(shape["depth_tol_m"]),
+        )
+
     def to_json(self) -> dict:
         shape = (
             {

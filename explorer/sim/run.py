@@ -107,7 +107,7 @@ def world_rotation(yaw_deg: float) -> np.ndarray:
 
 def rotate_ground_truth(gt: dict, T_world_mine: np.ndarray) -> dict:
     """A copy of a ground_truth.json object with every world-frame quantity (deposit centroids,
-    normals, rectangles, shape centres and axes, the route polyline) mapped by T_world_mine
+    normals, rectangles, surface cells, shape centres and axes, the route polyline) mapped by T_world_mine
     (4, 4, a rotation about z). Body-frame data (mounts, camera) and scalars stay as they are."""
     import copy
 
@@ -125,6 +125,10 @@ def rotate_ground_truth(gt: dict, T_world_mine: np.ndarray) -> dict:
         d["centroid"] = point(d["centroid"])
         d["normal"] = vector(d["normal"])
         d["rectangle"] = [point(c) for c in d["rectangle"]]
+        cells = d.get("surface_cells")
+        if cells is not None:
+            cells["xyz"] = [point(p) for p in cells["xyz"]]
+            cells["normal"] = [vector(v) for v in cells["normal"]]
         shape = d.get("shape", {})
         if "center" in shape:
             shape["center"] = point(shape["center"])
@@ -145,6 +149,42 @@ def surface_normal(world: World, triangles: np.ndarray, weights: np.ndarray, tow
     n = np.where((n @ towards)[:, None] < 0, -n, n)
     mean = (weights[:, None] * n).sum(axis=0)
     return mean / np.linalg.norm(mean)
+
+
+SURFACE_CELL_M = 0.1
+
+
+def surface_cells(
+    points: np.ndarray,
+    face_normals: np.ndarray,
+    weights: np.ndarray,
+    origin: np.ndarray,
+    e1: np.ndarray,
+    e2: np.ndarray,
+    cell_m: float = SURFACE_CELL_M,
+) -> dict:
+    """The deposit's true surface, coarsely: its samples (M, 3) binned into cell_m squares of
+    the in-plane basis (e1, e2) about origin; per occupied cell the area-weighted mean point,
+    the area-weighted mean of the face normals (M, 3) of its samples (unit) and its area (the
+    weights (M,), m^2). JSON-ready: {"cell_m", "xyz": (K, 3), "normal": (K, 3), "area": (K,)}.
+
+    A deposit on a curved face has no one normal: the deposit's mean normal is a compromise that
+    a polygon covering part of it cannot match (GM-KUM veins across a bend: 12-24 degrees, see
+    docs/geometry.md). These cells let a scorer take the true normal of the part a polygon covers."""
+    rel = points - origin
+    ij = np.floor(np.stack([rel @ e1, rel @ e2], axis=1) / cell_m).astype(np.int64)
+    _, inv = np.unique(ij, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    area = np.bincount(inv, weights)
+    xyz = np.stack([np.bincount(inv, weights * points[:, k]) for k in range(3)], axis=1) / area[:, None]
+    n = np.stack([np.bincount(inv, weights * face_normals[:, k]) for k in range(3)], axis=1)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return {
+        "cell_m": cell_m,
+        "xyz": np.round(xyz, 4).tolist(),
+        "normal": np.round(n, 5).tolist(),
+        "area": np.round(area, 6).tolist(),
+    }
 
 
 def deposit_ground_truth(world: World, dep, seed: int) -> dict:
@@ -177,6 +217,8 @@ def deposit_ground_truth(world: World, dep, seed: int) -> dict:
     box = cv2.boxPoints(rect).astype(np.float64)
     corners = centroid + box[:, 0:1] * e1 + box[:, 1:2] * e2
     plane_dist = (pts - centroid) @ normal
+    faces = world.tri_normals[tris]
+    faces = np.where((faces @ dep.normal)[:, None] < 0, -faces, faces)
     return {
         "id": dep.id,
         "mineral": dep.mineral,
@@ -189,7 +231,37 @@ def deposit_ground_truth(world: World, dep, seed: int) -> dict:
         "plane_rms_m": float(np.sqrt(np.mean(plane_dist**2))),
         "pca_normal_deg": pca_deg,
         "shape": dep.to_json(),
+        "surface_cells": surface_cells(pts, faces, weights, centroid, e1, e2),
     }
+
+
+def add_surface_cells(out_dir: Path) -> bool:
+    """Give each deposit of a recording made before `surface_cells` its cells, in place in
+    out_dir/ground_truth.json: the world from the recording's sim_config.yaml, each deposit from
+    its "shape", sampled by the same generator `deposit_ground_truth` draws from (nothing is
+    rendered again; each deposit's centroid must come out as recorded, else ValueError).
+    False (and the file untouched) when every deposit has them already."""
+    from explorer.sim.deposits import Deposit
+
+    path = Path(out_dir) / "ground_truth.json"
+    gt = json.loads(path.read_text())
+    if all("surface_cells" in d for d in gt["deposits"]):
+        return False
+    config = SimConfig(**yaml.safe_load((Path(out_dir) / "sim_config.yaml").read_text()))
+    world = build_world(config)
+    T_world_mine = world_rotation(config.world_yaw_deg)
+    in_mine = rotate_ground_truth({"deposits": gt["deposits"]}, np.linalg.inv(T_world_mine))
+    entries = [
+        deposit_ground_truth(world, Deposit.from_json(d["shape"], int(d["id"]), d["mineral"]), config.seed)
+        for d in in_mine["deposits"]
+    ]
+    again = rotate_ground_truth({"deposits": entries}, T_world_mine)["deposits"]
+    for d, e in zip(gt["deposits"], again, strict=True):
+        if not np.allclose(d["centroid"], e["centroid"], atol=1e-6):
+            raise ValueError(f"{path}: deposit {d['id']} samples differently now ({d['centroid']} vs {e['centroid']})")
+        d["surface_cells"] = e["surface_cells"]
+    path.write_text(json.dumps(gt, indent=1))
+    return True
 
 
 def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResult:
