@@ -92,6 +92,13 @@ def recording(work: Path, mine: str, seed: int, yaw: int) -> Path:
     """The recording's folder, simulated if it is not there yet."""
     rec = work / f"{mine}-s{seed}-y{yaw}"
     if (rec / "ground_truth.json").exists():
+        if all("surface_cells" in d for d in json.loads((rec / "ground_truth.json").read_text())["deposits"]):
+            return rec
+        # made before the ground truth's surface cells: add them (nothing is rendered again)
+        _call(
+            [sys.executable, "-c", f"from explorer.sim.run import add_surface_cells; add_surface_cells({str(rec)!r})"],
+            work / f"{rec.name}.log",
+        )
         return rec
     shutil.rmtree(rec, ignore_errors=True)
     work.mkdir(parents=True, exist_ok=True)
@@ -118,8 +125,11 @@ def scored_run(work: Path, mine: str, seed: int, variant: str) -> dict:
             + [a for s in sets for a in ("--set", s)],
             log,
         )
-    if not (out / "metrics.json").exists() or "strict" not in json.loads((out / "metrics.json").read_text()):
-        # scored now, or scored before the strict score: the run stands, evaluate again
+    if (
+        not (out / "metrics.json").exists()
+        or "whole_normal_error_deg" not in json.loads((out / "metrics.json").read_text())["overall"]
+    ):
+        # scored now, or before the strict score and the surface cells: the run stands, evaluate again
         _call(
             [
                 sys.executable,
@@ -197,12 +207,15 @@ def _figures(metrics: dict) -> dict:
         "misses": sorted(e["verdict"] for e in why["truth"] if e["verdict"] != "matched"),
         "false_positives": sorted(e["verdict"] for e in why["false_positives"]),
         "normals": [m["normal_error_deg"] for m in metrics["matches"]],
+        # against each deposit's mean normal (the figure before the ground truth's surface cells)
+        "whole_normals": [m.get("whole_normal_error_deg", m["normal_error_deg"]) for m in metrics["matches"]],
         "ious": [m["iou"] for m in metrics["matches"]],
         "n_truth": o["n_truth"],
         "n_pred": o["n_pred"],
         "precision": o["precision"],
         "recall": o["recall"],
         "normal_deg": o["normal_error_deg"]["median"],
+        "whole_normal_deg": (o.get("whole_normal_error_deg") or o["normal_error_deg"])["median"],
         "iou": o["iou"]["median"],
         "centroid_m": o["centroid_error_m"]["median"],
         # the strict score (a run scored before it has none)
@@ -244,6 +257,7 @@ def summarise(rows: list[dict]) -> dict:
         rc = np.array([r["recall"] for r in rs])
         normal = np.array([v for r in rs for v in r["normals"]])
         iou = np.array([v for r in rs for v in r["ious"]])
+        whole = np.array([v for r in rs for v in r.get("whole_normals", r["normals"])])
         seed_normal = [r["normal_deg"] for r in rs if r["normal_deg"] is not None]
         seed_iou = [r["iou"] for r in rs if r["iou"] is not None]
         s = {
@@ -254,6 +268,7 @@ def summarise(rows: list[dict]) -> dict:
             "worst_recall": float(rc.min()),
             "median_normal_deg": float(np.median(normal)) if normal.size else None,
             "worst_normal_deg": max(seed_normal) if seed_normal else None,
+            "median_whole_normal_deg": float(np.median(whole)) if whole.size else None,
             "median_iou": float(np.median(iou)) if iou.size else None,
             "worst_iou": min(seed_iou) if seed_iou else None,
             "mean_strict_recall": _mean([r.get("strict_recall") for r in rs]),

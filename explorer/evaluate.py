@@ -58,9 +58,30 @@ class EvaluationError(ValueError):
 
 
 @dataclass
+class SurfaceCells:
+    """A ground-truth deposit's true surface, coarsely (the simulator's `surface_cells`): per
+    cell its mean point xyz (K, 3) world metres, mean unit normal (K, 3), area (K,) m^2."""
+
+    xyz: np.ndarray
+    normal: np.ndarray
+    area: np.ndarray
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> SurfaceCells:
+        xyz = np.asarray(d["xyz"], dtype=np.float64).reshape(-1, 3)
+        normal = np.asarray(d["normal"], dtype=np.float64).reshape(-1, 3)
+        area = np.asarray(d["area"], dtype=np.float64).reshape(-1)
+        if not xyz.shape[0] == normal.shape[0] == area.shape[0]:
+            raise EvaluationError(f"surface cells differ in length: {xyz.shape}, {normal.shape}, {area.shape}")
+        return cls(xyz, normal, area)
+
+
+@dataclass
 class Deposit:
     """A rectangle to score, world frame, metres. corners: (4, 3) in order around the
-    rectangle; normal: (3,) unit; centroid: (3,); area: m^2."""
+    rectangle; normal: (3,) unit; centroid: (3,); area: m^2. cells: optional true surface of a
+    ground-truth deposit (`SurfaceCells`), whose normal under a polygon the normal error is
+    taken against (module docstring)."""
 
     deposit_id: int | str
     mineral: str
@@ -68,6 +89,7 @@ class Deposit:
     normal: np.ndarray
     corners: np.ndarray
     area: float
+    cells: SurfaceCells | None = None
 
     def __post_init__(self) -> None:
         self.centroid = np.asarray(self.centroid, dtype=np.float64).reshape(3)
@@ -90,7 +112,10 @@ class Deposit:
             area = d.get("area")
             if area is None:
                 area = _area_3d(corners)
-            return cls(d.get("id", d.get("deposit_id")), str(d["mineral"]), d["centroid"], d["normal"], corners, area)
+            cells = SurfaceCells.from_dict(d["surface_cells"]) if d.get("surface_cells") else None
+            return cls(
+                d.get("id", d.get("deposit_id")), str(d["mineral"]), d["centroid"], d["normal"], corners, area, cells
+            )
         except KeyError as exc:
             raise EvaluationError(f"ground-truth deposit lacks field {exc}") from exc
 
@@ -143,14 +168,46 @@ def normal_error_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0))))
 
 
+def truth_normal_under(
+    truth: Deposit, corners: np.ndarray, normal: np.ndarray, margin_m: float = 0.05, slab_m: float = 0.5
+) -> np.ndarray:
+    """The true normal of the part of a ground-truth deposit a polygon covers: the area-weighted
+    mean normal of the deposit's surface cells under the polygon (corners (4, 3) in order round
+    it, normal (3,) unit: cells whose centre projects inside it, widened by margin_m, within
+    slab_m of its plane). The deposit's own normal without cells or with none under it. Unit (3,)."""
+    cells = truth.cells
+    if cells is None or cells.area.size == 0:
+        return truth.normal
+    c = np.asarray(corners, dtype=np.float64)
+    n = np.asarray(normal, dtype=np.float64)
+    u, v = c[1] - c[0], c[3] - c[0]
+    lu, lv = float(np.linalg.norm(u)), float(np.linalg.norm(v))
+    if lu <= 0 or lv <= 0:
+        return truth.normal
+    rel = cells.xyz - c[0]
+    a, b = rel @ (u / lu), rel @ (v / lv)
+    h = (cells.xyz - c.mean(axis=0)) @ (n / np.linalg.norm(n))
+    under = (a >= -margin_m) & (a <= lu + margin_m) & (b >= -margin_m) & (b <= lv + margin_m) & (np.abs(h) <= slab_m)
+    if not under.any():
+        return truth.normal
+    mean = (cells.area[under, None] * cells.normal[under]).sum(axis=0)
+    norm = np.linalg.norm(mean)
+    return mean / norm if norm > 0 else truth.normal
+
+
 @dataclass
 class Match:
+    """normal_error_deg: against the true normal of the part of the deposit the prediction covers
+    (`truth_normal_under`); whole_normal_error_deg: against the deposit's mean normal (the two
+    are equal for a ground truth without surface cells)."""
+
     pred_index: int
     gt_index: int
     mineral: str
     centroid_error_m: float
     normal_error_deg: float
     iou: float
+    whole_normal_error_deg: float
 
 
 def match_gate(truth: Deposit, gate_m: float) -> float:
@@ -186,8 +243,9 @@ def match_deposits(pred: Sequence[Deposit], truth: Sequence[Deposit], gate_m: fl
                     gi[c],
                     mineral,
                     float(dist[r, c]),
-                    normal_error_deg(p.normal, g.normal),
+                    normal_error_deg(p.normal, truth_normal_under(g, p.corners, p.normal)),
                     iou_in_plane(p.corners, g.corners, g.normal, g.centroid),
+                    normal_error_deg(p.normal, g.normal),
                 )
             )
     return sorted(matches, key=lambda m: m.gt_index)
@@ -367,7 +425,7 @@ def strict_deposits(
         area = np.array([max(p.area, 0.0) for p in ps])
         w = area / area.sum() if area.sum() > 0 else np.full(len(ps), 1.0 / len(ps))
         iou = union_iou_in_plane([p.corners for p in ps], t.corners, t.normal, t.centroid)
-        normal = float(w @ [normal_error_deg(p.normal, t.normal) for p in ps])
+        normal = float(w @ [normal_error_deg(p.normal, truth_normal_under(t, p.corners, p.normal)) for p in ps])
         if tree is not None:
             reference = "map"
             offsets = [surface_offset(p.corners, p.normal, s, tree, bars) for p in ps]
@@ -407,6 +465,7 @@ def _scores(n_pred: int, n_gt: int, ms: list[Match], strict: list[StrictDeposit]
         "recall": tp / n_gt if n_gt else None,
         "centroid_error_m": _summary([m.centroid_error_m for m in ms]),
         "normal_error_deg": _summary([m.normal_error_deg for m in ms]),
+        "whole_normal_error_deg": _summary([m.whole_normal_error_deg for m in ms]),
         "iou": _summary([m.iou for m in ms]),
         "strict_true_positives": strict_tp,
         "strict_recall": strict_tp / n_gt if n_gt else None,
@@ -456,6 +515,7 @@ def evaluate(
                 "mineral": x.mineral,
                 "centroid_error_m": x.centroid_error_m,
                 "normal_error_deg": x.normal_error_deg,
+                "whole_normal_error_deg": x.whole_normal_error_deg,
                 "iou": x.iou,
             }
             for x in ms

@@ -12,6 +12,7 @@ import numpy as np
 from explorer.evaluate import (
     Deposit,
     Fig5Data,
+    SurfaceCells,
     confidence_histogram,
     evaluate,
     format_table,
@@ -27,7 +28,18 @@ def truth_deposits(truth_path: Path) -> list[Deposit]:
     from explorer.datasets.ground_truth import load_ground_truth
 
     gt = load_ground_truth(truth_path)
-    return [Deposit(d.id, d.mineral, d.centroid, d.normal, d.rectangle, d.area_m2) for d in gt.deposits]
+    return [
+        Deposit(
+            d.id,
+            d.mineral,
+            d.centroid,
+            d.normal,
+            d.rectangle,
+            d.area_m2,
+            SurfaceCells.from_dict(d.extra["surface_cells"]) if d.extra.get("surface_cells") else None,
+        )
+        for d in gt.deposits
+    ]
 
 
 def predicted_deposits(bundle: HandoverBundle) -> list[Deposit]:

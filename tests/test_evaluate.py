@@ -12,6 +12,7 @@ from explorer.evaluate import (
     EvaluationError,
     Fig5Data,
     StrictBars,
+    SurfaceCells,
     confidence_histogram,
     evaluate,
     format_table,
@@ -19,6 +20,7 @@ from explorer.evaluate import (
     match_deposits,
     normal_error_deg,
     surface_offset,
+    truth_normal_under,
     union_iou_in_plane,
 )
 from explorer.map_stats import CondensationTrace
@@ -290,3 +292,46 @@ def test_the_table_has_the_strict_columns():
     table = format_table(evaluate([gt], [gt], surface=_wall()))
     assert "strict R" in table and "pieces" in table and "offset m" in table
     assert "1.000" in table.splitlines()[-2]
+
+
+def test_the_normal_error_is_against_the_true_surface_the_polygon_covers():
+    # A 4 x 0.4 m vein across a bend: its left half faces 20 degrees one way, its right half 20
+    # the other, so its mean normal is -y and neither half faces it. A polygon on the left half
+    # with the left half's normal is right about what it claims: 0 degrees against the surface
+    # under it (20 against the mean, kept as whole_normal_error_deg); the IoU (0.5) says it is half.
+    tilt = lambda deg: np.array([np.sin(np.radians(deg)), -np.cos(np.radians(deg)), 0.0])  # noqa: E731
+    xs = np.arange(-1.95, 2.0, 0.1)
+    xyz = np.array([[x, 0.0, z] for x in xs for z in (-0.15, -0.05, 0.05, 0.15)])
+    normal = np.array([tilt(20 if p[0] < 0 else -20) for p in xyz])
+    vein = _dep(1, "iron", [0, 0, 0], length=4.0, width=0.4)
+    vein.cells = SurfaceCells(xyz, normal, np.full(len(xyz), 0.01))
+    left = _with_normal(_dep(0, "iron", [-1.0, 0, 0], length=2.0, width=0.4), tilt(20))
+    assert np.allclose(truth_normal_under(vein, left.corners, left.normal), tilt(20))
+    r = evaluate([left], [vein], surface=_wall())
+    (m,) = r["matches"]
+    assert m["normal_error_deg"] == pytest.approx(0.0, abs=1e-6)
+    assert m["whole_normal_error_deg"] == pytest.approx(20.0, abs=1e-6)
+    assert m["iou"] == pytest.approx(0.5, abs=1e-6)
+    assert r["strict"][0]["normal_error_deg"] == pytest.approx(0.0, abs=1e-6)
+    # Facing the mean instead is 20 degrees off the surface it covers.
+    flat = _dep(0, "iron", [-1.0, 0, 0], length=2.0, width=0.4)
+    assert evaluate([flat], [vein])["matches"][0]["normal_error_deg"] == pytest.approx(20.0, abs=1e-6)
+    # Nothing of the deposit under the polygon, or no cells: the deposit's own normal.
+    away = _with_normal(_dep(0, "iron", [0, 0, 1.5], length=1.0, width=0.4), tilt(20))
+    assert np.allclose(truth_normal_under(vein, away.corners, away.normal), vein.normal)
+    vein.cells = None
+    assert evaluate([left], [vein])["matches"][0]["normal_error_deg"] == pytest.approx(20.0, abs=1e-6)
+    # From the ground truth's JSON.
+    d = Deposit.from_dict(
+        {
+            "id": 1,
+            "mineral": "iron",
+            "centroid": [0, 0, 0],
+            "normal": [0, -1, 0],
+            "corners": vein.corners.tolist(),
+            "surface_cells": {"cell_m": 0.1, "xyz": xyz.tolist(), "normal": normal.tolist(), "area": [0.01] * len(xyz)},
+        }
+    )
+    assert d.cells is not None and d.cells.xyz.shape == (len(xyz), 3)
+    with pytest.raises(EvaluationError, match="differ in length"):
+        SurfaceCells.from_dict({"xyz": xyz.tolist(), "normal": normal[:3].tolist(), "area": [0.01] * len(xyz)})
