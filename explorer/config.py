@@ -324,6 +324,15 @@ class ModelConfig(StageConfig):
         gt=0.0,
         description="a strip's points within this of its surface-oriented plane make its polygon (curved walls bend a long vein away from any one plane)",
     )
+    # A RANSAC plane that explains most of a patch on a curved wall can still be one facet of it,
+    # tilted 15-20 degrees from the patch (GM-KUM, docs/geometry.md "The GM-KUM normals").
+    plane_max_tilt_deg: float = Field(
+        0.0,
+        ge=0.0,
+        le=90.0,
+        description="a deposit kept as one RANSAC plane whose normal is more than this from the least-squares plane of all its points "
+        "(and which is not folded: flatness below split_min_flatness) is a facet of a curved patch and is oriented by the surface under it; 0 = never",
+    )
     # Paper eqs. 5-7: the rectangle and centroid come from the deposit's points projected on the
     # plane, not only from the RANSAC inliers that fit it (docs/geometry.md, "The paper's polygon").
     polygon_support: Literal["inliers", "deposit"] = Field(

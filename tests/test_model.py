@@ -449,3 +449,48 @@ def test_split_faces_keep_their_own_inliers_with_the_paper_polygon():
     cfg = ModelConfig(ransac_backend="numpy", polygon_support="deposit")
     polys = fit_polygons(pts, np.array([3.0, 3.0, 1.0]), cfg)
     assert len(polys) == 2 and all(p.area == pytest.approx(4.0, rel=0.05) for p in polys)
+
+
+def _bent_wall(ys: np.ndarray, zs: np.ndarray, bend_y: float, turn_deg: float) -> np.ndarray:
+    """Points of the wall x = 2 for y <= bend_y that turns there by turn_deg about z (a flat face
+    beyond the bend, towards -x)."""
+    t = np.radians(turn_deg)
+    y, z = (g.ravel() for g in np.meshgrid(ys, zs))
+    x = np.full_like(y, 2.0)
+    beyond = y > bend_y
+    s = y[beyond] - bend_y
+    x[beyond] = 2.0 - s * np.sin(t)
+    y[beyond] = bend_y + s * np.cos(t)
+    return np.c_[x, y, z]
+
+
+def test_a_plane_that_is_one_facet_of_a_patch_over_a_bend_is_not_its_normal():
+    # A 1.1 x 1.0 m patch across a 45-degree bend of the wall, 73 % of it on the flat side: the
+    # first RANSAC plane is that side (77 % of the points, above split_inlier_ratio), 11.5 degrees
+    # from the patch's area-weighted normal; the least-squares plane of all its points is 7 degrees
+    # from that facet, and the patch is thin (flatness 0.15), not folded. With plane_max_tilt_deg
+    # it is oriented by the wall around it (GM-KUM seeds 0 and 1: such patches were 15-20 off).
+    rng = np.random.default_rng(7)
+    patch = _bent_wall(np.linspace(-0.6, 0.5, 90), np.linspace(0.6, 1.6, 80), 0.2, 45) + rng.normal(0, 0.004, (7200, 3))
+    wall = _bent_wall(np.arange(-1.5, 1.5, 0.05), np.arange(0.0, 2.5, 0.05), 0.2, 45) + rng.normal(0, 0.004, (3000, 3))
+    viewpoint = np.array([0.0, 0.0, 1.1])
+    flat = float((patch[:, 1] <= 0.2).mean())
+    t = np.radians(45)
+    mean = flat * np.array([-1.0, 0, 0]) + (1 - flat) * np.array([-np.cos(t), -np.sin(t), 0])
+    mean /= np.linalg.norm(mean)
+
+    def off(p) -> float:
+        return float(np.degrees(np.arccos(np.clip(p.normal @ mean, -1, 1))))
+
+    (facet,) = fit_polygons(patch, viewpoint, ModelConfig(ransac_backend="numpy", plane_max_tilt_deg=0), surface=wall)
+    assert facet.inlier_ratio > ModelConfig().split_inlier_ratio and off(facet) > 10
+    cfg = ModelConfig(ransac_backend="numpy", plane_max_tilt_deg=5)
+    (p,) = fit_polygons(patch, viewpoint, cfg, surface=wall)
+    assert off(p) < 5 and p.inlier_ratio == 1.0
+    # Without the map there is nothing better: the RANSAC plane stands.
+    (alone,) = fit_polygons(patch, viewpoint, cfg)
+    assert off(alone) == pytest.approx(off(facet))
+    # A flat patch is untouched: its RANSAC plane is its least-squares plane.
+    flat_patch = _bent_wall(np.linspace(-0.6, 0.1, 60), np.linspace(0.6, 1.6, 80), 0.2, 45)
+    (q,) = fit_polygons(flat_patch + rng.normal(0, 0.004, flat_patch.shape), viewpoint, cfg, surface=wall)
+    assert q.normal @ [-1.0, 0, 0] > np.cos(np.radians(0.5))

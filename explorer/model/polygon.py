@@ -29,6 +29,13 @@ later ones with 2-10 % of the points spread over the whole patch and normals 30-
 a deposit folded over a drift corner is not (0.7 at 90 degrees). Such a patch is oriented by
 the surface under it as a whole, like a small non-planar one (below).
 
+Tilted facets: a deposit whose first plane explains at least `split_inlier_ratio` of its points
+is one plane, unless that plane is more than `plane_max_tilt_deg` from the least-squares plane of
+all its points and the deposit is not folded: on a patch over a bend of a curved wall (GM-KUM)
+the plane holds 65-71 % of the points and is one facet, 15-20 degrees from the patch, while the
+least-squares plane and the map surface under it are within 3 degrees of the true face. Such a
+patch is oriented by the surface under it, like a curved one.
+
 Surface-oriented deposits: a deposit whose points are elongated (sqrt(lambda2 / lambda1) below
 `strip_max_elongation`, a vein) is not given its own RANSAC plane, which is undetermined about
 the strip's axis; nor is a deposit whose first plane explains less than `split_inlier_ratio`
@@ -218,6 +225,18 @@ def _surface_polygon(
     return _polygon(p, inliers, normal, float(-normal @ p[inliers].mean(axis=0)), p.shape[0], weights, confidence)
 
 
+def _tilted_facet(p: np.ndarray, normal: np.ndarray, weights: np.ndarray | None, config: ModelConfig) -> bool:
+    """The deposit's RANSAC plane (unit normal (3,)) explains most of its points (N, 3) but is
+    more than `plane_max_tilt_deg` from their least-squares plane, and the deposit is not folded
+    (flatness below `split_min_flatness`): on a curved patch the plane caught one facet. The
+    least-squares plane is of the points RANSAC saw, unweighted like it."""
+    if config.plane_max_tilt_deg <= 0 or p.shape[0] < 3:
+        return False
+    _, _, vt = np.linalg.svd(p - p.mean(axis=0), full_matrices=False)
+    tilt = float(np.degrees(np.arccos(min(1.0, abs(float(vt[2] @ normal))))))
+    return tilt > config.plane_max_tilt_deg and flatness(p, weights) < config.split_min_flatness
+
+
 def fit_polygons(
     points: np.ndarray,
     viewpoint: np.ndarray,
@@ -268,6 +287,10 @@ def fit_polygons(
     # so configured; a split keeps each face's inliers (the other faces' points are not on it).
     whole = first if support is None else _polygon(p, plane.inliers, normal, d, n_total, weights, confidence, support)
     if first.inlier_ratio >= config.split_inlier_ratio:
+        if around is not None and _tilted_facet(p, normal, weights, config):
+            curved = _surface_polygon(p, viewpoint, around(), config, weights, confidence)
+            if curved is not None:
+                return [curved]
         return [whole]
     e1, e2 = first.e1, first.e2
     rel = p - first.centroid

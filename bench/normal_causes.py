@@ -1,0 +1,292 @@
+"""Why a deposit's normal is off (issue 25 part 2): for every ground-truth deposit of a
+`bench/fidelity.py` run whose matched polygon is more than --threshold degrees off, the figures
+that tell the candidate causes apart, and the cause they name.
+
+Per such deposit, from the recording (its mesh, through the simulator's own `deposit_surface`),
+the run (bundle polygons, map.pcd, semantic_map.pcd) and its metrics.json:
+
+- `seen`: the area-weighted mean mesh normal of the deposit's surface under the polygon (the
+  part of the deposit the polygon covers), against the ground truth's normal (the mean over the
+  whole deposit) and against the polygon's;
+- `spread`: the area-weighted mean angle of the deposit's mesh faces from its ground-truth
+  normal (how curved the face under it is), with the ground truth's own plane RMS;
+- Model's path for the deposit's points (semantic_map.pcd, that deposit's id): strip (oriented
+  by the map surface), curved (too curved for one RANSAC plane, oriented by the surface) or
+  RANSAC, with the RANSAC plane's and the map surface's normals against `seen`;
+- the polygon's normal against the free-space side (the ground truth's normal: >= 90 degrees
+  is a flipped orientation).
+
+Causes, first that applies:
+
+- *free-space orientation*: the polygon's normal is >= 90 degrees from the truth's;
+- *ground truth's definition*: the polygon is within --agree degrees of the surface it covers
+  (`seen`), which is itself more than --threshold from the deposit's mean normal: the deposit's
+  face curves and the polygon covers a part of it;
+- *RANSAC plane on a curved patch*: Model took the RANSAC plane, which is off `seen` while the
+  map surface under the same points is within --agree of it;
+- *surface orientation*: Model oriented it by the map surface, and that surface's normal is off
+  `seen` (the map around the deposit is not the face under it);
+- *map*: neither Model normal is near `seen` (the map itself is off: drift, a wrong box);
+- otherwise *unexplained*.
+
+    PYTHONPATH=. python bench/normal_causes.py --work runs/fidelity --seeds 0-2,20-29 [--mine gm-kum]
+        [--variant drift] [--threshold 10] [--out causes.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from explorer.config import ModelConfig  # noqa: E402
+from explorer.evaluate import normal_error_deg  # noqa: E402
+from explorer.model.plane import PlaneFitError, fit_plane, orient_normal  # noqa: E402
+from explorer.model.polygon import is_strip, min_area_rectangle, plane_basis  # noqa: E402
+from explorer.model.surface import flatness, surface_normal  # noqa: E402
+from explorer.pcd import read_pcd  # noqa: E402
+
+
+def sim_deposit(shape: dict, deposit_id: int, mineral: str):
+    """The simulator's Deposit from a ground_truth.json deposit's "shape"."""
+    from explorer.sim.deposits import Deposit
+
+    common = {k: np.asarray(shape[k], dtype=np.float64) for k in ("center", "normal", "t1", "t2")}
+    if shape["kind"] == "vein":
+        return Deposit(
+            deposit_id,
+            mineral,
+            **common,
+            length=shape["length_m"],
+            width=shape["width_m"],
+            bend=shape["bend_per_m"],
+            wiggle=tuple(shape["wiggle"]),
+            ripple=tuple(shape["ripple"]),
+            depth_tol=shape["depth_tol_m"],
+        )
+    return Deposit(
+        deposit_id,
+        mineral,
+        **common,
+        radius=shape["radius_m"],
+        aspect=shape["aspect"],
+        harmonics=np.asarray(shape["harmonics"], dtype=np.float64).reshape(-1, 2),
+        depth_tol=shape["depth_tol_m"],
+    )
+
+
+def _mean_normal(normals: np.ndarray, weights: np.ndarray) -> np.ndarray | None:
+    if normals.shape[0] == 0 or weights.sum() <= 0:
+        return None
+    m = (weights[:, None] * normals).sum(axis=0)
+    return m / np.linalg.norm(m)
+
+
+def _under(points: np.ndarray, corners: np.ndarray, margin: float = 0.05) -> np.ndarray:
+    """(N,) bool: points whose projection on the rectangle's plane lies within it (+ margin)."""
+    u, v = corners[1] - corners[0], corners[3] - corners[0]
+    lu, lv = np.linalg.norm(u), np.linalg.norm(v)
+    rel = points - corners[0]
+    a, b = rel @ (u / lu), rel @ (v / lv)
+    return (a >= -margin) & (a <= lu + margin) & (b >= -margin) & (b <= lv + margin)
+
+
+def diagnose(
+    rec: Path, variant: str, threshold: float, agree: float, world_cache: dict, every: bool = False
+) -> list[dict]:
+    from explorer.sim.config import SimConfig
+    from explorer.sim.run import build_world
+
+    run = rec / f"run_{variant}"
+    metrics = json.loads((run / "metrics.json").read_text())
+    truth = json.loads((rec / "ground_truth.json").read_text())["deposits"]
+    polys = json.loads((run / "handover.json").read_text())["polygons"]
+    # off against the deposit's mean normal (the figure the issue names); the error against the
+    # surface the polygon covers is reported beside it
+    flagged = [
+        m
+        for m in metrics["matches"]
+        if every or m.get("whole_normal_error_deg", m["normal_error_deg"]) > threshold
+    ]
+    if not flagged:
+        return []
+    config = SimConfig(**yaml.safe_load((rec / "sim_config.yaml").read_text()))
+    key = (config.world, config.seed)
+    if key not in world_cache:
+        world_cache.clear()
+        world_cache[key] = build_world(config)
+    world = world_cache[key]
+    m = read_pcd(run / "map.pcd")
+    surface = np.stack([m["x"], m["y"], m["z"]], axis=1).astype(np.float64)
+    sem = read_pcd(run / "semantic_map.pcd")
+    sem_xyz = np.stack([sem["x"], sem["y"], sem["z"]], axis=1).astype(np.float64)
+    model = ModelConfig()
+    rows = []
+    for match in flagged:
+        t, p = truth[match["truth"]], polys[match["pred"]]
+        dep = sim_deposit(t["shape"], int(t["id"]), t["mineral"])
+        pts, _, tris, weights = world.deposit_surface(
+            dep, np.random.default_rng([config.seed, 31, dep.id]), return_triangles=True
+        )
+        fn = world.tri_normals[tris]
+        fn = np.where((fn @ dep.normal)[:, None] < 0, -fn, fn)
+        gt_n = np.asarray(t["normal"], dtype=np.float64)
+        pn = np.asarray(p["normal"], dtype=np.float64)
+        corners = np.asarray(p["corners"], dtype=np.float64)
+        under = _under(pts, corners) & (np.abs((pts - np.asarray(p["centroid"])) @ pn) <= 0.5)
+        seen = _mean_normal(fn[under], weights[under])
+        spread = float(np.average(np.degrees(np.arccos(np.clip(fn @ gt_n, -1, 1))), weights=weights))
+        box = sem_xyz[sem["deposit"] == int(p["deposit_id"])]
+        viewpoint = np.asarray(p["centroid"]) + 2.0 * pn  # the free-space side, as Model oriented it
+        path, ransac_n, surface_n, inlier_ratio, flat, tls_n = "none", None, None, None, None, None
+        if box.shape[0] >= model.min_points:
+            pad = model.surface_radius_m + 0.1
+            lo, hi = box.min(axis=0) - pad, box.max(axis=0) + pad
+            around = surface[np.all((surface >= lo) & (surface <= hi), axis=1)]
+            surface_n = surface_normal(box, around, model.surface_radius_m, viewpoint, model.surface_min_neighbours)
+            try:
+                plane = fit_plane(box, model.ransac_delta_m, model.ransac_iterations, "numpy", 0, max_points=5000)
+                ransac_n, _ = orient_normal(plane.normal, plane.d, viewpoint)
+                inlier_ratio = plane.inliers.size / box.shape[0]
+            except PlaneFitError:
+                pass
+            flat = flatness(box)
+            _, _, vt = np.linalg.svd(box - box.mean(axis=0), full_matrices=False)
+            tls_n = vt[2] if vt[2] @ (viewpoint - box.mean(axis=0)) >= 0 else -vt[2]
+            if is_strip(box, model):
+                path = "strip"
+            elif inlier_ratio is not None and inlier_ratio < model.split_inlier_ratio:
+                e1, e2 = plane_basis(ransac_n)
+                rel = box - box.mean(axis=0)
+                _, length, width = min_area_rectangle(np.stack([rel @ e1, rel @ e2], 1))
+                small = length * width <= model.split_min_area_m2
+                path = "curved" if small or flat < model.split_min_flatness else "split"
+            else:
+                path = "ransac"
+
+        def ang(a, b):
+            return None if a is None or b is None else normal_error_deg(np.asarray(a), np.asarray(b))
+
+        row = {
+            "recording": rec.name,
+            "truth_id": t["id"],
+            "mineral": t["mineral"],
+            "kind": t["shape"]["kind"],
+            "size_m": [round(v, 2) for v in t["rectangle_size_m"]],
+            "plane_rms_m": t["plane_rms_m"],
+            "pca_normal_deg": t["pca_normal_deg"],
+            "normal_error_deg": match.get("whole_normal_error_deg", match["normal_error_deg"]),
+            "covered_normal_error_deg": match["normal_error_deg"],
+            "iou": match["iou"],
+            "polygon_size_m": [
+                round(float(np.linalg.norm(corners[1] - corners[0])), 2),
+                round(float(np.linalg.norm(corners[3] - corners[0])), 2),
+            ],
+            "covered_fraction": float(weights[under].sum() / weights.sum()) if weights.sum() else 0.0,
+            "face_spread_deg": spread,
+            "gt_vs_seen_deg": ang(gt_n, seen),
+            "pred_vs_seen_deg": ang(pn, seen),
+            "path": path,
+            "inlier_ratio": inlier_ratio,
+            "flatness": flat,
+            "ransac_vs_seen_deg": ang(ransac_n, seen),
+            "surface_vs_seen_deg": ang(surface_n, seen),
+            "ransac_vs_surface_deg": ang(ransac_n, surface_n),
+            "ransac_vs_tls_deg": ang(ransac_n, tls_n),
+            "box_points": int(box.shape[0]),
+        }
+        row["cause"] = cause(row, threshold, agree)
+        rows.append(row)
+    return rows
+
+
+def cause(r: dict, threshold: float, agree: float) -> str:
+    """The first cause (module docstring) the row's figures name."""
+    if r["normal_error_deg"] >= 90:
+        return "free-space orientation"
+    if r["pred_vs_seen_deg"] is not None and r["pred_vs_seen_deg"] <= agree and (r["gt_vs_seen_deg"] or 0) > threshold:
+        return "ground truth's definition"
+    ransac, surf = r["ransac_vs_seen_deg"], r["surface_vs_seen_deg"]
+    if (
+        r["path"] in ("ransac", "split")
+        and ransac is not None
+        and ransac > agree
+        and surf is not None
+        and surf <= agree
+    ):
+        return "RANSAC plane on a curved patch"
+    if r["path"] in ("strip", "curved") and surf is not None and surf > agree:
+        return "surface orientation"
+    if (ransac is None or ransac > agree) and (surf is None or surf > agree):
+        return "map"
+    return "unexplained"
+
+
+def main() -> None:
+    from fidelity import _seeds
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--seeds", default="0-2,20-29")
+    ap.add_argument("--mine", default="gm-kum")
+    ap.add_argument("--variant", default="drift")
+    ap.add_argument("--threshold", type=float, default=10.0)
+    ap.add_argument("--agree", type=float, default=5.0, help="degrees within which two normals agree")
+    ap.add_argument("--out", type=Path)
+    ap.add_argument("--all", action="store_true", help="every matched deposit, not only those over --threshold")
+    args = ap.parse_args()
+    cache: dict = {}
+    rows = []
+    for seed in _seeds(args.seeds):
+        rec = args.work / f"{args.mine}-s{seed}-y0"
+        if not (rec / f"run_{args.variant}" / "metrics.json").exists():
+            print(f"{rec.name}: no {args.variant} run", file=sys.stderr)
+            continue
+        rows += diagnose(rec, args.variant, args.threshold, args.agree, cache, args.all)
+    cols = [
+        "recording",
+        "truth_id",
+        "kind",
+        "size_m",
+        "normal_error_deg",
+        "covered_normal_error_deg",
+        "iou",
+        "covered_fraction",
+        "face_spread_deg",
+        "gt_vs_seen_deg",
+        "pred_vs_seen_deg",
+        "path",
+        "inlier_ratio",
+        "flatness",
+        "ransac_vs_seen_deg",
+        "surface_vs_seen_deg",
+        "ransac_vs_surface_deg",
+        "ransac_vs_tls_deg",
+        "cause",
+    ]
+
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.2f}"
+        if isinstance(v, list):
+            return " x ".join(f"{x:.2f}" for x in v)
+        return "-" if v is None else str(v)
+
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
+    for r in rows:
+        print("| " + " | ".join(fmt(r[c]) for c in cols) + " |")
+    if args.out:
+        args.out.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    main()
