@@ -338,11 +338,12 @@ def markdown(rows: list[dict], summary: dict, variants: list[str]) -> str:
         )
     lines += [
         "",
-        "| mine | variant | seeds | mean P | mean R | worst P | worst R | median normal | worst seed's | median IoU "
+        "| mine | variant | seeds | mean P | mean R | worst P | worst R | median normal | worst seed's "
+        "| median normal vs the deposit's mean | median IoU "
         "| worst seed's | mean strict R | worst strict R | pieces per found | median offset m | seeds missing a bar "
         "| bars |",
     ]
-    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for key, s in summary.items():
         mine, variant = key.split("/")
 
@@ -352,7 +353,8 @@ def markdown(rows: list[dict], summary: dict, variants: list[str]) -> str:
         lines.append(
             f"| {mine} | {variant} | {s['n']} | {s['mean_precision']:.3f} | {s['mean_recall']:.3f} | "
             f"{s['worst_precision']:.3f} | {s['worst_recall']:.3f} | {f(s['median_normal_deg'], '.2f')} | "
-            f"{f(s['worst_normal_deg'], '.2f')} | {f(s['median_iou'], '.3f')} | {f(s['worst_iou'], '.3f')} | "
+            f"{f(s['worst_normal_deg'], '.2f')} | {f(s.get('median_whole_normal_deg'), '.2f')} | "
+            f"{f(s['median_iou'], '.3f')} | {f(s['worst_iou'], '.3f')} | "
             f"{f(s['mean_strict_recall'], '.3f')} | {f(s['worst_strict_recall'], '.3f')} | "
             f"{f(s['mean_pieces_per_found'], '.2f')} | {f(s['median_offset_m'], '.3f')} | "
             f"{_missing(s['seeds_missing_bars'])} | {'met' if s['bars_met'] else 'missed'} |"
