@@ -18,7 +18,10 @@ route drives A, B back and A again, the second pass of A 120 m of path after the
 
 Recordings and runs are kept under --work (a finished run is not redone, so a sweep that was
 stopped goes on where it stopped); the table is printed and written as WORK/fidelity.md and
-WORK/fidelity.json. Jobs run as separate processes, `--jobs` at a time, each one thread.
+WORK/fidelity.json, and the result saved through `bench/results.py`: docs/results/
+fidelity-sweep.json for the whole sweep, fidelity-<mines>-s<seeds>-<variants>.json for another
+selection (`--results DIR` puts it elsewhere); `--table-from FILE` prints a saved result's
+tables. Jobs run as separate processes, `--jobs` at a time, each one thread.
 
     PYTHONPATH=. python bench/fidelity.py --work runs/fidelity [--seeds 20-29] [--mines procedural,gm-kum]
         [--variants drift,truth_odom,yaw45,harsh] [--jobs 2] [--only sim]
@@ -392,8 +395,15 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--only", choices=["sim"], help="sim: make the recordings only")
     ap.add_argument("--revisit", help="seeds of the revisit drive (measures drift where the route comes back)")
+    ap.add_argument(
+        "--table-from", type=Path, help="print the tables of a saved result (docs/results/fidelity-*.json) and stop"
+    )
     results.add_arguments(ap)
     args = ap.parse_args()
+    if args.table_from:
+        saved = results.load_path(args.table_from).figures
+        print(markdown(saved["rows"], saved["summary"], saved["variants"]))
+        return
     if args.revisit:
         run = results.start("fidelity", variant="revisit")
         rows = [r for seed in _seeds(args.revisit) for r in revisit_rows(args.work, seed)]
@@ -417,6 +427,7 @@ def main() -> None:
     if unknown:
         ap.error(f"unknown variants {unknown}; known: {list(VARIANTS)}")
     t0 = time.perf_counter()
+    run = results.start("fidelity", variant=result_variant(mines, args.seeds, variants))
     if args.only == "sim":
         jobs = sorted({(m, s, VARIANTS[v][0]) for m in mines for s in seeds for v in variants})
         with ThreadPoolExecutor(args.jobs) as pool:
@@ -438,6 +449,20 @@ def main() -> None:
     print(table)
     (args.work / "fidelity.md").write_text(table + "\n")
     (args.work / "fidelity.json").write_text(json.dumps({"rows": rows, "summary": summary, "bars": BARS}, indent=1))
+    figures = {"rows": rows, "summary": summary, "bars": BARS, "mines": mines, "seeds": seeds, "variants": variants}
+    print(f"saved {run.save(figures, directory=args.results)}")
+
+
+def result_variant(mines: list[str], seeds: str, variants: list[str]) -> str:
+    """The saved result's variant: "sweep" for the whole sweep (seeds 20-29 of both mines, the four
+    variants), else a name of the selection, so a part never overwrites the whole."""
+    if (
+        sorted(mines) == ["gm-kum", "procedural"]
+        and _seeds(seeds) == list(range(20, 30))
+        and variants == list(VARIANTS)
+    ):
+        return "sweep"
+    return "-".join(["_".join(sorted(mines)), "s" + seeds.replace(",", "_"), "_".join(variants)])
 
 
 if __name__ == "__main__":
