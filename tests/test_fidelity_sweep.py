@@ -40,7 +40,9 @@ def sweep(tmp_path_factory) -> dict:
     work = Path(os.environ.get("EXPLORER_FIDELITY_WORK") or tmp_path_factory.mktemp("fidelity"))
     mines = ",".join(m for m in MINES if m != "gm-kum" or GM_KUM.exists())
     args = [sys.executable, "bench/fidelity.py", "--work", str(work), "--seeds", f"{SEEDS[0]}-{SEEDS[-1]}"]
-    subprocess.run([*args, "--mines", mines, "--variants", "drift", "--jobs", "2"], cwd=ROOT, check=True, timeout=3300)
+    # its saved result goes to the work folder, not over docs/results (the runs the docs quote)
+    args += ["--mines", mines, "--variants", "drift", "--jobs", "2", "--results", str(work)]
+    subprocess.run(args, cwd=ROOT, check=True, timeout=3300)
     return json.loads((work / "fidelity.json").read_text())
 
 
