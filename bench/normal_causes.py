@@ -111,9 +111,7 @@ def diagnose(
     # off against the deposit's mean normal (the figure the issue names); the error against the
     # surface the polygon covers is reported beside it
     flagged = [
-        m
-        for m in metrics["matches"]
-        if every or m.get("whole_normal_error_deg", m["normal_error_deg"]) > threshold
+        m for m in metrics["matches"] if every or m.get("whole_normal_error_deg", m["normal_error_deg"]) > threshold
     ]
     if not flagged:
         return []
@@ -229,6 +227,33 @@ def cause(r: dict, threshold: float, agree: float) -> str:
     return "unexplained"
 
 
+def compare(before: dict, after: dict) -> str:
+    """Per seed, a markdown table of two bench/fidelity.py results (fidelity.json or a saved
+    result's figures) of the same recordings: median normal against the deposits' means and against
+    the surface each polygon covers, lenient and strict recall, median IoU."""
+
+    def f(v, fmt=".2f"):
+        return "-" if v is None else format(v, fmt)
+
+    b = {(r["mine"], r["seed"], r["variant"]): r for r in before["rows"]}
+    lines = [
+        "| mine | seed | median normal vs mean, before -> after | vs covered surface, before -> after "
+        "| recall | strict recall, before -> after | median IoU, before -> after |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(after["rows"], key=lambda r: (r["mine"], r["seed"])):
+        o = b.get((r["mine"], r["seed"], r["variant"]))
+        if o is None:
+            continue
+        lines.append(
+            f"| {r['mine']} | {r['seed']} | {f(o.get('whole_normal_deg'))} -> {f(r.get('whole_normal_deg'))} | "
+            f"{f(o['normal_deg'])} -> {f(r['normal_deg'])} | {f(o['recall'], '.3f')} -> {f(r['recall'], '.3f')} | "
+            f"{f(o.get('strict_recall'), '.3f')} -> {f(r.get('strict_recall'), '.3f')} | "
+            f"{f(o['iou'], '.3f')} -> {f(r['iou'], '.3f')} |"
+        )
+    return "\n".join(lines)
+
+
 def main() -> None:
     from fidelity import _seeds
 
@@ -241,7 +266,12 @@ def main() -> None:
     ap.add_argument("--agree", type=float, default=5.0, help="degrees within which two normals agree")
     ap.add_argument("--out", type=Path)
     ap.add_argument("--all", action="store_true", help="every matched deposit, not only those over --threshold")
+    ap.add_argument("--compare", nargs=2, type=Path, metavar=("BEFORE", "AFTER"), help="per-seed before/after table")
     args = ap.parse_args()
+    if args.compare:
+        before, after = (json.loads(p.read_text()) for p in args.compare)
+        print(compare(before.get("figures", before), after.get("figures", after)))
+        return
     cache: dict = {}
     rows = []
     for seed in _seeds(args.seeds):
