@@ -22,8 +22,14 @@ Causes, first that applies:
 - *ground truth's definition*: the polygon is within --agree degrees of the surface it covers
   (`seen`), which is itself more than --threshold from the deposit's mean normal: the deposit's
   face curves and the polygon covers a part of it;
+- *seen from one side*: the polygon is within --agree of the part of the deposit its points
+  reach (mesh samples within 5 cm of a map point of the deposit, the points moved onto the mesh
+  against the drift), which is more than --agree
+  from the surface it covers: the route saw one face of a patch over a crease;
 - *RANSAC plane on a curved patch*: Model took the RANSAC plane, which is off `seen` while the
   map surface under the same points is within --agree of it;
+- *RANSAC facet of a patch thick as a fold*: the RANSAC plane is off `seen` and the patch's
+  flatness is at least `split_min_flatness` (0.35), so Model takes it for a fold and keeps the plane;
 - *surface orientation*: Model oriented it by the map surface, and that surface's normal is off
   `seen` (the map around the deposit is not the face under it);
 - *map*: neither Model normal is near `seen` (the map itself is off: drift, a wrong box);
@@ -172,6 +178,30 @@ def diagnose(
         def ang(a, b):
             return None if a is None or b is None else normal_error_deg(np.asarray(a), np.asarray(b))
 
+        # the mesh under the deposit's own points (nearest triangle of each; a coarse mesh
+        # triangle's centroid can be nearer another one, which the median over points absorbs)
+        points_mesh_n, off_deposit = None, None
+        if box.shape[0]:
+            _, tri_of = world._tri_tree.query(box, k=1)
+            pn_faces = world.tri_normals[tri_of]
+            pn_faces = np.where((pn_faces @ gt_n)[:, None] < 0, -pn_faces, pn_faces)
+            points_mesh_n = _mean_normal(pn_faces, world.tri_areas[tri_of])
+            off_deposit = float(1.0 - dep.contains(box).mean())
+        # the part of the deposit's surface the map's points reach: a sample within 5 cm of one,
+        # after translating the points onto the mesh (the drifting odometry moves the map up to
+        # 0.15 m off it in 30 m; three steps of the mean offset to the nearest sample)
+        observed_n, observed_fraction = None, 0.0
+        if box.shape[0] and pts.shape[0]:
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(pts)
+            moved = box.copy()
+            for _ in range(3):
+                _, nearest = tree.query(moved, k=1)
+                moved += (pts[nearest] - moved).mean(axis=0)
+            near = np.isfinite(cKDTree(moved).query(pts, k=1, distance_upper_bound=0.05)[0])
+            observed_fraction = float(weights[near].sum() / weights.sum())
+            observed_n = _mean_normal(fn[near], weights[near])
         row = {
             "recording": rec.name,
             "truth_id": t["id"],
@@ -199,6 +229,12 @@ def diagnose(
             "ransac_vs_surface_deg": ang(ransac_n, surface_n),
             "ransac_vs_tls_deg": ang(ransac_n, tls_n),
             "box_points": int(box.shape[0]),
+            "points_mesh_vs_seen_deg": ang(points_mesh_n, seen),
+            "pred_vs_points_mesh_deg": ang(pn, points_mesh_n),
+            "points_off_deposit": off_deposit,
+            "observed_fraction": observed_fraction,
+            "pred_vs_observed_deg": ang(pn, observed_n),
+            "observed_vs_seen_deg": ang(observed_n, seen),
         }
         row["cause"] = cause(row, threshold, agree)
         rows.append(row)
@@ -211,6 +247,9 @@ def cause(r: dict, threshold: float, agree: float) -> str:
         return "free-space orientation"
     if r["pred_vs_seen_deg"] is not None and r["pred_vs_seen_deg"] <= agree and (r["gt_vs_seen_deg"] or 0) > threshold:
         return "ground truth's definition"
+    obs, obs_seen = r.get("pred_vs_observed_deg"), r.get("observed_vs_seen_deg")
+    if obs is not None and obs <= agree and (obs_seen or 0) > agree:
+        return "seen from one side"
     ransac, surf = r["ransac_vs_seen_deg"], r["surface_vs_seen_deg"]
     if (
         r["path"] in ("ransac", "split")
@@ -220,6 +259,8 @@ def cause(r: dict, threshold: float, agree: float) -> str:
         and surf <= agree
     ):
         return "RANSAC plane on a curved patch"
+    if r["path"] == "ransac" and ransac is not None and ransac > agree and (r["flatness"] or 0) >= 0.35:
+        return "RANSAC facet of a patch thick as a fold"
     if r["path"] in ("strip", "curved") and surf is not None and surf > agree:
         return "surface orientation"
     if (ransac is None or ransac > agree) and (surf is None or surf > agree):
