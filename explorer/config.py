@@ -327,11 +327,12 @@ class ModelConfig(StageConfig):
     # A RANSAC plane that explains most of a patch on a curved wall can still be one facet of it,
     # tilted 15-20 degrees from the patch (GM-KUM, docs/geometry.md "The GM-KUM normals").
     plane_max_tilt_deg: float = Field(
-        0.0,
+        5.0,
         ge=0.0,
         le=90.0,
         description="a deposit kept as one RANSAC plane whose normal is more than this from the least-squares plane of all its points "
-        "(and which is not folded: flatness below split_min_flatness) is a facet of a curved patch and is oriented by the surface under it; 0 = never",
+        "(and which is not folded: flatness below split_min_flatness) is a facet of a curved patch and is oriented by the surface under it "
+        "(GM-KUM seeds 0-2, 20-29: such facets 6.8-24 deg, every other RANSAC patch <= 2.8); 0 = never",
     )
     # Paper eqs. 5-7: the rectangle and centroid come from the deposit's points projected on the
     # plane, not only from the RANSAC inliers that fit it (docs/geometry.md, "The paper's polygon").
