@@ -18,18 +18,22 @@ the run (bundle polygons, map.pcd, semantic_map.pcd) and its metrics.json:
 
 Causes, first that applies:
 
-- *free-space orientation*: the polygon's normal is >= 90 degrees from the truth's;
+- *free-space orientation*: the polygon's normal is >= 90 degrees from the truth's and from `seen`;
 - *ground truth's definition*: the polygon is within --agree degrees of the surface it covers
-  (`seen`), which is itself more than --threshold from the deposit's mean normal: the deposit's
-  face curves and the polygon covers a part of it;
+  (`seen`), which is itself more than --agree from the deposit's mean normal: the deposit's face
+  curves and the polygon covers a part of it;
 - *seen from one side*: the polygon is within --agree of the part of the deposit its points
   reach (mesh samples within 5 cm of a map point of the deposit, the points moved onto the mesh
   against the drift), which is more than --agree
   from the surface it covers: the route saw one face of a patch over a crease;
-- *RANSAC plane on a curved patch*: Model took the RANSAC plane, which is off `seen` while the
-  map surface under the same points is within --agree of it;
-- *RANSAC facet of a patch thick as a fold*: the RANSAC plane is off `seen` and the patch's
-  flatness is at least `split_min_flatness` (0.35), so Model takes it for a fold and keeps the plane;
+- *split into faces*: Model split the deposit (sequential RANSAC) and the polygon is one face;
+- *RANSAC facet of a patch thick as a fold*: the RANSAC plane is off `seen`, more than --agree
+  from the points' least-squares plane, and the patch's flatness is at least 0.35 (taken for a fold);
+- *RANSAC plane on a curved patch*: Model took the RANSAC plane, which is off `seen` and more than
+  --agree from the least-squares plane of all the deposit's points, while the map surface under the
+  same points is within --agree of `seen`;
+- *RANSAC plane of a vein fragment*: the same on a piece of a vein too short to count as a strip,
+  its plane undetermined about its axis (and its least-squares plane with it);
 - *surface orientation*: Model oriented it by the map surface, and that surface's normal is off
   `seen` (the map around the deposit is not the face under it);
 - *map*: neither Model normal is near `seen` (the map itself is off: drift, a wrong box);
@@ -243,24 +247,23 @@ def diagnose(
 
 def cause(r: dict, threshold: float, agree: float) -> str:
     """The first cause (module docstring) the row's figures name."""
-    if r["normal_error_deg"] >= 90:
+    if r["normal_error_deg"] >= 90 and r["pred_vs_seen_deg"] is not None and r["pred_vs_seen_deg"] >= 90:
         return "free-space orientation"
-    if r["pred_vs_seen_deg"] is not None and r["pred_vs_seen_deg"] <= agree and (r["gt_vs_seen_deg"] or 0) > threshold:
+    if r["pred_vs_seen_deg"] is not None and r["pred_vs_seen_deg"] <= agree and (r["gt_vs_seen_deg"] or 0) > agree:
         return "ground truth's definition"
     obs, obs_seen = r.get("pred_vs_observed_deg"), r.get("observed_vs_seen_deg")
     if obs is not None and obs <= agree and (obs_seen or 0) > agree:
         return "seen from one side"
-    ransac, surf = r["ransac_vs_seen_deg"], r["surface_vs_seen_deg"]
-    if (
-        r["path"] in ("ransac", "split")
-        and ransac is not None
-        and ransac > agree
-        and surf is not None
-        and surf <= agree
-    ):
-        return "RANSAC plane on a curved patch"
-    if r["path"] == "ransac" and ransac is not None and ransac > agree and (r["flatness"] or 0) >= 0.35:
-        return "RANSAC facet of a patch thick as a fold"
+    ransac, surf, tilt = r["ransac_vs_seen_deg"], r["surface_vs_seen_deg"], r.get("ransac_vs_tls_deg") or 0.0
+    if r["path"] == "split":
+        return "split into faces"
+    if r["path"] == "ransac" and ransac is not None and ransac > agree:
+        if (r["flatness"] or 0) >= 0.35 and tilt > agree:
+            return "RANSAC facet of a patch thick as a fold"
+        if tilt > agree and surf is not None and surf <= agree:
+            return "RANSAC plane on a curved patch"
+        if r["kind"] == "vein" and surf is not None and surf <= agree:
+            return "RANSAC plane of a vein fragment"
     if r["path"] in ("strip", "curved") and surf is not None and surf > agree:
         return "surface orientation"
     if (ransac is None or ransac > agree) and (surf is None or surf > agree):
@@ -307,6 +310,7 @@ def main() -> None:
     ap.add_argument("--agree", type=float, default=5.0, help="degrees within which two normals agree")
     ap.add_argument("--out", type=Path)
     ap.add_argument("--all", action="store_true", help="every matched deposit, not only those over --threshold")
+    ap.add_argument("--after", help="a second variant of the same recordings whose figures per deposit join each row")
     ap.add_argument("--compare", nargs=2, type=Path, metavar=("BEFORE", "AFTER"), help="per-seed before/after table")
     args = ap.parse_args()
     if args.compare:
@@ -321,6 +325,28 @@ def main() -> None:
             print(f"{rec.name}: no {args.variant} run", file=sys.stderr)
             continue
         rows += diagnose(rec, args.variant, args.threshold, args.agree, cache, args.all)
+    if args.after:
+        for r in rows:
+            m = json.loads((args.work / r["recording"] / f"run_{args.after}" / "metrics.json").read_text())
+            got = [x for x in m["matches"] if x["truth_id"] == r["truth_id"]]
+            r["after_normal_error_deg"] = got[0]["normal_error_deg"] if got else None
+            r["after_whole_normal_error_deg"] = got[0].get("whole_normal_error_deg") if got else None
+        print(
+            "| recording | deposit | kind, size m | before: vs mean | path, RANSAC vs LSQ plane | cause "
+            "| after: vs covered surface (vs mean) |"
+        )
+        print("|---|---|---|---|---|---|---|")
+        for r in rows:
+            a, w = r["after_normal_error_deg"], r["after_whole_normal_error_deg"]
+            after = "no match" if a is None else f"{a:.1f} ({w:.1f})"
+            tilt = "-" if r["ransac_vs_tls_deg"] is None else f"{r['ransac_vs_tls_deg']:.1f}"
+            print(
+                f"| {r['recording'].split('-y')[0]} | {r['truth_id']} | {r['kind']}, {r['size_m'][0]:.2f} x "
+                f"{r['size_m'][1]:.2f} | {r['normal_error_deg']:.1f} | {r['path']}, {tilt} | {r['cause']} | {after} |"
+            )
+        if args.out:
+            args.out.write_text(json.dumps(rows, indent=1))
+        return
     cols = [
         "recording",
         "truth_id",
