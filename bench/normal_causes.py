@@ -40,7 +40,11 @@ Causes, first that applies:
 - otherwise *unexplained*.
 
     PYTHONPATH=. python bench/normal_causes.py --work runs/fidelity --seeds 0-2,20-29 [--mine gm-kum]
-        [--variant drift] [--threshold 10] [--out causes.json]
+        [--variant drift] [--after VARIANT] [--threshold 10] [--all] [--out causes.json]
+    PYTHONPATH=. python bench/normal_causes.py --work runs/fidelity --compare BEFORE.json AFTER.json
+
+The result is saved through `bench/results.py` as docs/results/normal_causes-<mine>-<variant>
+[-<after>].json (`--results DIR` elsewhere).
 """
 
 from __future__ import annotations
@@ -56,6 +60,7 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench import results  # noqa: E402
 from explorer.config import ModelConfig  # noqa: E402
 from explorer.evaluate import normal_error_deg  # noqa: E402
 from explorer.model.plane import PlaneFitError, fit_plane, orient_normal  # noqa: E402
@@ -312,11 +317,15 @@ def main() -> None:
     ap.add_argument("--all", action="store_true", help="every matched deposit, not only those over --threshold")
     ap.add_argument("--after", help="a second variant of the same recordings whose figures per deposit join each row")
     ap.add_argument("--compare", nargs=2, type=Path, metavar=("BEFORE", "AFTER"), help="per-seed before/after table")
+    results.add_arguments(ap)
     args = ap.parse_args()
     if args.compare:
         before, after = (json.loads(p.read_text()) for p in args.compare)
         print(compare(before.get("figures", before), after.get("figures", after)))
         return
+    run = results.start(
+        "normal_causes", variant=f"{args.mine}-{args.variant}" + (f"-{args.after}" if args.after else "")
+    )
     cache: dict = {}
     rows = []
     for seed in _seeds(args.seeds):
@@ -346,6 +355,7 @@ def main() -> None:
             )
         if args.out:
             args.out.write_text(json.dumps(rows, indent=1))
+        print(f"saved {run.save(_figures(args, rows), directory=args.results)}")
         return
     cols = [
         "recording",
@@ -382,6 +392,19 @@ def main() -> None:
         print("| " + " | ".join(fmt(r[c]) for c in cols) + " |")
     if args.out:
         args.out.write_text(json.dumps(rows, indent=1))
+    print(f"saved {run.save(_figures(args, rows), directory=args.results)}")
+
+
+def _figures(args, rows: list[dict]) -> dict:
+    return {
+        "mine": args.mine,
+        "seeds": args.seeds,
+        "variant": args.variant,
+        "after": args.after,
+        "threshold_deg": args.threshold,
+        "agree_deg": args.agree,
+        "rows": rows,
+    }
 
 
 if __name__ == "__main__":
