@@ -141,6 +141,31 @@ def _revisit(r: BenchResult) -> str:
     )
 
 
+def _fidelity(r: BenchResult) -> str:
+    parts = []
+    for key, s in r.figures["summary"].items():
+        if key.startswith("both/"):
+            continue
+        parts.append(
+            f"{key}: {s['n']} seeds, mean P / R {s['mean_precision']:.3f} / {s['mean_recall']:.3f}, "
+            f"mean strict R {s['mean_strict_recall']:.3f} (worst {s['worst_strict_recall']:.3f}), "
+            f"median normal {s['median_normal_deg']:.2f} deg (worst seed {s['worst_normal_deg']:.2f}), "
+            f"median IoU {s['median_iou']:.3f}, bars {'met' if s['bars_met'] else 'missed'}"
+        )
+    return "; ".join(parts)
+
+
+def _normal_causes(r: BenchResult) -> str:
+    rows = r.figures["rows"]
+    counts: dict[str, int] = {}
+    for row in rows:
+        counts[row["cause"]] = counts.get(row["cause"], 0) + 1
+    after = [row.get("after_normal_error_deg") for row in rows]
+    still = sum(a is None or a > r.figures["threshold_deg"] for a in after)
+    by = ", ".join(f"{k} {n}" for k, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+    return f"{len(rows)} deposits over {r.figures['threshold_deg']:g} deg: {by}; over it after the fix: {still}"
+
+
 def _sim(r: BenchResult) -> str:
     f = r.figures
     d = next(c for c in f["configs"] if c["config"].startswith("default"))
@@ -274,6 +299,21 @@ ROWS: tuple[Row, ...] = (
         "fidelity-revisit.json",
         _revisit,
         "[geometry.md](geometry.md#odometry-drift-and-re-localisation-on-revisits)",
+    ),
+    Row(
+        "Fidelity, GM-KUM seeds 0-2 and 20-29, drifting odometry: lenient and strict",
+        "`PYTHONPATH=. python bench/fidelity.py --work runs/fidelity --seeds 0-2,20-29 --mines gm-kum --variants drift`",
+        "fidelity-gm-kum-s0-2_20-29-drift.json",
+        _fidelity,
+        "[geometry.md](geometry.md#the-gm-kum-normals-issue-25-part-2)",
+    ),
+    Row(
+        "GM-KUM normals over 10 degrees, by cause (before the tilt rule, after it)",
+        "`PYTHONPATH=. python bench/normal_causes.py --work runs/fidelity --seeds 0-2,20-29 --variant drift_before "
+        "--after drift`",
+        "normal_causes-gm-kum-drift_before-drift.json",
+        _normal_causes,
+        "[geometry.md](geometry.md#the-gm-kum-normals-issue-25-part-2)",
     ),
     Row(
         "Track + Model with an over-labelling segmenter",
