@@ -332,7 +332,8 @@ class ModelConfig(StageConfig):
         le=90.0,
         description="a deposit kept as one RANSAC plane whose normal is more than this from the least-squares plane of all its points "
         "(and which is not folded: flatness below split_min_flatness) is a facet of a curved patch and is oriented by the surface under it "
-        "(GM-KUM seeds 0-2, 20-29: such facets 6.8-24 deg, every other RANSAC patch <= 2.8); 0 = never",
+        "(GM-KUM seeds 0-2, 20-29: 5.3-24 deg on the RANSAC patches over 10 deg off, <= 4.3 on those within 10 but two facets 8.7 and 10 deg off); "
+        "0 = never",
     )
     # Paper eqs. 5-7: the rectangle and centroid come from the deposit's points projected on the
     # plane, not only from the RANSAC inliers that fit it (docs/geometry.md, "The paper's polygon").
