@@ -308,6 +308,13 @@ ROWS: tuple[Row, ...] = (
         "[geometry.md](geometry.md#the-gm-kum-normals-issue-25-part-2)",
     ),
     Row(
+        "Fidelity off the tuning set, procedural seeds 20-29, drifting odometry: lenient and strict",
+        "`PYTHONPATH=. python bench/fidelity.py --work runs/fidelity --seeds 20-29 --mines procedural --variants drift`",
+        "fidelity-procedural-s20-29-drift.json",
+        _fidelity,
+        "[geometry.md](geometry.md#fidelity-off-the-tuning-set)",
+    ),
+    Row(
         "GM-KUM normals over 10 degrees, by cause (before the tilt rule, after it)",
         "`PYTHONPATH=. python bench/normal_causes.py --work runs/fidelity --seeds 0-2,20-29 --variant drift_before "
         "--after drift`",
