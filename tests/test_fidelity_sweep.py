@@ -29,8 +29,9 @@ MINES = ("procedural", "gm-kum")
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(3600)]
 
 # Known misses, each a strict xfail with its figures: (mine, seed) -> why, mine -> why. None of
-# these six recordings misses a bar (the sweep's figures: docs/geometry.md); a rule change that
-# makes one miss must be recorded here, with the figures, or fixed.
+# these six recordings misses a bar, the per-seed normal and IoU bars included (seed medians
+# 0.49-1.41 degrees, IoU 0.718-0.845: docs/geometry.md); a rule change that makes one miss must be
+# recorded here, with the figures, or fixed.
 KNOWN_SEED_MISSES: dict[tuple[str, int], str] = {}
 KNOWN_MINE_MISSES: dict[str, str] = {}
 
