@@ -746,6 +746,30 @@ class MergeConfig(StageConfig):
     max_plane_gap_m: float = Field(0.5, gt=0.0, description="centroids at most this far apart along the normal")
 
 
+class FleetRegisterConfig(StageConfig):
+    """A fleet Inspector registering an Explorer's map itself (docs/fleet.md, Frames): an Explorer
+    whose bundle says its start was not surveyed (alignment refused, `not_registered`) is
+    registered to the reference Explorer's received map (explorer/fleet/align.register_maps, off the
+    receiver threads) and planned in the mission frame by the result."""
+
+    enabled: bool = Field(True, description="register not-surveyed Explorers' maps here; off: they stay unplanned")
+    reference_explorer: str = Field(
+        "",
+        description="the Explorer to register to (its bundle must carry a surveyed alignment, or none); '': the "
+        "lowest Explorer id whose bundle does",
+    )
+    min_changed_tiles: int = Field(
+        3,
+        ge=1,
+        description="register an Explorer again once this many of its or the reference's tiles are new, changed or "
+        "gone since its last registration (each registration is seconds of CPU)",
+    )
+    align: AlignConfig = Field(
+        default_factory=AlignConfig,
+        description="the registration's parameters (its world_from_odom, surveyed and reference fields are not used)",
+    )
+
+
 class InspectorConfig(StageConfig):
     """Inspector: stand-off and coverage poses."""
 
@@ -767,6 +791,10 @@ class InspectorConfig(StageConfig):
     )
     merge: MergeConfig = Field(
         default_factory=MergeConfig, description="a fleet: deposits two Explorers saw, planned once (docs/fleet.md)"
+    )
+    registration: FleetRegisterConfig = Field(
+        default_factory=FleetRegisterConfig,
+        description="a fleet: maps of Explorers whose start was not surveyed, registered here (docs/fleet.md)",
     )
 
 

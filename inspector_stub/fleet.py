@@ -10,6 +10,12 @@ complete, the latest complete bundle of every Explorer is planned as one tour
 (`fleet_plan.plan_fleet`) into OUT/plan.json and OUT/plan.msgpack, the map of every Explorer in
 the mission frame into OUT/map.pcd, and OUT/fleet.json says, per Explorer, the version planned
 and its areas assigned to and planned by this Inspector. The receivers share one presence token.
+
+An Explorer whose start was not surveyed (alignment refused, `not_registered`) is registered
+here to the reference Explorer's map (inspector_stub/fleet_register.py) on one registration
+thread, never on a receiver's: its bundle stays unplanned until the registration is accepted,
+then everything is planned again in the mission frame; OUT/fleet.json carries each registration
+(`registration`), a refusal its reason.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from explorer.handover.chunk_store import ChunkStore
 from explorer.node_stats import NodeStats
 from explorer.pcd import write_pcd
 from inspector_stub.fleet_plan import FleetPlan, plan_fleet, world_from_odom
+from inspector_stub.fleet_register import Registration, apply_registrations, not_surveyed, register, registrations_due
 from inspector_stub.map_tiles import decode_map_tiles, join_tiles
 from inspector_stub.node import write_versions
 from inspector_stub.receiver import InspectorReceiver
@@ -70,6 +77,8 @@ class FleetReceiver:
         self.stats = NodeStats("inspector")
         self.receivers: dict[str, InspectorReceiver] = {}
         self.complete: dict[str, HandoverBundle] = {}  # latest complete bundle per Explorer
+        self.registrations: dict[str, Registration] = {}  # latest registration here, per not-surveyed Explorer
+        self._register_wake = threading.Event()
         self.stores: dict[str, ChunkStore] = {}
         self.latest_plan: FleetPlan | None = None
         self._lock = threading.Lock()
@@ -132,52 +141,110 @@ class FleetReceiver:
         self._threads.append(thread)
 
     def _completed(self, explorer: str, bundle: HandoverBundle) -> None:
-        """One Explorer's version is held whole (on its receiver's thread): replan everything."""
+        """One Explorer's version is held whole (on its receiver's thread): replan everything, and
+        wake the registration thread (a not-surveyed Explorer's map, or the reference's, may have
+        changed)."""
         folder = self.folder(explorer)
         write_atomic(folder / "bundle.json", bundle.model_dump_json(indent=1).encode())
         with self._plan_lock:
             self.complete[explorer] = bundle
-            fleet = plan_fleet(dict(self.complete), self.inspector_id, self.config)
+        self._replan(explorer)
+        self._register_wake.set()
+
+    def _replan(self, explorer: str) -> None:
+        """Plan the latest complete bundle of every Explorer, registrations applied; `explorer`'s
+        versions.json gets its share."""
+        with self._plan_lock:
+            bundles = apply_registrations(self.complete, self.registrations)
+            fleet = plan_fleet(bundles, self.inspector_id, self.config)
             share = fleet.shares[explorer]
             receiver = self.receivers[explorer]
-            receiver.versions[-1] = receiver.versions[-1].model_copy(
-                update={"assigned_areas": share.assigned_areas, "planned_areas": share.planned_areas}
-            )
-            write_versions(folder, receiver.versions)
-            tiles = self._write(fleet)
+            if receiver.versions:
+                receiver.versions[-1] = receiver.versions[-1].model_copy(
+                    update={"assigned_areas": share.assigned_areas, "planned_areas": share.planned_areas}
+                )
+                write_versions(self.folder(explorer), receiver.versions)
+            tiles = self._write(fleet, bundles)
             self.latest_plan = fleet
             if self.ros2 is not None:
-                self._publish_ros2(fleet, tiles)
+                self._publish_ros2(fleet, tiles, bundles)
         log.info(
             "Explorer %s v%d planned with %s: %d targets; areas by Explorer %s",
             explorer,
-            bundle.bundle_version,
-            {e: b.bundle_version for e, b in sorted(self.complete.items())},
+            bundles[explorer].bundle_version,
+            {e: b.bundle_version for e, b in sorted(bundles.items())},
             len(fleet.plan.targets),
             {e: s.planned_areas for e, s in sorted(fleet.shares.items())},
         )
         if self.on_plan is not None:
             self.on_plan(fleet)
 
-    def _publish_ros2(self, fleet: FleetPlan, tiles: dict) -> None:
-        """The fleet's ROS 2 outputs (inspector_stub/fleet_ros2.py); a failure is counted, logged."""
+    def _register_loop(self, stop: threading.Event) -> None:
+        """The registration thread: whenever a bundle completes, register every not-surveyed
+        Explorer that is due (`registrations_due`), one at a time, and replan after each. The
+        receivers go on fetching meanwhile; a registration that fails is counted and logged."""
+        while not stop.is_set():
+            if not self._register_wake.wait(timeout=0.5):
+                continue
+            self._register_wake.clear()
+            with self._plan_lock:
+                bundles = dict(self.complete)
+                due = registrations_due(bundles, self.registrations, self.config.registration)
+            for explorer, reference in due:
+                if stop.is_set():
+                    return
+                try:
+                    record = self._register(explorer, bundles[explorer], reference, bundles[reference])
+                except Exception as exc:  # a map that cannot be decoded must not stop the Inspector
+                    self.stats.count_error(f"registration_{type(exc).__name__}")
+                    log.warning("Explorer %s's map not registered to %s's: %s", explorer, reference, exc)
+                    continue
+                with self._plan_lock:
+                    previous = self.registrations.get(explorer)
+                    record.attempts = 1 + (previous.attempts if previous else 0)
+                    self.registrations[explorer] = record
+                if record.status != "registered":
+                    self.stats.count_error(f"alignment_{record.reason}")  # the refusal, by name
+                log.info(
+                    "Explorer %s v%d %s to %s v%d in %.1f s: %s (fitness %.3f, RMSE %.3f m, %d overlap points)",
+                    explorer,
+                    record.bundle_version,
+                    record.status,
+                    reference,
+                    record.reference_version,
+                    record.seconds,
+                    record.detail or "accepted",
+                    record.fitness,
+                    record.rmse_m,
+                    record.overlap_points,
+                )
+                self._replan(explorer)
+
+    def _register(self, explorer: str, bundle: HandoverBundle, reference: str, ref_bundle: HandoverBundle):
+        moving = join_tiles(decode_map_tiles(bundle, self.stores[explorer]))
+        fixed = join_tiles(decode_map_tiles(ref_bundle, self.stores[reference]))
+        return register(explorer, bundle, moving, reference, ref_bundle, fixed, self.config.registration, self.inspector_id)
+
+    def _publish_ros2(self, fleet: FleetPlan, tiles: dict, bundles: Mapping[str, HandoverBundle]) -> None:
+        """The fleet's ROS 2 outputs (inspector_stub/fleet_ros2.py), `bundles` with this
+        Inspector's registrations applied (their /tf_static); a failure is counted, logged."""
         from inspector_stub.fleet_ros2 import fleet_plan_messages
 
-        stamp = max(b.created_ns for b in self.complete.values())
+        stamp = max(b.created_ns for b in bundles.values())
         try:
-            self.ros2.publish(fleet_plan_messages(fleet.plan, self.complete, self.config.ros2, stamp))
-            self.ros2.publish_map_messages(self._map_output.messages(self.inspector_id, tiles, self.complete, stamp))
+            self.ros2.publish(fleet_plan_messages(fleet.plan, bundles, self.config.ros2, stamp))
+            self.ros2.publish_map_messages(self._map_output.messages(self.inspector_id, tiles, bundles, stamp))
             self._map_output.commit()
         except Exception as exc:  # an output that fails must not stop the planning
             self.stats.count_error(f"ros2_{type(exc).__name__}")
             log.warning("fleet ROS 2 outputs not published: %s", exc)
 
-    def _write(self, fleet: FleetPlan) -> dict:
-        """OUT/plan.*, OUT/map.pcd (every Explorer's map in the mission frame), OUT/fleet.json.
-        Returns each Explorer's decoded tiles (in its own frame)."""
+    def _write(self, fleet: FleetPlan, bundles: Mapping[str, HandoverBundle]) -> dict:
+        """OUT/plan.*, OUT/map.pcd (every Explorer's map in the mission frame), OUT/fleet.json, from
+        `bundles` (registrations applied). Returns each Explorer's decoded tiles (in its own frame)."""
         plan = fleet.plan
         clouds, tiles = [], {}
-        for explorer, bundle in sorted(self.complete.items()):
+        for explorer, bundle in sorted(bundles.items()):
             tiles[explorer] = decode_map_tiles(bundle, self.stores[explorer])
             t = world_from_odom(bundle)
             if t is None:
@@ -203,18 +270,34 @@ class FleetReceiver:
                 "assigned_areas": share.assigned_areas,
                 "planned_areas": share.planned_areas,
                 "refused": share.refused,
+                **self._registration_summary(explorer, bundles[explorer]),
             }
             for explorer, share in sorted(fleet.shares.items())
         }
         write_atomic(self.out / "fleet.json", json.dumps(summary, indent=1).encode())
         return tiles
 
+    def _registration_summary(self, explorer: str, planned: HandoverBundle) -> dict:
+        """fleet.json's `registration` of a not-surveyed Explorer: this Inspector's latest record,
+        or why there is none yet."""
+        received = self.complete.get(explorer)
+        if received is None or not not_surveyed(received):
+            return {}
+        record = self.registrations.get(explorer)
+        if record is not None:
+            return {"registration": record.summary()}
+        why = "registering" if self.config.registration.enabled else "registration is off (inspector.registration.enabled)"
+        return {"registration": {"status": "refused", "reason": planned.alignment.reason, "detail": why}}
+
     def run(self, stop: threading.Event) -> None:
-        """Every receiver's loop, each on its thread, until `stop`."""
+        """Every receiver's loop, each on its thread, and the registration thread, until `stop`."""
         with self._lock:
             self._stop = stop
             for explorer, receiver in sorted(self.receivers.items()):
                 self._start(explorer, receiver)
+            registrar = threading.Thread(target=self._register_loop, args=(stop,), name="register", daemon=True)
+            registrar.start()
+            self._threads.append(registrar)
         stop.wait()
         for thread in list(self._threads):
             thread.join(timeout=10)
@@ -353,6 +436,14 @@ def export_fleet_bag(out: Path, bag: Path, overrides: list[str] | None = None) -
             raise ValueError(
                 f"{out}: plan.json planned {v.explorer_id} v{v.bundle_version}, its bundle.json is another"
             )
+    # The registrations this Inspector made of not-surveyed Explorers (OUT/fleet.json), as planned.
+    summary = json.loads((out / "fleet.json").read_text())
+    done = {
+        e: Registration(**{**s["registration"], "tiles": {}, "reference_tiles": {}})
+        for e, s in summary.items()
+        if "explorer" in s.get("registration", {})
+    }
+    bundles = apply_registrations(bundles, done)
     config = output_config(out, overrides)
     stamp = max(b.created_ns for b in bundles.values())
     tiles = {e: decode_map_tiles(b, ChunkStore(out / "explorers" / e / "chunks")) for e, b in bundles.items()}

@@ -306,6 +306,7 @@ INSPECTOR_MAY_IMPORT = (
     "explorer.security_profile",
     "explorer.notify",
     "explorer.fleet.merge",  # a fleet's Inspector merges deposits two Explorers saw (pure)
+    "explorer.fleet.align",  # a fleet's Inspector registers a not-surveyed Explorer's map (pure)
 )
 EXPORT_EXTRA = ("torch", "transformers", "onnx", "explorer_tools")
 
