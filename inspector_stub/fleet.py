@@ -223,7 +223,9 @@ class FleetReceiver:
     def _register(self, explorer: str, bundle: HandoverBundle, reference: str, ref_bundle: HandoverBundle):
         moving = join_tiles(decode_map_tiles(bundle, self.stores[explorer]))
         fixed = join_tiles(decode_map_tiles(ref_bundle, self.stores[reference]))
-        return register(explorer, bundle, moving, reference, ref_bundle, fixed, self.config.registration, self.inspector_id)
+        return register(
+            explorer, bundle, moving, reference, ref_bundle, fixed, self.config.registration, self.inspector_id
+        )
 
     def _publish_ros2(self, fleet: FleetPlan, tiles: dict, bundles: Mapping[str, HandoverBundle]) -> None:
         """The fleet's ROS 2 outputs (inspector_stub/fleet_ros2.py), `bundles` with this
@@ -286,7 +288,11 @@ class FleetReceiver:
         record = self.registrations.get(explorer)
         if record is not None:
             return {"registration": record.summary()}
-        why = "registering" if self.config.registration.enabled else "registration is off (inspector.registration.enabled)"
+        why = (
+            "registering"
+            if self.config.registration.enabled
+            else "registration is off (inspector.registration.enabled)"
+        )
         return {"registration": {"status": "refused", "reason": planned.alignment.reason, "detail": why}}
 
     def run(self, stop: threading.Event) -> None:

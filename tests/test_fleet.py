@@ -7,9 +7,14 @@ do not overlap are refused with a named reason. One recording and two runs for t
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+from ports import free_port
 from sim_helpers import topic_messages
 
 from explorer.config import load_config
@@ -24,6 +29,8 @@ from schema import codec
 from schema.messages import HandoverBundle
 
 pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).parents[1]
 
 # 320x240 camera at 5 Hz beside a 64 x 1024 LiDAR at 5 Hz: half the default image side, so the
 # oracle's pixel scales (tuned at 640x480) are halved with it, and a_min (an area) quartered.
@@ -65,6 +72,30 @@ def runs(fleet, tmp_path_factory):
 
 def _bundle(run) -> HandoverBundle:
     return codec.decode_as((run / "handover.msgpack").read_bytes(), HandoverBundle)
+
+
+def _scored_targets(targets, bundles, frames, record) -> dict:
+    """Planned targets as the polygons they were planned from, moved into the mission frame by
+    `frames` (explorer -> T_world_odom), scored against every deposit some Explorer saw (a deposit
+    planned twice is a false positive): `evaluate`'s overall figures."""
+    polygons = {(n, p.deposit_id, p.part): p for n, b in bundles.items() for p in b.polygons}
+    planned = []
+    for t in targets:
+        explorer = t.sources[0].explorer_id
+        p, T = polygons[(explorer, t.deposit_id, t.part)], frames[explorer]
+        R, c = T[:3, :3], T[:3, 3]
+        planned.append(
+            Deposit(
+                f"{explorer}.{t.deposit_id}.{t.part}",
+                p.mineral,
+                R @ p.centroid + c,
+                R @ p.normal,
+                p.corners @ R.T + c,
+                0,
+            )
+        )
+    truth = [Deposit.from_dict({**d, "corners": d["rectangle"]}) for d in record["deposits"] if d["seen_by"]]
+    return evaluate(planned, truth)["overall"]
 
 
 def test_fleet_recording_shares_its_truth_and_starts_each_odometry_at_its_own_pose(fleet):
@@ -156,25 +187,9 @@ def test_two_inspectors_plan_every_deposit_either_explorer_saw_exactly_once(flee
             InspectorAreas(inspector_id=i, area_ids=areas if i == inspector else []) for i in sorted(owner.values())
         ]
         bundles[name] = bundle.model_copy(update={"assignments": split})
-    polygons = {(n, p.deposit_id, p.part): p for n, b in bundles.items() for p in b.polygons}
     targets = [t for i in sorted(owner.values()) for t in plan_fleet(bundles, i, InspectorConfig()).plan.targets]
-    planned = []
-    for t in targets:
-        explorer = t.sources[0].explorer_id
-        p = polygons[(explorer, t.deposit_id, t.part)]
-        T = np.asarray(bundles[explorer].alignment.world_from_odom)
-        planned.append(
-            Deposit(
-                f"{explorer}.{t.deposit_id}.{t.part}",
-                p.mineral,
-                T[:3, :3] @ p.centroid + T[:3, 3],
-                T[:3, :3] @ p.normal,
-                p.corners @ T[:3, :3].T + T[:3, 3],
-                0,
-            )
-        )
-    truth = [Deposit.from_dict({**d, "corners": d["rectangle"]}) for d in record["deposits"] if d["seen_by"]]
-    overall = evaluate(planned, truth)["overall"]
+    frames = {n: np.asarray(b.alignment.world_from_odom) for n, b in bundles.items()}
+    overall = _scored_targets(targets, bundles, frames, record)
     assert overall["precision"] == 1.0 and overall["recall"] >= 0.9, overall  # no deposit twice, hardly one missed
     both = [t for t in targets if {s.explorer_id for s in t.sources} == {"alpha", "bravo"}]
     assert len(both) >= 3
@@ -200,3 +215,95 @@ def test_maps_that_do_not_overlap_are_refused_with_a_named_reason(fleet, runs, t
     alpha_world = points(runs / "alpha") @ T_alpha[:3, :3].T + T_alpha[:3, 3]
     result = register_maps(points(tmp_path / "run"), alpha_world, load_config().align)
     assert result.status == "refused" and result.reason in REFUSALS, (result.reason, result.detail)
+
+
+def test_the_live_fleet_inspector_registers_an_explorer_whose_start_was_not_surveyed(fleet, runs, tmp_path, supervisor):
+    """Live (issue 23, part 4): two real handover nodes replaying the runs' maps and scene graphs
+    (bench/fleet_link.py's replay), alpha told its surveyed start, bravo not (its handover node
+    publishes `refused` / `not_registered`), and one `inspector listen --fleet` process over
+    loopback. The Inspector registers bravo's received map to alpha's itself: within 0.10 m and
+    1 degree of the truth at the junction, both Explorers' deposits planned in one frame (each once),
+    the registration in fleet.json and bravo's registered frame on the export's /tf_static."""
+    from rosbags.highlevel import AnyReader
+    from typer.testing import CliRunner
+
+    from explorer.mission import EXPLORER_ZENOH, INSPECTOR_ZENOH
+    from explorer.mission import Mission as MissionSpec
+    from inspector_stub.cli import app
+    from schema.messages import StandoffPlan
+
+    _, record = fleet
+    mission, stopfile = "m-fleet-live", tmp_path / "stop"
+    T_alpha = np.asarray(_bundle(runs / "alpha").alignment.world_from_odom)
+    told = {
+        "alpha": [f"align.world_from_odom={json.dumps(T_alpha.tolist())}"],
+        "bravo": ["align.surveyed=false"],
+    }
+    missions, feeders = {}, []
+    for name, align in told.items():
+        missions[name] = spec = MissionSpec(
+            mission,
+            f"tcp/127.0.0.1:{free_port()}",
+            tmp_path / name,
+            overrides=(f"robot_id={name}", *align),
+            explorer_zenoh=EXPLORER_ZENOH,
+            logs=tmp_path,
+            cwd=ROOT,
+        )
+        spec.node("handover", name=f"handover-{name}").start(supervisor)
+        log = (tmp_path / f"replay-{name}.log").open("w")
+        argv = [sys.executable, str(ROOT / "bench" / "fleet_link.py"), "replay", str(runs / name), spec.endpoint]
+        feeders.append(
+            subprocess.Popen([*argv, mission, name, str(stopfile)], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        )
+    out = tmp_path / "inspector-1"
+    listen = missions["alpha"].inspector(
+        out, "inspector-1", "--fleet", "--connect", missions["bravo"].endpoint, zenoh_config=INSPECTOR_ZENOH
+    )
+    listen.start(supervisor)
+    try:
+        deadline, summary = time.monotonic() + 240, {}
+        while time.monotonic() < deadline:
+            assert all(p.poll() is None for p in feeders), "a replay ended early"
+            try:
+                summary = json.loads((out / "fleet.json").read_text())
+                plan = StandoffPlan.model_validate_json((out / "plan.json").read_text())
+            except (FileNotFoundError, ValueError):
+                summary = {}
+            if summary.get("bravo", {}).get("registration", {}).get("explorer") and len(plan.bundles) == 2:
+                break
+            time.sleep(0.5)
+        else:
+            raise AssertionError(f"the Inspector never registered bravo: {summary}")
+    finally:
+        stopfile.touch()
+        supervisor.stop_all()
+        for p in feeders:
+            p.wait(timeout=30)
+    registration = summary["bravo"]["registration"]
+    print("bravo registered live:", {k: v for k, v in registration.items() if k != "world_from_odom"})
+    assert registration["status"] == "registered", registration
+    assert registration["reference_explorer"] == "alpha" and registration["by"] == "inspector-1"
+    received = HandoverBundle.model_validate_json((out / "explorers" / "bravo" / "bundle.json").read_text())
+    assert received.alignment.status == "refused" and received.alignment.reason == "not_registered"
+    T_true = np.asarray(record["robots"][1]["T_world_odom"])
+    junction = np.linalg.inv(T_true) @ np.r_[np.asarray(record["deposits"][0]["centroid"]), 1.0]
+    T_bravo = np.asarray(registration["world_from_odom"])
+    metres, degrees = alignment_error(T_bravo, T_true, junction[:3])
+    print(f"live registration error at the junction: {metres * 1000:.1f} mm, {degrees:.3f} deg")
+    assert metres <= 0.10 and degrees <= 1.0, (metres, degrees)
+    # Both Explorers' deposits planned in one frame, each once (this Inspector holds every area).
+    plan = StandoffPlan.model_validate_json((out / "plan.json").read_text())
+    assert not summary["bravo"]["refused"] and summary["bravo"]["planned_areas"]
+    assert {s.explorer_id for t in plan.targets for s in t.sources} == {"alpha", "bravo"}
+    bundles = {n: HandoverBundle.model_validate_json((out / "explorers" / n / "bundle.json").read_text()) for n in told}
+    overall = _scored_targets(plan.targets, bundles, {"alpha": T_alpha, "bravo": T_bravo}, record)
+    assert overall["precision"] == 1.0 and overall["recall"] >= 0.9, overall
+    # The export ties bravo's frame to the mission frame by the registration, as the live /tf_static.
+    bag = tmp_path / "bag"
+    result = CliRunner(env={"COLUMNS": "2000"}).invoke(app, ["export", "--from", str(out), "--ros2-bag", str(bag)])
+    assert result.exit_code == 0, result.output
+    with AnyReader([bag]) as reader:
+        tf = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages() if c.topic == "/tf_static"]
+    moved = {t.child_frame_id: t.transform.translation for m in tf for t in m.transforms}
+    assert np.allclose([moved["bravo/odom"].x, moved["bravo/odom"].y, moved["bravo/odom"].z], T_bravo[:3, 3])
