@@ -5,7 +5,7 @@ The Explorers of the mission are found by their handover node's liveliness token
 NAME=PATH`), are those names from the start (behind relays no token arrives). Each Explorer gets
 its own `InspectorReceiver` on its own keys (`<explorer>/handover/...`), with its own chunk store
 and state under OUT/explorers/<explorer>/ (chunks/, accepted_bundles.json, versions.json,
-bundle.json), so each one resumes on its own after a restart. Whenever one Explorer's version is
+bundle.json, registration.json), so each one resumes on its own after a restart. Whenever one Explorer's version is
 complete, the latest complete bundle of every Explorer is planned as one tour
 (`fleet_plan.plan_fleet`) into OUT/plan.json and OUT/plan.msgpack, the map of every Explorer in
 the mission frame into OUT/map.pcd, and OUT/fleet.json says, per Explorer, the version planned
@@ -37,7 +37,15 @@ from explorer.handover.chunk_store import ChunkStore
 from explorer.node_stats import NodeStats
 from explorer.pcd import write_pcd
 from inspector_stub.fleet_plan import FleetPlan, plan_fleet, world_from_odom
-from inspector_stub.fleet_register import Registration, apply_registrations, not_surveyed, register, registrations_due
+from inspector_stub.fleet_register import (
+    REGISTRATION_FILE,
+    Registration,
+    apply_registrations,
+    not_surveyed,
+    read_registration,
+    register,
+    registrations_due,
+)
 from inspector_stub.map_tiles import decode_map_tiles, join_tiles
 from inspector_stub.node import write_versions
 from inspector_stub.receiver import InspectorReceiver
@@ -118,6 +126,10 @@ class FleetReceiver:
             folder.mkdir(parents=True, exist_ok=True)
             write_versions(folder, [])  # this process's list
             store = self.stores[explorer] = ChunkStore(folder / "chunks")
+            previous = read_registration(folder / REGISTRATION_FILE)
+            if previous is not None:
+                with self._plan_lock:
+                    self.registrations[explorer] = previous  # unchanged maps are not registered again
             receiver = InspectorReceiver(
                 self.session,
                 self.keys,
@@ -203,6 +215,7 @@ class FleetReceiver:
                     previous = self.registrations.get(explorer)
                     record.attempts = 1 + (previous.attempts if previous else 0)
                     self.registrations[explorer] = record
+                write_atomic(self.folder(explorer) / REGISTRATION_FILE, record.to_json())
                 if record.status != "registered":
                     self.stats.count_error(f"alignment_{record.reason}")  # the refusal, by name
                 log.info(

@@ -14,9 +14,11 @@ records into OUT/fleet.json.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -27,6 +29,8 @@ from schema.messages import FrameAlignment, HandoverBundle
 # The alignment reason a handover node gives a start that was not surveyed: the bundles this
 # Inspector registers itself.
 NOT_REGISTERED = "not_registered"
+# Where a fleet Inspector keeps an Explorer's latest registration (under OUT/explorers/<explorer>/).
+REGISTRATION_FILE = "registration.json"
 
 
 @dataclass
@@ -58,11 +62,24 @@ class Registration:
     tiles: dict[str, str] = field(default_factory=dict)
     reference_tiles: dict[str, str] = field(default_factory=dict)
 
+    def to_json(self) -> bytes:
+        """The whole record (tile lists included): OUT/explorers/<explorer>/registration.json."""
+        return json.dumps(asdict(self), indent=1).encode()
+
     def summary(self) -> dict:
         """The record as OUT/fleet.json carries it (without the tile lists)."""
         out = asdict(self)
         out["tiles"], out["reference_tiles"] = len(self.tiles), len(self.reference_tiles)
         return out
+
+
+def read_registration(path: Path) -> Registration | None:
+    """A record `Registration.to_json` wrote; None when there is none or it does not read as one
+    (then the Explorer is simply registered again)."""
+    try:
+        return Registration(**json.loads(path.read_text()))
+    except (OSError, ValueError, TypeError):
+        return None
 
 
 def not_surveyed(bundle: HandoverBundle) -> bool:

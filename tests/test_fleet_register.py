@@ -13,8 +13,10 @@ from test_fleet_plan import _bundle
 from explorer.config import FleetRegisterConfig, InspectorConfig
 from inspector_stub.fleet_plan import plan_fleet
 from inspector_stub.fleet_register import (
+    REGISTRATION_FILE,
     Registration,
     apply_registrations,
+    read_registration,
     reference_for,
     register,
     registrations_due,
@@ -132,3 +134,16 @@ def test_an_accepted_registration_plans_the_explorer_in_the_mission_frame():
     target = next(t for t in fleet.plan.targets if t.sources[0].explorer_id == "explorer-b" and t.deposit_id == 10)
     centroid = quarter[:3, :3] @ polygon.centroid + quarter[:3, 3]
     assert np.linalg.norm(target.position - centroid) < 2.0  # the stand-off in front of the moved polygon
+
+
+def test_a_registration_is_kept_across_a_restart_and_a_bad_record_is_none(tmp_path):
+    bundles = _fleet()
+    record = _record(bundles, world_from_odom=SHIFT.tolist(), fitness=0.9, attempts=2)
+    path = tmp_path / REGISTRATION_FILE
+    path.write_bytes(record.to_json())
+    back = read_registration(path)
+    assert back == record
+    assert registrations_due(bundles, {"explorer-b": back}, FleetRegisterConfig()) == []  # not registered again
+    assert back.summary()["tiles"] == 2 and back.summary()["world_from_odom"] == SHIFT.tolist()
+    path.write_text('{"explorer": "explorer-b"}')
+    assert read_registration(path) is None and read_registration(tmp_path / "none.json") is None
