@@ -48,8 +48,9 @@ class HandoverCore:
     def __init__(self, config: MissionConfig):
         self.config = config
         # The surveyed start (align.world_from_odom) rides on every bundle. This node runs no
-        # map-to-map registration (docs/fleet.md, Frames: `explorer run` does): an unsurveyed
-        # start is published as refused, so no Inspector plans the map in a frame it is not in.
+        # map-to-map registration (it holds no other Explorer's map; docs/fleet.md, Frames: the
+        # fleet Inspector, or `explorer run` offline, does): an unsurveyed start is published as
+        # refused / not_registered, so nothing plans the map in a frame it is not in unregistered.
         self.alignment = frame_alignment(
             surveyed(config.align)
             if config.align.surveyed
