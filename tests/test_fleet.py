@@ -220,10 +220,12 @@ def test_maps_that_do_not_overlap_are_refused_with_a_named_reason(fleet, runs, t
 def test_the_live_fleet_inspector_registers_an_explorer_whose_start_was_not_surveyed(fleet, runs, tmp_path, supervisor):
     """Live (issue 23, part 4): two real handover nodes replaying the runs' maps and scene graphs
     (bench/fleet_link.py's replay), alpha told its surveyed start, bravo not (its handover node
-    publishes `refused` / `not_registered`), and one `inspector listen --fleet` process over
-    loopback. The Inspector registers bravo's received map to alpha's itself: within 0.10 m and
-    1 degree of the truth at the junction, both Explorers' deposits planned in one frame (each once),
-    the registration in fleet.json and bravo's registered frame on the export's /tf_static."""
+    publishes `refused` / `not_registered`), and two `inspector listen --fleet` processes over
+    loopback. inspector-1 (planning every area: plan_others) registers bravo's received map to
+    alpha's itself: within 0.10 m and 1 degree of the truth at the junction, both Explorers'
+    deposits planned in one frame (each once), the registration in fleet.json and bravo's
+    registered frame on the export's /tf_static. inspector-2 asks more overlap of a registration
+    than any map holds: it refuses bravo (`too_few_points`, counted) and plans alpha's areas only."""
     from rosbags.highlevel import AnyReader
     from typer.testing import CliRunner
 
@@ -256,30 +258,57 @@ def test_the_live_fleet_inspector_registers_an_explorer_whose_start_was_not_surv
         feeders.append(
             subprocess.Popen([*argv, mission, name, str(stopfile)], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
         )
-    out = tmp_path / "inspector-1"
-    listen = missions["alpha"].inspector(
-        out, "inspector-1", "--fleet", "--connect", missions["bravo"].endpoint, zenoh_config=INSPECTOR_ZENOH
-    )
-    listen.start(supervisor)
+    settings = {
+        "inspector-1": ["inspector.plan_others=true"],
+        "inspector-2": ["inspector.registration.align.min_overlap_points=100000000"],
+    }
+    outs = {i: tmp_path / i for i in settings}
+    for i, overrides in settings.items():
+        missions["alpha"].inspector(
+            outs[i],
+            i,
+            "--fleet",
+            "--connect",
+            missions["bravo"].endpoint,
+            zenoh_config=INSPECTOR_ZENOH,
+            overrides=overrides,
+            name=i,
+        ).start(supervisor)
+
+    def registered(out: Path) -> dict | None:
+        """fleet.json once this Inspector planned both bundles after registering bravo."""
+        try:
+            summary = json.loads((out / "fleet.json").read_text())
+            plan = StandoffPlan.model_validate_json((out / "plan.json").read_text())
+        except (FileNotFoundError, ValueError):
+            return None
+        done = summary.get("bravo", {}).get("registration", {}).get("explorer")
+        return summary if done and len(plan.bundles) == 2 else None
+
     try:
-        deadline, summary = time.monotonic() + 240, {}
+        deadline, summaries = time.monotonic() + 240, {}
         while time.monotonic() < deadline:
             assert all(p.poll() is None for p in feeders), "a replay ended early"
-            try:
-                summary = json.loads((out / "fleet.json").read_text())
-                plan = StandoffPlan.model_validate_json((out / "plan.json").read_text())
-            except (FileNotFoundError, ValueError):
-                summary = {}
-            if summary.get("bravo", {}).get("registration", {}).get("explorer") and len(plan.bundles) == 2:
+            summaries = {i: registered(out) for i, out in outs.items()}
+            if all(summaries.values()):
                 break
             time.sleep(0.5)
         else:
-            raise AssertionError(f"the Inspector never registered bravo: {summary}")
+            raise AssertionError(f"the Inspectors never registered bravo: {summaries}")
     finally:
         stopfile.touch()
         supervisor.stop_all()
         for p in feeders:
             p.wait(timeout=30)
+    # inspector-2: refused by name, counted, bravo left unplanned.
+    refused = summaries["inspector-2"]["bravo"]
+    assert refused["registration"]["status"] == "refused" and refused["refused"] == "too_few_points", refused
+    assert refused["planned_areas"] == [] and refused["registration"]["by"] == "inspector-2"
+    stats = json.loads((outs["inspector-2"] / "inspector_stats.json").read_text())
+    assert stats["errors"].get("alignment_too_few_points") == 1, stats["errors"]
+    other = StandoffPlan.model_validate_json((outs["inspector-2"] / "plan.json").read_text())
+    assert {s.explorer_id for t in other.targets for s in t.sources} <= {"alpha"}
+    out, summary = outs["inspector-1"], summaries["inspector-1"]
     registration = summary["bravo"]["registration"]
     print("bravo registered live:", {k: v for k, v in registration.items() if k != "world_from_odom"})
     assert registration["status"] == "registered", registration
