@@ -43,6 +43,7 @@ from inspector_stub.fleet_register import (
     apply_registrations,
     not_surveyed,
     read_registration,
+    reference_for,
     register,
     registrations_due,
 )
@@ -301,11 +302,12 @@ class FleetReceiver:
         record = self.registrations.get(explorer)
         if record is not None:
             return {"registration": record.summary()}
-        why = (
-            "registering"
-            if self.config.registration.enabled
-            else "registration is off (inspector.registration.enabled)"
-        )
+        if not self.config.registration.enabled:
+            why = "registration is off (inspector.registration.enabled)"
+        elif reference_for(self.complete, self.config.registration) is None:
+            why = "no reference Explorer's map in the mission frame held yet"
+        else:
+            why = "registering"
         return {"registration": {"status": "refused", "reason": planned.alignment.reason, "detail": why}}
 
     def run(self, stop: threading.Event) -> None:
