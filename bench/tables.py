@@ -1,4 +1,4 @@
-"""The figure tables of docs/benchmarks.md and docs/scale.md, generated from the saved bench
+"""The figure tables of docs/benchmarks.md, docs/scale.md and docs/live.md, generated from the saved bench
 results under docs/results/ (bench/results.py), so that a figure in the docs is the figure a
 bench wrote, and a test fails when the two disagree:
 
@@ -28,7 +28,7 @@ from pathlib import Path
 from bench.results import RESULTS_DIR, ROOT, BenchResult, ResultError, load_path, result_name
 
 DOCS = ROOT / "docs"
-PAGES = (DOCS / "benchmarks.md", DOCS / "scale.md")
+PAGES = (DOCS / "benchmarks.md", DOCS / "scale.md", DOCS / "live.md")
 _BLOCK = re.compile(
     r"(?P<begin><!-- bench\.tables begin (?P<name>[a-z0-9_-]+) -->\n)(?P<body>.*?)(?P<end><!-- bench\.tables end (?P=name) -->)",
     re.S,
@@ -266,6 +266,30 @@ def _bundle(r: BenchResult) -> str:
     )
 
 
+def _live_headline(r: BenchResult) -> str:
+    labels = {
+        "geometry_latency_p95_s": "geometry-only latency p95 s",
+        "labelled_latency_p95_s": "labelled keyframes' p95 s",
+        "min_keyframes_per_s": "keyframes per s (at least)",
+        "map_rss_bytes_per_new_voxel": "map RSS B per new voxel",
+        "other_rss_ratio": "other RSS ratio",
+    }
+    cells = []
+    for s in r.figures["summaries"]:
+        graded = s.get("bars") or {}
+        cells.append(
+            f"{s['segmenter']}, {r.figures['duration_s']:.0f} s{' looped' if r.figures.get('looped') else ''}: "
+            f"{s['scans_mapped']:,} of {s['scans_in_bag']:,} scans mapped, {s['dropped'].get('overflow', 0):,} dropped; "
+            + "; ".join(f"{label} {_graded_cell(graded[k])}" for k, label in labels.items() if k in graded)
+        )
+    return " / ".join(cells)
+
+
+def _graded_cell(g: dict) -> str:
+    value = "n/a" if g["value"] is None else f"{g['value']:.3g}"
+    return f"{value} (bar {g['bar']:g}: {'met' if g['met'] else '**missed**'})"
+
+
 def _see(r: BenchResult) -> str:
     """Three-graph vs reference usage and int8 vs fp32, on the minimum CPU time of the repeats."""
     cells = {
@@ -338,14 +362,25 @@ def _relay(r: BenchResult) -> str:
 
 
 def _scale_headline(r: BenchResult) -> str:
-    bars = r.figures.get("bars", {})
-    return (
-        f"{r.figures['mission_s'] / 60:.0f}-minute light-sensor mission (a shorter configuration): map CPU per scan "
-        f"last 5 min / first 5 {bars.get('scan_cost_last_over_first', float('nan')):.2f} (bar 1.3), p95 "
-        f"{bars.get('scan_p95_last_over_first', float('nan')):.2f}; checkpoint bytes per scan "
-        f"{bars.get('checkpoint_bytes_last_over_first', float('nan')):.2f} (bar 1.3); no-change version "
-        f"{100 * bars.get('no_change_over_full', float('nan')):.1f} % of a full encode (bar 5 %); details in scale.md"
-    )
+    graded = r.figures.get("graded")
+    if graded is None:  # saved before bench/bars.py graded the results
+        bars = r.figures.get("bars", {})
+        return (
+            f"{r.figures['mission_s'] / 60:.0f}-minute light-sensor mission (a shorter configuration): map CPU per scan "
+            f"last 5 min / first 5 {bars.get('scan_cost_last_over_first', float('nan')):.2f} (bar 1.3), p95 "
+            f"{bars.get('scan_p95_last_over_first', float('nan')):.2f}; checkpoint bytes per scan "
+            f"{bars.get('checkpoint_bytes_last_over_first', float('nan')):.2f} (bar 1.3); no-change version "
+            f"{100 * bars.get('no_change_over_full', float('nan')):.1f} % of a full encode (bar 5 %); details in scale.md"
+        )
+    shown = {
+        "scan_median_last_over_first": "map CPU per scan, median, last 5 min / first 5",
+        "scan_p95_last_over_first": "p95",
+        "version_cpu_last_over_first": "CPU per version",
+        "checkpoint_bytes_last_over_first": "checkpoint bytes per scan",
+        "no_change_over_full": "no-change version / full encode",
+    }
+    cells = [f"{label} {_graded_cell(g)}" for key, label in shown.items() if (g := graded.get(key))]
+    return f"{r.figures['mission_s'] / 60:.0f}-minute light-sensor mission, offline: " + "; ".join(cells)
 
 
 @dataclass(frozen=True)
@@ -432,15 +467,15 @@ ROWS: tuple[Row, ...] = (
     ),
     Row(
         "Live: real rate through the processes",
-        "`PYTHONPATH=. python bench/live.py --recording REC ...`",
-        "live.json",
-        None,
+        "`PYTHONPATH=. python bench/live.py --recording runs/default120 --segmenters oracle --variant default-2min-oracle`",
+        "live-default-2min-oracle.json",
+        _live_headline,
         "[live.md](live.md#measured-real-rate-on-this-machine-benchlivepy)",
     ),
     Row(
         "Long missions",
-        "`PYTHONPATH=. python bench/scale.py --recording runs/mine1200-600s --variant 10min-light ...`",
-        "scale-10min-light.json",
+        "`PYTHONPATH=. python bench/scale.py --recording runs/mine1200 --only offline --variant 30min-light ...`",
+        "scale-30min-light.json",
         _scale_headline,
         "[scale.md](scale.md)",
     ),
@@ -521,8 +556,44 @@ def headline_table(found: Results) -> str:
 # --- docs/scale.md ------------------------------------------------------------------------------
 
 
-def scale_tables(found: Results) -> str:
-    result = found.get("scale-10min-light.json")
+# The scale results docs/scale.md quotes, each in its own block: (block name, result file).
+SCALE_RESULTS = (
+    ("scale", "scale-10min-light.json"),
+    ("scale_30min", "scale-30min-light.json"),
+    ("scale_30min_rate1", "scale-30min-light-rate1.json"),
+    ("scale_default", "scale-2min-default-rate1.json"),
+)
+# bench/bars.py's names, as the tables label them (the bar itself is the graded one in the result)
+_SCALE_LABELS = {
+    "scan_median_last_over_first": "map CPU per scan (decode + integrate + checkpoints amortised), median, last 5 min / first 5",
+    "scan_cost_last_over_first": "map per-scan CPU, median, last 5 minutes / first 5",
+    "scan_p95_last_over_first": "map CPU per scan, p95, last 5 min / first 5",
+    "version_cpu_last_over_first": "CPU per version (map publish + handover version), median, last 5 min / first 5",
+    "checkpoint_bytes_last_over_first": "checkpoint bytes written per scan, last 5 minutes / first 5",
+    "no_change_over_full": "a version after scans that changed no tile / a full encode (worst probe)",
+    "map_rss_growth_bytes_per_voxel": "map-node RSS growth per map voxel, bytes",
+    "proc_scan_median_last_over_first": "processes: map process CPU per scan (all it does, per 5 s poll), median, last 5 / first 5",
+    "proc_scan_p95_last_over_first": "processes: the same, p95",
+    "replay_lag_max_s": "processes at rate 1: newest mapped scan behind wall time (growth since the first), worst poll, s",
+    "replay_dropped": "processes: frames dropped (perceive overflow + map inbox full)",
+    "replay_wall_over_mission": "processes: replay wall time / mission time",
+}
+_EARLIER_LABELS = {  # what the same names measured before bench/bars.py
+    "scan_p95_last_over_first": "map per-scan CPU (integrate only), p95, median of per-minute p95s, last 5 / first 5",
+    "scan_cost_last_over_first": "map per-scan CPU (integrate only), median of per-minute medians, last 5 / first 5",
+    "no_change_over_full": "the same map published twice (no scan between) / a full encode (worst probe)",
+    "map_rss_total_bytes_per_voxel": "map-node peak RSS per map voxel, process included, bytes",
+}
+_OLD_LIMITS = {  # results saved before bench/bars.py graded them
+    "scan_cost_last_over_first": 1.3,
+    "checkpoint_bytes_last_over_first": 1.3,
+    "no_change_over_full": 0.05,
+    "map_rss_growth_bytes_per_voxel": 400,
+    "replay_wall_over_mission": 1.0,
+}
+
+
+def _scale_block(result: BenchResult | None) -> str:
     if result is None:
         return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
     f = result.figures
@@ -531,6 +602,16 @@ def scale_tables(found: Results) -> str:
         f"overrides {', '.join(f'`{o}`' for o in f['overrides']) or 'none'}.",
         "",
     ]
+    facts = f.get("recording_facts") or {}
+    sim = facts.get("sim")
+    if sim:
+        lines += [
+            f"Sensors of the recording: camera {sim['camera_width']}x{sim['camera_height']} at "
+            f"{sim['camera_rate_hz']:g} Hz, LiDAR {sim['lidar_beams']}x{sim['lidar_columns']} at {sim['lidar_rate_hz']:g} Hz; "
+            f"{facts['bytes_on_disk'] / 1e9:.2f} GB on disk; load average at the start "
+            f"{f['load_before'][0]:.1f}, at the end {f['load_after'][0]:.1f} (2 cores).",
+            "",
+        ]
     off = f.get("offline")
     if off:
         lines += [
@@ -545,19 +626,64 @@ def scale_tables(found: Results) -> str:
                 f"{m['checkpoint_bytes_per_scan']:,.0f} | {m['versions']} | {m['version_cpu_s']:.2f} | "
                 f"{m['tiles_encoded']} | {m['voxels']:,} | {m['boxes']} |"
             )
+        reloc = off.get("relocalise")
+        if reloc:
+            lines += [
+                "",
+                f"Re-localisation on revisits: {reloc['revisit_scans']:,} revisit scans, {reloc['accepted']} registrations "
+                f"accepted, {reloc['rejected']} rejected; {reloc['relocalise_total_s']:.1f} s in all (wall), the longest "
+                f"{reloc['relocalise_ms_max']:.0f} ms.",
+            ]
+        new_probe = any("no_change_tiles_changed" in p for p in off["probes"])
         lines += [
             "",
-            "| minute | voxels | tiles | full encode CPU s | no change CPU s | ratio |",
-            "|---:|---:|---:|---:|---:|---:|",
+            "| minute | voxels | tiles | full encode CPU s | no change CPU s | ratio |"
+            + (" still scans | tiles they changed | tiles sent |" if new_probe else ""),
+            "|---:|---:|---:|---:|---:|---:|" + ("---:|---:|---:|" if new_probe else ""),
         ]
         for p in off["probes"]:
             lines.append(
                 f"| {p['minute']} | {p['voxels']:,} | {p['tiles']} | {p['full_encode_cpu_s']:.2f} | "
                 f"{p['no_change_cpu_s']:.3f} | {p['no_change_cpu_s'] / p['full_encode_cpu_s']:.4f} |"
+                + (
+                    f" {p['no_change_scans']} | {p['no_change_tiles_changed']} | {p['no_change_delta_tiles']} |"
+                    if new_probe
+                    else ""
+                )
             )
         lines.append("")
     proc = f.get("processes")
-    if proc:
+    if proc and proc.get("per_minute"):
+        lines += [
+            f"Through the processes at rate {proc.get('rate', 0):g}: serve exit {proc['serve_rc']}, "
+            f"{proc['wall_s']:.0f} s of wall time for the {f['mission_s']:.0f} s mission.",
+            "",
+        ]
+        perceive, mapper = (proc.get("final") or {}).get("perceive") or {}, (proc.get("final") or {}).get("map") or {}
+        if perceive:
+            latency = mapper.get("latency") or {}
+            lines += [
+                f"Perceive sent {perceive.get('segmented', 0) + perceive.get('geometry_only', 0):,} scans "
+                f"({perceive.get('segmented', 0):,} segmented keyframes, {perceive.get('geometry_only', 0):,} geometry only) "
+                f"and dropped {(perceive.get('dropped') or {}).get('overflow', 0):,} frames for overflow; one segmentation "
+                f"{(perceive.get('segment_s') or {}).get('p50_s', float('nan')):.2f} s (p50). The map integrated "
+                f"{mapper.get('frames', 0):,}; arrival at perceive to integrated in the map, last 1,000 scans: p50 "
+                f"{latency.get('p50_s', float('nan')):.2f} s, p95 {latency.get('p95_s', float('nan')):.2f} s.",
+                "",
+            ]
+        lines += [
+            "| wall minute | scans mapped | lag s | map CPU ms per scan | voxels | map RSS MB |",
+            "|---:|---:|---:|---:|---:|---:|",
+        ]
+        for m in proc["per_minute"]:
+            lag = "-" if m["lag_s"] is None or m["lag_s"] != m["lag_s"] else f"{m['lag_s']:.1f}"
+            cpu = m["map_cpu_ms_per_scan"]
+            cpu = "-" if cpu is None or cpu != cpu else f"{cpu:.1f}"
+            lines.append(
+                f"| {m['minute']} | {m['scans']:,} | {lag} | {cpu} | {m['voxels']:,} | {m['map_rss_mb']:.0f} |"
+            )
+        lines.append("")
+    elif proc:  # saved before the per-minute rows
         final, hand = proc["final"].get("map", {}), proc["final"].get("handover", {})
         peak: dict[str, float] = {}
         for sample in proc["samples"]:
@@ -572,27 +698,107 @@ def scale_tables(found: Results) -> str:
             "Peak RSS MB: " + ", ".join(f"{name} {mb:.0f}" for name, mb in sorted(peak.items())) + ".",
             "",
         ]
-    bars = f.get("bars", {})
-    limits = {
-        "scan_cost_last_over_first": ("map per-scan CPU, median, last 5 minutes / first 5", 1.3),
-        "scan_p95_last_over_first": ("map per-scan CPU, p95, last 5 minutes / first 5", None),
-        "checkpoint_bytes_last_over_first": ("checkpoint bytes written per scan, last 5 minutes / first 5", 1.3),
-        "no_change_over_full": ("a version in which no tile changed / a full encode (worst probe)", 0.05),
-        "map_rss_growth_bytes_per_voxel": ("map-node RSS growth per map voxel, bytes", 400),
-        "replay_wall_over_mission": ("replay wall time / mission time (processes, `--rate 0`)", 1.0),
-    }
-    lines += ["| bar (ratio within the run) | measured | bar |", "|---|---:|---:|"]
-    for key, (label, bar) in limits.items():
-        if key not in bars:
-            continue
-        value = bars[key]
+    graded = f.get("graded")
+    if graded is None:  # an earlier result: its bars with the limits of the time
+        graded = {
+            k: {
+                "value": v,
+                "bar": _OLD_LIMITS.get(k),
+                "met": v is not None and k in _OLD_LIMITS and v <= _OLD_LIMITS[k],
+            }
+            for k, v in f.get("bars", {}).items()
+        }
+    measured = f.get("measured", {})
+    earlier = "graded" not in f
+    head = (
+        "bar (the limits of the time, before bench/bars.py)" if earlier else "bar (bench/bars.py, fixed before the run)"
+    )
+    lines += [f"| {head} | measured | windows | bar |", "|---|---:|---|---:|"]
+    for key, g in graded.items():
+        value, bar = g["value"], g["bar"]
         shown = "n/a" if value is None else (f"{value:.0f}" if key.endswith("per_voxel") else f"{value:.4g}")
-        verdict = "" if bar is None or value is None else f" ({_verdict(value, bar)})"
-        lines.append(f"| {label} | {shown} | {'-' if bar is None else f'<= {bar:g}'}{verdict} |")
+        w = measured.get(key, {})
+        windows = (
+            f"minutes {w['first_minutes'][0]}-{w['first_minutes'][1]} vs {w['last_minutes'][0]}-{w['last_minutes'][1]}"
+            if "first_minutes" in w
+            else ""
+        )
+        verdict = "" if bar is None else f" ({'met' if g['met'] else '**missed**'})"
+        lines.append(
+            f"| {(_EARLIER_LABELS if earlier else {}).get(key) or _SCALE_LABELS.get(key, key)} | {shown} | {windows} | "
+            f"{'-' if bar is None else f'<= {bar:g}'}{verdict} |"
+        )
     return "\n".join(lines) + "\n"
 
 
-RENDERERS: dict[str, Callable[[Results], str]] = {"headline": headline_table, "scale": scale_tables}
+# --- docs/live.md -------------------------------------------------------------------------------
+
+LIVE_RESULT = "live-default-2min-oracle.json"
+
+
+def live_table(found: Results) -> str:
+    result = found.get(LIVE_RESULT)
+    if result is None:
+        return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
+    f = result.figures
+    runs = f["summaries"]
+    lines = [
+        f"From {_provenance(result)}; recording `{f['recording']}` ({f['duration_s']:.0f} s, "
+        f"{'looped' if f.get('looped') else 'not looped'}), overrides {', '.join(f'`{o}`' for o in f['overrides']) or 'none'}.",
+        "",
+        "| | " + " | ".join(s["segmenter"] for s in runs) + " |",
+        "|---|" + "---:|" * len(runs),
+    ]
+
+    def row(label: str, cell: Callable[[dict], str]) -> None:
+        lines.append(f"| {label} | " + " | ".join(cell(s) for s in runs) + " |")
+
+    row(
+        "scans in the bag / sent / mapped",
+        lambda s: f"{s['scans_in_bag']:,} / {s['frames_sent']:,} / {s['scans_mapped']:,}",
+    )
+    row("dropped for overflow (perceive)", lambda s: f"{s['dropped'].get('overflow', 0):,}")
+    row("segmented keyframes / geometry only", lambda s: f"{s['segmented']:,} / {s['geometry_only']:,}")
+    row(
+        "one segmentation p50 / p95 s",
+        lambda s: f"{s['segment_s'].get('p50_s', float('nan')):.2f} / {s['segment_s'].get('p95_s', float('nan')):.2f}",
+    )
+    labels = {
+        "geometry_latency_p95_s": "geometry-only scans: latency p95 s, worst poll",
+        "labelled_latency_p95_s": "labelled keyframes: latency p95 s, worst poll",
+        "min_keyframes_per_s": "labelled keyframes per s",
+        "map_rss_bytes_per_new_voxel": "map RSS growth per new map voxel, B",
+        "other_rss_ratio": "other processes' RSS, last / first window, worst",
+    }
+    for key, label in labels.items():
+        bar = next((s["bars"][key]["bar"] for s in runs if key in (s.get("bars") or {})), None)
+        if bar is None:
+            continue
+        row(
+            f"{label} (bar {'>=' if key.startswith('min_') else '<='} {bar:g})",
+            lambda s, k=key: (
+                _graded_cell(s["bars"][k]).split(" (bar")[0] + (" met" if s["bars"][k]["met"] else " **missed**")
+            ),
+        )
+    procs = sorted({p for s in runs for p in s["memory"]})
+    for proc in procs:
+        row(
+            f"RSS {proc} MiB, first -> last window",
+            lambda s, p=proc: (
+                f"{s['memory'][p]['first_max_mib']:.0f} -> {s['memory'][p]['last_max_mib']:.0f}"
+                if p in s["memory"]
+                else "-"
+            ),
+        )
+    row("load average, 1 min, mean", lambda s: f"{s['load1_mean']:.1f}")
+    return "\n".join(lines) + "\n"
+
+
+RENDERERS: dict[str, Callable[[Results], str]] = {
+    "live": live_table,
+    "headline": headline_table,
+    **{block: (lambda found, name=name: _scale_block(found.get(name))) for block, name in SCALE_RESULTS},
+}
 
 
 # --- the pages -----------------------------------------------------------------------------------
@@ -625,7 +831,7 @@ def render_page(text: str, found: Results) -> str:
 
 def quoted_sources() -> set[str]:
     """The result files the tables read."""
-    return {row.source for row in ROWS if row.source} | {"scale-10min-light.json"}
+    return {row.source for row in ROWS if row.source} | {name for _, name in SCALE_RESULTS} | {LIVE_RESULT}
 
 
 def main(argv: list[str] | None = None) -> int:
