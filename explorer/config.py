@@ -281,6 +281,33 @@ class RelocaliseConfig(StageConfig):
     max_correction_deg: float = Field(5.0, gt=0.0, description="and turns by at most this")
 
 
+class OdometryConfig(StageConfig):
+    """Where each scan's pose comes from (explorer/track/lidar_odometry.py): the recording's
+    odometry topic, LiDAR odometry (KISS-ICP, Vizzo et al., RA-L 2023) on the scans themselves,
+    or none (a static sensor: every scan at the origin). The KISS-ICP fields keep its published
+    defaults unless the docs say otherwise (docs/odometry.md)."""
+
+    source: Literal["auto", "topic", "lidar", "none"] = Field(
+        "auto",
+        description="auto: the odometry topic when the recording has one, else lidar; topic: nav_msgs/Odometry "
+        "(an error without one); lidar: KISS-ICP on the scans; none: every scan at the origin (a static sensor)",
+    )
+    max_range_m: float = Field(100.0, gt=0.0, description="KISS-ICP: points farther than this are not registered")
+    min_range_m: float = Field(0.0, ge=0.0, description="KISS-ICP: points nearer than this are not registered")
+    voxel_m: float | None = Field(
+        0.4,
+        gt=0.0,
+        description="KISS-ICP local map voxel, metres; null: max_range_m / 100 (its default, 1 m, drifts in a 4 m drift)",
+    )
+    max_points_per_voxel: int = Field(20, ge=1, description="KISS-ICP: points kept per local-map voxel")
+    deskew: bool = Field(True, description="undo the sensor's motion within a scan that carries per-point times")
+    initial_threshold_m: float = Field(2.0, gt=0.0, description="KISS-ICP adaptive threshold's starting value")
+    min_motion_m: float = Field(0.1, ge=0.0, description="KISS-ICP: motion below this does not adapt the threshold")
+    max_iterations: int = Field(500, ge=1, description="KISS-ICP: ICP iterations per scan at most")
+    convergence: float = Field(1e-4, gt=0.0, description="KISS-ICP: ICP stops when the update is below this")
+    threads: int = Field(0, ge=0, description="KISS-ICP worker threads; 0: all cores")
+
+
 class ModelConfig(StageConfig):
     """Model: RANSAC plane and minimum-area rectangle (paper III-D)."""
 
@@ -745,6 +772,7 @@ class MissionConfig(StageConfig):
     locate: LocateConfig = Field(default_factory=LocateConfig)
     track: TrackConfig = Field(default_factory=TrackConfig)
     relocalise: RelocaliseConfig = Field(default_factory=RelocaliseConfig)
+    odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     model: ModelConfig = Field(default_factory=ModelConfig)
     plan: PlanConfig = Field(default_factory=PlanConfig)
     handover: HandoverConfig = Field(default_factory=HandoverConfig)
