@@ -149,6 +149,14 @@ def run(
             "--model", help="CLIPSeg model bundle folder (with --segmenter clipseg)", exists=True, file_okay=False
         ),
     ] = None,
+    odometry: Annotated[
+        str | None,
+        typer.Option(
+            "--odometry",
+            help="where scan poses come from: topic (nav_msgs/Odometry), lidar (KISS-ICP on the scans) or none "
+            "(a static sensor); default: topic when the recording has one, else lidar",
+        ),
+    ] = None,
     config: ConfigOption = None,
     set_: SetOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
@@ -165,9 +173,11 @@ def run(
         extra.append(f"see.segmenter={segmenter}")
     if model:
         extra.append(f"see.model_dir={json.dumps(str(model))}")
+    if odometry:
+        extra.append(f"odometry.source={odometry}")
     cfg = _mission_config(config, set_, extra)
     try:
-        stats = run_offline(input, out, cfg, progress=not quiet)
+        stats = run_offline(input, out, cfg, progress=not quiet, say=lambda line: typer.echo(line, err=True))
     except RunError as exc:
         raise typer.BadParameter(str(exc)) from exc
     counts, size = stats["counts"], stats["bytes"]

@@ -176,6 +176,11 @@ class LocateConfig(StageConfig):
     """Locate: LiDAR-camera pairing and projection (paper III-B)."""
 
     sync_slop_s: float = Field(0.05, gt=0.0, description="max |t_image - t_cloud| for a pair, seconds")
+    unpaired_scans: Literal["geometry", "drop"] = Field(
+        "geometry",
+        description="a scan no image pairs with (camera slower than the LiDAR): geometry: into the map without labels "
+        "(explorer run); drop: left out of the map",
+    )
     min_depth_m: float = Field(0.3, gt=0.0, description="points closer than this in front of the camera are dropped")
     max_depth_m: float = Field(40.0, gt=0.0, description="points farther than this are dropped")
     depth_test: bool = Field(True, description="reject points hidden behind a nearer surface in the same pixel")
@@ -301,7 +306,12 @@ class OdometryConfig(StageConfig):
     )
     max_points_per_voxel: int = Field(20, ge=1, description="KISS-ICP: points kept per local-map voxel")
     deskew: bool = Field(True, description="undo the sensor's motion within a scan that carries per-point times")
-    initial_threshold_m: float = Field(2.0, gt=0.0, description="KISS-ICP adaptive threshold's starting value")
+    initial_threshold_m: float = Field(
+        0.5,
+        gt=0.0,
+        description="KISS-ICP adaptive threshold's starting value, metres (its default 2.0 is for cars; at a walking robot's "
+        "0.1 m per scan it hardly adapts, and 2.0 slid 0.2 m along a drift)",
+    )
     min_motion_m: float = Field(0.1, ge=0.0, description="KISS-ICP: motion below this does not adapt the threshold")
     max_iterations: int = Field(500, ge=1, description="KISS-ICP: ICP iterations per scan at most")
     convergence: float = Field(1e-4, gt=0.0, description="KISS-ICP: ICP stops when the update is below this")

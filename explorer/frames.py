@@ -29,6 +29,7 @@ class LidarCloud:
     points: np.ndarray  # (N, 3) float32, lidar frame
     frame_id: str = "lidar"
     intensity: np.ndarray | None = None  # (N,) float32
+    times: np.ndarray | None = None  # (N,) float64 seconds after stamp_ns at which each point was taken
 
 
 @dataclass
@@ -41,9 +42,10 @@ class OdometrySample:
 
 @dataclass
 class SensorFrame:
-    """One camera image paired with one LiDAR scan: what Locate consumes."""
+    """One camera image paired with one LiDAR scan: what Locate consumes. A scan no image paired
+    with (a camera slower than the LiDAR) comes with image None: geometry for the map only."""
 
-    image: CameraImage
+    image: CameraImage | None
     cloud: LidarCloud
-    T_camera_lidar: np.ndarray  # (4, 4) float64: lidar-frame points -> camera optical frame
+    T_camera_lidar: np.ndarray | None  # (4, 4) float64: lidar-frame points -> camera optical frame
     T_world_lidar: np.ndarray | None = None  # (4, 4) pose of the lidar at cloud.stamp_ns, when known

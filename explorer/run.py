@@ -30,6 +30,7 @@ from explorer.inputs import InputError, make_segmenter, resolve_input
 from explorer.map_checkpoint import CHECKPOINT_DIR, config_digest
 from explorer.miss_trace import MissTrace
 from explorer.pipeline import Mapping, Perception, PipelineError, to_schema
+from explorer.track.lidar_odometry import OdometryCounts, OdometryError, choose_source, with_odometry
 from schema import codec
 from schema.messages import HandoverBundle
 
@@ -41,8 +42,32 @@ log = logging.getLogger(__name__)
 RunError = InputError
 
 
-def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bool = True) -> dict[str, Any]:
-    """Run the pipeline over a recording, resuming from OUT/checkpoint/ when present."""
+def _scan_frames(dataset, config: MissionConfig, say) -> tuple[Any, str, OdometryCounts]:
+    """Every scan of the recording with its pose from the odometry `odometry.source` chooses
+    (said in one line through `say`): (frames, source, counts). Scans no image pairs with come
+    with image None, unless `locate.unpaired_scans` drops them (after the odometry saw them)."""
+    has_topic = getattr(dataset, "has_odometry", None)
+    if has_topic is None:
+        has_topic = getattr(getattr(dataset, "topics", None), "odom", None) is not None
+    try:
+        source, why = choose_source(config.odometry.source, bool(has_topic))
+    except OdometryError as exc:
+        raise RunError(str(exc)) from exc
+    say(f"odometry: {why}")
+    counts = OdometryCounts()
+    frames = with_odometry(
+        dataset.frames(unpaired=True), source, config.odometry, getattr(dataset, "T_base_lidar", None), counts
+    )
+    if config.locate.unpaired_scans == "drop":
+        frames = (f for f in frames if f.image is not None)
+    return frames, source, counts
+
+
+def run_offline(
+    input_path: Path, out: Path, config: MissionConfig, progress: bool = True, say=log.info
+) -> dict[str, Any]:
+    """Run the pipeline over a recording, resuming from OUT/checkpoint/ when present. say: where
+    the run's first line (the odometry it uses) goes."""
     from tqdm import tqdm
 
     from explorer.datasets.rosbag import open_recording
@@ -66,9 +91,11 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     every = config.track.checkpoint_every_frames
     saves = bytes_written = 0
     t_start = time.perf_counter()
+    geometry_only = integrated = 0
     with open_recording(bag, config) as dataset:
+        scans, odometry_source, odometry_counts = _scan_frames(dataset, config, say)
         frames = tqdm(
-            dataset.frames(),
+            scans,
             desc=f"explorer run ({getattr(segmenter, 'name', type(segmenter).__name__)})",
             unit="frame",
             disable=not progress,
@@ -77,8 +104,13 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
             if index < mapping.frames_done:
                 continue  # done before the checkpoint
             try:
-                scan = perception.perceive(frame, index)
+                if frame.image is None:  # no image paired with this scan: geometry, no labels
+                    scan = perception.geometry_only(frame, index)
+                else:
+                    scan = perception.perceive(frame, index)
                 result = mapping.integrate(scan)
+                integrated += 1
+                geometry_only += int(frame.image is None)
                 if trace is not None and scan.truth is not None:
                     trace.add(scan.truth, scan.cloud["S"], result.observed)
             except (PipelineError, ValueError) as exc:
@@ -113,6 +145,10 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
             "wall_s": time.perf_counter() - t_start,
             "checkpoint": {"saves": saves, "bytes_written": bytes_written},
             "relocalise": dataclasses.asdict(mapping.relocalisation),
+            "odometry": {"source": odometry_source, **dataclasses.asdict(odometry_counts)},
+            # Scans this run put into the map, and of them those without a paired image.
+            "scans_integrated": integrated,
+            "geometry_only_scans": geometry_only,
         }
     )
     (out / "stats.json").write_text(json.dumps(stats, indent=1))

@@ -160,3 +160,24 @@ def transform_matrix(tf) -> np.ndarray:
 def pose_matrix(pose) -> np.ndarray:
     """geometry_msgs/Pose -> (4, 4) float64."""
     return _rigid(pose.orientation, pose.position)
+
+
+# Per-point time fields of common LiDAR drivers: Ouster `t` (uint32 ns after the scan's stamp),
+# Velodyne `time` (float32 s after it), Hesai `timestamp` (float64 absolute s), Livox
+# `offset_time` / `timestamp` (ns). The first one present is used.
+POINT_TIME_FIELDS = ("t", "time", "timestamp", "time_stamp", "offset_time")
+
+
+def point_times(msg, keep: np.ndarray, stamp_ns: int) -> np.ndarray | None:
+    """PointCloud2 -> (K,) float64 seconds after stamp_ns of the kept points (keep from
+    `cloud_xyz`), or None without a time field. Integer fields are nanoseconds, floats seconds;
+    values beyond a day are absolute and made relative to the stamp."""
+    arr = cloud_fields(msg)
+    name = next((n for n in POINT_TIME_FIELDS if n in (arr.dtype.names or ())), None)
+    if name is None:
+        return None
+    raw = arr[name][keep]
+    seconds = raw.astype(np.float64) * (1e-9 if np.issubdtype(raw.dtype, np.integer) else 1.0)
+    if seconds.size and float(np.nanmax(np.abs(seconds))) > 86400.0:
+        seconds = seconds - stamp_ns * 1e-9
+    return seconds

@@ -176,6 +176,23 @@ class RosbagDataset:
                 self._base_frame = samples[0].child_frame_id
         return self._odom
 
+    @property
+    def has_odometry(self) -> bool:
+        """The bag has an odometry topic (nav_msgs/Odometry)."""
+        return self.topics.odom is not None
+
+    def T_base_lidar(self, lidar_frame: str) -> np.ndarray | None:
+        """(4, 4) LiDAR mounting on the robot's base from /tf_static (the odometry's child frame,
+        else base_link or base_footprint), or None when the bag names no base."""
+        for base in (self._base_frame, "base_link", "base_footprint"):
+            if base is None:
+                continue
+            try:
+                return self.tf.lookup(base, lidar_frame)
+            except KeyError:
+                continue
+        return None
+
     # ---- frames -------------------------------------------------------------------------
     def T_camera_lidar(self, camera_frame: str, lidar_frame: str) -> np.ndarray:
         try:
@@ -183,27 +200,31 @@ class RosbagDataset:
         except KeyError as exc:
             raise BagError(f"no /tf_static chain from {lidar_frame!r} to {camera_frame!r}: {exc}") from None
 
-    def frames(self) -> Iterator[SensorFrame]:
-        """Paired camera + LiDAR frames in time order."""
+    def frames(self, unpaired: bool = False) -> Iterator[SensorFrame]:
+        """Paired camera + LiDAR frames in time order; with `unpaired`, every scan, those no
+        image pairs with as frames with image None (geometry only), in their place in time."""
         odom = self.pose_buffer()
-        sync: ApproximateTimeSync = ApproximateTimeSync(slop_ns=self.slop_ns)
+        sync: ApproximateTimeSync = ApproximateTimeSync(slop_ns=self.slop_ns, emit_unpaired=unpaired)
         self.sync_stats = sync.stats
         pending_labels: dict[int, np.ndarray] = {}
         pending_images: dict[int, CameraImage] = {}
         T_cl_cache: dict[tuple[str, str], np.ndarray] = {}
         t = self.topics
 
-        def make_frame(image: CameraImage, cloud: LidarCloud) -> SensorFrame:
-            key = (image.frame_id, cloud.frame_id)
-            if key not in T_cl_cache:
-                T_cl_cache[key] = self.T_camera_lidar(*key)
+        def make_frame(image: CameraImage | None, cloud: LidarCloud) -> SensorFrame:
+            T_camera_lidar = None
+            if image is not None:
+                key = (image.frame_id, cloud.frame_id)
+                if key not in T_cl_cache:
+                    T_cl_cache[key] = self.T_camera_lidar(*key)
+                T_camera_lidar = T_cl_cache[key]
             T_wl = None
             if odom is not None:
                 try:
                     T_wl = odom.at(cloud.stamp_ns) @ self.tf.lookup(self._base_frame, cloud.frame_id)
                 except PoseError:
                     pass  # a scan outside the odometry span has no world pose
-            return SensorFrame(image=image, cloud=cloud, T_camera_lidar=T_cl_cache[key], T_world_lidar=T_wl)
+            return SensorFrame(image=image, cloud=cloud, T_camera_lidar=T_camera_lidar, T_world_lidar=T_wl)
 
         for topic, msg in self._messages(t.image, t.cloud, t.labels):
             stamp = rm.stamp_ns(msg.header)
@@ -230,9 +251,13 @@ class RosbagDataset:
                         pending_images.pop(min(pending_images))
                 pairs = sync.push_image(stamp, img)
             else:
-                pts, inten, _ = rm.cloud_xyz(msg)
+                pts, inten, keep = rm.cloud_xyz(msg)
                 cloud = LidarCloud(
-                    stamp_ns=stamp, points=pts, frame_id=self._lidar_frame or msg.header.frame_id, intensity=inten
+                    stamp_ns=stamp,
+                    points=pts,
+                    frame_id=self._lidar_frame or msg.header.frame_id,
+                    intensity=inten,
+                    times=rm.point_times(msg, keep, stamp),
                 )
                 pairs = sync.push_cloud(stamp, cloud)
             for image, cloud in pairs:

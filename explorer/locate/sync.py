@@ -3,8 +3,9 @@
 Each scan is paired with the nearest-in-time image within `slop`, each image used at most
 once. A pairing is only decided when no later message could change it (an image later than
 `t_scan + slop` has arrived), so the streaming result equals the offline one. Messages that
-can no longer be paired are counted, never silently dropped; messages whose stamp goes
-backwards on their own stream are rejected and counted.
+can no longer be paired are counted, never silently dropped (with `emit_unpaired`, a scan no
+image pairs with comes out as (None, scan), in its place in time, for the geometry map);
+messages whose stamp goes backwards on their own stream are rejected and counted.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ class ApproximateTimeSync(Generic[ImageT, CloudT]):
 
     slop_ns: int
     stats: SyncStats = field(default_factory=SyncStats)
+    emit_unpaired: bool = False
     _images: deque = field(default_factory=deque)  # (stamp_ns, image), increasing
     _clouds: deque = field(default_factory=deque)  # (stamp_ns, cloud), increasing
     _last_image_ns: int | None = None
@@ -79,6 +81,8 @@ class ApproximateTimeSync(Generic[ImageT, CloudT]):
                     best = index
             if best is None:
                 self.stats.unmatched_clouds += 1
+                if self.emit_unpaired:
+                    pairs.append((None, cloud))
                 continue
             # Earlier images are passed over for good: pairs never cross in time.
             for _ in range(best):

@@ -181,6 +181,7 @@ class LidarScan:
     points: np.ndarray  # (N, 3) float32, lidar frame (at the scan stamp unless rolling)
     intensity: np.ndarray  # (N,) float32, 0..255
     labels: np.ndarray  # (N,) int32 deposit id of the surface each return came from
+    column: np.ndarray | None = None  # (N,) int64 firing column of each return (0 fires first)
 
 
 class LidarScanner:
@@ -229,4 +230,6 @@ class LidarScanner:
         inten = np.clip(
             255.0 * alb * (0.35 + 0.65 * cos_inc[idx]) * np.exp(-0.01 * t[idx]) + rng.normal(0, 2.0, idx.size), 0, 255
         )
-        return LidarScan(points=pts.astype(np.float32), intensity=inten.astype(np.float32), labels=labels)
+        return LidarScan(
+            points=pts.astype(np.float32), intensity=inten.astype(np.float32), labels=labels, column=self.column[idx]
+        )

@@ -17,7 +17,7 @@ Pure: numpy arrays and KISS-ICP's C++ core in memory, no files. KISS-ICP is impo
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -157,27 +157,32 @@ def with_odometry(
     frames: Iterable[SensorFrame],
     source: str,
     config: OdometryConfig,
-    T_base_lidar: np.ndarray | None = None,
+    T_base_lidar_of: Callable[[str], np.ndarray | None] | None = None,
     counts: OdometryCounts | None = None,
 ) -> Iterator[SensorFrame]:
     """The frames with their poses from `source` (as `choose_source` gave it). topic: as they
     come; lidar: KISS-ICP's (each frame's cloud replaced by its deskewed points); none: every
-    scan at T_base_lidar (identity when None). Frames must come in scan order, every scan
-    (paired with an image or not), so the odometry sees the whole motion. A scan LiDAR odometry
-    refuses keeps no pose (the pipeline counts it as a frame without one)."""
+    scan at the LiDAR's mounting. T_base_lidar_of(lidar frame id) gives that mounting on the
+    robot's base (4, 4), so the world is the base frame at the first scan; identity when it or
+    its answer is None. Frames must come in scan order, every scan (paired with an image or
+    not), so the odometry sees the whole motion. A scan LiDAR odometry refuses keeps no pose
+    (the pipeline counts it as a frame without one)."""
     counts = counts if counts is not None else OdometryCounts()
     if source == "topic":
         yield from frames
         return
-    T0 = np.eye(4) if T_base_lidar is None else np.asarray(T_base_lidar, np.float64)
-    if source == "none":
-        for frame in frames:
-            yield replace(frame, T_world_lidar=T0.copy())
-        return
-    if source != "lidar":
+    if source not in ("none", "lidar"):
         raise OdometryError(f"unknown odometry source {source!r}")
-    odometry = LidarOdometry(config, T0)
+    odometry: LidarOdometry | None = None
+    T0: np.ndarray | None = None
     for frame in frames:
+        if T0 is None:
+            mounting = T_base_lidar_of(frame.cloud.frame_id) if T_base_lidar_of is not None else None
+            T0 = np.eye(4) if mounting is None else np.asarray(mounting, np.float64)
+            odometry = LidarOdometry(config, T0) if source == "lidar" else None
+        if odometry is None:
+            yield replace(frame, T_world_lidar=T0.copy())
+            continue
         try:
             pose = odometry.register(frame.cloud.points, getattr(frame.cloud, "times", None))
         except LidarOdometryError:
