@@ -100,14 +100,19 @@ def run_offline(
             unit="frame",
             disable=not progress,
         )
+        # Scans are counted over every scan (the map's frame count, checkpoints), images over the
+        # paired ones only: the segmenter's per-image draws (the oracle's) and so the labels are
+        # those of the paired images whatever scans come between them.
+        image_index = -1
         for index, frame in enumerate(frames):
+            image_index += int(frame.image is not None)
             if index < mapping.frames_done:
                 continue  # done before the checkpoint
             try:
                 if frame.image is None:  # no image paired with this scan: geometry, no labels
                     scan = perception.geometry_only(frame, index)
                 else:
-                    scan = perception.perceive(frame, index)
+                    scan = dataclasses.replace(perception.perceive(frame, image_index), index=index)
                 result = mapping.integrate(scan)
                 integrated += 1
                 geometry_only += int(frame.image is None)
