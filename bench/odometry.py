@@ -64,7 +64,7 @@ def measure(world: str, seed: int, duration_s: float | None, config: OdometryCon
     lidar = LidarOdometry(config, T_base_lidar)
     column_s = 1.0 / cfg.lidar_columns / cfg.lidar_rate_hz
     truth, est, odo = [], [], []
-    scan_s = register_s = 0.0
+    scan_s = register_s = register_cpu_s = 0.0
     for k, t in enumerate(times["lidar"]):
         tic = time.perf_counter()
         rng = np.random.default_rng([seed, 3, k])
@@ -75,9 +75,10 @@ def measure(world: str, seed: int, duration_s: float | None, config: OdometryCon
         scan = scanner.scan(T_wl, rng)
         scan_s += time.perf_counter() - tic
         times_s = scan.column * column_s if rolling else None
-        tic = time.perf_counter()
+        tic, cpu = time.perf_counter(), time.process_time()
         pose = lidar.register(scan.points, times_s)
         register_s += time.perf_counter() - tic
+        register_cpu_s += time.process_time() - cpu
         t_pose = t + pose.offset_ns * 1e-9  # a deskewed scan's pose is at its latest point
         truth.append(traj.poses([t_pose])[0])
         est.append(pose.T_world_lidar @ np.linalg.inv(T_base_lidar))
@@ -93,7 +94,8 @@ def measure(world: str, seed: int, duration_s: float | None, config: OdometryCon
         "path_m": length,
         "ate_m": {"odom": absolute_trajectory_error(odo, truth), "lidar": absolute_trajectory_error(est, truth)},
         "drift_pct": {},
-        "lidar_ms_per_scan": 1e3 * register_s / len(truth),
+        "lidar_ms_per_scan": 1e3 * register_s / len(truth),  # wall: the sensor's budget is 100 ms at 10 Hz
+        "lidar_cpu_ms_per_scan": 1e3 * register_cpu_s / len(truth),  # all of KISS-ICP's threads
         "sim_ms_per_scan": 1e3 * scan_s / len(truth),
     }
     for span in (50.0, 100.0):
@@ -118,7 +120,7 @@ def print_row(row: dict) -> None:
     ]
     for span, pair in row["drift_pct"].items():
         parts.append(f"drift/{span} odom {pair['odom']:.2f} lidar {pair['lidar']:.2f} % ({_ratio(pair)})")
-    parts.append(f"KISS-ICP {row['lidar_ms_per_scan']:.0f} ms/scan")
+    parts.append(f"KISS-ICP {row['lidar_ms_per_scan']:.0f} ms/scan wall, {row['lidar_cpu_ms_per_scan']:.0f} ms CPU")
     print(" | ".join(parts), flush=True)
 
 
