@@ -187,3 +187,62 @@ def test_point_times_of_common_drivers():
     assert np.allclose(rm.point_times(msg, keep, stamp), [0.0, 0.02], atol=1e-6)
     msg = _cloud_msg([("x", "<f4", 7), ("y", "<f4", 7), ("z", "<f4", 7)], xyz)
     assert rm.point_times(msg, keep, stamp) is None
+
+
+def test_relocalisation_corrects_lidar_odometry_on_a_revisit():
+    """The simulator's LiDAR out 30 m along a procedural drift, a turn on the spot and back,
+    posed by KISS-ICP; once the way back is a revisit the poses take a further 0.5 m and 1
+    degree (the drift LiDAR odometry gathers where a drift gives it little to hold on to; it
+    starts there, so no drifted copy of the walls is mapped before a registration, the
+    limitation docs/geometry.md states). Re-localisation registers those scans to
+    the map of the way out: its correction takes the heading and the offset across the drift
+    out (along the drift's axis the simulator's walls pin too little and the guess is kept)."""
+    from explorer.config import MissionConfig
+    from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
+    from explorer.pipeline import Mapping, PerceivedScan
+    from explorer.sim.config import SimConfig
+    from explorer.sim.run import build_world, sensor_mounts
+    from explorer.sim.sensors import LidarScanner
+
+    cfg = SimConfig(seed=0, total_length_m=40.0, n_junctions=1, first_junction_m=6.0, lidar_beams=32, lidar_columns=512)
+    world = build_world(cfg)
+    T_base_lidar = sensor_mounts(cfg)["T_base_lidar"]
+
+    def base(s: float, turn_deg: float = 0.0) -> np.ndarray:
+        (tx, ty) = world.route.tangent(np.array([s]))[0, :2]
+        T = _pose(0.0, np.degrees(np.arctan2(ty, tx)) + turn_deg)
+        T[:3, 3] = world.route.at(np.array([s]))[0]
+        return T
+
+    out = np.arange(2.0, 32.0, 0.5)
+    path = [base(s) for s in out] + [base(32.0, yaw) for yaw in np.arange(15.0, 180.0, 15.0)]
+    path += [base(s, 180.0) for s in out[::-1]]
+    drift = _pose(0.0, 1.0)
+    drift[:3, 3] = world.route.tangent(np.array([32.0]))[0] * 0.4 + np.array([0.3, -0.4, 0.0])
+    scanner = LidarScanner(world, cfg)
+    odometry = LidarOdometry(OdometryConfig(), path[0] @ T_base_lidar)
+    mapping = Mapping(MissionConfig.model_validate({"relocalise": {"every_m": 0.0}}), 0.05)
+    for i, T_wb in enumerate(path):
+        scan = scanner.scan(T_wb @ T_base_lidar, np.random.default_rng([0, 3, i])).points
+        T = odometry.register(scan).T_world_lidar
+        if mapping.relocalisation.revisit_scans > 0:
+            T = drift @ T
+        cloud = np.zeros(len(scan), dtype=AUGMENTED_CLOUD_DTYPE)
+        cloud["x"], cloud["y"], cloud["z"] = scan[:, 0], scan[:, 1], scan[:, 2]
+        mapping.integrate(PerceivedScan(i, i * 10**8, T, cloud, np.zeros(len(scan), bool), np.zeros((0, 2)), {}))
+    counts = mapping.relocalisation
+    assert counts.revisit_scans > 0 and counts.accepted > 0.5 * counts.revisit_scans, counts
+    # The last scan (back at the start): its pose as the map now places it, against the truth.
+    truth, drifted = path[-1] @ T_base_lidar, T
+    corrected = mapping.pose_correction @ drifted
+    axis = world.route.tangent(np.array([2.0]))[0]
+
+    def across(T_est: np.ndarray) -> float:
+        error = T_est[:3, 3] - truth[:3, 3]
+        return float(np.linalg.norm(error - axis * (error @ axis)))
+
+    assert across(corrected) < 0.15 < across(drifted)
+    # The heading is corrected less (0.76 of the degree is left at the dead end the drive ends in,
+    # where the map behind the sensor is short).
+    heading = Rotation.from_matrix(corrected[:3, :3] @ truth[:3, :3].T).magnitude()
+    assert heading < Rotation.from_matrix(drifted[:3, :3] @ truth[:3, :3].T).magnitude()
