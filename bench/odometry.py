@@ -10,30 +10,33 @@ path (50 m too, and on GM-KUM, whose longest drivable path is 81 m, only that), 
 with their ratio lidar / odom (< 1: LiDAR odometry drifts less). `--rolling`: scans taken
 column by column while the robot moves, with per-point times, which LiDAR odometry deskews.
 
-    python bench/odometry.py                       # procedural seeds 20 21, GM-KUM seed 20
-    python bench/odometry.py --world procedural --seeds 0 1 2 --duration 40
-    python bench/odometry.py --json odometry.json
+    PYTHONPATH=. python bench/odometry.py                  # procedural seeds 20 21, GM-KUM seed 20
+    PYTHONPATH=. python bench/odometry.py --world gm-kum --seeds 20   # one: docs/results/odometry-gm-kum-20.json
+    PYTHONPATH=. python bench/odometry.py --world procedural --seeds 0 1 2 --duration 40 --results /tmp
 
+The result is saved through bench/results.py (docs/results/odometry[-<world>-<seed>].json).
 Figures: docs/odometry.md, docs/benchmarks.md.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from explorer.config import OdometryConfig
-from explorer.sim.config import SimConfig
-from explorer.sim.run import build_world, sensor_mounts, sensor_times
-from explorer.sim.sensors import LidarScanner
-from explorer.sim.trajectory import Trajectory, odometry
-from explorer.track.lidar_odometry import LidarOdometry
-from explorer.track.pose import PoseBuffer
-from explorer.track.trajectory_error import absolute_trajectory_error, path_length, relative_drift_percent
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench import results  # noqa: E402
+from explorer.config import OdometryConfig  # noqa: E402
+from explorer.sim.config import SimConfig  # noqa: E402
+from explorer.sim.run import build_world, sensor_mounts, sensor_times  # noqa: E402
+from explorer.sim.sensors import LidarScanner  # noqa: E402
+from explorer.sim.trajectory import Trajectory, odometry  # noqa: E402
+from explorer.track.lidar_odometry import LidarOdometry  # noqa: E402
+from explorer.track.pose import PoseBuffer  # noqa: E402
+from explorer.track.trajectory_error import absolute_trajectory_error, path_length, relative_drift_percent  # noqa: E402
 
 DEFAULT_RECORDINGS = (("procedural", 20), ("procedural", 21), ("gm-kum", 20))
 
@@ -131,21 +134,24 @@ def main() -> None:
     ap.add_argument("--duration", type=float, help="seconds of driving (default: the whole route)")
     ap.add_argument("--voxel", type=float, help="KISS-ICP voxel (default: odometry.voxel_m)")
     ap.add_argument("--rolling", action="store_true", help="scans with per-point times, deskewed")
-    ap.add_argument("--json", type=Path, help="write the rows here")
+    results.add_arguments(ap)
     args = ap.parse_args()
     config = OdometryConfig() if args.voxel is None else OdometryConfig(voxel_m=args.voxel)
     if args.world:
         recordings = [(args.world, s) for s in (args.seeds or [20])]
     else:
         recordings = list(DEFAULT_RECORDINGS)
+    variant = f"{recordings[0][0]}-{recordings[0][1]}" if len(recordings) == 1 else None
+    if args.rolling:
+        variant = f"{variant}-rolling" if variant else "rolling"
+    run = results.start("odometry", variant=variant)
     print(f"KISS-ICP voxel {config.voxel_m} m, max range {config.max_range_m} m; ratio = lidar / odom", flush=True)
     rows = []
     for world, seed in recordings:
         row = measure(world, seed, args.duration, config, args.rolling)
         print_row(row)
         rows.append(row)
-    if args.json:
-        args.json.write_text(json.dumps({"bench": "odometry", "config": config.model_dump(), "rows": rows}, indent=1))
+    print(f"saved {run.save({'config': config.model_dump(), 'rows': rows}, directory=args.results)}")
 
 
 if __name__ == "__main__":

@@ -9,8 +9,10 @@ reads one), runs every scan through the offline pipeline's stages as `explorer r
 prints per kind: scans, median and p95 CPU per scan (ms), and the ratio of the median in the
 last quarter of the mission over the first (flat: <= 1.3, the scale bar of docs/scale.md).
 
-    PYTHONPATH=. python bench/scan_cost.py                      # 180 s, procedural seed 20
-    PYTHONPATH=. python bench/scan_cost.py --recording runs/mine --json scan_cost.json
+    PYTHONPATH=. python bench/scan_cost.py                      # 150 s, procedural seed 20
+    PYTHONPATH=. python bench/scan_cost.py --recording runs/mine --results /tmp
+
+The result is saved through bench/results.py (docs/results/scan_cost.json).
 
 Figures: docs/benchmarks.md. The 30-minute mission of bench/scale.py is the long check; this one
 is minutes (a 4.6 GB-per-5-minutes recording does not fit every machine).
@@ -19,12 +21,15 @@ is minutes (a 4.6 GB-per-5-minutes recording does not fit every machine).
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench import results  # noqa: E402
 
 FLAT_BAR = 1.3
 
@@ -88,9 +93,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--recording", type=Path, help="simulator output folder (default: simulate one)")
     ap.add_argument("--seed", type=int, default=20)
-    ap.add_argument("--duration", type=float, default=180.0, help="simulated seconds (without --recording)")
-    ap.add_argument("--json", type=Path, help="write the result here")
+    ap.add_argument("--duration", type=float, default=150.0, help="simulated seconds (without --recording)")
+    results.add_arguments(ap)
     args = ap.parse_args()
+    run = results.start("scan_cost")
     with tempfile.TemporaryDirectory(prefix="scan_cost_") as tmp:
         recording = args.recording or simulate_recording(Path(tmp) / "mine", args.seed, args.duration)
         result = measure(recording)
@@ -103,8 +109,7 @@ def main() -> None:
             f"last/first quarter {r['last_over_first']:.2f} ({flat}, bar {FLAT_BAR})"
         )
     print(f"  labelled / geometry-only: {result['labelled_over_geometry']:.1f}x")
-    if args.json:
-        args.json.write_text(json.dumps({"bench": "scan_cost", **result}, indent=1))
+    print(f"saved {run.save(result, directory=args.results)}")
 
 
 if __name__ == "__main__":
