@@ -228,6 +228,38 @@ def _scale_headline(r: BenchResult) -> str:
     )
 
 
+def _odometry(r: BenchResult) -> str:
+    cells = []
+    for row in r.figures["rows"]:
+        span = "100m" if "100m" in row["drift_pct"] else max(row["drift_pct"], default=None)
+        ate = row["ate_m"]
+        cell = (
+            f"{row['world']} seed {row['seed']}, {row['path_m']:.0f} m: ATE odom {ate['odom']:.3f} / lidar "
+            f"{ate['lidar']:.3f} m ({ate['lidar'] / ate['odom']:.2f}x)"
+        )
+        if span is not None:
+            d = row["drift_pct"][span]
+            ok = "met" if d["lidar"] <= d["odom"] else "**missed**"
+            cell += (
+                f", drift over {span[:-1]} m odom {d['odom']:.2f} / lidar {d['lidar']:.2f} % "
+                f"({d['lidar'] / d['odom']:.2f}x; bar <= 1: {ok})"
+            )
+        cells.append(cell + f"; KISS-ICP {row['lidar_cpu_ms_per_scan']:.0f} ms CPU per scan")
+    return "; ".join(cells)
+
+
+def _scan_cost(r: BenchResult) -> str:
+    f = r.figures
+    g, lab = f["geometry"], f["labelled"]
+    flat = max(g["last_over_first"], lab["last_over_first"])
+    return (
+        f"{f['mission_s']:.0f} s mission, camera 1 Hz / LiDAR 2 Hz, oracle: geometry only {g['median_ms']:.1f} ms CPU "
+        f"per scan ({g['scans']} scans), labelled {lab['median_ms']:.1f} ms ({lab['scans']}), "
+        f"{f['labelled_over_geometry']:.1f}x; last quarter / first {g['last_over_first']:.2f} and "
+        f"{lab['last_over_first']:.2f} (bar 1.3: {_verdict(flat, 1.3)})"
+    )
+
+
 @dataclass(frozen=True)
 class Row:
     what: str
@@ -337,6 +369,34 @@ ROWS: tuple[Row, ...] = (
         "relay.json",
         None,
         "[relay.md](relay.md)",
+    ),
+    Row(
+        "LiDAR odometry (KISS-ICP) vs the drifting /odom, against the truth: procedural",
+        "`PYTHONPATH=. python bench/odometry.py --world procedural --seeds 20`",
+        "odometry-procedural-20.json",
+        _odometry,
+        "[odometry.md](odometry.md#measured-on-the-simulator)",
+    ),
+    Row(
+        "same, procedural seed 21",
+        "`PYTHONPATH=. python bench/odometry.py --world procedural --seeds 21`",
+        "odometry-procedural-21.json",
+        _odometry,
+        "[odometry.md](odometry.md#measured-on-the-simulator)",
+    ),
+    Row(
+        "same, GM-KUM (its longest drivable path is 81 m)",
+        "`PYTHONPATH=. python bench/odometry.py --world gm-kum --seeds 20`",
+        "odometry-gm-kum-20.json",
+        _odometry,
+        "[odometry.md](odometry.md#measured-on-the-simulator)",
+    ),
+    Row(
+        "Every scan in the map: per-scan cost, geometry only vs labelled",
+        "`PYTHONPATH=. python bench/scan_cost.py`",
+        "scan_cost.json",
+        _scan_cost,
+        "[odometry.md](odometry.md#every-scan-in-the-map)",
     ),
     Row(
         "Inspector ROS 2 map bytes: whole map per plan vs tiled",

@@ -312,7 +312,12 @@ class OdometryConfig(StageConfig):
         description="KISS-ICP adaptive threshold's starting value, metres (its default 2.0 is for cars; at a walking robot's "
         "0.1 m per scan it hardly adapts, and 2.0 slid 0.2 m along a drift)",
     )
-    min_motion_m: float = Field(0.1, ge=0.0, description="KISS-ICP: motion below this does not adapt the threshold")
+    min_motion_m: float = Field(
+        0.1, ge=0.0, description="KISS-ICP: a prediction error below this does not adapt the threshold"
+    )
+    fixed_threshold_m: float | None = Field(
+        None, gt=0.0, description="KISS-ICP: a fixed correspondence threshold instead of the adaptive one; null: adaptive"
+    )
     max_iterations: int = Field(500, ge=1, description="KISS-ICP: ICP iterations per scan at most")
     convergence: float = Field(1e-4, gt=0.0, description="KISS-ICP: ICP stops when the update is below this")
     threads: int = Field(0, ge=0, description="KISS-ICP worker threads; 0: all cores")

@@ -76,7 +76,9 @@ class LidarOdometry:
                 max_num_threads=config.threads,
             ),
             adaptive_threshold=AdaptiveThresholdConfig(
-                initial_threshold=config.initial_threshold_m, min_motion_th=config.min_motion_m
+                fixed_threshold=config.fixed_threshold_m,
+                initial_threshold=config.initial_threshold_m,
+                min_motion_th=config.min_motion_m,
             ),
         )
         self._kiss = KissICP(kiss_config)
