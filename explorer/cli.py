@@ -342,6 +342,12 @@ def node_perceive(
     rate: Annotated[
         float | None, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as possible")
     ] = None,
+    odometry: Annotated[
+        str | None,
+        typer.Option(
+            "--odometry", help="with --input: topic, lidar (KISS-ICP) or none; default topic if any, else lidar"
+        ),
+    ] = None,
     config: ConfigOption = None,
     set_: SetOption = None,
     endpoint: EndpointOption = None,
@@ -364,7 +370,8 @@ def node_perceive(
         state,
         mission,
         secure,
-        [f"nodes.replay_rate={rate}"] if rate is not None else [],
+        ([f"nodes.replay_rate={rate}"] if rate is not None else [])
+        + ([f"odometry.source={odometry}"] if odometry else []),
     )
     run_perceive(cfg, input, stop_on_signals(), truth=truth)
 

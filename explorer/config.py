@@ -316,7 +316,9 @@ class OdometryConfig(StageConfig):
         0.1, ge=0.0, description="KISS-ICP: a prediction error below this does not adapt the threshold"
     )
     fixed_threshold_m: float | None = Field(
-        None, gt=0.0, description="KISS-ICP: a fixed correspondence threshold instead of the adaptive one; null: adaptive"
+        None,
+        gt=0.0,
+        description="KISS-ICP: a fixed correspondence threshold instead of the adaptive one; null: adaptive",
     )
     max_iterations: int = Field(500, ge=1, description="KISS-ICP: ICP iterations per scan at most")
     convergence: float = Field(1e-4, gt=0.0, description="KISS-ICP: ICP stops when the update is below this")

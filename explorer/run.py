@@ -30,7 +30,7 @@ from explorer.inputs import InputError, make_segmenter, resolve_input
 from explorer.map_checkpoint import CHECKPOINT_DIR, config_digest
 from explorer.miss_trace import MissTrace
 from explorer.pipeline import Mapping, Perception, PipelineError, to_schema
-from explorer.track.lidar_odometry import OdometryCounts, OdometryError, choose_source, with_odometry
+from explorer.track.lidar_odometry import OdometryError, odometry_frames
 from schema import codec
 from schema.messages import HandoverBundle
 
@@ -40,27 +40,6 @@ log = logging.getLogger(__name__)
 # The offline run's errors are its inputs' (a recording, ground truth, a model, a checkpoint it
 # can continue): one class, so the CLI turns each into a one-line message.
 RunError = InputError
-
-
-def _scan_frames(dataset, config: MissionConfig, say) -> tuple[Any, str, OdometryCounts]:
-    """Every scan of the recording with its pose from the odometry `odometry.source` chooses
-    (said in one line through `say`): (frames, source, counts). Scans no image pairs with come
-    with image None, unless `locate.unpaired_scans` drops them (after the odometry saw them)."""
-    has_topic = getattr(dataset, "has_odometry", None)
-    if has_topic is None:
-        has_topic = getattr(getattr(dataset, "topics", None), "odom", None) is not None
-    try:
-        source, why = choose_source(config.odometry.source, bool(has_topic))
-    except OdometryError as exc:
-        raise RunError(str(exc)) from exc
-    say(f"odometry: {why}")
-    counts = OdometryCounts()
-    frames = with_odometry(
-        dataset.frames(unpaired=True), source, config.odometry, getattr(dataset, "T_base_lidar", None), counts
-    )
-    if config.locate.unpaired_scans == "drop":
-        frames = (f for f in frames if f.image is not None)
-    return frames, source, counts
 
 
 def run_offline(
@@ -93,7 +72,12 @@ def run_offline(
     t_start = time.perf_counter()
     geometry_only = integrated = 0
     with open_recording(bag, config) as dataset:
-        scans, odometry_source, odometry_counts = _scan_frames(dataset, config, say)
+        try:
+            scans, odometry_source, odometry_counts = odometry_frames(dataset, config, say)
+        except OdometryError as exc:
+            raise RunError(str(exc)) from exc
+        if config.locate.unpaired_scans == "drop":
+            scans = (f for f in scans if f.image is not None)
         frames = tqdm(
             scans,
             desc=f"explorer run ({getattr(segmenter, 'name', type(segmenter).__name__)})",

@@ -101,3 +101,19 @@ def test_a_bag_without_odometry_maps_on_lidar_odometry(slow_camera, tmp_path):
         app, ["run", "-i", str(bare), "-o", str(tmp_path / "none"), "--odometry", "none", "--quiet"]
     )
     assert result.exit_code == 0 and result.output.startswith("odometry: none")
+
+
+def test_the_perceive_node_replays_a_bag_without_odometry_on_lidar_odometry(slow_camera, tmp_path):
+    """`explorer node perceive --input` reads frames as `explorer run` does: KISS-ICP poses every
+    scan of a bag without odometry, and the node sends the paired ones."""
+    import threading
+
+    from explorer.nodes.perceive import _bag_frames
+
+    bare = _without_odometry(slow_camera, tmp_path / "bare")
+    config = MissionConfig.model_validate({"nodes": {"replay_rate": 0.0}})
+    frames = list(_bag_frames(config, bare / "bag", threading.Event()))
+    with RosbagDataset(bare / "bag") as dataset:
+        paired = len(list(dataset.frames()))
+    assert len(frames) == paired > 0
+    assert all(f.image is not None and f.T_world_lidar is not None for f in frames)

@@ -42,13 +42,19 @@ log = logging.getLogger(__name__)
 
 
 def _bag_frames(config: MissionConfig, bag: Path, stop: threading.Event):
-    """Frames of a rosbag2 replay, paced by their stamps times nodes.replay_rate (0: no pacing)."""
+    """Frames of a rosbag2 replay, paced by their stamps times nodes.replay_rate (0: no pacing),
+    posed by the odometry `odometry.source` chooses (LiDAR odometry sees every scan; the node
+    sends the paired ones: scans without an image reach the map in `explorer run` only)."""
     from explorer.datasets.rosbag import open_recording
+    from explorer.track.lidar_odometry import odometry_frames
 
     rate = config.nodes.replay_rate
     t_wall0 = t_bag0 = None
     with open_recording(bag, config) as dataset:
-        for frame in dataset.frames():
+        frames, _, _ = odometry_frames(dataset, config, log.info)
+        for frame in frames:
+            if frame.image is None:
+                continue
             if rate > 0:
                 t_wall0 = t_wall0 or time.monotonic()
                 t_bag0 = t_bag0 or frame.cloud.stamp_ns

@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from explorer.config import OdometryConfig
+from explorer.config import MissionConfig, OdometryConfig
 from explorer.frames import SensorFrame
 
 # A scan with fewer registrable points than this is not registered (KISS-ICP needs a few
@@ -195,3 +195,22 @@ def with_odometry(
         counts.deskewed += int(pose.deskewed)
         cloud = replace(frame.cloud, points=pose.points) if pose.deskewed else frame.cloud
         yield replace(frame, cloud=cloud, T_world_lidar=pose.T_world_lidar)
+
+
+def odometry_frames(
+    dataset, config: MissionConfig, say: Callable[[str], None]
+) -> tuple[Iterator[SensorFrame], str, OdometryCounts]:
+    """Every scan of an opened recording (a `RosbagDataset`, or any adapter with `frames(unpaired=)`
+    and optionally `has_odometry` and `T_base_lidar(frame_id)`), posed by the source
+    `config.odometry.source` chooses, which `say` is told in one line: (frames, source, counts).
+    Scans no image pairs with come with image None. Raises OdometryError for `topic` without one."""
+    has_topic = getattr(dataset, "has_odometry", None)
+    if has_topic is None:
+        has_topic = getattr(getattr(dataset, "topics", None), "odom", None) is not None
+    source, why = choose_source(config.odometry.source, bool(has_topic))
+    say(f"odometry: {why}")
+    counts = OdometryCounts()
+    frames = with_odometry(
+        dataset.frames(unpaired=True), source, config.odometry, getattr(dataset, "T_base_lidar", None), counts
+    )
+    return frames, source, counts
