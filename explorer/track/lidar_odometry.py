@@ -17,6 +17,7 @@ Pure: numpy arrays and KISS-ICP's C++ core in memory, no files. KISS-ICP is impo
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
 
@@ -210,7 +211,9 @@ def odometry_frames(
     source, why = choose_source(config.odometry.source, bool(has_topic))
     say(f"odometry: {why}")
     counts = OdometryCounts()
-    frames = with_odometry(
-        dataset.frames(unpaired=True), source, config.odometry, getattr(dataset, "T_base_lidar", None), counts
-    )
+    # An adapter that yields every scan anyway (one scan per frame, e.g. single KITTI frames)
+    # need not know the `unpaired` switch.
+    takes_unpaired = "unpaired" in inspect.signature(dataset.frames).parameters
+    scans = dataset.frames(unpaired=True) if takes_unpaired else dataset.frames()
+    frames = with_odometry(scans, source, config.odometry, getattr(dataset, "T_base_lidar", None), counts)
     return frames, source, counts
