@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import shlex
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -189,7 +190,7 @@ def _ros2_map(r: BenchResult) -> str:
 
 def _abuse(r: BenchResult) -> str:
     f = r.figures
-    honest = f["baseline"]["honest"]
+    undisturbed = sorted(b["honest"]["seconds"] for b in f["baselines"])
     parts = []
     for mbit, rows in f["attacks"].items():
         cap = "uncapped" if float(mbit) == 0 else f"at {float(mbit):g} Mbit/s"
@@ -201,8 +202,9 @@ def _abuse(r: BenchResult) -> str:
             f"the honest Inspector {'completed under every attack' if done else '**did not complete under every attack**'}"
         )
     return (
-        f"{f['tiles']}-tile signed bundle over mTLS + ACL, attacks of {f['seconds']:g} s, undisturbed "
-        f"{honest['seconds']:.2f} s; time bar 1.5x; " + "; ".join(parts)
+        f"{f['tiles']}-tile signed bundle over mTLS + ACL, attacks of {f['seconds']:g} s, each run "
+        f"{f['repeat']} times, medians compared; undisturbed median {undisturbed[len(undisturbed) // 2]:.2f} s; "
+        f"time bar 1.5x; " + "; ".join(parts)
     )
 
 
@@ -215,6 +217,77 @@ def _bundle(r: BenchResult) -> str:
         f"{f['map_float32_bytes'] / f['map_tiles_bytes_v2']:.1f}x smaller than float32; version 2 sends "
         f"{f['v2_changed_tiles']} of {f['tiles_v2']} tiles"
     )
+
+
+def _see(r: BenchResult) -> str:
+    """Three-graph vs reference usage and int8 vs fp32, on the minimum CPU time of the repeats."""
+    cells = {
+        (c["precision"], c["backend"], c["width"], c["height"], c["prompts"]): min(c["cpu_s"])
+        for c in r.figures["latency"]
+    }
+    sizes = sorted({(w, h) for _, _, w, h, _ in cells})
+    counts = sorted({p for *_, p in cells if p >= 2})
+    parts = []
+    for precision in ("fp32", "int8"):
+        for w, h in sizes:
+            ratios = [cells[(precision, "single", w, h, p)] / cells[(precision, "three", w, h, p)] for p in counts]
+            met = all(x >= 0.7 * p for x, p in zip(ratios, counts, strict=True))
+            shown = " / ".join(f"{x:.2f}x" for x in ratios)
+            parts.append(f"{precision} {w}x{h} {shown} ({'met' if met else '**missed**'})")
+    int8 = [cells[("fp32", "three", w, h, p)] / cells[("int8", "three", w, h, p)] for w, h in sizes for p in counts]
+    peak = {(m["precision"], m["backend"]): m["peak"] for m in r.figures["memory_mib"]}
+    return (
+        f"three-graph vs reference, P = {' / '.join(map(str, counts))} prompts, CPU time: {'; '.join(parts)} "
+        f"(bar 0.7 P); int8 vs fp32 (three-graph) {_span(int8)}x in CPU time (bar 1.8x: "
+        f"{_verdict(min(int8), 1.8, below=False)}); peak RSS three-graph int8 {peak[('int8', 'three')]:.0f} MiB vs fp32 "
+        f"{peak[('fp32', 'three')]:.0f} MiB; {r.figures['threads']} onnxruntime threads, best of {r.figures['repeats']}"
+    )
+
+
+def _overlabel(r: BenchResult) -> str:
+    f = r.figures
+    parts = []
+    for name, rows in f["segmenters"].items():
+        off, on = rows["off"], rows["on"]
+        parts.append(
+            f"{name}: Track {1e3 * off['track_median']:.0f} -> {1e3 * on['track_median']:.0f} ms CPU per frame "
+            f"({off['track_median'] / on['track_median']:.2f}x; p95 {off['track_p95'] / on['track_p95']:.2f}x), one Model "
+            f"pass {off['model']:.2f} -> {on['model']:.2f} s ({off['model'] / on['model']:.2f}x), polygons "
+            f"{off['polygons']} / {on['polygons']}, recall {off['recall']:.3f} / {on['recall']:.3f}"
+        )
+    return f"{f['frames']} frames, cost bounds off -> on: " + "; ".join(parts)
+
+
+def _relay(r: BenchResult) -> str:
+    f = r.figures
+    parts = []
+    m = f.get("measured") or {}
+    d = m.get("disjoint")
+    if d:
+        ratios = list(d["hop_ratio"].values())
+        parts.append(
+            f"{d['relays']}-relay chain, {d['loss_pct']} % loss, {d['rate']} per hop, one hop up at a time: bytes per hop "
+            f"{' / '.join(f'{x:.2f}' for x in ratios)}x the payload (bar 1.3x: {_verdict(max(ratios), 1.3)}), complete "
+            f"{d['completed_s']:.1f} s after {d['window_s_before_completion']:.1f} s of windows, ack at the Explorer "
+            f"{d['acked_s']:.1f} s"
+        )
+    if m.get("path"):
+        parts.append(
+            f"every hop up at once: {_span(list(m['path']['hop_ratio'].values()), 1)}x per hop, complete in "
+            f"{m['path']['completed_s']:.1f} s"
+        )
+    if "outage_cost_s" in m:
+        parts.append(f"a 10 s outage of the middle hop costs {m['outage_cost_s']:.1f} s")
+    if m.get("random"):
+        parts.append(f"random hop windows: complete at {m['random']['completed_s']:.1f} s")
+    chain = f["simulated"]["chain"].get("8/0.4")
+    if chain:
+        with_relays, routers = chain["store_and_forward"]["median_s"], chain["routers_only"]["median_s"]
+        parts.append(
+            f"simulation, 8 relays at 40 % down: {with_relays} s median with relays, "
+            + (f"{routers} s without" if routers is not None else "never delivered without")
+        )
+    return "; ".join(parts) if parts else "simulation only"
 
 
 def _scale_headline(r: BenchResult) -> str:
@@ -276,7 +349,7 @@ ROWS: tuple[Row, ...] = (
         "See: three graphs vs reference usage; int8 vs fp32",
         "`PYTHONPATH=. python bench/see.py --repeats 3`",
         "see.json",
-        None,
+        _see,
         "[models.md](models.md#measured-figures)",
     ),
     Row(
@@ -311,7 +384,7 @@ ROWS: tuple[Row, ...] = (
         "Track + Model with an over-labelling segmenter",
         "`PYTHONPATH=. python bench/overlabel.py --recording-frames 40`",
         "overlabel.json",
-        None,
+        _overlabel,
         "[geometry.md](geometry.md#bounded-cost-whatever-the-segmenter-says)",
     ),
     Row(
@@ -351,14 +424,14 @@ ROWS: tuple[Row, ...] = (
     ),
     Row(
         "Long missions",
-        "`PYTHONPATH=. python bench/scale.py --recording runs/mine600 --variant 10min-light ...`",
+        "`PYTHONPATH=. python bench/scale.py --recording runs/mine1200-600s --variant 10min-light ...`",
         "scale-10min-light.json",
         _scale_headline,
         "[scale.md](scale.md)",
     ),
     Row(
         "Abuse: an admitted Inspector attacks the secured Explorer",
-        "`PYTHONPATH=. python bench/abuse.py --seconds 5`",
+        "`PYTHONPATH=. python bench/abuse.py --seconds 5 --repeat 5`",
         "abuse.json",
         _abuse,
         "[security.md](security.md#bounded-under-abuse-budgets-and-size-filters-since-schema-14)",
@@ -367,7 +440,7 @@ ROWS: tuple[Row, ...] = (
         "Breadcrumb relays",
         "`PYTHONPATH=. python bench/relay.py` (root, netns)",
         "relay.json",
-        None,
+        _relay,
         "[relay.md](relay.md)",
     ),
     Row(
@@ -419,11 +492,14 @@ def headline_table(found: Results) -> str:
     lines = ["| what | command | measured (bar) | saved result | details |", "|---|---|---|---|---|"]
     for row in ROWS:
         result = found.get(row.source) if row.source else None
+        command = row.command
         if result is not None and row.headline is not None:
             cell, where = row.headline(result), _provenance(result)
+            if row.command != "same run":  # the command line the result was made with
+                command = f"`PYTHONPATH=. python {shlex.join(result.command)}`"
         else:
             cell, where = NOT_RE_MEASURED, "none"
-        lines.append(f"| {row.what} | {row.command} | {cell} | {where} | {row.details} |")
+        lines.append(f"| {row.what} | {command} | {cell} | {where} | {row.details} |")
     return "\n".join(lines) + "\n"
 
 
@@ -465,6 +541,22 @@ def scale_tables(found: Results) -> str:
                 f"{p['no_change_cpu_s']:.3f} | {p['no_change_cpu_s'] / p['full_encode_cpu_s']:.4f} |"
             )
         lines.append("")
+    proc = f.get("processes")
+    if proc:
+        final, hand = proc["final"].get("map", {}), proc["final"].get("handover", {})
+        peak: dict[str, float] = {}
+        for sample in proc["samples"]:
+            for name, mb in sample["rss_mb"].items():
+                peak[name] = max(peak.get(name, 0.0), mb)
+        lines += [
+            f"Processes (`explorer serve --rate 0` + `inspector listen`, loopback Zenoh): serve exited "
+            f"{proc['serve_rc']} after {proc['wall_s']:.0f} s of wall time for the {f['mission_s']:.0f} s mission; the map "
+            f"node mapped {final.get('frames')} scans into {final.get('map_points', 0) / 1e6:.2f} M voxels; the handover "
+            f"node made version {hand.get('bundle_version')}, encoding {hand.get('tiles_encoded')} tiles and re-using "
+            f"{hand.get('tiles_reused')}; the Inspector fetched {(proc.get('inspector') or {}).get('fetched')} chunks. "
+            "Peak RSS MB: " + ", ".join(f"{name} {mb:.0f}" for name, mb in sorted(peak.items())) + ".",
+            "",
+        ]
     bars = f.get("bars", {})
     limits = {
         "scan_cost_last_over_first": ("map per-scan CPU, median, last 5 minutes / first 5", 1.3),

@@ -1,5 +1,7 @@
-"""`explorer run`: the whole Explorer pipeline offline, from a rosbag2 recording to the handover
-bundle, with a progress bar, checkpoints and resume.
+"""`explorer run`: the whole Explorer pipeline offline, from a recording (any format
+`explorer.datasets.detect` knows) to the handover bundle, with a progress bar, checkpoints and
+resume. A run that maps nothing fails without writing a map; one whose input is damaged maps
+the frames before the damage and says where it stopped (`explorer.run_outcome`).
 
 Outputs in OUT/: handover.msgpack (the HandoverBundle), handover.json (same, arrays as lists),
 map.pcd (accumulated map), chunks/ (its tiles, as the handover serves them), semantic_map.pcd (mineral points of every deposit with confidence,
@@ -49,7 +51,8 @@ def run_offline(
     the run's first line (the odometry it uses) goes."""
     from tqdm import tqdm
 
-    from explorer.datasets.rosbag import open_recording
+    from explorer.datasets.recording import open_recording
+    from explorer.run_outcome import SkipLog, check_mapped
 
     bag, truth = resolve_input(input_path)
     out.mkdir(parents=True, exist_ok=True)
@@ -69,8 +72,9 @@ def run_offline(
     errors = errors or {}
     every = config.track.checkpoint_every_frames
     saves = bytes_written = 0
+    skips, placed, seen = SkipLog(), 0, 0
     t_start = time.perf_counter()
-    geometry_only = integrated = 0
+    geometry_only = 0
     with open_recording(bag, config) as dataset:
         try:
             scans, odometry_source, odometry_counts = odometry_frames(dataset, config, say)
@@ -90,6 +94,7 @@ def run_offline(
         image_index = -1
         for index, frame in enumerate(frames):
             image_index += int(frame.image is not None)
+            seen = index + 1
             if index < mapping.frames_done:
                 continue  # done before the checkpoint
             try:
@@ -98,18 +103,24 @@ def run_offline(
                 else:
                     scan = dataclasses.replace(perception.perceive(frame, image_index), index=index)
                 result = mapping.integrate(scan)
-                integrated += 1
+                placed += 1
                 geometry_only += int(frame.image is None)
                 if trace is not None and scan.truth is not None:
                     trace.add(scan.truth, scan.cloud["S"], result.observed)
             except (PipelineError, ValueError) as exc:
                 errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
                 mapping.frames_done = index + 1
-                log.warning("frame %d skipped: %s", index, exc)
+                skips.skipped(index, exc)
             if mapping.frames_done % every == 0:
                 written = map_checkpoint.save(checkpoint, mapping, digest, errors)
                 saves, bytes_written = saves + 1, bytes_written + written.bytes_written
         sync = dataset.sync_stats
+        try:  # no scan placed: no result to write (and no checkpoint to resume)
+            check_mapped(len(mapping.world_map.points()), placed, seen, skips, dataset, input_path.name)
+        except RunError:
+            shutil.rmtree(checkpoint, ignore_errors=True)
+            raise
+        damage = dataset.damage
     polygons = mapping.polygons()
     graph = mapping.scene_graph(polygons, mine_id=bag.parent.name if bag.name == "bag" else bag.name)
     scene_graph, inspection_polygons = to_schema(graph, mapping)
@@ -128,6 +139,8 @@ def run_offline(
             "segmenter": getattr(segmenter, "name", type(segmenter).__name__),
             "input": str(bag),
             "frames": mapping.frames_done,
+            "input_format": getattr(dataset, "kind", None),
+            "input_damage": damage,
             "resumed_at_frame": resumed_at,
             "frame_errors": errors,
             "sync": vars(sync) if sync is not None else None,
@@ -136,7 +149,7 @@ def run_offline(
             "relocalise": dataclasses.asdict(mapping.relocalisation),
             "odometry": {"source": odometry_source, **dataclasses.asdict(odometry_counts)},
             # Scans this run put into the map, and of them those without a paired image.
-            "scans_integrated": integrated,
+            "scans_integrated": placed,
             "geometry_only_scans": geometry_only,
         }
     )

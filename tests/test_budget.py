@@ -103,8 +103,8 @@ def test_the_handover_service_spends_the_budgets(tmp_path):
         HandoverService(session, keys, store, "explorer-1", budgets=budgets) as svc,
     ):
         for seq in range(1, 41):
-            session.put(keys.ack("inspector-1"), ack("inspector-1", seq))
-        session.put(keys.ack("inspector-2"), ack("inspector-2", 7))
+            session.put(keys.ack("explorer-1", "inspector-1"), ack("inspector-1", seq))
+        session.put(keys.ack("explorer-1", "inspector-2"), ack("inspector-2", 7))
         deadline = time.monotonic() + 10
         while "inspector-2" not in svc.acks or svc.stats.as_dict()["errors"].get("ack_rate_limited", 0) < 37:
             assert time.monotonic() < deadline, svc.stats.as_dict()
@@ -113,7 +113,7 @@ def test_the_handover_service_spends_the_budgets(tmp_path):
         assert svc.acks["inspector-2"].bundle_version == 7
 
         def fetch(content_hash: str) -> bool:
-            replies = list(session.get(keys.chunk(content_hash), timeout=2.0))
+            replies = list(session.get(keys.chunk("explorer-1", content_hash), timeout=2.0))
             return any(r.ok is not None for r in replies)
 
         assert [fetch(hot) for _ in range(5)] == [True, True, False, False, False]
@@ -143,9 +143,8 @@ def test_a_flapping_token_is_tracked_but_not_logged_or_kept_beyond_its_budget():
 def test_the_router_drops_a_put_over_its_kinds_bound_before_any_node_sees_it():
     """explorer.acl.size_filters on the Explorer's router (Zenoh's low_pass_filter): a 5 MB put
     on an ack key never reaches a subscriber; an ack within the bound does."""
-    import time
-
     from ports import free_port
+    from waits import wait_matched, wait_until
 
     from explorer.acl import size_filters
     from explorer.channels import Keys
@@ -155,14 +154,13 @@ def test_the_router_drops_a_put_over_its_kinds_bound_before_any_node_sees_it():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     seen: list[int] = []
     with open_session(mode="router", listen=[endpoint], extra_json5={"low_pass_filter": size_filters()}) as router:
-        sub = router.declare_subscriber(keys.acks(), lambda s: seen.append(len(s.payload.to_bytes())))
+        sub = router.declare_subscriber(keys.ack("explorer-1"), lambda s: seen.append(len(s.payload.to_bytes())))
         with open_session(mode="peer", connect=[endpoint], extra_json5=connect_retry(10.0)) as inspector:
-            time.sleep(0.5)
-            inspector.put(keys.ack("inspector-1"), b"\0" * 5_000_000)
-            inspector.put(keys.ack("inspector-1"), b"\0" * 1000)
-            deadline = time.monotonic() + 10
-            while not seen and time.monotonic() < deadline:
-                time.sleep(0.05)
-            time.sleep(0.5)
+            ack = inspector.declare_publisher(keys.ack("explorer-1", "inspector-1"))
+            wait_matched([ack], 10, "the router's ack subscription")
+            ack.put(b"\0" * 5_000_000)
+            ack.put(b"\0" * 1000)  # one publisher, in order: the big one would have come first
+            wait_until(lambda: seen, 10, "the small ack")
+            ack.undeclare()
         sub.undeclare()
     assert seen == [1000]
