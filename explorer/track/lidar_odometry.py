@@ -131,7 +131,7 @@ def choose_source(requested: str, has_topic: bool) -> tuple[str, str]:
     topic or not. Raises OdometryError for `topic` without one."""
     if requested == "auto":
         if has_topic:
-            return "topic", "the recording's odometry topic"
+            return "topic", "the recording's own (its odometry topic, or a KITTI sequence's poses or oxts)"
         return "lidar", "LiDAR odometry (KISS-ICP): the recording has no odometry topic"
     if requested == "topic":
         if not has_topic:
@@ -139,7 +139,7 @@ def choose_source(requested: str, has_topic: bool) -> tuple[str, str]:
                 "--odometry topic: the recording has no odometry topic (nav_msgs/Odometry); "
                 "use --odometry lidar (KISS-ICP on the scans)"
             )
-        return "topic", "the recording's odometry topic (--odometry topic)"
+        return "topic", "the recording's own (its odometry topic or poses, --odometry topic)"
     if requested == "lidar":
         return "lidar", "LiDAR odometry (KISS-ICP, --odometry lidar)"
     if requested == "none":
