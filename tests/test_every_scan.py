@@ -117,3 +117,20 @@ def test_the_perceive_node_replays_a_bag_without_odometry_on_lidar_odometry(slow
         paired = len(list(dataset.frames()))
     assert len(frames) == paired > 0
     assert all(f.image is not None and f.T_world_lidar is not None for f in frames)
+
+
+def test_rolling_scans_are_deskewed_through_the_bag(tmp_path):
+    """A simulated recording of rolling scans (each column at its own time) carries per-point
+    times (`t`, as Ouster writes them); without odometry, `explorer run` deskews every scan."""
+    from explorer.sim.run import simulate
+
+    mine = tmp_path / "rolling"
+    cfg = short_config(duration_s=1.0, seed=2, lidar_rolling=True, lidar_columns=512, lidar_beams=32)
+    simulate(cfg, mine, progress=False)
+    with RosbagDataset(mine / "bag") as dataset:
+        times = [f.cloud.times for f in dataset.frames(unpaired=True)]
+    assert all(t is not None and 0.0 <= t.min() and t.max() < 0.1 for t in times)
+    bare = _without_odometry(mine, tmp_path / "bare")
+    stats = _run(bare, tmp_path / "out")
+    assert stats["odometry"]["source"] == "lidar"
+    assert stats["odometry"]["deskewed"] == stats["odometry"]["registered"] == len(times) == stats["scans_integrated"]

@@ -108,7 +108,10 @@ class SimConfig(BaseModel):
     lidar_dropout: float = Field(0.02, ge=0.0, le=1.0)
     lidar_min_range_m: float = Field(0.3, ge=0.0)
     lidar_max_range_m: float = Field(60.0, gt=1.0)
-    lidar_rolling: bool = Field(False, description="True: each column at its own firing time, points left un-deskewed")
+    lidar_rolling: bool = Field(
+        False,
+        description="True: each column at its own firing time, points left un-deskewed, each with its time (field t)",
+    )
 
     # Odometry.
     odom_rate_hz: float = Field(50.0, gt=0.0)

@@ -153,14 +153,15 @@ class BagRecorder:
         )
         self._write(key, stamp_ns, msg)
 
-    def points(self, stamp_ns: int, xyz: np.ndarray, intensity: np.ndarray) -> None:
-        """xyz: (N, 3) float32 lidar frame metres; intensity (N,) float32."""
-        self._cloud(
-            "points",
-            stamp_ns,
-            [("x", "<f4", 7), ("y", "<f4", 7), ("z", "<f4", 7), ("intensity", "<f4", 7)],
-            [xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity],
-        )
+    def points(self, stamp_ns: int, xyz: np.ndarray, intensity: np.ndarray, t_ns: np.ndarray | None = None) -> None:
+        """xyz: (N, 3) float32 lidar frame metres; intensity (N,) float32; t_ns: (N,) each point's
+        time after the stamp, nanoseconds, written as Ouster's `t` (uint32) when given."""
+        fields = [("x", "<f4", 7), ("y", "<f4", 7), ("z", "<f4", 7), ("intensity", "<f4", 7)]
+        columns = [xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity]
+        if t_ns is not None:
+            fields.append(("t", "<u4", 6))
+            columns.append(np.asarray(t_ns, np.uint32))
+        self._cloud("points", stamp_ns, fields, columns)
 
     def lidar_labels(self, stamp_ns: int, labels: np.ndarray) -> None:
         """Per-point deposit ids (N,), aligned with the /lidar/points message of the same stamp."""

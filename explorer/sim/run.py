@@ -282,7 +282,13 @@ def simulate(config: SimConfig, out_dir: Path, progress: bool = True) -> SimResu
                     pose = T_wb_lid[k] @ mounts["T_base_lidar"]
                 scan = scanner.scan(pose, rng)
                 render_s["lidar"] += time.perf_counter() - tic
-                bag.points(stamp, scan.points, scan.intensity)
+                # A rolling scan says when each point was taken (per-point times, for deskewing).
+                t_ns = (
+                    np.round(scan.column * 1e9 / config.lidar_columns / config.lidar_rate_hz)
+                    if config.lidar_rolling
+                    else None
+                )
+                bag.points(stamp, scan.points, scan.intensity, t_ns)
                 bag.lidar_labels(stamp, scan.labels)
                 for i, c in zip(*np.unique(scan.labels[scan.labels > 0], return_counts=True), strict=True):
                     lidar_hits[int(i)] += int(c)
