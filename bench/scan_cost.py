@@ -10,7 +10,7 @@ prints per kind: scans, median and p95 CPU per scan (ms), and the ratio of the m
 last quarter of the mission over the first (flat: <= 1.3, the scale bar of docs/scale.md).
 
     PYTHONPATH=. python bench/scan_cost.py                      # 150 s, procedural seed 20
-    PYTHONPATH=. python bench/scan_cost.py --recording runs/mine --results /tmp
+    PYTHONPATH=. python bench/scan_cost.py --recording runs/mine1200 --set locate.sync_slop_s=0.25 --variant mine1200
 
 The result is saved through bench/results.py (docs/results/scan_cost.json).
 
@@ -44,13 +44,13 @@ def simulate_recording(out: Path, seed: int, duration_s: float) -> Path:
     return out
 
 
-def measure(recording: Path) -> dict:
-    from explorer.config import MissionConfig
+def measure(recording: Path, overrides: list[str] | None = None) -> dict:
+    from explorer.config import load_config
     from explorer.datasets.rosbag import open_recording
     from explorer.inputs import make_segmenter, resolve_input
     from explorer.pipeline import Mapping, Perception
 
-    config = MissionConfig()
+    config = load_config(None, overrides or [])
     bag, truth = resolve_input(recording)
     perception = Perception(config, make_segmenter(config, truth))
     mapping = Mapping(config, config.nodes.map_voxel_m)
@@ -72,7 +72,12 @@ def measure(recording: Path) -> dict:
                 kind = "labelled"
             rows[kind].append(((frame.cloud.stamp_ns - t0) * 1e-9, time.process_time() - cpu))
     mission_s = max(t for r in rows.values() for t, _ in r)
-    result = {"recording": str(recording), "mission_s": mission_s, "map_points": len(mapping.world_map)}
+    result = {
+        "recording": str(recording),
+        "overrides": list(overrides or []),
+        "mission_s": mission_s,
+        "map_points": len(mapping.world_map),
+    }
     for kind, samples in rows.items():
         t = np.array([s[0] for s in samples])
         cpu = np.array([s[1] for s in samples]) * 1e3
@@ -94,12 +99,14 @@ def main() -> None:
     ap.add_argument("--recording", type=Path, help="simulator output folder (default: simulate one)")
     ap.add_argument("--seed", type=int, default=20)
     ap.add_argument("--duration", type=float, default=150.0, help="simulated seconds (without --recording)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override section.field=value")
+    ap.add_argument("--variant", help="name of the saved result's variant (scan_cost-<variant>.json)")
     results.add_arguments(ap)
     args = ap.parse_args()
-    run = results.start("scan_cost")
+    run = results.start("scan_cost", variant=args.variant)
     with tempfile.TemporaryDirectory(prefix="scan_cost_") as tmp:
         recording = args.recording or simulate_recording(Path(tmp) / "mine", args.seed, args.duration)
-        result = measure(recording)
+        result = measure(recording, args.overrides)
     print(f"{result['mission_s']:.0f} s mission, {result['map_points']:,} map voxels; CPU per scan:")
     for kind in ("geometry", "labelled"):
         r = result[kind]
