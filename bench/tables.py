@@ -325,7 +325,10 @@ def _scan_cost(r: BenchResult) -> str:
     f = r.figures
     g, lab = f["geometry"], f["labelled"]
     flat = max(g["last_over_first"], lab["last_over_first"])
+    # A recording the bench simulated itself lives in a temporary scan_cost_* folder: no name to give.
+    name = None if "scan_cost_" in f["recording"] else Path(f["recording"]).name
     return (
+        f"{f'recording {name}, ' if name else ''}"
         f"{f['mission_s']:.0f} s mission, camera 1 Hz / LiDAR 2 Hz, oracle: geometry only {g['median_ms']:.1f} ms CPU "
         f"per scan ({g['scans']} scans), labelled {lab['median_ms']:.1f} ms ({lab['scans']}), "
         f"{f['labelled_over_geometry']:.1f}x; last quarter / first {g['last_over_first']:.2f} and "
@@ -468,6 +471,13 @@ ROWS: tuple[Row, ...] = (
         "Every scan in the map: per-scan cost, geometry only vs labelled",
         "`PYTHONPATH=. python bench/scan_cost.py`",
         "scan_cost.json",
+        _scan_cost,
+        "[odometry.md](odometry.md#every-scan-in-the-map)",
+    ),
+    Row(
+        "same, over the 30-minute mission",
+        "`PYTHONPATH=. python bench/scan_cost.py --recording runs/mine1200 --set locate.sync_slop_s=0.25 --variant mine1200`",
+        "scan_cost-mine1200.json",
         _scan_cost,
         "[odometry.md](odometry.md#every-scan-in-the-map)",
     ),
