@@ -154,6 +154,14 @@ def run(
             "--model", help="CLIPSeg model bundle folder (with --segmenter clipseg)", exists=True, file_okay=False
         ),
     ] = None,
+    odometry: Annotated[
+        str | None,
+        typer.Option(
+            "--odometry",
+            help="where scan poses come from: topic (nav_msgs/Odometry), lidar (KISS-ICP on the scans) or none "
+            "(a static sensor); default: topic when the recording has one, else lidar",
+        ),
+    ] = None,
     config: ConfigOption = None,
     set_: SetOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
@@ -171,9 +179,11 @@ def run(
         extra.append(f"see.segmenter={segmenter}")
     if model:
         extra.append(f"see.model_dir={json.dumps(str(model))}")
+    if odometry:
+        extra.append(f"odometry.source={odometry}")
     cfg = _mission_config(config, set_, extra)
     try:
-        stats = run_offline(input, out, cfg, progress=not quiet)
+        stats = run_offline(input, out, cfg, progress=not quiet, say=lambda line: typer.echo(line, err=True))
     except NothingMapped:
         raise  # its own line: the cause and the fix
     except RunError as exc:
@@ -384,6 +394,12 @@ def node_perceive(
     rate: Annotated[
         float | None, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as possible")
     ] = None,
+    odometry: Annotated[
+        str | None,
+        typer.Option(
+            "--odometry", help="with --input: topic, lidar (KISS-ICP) or none; default topic if any, else lidar"
+        ),
+    ] = None,
     config: ConfigOption = None,
     set_: SetOption = None,
     endpoint: EndpointOption = None,
@@ -406,7 +422,8 @@ def node_perceive(
         state,
         mission,
         secure,
-        [f"nodes.replay_rate={rate}"] if rate is not None else [],
+        ([f"nodes.replay_rate={rate}"] if rate is not None else [])
+        + ([f"odometry.source={odometry}"] if odometry else []),
     )
     run_perceive(cfg, input, stop_on_signals(), truth=truth)
 

@@ -32,6 +32,7 @@ from explorer.inputs import InputError, make_segmenter, resolve_input
 from explorer.map_checkpoint import CHECKPOINT_DIR, config_digest
 from explorer.miss_trace import MissTrace
 from explorer.pipeline import Mapping, Perception, PipelineError, to_schema
+from explorer.track.lidar_odometry import OdometryError, odometry_frames
 from schema import codec
 from schema.messages import HandoverBundle
 
@@ -43,8 +44,11 @@ log = logging.getLogger(__name__)
 RunError = InputError
 
 
-def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bool = True) -> dict[str, Any]:
-    """Run the pipeline over a recording, resuming from OUT/checkpoint/ when present."""
+def run_offline(
+    input_path: Path, out: Path, config: MissionConfig, progress: bool = True, say=log.info
+) -> dict[str, Any]:
+    """Run the pipeline over a recording, resuming from OUT/checkpoint/ when present. say: where
+    the run's first line (the odometry it uses) goes."""
     from tqdm import tqdm
 
     from explorer.datasets.recording import open_recording
@@ -70,21 +74,37 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     saves = bytes_written = 0
     skips, placed, seen = SkipLog(), 0, 0
     t_start = time.perf_counter()
+    geometry_only = 0
     with open_recording(bag, config) as dataset:
+        try:
+            scans, odometry_source, odometry_counts = odometry_frames(dataset, config, say)
+        except OdometryError as exc:
+            raise RunError(str(exc)) from exc
+        if config.locate.unpaired_scans == "drop":
+            scans = (f for f in scans if f.image is not None)
         frames = tqdm(
-            dataset.frames(),
+            scans,
             desc=f"explorer run ({getattr(segmenter, 'name', type(segmenter).__name__)})",
             unit="frame",
             disable=not progress,
         )
+        # Scans are counted over every scan (the map's frame count, checkpoints), images over the
+        # paired ones only: the segmenter's per-image draws (the oracle's) and so the labels are
+        # those of the paired images whatever scans come between them.
+        image_index = -1
         for index, frame in enumerate(frames):
+            image_index += int(frame.image is not None)
             seen = index + 1
             if index < mapping.frames_done:
                 continue  # done before the checkpoint
             try:
-                scan = perception.perceive(frame, index)
+                if frame.image is None:  # no image paired with this scan: geometry, no labels
+                    scan = perception.geometry_only(frame, index)
+                else:
+                    scan = dataclasses.replace(perception.perceive(frame, image_index), index=index)
                 result = mapping.integrate(scan)
                 placed += 1
+                geometry_only += int(frame.image is None)
                 if trace is not None and scan.truth is not None:
                     trace.add(scan.truth, scan.cloud["S"], result.observed)
             except (PipelineError, ValueError) as exc:
@@ -136,6 +156,10 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
             "wall_s": time.perf_counter() - t_start,
             "checkpoint": {"saves": saves, "bytes_written": bytes_written},
             "relocalise": dataclasses.asdict(mapping.relocalisation),
+            "odometry": {"source": odometry_source, **dataclasses.asdict(odometry_counts)},
+            # Scans this run put into the map, and of them those without a paired image.
+            "scans_integrated": placed,
+            "geometry_only_scans": geometry_only,
             "alignment": bundle.alignment.model_dump(mode="json") if bundle.alignment else None,
         }
     )

@@ -43,14 +43,20 @@ log = logging.getLogger(__name__)
 
 def _bag_frames(config: MissionConfig, bag: Path, stop: threading.Event, stats: NodeStats | None = None):
     """Frames of a recorded replay (any input format), paced by their stamps times
-    nodes.replay_rate (0: no pacing). Damaged input ends the replay at the damage, counted as
-    the `input_damaged` error (serve exits 2 on it)."""
+    nodes.replay_rate (0: no pacing), posed by the odometry `odometry.source` chooses (LiDAR
+    odometry sees every scan; the node sends the paired ones: scans without an image reach the
+    map in `explorer run` only). Damaged input ends the replay at the damage, counted as the
+    `input_damaged` error (serve exits 2 on it)."""
     from explorer.datasets.recording import open_recording
+    from explorer.track.lidar_odometry import odometry_frames
 
     rate = config.nodes.replay_rate
     t_wall0 = t_bag0 = None
     with open_recording(bag, config) as dataset:
-        for frame in dataset.frames():
+        frames, _, _ = odometry_frames(dataset, config, log.info)
+        for frame in frames:
+            if frame.image is None:
+                continue
             if rate > 0:
                 t_wall0 = t_wall0 or time.monotonic()
                 t_bag0 = t_bag0 or frame.cloud.stamp_ns
