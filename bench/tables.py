@@ -1,4 +1,4 @@
-"""The figure tables of docs/benchmarks.md and docs/scale.md, generated from the saved bench
+"""The figure tables of docs/benchmarks.md, docs/scale.md and docs/live.md, generated from the saved bench
 results under docs/results/ (bench/results.py), so that a figure in the docs is the figure a
 bench wrote, and a test fails when the two disagree:
 
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import shlex
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,7 +28,7 @@ from pathlib import Path
 from bench.results import RESULTS_DIR, ROOT, BenchResult, ResultError, load_path, result_name
 
 DOCS = ROOT / "docs"
-PAGES = (DOCS / "benchmarks.md", DOCS / "scale.md")
+PAGES = (DOCS / "benchmarks.md", DOCS / "scale.md", DOCS / "live.md")
 _BLOCK = re.compile(
     r"(?P<begin><!-- bench\.tables begin (?P<name>[a-z0-9_-]+) -->\n)(?P<body>.*?)(?P<end><!-- bench\.tables end (?P=name) -->)",
     re.S,
@@ -193,6 +194,53 @@ def _handover(r: BenchResult) -> str:
     )
 
 
+def _fleet_link(r: BenchResult) -> str:
+    rows = r.figures["sizes"]
+    held = [v["held_bytes"] for row in rows for per in row["per_inspector"].values() for v in per.values()]
+    sizes = ", ".join(f"{row['explorers']}x{row['inspectors']} {row['wall_s']:.0f} s" for row in rows)
+    complete = all(row["all_complete"] for row in rows)
+    return (
+        f"Explorers x Inspectors on loopback, replaying recorded handovers: every Inspector held every Explorer's "
+        f"handover ({'all sizes' if complete else '**not all sizes**'}) after {sizes}; "
+        f"{min(held) / 1e3:.0f}-{max(held) / 1e3:.0f} kB per Explorer per Inspector; "
+        f"targets planned over all Inspectors {', '.join(str(row['targets_planned']) for row in rows)} "
+        "(the 3rd and 4th Explorers replay the first two: their deposits merged, planned once)"
+    )
+
+
+def _fleet_truth(r: BenchResult) -> str:
+    row = r.figures["sizes"][0]
+    t = row["planned_against_truth"]
+    return (
+        f"{row['explorers']} Explorers x {row['inspectors']} Inspectors, separate processes on loopback, replaying "
+        f"the two-Explorer fleet: {t['n_pred']} targets planned over all Inspectors for {t['n_truth']} deposits either "
+        f"Explorer saw, {t['true_positives']} matched (precision {t['precision']:.2f}, recall {t['recall']:.2f}: each "
+        f"planned exactly once), {row['targets_naming_several_explorers']} naming both Explorers"
+    )
+
+
+def _fleet(r: BenchResult) -> str:
+    f = r.figures
+    a = f["alignment_summary"]
+    text = (
+        f"alignment from an untold start, routes overlapping 20 m: {a['registered']}/{a['overlapping']} registered, "
+        f"worst {a['max_error_m']:.3f} m / {a['max_error_deg']:.2f} deg "
+        f"(bar 0.10 m / 1 deg: {_verdict(a['max_error_m'], 0.10)}, {_verdict(a['max_error_deg'], 1.0)}); "
+        f"routes apart: {a['apart_refused']}/{a['apart']} refused ({', '.join(a['refusal_reasons']) or 'none'})"
+    )
+    m = f.get("fidelity_merge")
+    if m:
+        per = "; ".join(
+            f"{name} recall {v['recall']:.2f} precision {v['precision']:.2f}" for name, v in m["per_explorer"].items()
+        )
+        text += (
+            f"; two Explorers, {m['truth_deposits']} deposits ({m['seen_by_both']} seen by both): {per} (bar 0.9); "
+            f"polygons beyond the true positives {m['before_merge']['duplicates_or_false']} before merging, "
+            f"{m['after_merge']['duplicates_or_false']} after (recall {m['after_merge']['recall']:.2f})"
+        )
+    return text
+
+
 def _ros2_map(r: BenchResult) -> str:
     f = r.figures
     recording = f.get("source", {}).get("recording")
@@ -214,7 +262,7 @@ def _ros2_map(r: BenchResult) -> str:
 
 def _abuse(r: BenchResult) -> str:
     f = r.figures
-    honest = f["baseline"]["honest"]
+    undisturbed = sorted(b["honest"]["seconds"] for b in f["baselines"])
     parts = []
     for mbit, rows in f["attacks"].items():
         cap = "uncapped" if float(mbit) == 0 else f"at {float(mbit):g} Mbit/s"
@@ -226,8 +274,9 @@ def _abuse(r: BenchResult) -> str:
             f"the honest Inspector {'completed under every attack' if done else '**did not complete under every attack**'}"
         )
     return (
-        f"{f['tiles']}-tile signed bundle over mTLS + ACL, attacks of {f['seconds']:g} s, undisturbed "
-        f"{honest['seconds']:.2f} s; time bar 1.5x; " + "; ".join(parts)
+        f"{f['tiles']}-tile signed bundle over mTLS + ACL, attacks of {f['seconds']:g} s, each run "
+        f"{f['repeat']} times, medians compared; undisturbed median {undisturbed[len(undisturbed) // 2]:.2f} s; "
+        f"time bar 1.5x; " + "; ".join(parts)
     )
 
 
@@ -242,14 +291,155 @@ def _bundle(r: BenchResult) -> str:
     )
 
 
-def _scale_headline(r: BenchResult) -> str:
-    bars = r.figures.get("bars", {})
+def _live_headline(r: BenchResult) -> str:
+    labels = {
+        "geometry_latency_p95_s": "geometry-only latency p95 s",
+        "labelled_latency_p95_s": "labelled keyframes' p95 s",
+        "min_keyframes_per_s": "keyframes per s (at least)",
+        "map_rss_bytes_per_new_voxel": "map RSS B per new voxel",
+        "other_rss_ratio": "other RSS ratio",
+    }
+    cells = []
+    for s in r.figures["summaries"]:
+        graded = s.get("bars") or {}
+        cells.append(
+            f"{s['segmenter']}, {r.figures['duration_s']:.0f} s{' looped' if r.figures.get('looped') else ''}: "
+            f"{s['scans_mapped']:,} of {s['scans_in_bag']:,} scans mapped, {s['dropped'].get('overflow', 0):,} dropped; "
+            + "; ".join(f"{label} {_graded_cell(graded[k])}" for k, label in labels.items() if k in graded)
+        )
+    return " / ".join(cells)
+
+
+def _graded_cell(g: dict) -> str:
+    value = "n/a" if g["value"] is None else f"{g['value']:.3g}"
+    return f"{value} (bar {g['bar']:g}: {'met' if g['met'] else '**missed**'})"
+
+
+def _see(r: BenchResult) -> str:
+    """Three-graph vs reference usage and int8 vs fp32, on the minimum CPU time of the repeats."""
+    cells = {
+        (c["precision"], c["backend"], c["width"], c["height"], c["prompts"]): min(c["cpu_s"])
+        for c in r.figures["latency"]
+    }
+    sizes = sorted({(w, h) for _, _, w, h, _ in cells})
+    counts = sorted({p for *_, p in cells if p >= 2})
+    parts = []
+    for precision in ("fp32", "int8"):
+        for w, h in sizes:
+            ratios = [cells[(precision, "single", w, h, p)] / cells[(precision, "three", w, h, p)] for p in counts]
+            met = all(x >= 0.7 * p for x, p in zip(ratios, counts, strict=True))
+            shown = " / ".join(f"{x:.2f}x" for x in ratios)
+            parts.append(f"{precision} {w}x{h} {shown} ({'met' if met else '**missed**'})")
+    int8 = [cells[("fp32", "three", w, h, p)] / cells[("int8", "three", w, h, p)] for w, h in sizes for p in counts]
+    peak = {(m["precision"], m["backend"]): m["peak"] for m in r.figures["memory_mib"]}
     return (
-        f"{r.figures['mission_s'] / 60:.0f}-minute light-sensor mission (a shorter configuration): map CPU per scan "
-        f"last 5 min / first 5 {bars.get('scan_cost_last_over_first', float('nan')):.2f} (bar 1.3), p95 "
-        f"{bars.get('scan_p95_last_over_first', float('nan')):.2f}; checkpoint bytes per scan "
-        f"{bars.get('checkpoint_bytes_last_over_first', float('nan')):.2f} (bar 1.3); no-change version "
-        f"{100 * bars.get('no_change_over_full', float('nan')):.1f} % of a full encode (bar 5 %); details in scale.md"
+        f"three-graph vs reference, P = {' / '.join(map(str, counts))} prompts, CPU time: {'; '.join(parts)} "
+        f"(bar 0.7 P); int8 vs fp32 (three-graph) {_span(int8)}x in CPU time (bar 1.8x: "
+        f"{_verdict(min(int8), 1.8, below=False)}); peak RSS three-graph int8 {peak[('int8', 'three')]:.0f} MiB vs fp32 "
+        f"{peak[('fp32', 'three')]:.0f} MiB; {r.figures['threads']} onnxruntime threads, best of {r.figures['repeats']}"
+    )
+
+
+def _overlabel(r: BenchResult) -> str:
+    f = r.figures
+    parts = []
+    for name, rows in f["segmenters"].items():
+        off, on = rows["off"], rows["on"]
+        parts.append(
+            f"{name}: Track {1e3 * off['track_median']:.0f} -> {1e3 * on['track_median']:.0f} ms CPU per frame "
+            f"({off['track_median'] / on['track_median']:.2f}x; p95 {off['track_p95'] / on['track_p95']:.2f}x), one Model "
+            f"pass {off['model']:.2f} -> {on['model']:.2f} s ({off['model'] / on['model']:.2f}x), polygons "
+            f"{off['polygons']} / {on['polygons']}, recall {off['recall']:.3f} / {on['recall']:.3f}"
+        )
+    return f"{f['frames']} frames, cost bounds off -> on: " + "; ".join(parts)
+
+
+def _relay(r: BenchResult) -> str:
+    f = r.figures
+    parts = []
+    m = f.get("measured") or {}
+    d = m.get("disjoint")
+    if d:
+        ratios = list(d["hop_ratio"].values())
+        parts.append(
+            f"{d['relays']}-relay chain, {d['loss_pct']} % loss, {d['rate']} per hop, one hop up at a time: bytes per hop "
+            f"{' / '.join(f'{x:.2f}' for x in ratios)}x the payload (bar 1.3x: {_verdict(max(ratios), 1.3)}), complete "
+            f"{d['completed_s']:.1f} s after {d['window_s_before_completion']:.1f} s of windows, ack at the Explorer "
+            f"{d['acked_s']:.1f} s"
+        )
+    if m.get("path"):
+        parts.append(
+            f"every hop up at once: {_span(list(m['path']['hop_ratio'].values()), 1)}x per hop, complete in "
+            f"{m['path']['completed_s']:.1f} s"
+        )
+    if "outage_cost_s" in m:
+        parts.append(f"a 10 s outage of the middle hop costs {m['outage_cost_s']:.1f} s")
+    if m.get("random"):
+        parts.append(f"random hop windows: complete at {m['random']['completed_s']:.1f} s")
+    chain = f["simulated"]["chain"].get("8/0.4")
+    if chain:
+        with_relays, routers = chain["store_and_forward"]["median_s"], chain["routers_only"]["median_s"]
+        parts.append(
+            f"simulation, 8 relays at 40 % down: {with_relays} s median with relays, "
+            + (f"{routers} s without" if routers is not None else "never delivered without")
+        )
+    return "; ".join(parts) if parts else "simulation only"
+
+
+def _scale_headline(r: BenchResult) -> str:
+    graded = r.figures.get("graded")
+    if graded is None:  # saved before bench/bars.py graded the results
+        bars = r.figures.get("bars", {})
+        return (
+            f"{r.figures['mission_s'] / 60:.0f}-minute light-sensor mission (a shorter configuration): map CPU per scan "
+            f"last 5 min / first 5 {bars.get('scan_cost_last_over_first', float('nan')):.2f} (bar 1.3), p95 "
+            f"{bars.get('scan_p95_last_over_first', float('nan')):.2f}; checkpoint bytes per scan "
+            f"{bars.get('checkpoint_bytes_last_over_first', float('nan')):.2f} (bar 1.3); no-change version "
+            f"{100 * bars.get('no_change_over_full', float('nan')):.1f} % of a full encode (bar 5 %); details in scale.md"
+        )
+    shown = {
+        "scan_median_last_over_first": "map CPU per scan, median, last 5 min / first 5",
+        "scan_p95_last_over_first": "p95",
+        "version_cpu_last_over_first": "CPU per version",
+        "checkpoint_bytes_last_over_first": "checkpoint bytes per scan",
+        "no_change_over_full": "no-change version / full encode",
+    }
+    cells = [f"{label} {_graded_cell(g)}" for key, label in shown.items() if (g := graded.get(key))]
+    return f"{r.figures['mission_s'] / 60:.0f}-minute light-sensor mission, offline: " + "; ".join(cells)
+
+
+def _odometry(r: BenchResult) -> str:
+    cells = []
+    for row in r.figures["rows"]:
+        span = "100m" if "100m" in row["drift_pct"] else max(row["drift_pct"], default=None)
+        ate = row["ate_m"]
+        cell = (
+            f"{row['world']} seed {row['seed']}, {row['path_m']:.0f} m: ATE odom {ate['odom']:.3f} / lidar "
+            f"{ate['lidar']:.3f} m ({ate['lidar'] / ate['odom']:.2f}x)"
+        )
+        if span is not None:
+            d = row["drift_pct"][span]
+            ok = "met" if d["lidar"] <= d["odom"] else "**missed**"
+            cell += (
+                f", drift over {span[:-1]} m odom {d['odom']:.2f} / lidar {d['lidar']:.2f} % "
+                f"({d['lidar'] / d['odom']:.2f}x; bar <= 1: {ok})"
+            )
+        cells.append(cell + f"; KISS-ICP {row['lidar_cpu_ms_per_scan']:.0f} ms CPU per scan")
+    return "; ".join(cells)
+
+
+def _scan_cost(r: BenchResult) -> str:
+    f = r.figures
+    g, lab = f["geometry"], f["labelled"]
+    flat = max(g["last_over_first"], lab["last_over_first"])
+    # A recording the bench simulated itself lives in a temporary scan_cost_* folder: no name to give.
+    name = None if "scan_cost_" in f["recording"] else Path(f["recording"]).name
+    return (
+        f"{f'recording {name}, ' if name else ''}"
+        f"{f['mission_s']:.0f} s mission, camera 1 Hz / LiDAR 2 Hz, oracle: geometry only {g['median_ms']:.1f} ms CPU "
+        f"per scan ({g['scans']} scans), labelled {lab['median_ms']:.1f} ms ({lab['scans']}), "
+        f"{f['labelled_over_geometry']:.1f}x; last quarter / first {g['last_over_first']:.2f} and "
+        f"{lab['last_over_first']:.2f} (bar 1.3: {_verdict(flat, 1.3)})"
     )
 
 
@@ -269,7 +459,7 @@ ROWS: tuple[Row, ...] = (
         "See: three graphs vs reference usage; int8 vs fp32",
         "`PYTHONPATH=. python bench/see.py --repeats 3`",
         "see.json",
-        None,
+        _see,
         "[models.md](models.md#measured-figures)",
     ),
     Row(
@@ -326,7 +516,7 @@ ROWS: tuple[Row, ...] = (
         "Track + Model with an over-labelling segmenter",
         "`PYTHONPATH=. python bench/overlabel.py --recording-frames 40`",
         "overlabel.json",
-        None,
+        _overlabel,
         "[geometry.md](geometry.md#bounded-cost-whatever-the-segmenter-says)",
     ),
     Row(
@@ -359,21 +549,21 @@ ROWS: tuple[Row, ...] = (
     ),
     Row(
         "Live: real rate through the processes",
-        "`PYTHONPATH=. python bench/live.py --recording REC ...`",
-        "live.json",
-        None,
+        "`PYTHONPATH=. python bench/live.py --recording runs/default120 --segmenters oracle --variant default-2min-oracle`",
+        "live-default-2min-oracle.json",
+        _live_headline,
         "[live.md](live.md#measured-real-rate-on-this-machine-benchlivepy)",
     ),
     Row(
         "Long missions",
-        "`PYTHONPATH=. python bench/scale.py --recording runs/mine600 --variant 10min-light ...`",
-        "scale-10min-light.json",
+        "`PYTHONPATH=. python bench/scale.py --recording runs/mine1200 --only offline --variant 30min-light ...`",
+        "scale-30min-light.json",
         _scale_headline,
         "[scale.md](scale.md)",
     ),
     Row(
         "Abuse: an admitted Inspector attacks the secured Explorer",
-        "`PYTHONPATH=. python bench/abuse.py --seconds 5`",
+        "`PYTHONPATH=. python bench/abuse.py --seconds 5 --repeat 5`",
         "abuse.json",
         _abuse,
         "[security.md](security.md#bounded-under-abuse-budgets-and-size-filters-since-schema-14)",
@@ -382,8 +572,43 @@ ROWS: tuple[Row, ...] = (
         "Breadcrumb relays",
         "`PYTHONPATH=. python bench/relay.py` (root, netns)",
         "relay.json",
-        None,
+        _relay,
         "[relay.md](relay.md)",
+    ),
+    Row(
+        "LiDAR odometry (KISS-ICP) vs the drifting /odom, against the truth: procedural",
+        "`PYTHONPATH=. python bench/odometry.py --world procedural --seeds 20`",
+        "odometry-procedural-20.json",
+        _odometry,
+        "[odometry.md](odometry.md#measured-on-the-simulator)",
+    ),
+    Row(
+        "same, procedural seed 21",
+        "`PYTHONPATH=. python bench/odometry.py --world procedural --seeds 21`",
+        "odometry-procedural-21.json",
+        _odometry,
+        "[odometry.md](odometry.md#measured-on-the-simulator)",
+    ),
+    Row(
+        "same, GM-KUM (its longest drivable path is 81 m)",
+        "`PYTHONPATH=. python bench/odometry.py --world gm-kum --seeds 20`",
+        "odometry-gm-kum-20.json",
+        _odometry,
+        "[odometry.md](odometry.md#measured-on-the-simulator)",
+    ),
+    Row(
+        "Every scan in the map: per-scan cost, geometry only vs labelled",
+        "`PYTHONPATH=. python bench/scan_cost.py`",
+        "scan_cost.json",
+        _scan_cost,
+        "[odometry.md](odometry.md#every-scan-in-the-map)",
+    ),
+    Row(
+        "same, over the 30-minute mission",
+        "`PYTHONPATH=. python bench/scan_cost.py --recording runs/mine1200 --set locate.sync_slop_s=0.25 --variant mine1200`",
+        "scan_cost-mine1200.json",
+        _scan_cost,
+        "[odometry.md](odometry.md#every-scan-in-the-map)",
     ),
     Row(
         "Inspector ROS 2 map bytes: whole map per plan vs tiled",
@@ -399,6 +624,34 @@ ROWS: tuple[Row, ...] = (
         _ros2_map,
         "[ros2.md](ros2.md#the-map-follows-what-changed)",
     ),
+    Row(
+        "A fleet: alignment, per-Explorer fidelity, merging",
+        "`PYTHONPATH=. python bench/fleet.py --variant tuning`",
+        "fleet-tuning.json",
+        _fleet,
+        "[fleet.md](fleet.md#measured)",
+    ),
+    Row(
+        "A fleet on seeds nobody tuned on",
+        "`PYTHONPATH=. python bench/fleet.py --variant heldout --align-seeds 40,41,42 --apart-seeds 40 --fidelity-seed 40`",
+        "fleet-heldout.json",
+        _fleet,
+        "[fleet.md](fleet.md#measured)",
+    ),
+    Row(
+        "A fleet: every deposit planned exactly once over two Inspectors",
+        "`PYTHONPATH=. python bench/fleet_link.py --runs RUNS --truth SIM/fleet.json --sizes 2x2 --variant 2x2-truth`",
+        "fleet_link-2x2-truth.json",
+        _fleet_truth,
+        "[fleet.md](fleet.md#measured)",
+    ),
+    Row(
+        "A fleet on the link: Explorers x Inspectors",
+        "`PYTHONPATH=. python bench/fleet_link.py --runs RUNS`",
+        "fleet_link.json",
+        _fleet_link,
+        "[fleet.md](fleet.md#measured)",
+    ),
 )
 
 
@@ -406,19 +659,58 @@ def headline_table(found: Results) -> str:
     lines = ["| what | command | measured (bar) | saved result | details |", "|---|---|---|---|---|"]
     for row in ROWS:
         result = found.get(row.source) if row.source else None
+        command = row.command
         if result is not None and row.headline is not None:
             cell, where = row.headline(result), _provenance(result)
+            if row.command != "same run":  # the command line the result was made with
+                command = f"`PYTHONPATH=. python {shlex.join(result.command)}`"
         else:
             cell, where = NOT_RE_MEASURED, "none"
-        lines.append(f"| {row.what} | {row.command} | {cell} | {where} | {row.details} |")
+        lines.append(f"| {row.what} | {command} | {cell} | {where} | {row.details} |")
     return "\n".join(lines) + "\n"
 
 
 # --- docs/scale.md ------------------------------------------------------------------------------
 
 
-def scale_tables(found: Results) -> str:
-    result = found.get("scale-10min-light.json")
+# The scale results docs/scale.md quotes, each in its own block: (block name, result file).
+SCALE_RESULTS = (
+    ("scale", "scale-10min-light.json"),
+    ("scale_30min", "scale-30min-light.json"),
+    ("scale_30min_rate1", "scale-30min-light-rate1.json"),
+    ("scale_default", "scale-2min-default-rate1.json"),
+)
+# bench/bars.py's names, as the tables label them (the bar itself is the graded one in the result)
+_SCALE_LABELS = {
+    "scan_median_last_over_first": "map CPU per scan (decode + integrate + checkpoints amortised), median, last 5 min / first 5",
+    "scan_cost_last_over_first": "map per-scan CPU, median, last 5 minutes / first 5",
+    "scan_p95_last_over_first": "map CPU per scan, p95, last 5 min / first 5",
+    "version_cpu_last_over_first": "CPU per version (map publish + handover version), median, last 5 min / first 5",
+    "checkpoint_bytes_last_over_first": "checkpoint bytes written per scan, last 5 minutes / first 5",
+    "no_change_over_full": "a version after scans that changed no tile / a full encode (worst probe)",
+    "map_rss_growth_bytes_per_voxel": "map-node RSS growth per map voxel, bytes",
+    "proc_scan_median_last_over_first": "processes: map process CPU per scan (all it does, per 5 s poll), median, last 5 / first 5",
+    "proc_scan_p95_last_over_first": "processes: the same, p95",
+    "replay_lag_max_s": "processes at rate 1: newest mapped scan behind wall time (growth since the first), worst poll, s",
+    "replay_dropped": "processes: frames dropped (perceive overflow + map inbox full)",
+    "replay_wall_over_mission": "processes: replay wall time / mission time",
+}
+_EARLIER_LABELS = {  # what the same names measured before bench/bars.py
+    "scan_p95_last_over_first": "map per-scan CPU (integrate only), p95, median of per-minute p95s, last 5 / first 5",
+    "scan_cost_last_over_first": "map per-scan CPU (integrate only), median of per-minute medians, last 5 / first 5",
+    "no_change_over_full": "the same map published twice (no scan between) / a full encode (worst probe)",
+    "map_rss_total_bytes_per_voxel": "map-node peak RSS per map voxel, process included, bytes",
+}
+_OLD_LIMITS = {  # results saved before bench/bars.py graded them
+    "scan_cost_last_over_first": 1.3,
+    "checkpoint_bytes_last_over_first": 1.3,
+    "no_change_over_full": 0.05,
+    "map_rss_growth_bytes_per_voxel": 400,
+    "replay_wall_over_mission": 1.0,
+}
+
+
+def _scale_block(result: BenchResult | None) -> str:
     if result is None:
         return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
     f = result.figures
@@ -427,6 +719,16 @@ def scale_tables(found: Results) -> str:
         f"overrides {', '.join(f'`{o}`' for o in f['overrides']) or 'none'}.",
         "",
     ]
+    facts = f.get("recording_facts") or {}
+    sim = facts.get("sim")
+    if sim:
+        lines += [
+            f"Sensors of the recording: camera {sim['camera_width']}x{sim['camera_height']} at "
+            f"{sim['camera_rate_hz']:g} Hz, LiDAR {sim['lidar_beams']}x{sim['lidar_columns']} at {sim['lidar_rate_hz']:g} Hz; "
+            f"{facts['bytes_on_disk'] / 1e9:.2f} GB on disk; load average at the start "
+            f"{f['load_before'][0]:.1f}, at the end {f['load_after'][0]:.1f} (2 cores).",
+            "",
+        ]
     off = f.get("offline")
     if off:
         lines += [
@@ -441,38 +743,179 @@ def scale_tables(found: Results) -> str:
                 f"{m['checkpoint_bytes_per_scan']:,.0f} | {m['versions']} | {m['version_cpu_s']:.2f} | "
                 f"{m['tiles_encoded']} | {m['voxels']:,} | {m['boxes']} |"
             )
+        reloc = off.get("relocalise")
+        if reloc:
+            lines += [
+                "",
+                f"Re-localisation on revisits: {reloc['revisit_scans']:,} revisit scans, {reloc['accepted']} registrations "
+                f"accepted, {reloc['rejected']} rejected; {reloc['relocalise_total_s']:.1f} s in all (wall), the longest "
+                f"{reloc['relocalise_ms_max']:.0f} ms.",
+            ]
+        new_probe = any("no_change_tiles_changed" in p for p in off["probes"])
         lines += [
             "",
-            "| minute | voxels | tiles | full encode CPU s | no change CPU s | ratio |",
-            "|---:|---:|---:|---:|---:|---:|",
+            "| minute | voxels | tiles | full encode CPU s | no change CPU s | ratio |"
+            + (" still scans | tiles they changed | tiles sent |" if new_probe else ""),
+            "|---:|---:|---:|---:|---:|---:|" + ("---:|---:|---:|" if new_probe else ""),
         ]
         for p in off["probes"]:
             lines.append(
                 f"| {p['minute']} | {p['voxels']:,} | {p['tiles']} | {p['full_encode_cpu_s']:.2f} | "
                 f"{p['no_change_cpu_s']:.3f} | {p['no_change_cpu_s'] / p['full_encode_cpu_s']:.4f} |"
+                + (
+                    f" {p['no_change_scans']} | {p['no_change_tiles_changed']} | {p['no_change_delta_tiles']} |"
+                    if new_probe
+                    else ""
+                )
             )
         lines.append("")
-    bars = f.get("bars", {})
-    limits = {
-        "scan_cost_last_over_first": ("map per-scan CPU, median, last 5 minutes / first 5", 1.3),
-        "scan_p95_last_over_first": ("map per-scan CPU, p95, last 5 minutes / first 5", None),
-        "checkpoint_bytes_last_over_first": ("checkpoint bytes written per scan, last 5 minutes / first 5", 1.3),
-        "no_change_over_full": ("a version in which no tile changed / a full encode (worst probe)", 0.05),
-        "map_rss_growth_bytes_per_voxel": ("map-node RSS growth per map voxel, bytes", 400),
-        "replay_wall_over_mission": ("replay wall time / mission time (processes, `--rate 0`)", 1.0),
-    }
-    lines += ["| bar (ratio within the run) | measured | bar |", "|---|---:|---:|"]
-    for key, (label, bar) in limits.items():
-        if key not in bars:
-            continue
-        value = bars[key]
+    proc = f.get("processes")
+    if proc and proc.get("per_minute"):
+        lines += [
+            f"Through the processes at rate {proc.get('rate', 0):g}: serve exit {proc['serve_rc']}, "
+            f"{proc['wall_s']:.0f} s of wall time for the {f['mission_s']:.0f} s mission.",
+            "",
+        ]
+        perceive, mapper = (proc.get("final") or {}).get("perceive") or {}, (proc.get("final") or {}).get("map") or {}
+        if perceive:
+            latency = mapper.get("latency") or {}
+            lines += [
+                f"Perceive sent {perceive.get('segmented', 0) + perceive.get('geometry_only', 0):,} scans "
+                f"({perceive.get('segmented', 0):,} segmented keyframes, {perceive.get('geometry_only', 0):,} geometry only) "
+                f"and dropped {(perceive.get('dropped') or {}).get('overflow', 0):,} frames for overflow; one segmentation "
+                f"{(perceive.get('segment_s') or {}).get('p50_s', float('nan')):.2f} s (p50). The map integrated "
+                f"{mapper.get('frames', 0):,}; arrival at perceive to integrated in the map, last 1,000 scans: p50 "
+                f"{latency.get('p50_s', float('nan')):.2f} s, p95 {latency.get('p95_s', float('nan')):.2f} s.",
+                "",
+            ]
+        lines += [
+            "| wall minute | scans mapped | lag s | map CPU ms per scan | voxels | map RSS MB |",
+            "|---:|---:|---:|---:|---:|---:|",
+        ]
+        for m in proc["per_minute"]:
+            lag = "-" if m["lag_s"] is None or m["lag_s"] != m["lag_s"] else f"{m['lag_s']:.1f}"
+            cpu = m["map_cpu_ms_per_scan"]
+            cpu = "-" if cpu is None or cpu != cpu else f"{cpu:.1f}"
+            lines.append(
+                f"| {m['minute']} | {m['scans']:,} | {lag} | {cpu} | {m['voxels']:,} | {m['map_rss_mb']:.0f} |"
+            )
+        lines.append("")
+    elif proc:  # saved before the per-minute rows
+        final, hand = proc["final"].get("map", {}), proc["final"].get("handover", {})
+        peak: dict[str, float] = {}
+        for sample in proc["samples"]:
+            for name, mb in sample["rss_mb"].items():
+                peak[name] = max(peak.get(name, 0.0), mb)
+        lines += [
+            f"Processes (`explorer serve --rate 0` + `inspector listen`, loopback Zenoh): serve exited "
+            f"{proc['serve_rc']} after {proc['wall_s']:.0f} s of wall time for the {f['mission_s']:.0f} s mission; the map "
+            f"node mapped {final.get('frames')} scans into {final.get('map_points', 0) / 1e6:.2f} M voxels; the handover "
+            f"node made version {hand.get('bundle_version')}, encoding {hand.get('tiles_encoded')} tiles and re-using "
+            f"{hand.get('tiles_reused')}; the Inspector fetched {(proc.get('inspector') or {}).get('fetched')} chunks. "
+            "Peak RSS MB: " + ", ".join(f"{name} {mb:.0f}" for name, mb in sorted(peak.items())) + ".",
+            "",
+        ]
+    graded = f.get("graded")
+    if graded is None:  # an earlier result: its bars with the limits of the time
+        graded = {
+            k: {
+                "value": v,
+                "bar": _OLD_LIMITS.get(k),
+                "met": v is not None and k in _OLD_LIMITS and v <= _OLD_LIMITS[k],
+            }
+            for k, v in f.get("bars", {}).items()
+        }
+    measured = f.get("measured", {})
+    earlier = "graded" not in f
+    head = (
+        "bar (the limits of the time, before bench/bars.py)" if earlier else "bar (bench/bars.py, fixed before the run)"
+    )
+    lines += [f"| {head} | measured | windows | bar |", "|---|---:|---|---:|"]
+    for key, g in graded.items():
+        value, bar = g["value"], g["bar"]
         shown = "n/a" if value is None else (f"{value:.0f}" if key.endswith("per_voxel") else f"{value:.4g}")
-        verdict = "" if bar is None or value is None else f" ({_verdict(value, bar)})"
-        lines.append(f"| {label} | {shown} | {'-' if bar is None else f'<= {bar:g}'}{verdict} |")
+        w = measured.get(key, {})
+        windows = (
+            f"minutes {w['first_minutes'][0]}-{w['first_minutes'][1]} vs {w['last_minutes'][0]}-{w['last_minutes'][1]}"
+            if "first_minutes" in w
+            else ""
+        )
+        verdict = "" if bar is None else f" ({'met' if g['met'] else '**missed**'})"
+        lines.append(
+            f"| {(_EARLIER_LABELS if earlier else {}).get(key) or _SCALE_LABELS.get(key, key)} | {shown} | {windows} | "
+            f"{'-' if bar is None else f'<= {bar:g}'}{verdict} |"
+        )
     return "\n".join(lines) + "\n"
 
 
-RENDERERS: dict[str, Callable[[Results], str]] = {"headline": headline_table, "scale": scale_tables}
+# --- docs/live.md -------------------------------------------------------------------------------
+
+LIVE_RESULT = "live-default-2min-oracle.json"
+
+
+def live_table(found: Results) -> str:
+    result = found.get(LIVE_RESULT)
+    if result is None:
+        return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
+    f = result.figures
+    runs = f["summaries"]
+    lines = [
+        f"From {_provenance(result)}; recording `{f['recording']}` ({f['duration_s']:.0f} s, "
+        f"{'looped' if f.get('looped') else 'not looped'}), overrides {', '.join(f'`{o}`' for o in f['overrides']) or 'none'}.",
+        "",
+        "| | " + " | ".join(s["segmenter"] for s in runs) + " |",
+        "|---|" + "---:|" * len(runs),
+    ]
+
+    def row(label: str, cell: Callable[[dict], str]) -> None:
+        lines.append(f"| {label} | " + " | ".join(cell(s) for s in runs) + " |")
+
+    row(
+        "scans in the bag / sent / mapped",
+        lambda s: f"{s['scans_in_bag']:,} / {s['frames_sent']:,} / {s['scans_mapped']:,}",
+    )
+    row("dropped for overflow (perceive)", lambda s: f"{s['dropped'].get('overflow', 0):,}")
+    row("segmented keyframes / geometry only", lambda s: f"{s['segmented']:,} / {s['geometry_only']:,}")
+    row(
+        "one segmentation p50 / p95 s",
+        lambda s: f"{s['segment_s'].get('p50_s', float('nan')):.2f} / {s['segment_s'].get('p95_s', float('nan')):.2f}",
+    )
+    labels = {
+        "geometry_latency_p95_s": "geometry-only scans: latency p95 s, worst poll",
+        "labelled_latency_p95_s": "labelled keyframes: latency p95 s, worst poll",
+        "min_keyframes_per_s": "labelled keyframes per s",
+        "map_rss_bytes_per_new_voxel": "map RSS growth per new map voxel, B",
+        "other_rss_ratio": "other processes' RSS, last / first window, worst",
+    }
+    for key, label in labels.items():
+        bar = next((s["bars"][key]["bar"] for s in runs if key in (s.get("bars") or {})), None)
+        if bar is None:
+            continue
+        row(
+            f"{label} (bar {'>=' if key.startswith('min_') else '<='} {bar:g})",
+            lambda s, k=key: (
+                _graded_cell(s["bars"][k]).split(" (bar")[0] + (" met" if s["bars"][k]["met"] else " **missed**")
+            ),
+        )
+    procs = sorted({p for s in runs for p in s["memory"]})
+    for proc in procs:
+        row(
+            f"RSS {proc} MiB, first -> last window",
+            lambda s, p=proc: (
+                f"{s['memory'][p]['first_max_mib']:.0f} -> {s['memory'][p]['last_max_mib']:.0f}"
+                if p in s["memory"]
+                else "-"
+            ),
+        )
+    row("load average, 1 min, mean", lambda s: f"{s['load1_mean']:.1f}")
+    return "\n".join(lines) + "\n"
+
+
+RENDERERS: dict[str, Callable[[Results], str]] = {
+    "live": live_table,
+    "headline": headline_table,
+    **{block: (lambda found, name=name: _scale_block(found.get(name))) for block, name in SCALE_RESULTS},
+}
 
 
 # --- the pages -----------------------------------------------------------------------------------
@@ -505,7 +948,7 @@ def render_page(text: str, found: Results) -> str:
 
 def quoted_sources() -> set[str]:
     """The result files the tables read."""
-    return {row.source for row in ROWS if row.source} | {"scale-10min-light.json"}
+    return {row.source for row in ROWS if row.source} | {name for _, name in SCALE_RESULTS} | {LIVE_RESULT}
 
 
 def main(argv: list[str] | None = None) -> int:

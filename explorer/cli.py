@@ -33,6 +33,12 @@ SetOption = Annotated[
 ]
 
 
+INPUT_HELP = (
+    "recording: rosbag2 folder (MCAP or sqlite3), ROS 1 .bag, KITTI odometry sequence / raw drive / object "
+    "frames folder, PJLab calibration folder, or a simulator output (bag/ + ground_truth.json); docs/own-data.md"
+)
+
+
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"explorer {__version__}")
@@ -128,9 +134,8 @@ def run(
         typer.Option(
             "--input",
             "-i",
-            help="rosbag2 folder, or a simulator output folder (bag/ + ground_truth.json)",
+            help=INPUT_HELP,
             exists=True,
-            file_okay=False,
         ),
     ],
     out: Annotated[
@@ -149,6 +154,14 @@ def run(
             "--model", help="CLIPSeg model bundle folder (with --segmenter clipseg)", exists=True, file_okay=False
         ),
     ] = None,
+    odometry: Annotated[
+        str | None,
+        typer.Option(
+            "--odometry",
+            help="where scan poses come from: topic (nav_msgs/Odometry), lidar (KISS-ICP on the scans) or none "
+            "(a static sensor); default: topic when the recording has one, else lidar",
+        ),
+    ] = None,
     config: ConfigOption = None,
     set_: SetOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
@@ -157,6 +170,7 @@ def run(
     import json
 
     from explorer.run import RunError, run_offline
+    from explorer.run_outcome import NothingMapped, damaged_line
 
     extra = []
     if prompt:
@@ -165,9 +179,13 @@ def run(
         extra.append(f"see.segmenter={segmenter}")
     if model:
         extra.append(f"see.model_dir={json.dumps(str(model))}")
+    if odometry:
+        extra.append(f"odometry.source={odometry}")
     cfg = _mission_config(config, set_, extra)
     try:
-        stats = run_offline(input, out, cfg, progress=not quiet)
+        stats = run_offline(input, out, cfg, progress=not quiet, say=lambda line: typer.echo(line, err=True))
+    except NothingMapped:
+        raise  # its own line: the cause and the fix
     except RunError as exc:
         raise typer.BadParameter(str(exc)) from exc
     counts, size = stats["counts"], stats["bytes"]
@@ -176,6 +194,9 @@ def run(
         f"{counts['areas']} areas; bundle {size['bundle_without_tiles']:,} B vs raw semantic cloud {size['raw_semantic_cloud']:,} B "
         f"({size['raw_over_bundle']:.0f}x) -> {out}"
     )
+    if stats["input_damage"]:
+        typer.echo(f"explorer: error: {damaged_line(stats['input_damage'], stats['frames'], out)}", err=True)
+        raise typer.Exit(2)
 
 
 @app.command("evaluate")
@@ -239,19 +260,62 @@ def sim(
     typer.echo("seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in result.seconds.items()))
 
 
+@app.command("sim-fleet")
+def sim_fleet(
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder: <robot>/bag, ground_truth.json; fleet.json")],
+    seed: Annotated[int, typer.Option("--seed", help="seed of the mine and its deposits")] = 0,
+    overlap_m: Annotated[float, typer.Option("--overlap", help="metres of drift A both robots drive")] = 20.0,
+    apart: Annotated[bool, typer.Option("--apart", help="routes that do not overlap (bravo stays on B)")] = False,
+    told: Annotated[bool, typer.Option("--told", help="bravo's start pose is told to the pipeline")] = False,
+    drift: Annotated[bool, typer.Option("--drift", help="odometry drift on both robots")] = False,
+    fleet_config: Annotated[
+        Path | None, typer.Option("--fleet-config", help="YAML FleetSimConfig (overrides the options above)")
+    ] = None,
+    set_: SetOption = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
+) -> None:
+    """Simulate a fleet: two (or, from --fleet-config, more) robots through one network mine (docs/fleet.md)."""
+    import yaml
+
+    from explorer.config import parse_override
+    from explorer.sim.fleet import FleetSimConfig, fleet_mine, simulate_fleet, two_robot_fleet
+
+    try:
+        if fleet_config is not None:
+            fleet = FleetSimConfig.model_validate(yaml.safe_load(fleet_config.read_text()))
+        else:
+            sets = dict(parse_override(t) for t in set_ or [])
+            mine = fleet_mine(seed=seed, **{k.removeprefix("sim."): v for k, v in sets.items()})
+            fleet = two_robot_fleet(mine, overlap_m=overlap_m, overlapping=not apart, told=told, drift=drift)
+    except ValueError as exc:  # pydantic's ValidationError is one
+        raise typer.BadParameter(str(exc)) from exc
+    record = simulate_fleet(fleet, out, progress=not quiet)
+    for robot in record["robots"]:
+        typer.echo(
+            f"{robot['name']}: {len(robot['deposits_seen'])} deposits seen, start pose told: {robot['start_pose_told']}"
+        )
+    typer.echo(f"driven overlap {record['driven_overlap_m']} m; {len(record['deposits'])} deposits in {out}/fleet.json")
+
+
 @app.command("bag-info")
 def bag_info(
-    path: Annotated[Path, typer.Argument(help="bag folder, or a simulation output folder holding bag/", exists=True)],
+    path: Annotated[
+        Path,
+        typer.Argument(help="a recording of any format `explorer run --input` takes (docs/own-data.md)", exists=True),
+    ],
+    config: ConfigOption = None,
+    set_: SetOption = None,
 ) -> None:
-    """List a bag's topics with message types, counts and rates."""
-    from explorer.datasets.rosbag import bag_summary
+    """What a recording holds (a bag's topics with types, counts and rates) and which streams a
+    run uses; exit 2 when it is damaged."""
+    from explorer.datasets.recording import info_lines
 
-    bag = path / "bag" if (path / "bag").is_dir() else path
-    rows = bag_summary(bag)
-    width = max((len(r["topic"]) for r in rows), default=5)
-    typer.echo(f"{'topic':<{width}}  {'type':<32} {'count':>7} {'rate_hz':>8}")
-    for r in rows:
-        typer.echo(f"{r['topic']:<{width}}  {r['type']:<32} {r['count']:>7} {r['rate_hz']:>8.2f}")
+    lines, damage = info_lines(path, _mission_config(config, set_, []))
+    for line in lines:
+        typer.echo(line)
+    if damage:
+        typer.echo(f"explorer: error: input damaged: {damage}; a run maps the frames before the damage", err=True)
+        raise typer.Exit(2)
 
 
 node_app = typer.Typer(no_args_is_help=True, help="Run one Explorer process on Zenoh.")
@@ -313,9 +377,7 @@ def _logging() -> None:
 def node_perceive(
     input: Annotated[
         Path | None,
-        typer.Option(
-            "--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False
-        ),
+        typer.Option("--input", "-i", help=INPUT_HELP + ", replayed", exists=True),
     ] = None,
     live: Annotated[
         bool, typer.Option("--live", help="consume live ROS 2 CDR messages from the Zenoh keys of nodes.ros_keys")
@@ -331,6 +393,12 @@ def node_perceive(
     ] = None,
     rate: Annotated[
         float | None, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as possible")
+    ] = None,
+    odometry: Annotated[
+        str | None,
+        typer.Option(
+            "--odometry", help="with --input: topic, lidar (KISS-ICP) or none; default topic if any, else lidar"
+        ),
     ] = None,
     config: ConfigOption = None,
     set_: SetOption = None,
@@ -354,7 +422,8 @@ def node_perceive(
         state,
         mission,
         secure,
-        [f"nodes.replay_rate={rate}"] if rate is not None else [],
+        ([f"nodes.replay_rate={rate}"] if rate is not None else [])
+        + ([f"odometry.source={odometry}"] if odometry else []),
     )
     run_perceive(cfg, input, stop_on_signals(), truth=truth)
 
@@ -399,9 +468,7 @@ _node_command(
 def serve(
     input: Annotated[
         Path,
-        typer.Option(
-            "--input", "-i", help="rosbag2 folder or simulator output to replay", exists=True, file_okay=False
-        ),
+        typer.Option("--input", "-i", help=INPUT_HELP + ", replayed", exists=True),
     ],
     rate: Annotated[float, typer.Option("--rate", help="replay speed, 1 = real time, 0 = as fast as possible")] = 1.0,
     exit_when_acked: Annotated[

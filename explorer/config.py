@@ -176,6 +176,11 @@ class LocateConfig(StageConfig):
     """Locate: LiDAR-camera pairing and projection (paper III-B)."""
 
     sync_slop_s: float = Field(0.05, gt=0.0, description="max |t_image - t_cloud| for a pair, seconds")
+    unpaired_scans: Literal["geometry", "drop"] = Field(
+        "geometry",
+        description="a scan no image pairs with (camera slower than the LiDAR): geometry: into the map without labels "
+        "(explorer run); drop: left out of the map",
+    )
     min_depth_m: float = Field(0.3, gt=0.0, description="points closer than this in front of the camera are dropped")
     max_depth_m: float = Field(40.0, gt=0.0, description="points farther than this are dropped")
     depth_test: bool = Field(True, description="reject points hidden behind a nearer surface in the same pixel")
@@ -279,6 +284,103 @@ class RelocaliseConfig(StageConfig):
     max_rmse_m: float = Field(0.1, gt=0.0, description="accept only if the pairs' RMSE is at most this")
     max_correction_m: float = Field(3.0, gt=0.0, description="accept only if the pose moves by at most this")
     max_correction_deg: float = Field(5.0, gt=0.0, description="and turns by at most this")
+
+
+class OdometryConfig(StageConfig):
+    """Where each scan's pose comes from (explorer/track/lidar_odometry.py): the recording's
+    odometry topic, LiDAR odometry (KISS-ICP, Vizzo et al., RA-L 2023) on the scans themselves,
+    or none (a static sensor: every scan at the origin). The KISS-ICP fields keep its published
+    defaults unless the docs say otherwise (docs/odometry.md)."""
+
+    source: Literal["auto", "topic", "lidar", "none"] = Field(
+        "auto",
+        description="auto: the odometry topic when the recording has one, else lidar; topic: nav_msgs/Odometry "
+        "(an error without one); lidar: KISS-ICP on the scans; none: every scan at the origin (a static sensor)",
+    )
+    max_range_m: float = Field(100.0, gt=0.0, description="KISS-ICP: points farther than this are not registered")
+    min_range_m: float = Field(0.0, ge=0.0, description="KISS-ICP: points nearer than this are not registered")
+    voxel_m: float | None = Field(
+        0.4,
+        gt=0.0,
+        description="KISS-ICP local map voxel, metres; null: max_range_m / 100 (its default, 1 m, drifts in a 4 m drift)",
+    )
+    max_points_per_voxel: int = Field(20, ge=1, description="KISS-ICP: points kept per local-map voxel")
+    deskew: bool = Field(True, description="undo the sensor's motion within a scan that carries per-point times")
+    initial_threshold_m: float = Field(
+        0.5,
+        gt=0.0,
+        description="KISS-ICP adaptive threshold's starting value, metres (its default 2.0 is for cars; at a walking robot's "
+        "0.1 m per scan it hardly adapts, and 2.0 slid 0.2 m along a drift)",
+    )
+    min_motion_m: float = Field(
+        0.1, ge=0.0, description="KISS-ICP: a prediction error below this does not adapt the threshold"
+    )
+    fixed_threshold_m: float | None = Field(
+        None,
+        gt=0.0,
+        description="KISS-ICP: a fixed correspondence threshold instead of the adaptive one; null: adaptive",
+    )
+    max_iterations: int = Field(500, ge=1, description="KISS-ICP: ICP iterations per scan at most")
+    convergence: float = Field(1e-4, gt=0.0, description="KISS-ICP: ICP stops when the update is below this")
+    threads: int = Field(0, ge=0, description="KISS-ICP worker threads; 0: all cores")
+
+
+class AlignConfig(StageConfig):
+    """This Explorer's frame in the mission (issue 23, part 4; explorer/fleet/align.py). The
+    default is a shared mission frame: the odometry started from a surveyed pose, `world_from_odom`
+    (4x4, mission world from this Explorer's odometry frame; identity: the odometry frame is the
+    mission frame). When the start was not surveyed, the map is registered to the map of
+    `reference_explorer` where the two overlap: a global match of FPFH features (RANSAC), then
+    point-to-plane ICP coarse to fine (track/relocalise.register_scan's checks), accepted only when
+    the pairs pin the translation in all three directions."""
+
+    world_from_odom: list[list[float]] = Field(
+        default_factory=lambda: [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ],
+        description="4x4 row-major: mission world from this Explorer's odometry frame (the surveyed start pose)",
+    )
+    surveyed: bool = Field(
+        True, description="false: world_from_odom is unknown and the map is registered to reference_explorer's"
+    )
+    reference_explorer: str = Field(
+        "", description="the Explorer whose map (in the mission frame) this one registers to"
+    )
+    reference_run: str = Field(
+        "", description="explorer run: the reference Explorer's run folder (its map.pcd and bundle) to register to"
+    )
+    coarse_voxel_m: float = Field(0.3, gt=0.0, description="both maps are downsampled to this for the global match")
+    voxel_m: float = Field(0.15, gt=0.0, description="and to this for ICP")
+    feature_radius_m: float = Field(1.5, gt=0.0, description="FPFH neighbourhood for the global match")
+    ransac_distance_m: float = Field(0.6, gt=0.0, description="RANSAC inlier distance of the global match")
+    ransac_iterations: int = Field(200_000, ge=1000, description="RANSAC trials of the global match")
+    overlap_margin_m: float = Field(
+        1.0, gt=0.0, description="after the global match, points within this of the other map form the overlap"
+    )
+    min_overlap_points: int = Field(
+        1500, ge=3, description="fewer downsampled points in the overlap: refused (too little overlap)"
+    )
+    max_correspondence_m: list[float] = Field(
+        default_factory=lambda: [1.0, 0.4, 0.15],
+        min_length=1,
+        description="ICP pair distance per round, coarse to fine",
+    )
+    max_iterations: int = Field(50, ge=1, description="ICP iterations per round")
+    normal_radius_m: float = Field(0.75, gt=0.0, description="neighbourhood of the reference map's normals")
+    min_constraint: float = Field(
+        0.05,
+        ge=0.0,
+        le=1.0 / 3.0,
+        description="every direction of translation must be pinned: smallest eigenvalue of mean(n n^T) over the "
+        "pairs' normals at least this (a straight drift's axis gives 0.003-0.006; docs/fleet.md, Frames)",
+    )
+    min_fitness: float = Field(
+        0.8, ge=0.0, le=1.0, description="fraction of the overlap on the other map after ICP (docs/fleet.md, Frames)"
+    )
+    max_rmse_m: float = Field(0.1, gt=0.0, description="RMSE of the ICP pairs at the finest round")
 
 
 class ModelConfig(StageConfig):
@@ -687,6 +789,42 @@ class Ros2OutputConfig(StageConfig):
     label_height_m: float = Field(0.25, gt=0.0, description="text height of the deposit labels, metres")
 
 
+class MergeConfig(StageConfig):
+    """A deposit two Explorers saw, planned once (explorer/fleet/merge.py): when two Explorers'
+    polygons, in the mission frame, are one deposit."""
+
+    enabled: bool = Field(True, description="off: every Explorer's polygons are planned as they come")
+    min_overlap: float = Field(
+        0.2, gt=0.0, le=1.0, description="in-plane intersection over the smaller polygon's area at least this"
+    )
+    max_normal_deg: float = Field(45.0, gt=0.0, le=180.0, description="normals at most this far apart, degrees")
+    max_plane_gap_m: float = Field(0.5, gt=0.0, description="centroids at most this far apart along the normal")
+
+
+class FleetRegisterConfig(StageConfig):
+    """A fleet Inspector registering an Explorer's map itself (docs/fleet.md, Frames): an Explorer
+    whose bundle says its start was not surveyed (alignment refused, `not_registered`) is
+    registered to the reference Explorer's received map (explorer/fleet/align.register_maps, off the
+    receiver threads) and planned in the mission frame by the result."""
+
+    enabled: bool = Field(True, description="register not-surveyed Explorers' maps here; off: they stay unplanned")
+    reference_explorer: str = Field(
+        "",
+        description="the Explorer to register to (its bundle must carry a surveyed alignment, or none); '': the "
+        "lowest Explorer id whose bundle does",
+    )
+    min_changed_tiles: int = Field(
+        3,
+        ge=1,
+        description="register an Explorer again once this many of its or the reference's tiles are new, changed or "
+        "gone since its last registration (each registration is seconds of CPU)",
+    )
+    align: AlignConfig = Field(
+        default_factory=AlignConfig,
+        description="the registration's parameters (its world_from_odom, surveyed and reference fields are not used)",
+    )
+
+
 class InspectorConfig(StageConfig):
     """Inspector: stand-off and coverage poses."""
 
@@ -705,6 +843,13 @@ class InspectorConfig(StageConfig):
     )
     ros2: Ros2OutputConfig = Field(
         default_factory=Ros2OutputConfig, description="ROS 2 outputs on Zenoh (docs/ros2.md)"
+    )
+    merge: MergeConfig = Field(
+        default_factory=MergeConfig, description="a fleet: deposits two Explorers saw, planned once (docs/fleet.md)"
+    )
+    registration: FleetRegisterConfig = Field(
+        default_factory=FleetRegisterConfig,
+        description="a fleet: maps of Explorers whose start was not surveyed, registered here (docs/fleet.md)",
     )
 
 
@@ -756,6 +901,8 @@ class MissionConfig(StageConfig):
     locate: LocateConfig = Field(default_factory=LocateConfig)
     track: TrackConfig = Field(default_factory=TrackConfig)
     relocalise: RelocaliseConfig = Field(default_factory=RelocaliseConfig)
+    odometry: OdometryConfig = Field(default_factory=OdometryConfig)
+    align: AlignConfig = Field(default_factory=AlignConfig)
     model: ModelConfig = Field(default_factory=ModelConfig)
     plan: PlanConfig = Field(default_factory=PlanConfig)
     handover: HandoverConfig = Field(default_factory=HandoverConfig)

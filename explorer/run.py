@@ -1,5 +1,7 @@
-"""`explorer run`: the whole Explorer pipeline offline, from a rosbag2 recording to the handover
-bundle, with a progress bar, checkpoints and resume.
+"""`explorer run`: the whole Explorer pipeline offline, from a recording (any format
+`explorer.datasets.detect` knows) to the handover bundle, with a progress bar, checkpoints and
+resume. A run that maps nothing fails without writing a map; one whose input is damaged maps
+the frames before the damage and says where it stopped (`explorer.run_outcome`).
 
 Outputs in OUT/: handover.msgpack (the HandoverBundle), handover.json (same, arrays as lists),
 map.pcd (accumulated map), chunks/ (its tiles, as the handover serves them), semantic_map.pcd (mineral points of every deposit with confidence,
@@ -30,6 +32,7 @@ from explorer.inputs import InputError, make_segmenter, resolve_input
 from explorer.map_checkpoint import CHECKPOINT_DIR, config_digest
 from explorer.miss_trace import MissTrace
 from explorer.pipeline import Mapping, Perception, PipelineError, to_schema
+from explorer.track.lidar_odometry import OdometryError, odometry_frames
 from schema import codec
 from schema.messages import HandoverBundle
 
@@ -41,11 +44,15 @@ log = logging.getLogger(__name__)
 RunError = InputError
 
 
-def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bool = True) -> dict[str, Any]:
-    """Run the pipeline over a recording, resuming from OUT/checkpoint/ when present."""
+def run_offline(
+    input_path: Path, out: Path, config: MissionConfig, progress: bool = True, say=log.info
+) -> dict[str, Any]:
+    """Run the pipeline over a recording, resuming from OUT/checkpoint/ when present. say: where
+    the run's first line (the odometry it uses) goes."""
     from tqdm import tqdm
 
-    from explorer.datasets.rosbag import open_recording
+    from explorer.datasets.recording import open_recording
+    from explorer.run_outcome import SkipLog, check_mapped
 
     bag, truth = resolve_input(input_path)
     out.mkdir(parents=True, exist_ok=True)
@@ -65,36 +72,70 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
     errors = errors or {}
     every = config.track.checkpoint_every_frames
     saves = bytes_written = 0
+    skips, placed, seen = SkipLog(), 0, 0
     t_start = time.perf_counter()
+    geometry_only = 0
     with open_recording(bag, config) as dataset:
+        try:
+            scans, odometry_source, odometry_counts = odometry_frames(dataset, config, say)
+        except OdometryError as exc:
+            raise RunError(str(exc)) from exc
+        if config.locate.unpaired_scans == "drop":
+            scans = (f for f in scans if f.image is not None)
         frames = tqdm(
-            dataset.frames(),
+            scans,
             desc=f"explorer run ({getattr(segmenter, 'name', type(segmenter).__name__)})",
             unit="frame",
             disable=not progress,
         )
+        # Scans are counted over every scan (the map's frame count, checkpoints), images over the
+        # paired ones only: the segmenter's per-image draws (the oracle's) and so the labels are
+        # those of the paired images whatever scans come between them.
+        image_index = -1
         for index, frame in enumerate(frames):
+            image_index += int(frame.image is not None)
+            seen = index + 1
             if index < mapping.frames_done:
                 continue  # done before the checkpoint
             try:
-                scan = perception.perceive(frame, index)
+                if frame.image is None:  # no image paired with this scan: geometry, no labels
+                    scan = perception.geometry_only(frame, index)
+                else:
+                    scan = dataclasses.replace(perception.perceive(frame, image_index), index=index)
                 result = mapping.integrate(scan)
+                placed += 1
+                geometry_only += int(frame.image is None)
                 if trace is not None and scan.truth is not None:
                     trace.add(scan.truth, scan.cloud["S"], result.observed)
             except (PipelineError, ValueError) as exc:
                 errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
                 mapping.frames_done = index + 1
-                log.warning("frame %d skipped: %s", index, exc)
+                skips.skipped(index, exc)
             if mapping.frames_done % every == 0:
                 written = map_checkpoint.save(checkpoint, mapping, digest, errors)
                 saves, bytes_written = saves + 1, bytes_written + written.bytes_written
         sync = dataset.sync_stats
+        try:  # no scan placed: no result to write (and no checkpoint to resume)
+            check_mapped(len(mapping.world_map.points()), placed, seen, skips, dataset, input_path.name)
+        except RunError:
+            shutil.rmtree(checkpoint, ignore_errors=True)
+            raise
+        damage = dataset.damage
     polygons = mapping.polygons()
     graph = mapping.scene_graph(polygons, mine_id=bag.parent.name if bag.name == "bag" else bag.name)
     scene_graph, inspection_polygons = to_schema(graph, mapping)
     tiles = store_map_tiles(mapping.world_map.points(), config.handover, ChunkStore(out / "chunks"))
+    alignment = run_alignment(config, mapping.world_map.points())
     bundle = make_bundle(
-        1, config.mission_id, config.robot_id, time.time_ns(), scene_graph, inspection_polygons, tiles, config.handover
+        1,
+        config.mission_id,
+        config.robot_id,
+        time.time_ns(),
+        scene_graph,
+        inspection_polygons,
+        tiles,
+        config.handover,
+        alignment=alignment,
     )
     stats = write_outputs(out, mapping, bundle, polygons)
     if trace is not None:
@@ -107,17 +148,49 @@ def run_offline(input_path: Path, out: Path, config: MissionConfig, progress: bo
             "segmenter": getattr(segmenter, "name", type(segmenter).__name__),
             "input": str(bag),
             "frames": mapping.frames_done,
+            "input_format": getattr(dataset, "kind", None),
+            "input_damage": damage,
             "resumed_at_frame": resumed_at,
             "frame_errors": errors,
             "sync": vars(sync) if sync is not None else None,
             "wall_s": time.perf_counter() - t_start,
             "checkpoint": {"saves": saves, "bytes_written": bytes_written},
             "relocalise": dataclasses.asdict(mapping.relocalisation),
+            "odometry": {"source": odometry_source, **dataclasses.asdict(odometry_counts)},
+            # Scans this run put into the map, and of them those without a paired image.
+            "scans_integrated": placed,
+            "geometry_only_scans": geometry_only,
+            "alignment": bundle.alignment.model_dump(mode="json") if bundle.alignment else None,
         }
     )
     (out / "stats.json").write_text(json.dumps(stats, indent=1))
     shutil.rmtree(checkpoint, ignore_errors=True)
     return stats
+
+
+def run_alignment(config: MissionConfig, map_odom: np.ndarray):
+    """The bundle's FrameAlignment (explorer/fleet/align.py): the surveyed world_from_odom, or this
+    map registered to the reference Explorer's, read from its run folder (`align.reference_run`:
+    its map.pcd, odometry frame, put in the mission frame by its own bundle's alignment)."""
+    from explorer.fleet.align import explorer_alignment, frame_alignment
+
+    reference = None
+    if not config.align.surveyed and config.align.reference_run:
+        from explorer.pcd import read_pcd
+
+        folder = Path(config.align.reference_run)
+        ref_bundle = codec.decode_as((folder / "handover.msgpack").read_bytes(), HandoverBundle)
+        fields = read_pcd(folder / "map.pcd")
+        reference = np.column_stack([fields["x"], fields["y"], fields["z"]]).astype(np.float64)
+        if ref_bundle.alignment is not None:
+            if ref_bundle.alignment.status == "refused":
+                raise RunError(f"{folder}: the reference Explorer's own alignment was refused")
+            T = np.asarray(ref_bundle.alignment.world_from_odom, np.float64)
+            reference = reference @ T[:3, :3].T + T[:3, 3]
+    result = explorer_alignment(config.align, map_odom, reference)
+    if result.status == "refused":
+        log.warning("alignment refused (%s): %s", result.reason, result.detail)
+    return frame_alignment(result, config.align.reference_explorer)
 
 
 def _miss_trace(config: MissionConfig, truth: Path, mapping: Mapping) -> MissTrace:

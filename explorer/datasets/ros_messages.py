@@ -91,16 +91,17 @@ def label_image(msg) -> np.ndarray:
 
 
 def camera_model(msg) -> CameraModel:
-    """sensor_msgs/CameraInfo -> CameraModel (plumb_bob, rational_polynomial, equidistant)."""
+    """sensor_msgs/CameraInfo (ROS 2 or ROS 1) -> CameraModel (plumb_bob, rational_polynomial, equidistant)."""
     model = DISTORTION_ALIASES.get(msg.distortion_model)
     if model is None:
         raise MessageError(
             f"unsupported distortion_model {msg.distortion_model!r}; supported: {sorted(DISTORTION_ALIASES)}"
         )
-    d = np.asarray(msg.d, dtype=np.float64)
+    # ROS 2 names the arrays d, k; ROS 1 (a .bag read by rosbags) D, K.
+    d = np.asarray(msg.d if hasattr(msg, "d") else msg.D, dtype=np.float64)
     if model == "plumb_bob" and d.size == 0:
         model = "none"
-    K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
+    K = np.asarray(msg.k if hasattr(msg, "k") else msg.K, dtype=np.float64).reshape(3, 3)
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise MessageError(f"CameraInfo has no intrinsics (K = {K.ravel().tolist()})")
     return CameraModel(width=int(msg.width), height=int(msg.height), K=K, distortion_model=model, distortion=d)
@@ -160,3 +161,24 @@ def transform_matrix(tf) -> np.ndarray:
 def pose_matrix(pose) -> np.ndarray:
     """geometry_msgs/Pose -> (4, 4) float64."""
     return _rigid(pose.orientation, pose.position)
+
+
+# Per-point time fields of common LiDAR drivers: Ouster `t` (uint32 ns after the scan's stamp),
+# Velodyne `time` (float32 s after it), Hesai `timestamp` (float64 absolute s), Livox
+# `offset_time` / `timestamp` (ns). The first one present is used.
+POINT_TIME_FIELDS = ("t", "time", "timestamp", "time_stamp", "offset_time")
+
+
+def point_times(msg, keep: np.ndarray, stamp_ns: int) -> np.ndarray | None:
+    """PointCloud2 -> (K,) float64 seconds after stamp_ns of the kept points (keep from
+    `cloud_xyz`), or None without a time field. Integer fields are nanoseconds, floats seconds;
+    values beyond a day are absolute and made relative to the stamp."""
+    arr = cloud_fields(msg)
+    name = next((n for n in POINT_TIME_FIELDS if n in (arr.dtype.names or ())), None)
+    if name is None:
+        return None
+    raw = arr[name][keep]
+    seconds = raw.astype(np.float64) * (1e-9 if np.issubdtype(raw.dtype, np.integer) else 1.0)
+    if seconds.size and float(np.nanmax(np.abs(seconds))) > 86400.0:
+        seconds = seconds - stamp_ns * 1e-9
+    return seconds

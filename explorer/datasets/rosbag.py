@@ -77,8 +77,8 @@ class RosbagDataset:
         if not self.path.exists():
             raise BagError(f"bag {self.path} does not exist")
         self.slop_ns = int(round(slop_s * 1e9))
-        self._reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
-        self._reader.open()
+        self.damage: str | None = None  # where reading stopped early (a damaged or truncated file)
+        self._reader = _open_reader(self.path, self)
         self.topic_types = {c.topic: c.msgtype for c in self._reader.connections}
         self.topics = self._resolve_topics(topics or BagTopics())
         self.camera = self._read_camera_info()
@@ -130,13 +130,29 @@ class RosbagDataset:
         )
 
     def _messages(self, *topics: str | None):
+        """(topic, message) of `topics` in time order, up to the first message that does not read
+        (a damaged file: `damage` says where; what came before is yielded)."""
         conns = [c for c in self._reader.connections if c.topic in {t for t in topics if t}]
-        for conn, _, raw in self._reader.messages(connections=conns):
-            yield conn.topic, self._reader.deserialize(raw, conn.msgtype)
+        messages = iter(self._reader.messages(connections=conns))
+        while True:
+            try:
+                conn, _, raw = next(messages)
+                msg = self._reader.deserialize(raw, conn.msgtype)
+            except StopIteration:
+                break
+            except Exception as exc:  # noqa: BLE001 - only reading and decoding the file's bytes is in here
+                self.damage = self.damage or f"{self.path.name} is damaged: {type(exc).__name__}: {exc}"
+                return
+            yield conn.topic, msg
+        salvaged = getattr(self._reader, "damage", None)
+        if salvaged is not None:
+            self.damage = self.damage or f"{self.path.name} is damaged: {salvaged}"
 
     def _read_camera_info(self) -> CameraModel:
         for _, msg in self._messages(self.topics.camera_info):
             return rm.camera_model(msg)
+        if self.damage:
+            raise BagError(f"{self.damage}; no camera_info message before the damage")
         raise BagError(f"camera_info topic {self.topics.camera_info!r} has no messages")
 
     def _read_tf_static(self) -> TransformTree:
@@ -176,6 +192,23 @@ class RosbagDataset:
                 self._base_frame = samples[0].child_frame_id
         return self._odom
 
+    @property
+    def has_odometry(self) -> bool:
+        """The bag has an odometry topic (nav_msgs/Odometry)."""
+        return self.topics.odom is not None
+
+    def T_base_lidar(self, lidar_frame: str) -> np.ndarray | None:
+        """(4, 4) LiDAR mounting on the robot's base from /tf_static (the odometry's child frame,
+        else base_link or base_footprint), or None when the bag names no base."""
+        for base in (self._base_frame, "base_link", "base_footprint"):
+            if base is None:
+                continue
+            try:
+                return self.tf.lookup(base, lidar_frame)
+            except KeyError:
+                continue
+        return None
+
     # ---- frames -------------------------------------------------------------------------
     def T_camera_lidar(self, camera_frame: str, lidar_frame: str) -> np.ndarray:
         try:
@@ -183,27 +216,31 @@ class RosbagDataset:
         except KeyError as exc:
             raise BagError(f"no /tf_static chain from {lidar_frame!r} to {camera_frame!r}: {exc}") from None
 
-    def frames(self) -> Iterator[SensorFrame]:
-        """Paired camera + LiDAR frames in time order."""
+    def frames(self, unpaired: bool = False) -> Iterator[SensorFrame]:
+        """Paired camera + LiDAR frames in time order; with `unpaired`, every scan, those no
+        image pairs with as frames with image None (geometry only), in their place in time."""
         odom = self.pose_buffer()
-        sync: ApproximateTimeSync = ApproximateTimeSync(slop_ns=self.slop_ns)
+        sync: ApproximateTimeSync = ApproximateTimeSync(slop_ns=self.slop_ns, emit_unpaired=unpaired)
         self.sync_stats = sync.stats
         pending_labels: dict[int, np.ndarray] = {}
         pending_images: dict[int, CameraImage] = {}
         T_cl_cache: dict[tuple[str, str], np.ndarray] = {}
         t = self.topics
 
-        def make_frame(image: CameraImage, cloud: LidarCloud) -> SensorFrame:
-            key = (image.frame_id, cloud.frame_id)
-            if key not in T_cl_cache:
-                T_cl_cache[key] = self.T_camera_lidar(*key)
+        def make_frame(image: CameraImage | None, cloud: LidarCloud) -> SensorFrame:
+            T_camera_lidar = None
+            if image is not None:
+                key = (image.frame_id, cloud.frame_id)
+                if key not in T_cl_cache:
+                    T_cl_cache[key] = self.T_camera_lidar(*key)
+                T_camera_lidar = T_cl_cache[key]
             T_wl = None
             if odom is not None:
                 try:
                     T_wl = odom.at(cloud.stamp_ns) @ self.tf.lookup(self._base_frame, cloud.frame_id)
                 except PoseError:
                     pass  # a scan outside the odometry span has no world pose
-            return SensorFrame(image=image, cloud=cloud, T_camera_lidar=T_cl_cache[key], T_world_lidar=T_wl)
+            return SensorFrame(image=image, cloud=cloud, T_camera_lidar=T_camera_lidar, T_world_lidar=T_wl)
 
         for topic, msg in self._messages(t.image, t.cloud, t.labels):
             stamp = rm.stamp_ns(msg.header)
@@ -230,9 +267,13 @@ class RosbagDataset:
                         pending_images.pop(min(pending_images))
                 pairs = sync.push_image(stamp, img)
             else:
-                pts, inten, _ = rm.cloud_xyz(msg)
+                pts, inten, keep = rm.cloud_xyz(msg)
                 cloud = LidarCloud(
-                    stamp_ns=stamp, points=pts, frame_id=self._lidar_frame or msg.header.frame_id, intensity=inten
+                    stamp_ns=stamp,
+                    points=pts,
+                    frame_id=self._lidar_frame or msg.header.frame_id,
+                    intensity=inten,
+                    times=rm.point_times(msg, keep, stamp),
                 )
                 pairs = sync.push_cloud(stamp, cloud)
             for image, cloud in pairs:
@@ -242,6 +283,27 @@ class RosbagDataset:
 
     def __iter__(self) -> Iterator[SensorFrame]:
         return self.frames()
+
+
+def _open_reader(path: Path, dataset: RosbagDataset):
+    """`AnyReader` on the bag, or, where its index does not read (a truncated or damaged file),
+    `salvage.SalvageReader` walking it front to back (`dataset.damage` says so)."""
+    from explorer.datasets.salvage import SalvageError, salvage_reader
+
+    try:
+        reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        reader.open()
+        return reader
+    except Exception as exc:  # noqa: BLE001 - rosbags', sqlite's and the decompressors' errors alike
+        opened = exc
+    try:
+        salvaged = salvage_reader(path)
+    except (SalvageError, OSError):
+        raise opened from None
+    if not salvaged.connections:
+        raise opened
+    dataset.damage = f"{path.name} is damaged: " + (salvaged.damage or f"its index does not read ({opened})")
+    return salvaged
 
 
 def bag_summary(path: Path | str) -> list[dict]:
