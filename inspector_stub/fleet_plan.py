@@ -25,16 +25,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from explorer.config import InspectorConfig
-from inspector_stub.node import areas_to_plan
+from inspector_stub.node import areas_to_plan, standoff_target
 from inspector_stub.standoff import plan_targets
 from schema.messages import (
-    DepositSource,
     ExplorerVersion,
     HandoverBundle,
     InspectionPolygon,
     StandoffPlan,
-    StandoffTarget,
-    Viewpoint,
 )
 
 
@@ -158,21 +155,6 @@ def plan_fleet(bundles: Mapping[str, HandoverBundle], inspector_id: str, config:
     out = []
     for t in targets:
         explorer, p, _, _ = polygons[t.index]
-        out.append(
-            StandoffTarget(
-                deposit_id=p.deposit_id,
-                part=p.part,
-                area_id=p.area_id,
-                order=t.order,
-                position=t.position,
-                orientation_xyzw=t.orientation_xyzw,
-                heading=t.heading,
-                standoff_m=config.eta_m,
-                viewpoints=[Viewpoint(position=v, orientation_xyzw=t.orientation_xyzw) for v in t.viewpoints],
-                sources=[
-                    DepositSource(explorer_id=e, deposit_id=d)
-                    for e, d in (sources or {}).get((explorer, p.deposit_id, p.part), [(explorer, p.deposit_id)])
-                ],
-            )
-        )
+        named = (sources or {}).get((explorer, p.deposit_id, p.part), [(explorer, p.deposit_id)])
+        out.append(standoff_target(t, p, config.eta_m, named))
     return FleetPlan(plan.model_copy(update={"targets": out}), shares)

@@ -36,7 +36,7 @@ from inspector_stub.receiver import InspectorReceiver, VersionRecord
 from inspector_stub.ros2_out import TileCloud
 from inspector_stub.standoff import plan_targets
 from schema import codec
-from schema.messages import HandoverBundle, StandoffPlan, StandoffTarget, Viewpoint
+from schema.messages import DepositSource, HandoverBundle, StandoffPlan, StandoffTarget, Viewpoint
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +58,23 @@ def areas_to_plan(
     if inspector_index is not None:
         return None, sorted(a.area_id for a in bundle.scene_graph.areas if a.assigned_inspector == inspector_index)
     return None, all_areas
+
+
+def standoff_target(planned, polygon, standoff_m: float, sources: list | None = None) -> StandoffTarget:
+    """The plan's entry for one `plan_targets` result `planned` on `polygon` (its deposit, part and
+    area), `sources` = (explorer, deposit id) pairs it was planned for (a fleet; None: none named)."""
+    return StandoffTarget(
+        deposit_id=polygon.deposit_id,
+        part=polygon.part,
+        area_id=polygon.area_id,
+        order=planned.order,
+        position=planned.position,
+        orientation_xyzw=planned.orientation_xyzw,
+        heading=planned.heading,
+        standoff_m=standoff_m,
+        viewpoints=[Viewpoint(position=v, orientation_xyzw=planned.orientation_xyzw) for v in planned.viewpoints],
+        sources=[DepositSource(explorer_id=e, deposit_id=d) for e, d in sources or []],
+    )
 
 
 def plan_bundle(
@@ -92,22 +109,7 @@ def plan_bundle(
         config.eta_m,
         config.footprint_m,
     )
-    targets = []
-    for t in planned:
-        p = polygons[t.index]
-        targets.append(
-            StandoffTarget(
-                deposit_id=p.deposit_id,
-                part=p.part,
-                area_id=p.area_id,
-                order=t.order,
-                position=t.position,
-                orientation_xyzw=t.orientation_xyzw,
-                heading=t.heading,
-                standoff_m=config.eta_m,
-                viewpoints=[Viewpoint(position=v, orientation_xyzw=t.orientation_xyzw) for v in t.viewpoints],
-            )
-        )
+    targets = [standoff_target(t, polygons[t.index], config.eta_m) for t in planned]
     return StandoffPlan(
         mission_id=bundle.mission_id,
         inspector_id=inspector_id,
