@@ -100,46 +100,31 @@ def recording_versions(recording: Path, overrides: list[str], work: Path):
     `nodes.publish_every_frames`, bench/scale.py's offline run): (version, {tile name: (content hash,
     decoded points, chunk bytes)} of the bundle's tiles whose chunk the previous version did not
     name), decoded from the handover's own chunk store as the Inspector decodes what it fetched."""
-    from explorer.datasets.rosbag import open_recording
-    from explorer.inputs import make_segmenter, resolve_input
-    from explorer.nodes.handover_core import HandoverCore
-    from explorer.nodes.map_core import MapCore
-    from explorer.nodes.perceive_core import scan_messages
-    from explorer.pipeline import Perception, PipelineError
+    from bench.scale import offline_cores, perceived_scans
 
-    config = load_config(
-        None, [f"nodes.state_dir={json.dumps(str(work / 'state'))}", "model.ransac_backend=numpy", *overrides]
-    )
-    bag, truth = resolve_input(recording)
-    perception = Perception(config, make_segmenter(config, truth))
-    mapper, handover = MapCore(config), HandoverCore(config)
+    config, bag, perception, mapper, handover = offline_cores(recording, overrides, work)
     named: dict[str, str] = {}  # tile -> content hash of the last version
-    with open_recording(bag, config) as dataset:
-        for index, frame in enumerate(dataset.frames()):
-            try:
-                scan = perception.perceive(frame, index)
-            except PipelineError:
-                continue
-            mapper.integrate(index, *scan_messages(scan, perception.prompts, perception.segmenter_description))
-            if mapper.mapping.frames_done % config.nodes.publish_every_frames:
-                continue
-            for out in mapper.publish():
-                if out.channel == "map":
-                    handover.take_tiles(out.message, out.seq)
-                elif out.channel == "scene_graph":
-                    handover.take_graph(out.message, out.seq)
-            bundle, _ = handover.make_version()
-            if bundle is None:
-                continue
-            changed = {}
-            for t in bundle.tiles:
-                if named.get(t.tile_key) != t.content_hash:
-                    blob = handover.store.get(t.content_hash)
-                    points = decode_tile(key_from_str(t.tile_key), blob, bundle.codec.tile_size_m)[0]
-                    changed[t.tile_key] = (t.content_hash, points, len(blob))
-            named = {t.tile_key: t.content_hash for t in bundle.tiles}
-            print(f"  scan {index}: version {bundle.bundle_version}", flush=True)
-            yield bundle.bundle_version, changed
+    for index, cloud, odom in perceived_scans(bag, config, perception):
+        mapper.integrate(index, cloud, odom)
+        if mapper.mapping.frames_done % config.nodes.publish_every_frames:
+            continue
+        for out in mapper.publish():
+            if out.channel == "map":
+                handover.take_tiles(out.message, out.seq)
+            elif out.channel == "scene_graph":
+                handover.take_graph(out.message, out.seq)
+        bundle, _ = handover.make_version()
+        if bundle is None:
+            continue
+        changed = {}
+        for t in bundle.tiles:
+            if named.get(t.tile_key) != t.content_hash:
+                blob = handover.store.get(t.content_hash)
+                points = decode_tile(key_from_str(t.tile_key), blob, bundle.codec.tile_size_m)[0]
+                changed[t.tile_key] = (t.content_hash, points, len(blob))
+        named = {t.tile_key: t.content_hash for t in bundle.tiles}
+        print(f"  scan {index}: version {bundle.bundle_version}", flush=True)
+        yield bundle.bundle_version, changed
 
 
 def main() -> None:

@@ -60,27 +60,48 @@ def _minute(stamp_ns: int, t0_ns: int) -> int:
     return int((stamp_ns - t0_ns) // 60_000_000_000)
 
 
-def offline(recording: Path, overrides: list[str], work: Path, probe_every_min: int = 5) -> dict:
-    """Per minute of mission: scans, CPU per scan (median, p95), checkpoint bytes, versions with
-    their CPU, tiles encoded and new chunk bytes, RSS; plus full-encode vs no-change versions."""
+def offline_cores(recording: Path, overrides: list[str], work: Path):
+    """The mission config (state under `work`, numpy RANSAC, `overrides`), the recording's bag, and
+    the Explorer's cores on it: (config, bag, Perception, MapCore, HandoverCore), as the processes
+    would run them in one process without Zenoh."""
     from explorer.config import load_config
-    from explorer.datasets.rosbag import open_recording
-    from explorer.handover.bundle import store_map_tiles
-    from explorer.handover.chunk_store import ChunkStore
     from explorer.inputs import make_segmenter, resolve_input
     from explorer.nodes.handover_core import HandoverCore
     from explorer.nodes.map_core import MapCore
-    from explorer.nodes.perceive_core import scan_messages
-    from explorer.pipeline import Perception, PipelineError
-    from schema import codec
-    from schema.messages import AugmentedCloud, MapTiles, Odometry, SceneGraph
+    from explorer.pipeline import Perception
 
     config = load_config(
         None, [f"nodes.state_dir={json.dumps(str(work / 'state'))}", "model.ransac_backend=numpy", *overrides]
     )
     bag, truth = resolve_input(recording)
-    perception = Perception(config, make_segmenter(config, truth))
-    mapper, handover = MapCore(config), HandoverCore(config)
+    return config, bag, Perception(config, make_segmenter(config, truth)), MapCore(config), HandoverCore(config)
+
+
+def perceived_scans(bag: Path, config, perception):
+    """(frame index, AugmentedCloud, Odometry) of every frame of `bag` perception placed, as the
+    perceive node sends them (frames it refuses are left out, as the node counts and drops them)."""
+    from explorer.datasets.rosbag import open_recording
+    from explorer.nodes.perceive_core import scan_messages
+    from explorer.pipeline import PipelineError
+
+    with open_recording(bag, config) as dataset:
+        for index, frame in enumerate(dataset.frames()):
+            try:
+                scan = perception.perceive(frame, index)
+            except PipelineError:
+                continue
+            yield (index, *scan_messages(scan, perception.prompts, perception.segmenter_description))
+
+
+def offline(recording: Path, overrides: list[str], work: Path, probe_every_min: int = 5) -> dict:
+    """Per minute of mission: scans, CPU per scan (median, p95), checkpoint bytes, versions with
+    their CPU, tiles encoded and new chunk bytes, RSS; plus full-encode vs no-change versions."""
+    from explorer.handover.bundle import store_map_tiles
+    from explorer.handover.chunk_store import ChunkStore
+    from schema import codec
+    from schema.messages import AugmentedCloud, MapTiles, Odometry, SceneGraph
+
+    config, bag, perception, mapper, handover = offline_cores(recording, overrides, work)
     every_save, every_publish = config.track.checkpoint_every_frames, config.nodes.publish_every_frames
     rows: dict[int, dict] = defaultdict(lambda: {"scan_cpu_s": [], "checkpoint_bytes": 0, "versions": [], "scans": 0})
     probes: list[dict] = []
@@ -146,69 +167,61 @@ def offline(recording: Path, overrides: list[str], work: Path, probe_every_min: 
         same = version(minute)
         return {**same, "scans": taken, "tiles_changed_by_scans": len(changed_tiles), "boxes_changed": changed_boxes}
 
-    with open_recording(bag, config) as dataset:
-        for index, frame in enumerate(dataset.frames()):
-            try:
-                scan = perception.perceive(frame, index)
-            except PipelineError:
-                continue
-            cloud, odom = scan_messages(scan, perception.prompts, perception.segmenter_description)
-            # perceive's side: encoded as on the wire (untimed); the map node's side: decoded (timed)
-            blobs = [
-                codec.encode(
-                    m, mission_id=config.mission_id, sender=config.robot_id, seq=index, stamp_ns=time.time_ns()
-                )
-                for m in (odom, cloud)
-            ]
-            t0_ns = scan.stamp_ns if t0_ns is None else t0_ns
-            minute = _minute(scan.stamp_ns, t0_ns)
-            row = rows[minute]
+    for index, cloud, odom in perceived_scans(bag, config, perception):
+        # perceive's side: encoded as on the wire (untimed); the map node's side: decoded (timed)
+        blobs = [
+            codec.encode(m, mission_id=config.mission_id, sender=config.robot_id, seq=index, stamp_ns=time.time_ns())
+            for m in (odom, cloud)
+        ]
+        t0_ns = cloud.stamp_ns if t0_ns is None else t0_ns
+        minute = _minute(cloud.stamp_ns, t0_ns)
+        row = rows[minute]
+        c0 = time.process_time()
+        odom_in, cloud_in = codec.decode_as(blobs[0], Odometry), codec.decode_as(blobs[1], AugmentedCloud)
+        mapper.integrate(index, cloud_in, odom_in)
+        scan_cpu.append(time.process_time() - c0)
+        scan_minute.append(minute)
+        last_real = (cloud_in, odom_in)
+        row["scans"] += 1
+        frames = mapper.mapping.frames_done
+        if frames % every_save == 0:
+            before = mapper.checkpoint_bytes
             c0 = time.process_time()
-            odom_in, cloud_in = codec.decode_as(blobs[0], Odometry), codec.decode_as(blobs[1], AugmentedCloud)
-            mapper.integrate(index, cloud_in, odom_in)
-            scan_cpu.append(time.process_time() - c0)
-            scan_minute.append(minute)
-            last_real = (cloud_in, odom_in)
-            row["scans"] += 1
-            frames = mapper.mapping.frames_done
-            if frames % every_save == 0:
-                before = mapper.checkpoint_bytes
+            mapper.save()
+            saves.append((len(scan_cpu) - 1, time.process_time() - c0))
+            row["checkpoint_bytes"] += mapper.checkpoint_bytes - before
+            for part in ("tile_bytes", "box_bytes", "core_bytes"):
+                row[part] = row.get(part, 0) + getattr(mapper.last_checkpoint, part)
+        if frames % every_publish == 0:
+            versions.append(version(minute))
+            row["versions"].append(versions[-1])
+            if minute % probe_every_min == probe_every_min - 1 and not any(p["minute"] == minute for p in probes):
+                # After real scans that changed no tile (the robot standing still), beside a
+                # full encode of the whole map.
+                still = standing_still(minute, min(every_publish, 10))
                 c0 = time.process_time()
-                mapper.save()
-                saves.append((len(scan_cpu) - 1, time.process_time() - c0))
-                row["checkpoint_bytes"] += mapper.checkpoint_bytes - before
-                for part in ("tile_bytes", "box_bytes", "core_bytes"):
-                    row[part] = row.get(part, 0) + getattr(mapper.last_checkpoint, part)
-            if frames % every_publish == 0:
-                versions.append(version(minute))
-                row["versions"].append(versions[-1])
-                if minute % probe_every_min == probe_every_min - 1 and not any(p["minute"] == minute for p in probes):
-                    # After real scans that changed no tile (the robot standing still), beside a
-                    # full encode of the whole map.
-                    still = standing_still(minute, min(every_publish, 10))
-                    c0 = time.process_time()
-                    with tempfile.TemporaryDirectory(dir=work) as scratch:
-                        store_map_tiles(mapper.mapping.world_map.points(), config.handover, ChunkStore(Path(scratch)))
-                    full = time.process_time() - c0
-                    probes.append(
-                        {
-                            "minute": minute,
-                            "voxels": len(mapper.mapping.world_map),
-                            "tiles": mapper.mapping.world_map.n_tiles,
-                            "full_encode_cpu_s": full,
-                            "no_change_cpu_s": still["publish_cpu_s"] + still["version_cpu_s"],
-                            "no_change_tiles_encoded": still["tiles_encoded"],
-                            "no_change_scans": still["scans"],
-                            "no_change_tiles_changed": still["tiles_changed_by_scans"],
-                            "no_change_delta_tiles": still["delta_tiles"],
-                            "no_change_boxes_changed": still["boxes_changed"],
-                        }
-                    )
-                    print(f"  minute {minute}: {probes[-1]}", flush=True)
-            row["rss_mb"] = _rss_mb()
-            row["voxels"] = len(mapper.mapping.world_map)
-            row["boxes"] = len(mapper.mapping.deposit_map)
-            row["wall_s"] = time.monotonic() - wall0
+                with tempfile.TemporaryDirectory(dir=work) as scratch:
+                    store_map_tiles(mapper.mapping.world_map.points(), config.handover, ChunkStore(Path(scratch)))
+                full = time.process_time() - c0
+                probes.append(
+                    {
+                        "minute": minute,
+                        "voxels": len(mapper.mapping.world_map),
+                        "tiles": mapper.mapping.world_map.n_tiles,
+                        "full_encode_cpu_s": full,
+                        "no_change_cpu_s": still["publish_cpu_s"] + still["version_cpu_s"],
+                        "no_change_tiles_encoded": still["tiles_encoded"],
+                        "no_change_scans": still["scans"],
+                        "no_change_tiles_changed": still["tiles_changed_by_scans"],
+                        "no_change_delta_tiles": still["delta_tiles"],
+                        "no_change_boxes_changed": still["boxes_changed"],
+                    }
+                )
+                print(f"  minute {minute}: {probes[-1]}", flush=True)
+        row["rss_mb"] = _rss_mb()
+        row["voxels"] = len(mapper.mapping.world_map)
+        row["boxes"] = len(mapper.mapping.deposit_map)
+        row["wall_s"] = time.monotonic() - wall0
     mapper.save()
     # What the map node spends per scan: the decode and integration, plus the checkpoint saves'
     # CPU spread over the scans each covers (a save every `track.checkpoint_every_frames`).
