@@ -18,7 +18,10 @@ route drives A, B back and A again, the second pass of A 120 m of path after the
 
 Recordings and runs are kept under --work (a finished run is not redone, so a sweep that was
 stopped goes on where it stopped); the table is printed and written as WORK/fidelity.md and
-WORK/fidelity.json. Jobs run as separate processes, `--jobs` at a time, each one thread.
+WORK/fidelity.json, and the result saved through `bench/results.py`: docs/results/
+fidelity-sweep.json for the whole sweep, fidelity-<mines>-s<seeds>-<variants>.json for another
+selection (`--results DIR` puts it elsewhere); `--table-from FILE` prints a saved result's
+tables. Jobs run as separate processes, `--jobs` at a time, each one thread.
 
     PYTHONPATH=. python bench/fidelity.py --work runs/fidelity [--seeds 20-29] [--mines procedural,gm-kum]
         [--variants drift,truth_odom,yaw45,harsh] [--jobs 2] [--only sim]
@@ -71,6 +74,10 @@ REVISIT_RUNS = {
     "relocalise on": [],
     "ground-truth odometry": ["relocalise.enabled=false", "bag.odom=/ground_truth/odom"],
 }
+# The acceptance bars: means over a mine's seeds, the worst seed's precision and recall, and the
+# median normal error and IoU both pooled over every matched deposit of the mine and per seed (a
+# pooled median let GM-KUM seed 22's 9.19 degrees pass inside 4.40). Strict recall (`explorer
+# evaluate`'s strict score) is reported beside them; no bar was set on it before it was measured.
 BARS = {"mean_recall": 0.9, "mean_precision": 0.9, "worst": 0.75, "median_normal_deg": 5.0, "median_iou": 0.6}
 
 
@@ -92,6 +99,13 @@ def recording(work: Path, mine: str, seed: int, yaw: int) -> Path:
     """The recording's folder, simulated if it is not there yet."""
     rec = work / f"{mine}-s{seed}-y{yaw}"
     if (rec / "ground_truth.json").exists():
+        if all("surface_cells" in d for d in json.loads((rec / "ground_truth.json").read_text())["deposits"]):
+            return rec
+        # made before the ground truth's surface cells: add them (nothing is rendered again)
+        _call(
+            [sys.executable, "-c", f"from explorer.sim.run import add_surface_cells; add_surface_cells({str(rec)!r})"],
+            work / f"{rec.name}.log",
+        )
         return rec
     shutil.rmtree(rec, ignore_errors=True)
     work.mkdir(parents=True, exist_ok=True)
@@ -110,14 +124,19 @@ def scored_run(work: Path, mine: str, seed: int, variant: str) -> dict:
     yaw, sets = VARIANTS[variant]
     rec = recording(work, mine, seed, yaw)
     out = rec / f"run_{variant}"
+    log = work / f"{rec.name}.log"
     if not (out / "metrics.json").exists():
         shutil.rmtree(out, ignore_errors=True)
-        log = work / f"{rec.name}.log"
         _call(
             [sys.executable, "-m", "explorer", "run", "-i", str(rec), "-o", str(out), "--quiet"]
             + [a for s in sets for a in ("--set", s)],
             log,
         )
+    if (
+        not (out / "metrics.json").exists()
+        or "whole_normal_error_deg" not in json.loads((out / "metrics.json").read_text())["overall"]
+    ):
+        # scored now, or before the strict score and the surface cells: the run stands, evaluate again
         _call(
             [
                 sys.executable,
@@ -195,15 +214,40 @@ def _figures(metrics: dict) -> dict:
         "misses": sorted(e["verdict"] for e in why["truth"] if e["verdict"] != "matched"),
         "false_positives": sorted(e["verdict"] for e in why["false_positives"]),
         "normals": [m["normal_error_deg"] for m in metrics["matches"]],
+        # against each deposit's mean normal (the figure before the ground truth's surface cells)
+        "whole_normals": [m.get("whole_normal_error_deg", m["normal_error_deg"]) for m in metrics["matches"]],
         "ious": [m["iou"] for m in metrics["matches"]],
         "n_truth": o["n_truth"],
         "n_pred": o["n_pred"],
         "precision": o["precision"],
         "recall": o["recall"],
         "normal_deg": o["normal_error_deg"]["median"],
+        "whole_normal_deg": (o.get("whole_normal_error_deg") or o["normal_error_deg"])["median"],
         "iou": o["iou"]["median"],
         "centroid_m": o["centroid_error_m"]["median"],
+        # the strict score (a run scored before it has none)
+        "strict_recall": o.get("strict_recall"),
+        "pieces_per_found": o.get("pieces_per_found_deposit"),
+        "offset_m": (o.get("offset_m") or {}).get("median"),
+        "strict": [
+            {k: d[k] for k in ("truth_id", "mineral", "iou", "normal_error_deg", "offset_m", "map_offset_m", "failed")}
+            for d in metrics.get("strict", [])
+        ],
     }
+
+
+def seed_bars_missed(row: dict) -> list[str]:
+    """The per-seed bars a row misses: "P", "R" (worst-seed 0.75), "normal" (median > 5 deg), "IoU" (< 0.6)."""
+    out = []
+    if row["precision"] is None or row["precision"] < BARS["worst"]:
+        out.append("P")
+    if row["recall"] is None or row["recall"] < BARS["worst"]:
+        out.append("R")
+    if row["normal_deg"] is None or row["normal_deg"] > BARS["median_normal_deg"]:
+        out.append("normal")
+    if row["iou"] is None or row["iou"] < BARS["median_iou"]:
+        out.append("IoU")
+    return out
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -220,6 +264,7 @@ def summarise(rows: list[dict]) -> dict:
         rc = np.array([r["recall"] for r in rs])
         normal = np.array([v for r in rs for v in r["normals"]])
         iou = np.array([v for r in rs for v in r["ious"]])
+        whole = np.array([v for r in rs for v in r.get("whole_normals", r["normals"])])
         seed_normal = [r["normal_deg"] for r in rs if r["normal_deg"] is not None]
         seed_iou = [r["iou"] for r in rs if r["iou"] is not None]
         s = {
@@ -230,10 +275,17 @@ def summarise(rows: list[dict]) -> dict:
             "worst_recall": float(rc.min()),
             "median_normal_deg": float(np.median(normal)) if normal.size else None,
             "worst_normal_deg": max(seed_normal) if seed_normal else None,
+            "median_whole_normal_deg": float(np.median(whole)) if whole.size else None,
             "median_iou": float(np.median(iou)) if iou.size else None,
             "worst_iou": min(seed_iou) if seed_iou else None,
+            "mean_strict_recall": _mean([r.get("strict_recall") for r in rs]),
+            "worst_strict_recall": _min([r.get("strict_recall") for r in rs]),
+            "mean_pieces_per_found": _mean([r.get("pieces_per_found") for r in rs]),
+            "median_offset_m": _median([d["offset_m"] for r in rs for d in r.get("strict", [])]),
+            # seed -> the per-seed bars it misses
+            "seeds_missing_bars": {str(r["seed"]): m for r in rs if (m := seed_bars_missed(r))},
         }
-        s["bars_met"] = bool(
+        s["pooled_bars_met"] = bool(
             s["mean_precision"] >= BARS["mean_precision"]
             and s["mean_recall"] >= BARS["mean_recall"]
             and min(s["worst_precision"], s["worst_recall"]) >= BARS["worst"]
@@ -241,15 +293,36 @@ def summarise(rows: list[dict]) -> dict:
             and s["median_normal_deg"] <= BARS["median_normal_deg"]
             and s["median_iou"] >= BARS["median_iou"]
         )
+        s["bars_met"] = s["pooled_bars_met"] and not s["seeds_missing_bars"]
         out[f"{mine}/{variant}"] = s
     return out
+
+
+def _known(values) -> list[float]:
+    return [float(v) for v in values if v is not None]
+
+
+def _mean(values) -> float | None:
+    v = _known(values)
+    return float(np.mean(v)) if v else None
+
+
+def _min(values) -> float | None:
+    v = _known(values)
+    return min(v) if v else None
+
+
+def _median(values) -> float | None:
+    v = _known(values)
+    return float(np.median(v)) if v else None
 
 
 def markdown(rows: list[dict], summary: dict, variants: list[str]) -> str:
     def cell(r: dict) -> str:
         n = "-" if r["normal_deg"] is None else f"{r['normal_deg']:.2f}"
         i = "-" if r["iou"] is None else f"{r['iou']:.3f}"
-        return f"{r['n_pred']}/{r['n_truth']} {r['precision']:.3f} / {r['recall']:.3f} / {n} / {i}"
+        sr = "-" if r.get("strict_recall") is None else f"{r['strict_recall']:.3f}"
+        return f"{r['n_pred']}/{r['n_truth']} {r['precision']:.3f} / {r['recall']:.3f} / {n} / {i} / {sr}"
 
     by = {(r["mine"], r["seed"], r["variant"]): r for r in rows}
     lines = [
@@ -272,9 +345,12 @@ def markdown(rows: list[dict], summary: dict, variants: list[str]) -> str:
         )
     lines += [
         "",
-        "| mine | variant | seeds | mean P | mean R | worst P | worst R | median normal | worst seed's | median IoU | worst seed's | bars |",
+        "| mine | variant | seeds | mean P | mean R | worst P | worst R | median normal | worst seed's "
+        "| median normal vs the deposit's mean | median IoU "
+        "| worst seed's | mean strict R | worst strict R | pieces per found | median offset m | seeds missing a bar "
+        "| bars |",
     ]
-    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for key, s in summary.items():
         mine, variant = key.split("/")
 
@@ -284,10 +360,17 @@ def markdown(rows: list[dict], summary: dict, variants: list[str]) -> str:
         lines.append(
             f"| {mine} | {variant} | {s['n']} | {s['mean_precision']:.3f} | {s['mean_recall']:.3f} | "
             f"{s['worst_precision']:.3f} | {s['worst_recall']:.3f} | {f(s['median_normal_deg'], '.2f')} | "
-            f"{f(s['worst_normal_deg'], '.2f')} | {f(s['median_iou'], '.3f')} | {f(s['worst_iou'], '.3f')} | "
-            f"{'met' if s['bars_met'] else 'missed'} |"
+            f"{f(s['worst_normal_deg'], '.2f')} | {f(s.get('median_whole_normal_deg'), '.2f')} | "
+            f"{f(s['median_iou'], '.3f')} | {f(s['worst_iou'], '.3f')} | "
+            f"{f(s['mean_strict_recall'], '.3f')} | {f(s['worst_strict_recall'], '.3f')} | "
+            f"{f(s['mean_pieces_per_found'], '.2f')} | {f(s['median_offset_m'], '.3f')} | "
+            f"{_missing(s['seeds_missing_bars'])} | {'met' if s['bars_met'] else 'missed'} |"
         )
     return "\n".join(lines)
+
+
+def _missing(seeds: dict) -> str:
+    return ", ".join(f"{seed} ({' '.join(bars)})" for seed, bars in seeds.items()) or "none"
 
 
 def _counts(verdicts) -> str:
@@ -312,8 +395,15 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--only", choices=["sim"], help="sim: make the recordings only")
     ap.add_argument("--revisit", help="seeds of the revisit drive (measures drift where the route comes back)")
+    ap.add_argument(
+        "--table-from", type=Path, help="print the tables of a saved result (docs/results/fidelity-*.json) and stop"
+    )
     results.add_arguments(ap)
     args = ap.parse_args()
+    if args.table_from:
+        saved = results.load_path(args.table_from).figures
+        print(markdown(saved["rows"], saved["summary"], saved["variants"]))
+        return
     if args.revisit:
         run = results.start("fidelity", variant="revisit")
         rows = [r for seed in _seeds(args.revisit) for r in revisit_rows(args.work, seed)]
@@ -337,6 +427,7 @@ def main() -> None:
     if unknown:
         ap.error(f"unknown variants {unknown}; known: {list(VARIANTS)}")
     t0 = time.perf_counter()
+    run = results.start("fidelity", variant=result_variant(mines, args.seeds, variants))
     if args.only == "sim":
         jobs = sorted({(m, s, VARIANTS[v][0]) for m in mines for s in seeds for v in variants})
         with ThreadPoolExecutor(args.jobs) as pool:
@@ -354,10 +445,24 @@ def main() -> None:
         rows = [r for rs in pool.map(job, [(m, s) for m in mines for s in seeds]) for r in rs]
     summary = summarise(rows)
     table = markdown(rows, summary, variants)
-    print("cells: polygons/deposits, precision / recall / median normal error (deg) / median IoU\n")
+    print("cells: polygons/deposits, precision / recall / median normal error (deg) / median IoU / strict recall\n")
     print(table)
     (args.work / "fidelity.md").write_text(table + "\n")
     (args.work / "fidelity.json").write_text(json.dumps({"rows": rows, "summary": summary, "bars": BARS}, indent=1))
+    figures = {"rows": rows, "summary": summary, "bars": BARS, "mines": mines, "seeds": seeds, "variants": variants}
+    print(f"saved {run.save(figures, directory=args.results)}")
+
+
+def result_variant(mines: list[str], seeds: str, variants: list[str]) -> str:
+    """The saved result's variant: "sweep" for the whole sweep (seeds 20-29 of both mines, the four
+    variants), else a name of the selection, so a part never overwrites the whole."""
+    if (
+        sorted(mines) == ["gm-kum", "procedural"]
+        and _seeds(seeds) == list(range(20, 30))
+        and variants == list(VARIANTS)
+    ):
+        return "sweep"
+    return "-".join(["_".join(sorted(mines)), "s" + seeds.replace(",", "_"), "_".join(variants)])
 
 
 if __name__ == "__main__":

@@ -176,6 +176,11 @@ class LocateConfig(StageConfig):
     """Locate: LiDAR-camera pairing and projection (paper III-B)."""
 
     sync_slop_s: float = Field(0.05, gt=0.0, description="max |t_image - t_cloud| for a pair, seconds")
+    unpaired_scans: Literal["geometry", "drop"] = Field(
+        "geometry",
+        description="a scan no image pairs with (camera slower than the LiDAR): geometry: into the map without labels "
+        "(explorer run); drop: left out of the map",
+    )
     min_depth_m: float = Field(0.3, gt=0.0, description="points closer than this in front of the camera are dropped")
     max_depth_m: float = Field(40.0, gt=0.0, description="points farther than this are dropped")
     depth_test: bool = Field(True, description="reject points hidden behind a nearer surface in the same pixel")
@@ -281,6 +286,45 @@ class RelocaliseConfig(StageConfig):
     max_correction_deg: float = Field(5.0, gt=0.0, description="and turns by at most this")
 
 
+class OdometryConfig(StageConfig):
+    """Where each scan's pose comes from (explorer/track/lidar_odometry.py): the recording's
+    odometry topic, LiDAR odometry (KISS-ICP, Vizzo et al., RA-L 2023) on the scans themselves,
+    or none (a static sensor: every scan at the origin). The KISS-ICP fields keep its published
+    defaults unless the docs say otherwise (docs/odometry.md)."""
+
+    source: Literal["auto", "topic", "lidar", "none"] = Field(
+        "auto",
+        description="auto: the odometry topic when the recording has one, else lidar; topic: nav_msgs/Odometry "
+        "(an error without one); lidar: KISS-ICP on the scans; none: every scan at the origin (a static sensor)",
+    )
+    max_range_m: float = Field(100.0, gt=0.0, description="KISS-ICP: points farther than this are not registered")
+    min_range_m: float = Field(0.0, ge=0.0, description="KISS-ICP: points nearer than this are not registered")
+    voxel_m: float | None = Field(
+        0.4,
+        gt=0.0,
+        description="KISS-ICP local map voxel, metres; null: max_range_m / 100 (its default, 1 m, drifts in a 4 m drift)",
+    )
+    max_points_per_voxel: int = Field(20, ge=1, description="KISS-ICP: points kept per local-map voxel")
+    deskew: bool = Field(True, description="undo the sensor's motion within a scan that carries per-point times")
+    initial_threshold_m: float = Field(
+        0.5,
+        gt=0.0,
+        description="KISS-ICP adaptive threshold's starting value, metres (its default 2.0 is for cars; at a walking robot's "
+        "0.1 m per scan it hardly adapts, and 2.0 slid 0.2 m along a drift)",
+    )
+    min_motion_m: float = Field(
+        0.1, ge=0.0, description="KISS-ICP: a prediction error below this does not adapt the threshold"
+    )
+    fixed_threshold_m: float | None = Field(
+        None,
+        gt=0.0,
+        description="KISS-ICP: a fixed correspondence threshold instead of the adaptive one; null: adaptive",
+    )
+    max_iterations: int = Field(500, ge=1, description="KISS-ICP: ICP iterations per scan at most")
+    convergence: float = Field(1e-4, gt=0.0, description="KISS-ICP: ICP stops when the update is below this")
+    threads: int = Field(0, ge=0, description="KISS-ICP worker threads; 0: all cores")
+
+
 class AlignConfig(StageConfig):
     """This Explorer's frame in the mission (issue 23, part 4; explorer/fleet/align.py). The
     default is a shared mission frame: the odometry started from a surveyed pose, `world_from_odom`
@@ -381,6 +425,17 @@ class ModelConfig(StageConfig):
         0.3,
         gt=0.0,
         description="a strip's points within this of its surface-oriented plane make its polygon (curved walls bend a long vein away from any one plane)",
+    )
+    # A RANSAC plane that explains most of a patch on a curved wall can still be one facet of it,
+    # tilted 15-20 degrees from the patch (GM-KUM, docs/geometry.md "The GM-KUM normals").
+    plane_max_tilt_deg: float = Field(
+        5.0,
+        ge=0.0,
+        le=90.0,
+        description="a deposit kept as one RANSAC plane whose normal is more than this from the least-squares plane of all its points "
+        "(and which is not folded: flatness below split_min_flatness) is a facet of a curved patch and is oriented by the surface under it "
+        "(GM-KUM seeds 0-2, 20-29: 5.3-24 deg on the RANSAC patches over 10 deg off, <= 4.3 on those within 10 but two facets 8.7 and 10 deg off); "
+        "0 = never",
     )
     # Paper eqs. 5-7: the rectangle and centroid come from the deposit's points projected on the
     # plane, not only from the RANSAC inliers that fit it (docs/geometry.md, "The paper's polygon").
@@ -746,6 +801,30 @@ class MergeConfig(StageConfig):
     max_plane_gap_m: float = Field(0.5, gt=0.0, description="centroids at most this far apart along the normal")
 
 
+class FleetRegisterConfig(StageConfig):
+    """A fleet Inspector registering an Explorer's map itself (docs/fleet.md, Frames): an Explorer
+    whose bundle says its start was not surveyed (alignment refused, `not_registered`) is
+    registered to the reference Explorer's received map (explorer/fleet/align.register_maps, off the
+    receiver threads) and planned in the mission frame by the result."""
+
+    enabled: bool = Field(True, description="register not-surveyed Explorers' maps here; off: they stay unplanned")
+    reference_explorer: str = Field(
+        "",
+        description="the Explorer to register to (its bundle must carry a surveyed alignment, or none); '': the "
+        "lowest Explorer id whose bundle does",
+    )
+    min_changed_tiles: int = Field(
+        3,
+        ge=1,
+        description="register an Explorer again once this many of its or the reference's tiles are new, changed or "
+        "gone since its last registration (each registration is seconds of CPU)",
+    )
+    align: AlignConfig = Field(
+        default_factory=AlignConfig,
+        description="the registration's parameters (its world_from_odom, surveyed and reference fields are not used)",
+    )
+
+
 class InspectorConfig(StageConfig):
     """Inspector: stand-off and coverage poses."""
 
@@ -767,6 +846,10 @@ class InspectorConfig(StageConfig):
     )
     merge: MergeConfig = Field(
         default_factory=MergeConfig, description="a fleet: deposits two Explorers saw, planned once (docs/fleet.md)"
+    )
+    registration: FleetRegisterConfig = Field(
+        default_factory=FleetRegisterConfig,
+        description="a fleet: maps of Explorers whose start was not surveyed, registered here (docs/fleet.md)",
     )
 
 
@@ -818,6 +901,7 @@ class MissionConfig(StageConfig):
     locate: LocateConfig = Field(default_factory=LocateConfig)
     track: TrackConfig = Field(default_factory=TrackConfig)
     relocalise: RelocaliseConfig = Field(default_factory=RelocaliseConfig)
+    odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     align: AlignConfig = Field(default_factory=AlignConfig)
     model: ModelConfig = Field(default_factory=ModelConfig)
     plan: PlanConfig = Field(default_factory=PlanConfig)

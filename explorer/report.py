@@ -12,6 +12,7 @@ import numpy as np
 from explorer.evaluate import (
     Deposit,
     Fig5Data,
+    SurfaceCells,
     confidence_histogram,
     evaluate,
     format_table,
@@ -27,7 +28,18 @@ def truth_deposits(truth_path: Path) -> list[Deposit]:
     from explorer.datasets.ground_truth import load_ground_truth
 
     gt = load_ground_truth(truth_path)
-    return [Deposit(d.id, d.mineral, d.centroid, d.normal, d.rectangle, d.area_m2) for d in gt.deposits]
+    return [
+        Deposit(
+            d.id,
+            d.mineral,
+            d.centroid,
+            d.normal,
+            d.rectangle,
+            d.area_m2,
+            SurfaceCells.from_dict(d.extra["surface_cells"]) if d.extra.get("surface_cells") else None,
+        )
+        for d in gt.deposits
+    ]
 
 
 def predicted_deposits(bundle: HandoverBundle) -> list[Deposit]:
@@ -41,6 +53,17 @@ def predicted_deposits(bundle: HandoverBundle) -> list[Deposit]:
         Deposit(f"{p.deposit_id}.{p.part}", p.mineral, R @ p.centroid + t, R @ p.normal, p.corners @ R.T + t, p.area_m2)
         for p in bundle.polygons
     ]
+
+
+def map_surface(run_dir: Path) -> np.ndarray | None:
+    """(M, 3) float64 world-frame points of the run's map (RUN/map.pcd), or None without one."""
+    from explorer.pcd import read_pcd
+
+    path = run_dir / "map.pcd"
+    if not path.exists():
+        return None
+    f = read_pcd(path)
+    return np.stack([f["x"], f["y"], f["z"]], axis=1).astype(np.float64)
 
 
 def fig5_data(run_dir: Path, tau: float) -> Fig5Data:
@@ -57,13 +80,15 @@ def fig5_data(run_dir: Path, tau: float) -> Fig5Data:
 
 def evaluate_run(run_dir: Path, truth_path: Path, gate_m: float = 1.0) -> tuple[dict[str, Any], str]:
     """Writes RUN/metrics.json and RUN/plots/*.png; returns the metrics and the printed table
-    (with, when the run traced the recording's ground truth, the reason for every miss)."""
+    (with, when the run traced the recording's ground truth, the reason for every miss). The
+    strict score's off-plane offset is measured against the run's map (RUN/map.pcd) when it is
+    there, else against the ground-truth planes."""
     from explorer.config import load_config
     from explorer.plots import plot_fig5
 
     bundle = codec.decode_as((run_dir / "handover.msgpack").read_bytes(), HandoverBundle)
     pred, truth = predicted_deposits(bundle), truth_deposits(truth_path)
-    metrics = evaluate(pred, truth, gate_m)
+    metrics = evaluate(pred, truth, gate_m, map_surface(run_dir))
     config = load_config(run_dir / "config.yaml")
     table = format_table(metrics)
     if (run_dir / "miss_trace.json").exists():
