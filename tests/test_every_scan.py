@@ -105,7 +105,7 @@ def test_a_bag_without_odometry_maps_on_lidar_odometry(slow_camera, tmp_path):
 
 def test_the_perceive_node_replays_a_bag_without_odometry_on_lidar_odometry(slow_camera, tmp_path):
     """`explorer node perceive --input` reads frames as `explorer run` does: KISS-ICP poses every
-    scan of a bag without odometry, and the node sends the paired ones."""
+    scan of a bag without odometry, and the node sends them all, the unpaired ones as geometry."""
     import threading
 
     from explorer.nodes.perceive import _bag_frames
@@ -115,8 +115,8 @@ def test_the_perceive_node_replays_a_bag_without_odometry_on_lidar_odometry(slow
     frames = list(_bag_frames(config, bare / "bag", threading.Event()))
     with RosbagDataset(bare / "bag") as dataset:
         paired = len(list(dataset.frames()))
-    assert len(frames) == paired > 0
-    assert all(f.image is not None and f.T_world_lidar is not None for f in frames)
+    assert len(frames) == 9 and sum(f.image is not None for f in frames) == paired > 0
+    assert all(f.T_world_lidar is not None for f in frames)
 
 
 def test_rolling_scans_are_deskewed_through_the_bag(tmp_path):

@@ -43,18 +43,20 @@ DEFAULT_KEYS = {
 
 @dataclass
 class _Pending:
-    image: CameraImage
+    image: CameraImage | None  # None: a scan no image paired with (emit_unpaired)
     cloud: LidarCloud
 
 
 class LiveRosFrames:
     """Streaming assembly of SensorFrames from live CDR messages."""
 
-    def __init__(self, slop_ns: int, base_frame: str | None = None, max_pending: int = 50):
+    def __init__(self, slop_ns: int, base_frame: str | None = None, max_pending: int = 50, emit_unpaired: bool = False):
+        """`emit_unpaired`: a scan no image pairs with within `slop_ns` comes out too, as a frame
+        with image None and T_camera_lidar None (for the geometry map); else it is counted only."""
         from rosbags.typesys import Stores, get_typestore
 
         self.typestore = get_typestore(Stores.ROS2_HUMBLE)
-        self.sync: ApproximateTimeSync = ApproximateTimeSync(slop_ns=slop_ns)
+        self.sync: ApproximateTimeSync = ApproximateTimeSync(slop_ns=slop_ns, emit_unpaired=emit_unpaired)
         self.tf = TransformTree()
         self.poses = PoseBuffer()
         self.camera = None
@@ -132,7 +134,7 @@ class LiveRosFrames:
         while self._pending and len(self.poses) and self._pending[0].cloud.stamp_ns <= self.poses._stamps[-1]:
             p = self._pending.popleft()
             try:
-                T_camera_lidar = self.tf.lookup(p.image.frame_id, p.cloud.frame_id)
+                T_camera_lidar = None if p.image is None else self.tf.lookup(p.image.frame_id, p.cloud.frame_id)
                 T_base_lidar = self.tf.lookup(self.base_frame, p.cloud.frame_id)
                 T_world_lidar = self.poses.at(p.cloud.stamp_ns) @ T_base_lidar
             except (KeyError, PoseError) as exc:

@@ -1,6 +1,8 @@
 """`explorer node perceive`: See + Locate per frame, one `AugmentedCloud` (the whole scan, with
 semantics where it projected) and one `Odometry` (the LiDAR's pose at the scan's stamp) put per
-paired frame on `persephone/<mission>/<robot>/{cloud,odom}`.
+scan on `persephone/<mission>/<robot>/{cloud,odom}`. A scan no image pairs with (the camera
+slower than the LiDAR) goes out as geometry only, no labels (`locate.unpaired_scans: drop`
+leaves it out); labels come only from the paired images.
 
 Input: a rosbag2 replay, paced by the recording's stamps times `nodes.replay_rate` (0 = as fast
 as the pipeline goes), or live ROS 2 messages (CDR) on the Zenoh keys of `nodes.ros_keys`, as
@@ -33,7 +35,7 @@ from explorer.keyframes import (
 )
 from explorer.node_stats import NodeStats, query_status
 from explorer.nodes.common import node_session, wait_for_node
-from explorer.nodes.perceive_core import PerceiveCore
+from explorer.nodes.perceive_core import NO_IMAGE, PerceiveCore
 from explorer.pipeline import PerceivedScan, Perception, PipelineError
 from explorer.status import INPUT_DAMAGED, MapStatus
 from schema import codec
@@ -44,9 +46,9 @@ log = logging.getLogger(__name__)
 def _bag_frames(config: MissionConfig, bag: Path, stop: threading.Event, stats: NodeStats | None = None):
     """Frames of a recorded replay (any input format), paced by their stamps times
     nodes.replay_rate (0: no pacing), posed by the odometry `odometry.source` chooses (LiDAR
-    odometry sees every scan; the node sends the paired ones: scans without an image reach the
-    map in `explorer run` only). Damaged input ends the replay at the damage, counted as the
-    `input_damaged` error (serve exits 2 on it)."""
+    odometry sees every scan). A scan no image pairs with comes with image None (sent as
+    geometry only), or is left out with `locate.unpaired_scans: drop`. Damaged input ends the
+    replay at the damage, counted as the `input_damaged` error (serve exits 2 on it)."""
     from explorer.datasets.recording import open_recording
     from explorer.track.lidar_odometry import odometry_frames
 
@@ -54,8 +56,9 @@ def _bag_frames(config: MissionConfig, bag: Path, stop: threading.Event, stats: 
     t_wall0 = t_bag0 = None
     with open_recording(bag, config) as dataset:
         frames, _, _ = odometry_frames(dataset, config, log.info)
+        drop_unpaired = config.locate.unpaired_scans == "drop"
         for frame in frames:
-            if frame.image is None:
+            if frame.image is None and drop_unpaired:
                 continue
             if rate > 0:
                 t_wall0 = t_wall0 or time.monotonic()
@@ -79,7 +82,9 @@ def _live_frames(config: MissionConfig, session, keys, stats: NodeStats, stop: t
     # Raw messages wait here only until the reader thread pairs them (cheap); the frames wait in
     # perceive's bounded FrameBuffer, so this stays short.
     inbox: queue.Queue = queue.Queue(maxsize=200)
-    live = LiveRosFrames(slop_ns=int(config.locate.sync_slop_s * 1e9))
+    live = LiveRosFrames(
+        slop_ns=int(config.locate.sync_slop_s * 1e9), emit_unpaired=config.locate.unpaired_scans == "geometry"
+    )
     subscribers = []
     for role, key in config.nodes.ros_keys.items():
 
@@ -269,13 +274,23 @@ def _geometry_scan(perception: Perception, frame, index: int, stats: NodeStats) 
         return None
 
 
-def _every_frame_scans(frames, perception: Perception, stats: NodeStats, segment_time: LatencyWindow):
-    """(arrival ns, scan, segmented) for every input frame, each segmented, in order (offline:
-    deterministic, as fast as the segmenter goes). A frame perception refuses is counted and
-    skipped; the index counts the frames perceived, as the map node's frame count does."""
+def _every_frame_scans(
+    frames, perception: Perception, stats: NodeStats, segment_time: LatencyWindow, counts: dict[str, int] | None = None
+):
+    """(arrival ns, scan, segmented) for every input frame, each paired one segmented, in order
+    (offline: deterministic, as fast as the segmenter goes); a scan without an image goes out as
+    geometry only. A frame perception refuses is counted and skipped; the index counts the
+    paired frames perceived, so the segmenter's per-image draws (the oracle's), and with them
+    the labels, do not depend on how many unpaired scans come between the images."""
     index = 0
     for frame in frames:
         arrived_ns = time.time_ns()
+        if frame.image is None:
+            if counts is not None:
+                counts[NO_IMAGE] = counts.get(NO_IMAGE, 0) + 1
+            if (scan := _geometry_scan(perception, frame, index, stats)) is not None:
+                yield arrived_ns, scan, False
+            continue
         try:
             scan = _timed(segment_time, perception.perceive, frame, index)
         except (PipelineError, ValueError) as exc:
@@ -324,7 +339,8 @@ def _online_scans(
     Three threads: the reader buffers the input (bounded, oldest dropped and counted); the
     segmenter runs See + Locate on one keyframe at a time; this one takes every buffered frame
     at once, hands it to the segmenter if it is a keyframe and the segmenter is free, else
-    makes its geometry-only scan (no semantics, cheap) so the map still gets every scan. Scans
+    makes its geometry-only scan (no semantics, cheap) so the map still gets every scan; a scan
+    without an image is never a keyframe and goes the geometry-only way (counted `no_image`). Scans
     leave in input order (the map node integrates in stamp order), so a geometry-only scan
     waits behind the keyframe ahead of it, but not longer than `perceive.keyframe_wait_factor`
     median segmentations (and at least one `keyframe_max_interval_s`, so a fast segmenter is
@@ -381,6 +397,11 @@ def _online_scans(
             if got is FrameBuffer.EMPTY:
                 continue
             arrived_ns, frame = got
+            if frame.image is None:  # no image paired with this scan: geometry, never a keyframe
+                counts[NO_IMAGE] = counts.get(NO_IMAGE, 0) + 1
+                if (scan := _geometry_scan(perception, frame, index, stats)) is not None:
+                    waiting.append(_Waiting(arrived_ns, index, scan=scan))
+                continue
             stamp, pose = frame.cloud.stamp_ns, frame.T_world_lidar
             keyframe = pose is not None and policy.qualifies(stamp, pose)
             if keyframe and (segmenting is None or segmenting.done()):
@@ -463,7 +484,7 @@ def run_perceive(
             _renice(segmenter_threads, nice)
             scans = _online_scans(source, perception, config, stats, stop, core.counts, core.segment_time, held)
         else:
-            scans = _every_frame_scans(source, perception, stats, core.segment_time)
+            scans = _every_frame_scans(source, perception, stats, core.segment_time, core.counts)
         publishers = {"cloud": cloud_pub, "odom": odom_pub}
         repeat_odom = min(config.nodes.scan_cache_frames, 60)
         archive = ScanArchive(config.nodes.scan_cache_frames)

@@ -49,7 +49,10 @@ def scan_messages(scan: PerceivedScan, prompts: list[str], segmenter: str = "") 
     return cloud, odom
 
 
-NOT_SEGMENTED = (NOT_KEYFRAME, SEGMENTER_BUSY, SEGMENTATION_LATE)
+# A scan no image paired with (the camera slower than the LiDAR): sent as geometry only, in
+# both policies, unless `locate.unpaired_scans: drop` left it out of the replay.
+NO_IMAGE = "no_image"
+NOT_SEGMENTED = (NOT_KEYFRAME, SEGMENTER_BUSY, SEGMENTATION_LATE, NO_IMAGE)
 
 
 class PerceiveCore:
@@ -61,7 +64,8 @@ class PerceiveCore:
         self.prompts = list(prompts)
         self.segmenter = segmenter
         self.stats = NodeStats("perceive")
-        # segmented / geometry_only: scans sent; the others: frames the live policy did not segment
+        # segmented / geometry_only: scans sent; the others: frames not segmented, by reason (the
+        # live policy's, and no_image)
         self.counts: dict[str, int] = {"segmented": 0, "geometry_only": 0, **dict.fromkeys(NOT_SEGMENTED, 0)}
         self.latency = LatencyWindow()  # arrival at perceive -> scan put, seconds
         self.segment_time = LatencyWindow()  # one keyframe's See + Locate (perception.perceive), seconds
