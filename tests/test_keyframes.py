@@ -79,7 +79,7 @@ class FakePerception:
 def frames_at(xs, stamps=None):
     stamps = range(len(xs)) if stamps is None else stamps
     return [
-        SimpleNamespace(cloud=SimpleNamespace(stamp_ns=k * 100_000_000), T_world_lidar=pose(x=float(x)))
+        SimpleNamespace(image="paired", cloud=SimpleNamespace(stamp_ns=k * 100_000_000), T_world_lidar=pose(x=float(x)))
         for k, x in zip(stamps, xs, strict=True)
     ]
 
