@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from mission import INSPECTOR, Mission, digest, report_figures
 from ports import free_port
-from sim_helpers import short_recording
+from sim_helpers import short_recording, topic_messages
 
 from explorer.handover.chunk_store import ChunkStore
 
@@ -86,7 +86,9 @@ def test_explorer_maps_on_while_the_link_is_down_and_the_inspector_catches_up(tm
     }
     report_figures("link_down_mapping_continues", figures)
     assert handover["bundle_version"] > first, f"no version was cut while the link was down: {figures}"
-    assert mapper["frames"] == 30 and end["map"]["scans_lost"] == 0, figures
+    # every scan of the recording: the 30 paired ones and the last, which no image pairs with
+    assert mapper["frames"] == len(topic_messages(recording / "bag", "/lidar/points")) == 31, figures
+    assert end["map"]["scans_lost"] == 0, figures
     view = mission.inspector_view()
     assert view["bundle_version"] == bundle.bundle_version and view["tiles"] == [
         (t.tile_key, t.content_hash) for t in bundle.tiles
