@@ -179,7 +179,7 @@ class LocateConfig(StageConfig):
     unpaired_scans: Literal["geometry", "drop"] = Field(
         "geometry",
         description="a scan no image pairs with (camera slower than the LiDAR): geometry: into the map without labels "
-        "(explorer run); drop: left out of the map",
+        "(explorer run, and perceive sends it as a geometry-only cloud, replayed or live); drop: left out of the map",
     )
     min_depth_m: float = Field(0.3, gt=0.0, description="points closer than this in front of the camera are dropped")
     max_depth_m: float = Field(40.0, gt=0.0, description="points farther than this are dropped")
