@@ -16,6 +16,7 @@ from explorer.config import MissionConfig
 from explorer.keyframes import NOT_KEYFRAME, OVERFLOW, SEGMENTATION_LATE, SEGMENTER_BUSY, KeyframePolicy, LatencyWindow
 from explorer.node_stats import NodeStats
 from explorer.nodes.perceive import FrameBuffer, _online_scans
+from explorer.nodes.perceive_core import NO_IMAGE
 from explorer.pipeline import PipelineError
 
 
@@ -211,6 +212,34 @@ def test_frames_between_keyframes_are_not_segmented():
     # 0.25 m a frame, a keyframe every 0.5 m (0.1 s apart: the 1 s interval never decides)
     assert out == [k % 2 == 0 for k in range(31)]
     assert counts[NOT_KEYFRAME] == 15 and counts[SEGMENTER_BUSY] == 0
+
+
+def test_a_scan_without_an_image_is_geometry_and_never_a_keyframe():
+    """Camera at half the LiDAR's rate: every other scan has no image. Those go out as geometry
+    only (counted no_image), in input order, and a keyframe is never spent on one: the first
+    scan with an image after it is the keyframe instead."""
+    config = MissionConfig()
+    config.perceive.keyframe_distance_m = 0.5
+    frames = frames_at([0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
+    for frame in frames[1::2]:
+        frame.image = None
+    counts = new_counts()
+    consumed = threading.Semaphore(0)
+
+    def camera():  # a frame only once the previous one left: the segmenter is free again
+        for k, frame in enumerate(frames):
+            if k:
+                consumed.acquire(timeout=10)
+            yield frame
+
+    out = []
+    for _, scan, segmented in _online_scans(
+        camera(), FakePerception(), config, NodeStats("perceive"), threading.Event(), counts, LatencyWindow()
+    ):
+        out.append((scan, segmented))
+        consumed.release()
+    assert out == [((k, k % 2 == 0), k % 2 == 0) for k in range(6)]
+    assert counts[NO_IMAGE] == 3 and counts[NOT_KEYFRAME] == 0 and counts[SEGMENTER_BUSY] == 0
 
 
 def test_a_keyframe_see_refuses_still_reaches_the_map_as_geometry():
