@@ -164,33 +164,23 @@ def test_run_maps_a_kitti_sequence_with_its_poses(recordings, layout, tiny_clips
     assert spread < 0.05 and count > 1000, (spread, count)
 
 
-def _odometry_option() -> bool:
-    """Whether `explorer run` has `--odometry` (issue 24 part 2, another branch)."""
-    import typer.main
-
-    from explorer.cli import app
-
-    return any("--odometry" in p.opts for p in typer.main.get_command(app).commands["run"].params)
-
-
 @pytest.mark.parametrize("folder", ["real/kitti/training", "real/pjlab_lidar2camera/auto_calib"])
 def test_run_reads_the_real_kitti_object_frames_and_pjlab_layout(shared_data, folder, tiny_clipseg_bundle, tmp_path):
     """The real KITTI object frames and PJLab layout go into `explorer run` as they are. Neither
-    holds a pose: without LiDAR odometry the run reads every frame, maps nothing and says so in
-    one line naming the cause, with exit 2 and no map.pcd; with `--odometry lidar` (where the
-    CLI has it) the scans are placed by it and mapped."""
-    out = tmp_path / "out"
-    args = ["run", "--input", str(shared_data / folder), "--out", str(out), "--quiet"]
-    args += ["--segmenter", "clipseg", "--model", str(tiny_clipseg_bundle)]
-    if _odometry_option():
-        result = explorer(*args, "--odometry", "lidar")
-        assert result.returncode == 0, result.stderr[-3000:]
-        assert read_pcd(out / "map.pcd")["x"].size > 1000
-        return
-    line = one_error(explorer(*args))
-    assert ("none of the 3 frames has a pose" if "kitti" in folder else "the only frame has no pose") in line, line
-    assert "without poses" in line or "without a pose" in line, line
-    assert "odometry" in line.split(";", 1)[1], line  # the fix
+    holds a pose: with `--odometry lidar` (the default here) the scans are placed by LiDAR
+    odometry and mapped; with `--odometry topic` forced there is no pose source, and the run
+    says so in one line naming the fix, with exit 2 and no map.pcd."""
+    args = ["run", "--input", str(shared_data / folder), "--quiet", "--segmenter", "clipseg"]
+    args += ["--model", str(tiny_clipseg_bundle)]
+    out = tmp_path / "lidar"
+    result = explorer(*args, "--out", str(out), "--odometry", "lidar")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert read_pcd(out / "map.pcd")["x"].size > 1000
+    frames = 3 if "kitti" in folder else 1
+    assert json.loads((out / "stats.json").read_text())["odometry"]["registered"] == frames
+    out = tmp_path / "topic"
+    line = one_error(explorer(*args, "--out", str(out), "--odometry", "topic"))
+    assert "the recording has no odometry topic" in line and "use --odometry lidar" in line, line
     assert not (out / "map.pcd").exists() and not (out / "checkpoint").exists()
 
 
@@ -203,22 +193,23 @@ def test_a_run_that_maps_nothing_fails_with_one_line_and_no_map(recordings, tmp_
     assert "nothing mapped: none of the 4 frames has a pose: the odometry on /wheel/odom spans 1001.000" in line
     assert "no scan's stamp falls inside it" in line, line
     fix = line.split(";", 1)[1]
-    assert "odometry" in fix.lower() and ("--odometry lidar" in fix) == _odometry_option(), line
+    assert "--odometry lidar" in fix, line
     assert not (out / "map.pcd").exists() and not (out / "handover.msgpack").exists()
     assert not (out / "checkpoint").exists() and (out / "config.yaml").exists()
 
 
 def test_a_bag_without_odometry_maps_only_on_lidar_odometry(recordings, tmp_path):
-    """Without an odometry topic: where this checkout has LiDAR odometry (`--odometry`), the
-    default maps on it; where it has none, the run fails in one line naming the cause."""
+    """Without an odometry topic the default maps on LiDAR odometry; forcing the topic there
+    fails in one line naming the cause and the fix, with no map."""
     out = tmp_path / "out"
     result = explorer("run", "--input", str(recordings["no_odometry"]), "--out", str(out), "--quiet")
-    if _odometry_option():
-        assert result.returncode == 0 and read_pcd(out / "map.pcd")["x"].size > 1000, result.stderr[-3000:]
-        return
-    line = one_error(result)
-    assert "none of the 4 frames has a pose: the bag has no nav_msgs/Odometry topic" in line, line
-    assert "record a nav_msgs/Odometry topic" in line and not (out / "map.pcd").exists()
+    assert result.returncode == 0 and read_pcd(out / "map.pcd")["x"].size > 1000, result.stderr[-3000:]
+    assert json.loads((out / "stats.json").read_text())["odometry"]["source"] == "lidar"
+    out = tmp_path / "topic"
+    args = ("run", "--input", str(recordings["no_odometry"]), "--out", str(out), "--quiet", "--odometry", "topic")
+    line = one_error(explorer(*args))
+    assert "the recording has no odometry topic" in line and "use --odometry lidar" in line, line
+    assert not (out / "map.pcd").exists()
 
 
 # ---- damaged and truncated input ------------------------------------------------------------
