@@ -292,7 +292,10 @@ def test_bag_info_says_what_was_found_and_used_for_every_format(recordings, shar
         recordings["mcap"]: ["format: simulator output, rosbag2 (MCAP)", "posed by odometry topic /wheel/odom"],
         recordings["sqlite3"] / "bag": ["format: rosbag2 (sqlite3)", "cloud: /velo/points"],
         recordings["ros1"]: ["format: ROS 1 bag", "image: /front/image (sensor_msgs/msg/Image, 64x48, plumb_bob)"],
-        recordings["no_odometry"]: ["poses: none", "no pose (the bag has no nav_msgs/Odometry topic"],
+        recordings["no_odometry"]: [
+            "poses: none",
+            "posed by LiDAR odometry (KISS-ICP): the recording has no pose (the bag has no nav_msgs/Odometry topic",
+        ],
         recordings["kitti_odometry"]: [
             "format: KITTI odometry sequence",
             "posed by ground-truth poses",

@@ -181,6 +181,33 @@ def _topic_table(path: Path) -> tuple[list[str], str | None]:
     return lines, damage
 
 
+def _uses(dataset, config: MissionConfig) -> str:
+    """Which scans a run maps and where their poses come from, as `--odometry`
+    (`odometry.source`) chooses on this recording (explorer/track/lidar_odometry.py)."""
+    from explorer.track.lidar_odometry import OdometryError, choose_source
+
+    scans = (
+        "every paired camera + LiDAR frame"
+        if config.locate.unpaired_scans == "drop"
+        else "every scan, labelled where a camera image pairs with it"
+    )
+    source = pose_source(dataset)
+    try:
+        chosen, _ = choose_source(config.odometry.source, source is not None)
+    except OdometryError as exc:
+        return f"{scans}; no pose: {exc}"
+    if chosen == "topic":
+        return f"{scans}, posed by {source}"
+    if chosen == "none":
+        return f"{scans}, every scan at the origin (--odometry none)"
+    why = (
+        f"its own poses not used (--odometry lidar), {source}"
+        if source
+        else f"the recording has no pose ({no_pose_reason(dataset)})"
+    )
+    return f"{scans}, posed by LiDAR odometry (KISS-ICP): {why}"
+
+
 def info_lines(path: Path | str, config: MissionConfig) -> tuple[list[str], str | None]:
     """`explorer bag-info`: what the recording at `path` holds and which streams a run uses, as
     lines, and the damage found reading it (None when it read to the end). A bag's topic table
@@ -201,11 +228,7 @@ def info_lines(path: Path | str, config: MissionConfig) -> tuple[list[str], str 
         return lines, damage
     with dataset:
         lines += [f"  {line}" for line in describe(dataset)]
-        source = pose_source(dataset)
-        lines.append(
-            "uses: every paired camera + LiDAR frame, "
-            + (f"posed by {source}" if source else f"no pose ({no_pose_reason(dataset)})")
-        )
+        lines.append(f"uses: {_uses(dataset, config)}")
         if hasattr(dataset, "check"):  # KITTI: every file looked at, none decoded (a sequence is GBs)
             lines.append(f"frames: {dataset.check()} whole (scan sizes and images checked, not decoded)")
         elif detected.kind not in ("rosbag2", "ros1"):
