@@ -116,7 +116,8 @@ def run_offline(
                 saves, bytes_written = saves + 1, bytes_written + written.bytes_written
         sync = dataset.sync_stats
         try:  # no scan placed: no result to write (and no checkpoint to resume)
-            check_mapped(len(mapping.world_map.points()), placed, seen, skips, dataset, input_path.name)
+            lidar_refused = odometry_counts.refused if odometry_source == "lidar" else None
+            check_mapped(len(mapping.world_map.points()), placed, seen, skips, dataset, input_path.name, lidar_refused)
         except RunError:
             shutil.rmtree(checkpoint, ignore_errors=True)
             raise

@@ -96,10 +96,19 @@ def no_pose_fix(dataset=None) -> str:
     ) + "run a LiDAR odometry such as KISS-ICP over the scans first (docs/own-data.md)"
 
 
-def check_mapped(map_points: int, placed: int, frames_seen: int, skips: SkipLog, dataset, input_name: str) -> None:
+def check_mapped(
+    map_points: int,
+    placed: int,
+    frames_seen: int,
+    skips: SkipLog,
+    dataset,
+    input_name: str,
+    lidar_refused: int | None = None,
+) -> None:
     """Raise NothingMapped when the map holds no point. map_points: points in the world map;
     placed: scans integrated this run; frames_seen: frames the input yielded; dataset: the
-    recording (its damage, pose source, pairing counts)."""
+    recording (its damage, pose source, pairing counts); lidar_refused: with LiDAR odometry,
+    the scans it could not register (None: another pose source)."""
     if map_points > 0:
         return
     from explorer.datasets.recording import no_pose_reason
@@ -127,6 +136,14 @@ def check_mapped(map_points: int, placed: int, frames_seen: int, skips: SkipLog,
         raise NothingMapped(
             f"nothing mapped: the {placed} scans placed left no point in the map",
             "check locate.min_depth_m / max_depth_m and the scans' units (metres)",
+        )
+    if skips.count.get(NO_POSE, 0) == skips.total and skips.total and lidar_refused:
+        # The poses were LiDAR odometry's, so "use LiDAR odometry" is no fix: say why it failed.
+        raise NothingMapped(
+            f"nothing mapped: LiDAR odometry registered none of the {frames_seen} scans ({lidar_refused} refused: "
+            "too few points within odometry.min_range_m..max_range_m)",
+            "check the scans' units (metres) and --set odometry.max_range_m / min_range_m, or give the recording's "
+            "own poses (--odometry topic)",
         )
     if skips.count.get(NO_POSE, 0) == skips.total and skips.total:
         frames = "the only frame has no pose" if frames_seen == 1 else f"none of the {frames_seen} frames has a pose"

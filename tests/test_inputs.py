@@ -210,6 +210,12 @@ def test_a_bag_without_odometry_maps_only_on_lidar_odometry(recordings, tmp_path
     line = one_error(explorer(*args))
     assert "the recording has no odometry topic" in line and "use --odometry lidar" in line, line
     assert not (out / "map.pcd").exists()
+    # LiDAR odometry that registers nothing (no point within its range) is named, not advised.
+    out = tmp_path / "refused"
+    args = ("run", "--input", str(recordings["no_odometry"]), "--out", str(out), "--quiet")
+    line = one_error(explorer(*args, "--set", "odometry.min_range_m=99"))
+    assert "nothing mapped: LiDAR odometry registered none of the 4 scans (4 refused" in line, line
+    assert "--odometry lidar" not in line and not (out / "map.pcd").exists()
 
 
 # ---- damaged and truncated input ------------------------------------------------------------
