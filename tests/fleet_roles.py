@@ -1,4 +1,5 @@
-"""Processes for tests/test_fleet_handover.py, each its own OS process and Zenoh session.
+"""Processes for tests/test_fleet_handover.py and test_fleet_merge_live.py, each its own OS
+process and Zenoh session, and `running_fleet`, which starts the two tests' fleet.
 
 feeder ENDPOINT MISSION ROBOT Y STOPFILE   stands in for an Explorer's map node: puts one
                                            `MapTiles` snapshot and one `SceneGraph` (four areas
@@ -13,8 +14,12 @@ forger ENDPOINT CERTS                      holds explorer-2's certificate: puts 
 
 from __future__ import annotations
 
+import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +27,8 @@ import numpy as np
 from explorer import channels
 from explorer.channels import Keys
 from explorer.config import HandoverConfig
+from explorer.mission import EXPLORER_ZENOH, INSPECTOR_ZENOH
+from explorer.mission import Mission as MissionSpec
 from explorer.transport import TlsFiles, connect_retry, open_session
 from schema import codec
 from schema.generate import golden_messages
@@ -129,6 +136,74 @@ def feeder(endpoint: str, mission: str, robot: str, y: float, stopfile: Path) ->
             time.sleep(0.2)
         for pub in pubs.values():
             pub.undeclare()
+
+
+@dataclass
+class Fleet:
+    """A running fleet: `procs` by name (handover-<explorer>, feeder-<explorer>, each Inspector id),
+    `missions` per Explorer (its router's endpoint and state), `outs` per Inspector (OUT folders)."""
+
+    procs: dict[str, subprocess.Popen]
+    missions: dict[str, MissionSpec]
+    outs: dict[str, Path]
+    supervisor: object
+
+    def start_inspector(self, inspector_id: str) -> None:
+        """`inspector listen --fleet` as `inspector_id` on its OUT folder, dialling every Explorer's router."""
+        first, *others = self.missions.values()
+        dials = [a for m in others for a in ("--connect", m.endpoint)]
+        listen = first.inspector(
+            self.outs[inspector_id], inspector_id, "--fleet", *dials, zenoh_config=INSPECTOR_ZENOH, name=inspector_id
+        )
+        self.procs[inspector_id] = listen.start(self.supervisor)
+
+
+@contextmanager
+def running_fleet(
+    tmp_path: Path,
+    supervisor,
+    mission: str,
+    drifts: dict[str, float],
+    inspectors: list[str] | tuple[str, ...],
+    overrides: tuple[str, ...] = (),
+) -> Iterator[Fleet]:
+    """Per Explorer (name -> the y of its drift, metres) a real `explorer node handover` on its own
+    router on a free loopback port, fed by this module's `feeder`; then one `inspector listen
+    --fleet` per Inspector. Stops them all on leaving (the feeders by their stop file)."""
+    from ports import free_port
+
+    root = Path(__file__).parents[1]
+    stopfile = tmp_path / "stop"
+    fleet = Fleet({}, {}, {i: tmp_path / i for i in inspectors}, supervisor)
+    try:
+        for explorer, y in drifts.items():
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
+            fleet.missions[explorer] = spec = MissionSpec(
+                mission,
+                endpoint,
+                tmp_path / explorer,
+                overrides=(f"robot_id={explorer}", *overrides),
+                explorer_zenoh=EXPLORER_ZENOH,
+                logs=tmp_path,
+                cwd=root,
+            )
+            fleet.procs[f"handover-{explorer}"] = spec.node("handover", name=f"handover-{explorer}").start(supervisor)
+            log = (tmp_path / f"feeder-{explorer}.log").open("w")
+            fleet.procs[f"feeder-{explorer}"] = subprocess.Popen(
+                [sys.executable, str(Path(__file__)), "feeder", endpoint, mission, explorer, str(y), str(stopfile)],
+                cwd=root,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
+        for i in inspectors:
+            fleet.start_inspector(i)
+        yield fleet
+    finally:
+        stopfile.touch()
+        supervisor.stop_all()
+        for name, proc in fleet.procs.items():
+            if name.startswith("feeder"):
+                proc.wait(timeout=30)
 
 
 def forger(endpoint: str, certs: Path) -> None:

@@ -18,10 +18,9 @@ import time
 from pathlib import Path
 
 import pytest
+from fleet_roles import Fleet, running_fleet
 from ports import free_port
 
-from explorer.mission import EXPLORER_ZENOH, INSPECTOR_ZENOH
-from explorer.mission import Mission as MissionSpec
 from schema.messages import HandoverBundle, StandoffPlan
 
 pytestmark = pytest.mark.slow
@@ -79,98 +78,69 @@ def _wait(predicate, timeout_s: float, what: str, procs: dict):
 
 
 def test_two_explorers_two_inspectors_every_area_planned_once_and_reassigned(tmp_path, supervisor):
-    stopfile = tmp_path / "stop"
-    procs: dict[str, subprocess.Popen] = {}
-    missions = {}
-    for explorer, y in EXPLORERS.items():
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        missions[explorer] = spec = MissionSpec(
-            MISSION,
-            endpoint,
-            tmp_path / explorer,
-            overrides=(f"robot_id={explorer}", f"handover.reassign_after_s={REASSIGN_AFTER_S}"),
-            explorer_zenoh=EXPLORER_ZENOH,
-            logs=tmp_path,
-            cwd=ROOT,
-        )
-        procs[f"handover-{explorer}"] = spec.node("handover", name=f"handover-{explorer}").start(supervisor)
-        log = (tmp_path / f"feeder-{explorer}.log").open("w")
-        procs[f"feeder-{explorer}"] = subprocess.Popen(
-            [sys.executable, str(ROLES), "feeder", endpoint, MISSION, explorer, str(y), str(stopfile)],
-            cwd=ROOT,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
-    first, second = (missions[e] for e in EXPLORERS)
-    outs = {i: tmp_path / i for i in INSPECTORS}
-    for i in INSPECTORS:
-        listen = first.inspector(
-            outs[i], i, "--fleet", "--connect", second.endpoint, zenoh_config=INSPECTOR_ZENOH, name=i
-        )
-        procs[i] = listen.start(supervisor)
-    started = time.monotonic()
-    try:
-        # Both Explorers split their areas between the two Inspectors; each area planned once.
-        shares = _wait(lambda: _shares(outs, INSPECTORS), 180, "both Explorers assigning to both Inspectors", procs)
-        split_s = time.monotonic() - started
-        for explorer, by_inspector in shares.items():
-            planned = [a for areas in by_inspector.values() for a in areas]
-            assert sorted(planned) == [10, 20, 30, 40] and len(planned) == len(set(planned)), (explorer, by_inspector)
-            assert all(by_inspector.values()), f"{explorer} left an Inspector without areas: {by_inspector}"
-        for i in INSPECTORS:
-            plan = StandoffPlan.model_validate_json((outs[i] / "plan.json").read_text())
-            fleet = _read(outs[i] / "fleet.json")
-            want = {(e, a) for e in EXPLORERS for a in fleet[e]["planned_areas"]}
-            got = {(s.explorer_id, t.area_id) for t in plan.targets for s in t.sources}
-            assert got == want and [b.explorer_id for b in plan.bundles] == sorted(EXPLORERS)
-            assert sorted(t.order for t in plan.targets) == list(range(len(plan.targets)))  # one tour
-            # each Explorer's chunks in its own store under OUT/explorers/<name>/chunks
-            for e in EXPLORERS:
-                bundle = _bundle(outs[i], e)
-                assert all((outs[i] / "explorers" / e / "chunks").glob("*")) and bundle.explorer_id == e
-
-        # inspector-2 dies: each Explorer drops it after reassign_after_s and gives inspector-1 its areas.
-        procs[KILLED].send_signal(signal.SIGKILL)
-        procs[KILLED].wait(timeout=10)
-        killed_at = time.monotonic()
-        del procs[KILLED]
-        alone = _wait(lambda: _shares(outs, ["inspector-1"]), 120, "both Explorers reassigning to inspector-1", procs)
-        print(
-            f"\nareas split between both Inspectors {split_s:.1f} s after start; both Explorers' areas with "
-            f"inspector-1 {time.monotonic() - killed_at:.1f} s after the kill (reassign_after_s {REASSIGN_AFTER_S})"
-        )
-        for explorer, by_inspector in alone.items():
-            assert by_inspector == {"inspector-1": [10, 20, 30, 40]}, (explorer, by_inspector)
-        plan = StandoffPlan.model_validate_json((outs["inspector-1"] / "plan.json").read_text())
-        assert {(s.explorer_id, s.deposit_id) for t in plan.targets for s in t.sources} == {
-            (e, d) for e in EXPLORERS for d in (10, 20, 30, 40)
-        }
-        for explorer in EXPLORERS:
-            log = (tmp_path / f"handover-{explorer}.log").read_text()
-            assert f"Inspector {KILLED} gone for" in log, log[-2000:]
-
-        # inspector-2 comes back on its folder: both Explorers give it areas again, and it resumes
-        # from each Explorer's own chunk store (nothing of either map crosses the link again).
-        again = first.inspector(
-            outs[KILLED], KILLED, "--fleet", "--connect", second.endpoint, zenoh_config=INSPECTOR_ZENOH, name=KILLED
-        )
-        procs[KILLED] = again.start(supervisor)
-        shares = _wait(lambda: _shares(outs, INSPECTORS), 120, "both Explorers assigning to both again", procs)
-        assert all(all(by.values()) for by in shares.values()), shares
-        for explorer in EXPLORERS:
-            records = json.loads((outs[KILLED] / "explorers" / explorer / "versions.json").read_text())
-            assert records and records[0]["fetched"] == 0 and records[0]["held"] == records[0]["hashes"], records
-    finally:
-        stopfile.touch()
-        supervisor.stop_all()
-        for name, proc in procs.items():
-            if name.startswith("feeder"):
-                proc.wait(timeout=30)
+    with running_fleet(
+        tmp_path, supervisor, MISSION, EXPLORERS, INSPECTORS, (f"handover.reassign_after_s={REASSIGN_AFTER_S}",)
+    ) as fleet:
+        _two_explorers_two_inspectors(tmp_path, fleet)
     # inspector-1 stopped cleanly: nothing refused, and its ROS 2 outputs carried both Explorers' maps
+    outs = fleet.outs
     stats = _read(outs["inspector-1"] / "inspector_stats.json")
     assert stats["errors"] == {} and sorted(stats["explorers"]) == sorted(EXPLORERS), stats
     tiles = sum(len(_bundle(outs["inspector-1"], e).tiles) for e in EXPLORERS)
     assert stats["ros2"]["tiles_published"] >= tiles and stats["ros2"]["map_bytes_out"] > 0, stats["ros2"]
+
+
+def _two_explorers_two_inspectors(tmp_path: Path, fleet: Fleet) -> None:
+    """Both Explorers split their areas over both Inspectors; inspector-2 killed, then restarted."""
+    procs, outs = fleet.procs, fleet.outs
+    started = time.monotonic()
+    # Both Explorers split their areas between the two Inspectors; each area planned once.
+    shares = _wait(lambda: _shares(outs, INSPECTORS), 180, "both Explorers assigning to both Inspectors", procs)
+    split_s = time.monotonic() - started
+    for explorer, by_inspector in shares.items():
+        planned = [a for areas in by_inspector.values() for a in areas]
+        assert sorted(planned) == [10, 20, 30, 40] and len(planned) == len(set(planned)), (explorer, by_inspector)
+        assert all(by_inspector.values()), f"{explorer} left an Inspector without areas: {by_inspector}"
+    for i in INSPECTORS:
+        plan = StandoffPlan.model_validate_json((outs[i] / "plan.json").read_text())
+        record = _read(outs[i] / "fleet.json")
+        want = {(e, a) for e in EXPLORERS for a in record[e]["planned_areas"]}
+        got = {(s.explorer_id, t.area_id) for t in plan.targets for s in t.sources}
+        assert got == want and [b.explorer_id for b in plan.bundles] == sorted(EXPLORERS)
+        assert sorted(t.order for t in plan.targets) == list(range(len(plan.targets)))  # one tour
+        # each Explorer's chunks in its own store under OUT/explorers/<name>/chunks
+        for e in EXPLORERS:
+            bundle = _bundle(outs[i], e)
+            assert all((outs[i] / "explorers" / e / "chunks").glob("*")) and bundle.explorer_id == e
+
+    # inspector-2 dies: each Explorer drops it after reassign_after_s and gives inspector-1 its areas.
+    procs[KILLED].send_signal(signal.SIGKILL)
+    procs[KILLED].wait(timeout=10)
+    killed_at = time.monotonic()
+    del procs[KILLED]
+    alone = _wait(lambda: _shares(outs, ["inspector-1"]), 120, "both Explorers reassigning to inspector-1", procs)
+    print(
+        f"\nareas split between both Inspectors {split_s:.1f} s after start; both Explorers' areas with "
+        f"inspector-1 {time.monotonic() - killed_at:.1f} s after the kill (reassign_after_s {REASSIGN_AFTER_S})"
+    )
+    for explorer, by_inspector in alone.items():
+        assert by_inspector == {"inspector-1": [10, 20, 30, 40]}, (explorer, by_inspector)
+    plan = StandoffPlan.model_validate_json((outs["inspector-1"] / "plan.json").read_text())
+    assert {(s.explorer_id, s.deposit_id) for t in plan.targets for s in t.sources} == {
+        (e, d) for e in EXPLORERS for d in (10, 20, 30, 40)
+    }
+    for explorer in EXPLORERS:
+        log = (tmp_path / f"handover-{explorer}.log").read_text()
+        assert f"Inspector {KILLED} gone for" in log, log[-2000:]
+
+    # inspector-2 comes back on its folder: both Explorers give it areas again, and it resumes
+    # from each Explorer's own chunk store (nothing of either map crosses the link again).
+    fleet.start_inspector(KILLED)
+    shares = _wait(lambda: _shares(outs, INSPECTORS), 120, "both Explorers assigning to both again", procs)
+    assert all(all(by.values()) for by in shares.values()), shares
+    for explorer in EXPLORERS:
+        records = json.loads((outs[KILLED] / "explorers" / explorer / "versions.json").read_text())
+        assert records and records[0]["fetched"] == 0 and records[0]["held"] == records[0]["hashes"], records
 
 
 @pytest.fixture(scope="module")

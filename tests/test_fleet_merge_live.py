@@ -8,22 +8,16 @@ together plan every deposit exactly once, naming both Explorers. Waits are polls
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
-from ports import free_port
+from fleet_roles import running_fleet
 
-from explorer.mission import EXPLORER_ZENOH, INSPECTOR_ZENOH
-from explorer.mission import Mission as MissionSpec
 from schema.messages import StandoffPlan
 
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).parents[1]
-ROLES = Path(__file__).parent / "fleet_roles.py"
 MISSION = "m-fleet-merge"
 EXPLORERS = ("explorer-a", "explorer-b")  # both map the drift at y = 0: the same four deposits
 INSPECTORS = ("inspector-1", "inspector-2")
@@ -48,36 +42,9 @@ def _plans(outs: dict[str, Path]) -> dict[str, StandoffPlan] | None:
 
 
 def test_a_deposit_both_explorers_saw_is_planned_once_by_the_two_inspectors(tmp_path, supervisor):
-    stopfile = tmp_path / "stop"
-    procs: dict[str, subprocess.Popen] = {}
-    missions = {}
-    for explorer in EXPLORERS:
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        missions[explorer] = spec = MissionSpec(
-            MISSION,
-            endpoint,
-            tmp_path / explorer,
-            overrides=(f"robot_id={explorer}",),
-            explorer_zenoh=EXPLORER_ZENOH,
-            logs=tmp_path,
-            cwd=ROOT,
-        )
-        procs[f"handover-{explorer}"] = spec.node("handover", name=f"handover-{explorer}").start(supervisor)
-        log = (tmp_path / f"feeder-{explorer}.log").open("w")
-        procs[f"feeder-{explorer}"] = subprocess.Popen(
-            [sys.executable, str(ROLES), "feeder", endpoint, MISSION, explorer, "0.0", str(stopfile)],
-            cwd=ROOT,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
-    first, second = (missions[e] for e in EXPLORERS)
-    outs = {i: tmp_path / i for i in INSPECTORS}
-    for i in INSPECTORS:
-        listen = first.inspector(
-            outs[i], i, "--fleet", "--connect", second.endpoint, zenoh_config=INSPECTOR_ZENOH, name=i
-        )
-        procs[i] = listen.start(supervisor)
-    try:
+    drifts = dict.fromkeys(EXPLORERS, 0.0)  # both map the drift at y = 0
+    with running_fleet(tmp_path, supervisor, MISSION, drifts, INSPECTORS) as fleet:
+        procs, outs = fleet.procs, fleet.outs
         deadline = time.monotonic() + 180
         plans = None
         while time.monotonic() < deadline:
@@ -101,9 +68,3 @@ def test_a_deposit_both_explorers_saw_is_planned_once_by_the_two_inspectors(tmp_
         for t in targets:
             # ... from the better-observed source (a tie: the lower Explorer id), naming both.
             assert [(s.explorer_id, s.deposit_id) for s in t.sources] == [(e, t.deposit_id) for e in EXPLORERS]
-    finally:
-        stopfile.touch()
-        supervisor.stop_all()
-        for name, proc in procs.items():
-            if name.startswith("feeder"):
-                proc.wait(timeout=30)
