@@ -48,6 +48,7 @@ def replay(run_dir: Path, endpoint: str, mission: str, robot: str, stopfile: Pat
     from explorer import channels
     from explorer.channels import Keys
     from explorer.config import HandoverConfig
+    from explorer.handover.tiles import key_to_str, split_tiles
     from explorer.pcd import read_pcd
     from explorer.transport import connect_retry, open_session
     from schema import codec
@@ -57,14 +58,7 @@ def replay(run_dir: Path, endpoint: str, mission: str, robot: str, stopfile: Pat
     f = read_pcd(run_dir / "map.pcd")
     xyz = np.column_stack([f["x"], f["y"], f["z"]]).astype(np.float32)
     tile_m = HandoverConfig().tile_size_m
-    keys_ijk = np.floor(xyz.astype(np.float64) / tile_m).astype(np.int64)
-    order = np.lexsort(keys_ijk.T[::-1])
-    xyz, keys_ijk = xyz[order], keys_ijk[order]
-    cuts = np.flatnonzero(np.any(np.diff(keys_ijk, axis=0) != 0, axis=1)) + 1
-    tiles = [
-        MapTilePoints(tile_key="_".join(map(str, k[0])), revision=1, xyz=p)
-        for p, k in zip(np.split(xyz, cuts), np.split(keys_ijk, cuts), strict=True)
-    ]
+    tiles = [MapTilePoints(tile_key=key_to_str(k), revision=1, xyz=xyz[i]) for k, i in split_tiles(xyz, tile_m).items()]
     snapshot = MapTiles(
         stamp_ns=time.time_ns(),
         voxel_m=0.05,

@@ -27,6 +27,7 @@ import numpy as np
 from explorer import channels
 from explorer.channels import Keys
 from explorer.config import HandoverConfig
+from explorer.handover.tiles import key_to_str, split_tiles
 from explorer.mission import EXPLORER_ZENOH, INSPECTOR_ZENOH
 from explorer.mission import Mission as MissionSpec
 from explorer.transport import TlsFiles, connect_retry, open_session
@@ -96,11 +97,7 @@ def scene(y: float) -> tuple[SceneGraph, MapTiles]:
         )
         points.append(np.array([[x + 0.25 * i, y + 2.0, 0.75] for i in range(6)], np.float32))
     xyz = np.concatenate(points)
-    by_tile: dict[str, list[np.ndarray]] = {}
-    for pt in xyz:
-        key = "_".join(str(int(v)) for v in np.floor(pt.astype(np.float64) / tile_m))
-        by_tile.setdefault(key, []).append(pt)
-    tiles = [MapTilePoints(tile_key=k, revision=1, xyz=np.array(v, np.float32)) for k, v in sorted(by_tile.items())]
+    tiles = [MapTilePoints(tile_key=key_to_str(k), revision=1, xyz=xyz[i]) for k, i in split_tiles(xyz, tile_m).items()]
     graph = SceneGraph(
         segmenter="oracle",
         mine=MineNode(mine_id="fleet-test", bbox_min=[-2.0, y - 2.0, 0.0], bbox_max=[60.0, y + 4.0, 3.5]),
