@@ -38,14 +38,6 @@ from bench import results  # noqa: E402
 
 SMALL_SENSORS: dict = {}  # fleet_mine's own: 320x240 at 2 Hz, 32 x 512 LiDAR at 5 Hz
 TEST_SENSORS = dict(camera_rate_hz=5.0, lidar_beams=64, lidar_columns=1024)
-HALF_RESOLUTION = [
-    "see.a_min_px=50",
-    "see.oracle.erode_px=1",
-    "see.oracle.blur_sigma_px=1.5",
-    "see.oracle.noise_scale_px=3",
-    "see.oracle.miss_scale_px=15",
-    "see.oracle.false_blob_scale_px=6",
-]
 
 
 def explorer_run(recording: Path, out: Path, overrides: list[str]) -> None:
@@ -181,8 +173,9 @@ def fidelity_and_merge(work: Path, seed: int) -> dict:
     from explorer.evaluate import Deposit, evaluate
     from explorer.fleet.merge import bundle_sightings, merge_sightings
     from explorer.report import evaluate_run
+    from explorer.sim.fleet import HALF_RESOLUTION_OVERRIDES
 
-    got = fleet_runs(work, seed, TEST_SENSORS, True, False, HALF_RESOLUTION)
+    got = fleet_runs(work, seed, TEST_SENSORS, True, False, list(HALF_RESOLUTION_OVERRIDES))
     record, runs, sim = got["record"], got["runs"], got["sim"]
     per_explorer, sightings, link = {}, [], {}
     for robot in record["robots"]:

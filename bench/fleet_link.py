@@ -99,6 +99,7 @@ def planned_against_truth(outs: dict[str, Path], truth_path: Path) -> dict:
     frame, from the bundle each Inspector holds), scored against the fleet's truth (fleet.json:
     every deposit some Explorer saw): a deposit planned twice is a false positive."""
     from explorer.evaluate import Deposit, evaluate
+    from inspector_stub.fleet_plan import polygon_in_world
     from schema.messages import HandoverBundle, StandoffPlan
 
     record = json.loads(truth_path.read_text())
@@ -111,15 +112,10 @@ def planned_against_truth(outs: dict[str, Path], truth_path: Path) -> dict:
             bundle = HandoverBundle.model_validate_json((out / "explorers" / explorer / "bundle.json").read_text())
             T = np.eye(4) if bundle.alignment is None else np.asarray(bundle.alignment.world_from_odom)
             p = next(q for q in bundle.polygons if (q.deposit_id, q.part) == (t.deposit_id, t.part))
-            R, c = T[:3, :3], T[:3, 3]
+            w = polygon_in_world(p, T)
             planned.append(
                 Deposit(
-                    f"{inspector}.{explorer}.{p.deposit_id}.{p.part}",
-                    p.mineral,
-                    R @ p.centroid + c,
-                    R @ p.normal,
-                    p.corners @ R.T + c,
-                    0,
+                    f"{inspector}.{explorer}.{p.deposit_id}.{p.part}", w.mineral, w.centroid, w.normal, w.corners, 0
                 )
             )
     overall = evaluate(planned, truth)["overall"]

@@ -24,7 +24,8 @@ from explorer.fleet.merge import bundle_sightings, merge_sightings
 from explorer.pcd import read_pcd
 from explorer.report import evaluate_run
 from explorer.run import run_offline
-from explorer.sim.fleet import fleet_mine, simulate_fleet, two_robot_fleet
+from explorer.sim.fleet import HALF_RESOLUTION_OVERRIDES, fleet_mine, simulate_fleet, two_robot_fleet
+from inspector_stub.fleet_plan import polygon_in_world
 from schema import codec
 from schema.messages import HandoverBundle
 
@@ -32,17 +33,9 @@ pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).parents[1]
 
-# 320x240 camera at 5 Hz beside a 64 x 1024 LiDAR at 5 Hz: half the default image side, so the
-# oracle's pixel scales (tuned at 640x480) are halved with it, and a_min (an area) quartered.
+# 320x240 camera at 5 Hz beside a 64 x 1024 LiDAR at 5 Hz (the oracle at half resolution:
+# HALF_RESOLUTION_OVERRIDES)
 SENSORS = dict(camera_rate_hz=5.0, lidar_beams=64, lidar_columns=1024)
-HALF_RESOLUTION = [
-    "see.a_min_px=50",
-    "see.oracle.erode_px=1",
-    "see.oracle.blur_sigma_px=1.5",
-    "see.oracle.noise_scale_px=3",
-    "see.oracle.miss_scale_px=15",
-    "see.oracle.false_blob_scale_px=6",
-]
 
 
 @pytest.fixture(scope="module")
@@ -59,14 +52,16 @@ def runs(fleet, tmp_path_factory):
     assert alpha["start_pose_told"] and not bravo["start_pose_told"]
     base = tmp_path_factory.mktemp("runs")
     told = [f"align.world_from_odom={json.dumps(alpha['T_world_odom'])}", "robot_id=alpha"]
-    run_offline(out / "alpha", base / "alpha", load_config(None, HALF_RESOLUTION + told), progress=False)
+    run_offline(out / "alpha", base / "alpha", load_config(None, [*HALF_RESOLUTION_OVERRIDES, *told]), progress=False)
     registered = [
         "align.surveyed=false",
         f"align.reference_run={base / 'alpha'}",
         "align.reference_explorer=alpha",
         "robot_id=bravo",
     ]
-    run_offline(out / "bravo", base / "bravo", load_config(None, HALF_RESOLUTION + registered), progress=False)
+    run_offline(
+        out / "bravo", base / "bravo", load_config(None, [*HALF_RESOLUTION_OVERRIDES, *registered]), progress=False
+    )
     return base
 
 
@@ -82,18 +77,8 @@ def _scored_targets(targets, bundles, frames, record) -> dict:
     planned = []
     for t in targets:
         explorer = t.sources[0].explorer_id
-        p, T = polygons[(explorer, t.deposit_id, t.part)], frames[explorer]
-        R, c = T[:3, :3], T[:3, 3]
-        planned.append(
-            Deposit(
-                f"{explorer}.{t.deposit_id}.{t.part}",
-                p.mineral,
-                R @ p.centroid + c,
-                R @ p.normal,
-                p.corners @ R.T + c,
-                0,
-            )
-        )
+        p = polygon_in_world(polygons[(explorer, t.deposit_id, t.part)], frames[explorer])
+        planned.append(Deposit(f"{explorer}.{t.deposit_id}.{t.part}", p.mineral, p.centroid, p.normal, p.corners, 0))
     truth = [Deposit.from_dict({**d, "corners": d["rectangle"]}) for d in record["deposits"] if d["seen_by"]]
     return evaluate(planned, truth)["overall"]
 

@@ -100,6 +100,19 @@ class FleetSimConfig(BaseModel):
         return self
 
 
+# The oracle segmenter's pixel settings (see.*, tuned at 640x480) for fleet_mine's 320x240 camera:
+# half the image side halves its pixel scales, and a_min_px (an area) is quartered. At the
+# defaults, recall on these recordings was 0.35-0.82 (docs/fleet.md).
+HALF_RESOLUTION_OVERRIDES = (
+    "see.a_min_px=50",
+    "see.oracle.erode_px=1",
+    "see.oracle.blur_sigma_px=1.5",
+    "see.oracle.noise_scale_px=3",
+    "see.oracle.miss_scale_px=15",
+    "see.oracle.false_blob_scale_px=6",
+)
+
+
 def fleet_mine(**overrides) -> SimConfig:
     """A compact network mine for fleets: 200 m of drifts, 15 m apart, one middle cross-cut
     (A about 82 m, B 72 m), small sensors (320x240 camera at 2 Hz, 32 x 512 LiDAR at 5 Hz) so a
