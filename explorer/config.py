@@ -263,12 +263,31 @@ class RelocaliseConfig(StageConfig):
         description="ICP pair distance per round, coarse to fine: the first must exceed the drift expected at a revisit",
     )
     max_iterations: int = Field(30, ge=1, description="ICP iterations per round")
+    relative_convergence: float = Field(
+        1e-4,
+        gt=0.0,
+        description="an ICP round stops when fitness and RMSE change by less than this fraction between iterations "
+        "(Open3D's default 1e-6 ran out the iterations for sub-millimetre changes at twice the cost)",
+    )
     every_m: float = Field(
         3.0,
         ge=0.0,
-        description="on a revisit, register at most once per this much path (ICP costs 0.1-0.4 s; drift grows with "
-        "path, not with the scan rate); the scans between keep the last correction. 0: every revisit scan",
+        description="on a revisit, register at most once per this much path (a registration costs about 60 ms of CPU; "
+        "drift grows with path, not with the scan rate); the scans between keep the last correction. 0: every revisit scan",
     )
+    every_max_m: float = Field(
+        24.0,
+        ge=0.0,
+        description="while the correction holds (each accepted step within steady_step_m / steady_step_deg) the path "
+        "between registrations doubles, up to this; a larger step, a refusal or leaving the revisit: back to every_m",
+    )
+    steady_step_m: float = Field(
+        0.01,
+        ge=0.0,
+        description="an accepted registration moving the pose by at most this (and turning by at most "
+        "steady_step_deg) says the correction holds: the drift over the last interval was within it",
+    )
+    steady_step_deg: float = Field(0.25, ge=0.0, description="see steady_step_m")
     min_points: int = Field(200, ge=3, description="fewer downsampled scan or map points: no registration")
     min_constraint: float = Field(
         0.02,

@@ -428,6 +428,7 @@ class Mapping:
             lo, hi = position - cfg.map_radius_m, position + cfg.map_radius_m
             xyz = np.stack([scan.cloud["x"], scan.cloud["y"], scan.cloud["z"]], axis=1)
             got = register_scan(xyz, T, self.world_map.points_in_aabb(lo, hi), cfg)
+            self.revisits.registered(got)
             self.relocalisation.last_constraint = got.constraint
             if got.accepted:
                 self.relocalisation.accepted += 1
@@ -436,6 +437,8 @@ class Mapping:
                 self.pose_correction = T @ np.linalg.inv(scan.T_world_lidar)
             else:
                 self.relocalisation.rejected += 1
+        else:
+            self.revisits.left_revisit()
         return replace(scan, T_world_lidar=T)
 
     def polygons(self) -> list[Polygon]:

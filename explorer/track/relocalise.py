@@ -12,11 +12,13 @@ where the map says it is.
 with the path length then) and says a scan is a revisit when a sample at least
 `revisit_min_path_m` of path older lies within `revisit_radius_m` of the sensor: in a single
 pass that never happens (the LiDAR maps ahead of the robot, but the robot has not *been* there),
-so single-pass missions are untouched. On a revisit `register_scan` runs point-to-plane ICP
-(Open3D) of the scan against the map around it, coarse to fine, from the corrected odometry
-pose; an accepted result (enough of the scan on the map, small residual, a correction of bounded
-size) updates the map-from-odometry correction, which every later scan's pose then carries (the
-correction is what the drift was, so it holds until drift grows again).
+so single-pass missions are untouched. On a revisit, once per `every_m` of path (the interval
+doubling, up to `every_max_m`, while each registration finds the correction still holding),
+`register_scan` runs point-to-plane ICP (Open3D) of the scan against the map around it, coarse
+to fine, from the corrected odometry pose; an accepted result (enough of the scan on the map,
+small residual, a correction of bounded size) updates the map-from-odometry correction, which
+every later scan's pose then carries (the correction is what the drift was, so it holds until
+drift grows again).
 
 Pure: numpy arrays and Open3D in memory, no files.
 """
@@ -35,7 +37,8 @@ class Registration:
     """What one ICP of a scan against the map gave: T_world_lidar (4, 4) float64, the fraction
     of the (downsampled) scan within the last correspondence distance of the map, the RMSE (m)
     of those pairs, whether it passed the acceptance tests (`reason` says which failed) and the
-    smallest eigenvalue of its `translation_constraint` (how well its weakest direction is pinned)."""
+    smallest eigenvalue of its `translation_constraint` (how well its weakest direction is pinned),
+    and the correction ICP proposed (after the pinning), accepted or not: moved_m (m), turned_deg."""
 
     T_world_lidar: np.ndarray
     fitness: float
@@ -43,12 +46,16 @@ class Registration:
     accepted: bool
     reason: str = ""
     constraint: float = 0.0
+    moved_m: float = 0.0
+    turned_deg: float = 0.0
 
 
 class RevisitDetector:
     """Where the sensor has been: (K, 3) world positions, one per `sample_every_m` of path, with
     the path length (m) at each; `is_revisit(position)` after `advance(position)` each scan, and
-    `registration_due()` on a revisit, at most once per `every_m` of path.
+    `registration_due()` on a revisit, at most once per `interval_m` of path: `every_m` at first,
+    doubled (up to `every_max_m`) by each `registered` step that says the correction holds, back
+    to `every_m` after any other outcome or `left_revisit()`.
 
     The samples are indexed by a hash grid of `revisit_radius_m` cells, so a query reads the 27
     cells around the sensor: its cost does not grow with the path (a scan over every sample cost
@@ -58,6 +65,7 @@ class RevisitDetector:
         self.config = config
         self.path_m = 0.0
         self.registered_at_m = -np.inf  # path length at the last registration attempt
+        self.interval_m = config.every_m  # path between registrations now
         self._last: np.ndarray | None = None
         self._xyz = np.empty((0, 3), np.float64)  # capacity grows by doubling; rows < _n are used
         self._path = np.empty(0, np.float64)
@@ -91,10 +99,10 @@ class RevisitDetector:
 
     def mark(self) -> tuple[float, float, np.ndarray | None, int]:
         """What `rewind` needs to undo the `advance` and `registration_due` calls after it."""
-        return (self.path_m, self.registered_at_m, self._last, self._n)
+        return (self.path_m, self.registered_at_m, self._last, self._n, self.interval_m)
 
-    def rewind(self, mark: tuple[float, float, np.ndarray | None, int]) -> None:
-        self.path_m, self.registered_at_m, self._last, n = mark
+    def rewind(self, mark: tuple[float, float, np.ndarray | None, int, float]) -> None:
+        self.path_m, self.registered_at_m, self._last, n, self.interval_m = mark
         for index in range(self._n - 1, n - 1, -1):  # newest first: each is the last of its cell
             key = self._cell(self._xyz[index])
             self._cells[key].pop()
@@ -120,19 +128,32 @@ class RevisitDetector:
         return bool(old.size) and bool(np.linalg.norm(self._xyz[old] - p, axis=1).min() <= self.config.revisit_radius_m)
 
     def registration_due(self) -> bool:
-        """On a revisit scan: True (and noted) when `every_m` of path lies since the last
+        """On a revisit scan: True (and noted) when `interval_m` of path lies since the last
         attempt, so the first revisit scan registers at once whatever the scan rate."""
-        if self.path_m - self.registered_at_m < self.config.every_m:
+        if self.path_m - self.registered_at_m < self.interval_m:
             return False
         self.registered_at_m = self.path_m
         return True
+
+    def registered(self, got: Registration) -> None:
+        """The outcome of the registration `registration_due` asked for. An accepted step within
+        `steady_step_m` and `steady_step_deg` is the drift of the last interval: the correction
+        holds, and the next interval doubles (to at most `every_max_m`), its drift expected
+        within twice the step; anything else (a larger step, a refusal) starts again at `every_m`."""
+        cfg = self.config
+        steady = got.accepted and got.moved_m <= cfg.steady_step_m and got.turned_deg <= cfg.steady_step_deg
+        self.interval_m = max(cfg.every_m, min(2.0 * self.interval_m, cfg.every_max_m)) if steady else cfg.every_m
+
+    def left_revisit(self) -> None:
+        """A scan that is no revisit: the next revisit starts at `every_m` again."""
+        self.interval_m = self.config.every_m
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         last = np.full(3, np.nan) if self._last is None else self._last
         return {
             "samples": self._xyz[: self._n].copy(),
             "sample_path": self._path[: self._n].copy(),
-            "state": np.r_[self.path_m, last, self.registered_at_m],
+            "state": np.r_[self.path_m, last, self.registered_at_m, self.interval_m],
         }
 
     @classmethod
@@ -143,6 +164,8 @@ class RevisitDetector:
         out._last = None if np.isnan(state[1]) else state[1:4].copy()
         if state.size > 4:  # checkpoints before registered_at_m: the next revisit scan registers
             out.registered_at_m = float(state[4])
+        if state.size > 5:  # checkpoints before interval_m: every_m
+            out.interval_m = float(state[5])
         for position, path_m in zip(
             np.asarray(arrays["samples"], np.float64).reshape(-1, 3),
             np.asarray(arrays["sample_path"], np.float64),
@@ -180,6 +203,11 @@ def register_scan(
 
     reg = o3d.pipelines.registration
     T_guess = np.asarray(T_guess, np.float64)
+    converged = reg.ICPConvergenceCriteria(
+        relative_fitness=config.relative_convergence,
+        relative_rmse=config.relative_convergence,
+        max_iteration=config.max_iterations,
+    )
     source = _cloud(scan_lidar, config.voxel_m)
     target = _cloud(map_world, config.voxel_m)
     if len(source.points) < config.min_points or len(target.points) < config.min_points:
@@ -194,11 +222,11 @@ def register_scan(
             distance,
             T,
             reg.TransformationEstimationPointToPlane(),
-            reg.ICPConvergenceCriteria(max_iteration=config.max_iterations),
+            converged,
         )
         T = np.asarray(result.transformation, np.float64)
     assert result is not None
-    step = np.linalg.inv(T_guess) @ T
+    step = np.linalg.inv(T_guess) @ T  # the rotation of the step; its translation is pinned below
     turned_deg = float(np.degrees(np.arccos(np.clip((np.trace(step[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
     fitness, rmse = float(result.fitness), float(result.inlier_rmse)
     pinned, axes = translation_constraint(
@@ -220,7 +248,9 @@ def register_scan(
         reason = f"rmse {rmse:.3f} m > {config.max_rmse_m}"
     elif moved_m > config.max_correction_m or turned_deg > config.max_correction_deg:
         reason = f"correction {moved_m:.2f} m / {turned_deg:.2f} deg beyond the bound"
-    return Registration(T if not reason else T_guess, fitness, rmse, not reason, reason, float(pinned[0]))
+    return Registration(
+        T if not reason else T_guess, fitness, rmse, not reason, reason, float(pinned[0]), moved_m, turned_deg
+    )
 
 
 def translation_constraint(
