@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from explorer.config import MissionConfig, RelocaliseConfig
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
 from explorer.pipeline import Mapping, PerceivedScan
-from explorer.track.relocalise import RevisitDetector, register_scan
+from explorer.track.relocalise import Registration, RevisitDetector, register_scan
 
 
 def _pose(x: float, y: float, yaw_deg: float, z: float = 1.0) -> np.ndarray:
@@ -134,6 +134,60 @@ def test_registration_is_due_once_per_every_m_of_path_whatever_the_scan_rate():
     assert RevisitDetector.from_arrays(arrays, RelocaliseConfig()).registration_due()
 
 
+def _outcome(moved_m: float, turned_deg: float = 0.0, accepted: bool = True) -> Registration:
+    return Registration(np.eye(4), 0.9, 0.05, accepted, "" if accepted else "refused", 0.1, moved_m, turned_deg)
+
+
+def _path_between_registrations(detector: RevisitDetector, outcomes: list[Registration], spacing: float) -> list:
+    """Drive on along x, one scan per `spacing` m of path; at each registration due, the next of
+    `outcomes`; returns the path (m) from each registration to the next."""
+    at = []
+    x = detector.path_m
+    while len(at) < len(outcomes):
+        x += spacing
+        detector.advance(np.array([x, 0.0, 1.0]))
+        if detector.registration_due():
+            detector.registered(outcomes[len(at)])
+            at.append(detector.path_m)
+    return np.round(np.diff(at), 6).tolist()
+
+
+def test_registrations_grow_apart_while_the_correction_holds_and_close_up_when_it_moves():
+    cfg = RelocaliseConfig(every_m=3.0, every_max_m=24.0, steady_step_m=0.01, steady_step_deg=0.25)
+    steady, moved, turned, refused = (
+        _outcome(0.004, 0.1),
+        _outcome(0.05),
+        _outcome(0.004, 0.5),
+        _outcome(0.0, 0.0, False),
+    )
+    detector = RevisitDetector(cfg)
+    # Each steady step doubles the path to the next (from every_m): 6, 12, 24, then at most every_max_m.
+    assert _path_between_registrations(detector, [steady] * 7, 0.25) == [6.0, 12.0, 24.0, 24.0, 24.0, 24.0]
+    # A step beyond steady_step_m, a turn beyond steady_step_deg or a refusal: every_m again.
+    for outcome in (moved, turned, refused):
+        detector.registered(outcome)
+        assert detector.interval_m == cfg.every_m
+        detector.registered(steady)
+        detector.registered(steady)
+        assert detector.interval_m == 4 * cfg.every_m
+    # Leaving the revisit: the next one starts at every_m.
+    detector.left_revisit()
+    assert detector.interval_m == cfg.every_m
+    # The interval is undone with its scan and round-trips through a checkpoint.
+    detector.registered(steady)
+    mark = detector.mark()
+    detector.registered(steady)
+    detector.rewind(mark)
+    assert detector.interval_m == 2 * cfg.every_m
+    assert RevisitDetector.from_arrays(detector.to_arrays(), cfg).interval_m == 2 * cfg.every_m
+    arrays = detector.to_arrays()
+    arrays["state"] = arrays["state"][:5]  # a checkpoint from before interval_m
+    assert RevisitDetector.from_arrays(arrays, cfg).interval_m == cfg.every_m
+    # every_max_m <= every_m: the fixed schedule of every_m.
+    fixed = RevisitDetector(RelocaliseConfig(every_m=3.0, every_max_m=3.0))
+    assert _path_between_registrations(fixed, [steady] * 4, 0.25) == [3.0, 3.0, 3.0]
+
+
 def test_icp_puts_a_drifted_scan_back_on_the_map():
     surface = _drift_surface(40.0)
     truth = _pose(20.0, 0.3, 2.0)
@@ -147,6 +201,10 @@ def test_icp_puts_a_drifted_scan_back_on_the_map():
     assert np.degrees(err) < 0.3
     assert got.constraint > cfg.min_constraint
     assert got.fitness > 0.9 and got.rmse_m <= cfg.max_rmse_m  # pairs of 0.2 m voxel centroids: ~half a voxel apart
+    # The step it reports is the one it took: what the schedule reads to know the correction holds.
+    assert got.moved_m == pytest.approx(np.linalg.norm(got.T_world_lidar[:3, 3] - guess[:3, 3]))
+    turned = Rotation.from_matrix(got.T_world_lidar[:3, :3] @ guess[:3, :3].T).magnitude()
+    assert got.turned_deg == pytest.approx(np.degrees(turned), abs=1e-6)
 
 
 def test_icp_refuses_what_it_cannot_trust():
