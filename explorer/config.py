@@ -264,10 +264,10 @@ class RelocaliseConfig(StageConfig):
     )
     max_iterations: int = Field(30, ge=1, description="ICP iterations per round")
     relative_convergence: float = Field(
-        1e-4,
+        1e-5,
         gt=0.0,
         description="an ICP round stops when fitness and RMSE change by less than this fraction between iterations "
-        "(Open3D's default 1e-6 ran out the iterations for sub-millimetre changes at twice the cost)",
+        "(Open3D's default is 1e-6; docs/geometry.md has what 1e-5 and 1e-4 cost and change)",
     )
     every_m: float = Field(
         3.0,
