@@ -271,3 +271,33 @@ def test_out_and_back_with_drifted_odometry(enabled):
     restored.restore(mapping.state())
     assert np.array_equal(restored.pose_correction, mapping.pose_correction)
     assert restored.revisits.path_m == mapping.revisits.path_m
+
+
+def test_registrations_grow_apart_on_a_revisit_whose_correction_holds():
+    """Out 40 m and back with exact odometry (the 30-minute mission's case: steps of millimetres):
+    once the scan sits on the map's voxel centres every registration finds the correction
+    holding, so the path between them doubles from every_m and the map node registers about half
+    as often as with the fixed schedule; the interval is part of the checkpointed state."""
+    surface = _drift_surface(45.0)
+    xs = np.r_[np.arange(0.0, 40.0, 1.0), np.arange(40.0, 0.0, -1.0)]
+    accepted = {}
+    for every_max_m in (3.0, 24.0):
+        config = MissionConfig.model_validate({"relocalise": {"every_m": 3.0, "every_max_m": every_max_m}})
+        mapping = Mapping(config, 0.05)
+        for i, x in enumerate(xs):
+            truth = _pose(x, 0.0, 180.0 if i >= 40 else 0.0)
+            mapping.integrate(_perceived(i, _scan(surface, truth), truth))
+        counts = mapping.relocalisation
+        assert counts.revisit_scans > 20 and counts.rejected == 0
+        # Nothing to correct but the map's voxel centres: half a 5 cm voxel off the floor and walls.
+        corrected = mapping.pose_correction @ truth
+        assert np.linalg.norm(corrected[:3, 3] - truth[:3, 3]) < 0.05
+        accepted[every_max_m] = counts.accepted
+        if every_max_m > 3.0:
+            assert mapping.revisits.interval_m > config.relocalise.every_m
+            restored = Mapping(config, 0.05)
+            restored.restore(mapping.state())
+            assert restored.revisits.interval_m == mapping.revisits.interval_m
+    # Fixed: every 3 m of the 27 m back (9). Growing: the first steps move the scan by about half
+    # a voxel onto the map's voxel centres (2.5 and 1.2 cm: every_m again), then 6, 12 m (5).
+    assert accepted[3.0] >= 8 and accepted[24.0] <= 0.6 * accepted[3.0], accepted
