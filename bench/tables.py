@@ -652,6 +652,13 @@ ROWS: tuple[Row, ...] = (
         _fleet_link,
         "[fleet.md](fleet.md#measured)",
     ),
+    Row(
+        "The main job end to end (`make run`): fidelity on the default mine, time from an empty cache and cached",
+        "`PYTHONPATH=. python bench/main_job.py`",
+        "main_job.json",
+        lambda r: _main_job_headline(r),  # defined with its block below
+        "[below](#the-main-job-make-run), [quickstart.md](quickstart.md)",
+    ),
 )
 
 
@@ -911,9 +918,156 @@ def live_table(found: Results) -> str:
     return "\n".join(lines) + "\n"
 
 
+# --- the main job (docs/benchmarks.md) ----------------------------------------------------------
+
+MAIN_JOB_RESULT = "main_job.json"
+_MAIN_JOB_RUNS = (("fresh", "empty cache (simulation included)"), ("cached", "cached recording"))
+
+
+def _mb(n: float) -> str:
+    return f"{n / 1e6:,.1f} MB"
+
+
+def _main_job_headline(r: BenchResult) -> str:
+    f = r.figures
+    cells = []
+    for key, label in _MAIN_JOB_RUNS:
+        if key in f:
+            run = f[key]
+            cells.append(f"{label} {run['wall_s']:.0f} s wall ({run['cpu_percent']:.0f} % CPU)")
+    run = f.get("fresh") or f["cached"]
+    o = run["evaluation"]["overall"]
+    return (
+        "; ".join(cells)
+        + f"; procedural seed 0, 40 s, {run['segmenter']}: precision {o['precision']:.3f}, recall {o['recall']:.3f} "
+        f"(strict {o['strict_recall']:.3f}), median normal error {o['normal_error_deg']['median']:.2f} deg, "
+        f"median IoU {o['iou']['median']:.3f}; raw semantic cloud / bundle {run['bytes']['raw_over_bundle']:,.0f}x"
+    )
+
+
+def main_job_table(found: Results) -> str:
+    """Two tables from docs/results/main_job.json (bench/main_job.py): the steps of each run
+    (`explorer demo`'s own per-step seconds, the bench's wall, CPU and RSS), then what each run's
+    summary.json says of the fidelity and the bytes."""
+    result = found.get(MAIN_JOB_RESULT)
+    if result is None:
+        return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
+    f = result.figures
+    runs = [(key, label, f[key]) for key, label in _MAIN_JOB_RUNS if key in f]
+    load_end = (result.machine.get("load") or [float("nan")])[0]
+    lines = [
+        f"From {_provenance(result)} (at the end {load_end:.1f}); command {f['command']}; {f['mine']}.",
+        "",
+        "| step | " + " | ".join(label for _, label, _ in runs) + " |",
+        "|---|" + "---:|" * len(runs),
+    ]
+
+    def row(label: str, cell: Callable[[dict], str]) -> None:
+        lines.append(f"| {label} | " + " | ".join(cell(run) for _, _, run in runs) + " |")
+
+    def simulate(run: dict) -> str:
+        s = run["seconds"]
+        return (
+            f"{s['step simulate']:.1f} s"
+            if "step simulate" in s
+            else f"{s['step simulate (cached)']:.1f} s (cache hit)"
+        )
+
+    row("simulate the mine", simulate)
+    row(
+        "mission: serve (handover, map, perceive) + inspector listen, replay at `--rate 0`",
+        lambda run: f"{run['seconds']['step mission']:.1f} s (replay over after {run['seconds']['replay']:.1f} s)",
+    )
+    row(
+        "bundle versions; the Inspector's last completed one",
+        lambda run: f"{run['bundle_version']}; {run['link']['inspector']['completed_version']}",
+    )
+    row("evaluate + PNG plots", lambda run: f"{run['seconds']['step evaluate + plots']:.1f} s")
+    row(
+        "Rerun file (keyframes re-segmented, map points)",
+        lambda run: f"{run['seconds']['step rerun']:.1f} s ({run['counts']['map_points']:,} points)",
+    )
+    row("**total wall time** (the whole command)", lambda run: f"**{run['wall_s']:.1f} s**")
+    row(
+        "CPU, user + system, all processes (% of one core)",
+        lambda run: f"{run['cpu_user_s'] + run['cpu_system_s']:.1f} s ({run['cpu_percent']:.0f} %)",
+    )
+    row("peak RSS, largest process", lambda run: _mb(run["peak_rss_largest_bytes"]))
+    row(
+        "peak RSS, all processes summed (sampled every 0.5 s; shared pages counted in each)",
+        lambda run: _mb(run["peak_rss_tree_bytes"]),
+    )
+
+    lines += ["", "| quantity | " + " | ".join(label for _, label, _ in runs) + " |", "|---|" + "---|" * len(runs)]
+
+    def medians(score: dict) -> str:
+        return (
+            f"{score['centroid_error_m']['median']:.3f} m / {score['normal_error_deg']['median']:.2f} deg / "
+            f"{score['iou']['median']:.3f}"
+        )
+
+    def found_cell(run: dict) -> str:
+        o = run["evaluation"]["overall"]
+        return (
+            f"{o['true_positives']} of {o['n_truth']}, {run['counts']['polygons']} polygons, "
+            f"{run['counts']['areas']} areas; received = sent: {'yes' if run['received_equals_sent'] else '**no**'}"
+        )
+
+    row("deposits found vs ground truth", found_cell)
+    row(
+        "precision / recall / strict recall (pieces per found deposit)",
+        lambda run: "{precision:.3f} / {recall:.3f} / {strict_recall:.3f} ({pieces_per_found_deposit:.2f})".format(
+            **run["evaluation"]["overall"]
+        ),
+    )
+    row("median centroid / normal error, median IoU", lambda run: medians(run["evaluation"]["overall"]))
+    for mineral in sorted({m for _, _, run in runs for m in run["evaluation"]["per_mineral"]}):
+        row(
+            f"... {mineral}",
+            lambda run, m=mineral: (
+                medians(run["evaluation"]["per_mineral"][m]) if m in run["evaluation"]["per_mineral"] else "-"
+            ),
+        )
+    row(
+        "median off-plane offset (from the map surface)",
+        lambda run: f"{run['evaluation']['overall']['offset_m']['median']:.4f} m",
+    )
+    row(
+        "raw semantic cloud vs bundle (graph + polygons)",
+        lambda run: (
+            f"{run['bytes']['raw_semantic_cloud']:,} B ({run['counts']['scans_integrated']} scans) vs "
+            f"{run['bytes']['bundle_graph_and_polygons']:,} B: {run['bytes']['raw_over_bundle']:,.0f}x"
+        ),
+    )
+    row(
+        "map tiles, compressed vs float32",
+        lambda run: (
+            f"{run['bytes']['map_tiles_compressed']:,} B in {run['counts']['map_tiles']} tiles vs "
+            f"{run['bytes']['map_raw_float32']:,} B: {run['bytes']['map_compression']:.1f}x"
+        ),
+    )
+    row("raw semantic cloud vs bundle + map", lambda run: f"{run['bytes']['raw_over_bundle_and_map']:,.0f}x")
+    row(
+        "perceive -> map on the wire",
+        lambda run: (
+            f"{_mb(run['link']['nodes']['perceive']['bytes_out'])} in {run['link']['nodes']['perceive']['sent']:,} messages"
+        ),
+    )
+    row(
+        "handover -> Inspector",
+        lambda run: (
+            f"{_mb(run['link']['inspector']['bytes_in'])} in {run['link']['inspector']['received']} messages, "
+            f"{run['link']['inspector']['fetched']} chunks fetched"
+        ),
+    )
+    row("Rerun file", lambda run: _mb(run["rerun_file_bytes"]))
+    return "\n".join(lines) + "\n"
+
+
 RENDERERS: dict[str, Callable[[Results], str]] = {
     "live": live_table,
     "headline": headline_table,
+    "main_job": main_job_table,
     **{block: (lambda found, name=name: _scale_block(found.get(name))) for block, name in SCALE_RESULTS},
 }
 
