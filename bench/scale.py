@@ -111,7 +111,7 @@ def offline(recording: Path, overrides: list[str], work: Path, probe_every_min: 
 
     def version(minute: int) -> dict:
         """Publish, deliver and cut a version; CPU of each side, tiles encoded, new chunk bytes."""
-        sent = mapper.tiles_sent
+        sent, fits = mapper.tiles_sent, mapper.mapping.model_fits
         c0 = time.process_time()
         blobs = {
             out.channel: codec.encode(
@@ -120,7 +120,7 @@ def offline(recording: Path, overrides: list[str], work: Path, probe_every_min: 
             for out in mapper.publish()
         }
         c1 = time.process_time()
-        encoded = handover.tiles.tiles_encoded
+        encoded, points = handover.tiles.tiles_encoded, handover.tiles.points_encoded
         if blobs:  # none when Model or Plan refused this map (counted by the core)
             handover.take_tiles(codec.decode_as(blobs["map"], MapTiles), codec.decode(blobs["map"]).envelope.seq)
             handover.take_graph(
@@ -135,6 +135,9 @@ def offline(recording: Path, overrides: list[str], work: Path, probe_every_min: 
             "publish_cpu_s": c1 - c0,
             "version_cpu_s": c2 - c1,
             "tiles_encoded": handover.tiles.tiles_encoded - encoded,
+            # a changed tile is encoded whole: its cost follows the tile's points, not the new ones
+            "points_encoded": handover.tiles.points_encoded - points,
+            "model_fits": mapper.mapping.model_fits - fits,  # deposits Model refitted (they changed)
             "tiles": len(handover.latest.tiles) if handover.latest else 0,
             "new_chunk_bytes": sum(t.n_bytes for t in new),
             "delta_bytes": len(blobs.get("map", b"")),
@@ -248,6 +251,8 @@ def offline(recording: Path, overrides: list[str], work: Path, probe_every_min: 
                 "version_cpu_s": sum(x["publish_cpu_s"] + x["version_cpu_s"] for x in v),
                 "model_plan_cpu_s": sum(x["publish_cpu_s"] for x in v),
                 "tiles_encoded": sum(x["tiles_encoded"] for x in v),
+                "points_encoded": sum(x["points_encoded"] for x in v),
+                "model_fits": sum(x["model_fits"] for x in v),
                 "delta_tiles": sum(x["delta_tiles"] for x in v),
                 "new_chunk_bytes": sum(x["new_chunk_bytes"] for x in v),
                 "delta_bytes": sum(x["delta_bytes"] for x in v),
@@ -271,7 +276,14 @@ def offline(recording: Path, overrides: list[str], work: Path, probe_every_min: 
         # every scan's minute and CPU (ms, checkpoints amortised) and every version: the bars pool these
         "scans": {"minute": scan_minute, "cpu_ms": np.round(1e3 * per_scan, 4).tolist()},
         "versions": [
-            {"minute": x["minute"], "cpu_s": x["publish_cpu_s"] + x["version_cpu_s"], "delta_tiles": x["delta_tiles"]}
+            {
+                "minute": x["minute"],
+                "cpu_s": x["publish_cpu_s"] + x["version_cpu_s"],
+                "model_plan_cpu_s": x["publish_cpu_s"],
+                "delta_tiles": x["delta_tiles"],
+                "points_encoded": x["points_encoded"],
+                "model_fits": x["model_fits"],
+            }
             for x in versions
         ],
         "probes": probes,

@@ -181,7 +181,8 @@ def quantise(
     max_error: float,
     origin: np.ndarray | None = None,
     extent_hint: float = 0.0,
-) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    with_inverse: bool = True,
+) -> tuple[np.ndarray, np.ndarray | None, float, np.ndarray]:
     """Snap points to the voxel grid.
 
     Args:
@@ -189,10 +190,13 @@ def quantise(
         max_error: per-coordinate error bound (metres).
         origin: (3,) grid anchor in the points' frame (default: per-axis minimum of the points).
         extent_hint: extra magnitude to budget float32 rounding for (the far tile corner).
+        with_inverse: False leaves ``inverse`` out (None): a plain sort of the codes, not an
+            argsort, for an encode that keeps no per-point attribute.
 
     Returns:
         (codes, inverse, step, origin): sorted unique (M,) uint64 Morton codes, (N,) int64 index of
-        each input point's voxel in ``codes``, the voxel edge and the float64 (3,) origin.
+        each input point's voxel in ``codes`` (None without ``with_inverse``), the voxel edge and
+        the float64 (3,) origin.
     """
     pts = _check_points(points)
     if origin is None:
@@ -210,7 +214,10 @@ def quantise(
             f"within [0, 2**{MAX_DEPTH}) (points below the origin, or an extent above "
             f"{step * 2**MAX_DEPTH:.1f} m)"
         )
-    codes, inverse = np.unique(morton_encode(q.astype(np.int64)), return_inverse=True)
+    morton = morton_encode(q.astype(np.int64))
+    if not with_inverse:
+        return np.unique(morton), None, step, origin
+    codes, inverse = np.unique(morton, return_inverse=True)
     return codes, inverse.reshape(-1), step, origin
 
 
@@ -403,7 +410,9 @@ def encode(
         The blob. Deterministic: the same point *set* (any order, any duplicates within a voxel)
         with the same arguments gives the same bytes.
     """
-    codes, inverse, step, origin64 = quantise(points, max_error, origin, extent_hint)
+    codes, inverse, step, origin64 = quantise(
+        points, max_error, origin, extent_hint, with_inverse=attribute is not None
+    )
     n = len(codes)
     if n > _MAX_STREAM // (3 * MAX_DEPTH):
         raise MapCodecError(f"{n} voxels is too many for one blob; cut the map into tiles")
@@ -417,7 +426,9 @@ def encode(
         np.maximum.at(per_voxel, inverse, attr)
         attr_bytes = per_voxel.tobytes()
         flags |= FLAG_ATTRIBUTE
-    depth = max(1, int(morton_decode(codes).max()).bit_length()) if n else 0
+    # The largest voxel index's bit length: the top set bit of the largest code (codes are
+    # sorted) is bit 3 * (b - 1) + axis of the index with the most bits, b.
+    depth = max(1, (int(codes[-1]).bit_length() + 2) // 3) if n else 0
     occ, iso, suf = _octree_encode(codes, depth) if n else (np.zeros(0, np.uint8),) * 3
     raw = [
         occ.tobytes(),

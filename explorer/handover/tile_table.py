@@ -38,11 +38,25 @@ log = logging.getLogger(__name__)
 TABLE_VERSION = 1
 
 
+def rows_sorted(xyz: np.ndarray) -> bool:
+    """Whether the rows of (n, 3) xyz are in ascending (x, y, z) order, ties allowed: one
+    vectorised pass. A row with a NaN compares as out of order."""
+    if len(xyz) < 2:
+        return True
+    a, b = xyz[:-1], xyz[1:]
+    less = (a[:, 0] < b[:, 0]) | (
+        (a[:, 0] == b[:, 0]) & ((a[:, 1] < b[:, 1]) | ((a[:, 1] == b[:, 1]) & (a[:, 2] <= b[:, 2])))
+    )
+    return bool(less.all())
+
+
 def points_digest(xyz: np.ndarray) -> str:
     """sha256 hex of a tile's point set: (n, 3) float32 rows sorted, so the order the map node
-    lists them in does not matter (the tile's blob does not depend on it either)."""
+    lists them in does not matter (the tile's blob does not depend on it either). The map node
+    sends a tile's points sorted by voxel key, which is (x, y, z) order: those are hashed as they
+    come after one linear check, without the sort (the rows a sort would give are the same)."""
     xyz = np.ascontiguousarray(np.asarray(xyz, np.float32).reshape(-1, 3))
-    rows = xyz[np.lexsort((xyz[:, 2], xyz[:, 1], xyz[:, 0]))] if len(xyz) > 1 else xyz
+    rows = xyz if rows_sorted(xyz) else xyz[np.lexsort((xyz[:, 2], xyz[:, 1], xyz[:, 0]))]
     return hashlib.sha256(rows.tobytes()).hexdigest()
 
 
@@ -63,6 +77,7 @@ class TileTable:
         self.config, self.store, self.path = config, store, path
         self.tiles: dict[str, HeldTile] = {}
         self.tiles_encoded = 0  # tile blobs encoded for versions (repairs are counted apart)
+        self.points_encoded = 0  # the points of those tiles: what their encode costs follows
         self.tiles_reused = 0  # tiles of a built version whose chunk was carried over, not encoded
         self.chunks_remade = 0  # lost chunks re-encoded from held points while building a version
         self._encoded_since_version: set[str] = set()
@@ -134,6 +149,7 @@ class TileTable:
             return False
         self.tiles[key] = HeldTile(revision, epoch, digest, self._encode(key, xyz), xyz)
         self.tiles_encoded += 1
+        self.points_encoded += len(xyz)
         self._encoded_since_version.add(key)
         return True
 
