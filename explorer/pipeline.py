@@ -29,6 +29,7 @@ from explorer.map_stats import (
     confidence_counts,
     histogram_from_counts,
 )
+from explorer.message_memo import MessageMemo, array_key, floats_key
 from explorer.miss_trace import FrameTruth, frame_truth
 from explorer.model.incremental import IncrementalModel
 from explorer.model.polygon import Polygon
@@ -591,30 +592,37 @@ class Mapping:
 
 
 # -- conversion to the wire schema ---------------------------------------------------------------
-def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list[msg.InspectionPolygon]]:
+def to_schema(
+    graph: PlanGraph, pipeline: Mapping, memo: MessageMemo | None = None
+) -> tuple[msg.SceneGraph, list[msg.InspectionPolygon]]:
     """Plan's scene graph -> the schema's SceneGraph and its polygons. One DepositNode per
     deposit (its Track box id, stable across versions), holding every polygon of it (`part` =
-    plane index within a split deposit), in the graph's order. Priority rank 0 = inspect first."""
+    plane index within a split deposit), in the graph's order. Priority rank 0 = inspect first.
+    memo: optional `MessageMemo` carried between versions: every polygon and box message built
+    from the same values as before is taken from it, not built and validated again (the same
+    messages; they are then shared between versions and must not be modified)."""
+    memo = MessageMemo() if memo is None else memo
     boxes = pipeline.deposit_map.boxes
     polygons: list[msg.InspectionPolygon] = []
     deposits: dict[int, msg.DepositNode] = {}
     for node in graph.deposits:
         p = node.polygon
         mineral = pipeline.mineral_of(node.label)
-        poly = msg.InspectionPolygon(
-            deposit_id=node.deposit_id,
-            part=node.part,
-            mineral=mineral,
-            corners=p.corners,
-            normal=p.normal / np.linalg.norm(p.normal),
-            centroid=p.centroid,
-            area_m2=p.area,
-            n_points=p.n_points,
-            inlier_ratio=min(max(p.inlier_ratio, 0.0), 1.0),
-            bbox_min=p.bbox_min,
-            bbox_max=p.bbox_max,
-            area_id=node.area_id,
-        )
+        fields = {
+            "deposit_id": node.deposit_id,
+            "part": node.part,
+            "mineral": mineral,
+            "corners": p.corners,
+            "normal": p.normal / np.linalg.norm(p.normal),
+            "centroid": p.centroid,
+            "area_m2": p.area,
+            "n_points": p.n_points,
+            "inlier_ratio": min(max(p.inlier_ratio, 0.0), 1.0),
+            "bbox_min": p.bbox_min,
+            "bbox_max": p.bbox_max,
+            "area_id": node.area_id,
+        }
+        poly = memo.get("polygon", _message_key(fields), lambda fields=fields: msg.InspectionPolygon(**fields))
         polygons.append(poly)
         if node.deposit_id in deposits:
             deposits[node.deposit_id].polygons.append(poly)
@@ -623,14 +631,15 @@ def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list
         # (points and observations summed: a frame that saw two of them counts twice).
         members = [boxes[i] for i in (p.member_box_ids or (node.box_id,)) if i in boxes]
         if members:
-            box_msg = msg.DepositBox(
-                bbox_min=np.min([b.aabb_min for b in members], axis=0),
-                bbox_max=np.max([b.aabb_max for b in members], axis=0),
-                n_points=sum(b.n_points for b in members),
-                n_observations=sum(b.n_observations for b in members),
-            )
+            fields = {
+                "bbox_min": np.min([b.aabb_min for b in members], axis=0),
+                "bbox_max": np.max([b.aabb_max for b in members], axis=0),
+                "n_points": sum(b.n_points for b in members),
+                "n_observations": sum(b.n_observations for b in members),
+            }
         else:
-            box_msg = msg.DepositBox(bbox_min=p.bbox_min, bbox_max=p.bbox_max, n_points=p.n_points, n_observations=0)
+            fields = {"bbox_min": p.bbox_min, "bbox_max": p.bbox_max, "n_points": p.n_points, "n_observations": 0}
+        box_msg = memo.get("box", _message_key(fields), lambda fields=fields: msg.DepositBox(**fields))
         deposits[node.deposit_id] = msg.DepositNode(
             deposit_id=node.deposit_id, mineral=mineral, area_id=node.area_id, box=box_msg, polygons=[poly]
         )
@@ -647,6 +656,20 @@ def to_schema(graph: PlanGraph, pipeline: Mapping) -> tuple[msg.SceneGraph, list
         for a in graph.areas
     ]
     mine = msg.MineNode(mine_id=graph.mine.mine_id, bbox_min=graph.mine.extent_min, bbox_max=graph.mine.extent_max)
+    memo.prune()
     return msg.SceneGraph(
         segmenter=pipeline.segmenter, mine=mine, areas=areas, deposits=list(deposits.values())
     ), polygons
+
+
+def _message_key(fields: dict[str, Any]) -> tuple:
+    """The exact values a message is built from, as a memo key (`explorer.message_memo`)."""
+    key = []
+    for name, value in fields.items():
+        if isinstance(value, np.ndarray):
+            key.append((name, array_key(value)))
+        elif isinstance(value, float | np.floating):
+            key.append((name, type(value).__name__, floats_key(value)))
+        else:
+            key.append((name, type(value).__name__, value))
+    return tuple(key)

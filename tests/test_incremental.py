@@ -11,6 +11,7 @@ import pytest
 
 from explorer.config import load_config
 from explorer.locate import LidarProjector
+from explorer.message_memo import MessageMemo
 from explorer.model import model_boxes
 from explorer.pipeline import Mapping, PerceivedScan, full_scan_cloud, to_schema
 from explorer.testing.drift import (
@@ -25,6 +26,7 @@ from explorer.testing.drift import (
 )
 from explorer.track import DepositMap, Observation
 from explorer.track.mapper import LabelledBox
+from schema import codec
 
 CONFIG = ["model.ransac_backend=numpy", "see.prompts=[iron vein, white mineral]"]
 
@@ -95,13 +97,21 @@ def versions():
     fit on the same state, the wire graph, the counters and the Track map's union-find."""
     mapping = Mapping(_config())
     scene, rng = _long_drift(), np.random.default_rng(3)
+    memo = MessageMemo()
     out = []
     for start in range(0, 40, 8):
         _drive(mapping, range(start, start + 8), scene, rng)
         polys = mapping.polygons()
-        graph, wire = to_schema(mapping.scene_graph(polys, mine_id="m"), mapping)
+        plan = mapping.scene_graph(polys, mine_id="m")
+        graph, wire = to_schema(plan, mapping)
+        hits = memo.hits
+        memo_graph, memo_wire = to_schema(plan, mapping, memo)
         out.append(
             {
+                "memo_graph": memo_graph,
+                "memo_wire": memo_wire,
+                "memo_hits": memo.hits - hits,
+                "memo_entries": len(memo),
                 "polygons": polys,
                 "fresh": _fresh(mapping),
                 "graph": graph,
@@ -129,6 +139,23 @@ def test_incremental_model_equals_a_fresh_fit_at_every_publish(versions):
         assert v["cached"] == v["fits"] + v["hits"] == len({p.deposit_id for p in v["polygons"]})
     # Veins are oriented by the map around them: their cache entries carry its digest.
     assert versions[-1]["surface_oriented"] >= 2
+
+
+def test_wire_graph_with_messages_kept_between_versions_is_the_graph_built_from_scratch(versions):
+    """The map node keeps the unchanged deposits' messages from one publish to the next
+    (`MessageMemo`): at every publish the encoded graph and its polygons are byte for byte those
+    built from scratch, later publishes take messages from the memo, and it holds only the
+    latest graph's messages."""
+
+    def wire(message):
+        return codec.encode(message, mission_id="m", sender="r", seq=1, stamp_ns=1)
+
+    for v in versions:
+        assert wire(v["memo_graph"]) == wire(v["graph"])
+        assert [wire(p) for p in v["memo_wire"]] == [wire(p) for p in v["wire"]]
+        assert v["memo_entries"] <= len(v["wire"]) + len(v["graph"].deposits)
+    assert versions[0]["memo_hits"] == 0
+    assert all(v["memo_hits"] >= 1 for v in versions[1:])
 
 
 def test_deposit_ids_are_stable_across_versions_where_no_merge_happened(versions):

@@ -131,3 +131,23 @@ def test_incremental_table_over_versions_equals_the_whole_map_from_scratch(tmp_p
         assert [(r.tile_key, r.content_hash, r.n_points) for r in held] == [
             (r.tile_key, r.content_hash, r.n_points) for r in whole
         ]
+
+
+def test_message_keys_tell_signed_zeros_nan_and_dtypes_apart():
+    """A memo hit must return the message a fresh build would: values that compare equal but
+    encode differently (-0.0 and 0.0, float32 and float64 arrays) get different keys."""
+    from explorer.message_memo import MessageMemo, array_key, floats_key
+    from explorer.pipeline import _message_key
+
+    assert floats_key(0.0) != floats_key(-0.0) and floats_key(float("nan")) == floats_key(float("nan"))
+    assert array_key(np.zeros(3)) != array_key(np.zeros(3, np.float32)) != array_key(np.zeros((1, 3)))
+    assert _message_key({"a": 0.0}) != _message_key({"a": -0.0})
+    assert _message_key({"a": 1}) != _message_key({"a": 1.0})
+    memo, built = MessageMemo(), []
+    for key in ("k1", "k1", "k2"):
+        memo.get("box", (key,), lambda key=key: built.append(key) or key)
+    assert built == ["k1", "k2"] and (memo.hits, memo.misses, len(memo)) == (1, 2, 2)
+    memo.get("box", ("k2",), lambda: None)
+    memo.prune()
+    memo.prune()  # the calls since the first prune used nothing: it forgets everything
+    assert len(memo) == 0

@@ -36,6 +36,7 @@ from explorer.handover.tiles import TileKey, key_from_str, key_to_str
 from explorer.keyframes import LatencyWindow
 from explorer.locate.project import AUGMENTED_CLOUD_DTYPE
 from explorer.map_checkpoint import CHECKPOINT_DIR, config_digest
+from explorer.message_memo import MessageMemo
 from explorer.nodes.outputs import Ask, Output, Put
 from explorer.pipeline import Mapping, PerceivedScan, PipelineError, to_schema
 from explorer.status import MapStatus, NodeStats
@@ -66,6 +67,8 @@ class MapCore:
         self.clock = clock
         self.stats = NodeStats("map")
         self.mapping = Mapping(config, config.nodes.map_voxel_m)
+        # the unchanged deposits' wire messages, kept from one publish to the next (in memory)
+        self.messages = MessageMemo()
         self.state_dir = config.nodes.state_dir / "map"
         self.state_dir.mkdir(parents=True, exist_ok=True)
         self.checkpoint = self.state_dir / CHECKPOINT_DIR
@@ -328,7 +331,7 @@ class MapCore:
         try:
             polygons = self.mapping.polygons()
             graph = self.mapping.scene_graph(polygons, mine_id=self.config.mission_id)
-            scene_graph, _ = to_schema(graph, self.mapping)
+            scene_graph, _ = to_schema(graph, self.mapping, self.messages)
         except ValueError as exc:
             self.stats.count_error(f"publish_{type(exc).__name__}")
             log.exception("no graph from %d scans: %s", self.mapping.frames_done, exc)
