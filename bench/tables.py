@@ -25,6 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from bench.bars import last_over_first
 from bench.results import RESULTS_DIR, ROOT, BenchResult, ResultError, load_path, result_name
 
 DOCS = ROOT / "docs"
@@ -710,6 +711,41 @@ _OLD_LIMITS = {  # results saved before bench/bars.py graded them
 }
 
 
+def _version_split(versions: list[dict]) -> list[str]:
+    """What a version's CPU is made of in the per-version bar's two windows (medians over their
+    versions), for results whose versions record it (points encoded, Model's fits)."""
+    if not versions or "points_encoded" not in versions[0]:
+        return []
+    minutes = [v["minute"] for v in versions]
+    lines = [
+        "",
+        "Per version, median over the per-version bar's windows (CPU s; a changed tile is encoded whole):",
+        "",
+        "| window | versions | CPU s | map publish (Model + Plan) | handover version | tiles sent | points encoded | Model fits |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    parts = {
+        "cpu_s": lambda v: v["cpu_s"],
+        "publish": lambda v: v["model_plan_cpu_s"],
+        "handover": lambda v: v["cpu_s"] - v["model_plan_cpu_s"],
+        "tiles": lambda v: v["delta_tiles"],
+        "points": lambda v: v["points_encoded"],
+        "fits": lambda v: v["model_fits"],
+    }
+    got = {name: last_over_first(minutes, [f(v) for v in versions]) for name, f in parts.items()}
+    ratio = got["cpu_s"]
+    for (a, b), n, side in (
+        (ratio.first_minutes, ratio.n_first, "first"),
+        (ratio.last_minutes, ratio.n_last, "last"),
+    ):
+        g = {name: getattr(r, side) for name, r in got.items()}
+        lines.append(
+            f"| minutes {a}-{b} | {n} | {g['cpu_s']:.3f} | {g['publish']:.3f} | {g['handover']:.3f} | "
+            f"{g['tiles']:.0f} | {g['points']:,.0f} | {g['fits']:.0f} |"
+        )
+    return lines
+
+
 def _scale_block(result: BenchResult | None) -> str:
     if result is None:
         return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
@@ -751,6 +787,7 @@ def _scale_block(result: BenchResult | None) -> str:
                 f"accepted, {reloc['rejected']} rejected; {reloc['relocalise_total_s']:.1f} s in all (wall), the longest "
                 f"{reloc['relocalise_ms_max']:.0f} ms.",
             ]
+        lines += _version_split(off.get("versions") or [])
         new_probe = any("no_change_tiles_changed" in p for p in off["probes"])
         lines += [
             "",
