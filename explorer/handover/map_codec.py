@@ -191,7 +191,7 @@ def quantise(
         origin: (3,) grid anchor in the points' frame (default: per-axis minimum of the points).
         extent_hint: extra magnitude to budget float32 rounding for (the far tile corner).
         with_inverse: False leaves ``inverse`` out (None): a plain sort of the codes, not an
-            argsort, for an encode that keeps no per-point attribute.
+            argsort, for an encode that keeps no per-point attribute (the same codes).
 
     Returns:
         (codes, inverse, step, origin): sorted unique (M,) uint64 Morton codes, (N,) int64 index of
@@ -216,7 +216,11 @@ def quantise(
         )
     morton = morton_encode(q.astype(np.int64))
     if not with_inverse:
-        return np.unique(morton), None, step, origin
+        # a sort and a neighbour mask: np.unique without an inverse takes a slower hash path
+        codes = np.sort(morton)
+        if codes.size > 1:
+            codes = codes[np.r_[True, codes[1:] != codes[:-1]]]
+        return codes, None, step, origin
     codes, inverse = np.unique(morton, return_inverse=True)
     return codes, inverse.reshape(-1), step, origin
 
