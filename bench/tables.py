@@ -948,9 +948,43 @@ def live_table(found: Results) -> str:
     return "\n".join(lines) + "\n"
 
 
+# The 30-minute offline run before the per-version work (kept as the bench wrote it) and after.
+VERSION_BEFORE = "issue25-before/scale-30min-light.json"
+
+
+def version_before_after(found: Results) -> str:
+    """The per-version bar before and after the per-version work: docs/results/VERSION_BEFORE
+    against the current scale-30min-light.json."""
+    runs = []
+    before_path = RESULTS_DIR / VERSION_BEFORE
+    if before_path.exists():
+        runs.append(("before", load_path(before_path), VERSION_BEFORE))
+    if "scale-30min-light.json" in found:
+        runs.append(("after", found["scale-30min-light.json"], "scale-30min-light.json"))
+    if not runs:
+        return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
+    lines = [
+        "| run | result | commit | load at start | version CPU s, median, first window | last window | last / first (bar <= 1.3) |",
+        "|---|---|---|---:|---:|---:|---:|",
+    ]
+    for label, result, path in runs:
+        versions = result.figures["offline"]["versions"]
+        r = last_over_first([v["minute"] for v in versions], [v["cpu_s"] for v in versions])
+        load = result.machine.get("load_at_start") or result.machine.get("load") or [float("nan")]
+        sha = (result.commit.get("sha") or "unknown")[:7] + ("+" if result.commit.get("dirty") else "")
+        (a, b), (c, d) = r.first_minutes, r.last_minutes
+        lines.append(
+            f"| {label} | [{Path(path).name}](results/{path}) | {sha} | {load[0]:.1f} | "
+            f"{r.first:.3f} (minutes {a}-{b}, {r.n_first} versions) | {r.last:.3f} (minutes {c}-{d}, {r.n_last}) | "
+            f"{r.value:.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 RENDERERS: dict[str, Callable[[Results], str]] = {
     "live": live_table,
     "headline": headline_table,
+    "scale_version_before_after": version_before_after,
     **{block: (lambda found, name=name: _scale_block(found.get(name))) for block, name in SCALE_RESULTS},
 }
 
