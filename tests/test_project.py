@@ -248,6 +248,7 @@ STAGES = (
     "explorer.plan",
     "explorer.voxel_map",
     "explorer.pipeline",
+    "explorer.message_memo",
     "explorer.map_stats",
     "explorer.miss_trace",
     "explorer.frames",
