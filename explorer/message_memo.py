@@ -6,9 +6,10 @@ deposits did not change since the last version (Model took them from its cache),
 and validating their messages again is the part of a publish that follows all deposits rather
 than what changed. `MessageMemo` keeps each message under a key made of exactly the values it
 is built from (arrays by dtype, shape and bytes; floats by their float64 bytes, so -0.0 and 0.0
-or two NaNs never stand for each other), so a hit returns a message equal to the one a fresh
-construction would give and the encoded graph is byte for byte the same. `prune` keeps only what
-the latest call used: the memo follows the map's deposits, not the mission's history.
+never stand for each other and a NaN only for its own bit pattern), so a hit returns a message
+equal to the one a fresh construction would give and the encoded graph is byte for byte the
+same. `prune` keeps only what the latest call used: the memo follows the map's deposits, not the
+mission's history.
 
 The messages a hit returns are shared between versions: callers must not modify them.
 """
