@@ -25,6 +25,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from bench.bars import last_over_first
 from bench.results import RESULTS_DIR, ROOT, BenchResult, ResultError, load_path, result_name
 
@@ -711,37 +713,37 @@ _OLD_LIMITS = {  # results saved before bench/bars.py graded them
 }
 
 
-def _version_split(versions: list[dict]) -> list[str]:
-    """What a version's CPU is made of in the per-version bar's two windows (medians over their
-    versions), for results whose versions record it (points encoded, Model's fits)."""
+def _version_split(versions: list[dict], per_minute: list[dict]) -> list[str]:
+    """What a version's CPU is made of, as medians over its versions, in the per-version bar's
+    two windows and every 5 minutes between them, for results whose versions record it (points
+    encoded, Model's fits)."""
     if not versions or "points_encoded" not in versions[0]:
         return []
-    minutes = [v["minute"] for v in versions]
+    boxes = {m["minute"]: m["boxes"] for m in per_minute}
+    ratio = last_over_first([v["minute"] for v in versions], [v["cpu_s"] for v in versions])
+    (a, b), (c, d) = ratio.first_minutes, ratio.last_minutes
+    spans = [(a, b), *((m, min(m + b - a, c - 1)) for m in range(b + 1, c, b - a + 1)), (c, d)]
     lines = [
         "",
-        "Per version, median over the per-version bar's windows (CPU s; a changed tile is encoded whole):",
+        "Per version, medians over the versions of each window (CPU s; a changed tile is encoded whole; "
+        "the first and last rows are the per-version bar's windows):",
         "",
-        "| window | versions | CPU s | map publish (Model + Plan) | handover version | tiles sent | points encoded | Model fits |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| minutes | versions | CPU s | map publish (Model + Plan) | handover version | tiles sent | points encoded | Model fits | boxes at the end |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    parts = {
-        "cpu_s": lambda v: v["cpu_s"],
-        "publish": lambda v: v["model_plan_cpu_s"],
-        "handover": lambda v: v["cpu_s"] - v["model_plan_cpu_s"],
-        "tiles": lambda v: v["delta_tiles"],
-        "points": lambda v: v["points_encoded"],
-        "fits": lambda v: v["model_fits"],
-    }
-    got = {name: last_over_first(minutes, [f(v) for v in versions]) for name, f in parts.items()}
-    ratio = got["cpu_s"]
-    for (a, b), n, side in (
-        (ratio.first_minutes, ratio.n_first, "first"),
-        (ratio.last_minutes, ratio.n_last, "last"),
-    ):
-        g = {name: getattr(r, side) for name, r in got.items()}
+    for lo, hi in spans:
+        inside = [v for v in versions if lo <= v["minute"] <= hi]
+        if not inside:
+            continue
+
+        def med(f, inside=inside) -> float:
+            return float(np.median([f(v) for v in inside]))
+
         lines.append(
-            f"| minutes {a}-{b} | {n} | {g['cpu_s']:.3f} | {g['publish']:.3f} | {g['handover']:.3f} | "
-            f"{g['tiles']:.0f} | {g['points']:,.0f} | {g['fits']:.0f} |"
+            f"| {lo}-{hi} | {len(inside)} | {med(lambda v: v['cpu_s']):.3f} | {med(lambda v: v['model_plan_cpu_s']):.3f} | "
+            f"{med(lambda v: v['cpu_s'] - v['model_plan_cpu_s']):.3f} | {med(lambda v: v['delta_tiles']):.0f} | "
+            f"{med(lambda v: v['points_encoded']):,.0f} | {med(lambda v: v['model_fits']):.0f} | "
+            f"{boxes.get(hi, '-')} |"
         )
     return lines
 
@@ -787,7 +789,7 @@ def _scale_block(result: BenchResult | None) -> str:
                 f"accepted, {reloc['rejected']} rejected; {reloc['relocalise_total_s']:.1f} s in all (wall), the longest "
                 f"{reloc['relocalise_ms_max']:.0f} ms.",
             ]
-        lines += _version_split(off.get("versions") or [])
+        lines += _version_split(off.get("versions") or [], off["per_minute"])
         new_probe = any("no_change_tiles_changed" in p for p in off["probes"])
         lines += [
             "",
