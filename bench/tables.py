@@ -25,6 +25,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
+from bench.bars import last_over_first
 from bench.results import RESULTS_DIR, ROOT, BenchResult, ResultError, load_path, result_name
 
 DOCS = ROOT / "docs"
@@ -717,6 +720,41 @@ _OLD_LIMITS = {  # results saved before bench/bars.py graded them
 }
 
 
+def _version_split(versions: list[dict], per_minute: list[dict]) -> list[str]:
+    """What a version's CPU is made of, as medians over its versions, in the per-version bar's
+    two windows and every 5 minutes between them, for results whose versions record it (points
+    encoded, Model's fits)."""
+    if not versions or "points_encoded" not in versions[0]:
+        return []
+    boxes = {m["minute"]: m["boxes"] for m in per_minute}
+    ratio = last_over_first([v["minute"] for v in versions], [v["cpu_s"] for v in versions])
+    (a, b), (c, d) = ratio.first_minutes, ratio.last_minutes
+    spans = [(a, b), *((m, min(m + b - a, c - 1)) for m in range(b + 1, c, b - a + 1)), (c, d)]
+    lines = [
+        "",
+        "Per version, medians over the versions of each window (CPU s; a changed tile is encoded whole; "
+        "the first and last rows are the per-version bar's windows):",
+        "",
+        "| minutes | versions | CPU s | map publish (Model + Plan) | handover version | tiles sent | points encoded | Model fits | boxes at the end |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for lo, hi in spans:
+        inside = [v for v in versions if lo <= v["minute"] <= hi]
+        if not inside:
+            continue
+
+        def med(f, inside=inside) -> float:
+            return float(np.median([f(v) for v in inside]))
+
+        lines.append(
+            f"| {lo}-{hi} | {len(inside)} | {med(lambda v: v['cpu_s']):.3f} | {med(lambda v: v['model_plan_cpu_s']):.3f} | "
+            f"{med(lambda v: v['cpu_s'] - v['model_plan_cpu_s']):.3f} | {med(lambda v: v['delta_tiles']):.0f} | "
+            f"{med(lambda v: v['points_encoded']):,.0f} | {med(lambda v: v['model_fits']):.0f} | "
+            f"{boxes.get(hi, '-')} |"
+        )
+    return lines
+
+
 def _scale_block(result: BenchResult | None) -> str:
     if result is None:
         return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
@@ -758,6 +796,7 @@ def _scale_block(result: BenchResult | None) -> str:
                 f"accepted, {reloc['rejected']} rejected; {reloc['relocalise_total_s']:.1f} s in all (wall), the longest "
                 f"{reloc['relocalise_ms_max']:.0f} ms.",
             ]
+        lines += _version_split(off.get("versions") or [], off["per_minute"])
         new_probe = any("no_change_tiles_changed" in p for p in off["probes"])
         lines += [
             "",
@@ -918,6 +957,39 @@ def live_table(found: Results) -> str:
     return "\n".join(lines) + "\n"
 
 
+# The 30-minute offline run before the per-version work (kept as the bench wrote it) and after.
+VERSION_BEFORE = "issue25-before/scale-30min-light.json"
+
+
+def version_before_after(found: Results) -> str:
+    """The per-version bar before and after the per-version work: docs/results/VERSION_BEFORE
+    against the current scale-30min-light.json."""
+    runs = []
+    before_path = RESULTS_DIR / VERSION_BEFORE
+    if before_path.exists():
+        runs.append(("before", load_path(before_path), VERSION_BEFORE))
+    if "scale-30min-light.json" in found:
+        runs.append(("after", found["scale-30min-light.json"], "scale-30min-light.json"))
+    if not runs:
+        return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
+    lines = [
+        "| run | result | commit | load at start | version CPU s, median, first window | last window | last / first (bar <= 1.3) |",
+        "|---|---|---|---:|---:|---:|---:|",
+    ]
+    for label, result, path in runs:
+        versions = result.figures["offline"]["versions"]
+        r = last_over_first([v["minute"] for v in versions], [v["cpu_s"] for v in versions])
+        load = result.machine.get("load_at_start") or result.machine.get("load") or [float("nan")]
+        sha = (result.commit.get("sha") or "unknown")[:7] + ("+" if result.commit.get("dirty") else "")
+        (a, b), (c, d) = r.first_minutes, r.last_minutes
+        lines.append(
+            f"| {label} | [{Path(path).name}](results/{path}) | {sha} | {load[0]:.1f} | "
+            f"{r.first:.3f} (minutes {a}-{b}, {r.n_first} versions) | {r.last:.3f} (minutes {c}-{d}, {r.n_last}) | "
+            f"{r.value:.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 # --- the main job (docs/benchmarks.md) ----------------------------------------------------------
 
 MAIN_JOB_RESULT = "main_job.json"
@@ -1068,6 +1140,7 @@ RENDERERS: dict[str, Callable[[Results], str]] = {
     "live": live_table,
     "headline": headline_table,
     "main_job": main_job_table,
+    "scale_version_before_after": version_before_after,
     **{block: (lambda found, name=name: _scale_block(found.get(name))) for block, name in SCALE_RESULTS},
 }
 
