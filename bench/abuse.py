@@ -2,6 +2,7 @@
 honest Inspector completes its handover.
 
     PYTHONPATH=. python bench/abuse.py [--seconds 6] [--tiles 60] [--attacker-mbit 4,0] [--repeat 5] [--out runs/abuse.json]
+    PYTHONPATH=. python bench/abuse.py --link radio [--link-mbit 4] --seconds 10   # root: each Inspector on its own radio hop
 
 Every role is its own OS process and Zenoh session over loopback with mutual TLS: the Explorer
 (a router with the access control of docs/security.md, the real `HandoverService` and
@@ -20,6 +21,15 @@ as the attack's cost; a change of the machine's load hits every row alike):
   the Explorer does not hold;
 - `flap`: its liveliness token declared and undeclared as fast as it can.
 
+`--link loopback` (the default) runs every role on loopback: the honest Inspector's link is as
+fast as the machine, its handover a fraction of a second, and the attacker is held to its cap by
+its own pacing. `--link radio` (root; deploy/netns/chain.py) puts each role in its own network
+namespace, the Explorer between two veth hops, `tc tbf` at `--link-mbit` on the honest
+Inspector's hop as a breadcrumb radio would give it; the attacker's hop is shaped to its cap
+by the same qdisc (its puts block on a full link, as on a radio) or left at veth speed for
+the uncapped row. Each Inspector then has a radio of its own: a shared medium that one sender
+fills is jamming, which no protocol bounds (docs/security.md, Limits).
+
 Printed per attack: the Explorer's peak RSS and CPU against the undisturbed run, the honest
 Inspector's completion time as a ratio to its undisturbed time, what the attacker sent and what
 the Explorer counted, by reason, and what its router dropped before any node saw it (Zenoh's
@@ -31,6 +41,7 @@ and `sent == counted + dropped by the router` is checked.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import resource
 import socket
@@ -288,7 +299,10 @@ def attacker_role(attack: str, endpoint: str, certs: Path, workdir: Path, second
                 pace(0)
         else:
             raise SystemExit(f"unknown attack {attack}")
-        time.sleep(1.0)  # what was put reaches the Explorer before the session closes
+        # Zenoh drops what is still queued when a session closes: the bench says when all that
+        # was put has crossed the attacker's link (run_once, `_drained`)
+        (workdir / "attack_done").touch()
+        _wait(workdir / "close", 300)
     print(json.dumps({"attack": attack, "sent": sent, "dropped_by_router": over_filter}), flush=True)
 
 
@@ -301,10 +315,72 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _role(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, __file__, "role", *args], stdout=subprocess.PIPE, text=True, cwd=ROOT, env=None
-    )
+class Network:
+    """Where the roles run and how they reach the Explorer: loopback (`chain` None), or a
+    deploy/netns chain attacker (host 0) - Explorer (host 1) - honest Inspector (host 2),
+    hop 0 the attacker's and hop 1 the honest Inspector's radio."""
+
+    ATTACKER, EXPLORER, INSPECTOR = 0, 1, 2
+
+    def __init__(self, chain=None, link_mbit: float = 0.0):
+        self.chain = chain
+        self.link_mbit = link_mbit
+
+    def explorer_addresses(self) -> list[str]:
+        """The Explorer's addresses the Inspectors dial (its certificate must name them)."""
+        if self.chain is None:
+            return []
+        return [self.chain.hops[0].down.address, self.chain.hops[1].up.address]
+
+    def endpoints(self, port: int) -> tuple[str, str, str]:
+        """(the Explorer's listen, the attacker's connect, the honest Inspector's connect)."""
+        if self.chain is None:
+            return (f"tls/localhost:{port}",) * 3
+        attacker_to, inspector_to = self.explorer_addresses()
+        return f"tls/0.0.0.0:{port}", f"tls/{attacker_to}:{port}", f"tls/{inspector_to}:{port}"
+
+    def shape(self, attacker_mbit: float) -> None:
+        """The honest hop at the radio's rate; the attacker's at its cap, or unshaped for 0."""
+        if self.chain is None:
+            return
+        self.chain.set_rate(f"{self.link_mbit:g}mbit", hop=1)
+        for end in (self.chain.hops[0].up, self.chain.hops[0].down):
+            subprocess.run(["ip", "netns", "exec", end.netns, "tc", "qdisc", "del", "dev", end.dev, "root"],
+                           capture_output=True)  # fmt: skip
+        if attacker_mbit > 0:
+            self.chain.set_rate(f"{attacker_mbit:g}mbit", hop=0)
+
+    def attacker_bytes(self) -> int | None:
+        """Bytes the Explorer's end of the attacker's hop has accepted so far (None: loopback)."""
+        return None if self.chain is None else self.chain.accepted_bytes(0, "inspector")
+
+    def honest_bytes(self) -> int | None:
+        """Bytes the honest Inspector's end of its hop has accepted so far (None: loopback)."""
+        return None if self.chain is None else self.chain.accepted_bytes(1, "inspector")
+
+    def wait_drained(self, quiet_s: float = 1.0, timeout_s: float = 240.0) -> None:
+        """Until the attacker's hop has carried nothing towards the Explorer for `quiet_s`."""
+        if self.chain is None:
+            time.sleep(quiet_s)
+            return
+        deadline, last = time.monotonic() + timeout_s, -1
+        while time.monotonic() < deadline:
+            now = self.attacker_bytes()
+            if now == last:
+                return
+            last = now
+            time.sleep(quiet_s)
+        raise TimeoutError(f"the attacker's hop still carried data after {timeout_s} s")
+
+    def attacker_pacing(self, attacker_mbit: float) -> float:
+        """The attacker paces itself on loopback only: on a radio hop the qdisc holds it."""
+        return attacker_mbit if self.chain is None else 0.0
+
+    def role(self, host: int, *args: str) -> subprocess.Popen:
+        cmd = [sys.executable, __file__, "role", *args]
+        if self.chain is not None:
+            return self.chain.popen(host, cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+        return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
 
 
 def _last_json(proc: subprocess.Popen, timeout: float) -> dict:
@@ -315,6 +391,14 @@ def _last_json(proc: subprocess.Popen, timeout: float) -> dict:
     return json.loads(lines[-1])
 
 
+def _last_json_after(attacker: subprocess.Popen, close: Path, net: Network) -> dict:
+    """The attacker's report, once what it put has crossed its link: on loopback a second, on a
+    radio hop until the bytes the Explorer's end accepted stop growing for a second."""
+    net.wait_drained()
+    close.touch()
+    return _last_json(attacker, timeout=60)
+
+
 def _wait(path: Path, timeout: float) -> None:
     deadline = time.monotonic() + timeout
     while not path.exists():
@@ -323,41 +407,52 @@ def _wait(path: Path, timeout: float) -> None:
         time.sleep(0.05)
 
 
-def run_once(certs: Path, attack: str | None, seconds: float, tiles: int, mbit: float = 0.0) -> dict:
+def run_once(
+    certs: Path, attack: str | None, seconds: float, tiles: int, mbit: float = 0.0, net: Network | None = None
+) -> dict:
     """One Explorer, one honest Inspector and, unless `attack` is None, one attacker."""
+    net = net or Network()
+    net.shape(mbit)
+    honest_bytes0, attacker_bytes0 = net.honest_bytes(), net.attacker_bytes()
     with tempfile.TemporaryDirectory(prefix="abuse-") as tmp:
         workdir = Path(tmp)
-        endpoint = f"tls/localhost:{_free_port()}"
-        explorer = _role("explorer", endpoint, str(certs), str(workdir), str(tiles))
+        listen, attacker_to, inspector_to = net.endpoints(_free_port())
+        explorer = net.role(net.EXPLORER, "explorer", listen, str(certs), str(workdir), str(tiles))
         try:
             _wait(workdir / "ready", 120)
             attacker = None
             if attack is not None:
-                attacker = _role("attacker", attack, endpoint, str(certs), str(workdir), str(seconds), str(mbit))
+                pacing = str(net.attacker_pacing(mbit))
+                attacker = net.role(
+                    net.ATTACKER, "attacker", attack, attacker_to, str(certs), str(workdir), str(seconds), pacing
+                )
                 _wait(workdir / "attacking", 60)
                 time.sleep(min(1.0, seconds / 4))  # the attack is under way before the honest one starts
-            honest = _last_json(_role("inspector", endpoint, str(certs), str(workdir)), timeout=180)
-            attacked = _last_json(attacker, timeout=seconds + 120) if attacker is not None else None
+            honest = _last_json(net.role(net.INSPECTOR, "inspector", inspector_to, str(certs), str(workdir)), 180)
+            if honest_bytes0 is not None:  # what crossed the honest Inspector's radio
+                honest["link_bytes"] = net.honest_bytes() - honest_bytes0
+            attacked = None
+            if attacker is not None:
+                _wait(workdir / "attack_done", seconds + 120)
+                attacked = _last_json_after(attacker, workdir / "close", net)
+                if attacker_bytes0 is not None:  # what crossed the attacker's link to the Explorer
+                    attacked["link_bytes"] = net.attacker_bytes() - attacker_bytes0
         finally:
             (workdir / "stop").touch()
         explorer_out = _last_json(explorer, timeout=60)
     return {"attack": attack, "explorer": explorer_out, "honest": honest, "attacker": attacked}
 
 
-def make_certs(out: Path) -> Path:
+def make_certs(out: Path, explorer_addresses: list[str] = ()) -> Path:
+    """The mission's certificates; the Explorer's also names `explorer_addresses` (IPs)."""
     certs = out / "mission"
+    sans = [a for address in explorer_addresses for a in ("--san", f"IP:{address}")]
     subprocess.run(
-        [
-            str(ROOT / "deploy" / "tls" / "make-certs"),
-            str(certs),
-            "--inspector",
-            "inspector-1",
-            "--inspector",
-            "inspector-2",
-        ],
+        [str(ROOT / "deploy" / "tls" / "make-certs"), str(certs), "--inspector", "inspector-1", "--inspector",
+         "inspector-2", *sans],
         check=True,
         capture_output=True,
-    )
+    )  # fmt: skip
     return certs
 
 
@@ -430,20 +525,38 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--repeat", type=int, default=5, help="runs of each attack and of the undisturbed handover (medians compared)"
     )
+    parser.add_argument(
+        "--link",
+        choices=("loopback", "radio"),
+        default="loopback",
+        help="loopback: every role on this host's loopback; radio (root): each Inspector on its own shaped veth hop",
+    )
+    parser.add_argument(
+        "--link-mbit", type=float, default=4.0, help="the honest Inspector's radio, Mbit/s (--link radio)"
+    )
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     results.add_arguments(parser)
     args = parser.parse_args(argv)
-    run = results.start("abuse")
-    with tempfile.TemporaryDirectory(prefix="abuse-certs-") as tmp:
-        certs = make_certs(Path(tmp))
+    run = results.start("abuse", variant=None if args.link == "loopback" else f"radio-{args.link_mbit:g}mbit")
+    with tempfile.TemporaryDirectory(prefix="abuse-certs-") as tmp, contextlib.ExitStack() as stack:
+        net = Network()
+        if args.link == "radio":
+            sys.path.insert(0, str(ROOT / "deploy" / "netns"))
+            import chain as chainctl
+
+            ok, why = chainctl.available()
+            if not ok:
+                raise SystemExit(f"--link radio: {why}")
+            net = Network(stack.enter_context(chainctl.Chain(["attacker", "explorer", "inspector"])), args.link_mbit)
+        certs = make_certs(Path(tmp), net.explorer_addresses())
         caps = [float(m) for m in args.attacker_mbit.split(",")]
         attacks = args.attacks.split(",")
         baselines: list[dict] = []
         attacked: dict[tuple[float, str], list[dict]] = {(m, a): [] for m in caps for a in attacks}
         for _ in range(args.repeat):  # interleaved: a change of the machine's load hits every row alike
-            baselines.append(run_once(certs, None, args.seconds, args.tiles))
+            baselines.append(run_once(certs, None, args.seconds, args.tiles, net=net))
             for mbit, attack in attacked:
-                attacked[mbit, attack].append(run_once(certs, attack, args.seconds, args.tiles, mbit))
+                attacked[mbit, attack].append(run_once(certs, attack, args.seconds, args.tiles, mbit, net))
         tables = {m: [summarise(baselines, attacked[m, a]) for a in attacks] for m in caps}
     honest_s = [b["honest"]["seconds"] for b in baselines]
     print(
@@ -465,6 +578,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{r['dropped_by_router']:7d}  {reasons}"
             )
     figures = {
+        "link": args.link,
+        "link_mbit": args.link_mbit if args.link == "radio" else None,
         "seconds": args.seconds,
         "tiles": args.tiles,
         "repeat": args.repeat,

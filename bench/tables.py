@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import re
 import shlex
+import statistics
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,7 +29,7 @@ from pathlib import Path
 from bench.results import RESULTS_DIR, ROOT, BenchResult, ResultError, load_path, result_name
 
 DOCS = ROOT / "docs"
-PAGES = (DOCS / "benchmarks.md", DOCS / "scale.md", DOCS / "live.md")
+PAGES = (DOCS / "benchmarks.md", DOCS / "scale.md", DOCS / "live.md", DOCS / "security.md")
 _BLOCK = re.compile(
     r"(?P<begin><!-- bench\.tables begin (?P<name>[a-z0-9_-]+) -->\n)(?P<body>.*?)(?P<end><!-- bench\.tables end (?P=name) -->)",
     re.S,
@@ -266,6 +267,8 @@ def _abuse(r: BenchResult) -> str:
     parts = []
     for mbit, rows in f["attacks"].items():
         cap = "uncapped" if float(mbit) == 0 else f"at {float(mbit):g} Mbit/s"
+        if f.get("link") == "radio":
+            cap = "attacker's hop unshaped" if float(mbit) == 0 else f"attacker's hop at {float(mbit):g} Mbit/s"
         cells = ", ".join(f"{row['attack']} {row['honest_time_ratio']:.2f}" for row in rows)
         rss = max(row["explorer_peak_rss_ratio"] for row in rows)
         done = all(row["honest_completed"] == 1 for row in rows)
@@ -565,6 +568,13 @@ ROWS: tuple[Row, ...] = (
         "Abuse: an admitted Inspector attacks the secured Explorer",
         "`PYTHONPATH=. python bench/abuse.py --seconds 5 --repeat 5`",
         "abuse.json",
+        _abuse,
+        "[security.md](security.md#bounded-under-abuse-budgets-and-size-filters-since-schema-14)",
+    ),
+    Row(
+        "Abuse, each Inspector on its own radio hop (the honest one's at 4 Mbit/s)",
+        "`PYTHONPATH=. python bench/abuse.py --link radio --seconds 10 --repeat 5` (root, netns)",
+        "abuse-radio-4mbit.json",
         _abuse,
         "[security.md](security.md#bounded-under-abuse-budgets-and-size-filters-since-schema-14)",
     ),
@@ -911,8 +921,79 @@ def live_table(found: Results) -> str:
     return "\n".join(lines) + "\n"
 
 
+# --- docs/security.md ---------------------------------------------------------------------------
+
+# The abuse results docs/security.md quotes: on loopback, and each Inspector on its own radio hop.
+ABUSE_RESULTS = ("abuse.json", "abuse-radio-4mbit.json")
+_ATTACK_LABELS = {
+    "oversized": "oversized (every kind over its bound, on its ack key)",
+    "ack_flood": "ack flood",
+    "query_flood": "chunk query flood",
+    "flap": "liveliness flapping",
+}
+
+
+def _after_open(base: list[dict], row: dict) -> float:
+    """The honest time ratio with each session's open (a peer's open may wait Zenoh's
+    scouting/delay of 0.5 s, attacked or not) left out of both sides."""
+    base_s = float(statistics.median([b["honest"]["seconds"] for b in base]))
+    attacked = [r * base_s - o for r, o in zip(row["honest_time_ratio_each"], row["honest_open_s_each"], strict=True)]
+    undisturbed = [b["honest"]["seconds"] - b["honest"]["open_s"] for b in base]
+    return float(statistics.median(attacked)) / float(statistics.median(undisturbed))
+
+
+def abuse_table(found: Results) -> str:
+    lines = []
+    for name in ABUSE_RESULTS:
+        result = found.get(name)
+        if result is None:
+            lines.append(f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}: `{name}`.\n")
+            continue
+        f = result.figures
+        radio = f.get("link") == "radio"
+        honest_s = sorted(b["honest"]["seconds"] for b in f["baselines"])
+        link = (
+            f"each Inspector on its own radio hop (netns veth, `tc tbf`), the honest one's at {f['link_mbit']:g} Mbit/s"
+            if radio
+            else "every role on loopback"
+        )
+        lines += [
+            f"{_provenance(result)}. {link}; a {f['tiles']}-tile signed bundle over mTLS + ACL, attacks of "
+            f"{f['seconds']:g} s, every run {f['repeat']} times, interleaved; the undisturbed handover's median "
+            f"{statistics.median(honest_s):.2f} s ({honest_s[0]:.2f}-{honest_s[-1]:.2f}), Explorer peak RSS "
+            f"{max(b['explorer']['peak_rss_mb'] for b in f['baselines']):.0f} MB.",
+            "",
+            "| attack | attacker | honest Inspector completes | its time vs undisturbed, median (each run) (bar 1.5) "
+            "| after open | Explorer peak RSS (bar 1.3) | Explorer CPU | sent | counted by the Explorer | dropped by its router |",
+            "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for mbit, rows in f["attacks"].items():
+            if float(mbit) > 0:
+                cap = f"{float(mbit):g} Mbit/s hop" if radio else f"{float(mbit):g} Mbit/s"
+            else:
+                cap = "unshaped veth" if radio else "uncapped"
+            for row in rows:
+                each = row["honest_time_ratio_each"]
+                done = row["honest_completed"] == 1
+                reasons = ", ".join(
+                    f"`{k}` {_n(v)}" for k, v in sorted(row["errors"].items(), key=lambda kv: -kv[1])[:2]
+                )
+                lines.append(
+                    f"| {_ATTACK_LABELS.get(row['attack'], row['attack'])} | {cap} | "
+                    f"{'yes' if done else '**no**'} ({row['runs']} runs) | "
+                    f"{row['honest_time_ratio']:.2f} ({min(each):.2f}-{max(each):.2f}) "
+                    f"{_verdict(row['honest_time_ratio'], 1.5)} | {_after_open(f['baselines'], row):.2f} | "
+                    f"{row['explorer_peak_rss_ratio']:.2f} {_verdict(row['explorer_peak_rss_ratio'], 1.3)} | "
+                    f"{row['explorer_cpu_ratio']:.1f}x | {_n(row['sent'])} | {_n(row['counted'])} ({reasons}) | "
+                    f"{_n(row['dropped_by_router'])} |"
+                )
+        lines.append("")
+    return "\n".join(lines)
+
+
 RENDERERS: dict[str, Callable[[Results], str]] = {
     "live": live_table,
+    "abuse": abuse_table,
     "headline": headline_table,
     **{block: (lambda found, name=name: _scale_block(found.get(name))) for block, name in SCALE_RESULTS},
 }
@@ -948,7 +1029,12 @@ def render_page(text: str, found: Results) -> str:
 
 def quoted_sources() -> set[str]:
     """The result files the tables read."""
-    return {row.source for row in ROWS if row.source} | {name for _, name in SCALE_RESULTS} | {LIVE_RESULT}
+    return (
+        {row.source for row in ROWS if row.source}
+        | {name for _, name in SCALE_RESULTS}
+        | {LIVE_RESULT}
+        | set(ABUSE_RESULTS)
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
