@@ -42,8 +42,12 @@ def abuse(tmp_path_factory) -> dict:
     return results.load_path(folder / "abuse.json").figures  # what the bench saved
 
 
+def _rows_at(figures: dict, cap: str) -> dict[str, dict]:
+    return {r["attack"]: r for r in figures["attacks"][cap]}
+
+
 def _rows(abuse: dict) -> dict[str, dict]:
-    return {r["attack"]: r for r in abuse["attacks"]["0.0"]}
+    return _rows_at(abuse, "0.0")
 
 
 def test_the_honest_inspector_completes_under_every_attack(abuse):
@@ -69,3 +73,48 @@ def test_every_hostile_message_is_counted_or_dropped_by_the_router(abuse):
 def test_the_explorers_memory_stays_within_1_3x(abuse):
     for attack, row in _rows(abuse).items():
         assert row["explorer_peak_rss_ratio"] <= 1.3, (attack, row["explorer_peak_rss_mb"])
+
+
+# --- each Inspector on its own radio hop (bench/abuse.py --link radio) ----------------------------
+
+sys.path.insert(0, str(ROOT / "deploy" / "netns"))
+import chain as chainctl  # noqa: E402
+
+NETNS_OK, NETNS_WHY = chainctl.available()
+
+
+@pytest.fixture(scope="module")
+def abuse_radio(tmp_path_factory) -> dict:
+    if not NETNS_OK:
+        pytest.skip(f"--link radio needs network namespaces: {NETNS_WHY}")
+    folder = tmp_path_factory.mktemp("abuse-radio")
+    subprocess.run(
+        [sys.executable, "bench/abuse.py", *"--link radio --seconds 3 --tiles 10 --attacker-mbit 4 --repeat 1".split(),
+         "--results", str(folder)],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        check=True,
+        capture_output=True,
+        timeout=900,
+    )  # fmt: skip
+    return results.load_path(folder / "abuse-radio-4mbit.json").figures
+
+
+def test_on_radio_hops_every_hostile_message_that_was_put_crosses_and_is_counted(abuse_radio):
+    """The attacker closes only once its shaped hop has carried everything it put, so on a
+    4 Mbit/s hop as on loopback each hostile message is counted or dropped by the router."""
+    rows = _rows_at(abuse_radio, "4.0")
+    assert [b["honest"]["completed"] for b in abuse_radio["baselines"]] == [1]
+    for attack in ("oversized", "ack_flood", "query_flood"):
+        row = rows[attack]
+        assert row["honest_completed"] == 1, attack
+        assert row["sent"] > 0 and row["counted"] + row["dropped_by_router"] == row["sent"], (attack, row)
+    assert rows["flap"]["honest_completed"] == 1 and rows["flap"]["counted"] > 0
+
+
+def test_on_radio_hops_the_honest_bundle_crosses_the_honest_hop(abuse_radio):
+    """The honest Inspector's traffic goes over its own shaped veth, not a short cut: its hop
+    carried at least every payload byte its receiver took in (bundle and chunks)."""
+    for run in abuse_radio["baselines"]:
+        honest = run["honest"]
+        assert honest["bytes_in"] > 100_000 and honest["link_bytes"] >= honest["bytes_in"], honest
