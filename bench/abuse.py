@@ -60,6 +60,9 @@ from bench import results  # noqa: E402
 
 MISSION = "abuse-mission"
 ATTACKS = ("oversized", "ack_flood", "query_flood", "flap")
+# A put blocked longer than Zenoh's congestion_control/block wait (5 s by default) closes its
+# link; below it with a margin.
+LINK_BLOCK_WAIT_S = 4.5
 # Bytes a message costs on a link at least (Zenoh, TLS, TCP and IP framing of a small message).
 OVERHEAD_BYTES = 200
 
@@ -224,7 +227,9 @@ def _hostile_messages() -> list[tuple[str, bytes]]:
     return out
 
 
-def attacker_role(attack: str, endpoint: str, certs: Path, workdir: Path, seconds: float, mbit: float) -> None:
+def attacker_role(
+    attack: str, endpoint: str, certs: Path, workdir: Path, seconds: float, mbit: float, link_mbit: float = 0.0
+) -> None:
     """inspector-1, genuine certificate, attacking for `seconds` at up to `mbit` Mbit/s of what it
     sends (0: as fast as it can; a radio link caps a real attacker); prints what it sent."""
     import zenoh
@@ -241,6 +246,7 @@ def attacker_role(attack: str, endpoint: str, certs: Path, workdir: Path, second
     # puts on the ack key above the ack's bound never reach the handover node to be counted there
     ack_limit = next(f["size_limit"] for f in size_filters() if "put" in f["messages"])
     over_filter = 0
+    too_big = 0  # kinds of oversized message that cannot cross the attacker's shaped link
     sent_bytes = 0
     t_start = [0.0]
 
@@ -263,7 +269,14 @@ def attacker_role(attack: str, endpoint: str, certs: Path, workdir: Path, second
         ack_key = keys.ack("explorer-1", "inspector-1")
         if attack == "oversized":
             pub = session.declare_publisher(ack_key, congestion_control=zenoh.CongestionControl.BLOCK)
-            messages = _hostile_messages()
+            # smallest first: a capped attacker gets every kind over its bound through before the MB ones
+            messages = sorted(_hostile_messages(), key=lambda m: len(m[1]))
+            if link_mbit > 0:
+                # On a shaped hop a put that cannot leave within Zenoh's BLOCK wait closes the link
+                # and is lost with it: such a message cannot reach the Explorer over this link at all.
+                fits = [m for m in messages if len(m[1]) * 8 / (link_mbit * 1e6) < LINK_BLOCK_WAIT_S]
+                too_big = len(messages) - len(fits)
+                messages = fits
             while time.monotonic() < end:
                 for _, blob in messages:
                     if time.monotonic() >= end:
@@ -303,7 +316,8 @@ def attacker_role(attack: str, endpoint: str, certs: Path, workdir: Path, second
         # was put has crossed the attacker's link (run_once, `_drained`)
         (workdir / "attack_done").touch()
         _wait(workdir / "close", 300)
-    print(json.dumps({"attack": attack, "sent": sent, "dropped_by_router": over_filter}), flush=True)
+    report = {"attack": attack, "sent": sent, "dropped_by_router": over_filter, "too_big_for_link": too_big}
+    print(json.dumps(report), flush=True)
 
 
 # --- the bench ----------------------------------------------------------------------------------
@@ -358,23 +372,32 @@ class Network:
         """Bytes the honest Inspector's end of its hop has accepted so far (None: loopback)."""
         return None if self.chain is None else self.chain.accepted_bytes(1, "inspector")
 
-    def wait_drained(self, quiet_s: float = 1.0, timeout_s: float = 240.0) -> None:
-        """Until the attacker's hop has carried nothing towards the Explorer for `quiet_s`."""
+    def wait_drained(self, quiet_s: float = 3.0, idle_bytes: int = 4096, timeout_s: float = 240.0) -> None:
+        """Until the attacker's hop has carried at most `idle_bytes` towards the Explorer in
+        `quiet_s` (Zenoh's keep-alives go on; the qdisc drops what overflows its queue, and
+        TCP's retransmission after a drop can leave the hop idle for a second); on loopback a
+        second."""
         if self.chain is None:
-            time.sleep(quiet_s)
+            time.sleep(1.0)
             return
-        deadline, last = time.monotonic() + timeout_s, -1
+        deadline, last = time.monotonic() + timeout_s, -(10**12)
         while time.monotonic() < deadline:
             now = self.attacker_bytes()
-            if now == last:
+            if now - last <= idle_bytes:
                 return
             last = now
             time.sleep(quiet_s)
         raise TimeoutError(f"the attacker's hop still carried data after {timeout_s} s")
 
-    def attacker_pacing(self, attacker_mbit: float) -> float:
-        """The attacker paces itself on loopback only: on a radio hop the qdisc holds it."""
-        return attacker_mbit if self.chain is None else 0.0
+    def attacker_pacing(self, attack: str, attacker_mbit: float) -> float:
+        """The rate the attacker holds itself to. On loopback, its cap. On a radio hop the qdisc
+        holds it, except that oversized messages (several MB each) wait for the link like any
+        sender that wants them delivered: unpaced, they queue behind each other for longer than
+        Zenoh blocks a put, and Zenoh drops what is queued (over half of them on a 4 Mbit/s
+        hop), so "sent" would overstate what ever reached the Explorer."""
+        if self.chain is None or attack == "oversized":
+            return attacker_mbit
+        return 0.0
 
     def role(self, host: int, *args: str) -> subprocess.Popen:
         cmd = [sys.executable, __file__, "role", *args]
@@ -396,7 +419,9 @@ def _last_json_after(attacker: subprocess.Popen, close: Path, net: Network) -> d
     radio hop until the bytes the Explorer's end accepted stop growing for a second."""
     net.wait_drained()
     close.touch()
-    return _last_json(attacker, timeout=60)
+    report = _last_json(attacker, timeout=60)
+    time.sleep(1.0)  # what crossed last (a message of MB) is decoded and counted before the Explorer reports
+    return report
 
 
 def _wait(path: Path, timeout: float) -> None:
@@ -422,9 +447,17 @@ def run_once(
             _wait(workdir / "ready", 120)
             attacker = None
             if attack is not None:
-                pacing = str(net.attacker_pacing(mbit))
+                pacing = str(net.attacker_pacing(attack, mbit))
                 attacker = net.role(
-                    net.ATTACKER, "attacker", attack, attacker_to, str(certs), str(workdir), str(seconds), pacing
+                    net.ATTACKER,
+                    "attacker",
+                    attack,
+                    attacker_to,
+                    str(certs),
+                    str(workdir),
+                    str(seconds),
+                    pacing,
+                    str(mbit if net.chain is not None else 0.0),
                 )
                 _wait(workdir / "attacking", 60)
                 time.sleep(min(1.0, seconds / 4))  # the attack is under way before the honest one starts
@@ -485,6 +518,7 @@ def summarise(baselines: list[dict], runs: list[dict]) -> dict:
         "attack": runs[0]["attack"],
         "runs": len(runs),
         "dropped_by_router": sum(r["attacker"].get("dropped_by_router", 0) for r in runs),
+        "kinds_too_big_for_link": max(r["attacker"].get("too_big_for_link", 0) for r in runs),
         "honest_completed": completed.pop() if len(completed) == 1 else None,
         "honest_seconds_median": float(np.median([r["honest"]["seconds"] for r in runs])),
         "honest_time_ratio": float(np.median([r["honest"]["seconds"] for r in runs])) / base_s,
@@ -511,7 +545,9 @@ def main(argv: list[str] | None = None) -> int:
         elif role == "inspector":
             inspector_role(args[0], Path(args[1]), Path(args[2]))
         elif role == "attacker":
-            attacker_role(args[0], args[1], Path(args[2]), Path(args[3]), float(args[4]), float(args[5]))
+            attacker_role(
+                args[0], args[1], Path(args[2]), Path(args[3]), float(args[4]), float(args[5]), float(args[6])
+            )
         return 0
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=6.0, help="how long each attack lasts")

@@ -29,7 +29,7 @@ from pathlib import Path
 from bench.results import RESULTS_DIR, ROOT, BenchResult, ResultError, load_path, result_name
 
 DOCS = ROOT / "docs"
-PAGES = (DOCS / "benchmarks.md", DOCS / "scale.md", DOCS / "live.md", DOCS / "security.md")
+PAGES = (DOCS / "benchmarks.md", DOCS / "scale.md", DOCS / "live.md", DOCS / "security.md", DOCS / "geometry.md")
 _BLOCK = re.compile(
     r"(?P<begin><!-- bench\.tables begin (?P<name>[a-z0-9_-]+) -->\n)(?P<body>.*?)(?P<end><!-- bench\.tables end (?P=name) -->)",
     re.S,
@@ -455,6 +455,7 @@ class Row:
     details: str
 
 
+FIDELITY_SWEEP = "fidelity-sweep.json"  # the whole sweep, bench/fidelity.py's defaults
 NOT_RE_MEASURED = "**not re-measured in this run**: no saved result (earlier figures below)"
 
 ROWS: tuple[Row, ...] = (
@@ -501,9 +502,10 @@ ROWS: tuple[Row, ...] = (
         "[geometry.md](geometry.md#the-gm-kum-normals-issue-25-part-2)",
     ),
     Row(
-        "Fidelity off the tuning set, procedural seeds 20-29, drifting odometry: lenient and strict",
-        "`PYTHONPATH=. python bench/fidelity.py --work runs/fidelity --seeds 20-29 --mines procedural --variants drift`",
-        "fidelity-procedural-s20-29-drift.json",
+        "Fidelity off the tuning set: seeds 20-29 of both mines, 40 s; drifting odometry, true odometry, "
+        "45 degrees, harsh oracle; lenient and strict",
+        "`PYTHONPATH=. python bench/fidelity.py --work runs/fidelity` (about 2 h)",
+        FIDELITY_SWEEP,
         _fidelity,
         "[geometry.md](geometry.md#fidelity-off-the-tuning-set)",
     ),
@@ -942,6 +944,11 @@ def _after_open(base: list[dict], row: dict) -> float:
     return float(statistics.median(attacked)) / float(statistics.median(undisturbed))
 
 
+def _too_big(row: dict) -> str:
+    n = row.get("kinds_too_big_for_link", 0)
+    return f" ({n} kinds too big to cross the hop, not sent)" if n else ""
+
+
 def abuse_table(found: Results) -> str:
     lines = []
     for name in ABUSE_RESULTS:
@@ -984,16 +991,36 @@ def abuse_table(found: Results) -> str:
                     f"{row['honest_time_ratio']:.2f} ({min(each):.2f}-{max(each):.2f}) "
                     f"{_verdict(row['honest_time_ratio'], 1.5)} | {_after_open(f['baselines'], row):.2f} | "
                     f"{row['explorer_peak_rss_ratio']:.2f} {_verdict(row['explorer_peak_rss_ratio'], 1.3)} | "
-                    f"{row['explorer_cpu_ratio']:.1f}x | {_n(row['sent'])} | {_n(row['counted'])} ({reasons}) | "
+                    f"{row['explorer_cpu_ratio']:.1f}x | {_n(row['sent'])}{_too_big(row)} | {_n(row['counted'])} ({reasons}) | "
                     f"{_n(row['dropped_by_router'])} |"
                 )
         lines.append("")
     return "\n".join(lines)
 
 
+# --- docs/geometry.md ---------------------------------------------------------------------------
+
+
+def fidelity_sweep_table(found: Results) -> str:
+    """The whole sweep (seeds 20-29 of both mines, the four variants) as bench/fidelity.py prints it."""
+    from bench.fidelity import markdown
+
+    result = found.get(FIDELITY_SWEEP)
+    if result is None:
+        return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}: `{FIDELITY_SWEEP}`.\n"
+    f = result.figures
+    return (
+        f"{_provenance(result)}. Cells: polygons / deposits, precision / recall / median normal error "
+        "(degrees, against the surface each polygon covers) / median IoU / strict recall.\n\n"
+        + markdown(f["rows"], f["summary"], f["variants"])
+        + "\n"
+    )
+
+
 RENDERERS: dict[str, Callable[[Results], str]] = {
     "live": live_table,
     "abuse": abuse_table,
+    "fidelity_sweep": fidelity_sweep_table,
     "headline": headline_table,
     **{block: (lambda found, name=name: _scale_block(found.get(name))) for block, name in SCALE_RESULTS},
 }
@@ -1034,6 +1061,7 @@ def quoted_sources() -> set[str]:
         | {name for _, name in SCALE_RESULTS}
         | {LIVE_RESULT}
         | set(ABUSE_RESULTS)
+        | {FIDELITY_SWEEP}
     )
 
 
