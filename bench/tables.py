@@ -20,15 +20,19 @@ from __future__ import annotations
 import argparse
 import re
 import shlex
+import statistics
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
+from bench.bars import last_over_first
 from bench.results import RESULTS_DIR, ROOT, BenchResult, ResultError, load_path, result_name
 
 DOCS = ROOT / "docs"
-PAGES = (DOCS / "benchmarks.md", DOCS / "scale.md", DOCS / "live.md")
+PAGES = (DOCS / "benchmarks.md", DOCS / "scale.md", DOCS / "live.md", DOCS / "security.md", DOCS / "geometry.md")
 _BLOCK = re.compile(
     r"(?P<begin><!-- bench\.tables begin (?P<name>[a-z0-9_-]+) -->\n)(?P<body>.*?)(?P<end><!-- bench\.tables end (?P=name) -->)",
     re.S,
@@ -266,6 +270,8 @@ def _abuse(r: BenchResult) -> str:
     parts = []
     for mbit, rows in f["attacks"].items():
         cap = "uncapped" if float(mbit) == 0 else f"at {float(mbit):g} Mbit/s"
+        if f.get("link") == "radio":
+            cap = "attacker's hop unshaped" if float(mbit) == 0 else f"attacker's hop at {float(mbit):g} Mbit/s"
         cells = ", ".join(f"{row['attack']} {row['honest_time_ratio']:.2f}" for row in rows)
         rss = max(row["explorer_peak_rss_ratio"] for row in rows)
         done = all(row["honest_completed"] == 1 for row in rows)
@@ -452,6 +458,7 @@ class Row:
     details: str
 
 
+FIDELITY_SWEEP = "fidelity-sweep.json"  # the whole sweep, bench/fidelity.py's defaults
 NOT_RE_MEASURED = "**not re-measured in this run**: no saved result (earlier figures below)"
 
 ROWS: tuple[Row, ...] = (
@@ -498,9 +505,10 @@ ROWS: tuple[Row, ...] = (
         "[geometry.md](geometry.md#the-gm-kum-normals-issue-25-part-2)",
     ),
     Row(
-        "Fidelity off the tuning set, procedural seeds 20-29, drifting odometry: lenient and strict",
-        "`PYTHONPATH=. python bench/fidelity.py --work runs/fidelity --seeds 20-29 --mines procedural --variants drift`",
-        "fidelity-procedural-s20-29-drift.json",
+        "Fidelity off the tuning set: seeds 20-29 of both mines, 40 s; drifting odometry, true odometry, "
+        "45 degrees, harsh oracle; lenient and strict",
+        "`PYTHONPATH=. python bench/fidelity.py --work runs/fidelity` (about 2 h)",
+        FIDELITY_SWEEP,
         _fidelity,
         "[geometry.md](geometry.md#fidelity-off-the-tuning-set)",
     ),
@@ -565,6 +573,13 @@ ROWS: tuple[Row, ...] = (
         "Abuse: an admitted Inspector attacks the secured Explorer",
         "`PYTHONPATH=. python bench/abuse.py --seconds 5 --repeat 5`",
         "abuse.json",
+        _abuse,
+        "[security.md](security.md#bounded-under-abuse-budgets-and-size-filters-since-schema-14)",
+    ),
+    Row(
+        "Abuse, each Inspector on its own radio hop (the honest one's at 4 Mbit/s)",
+        "`PYTHONPATH=. python bench/abuse.py --link radio --seconds 10 --repeat 5` (root, netns)",
+        "abuse-radio-4mbit.json",
         _abuse,
         "[security.md](security.md#bounded-under-abuse-budgets-and-size-filters-since-schema-14)",
     ),
@@ -652,6 +667,13 @@ ROWS: tuple[Row, ...] = (
         _fleet_link,
         "[fleet.md](fleet.md#measured)",
     ),
+    Row(
+        "The main job end to end (`make run`): fidelity on the default mine, time from an empty cache and cached",
+        "`PYTHONPATH=. python bench/main_job.py`",
+        "main_job.json",
+        lambda r: _main_job_headline(r),  # defined with its block below
+        "[below](#the-main-job-make-run), [quickstart.md](quickstart.md)",
+    ),
 )
 
 
@@ -710,6 +732,41 @@ _OLD_LIMITS = {  # results saved before bench/bars.py graded them
 }
 
 
+def _version_split(versions: list[dict], per_minute: list[dict]) -> list[str]:
+    """What a version's CPU is made of, as medians over its versions, in the per-version bar's
+    two windows and every 5 minutes between them, for results whose versions record it (points
+    encoded, Model's fits)."""
+    if not versions or "points_encoded" not in versions[0]:
+        return []
+    boxes = {m["minute"]: m["boxes"] for m in per_minute}
+    ratio = last_over_first([v["minute"] for v in versions], [v["cpu_s"] for v in versions])
+    (a, b), (c, d) = ratio.first_minutes, ratio.last_minutes
+    spans = [(a, b), *((m, min(m + b - a, c - 1)) for m in range(b + 1, c, b - a + 1)), (c, d)]
+    lines = [
+        "",
+        "Per version, medians over the versions of each window (CPU s; a changed tile is encoded whole; "
+        "the first and last rows are the per-version bar's windows):",
+        "",
+        "| minutes | versions | CPU s | map publish (Model + Plan) | handover version | tiles sent | points encoded | Model fits | boxes at the end |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for lo, hi in spans:
+        inside = [v for v in versions if lo <= v["minute"] <= hi]
+        if not inside:
+            continue
+
+        def med(f, inside=inside) -> float:
+            return float(np.median([f(v) for v in inside]))
+
+        lines.append(
+            f"| {lo}-{hi} | {len(inside)} | {med(lambda v: v['cpu_s']):.3f} | {med(lambda v: v['model_plan_cpu_s']):.3f} | "
+            f"{med(lambda v: v['cpu_s'] - v['model_plan_cpu_s']):.3f} | {med(lambda v: v['delta_tiles']):.0f} | "
+            f"{med(lambda v: v['points_encoded']):,.0f} | {med(lambda v: v['model_fits']):.0f} | "
+            f"{boxes.get(hi, '-')} |"
+        )
+    return lines
+
+
 def _scale_block(result: BenchResult | None) -> str:
     if result is None:
         return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
@@ -751,6 +808,7 @@ def _scale_block(result: BenchResult | None) -> str:
                 f"accepted, {reloc['rejected']} rejected; {reloc['relocalise_total_s']:.1f} s in all (wall), the longest "
                 f"{reloc['relocalise_ms_max']:.0f} ms.",
             ]
+        lines += _version_split(off.get("versions") or [], off["per_minute"])
         new_probe = any("no_change_tiles_changed" in p for p in off["probes"])
         lines += [
             "",
@@ -911,9 +969,286 @@ def live_table(found: Results) -> str:
     return "\n".join(lines) + "\n"
 
 
+# The 30-minute offline run before the per-version work (kept as the bench wrote it) and after.
+VERSION_BEFORE = "issue25-before/scale-30min-light.json"
+
+
+def version_before_after(found: Results) -> str:
+    """The per-version bar before and after the per-version work: docs/results/VERSION_BEFORE
+    against the current scale-30min-light.json."""
+    runs = []
+    before_path = RESULTS_DIR / VERSION_BEFORE
+    if before_path.exists():
+        runs.append(("before", load_path(before_path), VERSION_BEFORE))
+    if "scale-30min-light.json" in found:
+        runs.append(("after", found["scale-30min-light.json"], "scale-30min-light.json"))
+    if not runs:
+        return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
+    lines = [
+        "| run | result | commit | load at start | version CPU s, median, first window | last window | last / first (bar <= 1.3) |",
+        "|---|---|---|---:|---:|---:|---:|",
+    ]
+    for label, result, path in runs:
+        versions = result.figures["offline"]["versions"]
+        r = last_over_first([v["minute"] for v in versions], [v["cpu_s"] for v in versions])
+        load = result.machine.get("load_at_start") or result.machine.get("load") or [float("nan")]
+        sha = (result.commit.get("sha") or "unknown")[:7] + ("+" if result.commit.get("dirty") else "")
+        (a, b), (c, d) = r.first_minutes, r.last_minutes
+        lines.append(
+            f"| {label} | [{Path(path).name}](results/{path}) | {sha} | {load[0]:.1f} | "
+            f"{r.first:.3f} (minutes {a}-{b}, {r.n_first} versions) | {r.last:.3f} (minutes {c}-{d}, {r.n_last}) | "
+            f"{r.value:.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+# --- the main job (docs/benchmarks.md) ----------------------------------------------------------
+
+MAIN_JOB_RESULT = "main_job.json"
+_MAIN_JOB_RUNS = (("fresh", "empty cache (simulation included)"), ("cached", "cached recording"))
+
+
+def _mb(n: float) -> str:
+    return f"{n / 1e6:,.1f} MB"
+
+
+def _main_job_headline(r: BenchResult) -> str:
+    f = r.figures
+    cells = []
+    for key, label in _MAIN_JOB_RUNS:
+        if key in f:
+            run = f[key]
+            cells.append(f"{label} {run['wall_s']:.0f} s wall ({run['cpu_percent']:.0f} % CPU)")
+    run = f.get("fresh") or f["cached"]
+    o = run["evaluation"]["overall"]
+    return (
+        "; ".join(cells)
+        + f"; procedural seed 0, 40 s, {run['segmenter']}: precision {o['precision']:.3f}, recall {o['recall']:.3f} "
+        f"(strict {o['strict_recall']:.3f}), median normal error {o['normal_error_deg']['median']:.2f} deg, "
+        f"median IoU {o['iou']['median']:.3f}; raw semantic cloud / bundle {run['bytes']['raw_over_bundle']:,.0f}x"
+    )
+
+
+def main_job_table(found: Results) -> str:
+    """Two tables from docs/results/main_job.json (bench/main_job.py): the steps of each run
+    (`explorer demo`'s own per-step seconds, the bench's wall, CPU and RSS), then what each run's
+    summary.json says of the fidelity and the bytes."""
+    result = found.get(MAIN_JOB_RESULT)
+    if result is None:
+        return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}.\n"
+    f = result.figures
+    runs = [(key, label, f[key]) for key, label in _MAIN_JOB_RUNS if key in f]
+    load_end = (result.machine.get("load") or [float("nan")])[0]
+    lines = [
+        f"From {_provenance(result)} (at the end {load_end:.1f}); command {f['command']}; {f['mine']}.",
+        "",
+        "| step | " + " | ".join(label for _, label, _ in runs) + " |",
+        "|---|" + "---:|" * len(runs),
+    ]
+
+    def row(label: str, cell: Callable[[dict], str]) -> None:
+        lines.append(f"| {label} | " + " | ".join(cell(run) for _, _, run in runs) + " |")
+
+    def simulate(run: dict) -> str:
+        s = run["seconds"]
+        return (
+            f"{s['step simulate']:.1f} s"
+            if "step simulate" in s
+            else f"{s['step simulate (cached)']:.1f} s (cache hit)"
+        )
+
+    row("simulate the mine", simulate)
+    row(
+        "mission: serve (handover, map, perceive) + inspector listen, replay at `--rate 0`",
+        lambda run: f"{run['seconds']['step mission']:.1f} s (replay over after {run['seconds']['replay']:.1f} s)",
+    )
+    row(
+        "bundle versions; the Inspector's last completed one",
+        lambda run: f"{run['bundle_version']}; {run['link']['inspector']['completed_version']}",
+    )
+    row("evaluate + PNG plots", lambda run: f"{run['seconds']['step evaluate + plots']:.1f} s")
+    row(
+        "Rerun file (keyframes re-segmented, map points)",
+        lambda run: f"{run['seconds']['step rerun']:.1f} s ({run['counts']['map_points']:,} points)",
+    )
+    row("**total wall time** (the whole command)", lambda run: f"**{run['wall_s']:.1f} s**")
+    row(
+        "CPU, user + system, all processes (% of one core)",
+        lambda run: f"{run['cpu_user_s'] + run['cpu_system_s']:.1f} s ({run['cpu_percent']:.0f} %)",
+    )
+    row("peak RSS, largest process", lambda run: _mb(run["peak_rss_largest_bytes"]))
+    row(
+        "peak RSS, all processes summed (sampled every 0.5 s; shared pages counted in each)",
+        lambda run: _mb(run["peak_rss_tree_bytes"]),
+    )
+
+    lines += ["", "| quantity | " + " | ".join(label for _, label, _ in runs) + " |", "|---|" + "---|" * len(runs)]
+
+    def medians(score: dict) -> str:
+        return (
+            f"{score['centroid_error_m']['median']:.3f} m / {score['normal_error_deg']['median']:.2f} deg / "
+            f"{score['iou']['median']:.3f}"
+        )
+
+    def found_cell(run: dict) -> str:
+        o = run["evaluation"]["overall"]
+        return (
+            f"{o['true_positives']} of {o['n_truth']}, {run['counts']['polygons']} polygons, "
+            f"{run['counts']['areas']} areas; received = sent: {'yes' if run['received_equals_sent'] else '**no**'}"
+        )
+
+    row("deposits found vs ground truth", found_cell)
+    row(
+        "precision / recall / strict recall (pieces per found deposit)",
+        lambda run: "{precision:.3f} / {recall:.3f} / {strict_recall:.3f} ({pieces_per_found_deposit:.2f})".format(
+            **run["evaluation"]["overall"]
+        ),
+    )
+    row("median centroid / normal error, median IoU", lambda run: medians(run["evaluation"]["overall"]))
+    for mineral in sorted({m for _, _, run in runs for m in run["evaluation"]["per_mineral"]}):
+        row(
+            f"... {mineral}",
+            lambda run, m=mineral: (
+                medians(run["evaluation"]["per_mineral"][m]) if m in run["evaluation"]["per_mineral"] else "-"
+            ),
+        )
+    row(
+        "median off-plane offset (from the map surface)",
+        lambda run: f"{run['evaluation']['overall']['offset_m']['median']:.4f} m",
+    )
+    row(
+        "raw semantic cloud vs bundle (graph + polygons)",
+        lambda run: (
+            f"{run['bytes']['raw_semantic_cloud']:,} B ({run['counts']['scans_integrated']} scans) vs "
+            f"{run['bytes']['bundle_graph_and_polygons']:,} B: {run['bytes']['raw_over_bundle']:,.0f}x"
+        ),
+    )
+    row(
+        "map tiles, compressed vs float32",
+        lambda run: (
+            f"{run['bytes']['map_tiles_compressed']:,} B in {run['counts']['map_tiles']} tiles vs "
+            f"{run['bytes']['map_raw_float32']:,} B: {run['bytes']['map_compression']:.1f}x"
+        ),
+    )
+    row("raw semantic cloud vs bundle + map", lambda run: f"{run['bytes']['raw_over_bundle_and_map']:,.0f}x")
+    row(
+        "perceive -> map on the wire",
+        lambda run: (
+            f"{_mb(run['link']['nodes']['perceive']['bytes_out'])} in {run['link']['nodes']['perceive']['sent']:,} messages"
+        ),
+    )
+    row(
+        "handover -> Inspector",
+        lambda run: (
+            f"{_mb(run['link']['inspector']['bytes_in'])} in {run['link']['inspector']['received']} messages, "
+            f"{run['link']['inspector']['fetched']} chunks fetched"
+        ),
+    )
+    row("Rerun file", lambda run: _mb(run["rerun_file_bytes"]))
+    return "\n".join(lines) + "\n"
+
+
+# --- docs/security.md ---------------------------------------------------------------------------
+
+# The abuse results docs/security.md quotes: on loopback, and each Inspector on its own radio hop.
+ABUSE_RESULTS = ("abuse.json", "abuse-radio-4mbit.json")
+_ATTACK_LABELS = {
+    "oversized": "oversized (every kind over its bound, on its ack key)",
+    "ack_flood": "ack flood",
+    "query_flood": "chunk query flood",
+    "flap": "liveliness flapping",
+}
+
+
+def _after_open(base: list[dict], row: dict) -> float:
+    """The honest time ratio with each session's open (a peer's open may wait Zenoh's
+    scouting/delay of 0.5 s, attacked or not) left out of both sides."""
+    base_s = float(statistics.median([b["honest"]["seconds"] for b in base]))
+    attacked = [r * base_s - o for r, o in zip(row["honest_time_ratio_each"], row["honest_open_s_each"], strict=True)]
+    undisturbed = [b["honest"]["seconds"] - b["honest"]["open_s"] for b in base]
+    return float(statistics.median(attacked)) / float(statistics.median(undisturbed))
+
+
+def _too_big(row: dict) -> str:
+    n = row.get("kinds_too_big_for_link", 0)
+    return f" ({n} kinds too big to cross the hop, not sent)" if n else ""
+
+
+def abuse_table(found: Results) -> str:
+    lines = []
+    for name in ABUSE_RESULTS:
+        result = found.get(name)
+        if result is None:
+            lines.append(f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}: `{name}`.\n")
+            continue
+        f = result.figures
+        radio = f.get("link") == "radio"
+        honest_s = sorted(b["honest"]["seconds"] for b in f["baselines"])
+        link = (
+            f"each Inspector on its own radio hop (netns veth, `tc tbf`), the honest one's at {f['link_mbit']:g} Mbit/s"
+            if radio
+            else "every role on loopback"
+        )
+        lines += [
+            f"{_provenance(result)}. {link}; a {f['tiles']}-tile signed bundle over mTLS + ACL, attacks of "
+            f"{f['seconds']:g} s, every run {f['repeat']} times, interleaved; the undisturbed handover's median "
+            f"{statistics.median(honest_s):.2f} s ({honest_s[0]:.2f}-{honest_s[-1]:.2f}), Explorer peak RSS "
+            f"{max(b['explorer']['peak_rss_mb'] for b in f['baselines']):.0f} MB.",
+            "",
+            "| attack | attacker | honest Inspector completes | its time vs undisturbed, median (each run) (bar 1.5) "
+            "| after open | Explorer peak RSS (bar 1.3) | Explorer CPU | sent | counted by the Explorer | dropped by its router |",
+            "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for mbit, rows in f["attacks"].items():
+            if float(mbit) > 0:
+                cap = f"{float(mbit):g} Mbit/s hop" if radio else f"{float(mbit):g} Mbit/s"
+            else:
+                cap = "unshaped veth" if radio else "uncapped"
+            for row in rows:
+                each = row["honest_time_ratio_each"]
+                done = row["honest_completed"] == 1
+                reasons = ", ".join(
+                    f"`{k}` {_n(v)}" for k, v in sorted(row["errors"].items(), key=lambda kv: -kv[1])[:2]
+                )
+                lines.append(
+                    f"| {_ATTACK_LABELS.get(row['attack'], row['attack'])} | {cap} | "
+                    f"{'yes' if done else '**no**'} ({row['runs']} runs) | "
+                    f"{row['honest_time_ratio']:.2f} ({min(each):.2f}-{max(each):.2f}) "
+                    f"{_verdict(row['honest_time_ratio'], 1.5)} | {_after_open(f['baselines'], row):.2f} | "
+                    f"{row['explorer_peak_rss_ratio']:.2f} {_verdict(row['explorer_peak_rss_ratio'], 1.3)} | "
+                    f"{row['explorer_cpu_ratio']:.1f}x | {_n(row['sent'])}{_too_big(row)} | {_n(row['counted'])} ({reasons}) | "
+                    f"{_n(row['dropped_by_router'])} |"
+                )
+        lines.append("")
+    return "\n".join(lines)
+
+
+# --- docs/geometry.md ---------------------------------------------------------------------------
+
+
+def fidelity_sweep_table(found: Results) -> str:
+    """The whole sweep (seeds 20-29 of both mines, the four variants) as bench/fidelity.py prints it."""
+    from bench.fidelity import markdown
+
+    result = found.get(FIDELITY_SWEEP)
+    if result is None:
+        return f"{NOT_RE_MEASURED.replace(' (earlier figures below)', '')}: `{FIDELITY_SWEEP}`.\n"
+    f = result.figures
+    return (
+        f"{_provenance(result)}. Cells: polygons / deposits, precision / recall / median normal error "
+        "(degrees, against the surface each polygon covers) / median IoU / strict recall.\n\n"
+        + markdown(f["rows"], f["summary"], f["variants"])
+        + "\n"
+    )
+
+
 RENDERERS: dict[str, Callable[[Results], str]] = {
     "live": live_table,
+    "abuse": abuse_table,
+    "fidelity_sweep": fidelity_sweep_table,
     "headline": headline_table,
+    "main_job": main_job_table,
+    "scale_version_before_after": version_before_after,
     **{block: (lambda found, name=name: _scale_block(found.get(name))) for block, name in SCALE_RESULTS},
 }
 
@@ -948,7 +1283,13 @@ def render_page(text: str, found: Results) -> str:
 
 def quoted_sources() -> set[str]:
     """The result files the tables read."""
-    return {row.source for row in ROWS if row.source} | {name for _, name in SCALE_RESULTS} | {LIVE_RESULT}
+    return (
+        {row.source for row in ROWS if row.source}
+        | {name for _, name in SCALE_RESULTS}
+        | {LIVE_RESULT}
+        | set(ABUSE_RESULTS)
+        | {FIDELITY_SWEEP}
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
