@@ -45,9 +45,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench import results
-
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run as a script from anywhere: bench.results
+
+from bench import results  # noqa: E402
 
 
 def _tree_rss(pid: int) -> int:
