@@ -51,6 +51,7 @@ VERSION = 2
 READS = (1, 2)  # version 1: one "file" per tile, no deltas
 MANIFEST = "manifest.json"
 MAX_DELTAS = 16  # delta files per tile before a new base
+FULL_SWEEP_EVERY = 64  # saves between walks of the folder for files no manifest names
 CHECKPOINT_DIR = "checkpoint"  # under OUT/ (offline run) or nodes.state_dir/map/ (the map node)
 
 # The config that shapes the persistent map: these sections whole, less their runtime-only
@@ -232,17 +233,29 @@ def save(folder: Path, mapping, digest: str, meta: dict[str, Any]) -> Checkpoint
     report.files_written += 1
     mapping.checkpoint_serial = serial
     world.mark_saved()  # only now: a save that failed before its manifest leaves the journal whole
-    referenced = {
-        MANIFEST,
-        core["file"],
-        *(f["file"] for t in tiles.values() for f in _tile_files(t)),
-        *(s["file"] for s in shards.values()),
-    }
-    for path in folder.iterdir():
-        if path.name not in referenced and path.is_file():
-            path.unlink(missing_ok=True)
+    referenced = _referenced(manifest)
+    if same_lineage and serial % FULL_SWEEP_EVERY:
+        # The files the previous manifest named and this one does not: a walk of the folder
+        # (one stat per file, thousands on a long mission) would make every save follow the
+        # map's size; what a crashed save left unnamed goes at the next full sweep.
+        stale = _referenced(old) - referenced
+    else:
+        stale = {p.name for p in folder.iterdir() if p.name not in referenced and p.is_file()}
+    for name in sorted(stale):
+        if (folder / name).exists():
+            (folder / name).unlink(missing_ok=True)
             report.files_deleted += 1
     return report
+
+
+def _referenced(manifest: dict[str, Any]) -> set[str]:
+    """Every file a manifest names (and the manifest itself)."""
+    return {
+        MANIFEST,
+        manifest.get("core", {}).get("file", ""),
+        *(f["file"] for t in manifest.get("tiles", {}).values() for f in _tile_files(t)),
+        *(s["file"] for s in manifest.get("box_shards", {}).values()),
+    } - {""}
 
 
 def _tile_files(entry: dict[str, Any] | None) -> list[dict[str, Any]]:

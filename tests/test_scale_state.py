@@ -373,3 +373,37 @@ def test_state_bytes_per_voxel_and_per_deposit(long_run):
         f"core bytes {npz_bytes(mapping.core_state())}"
     )
     assert per_box_point < 64
+
+
+def test_a_save_deletes_what_the_last_manifest_named_and_the_folder_walk_sweeps_the_rest(tmp_path, monkeypatch):
+    """Between full sweeps a save deletes exactly the files the previous manifest named and its
+    own does not (no walk of the folder, whose thousands of files would make every save follow
+    the map's size); a file no manifest names (left by a crashed save) goes at the next full
+    sweep, every FULL_SWEEP_EVERY saves, and the folder then holds exactly what the manifest names."""
+    monkeypatch.setattr(map_checkpoint, "FULL_SWEEP_EVERY", 4)
+    folder = tmp_path / "checkpoint"
+    mapping = Mapping(CONFIG, CONFIG.nodes.map_voxel_m)
+
+    def named() -> set[str]:
+        return map_checkpoint._referenced(json.loads((folder / "manifest.json").read_text()))
+
+    for index in range(20):
+        mapping.integrate(drift_scan(index))
+    map_checkpoint.save(folder, mapping, "d", {})  # serial 1: no lineage, a full sweep
+    orphan = folder / "tile-9_9_9-r1-s7.npy"
+    orphan.write_bytes(b"left by a crashed save")
+    walked = []
+    real_iterdir = type(folder).iterdir
+    monkeypatch.setattr(type(folder), "iterdir", lambda self: walked.append(self.name) or real_iterdir(self))
+    for serial in (2, 3):
+        before = named()
+        mapping.integrate(drift_scan(20 + serial, wall_top_m=3.0 + 0.2 * serial))
+        report = map_checkpoint.save(folder, mapping, "d", {})
+        gone = before - named()
+        assert report.files_deleted == len(gone) >= 1  # the previous core at least
+        assert not any((folder / name).exists() for name in gone) and orphan.exists()
+    assert walked == []  # no save of the same lineage walked the folder
+    mapping.integrate(drift_scan(30, wall_top_m=4.0))
+    map_checkpoint.save(folder, mapping, "d", {})  # serial 4: a full sweep
+    assert walked == ["checkpoint"] and not orphan.exists()
+    assert {p.name for p in real_iterdir(folder)} == named()
