@@ -150,10 +150,12 @@ def save(folder: Path, mapping, digest: str, meta: dict[str, Any]) -> Checkpoint
     or read). Returns what was written."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    try:
-        old = read_manifest(folder)
-    except CheckpointError:
-        old = None  # a foreign manifest is replaced whole (never read back by this mapping)
+    old = _last_written(folder, mapping)
+    if old is None:
+        try:
+            old = read_manifest(folder)
+        except CheckpointError:
+            old = None  # a foreign manifest is replaced whole (never read back by this mapping)
     same_lineage = (
         old is not None
         and old.get("serial") == getattr(mapping, "checkpoint_serial", None)
@@ -229,6 +231,7 @@ def save(folder: Path, mapping, digest: str, meta: dict[str, Any]) -> Checkpoint
     }
     blob = json.dumps(manifest, separators=(",", ":")).encode()
     write_atomic(folder / MANIFEST, blob)  # the commit point
+    mapping.checkpoint_written = (folder.resolve(), _file_stamp(folder / MANIFEST), manifest)
     report.bytes_written += len(blob)
     report.files_written += 1
     mapping.checkpoint_serial = serial
@@ -246,6 +249,25 @@ def save(folder: Path, mapping, digest: str, meta: dict[str, Any]) -> Checkpoint
             (folder / name).unlink(missing_ok=True)
             report.files_deleted += 1
     return report
+
+
+def _file_stamp(path: Path) -> tuple[int, int, int]:
+    st = path.stat()
+    return st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def _last_written(folder: Path, mapping) -> dict[str, Any] | None:
+    """The manifest this mapping wrote last into `folder`, kept in memory, while the file is
+    still that one (same inode, size and time); None otherwise (read it from disk). Parsing the
+    manifest, which names every tile's files and every box, would make each save follow the
+    map's size."""
+    written = getattr(mapping, "checkpoint_written", None)
+    if written is None or written[0] != folder.resolve():
+        return None
+    try:
+        return written[2] if _file_stamp(folder / MANIFEST) == written[1] else None
+    except OSError:
+        return None
 
 
 def _referenced(manifest: dict[str, Any]) -> set[str]:

@@ -321,6 +321,8 @@ class Mapping:
         # Serial of the checkpoint this object last wrote or restored (explorer.map_checkpoint):
         # a save writes only what changed since that one.
         self.checkpoint_serial: int | None = None
+        # (folder, manifest file stamp, manifest) of the last save, so the next need not parse it
+        self.checkpoint_written: tuple | None = None
 
     @property
     def raw_semantic_bytes(self) -> int:
