@@ -16,10 +16,11 @@ The messages a hit returns are shared between versions: callers must not modify 
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+
+from explorer.memo import TableMemo
 
 
 def array_key(value: Any) -> tuple[str, tuple[int, ...], bytes]:
@@ -33,32 +34,8 @@ def floats_key(*values: float) -> bytes:
     return np.array(values, np.float64).tobytes()
 
 
-class MessageMemo:
-    """Messages by table ("polygon", "box") and content key; hits / misses count the lookups."""
+class MessageMemo(TableMemo):
+    """Wire messages by table ("polygon", "box") and content key."""
 
     def __init__(self) -> None:
-        self._tables: dict[str, dict] = {"polygon": {}, "box": {}}
-        self._used: dict[str, set] = {name: set() for name in self._tables}
-        self.hits = 0
-        self.misses = 0
-
-    def get(self, table: str, key: tuple, build: Callable[[], Any]) -> Any:
-        """build() memoised in `table` under `key` (the exact inputs of build)."""
-        values = self._tables[table]
-        self._used[table].add(key)
-        if key in values:
-            self.hits += 1
-            return values[key]
-        self.misses += 1
-        values[key] = message = build()
-        return message
-
-    def prune(self) -> None:
-        """Forget every entry the calls since the last prune did not use."""
-        for name, values in self._tables.items():
-            used = self._used[name]
-            self._tables[name] = {k: v for k, v in values.items() if k in used}
-            used.clear()
-
-    def __len__(self) -> int:
-        return sum(len(v) for v in self._tables.values())
+        super().__init__(("polygon", "box"))

@@ -249,6 +249,7 @@ STAGES = (
     "explorer.voxel_map",
     "explorer.pipeline",
     "explorer.message_memo",
+    "explorer.memo",
     "explorer.map_stats",
     "explorer.miss_trace",
     "explorer.frames",

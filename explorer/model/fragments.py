@@ -26,6 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from explorer.config import ModelConfig
+from explorer.memo import TableMemo
 from explorer.model.surface import elongation
 
 
@@ -77,7 +78,7 @@ def box_key(box) -> tuple[int, int] | None:
     return None if rev is None else (int(box.box_id), int(rev))
 
 
-class FragmentMemo:
+class FragmentMemo(TableMemo):
     """The grouping's per-box shapes and pairwise join tests, kept from one `collinear_groups`
     call to the next. Each test is a pure function of the contents of the boxes it reads, so it
     is stored under their (box id, revision) keys and a later call reuses it exactly while
@@ -86,33 +87,7 @@ class FragmentMemo:
     follows the map, not the mission's history. hits / misses count the lookups."""
 
     def __init__(self) -> None:
-        self._tables: dict[str, dict] = {"shape": {}, "pair": {}, "union": {}}
-        self._used: dict[str, set] = {name: set() for name in self._tables}
-        self.hits = 0
-        self.misses = 0
-
-    def get(self, table: str, key, compute):
-        """compute() memoised in `table` under key; key None (a box without revision) is not
-        kept."""
-        if key is None:
-            return compute()
-        values = self._tables[table]
-        self._used[table].add(key)
-        if key in values:
-            self.hits += 1
-            return values[key]
-        self.misses += 1
-        values[key] = value = compute()
-        return value
-
-    def prune(self) -> None:
-        for name, values in self._tables.items():
-            used = self._used[name]
-            self._tables[name] = {k: v for k, v in values.items() if k in used}
-            used.clear()
-
-    def __len__(self) -> int:
-        return sum(len(v) for v in self._tables.values())
+        super().__init__(("shape", "pair", "union"))
 
 
 def _joins(a, sa: _Shape, b, sb: _Shape, config: ModelConfig) -> bool:
