@@ -313,7 +313,7 @@ def attacker_role(
         else:
             raise SystemExit(f"unknown attack {attack}")
         # Zenoh drops what is still queued when a session closes: the bench says when all that
-        # was put has crossed the attacker's link (run_once, `_drained`)
+        # was put has crossed the attacker's link (run_once, `Network.wait_drained`)
         (workdir / "attack_done").touch()
         _wait(workdir / "close", 300)
     report = {"attack": attack, "sent": sent, "dropped_by_router": over_filter, "too_big_for_link": too_big}
@@ -415,12 +415,12 @@ def _last_json(proc: subprocess.Popen, timeout: float) -> dict:
 
 
 def _last_json_after(attacker: subprocess.Popen, close: Path, net: Network) -> dict:
-    """The attacker's report, once what it put has crossed its link: on loopback a second, on a
-    radio hop until the bytes the Explorer's end accepted stop growing for a second."""
+    """The attacker's report, once what it put has crossed its link (`Network.wait_drained`),
+    then a second for the Explorer to decode and count what crossed last."""
     net.wait_drained()
     close.touch()
     report = _last_json(attacker, timeout=60)
-    time.sleep(1.0)  # what crossed last (a message of MB) is decoded and counted before the Explorer reports
+    time.sleep(1.0)
     return report
 
 
